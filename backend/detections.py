@@ -1,0 +1,171 @@
+"""Recorded 2D detections from files: OpenPose JSON folders and the VoxelPose Shelf/Campus pickles.
+
+Both loaders return `Recording`: per frame, per calibration camera name, a `Persons2D` in COCO-17 with image
+pixels. Recorded detections carry no covariance; `default_cov` gives one from the confidence.
+"""
+import json
+import pickle
+import re
+from pathlib import Path
+from typing import Dict, List, NamedTuple, Sequence, Tuple
+
+import numpy as np
+from edgepose.proto.joints import JOINT_SETS, NUM_JOINTS, remap_to_coco17
+from edgepose.proto.wire import Persons2D
+
+
+class DetectionsError(ValueError):
+    """A detections file or folder is malformed; the message names it and the fix."""
+
+
+class Recording(NamedTuple):
+    frames: List[Dict[str, Persons2D]]   # one dict per frame: camera name -> detections
+    mapping: Dict[str, str]              # source name (folder, pickle camera index) -> camera name
+
+
+def default_cov(conf: np.ndarray, *, sigma_px: float = 3.0, sigma_max_px: float = 30.0) -> np.ndarray:
+    """Isotropic 2D covariance (xx, xy, yy) for detections without one: sigma = sigma_px / conf, capped.
+
+    A confident HRNet/OpenPose joint is within a few pixels; the error grows as the confidence falls, and the
+    cap keeps absent joints (conf 0) finite. Shape (..., J) -> (..., J, 3).
+    """
+    sigma = np.minimum(sigma_px / np.maximum(conf, 1e-6), sigma_max_px)
+    cov = np.zeros(np.shape(conf) + (3,))
+    cov[..., 0] = cov[..., 2] = sigma * sigma
+    return cov
+
+
+def persons_from_keypoints(kp: np.ndarray, *, min_conf: float = 0.0) -> Persons2D:
+    """Persons2D from COCO-17 keypoints (P, 17, 3) = u, v, confidence in px; box from the present joints."""
+    kp = np.asarray(kp, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
+    conf = np.clip(np.nan_to_num(kp[..., 2]), 0.0, 1.0)
+    conf[conf <= min_conf] = 0.0
+    uv = np.where(conf[..., None] > 0, np.nan_to_num(kp[..., :2]), 0.0)
+    present = conf > 0
+    keep = present.any(axis=1)
+    uv, conf, present = uv[keep], conf[keep], present[keep]
+    big = np.where(present[..., None], uv, np.inf)
+    small = np.where(present[..., None], uv, -np.inf)
+    boxes = np.concatenate([big.min(axis=1), small.max(axis=1)], axis=1) if len(uv) else np.zeros((0, 4))
+    scores = conf.sum(axis=1) / np.maximum(present.sum(axis=1), 1)
+    return Persons2D(boxes=boxes, scores=scores, ids=np.arange(len(uv), dtype=np.int64), joints=uv,
+                     conf=conf, cov=default_cov(conf) * present[..., None])
+
+
+def normalise_name(name: str) -> str:
+    """Camera name for matching: lower case, no `_json` suffix, no separators `_ - .`, no leading zeros."""
+    name = name.lower()
+    if name.endswith("_json"):
+        name = name[: -len("_json")]
+    name = re.sub(r"[_\-.]", "", name)
+    return re.sub(r"\d+", lambda m: str(int(m.group())), name)
+
+
+def match_cameras(sources: Sequence[str], cameras: Sequence[str]) -> Dict[str, str]:
+    """Map source names onto camera names by normalised name, or else (any name unmatched) by sorted order."""
+    sources = sorted(sources)
+    by_name = {normalise_name(c): c for c in cameras}
+    named = {s: by_name.get(normalise_name(s)) for s in sources}
+    if all(named.values()) and len(set(named.values())) == len(sources):
+        return named
+    if len(sources) != len(cameras):
+        raise DetectionsError(f"detections name {len(sources)} cameras {list(sources)}, the calibration has "
+                              f"{len(cameras)} {list(cameras)}, and the names do not match: give one folder "
+                              "per calibration camera, named like it")
+    return dict(zip(sources, cameras))
+
+
+def _openpose_file(path: Path, layout: str) -> np.ndarray:
+    try:
+        people = json.loads(path.read_text())["people"]
+        size = len(JOINT_SETS[layout])
+        kp = np.array([p["pose_keypoints_2d"] for p in people], dtype=np.float64).reshape(-1, size, 3)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DetectionsError(f"{path}: not an OpenPose {layout} keypoints file ({type(exc).__name__}: "
+                              f'{exc}); expected {{"people": [{{"pose_keypoints_2d": [x, y, c] * '
+                              f"{len(JOINT_SETS[layout])}}}]}}") from None
+    return remap_to_coco17(kp, layout)
+
+
+def load_openpose(folder: str, layout: str, cameras: Sequence[str]) -> Recording:
+    """OpenPose output: one sub-folder per camera of `*_keypoints.json`, frames in file-name order."""
+    if layout not in JOINT_SETS:
+        raise DetectionsError(f"layout {layout!r} is unknown: use one of {', '.join(sorted(JOINT_SETS))}")
+    root = Path(folder)
+    subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+    files = {p.name: sorted(p.glob("*_keypoints.json")) for p in subs}
+    files = {k: v for k, v in files.items() if v}
+    if not files:
+        raise DetectionsError(f"{folder}: no camera sub-folders with *_keypoints.json files; pass the folder "
+                              "that holds one sub-folder per camera")
+    mapping = match_cameras(list(files), cameras)
+    n = min(len(v) for v in files.values())
+    frames = [{mapping[src]: persons_from_keypoints(_openpose_file(paths[i], layout))
+               for src, paths in files.items()} for i in range(n)]
+    return Recording(frames=frames, mapping=mapping)
+
+
+class _NumpyOnlyUnpickler(pickle.Unpickler):
+    """Unpickler that can rebuild numpy arrays and nothing else (a pickle can run any code it names)."""
+
+    ALLOWED = {
+        ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "defaultdict"),
+        ("builtins", "list"), ("builtins", "dict"),
+    }
+
+    def find_class(self, module, name):
+        if (module, name) not in self.ALLOWED:
+            raise pickle.UnpicklingError(f"{module}.{name} is not allowed in a detections pickle")
+        return super().find_class(module, name)
+
+
+def _pickle_keys(data: dict, path: str) -> Dict[Tuple[int, int], list]:
+    out = {}
+    for key, value in data.items():
+        m = re.fullmatch(r"(\d+)_(\d+)", str(key))
+        if not m or not isinstance(value, list):
+            raise DetectionsError(f'{path}: key {key!r} must be "CAMERA_FRAME" holding a list of '
+                                  '{"pred": 17x3}')
+        out[int(m.group(1)), int(m.group(2))] = value
+    return out
+
+
+def load_voxelpose_pickle(path: str, cameras: Sequence[str]) -> Recording:
+    """VoxelPose's Shelf/Campus 2D detections: {"CAMERA_FRAME": [{"pred": (17, 3) u, v, conf}, ...]}.
+
+    The key is camera index, then frame index, as VoxelPose writes it (`'{}_{}'.format(k, i)`, k the view);
+    camera k is the calibration camera named str(k), else the k-th.
+    """
+    try:
+        with open(path, "rb") as f:
+            data = _NumpyOnlyUnpickler(f).load()
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError) as exc:
+        raise DetectionsError(f"{path}: cannot read the detections pickle ({exc})") from None
+    if not isinstance(data, dict):
+        raise DetectionsError(f'{path}: expected a dict keyed "CAMERA_FRAME", got {type(data).__name__}')
+    entries = _pickle_keys(data, path)
+    if not entries:
+        raise DetectionsError(f"{path}: the pickle holds no detections (the Campus fixture's is empty)")
+    views = sorted({k for k, _ in entries})
+    names = {str(k): k for k in views}
+    mapping = {str(k): (str(k) if str(k) in cameras else None) for k in views}
+    if not all(mapping.values()):
+        if views[-1] >= len(cameras):
+            raise DetectionsError(f"{path}: camera index {views[-1]} but the calibration has {len(cameras)} "
+                                  f"cameras {list(cameras)}")
+        mapping = {str(k): cameras[k] for k in views}
+    frames = sorted({i for _, i in entries})
+    out = []
+    for i in range(frames[-1] + 1 if frames else 0):
+        frame = {}
+        for src, cam in mapping.items():
+            dets = entries.get((names[src], i), [])
+            try:
+                kp = np.array([d["pred"] for d in dets], dtype=np.float64).reshape(len(dets), NUM_JOINTS, 3)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DetectionsError(f'{path}: entry {src}_{i} must be a list of {{"pred": 17x3 array}} '
+                                      f"({exc})") from None
+            frame[cam] = persons_from_keypoints(kp)
+        out.append(frame)
+    return Recording(frames=out, mapping=mapping)

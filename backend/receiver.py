@@ -1,0 +1,73 @@
+"""The backend's PULL socket for `Frame2D` messages: receive, decode and validate, count and drop bad ones."""
+import logging
+import time
+from typing import Callable, List, Optional
+
+import zmq
+from edgepose.proto.topics import MAX_MESSAGE_BYTES
+from edgepose.proto.wire import Frame2D, WireError, decode_frame2d
+
+log = logging.getLogger(__name__)
+
+
+class Receiver:
+    """Bind a PULL socket and hand out decoded frames.
+
+    A message that does not decode (wrong bytes, multi-part, over MAX_MESSAGE_BYTES: zmq drops the peer for
+    that one) is counted in `malformed` and dropped; the first reason of each `log_interval_s` is logged with
+    how many followed it, so a misbehaving sender cannot flood the log.
+    """
+
+    def __init__(self, endpoint: str, *, context: Optional[zmq.Context] = None, rcvhwm: int = 1000,
+                 log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic):
+        self._context = context or zmq.Context.instance()
+        self.socket = self._context.socket(zmq.PULL)
+        self.socket.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+        self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        try:
+            self.socket.bind(endpoint)
+        except zmq.ZMQError as exc:
+            self.socket.close()
+            raise ValueError(f"frames endpoint {endpoint!r}: cannot bind ({exc}); "
+                             "pick a free address in endpoints.frames") from exc
+        self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.received = 0
+        self.malformed = 0
+        self._log_interval_s = log_interval_s
+        self._clock = clock
+        self._last_log = None
+        self._unlogged = 0
+
+    def _bad(self, reason: str) -> None:
+        self.malformed += 1
+        now = self._clock()
+        if self._last_log is None or now - self._last_log >= self._log_interval_s:
+            extra = f" (+{self._unlogged} more since the last report)" if self._unlogged else ""
+            log.warning("dropped a malformed Frame2D on %s: %s%s", self.endpoint, reason, extra)
+            self._last_log, self._unlogged = now, 0
+        else:
+            self._unlogged += 1
+
+    def receive(self, timeout_ms: int, max_messages: int = 1000) -> List[Frame2D]:
+        """Wait up to `timeout_ms` for a message, then drain what is queued (up to `max_messages`)."""
+        frames: List[Frame2D] = []
+        if not self.socket.poll(timeout_ms, zmq.POLLIN):
+            return frames
+        for _ in range(max_messages):
+            try:
+                parts = self.socket.recv_multipart(zmq.NOBLOCK, copy=True)
+            except zmq.Again:
+                break
+            self.received += 1
+            if len(parts) != 1:
+                self._bad(f"expected a single-part message, got {len(parts)} parts")
+                continue
+            try:
+                frames.append(decode_frame2d(parts[0]))
+            except WireError as exc:
+                self._bad(str(exc))
+        return frames
+
+    def close(self) -> None:
+        self.socket.close(linger=0)
