@@ -1,0 +1,17 @@
+"""Socket topics and default endpoints that sensors, backend, fleet and consumers agree on."""
+
+# Backend binds these; sensors and consumers connect to the backend host on the same ports.
+FRAMES_ENDPOINT = "tcp://*:5555"       # PULL: Frame2D from all sensors
+FEEDBACK_ENDPOINT = "tcp://*:5556"     # PUB: Feedback2D, one topic per sensor
+SKELETONS_ENDPOINT = "tcp://*:5557"    # PUB: Skeletons3D for consumers
+FLEET_ENDPOINT = "tcp://*:5560"        # ROUTER: remote configuration
+
+SKELETONS_TOPIC = b"skeletons3d"
+
+# Receiving sockets refuse larger messages (zmq.MAXMSGSIZE), so a hostile length cannot make them allocate.
+MAX_MESSAGE_BYTES = 1 << 20
+
+
+def feedback_topic(sensor_id: str) -> bytes:
+    """Topic of one sensor's feedback. The NUL terminator keeps "cam1" from also matching "cam10"."""
+    return b"fb/" + sensor_id.encode("utf-8") + b"\0"

@@ -1,0 +1,339 @@
+"""numpy arrays <-> the edgepose.v1 wire messages, with validation on decode.
+
+Whole arrays (persons x joints x ...) go in and out; nothing loops over joints in Python. Every decode_*
+raises only WireError, whose message names the message and the field, so a receiver can count and drop.
+The bit layout of 2D persons is documented in edgepose.proto (message Persons2D).
+"""
+import math
+from typing import Dict, NamedTuple, Optional, Tuple
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from . import bitpack
+from . import edgepose_pb2 as pb
+from .joints import NUM_JOINTS
+
+# Sensor stages timed in Frame2D; their sum plus waiting is the send delay, which is carried on its own.
+STAGES = ("capture", "detect", "pose", "post", "feedback")
+MAX_PERSONS = 64
+MAX_SENSOR_ID_CHARS = 64
+MAX_IMAGE_SIDE = 16384
+
+_UNIT_BITS = 8                  # confidences and scores: round(x * 255)
+_ORIGIN_BITS = 18               # box corner: round((x + 4096) * 16)
+_ORIGIN_OFFSET_PX = 4096.0
+_STEPS_PER_PX = 16.0
+_MAX_COORD_BITS = 17
+_SIGMA_BITS = 14
+_SIGMA_MIN = 2.0 ** -6
+_SIGMA_MAX = 2.0 ** 11
+_LOG_SIGMA_STEP = math.log(_SIGMA_MAX / _SIGMA_MIN) / (2 ** _SIGMA_BITS - 2)
+_RHO_BITS = 11
+_RHO_MAX_CODE = 2 ** _RHO_BITS - 1
+_JOINT_FIELDS = 6               # du, dv, confidence, sigma_x, sigma_y, rho
+_PERSON_FIELDS = 5              # x0, y0, width, height, score
+
+
+class WireError(ValueError):
+    """A message that cannot be encoded or decoded; the text names the message and the field."""
+
+
+class Persons2D(NamedTuple):
+    """P persons with J joints in one image. conf 0 marks an absent joint (its other values are 0)."""
+
+    boxes: np.ndarray      # (P, 4) x0, y0, x1, y1 px
+    scores: np.ndarray     # (P,) in [0, 1]
+    ids: np.ndarray        # (P,) local track id (Frame2D) or global person id (Feedback2D)
+    joints: np.ndarray     # (P, J, 2) u, v px
+    conf: np.ndarray       # (P, J) in [0, 1]
+    cov: np.ndarray        # (P, J, 3) xx, xy, yy px^2
+
+    @staticmethod
+    def empty(num_joints: int = NUM_JOINTS) -> "Persons2D":
+        return Persons2D(np.zeros((0, 4)), np.zeros(0), np.zeros(0, dtype=np.int64),
+                         np.zeros((0, num_joints, 2)), np.zeros((0, num_joints)), np.zeros((0, num_joints, 3)))
+
+
+class Frame2D(NamedTuple):
+    """One sensor frame: what the sensor saw, when, with which models and how long each stage took."""
+
+    sensor_id: str
+    seq: int
+    capture_ns: int
+    send_ns: int
+    width: int
+    height: int
+    config_version: int
+    model_set_id: int
+    stage_ms: Dict[str, float]
+    feedback_age_ns: Optional[int]
+    persons: Persons2D
+
+
+class Feedback2D(NamedTuple):
+    """The backend's predicted persons for one sensor, reprojected into its image."""
+
+    sensor_id: str
+    target_ns: int
+    send_ns: int
+    delay_ns: int
+    persons: Persons2D
+
+
+class Skeletons3D(NamedTuple):
+    """Fused 3D persons at one time, with the sensors' capture times that went into them."""
+
+    time_ns: int
+    capture_ns: Dict[str, int]
+    ids: np.ndarray        # (P,)
+    joints: np.ndarray     # (P, J, 3) metres
+    cov: np.ndarray        # (P, J, 6) xx, xy, xz, yy, yz, zz m^2
+    conf: np.ndarray       # (P, J)
+
+
+def _fail(message: str, field: str, problem: str) -> WireError:
+    return WireError("%s.%s: %s" % (message, field, problem))
+
+
+def _check_sensor_id(message: str, sensor_id: str) -> None:
+    if not 0 < len(sensor_id) <= MAX_SENSOR_ID_CHARS or not sensor_id.isprintable():
+        raise _fail(message, "sensor_id", "%r is not 1 to %d printable characters" % (sensor_id[:80], MAX_SENSOR_ID_CHARS))
+
+
+def _array(message: str, field: str, value, shape: Tuple[int, ...]) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape != shape:
+        raise _fail(message, field, "shape %s, expected %s" % (array.shape, shape))
+    return array
+
+
+def _unit_codes(values: np.ndarray) -> np.ndarray:
+    return np.rint(np.clip(values, 0.0, 1.0) * 255.0)
+
+
+def _sigma_codes(variance: np.ndarray) -> np.ndarray:
+    sigma = np.sqrt(np.maximum(variance, 0.0))
+    clamped = np.clip(sigma, _SIGMA_MIN, _SIGMA_MAX)
+    codes = 1.0 + np.rint((np.log(clamped) - math.log(_SIGMA_MIN)) / _LOG_SIGMA_STEP)
+    return np.where(sigma > 0, codes, 0.0)
+
+
+def _sigmas(codes: np.ndarray) -> np.ndarray:
+    sigma = np.exp(math.log(_SIGMA_MIN) + (codes - 1.0) * _LOG_SIGMA_STEP)
+    return np.where(codes > 0, sigma, 0.0)
+
+
+def _bits_for(codes: np.ndarray) -> int:
+    return max(1, int(codes.max(initial=0)).bit_length())
+
+
+def _persons_to_pb(message: str, persons: Persons2D, target: "pb.Persons2D") -> None:
+    ids = np.asarray(persons.ids)
+    count = len(ids)
+    if count > MAX_PERSONS:
+        raise _fail(message, "persons", "%d persons, at most %d" % (count, MAX_PERSONS))
+    boxes = _array(message, "persons.boxes", persons.boxes, (count, 4))
+    scores = _array(message, "persons.scores", persons.scores, (count,))
+    joints = _array(message, "persons.joints", persons.joints, (count, NUM_JOINTS, 2))
+    conf = _array(message, "persons.conf", persons.conf, (count, NUM_JOINTS))
+    cov = _array(message, "persons.cov", persons.cov, (count, NUM_JOINTS, 3))
+    conf_codes = _unit_codes(np.nan_to_num(conf))
+    present = conf_codes > 0
+    for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", cov[present])):
+        if not np.all(np.isfinite(values)):
+            raise _fail(message, "persons." + field, "not finite")
+    if np.any(cov[present][:, [0, 2]] < 0):
+        raise _fail(message, "persons.cov", "negative variance")
+    if count and np.any(ids < 0) or np.any(ids >= 2 ** 32):
+        raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
+
+    # Grow each box to hold its present joints, so every offset is >= 0; floor the corner for the same reason.
+    low = np.minimum(boxes[:, :2], np.where(present[..., None], joints, np.inf).min(axis=1))
+    high = np.maximum(boxes[:, 2:], np.where(present[..., None], joints, -np.inf).max(axis=1))
+    corner_codes = np.floor((low + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX)
+    if np.any(corner_codes < 0) or np.any(corner_codes >= 2 ** _ORIGIN_BITS):
+        raise _fail(message, "persons.boxes", "corner outside [-4096, 12288) px")
+    corner = corner_codes / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
+    extent_codes = np.rint((high - corner) * _STEPS_PER_PX)
+    offsets = np.where(present[..., None], np.rint((joints - corner[:, None, :]) * _STEPS_PER_PX), 0.0)
+    u_bits = _bits_for(np.concatenate([extent_codes[:, 0], offsets[..., 0].ravel()]))
+    v_bits = _bits_for(np.concatenate([extent_codes[:, 1], offsets[..., 1].ravel()]))
+    if max(u_bits, v_bits) > _MAX_COORD_BITS:
+        raise _fail(message, "persons.boxes", "a person wider or taller than 8192 px")
+
+    sx2, xy, sy2 = cov[..., 0], cov[..., 1], cov[..., 2]
+    sigma_product = np.sqrt(np.maximum(sx2, 0) * np.maximum(sy2, 0))
+    rho = np.clip(np.divide(xy, sigma_product, out=np.zeros_like(xy), where=sigma_product > 0), -1.0, 1.0)
+    joint_codes = np.stack([
+        offsets[..., 0], offsets[..., 1], conf_codes,
+        _sigma_codes(sx2), _sigma_codes(sy2), np.rint((rho + 1.0) / 2.0 * _RHO_MAX_CODE),
+    ], axis=-1) * present[..., None]
+    person_codes = np.concatenate([corner_codes, extent_codes, _unit_codes(scores)[:, None]], axis=1)
+    codes = np.concatenate([person_codes, joint_codes.reshape(count, -1)], axis=1)
+    target.ids.extend(int(i) for i in ids)
+    target.coord_bits = u_bits * 32 + v_bits
+    target.packed = bitpack.pack(codes, _person_widths(u_bits, v_bits))
+
+
+def _person_widths(u_bits: int, v_bits: int):
+    joint = [u_bits, v_bits, _UNIT_BITS, _SIGMA_BITS, _SIGMA_BITS, _RHO_BITS]
+    return [_ORIGIN_BITS, _ORIGIN_BITS, u_bits, v_bits, _UNIT_BITS] + joint * NUM_JOINTS
+
+
+def _persons_from_pb(message: str, source: "pb.Persons2D") -> Persons2D:
+    count = len(source.ids)
+    if count == 0:
+        return Persons2D.empty()
+    if count > MAX_PERSONS:
+        raise _fail(message, "persons.ids", "%d persons, at most %d" % (count, MAX_PERSONS))
+    u_bits, v_bits = divmod(source.coord_bits, 32)
+    if not (1 <= u_bits <= _MAX_COORD_BITS and 1 <= v_bits <= _MAX_COORD_BITS):
+        raise _fail(message, "persons.coord_bits", "%d, expected u_bits * 32 + v_bits with each in 1..%d"
+                    % (source.coord_bits, _MAX_COORD_BITS))
+    widths = _person_widths(u_bits, v_bits)
+    expected = bitpack.packed_size(count, widths)
+    if len(source.packed) != expected:
+        raise _fail(message, "persons.packed", "%d bytes, expected %d for %d persons" % (len(source.packed), expected, count))
+    codes = bitpack.unpack(source.packed, count, widths).astype(np.float64)
+    corner = codes[:, :2] / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
+    boxes = np.concatenate([corner, corner + codes[:, 2:4] / _STEPS_PER_PX], axis=1)
+    joint_codes = codes[:, _PERSON_FIELDS:].reshape(count, NUM_JOINTS, _JOINT_FIELDS)
+    present = joint_codes[..., 2] > 0
+    joints = np.where(present[..., None], corner[:, None, :] + joint_codes[..., :2] / _STEPS_PER_PX, 0.0)
+    sx, sy = _sigmas(joint_codes[..., 3]), _sigmas(joint_codes[..., 4])
+    rho = joint_codes[..., 5] / _RHO_MAX_CODE * 2.0 - 1.0
+    cov = np.stack([sx * sx, rho * sx * sy, sy * sy], axis=-1) * present[..., None]
+    return Persons2D(boxes, codes[:, 4] / 255.0, np.array(source.ids, dtype=np.int64), joints,
+                     joint_codes[..., 2] / 255.0, cov)
+
+
+def _parse(message_type, data: bytes):
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError("%s: expected bytes, got %s" % (message_type.__name__, type(data).__name__))
+    message = message_type()
+    try:
+        message.ParseFromString(bytes(data))
+    except (DecodeError, RuntimeError, ValueError) as error:
+        raise WireError("%s: not a valid %s message (%s)" % (message_type.__name__, message_type.__name__, error))
+    return message
+
+
+def _check_time(message: str, field: str, value: int) -> None:
+    if not 0 < value < 2 ** 63:
+        raise _fail(message, field, "%d is not a positive int64 nanosecond time" % value)
+
+
+def _ten_micros(nanoseconds: int) -> int:
+    """Nanoseconds -> the wire's 10 us units, clamped to uint32."""
+    return min(max(int(nanoseconds) // 10000, 0), 2 ** 32 - 1)
+
+
+def encode_frame2d(frame: Frame2D) -> bytes:
+    """Frame2D -> bytes. Raises WireError on values the wire cannot carry."""
+    _check_sensor_id("Frame2D", frame.sensor_id)
+    _check_time("Frame2D", "capture_ns", frame.capture_ns)
+    unknown = set(frame.stage_ms) - set(STAGES)
+    if unknown:
+        raise _fail("Frame2D", "stage_ms", "unknown stages %s, known: %s" % (sorted(unknown), ", ".join(STAGES)))
+    stages = [min(max(int(round(frame.stage_ms.get(name, 0.0) * 100)), 0), 2 ** 32 - 1) for name in STAGES]
+    while stages and stages[-1] == 0:
+        stages.pop()
+    message = pb.Frame2D(
+        sensor_id=frame.sensor_id, seq=frame.seq % 2 ** 32, capture_ns=frame.capture_ns,
+        send_delay_10us=_ten_micros(frame.send_ns - frame.capture_ns), width=frame.width, height=frame.height,
+        config_version=frame.config_version, model_set_id=frame.model_set_id % 2 ** 32, stage_10us=stages,
+    )
+    if frame.feedback_age_ns is not None:
+        message.feedback_age_10us = _ten_micros(frame.feedback_age_ns)
+    _persons_to_pb("Frame2D", frame.persons, message.persons)
+    return message.SerializeToString()
+
+
+def decode_frame2d(data: bytes) -> Frame2D:
+    """bytes -> Frame2D, validated. Raises only WireError."""
+    message = _parse(pb.Frame2D, data)
+    _check_sensor_id("Frame2D", message.sensor_id)
+    _check_time("Frame2D", "capture_ns", message.capture_ns)
+    for field in ("width", "height"):
+        if not 0 < getattr(message, field) <= MAX_IMAGE_SIDE:
+            raise _fail("Frame2D", field, "%d px, expected 1..%d" % (getattr(message, field), MAX_IMAGE_SIDE))
+    if len(message.stage_10us) > len(STAGES):
+        raise _fail("Frame2D", "stage_10us", "%d stages, at most %d" % (len(message.stage_10us), len(STAGES)))
+    stage_ms = {name: 0.0 for name in STAGES}
+    stage_ms.update((name, value / 100.0) for name, value in zip(STAGES, message.stage_10us))
+    age = message.feedback_age_10us * 10000 if message.HasField("feedback_age_10us") else None
+    return Frame2D(
+        message.sensor_id, message.seq, message.capture_ns, message.capture_ns + message.send_delay_10us * 10000,
+        message.width, message.height, message.config_version, message.model_set_id, stage_ms, age,
+        _persons_from_pb("Frame2D", message.persons),
+    )
+
+
+def encode_feedback2d(feedback: Feedback2D) -> bytes:
+    """Feedback2D -> bytes."""
+    _check_sensor_id("Feedback2D", feedback.sensor_id)
+    _check_time("Feedback2D", "target_ns", feedback.target_ns)
+    _check_time("Feedback2D", "send_ns", feedback.send_ns)
+    message = pb.Feedback2D(sensor_id=feedback.sensor_id, target_ns=feedback.target_ns, send_ns=feedback.send_ns,
+                            delay_us=min(max(int(feedback.delay_ns) // 1000, 0), 2 ** 32 - 1))
+    _persons_to_pb("Feedback2D", feedback.persons, message.persons)
+    return message.SerializeToString()
+
+
+def decode_feedback2d(data: bytes) -> Feedback2D:
+    """bytes -> Feedback2D, validated. Raises only WireError."""
+    message = _parse(pb.Feedback2D, data)
+    _check_sensor_id("Feedback2D", message.sensor_id)
+    _check_time("Feedback2D", "target_ns", message.target_ns)
+    _check_time("Feedback2D", "send_ns", message.send_ns)
+    return Feedback2D(message.sensor_id, message.target_ns, message.send_ns, message.delay_us * 1000,
+                      _persons_from_pb("Feedback2D", message.persons))
+
+
+def encode_skeletons3d(skeletons: Skeletons3D) -> bytes:
+    """Skeletons3D -> bytes (float32 arrays)."""
+    _check_time("Skeletons3D", "time_ns", skeletons.time_ns)
+    ids = np.asarray(skeletons.ids)
+    count = len(ids)
+    if count > MAX_PERSONS:
+        raise _fail("Skeletons3D", "ids", "%d persons, at most %d" % (count, MAX_PERSONS))
+    arrays = {}
+    for field, width in (("joints", 3), ("cov", 6)):
+        arrays[field] = _array("Skeletons3D", field, getattr(skeletons, field), (count, NUM_JOINTS, width))
+    arrays["conf"] = _array("Skeletons3D", "conf", skeletons.conf, (count, NUM_JOINTS))
+    for field, values in arrays.items():
+        if not np.all(np.isfinite(values)):
+            raise _fail("Skeletons3D", field, "not finite (absent joints have conf 0 and zeros)")
+    for sensor_id in skeletons.capture_ns:
+        _check_sensor_id("Skeletons3D", sensor_id)
+    message = pb.Skeletons3D(
+        time_ns=skeletons.time_ns, ids=[int(i) for i in ids],
+        capture=[pb.CaptureTime(sensor_id=s, capture_ns=t) for s, t in sorted(skeletons.capture_ns.items())],
+        **{field: values.astype("<f4").tobytes() for field, values in arrays.items()}
+    )
+    return message.SerializeToString()
+
+
+def decode_skeletons3d(data: bytes) -> Skeletons3D:
+    """bytes -> Skeletons3D, validated. Raises only WireError."""
+    message = _parse(pb.Skeletons3D, data)
+    _check_time("Skeletons3D", "time_ns", message.time_ns)
+    count = len(message.ids)
+    if count > MAX_PERSONS:
+        raise _fail("Skeletons3D", "ids", "%d persons, at most %d" % (count, MAX_PERSONS))
+    arrays = {}
+    for field, shape in (("joints", (count, NUM_JOINTS, 3)), ("cov", (count, NUM_JOINTS, 6)), ("conf", (count, NUM_JOINTS))):
+        raw = getattr(message, field)
+        if len(raw) != 4 * int(np.prod(shape)):
+            raise _fail("Skeletons3D", field, "%d bytes, expected %d for %d persons" % (len(raw), 4 * np.prod(shape), count))
+        values = np.frombuffer(raw, dtype="<f4").astype(np.float64).reshape(shape)
+        if not np.all(np.isfinite(values)):
+            raise _fail("Skeletons3D", field, "not finite")
+        arrays[field] = values
+    capture = {}
+    for entry in message.capture:
+        _check_sensor_id("Skeletons3D", entry.sensor_id)
+        capture[entry.sensor_id] = entry.capture_ns
+    return Skeletons3D(message.time_ns, capture, np.array(message.ids, dtype=np.int64), arrays["joints"],
+                       arrays["cov"], arrays["conf"])
