@@ -3,12 +3,14 @@
 Hand-written because no well-kept Python library packs arbitrary bit widths from numpy arrays; the stdlib
 `struct` and numpy dtypes stop at whole bytes. Works on numpy 1.16 (no `bitorder=` argument needed).
 """
-from typing import Sequence
+import functools
+from typing import Sequence, Tuple
 
 import numpy as np
 
 
-def _bit_layout(widths: Sequence[int]):
+@functools.lru_cache(maxsize=64)
+def _bit_layout(widths: Tuple[int, ...]):
     """Per bit of a row: which field it belongs to and its shift within that field."""
     widths = np.asarray(widths, dtype=np.int64)
     field_of_bit = np.repeat(np.arange(len(widths)), widths)
@@ -26,14 +28,14 @@ def packed_size(rows: int, widths: Sequence[int]) -> int:
 def pack(codes: np.ndarray, widths: Sequence[int]) -> bytes:
     """Pack `codes` (rows, fields) of non-negative integers, field f taking widths[f] bits."""
     codes = np.asarray(codes, dtype=np.uint64)
-    field_of_bit, shifts, _ = _bit_layout(widths)
+    field_of_bit, shifts, _ = _bit_layout(tuple(widths))
     bits = (codes[:, field_of_bit] >> shifts) & np.uint64(1)
     return np.packbits(bits.astype(np.uint8).ravel()).tobytes()
 
 
 def unpack(data: bytes, rows: int, widths: Sequence[int]) -> np.ndarray:
     """Inverse of `pack`: (rows, fields) uint64. `data` must hold exactly `packed_size(rows, widths)` bytes."""
-    field_of_bit, shifts, starts = _bit_layout(widths)
+    field_of_bit, shifts, starts = _bit_layout(tuple(widths))
     if rows == 0:
         return np.zeros((0, len(widths)), dtype=np.uint64)
     bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))[: rows * len(field_of_bit)]

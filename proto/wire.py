@@ -145,7 +145,7 @@ def _persons_to_pb(message: str, persons: Persons2D, target: "pb.Persons2D") -> 
             raise _fail(message, "persons." + field, "not finite")
     if np.any(cov[present][:, [0, 2]] < 0):
         raise _fail(message, "persons.cov", "negative variance")
-    if count and np.any(ids < 0) or np.any(ids >= 2 ** 32):
+    if np.any(ids < 0) or np.any(ids >= 2 ** 32):
         raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
 
     # Grow each box to hold its present joints, so every offset is >= 0; floor the corner for the same reason.
@@ -170,7 +170,7 @@ def _persons_to_pb(message: str, persons: Persons2D, target: "pb.Persons2D") -> 
         _sigma_codes(sx2), _sigma_codes(sy2), np.rint((rho + 1.0) / 2.0 * _RHO_MAX_CODE),
     ], axis=-1) * present[..., None]
     person_codes = np.concatenate([corner_codes, extent_codes, _unit_codes(scores)[:, None]], axis=1)
-    codes = np.concatenate([person_codes, joint_codes.reshape(count, -1)], axis=1)
+    codes = np.concatenate([person_codes, joint_codes.reshape(count, NUM_JOINTS * _JOINT_FIELDS)], axis=1)
     target.ids.extend(int(i) for i in ids)
     target.coord_bits = u_bits * 32 + v_bits
     target.packed = bitpack.pack(codes, _person_widths(u_bits, v_bits))

@@ -1,0 +1,59 @@
+"""`edgepose config check` and `edgepose bench wire`."""
+import argparse
+import json
+
+
+def register(subparsers) -> None:
+    config = subparsers.add_parser("config", help="validate configs")
+    config_sub = config.add_subparsers(dest="config_command", metavar="ACTION")
+    config_sub.required = True
+    check = config_sub.add_parser("check", help="validate a sensor or backend YAML and print the effective config")
+    check.add_argument("file", help="YAML config file")
+    check.add_argument("--kind", choices=["sensor", "backend"], help="which config (default: from its keys)")
+    check.add_argument("--json", action="store_true", help="print the effective config as JSON")
+    check.set_defaults(func=config_check)
+
+    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
+    bench_sub = bench_subparsers(bench)
+    wire = bench_sub.add_parser("wire", help="Frame2D sizes, precision and codec speed")
+    wire.add_argument("--json", action="store_true", help="print JSON")
+    wire.set_defaults(func=bench_wire)
+
+
+def bench_subparsers(bench: argparse.ArgumentParser):
+    """The `bench` command's subparsers, shared by every module that adds a benchmark."""
+    if not hasattr(bench, "edgepose_subparsers"):
+        bench.edgepose_subparsers = bench.add_subparsers(dest="bench_command", metavar="TARGET")
+        bench.edgepose_subparsers.required = True
+    return bench.edgepose_subparsers
+
+
+def config_check(args) -> int:
+    from edgepose.proto import config
+
+    from .errors import CliError
+    try:
+        kind = args.kind or config.detect_kind(args.file)
+        loader = config.load_sensor_config if kind == "sensor" else config.load_backend_config
+        effective = loader(args.file)
+    except config.ConfigError as error:
+        raise CliError(str(error))
+    print(json.dumps(effective, indent=2) if args.json else "# %s config %s: valid\n%s"
+          % (kind, args.file, config.dump_config(effective)), end="" if not args.json else "\n")
+    return 0
+
+
+def bench_wire(args) -> int:
+    from edgepose.proto import wire_bench
+    result = wire_bench.run()
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print("Frame2D bytes: 1 person %(1)s, 6 persons %(6)s" % result["frame2d_bytes"])
+        print("1080p tall person: %d bytes; %d B/s per person at 30 Hz"
+              % (result["frame2d_bytes_1080p_tall_person"], result["bytes_per_person_per_s_at_30hz"]))
+        for count, error in sorted(result["max_error"].items()):
+            print("%s persons: coordinates within %.4f px, covariances within %.3f %%; encode %.0f us, decode %.0f us"
+                  % (count, error["coord_px"], 100 * error["cov_rel"], result["codec_us"][count]["encode_us"],
+                     result["codec_us"][count]["decode_us"]))
+    return 0

@@ -1,0 +1,142 @@
+"""A small schema for YAML configs: each key has a default, a check and a line of documentation.
+
+Hand-written rather than jsonschema because the board's Python 3.7 has no jsonschema package, and because the
+error must read `camera.fps: expected a positive integer, got "thirty"` (the file, the key path, the value
+and what is allowed), which generic validators do not phrase.
+"""
+import copy
+import os
+from typing import Any, Callable, Dict, List, NamedTuple, Optional
+
+Check = Callable[[Any], Optional[str]]   # None when the value is fine, else "expected ..."
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the text names the file, the key path, the value and what is allowed."""
+
+
+class Field(NamedTuple):
+    default: Any
+    check: Check
+    doc: str
+    is_path: bool = False   # relative paths are resolved against the config file's folder
+
+
+Schema = Dict[str, Any]     # key -> Field or nested Schema
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def positive_int(value: Any) -> Optional[str]:
+    return None if _is_int(value) and value > 0 else "expected a positive integer"
+
+
+def non_negative_int(value: Any) -> Optional[str]:
+    return None if _is_int(value) and value >= 0 else "expected an integer >= 0"
+
+
+def number(low: float = float("-inf"), high: float = float("inf"), low_open: bool = False,
+           high_open: bool = False) -> Check:
+    """A number in [low, high] (or open at either end)."""
+    left, right = "(" if low_open else "[", ")" if high_open else "]"
+    allowed = "expected a number in %s%g, %g%s" % (left, low, high, right)
+
+    def check(value: Any) -> Optional[str]:
+        if not _is_number(value) or value != value:
+            return allowed
+        if value < low or value > high or (low_open and value == low) or (high_open and value == high):
+            return allowed
+        return None
+    return check
+
+
+def boolean(value: Any) -> Optional[str]:
+    return None if isinstance(value, bool) else "expected true or false"
+
+
+def text(value: Any) -> Optional[str]:
+    return None if isinstance(value, str) and value.strip() else "expected a non-empty string"
+
+
+def identifier(value: Any) -> Optional[str]:
+    ok = isinstance(value, str) and 0 < len(value) <= 64 and all(c.isalnum() or c in "-_." for c in value)
+    return None if ok else "expected 1 to 64 letters, digits, '-', '_' or '.'"
+
+
+def endpoint(value: Any) -> Optional[str]:
+    ok = isinstance(value, str) and value.split("://", 1)[0] in ("tcp", "ipc", "inproc") and "://" in value
+    return None if ok else "expected a ZeroMQ endpoint such as tcp://host:5555 or ipc:///path"
+
+
+def choice(*allowed: Any) -> Check:
+    def check(value: Any) -> Optional[str]:
+        return None if value in allowed else "expected one of %s" % ", ".join(str(a) for a in allowed)
+    return check
+
+
+def optional(inner: Check) -> Check:
+    """`inner`, or null."""
+    def check(value: Any) -> Optional[str]:
+        problem = None if value is None else inner(value)
+        return None if problem is None else problem + " or null"
+    return check
+
+
+def defaults(schema: Schema) -> Dict[str, Any]:
+    """The config that an empty file gives."""
+    return {key: defaults(entry) if isinstance(entry, dict) else copy.deepcopy(entry.default)
+            for key, entry in schema.items()}
+
+
+def apply(schema: Schema, values: Any, source: str, base_dir: str, prefix: str = "") -> Dict[str, Any]:
+    """Merge `values` over the schema's defaults, checking every key; raise ConfigError on the first problem."""
+    where = prefix.rstrip(".") or "top level"
+    if values is None:
+        values = {}
+    if not isinstance(values, dict):
+        raise ConfigError("%s: %s: expected a mapping of keys, got %s" % (source, where, _show(values)))
+    unknown = sorted(str(key) for key in values if key not in schema)
+    if unknown:
+        raise ConfigError("%s: %s%s: unknown key; known keys at %s: %s"
+                          % (source, prefix, unknown[0], where, ", ".join(sorted(schema))))
+    result = {}
+    for key, entry in schema.items():
+        path = prefix + key
+        if isinstance(entry, dict):
+            result[key] = apply(entry, values.get(key), source, base_dir, path + ".")
+            continue
+        value = values.get(key, copy.deepcopy(entry.default))
+        problem = entry.check(value)
+        if problem is not None:
+            raise ConfigError("%s: %s: %s, got %s" % (source, path, problem, _show(value)))
+        if entry.is_path and isinstance(value, str) and not os.path.isabs(value):
+            value = os.path.normpath(os.path.join(base_dir, value))
+        result[key] = value
+    return result
+
+
+def describe(schema: Schema, prefix: str = "") -> List[str]:
+    """One line per key: path, default and documentation (for --help texts and the README)."""
+    lines = []
+    for key, entry in schema.items():
+        if isinstance(entry, dict):
+            lines += describe(entry, prefix + key + ".")
+        else:
+            lines.append("%s (default %s): %s" % (prefix + key, _show(entry.default), entry.doc))
+    return lines
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, str):
+        return '"%s"' % value[:80]
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value)[:80]

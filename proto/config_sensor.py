@@ -1,0 +1,82 @@
+"""The sensor's config: every key, its default (the reference values of DESIGN.md section 5) and its check."""
+from typing import Any, Dict, Optional
+
+from .config_schema import (
+    Field,
+    boolean,
+    choice,
+    endpoint,
+    identifier,
+    non_negative_int,
+    number,
+    optional,
+    positive_int,
+    text,
+)
+
+
+def _model(kind: str) -> Dict[str, Field]:
+    return {
+        "spec": Field(None, optional(text), "model spec YAML written by `edgepose models fetch` (%s)" % kind, True),
+        "cpu": Field(None, optional(text), "float or quantised .tflite for the CPU interpreter", True),
+        "edgetpu": Field(None, optional(text), "_edgetpu.tflite compiled for the Edge TPU, or null", True),
+    }
+
+
+SENSOR_SCHEMA = {
+    "version": Field(1, positive_int, "config version, bumped by every push; older or equal offers are rejected"),
+    "sensor": {"id": Field("cam1", identifier, "sensor id: names this sensor on the wire and in the calibration")},
+    "camera": {
+        "source": Field("/dev/video0", text, "V4L2 device, video file or folder of images"),
+        "width": Field(640, positive_int, "capture width px (Coral camera: 640, 1280, 1920)"),
+        "height": Field(480, positive_int, "capture height px (Coral camera: 480, 720, 1080)"),
+        "fps": Field(30, positive_int, "capture frames per second"),
+    },
+    "runtime": {"device": Field("auto", choice("auto", "cpu", "pci:0", "usb", ":0"),
+                                "Edge TPU to use; auto falls back to the CPU interpreter")},
+    "models": {"detector": _model("detector"), "pose": _model("pose")},
+    "detector": {
+        "period_s": Field(1.0, number(0, 3600, low_open=True), "seconds between detector runs while persons are tracked"),
+        "score_threshold": Field(0.5, number(0, 1), "minimum person score"),
+        "nms_iou": Field(0.4, number(0, 1), "non-maximum suppression IoU"),
+    },
+    "crop": {
+        "aspect": Field(0.75, number(0, 10, low_open=True), "crop width / height (the pose net input's)"),
+        "scale": Field(1.25, number(1, 4), "enlargement of the padded box"),
+        "keypoint_threshold": Field(0.3, number(0, 1), "joints above it define the next frame's crop"),
+        "max_persons": Field(6, positive_int, "crops per frame at most"),
+        "suppress_iou": Field(0.6, number(0, 1), "overlapping crops above this IoU are merged"),
+    },
+    "heatmap": {
+        "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),
+        "cov_threshold": Field(0.05, number(0, 1), "heatmap values above it enter the covariance (paper eq. 2)"),
+        "cov_window": Field(15, positive_int, "half-size of the covariance window in heatmap px"),
+    },
+    "feedback": {
+        "enabled": Field(True, boolean, "fuse the backend's feedback into the heatmaps"),
+        "endpoint": Field("tcp://localhost:5556", endpoint, "backend's feedback PUB socket"),
+        "max_age_s": Field(1.0, number(0, 60, low_open=True), "older feedback is ignored"),
+        "min_iou": Field(0.4, number(0, 1), "feedback persons matching a crop below this IoU are ignored"),
+        "alpha": Field(0.056, number(0, 1, high_open=True), "additive gain (paper eq. 5)"),
+        "beta": Field(0.876, number(0, 1, high_open=True), "multiplicative gain (paper eq. 5)"),
+        "sigma_floor_px": Field(1.5, number(0, 100), "added to the feedback sigma, heatmap px"),
+        "sigma_cap_px": Field(10.0, number(0, 100, low_open=True), "feedback sigma is capped here, heatmap px"),
+    },
+    "sender": {
+        "endpoint": Field("tcp://localhost:5555", endpoint, "backend's Frame2D PULL socket"),
+        "sndhwm": Field(4, positive_int, "frames queued at most while the backend is away"),
+        "linger_ms": Field(200, non_negative_int, "how long a closing socket may still send"),
+    },
+    "logging": {
+        "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
+        "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),
+    },
+}
+
+
+def check_sensor(config: Dict[str, Any]) -> Optional[str]:
+    """Checks across keys; None when fine, else the problem."""
+    gains = config["feedback"]
+    if gains["alpha"] + gains["beta"] >= 1:
+        return "feedback.alpha + feedback.beta: expected a sum below 1, got %g" % (gains["alpha"] + gains["beta"])
+    return None

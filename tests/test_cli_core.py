@@ -1,0 +1,34 @@
+"""The `edgepose` command itself: help, config check and bench wire, as a real subprocess."""
+import json
+import subprocess
+import sys
+
+
+def edgepose(*args):
+    return subprocess.run([sys.executable, "-m", "edgepose.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_help_lists_commands():
+    result = edgepose("--help")
+    assert result.returncode == 0 and "config" in result.stdout and "bench" in result.stdout
+
+
+def test_config_check_prints_effective_config_and_fails_in_one_line(tmp_path):
+    good = tmp_path / "s.yaml"
+    good.write_text("sensor: {id: cam4}\n")
+    result = edgepose("config", "check", str(good), "--json")
+    assert result.returncode == 0
+    assert json.loads(result.stdout)["sensor"]["id"] == "cam4"
+    bad = tmp_path / "b.yaml"
+    bad.write_text("camera: {fps: thirty}\n")
+    result = edgepose("config", "check", str(bad))
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        'edgepose: error: %s: camera.fps: expected a positive integer, got "thirty"' % bad]
+
+
+def test_bench_wire_json_reports_sizes():
+    result = edgepose("bench", "wire", "--json")
+    assert result.returncode == 0
+    sizes = json.loads(result.stdout)["frame2d_bytes"]
+    assert set(sizes) == {"1", "6"} and 0 < sizes["1"] < sizes["6"]
