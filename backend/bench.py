@@ -1,0 +1,64 @@
+"""`edgepose bench backend`: the whole backend step on synthetic frame sets, per-stage median milliseconds.
+
+Stages timed: decode of the Frame2D bytes (what the receiver does), sync, then `Pipeline.step`'s own stages
+(association, triangulation + UT, skeleton model, tracking, prediction + reprojection, encoding of the
+feedback and skeletons). The scene: persons walking inside a ring of cameras (`synthetic`), 1 px noise.
+"""
+import resource
+import sys
+import time
+from typing import Any, Dict
+
+import numpy as np
+from edgepose.proto.wire import decode_frame2d, encode_frame2d
+
+from .pipeline import STAGES, Pipeline
+from .sync import FrameSync
+from .synthetic import frame_set, ring_rig, walking_persons
+
+
+def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 10, fps: float = 30.0,
+        seed: int = 0) -> Dict[str, Any]:
+    """Benchmark figures as a JSON-ready dict: median and 90th-percentile ms per stage and in total."""
+    if cameras < 2 or persons < 1 or frames < 1:
+        raise ValueError(f"cameras={cameras}, persons={persons}, frames={frames}: need >= 2 cameras, "
+                         ">= 1 person, >= 1 frame")
+    rig = ring_rig(cameras, radius_m=max(5.0, 1.5 * np.sqrt(persons)))
+    truth = walking_persons(persons, warmup + frames, fps=fps, area_m=max(2.0, np.sqrt(persons)), seed=seed)
+    rng = np.random.RandomState(seed)
+    period_ns = int(1e9 / fps)
+    payloads = []
+    for k in range(warmup + frames):
+        capture = 10 ** 18 + k * period_ns
+        sets = frame_set(rig, truth[k], capture, k, noise_px=1.0, rng=rng)
+        payloads.append((capture, [encode_frame2d(f) for f in sets.values()]))
+    pipeline = Pipeline(rig)
+    sync = FrameSync([c.name for c in rig])
+    samples: Dict[str, list] = {s: [] for s in ("decode", "sync") + STAGES + ("total",)}
+    persons_out = []
+    for k, (capture, messages) in enumerate(payloads):
+        t0 = time.perf_counter()
+        decoded = [decode_frame2d(m) for m in messages]
+        t1 = time.perf_counter()
+        for f in decoded:
+            sync.push(f, capture)
+        fs = sync.pop(capture)
+        t2 = time.perf_counter()
+        result = pipeline.step(fs, now_ns=capture)
+        if k < warmup:
+            continue
+        samples["decode"].append((t1 - t0) * 1e3)
+        samples["sync"].append((t2 - t1) * 1e3)
+        for stage in STAGES:
+            samples[stage].append(result.timings_ms[stage])
+        samples["total"].append((t2 - t0) * 1e3 + result.timings_ms["total"])
+        persons_out.append(len(result.skeletons.ids))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_mb = rss / 2 ** 20 if sys.platform == "darwin" else rss / 1024
+    return {
+        "cameras": cameras, "persons": persons, "frames": frames,
+        "median_ms": {k: round(float(np.median(v)), 3) for k, v in samples.items()},
+        "p90_ms": {k: round(float(np.percentile(v, 90)), 3) for k, v in samples.items()},
+        "persons_published_median": float(np.median(persons_out)),
+        "max_rss_mb": round(rss_mb, 1),
+    }

@@ -1,0 +1,148 @@
+"""One backend step over a frame set: association -> triangulation (+UT) -> skeleton model -> tracking ->
+prediction + reprojection -> encoded Feedback2D per sensor and Skeletons3D, with per-stage times.
+
+This is the one code path of the live service, replay and `edgepose bench backend`; they differ only in where
+frame sets come from and where the messages go.
+"""
+import time
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Sequence
+
+import numpy as np
+from edgepose.proto.camera import Camera, CameraRig
+from edgepose.proto.joints import NUM_JOINTS
+from edgepose.proto.wire import Feedback2D, Frame2D, Persons2D, Skeletons3D, encode_feedback2d, encode_skeletons3d
+
+from .association import associate
+from .prediction import DelayEstimator, reproject
+from .skeleton_model import make_skeleton_model
+from .sync import FrameSet
+from .tracking import Tracker
+from .triangulation import triangulate
+
+STAGES = ("association", "triangulation", "skeleton_model", "tracking", "prediction", "encoding")
+
+
+@dataclass
+class StepResult:
+    """What one step produced: the 3D persons, one feedback per sensor (none with feedback off), their encoded
+    messages and the milliseconds each stage took (keys STAGES plus "total")."""
+
+    skeletons: Skeletons3D
+    skeletons_payload: bytes
+    feedback: Dict[str, Feedback2D]
+    feedback_payloads: Dict[str, bytes]
+    timings_ms: Dict[str, float]
+
+
+def gather(groups: np.ndarray, views: Sequence[int], persons: Sequence[Persons2D], cameras: int):
+    """Stack the detections of associated persons for triangulation.
+
+    groups (H, V): per hypothesis the person index in each of the V views of the set (-1: not seen there);
+    views: the rig index of each view. Returns joints (H, J, C, 2), conf (H, J, C), cov (H, J, C, 3) over all
+    C rig cameras, conf 0 where a camera has no detection of the person."""
+    H = len(groups)
+    joints = np.zeros((H, NUM_JOINTS, cameras, 2))
+    conf = np.zeros((H, NUM_JOINTS, cameras))
+    cov = np.zeros((H, NUM_JOINTS, cameras, 3))
+    for v, (camera, det) in enumerate(zip(views, persons)):
+        seen = groups[:, v] >= 0
+        index = groups[seen, v]
+        joints[seen, :, camera] = det.joints[index]
+        conf[seen, :, camera] = det.conf[index]
+        cov[seen, :, camera] = det.cov[index]
+    return joints, conf, cov
+
+
+class Pipeline:
+    """The fusion state (tracks, delay estimate) and the step over frame sets.
+
+    Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
+    min_views; triangulation outlier_px and ut_kappa; skeleton model on/off and LM iterations; tracking
+    max_age_s, min_hits, gate_m; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
+    """
+
+    def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
+                 min_views: int = 2, outlier_px: float = 30.0, ut_kappa: float = 0.5,
+                 skeleton_model: bool = True, iterations: int = 5, max_age_s: float = 1.0, min_hits: int = 3,
+                 gate_m: float = 0.5, velocity_frames: int = 3, default_delay_s: float = 0.1,
+                 noise_m: float = 0.12, feedback: bool = True):
+        self.rig = CameraRig(cameras)
+        self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
+        self.sensor_ids = tuple(self.cameras)
+        self.gate, self.min_conf, self.min_views = gate, min_conf, min_views
+        self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
+        self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations)
+        self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
+                               velocity_frames=velocity_frames, noise_m=noise_m)
+        self.delay = DelayEstimator(default_s=default_delay_s)
+        self.feedback_enabled = feedback
+
+    def step(self, frame_set: FrameSet, *, now_ns: Optional[int] = None) -> StepResult:
+        """Fuse one frame set; `now_ns` (default: the wall clock) is the time the messages go out."""
+        clock = time.perf_counter
+        times: Dict[str, float] = {}
+        t0 = t = clock()
+
+        def lap(stage: str) -> None:
+            nonlocal t
+            t1 = clock()
+            times[stage] = (t1 - t) * 1e3
+            t = t1
+
+        now = time.time_ns() if now_ns is None else now_ns
+        frames: Dict[str, Frame2D] = frame_set.frames
+        views = [self.rig.index(sid) for sid in frames]
+        persons = [f.persons for f in frames.values()]
+        groups = associate(self.rig, views, persons, gate=self.gate, min_conf=self.min_conf,
+                           min_views=self.min_views)
+        lap("association")
+        tri = triangulate(self.rig, *gather(groups, views, persons, len(self.rig)), min_conf=self.min_conf,
+                          outlier_px=self.outlier_px, ut_kappa=self.ut_kappa, min_views=self.min_views)
+        valid = tri.valid
+        joints = np.where(valid[..., None], tri.points, 0.0)
+        cov = np.where(valid[..., None], tri.cov, 0.0)
+        lap("triangulation")
+        time_ns = frame_set.time_ns
+        matches = self.tracker.match(time_ns, joints, tri.conf)
+        fitted = self.model.fit(joints, cov, tri.conf, *self.tracker.predict_for(matches, time_ns))
+        lap("skeleton_model")
+        ids = self.tracker.update(time_ns, *fitted, matches=matches)
+        out = ids >= 0
+        lap("tracking")
+        feedback: Dict[str, Feedback2D] = {}
+        if self.feedback_enabled:
+            self.delay.observe_latency(time_ns, now)
+            for sid, f in frames.items():
+                self.delay.observe_feedback_age(sid, f.feedback_age_ns, now)
+            predictions: Dict[int, tuple] = {}   # sensors with the same horizon share one prediction
+            for sid, camera in self.cameras.items():
+                delay = self.delay.delay_ns(sid, now)
+                if delay not in predictions:
+                    predictions[delay] = self.tracker.predict(time_ns + delay)
+                track_ids, ahead = predictions[delay]
+                feedback[sid] = Feedback2D(sensor_id=sid, target_ns=time_ns + delay, send_ns=now, delay_ns=delay,
+                                           persons=reproject(camera, *ahead, track_ids, kappa=self.ut_kappa))
+        lap("prediction")
+        skeletons = Skeletons3D(time_ns=time_ns, capture_ns={s: f.capture_ns for s, f in frames.items()},
+                                ids=ids[out], joints=fitted.joints[out], cov=fitted.cov[out],
+                                conf=fitted.conf[out])
+        payloads = {sid: encode_feedback2d(fb) for sid, fb in feedback.items()}
+        skeletons_payload = encode_skeletons3d(skeletons)
+        lap("encoding")
+        times["total"] = (t - t0) * 1e3
+        return StepResult(skeletons, skeletons_payload, feedback, payloads, times)
+
+
+def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **overrides) -> Pipeline:
+    """The Pipeline a backend config (`edgepose.proto.config.load_backend_config`) describes; `overrides`
+    replace single keyword arguments (replay's ablation switches)."""
+    a, tr, sm = config["association"], config["triangulation"], config["skeleton_model"]
+    tk, pr = config["tracking"], config["prediction"]
+    kwargs = dict(gate=a["gate"], min_conf=a["min_conf"], min_views=a["min_views"], outlier_px=tr["outlier_px"],
+                  ut_kappa=tr["ut_kappa"], skeleton_model=sm["enabled"], iterations=sm["iterations"],
+                  max_age_s=tk["max_age_s"], min_hits=tk["min_hits"], gate_m=tk["gate_m"],
+                  velocity_frames=pr["velocity_frames"], default_delay_s=pr["default_delay_s"],
+                  noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"])
+    kwargs.update(overrides)
+    return Pipeline(cameras, **kwargs)

@@ -1,0 +1,135 @@
+"""`edgepose backend run`: the live fusion service. Sockets, the receive -> sync -> pipeline loop, publishing,
+periodic statistics and a clean stop; the fusion itself is `pipeline.Pipeline`, shared with replay and bench.
+"""
+import logging
+import signal
+import threading
+import time
+from typing import Any, Dict, Optional
+
+import numpy as np
+import zmq
+from edgepose.proto.calibration import load_calibration
+from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
+
+from .jsonl import JsonlWriter
+from .pipeline import Pipeline, pipeline_from_config
+from .receiver import Receiver
+from .sync import FrameSync
+
+log = logging.getLogger(__name__)
+
+
+def _bind(context: zmq.Context, kind: int, endpoint: str, what: str) -> zmq.Socket:
+    sock = context.socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        sock.close()
+        raise ValueError(f"endpoints.{what} {endpoint!r}: cannot bind ({exc}); pick a free address") from exc
+    return sock
+
+
+class Stats:
+    """Counters and per-stage times since the last log line."""
+
+    def __init__(self):
+        self.sets = 0
+        self.times: Dict[str, list] = {}
+
+    def add(self, timings_ms: Dict[str, float]) -> None:
+        self.sets += 1
+        for stage, ms in timings_ms.items():
+            self.times.setdefault(stage, []).append(ms)
+
+    def line(self, seconds: float) -> str:
+        stages = " ".join(f"{k}={np.median(v):.2f}" for k, v in self.times.items())
+        return f"{self.sets / seconds:.1f} sets/s; median ms: {stages or '-'}"
+
+
+class BackendService:
+    """The backend process: bind PULL (frames), PUB (feedback) and PUB (skeletons), then `run` until stopped."""
+
+    def __init__(self, config: Dict[str, Any], *, context: Optional[zmq.Context] = None):
+        if not config.get("calibration"):
+            raise ValueError("calibration: the backend needs a calibration file; set `calibration: PATH`")
+        self.cameras = load_calibration(config["calibration"])
+        self.pipeline: Pipeline = pipeline_from_config(self.cameras, config)
+        sync = config["sync"]
+        self.sync = FrameSync([c.name for c in self.cameras], max_skew_ns=int(sync["max_skew_s"] * 1e9),
+                              sensor_timeout_ns=int(sync["sensor_timeout_s"] * 1e9))
+        self.log_interval_s = float(config["logging"]["interval_s"])
+        self.context = context or zmq.Context()
+        ep = config["endpoints"]
+        self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s)
+        self.feedback_pub = _bind(self.context, zmq.PUB, ep["feedback"], "feedback")
+        self.skeletons_pub = _bind(self.context, zmq.PUB, ep["skeletons"], "skeletons")
+        self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
+        self.stop_event = threading.Event()
+        self._unknown_logged = set()
+
+    def publish(self, result) -> None:
+        for sensor_id, payload in result.feedback_payloads.items():
+            self.feedback_pub.send_multipart([feedback_topic(sensor_id), payload])
+        self.skeletons_pub.send_multipart([SKELETONS_TOPIC, result.skeletons_payload])
+        if self.jsonl is not None:
+            self.jsonl.write(result.skeletons)
+
+    def _log_stats(self, stats: Stats, seconds: float) -> None:
+        log.info("backend: %s; malformed %d", stats.line(seconds), self.receiver.malformed)
+        for sid, st in self.sync.stats().items():
+            log.info("sensor %s: received %d used %d left_out %d superseded %d late %d duplicate %d "
+                     "out_of_order %d future %d timeouts %d mean_skew %.1f ms%s", sid, st.received, st.used,
+                     st.left_out, st.superseded, st.late, st.duplicate, st.out_of_order, st.future, st.timeouts,
+                     st.mean_skew_ms, "" if sid in self.sync.active() else " (silent)")
+        for sid, n in self.sync.unknown.items():
+            if sid not in self._unknown_logged:
+                log.warning("dropping frames of unknown sensor %r (%d so far): add it to the calibration", sid, n)
+                self._unknown_logged.add(sid)
+
+    def run(self, poll_ms: int = 5) -> None:
+        """Receive, sync, fuse and publish until `stop_event` is set."""
+        stats, last_log = Stats(), time.monotonic()
+        log.info("backend: %d cameras %s; frames on %s", len(self.cameras), [c.name for c in self.cameras],
+                 self.receiver.endpoint)
+        while not self.stop_event.is_set():
+            for frame in self.receiver.receive(poll_ms):
+                self.sync.push(frame, time.time_ns())
+            while True:
+                now = time.time_ns()
+                frame_set = self.sync.pop(now)
+                if frame_set is None:
+                    break
+                result = self.pipeline.step(frame_set, now_ns=now)
+                self.publish(result)
+                stats.add(result.timings_ms)
+            if time.monotonic() - last_log >= self.log_interval_s:
+                self._log_stats(stats, time.monotonic() - last_log)
+                stats, last_log = Stats(), time.monotonic()
+
+    def close(self) -> None:
+        self.receiver.close()
+        self.feedback_pub.close(linger=0)
+        self.skeletons_pub.close(linger=0)
+        if self.jsonl is not None:
+            self.jsonl.close()
+
+
+def run_service(config: Dict[str, Any]) -> int:
+    """Run until SIGINT or SIGTERM, then close the sockets and the output file; exit code 0."""
+    service = BackendService(config)
+
+    def stop(signum, _frame):
+        log.info("backend: %s, stopping", signal.Signals(signum).name)
+        service.stop_event.set()
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        service.run()
+    finally:
+        service.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    log.info("backend: stopped after %d frame sets", service.sync.sets)
+    return 0

@@ -1,0 +1,114 @@
+"""Replay: loaders of recorded detections, camera-name matching, the restricted unpickler, and `edgepose
+replay` as a subprocess on an OpenPose folder (synthetic truth) and on the Shelf fixture (PCP)."""
+import json
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from edgepose.backend.detections import DetectionsError, load_openpose, load_voxelpose_pickle, match_cameras, normalise_name
+from edgepose.backend.jsonl import joints_array, read_jsonl
+from edgepose.backend.synthetic import ring_rig, walking_persons
+from edgepose.proto.calibration import save_calibration
+from edgepose.proto.joints import TO_COCO17
+
+SHELF = Path(os.environ.get("EDGEPOSE_SHELF", "/work/shared/data/mmpose-shelf-campus/shelf"))
+
+
+def edgepose(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "edgepose.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_camera_names_match_after_normalising():
+    assert normalise_name("cam1_json") == normalise_name("cam_01") == normalise_name("Cam-001") == "cam1"
+    assert normalise_name("view.10") == "view10"
+    assert match_cameras(["cam2_json", "cam10_json", "cam1_json"], ["cam_10", "cam_01", "cam_02"]) == {
+        "cam1_json": "cam_01", "cam2_json": "cam_02", "cam10_json": "cam_10"}
+    # Names that do not match fall back to sorted order.
+    assert match_cameras(["b", "a"], ["x", "y"]) == {"a": "x", "b": "y"}
+    with pytest.raises(DetectionsError, match="one folder per calibration camera"):
+        match_cameras(["a", "b", "c"], ["x", "y"])
+
+
+class _Exploit:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > /dev/null",))
+
+
+def test_restricted_unpickler_refuses_code(tmp_path):
+    path = tmp_path / "evil.pkl"
+    path.write_bytes(pickle.dumps({"0_0": [_Exploit()]}))
+    with pytest.raises(DetectionsError, match="not allowed"):
+        load_voxelpose_pickle(str(path), ["0"])
+
+
+@pytest.mark.skipif(not SHELF.is_dir(), reason="Shelf fixture missing: set EDGEPOSE_SHELF to .../shelf")
+def test_shelf_pickle_is_camera_then_frame():
+    rec = load_voxelpose_pickle(str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), ["0", "1", "2", "3", "4"])
+    assert len(rec.frames) == 3 and rec.mapping == {str(k): str(k) for k in range(5)}
+    raw = pickle.loads((SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl").read_bytes())
+    for (cam, frame) in ((0, 1), (3, 2)):
+        persons = rec.frames[frame][str(cam)]
+        assert len(persons.ids) == len(raw[f"{cam}_{frame}"])
+        np.testing.assert_allclose(persons.joints[0], raw[f"{cam}_{frame}"][0]["pred"][:, :2])
+        assert np.all(persons.cov[..., 0] > 0) and np.all(persons.cov[..., 1] == 0)
+
+
+def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, seed=0):
+    """OpenPose JSON of the truth (T, P, 17, 3) seen by `cameras`, one `NAME_json` folder per camera."""
+    rng = np.random.RandomState(seed)
+    mapping = np.array(TO_COCO17[layout])
+    size = int(mapping.max()) + 1 if layout == "coco17" else {"body25": 25, "coco18": 18, "body25b": 25}[layout]
+    for cam in cameras:
+        sub = folder / (cam.name.replace("_0", "") + "_json")
+        sub.mkdir(parents=True)
+        for t, joints in enumerate(truth):
+            people = []
+            for person in joints:
+                uv = cam.project(person) + rng.normal(0, noise_px, (17, 2))
+                kp = np.zeros((size, 3))
+                kp[mapping[mapping >= 0]] = np.column_stack([uv, np.full(17, 0.9)])[mapping >= 0]
+                people.append({"person_id": [-1], "pose_keypoints_2d": kp.ravel().tolist()})
+            (sub / f"video_{t:012d}_keypoints.json").write_text(json.dumps({"version": 1.3, "people": people}))
+
+
+def test_openpose_folder_loads_in_coco17(tmp_path):
+    cameras = ring_rig(3)
+    truth = walking_persons(2, 4)
+    write_openpose(tmp_path, cameras, truth)
+    rec = load_openpose(str(tmp_path), "body25", [c.name for c in cameras])
+    assert len(rec.frames) == 4 and rec.mapping == {"cam1_json": "cam1", "cam2_json": "cam2", "cam3_json": "cam3"}
+    np.testing.assert_allclose(rec.frames[2]["cam2"].joints[1], cameras[1].project(truth[2, 1]), atol=3.0)
+    with pytest.raises(DetectionsError, match="layout"):
+        load_openpose(str(tmp_path), "body99", ["cam1"])
+    (tmp_path / "cam1_json" / "video_000000000000_keypoints.json").write_text("{\"people\": [{}]}")
+    with pytest.raises(DetectionsError, match="not an OpenPose body25 keypoints file"):
+        load_openpose(str(tmp_path), "body25", [c.name for c in cameras])
+
+
+def test_replay_openpose_folder_end_to_end(tmp_path):
+    cameras = ring_rig(4)
+    for i, cam in enumerate(cameras):
+        cam.name = f"cam_{i + 1:02d}"
+    calibration = tmp_path / "rig.yaml"
+    save_calibration(str(calibration), cameras)
+    truth = walking_persons(2, 12, fps=10.0)
+    write_openpose(tmp_path / "openpose", cameras, truth)
+    out = tmp_path / "out.jsonl"
+    run = edgepose("replay", "--calibration", str(calibration), "--openpose", str(tmp_path / "openpose"),
+                   "--layout", "body25", "--fps", "10", "--out", str(out))
+    assert run.returncode == 0, run.stderr
+    assert "camera cam_01 <- cam1_json" in run.stderr and "camera cam_04 <- cam4_json" in run.stderr
+    frames = list(read_jsonl(str(out)))
+    assert [f["frame"] for f in frames] == list(range(12))
+    assert frames[5]["t"] == pytest.approx(0.5)
+    late = frames[-1]
+    assert len(late["persons"]) == 2
+    for person in joints_array(late):
+        error = np.linalg.norm(truth[-1][:, None] - person[None], axis=-1).mean(axis=-1).min()
+        assert error < 0.03   # 0.5 px noise at ~400 px focal, 5 m away: millimetres, plus the bone prior's pull
+    assert all(len(p["cov"]) == 17 and len(p["cov"][0]) == 6 for p in late["persons"])
