@@ -68,7 +68,8 @@ def replay(recording: Recording, pipeline: Pipeline, *, fps: float, feedback: bo
             persons = detections.get(name, Persons2D.empty())
             if feedback and name in last:
                 persons = fuse_feedback(persons, last[name])
-            sync.push(Frame2D(sensor_id=name, seq=k, capture_ns=now, send_ns=now, width=1, height=1,
+            width, height = pipeline.cameras[name].size
+            sync.push(Frame2D(sensor_id=name, seq=k, capture_ns=now, send_ns=now, width=width, height=height,
                               config_version=0, model_set_id=0, stage_ms={},
                               feedback_age_ns=0 if feedback and name in last else None, persons=persons), now)
         frame_set = sync.pop(now, flush=True)

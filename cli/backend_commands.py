@@ -25,6 +25,8 @@ def register(subparsers) -> None:
     replay.add_argument("--fps", type=float, required=True, help="frame rate of the recording")
     replay.add_argument("--out", required=True, help="output JSON lines file")
     replay.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
+    replay.add_argument("--min-hits", type=int, help="frames a person must be seen before it is written "
+                        "(default: the config's tracking.min_hits, 3; 1 writes persons from their first frame)")
     replay.add_argument("--no-feedback", action="store_true", help="ablation: do not fuse feedback")
     replay.add_argument("--no-skeleton-model", action="store_true", help="ablation: raw triangulation")
     replay.set_defaults(func=replay_command)
@@ -70,8 +72,10 @@ def replay_command(args) -> int:
         recording = _load_recording(args, cameras)
         for source, camera in recording.mapping.items():
             print(f"camera {camera} <- {source}", file=sys.stderr)
+        overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}
         pipeline = pipeline_from_config(cameras, config, feedback=not args.no_feedback,
-                                        skeleton_model=not args.no_skeleton_model, default_delay_s=1.0 / args.fps)
+                                        skeleton_model=not args.no_skeleton_model, default_delay_s=1.0 / args.fps,
+                                        **overrides)
         writer = JsonlWriter(args.out)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None

@@ -112,3 +112,44 @@ def test_replay_openpose_folder_end_to_end(tmp_path):
         error = np.linalg.norm(truth[-1][:, None] - person[None], axis=-1).mean(axis=-1).min()
         assert error < 0.03   # 0.5 px noise at ~400 px focal, 5 m away: millimetres, plus the bone prior's pull
     assert all(len(p["cov"]) == 17 and len(p["cov"][0]) == 6 for p in late["persons"])
+
+
+@pytest.fixture(scope="module")
+def shelf_replay(tmp_path_factory):
+    if not SHELF.is_dir():
+        pytest.skip("Shelf fixture missing: set EDGEPOSE_SHELF to the mmpose-shelf-campus/shelf folder")
+    out = tmp_path_factory.mktemp("shelf") / "shelf.jsonl"
+    run = edgepose("replay", "--calibration", str(SHELF / "calibration_shelf.json"), "--voxelpose-pickle",
+                   str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), "--fps", "25", "--min-hits", "1",
+                   "--out", str(out))
+    assert run.returncode == 0, run.stderr
+    return list(read_jsonl(str(out)))
+
+
+def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
+    from edgepose.proto.calibration import load_calibration
+    cameras = load_calibration(str(SHELF / "calibration_shelf.json"))
+    rec = load_voxelpose_pickle(str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), [c.name for c in cameras])
+    assert len(shelf_replay) == 3
+    for frame, detections in zip(shelf_replay, rec.frames):
+        complete = [p for p in joints_array(frame) if np.isfinite(p).all()]
+        assert len(complete) >= 3     # the fixture's frames show three or four people
+        for person in complete:
+            agree = 0
+            for cam in cameras:
+                det = detections[cam.name]
+                if not len(det.ids):
+                    continue
+                px = np.linalg.norm(det.joints - cam.project(person)[None], axis=-1)      # (P, 17)
+                both = det.conf > 0.3
+                mean = np.where(both, px, 0).sum(-1) / np.maximum(both.sum(-1), 1)
+                agree += mean.min() < 15.0
+            assert agree >= 2
+
+
+def test_shelf_pcp_against_actors_gt(shelf_replay):
+    metrics = pytest.importorskip("edgepose.backend.metrics", reason="PCP comes with sim's backend/metrics.py")
+    gt = metrics.load_actors_gt(str(SHELF / "actorsGT.mat"))
+    pcp = metrics.pcp([[p for p in joints_array(f)] for f in shelf_replay], gt)
+    print("Shelf fixture PCP:", pcp)
+    assert 0.0 <= pcp["average"] <= 1.0
