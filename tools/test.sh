@@ -19,3 +19,5 @@ echo "== ruff"
 ruff check .
 echo "== pytest"
 python -m pytest -q "$@"
+echo "== the board's Python 3.7 / numpy 1.16"
+tools/test-py37.sh
