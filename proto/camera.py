@@ -70,6 +70,61 @@ def skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def distort(xn, dist) -> np.ndarray:
+    """Undistorted normalised coordinates (..., 2) -> distorted ones, OpenCV model.
+
+    `dist` (..., 5) is k1, k2, p1, p2, k3, broadcast against xn[..., 0] (e.g. (C, 5) with xn (..., C, 2))."""
+    xn = np.asarray(xn, dtype=np.float64)
+    dist = np.asarray(dist, dtype=np.float64)
+    k1, k2, p1, p2, k3 = (dist[..., i] for i in range(5))
+    x, y = xn[..., 0], xn[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return np.stack([xd, yd], axis=-1)
+
+
+def normalised_to_pixels(xn, K, dist) -> np.ndarray:
+    """Undistorted normalised coordinates (..., 2) -> pixels; K (..., 3, 3), dist (..., 5) broadcast."""
+    xd = distort(xn, dist)
+    K = np.asarray(K, dtype=np.float64)
+    return np.stack([K[..., 0, 0] * xd[..., 0] + K[..., 0, 1] * xd[..., 1] + K[..., 0, 2],
+                     K[..., 1, 1] * xd[..., 1] + K[..., 1, 2]], axis=-1)
+
+
+def undistort_points(px, K, dist, iterations: int = 20, tolerance: float = 1e-12) -> np.ndarray:
+    """Distorted pixels (..., 2) -> undistorted normalised coordinates (..., 2); K, dist broadcast as above.
+
+    Newton's method on ``distort(x) = xd`` with the analytic 2x2 Jacobian, from ``x = xd``; stops when every
+    residual is below `tolerance` (normalised units) or after `iterations` steps."""
+    px = np.asarray(px, dtype=np.float64)
+    K = np.asarray(K, dtype=np.float64)
+    dist = np.asarray(dist, dtype=np.float64)
+    yd = (px[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
+    target = np.stack([(px[..., 0] - K[..., 0, 2] - K[..., 0, 1] * yd) / K[..., 0, 0], yd], axis=-1)
+    if not np.any(dist):
+        return target
+    k1, k2, p1, p2, k3 = (dist[..., i] for i in range(5))
+    xn = target.copy()
+    for _ in range(iterations):
+        residual = distort(xn, dist) - target
+        if not np.any(np.abs(residual) > tolerance):
+            break
+        x, y = xn[..., 0], xn[..., 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))  # d radial / d r2, times 2
+        jxx = radial + x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+        jxy = x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        jyy = radial + y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        det = jxx * jyy - jxy * jxy
+        det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+        rx, ry = residual[..., 0], residual[..., 1]
+        xn = xn - np.stack([(jyy * rx - jxy * ry) / det, (jxx * ry - jxy * rx) / det], axis=-1)
+    return xn
+
+
 class Camera:
     """One calibrated camera: intrinsics K, distortion (k1, k2, p1, p2, k3), extrinsics world->camera R, t."""
 
@@ -139,55 +194,22 @@ class Camera:
 
     def distort(self, xn) -> np.ndarray:
         """Undistorted normalised coordinates (..., 2) -> distorted normalised coordinates (..., 2)."""
-        xn = np.asarray(xn, dtype=np.float64)
-        k1, k2, p1, p2, k3 = self.dist
-        x, y = xn[..., 0], xn[..., 1]
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return np.stack([xd, yd], axis=-1)
+        return distort(xn, self.dist)
 
     def normalised_to_pixels(self, xn) -> np.ndarray:
         """Undistorted normalised coordinates (..., 2) -> distorted pixels (..., 2)."""
-        xd = self.distort(xn)
-        K = self.K
-        return np.stack([K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2],
-                         K[1, 1] * xd[..., 1] + K[1, 2]], axis=-1)
+        return normalised_to_pixels(xn, self.K, self.dist)
 
     def undistort_points(self, px, iterations: int = 20, tolerance: float = 1e-12) -> np.ndarray:
-        """Distorted pixels (..., 2) -> undistorted normalised coordinates (..., 2).
-
-        Newton's method on ``distort(x) = xd`` with the analytic 2x2 Jacobian, from ``x = xd``; stops when
-        every residual is below `tolerance` (normalised units) or after `iterations` steps."""
-        px = np.asarray(px, dtype=np.float64)
-        K = self.K
-        yd = (px[..., 1] - K[1, 2]) / K[1, 1]
-        target = np.stack([(px[..., 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0], yd], axis=-1)
-        if not np.any(self.dist):
-            return target
-        k1, k2, p1, p2, k3 = self.dist
-        xn = target.copy()
-        for _ in range(iterations):
-            residual = self.distort(xn) - target
-            if not np.any(np.abs(residual) > tolerance):
-                break
-            x, y = xn[..., 0], xn[..., 1]
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))  # d radial / d r2, times 2
-            jxx = radial + x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-            jxy = x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-            jyy = radial + y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
-            det = jxx * jyy - jxy * jxy
-            det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-            rx, ry = residual[..., 0], residual[..., 1]
-            xn = xn - np.stack([(jyy * rx - jxy * ry) / det, (jxx * ry - jxy * rx) / det], axis=-1)
-        return xn
+        """Distorted pixels (..., 2) -> undistorted normalised coordinates (..., 2) (``undistort_points``)."""
+        return undistort_points(px, self.K, self.dist, iterations=iterations, tolerance=tolerance)
 
 
 class CameraRig:
-    """An ordered set of cameras with the stacked and pairwise geometry the backend needs."""
+    """An ordered, fixed set of cameras with the stacked and pairwise geometry the backend needs.
+
+    Attributes K (C, 3, 3), dist (C, 5), R (C, 3, 3), t (C, 3) and sizes (C, 2) are the cameras' parameters
+    stacked once; methods take points with the camera axis second to last, (..., C, 2)."""
 
     def __init__(self, cameras: Sequence[Camera]):
         cameras = list(cameras)
@@ -196,7 +218,13 @@ class CameraRig:
         names = [c.name for c in cameras]
         if len(set(names)) != len(names):
             raise CameraError(f"camera names must be unique, got {names!r}")
-        self.cameras = cameras  # type: List[Camera]
+        self.cameras: List[Camera] = cameras
+        self.names = names
+        self.K = np.stack([c.K for c in cameras])
+        self.dist = np.stack([c.dist for c in cameras])
+        self.R = np.stack([c.R for c in cameras])
+        self.t = np.stack([c.t for c in cameras])
+        self.sizes = np.array([c.size for c in cameras], dtype=np.float64)
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -206,10 +234,6 @@ class CameraRig:
 
     def __iter__(self):
         return iter(self.cameras)
-
-    @property
-    def names(self) -> List[str]:
-        return [c.name for c in self.cameras]
 
     def index(self, name: str) -> int:
         """Position of the camera called `name`."""
@@ -221,29 +245,40 @@ class CameraRig:
     @property
     def projection_matrices(self) -> np.ndarray:
         """(C, 3, 4) stack of K [R | t]."""
-        return np.stack([c.projection_matrix for c in self.cameras])
+        return np.einsum("cab,cbd->cad", self.K, self.normalised_projection_matrices)
 
     @property
     def normalised_projection_matrices(self) -> np.ndarray:
         """(C, 3, 4) stack of [R | t]: world point -> homogeneous normalised coordinates."""
-        return np.stack([np.hstack([c.R, c.t[:, None]]) for c in self.cameras])
+        return np.concatenate([self.R, self.t[:, :, None]], axis=2)
 
     def essential_matrices(self) -> np.ndarray:
         """(C, C, 3, 3) E[i, j] with ``x_j^T E[i, j] x_i = 0`` for normalised homogeneous points x_i, x_j.
 
         E[i, i] is zero. The epipolar line of x_i in view j is ``E[i, j] @ x_i``."""
-        R = np.stack([c.R for c in self.cameras])
-        t = np.stack([c.t for c in self.cameras])
-        R_ij = np.einsum("jab,icb->ijac", R, R)  # R_j R_i^T
-        t_ij = t[None, :, :] - np.einsum("ijab,ib->ija", R_ij, t)  # t_j - R_ij t_i
+        R_ij = np.einsum("jab,icb->ijac", self.R, self.R)  # R_j R_i^T
+        t_ij = self.t[None, :, :] - np.einsum("ijab,ib->ija", R_ij, self.t)  # t_j - R_ij t_i
         return np.einsum("ijab,ijbc->ijac", skew(t_ij), R_ij)
 
     def fundamental_matrices(self) -> np.ndarray:
         """(C, C, 3, 3) F[i, j] with ``u_j^T F[i, j] u_i = 0`` for undistorted homogeneous pixels."""
-        Kinv = np.stack([np.linalg.inv(c.K) for c in self.cameras])
+        Kinv = np.linalg.inv(self.K)
         return np.einsum("jba,ijbc,icd->ijad", Kinv, self.essential_matrices(), Kinv)
 
-    def project(self, points) -> np.ndarray:
-        """World points (..., 3) -> pixels (C, ..., 2) in every camera."""
-        return np.stack([c.project(points) for c in self.cameras])
+    def world_to_camera(self, points) -> np.ndarray:
+        """World points (..., 3) -> camera-frame points (..., C, 3) in every camera."""
+        return np.einsum("cab,...b->...ca", self.R, np.asarray(points, dtype=np.float64)) + self.t
 
+    def project(self, points) -> np.ndarray:
+        """World points (..., 3) -> distorted pixels (..., C, 2) in every camera."""
+        cam = self.world_to_camera(points)
+        return normalised_to_pixels(cam[..., :2] / cam[..., 2:3], self.K, self.dist)
+
+    def undistort_points(self, px) -> np.ndarray:
+        """Distorted pixels (..., C, 2), one per camera -> undistorted normalised coordinates (..., C, 2)."""
+        return undistort_points(px, self.K, self.dist)
+
+    def in_image(self, px) -> np.ndarray:
+        """Mask (..., C) of pixels (..., C, 2) inside each camera's image."""
+        px = np.asarray(px, dtype=np.float64)
+        return np.all((px >= -0.5) & (px < self.sizes - 0.5), axis=-1)

@@ -89,8 +89,22 @@ def test_essential_and_fundamental_matrices():
     F_cv, _ = cv2.findFundamentalMat(pixels[0, :, :2], pixels[1, :, :2], cv2.FM_8POINT)
     np.testing.assert_allclose(F[0, 1] / F[0, 1][2, 2], F_cv / F_cv[2, 2], rtol=1e-4, atol=1e-7)
     np.testing.assert_allclose(residual / np.abs(F).max(), 0.0, atol=1e-6)
-    assert rig.projection_matrices.shape == (4, 3, 4) and rig.project(points).shape == (4, 25, 2)
+    P = rig.projection_matrices
+    np.testing.assert_allclose(P[3], rig[3].projection_matrix, atol=1e-12)
     assert rig.index("c2") == 2 and rig.names == ["c0", "c1", "c2", "c3"]
+
+
+def test_rig_methods_match_each_camera():
+    rng = np.random.RandomState(5)
+    rig = CameraRig([random_camera(rng, f"c{i}") for i in range(3)])
+    points = rng.uniform(-1, 1, (7, 5, 3))
+    px = rig.project(points)
+    assert px.shape == (7, 5, 3, 2)
+    for c, cam in enumerate(rig):
+        np.testing.assert_allclose(px[..., c, :], cam.project(points), atol=1e-9)
+        np.testing.assert_allclose(rig.undistort_points(px)[..., c, :], cam.undistort_points(px[..., c, :]),
+                                   atol=1e-12)
+        np.testing.assert_array_equal(rig.in_image(px)[..., c], cam.in_image(px[..., c, :]))
 
 
 @pytest.mark.parametrize("kwargs, words", [
