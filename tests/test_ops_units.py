@@ -86,7 +86,8 @@ def test_sensor_unit_contract():
     assert sorted(values(SENSOR, "DeviceAllow")) == ["/dev/apex_0 rw", "/dev/video0 rw"]
     assert "PrivateDevices" not in {key for _, key, _ in unit_entries(SENSOR)}
     assert values(SENSOR, "RestrictAddressFamilies") == ["AF_UNIX AF_INET AF_INET6"]
-    hardening = ("NoNewPrivileges", "ProtectHome", "PrivateTmp", "ProtectKernelTunables", "ProtectControlGroups")
+    hardening = ("NoNewPrivileges", "ProtectHome", "PrivateTmp", "ProtectKernelTunables",
+                 "ProtectControlGroups")
     for key in hardening:
         assert values(SENSOR, key) == ["yes"], key
     assert values(SENSOR, "ProtectSystem") == ["strict"]
