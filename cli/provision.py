@@ -1,0 +1,343 @@
+"""Per-board provisioning: an inventory of boards becomes one bundle per board, applied at first boot.
+
+A bundle is a folder the first-boot unit (``edgepose-firstboot.service``) applies once::
+
+    bundle.yaml          what it is: sensor id, hostname, serial, backend host, file list
+    sensor.yaml          the sensor config (endpoints pointing at the backend, camera size)
+    camera.yaml          camera intrinsics: size, K, dist (OpenCV order)
+    chrony-server.conf   the time server line: the backend host
+    keys/ID.key, keys/ID.key_secret    the board's CURVE keypair (0644 / 0600)
+    keys/backend.key, keys/fleet.key   the servers' public keys the board trusts
+
+The inventory (YAML)::
+
+    backend: {host: 10.0.0.2, public_key: keys/backend.key}     # paths relative to the inventory
+    fleet: {endpoint: tcp://10.0.0.2:5560, public_key: keys/fleet.key}   # endpoint optional
+    defaults: {camera: {fps: 30}}          # optional: merged into every board's sensor.yaml
+    boards:
+      - sensor_id: cam1
+        hostname: edgepose-cam1            # optional, default edgepose-<sensor_id>
+        serial: 0a1b2c3d                   # optional
+        camera: {size: [640, 480], K: [[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]], dist: [0, 0, 0, 0, 0]}
+        # or: calibration: calib/cam1.yaml (a file with the same size/K/dist keys)
+        backend: 10.0.0.3                  # optional: this board's backend host
+"""
+
+import copy
+import os
+import re
+import shutil
+import tempfile
+from typing import Any, Dict, List, Optional
+
+import yaml
+from edgepose.proto import keys
+from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT
+
+BUNDLE_FORMAT = 1
+STATE_DIR = "var/lib/edgepose"
+PROVISIONED_MARKER = STATE_DIR + "/provisioned.yaml"
+CHRONY_TEMPLATE = "usr/share/edgepose/chrony-edgepose.conf"
+
+_HOST = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?$|^\[?[0-9A-Fa-f:.]+\]?$")
+_HOSTNAME = re.compile(r"^[a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?$")
+_ENDPOINT = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):\d+$")
+_SENSOR_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,62}$")
+
+
+class ProvisionError(ValueError):
+    """The inventory or a bundle is invalid; the message names the board, the field and the fix."""
+
+
+def _mapping(where: str, value: Any) -> Dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ProvisionError(f"{where} must be a mapping, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _host(where: str, value: Any) -> str:
+    if not isinstance(value, str) or not _HOST.match(value):
+        raise ProvisionError(f"{where} must be a host name or IP address (e.g. 10.0.0.2), got {value!r}")
+    return value.strip("[]")
+
+
+def _read_yaml(path: str, what: str) -> Any:
+    try:
+        with open(path) as f:
+            return yaml.safe_load(f)
+    except OSError as exc:
+        raise ProvisionError(f"cannot read {what} {path}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise ProvisionError(f"{what} {path} is not valid YAML: {exc}") from None
+
+
+def _intrinsics(where: str, value: Any) -> Dict[str, Any]:
+    """Validated {size: [w, h], K: 3x3, dist: 4/5/8/12/14 numbers} as plain lists."""
+    cam = _mapping(where, value)
+    missing = {"size", "K"} - set(cam)
+    if missing:
+        raise ProvisionError(f"{where} lacks {sorted(missing)}: give size [w, h], K (3x3) and dist")
+    size = cam["size"]
+    if (not isinstance(size, list) or len(size) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
+        raise ProvisionError(f"{where}.size must be [width, height] in pixels, got {size!r}")
+    K = cam["K"]
+    if (not isinstance(K, list) or len(K) != 3
+            or not all(isinstance(r, list) and len(r) == 3 and all(_number(v) for v in r) for r in K)):
+        raise ProvisionError(f"{where}.K must be a 3x3 list of numbers, got {K!r}")
+    if K[0][0] <= 0 or K[1][1] <= 0 or K[2] != [0, 0, 1] or K[1][0] != 0:
+        raise ProvisionError(f"{where}.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+                             f"got {K!r}")
+    dist = cam.get("dist", [0.0] * 5)
+    if not isinstance(dist, list) or len(dist) not in (4, 5, 8, 12, 14) or not all(_number(v) for v in dist):
+        raise ProvisionError(f"{where}.dist must be 4, 5, 8, 12 or 14 numbers "
+                             f"(OpenCV order k1 k2 p1 p2 k3 ...), got {dist!r}")
+    return {"size": list(size), "K": [[float(v) for v in r] for r in K], "dist": [float(v) for v in dist]}
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) != float("inf")
+
+
+def _merge(base: Dict[str, Any], override: Dict[str, Any]) -> Dict[str, Any]:
+    """Deep merge of two config mappings (override wins; nested mappings merge)."""
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def load_inventory(path: str) -> Dict[str, Any]:
+    """Read and validate an inventory file; relative file references become absolute."""
+    here = os.path.dirname(os.path.abspath(path))
+    doc = _mapping(f"inventory {path}", _read_yaml(path, "inventory"))
+    unknown = set(doc) - {"backend", "fleet", "defaults", "boards"}
+    if unknown:
+        raise ProvisionError(f"inventory {path}: unknown keys {sorted(unknown)}; "
+                             "allowed: backend, fleet, defaults, boards")
+    backend = _mapping("inventory backend", doc.get("backend"))
+    host = _host("inventory backend.host", backend.get("host"))
+    fleet = _mapping("inventory fleet", doc.get("fleet", {}))
+    servers = {}
+    for name, section in (("backend", backend), ("fleet", fleet)):
+        ref = section.get("public_key")
+        if not isinstance(ref, str):
+            raise ProvisionError(f"inventory {name}.public_key must name the {name}'s public key file; "
+                                 f"create it with `edgepose keys generate {name} --dir keys`")
+        key_path = os.path.join(here, ref)
+        keys.load_public_key(key_path)
+        servers[name] = key_path
+    endpoint = fleet.get("endpoint", _connect(FLEET_ENDPOINT, host))
+    if not isinstance(endpoint, str) or not _ENDPOINT.match(endpoint):
+        raise ProvisionError(f"inventory fleet.endpoint must look like tcp://HOST:PORT, got {endpoint!r}")
+    defaults = _mapping("inventory defaults", doc.get("defaults", {}))
+    boards = doc.get("boards")
+    if not isinstance(boards, list) or not boards:
+        raise ProvisionError(f"inventory {path}: boards must be a non-empty list of boards")
+    seen = {}  # type: Dict[str, str]
+    out = []
+    for index, raw in enumerate(boards):
+        board = _board(f"inventory boards[{index}]", raw, here, host)
+        for field in ("sensor_id", "hostname"):
+            other = seen.get(field + "=" + board[field])
+            if other is not None:
+                raise ProvisionError(f"inventory boards[{index}]: {field} {board[field]!r} is already "
+                                     f"used by {other}; each board needs its own")
+            seen[field + "=" + board[field]] = f"boards[{index}]"
+        out.append(board)
+    return {"backend_host": host, "fleet_endpoint": endpoint, "server_keys": servers, "defaults": defaults,
+            "boards": out}
+
+
+def _board(where: str, raw: Any, here: str, backend_host: str) -> Dict[str, Any]:
+    board = _mapping(where, raw)
+    unknown = set(board) - {"sensor_id", "hostname", "serial", "camera", "calibration", "backend"}
+    if unknown:
+        raise ProvisionError(f"{where}: unknown keys {sorted(unknown)}; allowed: sensor_id, hostname, "
+                             "serial, camera, calibration, backend")
+    sid = board.get("sensor_id")
+    if not isinstance(sid, str) or not _SENSOR_ID.match(sid):
+        raise ProvisionError(f"{where}.sensor_id must be 1-63 letters, digits, '.', '_' or '-' "
+                             f"(e.g. cam1), got {sid!r}")
+    where = f"{where} ({sid})"
+    hostname = board.get("hostname", "edgepose-" + sid.lower().replace("_", "-").replace(".", "-"))
+    if not isinstance(hostname, str) or not _HOSTNAME.match(hostname):
+        raise ProvisionError(f"{where}.hostname must be a lower-case host name label (a-z, 0-9, '-'), "
+                             f"got {hostname!r}")
+    serial = board.get("serial")
+    if serial is not None and (not isinstance(serial, (str, int)) or not str(serial).isalnum()):
+        raise ProvisionError(f"{where}.serial must be the board's serial number (letters and digits), "
+                             f"got {serial!r}")
+    if ("camera" in board) == ("calibration" in board):
+        raise ProvisionError(f"{where}: give exactly one of camera (size, K, dist) or calibration (a file)")
+    if "calibration" in board:
+        ref = board["calibration"]
+        if not isinstance(ref, str):
+            raise ProvisionError(f"{where}.calibration must be a file path, got {ref!r}")
+        calib_path = os.path.join(here, ref)
+        intrinsics = _intrinsics(f"{where} calibration {calib_path}", _read_yaml(calib_path, "calibration"))
+    else:
+        intrinsics = _intrinsics(f"{where}.camera", board["camera"])
+    host = _host(f"{where}.backend", board.get("backend", backend_host))
+    return {"sensor_id": sid, "hostname": hostname, "serial": None if serial is None else str(serial),
+            "intrinsics": intrinsics, "backend_host": host}
+
+
+def _connect(bind_endpoint: str, host: str) -> str:
+    """The endpoint a sensor connects to for a server that binds ``tcp://*:PORT``."""
+    return bind_endpoint.replace("*", f"[{host}]" if ":" in host else host, 1)
+
+
+def sensor_config(board: Dict[str, Any], defaults: Dict[str, Any]) -> Dict[str, Any]:
+    """The board's sensor.yaml: the inventory defaults, then what is this board's own."""
+    width, height = board["intrinsics"]["size"]
+    host = board["backend_host"]
+    own = {
+        "version": 1,
+        "sensor": {"id": board["sensor_id"]},
+        "camera": {"width": width, "height": height},
+        "sender": {"endpoint": _connect(FRAMES_ENDPOINT, host)},
+        "feedback": {"endpoint": _connect(FEEDBACK_ENDPOINT, host)},
+    }
+    return _merge(defaults, own)
+
+
+def _write(path: str, text: str, mode: int = 0o644) -> None:
+    """Write atomically (temp file in the same folder, fsync, rename) with the final mode from the start."""
+    folder = os.path.dirname(path)
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".")
+    try:
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _yaml_text(doc: Any) -> str:
+    return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
+
+
+def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
+    """One bundle folder per board under ``out_dir``, plus ``allowlist/`` with every board's public key.
+
+    A board's existing keypair is kept (re-running after an inventory change does not rotate keys).
+    Returns the bundle folders.
+    """
+    allow = os.path.join(out_dir, "allowlist")
+    os.makedirs(allow, exist_ok=True)
+    written = []
+    for board in inventory["boards"]:
+        sid = board["sensor_id"]
+        bundle = os.path.join(out_dir, sid)
+        key_dir = os.path.join(bundle, "keys")
+        os.makedirs(key_dir, mode=0o700, exist_ok=True)
+        os.chmod(bundle, 0o700)
+        os.chmod(key_dir, 0o700)
+        public, secret = keys.key_paths(key_dir, sid)
+        if not (os.path.exists(public) and os.path.exists(secret)):
+            keys.generate_keypair(sid, key_dir)
+        keys.load_secret_key(secret)
+        for name, src in inventory["server_keys"].items():
+            _write(os.path.join(key_dir, name + keys.PUBLIC_SUFFIX), _read_text(src))
+        _write(os.path.join(allow, sid + keys.PUBLIC_SUFFIX), _read_text(public))
+        _write(os.path.join(bundle, "sensor.yaml"),
+               _yaml_text(sensor_config(board, inventory["defaults"])), 0o640)
+        _write(os.path.join(bundle, "camera.yaml"), _yaml_text(board["intrinsics"]))
+        _write(os.path.join(bundle, "chrony-server.conf"),
+               f"server {board['backend_host']} iburst minpoll 4 maxpoll 6 prefer\n")
+        manifest = {"format": BUNDLE_FORMAT, "sensor_id": sid, "hostname": board["hostname"],
+                    "serial": board["serial"], "backend_host": board["backend_host"],
+                    "fleet_endpoint": inventory["fleet_endpoint"]}
+        _write(os.path.join(bundle, "bundle.yaml"), _yaml_text(manifest))
+        written.append(bundle)
+    return written
+
+
+def _read_text(path: str) -> str:
+    with open(path) as f:
+        return f.read()
+
+
+def load_bundle(bundle: str) -> Dict[str, Any]:
+    """The validated manifest of a bundle folder (every file it needs is there, the secret key is 0600)."""
+    path = os.path.join(bundle, "bundle.yaml")
+    manifest = _mapping(f"bundle manifest {path}", _read_yaml(path, "bundle manifest"))
+    if manifest.get("format") != BUNDLE_FORMAT:
+        raise ProvisionError(f"bundle {bundle}: format {manifest.get('format')!r} is not {BUNDLE_FORMAT}; "
+                             "re-create it with this version's `edgepose provision`")
+    sid = manifest.get("sensor_id")
+    if not isinstance(sid, str) or not _SENSOR_ID.match(sid):
+        raise ProvisionError(f"bundle {bundle}: sensor_id {sid!r} is invalid")
+    hostname = manifest.get("hostname")
+    if not isinstance(hostname, str) or not _HOSTNAME.match(hostname):
+        raise ProvisionError(f"bundle {bundle}: hostname {hostname!r} is invalid")
+    for name in ("sensor.yaml", "camera.yaml", "chrony-server.conf", f"keys/{sid}.key", "keys/backend.key",
+                 "keys/fleet.key"):
+        if not os.path.isfile(os.path.join(bundle, name)):
+            raise ProvisionError(f"bundle {bundle} lacks {name}: re-create it with `edgepose provision`")
+    keys.load_secret_key(os.path.join(bundle, "keys", sid + keys.SECRET_SUFFIX))
+    camera = os.path.join(bundle, "camera.yaml")
+    _intrinsics(f"bundle camera file {camera}", _read_yaml(camera, "camera file"))
+    return manifest
+
+
+def apply_bundle(bundle: str, root: str = "/", board_serial: Optional[str] = None) -> Dict[str, Any]:
+    """Install a bundle into the system at ``root``: config, intrinsics, keys, time server, hostname.
+
+    When both the bundle and ``board_serial`` name a serial they must match (the wrong board's bundle
+    would clone another sensor's identity). Ownership is left to the caller (the first-boot unit chowns
+    /var/lib/edgepose to the service user).
+    """
+    manifest = load_bundle(bundle)
+    sid = manifest["sensor_id"]
+    if manifest.get("serial") and board_serial and str(manifest["serial"]) != board_serial:
+        raise ProvisionError(f"bundle {bundle} is for board serial {manifest['serial']} ({sid}) but this "
+                             f"board is {board_serial}: put this board's bundle in place")
+    state = os.path.join(root, STATE_DIR)
+    key_dir = os.path.join(state, "keys")
+    os.makedirs(key_dir, mode=0o700, exist_ok=True)
+    os.chmod(key_dir, 0o700)
+    for name in os.listdir(os.path.join(bundle, "keys")):
+        mode = keys.SECRET_MODE if name.endswith(keys.SECRET_SUFFIX) else keys.PUBLIC_MODE
+        _write(os.path.join(key_dir, name), _read_text(os.path.join(bundle, "keys", name)), mode)
+    _write(os.path.join(state, "sensor.yaml"), _read_text(os.path.join(bundle, "sensor.yaml")), 0o640)
+    _write(os.path.join(state, "camera.yaml"), _read_text(os.path.join(bundle, "camera.yaml")))
+    _write(os.path.join(root, "etc/edgepose/chrony-server.conf"),
+           _read_text(os.path.join(bundle, "chrony-server.conf")))
+    template = os.path.join(root, CHRONY_TEMPLATE)
+    chrony_dir = os.path.join(root, "etc/chrony")
+    if os.path.isfile(template) and os.path.isdir(chrony_dir):
+        original = os.path.join(chrony_dir, "chrony.conf")
+        if os.path.isfile(original) and not os.path.exists(original + ".orig"):
+            shutil.copy2(original, original + ".orig")
+        _write(original, _read_text(template))
+    _write(os.path.join(root, "etc/hostname"), manifest["hostname"] + "\n")
+    _set_hosts_entry(os.path.join(root, "etc/hosts"), manifest["hostname"])
+    _write(os.path.join(root, PROVISIONED_MARKER), _yaml_text(manifest))
+    return manifest
+
+
+def _set_hosts_entry(path: str, hostname: str) -> None:
+    """Point 127.0.1.1 at the new hostname (Debian's convention), keeping every other line."""
+    lines = _read_text(path).splitlines() if os.path.isfile(path) else ["127.0.0.1\tlocalhost"]
+    lines = [line for line in lines if not line.startswith("127.0.1.1")]
+    lines.append(f"127.0.1.1\t{hostname}")
+    _write(path, "\n".join(lines) + "\n")
+
+
+def find_bundle(candidates: List[str]) -> Optional[str]:
+    """The first candidate folder that holds a bundle manifest."""
+    for folder in candidates:
+        if os.path.isfile(os.path.join(folder, "bundle.yaml")):
+            return folder
+    return None
