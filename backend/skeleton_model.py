@@ -1,0 +1,196 @@
+"""Skeleton model (paper Sec. III-C): per person a gtsam factor graph of the 3D joints with unary Gaussian
+factors from the triangulation and bone-length factors from limb priors, solved by Levenberg-Marquardt and
+read out as means and marginal covariances.
+
+The graph has one Point3 variable per COCO-17 joint and one per virtual point (NECK, HIP_CENTRE), tied to
+the mean of its two joints by a stiff linear factor, so that every bone is a plain `RangeFactor3`: gtsam's
+C++ factors throughout (a Python `CustomFactor` for the mean-of-two bones made LM about ten times slower).
+
+Joints without a measurement: where a prediction is given for them they enter with the prediction as a
+(weak) prior and are reported with the prediction's confidence times `unmeasured_conf_scale`; otherwise they
+are left out of the graph and reported absent (confidence 0, zero mean and covariance). A bone is used when
+both its ends are in the graph.
+"""
+from typing import NamedTuple, Optional, Sequence
+
+import numpy as np
+from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS, Bone
+
+from . import covariances
+
+try:
+    import gtsam
+except ImportError as error:  # pragma: no cover - exercised only where the backend extra is missing
+    gtsam = None
+    _GTSAM_ERROR = error
+
+NUM_POINTS = NUM_JOINTS + len(VIRTUAL_POINTS)
+_HALF, _MINUS = 0.5 * np.eye(3), -np.eye(3)
+
+
+class Skeletons(NamedTuple):
+    """3D skeletons of P persons: means (P, J, 3) m, packed covariances (P, J, 6) m^2, confidences (P, J)."""
+
+    joints: np.ndarray
+    cov: np.ndarray
+    conf: np.ndarray
+
+
+def _require_gtsam():
+    if gtsam is None:
+        raise ImportError(
+            f"the skeleton model needs gtsam ({_GTSAM_ERROR}): install the backend extra "
+            "(pip install 'edgepose[backend]') or run without the skeleton model (--no-skeleton-model)"
+        )
+
+
+def _clean_covariances(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, min_sigma_m: float):
+    """Full covariance matrices with eigenvalues floored at min_sigma_m^2, and the mask of usable joints
+    (confidence > 0, finite mean and covariance)."""
+    joints = np.asarray(joints, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    conf = np.asarray(conf, dtype=np.float64)
+    valid = (conf > 0) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
+    full = covariances.unpack(np.where(valid[..., None], cov, 0.0))
+    return covariances.floor_eigenvalues(full, min_sigma_m ** 2), valid
+
+
+def _check_shapes(joints, cov, conf, what):
+    joints, cov, conf = np.asarray(joints), np.asarray(cov), np.asarray(conf)
+    if joints.ndim != 3 or joints.shape[1:] != (NUM_JOINTS, 3):
+        raise ValueError(f"{what} joints have shape {joints.shape}: expected (P, {NUM_JOINTS}, 3)")
+    if cov.shape != joints.shape[:2] + (6,) or conf.shape != joints.shape[:2]:
+        raise ValueError(
+            f"{what} cov {cov.shape} / conf {conf.shape} do not match joints {joints.shape}: "
+            "expected (P, J, 6) and (P, J)"
+        )
+
+
+class SkeletonModel:
+    """Bone-length factor graph per person, solved with gtsam's Levenberg-Marquardt.
+
+    bones: limb priors (virtual points allowed); iterations: LM iteration cap (3 suffice from a close
+    start); tolerance: LM stops when the cost (half the chi-square) drops by less than this;
+    min_sigma_m: floor on the input standard deviations, keeps degenerate triangulation covariances
+    usable; link_sigma_m: stiffness of the virtual-point = mean-of-two-joints factors;
+    unmeasured_conf_scale: confidence factor for joints known only from the prediction.
+    """
+
+    def __init__(
+        self,
+        bones: Sequence[Bone] = BONES,
+        iterations: int = 5,
+        tolerance: float = 0.01,
+        min_sigma_m: float = 0.005,
+        link_sigma_m: float = 1e-3,
+        unmeasured_conf_scale: float = 0.5,
+    ):
+        _require_gtsam()
+        if iterations < 1:
+            raise ValueError(f"skeleton_model.iterations is {iterations!r}: expected an integer >= 1")
+        if min_sigma_m <= 0 or link_sigma_m <= 0:
+            raise ValueError(f"min_sigma_m, link_sigma_m are {min_sigma_m!r}, {link_sigma_m!r}: must be > 0")
+        self.bones = tuple(bones)
+        self.iterations = int(iterations)
+        self.min_sigma_m = float(min_sigma_m)
+        self.unmeasured_conf_scale = float(unmeasured_conf_scale)
+        self._bone_noise = [gtsam.noiseModel.Isotropic.Sigma(1, b.sigma_m) for b in self.bones]
+        self._link_noise = gtsam.noiseModel.Isotropic.Sigma(3, link_sigma_m)
+        # The link factors are linear in the points; linearised at zero their error is 0.5 a + 0.5 b - v.
+        self._zero = gtsam.Values()
+        for key in range(NUM_POINTS):
+            self._zero.insertPoint3(key, np.zeros(3))
+        self._params = gtsam.LevenbergMarquardtParams()
+        self._params.setMaxIterations(self.iterations)
+        self._params.setAbsoluteErrorTol(float(tolerance))
+
+    def fit(
+        self,
+        joints: np.ndarray,
+        cov: np.ndarray,
+        conf: np.ndarray,
+        prior_joints: Optional[np.ndarray] = None,
+        prior_cov: Optional[np.ndarray] = None,
+        prior_conf: Optional[np.ndarray] = None,
+    ) -> Skeletons:
+        """Fit P persons. joints (P, J, 3), cov (P, J, 6), conf (P, J) from the triangulation (conf 0 =
+        absent); optionally the prediction for the same persons (same shapes; conf 0 = none), used as the
+        LM start and as the prior of joints without a measurement."""
+        _check_shapes(joints, cov, conf, "triangulated")
+        full, measured = _clean_covariances(joints, cov, conf, self.min_sigma_m)
+        joints = np.asarray(joints, dtype=np.float64)
+        if prior_joints is None:
+            prior_joints, prior_full = np.zeros_like(joints), np.zeros_like(full)
+            predicted = np.zeros(measured.shape, dtype=bool)
+        else:
+            _check_shapes(prior_joints, prior_cov, prior_conf, "predicted")
+            if len(prior_joints) != len(joints):
+                raise ValueError(f"{len(prior_joints)} predictions for {len(joints)} persons: give one each")
+            prior_full, predicted = _clean_covariances(prior_joints, prior_cov, prior_conf, self.min_sigma_m)
+            prior_joints = np.asarray(prior_joints, dtype=np.float64)
+        start = np.where(predicted[..., None], prior_joints, joints)
+        unary_mean = np.where(measured[..., None], joints, prior_joints)
+        unary_cov = np.where(measured[..., None, None], full, prior_full)
+        present = measured | predicted
+        out_joints = np.zeros(joints.shape)
+        # Information matrices over all points, identity where a point is not in the graph, so that one
+        # batched inverse gives every person's marginals.
+        information = np.tile(np.eye(3 * NUM_POINTS), (len(joints), 1, 1))
+        for p in np.flatnonzero(present.any(axis=1)):
+            out_joints[p] = self._fit_one(unary_mean[p], unary_cov[p], start[p], present[p], information[p])
+        marginals = np.linalg.inv(information).reshape(len(joints), NUM_POINTS, 3, NUM_POINTS, 3)
+        points = np.arange(NUM_JOINTS)
+        out_cov = marginals[:, points, :, points, :].transpose(1, 0, 2, 3)
+        out_conf = np.where(measured, conf, 0.0)
+        if prior_conf is not None:
+            scaled = np.asarray(prior_conf, dtype=np.float64) * self.unmeasured_conf_scale
+            out_conf = np.where(~measured & predicted, scaled, out_conf)
+        out_joints[~present] = 0.0
+        out_cov = np.where(present[..., None, None], out_cov, 0.0)
+        return Skeletons(out_joints, covariances.pack(out_cov), out_conf)
+
+    def _fit_one(self, mean, cov, start, present, information) -> np.ndarray:
+        """One person: build the graph over the present joints, run LM, write the information matrix at
+        the optimum into `information` (what gtsam.Marginals inverts) and return the solved joints."""
+        graph = gtsam.NonlinearFactorGraph()
+        initial = gtsam.Values()
+        points = np.concatenate([start, np.zeros((len(VIRTUAL_POINTS), 3))])
+        in_graph = np.concatenate([present, np.zeros(len(VIRTUAL_POINTS), dtype=bool)])
+        for j in np.flatnonzero(present):
+            graph.add(gtsam.PriorFactorPoint3(int(j), mean[j], gtsam.noiseModel.Gaussian.Covariance(cov[j])))
+        for v, (a, b) in VIRTUAL_POINTS.items():
+            if present[a] and present[b]:
+                in_graph[v] = True
+                points[v] = 0.5 * (points[a] + points[b])
+                link = gtsam.JacobianFactor(a, _HALF, b, _HALF, v, _MINUS, np.zeros(3), self._link_noise)
+                graph.add(gtsam.LinearContainerFactor(link, self._zero))
+        for bone, noise in zip(self.bones, self._bone_noise):
+            if in_graph[bone.parent] and in_graph[bone.child]:
+                graph.add(gtsam.RangeFactor3(bone.parent, bone.child, bone.length_m, noise))
+        keys = np.flatnonzero(in_graph)
+        ordering = gtsam.Ordering()
+        for key in keys:
+            initial.insertPoint3(int(key), points[key])
+            ordering.push_back(int(key))
+        result = gtsam.LevenbergMarquardtOptimizer(graph, initial, self._params).optimize()
+        index = (3 * keys[:, None] + np.arange(3)).ravel()
+        information[np.ix_(index, index)] = graph.linearize(result).hessian(ordering)[0]
+        solved = np.zeros((NUM_JOINTS, 3))
+        for key in keys[keys < NUM_JOINTS]:
+            solved[key] = result.atPoint3(int(key))
+        return solved
+
+
+class PassThrough:
+    """No skeleton model (the --no-skeleton-model ablation): the triangulation goes out unchanged."""
+
+    def fit(self, joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=None) -> Skeletons:
+        """Same signature as SkeletonModel.fit; the prediction is ignored."""
+        _check_shapes(joints, cov, conf, "triangulated")
+        return Skeletons(np.asarray(joints, dtype=np.float64), np.asarray(cov, dtype=np.float64),
+                         np.asarray(conf, dtype=np.float64))
+
+
+def make_skeleton_model(enabled: bool = True, iterations: int = 5):
+    """The configured model: SkeletonModel when enabled (config skeleton_model.enabled), else PassThrough."""
+    return SkeletonModel(iterations=iterations) if enabled else PassThrough()
