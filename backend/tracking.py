@@ -1,0 +1,208 @@
+"""Person tracking over frame sets (norfair style: distances, matching and track bookkeeping as small
+functions). Persistent ids: Hungarian assignment on the mean joint distance between each track's
+constant-velocity prediction and each 3D person, normalised per joint by a velocity sigma x dt, gated in
+metres; tracks are published after `min_hits` observations, live `max_age_s` unobserved, tracks that land
+on the same person are merged (the older id stays), and ids are never reused.
+
+Pipeline use (the skeleton model is warm-started from the matched tracks' predictions):
+    matches = tracker.match(t, joints, conf)
+    prior = tracker.predict_for(matches, t)
+    fitted = skeleton_model.fit(joints, cov, conf, *prior)
+    ids = tracker.update(t, *fitted, matches=matches)
+    feedback_prediction = tracker.predict(t + delay)
+"""
+from typing import List, Optional, Sequence
+
+import numpy as np
+from edgepose.proto.joints import NUM_JOINTS
+from scipy.optimize import linear_sum_assignment
+
+from .prediction import Prediction, joint_velocities, predict
+
+# Per-joint velocity sigma (m/s, COCO-17 order): how fast each joint plausibly departs from constant
+# velocity within a second; head and torso move slowest, wrists and ankles fastest.
+JOINT_SPEED_SIGMA = np.array([0.8] * 7 + [1.5, 1.5, 2.5, 2.5] + [0.8, 0.8, 1.5, 1.5, 2.5, 2.5])
+
+
+def mean_joint_distance(a: np.ndarray, a_conf: np.ndarray, b: np.ndarray, b_conf: np.ndarray,
+                        scale: Optional[np.ndarray] = None) -> np.ndarray:
+    """(A, D) mean over the joints seen in both of |a - b| (/ scale (A, J) when given) between persons a
+    (A, J, 3) and b (D, J, 3); inf where two persons share no joint."""
+    distance = np.linalg.norm(a[:, None] - b[None], axis=-1)                        # (A, D, J)
+    if scale is not None:
+        distance = distance / scale[:, None]
+    common = (a_conf[:, None] > 0) & (b_conf[None] > 0)
+    count = common.sum(axis=-1)
+    total = np.where(common, distance, 0.0).sum(axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.inf)
+
+
+def velocity_scale(dt_s: np.ndarray, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA,
+                   floor_m: float = 0.05) -> np.ndarray:
+    """(A, J) per-joint distance scale after dt_s (A,) seconds: sqrt(floor^2 + (speed_sigma dt)^2) metres."""
+    return np.hypot(floor_m, np.asarray(speed_sigma)[None] * np.asarray(dt_s, dtype=np.float64)[:, None])
+
+
+def match(cost: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Hungarian assignment on `cost` (A, D) over the allowed pairs: each column's matched row, or -1."""
+    result = np.full(cost.shape[1], -1, dtype=np.int64)
+    if allowed.any():
+        finite = np.where(allowed, cost, 0.0)
+        big = 1.0 + 2.0 * np.abs(finite).max() * max(cost.shape)
+        rows, cols = linear_sum_assignment(np.where(allowed, finite, big))
+        ok = allowed[rows, cols]
+        result[cols[ok]] = rows[ok]
+    return result
+
+
+class Track:
+    """One person over time: id, the last observations (oldest first), hit count and last time seen."""
+
+    def __init__(self, track_id: int, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
+                 history: int):
+        self.id = track_id
+        self.history = history
+        self.times: List[int] = []
+        self.joints: List[np.ndarray] = []
+        self.conf: List[np.ndarray] = []
+        self.hits = 0
+        self.published = False
+        self.observe(time_ns, joints, cov, conf)
+
+    def observe(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray) -> None:
+        self.times = (self.times + [int(time_ns)])[-self.history:]
+        self.joints = (self.joints + [np.asarray(joints, dtype=np.float64)])[-self.history:]
+        self.conf = (self.conf + [np.asarray(conf, dtype=np.float64)])[-self.history:]
+        self.cov = np.asarray(cov, dtype=np.float64)
+        self.hits += 1
+
+    @property
+    def last_ns(self) -> int:
+        return self.times[-1]
+
+
+def _stacked_history(tracks: Sequence[Track], history: int):
+    """Histories of tracks as (T, H) times, (T, H, J, 3) joints, (T, H, J) conf, padded at the front."""
+    times = np.zeros((len(tracks), history), dtype=np.int64)
+    joints = np.zeros((len(tracks), history, NUM_JOINTS, 3))
+    conf = np.zeros((len(tracks), history, NUM_JOINTS))
+    for i, track in enumerate(tracks):
+        n = len(track.times)
+        times[i, history - n:] = track.times
+        joints[i, history - n:] = track.joints
+        conf[i, history - n:] = track.conf
+    return times, joints, conf
+
+
+class Tracker:
+    """Persistent person ids for 3D skeletons (see the module docstring for the call order).
+
+    max_age_s: a track unobserved longer is deleted; min_hits: observations before a track is published
+    (tentative tracks die at their first miss); gate_m: largest mean joint distance between a track's
+    prediction and a person it may take; merge_m: two tracks observed at once closer than this are one;
+    velocity_frames: frames the velocity is averaged over; speed_sigma, floor_m: the distance normalisation
+    (velocity_scale); noise_m: isotropic noise of the predictions.
+    """
+
+    def __init__(self, max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, merge_m: float = 0.1,
+                 velocity_frames: int = 3, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA, floor_m: float = 0.05,
+                 noise_m: float = 0.12):
+        if max_age_s <= 0 or min_hits < 1 or gate_m <= 0 or merge_m < 0 or velocity_frames < 1:
+            raise ValueError(
+                f"tracking parameters max_age_s={max_age_s!r}, min_hits={min_hits!r}, gate_m={gate_m!r}, "
+                f"merge_m={merge_m!r}, velocity_frames={velocity_frames!r}: expected positive values "
+                "(min_hits and velocity_frames integers >= 1, merge_m >= 0)")
+        self.max_age_ns = int(max_age_s * 1e9)
+        self.min_hits = int(min_hits)
+        self.gate_m = float(gate_m)
+        self.merge_m = float(merge_m)
+        self.velocity_frames = int(velocity_frames)
+        self.speed_sigma = np.asarray(speed_sigma, dtype=np.float64)
+        self.floor_m = float(floor_m)
+        self.noise_m = float(noise_m)
+        self.tracks: List[Track] = []
+        self._next_id = 0
+
+    def predict(self, time_ns: int, published_only: bool = True):
+        """(ids (T,), Prediction) of the live tracks (published ones by default) at time_ns."""
+        tracks = [t for t in self.tracks if t.published or not published_only]
+        return np.array([t.id for t in tracks], dtype=np.int64), self._predict(tracks, time_ns)
+
+    def predict_for(self, matches: np.ndarray, time_ns: int) -> Prediction:
+        """Predictions aligned with the persons of a match() result; conf 0 where a person has no track."""
+        has = np.asarray(matches) >= 0
+        out = Prediction(np.zeros((len(has), NUM_JOINTS, 3)), np.zeros((len(has), NUM_JOINTS, 6)),
+                         np.zeros((len(has), NUM_JOINTS)))
+        if has.any():
+            prediction = self._predict(self.tracks, time_ns)
+            for mine, theirs in zip(out, prediction):
+                mine[has] = theirs[matches[has]]
+        return out
+
+    def match(self, time_ns: int, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
+        """For each person (D, J, 3) the index of its track in self.tracks, or -1 (after dropping tracks
+        unobserved for longer than max_age_s)."""
+        self.tracks = [t for t in self.tracks if time_ns - t.last_ns <= self.max_age_ns]
+        if not self.tracks or len(joints) == 0:
+            return np.full(len(joints), -1, dtype=np.int64)
+        prediction = self._predict(self.tracks, time_ns)
+        dt = np.array([max(time_ns - t.last_ns, 0) for t in self.tracks]) * 1e-9
+        metres = mean_joint_distance(prediction.joints, prediction.conf, joints, conf)
+        scale = velocity_scale(dt, self.speed_sigma, self.floor_m)
+        cost = mean_joint_distance(prediction.joints, prediction.conf, joints, conf, scale)
+        return match(cost, metres <= self.gate_m)
+
+    def update(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
+               matches: Optional[np.ndarray] = None) -> np.ndarray:
+        """Take the persons of this frame set (joints (D, J, 3), packed cov (D, J, 6), conf (D, J)); matches
+        from match() on the same persons, or None to match here. Returns each person's published id, or -1
+        (tentative track, or merged into another track)."""
+        if matches is None:
+            matches = self.match(time_ns, joints, conf)
+        owners: List[Optional[Track]] = []
+        for d, m in enumerate(matches):
+            if m >= 0:
+                track = self.tracks[m]
+                track.observe(time_ns, joints[d], cov[d], conf[d])
+            else:
+                track = Track(self._next_id, time_ns, joints[d], cov[d], conf[d], self.velocity_frames + 1)
+                self._next_id += 1
+                self.tracks.append(track)
+            owners.append(track)
+        self.tracks = [t for t in self.tracks if t.last_ns == time_ns or t.published]
+        merged = self._merge(owners, joints, conf)
+        for track in self.tracks:
+            track.published = track.published or track.hits >= self.min_hits
+        return np.array([t.id if t.published and not gone else -1 for t, gone in zip(owners, merged)],
+                        dtype=np.int64)
+
+    def _merge(self, owners: List[Track], joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
+        """Fold tracks that observed persons closer than merge_m into the oldest of them; returns a mask of
+        the persons whose track was folded away."""
+        gone = np.zeros(len(owners), dtype=bool)
+        if len(owners) < 2:
+            return gone
+        close = mean_joint_distance(joints, conf, joints, conf) < self.merge_m
+        order = np.argsort([t.id for t in owners])
+        for i in order:
+            if gone[i]:
+                continue
+            for k in order:
+                if k != i and not gone[k] and close[i, k] and owners[k].id > owners[i].id:
+                    gone[k] = True
+                    owners[i].hits = max(owners[i].hits, owners[k].hits)
+                    owners[i].published = owners[i].published or owners[k].published
+        dead = {owners[k].id for k in np.flatnonzero(gone)}
+        self.tracks = [t for t in self.tracks if t.id not in dead]
+        return gone
+
+    def _predict(self, tracks: Sequence[Track], time_ns: int) -> Prediction:
+        history = self.velocity_frames + 1
+        times, joints, conf = _stacked_history(tracks, history)
+        if not tracks:
+            return Prediction(joints[:, 0], np.zeros((0, NUM_JOINTS, 6)), conf[:, 0])
+        velocity = joint_velocities(times, joints, conf, self.velocity_frames)
+        cov = np.stack([t.cov for t in tracks])
+        horizon = (time_ns - times[:, -1]) * 1e-9
+        return predict(joints[:, -1], cov, conf[:, -1], velocity, horizon, self.noise_m)
