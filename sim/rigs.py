@@ -1,0 +1,101 @@
+"""Simulated camera rigs: the paper's three settings with realistic intrinsics, image sizes and placements.
+
+World frame: metres, z up, floor at z = 0 (the frame of ``edgepose.sim.scene``). Cameras are named
+``cam1``, ``cam2``, ... so a camera's name is also its sensor id.
+
+- ``h36m``: 4 cameras at the corners of a Human3.6M-like capture room (centres and intrinsics close to the
+  dataset's: f ~ 1145 px, 1000x1000 px, k1 ~ -0.2) around a 4x4 m area.
+- ``shelf``: 5 cameras at the optical centres of the Shelf dataset's calibration (1032x776 px,
+  f ~ 1060-1130 px), all looking at the point nearest to the dataset's optical axes.
+- ``lab16``: 16 ceiling cameras, 3 m high along the walls of a 12x16 m lab, tilted down toward the centre,
+  640x480 px with a wide-ish lens (f = 330 px, 88 degrees horizontal field of view).
+"""
+from typing import NamedTuple, Sequence, Tuple
+
+import numpy as np
+from edgepose.proto.camera import Camera, CameraRig
+
+from .scene import Area
+
+
+class Rig(NamedTuple):
+    """A named camera rig and the floor area (x0, y0, x1, y1) it watches."""
+
+    name: str
+    cameras: CameraRig
+    area: Area
+
+
+def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)
+            ) -> Tuple[np.ndarray, np.ndarray]:
+    """World->camera rotation R and translation t (x_cam = R x + t, OpenCV axes: x right, y down, z forward)
+    of a camera at `eye` looking at `target` with `up` pointing up in the image."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    forward = target - eye
+    if np.linalg.norm(forward) < 1e-9:
+        raise ValueError(f"look_at: eye and target are the same point {eye.tolist()}: move one")
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-6:
+        raise ValueError(f"look_at: viewing direction {forward.tolist()} is parallel to up {up.tolist()}: "
+                         "pass another up")
+    right = right / np.linalg.norm(right)
+    R = np.stack([right, np.cross(forward, right), forward])
+    return R, -R.dot(eye)
+
+
+def _camera(index: int, size: Tuple[int, int], focal: float, dist: Sequence[float], eye, target,
+            rng: np.random.RandomState) -> Camera:
+    """One camera with per-unit spread: focal length +-1 %, principal point +-1 % of the image size."""
+    w, h = size
+    f = focal * (1.0 + 0.01 * rng.uniform(-1.0, 1.0, 2))
+    c = (np.array([w, h]) - 1.0) / 2.0 + 0.01 * np.array([w, h]) * rng.uniform(-1.0, 1.0, 2)
+    K = np.array([[f[0], 0.0, c[0]], [0.0, f[1], c[1]], [0.0, 0.0, 1.0]])
+    R, t = look_at(eye, target)
+    return Camera(f"cam{index + 1}", size, K, dist, R, t)
+
+
+def _h36m(rng: np.random.RandomState) -> Rig:
+    eyes = [(1.84, 4.96, 1.56), (1.76, -5.08, 1.61), (-1.85, 5.22, 1.49), (-1.79, -4.72, 1.57)]
+    dist = (-0.20, 0.24, 0.0005, -0.0005, -0.002)
+    cams = [_camera(i, (1000, 1000), 1146.0, dist, eye, (0.0, 0.0, 0.9), rng) for i, eye in enumerate(eyes)]
+    return Rig("h36m", CameraRig(cams), (-2.0, -2.0, 2.0, 2.0))
+
+
+def _shelf(rng: np.random.RandomState) -> Rig:
+    eyes = [(-1.59, -2.11, 1.10), (-3.51, 0.31, 0.96), (-1.42, 2.55, 2.69), (0.96, 3.41, 1.42),
+            (3.83, 0.27, 1.44)]
+    focals = [1063.5, 1097.7, 1130.1, 1056.2, 1089.7]
+    dist = (-0.03, 0.01, 0.0, 0.0, 0.0)
+    cams = [_camera(i, (1032, 776), f, dist, eye, (0.42, -0.09, 0.75), rng)
+            for i, (eye, f) in enumerate(zip(eyes, focals))]
+    return Rig("shelf", CameraRig(cams), (-1.2, -1.6, 2.0, 1.4))
+
+
+def _lab16(rng: np.random.RandomState) -> Rig:
+    width, depth, height = 12.0, 16.0, 3.0
+    # 16 points evenly spaced along the walls, starting in a corner.
+    corners = np.array([(-6.0, -8.0), (6.0, -8.0), (6.0, 8.0), (-6.0, 8.0), (-6.0, -8.0)])
+    walls = np.diff(corners, axis=0)
+    along = np.arange(16) * 2.0 * (width + depth) / 16
+    wall = np.searchsorted(np.cumsum(np.linalg.norm(walls, axis=1)), along, side="right")
+    start = np.concatenate([[0.0], np.cumsum(np.linalg.norm(walls, axis=1))])[wall]
+    direction = walls[wall] / np.linalg.norm(walls[wall], axis=1, keepdims=True)
+    xy = corners[wall] + direction * (along - start)[:, None]
+    cams = []
+    for i, p in enumerate(xy):
+        eye = np.array([p[0], p[1], height])
+        target = np.array([0.55 * p[0], 0.55 * p[1], 0.8])  # 45 % of the way to the centre, hip height
+        cams.append(_camera(i, (640, 480), 330.0, (-0.08, 0.01, 0.0, 0.0, 0.0), eye, target, rng))
+    return Rig("lab16", CameraRig(cams), (-width / 2, -depth / 2, width / 2, depth / 2))
+
+
+_BUILDERS = {"h36m": _h36m, "shelf": _shelf, "lab16": _lab16}
+RIG_NAMES = tuple(_BUILDERS)
+
+
+def make_rig(name: str) -> Rig:
+    """The rig called `name` (one of RIG_NAMES); the same name always gives the same cameras."""
+    if name not in _BUILDERS:
+        raise ValueError(f"camera rig {name!r} is unknown: use one of {', '.join(RIG_NAMES)}")
+    return _BUILDERS[name](np.random.RandomState(7))
