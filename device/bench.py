@@ -1,0 +1,67 @@
+"""Per-crop timings of the sensor's CPU stages: preprocess (warp + quantise), postprocess, feedback.
+
+Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame.
+"""
+import time
+from typing import Callable, Dict
+
+import numpy as np
+
+from . import crops as cropping
+from .feedback import FeedbackGains, apply_feedback
+from .heatmaps import postprocess
+
+
+def _median_ms(run: Callable[[], object], runs: int) -> float:
+    run()
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1e3)
+
+
+def _gaussian_heatmaps(centres: np.ndarray, sigma: float, hw: tuple, rng: np.random.RandomState) -> np.ndarray:
+    """Heatmaps (N, J, h, w) float32 like a pose net's: a Gaussian per joint plus low background noise."""
+    ys, xs = np.mgrid[0:hw[0], 0:hw[1]]
+    d2 = (xs - centres[..., :1, None]) ** 2 + (ys - centres[..., 1:, None]) ** 2
+    maps = 0.8 * np.exp(-0.5 * d2 / sigma ** 2) + rng.uniform(0.0, 0.02, d2.shape)
+    return maps.astype(np.float32)
+
+
+def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17, seed: int = 0) -> Dict[str, object]:
+    """Median milliseconds per crop of each stage over `runs` runs on `num_crops` crops at a time."""
+    rng = np.random.RandomState(seed)
+    input_hw, heatmap_hw, frame_hw = (256, 192), (64, 48), (480, 640)
+    image = rng.randint(0, 256, frame_hw + (3,)).astype(np.uint8)
+    person = np.array([[250.0, 80.0, 390.0, 420.0]])
+    crop = cropping.crop_boxes(person)
+    boxes = np.repeat(crop, num_crops, axis=0)
+    quant = cropping.Quantisation(scale=1.0 / 255, zero_point=-128, dtype=np.int8)
+    heatmap_from_image = cropping.crop_affine(boxes, (heatmap_hw[1], heatmap_hw[0]))
+    image_from_heatmap = cropping.invert_affine(heatmap_from_image)
+    centres = rng.uniform([8, 8], [40, 56], (num_crops, num_joints, 2))
+    heatmaps = _gaussian_heatmaps(centres, 2.0, heatmap_hw, rng)
+    fb_joints = cropping.apply_affine(image_from_heatmap, centres + rng.normal(0, 1.0, centres.shape))[:1]
+    fb_cov = np.tile([60.0, 10.0, 40.0], (1, num_joints, 1))
+    fb_conf = np.full((1, num_joints), 0.9)
+    gains = FeedbackGains()
+
+    def preprocess_all() -> None:
+        for box in boxes:
+            cropping.preprocess(image, box, input_hw, quant=quant)
+
+    def feedback_all() -> None:
+        apply_feedback(heatmaps, boxes, heatmap_from_image, np.repeat(fb_joints, num_crops, axis=0),
+                       np.repeat(fb_cov, num_crops, axis=0), np.repeat(fb_conf, num_crops, axis=0), gains)
+
+    figures = {
+        "preprocess_ms": _median_ms(preprocess_all, runs) / num_crops,
+        "postprocess_ms": _median_ms(lambda: postprocess(heatmaps, image_from_heatmap), runs) / num_crops,
+        "feedback_ms": _median_ms(feedback_all, runs) / num_crops,
+    }
+    figures["post_plus_feedback_ms"] = figures["postprocess_ms"] + figures["feedback_ms"]
+    figures.update(runs=runs, crops=num_crops, joints=num_joints, input_hw=list(input_hw),
+                   heatmap_hw=list(heatmap_hw), frame_hw=list(frame_hw))
+    return figures

@@ -1,0 +1,172 @@
+"""Crop geometry for the pose net: crop boxes, their affine maps, IoU, suppression, matching, preprocessing.
+
+Pixels follow OpenCV: pixel centres at integer coordinates, so pixel i covers [i - 0.5, i + 0.5]. A crop box
+(x0, y0, x1, y1) maps onto an output of width W and height H by sending x0 -> -0.5 and x1 -> W - 0.5 (the
+outer edges of the first and last pixel). The same rule gives image -> model input (256x192) and
+image -> heatmap (64x48), so a heatmap pixel k sits at the centre of input pixels 4k .. 4k + 3.
+Boxes are float64 arrays of shape (N, 4); affine maps are (N, 2, 3) arrays acting on column vectors (x, y, 1).
+"""
+import functools
+from typing import NamedTuple, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+
+class Quantisation(NamedTuple):
+    """A tensor's quantisation: real = scale * (q - zero_point), q of `dtype` (the TFLite convention)."""
+
+    scale: float
+    zero_point: int
+    dtype: type
+
+
+def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise ValueError("{} must have shape (N, 4) as x0, y0, x1, y1, got {}".format(name, boxes.shape))
+    return boxes
+
+
+def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> np.ndarray:
+    """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it by `scale`."""
+    boxes = _as_boxes(boxes, "boxes")
+    centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    w, h = np.maximum(w, h * aspect), np.maximum(h, w / aspect)
+    half = 0.5 * scale * np.stack([w, h], axis=1)
+    return np.concatenate([centre - half, centre + half], axis=1)
+
+
+def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3) -> Tuple[np.ndarray, np.ndarray]:
+    """Tight box (N, 4) of each person's joints with conf > `threshold`, and how many joints that is (N,).
+
+    A person without confident joints gets a box of NaN.
+    """
+    joints = np.asarray(joints, dtype=np.float64)
+    confident = np.asarray(conf) > threshold
+    count = confident.sum(axis=1)
+    big = np.where(confident[..., None], joints, np.inf)
+    small = np.where(confident[..., None], joints, -np.inf)
+    boxes = np.concatenate([big.min(axis=1), small.max(axis=1)], axis=1)
+    boxes[count == 0] = np.nan
+    return boxes, count
+
+
+def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
+    """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) px covering each crop."""
+    crops = _as_boxes(crops, "crops")
+    extent = crops[:, 2:] - crops[:, :2]
+    if not np.all(np.isfinite(extent) & (extent > 0)):
+        raise ValueError("crops need a finite positive width and height, got {}; build them with crop_boxes()"
+                         .format(crops[~np.all(np.isfinite(extent) & (extent > 0), axis=1)].tolist()))
+    gain = np.asarray(out_wh, dtype=np.float64) / extent
+    affine = np.zeros((len(crops), 2, 3))
+    affine[:, 0, 0] = gain[:, 0]
+    affine[:, 1, 1] = gain[:, 1]
+    affine[:, :, 2] = -crops[:, :2] * gain - 0.5
+    return affine
+
+
+def invert_affine(affine: np.ndarray) -> np.ndarray:
+    """Inverse of each 2x3 affine map in an (..., 2, 3) array."""
+    linear = np.linalg.inv(affine[..., :2])
+    shift = -np.einsum("...ij,...j->...i", linear, affine[..., 2])
+    return np.concatenate([linear, shift[..., None]], axis=-1)
+
+
+def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Map points (N, ..., 2) through the affine (N, 2, 3) of their crop."""
+    affine = np.asarray(affine, dtype=np.float64)
+    shape = (affine.shape[0],) + (1,) * (points.ndim - 2) + (2,)
+    linear = affine[:, :, :2].reshape(shape[:-1] + (2, 2))
+    return np.einsum("...ij,...j->...i", linear, points) + affine[:, :, 2].reshape(shape)
+
+
+def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
+    C -> A C A^T."""
+    affine = np.asarray(affine, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    linear = affine[:, :, :2].reshape((affine.shape[0],) + (1,) * (cov.ndim - 2) + (2, 2))
+    full = np.stack([cov[..., 0], cov[..., 1], cov[..., 1], cov[..., 2]], axis=-1).reshape(cov.shape[:-1] + (2, 2))
+    mapped = np.einsum("...ik,...kl,...jl->...ij", linear, full, linear)
+    return np.stack([mapped[..., 0, 0], mapped[..., 0, 1], mapped[..., 1, 1]], axis=-1)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise intersection over union (Na, Nb) of two box arrays; 0 where both boxes are empty."""
+    a = _as_boxes(a, "a")[:, None, :]
+    b = _as_boxes(b, "b")[None, :, :]
+    inter = np.prod(np.clip(np.minimum(a[..., 2:], b[..., 2:]) - np.maximum(a[..., :2], b[..., :2]), 0, None), -1)
+    area_a = np.prod(np.clip(a[..., 2:] - a[..., :2], 0, None), -1)
+    area_b = np.prod(np.clip(b[..., 2:] - b[..., :2], 0, None), -1)
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def suppress(boxes: np.ndarray, scores: np.ndarray, max_iou: float = 0.6,
+             max_count: Optional[int] = None) -> np.ndarray:
+    """Indices of the boxes kept by greedy suppression, best score first.
+
+    A box is dropped when it overlaps a better kept box by IoU > `max_iou`; at most `max_count` are kept.
+    Crops are few (a handful per frame), so the greedy loop over boxes is cheaper than OpenCV's NMS call.
+    """
+    overlap = iou(boxes, boxes) > max_iou
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    kept = []
+    for i in order:
+        if max_count is not None and len(kept) >= max_count:
+            break
+        if not overlap[i, kept].any():
+            kept.append(i)
+    return np.asarray(kept, dtype=np.int64)
+
+
+def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Hungarian matching of boxes `a` to boxes `b` on 1 - IoU; pairs with IoU < `min_iou` are rejected.
+
+    Returns the matched index arrays (ia, ib), pair by pair.
+    """
+    overlap = iou(a, b)
+    if overlap.size == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    ia, ib = linear_sum_assignment(1.0 - overlap)
+    good = overlap[ia, ib] >= min_iou
+    return ia[good].astype(np.int64), ib[good].astype(np.int64)
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_table(quant: Optional[Quantisation], pixel_range: Tuple[float, float]) -> np.ndarray:
+    """Lookup table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set."""
+    real = pixel_range[0] + (pixel_range[1] - pixel_range[0]) * np.arange(256) / 255.0
+    if quant is None:
+        return real.astype(np.float32)
+    info = np.iinfo(quant.dtype)
+    q = np.round(real / quant.scale + quant.zero_point)
+    return np.clip(q, info.min, info.max).astype(quant.dtype)
+
+
+def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int],
+               quant: Optional[Quantisation] = None, pixel_range: Tuple[float, float] = (0.0, 1.0),
+               rgb: bool = True) -> Tuple[np.ndarray, np.ndarray]:
+    """Warp one crop of a BGR uint8 image into the model input and convert it to the input's type.
+
+    `box` is a crop box (from `crop_boxes`, so already of the model's aspect) in image px. Each uint8
+    value v becomes lo + (hi - lo) * v / 255 for `pixel_range` = (lo, hi), then is quantised with `quant`
+    (None: float32 input). One bilinear `cv2.warpAffine` with a black border, then one `cv2.LUT`, because
+    the conversion of a uint8 pixel has only 256 results. Returns the (1, H, W, 3) tensor and the 2x3
+    image -> input affine map.
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError("image must be an HxWx3 uint8 BGR array, got {} {}".format(image.dtype, image.shape))
+    affine = crop_affine(np.asarray(box, dtype=np.float64).reshape(1, 4), (input_hw[1], input_hw[0]))[0]
+    warped = cv2.warpAffine(image, affine, (int(input_hw[1]), int(input_hw[0])), flags=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    if rgb:
+        warped = cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
+    tensor = cv2.LUT(warped, _pixel_table(quant, tuple(pixel_range)))
+    return tensor[None], affine
