@@ -1,0 +1,61 @@
+"""Pose net: a batch of person crops in, COCO-17 heatmaps out.
+
+Crops are what the crop warp gives (`device/crops.py`): (N, H, W, 3) uint8 BGR pixels at the model's input
+size. They are put into the model's channel order and value range and quantised in one table gather (the
+table is built from the spec's range and the input tensor's own quantisation); float crops are taken as model
+input values already. The model runs once per crop (Edge TPU models have batch 1). The heatmap output named
+by the spec is dequantised, passed through its activation, and its channels are mapped onto COCO-17 by the
+spec's channel map; joints the model lacks get an all-zero map (confidence 0 = absent).
+
+Heatmap values: mediapipe's `pose_landmark_full.tflite` output `Identity_3` (1, 64, 64, 39) holds logits, not
+probabilities: on the astronaut photo they span about -39 .. +3.8 with a median near -8, so its spec says
+`activation: sigmoid` (mediapipe's RefineLandmarksFromHeatmapCalculator applies the same sigmoid). Its first
+33 channels are the BlazePose landmarks, the last 6 auxiliary points; the spec maps them with layout
+`blazepose33`. COCO models that end in a sigmoid or give [0, 1] maps use `activation: none`.
+"""
+from typing import Tuple
+
+import numpy as np
+
+from edgepose.device.model_spec import PoseSpec
+from edgepose.device.runtime import Model, ModelError
+
+
+class PoseNet:
+    """Runs one pose model over crops; `run(crops) -> heatmaps (N, Hh, Wh, 17)` float32 in [0, 1]."""
+
+    def __init__(self, model: Model, spec: PoseSpec):
+        model.check_input_hw(spec.input.height, spec.input.width)
+        self.model, self.spec = model, spec
+        self.input_hw = (spec.input.height, spec.input.width)
+        self._output = model.output_name(spec.heatmap_output)
+        shape = next(t.shape for t in model.outputs if t.name == self._output)
+        if len(shape) != 4 or shape[0] != 1:
+            raise ModelError("model %s output %s has shape %s, not a (1, H, W, C) heatmap: fix heatmap.output in "
+                             "the model spec" % (model.path, self._output, shape))
+        self.heatmap_hw = (int(shape[1]), int(shape[2]))  # type: Tuple[int, int]
+        channels = np.asarray(spec.channels, dtype=np.int64)
+        if channels.max() >= shape[3]:
+            raise ModelError("model spec %s maps a joint to heatmap channel %d but %s has %d channels: fix "
+                             "heatmap.channels or heatmap.layout" % (spec.name, channels.max(), self._output, shape[3]))
+        self._channels = np.maximum(channels, 0)
+        self._absent = channels < 0
+        self._table = model.pixel_table(spec.input.value_range)
+
+    def run(self, crops: np.ndarray) -> np.ndarray:
+        """Heatmaps (N, Hh, Wh, 17) float32 for crops (N, H, W, 3): uint8 BGR pixels, or float model input."""
+        crops = np.asarray(crops)
+        if crops.ndim != 4 or crops.shape[1:3] != self.input_hw:
+            raise ModelError("pose net %s takes crops (N, %d, %d, 3), got %s: warp the crops to the model input"
+                             % (self.model.path, self.input_hw[0], self.input_hw[1], crops.shape))
+        if crops.dtype == np.uint8:
+            if self.spec.input.colour == "rgb":
+                crops = crops[..., ::-1]
+            crops = self._table[crops]
+        heatmaps = np.empty((len(crops),) + self.heatmap_hw + (len(self._channels),), dtype=np.float32)
+        for i, crop in enumerate(crops):
+            heatmaps[i] = self.model.run(crop)[self._output][0][..., self._channels]
+        if self.spec.activation == "sigmoid":
+            heatmaps = 1.0 / (1.0 + np.exp(-np.clip(heatmaps, -80.0, 80.0)))  # float32 exp overflows past 88
+        heatmaps[..., self._absent] = 0.0
+        return heatmaps
