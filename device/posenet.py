@@ -1,11 +1,11 @@
 """Pose net: a batch of person crops in, COCO-17 heatmaps out.
 
-Crops are what the crop warp gives (`device/crops.py`): (N, H, W, 3) uint8 BGR pixels at the model's input
-size. They are put into the model's channel order and value range and quantised in one table gather (the
-table is built from the spec's range and the input tensor's own quantisation); float crops are taken as model
-input values already. The model runs once per crop (Edge TPU models have batch 1). The heatmap output named
-by the spec is dequantised, passed through its activation, and its channels are mapped onto COCO-17 by the
-spec's channel map; joints the model lacks get an all-zero map (confidence 0 = absent).
+Crops come from the crop warp (`device/crops.py` `preprocess`) as model input tensors (N, H, W, 3): already
+in the model's colour order, value range and dtype, which `PoseNet` tells the warp (`pixel_range`, `rgb`,
+`input_quant`). Input of another dtype is taken as real values and quantised with the input tensor's own
+parameters. The model runs once per crop (Edge TPU models have batch 1). The heatmap output named by the spec
+is dequantised, passed through its activation, and its channels are mapped onto COCO-17 by the spec's channel
+map; joints the model lacks get an all-zero map (confidence 0 = absent).
 
 Heatmap values: mediapipe's `pose_landmark_full.tflite` output `Identity_3` (1, 64, 64, 39) holds logits, not
 probabilities: on the astronaut photo they span about -39 .. +3.8 with a median near -8, so its spec says
@@ -40,18 +40,17 @@ class PoseNet:
                              "heatmap.channels or heatmap.layout" % (spec.name, channels.max(), self._output, shape[3]))
         self._channels = np.maximum(channels, 0)
         self._absent = channels < 0
-        self._table = model.pixel_table(spec.input.value_range)
+        self.pixel_range = spec.input.value_range  # real input values of pixels 0 and 255
+        self.rgb = spec.input.colour == "rgb"
+        info = model.input
+        self.input_quant = (info.scale, info.zero_point, info.dtype.type) if info.quantised else None
 
     def run(self, crops: np.ndarray) -> np.ndarray:
-        """Heatmaps (N, Hh, Wh, 17) float32 for crops (N, H, W, 3): uint8 BGR pixels, or float model input."""
+        """Heatmaps (N, Hh, Wh, 17) float32 for input tensors (N, H, W, 3) (see the module docstring)."""
         crops = np.asarray(crops)
         if crops.ndim != 4 or crops.shape[1:3] != self.input_hw:
             raise ModelError("pose net %s takes crops (N, %d, %d, 3), got %s: warp the crops to the model input"
                              % (self.model.path, self.input_hw[0], self.input_hw[1], crops.shape))
-        if crops.dtype == np.uint8:
-            if self.spec.input.colour == "rgb":
-                crops = crops[..., ::-1]
-            crops = self._table[crops]
         heatmaps = np.empty((len(crops),) + self.heatmap_hw + (len(self._channels),), dtype=np.float32)
         for i, crop in enumerate(crops):
             heatmaps[i] = self.model.run(crop)[self._output][0][..., self._channels]

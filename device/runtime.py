@@ -13,6 +13,7 @@ Back ends, in the order tried: Edge TPU through pycoral's `make_interpreter` or 
 (Coral's apt packages on the board); CPU interpreter from `ai_edge_litert`, `tflite_runtime`, then
 `tensorflow.lite`. Every failure raises `ModelError`, whose message names the file and the fix.
 """
+import ctypes
 import importlib
 import os
 import platform
@@ -116,7 +117,14 @@ def _edgetpu_interpreter(path: str, device: Optional[str]) -> Tuple[Any, str]:
     except (ValueError, RuntimeError, OSError) as exc:
         reasons.append("pycoral: %s" % exc)
     options = {"device": device} if device else {}
-    for name in DELEGATE_MODULES:
+    try:
+        ctypes.CDLL(edgetpu_library())
+    except OSError as exc:
+        reasons.append(str(exc))
+        modules = ()  # type: Tuple[str, ...]
+    else:
+        modules = DELEGATE_MODULES
+    for name in modules:
         try:
             module = importlib.import_module(name)
             delegate = module.load_delegate(edgetpu_library(), options)
