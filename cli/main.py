@@ -15,6 +15,7 @@ from .errors import CliError
 COMMAND_MODULES = [
     "edgepose.cli.core_commands",
     "edgepose.cli.fleet_commands",
+    "edgepose.cli.models_commands",
 ]
 
 
