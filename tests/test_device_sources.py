@@ -1,0 +1,176 @@
+"""Frame sources on real files: a video written with cv2.VideoWriter, a folder of images, a source that
+vanishes and comes back."""
+import os
+import shutil
+import threading
+import time
+
+import numpy as np
+import pytest
+from helpers_devapp import level, write_images, write_video
+
+from edgepose.device import sources
+
+
+def take_all(source, timeout=5.0):
+    frames = []
+    deadline = time.monotonic() + timeout
+    while not source.ended and time.monotonic() < deadline:
+        frame = source.get(timeout=0.5)
+        if frame is not None:
+            frames.append(frame)
+    return frames
+
+
+def test_video_file_every_frame_in_order_unpaced(tmp_path):
+    path = write_video(str(tmp_path / "clip.avi"), frames=20)
+    source = sources.open_source(path, pace=False)
+    try:
+        frames = take_all(source)
+    finally:
+        source.stop()
+    assert [f.index for f in frames] == list(range(20))
+    assert source.dropped == 0
+    for f in frames:
+        assert f.image.shape == (120, 160, 3) and f.image.dtype == np.uint8
+        assert abs(level(f.image) - f.index * 8) <= 4  # the content is this frame's
+    stamps = [f.capture_ns for f in frames]
+    assert stamps == sorted(stamps)
+    assert abs(stamps[-1] - time.time_ns()) < 5e9  # UTC nanoseconds, not the file's time
+
+
+def test_video_paced_at_file_fps(tmp_path):
+    path = write_video(str(tmp_path / "clip.avi"), frames=10, fps=20.0)
+    start = time.monotonic()
+    source = sources.open_source(path, pace=True)
+    try:
+        frames = take_all(source)
+    finally:
+        source.stop()
+    elapsed = time.monotonic() - start
+    assert len(frames) == 10
+    assert elapsed >= 9 / 20.0 - 0.02  # 10 frames at 20 fps span 0.45 s
+    spacing = np.diff([f.capture_ns for f in frames]) / 1e9
+    assert np.median(spacing) == pytest.approx(0.05, abs=0.02)
+
+
+def test_image_folder_sorted_and_skips_unreadable(tmp_path):
+    folder = write_images(str(tmp_path / "imgs"), frames=5)
+    (tmp_path / "imgs" / "img_0002b.png").write_bytes(b"not a png")
+    (tmp_path / "imgs" / "notes.txt").write_text("ignored")
+    reader = sources.ImageFolderReader(folder)
+    frames = []
+    frame = reader.read()
+    while frame is not None:
+        frames.append(frame)
+        frame = reader.read()
+    assert [f.index for f in frames] == list(range(5))
+    assert [round(level(f.image) / 8) for f in frames] == [0, 1, 2, 3, 4]
+    assert reader.skipped == 1
+
+
+def test_bad_sources_name_the_problem(tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "bad.avi").write_bytes(b"\0" * 64)
+    for path, message in ((tmp_path / "missing.avi", "not an image folder"), (tmp_path / "empty", "no images"),
+                          (tmp_path / "bad.avi", "cannot decode")):
+        with pytest.raises(sources.SourceError, match=message):
+            sources.open_source(str(path))
+
+
+def test_check_image_rejects_wrong_shapes_and_types():
+    sources.check_image(np.zeros((4, 4, 3), np.uint8), "x")
+    for bad in (np.zeros((4, 4), np.uint8), np.zeros((4, 4, 3), np.float32), np.zeros((0, 4, 3), np.uint8),
+                None):
+        with pytest.raises(sources.SourceError, match="thing: expected an HxWx3 uint8"):
+            sources.check_image(bad, "thing")
+
+
+def test_monotonic_timestamp_converted_to_utc():
+    grab_ns = time.time_ns()
+    stamp_ms = (time.monotonic_ns() - 20000000) / 1e6  # a buffer stamped 20 ms before the grab
+    utc = sources.monotonic_ms_to_utc_ns(stamp_ms, grab_ns)
+    assert grab_ns - utc == pytest.approx(20e6, abs=3e6)
+    assert sources.monotonic_ms_to_utc_ns(0.0, grab_ns) == grab_ns  # no stamp: clock at grab
+    assert sources.monotonic_ms_to_utc_ns(1234.0, grab_ns) == grab_ns  # a file position, not a clock
+
+
+def test_slow_consumer_gets_newest_frame_never_a_queue(tmp_path):
+    folder = write_images(str(tmp_path / "imgs"), frames=60)
+    source = sources.open_source(folder, fps=100.0, pace=True)  # produces at 100 fps
+    seen = []
+    try:
+        while not source.ended:
+            frame = source.get(timeout=1.0)
+            if frame is None:
+                continue
+            seen.append((frame.index, source.captured - 1 - frame.index))
+            time.sleep(0.05)  # consumes at 20 fps
+    finally:
+        source.stop()
+    indices = [i for i, _ in seen]
+    assert indices == sorted(indices)
+    assert max(lag for _, lag in seen) <= 1  # it got the newest frame (or the one right before it)
+    assert len(seen) < 30  # most frames were overwritten, not queued
+    assert source.dropped + len(seen) == 60
+    assert indices[-1] == 59  # the end is not lost
+
+
+class FlakyCamera:
+    """A live source on a real video file at `path` that is lost when the file ends (as an unplugged camera
+    is); opening fails while the file is missing."""
+
+    def __init__(self, path):
+        if not os.path.exists(path):
+            raise sources.SourceLost(f"{path}: gone")
+        self._reader = sources.VideoFileReader(path, pace=False)
+
+    def read(self):
+        frame = self._reader.read()
+        if frame is None:
+            raise sources.SourceLost("end of file")
+        return frame
+
+    def close(self):
+        self._reader.close()
+
+
+def place(src, dst):
+    """Make `dst` appear whole at once (a half-copied video would be a different test)."""
+    shutil.copy(src, dst + ".part")
+    os.replace(dst + ".part", dst)
+
+
+def test_vanished_source_is_reopened_with_backoff(tmp_path):
+    spare = write_video(str(tmp_path / "spare.avi"), frames=5)
+    path = str(tmp_path / "cam.avi")
+    source = sources.LatestFrameSource(lambda: FlakyCamera(path), live=True, name="flaky",
+                                       wait_for_consumer=True, backoff_s=0.05, max_backoff_s=0.2).start()
+    try:
+        time.sleep(0.5)  # missing at start: retried, not crashed
+        assert source.open_failures >= 3 and source.captured == 0
+        assert not source.ended
+        place(spare, path)
+        first = [source.get(timeout=2.0) for _ in range(5)]
+        assert [f.index for f in first] == [0, 1, 2, 3, 4]
+        os.remove(path)  # the file ends, then is gone: lost, and reopening fails until it is back
+        time.sleep(0.5)
+        assert source.losses == 1
+        assert source.open_failures >= 5
+        threading.Timer(0.1, place, (spare, path)).start()
+        again = [source.get(timeout=2.0) for _ in range(5)]
+        assert [f.index for f in again] == [5, 6, 7, 8, 9]  # numbering goes on across reopenings
+        assert [round(level(f.image) / 8) for f in again] == [0, 1, 2, 3, 4]
+    finally:
+        source.stop()
+    assert source.ended
+
+
+def test_missing_camera_is_retried_not_fatal():
+    source = sources.open_source("/dev/video-edgepose-test-missing", backoff_s=0.05, max_backoff_s=0.1)
+    try:
+        assert source.get(timeout=0.4) is None
+        assert source.open_failures >= 2
+        assert not source.ended
+    finally:
+        source.stop()
