@@ -1,9 +1,13 @@
 """`edgepose bench backend`: the whole backend step on synthetic frame sets, per-stage median milliseconds.
 
+Stage times are the thread's CPU time (time.thread_time), which other processes on a shared machine inflate
+far less than wall time; the wall-clock total and the load average are reported next to them.
+
 Stages timed: decode of the Frame2D bytes (what the receiver does), sync, then `Pipeline.step`'s own stages
 (association, triangulation + UT, skeleton model, tracking, prediction + reprojection, encoding of the
 feedback and skeletons). The scene: persons walking inside a ring of cameras (`synthetic`), 1 px noise.
 """
+import os
 import resource
 import sys
 import time
@@ -32,19 +36,20 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
         capture = 10 ** 18 + k * period_ns
         sets = frame_set(rig, truth[k], capture, k, noise_px=1.0, rng=rng)
         payloads.append((capture, [encode_frame2d(f) for f in sets.values()]))
-    pipeline = Pipeline(rig)
+    pipeline = Pipeline(rig, clock=time.thread_time)
     sync = FrameSync([c.name for c in rig])
-    samples: Dict[str, list] = {s: [] for s in ("decode", "sync") + STAGES + ("total",)}
+    samples: Dict[str, list] = {s: [] for s in ("decode", "sync") + STAGES + ("total", "wall_total")}
     persons_out = []
     for k, (capture, messages) in enumerate(payloads):
-        t0 = time.perf_counter()
+        w0, t0 = time.perf_counter(), time.thread_time()
         decoded = [decode_frame2d(m) for m in messages]
-        t1 = time.perf_counter()
+        t1 = time.thread_time()
         for f in decoded:
             sync.push(f, capture)
         fs = sync.pop(capture)
-        t2 = time.perf_counter()
+        t2 = time.thread_time()
         result = pipeline.step(fs, now_ns=capture)
+        wall = time.perf_counter() - w0
         if k < warmup:
             continue
         samples["decode"].append((t1 - t0) * 1e3)
@@ -52,6 +57,7 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
         for stage in STAGES:
             samples[stage].append(result.timings_ms[stage])
         samples["total"].append((t2 - t0) * 1e3 + result.timings_ms["total"])
+        samples["wall_total"].append(wall * 1e3)
         persons_out.append(len(result.skeletons.ids))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss_mb = rss / 2 ** 20 if sys.platform == "darwin" else rss / 1024
@@ -61,4 +67,5 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
         "p90_ms": {k: round(float(np.percentile(v, 90)), 3) for k, v in samples.items()},
         "persons_published_median": float(np.median(persons_out)),
         "max_rss_mb": round(rss_mb, 1),
+        "load_average_1min": round(os.getloadavg()[0], 2),
     }

@@ -6,15 +6,14 @@ frame sets come from and where the messages go.
 """
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.camera import Camera, CameraRig
-from edgepose.proto.joints import NUM_JOINTS
-from edgepose.proto.wire import Feedback2D, Frame2D, Persons2D, Skeletons3D, encode_feedback2d, encode_skeletons3d
+from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d, encode_skeletons3d
 
-from .association import associate
-from .prediction import DelayEstimator, reproject
+from .association import associate, gather
+from .prediction import DelayEstimator, reproject_rig
 from .skeleton_model import make_skeleton_model
 from .sync import FrameSet
 from .tracking import Tracker
@@ -35,38 +34,20 @@ class StepResult:
     timings_ms: Dict[str, float]
 
 
-def gather(groups: np.ndarray, views: Sequence[int], persons: Sequence[Persons2D], cameras: int):
-    """Stack the detections of associated persons for triangulation.
-
-    groups (H, V): per hypothesis the person index in each of the V views of the set (-1: not seen there);
-    views: the rig index of each view. Returns joints (H, J, C, 2), conf (H, J, C), cov (H, J, C, 3) over all
-    C rig cameras, conf 0 where a camera has no detection of the person."""
-    H = len(groups)
-    joints = np.zeros((H, NUM_JOINTS, cameras, 2))
-    conf = np.zeros((H, NUM_JOINTS, cameras))
-    cov = np.zeros((H, NUM_JOINTS, cameras, 3))
-    for v, (camera, det) in enumerate(zip(views, persons)):
-        seen = groups[:, v] >= 0
-        index = groups[seen, v]
-        joints[seen, :, camera] = det.joints[index]
-        conf[seen, :, camera] = det.conf[index]
-        cov[seen, :, camera] = det.cov[index]
-    return joints, conf, cov
-
-
 class Pipeline:
     """The fusion state (tracks, delay estimate) and the step over frame sets.
 
     Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
     min_views; triangulation outlier_px and ut_kappa; skeleton model on/off and LM iterations; tracking
     max_age_s, min_hits, gate_m; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
+    `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time).
     """
 
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
                  min_views: int = 2, outlier_px: float = 30.0, ut_kappa: float = 0.5,
                  skeleton_model: bool = True, iterations: int = 5, max_age_s: float = 1.0, min_hits: int = 3,
                  gate_m: float = 0.5, velocity_frames: int = 3, default_delay_s: float = 0.1,
-                 noise_m: float = 0.12, feedback: bool = True):
+                 noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
@@ -77,10 +58,18 @@ class Pipeline:
                                velocity_frames=velocity_frames, noise_m=noise_m)
         self.delay = DelayEstimator(default_s=default_delay_s)
         self.feedback_enabled = feedback
+        self.clock = clock
+        self._rigs: Dict[Tuple[str, ...], CameraRig] = {self.sensor_ids: self.rig}
+
+    def _rig_of(self, names: Tuple[str, ...]) -> CameraRig:
+        """The rig of these cameras (cached: sensors are grouped by horizon, usually all in one group)."""
+        if names not in self._rigs:
+            self._rigs[names] = CameraRig([self.cameras[n] for n in names])
+        return self._rigs[names]
 
     def step(self, frame_set: FrameSet, *, now_ns: Optional[int] = None) -> StepResult:
         """Fuse one frame set; `now_ns` (default: the wall clock) is the time the messages go out."""
-        clock = time.perf_counter
+        clock = self.clock
         times: Dict[str, float] = {}
         t0 = t = clock()
 
@@ -115,14 +104,15 @@ class Pipeline:
             self.delay.observe_latency(time_ns, now)
             for sid, f in frames.items():
                 self.delay.observe_feedback_age(sid, f.feedback_age_ns, now)
-            predictions: Dict[int, tuple] = {}   # sensors with the same horizon share one prediction
-            for sid, camera in self.cameras.items():
-                delay = self.delay.delay_ns(sid, now)
-                if delay not in predictions:
-                    predictions[delay] = self.tracker.predict(time_ns + delay)
-                track_ids, ahead = predictions[delay]
-                feedback[sid] = Feedback2D(sensor_id=sid, target_ns=time_ns + delay, send_ns=now, delay_ns=delay,
-                                           persons=reproject(camera, *ahead, track_ids, kappa=self.ut_kappa))
+            by_delay: Dict[int, List[str]] = {}     # sensors with the same horizon share one prediction
+            for sid in self.sensor_ids:
+                by_delay.setdefault(self.delay.delay_ns(sid, now), []).append(sid)
+            for delay, sids in by_delay.items():
+                track_ids, ahead = self.tracker.predict(time_ns + delay)
+                rig = self._rig_of(tuple(sids))
+                for sid, persons in zip(sids, reproject_rig(rig, *ahead, track_ids, kappa=self.ut_kappa)):
+                    feedback[sid] = Feedback2D(sensor_id=sid, target_ns=time_ns + delay, send_ns=now,
+                                               delay_ns=delay, persons=persons)
         lap("prediction")
         skeletons = Skeletons3D(time_ns=time_ns, capture_ns={s: f.capture_ns for s, f in frames.items()},
                                 ids=ids[out], joints=fitted.joints[out], cov=fitted.cov[out],

@@ -10,9 +10,10 @@ when a sensor's samples run out the estimate falls back to the backend's own lat
 (frame-set capture to now), a lower bound from which the ages pull it up again.
 """
 from collections import deque
-from typing import Deque, Dict, NamedTuple, Optional, Tuple
+from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
+from edgepose.proto.camera import CameraRig, normalised_to_pixels
 from edgepose.proto.wire import Persons2D
 
 from . import covariances, unscented
@@ -106,36 +107,50 @@ class DelayEstimator:
 
 def reproject(camera, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, ids: np.ndarray,
               kappa: float = 0.5, min_sigma_m: float = 1e-3, margin: float = 0.25) -> Persons2D:
-    """Predicted 3D persons -> the feedback Persons2D of one camera (an edgepose.proto.camera.Camera).
+    """Predicted 3D persons -> the feedback Persons2D of one camera (an edgepose.proto.camera.Camera);
+    `reproject_rig` for a single camera."""
+    return reproject_rig(CameraRig([camera]), joints, cov, conf, ids, kappa, min_sigma_m, margin)[0]
 
-    Each joint's Gaussian is pushed through camera.project by the unscented transform (kappa), giving the
-    2D mean and covariance (xx, xy, yy). A joint is absent (conf 0, zeros) when it was absent, when a sigma
-    point is behind the camera, when its mean falls outside the image, or when its undistorted projection is
-    farther than `margin` x the image size outside the image (where the distortion polynomial can fold points
-    back into view). Persons with no joint left are dropped; boxes are the extent of the visible joints,
-    scores their mean confidence, ids the given (global) ids."""
+
+def reproject_rig(rig: CameraRig, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, ids: np.ndarray,
+                  kappa: float = 0.5, min_sigma_m: float = 1e-3, margin: float = 0.25) -> List[Persons2D]:
+    """Predicted 3D persons -> the feedback Persons2D of every camera of the rig, in rig order.
+
+    Each joint's Gaussian is pushed through the camera model by the unscented transform (kappa), giving the
+    2D mean and covariance (xx, xy, yy); the sigma points are drawn once and projected into all cameras at
+    once. A joint is absent (conf 0, zeros) in a camera when it was absent, when a sigma point is behind the
+    camera, when its mean falls outside the image, or when its undistorted projection is farther than
+    `margin` x the image size outside the image (where the distortion polynomial can fold points back into
+    view). Persons with no joint left are dropped; boxes are the extent of the visible joints, scores their
+    mean confidence, ids the given (global) ids."""
     joints = np.asarray(joints, dtype=np.float64)
     conf = np.asarray(conf, dtype=np.float64)
     if len(joints) == 0:
-        return Persons2D.empty(joints.shape[1])
+        return [Persons2D.empty(joints.shape[1]) for _ in rig]
     full = covariances.floor_eigenvalues(covariances.unpack(cov), min_sigma_m ** 2)
-    points, weights = unscented.sigma_points(joints, full, kappa)                   # (P, J, 7, 3)
-    cam = camera.world_to_camera(points)
+    points, weights = unscented.sigma_points(joints, full, kappa)                   # (P, J, S, 3)
+    cam = rig.world_to_camera(points).swapaxes(2, 3)                                # (P, J, C, S, 3)
+    depth = cam[..., 2:]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):            # masked below
-        mean, cov2 = unscented.moments(camera.project(points), weights)
-    pinhole = cam[..., 0, :2] / np.where(cam[..., 0, 2:] > 0, cam[..., 0, 2:], 1.0)
-    pinhole = pinhole * np.diag(camera.K)[:2] + camera.K[:2, 2]
-    size = np.asarray(camera.size, dtype=np.float64)
-    near = np.all((pinhole >= -margin * size) & (pinhole <= (1.0 + margin) * size), axis=-1)
-    visible = (conf > 0) & (cam[..., 2] > 0).all(-1) & near & camera.in_image(mean)
-    visible &= np.isfinite(mean).all(-1) & np.isfinite(cov2).all((-1, -2))
-    keep = visible.any(axis=1)
-    visible = visible[keep]
-    mean = np.where(visible[..., None], mean[keep], 0.0)
-    packed = np.where(visible[..., None], covariances.pack(cov2[keep]), 0.0)
-    out_conf = np.where(visible, conf[keep], 0.0)
-    lower = np.where(visible[..., None], mean, np.inf).min(axis=1)
+        xn = cam[..., :2] / depth
+        px = normalised_to_pixels(xn, rig.K[:, None], rig.dist[:, None])            # (P, J, C, S, 2)
+        mean, cov2 = unscented.moments(px, weights)                                 # (P, J, C, 2), (..., 2, 2)
+    pinhole = xn[..., 0, :] * np.diagonal(rig.K, axis1=1, axis2=2)[:, :2] + rig.K[:, :2, 2]
+    near = np.all((pinhole >= -margin * rig.sizes) & (pinhole <= (1.0 + margin) * rig.sizes), axis=-1)
+    visible = (conf > 0)[..., None] & (depth[..., 0] > 0).all(-1) & near & rig.in_image(mean)
+    visible &= np.isfinite(mean).all(-1) & np.isfinite(cov2).all((-1, -2))          # (P, J, C)
+    mean = np.where(visible[..., None], mean, 0.0)
+    packed = np.where(visible[..., None], covariances.pack(np.where(visible[..., None, None], cov2, 0.0)), 0.0)
+    out_conf = np.where(visible, conf[..., None], 0.0)
+    lower = np.where(visible[..., None], mean, np.inf).min(axis=1)                  # (P, C, 2)
     upper = np.where(visible[..., None], mean, -np.inf).max(axis=1)
-    boxes = np.concatenate([lower, upper], axis=1)
-    scores = out_conf.sum(axis=1) / visible.sum(axis=1)
-    return Persons2D(boxes, scores, np.asarray(ids, dtype=np.int64)[keep], mean, out_conf, packed)
+    boxes = np.concatenate([lower, upper], axis=-1)                                 # (P, C, 4)
+    count = visible.sum(axis=1)                                                     # (P, C)
+    scores = out_conf.sum(axis=1) / np.maximum(count, 1)
+    ids = np.asarray(ids, dtype=np.int64)
+    out = []
+    for c in range(len(rig)):
+        keep = count[:, c] > 0
+        out.append(Persons2D(boxes[keep, c], scores[keep, c], ids[keep], mean[keep, :, c], out_conf[keep, :, c],
+                             packed[keep, :, c]))
+    return out

@@ -102,7 +102,8 @@ def bench_backend_command(args) -> int:
         return 0
     median, p90 = result["median_ms"], result["p90_ms"]
     print(f"backend step, {result['cameras']} cameras / {result['persons']} persons, {result['frames']} frame "
-          f"sets: median {median['total']:.2f} ms (p90 {p90['total']:.2f}); max RSS {result['max_rss_mb']:.0f} MB")
+          f"sets: median CPU {median['total']:.2f} ms (p90 {p90['total']:.2f}), wall {median['wall_total']:.2f} ms "
+          f"at load {result['load_average_1min']}; max RSS {result['max_rss_mb']:.0f} MB")
     for stage, ms in median.items():
         print(f"  {stage:<15s} {ms:7.3f} ms")
     return 0
