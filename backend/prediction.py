@@ -65,10 +65,10 @@ class DelayEstimator:
 
     def __init__(self, default_s: float = 0.1, window: int = 30, max_sample_age_s: float = 3.0,
                  max_delay_s: float = 1.0):
-        if not 0 <= default_s <= max_delay_s:
-            raise ValueError(f"prediction.default_delay_s is {default_s!r}: expected 0 to {max_delay_s}")
+        if not default_s >= 0 or not max_delay_s > 0:
+            raise ValueError(f"delays default_s={default_s!r}, max_delay_s={max_delay_s!r}: expected >= 0, > 0")
         self.default_ns = int(default_s * 1e9)
-        self.max_ns = int(max_delay_s * 1e9)
+        self.max_ns = int(max(max_delay_s, default_s) * 1e9)
         self.window = int(window)
         self.max_sample_age_ns = int(max_sample_age_s * 1e9)
         self._ages: Dict[str, Deque[Tuple[int, int]]] = {}

@@ -1,0 +1,160 @@
+"""Prediction and feedback reprojection: constant-velocity extrapolation, delay estimate, UT into cameras."""
+import numpy as np
+import pytest
+from edgepose.backend import covariances
+from edgepose.backend.prediction import DelayEstimator, joint_velocities, predict, reproject
+from edgepose.backend.tracking import Tracker
+from edgepose.proto.camera import Camera
+from edgepose.proto.joints import NUM_JOINTS
+from edgepose.proto.wire import Feedback2D, decode_feedback2d, encode_feedback2d
+from helpers_backend_skel import place, skeleton
+
+# World z up; the camera at (0, -4, 1.2) looks along +y (image x = world x, image y = world -z).
+R_LOOK_Y = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _camera(dist=(-0.25, 0.08, 0.001, -0.001, 0.0), centre=(0.0, -4.0, 1.2), size=(1280, 720)):
+    K = [[900.0, 0.0, 640.0], [0.0, 900.0, 360.0], [0.0, 0.0, 1.0]]
+    return Camera("cam1", size, K, dist, R_LOOK_Y, -R_LOOK_Y.dot(centre))
+
+
+def _constant_velocity_history(velocity, times_s, start=(0.0, 0.0)):
+    """(1, H) times ns and (1, H, J, 3) joints of a rigid skeleton moving at `velocity` (m/s, 3D)."""
+    base = place(skeleton(0.0, 0.0), start[0], start[1], 0.3)
+    joints = base[None] + np.asarray(times_s)[:, None, None] * np.asarray(velocity)
+    return (np.asarray(times_s) * 1e9).astype(np.int64)[None], joints[None]
+
+
+def test_constant_velocity_motion_is_extrapolated_exactly():
+    velocity = np.array([1.1, -0.4, 0.05])
+    times = np.array([0.0, 0.031, 0.068, 0.1, 0.135])          # irregular frame spacing
+    stamps, joints = _constant_velocity_history(velocity, times)
+    conf = np.ones((1, len(times), NUM_JOINTS))
+    conf[0, 2, 4] = 0.0                                         # a joint missed in one frame
+    v = joint_velocities(stamps, joints, conf, frames=3)
+    assert np.abs(v - velocity).max() < 1e-9
+    cov = np.zeros((1, NUM_JOINTS, 6))
+    ahead = predict(joints[:, -1], cov, conf[:, -1], v, 0.1, noise_m=0.12)
+    _, truth = _constant_velocity_history(velocity, [0.235])
+    assert np.abs(ahead.joints - truth[:, 0]).max() < 1e-9
+    assert np.allclose(covariances.unpack(ahead.cov), 0.12 ** 2 * np.eye(3))
+
+
+def test_velocity_uses_only_the_last_frames_and_seen_joints():
+    stamps = np.array([[0, 10 ** 8, 2 * 10 ** 8, 3 * 10 ** 8]])
+    joints = np.zeros((1, 4, NUM_JOINTS, 3))
+    joints[0, :, :, 0] = np.array([5.0, 0.0, 0.1, 0.2])[:, None]   # a jump before the averaging window
+    conf = np.ones((1, 4, NUM_JOINTS))
+    conf[0, :, 0] = [1, 1, 0, 0]                                 # joint 0 not seen lately: no velocity
+    v = joint_velocities(stamps, joints, conf, frames=2)
+    assert np.allclose(v[0, 1:, 0], 1.0) and not v[0, 0].any()
+    with pytest.raises(ValueError, match="velocity_frames"):
+        joint_velocities(stamps, joints, conf, frames=0)
+
+
+def test_tracker_predicts_a_walker_ahead_by_the_delay():
+    velocity = np.array([0.9, 0.3, 0.0])
+    times = np.arange(6) / 30.0
+    _, joints = _constant_velocity_history(velocity, times)
+    tracker = Tracker(min_hits=2)
+    rs = np.random.RandomState(0)
+    for t, frame in zip(times, joints[0]):
+        noisy = frame[None] + rs.randn(1, NUM_JOINTS, 3) * 0.005
+        tracker.update(int(t * 1e9) + 1, noisy, np.zeros((1, NUM_JOINTS, 6)), np.ones((1, NUM_JOINTS)))
+    ids, ahead = tracker.predict(int((times[-1] + 0.1) * 1e9) + 1)
+    _, truth = _constant_velocity_history(velocity, [times[-1] + 0.1])
+    # Velocity from 3 intervals of 1/30 s with 5 mm noise: sigma ~ 5 mm * sqrt(2) / 0.1 s ~ 0.07 m/s,
+    # times the 0.1 s horizon, plus the last position's 5 mm.
+    assert len(ids) == 1
+    assert np.linalg.norm(ahead.joints[0] - truth[0, 0], axis=-1).mean() < 0.03
+
+
+def test_unscented_reprojection_agrees_with_monte_carlo():
+    camera = _camera()
+    rs = np.random.RandomState(1)
+    joints = place(skeleton(0.0, 0.0), 0.8, 0.0, 0.0)[None]      # 4 m away, towards the image edge
+    factors = rs.randn(1, NUM_JOINTS, 3, 3) * 0.06
+    full = factors @ np.swapaxes(factors, -1, -2) + 0.02 ** 2 * np.eye(3)
+    persons = reproject(camera, joints, covariances.pack(full), np.ones((1, NUM_JOINTS)), np.array([7]))
+    assert persons.conf.all() and persons.ids.tolist() == [7]
+    noise = np.einsum("jab,jnb->jna", np.linalg.cholesky(full[0]), rs.randn(NUM_JOINTS, 40000, 3))
+    samples = joints[0][:, None] + noise
+    pixels = camera.project(samples)                            # (J, N, 2)
+    mc_mean = pixels.mean(axis=1)
+    centred = pixels - mc_mean[:, None]
+    mc_cov = np.einsum("jni,jnk->jik", centred, centred) / pixels.shape[1]
+    ut_cov = covariances.unpack(persons.cov[0])
+    # Monte Carlo error of the sample covariance is ~ sqrt(2 / N) = 0.7 %; the UT's own error is second
+    # order in sigma / depth (~ 1 %). The projected mean alone is 0.8 px off the Monte Carlo mean.
+    assert np.abs(persons.joints[0] - mc_mean).max() < 0.5
+    relative = np.linalg.norm(ut_cov - mc_cov, axis=(1, 2)) / np.linalg.norm(mc_cov, axis=(1, 2))
+    assert relative.max() < 0.03
+
+
+def test_joints_outside_the_image_or_behind_the_camera_are_absent():
+    camera = _camera()
+    cov = np.tile([1e-4, 0, 0, 1e-4, 0, 1e-4], (3, NUM_JOINTS, 1))
+    inside = place(skeleton(0.0, 0.0), 0.0, 0.0, 0.0)
+    half_out = place(skeleton(0.0, 0.0), 3.3, 0.0, np.pi / 2)    # straddles the right image edge
+    behind = place(skeleton(0.0, 0.0), 0.0, -6.0, 0.0)           # 2 m behind the camera
+    conf = np.full((3, NUM_JOINTS), 0.9)
+    conf[0, 3] = 0.0                                             # absent in the prediction itself
+    persons = reproject(camera, np.stack([inside, half_out, behind]), cov, conf, np.array([1, 2, 3]))
+    assert persons.ids.tolist() == [1, 2]                        # nothing of person 3 is visible
+    assert persons.conf[0, 3] == 0 and persons.conf[0, np.arange(NUM_JOINTS) != 3].all()
+    projected = camera.project(half_out)
+    outside = ~camera.in_image(projected)
+    assert outside.any() and (~outside).any()
+    assert np.array_equal(persons.conf[1] > 0, ~outside)
+    absent = persons.conf == 0
+    assert not persons.joints[absent].any() and not persons.cov[absent].any()
+    visible = persons.joints[1][~outside]
+    assert np.allclose(persons.boxes[1], [*visible.min(axis=0), *visible.max(axis=0)])
+    assert persons.scores[1] == pytest.approx(0.9)
+    # The feedback is a valid wire message.
+    message = Feedback2D("cam1", 10 ** 18, 10 ** 18, 10 ** 8, persons)
+    decoded = decode_feedback2d(encode_feedback2d(message))
+    assert np.allclose(decoded.persons.joints, persons.joints, atol=0.1)
+
+
+def test_points_folded_back_by_the_distortion_are_absent():
+    camera = _camera(dist=(-0.4, 0.0, 0.0, 0.0, 0.0))
+    # At 56 degrees off axis (normalised radius 1.5) k1 = -0.4 maps the point to radius 0.15, inside the image.
+    point = np.array([[1.5 * 4.0, 0.0, 1.2]])
+    assert camera.in_image(camera.project(point)).all()
+    joints = np.zeros((1, NUM_JOINTS, 3))
+    joints[0, :] = place(skeleton(0.0, 0.0), 0.0, 0.0, 0.0)
+    joints[0, 0] = point
+    persons = reproject(camera, joints, np.tile([1e-4, 0, 0, 1e-4, 0, 1e-4], (1, NUM_JOINTS, 1)),
+                        np.ones((1, NUM_JOINTS)), np.array([0]))
+    assert persons.conf[0, 0] == 0 and persons.conf[0, 1:].all()
+
+
+def test_no_persons_give_an_empty_feedback():
+    persons = reproject(_camera(), np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS, 6)),
+                        np.zeros((0, NUM_JOINTS)), np.zeros(0))
+    assert persons.joints.shape == (0, NUM_JOINTS, 2) and persons.boxes.shape == (0, 4)
+
+
+def test_delay_estimate_from_feedback_ages_and_the_clock():
+    second = 10 ** 9
+    estimator = DelayEstimator(default_s=0.1, window=9, max_sample_age_s=2.0)
+    assert estimator.delay_ns("cam1", second) == 0.1 * second     # nothing measured yet
+    for k in range(5):
+        estimator.observe_latency(second + k * 10 ** 7 - 4 * 10 ** 7, second + k * 10 ** 7)
+    assert estimator.delay_ns("cam1", second) == 4 * 10 ** 7       # the backend's own latency, 40 ms
+    # The sensor used feedback predicted 40 ms ahead and found it 30 ms old: the loop takes 70 ms.
+    now = second
+    for k in range(9):
+        now += 33 * 10 ** 6
+        estimator.observe_feedback_age("cam1", 3 * 10 ** 7 if k != 4 else 9 * 10 ** 8, now)  # one outlier
+        estimator.observe_feedback_age("cam1", -5 * 10 ** 6, now)                            # never used
+    assert estimator.delay_ns("cam1", now) == 7 * 10 ** 7
+    assert estimator.delay_ns("cam2", now) == 4 * 10 ** 7           # another sensor: still the clock
+    # Samples expire: with no feedback used for longer than max_sample_age_s the clock takes over again.
+    later = now + 5 * second
+    estimator.observe_latency(later - 5 * 10 ** 7, later)
+    assert estimator.delay_ns("cam1", later) == 5 * 10 ** 7
+    assert estimator.delay_ns("cam1", later + 5 * second) == 0.1 * second
+    with pytest.raises(ValueError, match="default_s"):
+        DelayEstimator(default_s=-1.0)
