@@ -1,4 +1,8 @@
 """Skeleton model: gtsam bone-length factor graph over triangulated joints (paper Sec. III-C)."""
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from edgepose.backend import covariances
@@ -126,3 +130,15 @@ def test_plain_mode_passes_the_triangulation_through():
     assert isinstance(make_skeleton_model(enabled=False), PassThrough)
     assert all(np.array_equal(a, b) for a, b in zip(out, (joints, cov, conf)))
     assert isinstance(make_skeleton_model(enabled=True, iterations=3), SkeletonModel)
+
+
+def test_bench_skeleton_command_prints_its_figures():
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "bench", "skeleton", "--persons", "2",
+                             "--frames", "3", "--json"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    assert figures["persons"] == 2 and figures["ms_per_person"] > 0
+    assert figures["mpjpe_fit_mm"] < figures["mpjpe_input_mm"]
+    bad = subprocess.run([sys.executable, "-m", "edgepose.cli", "bench", "skeleton", "--persons", "0"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--persons" in bad.stderr
