@@ -7,7 +7,7 @@ from edgepose.backend.tracking import Tracker
 from edgepose.proto.camera import Camera
 from edgepose.proto.joints import NUM_JOINTS
 from edgepose.proto.wire import Feedback2D, decode_feedback2d, encode_feedback2d
-from helpers_backend_skel import place, skeleton
+from helpers_backend_skel import place, skeleton, walkers
 
 # World z up; the camera at (0, -4, 1.2) looks along +y (image x = world x, image y = world -z).
 R_LOOK_Y = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -158,3 +158,37 @@ def test_delay_estimate_from_feedback_ages_and_the_clock():
     assert estimator.delay_ns("cam1", later + 5 * second) == 0.1 * second
     with pytest.raises(ValueError, match="default_s"):
         DelayEstimator(default_s=-1.0)
+
+
+def test_pipeline_order_of_the_tracking_docstring_gives_feedback_on_the_truth():
+    pytest.importorskip("gtsam", reason="the skeleton model needs gtsam: pip install 'edgepose[backend]'")
+    from edgepose.backend.skeleton_model import SkeletonModel
+    from edgepose.backend.synthetic import ring_rig
+
+    times = np.arange(15) / 30.0
+    starts, velocities = [(-1.0, 0.0), (1.0, 0.5)], [(0.8, 0.0), (-0.5, -0.5)]
+    truth = walkers(times, starts, velocities)
+    rs = np.random.RandomState(7)
+    tracker, model = Tracker(), SkeletonModel()
+    cov = np.tile([0.02 ** 2, 0, 0, 0.02 ** 2, 0, 0.02 ** 2], (2, NUM_JOINTS, 1))
+    conf = np.full((2, NUM_JOINTS), 0.9)
+    for t, frame in zip(times, truth):
+        stamp = int(t * 1e9) + 1
+        joints = frame + rs.randn(*frame.shape) * 0.02
+        matches = tracker.match(stamp, joints, conf)
+        prior = tracker.predict_for(matches, stamp)
+        fitted = model.fit(joints, cov, conf, *prior)
+        ids = tracker.update(stamp, *fitted, matches=matches)
+    assert sorted(ids.tolist()) == [0, 1]
+    horizon = 0.1
+    track_ids, ahead = tracker.predict(int((times[-1] + horizon) * 1e9) + 1)
+    target = walkers(np.array([times[-1] + horizon]), starts, velocities)[0]
+    for camera in ring_rig(4):
+        persons = reproject(camera, ahead.joints, ahead.cov, ahead.conf, track_ids)
+        assert len(persons.ids) == 2
+        for k, person in enumerate(persons.ids):
+            true_px = camera.project(target[list(ids).index(person)])
+            seen = persons.conf[k] > 0
+            # 2 cm noise and the limb swing the linear model misses, 5 m away at f = 400 px: about 4 px.
+            assert np.median(np.linalg.norm(persons.joints[k][seen] - true_px[seen], axis=-1)) < 8.0
+        encode_feedback2d(Feedback2D(camera.name, 10 ** 18, 10 ** 18, int(horizon * 1e9), persons))
