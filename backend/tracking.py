@@ -9,7 +9,9 @@ Pipeline use (the skeleton model is warm-started from the matched tracks' predic
     prior = tracker.predict_for(matches, t)
     fitted = skeleton_model.fit(joints, cov, conf, *prior)
     ids = tracker.update(t, *fitted, matches=matches)
-    feedback_prediction = tracker.predict(t + delay)
+    for each sensor: delay = delays.delay_ns(sensor, now)          # prediction.DelayEstimator
+                     track_ids, ahead = tracker.predict(t + delay)
+                     persons = prediction.reproject(camera, *ahead, track_ids)
 """
 from typing import List, Optional, Sequence
 
