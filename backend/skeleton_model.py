@@ -26,6 +26,7 @@ except ImportError as error:  # pragma: no cover - exercised only where the back
 
 NUM_POINTS = NUM_JOINTS + len(VIRTUAL_POINTS)
 _HALF, _MINUS = 0.5 * np.eye(3), -np.eye(3)
+_MAX_CACHED_STRUCTURES = 1024
 
 
 class Skeletons(NamedTuple):
@@ -100,6 +101,7 @@ class SkeletonModel:
         self._zero = gtsam.Values()
         for key in range(NUM_POINTS):
             self._zero.insertPoint3(key, np.zeros(3))
+        self._structures = {}
         self._params = gtsam.LevenbergMarquardtParams()
         self._params.setMaxIterations(self.iterations)
         self._params.setAbsoluteErrorTol(float(tolerance))
@@ -149,19 +151,17 @@ class SkeletonModel:
         out_cov = np.where(present[..., None, None], out_cov, 0.0)
         return Skeletons(out_joints, covariances.pack(out_cov), out_conf)
 
-    def _fit_one(self, mean, cov, start, present, information) -> np.ndarray:
-        """One person: build the graph over the present joints, run LM, write the information matrix at
-        the optimum into `information` (what gtsam.Marginals inverts) and return the solved joints."""
+    def _structure(self, present: np.ndarray):
+        """For a set of present joints: the graph of its link and bone factors, the keys in the graph and
+        their gtsam Ordering. Cached per set (a person's set rarely changes between frames)."""
+        cached = self._structures.get(present.tobytes())
+        if cached is not None:
+            return cached
         graph = gtsam.NonlinearFactorGraph()
-        initial = gtsam.Values()
-        points = np.concatenate([start, np.zeros((len(VIRTUAL_POINTS), 3))])
         in_graph = np.concatenate([present, np.zeros(len(VIRTUAL_POINTS), dtype=bool)])
-        for j in np.flatnonzero(present):
-            graph.add(gtsam.PriorFactorPoint3(int(j), mean[j], gtsam.noiseModel.Gaussian.Covariance(cov[j])))
         for v, (a, b) in VIRTUAL_POINTS.items():
             if present[a] and present[b]:
                 in_graph[v] = True
-                points[v] = 0.5 * (points[a] + points[b])
                 link = gtsam.JacobianFactor(a, _HALF, b, _HALF, v, _MINUS, np.zeros(3), self._link_noise)
                 graph.add(gtsam.LinearContainerFactor(link, self._zero))
         for bone, noise in zip(self.bones, self._bone_noise):
@@ -170,14 +170,29 @@ class SkeletonModel:
         keys = np.flatnonzero(in_graph)
         ordering = gtsam.Ordering()
         for key in keys:
-            initial.insertPoint3(int(key), points[key])
             ordering.push_back(int(key))
+        if len(self._structures) >= _MAX_CACHED_STRUCTURES:
+            self._structures.clear()
+        self._structures[present.tobytes()] = graph, keys, ordering
+        return graph, keys, ordering
+
+    def _fit_one(self, mean, cov, start, present, information) -> np.ndarray:
+        """One person: the cached structure plus the unary factors, LM, the information matrix at the
+        optimum written into `information` (what gtsam.Marginals inverts); returns the solved joints."""
+        structure, keys, ordering = self._structure(present)
+        graph = gtsam.NonlinearFactorGraph(structure)
+        for j in np.flatnonzero(present):
+            graph.addPriorPoint3(int(j), mean[j], gtsam.noiseModel.Gaussian.Covariance(cov[j]))
+        points = np.concatenate([start, [0.5 * (start[a] + start[b]) for a, b in VIRTUAL_POINTS.values()]])
+        initial = gtsam.Values()
+        for key in keys:
+            initial.insertPoint3(int(key), points[key])
         result = gtsam.LevenbergMarquardtOptimizer(graph, initial, self._params).optimize()
         index = (3 * keys[:, None] + np.arange(3)).ravel()
         information[np.ix_(index, index)] = graph.linearize(result).hessian(ordering)[0]
         solved = np.zeros((NUM_JOINTS, 3))
-        for key in keys[keys < NUM_JOINTS]:
-            solved[key] = result.atPoint3(int(key))
+        joints = keys < NUM_JOINTS
+        solved[keys[joints]] = gtsam.utilities.extractPoint3(result)[joints]   # rows in key order
         return solved
 
 
