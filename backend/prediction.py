@@ -10,9 +10,10 @@ when a sensor's samples run out the estimate falls back to the backend's own lat
 (frame-set capture to now), a lower bound from which the ages pull it up again.
 """
 from collections import deque
-from typing import Deque, Dict, NamedTuple, Optional, Tuple
+from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
+from edgepose.proto.camera import CameraRig, normalised_to_pixels
 from edgepose.proto.wire import Persons2D
 
 from . import covariances, unscented
@@ -104,38 +105,49 @@ class DelayEstimator:
         return estimate
 
 
-def reproject(camera, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, ids: np.ndarray,
-              kappa: float = 0.5, min_sigma_m: float = 1e-3, margin: float = 0.25) -> Persons2D:
-    """Predicted 3D persons -> the feedback Persons2D of one camera (an edgepose.proto.camera.Camera).
+def reproject(rig: CameraRig, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, ids: np.ndarray,
+              kappa: float = 0.5, min_sigma_m: float = 1e-3, margin: float = 0.25) -> List[Persons2D]:
+    """Predicted 3D persons -> the feedback Persons2D of every camera of the rig, in rig order.
 
-    Each joint's Gaussian is pushed through camera.project by the unscented transform (kappa), giving the
-    2D mean and covariance (xx, xy, yy). A joint is absent (conf 0, zeros) when it was absent, when a sigma
-    point is behind the camera, when its mean falls outside the image, or when its undistorted projection is
-    farther than `margin` x the image size outside the image (where the distortion polynomial can fold points
-    back into view). Persons with no joint left are dropped; boxes are the extent of the visible joints,
-    scores their mean confidence, ids the given (global) ids."""
+    joints (P, J, 3), cov (P, J, 6), conf (P, J) for all cameras, or with a leading camera axis (C, ...)
+    when each camera has its own horizon; ids (P,). Each joint's Gaussian is pushed through the distorted
+    projection by the unscented transform (kappa), all cameras at once, giving the 2D mean and covariance
+    (xx, xy, yy). A joint is absent in a view (conf 0, zeros) when it was absent, when a sigma point is
+    behind the camera, when its mean falls outside the image, or when its undistorted projection is
+    farther than `margin` x the image size outside the image (where the distortion polynomial can fold
+    points back into view). Persons with no joint left in a view are dropped from it; boxes are the extent
+    of the visible joints, scores their mean confidence, ids the given (global) ids."""
     joints = np.asarray(joints, dtype=np.float64)
-    conf = np.asarray(conf, dtype=np.float64)
-    if len(joints) == 0:
-        return Persons2D.empty(joints.shape[1])
+    if joints.ndim == 4 and len(joints) != len(rig):
+        raise ValueError(f"predictions for {len(joints)} cameras, the rig has {len(rig)}: give one per camera")
+    count = joints.shape[-3]
+    if count == 0:
+        return [Persons2D.empty(joints.shape[-2]) for _ in rig]
     full = covariances.floor_eigenvalues(covariances.unpack(cov), min_sigma_m ** 2)
-    points, weights = unscented.sigma_points(joints, full, kappa)                   # (P, J, 7, 3)
-    cam = camera.world_to_camera(points)
+    points, weights = unscented.sigma_points(joints, full, kappa)                   # (C?, P, J, S, 3)
+    points = np.broadcast_to(points, (len(rig),) + points.shape[-4:])
+    conf = np.broadcast_to(np.asarray(conf, dtype=np.float64), (len(rig),) + joints.shape[-3:-1])
+    cam = points @ np.swapaxes(rig.R, -1, -2)[:, None, None] + rig.t[:, None, None, None]
+    K, dist = rig.K[:, None, None, None], rig.dist[:, None, None, None]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):            # masked below
-        mean, cov2 = unscented.moments(camera.project(points), weights)
-    pinhole = cam[..., 0, :2] / np.where(cam[..., 0, 2:] > 0, cam[..., 0, 2:], 1.0)
-    pinhole = pinhole * np.diag(camera.K)[:2] + camera.K[:2, 2]
-    size = np.asarray(camera.size, dtype=np.float64)
+        normalised = cam[..., :2] / cam[..., 2:]
+        mean, cov2 = unscented.moments(normalised_to_pixels(normalised, K, dist), weights)
+    focal, centre = rig.K[:, [0, 1], [0, 1]][:, None, None], rig.K[:, :2, 2][:, None, None]   # (C, 1, 1, 2)
+    pinhole = normalised[..., 0, :] * focal + centre
+    size = rig.sizes[:, None, None]
     near = np.all((pinhole >= -margin * size) & (pinhole <= (1.0 + margin) * size), axis=-1)
-    visible = (conf > 0) & (cam[..., 2] > 0).all(-1) & near & camera.in_image(mean)
+    inside = np.all((mean >= -0.5) & (mean < size - 0.5), axis=-1)
+    visible = (conf > 0) & (cam[..., 2] > 0).all(-1) & near & inside                # (C, P, J)
     visible &= np.isfinite(mean).all(-1) & np.isfinite(cov2).all((-1, -2))
-    keep = visible.any(axis=1)
-    visible = visible[keep]
-    mean = np.where(visible[..., None], mean[keep], 0.0)
-    packed = np.where(visible[..., None], covariances.pack(cov2[keep]), 0.0)
-    out_conf = np.where(visible, conf[keep], 0.0)
-    lower = np.where(visible[..., None], mean, np.inf).min(axis=1)
-    upper = np.where(visible[..., None], mean, -np.inf).max(axis=1)
-    boxes = np.concatenate([lower, upper], axis=1)
-    scores = out_conf.sum(axis=1) / visible.sum(axis=1)
-    return Persons2D(boxes, scores, np.asarray(ids, dtype=np.int64)[keep], mean, out_conf, packed)
+    packed = covariances.pack(np.where(visible[..., None, None], cov2, 0.0))
+    mean = np.where(visible[..., None], mean, 0.0)
+    out_conf = np.where(visible, conf, 0.0)
+    lower = np.where(visible[..., None], mean, np.inf).min(axis=2)
+    upper = np.where(visible[..., None], mean, -np.inf).max(axis=2)
+    boxes = np.concatenate([lower, upper], axis=-1)                                # (C, P, 4)
+    with np.errstate(invalid="ignore", divide="ignore"):                          # persons not in view
+        scores = out_conf.sum(axis=-1) / visible.sum(axis=-1)
+    ids = np.asarray(ids, dtype=np.int64)
+    keep = visible.any(axis=-1)                                                   # (C, P)
+    return [Persons2D(boxes[c, k], scores[c, k], ids[k], mean[c, k], out_conf[c, k], packed[c, k])
+            for c, k in enumerate(keep)]

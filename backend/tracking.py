@@ -9,9 +9,9 @@ Pipeline use (the skeleton model is warm-started from the matched tracks' predic
     prior = tracker.predict_for(matches, t)
     fitted = skeleton_model.fit(joints, cov, conf, *prior)
     ids = tracker.update(t, *fitted, matches=matches)
-    for each sensor: delay = delays.delay_ns(sensor, now)          # prediction.DelayEstimator
-                     track_ids, ahead = tracker.predict(t + delay)
-                     persons = prediction.reproject(camera, *ahead, track_ids)
+    predicted = [tracker.predict(t + delays.delay_ns(name, now)) for name in rig.names]  # DelayEstimator
+    ahead = [np.stack(field) for field in zip(*(p for _, p in predicted))]        # (C, P, ...) per field
+    views = prediction.reproject(rig, *ahead, predicted[0][0])                    # one Persons2D per camera
 """
 from typing import List, Optional, Sequence
 

@@ -22,7 +22,7 @@ def sigma_points(mean: np.ndarray, cov: np.ndarray, kappa: float = 0.5) -> Tuple
 
 def moments(points: np.ndarray, weights: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Weighted mean (..., m) and covariance (..., m, m) of transformed sigma points (..., 2n + 1, m)."""
-    mean = np.einsum("k,...km->...m", weights, points)
+    mean = weights @ points                                   # batched matmul: far faster than einsum here
     centred = points - mean[..., None, :]
-    cov = np.einsum("k,...ki,...kj->...ij", weights, centred, centred)
+    cov = np.swapaxes(centred * weights[:, None], -1, -2) @ centred
     return mean, cov

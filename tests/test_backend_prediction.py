@@ -4,7 +4,7 @@ import pytest
 from edgepose.backend import covariances
 from edgepose.backend.prediction import DelayEstimator, joint_velocities, predict, reproject
 from edgepose.backend.tracking import Tracker
-from edgepose.proto.camera import Camera
+from edgepose.proto.camera import Camera, CameraRig
 from edgepose.proto.joints import NUM_JOINTS
 from edgepose.proto.wire import Feedback2D, decode_feedback2d, encode_feedback2d
 from helpers_backend_skel import place, skeleton, walkers
@@ -13,9 +13,9 @@ from helpers_backend_skel import place, skeleton, walkers
 R_LOOK_Y = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 
-def _camera(dist=(-0.25, 0.08, 0.001, -0.001, 0.0), centre=(0.0, -4.0, 1.2), size=(1280, 720)):
+def _camera(dist=(-0.25, 0.08, 0.001, -0.001, 0.0), centre=(0.0, -4.0, 1.2), size=(1280, 720), name="cam1"):
     K = [[900.0, 0.0, 640.0], [0.0, 900.0, 360.0], [0.0, 0.0, 1.0]]
-    return Camera("cam1", size, K, dist, R_LOOK_Y, -R_LOOK_Y.dot(centre))
+    return Camera(name, size, K, dist, R_LOOK_Y, -R_LOOK_Y.dot(centre))
 
 
 def _constant_velocity_history(velocity, times_s, start=(0.0, 0.0)):
@@ -75,7 +75,7 @@ def test_unscented_reprojection_agrees_with_monte_carlo():
     joints = place(skeleton(0.0, 0.0), 0.8, 0.0, 0.0)[None]      # 4 m away, towards the image edge
     factors = rs.randn(1, NUM_JOINTS, 3, 3) * 0.06
     full = factors @ np.swapaxes(factors, -1, -2) + 0.02 ** 2 * np.eye(3)
-    persons = reproject(camera, joints, covariances.pack(full), np.ones((1, NUM_JOINTS)), np.array([7]))
+    persons, = reproject(CameraRig([camera]), joints, covariances.pack(full), np.ones((1, NUM_JOINTS)), np.array([7]))
     assert persons.conf.all() and persons.ids.tolist() == [7]
     noise = np.einsum("jab,jnb->jna", np.linalg.cholesky(full[0]), rs.randn(NUM_JOINTS, 40000, 3))
     samples = joints[0][:, None] + noise
@@ -99,8 +99,11 @@ def test_joints_outside_the_image_or_behind_the_camera_are_absent():
     behind = place(skeleton(0.0, 0.0), 0.0, -6.0, 0.0)           # 2 m behind the camera
     conf = np.full((3, NUM_JOINTS), 0.9)
     conf[0, 3] = 0.0                                             # absent in the prediction itself
-    persons = reproject(camera, np.stack([inside, half_out, behind]), cov, conf, np.array([1, 2, 3]))
+    far = _camera(centre=(0.0, -10.0, 1.2), name="far")                     # 4 m behind the first, same direction
+    persons, from_far = reproject(CameraRig([camera, far]), np.stack([inside, half_out, behind]), cov, conf,
+                                  np.array([1, 2, 3]))
     assert persons.ids.tolist() == [1, 2]                        # nothing of person 3 is visible
+    assert 3 in from_far.ids.tolist()                            # but the far camera sees it
     assert persons.conf[0, 3] == 0 and persons.conf[0, np.arange(NUM_JOINTS) != 3].all()
     projected = camera.project(half_out)
     outside = ~camera.in_image(projected)
@@ -125,15 +128,16 @@ def test_points_folded_back_by_the_distortion_are_absent():
     joints = np.zeros((1, NUM_JOINTS, 3))
     joints[0, :] = place(skeleton(0.0, 0.0), 0.0, 0.0, 0.0)
     joints[0, 0] = point
-    persons = reproject(camera, joints, np.tile([1e-4, 0, 0, 1e-4, 0, 1e-4], (1, NUM_JOINTS, 1)),
-                        np.ones((1, NUM_JOINTS)), np.array([0]))
+    persons, = reproject(CameraRig([camera]), joints, np.tile([1e-4, 0, 0, 1e-4, 0, 1e-4], (1, NUM_JOINTS, 1)),
+                         np.ones((1, NUM_JOINTS)), np.array([0]))
     assert persons.conf[0, 0] == 0 and persons.conf[0, 1:].all()
 
 
 def test_no_persons_give_an_empty_feedback():
-    persons = reproject(_camera(), np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS, 6)),
-                        np.zeros((0, NUM_JOINTS)), np.zeros(0))
-    assert persons.joints.shape == (0, NUM_JOINTS, 2) and persons.boxes.shape == (0, 4)
+    views = reproject(CameraRig([_camera(), _camera(centre=(1.0, -4.0, 1.2), name="cam2")]), np.zeros((0, NUM_JOINTS, 3)),
+                      np.zeros((0, NUM_JOINTS, 6)), np.zeros((0, NUM_JOINTS)), np.zeros(0))
+    assert len(views) == 2
+    assert all(v.joints.shape == (0, NUM_JOINTS, 2) and v.boxes.shape == (0, 4) for v in views)
 
 
 def test_delay_estimate_from_feedback_ages_and_the_clock():
@@ -183,8 +187,8 @@ def test_pipeline_order_of_the_tracking_docstring_gives_feedback_on_the_truth():
     horizon = 0.1
     track_ids, ahead = tracker.predict(int((times[-1] + horizon) * 1e9) + 1)
     target = walkers(np.array([times[-1] + horizon]), starts, velocities)[0]
-    for camera in ring_rig(4):
-        persons = reproject(camera, ahead.joints, ahead.cov, ahead.conf, track_ids)
+    rig = CameraRig(ring_rig(4))
+    for camera, persons in zip(rig, reproject(rig, ahead.joints, ahead.cov, ahead.conf, track_ids)):
         assert len(persons.ids) == 2
         for k, person in enumerate(persons.ids):
             true_px = camera.project(target[list(ids).index(person)])
@@ -192,3 +196,18 @@ def test_pipeline_order_of_the_tracking_docstring_gives_feedback_on_the_truth():
             # 2 cm noise and the limb swing the linear model misses, 5 m away at f = 400 px: about 4 px.
             assert np.median(np.linalg.norm(persons.joints[k][seen] - true_px[seen], axis=-1)) < 8.0
         encode_feedback2d(Feedback2D(camera.name, 10 ** 18, 10 ** 18, int(horizon * 1e9), persons))
+
+
+def test_each_camera_can_have_its_own_horizon():
+    rig = CameraRig([_camera(), _camera(centre=(1.0, -5.0, 1.4), name="cam2")])
+    base = place(skeleton(0.0, 0.0), 0.0, 0.0, 0.0)
+    per_camera = np.stack([base[None], base[None] + [0.3, 0.0, 0.0]])          # (C, P, J, 3)
+    cov = np.tile([4e-4, 0, 0, 4e-4, 0, 4e-4], (2, 1, NUM_JOINTS, 1))
+    conf = np.ones((2, 1, NUM_JOINTS))
+    views = reproject(rig, per_camera, cov, conf, np.array([4]))
+    for k, camera in enumerate(rig):
+        alone, = reproject(CameraRig([camera]), per_camera[k], cov[k], conf[k], np.array([4]))
+        assert np.allclose(views[k].joints, alone.joints) and np.allclose(views[k].cov, alone.cov)
+    assert np.abs(views[0].joints - views[1].joints).max() > 10.0
+    with pytest.raises(ValueError, match="2 cameras"):
+        reproject(CameraRig([_camera()]), per_camera, cov, conf, np.array([4]))
