@@ -142,3 +142,15 @@ def test_bench_skeleton_command_prints_its_figures():
     bad = subprocess.run([sys.executable, "-m", "edgepose.cli", "bench", "skeleton", "--persons", "0"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--persons" in bad.stderr
+
+
+def test_without_gtsam_the_error_names_the_fix_and_plain_mode_still_works():
+    script = (
+        "import sys; sys.modules['gtsam'] = None\n"
+        "from edgepose.backend.skeleton_model import SkeletonModel, make_skeleton_model\n"
+        "make_skeleton_model(enabled=False)\n"
+        "try:\n    SkeletonModel()\nexcept ImportError as error:\n    print(error)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "edgepose[backend]" in result.stdout and "--no-skeleton-model" in result.stdout
