@@ -160,8 +160,14 @@ class Tracker:
         """Take the persons of this frame set (joints (D, J, 3), packed cov (D, J, 6), conf (D, J)); matches
         from match() on the same persons, or None to match here. Returns each person's published id, or -1
         (tentative track, or merged into another track)."""
+        joints, cov, conf = (np.asarray(a, dtype=np.float64) for a in (joints, cov, conf))
+        if joints.shape[1:] != (NUM_JOINTS, 3) or cov.shape != joints.shape[:2] + (6,) or conf.shape != joints.shape[:2]:
+            raise ValueError(f"tracker persons: joints {joints.shape}, cov {cov.shape}, conf {conf.shape}; "
+                             f"expected (D, {NUM_JOINTS}, 3), (D, {NUM_JOINTS}, 6), (D, {NUM_JOINTS})")
         if matches is None:
             matches = self.match(time_ns, joints, conf)
+        if len(matches) != len(joints):
+            raise ValueError(f"{len(matches)} matches for {len(joints)} persons: match() the same persons")
         owners: List[Optional[Track]] = []
         for d, m in enumerate(matches):
             if m >= 0:

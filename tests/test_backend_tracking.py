@@ -1,5 +1,6 @@
 """Tracking: persistent ids over synthetic sequences of walking persons."""
 import numpy as np
+import pytest
 from edgepose.backend.tracking import Tracker, match, mean_joint_distance
 from edgepose.proto.joints import NUM_JOINTS
 from helpers_backend_skel import walkers
@@ -108,3 +109,13 @@ def test_match_respects_the_gate_and_the_assignment():
     conf = np.ones((1, NUM_JOINTS))
     assert mean_joint_distance(a, conf, b, conf)[0, 0] == np.sqrt(3)
     assert mean_joint_distance(a, conf, b, np.zeros_like(conf))[0, 0] == np.inf
+
+
+def test_malformed_inputs_are_rejected_with_the_expected_shapes():
+    tracker = Tracker()
+    with pytest.raises(ValueError, match=r"expected \(D, 17, 3\)"):
+        tracker.update(1, np.zeros((2, 16, 3)), np.zeros((2, 16, 6)), np.zeros((2, 16)))
+    with pytest.raises(ValueError, match="match"):
+        tracker.update(1, np.zeros((2, 17, 3)), np.zeros((2, 17, 6)), np.ones((2, 17)), matches=np.array([-1]))
+    with pytest.raises(ValueError, match="min_hits"):
+        Tracker(min_hits=0)
