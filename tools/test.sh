@@ -16,7 +16,7 @@ if [ -x tools/fetch-test-media.sh ]; then tools/fetch-test-media.sh; fi
 echo "== Python 3.7 check of the code that runs on the board"
 vermin -t=3.7- --no-tips --violations --eval-annotations --exclude-regex '_pb2\.py$' proto device cli
 echo "== ruff"
-ruff check .
+ruff check --output-format concise .
 echo "== pytest"
 python -m pytest -q "$@"
 echo "== the board's Python 3.7 / numpy 1.16"
