@@ -154,3 +154,23 @@ def test_without_gtsam_the_error_names_the_fix_and_plain_mode_still_works():
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert "edgepose[backend]" in result.stdout and "--no-skeleton-model" in result.stdout
+
+
+def test_marginals_match_the_linearised_posterior_of_one_bone():
+    nose, eye = JOINT_INDEX["nose"], JOINT_INDEX["left_eye"]
+    bone = next(b for b in BONES if (b.parent, b.child) == (nose, eye))
+    joints = np.zeros((1, NUM_JOINTS, 3))
+    joints[0, nose], joints[0, eye] = [0.0, 0.0, 1.6], [0.07, 0.02, 1.63]     # 0.079 m: longer than the prior
+    conf = np.zeros((1, NUM_JOINTS))
+    conf[0, [nose, eye]] = 1.0
+    unary = np.array([[4e-4, 1e-4, 0.0], [1e-4, 3e-4, 0.0], [0.0, 0.0, 2e-4]])
+    cov = np.tile(covariances.pack(unary), (1, NUM_JOINTS, 1))
+    out = SkeletonModel(iterations=50, tolerance=1e-12).fit(joints, cov, conf)
+    x = out.joints[0, [nose, eye]]
+    u = (x[1] - x[0]) / np.linalg.norm(x[1] - x[0])
+    jacobian = np.concatenate([-u, u])[None]
+    information = np.kron(np.eye(2), np.linalg.inv(unary)) + jacobian.T @ jacobian / bone.sigma_m ** 2
+    expected = np.linalg.inv(information)
+    got = covariances.unpack(out.cov[0, [nose, eye]])
+    assert np.allclose(got[0], expected[:3, :3], rtol=1e-6) and np.allclose(got[1], expected[3:, 3:], rtol=1e-6)
+    assert out.conf[0].sum() == 2.0 and not out.cov[0, conf[0] == 0].any()
