@@ -4,10 +4,10 @@ reprojected into each camera by the unscented transform through the full (distor
 
 The delay: a sensor reports in Frame2D.feedback_age_ns the age of the feedback it used, capture time of its
 frame minus the feedback's target_ns (edgepose.device.feedback), and uses only feedback whose target is not
-in the future. The horizon that feedback needed was therefore age + the delay it was predicted with, which
-is what DelayEstimator collects. Feedback predicted too far ahead is never used and reports nothing, so
-when a sensor's samples run out the estimate falls back to the backend's own latency measured by the clock
-(frame-set capture to now), a lower bound from which the ages pull it up again.
+in the future. The horizon that feedback needed was therefore age + the delay it was predicted with (which
+DelayEstimator remembers per target), and these are its samples. Feedback predicted too far ahead is never
+used and reports nothing, so when a sensor's samples run out the estimate falls back to the backend's own
+latency measured by the clock (frame-set capture to now), a lower bound from which the ages pull it up again.
 """
 from collections import deque
 from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
@@ -74,15 +74,19 @@ class DelayEstimator:
         self.max_sample_age_ns = int(max_sample_age_s * 1e9)
         self._ages: Dict[str, Deque[Tuple[int, int]]] = {}
         self._latency: Deque[Tuple[int, int]] = deque(maxlen=self.window)
-        self._published: Dict[str, int] = {}
+        self._sent: Dict[str, Deque[Tuple[int, int]]] = {}         # per sensor: (target_ns, delay_ns) sent
 
-    def observe_feedback_age(self, sensor_id: str, age_ns: Optional[int], now_ns: int) -> None:
-        """A Frame2D's feedback_age_ns (None: no feedback used, nothing learnt). Out-of-range ages (< 0 or
-        above max_delay_s) are ignored: a sensor never uses such feedback."""
+    def observe_feedback_age(self, sensor_id: str, capture_ns: int, age_ns: Optional[int], now_ns: int) -> None:
+        """A Frame2D's capture_ns and feedback_age_ns (None: no feedback used, nothing learnt). The feedback
+        it used was the one for target capture_ns - age_ns; ages out of range (< 0 or above max_delay_s)
+        and feedback this estimator did not plan are ignored."""
         if age_ns is None or not 0 <= age_ns <= self.max_ns:
             return
-        sample = age_ns + self._published.get(sensor_id, self.default_ns)
-        self._ages.setdefault(sensor_id, deque(maxlen=self.window)).append((now_ns, min(sample, self.max_ns)))
+        target = capture_ns - age_ns
+        used = [delay for sent_target, delay in self._sent.get(sensor_id, ()) if sent_target == target]
+        if used:
+            sample = min(age_ns + used[-1], self.max_ns)
+            self._ages.setdefault(sensor_id, deque(maxlen=self.window)).append((now_ns, sample))
 
     def observe_latency(self, capture_ns: int, now_ns: int) -> None:
         """The backend's own latency: a frame set captured at capture_ns is being processed at now_ns."""
@@ -94,15 +98,16 @@ class DelayEstimator:
         values = [value for stamp, value in samples if now_ns - stamp <= self.max_sample_age_ns]
         return int(np.median(values)) if values else None
 
-    def delay_ns(self, sensor_id: str, now_ns: int) -> int:
-        """The horizon for the next feedback to `sensor_id`; remembered as the delay that feedback used."""
-        estimate = self._recent_median(self._ages.get(sensor_id, ()), now_ns)
-        if estimate is None:
-            estimate = self._recent_median(self._latency, now_ns)
-        if estimate is None:
-            estimate = self.default_ns
-        self._published[sensor_id] = estimate
-        return estimate
+    def plan(self, sensor_id: str, capture_ns: int, now_ns: int) -> Tuple[int, int]:
+        """(target_ns, delay_ns) of the next feedback to `sensor_id` for a frame set captured at capture_ns;
+        remembered, so that the age a sensor reports for it becomes a sample."""
+        delay = self._recent_median(self._ages.get(sensor_id, ()), now_ns)
+        if delay is None:
+            delay = self._recent_median(self._latency, now_ns)
+        if delay is None:
+            delay = self.default_ns
+        self._sent.setdefault(sensor_id, deque(maxlen=4 * self.window)).append((capture_ns + delay, delay))
+        return capture_ns + delay, delay
 
 
 def reproject(rig: CameraRig, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, ids: np.ndarray,

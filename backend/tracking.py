@@ -9,7 +9,7 @@ Pipeline use (the skeleton model is warm-started from the matched tracks' predic
     prior = tracker.predict_for(matches, t)
     fitted = skeleton_model.fit(joints, cov, conf, *prior)
     ids = tracker.update(t, *fitted, matches=matches)
-    predicted = [tracker.predict(t + delays.delay_ns(name, now)) for name in rig.names]  # DelayEstimator
+    predicted = [tracker.predict(delays.plan(name, t, now)[0]) for name in rig.names]   # DelayEstimator
     ahead = [np.stack(field) for field in zip(*(p for _, p in predicted))]        # (C, P, ...) per field
     views = prediction.reproject(rig, *ahead, predicted[0][0])                    # one Persons2D per camera
 """

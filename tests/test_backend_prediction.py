@@ -140,26 +140,42 @@ def test_no_persons_give_an_empty_feedback():
     assert all(v.joints.shape == (0, NUM_JOINTS, 2) and v.boxes.shape == (0, 4) for v in views)
 
 
-def test_delay_estimate_from_feedback_ages_and_the_clock():
-    second = 10 ** 9
-    estimator = DelayEstimator(default_s=0.1, window=9, max_sample_age_s=2.0)
-    assert estimator.delay_ns("cam1", second) == 0.1 * second     # nothing measured yet
-    for k in range(5):
-        estimator.observe_latency(second + k * 10 ** 7 - 4 * 10 ** 7, second + k * 10 ** 7)
-    assert estimator.delay_ns("cam1", second) == 4 * 10 ** 7       # the backend's own latency, 40 ms
-    # The sensor used feedback predicted 40 ms ahead and found it 30 ms old: the loop takes 70 ms.
-    now = second
-    for k in range(9):
-        now += 33 * 10 ** 6
-        estimator.observe_feedback_age("cam1", 3 * 10 ** 7 if k != 4 else 9 * 10 ** 8, now)  # one outlier
-        estimator.observe_feedback_age("cam1", -5 * 10 ** 6, now)                            # never used
-    assert estimator.delay_ns("cam1", now) == 7 * 10 ** 7
-    assert estimator.delay_ns("cam2", now) == 4 * 10 ** 7           # another sensor: still the clock
-    # Samples expire: with no feedback used for longer than max_sample_age_s the clock takes over again.
-    later = now + 5 * second
-    estimator.observe_latency(later - 5 * 10 ** 7, later)
-    assert estimator.delay_ns("cam1", later) == 5 * 10 ** 7
-    assert estimator.delay_ns("cam1", later + 5 * second) == 0.1 * second
+def _feedback_loop(estimator, frames, period_ns, backend_ns, transport_ns, clock_from=0):
+    """Simulate one sensor and the backend: a frame captured at c is processed at c + backend_ns, its
+    feedback reaches the sensor at c + transport_ns; the sensor keeps only the newest feedback, uses it if
+    its target is not in the future (edgepose.device.feedback) and reports the age with its next frame.
+    The backend's clock latency is observed from frame `clock_from` on. Returns the planned delays."""
+    sent, delays = [], []                                       # (arrival, target) at the sensor
+    for k in range(frames):
+        capture = 10 ** 18 + k * period_ns
+        arrived = [target for arrival, target in sent if arrival <= capture]
+        age = capture - arrived[-1] if arrived and capture >= arrived[-1] else None
+        now = capture + backend_ns
+        estimator.observe_feedback_age("cam1", capture, age, now)
+        if k >= clock_from:
+            estimator.observe_latency(capture, now)
+        target, delay = estimator.plan("cam1", capture, now)
+        sent.append((capture + transport_ns, target))
+        delays.append(delay)
+    return delays
+
+
+def test_delay_estimate_converges_to_the_loop_horizon():
+    period = 33_333_333
+    # Feedback arrives 70 ms after capture, so the newest usable one is 3 frames old: the horizon is 100 ms.
+    delays = _feedback_loop(DelayEstimator(default_s=0.1), 60, period, 40 * 10 ** 6, 70 * 10 ** 6)
+    assert delays[:3] == [40 * 10 ** 6] * 3                     # no age reported yet: the backend's latency
+    assert all(abs(d - 3 * period) <= 1 for d in delays[-30:])  # then the ages: the loop's horizon
+
+
+def test_delay_estimate_recovers_from_a_default_too_far_ahead():
+    period = 33_333_333
+    # 0.5 s ahead: the sensor never uses that feedback and reports no age; the clock brings the estimate down.
+    estimator = DelayEstimator(default_s=0.5, max_sample_age_s=1.0)
+    delays = _feedback_loop(estimator, 90, period, 40 * 10 ** 6, 70 * 10 ** 6, clock_from=30)
+    assert all(d == 5 * 10 ** 8 for d in delays[:30])
+    assert all(abs(d - 3 * period) <= 1 for d in delays[-30:])
+    assert estimator.plan("cam2", 10 ** 18, 10 ** 18 + 90 * period)[1] == 40 * 10 ** 6   # other sensors: clock
     with pytest.raises(ValueError, match="default_s"):
         DelayEstimator(default_s=-1.0)
 
