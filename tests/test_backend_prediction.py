@@ -200,18 +200,26 @@ def test_pipeline_order_of_the_tracking_docstring_gives_feedback_on_the_truth():
         fitted = model.fit(joints, cov, conf, *prior)
         ids = tracker.update(stamp, *fitted, matches=matches)
     assert sorted(ids.tolist()) == [0, 1]
-    horizon = 0.1
-    track_ids, ahead = tracker.predict(int((times[-1] + horizon) * 1e9) + 1)
-    target = walkers(np.array([times[-1] + horizon]), starts, velocities)[0]
-    rig = CameraRig(ring_rig(4))
-    for camera, persons in zip(rig, reproject(rig, ahead.joints, ahead.cov, ahead.conf, track_ids)):
+    # cam2 used earlier feedback (planned 100 ms ahead) 30 ms after its target: its horizon is 130 ms; the
+    # other cameras have reported nothing and get the 100 ms default.
+    rig, delays = CameraRig(ring_rig(4)), DelayEstimator(default_s=0.1)
+    t, now = stamp, stamp + 30 * 10 ** 6
+    earlier_target, _ = delays.plan("cam2", t - 2 * 10 ** 8, now - 2 * 10 ** 8)
+    delays.observe_feedback_age("cam2", earlier_target + 30 * 10 ** 6, 30 * 10 ** 6, now)
+    predicted = [tracker.predict(delays.plan(name, t, now)[0]) for name in rig.names]   # the docstring's code
+    ahead = [np.stack(field) for field in zip(*(p for _, p in predicted))]
+    views = reproject(rig, *ahead, predicted[0][0])
+    horizons = [delays.plan(name, t, now)[1] * 1e-9 for name in rig.names]
+    assert horizons == pytest.approx([0.1, 0.13, 0.1, 0.1])
+    for camera, persons, horizon in zip(rig, views, horizons):
         assert len(persons.ids) == 2
+        target = walkers(np.array([times[-1] + horizon]), starts, velocities)[0]
         for k, person in enumerate(persons.ids):
             true_px = camera.project(target[list(ids).index(person)])
             seen = persons.conf[k] > 0
             # 2 cm noise and the limb swing the linear model misses, 5 m away at f = 400 px: about 4 px.
             assert np.median(np.linalg.norm(persons.joints[k][seen] - true_px[seen], axis=-1)) < 8.0
-        encode_feedback2d(Feedback2D(camera.name, 10 ** 18, 10 ** 18, int(horizon * 1e9), persons))
+        encode_feedback2d(Feedback2D(camera.name, t + int(horizon * 1e9), now, int(horizon * 1e9), persons))
 
 
 def test_each_camera_can_have_its_own_horizon():
