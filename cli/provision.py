@@ -32,9 +32,22 @@ from typing import Any, Dict, List, Optional
 
 import yaml
 from edgepose.proto import keys
+from edgepose.proto.config import ConfigError, parse_sensor_config
 from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT
 
 BUNDLE_FORMAT = 1
+MODELS_DIR = "/etc/edgepose/models"  # where the Debian package puts the models (images/build_deb.py --models)
+# What every board's sensor.yaml starts from (the packaged /etc/edgepose/sensor.yaml is this too): the
+# Coral camera and the models `edgepose models fetch` writes, at their installed paths.
+BOARD_DEFAULTS = {
+    "version": 1,
+    "sensor": {"id": "unprovisioned"},
+    "camera": {"source": "/dev/video0", "width": 640, "height": 480, "fps": 30},
+    "runtime": {"device": "auto"},
+    "models": {role: {"spec": f"{MODELS_DIR}/{name}.spec.yaml", "cpu": f"{MODELS_DIR}/{name}.tflite",
+                      "edgetpu": None}
+               for role, name in (("detector", "pose_detection"), ("pose", "pose_landmark_full"))},
+}
 STATE_DIR = "var/lib/edgepose"
 PROVISIONED_MARKER = STATE_DIR + "/provisioned.yaml"
 CHRONY_TEMPLATE = "usr/share/edgepose/chrony-edgepose.conf"
@@ -192,7 +205,7 @@ def _connect(bind_endpoint: str, host: str) -> str:
 
 
 def sensor_config(board: Dict[str, Any], defaults: Dict[str, Any]) -> Dict[str, Any]:
-    """The board's sensor.yaml: the inventory defaults, then what is this board's own."""
+    """The board's sensor.yaml: the board defaults, the inventory's defaults, then what is this board's own."""
     width, height = board["intrinsics"]["size"]
     host = board["backend_host"]
     own = {
@@ -202,7 +215,7 @@ def sensor_config(board: Dict[str, Any], defaults: Dict[str, Any]) -> Dict[str, 
         "sender": {"endpoint": _connect(FRAMES_ENDPOINT, host)},
         "feedback": {"endpoint": _connect(FEEDBACK_ENDPOINT, host)},
     }
-    return _merge(defaults, own)
+    return _merge(_merge(BOARD_DEFAULTS, defaults), own)
 
 
 def _write(path: str, text: str, mode: int = 0o644) -> None:
@@ -223,8 +236,8 @@ def _write(path: str, text: str, mode: int = 0o644) -> None:
         raise
 
 
-def _yaml_text(doc: Any) -> str:
-    return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
+def yaml_text(doc: Any) -> str:
+    return yaml.safe_dump(doc, default_flow_style=False, sort_keys=False)
 
 
 def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
@@ -233,6 +246,11 @@ def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
     A board's existing keypair is kept (re-running after an inventory change does not rotate keys).
     Returns the bundle folders.
     """
+    configs = {}  # every board's config is checked before anything is written
+    for board in inventory["boards"]:
+        text = yaml_text(sensor_config(board, inventory["defaults"]))
+        _check_sensor_config(text, f"inventory board {board['sensor_id']}: sensor.yaml (defaults + board)")
+        configs[board["sensor_id"]] = text
     allow = os.path.join(out_dir, "allowlist")
     os.makedirs(allow, exist_ok=True)
     written = []
@@ -250,17 +268,24 @@ def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
         for name, src in inventory["server_keys"].items():
             _write(os.path.join(key_dir, name + keys.PUBLIC_SUFFIX), _read_text(src))
         _write(os.path.join(allow, sid + keys.PUBLIC_SUFFIX), _read_text(public))
-        _write(os.path.join(bundle, "sensor.yaml"),
-               _yaml_text(sensor_config(board, inventory["defaults"])), 0o640)
-        _write(os.path.join(bundle, "camera.yaml"), _yaml_text(board["intrinsics"]))
+        _write(os.path.join(bundle, "sensor.yaml"), configs[sid], 0o640)
+        _write(os.path.join(bundle, "camera.yaml"), yaml_text(board["intrinsics"]))
         _write(os.path.join(bundle, "chrony-server.conf"),
                f"server {board['backend_host']} iburst minpoll 4 maxpoll 6 prefer\n")
         manifest = {"format": BUNDLE_FORMAT, "sensor_id": sid, "hostname": board["hostname"],
                     "serial": board["serial"], "backend_host": board["backend_host"],
                     "fleet_endpoint": inventory["fleet_endpoint"]}
-        _write(os.path.join(bundle, "bundle.yaml"), _yaml_text(manifest))
+        _write(os.path.join(bundle, "bundle.yaml"), yaml_text(manifest))
         written.append(bundle)
     return written
+
+
+def _check_sensor_config(text: str, source: str) -> None:
+    """The same schema check `edgepose config check` and the sensor apply."""
+    try:
+        parse_sensor_config(text, source)
+    except ConfigError as exc:
+        raise ProvisionError(str(exc)) from None
 
 
 def _read_text(path: str) -> str:
@@ -286,6 +311,7 @@ def load_bundle(bundle: str) -> Dict[str, Any]:
         if not os.path.isfile(os.path.join(bundle, name)):
             raise ProvisionError(f"bundle {bundle} lacks {name}: re-create it with `edgepose provision`")
     keys.load_secret_key(os.path.join(bundle, "keys", sid + keys.SECRET_SUFFIX))
+    _check_sensor_config(_read_text(os.path.join(bundle, "sensor.yaml")), f"bundle {bundle} sensor.yaml")
     camera = os.path.join(bundle, "camera.yaml")
     _intrinsics(f"bundle camera file {camera}", _read_yaml(camera, "camera file"))
     return manifest
@@ -323,7 +349,7 @@ def apply_bundle(bundle: str, root: str = "/", board_serial: Optional[str] = Non
         _write(original, _read_text(template))
     _write(os.path.join(root, "etc/hostname"), manifest["hostname"] + "\n")
     _set_hosts_entry(os.path.join(root, "etc/hosts"), manifest["hostname"])
-    _write(os.path.join(root, PROVISIONED_MARKER), _yaml_text(manifest))
+    _write(os.path.join(root, PROVISIONED_MARKER), yaml_text(manifest))
     return manifest
 
 

@@ -36,6 +36,13 @@ CONFIG_DIR = "etc/edgepose"
 MODELS_DIR = CONFIG_DIR + "/models"
 
 
+SENSOR_HEADER = """\
+# edgepose sensor: the packaged default. The live config is /var/lib/edgepose/sensor.yaml: first boot
+# writes it from the board's provisioning bundle (or copies this file when there is none) and the fleet's
+# config agent updates it. Keys left out take the defaults `edgepose config check` shows.
+"""
+
+
 class BuildError(RuntimeError):
     """The package cannot be built; the message says what is missing and how to get it."""
 
@@ -76,8 +83,10 @@ def stage_tree(stage: str, models: Optional[str] = None) -> List[str]:
     _copy(os.path.join(HERE, "copyright"), os.path.join(docs, "copyright"), 0o644)
     _copy(os.path.join(REPO, "images", "DEPLOY.md"), os.path.join(docs, "DEPLOY.md"), 0o644)
     conffiles = ["/" + CONFIG_DIR + "/sensor.yaml"]
-    _copy(os.path.join(HERE, "sensor.yaml"), os.path.join(stage, CONFIG_DIR, "sensor.yaml"), 0o644)
     os.makedirs(os.path.join(stage, MODELS_DIR), exist_ok=True)
+    with open(os.path.join(stage, CONFIG_DIR, "sensor.yaml"), "w") as f:
+        f.write(default_sensor_config())
+    os.chmod(os.path.join(stage, CONFIG_DIR, "sensor.yaml"), 0o644)
     if models is not None:
         if not os.path.isdir(models):
             raise BuildError(f"--models {models} is not a folder: pass the folder `edgepose models fetch` "
@@ -87,6 +96,16 @@ def stage_tree(stage: str, models: Optional[str] = None) -> List[str]:
                 _copy(os.path.join(models, entry), os.path.join(stage, MODELS_DIR, entry), 0o644)
                 conffiles.append("/" + MODELS_DIR + "/" + entry)
     return conffiles
+
+
+def default_sensor_config() -> str:
+    """/etc/edgepose/sensor.yaml: the defaults every provisioned board starts from, checked by the schema."""
+    from edgepose.cli.provision import BOARD_DEFAULTS, yaml_text
+    from edgepose.proto.config import parse_sensor_config
+
+    text = SENSOR_HEADER + yaml_text(BOARD_DEFAULTS)
+    parse_sensor_config(text, "packaged sensor.yaml")
+    return text
 
 
 def _installed_size_kib(stage: str) -> int:

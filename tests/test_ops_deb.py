@@ -129,7 +129,7 @@ def test_installs_into_scratch_root_and_purges(deb, scratch_root):
     assert result.returncode == 0, result.stderr
     assert (root / "lib/systemd/system/edgepose-sensor.service").read_text() == \
         (REPO / "systemd/edgepose-sensor.service").read_text()
-    assert (root / "etc/edgepose/sensor.yaml").is_file()
+    assert (root / "etc/edgepose/sensor.yaml").read_text() == build_deb.default_sensor_config()
     assert os.access(root / "usr/bin/edgepose", os.X_OK)
     wants = root / "etc/systemd/system/multi-user.target.wants"
     assert os.readlink(wants / "edgepose-sensor.service") == "/lib/systemd/system/edgepose-sensor.service"

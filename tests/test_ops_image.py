@@ -102,7 +102,7 @@ def test_copy_has_package_enabled_units_and_bundle(deb, bundle, tmp_path):
         (REPO / "systemd/edgepose-sensor.service").read_bytes()
     assert ls(out, "/usr/bin")["edgepose"] == 0o100755
     assert "sdnotify.py" in ls(out, "/usr/lib/python3/dist-packages/edgepose/device")
-    assert dump(out, "/etc/edgepose/sensor.yaml", tmp_path) == (REPO / "images/deb/sensor.yaml").read_bytes()
+    assert dump(out, "/etc/edgepose/sensor.yaml", tmp_path).decode() == build_deb.default_sensor_config()
     wants = ls(out, "/etc/systemd/system/multi-user.target.wants")
     assert wants == {"edgepose-sensor.service": 0o120777, "edgepose-firstboot.service": 0o120777}
     link = debugfs(out, "stat /etc/systemd/system/multi-user.target.wants/edgepose-sensor.service")

@@ -8,6 +8,7 @@ import yaml
 from edgepose.cli import fleet_commands, provision
 from edgepose.cli.errors import CliError
 from edgepose.proto import keys
+from edgepose.proto.config import load_sensor_config
 
 K = [[500.0, 0.0, 319.5], [0.0, 501.0, 239.5], [0.0, 0.0, 1.0]]
 
@@ -64,7 +65,9 @@ def test_bundles_per_board(site, tmp_path, capsys):
         assert (out / "allowlist" / f"{sid}.key").read_text() == (bundle / "keys" / f"{sid}.key").read_text()
     cam1 = yaml.safe_load((out / "cam1/sensor.yaml").read_text())
     assert cam1["sensor"] == {"id": "cam1"} and cam1["version"] == 1
-    assert cam1["camera"] == {"fps": 30, "width": 640, "height": 480}
+    assert cam1["camera"] == {"source": "/dev/video0", "width": 640, "height": 480, "fps": 30}
+    assert cam1["models"]["pose"]["cpu"] == "/etc/edgepose/models/pose_landmark_full.tflite"
+    assert load_sensor_config(str(out / "cam1/sensor.yaml"))["sensor"]["id"] == "cam1"
     assert cam1["detector"] == {"period_s": 0.5}
     assert cam1["sender"]["endpoint"] == "tcp://10.0.0.2:5555"
     assert cam1["feedback"]["endpoint"] == "tcp://10.0.0.2:5556"
@@ -104,6 +107,8 @@ def test_rerun_keeps_each_boards_keypair(site, tmp_path):
     (lambda d: d["boards"][0]["camera"].update(dist=[0.1, "x", 0, 0]), "dist must be 4, 5, 8"),
     (lambda d: d["boards"][0].update(serial="ab/cd"), "serial must be"),
     (lambda d: d["boards"][1].update(calibration="calib/missing.yaml"), "cannot read calibration"),
+    (lambda d: d["defaults"].update(feedback={"alpha": 0.5, "beta": 0.6}), "alpha \\+ feedback.beta"),
+    (lambda d: d["defaults"].update(camera={"fps": "fast"}), "camera.fps"),
 ])
 def test_invalid_inventory_is_refused_with_the_field(site, tmp_path, change, message):
     _, doc = site
