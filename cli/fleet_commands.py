@@ -106,7 +106,7 @@ def _board_serial() -> Optional[str]:
 
 
 def _apply(args, provision) -> int:
-    candidates = args.apply  # type: List[str]
+    candidates = args.apply
     bundle = provision.find_bundle(candidates)
     if bundle is None:
         print(f"no provisioning bundle in {', '.join(candidates)}: nothing to apply")

@@ -150,7 +150,7 @@ def load_inventory(path: str) -> Dict[str, Any]:
     boards = doc.get("boards")
     if not isinstance(boards, list) or not boards:
         raise ProvisionError(f"inventory {path}: boards must be a non-empty list of boards")
-    seen = {}  # type: Dict[str, str]
+    seen: Dict[str, str] = {}
     out = []
     for index, raw in enumerate(boards):
         board = _board(f"inventory boards[{index}]", raw, here, host)
