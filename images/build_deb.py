@@ -10,6 +10,7 @@ first-boot units, the default config and models as conffiles, the chrony templat
 """
 
 import argparse
+import hashlib
 import os
 import re
 import shutil
@@ -108,6 +109,20 @@ def default_sensor_config() -> str:
     return text
 
 
+def md5sums(stage: str, exclude: List[str]) -> str:
+    """DEBIAN/md5sums: one ``md5  path`` line per regular file, conffiles left out (dpkg keeps theirs)."""
+    lines = []
+    for folder, dirs, files in os.walk(stage):
+        dirs[:] = sorted(d for d in dirs if not (folder == stage and d == "DEBIAN"))
+        for name in sorted(files):
+            path = os.path.join(folder, name)
+            rel = os.path.relpath(path, stage)
+            if "/" + rel not in exclude and not os.path.islink(path):
+                with open(path, "rb") as f:
+                    lines.append(f"{hashlib.md5(f.read()).hexdigest()}  {rel}\n")
+    return "".join(lines)
+
+
 def _installed_size_kib(stage: str) -> int:
     total = 0
     for folder, _, files in os.walk(stage):
@@ -153,6 +168,8 @@ def build(out_dir: str, models: Optional[str] = None, version: Optional[str] = N
             f.write("".join(f"{key}: {value}\n" for key, value in fields.items()))
         with open(os.path.join(debian, "conffiles"), "w") as f:
             f.write("".join(path + "\n" for path in conffiles))
+        with open(os.path.join(debian, "md5sums"), "w") as f:
+            f.write(md5sums(stage, exclude=conffiles))
         for script in MAINTAINER_SCRIPTS:
             _copy(os.path.join(HERE, script), os.path.join(debian, script), 0o755)
         for folder, dirs, _ in os.walk(stage):

@@ -13,6 +13,7 @@ this checkout first.
 """
 
 import argparse
+import hashlib
 import os
 import shutil
 import stat
@@ -25,6 +26,8 @@ from typing import Dict, List, NamedTuple, Optional
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import build_deb  # noqa: E402
 
+DPKG_STATUS = "/var/lib/dpkg/status"
+DPKG_INFO = "/var/lib/dpkg/info"
 BUNDLE_DIR = "/var/lib/edgepose-bundle"  # where edgepose-firstboot.service looks in the root fs
 WANTS = "/etc/systemd/system/multi-user.target.wants"
 ENABLED_UNITS = build_deb.UNITS
@@ -104,6 +107,66 @@ def tree_entries(folder: str, dest: str) -> List[Entry]:
             else:
                 out.append(Entry(path, "file", stat.S_IMODE(os.stat(src).st_mode), source=src))
     return out
+
+
+def dpkg_entries(image: str, deb: str, stage: str, work: str) -> List[Entry]:
+    """Register the package in the image's dpkg database, as `dpkg -i` would have.
+
+    So `dpkg -l`, `dpkg --verify` and a later `apt install ./edgepose_<new>_all.deb` (an upgrade, with
+    its prerm/postinst) see it. Its postinst cannot run here (another architecture, no chroot): what it
+    does, the first-boot unit's setup-system does. Returns nothing when the image has no dpkg database.
+    """
+    status_path = os.path.join(work, "status")
+    _run_debugfs(image, [f"dump {DPKG_STATUS} {_quote(status_path)}"], write=False)
+    if not os.path.isfile(status_path):
+        return []
+    control = os.path.join(work, "control")
+    subprocess.run(["dpkg-deb", "-e", deb, control], check=True, capture_output=True)
+    fields = _control_fields(os.path.join(control, "control"))
+    name = fields["Package"]
+    conffiles = _read_lines(os.path.join(control, "conffiles"))
+    paragraph = [f"Package: {name}", "Status: install ok installed"]
+    paragraph += [f"{k}: {v}" for k, v in fields.items() if k not in ("Package", "Description")]
+    paragraph.append("Conffiles:")
+    paragraph += [f" {path} {_md5(os.path.join(stage, path.lstrip('/')))}" for path in conffiles]
+    paragraph.append(f"Description: {fields['Description']}")
+    with open(status_path) as f:
+        kept = [p for p in f.read().split("\n\n") if p.strip() and not p.startswith(f"Package: {name}\n")]
+    with open(status_path, "w") as f:
+        f.write("\n\n".join(p.strip("\n") for p in kept + ["\n".join(paragraph)]) + "\n")
+    info = os.path.join(work, "info")
+    os.makedirs(info)
+    paths = ["/."] + [e.path for e in tree_entries(stage, "/")]
+    with open(os.path.join(info, f"{name}.list"), "w") as f:
+        f.write("".join(p + "\n" for p in paths))
+    for entry in sorted(os.listdir(control)):
+        if entry != "control":
+            shutil.copy2(os.path.join(control, entry), os.path.join(info, f"{name}.{entry}"))
+    return [Entry(DPKG_STATUS, "file", 0o644, source=status_path)] + tree_entries(info, DPKG_INFO)
+
+
+def _control_fields(path: str) -> Dict[str, str]:
+    fields: Dict[str, str] = {}
+    key = ""
+    for line in _read_lines(path):
+        if line.startswith(" ") and key:
+            fields[key] += "\n" + line
+        else:
+            key, _, value = line.partition(":")
+            fields[key] = value.strip()
+    return fields
+
+
+def _read_lines(path: str) -> List[str]:
+    if not os.path.isfile(path):
+        return []
+    with open(path) as f:
+        return [line for line in f.read().splitlines() if line]
+
+
+def _md5(path: str) -> str:
+    with open(path, "rb") as f:
+        return hashlib.md5(f.read()).hexdigest()
 
 
 def enable_entries() -> List[Entry]:
@@ -206,7 +269,9 @@ def customise(rootfs: str, out: str, deb: Optional[str] = None, bundle: Optional
     with tempfile.TemporaryDirectory(prefix="edgepose-image-") as work:
         if deb is None:
             deb = build_deb.build(os.path.join(work, "dist"))
-        entries = package_entries(deb, os.path.join(work, "root")) + enable_entries()
+        stage = os.path.join(work, "root")
+        entries = package_entries(deb, stage) + enable_entries()
+        entries += dpkg_entries(rootfs, deb, stage, work)
         if bundle is not None:
             entries += bundle_entries(bundle)
         subprocess.run(["cp", "--sparse=always", rootfs, tmp_out], check=True)

@@ -97,6 +97,8 @@ def test_maintainer_scripts(deb, tmp_path):
         assert os.stat(path).st_mode & 0o777 == 0o755
         assert path.read_text().startswith("#!/bin/sh\n")
         subprocess.run(["sh", "-n", str(path)], check=True)  # syntax
+    sums = dict(line.split("  ", 1)[::-1] for line in (control / "md5sums").read_text().splitlines())
+    assert "usr/bin/edgepose" in sums and "etc/edgepose/sensor.yaml" not in sums  # conffiles: in status
     postinst = (control / "postinst").read_text()
     assert "setup-system" in postinst and "enable edgepose-sensor.service" in postinst
     assert "systemctl stop edgepose-sensor.service" in (control / "prerm").read_text()
@@ -156,6 +158,8 @@ def test_installs_into_scratch_root_and_purges(deb, scratch_root):
                            capture_output=True, text=True)
     assert probe.returncode == 0, probe.stderr
     assert all(line.startswith(str(site)) for line in probe.stdout.split())
+    verify = dpkg(root, "--verify", "edgepose")
+    assert verify.returncode == 0 and verify.stdout == ""
     # reinstalling is idempotent (setup-system runs again over an existing user)
     assert dpkg(root, "-i", deb).returncode == 0
     result = dpkg(root, "--purge", "edgepose")

@@ -30,12 +30,18 @@ def deb(tools, tmp_path_factory):
     return build_deb.build(str(tmp_path_factory.mktemp("dist")), version="1.2.3")
 
 
+BASE_FILES = ("Package: base-files\nStatus: install ok installed\nPriority: required\nVersion: 10.3\n"
+              "Architecture: arm64\nMaintainer: Debian <debian@localhost>\nDescription: base system\n"
+              " directory tree\n")
+
+
 def make_image(tmp_path, name="rootfs.img", fs_type="ext4"):
-    """A tiny Mendel-like root: a few folders and files, made into an ext4 image with mke2fs -d."""
+    """A tiny Mendel-like root (folders, a file, a dpkg database), made into an ext4 image with mke2fs -d."""
     tree = tmp_path / (name + ".d")
-    for folder in ("etc/systemd/system", "lib/systemd/system", "usr/bin", "var/lib", "boot"):
+    for folder in ("etc/systemd/system", "lib/systemd/system", "usr/bin", "var/lib/dpkg/info", "boot"):
         (tree / folder).mkdir(parents=True, exist_ok=True)
     (tree / "etc/hostname").write_text("undefined-calf\n")
+    (tree / "var/lib/dpkg/status").write_text(BASE_FILES)
     image = tmp_path / name
     subprocess.run(["mke2fs", "-q", "-F", "-t", fs_type, "-d", str(tree), str(image), "16M"], check=True,
                    capture_output=True)
@@ -158,3 +164,30 @@ def test_refuses_an_unsafe_bundle_and_writing_over_the_input(deb, bundle, tmp_pa
     assert result.returncode == 2 and "chmod 600" in result.stderr
     result = flash("--rootfs", image, "--out", image, "--deb", deb)
     assert result.returncode == 2 and "is the input image" in result.stderr
+
+
+def test_package_is_registered_in_the_images_dpkg_database(deb, tmp_path):
+    """dpkg itself, pointed at the image's files, sees edgepose installed and its files intact."""
+    require_tool("dpkg", "dpkg")
+    first = tmp_path / "first.img"
+    assert flash("--rootfs", make_image(tmp_path), "--out", first, "--deb", deb).returncode == 0
+    out = tmp_path / "out.img"
+    assert flash("--rootfs", first, "--out", out, "--deb", deb).returncode == 0  # re-registering replaces
+    tree = tmp_path / "tree"
+    tree.mkdir()
+    debugfs(out, f"rdump / {tree}")
+    status = (tree / "var/lib/dpkg/status").read_text()
+    assert status.startswith(BASE_FILES) and status.count("Package: edgepose\n") == 1
+
+    def dpkg(*args):
+        return subprocess.run(["dpkg", f"--root={tree}", *args], capture_output=True, text=True, timeout=60)
+
+    shown = dpkg("-s", "edgepose")
+    assert shown.returncode == 0 and "Status: install ok installed" in shown.stdout
+    assert "Version: 1.2.3" in shown.stdout and " /etc/edgepose/sensor.yaml " in shown.stdout
+    listed = dpkg("-L", "edgepose").stdout.split()
+    assert "/usr/bin/edgepose" in listed and "/lib/systemd/system/edgepose-sensor.service" in listed
+    verify = dpkg("--verify", "edgepose")
+    assert verify.returncode == 0 and verify.stdout == "", verify.stdout
+    (tree / "usr/bin/edgepose").write_text("tampered\n")  # and the check can fail
+    assert "/usr/bin/edgepose" in dpkg("--verify", "edgepose").stdout

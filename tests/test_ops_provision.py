@@ -1,7 +1,10 @@
 """`edgepose provision`: inventory validation, one bundle per board, and applying a bundle to a root."""
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 
 import pytest
 import yaml
@@ -172,3 +175,19 @@ def test_apply_refuses_a_damaged_or_foreign_bundle(site, tmp_path):
     with pytest.raises(CliError, match="lacks keys/fleet.key"):
         run_cli(["provision", "--apply", str(out / "cam2"), "--root", str(tmp_path / "r")])
     assert not (tmp_path / "r/var/lib/edgepose/sensor.yaml").exists()
+
+
+def test_edgepose_command_end_to_end(site, tmp_path):
+    """The installed `edgepose` entry point: provision writes bundles; bad input exits 2 with one line."""
+    inventory, doc = site
+    edgepose = [sys.executable, "-m", "edgepose.cli"]
+    ok = subprocess.run(edgepose + ["provision", "--inventory", str(inventory), "--out", str(tmp_path / "o"),
+                                    "--json"], capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0, ok.stderr
+    assert len(json.loads(ok.stdout)["bundles"]) == 2
+    doc["boards"][0]["camera"]["K"] = "eye"
+    bad = subprocess.run(edgepose + ["provision", "--inventory", write(tmp_path / "bad.yaml", doc), "--out",
+                                     str(tmp_path / "p")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2
+    assert bad.stderr.startswith("edgepose: error: ") and "camera.K must be a 3x3" in bad.stderr
+    assert bad.stderr.count("\n") == 1
