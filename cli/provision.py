@@ -270,14 +270,18 @@ def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
         _write(os.path.join(allow, sid + keys.PUBLIC_SUFFIX), _read_text(public))
         _write(os.path.join(bundle, "sensor.yaml"), configs[sid], 0o640)
         _write(os.path.join(bundle, "camera.yaml"), yaml_text(board["intrinsics"]))
-        _write(os.path.join(bundle, "chrony-server.conf"),
-               f"server {board['backend_host']} iburst minpoll 4 maxpoll 6 prefer\n")
+        _write(os.path.join(bundle, "chrony-server.conf"), chrony_server_line(board["backend_host"]))
         manifest = {"format": BUNDLE_FORMAT, "sensor_id": sid, "hostname": board["hostname"],
                     "serial": board["serial"], "backend_host": board["backend_host"],
                     "fleet_endpoint": inventory["fleet_endpoint"]}
         _write(os.path.join(bundle, "bundle.yaml"), yaml_text(manifest))
         written.append(bundle)
     return written
+
+
+def chrony_server_line(host: str) -> str:
+    """The board's one time source: the backend host, polled every 16-64 s (LAN), fast first sync."""
+    return f"server {host} iburst minpoll 4 maxpoll 6 prefer\n"
 
 
 def _check_sensor_config(text: str, source: str) -> None:

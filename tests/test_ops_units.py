@@ -94,6 +94,22 @@ def test_sensor_unit_contract():
     assert values(SENSOR, "WantedBy") == ["multi-user.target"]
 
 
+def test_chronyd_accepts_the_sensor_config_with_a_provisioned_server(tmp_path):
+    from edgepose.cli.provision import chrony_server_line
+
+    chronyd = require_tool("chronyd", "chrony")
+    server = tmp_path / "chrony-server.conf"
+    server.write_text(chrony_server_line("10.0.0.2"))
+    text = (SYSTEMD_DIR / "chrony-edgepose.conf").read_text()
+    config = tmp_path / "chrony.conf"
+    config.write_text(text.replace("/etc/edgepose/chrony-server.conf", str(server)))
+    result = subprocess.run([chronyd, "-p", "-f", str(config)], capture_output=True, text=True, timeout=30)
+    assert result.returncode == 0, result.stderr
+    assert "server 10.0.0.2 iburst" in result.stdout and "makestep 0.1 3" in result.stdout
+    config.write_text(config.read_text() + "serverr 10.0.0.3\n")  # and chronyd does reject a typo
+    assert subprocess.run([chronyd, "-p", "-f", str(config)], capture_output=True, timeout=30).returncode != 0
+
+
 def test_chrony_config_takes_the_provisioned_server():
     text = (SYSTEMD_DIR / "chrony-edgepose.conf").read_text()
     directives = [line.split()[0] for line in text.splitlines() if line.strip() and not line.startswith("#")]
