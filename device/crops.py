@@ -80,20 +80,23 @@ def invert_affine(affine: np.ndarray) -> np.ndarray:
 def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Map points (N, ..., 2) through the affine (N, 2, 3) of their crop."""
     affine = np.asarray(affine, dtype=np.float64)
-    shape = (affine.shape[0],) + (1,) * (points.ndim - 2) + (2,)
-    linear = affine[:, :, :2].reshape(shape[:-1] + (2, 2))
-    return np.einsum("...ij,...j->...i", linear, points) + affine[:, :, 2].reshape(shape)
+    shape = (affine.shape[0],) + (1,) * (np.ndim(points) - 2) + (3,)
+    ax, ay = affine[:, 0].reshape(shape), affine[:, 1].reshape(shape)
+    out = np.empty(np.shape(points))
+    out[..., 0] = ax[..., 0] * points[..., 0] + ax[..., 1] * points[..., 1] + ax[..., 2]
+    out[..., 1] = ay[..., 0] * points[..., 0] + ay[..., 1] * points[..., 1] + ay[..., 2]
+    return out
 
 
 def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
-    C -> A C A^T."""
-    affine = np.asarray(affine, dtype=np.float64)
-    cov = np.asarray(cov, dtype=np.float64)
-    linear = affine[:, :, :2].reshape((affine.shape[0],) + (1,) * (cov.ndim - 2) + (2, 2))
-    full = np.stack([cov[..., 0], cov[..., 1], cov[..., 1], cov[..., 2]], axis=-1).reshape(cov.shape[:-1] + (2, 2))
-    mapped = np.einsum("...ik,...kl,...jl->...ij", linear, full, linear)
-    return np.stack([mapped[..., 0, 0], mapped[..., 0, 1], mapped[..., 1, 1]], axis=-1)
+    C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy)."""
+    a = np.asarray(affine, dtype=np.float64)[:, :, :2]
+    outer = a[:, [0, 0, 1], None, :, None] * a[:, [0, 1, 1], None, None, :]  # [n, ij, 0, k, l] = A_ik A_jl
+    outer = outer.reshape(len(a), 3, 4)
+    outer[:, :, 1] += outer[:, :, 2]
+    shape = (len(a),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
+    return np.matmul(outer[:, None, :, [0, 1, 3]].reshape(shape), np.asarray(cov, dtype=np.float64)[..., None])[..., 0]
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -6,8 +6,9 @@ rendered as Gaussians into each matched crop's heatmap space and fused with the 
 """
 import math
 from dataclasses import dataclass
-from typing import Tuple
+from typing import NamedTuple, Optional, Tuple
 
+import cv2
 import numpy as np
 
 from .crops import apply_affine, crop_boxes, keypoint_boxes, match_boxes, transform_covariance
@@ -87,33 +88,46 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
         raise ValueError("feedback sigmas need 0 < sigma_floor <= sigma_cap, got {} and {}"
                          .format(sigma_floor, sigma_cap))
     mapped = transform_covariance(heatmap_from_image, cov)
-    hxx, hxy, hyy = np.moveaxis(mapped, -1, 0)
-    # Eigen-decomposition of the symmetric 2x2 in closed form, so the cap is applied on principal axes;
-    # clipping from below too keeps a malformed (not positive semi-definite) input renderable.
-    mean = 0.5 * (hxx + hyy) + sigma_floor ** 2
-    radius = np.hypot(0.5 * (hxx - hyy), hxy)
-    angle = 0.5 * np.arctan2(2 * hxy, hxx - hyy)
-    big, small = (np.clip(mean + sign * radius, sigma_floor ** 2, sigma_cap ** 2) for sign in (1, -1))
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([big * c * c + small * s * s, (big - small) * s * c, big * s * s + small * c * c], axis=-1)
+    mapped[..., 0] += sigma_floor ** 2
+    mapped[..., 2] += sigma_floor ** 2
+    # Capping the principal variances keeps the eigenvectors, so the result is alpha I + beta C for the
+    # alpha, beta that send C's eigenvalues to the capped ones (closed form for 2x2, no decomposition).
+    # Clipping from below too keeps a malformed (not positive semi-definite) input renderable.
+    mean = 0.5 * (mapped[..., 0] + mapped[..., 2])
+    radius = np.hypot(0.5 * (mapped[..., 0] - mapped[..., 2]), mapped[..., 1])
+    low, high = sigma_floor ** 2, sigma_cap ** 2
+    big = np.minimum(np.maximum(mean + radius, low), high)
+    small = np.minimum(np.maximum(mean - radius, low), high)
+    beta = (big - small) / np.maximum(2 * radius, 1e-12)
+    alpha = big - beta * (mean + radius)
+    out = mapped * beta[..., None]
+    out[..., 0] += alpha
+    out[..., 2] += alpha
+    return out
 
 
 def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tuple[int, int]) -> np.ndarray:
     """Gaussians amplitude * exp(-d^T C^-1 d / 2) (N, J, h, w) float32 at centres (N, J, 2) in heatmap px with
-    covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros."""
+    covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros.
+
+    The exponent is built from a column term, a row term and their cross product, clamped at -60 (cv2.exp
+    is fast only above about -87, and exp(-60) is far below float32 resolution of any peak), then one
+    `cv2.exp` (several times faster than numpy's exp here).
+    """
     h, w = hw
-    xx, xy, yy = np.moveaxis(cov, -1, 0)
+    xx, xy, yy = cov[..., 0], cov[..., 1], cov[..., 2]
     det = xx * yy - xy * xy
-    dx = (np.arange(w)[None, None, :] - centres[..., :1]).astype(np.float32)
-    dy = (np.arange(h)[None, None, :] - centres[..., 1:]).astype(np.float32)
-    ix = (-0.5 * yy / det)[..., None].astype(np.float32) * dx * dx
-    iy = (-0.5 * xx / det)[..., None].astype(np.float32) * dy * dy
-    ixy = (xy / det)[..., None].astype(np.float32) * dy
-    out = ixy[..., :, None] * dx[..., None, :]
-    out += ix[..., None, :]
-    out += iy[..., :, None]
-    np.exp(out, out=out)
-    out *= amplitude[..., None, None].astype(np.float32)
+    dx = (np.arange(w) - centres[..., :1]).astype(np.float32)
+    dy = (np.arange(h) - centres[..., 1:]).astype(np.float32)
+    column = dx * dx * (-0.5 * yy / det)[..., None].astype(np.float32)
+    row = dy * dy * (-0.5 * xx / det)[..., None].astype(np.float32)
+    out = (dy * (xy / det)[..., None].astype(np.float32))[..., :, None] * dx[..., None, :]
+    out += column[..., None, :]
+    out += row[..., :, None]
+    np.maximum(out, -60.0, out=out)
+    flat = out.reshape(-1, w)
+    cv2.exp(flat, flat)
+    out *= np.asarray(amplitude, dtype=np.float32)[..., None, None]
     return out
 
 
@@ -131,26 +145,38 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
             np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
 
 
-def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
-                   joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, gains: FeedbackGains,
-                   min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
-                   aspect: float = 0.75, scale: float = 1.25) -> Tuple[np.ndarray, np.ndarray]:
-    """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of their crops.
+class Fused(NamedTuple):
+    """Heatmaps after feedback (N, J, h, w), the feedback person used per crop (N,) (-1: none) and the
+    feedback's age in ns when any crop used it (for `Frame2D.feedback_age_ns`), else None."""
 
-    Returns the heatmaps (fused where a crop has matched feedback, else as given; a new array) and, per crop,
-    the index of the feedback person used (-1 for none). Each matched person's joints are rendered with
-    amplitude = their feedback confidence in [0, 1]. Raises ValueError for arrays of the wrong shape.
+    heatmaps: np.ndarray
+    person: np.ndarray
+    age_ns: Optional[int]
+
+
+def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
+                   joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, target_ns: int, capture_ns: int,
+                   gains: FeedbackGains, max_age_s: float = 1.0, min_iou: float = 0.4, sigma_floor: float = 1.5,
+                   sigma_cap: float = 10.0, aspect: float = 0.75, scale: float = 1.25) -> Fused:
+    """Fuse feedback persons (joints, cov, conf in image px, predicted for `target_ns`) into the heatmaps
+    (N, J, h, w) of the crops (N, 4) of a frame captured at `capture_ns`.
+
+    Stale feedback (see `is_fresh`) changes nothing. Each matched person's joints are rendered with
+    amplitude = their feedback confidence in [0, 1]. The heatmaps are returned as given when nothing is
+    fused, else as a new float32 array. Raises ValueError for feedback arrays of the wrong shape.
     """
-    out = np.array(heatmaps, dtype=np.float32)
-    joints, cov, conf = present_feedback(joints, cov, conf, out.shape[1])
+    used = np.full(len(heatmaps), -1, dtype=np.int64)
+    if not is_fresh(target_ns, capture_ns, max_age_s=max_age_s):
+        return Fused(heatmaps, used, None)
+    joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
     ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
-    used = np.full(len(out), -1, dtype=np.int64)
     if len(ic) == 0:
-        return out, used
+        return Fused(heatmaps, used, None)
     affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
     centres = apply_affine(affine, joints[ip])
     hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    rendered = render(centres, hm_cov, conf[ip], out.shape[2:])
+    rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
+    out = np.array(heatmaps, dtype=np.float32)
     out[ic] = fuse(out[ic], rendered, gains)
     used[ic] = ip
-    return out, used
+    return Fused(out, used, feedback_age_ns(target_ns, capture_ns))

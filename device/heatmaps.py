@@ -7,6 +7,7 @@ masking whole maps. The results are mapped to image px through each crop's heatm
 """
 from typing import NamedTuple, Tuple
 
+import cv2
 import numpy as np
 
 from .crops import apply_affine, transform_covariance
@@ -30,24 +31,23 @@ def _as_heatmaps(heatmaps: np.ndarray) -> np.ndarray:
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integer peak (N, J, 2) as x, y; quarter-pixel refined peak (N, J, 2) in heatmap px; peak value (N, J)."""
+    """Integer peak (N, J, 2) as x, y; quarter-pixel refined peak (N, J, 2) in heatmap px; peak value (N, J).
+
+    On the map's border the shift across it is 0. (Written for few numpy calls: on small arrays their
+    overhead, not the arithmetic, is the cost.)
+    """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
     flat = heatmaps.reshape(n * j, h * w)
     arg = flat.argmax(axis=1)
-    rows = np.arange(n * j)
-    py, px = np.divmod(arg, w)
-    value = flat[rows, arg]
-
-    def shift(pos: np.ndarray, size: int, step: int) -> np.ndarray:
-        inside = (pos > 0) & (pos < size - 1)
-        after = flat[rows, np.where(inside, arg + step, arg)]
-        before = flat[rows, np.where(inside, arg - step, arg)]
-        return 0.25 * np.sign(after.astype(np.float64) - before)
-
-    index = np.stack([px, py], axis=1)
-    refined = index + np.stack([shift(px, w, 1), shift(py, h, w)], axis=1)
-    return index.reshape(n, j, 2), refined.reshape(n, j, 2), value.reshape(n, j).astype(np.float64)
+    index = np.empty((n * j, 2), dtype=np.int64)
+    index[:, 1], index[:, 0] = np.divmod(arg, w)
+    # Peak, right, left, down, up in one gather; an index off the map is clamped and its shift zeroed below.
+    start = arg + np.arange(0, n * j * h * w, h * w)
+    near = flat.reshape(-1).take(start[:, None] + np.array([0, 1, -1, w, -w]), mode="clip").astype(np.float64)
+    inside = (index > 0) & (index < np.array([w - 1, h - 1]))
+    refined = index + 0.25 * np.sign(near[:, 1::2] - near[:, 2::2]) * inside
+    return index.reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].reshape(n, j)
 
 
 def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, value: np.ndarray,
@@ -65,23 +65,22 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
     m = n * j
-    offsets = np.arange(-window, window + 1)
-    px, py = index.reshape(m, 2).T
-    xs, ys = px[:, None] + offsets, py[:, None] + offsets
-    inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
-    flat_index = (np.arange(m)[:, None, None] * (h * w) + np.clip(ys, 0, h - 1)[:, :, None] * w
-                  + np.clip(xs, 0, w - 1)[:, None, :])
-    patch = heatmaps.reshape(-1)[flat_index].astype(np.float64)
-    weight = np.where(inside & (patch > threshold), patch, 0.0)
-
-    shift = refined.reshape(m, 2) - index.reshape(m, 2)
-    dx = offsets[None, :] - shift[:, :1]
-    dy = offsets[None, :] - shift[:, 1:]
-    total = weight.sum(axis=(1, 2))
-    sxx = np.einsum("myx,mx->m", weight, dx * dx)
-    syy = np.einsum("myx,my->m", weight, dy * dy)
-    sxy = np.einsum("my,myx,mx->m", dy, weight, dx)
-    cov = np.stack([sxx, sxy, syy], axis=1) / np.where(total > 0, total, 1.0)[:, None]
+    # The window is separable, so its moments are my^T W mx: W the thresholded maps (M, h, w), mx (M, w, 3)
+    # the columns [1, dx, dx^2] (0 outside the window) and my (M, h, 3) the same for rows. One threshold pass
+    # and two small matrix products cost less in numpy than gathering per-joint windows (measured).
+    weight = cv2.threshold(np.ascontiguousarray(heatmaps, dtype=np.float32).reshape(m * h, w), threshold, 0,
+                           cv2.THRESH_TOZERO)[1].reshape(m, h, w)
+    offset = np.arange(max(h, w), dtype=np.float32) - index.reshape(m, 2).T[:, :, None]
+    basis = np.empty(offset.shape + (3,), dtype=np.float32)
+    basis[..., 0] = np.abs(offset) <= window
+    basis[0, :, w:, 0] = 0
+    basis[1, :, h:, 0] = 0
+    offset -= (refined - index).reshape(m, 2).T[:, :, None]
+    np.multiply(basis[..., 0], offset, out=basis[..., 1])
+    np.multiply(basis[..., 1], offset, out=basis[..., 2])
+    sums = np.matmul(np.matmul(basis[1, :, :h].transpose(0, 2, 1), weight), basis[0, :, :w]).reshape(m, 9)
+    # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
+    cov = sums[:, 2:7:2].astype(np.float64) / np.maximum(sums[:, :1], 1e-30)
     if truncation_correction:
         ratio = np.clip(threshold / np.maximum(value.reshape(m), 1e-12), 1e-12, 1.0 - 1e-9)
         cov /= (1.0 + ratio * np.log(ratio) / (1.0 - ratio))[:, None]
