@@ -22,7 +22,8 @@ def _median_ms(run: Callable[[], object], runs: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def _gaussian_heatmaps(centres: np.ndarray, sigma: float, hw: tuple, rng: np.random.RandomState) -> np.ndarray:
+def _gaussian_heatmaps(centres: np.ndarray, sigma: float, hw: tuple,
+                       rng: np.random.RandomState) -> np.ndarray:
     """Heatmaps (N, J, h, w) float32 like a pose net's: a Gaussian per joint plus low background noise."""
     ys, xs = np.mgrid[0:hw[0], 0:hw[1]]
     d2 = (xs - centres[..., :1, None]) ** 2 + (ys - centres[..., 1:, None]) ** 2
@@ -30,7 +31,8 @@ def _gaussian_heatmaps(centres: np.ndarray, sigma: float, hw: tuple, rng: np.ran
     return maps.astype(np.float32)
 
 
-def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17, seed: int = 0) -> Dict[str, object]:
+def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
+                 seed: int = 0) -> Dict[str, object]:
     """Median milliseconds per crop of each stage over `runs` runs on `num_crops` crops at a time."""
     rng = np.random.RandomState(seed)
     input_hw, heatmap_hw, frame_hw = (256, 192), (64, 48), (480, 640)

@@ -29,7 +29,8 @@ class Crops(NamedTuple):
         return Crops(self.ids[index], self.boxes[index], self.scores[index])
 
 
-def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int, min_iou: float = 0.3) -> Tuple[np.ndarray, int]:
+def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int,
+               min_iou: float = 0.3) -> Tuple[np.ndarray, int]:
     """Ids for new crop boxes: a previous crop's id where they match by IoU (Hungarian, >= `min_iou`), else
     fresh ids from `next_id`. Returns the ids and the next free id."""
     ids = np.full(len(boxes), -1, dtype=np.int64)
@@ -69,8 +70,8 @@ class CropTracker:
                  keypoint_threshold: float = 0.3, min_joints: int = 4, max_persons: int = 6,
                  suppress_iou: float = 0.6, match_iou: float = 0.3) -> None:
         if period_s <= 0 or max_persons < 1:
-            raise ValueError("CropTracker needs period_s > 0 and max_persons >= 1, got {} and {}"
-                             .format(period_s, max_persons))
+            raise ValueError(f"CropTracker needs period_s > 0 and max_persons >= 1, "
+                             f"got {period_s} and {max_persons}")
         self.period_ns = int(period_s * 1e9)
         self.aspect = aspect
         self.scale = scale

@@ -25,12 +25,12 @@ class Quantisation(NamedTuple):
 def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
     boxes = np.asarray(boxes, dtype=np.float64)
     if boxes.ndim != 2 or boxes.shape[1] != 4:
-        raise ValueError("{} must have shape (N, 4) as x0, y0, x1, y1, got {}".format(name, boxes.shape))
+        raise ValueError(f"{name} must have shape (N, 4) as x0, y0, x1, y1, got {boxes.shape}")
     return boxes
 
 
 def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> np.ndarray:
-    """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it by `scale`."""
+    """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it."""
     boxes = _as_boxes(boxes, "boxes")
     centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
     w = boxes[:, 2] - boxes[:, 0]
@@ -40,7 +40,8 @@ def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> 
     return np.concatenate([centre - half, centre + half], axis=1)
 
 
-def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3) -> Tuple[np.ndarray, np.ndarray]:
+def keypoint_boxes(joints: np.ndarray, conf: np.ndarray,
+                   threshold: float = 0.3) -> Tuple[np.ndarray, np.ndarray]:
     """Tight box (N, 4) of each person's joints with conf > `threshold`, and how many joints that is (N,).
 
     A person without confident joints gets a box of NaN.
@@ -56,12 +57,13 @@ def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3)
 
 
 def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
-    """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) px covering each crop."""
+    """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) spanning each crop."""
     crops = _as_boxes(crops, "crops")
     extent = crops[:, 2:] - crops[:, :2]
-    if not np.all(np.isfinite(extent) & (extent > 0)):
-        raise ValueError("crops need a finite positive width and height, got {}; build them with crop_boxes()"
-                         .format(crops[~np.all(np.isfinite(extent) & (extent > 0), axis=1)].tolist()))
+    bad = ~np.all(np.isfinite(extent) & (extent > 0), axis=1)
+    if bad.any():
+        raise ValueError(f"crops need a finite positive width and height, got {crops[bad].tolist()}; "
+                         "build them with crop_boxes()")
     gain = np.asarray(out_wh, dtype=np.float64) / extent
     affine = np.zeros((len(crops), 2, 3))
     affine[:, 0, 0] = gain[:, 0]
@@ -96,14 +98,17 @@ def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     outer = outer.reshape(len(a), 3, 4)
     outer[:, :, 1] += outer[:, :, 2]
     shape = (len(a),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
-    return np.matmul(outer[:, None, :, [0, 1, 3]].reshape(shape), np.asarray(cov, dtype=np.float64)[..., None])[..., 0]
+    cov = np.asarray(cov, dtype=np.float64)
+    mapped = np.matmul(outer[:, None, :, [0, 1, 3]].reshape(shape), cov[..., None])
+    return mapped[..., 0]
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise intersection over union (Na, Nb) of two box arrays; 0 where both boxes are empty."""
     a = _as_boxes(a, "a")[:, None, :]
     b = _as_boxes(b, "b")[None, :, :]
-    inter = np.prod(np.clip(np.minimum(a[..., 2:], b[..., 2:]) - np.maximum(a[..., :2], b[..., :2]), 0, None), -1)
+    overlap = np.minimum(a[..., 2:], b[..., 2:]) - np.maximum(a[..., :2], b[..., :2])
+    inter = np.prod(np.clip(overlap, 0, None), -1)
     area_a = np.prod(np.clip(a[..., 2:] - a[..., :2], 0, None), -1)
     area_b = np.prod(np.clip(b[..., 2:] - b[..., :2], 0, None), -1)
     union = area_a + area_b - inter
@@ -144,7 +149,7 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
 
 @functools.lru_cache(maxsize=16)
 def _pixel_table(quant: Optional[Quantisation], pixel_range: Tuple[float, float]) -> np.ndarray:
-    """Lookup table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set."""
+    """Table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set."""
     real = pixel_range[0] + (pixel_range[1] - pixel_range[0]) * np.arange(256) / 255.0
     if quant is None:
         return real.astype(np.float32)
@@ -165,7 +170,7 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
     image -> input affine map.
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError("image must be an HxWx3 uint8 BGR array, got {} {}".format(image.dtype, image.shape))
+        raise ValueError(f"image must be an HxWx3 uint8 BGR array, got {image.dtype} {image.shape}")
     affine = crop_affine(np.asarray(box, dtype=np.float64).reshape(1, 4), (input_hw[1], input_hw[0]))[0]
     warped = cv2.warpAffine(image, affine, (int(input_hw[1]), int(input_hw[0])), flags=cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))

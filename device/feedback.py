@@ -1,4 +1,4 @@
-"""Semantic feedback on the sensor (paper Sec. III-D): freshness, matching to crops, rendering, fusion (eq. 5).
+"""Semantic feedback on the sensor (paper Sec. III-D): freshness, matching to crops, rendering, eq. 5 fusion.
 
 The backend sends each sensor the predicted skeletons reprojected into its view: joints (P, J, 2) and
 covariances (P, J, 3) in image px, confidences (P, J) with 0 = absent. They are matched to the current crops,
@@ -29,10 +29,10 @@ class FeedbackGains:
         for name in ("alpha", "beta"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError("feedback gain {} must be a finite number >= 0, got {!r}".format(name, value))
+                raise ValueError(f"feedback gain {name} must be a finite number >= 0, got {value!r}")
         if self.alpha + self.beta >= 1:
-            raise ValueError("feedback gains need alpha + beta < 1, got alpha={} + beta={} = {}; lower one of them"
-                             .format(self.alpha, self.beta, self.alpha + self.beta))
+            raise ValueError(f"feedback gains need alpha + beta < 1, got alpha={self.alpha} + "
+                             f"beta={self.beta} = {self.alpha + self.beta}; lower one of them")
 
     @property
     def scale(self) -> float:
@@ -85,8 +85,8 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
     """Image covariances (N, J, 3) mapped to heatmap px^2 by each crop's affine (N, 2, 3) (A C A^T), plus
     sigma_floor^2 I, with each principal sigma capped at `sigma_cap` (both in heatmap px)."""
     if not 0 < sigma_floor <= sigma_cap:
-        raise ValueError("feedback sigmas need 0 < sigma_floor <= sigma_cap, got {} and {}"
-                         .format(sigma_floor, sigma_cap))
+        raise ValueError(f"feedback sigmas need 0 < sigma_floor <= sigma_cap, "
+                         f"got {sigma_floor} and {sigma_cap}")
     mapped = transform_covariance(heatmap_from_image, cov)
     mapped[..., 0] += sigma_floor ** 2
     mapped[..., 2] += sigma_floor ** 2
@@ -138,8 +138,8 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
     joints, cov, conf = (np.asarray(x, dtype=np.float64) for x in (joints, cov, conf))
     p = conf.shape[0] if conf.ndim == 2 else -1
     if conf.shape != (p, num_joints) or joints.shape != (p, num_joints, 2) or cov.shape != (p, num_joints, 3):
-        raise ValueError("feedback needs joints (P, {0}, 2), cov (P, {0}, 3), conf (P, {0}), got {1}, {2}, {3}"
-                         .format(num_joints, joints.shape, cov.shape, conf.shape))
+        raise ValueError(f"feedback needs joints (P, {num_joints}, 2), cov (P, {num_joints}, 3), "
+                         f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
     return (np.where(present[..., None], joints, 0.0), np.where(present[..., None], cov, 0.0),
             np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
@@ -156,8 +156,9 @@ class Fused(NamedTuple):
 
 def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
                    joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, target_ns: int, capture_ns: int,
-                   gains: FeedbackGains, max_age_s: float = 1.0, min_iou: float = 0.4, sigma_floor: float = 1.5,
-                   sigma_cap: float = 10.0, aspect: float = 0.75, scale: float = 1.25) -> Fused:
+                   gains: FeedbackGains, max_age_s: float = 1.0, min_iou: float = 0.4,
+                   sigma_floor: float = 1.5, sigma_cap: float = 10.0, aspect: float = 0.75,
+                   scale: float = 1.25) -> Fused:
     """Fuse feedback persons (joints, cov, conf in image px, predicted for `target_ns`) into the heatmaps
     (N, J, h, w) of the crops (N, 4) of a frame captured at `capture_ns`.
 

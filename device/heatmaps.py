@@ -25,8 +25,8 @@ class Joints2D(NamedTuple):
 def _as_heatmaps(heatmaps: np.ndarray) -> np.ndarray:
     heatmaps = np.asarray(heatmaps)
     if heatmaps.ndim != 4 or min(heatmaps.shape[2:]) < 2:
-        raise ValueError("heatmaps must have shape (crops, joints, h, w) with h, w >= 2, got {}"
-                         .format(heatmaps.shape))
+        raise ValueError(f"heatmaps must have shape (crops, joints, h, w) with h, w >= 2, "
+                         f"got {heatmaps.shape}")
     return heatmaps
 
 
@@ -58,8 +58,9 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     peak, weighted by their value. We normalise by the sum of the weights (not by the pixel count K, which
     would make a px^2 quantity scale with the heatmap's magnitude), so a Gaussian heatmap gives back its
     covariance up to the threshold's truncation. A Gaussian of peak p cut at level t keeps the region
-    within Mahalanobis radius^2 c = 2 ln(p / t), whose weighted second moment is Sigma * (1 + r ln r / (1 - r))
-    with r = t / p; `truncation_correction` divides that factor out (about 16 % for p = 1, t = 0.05).
+    within Mahalanobis radius^2 c = 2 ln(p / t), whose weighted second moment is
+    Sigma * (1 + r ln r / (1 - r)) with r = t / p; `truncation_correction` divides that factor out
+    (about 16 % for p = 1, t = 0.05).
     A joint without contributing pixels gets a zero covariance.
     """
     heatmaps = _as_heatmaps(heatmaps)
@@ -88,7 +89,8 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
 
 
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
-                cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True) -> Joints2D:
+                cov_threshold: float = 0.05, cov_window: int = 15,
+                truncation_correction: bool = True) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 

@@ -1,7 +1,6 @@
-"""Crop geometry: crop boxes, affine maps (OpenCV pixel centres), IoU, suppression, matching, preprocessing."""
+"""Crop geometry: crop boxes, affine maps (OpenCV pixel centres), IoU, suppression, matching, preprocess."""
 import numpy as np
 import pytest
-
 from edgepose.device import crops as C
 
 
@@ -53,7 +52,8 @@ def test_transform_covariance_is_a_c_at():
     linear = affine[:, None, :, :2]
     expected = linear @ full @ linear.transpose(0, 1, 3, 2)
     out = C.transform_covariance(affine, cov)
-    np.testing.assert_allclose(out, np.stack([expected[..., 0, 0], expected[..., 0, 1], expected[..., 1, 1]], -1))
+    np.testing.assert_allclose(
+        out, np.stack([expected[..., 0, 0], expected[..., 0, 1], expected[..., 1, 1]], -1))
 
 
 def test_keypoint_boxes_use_confident_joints_only():
@@ -96,7 +96,7 @@ def test_match_boxes_is_globally_optimal_and_rejects_low_iou():
 
 
 def _gradient_image():
-    """640x480 BGR image whose channels encode x, y and a constant, so a warp can be checked pixel by pixel."""
+    """640x480 BGR image whose channels encode x, y and a constant, so a warp can be checked per pixel."""
     ys, xs = np.mgrid[0:480, 0:640]
     return np.stack([xs * 255 // 639, ys * 255 // 479, np.full_like(xs, 77)], axis=-1).astype(np.uint8)
 
@@ -139,7 +139,8 @@ def test_preprocess_quantises_from_scale_and_zero_point(quant, first, last):
     if quant is not None:
         real = quant.scale * (values - quant.zero_point)
         inside = (values > np.iinfo(quant.dtype).min) & (values < np.iinfo(quant.dtype).max)
-        np.testing.assert_allclose(real[inside], (np.arange(256) / 255.0)[inside], atol=quant.scale / 2 + 1e-9)
+        expected = (np.arange(256) / 255.0)[inside]
+        np.testing.assert_allclose(real[inside], expected, atol=quant.scale / 2 + 1e-9)
 
 
 def test_preprocess_swaps_bgr_to_rgb_and_validates_the_image():

@@ -1,10 +1,9 @@
 """Heatmap post-processing: peaks, quarter-pixel shift, eq. 2 covariances, mapping to image px."""
 import numpy as np
 import pytest
-from helpers_device import as_xx_xy_yy, gaussian_map, rotated_cov
-
 from edgepose.device import crops as C
 from edgepose.device import heatmaps as H
+from helpers_device import as_xx_xy_yy, gaussian_map, rotated_cov
 
 HW = (64, 48)
 # (sigma_major, sigma_minor, angle) in heatmap px: rotated, anisotropic, from a net's typical 2 px upward.
@@ -80,7 +79,8 @@ def test_postprocess_round_trip_image_to_heatmap_to_image_is_exact():
     joints = C.apply_affine(image_from_heatmap, grid)
     np.testing.assert_allclose(C.apply_affine(heatmap_from_image, joints), grid, atol=1e-9)
     cov_hm = rotated_cov(2.5, 1.5, 0.4)
-    heatmaps = np.stack([[gaussian_map(HW, g, cov_hm, 0.9) for g in person] for person in grid]).astype(np.float32)
+    heatmaps = np.stack([[gaussian_map(HW, g, cov_hm, 0.9) for g in person] for person in grid])
+    heatmaps = heatmaps.astype(np.float32)
     out = H.postprocess(heatmaps, image_from_heatmap)
     np.testing.assert_allclose(out.joints, joints, atol=1e-9)
     np.testing.assert_allclose(out.conf, 0.9, rtol=1e-6)

@@ -1,0 +1,138 @@
+"""Semantic feedback: gains, eq. 5 fusion, freshness, matching, rendering, its effect on detected joints."""
+import numpy as np
+import pytest
+from edgepose.device import crops as C
+from edgepose.device import feedback as F
+from edgepose.device import heatmaps as H
+from helpers_device import as_xx_xy_yy, gaussian_map, rotated_cov
+
+HW = (64, 48)
+J = 17
+
+
+def test_gains_validation_names_the_problem():
+    assert F.FeedbackGains(0.15, 0.75).scale == pytest.approx(10.0)
+    for alpha, beta, message in [(-0.1, 0.5, "alpha"), (0.1, -0.5, "beta"), (float("nan"), 0.5, "alpha"),
+                                 ("0.1", 0.5, "alpha"), (0.5, 0.5, "alpha \\+ beta < 1"),
+                                 (0.3, 0.9, "alpha \\+ beta < 1")]:
+        with pytest.raises(ValueError, match=message):
+            F.FeedbackGains(alpha, beta)
+
+
+def test_fuse_matches_eq_5():
+    rng = np.random.RandomState(0)
+    det = rng.uniform(0, 1, (2, J) + HW).astype(np.float32)
+    fb = rng.uniform(0, 1, det.shape).astype(np.float32)
+    for alpha, beta in [(0.056, 0.876), (0.15, 0.75), (0.0, 0.0), (0.3, 0.0)]:
+        s = 1.0 / (1.0 - alpha - beta)
+        literal = s * ((1 - alpha - beta) * det.astype(np.float64) + alpha * fb + beta * fb * det)
+        fused = F.fuse(det, fb, F.FeedbackGains(alpha, beta))
+        np.testing.assert_allclose(fused, literal, rtol=2e-5, atol=1e-6)
+    assert np.all(F.fuse(det, fb, F.FeedbackGains()) >= det)
+    np.testing.assert_array_equal(F.fuse(det, np.zeros_like(fb), F.FeedbackGains()), det)
+
+
+def test_freshness_rejects_old_and_future_feedback():
+    now = 10 ** 18
+    assert F.is_fresh(now - 500_000_000, now, max_age_s=1.0)
+    assert F.is_fresh(now, now, max_age_s=1.0)
+    assert not F.is_fresh(now - 1_000_000_001, now, max_age_s=1.0)
+    assert not F.is_fresh(now + 1, now, max_age_s=1.0)
+    assert F.feedback_age_ns(now - 7, now) == 7
+
+
+def test_render_is_the_full_covariance_gaussian():
+    rng = np.random.RandomState(1)
+    centres = rng.uniform(5, 40, (2, 3, 2))
+    covs = np.array([[rotated_cov(3, 1, 0.3), rotated_cov(2, 2, 0), rotated_cov(4, 1.5, -1)]] * 2)
+    amplitude = np.array([[1.0, 0.5, 0.0], [0.3, 1.0, 1.0]])
+    out = F.render(centres, as_xx_xy_yy(covs), amplitude, HW)
+    assert out.dtype == np.float32 and out.shape == (2, 3) + HW
+    for n in range(2):
+        for j in range(3):
+            expected = gaussian_map(HW, centres[n, j], covs[n, j], amplitude[n, j])
+            np.testing.assert_allclose(out[n, j], expected, atol=1e-6)
+    assert np.all(out[0, 2] == 0.0)
+
+
+def test_heatmap_covariance_maps_floors_and_caps_on_principal_axes():
+    crop = np.array([[100.0, 50.0, 292.0, 306.0]])
+    affine = C.crop_affine(crop, (48, 64))  # 4 image px per heatmap px
+    image_cov = as_xx_xy_yy(rotated_cov(4 * 30.0, 4 * 0.1, 0.6))[None, None]
+    out = F.heatmap_covariance(image_cov, affine, sigma_floor=1.5, sigma_cap=10.0)[0, 0]
+    full = np.array([[out[0], out[1]], [out[1], out[2]]])
+    values, vectors = np.linalg.eigh(full)
+    np.testing.assert_allclose(values, [0.1 ** 2 + 1.5 ** 2, 10.0 ** 2], rtol=1e-9)
+    np.testing.assert_allclose(abs(vectors[:, 1] @ [np.cos(0.6), np.sin(0.6)]), 1.0, rtol=1e-9)
+    with pytest.raises(ValueError, match="sigma_floor"):
+        F.heatmap_covariance(image_cov, affine, sigma_floor=0.0)
+
+
+def _scene():
+    """One person's crop, its affine maps, and a feedback skeleton in image px."""
+    crop = C.crop_boxes(np.array([[200.0, 60.0, 330.0, 420.0]]))
+    heatmap_from_image = C.crop_affine(crop, (HW[1], HW[0]))
+    image_from_heatmap = C.invert_affine(heatmap_from_image)
+    grid = np.random.RandomState(2).randint(6, 40, (1, J, 2)).astype(np.float64)
+    joints = C.apply_affine(image_from_heatmap, grid)
+    cov = np.tile(as_xx_xy_yy(rotated_cov(8.0, 5.0, 0.2)), (1, J, 1))
+    return crop, heatmap_from_image, image_from_heatmap, grid, joints, cov
+
+
+def test_feedback_with_the_correct_peak_moves_a_wrong_detected_peak_onto_it():
+    crop, heatmap_from_image, image_from_heatmap, grid, fb_joints, fb_cov = _scene()
+    # Detection: a wrong, stronger peak 8 px to the right of each joint and a weaker one at the truth.
+    wrong = grid + [8.0, 0.0]
+    det = np.stack([[0.8 * gaussian_map(HW, w, np.eye(2) * 4) + 0.5 * gaussian_map(HW, g, np.eye(2) * 4)
+                     for w, g in zip(wrong[0], grid[0])]]).astype(np.float32)
+    before = H.postprocess(det, image_from_heatmap)
+    assert np.all(np.abs(C.apply_affine(heatmap_from_image, before.joints) - wrong) <= 0.25 + 1e-9)
+    fused = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+                             target_ns=1_000, capture_ns=50_001_000, gains=F.FeedbackGains())
+    assert fused.person.tolist() == [0] and fused.age_ns == 50_000_000
+    after = H.postprocess(fused.heatmaps, image_from_heatmap)
+    # On the feedback's pixel, up to the quarter-pixel shift toward the (wrong) higher neighbour.
+    moved = C.apply_affine(heatmap_from_image, after.joints)
+    assert np.all(np.abs(moved - grid) <= 0.25 + 1e-9)
+    assert np.all(after.conf >= before.conf) and np.all(after.conf <= 1.0)
+
+
+@pytest.mark.parametrize("target_ns, capture_ns", [(0, 1_000_000_001), (2_000, 1_000)])
+def test_stale_feedback_changes_nothing(target_ns, capture_ns):
+    crop, heatmap_from_image, image_from_heatmap, grid, fb_joints, fb_cov = _scene()
+    det = np.stack([[gaussian_map(HW, g + [5.0, 0.0], np.eye(2) * 4, 0.7) for g in grid[0]]])
+    det = det.astype(np.float32)
+    fused = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+                             target_ns=target_ns, capture_ns=capture_ns, gains=F.FeedbackGains(),
+                             max_age_s=1.0)
+    assert fused.age_ns is None and fused.person.tolist() == [-1]
+    np.testing.assert_array_equal(fused.heatmaps, det)
+
+
+def test_matching_rejects_low_iou_and_pairs_each_crop_with_its_person():
+    crop, heatmap_from_image, _, _, fb_joints, fb_cov = _scene()
+    crops = np.concatenate([crop, crop + [400.0, 0.0, 400.0, 0.0]])
+    # Person 0 is far from both crops; person 1 sits in crop 0, person 2 overlaps crop 1 by IoU 0.32.
+    joints = np.concatenate([fb_joints + [0.0, 900.0], fb_joints, fb_joints + [520.0, 0.0]])
+    conf = np.full((3, J), 0.9)
+    ic, ip = F.match_feedback(crops, joints, conf, min_iou=0.4)
+    assert sorted(zip(ic.tolist(), ip.tolist())) == [(0, 1)]
+    ic, ip = F.match_feedback(crops, joints, conf, min_iou=0.2)
+    assert sorted(zip(ic.tolist(), ip.tolist())) == [(0, 1), (1, 2)]
+    # Joints that are absent (conf 0) do not count toward a person's box.
+    conf[1, :-2] = 0.0
+    assert F.match_feedback(crops, joints, conf, min_iou=0.4)[0].size == 0
+
+
+def test_malformed_feedback_is_contained_or_rejected():
+    crop, heatmap_from_image, _, grid, fb_joints, fb_cov = _scene()
+    det = np.full((1, J) + HW, 0.01, dtype=np.float32)
+    fb_joints = fb_joints.copy()
+    fb_joints[0, 3] = np.nan
+    fused = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9), 0, 1,
+                             F.FeedbackGains())
+    assert np.isfinite(fused.heatmaps).all() and fused.person.tolist() == [0]
+    np.testing.assert_array_equal(fused.heatmaps[0, 3], det[0, 3])
+    with pytest.raises(ValueError, match="feedback needs joints"):
+        F.apply_feedback(det, crop, heatmap_from_image, fb_joints[:, :5], fb_cov, np.full((1, J), 0.9), 0, 1,
+                         F.FeedbackGains())
