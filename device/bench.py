@@ -56,8 +56,7 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
 
     def feedback_all() -> None:
         apply_feedback(heatmaps, boxes, heatmap_from_image, np.repeat(fb_joints, num_crops, axis=0),
-                       np.repeat(fb_cov, num_crops, axis=0), np.repeat(fb_conf, num_crops, axis=0),
-                       target_ns=0, capture_ns=1, gains=gains)
+                       np.repeat(fb_cov, num_crops, axis=0), np.repeat(fb_conf, num_crops, axis=0), gains)
 
     figures = {
         "preprocess_ms": _median_ms(preprocess_all, runs) / num_crops,

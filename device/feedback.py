@@ -145,6 +145,32 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
             np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
 
 
+def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
+                   joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, gains: FeedbackGains,
+                   min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
+                   aspect: float = 0.75, scale: float = 1.25) -> Tuple[np.ndarray, np.ndarray]:
+    """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of the crops
+    (N, 4) they match; the caller has checked freshness (`fuse_feedback` does both).
+
+    Returns the heatmaps (as given when nothing is fused, else a new float32 array) and per crop the index
+    of the feedback person used (-1: none). Each matched person's joints are rendered with amplitude =
+    their feedback confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
+    """
+    used = np.full(len(heatmaps), -1, dtype=np.int64)
+    joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
+    ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
+    if len(ic) == 0:
+        return heatmaps, used
+    affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
+    centres = apply_affine(affine, joints[ip])
+    hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
+    rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
+    out = np.array(heatmaps, dtype=np.float32)
+    out[ic] = fuse(out[ic], rendered, gains)
+    used[ic] = ip
+    return out, used
+
+
 class Fused(NamedTuple):
     """Heatmaps after feedback (N, J, h, w), the feedback person used per crop (N,) (-1: none) and the
     feedback's age in ns when any crop used it (for `Frame2D.feedback_age_ns`), else None."""
@@ -154,30 +180,12 @@ class Fused(NamedTuple):
     age_ns: Optional[int]
 
 
-def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
-                   joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, target_ns: int, capture_ns: int,
-                   gains: FeedbackGains, max_age_s: float = 1.0, min_iou: float = 0.4,
-                   sigma_floor: float = 1.5, sigma_cap: float = 10.0, aspect: float = 0.75,
-                   scale: float = 1.25) -> Fused:
-    """Fuse feedback persons (joints, cov, conf in image px, predicted for `target_ns`) into the heatmaps
-    (N, J, h, w) of the crops (N, 4) of a frame captured at `capture_ns`.
-
-    Stale feedback (see `is_fresh`) changes nothing. Each matched person's joints are rendered with
-    amplitude = their feedback confidence in [0, 1]. The heatmaps are returned as given when nothing is
-    fused, else as a new float32 array. Raises ValueError for feedback arrays of the wrong shape.
-    """
-    used = np.full(len(heatmaps), -1, dtype=np.int64)
+def fuse_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
+                  joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, target_ns: int, capture_ns: int,
+                  gains: FeedbackGains, max_age_s: float = 1.0, **options: float) -> Fused:
+    """`apply_feedback` for feedback predicted for `target_ns` on a frame captured at `capture_ns`: stale
+    feedback (see `is_fresh`) changes nothing. `options` are apply_feedback's keyword arguments."""
     if not is_fresh(target_ns, capture_ns, max_age_s=max_age_s):
-        return Fused(heatmaps, used, None)
-    joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
-    ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
-    if len(ic) == 0:
-        return Fused(heatmaps, used, None)
-    affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
-    centres = apply_affine(affine, joints[ip])
-    hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
-    out = np.array(heatmaps, dtype=np.float32)
-    out[ic] = fuse(out[ic], rendered, gains)
-    used[ic] = ip
-    return Fused(out, used, feedback_age_ns(target_ns, capture_ns))
+        return Fused(heatmaps, np.full(len(heatmaps), -1, dtype=np.int64), None)
+    out, used = apply_feedback(heatmaps, crops, heatmap_from_image, joints, cov, conf, gains, **options)
+    return Fused(out, used, feedback_age_ns(target_ns, capture_ns) if np.any(used >= 0) else None)

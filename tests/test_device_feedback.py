@@ -87,8 +87,8 @@ def test_feedback_with_the_correct_peak_moves_a_wrong_detected_peak_onto_it():
                      for w, g in zip(wrong[0], grid[0])]]).astype(np.float32)
     before = H.postprocess(det, image_from_heatmap)
     assert np.all(np.abs(C.apply_affine(heatmap_from_image, before.joints) - wrong) <= 0.25 + 1e-9)
-    fused = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
-                             target_ns=1_000, capture_ns=50_001_000, gains=F.FeedbackGains())
+    fused = F.fuse_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+                            target_ns=1_000, capture_ns=50_001_000, gains=F.FeedbackGains())
     assert fused.person.tolist() == [0] and fused.age_ns == 50_000_000
     after = H.postprocess(fused.heatmaps, image_from_heatmap)
     # On the feedback's pixel, up to the quarter-pixel shift toward the (wrong) higher neighbour.
@@ -102,9 +102,8 @@ def test_stale_feedback_changes_nothing(target_ns, capture_ns):
     crop, heatmap_from_image, image_from_heatmap, grid, fb_joints, fb_cov = _scene()
     det = np.stack([[gaussian_map(HW, g + [5.0, 0.0], np.eye(2) * 4, 0.7) for g in grid[0]]])
     det = det.astype(np.float32)
-    fused = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
-                             target_ns=target_ns, capture_ns=capture_ns, gains=F.FeedbackGains(),
-                             max_age_s=1.0)
+    fused = F.fuse_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+                            target_ns=target_ns, capture_ns=capture_ns, gains=F.FeedbackGains(), max_age_s=1.0)
     assert fused.age_ns is None and fused.person.tolist() == [-1]
     np.testing.assert_array_equal(fused.heatmaps, det)
 
@@ -129,10 +128,10 @@ def test_malformed_feedback_is_contained_or_rejected():
     det = np.full((1, J) + HW, 0.01, dtype=np.float32)
     fb_joints = fb_joints.copy()
     fb_joints[0, 3] = np.nan
-    fused = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9), 0, 1,
-                             F.FeedbackGains())
-    assert np.isfinite(fused.heatmaps).all() and fused.person.tolist() == [0]
-    np.testing.assert_array_equal(fused.heatmaps[0, 3], det[0, 3])
+    fused, used = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+                                   F.FeedbackGains())
+    assert np.isfinite(fused).all() and used.tolist() == [0]
+    np.testing.assert_array_equal(fused[0, 3], det[0, 3])
     with pytest.raises(ValueError, match="feedback needs joints"):
-        F.apply_feedback(det, crop, heatmap_from_image, fb_joints[:, :5], fb_cov, np.full((1, J), 0.9), 0, 1,
+        F.apply_feedback(det, crop, heatmap_from_image, fb_joints[:, :5], fb_cov, np.full((1, J), 0.9),
                          F.FeedbackGains())
