@@ -105,14 +105,16 @@ def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise intersection over union (Na, Nb) of two box arrays; 0 where both boxes are empty."""
-    a = _as_boxes(a, "a")[:, None, :]
-    b = _as_boxes(b, "b")[None, :, :]
-    overlap = np.minimum(a[..., 2:], b[..., 2:]) - np.maximum(a[..., :2], b[..., :2])
-    inter = np.prod(np.clip(overlap, 0, None), -1)
-    area_a = np.prod(np.clip(a[..., 2:] - a[..., :2], 0, None), -1)
-    area_b = np.prod(np.clip(b[..., 2:] - b[..., :2], 0, None), -1)
-    union = area_a + area_b - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    a = _as_boxes(a, "a")
+    b = _as_boxes(b, "b")
+    low = np.maximum(a[:, None, :2], b[None, :, :2])
+    high = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    side = np.maximum(high - low, 0.0)
+    inter = side[..., 0] * side[..., 1]
+    size_a = np.maximum(a[:, 2:] - a[:, :2], 0.0)
+    size_b = np.maximum(b[:, 2:] - b[:, :2], 0.0)
+    union = (size_a[:, 0] * size_a[:, 1])[:, None] + size_b[:, 0] * size_b[:, 1] - inter
+    return inter / np.maximum(union, 1e-300)
 
 
 def suppress(boxes: np.ndarray, scores: np.ndarray, max_iou: float = 0.6,

@@ -41,7 +41,8 @@ class FeedbackGains:
 
 
 def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np.ndarray:
-    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + s H_fb (a + b H_det).
+    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + s H_fb (a + b H_det)
+    into one new array.
 
     The result is not renormalised: where feedback agrees with the detection it exceeds 1 (up to s), which
     keeps the peak where both agree and the covariance's shape (its threshold correction scales with the
@@ -49,7 +50,8 @@ def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np
     feedback is never less confident than without, and a channel without feedback (H_fb = 0) is unchanged.
     """
     s = gains.scale
-    out = detected * (s * gains.beta) + s * gains.alpha
+    out = np.multiply(detected, s * gains.beta)
+    out += s * gains.alpha
     out *= feedback
     out += detected
     return out
@@ -110,23 +112,28 @@ def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tupl
     """Gaussians amplitude * exp(-d^T C^-1 d / 2) (N, J, h, w) float32 at centres (N, J, 2) in heatmap px with
     covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros.
 
-    The exponent is built from a column term, a row term and their cross product, clamped at -60 (cv2.exp
-    is fast only above about -87, and exp(-60) is far below float32 resolution of any peak), then one
-    `cv2.exp` (several times faster than numpy's exp here).
+    The exponent a dx^2 + b dx dy + c dy^2 is a rank-3 product [1, dy, dy^2] [a dx^2, b dx, c]^T, so one
+    matrix product builds it; it is clamped at -60 (cv2.exp is fast only above about -87, and exp(-60) is
+    far below float32 resolution of any peak), then one `cv2.exp` (several times faster than numpy's).
     """
     h, w = hw
+    m = centres.shape[:-1]
     xx, xy, yy = cov[..., 0], cov[..., 1], cov[..., 2]
-    det = xx * yy - xy * xy
+    scale = -0.5 / (xx * yy - xy * xy)
     dx = (np.arange(w) - centres[..., :1]).astype(np.float32)
     dy = (np.arange(h) - centres[..., 1:]).astype(np.float32)
-    column = dx * dx * (-0.5 * yy / det)[..., None].astype(np.float32)
-    row = dy * dy * (-0.5 * xx / det)[..., None].astype(np.float32)
-    out = (dy * (xy / det)[..., None].astype(np.float32))[..., :, None] * dx[..., None, :]
-    out += column[..., None, :]
-    out += row[..., :, None]
-    np.maximum(out, -60.0, out=out)
+    rows = np.empty(m + (h, 3), dtype=np.float32)
+    rows[..., 0] = 1.0
+    rows[..., 1] = dy
+    np.multiply(dy, dy, out=rows[..., 2])
+    columns = np.empty(m + (3, w), dtype=np.float32)
+    np.multiply(dx * dx, (scale * yy)[..., None], out=columns[..., 0, :])
+    np.multiply(dx, (-2.0 * scale * xy)[..., None], out=columns[..., 1, :])
+    columns[..., 2, :] = (scale * xx)[..., None]
+    out = np.matmul(rows, columns)
     flat = out.reshape(-1, w)
-    cv2.exp(flat, flat)
+    cv2.max(flat, -60.0, dst=flat)
+    cv2.exp(flat, dst=flat)
     out *= np.asarray(amplitude, dtype=np.float32)[..., None, None]
     return out
 
@@ -165,9 +172,11 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     centres = apply_affine(affine, joints[ip])
     hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
     rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
+    used[ic] = ip
+    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is sorted)
+        return fuse(heatmaps, rendered, gains).astype(np.float32, copy=False), used
     out = np.array(heatmaps, dtype=np.float32)
     out[ic] = fuse(out[ic], rendered, gains)
-    used[ic] = ip
     return out, used
 
 
