@@ -32,11 +32,10 @@ def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
 def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> np.ndarray:
     """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it."""
     boxes = _as_boxes(boxes, "boxes")
+    size = boxes[:, 2:] - boxes[:, :2]
+    size = np.maximum(size, size[:, ::-1] * np.array([aspect, 1.0 / aspect]))
+    half = (0.5 * scale) * size
     centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
-    w = boxes[:, 2] - boxes[:, 0]
-    h = boxes[:, 3] - boxes[:, 1]
-    w, h = np.maximum(w, h * aspect), np.maximum(h, w / aspect)
-    half = 0.5 * scale * np.stack([w, h], axis=1)
     return np.concatenate([centre - half, centre + half], axis=1)
 
 

@@ -90,14 +90,16 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
         raise ValueError(f"feedback sigmas need 0 < sigma_floor <= sigma_cap, "
                          f"got {sigma_floor} and {sigma_cap}")
     mapped = transform_covariance(heatmap_from_image, cov)
-    mapped[..., 0] += sigma_floor ** 2
-    mapped[..., 2] += sigma_floor ** 2
-    # Capping the principal variances keeps the eigenvectors, so the result is alpha I + beta C for the
-    # alpha, beta that send C's eigenvalues to the capped ones (closed form for 2x2, no decomposition).
-    # Clipping from below too keeps a malformed (not positive semi-definite) input renderable.
+    low, high = sigma_floor ** 2, sigma_cap ** 2
+    mapped[..., 0] += low
+    mapped[..., 2] += low
+    # Principal variances mean +- radius (closed form for 2x2). Capping them keeps the eigenvectors, so the
+    # result is alpha I + beta C for the alpha, beta that send C's eigenvalues to the capped ones. Clipping
+    # from below too keeps a malformed (not positive semi-definite) input renderable.
     mean = 0.5 * (mapped[..., 0] + mapped[..., 2])
     radius = np.hypot(0.5 * (mapped[..., 0] - mapped[..., 2]), mapped[..., 1])
-    low, high = sigma_floor ** 2, sigma_cap ** 2
+    if np.all(mean + radius <= high) and np.all(mean - radius >= low):
+        return mapped
     big = np.minimum(np.maximum(mean + radius, low), high)
     small = np.minimum(np.maximum(mean - radius, low), high)
     beta = (big - small) / np.maximum(2 * radius, 1e-12)
@@ -147,6 +149,8 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
     if conf.shape != (p, num_joints) or joints.shape != (p, num_joints, 2) or cov.shape != (p, num_joints, 3):
         raise ValueError(f"feedback needs joints (P, {num_joints}, 2), cov (P, {num_joints}, 3), "
                          f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
+    if np.isfinite(joints).all() and np.isfinite(cov).all() and np.isfinite(conf).all():
+        return joints, cov, np.minimum(np.maximum(conf, 0.0), 1.0)
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
     return (np.where(present[..., None], joints, 0.0), np.where(present[..., None], cov, 0.0),
             np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
