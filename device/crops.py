@@ -25,22 +25,22 @@ class Quantisation(NamedTuple):
 def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
     boxes = np.asarray(boxes, dtype=np.float64)
     if boxes.ndim != 2 or boxes.shape[1] != 4:
-        raise ValueError("{} must have shape (N, 4) as x0, y0, x1, y1, got {}".format(name, boxes.shape))
+        raise ValueError(f"{name} must have shape (N, 4) as x0, y0, x1, y1, got {boxes.shape}")
     return boxes
 
 
 def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> np.ndarray:
-    """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it by `scale`."""
+    """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it."""
     boxes = _as_boxes(boxes, "boxes")
+    size = boxes[:, 2:] - boxes[:, :2]
+    size = np.maximum(size, size[:, ::-1] * np.array([aspect, 1.0 / aspect]))
+    half = (0.5 * scale) * size
     centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
-    w = boxes[:, 2] - boxes[:, 0]
-    h = boxes[:, 3] - boxes[:, 1]
-    w, h = np.maximum(w, h * aspect), np.maximum(h, w / aspect)
-    half = 0.5 * scale * np.stack([w, h], axis=1)
     return np.concatenate([centre - half, centre + half], axis=1)
 
 
-def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3) -> Tuple[np.ndarray, np.ndarray]:
+def keypoint_boxes(joints: np.ndarray, conf: np.ndarray,
+                   threshold: float = 0.3) -> Tuple[np.ndarray, np.ndarray]:
     """Tight box (N, 4) of each person's joints with conf > `threshold`, and how many joints that is (N,).
 
     A person without confident joints gets a box of NaN.
@@ -56,12 +56,13 @@ def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3)
 
 
 def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
-    """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) px covering each crop."""
+    """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) spanning each crop."""
     crops = _as_boxes(crops, "crops")
     extent = crops[:, 2:] - crops[:, :2]
-    if not np.all(np.isfinite(extent) & (extent > 0)):
-        raise ValueError("crops need a finite positive width and height, got {}; build them with crop_boxes()"
-                         .format(crops[~np.all(np.isfinite(extent) & (extent > 0), axis=1)].tolist()))
+    bad = ~np.all(np.isfinite(extent) & (extent > 0), axis=1)
+    if bad.any():
+        raise ValueError(f"crops need a finite positive width and height, got {crops[bad].tolist()}; "
+                         "build them with crop_boxes()")
     gain = np.asarray(out_wh, dtype=np.float64) / extent
     affine = np.zeros((len(crops), 2, 3))
     affine[:, 0, 0] = gain[:, 0]
@@ -80,31 +81,39 @@ def invert_affine(affine: np.ndarray) -> np.ndarray:
 def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Map points (N, ..., 2) through the affine (N, 2, 3) of their crop."""
     affine = np.asarray(affine, dtype=np.float64)
-    shape = (affine.shape[0],) + (1,) * (points.ndim - 2) + (2,)
-    linear = affine[:, :, :2].reshape(shape[:-1] + (2, 2))
-    return np.einsum("...ij,...j->...i", linear, points) + affine[:, :, 2].reshape(shape)
+    shape = (affine.shape[0],) + (1,) * (np.ndim(points) - 2) + (3,)
+    ax, ay = affine[:, 0].reshape(shape), affine[:, 1].reshape(shape)
+    out = np.empty(np.shape(points))
+    out[..., 0] = ax[..., 0] * points[..., 0] + ax[..., 1] * points[..., 1] + ax[..., 2]
+    out[..., 1] = ay[..., 0] * points[..., 0] + ay[..., 1] * points[..., 1] + ay[..., 2]
+    return out
 
 
 def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
-    C -> A C A^T."""
-    affine = np.asarray(affine, dtype=np.float64)
+    C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy)."""
+    a = np.asarray(affine, dtype=np.float64)[:, :, :2]
+    outer = a[:, [0, 0, 1], None, :, None] * a[:, [0, 1, 1], None, None, :]  # [n, ij, 0, k, l] = A_ik A_jl
+    outer = outer.reshape(len(a), 3, 4)
+    outer[:, :, 1] += outer[:, :, 2]
+    shape = (len(a),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
     cov = np.asarray(cov, dtype=np.float64)
-    linear = affine[:, :, :2].reshape((affine.shape[0],) + (1,) * (cov.ndim - 2) + (2, 2))
-    full = np.stack([cov[..., 0], cov[..., 1], cov[..., 1], cov[..., 2]], axis=-1).reshape(cov.shape[:-1] + (2, 2))
-    mapped = np.einsum("...ik,...kl,...jl->...ij", linear, full, linear)
-    return np.stack([mapped[..., 0, 0], mapped[..., 0, 1], mapped[..., 1, 1]], axis=-1)
+    mapped = np.matmul(outer[:, None, :, [0, 1, 3]].reshape(shape), cov[..., None])
+    return mapped[..., 0]
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise intersection over union (Na, Nb) of two box arrays; 0 where both boxes are empty."""
-    a = _as_boxes(a, "a")[:, None, :]
-    b = _as_boxes(b, "b")[None, :, :]
-    inter = np.prod(np.clip(np.minimum(a[..., 2:], b[..., 2:]) - np.maximum(a[..., :2], b[..., :2]), 0, None), -1)
-    area_a = np.prod(np.clip(a[..., 2:] - a[..., :2], 0, None), -1)
-    area_b = np.prod(np.clip(b[..., 2:] - b[..., :2], 0, None), -1)
-    union = area_a + area_b - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    a = _as_boxes(a, "a")
+    b = _as_boxes(b, "b")
+    low = np.maximum(a[:, None, :2], b[None, :, :2])
+    high = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    side = np.maximum(high - low, 0.0)
+    inter = side[..., 0] * side[..., 1]
+    size_a = np.maximum(a[:, 2:] - a[:, :2], 0.0)
+    size_b = np.maximum(b[:, 2:] - b[:, :2], 0.0)
+    union = (size_a[:, 0] * size_a[:, 1])[:, None] + size_b[:, 0] * size_b[:, 1] - inter
+    return inter / np.maximum(union, 1e-300)
 
 
 def suppress(boxes: np.ndarray, scores: np.ndarray, max_iou: float = 0.6,
@@ -141,7 +150,7 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
 
 @functools.lru_cache(maxsize=16)
 def _pixel_table(quant: Optional[Quantisation], pixel_range: Tuple[float, float]) -> np.ndarray:
-    """Lookup table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set."""
+    """Table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set."""
     real = pixel_range[0] + (pixel_range[1] - pixel_range[0]) * np.arange(256) / 255.0
     if quant is None:
         return real.astype(np.float32)
@@ -162,7 +171,7 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
     image -> input affine map.
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError("image must be an HxWx3 uint8 BGR array, got {} {}".format(image.dtype, image.shape))
+        raise ValueError(f"image must be an HxWx3 uint8 BGR array, got {image.dtype} {image.shape}")
     affine = crop_affine(np.asarray(box, dtype=np.float64).reshape(1, 4), (input_hw[1], input_hw[0]))[0]
     warped = cv2.warpAffine(image, affine, (int(input_hw[1]), int(input_hw[0])), flags=cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))

@@ -1,4 +1,4 @@
-"""Semantic feedback on the sensor (paper Sec. III-D): freshness, matching to crops, rendering, fusion (eq. 5).
+"""Semantic feedback on the sensor (paper Sec. III-D): freshness, matching to crops, rendering, eq. 5 fusion.
 
 The backend sends each sensor the predicted skeletons reprojected into its view: joints (P, J, 2) and
 covariances (P, J, 3) in image px, confidences (P, J) with 0 = absent. They are matched to the current crops,
@@ -6,8 +6,9 @@ rendered as Gaussians into each matched crop's heatmap space and fused with the 
 """
 import math
 from dataclasses import dataclass
-from typing import Tuple
+from typing import NamedTuple, Optional, Tuple
 
+import cv2
 import numpy as np
 
 from .crops import apply_affine, crop_boxes, keypoint_boxes, match_boxes, transform_covariance
@@ -28,10 +29,10 @@ class FeedbackGains:
         for name in ("alpha", "beta"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError("feedback gain {} must be a finite number >= 0, got {!r}".format(name, value))
+                raise ValueError(f"feedback gain {name} must be a finite number >= 0, got {value!r}")
         if self.alpha + self.beta >= 1:
-            raise ValueError("feedback gains need alpha + beta < 1, got alpha={} + beta={} = {}; lower one of them"
-                             .format(self.alpha, self.beta, self.alpha + self.beta))
+            raise ValueError(f"feedback gains need alpha + beta < 1, got alpha={self.alpha} + "
+                             f"beta={self.beta} = {self.alpha + self.beta}; lower one of them")
 
     @property
     def scale(self) -> float:
@@ -40,7 +41,8 @@ class FeedbackGains:
 
 
 def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np.ndarray:
-    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + s H_fb (a + b H_det).
+    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + s H_fb (a + b H_det)
+    into one new array.
 
     The result is not renormalised: where feedback agrees with the detection it exceeds 1 (up to s), which
     keeps the peak where both agree and the covariance's shape (its threshold correction scales with the
@@ -48,7 +50,8 @@ def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np
     feedback is never less confident than without, and a channel without feedback (H_fb = 0) is unchanged.
     """
     s = gains.scale
-    out = detected * (s * gains.beta) + s * gains.alpha
+    out = np.multiply(detected, s * gains.beta)
+    out += s * gains.alpha
     out *= feedback
     out += detected
     return out
@@ -84,36 +87,56 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
     """Image covariances (N, J, 3) mapped to heatmap px^2 by each crop's affine (N, 2, 3) (A C A^T), plus
     sigma_floor^2 I, with each principal sigma capped at `sigma_cap` (both in heatmap px)."""
     if not 0 < sigma_floor <= sigma_cap:
-        raise ValueError("feedback sigmas need 0 < sigma_floor <= sigma_cap, got {} and {}"
-                         .format(sigma_floor, sigma_cap))
+        raise ValueError(f"feedback sigmas need 0 < sigma_floor <= sigma_cap, "
+                         f"got {sigma_floor} and {sigma_cap}")
     mapped = transform_covariance(heatmap_from_image, cov)
-    hxx, hxy, hyy = np.moveaxis(mapped, -1, 0)
-    # Eigen-decomposition of the symmetric 2x2 in closed form, so the cap is applied on principal axes;
-    # clipping from below too keeps a malformed (not positive semi-definite) input renderable.
-    mean = 0.5 * (hxx + hyy) + sigma_floor ** 2
-    radius = np.hypot(0.5 * (hxx - hyy), hxy)
-    angle = 0.5 * np.arctan2(2 * hxy, hxx - hyy)
-    big, small = (np.clip(mean + sign * radius, sigma_floor ** 2, sigma_cap ** 2) for sign in (1, -1))
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([big * c * c + small * s * s, (big - small) * s * c, big * s * s + small * c * c], axis=-1)
+    low, high = sigma_floor ** 2, sigma_cap ** 2
+    mapped[..., 0] += low
+    mapped[..., 2] += low
+    # Principal variances mean +- radius (closed form for 2x2). Capping them keeps the eigenvectors, so the
+    # result is alpha I + beta C for the alpha, beta that send C's eigenvalues to the capped ones. Clipping
+    # from below too keeps a malformed (not positive semi-definite) input renderable.
+    mean = 0.5 * (mapped[..., 0] + mapped[..., 2])
+    radius = np.hypot(0.5 * (mapped[..., 0] - mapped[..., 2]), mapped[..., 1])
+    if np.all(mean + radius <= high) and np.all(mean - radius >= low):
+        return mapped
+    big = np.minimum(np.maximum(mean + radius, low), high)
+    small = np.minimum(np.maximum(mean - radius, low), high)
+    beta = (big - small) / np.maximum(2 * radius, 1e-12)
+    alpha = big - beta * (mean + radius)
+    out = mapped * beta[..., None]
+    out[..., 0] += alpha
+    out[..., 2] += alpha
+    return out
 
 
 def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tuple[int, int]) -> np.ndarray:
     """Gaussians amplitude * exp(-d^T C^-1 d / 2) (N, J, h, w) float32 at centres (N, J, 2) in heatmap px with
-    covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros."""
+    covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros.
+
+    The exponent a dx^2 + b dx dy + c dy^2 is a rank-3 product [1, dy, dy^2] [a dx^2, b dx, c]^T, so one
+    matrix product builds it; it is clamped at -60 (cv2.exp is fast only above about -87, and exp(-60) is
+    far below float32 resolution of any peak), then one `cv2.exp` (several times faster than numpy's).
+    """
     h, w = hw
-    xx, xy, yy = np.moveaxis(cov, -1, 0)
-    det = xx * yy - xy * xy
-    dx = (np.arange(w)[None, None, :] - centres[..., :1]).astype(np.float32)
-    dy = (np.arange(h)[None, None, :] - centres[..., 1:]).astype(np.float32)
-    ix = (-0.5 * yy / det)[..., None].astype(np.float32) * dx * dx
-    iy = (-0.5 * xx / det)[..., None].astype(np.float32) * dy * dy
-    ixy = (xy / det)[..., None].astype(np.float32) * dy
-    out = ixy[..., :, None] * dx[..., None, :]
-    out += ix[..., None, :]
-    out += iy[..., :, None]
-    np.exp(out, out=out)
-    out *= amplitude[..., None, None].astype(np.float32)
+    m = centres.shape[:-1]
+    xx, xy, yy = cov[..., 0], cov[..., 1], cov[..., 2]
+    scale = -0.5 / (xx * yy - xy * xy)
+    dx = (np.arange(w) - centres[..., :1]).astype(np.float32)
+    dy = (np.arange(h) - centres[..., 1:]).astype(np.float32)
+    rows = np.empty(m + (h, 3), dtype=np.float32)
+    rows[..., 0] = 1.0
+    rows[..., 1] = dy
+    np.multiply(dy, dy, out=rows[..., 2])
+    columns = np.empty(m + (3, w), dtype=np.float32)
+    np.multiply(dx * dx, (scale * yy)[..., None], out=columns[..., 0, :])
+    np.multiply(dx, (-2.0 * scale * xy)[..., None], out=columns[..., 1, :])
+    columns[..., 2, :] = (scale * xx)[..., None]
+    out = np.matmul(rows, columns)
+    flat = out.reshape(-1, w)
+    cv2.max(flat, -60.0, dst=flat)
+    cv2.exp(flat, dst=flat)
+    out *= np.asarray(amplitude, dtype=np.float32)[..., None, None]
     return out
 
 
@@ -124,8 +147,10 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
     joints, cov, conf = (np.asarray(x, dtype=np.float64) for x in (joints, cov, conf))
     p = conf.shape[0] if conf.ndim == 2 else -1
     if conf.shape != (p, num_joints) or joints.shape != (p, num_joints, 2) or cov.shape != (p, num_joints, 3):
-        raise ValueError("feedback needs joints (P, {0}, 2), cov (P, {0}, 3), conf (P, {0}), got {1}, {2}, {3}"
-                         .format(num_joints, joints.shape, cov.shape, conf.shape))
+        raise ValueError(f"feedback needs joints (P, {num_joints}, 2), cov (P, {num_joints}, 3), "
+                         f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
+    if np.isfinite(joints).all() and np.isfinite(cov).all() and np.isfinite(conf).all():
+        return joints, cov, np.minimum(np.maximum(conf, 0.0), 1.0)
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
     return (np.where(present[..., None], joints, 0.0), np.where(present[..., None], cov, 0.0),
             np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
@@ -135,22 +160,45 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
                    joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, gains: FeedbackGains,
                    min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
                    aspect: float = 0.75, scale: float = 1.25) -> Tuple[np.ndarray, np.ndarray]:
-    """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of their crops.
+    """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of the crops
+    (N, 4) they match; the caller has checked freshness (`fuse_feedback` does both).
 
-    Returns the heatmaps (fused where a crop has matched feedback, else as given; a new array) and, per crop,
-    the index of the feedback person used (-1 for none). Each matched person's joints are rendered with
-    amplitude = their feedback confidence in [0, 1]. Raises ValueError for arrays of the wrong shape.
+    Returns the heatmaps (as given when nothing is fused, else a new float32 array) and per crop the index
+    of the feedback person used (-1: none). Each matched person's joints are rendered with amplitude =
+    their feedback confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
     """
-    out = np.array(heatmaps, dtype=np.float32)
-    joints, cov, conf = present_feedback(joints, cov, conf, out.shape[1])
+    used = np.full(len(heatmaps), -1, dtype=np.int64)
+    joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
     ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
-    used = np.full(len(out), -1, dtype=np.int64)
     if len(ic) == 0:
-        return out, used
+        return heatmaps, used
     affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
     centres = apply_affine(affine, joints[ip])
     hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    rendered = render(centres, hm_cov, conf[ip], out.shape[2:])
-    out[ic] = fuse(out[ic], rendered, gains)
+    rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
     used[ic] = ip
+    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is sorted)
+        return fuse(heatmaps, rendered, gains).astype(np.float32, copy=False), used
+    out = np.array(heatmaps, dtype=np.float32)
+    out[ic] = fuse(out[ic], rendered, gains)
     return out, used
+
+
+class Fused(NamedTuple):
+    """Heatmaps after feedback (N, J, h, w), the feedback person used per crop (N,) (-1: none) and the
+    feedback's age in ns when any crop used it (for `Frame2D.feedback_age_ns`), else None."""
+
+    heatmaps: np.ndarray
+    person: np.ndarray
+    age_ns: Optional[int]
+
+
+def fuse_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
+                  joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, target_ns: int, capture_ns: int,
+                  gains: FeedbackGains, max_age_s: float = 1.0, **options: float) -> Fused:
+    """`apply_feedback` for feedback predicted for `target_ns` on a frame captured at `capture_ns`: stale
+    feedback (see `is_fresh`) changes nothing. `options` are apply_feedback's keyword arguments."""
+    if not is_fresh(target_ns, capture_ns, max_age_s=max_age_s):
+        return Fused(heatmaps, np.full(len(heatmaps), -1, dtype=np.int64), None)
+    out, used = apply_feedback(heatmaps, crops, heatmap_from_image, joints, cov, conf, gains, **options)
+    return Fused(out, used, feedback_age_ns(target_ns, capture_ns) if np.any(used >= 0) else None)
