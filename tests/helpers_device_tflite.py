@@ -222,6 +222,25 @@ def conv_heatmap_model(input_hw, weights, bias, stride, quant=None):
     return m.build([image], [out])
 
 
+# int8 1x1 conv: input real = (q + 128) / 255 (pixels 0..255 -> [0, 1]); weights q * 0.01; output (q + 100) / 64.
+IN_SCALE, IN_ZP, W_SCALE, OUT_SCALE, OUT_ZP = 1 / 255.0, -128, 0.01, 1 / 64.0, -100
+WEIGHTS_Q = np.array([[100, 0, 0], [0, 50, 0], [0, 0, -80], [30, 30, 30], [-20, 60, 10]], np.int8)
+BIAS_Q = np.array([0, 255, -510, 100, 0], np.int32)  # in units of IN_SCALE * W_SCALE
+
+
+def int8_heatmap_model(input_hw, stride=2):
+    """The int8 conv heatmap model with the constants above: 5 heatmap channels at 1 / stride resolution."""
+    quant = (IN_SCALE, IN_ZP, np.full(len(BIAS_Q), W_SCALE), OUT_SCALE, OUT_ZP)
+    return conv_heatmap_model(input_hw, WEIGHTS_Q, BIAS_Q, stride, quant=quant)
+
+
+def int8_heatmap_reference(real_input, stride=2):
+    """Float reference of int8_heatmap_model for real input (..., H, W, 3), clipped to the int8 output range."""
+    sampled = real_input[..., ::stride, ::stride, :].astype(np.float64)
+    out = sampled @ (WEIGHTS_Q.astype(np.float64) * W_SCALE).T + BIAS_Q * IN_SCALE * W_SCALE
+    return np.clip(out, (-128 - OUT_ZP) * OUT_SCALE, (127 - OUT_ZP) * OUT_SCALE)
+
+
 def edgetpu_like_model(input_hw):
     """A model whose graph is one `edgetpu-custom-op`, as edgetpu_compiler writes them."""
     m = ModelBuilder()

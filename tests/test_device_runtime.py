@@ -9,25 +9,9 @@ from edgepose.device.runtime import ModelError, ModelFiles, TensorInfo, open_mod
 
 helpers = pytest.importorskip("helpers_device_tflite")
 
-# int8 1x1 conv: input real = (q + 128) / 255 (pixels 0..255 -> [0, 1]); weights q * 0.01; output (q + 100) / 64.
-IN_SCALE, IN_ZP, W_SCALE, OUT_SCALE, OUT_ZP = 1 / 255.0, -128, 0.01, 1 / 64.0, -100
-WEIGHTS_Q = np.array([[100, 0, 0], [0, 50, 0], [0, 0, -80], [30, 30, 30], [-20, 60, 10]], np.int8)
-BIAS_Q = np.array([0, 255, -510, 100, 0], np.int32)  # in units of IN_SCALE * W_SCALE
-
-
-def expected_heatmaps(real_input):
-    """Float reference of the int8 conv model: stride 2, then the 1x1 conv in real numbers."""
-    sampled = real_input[..., ::2, ::2, :].astype(np.float64)
-    weights = WEIGHTS_Q.astype(np.float64) * W_SCALE
-    bias = BIAS_Q * IN_SCALE * W_SCALE
-    return sampled @ weights.T + bias
-
-
 @pytest.fixture
 def int8_model(tmp_path):
-    quant = (IN_SCALE, IN_ZP, np.full(5, W_SCALE), OUT_SCALE, OUT_ZP)
-    return helpers.write(tmp_path, "heat_int8.tflite",
-                         helpers.conv_heatmap_model((8, 6), WEIGHTS_Q, BIAS_Q, 2, quant=quant))
+    return helpers.write(tmp_path, "heat_int8.tflite", helpers.int8_heatmap_model((8, 6)))
 
 
 @pytest.fixture
@@ -106,18 +90,17 @@ def test_wrong_input_shape_against_spec_and_at_run(int8_model):
 def test_int8_quantisation_from_tensor_parameters(int8_model):
     model = open_model(ModelFiles(int8_model), "cpu")
     assert model.input.quantised and model.input.dtype == np.int8
-    assert model.input.scale == pytest.approx(IN_SCALE) and model.input.zero_point == IN_ZP
+    assert model.input.scale == pytest.approx(helpers.IN_SCALE) and model.input.zero_point == helpers.IN_ZP
     pixels = np.random.RandomState(0).randint(0, 256, size=(8, 6, 3)).astype(np.uint8)
     real = pixels / 255.0
-    want = expected_heatmaps(real)
+    want = helpers.int8_heatmap_reference(real)
     # Real-valued input is quantised by the shim; the pixel table gives the same int8 tensor directly.
     from_real = model.run(real.astype(np.float32))["heatmaps"][0]
     table = model.pixel_table((0.0, 1.0))
     assert np.array_equal(table[pixels], pixels.astype(np.int16) - 128)
     from_table = model.run(table[pixels])["heatmaps"][0]
     assert from_real.dtype == np.float32
-    clipped = np.clip(want, (-128 - OUT_ZP) * OUT_SCALE, (127 - OUT_ZP) * OUT_SCALE)
-    assert np.abs(from_real - clipped).max() <= OUT_SCALE / 2 + 1e-6
+    assert np.abs(from_real - want).max() <= helpers.OUT_SCALE / 2 + 1e-6
     assert np.array_equal(from_real, from_table)
 
 
