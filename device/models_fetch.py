@@ -109,8 +109,12 @@ def _pip_download(dest: str, python: str, log: Callable[[str], None]) -> str:
     errors = []
     for extra in ((), FALLBACK_TARGET):
         log("running: " + " ".join(base + list(extra)))
-        done = subprocess.run(base + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              universal_newlines=True)
+        try:
+            done = subprocess.run(base + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  universal_newlines=True)
+        except OSError as exc:
+            errors.append([str(exc)])
+            continue
         wheels = [n for n in os.listdir(dest) if n.endswith(".whl")]
         if done.returncode == 0 and wheels:
             return os.path.join(dest, wheels[0])
