@@ -21,7 +21,6 @@ from typing import NamedTuple, Tuple
 
 import cv2
 import numpy as np
-
 from edgepose.device.model_spec import AnchorSpec, BoxDecoding, DetectorSpec
 from edgepose.device.runtime import Model
 

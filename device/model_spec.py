@@ -17,7 +17,6 @@ the file, the key, the value and the fix. Unknown keys are errors too (they are 
 from typing import Any, Dict, NamedTuple, Optional, Tuple, Union
 
 import yaml
-
 from edgepose.proto.joints import NUM_JOINTS, TO_COCO17
 
 _REQUIRED = object()

@@ -14,7 +14,6 @@ import zipfile
 from typing import Callable, Dict, List, NamedTuple, Optional
 
 import yaml
-
 from edgepose.device.model_spec import parse_model_spec
 
 MEDIAPIPE_VERSION = "0.10.21"
@@ -110,8 +109,7 @@ def _pip_download(dest: str, python: str, log: Callable[[str], None]) -> str:
     for extra in ((), FALLBACK_TARGET):
         log("running: " + " ".join(base + list(extra)))
         try:
-            done = subprocess.run(base + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  universal_newlines=True)
+            done = subprocess.run(base + list(extra), capture_output=True, text=True)
         except OSError as exc:
             errors.append([str(exc)])
             continue

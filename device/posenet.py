@@ -13,10 +13,8 @@ probabilities: on the astronaut photo they span about -39 .. +3.8 with a median 
 33 channels are the BlazePose landmarks, the last 6 auxiliary points; the spec maps them with layout
 `blazepose33`. COCO models that end in a sigmoid or give [0, 1] maps use `activation: none`.
 """
-from typing import Tuple
 
 import numpy as np
-
 from edgepose.device.model_spec import PoseSpec
 from edgepose.device.runtime import Model, ModelError
 
@@ -33,7 +31,7 @@ class PoseNet:
         if len(shape) != 4 or shape[0] != 1:
             raise ModelError("model %s output %s has shape %s, not a (1, H, W, C) heatmap: fix heatmap.output in "
                              "the model spec" % (model.path, self._output, shape))
-        self.heatmap_hw = (int(shape[1]), int(shape[2]))  # type: Tuple[int, int]
+        self.heatmap_hw = (int(shape[1]), int(shape[2]))  # heatmap rows, columns
         channels = np.asarray(spec.channels, dtype=np.int64)
         if channels.max() >= shape[3]:
             raise ModelError("model spec %s maps a joint to heatmap channel %d but %s has %d channels: fix "

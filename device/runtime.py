@@ -121,7 +121,7 @@ def _edgetpu_interpreter(path: str, device: Optional[str]) -> Tuple[Any, str]:
         ctypes.CDLL(edgetpu_library())
     except OSError as exc:
         reasons.append(str(exc))
-        modules = ()  # type: Tuple[str, ...]
+        modules: Tuple[str, ...] = ()
     else:
         modules = DELEGATE_MODULES
     for name in modules:
@@ -218,8 +218,8 @@ class Model:
             interpreter.allocate_tensors()
         except (ValueError, RuntimeError) as exc:
             raise ModelError("cannot allocate the tensors of %s (%s): %s" % (path, exc, _FIX_FETCH)) from exc
-        self.inputs = [_tensor_info(d) for d in interpreter.get_input_details()]  # type: List[TensorInfo]
-        self.outputs = [_tensor_info(d) for d in interpreter.get_output_details()]  # type: List[TensorInfo]
+        self.inputs: List[TensorInfo] = [_tensor_info(d) for d in interpreter.get_input_details()]
+        self.outputs: List[TensorInfo] = [_tensor_info(d) for d in interpreter.get_output_details()]
         if len(self.inputs) != 1:
             raise ModelError("model %s has %d inputs; edgepose models take one image input" % (path, len(self.inputs)))
         self.input = self.inputs[0]

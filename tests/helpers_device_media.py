@@ -3,7 +3,6 @@ import os
 
 import cv2
 import pytest
-
 from edgepose.device.models_fetch import default_models_dir
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

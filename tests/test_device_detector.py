@@ -2,7 +2,6 @@
 detector on real images."""
 import numpy as np
 import pytest
-
 from edgepose.device.detector import Detector, fit_to_input, generate_anchors, nms, to_image_px
 from edgepose.device.model_spec import load_model_spec, parse_model_spec
 from edgepose.device.models_fetch import DETECTOR_SPEC

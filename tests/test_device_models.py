@@ -8,7 +8,6 @@ import zipfile
 
 import pytest
 import yaml
-
 from edgepose.device import models_fetch
 from edgepose.device.model_spec import DetectorSpec, PoseSpec, SpecError, load_model_spec, parse_model_spec
 from edgepose.device.models_fetch import DETECTOR_SPEC, POSE_SPEC, SOURCES, FetchError, fetch_models
@@ -124,7 +123,7 @@ def test_cli_models_fetch_json(tmp_path):
     for source in SOURCES:
         shutil.copy(os.path.join(directory, source.file), str(tmp_path / source.file))
     done = subprocess.run([sys.executable, "-m", "edgepose.cli", "models", "fetch", "--dir", str(tmp_path), "--json"],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
+                          capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     report = yaml.safe_load(done.stdout)
     assert set(report) == {"detector", "pose"}

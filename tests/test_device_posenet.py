@@ -2,7 +2,6 @@
 import cv2
 import numpy as np
 import pytest
-
 from edgepose.device.detector import Detector
 from edgepose.device.model_spec import load_model_spec, parse_model_spec
 from edgepose.device.posenet import PoseNet
