@@ -59,10 +59,10 @@ class ModelSource(NamedTuple):
 
 SOURCES = (
     ModelSource("detector", "pose_detection.tflite", "mediapipe/modules/pose_detection/pose_detection.tflite",
-                "9ba9dd3d42efaaba86b4ff0122b06f29c4122e756b329d89dca1e297fd8f866c", "pose_detection.yaml",
+                "9ba9dd3d42efaaba86b4ff0122b06f29c4122e756b329d89dca1e297fd8f866c", "pose_detection.spec.yaml",
                 DETECTOR_SPEC),
     ModelSource("pose", "pose_landmark_full.tflite", "mediapipe/modules/pose_landmark/pose_landmark_full.tflite",
-                "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f", "pose_landmark_full.yaml",
+                "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f", "pose_landmark_full.spec.yaml",
                 POSE_SPEC),
 )
 

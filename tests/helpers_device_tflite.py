@@ -1,14 +1,38 @@
 """Tiny TFLite models built in the tests with the flatbuffers schema builders of the `tflite` package.
 
+Building one skips the test where the builders or a TFLite interpreter are missing (the Python 3.7 run).
+
 They are run by the real interpreter: an SSD ending in TFLite_Detection_PostProcess, a raw anchor SSD, a
 1x1-convolution "heatmap" model (float or int8-quantised), and an Edge TPU-like model (one edgetpu-custom-op).
 """
+import importlib
+
 import numpy as np
 import pytest
+from edgepose.device.runtime import CPU_INTERPRETER_MODULES
 
-flatbuffers = pytest.importorskip("flatbuffers", reason="pip install flatbuffers (dev extra)")
-tfl = pytest.importorskip("tflite", reason="pip install tflite (dev extra): the TFLite schema builders")
-from flatbuffers import flexbuffers  # noqa: E402
+
+def _missing() -> str:
+    """Why tiny models cannot be built and run here, or "" when they can."""
+    for name, fix in (("flatbuffers", "pip install flatbuffers"), ("tflite", "pip install tflite")):
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            return "%s is not installed: %s (dev extra)" % (name, fix)
+    for name in CPU_INTERPRETER_MODULES:
+        try:
+            importlib.import_module(name)
+            return ""
+        except ImportError:
+            continue
+    return "no TFLite interpreter (%s): pip install ai-edge-litert" % ", ".join(CPU_INTERPRETER_MODULES)
+
+
+MISSING = _missing()
+if not MISSING:
+    import flatbuffers
+    import tflite as tfl
+    from flatbuffers import flexbuffers
 
 TYPES = {np.dtype(np.float32): 0, np.dtype(np.int32): 2, np.dtype(np.uint8): 3, np.dtype(np.int8): 9}
 RESHAPE, SPLIT_V, LOGISTIC, CONV_2D, CUSTOM = 22, 102, 14, 3, 32
@@ -25,6 +49,8 @@ class ModelBuilder:
     """Collects tensors, buffers and operators of one subgraph, then writes the TFL3 flatbuffer."""
 
     def __init__(self):
+        if MISSING:
+            pytest.skip(MISSING)
         self.tensors, self.buffers, self.ops, self.opcodes = [], [b""], [], []
 
     def tensor(self, name, shape, dtype=np.float32, data=None, scale=None, zero_point=None, axis=0):

@@ -1,14 +1,13 @@
 """Person detector: both output conventions on tiny models run by the real interpreter, and the real BlazePose
 detector on real images."""
+import helpers_device_media as media
+import helpers_device_tflite as helpers
 import numpy as np
 import pytest
 from edgepose.device.detector import Detector, fit_to_input, generate_anchors, nms, to_image_px
 from edgepose.device.model_spec import load_model_spec, parse_model_spec
 from edgepose.device.models_fetch import DETECTOR_SPEC
 from edgepose.device.runtime import ModelFiles, open_model
-
-helpers = pytest.importorskip("helpers_device_tflite")
-media = pytest.importorskip("helpers_device_media")
 
 RAW_HW = (4, 6)  # input of the tiny raw SSD: 4 * 6 * 3 values = 8 anchors x (8 regressors + 1 logit)
 RAW_SPEC = {
@@ -182,7 +181,7 @@ def test_nms_matches_a_plain_reference(seed):
 @pytest.fixture(scope="module")
 def blazepose_detector():
     directory = media.models_dir()
-    spec = load_model_spec(directory + "/pose_detection.yaml")
+    spec = load_model_spec(directory + "/pose_detection.spec.yaml")
     model = open_model(ModelFiles(directory + "/pose_detection.tflite"), "cpu")
     return Detector(model, spec, score_threshold=0.5, nms_iou=0.3)
 

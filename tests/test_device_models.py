@@ -6,14 +6,13 @@ import subprocess
 import sys
 import zipfile
 
+import helpers_device_media as media
 import pytest
 import yaml
 from edgepose.device import models_fetch
 from edgepose.device.model_spec import DetectorSpec, PoseSpec, SpecError, load_model_spec, parse_model_spec
 from edgepose.device.models_fetch import DETECTOR_SPEC, POSE_SPEC, SOURCES, FetchError, fetch_models
 from edgepose.proto.joints import TO_COCO17
-
-media = pytest.importorskip("helpers_device_media")
 
 
 def test_fetch_specs_are_valid():
@@ -102,7 +101,7 @@ def test_failed_download_is_a_fetch_error(tmp_path):
 
 
 def test_cached_models_are_not_fetched_again(tmp_path):
-    directory = media.models_dir()
+    directory = media.models_dir(interpreter=False)
     for source in SOURCES:
         shutil.copy(os.path.join(directory, source.file), str(tmp_path / source.file))
     # No pip here: fetching anything would fail.
@@ -119,7 +118,7 @@ def test_cached_models_are_not_fetched_again(tmp_path):
 
 
 def test_cli_models_fetch_json(tmp_path):
-    directory = media.models_dir()
+    directory = media.models_dir(interpreter=False)
     for source in SOURCES:
         shutil.copy(os.path.join(directory, source.file), str(tmp_path / source.file))
     done = subprocess.run([sys.executable, "-m", "edgepose.cli", "models", "fetch", "--dir", str(tmp_path), "--json"],

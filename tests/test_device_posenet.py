@@ -1,15 +1,16 @@
 """Pose net: quantised and float heatmap models with a channel map, and the real BlazePose landmark model."""
 import cv2
+import helpers_device_media as media
+import helpers_device_tflite as helpers
 import numpy as np
 import pytest
+from edgepose.device import crops as cropping
+from edgepose.device import heatmaps as heatmap_post
 from edgepose.device.detector import Detector
 from edgepose.device.model_spec import load_model_spec, parse_model_spec
 from edgepose.device.posenet import PoseNet
 from edgepose.device.runtime import ModelError, ModelFiles, open_model
 from edgepose.proto.joints import JOINT_INDEX, NUM_JOINTS
-
-helpers = pytest.importorskip("helpers_device_tflite")
-media = pytest.importorskip("helpers_device_media")
 
 CHANNELS = [4, 3, 2, 1, 0] + [-1] * 11 + [0]  # COCO-17 joint -> model channel; -1: the model has no such joint
 
@@ -70,32 +71,30 @@ def test_bad_channel_map_and_crop_size_are_errors(tmp_path):
         posenet.run(np.zeros((1, 6, 8, 3), np.uint8))
 
 
-def square_crop(box, scale=1.25):
-    """Image -> 256 x 256 affine of the square crop about a box (box edges to pixel edges, OpenCV centres)."""
-    centre = (np.asarray(box[:2]) + np.asarray(box[2:])) / 2
-    side = max(box[2] - box[0], box[3] - box[1]) * scale
-    gain = 256.0 / side
-    return np.array([[gain, 0, -(centre[0] - side / 2) * gain - 0.5], [0, gain, -(centre[1] - side / 2) * gain - 0.5]])
-
-
-def argmax_joints(heatmaps, affine, input_hw):
-    """Peak of each joint's map, mapped heatmap px -> input px -> image px."""
-    hh, hw, joints = heatmaps.shape
-    flat = heatmaps.reshape(-1, joints)
-    rows, cols = np.divmod(flat.argmax(axis=0), hw)
-    stride = np.array([input_hw[1] / float(hw), input_hw[0] / float(hh)])
-    in_px = (np.stack([cols, rows], axis=1) + 0.5) * stride - 0.5
-    linear, shift = affine[:, :2], affine[:, 2]
-    return np.linalg.solve(linear, (in_px - shift).T).T, flat.max(axis=0)
+def real_joints(posenet, image, box):
+    """The sensor's path for one person: crop box, warp (crops.preprocess), pose net, heatmap_post.postprocess."""
+    in_h, in_w = posenet.input_hw
+    crop = cropping.crop_boxes(box[None], aspect=in_w / float(in_h), scale=1.25)
+    quant = cropping.Quantisation(*posenet.input_quant) if posenet.input_quant else None
+    tensor, _ = cropping.preprocess(image, crop[0], posenet.input_hw, quant=quant, pixel_range=posenet.pixel_range,
+                                 rgb=posenet.rgb)
+    maps = posenet.run(tensor)
+    assert maps.shape == (1,) + posenet.heatmap_hw + (NUM_JOINTS,)
+    assert 0.0 <= maps.min() and maps.max() <= 1.0
+    hh, hw = posenet.heatmap_hw
+    image_from_heatmap = cropping.invert_affine(cropping.crop_affine(crop, (hw, hh)))
+    found = heatmap_post.postprocess(np.ascontiguousarray(maps.transpose(0, 3, 1, 2)), image_from_heatmap,
+                                 valid_threshold=0.0)
+    return found.joints[0], found.conf[0]
 
 
 @pytest.fixture(scope="module")
 def real_models():
     directory = media.models_dir()
     detector = Detector(open_model(ModelFiles(directory + "/pose_detection.tflite"), "cpu"),
-                        load_model_spec(directory + "/pose_detection.yaml"), score_threshold=0.5, nms_iou=0.3)
+                        load_model_spec(directory + "/pose_detection.spec.yaml"), score_threshold=0.5, nms_iou=0.3)
     posenet = PoseNet(open_model(ModelFiles(directory + "/pose_landmark_full.tflite"), "cpu"),
-                      load_model_spec(directory + "/pose_landmark_full.yaml"))
+                      load_model_spec(directory + "/pose_landmark_full.spec.yaml"))
     return detector, posenet
 
 
@@ -103,12 +102,7 @@ def test_real_pose_net_on_the_astronaut(real_models):
     detector, posenet = real_models
     image = cv2.imread(media.media("astronaut.png"))
     box = detector.detect(image).boxes[0]
-    affine = square_crop(box)
-    crop = cv2.warpAffine(image, affine, (256, 256), flags=cv2.INTER_LINEAR)
-    heatmaps = posenet.run(as_input(posenet, crop[None]))
-    assert heatmaps.shape == (1, 64, 64, NUM_JOINTS)
-    assert 0.0 <= heatmaps.min() and heatmaps.max() <= 1.0
-    joints, peak = argmax_joints(heatmaps[0], affine, posenet.input_hw)
+    joints, peak = real_joints(posenet, image, box)
     j = JOINT_INDEX
     upper = [j[n] for n in ("nose", "left_eye", "right_eye", "left_shoulder", "right_shoulder")]
     assert peak[upper].min() > 0.5  # the head and shoulders are in the photo and confident
@@ -127,9 +121,7 @@ def test_real_pose_net_on_vtest_pedestrians(real_models, frame_index):
     detector, posenet = real_models
     frame = media.video_frame(media.media("vtest.avi"), frame_index)
     box = detector.detect(frame).boxes[0]
-    affine = square_crop(box)
-    heatmaps = posenet.run(as_input(posenet, cv2.warpAffine(frame, affine, (256, 256))[None]))
-    joints, _ = argmax_joints(heatmaps[0], affine, posenet.input_hw)
+    joints, _ = real_joints(posenet, frame, box)
     assert ((joints > box[:2]) & (joints < box[2:])).all()
     j = JOINT_INDEX
     height = [joints[j["nose"], 1]] + [joints[[j[s + n] for s in ("left_", "right_")], 1].mean()

@@ -1,12 +1,12 @@
 """Runtime shim: file checks, device selection, quantisation, on the real TFLite interpreter."""
 import ctypes.util
 
+import helpers_device_tflite as helpers
 import numpy as np
 import pytest
 from edgepose.device import runtime
 from edgepose.device.runtime import ModelError, ModelFiles, TensorInfo, open_model
 
-helpers = pytest.importorskip("helpers_device_tflite")
 
 @pytest.fixture
 def int8_model(tmp_path):
@@ -72,9 +72,9 @@ def test_auto_falls_back_to_the_cpu_file(edgetpu_file, int8_model):
 
 
 @pytest.mark.parametrize("device", ["gpu", "pci:x", "", "usb:"])
-def test_bad_device_string(device, int8_model):
+def test_bad_device_string(device, tmp_path):
     with pytest.raises(ModelError, match="runtime device"):
-        open_model(ModelFiles(int8_model), device)
+        open_model(ModelFiles(str(tmp_path / "any.tflite")), device)
 
 
 def test_wrong_input_shape_against_spec_and_at_run(int8_model):
@@ -119,9 +119,12 @@ def test_quantise_dequantise_round_trip(dtype, scale, zero_point):
 
 
 def test_cpu_interpreter_is_tried_in_order():
-    cls = runtime.cpu_interpreter_class()
-    first = next(n for n in runtime.CPU_INTERPRETER_MODULES if _importable(n))
-    assert cls.__module__.startswith(first.split(".")[0])
+    available = [n for n in runtime.CPU_INTERPRETER_MODULES if _importable(n)]
+    if not available:
+        with pytest.raises(ModelError, match="no TFLite interpreter found"):
+            runtime.cpu_interpreter_class()
+        return
+    assert runtime.cpu_interpreter_class().__module__.startswith(available[0].split(".")[0])
 
 
 def _importable(name):
