@@ -173,6 +173,9 @@ class Detector:
 
     def detect(self, image: np.ndarray) -> Detections:
         """Persons in one HxWx3 uint8 BGR frame, best first."""
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 1:
+            raise ValueError("detector input must be an HxWx3 uint8 BGR frame, got %s %s"
+                             % (image.dtype, image.shape))
         fitted, fit = fit_to_input(image, self.input_hw, self.spec.input.resize)
         if self.spec.input.colour == "rgb":
             fitted = fitted[..., ::-1]

@@ -15,6 +15,7 @@ Back ends, in the order tried: Edge TPU through pycoral's `make_interpreter` or 
 """
 import ctypes
 import importlib
+import logging
 import os
 import platform
 import re
@@ -27,6 +28,7 @@ EDGETPU_CUSTOM_OP = b"edgetpu-custom-op"
 CPU_INTERPRETER_MODULES = ("ai_edge_litert.interpreter", "tflite_runtime.interpreter", "tensorflow.lite")
 DELEGATE_MODULES = ("tflite_runtime.interpreter", "ai_edge_litert.interpreter")
 _DEVICE_RE = re.compile(r"^(auto|cpu|pci|usb|pci:\d+|usb:\d+|:\d+)$")
+_log = logging.getLogger(__name__)
 _FIX_FETCH = "run `edgepose models fetch` or fix the path in the sensor config (models.*)"
 
 
@@ -112,9 +114,7 @@ def _edgetpu_interpreter(path: str, device: Optional[str]) -> Tuple[Any, str]:
         from pycoral.utils.edgetpu import make_interpreter
 
         return make_interpreter(path, device=device), "edgetpu (pycoral)"
-    except ImportError as exc:
-        reasons.append("pycoral: %s" % exc)
-    except (ValueError, RuntimeError, OSError) as exc:
+    except (ImportError, ValueError, RuntimeError, OSError) as exc:
         reasons.append("pycoral: %s" % exc)
     options = {"device": device} if device else {}
     try:
@@ -129,9 +129,7 @@ def _edgetpu_interpreter(path: str, device: Optional[str]) -> Tuple[Any, str]:
             module = importlib.import_module(name)
             delegate = module.load_delegate(edgetpu_library(), options)
             return module.Interpreter(model_path=path, experimental_delegates=[delegate]), "edgetpu (%s)" % name
-        except ImportError as exc:
-            reasons.append("%s: %s" % (name, exc))
-        except (ValueError, RuntimeError, OSError) as exc:
+        except (ImportError, ValueError, RuntimeError, OSError) as exc:
             reasons.append("%s: %s" % (name, exc))
     raise ModelError(
         "no Edge TPU at %s for %s (%s): check the board's /dev/apex_0 or the USB accelerator, that no other process "
@@ -165,9 +163,10 @@ def make_interpreter(files: ModelFiles, device: str = "auto") -> Tuple[Any, str,
         try:
             interpreter, backend = _edgetpu_interpreter(files.edgetpu, None if device == "auto" else device)
             return interpreter, files.edgetpu, backend
-        except ModelError:
+        except ModelError as exc:
             if device != "auto":
                 raise
+            _log.warning("%s; using the CPU file %s", exc, files.cpu)
     elif device not in ("auto", "cpu"):
         raise ModelError(
             "runtime device %s demands the Edge TPU but the model entry (cpu: %s) names no edgetpu file: add "

@@ -80,6 +80,8 @@ def test_thresholds_and_nms_are_parameters(raw_detector_parts):
     assert len(Detector(raw_detector_parts, spec, score_threshold=0.99).detect(frame).scores) == 1
     with pytest.raises(ValueError, match="score_threshold"):
         Detector(raw_detector_parts, spec, score_threshold=1.5)
+    with pytest.raises(ValueError, match="HxWx3 uint8 BGR frame, got float64"):
+        Detector(raw_detector_parts, spec).detect(frame / 255.0)
 
 
 def test_person_box_from_keypoints(raw_detector_parts):
