@@ -134,3 +134,14 @@ def test_default_models_dir_honours_the_environment(monkeypatch, tmp_path):
     assert models_fetch.default_models_dir() == str(tmp_path)
     monkeypatch.delenv("EDGEPOSE_MODELS")
     assert models_fetch.default_models_dir().endswith("models")
+
+
+def test_cli_bench_models_reports_figures():
+    directory = media.models_dir()
+    video = media.media("vtest.avi")
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", "bench", "models", "--dir", directory, "--video", video,
+                           "--frames", "2", "--json"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    figures = yaml.safe_load(done.stdout)
+    assert figures["frames"] == 2 and figures["detect_ms"] > 0 and figures["fps"] > 0
+    assert figures["backend"]["pose"].startswith("cpu")
