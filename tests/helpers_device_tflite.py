@@ -212,12 +212,12 @@ def postprocess_ssd_model(input_hw, anchors_yxhw, num_classes, scales, max_detec
     return m.build([image], outs)
 
 
-def conv_heatmap_model(input_hw, weights, bias, stride, quant=None):
+def conv_heatmap_model(input_hw, weights, bias, stride, quant=None, dtype=np.int8):
     """(1, H, W, 3) -> 1x1 CONV_2D with `stride` -> heatmaps (1, H/stride, W/stride, C), named "heatmaps".
 
     quant=None builds a float model with float `weights` (C, 3) and `bias` (C,). Otherwise quant =
-    (input scale, input zero point, weight scales (C,), output scale, output zero point) and `weights`,
-    `bias` are the int8 / int32 values; input and output are int8.
+    (input scale, input zero point, weight scale, weight zero point, output scale, output zero point),
+    `weights` and `bias` are the `dtype` / int32 values, and input and output are `dtype` (int8 or uint8).
     """
     channels = len(bias)
     out_hw = [-(-input_hw[0] // stride), -(-input_hw[1] // stride)]
@@ -228,14 +228,12 @@ def conv_heatmap_model(input_hw, weights, bias, stride, quant=None):
         bt = m.tensor("bias", [channels], np.float32, bias)
         out = m.tensor("heatmaps", [1] + out_hw + [channels])
     else:
-        in_scale, in_zp, w_scales, out_scale, out_zp = quant
-        w_scales = np.asarray(w_scales, np.float32)
-        image = m.tensor("image", [1, input_hw[0], input_hw[1], 3], np.int8, scale=in_scale, zero_point=in_zp)
-        w = m.tensor("weights", [channels, 1, 1, 3], np.int8, np.asarray(weights).reshape(channels, 1, 1, 3),
-                     scale=w_scales, zero_point=np.zeros(channels, np.int64), axis=0)
-        bt = m.tensor("bias", [channels], np.int32, bias, scale=in_scale * w_scales,
-                      zero_point=np.zeros(channels, np.int64), axis=0)
-        out = m.tensor("heatmaps", [1] + out_hw + [channels], np.int8, scale=out_scale, zero_point=out_zp)
+        in_scale, in_zp, w_scale, w_zp, out_scale, out_zp = quant
+        image = m.tensor("image", [1, input_hw[0], input_hw[1], 3], dtype, scale=in_scale, zero_point=in_zp)
+        w = m.tensor("weights", [channels, 1, 1, 3], dtype, np.asarray(weights).reshape(channels, 1, 1, 3),
+                     scale=w_scale, zero_point=w_zp)
+        bt = m.tensor("bias", [channels], np.int32, bias, scale=in_scale * w_scale, zero_point=0)
+        out = m.tensor("heatmaps", [1] + out_hw + [channels], dtype, scale=out_scale, zero_point=out_zp)
 
     def options(b):
         tfl.Conv2DOptionsStart(b)
@@ -248,20 +246,23 @@ def conv_heatmap_model(input_hw, weights, bias, stride, quant=None):
     return m.build([image], [out])
 
 
-# int8 1x1 conv: input real = (q + 128) / 255 (pixels 0..255 -> [0, 1]); weights q * 0.01; output (q + 100) / 64.
+# Quantised 1x1 conv (int8; uint8 is the same with every zero point shifted by 128): input real = pixel / 255,
+# weights (q - zp) * 0.01, output (q - zp) / 64.
 IN_SCALE, IN_ZP, W_SCALE, OUT_SCALE, OUT_ZP = 1 / 255.0, -128, 0.01, 1 / 64.0, -100
 WEIGHTS_Q = np.array([[100, 0, 0], [0, 50, 0], [0, 0, -80], [30, 30, 30], [-20, 60, 10]], np.int8)
 BIAS_Q = np.array([0, 255, -510, 100, 0], np.int32)  # in units of IN_SCALE * W_SCALE
 
 
-def int8_heatmap_model(input_hw, stride=2):
-    """The int8 conv heatmap model with the constants above: 5 heatmap channels at 1 / stride resolution."""
-    quant = (IN_SCALE, IN_ZP, np.full(len(BIAS_Q), W_SCALE), OUT_SCALE, OUT_ZP)
-    return conv_heatmap_model(input_hw, WEIGHTS_Q, BIAS_Q, stride, quant=quant)
+def quantised_heatmap_model(input_hw, dtype=np.int8, stride=2):
+    """The quantised conv heatmap model with the constants above: 5 heatmap channels at 1 / stride resolution."""
+    shift = 128 if dtype == np.uint8 else 0
+    quant = (IN_SCALE, IN_ZP + shift, W_SCALE, shift, OUT_SCALE, OUT_ZP + shift)
+    weights = (WEIGHTS_Q.astype(np.int64) + shift).astype(dtype)
+    return conv_heatmap_model(input_hw, weights, BIAS_Q, stride, quant=quant, dtype=dtype)
 
 
-def int8_heatmap_reference(real_input, stride=2):
-    """Float reference of int8_heatmap_model for real input (..., H, W, 3), clipped to the int8 output range."""
+def quantised_heatmap_reference(real_input, stride=2):
+    """Float reference of quantised_heatmap_model for real input (..., H, W, 3), clipped to its output range."""
     sampled = real_input[..., ::stride, ::stride, :].astype(np.float64)
     out = sampled @ (WEIGHTS_Q.astype(np.float64) * W_SCALE).T + BIAS_Q * IN_SCALE * W_SCALE
     return np.clip(out, (-128 - OUT_ZP) * OUT_SCALE, (127 - OUT_ZP) * OUT_SCALE)

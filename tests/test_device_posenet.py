@@ -32,14 +32,14 @@ def as_input(posenet, crops):
 
 
 def test_int8_heatmaps_are_dequantised_and_mapped_to_coco17(tmp_path):
-    model = open_model(ModelFiles(helpers.write(tmp_path, "pose_int8.tflite", helpers.int8_heatmap_model((8, 6)))))
+    model = open_model(ModelFiles(helpers.write(tmp_path, "pose_int8.tflite", helpers.quantised_heatmap_model((8, 6)))))
     posenet = PoseNet(model, tiny_spec())
     assert posenet.input_quant == (pytest.approx(helpers.IN_SCALE), helpers.IN_ZP, np.int8)
     crops = crops_bgr(3)
     heatmaps = posenet.run(as_input(posenet, crops))
     assert heatmaps.shape == (3, 4, 3, NUM_JOINTS) and heatmaps.dtype == np.float32
     assert posenet.heatmap_hw == (4, 3)
-    reference = helpers.int8_heatmap_reference(crops[..., ::-1] / 255.0)
+    reference = helpers.quantised_heatmap_reference(crops[..., ::-1] / 255.0)
     present = np.array(CHANNELS) >= 0
     want = reference[..., np.array(CHANNELS)[present]]
     assert np.abs(heatmaps[..., present] - want).max() <= helpers.OUT_SCALE / 2 + 1e-6
@@ -63,7 +63,7 @@ def test_float_logit_heatmaps_get_the_sigmoid(tmp_path):
 
 
 def test_bad_channel_map_and_crop_size_are_errors(tmp_path):
-    model = open_model(ModelFiles(helpers.write(tmp_path, "pose_int8.tflite", helpers.int8_heatmap_model((8, 6)))))
+    model = open_model(ModelFiles(helpers.write(tmp_path, "pose_int8.tflite", helpers.quantised_heatmap_model((8, 6)))))
     with pytest.raises(ModelError, match="channel 7 but heatmaps has 5 channels"):
         PoseNet(model, tiny_spec(channels=[7] + [0] * 16))
     posenet = PoseNet(model, tiny_spec())

@@ -10,7 +10,7 @@ from edgepose.device.runtime import ModelError, ModelFiles, TensorInfo, open_mod
 
 @pytest.fixture
 def int8_model(tmp_path):
-    return helpers.write(tmp_path, "heat_int8.tflite", helpers.int8_heatmap_model((8, 6)))
+    return helpers.write(tmp_path, "heat_int8.tflite", helpers.quantised_heatmap_model((8, 6)))
 
 
 @pytest.fixture
@@ -86,17 +86,19 @@ def test_wrong_input_shape_against_spec_and_at_run(int8_model):
         model.run(np.zeros((1, 6, 8, 3), np.float32))
 
 
-def test_int8_quantisation_from_tensor_parameters(int8_model):
-    model = open_model(ModelFiles(int8_model), "cpu")
-    assert model.input.quantised and model.input.dtype == np.int8
-    assert model.input.scale == pytest.approx(helpers.IN_SCALE) and model.input.zero_point == helpers.IN_ZP
+@pytest.mark.parametrize("dtype,zero_point", [(np.int8, helpers.IN_ZP), (np.uint8, 0)])
+def test_quantisation_from_tensor_parameters(tmp_path, dtype, zero_point):
+    path = helpers.write(tmp_path, "heat.tflite", helpers.quantised_heatmap_model((8, 6), dtype=dtype))
+    model = open_model(ModelFiles(path), "cpu")
+    assert model.input.quantised and model.input.dtype == dtype
+    assert model.input.scale == pytest.approx(helpers.IN_SCALE) and model.input.zero_point == zero_point
     pixels = np.random.RandomState(0).randint(0, 256, size=(8, 6, 3)).astype(np.uint8)
     real = pixels / 255.0
-    want = helpers.int8_heatmap_reference(real)
-    # Real-valued input is quantised by the shim; the pixel table gives the same int8 tensor directly.
+    want = helpers.quantised_heatmap_reference(real)
+    # Real-valued input is quantised by the shim; the pixel table gives the same tensor directly.
     from_real = model.run(real.astype(np.float32))["heatmaps"][0]
     table = model.pixel_table((0.0, 1.0))
-    assert np.array_equal(table[pixels], pixels.astype(np.int16) - 128)
+    assert table.dtype == dtype and np.array_equal(table[pixels], pixels.astype(np.int16) + zero_point)
     from_table = model.run(table[pixels])["heatmaps"][0]
     assert from_real.dtype == np.float32
     assert np.abs(from_real - want).max() <= helpers.OUT_SCALE / 2 + 1e-6
