@@ -270,7 +270,7 @@ class Model:
             )
         if tensor.dtype != self.input.dtype:
             tensor = quantise(tensor, self.input)
-        self._interpreter.set_tensor(self.input.index, tensor)
+        self._interpreter.set_tensor(self.input.index, np.ascontiguousarray(tensor))
         self._interpreter.invoke()
         return {t.name: dequantise(self._interpreter.get_tensor(t.index), t) for t in self.outputs}
 
