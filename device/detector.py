@@ -21,8 +21,8 @@ from typing import NamedTuple, Tuple
 
 import cv2
 import numpy as np
-from edgepose.device.model_spec import AnchorSpec, BoxDecoding, DetectorSpec
-from edgepose.device.runtime import Model
+from edgepose.device.model_spec import AnchorSpec, BoxDecoding, DetectorSpec, SpecError
+from edgepose.device.runtime import Model, ModelError
 
 
 class Detections(NamedTuple):
@@ -167,9 +167,18 @@ class Detector:
         self._anchors = None
         if spec.decoder == "anchors":
             self._anchors = generate_anchors(spec.anchors, self.input_hw)
-            if len(self._anchors) != spec.decoding.num_boxes:
-                raise ValueError("model spec %s: its anchors make %d boxes but decoding.num_boxes is %d; fix the "
-                                 "anchors section" % (spec.name, len(self._anchors), spec.decoding.num_boxes))
+            boxes = spec.decoding.num_boxes
+            if len(self._anchors) != boxes:
+                raise SpecError("model spec %s: its anchors make %d boxes but decoding.num_boxes is %d; fix the "
+                                "anchors section" % (spec.name, len(self._anchors), boxes))
+            sizes = {t.name: int(np.prod(t.shape)) for t in model.outputs}
+            want = {"boxes": boxes * spec.decoding.num_coords, "scores": boxes}
+            for key, size in want.items():
+                if sizes[self._outputs[key]] != size:
+                    raise ModelError("model %s output %s has %d values but spec %s expects %d (outputs.%s): use "
+                                     "the spec written for this model" % (model.path, self._outputs[key],
+                                                                          sizes[self._outputs[key]], spec.name,
+                                                                          size, key))
 
     def detect(self, image: np.ndarray) -> Detections:
         """Persons in one HxWx3 uint8 BGR frame, best first."""
@@ -205,9 +214,6 @@ class Detector:
         decoding = self.spec.decoding
         raw = out[self._outputs["boxes"]].reshape(-1, decoding.num_coords)
         logits = out[self._outputs["scores"]].reshape(-1).astype(np.float64)
-        if len(raw) != len(self._anchors) or len(logits) != len(self._anchors):
-            raise ValueError("detector %s gave %d boxes and %d scores for %d anchors: fix the model spec"
-                             % (self.spec.name, len(raw), len(logits), len(self._anchors)))
         scores = logits
         if decoding.sigmoid_score:
             clip = decoding.score_clipping_thresh

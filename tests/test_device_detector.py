@@ -5,9 +5,9 @@ import helpers_device_tflite as helpers
 import numpy as np
 import pytest
 from edgepose.device.detector import Detector, fit_to_input, generate_anchors, nms, to_image_px
-from edgepose.device.model_spec import load_model_spec, parse_model_spec
+from edgepose.device.model_spec import SpecError, load_model_spec, parse_model_spec
 from edgepose.device.models_fetch import DETECTOR_SPEC
-from edgepose.device.runtime import ModelFiles, open_model
+from edgepose.device.runtime import ModelError, ModelFiles, open_model
 
 RAW_HW = (4, 6)  # input of the tiny raw SSD: 4 * 6 * 3 values = 8 anchors x (8 regressors + 1 logit)
 RAW_SPEC = {
@@ -82,6 +82,16 @@ def test_thresholds_and_nms_are_parameters(raw_detector_parts):
         Detector(raw_detector_parts, spec, score_threshold=1.5)
     with pytest.raises(ValueError, match="HxWx3 uint8 BGR frame, got float64"):
         Detector(raw_detector_parts, spec).detect(frame / 255.0)
+
+
+def test_spec_that_does_not_fit_the_model(raw_detector_parts):
+    # Two anchors per cell: 2 x 3 cells at stride 2, 1 x 1 at stride 8.
+    with pytest.raises(SpecError, match="anchors make 14 boxes but decoding.num_boxes is 8"):
+        Detector(raw_detector_parts, parse_model_spec(dict(RAW_SPEC, anchors=dict(
+            RAW_SPEC["anchors"], interpolated_scale_aspect_ratio=1.0, strides=[2, 8]))))
+    decoding = dict(RAW_SPEC["decoding"], num_coords=6, num_keypoints=1)
+    with pytest.raises(ModelError, match="output regressors has 64 values but spec tiny-raw expects 48"):
+        Detector(raw_detector_parts, parse_model_spec(dict(RAW_SPEC, decoding=decoding)))
 
 
 def test_person_box_from_keypoints(raw_detector_parts):
