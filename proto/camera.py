@@ -93,36 +93,40 @@ def normalised_to_pixels(xn, K, dist) -> np.ndarray:
                      K[..., 1, 1] * xd[..., 1] + K[..., 1, 2]], axis=-1)
 
 
-def undistort_points(px, K, dist, iterations: int = 20, tolerance: float = 1e-12) -> np.ndarray:
+def undistort_points(px, K, dist, iterations: int = 20, tolerance: float = 1e-12, initial=None) -> np.ndarray:
     """Distorted pixels (..., 2) -> undistorted normalised coordinates (..., 2); K, dist broadcast as above.
 
-    Newton's method on ``distort(x) = xd`` with the analytic 2x2 Jacobian, from ``x = xd``; stops when every
-    residual is below `tolerance` (normalised units) or after `iterations` steps."""
+    Newton's method on ``distort(x) = xd`` with the analytic 2x2 Jacobian, from `initial` (..., 2) if given
+    (e.g. the solution for nearby pixels) else from ``x = xd``; stops when every residual is below
+    `tolerance` (normalised units) or after `iterations` steps."""
     px = np.asarray(px, dtype=np.float64)
     K = np.asarray(K, dtype=np.float64)
     dist = np.asarray(dist, dtype=np.float64)
-    yd = (px[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
-    target = np.stack([(px[..., 0] - K[..., 0, 2] - K[..., 0, 1] * yd) / K[..., 0, 0], yd], axis=-1)
+    ty = (px[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
+    tx = (px[..., 0] - K[..., 0, 2] - K[..., 0, 1] * ty) / K[..., 0, 0]
     if not np.any(dist):
-        return target
+        return np.stack([tx, ty], axis=-1)
     k1, k2, p1, p2, k3 = (dist[..., i] for i in range(5))
-    xn = target.copy()
+    if initial is None:
+        x, y = tx, ty
+    else:
+        x, y = (np.broadcast_to(np.asarray(initial, dtype=np.float64)[..., i], tx.shape) for i in range(2))
     for _ in range(iterations):
-        residual = distort(xn, dist) - target
-        if not np.any(np.abs(residual) > tolerance):
-            break
-        x, y = xn[..., 0], xn[..., 1]
-        r2 = x * x + y * y
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        rx = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx) - tx
+        ry = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy - ty
+        if not (np.abs(rx) > tolerance).any() and not (np.abs(ry) > tolerance).any():
+            break
         dradial = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))  # d radial / d r2, times 2
-        jxx = radial + x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-        jxy = x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        jyy = radial + y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        jxx = radial + xx * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+        jxy = xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        jyy = radial + yy * dradial + 6.0 * p1 * y + 2.0 * p2 * x
         det = jxx * jyy - jxy * jxy
         det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-        rx, ry = residual[..., 0], residual[..., 1]
-        xn = xn - np.stack([(jyy * rx - jxy * ry) / det, (jxx * ry - jxy * rx) / det], axis=-1)
-    return xn
+        x, y = x - (jyy * rx - jxy * ry) / det, y - (jxx * ry - jxy * rx) / det
+    return np.stack([x, y], axis=-1)
 
 
 class Camera:

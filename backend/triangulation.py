@@ -1,0 +1,150 @@
+"""Multi-view triangulation of 2D joints with their uncertainty (paper Sec. III-B), batched over all joints.
+
+Input layout: persons x joints x cameras, (P, J, C, ...). Per joint:
+1. lens distortion is removed first, so the DLT runs on normalised coordinates with the [R | t] matrices;
+2. weighted DLT (paper eq. 4): each row of A is scaled by the view's confidence over the row's L2 norm;
+   solved in closed form from the 4x4 normal matrix (see ``solve_normals``);
+3. outlier views: while the worst used view reprojects more than `outlier_px` from its detection and more
+   than two views remain, that view is dropped and the joint triangulated again; a joint whose last two
+   views still disagree by more than `outlier_px` is rejected;
+4. the 3D mean and covariance come from the plain unscented transform of the stacked 2D detections with
+   their block-diagonal covariance (n = 2 x views used, weights kappa / (n + kappa) and 1 / (2 (n + kappa))):
+   the sigma points are one more batch dimension of the same DLT.
+"""
+from typing import NamedTuple
+
+import numpy as np
+from edgepose.proto.camera import CameraRig, undistort_points
+
+# Upper-triangle order of the 6-value 3D covariance (xx, xy, xz, yy, yz, zz).
+_TRIU = np.triu_indices(3)
+
+
+class Triangulated(NamedTuple):
+    points: np.ndarray      # (P, J, 3) metres; NaN where not valid
+    cov: np.ndarray         # (P, J, 6) m^2, xx, xy, xz, yy, yz, zz; NaN where not valid
+    conf: np.ndarray        # (P, J) mean confidence of the views used; 0 where not valid
+    used: np.ndarray        # (P, J, C) bool, the views that went into each joint
+    num_views: np.ndarray   # (P, J) int, number of views used (0 where not valid)
+    valid: np.ndarray       # (P, J) bool
+
+
+def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Each view's share (..., C, 4, 4) of the DLT normal matrix A^T A, rows scaled by weight / row norm.
+
+    xn (..., C, 2) normalised points, weights (..., C) >= 0, proj (C, 3, 4) the [R | t] matrices."""
+    rows = xn[..., :, None] * proj[:, 2:3, :] - proj[:, :2, :]  # (..., C, 2, 4)
+    norms = np.sqrt(np.sum(rows * rows, axis=-1, keepdims=True))
+    rows = rows * (weights[..., None, None] / np.where(norms > 0, norms, 1.0))
+    return np.sum(rows[..., :, None] * rows[..., None, :], axis=-3)
+
+
+def solve_normals(M: np.ndarray) -> np.ndarray:
+    """Points (..., 3) minimising |A [x, 1]|^2 for normal matrices M = A^T A (..., 4, 4); NaN if degenerate.
+
+    This is the inhomogeneous DLT (Hartley & Zisserman 12.2): for points at finite distance it matches the
+    SVD solution and it is solved in closed form (adjugate of the 3x3 block), vectorised; a batched
+    eigen-decomposition of the 4x4 matrices costs ~40x more here."""
+    a00, a01, a02 = M[..., 0, 0], M[..., 0, 1], M[..., 0, 2]
+    a11, a12, a22 = M[..., 1, 1], M[..., 1, 2], M[..., 2, 2]
+    b0, b1, b2 = -M[..., 0, 3], -M[..., 1, 3], -M[..., 2, 3]
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    scale = np.abs(a00 * a11 * a22)
+    ok = np.abs(det) > 1e-12 * np.where(scale > 0, scale, 1.0)
+    inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
+    return np.stack([c00 * b0 + c01 * b1 + c02 * b2, c01 * b0 + c11 * b1 + c12 * b2,
+                     c02 * b0 + c12 * b1 + c22 * b2], axis=-1) * inv_det[..., None]
+
+
+def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Points (..., 3) from normalised 2D points xn (..., C, 2) with per-view weights (..., C) >= 0.
+
+    `proj` (C, 3, 4) maps world points to homogeneous normalised coordinates. Views of weight 0 are ignored;
+    a point with fewer than two weighted views is NaN or meaningless (the caller masks it)."""
+    return solve_normals(np.sum(view_normals(proj, xn, weights), axis=-3))
+
+
+def _chol2(cov: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factors (..., 2, 2) of 2x2 covariances given as (..., 3) xx, xy, yy (PSD-clipped)."""
+    xx = np.maximum(cov[..., 0], 0.0)
+    l11 = np.sqrt(xx)
+    l21 = np.where(l11 > 0, cov[..., 1] / np.where(l11 > 0, l11, 1.0), 0.0)
+    l22 = np.sqrt(np.maximum(cov[..., 2] - l21 * l21, 0.0))
+    out = np.zeros(cov.shape[:-1] + (2, 2))
+    out[..., 0, 0], out[..., 1, 0], out[..., 1, 1] = l11, l21, l22
+    return out
+
+
+def unscented_triangulation(rig: CameraRig, px: np.ndarray, xn: np.ndarray, cov: np.ndarray,
+                            weights: np.ndarray, used: np.ndarray, kappa: float = 0.5):
+    """UT mean (N, 3) and covariance (N, 3, 3) of the weighted DLT of N joints.
+
+    px (N, C, 2) distorted pixels and xn their undistorted normalised coordinates, cov (N, C, 3) the
+    pixels' covariances in px^2, weights (N, C) DLT weights,
+    used (N, C) the views that count (weights are 0 elsewhere). Each sigma point moves one coordinate
+    direction of one view, so its normal matrix is the mean's with that view's share replaced: the cost is
+    O(C) per sigma point, not O(C^2)."""
+    N, C = used.shape
+    n = 2.0 * used.sum(axis=1)  # (N,) dimension of the stacked 2D measurement
+    lam = n + kappa
+    # sqrt(lam) L as (N, 4, C, 2): for each view the columns +l0, +l1, -l0, -l1; zero for unused views.
+    cols = np.swapaxes(_chol2(cov), -1, -2) * (np.sqrt(lam)[:, None, None, None] * used[:, :, None, None])
+    cols = np.concatenate([cols, -cols], axis=2).transpose(0, 2, 1, 3)
+    proj = rig.normalised_projection_matrices
+    Q0 = view_normals(proj, xn, weights)  # (N, C, 4, 4)
+    xs = undistort_points(px[:, None] + cols, rig.K, rig.dist, initial=xn[:, None])
+    Qs = view_normals(proj, xs, weights[:, None])  # (N, 4, C, 4, 4)
+    Ms = (Q0.sum(axis=1)[:, None, None] - Q0[:, None] + Qs).reshape(N, 4 * C, 4, 4)
+    points = solve_normals(np.concatenate([Q0.sum(axis=1)[:, None], Ms], axis=1))  # (N, 1 + 4C, 3)
+    w_sigma = np.broadcast_to(used[:, None, :], (N, 4, C)).reshape(N, 4 * C) / (2.0 * lam[:, None])
+    w = np.concatenate([(kappa / lam)[:, None], w_sigma], axis=1)  # (N, 1 + 4C), sums to 1
+    mean = np.einsum("ns,nsa->na", w, points)
+    dev = points - mean[:, None]
+    return mean, np.einsum("ns,nsa,nsb->nab", w, dev, dev)
+
+
+def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.ndarray, min_conf: float = 0.3,
+                outlier_px: float = 30.0, ut_kappa: float = 0.5, min_views: int = 2) -> Triangulated:
+    """Triangulate P persons' J joints seen by the rig's C cameras.
+
+    joints (P, J, C, 2) distorted pixels, conf (P, J, C) in [0, 1], cov (P, J, C, 3) xx, xy, yy in px^2.
+    A view counts where conf > `min_conf` and its values are finite. `outlier_px` is the reprojection error
+    beyond which the worst view is dropped, `ut_kappa` the UT's kappa, `min_views` (>= 2) the fewest views
+    a joint needs."""
+    joints, conf, cov = (np.asarray(a, dtype=np.float64) for a in (joints, conf, cov))
+    P, J, C = conf.shape
+    if joints.shape != (P, J, C, 2) or cov.shape != (P, J, C, 3) or C != len(rig):
+        raise ValueError(f"triangulate: expected joints (P, J, {len(rig)}, 2), conf (P, J, {len(rig)}) and "
+                         f"cov (P, J, {len(rig)}, 3), got {joints.shape}, {conf.shape}, {cov.shape}")
+    if min_views < 2:
+        raise ValueError(f"triangulate: min_views must be >= 2, got {min_views}")
+    used = (conf > min_conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
+    joints = np.where(used[..., None], joints, 0.0)
+    cov = np.where(used[..., None], cov, 0.0)
+    weights = np.where(used, conf, 0.0)
+    proj = rig.normalised_projection_matrices
+    xn = rig.undistort_points(joints)
+    for _ in range(C):  # each pass drops at most one view per joint; a pass that drops none ends the loop
+        points = weighted_dlt(proj, xn, np.where(used, weights, 0.0))
+        error = np.where(used, np.linalg.norm(rig.project(points) - joints, axis=-1), -np.inf)
+        worst = np.argmax(error, axis=-1)
+        drop = (np.max(error, axis=-1) > outlier_px) & (used.sum(-1) > 2)
+        if not drop.any():
+            break
+        used = used & ~(drop[..., None] & (np.arange(C) == worst[..., None]))
+    num_views = used.sum(-1)
+    with np.errstate(invalid="ignore"):
+        in_front = np.all(~used | (rig.world_to_camera(points)[..., 2] > 0), axis=-1)
+    valid = (num_views >= min_views) & (np.max(error, axis=-1) <= outlier_px) & in_front
+    used &= valid[..., None]
+    out_points = np.full((P, J, 3), np.nan)
+    out_cov = np.full((P, J, 6), np.nan)
+    weights = np.where(used, weights, 0.0)
+    mean, cov3 = unscented_triangulation(rig, joints[valid], xn[valid], cov[valid], weights[valid],
+                                         used[valid], kappa=ut_kappa)
+    out_points[valid] = mean
+    out_cov[valid] = cov3[:, _TRIU[0], _TRIU[1]]
+    mean_conf = np.where(valid, (weights * used).sum(-1) / np.maximum(num_views, 1), 0.0)
+    return Triangulated(out_points, out_cov, mean_conf, used, np.where(valid, num_views, 0), valid)
