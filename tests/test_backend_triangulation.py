@@ -2,10 +2,9 @@
 import cv2
 import numpy as np
 import pytest
-from helpers_geom import random_people, ring_rig
-
 from edgepose.backend.triangulation import triangulate, weighted_dlt
 from edgepose.proto.camera import CameraRig
+from helpers_geom import random_people, ring_rig
 
 
 def observe(rig, people):
@@ -26,7 +25,7 @@ def test_noise_free_recovers_truth(num_cameras):
     np.testing.assert_allclose(out.points, people, atol=1e-8)
     np.testing.assert_allclose(out.cov, 0.0, atol=1e-12)
     np.testing.assert_allclose(out.conf, 1.0)
-    # With a 1 px^2 covariance the UT mean moves off the truth only by the second-order bias (largest for 2 views).
+    # With 1 px^2 covariances the UT mean moves off the truth by its second-order bias (largest for 2 views).
     out = triangulate(rig, joints, conf, cov)
     assert np.linalg.norm(out.points - people, axis=-1).max() < 0.01
 
@@ -73,7 +72,8 @@ def test_ut_covariance_matches_monte_carlo(num_cameras, kappa):
     point = random_people(1, rng)[0, 9]  # a wrist
     px = rig.project(point)  # (C, 2)
     # Anisotropic, correlated 2D covariances of a few pixels, different per view.
-    sx, sy, rho = rng.uniform(2, 6, num_cameras), rng.uniform(2, 6, num_cameras), rng.uniform(-0.6, 0.6, num_cameras)
+    sx, sy = rng.uniform(2, 6, num_cameras), rng.uniform(2, 6, num_cameras)
+    rho = rng.uniform(-0.6, 0.6, num_cameras)
     cov2 = np.stack([sx * sx, rho * sx * sy, sy * sy], axis=-1)
     conf = rng.uniform(0.5, 1.0, num_cameras)
     ut = triangulate(rig, px[None, None], conf[None, None], cov2[None, None], ut_kappa=kappa)
