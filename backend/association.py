@@ -4,16 +4,15 @@ Hypotheses are seeded with the first view's detections. Each next view is matche
 at once: the cost of (hypothesis, detection) is the mean, over the hypothesis' member detections that share
 at least `min_common` confident joints with the detection, of the mean symmetric point-to-epipolar-line
 distance over those joints, in normalised image coordinates. Pairs above `gate` are vetoed, the Hungarian
-method (scipy) picks the assignment, and unmatched detections start new hypotheses. Hypotheses seen in at
-least `min_views` views are the output.
+method (scipy) picks the assignment, and unmatched detections start new hypotheses. An optional second
+pass re-matches each view against the hypotheses of all other views and merges fragments. Hypotheses seen in
+at least `min_views` views are the output. All pairwise costs are computed once, one view block at a time.
 """
-from typing import List, Sequence, Tuple
+from typing import Sequence
 
 import numpy as np
 from edgepose.proto.camera import CameraRig
 from scipy.optimize import linear_sum_assignment
-
-Group = List[Tuple[int, int]]  # (camera index, detection index in that camera), sorted by camera
 
 
 def epipolar_costs(E: np.ndarray, xa: np.ndarray, ca: np.ndarray, xb: np.ndarray, cb: np.ndarray,
@@ -35,76 +34,115 @@ def epipolar_costs(E: np.ndarray, xa: np.ndarray, ca: np.ndarray, xb: np.ndarray
     return np.where(count >= min_common, total / np.maximum(count, 1), np.nan)
 
 
-def associate(rig: CameraRig, joints: Sequence[np.ndarray], conf: Sequence[np.ndarray], gate: float = 0.05,
-              min_conf: float = 0.3, min_views: int = 2, min_common: int = 3) -> List[Group]:
-    """Groups of detections of the same person across the rig's views.
+def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
+              min_views: int = 2, min_common: int = 3, refine: bool = True) -> np.ndarray:
+    """Groups of detections of the same person across the views of one frame set.
 
-    joints[c] (P_c, J, 2) distorted pixels and conf[c] (P_c, J) of camera c's detections; `gate` the largest
-    accepted cost (normalised units, ~ pixels / focal length), `min_conf` the confidence a joint needs,
-    `min_views` the fewest views a group needs, `min_common` the fewest shared confident joints that make
-    two detections comparable. Groups come sorted by their first member."""
-    if len(joints) != len(rig) or len(conf) != len(rig):
-        raise ValueError(f"associate: expected one joints and one conf array per camera ({len(rig)}), "
-                         f"got {len(joints)} and {len(conf)}")
+    views[v] is the rig index of view v and persons[v] its detections (``Persons2D``, or anything with
+    ``joints`` (P, J, 2) distorted pixels and ``conf`` (P, J)). `gate` is the largest accepted cost
+    (normalised units, ~ pixels / focal length), `min_conf` the confidence a joint needs, `min_views` the
+    fewest views a group needs, `min_common` the fewest shared confident joints that make two detections
+    comparable. With `refine`, a second pass re-matches each view against the hypotheses built from all the
+    other views, which undoes early mistakes of the greedy pass (two-view ambiguities along epipolar lines),
+    and fragments of one person left in disjoint views are merged when their mean cost is within the gate.
+
+    Returns groups (H, V) int64: per group the person index in each view, -1 where not seen; sorted."""
+    if len(views) != len(persons):
+        raise ValueError(f"associate: {len(views)} views but {len(persons)} detection sets")
+    if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
+        raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
     E = rig.essential_matrices()
-    xs, masks, cams, index = [], [], [], []
-    for c, (j, k) in enumerate(zip(joints, conf)):
-        j, k = np.asarray(j, dtype=np.float64), np.asarray(k, dtype=np.float64)
+    xs, masks = [], []
+    for v, (c, det) in enumerate(zip(views, persons)):
+        j, k = np.asarray(det.joints, dtype=np.float64), np.asarray(det.conf, dtype=np.float64)
         if j.ndim != 3 or j.shape[2] != 2 or k.shape != j.shape[:2]:
-            raise ValueError(f"associate: camera {c}: expected joints (P, J, 2) and conf (P, J), "
+            raise ValueError(f"associate: view {v}: expected joints (P, J, 2) and conf (P, J), "
                              f"got {j.shape} and {k.shape}")
         ok = (k > min_conf) & np.isfinite(j).all(-1)
-        xn = rig[c].undistort_points(np.where(ok[..., None], j, 0.0))
+        xn = rig[int(c)].undistort_points(np.where(ok[..., None], j, 0.0))
         xs.append(np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1))
         masks.append(ok)
-        cams.append(np.full(len(j), c))
-        index.append(np.arange(len(j)))
-    x, mask, cam, det = (np.concatenate(a) for a in (xs, masks, cams, index))
-    # Membership of each detection (rows of x) in a hypothesis, grown view by view.
-    member = np.full(len(x), -1)
-    hypotheses: List[List[int]] = []
-    offset = 0
-    for c in range(len(rig)):
-        rows = np.arange(offset, offset + len(xs[c]))
-        offset += len(xs[c])
-        if not len(rows):
-            continue
+    counts = [len(x) for x in xs]
+    view_of = np.repeat(np.arange(len(views)), counts).astype(np.int64)
+    det_of = np.concatenate([np.arange(n) for n in counts] + [np.zeros(0, dtype=np.int64)]).astype(np.int64)
+    if not view_of.size:
+        return np.zeros((0, len(views)), dtype=np.int64)
+    x, mask = np.concatenate(xs), np.concatenate(masks)
+    cam = np.asarray(views, dtype=np.int64)[view_of]
+    # Pairwise costs of all detections, one view (column block) at a time; NaN within a view.
+    pair = np.empty((len(x), len(x)))
+    for v in range(len(views)):
+        rows = view_of == v
+        pair[:, rows] = epipolar_costs(E[cam, views[v]], x, mask, x[rows], mask[rows], min_common)
+    pair[view_of[:, None] == view_of[None, :]] = np.nan
+    comparable = np.isfinite(pair)
+    pair = np.where(comparable, pair, 0.0)
+    member = np.full(len(x), -1)  # hypothesis id of each detection
+    passes = list(range(len(views))) * (2 if refine else 1)
+    for v in passes:
+        rows = np.flatnonzero(view_of == v)
+        member[rows] = -1
         seen = np.flatnonzero(member >= 0)
-        matched = np.zeros(len(rows), dtype=bool)
-        if len(seen):
-            pair = epipolar_costs(E[cam[seen], c], x[seen], mask[seen], x[rows], mask[rows], min_common)
-            onehot = (member[seen][None, :] == np.arange(len(hypotheses))[:, None]).astype(np.float64)
-            comparable = np.isfinite(pair)
-            total = onehot.dot(np.where(comparable, pair, 0.0))
-            count = onehot.dot(comparable.astype(np.float64))
-            cost = np.where(count > 0, total / np.maximum(count, 1.0), np.inf)  # (H, B)
+        if len(rows) and len(seen):
+            hyp_ids, inverse = np.unique(member[seen], return_inverse=True)
+            onehot = (inverse[None, :] == np.arange(len(hyp_ids))[:, None]).astype(np.float64)
+            cost = _mean_cost(onehot, pair[np.ix_(seen, rows)], comparable[np.ix_(seen, rows)])  # (H, B)
             allowed = cost <= gate
             h_idx, b_idx = linear_sum_assignment(np.where(allowed, cost, 1e6))
-            for h, b in zip(h_idx, b_idx):
-                if allowed[h, b]:
-                    hypotheses[h].append(rows[b])
-                    member[rows[b]] = h
-                    matched[b] = True
-        for b in np.flatnonzero(~matched):
-            member[rows[b]] = len(hypotheses)
-            hypotheses.append([rows[b]])
-    groups = [[(int(cam[r]), int(det[r])) for r in h] for h in hypotheses if len(h) >= min_views]
-    return sorted(groups)
+            keep = allowed[h_idx, b_idx]
+            member[rows[b_idx[keep]]] = hyp_ids[h_idx[keep]]
+        fresh = rows[member[rows] < 0]
+        member[fresh] = member.max() + 1 + np.arange(len(fresh))
+    if refine:
+        member = _merge_fragments(member, view_of, len(views), pair, comparable, gate)
+    ids, inverse = np.unique(member, return_inverse=True)
+    groups = np.full((len(ids), len(views)), -1, dtype=np.int64)
+    groups[inverse, view_of] = det_of
+    groups = groups[(groups >= 0).sum(axis=1) >= min_views]
+    order = np.lexsort(np.where(groups >= 0, groups, np.iinfo(np.int64).max).T[::-1])
+    return groups[order]
 
 
-def gather(groups: Sequence[Group], joints: Sequence[np.ndarray], conf: Sequence[np.ndarray],
-           cov: Sequence[np.ndarray]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-camera detections -> triangulation input (G, J, C, 2), (G, J, C), (G, J, C, 3) for the groups.
+def _mean_cost(left: np.ndarray, pair: np.ndarray, comparable: np.ndarray, right=None) -> np.ndarray:
+    """Mean of the comparable pair costs between the members of groups: left (H, A) one-hot rows, pair and
+    comparable (A, B), right (K, B) one-hot rows (None: each column its own group). Inf where none."""
+    total, count = left.dot(pair), left.dot(comparable.astype(np.float64))
+    if right is not None:
+        total, count = total.dot(right.T), count.dot(right.T)
+    return np.where(count > 0, total / np.maximum(count, 1.0), np.inf)
 
-    Views a group does not include get confidence 0 (and zeros for joints and covariances)."""
-    C = len(joints)
-    J = np.shape(joints[0])[1] if C else 0
-    offsets = np.concatenate([[0], np.cumsum([len(j) for j in joints])])
-    flat = [np.concatenate([np.reshape(a, (-1, J) + tail) for a in arrays])
-            for arrays, tail in ((joints, (2,)), (conf, ()), (cov, (3,)))]
-    members = np.array([(g, c, offsets[c] + p) for g, group in enumerate(groups) for c, p in group],
-                       dtype=np.int64).reshape(-1, 3)
-    out = [np.zeros((len(groups), J, C) + tail) for tail in ((2,), (), (3,))]
-    for target, source in zip(out, flat):
-        target[members[:, 0], :, members[:, 1]] = source[members[:, 2]]
-    return out[0], out[1], out[2]
+
+def _merge_fragments(member: np.ndarray, view_of: np.ndarray, num_views: int, pair: np.ndarray,
+                     comparable: np.ndarray, gate: float) -> np.ndarray:
+    """Merge, cheapest first, hypotheses in disjoint views whose mean pair cost is within the gate: the
+    re-matching pass can leave one person as two self-consistent fragments."""
+    member = member.copy()
+    while True:
+        ids = np.unique(member)
+        onehot = (member[None, :] == ids[:, None]).astype(np.float64)  # (H, D)
+        seen_in = onehot.dot(np.eye(num_views)[view_of])  # (H, V) detections per view
+        cost = _mean_cost(onehot, pair, comparable, onehot)
+        cost[seen_in.dot(seen_in.T) > 0] = np.inf  # same view (and the diagonal): cannot be one person
+        a, b = np.unravel_index(np.argmin(cost), cost.shape)
+        if not cost[a, b] <= gate:
+            return member
+        member[member == ids[b]] = ids[a]
+
+
+def gather(groups: np.ndarray, views: Sequence[int], persons: Sequence, cameras: int):
+    """Stack the detections of associated persons for ``triangulate``.
+
+    groups (H, V) from ``associate``; views the rig index of each view; persons[v] the detections of view v
+    (``joints``, ``conf``, ``cov``). Returns joints (H, J, C, 2), conf (H, J, C), cov (H, J, C, 3) over the
+    C rig cameras, conf 0 where a camera has no detection of the person."""
+    J = next((np.shape(p.conf)[1] for p in persons), 0)
+    joints = np.zeros((len(groups), J, cameras, 2))
+    conf = np.zeros((len(groups), J, cameras))
+    cov = np.zeros((len(groups), J, cameras, 3))
+    for v, (camera, det) in enumerate(zip(views, persons)):
+        seen = groups[:, v] >= 0
+        index = groups[seen, v]
+        joints[seen, :, camera] = det.joints[index]
+        conf[seen, :, camera] = det.conf[index]
+        cov[seen, :, camera] = det.cov[index]
+    return joints, conf, cov

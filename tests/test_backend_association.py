@@ -3,14 +3,23 @@ import numpy as np
 import pytest
 from edgepose.backend.association import associate, epipolar_costs, gather
 from edgepose.backend.triangulation import triangulate
+from edgepose.proto.wire import Persons2D
 from helpers_geom import random_people, ring_rig
 
 
+def persons(joints, conf, noise_px=2.0):
+    """Persons2D of detections (P, J, 2), (P, J) (boxes from the confident joints)."""
+    P, J = conf.shape
+    boxes = np.concatenate([joints.min(1), joints.max(1)], axis=-1) if P else np.zeros((0, 4))
+    cov = np.tile([noise_px ** 2, 0.0, noise_px ** 2], (P, J, 1))
+    return Persons2D(boxes, np.ones(P), np.arange(P), joints, conf, np.where(conf[..., None] > 0, cov, 0.0))
+
+
 def detect(rig, people, rng, noise_px=2.0, miss_joint=0.15, miss_person=0.1, false_per_view=1):
-    """Shuffled per-camera detections and, for each, the true person index (-1 for a false detection)."""
+    """Shuffled per-camera Persons2D and, for each detection, the true person index (-1 for a false one)."""
     pixels = rig.project(people)  # (P, J, C, 2)
     visible = rig.in_image(pixels) & (rig.world_to_camera(people)[..., 2] > 0)
-    joints, conf, cov, truth = [], [], [], []
+    detections, truth = [], []
     for c, cam in enumerate(rig):
         seen = [p for p in range(len(people))
                 if visible[p, :, c].mean() > 0.7 and rng.uniform() >= miss_person]
@@ -24,20 +33,23 @@ def detect(rig, people, rng, noise_px=2.0, miss_joint=0.15, miss_person=0.1, fal
             k.append(rng.uniform(0.4, 0.9, 17))
             ids.append(-1)
         order = rng.permutation(len(ids))
-        joints.append(np.array(j).reshape(-1, 17, 2)[order])
-        conf.append(np.array(k).reshape(-1, 17)[order])
-        cov.append(np.tile([noise_px ** 2, 0.0, noise_px ** 2], (len(ids), 17, 1)))
+        detections.append(persons(np.array(j).reshape(-1, 17, 2)[order], np.array(k).reshape(-1, 17)[order],
+                                  noise_px))
         truth.append(np.array(ids, dtype=int).reshape(-1)[order])
-    return joints, conf, cov, truth
+    return detections, truth
 
 
 def true_groups(truth, min_views=2):
-    groups = {}
-    for c, ids in enumerate(truth):
-        for p, person in enumerate(ids):
-            if person >= 0:
-                groups.setdefault(person, []).append((c, p))
-    return sorted(g for g in groups.values() if len(g) >= min_views)
+    """The (H, V) groups a perfect association returns, in associate()'s order."""
+    people = sorted({p for ids in truth for p in ids if p >= 0})
+    groups = np.array([[int(np.flatnonzero(ids == p)[0]) if p in ids else -1 for ids in truth] for p in people],
+                      dtype=np.int64).reshape(-1, len(truth))
+    groups = groups[(groups >= 0).sum(1) >= min_views]
+    return groups[np.lexsort(np.where(groups >= 0, groups, np.iinfo(np.int64).max).T[::-1])]
+
+
+def run(rig, detections, **kwargs):
+    return associate(rig, list(range(len(rig))), detections, **kwargs)
 
 
 @pytest.mark.parametrize("num_cameras, num_people, seed", [
@@ -46,42 +58,79 @@ def test_association_recovers_people(num_cameras, num_people, seed):
     rng = np.random.RandomState(seed)
     rig = ring_rig(num_cameras, rng)
     people = random_people(num_people, rng)
-    joints, conf, cov, truth = detect(rig, people, rng)
-    groups = associate(rig, joints, conf, gate=0.05, min_conf=0.3, min_views=2)
-    assert groups == true_groups(truth)
+    detections, truth = detect(rig, people, rng)
+    groups = run(rig, detections, gate=0.05, min_conf=0.3, min_views=2)
+    np.testing.assert_array_equal(groups, true_groups(truth))
     # The groups triangulate onto the people within the noise: 2 px at 4-6 m with f = 400-550 px is 1.5-3 cm
     # per view, so the median joint error stays below 5 cm even for joints seen in two views only.
-    out = triangulate(rig, *gather(groups, joints, conf, cov))
+    out = triangulate(rig, *gather(groups, list(range(num_cameras)), detections, num_cameras))
     for group, points, valid in zip(groups, out.points, out.valid):
-        person = truth[group[0][0]][group[0][1]]
-        error = np.linalg.norm(points[valid] - people[person][valid], axis=-1)
+        v = int(np.flatnonzero(group >= 0)[0])
+        error = np.linalg.norm(points[valid] - people[truth[v][group[v]]][valid], axis=-1)
         assert valid.sum() >= 12 and np.median(error) < 0.05
+
+
+def test_many_random_scenes():
+    """60 random scenes (1-6 people, 3-16 cameras, 3 px noise, 2 false detections per view)."""
+    wrong = 0
+    for seed in range(60):
+        rng = np.random.RandomState(1000 + seed)
+        rig = ring_rig(rng.randint(3, 17), rng)
+        detections, truth = detect(rig, random_people(rng.randint(1, 7), rng), rng, noise_px=3.0,
+                                   false_per_view=2)
+        groups = run(rig, detections)
+        expected = true_groups(truth)
+        wrong += groups.shape != expected.shape or not (groups == expected).all()
+    assert wrong == 0
+
+
+@pytest.mark.parametrize("seed", [1001, 1010, 1012])
+def test_refinement_undoes_greedy_mistakes(seed):
+    rng = np.random.RandomState(seed)  # scenes of the sweep above where the greedy pass alone errs
+    rig = ring_rig(rng.randint(3, 17), rng)
+    detections, truth = detect(rig, random_people(rng.randint(1, 7), rng), rng)
+    expected = true_groups(truth)
+    greedy = run(rig, detections, refine=False)
+    assert greedy.shape != expected.shape or not (greedy == expected).all()
+    np.testing.assert_array_equal(run(rig, detections), expected)
+
+
+def test_subset_of_views_in_any_order():
+    rng = np.random.RandomState(13)
+    rig = ring_rig(6, rng)
+    detections, truth = detect(rig, random_people(4, rng), rng)
+    views = [4, 1, 5, 2]
+    groups = associate(rig, views, [detections[c] for c in views])
+    np.testing.assert_array_equal(groups, true_groups([truth[c] for c in views]))
+    joints, conf, cov = gather(groups, views, [detections[c] for c in views], len(rig))
+    assert joints.shape == (len(groups), 17, 6, 2) and not conf[:, :, [0, 3]].any()
+    g, v = 0, int(np.flatnonzero(groups[0] >= 0)[0])
+    np.testing.assert_array_equal(joints[g, :, views[v]], detections[views[v]].joints[groups[g, v]])
+    np.testing.assert_array_equal(cov[g, :, views[v]], detections[views[v]].cov[groups[g, v]])
 
 
 def test_gate_vetoes_and_min_views():
     rng = np.random.RandomState(10)
     rig = ring_rig(4, rng)
-    people = random_people(3, rng)
-    joints, conf, cov, truth = detect(rig, people, rng, miss_person=0.0, false_per_view=0)
-    assert associate(rig, joints, conf, gate=1e-6) == []  # every pair vetoed: nobody in two views
-    assert associate(rig, joints, conf, min_views=4) == true_groups(truth, min_views=4)
-    groups = associate(rig, joints, conf, min_views=1)
-    assert groups == true_groups(truth, min_views=1) and len(groups) == 3
+    detections, truth = detect(rig, random_people(3, rng), rng, miss_person=0.0, false_per_view=0)
+    assert run(rig, detections, gate=1e-6).shape == (0, 4)  # every pair vetoed: nobody in two views
+    np.testing.assert_array_equal(run(rig, detections, min_views=4), true_groups(truth, min_views=4))
+    groups = run(rig, detections, min_views=1)
+    np.testing.assert_array_equal(groups, true_groups(truth, min_views=1))
+    assert len(groups) == 3
 
 
 def test_missing_views_and_empty_input():
     rng = np.random.RandomState(11)
     rig = ring_rig(4, rng)
-    people = random_people(2, rng)
-    joints, conf, cov, truth = detect(rig, people, rng, miss_person=0.0, false_per_view=0)
-    joints[0], conf[0], truth[0] = joints[0][:0], conf[0][:0], truth[0][:0]  # the seed view sees nobody
-    conf[2][:] = 0.0  # view 2's detections have no confident joints: comparable with nothing
-    groups = associate(rig, joints, conf)
+    detections, truth = detect(rig, random_people(2, rng), rng, miss_person=0.0, false_per_view=0)
+    detections[0], truth[0] = Persons2D.empty(), truth[0][:0]  # the seed view sees nobody
+    detections[2] = detections[2]._replace(conf=np.zeros_like(detections[2].conf))  # comparable with nothing
     truth[2] = -np.ones_like(truth[2])
-    assert groups == true_groups(truth)
-    empty = [np.zeros((0, 17, 2))] * 4
-    assert associate(rig, empty, [np.zeros((0, 17))] * 4) == []
-    out = gather([], empty, [np.zeros((0, 17))] * 4, [np.zeros((0, 17, 3))] * 4)
+    np.testing.assert_array_equal(run(rig, detections), true_groups(truth))
+    empty = [Persons2D.empty()] * 4
+    assert run(rig, empty).shape == (0, 4)
+    out = gather(np.zeros((0, 4), dtype=np.int64), list(range(4)), empty, 4)
     assert [a.shape for a in out] == [(0, 17, 4, 2), (0, 17, 4), (0, 17, 4, 3)]
 
 
@@ -103,9 +152,14 @@ def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     assert np.isnan(epipolar_costs(E[[0, 0], 1], homog[:, :, 0], few, homog[:, :, 1], mask)).all()
 
 
-def test_bad_input_shapes():
+def test_bad_input():
     rig = ring_rig(2, np.random.RandomState(0))
-    with pytest.raises(ValueError, match="one joints and one conf array per camera"):
-        associate(rig, [np.zeros((1, 17, 2))], [np.zeros((1, 17))])
-    with pytest.raises(ValueError, match="camera 1: expected joints"):
-        associate(rig, [np.zeros((1, 17, 2)), np.zeros((1, 17, 3))], [np.zeros((1, 17))] * 2)
+    one = persons(np.zeros((1, 17, 2)), np.ones((1, 17)))
+    with pytest.raises(ValueError, match="2 views but 1 detection sets"):
+        associate(rig, [0, 1], [one])
+    with pytest.raises(ValueError, match="distinct rig indices"):
+        associate(rig, [0, 0], [one, one])
+    with pytest.raises(ValueError, match="distinct rig indices"):
+        associate(rig, [0, 2], [one, one])
+    with pytest.raises(ValueError, match="view 1: expected joints"):
+        associate(rig, [0, 1], [one, one._replace(conf=np.ones((1, 16)))])
