@@ -11,26 +11,28 @@ at least `min_views` views are the output. All pairwise costs are computed once,
 from typing import Sequence
 
 import numpy as np
-from edgepose.proto.camera import CameraRig
+from edgepose.proto.camera import CameraRig, undistort_points
 from scipy.optimize import linear_sum_assignment
 
 
-def epipolar_costs(E: np.ndarray, xa: np.ndarray, ca: np.ndarray, xb: np.ndarray, cb: np.ndarray,
-                   min_common: int = 3) -> np.ndarray:
+def epipolar_costs(E: np.ndarray, cam_a: np.ndarray, xa: np.ndarray, ca: np.ndarray, xb: np.ndarray,
+                   cb: np.ndarray, min_common: int = 3) -> np.ndarray:
     """Pairwise costs (A, B) between detections a (any views) and b (one view), NaN where not comparable.
 
-    E (C, C, 3, 3) essential matrices (``CameraRig.essential_matrices``); xa (A, J, 3), xb (B, J, 3)
-    homogeneous normalised joints; ca (A, J), cb (B, J) masks of confident joints. Cost = mean over joints
-    confident in both of (d(x_b, E_ab x_a) + d(x_a, E_ab^T x_b)) / 2, d the point-to-line distance."""
-    lines_b = np.einsum("aij,anj->ani", E, xa)  # (A, J, 3): epipolar lines of xa in view b
-    lines_a = np.einsum("aji,bnj->abni", E, xb)  # (A, B, J, 3): epipolar lines of xb in each a's view
-    d_b = np.abs(np.einsum("ani,bni->abn", lines_b, xb)) / np.maximum(
-        np.linalg.norm(lines_b[..., :2], axis=-1), 1e-12)[:, None, :]
-    d_a = np.abs(np.einsum("abni,ani->abn", lines_a, xa)) / np.maximum(
-        np.linalg.norm(lines_a[..., :2], axis=-1), 1e-12)
+    E (C, 3, 3): E[c] the essential matrix from camera c to b's camera (``CameraRig.essential_matrices()[:,
+    cam_b]``); cam_a (A,) the camera of each a; xa (A, J, 3), xb (B, J, 3) homogeneous normalised joints;
+    ca (A, J), cb (B, J) masks of confident joints. Cost = mean over joints confident in both of
+    (d(x_b, E x_a) + d(x_a, E^T x_b)) / 2, d the point-to-line distance. Both distances share the numerator
+    |x_b^T E x_a|, computed by one batched matrix product over joints."""
+    lines_b = np.matmul(xa, E[cam_a].transpose(0, 2, 1))  # (A, J, 3): epipolar lines of xa in b's view
+    numerator = np.abs(np.matmul(lines_b.transpose(1, 0, 2), xb.transpose(1, 2, 0))).transpose(1, 2, 0)
+    norm_b = np.sqrt(lines_b[..., 0] ** 2 + lines_b[..., 1] ** 2)  # (A, J)
+    lines_a = np.matmul(xb[None], E[:, None, :, :2])  # (C, B, J, 2): xb's lines in each camera
+    norm_a = np.sqrt(lines_a[..., 0] ** 2 + lines_a[..., 1] ** 2)[cam_a]  # (A, B, J)
     both = ca[:, None, :] & cb[None, :, :]
     count = both.sum(-1)
-    total = np.where(both, 0.5 * (d_a + d_b), 0.0).sum(-1)
+    d = numerator * (0.5 / np.maximum(norm_b, 1e-12)[:, None, :] + 0.5 / np.maximum(norm_a, 1e-12))
+    total = np.where(both, d, 0.0).sum(-1)
     return np.where(count >= min_common, total / np.maximum(count, 1), np.nan)
 
 
@@ -51,35 +53,14 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
         raise ValueError(f"associate: {len(views)} views but {len(persons)} detection sets")
     if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
         raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
-    E = rig.essential_matrices()
-    xs, masks = [], []
-    for v, (c, det) in enumerate(zip(views, persons)):
-        j, k = np.asarray(det.joints, dtype=np.float64), np.asarray(det.conf, dtype=np.float64)
-        if j.ndim != 3 or j.shape[2] != 2 or k.shape != j.shape[:2]:
-            raise ValueError(f"associate: view {v}: expected joints (P, J, 2) and conf (P, J), "
-                             f"got {j.shape} and {k.shape}")
-        ok = (k > min_conf) & np.isfinite(j).all(-1)
-        xn = rig[int(c)].undistort_points(np.where(ok[..., None], j, 0.0))
-        xs.append(np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1))
-        masks.append(ok)
-    counts = [len(x) for x in xs]
-    view_of = np.repeat(np.arange(len(views)), counts).astype(np.int64)
-    det_of = np.concatenate([np.arange(n) for n in counts] + [np.zeros(0, dtype=np.int64)]).astype(np.int64)
-    if not view_of.size:
+    x, mask, view_of, det_of = _stack_detections(rig, views, persons, min_conf)
+    if not len(x):
         return np.zeros((0, len(views)), dtype=np.int64)
-    x, mask = np.concatenate(xs), np.concatenate(masks)
-    cam = np.asarray(views, dtype=np.int64)[view_of]
-    # Pairwise costs of all detections, one view (column block) at a time; NaN within a view.
-    pair = np.empty((len(x), len(x)))
-    for v in range(len(views)):
-        rows = view_of == v
-        pair[:, rows] = epipolar_costs(E[cam, views[v]], x, mask, x[rows], mask[rows], min_common)
-    pair[view_of[:, None] == view_of[None, :]] = np.nan
+    pair = _pair_costs(rig, views, x, mask, view_of, min_common)
     comparable = np.isfinite(pair)
     pair = np.where(comparable, pair, 0.0)
     member = np.full(len(x), -1)  # hypothesis id of each detection
-    passes = list(range(len(views))) * (2 if refine else 1)
-    for v in passes:
+    for v in list(range(len(views))) * (2 if refine else 1):
         rows = np.flatnonzero(view_of == v)
         member[rows] = -1
         seen = np.flatnonzero(member >= 0)
@@ -99,8 +80,46 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
     groups = np.full((len(ids), len(views)), -1, dtype=np.int64)
     groups[inverse, view_of] = det_of
     groups = groups[(groups >= 0).sum(axis=1) >= min_views]
-    order = np.lexsort(np.where(groups >= 0, groups, np.iinfo(np.int64).max).T[::-1])
-    return groups[order]
+    return groups[np.lexsort(np.where(groups >= 0, groups, np.iinfo(np.int64).max).T[::-1])]
+
+
+def _stack_detections(rig: CameraRig, views: Sequence[int], persons: Sequence, min_conf: float):
+    """All views' detections stacked: homogeneous normalised joints x (D, J, 3), confident-joint mask (D, J),
+    and each detection's view and index in that view (D,)."""
+    joints, conf = [], []
+    for v, det in enumerate(persons):
+        j, k = np.asarray(det.joints, dtype=np.float64), np.asarray(det.conf, dtype=np.float64)
+        if j.ndim != 3 or j.shape[2] != 2 or k.shape != j.shape[:2]:
+            raise ValueError(f"associate: view {v}: expected joints (P, J, 2) and conf (P, J), "
+                             f"got {j.shape} and {k.shape}")
+        joints.append(j)
+        conf.append(k)
+    if len({j.shape[1] for j in joints}) > 1:
+        raise ValueError(f"associate: all views need the same joints, got {[j.shape[1] for j in joints]}")
+    counts = [len(j) for j in joints]
+    view_of = np.repeat(np.arange(len(views)), counts).astype(np.int64)
+    det_of = np.concatenate([np.arange(n) for n in counts] + [np.zeros(0)]).astype(np.int64)
+    J = joints[0].shape[1] if joints else 0
+    j = np.concatenate(joints + [np.zeros((0, J, 2))])
+    mask = (np.concatenate(conf + [np.zeros((0, J))]) > min_conf) & np.isfinite(j).all(-1)
+    cam = np.asarray(views, dtype=np.int64)[view_of]
+    xn = undistort_points(np.where(mask[..., None], j, 0.0), rig.K[cam, None], rig.dist[cam, None])
+    return np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1), mask, view_of, det_of
+
+
+def _pair_costs(rig: CameraRig, views: Sequence[int], x: np.ndarray, mask: np.ndarray, view_of: np.ndarray,
+                min_common: int) -> np.ndarray:
+    """Symmetric (D, D) epipolar costs of all detections, NaN within a view or where not comparable; one
+    view's block against the earlier views at a time."""
+    E = rig.essential_matrices()
+    cam = np.asarray(views, dtype=np.int64)[view_of]
+    pair = np.full((len(x), len(x)), np.nan)
+    for v in range(1, len(views)):
+        rows, prev = np.flatnonzero(view_of == v), np.flatnonzero(view_of < v)
+        block = epipolar_costs(E[:, views[v]], cam[prev], x[prev], mask[prev], x[rows], mask[rows], min_common)
+        pair[np.ix_(prev, rows)] = block
+        pair[np.ix_(rows, prev)] = block.T
+    return pair
 
 
 def _mean_cost(left: np.ndarray, pair: np.ndarray, comparable: np.ndarray, right=None) -> np.ndarray:

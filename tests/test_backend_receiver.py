@@ -5,7 +5,6 @@ import time
 import numpy as np
 import pytest
 import zmq
-
 from edgepose.backend.receiver import Receiver
 from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.topics import MAX_MESSAGE_BYTES

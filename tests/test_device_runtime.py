@@ -3,7 +3,6 @@ import ctypes.util
 
 import numpy as np
 import pytest
-
 from edgepose.device import runtime
 from edgepose.device.runtime import ModelError, ModelFiles, TensorInfo, open_model
 

@@ -7,9 +7,8 @@ import time
 
 import numpy as np
 import pytest
-from helpers_devapp import level, write_images, write_video
-
 from edgepose.device import sources
+from helpers_devapp import level, write_images, write_video
 
 
 def take_all(source, timeout=5.0):
