@@ -36,7 +36,7 @@ def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
     rows = xn[..., :, None] * proj[:, 2:3, :] - proj[:, :2, :]  # (..., C, 2, 4)
     norms = np.sqrt(np.sum(rows * rows, axis=-1, keepdims=True))
     rows = rows * (weights[..., None, None] / np.where(norms > 0, norms, 1.0))
-    return np.sum(rows[..., :, None] * rows[..., None, :], axis=-3)
+    return np.matmul(np.swapaxes(rows, -1, -2), rows)
 
 
 def solve_normals(M: np.ndarray) -> np.ndarray:
