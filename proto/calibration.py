@@ -66,8 +66,9 @@ def _camera(path: str, name: str, size, K, dist, R, t) -> Camera:
         raise CalibrationError(f"{path}: {err}") from None
 
 
-def _size(path: str, camera: str, entry: dict, key: str) -> Tuple[int, int]:
-    return tuple(int(v) for v in _field(path, camera, entry, key, [(2,)]))
+def _size(path: str, camera: str, entry: dict, key: str) -> Tuple[float, float]:
+    """(width, height) as read; ``Camera`` checks they are positive integers."""
+    return tuple(_field(path, camera, entry, key, [(2,)]).tolist())
 
 
 def _check_unique(path: str, cameras: List[Camera]) -> List[Camera]:
@@ -220,8 +221,8 @@ def _read_json(path: str):
 
 
 def _is_shelf_campus(data) -> bool:
-    return (isinstance(data, dict) and bool(data) and all(str(k).isdigit() for k in data)
-            and all(isinstance(v, dict) and "fx" in v for v in data.values()))
+    """The Shelf/Campus layout: a mapping keyed by camera numbers "0", "1", ..."""
+    return isinstance(data, dict) and bool(data) and all(str(k).isdigit() for k in data)
 
 
 def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,

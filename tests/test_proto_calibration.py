@@ -172,6 +172,10 @@ def test_missing_key_lists_present_keys(tmp_path):
     ("c.toml", ANIPOSE_TOML.replace("[cam_0]\n", "cam_0 = 3\n[cam_9]\n"), "top-level key 'cam_0'"),
     ("c.xml", "<x/>", "unknown calibration format '.xml'"),
     ("calibration_lab.json", json.dumps({"0": {"fx": 1}}), "pass size=(width, height)"),
+    ("calibration_shelf.json", json.dumps({"0": {"fx": 1}}), "camera '0': missing key 'fy'"),
+    ("calibration_shelf.json", json.dumps({"0": [1, 2]}), "camera '0' must be a mapping"),
+    ("c.json", json.dumps({"cameras": [dict(GOOD, size=[640.5, 480])]}), "size must be positive integers"),
+    ("c.toml", ANIPOSE_TOML.replace("size = [ 1920, 1080,]", "size = [ 1920, -1,]", 1), "camera 'A': size"),
 ])
 def test_bad_files(tmp_path, name, text, words):
     path = write(tmp_path, name, text)
