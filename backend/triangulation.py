@@ -16,8 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from edgepose.proto.camera import CameraRig, undistort_points
 
-# Upper-triangle order of the 6-value 3D covariance (xx, xy, xz, yy, yz, zz).
-_TRIU = np.triu_indices(3)
+from .covariances import pack
 
 
 class Triangulated(NamedTuple):
@@ -85,7 +84,8 @@ def unscented_triangulation(rig: CameraRig, px: np.ndarray, xn: np.ndarray, cov:
     pixels' covariances in px^2, weights (N, C) DLT weights,
     used (N, C) the views that count (weights are 0 elsewhere). Each sigma point moves one coordinate
     direction of one view, so its normal matrix is the mean's with that view's share replaced: the cost is
-    O(C) per sigma point, not O(C^2)."""
+    O(C) per sigma point, not O(C^2). (Not ``unscented.sigma_points``: n and so the weights differ per joint,
+    and the block-diagonal covariance needs no n x n Cholesky.)"""
     N, C = used.shape
     n = 2.0 * used.sum(axis=1)  # (N,) dimension of the stacked 2D measurement
     lam = n + kappa
@@ -145,6 +145,6 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
     mean, cov3 = unscented_triangulation(rig, joints[valid], xn[valid], cov[valid], weights[valid],
                                          used[valid], kappa=ut_kappa)
     out_points[valid] = mean
-    out_cov[valid] = cov3[:, _TRIU[0], _TRIU[1]]
+    out_cov[valid] = pack(cov3)
     mean_conf = np.where(valid, (weights * used).sum(-1) / np.maximum(num_views, 1), 0.0)
     return Triangulated(out_points, out_cov, mean_conf, used, np.where(valid, num_views, 0), valid)

@@ -2,6 +2,7 @@
 import cv2
 import numpy as np
 import pytest
+from edgepose.backend.covariances import unpack
 from edgepose.backend.triangulation import triangulate, weighted_dlt
 from edgepose.proto.camera import CameraRig
 from helpers_geom import random_people, ring_rig
@@ -85,9 +86,7 @@ def test_ut_covariance_matches_monte_carlo(num_cameras, kappa):
     noisy = px + np.einsum("cab,ncb->nca", L, rng.normal(size=(samples, num_cameras, 2)))
     mc = weighted_dlt(rig.normalised_projection_matrices, rig.undistort_points(noisy), conf)
     mc_cov = np.cov(mc.T)
-    ut_cov = np.zeros((3, 3))
-    ut_cov[np.triu_indices(3)] = ut.cov[0, 0]
-    ut_cov = ut_cov + np.triu(ut_cov, 1).T
+    ut_cov = unpack(ut.cov[0, 0])
     np.testing.assert_allclose(ut_cov, mc_cov, atol=0.06 * np.abs(mc_cov).max())
     np.testing.assert_allclose(ut.points[0, 0], mc.mean(0), atol=3e-3)
     assert np.all(np.linalg.eigvalsh(ut_cov) > 0)
