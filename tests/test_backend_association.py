@@ -1,10 +1,14 @@
 """Cross-view association on synthetic scenes: people, 3-16 cameras, noise, misses, false detections."""
+import os
+
 import numpy as np
 import pytest
 from edgepose.backend.association import associate, epipolar_costs, gather
 from edgepose.backend.triangulation import triangulate
+from edgepose.proto.calibration import load_calibration
+from edgepose.proto.camera import CameraRig
 from edgepose.proto.wire import Persons2D
-from helpers_geom import random_people, ring_rig
+from helpers_geom import DATA, needs_data, random_people, ring_rig
 
 
 def persons(joints, conf, noise_px=2.0):
@@ -163,3 +167,28 @@ def test_bad_input():
         associate(rig, [0, 2], [one, one])
     with pytest.raises(ValueError, match="view 1: expected joints"):
         associate(rig, [0, 1], [one, one._replace(conf=np.ones((1, 16)))])
+
+
+@needs_data
+def test_shelf_rig_ground_truth_people():
+    """The real Shelf rig and poses: GT actors projected (2 px noise), associated and triangulated back."""
+    scipy_io = pytest.importorskip("scipy.io")
+    rig = CameraRig(load_calibration(os.path.join(DATA, "shelf", "calibration_shelf.json")))
+    actors = scipy_io.loadmat(os.path.join(DATA, "shelf", "actorsGT.mat"))["actor3D"][0]
+    rng = np.random.RandomState(0)
+    for frame in range(actors[0].shape[0]):
+        people = np.array([a[frame][0] for a in actors if a[frame][0].size])  # (P, 14, 3)
+        pixels = rig.project(people) + rng.normal(0, 2.0, people.shape[:2] + (len(rig), 2))
+        visible = rig.in_image(pixels)
+        detections, truth = [], []
+        for c in range(len(rig)):
+            seen = rng.permutation(np.flatnonzero(visible[:, :, c].mean(1) > 0.7))
+            detections.append(persons(pixels[seen, :, c], np.where(visible[seen, :, c], 0.9, 0.0)))
+            truth.append(seen)
+        groups = associate(rig, list(range(len(rig))), detections)
+        np.testing.assert_array_equal(groups, true_groups(truth))
+        out = triangulate(rig, *gather(groups, list(range(len(rig))), detections, len(rig)))
+        for group, points, valid in zip(groups, out.points, out.valid):
+            v = int(np.flatnonzero(group >= 0)[0])
+            error = np.linalg.norm(points[valid] - people[truth[v][group[v]]][valid], axis=-1)
+            assert valid.mean() > 0.9 and error.max() < 0.05
