@@ -1,0 +1,194 @@
+"""Cross-view association on synthetic scenes: people, 3-16 cameras, noise, misses, false detections."""
+import os
+
+import numpy as np
+import pytest
+from edgepose.backend.association import associate, epipolar_costs, gather
+from edgepose.backend.triangulation import triangulate
+from edgepose.proto.calibration import load_calibration
+from edgepose.proto.camera import CameraRig
+from edgepose.proto.wire import Persons2D
+from helpers_geom import DATA, needs_data, random_people, ring_rig
+
+
+def persons(joints, conf, noise_px=2.0):
+    """Persons2D of detections (P, J, 2), (P, J) (boxes from the confident joints)."""
+    P, J = conf.shape
+    boxes = np.concatenate([joints.min(1), joints.max(1)], axis=-1) if P else np.zeros((0, 4))
+    cov = np.tile([noise_px ** 2, 0.0, noise_px ** 2], (P, J, 1))
+    return Persons2D(boxes, np.ones(P), np.arange(P), joints, conf, np.where(conf[..., None] > 0, cov, 0.0))
+
+
+def detect(rig, people, rng, noise_px=2.0, miss_joint=0.15, miss_person=0.1, false_per_view=1):
+    """Shuffled per-camera Persons2D and, for each detection, the true person index (-1 for a false one)."""
+    pixels = rig.project(people)  # (P, J, C, 2)
+    visible = rig.in_image(pixels) & (rig.world_to_camera(people)[..., 2] > 0)
+    detections, truth = [], []
+    for c, cam in enumerate(rig):
+        seen = [p for p in range(len(people))
+                if visible[p, :, c].mean() > 0.7 and rng.uniform() >= miss_person]
+        j = [pixels[p, :, c] + rng.normal(0, noise_px, (17, 2)) for p in seen]
+        k = [np.where(visible[p, :, c] & (rng.uniform(size=17) > miss_joint), rng.uniform(0.5, 1.0, 17), 0.0)
+             for p in seen]
+        ids = list(seen)
+        for _ in range(false_per_view):  # a person-shaped false detection somewhere in the image
+            centre = rng.uniform([100, 100], [cam.size[0] - 100, cam.size[1] - 100])
+            j.append(centre + rng.normal(0, 40, (17, 2)))
+            k.append(rng.uniform(0.4, 0.9, 17))
+            ids.append(-1)
+        order = rng.permutation(len(ids))
+        detections.append(persons(np.array(j).reshape(-1, 17, 2)[order], np.array(k).reshape(-1, 17)[order],
+                                  noise_px))
+        truth.append(np.array(ids, dtype=int).reshape(-1)[order])
+    return detections, truth
+
+
+def true_groups(truth, min_views=2):
+    """The (H, V) groups a perfect association returns, in associate()'s order."""
+    people = sorted({p for ids in truth for p in ids if p >= 0})
+    groups = np.array([[int(np.flatnonzero(ids == p)[0]) if p in ids else -1 for ids in truth] for p in people],
+                      dtype=np.int64).reshape(-1, len(truth))
+    groups = groups[(groups >= 0).sum(1) >= min_views]
+    return groups[np.lexsort(np.where(groups >= 0, groups, np.iinfo(np.int64).max).T[::-1])]
+
+
+def run(rig, detections, **kwargs):
+    return associate(rig, list(range(len(rig))), detections, **kwargs)
+
+
+@pytest.mark.parametrize("num_cameras, num_people, seed", [
+    (3, 2, 0), (4, 3, 1), (5, 4, 2), (8, 5, 3), (12, 6, 4), (16, 6, 5), (16, 4, 6), (6, 6, 7)])
+def test_association_recovers_people(num_cameras, num_people, seed):
+    rng = np.random.RandomState(seed)
+    rig = ring_rig(num_cameras, rng)
+    people = random_people(num_people, rng)
+    detections, truth = detect(rig, people, rng)
+    groups = run(rig, detections, gate=0.05, min_conf=0.3, min_views=2)
+    np.testing.assert_array_equal(groups, true_groups(truth))
+    # The groups triangulate onto the people within the noise: 2 px at 4-6 m with f = 400-550 px is 1.5-3 cm
+    # per view, so the median joint error stays below 5 cm even for joints seen in two views only.
+    out = triangulate(rig, *gather(groups, list(range(num_cameras)), detections, num_cameras))
+    for group, points, valid in zip(groups, out.points, out.valid):
+        v = int(np.flatnonzero(group >= 0)[0])
+        error = np.linalg.norm(points[valid] - people[truth[v][group[v]]][valid], axis=-1)
+        assert valid.sum() >= 12 and np.median(error) < 0.05
+
+
+def test_many_random_scenes():
+    """60 random scenes (1-6 people, 3-16 cameras, 3 px noise, 2 false detections per view)."""
+    wrong = 0
+    for seed in range(60):
+        rng = np.random.RandomState(1000 + seed)
+        rig = ring_rig(rng.randint(3, 17), rng)
+        detections, truth = detect(rig, random_people(rng.randint(1, 7), rng), rng, noise_px=3.0,
+                                   false_per_view=2)
+        groups = run(rig, detections)
+        expected = true_groups(truth)
+        wrong += groups.shape != expected.shape or not (groups == expected).all()
+    assert wrong == 0
+
+
+@pytest.mark.parametrize("seed", [1001, 1010, 1012])
+def test_refinement_undoes_greedy_mistakes(seed):
+    rng = np.random.RandomState(seed)  # scenes of the sweep above where the greedy pass alone errs
+    rig = ring_rig(rng.randint(3, 17), rng)
+    detections, truth = detect(rig, random_people(rng.randint(1, 7), rng), rng)
+    expected = true_groups(truth)
+    greedy = run(rig, detections, refine=False)
+    assert greedy.shape != expected.shape or not (greedy == expected).all()
+    np.testing.assert_array_equal(run(rig, detections), expected)
+
+
+def test_subset_of_views_in_any_order():
+    rng = np.random.RandomState(13)
+    rig = ring_rig(6, rng)
+    detections, truth = detect(rig, random_people(4, rng), rng)
+    views = [4, 1, 5, 2]
+    groups = associate(rig, views, [detections[c] for c in views])
+    np.testing.assert_array_equal(groups, true_groups([truth[c] for c in views]))
+    joints, conf, cov = gather(groups, views, [detections[c] for c in views], len(rig))
+    assert joints.shape == (len(groups), 17, 6, 2) and not conf[:, :, [0, 3]].any()
+    g, v = 0, int(np.flatnonzero(groups[0] >= 0)[0])
+    np.testing.assert_array_equal(joints[g, :, views[v]], detections[views[v]].joints[groups[g, v]])
+    np.testing.assert_array_equal(cov[g, :, views[v]], detections[views[v]].cov[groups[g, v]])
+
+
+def test_gate_vetoes_and_min_views():
+    rng = np.random.RandomState(10)
+    rig = ring_rig(4, rng)
+    detections, truth = detect(rig, random_people(3, rng), rng, miss_person=0.0, false_per_view=0)
+    assert run(rig, detections, gate=1e-6).shape == (0, 4)  # every pair vetoed: nobody in two views
+    np.testing.assert_array_equal(run(rig, detections, min_views=4), true_groups(truth, min_views=4))
+    groups = run(rig, detections, min_views=1)
+    np.testing.assert_array_equal(groups, true_groups(truth, min_views=1))
+    assert len(groups) == 3
+
+
+def test_missing_views_and_empty_input():
+    rng = np.random.RandomState(11)
+    rig = ring_rig(4, rng)
+    detections, truth = detect(rig, random_people(2, rng), rng, miss_person=0.0, false_per_view=0)
+    detections[0], truth[0] = Persons2D.empty(), truth[0][:0]  # the seed view sees nobody
+    detections[2] = detections[2]._replace(conf=np.zeros_like(detections[2].conf))  # comparable with nothing
+    truth[2] = -np.ones_like(truth[2])
+    np.testing.assert_array_equal(run(rig, detections), true_groups(truth))
+    empty = [Persons2D.empty()] * 4
+    assert run(rig, empty).shape == (0, 4)
+    out = gather(np.zeros((0, 4), dtype=np.int64), list(range(4)), empty, 4)
+    assert [a.shape for a in out] == [(0, 17, 4, 2), (0, 17, 4), (0, 17, 4, 3)]
+
+
+def test_epipolar_costs_are_zero_on_truth_and_symmetric():
+    rng = np.random.RandomState(12)
+    rig = ring_rig(3, rng)
+    people = random_people(2, rng)
+    xn = rig.undistort_points(rig.project(people))  # (P, J, C, 2)
+    homog = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1)
+    E = rig.essential_matrices()
+    mask = np.ones((2, 17), dtype=bool)
+    ab = epipolar_costs(E[:, 1], np.array([0, 0]), homog[:, :, 0], mask, homog[:, :, 1], mask)
+    ba = epipolar_costs(E[:, 0], np.array([1, 1]), homog[:, :, 1], mask, homog[:, :, 0], mask)
+    np.testing.assert_allclose(np.diag(ab), 0.0, atol=1e-12)
+    np.testing.assert_allclose(ab, ba.T, atol=1e-12)
+    assert ab[0, 1] > 0.01 and ab[1, 0] > 0.01
+    few = mask.copy()
+    few[:, 2:] = False
+    assert np.isnan(epipolar_costs(E[:, 1], np.array([0, 0]), homog[:, :, 0], few, homog[:, :, 1], mask)).all()
+
+
+def test_bad_input():
+    rig = ring_rig(2, np.random.RandomState(0))
+    one = persons(np.zeros((1, 17, 2)), np.ones((1, 17)))
+    with pytest.raises(ValueError, match="2 views but 1 detection sets"):
+        associate(rig, [0, 1], [one])
+    with pytest.raises(ValueError, match="distinct rig indices"):
+        associate(rig, [0, 0], [one, one])
+    with pytest.raises(ValueError, match="distinct rig indices"):
+        associate(rig, [0, 2], [one, one])
+    with pytest.raises(ValueError, match="view 1: expected joints"):
+        associate(rig, [0, 1], [one, one._replace(conf=np.ones((1, 16)))])
+
+
+@needs_data
+def test_shelf_rig_ground_truth_people():
+    """The real Shelf rig and poses: GT actors projected (2 px noise), associated and triangulated back."""
+    scipy_io = pytest.importorskip("scipy.io")
+    rig = CameraRig(load_calibration(os.path.join(DATA, "shelf", "calibration_shelf.json")))
+    actors = scipy_io.loadmat(os.path.join(DATA, "shelf", "actorsGT.mat"))["actor3D"][0]
+    rng = np.random.RandomState(0)
+    for frame in range(actors[0].shape[0]):
+        people = np.array([a[frame][0] for a in actors if a[frame][0].size])  # (P, 14, 3)
+        pixels = rig.project(people) + rng.normal(0, 2.0, people.shape[:2] + (len(rig), 2))
+        visible = rig.in_image(pixels)
+        detections, truth = [], []
+        for c in range(len(rig)):
+            seen = rng.permutation(np.flatnonzero(visible[:, :, c].mean(1) > 0.7))
+            detections.append(persons(pixels[seen, :, c], np.where(visible[seen, :, c], 0.9, 0.0)))
+            truth.append(seen)
+        groups = associate(rig, list(range(len(rig))), detections)
+        np.testing.assert_array_equal(groups, true_groups(truth))
+        out = triangulate(rig, *gather(groups, list(range(len(rig))), detections, len(rig)))
+        for group, points, valid in zip(groups, out.points, out.valid):
+            v = int(np.flatnonzero(group >= 0)[0])
+            error = np.linalg.norm(points[valid] - people[truth[v][group[v]]][valid], axis=-1)
+            assert valid.mean() > 0.9 and error.max() < 0.05
