@@ -69,7 +69,7 @@ def _shelf(rng: np.random.RandomState) -> Rig:
     dist = (-0.03, 0.01, 0.0, 0.0, 0.0)
     cams = [_camera(i, (1032, 776), f, dist, eye, (0.42, -0.09, 0.75), rng)
             for i, (eye, f) in enumerate(zip(eyes, focals))]
-    return Rig("shelf", CameraRig(cams), (-1.2, -1.6, 2.0, 1.4))
+    return Rig("shelf", CameraRig(cams), (-1.4, -1.8, 2.2, 1.6))
 
 
 def _lab16(rng: np.random.RandomState) -> Rig:

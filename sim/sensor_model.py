@@ -43,8 +43,8 @@ def _per_joint(face: float, **classes: float) -> np.ndarray:
 
 # Per-joint factors: localisation noise, the rate of missed joints when visible, and how much an occlusion
 # hurts (a net infers hidden hips and shoulders well from the torso, hidden wrists and ankles badly).
-_CLASS_NOISE = _per_joint(0.7, shoulders=0.9, elbows=1.15, wrists=1.5, hips=1.1, knees=1.0, ankles=1.35)
-_CLASS_MISS = _per_joint(0.02, shoulders=0.005, elbows=0.02, wrists=0.05, hips=0.005, knees=0.015,
+_CLASS_NOISE = _per_joint(0.7, shoulders=0.9, elbows=1.15, wrists=1.35, hips=1.1, knees=1.0, ankles=1.35)
+_CLASS_MISS = _per_joint(0.02, shoulders=0.005, elbows=0.02, wrists=0.04, hips=0.005, knees=0.015,
                          ankles=0.04)
 _CLASS_OCCLUSION = _per_joint(0.5, shoulders=0.3, elbows=0.8, wrists=1.0, hips=0.2, knees=0.6, ankles=0.9)
 _LEFT = np.array([i for i in range(NUM_JOINTS) if FLIP[i] > i])
