@@ -6,6 +6,7 @@ is absent. The loader returns one dense array (A, F, 14, 3) with NaN for absent 
 """
 import numpy as np
 import scipy.io
+from scipy.io.matlab import MatReadError
 
 JOINTS = 14
 
@@ -18,7 +19,8 @@ def load_actors_gt(path: str) -> np.ndarray:
     """Ground-truth 3D joints (A, F, 14, 3) in metres from an actorsGT.mat, NaN where an actor is absent."""
     try:
         mat = scipy.io.loadmat(path)
-    except (OSError, ValueError, TypeError, NotImplementedError) as exc:
+    except (OSError, ValueError, TypeError, IndexError, NotImplementedError, MatReadError) as exc:
+        # scipy raises several kinds on truncated or foreign files (IndexError on a short header)
         raise ActorsGTError(f"{path}: cannot read as a MATLAB file ({exc}): "
                             "pass the dataset's actorsGT.mat") from None
     if "actor3D" not in mat:
