@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "edgepose.cli.core_commands",
     "edgepose.cli.fleet_commands",
     "edgepose.cli.models_commands",
+    "edgepose.cli.sim_commands",
 ]
 
 

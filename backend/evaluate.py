@@ -1,0 +1,130 @@
+"""Offline evaluation of 3D pose outputs (replay or demo JSON lines) against a ground truth.
+
+The JSON-lines file has one object per frame: ``{"frame": int, "t": seconds, "persons": [{"id": int,
+"joints": [[x, y, z] or null] * 17, "cov": [...]}]}`` with joints in metres. Two ground truths:
+- a simulator scene (``edgepose.sim.scene.Scene.save`` .npz, COCO-17): persons are matched per frame by
+  Hungarian assignment on the mean joint distance (gate `match_m`); MPJPE per joint class over matched
+  persons, recall = matched / present ground-truth persons, and PCP with both sides in the 14-joint layout;
+- Campus/Shelf ``actorsGT.mat``: the PCP protocol of ``edgepose.backend.metrics.pcp`` on the chosen frames.
+"""
+import json
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+from edgepose.proto.joints import NUM_JOINTS
+
+from .metrics import coco17_to_shelf14, match_persons, mpjpe, pcp
+
+
+class EvaluationError(ValueError):
+    """An input of the evaluation is malformed; the message names the file, the line and the fix."""
+
+
+def _person_joints(person, where: str) -> np.ndarray:
+    if not isinstance(person, dict) or not isinstance(person.get("joints"), list):
+        raise EvaluationError(f"{where}: a person must be an object with a 'joints' list")
+    joints = person["joints"]
+    if len(joints) != NUM_JOINTS:
+        raise EvaluationError(f"{where}: 'joints' has {len(joints)} entries, expected {NUM_JOINTS} (COCO-17)")
+    out = np.full((NUM_JOINTS, 3), np.nan)
+    for j, point in enumerate(joints):
+        if point is None:
+            continue
+        try:
+            value = np.asarray(point, dtype=np.float64)
+        except (TypeError, ValueError):
+            value = np.zeros(0)
+        if value.shape != (3,) or not np.all(np.isfinite(value)):
+            raise EvaluationError(f"{where}: joint {j} must be [x, y, z] (finite metres) or null, got {point!r}")
+        out[j] = value
+    return out
+
+
+def read_poses_jsonl(path: str) -> Dict[int, np.ndarray]:
+    """Poses per frame index: {frame: (M, 17, 3) metres, NaN for null joints}."""
+    frames = {}  # type: Dict[int, np.ndarray]
+    try:
+        lines = open(path, encoding="utf-8").read().splitlines()
+    except OSError as exc:
+        raise EvaluationError(f"cannot read poses {path}: {exc.strerror}: pass a replay or demo JSONL") from None
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        where = f"{path}:{number}"
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise EvaluationError(f"{where}: not JSON ({exc.msg})") from None
+        if not isinstance(record, dict) or not isinstance(record.get("frame"), int) \
+                or not isinstance(record.get("persons"), list):
+            raise EvaluationError(f"{where}: expected an object with an integer 'frame' and a 'persons' list")
+        persons = [_person_joints(p, where) for p in record["persons"]]
+        frames[record["frame"]] = np.stack(persons) if persons else np.zeros((0, NUM_JOINTS, 3))
+    if not frames:
+        raise EvaluationError(f"{path}: no frames: is it the output of replay or demo?")
+    return frames
+
+
+def _json_ready(value):
+    """Lists, dicts and floats with NaN as None (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def _summary(pcp_result) -> Dict[str, object]:
+    return {"per_actor": pcp_result.per_actor.tolist(), "average": pcp_result.average,
+            "per_group": {k: v.tolist() for k, v in pcp_result.per_group.items()},
+            "frames_per_actor": pcp_result.frames.tolist()}
+
+
+def evaluate_scene(poses: Dict[int, np.ndarray], gt_joints: np.ndarray, match_m: float = 0.5,
+                   actors: Sequence[int] = (0, 1, 2)) -> Dict[str, object]:
+    """Metrics of poses against simulator ground truth joints (T, P, 17, 3) on the frames present in both,
+    as a JSON-ready dict (NaN as None)."""
+    frames = sorted(f for f in poses if 0 <= f < len(gt_joints))
+    if not frames:
+        raise EvaluationError(f"no frame of the poses lies within the ground truth's {len(gt_joints)} frames: "
+                              "is it the ground truth of this run?")
+    matched_pred, matched_gt = [], []
+    present = 0
+    for f in frames:
+        pairs = match_persons(poses[f], gt_joints[f], max_distance=match_m)
+        present += len(gt_joints[f])
+        matched_gt += [gt_joints[f][g] for g, _ in pairs]
+        matched_pred += [poses[f][m] for _, m in pairs]
+    errors_mm = {k: 1000.0 * v for k, v in mpjpe(np.array(matched_pred).reshape(-1, NUM_JOINTS, 3),
+                                                 np.array(matched_gt).reshape(-1, NUM_JOINTS, 3)).items()}
+    gt14 = np.moveaxis(coco17_to_shelf14(gt_joints[frames], "campus"), 0, 1)  # (P, F, 14, 3)
+    result = pcp([coco17_to_shelf14(poses[f], "campus") for f in frames], gt14, actors=actors)
+    return _json_ready({"ground_truth": "scene", "frames": len(frames),
+                        "recall": len(matched_gt) / max(present, 1), "mpjpe_mm": errors_mm,
+                        "pcp": _summary(result)})
+
+
+def evaluate_actors(poses: Dict[int, np.ndarray], actors_gt: np.ndarray, dataset: str = "shelf",
+                    frame_ranges: Optional[List[Tuple[int, int]]] = None, frame_offset: int = 0,
+                    actors: Sequence[int] = (0, 1, 2)) -> Dict[str, object]:
+    """PCP of poses against actorsGT (A, F, 14, 3) on the ground-truth frames in `frame_ranges` (inclusive
+    (first, last) pairs; default every frame with an actor); pose frame f is ground-truth frame f + offset.
+    A chosen frame without a poses entry has no predictions (every present actor's parts are wrong)."""
+    F = actors_gt.shape[1]
+    if frame_ranges:
+        chosen = sorted({f for a, b in frame_ranges for f in range(a, b + 1)})
+        outside = [f for f in chosen if not 0 <= f < F]
+        if outside:
+            raise EvaluationError(f"frames {outside[0]}..{outside[-1]} are outside the ground truth's {F} "
+                                  "frames: fix --frames")
+    else:
+        chosen = [f for f in range(F) if np.isfinite(actors_gt[:, f]).all(axis=(1, 2)).any()]
+    empty = np.zeros((0, NUM_JOINTS, 3))
+    predictions = [coco17_to_shelf14(poses.get(f - frame_offset, empty), dataset) for f in chosen]
+    result = pcp(predictions, actors_gt[:, chosen], actors=actors)
+    missing = sum(1 for f in chosen if f - frame_offset not in poses)
+    return _json_ready({"ground_truth": "actors", "dataset": dataset, "frames": len(chosen),
+                        "frames_without_poses": missing, "pcp": _summary(result)})
+

@@ -1,0 +1,97 @@
+"""`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat)."""
+import json
+
+from .errors import CliError
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "eval", help="metrics of replay/demo 3D poses against a ground truth",
+        description="MPJPE per joint class, recall and PCP against a simulator ground truth (.npz), or the "
+                    "Campus/Shelf PCP protocol against actorsGT.mat.")
+    parser.add_argument("poses", help="JSON lines from replay or demo: one object per frame")
+    truth = parser.add_mutually_exclusive_group(required=True)
+    truth.add_argument("--sim-gt", metavar="NPZ", help="simulator ground truth written by the demo")
+    truth.add_argument("--actors-gt", metavar="MAT", help="Campus/Shelf actorsGT.mat")
+    parser.add_argument("--dataset", choices=["shelf", "campus"], default="shelf",
+                        help="COCO-17 -> 14-joint head rule for --actors-gt (default shelf)")
+    parser.add_argument("--frames", action="append", metavar="FIRST:LAST",
+                        help="ground-truth frames to evaluate, inclusive, repeatable (Shelf 300:600; Campus "
+                             "350:470 and 650:750); default: every frame with an actor")
+    parser.add_argument("--frame-offset", type=int, default=0,
+                        help="pose frame f is ground-truth frame f + OFFSET (default 0)")
+    parser.add_argument("--actors", default="1,2,3", help="actors (1-based) the PCP average is over (default 1,2,3)")
+    parser.add_argument("--match-m", type=float, default=0.5,
+                        help="gate for matching poses to simulated persons, metres (default 0.5)")
+    parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    parser.set_defaults(func=evaluate)
+
+
+def _frame_ranges(values):
+    ranges = []
+    for value in values or []:
+        try:
+            first, last = (int(v) for v in value.split(":"))
+        except ValueError:
+            raise CliError("--frames %r: use FIRST:LAST, e.g. 300:600" % value)
+        if last < first:
+            raise CliError("--frames %r: LAST must not be before FIRST" % value)
+        ranges.append((first, last))
+    return ranges
+
+
+def _actors(value):
+    try:
+        actors = [int(a) - 1 for a in value.split(",")]
+    except ValueError:
+        actors = [-1]
+    if min(actors) < 0:
+        raise CliError("--actors %r: use 1-based actor numbers separated by commas, e.g. 1,2,3" % value)
+    return actors
+
+
+def _number(value, scale=1.0) -> str:
+    return "-" if value is None else "%.1f" % (scale * value)
+
+
+def _table(result) -> str:
+    lines = ["frames: %d" % result["frames"]]
+    if "mpjpe_mm" in result:
+        lines.append("recall: %.1f %%" % (100.0 * result["recall"]))
+        lines.append("MPJPE (mm)  " + "  ".join("%s %s" % (k, _number(v)) for k, v in result["mpjpe_mm"].items()))
+    pcp = result["pcp"]
+    lines.append("PCP (%)     " + "  ".join("actor%d %s" % (i + 1, _number(v, 100.0))
+                                            for i, v in enumerate(pcp["per_actor"]))
+                 + "  average %s" % _number(pcp["average"], 100.0))
+    lines.append("PCP parts   " + "  ".join("%s %s" % (k, "/".join(_number(x, 100.0) for x in v))
+                                            for k, v in pcp["per_group"].items()))
+    if result.get("frames_without_poses"):
+        lines.append("frames without poses (counted wrong): %d" % result["frames_without_poses"])
+    return "\n".join(lines)
+
+
+def evaluate(args) -> int:
+    from edgepose.backend import evaluate as ev
+    from edgepose.backend.actors_gt import ActorsGTError, load_actors_gt
+    from edgepose.sim.scene import Scene
+
+    actors = _actors(args.actors)
+    frame_ranges = _frame_ranges(args.frames)
+    try:
+        poses = ev.read_poses_jsonl(args.poses)
+        if args.sim_gt:
+            if args.frames or args.frame_offset:
+                raise CliError("--frames and --frame-offset apply to --actors-gt only")
+            result = ev.evaluate_scene(poses, Scene.load(args.sim_gt).joints, match_m=args.match_m,
+                                       actors=actors)
+        else:
+            result = ev.evaluate_actors(poses, load_actors_gt(args.actors_gt), dataset=args.dataset,
+                                        frame_ranges=frame_ranges,
+                                        frame_offset=args.frame_offset, actors=actors)
+    except (ev.EvaluationError, ActorsGTError, ValueError) as error:
+        raise CliError(str(error))
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(_table(result))
+    return 0
