@@ -14,6 +14,7 @@ from .errors import CliError
 
 COMMAND_MODULES = [
     "edgepose.cli.core_commands",
+    "edgepose.cli.device_commands",
 ]
 
 

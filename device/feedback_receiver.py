@@ -13,6 +13,8 @@ from typing import Optional
 import zmq
 from edgepose.proto import topics, wire
 
+from .sender import EndpointError
+
 log = logging.getLogger(__name__)
 
 
@@ -26,7 +28,7 @@ class FeedbackReceiver:
     def __init__(self, endpoint: str, sensor_id: str, rcvhwm: int = 4,
                  max_message_bytes: int = topics.MAX_MESSAGE_BYTES, context: Optional[zmq.Context] = None):
         if rcvhwm < 1:
-            raise ValueError(f"feedback rcvhwm: {rcvhwm} must be >= 1 (a small number such as 4)")
+            raise EndpointError(f"feedback rcvhwm: {rcvhwm} must be >= 1 (a small number such as 4)")
         self.endpoint = endpoint
         self.sensor_id = sensor_id
         self.topic = topics.feedback_topic(sensor_id)
@@ -43,7 +45,7 @@ class FeedbackReceiver:
             self._socket.connect(endpoint)
         except zmq.ZMQError as exc:
             self._socket.close(0)
-            raise ValueError(f"feedback.endpoint: cannot connect to {endpoint!r} ({exc}); "
+            raise EndpointError(f"feedback.endpoint: cannot connect to {endpoint!r} ({exc}); "
                              "use a ZeroMQ endpoint such as tcp://backend:5556") from exc
 
     def poll(self) -> Optional[wire.Feedback2D]:

@@ -13,6 +13,10 @@ import zmq
 log = logging.getLogger(__name__)
 
 
+class EndpointError(ValueError):
+    """A socket option or endpoint from config that ZeroMQ cannot use; the message names it and the fix."""
+
+
 class FrameSender:
     """Connects a PUSH socket to `endpoint` (the backend binds PULL) and sends single-part messages.
 
@@ -24,9 +28,9 @@ class FrameSender:
     def __init__(self, endpoint: str, sndhwm: int = 4, linger_ms: int = 200,
                  context: Optional[zmq.Context] = None):
         if sndhwm < 1:
-            raise ValueError(f"sender.sndhwm: {sndhwm} must be >= 1 (a small number such as 4)")
+            raise EndpointError(f"sender.sndhwm: {sndhwm} must be >= 1 (a small number such as 4)")
         if linger_ms < 0:
-            raise ValueError(f"sender.linger_ms: {linger_ms} must be >= 0 (-1, wait forever, is not allowed)")
+            raise EndpointError(f"sender.linger_ms: {linger_ms} must be >= 0 (-1 would wait forever)")
         self.endpoint = endpoint
         self.sent = 0
         self.dropped = 0
@@ -38,7 +42,7 @@ class FrameSender:
             self._socket.connect(endpoint)
         except zmq.ZMQError as exc:
             self._socket.close(0)
-            raise ValueError(f"sender.endpoint: cannot connect to {endpoint!r} ({exc}); "
+            raise EndpointError(f"sender.endpoint: cannot connect to {endpoint!r} ({exc}); "
                              "use a ZeroMQ endpoint such as tcp://backend:5555") from exc
 
     def send(self, payload: bytes) -> bool:

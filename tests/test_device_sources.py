@@ -7,9 +7,8 @@ import time
 
 import numpy as np
 import pytest
-from helpers_devapp import level, write_images, write_video
-
 from edgepose.device import sources
+from helpers_devapp import level, write_images, write_video
 
 
 def take_all(source, timeout=5.0):
@@ -72,8 +71,9 @@ def test_image_folder_sorted_and_skips_unreadable(tmp_path):
 def test_bad_sources_name_the_problem(tmp_path):
     (tmp_path / "empty").mkdir()
     (tmp_path / "bad.avi").write_bytes(b"\0" * 64)
-    for path, message in ((tmp_path / "missing.avi", "not an image folder"), (tmp_path / "empty", "no images"),
-                          (tmp_path / "bad.avi", "cannot decode")):
+    cases = ((tmp_path / "missing.avi", "not an image folder"), (tmp_path / "empty", "no images"),
+             (tmp_path / "bad.avi", "cannot decode"))
+    for path, message in cases:
         with pytest.raises(sources.SourceError, match=message):
             sources.open_source(str(path))
 

@@ -1,0 +1,52 @@
+"""Commands of the sensor app: `edgepose device run`."""
+import argparse
+import json
+import signal
+import threading
+
+from .errors import CliError
+
+
+def register(subparsers) -> None:
+    device = subparsers.add_parser("device", help="the smart edge sensor app")
+    commands = device.add_subparsers(dest="device_command", metavar="COMMAND")
+    commands.required = True
+    run = commands.add_parser(
+        "run", help="run the sensor: camera or video -> 2D skeletons pushed to the backend",
+        description="Run the sensor app until the source ends, --max-frames frames, or SIGINT/SIGTERM.")
+    run.add_argument("--config", required=True, help="sensor config YAML (see `edgepose config check`)")
+    run.add_argument("--source", help="override camera.source: V4L2 device, video file or image folder")
+    run.add_argument("--runtime", help="override runtime.device: auto, cpu, pci:0, usb, :0")
+    run.add_argument("--max-frames", type=int, help="stop after this many frames")
+    run.add_argument("--unpaced", action="store_true",
+                     help="process every frame of a file as fast as possible (default: its frame rate)")
+    run.add_argument("--json", action="store_true", help="print the final counters as one JSON line")
+    run.set_defaults(func=run_device)
+
+
+def run_device(args: argparse.Namespace) -> int:
+    from edgepose.device.app import sensor_from_config
+    from edgepose.device.runtime import ModelError
+    from edgepose.device.sender import EndpointError
+    from edgepose.device.sources import SourceError
+    from edgepose.proto.config import ConfigError, load_sensor_config
+
+    if args.max_frames is not None and args.max_frames < 1:
+        raise CliError(f"--max-frames {args.max_frames}: give a positive number of frames")
+    try:
+        config = load_sensor_config(args.config)
+    except (OSError, ConfigError) as exc:
+        raise CliError(f"config {args.config}: {exc}") from exc
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        final = sensor_from_config(config, source=args.source, device=args.runtime,
+                                   max_frames=args.max_frames, pace=not args.unpaced, stop=stop)
+    except (SourceError, ModelError, EndpointError) as exc:
+        raise CliError(str(exc)) from exc
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if args.json:
+        print(json.dumps(final, sort_keys=True), flush=True)
+    return 0

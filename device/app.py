@@ -1,0 +1,183 @@
+"""The sensor app: frame source -> pipeline -> PUSH, with the newest feedback from SUB, until stopped.
+
+`run_sensor` is the loop; it runs in the calling thread, which is the one inference thread: the stages
+(and so their interpreters) are created there and used only there. `sensor_from_config` reads the
+effective sensor config (`edgepose.proto.config.load_sensor_config`) and passes plain values on.
+"""
+import hashlib
+import logging
+import threading
+import time
+import zlib
+from typing import Callable, Dict, Optional, Sequence, Tuple
+
+import zmq
+from edgepose.proto import wire
+
+from .crop_tracker import CropTracker
+from .feedback import FeedbackGains
+from .feedback_receiver import FeedbackReceiver
+from .pipeline import FeedbackSettings, HeatmapSettings, SensorPipeline
+from .sender import FrameSender
+from .sources import LatestFrameSource, open_source
+
+log = logging.getLogger(__name__)
+
+# (detector stage, pose stage, model set id), built inside the inference thread.
+StageFactory = Callable[[], Tuple[object, object, int]]
+
+
+def model_set_id(paths: Sequence[str]) -> int:
+    """crc32 (uint32) of the models' sha256 hex digests in order: one number that names the model set."""
+    digests = []
+    for path in paths:
+        with open(path, "rb") as handle:
+            digests.append(hashlib.sha256(handle.read()).hexdigest())
+    return zlib.crc32(",".join(digests).encode("ascii")) & 0xFFFFFFFF
+
+
+class Stats:
+    """Counters and per-stage time sums of the sensor loop; `report()` gives one interval's figures."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self.feedback = {"used": 0, "stale": 0, "unmatched": 0, "none": 0}
+        self.encode_errors = 0
+        self._interval_frames = 0
+        self._interval_ms = {name: 0.0 for name in wire.STAGES + ("total",)}
+        self._interval_start = time.monotonic()
+
+    def add(self, frame: wire.Frame2D, outcome: str) -> None:
+        self.frames += 1
+        self.feedback[outcome] += 1
+        self._interval_frames += 1
+        for name, value in frame.stage_ms.items():
+            self._interval_ms[name] += value
+        self._interval_ms["total"] += (frame.send_ns - frame.capture_ns) / 1e6
+
+    def report(self) -> Dict[str, object]:
+        """fps and mean stage ms since the last report (then restarts the interval)."""
+        now = time.monotonic()
+        count = max(self._interval_frames, 1)
+        figures = {"fps": round(self._interval_frames / max(now - self._interval_start, 1e-9), 2),
+                   "ms": {k: round(v / count, 2) for k, v in self._interval_ms.items()}}
+        self._interval_frames = 0
+        self._interval_ms = dict.fromkeys(self._interval_ms, 0.0)
+        self._interval_start = now
+        return figures
+
+
+def _counters(stats: Stats, source: LatestFrameSource, sender: FrameSender,
+              receiver: Optional[FeedbackReceiver]) -> Dict[str, object]:
+    counters = {
+        "frames": stats.frames, "sent": sender.sent, "send_dropped": sender.dropped,
+        "encode_errors": stats.encode_errors, "source_dropped": source.dropped,
+        "source_invalid": source.invalid,
+        "source_losses": source.losses, "source_open_failures": source.open_failures,
+        "feedback": dict(stats.feedback),
+    }
+    if receiver is not None:
+        counters["feedback"].update(received=receiver.received, superseded=receiver.superseded,
+                                    malformed=receiver.malformed)
+    return counters
+
+
+def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline], make_stages: StageFactory,
+               source: LatestFrameSource, sender_endpoint: str, sndhwm: int = 4, linger_ms: int = 200,
+               feedback_endpoint: Optional[str] = None, sensor_id: str = "cam1", log_interval_s: float = 5.0,
+               max_frames: Optional[int] = None, stop: Optional[threading.Event] = None) -> Dict[str, object]:
+    """Run the sensor until the source ends, `max_frames` frames were processed or `stop` is set.
+
+    `make_stages()` builds the detector and pose stages here, in the inference thread; `pipeline_factory`
+    wraps them. Feedback is read from `feedback_endpoint` (None: feedback off). Each frame's `send_ns` is
+    stamped right before it is offered to the PUSH socket. Returns the final counters (also logged).
+    The started `source` is stopped on the way out; sockets close with a bounded linger.
+    """
+    stop = stop or threading.Event()
+    context = zmq.Context()
+    sender = receiver = None
+    stats = Stats()
+    try:
+        detector, pose, models_id = make_stages()
+        pipeline = pipeline_factory(detector, pose, models_id)
+        sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context)
+        if feedback_endpoint:
+            receiver = FeedbackReceiver(feedback_endpoint, sensor_id, context=context)
+        next_log = time.monotonic() + log_interval_s
+        while not stop.is_set() and (max_frames is None or stats.frames < max_frames):
+            frame = source.get(timeout=0.5)
+            if frame is None:
+                if source.ended:
+                    break
+                continue
+            feedback = receiver.poll() if receiver is not None else None
+            message, use = pipeline.process(frame.image, frame.capture_ns, feedback)
+            message = message._replace(send_ns=time.time_ns())
+            try:
+                payload = wire.encode_frame2d(message)
+            except wire.WireError as exc:
+                stats.encode_errors += 1
+                log.warning("frame %d not sent: %s", message.seq, exc)
+                continue
+            sender.send(payload)
+            stats.add(message, use.outcome)
+            if time.monotonic() >= next_log:
+                next_log += log_interval_s
+                log.info("sensor %s: %s %s", sensor_id, stats.report(),
+                         _counters(stats, source, sender, receiver))
+    finally:
+        source.stop()
+        for sock in (sender, receiver):
+            if sock is not None:
+                sock.close()
+        context.term()
+    final = _counters(stats, source, sender, receiver) if sender is not None else {"frames": 0}
+    log.info("sensor %s stopped: %s", sensor_id, final)
+    return final
+
+
+def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str) -> StageFactory:
+    """A factory for the real detector and pose net of the config's `models` section on `device`."""
+    def make() -> Tuple[object, object, int]:
+        from .detector import Detector
+        from .posenet import PoseNet
+        from .runtime import ModelFiles
+        det, pose = models["detector"], models["pose"]
+        detector = Detector.from_spec(det["spec"], ModelFiles(det["cpu"], det.get("edgetpu")), device=device)
+        pose = PoseNet.from_spec(pose["spec"], ModelFiles(pose["cpu"], pose.get("edgetpu")), device=device)
+        return detector, pose, model_set_id([detector.model.path, pose.model.path])
+    return make
+
+
+def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, device: Optional[str] = None,
+                       max_frames: Optional[int] = None, pace: bool = True,
+                       stages: Optional[StageFactory] = None,
+                       stop: Optional[threading.Event] = None) -> Dict[str, object]:
+    """Run the sensor of an effective sensor config; `source`, `device` override camera.source and
+    runtime.device; `stages` replaces the real models (the simulator's seam)."""
+    camera, crop, det = config["camera"], config["crop"], config["detector"]
+    heat, feedback, sender = config["heatmap"], config["feedback"], config["sender"]
+    sensor_id = config["sensor"]["id"]
+    gains = FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"])
+
+    def pipeline(detector, pose, models_id: int) -> SensorPipeline:
+        tracker = CropTracker(period_s=det["period_s"], aspect=crop["aspect"], scale=crop["scale"],
+                              keypoint_threshold=crop["keypoint_threshold"], max_persons=crop["max_persons"],
+                              suppress_iou=crop["suppress_iou"])
+        fusion = FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
+                                  sigma_floor_px=feedback["sigma_floor_px"],
+                                  sigma_cap_px=feedback["sigma_cap_px"], gains=gains)
+        return SensorPipeline(sensor_id, detector, pose, tracker, config_version=config["version"],
+                              model_set_id=models_id,
+                              heatmap=HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"],
+                                                      heat["cov_window"]),
+                              feedback=fusion if feedback["enabled"] else None)
+
+    make_stages = stages or model_stages(config["models"], device or config["runtime"]["device"])
+    frames = open_source(source or camera["source"], width=camera["width"], height=camera["height"],
+                         fps=camera["fps"], pace=pace)
+    return run_sensor(pipeline, make_stages, frames, sender["endpoint"], sndhwm=sender["sndhwm"],
+                      linger_ms=sender["linger_ms"],
+                      feedback_endpoint=feedback["endpoint"] if feedback["enabled"] else None,
+                      sensor_id=sensor_id, log_interval_s=config["logging"]["interval_s"],
+                      max_frames=max_frames, stop=stop)

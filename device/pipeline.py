@@ -1,0 +1,135 @@
+"""One sensor frame through the on-board stages, from image to Frame2D.
+
+detector (every `period_s`, or when nothing is tracked) -> crop tracker -> pose net per crop -> feedback
+fusion -> heatmap post-processing -> Frame2D. The detector and the pose net are *stages*: any object with
+the method below, so the simulator can put simulated ones in their place while the rest stays real.
+
+- detector stage: `detect(image) -> (boxes (N, 4) x0, y0, x1, y1 image px, scores (N,))`
+- pose stage: `heatmaps(image, boxes (N, 4) crop boxes) -> (heatmaps (N, 17, h, w) in COCO-17 order,
+  image_from_heatmap (N, 2, 3) affine maps)`
+
+A pipeline is not thread-safe: the inference thread that created the stages' interpreters calls it.
+"""
+import time
+from typing import Dict, NamedTuple, Optional, Tuple
+
+import numpy as np
+from edgepose.proto import wire
+from edgepose.proto.joints import NUM_JOINTS
+
+from . import feedback as fb
+from .crop_tracker import CropTracker
+from .crops import invert_affine
+from .heatmaps import postprocess
+
+
+class HeatmapSettings(NamedTuple):
+    """Heatmap post-processing parameters (DESIGN.md section 5)."""
+
+    valid_threshold: float = 0.3
+    cov_threshold: float = 0.05
+    cov_window: int = 15
+
+
+class FeedbackSettings(NamedTuple):
+    """Feedback use: freshness bound, matching, rendering and the gains of eq. 5."""
+
+    max_age_s: float = 1.0
+    min_iou: float = 0.4
+    sigma_floor_px: float = 1.5
+    sigma_cap_px: float = 10.0
+    gains: fb.FeedbackGains = fb.FeedbackGains()
+
+
+class FeedbackUse(NamedTuple):
+    """What happened to the newest feedback on one frame: `age_ns` when it was fused into at least one
+    crop (else None), and why not otherwise ("none", "stale", "unmatched")."""
+
+    age_ns: Optional[int]
+    outcome: str
+
+
+def _ms(start: float, end: float) -> float:
+    return (end - start) * 1e3
+
+
+class SensorPipeline:
+    """Turns frames into Frame2D messages for one sensor.
+
+    `tracker` decides when the detector runs and carries crops between runs; `aspect`, `scale` must be the
+    tracker's (feedback skeletons are boxed the same way as crops to match them). `config_version` and
+    `model_set_id` are stamped on every message.
+    """
+
+    def __init__(self, sensor_id: str, detector, pose, tracker: CropTracker, config_version: int = 0,
+                 model_set_id: int = 0, heatmap: HeatmapSettings = HeatmapSettings(),
+                 feedback: Optional[FeedbackSettings] = FeedbackSettings()):
+        self.sensor_id = sensor_id
+        self.detector = detector
+        self.pose = pose
+        self.tracker = tracker
+        self.config_version = int(config_version)
+        self.model_set_id = int(model_set_id)
+        self.heatmap = heatmap
+        self.feedback = feedback
+        self.seq = 0
+        self.detections = 0
+
+    def process(self, image: np.ndarray, capture_ns: int,
+                feedback: Optional[wire.Feedback2D] = None) -> Tuple[wire.Frame2D, FeedbackUse]:
+        """Run every stage on one image captured at `capture_ns` (ns UTC), fusing `feedback` (the newest
+        received, or None) when it is fresh and matches a crop. `send_ns` is stamped now; the caller
+        re-stamps it right before sending."""
+        start = time.perf_counter()
+        stage_ms = {"capture": max(time.time_ns() - capture_ns, 0) / 1e6}  # waiting since capture
+        if self.tracker.needs_detection(capture_ns):
+            boxes, scores = self.detector.detect(image)
+            self.tracker.update_detections(boxes, scores, capture_ns)
+            self.detections += 1
+        crops = self.tracker.crops
+        detected = time.perf_counter()
+        stage_ms["detect"] = _ms(start, detected)
+        if len(crops.ids) == 0:
+            self.tracker.update_poses(crops.ids, np.zeros((0, NUM_JOINTS, 2)), np.zeros((0, NUM_JOINTS)))
+            stage_ms.update(pose=0.0, feedback=0.0, post=0.0)
+            use = FeedbackUse(None, "none" if feedback is None else "unmatched")
+            return self._frame(image, capture_ns, stage_ms, use, wire.Persons2D.empty()), use
+        heatmaps, image_from_heatmap = self.pose.heatmaps(image, crops.boxes)
+        posed = time.perf_counter()
+        heatmaps, use = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
+        fused = time.perf_counter()
+        joints = postprocess(heatmaps, image_from_heatmap, valid_threshold=self.heatmap.valid_threshold,
+                             cov_threshold=self.heatmap.cov_threshold, cov_window=self.heatmap.cov_window)
+        self.tracker.update_poses(crops.ids, joints.joints, joints.conf)
+        stage_ms.update(pose=_ms(detected, posed), feedback=_ms(posed, fused),
+                        post=_ms(fused, time.perf_counter()))
+        present = joints.conf.max(axis=1) > 0
+        persons = wire.Persons2D(crops.boxes[present], crops.scores[present], crops.ids[present],
+                                 joints.joints[present], joints.conf[present], joints.cov[present])
+        return self._frame(image, capture_ns, stage_ms, use, persons), use
+
+    def _fuse(self, heatmaps: np.ndarray, boxes: np.ndarray, image_from_heatmap: np.ndarray,
+              feedback: Optional[wire.Feedback2D], capture_ns: int) -> Tuple[np.ndarray, FeedbackUse]:
+        """Heatmaps with the feedback fused in (eq. 5) where it is fresh and matches a crop."""
+        settings = self.feedback
+        if feedback is None or settings is None:
+            return heatmaps, FeedbackUse(None, "none")
+        if not fb.is_fresh(feedback.target_ns, capture_ns, max_age_s=settings.max_age_s):
+            return heatmaps, FeedbackUse(None, "stale")
+        persons = feedback.persons
+        fused, used = fb.apply_feedback(
+            heatmaps, boxes, invert_affine(image_from_heatmap), persons.joints, persons.cov, persons.conf,
+            settings.gains, min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px,
+            sigma_cap=settings.sigma_cap_px, aspect=self.tracker.aspect, scale=self.tracker.scale)
+        if not np.any(used >= 0):
+            return heatmaps, FeedbackUse(None, "unmatched")
+        return fused, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used")
+
+    def _frame(self, image: np.ndarray, capture_ns: int, stage_ms: Dict[str, float], use: FeedbackUse,
+               persons: wire.Persons2D) -> wire.Frame2D:
+        height, width = image.shape[:2]
+        frame = wire.Frame2D(self.sensor_id, self.seq, int(capture_ns), time.time_ns(), int(width),
+                             int(height), self.config_version, self.model_set_id, stage_ms, use.age_ns,
+                             persons)
+        self.seq += 1
+        return frame
