@@ -13,7 +13,7 @@ from typing import Optional
 import zmq
 from edgepose.proto import topics, wire
 
-from .sender import EndpointError
+from .sender import EndpointError, connect_socket
 
 log = logging.getLogger(__name__)
 
@@ -36,17 +36,10 @@ class FeedbackReceiver:
         self.received = 0
         self.superseded = 0
         self.malformed = 0
-        self._socket = (context or zmq.Context.instance()).socket(zmq.SUB)
-        self._socket.setsockopt(zmq.RCVHWM, rcvhwm)
-        self._socket.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
-        self._socket.setsockopt(zmq.LINGER, 0)
-        self._socket.setsockopt(zmq.SUBSCRIBE, self.topic)
-        try:
-            self._socket.connect(endpoint)
-        except zmq.ZMQError as exc:
-            self._socket.close(0)
-            raise EndpointError(f"feedback.endpoint: cannot connect to {endpoint!r} ({exc}); "
-                             "use a ZeroMQ endpoint such as tcp://backend:5556") from exc
+        options = {zmq.RCVHWM: rcvhwm, zmq.MAXMSGSIZE: max_message_bytes, zmq.LINGER: 0,
+                   zmq.SUBSCRIBE: self.topic}
+        self._socket = connect_socket(context, zmq.SUB, endpoint, options, "feedback.endpoint",
+                                      "tcp://backend:5556")
 
     def poll(self) -> Optional[wire.Feedback2D]:
         """Drain pending messages without blocking; return the newest valid feedback received so far."""

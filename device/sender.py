@@ -6,7 +6,7 @@ the next one. `IMMEDIATE` keeps frames from queueing for a backend that is not (
 bounded `LINGER` keeps shutdown from hanging on unsent frames.
 """
 import logging
-from typing import Optional
+from typing import Dict, Optional
 
 import zmq
 
@@ -15,6 +15,22 @@ log = logging.getLogger(__name__)
 
 class EndpointError(ValueError):
     """A socket option or endpoint from config that ZeroMQ cannot use; the message names it and the fix."""
+
+
+def connect_socket(context: Optional[zmq.Context], kind: int, endpoint: str, options: Dict[int, object],
+                   what: str, example: str) -> zmq.Socket:
+    """A socket of `kind` with `options` set, connected to `endpoint`; EndpointError names the config key
+    `what` and an `example` endpoint when ZeroMQ refuses the endpoint."""
+    socket = (context or zmq.Context.instance()).socket(kind)
+    for option, value in options.items():
+        socket.setsockopt(option, value)
+    try:
+        socket.connect(endpoint)
+    except zmq.ZMQError as exc:
+        socket.close(0)
+        raise EndpointError(f"{what}: cannot connect to {endpoint!r} ({exc}); use a ZeroMQ endpoint such as "
+                            f"{example}") from exc
+    return socket
 
 
 class FrameSender:
@@ -34,16 +50,9 @@ class FrameSender:
         self.endpoint = endpoint
         self.sent = 0
         self.dropped = 0
-        self._socket = (context or zmq.Context.instance()).socket(zmq.PUSH)
-        self._socket.setsockopt(zmq.SNDHWM, sndhwm)
-        self._socket.setsockopt(zmq.LINGER, linger_ms)
-        self._socket.setsockopt(zmq.IMMEDIATE, 1)
-        try:
-            self._socket.connect(endpoint)
-        except zmq.ZMQError as exc:
-            self._socket.close(0)
-            raise EndpointError(f"sender.endpoint: cannot connect to {endpoint!r} ({exc}); "
-                             "use a ZeroMQ endpoint such as tcp://backend:5555") from exc
+        options = {zmq.SNDHWM: sndhwm, zmq.LINGER: linger_ms, zmq.IMMEDIATE: 1}
+        self._socket = connect_socket(context, zmq.PUSH, endpoint, options, "sender.endpoint",
+                                      "tcp://backend:5555")
 
     def send(self, payload: bytes) -> bool:
         """Offer one message; True if ZeroMQ took it, False (and counted) if it was dropped."""
