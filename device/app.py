@@ -17,7 +17,7 @@ from edgepose.proto import wire
 from .crop_tracker import CropTracker
 from .feedback import FeedbackGains
 from .feedback_receiver import FeedbackReceiver
-from .pipeline import FeedbackSettings, HeatmapSettings, SensorPipeline
+from .pipeline import CropPoseStage, FeedbackSettings, HeatmapSettings, SensorPipeline
 from .sender import FrameSender
 from .sources import LatestFrameSource, open_source
 
@@ -136,16 +136,22 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     return final
 
 
-def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str) -> StageFactory:
-    """A factory for the real detector and pose net of the config's `models` section on `device`."""
+def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str, score_threshold: float = 0.5,
+                 nms_iou: float = 0.4) -> StageFactory:
+    """A factory for the real detector and pose stage of the config's `models` section on `device`."""
     def make() -> Tuple[object, object, int]:
         from .detector import Detector
+        from .model_spec import load_model_spec
         from .posenet import PoseNet
-        from .runtime import ModelFiles
-        det, pose = models["detector"], models["pose"]
-        detector = Detector.from_spec(det["spec"], ModelFiles(det["cpu"], det.get("edgetpu")), device=device)
-        pose = PoseNet.from_spec(pose["spec"], ModelFiles(pose["cpu"], pose.get("edgetpu")), device=device)
-        return detector, pose, model_set_id([detector.model.path, pose.model.path])
+        from .runtime import ModelFiles, open_model
+
+        def load(entry):
+            files = ModelFiles(entry["cpu"], entry.get("edgetpu"))
+            return open_model(files, device), load_model_spec(entry["spec"])
+        # The pose net first: on a co-compiled Edge TPU its parameters stay cached on the chip.
+        pose = PoseNet(*load(models["pose"]))
+        detector = Detector(*load(models["detector"]), score_threshold=score_threshold, nms_iou=nms_iou)
+        return detector, CropPoseStage(pose), model_set_id([detector.model.path, pose.model.path])
     return make
 
 
@@ -161,7 +167,11 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
     gains = FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"])
 
     def pipeline(detector, pose, models_id: int) -> SensorPipeline:
-        tracker = CropTracker(period_s=det["period_s"], aspect=crop["aspect"], scale=crop["scale"],
+        aspect = getattr(pose, "aspect", None) or crop["aspect"]
+        if abs(aspect - crop["aspect"]) > 1e-6:
+            log.info("crop aspect %.3f from the pose net's input (config crop.aspect %.3f: another net)",
+                     aspect, crop["aspect"])
+        tracker = CropTracker(period_s=det["period_s"], aspect=aspect, scale=crop["scale"],
                               keypoint_threshold=crop["keypoint_threshold"], max_persons=crop["max_persons"],
                               suppress_iou=crop["suppress_iou"])
         fusion = FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
@@ -173,7 +183,8 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
                                                       heat["cov_window"]),
                               feedback=fusion if feedback["enabled"] else None)
 
-    make_stages = stages or model_stages(config["models"], device or config["runtime"]["device"])
+    make_stages = stages or model_stages(config["models"], device or config["runtime"]["device"],
+                                         score_threshold=det["score_threshold"], nms_iou=det["nms_iou"])
     frames = open_source(source or camera["source"], width=camera["width"], height=camera["height"],
                          fps=camera["fps"], pace=pace)
     return run_sensor(pipeline, make_stages, frames, sender["endpoint"], sndhwm=sender["sndhwm"],

@@ -4,9 +4,11 @@ detector (every `period_s`, or when nothing is tracked) -> crop tracker -> pose 
 fusion -> heatmap post-processing -> Frame2D. The detector and the pose net are *stages*: any object with
 the method below, so the simulator can put simulated ones in their place while the rest stays real.
 
-- detector stage: `detect(image) -> (boxes (N, 4) x0, y0, x1, y1 image px, scores (N,))`
+- detector stage: `detect(image)` -> an object with `boxes` (N, 4) x0, y0, x1, y1 in image px and
+  `scores` (N,) (as `detector.Detections`);
 - pose stage: `heatmaps(image, boxes (N, 4) crop boxes) -> (heatmaps (N, 17, h, w) in COCO-17 order,
-  image_from_heatmap (N, 2, 3) affine maps)`
+  image_from_heatmap (N, 2, 3) affine maps)`, and `aspect`: the width / height its crops should have.
+`CropPoseStage` is the real pose stage around a `posenet.PoseNet`.
 
 A pipeline is not thread-safe: the inference thread that created the stages' interpreters calls it.
 """
@@ -19,7 +21,7 @@ from edgepose.proto.joints import NUM_JOINTS
 
 from . import feedback as fb
 from .crop_tracker import CropTracker
-from .crops import invert_affine
+from .crops import Quantisation, crop_affine, invert_affine, preprocess
 from .heatmaps import postprocess
 
 
@@ -53,6 +55,27 @@ def _ms(start: float, end: float) -> float:
     return (end - start) * 1e3
 
 
+class CropPoseStage:
+    """The real pose stage: each crop warped into the pose net's input by one `cv2.warpAffine`
+    (`crops.preprocess`, which also converts to the input's range and dtype), the net run on the batch, and
+    its heatmaps (N, h, w, 17) returned channel-first with their heatmap -> image maps."""
+
+    def __init__(self, posenet):
+        self.posenet = posenet
+        height, width = posenet.input_hw
+        self.aspect = width / float(height)
+        quant = posenet.input_quant
+        self._quant = Quantisation(*quant) if quant is not None else None
+
+    def heatmaps(self, image: np.ndarray, boxes: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        net = self.posenet
+        tensors = [preprocess(image, box, net.input_hw, quant=self._quant, pixel_range=net.pixel_range,
+                              rgb=net.rgb)[0] for box in boxes]
+        maps = np.moveaxis(net.run(np.concatenate(tensors)), -1, 1)
+        height, width = maps.shape[2:]
+        return maps, invert_affine(crop_affine(boxes, (width, height)))
+
+
 class SensorPipeline:
     """Turns frames into Frame2D messages for one sensor.
 
@@ -83,8 +106,8 @@ class SensorPipeline:
         start = time.perf_counter()
         stage_ms = {"capture": max(time.time_ns() - capture_ns, 0) / 1e6}  # waiting since capture
         if self.tracker.needs_detection(capture_ns):
-            boxes, scores = self.detector.detect(image)
-            self.tracker.update_detections(boxes, scores, capture_ns)
+            found = self.detector.detect(image)
+            self.tracker.update_detections(found.boxes, found.scores, capture_ns)
             self.detections += 1
         crops = self.tracker.crops
         detected = time.perf_counter()
