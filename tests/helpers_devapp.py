@@ -3,6 +3,7 @@ import os
 
 import cv2
 import numpy as np
+import pytest
 
 
 def frame_image(index: int, width: int = 160, height: int = 120) -> np.ndarray:
@@ -33,3 +34,40 @@ def write_images(folder: str, frames: int, width: int = 160, height: int = 120) 
     for index in range(frames):
         cv2.imwrite(os.path.join(folder, f"img_{index:04d}.png"), frame_image(index, width, height))
     return folder
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MEDIA_DIR = os.environ.get("EDGEPOSE_MEDIA", os.path.join(ROOT, ".cache", "media"))
+# vtest.avi's near pedestrians walk through from about frame 520 on.
+VTEST_FIRST_FRAME = 520
+
+
+def models_config():
+    """The `models:` section for the fetched real models, or skip naming the command that fetches them."""
+    from edgepose.device.models_fetch import default_models_dir
+    folder = default_models_dir()
+    files = {"detector": "pose_detection", "pose": "pose_landmark_full"}
+    config = {role: {"spec": os.path.join(folder, name + ".yaml"), "cpu": os.path.join(folder, name + ".tflite"),
+                     "edgetpu": None} for role, name in files.items()}
+    missing = [p for entry in config.values() for p in (entry["spec"], entry["cpu"]) if not os.path.isfile(p)]
+    if missing:
+        pytest.skip(f"real models not fetched ({', '.join(missing)}): run `edgepose models fetch`")
+    return config
+
+
+def vtest_clip(path: str, frames: int) -> str:
+    """Write `frames` real frames of Debian opencv-doc's vtest.avi (from VTEST_FIRST_FRAME, 10 fps) to an
+    MJPG AVI, or skip naming the command that downloads vtest.avi."""
+    source = os.path.join(MEDIA_DIR, "vtest.avi")
+    if not os.path.isfile(source):
+        pytest.skip(f"test media {source} not downloaded: run `tools/fetch-test-media.sh`")
+    capture = cv2.VideoCapture(source)
+    capture.set(cv2.CAP_PROP_POS_FRAMES, VTEST_FIRST_FRAME)
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), capture.get(cv2.CAP_PROP_FPS), (768, 576))
+    for _ in range(frames):
+        ok, image = capture.read()
+        assert ok, f"{source} ends before frame {VTEST_FIRST_FRAME + frames}"
+        writer.write(image)
+    writer.release()
+    capture.release()
+    return path

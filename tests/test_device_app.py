@@ -1,0 +1,281 @@
+"""The sensor app: the pipeline's wiring in-process with analytic heatmaps, and end to end `edgepose device
+run` as a real subprocess with the real models on real video frames, talking to real loopback sockets."""
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import zlib
+
+import numpy as np
+import pytest
+import zmq
+from edgepose.device.app import model_set_id
+from edgepose.device.crop_tracker import CropTracker
+from edgepose.device.crops import apply_affine, crop_affine, invert_affine
+from edgepose.device.detector import Detections
+from edgepose.device.pipeline import FeedbackSettings, SensorPipeline
+from edgepose.proto import topics, wire
+from helpers_devapp import models_config, vtest_clip
+
+# A standing person in COCO-17 order, image px.
+PERSON = np.array([
+    [150, 60], [143, 53], [157, 53], [135, 58], [165, 58], [120, 100], [180, 100], [110, 150], [190, 150],
+    [105, 200], [195, 200], [130, 200], [170, 200], [128, 270], [172, 270], [126, 340], [174, 340]], float)
+NOSE = 0
+
+
+class FixedDetector:
+    """The person's joint box, every time it is asked."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def detect(self, image):
+        self.calls += 1
+        box = np.concatenate([PERSON.min(0), PERSON.max(0)])[None]
+        return Detections(box, np.array([0.9]), np.zeros((1, 0, 2)))
+
+
+class GaussianPose:
+    """Heatmaps (N, 17, 64, 48) with a Gaussian of sigma 1.5 heatmap px at each joint of PERSON; the nose
+    also gets a weaker second peak `wrong_nose` px away when asked (a confusion feedback should fix)."""
+
+    aspect = 0.75
+
+    def __init__(self, wrong_nose=None):
+        self.wrong_nose = wrong_nose
+
+    def heatmaps(self, image, boxes):
+        to_heatmap = crop_affine(boxes, (48, 64))
+        centres = apply_affine(to_heatmap, np.broadcast_to(PERSON, (len(boxes),) + PERSON.shape))
+        y, x = np.mgrid[0:64, 0:48]
+        d2 = (x - centres[..., 0, None, None]) ** 2 + (y - centres[..., 1, None, None]) ** 2
+        maps = 0.9 * np.exp(-d2 / (2 * 1.5 ** 2))
+        if self.wrong_nose is not None:
+            wrong = apply_affine(to_heatmap, (PERSON[NOSE] + self.wrong_nose)[None, None])[:, 0]
+            d2 = (x - wrong[:, 0, None, None]) ** 2 + (y - wrong[:, 1, None, None]) ** 2
+            maps[:, NOSE] = 0.5 * maps[:, NOSE] + 0.6 * np.exp(-d2 / (2 * 1.5 ** 2))
+        return maps.astype(np.float32), invert_affine(to_heatmap)
+
+
+def make_pipeline(pose, detector=None):
+    tracker = CropTracker(period_s=1.0, aspect=0.75, scale=1.25)
+    return SensorPipeline("cam1", detector or FixedDetector(), pose, tracker, config_version=7, model_set_id=99,
+                          feedback=FeedbackSettings(max_age_s=1.0))
+
+
+def feedback_at(joints, target_ns):
+    persons = wire.Persons2D(np.concatenate([joints.min(0), joints.max(0)])[None], np.ones(1),
+                             np.array([3]), joints[None], np.ones((1, 17)), np.full((1, 17, 3), [4.0, 0.0, 4.0]))
+    return wire.Feedback2D("cam1", target_ns, target_ns, 0, persons)
+
+
+IMAGE = np.zeros((400, 300, 3), np.uint8)
+
+
+def test_pipeline_frame_carries_joints_times_and_ids():
+    detector = FixedDetector()
+    pipeline = make_pipeline(GaussianPose(), detector)
+    start = time.time_ns()
+    frames = [pipeline.process(IMAGE, start + k * 33000000)[0] for k in range(5)]
+    decoded = [wire.decode_frame2d(wire.encode_frame2d(f)) for f in frames]  # what the backend gets
+    assert [f.seq for f in decoded] == [0, 1, 2, 3, 4]
+    assert detector.calls == 1  # the tracker carries the crop between detector runs
+    for f in decoded:
+        assert (f.sensor_id, f.width, f.height, f.config_version, f.model_set_id) == ("cam1", 300, 400, 7, 99)
+        assert f.feedback_age_ns is None
+        assert f.persons.ids.tolist() == [0]
+        np.testing.assert_allclose(f.persons.joints[0], PERSON, atol=2.5)  # within a quarter heatmap px
+        assert np.all(f.persons.conf[0] > 0.8)
+        assert set(wire.STAGES) <= set(f.stage_ms)
+
+
+def test_pipeline_fuses_fresh_feedback_and_reports_its_age():
+    pipeline = make_pipeline(GaussianPose(wrong_nose=np.array([30.0, 0.0])))
+    capture = time.time_ns()
+    alone, use = pipeline.process(IMAGE, capture)
+    assert use.outcome == "none"
+    assert alone.persons.joints[0, NOSE, 0] == pytest.approx(PERSON[NOSE, 0] + 30, abs=3)  # the wrong peak won
+    fused, use = pipeline.process(IMAGE, capture + 40000000, feedback_at(PERSON, capture + 10000000))
+    assert use.outcome == "used" and fused.feedback_age_ns == 30000000
+    np.testing.assert_allclose(fused.persons.joints[0, NOSE], PERSON[NOSE], atol=2.5)  # feedback fixed it
+
+
+@pytest.mark.parametrize("target_offset_s, outcome", [(-2.0, "stale"), (0.5, "stale")])
+def test_pipeline_ignores_old_or_future_feedback(target_offset_s, outcome):
+    pipeline = make_pipeline(GaussianPose(wrong_nose=np.array([30.0, 0.0])))
+    capture = time.time_ns()
+    frame, use = pipeline.process(IMAGE, capture, feedback_at(PERSON, capture + int(target_offset_s * 1e9)))
+    assert use.outcome == outcome and frame.feedback_age_ns is None
+    assert frame.persons.joints[0, NOSE, 0] == pytest.approx(PERSON[NOSE, 0] + 30, abs=3)  # unchanged
+
+
+def test_pipeline_ignores_feedback_of_someone_else():
+    pipeline = make_pipeline(GaussianPose())
+    capture = time.time_ns()
+    frame, use = pipeline.process(IMAGE, capture, feedback_at(PERSON + [400.0, 0.0], capture))
+    assert use.outcome == "unmatched" and frame.feedback_age_ns is None
+
+
+def test_model_set_id_is_crc32_of_sha256s(tmp_path):
+    a, b = tmp_path / "a.tflite", tmp_path / "b.tflite"
+    a.write_bytes(b"model a")
+    b.write_bytes(b"model b")
+    import hashlib
+    digests = ",".join(hashlib.sha256(p.read_bytes()).hexdigest() for p in (a, b))
+    assert model_set_id([str(a), str(b)]) == zlib.crc32(digests.encode())
+    assert model_set_id([str(b), str(a)]) != model_set_id([str(a), str(b)])
+
+
+# ---- end to end: the real command, the real models, real frames of a real video ---------------------------
+
+RECEIVER = textwrap.dedent("""
+    import sys, zmq
+    from edgepose.proto import topics, wire
+    pull = zmq.Context().socket(zmq.PULL)
+    pull.setsockopt(zmq.RCVHWM, 4)
+    pull.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
+    pull.bind(sys.argv[1])
+    print("ready", flush=True)
+    while True:
+        print(wire.decode_frame2d(pull.recv()).seq, flush=True)
+""")
+
+
+def free_port():
+    context = zmq.Context.instance()
+    probe = context.socket(zmq.PULL)
+    port = probe.bind_to_random_port("tcp://127.0.0.1")
+    probe.close(0)
+    return port
+
+
+def write_config(tmp_path, source, frames_port, feedback_port, enabled=True):
+    path = tmp_path / "sensor.yaml"
+    path.write_text(textwrap.dedent(f"""
+        version: 3
+        sensor: {{id: cam7}}
+        camera: {{source: {source}}}
+        runtime: {{device: cpu}}
+        models: {json.dumps(models_config())}
+        sender: {{endpoint: "tcp://127.0.0.1:{frames_port}", sndhwm: 4, linger_ms: 100}}
+        feedback: {{enabled: {str(enabled).lower()}, endpoint: "tcp://127.0.0.1:{feedback_port}"}}
+        logging: {{interval_s: 1.0}}
+    """))
+    return str(path)
+
+
+def start_sensor(config, *extra):
+    return subprocess.Popen([sys.executable, "-m", "edgepose.cli", "device", "run", "--config", config, "--json"]
+                            + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish(process, timeout=20):
+    out, err = process.communicate(timeout=timeout)
+    assert process.returncode == 0, err[-3000:]
+    return json.loads(out.strip().splitlines()[-1]), err
+
+
+@pytest.fixture
+def pull():
+    context = zmq.Context()
+    socket = context.socket(zmq.PULL)
+    socket.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
+    port = socket.bind_to_random_port("tcp://127.0.0.1")
+    yield socket, port, context
+    context.destroy(linger=0)
+
+
+def test_device_run_pushes_valid_frame2d(tmp_path, pull):
+    socket, port, _ = pull
+    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=12)
+    sensor = start_sensor(write_config(tmp_path, clip, port, free_port(), enabled=False), "--unpaced")
+    received = []
+    deadline = time.monotonic() + 30
+    while (sensor.poll() is None or socket.poll(500)) and time.monotonic() < deadline:
+        if socket.poll(100):
+            received.append(wire.decode_frame2d(socket.recv()))
+    counters, _ = finish(sensor)
+    assert counters["frames"] == 12 and counters["sent"] == len(received) and len(received) >= 10
+    assert counters["send_dropped"] == 12 - counters["sent"]
+    models = models_config()
+    expected_id = model_set_id([models["detector"]["cpu"], models["pose"]["cpu"]])
+    seqs = [f.seq for f in received]
+    assert seqs == sorted(seqs) and seqs[-1] == 11
+    now = time.time_ns()
+    for f in received:
+        assert (f.sensor_id, f.width, f.height, f.config_version, f.model_set_id) == ("cam7", 768, 576, 3,
+                                                                                    expected_id)
+        assert now - 60e9 < f.capture_ns <= f.send_ns <= now
+        assert f.feedback_age_ns is None
+    people = [f.persons for f in received if len(f.persons.ids)]
+    assert len(people) >= len(received) // 2, "the real models found nobody in vtest.avi frames 520-"
+    for persons in people:
+        present = persons.conf > 0
+        assert np.all(persons.joints[present] > -50) and np.all(persons.joints[present, 0] < 768 + 50)
+        assert np.all(persons.cov[present][:, [0, 2]] > 0)
+
+
+def test_device_run_reports_feedback_age(tmp_path, pull):
+    """The test is the backend: it echoes each frame's persons as feedback predicted for that frame's
+    capture time; first stale (5 s old), then fresh."""
+    socket, port, context = pull
+    pub = context.socket(zmq.PUB)
+    feedback_port = pub.bind_to_random_port("tcp://127.0.0.1")
+    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=40)
+    sensor = start_sensor(write_config(tmp_path, clip, port, feedback_port), "--unpaced", "--max-frames", "30")
+    topic = topics.feedback_topic("cam7")
+    received = []
+    while socket.poll(15000):
+        frame = wire.decode_frame2d(socket.recv())
+        received.append(frame)
+        if len(frame.persons.ids):
+            stale = len(received) <= 10
+            target = frame.capture_ns - (5 * 10 ** 9 if stale else 0)
+            echo = wire.Feedback2D("cam7", target, time.time_ns(), 0, frame.persons._replace(
+                ids=np.arange(len(frame.persons.ids))))
+            pub.send_multipart([topic, wire.encode_feedback2d(echo)])
+        if frame.seq == 29:
+            break
+    counters, _ = finish(sensor)
+    ages = [(f.seq, f.feedback_age_ns) for f in received if f.feedback_age_ns is not None]
+    assert ages, "no frame reports a feedback age; counters: %s" % counters
+    assert all(seq > 10 for seq, _ in ages)  # the stale phase used none
+    assert all(0 <= age <= 1e9 for _, age in ages)  # one frame back or so: never older than max_age
+    assert counters["feedback"]["used"] == len(ages) and counters["feedback"]["stale"] > 0
+    assert counters["feedback"]["malformed"] == 0
+
+
+def test_receiver_killed_and_restarted_loses_at_most_hwm_and_never_blocks(tmp_path):
+    port = free_port()
+    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=100)
+    sensor = start_sensor(write_config(tmp_path, clip, port, free_port(), enabled=False))  # paced, 10 fps
+
+    def receiver():
+        process = subprocess.Popen([sys.executable, "-c", RECEIVER, f"tcp://127.0.0.1:{port}"],
+                                   stdout=subprocess.PIPE, text=True)
+        assert process.stdout.readline().strip() == "ready"
+        return process
+
+    first = receiver()
+    time.sleep(3.0)
+    first.kill()
+    seen_first = [int(line) for line in first.communicate()[0].split()]
+    time.sleep(1.5)  # nobody receives: the sensor must go on, dropping and counting
+    second = receiver()
+    time.sleep(2.0)
+    sensor.send_signal(signal.SIGINT)
+    start = time.monotonic()
+    counters, log = finish(sensor, timeout=10)
+    assert time.monotonic() - start < 5.0  # stops promptly: bounded joins and LINGER
+    time.sleep(0.5)  # the receiver prints what the sensor's LINGER flushed
+    second.kill()
+    seen_second = [int(line) for line in second.communicate()[0].split()]
+    assert seen_first and seen_second, log[-2000:]
+    assert seen_second[0] - seen_first[-1] >= 5  # it kept processing while nobody listened
+    lost = counters["sent"] - len(seen_first) - len(seen_second)
+    assert 0 <= lost <= 4 + 4  # what ZeroMQ had taken: at most the sender's plus the receiver's HWM
+    assert counters["send_dropped"] >= 3  # refused and counted instead of queued
+    assert counters["frames"] == counters["sent"] + counters["send_dropped"]
