@@ -26,6 +26,7 @@ def register(subparsers) -> None:
 
 def run_device(args: argparse.Namespace) -> int:
     from edgepose.device.app import sensor_from_config
+    from edgepose.device.model_spec import SpecError
     from edgepose.device.runtime import ModelError
     from edgepose.device.sender import EndpointError
     from edgepose.device.sources import SourceError
@@ -36,13 +37,13 @@ def run_device(args: argparse.Namespace) -> int:
     try:
         config = load_sensor_config(args.config)
     except (OSError, ConfigError) as exc:
-        raise CliError(f"config {args.config}: {exc}") from exc
+        raise CliError(str(exc)) from exc
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         final = sensor_from_config(config, source=args.source, device=args.runtime,
                                    max_frames=args.max_frames, pace=not args.unpaced, stop=stop)
-    except (SourceError, ModelError, EndpointError) as exc:
+    except (SourceError, ModelError, SpecError, EndpointError) as exc:
         raise CliError(str(exc)) from exc
     finally:
         for sig, handler in previous.items():

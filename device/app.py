@@ -141,16 +141,23 @@ def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str, score
     """A factory for the real detector and pose stage of the config's `models` section on `device`."""
     def make() -> Tuple[object, object, int]:
         from .detector import Detector
-        from .model_spec import load_model_spec
+        from .model_spec import DetectorSpec, PoseSpec, SpecError, load_model_spec
         from .posenet import PoseNet
         from .runtime import ModelFiles, open_model
 
-        def load(entry):
-            files = ModelFiles(entry["cpu"], entry.get("edgetpu"))
-            return open_model(files, device), load_model_spec(entry["spec"])
+        def load(role, kind):
+            entry = models[role]
+            if not entry.get("spec") or not (entry.get("cpu") or entry.get("edgetpu")):
+                raise SpecError(f"models.{role}: needs `spec` and a model file (`cpu` and/or `edgetpu`); run "
+                                "`edgepose models fetch` and paste what it prints under `models:`")
+            spec = load_model_spec(entry["spec"])
+            if not isinstance(spec, kind):
+                raise SpecError(f"models.{role}.spec {entry['spec']}: is not a {role} spec (kind: "
+                                f"{'detector' if kind is DetectorSpec else 'pose'} expected); fix the path")
+            return open_model(ModelFiles(entry.get("cpu"), entry.get("edgetpu")), device), spec
         # The pose net first: on a co-compiled Edge TPU its parameters stay cached on the chip.
-        pose = PoseNet(*load(models["pose"]))
-        detector = Detector(*load(models["detector"]), score_threshold=score_threshold, nms_iou=nms_iou)
+        pose = PoseNet(*load("pose", PoseSpec))
+        detector = Detector(*load("detector", DetectorSpec), score_threshold=score_threshold, nms_iou=nms_iou)
         return detector, CropPoseStage(pose), model_set_id([detector.model.path, pose.model.path])
     return make
 

@@ -45,6 +45,11 @@ VTEST_FIRST_FRAME = 520
 def models_config():
     """The `models:` section for the fetched real models, or skip naming the command that fetches them."""
     from edgepose.device.models_fetch import default_models_dir
+    from edgepose.device.runtime import ModelError, cpu_interpreter_class
+    try:
+        cpu_interpreter_class()
+    except ModelError as exc:
+        pytest.skip(f"no TFLite interpreter here: {exc}")
     folder = default_models_dir()
     files = {"detector": "pose_detection", "pose": "pose_landmark_full"}
     config = {role: {"spec": os.path.join(folder, name + ".yaml"), "cpu": os.path.join(folder, name + ".tflite"),

@@ -279,3 +279,25 @@ def test_receiver_killed_and_restarted_loses_at_most_hwm_and_never_blocks(tmp_pa
     assert 0 <= lost <= 4 + 4  # what ZeroMQ had taken: at most the sender's plus the receiver's HWM
     assert counters["send_dropped"] >= 3  # refused and counted instead of queued
     assert counters["frames"] == counters["sent"] + counters["send_dropped"]
+
+
+def test_device_run_without_backend_never_blocks_and_stops_on_sigterm(tmp_path):
+    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=60)
+    sensor = start_sensor(write_config(tmp_path, clip, free_port(), free_port()))  # nobody binds either port
+    time.sleep(4.0)
+    sensor.send_signal(signal.SIGTERM)
+    start = time.monotonic()
+    counters, log = finish(sensor, timeout=10)
+    assert time.monotonic() - start < 5.0
+    assert counters["frames"] >= 5 and counters["sent"] == 0  # it ran on, dropping every frame
+    assert counters["send_dropped"] == counters["frames"]
+    assert "sensor cam7: {'fps'" in log  # the periodic statistics line (logging.interval_s: 1)
+
+
+def test_device_run_bad_input_is_one_line_with_exit_2(tmp_path):
+    config = tmp_path / "sensor.yaml"
+    config.write_text("camera: {source: /does/not/exist.avi}\n")
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", "device", "run", "--config", str(config)],
+                          capture_output=True, text=True, timeout=30)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1].startswith("edgepose: error: source '/does/not/exist.avi'")
