@@ -190,7 +190,8 @@ class LatestFrameSource:
     `backoff_s` doubling to `max_backoff_s`, and both are logged and counted; otherwise the end of the
     stream ends the source. With `wait_for_consumer=False` a new frame overwrites one not yet taken (counted
     in `dropped`), so a slow consumer always gets the newest; with True the capture thread waits until the
-    slot is free (every frame of a file, as fast as the consumer goes).
+    slot is free (every frame of a file, as fast as the consumer goes), and each frame is stamped when it is
+    handed over: a file read ahead has no capture moment of its own.
     Counters: `captured`, `dropped`, `invalid` (frames that failed validation), `losses`, `open_failures`.
     `Frame.index` counts frames across reopenings.
     """
@@ -230,7 +231,9 @@ class LatestFrameSource:
             self._cond.wait_for(lambda: self._latest is not None or self._ended, timeout)
             frame, self._latest = self._latest, None
             self._cond.notify_all()
-            return frame
+        if frame is not None and self._wait_for_consumer:
+            frame = frame._replace(capture_ns=time.time_ns())
+        return frame
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the capture thread. The join is bounded: a reader stuck in a driver call is left to end with

@@ -38,6 +38,16 @@ def test_video_file_every_frame_in_order_unpaced(tmp_path):
     assert abs(stamps[-1] - time.time_ns()) < 5e9  # UTC nanoseconds, not the file's time
 
 
+def test_unpaced_frame_is_stamped_when_handed_over(tmp_path):
+    source = sources.open_source(write_video(str(tmp_path / "clip.avi"), frames=3), pace=False)
+    try:
+        time.sleep(0.3)  # the reader has read ahead and waits for the slot
+        frame = source.get(timeout=2.0)
+        assert 0 <= time.time_ns() - frame.capture_ns < 50e6  # not 300 ms old
+    finally:
+        source.stop()
+
+
 def test_video_paced_at_file_fps(tmp_path):
     path = write_video(str(tmp_path / "clip.avi"), frames=10, fps=20.0)
     start = time.monotonic()
