@@ -18,6 +18,7 @@ from .crop_tracker import CropTracker
 from .feedback import FeedbackGains
 from .feedback_receiver import FeedbackReceiver
 from .pipeline import CropPoseStage, FeedbackSettings, HeatmapSettings, SensorPipeline
+from .sdnotify import Notifier, WatchdogPinger
 from .sender import FrameSender
 from .sources import LatestFrameSource, open_source
 
@@ -85,55 +86,74 @@ def _counters(stats: Stats, source: LatestFrameSource, sender: FrameSender,
 def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline], make_stages: StageFactory,
                source: LatestFrameSource, sender_endpoint: str, sndhwm: int = 4, linger_ms: int = 200,
                feedback_endpoint: Optional[str] = None, sensor_id: str = "cam1", log_interval_s: float = 5.0,
-               max_frames: Optional[int] = None, stop: Optional[threading.Event] = None) -> Dict[str, object]:
+               max_frames: Optional[int] = None, stop: Optional[threading.Event] = None,
+               notifier: Optional[Notifier] = None, stall_s: float = 10.0) -> Dict[str, object]:
     """Run the sensor until the source ends, `max_frames` frames were processed or `stop` is set.
 
     `make_stages()` builds the detector and pose stages here, in the inference thread; `pipeline_factory`
     wraps them. Feedback is read from `feedback_endpoint` (None: feedback off). Each frame's `send_ns` is
-    stamped right before it is offered to the PUSH socket. Returns the final counters (also logged).
-    The started `source` is stopped on the way out; sockets close with a bounded linger.
+    stamped right before it is offered to the PUSH socket. Returns the final counters (also logged every
+    `log_interval_s`). The started `source` is stopped on the way out; sockets close with a bounded linger.
+    Under systemd (`notifier`, default from the environment) it reports READY once running, STATUS with
+    each statistics line, and pings the watchdog while the loop has gone round within `stall_s` (a lost
+    camera is the source's to reopen, not a reason to restart; a hung interpreter is).
     """
     stop = stop or threading.Event()
+    notifier = notifier or Notifier()
     context = zmq.Context()
     sender = receiver = None
     stats = Stats()
+    heartbeat = [time.monotonic()]
+    pinger = WatchdogPinger(notifier, lambda: time.monotonic() - heartbeat[0] < stall_s)
     try:
         detector, pose, models_id = make_stages()
         pipeline = pipeline_factory(detector, pose, models_id)
         sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context)
         if feedback_endpoint:
             receiver = FeedbackReceiver(feedback_endpoint, sensor_id, context=context)
+        pinger.start()
+        notifier.ready(f"sensor {sensor_id}: running")
         next_log = time.monotonic() + log_interval_s
         while not stop.is_set() and (max_frames is None or stats.frames < max_frames):
-            frame = source.get(timeout=0.5)
-            if frame is None:
-                if source.ended:
-                    break
-                continue
-            feedback = receiver.poll() if receiver is not None else None
-            message, use = pipeline.process(frame.image, frame.capture_ns, feedback)
-            message = message._replace(send_ns=time.time_ns())
-            try:
-                payload = wire.encode_frame2d(message)
-            except wire.WireError as exc:
-                stats.encode_errors += 1
-                log.warning("frame %d not sent: %s", message.seq, exc)
-                continue
-            sender.send(payload)
-            stats.add(message, use.outcome)
-            if time.monotonic() >= next_log:
+            heartbeat[0] = time.monotonic()
+            if heartbeat[0] >= next_log:
                 next_log += log_interval_s
-                log.info("sensor %s: %s %s", sensor_id, stats.report(),
-                         _counters(stats, source, sender, receiver))
+                figures, counters = stats.report(), _counters(stats, source, sender, receiver)
+                log.info("sensor %s: %s %s", sensor_id, figures, counters)
+                notifier.status(f"{figures['fps']} fps, sent {counters['sent']}, dropped "
+                                f"{counters['send_dropped']}, source losses {counters['source_losses']}")
+            frame = source.get(timeout=0.5)
+            if frame is not None:
+                feedback = receiver.poll() if receiver is not None else None
+                message, use = pipeline.process(frame.image, frame.capture_ns, feedback)
+                message = message._replace(send_ns=time.time_ns())
+                _send(sender, message, stats)
+                stats.add(message, use.outcome)
+            elif source.ended:
+                break
     finally:
+        notifier.stopping()
+        pinger.stop()
         source.stop()
         for sock in (sender, receiver):
             if sock is not None:
                 sock.close()
         context.term()
+        notifier.close()
     final = _counters(stats, source, sender, receiver) if sender is not None else {"frames": 0}
     log.info("sensor %s stopped: %s", sensor_id, final)
     return final
+
+
+def _send(sender: FrameSender, message: wire.Frame2D, stats: Stats) -> None:
+    """Encode and offer one frame; a frame the wire cannot carry is counted and logged, not sent."""
+    try:
+        payload = wire.encode_frame2d(message)
+    except wire.WireError as exc:
+        stats.encode_errors += 1
+        log.warning("frame %d not sent: %s", message.seq, exc)
+        return
+    sender.send(payload)
 
 
 def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str, score_threshold: float = 0.5,

@@ -1,10 +1,13 @@
 """The sensor app: the pipeline's wiring in-process with analytic heatmaps, and end to end `edgepose device
 run` as a real subprocess with the real models on real video frames, talking to real loopback sockets."""
 import json
+import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import zlib
 
@@ -253,45 +256,47 @@ def test_receiver_killed_and_restarted_loses_at_most_hwm_and_never_blocks(tmp_pa
     clip = vtest_clip(str(tmp_path / "clip.avi"), frames=100)
     sensor = start_sensor(write_config(tmp_path, clip, port, free_port(), enabled=False))  # paced, 10 fps
 
-    def receiver():
-        process = subprocess.Popen([sys.executable, "-c", RECEIVER, f"tcp://127.0.0.1:{port}"],
-                                   stdout=subprocess.PIPE, text=True)
-        assert process.stdout.readline().strip() == "ready"
-        return process
+    class Receiver:
+        """The receiving side as its own process, its printed seqs collected by a thread."""
 
-    first = receiver()
-    time.sleep(3.0)
-    first.kill()
-    seen_first = [int(line) for line in first.communicate()[0].split()]
+        def __init__(self):
+            self.process = subprocess.Popen([sys.executable, "-c", RECEIVER, f"tcp://127.0.0.1:{port}"],
+                                            stdout=subprocess.PIPE, text=True)
+            assert self.process.stdout.readline().strip() == "ready"
+            self.seqs = []
+            self.thread = threading.Thread(target=lambda: self.seqs.extend(int(x) for x in self.process.stdout))
+            self.thread.start()
+
+        def wait_for_frames(self, count, timeout=30.0):
+            deadline = time.monotonic() + timeout
+            while len(self.seqs) < count and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert len(self.seqs) >= count, "the sensor sent nothing"
+
+        def kill(self):
+            self.process.kill()
+            self.process.wait()
+            self.thread.join(5)
+            return self.seqs
+
+    first = Receiver()
+    first.wait_for_frames(5)  # the sensor is up and sending
+    seen_first = first.kill()
     time.sleep(1.5)  # nobody receives: the sensor must go on, dropping and counting
-    second = receiver()
-    time.sleep(2.0)
+    second = Receiver()
+    second.wait_for_frames(5)
     sensor.send_signal(signal.SIGINT)
     start = time.monotonic()
     counters, log = finish(sensor, timeout=10)
     assert time.monotonic() - start < 5.0  # stops promptly: bounded joins and LINGER
     time.sleep(0.5)  # the receiver prints what the sensor's LINGER flushed
-    second.kill()
-    seen_second = [int(line) for line in second.communicate()[0].split()]
+    seen_second = second.kill()
     assert seen_first and seen_second, log[-2000:]
     assert seen_second[0] - seen_first[-1] >= 5  # it kept processing while nobody listened
     lost = counters["sent"] - len(seen_first) - len(seen_second)
     assert 0 <= lost <= 4 + 4  # what ZeroMQ had taken: at most the sender's plus the receiver's HWM
     assert counters["send_dropped"] >= 3  # refused and counted instead of queued
     assert counters["frames"] == counters["sent"] + counters["send_dropped"]
-
-
-def test_device_run_without_backend_never_blocks_and_stops_on_sigterm(tmp_path):
-    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=60)
-    sensor = start_sensor(write_config(tmp_path, clip, free_port(), free_port()))  # nobody binds either port
-    time.sleep(4.0)
-    sensor.send_signal(signal.SIGTERM)
-    start = time.monotonic()
-    counters, log = finish(sensor, timeout=10)
-    assert time.monotonic() - start < 5.0
-    assert counters["frames"] >= 5 and counters["sent"] == 0  # it ran on, dropping every frame
-    assert counters["send_dropped"] == counters["frames"]
-    assert "sensor cam7: {'fps'" in log  # the periodic statistics line (logging.interval_s: 1)
 
 
 def test_device_run_bad_input_is_one_line_with_exit_2(tmp_path):
@@ -301,3 +306,36 @@ def test_device_run_bad_input_is_one_line_with_exit_2(tmp_path):
                           capture_output=True, text=True, timeout=30)
     assert done.returncode == 2
     assert done.stderr.strip().splitlines()[-1].startswith("edgepose: error: source '/does/not/exist.avi'")
+
+
+def test_device_run_under_systemd_without_backend_never_blocks_and_stops_on_sigterm(tmp_path):
+    """The unit is Type=notify with WatchdogSec: the test plays systemd's notify socket. Nobody binds the
+    sensor's endpoints; it runs on regardless, then SIGTERM stops it promptly."""
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    path = str(tmp_path / "notify.sock")
+    notify.bind(path)
+    notify.settimeout(30.0)
+    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=100)
+    env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="400000")  # ping every 0.2 s
+    sensor = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "device", "run", "--json", "--config",
+                               write_config(tmp_path, clip, free_port(), free_port())],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    messages = [notify.recv(4096).decode()]
+    try:
+        assert messages[0].startswith("READY=1\nSTATUS=sensor cam7: running")
+        deadline = time.monotonic() + 2.5
+        while time.monotonic() < deadline:
+            messages.append(notify.recv(4096).decode())
+        sensor.send_signal(signal.SIGTERM)
+        stopped = time.monotonic()
+        while not messages[-1].startswith("STOPPING=1"):
+            messages.append(notify.recv(4096).decode())
+    finally:
+        counters, log = finish(sensor, timeout=10)
+        notify.close()
+    assert time.monotonic() - stopped < 5.0  # bounded joins and LINGER
+    assert messages.count("WATCHDOG=1") >= 5
+    assert any(m.startswith("STATUS=") and " fps, sent 0, dropped " in m for m in messages)
+    assert "sensor cam7: {'fps'" in log  # the statistics line, every logging.interval_s
+    assert counters["frames"] >= 5 and counters["sent"] == 0  # it ran on, dropping every frame
+    assert counters["send_dropped"] == counters["frames"]
