@@ -17,7 +17,6 @@ from typing import Dict, NamedTuple, Optional, Tuple
 
 import numpy as np
 from edgepose.proto import wire
-from edgepose.proto.joints import NUM_JOINTS
 
 from . import feedback as fb
 from .crop_tracker import CropTracker
@@ -113,9 +112,8 @@ class SensorPipeline:
         detected = time.perf_counter()
         stage_ms["detect"] = _ms(start, detected)
         if len(crops.ids) == 0:
-            self.tracker.update_poses(crops.ids, np.zeros((0, NUM_JOINTS, 2)), np.zeros((0, NUM_JOINTS)))
             stage_ms.update(pose=0.0, feedback=0.0, post=0.0)
-            use = FeedbackUse(None, "none" if feedback is None else "unmatched")
+            use = FeedbackUse(None, self._unusable(feedback, capture_ns) or "unmatched")
             return self._frame(image, capture_ns, stage_ms, use, wire.Persons2D.empty()), use
         heatmaps, image_from_heatmap = self.pose.heatmaps(image, crops.boxes)
         posed = time.perf_counter()
@@ -134,12 +132,10 @@ class SensorPipeline:
     def _fuse(self, heatmaps: np.ndarray, boxes: np.ndarray, image_from_heatmap: np.ndarray,
               feedback: Optional[wire.Feedback2D], capture_ns: int) -> Tuple[np.ndarray, FeedbackUse]:
         """Heatmaps with the feedback fused in (eq. 5) where it is fresh and matches a crop."""
-        settings = self.feedback
-        if feedback is None or settings is None:
-            return heatmaps, FeedbackUse(None, "none")
-        if not fb.is_fresh(feedback.target_ns, capture_ns, max_age_s=settings.max_age_s):
-            return heatmaps, FeedbackUse(None, "stale")
-        persons = feedback.persons
+        unusable = self._unusable(feedback, capture_ns)
+        if unusable:
+            return heatmaps, FeedbackUse(None, unusable)
+        settings, persons = self.feedback, feedback.persons
         fused, used = fb.apply_feedback(
             heatmaps, boxes, invert_affine(image_from_heatmap), persons.joints, persons.cov, persons.conf,
             settings.gains, min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px,
@@ -147,6 +143,14 @@ class SensorPipeline:
         if not np.any(used >= 0):
             return heatmaps, FeedbackUse(None, "unmatched")
         return fused, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used")
+
+    def _unusable(self, feedback: Optional[wire.Feedback2D], capture_ns: int) -> Optional[str]:
+        """Why `feedback` cannot be used on a frame captured at `capture_ns` ("none", "stale"), or None."""
+        if feedback is None or self.feedback is None:
+            return "none"
+        if not fb.is_fresh(feedback.target_ns, capture_ns, max_age_s=self.feedback.max_age_s):
+            return "stale"
+        return None
 
     def _frame(self, image: np.ndarray, capture_ns: int, stage_ms: Dict[str, float], use: FeedbackUse,
                persons: wire.Persons2D) -> wire.Frame2D:
