@@ -20,6 +20,8 @@ COMMAND_MODULES = [
     "edgepose.cli.skeleton_commands",
 
     "edgepose.cli.sim_commands",
+
+    "edgepose.cli.backend_commands",
 ]
 
 
