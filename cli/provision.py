@@ -204,16 +204,23 @@ def _connect(bind_endpoint: str, host: str) -> str:
     return bind_endpoint.replace("*", f"[{host}]" if ":" in host else host, 1)
 
 
-def sensor_config(board: Dict[str, Any], defaults: Dict[str, Any]) -> Dict[str, Any]:
-    """The board's sensor.yaml: the board defaults, the inventory's defaults, then what is this board's own."""
+def sensor_config(board: Dict[str, Any], defaults: Dict[str, Any],
+                  fleet_endpoint: Optional[str] = None) -> Dict[str, Any]:
+    """The board's sensor.yaml: the board defaults, the inventory's defaults, then what is this board's own
+    (endpoints, and CURVE with the keys where `apply_bundle` puts them)."""
     width, height = board["intrinsics"]["size"]
     host = board["backend_host"]
+    key_dir = "/" + STATE_DIR + "/keys/"
     own = {
         "version": 1,
         "sensor": {"id": board["sensor_id"]},
         "camera": {"width": width, "height": height},
         "sender": {"endpoint": _connect(FRAMES_ENDPOINT, host)},
         "feedback": {"endpoint": _connect(FEEDBACK_ENDPOINT, host)},
+        "security": {"mode": "curve", "secret_key": key_dir + board["sensor_id"] + keys.SECRET_SUFFIX,
+                     "backend_public_key": key_dir + "backend" + keys.PUBLIC_SUFFIX,
+                     "fleet_public_key": key_dir + "fleet" + keys.PUBLIC_SUFFIX},
+        "fleet": {"endpoint": fleet_endpoint},
     }
     return _merge(_merge(BOARD_DEFAULTS, defaults), own)
 
@@ -248,7 +255,7 @@ def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
     """
     configs = {}  # every board's config is checked before anything is written
     for board in inventory["boards"]:
-        text = yaml_text(sensor_config(board, inventory["defaults"]))
+        text = yaml_text(sensor_config(board, inventory["defaults"], inventory["fleet_endpoint"]))
         _check_sensor_config(text, f"inventory board {board['sensor_id']}: sensor.yaml (defaults + board)")
         configs[board["sensor_id"]] = text
     allow = os.path.join(out_dir, "allowlist")

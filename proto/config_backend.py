@@ -44,6 +44,11 @@ BACKEND_SCHEMA = {
         "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
         "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),
     },
+    "security": {
+        "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, clients' keys checked; plain: lab bench only (warns)"),
+        "secret_key": Field("/var/lib/edgepose-backend/keys/backend.key_secret", text, "the backend's backend.key_secret (0600)", True),
+        "allowed_keys_dir": Field("/var/lib/edgepose-backend/allowed", text, "folder of the public keys (sensors, consumers) let in", True),
+    },
 }
 
 

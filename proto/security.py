@@ -1,0 +1,192 @@
+"""ZeroMQ CURVE on every socket: one place that turns the `security` config section into socket options.
+
+Servers (the backend's PULL/PUB sockets, the fleet's ROUTER) use `secure_server` and run one
+`Authenticator` per zmq context: pyzmq's ZAP handler (`zmq.auth.thread.ThreadAuthenticator`) with an
+allow-list folder of public key files, so only clients whose keys are there get in. Clients (the sensor's
+PUSH, SUB and DEALER) use `secure_client` with the server's public key, so they talk only to that server.
+`plain` mode (no CURVE) exists for a lab bench; it must be chosen explicitly in config and logs a warning
+each time a process starts with it.
+"""
+import logging
+import os
+import time
+from typing import Any, Dict, NamedTuple, Optional
+
+import zmq
+
+from . import keys
+
+log = logging.getLogger(__name__)
+
+CURVE = "curve"
+PLAIN = "plain"
+MODES = (CURVE, PLAIN)
+KEYS_DIR = "/var/lib/edgepose/keys"   # where provisioning puts a board's keys (cli/provision.py)
+
+
+class SocketSecurity(NamedTuple):
+    """This process's identity on the wire: its CURVE keypair, or plain mode (no keys)."""
+
+    mode: str
+    public_key: Optional[bytes] = None
+    secret_key: Optional[bytes] = None
+
+    @property
+    def curve(self) -> bool:
+        return self.mode == CURVE
+
+
+def load_security(mode: str, secret_key_path: Optional[str], what: str) -> SocketSecurity:
+    """The keypair of `secret_key_path` (a 0600 NAME.key_secret file) in curve mode; nothing in plain mode.
+
+    `what` names the process in messages ("sensor cam1", "backend", "fleet"). Raises KeyFileError (with the
+    fix) for a missing, damaged or readable secret key and ValueError for an unknown mode.
+    """
+    if mode == PLAIN:
+        log.warning("%s: security.mode is plain: sockets are NOT encrypted or authenticated; anyone on the "
+                    "network can read, inject and reconfigure. Use it only on a lab bench.", what)
+        return SocketSecurity(PLAIN)
+    if mode != CURVE:
+        raise ValueError("%s: security.mode %r: expected curve or plain" % (what, mode))
+    if not secret_key_path:
+        raise keys.KeyFileError("%s: security.secret_key is not set: point it at this machine's "
+                                "NAME.key_secret (create one with `edgepose keys generate NAME`)" % what)
+    public, secret = keys.load_secret_key(secret_key_path)
+    return SocketSecurity(CURVE, public, secret)
+
+
+def server_public_key(security: SocketSecurity, path: Optional[str], what: str) -> Optional[bytes]:
+    """The public key of the server a client talks to (None in plain mode)."""
+    if not security.curve:
+        return None
+    if not path:
+        raise keys.KeyFileError("%s is not set: point it at the server's NAME.key file (from provisioning "
+                                "or `edgepose keys generate`)" % what)
+    return keys.load_public_key(path)
+
+
+def secure_server(socket: zmq.Socket, security: SocketSecurity) -> None:
+    """Make `socket` (before bind) a CURVE server; clients are then checked by the context's Authenticator."""
+    if security.curve:
+        socket.setsockopt(zmq.CURVE_SECRETKEY, security.secret_key)
+        socket.setsockopt(zmq.CURVE_PUBLICKEY, security.public_key)
+        socket.setsockopt(zmq.CURVE_SERVER, 1)
+        socket.setsockopt(zmq.ZAP_DOMAIN, b"*")
+
+
+def secure_client(socket: zmq.Socket, security: SocketSecurity, server_key: Optional[bytes]) -> None:
+    """Make `socket` (before connect) a CURVE client that accepts only the server holding `server_key`."""
+    if security.curve:
+        if server_key is None:
+            raise ValueError("a CURVE client needs the server's public key")
+        socket.setsockopt(zmq.CURVE_SECRETKEY, security.secret_key)
+        socket.setsockopt(zmq.CURVE_PUBLICKEY, security.public_key)
+        socket.setsockopt(zmq.CURVE_SERVERKEY, server_key)
+
+
+class _DenialLog:
+    """The authenticator's logger: refusals become one warning per interval (with a count), the rest debug.
+
+    pyzmq's ZAP handler logs every refused client at debug level as "DENIED ..."; a scanner or a
+    misconfigured sensor retrying every 100 ms must not flood the journal, but must show.
+    """
+
+    def __init__(self, what: str, interval_s: float) -> None:
+        self.what = what
+        self.interval_s = interval_s
+        self.denied = 0
+        self._last = None  # type: Optional[float]
+        self._unlogged = 0
+
+    def debug(self, message: str, *args: Any) -> None:
+        if message.startswith("DENIED"):
+            self._denied(message % args if args else message)
+        else:
+            log.debug(message, *args)
+
+    info = debug
+
+    def warning(self, message: str, *args: Any) -> None:
+        log.warning(message, *args)
+
+    error = warning
+    exception = warning
+
+    def _denied(self, detail: str) -> None:
+        self.denied += 1
+        now = time.monotonic()
+        if self._last is None or now - self._last >= self.interval_s:
+            extra = " (+%d more refused since the last report)" % self._unlogged if self._unlogged else ""
+            log.warning("%s: refused a client whose key is not in the allow-list: %s%s; add its NAME.key "
+                        "to the allow-list folder if it belongs to the fleet", self.what, detail, extra)
+            self._last, self._unlogged = now, 0
+        else:
+            self._unlogged += 1
+
+
+class Authenticator:
+    """The ZAP handler of one zmq context: admits CURVE clients whose public key file is in `allowed_dir`.
+
+    Started by `start_authenticator`; `denied` counts refused clients. `stop()` before the context is
+    terminated.
+    """
+
+    def __init__(self, context: zmq.Context, allowed_dir: str, what: str, log_interval_s: float = 5.0):
+        from zmq.auth.thread import ThreadAuthenticator
+
+        if not os.path.isdir(allowed_dir):
+            raise keys.KeyFileError("%s: allow-list folder %s does not exist: create it and copy the "
+                                    "clients' NAME.key files into it" % (what, allowed_dir))
+        self.allowed_dir = allowed_dir
+        self._log = _DenialLog(what, log_interval_s)
+        self._auth = ThreadAuthenticator(context, log=self._log)
+        self._auth.start()
+        self._auth.configure_curve(domain="*", location=allowed_dir)
+        count = len(self._auth.certs.get("*", {}))
+        (log.info if count else log.warning)("%s: %d allowed client key(s) in %s", what, count, allowed_dir)
+
+    @property
+    def denied(self) -> int:
+        return self._log.denied
+
+    def allowed_keys(self) -> Dict[bytes, str]:
+        """Allowed public key (Z85) -> the key file's name without suffix (a sensor id, 'admin', ...)."""
+        import zmq.auth
+
+        names = {}
+        for entry in sorted(os.listdir(self.allowed_dir)):
+            if entry.endswith(keys.PUBLIC_SUFFIX):
+                try:
+                    public = zmq.auth.load_certificate(os.path.join(self.allowed_dir, entry))[0]
+                except (OSError, ValueError):
+                    continue
+                names[public] = entry[:-len(keys.PUBLIC_SUFFIX)]
+        return names
+
+    def stop(self) -> None:
+        self._auth.stop()
+
+
+def start_authenticator(context: zmq.Context, security: SocketSecurity, allowed_dir: Optional[str], what: str,
+                        log_interval_s: float = 5.0) -> Optional[Authenticator]:
+    """The context's Authenticator in curve mode (None in plain mode: every client is admitted)."""
+    if not security.curve:
+        return None
+    if not allowed_dir:
+        raise keys.KeyFileError("%s: security.allowed_keys_dir is not set: point it at a folder of the "
+                                "clients' NAME.key files" % what)
+    return Authenticator(context, allowed_dir, what, log_interval_s)
+
+
+def sensor_security(config: Dict[str, Any]) -> SocketSecurity:
+    """The sensor's keypair from an effective sensor config (default path: KEYS_DIR/<sensor id>.key_secret)."""
+    section = config["security"]
+    sensor_id = config["sensor"]["id"]
+    path = section["secret_key"] or os.path.join(KEYS_DIR, sensor_id + keys.SECRET_SUFFIX)
+    return load_security(section["mode"], path, "sensor %s" % sensor_id)
+
+
+def backend_security(config: Dict[str, Any], what: str = "backend") -> SocketSecurity:
+    """The backend's keypair from an effective backend config."""
+    section = config["security"]
+    return load_security(section["mode"], section["secret_key"], what)
