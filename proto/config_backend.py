@@ -3,6 +3,7 @@ from typing import Any, Dict, Optional
 
 from .config_schema import Field, boolean, choice, endpoint, number, optional, positive_int, text
 from .topics import FEEDBACK_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT
+STATE = "/var/lib/edgepose-backend/"   # the unit's StateDirectory
 
 BACKEND_SCHEMA = {
     "calibration": Field(None, optional(text), "camera calibration (TOML, JSON/YAML or Shelf/Campus JSON)", True),
@@ -45,9 +46,9 @@ BACKEND_SCHEMA = {
         "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),
     },
     "security": {
-        "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, clients' keys checked; plain: lab bench only (warns)"),
-        "secret_key": Field("/var/lib/edgepose-backend/keys/backend.key_secret", text, "the backend's backend.key_secret (0600)", True),
-        "allowed_keys_dir": Field("/var/lib/edgepose-backend/allowed", text, "folder of the public keys (sensors, consumers) let in", True),
+        "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, keys checked; plain: lab bench only (warns)"),
+        "secret_key": Field(STATE + "keys/backend.key_secret", text, "the backend's backend.key_secret (0600)", True),
+        "allowed_keys_dir": Field(STATE + "allowed", text, "folder of the clients' (sensors, consumers) public keys", True),
     },
 }
 

@@ -14,6 +14,8 @@ from .config_schema import (
     text,
 )
 
+KEYS = "/var/lib/edgepose/keys/"   # where provisioning puts a board's keys
+
 
 def _model(kind: str) -> Dict[str, Field]:
     return {
@@ -73,14 +75,16 @@ SENSOR_SCHEMA = {
     },
     "security": {
         "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, keys checked; plain: lab bench only (warns)"),
-        "secret_key": Field(None, optional(text), "this sensor's ID.key_secret (0600); null: /var/lib/edgepose/keys/<sensor.id>.key_secret", True),
-        "backend_public_key": Field("/var/lib/edgepose/keys/backend.key", text, "the backend's public key (frames, feedback)", True),
-        "fleet_public_key": Field("/var/lib/edgepose/keys/fleet.key", text, "the fleet's public key: config is accepted only from it", True),
+        "secret_key": Field(None, optional(text),
+                            "this sensor's ID.key_secret (0600); null: /var/lib/edgepose/keys/<sensor.id>.key_secret", True),
+        "backend_public_key": Field(KEYS + "backend.key", text, "the backend's public key (frames, feedback)", True),
+        "fleet_public_key": Field(KEYS + "fleet.key", text, "the fleet's public key: config only from it", True),
     },
     "fleet": {
-        "endpoint": Field(None, optional(endpoint), "fleet ROUTER the config agent connects to (tcp://host:5560); null: no remote config"),
-        "status_interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between status messages (also the hello retry)"),
-        "health_timeout_s": Field(20.0, number(0, 600, low_open=True), "a new config must send a frame within this, else it is rolled back"),
+        "endpoint": Field(None, optional(endpoint), "fleet ROUTER (tcp://host:5560) for remote config; null: none"),
+        "status_interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between status messages and hellos"),
+        "health_timeout_s": Field(20.0, number(0, 600, low_open=True),
+                                  "a new config must send a frame within this, else it is rolled back"),
     },
 }
 
