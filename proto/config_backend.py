@@ -3,6 +3,7 @@ from typing import Any, Dict, Optional
 
 from .config_schema import Field, boolean, choice, endpoint, number, optional, positive_int, text
 from .topics import FEEDBACK_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT
+
 STATE = "/var/lib/edgepose-backend/"   # the unit's StateDirectory
 
 BACKEND_SCHEMA = {
