@@ -18,9 +18,7 @@ COMMAND_MODULES = [
     "edgepose.cli.fleet_commands",
     "edgepose.cli.models_commands",
     "edgepose.cli.skeleton_commands",
-
     "edgepose.cli.sim_commands",
-
     "edgepose.cli.backend_commands",
 ]
 
