@@ -6,14 +6,14 @@ frame sets come from and where the messages go.
 """
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
 from edgepose.proto.camera import Camera, CameraRig
 from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d, encode_skeletons3d
 
 from .association import associate, gather
-from .prediction import DelayEstimator, reproject_rig
+from .prediction import DelayEstimator, reproject
 from .skeleton_model import make_skeleton_model
 from .sync import FrameSet
 from .tracking import Tracker
@@ -59,13 +59,6 @@ class Pipeline:
         self.delay = DelayEstimator(default_s=default_delay_s)
         self.feedback_enabled = feedback
         self.clock = clock
-        self._rigs: Dict[Tuple[str, ...], CameraRig] = {self.sensor_ids: self.rig}
-
-    def _rig_of(self, names: Tuple[str, ...]) -> CameraRig:
-        """The rig of these cameras (cached: sensors are grouped by horizon, usually all in one group)."""
-        if names not in self._rigs:
-            self._rigs[names] = CameraRig([self.cameras[n] for n in names])
-        return self._rigs[names]
 
     def step(self, frame_set: FrameSet, *, now_ns: Optional[int] = None) -> StepResult:
         """Fuse one frame set; `now_ns` (default: the wall clock) is the time the messages go out."""
@@ -103,16 +96,18 @@ class Pipeline:
         if self.feedback_enabled:
             self.delay.observe_latency(time_ns, now)
             for sid, f in frames.items():
-                self.delay.observe_feedback_age(sid, f.feedback_age_ns, now)
-            by_delay: Dict[int, List[str]] = {}     # sensors with the same horizon share one prediction
-            for sid in self.sensor_ids:
-                by_delay.setdefault(self.delay.delay_ns(sid, now), []).append(sid)
-            for delay, sids in by_delay.items():
-                track_ids, ahead = self.tracker.predict(time_ns + delay)
-                rig = self._rig_of(tuple(sids))
-                for sid, persons in zip(sids, reproject_rig(rig, *ahead, track_ids, kappa=self.ut_kappa)):
-                    feedback[sid] = Feedback2D(sensor_id=sid, target_ns=time_ns + delay, send_ns=now,
-                                               delay_ns=delay, persons=persons)
+                self.delay.observe_feedback_age(sid, f.capture_ns, f.feedback_age_ns, now)
+            plans = [self.delay.plan(sid, time_ns, now) for sid in self.sensor_ids]   # (target_ns, delay_ns)
+            predicted = {target: self.tracker.predict(target) for target in {t for t, _ in plans}}
+            track_ids = next(iter(predicted.values()))[0]
+            if len(predicted) == 1:     # the usual case: one horizon for all sensors
+                ahead = next(iter(predicted.values()))[1]
+            else:
+                ahead = [np.stack([predicted[t][1][i] for t, _ in plans]) for i in range(3)]
+            views = reproject(self.rig, *ahead, track_ids, kappa=self.ut_kappa)
+            for sid, (target, delay), persons in zip(self.sensor_ids, plans, views):
+                feedback[sid] = Feedback2D(sensor_id=sid, target_ns=target, send_ns=now, delay_ns=delay,
+                                           persons=persons)
         lap("prediction")
         skeletons = Skeletons3D(time_ns=time_ns, capture_ns={s: f.capture_ns for s, f in frames.items()},
                                 ids=ids[out], joints=fitted.joints[out], cov=fitted.cov[out],

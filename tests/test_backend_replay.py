@@ -147,9 +147,12 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
             assert agree >= 2
 
 
-def test_shelf_pcp_against_actors_gt(shelf_replay):
-    metrics = pytest.importorskip("edgepose.backend.metrics", reason="PCP comes with sim's backend/metrics.py")
-    gt = metrics.load_actors_gt(str(SHELF / "actorsGT.mat"))
-    pcp = metrics.pcp([[p for p in joints_array(f)] for f in shelf_replay], gt)
-    print("Shelf fixture PCP:", pcp)
-    assert 0.0 <= pcp["average"] <= 1.0
+def test_shelf_pcp_against_actors_gt(shelf_replay, tmp_path):
+    from edgepose.backend.actors_gt import load_actors_gt
+    from edgepose.backend.evaluate import evaluate_actors, read_poses_jsonl
+    out = tmp_path / "shelf.jsonl"
+    out.write_text("".join(json.dumps(frame) + "\n" for frame in shelf_replay))
+    result = evaluate_actors(read_poses_jsonl(str(out)), load_actors_gt(str(SHELF / "actorsGT.mat")), "shelf")
+    print("Shelf fixture PCP:", result["pcp"])
+    assert result["frames"] == 3 and result["frames_without_poses"] == 0
+    assert 0.0 <= result["pcp"]["average"] <= 1.0
