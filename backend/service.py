@@ -67,7 +67,8 @@ class BackendService:
         self.skeletons_pub = _bind(self.context, zmq.PUB, ep["skeletons"], "skeletons")
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.stop_event = threading.Event()
-        self._unknown_logged = set()
+        self._unknown_logged: Dict[str, int] = {}
+        self._received: Dict[str, int] = {}
 
     def publish(self, result) -> None:
         for sensor_id, payload in result.feedback_payloads.items():
@@ -78,15 +79,19 @@ class BackendService:
 
     def _log_stats(self, stats: Stats, seconds: float) -> None:
         log.info("backend: %s; malformed %d", stats.line(seconds), self.receiver.malformed)
+        active = self.sync.active()
         for sid, st in self.sync.stats().items():
-            log.info("sensor %s: received %d used %d left_out %d superseded %d late %d duplicate %d "
-                     "out_of_order %d future %d timeouts %d mean_skew %.1f ms%s", sid, st.received, st.used,
-                     st.left_out, st.superseded, st.late, st.duplicate, st.out_of_order, st.future, st.timeouts,
-                     st.mean_skew_ms, "" if sid in self.sync.active() else " (silent)")
-        for sid, n in self.sync.unknown.items():
-            if sid not in self._unknown_logged:
-                log.warning("dropping frames of unknown sensor %r (%d so far): add it to the calibration", sid, n)
-                self._unknown_logged.add(sid)
+            rate = (st.received - self._received.get(sid, 0)) / seconds
+            self._received[sid] = st.received
+            log.info("sensor %s: %.1f msg/s%s; used %d left_out %d superseded %d late %d duplicate %d "
+                     "out_of_order %d future %d timeouts %d; mean skew %.1f ms, max %.1f ms", sid, rate,
+                     "" if sid in active else " (silent)", st.used, st.left_out, st.superseded, st.late,
+                     st.duplicate, st.out_of_order, st.future, st.timeouts, st.mean_skew_ms, st.skew_max_ns / 1e6)
+        new = {sid: n for sid, n in self.sync.unknown.items() if n > self._unknown_logged.get(sid, 0)}
+        if new:
+            log.warning("dropped frames of unknown sensors %s (counts so far): add them to the calibration",
+                        ", ".join(f"{sid!r} {n}" for sid, n in new.items()))
+            self._unknown_logged.update(new)
 
     def run(self, poll_ms: int = 5) -> None:
         """Receive, sync, fuse and publish until `stop_event` is set."""
@@ -107,6 +112,7 @@ class BackendService:
             if time.monotonic() - last_log >= self.log_interval_s:
                 self._log_stats(stats, time.monotonic() - last_log)
                 stats, last_log = Stats(), time.monotonic()
+        self._log_stats(stats, max(time.monotonic() - last_log, 1e-3))
 
     def close(self) -> None:
         self.receiver.close()
