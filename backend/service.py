@@ -58,7 +58,8 @@ class BackendService:
         self.pipeline: Pipeline = pipeline_from_config(self.cameras, config)
         sync = config["sync"]
         self.sync = FrameSync([c.name for c in self.cameras], max_skew_ns=int(sync["max_skew_s"] * 1e9),
-                              sensor_timeout_ns=int(sync["sensor_timeout_s"] * 1e9))
+                              sensor_timeout_ns=int(sync["sensor_timeout_s"] * 1e9),
+                              sizes={c.name: c.size for c in self.cameras})
         self.log_interval_s = float(config["logging"]["interval_s"])
         self.context = context or zmq.Context()
         ep = config["endpoints"]
@@ -69,6 +70,21 @@ class BackendService:
         self.stop_event = threading.Event()
         self._unknown_logged: Dict[str, int] = {}
         self._received: Dict[str, int] = {}
+        self.failed_sets = 0
+        self._last_failure_log = -float("inf")
+
+    def _step(self, frame_set, now_ns: int):
+        """The pipeline step; an exception in it (a fusion bug on some input) costs that frame set, not the
+        service: counted in `failed_sets`, logged with its traceback at most once per log interval."""
+        try:
+            return self.pipeline.step(frame_set, now_ns=now_ns)
+        except Exception:
+            self.failed_sets += 1
+            if time.monotonic() - self._last_failure_log >= self.log_interval_s:
+                log.exception("backend: frame set at %d failed (%d so far); dropped", frame_set.time_ns,
+                              self.failed_sets)
+                self._last_failure_log = time.monotonic()
+            return None
 
     def publish(self, result) -> None:
         for sensor_id, payload in result.feedback_payloads.items():
@@ -78,15 +94,16 @@ class BackendService:
             self.jsonl.write(result.skeletons)
 
     def _log_stats(self, stats: Stats, seconds: float) -> None:
-        log.info("backend: %s; malformed %d", stats.line(seconds), self.receiver.malformed)
+        log.info("backend: %s; malformed %d, failed sets %d", stats.line(seconds), self.receiver.malformed,
+                 self.failed_sets)
         active = self.sync.active()
         for sid, st in self.sync.stats().items():
             rate = (st.received - self._received.get(sid, 0)) / seconds
             self._received[sid] = st.received
             log.info("sensor %s: %.1f msg/s%s; used %d left_out %d superseded %d late %d duplicate %d "
-                     "out_of_order %d future %d timeouts %d; mean skew %.1f ms, max %.1f ms", sid, rate,
+                     "out_of_order %d future %d wrong_size %d timeouts %d; mean skew %.1f ms, max %.1f ms", sid, rate,
                      "" if sid in active else " (silent)", st.used, st.left_out, st.superseded, st.late,
-                     st.duplicate, st.out_of_order, st.future, st.timeouts, st.mean_skew_ms, st.skew_max_ns / 1e6)
+                     st.duplicate, st.out_of_order, st.future, st.wrong_size, st.timeouts, st.mean_skew_ms, st.skew_max_ns / 1e6)
         new = {sid: n for sid, n in self.sync.unknown.items() if n > self._unknown_logged.get(sid, 0)}
         if new:
             log.warning("dropped frames of unknown sensors %s (counts so far): add them to the calibration",
@@ -106,9 +123,10 @@ class BackendService:
                 frame_set = self.sync.pop(now)
                 if frame_set is None:
                     break
-                result = self.pipeline.step(frame_set, now_ns=now)
-                self.publish(result)
-                stats.add(result.timings_ms)
+                result = self._step(frame_set, now)
+                if result is not None:
+                    self.publish(result)
+                    stats.add(result.timings_ms)
             if time.monotonic() - last_log >= self.log_interval_s:
                 self._log_stats(stats, time.monotonic() - last_log)
                 stats, last_log = Stats(), time.monotonic()

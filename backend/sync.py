@@ -25,6 +25,7 @@ class SensorSyncStats:
     duplicate: int = 0       # same capture time as a frame already buffered or used
     out_of_order: int = 0    # older than this sensor's last used frame, or inserted before a buffered one
     future: int = 0          # stamped further ahead of the clock than future_tolerance_ns
+    wrong_size: int = 0      # image size differs from the calibrated one (the sensor runs another resolution)
     timeouts: int = 0        # times the sensor went silent for longer than sensor_timeout_ns
     rejoins: int = 0         # times it came back after such a timeout
     skew_sum_ns: int = 0     # sum over used frames of (set reference time - capture time)
@@ -66,11 +67,14 @@ class FrameSync:
     future_tolerance_ns: frames stamped this far beyond the clock are dropped (a sensor with a broken clock
       would otherwise push every other sensor out of every set).
     max_pending: per-sensor buffer bound; the oldest pending frame is superseded beyond it.
+    sizes: calibrated (width, height) per sensor; frames of another size are counted and dropped (their pixels
+      do not fit the calibration).
     """
 
     def __init__(self, sensor_ids: Iterable[str], *, max_skew_ns: int = 67_000_000,
                  sensor_timeout_ns: int = 2_000_000_000, max_wait_ns: Optional[int] = None,
-                 future_tolerance_ns: int = 1_000_000_000, max_pending: int = 8):
+                 future_tolerance_ns: int = 1_000_000_000, max_pending: int = 8,
+                 sizes: Optional[Dict[str, Tuple[int, int]]] = None):
         ids = list(sensor_ids)
         if not ids or len(set(ids)) != len(ids):
             raise ValueError(f"sensor ids {ids!r}: need at least one, each once "
@@ -83,6 +87,7 @@ class FrameSync:
         self.max_wait_ns = int(max_skew_ns if max_wait_ns is None else max_wait_ns)
         self.future_tolerance_ns = int(future_tolerance_ns)
         self.max_pending = int(max_pending)
+        self.sizes = {sid: tuple(size) for sid, size in (sizes or {}).items()}
         self._sensors = {sid: _Sensor() for sid in ids}
         self._last_set_ns: Optional[int] = None
         self.unknown: Dict[str, int] = {}
@@ -111,6 +116,10 @@ class FrameSync:
             st.rejoins += 1 if st.received else 0
         st.received += 1
         sensor.last_seen_ns = now_ns
+        size = self.sizes.get(frame.sensor_id)
+        if size is not None and (frame.width, frame.height) != size:
+            st.wrong_size += 1
+            return False
         capture = int(frame.capture_ns)
         if capture > now_ns + self.future_tolerance_ns:
             st.future += 1

@@ -132,6 +132,7 @@ def test_backend_service_end_to_end(service):
     assert "SIGTERM, stopping" in err and "stopped after" in err
     counts = [int(n) for n in re.findall(r"malformed (\d+)", err)]
     assert counts and counts[-1] == len(range(4, FRAMES, 8)), err[-2000:]
+    assert re.findall(r"failed sets (\d+)", err)[-1] == "0"
     unknown = [int(n) for n in re.findall(r"unknown sensors 'intruder' (\d+)", err)]
     assert unknown and unknown[-1] == len(range(4, FRAMES, 8)), err[-2000:]
     for sock in (push, skel_sub, fb_sub):

@@ -118,6 +118,24 @@ def test_unknown_sensor_and_future_stamps_are_counted_and_dropped():
     assert sync.pop(now_ns=1000 * MS, flush=True) is None
 
 
+def test_frames_of_another_image_size_are_counted_and_dropped():
+    sync = FrameSync(["a"], sizes={"a": (640, 480)})
+    assert not sync.push(frame("a", 1000)._replace(width=1280, height=720), now_ns=1000 * MS)
+    assert sync.push(frame("a", 1001), now_ns=1001 * MS)
+    assert sync.stats()["a"].wrong_size == 1
+
+
+def test_sensor_never_heard_from_is_waited_for_until_the_timeout():
+    sync = FrameSync(["a", "b"], sensor_timeout_ns=200 * MS, max_wait_ns=50 * MS)
+    sync.pop(now_ns=1000 * MS)                       # the clock starts
+    sync.push(frame("a", 1010), now_ns=1010 * MS)
+    assert sync.pop(now_ns=1059 * MS) is None         # b still counts as active: a waits
+    assert sync.pop(now_ns=1060 * MS).left_out == ("b",)
+    sync.push(frame("a", 1250), now_ns=1250 * MS)
+    assert sync.pop(now_ns=1250 * MS).left_out == ()  # b timed out: no waiting
+    assert sync.stats()["b"].timeouts == 1 and sync.stats()["b"].rejoins == 0
+
+
 def test_bad_parameters_name_the_fix():
     with pytest.raises(ValueError, match="each once"):
         FrameSync(["a", "a"])
