@@ -39,7 +39,7 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
     pipeline = Pipeline(rig, clock=time.thread_time)
     sync = FrameSync([c.name for c in rig])
     samples: Dict[str, list] = {s: [] for s in ("decode", "sync") + STAGES + ("total", "wall_total")}
-    persons_out = []
+    persons_out, errors = [], []
     for k, (capture, messages) in enumerate(payloads):
         w0, t0 = time.perf_counter(), time.thread_time()
         decoded = [decode_frame2d(m) for m in messages]
@@ -59,6 +59,11 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
         samples["total"].append((t2 - t0) * 1e3 + result.timings_ms["total"])
         samples["wall_total"].append(wall * 1e3)
         persons_out.append(len(result.skeletons.ids))
+        if len(result.skeletons.ids):
+            present = result.skeletons.conf > 0
+            error = np.linalg.norm(truth[k][:, None] - result.skeletons.joints[None], axis=-1)   # (truth, out, J)
+            mean = (error * present).sum(-1) / np.maximum(present.sum(-1), 1)
+            errors.append(mean.min(axis=0).mean())
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss_mb = rss / 2 ** 20 if sys.platform == "darwin" else rss / 1024
     return {
@@ -66,6 +71,7 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
         "median_ms": {k: round(float(np.median(v)), 3) for k, v in samples.items()},
         "p90_ms": {k: round(float(np.percentile(v, 90)), 3) for k, v in samples.items()},
         "persons_published_median": float(np.median(persons_out)),
+        "mpjpe_mm": round(1000 * float(np.mean(errors)), 1) if errors else None,
         "max_rss_mb": round(rss_mb, 1),
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
