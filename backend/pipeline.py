@@ -98,14 +98,14 @@ class Pipeline:
             for sid, f in frames.items():
                 self.delay.observe_feedback_age(sid, f.capture_ns, f.feedback_age_ns, now)
             plans = [self.delay.plan(sid, time_ns, now) for sid in self.sensor_ids]   # (target_ns, delay_ns)
-            predicted = {target: self.tracker.predict(target) for target in {t for t, _ in plans}}
+            predicted = {target: self.tracker.predict(target) for target in {target for target, _ in plans}}
             track_ids = next(iter(predicted.values()))[0]
             if len(predicted) == 1:     # the usual case: one horizon for all sensors
                 ahead = next(iter(predicted.values()))[1]
             else:
-                ahead = [np.stack([predicted[t][1][i] for t, _ in plans]) for i in range(3)]
-            views = reproject(self.rig, *ahead, track_ids, kappa=self.ut_kappa)
-            for sid, (target, delay), persons in zip(self.sensor_ids, plans, views):
+                ahead = [np.stack([predicted[target][1][i] for target, _ in plans]) for i in range(3)]
+            in_views = reproject(self.rig, *ahead, track_ids, kappa=self.ut_kappa)
+            for sid, (target, delay), persons in zip(self.sensor_ids, plans, in_views):
                 feedback[sid] = Feedback2D(sensor_id=sid, target_ns=target, send_ns=now, delay_ns=delay,
                                            persons=persons)
         lap("prediction")

@@ -13,6 +13,7 @@ import numpy as np
 from edgepose.proto.wire import Frame2D, Persons2D
 from scipy.optimize import linear_sum_assignment
 
+from . import covariances
 from .detections import Recording
 from .pipeline import Pipeline, StepResult
 from .sync import FrameSync
@@ -25,12 +26,8 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     lo = np.maximum(a[:, None, :2], b[None, :, :2])
     hi = np.minimum(a[:, None, 2:], b[None, :, 2:])
     inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
-    area = lambda x: np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=-1)  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
-
-
-def _sym(c: np.ndarray) -> np.ndarray:
-    return np.stack([c[..., 0], c[..., 1], c[..., 1], c[..., 2]], axis=-1).reshape(c.shape[:-1] + (2, 2))
+    area_a, area_b = (np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=-1) for x in (a, b))
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
 
 
 def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4) -> Persons2D:
@@ -42,14 +39,14 @@ def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4) -> Per
     ok = iou[rows, cols] >= min_iou
     rows, cols = rows[ok], cols[ok]
     both = (det.conf[rows] > 0) & (fb.conf[cols] > 0)
-    info_d = np.linalg.inv(_sym(det.cov[rows]) + 1e-9 * np.eye(2))
-    info_f = np.linalg.inv(_sym(fb.cov[cols]) + 1e-9 * np.eye(2))
+    info_d = np.linalg.inv(covariances.unpack(det.cov[rows]) + 1e-9 * np.eye(2))
+    info_f = np.linalg.inv(covariances.unpack(fb.cov[cols]) + 1e-9 * np.eye(2))
     cov = np.linalg.inv(info_d + info_f)
     mean = np.einsum("...ab,...b->...a", cov, np.einsum("...ab,...b->...a", info_d, det.joints[rows])
                      + np.einsum("...ab,...b->...a", info_f, fb.joints[cols]))
     joints, packed = det.joints.copy(), det.cov.copy()
     joints[rows] = np.where(both[..., None], mean, det.joints[rows])
-    packed[rows] = np.where(both[..., None], cov.reshape(cov.shape[:-2] + (4,))[..., [0, 1, 3]], det.cov[rows])
+    packed[rows] = np.where(both[..., None], covariances.pack(cov), det.cov[rows])
     return det._replace(joints=joints, cov=packed)
 
 
