@@ -10,7 +10,7 @@ from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
 from edgepose.proto.camera import Camera, CameraRig
-from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d, encode_skeletons3d
+from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d_many, encode_skeletons3d
 
 from .association import associate, gather
 from .prediction import DelayEstimator, reproject
@@ -112,7 +112,7 @@ class Pipeline:
         skeletons = Skeletons3D(time_ns=time_ns, capture_ns={s: f.capture_ns for s, f in frames.items()},
                                 ids=ids[out], joints=fitted.joints[out], cov=fitted.cov[out],
                                 conf=fitted.conf[out])
-        payloads = {sid: encode_feedback2d(fb) for sid, fb in feedback.items()}
+        payloads = dict(zip(feedback, encode_feedback2d_many(list(feedback.values()))))
         skeletons_payload = encode_skeletons3d(skeletons)
         lap("encoding")
         times["total"] = (t - t0) * 1e3

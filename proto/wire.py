@@ -5,7 +5,7 @@ raises only WireError, whose message names the message and the field, so a recei
 The bit layout of 2D persons is documented in edgepose.proto (message Persons2D).
 """
 import math
-from typing import Dict, NamedTuple, Optional, Tuple
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 from google.protobuf.message import DecodeError
@@ -128,16 +128,27 @@ def _bits_for(codes: np.ndarray) -> int:
     return max(1, int(codes.max(initial=0)).bit_length())
 
 
-def _persons_to_pb(message: str, persons: Persons2D, target: "pb.Persons2D") -> None:
-    ids = np.asarray(persons.ids)
-    count = len(ids)
-    if count > MAX_PERSONS:
-        raise _fail(message, "persons", "%d persons, at most %d" % (count, MAX_PERSONS))
-    boxes = _array(message, "persons.boxes", persons.boxes, (count, 4))
-    scores = _array(message, "persons.scores", persons.scores, (count,))
-    joints = _array(message, "persons.joints", persons.joints, (count, NUM_JOINTS, 2))
-    conf = _array(message, "persons.conf", persons.conf, (count, NUM_JOINTS))
-    cov = _array(message, "persons.cov", persons.cov, (count, NUM_JOINTS, 3))
+def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence["pb.Persons2D"]) -> None:
+    """Encode several Persons2D into their messages with one pass of array operations over all their persons
+    (the backend sends one Feedback2D per sensor per frame set); only the bit packing is per message."""
+    counts = []
+    arrays = []  # per message: boxes, scores, joints, conf, cov
+    for persons in batch:
+        ids = np.asarray(persons.ids)
+        count = len(ids)
+        if count > MAX_PERSONS:
+            raise _fail(message, "persons", "%d persons, at most %d" % (count, MAX_PERSONS))
+        if np.any(ids < 0) or np.any(ids >= 2 ** 32):
+            raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
+        counts.append(count)
+        arrays.append((
+            _array(message, "persons.boxes", persons.boxes, (count, 4)),
+            _array(message, "persons.scores", persons.scores, (count,)),
+            _array(message, "persons.joints", persons.joints, (count, NUM_JOINTS, 2)),
+            _array(message, "persons.conf", persons.conf, (count, NUM_JOINTS)),
+            _array(message, "persons.cov", persons.cov, (count, NUM_JOINTS, 3)),
+        ))
+    boxes, scores, joints, conf, cov = (np.concatenate(column) for column in zip(*arrays))
     conf_codes = _unit_codes(np.nan_to_num(conf))
     present = conf_codes > 0
     for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", cov[present])):
@@ -145,8 +156,6 @@ def _persons_to_pb(message: str, persons: Persons2D, target: "pb.Persons2D") -> 
             raise _fail(message, "persons." + field, "not finite")
     if np.any(cov[present][:, [0, 2]] < 0):
         raise _fail(message, "persons.cov", "negative variance")
-    if np.any(ids < 0) or np.any(ids >= 2 ** 32):
-        raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
 
     # Grow each box to hold its present joints, so every offset is >= 0; floor the corner for the same reason.
     low = np.minimum(boxes[:, :2], np.where(present[..., None], joints, np.inf).min(axis=1))
@@ -157,10 +166,7 @@ def _persons_to_pb(message: str, persons: Persons2D, target: "pb.Persons2D") -> 
     corner = corner_codes / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
     extent_codes = np.rint((high - corner) * _STEPS_PER_PX)
     offsets = np.where(present[..., None], np.rint((joints - corner[:, None, :]) * _STEPS_PER_PX), 0.0)
-    u_bits = _bits_for(np.concatenate([extent_codes[:, 0], offsets[..., 0].ravel()]))
-    v_bits = _bits_for(np.concatenate([extent_codes[:, 1], offsets[..., 1].ravel()]))
-    if max(u_bits, v_bits) > _MAX_COORD_BITS:
-        raise _fail(message, "persons.boxes", "a person wider or taller than 8192 px")
+    widest = np.maximum(extent_codes, offsets.max(axis=1, initial=0))  # (N, 2) largest u, v code per person
 
     sx2, xy, sy2 = cov[..., 0], cov[..., 1], cov[..., 2]
     sigma_product = np.sqrt(np.maximum(sx2, 0) * np.maximum(sy2, 0))
@@ -170,10 +176,16 @@ def _persons_to_pb(message: str, persons: Persons2D, target: "pb.Persons2D") -> 
         _sigma_codes(sx2), _sigma_codes(sy2), np.rint((rho + 1.0) / 2.0 * _RHO_MAX_CODE),
     ], axis=-1) * present[..., None]
     person_codes = np.concatenate([corner_codes, extent_codes, _unit_codes(scores)[:, None]], axis=1)
-    codes = np.concatenate([person_codes, joint_codes.reshape(count, NUM_JOINTS * _JOINT_FIELDS)], axis=1)
-    target.ids.extend(int(i) for i in ids)
-    target.coord_bits = u_bits * 32 + v_bits
-    target.packed = bitpack.pack(codes, _person_widths(u_bits, v_bits))
+    codes = np.concatenate([person_codes, joint_codes.reshape(len(boxes), NUM_JOINTS * _JOINT_FIELDS)], axis=1)
+    ends = np.cumsum(counts)
+    for persons, target, end, count in zip(batch, targets, ends, counts):
+        mine = slice(end - count, end)
+        u_bits, v_bits = (_bits_for(widest[mine, k]) for k in (0, 1))
+        if max(u_bits, v_bits) > _MAX_COORD_BITS:
+            raise _fail(message, "persons.boxes", "a person wider or taller than 8192 px")
+        target.ids.extend(int(i) for i in np.asarray(persons.ids))
+        target.coord_bits = u_bits * 32 + v_bits
+        target.packed = bitpack.pack(codes[mine], _person_widths(u_bits, v_bits))
 
 
 def _person_widths(u_bits: int, v_bits: int):
@@ -246,7 +258,7 @@ def encode_frame2d(frame: Frame2D) -> bytes:
     )
     if frame.feedback_age_ns is not None:
         message.feedback_age_10us = _ten_micros(frame.feedback_age_ns)
-    _persons_to_pb("Frame2D", frame.persons, message.persons)
+    _persons_to_pbs("Frame2D", [frame.persons], [message.persons])
     return message.SerializeToString()
 
 
@@ -272,13 +284,23 @@ def decode_frame2d(data: bytes) -> Frame2D:
 
 def encode_feedback2d(feedback: Feedback2D) -> bytes:
     """Feedback2D -> bytes."""
-    _check_sensor_id("Feedback2D", feedback.sensor_id)
-    _check_time("Feedback2D", "target_ns", feedback.target_ns)
-    _check_time("Feedback2D", "send_ns", feedback.send_ns)
-    message = pb.Feedback2D(sensor_id=feedback.sensor_id, target_ns=feedback.target_ns, send_ns=feedback.send_ns,
-                            delay_us=min(max(int(feedback.delay_ns) // 1000, 0), 2 ** 32 - 1))
-    _persons_to_pb("Feedback2D", feedback.persons, message.persons)
-    return message.SerializeToString()
+    return encode_feedback2d_many([feedback])[0]
+
+
+def encode_feedback2d_many(feedbacks: Sequence[Feedback2D]) -> List[bytes]:
+    """Several Feedback2D -> their bytes, as encode_feedback2d each, in one pass over all their persons
+    (what the backend sends every frame set: one per sensor)."""
+    messages = []
+    for feedback in feedbacks:
+        _check_sensor_id("Feedback2D", feedback.sensor_id)
+        _check_time("Feedback2D", "target_ns", feedback.target_ns)
+        _check_time("Feedback2D", "send_ns", feedback.send_ns)
+        messages.append(pb.Feedback2D(sensor_id=feedback.sensor_id, target_ns=feedback.target_ns,
+                                      send_ns=feedback.send_ns,
+                                      delay_us=min(max(int(feedback.delay_ns) // 1000, 0), 2 ** 32 - 1)))
+    if messages:
+        _persons_to_pbs("Feedback2D", [f.persons for f in feedbacks], [m.persons for m in messages])
+    return [m.SerializeToString() for m in messages]
 
 
 def decode_feedback2d(data: bytes) -> Feedback2D:
