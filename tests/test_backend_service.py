@@ -17,7 +17,7 @@ from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 from edgepose.proto.wire import Frame2D, Persons2D, decode_feedback2d, decode_skeletons3d, encode_frame2d
 
-FPS = 20.0
+FPS = 15.0
 FRAMES = 40
 
 
