@@ -9,6 +9,7 @@ DelayEstimator remembers per target), and these are its samples. Feedback predic
 used and reports nothing, so when a sensor's samples run out the estimate falls back to the backend's own
 latency measured by the clock (frame-set capture to now), a lower bound from which the ages pull it up again.
 """
+import statistics
 from collections import deque
 from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
 
@@ -96,7 +97,7 @@ class DelayEstimator:
 
     def _recent_median(self, samples: Deque[Tuple[int, int]], now_ns: int) -> Optional[int]:
         values = [value for stamp, value in samples if now_ns - stamp <= self.max_sample_age_ns]
-        return int(np.median(values)) if values else None
+        return int(statistics.median(values)) if values else None   # a few dozen ints: far cheaper than numpy
 
     def plan(self, sensor_id: str, capture_ns: int, now_ns: int) -> Tuple[int, int]:
         """(target_ns, delay_ns) of the next feedback to `sensor_id` for a frame set captured at capture_ns;
