@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 import zmq
+from edgepose.backend.jsonl import joints_array, read_jsonl
 from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
@@ -42,7 +43,8 @@ def service(tmp_path):
         f"calibration: {tmp_path / 'rig.yaml'}\n"
         f"endpoints: {{frames: 'tcp://127.0.0.1:{ports[0]}', feedback: 'tcp://127.0.0.1:{ports[1]}', "
         f"skeletons: 'tcp://127.0.0.1:{ports[2]}'}}\n"
-        "logging: {interval_s: 0.3}\n")
+        "logging: {interval_s: 0.3}\n"
+        f"output: {{jsonl: {tmp_path / 'out.jsonl'}}}\n")
     proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config",
                              str(tmp_path / "backend.yaml")], stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -52,14 +54,14 @@ def service(tmp_path):
         if "frames on" in line:
             break
     assert proc.poll() is None, "".join(started)
-    yield rig, ports, proc
+    yield rig, ports, proc, tmp_path / "out.jsonl"
     if proc.poll() is None:
         proc.kill()
         proc.wait()
 
 
 def test_backend_service_end_to_end(service):
-    rig, ports, proc = service
+    rig, ports, proc, jsonl = service
     context = zmq.Context()
     push = context.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 0)
@@ -135,6 +137,16 @@ def test_backend_service_end_to_end(service):
     assert re.findall(r"failed sets (\d+)", err)[-1] == "0"
     unknown = [int(n) for n in re.findall(r"unknown sensors 'intruder' (\d+)", err)]
     assert unknown and unknown[-1] == len(range(4, FRAMES, 8)), err[-2000:]
+    # The JSON lines output has every published frame set, the same persons as Skeletons3D.
+    lines = list(read_jsonl(str(jsonl)))
+    assert len(lines) >= len(skeletons) and [f["frame"] for f in lines] == list(range(len(lines)))
+    times = np.array([f["t"] for f in lines])
+    for s in late:
+        nearest = int(np.argmin(np.abs(times - s.time_ns / 1e9)))
+        assert abs(times[nearest] - s.time_ns / 1e9) < 1e-6
+        got = joints_array(lines[nearest])
+        np.testing.assert_allclose(np.sort(np.stack(got)[..., 0].ravel()), np.sort(s.joints[..., 0].ravel()),
+                                   atol=1e-4)
     for sock in (push, skel_sub, fb_sub):
         sock.close()
     context.term()
