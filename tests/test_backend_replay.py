@@ -13,7 +13,7 @@ from edgepose.backend.detections import DetectionsError, load_openpose, load_vox
 from edgepose.backend.jsonl import joints_array, read_jsonl
 from edgepose.backend.synthetic import ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
-from edgepose.proto.joints import TO_COCO17
+from edgepose.proto.joints import JOINT_SETS, TO_COCO17
 
 SHELF = Path(os.environ.get("EDGEPOSE_SHELF", "/work/shared/data/mmpose-shelf-campus/shelf"))
 
@@ -81,7 +81,7 @@ def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, 
     """OpenPose JSON of the truth (T, P, 17, 3) seen by `cameras`, one `NAME_json` folder per camera."""
     rng = np.random.RandomState(seed)
     mapping = np.array(TO_COCO17[layout])
-    size = int(mapping.max()) + 1 if layout == "coco17" else {"body25": 25, "coco18": 18, "body25b": 25}[layout]
+    size = len(JOINT_SETS[layout])
     for cam in cameras:
         sub = folder / (cam.name.replace("_0", "") + "_json")
         sub.mkdir(parents=True)
@@ -95,13 +95,19 @@ def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, 
             (sub / f"video_{t:012d}_keypoints.json").write_text(json.dumps({"version": 1.3, "people": people}))
 
 
-def test_openpose_folder_loads_in_coco17(tmp_path):
+@pytest.mark.parametrize("layout", ["body25", "body25b", "coco17", "coco18"])
+def test_openpose_folder_loads_in_coco17(tmp_path, layout):
     cameras = ring_rig(3)
     truth = walking_persons(2, 4)
-    write_openpose(tmp_path, cameras, truth)
-    rec = load_openpose(str(tmp_path), "body25", [c.name for c in cameras])
+    write_openpose(tmp_path, cameras, truth, layout=layout)
+    rec = load_openpose(str(tmp_path), layout, [c.name for c in cameras])
     assert len(rec.frames) == 4 and rec.mapping == {"cam1_json": "cam1", "cam2_json": "cam2", "cam3_json": "cam3"}
     np.testing.assert_allclose(rec.frames[2]["cam2"].joints[1], cameras[1].project(truth[2, 1]), atol=3.0)
+
+
+def test_openpose_errors_name_the_file_and_the_fix(tmp_path):
+    cameras = ring_rig(3)
+    write_openpose(tmp_path, cameras, walking_persons(1, 2))
     with pytest.raises(DetectionsError, match="layout"):
         load_openpose(str(tmp_path), "body99", ["cam1"])
     (tmp_path / "cam1_json" / "video_000000000000_keypoints.json").write_text("{\"people\": [{}]}")
