@@ -1,7 +1,7 @@
 """The backend's PULL socket for `Frame2D` messages: receive, decode and validate, count and drop bad ones."""
 import logging
 import time
-from typing import Callable, List, Optional
+from typing import Callable, Dict, List, Optional
 
 import zmq
 from edgepose.proto.topics import MAX_MESSAGE_BYTES
@@ -10,27 +10,34 @@ from edgepose.proto.wire import Frame2D, WireError, decode_frame2d
 log = logging.getLogger(__name__)
 
 
+def bind_socket(context: zmq.Context, kind: int, endpoint: str, what: str,
+                options: Optional[Dict[int, int]] = None) -> zmq.Socket:
+    """A socket of `kind` with `options` (and LINGER 0) bound to `endpoint`; a failure names the config key
+    `endpoints.<what>`."""
+    sock = context.socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)
+    for option, value in (options or {}).items():
+        sock.setsockopt(option, value)
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        sock.close()
+        raise ValueError(f"endpoints.{what} {endpoint!r}: cannot bind ({exc}); pick a free address") from exc
+    return sock
+
+
 class Receiver:
     """Bind a PULL socket and hand out decoded frames.
 
-    A message that does not decode (wrong bytes, multi-part, over MAX_MESSAGE_BYTES: zmq drops the peer for
-    that one) is counted in `malformed` and dropped; the first reason of each `log_interval_s` is logged with
-    how many followed it, so a misbehaving sender cannot flood the log.
+    A message that does not decode (wrong bytes, several parts) is counted in `malformed` and dropped; the
+    first reason of each `log_interval_s` is logged with how many followed it, so a misbehaving sender cannot
+    flood the log. A message over MAX_MESSAGE_BYTES never arrives: zmq closes the connection that sent it.
     """
 
     def __init__(self, endpoint: str, *, context: Optional[zmq.Context] = None, rcvhwm: int = 1000,
                  log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic):
-        self._context = context or zmq.Context.instance()
-        self.socket = self._context.socket(zmq.PULL)
-        self.socket.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
-        self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
-        self.socket.setsockopt(zmq.LINGER, 0)
-        try:
-            self.socket.bind(endpoint)
-        except zmq.ZMQError as exc:
-            self.socket.close()
-            raise ValueError(f"frames endpoint {endpoint!r}: cannot bind ({exc}); "
-                             "pick a free address in endpoints.frames") from exc
+        self.socket = bind_socket(context or zmq.Context.instance(), zmq.PULL, endpoint, "frames",
+                                  {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES, zmq.RCVHWM: rcvhwm})
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.received = 0
         self.malformed = 0

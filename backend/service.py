@@ -14,21 +14,10 @@ from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 
 from .jsonl import JsonlWriter
 from .pipeline import Pipeline, pipeline_from_config
-from .receiver import Receiver
+from .receiver import Receiver, bind_socket
 from .sync import FrameSync
 
 log = logging.getLogger(__name__)
-
-
-def _bind(context: zmq.Context, kind: int, endpoint: str, what: str) -> zmq.Socket:
-    sock = context.socket(kind)
-    sock.setsockopt(zmq.LINGER, 0)
-    try:
-        sock.bind(endpoint)
-    except zmq.ZMQError as exc:
-        sock.close()
-        raise ValueError(f"endpoints.{what} {endpoint!r}: cannot bind ({exc}); pick a free address") from exc
-    return sock
 
 
 class Stats:
@@ -64,8 +53,8 @@ class BackendService:
         self.context = context or zmq.Context()
         ep = config["endpoints"]
         self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s)
-        self.feedback_pub = _bind(self.context, zmq.PUB, ep["feedback"], "feedback")
-        self.skeletons_pub = _bind(self.context, zmq.PUB, ep["skeletons"], "skeletons")
+        self.feedback_pub = bind_socket(self.context, zmq.PUB, ep["feedback"], "feedback")
+        self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons")
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.stop_event = threading.Event()
         self._unknown_logged: Dict[str, int] = {}
@@ -142,6 +131,7 @@ class BackendService:
 
 def run_service(config: Dict[str, Any]) -> int:
     """Run until SIGINT or SIGTERM, then close the sockets and the output file; exit code 0."""
+    logging.getLogger("edgepose").setLevel(config["logging"]["level"])
     service = BackendService(config)
 
     def stop(signum, _frame):
