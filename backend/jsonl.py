@@ -1,5 +1,5 @@
 """3D skeletons as JSON lines: one object per frame set, the format `edgepose replay --out` and the service's
-`output.jsonl` write and `edgepose eval` reads:
+`output.jsonl` write and `edgepose eval` reads (`evaluate.read_poses_jsonl`):
 
     {"frame": int, "t": seconds, "persons": [{"id": int, "joints": [[x, y, z] or null] * 17,
                                               "cov": [[xx, xy, xz, yy, yz, zz] or null] * 17}]}
@@ -7,7 +7,7 @@
 COCO-17 order, metres and m^2 in the calibration's world frame; null where a joint is absent (confidence 0).
 """
 import json
-from typing import IO, Any, Dict, Iterator, List, Optional
+from typing import IO, Any, Dict, Optional
 
 import numpy as np
 from edgepose.proto.wire import Skeletons3D
@@ -26,11 +26,12 @@ def skeletons_to_json(skeletons: Skeletons3D, frame: int, t: float) -> Dict[str,
 
 
 class JsonlWriter:
-    """Append frame sets to a JSON lines file; `t` defaults to the set's time in seconds (UTC)."""
+    """Write frame sets to a new JSON lines file, a line at a time (readable while the service runs); `t`
+    defaults to the set's time in seconds (UTC), `frame` to the running count."""
 
     def __init__(self, path: str):
         try:
-            self._file: IO[str] = open(path, "w")
+            self._file: IO[str] = open(path, "w", buffering=1)
         except OSError as exc:
             raise ValueError(f"output file {path!r}: cannot write it ({exc.strerror}); pick a writable path") from None
         self.frames = 0
@@ -43,17 +44,3 @@ class JsonlWriter:
 
     def close(self) -> None:
         self._file.close()
-
-
-def read_jsonl(path: str) -> Iterator[Dict[str, Any]]:
-    """The frame objects of a JSON lines file, in order."""
-    with open(path) as f:
-        for line in f:
-            if line.strip():
-                yield json.loads(line)
-
-
-def joints_array(frame: Dict[str, Any], num_joints: int = 17) -> List[np.ndarray]:
-    """Per person of a frame object, its joints (17, 3) with NaN where absent."""
-    return [np.array([j if j is not None else [np.nan] * 3 for j in p["joints"]], dtype=float).reshape(num_joints, 3)
-            for p in frame["persons"]]

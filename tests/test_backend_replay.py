@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from edgepose.backend.detections import DetectionsError, load_openpose, load_voxelpose_pickle, match_cameras, normalise_name
-from edgepose.backend.jsonl import joints_array, read_jsonl
+from edgepose.backend.evaluate import read_poses_jsonl
 from edgepose.backend.synthetic import ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.joints import JOINT_SETS, TO_COCO17
@@ -128,12 +128,12 @@ def test_replay_openpose_folder_end_to_end(tmp_path):
                    "--layout", "body25", "--fps", "10", "--out", str(out))
     assert run.returncode == 0, run.stderr
     assert "camera cam_01 <- cam1_json" in run.stderr and "camera cam_04 <- cam4_json" in run.stderr
-    frames = list(read_jsonl(str(out)))
+    frames = [json.loads(line) for line in out.read_text().splitlines()]
     assert [f["frame"] for f in frames] == list(range(12))
     assert frames[5]["t"] == pytest.approx(0.5)
     late = frames[-1]
     assert len(late["persons"]) == 2
-    for person in joints_array(late):
+    for person in read_poses_jsonl(str(out))[11]:
         error = np.linalg.norm(truth[-1][:, None] - person[None], axis=-1).mean(axis=-1).min()
         assert error < 0.03   # 0.5 px noise at ~400 px focal, 5 m away: millimetres, plus the bone prior's pull
     assert all(len(p["cov"]) == 17 and len(p["cov"][0]) == 6 for p in late["persons"])
@@ -148,16 +148,17 @@ def shelf_replay(tmp_path_factory):
                    str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), "--fps", "25", "--min-hits", "1",
                    "--out", str(out))
     assert run.returncode == 0, run.stderr
-    return list(read_jsonl(str(out)))
+    return out
 
 
 def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
     from edgepose.proto.calibration import load_calibration
     cameras = load_calibration(str(SHELF / "calibration_shelf.json"))
     rec = load_voxelpose_pickle(str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), [c.name for c in cameras])
-    assert len(shelf_replay) == 3
-    for frame, detections in zip(shelf_replay, rec.frames):
-        complete = [p for p in joints_array(frame) if np.isfinite(p).all()]
+    poses = read_poses_jsonl(str(shelf_replay))
+    assert sorted(poses) == [0, 1, 2]
+    for frame, detections in enumerate(rec.frames):
+        complete = [p for p in poses[frame] if np.isfinite(p).all()]
         assert len(complete) >= 3     # the fixture's frames show three or four people
         for person in complete:
             agree = 0
@@ -172,12 +173,11 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
             assert agree >= 2
 
 
-def test_shelf_pcp_against_actors_gt(shelf_replay, tmp_path):
+def test_shelf_pcp_against_actors_gt(shelf_replay):
     from edgepose.backend.actors_gt import load_actors_gt
-    from edgepose.backend.evaluate import evaluate_actors, read_poses_jsonl
-    out = tmp_path / "shelf.jsonl"
-    out.write_text("".join(json.dumps(frame) + "\n" for frame in shelf_replay))
-    result = evaluate_actors(read_poses_jsonl(str(out)), load_actors_gt(str(SHELF / "actorsGT.mat")), "shelf")
+    from edgepose.backend.evaluate import evaluate_actors
+    result = evaluate_actors(read_poses_jsonl(str(shelf_replay)), load_actors_gt(str(SHELF / "actorsGT.mat")),
+                             "shelf")
     print("Shelf fixture PCP:", result["pcp"])
     assert result["frames"] == 3 and result["frames_without_poses"] == 0
     assert 0.0 <= result["pcp"]["average"] <= 1.0

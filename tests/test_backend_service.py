@@ -1,6 +1,7 @@
 """End to end: `edgepose backend run` as a subprocess; test sensors push Frame2D over real sockets; the test
 receives Skeletons3D and every sensor's Feedback2D and checks them against the synthetic 3D truth; garbage
 on the PULL socket is counted and dropped while the service keeps running; SIGTERM stops it cleanly."""
+import json
 import os
 import re
 import signal
@@ -12,7 +13,7 @@ import time
 import numpy as np
 import pytest
 import zmq
-from edgepose.backend.jsonl import joints_array, read_jsonl
+from edgepose.backend.evaluate import read_poses_jsonl
 from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
@@ -138,14 +139,15 @@ def test_backend_service_end_to_end(service):
     unknown = [int(n) for n in re.findall(r"unknown sensors 'intruder' (\d+)", err)]
     assert unknown and unknown[-1] == len(range(4, FRAMES, 8)), err[-2000:]
     # The JSON lines output has every published frame set, the same persons as Skeletons3D.
-    lines = list(read_jsonl(str(jsonl)))
+    lines = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    poses = read_poses_jsonl(str(jsonl))
     assert len(lines) >= len(skeletons) and [f["frame"] for f in lines] == list(range(len(lines)))
     times = np.array([f["t"] for f in lines])
     for s in late:
         nearest = int(np.argmin(np.abs(times - s.time_ns / 1e9)))
         assert abs(times[nearest] - s.time_ns / 1e9) < 1e-6
-        got = joints_array(lines[nearest])
-        np.testing.assert_allclose(np.sort(np.stack(got)[..., 0].ravel()), np.sort(s.joints[..., 0].ravel()),
+        got = poses[lines[nearest]["frame"]]
+        np.testing.assert_allclose(np.sort(got[..., 0].ravel()), np.sort(s.joints[..., 0].ravel()),
                                    atol=1e-4)
     for sock in (push, skel_sub, fb_sub):
         sock.close()
