@@ -35,18 +35,17 @@ def default_cov(conf: np.ndarray, *, sigma_px: float = 3.0, sigma_max_px: float 
     return cov
 
 
-def persons_from_keypoints(kp: np.ndarray, *, min_conf: float = 0.0) -> Persons2D:
-    """Persons2D from COCO-17 keypoints (P, 17, 3) = u, v, confidence in px; box from the present joints."""
+def persons_from_keypoints(kp: np.ndarray) -> Persons2D:
+    """Persons2D from COCO-17 keypoints (P, 17, 3) = u, v, confidence in px; box from the present joints,
+    score their mean confidence, covariance `default_cov`; persons without a present joint are left out."""
     kp = np.asarray(kp, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
     conf = np.clip(np.nan_to_num(kp[..., 2]), 0.0, 1.0)
-    conf[conf <= min_conf] = 0.0
     uv = np.where(conf[..., None] > 0, np.nan_to_num(kp[..., :2]), 0.0)
     present = conf > 0
     keep = present.any(axis=1)
     uv, conf, present = uv[keep], conf[keep], present[keep]
-    big = np.where(present[..., None], uv, np.inf)
-    small = np.where(present[..., None], uv, -np.inf)
-    boxes = np.concatenate([big.min(axis=1), small.max(axis=1)], axis=1) if len(uv) else np.zeros((0, 4))
+    boxes = np.concatenate([np.where(present[..., None], uv, np.inf).min(axis=1),
+                            np.where(present[..., None], uv, -np.inf).max(axis=1)], axis=1)
     scores = conf.sum(axis=1) / np.maximum(present.sum(axis=1), 1)
     return Persons2D(boxes=boxes, scores=scores, ids=np.arange(len(uv), dtype=np.int64), joints=uv,
                      conf=conf, cov=default_cov(conf) * present[..., None])

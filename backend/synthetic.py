@@ -11,6 +11,8 @@ from edgepose.proto.camera import Camera
 from edgepose.proto.joints import NUM_JOINTS
 from edgepose.proto.wire import Frame2D, Persons2D
 
+from .detections import persons_from_keypoints
+
 # A standing person, COCO-17, metres, z up, facing +x, feet on the floor at the origin.
 TEMPLATE = np.array([
     [0.10, 0.00, 1.62], [0.08, 0.04, 1.66], [0.08, -0.04, 1.66], [0.02, 0.08, 1.64], [0.02, -0.08, 1.64],
@@ -61,19 +63,14 @@ def walking_persons(persons: int, frames: int, *, fps: float = 30.0, area_m: flo
 
 def observe(camera: Camera, joints: np.ndarray, *, noise_px: float = 1.0, conf: float = 0.9,
             rng: np.random.RandomState) -> Persons2D:
-    """Noisy detections of persons (P, 17, 3) in `camera`; joints off the image or behind it are absent."""
+    """Noisy detections of persons (P, 17, 3) in `camera`, covariance noise_px^2 (at least 0.25 px^2);
+    joints off the image or behind the camera are absent, persons with fewer than 3 joints left out."""
     uv = camera.project(joints) + rng.normal(0.0, noise_px, joints.shape[:-1] + (2,))
     present = camera.in_front(joints) & camera.in_image(uv)
-    keep = present.sum(axis=1) >= 3
-    uv, present = uv[keep], present[keep]
-    c = np.where(present, conf, 0.0)
-    uv = np.where(present[..., None], uv, 0.0)
-    big = np.where(present[..., None], uv, np.inf).min(axis=1)
-    small = np.where(present[..., None], uv, -np.inf).max(axis=1)
-    cov = np.zeros(c.shape + (3,))
-    cov[..., 0] = cov[..., 2] = np.where(present, max(noise_px, 0.5) ** 2, 0.0)
-    return Persons2D(boxes=np.concatenate([big, small], axis=1).reshape(-1, 4), scores=np.full(len(uv), conf),
-                     ids=np.arange(len(uv), dtype=np.int64), joints=uv, conf=c, cov=cov)
+    present &= present.sum(axis=1, keepdims=True) >= 3
+    persons = persons_from_keypoints(np.concatenate([uv, np.where(present, conf, 0.0)[..., None]], axis=-1))
+    variance = max(noise_px, 0.5) ** 2 * np.array([1.0, 0.0, 1.0])
+    return persons._replace(cov=np.where(persons.conf[..., None] > 0, variance, 0.0))
 
 
 def frame_set(cameras: Sequence[Camera], joints: np.ndarray, capture_ns: int, seq: int, *,
