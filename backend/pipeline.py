@@ -69,7 +69,7 @@ class Pipeline:
         def lap(stage: str) -> None:
             nonlocal t
             t1 = clock()
-            times[stage] = (t1 - t) * 1e3
+            times[stage] = times.get(stage, 0.0) + (t1 - t) * 1e3
             t = t1
 
         now = time.time_ns() if now_ns is None else now_ns
@@ -87,6 +87,7 @@ class Pipeline:
         lap("triangulation")
         time_ns = frame_set.time_ns
         matches = self.tracker.match(time_ns, joints, tri.conf)
+        lap("tracking")
         fitted = self.model.fit(joints, cov, tri.conf, *self.tracker.predict_for(matches, time_ns))
         lap("skeleton_model")
         ids = self.tracker.update(time_ns, *fitted, matches=matches)
