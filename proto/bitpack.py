@@ -22,7 +22,7 @@ def _bit_layout(widths: Tuple[int, ...]):
 
 def packed_size(rows: int, widths: Sequence[int]) -> int:
     """Bytes that `rows` rows of fields with these bit widths occupy."""
-    return (rows * int(np.sum(widths)) + 7) // 8
+    return (rows * int(sum(widths)) + 7) // 8   # builtin sum: np.sum converts the list first (~40 us)
 
 
 def pack(codes: np.ndarray, widths: Sequence[int]) -> bytes:
