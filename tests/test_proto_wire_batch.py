@@ -2,15 +2,25 @@
 encoding each alone, and fails like it."""
 import numpy as np
 import pytest
-from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.wire import Feedback2D, Persons2D, WireError, decode_feedback2d, encode_feedback2d, encode_feedback2d_many
 
 
+def random_persons(rng, count):
+    """Persons with some absent joints, correlated covariances and boxes around their joints."""
+    joints = rng.uniform(0, 1200, (count, 1, 2)) + rng.uniform(0, 300, (count, 17, 2))
+    conf = rng.uniform(0.05, 1.0, (count, 17)) * (rng.uniform(size=(count, 17)) > 0.2)
+    sx, sy = rng.uniform(0.5, 20, (2, count, 17))
+    rho = rng.uniform(-0.9, 0.9, (count, 17))
+    cov = np.stack([sx * sx, rho * sx * sy, sy * sy], axis=-1) * (conf[..., None] > 0)
+    joints = joints * (conf[..., None] > 0)
+    boxes = np.concatenate([joints.min(axis=1), joints.max(axis=1)], axis=1)
+    return Persons2D(boxes, rng.uniform(size=count), np.arange(count), joints, conf, cov)
+
+
 def feedbacks(cameras, persons, seed=0):
-    rig = ring_rig(cameras)
-    truth = walking_persons(persons, 1, area_m=6.0)[0]
-    frames = frame_set(rig, truth, 10 ** 18, 0, noise_px=3.0, rng=np.random.RandomState(seed))
-    return [Feedback2D(name, 10 ** 18 + 99, 10 ** 18 + 7, 33_000_000, f.persons) for name, f in frames.items()]
+    rng = np.random.RandomState(seed)
+    return [Feedback2D("cam%d" % c, 10 ** 18 + 99, 10 ** 18 + 7, 33000000, random_persons(rng, persons))
+            for c in range(cameras)]
 
 
 @pytest.mark.parametrize("cameras, persons", [(4, 1), (16, 6), (8, 12)])
