@@ -9,14 +9,16 @@ Input layout: persons x joints x cameras, (P, J, C, ...). Per joint:
    views still disagree by more than `outlier_px` is rejected;
 4. the 3D mean and covariance come from the plain unscented transform of the stacked 2D detections with
    their block-diagonal covariance (n = 2 x views used, weights kappa / (n + kappa) and 1 / (2 (n + kappa))):
-   the sigma points are one more batch dimension of the same DLT.
+   the sigma points are one more batch dimension of the same DLT. They are drawn in normalised coordinates,
+   the 2D covariances carried there by the Jacobian of distortion and intrinsics, which spares undistorting
+   every sigma point (it agrees with Monte Carlo as closely as undistorting each sigma point does).
 """
 from typing import NamedTuple
 
 import numpy as np
-from edgepose.proto.camera import CameraRig, undistort_points
+from edgepose.proto.camera import CameraRig, pixel_jacobian
 
-from .covariances import pack
+from .covariances import pack, unpack
 
 
 class Triangulated(NamedTuple):
@@ -66,26 +68,34 @@ def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
 
 
 def _chol2(cov: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factors (..., 2, 2) of 2x2 covariances given as (..., 3) xx, xy, yy (PSD-clipped)."""
-    xx = np.maximum(cov[..., 0], 0.0)
-    l11 = np.sqrt(xx)
-    l21 = np.where(l11 > 0, cov[..., 1] / np.where(l11 > 0, l11, 1.0), 0.0)
-    l22 = np.sqrt(np.maximum(cov[..., 2] - l21 * l21, 0.0))
-    out = np.zeros(cov.shape[:-1] + (2, 2))
+    """Lower Cholesky factors (..., 2, 2) of symmetric 2x2 matrices (..., 2, 2), PSD-clipped."""
+    l11 = np.sqrt(np.maximum(cov[..., 0, 0], 0.0))
+    l21 = np.where(l11 > 0, cov[..., 1, 0] / np.where(l11 > 0, l11, 1.0), 0.0)
+    l22 = np.sqrt(np.maximum(cov[..., 1, 1] - l21 * l21, 0.0))
+    out = np.zeros(cov.shape)
     out[..., 0, 0], out[..., 1, 0], out[..., 1, 1] = l11, l21, l22
     return out
 
 
-def unscented_triangulation(rig: CameraRig, px: np.ndarray, xn: np.ndarray, cov: np.ndarray,
-                            weights: np.ndarray, used: np.ndarray, kappa: float = 0.5):
+def normalised_covariances(rig: CameraRig, xn: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Pixel covariances (..., C, 3) of the detections at normalised points xn (..., C, 2) -> covariances
+    (..., C, 2, 2) in normalised coordinates, through the inverse Jacobian of distortion and intrinsics."""
+    J = pixel_jacobian(xn, rig.K, rig.dist)
+    det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    inv = np.stack([np.stack([J[..., 1, 1], -J[..., 0, 1]], axis=-1),
+                    np.stack([-J[..., 1, 0], J[..., 0, 0]], axis=-1)], axis=-2) / det[..., None, None]
+    return np.matmul(np.matmul(inv, unpack(cov)), np.swapaxes(inv, -1, -2))
+
+
+def unscented_triangulation(rig: CameraRig, xn: np.ndarray, cov: np.ndarray, weights: np.ndarray,
+                            used: np.ndarray, kappa: float = 0.5):
     """UT mean (N, 3) and covariance (N, 3, 3) of the weighted DLT of N joints.
 
-    px (N, C, 2) distorted pixels and xn their undistorted normalised coordinates, cov (N, C, 3) the
-    pixels' covariances in px^2, weights (N, C) DLT weights,
-    used (N, C) the views that count (weights are 0 elsewhere). Each sigma point moves one coordinate
-    direction of one view, so its normal matrix is the mean's with that view's share replaced: the cost is
-    O(C) per sigma point, not O(C^2). (Not ``unscented.sigma_points``: n and so the weights differ per joint,
-    and the block-diagonal covariance needs no n x n Cholesky.)"""
+    xn (N, C, 2) undistorted normalised detections, cov (N, C, 2, 2) their covariances in the same units,
+    weights (N, C) DLT weights, used (N, C) the views that count (weights are 0 elsewhere). Each sigma point
+    moves one coordinate direction of one view, so its normal matrix is the mean's with that view's share
+    replaced: the cost is O(C) per sigma point, not O(C^2). (Not ``unscented.sigma_points``: n and so the
+    weights differ per joint, and the block-diagonal covariance needs no n x n Cholesky.)"""
     N, C = used.shape
     n = 2.0 * used.sum(axis=1)  # (N,) dimension of the stacked 2D measurement
     lam = n + kappa
@@ -94,10 +104,10 @@ def unscented_triangulation(rig: CameraRig, px: np.ndarray, xn: np.ndarray, cov:
     cols = np.concatenate([cols, -cols], axis=2).transpose(0, 2, 1, 3)
     proj = rig.normalised_projection_matrices
     Q0 = view_normals(proj, xn, weights)  # (N, C, 4, 4)
-    xs = undistort_points(px[:, None] + cols, rig.K, rig.dist, initial=xn[:, None])
-    Qs = view_normals(proj, xs, weights[:, None])  # (N, 4, C, 4, 4)
-    Ms = (Q0.sum(axis=1)[:, None, None] - Q0[:, None] + Qs).reshape(N, 4 * C, 4, 4)
-    points = solve_normals(np.concatenate([Q0.sum(axis=1)[:, None], Ms], axis=1))  # (N, 1 + 4C, 3)
+    Qs = view_normals(proj, xn[:, None] + cols, weights[:, None])  # (N, 4, C, 4, 4)
+    M0 = Q0.sum(axis=1)
+    Ms = (M0[:, None, None] - Q0[:, None] + Qs).reshape(N, 4 * C, 4, 4)
+    points = solve_normals(np.concatenate([M0[:, None], Ms], axis=1))  # (N, 1 + 4C, 3)
     w_sigma = np.broadcast_to(used[:, None, :], (N, 4, C)).reshape(N, 4 * C) / (2.0 * lam[:, None])
     w = np.concatenate([(kappa / lam)[:, None], w_sigma], axis=1)  # (N, 1 + 4C), sums to 1
     mean = np.einsum("ns,nsa->na", w, points)
@@ -142,8 +152,8 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
     out_points = np.full((P, J, 3), np.nan)
     out_cov = np.full((P, J, 6), np.nan)
     weights = np.where(used, weights, 0.0)
-    mean, cov3 = unscented_triangulation(rig, joints[valid], xn[valid], cov[valid], weights[valid],
-                                         used[valid], kappa=ut_kappa)
+    cov_n = normalised_covariances(rig, xn[valid], cov[valid])
+    mean, cov3 = unscented_triangulation(rig, xn[valid], cov_n, weights[valid], used[valid], kappa=ut_kappa)
     out_points[valid] = mean
     out_cov[valid] = pack(cov3)
     mean_conf = np.where(valid, (weights * used).sum(-1) / np.maximum(num_views, 1), 0.0)

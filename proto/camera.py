@@ -70,19 +70,40 @@ def skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _distortion(x: np.ndarray, y: np.ndarray, dist: np.ndarray, jacobian: bool = False) -> tuple:
+    """Distorted (xd, yd) of undistorted normalised x, y (OpenCV model), and with `jacobian` also the
+    symmetric Jacobian entries (dxd/dx, dxd/dy = dyd/dx, dyd/dy)."""
+    k1, k2, p1, p2, k3 = (dist[..., i] for i in range(5))
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    if not jacobian:
+        return xd, yd
+    dradial = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))  # d radial / d r2, times 2
+    return (xd, yd, radial + xx * dradial + 2.0 * p1 * y + 6.0 * p2 * x, xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y,
+            radial + yy * dradial + 6.0 * p1 * y + 2.0 * p2 * x)
+
+
 def distort(xn, dist) -> np.ndarray:
     """Undistorted normalised coordinates (..., 2) -> distorted ones, OpenCV model.
 
     `dist` (..., 5) is k1, k2, p1, p2, k3, broadcast against xn[..., 0] (e.g. (C, 5) with xn (..., C, 2))."""
     xn = np.asarray(xn, dtype=np.float64)
-    dist = np.asarray(dist, dtype=np.float64)
-    k1, k2, p1, p2, k3 = (dist[..., i] for i in range(5))
-    x, y = xn[..., 0], xn[..., 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return np.stack([xd, yd], axis=-1)
+    return np.stack(_distortion(xn[..., 0], xn[..., 1], np.asarray(dist, dtype=np.float64)), axis=-1)
+
+
+def pixel_jacobian(xn, K, dist) -> np.ndarray:
+    """Jacobians (..., 2, 2) of distorted pixels with respect to undistorted normalised coordinates xn (..., 2).
+
+    Their inverses carry pixel covariances into normalised coordinates (``J^-1 S J^-T``)."""
+    xn = np.asarray(xn, dtype=np.float64)
+    K = np.asarray(K, dtype=np.float64)
+    _, _, jxx, jxy, jyy = _distortion(xn[..., 0], xn[..., 1], np.asarray(dist, dtype=np.float64), jacobian=True)
+    fx, s, fy = K[..., 0, 0], K[..., 0, 1], K[..., 1, 1]
+    return np.stack([np.stack([fx * jxx + s * jxy, fx * jxy + s * jyy], axis=-1),
+                     np.stack([fy * jxy, fy * jyy], axis=-1)], axis=-2)
 
 
 def normalised_to_pixels(xn, K, dist) -> np.ndarray:
@@ -93,36 +114,24 @@ def normalised_to_pixels(xn, K, dist) -> np.ndarray:
                      K[..., 1, 1] * xd[..., 1] + K[..., 1, 2]], axis=-1)
 
 
-def undistort_points(px, K, dist, iterations: int = 20, tolerance: float = 1e-12, initial=None) -> np.ndarray:
+def undistort_points(px, K, dist, iterations: int = 20, tolerance: float = 1e-12) -> np.ndarray:
     """Distorted pixels (..., 2) -> undistorted normalised coordinates (..., 2); K, dist broadcast as above.
 
-    Newton's method on ``distort(x) = xd`` with the analytic 2x2 Jacobian, from `initial` (..., 2) if given
-    (e.g. the solution for nearby pixels) else from ``x = xd``; stops when every residual is below
-    `tolerance` (normalised units) or after `iterations` steps."""
+    Newton's method on ``distort(x) = xd`` with the analytic 2x2 Jacobian, from ``x = xd``; stops when every
+    residual is below `tolerance` (normalised units) or after `iterations` steps."""
     px = np.asarray(px, dtype=np.float64)
     K = np.asarray(K, dtype=np.float64)
     dist = np.asarray(dist, dtype=np.float64)
     ty = (px[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
     tx = (px[..., 0] - K[..., 0, 2] - K[..., 0, 1] * ty) / K[..., 0, 0]
+    x, y = tx, ty
     if not np.any(dist):
-        return np.stack([tx, ty], axis=-1)
-    k1, k2, p1, p2, k3 = (dist[..., i] for i in range(5))
-    if initial is None:
-        x, y = tx, ty
-    else:
-        x, y = (np.broadcast_to(np.asarray(initial, dtype=np.float64)[..., i], tx.shape) for i in range(2))
+        return np.stack([x, y], axis=-1)
     for _ in range(iterations):
-        xx, yy, xy = x * x, y * y, x * y
-        r2 = xx + yy
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        rx = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx) - tx
-        ry = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy - ty
-        if not (np.abs(rx) > tolerance).any() and not (np.abs(ry) > tolerance).any():
+        xd, yd, jxx, jxy, jyy = _distortion(x, y, dist, jacobian=True)
+        rx, ry = xd - tx, yd - ty
+        if not ((np.abs(rx) > tolerance) | (np.abs(ry) > tolerance)).any():
             break
-        dradial = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))  # d radial / d r2, times 2
-        jxx = radial + xx * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-        jxy = xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        jyy = radial + yy * dradial + 6.0 * p1 * y + 2.0 * p2 * x
         det = jxx * jyy - jxy * jxy
         det = np.where(np.abs(det) < 1e-12, 1e-12, det)
         x, y = x - (jyy * rx - jxy * ry) / det, y - (jxx * ry - jxy * rx) / det

@@ -2,7 +2,15 @@
 import cv2
 import numpy as np
 import pytest
-from edgepose.proto.camera import Camera, CameraError, CameraRig, matrix_to_rodrigues, rodrigues_to_matrix
+from edgepose.proto.camera import (
+    Camera,
+    CameraError,
+    CameraRig,
+    matrix_to_rodrigues,
+    normalised_to_pixels,
+    pixel_jacobian,
+    rodrigues_to_matrix,
+)
 
 
 def random_camera(rng, name="cam", dist_scale=1.0):
@@ -135,3 +143,17 @@ def test_rig_validation():
         CameraRig([])
     with pytest.raises(CameraError, match="no camera named 'b'"):
         CameraRig([cam]).index("b")
+
+
+def test_pixel_jacobian_matches_finite_differences():
+    rng = np.random.RandomState(9)
+    rig = CameraRig([random_camera(rng, f"c{i}") for i in range(3)])
+    xn = rng.uniform(-0.5, 0.5, (10, 3, 2))
+    J = pixel_jacobian(xn, rig.K, rig.dist)
+    h = 1e-6
+    for a in range(2):
+        step = np.zeros(2)
+        step[a] = h
+        numeric = (normalised_to_pixels(xn + step, rig.K, rig.dist)
+                   - normalised_to_pixels(xn - step, rig.K, rig.dist)) / (2 * h)
+        np.testing.assert_allclose(J[..., :, a], numeric, rtol=1e-6, atol=1e-4)
