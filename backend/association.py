@@ -57,22 +57,22 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
     if not len(x):
         return np.zeros((0, len(views)), dtype=np.int64)
     pair = _pair_costs(rig, views, x, mask, view_of, min_common)
-    comparable = np.isfinite(pair)
-    pair = np.where(comparable, pair, 0.0)
+    comparable = np.isfinite(pair).astype(np.float64)
+    pair = np.where(comparable > 0, pair, 0.0)
     member = np.full(len(x), -1)  # hypothesis id of each detection
+    bounds = np.searchsorted(view_of, np.arange(len(views) + 1))
     for v in list(range(len(views))) * (2 if refine else 1):
-        rows = np.flatnonzero(view_of == v)
+        rows = slice(bounds[v], bounds[v + 1])  # the view's detections are contiguous
         member[rows] = -1
-        seen = np.flatnonzero(member >= 0)
-        if len(rows) and len(seen):
-            hyp_ids, inverse = np.unique(member[seen], return_inverse=True)
-            onehot = (inverse[None, :] == np.arange(len(hyp_ids))[:, None]).astype(np.float64)
-            cost = _mean_cost(onehot, pair[np.ix_(seen, rows)], comparable[np.ix_(seen, rows)])  # (H, B)
+        hyp_ids = np.unique(member[member >= 0])
+        if bounds[v + 1] > bounds[v] and len(hyp_ids):
+            onehot = (member[None, :] == hyp_ids[:, None]).astype(np.float64)  # (H, D)
+            cost = _mean_cost(onehot, pair[:, rows], comparable[:, rows])  # (H, B)
             allowed = cost <= gate
             h_idx, b_idx = linear_sum_assignment(np.where(allowed, cost, 1e6))
             keep = allowed[h_idx, b_idx]
-            member[rows[b_idx[keep]]] = hyp_ids[h_idx[keep]]
-        fresh = rows[member[rows] < 0]
+            member[bounds[v] + b_idx[keep]] = hyp_ids[h_idx[keep]]
+        fresh = np.flatnonzero(member[rows] < 0) + bounds[v]
         member[fresh] = member.max() + 1 + np.arange(len(fresh))
     if refine:
         member = _merge_fragments(member, view_of, len(views), pair, comparable, gate)
@@ -113,19 +113,21 @@ def _pair_costs(rig: CameraRig, views: Sequence[int], x: np.ndarray, mask: np.nd
     view's block against the earlier views at a time."""
     E = rig.essential_matrices()
     cam = np.asarray(views, dtype=np.int64)[view_of]
+    bounds = np.searchsorted(view_of, np.arange(len(views) + 1))  # view v's detections: bounds[v]:bounds[v+1]
     pair = np.full((len(x), len(x)), np.nan)
     for v in range(1, len(views)):
-        rows, prev = np.flatnonzero(view_of == v), np.flatnonzero(view_of < v)
+        prev, rows = slice(0, bounds[v]), slice(bounds[v], bounds[v + 1])
         block = epipolar_costs(E[:, views[v]], cam[prev], x[prev], mask[prev], x[rows], mask[rows], min_common)
-        pair[np.ix_(prev, rows)] = block
-        pair[np.ix_(rows, prev)] = block.T
+        pair[prev, rows] = block
+        pair[rows, prev] = block.T
     return pair
 
 
 def _mean_cost(left: np.ndarray, pair: np.ndarray, comparable: np.ndarray, right=None) -> np.ndarray:
     """Mean of the comparable pair costs between the members of groups: left (H, A) one-hot rows, pair and
-    comparable (A, B), right (K, B) one-hot rows (None: each column its own group). Inf where none."""
-    total, count = left.dot(pair), left.dot(comparable.astype(np.float64))
+    comparable (A, B) (float 0/1), right (K, B) one-hot rows (None: each column its own group). Inf where
+    none."""
+    total, count = left.dot(pair), left.dot(comparable)
     if right is not None:
         total, count = total.dot(right.T), count.dot(right.T)
     return np.where(count > 0, total / np.maximum(count, 1.0), np.inf)

@@ -33,11 +33,22 @@ class Triangulated(NamedTuple):
 def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Each view's share (..., C, 4, 4) of the DLT normal matrix A^T A, rows scaled by weight / row norm.
 
-    xn (..., C, 2) normalised points, weights (..., C) >= 0, proj (C, 3, 4) the [R | t] matrices."""
-    rows = xn[..., :, None] * proj[:, 2:3, :] - proj[:, :2, :]  # (..., C, 2, 4)
-    norms = np.sqrt(np.sum(rows * rows, axis=-1, keepdims=True))
-    rows = rows * (weights[..., None, None] / np.where(norms > 0, norms, 1.0))
-    return np.matmul(np.swapaxes(rows, -1, -2), rows)
+    xn (..., C, 2) normalised points, weights (..., C) >= 0, proj (C, 3, 4) the [R | t] matrices. A row is
+    r = u p3 - pk (u = x or y, pk its row of proj), so r r^T = u^2 p3 p3^T - u (p3 pk^T + pk p3^T) + pk pk^T:
+    per view a fixed set of six 4x4 matrices, combined with per-point coefficients by one batched matrix
+    product per camera (much faster than forming the outer products point by point)."""
+    p3, pk = proj[:, 2], proj[:, :2]  # (C, 4), (C, 2, 4)
+    p3p3 = p3[:, :, None] * p3[:, None, :]
+    cross = p3[:, None, :, None] * pk[:, :, None, :]
+    basis = np.stack([np.broadcast_to(p3p3[:, None], cross.shape), -(cross + np.swapaxes(cross, -1, -2)),
+                      pk[:, :, :, None] * pk[:, :, None, :]], axis=2).reshape(len(proj), 6, 16)  # (C, 6, 16)
+    norm2 = xn * xn * np.sum(p3 * p3, -1)[:, None] - 2.0 * xn * np.sum(pk * p3[:, None], -1) + np.sum(pk * pk, -1)
+    w2 = weights[..., None] ** 2 / np.where(norm2 > 0, norm2, 1.0)  # (..., C, 2)
+    coef = np.stack([w2 * xn * xn, w2 * xn, w2], axis=-1).reshape(xn.shape[:-1] + (6,))  # (..., C, 6)
+    lead = xn.shape[:-2]
+    flat = np.moveaxis(coef.reshape((-1,) + coef.shape[-2:]), 1, 0)  # (C, B, 6)
+    out = np.moveaxis(np.matmul(flat, basis), 0, 1)  # (B, C, 16)
+    return out.reshape(lead + (len(proj), 4, 4))
 
 
 def solve_normals(M: np.ndarray) -> np.ndarray:
