@@ -1,6 +1,7 @@
 """Calibration loaders and writers: the Shelf/Campus fixtures, TOML / JSON / YAML round trips, bad files."""
 import json
 import os
+import sys
 
 import cv2
 import numpy as np
@@ -203,3 +204,13 @@ def test_missing_file_and_unwritable_format(tmp_path):
         load_calibration(str(tmp_path / "nope.toml"))
     with pytest.raises(CalibrationError, match="cannot write format '.txt'"):
         save_calibration(str(tmp_path / "x.txt"), random_cameras(np.random.RandomState(0), 1))
+
+
+def test_toml_without_a_reader_says_what_to_install(tmp_path, monkeypatch):
+    path = write(tmp_path, "calibration.toml", ANIPOSE_TOML)
+    for name in ("tomllib", "tomli", "toml"):  # as on Python 3.7 without tomli
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(CalibrationError, match=r"needs Python 3.11 or the package tomli \(pip install tomli\)"):
+        load_calibration(path)
+    monkeypatch.undo()
+    assert len(load_calibration(path)) == 2
