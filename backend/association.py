@@ -56,11 +56,11 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
     x, mask, view_of, det_of = _stack_detections(rig, views, persons, min_conf)
     if not len(x):
         return np.zeros((0, len(views)), dtype=np.int64)
-    pair = _pair_costs(rig, views, x, mask, view_of, min_common)
+    bounds = np.searchsorted(view_of, np.arange(len(views) + 1))  # view v's detections: bounds[v]:bounds[v+1]
+    pair = _pair_costs(rig, views, x, mask, bounds, min_common)
     comparable = np.isfinite(pair).astype(np.float64)
     pair = np.where(comparable > 0, pair, 0.0)
     member = np.full(len(x), -1)  # hypothesis id of each detection
-    bounds = np.searchsorted(view_of, np.arange(len(views) + 1))
     for v in list(range(len(views))) * (2 if refine else 1):
         rows = slice(bounds[v], bounds[v + 1])  # the view's detections are contiguous
         member[rows] = -1
@@ -107,13 +107,12 @@ def _stack_detections(rig: CameraRig, views: Sequence[int], persons: Sequence, m
     return np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1), mask, view_of, det_of
 
 
-def _pair_costs(rig: CameraRig, views: Sequence[int], x: np.ndarray, mask: np.ndarray, view_of: np.ndarray,
+def _pair_costs(rig: CameraRig, views: Sequence[int], x: np.ndarray, mask: np.ndarray, bounds: np.ndarray,
                 min_common: int) -> np.ndarray:
-    """Symmetric (D, D) epipolar costs of all detections, NaN within a view or where not comparable; one
-    view's block against the earlier views at a time."""
+    """Symmetric (D, D) epipolar costs of all detections (view v's are rows bounds[v]:bounds[v+1]), NaN
+    within a view or where not comparable; one view's block against the earlier views at a time."""
     E = rig.essential_matrices()
-    cam = np.asarray(views, dtype=np.int64)[view_of]
-    bounds = np.searchsorted(view_of, np.arange(len(views) + 1))  # view v's detections: bounds[v]:bounds[v+1]
+    cam = np.repeat(np.asarray(views, dtype=np.int64), np.diff(bounds))
     pair = np.full((len(x), len(x)), np.nan)
     for v in range(1, len(views)):
         prev, rows = slice(0, bounds[v]), slice(bounds[v], bounds[v + 1])
