@@ -24,15 +24,18 @@ def epipolar_costs(E: np.ndarray, cam_a: np.ndarray, xa: np.ndarray, ca: np.ndar
     ca (A, J), cb (B, J) masks of confident joints. Cost = mean over joints confident in both of
     (d(x_b, E x_a) + d(x_a, E^T x_b)) / 2, d the point-to-line distance. Both distances share the numerator
     |x_b^T E x_a|, computed by one batched matrix product over joints."""
+    xa, xb = xa * ca[..., None], xb * cb[..., None]  # unconfident joints as zero vectors: numerator 0
     lines_b = np.matmul(xa, E[cam_a].transpose(0, 2, 1))  # (A, J, 3): epipolar lines of xa in b's view
-    numerator = np.abs(np.matmul(lines_b.transpose(1, 0, 2), xb.transpose(1, 2, 0))).transpose(1, 2, 0)
-    norm_b = np.sqrt(lines_b[..., 0] ** 2 + lines_b[..., 1] ** 2)  # (A, J)
-    lines_a = np.matmul(xb[None], E[:, None, :, :2])  # (C, B, J, 2): xb's lines in each camera
-    norm_a = np.sqrt(lines_a[..., 0] ** 2 + lines_a[..., 1] ** 2)[cam_a]  # (A, B, J)
-    both = ca[:, None, :] & cb[None, :, :]
-    count = both.sum(-1)
-    d = numerator * (0.5 / np.maximum(norm_b, 1e-12)[:, None, :] + 0.5 / np.maximum(norm_a, 1e-12))
-    total = np.where(both, d, 0.0).sum(-1)
+    numerator = np.abs(np.matmul(lines_b.transpose(1, 0, 2), xb.transpose(1, 2, 0)))  # (J, A, B)
+    inv_b = 0.5 / np.maximum(np.hypot(lines_b[..., 0], lines_b[..., 1]), 1e-12)  # (A, J)
+    starts = np.flatnonzero(np.diff(cam_a, prepend=-1))  # runs of a's with one camera (views are contiguous)
+    lines_a = np.matmul(xb.transpose(1, 0, 2)[:, None], E[cam_a[starts]][None, :, :, :2])  # (J, runs, B, 2)
+    inv_a = 0.5 / np.maximum(np.hypot(lines_a[..., 0], lines_a[..., 1]), 1e-12)
+    weight = np.repeat(inv_a, np.diff(np.append(starts, len(cam_a))), axis=1)  # (J, A, B)
+    weight += inv_b.T[:, :, None]
+    weight *= numerator
+    total = weight.sum(axis=0)
+    count = ca.astype(np.float64).dot(cb.T.astype(np.float64))
     return np.where(count >= min_common, total / np.maximum(count, 1), np.nan)
 
 
@@ -122,30 +125,36 @@ def _pair_costs(rig: CameraRig, views: Sequence[int], x: np.ndarray, mask: np.nd
     return pair
 
 
-def _mean_cost(left: np.ndarray, pair: np.ndarray, comparable: np.ndarray, right=None) -> np.ndarray:
-    """Mean of the comparable pair costs between the members of groups: left (H, A) one-hot rows, pair and
-    comparable (A, B) (float 0/1), right (K, B) one-hot rows (None: each column its own group). Inf where
-    none."""
+def _mean_cost(left: np.ndarray, pair: np.ndarray, comparable: np.ndarray) -> np.ndarray:
+    """Mean of the comparable pair costs between the members of groups, left (H, A) one-hot rows, and each
+    column of pair and comparable (A, B) (float 0/1). Inf where none."""
     total, count = left.dot(pair), left.dot(comparable)
-    if right is not None:
-        total, count = total.dot(right.T), count.dot(right.T)
     return np.where(count > 0, total / np.maximum(count, 1.0), np.inf)
 
 
 def _merge_fragments(member: np.ndarray, view_of: np.ndarray, num_views: int, pair: np.ndarray,
                      comparable: np.ndarray, gate: float) -> np.ndarray:
     """Merge, cheapest first, hypotheses in disjoint views whose mean pair cost is within the gate: the
-    re-matching pass can leave one person as two self-consistent fragments."""
+    re-matching pass can leave one person as two self-consistent fragments. The groups' cost sums are
+    formed once and updated per merge (O(H^2), not a pass over all detection pairs)."""
     member = member.copy()
+    ids, inverse = np.unique(member, return_inverse=True)
+    onehot = (inverse[None, :] == np.arange(len(ids))[:, None]).astype(np.float64)  # (H, D)
+    total, count = onehot.dot(pair).dot(onehot.T), onehot.dot(comparable).dot(onehot.T)  # (H, H)
+    seen_in = onehot.dot(np.eye(num_views)[view_of]) > 0  # (H, V)
+    alive = np.ones(len(ids), dtype=bool)
     while True:
-        ids = np.unique(member)
-        onehot = (member[None, :] == ids[:, None]).astype(np.float64)  # (H, D)
-        seen_in = onehot.dot(np.eye(num_views)[view_of])  # (H, V) detections per view
-        cost = _mean_cost(onehot, pair, comparable, onehot)
-        cost[seen_in.dot(seen_in.T) > 0] = np.inf  # same view (and the diagonal): cannot be one person
+        cost = np.where(count > 0, total / np.maximum(count, 1.0), np.inf)
+        seen = seen_in.astype(np.float64)
+        cost[(seen.dot(seen.T) > 0) | ~alive[:, None] | ~alive[None, :]] = np.inf  # same view, diagonal, merged
         a, b = np.unravel_index(np.argmin(cost), cost.shape)
         if not cost[a, b] <= gate:
             return member
+        for sums in (total, count):  # the merged group's sums: rows, then columns, of a and b added
+            sums[a] += sums[b]
+            sums[:, a] += sums[:, b]
+        seen_in[a] |= seen_in[b]
+        alive[b] = False
         member[member == ids[b]] = ids[a]
 
 
