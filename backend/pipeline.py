@@ -38,22 +38,24 @@ class Pipeline:
     """The fusion state (tracks, delay estimate) and the step over frame sets.
 
     Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
-    min_views; triangulation outlier_px and ut_kappa; skeleton model on/off and LM iterations; tracking
+    min_views; triangulation outlier_px and ut_kappa; skeleton model on/off, iterations and solver (numpy or
+    gtsam, see ``make_skeleton_model``); tracking
     max_age_s, min_hits, gate_m; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
     `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time).
     """
 
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
                  min_views: int = 2, outlier_px: float = 30.0, ut_kappa: float = 0.5,
-                 skeleton_model: bool = True, iterations: int = 5, max_age_s: float = 1.0, min_hits: int = 3,
-                 gate_m: float = 0.5, velocity_frames: int = 3, default_delay_s: float = 0.1,
+                 skeleton_model: bool = True, iterations: int = 5, skeleton_solver: str = "numpy",
+                 max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
+                 default_delay_s: float = 0.1,
                  noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
         self.gate, self.min_conf, self.min_views = gate, min_conf, min_views
         self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
-        self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations)
+        self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver)
         self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
                                velocity_frames=velocity_frames, noise_m=noise_m)
         self.delay = DelayEstimator(default_s=default_delay_s)
@@ -127,6 +129,7 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
     tk, pr = config["tracking"], config["prediction"]
     kwargs = dict(gate=a["gate"], min_conf=a["min_conf"], min_views=a["min_views"], outlier_px=tr["outlier_px"],
                   ut_kappa=tr["ut_kappa"], skeleton_model=sm["enabled"], iterations=sm["iterations"],
+                  skeleton_solver=sm["solver"],
                   max_age_s=tk["max_age_s"], min_hits=tk["min_hits"], gate_m=tk["gate_m"],
                   velocity_frames=pr["velocity_frames"], default_delay_s=pr["default_delay_s"],
                   noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"])

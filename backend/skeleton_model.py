@@ -67,6 +67,57 @@ def _check_shapes(joints, cov, conf, what):
         )
 
 
+class Problem(NamedTuple):
+    """What every solver of the skeleton model needs, per person (P, J, ...): the unary factors' means and
+    full covariances, the start of the optimisation, the joints in the graph and the output confidences."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    start: np.ndarray
+    present: np.ndarray
+    conf: np.ndarray
+
+
+def problem(joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=None, *, min_sigma_m: float,
+            unmeasured_conf_scale: float) -> Problem:
+    """The factor graph's inputs from the triangulation and the optional prediction (see ``SkeletonModel``):
+    measured joints get unary factors from the triangulation, unmeasured but predicted ones from the
+    prediction; the start is the prediction where there is one."""
+    _check_shapes(joints, cov, conf, "triangulated")
+    full, measured = _clean_covariances(joints, cov, conf, min_sigma_m)
+    joints = np.asarray(joints, dtype=np.float64)
+    if prior_joints is None:
+        prior_joints, prior_full = np.zeros_like(joints), np.zeros_like(full)
+        predicted = np.zeros(measured.shape, dtype=bool)
+    else:
+        _check_shapes(prior_joints, prior_cov, prior_conf, "predicted")
+        if len(prior_joints) != len(joints):
+            raise ValueError(f"{len(prior_joints)} predictions for {len(joints)} persons: give one each")
+        prior_full, predicted = _clean_covariances(prior_joints, prior_cov, prior_conf, min_sigma_m)
+        prior_joints = np.asarray(prior_joints, dtype=np.float64)
+    out_conf = np.where(measured, conf, 0.0)
+    if prior_conf is not None:
+        scaled = np.asarray(prior_conf, dtype=np.float64) * unmeasured_conf_scale
+        out_conf = np.where(~measured & predicted, scaled, out_conf)
+    return Problem(mean=np.where(measured[..., None], joints, prior_joints),
+                   cov=np.where(measured[..., None, None], full, prior_full),
+                   start=np.where(predicted[..., None], prior_joints, joints), present=measured | predicted,
+                   conf=out_conf)
+
+
+def skeletons(prob: Problem, solved: np.ndarray, information: np.ndarray) -> Skeletons:
+    """The output from the solved joints (P, J, 3) and the information matrices (P, 3 N, 3 N) at the optimum
+    over N >= J points, the joints first (identity where a point is not in the graph): marginals by one
+    batched inverse."""
+    n = information.shape[-1] // 3
+    marginals = np.linalg.inv(information).reshape(len(solved), n, 3, n, 3)
+    points = np.arange(NUM_JOINTS)
+    cov = marginals[:, points, :, points, :].transpose(1, 0, 2, 3)
+    present = prob.present
+    return Skeletons(np.where(present[..., None], solved, 0.0),
+                     covariances.pack(np.where(present[..., None, None], cov, 0.0)), prob.conf)
+
+
 class SkeletonModel:
     """Bone-length factor graph per person, solved with gtsam's Levenberg-Marquardt.
 
@@ -118,38 +169,14 @@ class SkeletonModel:
         """Fit P persons. joints (P, J, 3), cov (P, J, 6), conf (P, J) from the triangulation (conf 0 =
         absent); optionally the prediction for the same persons (same shapes; conf 0 = none), used as the
         LM start and as the prior of joints without a measurement."""
-        _check_shapes(joints, cov, conf, "triangulated")
-        full, measured = _clean_covariances(joints, cov, conf, self.min_sigma_m)
-        joints = np.asarray(joints, dtype=np.float64)
-        if prior_joints is None:
-            prior_joints, prior_full = np.zeros_like(joints), np.zeros_like(full)
-            predicted = np.zeros(measured.shape, dtype=bool)
-        else:
-            _check_shapes(prior_joints, prior_cov, prior_conf, "predicted")
-            if len(prior_joints) != len(joints):
-                raise ValueError(f"{len(prior_joints)} predictions for {len(joints)} persons: give one each")
-            prior_full, predicted = _clean_covariances(prior_joints, prior_cov, prior_conf, self.min_sigma_m)
-            prior_joints = np.asarray(prior_joints, dtype=np.float64)
-        start = np.where(predicted[..., None], prior_joints, joints)
-        unary_mean = np.where(measured[..., None], joints, prior_joints)
-        unary_cov = np.where(measured[..., None, None], full, prior_full)
-        present = measured | predicted
-        out_joints = np.zeros(joints.shape)
-        # Information matrices over all points, identity where a point is not in the graph, so that one
-        # batched inverse gives every person's marginals.
-        information = np.tile(np.eye(3 * NUM_POINTS), (len(joints), 1, 1))
+        prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
+                       unmeasured_conf_scale=self.unmeasured_conf_scale)
+        present = prob.present
+        solved = np.zeros(prob.start.shape)
+        information = np.tile(np.eye(3 * NUM_POINTS), (len(solved), 1, 1))
         for p in np.flatnonzero(present.any(axis=1)):
-            out_joints[p] = self._fit_one(unary_mean[p], unary_cov[p], start[p], present[p], information[p])
-        marginals = np.linalg.inv(information).reshape(len(joints), NUM_POINTS, 3, NUM_POINTS, 3)
-        points = np.arange(NUM_JOINTS)
-        out_cov = marginals[:, points, :, points, :].transpose(1, 0, 2, 3)
-        out_conf = np.where(measured, conf, 0.0)
-        if prior_conf is not None:
-            scaled = np.asarray(prior_conf, dtype=np.float64) * self.unmeasured_conf_scale
-            out_conf = np.where(~measured & predicted, scaled, out_conf)
-        out_joints[~present] = 0.0
-        out_cov = np.where(present[..., None, None], out_cov, 0.0)
-        return Skeletons(out_joints, covariances.pack(out_cov), out_conf)
+            solved[p] = self._fit_one(prob.mean[p], prob.cov[p], prob.start[p], present[p], information[p])
+        return skeletons(prob, solved, information)
 
     def _structure(self, present: np.ndarray):
         """For a set of present joints: the graph of its link and bone factors, the keys in the graph and
@@ -206,6 +233,18 @@ class PassThrough:
                          np.asarray(conf, dtype=np.float64))
 
 
-def make_skeleton_model(enabled: bool = True, iterations: int = 5):
-    """The configured model: SkeletonModel when enabled (config skeleton_model.enabled), else PassThrough."""
-    return SkeletonModel(iterations=iterations) if enabled else PassThrough()
+SOLVERS = ("numpy", "gtsam")
+
+
+def make_skeleton_model(enabled: bool = True, iterations: int = 5, solver: str = "numpy"):
+    """The configured model (config skeleton_model.enabled, .iterations, .solver): PassThrough when
+    disabled; else the batched numpy solver (``skeleton_batched``, the faster, the default) or gtsam's
+    Levenberg-Marquardt per person (the reference)."""
+    if not enabled:
+        return PassThrough()
+    if solver == "gtsam":
+        return SkeletonModel(iterations=iterations)
+    if solver == "numpy":
+        from .skeleton_batched import BatchedSkeletonModel
+        return BatchedSkeletonModel(iterations=iterations)
+    raise ValueError(f"skeleton_model.solver is {solver!r}: expected one of {', '.join(SOLVERS)}")

@@ -129,7 +129,7 @@ def test_plain_mode_passes_the_triangulation_through():
     out = make_skeleton_model(enabled=False).fit(joints, cov, conf)
     assert isinstance(make_skeleton_model(enabled=False), PassThrough)
     assert all(np.array_equal(a, b) for a, b in zip(out, (joints, cov, conf)))
-    assert isinstance(make_skeleton_model(enabled=True, iterations=3), SkeletonModel)
+    assert isinstance(make_skeleton_model(enabled=True, iterations=3, solver="gtsam"), SkeletonModel)
 
 
 def test_bench_skeleton_command_prints_its_figures():
