@@ -16,7 +16,7 @@ from typing import Any, Dict
 import numpy as np
 from edgepose.proto.wire import decode_frame2d, encode_frame2d
 
-from .pipeline import STAGES, Pipeline
+from .pipeline import STAGES, Pipeline, single_threaded_blas
 from .sync import FrameSync
 from .synthetic import frame_set, ring_rig, walking_persons
 
@@ -36,6 +36,7 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
         capture = 10 ** 18 + k * period_ns
         sets = frame_set(rig, truth[k], capture, k, noise_px=1.0, rng=rng)
         payloads.append((capture, [encode_frame2d(f) for f in sets.values()]))
+    single_threaded_blas()
     pipeline = Pipeline(rig, clock=time.thread_time)
     sync = FrameSync([c.name for c in rig])
     samples: Dict[str, list] = {s: [] for s in ("decode", "sync") + STAGES + ("total", "wall_total")}

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
+import threadpoolctl
 from edgepose.proto.camera import Camera, CameraRig
 from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d_many, encode_skeletons3d
 
@@ -120,6 +121,13 @@ class Pipeline:
         lap("encoding")
         times["total"] = (t - t0) * 1e3
         return StepResult(skeletons, skeletons_payload, feedback, payloads, times)
+
+
+def single_threaded_blas() -> None:
+    """Limit the process's BLAS/LAPACK to one thread. The backend's matrices are small: on the 2-core machine
+    (load 3-5) BLAS threads only spin and contend; one thread made `edgepose bench backend` at 16 cameras /
+    6 persons 2.5x faster in wall time (86 -> 34 ms), and thread CPU time then counts all the work."""
+    threadpoolctl.threadpool_limits(limits=1, user_api="blas")
 
 
 def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **overrides) -> Pipeline:

@@ -13,7 +13,7 @@ from edgepose.proto.calibration import load_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 
 from .jsonl import JsonlWriter
-from .pipeline import Pipeline, pipeline_from_config
+from .pipeline import Pipeline, pipeline_from_config, single_threaded_blas
 from .receiver import Receiver, bind_socket
 from .sync import FrameSync
 
@@ -132,6 +132,7 @@ class BackendService:
 def run_service(config: Dict[str, Any]) -> int:
     """Run until SIGINT or SIGTERM, then close the sockets and the output file; exit code 0."""
     logging.getLogger("edgepose").setLevel(config["logging"]["level"])
+    single_threaded_blas()
     service = BackendService(config)
 
     def stop(signum, _frame):

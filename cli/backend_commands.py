@@ -62,7 +62,7 @@ def _load_recording(args, cameras):
 
 def replay_command(args) -> int:
     from edgepose.backend.jsonl import JsonlWriter
-    from edgepose.backend.pipeline import pipeline_from_config
+    from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.replay import progress_bar, replay
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
@@ -73,6 +73,7 @@ def replay_command(args) -> int:
         for source, camera in recording.mapping.items():
             print(f"camera {camera} <- {source}", file=sys.stderr)
         overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}
+        single_threaded_blas()
         pipeline = pipeline_from_config(cameras, config, feedback=not args.no_feedback,
                                         skeleton_model=not args.no_skeleton_model, default_delay_s=1.0 / args.fps,
                                         **overrides)
