@@ -31,8 +31,25 @@ def pack(full: np.ndarray) -> np.ndarray:
 
 
 def floor_eigenvalues(full: np.ndarray, minimum: float) -> np.ndarray:
-    """Symmetric matrices with every eigenvalue raised to at least `minimum` (positive definite)."""
+    """Symmetric matrices with every eigenvalue raised to at least `minimum` (positive definite).
+
+    Only the matrices that need it are decomposed: for 2x2 and 3x3 ones Sylvester's criterion on
+    S - minimum I (leading minors > 0) picks out those whose eigenvalues are all above the floor already,
+    which come back as they are (most triangulated and predicted covariances: spares a batched eigh)."""
     sym = 0.5 * (full + np.swapaxes(full, -1, -2))
-    values, vectors = np.linalg.eigh(sym)
-    values = np.maximum(values, minimum)
-    return np.einsum("...ik,...k,...jk->...ij", vectors, values, vectors)
+    s = sym - minimum * np.eye(sym.shape[-1])
+    if sym.shape[-1] == 2:
+        above = (s[..., 0, 0] > 0) & (s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] ** 2 > 0)
+    elif sym.shape[-1] == 3:
+        minor = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] ** 2
+        det = (s[..., 0, 0] * (s[..., 1, 1] * s[..., 2, 2] - s[..., 1, 2] ** 2)
+               - s[..., 0, 1] * (s[..., 0, 1] * s[..., 2, 2] - s[..., 1, 2] * s[..., 0, 2])
+               + s[..., 0, 2] * (s[..., 0, 1] * s[..., 1, 2] - s[..., 1, 1] * s[..., 0, 2]))
+        above = (s[..., 0, 0] > 0) & (minor > 0) & (det > 0)
+    else:
+        above = np.zeros(sym.shape[:-2], dtype=bool)
+    if above.all():
+        return sym
+    values, vectors = np.linalg.eigh(sym[~above])
+    sym[~above] = np.einsum("...ik,...k,...jk->...ij", vectors, np.maximum(values, minimum), vectors)
+    return sym
