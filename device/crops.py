@@ -59,11 +59,11 @@ def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
     """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) spanning each crop."""
     crops = _as_boxes(crops, "crops")
     extent = crops[:, 2:] - crops[:, :2]
-    bad = ~np.all(np.isfinite(extent) & (extent > 0), axis=1)
-    if bad.any():
+    if not (np.all(extent > 0) and np.all(extent < np.inf)):  # NaN fails both
+        bad = ~np.all((extent > 0) & (extent < np.inf), axis=1)
         raise ValueError(f"crops need a finite positive width and height, got {crops[bad].tolist()}; "
                          "build them with crop_boxes()")
-    gain = np.asarray(out_wh, dtype=np.float64) / extent
+    gain = np.divide(out_wh, extent)
     affine = np.zeros((len(crops), 2, 3))
     affine[:, 0, 0] = gain[:, 0]
     affine[:, 1, 1] = gain[:, 1]
@@ -149,14 +149,16 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
 
 
 @functools.lru_cache(maxsize=16)
-def _pixel_table(quant: Optional[Quantisation], pixel_range: Tuple[float, float]) -> np.ndarray:
-    """Table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set."""
+def _pixel_table(quant: Optional[Quantisation], pixel_range: Tuple[float, float]) -> Optional[np.ndarray]:
+    """Table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set;
+    None when that is the identity on uint8 (a common Edge TPU input), which needs no lookup."""
     real = pixel_range[0] + (pixel_range[1] - pixel_range[0]) * np.arange(256) / 255.0
     if quant is None:
         return real.astype(np.float32)
     info = np.iinfo(quant.dtype)
-    q = np.round(real / quant.scale + quant.zero_point)
-    return np.clip(q, info.min, info.max).astype(quant.dtype)
+    table = np.clip(np.round(real / quant.scale + quant.zero_point), info.min, info.max).astype(quant.dtype)
+    identity = table.dtype == np.uint8 and np.array_equal(table, np.arange(256))
+    return None if identity else table
 
 
 def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int],
@@ -166,8 +168,8 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
 
     `box` is a crop box (from `crop_boxes`, so already of the model's aspect) in image px. Each uint8
     value v becomes lo + (hi - lo) * v / 255 for `pixel_range` = (lo, hi), then is quantised with `quant`
-    (None: float32 input). One bilinear `cv2.warpAffine` with a black border, then one `cv2.LUT`, because
-    the conversion of a uint8 pixel has only 256 results. Returns the (1, H, W, 3) tensor and the 2x3
+    (None: float32 input). One bilinear `cv2.warpAffine` with a black border, then one `cv2.LUT` (skipped
+    when the conversion is the identity), because the conversion of a uint8 pixel has only 256 results. Returns the (1, H, W, 3) tensor and the 2x3
     image -> input affine map.
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -177,5 +179,7 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     if rgb:
         warped = cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
-    tensor = cv2.LUT(warped, _pixel_table(quant, tuple(pixel_range)))
-    return tensor[None], affine
+    table = _pixel_table(quant, tuple(pixel_range))
+    if table is not None:
+        warped = cv2.LUT(warped, table)
+    return warped[None], affine

@@ -83,7 +83,7 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
     cov = sums[:, 2:7:2].astype(np.float64) / np.maximum(sums[:, :1], 1e-30)
     if truncation_correction:
-        ratio = np.clip(threshold / np.maximum(value.reshape(m), 1e-12), 1e-12, 1.0 - 1e-9)
+        ratio = np.minimum(np.maximum(threshold / np.maximum(value.reshape(m), 1e-12), 1e-12), 1.0 - 1e-9)
         cov /= (1.0 + ratio * np.log(ratio) / (1.0 - ratio))[:, None]
     return cov.reshape(n, j, 3)
 
@@ -103,5 +103,5 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
                       truncation_correction=truncation_correction)
     joints = apply_affine(image_from_heatmap, refined)
     cov = transform_covariance(image_from_heatmap, cov)
-    conf = np.where(value > valid_threshold, np.clip(value, 0.0, 1.0), 0.0)
+    conf = np.where(value > valid_threshold, np.minimum(value, 1.0), 0.0)
     return Joints2D(joints, conf, cov)
