@@ -169,8 +169,8 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
     `box` is a crop box (from `crop_boxes`, so already of the model's aspect) in image px. Each uint8
     value v becomes lo + (hi - lo) * v / 255 for `pixel_range` = (lo, hi), then is quantised with `quant`
     (None: float32 input). One bilinear `cv2.warpAffine` with a black border, then one `cv2.LUT` (skipped
-    when the conversion is the identity), because the conversion of a uint8 pixel has only 256 results. Returns the (1, H, W, 3) tensor and the 2x3
-    image -> input affine map.
+    when the conversion is the identity), because the conversion of a uint8 pixel has only 256 results.
+    Returns the (1, H, W, 3) tensor and the 2x3 image -> input affine map.
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be an HxWx3 uint8 BGR array, got {image.dtype} {image.shape}")
