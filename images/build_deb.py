@@ -10,6 +10,7 @@ first-boot units, the default config and models as conffiles, the chrony templat
 """
 
 import argparse
+import hashlib
 import os
 import re
 import shutil
@@ -34,6 +35,13 @@ SITE = "usr/lib/python3/dist-packages/edgepose"
 UNIT_DIR = "lib/systemd/system"  # Mendel (Debian 10) has no merged /usr
 CONFIG_DIR = "etc/edgepose"
 MODELS_DIR = CONFIG_DIR + "/models"
+
+
+SENSOR_HEADER = """\
+# edgepose sensor: the packaged default. The live config is /var/lib/edgepose/sensor.yaml: first boot
+# writes it from the board's provisioning bundle (or copies this file when there is none) and the fleet's
+# config agent updates it. Keys left out take the defaults `edgepose config check` shows.
+"""
 
 
 class BuildError(RuntimeError):
@@ -76,8 +84,10 @@ def stage_tree(stage: str, models: Optional[str] = None) -> List[str]:
     _copy(os.path.join(HERE, "copyright"), os.path.join(docs, "copyright"), 0o644)
     _copy(os.path.join(REPO, "images", "DEPLOY.md"), os.path.join(docs, "DEPLOY.md"), 0o644)
     conffiles = ["/" + CONFIG_DIR + "/sensor.yaml"]
-    _copy(os.path.join(HERE, "sensor.yaml"), os.path.join(stage, CONFIG_DIR, "sensor.yaml"), 0o644)
     os.makedirs(os.path.join(stage, MODELS_DIR), exist_ok=True)
+    with open(os.path.join(stage, CONFIG_DIR, "sensor.yaml"), "w") as f:
+        f.write(default_sensor_config())
+    os.chmod(os.path.join(stage, CONFIG_DIR, "sensor.yaml"), 0o644)
     if models is not None:
         if not os.path.isdir(models):
             raise BuildError(f"--models {models} is not a folder: pass the folder `edgepose models fetch` "
@@ -87,6 +97,30 @@ def stage_tree(stage: str, models: Optional[str] = None) -> List[str]:
                 _copy(os.path.join(models, entry), os.path.join(stage, MODELS_DIR, entry), 0o644)
                 conffiles.append("/" + MODELS_DIR + "/" + entry)
     return conffiles
+
+
+def default_sensor_config() -> str:
+    """/etc/edgepose/sensor.yaml: the defaults every provisioned board starts from, checked by the schema."""
+    from edgepose.cli.provision import BOARD_DEFAULTS, yaml_text
+    from edgepose.proto.config import parse_sensor_config
+
+    text = SENSOR_HEADER + yaml_text(BOARD_DEFAULTS)
+    parse_sensor_config(text, "packaged sensor.yaml")
+    return text
+
+
+def md5sums(stage: str, exclude: List[str]) -> str:
+    """DEBIAN/md5sums: one ``md5  path`` line per regular file, conffiles left out (dpkg keeps theirs)."""
+    lines = []
+    for folder, dirs, files in os.walk(stage):
+        dirs[:] = sorted(d for d in dirs if not (folder == stage and d == "DEBIAN"))
+        for name in sorted(files):
+            path = os.path.join(folder, name)
+            rel = os.path.relpath(path, stage)
+            if "/" + rel not in exclude and not os.path.islink(path):
+                with open(path, "rb") as f:
+                    lines.append(f"{hashlib.md5(f.read()).hexdigest()}  {rel}\n")
+    return "".join(lines)
 
 
 def _installed_size_kib(stage: str) -> int:
@@ -134,6 +168,8 @@ def build(out_dir: str, models: Optional[str] = None, version: Optional[str] = N
             f.write("".join(f"{key}: {value}\n" for key, value in fields.items()))
         with open(os.path.join(debian, "conffiles"), "w") as f:
             f.write("".join(path + "\n" for path in conffiles))
+        with open(os.path.join(debian, "md5sums"), "w") as f:
+            f.write(md5sums(stage, exclude=conffiles))
         for script in MAINTAINER_SCRIPTS:
             _copy(os.path.join(HERE, script), os.path.join(debian, script), 0o755)
         for folder, dirs, _ in os.walk(stage):

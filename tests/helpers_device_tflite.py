@@ -1,14 +1,38 @@
 """Tiny TFLite models built in the tests with the flatbuffers schema builders of the `tflite` package.
 
+Building one skips the test where the builders or a TFLite interpreter are missing (the Python 3.7 run).
+
 They are run by the real interpreter: an SSD ending in TFLite_Detection_PostProcess, a raw anchor SSD, a
 1x1-convolution "heatmap" model (float or int8-quantised), and an Edge TPU-like model (one edgetpu-custom-op).
 """
+import importlib
+
 import numpy as np
 import pytest
+from edgepose.device.runtime import CPU_INTERPRETER_MODULES
 
-flatbuffers = pytest.importorskip("flatbuffers", reason="pip install flatbuffers (dev extra)")
-tfl = pytest.importorskip("tflite", reason="pip install tflite (dev extra): the TFLite schema builders")
-from flatbuffers import flexbuffers  # noqa: E402
+
+def _missing() -> str:
+    """Why tiny models cannot be built and run here, or "" when they can."""
+    for name, fix in (("flatbuffers", "pip install flatbuffers"), ("tflite", "pip install tflite")):
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            return "%s is not installed: %s (dev extra)" % (name, fix)
+    for name in CPU_INTERPRETER_MODULES:
+        try:
+            importlib.import_module(name)
+            return ""
+        except ImportError:
+            continue
+    return "no TFLite interpreter (%s): pip install ai-edge-litert" % ", ".join(CPU_INTERPRETER_MODULES)
+
+
+MISSING = _missing()
+if not MISSING:
+    import flatbuffers
+    import tflite as tfl
+    from flatbuffers import flexbuffers
 
 TYPES = {np.dtype(np.float32): 0, np.dtype(np.int32): 2, np.dtype(np.uint8): 3, np.dtype(np.int8): 9}
 RESHAPE, SPLIT_V, LOGISTIC, CONV_2D, CUSTOM = 22, 102, 14, 3, 32
@@ -25,6 +49,8 @@ class ModelBuilder:
     """Collects tensors, buffers and operators of one subgraph, then writes the TFL3 flatbuffer."""
 
     def __init__(self):
+        if MISSING:
+            pytest.skip(MISSING)
         self.tensors, self.buffers, self.ops, self.opcodes = [], [b""], [], []
 
     def tensor(self, name, shape, dtype=np.float32, data=None, scale=None, zero_point=None, axis=0):
@@ -186,12 +212,12 @@ def postprocess_ssd_model(input_hw, anchors_yxhw, num_classes, scales, max_detec
     return m.build([image], outs)
 
 
-def conv_heatmap_model(input_hw, weights, bias, stride, quant=None):
+def conv_heatmap_model(input_hw, weights, bias, stride, quant=None, dtype=np.int8):
     """(1, H, W, 3) -> 1x1 CONV_2D with `stride` -> heatmaps (1, H/stride, W/stride, C), named "heatmaps".
 
     quant=None builds a float model with float `weights` (C, 3) and `bias` (C,). Otherwise quant =
-    (input scale, input zero point, weight scales (C,), output scale, output zero point) and `weights`,
-    `bias` are the int8 / int32 values; input and output are int8.
+    (input scale, input zero point, weight scale, weight zero point, output scale, output zero point),
+    `weights` and `bias` are the `dtype` / int32 values, and input and output are `dtype` (int8 or uint8).
     """
     channels = len(bias)
     out_hw = [-(-input_hw[0] // stride), -(-input_hw[1] // stride)]
@@ -202,14 +228,12 @@ def conv_heatmap_model(input_hw, weights, bias, stride, quant=None):
         bt = m.tensor("bias", [channels], np.float32, bias)
         out = m.tensor("heatmaps", [1] + out_hw + [channels])
     else:
-        in_scale, in_zp, w_scales, out_scale, out_zp = quant
-        w_scales = np.asarray(w_scales, np.float32)
-        image = m.tensor("image", [1, input_hw[0], input_hw[1], 3], np.int8, scale=in_scale, zero_point=in_zp)
-        w = m.tensor("weights", [channels, 1, 1, 3], np.int8, np.asarray(weights).reshape(channels, 1, 1, 3),
-                     scale=w_scales, zero_point=np.zeros(channels, np.int64), axis=0)
-        bt = m.tensor("bias", [channels], np.int32, bias, scale=in_scale * w_scales,
-                      zero_point=np.zeros(channels, np.int64), axis=0)
-        out = m.tensor("heatmaps", [1] + out_hw + [channels], np.int8, scale=out_scale, zero_point=out_zp)
+        in_scale, in_zp, w_scale, w_zp, out_scale, out_zp = quant
+        image = m.tensor("image", [1, input_hw[0], input_hw[1], 3], dtype, scale=in_scale, zero_point=in_zp)
+        w = m.tensor("weights", [channels, 1, 1, 3], dtype, np.asarray(weights).reshape(channels, 1, 1, 3),
+                     scale=w_scale, zero_point=w_zp)
+        bt = m.tensor("bias", [channels], np.int32, bias, scale=in_scale * w_scale, zero_point=0)
+        out = m.tensor("heatmaps", [1] + out_hw + [channels], dtype, scale=out_scale, zero_point=out_zp)
 
     def options(b):
         tfl.Conv2DOptionsStart(b)
@@ -220,6 +244,28 @@ def conv_heatmap_model(input_hw, weights, bias, stride, quant=None):
 
     m.op([image, w, bt], [out], builtin=CONV_2D, options=(tfl.BuiltinOptions.Conv2DOptions, options))
     return m.build([image], [out])
+
+
+# Quantised 1x1 conv (int8; uint8 is the same with every zero point shifted by 128): input real = pixel / 255,
+# weights (q - zp) * 0.01, output (q - zp) / 64.
+IN_SCALE, IN_ZP, W_SCALE, OUT_SCALE, OUT_ZP = 1 / 255.0, -128, 0.01, 1 / 64.0, -100
+WEIGHTS_Q = np.array([[100, 0, 0], [0, 50, 0], [0, 0, -80], [30, 30, 30], [-20, 60, 10]], np.int8)
+BIAS_Q = np.array([0, 255, -510, 100, 0], np.int32)  # in units of IN_SCALE * W_SCALE
+
+
+def quantised_heatmap_model(input_hw, dtype=np.int8, stride=2):
+    """The quantised conv heatmap model with the constants above: 5 heatmap channels at 1 / stride resolution."""
+    shift = 128 if dtype == np.uint8 else 0
+    quant = (IN_SCALE, IN_ZP + shift, W_SCALE, shift, OUT_SCALE, OUT_ZP + shift)
+    weights = (WEIGHTS_Q.astype(np.int64) + shift).astype(dtype)
+    return conv_heatmap_model(input_hw, weights, BIAS_Q, stride, quant=quant, dtype=dtype)
+
+
+def quantised_heatmap_reference(real_input, stride=2):
+    """Float reference of quantised_heatmap_model for real input (..., H, W, 3), clipped to its output range."""
+    sampled = real_input[..., ::stride, ::stride, :].astype(np.float64)
+    out = sampled @ (WEIGHTS_Q.astype(np.float64) * W_SCALE).T + BIAS_Q * IN_SCALE * W_SCALE
+    return np.clip(out, (-128 - OUT_ZP) * OUT_SCALE, (127 - OUT_ZP) * OUT_SCALE)
 
 
 def edgetpu_like_model(input_hw):
