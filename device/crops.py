@@ -45,14 +45,10 @@ def keypoint_boxes(joints: np.ndarray, conf: np.ndarray,
 
     A person without confident joints gets a box of NaN.
     """
-    joints = np.asarray(joints, dtype=np.float64)
     confident = np.asarray(conf) > threshold
-    count = confident.sum(axis=1)
-    big = np.where(confident[..., None], joints, np.inf)
-    small = np.where(confident[..., None], joints, -np.inf)
-    boxes = np.concatenate([big.min(axis=1), small.max(axis=1)], axis=1)
-    boxes[count == 0] = np.nan
-    return boxes, count
+    masked = np.where(confident[..., None], np.asarray(joints, dtype=np.float64), np.nan)
+    boxes = np.concatenate([np.fmin.reduce(masked, axis=1), np.fmax.reduce(masked, axis=1)], axis=1)
+    return boxes, confident.sum(axis=1)
 
 
 def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
@@ -81,12 +77,8 @@ def invert_affine(affine: np.ndarray) -> np.ndarray:
 def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Map points (N, ..., 2) through the affine (N, 2, 3) of their crop."""
     affine = np.asarray(affine, dtype=np.float64)
-    shape = (affine.shape[0],) + (1,) * (np.ndim(points) - 2) + (3,)
-    ax, ay = affine[:, 0].reshape(shape), affine[:, 1].reshape(shape)
-    out = np.empty(np.shape(points))
-    out[..., 0] = ax[..., 0] * points[..., 0] + ax[..., 1] * points[..., 1] + ax[..., 2]
-    out[..., 1] = ay[..., 0] * points[..., 0] + ay[..., 1] * points[..., 1] + ay[..., 2]
-    return out
+    shift = affine[:, :, 2].reshape((len(affine),) + (1,) * (np.ndim(points) - 2) + (2,))
+    return np.einsum("nij,n...j->n...i", affine[:, :, :2], points) + shift
 
 
 def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:

@@ -48,6 +48,8 @@ SENSOR_SCHEMA = {
         "keypoint_threshold": Field(0.3, number(0, 1), "joints above it define the next frame's crop"),
         "max_persons": Field(6, positive_int, "crops per frame at most"),
         "suppress_iou": Field(0.6, number(0, 1), "overlapping crops above this IoU are merged"),
+        "min_joints": Field(4, positive_int, "a person with fewer confident joints is dropped until the next detection"),
+        "match_iou": Field(0.3, number(0, 1), "a detection keeps the track id of the crop it overlaps by this IoU"),
     },
     "heatmap": {
         "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),
@@ -61,7 +63,7 @@ SENSOR_SCHEMA = {
         "min_iou": Field(0.4, number(0, 1), "feedback persons matching a crop below this IoU are ignored"),
         "alpha": Field(0.056, number(0, 1, high_open=True), "additive gain (paper eq. 5)"),
         "beta": Field(0.876, number(0, 1, high_open=True), "multiplicative gain (paper eq. 5)"),
-        "sigma_floor_px": Field(1.5, number(0, 100), "added to the feedback sigma, heatmap px"),
+        "sigma_floor_px": Field(1.5, number(0, 100, low_open=True), "added to the feedback sigma, heatmap px"),
         "sigma_cap_px": Field(10.0, number(0, 100, low_open=True), "feedback sigma is capped here, heatmap px"),
     },
     "sender": {
