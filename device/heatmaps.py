@@ -5,6 +5,7 @@ Joint = argmax moved a quarter pixel toward the higher neighbour on each axis; c
 covariance by the paper's eq. 2 from a (2r + 1)^2 window about the peak, gathered per joint rather than
 masking whole maps. The results are mapped to image px through each crop's heatmap -> image affine.
 """
+import functools
 from typing import NamedTuple, Tuple
 
 import cv2
@@ -50,9 +51,23 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     return index.reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].reshape(n, j)
 
 
+@functools.lru_cache(maxsize=8)
+def _moment_table(size: int, window: int, transpose: bool) -> np.ndarray:
+    """Window moment vectors for one axis of `size` px: table[p, k] (size, 3) holds [1, d, d^2] at each
+    pixel, d its offset from a peak at p + (k - 1) / 4, and 0 beyond `window` px of p (or (3, size) with
+    `transpose`). A lookup per joint then replaces building these vectors (few, cheap numpy calls)."""
+    pixel = np.arange(size, dtype=np.float64)
+    peak = np.arange(size, dtype=np.float64)[:, None, None]
+    d = pixel - peak - (np.arange(3)[None, :, None] - 1) * 0.25
+    inside = np.broadcast_to(np.abs(pixel - peak) <= window, d.shape)
+    table = np.stack([inside * 1.0, inside * d, inside * d * d], axis=-1).astype(np.float32)
+    return np.ascontiguousarray(table.transpose(0, 1, 3, 2) if transpose else table)
+
+
 def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, value: np.ndarray,
                 threshold: float = 0.05, window: int = 15, truncation_correction: bool = True) -> np.ndarray:
-    """Covariance (N, J, 3) xx, xy, yy in heatmap px^2 of each joint's heatmap about its refined peak.
+    """Covariance (N, J, 3) xx, xy, yy in heatmap px^2 of each joint's heatmap about its refined peak
+    (`index`, `refined`, `value` as `peaks` gives them: refined = index + a quarter-pixel step per axis).
 
     Paper eq. 2: pixels above `threshold` within +-`window` px of the peak contribute their offset from the
     peak, weighted by their value. We normalise by the sum of the weights (not by the pixel count K, which
@@ -67,19 +82,15 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     n, j, h, w = heatmaps.shape
     m = n * j
     # The window is separable, so its moments are my^T W mx: W the thresholded maps (M, h, w), mx (M, w, 3)
-    # the columns [1, dx, dx^2] (0 outside the window) and my (M, h, 3) the same for rows. One threshold pass
-    # and two small matrix products cost less in numpy than gathering per-joint windows (measured).
+    # the columns [1, dx, dx^2] (0 outside the window) and my the same for rows. One threshold pass and two
+    # small matrix products cost less in numpy than gathering per-joint windows (measured).
     weight = cv2.threshold(np.ascontiguousarray(heatmaps, dtype=np.float32).reshape(m * h, w), threshold, 0,
                            cv2.THRESH_TOZERO)[1].reshape(m, h, w)
-    offset = np.arange(max(h, w), dtype=np.float32) - index.reshape(m, 2).T[:, :, None]
-    basis = np.empty(offset.shape + (3,), dtype=np.float32)
-    basis[..., 0] = np.abs(offset) <= window
-    basis[0, :, w:, 0] = 0
-    basis[1, :, h:, 0] = 0
-    offset -= (refined - index).reshape(m, 2).T[:, :, None]
-    np.multiply(basis[..., 0], offset, out=basis[..., 1])
-    np.multiply(basis[..., 1], offset, out=basis[..., 2])
-    sums = np.matmul(np.matmul(basis[1, :, :h].transpose(0, 2, 1), weight), basis[0, :, :w]).reshape(m, 9)
+    index = index.reshape(m, 2)
+    step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(m, 2) - index)).astype(np.int64) + 1, 0), 2)
+    columns = _moment_table(w, window, False)[index[:, 0], step[:, 0]]
+    rows = _moment_table(h, window, True)[index[:, 1], step[:, 1]]
+    sums = np.matmul(np.matmul(rows, weight), columns).reshape(m, 9)
     # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
     cov = sums[:, 2:7:2].astype(np.float64) / np.maximum(sums[:, :1], 1e-30)
     if truncation_correction:
