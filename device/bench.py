@@ -2,9 +2,11 @@
 
 Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame.
 """
+import platform
 import time
 from typing import Callable, Dict
 
+import cv2
 import numpy as np
 
 from . import crops as cropping
@@ -33,7 +35,8 @@ def _gaussian_heatmaps(centres: np.ndarray, sigma: float, hw: tuple,
 
 def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
                  seed: int = 0) -> Dict[str, object]:
-    """Median milliseconds per crop of each stage over `runs` runs on `num_crops` crops at a time."""
+    """Median wall-clock milliseconds per crop of each stage over `runs` runs on `num_crops` crops at a time
+    (feedback includes matching the feedback person to the crops), with what was measured."""
     rng = np.random.RandomState(seed)
     input_hw, heatmap_hw, frame_hw = (256, 192), (64, 48), (480, 640)
     image = rng.randint(0, 256, frame_hw + (3,)).astype(np.uint8)
@@ -65,5 +68,6 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
     }
     figures["post_plus_feedback_ms"] = figures["postprocess_ms"] + figures["feedback_ms"]
     figures.update(runs=runs, crops=num_crops, joints=num_joints, input_hw=list(input_hw),
-                   heatmap_hw=list(heatmap_hw), frame_hw=list(frame_hw))
+                   heatmap_hw=list(heatmap_hw), frame_hw=list(frame_hw), input_dtype="int8",
+                   python=platform.python_version(), numpy=np.__version__, opencv=cv2.__version__)
     return figures
