@@ -5,6 +5,7 @@ covariances (P, J, 3) in image px, confidences (P, J) with 0 = absent. They are 
 rendered as Gaussians into each matched crop's heatmap space and fused with the detected heatmaps.
 """
 import math
+import numbers
 from dataclasses import dataclass
 from typing import NamedTuple, Optional, Tuple
 
@@ -28,7 +29,7 @@ class FeedbackGains:
     def __post_init__(self) -> None:
         for name in ("alpha", "beta"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            if isinstance(value, bool) or not (isinstance(value, numbers.Real) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"feedback gain {name} must be a finite number >= 0, got {value!r}")
         if self.alpha + self.beta >= 1:
             raise ValueError(f"feedback gains need alpha + beta < 1, got alpha={self.alpha} + "
@@ -64,13 +65,14 @@ def feedback_age_ns(target_ns: int, capture_ns: int) -> int:
 
 def is_fresh(target_ns: int, capture_ns: int, max_age_s: float = 1.0) -> bool:
     """Whether feedback for `target_ns` may be used on a frame captured at `capture_ns`: not older than
-    `max_age_s` and not stamped after the capture (a clock or sender fault)."""
+    `max_age_s` and not predicted for a time after the capture (a horizon that overshot, or a clock fault)."""
     return 0 <= feedback_age_ns(target_ns, capture_ns) <= max_age_s * 1e9
 
 
 def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_iou: float = 0.4,
                    aspect: float = 0.75, scale: float = 1.25) -> Tuple[np.ndarray, np.ndarray]:
-    """Match feedback persons to crops by Hungarian on 1 - IoU; returns index arrays (crop, person).
+    """Match feedback persons to crops by Hungarian on 1 - IoU; returns index arrays (crop, person), sorted
+    by crop.
 
     Each feedback person's box is the box of its present joints (conf > 0) padded and enlarged like a crop,
     so that it compares like for like with crops (which are padded to the model aspect and enlarged).
@@ -79,7 +81,8 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     boxes, count = keypoint_boxes(joints, conf, threshold=0.0)
     usable = np.flatnonzero(count >= 2)
     ic, ip = match_boxes(crops, crop_boxes(boxes[usable], aspect=aspect, scale=scale), min_iou)
-    return ic, usable[ip]
+    order = np.argsort(ic)
+    return ic[order], usable[ip[order]]
 
 
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,
@@ -177,7 +180,7 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
     rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
     used[ic] = ip
-    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is sorted)
+    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
         return fuse(heatmaps, rendered, gains).astype(np.float32, copy=False), used
     out = np.array(heatmaps, dtype=np.float32)
     out[ic] = fuse(out[ic], rendered, gains)

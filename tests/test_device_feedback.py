@@ -12,8 +12,9 @@ J = 17
 
 def test_gains_validation_names_the_problem():
     assert F.FeedbackGains(0.15, 0.75).scale == pytest.approx(10.0)
+    assert F.FeedbackGains(np.float32(0.1), 0).scale == pytest.approx(1 / 0.9)
     for alpha, beta, message in [(-0.1, 0.5, "alpha"), (0.1, -0.5, "beta"), (float("nan"), 0.5, "alpha"),
-                                 ("0.1", 0.5, "alpha"), (0.5, 0.5, "alpha \\+ beta < 1"),
+                                 ("0.1", 0.5, "alpha"), (True, 0.5, "alpha"), (0.5, 0.5, "alpha \\+ beta < 1"),
                                  (0.3, 0.9, "alpha \\+ beta < 1")]:
         with pytest.raises(ValueError, match=message):
             F.FeedbackGains(alpha, beta)
