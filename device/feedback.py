@@ -41,11 +41,9 @@ class FeedbackGains:
         return 1.0 / (1.0 - self.alpha - self.beta)
 
 
-def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains,
-         weight: Optional[np.ndarray] = None) -> np.ndarray:
+def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np.ndarray:
     """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + s H_fb (a + b H_det)
-    into one new array; `weight` (broadcastable, e.g. per channel (N, J, 1, 1)) scales H_fb at no extra
-    pass over the maps.
+    into one new array.
 
     The result is not renormalised: where feedback agrees with the detection it exceeds 1 (up to s), which
     keeps the peak where both agree and the covariance's shape (its threshold correction scales with the
@@ -53,9 +51,8 @@ def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains,
     feedback is never less confident than without, and a channel without feedback (H_fb = 0) is unchanged.
     """
     s = gains.scale
-    k = 1.0 if weight is None else np.asarray(weight, dtype=np.float32)
-    out = np.multiply(detected, np.float32(s * gains.beta) * k)
-    out += np.float32(s * gains.alpha) * k
+    out = np.multiply(detected, s * gains.beta)
+    out += s * gains.alpha
     out *= feedback
     out += detected
     return out
@@ -116,10 +113,9 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
     return out
 
 
-def render(centres: np.ndarray, cov: np.ndarray, hw: Tuple[int, int],
-           amplitude: Optional[np.ndarray] = None) -> np.ndarray:
+def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tuple[int, int]) -> np.ndarray:
     """Gaussians amplitude * exp(-d^T C^-1 d / 2) (N, J, h, w) float32 at centres (N, J, 2) in heatmap px with
-    covariances (N, J, 3) (positive definite); amplitude (N, J), default 1.
+    covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros.
 
     The exponent a dx^2 + b dx dy + c dy^2 is a rank-3 product [1, dy, dy^2] [a dx^2, b dx, c]^T, so one
     matrix product builds it; it is clamped at -60 (cv2.exp is fast only above about -87, and exp(-60) is
@@ -143,8 +139,7 @@ def render(centres: np.ndarray, cov: np.ndarray, hw: Tuple[int, int],
     flat = out.reshape(-1, w)
     cv2.max(flat, -60.0, dst=flat)
     cv2.exp(flat, dst=flat)
-    if amplitude is not None:
-        out *= np.asarray(amplitude, dtype=np.float32)[..., None, None]
+    out *= np.asarray(amplitude, dtype=np.float32)[..., None, None]
     return out
 
 
@@ -173,8 +168,7 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
 
     Returns the heatmaps (as given when nothing is fused, else a new float32 array) and per crop the index
     of the feedback person used (-1: none). Each matched person's joints are rendered with amplitude =
-    their feedback confidence in [0, 1] (0 for absent joints, whose channels stay as detected).
-    Raises ValueError for feedback arrays of the wrong shape.
+    their feedback confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
     """
     used = np.full(len(heatmaps), -1, dtype=np.int64)
     joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
@@ -184,13 +178,12 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
     centres = apply_affine(affine, joints[ip])
     hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    rendered = render(centres, hm_cov, heatmaps.shape[2:])
-    weight = conf[ip][..., None, None]
+    rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
     used[ic] = ip
     if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
-        return fuse(heatmaps, rendered, gains, weight).astype(np.float32, copy=False), used
+        return fuse(heatmaps, rendered, gains).astype(np.float32, copy=False), used
     out = np.array(heatmaps, dtype=np.float32)
-    out[ic] = fuse(out[ic], rendered, gains, weight)
+    out[ic] = fuse(out[ic], rendered, gains)
     return out, used
 
 

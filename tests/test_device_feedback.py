@@ -31,11 +31,6 @@ def test_fuse_matches_eq_5():
         np.testing.assert_allclose(fused, literal, rtol=2e-5, atol=1e-6)
     assert np.all(F.fuse(det, fb, F.FeedbackGains()) >= det)
     np.testing.assert_array_equal(F.fuse(det, np.zeros_like(fb), F.FeedbackGains()), det)
-    weight = rng.uniform(0, 1, (2, J, 1, 1)).astype(np.float32)
-    np.testing.assert_allclose(F.fuse(det, fb, F.FeedbackGains(), weight), F.fuse(det, weight * fb, F.FeedbackGains()),
-                               rtol=1e-5, atol=1e-6)
-    weight[:, 3] = 0.0
-    np.testing.assert_array_equal(F.fuse(det, fb, F.FeedbackGains(), weight)[:, 3], det[:, 3])
 
 
 def test_freshness_rejects_old_and_future_feedback():
@@ -52,7 +47,7 @@ def test_render_is_the_full_covariance_gaussian():
     centres = rng.uniform(5, 40, (2, 3, 2))
     covs = np.array([[rotated_cov(3, 1, 0.3), rotated_cov(2, 2, 0), rotated_cov(4, 1.5, -1)]] * 2)
     amplitude = np.array([[1.0, 0.5, 0.0], [0.3, 1.0, 1.0]])
-    out = F.render(centres, as_xx_xy_yy(covs), HW, amplitude)
+    out = F.render(centres, as_xx_xy_yy(covs), amplitude, HW)
     assert out.dtype == np.float32 and out.shape == (2, 3) + HW
     for n in range(2):
         for j in range(3):
