@@ -74,23 +74,10 @@ def invert_affine(affine: np.ndarray) -> np.ndarray:
     return np.concatenate([linear, shift[..., None]], axis=-1)
 
 
-def _axis_aligned(affine: np.ndarray) -> bool:
-    """Whether every affine (N, 2, 3) only scales and shifts, as crop affines do (a cheaper map then)."""
-    return not (affine[:, 0, 1].any() or affine[:, 1, 0].any())
-
-
-def _per_crop(values: np.ndarray, ndim: int) -> np.ndarray:
-    """(N, k) per-crop values shaped to broadcast over (N, ..., k) arrays of `ndim` dimensions."""
-    return values.reshape((len(values),) + (1,) * (ndim - 2) + (values.shape[-1],))
-
-
 def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Map points (N, ..., 2) through the affine (N, 2, 3) of their crop."""
     affine = np.asarray(affine, dtype=np.float64)
-    ndim = np.ndim(points)
-    shift = _per_crop(affine[:, :, 2], ndim)
-    if _axis_aligned(affine):
-        return points * _per_crop(affine[:, [0, 1], [0, 1]], ndim) + shift
+    shift = affine[:, :, 2].reshape((len(affine),) + (1,) * (np.ndim(points) - 2) + (2,))
     return np.einsum("nij,n...j->n...i", affine[:, :, :2], points) + shift
 
 
@@ -98,15 +85,13 @@ def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
     C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy)."""
     a = np.asarray(affine, dtype=np.float64)[:, :, :2]
-    cov = np.asarray(cov, dtype=np.float64)
-    if _axis_aligned(affine):
-        gain = a[:, [0, 0, 1], [0, 0, 1]] * a[:, [0, 1, 1], [0, 1, 1]]  # a00^2, a00 a11, a11^2
-        return cov * _per_crop(gain, cov.ndim)
     outer = a[:, [0, 0, 1], None, :, None] * a[:, [0, 1, 1], None, None, :]  # [n, ij, 0, k, l] = A_ik A_jl
     outer = outer.reshape(len(a), 3, 4)
     outer[:, :, 1] += outer[:, :, 2]
-    shape = (len(a),) + (1,) * (cov.ndim - 2) + (3, 3)
-    return np.matmul(outer[:, :, [0, 1, 3]].reshape(shape), cov[..., None])[..., 0]
+    shape = (len(a),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
+    cov = np.asarray(cov, dtype=np.float64)
+    mapped = np.matmul(outer[:, None, :, [0, 1, 3]].reshape(shape), cov[..., None])
+    return mapped[..., 0]
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -33,12 +33,9 @@ def test_crop_affine_rejects_degenerate_crops():
         C.crop_affine(np.array([[5.0, 5.0, 5.0, 9.0]]), (48, 64))
 
 
-@pytest.mark.parametrize("axis_aligned", [False, True])
-def test_invert_and_apply_affine_round_trip(axis_aligned):
+def test_invert_and_apply_affine_round_trip_for_general_maps():
     rng = np.random.RandomState(0)
     affine = rng.normal(size=(3, 2, 3))
-    if axis_aligned:
-        affine[:, 0, 1] = affine[:, 1, 0] = 0.0
     points = rng.normal(size=(3, 17, 2)) * 100
     back = C.apply_affine(C.invert_affine(affine), C.apply_affine(affine, points))
     np.testing.assert_allclose(back, points, atol=1e-9)
@@ -46,12 +43,9 @@ def test_invert_and_apply_affine_round_trip(axis_aligned):
     np.testing.assert_allclose(C.apply_affine(affine, points), manual)
 
 
-@pytest.mark.parametrize("axis_aligned", [False, True])
-def test_transform_covariance_is_a_c_at(axis_aligned):
+def test_transform_covariance_is_a_c_at():
     rng = np.random.RandomState(1)
     affine = rng.normal(size=(2, 2, 3))
-    if axis_aligned:  # crop affines: scale and shift only (a cheaper path)
-        affine[:, 0, 1] = affine[:, 1, 0] = 0.0
     root = rng.normal(size=(2, 5, 2, 2))
     full = root @ root.transpose(0, 1, 3, 2)
     cov = np.stack([full[..., 0, 0], full[..., 0, 1], full[..., 1, 1]], axis=-1)
