@@ -80,7 +80,10 @@ class CameraReader:
         self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
         self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
         self._cap.set(cv2.CAP_PROP_FPS, fps)
-        self._cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        got = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        if got != self.size:
+            log.warning("camera %r: asked for %dx%d, the driver gives %dx%d (check camera.width/height)",
+                        device, width, height, got[0], got[1])
         self._index = 0
 
     def read(self) -> Frame:
