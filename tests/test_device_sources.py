@@ -5,6 +5,7 @@ import shutil
 import threading
 import time
 
+import cv2
 import numpy as np
 import pytest
 from edgepose.device import sources
@@ -184,3 +185,20 @@ def test_missing_camera_is_retried_not_fatal():
         assert not source.ended
     finally:
         source.stop()
+
+
+def test_camera_reader_stamps_and_warns_through_a_real_capture_backend(tmp_path, caplog):
+    """CameraReader on OpenCV's file backend (no V4L2 device here): the driver ignores the requested size
+    (warned), and the position in ms is no monotonic clock, so the clock at grab is used."""
+    path = write_video(str(tmp_path / "clip.avi"), frames=3)
+    reader = sources.CameraReader(path, width=640, height=480, api=cv2.CAP_ANY)
+    try:
+        assert "asked for 640x480, the driver gives 160x120" in caplog.text
+        before = time.time_ns()
+        frames = [reader.read() for _ in range(3)]
+        assert [f.index for f in frames] == [0, 1, 2]
+        assert all(before <= f.capture_ns <= time.time_ns() for f in frames)
+        with pytest.raises(sources.SourceLost, match="read failed after 3 frames"):
+            reader.read()
+    finally:
+        reader.close()
