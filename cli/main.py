@@ -17,6 +17,9 @@ COMMAND_MODULES = [
     "edgepose.cli.device_commands",
     "edgepose.cli.fleet_commands",
     "edgepose.cli.models_commands",
+    "edgepose.cli.skeleton_commands",
+    "edgepose.cli.sim_commands",
+    "edgepose.cli.backend_commands",
 ]
 
 
