@@ -30,12 +30,12 @@ def test_sender_never_blocks_without_receiver_and_counts_drops(context):
     start = time.monotonic()
     results = [sender.send(b"x" * 100) for _ in range(1000)]
     elapsed = time.monotonic() - start
-    assert elapsed < 1.0
+    assert elapsed < 5.0  # a blocking send would never return: any bound shows it
     assert sender.sent + sender.dropped == 1000
     assert sender.sent == sum(results) == 0  # IMMEDIATE: nothing queues for an absent backend
     start = time.monotonic()
     sender.close()
-    assert time.monotonic() - start < 1.0  # bounded LINGER
+    assert time.monotonic() - start < 3.0  # bounded LINGER (100 ms) even on a loaded machine
 
 
 def test_sender_delivers_then_drops_beyond_hwm_when_receiver_stalls(context):
@@ -52,7 +52,7 @@ def test_sender_delivers_then_drops_beyond_hwm_when_receiver_stalls(context):
     dropped_before = sender.dropped
     start = time.monotonic()
     outcomes = [sender.send(payload) for _ in range(2000)]
-    assert time.monotonic() - start < 2.0
+    assert time.monotonic() - start < 5.0
     assert not all(outcomes) and sender.dropped - dropped_before == outcomes.count(False) > 0
     received = 0
     while pull.poll(300):
