@@ -1,5 +1,6 @@
 """Test media the device-app tests write themselves: a small video and a folder of images."""
 import os
+import socket
 
 import cv2
 import numpy as np
@@ -76,3 +77,11 @@ def vtest_clip(path: str, frames: int) -> str:
     writer.release()
     capture.release()
     return path
+
+
+def free_port() -> int:
+    """A loopback TCP port nobody listens on. A plain socket, closed at once: a ZeroMQ probe closes in its
+    I/O thread later, and a peer connecting meanwhile would find it still listening."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]

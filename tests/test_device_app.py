@@ -20,7 +20,7 @@ from edgepose.device.crops import apply_affine, crop_affine, invert_affine
 from edgepose.device.detector import Detections
 from edgepose.device.pipeline import FeedbackSettings, SensorPipeline
 from edgepose.proto import topics, wire
-from helpers_devapp import models_config, vtest_clip
+from helpers_devapp import free_port, models_config, vtest_clip
 
 # A standing person in COCO-17 order, image px.
 PERSON = np.array([
@@ -145,14 +145,6 @@ RECEIVER = textwrap.dedent("""
     while True:
         print(wire.decode_frame2d(pull.recv()).seq, flush=True)
 """)
-
-
-def free_port():
-    context = zmq.Context.instance()
-    probe = context.socket(zmq.PULL)
-    port = probe.bind_to_random_port("tcp://127.0.0.1")
-    probe.close(0)
-    return port
 
 
 def write_config(tmp_path, source, frames_port, feedback_port, enabled=True):

@@ -8,6 +8,7 @@ import zmq
 from edgepose.device.feedback_receiver import FeedbackReceiver
 from edgepose.device.sender import EndpointError, FrameSender
 from edgepose.proto import topics, wire
+from helpers_devapp import free_port
 
 
 @pytest.fixture
@@ -17,16 +18,8 @@ def context():
     ctx.destroy(linger=0)
 
 
-def free_endpoint(context):
-    """A loopback endpoint with a port nobody listens on (bound once, then released)."""
-    probe = context.socket(zmq.PULL)
-    port = probe.bind_to_random_port("tcp://127.0.0.1")
-    probe.close(0)
-    return f"tcp://127.0.0.1:{port}"
-
-
 def test_sender_never_blocks_without_receiver_and_counts_drops(context):
-    sender = FrameSender(free_endpoint(context), sndhwm=4, linger_ms=100, context=context)
+    sender = FrameSender(f"tcp://127.0.0.1:{free_port()}", sndhwm=4, linger_ms=100, context=context)
     start = time.monotonic()
     results = [sender.send(b"x" * 100) for _ in range(1000)]
     elapsed = time.monotonic() - start
