@@ -1,6 +1,8 @@
-"""`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat)."""
+"""`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat);
+`edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR)."""
 import json
 
+from .core_commands import bench_subparsers
 from .errors import CliError
 
 
@@ -25,6 +27,19 @@ def register(subparsers) -> None:
                         help="gate for matching poses to simulated persons, metres (default 0.5)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.set_defaults(func=evaluate)
+
+    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
+    sim = bench_subparsers(bench).add_parser(
+        "sim", help="raw JDR and pixel error of the simulated pose net on ground-truth crops",
+        description="Runs the simulated pose net on ground-truth crops of every camera of a rig, decodes the "
+                    "heatmaps with the device's post-processing and prints JDR (half head size) and mean "
+                    "pixel error per joint class.")
+    sim.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
+    sim.add_argument("--persons", type=int, default=1, help="persons in the scene (default 1)")
+    sim.add_argument("--seconds", type=float, default=20.0, help="scene length (default 20)")
+    sim.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    sim.add_argument("--json", action="store_true", help="print JSON")
+    sim.set_defaults(func=bench_sim)
 
 
 def _frame_ranges(values):
@@ -94,4 +109,20 @@ def evaluate(args) -> int:
         print(json.dumps(result, indent=2))
     else:
         print(_table(result))
+    return 0
+
+
+def bench_sim(args) -> int:
+    from edgepose.sim.sensor_bench import raw_accuracy
+
+    if args.persons < 1 or args.seconds <= 0:
+        raise CliError("--persons must be >= 1 and --seconds > 0")
+    result = raw_accuracy(args.rig, persons=args.persons, seconds=args.seconds, seed=args.seed)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print("rig %(rig)s, %(persons)d persons: %(crops)d crops, %(ms_per_crop).1f ms per crop, "
+          "%(occluded)0.1f %% of joints occluded" % dict(result, occluded=100.0 * result["occluded_fraction"]))
+    print("JDR (%)          " + "  ".join("%s %s" % (k, _number(v, 100.0)) for k, v in result["jdr"].items()))
+    print("mean error (px)  " + "  ".join("%s %s" % (k, _number(v)) for k, v in result["mean_error_px"].items()))
     return 0

@@ -129,6 +129,23 @@ def _gaussians(centres: np.ndarray, sigma: np.ndarray, amplitude: np.ndarray,
     return gy[..., :, None] * gx[..., None, :]
 
 
+def _max_per_channel(maps: np.ndarray, crop: np.ndarray, joint: np.ndarray, crops: int) -> np.ndarray:
+    """Element-wise maximum of maps (K, rows, cols) into channels (crops, 17, rows, cols) by index pairs.
+
+    Maps that share a channel are applied in rounds (first of each channel, second, ...), so each round is
+    one fancy-indexed update without repeated indices."""
+    out = np.zeros((crops, NUM_JOINTS) + maps.shape[1:])
+    channel = crop * NUM_JOINTS + joint
+    order = np.argsort(channel, kind="stable")
+    first = np.searchsorted(channel[order], channel[order])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order)) - first
+    for r in range(int(rank.max()) + 1 if len(rank) else 0):
+        pick = rank == r
+        out[crop[pick], joint[pick]] = np.maximum(out[crop[pick], joint[pick]], maps[pick])
+    return out
+
+
 class SimulatedPoseNet:
     """Camera `camera_index` of a scene: ``heatmaps`` of crops (the pose net), ``detect`` (the detector)."""
 
@@ -258,10 +275,15 @@ class SimulatedPoseNet:
                             self.other_person_peak * (view.in_image & ~view.occluded_other)[None])
         widen = np.where(is_target, 1.0, 1.5)[..., None] * scale[:, None, None]
         peak_sigma = np.maximum(sigma[None] * widen, 1.5)
-        peaks = _gaussians(to_heatmap(pixels).reshape(-1, 2), peak_sigma.ravel(), peak_amp.ravel())
-        blobs = _gaussians(true_hm.reshape(-1, 2), np.full(N * P * NUM_JOINTS, 2.0),
-                           (true_blob[None] * is_target[..., None]).ravel())
-        rendered = np.maximum(peaks, blobs).reshape(N, P, NUM_JOINTS, rows, cols).max(axis=1)
+        blob_amp = true_blob[None] * is_target[..., None]
+        centres = np.concatenate([to_heatmap(pixels), true_hm], axis=1)  # (N, 2P, J, 2): peaks, then blobs
+        amp = np.concatenate([peak_amp, blob_amp], axis=1)
+        sig = np.concatenate([peak_sigma, np.full(blob_amp.shape, 2.0)], axis=1)
+        reach = 3.0 * sig
+        near = ((amp > 0) & (centres[..., 0] > -reach) & (centres[..., 0] < cols - 1 + reach)
+                & (centres[..., 1] > -reach) & (centres[..., 1] < rows - 1 + reach))
+        n, k, j = np.nonzero(near)  # render only the peaks that reach into their crop
+        rendered = _max_per_channel(_gaussians(centres[n, k, j], sig[n, k, j], amp[n, k, j]), n, j, N)
         return np.maximum(out, rendered.transpose(0, 2, 3, 1)).astype(np.float32)
 
     def detect(self, frame_index: int) -> Tuple[np.ndarray, np.ndarray]:

@@ -1,41 +1,16 @@
-"""Simulated pose net and detector, decoded by the device's real crop geometry and heatmap post-processing."""
+"""Simulated pose net and detector, decoded by the device's real crop geometry and heatmap post-processing
+(through edgepose.sim.sensor_bench)."""
 import numpy as np
 import pytest
-from edgepose.backend.metrics import head_size_px, jdr
-from edgepose.device.crops import crop_affine, crop_boxes, invert_affine
-from edgepose.device.heatmaps import postprocess
+from edgepose.backend.metrics import jdr
+from edgepose.device.crops import crop_affine
 from edgepose.proto.joints import JOINT_CLASSES
 from edgepose.sim.rigs import make_rig
 from edgepose.sim.scene import Scene, simulate
-from edgepose.sim.sensor_model import HEATMAP_SIZE, SimulatedPoseNet, observe
+from edgepose.sim.sensor_bench import decode_ground_truth_crops, ground_truth_crops
+from edgepose.sim.sensor_model import SimulatedPoseNet, observe
 
 QUIET = dict(noise_m=0.0, noise_per_m=0.0, swap_rate=0.0, swap_close=1e-9)
-
-
-def _gt_crops(view, persons):
-    """Crops around each person's ground-truth joints, as the device pads detector boxes."""
-    boxes = np.array([[*view.pixels[p].min(axis=0), *view.pixels[p].max(axis=0)] for p in persons])
-    return crop_affine(crop_boxes(boxes), (HEATMAP_SIZE[1], HEATMAP_SIZE[0]))
-
-
-def _decode(net, frame_stride=6, min_in_image=1.0):
-    """Run the net on ground-truth crops of every fully visible person; stack joints, conf, truth, masks."""
-    out = {k: [] for k in ("joints", "conf", "gt", "head", "occluded", "depth")}
-    for frame in range(0, net.frames, frame_stride):
-        view = net.view(frame)
-        persons = np.flatnonzero(view.in_image.mean(axis=1) >= min_in_image)
-        if len(persons) == 0:
-            continue
-        affines = _gt_crops(view, persons)
-        heatmaps = net.heatmaps(affines, frame)
-        decoded = postprocess(heatmaps.transpose(0, 3, 1, 2), invert_affine(affines))
-        out["joints"].append(decoded.joints)
-        out["conf"].append(decoded.conf)
-        out["gt"].append(view.pixels[persons])
-        out["head"].append(head_size_px(net.scene.joints[frame][persons], net.camera))
-        out["occluded"].append((view.occluded_self | view.occluded_other)[persons])
-        out["depth"].append(view.depth[persons])
-    return {k: np.concatenate(v) for k, v in out.items()}
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +20,7 @@ def single_h36m():
 
 def test_heatmaps_have_the_pose_net_shape(single_h36m):
     view = single_h36m.view(0)
-    heatmaps = single_h36m.heatmaps(_gt_crops(view, [0]), 0)
+    heatmaps = single_h36m.heatmaps(ground_truth_crops(view.pixels[[0]]), 0)
     assert heatmaps.shape == (1, 64, 48, 17) and heatmaps.dtype == np.float32
     assert heatmaps.min() >= 0.0 and heatmaps.max() <= 1.0
     assert single_h36m.heatmaps(np.zeros((0, 2, 3)), 0).shape == (0, 64, 48, 17)
@@ -53,7 +28,7 @@ def test_heatmaps_have_the_pose_net_shape(single_h36m):
 
 def test_unoccluded_joints_peak_at_the_ground_truth_and_occluded_ones_are_weaker():
     net = SimulatedPoseNet.from_rig("h36m", 1, seed=4, persons=1, seconds=20.0, **QUIET)
-    d = _decode(net)
+    d = decode_ground_truth_crops(net, frame_stride=6)
     error = np.linalg.norm(d["joints"] - d["gt"], axis=-1)
     heatmap_px = d["head"][:, None] / 5.0 * np.ones_like(error)  # about one heatmap pixel for these crops
     visible = ~d["occluded"] & (d["conf"] > 0)
@@ -65,7 +40,7 @@ def test_unoccluded_joints_peak_at_the_ground_truth_and_occluded_ones_are_weaker
 
 
 def test_jdr_of_the_default_error_model_is_that_of_real_pose_nets(single_h36m):
-    d = _decode(single_h36m, frame_stride=3)
+    d = decode_ground_truth_crops(single_h36m)
     rates = jdr(d["joints"], d["gt"], d["head"], pred_valid=d["conf"] > 0)
     assert 0.85 <= rates["average"] <= 0.97, rates
     limbs = {k: v for k, v in rates.items() if k in JOINT_CLASSES}
@@ -105,7 +80,7 @@ def test_a_person_behind_another_is_occluded_by_depth_order():
 
 def test_same_inputs_same_outputs_in_any_order(single_h36m):
     rebuilt = SimulatedPoseNet.from_rig("h36m", 0, seed=4, persons=1, seconds=20.0)
-    affines = _gt_crops(single_h36m.view(40), [0])
+    affines = ground_truth_crops(single_h36m.view(40).pixels[[0]])
     later = single_h36m.heatmaps(affines, 40)
     rebuilt.heatmaps(affines, 3)
     np.testing.assert_array_equal(rebuilt.heatmaps(affines, 40), later)
