@@ -8,12 +8,12 @@ The JSON-lines file has one object per frame: ``{"frame": int, "t": seconds, "pe
 - Campus/Shelf ``actorsGT.mat``: the PCP protocol of ``edgepose.backend.metrics.pcp`` on the chosen frames.
 """
 import json
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.joints import NUM_JOINTS
 
-from .metrics import coco17_to_shelf14, match_persons, mpjpe, pcp
+from .metrics import by_class, coco17_to_shelf14, detected, match_persons, mpjpe, pcp
 
 
 class EvaluationError(ValueError):
@@ -128,3 +128,30 @@ def evaluate_actors(poses: Dict[int, np.ndarray], actors_gt: np.ndarray, dataset
     return _json_ready({"ground_truth": "actors", "dataset": dataset, "frames": len(chosen),
                         "frames_without_poses": missing, "pcp": _summary(result)})
 
+
+
+def jdr_of_detections(samples: Iterable[Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                      gate_heads: float = 2.0, factor: float = 0.5) -> Dict[str, object]:
+    """JDR per joint class over many (frame, camera) samples of 2D detections against the ground truth.
+
+    Each sample is (joints (M, 17, 2), conf (M, 17), gt pixels (G, 17, 2), gt valid (G, 17), gt head size
+    (G,) px). Detections are matched one-to-one to ground-truth persons on the mean distance of their
+    confident joints, gated at `gate_heads` x the largest head size of the sample; the joints of an unmatched
+    ground-truth person count as not detected. Returns the JDR dict plus "persons" and "matched" counts."""
+    hits, valid = [], []
+    persons = matched = 0
+    for joints, conf, gt, gt_valid, head in samples:
+        joints = np.where(np.asarray(conf)[..., None] > 0, joints, np.nan)
+        gt_masked = np.where(np.asarray(gt_valid)[..., None], gt, np.nan)
+        pairs = match_persons(joints, gt_masked, max_distance=gate_heads * float(np.max(head, initial=0.0)))
+        found = np.full(np.shape(gt)[:2], False)
+        for g, m in pairs:
+            found[g] = detected(joints[m], gt[g], head[g], factor=factor)
+        hits.append(found)
+        valid.append(np.asarray(gt_valid, dtype=bool))
+        persons += len(gt)
+        matched += len(pairs)
+    if not hits:
+        raise EvaluationError("no samples to compute the JDR of")
+    rates = by_class(np.concatenate(hits).astype(np.float64), np.concatenate(valid))
+    return _json_ready(dict(rates, persons=persons, matched=matched))

@@ -1,6 +1,7 @@
 """Evaluation metrics against hand-computed cases: JDR, MPJPE, reprojection error, matching, COCO->Shelf, PCP."""
 import numpy as np
 import pytest
+from edgepose.backend.evaluate import jdr_of_detections
 from edgepose.backend.metrics import (
     PCP_GROUPS,
     by_class,
@@ -194,3 +195,22 @@ def test_pcp_averages_over_the_chosen_actors_only():
 def test_pcp_needs_one_prediction_entry_per_frame():
     with pytest.raises(ValueError, match="one"):
         pcp([T_POSE[None]], _gt([T_POSE], [T_POSE]))
+
+
+def test_jdr_of_detections_matches_persons_and_counts_lost_ones_as_missed():
+    gt = np.stack([np.full((17, 2), 100.0), np.full((17, 2), 900.0)])
+    gt[:, :, 0] += np.arange(17) * 10.0
+    gt_valid = np.ones((2, 17), dtype=bool)
+    gt_valid[1, 15:] = False  # person B's ankles are outside the image
+    head = np.array([20.0, 20.0])
+    found = gt[0] + (3.0, 4.0)  # 5 px off: detected (threshold 10 px)
+    found[9] += (30.0, 0.0)  # left wrist 30 px off: missed
+    conf = np.ones((2, 17))
+    conf[1, 10] = 0.0  # right wrist not valid: missed
+    false_person = np.full((17, 2), 5000.0)
+    rates = jdr_of_detections([(np.stack([false_person, found]), conf, gt, gt_valid, head)])
+    assert rates["persons"] == 2 and rates["matched"] == 1
+    assert rates["wrists"] == pytest.approx(0.0)
+    assert rates["shoulders"] == pytest.approx(2 / 4)  # B is lost
+    assert rates["ankles"] == pytest.approx(1.0)  # only A's ankles count
+    assert rates["average"] == pytest.approx(15 / 32)
