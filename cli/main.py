@@ -14,9 +14,12 @@ from .errors import CliError
 
 COMMAND_MODULES = [
     "edgepose.cli.core_commands",
+    "edgepose.cli.device_commands",
     "edgepose.cli.fleet_commands",
     "edgepose.cli.models_commands",
+    "edgepose.cli.skeleton_commands",
     "edgepose.cli.sim_commands",
+    "edgepose.cli.backend_commands",
 ]
 
 

@@ -21,9 +21,8 @@ from typing import NamedTuple, Tuple
 
 import cv2
 import numpy as np
-
-from edgepose.device.model_spec import AnchorSpec, BoxDecoding, DetectorSpec
-from edgepose.device.runtime import Model
+from edgepose.device.model_spec import AnchorSpec, BoxDecoding, DetectorSpec, SpecError
+from edgepose.device.runtime import Model, ModelError
 
 
 class Detections(NamedTuple):
@@ -168,12 +167,24 @@ class Detector:
         self._anchors = None
         if spec.decoder == "anchors":
             self._anchors = generate_anchors(spec.anchors, self.input_hw)
-            if len(self._anchors) != spec.decoding.num_boxes:
-                raise ValueError("model spec %s: its anchors make %d boxes but decoding.num_boxes is %d; fix the "
-                                 "anchors section" % (spec.name, len(self._anchors), spec.decoding.num_boxes))
+            boxes = spec.decoding.num_boxes
+            if len(self._anchors) != boxes:
+                raise SpecError("model spec %s: its anchors make %d boxes but decoding.num_boxes is %d; fix the "
+                                "anchors section" % (spec.name, len(self._anchors), boxes))
+            sizes = {t.name: int(np.prod(t.shape)) for t in model.outputs}
+            want = {"boxes": boxes * spec.decoding.num_coords, "scores": boxes}
+            for key, size in want.items():
+                if sizes[self._outputs[key]] != size:
+                    raise ModelError("model %s output %s has %d values but spec %s expects %d (outputs.%s): use "
+                                     "the spec written for this model" % (model.path, self._outputs[key],
+                                                                          sizes[self._outputs[key]], spec.name,
+                                                                          size, key))
 
     def detect(self, image: np.ndarray) -> Detections:
         """Persons in one HxWx3 uint8 BGR frame, best first."""
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 1:
+            raise ValueError("detector input must be an HxWx3 uint8 BGR frame, got %s %s"
+                             % (image.dtype, image.shape))
         fitted, fit = fit_to_input(image, self.input_hw, self.spec.input.resize)
         if self.spec.input.colour == "rgb":
             fitted = fitted[..., ::-1]
@@ -203,9 +214,6 @@ class Detector:
         decoding = self.spec.decoding
         raw = out[self._outputs["boxes"]].reshape(-1, decoding.num_coords)
         logits = out[self._outputs["scores"]].reshape(-1).astype(np.float64)
-        if len(raw) != len(self._anchors) or len(logits) != len(self._anchors):
-            raise ValueError("detector %s gave %d boxes and %d scores for %d anchors: fix the model spec"
-                             % (self.spec.name, len(raw), len(logits), len(self._anchors)))
         scores = logits
         if decoding.sigmoid_score:
             clip = decoding.score_clipping_thresh

@@ -14,7 +14,6 @@ import zipfile
 from typing import Callable, Dict, List, NamedTuple, Optional
 
 import yaml
-
 from edgepose.device.model_spec import parse_model_spec
 
 MEDIAPIPE_VERSION = "0.10.21"
@@ -60,10 +59,10 @@ class ModelSource(NamedTuple):
 
 SOURCES = (
     ModelSource("detector", "pose_detection.tflite", "mediapipe/modules/pose_detection/pose_detection.tflite",
-                "9ba9dd3d42efaaba86b4ff0122b06f29c4122e756b329d89dca1e297fd8f866c", "pose_detection.yaml",
+                "9ba9dd3d42efaaba86b4ff0122b06f29c4122e756b329d89dca1e297fd8f866c", "pose_detection.spec.yaml",
                 DETECTOR_SPEC),
     ModelSource("pose", "pose_landmark_full.tflite", "mediapipe/modules/pose_landmark/pose_landmark_full.tflite",
-                "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f", "pose_landmark_full.yaml",
+                "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f", "pose_landmark_full.spec.yaml",
                 POSE_SPEC),
 )
 
@@ -109,8 +108,11 @@ def _pip_download(dest: str, python: str, log: Callable[[str], None]) -> str:
     errors = []
     for extra in ((), FALLBACK_TARGET):
         log("running: " + " ".join(base + list(extra)))
-        done = subprocess.run(base + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              universal_newlines=True)
+        try:
+            done = subprocess.run(base + list(extra), capture_output=True, text=True)
+        except OSError as exc:
+            errors.append([str(exc)])
+            continue
         wheels = [n for n in os.listdir(dest) if n.endswith(".whl")]
         if done.returncode == 0 and wheels:
             return os.path.join(dest, wheels[0])

@@ -1,33 +1,16 @@
 """Runtime shim: file checks, device selection, quantisation, on the real TFLite interpreter."""
 import ctypes.util
 
+import helpers_device_tflite as helpers
 import numpy as np
 import pytest
-
 from edgepose.device import runtime
 from edgepose.device.runtime import ModelError, ModelFiles, TensorInfo, open_model
-
-helpers = pytest.importorskip("helpers_device_tflite")
-
-# int8 1x1 conv: input real = (q + 128) / 255 (pixels 0..255 -> [0, 1]); weights q * 0.01; output (q + 100) / 64.
-IN_SCALE, IN_ZP, W_SCALE, OUT_SCALE, OUT_ZP = 1 / 255.0, -128, 0.01, 1 / 64.0, -100
-WEIGHTS_Q = np.array([[100, 0, 0], [0, 50, 0], [0, 0, -80], [30, 30, 30], [-20, 60, 10]], np.int8)
-BIAS_Q = np.array([0, 255, -510, 100, 0], np.int32)  # in units of IN_SCALE * W_SCALE
-
-
-def expected_heatmaps(real_input):
-    """Float reference of the int8 conv model: stride 2, then the 1x1 conv in real numbers."""
-    sampled = real_input[..., ::2, ::2, :].astype(np.float64)
-    weights = WEIGHTS_Q.astype(np.float64) * W_SCALE
-    bias = BIAS_Q * IN_SCALE * W_SCALE
-    return sampled @ weights.T + bias
 
 
 @pytest.fixture
 def int8_model(tmp_path):
-    quant = (IN_SCALE, IN_ZP, np.full(5, W_SCALE), OUT_SCALE, OUT_ZP)
-    return helpers.write(tmp_path, "heat_int8.tflite",
-                         helpers.conv_heatmap_model((8, 6), WEIGHTS_Q, BIAS_Q, 2, quant=quant))
+    return helpers.write(tmp_path, "heat_int8.tflite", helpers.quantised_heatmap_model((8, 6)))
 
 
 @pytest.fixture
@@ -89,9 +72,9 @@ def test_auto_falls_back_to_the_cpu_file(edgetpu_file, int8_model):
 
 
 @pytest.mark.parametrize("device", ["gpu", "pci:x", "", "usb:"])
-def test_bad_device_string(device, int8_model):
+def test_bad_device_string(device, tmp_path):
     with pytest.raises(ModelError, match="runtime device"):
-        open_model(ModelFiles(int8_model), device)
+        open_model(ModelFiles(str(tmp_path / "any.tflite")), device)
 
 
 def test_wrong_input_shape_against_spec_and_at_run(int8_model):
@@ -103,21 +86,22 @@ def test_wrong_input_shape_against_spec_and_at_run(int8_model):
         model.run(np.zeros((1, 6, 8, 3), np.float32))
 
 
-def test_int8_quantisation_from_tensor_parameters(int8_model):
-    model = open_model(ModelFiles(int8_model), "cpu")
-    assert model.input.quantised and model.input.dtype == np.int8
-    assert model.input.scale == pytest.approx(IN_SCALE) and model.input.zero_point == IN_ZP
+@pytest.mark.parametrize("dtype,zero_point", [(np.int8, helpers.IN_ZP), (np.uint8, 0)])
+def test_quantisation_from_tensor_parameters(tmp_path, dtype, zero_point):
+    path = helpers.write(tmp_path, "heat.tflite", helpers.quantised_heatmap_model((8, 6), dtype=dtype))
+    model = open_model(ModelFiles(path), "cpu")
+    assert model.input.quantised and model.input.dtype == dtype
+    assert model.input.scale == pytest.approx(helpers.IN_SCALE) and model.input.zero_point == zero_point
     pixels = np.random.RandomState(0).randint(0, 256, size=(8, 6, 3)).astype(np.uint8)
     real = pixels / 255.0
-    want = expected_heatmaps(real)
-    # Real-valued input is quantised by the shim; the pixel table gives the same int8 tensor directly.
+    want = helpers.quantised_heatmap_reference(real)
+    # Real-valued input is quantised by the shim; the pixel table gives the same tensor directly.
     from_real = model.run(real.astype(np.float32))["heatmaps"][0]
     table = model.pixel_table((0.0, 1.0))
-    assert np.array_equal(table[pixels], pixels.astype(np.int16) - 128)
+    assert table.dtype == dtype and np.array_equal(table[pixels], pixels.astype(np.int16) + zero_point)
     from_table = model.run(table[pixels])["heatmaps"][0]
     assert from_real.dtype == np.float32
-    clipped = np.clip(want, (-128 - OUT_ZP) * OUT_SCALE, (127 - OUT_ZP) * OUT_SCALE)
-    assert np.abs(from_real - clipped).max() <= OUT_SCALE / 2 + 1e-6
+    assert np.abs(from_real - want).max() <= helpers.OUT_SCALE / 2 + 1e-6
     assert np.array_equal(from_real, from_table)
 
 
@@ -137,9 +121,12 @@ def test_quantise_dequantise_round_trip(dtype, scale, zero_point):
 
 
 def test_cpu_interpreter_is_tried_in_order():
-    cls = runtime.cpu_interpreter_class()
-    first = next(n for n in runtime.CPU_INTERPRETER_MODULES if _importable(n))
-    assert cls.__module__.startswith(first.split(".")[0])
+    available = [n for n in runtime.CPU_INTERPRETER_MODULES if _importable(n)]
+    if not available:
+        with pytest.raises(ModelError, match="no TFLite interpreter found"):
+            runtime.cpu_interpreter_class()
+        return
+    assert runtime.cpu_interpreter_class().__module__.startswith(available[0].split(".")[0])
 
 
 def _importable(name):
