@@ -148,8 +148,10 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
 
 
 def test_shelf_pcp_against_actors_gt(shelf_replay):
-    metrics = pytest.importorskip("edgepose.backend.metrics", reason="PCP comes with sim's backend/metrics.py")
-    gt = metrics.load_actors_gt(str(SHELF / "actorsGT.mat"))
-    pcp = metrics.pcp([[p for p in joints_array(f)] for f in shelf_replay], gt)
-    print("Shelf fixture PCP:", pcp)
-    assert 0.0 <= pcp["average"] <= 1.0
+    from edgepose.backend.actors_gt import load_actors_gt
+    from edgepose.backend.metrics import coco17_to_shelf14, pcp
+    gt = load_actors_gt(str(SHELF / "actorsGT.mat"))
+    predictions = [coco17_to_shelf14(np.array(joints_array(f)).reshape(-1, 17, 3)) for f in shelf_replay]
+    result = pcp(predictions, gt)
+    print("Shelf fixture PCP:", result.per_actor, result.average)
+    assert 0.0 <= result.average <= 1.0
