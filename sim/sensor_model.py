@@ -229,12 +229,12 @@ class SimulatedPoseNet:
         swap[:, _RIGHT] = np.where(swapped, _LEFT, _RIGHT)
         pixels = np.take_along_axis(pixels, swap[..., None], axis=1)
 
-        amplitude = rng.uniform(0.75, 0.95, (P, 17)) * (1.0 - 0.5 * hurt)
-        amplitude = np.where(misplaced, rng.uniform(0.3, 0.6, (P, 17)), amplitude)
+        amplitude = rng.uniform(0.75, 0.95, (P, NUM_JOINTS)) * (1.0 - 0.5 * hurt)
+        amplitude = np.where(misplaced, rng.uniform(0.3, 0.6, (P, NUM_JOINTS)), amplitude)
         missed = _above(self._miss(t), _CLASS_MISS + hurt * self.miss_occluded)
-        amplitude = np.where(missed, rng.uniform(0.05, 0.2, (P, 17)), amplitude) * view.in_image
+        amplitude = np.where(missed, rng.uniform(0.05, 0.2, (P, NUM_JOINTS)), amplitude) * view.in_image
         sigma = np.where(misplaced, 2.0, 1.0 + hurt) * sigma_px
-        true_blob = np.where(misplaced, rng.uniform(0.1, 0.25, (P, 17)), 0.0) * view.in_image
+        true_blob = np.where(misplaced, rng.uniform(0.1, 0.25, (P, NUM_JOINTS)), 0.0) * view.in_image
         return pixels, amplitude, sigma, true_blob
 
     def heatmaps(self, crop_affines: np.ndarray, frame_index: int) -> np.ndarray:
