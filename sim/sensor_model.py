@@ -43,10 +43,10 @@ def _per_joint(face: float, **classes: float) -> np.ndarray:
 
 # Per-joint factors: localisation noise, the rate of missed joints when visible, and how much an occlusion
 # hurts (a net infers hidden hips and shoulders well from the torso, hidden wrists and ankles badly).
-_CLASS_NOISE = _per_joint(0.7, shoulders=0.9, elbows=1.15, wrists=1.35, hips=1.1, knees=1.0, ankles=1.35)
+_CLASS_NOISE = _per_joint(0.7, shoulders=0.9, elbows=1.15, wrists=1.35, hips=1.1, knees=1.0, ankles=1.5)
 _CLASS_MISS = _per_joint(0.02, shoulders=0.005, elbows=0.02, wrists=0.04, hips=0.005, knees=0.015,
-                         ankles=0.04)
-_CLASS_OCCLUSION = _per_joint(0.5, shoulders=0.3, elbows=0.8, wrists=1.0, hips=0.2, knees=0.6, ankles=0.9)
+                         ankles=0.06)
+_CLASS_OCCLUSION = _per_joint(0.5, shoulders=0.3, elbows=0.6, wrists=1.0, hips=0.2, knees=0.6, ankles=0.9)
 _LEFT = np.array([i for i in range(NUM_JOINTS) if FLIP[i] > i])
 _RIGHT = np.array(FLIP)[_LEFT]
 
@@ -54,7 +54,7 @@ _RIGHT = np.array(FLIP)[_LEFT]
 _CAPSULES = np.array([
     (NECK, HIP_CENTRE, 0.16), (5, 11, 0.07), (6, 12, 0.07), (5, 6, 0.06), (11, 12, 0.07), (3, 4, 0.09),
     (5, 7, 0.05), (7, 9, 0.045), (6, 8, 0.05), (8, 10, 0.045),
-    (11, 13, 0.07), (13, 15, 0.055), (12, 14, 0.07), (14, 16, 0.055),
+    (11, 13, 0.08), (13, 15, 0.07), (12, 14, 0.08), (14, 16, 0.07),
 ])
 _CAP_A, _CAP_B = _CAPSULES[:, 0].astype(int), _CAPSULES[:, 1].astype(int)
 # A joint is never occluded by its own person's capsules that end at it.

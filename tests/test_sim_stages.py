@@ -53,9 +53,10 @@ def test_the_real_pipeline_tracks_the_simulated_persons(net):
     assert 0.7 < rates["average"] < 0.97, rates
 
 
-def test_good_feedback_raises_the_jdr_most_for_wrists(net):
+def test_good_feedback_raises_the_jdr_most_for_wrists_and_ankles():
+    net = SimulatedPoseNet.from_rig("h36m", 0, seed=3, persons=1, seconds=8.0)
     without, _, _ = _run(net, feedback=False)
     with_fb, _, _ = _run(net, feedback=True)
-    assert with_fb["average"] > without["average"] + 0.01, (without, with_fb)
-    gain = {k: with_fb[k] - without[k] for k in ("hips", "shoulders", "wrists")}
-    assert gain["wrists"] > gain["hips"] and gain["wrists"] > gain["shoulders"], gain
+    assert with_fb["average"] > without["average"] + 0.02, (without, with_fb)
+    gain = {k: with_fb[k] - without[k] for k in ("hips", "knees", "ankles", "shoulders", "elbows", "wrists")}
+    assert sorted(gain, key=gain.get)[-2:] in (["wrists", "ankles"], ["ankles", "wrists"]), gain
