@@ -1,6 +1,7 @@
 """End to end: `edgepose backend run` as a subprocess; test sensors push Frame2D over real sockets; the test
 receives Skeletons3D and every sensor's Feedback2D and checks them against the synthetic 3D truth; garbage
 on the PULL socket is counted and dropped while the service keeps running; SIGTERM stops it cleanly."""
+import json
 import os
 import re
 import signal
@@ -12,12 +13,13 @@ import time
 import numpy as np
 import pytest
 import zmq
+from edgepose.backend.evaluate import read_poses_jsonl
 from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 from edgepose.proto.wire import Frame2D, Persons2D, decode_feedback2d, decode_skeletons3d, encode_frame2d
 
-FPS = 20.0
+FPS = 15.0
 FRAMES = 40
 
 
@@ -42,7 +44,8 @@ def service(tmp_path):
         f"calibration: {tmp_path / 'rig.yaml'}\n"
         f"endpoints: {{frames: 'tcp://127.0.0.1:{ports[0]}', feedback: 'tcp://127.0.0.1:{ports[1]}', "
         f"skeletons: 'tcp://127.0.0.1:{ports[2]}'}}\n"
-        "logging: {interval_s: 0.3}\n")
+        "logging: {interval_s: 0.3}\n"
+        f"output: {{jsonl: {tmp_path / 'out.jsonl'}}}\n")
     proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config",
                              str(tmp_path / "backend.yaml")], stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -52,14 +55,14 @@ def service(tmp_path):
         if "frames on" in line:
             break
     assert proc.poll() is None, "".join(started)
-    yield rig, ports, proc
+    yield rig, ports, proc, tmp_path / "out.jsonl"
     if proc.poll() is None:
         proc.kill()
         proc.wait()
 
 
 def test_backend_service_end_to_end(service):
-    rig, ports, proc = service
+    rig, ports, proc, jsonl = service
     context = zmq.Context()
     push = context.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 0)
@@ -132,7 +135,20 @@ def test_backend_service_end_to_end(service):
     assert "SIGTERM, stopping" in err and "stopped after" in err
     counts = [int(n) for n in re.findall(r"malformed (\d+)", err)]
     assert counts and counts[-1] == len(range(4, FRAMES, 8)), err[-2000:]
-    assert "unknown sensor 'intruder'" in err
+    assert re.findall(r"failed sets (\d+)", err)[-1] == "0"
+    unknown = [int(n) for n in re.findall(r"unknown sensors 'intruder' (\d+)", err)]
+    assert unknown and unknown[-1] == len(range(4, FRAMES, 8)), err[-2000:]
+    # The JSON lines output has every published frame set, the same persons as Skeletons3D.
+    lines = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    poses = read_poses_jsonl(str(jsonl))
+    assert len(lines) >= len(skeletons) and [f["frame"] for f in lines] == list(range(len(lines)))
+    times = np.array([f["t"] for f in lines])
+    for s in late:
+        nearest = int(np.argmin(np.abs(times - s.time_ns / 1e9)))
+        assert abs(times[nearest] - s.time_ns / 1e9) < 1e-6
+        got = poses[lines[nearest]["frame"]]
+        np.testing.assert_allclose(np.sort(got[..., 0].ravel()), np.sort(s.joints[..., 0].ravel()),
+                                   atol=1e-4)
     for sock in (push, skel_sub, fb_sub):
         sock.close()
     context.term()
