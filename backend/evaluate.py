@@ -40,8 +40,9 @@ def _person_joints(person, where: str) -> np.ndarray:
     return out
 
 
-def read_poses_jsonl(path: str) -> Dict[int, np.ndarray]:
-    """Poses per frame index: {frame: (M, 17, 3) metres, NaN for null joints}."""
+def read_poses_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, np.ndarray]:
+    """Poses per frame index: {frame: (M, 17, 3) metres, NaN for null joints}. With `fps`, the index is
+    round(t x fps) from each object's time "t" (for outputs that count frame sets, not capture frames)."""
     frames = {}  # type: Dict[int, np.ndarray]
     try:
         lines = open(path, encoding="utf-8").read().splitlines()
@@ -58,8 +59,11 @@ def read_poses_jsonl(path: str) -> Dict[int, np.ndarray]:
         if not isinstance(record, dict) or not isinstance(record.get("frame"), int) \
                 or not isinstance(record.get("persons"), list):
             raise EvaluationError(f"{where}: expected an object with an integer 'frame' and a 'persons' list")
+        if fps is not None and not isinstance(record.get("t"), (int, float)):
+            raise EvaluationError(f"{where}: frames by time need a number 't' (seconds), got {record.get('t')!r}")
         persons = [_person_joints(p, where) for p in record["persons"]]
-        frames[record["frame"]] = np.stack(persons) if persons else np.zeros((0, NUM_JOINTS, 3))
+        frame = record["frame"] if fps is None else int(round(record["t"] * fps))
+        frames[frame] = np.stack(persons) if persons else np.zeros((0, NUM_JOINTS, 3))
     if not frames:
         raise EvaluationError(f"{path}: no frames: is it the output of replay or demo?")
     return frames

@@ -20,6 +20,9 @@ def register(subparsers) -> None:
     parser.add_argument("--frames", action="append", metavar="FIRST:LAST",
                         help="ground-truth frames to evaluate, inclusive, repeatable (Shelf 300:600; Campus "
                              "350:470 and 650:750); default: every frame with an actor")
+    parser.add_argument("--by-time", action="store_true",
+                        help="take each pose's frame from its time: round(t x the ground truth's fps) "
+                             "(for outputs whose 'frame' counts frame sets; --sim-gt only)")
     parser.add_argument("--frame-offset", type=int, default=0,
                         help="pose frame f is ground-truth frame f + OFFSET (default 0)")
     parser.add_argument("--actors", default="1,2,3", help="actors (1-based) the PCP average is over (default 1,2,3)")
@@ -93,13 +96,16 @@ def evaluate(args) -> int:
     actors = _actors(args.actors)
     frame_ranges = _frame_ranges(args.frames)
     try:
-        poses = ev.read_poses_jsonl(args.poses)
         if args.sim_gt:
             if args.frames or args.frame_offset:
                 raise CliError("--frames and --frame-offset apply to --actors-gt only")
-            result = ev.evaluate_scene(poses, Scene.load(args.sim_gt).joints, match_m=args.match_m,
-                                       actors=actors)
+            scene = Scene.load(args.sim_gt)
+            poses = ev.read_poses_jsonl(args.poses, fps=scene.fps if args.by_time else None)
+            result = ev.evaluate_scene(poses, scene.joints, match_m=args.match_m, actors=actors)
         else:
+            if args.by_time:
+                raise CliError("--by-time applies to --sim-gt only (actorsGT.mat has no frame rate)")
+            poses = ev.read_poses_jsonl(args.poses)
             result = ev.evaluate_actors(poses, load_actors_gt(args.actors_gt), dataset=args.dataset,
                                         frame_ranges=frame_ranges,
                                         frame_offset=args.frame_offset, actors=actors)

@@ -59,6 +59,19 @@ def test_eval_against_the_simulator_ground_truth(scene_files):
     assert "MPJPE (mm)" in table.stdout and "PCP (%)" in table.stdout
 
 
+def test_eval_can_take_frames_from_time(scene_files, tmp_path):
+    # The same poses with 'frame' counting written sets from 100: only 't' (frame / 30 s) places them.
+    lines = (scene_files / "poses.jsonl").read_text().splitlines()
+    shifted = [json.dumps(dict(json.loads(line), frame=100 + i)) for i, line in enumerate(lines)]
+    (tmp_path / "sets.jsonl").write_text("\n".join(shifted) + "\n")
+    by_time = _run(str(tmp_path / "sets.jsonl"), "--sim-gt", str(scene_files / "gt.npz"), "--by-time", "--json")
+    by_frame = _run(str(scene_files / "poses.jsonl"), "--sim-gt", str(scene_files / "gt.npz"), "--json")
+    assert by_time.returncode == 0, by_time.stderr
+    assert json.loads(by_time.stdout) == json.loads(by_frame.stdout)
+    wrong = _run(str(tmp_path / "sets.jsonl"), "--sim-gt", str(scene_files / "gt.npz"))
+    assert wrong.returncode == 2 and "no frame of the poses" in wrong.stderr
+
+
 @needs_data
 def test_eval_against_actors_gt_pcp(tmp_path):
     path = os.path.join(DATA, "shelf", "actorsGT.mat")
