@@ -1,6 +1,8 @@
-"""`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat)."""
+"""`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat);
+`edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR)."""
 import json
 
+from .core_commands import bench_subparsers
 from .errors import CliError
 
 
@@ -18,6 +20,9 @@ def register(subparsers) -> None:
     parser.add_argument("--frames", action="append", metavar="FIRST:LAST",
                         help="ground-truth frames to evaluate, inclusive, repeatable (Shelf 300:600; Campus "
                              "350:470 and 650:750); default: every frame with an actor")
+    parser.add_argument("--by-time", action="store_true",
+                        help="take each pose's frame from its time: round(t x the ground truth's fps) "
+                             "(for outputs whose 'frame' counts frame sets; --sim-gt only)")
     parser.add_argument("--frame-offset", type=int, default=0,
                         help="pose frame f is ground-truth frame f + OFFSET (default 0)")
     parser.add_argument("--actors", default="1,2,3", help="actors (1-based) the PCP average is over (default 1,2,3)")
@@ -25,6 +30,19 @@ def register(subparsers) -> None:
                         help="gate for matching poses to simulated persons, metres (default 0.5)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.set_defaults(func=evaluate)
+
+    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
+    sim = bench_subparsers(bench).add_parser(
+        "sim", help="raw JDR and pixel error of the simulated pose net on ground-truth crops",
+        description="Runs the simulated pose net on ground-truth crops of every camera of a rig, decodes the "
+                    "heatmaps with the device's post-processing and prints JDR (half head size) and mean "
+                    "pixel error per joint class.")
+    sim.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
+    sim.add_argument("--persons", type=int, default=1, help="persons in the scene (default 1)")
+    sim.add_argument("--seconds", type=float, default=20.0, help="scene length (default 20)")
+    sim.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    sim.add_argument("--json", action="store_true", help="print JSON")
+    sim.set_defaults(func=bench_sim)
 
 
 def _frame_ranges(values):
@@ -78,13 +96,16 @@ def evaluate(args) -> int:
     actors = _actors(args.actors)
     frame_ranges = _frame_ranges(args.frames)
     try:
-        poses = ev.read_poses_jsonl(args.poses)
         if args.sim_gt:
             if args.frames or args.frame_offset:
                 raise CliError("--frames and --frame-offset apply to --actors-gt only")
-            result = ev.evaluate_scene(poses, Scene.load(args.sim_gt).joints, match_m=args.match_m,
-                                       actors=actors)
+            scene = Scene.load(args.sim_gt)
+            poses = ev.read_poses_jsonl(args.poses, fps=scene.fps if args.by_time else None)
+            result = ev.evaluate_scene(poses, scene.joints, match_m=args.match_m, actors=actors)
         else:
+            if args.by_time:
+                raise CliError("--by-time applies to --sim-gt only (actorsGT.mat has no frame rate)")
+            poses = ev.read_poses_jsonl(args.poses)
             result = ev.evaluate_actors(poses, load_actors_gt(args.actors_gt), dataset=args.dataset,
                                         frame_ranges=frame_ranges,
                                         frame_offset=args.frame_offset, actors=actors)
@@ -94,4 +115,20 @@ def evaluate(args) -> int:
         print(json.dumps(result, indent=2))
     else:
         print(_table(result))
+    return 0
+
+
+def bench_sim(args) -> int:
+    from edgepose.sim.sensor_bench import raw_accuracy
+
+    if args.persons < 1 or args.seconds <= 0:
+        raise CliError("--persons must be >= 1 and --seconds > 0")
+    result = raw_accuracy(args.rig, persons=args.persons, seconds=args.seconds, seed=args.seed)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print("rig %(rig)s, %(persons)d persons: %(crops)d crops, %(ms_per_crop).1f ms per crop, "
+          "%(occluded)0.1f %% of joints occluded" % dict(result, occluded=100.0 * result["occluded_fraction"]))
+    print("JDR (%)          " + "  ".join("%s %s" % (k, _number(v, 100.0)) for k, v in result["jdr"].items()))
+    print("mean error (px)  " + "  ".join("%s %s" % (k, _number(v)) for k, v in result["mean_error_px"].items()))
     return 0

@@ -43,10 +43,10 @@ def _per_joint(face: float, **classes: float) -> np.ndarray:
 
 # Per-joint factors: localisation noise, the rate of missed joints when visible, and how much an occlusion
 # hurts (a net infers hidden hips and shoulders well from the torso, hidden wrists and ankles badly).
-_CLASS_NOISE = _per_joint(0.7, shoulders=0.9, elbows=1.15, wrists=1.35, hips=1.1, knees=1.0, ankles=1.35)
+_CLASS_NOISE = _per_joint(0.7, shoulders=0.9, elbows=1.15, wrists=1.35, hips=1.1, knees=1.0, ankles=1.5)
 _CLASS_MISS = _per_joint(0.02, shoulders=0.005, elbows=0.02, wrists=0.04, hips=0.005, knees=0.015,
-                         ankles=0.04)
-_CLASS_OCCLUSION = _per_joint(0.5, shoulders=0.3, elbows=0.8, wrists=1.0, hips=0.2, knees=0.6, ankles=0.9)
+                         ankles=0.06)
+_CLASS_OCCLUSION = _per_joint(0.5, shoulders=0.3, elbows=0.6, wrists=1.0, hips=0.2, knees=0.6, ankles=0.9)
 _LEFT = np.array([i for i in range(NUM_JOINTS) if FLIP[i] > i])
 _RIGHT = np.array(FLIP)[_LEFT]
 
@@ -54,7 +54,7 @@ _RIGHT = np.array(FLIP)[_LEFT]
 _CAPSULES = np.array([
     (NECK, HIP_CENTRE, 0.16), (5, 11, 0.07), (6, 12, 0.07), (5, 6, 0.06), (11, 12, 0.07), (3, 4, 0.09),
     (5, 7, 0.05), (7, 9, 0.045), (6, 8, 0.05), (8, 10, 0.045),
-    (11, 13, 0.07), (13, 15, 0.055), (12, 14, 0.07), (14, 16, 0.055),
+    (11, 13, 0.08), (13, 15, 0.07), (12, 14, 0.08), (14, 16, 0.07),
 ])
 _CAP_A, _CAP_B = _CAPSULES[:, 0].astype(int), _CAPSULES[:, 1].astype(int)
 # A joint is never occluded by its own person's capsules that end at it.
@@ -127,6 +127,23 @@ def _gaussians(centres: np.ndarray, sigma: np.ndarray, amplitude: np.ndarray,
     gx = np.exp(inv * (np.arange(cols) - centres[..., 0:1]) ** 2)
     gy = amplitude[..., None] * np.exp(inv * (np.arange(rows) - centres[..., 1:2]) ** 2)
     return gy[..., :, None] * gx[..., None, :]
+
+
+def _max_per_channel(maps: np.ndarray, crop: np.ndarray, joint: np.ndarray, crops: int) -> np.ndarray:
+    """Element-wise maximum of maps (K, rows, cols) into channels (crops, 17, rows, cols) by index pairs.
+
+    Maps that share a channel are applied in rounds (first of each channel, second, ...), so each round is
+    one fancy-indexed update without repeated indices."""
+    out = np.zeros((crops, NUM_JOINTS) + maps.shape[1:])
+    channel = crop * NUM_JOINTS + joint
+    order = np.argsort(channel, kind="stable")
+    first = np.searchsorted(channel[order], channel[order])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order)) - first
+    for r in range(int(rank.max()) + 1 if len(rank) else 0):
+        pick = rank == r
+        out[crop[pick], joint[pick]] = np.maximum(out[crop[pick], joint[pick]], maps[pick])
+    return out
 
 
 class SimulatedPoseNet:
@@ -212,12 +229,12 @@ class SimulatedPoseNet:
         swap[:, _RIGHT] = np.where(swapped, _LEFT, _RIGHT)
         pixels = np.take_along_axis(pixels, swap[..., None], axis=1)
 
-        amplitude = rng.uniform(0.75, 0.95, (P, 17)) * (1.0 - 0.5 * hurt)
-        amplitude = np.where(misplaced, rng.uniform(0.3, 0.6, (P, 17)), amplitude)
+        amplitude = rng.uniform(0.75, 0.95, (P, NUM_JOINTS)) * (1.0 - 0.5 * hurt)
+        amplitude = np.where(misplaced, rng.uniform(0.3, 0.6, (P, NUM_JOINTS)), amplitude)
         missed = _above(self._miss(t), _CLASS_MISS + hurt * self.miss_occluded)
-        amplitude = np.where(missed, rng.uniform(0.05, 0.2, (P, 17)), amplitude) * view.in_image
+        amplitude = np.where(missed, rng.uniform(0.05, 0.2, (P, NUM_JOINTS)), amplitude) * view.in_image
         sigma = np.where(misplaced, 2.0, 1.0 + hurt) * sigma_px
-        true_blob = np.where(misplaced, rng.uniform(0.1, 0.25, (P, 17)), 0.0) * view.in_image
+        true_blob = np.where(misplaced, rng.uniform(0.1, 0.25, (P, NUM_JOINTS)), 0.0) * view.in_image
         return pixels, amplitude, sigma, true_blob
 
     def heatmaps(self, crop_affines: np.ndarray, frame_index: int) -> np.ndarray:
@@ -258,10 +275,15 @@ class SimulatedPoseNet:
                             self.other_person_peak * (view.in_image & ~view.occluded_other)[None])
         widen = np.where(is_target, 1.0, 1.5)[..., None] * scale[:, None, None]
         peak_sigma = np.maximum(sigma[None] * widen, 1.5)
-        peaks = _gaussians(to_heatmap(pixels).reshape(-1, 2), peak_sigma.ravel(), peak_amp.ravel())
-        blobs = _gaussians(true_hm.reshape(-1, 2), np.full(N * P * NUM_JOINTS, 2.0),
-                           (true_blob[None] * is_target[..., None]).ravel())
-        rendered = np.maximum(peaks, blobs).reshape(N, P, NUM_JOINTS, rows, cols).max(axis=1)
+        blob_amp = true_blob[None] * is_target[..., None]
+        centres = np.concatenate([to_heatmap(pixels), true_hm], axis=1)  # (N, 2P, J, 2): peaks, then blobs
+        amp = np.concatenate([peak_amp, blob_amp], axis=1)
+        sig = np.concatenate([peak_sigma, np.full(blob_amp.shape, 2.0)], axis=1)
+        reach = 3.0 * sig
+        near = ((amp > 0) & (centres[..., 0] > -reach) & (centres[..., 0] < cols - 1 + reach)
+                & (centres[..., 1] > -reach) & (centres[..., 1] < rows - 1 + reach))
+        n, k, j = np.nonzero(near)  # render only the peaks that reach into their crop
+        rendered = _max_per_channel(_gaussians(centres[n, k, j], sig[n, k, j], amp[n, k, j]), n, j, N)
         return np.maximum(out, rendered.transpose(0, 2, 3, 1)).astype(np.float32)
 
     def detect(self, frame_index: int) -> Tuple[np.ndarray, np.ndarray]:

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from edgepose.backend.detections import DetectionsError, load_openpose, load_voxelpose_pickle, match_cameras, normalise_name
-from edgepose.backend.jsonl import joints_array, read_jsonl
+from edgepose.backend.evaluate import read_poses_jsonl
 from edgepose.backend.synthetic import ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
-from edgepose.proto.joints import TO_COCO17
+from edgepose.proto.joints import JOINT_SETS, TO_COCO17
 
 SHELF = Path(os.environ.get("EDGEPOSE_SHELF", "/work/shared/data/mmpose-shelf-campus/shelf"))
 
@@ -58,11 +58,30 @@ def test_shelf_pickle_is_camera_then_frame():
         assert np.all(persons.cov[..., 0] > 0) and np.all(persons.cov[..., 1] == 0)
 
 
+def test_feedback_fusion_is_the_product_of_gaussians():
+    from edgepose.backend.replay import fuse_feedback
+    from edgepose.proto.wire import Persons2D
+    conf = np.full((2, 17), 0.9)
+    conf[0, 3] = 0.0
+    det = Persons2D(np.array([[0, 0, 10, 10.0], [100, 100, 110, 110]]), np.ones(2), np.arange(2),
+                    np.zeros((2, 17, 2)), conf, np.tile([4.0, 0, 4.0], (2, 17, 1)))
+    fb = Persons2D(np.array([[1, 1, 11, 11.0]]), np.ones(1), np.array([7]), np.full((1, 17, 2), 2.0),
+                   np.full((1, 17), 0.8), np.tile([4.0, 1.0, 4.0], (1, 17, 1)))
+    out = fuse_feedback(det, fb)
+    info = np.linalg.inv(np.diag([4.0, 4.0])) + np.linalg.inv([[4.0, 1.0], [1.0, 4.0]])
+    cov = np.linalg.inv(info)
+    np.testing.assert_allclose(out.joints[0, 0], cov @ np.linalg.inv([[4.0, 1.0], [1.0, 4.0]]) @ [2.0, 2.0])
+    np.testing.assert_allclose(out.cov[0, 0], [cov[0, 0], cov[0, 1], cov[1, 1]])
+    np.testing.assert_array_equal(out.joints[0, 3], [0, 0])          # absent stays absent
+    np.testing.assert_array_equal(out.joints[1], det.joints[1])      # no overlapping feedback: unchanged
+    np.testing.assert_array_equal(out.conf, det.conf)
+
+
 def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, seed=0):
     """OpenPose JSON of the truth (T, P, 17, 3) seen by `cameras`, one `NAME_json` folder per camera."""
     rng = np.random.RandomState(seed)
     mapping = np.array(TO_COCO17[layout])
-    size = int(mapping.max()) + 1 if layout == "coco17" else {"body25": 25, "coco18": 18, "body25b": 25}[layout]
+    size = len(JOINT_SETS[layout])
     for cam in cameras:
         sub = folder / (cam.name.replace("_0", "") + "_json")
         sub.mkdir(parents=True)
@@ -76,13 +95,19 @@ def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, 
             (sub / f"video_{t:012d}_keypoints.json").write_text(json.dumps({"version": 1.3, "people": people}))
 
 
-def test_openpose_folder_loads_in_coco17(tmp_path):
+@pytest.mark.parametrize("layout", ["body25", "body25b", "coco17", "coco18"])
+def test_openpose_folder_loads_in_coco17(tmp_path, layout):
     cameras = ring_rig(3)
     truth = walking_persons(2, 4)
-    write_openpose(tmp_path, cameras, truth)
-    rec = load_openpose(str(tmp_path), "body25", [c.name for c in cameras])
+    write_openpose(tmp_path, cameras, truth, layout=layout)
+    rec = load_openpose(str(tmp_path), layout, [c.name for c in cameras])
     assert len(rec.frames) == 4 and rec.mapping == {"cam1_json": "cam1", "cam2_json": "cam2", "cam3_json": "cam3"}
     np.testing.assert_allclose(rec.frames[2]["cam2"].joints[1], cameras[1].project(truth[2, 1]), atol=3.0)
+
+
+def test_openpose_errors_name_the_file_and_the_fix(tmp_path):
+    cameras = ring_rig(3)
+    write_openpose(tmp_path, cameras, walking_persons(1, 2))
     with pytest.raises(DetectionsError, match="layout"):
         load_openpose(str(tmp_path), "body99", ["cam1"])
     (tmp_path / "cam1_json" / "video_000000000000_keypoints.json").write_text("{\"people\": [{}]}")
@@ -103,12 +128,12 @@ def test_replay_openpose_folder_end_to_end(tmp_path):
                    "--layout", "body25", "--fps", "10", "--out", str(out))
     assert run.returncode == 0, run.stderr
     assert "camera cam_01 <- cam1_json" in run.stderr and "camera cam_04 <- cam4_json" in run.stderr
-    frames = list(read_jsonl(str(out)))
+    frames = [json.loads(line) for line in out.read_text().splitlines()]
     assert [f["frame"] for f in frames] == list(range(12))
     assert frames[5]["t"] == pytest.approx(0.5)
     late = frames[-1]
     assert len(late["persons"]) == 2
-    for person in joints_array(late):
+    for person in read_poses_jsonl(str(out))[11]:
         error = np.linalg.norm(truth[-1][:, None] - person[None], axis=-1).mean(axis=-1).min()
         assert error < 0.03   # 0.5 px noise at ~400 px focal, 5 m away: millimetres, plus the bone prior's pull
     assert all(len(p["cov"]) == 17 and len(p["cov"][0]) == 6 for p in late["persons"])
@@ -123,16 +148,17 @@ def shelf_replay(tmp_path_factory):
                    str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), "--fps", "25", "--min-hits", "1",
                    "--out", str(out))
     assert run.returncode == 0, run.stderr
-    return list(read_jsonl(str(out)))
+    return out
 
 
 def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
     from edgepose.proto.calibration import load_calibration
     cameras = load_calibration(str(SHELF / "calibration_shelf.json"))
     rec = load_voxelpose_pickle(str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), [c.name for c in cameras])
-    assert len(shelf_replay) == 3
-    for frame, detections in zip(shelf_replay, rec.frames):
-        complete = [p for p in joints_array(frame) if np.isfinite(p).all()]
+    poses = read_poses_jsonl(str(shelf_replay))
+    assert sorted(poses) == [0, 1, 2]
+    for frame, detections in enumerate(rec.frames):
+        complete = [p for p in poses[frame] if np.isfinite(p).all()]
         assert len(complete) >= 3     # the fixture's frames show three or four people
         for person in complete:
             agree = 0
@@ -148,8 +174,10 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
 
 
 def test_shelf_pcp_against_actors_gt(shelf_replay):
-    metrics = pytest.importorskip("edgepose.backend.metrics", reason="PCP comes with sim's backend/metrics.py")
-    gt = metrics.load_actors_gt(str(SHELF / "actorsGT.mat"))
-    pcp = metrics.pcp([[p for p in joints_array(f)] for f in shelf_replay], gt)
-    print("Shelf fixture PCP:", pcp)
-    assert 0.0 <= pcp["average"] <= 1.0
+    from edgepose.backend.actors_gt import load_actors_gt
+    from edgepose.backend.evaluate import evaluate_actors
+    result = evaluate_actors(read_poses_jsonl(str(shelf_replay)), load_actors_gt(str(SHELF / "actorsGT.mat")),
+                             "shelf")
+    print("Shelf fixture PCP:", result["pcp"])
+    assert result["frames"] == 3 and result["frames_without_poses"] == 0
+    assert 0.0 <= result["pcp"]["average"] <= 1.0
