@@ -1,9 +1,11 @@
-"""Commands of the sensor app: `edgepose device run`."""
+"""Commands of the sensor app: `edgepose device run`, `edgepose bench device`."""
 import argparse
 import json
+import os
 import signal
 import threading
 
+from .core_commands import bench_subparsers
 from .errors import CliError
 
 
@@ -22,6 +24,19 @@ def register(subparsers) -> None:
                      help="process every frame of a file as fast as possible (default: its frame rate)")
     run.add_argument("--json", action="store_true", help="print the final counters as one JSON line")
     run.set_defaults(func=run_device)
+
+    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
+    device_bench = bench_subparsers(bench).add_parser(
+        "device", help="per-crop preprocess, postprocess and feedback ms; CPU-fallback fps with the fetched models",
+        description="Per-crop medians of the sensor's CPU stages (17 joints, 64x48 heatmaps, 256x192 input, "
+                    "640x480 frame) for 1 and 3 crops per frame; with the models from `edgepose models fetch` "
+                    "and the video from tools/fetch-test-media.sh also the CPU-fallback frames per second.")
+    device_bench.add_argument("--runs", type=int, default=300, help="repetitions per stage (default 300)")
+    device_bench.add_argument("--models", help="models folder (default: as `models fetch`)")
+    device_bench.add_argument("--video", default=os.path.join(".cache", "media", "vtest.avi"),
+                              help="video for the fps figure (default .cache/media/vtest.avi)")
+    device_bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    device_bench.set_defaults(func=bench_device_command)
 
 
 def run_device(args: argparse.Namespace) -> int:
@@ -50,4 +65,29 @@ def run_device(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
     if args.json:
         print(json.dumps(final, sort_keys=True), flush=True)
+    return 0
+
+
+def bench_device_command(args: argparse.Namespace) -> int:
+    from edgepose.device.bench import bench_device
+    from edgepose.device.models_bench import bench_models
+    from edgepose.device.models_fetch import default_models_dir
+    from edgepose.device.runtime import ModelError
+
+    if args.runs < 1:
+        raise CliError("--runs %d: give a positive number of repetitions" % args.runs)
+    figures = {"per_crop": {str(crops): bench_device(runs=args.runs, num_crops=crops) for crops in (1, 3)}}
+    models = args.models or default_models_dir()
+    try:
+        figures["cpu_fallback"] = bench_models(models, args.video, frames=60)
+    except (ModelError, OSError) as exc:
+        figures["cpu_fallback"] = {"skipped": "%s (run `edgepose models fetch` and tools/fetch-test-media.sh)" % exc}
+    if args.json:
+        print(json.dumps(figures, sort_keys=True))
+        return 0
+    for crops, stage in sorted(figures["per_crop"].items()):
+        print("%s crop(s)/frame: preprocess %.2f ms, postprocess %.2f ms, feedback %.2f ms per crop"
+              % (crops, stage["preprocess_ms"], stage["postprocess_ms"], stage["feedback_ms"]))
+    for key, value in sorted(figures["cpu_fallback"].items()):
+        print("cpu fallback %s: %s" % (key, value))
     return 0
