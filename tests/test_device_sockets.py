@@ -8,7 +8,6 @@ import zmq
 from edgepose.device.feedback_receiver import FeedbackReceiver
 from edgepose.device.sender import EndpointError, FrameSender
 from edgepose.proto import topics, wire
-from helpers_devapp import free_port
 
 
 @pytest.fixture
@@ -19,7 +18,9 @@ def context():
 
 
 def test_sender_never_blocks_without_receiver_and_counts_drops(context):
-    sender = FrameSender(f"tcp://127.0.0.1:{free_port()}", sndhwm=4, linger_ms=100, context=context)
+    # Port 1: nothing listens there, and unlike a free ephemeral port, ZeroMQ's reconnect loop cannot end in a
+    # TCP self-connection (source port == destination port) that would accept the frames.
+    sender = FrameSender("tcp://127.0.0.1:1", sndhwm=4, linger_ms=100, context=context)
     start = time.monotonic()
     results = [sender.send(b"x" * 100) for _ in range(1000)]
     elapsed = time.monotonic() - start
