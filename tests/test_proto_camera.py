@@ -53,7 +53,10 @@ def test_undistort_agrees_with_opencv_on_mild_distortion():
     cam = random_camera(rng, dist_scale=0.1)
     px = rng.uniform(0, 640, (100, 2))
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-    theirs = cv2.undistortPoints(px[:, None], cam.K, cam.dist, R=None, P=None, criteria=criteria)
+    if hasattr(cv2, "undistortPointsIter"):   # OpenCV 4 (the board's 4.1 has no criteria= on undistortPoints)
+        theirs = cv2.undistortPointsIter(px[:, None], cam.K, cam.dist, None, None, criteria)
+    else:                                      # OpenCV 5 folded it into undistortPoints
+        theirs = cv2.undistortPoints(px[:, None], cam.K, cam.dist, R=None, P=None, criteria=criteria)
     np.testing.assert_allclose(cam.undistort_points(px), theirs[:, 0], atol=1e-9)
 
 
