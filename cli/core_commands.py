@@ -12,6 +12,9 @@ def register(subparsers) -> None:
     check.add_argument("--kind", choices=["sensor", "backend"], help="which config (default: from its keys)")
     check.add_argument("--json", action="store_true", help="print the effective config as JSON")
     check.set_defaults(func=config_check)
+    keys = config_sub.add_parser("keys", help="list every config key with its default and what it does")
+    keys.add_argument("--kind", choices=["sensor", "backend"], default="sensor", help="which config (default sensor)")
+    keys.set_defaults(func=config_keys)
 
     bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
     bench_sub = bench_subparsers(bench)
@@ -40,6 +43,14 @@ def config_check(args) -> int:
         raise CliError(str(error))
     print(json.dumps(effective, indent=2) if args.json else "# %s config %s: valid\n%s"
           % (kind, args.file, config.dump_config(effective)), end="" if not args.json else "\n")
+    return 0
+
+
+def config_keys(args) -> int:
+    from edgepose.proto.config_backend import BACKEND_SCHEMA
+    from edgepose.proto.config_schema import describe
+    from edgepose.proto.config_sensor import SENSOR_SCHEMA
+    print("\n".join(describe(SENSOR_SCHEMA if args.kind == "sensor" else BACKEND_SCHEMA)))
     return 0
 
 

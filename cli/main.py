@@ -7,6 +7,7 @@ handlers, so a board without the backend's dependencies can still run `edgepose 
 import argparse
 import importlib
 import logging
+import os
 import sys
 from typing import List, Optional
 
@@ -46,6 +47,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:   # output piped into `head` and the like: not an error
+        sys.stdout = open(os.devnull, "w")
+        return 0
 
 
 if __name__ == "__main__":

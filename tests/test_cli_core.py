@@ -32,3 +32,10 @@ def test_bench_wire_json_reports_sizes():
     assert result.returncode == 0
     sizes = json.loads(result.stdout)["frame2d_bytes"]
     assert set(sizes) == {"1", "6"} and 0 < sizes["1"] < sizes["6"]
+
+
+def test_config_keys_lists_every_key_with_its_default():
+    result = edgepose("config", "keys", "--kind", "backend")
+    assert result.returncode == 0
+    assert "sync.max_skew_s (default 0.067): " in result.stdout
+    assert "feedback.alpha (default 0.056): " in edgepose("config", "keys").stdout
