@@ -15,28 +15,25 @@ from edgepose.proto.camera import CameraRig, undistort_points
 from scipy.optimize import linear_sum_assignment
 
 
-def epipolar_costs(E: np.ndarray, cam_a: np.ndarray, xa: np.ndarray, ca: np.ndarray, xb: np.ndarray,
-                   cb: np.ndarray, min_common: int = 3) -> np.ndarray:
+def epipolar_costs(E: np.ndarray, cams_a: np.ndarray, counts_a: np.ndarray, xa: np.ndarray, ca: np.ndarray,
+                   xb: np.ndarray, cb: np.ndarray, min_common: int = 3) -> np.ndarray:
     """Pairwise costs (A, B) between detections a (any views) and b (one view), NaN where not comparable.
 
     E (C, 3, 3): E[c] the essential matrix from camera c to b's camera (``CameraRig.essential_matrices()[:,
-    cam_b]``); cam_a (A,) the camera of each a; xa (A, J, 3), xb (B, J, 3) homogeneous normalised joints;
+    cam_b]``); the a's come in runs of one camera each: counts_a[k] detections of camera cams_a[k];
+    xa (A, J, 3), xb (B, J, 3) homogeneous normalised joints, zero vectors where not confident;
     ca (A, J), cb (B, J) masks of confident joints. Cost = mean over joints confident in both of
     (d(x_b, E x_a) + d(x_a, E^T x_b)) / 2, d the point-to-line distance. Both distances share the numerator
-    |x_b^T E x_a|, computed by one batched matrix product over joints."""
-    xa, xb = xa * ca[..., None], xb * cb[..., None]  # unconfident joints as zero vectors: numerator 0
-    lines_b = np.matmul(xa, E[cam_a].transpose(0, 2, 1))  # (A, J, 3): epipolar lines of xa in b's view
-    numerator = np.abs(np.matmul(lines_b.transpose(1, 0, 2), xb.transpose(1, 2, 0)))  # (J, A, B)
-    inv_b = 0.5 / np.maximum(np.hypot(lines_b[..., 0], lines_b[..., 1]), 1e-12)  # (A, J)
-    starts = np.flatnonzero(np.diff(cam_a, prepend=-1))  # runs of a's with one camera (views are contiguous)
-    lines_a = np.matmul(xb.transpose(1, 0, 2)[:, None], E[cam_a[starts]][None, :, :, :2])  # (J, runs, B, 2)
-    inv_a = 0.5 / np.maximum(np.hypot(lines_a[..., 0], lines_a[..., 1]), 1e-12)
-    weight = np.repeat(inv_a, np.diff(np.append(starts, len(cam_a))), axis=1)  # (J, A, B)
-    weight += inv_b.T[:, :, None]
-    weight *= numerator
-    total = weight.sum(axis=0)
+    |x_b^T E x_a|, zero where a joint is not confident, computed by one batched matrix product over joints;
+    the work runs on (J, A, B) arrays in place."""
+    lines_b = np.matmul(xa, np.repeat(E[cams_a], counts_a, axis=0).transpose(0, 2, 1))  # (A, J, 3)
+    weight = 0.5 / np.maximum(np.hypot(np.matmul(xb[None], E[cams_a, None, :, :1]),
+                                       np.matmul(xb[None], E[cams_a, None, :, 1:2]))[..., 0], 1e-12)  # (K, B, J)
+    weight = np.repeat(weight.transpose(2, 0, 1), counts_a, axis=1)  # (J, A, B): 1 / 2|line of b in a's view|
+    weight += (0.5 / np.maximum(np.hypot(lines_b[..., 0], lines_b[..., 1]), 1e-12)).T[:, :, None]
+    weight *= np.abs(np.matmul(lines_b.transpose(1, 0, 2), xb.transpose(1, 2, 0)))
     count = ca.astype(np.float64).dot(cb.T.astype(np.float64))
-    return np.where(count >= min_common, total / np.maximum(count, 1), np.nan)
+    return np.where(count >= min_common, weight.sum(axis=0) / np.maximum(count, 1), np.nan)
 
 
 def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
@@ -115,11 +112,13 @@ def _pair_costs(rig: CameraRig, views: Sequence[int], x: np.ndarray, mask: np.nd
     """Symmetric (D, D) epipolar costs of all detections (view v's are rows bounds[v]:bounds[v+1]), NaN
     within a view or where not comparable; one view's block against the earlier views at a time."""
     E = rig.essential_matrices()
-    cam = np.repeat(np.asarray(views, dtype=np.int64), np.diff(bounds))
+    cams, counts = np.asarray(views, dtype=np.int64), np.diff(bounds)
+    x = x * mask[..., None]
     pair = np.full((len(x), len(x)), np.nan)
     for v in range(1, len(views)):
         prev, rows = slice(0, bounds[v]), slice(bounds[v], bounds[v + 1])
-        block = epipolar_costs(E[:, views[v]], cam[prev], x[prev], mask[prev], x[rows], mask[rows], min_common)
+        block = epipolar_costs(E[:, views[v]], cams[:v], counts[:v], x[prev], mask[prev], x[rows], mask[rows],
+                               min_common)
         pair[prev, rows] = block
         pair[rows, prev] = block.T
     return pair

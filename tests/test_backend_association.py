@@ -146,14 +146,15 @@ def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     homog = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1)
     E = rig.essential_matrices()
     mask = np.ones((2, 17), dtype=bool)
-    ab = epipolar_costs(E[:, 1], np.array([0, 0]), homog[:, :, 0], mask, homog[:, :, 1], mask)
-    ba = epipolar_costs(E[:, 0], np.array([1, 1]), homog[:, :, 1], mask, homog[:, :, 0], mask)
+    one = (np.array([0]), np.array([2]))  # the a's: one run of two detections of camera 0 (resp. 1)
+    ab = epipolar_costs(E[:, 1], *one, homog[:, :, 0], mask, homog[:, :, 1], mask)
+    ba = epipolar_costs(E[:, 0], np.array([1]), np.array([2]), homog[:, :, 1], mask, homog[:, :, 0], mask)
     np.testing.assert_allclose(np.diag(ab), 0.0, atol=1e-12)
     np.testing.assert_allclose(ab, ba.T, atol=1e-12)
     assert ab[0, 1] > 0.01 and ab[1, 0] > 0.01
     few = mask.copy()
     few[:, 2:] = False
-    assert np.isnan(epipolar_costs(E[:, 1], np.array([0, 0]), homog[:, :, 0], few, homog[:, :, 1], mask)).all()
+    assert np.isnan(epipolar_costs(E[:, 1], *one, homog[:, :, 0] * few[..., None], few, homog[:, :, 1], mask)).all()
 
 
 def test_bad_input():
