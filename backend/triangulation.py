@@ -30,8 +30,14 @@ class Triangulated(NamedTuple):
     valid: np.ndarray       # (P, J) bool
 
 
+# The entries of a symmetric 4x4 normal matrix that the solve reads (row-major indices): the 3x3 block's upper
+# triangle a00 a01 a02 a11 a12 a22, then the last column's m03 m13 m23.
+_USED = np.array([0, 1, 2, 5, 6, 10, 3, 7, 11])
+
+
 def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Each view's share (..., C, 4, 4) of the DLT normal matrix A^T A, rows scaled by weight / row norm.
+    """Each view's share (..., C, 9) of the DLT normal matrix A^T A (its `_USED` entries), rows scaled by
+    weight / row norm.
 
     xn (..., C, 2) normalised points, weights (..., C) >= 0, proj (C, 3, 4) the [R | t] matrices. A row is
     r = u p3 - pk (u = x or y, pk its row of proj), so r r^T = u^2 p3 p3^T - u (p3 pk^T + pk p3^T) + pk pk^T:
@@ -41,25 +47,25 @@ def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
     p3p3 = p3[:, :, None] * p3[:, None, :]
     cross = p3[:, None, :, None] * pk[:, :, None, :]
     basis = np.stack([np.broadcast_to(p3p3[:, None], cross.shape), -(cross + np.swapaxes(cross, -1, -2)),
-                      pk[:, :, :, None] * pk[:, :, None, :]], axis=2).reshape(len(proj), 6, 16)  # (C, 6, 16)
+                      pk[:, :, :, None] * pk[:, :, None, :]], axis=2).reshape(len(proj), 6, 16)[..., _USED]
     norm2 = xn * xn * np.sum(p3 * p3, -1)[:, None] - 2.0 * xn * np.sum(pk * p3[:, None], -1) + np.sum(pk * pk, -1)
     w2 = weights[..., None] ** 2 / np.where(norm2 > 0, norm2, 1.0)  # (..., C, 2)
     coef = np.stack([w2 * xn * xn, w2 * xn, w2], axis=-1).reshape(xn.shape[:-1] + (6,))  # (..., C, 6)
     lead = xn.shape[:-2]
     flat = np.moveaxis(coef.reshape((-1,) + coef.shape[-2:]), 1, 0)  # (C, B, 6)
-    out = np.moveaxis(np.matmul(flat, basis), 0, 1)  # (B, C, 16)
-    return out.reshape(lead + (len(proj), 4, 4))
+    out = np.moveaxis(np.matmul(flat, basis), 0, 1)  # (B, C, 9)
+    return out.reshape(lead + (len(proj), len(_USED)))
 
 
 def solve_normals(M: np.ndarray) -> np.ndarray:
-    """Points (..., 3) minimising |A [x, 1]|^2 for normal matrices M = A^T A (..., 4, 4); NaN if degenerate.
+    """Points (..., 3) minimising |A [x, 1]|^2 for normal matrices M = A^T A given by their `_USED` entries
+    (..., 9); NaN if degenerate.
 
     This is the inhomogeneous DLT (Hartley & Zisserman 12.2): for points at finite distance it matches the
     SVD solution and it is solved in closed form (adjugate of the 3x3 block), vectorised; a batched
     eigen-decomposition of the 4x4 matrices costs ~40x more here."""
-    a00, a01, a02 = M[..., 0, 0], M[..., 0, 1], M[..., 0, 2]
-    a11, a12, a22 = M[..., 1, 1], M[..., 1, 2], M[..., 2, 2]
-    b0, b1, b2 = -M[..., 0, 3], -M[..., 1, 3], -M[..., 2, 3]
+    a00, a01, a02, a11, a12, a22 = (M[..., i] for i in range(6))
+    b0, b1, b2 = -M[..., 6], -M[..., 7], -M[..., 8]
     c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
     c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
@@ -75,7 +81,7 @@ def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
 
     `proj` (C, 3, 4) maps world points to homogeneous normalised coordinates. Views of weight 0 are ignored;
     a point with fewer than two weighted views is NaN or meaningless (the caller masks it)."""
-    return solve_normals(np.sum(view_normals(proj, xn, weights), axis=-3))
+    return solve_normals(np.sum(view_normals(proj, xn, weights), axis=-2))
 
 
 def _chol2(cov: np.ndarray) -> np.ndarray:
@@ -114,10 +120,10 @@ def unscented_triangulation(rig: CameraRig, xn: np.ndarray, cov: np.ndarray, wei
     cols = np.swapaxes(_chol2(cov), -1, -2) * (np.sqrt(lam)[:, None, None, None] * used[:, :, None, None])
     cols = np.concatenate([cols, -cols], axis=2).transpose(0, 2, 1, 3)
     proj = rig.normalised_projection_matrices
-    Q0 = view_normals(proj, xn, weights)  # (N, C, 4, 4)
-    Qs = view_normals(proj, xn[:, None] + cols, weights[:, None])  # (N, 4, C, 4, 4)
+    Q0 = view_normals(proj, xn, weights)  # (N, C, 9)
+    Qs = view_normals(proj, xn[:, None] + cols, weights[:, None])  # (N, 4, C, 9)
     M0 = Q0.sum(axis=1)
-    Ms = (M0[:, None, None] - Q0[:, None] + Qs).reshape(N, 4 * C, 4, 4)
+    Ms = (M0[:, None, None] - Q0[:, None] + Qs).reshape(N, 4 * C, len(_USED))
     points = solve_normals(np.concatenate([M0[:, None], Ms], axis=1))  # (N, 1 + 4C, 3)
     w_sigma = np.broadcast_to(used[:, None, :], (N, 4, C)).reshape(N, 4 * C) / (2.0 * lam[:, None])
     w = np.concatenate([(kappa / lam)[:, None], w_sigma], axis=1)  # (N, 1 + 4C), sums to 1
