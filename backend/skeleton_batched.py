@@ -2,10 +2,11 @@
 Gauss-Newton with analytic Jacobians, batched over persons.
 
 Why hand-written: gtsam builds and solves one graph per person from Python, ~1.2 ms a person; the graph is
-tiny and has the same structure for every person, so batched normal equations over all persons cost about
-as much for six persons as gtsam for one. Measured with `edgepose bench backend` on the 2-core machine
-(CPU ms of the skeleton stage, gtsam -> numpy): see the README's backend figures;
-tests/test_backend_skeleton_batched.py checks it against gtsam (means to < 1 mm, marginals to a few %).
+tiny and has the same structure for every person, so one set of batched normal equations serves all persons.
+Measured with `edgepose bench backend` on the 2-core machine (CPU ms of the skeleton stage, gtsam -> numpy,
+same MPJPE): 4 cameras / 1 person 1.76 -> 1.59, 16 / 6 6.94 -> 3.01, 64 / 12 13.8 -> 5.14 (README, backend
+figures). tests/test_backend_skeleton_batched.py checks it against gtsam (means within 1 mm, marginals
+within 3 %).
 
 Graph (as in ``skeleton_model``): unary Gaussian factors on the measured (or predicted) joints and
 bone-length factors (|x_parent - x_child| - length) / sigma. The virtual points NECK and HIP_CENTRE are

@@ -6,10 +6,12 @@ from .core_commands import bench_subparsers
 
 def register(subparsers) -> None:
     bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
-    skeleton = bench_subparsers(bench).add_parser("skeleton", help="skeleton model (gtsam) time per person")
+    skeleton = bench_subparsers(bench).add_parser("skeleton", help="skeleton model time per person")
     skeleton.add_argument("--persons", type=int, default=6, help="persons per frame (default 6)")
     skeleton.add_argument("--frames", type=int, default=60, help="frames timed (default 60)")
     skeleton.add_argument("--iterations", type=int, default=5, help="LM iterations at most (default 5)")
+    skeleton.add_argument("--solver", choices=("numpy", "gtsam"), default="numpy",
+                          help="batched numpy (the default, as the backend) or gtsam (the reference)")
     skeleton.add_argument("--json", action="store_true", help="print JSON")
     skeleton.set_defaults(func=bench_skeleton)
 
@@ -20,7 +22,8 @@ def bench_skeleton(args) -> int:
         raise CliError("--persons, --frames and --iterations must be >= 1")
     try:
         from edgepose.backend import skeleton_bench
-        result = skeleton_bench.run(persons=args.persons, frames=args.frames, iterations=args.iterations)
+        result = skeleton_bench.run(persons=args.persons, frames=args.frames, iterations=args.iterations,
+                                     solver=args.solver)
     except ImportError as error:
         raise CliError(str(error))
     if args.json:
