@@ -185,9 +185,11 @@ def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str, score
 def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, device: Optional[str] = None,
                        max_frames: Optional[int] = None, pace: bool = True,
                        stages: Optional[StageFactory] = None,
-                       stop: Optional[threading.Event] = None) -> Dict[str, object]:
+                       stop: Optional[threading.Event] = None,
+                       frames: Optional[LatestFrameSource] = None) -> Dict[str, object]:
     """Run the sensor of an effective sensor config; `source`, `device` override camera.source and
-    runtime.device; `stages` replaces the real models (the simulator's seam)."""
+    runtime.device; `stages` replaces the real models and `frames` (a started source) the camera: the
+    simulator's seams."""
     camera, crop, det = config["camera"], config["crop"], config["detector"]
     heat, feedback, sender = config["heatmap"], config["feedback"], config["sender"]
     sensor_id = config["sensor"]["id"]
@@ -212,8 +214,9 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
 
     make_stages = stages or model_stages(config["models"], device or config["runtime"]["device"],
                                          score_threshold=det["score_threshold"], nms_iou=det["nms_iou"])
-    frames = open_source(source or camera["source"], width=camera["width"], height=camera["height"],
-                         fps=camera["fps"], pace=pace)
+    if frames is None:
+        frames = open_source(source or camera["source"], width=camera["width"], height=camera["height"],
+                             fps=camera["fps"], pace=pace)
     return run_sensor(pipeline, make_stages, frames, sender["endpoint"], sndhwm=sender["sndhwm"],
                       linger_ms=sender["linger_ms"],
                       feedback_endpoint=feedback["endpoint"] if feedback["enabled"] else None,

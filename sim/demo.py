@@ -1,0 +1,268 @@
+"""The closed loop on loopback: the backend (`edgepose backend run`) and one simulated sensor process per
+camera (`python -m edgepose.sim.sensor`), recorded from the outside.
+
+The demo process sits on the wire and changes nothing: sensors push to its tap, which forwards every Frame2D
+unchanged to the backend's PULL and keeps a copy with its size; it subscribes to the backend's Skeletons3D
+and to every sensor's Feedback2D topic (on the same loopback PUB the sensors read, so the receive time is
+theirs to within the poll). Everything is kept as received (bytes + receive time) for `demo_report`.
+"""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
+
+import numpy as np
+import yaml
+import zmq
+from edgepose.proto.calibration import save_calibration
+from edgepose.proto.topics import MAX_MESSAGE_BYTES, SKELETONS_TOPIC
+
+from .rigs import make_rig
+from .scene import Scene, simulate
+from .sensor_model import SimulatedPoseNet
+
+# Seconds from launching the processes to frame 0: imports and scene simulation on a busy 2-core machine.
+STARTUP_S = 4.0
+
+
+class DemoError(RuntimeError):
+    """A process of the closed loop failed; the message names it and ends with its log."""
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """What every process rebuilds the same world from."""
+
+    rig: str = "h36m"
+    persons: int = 2
+    seconds: float = 20.0
+    fps: float = 15.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    """One closed-loop run's switches: feedback on/off and its gains (paper eq. 5), and the skeleton model."""
+
+    feedback: bool = True
+    alpha: float = 0.056
+    beta: float = 0.876
+    skeleton_model: bool = True
+
+
+class RunRecord(NamedTuple):
+    """What one run put on the wire, as (receive ns, payload bytes) lists, and the sensors' final counters."""
+
+    spec: SceneSpec
+    options: LoopOptions
+    start_ns: int
+    frames: List[Tuple[int, bytes]]
+    feedback: List[Tuple[int, bytes]]
+    skeletons: List[Tuple[int, bytes]]
+    sensor_stats: Dict[str, dict]
+
+
+def ground_truth(spec: SceneSpec) -> Tuple[Scene, List[SimulatedPoseNet]]:
+    """The scene and one simulated camera per rig camera, exactly as the sensor processes build them."""
+    rig = make_rig(spec.rig)
+    scene = simulate(rig.area, persons=spec.persons, seconds=spec.seconds, fps=spec.fps, seed=spec.seed)
+    return scene, [SimulatedPoseNet(cam, scene, i, spec.seed) for i, cam in enumerate(rig.cameras)]
+
+
+def free_ports(count: int) -> List[int]:
+    """`count` distinct TCP ports free on 127.0.0.1 right now (the OS picks them)."""
+    sockets = [socket.socket() for _ in range(count)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def _write_yaml(path: str, data: dict) -> str:
+    with open(path, "w", encoding="utf-8") as handle:
+        yaml.safe_dump(data, handle, sort_keys=False)
+    return path
+
+
+def write_configs(workdir: str, spec: SceneSpec, options: LoopOptions, ports: Dict[str, int]
+                  ) -> Tuple[str, Dict[str, str]]:
+    """The rig calibration, a backend config and one sensor config per camera in `workdir`; returns the
+    backend config's path and {sensor id: sensor config path}."""
+    os.makedirs(workdir, exist_ok=True)
+    rig = make_rig(spec.rig)
+    calibration = os.path.join(workdir, "calibration.yaml")
+    save_calibration(calibration, rig.cameras.cameras)
+    url = "tcp://127.0.0.1:%d"
+    backend = _write_yaml(os.path.join(workdir, "backend.yaml"), {
+        "calibration": calibration,
+        "endpoints": {"frames": url % ports["frames"], "feedback": url % ports["feedback"],
+                      "skeletons": url % ports["skeletons"]},
+        "skeleton_model": {"enabled": options.skeleton_model},
+        "feedback": {"enabled": options.feedback},
+        "logging": {"level": "WARNING"},
+        "security": {"mode": "plain"},
+    })
+    sensors = {}
+    for camera in rig.cameras:
+        width, height = camera.size
+        sensors[camera.name] = _write_yaml(os.path.join(workdir, camera.name + ".yaml"), {
+            "sensor": {"id": camera.name},
+            "camera": {"source": "simulated", "width": int(width), "height": int(height),
+                       "fps": int(round(spec.fps))},
+            "feedback": {"enabled": options.feedback, "endpoint": url % ports["feedback"],
+                         "alpha": options.alpha, "beta": options.beta},
+            "sender": {"endpoint": url % ports["tap"]},
+            "logging": {"level": "WARNING", "interval_s": 60.0},
+            "security": {"mode": "plain"},
+        })
+    return backend, sensors
+
+
+class _Wire:
+    """The demo's sockets: the tap (PULL from sensors -> PUSH to the backend) and the two SUBs."""
+
+    def __init__(self, ports: Dict[str, int]):
+        self.context = zmq.Context()
+        url = "tcp://127.0.0.1:%d"
+        self.tap = self._socket(zmq.PULL, {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES})
+        self.tap.bind(url % ports["tap"])
+        self.forward = self._socket(zmq.PUSH, {zmq.SNDHWM: 16})
+        self.forward.connect(url % ports["frames"])
+        self.skeletons = self._socket(zmq.SUB, {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES, zmq.SUBSCRIBE: SKELETONS_TOPIC})
+        self.skeletons.connect(url % ports["skeletons"])
+        self.feedback = self._socket(zmq.SUB, {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES, zmq.SUBSCRIBE: b"fb/"})
+        self.feedback.connect(url % ports["feedback"])
+        self.poller = zmq.Poller()
+        for sock in (self.tap, self.skeletons, self.feedback):
+            self.poller.register(sock, zmq.POLLIN)
+        self.frames, self.feedback_log, self.skeleton_log = [], [], []
+
+    def _socket(self, kind: int, options: Dict[int, object]) -> zmq.Socket:
+        sock = self.context.socket(kind)
+        sock.setsockopt(zmq.LINGER, 0)
+        for option, value in options.items():
+            sock.setsockopt(option, value)
+        return sock
+
+    def pump(self, timeout_ms: int) -> None:
+        """Forward and record whatever arrives within `timeout_ms`."""
+        ready = dict(self.poller.poll(timeout_ms))
+        now = time.time_ns()
+        while self.tap in ready:
+            try:
+                payload = self.tap.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            self.frames.append((now, payload))
+            try:
+                self.forward.send(payload, zmq.NOBLOCK)
+            except zmq.Again:
+                pass  # the backend is not there yet (or is slow): a PUSH with a full queue drops, as a sensor's
+        for sock, log in ((self.skeletons, self.skeleton_log), (self.feedback, self.feedback_log)):
+            while sock in ready:
+                try:
+                    parts = sock.recv_multipart(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                if len(parts) == 2:
+                    log.append((now, parts[1]))
+
+    def close(self) -> None:
+        for sock in (self.tap, self.forward, self.skeletons, self.feedback):
+            sock.close(0)
+        self.context.term()
+
+
+def _tail(path: str, lines: int = 15) -> str:
+    try:
+        with open(path, encoding="utf-8", errors="replace") as handle:
+            return "".join(handle.readlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def _stop(process: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """SIGINT (a clean stop), then SIGKILL after `timeout_s`."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def run_closed_loop(spec: SceneSpec, options: LoopOptions, workdir: str,
+                    progress: Optional[Callable[[float], None]] = None, startup_s: float = STARTUP_S) -> RunRecord:
+    """Start the backend and the sensors, record the run until the scene ends, stop everything cleanly.
+
+    `progress(fraction)` is called while it runs. Raises DemoError if a process fails."""
+    ports = dict(zip(("frames", "feedback", "skeletons", "tap"), free_ports(4)))
+    backend_config, sensor_configs = write_configs(workdir, spec, options, ports)
+    wire = _Wire(ports)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    logs = {}
+
+    def launch(name: str, argv: List[str]) -> subprocess.Popen:
+        logs[name] = os.path.join(workdir, name + ".log")
+        with open(logs[name], "w") as log_file:
+            return subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    env=env)
+
+    processes: Dict[str, subprocess.Popen] = {}
+    start_ns = time.time_ns() + int(startup_s * 1e9)
+    try:
+        processes["backend"] = launch("backend", [sys.executable, "-m", "edgepose.cli", "--log-level", "WARNING",
+                                                  "backend", "run", "--config", backend_config])
+        for index, (sensor_id, path) in enumerate(sensor_configs.items()):
+            processes[sensor_id] = launch(sensor_id, [
+                sys.executable, "-m", "edgepose.sim.sensor", "--config", path, "--rig", spec.rig,
+                "--camera", str(index), "--seed", str(spec.seed), "--persons", str(spec.persons),
+                "--seconds", str(spec.seconds), "--fps", str(spec.fps), "--start-ns", str(start_ns),
+                "--stats", os.path.join(workdir, sensor_id + ".stats.json")])
+        end_ns = start_ns + int(spec.seconds * 1e9)
+        total_ns = end_ns - time.time_ns()
+        sensors = [p for name, p in processes.items() if name != "backend"]
+        while any(p.poll() is None for p in sensors) and time.time_ns() < end_ns + int(10e9):
+            wire.pump(20)
+            if processes["backend"].poll() is not None:
+                raise DemoError("the backend exited early (code %d):\n%s"
+                                % (processes["backend"].returncode, _tail(logs["backend"])))
+            if progress is not None:
+                progress(min(1.0, 1.0 - (end_ns - time.time_ns()) / total_ns))
+        drain_until = time.time_ns() + int(0.5e9)  # the last frame sets still on their way
+        while time.time_ns() < drain_until:
+            wire.pump(20)
+        failed = {name: p.returncode for name, p in processes.items() if name != "backend" and p.poll() not in (0,)}
+        if failed:
+            name = sorted(failed)[0]
+            raise DemoError("simulated sensor %s failed (code %s):\n%s" % (name, failed[name], _tail(logs[name])))
+    finally:
+        for process in processes.values():
+            _stop(process)
+        wire.close()
+    stats = {}
+    for sensor_id in sensor_configs:
+        with open(os.path.join(workdir, sensor_id + ".stats.json"), encoding="utf-8") as handle:
+            stats[sensor_id] = json.load(handle)
+    if progress is not None:
+        progress(1.0)
+    return RunRecord(spec, options, start_ns, wire.frames, wire.feedback_log, wire.skeleton_log, stats)
+
+
+def spec_dict(spec: SceneSpec, options: LoopOptions) -> Dict[str, object]:
+    """The settings of a run, JSON-ready."""
+    return dict(asdict(spec), **asdict(options))
+
+
+def frame_index(capture_ns: np.ndarray, start_ns: int, fps: float) -> np.ndarray:
+    """Scene frame of capture times: frame k is captured at start_ns + k / fps."""
+    return np.rint((np.asarray(capture_ns, dtype=np.float64) - start_ns) * fps / 1e9).astype(np.int64)
