@@ -58,6 +58,25 @@ def test_shelf_pickle_is_camera_then_frame():
         assert np.all(persons.cov[..., 0] > 0) and np.all(persons.cov[..., 1] == 0)
 
 
+def test_feedback_fusion_is_the_product_of_gaussians():
+    from edgepose.backend.replay import fuse_feedback
+    from edgepose.proto.wire import Persons2D
+    conf = np.full((2, 17), 0.9)
+    conf[0, 3] = 0.0
+    det = Persons2D(np.array([[0, 0, 10, 10.0], [100, 100, 110, 110]]), np.ones(2), np.arange(2),
+                    np.zeros((2, 17, 2)), conf, np.tile([4.0, 0, 4.0], (2, 17, 1)))
+    fb = Persons2D(np.array([[1, 1, 11, 11.0]]), np.ones(1), np.array([7]), np.full((1, 17, 2), 2.0),
+                   np.full((1, 17), 0.8), np.tile([4.0, 1.0, 4.0], (1, 17, 1)))
+    out = fuse_feedback(det, fb)
+    info = np.linalg.inv(np.diag([4.0, 4.0])) + np.linalg.inv([[4.0, 1.0], [1.0, 4.0]])
+    cov = np.linalg.inv(info)
+    np.testing.assert_allclose(out.joints[0, 0], cov @ np.linalg.inv([[4.0, 1.0], [1.0, 4.0]]) @ [2.0, 2.0])
+    np.testing.assert_allclose(out.cov[0, 0], [cov[0, 0], cov[0, 1], cov[1, 1]])
+    np.testing.assert_array_equal(out.joints[0, 3], [0, 0])          # absent stays absent
+    np.testing.assert_array_equal(out.joints[1], det.joints[1])      # no overlapping feedback: unchanged
+    np.testing.assert_array_equal(out.conf, det.conf)
+
+
 def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, seed=0):
     """OpenPose JSON of the truth (T, P, 17, 3) seen by `cameras`, one `NAME_json` folder per camera."""
     rng = np.random.RandomState(seed)
@@ -147,9 +166,12 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
             assert agree >= 2
 
 
-def test_shelf_pcp_against_actors_gt(shelf_replay):
-    metrics = pytest.importorskip("edgepose.backend.metrics", reason="PCP comes with sim's backend/metrics.py")
-    gt = metrics.load_actors_gt(str(SHELF / "actorsGT.mat"))
-    pcp = metrics.pcp([[p for p in joints_array(f)] for f in shelf_replay], gt)
-    print("Shelf fixture PCP:", pcp)
-    assert 0.0 <= pcp["average"] <= 1.0
+def test_shelf_pcp_against_actors_gt(shelf_replay, tmp_path):
+    from edgepose.backend.actors_gt import load_actors_gt
+    from edgepose.backend.evaluate import evaluate_actors, read_poses_jsonl
+    out = tmp_path / "shelf.jsonl"
+    out.write_text("".join(json.dumps(frame) + "\n" for frame in shelf_replay))
+    result = evaluate_actors(read_poses_jsonl(str(out)), load_actors_gt(str(SHELF / "actorsGT.mat")), "shelf")
+    print("Shelf fixture PCP:", result["pcp"])
+    assert result["frames"] == 3 and result["frames_without_poses"] == 0
+    assert 0.0 <= result["pcp"]["average"] <= 1.0

@@ -17,7 +17,7 @@ from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 from edgepose.proto.wire import Frame2D, Persons2D, decode_feedback2d, decode_skeletons3d, encode_frame2d
 
-FPS = 20.0
+FPS = 15.0
 FRAMES = 40
 
 
@@ -132,7 +132,9 @@ def test_backend_service_end_to_end(service):
     assert "SIGTERM, stopping" in err and "stopped after" in err
     counts = [int(n) for n in re.findall(r"malformed (\d+)", err)]
     assert counts and counts[-1] == len(range(4, FRAMES, 8)), err[-2000:]
-    assert "unknown sensor 'intruder'" in err
+    assert re.findall(r"failed sets (\d+)", err)[-1] == "0"
+    unknown = [int(n) for n in re.findall(r"unknown sensors 'intruder' (\d+)", err)]
+    assert unknown and unknown[-1] == len(range(4, FRAMES, 8)), err[-2000:]
     for sock in (push, skel_sub, fb_sub):
         sock.close()
     context.term()
