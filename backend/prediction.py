@@ -59,6 +59,11 @@ def predict(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, velocity: np.
     return Prediction(mean, np.where(present[..., None], grown, 0.0), np.where(present, conf, 0.0))
 
 
+# Frame2D carries feedback_age in 10 us units (floored), so capture_ns - age lands up to 10 us after the
+# target the feedback was sent for.
+AGE_RESOLUTION_NS = 10_000
+
+
 class DelayEstimator:
     """Running per-sensor estimate of the pipeline delay (the prediction horizon), in ns: the median of the
     sensor's recent horizon samples (feedback age + the delay that feedback was predicted with), else the
@@ -84,7 +89,8 @@ class DelayEstimator:
         if age_ns is None or not 0 <= age_ns <= self.max_ns:
             return
         target = capture_ns - age_ns
-        used = [delay for sent_target, delay in self._sent.get(sensor_id, ()) if sent_target == target]
+        used = [delay for sent_target, delay in self._sent.get(sensor_id, ())
+                if 0 <= target - sent_target < AGE_RESOLUTION_NS]
         if used:
             sample = min(age_ns + used[-1], self.max_ns)
             self._ages.setdefault(sensor_id, deque(maxlen=self.window)).append((now_ns, sample))
