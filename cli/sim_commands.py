@@ -1,6 +1,9 @@
 """`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat);
 `edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR)."""
+import argparse
 import json
+import os
+import sys
 
 from .core_commands import bench_subparsers
 from .errors import CliError
@@ -40,6 +43,7 @@ def register(subparsers) -> None:
     sim.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     sim.add_argument("--json", action="store_true", help="print JSON")
     sim.set_defaults(func=bench_sim)
+    register_demo(subparsers)
 
 
 def _frame_ranges(values):
@@ -125,4 +129,94 @@ def bench_sim(args) -> int:
           "%(occluded)0.1f %% of joints occluded" % dict(result, occluded=100.0 * result["occluded_fraction"]))
     print("JDR (%)          " + "  ".join("%s %s" % (k, _number(v, 100.0)) for k, v in result["jdr"].items()))
     print("mean error (px)  " + "  ".join("%s %s" % (k, _number(v)) for k, v in result["mean_error_px"].items()))
+    return 0
+
+
+def _positive(kind, what):
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or value <= 0:
+            raise argparse.ArgumentTypeError("%s must be a positive number, got %r" % (what, text))
+        return value
+    return parse
+
+
+def _add_scene_options(parser, seconds: float) -> None:
+    parser.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
+    parser.add_argument("--persons", type=_positive(int, "--persons"), default=2, help="persons (default 2)")
+    parser.add_argument("--seconds", type=_positive(float, "--seconds"), default=seconds,
+                        help="scene length of each run (default %g)" % seconds)
+    parser.add_argument("--fps", type=_positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+
+
+def register_demo(subparsers) -> None:
+    demo = subparsers.add_parser(
+        "demo", help="the closed loop on simulated sensors, with and without feedback, and a report",
+        description="Starts the backend and one simulated sensor process per camera on loopback, runs the "
+                    "closed loop, repeats without feedback on the same scene, and prints 2D JDR and 3D MPJPE per "
+                    "joint class, latency and bytes on the wire; writes report.json, report.md and plots.")
+    _add_scene_options(demo, 20.0)
+    demo.add_argument("--alpha", type=float, default=0.056, help="additive feedback gain (default 0.056)")
+    demo.add_argument("--beta", type=float, default=0.876, help="multiplicative feedback gain (default 0.876)")
+    demo.add_argument("--out", default=os.path.join("out", "demo"), help="report folder (default out/demo)")
+    demo.add_argument("--ablation", action="store_true",
+                      help="also the paper's ablation (Table V): raw triangulation, isotropic covariances, "
+                           "additive or multiplicative feedback only")
+    demo.add_argument("--json", action="store_true", help="print the report as JSON")
+    demo.set_defaults(func=demo_command)
+
+    tune = subparsers.add_parser(
+        "tune-feedback", help="search the feedback gains alpha, beta for the lowest MPJPE (hyperopt)",
+        description="Runs short closed loops on the simulator with gains proposed by hyperopt's TPE and "
+                    "prints the pair with the lowest average 3D MPJPE.")
+    _add_scene_options(tune, 8.0)
+    tune.add_argument("--trials", type=_positive(int, "--trials"), default=12, help="closed-loop runs (default 12)")
+    tune.add_argument("--json", action="store_true", help="print the trials and the best pair as JSON")
+    tune.set_defaults(func=tune_command)
+
+
+def _gains(alpha, beta):
+    if not (alpha >= 0 and beta >= 0 and alpha + beta < 1):
+        raise CliError("--alpha %r --beta %r: need alpha, beta >= 0 and alpha + beta < 1 (paper eq. 5)" % (alpha, beta))
+
+
+def demo_command(args) -> int:
+    from edgepose.sim.demo import DemoError, LoopOptions, SceneSpec
+    from edgepose.sim.demo_main import demo, table
+
+    _gains(args.alpha, args.beta)
+    spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+    command = "edgepose demo " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["demo"] else "edgepose demo"
+    try:
+        report = demo(spec, LoopOptions(alpha=args.alpha, beta=args.beta), args.out, args.ablation, command)
+    except DemoError as error:
+        raise CliError(str(error))
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print(table(report))
+        print("report: %s" % ", ".join(report["files"]))
+    return 0
+
+
+def tune_command(args) -> int:
+    from edgepose.sim.demo import DemoError, SceneSpec
+    from edgepose.sim.tune import tune_gains
+
+    spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+    try:
+        result = tune_gains(spec, trials=args.trials)
+    except DemoError as error:
+        raise CliError(str(error))
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        for t in result["trials"]:
+            print("alpha %.3f beta %.3f: MPJPE %s mm" % (t["alpha"], t["beta"], _number(t["mpjpe_mm"])))
+        print("best: alpha %.3f beta %.3f (MPJPE %s mm)" % (result["alpha"], result["beta"],
+                                                             _number(result["mpjpe_mm"])))
     return 0

@@ -27,7 +27,7 @@ from .scene import Scene, simulate
 from .sensor_model import SimulatedPoseNet
 
 # Seconds from launching the processes to frame 0: imports and scene simulation on a busy 2-core machine.
-STARTUP_S = 4.0
+STARTUP_S = 6.0
 
 
 class DemoError(RuntimeError):
@@ -105,6 +105,8 @@ def write_configs(workdir: str, spec: SceneSpec, options: LoopOptions, ports: Di
         "calibration": calibration,
         "endpoints": {"frames": url % ports["frames"], "feedback": url % ports["feedback"],
                       "skeletons": url % ports["skeletons"]},
+        # The simulated cameras are synchronised: a set holds one capture time (half a frame period of slack).
+        "sync": {"max_skew_s": 0.5 / spec.fps},
         "skeleton_model": {"enabled": options.skeleton_model},
         "feedback": {"enabled": options.feedback},
         "logging": {"level": "WARNING"},

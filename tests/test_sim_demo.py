@@ -1,0 +1,92 @@
+"""`edgepose demo` and `edgepose tune-feedback` end to end: real processes (backend, simulated sensors) on
+loopback, real sockets, the report files."""
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+from edgepose.sim.demo import SceneSpec, frame_index, free_ports
+from edgepose.sim.demo_report import CLASSES
+from edgepose.sim.sensor import SimulatedCamera
+from edgepose.sim.sensor_model import SimulatedPoseNet
+
+pytest.importorskip("matplotlib", reason="the demo's plots need matplotlib: pip install -e '.[backend]'")
+
+
+def _edgepose(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "edgepose.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def demo_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    result = _edgepose("demo", "--persons", "1", "--seconds", "4", "--out", str(out), "--json")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout), out
+
+
+def test_demo_report_has_both_runs_with_poses(demo_report):
+    report, out = demo_report
+    assert set(report["runs"]) == {"feedback", "no_feedback"}
+    for name, run in report["runs"].items():
+        assert run["skeleton_messages"] > 0, name
+        assert run["frames_2d"] > 0, name
+        assert set(CLASSES) <= set(run["jdr_2d"]) and set(CLASSES) <= set(run["mpjpe_mm"])
+        assert math.isfinite(run["mpjpe_mm"]["average"]) and 0 < run["mpjpe_mm"]["average"] < 500, name
+        assert 0 < run["jdr_2d"]["average"] <= 1, name
+        assert run["bytes_per_person_per_s"]["frame2d"] > 0
+    fb, nofb = report["runs"]["feedback"], report["runs"]["no_feedback"]
+    assert fb["feedback_used_fraction"] > 0.3   # the loop was closed: sensors fused the backend's feedback
+    assert nofb["feedback_used_fraction"] == 0
+    assert fb["latency_ms"]["capture_to_feedback"]["count"] > 0
+    assert 0 < fb["latency_ms"]["capture_to_feedback"]["median"] < 1000
+    assert nofb["latency_ms"]["capture_to_feedback"]["count"] == 0
+
+
+def test_demo_writes_its_files(demo_report):
+    report, out = demo_report
+    for name in ("report.json", "report.md", "per_joint.png", "error_over_time.png"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    with open(os.path.join(out, "report.json")) as handle:
+        assert json.load(handle)["runs"]["feedback"]["mpjpe_mm"] == report["runs"]["feedback"]["mpjpe_mm"]
+    with open(os.path.join(out, "report.md")) as handle:
+        assert "3D MPJPE (mm) w fb" in handle.read()
+
+
+def test_tune_feedback_runs_its_trials():
+    result = _edgepose("tune-feedback", "--persons", "1", "--seconds", "3", "--trials", "2", "--json")
+    assert result.returncode == 0, result.stderr[-3000:]
+    tuned = json.loads(result.stdout)
+    assert len(tuned["trials"]) == 2
+    assert all(t["alpha"] + t["beta"] < 1 for t in tuned["trials"])
+    assert (tuned["alpha"], tuned["beta"]) in [(t["alpha"], t["beta"]) for t in tuned["trials"]]
+
+
+def test_bad_options_are_refused():
+    result = _edgepose("demo", "--alpha", "0.5", "--beta", "0.6")
+    assert result.returncode == 2 and "alpha + beta < 1" in result.stderr
+    assert _edgepose("demo", "--persons", "0").returncode == 2
+
+
+def test_simulated_camera_paces_frames_from_the_start_time():
+    net = SimulatedPoseNet.from_rig("h36m", 0, seed=1, persons=1, seconds=0.5, fps=20.0)
+    import time
+    start = time.time_ns() + int(0.05e9)
+    camera = SimulatedCamera(net, start, 20.0)
+    first = camera.read()
+    assert first.image.frame_index == 0 and first.capture_ns == start and time.time_ns() >= start
+    time.sleep(0.2)  # a late reader skips to the current frame, as a camera would
+    late = camera.read()
+    assert late.image.frame_index >= 4
+    assert frame_index(late.capture_ns, start, 20.0) == late.image.frame_index
+    while camera.read() is not None:
+        pass
+
+
+def test_free_ports_are_distinct():
+    ports = free_ports(4)
+    assert len(set(ports)) == 4 and all(p > 0 for p in ports)
+    assert SceneSpec().rig == "h36m"
