@@ -1,5 +1,6 @@
 """`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat);
-`edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR)."""
+`edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR); `edgepose demo`: the
+closed loop on simulated sensors with a report; `edgepose tune-feedback`: the feedback gain search."""
 import argparse
 import json
 import os

@@ -5,6 +5,8 @@ The demo process sits on the wire and changes nothing: sensors push to its tap, 
 unchanged to the backend's PULL and keeps a copy with its size; it subscribes to the backend's Skeletons3D
 and to every sensor's Feedback2D topic (on the same loopback PUB the sensors read, so the receive time is
 theirs to within the poll). Everything is kept as received (bytes + receive time) for `demo_report`.
+Frame 0's capture time is announced (a file the sensors wait for) only once every process is connected, so
+a slow start-up on a busy machine costs time, not frames.
 """
 import json
 import os
@@ -21,13 +23,15 @@ import yaml
 import zmq
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import MAX_MESSAGE_BYTES, SKELETONS_TOPIC
+from zmq.utils.monitor import recv_monitor_message
 
 from .rigs import make_rig
 from .scene import Scene, simulate
 from .sensor_model import SimulatedPoseNet
 
-# Seconds from launching the processes to frame 0: imports and scene simulation on a busy 2-core machine.
-STARTUP_S = 6.0
+# Frame 0 is this long after every process is connected; processes get this long to connect.
+START_MARGIN_S = 0.5
+STARTUP_TIMEOUT_S = 60.0
 
 
 class DemoError(RuntimeError):
@@ -142,6 +146,12 @@ class _Wire:
         self.skeletons.connect(url % ports["skeletons"])
         self.feedback = self._socket(zmq.SUB, {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES, zmq.SUBSCRIBE: b"fb/"})
         self.feedback.connect(url % ports["feedback"])
+        # Connection events tell when every process is up: sensors accepted on the tap, the backend reached.
+        self._monitors = {"sensors": self.tap.get_monitor_socket(zmq.EVENT_ACCEPTED),
+                          "backend": self.forward.get_monitor_socket(zmq.EVENT_CONNECTED),
+                          "skeletons": self.skeletons.get_monitor_socket(zmq.EVENT_CONNECTED),
+                          "feedback": self.feedback.get_monitor_socket(zmq.EVENT_CONNECTED)}
+        self.connections = dict.fromkeys(self._monitors, 0)
         self.poller = zmq.Poller()
         for sock in (self.tap, self.skeletons, self.feedback):
             self.poller.register(sock, zmq.POLLIN)
@@ -177,7 +187,19 @@ class _Wire:
                 if len(parts) == 2:
                     log.append((now, parts[1]))
 
+    def ready(self, sensors: int) -> bool:
+        """Whether `sensors` sensors have connected to the tap and the demo reached the backend's sockets."""
+        for name, monitor in self._monitors.items():
+            while monitor.poll(0):
+                recv_monitor_message(monitor)
+                self.connections[name] += 1
+        return self.connections["sensors"] >= sensors and all(self.connections.values())
+
     def close(self) -> None:
+        for sock in (self.tap, self.forward, self.skeletons, self.feedback):
+            sock.disable_monitor()
+        for monitor in self._monitors.values():
+            monitor.close(0)
         for sock in (self.tap, self.forward, self.skeletons, self.feedback):
             sock.close(0)
         self.context.term()
@@ -203,12 +225,14 @@ def _stop(process: subprocess.Popen, timeout_s: float = 5.0) -> None:
 
 
 def run_closed_loop(spec: SceneSpec, options: LoopOptions, workdir: str,
-                    progress: Optional[Callable[[float], None]] = None, startup_s: float = STARTUP_S) -> RunRecord:
-    """Start the backend and the sensors, record the run until the scene ends, stop everything cleanly.
+                    progress: Optional[Callable[[float], None]] = None) -> RunRecord:
+    """Start the backend and the sensors, announce frame 0's time once all are connected, record the run
+    until the scene ends, and stop everything cleanly.
 
-    `progress(fraction)` is called while it runs. Raises DemoError if a process fails."""
+    `progress(fraction)` is called while it runs. Raises DemoError if a process fails or does not start."""
     ports = dict(zip(("frames", "feedback", "skeletons", "tap"), free_ports(4)))
     backend_config, sensor_configs = write_configs(workdir, spec, options, ports)
+    start_file = os.path.join(workdir, "start_ns")
     wire = _Wire(ports)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     logs = {}
@@ -219,8 +243,13 @@ def run_closed_loop(spec: SceneSpec, options: LoopOptions, workdir: str,
             return subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     env=env)
 
+    def check(names) -> None:
+        for name in names:
+            code = processes[name].poll()
+            if code is not None and (name == "backend" or code != 0):
+                raise DemoError("%s exited early (code %d):\n%s" % (name, code, _tail(logs[name])))
+
     processes: Dict[str, subprocess.Popen] = {}
-    start_ns = time.time_ns() + int(startup_s * 1e9)
     try:
         processes["backend"] = launch("backend", [sys.executable, "-m", "edgepose.cli", "--log-level", "WARNING",
                                                   "backend", "run", "--config", backend_config])
@@ -228,25 +257,31 @@ def run_closed_loop(spec: SceneSpec, options: LoopOptions, workdir: str,
             processes[sensor_id] = launch(sensor_id, [
                 sys.executable, "-m", "edgepose.sim.sensor", "--config", path, "--rig", spec.rig,
                 "--camera", str(index), "--seed", str(spec.seed), "--persons", str(spec.persons),
-                "--seconds", str(spec.seconds), "--fps", str(spec.fps), "--start-ns", str(start_ns),
+                "--seconds", str(spec.seconds), "--fps", str(spec.fps), "--start-file", start_file,
                 "--stats", os.path.join(workdir, sensor_id + ".stats.json")])
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while not wire.ready(len(sensor_configs)):
+            check(processes)
+            if time.monotonic() > deadline:
+                raise DemoError("the processes did not connect within %.0f s (connections %s); logs in %s"
+                                % (STARTUP_TIMEOUT_S, wire.connections, workdir))
+            time.sleep(0.02)
+        start_ns = time.time_ns() + int(START_MARGIN_S * 1e9)
+        with open(start_file + ".tmp", "w", encoding="ascii") as handle:
+            handle.write(str(start_ns))
+        os.replace(start_file + ".tmp", start_file)
         end_ns = start_ns + int(spec.seconds * 1e9)
         total_ns = end_ns - time.time_ns()
-        sensors = [p for name, p in processes.items() if name != "backend"]
-        while any(p.poll() is None for p in sensors) and time.time_ns() < end_ns + int(10e9):
+        sensors = [name for name in processes if name != "backend"]
+        while any(processes[n].poll() is None for n in sensors) and time.time_ns() < end_ns + int(10e9):
             wire.pump(20)
-            if processes["backend"].poll() is not None:
-                raise DemoError("the backend exited early (code %d):\n%s"
-                                % (processes["backend"].returncode, _tail(logs["backend"])))
+            check(processes)
             if progress is not None:
                 progress(min(1.0, 1.0 - (end_ns - time.time_ns()) / total_ns))
         drain_until = time.time_ns() + int(0.5e9)  # the last frame sets still on their way
         while time.time_ns() < drain_until:
             wire.pump(20)
-        failed = {name: p.returncode for name, p in processes.items() if name != "backend" and p.poll() not in (0,)}
-        if failed:
-            name = sorted(failed)[0]
-            raise DemoError("simulated sensor %s failed (code %s):\n%s" % (name, failed[name], _tail(logs[name])))
+        check(sensors)
     finally:
         for process in processes.values():
             _stop(process)

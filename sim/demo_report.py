@@ -62,6 +62,8 @@ def jdr_2d(frames, nets: Sequence[SimulatedPoseNet], start_ns: int, fps: float, 
         view = net.view(k)
         samples.append((frame.persons.joints, frame.persons.conf, view.pixels, view.in_image,
                         head_size_px(net.scene.joints[k], net.camera)))
+    if not samples:
+        return dict({c: float("nan") for c in CLASSES}, persons=0, matched=0)
     return jdr_of_detections(samples)
 
 

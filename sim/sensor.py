@@ -6,6 +6,7 @@ Every process rebuilds the same world from (rig, camera index, seed, persons, se
 its ground truth are identical in all of them. Frames are paced in real time from `start_ns` (UTC ns):
 frame k is captured at ``start_ns + k / fps``, so scene time = capture_ns - start_ns and the feedback
 loop's delays are the real ones. A sensor that starts late skips to the current frame, as a camera would.
+The start is given (`--start-ns`) or announced in a file once known (`--start-file`, the demo's way).
 
     python -m edgepose.sim.sensor --config cam1.yaml --rig h36m --camera 0 --seed 0 --persons 2 \\
         --seconds 20 --fps 15 --start-ns 1765600000000000000 [--stats stats.json]
@@ -17,7 +18,7 @@ import signal
 import sys
 import threading
 import time
-from typing import Optional
+from typing import Callable, Optional, Union
 
 from edgepose.device.app import sensor_from_config
 from edgepose.device.sources import Frame, LatestFrameSource
@@ -31,14 +32,24 @@ log = logging.getLogger(__name__)
 
 
 class SimulatedCamera:
-    """A reader (`device.sources` interface) releasing frame k of `net` at wall time start_ns + k / fps."""
+    """A reader (`device.sources` interface) releasing frame k of `net` at wall time start + k / fps.
 
-    def __init__(self, net: SimulatedPoseNet, start_ns: int, fps: float):
-        self.net, self.start_ns, self.period_ns = net, int(start_ns), 1e9 / fps
+    `start` is frame 0's capture time in UTC ns, or a function that returns it once known (None before):
+    the demo announces the start only when every process is connected."""
+
+    def __init__(self, net: SimulatedPoseNet, start: Union[int, Callable[[], Optional[int]]], fps: float,
+                 poll_s: float = 0.01):
+        self.net, self.period_ns, self.poll_s = net, 1e9 / fps, poll_s
+        self._start = (lambda: int(start)) if isinstance(start, int) else start
+        self.start_ns = None  # type: Optional[int]
         self._next = 0
 
     def read(self) -> Optional[Frame]:
         """The next frame once its capture time has come (skipping frames already past); None at the end."""
+        while self.start_ns is None:
+            self.start_ns = self._start()
+            if self.start_ns is None:
+                time.sleep(self.poll_s)
         behind = int((time.time_ns() - self.start_ns) // self.period_ns)
         index = max(self._next, behind)
         if index >= self.net.frames:
@@ -54,8 +65,20 @@ class SimulatedCamera:
         """Nothing to release."""
 
 
+def start_from_file(path: str) -> Callable[[], Optional[int]]:
+    """A start-time getter for SimulatedCamera: the integer in `path` once the file exists (written whole
+    by a rename), else None."""
+    def read() -> Optional[int]:
+        try:
+            with open(path, encoding="ascii") as handle:
+                return int(handle.read().strip())
+        except FileNotFoundError:
+            return None
+    return read
+
+
 def run(config_path: str, rig: str, camera: int, seed: int, persons: int, seconds: float, fps: float,
-        start_ns: int, stop: Optional[threading.Event] = None) -> dict:
+        start: Union[int, Callable[[], Optional[int]]], stop: Optional[threading.Event] = None) -> dict:
     """Run one simulated sensor until the scene ends or `stop` is set; returns the sensor's counters."""
     config = load_sensor_config(config_path)
     net = SimulatedPoseNet.from_rig(rig, camera, seed, persons=persons, seconds=seconds, fps=fps)
@@ -68,7 +91,7 @@ def run(config_path: str, rig: str, camera: int, seed: int, persons: int, second
         detector = SimulatedDetectorStage(net, score_threshold=det["score_threshold"], nms_iou=det["nms_iou"])
         return detector, SimulatedPoseStage(net), 0
 
-    frames = LatestFrameSource(lambda: SimulatedCamera(net, start_ns, fps), live=False,
+    frames = LatestFrameSource(lambda: SimulatedCamera(net, start, fps), live=False,
                                name=f"simulated {net.camera.name}").start()
     return sensor_from_config(config, stages=stages, stop=stop, frames=frames)
 
@@ -82,7 +105,9 @@ def main(argv=None) -> int:
     parser.add_argument("--persons", type=int, default=2, help="persons in the scene (default 2)")
     parser.add_argument("--seconds", type=float, default=20.0, help="scene length (default 20)")
     parser.add_argument("--fps", type=float, default=15.0, help="camera frame rate (default 15)")
-    parser.add_argument("--start-ns", type=int, required=True, help="UTC ns of frame 0's capture")
+    start = parser.add_mutually_exclusive_group(required=True)
+    start.add_argument("--start-ns", type=int, help="UTC ns of frame 0's capture")
+    start.add_argument("--start-file", help="wait for this file, then read frame 0's capture time (UTC ns) from it")
     parser.add_argument("--stats", help="write the final counters as JSON to this file")
     parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = parser.parse_args(argv)
@@ -92,7 +117,7 @@ def main(argv=None) -> int:
         signal.signal(signum, lambda *_: stop.set())
     try:
         counters = run(args.config, args.rig, args.camera, args.seed, args.persons, args.seconds, args.fps,
-                       args.start_ns, stop=stop)
+                       args.start_ns if args.start_file is None else start_from_file(args.start_file), stop=stop)
     except (ConfigError, ValueError) as exc:
         print(f"simulated sensor: error: {exc}", file=sys.stderr)
         return 2
