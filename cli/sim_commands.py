@@ -147,7 +147,8 @@ def _positive(kind, what):
 
 def _add_scene_options(parser, seconds: float) -> None:
     parser.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
-    parser.add_argument("--persons", type=_positive(int, "--persons"), default=2, help="persons (default 2)")
+    parser.add_argument("--persons", type=_positive(int, "--persons"), default=1,
+                        help="persons in the scene (default 1, as in H3.6M)")
     parser.add_argument("--seconds", type=_positive(float, "--seconds"), default=seconds,
                         help="scene length of each run (default %g)" % seconds)
     parser.add_argument("--fps", type=_positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
@@ -160,7 +161,7 @@ def register_demo(subparsers) -> None:
         description="Starts the backend and one simulated sensor process per camera on loopback, runs the "
                     "closed loop, repeats without feedback on the same scene, and prints 2D JDR and 3D MPJPE per "
                     "joint class, latency and bytes on the wire; writes report.json, report.md and plots.")
-    _add_scene_options(demo, 20.0)
+    _add_scene_options(demo, 25.0)
     demo.add_argument("--alpha", type=float, default=0.056, help="additive feedback gain (default 0.056)")
     demo.add_argument("--beta", type=float, default=0.876, help="multiplicative feedback gain (default 0.876)")
     demo.add_argument("--out", default=os.path.join("out", "demo"), help="report folder (default out/demo)")
@@ -173,7 +174,7 @@ def register_demo(subparsers) -> None:
     tune = subparsers.add_parser(
         "tune-feedback", help="search the feedback gains alpha, beta for the lowest MPJPE (hyperopt)",
         description="Runs short closed loops on the simulator with gains proposed by hyperopt's TPE and "
-                    "prints the pair with the lowest average 3D MPJPE.")
+                    "prints the pair with the lowest average 3D MPJPE, and the MPJPE without feedback.")
     _add_scene_options(tune, 8.0)
     tune.add_argument("--trials", type=_positive(int, "--trials"), default=12, help="closed-loop runs (default 12)")
     tune.add_argument("--json", action="store_true", help="print the trials and the best pair as JSON")
@@ -218,6 +219,7 @@ def tune_command(args) -> int:
     else:
         for t in result["trials"]:
             print("alpha %.3f beta %.3f: MPJPE %s mm" % (t["alpha"], t["beta"], _number(t["mpjpe_mm"])))
-        print("best: alpha %.3f beta %.3f (MPJPE %s mm)" % (result["alpha"], result["beta"],
-                                                             _number(result["mpjpe_mm"])))
+        print("best: alpha %.3f beta %.3f (MPJPE %s mm; without feedback %s mm)"
+              % (result["alpha"], result["beta"], _number(result["mpjpe_mm"]),
+                 _number(result["without_feedback_mpjpe_mm"])))
     return 0

@@ -233,6 +233,8 @@ def run_closed_loop(spec: SceneSpec, options: LoopOptions, workdir: str,
     ports = dict(zip(("frames", "feedback", "skeletons", "tap"), free_ports(4)))
     backend_config, sensor_configs = write_configs(workdir, spec, options, ports)
     start_file = os.path.join(workdir, "start_ns")
+    if os.path.exists(start_file):
+        os.remove(start_file)  # a previous run's start would end the new sensors at once
     wire = _Wire(ports)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     logs = {}

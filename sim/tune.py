@@ -1,9 +1,11 @@
 """`edgepose tune-feedback`: the feedback gains (paper eq. 5) with the lowest 3D MPJPE on the simulator, found
 by hyperopt's TPE as the paper did. Each trial is a short live closed loop (`demo.run_closed_loop`).
 
-The search space keeps alpha + beta < 1: alpha in [0, 0.5] and beta a share in [0, 0.95] of what is left,
-beta = share * (1 - alpha), so every proposal is a valid pair.
+The search space keeps alpha + beta < 1: alpha in [0, 0.3] and beta a share in [0, 0.95] of what is left,
+beta = share * (1 - alpha), so every proposal is a valid pair. One run without feedback on the same scene
+gives the baseline the gains are to beat.
 """
+import logging
 import tempfile
 from typing import Dict
 
@@ -22,20 +24,25 @@ def tune_gains(spec: SceneSpec, trials: int = 12, seed: int = 0) -> Dict[str, ob
     """The best (alpha, beta) after `trials` closed-loop runs on `spec`, and every trial's figures."""
     scene, nets = ground_truth(spec)
     history = []
+    logging.getLogger("hyperopt").setLevel(logging.WARNING)
+
+    def mpjpe(options: LoopOptions) -> float:
+        with tempfile.TemporaryDirectory(prefix="edgepose-tune-") as workdir:
+            record = run_closed_loop(spec, options, workdir)
+        return float(run_figures(record, scene, nets, WARMUP_S)["mpjpe_mm"]["average"])
 
     def objective(params):
         alpha = float(params["alpha"])
         beta = float(params["share"]) * (1.0 - alpha)
-        with tempfile.TemporaryDirectory(prefix="edgepose-tune-") as workdir:
-            record = run_closed_loop(spec, LoopOptions(alpha=alpha, beta=beta), workdir)
-        error = run_figures(record, scene, nets, WARMUP_S)["mpjpe_mm"]["average"]
-        loss = error if np.isfinite(error) else NO_POSES_MM
-        history.append({"alpha": alpha, "beta": beta, "mpjpe_mm": float(error) if np.isfinite(error) else None})
-        return {"loss": loss, "status": STATUS_OK}
+        error = mpjpe(LoopOptions(alpha=alpha, beta=beta))
+        history.append({"alpha": alpha, "beta": beta, "mpjpe_mm": error if np.isfinite(error) else None})
+        return {"loss": error if np.isfinite(error) else NO_POSES_MM, "status": STATUS_OK}
 
-    space = {"alpha": hp.uniform("alpha", 0.0, 0.5), "share": hp.uniform("share", 0.0, 0.95)}
+    baseline = mpjpe(LoopOptions(feedback=False))
+    space = {"alpha": hp.uniform("alpha", 0.0, 0.3), "share": hp.uniform("share", 0.0, 0.95)}
     fmin(objective, space, algo=tpe.suggest, max_evals=int(trials), trials=Trials(),
          rstate=np.random.default_rng(seed), show_progressbar=False)
     best = min(history, key=lambda t: NO_POSES_MM if t["mpjpe_mm"] is None else t["mpjpe_mm"])
-    return dict(best, trials=history, scene=dict(rig=spec.rig, persons=spec.persons, seconds=spec.seconds,
+    return dict(best, trials=history, without_feedback_mpjpe_mm=baseline if np.isfinite(baseline) else None,
+                scene=dict(rig=spec.rig, persons=spec.persons, seconds=spec.seconds,
                                                  fps=spec.fps, seed=spec.seed))

@@ -23,7 +23,7 @@ def _edgepose(*args, timeout=120):
 @pytest.fixture(scope="module")
 def demo_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    result = _edgepose("demo", "--persons", "1", "--seconds", "4", "--out", str(out), "--json")
+    result = _edgepose("demo", "--persons", "1", "--seconds", "3", "--out", str(out), "--json")
     assert result.returncode == 0, result.stderr[-3000:]
     return json.loads(result.stdout), out
 
@@ -57,7 +57,7 @@ def test_demo_writes_its_files(demo_report):
 
 
 def test_tune_feedback_runs_its_trials():
-    result = _edgepose("tune-feedback", "--persons", "1", "--seconds", "3", "--trials", "2", "--json")
+    result = _edgepose("tune-feedback", "--persons", "1", "--seconds", "2", "--trials", "2", "--json")
     assert result.returncode == 0, result.stderr[-3000:]
     tuned = json.loads(result.stdout)
     assert len(tuned["trials"]) == 2
