@@ -59,8 +59,8 @@ def predict(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, velocity: np.
     return Prediction(mean, np.where(present[..., None], grown, 0.0), np.where(present, conf, 0.0))
 
 
-# Frame2D carries feedback_age in 10 us units (floored), so capture_ns - age lands up to 10 us after the
-# target the feedback was sent for.
+# Frame2D carries feedback_age in 10 us units (floored, and 0 for a prediction that landed a hair after the
+# capture), so capture_ns - age lands within 10 us of the target the feedback was sent for.
 AGE_RESOLUTION_NS = 10_000
 
 
@@ -90,7 +90,7 @@ class DelayEstimator:
             return
         target = capture_ns - age_ns
         used = [delay for sent_target, delay in self._sent.get(sensor_id, ())
-                if 0 <= target - sent_target < AGE_RESOLUTION_NS]
+                if abs(target - sent_target) < AGE_RESOLUTION_NS]
         if used:
             sample = min(age_ns + used[-1], self.max_ns)
             self._ages.setdefault(sensor_id, deque(maxlen=self.window)).append((now_ns, sample))

@@ -62,10 +62,12 @@ def feedback_age_ns(target_ns: int, capture_ns: int) -> int:
     return int(capture_ns) - int(target_ns)
 
 
-def is_fresh(target_ns: int, capture_ns: int, max_age_s: float = 1.0) -> bool:
+def is_fresh(target_ns: int, capture_ns: int, max_age_s: float = 1.0, max_ahead_s: float = 0.0) -> bool:
     """Whether feedback for `target_ns` may be used on a frame captured at `capture_ns`: not older than
-    `max_age_s` and not stamped after the capture (a clock or sender fault)."""
-    return 0 <= feedback_age_ns(target_ns, capture_ns) <= max_age_s * 1e9
+    `max_age_s` and not stamped more than `max_ahead_s` after the capture (a clock or sender fault). A small
+    `max_ahead_s` accepts a prediction that lands a hair after the capture: the backend aims at the next
+    frame with a horizon learnt from past frames, and the next frame may come that much early (jitter)."""
+    return -max_ahead_s * 1e9 <= feedback_age_ns(target_ns, capture_ns) <= max_age_s * 1e9
 
 
 def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_iou: float = 0.4,

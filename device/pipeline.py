@@ -33,10 +33,12 @@ class HeatmapSettings(NamedTuple):
 
 
 class FeedbackSettings(NamedTuple):
-    """Feedback use: freshness bound, matching, rendering and the gains of eq. 5."""
+    """Feedback use: freshness bounds (age, and how far after the capture a prediction may land), matching,
+    rendering and the gains of eq. 5."""
 
     max_age_s: float = 1.0
     min_iou: float = 0.4
+    max_ahead_s: float = 0.005
     sigma_floor_px: float = 1.5
     sigma_cap_px: float = 10.0
     gains: fb.FeedbackGains = fb.FeedbackGains()
@@ -148,7 +150,8 @@ class SensorPipeline:
         """Why `feedback` cannot be used on a frame captured at `capture_ns` ("none", "stale"), or None."""
         if feedback is None or self.feedback is None:
             return "none"
-        if not fb.is_fresh(feedback.target_ns, capture_ns, max_age_s=self.feedback.max_age_s):
+        if not fb.is_fresh(feedback.target_ns, capture_ns, max_age_s=self.feedback.max_age_s,
+                           max_ahead_s=self.feedback.max_ahead_s):
             return "stale"
         return None
 
