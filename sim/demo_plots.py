@@ -42,7 +42,8 @@ def _smooth(values: List[float], window: int) -> np.ndarray:
     values = np.asarray(values, dtype=np.float64)
     if len(values) < window:
         return values
-    return np.convolve(values, np.ones(window) / window, mode="same")
+    kernel = np.ones(window)
+    return np.convolve(values, kernel, mode="same") / np.convolve(np.ones(len(values)), kernel, mode="same")
 
 
 def over_time(runs: Dict[str, dict], path: str, window: int = 5) -> str:
