@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from edgepose.backend.detections import DetectionsError, load_openpose, load_voxelpose_pickle, match_cameras, normalise_name
-from edgepose.backend.jsonl import joints_array, read_jsonl
+from edgepose.backend.evaluate import read_poses_jsonl
 from edgepose.backend.synthetic import ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
-from edgepose.proto.joints import TO_COCO17
+from edgepose.proto.joints import JOINT_SETS, TO_COCO17
 
 SHELF = Path(os.environ.get("EDGEPOSE_SHELF", "/work/shared/data/mmpose-shelf-campus/shelf"))
 
@@ -81,7 +81,7 @@ def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, 
     """OpenPose JSON of the truth (T, P, 17, 3) seen by `cameras`, one `NAME_json` folder per camera."""
     rng = np.random.RandomState(seed)
     mapping = np.array(TO_COCO17[layout])
-    size = int(mapping.max()) + 1 if layout == "coco17" else {"body25": 25, "coco18": 18, "body25b": 25}[layout]
+    size = len(JOINT_SETS[layout])
     for cam in cameras:
         sub = folder / (cam.name.replace("_0", "") + "_json")
         sub.mkdir(parents=True)
@@ -95,13 +95,19 @@ def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, 
             (sub / f"video_{t:012d}_keypoints.json").write_text(json.dumps({"version": 1.3, "people": people}))
 
 
-def test_openpose_folder_loads_in_coco17(tmp_path):
+@pytest.mark.parametrize("layout", ["body25", "body25b", "coco17", "coco18"])
+def test_openpose_folder_loads_in_coco17(tmp_path, layout):
     cameras = ring_rig(3)
     truth = walking_persons(2, 4)
-    write_openpose(tmp_path, cameras, truth)
-    rec = load_openpose(str(tmp_path), "body25", [c.name for c in cameras])
+    write_openpose(tmp_path, cameras, truth, layout=layout)
+    rec = load_openpose(str(tmp_path), layout, [c.name for c in cameras])
     assert len(rec.frames) == 4 and rec.mapping == {"cam1_json": "cam1", "cam2_json": "cam2", "cam3_json": "cam3"}
     np.testing.assert_allclose(rec.frames[2]["cam2"].joints[1], cameras[1].project(truth[2, 1]), atol=3.0)
+
+
+def test_openpose_errors_name_the_file_and_the_fix(tmp_path):
+    cameras = ring_rig(3)
+    write_openpose(tmp_path, cameras, walking_persons(1, 2))
     with pytest.raises(DetectionsError, match="layout"):
         load_openpose(str(tmp_path), "body99", ["cam1"])
     (tmp_path / "cam1_json" / "video_000000000000_keypoints.json").write_text("{\"people\": [{}]}")
@@ -122,12 +128,12 @@ def test_replay_openpose_folder_end_to_end(tmp_path):
                    "--layout", "body25", "--fps", "10", "--out", str(out))
     assert run.returncode == 0, run.stderr
     assert "camera cam_01 <- cam1_json" in run.stderr and "camera cam_04 <- cam4_json" in run.stderr
-    frames = list(read_jsonl(str(out)))
+    frames = [json.loads(line) for line in out.read_text().splitlines()]
     assert [f["frame"] for f in frames] == list(range(12))
     assert frames[5]["t"] == pytest.approx(0.5)
     late = frames[-1]
     assert len(late["persons"]) == 2
-    for person in joints_array(late):
+    for person in read_poses_jsonl(str(out))[11]:
         error = np.linalg.norm(truth[-1][:, None] - person[None], axis=-1).mean(axis=-1).min()
         assert error < 0.03   # 0.5 px noise at ~400 px focal, 5 m away: millimetres, plus the bone prior's pull
     assert all(len(p["cov"]) == 17 and len(p["cov"][0]) == 6 for p in late["persons"])
@@ -142,16 +148,17 @@ def shelf_replay(tmp_path_factory):
                    str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), "--fps", "25", "--min-hits", "1",
                    "--out", str(out))
     assert run.returncode == 0, run.stderr
-    return list(read_jsonl(str(out)))
+    return out
 
 
 def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
     from edgepose.proto.calibration import load_calibration
     cameras = load_calibration(str(SHELF / "calibration_shelf.json"))
     rec = load_voxelpose_pickle(str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), [c.name for c in cameras])
-    assert len(shelf_replay) == 3
-    for frame, detections in zip(shelf_replay, rec.frames):
-        complete = [p for p in joints_array(frame) if np.isfinite(p).all()]
+    poses = read_poses_jsonl(str(shelf_replay))
+    assert sorted(poses) == [0, 1, 2]
+    for frame, detections in enumerate(rec.frames):
+        complete = [p for p in poses[frame] if np.isfinite(p).all()]
         assert len(complete) >= 3     # the fixture's frames show three or four people
         for person in complete:
             agree = 0
@@ -166,12 +173,11 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
             assert agree >= 2
 
 
-def test_shelf_pcp_against_actors_gt(shelf_replay, tmp_path):
+def test_shelf_pcp_against_actors_gt(shelf_replay):
     from edgepose.backend.actors_gt import load_actors_gt
-    from edgepose.backend.evaluate import evaluate_actors, read_poses_jsonl
-    out = tmp_path / "shelf.jsonl"
-    out.write_text("".join(json.dumps(frame) + "\n" for frame in shelf_replay))
-    result = evaluate_actors(read_poses_jsonl(str(out)), load_actors_gt(str(SHELF / "actorsGT.mat")), "shelf")
+    from edgepose.backend.evaluate import evaluate_actors
+    result = evaluate_actors(read_poses_jsonl(str(shelf_replay)), load_actors_gt(str(SHELF / "actorsGT.mat")),
+                             "shelf")
     print("Shelf fixture PCP:", result["pcp"])
     assert result["frames"] == 3 and result["frames_without_poses"] == 0
     assert 0.0 <= result["pcp"]["average"] <= 1.0
