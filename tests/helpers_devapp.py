@@ -53,7 +53,7 @@ def models_config():
         pytest.skip(f"no TFLite interpreter here: {exc}")
     folder = default_models_dir()
     files = {"detector": "pose_detection", "pose": "pose_landmark_full"}
-    config = {role: {"spec": os.path.join(folder, name + ".yaml"), "cpu": os.path.join(folder, name + ".tflite"),
+    config = {role: {"spec": os.path.join(folder, name + ".spec.yaml"), "cpu": os.path.join(folder, name + ".tflite"),
                      "edgetpu": None} for role, name in files.items()}
     missing = [p for entry in config.values() for p in (entry["spec"], entry["cpu"]) if not os.path.isfile(p)]
     if missing:
