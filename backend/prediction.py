@@ -139,7 +139,10 @@ def reproject(rig: CameraRig, joints: np.ndarray, cov: np.ndarray, conf: np.ndar
     points, weights = unscented.sigma_points(joints, full, kappa)                   # (C?, P, J, S, 3)
     points = np.broadcast_to(points, (len(rig),) + points.shape[-4:])
     conf = np.broadcast_to(np.asarray(conf, dtype=np.float64), (len(rig),) + joints.shape[-3:-1])
-    cam = points @ np.swapaxes(rig.R, -1, -2)[:, None, None] + rig.t[:, None, None, None]
+    # One (points, 3) x (3, 3) product per camera: broadcasting R over persons and joints would run a tiny
+    # product per joint (twice the time at 16 cameras).
+    cam = (points.reshape(len(rig), -1, 3) @ np.swapaxes(rig.R, -1, -2)).reshape(points.shape)
+    cam += rig.t[:, None, None, None]
     K, dist = rig.K[:, None, None, None], rig.dist[:, None, None, None]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):            # masked below
         normalised = cam[..., :2] / cam[..., 2:]
