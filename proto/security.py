@@ -65,13 +65,14 @@ def server_public_key(security: SocketSecurity, path: Optional[str], what: str) 
     return keys.load_public_key(path)
 
 
-def secure_server(socket: zmq.Socket, security: SocketSecurity) -> None:
-    """Make `socket` (before bind) a CURVE server; clients are then checked by the context's Authenticator."""
+def secure_server(socket: zmq.Socket, security: SocketSecurity, domain: str = "*") -> None:
+    """Make `socket` (before bind) a CURVE server; its clients are checked by the context's Authenticator
+    against the allow-list of `domain`."""
     if security.curve:
         socket.setsockopt(zmq.CURVE_SECRETKEY, security.secret_key)
         socket.setsockopt(zmq.CURVE_PUBLICKEY, security.public_key)
         socket.setsockopt(zmq.CURVE_SERVER, 1)
-        socket.setsockopt(zmq.ZAP_DOMAIN, b"*")
+        socket.setsockopt(zmq.ZAP_DOMAIN, domain.encode("ascii"))
 
 
 def secure_client(socket: zmq.Socket, security: SocketSecurity, server_key: Optional[bytes]) -> None:
@@ -125,42 +126,46 @@ class _DenialLog:
 
 
 class Authenticator:
-    """The ZAP handler of one zmq context: admits CURVE clients whose public key file is in `allowed_dir`.
+    """The ZAP handler of one zmq context: admits CURVE clients whose public key file is in the allow-list
+    folder of the socket's domain (`allowed`: domain -> folder; one domain "*" for most processes).
 
     Started by `start_authenticator`; `denied` counts refused clients. `stop()` before the context is
     terminated.
     """
 
-    def __init__(self, context: zmq.Context, allowed_dir: str, what: str, log_interval_s: float = 5.0):
+    def __init__(self, context: zmq.Context, allowed: Dict[str, str], what: str, log_interval_s: float = 5.0):
         from zmq.auth.thread import ThreadAuthenticator
 
-        if not os.path.isdir(allowed_dir):
-            raise keys.KeyFileError("%s: allow-list folder %s does not exist: create it and copy the "
-                                    "clients' NAME.key files into it" % (what, allowed_dir))
-        self.allowed_dir = allowed_dir
+        for folder in allowed.values():
+            if not os.path.isdir(folder):
+                raise keys.KeyFileError("%s: allow-list folder %s does not exist: create it and copy the "
+                                        "clients' NAME.key files into it" % (what, folder))
+        self.allowed = dict(allowed)
         self._log = _DenialLog(what, log_interval_s)
         self._auth = ThreadAuthenticator(context, log=self._log)
         self._auth.start()
-        self._auth.configure_curve(domain="*", location=allowed_dir)
-        count = len(self._auth.certs.get("*", {}))
-        (log.info if count else log.warning)("%s: %d allowed client key(s) in %s", what, count, allowed_dir)
+        for domain, folder in self.allowed.items():
+            self._auth.configure_curve(domain=domain, location=folder)
+            count = len(self._auth.certs.get(domain, {}))
+            (log.info if count else log.warning)("%s: %d allowed client key(s) in %s", what, count, folder)
 
     @property
     def denied(self) -> int:
         return self._log.denied
 
-    def allowed_keys(self) -> Dict[bytes, str]:
-        """Allowed public key (Z85) -> the key file's name without suffix (a sensor id, 'admin', ...)."""
+    def key_names(self, domain: str = "*") -> Dict[str, str]:
+        """Allowed public key (Z85 text, as zmq's User-Id) -> its file name without suffix (a sensor id)."""
         import zmq.auth
 
+        folder = self.allowed[domain]
         names = {}
-        for entry in sorted(os.listdir(self.allowed_dir)):
+        for entry in sorted(os.listdir(folder)):
             if entry.endswith(keys.PUBLIC_SUFFIX):
                 try:
-                    public = zmq.auth.load_certificate(os.path.join(self.allowed_dir, entry))[0]
+                    public = zmq.auth.load_certificate(os.path.join(folder, entry))[0]
                 except (OSError, ValueError):
                     continue
-                names[public] = entry[:-len(keys.PUBLIC_SUFFIX)]
+                names[public.decode("ascii")] = entry[:-len(keys.PUBLIC_SUFFIX)]
         return names
 
     def stop(self) -> None:
@@ -175,7 +180,7 @@ def start_authenticator(context: zmq.Context, security: SocketSecurity, allowed_
     if not allowed_dir:
         raise keys.KeyFileError("%s: security.allowed_keys_dir is not set: point it at a folder of the "
                                 "clients' NAME.key files" % what)
-    return Authenticator(context, allowed_dir, what, log_interval_s)
+    return Authenticator(context, {"*": allowed_dir}, what, log_interval_s)
 
 
 def sensor_security(config: Dict[str, Any]) -> SocketSecurity:

@@ -1,0 +1,298 @@
+"""The sensor's config agent: versioned YAML offers from the fleet, validated, written safely, applied, acked.
+
+The agent connects a DEALER socket out to the fleet's ROUTER (so it works behind NAT), as a CURVE client
+that accepts only the fleet's public key, and says hello (id, running version, sha256 of the running
+YAML). Each offer is checked like `edgepose config check` (`parse_sensor_config`), must be newer than the
+running version (a replayed or stale offer is rejected) and no larger than `MAX_CONFIG_BYTES`; then the
+file is replaced atomically (`write_atomic`) and the app applies it: live for keys in `LIVE_KEYS`, by
+restarting the pipeline otherwise. A restart must send a frame within `health_timeout_s`, else the agent
+puts back the last known good file (`<config>.good`), applies it and reports both. Every offer gets one
+`ConfigAck` (version, sha256, APPLIED / REJECTED / ROLLED_BACK, error text).
+
+`poll()` never blocks and runs the app's `apply` in the caller's thread: call it from the inference loop,
+so a pipeline restart happens in the thread that owns the interpreters.
+"""
+import hashlib
+import logging
+import os
+import time
+from typing import Any, Callable, Dict, List, Optional
+
+import zmq
+from edgepose.proto import edgepose_pb2 as pb
+from edgepose.proto import files, security
+from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
+
+log = logging.getLogger(__name__)
+
+# Message kinds: the first frame of every fleet message, the serialised protobuf the second.
+HELLO, STATUS, ACK, OFFER = b"hello", b"status", b"ack", b"offer"
+# Keys that change without restarting the pipeline (gains, thresholds, periods, log level).
+LIVE_KEYS = frozenset([
+    "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
+    "heatmap.valid_threshold", "heatmap.cov_threshold", "heatmap.cov_window",
+    "feedback.max_age_s", "feedback.min_iou", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px",
+    "feedback.sigma_cap_px", "logging.level", "logging.interval_s", "fleet.status_interval_s",
+    "fleet.health_timeout_s",
+])
+# Keys the agent itself depends on: changing them needs a fresh process (the app exits for systemd).
+PROCESS_KEYS = frozenset(["sensor.id", "fleet.endpoint", "security.mode", "security.secret_key",
+                          "security.fleet_public_key"])
+
+# apply(config, changed keys): make `config` the running one; raise (any Exception) when it cannot start.
+Apply = Callable[[Dict[str, Any], List[str]], None]
+
+
+def sha256_text(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def write_atomic(path: str, text: str) -> None:
+    """Replace the config file `path` by `text` crash-safely (`edgepose.proto.files.write_atomic`)."""
+    files.write_atomic(path, text.encode("utf-8"))
+
+
+def changed_keys(old: Dict[str, Any], new: Dict[str, Any], prefix: str = "") -> List[str]:
+    """Dotted key paths whose values differ between two effective configs."""
+    out = []  # type: List[str]
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += changed_keys(a, b, prefix + key + ".")
+        elif a != b:
+            out.append(prefix + key)
+    return out
+
+
+def read_temperatures(root: str = "/sys/class/thermal") -> Dict[str, float]:
+    """Thermal zone temperatures in degrees C by zone type (the Coral board reports cpu and tpu zones)."""
+    temps = {}  # type: Dict[str, float]
+    try:
+        zones = sorted(os.listdir(root))
+    except OSError:
+        return temps
+    for zone in zones:
+        try:
+            with open(os.path.join(root, zone, "type")) as handle:
+                name = handle.read().strip() or zone
+            with open(os.path.join(root, zone, "temp")) as handle:
+                temps[name] = int(handle.read().strip()) / 1000.0
+        except (OSError, ValueError):
+            continue
+    return temps
+
+
+class _Probation:
+    """A config that restarted the pipeline and has not yet sent a frame."""
+
+    def __init__(self, offer: Any, changed: List[str], deadline: float):
+        self.offer, self.changed, self.deadline = offer, changed, deadline
+
+
+class ConfigAgent:
+    """The DEALER side of remote configuration for one sensor.
+
+    `config_path` holds the running config (`running`, its text `running_text`); the last known good copy
+    is `config_path + ".good"`. `apply` is the app's hook (see `Apply`); `status` returns the figures of a
+    `SensorStatus` (fps, frames_dropped, sends_dropped, ...). Call `frame_sent()` for every frame sent (the
+    health signal of a restarted pipeline) and `poll()` often. Counters: `applied`, `rejected`,
+    `rolled_back`, `malformed`. `exit_requested` is set when an applied config changed a `PROCESS_KEYS` key:
+    the app should then exit non-zero so systemd starts it with the new file.
+    """
+
+    def __init__(self, endpoint: str, config_path: str, running: Dict[str, Any], running_text: str,
+                 apply: Apply, socket_security: security.SocketSecurity, fleet_key: Optional[bytes],
+                 status: Optional[Callable[[], Dict[str, Any]]] = None, status_interval_s: float = 5.0,
+                 health_timeout_s: float = 20.0, software_version: str = "",
+                 context: Optional[zmq.Context] = None, clock: Callable[[], float] = time.monotonic):
+        self.config_path = config_path
+        self.good_path = config_path + ".good"
+        self.running, self.running_text = running, running_text
+        self.sensor_id = running["sensor"]["id"]
+        self.status_interval_s = status_interval_s
+        self.health_timeout_s = health_timeout_s
+        self.software_version = software_version
+        self.applied = self.rejected = self.rolled_back = self.malformed = 0
+        self.exit_requested = False
+        self._apply, self._status, self._clock = apply, status or dict, clock
+        self._started = clock()
+        self._next_hello = self._started
+        self._probation = None  # type: Optional[_Probation]
+        self._frames = 0
+        write_atomic(self.good_path, running_text)
+        self._socket = (context or zmq.Context.instance()).socket(zmq.DEALER)
+        self._socket.setsockopt(zmq.LINGER, 0)
+        self._socket.setsockopt(zmq.SNDHWM, 16)
+        self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
+        security.secure_client(self._socket, socket_security, fleet_key)
+        try:
+            self._socket.connect(endpoint)
+        except zmq.ZMQError as exc:
+            self._socket.close(0)
+            raise ValueError("fleet.endpoint: cannot connect to %r (%s); use a ZeroMQ endpoint such as "
+                             "tcp://fleet-host:5560" % (endpoint, exc))
+
+    def frame_sent(self) -> None:
+        self._frames += 1
+
+    def poll(self) -> None:
+        """Send hello/status when due, handle offers that arrived, finish a restart's probation."""
+        now = self._clock()
+        if now >= self._next_hello:
+            self._next_hello = now + self.status_interval_s
+            self._send_hello_and_status(now)
+        if self._probation is not None:
+            self._check_probation(now)
+        while True:
+            try:
+                parts = self._socket.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            self._handle(parts)
+
+    def close(self) -> None:
+        self._socket.close(0)
+
+    # --- messages ---------------------------------------------------------------------------------------
+
+    def _send(self, kind: bytes, message: Any) -> None:
+        try:
+            self._socket.send_multipart([kind, message.SerializeToString()], zmq.NOBLOCK)
+        except zmq.Again:
+            log.debug("fleet not reachable: %s not sent", kind.decode())
+
+    def _send_hello_and_status(self, now: float) -> None:
+        self._send(HELLO, pb.SensorHello(sensor_id=self.sensor_id, config_version=self.running["version"],
+                                         config_sha256=sha256_text(self.running_text),
+                                         software_version=self.software_version))
+        figures = dict(self._status())
+        temps = figures.pop("temperatures_c", None)
+        status = pb.SensorStatus(sensor_id=self.sensor_id, time_ns=time.time_ns(), uptime_s=now - self._started,
+                                 config_version=self.running["version"], **figures)
+        status.temperatures_c.update(read_temperatures() if temps is None else temps)
+        self._send(STATUS, status)
+
+    def _ack(self, offer: Any, result: int, error: str = "") -> None:
+        counter = {pb.ConfigAck.APPLIED: "applied", pb.ConfigAck.REJECTED: "rejected",
+                   pb.ConfigAck.ROLLED_BACK: "rolled_back"}[result]
+        setattr(self, counter, getattr(self, counter) + 1)
+        (log.info if result == pb.ConfigAck.APPLIED else log.warning)(
+            "config version %d: %s%s", offer.version, pb.ConfigAck.Result.Name(result),
+            ": " + error if error else "")
+        self._send(ACK, pb.ConfigAck(sensor_id=self.sensor_id, version=offer.version, sha256=offer.sha256,
+                                     result=result, error=error, running_version=self.running["version"]))
+
+    def _handle(self, parts: List[bytes]) -> None:
+        if len(parts) != 2 or parts[0] != OFFER:
+            self._malformed("expected 2 parts [b'offer', ConfigOffer], got %d parts" % len(parts))
+            return
+        offer = pb.ConfigOffer()
+        try:
+            offer.ParseFromString(parts[1])
+        except Exception as exc:  # protobuf raises DecodeError or RuntimeWarning-like errors by backend
+            self._malformed("ConfigOffer does not decode (%s)" % exc)
+            return
+        error = self._accept(offer)
+        if error is not None:
+            self._ack(offer, pb.ConfigAck.REJECTED, error)
+
+    def _malformed(self, reason: str) -> None:
+        self.malformed += 1
+        (log.warning if self.malformed == 1 else log.debug)("fleet message dropped (%d so far): %s",
+                                                            self.malformed, reason)
+
+    # --- offers -----------------------------------------------------------------------------------------
+
+    def _check_offer(self, offer: Any) -> Any:
+        """The offer's effective config, or the reason (str) to reject it."""
+        if offer.sensor_id != self.sensor_id:
+            return "offer for sensor %r reached sensor %r: the fleet routed it wrongly" % (
+                offer.sensor_id, self.sensor_id)
+        if self._probation is not None:
+            return "version %d is still starting: offer again when it is acked" % self._probation.offer.version
+        size = len(offer.yaml.encode("utf-8"))
+        if size > MAX_CONFIG_BYTES:
+            return "offer: %d bytes, larger than the %d allowed" % (size, MAX_CONFIG_BYTES)
+        if sha256_text(offer.yaml) != offer.sha256:
+            return "offer: sha256 %s does not match the YAML text (damaged in transit)" % offer.sha256[:16]
+        if offer.version <= self.running["version"]:
+            return ("version %d is not newer than the running version %d: a replayed or stale offer; push "
+                    "with a higher version" % (offer.version, self.running["version"]))
+        try:
+            config = parse_sensor_config(offer.yaml, "offer v%d" % offer.version,
+                                         os.path.dirname(os.path.abspath(self.config_path)))
+        except ConfigError as exc:
+            return str(exc)
+        if config["version"] != offer.version:
+            return "offer v%d: the YAML says version %d: they must agree" % (offer.version, config["version"])
+        if config["sensor"]["id"] != self.sensor_id:
+            return "offer v%d: sensor.id %r is not this sensor's %r (ids change by re-provisioning)" % (
+                offer.version, config["sensor"]["id"], self.sensor_id)
+        return config
+
+    def _accept(self, offer: Any) -> Optional[str]:
+        """Check, write and apply an offer; the rejection reason, or None when it was taken (acked later)."""
+        config = self._check_offer(offer)
+        if isinstance(config, str):
+            return config
+        changed = changed_keys(self.running, config)
+        try:
+            write_atomic(self.config_path, offer.yaml)
+        except OSError as exc:
+            return "cannot write %s: %s" % (self.config_path, exc.strerror or exc)
+        previous = self.running, self.running_text
+        try:
+            self._apply(config, changed)
+        except Exception as exc:  # any failure to start means: back to the last known good
+            self._roll_back(offer, previous, "version %d failed to start: %s" % (offer.version, exc))
+            return None
+        self.running, self.running_text = config, offer.yaml
+        if all(key in LIVE_KEYS for key in changed):
+            self._good(offer, changed)
+        else:
+            self._frames = 0
+            self._probation = _Probation(offer, changed, self._clock() + self.health_timeout_s)
+        return None
+
+    def _good(self, offer: Any, changed: List[str]) -> None:
+        """The running config proved itself: it becomes the last known good; ack APPLIED."""
+        write_atomic(self.good_path, self.running_text)
+        self.status_interval_s = self.running["fleet"]["status_interval_s"]
+        self.health_timeout_s = self.running["fleet"]["health_timeout_s"]
+        self.exit_requested = self.exit_requested or any(key in PROCESS_KEYS for key in changed)
+        self._ack(offer, pb.ConfigAck.APPLIED)
+        self._next_hello = self._clock()
+
+    def _check_probation(self, now: float) -> None:
+        probation = self._probation
+        if self._frames > 0:
+            self._probation = None
+            self._good(probation.offer, probation.changed)
+        elif now >= probation.deadline:
+            self._probation = None
+            previous = self._good_config(), self._read(self.good_path)
+            self._roll_back(probation.offer, previous, "version %d sent no frame within %g s" % (
+                probation.offer.version, self.health_timeout_s))
+
+    def _good_config(self) -> Dict[str, Any]:
+        return parse_sensor_config(self._read(self.good_path), self.good_path,
+                                   os.path.dirname(os.path.abspath(self.config_path)))
+
+    @staticmethod
+    def _read(path: str) -> str:
+        with open(path, "rb") as handle:
+            return handle.read().decode("utf-8")
+
+    def _roll_back(self, offer: Any, previous: Any, error: str) -> None:
+        """Put the last known good config back in force and on disk; ack ROLLED_BACK with both reasons."""
+        config, text = previous
+        write_atomic(self.config_path, text)
+        self.running, self.running_text = config, text
+        try:
+            self._apply(config, changed_keys(config, {}))
+        except Exception as exc:  # the good config failed too: systemd restarts us with the good file
+            error += "; the last known good version %d failed as well (%s): exiting" % (config["version"], exc)
+            self.exit_requested = True
+        else:
+            error += "; rolled back to version %d" % config["version"]
+        self._ack(offer, pb.ConfigAck.ROLLED_BACK, error)
