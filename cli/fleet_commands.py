@@ -11,9 +11,11 @@ from .errors import CliError
 DEFAULT_BUNDLE_PATHS = ["/boot/edgepose-bundle", "/var/lib/edgepose-bundle"]
 # The i.MX 8M's unique id as Mendel's device tree exposes it.
 SERIAL_PATH = "/sys/firmware/devicetree/base/serial-number"
+FLEET_STATE = "/var/lib/edgepose-fleet"  # edgepose-fleet.service's StateDirectory
 
 
 def register(subparsers) -> None:
+    _register_fleet(subparsers)
     keys_parser = subparsers.add_parser("keys", help="CURVE keypairs for sensors, backend and fleet")
     keys_sub = keys_parser.add_subparsers(dest="keys_command", metavar="KEYS_COMMAND")
     keys_sub.required = True
@@ -40,6 +42,142 @@ def register(subparsers) -> None:
                       help="delete the bundle after applying it (the secret key must not stay behind)")
     prov.add_argument("--json", action="store_true", help="machine-readable output")
     prov.set_defaults(func=_provision)
+
+
+def _register_fleet(subparsers) -> None:
+    fleet = subparsers.add_parser("fleet", help="remote configuration of the sensors (serve, push, status, rollback)")
+    sub = fleet.add_subparsers(dest="fleet_command", metavar="FLEET_COMMAND")
+    sub.required = True
+    serve = sub.add_parser("serve", help="the fleet endpoint the sensors' config agents connect to")
+    serve.add_argument("--endpoint", default="tcp://*:5560", help="ROUTER for the sensors (default tcp://*:5560)")
+    serve.add_argument("--key", help="the fleet's secret key (default STATE/keys/fleet.key_secret)")
+    serve.add_argument("--allowed-keys", help="folder of the sensors' public keys (default STATE/allowed)")
+    serve.add_argument("--admin-keys", help="folder of the operators' public keys (default STATE/admins)")
+    serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
+    serve.set_defaults(func=_fleet_serve)
+    push = sub.add_parser("push", help="validate a sensor config and make it the desired one")
+    target = push.add_mutually_exclusive_group(required=True)
+    target.add_argument("--sensor", help="the sensor id")
+    target.add_argument("--all", action="store_true", help="every sensor, also those that connect later")
+    push.add_argument("file", help="sensor config YAML (version: optional, bumped when left out)")
+    push.set_defaults(func=_fleet_push)
+    status = sub.add_parser("status", help="sensors, online, config version, last ack, fps, drops, temperatures")
+    status.set_defaults(func=_fleet_status)
+    rollback = sub.add_parser("rollback", help="offer the previously applied config again, as a new version")
+    rollback.add_argument("--sensor", required=True, help="the sensor id")
+    rollback.set_defaults(func=_fleet_rollback)
+    for parser in (serve, push, status, rollback):
+        parser.add_argument("--state", default=FLEET_STATE, help="the fleet's state folder (default %s)" % FLEET_STATE)
+        parser.add_argument("--admin-endpoint", default="tcp://127.0.0.1:5561",
+                            help="the operators' REP socket (default tcp://127.0.0.1:5561)")
+        parser.add_argument("--plain", action="store_true", help="no CURVE (lab bench only; logs a warning)")
+    for parser in (push, status, rollback):
+        parser.add_argument("--key", help="the operator's secret key (default STATE/keys/admin.key_secret)")
+        parser.add_argument("--fleet-key", help="the fleet's public key (default STATE/keys/fleet.key)")
+        parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the fleet")
+        parser.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def _security(args, name: str):
+    from edgepose.proto import keys, security
+
+    try:
+        return security.load_security(security.PLAIN if args.plain else security.CURVE,
+                                      args.key or os.path.join(args.state, "keys", name + keys.SECRET_SUFFIX),
+                                      "fleet" if name == "fleet" else "fleet operator")
+    except keys.KeyFileError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _fleet_serve(args) -> int:
+    import signal
+
+    from edgepose.backend import fleet
+    from edgepose.proto import keys
+
+    socket_security = _security(args, "fleet")
+    try:
+        server = fleet.FleetServer(args.state, args.endpoint, args.admin_endpoint, socket_security,
+                                   allowed_dir=args.allowed_keys or os.path.join(args.state, "allowed"),
+                                   admins_dir=args.admin_keys or os.path.join(args.state, "admins"),
+                                   resend_s=args.resend_s)
+    except (keys.KeyFileError, ValueError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: server.stop.set())
+    try:
+        server.run()
+    finally:
+        server.close()
+    return 0
+
+
+def _fleet_request(args, message):
+    from edgepose.backend import fleet
+    from edgepose.proto import keys, security
+
+    socket_security = _security(args, "admin")
+    try:
+        fleet_key = security.server_public_key(
+            socket_security, args.fleet_key or os.path.join(args.state, "keys", "fleet" + keys.PUBLIC_SUFFIX),
+            "--fleet-key")
+        return fleet.request(args.admin_endpoint, message, socket_security, fleet_key, args.timeout)
+    except (keys.KeyFileError, fleet.FleetError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def _fleet_push(args) -> int:
+    from edgepose.proto.config import ConfigError, load_sensor_config
+
+    try:
+        load_sensor_config(args.file)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    with open(args.file, "rb") as handle:
+        text = handle.read().decode("utf-8")
+    reply = _fleet_request(args, {"cmd": "push", "yaml_text": text, "sensor": args.sensor, "to_all": args.all})
+    if args.json:
+        print(json.dumps(reply))
+    else:
+        print("desired config version %d for %s" % (reply["version"], ", ".join(reply["sensors"]) or "(no sensor yet)"))
+    return 0
+
+
+def _fleet_rollback(args) -> int:
+    reply = _fleet_request(args, {"cmd": "rollback", "sensor": args.sensor})
+    if args.json:
+        print(json.dumps(reply))
+    else:
+        print("sensor %s: offering version %d (the config of version %d)"
+              % (args.sensor, reply["version"], reply["rolled_back_to"]))
+    return 0
+
+
+def _fleet_status(args) -> int:
+    reply = _fleet_request(args, {"cmd": "status"})
+    if args.json:
+        print(json.dumps(reply["sensors"]))
+        return 0
+    header = ("sensor", "online", "version", "desired", "last ack", "fps", "drops", "temp C", "uptime s")
+    rows = [header]
+    for row in reply["sensors"]:
+        ack = row["last_ack"]
+        ack_text = "-" if ack is None else "v%d %s%s" % (ack["version"], ack["result"],
+                                                          ": " + ack["error"] if ack["error"] else "")
+        temps = " ".join("%s=%.0f" % item for item in sorted(row["temperatures_c"].items())) or "-"
+        rows.append((row["sensor"], "yes" if row["online"] else "no", _show(row["version"]),
+                     _show(row["desired_version"]), ack_text, _show(row["fps"]), _show(row["drops"]), temps,
+                     _show(None if row["uptime_s"] is None else round(row["uptime_s"]))))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header) - 1)]
+    for r in rows:
+        print("  ".join(cell.ljust(width) for cell, width in zip(r, widths)) + "  " + r[-1])
+    return 0
+
+
+def _show(value) -> str:
+    if value is None:
+        return "-"
+    return "%.1f" % value if isinstance(value, float) else str(value)
 
 
 def _keys_generate(args) -> int:

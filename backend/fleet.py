@@ -1,0 +1,378 @@
+"""The fleet endpoint: desired config per sensor, offers to the sensors' config agents, acks and status.
+
+Sensors connect out to a ROUTER (CURVE server; only keys in the sensors' allow-list get in, and a sensor
+may speak only for the id its key file is named after). Each hello or status that reports a version
+older than the desired one gets the desired config offered (again after `resend_s` while unacked); acks
+are recorded in the history. Operators talk to a REP socket (JSON requests, CURVE with an admins'
+allow-list, loopback by default): push, status, rollback. The state folder holds, atomically written,
+`sensors/ID.json` (history of offered configs with their acks) and `all.json` (the config for all,
+given to sensors that show up later).
+"""
+import json
+import logging
+import os
+import threading
+import time
+from typing import Any, Dict, List, Optional
+
+import yaml
+import zmq
+from edgepose.proto import edgepose_pb2 as pb
+from edgepose.proto import files, security
+from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
+
+log = logging.getLogger(__name__)
+
+HELLO, STATUS, ACK, OFFER = b"hello", b"status", b"ack", b"offer"   # as device/config_agent.py
+SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
+ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
+RESULTS = {pb.ConfigAck.APPLIED: "APPLIED", pb.ConfigAck.REJECTED: "REJECTED",
+           pb.ConfigAck.ROLLED_BACK: "ROLLED_BACK"}
+
+
+class FleetError(ValueError):
+    """A push or rollback that cannot be done; the message says why and what to do."""
+
+
+def sha256_text(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def render_offer(text: str, sensor_id: str, version: int) -> str:
+    """The YAML a sensor gets: `text` with its `sensor.id` and `version` set, validated like config check."""
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise FleetError("not valid YAML: %s" % exc)
+    if doc is None:
+        doc = {}
+    if not isinstance(doc, dict):
+        raise FleetError("the config must be a mapping of keys, got %s" % type(doc).__name__)
+    sensor = doc.get("sensor") or {}
+    if not isinstance(sensor, dict):
+        raise FleetError("sensor: expected a mapping such as {id: cam1}")
+    if sensor.get("id", sensor_id) != sensor_id:
+        raise FleetError("sensor.id %r in the file is not the target sensor %r: drop sensor.id from the file"
+                         % (sensor.get("id"), sensor_id))
+    doc = dict(doc, version=version, sensor=dict(sensor, id=sensor_id))
+    rendered = yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    try:
+        parse_sensor_config(rendered, "config for %s v%d" % (sensor_id, version))
+    except ConfigError as exc:
+        raise FleetError(str(exc))
+    return rendered
+
+
+class FleetState:
+    """The desired configs and their history, persisted in `folder` (each change written atomically)."""
+
+    def __init__(self, folder: str):
+        self.folder = folder
+        os.makedirs(os.path.join(folder, "sensors"), exist_ok=True)
+        self.history: Dict[str, List[Dict[str, Any]]] = {}
+        for name in sorted(os.listdir(os.path.join(folder, "sensors"))):
+            if name.endswith(".json"):
+                self.history[name[:-5]] = self._load(os.path.join(folder, "sensors", name))["history"]
+        all_path = os.path.join(folder, "all.json")
+        self.all: Optional[Dict[str, Any]] = self._load(all_path) if os.path.exists(all_path) else None
+
+    @staticmethod
+    def _load(path: str) -> Dict[str, Any]:
+        with open(path) as handle:
+            return json.load(handle)
+
+    def _save(self, sensor_id: str) -> None:
+        files.write_atomic(os.path.join(self.folder, "sensors", sensor_id + ".json"),
+                           json.dumps({"history": self.history[sensor_id]}, indent=1).encode("utf-8"))
+
+    def desired(self, sensor_id: str) -> Optional[Dict[str, Any]]:
+        entries = self.history.get(sensor_id)
+        return entries[-1] if entries else None
+
+    def add(self, sensor_id: str, text: str, version: int, origin: str) -> Dict[str, Any]:
+        entry = {"version": version, "yaml": text, "sha256": sha256_text(text), "origin": origin,
+                 "pushed_ns": time.time_ns(), "result": None, "error": ""}
+        self.history.setdefault(sensor_id, []).append(entry)
+        self._save(sensor_id)
+        return entry
+
+    def record_ack(self, sensor_id: str, version: int, result: str, error: str) -> None:
+        for entry in reversed(self.history.get(sensor_id, [])):
+            if entry["version"] == version:
+                entry["result"], entry["error"] = result, error
+                self._save(sensor_id)
+                return
+
+    def set_all(self, text: str, version: int) -> None:
+        self.all = {"version": version, "yaml": text}
+        files.write_atomic(os.path.join(self.folder, "all.json"), json.dumps(self.all).encode("utf-8"))
+
+
+class FleetServer:
+    """The ROUTER for the sensors and the REP for the operators, served by `run()` until `stop` is set."""
+
+    def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
+                 socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
+                 admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
+                 log_interval_s: float = 5.0):
+        self.state = FleetState(state_dir)
+        self.resend_s, self.offline_after_s = resend_s, offline_after_s
+        self.sensors: Dict[str, Dict[str, Any]] = {}
+        self.dropped = 0
+        self.stop = threading.Event()
+        socket_security = socket_security or security.SocketSecurity(security.PLAIN)
+        self.context = zmq.Context()
+        self.auth = None
+        self._key_names: Optional[Dict[str, str]] = None
+        if socket_security.curve:
+            self.auth = security.Authenticator(self.context, {SENSORS_DOMAIN: allowed_dir, ADMIN_DOMAIN: admins_dir},
+                                               "fleet", log_interval_s)
+            self._key_names = self.auth.key_names(SENSORS_DOMAIN)
+        self.router = self._bind(zmq.ROUTER, endpoint, socket_security, SENSORS_DOMAIN)
+        self.router.setsockopt(zmq.MAXMSGSIZE, 64 * 1024)
+        self.admin = self._bind(zmq.REP, admin_endpoint, socket_security, ADMIN_DOMAIN)
+        self.admin.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
+        self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    def _bind(self, kind: int, endpoint: str, socket_security: security.SocketSecurity, domain: str) -> zmq.Socket:
+        sock = self.context.socket(kind)
+        sock.setsockopt(zmq.LINGER, 0)
+        security.secure_server(sock, socket_security, domain)
+        try:
+            sock.bind(endpoint)
+        except zmq.ZMQError as exc:
+            self.close()
+            raise ValueError("fleet endpoint %r: cannot bind (%s); pick a free address" % (endpoint, exc))
+        return sock
+
+    def close(self) -> None:
+        for name in ("router", "admin"):
+            sock = getattr(self, name, None)
+            if sock is not None:
+                sock.close(0)
+        if self.auth is not None:
+            self.auth.stop()
+        self.context.term()
+
+    def run(self) -> None:
+        poller = zmq.Poller()
+        poller.register(self.router, zmq.POLLIN)
+        poller.register(self.admin, zmq.POLLIN)
+        log.info("fleet serving sensors on %s, operators on %s", self.endpoint, self.admin_endpoint)
+        while not self.stop.is_set():
+            ready = dict(poller.poll(200))
+            if self.router in ready:
+                self._drain_router()
+            if self.admin in ready:
+                self._answer_admin()
+            self._resend_due()
+
+    # --- sensors ------------------------------------------------------------------------------------------
+
+    def _drop(self, reason: str) -> None:
+        self.dropped += 1
+        (log.warning if self.dropped == 1 else log.debug)("fleet message dropped (%d so far): %s",
+                                                          self.dropped, reason)
+
+    def _drain_router(self) -> None:
+        while True:
+            try:
+                parts = self.router.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                return
+            if len(parts) != 3:
+                self._drop("expected [kind, payload], got %d parts" % (len(parts) - 1))
+                continue
+            routing, kind, payload = parts[0].bytes, parts[1].bytes, parts[2].bytes
+            key_name = None
+            if self._key_names is not None:
+                key_name = self._key_names.get(parts[1].get("User-Id"))
+            self._handle(routing, kind, payload, key_name)
+
+    def _handle(self, routing: bytes, kind: bytes, payload: bytes, key_name: Optional[str]) -> None:
+        types = {HELLO: pb.SensorHello, STATUS: pb.SensorStatus, ACK: pb.ConfigAck}
+        if kind not in types:
+            self._drop("unknown message kind %r" % kind[:20])
+            return
+        message = types[kind]()
+        try:
+            message.ParseFromString(payload)
+        except Exception as exc:  # protobuf's DecodeError differs between its implementations
+            self._drop("%s does not decode (%s)" % (kind.decode(), exc))
+            return
+        sid = message.sensor_id
+        if key_name is not None and sid != key_name:
+            self._drop("a client with key %s.key said it is sensor %r: refused" % (key_name, sid))
+            return
+        if not sid or len(sid) > 64:
+            self._drop("sensor_id %r is not a sensor id" % sid[:70])
+            return
+        sensor = self.sensors.setdefault(sid, {"offered": None, "offered_at": 0.0, "last_ack": None})
+        sensor.update(routing=routing, last_seen=time.monotonic())
+        if kind == HELLO:
+            sensor.update(version=message.config_version, sha256=message.config_sha256,
+                          software=message.software_version)
+            self._give_all(sid, message.config_version)
+        elif kind == STATUS:
+            sensor.update(version=message.config_version, fps=message.fps, frames_dropped=message.frames_dropped,
+                          sends_dropped=message.sends_dropped, uptime_s=message.uptime_s,
+                          temperatures_c=dict(message.temperatures_c))
+        else:
+            result = RESULTS.get(message.result, "UNSPECIFIED")
+            sensor.update(version=message.running_version,
+                          last_ack={"version": message.version, "result": result, "error": message.error})
+            self.state.record_ack(sid, message.version, result, message.error)
+            log.info("sensor %s: config v%d %s%s", sid, message.version, result,
+                     ": " + message.error if message.error else "")
+        self._offer_if_behind(sid)
+
+    def _give_all(self, sid: str, running: int) -> None:
+        """A sensor with no history of its own gets the config for all, as a version above its own."""
+        if sid not in self.state.history and self.state.all is not None:
+            version = max(self.state.all["version"], running + 1)
+            self.state.add(sid, render_offer(self.state.all["yaml"], sid, version), version, "all")
+
+    def _offer_if_behind(self, sid: str, force: bool = False) -> None:
+        sensor, entry = self.sensors.get(sid), self.state.desired(sid)
+        if sensor is None or entry is None or entry["result"] is not None:
+            return
+        if sensor.get("version", 0) >= entry["version"]:
+            return
+        now = time.monotonic()
+        if not force and sensor["offered"] == entry["version"] and now - sensor["offered_at"] < self.resend_s:
+            return
+        offer = pb.ConfigOffer(sensor_id=sid, version=entry["version"], yaml=entry["yaml"], sha256=entry["sha256"])
+        try:
+            self.router.send_multipart([sensor["routing"], OFFER, offer.SerializeToString()], zmq.NOBLOCK)
+        except zmq.ZMQError as exc:
+            log.debug("offer to %s not sent: %s", sid, exc)
+            return
+        sensor.update(offered=entry["version"], offered_at=now)
+
+    def _resend_due(self) -> None:
+        for sid in list(self.sensors):
+            if self._online(self.sensors[sid]):
+                self._offer_if_behind(sid)
+
+    def _online(self, sensor: Dict[str, Any]) -> bool:
+        return time.monotonic() - sensor["last_seen"] < self.offline_after_s
+
+    # --- operators ----------------------------------------------------------------------------------------
+
+    def _answer_admin(self) -> None:
+        try:
+            request = json.loads(self.admin.recv(zmq.NOBLOCK).decode("utf-8"))
+            if not isinstance(request, dict):
+                raise FleetError("a request is a JSON object")
+            command = {"push": self.push, "status": self.status, "rollback": self.rollback}.get(request.get("cmd"))
+            if command is None:
+                raise FleetError("unknown command %r: push, status or rollback" % request.get("cmd"))
+            reply = dict(command(**{k: v for k, v in request.items() if k != "cmd"}), ok=True)
+        except zmq.Again:
+            return
+        except (FleetError, ValueError, TypeError, UnicodeDecodeError) as exc:
+            reply = {"ok": False, "error": str(exc)}
+        self.admin.send(json.dumps(reply).encode("utf-8"))
+
+    def _known(self) -> List[str]:
+        return sorted(set(self.state.history) | set(self.sensors))
+
+    def _base_version(self, sid: str) -> int:
+        entry = self.state.desired(sid)
+        return max(self.sensors.get(sid, {}).get("version", 0), entry["version"] if entry else 0)
+
+    def push(self, yaml_text: str, sensor: Optional[str] = None, to_all: bool = False) -> Dict[str, Any]:
+        """Make `yaml_text` the desired config of one sensor or of all; returns the versions given."""
+        if (sensor is None) == (not to_all):
+            raise FleetError("push needs exactly one of --sensor ID or --all")
+        if len(yaml_text.encode("utf-8")) > MAX_CONFIG_BYTES:
+            raise FleetError("the config is %d bytes, larger than the %d allowed"
+                             % (len(yaml_text.encode("utf-8")), MAX_CONFIG_BYTES))
+        targets = [sensor] if sensor is not None else self._known()
+        asked = _file_version(yaml_text)
+        base = max([self._base_version(sid) for sid in targets] + [self.state.all["version"] if to_all and
+                                                                   self.state.all else 0])
+        if asked is not None and asked <= base:
+            raise FleetError("version %d is not above the current version %d: raise it or leave `version` "
+                             "out of the file to bump it automatically" % (asked, base))
+        version = asked if asked is not None else base + 1
+        rendered = {sid: render_offer(yaml_text, sid, version) for sid in targets}
+        if to_all:
+            render_offer(yaml_text, "any-sensor", version)
+            self.state.set_all(yaml_text, version)
+        for sid, text in rendered.items():
+            self.state.add(sid, text, version, "all" if to_all else "push")
+            self._offer_if_behind(sid, force=True)
+        return {"version": version, "sensors": sorted(rendered)}
+
+    def rollback(self, sensor: str) -> Dict[str, Any]:
+        """Offer again, as a new version, the config applied before the one the sensor runs now."""
+        history = self.state.history.get(sensor)
+        if not history:
+            raise FleetError("sensor %r has no config history here: push one first" % sensor)
+        running = self.sensors.get(sensor, {}).get("version")
+        applied = [e for e in history if e["result"] == "APPLIED" and (running is None or e["version"] < running)]
+        if running is None:
+            applied = applied[:-1]
+        if not applied:
+            raise FleetError("sensor %r: no earlier applied config to roll back to" % sensor)
+        target = applied[-1]
+        version = self._base_version(sensor) + 1
+        self.state.add(sensor, render_offer(target["yaml"], sensor, version), version,
+                       "rollback to v%d" % target["version"])
+        self._offer_if_behind(sensor, force=True)
+        return {"version": version, "sensors": [sensor], "rolled_back_to": target["version"]}
+
+    def status(self) -> Dict[str, Any]:
+        """One row per known sensor (see `edgepose fleet status`)."""
+        rows = []
+        for sid in self._known():
+            sensor, entry = self.sensors.get(sid, {}), self.state.desired(sid)
+            last = sensor.get("last_ack")
+            if last is None and entry is not None and entry["result"] is not None:
+                last = {"version": entry["version"], "result": entry["result"], "error": entry["error"]}
+            rows.append({
+                "sensor": sid, "online": bool(sensor) and self._online(sensor),
+                "version": sensor.get("version"), "desired_version": entry["version"] if entry else None,
+                "last_ack": last, "fps": sensor.get("fps"),
+                "drops": (sensor["frames_dropped"] + sensor["sends_dropped"]) if "fps" in sensor else None,
+                "temperatures_c": sensor.get("temperatures_c", {}), "uptime_s": sensor.get("uptime_s"),
+            })
+        return {"sensors": rows}
+
+
+def _file_version(text: str) -> Optional[int]:
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise FleetError("not valid YAML: %s" % exc)
+    version = doc.get("version") if isinstance(doc, dict) else None
+    if version is not None and (not isinstance(version, int) or isinstance(version, bool) or version < 1):
+        raise FleetError("version: expected a positive integer, got %r" % (version,))
+    return version
+
+
+def request(endpoint: str, message: Dict[str, Any], socket_security: security.SocketSecurity,
+            fleet_key: Optional[bytes], timeout_s: float = 5.0) -> Dict[str, Any]:
+    """One operator request to a serving fleet (REQ over CURVE); the reply, or FleetError with the reason."""
+    context = zmq.Context()
+    sock = context.socket(zmq.REQ)
+    try:
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.MAXMSGSIZE, 16 * 1024 * 1024)
+        security.secure_client(sock, socket_security, fleet_key)
+        sock.connect(endpoint)
+        sock.send(json.dumps(message).encode("utf-8"))
+        if not sock.poll(int(timeout_s * 1000)):
+            raise FleetError("no answer from the fleet at %s within %g s: is `edgepose fleet serve` running, and "
+                             "is this key in its admins folder?" % (endpoint, timeout_s))
+        reply = json.loads(sock.recv().decode("utf-8"))
+    finally:
+        sock.close(0)
+        context.term()
+    if not reply.get("ok"):
+        raise FleetError(reply.get("error", "the fleet refused the request"))
+    return reply
