@@ -4,6 +4,7 @@ import time
 from typing import Callable, List, Optional
 
 import zmq
+from edgepose.proto import security
 from edgepose.proto.topics import MAX_MESSAGE_BYTES
 from edgepose.proto.wire import Frame2D, WireError, decode_frame2d
 
@@ -15,16 +16,20 @@ class Receiver:
 
     A message that does not decode (wrong bytes, multi-part, over MAX_MESSAGE_BYTES: zmq drops the peer for
     that one) is counted in `malformed` and dropped; the first reason of each `log_interval_s` is logged with
-    how many followed it, so a misbehaving sender cannot flood the log.
+    how many followed it, so a misbehaving sender cannot flood the log. With `socket_security` (curve) it is
+    a CURVE server: only clients the context's `security.Authenticator` admits get in.
     """
 
     def __init__(self, endpoint: str, *, context: Optional[zmq.Context] = None, rcvhwm: int = 1000,
-                 log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic):
+                 log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic,
+                 socket_security: Optional[security.SocketSecurity] = None):
         self._context = context or zmq.Context.instance()
         self.socket = self._context.socket(zmq.PULL)
         self.socket.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
         self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
         self.socket.setsockopt(zmq.LINGER, 0)
+        if socket_security is not None:
+            security.secure_server(self.socket, socket_security)
         try:
             self.socket.bind(endpoint)
         except zmq.ZMQError as exc:

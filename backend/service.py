@@ -9,6 +9,7 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 import zmq
+from edgepose.proto import security
 from edgepose.proto.calibration import load_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 
@@ -20,9 +21,11 @@ from .sync import FrameSync
 log = logging.getLogger(__name__)
 
 
-def _bind(context: zmq.Context, kind: int, endpoint: str, what: str) -> zmq.Socket:
+def _bind(context: zmq.Context, kind: int, endpoint: str, what: str,
+          socket_security: security.SocketSecurity) -> zmq.Socket:
     sock = context.socket(kind)
     sock.setsockopt(zmq.LINGER, 0)
+    security.secure_server(sock, socket_security)
     try:
         sock.bind(endpoint)
     except zmq.ZMQError as exc:
@@ -62,9 +65,15 @@ class BackendService:
         self.log_interval_s = float(config["logging"]["interval_s"])
         self.context = context or zmq.Context()
         ep = config["endpoints"]
-        self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s)
-        self.feedback_pub = _bind(self.context, zmq.PUB, ep["feedback"], "feedback")
-        self.skeletons_pub = _bind(self.context, zmq.PUB, ep["skeletons"], "skeletons")
+        # CURVE on all three sockets; one ZAP handler admits the allow-listed sensors and consumers.
+        socket_security = security.backend_security(config)
+        self.auth = security.start_authenticator(self.context, socket_security,
+                                                 config["security"]["allowed_keys_dir"], "backend",
+                                                 self.log_interval_s)
+        self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s,
+                                 socket_security=socket_security)
+        self.feedback_pub = _bind(self.context, zmq.PUB, ep["feedback"], "feedback", socket_security)
+        self.skeletons_pub = _bind(self.context, zmq.PUB, ep["skeletons"], "skeletons", socket_security)
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.stop_event = threading.Event()
         self._unknown_logged = set()
@@ -112,6 +121,8 @@ class BackendService:
         self.receiver.close()
         self.feedback_pub.close(linger=0)
         self.skeletons_pub.close(linger=0)
+        if self.auth is not None:
+            self.auth.stop()
         if self.jsonl is not None:
             self.jsonl.close()
 

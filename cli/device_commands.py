@@ -1,10 +1,15 @@
 """Commands of the sensor app: `edgepose device run`."""
 import argparse
 import json
+import logging
 import signal
 import threading
 
 from .errors import CliError
+
+log = logging.getLogger(__name__)
+# Exit code after a config change that needs a fresh process (systemd's Restart=on-failure starts it again).
+RESTART_EXIT = 3
 
 
 def register(subparsers) -> None:
@@ -31,6 +36,7 @@ def run_device(args: argparse.Namespace) -> int:
     from edgepose.device.sender import EndpointError
     from edgepose.device.sources import SourceError
     from edgepose.proto.config import ConfigError, load_sensor_config
+    from edgepose.proto.keys import KeyFileError
 
     if args.max_frames is not None and args.max_frames < 1:
         raise CliError(f"--max-frames {args.max_frames}: give a positive number of frames")
@@ -42,12 +48,16 @@ def run_device(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         final = sensor_from_config(config, source=args.source, device=args.runtime,
-                                   max_frames=args.max_frames, pace=not args.unpaced, stop=stop)
-    except (SourceError, ModelError, SpecError, EndpointError) as exc:
+                                   max_frames=args.max_frames, pace=not args.unpaced, stop=stop,
+                                   config_path=args.config)
+    except (SourceError, ModelError, SpecError, EndpointError, KeyFileError) as exc:
         raise CliError(str(exc)) from exc
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if args.json:
         print(json.dumps(final, sort_keys=True), flush=True)
+    if final.get("restart"):
+        log.warning("the applied config changes what the process opens once: exiting for systemd to restart")
+        return RESTART_EXIT
     return 0

@@ -9,10 +9,10 @@ import logging
 import threading
 import time
 import zlib
-from typing import Callable, Dict, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import zmq
-from edgepose.proto import wire
+from edgepose.proto import security, wire
 
 from .crop_tracker import CropTracker
 from .feedback import FeedbackGains
@@ -26,6 +26,8 @@ log = logging.getLogger(__name__)
 
 # (detector stage, pose stage, model set id), built inside the inference thread.
 StageFactory = Callable[[], Tuple[object, object, int]]
+# status figures -> the config agent (device.config_agent.ConfigAgent)
+AgentFactory = Callable[[Callable[[], Dict]], object]
 
 
 def model_set_id(paths: Sequence[str]) -> int:
@@ -87,7 +89,9 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                source: LatestFrameSource, sender_endpoint: str, sndhwm: int = 4, linger_ms: int = 200,
                feedback_endpoint: Optional[str] = None, sensor_id: str = "cam1", log_interval_s: float = 5.0,
                max_frames: Optional[int] = None, stop: Optional[threading.Event] = None,
-               notifier: Optional[Notifier] = None, stall_s: float = 10.0) -> Dict[str, object]:
+               notifier: Optional[Notifier] = None, stall_s: float = 10.0,
+               socket_security: Optional[security.SocketSecurity] = None, backend_key: Optional[bytes] = None,
+               agent_factory: Optional[AgentFactory] = None, slot: Optional[list] = None) -> Dict[str, object]:
     """Run the sensor until the source ends, `max_frames` frames were processed or `stop` is set.
 
     `make_stages()` builds the detector and pose stages here, in the inference thread; `pipeline_factory`
@@ -97,6 +101,10 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     Under systemd (`notifier`, default from the environment) it reports READY once running, STATUS with
     each statistics line, and pings the watchdog while the loop has gone round within `stall_s` (a lost
     camera is the source's to reopen, not a reason to restart; a hung interpreter is).
+    `socket_security` and `backend_key` make the PUSH and SUB sockets CURVE clients of the backend (None:
+    plain). `agent_factory(status)` builds the config agent (polled every loop; `status()` gives its
+    figures); `slot` is the one-element list holding the running pipeline, which the agent may replace.
+    The result has "restart": True when an applied config needs a fresh process.
     """
     stop = stop or threading.Event()
     notifier = notifier or Notifier()
@@ -105,17 +113,27 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     stats = Stats()
     heartbeat = [time.monotonic()]
     pinger = WatchdogPinger(notifier, lambda: time.monotonic() - heartbeat[0] < stall_s)
+    slot = slot if slot is not None else []
+    agent = None
     try:
         detector, pose, models_id = make_stages()
-        pipeline = pipeline_factory(detector, pose, models_id)
-        sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context)
+        slot[:] = [pipeline_factory(detector, pose, models_id)]
+        sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context,
+                             socket_security=socket_security, server_key=backend_key)
         if feedback_endpoint:
-            receiver = FeedbackReceiver(feedback_endpoint, sensor_id, context=context)
+            receiver = FeedbackReceiver(feedback_endpoint, sensor_id, context=context,
+                                        socket_security=socket_security, server_key=backend_key)
+        if agent_factory is not None:
+            agent = agent_factory(_status_figures(stats, source, sender))
         pinger.start()
         notifier.ready(f"sensor {sensor_id}: running")
         next_log = time.monotonic() + log_interval_s
         while not stop.is_set() and (max_frames is None or stats.frames < max_frames):
             heartbeat[0] = time.monotonic()
+            if agent is not None:
+                agent.poll()
+                if agent.exit_requested:
+                    break
             if heartbeat[0] >= next_log:
                 next_log += log_interval_s
                 figures, counters = stats.report(), _counters(stats, source, sender, receiver)
@@ -125,9 +143,10 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
             frame = source.get(timeout=0.5)
             if frame is not None:
                 feedback = receiver.poll() if receiver is not None else None
-                message, use = pipeline.process(frame.image, frame.capture_ns, feedback)
+                message, use = slot[0].process(frame.image, frame.capture_ns, feedback)
                 message = message._replace(send_ns=time.time_ns())
-                _send(sender, message, stats)
+                if _send(sender, message, stats) and agent is not None:
+                    agent.frame_sent()
                 stats.add(message, use.outcome)
             elif source.ended:
                 break
@@ -135,25 +154,41 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
         notifier.stopping()
         pinger.stop()
         source.stop()
-        for sock in (sender, receiver):
+        for sock in (sender, receiver, agent):
             if sock is not None:
                 sock.close()
         context.term()
         notifier.close()
     final = _counters(stats, source, sender, receiver) if sender is not None else {"frames": 0}
+    if agent is not None:
+        final["restart"] = agent.exit_requested
+        final["config_version"] = agent.running["version"]
     log.info("sensor %s stopped: %s", sensor_id, final)
     return final
 
 
-def _send(sender: FrameSender, message: wire.Frame2D, stats: Stats) -> None:
-    """Encode and offer one frame; a frame the wire cannot carry is counted and logged, not sent."""
+def _status_figures(stats: Stats, source: LatestFrameSource, sender: FrameSender) -> Callable[[], Dict]:
+    """The SensorStatus figures for the config agent: fps since the last call, drop counters."""
+    last = [time.monotonic(), 0]
+
+    def figures() -> Dict[str, object]:
+        now = time.monotonic()
+        fps = (stats.frames - last[1]) / max(now - last[0], 1e-9)
+        last[:] = [now, stats.frames]
+        return {"fps": fps, "frames_dropped": source.dropped, "sends_dropped": sender.dropped}
+    return figures
+
+
+def _send(sender: FrameSender, message: wire.Frame2D, stats: Stats) -> bool:
+    """Encode and offer one frame (True when ZeroMQ took it); a frame the wire cannot carry is counted and
+    logged, not sent."""
     try:
         payload = wire.encode_frame2d(message)
     except wire.WireError as exc:
         stats.encode_errors += 1
         log.warning("frame %d not sent: %s", message.seq, exc)
-        return
-    sender.send(payload)
+        return False
+    return sender.send(payload)
 
 
 def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str, score_threshold: float = 0.5,
@@ -182,16 +217,9 @@ def model_stages(models: Dict[str, Dict[str, Optional[str]]], device: str, score
     return make
 
 
-def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, device: Optional[str] = None,
-                       max_frames: Optional[int] = None, pace: bool = True,
-                       stages: Optional[StageFactory] = None,
-                       stop: Optional[threading.Event] = None) -> Dict[str, object]:
-    """Run the sensor of an effective sensor config; `source`, `device` override camera.source and
-    runtime.device; `stages` replaces the real models (the simulator's seam)."""
-    camera, crop, det = config["camera"], config["crop"], config["detector"]
-    heat, feedback, sender = config["heatmap"], config["feedback"], config["sender"]
-    sensor_id = config["sensor"]["id"]
-    gains = FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"])
+def pipeline_factory(config: Dict[str, object]) -> Callable[[object, object, int], SensorPipeline]:
+    """Wraps a detector and pose stage into the pipeline of an effective sensor config."""
+    crop, det, feedback = config["crop"], config["detector"], config["feedback"]
 
     def pipeline(detector, pose, models_id: int) -> SensorPipeline:
         aspect = getattr(pose, "aspect", None) or crop["aspect"]
@@ -201,21 +229,95 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
         tracker = CropTracker(period_s=det["period_s"], aspect=aspect, scale=crop["scale"],
                               keypoint_threshold=crop["keypoint_threshold"], max_persons=crop["max_persons"],
                               suppress_iou=crop["suppress_iou"])
-        fusion = FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
-                                  sigma_floor_px=feedback["sigma_floor_px"],
-                                  sigma_cap_px=feedback["sigma_cap_px"], gains=gains)
-        return SensorPipeline(sensor_id, detector, pose, tracker, config_version=config["version"],
-                              model_set_id=models_id,
-                              heatmap=HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"],
-                                                      heat["cov_window"]),
-                              feedback=fusion if feedback["enabled"] else None)
+        return SensorPipeline(config["sensor"]["id"], detector, pose, tracker, config_version=config["version"],
+                              model_set_id=models_id, heatmap=heatmap_settings(config),
+                              feedback=feedback_settings(config) if feedback["enabled"] else None)
+    return pipeline
 
-    make_stages = stages or model_stages(config["models"], device or config["runtime"]["device"],
-                                         score_threshold=det["score_threshold"], nms_iou=det["nms_iou"])
+
+def heatmap_settings(config: Dict[str, object]) -> HeatmapSettings:
+    heat = config["heatmap"]
+    return HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"], heat["cov_window"])
+
+
+def feedback_settings(config: Dict[str, object]) -> FeedbackSettings:
+    feedback = config["feedback"]
+    return FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
+                            sigma_floor_px=feedback["sigma_floor_px"], sigma_cap_px=feedback["sigma_cap_px"],
+                            gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]))
+
+
+def apply_live(pipeline: SensorPipeline, config: Dict[str, object]) -> None:
+    """Put the live keys of `config` (config_agent.LIVE_KEYS) into the running pipeline, between frames."""
+    det = config["detector"]
+    pipeline.config_version = int(config["version"])
+    pipeline.heatmap = heatmap_settings(config)
+    if pipeline.feedback is not None:
+        pipeline.feedback = feedback_settings(config)
+    pipeline.tracker.period_ns = int(det["period_s"] * 1e9)
+    if hasattr(pipeline.detector, "score_threshold"):
+        pipeline.detector.score_threshold, pipeline.detector.nms_iou = det["score_threshold"], det["nms_iou"]
+    logging.getLogger().setLevel(config["logging"]["level"])
+
+
+def _stages_of(config: Dict[str, object], device: Optional[str]) -> StageFactory:
+    det = config["detector"]
+    return model_stages(config["models"], device or config["runtime"]["device"],
+                        score_threshold=det["score_threshold"], nms_iou=det["nms_iou"])
+
+
+def _agent_factory(config: Dict[str, object], config_path: str, slot: list, socket_security, device: Optional[str],
+                   stages: Optional[StageFactory]) -> AgentFactory:
+    """The config agent of the sensor: live keys go into the running pipeline; models, runtime, crop and
+    feedback.enabled rebuild it in-process (a failure to build raises, so the agent rolls back)."""
+    from .config_agent import LIVE_KEYS, ConfigAgent, needs_process_restart
+
+    def apply(new: Dict[str, object], changed: List[str]) -> None:
+        if all(key in LIVE_KEYS or needs_process_restart(key) for key in changed):
+            apply_live(slot[0], new)  # the rest takes effect when systemd restarts the process
+            return
+        old = slot[0]
+        detector, pose, models_id = (stages or _stages_of(new, device))()
+        rebuilt = pipeline_factory(new)(detector, pose, models_id)
+        rebuilt.seq = old.seq
+        slot[0] = rebuilt
+        logging.getLogger().setLevel(new["logging"]["level"])
+
+    fleet_key = security.server_public_key(socket_security, config["security"]["fleet_public_key"],
+                                           "security.fleet_public_key")
+    with open(config_path, "rb") as handle:
+        text = handle.read().decode("utf-8")
+
+    def make(status: Callable[[], Dict]) -> "ConfigAgent":
+        return ConfigAgent(config["fleet"]["endpoint"], config_path, config, text, apply, socket_security, fleet_key,
+                           status=status, status_interval_s=config["fleet"]["status_interval_s"],
+                           health_timeout_s=config["fleet"]["health_timeout_s"])
+    return make
+
+
+def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, device: Optional[str] = None,
+                       max_frames: Optional[int] = None, pace: bool = True,
+                       stages: Optional[StageFactory] = None,
+                       stop: Optional[threading.Event] = None,
+                       config_path: Optional[str] = None) -> Dict[str, object]:
+    """Run the sensor of an effective sensor config; `source`, `device` override camera.source and
+    runtime.device; `stages` replaces the real models (the simulator's seam). With `config_path` (the file
+    `config` was read from) and `fleet.endpoint` set, the config agent takes offers from the fleet and
+    rewrites that file. Sockets are secured by the `security` section (`edgepose.proto.security`)."""
+    camera, sender, feedback = config["camera"], config["sender"], config["feedback"]
+    socket_security = security.sensor_security(config)
+    backend_key = security.server_public_key(socket_security, config["security"]["backend_public_key"],
+                                             "security.backend_public_key")
+    slot = []  # type: list
+    agent_factory = None
+    if config_path is not None and config["fleet"]["endpoint"]:
+        agent_factory = _agent_factory(config, config_path, slot, socket_security, device, stages)
+    make_stages = stages or _stages_of(config, device)
     frames = open_source(source or camera["source"], width=camera["width"], height=camera["height"],
                          fps=camera["fps"], pace=pace)
-    return run_sensor(pipeline, make_stages, frames, sender["endpoint"], sndhwm=sender["sndhwm"],
+    return run_sensor(pipeline_factory(config), make_stages, frames, sender["endpoint"], sndhwm=sender["sndhwm"],
                       linger_ms=sender["linger_ms"],
                       feedback_endpoint=feedback["endpoint"] if feedback["enabled"] else None,
-                      sensor_id=sensor_id, log_interval_s=config["logging"]["interval_s"],
-                      max_frames=max_frames, stop=stop)
+                      sensor_id=config["sensor"]["id"], log_interval_s=config["logging"]["interval_s"],
+                      max_frames=max_frames, stop=stop, socket_security=socket_security, backend_key=backend_key,
+                      agent_factory=agent_factory, slot=slot)

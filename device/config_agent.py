@@ -35,9 +35,13 @@ LIVE_KEYS = frozenset([
     "feedback.sigma_cap_px", "logging.level", "logging.interval_s", "fleet.status_interval_s",
     "fleet.health_timeout_s",
 ])
-# Keys the agent itself depends on: changing them needs a fresh process (the app exits for systemd).
-PROCESS_KEYS = frozenset(["sensor.id", "fleet.endpoint", "security.mode", "security.secret_key",
-                          "security.fleet_public_key"])
+# Keys of what the process opens once (camera, sockets, keys): a change is applied by exiting non-zero
+# after the ack, so that systemd starts the sensor again with the new file.
+PROCESS_PREFIXES = ("sensor.", "camera.", "sender.", "feedback.endpoint", "fleet.endpoint", "security.")
+
+
+def needs_process_restart(key: str) -> bool:
+    return key.startswith(PROCESS_PREFIXES)
 
 # apply(config, changed keys): make `config` the running one; raise (any Exception) when it cannot start.
 Apply = Callable[[Dict[str, Any], List[str]], None]
@@ -96,7 +100,7 @@ class ConfigAgent:
     is `config_path + ".good"`. `apply` is the app's hook (see `Apply`); `status` returns the figures of a
     `SensorStatus` (fps, frames_dropped, sends_dropped, ...). Call `frame_sent()` for every frame sent (the
     health signal of a restarted pipeline) and `poll()` often. Counters: `applied`, `rejected`,
-    `rolled_back`, `malformed`. `exit_requested` is set when an applied config changed a `PROCESS_KEYS` key:
+    `rolled_back`, `malformed`. `exit_requested` is set when an applied config changed a key of `PROCESS_PREFIXES`:
     the app should then exit non-zero so systemd starts it with the new file.
     """
 
@@ -259,7 +263,7 @@ class ConfigAgent:
         write_atomic(self.good_path, self.running_text)
         self.status_interval_s = self.running["fleet"]["status_interval_s"]
         self.health_timeout_s = self.running["fleet"]["health_timeout_s"]
-        self.exit_requested = self.exit_requested or any(key in PROCESS_KEYS for key in changed)
+        self.exit_requested = self.exit_requested or any(needs_process_restart(key) for key in changed)
         self._ack(offer, pb.ConfigAck.APPLIED)
         self._next_hello = self._clock()
 

@@ -11,7 +11,7 @@ import logging
 from typing import Optional
 
 import zmq
-from edgepose.proto import topics, wire
+from edgepose.proto import security, topics, wire
 
 from .sender import EndpointError, connect_socket
 
@@ -22,11 +22,13 @@ class FeedbackReceiver:
     """Subscribes to `topics.feedback_topic(sensor_id)` at `endpoint` (the backend binds PUB).
 
     `latest` is the newest valid Feedback2D so far (None before any). Counters: `received` (valid
-    messages decoded), `superseded` (drained unread because a newer one arrived), `malformed`.
+    messages decoded), `superseded` (drained unread because a newer one arrived), `malformed`. With
+    `socket_security` (curve) it subscribes only to the backend holding `server_key`.
     """
 
     def __init__(self, endpoint: str, sensor_id: str, rcvhwm: int = 4,
-                 max_message_bytes: int = topics.MAX_MESSAGE_BYTES, context: Optional[zmq.Context] = None):
+                 max_message_bytes: int = topics.MAX_MESSAGE_BYTES, context: Optional[zmq.Context] = None,
+                 socket_security: Optional[security.SocketSecurity] = None, server_key: Optional[bytes] = None):
         if rcvhwm < 1:
             raise EndpointError(f"feedback rcvhwm: {rcvhwm} must be >= 1 (a small number such as 4)")
         self.endpoint = endpoint
@@ -39,7 +41,7 @@ class FeedbackReceiver:
         options = {zmq.RCVHWM: rcvhwm, zmq.MAXMSGSIZE: max_message_bytes, zmq.LINGER: 0,
                    zmq.SUBSCRIBE: self.topic}
         self._socket = connect_socket(context, zmq.SUB, endpoint, options, "feedback.endpoint",
-                                      "tcp://backend:5556")
+                                      "tcp://backend:5556", socket_security, server_key)
 
     def poll(self) -> Optional[wire.Feedback2D]:
         """Drain pending messages without blocking; return the newest valid feedback received so far."""

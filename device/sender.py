@@ -9,6 +9,7 @@ import logging
 from typing import Dict, Optional
 
 import zmq
+from edgepose.proto.security import SocketSecurity, secure_client
 
 log = logging.getLogger(__name__)
 
@@ -18,12 +19,16 @@ class EndpointError(ValueError):
 
 
 def connect_socket(context: Optional[zmq.Context], kind: int, endpoint: str, options: Dict[int, object],
-                   what: str, example: str) -> zmq.Socket:
+                   what: str, example: str, socket_security: Optional[SocketSecurity] = None,
+                   server_key: Optional[bytes] = None) -> zmq.Socket:
     """A socket of `kind` with `options` set, connected to `endpoint`; EndpointError names the config key
-    `what` and an `example` endpoint when ZeroMQ refuses the endpoint."""
+    `what` and an `example` endpoint when ZeroMQ refuses the endpoint. With `socket_security` (curve) the
+    socket is a CURVE client that talks only to the server holding `server_key`."""
     socket = (context or zmq.Context.instance()).socket(kind)
     for option, value in options.items():
         socket.setsockopt(option, value)
+    if socket_security is not None:
+        secure_client(socket, socket_security, server_key)
     try:
         socket.connect(endpoint)
     except zmq.ZMQError as exc:
@@ -38,11 +43,13 @@ class FrameSender:
 
     `sndhwm` is the most frames ZeroMQ holds for the backend (keep it small: the sensor wants the newest
     frame delivered, not a backlog); `linger_ms` bounds how long `close()` waits for them.
-    Counters: `sent` (accepted by ZeroMQ), `dropped` (refused: queue full or no backend).
+    Counters: `sent` (accepted by ZeroMQ), `dropped` (refused: queue full or no backend). With
+    `socket_security` (curve) it is a CURVE client that talks only to the backend holding `server_key`.
     """
 
     def __init__(self, endpoint: str, sndhwm: int = 4, linger_ms: int = 200,
-                 context: Optional[zmq.Context] = None):
+                 context: Optional[zmq.Context] = None, socket_security: Optional[SocketSecurity] = None,
+                 server_key: Optional[bytes] = None):
         if sndhwm < 1:
             raise EndpointError(f"sender.sndhwm: {sndhwm} must be >= 1 (a small number such as 4)")
         if linger_ms < 0:
@@ -52,7 +59,7 @@ class FrameSender:
         self.dropped = 0
         options = {zmq.SNDHWM: sndhwm, zmq.LINGER: linger_ms, zmq.IMMEDIATE: 1}
         self._socket = connect_socket(context, zmq.PUSH, endpoint, options, "sender.endpoint",
-                                      "tcp://backend:5555")
+                                      "tcp://backend:5555", socket_security, server_key)
 
     def send(self, payload: bytes) -> bool:
         """Offer one message; True if ZeroMQ took it, False (and counted) if it was dropped."""

@@ -42,7 +42,7 @@ def service(tmp_path):
         f"calibration: {tmp_path / 'rig.yaml'}\n"
         f"endpoints: {{frames: 'tcp://127.0.0.1:{ports[0]}', feedback: 'tcp://127.0.0.1:{ports[1]}', "
         f"skeletons: 'tcp://127.0.0.1:{ports[2]}'}}\n"
-        "logging: {interval_s: 0.3}\n")
+        "logging: {interval_s: 0.3}\nsecurity: {mode: plain}\n")
     proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config",
                              str(tmp_path / "backend.yaml")], stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))

@@ -166,6 +166,7 @@ def write_config(tmp_path, source, frames_port, feedback_port, enabled=True):
         sender: {{endpoint: "tcp://127.0.0.1:{frames_port}", sndhwm: 4, linger_ms: 100}}
         feedback: {{enabled: {str(enabled).lower()}, endpoint: "tcp://127.0.0.1:{feedback_port}"}}
         logging: {{interval_s: 1.0}}
+        security: {{mode: plain}}
     """))
     return str(path)
 
@@ -301,7 +302,7 @@ def test_receiver_killed_and_restarted_loses_at_most_hwm_and_never_blocks(tmp_pa
 
 def test_device_run_bad_input_is_one_line_with_exit_2(tmp_path):
     config = tmp_path / "sensor.yaml"
-    config.write_text("camera: {source: /does/not/exist.avi}\n")
+    config.write_text("camera: {source: /does/not/exist.avi}\nsecurity: {mode: plain}\n")
     done = subprocess.run([sys.executable, "-m", "edgepose.cli", "device", "run", "--config", str(config)],
                           capture_output=True, text=True, timeout=30)
     assert done.returncode == 2
