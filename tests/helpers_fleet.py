@@ -1,0 +1,292 @@
+"""Fleet test parts: CURVE keys for every party, the `fleet serve` process, the fleet CLI, a test backend
+(CURVE PULL + PUB with an allow-list) and, run as a script, a sensor process: the real app loop
+(`device.app.sensor_from_config`, real pipeline, real config agent, real sockets) with simulated
+detector and pose stages, so that the gains' effect is known exactly.
+
+    python tests/helpers_fleet.py sensor CONFIG   # runs until SIGTERM; JSON counters on stdout
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import zmq
+from edgepose.proto import keys, security, topics, wire
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+# A standing person in COCO-17 order, image px (as tests/test_device_app.py), and its image size.
+PERSON = np.array([
+    [150, 60], [143, 53], [157, 53], [135, 58], [165, 58], [120, 100], [180, 100], [110, 150], [190, 150],
+    [105, 200], [195, 200], [130, 200], [170, 200], [128, 270], [172, 270], [126, 340], [174, 340]], float)
+NOSE = 0
+WRONG_NOSE_PX = 30.0
+IMAGE_HW = (400, 300)
+
+
+def free_port() -> int:
+    context = zmq.Context.instance()
+    probe = context.socket(zmq.PULL)
+    port = probe.bind_to_random_port("tcp://127.0.0.1")
+    probe.close(0)
+    return port
+
+
+class Site:
+    """Keys and folders of a test deployment under `root`: the fleet's state folder (its keypair, the
+    operator 'admin', allow-lists), the backend's keypair and allow-list, the sensor cam1 and an intruder."""
+
+    def __init__(self, root: str):
+        self.root = root
+        self.state = os.path.join(root, "fleet")
+        self.keys = os.path.join(root, "keys")
+        for folder in ("fleet/keys", "fleet/allowed", "fleet/admins", "backend/allowed", "keys"):
+            os.makedirs(os.path.join(root, folder), exist_ok=True)
+        keys.generate_keypair("fleet", os.path.join(self.state, "keys"))
+        keys.generate_keypair("admin", os.path.join(self.state, "keys"))
+        for name in ("backend", "cam1", "intruder"):
+            keys.generate_keypair(name, self.keys)
+        self.copy_public(os.path.join(self.state, "keys", "admin.key"), os.path.join(self.state, "admins"))
+        self.copy_public(self.public("cam1"), os.path.join(self.state, "allowed"))
+        self.copy_public(self.public("cam1"), os.path.join(root, "backend", "allowed"))
+
+    @staticmethod
+    def copy_public(path: str, folder: str) -> None:
+        with open(path) as src, open(os.path.join(folder, os.path.basename(path)), "w") as dst:
+            dst.write(src.read())
+
+    def public(self, name: str) -> str:
+        if name == "fleet":
+            return os.path.join(self.state, "keys", "fleet.key")
+        return os.path.join(self.keys, name + keys.PUBLIC_SUFFIX)
+
+    def secret(self, name: str) -> str:
+        return os.path.join(self.keys, name + keys.SECRET_SUFFIX)
+
+    def security(self, name: str) -> security.SocketSecurity:
+        return security.load_security(security.CURVE, self.secret(name), name)
+
+
+def cli(*args, timeout=30):
+    """`edgepose ARGS` as a subprocess: (exit code, stdout, stderr)."""
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli"] + [str(a) for a in args], capture_output=True,
+                          text=True, timeout=timeout)
+    return done.returncode, done.stdout, done.stderr
+
+
+class Fleet:
+    """`edgepose fleet serve` on loopback ports; `command(...)` runs push/status/rollback against it."""
+
+    def __init__(self, site: Site, resend_s: float = 1.0):
+        self.site = site
+        self.port, self.admin_port = free_port(), free_port()
+        self.endpoint = "tcp://127.0.0.1:%d" % self.port
+        self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "edgepose.cli", "fleet", "serve", "--state", site.state, "--endpoint",
+             "tcp://127.0.0.1:%d" % self.port, "--admin-endpoint", self.admin_endpoint, "--resend-s", str(resend_s)],
+            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.log = []
+        for line in self.process.stderr:
+            self.log.append(line)
+            if "fleet serving" in line:
+                break
+        assert self.process.poll() is None, "".join(self.log)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for line in self.process.stderr:
+            self.log.append(line)
+
+    def command(self, *args, timeout=30):
+        return cli("fleet", *args, "--state", self.site.state, "--admin-endpoint", self.admin_endpoint,
+                   timeout=timeout)
+
+    def status(self):
+        code, out, err = self.command("status", "--json")
+        assert code == 0, err
+        return {row["sensor"]: row for row in json.loads(out)}
+
+    def wait_for(self, predicate, timeout=20.0):
+        """The status table once `predicate(table)` holds, else fail with the last table and the log."""
+        deadline = time.monotonic() + timeout
+        table = None
+        while time.monotonic() < deadline:
+            table = self.status()
+            if predicate(table):
+                return table
+            time.sleep(0.2)
+        raise AssertionError("fleet status never matched: %s\n%s" % (table, "".join(self.log[-30:])))
+
+    def stop(self):
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+class Backend:
+    """A test backend: CURVE PULL for Frame2D and PUB publishing feedback (the person's true joints) for
+    cam1, with the backend's allow-list, in its own thread; `frames` collects what arrives."""
+
+    def __init__(self, site: Site):
+        self.context = zmq.Context()
+        sec = site.security("backend")
+        self.auth = security.start_authenticator(self.context, sec, os.path.join(site.root, "backend", "allowed"),
+                                                 "test backend", log_interval_s=1.0)
+        self.pull = self.context.socket(zmq.PULL)
+        self.pub = self.context.socket(zmq.PUB)
+        for sock in (self.pull, self.pub):
+            sock.setsockopt(zmq.LINGER, 0)
+            security.secure_server(sock, sec)
+        self.pull.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
+        self.frames_port = self.pull.bind_to_random_port("tcp://127.0.0.1")
+        self.feedback_port = self.pub.bind_to_random_port("tcp://127.0.0.1")
+        self.frames = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            if self.pull.poll(50):
+                self.frames.append(wire.decode_frame2d(self.pull.recv()))
+            now = time.time_ns()
+            persons = wire.Persons2D(np.concatenate([PERSON.min(0), PERSON.max(0)])[None], np.ones(1),
+                                     np.array([3]), PERSON[None], np.ones((1, 17)),
+                                     np.full((1, 17, 3), [4.0, 0.0, 4.0]))
+            feedback = wire.Feedback2D("cam1", now, now, 0, persons)
+            self.pub.send_multipart([topics.feedback_topic("cam1"), wire.encode_feedback2d(feedback)])
+
+    def wait_frames(self, predicate, count=5, timeout=20.0):
+        """`count` consecutive newest frames that satisfy `predicate` (else fail)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            recent = self.frames[-count:]
+            if len(recent) == count and all(predicate(f) for f in recent):
+                return recent
+            time.sleep(0.1)
+        raise AssertionError("frames never matched; last: %s" % [(f.config_version, _nose_u(f))
+                                                                  for f in self.frames[-count:]])
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(5)
+        self.auth.stop()
+        self.context.destroy(linger=0)
+
+
+def _nose_u(frame):
+    return float(frame.persons.joints[0, NOSE, 0]) if len(frame.persons.ids) else None
+
+
+def nose_u(frame):
+    return _nose_u(frame)
+
+
+def sensor_yaml(site: Site, fleet: Fleet, backend: Backend, images: str, version: int = 1, extra: str = "") -> str:
+    return textwrap.dedent("""\
+        version: {version}
+        sensor: {{id: cam1}}
+        camera: {{source: {images}, fps: 20}}
+        sender: {{endpoint: "tcp://127.0.0.1:{frames}"}}
+        feedback: {{endpoint: "tcp://127.0.0.1:{feedback}", max_age_s: 5.0}}
+        logging: {{interval_s: 1.0}}
+        security: {{mode: curve, secret_key: {secret}, backend_public_key: {backend_key}, fleet_public_key: {fleet_key}}}
+        fleet: {{endpoint: "{fleet_endpoint}", status_interval_s: 0.5, health_timeout_s: 5.0}}
+        """).format(version=version, images=images, frames=backend.frames_port, feedback=backend.feedback_port,
+                    secret=site.secret("cam1"), backend_key=site.public("backend"), fleet_key=site.public("fleet"),
+                    fleet_endpoint=fleet.endpoint) + extra
+
+
+def write_images(folder: str, count: int = 600) -> str:
+    """`count` image files (links to one black PNG): the stages are simulated, only the frame rate matters."""
+    import cv2
+
+    os.makedirs(folder, exist_ok=True)
+    first = os.path.join(folder, "img_00000.png")
+    cv2.imwrite(first, np.zeros(IMAGE_HW + (3,), np.uint8))
+    for index in range(1, count):
+        os.symlink(first, os.path.join(folder, "img_%05d.png" % index))
+    return folder
+
+
+def start_sensor(config_path: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, os.path.join(HERE, "helpers_fleet.py"), "sensor", config_path],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def stop_process(process: subprocess.Popen, timeout: float = 15.0):
+    """SIGTERM, then the (stdout, stderr) of the finished process."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+    try:
+        return process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return process.communicate()
+
+
+# --- the sensor process with simulated stages ---------------------------------------------------------
+
+class FixedDetector:
+    """The person's joint box, every time."""
+
+    def detect(self, image):
+        from edgepose.device.detector import Detections
+
+        box = np.concatenate([PERSON.min(0), PERSON.max(0)])[None]
+        return Detections(box, np.array([0.9]), np.zeros((1, 0, 2)))
+
+
+class WrongNosePose:
+    """Heatmaps (N, 17, 64, 48): a Gaussian at each joint of PERSON, and for the nose a stronger wrong peak
+    WRONG_NOSE_PX to the right; fused with the feedback (the true nose) at the default gains the true peak
+    wins, with alpha = beta = 0 (no feedback) the wrong one."""
+
+    aspect = 0.75
+
+    def heatmaps(self, image, boxes):
+        from edgepose.device.crops import apply_affine, crop_affine, invert_affine
+
+        to_heatmap = crop_affine(boxes, (48, 64))
+        centres = apply_affine(to_heatmap, np.broadcast_to(PERSON, (len(boxes),) + PERSON.shape))
+        y, x = np.mgrid[0:64, 0:48]
+        d2 = (x - centres[..., 0, None, None]) ** 2 + (y - centres[..., 1, None, None]) ** 2
+        maps = 0.9 * np.exp(-d2 / (2 * 1.5 ** 2))
+        wrong = apply_affine(to_heatmap, (PERSON[NOSE] + [WRONG_NOSE_PX, 0.0])[None, None])[:, 0]
+        d2 = (x - wrong[:, 0, None, None]) ** 2 + (y - wrong[:, 1, None, None]) ** 2
+        maps[:, NOSE] = 0.5 * maps[:, NOSE] + 0.6 * np.exp(-d2 / (2 * 1.5 ** 2))
+        return maps.astype(np.float32), invert_affine(to_heatmap)
+
+
+def _sensor_main(config_path: str) -> int:
+    import logging
+
+    from edgepose.device.app import sensor_from_config
+    from edgepose.proto.config import load_sensor_config
+
+    logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    final = sensor_from_config(load_sensor_config(config_path), stages=lambda: (FixedDetector(), WrongNosePose(), 7),
+                               stop=stop, config_path=config_path)
+    print(json.dumps(final, sort_keys=True), flush=True)
+    return 3 if final.get("restart") else 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, HERE)
+    if len(sys.argv) == 3 and sys.argv[1] == "sensor":
+        sys.exit(_sensor_main(sys.argv[2]))
+    sys.exit("usage: helpers_fleet.py sensor CONFIG")
