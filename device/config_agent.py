@@ -123,6 +123,8 @@ class ConfigAgent:
         self._next_hello = self._started
         self._probation = None  # type: Optional[_Probation]
         self._frames = 0
+        files.remove_stale_temps(config_path)
+        files.remove_stale_temps(self.good_path)
         write_atomic(self.good_path, running_text)
         self._socket = (context or zmq.Context.instance()).socket(zmq.DEALER)
         self._socket.setsockopt(zmq.LINGER, 0)

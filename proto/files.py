@@ -1,4 +1,5 @@
 """Crash-safe file replacement, shared by the sensor's config agent and the fleet's state."""
+import glob
 import os
 import tempfile
 
@@ -27,3 +28,13 @@ def write_atomic(path: str, data: bytes, mode: int = 0o640) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def remove_stale_temps(path: str) -> None:
+    """Delete temp files a killed `write_atomic` of `path` left behind (never `path` itself)."""
+    folder, name = os.path.split(os.path.abspath(path))
+    for stale in glob.glob(os.path.join(folder, "." + glob.escape(name) + ".*")):
+        try:
+            os.unlink(stale)
+        except OSError:
+            pass

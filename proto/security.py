@@ -100,10 +100,11 @@ class _DenialLog:
         self._unlogged = 0
 
     def debug(self, message: str, *args: Any) -> None:
-        if message.startswith("DENIED"):
-            self._denied(message % args if args else message)
+        text = message % args if args else message
+        if text.startswith("DENIED"):
+            self._denied(text)
         else:
-            log.debug(message, *args)
+            log.debug("%s", text)
 
     info = debug
 
