@@ -27,11 +27,10 @@ import copy
 import os
 import re
 import shutil
-import tempfile
 from typing import Any, Dict, List, Optional
 
 import yaml
-from edgepose.proto import keys
+from edgepose.proto import files, keys
 from edgepose.proto.config import ConfigError, parse_sensor_config
 from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT
 
@@ -227,20 +226,8 @@ def sensor_config(board: Dict[str, Any], defaults: Dict[str, Any],
 
 def _write(path: str, text: str, mode: int = 0o644) -> None:
     """Write atomically (temp file in the same folder, fsync, rename) with the final mode from the start."""
-    folder = os.path.dirname(path)
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".")
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    files.write_atomic(path, text.encode("utf-8"), mode)
 
 
 def yaml_text(doc: Any) -> str:

@@ -1,7 +1,7 @@
 """Fleet test parts: CURVE keys for every party, the `fleet serve` process, the fleet CLI, a test backend
 (CURVE PULL + PUB with an allow-list) and, run as a script, a sensor process: the real app loop
-(`device.app.sensor_from_config`, real pipeline, real config agent, real sockets) with simulated
-detector and pose stages, so that the gains' effect is known exactly.
+(`device.app.sensor_from_config`, real pipeline, real config agent, real sockets) with the simulated
+detector and pose stages of tests/test_device_app.py, so that the gains' effect is known exactly.
 
     python tests/helpers_fleet.py sensor CONFIG   # runs until SIGTERM; JSON counters on stdout
 """
@@ -17,15 +17,12 @@ import time
 import numpy as np
 import zmq
 from edgepose.proto import keys, security, topics, wire
+from test_device_app import PERSON
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-# A standing person in COCO-17 order, image px (as tests/test_device_app.py), and its image size.
-PERSON = np.array([
-    [150, 60], [143, 53], [157, 53], [135, 58], [165, 58], [120, 100], [180, 100], [110, 150], [190, 150],
-    [105, 200], [195, 200], [130, 200], [170, 200], [128, 270], [172, 270], [126, 340], [174, 340]], float)
 NOSE = 0
 WRONG_NOSE_PX = 30.0
-IMAGE_HW = (400, 300)
+IMAGE_HW = (400, 300)   # the image test_device_app's person stands in
 
 
 def free_port() -> int:
@@ -236,38 +233,7 @@ def stop_process(process: subprocess.Popen, timeout: float = 15.0):
         return process.communicate()
 
 
-# --- the sensor process with simulated stages ---------------------------------------------------------
-
-class FixedDetector:
-    """The person's joint box, every time."""
-
-    def detect(self, image):
-        from edgepose.device.detector import Detections
-
-        box = np.concatenate([PERSON.min(0), PERSON.max(0)])[None]
-        return Detections(box, np.array([0.9]), np.zeros((1, 0, 2)))
-
-
-class WrongNosePose:
-    """Heatmaps (N, 17, 64, 48): a Gaussian at each joint of PERSON, and for the nose a stronger wrong peak
-    WRONG_NOSE_PX to the right; fused with the feedback (the true nose) at the default gains the true peak
-    wins, with alpha = beta = 0 (no feedback) the wrong one."""
-
-    aspect = 0.75
-
-    def heatmaps(self, image, boxes):
-        from edgepose.device.crops import apply_affine, crop_affine, invert_affine
-
-        to_heatmap = crop_affine(boxes, (48, 64))
-        centres = apply_affine(to_heatmap, np.broadcast_to(PERSON, (len(boxes),) + PERSON.shape))
-        y, x = np.mgrid[0:64, 0:48]
-        d2 = (x - centres[..., 0, None, None]) ** 2 + (y - centres[..., 1, None, None]) ** 2
-        maps = 0.9 * np.exp(-d2 / (2 * 1.5 ** 2))
-        wrong = apply_affine(to_heatmap, (PERSON[NOSE] + [WRONG_NOSE_PX, 0.0])[None, None])[:, 0]
-        d2 = (x - wrong[:, 0, None, None]) ** 2 + (y - wrong[:, 1, None, None]) ** 2
-        maps[:, NOSE] = 0.5 * maps[:, NOSE] + 0.6 * np.exp(-d2 / (2 * 1.5 ** 2))
-        return maps.astype(np.float32), invert_affine(to_heatmap)
-
+# --- the sensor process with simulated stages (those of tests/test_device_app.py) ------------------------
 
 def _sensor_main(config_path: str) -> int:
     import logging
@@ -279,7 +245,12 @@ def _sensor_main(config_path: str) -> int:
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    final = sensor_from_config(load_sensor_config(config_path), stages=lambda: (FixedDetector(), WrongNosePose(), 7),
+    from test_device_app import FixedDetector, GaussianPose
+
+    # The nose gets a stronger wrong peak WRONG_NOSE_PX to the right: fused with the feedback (the true nose)
+    # at the default gains the true peak wins; with alpha = beta = 0 (no feedback weight) the wrong one.
+    pose = GaussianPose(wrong_nose=np.array([WRONG_NOSE_PX, 0.0]))
+    final = sensor_from_config(load_sensor_config(config_path), stages=lambda: (FixedDetector(), pose, 7),
                                stop=stop, config_path=config_path)
     print(json.dumps(final, sort_keys=True), flush=True)
     return 3 if final.get("restart") else 0
