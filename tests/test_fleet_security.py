@@ -171,20 +171,31 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         "allowed_keys_dir: %s}\n" % ((tmp_path / "rig.yaml",) + tuple(ports) + (
             os.path.join(site.keys, "backend.key_secret"), os.path.join(site.root, "backend", "allowed"))))
     proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config",
-                             str(tmp_path / "backend.yaml")], stderr=subprocess.PIPE, text=True)
+                             str(tmp_path / "backend.yaml")], stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    started = []
+    for line in proc.stderr:  # the service says when its sockets are bound
+        started.append(line)
+        if "frames on" in line:
+            break
     context = zmq.Context()
     try:
-        push = TestBackendSockets.client(site, context, zmq.PUSH, "intruder", "tcp://127.0.0.1:%d" % ports[0])
-        for seq in range(20):
-            try:
-                push.send(frame("cam1", seq), zmq.NOBLOCK)
-            except zmq.Again:
-                pass
-            time.sleep(0.1)
-        time.sleep(1.2)
+        deadline = time.monotonic() + 2.5
+        seq = 0
+        while time.monotonic() < deadline:  # fresh sockets: a refused CURVE client does not retry by itself
+            push = TestBackendSockets.client(site, context, zmq.PUSH, "intruder", "tcp://127.0.0.1:%d" % ports[0])
+            for _ in range(4):
+                seq += 1
+                try:
+                    push.send(frame("cam1", seq), zmq.NOBLOCK)
+                except zmq.Again:
+                    pass
+                time.sleep(0.05)
     finally:
         context.destroy(linger=0)
         proc.terminate()
         _, err = proc.communicate(timeout=20)
+    err = "".join(started) + err
     assert REFUSED in err and "backend: 1 allowed client key(s)" in err
-    assert "received 0 used 0" in err and np.all(["received 1" not in line for line in err.splitlines()])
+    assert "received 0 used 0" in err and "malformed 0" in err  # nothing of the intruder's got through
+    assert 1 <= err.count(REFUSED) <= 2.5 / 1.0 + 2  # about ten refusals, one log line per second
