@@ -78,9 +78,9 @@ def cli(*args, timeout=30):
 class Fleet:
     """`edgepose fleet serve` on loopback ports; `command(...)` runs push/status/rollback against it."""
 
-    def __init__(self, site: Site, resend_s: float = 1.0):
+    def __init__(self, site: Site, resend_s: float = 1.0, ports=None):
         self.site = site
-        self.port, self.admin_port = free_port(), free_port()
+        self.port, self.admin_port = ports or (free_port(), free_port())
         self.endpoint = "tcp://127.0.0.1:%d" % self.port
         self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
         self.process = subprocess.Popen(
