@@ -18,12 +18,14 @@ from typing import Any, Dict, List, Optional
 import yaml
 import zmq
 from edgepose.proto import edgepose_pb2 as pb
-from edgepose.proto import files, security
+from edgepose.proto import files, security, topics
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
+from edgepose.proto.files import text_sha256 as sha256_text
+from google.protobuf.message import DecodeError
 
 log = logging.getLogger(__name__)
 
-HELLO, STATUS, ACK, OFFER = b"hello", b"status", b"ack", b"offer"   # as device/config_agent.py
+HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
 RESULTS = {pb.ConfigAck.APPLIED: "APPLIED", pb.ConfigAck.REJECTED: "REJECTED",
@@ -32,12 +34,6 @@ RESULTS = {pb.ConfigAck.APPLIED: "APPLIED", pb.ConfigAck.REJECTED: "REJECTED",
 
 class FleetError(ValueError):
     """A push or rollback that cannot be done; the message says why and what to do."""
-
-
-def sha256_text(text: str) -> str:
-    import hashlib
-
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def render_offer(text: str, sensor_id: str, version: int) -> str:
@@ -200,7 +196,7 @@ class FleetServer:
         message = types[kind]()
         try:
             message.ParseFromString(payload)
-        except Exception as exc:  # protobuf's DecodeError differs between its implementations
+        except DecodeError as exc:
             self._drop("%s does not decode (%s)" % (kind.decode(), exc))
             return
         sid = message.sensor_id

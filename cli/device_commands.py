@@ -31,6 +31,7 @@ def register(subparsers) -> None:
 
 def run_device(args: argparse.Namespace) -> int:
     from edgepose.device.app import sensor_from_config
+    from edgepose.device.config_agent import restore_last_good
     from edgepose.device.model_spec import SpecError
     from edgepose.device.runtime import ModelError
     from edgepose.device.sender import EndpointError
@@ -51,6 +52,10 @@ def run_device(args: argparse.Namespace) -> int:
                                    max_frames=args.max_frames, pace=not args.unpaced, stop=stop,
                                    config_path=args.config)
     except (SourceError, ModelError, SpecError, EndpointError, KeyFileError) as exc:
+        if restore_last_good(args.config):  # a config the fleet pushed that fails at start-up
+            log.error("%s; restored the last known good config %s.good: exiting for systemd to restart",
+                      exc, args.config)
+            return RESTART_EXIT
         raise CliError(str(exc)) from exc
     finally:
         for sig, handler in previous.items():

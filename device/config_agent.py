@@ -12,7 +12,6 @@ puts back the last known good file (`<config>.good`), applies it and reports bot
 `poll()` never blocks and runs the app's `apply` in the caller's thread: call it from the inference loop,
 so a pipeline restart happens in the thread that owns the interpreters.
 """
-import hashlib
 import logging
 import os
 import time
@@ -20,13 +19,14 @@ from typing import Any, Callable, Dict, List, Optional
 
 import zmq
 from edgepose.proto import edgepose_pb2 as pb
-from edgepose.proto import files, security
+from edgepose.proto import files, security, topics
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
+from edgepose.proto.files import text_sha256 as sha256_text
+from google.protobuf.message import DecodeError
 
 log = logging.getLogger(__name__)
 
-# Message kinds: the first frame of every fleet message, the serialised protobuf the second.
-HELLO, STATUS, ACK, OFFER = b"hello", b"status", b"ack", b"offer"
+HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 # Keys that change without restarting the pipeline (gains, thresholds, periods, log level).
 LIVE_KEYS = frozenset([
     "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
@@ -45,10 +45,6 @@ def needs_process_restart(key: str) -> bool:
 
 # apply(config, changed keys): make `config` the running one; raise (any Exception) when it cannot start.
 Apply = Callable[[Dict[str, Any], List[str]], None]
-
-
-def sha256_text(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def write_atomic(path: str, text: str) -> None:
@@ -84,6 +80,27 @@ def read_temperatures(root: str = "/sys/class/thermal") -> Dict[str, float]:
         except (OSError, ValueError):
             continue
     return temps
+
+
+class OfferRejected(ValueError):
+    """An offer that is not applied; the message is the ack's error text."""
+
+
+def restore_last_good(config_path: str) -> bool:
+    """Put `<config>.good` back over `config_path` when they differ (a config that failed at start-up);
+    True when it did, so the caller can exit for systemd to start again with the good one."""
+    good = config_path + ".good"
+    try:
+        with open(good, "rb") as handle:
+            text = handle.read()
+        with open(config_path, "rb") as handle:
+            current = handle.read()
+    except OSError:
+        return False
+    if text == current:
+        return False
+    files.write_atomic(config_path, text)
+    return True
 
 
 class _Probation:
@@ -195,12 +212,10 @@ class ConfigAgent:
         offer = pb.ConfigOffer()
         try:
             offer.ParseFromString(parts[1])
-        except Exception as exc:  # protobuf raises DecodeError or RuntimeWarning-like errors by backend
+        except DecodeError as exc:
             self._malformed("ConfigOffer does not decode (%s)" % exc)
             return
-        error = self._accept(offer)
-        if error is not None:
-            self._ack(offer, pb.ConfigAck.REJECTED, error)
+        self._accept(offer)
 
     def _malformed(self, reason: str) -> None:
         self.malformed += 1
@@ -209,56 +224,60 @@ class ConfigAgent:
 
     # --- offers -----------------------------------------------------------------------------------------
 
-    def _check_offer(self, offer: Any) -> Any:
-        """The offer's effective config, or the reason (str) to reject it."""
+    def _check_offer(self, offer: Any) -> Dict[str, Any]:
+        """The offer's effective config; OfferRejected with the reason when it must not be applied."""
         if offer.sensor_id != self.sensor_id:
-            return "offer for sensor %r reached sensor %r: the fleet routed it wrongly" % (
-                offer.sensor_id, self.sensor_id)
+            raise OfferRejected("offer for sensor %r reached sensor %r: the fleet routed it wrongly" % (
+                offer.sensor_id, self.sensor_id))
         if self._probation is not None:
-            return "version %d is still starting: offer again when it is acked" % self._probation.offer.version
+            raise OfferRejected("version %d is still starting: offer again when it is acked"
+                                % self._probation.offer.version)
         size = len(offer.yaml.encode("utf-8"))
         if size > MAX_CONFIG_BYTES:
-            return "offer: %d bytes, larger than the %d allowed" % (size, MAX_CONFIG_BYTES)
+            raise OfferRejected("offer: %d bytes, larger than the %d allowed" % (size, MAX_CONFIG_BYTES))
         if sha256_text(offer.yaml) != offer.sha256:
-            return "offer: sha256 %s does not match the YAML text (damaged in transit)" % offer.sha256[:16]
+            raise OfferRejected("offer: sha256 %s does not match the YAML text (damaged in transit)"
+                                % offer.sha256[:16])
         if offer.version <= self.running["version"]:
-            return ("version %d is not newer than the running version %d: a replayed or stale offer; push "
-                    "with a higher version" % (offer.version, self.running["version"]))
+            raise OfferRejected("version %d is not newer than the running version %d: a replayed or stale "
+                                "offer; push with a higher version" % (offer.version, self.running["version"]))
         try:
             config = parse_sensor_config(offer.yaml, "offer v%d" % offer.version,
                                          os.path.dirname(os.path.abspath(self.config_path)))
         except ConfigError as exc:
-            return str(exc)
+            raise OfferRejected(str(exc))
         if config["version"] != offer.version:
-            return "offer v%d: the YAML says version %d: they must agree" % (offer.version, config["version"])
+            raise OfferRejected("offer v%d: the YAML says version %d: they must agree"
+                                % (offer.version, config["version"]))
         if config["sensor"]["id"] != self.sensor_id:
-            return "offer v%d: sensor.id %r is not this sensor's %r (ids change by re-provisioning)" % (
-                offer.version, config["sensor"]["id"], self.sensor_id)
+            raise OfferRejected("offer v%d: sensor.id %r is not this sensor's %r (ids change by re-provisioning)"
+                                % (offer.version, config["sensor"]["id"], self.sensor_id))
         return config
 
-    def _accept(self, offer: Any) -> Optional[str]:
-        """Check, write and apply an offer; the rejection reason, or None when it was taken (acked later)."""
-        config = self._check_offer(offer)
-        if isinstance(config, str):
-            return config
-        changed = changed_keys(self.running, config)
+    def _accept(self, offer: Any) -> None:
+        """Check, write and apply an offer: acked now when rejected, live or failed; after probation else."""
         try:
-            write_atomic(self.config_path, offer.yaml)
-        except OSError as exc:
-            return "cannot write %s: %s" % (self.config_path, exc.strerror or exc)
+            config = self._check_offer(offer)
+            changed = changed_keys(self.running, config)
+            try:
+                write_atomic(self.config_path, offer.yaml)
+            except OSError as exc:
+                raise OfferRejected("cannot write %s: %s" % (self.config_path, exc.strerror or exc))
+        except OfferRejected as exc:
+            self._ack(offer, pb.ConfigAck.REJECTED, str(exc))
+            return
         previous = self.running, self.running_text
         try:
             self._apply(config, changed)
         except Exception as exc:  # any failure to start means: back to the last known good
             self._roll_back(offer, previous, "version %d failed to start: %s" % (offer.version, exc))
-            return None
+            return
         self.running, self.running_text = config, offer.yaml
         if all(key in LIVE_KEYS for key in changed):
             self._good(offer, changed)
         else:
             self._frames = 0
             self._probation = _Probation(offer, changed, self._clock() + self.health_timeout_s)
-        return None
 
     def _good(self, offer: Any, changed: List[str]) -> None:
         """The running config proved itself: it becomes the last known good; ack APPLIED."""

@@ -1,5 +1,6 @@
-"""Crash-safe file replacement, shared by the sensor's config agent and the fleet's state."""
+"""Crash-safe file replacement and text hashes, shared by the sensor's config agent and the fleet."""
 import glob
+import hashlib
 import os
 import tempfile
 
@@ -38,3 +39,8 @@ def remove_stale_temps(path: str) -> None:
             os.unlink(stale)
         except OSError:
             pass
+
+
+def text_sha256(text: str) -> str:
+    """Hex sha256 of the UTF-8 text (the hash of a config in hellos, offers and acks)."""
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()

@@ -8,6 +8,10 @@ FLEET_ENDPOINT = "tcp://*:5560"        # ROUTER: remote configuration
 
 SKELETONS_TOPIC = b"skeletons3d"
 
+# Fleet messages are two frames [kind, serialised protobuf]: sensor -> fleet HELLO (SensorHello), STATUS
+# (SensorStatus), ACK (ConfigAck); fleet -> sensor OFFER (ConfigOffer).
+FLEET_HELLO, FLEET_STATUS, FLEET_ACK, FLEET_OFFER = b"hello", b"status", b"ack", b"offer"
+
 # Receiving sockets refuse larger messages (zmq.MAXMSGSIZE), so a hostile length cannot make them allocate.
 MAX_MESSAGE_BYTES = 1 << 20
 

@@ -75,6 +75,19 @@ def cli(*args, timeout=30):
     return done.returncode, done.stdout, done.stderr
 
 
+def start_logged(args, ready: str):
+    """`edgepose ARGS` as a subprocess, once its log has said `ready`; (process, log lines so far)."""
+    process = subprocess.Popen([sys.executable, "-m", "edgepose.cli"] + [str(a) for a in args],
+                               stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    log = []
+    for line in process.stderr:
+        log.append(line)
+        if ready in line:
+            break
+    assert process.poll() is None, "".join(log)
+    return process, log
+
+
 class Fleet:
     """`edgepose fleet serve` on loopback ports; `command(...)` runs push/status/rollback against it."""
 
@@ -83,16 +96,9 @@ class Fleet:
         self.port, self.admin_port = ports or (free_port(), free_port())
         self.endpoint = "tcp://127.0.0.1:%d" % self.port
         self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "edgepose.cli", "fleet", "serve", "--state", site.state, "--endpoint",
-             "tcp://127.0.0.1:%d" % self.port, "--admin-endpoint", self.admin_endpoint, "--resend-s", str(resend_s)],
-            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        self.log = []
-        for line in self.process.stderr:
-            self.log.append(line)
-            if "fleet serving" in line:
-                break
-        assert self.process.poll() is None, "".join(self.log)
+        self.process, self.log = start_logged(
+            ["fleet", "serve", "--state", site.state, "--endpoint", self.endpoint, "--admin-endpoint",
+             self.admin_endpoint, "--resend-s", resend_s], "fleet serving")
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 

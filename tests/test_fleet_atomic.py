@@ -11,15 +11,17 @@ import numpy as np
 from edgepose.proto import files
 from edgepose.proto.config import parse_sensor_config
 
-# Writes version 2, 3, ... forever, each padded with a comment so a write takes long enough to be hit.
+# Writes the next versions after the one on disk forever, each padded with a comment so that a write takes
+# long enough to be hit; says "writing" after its first one.
 WRITER = """
 import sys
 from edgepose.device.config_agent import write_atomic
+from edgepose.proto.config import load_sensor_config
 path = sys.argv[1]
-version = 2
+first = version = load_sensor_config(path)["version"] + 1
 while True:
     write_atomic(path, "version: %d\\nsensor: {id: cam1}\\n# " % version + "x" * (50000 + 7919 * (version % 13)) + "\\n")
-    if version == 2:
+    if version == first:
         print("writing", flush=True)
     version += 1
 """
@@ -33,7 +35,7 @@ def test_killing_the_writer_at_random_moments_always_leaves_a_complete_config(tm
     path = tmp_path / "sensor.yaml"
     path.write_text(expected_text(1))
     rng = np.random.RandomState(7)
-    versions = set()
+    versions = [1]
     for _ in range(40):
         writer = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True)
         assert writer.stdout.readline().strip() == "writing"
@@ -44,9 +46,10 @@ def test_killing_the_writer_at_random_moments_always_leaves_a_complete_config(tm
         text = path.read_text()
         config = parse_sensor_config(text, str(path))
         assert text == expected_text(config["version"]), "torn file at version %d" % config["version"]
-        versions.add(config["version"])
-    assert len(versions) > 10  # the kills did land at many different points of the write sequence
+        assert config["version"] > versions[-1]  # every run replaced the file at least once
+        versions.append(config["version"])
     leftovers = [name for name in os.listdir(tmp_path) if name != "sensor.yaml"]
     assert all(name.startswith(".sensor.yaml.") for name in leftovers)  # only temp files, never the config
+    assert len(leftovers) >= 5, "too few kills landed inside a write for the test to mean anything"
     files.remove_stale_temps(str(path))  # what the agent does when it starts
     assert os.listdir(tmp_path) == ["sensor.yaml"] and path.read_text() == text

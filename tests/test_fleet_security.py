@@ -11,7 +11,7 @@ import zmq
 from edgepose.backend.receiver import Receiver
 from edgepose.proto import keys, security, topics, wire
 from edgepose.proto.config import parse_backend_config, parse_sensor_config
-from helpers_fleet import Fleet, Site, cli, free_port
+from helpers_fleet import Fleet, Site, cli, free_port, start_logged
 
 REFUSED = "refused a client whose key is not in the allow-list"
 
@@ -156,9 +156,6 @@ def test_readable_secret_key_is_refused(tmp_path):
 
 
 def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
-    import subprocess
-    import sys
-
     from edgepose.proto.calibration import save_calibration
     from helpers_geom import ring_rig
 
@@ -170,14 +167,7 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         "skeletons: 'tcp://127.0.0.1:%d'}\nlogging: {interval_s: 1.0}\nsecurity: {secret_key: %s, "
         "allowed_keys_dir: %s}\n" % ((tmp_path / "rig.yaml",) + tuple(ports) + (
             os.path.join(site.keys, "backend.key_secret"), os.path.join(site.root, "backend", "allowed"))))
-    proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config",
-                             str(tmp_path / "backend.yaml")], stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    started = []
-    for line in proc.stderr:  # the service says when its sockets are bound
-        started.append(line)
-        if "frames on" in line:
-            break
+    proc, started = start_logged(["backend", "run", "--config", tmp_path / "backend.yaml"], "frames on")
     context = zmq.Context()
     try:
         deadline = time.monotonic() + 2.5
