@@ -111,9 +111,13 @@ class Fleet:
                    timeout=timeout)
 
     def status(self):
-        code, out, err = self.command("status", "--json")
-        assert code == 0, err
-        return {row["sensor"]: row for row in json.loads(out)}
+        """The status table by sensor, asked in-process as `edgepose fleet status --json` asks it."""
+        from edgepose.backend.fleet import request
+
+        operator = security.load_security(security.CURVE, os.path.join(self.site.state, "keys", "admin.key_secret"),
+                                          "operator")
+        reply = request(self.admin_endpoint, {"cmd": "status"}, operator, keys.load_public_key(self.site.public("fleet")))
+        return {row["sensor"]: row for row in reply["sensors"]}
 
     def wait_for(self, predicate, timeout=20.0):
         """The status table once `predicate(table)` holds, else fail with the last table and the log."""

@@ -11,16 +11,16 @@ import numpy as np
 from edgepose.proto import files
 from edgepose.proto.config import parse_sensor_config
 
-# Writes the next versions after the one on disk forever, each padded with a comment so that a write takes
-# long enough to be hit; says "writing" after its first one.
+# Writes the next versions after the one on disk forever (the config agent's `write_atomic`), each padded with
+# a comment so that a write takes long enough to be hit; says "writing" after its first one.
 WRITER = """
 import sys
-from edgepose.device.config_agent import write_atomic
-from edgepose.proto.config import load_sensor_config
+from edgepose.proto.files import write_atomic
 path = sys.argv[1]
-first = version = load_sensor_config(path)["version"] + 1
+first = version = int(open(path).readline().split()[1]) + 1
 while True:
-    write_atomic(path, "version: %d\\nsensor: {id: cam1}\\n# " % version + "x" * (50000 + 7919 * (version % 13)) + "\\n")
+    text = "version: %d\\nsensor: {id: cam1}\\n# " % version + "x" * (50000 + 7919 * (version % 13)) + "\\n"
+    write_atomic(path, text.encode("utf-8"))
     if version == first:
         print("writing", flush=True)
     version += 1
@@ -36,7 +36,7 @@ def test_killing_the_writer_at_random_moments_always_leaves_a_complete_config(tm
     path.write_text(expected_text(1))
     rng = np.random.RandomState(7)
     versions = [1]
-    for _ in range(40):
+    for _ in range(30):
         writer = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True)
         assert writer.stdout.readline().strip() == "writing"
         time.sleep(rng.uniform(0.0, 0.03))

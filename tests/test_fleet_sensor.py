@@ -84,19 +84,22 @@ def test_rollback_offers_the_previous_config_again(deployment, tmp_path):
     assert load_sensor_config(str(config))["feedback"]["beta"] == 0.9
 
 
-@pytest.mark.parametrize("text, message", [
+REFUSED = [
     ("camera: {fps: [}\n", "not valid YAML"),
     ("camera: {fps: thirty}\n", "camera.fps: expected a positive integer"),
     ("feedback: {alpha: 0.5, beta: 0.6}\n", "feedback.alpha + feedback.beta"),
     ("version: 1\n", "version 1 is not above the current version"),
     ("# " + "x" * MAX_CONFIG_BYTES + "\n", "larger than the"),
     ("sensor: {id: cam2}\n", "is not the target sensor"),
-], ids=["yaml", "schema", "cross-check", "older", "too-large", "other-sensor"])
-def test_push_refuses_bad_configs_with_the_config_check_message(deployment, tmp_path, text, message):
+]
+
+
+def test_push_refuses_bad_configs_with_the_config_check_message(deployment, tmp_path):
     site, fleet, backend, config, sensor = deployment
     fleet.wait_for(lambda t: t.get("cam1", {}).get("version") == 1)
-    code, out, err = push(fleet, tmp_path, text)
-    assert code == 2 and message in err, err
+    for text, message in REFUSED:
+        code, out, err = push(fleet, tmp_path, text)
+        assert code == 2 and message in err, err
     assert load_sensor_config(str(config))["version"] == 1
     assert fleet.status()["cam1"]["desired_version"] is None
 
