@@ -15,23 +15,10 @@ from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 
 from .jsonl import JsonlWriter
 from .pipeline import Pipeline, pipeline_from_config
-from .receiver import Receiver
+from .receiver import Receiver, bind_socket
 from .sync import FrameSync
 
 log = logging.getLogger(__name__)
-
-
-def _bind(context: zmq.Context, kind: int, endpoint: str, what: str,
-          socket_security: security.SocketSecurity) -> zmq.Socket:
-    sock = context.socket(kind)
-    sock.setsockopt(zmq.LINGER, 0)
-    security.secure_server(sock, socket_security)
-    try:
-        sock.bind(endpoint)
-    except zmq.ZMQError as exc:
-        sock.close()
-        raise ValueError(f"endpoints.{what} {endpoint!r}: cannot bind ({exc}); pick a free address") from exc
-    return sock
 
 
 class Stats:
@@ -61,7 +48,8 @@ class BackendService:
         self.pipeline: Pipeline = pipeline_from_config(self.cameras, config)
         sync = config["sync"]
         self.sync = FrameSync([c.name for c in self.cameras], max_skew_ns=int(sync["max_skew_s"] * 1e9),
-                              sensor_timeout_ns=int(sync["sensor_timeout_s"] * 1e9))
+                              sensor_timeout_ns=int(sync["sensor_timeout_s"] * 1e9),
+                              sizes={c.name: c.size for c in self.cameras})
         self.log_interval_s = float(config["logging"]["interval_s"])
         self.context = context or zmq.Context()
         ep = config["endpoints"]
@@ -72,11 +60,29 @@ class BackendService:
                                                  self.log_interval_s)
         self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s,
                                  socket_security=socket_security)
-        self.feedback_pub = _bind(self.context, zmq.PUB, ep["feedback"], "feedback", socket_security)
-        self.skeletons_pub = _bind(self.context, zmq.PUB, ep["skeletons"], "skeletons", socket_security)
+        self.feedback_pub = bind_socket(self.context, zmq.PUB, ep["feedback"], "feedback",
+                                        socket_security=socket_security)
+        self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons",
+                                         socket_security=socket_security)
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.stop_event = threading.Event()
-        self._unknown_logged = set()
+        self._unknown_logged: Dict[str, int] = {}
+        self._received: Dict[str, int] = {}
+        self.failed_sets = 0
+        self._last_failure_log = -float("inf")
+
+    def _step(self, frame_set, now_ns: int):
+        """The pipeline step; an exception in it (a fusion bug on some input) costs that frame set, not the
+        service: counted in `failed_sets`, logged with its traceback at most once per log interval."""
+        try:
+            return self.pipeline.step(frame_set, now_ns=now_ns)
+        except Exception:
+            self.failed_sets += 1
+            if time.monotonic() - self._last_failure_log >= self.log_interval_s:
+                log.exception("backend: frame set at %d failed (%d so far); dropped", frame_set.time_ns,
+                              self.failed_sets)
+                self._last_failure_log = time.monotonic()
+            return None
 
     def publish(self, result) -> None:
         for sensor_id, payload in result.feedback_payloads.items():
@@ -86,16 +92,21 @@ class BackendService:
             self.jsonl.write(result.skeletons)
 
     def _log_stats(self, stats: Stats, seconds: float) -> None:
-        log.info("backend: %s; malformed %d", stats.line(seconds), self.receiver.malformed)
+        log.info("backend: %s; malformed %d, failed sets %d", stats.line(seconds), self.receiver.malformed,
+                 self.failed_sets)
+        active = self.sync.active()
         for sid, st in self.sync.stats().items():
-            log.info("sensor %s: received %d used %d left_out %d superseded %d late %d duplicate %d "
-                     "out_of_order %d future %d timeouts %d mean_skew %.1f ms%s", sid, st.received, st.used,
-                     st.left_out, st.superseded, st.late, st.duplicate, st.out_of_order, st.future, st.timeouts,
-                     st.mean_skew_ms, "" if sid in self.sync.active() else " (silent)")
-        for sid, n in self.sync.unknown.items():
-            if sid not in self._unknown_logged:
-                log.warning("dropping frames of unknown sensor %r (%d so far): add it to the calibration", sid, n)
-                self._unknown_logged.add(sid)
+            rate = (st.received - self._received.get(sid, 0)) / seconds
+            self._received[sid] = st.received
+            log.info("sensor %s: %.1f msg/s%s; used %d left_out %d superseded %d late %d duplicate %d "
+                     "out_of_order %d future %d wrong_size %d timeouts %d; mean skew %.1f ms, max %.1f ms", sid, rate,
+                     "" if sid in active else " (silent)", st.used, st.left_out, st.superseded, st.late,
+                     st.duplicate, st.out_of_order, st.future, st.wrong_size, st.timeouts, st.mean_skew_ms, st.skew_max_ns / 1e6)
+        new = {sid: n for sid, n in self.sync.unknown.items() if n > self._unknown_logged.get(sid, 0)}
+        if new:
+            log.warning("dropped frames of unknown sensors %s (counts so far): add them to the calibration",
+                        ", ".join(f"{sid!r} {n}" for sid, n in new.items()))
+            self._unknown_logged.update(new)
 
     def run(self, poll_ms: int = 5) -> None:
         """Receive, sync, fuse and publish until `stop_event` is set."""
@@ -110,12 +121,14 @@ class BackendService:
                 frame_set = self.sync.pop(now)
                 if frame_set is None:
                     break
-                result = self.pipeline.step(frame_set, now_ns=now)
-                self.publish(result)
-                stats.add(result.timings_ms)
+                result = self._step(frame_set, now)
+                if result is not None:
+                    self.publish(result)
+                    stats.add(result.timings_ms)
             if time.monotonic() - last_log >= self.log_interval_s:
                 self._log_stats(stats, time.monotonic() - last_log)
                 stats, last_log = Stats(), time.monotonic()
+        self._log_stats(stats, max(time.monotonic() - last_log, 1e-3))
 
     def close(self) -> None:
         self.receiver.close()
@@ -129,6 +142,7 @@ class BackendService:
 
 def run_service(config: Dict[str, Any]) -> int:
     """Run until SIGINT or SIGTERM, then close the sockets and the output file; exit code 0."""
+    logging.getLogger("edgepose").setLevel(config["logging"]["level"])
     service = BackendService(config)
 
     def stop(signum, _frame):
