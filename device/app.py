@@ -135,7 +135,7 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                 if agent.exit_requested:
                     break
             if heartbeat[0] >= next_log:
-                next_log += log_interval_s
+                next_log += agent.running["logging"]["interval_s"] if agent is not None else log_interval_s
                 figures, counters = stats.report(), _counters(stats, source, sender, receiver)
                 log.info("sensor %s: %s %s", sensor_id, figures, counters)
                 notifier.status(f"{figures['fps']} fps, sent {counters['sent']}, dropped "
@@ -268,8 +268,9 @@ def _stages_of(config: Dict[str, object], device: Optional[str]) -> StageFactory
 
 def _agent_factory(config: Dict[str, object], config_path: str, slot: list, socket_security, device: Optional[str],
                    stages: Optional[StageFactory]) -> AgentFactory:
-    """The config agent of the sensor: live keys go into the running pipeline; models, runtime, crop and
-    feedback.enabled rebuild it in-process (a failure to build raises, so the agent rolls back)."""
+    """The config agent of the sensor: live keys go into the running pipeline; models, runtime and crop
+    rebuild it in-process (a failure to build raises, so the agent rolls back); keys of what the process
+    opens once take effect when systemd restarts it (the agent asks the loop to exit after the ack)."""
     from .config_agent import LIVE_KEYS, ConfigAgent, needs_process_restart
 
     def apply(new: Dict[str, object], changed: List[str]) -> None:

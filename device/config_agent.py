@@ -37,7 +37,8 @@ LIVE_KEYS = frozenset([
 ])
 # Keys of what the process opens once (camera, sockets, keys): a change is applied by exiting non-zero
 # after the ack, so that systemd starts the sensor again with the new file.
-PROCESS_PREFIXES = ("sensor.", "camera.", "sender.", "feedback.endpoint", "fleet.endpoint", "security.")
+PROCESS_PREFIXES = ("sensor.", "camera.", "sender.", "feedback.endpoint", "feedback.enabled", "fleet.endpoint",
+                    "security.")
 
 
 def needs_process_restart(key: str) -> bool:

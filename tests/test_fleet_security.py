@@ -3,6 +3,7 @@ inject Frame2D, cannot subscribe to feedback, cannot pose as a sensor; refusals 
 interval; plain mode must be explicit and warns."""
 import logging
 import os
+import re
 import time
 
 import numpy as np
@@ -187,5 +188,7 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         _, err = proc.communicate(timeout=20)
     err = "".join(started) + err
     assert REFUSED in err and "backend: 1 allowed client key(s)" in err
-    assert "received 0 used 0" in err and "malformed 0" in err  # nothing of the intruder's got through
+    rates = re.findall(r"sensor cam1: ([0-9.]+) msg/s", err)
+    assert rates and all(float(rate) == 0 for rate in rates), err  # nothing of the intruder's got through
+    assert "malformed 0" in err and "stopped after 0 frame sets" in err
     assert 1 <= err.count(REFUSED) <= 2.5 / 1.0 + 2  # about ten refusals, one log line per second
