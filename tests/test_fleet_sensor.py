@@ -124,3 +124,17 @@ def test_process_level_change_is_acked_then_the_sensor_exits_for_systemd(deploym
     sensor.wait(15)
     assert sensor.returncode == 3  # Restart=on-failure starts it again, with the new file
     assert load_sensor_config(str(config))["camera"]["fps"] == 15
+
+
+def test_device_run_puts_the_last_known_good_back_when_a_new_config_fails_at_start(tmp_path):
+    from helpers_fleet import cli
+
+    config = tmp_path / "sensor.yaml"
+    good = "version: 4\nsecurity: {mode: plain}\ncamera: {source: %s}\n" % write_frames(str(tmp_path / "frames"), 3)
+    (tmp_path / "sensor.yaml.good").write_text(good)
+    config.write_text("version: 5\nsecurity: {mode: plain}\ncamera: {source: /dev/video99}\n")
+    code, _, err = cli("device", "run", "--config", config)
+    assert code == 3 and "restored the last known good config" in err, err
+    assert config.read_text() == good
+    code, _, err = cli("device", "run", "--config", config.parent / "missing.yaml")
+    assert code == 2  # nothing to restore: the usual one-line error
