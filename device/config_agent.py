@@ -44,6 +44,7 @@ PROCESS_PREFIXES = ("sensor.", "camera.", "sender.", "feedback.endpoint", "feedb
 def needs_process_restart(key: str) -> bool:
     return key.startswith(PROCESS_PREFIXES)
 
+
 # apply(config, changed keys): make `config` the running one; raise (any Exception) when it cannot start.
 Apply = Callable[[Dict[str, Any], List[str]], None]
 
@@ -118,8 +119,8 @@ class ConfigAgent:
     is `config_path + ".good"`. `apply` is the app's hook (see `Apply`); `status` returns the figures of a
     `SensorStatus` (fps, frames_dropped, sends_dropped, ...). Call `frame_sent()` for every frame sent (the
     health signal of a restarted pipeline) and `poll()` often. Counters: `applied`, `rejected`,
-    `rolled_back`, `malformed`. `exit_requested` is set when an applied config changed a key of `PROCESS_PREFIXES`:
-    the app should then exit non-zero so systemd starts it with the new file.
+    `rolled_back`, `malformed`. `exit_requested` is set when an applied config changed a key of
+    `PROCESS_PREFIXES`: the app should then exit non-zero so systemd starts it with the new file.
     """
 
     def __init__(self, endpoint: str, config_path: str, running: Dict[str, Any], running_text: str,

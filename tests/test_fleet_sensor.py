@@ -57,6 +57,9 @@ def test_push_applies_live_gains_on_the_next_frames_and_status_shows_it(deployme
     assert table["cam1"]["version"] == 2 and table["cam1"]["online"]
     # No feedback weight: the wrong peak wins on the following frames, which carry the new version.
     backend.wait_frames(lambda f: f.config_version == 2 and abs(nose_u(f) - NOSE_U - WRONG_NOSE_PX) < 3)
+    seqs = [f.seq for f in backend.frames]
+    switch = [f.config_version for f in backend.frames].index(2)
+    assert seqs[switch - 5:switch + 5] == list(range(seqs[switch - 5], seqs[switch - 5] + 10))  # no frame lost
     on_disk = load_sensor_config(str(config))
     assert on_disk["version"] == 2 and on_disk["feedback"]["alpha"] == 0.0 and on_disk["feedback"]["beta"] == 0.0
     assert (config.parent / "sensor.yaml.good").read_text() == config.read_text()
