@@ -212,6 +212,9 @@ class FleetServer:
             sensor.update(version=message.config_version, sha256=message.config_sha256,
                           software=message.software_version)
             self._give_all(sid, message.config_version)
+            entry = self.state.desired(sid)
+            if entry is not None and entry["result"] is None and entry["sha256"] == message.config_sha256:
+                self.state.record_ack(sid, entry["version"], "APPLIED", "")  # runs it; its ack was lost
         elif kind == STATUS:
             sensor.update(version=message.config_version, fps=message.fps, frames_dropped=message.frames_dropped,
                           sends_dropped=message.sends_dropped, uptime_s=message.uptime_s,

@@ -88,6 +88,10 @@ class OfferRejected(ValueError):
     """An offer that is not applied; the message is the ack's error text."""
 
 
+class AlreadyRunning(Exception):
+    """An offer of exactly the running version and text: acked APPLIED again, nothing to do."""
+
+
 def restore_last_good(config_path: str) -> bool:
     """Put `<config>.good` back over `config_path` when they differ (a config that failed at start-up);
     True when it did, so the caller can exit for systemd to start again with the good one."""
@@ -148,6 +152,7 @@ class ConfigAgent:
         self._socket = (context or zmq.Context.instance()).socket(zmq.DEALER)
         self._socket.setsockopt(zmq.LINGER, 0)
         self._socket.setsockopt(zmq.SNDHWM, 16)
+        self._socket.setsockopt(zmq.IMMEDIATE, 1)  # no backlog of stale hellos while the fleet is away
         self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
         security.secure_client(self._socket, socket_security, fleet_key)
         try:
@@ -240,6 +245,8 @@ class ConfigAgent:
         if sha256_text(offer.yaml) != offer.sha256:
             raise OfferRejected("offer: sha256 %s does not match the YAML text (damaged in transit)"
                                 % offer.sha256[:16])
+        if offer.version == self.running["version"] and offer.sha256 == sha256_text(self.running_text):
+            raise AlreadyRunning()
         if offer.version <= self.running["version"]:
             raise OfferRejected("version %d is not newer than the running version %d: a replayed or stale "
                                 "offer; push with a higher version" % (offer.version, self.running["version"]))
@@ -265,6 +272,9 @@ class ConfigAgent:
                 write_atomic(self.config_path, offer.yaml)
             except OSError as exc:
                 raise OfferRejected("cannot write %s: %s" % (self.config_path, exc.strerror or exc))
+        except AlreadyRunning:  # the fleet missed the ack (it restarted, or the link dropped): ack again
+            self._ack(offer, pb.ConfigAck.APPLIED)
+            return
         except OfferRejected as exc:
             self._ack(offer, pb.ConfigAck.REJECTED, str(exc))
             return

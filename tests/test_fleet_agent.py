@@ -122,6 +122,14 @@ def test_bad_offers_are_rejected_with_the_message_and_the_running_config_stays(h
     assert harness.agent.running["version"] == 3
 
 
+def test_the_running_config_offered_again_is_acked_again(harness):
+    text = "version: 4\n"
+    assert harness.offer(text, 4).result == pb.ConfigAck.APPLIED
+    ack = harness.offer(text, 4)  # the fleet lost the first ack (restart) and offers once more
+    assert (ack.result, ack.error, ack.running_version) == (pb.ConfigAck.APPLIED, "", 4)
+    assert harness.applied == [(4, ["version"])]
+
+
 def test_offer_damaged_in_transit_or_for_another_sensor_is_rejected(harness):
     ack = harness.offer("version: 4\n", 4, sha256="0" * 64)
     assert ack.result == pb.ConfigAck.REJECTED and "does not match" in ack.error

@@ -42,6 +42,10 @@ def test_desired_configs_survive_a_restart_and_are_offered_when_the_sensor_comes
         offer.ParseFromString(payload)
         assert kind == b"offer" and (offer.sensor_id, offer.version) == ("cam1", 2)
         assert "period_s: 2.0" in offer.yaml and "id: cam1" in offer.yaml
+        # The sensor applied it but its ack was lost (a dropped link): its next hello tells the fleet.
+        dealer.send_multipart([HELLO, pb.SensorHello(sensor_id="cam1", config_version=2,
+                                                     config_sha256=offer.sha256).SerializeToString()])
+        fleet.wait_for(lambda table: (table["cam1"]["last_ack"] or {}).get("result") == "APPLIED")
     finally:
         context.destroy(linger=0)
         fleet.stop()
