@@ -130,6 +130,8 @@ class FleetServer:
         self.router.setsockopt(zmq.MAXMSGSIZE, 64 * 1024)
         self.admin = self._bind(zmq.REP, admin_endpoint, socket_security, ADMIN_DOMAIN)
         self.admin.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
+        if self.auth is not None:
+            self.auth.watch(self.router, self.admin)
         self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
         self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
 
@@ -145,12 +147,12 @@ class FleetServer:
         return sock
 
     def close(self) -> None:
+        if self.auth is not None:
+            self.auth.stop()
         for name in ("router", "admin"):
             sock = getattr(self, name, None)
             if sock is not None:
                 sock.close(0)
-        if self.auth is not None:
-            self.auth.stop()
         self.context.term()
 
     def run(self) -> None:

@@ -64,6 +64,8 @@ class BackendService:
                                         socket_security=socket_security)
         self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons",
                                          socket_security=socket_security)
+        if self.auth is not None:
+            self.auth.watch(self.receiver.socket, self.feedback_pub, self.skeletons_pub)
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.stop_event = threading.Event()
         self._unknown_logged: Dict[str, int] = {}
@@ -131,11 +133,11 @@ class BackendService:
         self._log_stats(stats, max(time.monotonic() - last_log, 1e-3))
 
     def close(self) -> None:
+        if self.auth is not None:
+            self.auth.stop()
         self.receiver.close()
         self.feedback_pub.close(linger=0)
         self.skeletons_pub.close(linger=0)
-        if self.auth is not None:
-            self.auth.stop()
         if self.jsonl is not None:
             self.jsonl.close()
 

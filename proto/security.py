@@ -9,6 +9,7 @@ each time a process starts with it.
 """
 import logging
 import os
+import threading
 import time
 from typing import Any, Dict, NamedTuple, Optional
 
@@ -85,8 +86,16 @@ def secure_client(socket: zmq.Socket, security: SocketSecurity, server_key: Opti
         socket.setsockopt(zmq.CURVE_SERVERKEY, server_key)
 
 
+# The two kinds of refusal, each logged at most once per interval: (kind, message template).
+KEY_REFUSED = "refused a client whose key is not in the allow-list: %s%s; add its NAME.key to the allow-list " \
+              "folder if it belongs to the fleet"
+HANDSHAKE_REFUSED = "refused a client that failed the CURVE handshake (no CURVE, or not this server's public " \
+                    "key): %s%s"
+
+
 class _DenialLog:
-    """The authenticator's logger: refusals become one warning per interval (with a count), the rest debug.
+    """The authenticator's logger: refusals become one warning per interval and kind (with a count), the
+    rest debug.
 
     pyzmq's ZAP handler logs every refused client at debug level as "DENIED ..."; a scanner or a
     misconfigured sensor retrying every 100 ms must not flood the journal, but must show.
@@ -96,13 +105,13 @@ class _DenialLog:
         self.what = what
         self.interval_s = interval_s
         self.denied = 0
-        self._last = None  # type: Optional[float]
-        self._unlogged = 0
+        self._last = {}  # type: Dict[str, float]
+        self._unlogged = {}  # type: Dict[str, int]
 
     def debug(self, message: str, *args: Any) -> None:
         text = message % args if args else message
         if text.startswith("DENIED"):
-            self._denied(text)
+            self.refused(KEY_REFUSED, text)
         else:
             log.debug("%s", text)
 
@@ -114,16 +123,18 @@ class _DenialLog:
     error = warning
     exception = warning
 
-    def _denied(self, detail: str) -> None:
+    def refused(self, kind: str, detail: str) -> None:
+        """Count a refused client; log it with `kind`'s template unless that kind was logged this interval."""
         self.denied += 1
         now = time.monotonic()
-        if self._last is None or now - self._last >= self.interval_s:
-            extra = " (+%d more refused since the last report)" % self._unlogged if self._unlogged else ""
-            log.warning("%s: refused a client whose key is not in the allow-list: %s%s; add its NAME.key "
-                        "to the allow-list folder if it belongs to the fleet", self.what, detail, extra)
-            self._last, self._unlogged = now, 0
+        last = self._last.get(kind)
+        if last is None or now - last >= self.interval_s:
+            unlogged = self._unlogged.get(kind, 0)
+            extra = " (+%d more refused since the last report)" % unlogged if unlogged else ""
+            log.warning("%s: " + kind, self.what, detail, extra)
+            self._last[kind], self._unlogged[kind] = now, 0
         else:
-            self._unlogged += 1
+            self._unlogged[kind] = self._unlogged.get(kind, 0) + 1
 
 
 class Authenticator:
@@ -169,7 +180,41 @@ class Authenticator:
                 names[public.decode("ascii")] = entry[:-len(keys.PUBLIC_SUFFIX)]
         return names
 
+    def watch(self, *sockets: zmq.Socket) -> None:
+        """Also log (in the same once-per-interval lines) clients of these bound CURVE server sockets whose
+        handshake fails before the allow-list is asked: no CURVE at all, or not this server's public key.
+        A socket monitor per socket, read by one thread; call once, after binding."""
+        from zmq.utils.monitor import recv_monitor_message
+
+        events = zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+        monitors = {sock.get_monitor_socket(events): (sock, sock.getsockopt_string(zmq.LAST_ENDPOINT))
+                    for sock in sockets}
+        self._watching = threading.Event()
+
+        def run() -> None:
+            poller = zmq.Poller()
+            for monitor in monitors:
+                poller.register(monitor, zmq.POLLIN)
+            while not self._watching.is_set():
+                for monitor, _ in poller.poll(200):
+                    event = recv_monitor_message(monitor)
+                    self._log.refused(HANDSHAKE_REFUSED, "on %s (zmq event %d, %s)" % (
+                        monitors[monitor][1], event["event"], event["value"]))
+            for monitor in monitors:
+                monitor.close(0)
+
+        self._watched = sockets
+        self._watcher = threading.Thread(target=run, name="curve-handshake-log", daemon=True)
+        self._watcher.start()
+
     def stop(self) -> None:
+        """Stop the ZAP handler (and the handshake watcher); before the sockets and context close."""
+        if getattr(self, "_watcher", None) is not None:
+            self._watching.set()
+            self._watcher.join()
+            self._watcher = None
+            for sock in self._watched:
+                sock.disable_monitor()
         self._auth.stop()
 
 

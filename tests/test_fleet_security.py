@@ -173,14 +173,18 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
     try:
         deadline = time.monotonic() + 2.5
         seq = 0
-        while time.monotonic() < deadline:  # fresh sockets: a refused CURVE client does not retry by itself
+        while time.monotonic() < deadline:  # fresh sockets: a refused client need not retry by itself
             push = TestBackendSockets.client(site, context, zmq.PUSH, "intruder", "tcp://127.0.0.1:%d" % ports[0])
+            plain = context.socket(zmq.PUSH)  # no CURVE at all
+            plain.setsockopt(zmq.LINGER, 0)
+            plain.connect("tcp://127.0.0.1:%d" % ports[0])
             for _ in range(4):
                 seq += 1
-                try:
-                    push.send(frame("cam1", seq), zmq.NOBLOCK)
-                except zmq.Again:
-                    pass
+                for sock in (push, plain):
+                    try:
+                        sock.send(frame("cam1", seq), zmq.NOBLOCK)
+                    except zmq.Again:
+                        pass
                 time.sleep(0.05)
     finally:
         context.destroy(linger=0)
@@ -191,4 +195,6 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
     rates = re.findall(r"sensor cam1: ([0-9.]+) msg/s", err)
     assert rates and all(float(rate) == 0 for rate in rates), err  # nothing of the intruder's got through
     assert "malformed 0" in err and "stopped after 0 frame sets" in err
-    assert 1 <= err.count(REFUSED) <= 2.5 / 1.0 + 2  # about ten refusals, one log line per second
+    # Dozens of refusals of each kind, one log line per second and kind.
+    assert 2 <= err.count(REFUSED) <= 2.5 / 1.0 + 2 and "client_key=" in err
+    assert 2 <= err.count("refused a client that failed the CURVE handshake") <= 2.5 / 1.0 + 2
