@@ -214,9 +214,7 @@ class FleetServer:
             sensor.update(version=message.config_version, sha256=message.config_sha256,
                           software=message.software_version)
             self._give_all(sid, message.config_version)
-            entry = self.state.desired(sid)
-            if entry is not None and entry["result"] is None and entry["sha256"] == message.config_sha256:
-                self.state.record_ack(sid, entry["version"], "APPLIED", "")  # runs it; its ack was lost
+            self._reconcile(sid, message.config_version, message.config_sha256)
         elif kind == STATUS:
             sensor.update(version=message.config_version, fps=message.fps, frames_dropped=message.frames_dropped,
                           sends_dropped=message.sends_dropped, uptime_s=message.uptime_s,
@@ -229,6 +227,21 @@ class FleetServer:
             log.info("sensor %s: config v%d %s%s", sid, message.version, result,
                      ": " + message.error if message.error else "")
         self._offer_if_behind(sid)
+
+    def _reconcile(self, sid: str, running: int, sha256: str) -> None:
+        """An unacked desired config that the sensor's hello shows running (its ack was lost) is marked
+        applied; one whose version the sensor already runs past (pushed before the fleet heard from it) is
+        offered again above the running version."""
+        entry = self.state.desired(sid)
+        if entry is None or entry["result"] is not None:
+            return
+        if entry["sha256"] == sha256:
+            self.state.record_ack(sid, entry["version"], "APPLIED", "")
+        elif running >= entry["version"]:
+            version = running + 1
+            self.state.record_ack(sid, entry["version"], "SUPERSEDED", "renumbered v%d: the sensor runs v%d"
+                                  % (version, running))
+            self.state.add(sid, render_offer(entry["yaml"], sid, version), version, entry["origin"])
 
     def _give_all(self, sid: str, running: int) -> None:
         """A sensor with no history of its own gets the config for all, as a version above its own."""

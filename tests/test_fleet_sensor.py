@@ -73,6 +73,7 @@ def test_push_applies_live_gains_on_the_next_frames_and_status_shows_it(deployme
 def test_rollback_offers_the_previous_config_again(deployment, tmp_path):
     site, fleet, backend, config, sensor = deployment
     backend.wait_frames(lambda f: f.config_version == 1)
+    fleet.wait_for(lambda t: t.get("cam1", {}).get("version") == 1)
     assert push(fleet, tmp_path, variant(config, feedback={"alpha": 0.05, "beta": 0.9}))[0] == 0
     fleet.wait_for(lambda t: (t["cam1"]["last_ack"] or {}).get("version") == 2)
     assert push(fleet, tmp_path, variant(config, feedback={"alpha": 0.0, "beta": 0.0}))[0] == 0

@@ -17,7 +17,7 @@ def test_desired_configs_survive_a_restart_and_are_offered_when_the_sensor_comes
     try:
         code, out, err = fleet.command("push", "--sensor", "cam1", str(tmp_path / "cam1.yaml"), "--json")
         assert code == 0, err
-        assert json.loads(out)["version"] == 1
+        assert json.loads(out)["version"] == 1  # the fleet has not heard of cam1 yet
         code, _, err = fleet.command("rollback", "--sensor", "cam1")
         assert code == 2 and "no earlier applied config" in err
     finally:
@@ -32,10 +32,9 @@ def test_desired_configs_survive_a_restart_and_are_offered_when_the_sensor_comes
         security.secure_client(dealer, site.security("cam1"), keys.load_public_key(site.public("fleet")))
         dealer.connect(fleet.endpoint)
         dealer.send_multipart([HELLO, pb.SensorHello(sensor_id="cam1", config_version=1).SerializeToString()])
-        fleet.wait_for(lambda table: table["cam1"]["online"] and table["cam1"]["version"] == 1)
-        # The sensor runs version 1 already (from provisioning): offer version 2 on the next push.
-        code, out, _ = fleet.command("push", "--sensor", "cam1", str(tmp_path / "cam1.yaml"), "--json")
-        assert code == 0 and json.loads(out)["version"] == 2
+        # The sensor runs version 1 already (from provisioning): the pushed config is renumbered above it.
+        table = fleet.wait_for(lambda table: table["cam1"]["online"] and table["cam1"]["desired_version"] == 2)
+        assert table["cam1"]["version"] == 1
         assert dealer.poll(5000)
         kind, payload = dealer.recv_multipart()
         offer = pb.ConfigOffer()
