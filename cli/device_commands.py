@@ -1,12 +1,17 @@
 """Commands of the sensor app: `edgepose device run`, `edgepose bench device`."""
 import argparse
 import json
+import logging
 import os
 import signal
 import threading
 
 from .core_commands import bench_subparsers
 from .errors import CliError
+
+log = logging.getLogger(__name__)
+# Exit code after a config change that needs a fresh process (systemd's Restart=on-failure starts it again).
+RESTART_EXIT = 3
 
 
 def register(subparsers) -> None:
@@ -41,11 +46,13 @@ def register(subparsers) -> None:
 
 def run_device(args: argparse.Namespace) -> int:
     from edgepose.device.app import sensor_from_config
+    from edgepose.device.config_agent import restore_last_good
     from edgepose.device.model_spec import SpecError
     from edgepose.device.runtime import ModelError
     from edgepose.device.sender import EndpointError
     from edgepose.device.sources import SourceError
     from edgepose.proto.config import ConfigError, load_sensor_config
+    from edgepose.proto.keys import KeyFileError
 
     if args.max_frames is not None and args.max_frames < 1:
         raise CliError(f"--max-frames {args.max_frames}: give a positive number of frames")
@@ -57,14 +64,22 @@ def run_device(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         final = sensor_from_config(config, source=args.source, device=args.runtime,
-                                   max_frames=args.max_frames, pace=not args.unpaced, stop=stop)
-    except (SourceError, ModelError, SpecError, EndpointError) as exc:
+                                   max_frames=args.max_frames, pace=not args.unpaced, stop=stop,
+                                   config_path=args.config)
+    except (SourceError, ModelError, SpecError, EndpointError, KeyFileError) as exc:
+        if restore_last_good(args.config):  # a config the fleet pushed that fails at start-up
+            log.error("%s; restored the last known good config %s.good: exiting for systemd to restart",
+                      exc, args.config)
+            return RESTART_EXIT
         raise CliError(str(exc)) from exc
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if args.json:
         print(json.dumps(final, sort_keys=True), flush=True)
+    if final.get("restart"):
+        log.warning("the applied config changes what the process opens once: exiting for systemd to restart")
+        return RESTART_EXIT
     return 0
 
 
