@@ -108,14 +108,18 @@ def _array(message: str, field: str, value, shape: Tuple[int, ...]) -> np.ndarra
     return array
 
 
+# The encoder runs per frame on the board's A53: its arrays are tiny, so every numpy call's fixed cost counts.
+# fmin/fmax clamp (and map NaN to the bound) in one ufunc each, where np.clip and nan_to_num cost several.
 def _unit_codes(values: np.ndarray) -> np.ndarray:
-    return np.rint(np.clip(values, 0.0, 1.0) * 255.0)
+    """round(x * 255) of x clamped to [0, 1]; NaN counts as 0."""
+    return np.rint(np.fmin(np.fmax(values, 0.0), 1.0) * 255.0)
 
 
-def _sigma_codes(variance: np.ndarray) -> np.ndarray:
-    sigma = np.sqrt(np.maximum(variance, 0.0))
-    clamped = np.clip(sigma, _SIGMA_MIN, _SIGMA_MAX)
-    codes = 1.0 + np.rint((np.log(clamped) - math.log(_SIGMA_MIN)) / _LOG_SIGMA_STEP)
+def _sigma_codes(variances: np.ndarray) -> np.ndarray:
+    """The 14-bit log-sigma codes of stacked variances (0 for zero variance)."""
+    sigma = np.sqrt(np.fmax(variances, 0.0))
+    codes = 1.0 + np.rint((np.log(np.fmin(np.fmax(sigma, _SIGMA_MIN), _SIGMA_MAX)) - math.log(_SIGMA_MIN))
+                          * (1.0 / _LOG_SIGMA_STEP))
     return np.where(sigma > 0, codes, 0.0)
 
 
@@ -138,7 +142,7 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
         count = len(ids)
         if count > MAX_PERSONS:
             raise _fail(message, "persons", "%d persons, at most %d" % (count, MAX_PERSONS))
-        if np.any(ids < 0) or np.any(ids >= 2 ** 32):
+        if count and (ids.min() < 0 or ids.max() >= 2 ** 32):
             raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
         counts.append(count)
         arrays.append((
@@ -149,37 +153,39 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
             _array(message, "persons.cov", persons.cov, (count, NUM_JOINTS, 3)),
         ))
     boxes, scores, joints, conf, cov = (np.concatenate(column) for column in zip(*arrays))
-    conf_codes = _unit_codes(np.nan_to_num(conf))
+    conf_codes = _unit_codes(conf)
     present = conf_codes > 0
-    for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", cov[present])):
-        if not np.all(np.isfinite(values)):
+    present_cov = cov[present]
+    for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", present_cov)):
+        if not np.isfinite(values).all():
             raise _fail(message, "persons." + field, "not finite")
-    if np.any(cov[present][:, [0, 2]] < 0):
+    if len(present_cov) and min(present_cov[:, 0].min(), present_cov[:, 2].min()) < 0:
         raise _fail(message, "persons.cov", "negative variance")
 
     # Grow each box to hold its present joints, so every offset is >= 0; floor the corner for the same reason.
     low = np.minimum(boxes[:, :2], np.where(present[..., None], joints, np.inf).min(axis=1))
     high = np.maximum(boxes[:, 2:], np.where(present[..., None], joints, -np.inf).max(axis=1))
     corner_codes = np.floor((low + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX)
-    if np.any(corner_codes < 0) or np.any(corner_codes >= 2 ** _ORIGIN_BITS):
+    if len(corner_codes) and (corner_codes.min() < 0 or corner_codes.max() >= 2 ** _ORIGIN_BITS):
         raise _fail(message, "persons.boxes", "corner outside [-4096, 12288) px")
     corner = corner_codes / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
     extent_codes = np.rint((high - corner) * _STEPS_PER_PX)
     offsets = np.where(present[..., None], np.rint((joints - corner[:, None, :]) * _STEPS_PER_PX), 0.0)
     widest = np.maximum(extent_codes, offsets.max(axis=1, initial=0))  # (N, 2) largest u, v code per person
 
-    sx2, xy, sy2 = cov[..., 0], cov[..., 1], cov[..., 2]
-    sigma_product = np.sqrt(np.maximum(sx2, 0) * np.maximum(sy2, 0))
-    rho = np.clip(np.divide(xy, sigma_product, out=np.zeros_like(xy), where=sigma_product > 0), -1.0, 1.0)
+    sigma_codes = _sigma_codes(cov[..., ::2])
+    sigma_product = np.sqrt(np.fmax(cov[..., 0], 0.0) * np.fmax(cov[..., 2], 0.0))
+    rho = np.divide(cov[..., 1], sigma_product, out=np.zeros_like(sigma_product), where=sigma_product > 0)
     joint_codes = np.stack([
-        offsets[..., 0], offsets[..., 1], conf_codes,
-        _sigma_codes(sx2), _sigma_codes(sy2), np.rint((rho + 1.0) / 2.0 * _RHO_MAX_CODE),
+        offsets[..., 0], offsets[..., 1], conf_codes, sigma_codes[..., 0], sigma_codes[..., 1],
+        np.rint((np.fmin(np.fmax(rho, -1.0), 1.0) + 1.0) * (_RHO_MAX_CODE / 2.0)),
     ], axis=-1) * present[..., None]
     person_codes = np.concatenate([corner_codes, extent_codes, _unit_codes(scores)[:, None]], axis=1)
     codes = np.concatenate([person_codes, joint_codes.reshape(len(boxes), NUM_JOINTS * _JOINT_FIELDS)], axis=1)
-    ends = np.cumsum(counts)
-    for persons, target, end, count in zip(batch, targets, ends, counts):
-        mine = slice(end - count, end)
+    start = 0
+    for persons, target, count in zip(batch, targets, counts):
+        mine = slice(start, start + count)
+        start += count
         u_bits, v_bits = (_bits_for(widest[mine, k]) for k in (0, 1))
         if max(u_bits, v_bits) > _MAX_COORD_BITS:
             raise _fail(message, "persons.boxes", "a person wider or taller than 8192 px")
@@ -213,9 +219,12 @@ def _persons_from_pb(message: str, source: "pb.Persons2D") -> Persons2D:
     joint_codes = codes[:, _PERSON_FIELDS:].reshape(count, NUM_JOINTS, _JOINT_FIELDS)
     present = joint_codes[..., 2] > 0
     joints = np.where(present[..., None], corner[:, None, :] + joint_codes[..., :2] / _STEPS_PER_PX, 0.0)
-    sx, sy = _sigmas(joint_codes[..., 3]), _sigmas(joint_codes[..., 4])
-    rho = joint_codes[..., 5] / _RHO_MAX_CODE * 2.0 - 1.0
-    cov = np.stack([sx * sx, rho * sx * sy, sy * sy], axis=-1) * present[..., None]
+    sigmas = _sigmas(joint_codes[..., 3:5]) * present[..., None]
+    sx, sy = sigmas[..., 0], sigmas[..., 1]
+    cov = np.empty((count, NUM_JOINTS, 3))
+    np.multiply(sx, sx, out=cov[..., 0])
+    np.multiply(sx * sy, joint_codes[..., 5] * (2.0 / _RHO_MAX_CODE) - 1.0, out=cov[..., 1])
+    np.multiply(sy, sy, out=cov[..., 2])
     return Persons2D(boxes, codes[:, 4] / 255.0, np.array(source.ids, dtype=np.int64), joints,
                      joint_codes[..., 2] / 255.0, cov)
 
