@@ -6,7 +6,7 @@ at least `min_common` confident joints with the detection, of the mean symmetric
 distance over those joints, in normalised image coordinates. Pairs above `gate` are vetoed, the Hungarian
 method (scipy) picks the assignment, and unmatched detections start new hypotheses. An optional second
 pass re-matches each view against the hypotheses of all other views and merges fragments. Hypotheses seen in
-at least `min_views` views are the output. All pairwise costs are computed once, one view block at a time.
+at least `min_views` views are the output. All pairwise costs are computed once, for all views together.
 """
 from typing import Sequence
 
@@ -14,26 +14,40 @@ import numpy as np
 from edgepose.proto.camera import CameraRig, undistort_points
 from scipy.optimize import linear_sum_assignment
 
+from .rig_constants import rig_constants
 
-def epipolar_costs(E: np.ndarray, cams_a: np.ndarray, counts_a: np.ndarray, xa: np.ndarray, ca: np.ndarray,
-                   xb: np.ndarray, cb: np.ndarray, min_common: int = 3) -> np.ndarray:
-    """Pairwise costs (A, B) between detections a (any views) and b (one view), NaN where not comparable.
 
-    E (C, 3, 3): E[c] the essential matrix from camera c to b's camera (``CameraRig.essential_matrices()[:,
-    cam_b]``); the a's come in runs of one camera each: counts_a[k] detections of camera cams_a[k];
-    xa (A, J, 3), xb (B, J, 3) homogeneous normalised joints, zero vectors where not confident;
-    ca (A, J), cb (B, J) masks of confident joints. Cost = mean over joints confident in both of
-    (d(x_b, E x_a) + d(x_a, E^T x_b)) / 2, d the point-to-line distance. Both distances share the numerator
-    |x_b^T E x_a|, zero where a joint is not confident, computed by one batched matrix product over joints;
-    the work runs on (J, A, B) arrays in place."""
-    lines_b = np.matmul(xa, np.repeat(E[cams_a], counts_a, axis=0).transpose(0, 2, 1))  # (A, J, 3)
-    weight = 0.5 / np.maximum(np.hypot(np.matmul(xb[None], E[cams_a, None, :, :1]),
-                                       np.matmul(xb[None], E[cams_a, None, :, 1:2]))[..., 0], 1e-12)  # (K, B, J)
-    weight = np.repeat(weight.transpose(2, 0, 1), counts_a, axis=1)  # (J, A, B): 1 / 2|line of b in a's view|
-    weight += (0.5 / np.maximum(np.hypot(lines_b[..., 0], lines_b[..., 1]), 1e-12)).T[:, :, None]
-    weight *= np.abs(np.matmul(lines_b.transpose(1, 0, 2), xb.transpose(1, 2, 0)))
-    count = ca.astype(np.float64).dot(cb.T.astype(np.float64))
-    return np.where(count >= min_common, weight.sum(axis=0) / np.maximum(count, 1), np.nan)
+def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.ndarray, min_common: int = 3,
+                   max_elements: int = 1 << 20) -> np.ndarray:
+    """Symmetric pairwise costs (D, D) between all detections, NaN within a camera or where not comparable.
+
+    cams (D,) each detection's rig camera; x (D, J, 3) homogeneous normalised joints, zero vectors where not
+    confident; mask (D, J) the confident joints. Cost = mean over joints confident in both of
+    (d(x_b, E x_a) + d(x_a, E^T x_b)) / 2, d the point-to-line distance in normalised coordinates and E the
+    essential matrix between the two cameras (``CameraRig.essential_matrices``).
+
+    Formulated for all pairs at once (per-view blocks cost mostly numpy call overhead and tiny batched
+    products): each joint's viewing ray in Plücker coordinates (r, m) = (R^T x, centre x r), a fixed linear
+    map of x per camera, in which the epipolar numerator x_b^T E x_a is the reciprocal product
+    r_a . m_b + m_a . r_b (one batched matrix product over joints for all pairs), and the epipolar line of
+    x_a in camera c is a fixed linear map of (r_a, m_a) (both in ``rig_constants``). Rows are done in blocks
+    of at most `max_elements` (row, column, joint) entries, which bounds the memory for large rigs."""
+    D, J = mask.shape
+    constants = rig_constants(rig)
+    plucker = np.einsum("dja,dba->jdb", x, constants.plucker_maps[cams])  # (J, D, 6)
+    dual = np.ascontiguousarray(np.concatenate([plucker[..., 3:], plucker[..., :3]], axis=-1).transpose(0, 2, 1))
+    lines = plucker.reshape(J * D, 6).dot(constants.line_maps.T).reshape(J, D, len(rig), 2)  # 2-D: BLAS
+    half_inv = 0.5 / np.maximum(np.sqrt(lines[..., 0] ** 2 + lines[..., 1] ** 2), 1e-12)  # (J, D, C)
+    half = np.empty((D, D))  # sum over joints of |x_b^T E x_a| / (2 |line of a in b's view|)
+    rows = max(1, max_elements // max(D * J, 1))
+    for r in range(0, D, rows):
+        a = slice(r, r + rows)
+        numerator = np.abs(np.matmul(plucker[:, a], dual))  # (J, R, D)
+        half[a] = np.sum(numerator * half_inv[:, a][:, :, cams], axis=0)
+    cost = half + half.T  # the numerator is symmetric: the other view's term is the transpose (exactly symmetric)
+    count = mask.astype(np.float64).dot(mask.T.astype(np.float64))
+    comparable = (count >= min_common) & (cams[:, None] != cams[None, :])
+    return np.where(comparable, cost / np.maximum(count, 1), np.nan)
 
 
 def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
@@ -57,14 +71,15 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
     if not len(x):
         return np.zeros((0, len(views)), dtype=np.int64)
     bounds = np.searchsorted(view_of, np.arange(len(views) + 1))  # view v's detections: bounds[v]:bounds[v+1]
-    pair = _pair_costs(rig, views, x, mask, bounds, min_common)
+    cams = np.asarray(views, dtype=np.int64)[view_of]
+    pair = epipolar_costs(rig, cams, x * mask[..., None], mask, min_common)
     comparable = np.isfinite(pair).astype(np.float64)
     pair = np.where(comparable > 0, pair, 0.0)
     member = np.full(len(x), -1)  # hypothesis id of each detection
     for v in list(range(len(views))) * (2 if refine else 1):
         rows = slice(bounds[v], bounds[v + 1])  # the view's detections are contiguous
         member[rows] = -1
-        hyp_ids = np.unique(member[member >= 0])
+        hyp_ids = np.flatnonzero(np.bincount(member[member >= 0]))  # sorted, as np.unique, without a sort
         if bounds[v + 1] > bounds[v] and len(hyp_ids):
             onehot = (member[None, :] == hyp_ids[:, None]).astype(np.float64)  # (H, D)
             cost = _mean_cost(onehot, pair[:, rows], comparable[:, rows])  # (H, B)
@@ -105,23 +120,6 @@ def _stack_detections(rig: CameraRig, views: Sequence[int], persons: Sequence, m
     cam = np.asarray(views, dtype=np.int64)[view_of]
     xn = undistort_points(np.where(mask[..., None], j, 0.0), rig.K[cam, None], rig.dist[cam, None])
     return np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1), mask, view_of, det_of
-
-
-def _pair_costs(rig: CameraRig, views: Sequence[int], x: np.ndarray, mask: np.ndarray, bounds: np.ndarray,
-                min_common: int) -> np.ndarray:
-    """Symmetric (D, D) epipolar costs of all detections (view v's are rows bounds[v]:bounds[v+1]), NaN
-    within a view or where not comparable; one view's block against the earlier views at a time."""
-    E = rig.essential_matrices()
-    cams, counts = np.asarray(views, dtype=np.int64), np.diff(bounds)
-    x = x * mask[..., None]
-    pair = np.full((len(x), len(x)), np.nan)
-    for v in range(1, len(views)):
-        prev, rows = slice(0, bounds[v]), slice(bounds[v], bounds[v + 1])
-        block = epipolar_costs(E[:, views[v]], cams[:v], counts[:v], x[prev], mask[prev], x[rows], mask[rows],
-                               min_common)
-        pair[prev, rows] = block
-        pair[rows, prev] = block.T
-    return pair
 
 
 def _mean_cost(left: np.ndarray, pair: np.ndarray, comparable: np.ndarray) -> np.ndarray:

@@ -13,12 +13,14 @@ Input layout: persons x joints x cameras, (P, J, C, ...). Per joint:
    the 2D covariances carried there by the Jacobian of distortion and intrinsics, which spares undistorting
    every sigma point (it agrees with Monte Carlo as closely as undistorting each sigma point does).
 """
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import numpy as np
 from edgepose.proto.camera import CameraRig, pixel_jacobian
 
 from .covariances import pack, unpack
+from .rig_constants import USED as _USED
+from .rig_constants import NormalBasis, normal_basis, rig_constants
 
 
 class Triangulated(NamedTuple):
@@ -30,30 +32,23 @@ class Triangulated(NamedTuple):
     valid: np.ndarray       # (P, J) bool
 
 
-# The entries of a symmetric 4x4 normal matrix that the solve reads (row-major indices): the 3x3 block's upper
-# triangle a00 a01 a02 a11 a12 a22, then the last column's m03 m13 m23.
-_USED = np.array([0, 1, 2, 5, 6, 10, 3, 7, 11])
-
-
-def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray,
+                 basis: Optional[NormalBasis] = None) -> np.ndarray:
     """Each view's share (..., C, 9) of the DLT normal matrix A^T A (its `_USED` entries), rows scaled by
     weight / row norm.
 
-    xn (..., C, 2) normalised points, weights (..., C) >= 0, proj (C, 3, 4) the [R | t] matrices. A row is
-    r = u p3 - pk (u = x or y, pk its row of proj), so r r^T = u^2 p3 p3^T - u (p3 pk^T + pk p3^T) + pk pk^T:
-    per view a fixed set of six 4x4 matrices, combined with per-point coefficients by one batched matrix
-    product per camera (much faster than forming the outer products point by point)."""
-    p3, pk = proj[:, 2], proj[:, :2]  # (C, 4), (C, 2, 4)
-    p3p3 = p3[:, :, None] * p3[:, None, :]
-    cross = p3[:, None, :, None] * pk[:, :, None, :]
-    basis = np.stack([np.broadcast_to(p3p3[:, None], cross.shape), -(cross + np.swapaxes(cross, -1, -2)),
-                      pk[:, :, :, None] * pk[:, :, None, :]], axis=2).reshape(len(proj), 6, 16)[..., _USED]
-    norm2 = xn * xn * np.sum(p3 * p3, -1)[:, None] - 2.0 * xn * np.sum(pk * p3[:, None], -1) + np.sum(pk * pk, -1)
+    xn (..., C, 2) normalised points, weights (..., C) >= 0, proj (C, 3, 4) the [R | t] matrices (`basis`
+    their ``normal_basis`` when precomputed). A row is r = u p3 - pk (u = x or y, pk its row of proj), so
+    r r^T = u^2 p3 p3^T - u (p3 pk^T + pk p3^T) + pk pk^T: per view a fixed set of six 4x4 matrices,
+    combined with per-point coefficients by one batched matrix product per camera (much faster than forming
+    the outer products point by point)."""
+    basis = normal_basis(proj) if basis is None else basis
+    norm2 = xn * xn * basis.p3p3 - xn * basis.p3pk2 + basis.pkpk
     w2 = weights[..., None] ** 2 / np.where(norm2 > 0, norm2, 1.0)  # (..., C, 2)
     coef = np.stack([w2 * xn * xn, w2 * xn, w2], axis=-1).reshape(xn.shape[:-1] + (6,))  # (..., C, 6)
     lead = xn.shape[:-2]
     flat = np.moveaxis(coef.reshape((-1,) + coef.shape[-2:]), 1, 0)  # (C, B, 6)
-    out = np.moveaxis(np.matmul(flat, basis), 0, 1)  # (B, C, 9)
+    out = np.moveaxis(np.matmul(flat, basis.basis), 0, 1)  # (B, C, 9)
     return out.reshape(lead + (len(proj), len(_USED)))
 
 
@@ -105,31 +100,33 @@ def normalised_covariances(rig: CameraRig, xn: np.ndarray, cov: np.ndarray) -> n
 
 
 def unscented_triangulation(rig: CameraRig, xn: np.ndarray, cov: np.ndarray, weights: np.ndarray,
-                            used: np.ndarray, kappa: float = 0.5):
+                            used: np.ndarray, kappa: float = 0.5, normals: Optional[np.ndarray] = None):
     """UT mean (N, 3) and covariance (N, 3, 3) of the weighted DLT of N joints.
 
     xn (N, C, 2) undistorted normalised detections, cov (N, C, 2, 2) their covariances in the same units,
     weights (N, C) DLT weights, used (N, C) the views that count (weights are 0 elsewhere). Each sigma point
     moves one coordinate direction of one view, so its normal matrix is the mean's with that view's share
     replaced: the cost is O(C) per sigma point, not O(C^2). (Not ``unscented.sigma_points``: n and so the
-    weights differ per joint, and the block-diagonal covariance needs no n x n Cholesky.)"""
+    weights differ per joint, and the block-diagonal covariance needs no n x n Cholesky.) `normals` (N, C, 9)
+    are the mean's ``view_normals`` when the caller has them already."""
     N, C = used.shape
     n = 2.0 * used.sum(axis=1)  # (N,) dimension of the stacked 2D measurement
     lam = n + kappa
     # sqrt(lam) L as (N, 4, C, 2): for each view the columns +l0, +l1, -l0, -l1; zero for unused views.
     cols = np.swapaxes(_chol2(cov), -1, -2) * (np.sqrt(lam)[:, None, None, None] * used[:, :, None, None])
     cols = np.concatenate([cols, -cols], axis=2).transpose(0, 2, 1, 3)
-    proj = rig.normalised_projection_matrices
-    Q0 = view_normals(proj, xn, weights)  # (N, C, 9)
-    Qs = view_normals(proj, xn[:, None] + cols, weights[:, None])  # (N, 4, C, 9)
+    constants = rig_constants(rig)
+    proj, basis = constants.projection, constants.normals
+    Q0 = view_normals(proj, xn, weights, basis) if normals is None else normals  # (N, C, 9)
+    Qs = view_normals(proj, xn[:, None] + cols, weights[:, None], basis)  # (N, 4, C, 9)
     M0 = Q0.sum(axis=1)
     Ms = (M0[:, None, None] - Q0[:, None] + Qs).reshape(N, 4 * C, len(_USED))
     points = solve_normals(np.concatenate([M0[:, None], Ms], axis=1))  # (N, 1 + 4C, 3)
     w_sigma = np.broadcast_to(used[:, None, :], (N, 4, C)).reshape(N, 4 * C) / (2.0 * lam[:, None])
     w = np.concatenate([(kappa / lam)[:, None], w_sigma], axis=1)  # (N, 1 + 4C), sums to 1
-    mean = np.einsum("ns,nsa->na", w, points)
+    mean = np.matmul(w[:, None], points)[:, 0]  # batched products: far faster than einsum here
     dev = points - mean[:, None]
-    return mean, np.einsum("ns,nsa,nsb->nab", w, dev, dev)
+    return mean, np.matmul(np.swapaxes(dev * w[..., None], 1, 2), dev)
 
 
 def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.ndarray, min_conf: float = 0.3,
@@ -151,10 +148,11 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
     joints = np.where(used[..., None], joints, 0.0)
     cov = np.where(used[..., None], cov, 0.0)
     weights = np.where(used, conf, 0.0)
-    proj = rig.normalised_projection_matrices
+    constants = rig_constants(rig)
     xn = rig.undistort_points(joints)
     for _ in range(C):  # each pass drops at most one view per joint; a pass that drops none ends the loop
-        points = weighted_dlt(proj, xn, np.where(used, weights, 0.0))
+        normals = view_normals(constants.projection, xn, np.where(used, weights, 0.0), constants.normals)
+        points = solve_normals(np.sum(normals, axis=-2))
         error = np.where(used, np.linalg.norm(rig.project(points) - joints, axis=-1), -np.inf)
         worst = np.argmax(error, axis=-1)
         drop = (np.max(error, axis=-1) > outlier_px) & (used.sum(-1) > 2)
@@ -170,7 +168,9 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
     out_cov = np.full((P, J, 6), np.nan)
     weights = np.where(used, weights, 0.0)
     cov_n = normalised_covariances(rig, xn[valid], cov[valid])
-    mean, cov3 = unscented_triangulation(rig, xn[valid], cov_n, weights[valid], used[valid], kappa=ut_kappa)
+    # The last pass's view normals are the UT mean's: `used` is unchanged for valid joints.
+    mean, cov3 = unscented_triangulation(rig, xn[valid], cov_n, weights[valid], used[valid], kappa=ut_kappa,
+                                         normals=normals[valid])
     out_points[valid] = mean
     out_cov[valid] = pack(cov3)
     mean_conf = np.where(valid, (weights * used).sum(-1) / np.maximum(num_views, 1), 0.0)

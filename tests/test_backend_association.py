@@ -144,17 +144,19 @@ def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     people = random_people(2, rng)
     xn = rig.undistort_points(rig.project(people))  # (P, J, C, 2)
     homog = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1)
-    E = rig.essential_matrices()
-    mask = np.ones((2, 17), dtype=bool)
-    one = (np.array([0]), np.array([2]))  # the a's: one run of two detections of camera 0 (resp. 1)
-    ab = epipolar_costs(E[:, 1], *one, homog[:, :, 0], mask, homog[:, :, 1], mask)
-    ba = epipolar_costs(E[:, 0], np.array([1]), np.array([2]), homog[:, :, 1], mask, homog[:, :, 0], mask)
-    np.testing.assert_allclose(np.diag(ab), 0.0, atol=1e-12)
-    np.testing.assert_allclose(ab, ba.T, atol=1e-12)
-    assert ab[0, 1] > 0.01 and ab[1, 0] > 0.01
+    x = np.concatenate([homog[:, :, 0], homog[:, :, 1]])  # two detections of camera 0, then two of camera 1
+    cams = np.array([0, 0, 1, 1])
+    mask = np.ones((4, 17), dtype=bool)
+    cost = epipolar_costs(rig, cams, x, mask)
+    np.testing.assert_allclose(np.diag(cost[:2, 2:]), 0.0, atol=1e-12)
+    np.testing.assert_array_equal(cost, cost.T)
+    assert cost[0, 3] > 0.01 and cost[1, 2] > 0.01
+    assert np.isnan(cost[:2, :2]).all() and np.isnan(cost[2:, 2:]).all()  # within a camera
+    one = epipolar_costs(rig, cams, x, mask, max_elements=1)  # one row per block: the same costs
+    np.testing.assert_allclose(one, cost, rtol=1e-12, atol=1e-15, equal_nan=True)
     few = mask.copy()
-    few[:, 2:] = False
-    assert np.isnan(epipolar_costs(E[:, 1], *one, homog[:, :, 0] * few[..., None], few, homog[:, :, 1], mask)).all()
+    few[:2, 2:] = False
+    assert np.isnan(epipolar_costs(rig, cams, x * few[..., None], few)[:2]).all()
 
 
 def test_bad_input():
