@@ -18,7 +18,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 from edgepose.proto.camera import CameraRig, pixel_jacobian
 
-from .covariances import pack, unpack
+from .covariances import pack
 from .rig_constants import USED as _USED
 from .rig_constants import NormalBasis, normal_basis, rig_constants
 
@@ -80,30 +80,34 @@ def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
 
 
 def _chol2(cov: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factors (..., 2, 2) of symmetric 2x2 matrices (..., 2, 2), PSD-clipped."""
-    l11 = np.sqrt(np.maximum(cov[..., 0, 0], 0.0))
-    l21 = np.where(l11 > 0, cov[..., 1, 0] / np.where(l11 > 0, l11, 1.0), 0.0)
-    l22 = np.sqrt(np.maximum(cov[..., 1, 1] - l21 * l21, 0.0))
-    out = np.zeros(cov.shape)
-    out[..., 0, 0], out[..., 1, 0], out[..., 1, 1] = l11, l21, l22
-    return out
+    """Lower Cholesky factors (..., 2, 2) of symmetric 2x2 matrices given packed (..., 3) xx, xy, yy,
+    PSD-clipped."""
+    l11 = np.sqrt(np.maximum(cov[..., 0], 0.0))
+    l21 = np.where(l11 > 0, cov[..., 1] / np.where(l11 > 0, l11, 1.0), 0.0)
+    l22 = np.sqrt(np.maximum(cov[..., 2] - l21 * l21, 0.0))
+    return np.stack([l11, np.zeros(l11.shape), l21, l22], axis=-1).reshape(cov.shape[:-1] + (2, 2))
 
 
 def normalised_covariances(rig: CameraRig, xn: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Pixel covariances (..., C, 3) of the detections at normalised points xn (..., C, 2) -> covariances
-    (..., C, 2, 2) in normalised coordinates, through the inverse Jacobian of distortion and intrinsics."""
+    (..., C, 3) (xx, xy, yy) in normalised coordinates, through the inverse Jacobian of distortion and
+    intrinsics: A S A^T with A = J^-1, written out entry by entry (batched 2x2 matrix products cost more
+    than the arithmetic)."""
     J = pixel_jacobian(xn, rig.K, rig.dist)
-    det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-    inv = np.stack([np.stack([J[..., 1, 1], -J[..., 0, 1]], axis=-1),
-                    np.stack([-J[..., 1, 0], J[..., 0, 0]], axis=-1)], axis=-2) / det[..., None, None]
-    return np.matmul(np.matmul(inv, unpack(cov)), np.swapaxes(inv, -1, -2))
+    inv_det = 1.0 / (J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0])
+    a, b = J[..., 1, 1] * inv_det, -J[..., 0, 1] * inv_det  # A = [[a, b], [c, d]]
+    c, d = -J[..., 1, 0] * inv_det, J[..., 0, 0] * inv_det
+    sxx, sxy, syy = cov[..., 0], cov[..., 1], cov[..., 2]
+    return np.stack([a * a * sxx + 2.0 * a * b * sxy + b * b * syy,
+                     a * c * sxx + (a * d + b * c) * sxy + b * d * syy,
+                     c * c * sxx + 2.0 * c * d * sxy + d * d * syy], axis=-1)
 
 
 def unscented_triangulation(rig: CameraRig, xn: np.ndarray, cov: np.ndarray, weights: np.ndarray,
                             used: np.ndarray, kappa: float = 0.5, normals: Optional[np.ndarray] = None):
     """UT mean (N, 3) and covariance (N, 3, 3) of the weighted DLT of N joints.
 
-    xn (N, C, 2) undistorted normalised detections, cov (N, C, 2, 2) their covariances in the same units,
+    xn (N, C, 2) undistorted normalised detections, cov (N, C, 3) their covariances (xx, xy, yy) in the same units,
     weights (N, C) DLT weights, used (N, C) the views that count (weights are 0 elsewhere). Each sigma point
     moves one coordinate direction of one view, so its normal matrix is the mean's with that view's share
     replaced: the cost is O(C) per sigma point, not O(C^2). (Not ``unscented.sigma_points``: n and so the
