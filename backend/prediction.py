@@ -81,6 +81,7 @@ class DelayEstimator:
         self._ages: Dict[str, Deque[Tuple[int, int]]] = {}
         self._latency: Deque[Tuple[int, int]] = deque(maxlen=self.window)
         self._sent: Dict[str, Deque[Tuple[int, int]]] = {}         # per sensor: (target_ns, delay_ns) sent
+        self._latency_median: Tuple[Optional[int], Optional[int]] = (None, None)   # (now_ns, its median)
 
     def observe_feedback_age(self, sensor_id: str, capture_ns: int, age_ns: Optional[int], now_ns: int) -> None:
         """A Frame2D's capture_ns and feedback_age_ns (None: no feedback used, nothing learnt). The feedback
@@ -100,6 +101,7 @@ class DelayEstimator:
         latency = now_ns - capture_ns
         if 0 <= latency <= self.max_ns:
             self._latency.append((now_ns, latency))
+            self._latency_median = (None, None)
 
     def _recent_median(self, samples: Deque[Tuple[int, int]], now_ns: int) -> Optional[int]:
         values = [value for stamp, value in samples if now_ns - stamp <= self.max_sample_age_ns]
@@ -109,8 +111,10 @@ class DelayEstimator:
         """(target_ns, delay_ns) of the next feedback to `sensor_id` for a frame set captured at capture_ns;
         remembered, so that the age a sensor reports for it becomes a sample."""
         delay = self._recent_median(self._ages.get(sensor_id, ()), now_ns)
-        if delay is None:
-            delay = self._recent_median(self._latency, now_ns)
+        if delay is None:   # the fallback is the same for every sensor without samples: computed once per now_ns
+            if self._latency_median[0] != now_ns:
+                self._latency_median = (now_ns, self._recent_median(self._latency, now_ns))
+            delay = self._latency_median[1]
         if delay is None:
             delay = self.default_ns
         self._sent.setdefault(sensor_id, deque(maxlen=4 * self.window)).append((capture_ns + delay, delay))
