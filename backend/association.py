@@ -18,7 +18,7 @@ from .rig_constants import rig_constants
 
 
 def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.ndarray, min_common: int = 3,
-                   max_elements: int = 1 << 20) -> np.ndarray:
+                   max_elements: int = 1 << 15) -> np.ndarray:
     """Symmetric pairwise costs (D, D) between all detections, NaN within a camera or where not comparable.
 
     cams (D,) each detection's rig camera; x (D, J, 3) homogeneous normalised joints, zero vectors where not
@@ -31,20 +31,26 @@ def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.nda
     map of x per camera, in which the epipolar numerator x_b^T E x_a is the reciprocal product
     r_a . m_b + m_a . r_b (one batched matrix product over joints for all pairs), and the epipolar line of
     x_a in camera c is a fixed linear map of (r_a, m_a) (both in ``rig_constants``). Rows are done in blocks
-    of at most `max_elements` (row, column, joint) entries, which bounds the memory for large rigs."""
+    of about `max_elements` (row, column, joint) entries (at least 16 rows: fewer calls on large rigs), which
+    bounds the memory and keeps them in the cache. Against the former per-view blocks: 4 cameras / 1 person
+    0.35 -> 0.14 ms, 16 / 6 2.8 -> 1.6 ms, but 64 / 12 60 -> 80 ms (all pairs, where those did half)."""
     D, J = mask.shape
     constants = rig_constants(rig)
     plucker = np.einsum("dja,dba->jdb", x, constants.plucker_maps[cams])  # (J, D, 6)
     dual = np.ascontiguousarray(np.concatenate([plucker[..., 3:], plucker[..., :3]], axis=-1).transpose(0, 2, 1))
     lines = plucker.reshape(J * D, 6).dot(constants.line_maps.T).reshape(J, D, len(rig), 2)  # 2-D: BLAS
     half_inv = 0.5 / np.maximum(np.sqrt(lines[..., 0] ** 2 + lines[..., 1] ** 2), 1e-12)  # (J, D, C)
-    half = np.empty((D, D))  # sum over joints of |x_b^T E x_a| / (2 |line of a in b's view|)
-    rows = max(1, max_elements // max(D * J, 1))
+    # half[a, b] = sum over joints of |x_b^T E x_a| / (2 |line of a in b's view|); the numerator is symmetric,
+    # so a block of rows against the columns from its first row on also gives the transposed block: only
+    # the upper triangle is computed, in blocks small enough to stay in the cache.
+    half = np.empty((D, D))
+    rows = max(16, max_elements // max(D * J, 1))
     for r in range(0, D, rows):
-        a = slice(r, r + rows)
-        numerator = np.abs(np.matmul(plucker[:, a], dual))  # (J, R, D)
-        half[a] = np.sum(numerator * half_inv[:, a][:, :, cams], axis=0)
-    cost = half + half.T  # the numerator is symmetric: the other view's term is the transpose (exactly symmetric)
+        a, b = slice(r, r + rows), slice(r, D)
+        numerator = np.abs(np.matmul(plucker[:, a], dual[:, :, b]))  # (J, R, D - r)
+        half[b, a] = np.sum(numerator * half_inv[:, b][:, :, cams[a]].transpose(0, 2, 1), axis=0).T
+        half[a, b] = np.sum(numerator * half_inv[:, a][:, :, cams[b]], axis=0)
+    cost = half + half.T  # exactly symmetric
     count = mask.astype(np.float64).dot(mask.T.astype(np.float64))
     comparable = (count >= min_common) & (cams[:, None] != cams[None, :])
     return np.where(comparable, cost / np.maximum(count, 1), np.nan)

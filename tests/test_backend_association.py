@@ -152,8 +152,12 @@ def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     np.testing.assert_array_equal(cost, cost.T)
     assert cost[0, 3] > 0.01 and cost[1, 2] > 0.01
     assert np.isnan(cost[:2, :2]).all() and np.isnan(cost[2:, 2:]).all()  # within a camera
-    one = epipolar_costs(rig, cams, x, mask, max_elements=1)  # one row per block: the same costs
-    np.testing.assert_allclose(one, cost, rtol=1e-12, atol=1e-15, equal_nan=True)
+    many = random_people(12, rng)  # 36 detections: blocks of 16 rows give the costs of one block
+    xm = rig.undistort_points(rig.project(many))
+    xm = np.concatenate([xm, np.ones(xm.shape[:-1] + (1,))], axis=-1).transpose(2, 0, 1, 3).reshape(36, 17, 3)
+    cm, mm = np.repeat(np.arange(3), 12), np.ones((36, 17), dtype=bool)
+    np.testing.assert_allclose(epipolar_costs(rig, cm, xm, mm, max_elements=1), epipolar_costs(rig, cm, xm, mm),
+                               rtol=1e-12, atol=1e-15, equal_nan=True)
     few = mask.copy()
     few[:2, 2:] = False
     assert np.isnan(epipolar_costs(rig, cams, x * few[..., None], few)[:2]).all()
