@@ -209,7 +209,7 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
         return SensorPipeline(sensor_id, detector, pose, tracker, config_version=config["version"],
                               model_set_id=models_id,
                               heatmap=HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"],
-                                                      heat["cov_window"]),
+                                                      heat["cov_window"], heat["cov_scale"]),
                               feedback=fusion if feedback["enabled"] else None)
 
     make_stages = stages or model_stages(config["models"], device or config["runtime"]["device"],

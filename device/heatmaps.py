@@ -6,7 +6,7 @@ covariance by the paper's eq. 2 from a (2r + 1)^2 window about the peak, gathere
 masking whole maps. The results are mapped to image px through each crop's heatmap -> image affine.
 """
 import functools
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -100,19 +100,33 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
 
 
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
-                cov_threshold: float = 0.05, cov_window: int = 15,
-                truncation_correction: bool = True) -> Joints2D:
+                cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
+                cov_scale: float = 1.0, detected: Optional[np.ndarray] = None) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 
     Confidence is the peak value clipped to [0, 1] (a feedback-fused heatmap can exceed 1, see
     `feedback.fuse`); joints whose peak is not above `valid_threshold` get confidence 0 (absent).
+    `cov_scale` multiplies the covariances: eq. 2 measures the heatmap's spread, which a net's training
+    target width sets as much as its error, so a net's spread-to-error ratio is calibrated once (1: as is).
+
+    `detected`: for feedback-fused `heatmaps`, the detector's own heatmaps (same shape). The joint is then the
+    fused peak, but the covariance is eq. 2 on the detected heatmap about that peak: the fused map's spread
+    mixes in the feedback's wide prediction blob (eq. 5's additive term), which says how uncertain the
+    prediction was, not how well the fused peak is located; about a peak the feedback moved, the detected
+    heatmap's spread grows with the move, so disagreement still shows.
     """
     heatmaps = _as_heatmaps(heatmaps)
     index, refined, value = peaks(heatmaps)
-    cov = covariances(heatmaps, index, refined, value, threshold=cov_threshold, window=cov_window,
+    spread, level = heatmaps, value
+    if detected is not None:
+        spread = _as_heatmaps(detected)
+        if spread.shape != heatmaps.shape:
+            raise ValueError(f"detected heatmaps {spread.shape} do not match the fused ones {heatmaps.shape}")
+        level = spread.reshape(spread.shape[:2] + (-1,)).max(axis=-1).astype(np.float64)
+    cov = covariances(spread, index, refined, level, threshold=cov_threshold, window=cov_window,
                       truncation_correction=truncation_correction)
     joints = apply_affine(image_from_heatmap, refined)
-    cov = transform_covariance(image_from_heatmap, cov)
+    cov = transform_covariance(image_from_heatmap, cov) * cov_scale
     conf = np.where(value > valid_threshold, np.minimum(value, 1.0), 0.0)
     return Joints2D(joints, conf, cov)

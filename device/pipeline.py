@@ -30,6 +30,7 @@ class HeatmapSettings(NamedTuple):
     valid_threshold: float = 0.3
     cov_threshold: float = 0.05
     cov_window: int = 15
+    cov_scale: float = 1.0
 
 
 class FeedbackSettings(NamedTuple):
@@ -119,10 +120,13 @@ class SensorPipeline:
             return self._frame(image, capture_ns, stage_ms, use, wire.Persons2D.empty()), use
         heatmaps, image_from_heatmap = self.pose.heatmaps(image, crops.boxes)
         posed = time.perf_counter()
-        heatmaps, use = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
+        fused_maps, use = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
         fused = time.perf_counter()
-        joints = postprocess(heatmaps, image_from_heatmap, valid_threshold=self.heatmap.valid_threshold,
-                             cov_threshold=self.heatmap.cov_threshold, cov_window=self.heatmap.cov_window)
+        settings = self.heatmap
+        joints = postprocess(fused_maps, image_from_heatmap, valid_threshold=settings.valid_threshold,
+                             cov_threshold=settings.cov_threshold, cov_window=settings.cov_window,
+                             cov_scale=settings.cov_scale,
+                             detected=None if fused_maps is heatmaps else heatmaps)
         self.tracker.update_poses(crops.ids, joints.joints, joints.conf)
         stage_ms.update(pose=_ms(detected, posed), feedback=_ms(posed, fused),
                         post=_ms(fused, time.perf_counter()))

@@ -55,6 +55,7 @@ SENSOR_SCHEMA = {
         "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),
         "cov_threshold": Field(0.05, number(0, 1), "heatmap values above it enter the covariance (paper eq. 2)"),
         "cov_window": Field(15, positive_int, "half-size of the covariance window in heatmap px"),
+        "cov_scale": Field(1.0, number(0, 100, low_open=True), "covariance calibration: error^2 / spread^2 of the net"),
     },
     "feedback": {
         "enabled": Field(True, boolean, "fuse the backend's feedback into the heatmaps"),

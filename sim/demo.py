@@ -27,7 +27,7 @@ from zmq.utils.monitor import recv_monitor_message
 
 from .rigs import make_rig
 from .scene import Scene, simulate
-from .sensor_model import SimulatedPoseNet
+from .sensor_model import HEATMAP_COV_SCALE, SimulatedPoseNet
 
 # Frame 0 is this long after every process is connected; processes get this long to connect.
 START_MARGIN_S = 0.5
@@ -123,6 +123,7 @@ def write_configs(workdir: str, spec: SceneSpec, options: LoopOptions, ports: Di
             "sensor": {"id": camera.name},
             "camera": {"source": "simulated", "width": int(width), "height": int(height),
                        "fps": int(round(spec.fps))},
+            "heatmap": {"cov_scale": HEATMAP_COV_SCALE},
             "feedback": {"enabled": options.feedback, "endpoint": url % ports["feedback"],
                          "alpha": options.alpha, "beta": options.beta},
             "sender": {"endpoint": url % ports["tap"]},

@@ -32,6 +32,11 @@ from .rigs import make_rig
 from .scene import Scene, simulate
 
 HEATMAP_SIZE = (64, 48)  # rows, columns (stride 4 on a 256x192 input)
+# The simulated net's heatmap covariance calibration (sensor config heatmap.cov_scale): its peaks are at least
+# 1.5 heatmap px wide (as a net trained on sigma-2 targets), wider than its localisation error, so eq. 2's
+# spread overstates the error; measured on the h36m rig, median 2D error / spread sigma = 0.41, i.e. an error
+# sigma of 0.35 spread sigmas (a 2D error's median is 1.18 sigma): variance ratio 0.125.
+HEATMAP_COV_SCALE = 0.125
 
 def _per_joint(face: float, **classes: float) -> np.ndarray:
     """A value per COCO-17 joint from one for the face and one per joint class of JOINT_CLASSES."""

@@ -114,3 +114,42 @@ def test_postprocess_is_the_same_per_crop_and_in_a_batch():
 def test_postprocess_rejects_bad_shapes():
     with pytest.raises(ValueError, match="crops, joints, h, w"):
         H.postprocess(np.zeros((17, 64, 48)), np.zeros((1, 2, 3)))
+
+
+def _identity_affine():
+    return C.invert_affine(C.crop_affine(np.array([[0.0, 0.0, 48.0, 64.0]]), (48, 64)))
+
+
+def test_fused_heatmaps_take_the_fused_peak_and_the_detected_spread():
+    # A detection (sigma 1.5) fused with a wide feedback blob (sigma 6, eq. 5): the fused map's own eq. 2
+    # spread is the feedback's, several times the detection's; read with `detected` it is the detection's.
+    from edgepose.device import feedback as F
+    cov_det = np.eye(2) * 1.5 ** 2
+    detected = _stack([gaussian_map(HW, (24.0, 30.0), cov_det, 0.8)])
+    rendered = _stack([gaussian_map(HW, (25.0, 30.0), np.eye(2) * 36.0, 1.0)])
+    fused = F.fuse(detected, rendered, F.FeedbackGains())
+    affine = _identity_affine()
+    own = H.postprocess(fused, affine)
+    read = H.postprocess(fused, affine, detected=detected)
+    np.testing.assert_allclose(read.joints, own.joints)
+    np.testing.assert_allclose(read.conf, own.conf)
+    assert own.cov[0, 0, 0] > 3 * cov_det[0, 0]
+    assert _relative_error(read.cov[0, 0], as_xx_xy_yy(cov_det)) < 0.1
+
+
+def test_detected_spread_is_taken_about_the_fused_peak_so_a_moved_peak_widens_it():
+    detected = _stack([gaussian_map(HW, (24.0, 30.0), np.eye(2) * 4.0, 0.8)])
+    moved = _stack([gaussian_map(HW, (27.0, 30.0), np.eye(2) * 4.0, 1.0)])   # the feedback moved the peak 3 px
+    read = H.postprocess(moved, _identity_affine(), detected=detected)
+    # About a point 3 px off the mean the second moment along x is sigma^2 + 3^2 (up to the threshold's cut).
+    assert read.cov[0, 0, 0] > 4.0 + 0.7 * 9.0 and abs(read.cov[0, 0, 2] - 4.0) < 0.5
+    with pytest.raises(ValueError, match="do not match"):
+        H.postprocess(moved, _identity_affine(), detected=detected[:, :, :32])
+
+
+def test_cov_scale_multiplies_the_image_covariances():
+    heatmaps = _stack([gaussian_map(HW, (20, 20), np.diag([4.0, 9.0]), 0.9)])
+    plain = H.postprocess(heatmaps, _identity_affine())
+    scaled = H.postprocess(heatmaps, _identity_affine(), cov_scale=0.125)
+    np.testing.assert_allclose(scaled.cov, 0.125 * plain.cov)
+    np.testing.assert_allclose(scaled.joints, plain.joints)
