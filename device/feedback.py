@@ -47,8 +47,9 @@ def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np
 
     The result is not renormalised: where feedback agrees with the detection it exceeds 1 (up to s), which
     keeps the peak where both agree and the covariance's shape (its threshold correction scales with the
-    peak). Confidences are clipped to [0, 1] when joints are read (`heatmaps.postprocess`), so a joint with
-    feedback is never less confident than without, and a channel without feedback (H_fb = 0) is unchanged.
+    peak). Joints are read from it against the detected heatmaps (`heatmaps.postprocess(..., detected=)`:
+    confidence and covariance from the detection at the fused peak), and a channel without feedback
+    (H_fb = 0) is unchanged.
     """
     s = gains.scale
     out = np.multiply(detected, s * gains.beta)

@@ -111,22 +111,30 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     target width sets as much as its error, so a net's spread-to-error ratio is calibrated once (1: as is).
 
     `detected`: for feedback-fused `heatmaps`, the detector's own heatmaps (same shape). The joint is then the
-    fused peak, but the covariance is eq. 2 on the detected heatmap about that peak: the fused map's spread
-    mixes in the feedback's wide prediction blob (eq. 5's additive term), which says how uncertain the
-    prediction was, not how well the fused peak is located; about a peak the feedback moved, the detected
-    heatmap's spread grows with the move, so disagreement still shows.
+    fused peak, read against the detection: its covariance is eq. 2 on the detected heatmap about that peak,
+    and its confidence the detected heatmap's value there when that is valid. The fused map's own values say
+    little: eq. 5 is not renormalised, so every joint near its feedback peaks far above 1 (all confidences
+    would clip to 1 and the DLT weights lose which views are reliable), and its spread mixes in the
+    feedback's wide prediction blob (how uncertain the prediction was, not how well the fused peak is
+    located); about a peak the feedback moved, the detected spread grows with the move, so disagreement
+    still shows. A joint whose detected value is not valid there was put in by the feedback alone and
+    keeps the fused peak's clipped value (feedback raises confidence, paper Sec. III-D).
     """
     heatmaps = _as_heatmaps(heatmaps)
     index, refined, value = peaks(heatmaps)
-    spread, level = heatmaps, value
+    spread, level, readout = heatmaps, value, value
     if detected is not None:
         spread = _as_heatmaps(detected)
         if spread.shape != heatmaps.shape:
             raise ValueError(f"detected heatmaps {spread.shape} do not match the fused ones {heatmaps.shape}")
-        level = spread.reshape(spread.shape[:2] + (-1,)).max(axis=-1).astype(np.float64)
+        n, j, h, w = spread.shape
+        flat = spread.reshape(n, j, h * w)
+        level = flat.max(axis=-1).astype(np.float64)
+        at_peak = np.take_along_axis(flat, (index[..., 1] * w + index[..., 0])[..., None], axis=-1)[..., 0]
+        readout = np.where(at_peak > valid_threshold, at_peak, value)
     cov = covariances(spread, index, refined, level, threshold=cov_threshold, window=cov_window,
                       truncation_correction=truncation_correction)
     joints = apply_affine(image_from_heatmap, refined)
     cov = transform_covariance(image_from_heatmap, cov) * cov_scale
-    conf = np.where(value > valid_threshold, np.minimum(value, 1.0), 0.0)
+    conf = np.where(readout > valid_threshold, np.minimum(readout, 1.0), 0.0)
     return Joints2D(joints, conf, cov)

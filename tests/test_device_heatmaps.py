@@ -120,21 +120,34 @@ def _identity_affine():
     return C.invert_affine(C.crop_affine(np.array([[0.0, 0.0, 48.0, 64.0]]), (48, 64)))
 
 
-def test_fused_heatmaps_take_the_fused_peak_and_the_detected_spread():
-    # A detection (sigma 1.5) fused with a wide feedback blob (sigma 6, eq. 5): the fused map's own eq. 2
-    # spread is the feedback's, several times the detection's; read with `detected` it is the detection's.
+def test_fused_heatmaps_take_the_fused_peak_and_the_detections_confidence_and_spread():
+    # Detections (sigma 1.5, peaks 0.8 and 0.45) fused with wide feedback blobs (sigma 6, eq. 5): the fused
+    # map's own eq. 2 spread is the feedback's, several times the detection's, and both peaks clip to 1;
+    # read with `detected`, spread and confidence are the detection's (the two views stay distinguishable).
     from edgepose.device import feedback as F
     cov_det = np.eye(2) * 1.5 ** 2
-    detected = _stack([gaussian_map(HW, (24.0, 30.0), cov_det, 0.8)])
-    rendered = _stack([gaussian_map(HW, (25.0, 30.0), np.eye(2) * 36.0, 1.0)])
+    detected = _stack([gaussian_map(HW, (24.0, 30.0), cov_det, p) for p in (0.8, 0.45)])
+    rendered = _stack([gaussian_map(HW, (24.0, 30.0), np.eye(2) * 36.0, 1.0)] * 2)
     fused = F.fuse(detected, rendered, F.FeedbackGains())
     affine = _identity_affine()
     own = H.postprocess(fused, affine)
     read = H.postprocess(fused, affine, detected=detected)
     np.testing.assert_allclose(read.joints, own.joints)
-    np.testing.assert_allclose(read.conf, own.conf)
+    np.testing.assert_allclose(own.conf[0], [1.0, 1.0])
+    np.testing.assert_allclose(read.conf[0], [0.8, 0.45], rtol=1e-6)
     assert own.cov[0, 0, 0] > 3 * cov_det[0, 0]
-    assert _relative_error(read.cov[0, 0], as_xx_xy_yy(cov_det)) < 0.1
+    for cov in read.cov[0]:
+        assert _relative_error(cov, as_xx_xy_yy(cov_det)) < 0.1
+
+
+def test_a_joint_only_the_feedback_supports_keeps_the_fused_confidence():
+    from edgepose.device import feedback as F
+    detected = _stack([gaussian_map(HW, (24.0, 30.0), np.eye(2) * 2.0, 0.1)])       # a missed joint
+    rendered = _stack([gaussian_map(HW, (26.0, 30.0), np.eye(2) * 9.0, 1.0)])
+    fused = F.fuse(detected, rendered, F.FeedbackGains())
+    assert H.postprocess(detected, _identity_affine()).conf[0, 0] == 0.0
+    read = H.postprocess(fused, _identity_affine(), detected=detected)
+    assert read.conf[0, 0] == 1.0 and abs(read.joints[0, 0, 0] - H.postprocess(fused, _identity_affine()).joints[0, 0, 0]) < 1e-9
 
 
 def test_detected_spread_is_taken_about_the_fused_peak_so_a_moved_peak_widens_it():
