@@ -1,4 +1,4 @@
-"""The sensor app: frame source -> pipeline -> PUSH, with the newest feedback from SUB, until stopped.
+"""The sensor app: frame source -> pipeline -> PUSH, with the feedback aimed at each frame from SUB, until stopped.
 
 `run_sensor` is the loop; it runs in the calling thread, which is the one inference thread: the stages
 (and so their interpreters) are created there and used only there. `sensor_from_config` reads the
@@ -125,6 +125,8 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
             frame = source.get(timeout=0.5)
             if frame is not None:
                 feedback = receiver.poll() if receiver is not None else None
+                if feedback is not None and pipeline.feedback is not None:   # the one aimed at this frame
+                    feedback = receiver.for_capture(frame.capture_ns, int(pipeline.feedback.max_ahead_s * 1e9))
                 message, use = pipeline.process(frame.image, frame.capture_ns, feedback)
                 message = message._replace(send_ns=time.time_ns())
                 _send(sender, message, stats)

@@ -1,14 +1,17 @@
-"""The sensor's SUB socket for semantic feedback: its own topic only, newest message only.
+"""The sensor's SUB socket for semantic feedback: its own topic only, the few newest messages only.
 
 The backend publishes `[topic, payload]` per sensor. Each `poll()` drains whatever has arrived and keeps
-the newest message that decodes; older ones are superseded (a prediction is only worth its latest
-version) and malformed ones are counted and dropped. The receive high-water mark is small so that a
+the `keep` newest messages that decode; older ones are superseded and malformed ones are counted and
+dropped. A few are kept, not one, because the backend aims each prediction at a frame still to come (its
+horizon is the learnt pipeline delay): when the newest is for the next frame, the one before it is for
+this frame, and `for_capture` picks it. The receive high-water mark is small so that a
 sensor that falls behind drops old feedback inside ZeroMQ rather than buffering it, and MAXMSGSIZE stops
 an oversized message before it is allocated. (ZMQ_CONFLATE would keep one message, but it does not
 support multipart messages, so the draining is done here.)
 """
 import logging
-from typing import Optional
+from collections import deque
+from typing import Deque, Optional
 
 import zmq
 from edgepose.proto import topics, wire
@@ -21,18 +24,22 @@ log = logging.getLogger(__name__)
 class FeedbackReceiver:
     """Subscribes to `topics.feedback_topic(sensor_id)` at `endpoint` (the backend binds PUB).
 
-    `latest` is the newest valid Feedback2D so far (None before any). Counters: `received` (valid
-    messages decoded), `superseded` (drained unread because a newer one arrived), `malformed`.
+    `latest` is the newest valid Feedback2D so far (None before any), `recent` the `keep` newest, oldest
+    first. Counters: `received` (valid messages decoded), `superseded` (drained unread because `keep`
+    newer ones arrived), `malformed`.
     """
 
     def __init__(self, endpoint: str, sensor_id: str, rcvhwm: int = 4,
-                 max_message_bytes: int = topics.MAX_MESSAGE_BYTES, context: Optional[zmq.Context] = None):
+                 max_message_bytes: int = topics.MAX_MESSAGE_BYTES, context: Optional[zmq.Context] = None,
+                 keep: int = 4):
         if rcvhwm < 1:
             raise EndpointError(f"feedback rcvhwm: {rcvhwm} must be >= 1 (a small number such as 4)")
+        if keep < 1:
+            raise EndpointError(f"feedback keep: {keep} must be >= 1 (a small number such as 4)")
         self.endpoint = endpoint
         self.sensor_id = sensor_id
         self.topic = topics.feedback_topic(sensor_id)
-        self.latest = None  # type: Optional[wire.Feedback2D]
+        self.recent: Deque[wire.Feedback2D] = deque(maxlen=keep)
         self.received = 0
         self.superseded = 0
         self.malformed = 0
@@ -40,6 +47,10 @@ class FeedbackReceiver:
                    zmq.SUBSCRIBE: self.topic}
         self._socket = connect_socket(context, zmq.SUB, endpoint, options, "feedback.endpoint",
                                       "tcp://backend:5556")
+
+    @property
+    def latest(self) -> Optional[wire.Feedback2D]:
+        return self.recent[-1] if self.recent else None
 
     def poll(self) -> Optional[wire.Feedback2D]:
         """Drain pending messages without blocking; return the newest valid feedback received so far."""
@@ -49,14 +60,24 @@ class FeedbackReceiver:
                 pending.append(self._socket.recv_multipart(zmq.NOBLOCK))
             except zmq.Again:
                 break
-        for position in range(len(pending) - 1, -1, -1):
+        fresh = []  # newest first; only as many decoded as can be kept
+        position = len(pending)
+        while position > 0 and len(fresh) < self.recent.maxlen:
+            position -= 1
             feedback = self._decode(pending[position])
             if feedback is not None:
-                self.latest = feedback
-                self.received += 1
-                self.superseded += position
-                break
+                fresh.append(feedback)
+        self.received += len(fresh)
+        self.superseded += position
+        self.recent.extend(reversed(fresh))
         return self.latest
+
+    def for_capture(self, capture_ns: int, max_ahead_ns: int = 0) -> Optional[wire.Feedback2D]:
+        """Of the kept feedback, the one predicted for the latest target not after `capture_ns` +
+        `max_ahead_ns` (the prediction for this frame), else the newest (the pipeline then finds it
+        stale); None before any feedback."""
+        usable = [f for f in self.recent if f.target_ns <= capture_ns + max_ahead_ns]
+        return max(usable, key=lambda f: f.target_ns) if usable else self.latest
 
     def _decode(self, parts) -> Optional[wire.Feedback2D]:
         """The Feedback2D in a `[topic, payload]` message, or None (counted, logged) when malformed."""

@@ -101,12 +101,14 @@ def test_feedback_receiver_keeps_only_newest(context):
     topic = topics.feedback_topic("cam1")
     for target in range(1000, 1010):
         pub.send_multipart([topic, wire.encode_feedback2d(feedback("cam1", target * 10 ** 9))])
-    before = receiver.received
+    before, superseded = receiver.received, receiver.superseded
     latest = drain(receiver)
     assert latest.target_ns == 1009 * 10 ** 9
     expected = feedback("cam1", 1009 * 10 ** 9).persons.joints
     np.testing.assert_allclose(latest.persons.joints, expected, atol=0.1)
-    assert receiver.received - before <= 3  # drained, not decoded one by one
+    # Every message is decoded or superseded, and not all are decoded (only the few newest that are kept).
+    assert receiver.received - before + receiver.superseded - superseded == 10
+    assert receiver.superseded > superseded
     assert receiver.malformed == 0
     pub.close(0)
     receiver.close()
@@ -153,3 +155,24 @@ def test_feedback_receiver_refuses_oversized(context):
     assert drain(receiver, 0.5).target_ns == 10 ** 9
     pub.close(0)
     receiver.close()
+
+
+def test_feedback_receiver_keeps_a_few_and_picks_the_one_for_the_capture(context):
+    pub, receiver = pub_and_receiver(context)
+    topic = topics.feedback_topic("cam1")
+    for target in range(1000, 1010):
+        pub.send_multipart([topic, wire.encode_feedback2d(feedback("cam1", target * 10 ** 9))])
+    assert drain(receiver).target_ns == 1009 * 10 ** 9
+    assert [f.target_ns // 10 ** 9 for f in receiver.recent] == [1006, 1007, 1008, 1009]
+    # The newest is aimed at a later frame: the frame captured at 1008 s gets the prediction for 1008 s.
+    assert receiver.for_capture(1008 * 10 ** 9 + 3).target_ns == 1008 * 10 ** 9
+    assert receiver.for_capture(1008 * 10 ** 9 - 1, max_ahead_ns=5).target_ns == 1008 * 10 ** 9
+    assert receiver.for_capture(2000 * 10 ** 9).target_ns == 1009 * 10 ** 9
+    assert receiver.for_capture(10 ** 9).target_ns == 1009 * 10 ** 9   # none old enough: the newest (stale)
+    pub.close(0)
+    receiver.close()
+
+
+def test_feedback_receiver_rejects_keep_zero(context):
+    with pytest.raises(EndpointError, match="keep"):
+        FeedbackReceiver("tcp://127.0.0.1:1", "cam1", keep=0, context=context)
