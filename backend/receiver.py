@@ -4,6 +4,7 @@ import time
 from typing import Callable, Dict, List, Optional
 
 import zmq
+from edgepose.proto import security
 from edgepose.proto.topics import MAX_MESSAGE_BYTES
 from edgepose.proto.wire import Frame2D, WireError, decode_frame2d
 
@@ -11,13 +12,17 @@ log = logging.getLogger(__name__)
 
 
 def bind_socket(context: zmq.Context, kind: int, endpoint: str, what: str,
-                options: Optional[Dict[int, int]] = None) -> zmq.Socket:
+                options: Optional[Dict[int, int]] = None,
+                socket_security: Optional[security.SocketSecurity] = None) -> zmq.Socket:
     """A socket of `kind` with `options` (and LINGER 0) bound to `endpoint`; a failure names the config key
-    `endpoints.<what>`."""
+    `endpoints.<what>`. With `socket_security` (curve) it is a CURVE server: only clients the context's
+    `security.Authenticator` admits get in."""
     sock = context.socket(kind)
     sock.setsockopt(zmq.LINGER, 0)
     for option, value in (options or {}).items():
         sock.setsockopt(option, value)
+    if socket_security is not None:
+        security.secure_server(sock, socket_security)
     try:
         sock.bind(endpoint)
     except zmq.ZMQError as exc:
@@ -32,12 +37,14 @@ class Receiver:
     A message that does not decode (wrong bytes, several parts) is counted in `malformed` and dropped; the
     first reason of each `log_interval_s` is logged with how many followed it, so a misbehaving sender cannot
     flood the log. A message over MAX_MESSAGE_BYTES never arrives: zmq closes the connection that sent it.
+    `socket_security`: as `bind_socket`.
     """
 
     def __init__(self, endpoint: str, *, context: Optional[zmq.Context] = None, rcvhwm: int = 1000,
-                 log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic):
+                 log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic,
+                 socket_security: Optional[security.SocketSecurity] = None):
         self.socket = bind_socket(context or zmq.Context.instance(), zmq.PULL, endpoint, "frames",
-                                  {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES, zmq.RCVHWM: rcvhwm})
+                                  {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES, zmq.RCVHWM: rcvhwm}, socket_security)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.received = 0
         self.malformed = 0

@@ -9,11 +9,12 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 import zmq
+from edgepose.proto import security
 from edgepose.proto.calibration import load_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 
 from .jsonl import JsonlWriter
-from .pipeline import Pipeline, pipeline_from_config
+from .pipeline import Pipeline, pipeline_from_config, single_threaded_blas
 from .receiver import Receiver, bind_socket
 from .sync import FrameSync
 
@@ -52,9 +53,19 @@ class BackendService:
         self.log_interval_s = float(config["logging"]["interval_s"])
         self.context = context or zmq.Context()
         ep = config["endpoints"]
-        self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s)
-        self.feedback_pub = bind_socket(self.context, zmq.PUB, ep["feedback"], "feedback")
-        self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons")
+        # CURVE on all three sockets; one ZAP handler admits the allow-listed sensors and consumers.
+        socket_security = security.backend_security(config)
+        self.auth = security.start_authenticator(self.context, socket_security,
+                                                 config["security"]["allowed_keys_dir"], "backend",
+                                                 self.log_interval_s)
+        self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s,
+                                 socket_security=socket_security)
+        self.feedback_pub = bind_socket(self.context, zmq.PUB, ep["feedback"], "feedback",
+                                        socket_security=socket_security)
+        self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons",
+                                         socket_security=socket_security)
+        if self.auth is not None:
+            self.auth.watch(self.receiver.socket, self.feedback_pub, self.skeletons_pub)
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.stop_event = threading.Event()
         self._unknown_logged: Dict[str, int] = {}
@@ -122,6 +133,8 @@ class BackendService:
         self._log_stats(stats, max(time.monotonic() - last_log, 1e-3))
 
     def close(self) -> None:
+        if self.auth is not None:
+            self.auth.stop()
         self.receiver.close()
         self.feedback_pub.close(linger=0)
         self.skeletons_pub.close(linger=0)
@@ -132,6 +145,7 @@ class BackendService:
 def run_service(config: Dict[str, Any]) -> int:
     """Run until SIGINT or SIGTERM, then close the sockets and the output file; exit code 0."""
     logging.getLogger("edgepose").setLevel(config["logging"]["level"])
+    single_threaded_blas()
     service = BackendService(config)
 
     def stop(signum, _frame):

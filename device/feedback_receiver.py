@@ -14,7 +14,7 @@ from collections import deque
 from typing import Deque, Optional
 
 import zmq
-from edgepose.proto import topics, wire
+from edgepose.proto import security, topics, wire
 
 from .sender import EndpointError, connect_socket
 
@@ -26,11 +26,13 @@ class FeedbackReceiver:
 
     `latest` is the newest valid Feedback2D so far (None before any), `recent` the `keep` newest, oldest
     first. Counters: `received` (valid messages decoded), `superseded` (drained unread because `keep`
-    newer ones arrived), `malformed`.
+    newer ones arrived), `malformed`. With `socket_security` (curve) it subscribes only to the backend
+    holding `server_key`.
     """
 
     def __init__(self, endpoint: str, sensor_id: str, rcvhwm: int = 4,
                  max_message_bytes: int = topics.MAX_MESSAGE_BYTES, context: Optional[zmq.Context] = None,
+                 socket_security: Optional[security.SocketSecurity] = None, server_key: Optional[bytes] = None,
                  keep: int = 4):
         if rcvhwm < 1:
             raise EndpointError(f"feedback rcvhwm: {rcvhwm} must be >= 1 (a small number such as 4)")
@@ -46,7 +48,7 @@ class FeedbackReceiver:
         options = {zmq.RCVHWM: rcvhwm, zmq.MAXMSGSIZE: max_message_bytes, zmq.LINGER: 0,
                    zmq.SUBSCRIBE: self.topic}
         self._socket = connect_socket(context, zmq.SUB, endpoint, options, "feedback.endpoint",
-                                      "tcp://backend:5556")
+                                      "tcp://backend:5556", socket_security, server_key)
 
     @property
     def latest(self) -> Optional[wire.Feedback2D]:
