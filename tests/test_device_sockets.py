@@ -102,13 +102,14 @@ def test_feedback_receiver_keeps_only_newest(context):
     for target in range(1000, 1010):
         pub.send_multipart([topic, wire.encode_feedback2d(feedback("cam1", target * 10 ** 9))])
     before, superseded = receiver.received, receiver.superseded
+    time.sleep(0.3)  # let them queue (or be dropped at the RCVHWM), so that one poll drains them all
     latest = drain(receiver)
     assert latest.target_ns == 1009 * 10 ** 9
     expected = feedback("cam1", 1009 * 10 ** 9).persons.joints
     np.testing.assert_allclose(latest.persons.joints, expected, atol=0.1)
-    # Every message is decoded or superseded, and not all are decoded (only the few newest that are kept).
-    assert receiver.received - before + receiver.superseded - superseded == 10
-    assert receiver.superseded > superseded
+    # Only the few newest that are kept are decoded, not each; the rest are superseded (or were dropped).
+    assert receiver.received - before + receiver.superseded - superseded <= 10
+    assert receiver.received - before <= 2 * receiver.recent.maxlen
     assert receiver.malformed == 0
     pub.close(0)
     receiver.close()
