@@ -4,9 +4,9 @@ import pytest
 from edgepose.backend.evaluate import jdr_of_detections
 from edgepose.backend.metrics import head_size_px
 from edgepose.device.crop_tracker import CropTracker
-from edgepose.device.pipeline import SensorPipeline
+from edgepose.device.pipeline import HeatmapSettings, SensorPipeline
 from edgepose.proto import wire
-from edgepose.sim.sensor_model import SimulatedPoseNet
+from edgepose.sim.sensor_model import HEATMAP_COV_SCALE, SimulatedPoseNet
 from edgepose.sim.stages import SimulatedDetectorStage, SimulatedPoseStage, sim_image
 
 FPS = 30.0
@@ -60,3 +60,41 @@ def test_good_feedback_raises_the_jdr_most_for_wrists_and_ankles():
     assert with_fb["average"] > without["average"] + 0.02, (without, with_fb)
     gain = {k: with_fb[k] - without[k] for k in ("hips", "knees", "ankles", "shoulders", "elbows", "wrists")}
     assert sorted(gain, key=gain.get)[-2:] in (["wrists", "ankles"], ["ankles", "wrists"]), gain
+
+
+def _readout_frames(net, feedback):
+    """One person's Persons2D over 60 frames, with prediction-sized (25 px) feedback or without."""
+    pipeline = SensorPipeline(net.camera.name, SimulatedDetectorStage(net), SimulatedPoseStage(net),
+                              CropTracker(period_s=1.0), heatmap=HeatmapSettings(cov_scale=HEATMAP_COV_SCALE))
+    out = []
+    for frame in range(60):
+        capture_ns = int(frame * 1e9 / 15.0)
+        fb = _ground_truth_feedback(net, frame, capture_ns, sigma_px=25.0) if feedback else None
+        message, use = pipeline.process(sim_image(net, frame), capture_ns, fb)
+        assert use.outcome == ("used" if feedback else "none") or len(message.persons.ids) == 0
+        out.append(message.persons)
+    return out
+
+
+def test_feedback_keeps_the_detections_confidence_spread_and_covariance_scale():
+    """Fused heatmaps are read against the detection: confidences keep telling joints apart, and the
+    covariances are the detection's, not the feedback's blob."""
+    net = SimulatedPoseNet.from_rig("h36m", 1, seed=3, persons=1, seconds=5.0, fps=15.0)
+    pairs = [(a, b) for a, b in zip(_readout_frames(net, False), _readout_frames(net, True)) if len(a.ids) == len(b.ids) == 1]
+    assert len(pairs) > 40
+    plain, fused = zip(*pairs)
+    conf_plain = np.concatenate([p.conf for p in plain])
+    conf_fused = np.concatenate([p.conf for p in fused])
+    # Read from the fused map itself, nearly every joint would have confidence 1 (eq. 5's peak ~ 14x).
+    seen = (conf_plain > 0) & (conf_fused > 0)
+    assert np.mean(conf_fused[seen] >= 0.999) < 0.2
+    # Mostly the detection's own value (the peak moves a little); apart where the feedback moved a misplaced
+    # peak onto the joint's faint true blob, which then reads as a joint the feedback put in.
+    assert np.median(np.abs(conf_fused[seen] - conf_plain[seen])) < 0.05
+    assert np.corrcoef(conf_plain[seen], conf_fused[seen])[0, 1] > 0.5
+    # The covariance is the detection's (about the fused peak), not the 25 px feedback blob's.
+    sigma_plain = np.sqrt(np.concatenate([p.cov for p in plain])[..., [0, 2]].mean(-1))[seen]
+    sigma_fused = np.sqrt(np.concatenate([p.cov for p in fused])[..., [0, 2]].mean(-1))[seen]
+    assert np.median(sigma_fused) < 1.5 * np.median(sigma_plain) < 15.0
+    # Joints the detector missed but the feedback supports are put in (the paper's JDR gain).
+    assert np.sum(conf_fused > 0) > np.sum(conf_plain > 0)
