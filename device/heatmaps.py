@@ -6,7 +6,7 @@ covariance by the paper's eq. 2 from a (2r + 1)^2 window about the peak, gathere
 masking whole maps. The results are mapped to image px through each crop's heatmap -> image affine.
 """
 import functools
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -100,19 +100,41 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
 
 
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
-                cov_threshold: float = 0.05, cov_window: int = 15,
-                truncation_correction: bool = True) -> Joints2D:
+                cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
+                cov_scale: float = 1.0, detected: Optional[np.ndarray] = None) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 
     Confidence is the peak value clipped to [0, 1] (a feedback-fused heatmap can exceed 1, see
     `feedback.fuse`); joints whose peak is not above `valid_threshold` get confidence 0 (absent).
+    `cov_scale` multiplies the covariances: eq. 2 measures the heatmap's spread, which a net's training
+    target width sets as much as its error, so a net's spread-to-error ratio is calibrated once (1: as is).
+
+    `detected`: for feedback-fused `heatmaps`, the detector's own heatmaps (same shape). The joint is then the
+    fused peak, read against the detection: its covariance is eq. 2 on the detected heatmap about that peak,
+    and its confidence the detected heatmap's value there when that is valid. The fused map's own values say
+    little: eq. 5 is not renormalised, so every joint near its feedback peaks far above 1 (all confidences
+    would clip to 1 and the DLT weights lose which views are reliable), and its spread mixes in the
+    feedback's wide prediction blob (how uncertain the prediction was, not how well the fused peak is
+    located); about a peak the feedback moved, the detected spread grows with the move, so disagreement
+    still shows. A joint whose detected value is not valid there was put in by the feedback alone and
+    keeps the fused peak's clipped value (feedback raises confidence, paper Sec. III-D).
     """
     heatmaps = _as_heatmaps(heatmaps)
     index, refined, value = peaks(heatmaps)
-    cov = covariances(heatmaps, index, refined, value, threshold=cov_threshold, window=cov_window,
+    spread, level, readout = heatmaps, value, value
+    if detected is not None:
+        spread = _as_heatmaps(detected)
+        if spread.shape != heatmaps.shape:
+            raise ValueError(f"detected heatmaps {spread.shape} do not match the fused ones {heatmaps.shape}")
+        n, j, h, w = spread.shape
+        flat = spread.reshape(n, j, h * w)
+        level = flat.max(axis=-1).astype(np.float64)
+        at_peak = np.take_along_axis(flat, (index[..., 1] * w + index[..., 0])[..., None], axis=-1)[..., 0]
+        readout = np.where(at_peak > valid_threshold, at_peak, value)
+    cov = covariances(spread, index, refined, level, threshold=cov_threshold, window=cov_window,
                       truncation_correction=truncation_correction)
     joints = apply_affine(image_from_heatmap, refined)
-    cov = transform_covariance(image_from_heatmap, cov)
-    conf = np.where(value > valid_threshold, np.minimum(value, 1.0), 0.0)
+    cov = transform_covariance(image_from_heatmap, cov) * cov_scale
+    conf = np.where(readout > valid_threshold, np.minimum(readout, 1.0), 0.0)
     return Joints2D(joints, conf, cov)
