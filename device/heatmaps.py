@@ -31,6 +31,32 @@ def _as_heatmaps(heatmaps: np.ndarray) -> np.ndarray:
     return heatmaps
 
 
+@functools.lru_cache(maxsize=8)
+def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lookups for `m` maps of h x w px: flat offsets (m, 5) of each map's origin plus its peak, right, left,
+    down, up neighbours; per flat pixel index its x, y (h * w, 2), 1 where a step along x, y stays on the
+    map else 0 (h * w, 2) float32, and its moment-table rows 3x + 1, 3y + 1 (h * w, 2). One lookup then
+    replaces several numpy calls per frame (their overhead, not the arithmetic, is the cost here)."""
+    origin = np.arange(0, m * h * w, h * w)[:, None]
+    offsets = origin + np.array([0, 1, -1, w, -w])
+    y, x = np.divmod(np.arange(h * w), w)
+    grid = np.stack([x, y], axis=1)
+    inside = ((grid > 0) & (grid < np.array([w - 1, h - 1]))).astype(np.float32)
+    return offsets, grid, inside, 3 * grid + 1
+
+
+def _peaks(flat: np.ndarray, n: int, j: int, h: int, w: int) -> Tuple[np.ndarray, ...]:
+    """`peaks` of maps `flat` (N * J, h * w), and each joint's rows (N * J, 2) into the moment tables."""
+    offsets, grid, inside, rows = _peak_tables(n * j, h, w)
+    arg = flat.argmax(axis=1)
+    near = flat.reshape(-1).take(offsets + arg[:, None], mode="clip")
+    index = grid[arg]
+    shift = np.sign(near[:, 1::2] - near[:, 2::2]) * inside[arg]  # exact in float32: values -1, 0, 1
+    refined = index + 0.25 * shift
+    return (index.reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].astype(np.float64).reshape(n, j),
+            rows[arg] + shift.astype(np.int64))
+
+
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Integer peak (N, J, 2) as x, y; quarter-pixel refined peak (N, J, 2) in heatmap px; peak value (N, J).
 
@@ -39,21 +65,12 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    flat = heatmaps.reshape(n * j, h * w)
-    arg = flat.argmax(axis=1)
-    index = np.empty((n * j, 2), dtype=np.int64)
-    index[:, 1], index[:, 0] = np.divmod(arg, w)
-    # Peak, right, left, down, up in one gather; an index off the map is clamped and its shift zeroed below.
-    start = arg + np.arange(0, n * j * h * w, h * w)
-    near = flat.reshape(-1).take(start[:, None] + np.array([0, 1, -1, w, -w]), mode="clip").astype(np.float64)
-    inside = (index > 0) & (index < np.array([w - 1, h - 1]))
-    refined = index + 0.25 * np.sign(near[:, 1::2] - near[:, 2::2]) * inside
-    return index.reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].reshape(n, j)
+    return _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)[:3]
 
 
 @functools.lru_cache(maxsize=8)
 def _moment_table(size: int, window: int, transpose: bool) -> np.ndarray:
-    """Window moment vectors for one axis of `size` px: table[p, k] (size, 3) holds [1, d, d^2] at each
+    """Window moment vectors for one axis of `size` px: table[3 p + k] (size, 3) holds [1, d, d^2] at each
     pixel, d its offset from a peak at p + (k - 1) / 4, and 0 beyond `window` px of p (or (3, size) with
     `transpose`). A lookup per joint then replaces building these vectors (few, cheap numpy calls)."""
     pixel = np.arange(size, dtype=np.float64)
@@ -61,7 +78,29 @@ def _moment_table(size: int, window: int, transpose: bool) -> np.ndarray:
     d = pixel - peak - (np.arange(3)[None, :, None] - 1) * 0.25
     inside = np.broadcast_to(np.abs(pixel - peak) <= window, d.shape)
     table = np.stack([inside * 1.0, inside * d, inside * d * d], axis=-1).astype(np.float32)
-    return np.ascontiguousarray(table.transpose(0, 1, 3, 2) if transpose else table)
+    table = table.transpose(0, 1, 3, 2) if transpose else table
+    return np.ascontiguousarray(table.reshape((3 * size,) + table.shape[2:]))
+
+
+def _covariances(heatmaps: np.ndarray, rows: np.ndarray, value: np.ndarray, threshold: float, window: int,
+                 truncation_correction: bool) -> np.ndarray:
+    """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (N * J, 2)
+    (3 index + 1 + quarter step per axis, see `_peak_tables`) and peak values (N * J,)."""
+    n, j, h, w = heatmaps.shape
+    m = n * j
+    # The window is separable, so its moments are my^T W mx: W the thresholded maps (M, h, w), mx (M, w, 3)
+    # the columns [1, dx, dx^2] (0 outside the window) and my the same for rows. One threshold pass and two
+    # small matrix products cost less in numpy than gathering per-joint windows (measured).
+    weight = cv2.threshold(np.ascontiguousarray(heatmaps, dtype=np.float32).reshape(m * h, w), threshold, 0,
+                           cv2.THRESH_TOZERO)[1].reshape(m, h, w)
+    columns = _moment_table(w, window, False)[rows[:, 0]]
+    sums = np.matmul(np.matmul(_moment_table(h, window, True)[rows[:, 1]], weight), columns).reshape(m, 9)
+    # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
+    cov = sums[:, 2:7:2].astype(np.float64) / np.maximum(sums[:, :1], 1e-30)
+    if truncation_correction:
+        ratio = np.minimum(np.maximum(threshold / np.maximum(value, 1e-12), 1e-12), 1.0 - 1e-9)
+        cov /= (1.0 + ratio * np.log(ratio) / (1.0 - ratio))[:, None]
+    return cov
 
 
 def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, value: np.ndarray,
@@ -79,23 +118,11 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     A joint without contributing pixels gets a zero covariance.
     """
     heatmaps = _as_heatmaps(heatmaps)
-    n, j, h, w = heatmaps.shape
-    m = n * j
-    # The window is separable, so its moments are my^T W mx: W the thresholded maps (M, h, w), mx (M, w, 3)
-    # the columns [1, dx, dx^2] (0 outside the window) and my the same for rows. One threshold pass and two
-    # small matrix products cost less in numpy than gathering per-joint windows (measured).
-    weight = cv2.threshold(np.ascontiguousarray(heatmaps, dtype=np.float32).reshape(m * h, w), threshold, 0,
-                           cv2.THRESH_TOZERO)[1].reshape(m, h, w)
-    index = index.reshape(m, 2)
-    step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(m, 2) - index)).astype(np.int64) + 1, 0), 2)
-    columns = _moment_table(w, window, False)[index[:, 0], step[:, 0]]
-    rows = _moment_table(h, window, True)[index[:, 1], step[:, 1]]
-    sums = np.matmul(np.matmul(rows, weight), columns).reshape(m, 9)
-    # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
-    cov = sums[:, 2:7:2].astype(np.float64) / np.maximum(sums[:, :1], 1e-30)
-    if truncation_correction:
-        ratio = np.minimum(np.maximum(threshold / np.maximum(value.reshape(m), 1e-12), 1e-12), 1.0 - 1e-9)
-        cov /= (1.0 + ratio * np.log(ratio) / (1.0 - ratio))[:, None]
+    n, j = heatmaps.shape[:2]
+    index = index.reshape(n * j, 2)
+    step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(n * j, 2) - index)).astype(np.int64), -1), 1)
+    cov = _covariances(heatmaps, 3 * index + 1 + step, value.reshape(n * j), threshold, window,
+                       truncation_correction)
     return cov.reshape(n, j, 3)
 
 
@@ -109,9 +136,10 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     `feedback.fuse`); joints whose peak is not above `valid_threshold` get confidence 0 (absent).
     """
     heatmaps = _as_heatmaps(heatmaps)
-    index, refined, value = peaks(heatmaps)
-    cov = covariances(heatmaps, index, refined, value, threshold=cov_threshold, window=cov_window,
-                      truncation_correction=truncation_correction)
+    n, j, h, w = heatmaps.shape
+    index, refined, value, rows = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
+    cov = _covariances(heatmaps, rows, value.reshape(n * j), cov_threshold, cov_window,
+                       truncation_correction).reshape(n, j, 3)
     joints = apply_affine(image_from_heatmap, refined)
     cov = transform_covariance(image_from_heatmap, cov)
     conf = np.where(value > valid_threshold, np.minimum(value, 1.0), 0.0)
