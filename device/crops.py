@@ -7,6 +7,7 @@ image -> heatmap (64x48), so a heatmap pixel k sits at the centre of input pixel
 Boxes are float64 arrays of shape (N, 4); affine maps are (N, 2, 3) arrays acting on column vectors (x, y, 1).
 """
 import functools
+import math
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import cv2
@@ -81,16 +82,22 @@ def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("nij,n...j->n...i", affine[:, :, :2], points) + shift
 
 
+# transform_covariance's products: row p = (i, j) of (xx, xy, yy) and column (k, l) take A_ik A_jl, as
+# indices into the flattened 2x3 affine (A_ik at 3 i + k).
+_OUTER_LEFT = np.array([0, 0, 1, 1, 0, 0, 1, 1, 3, 3, 4, 4])
+_OUTER_RIGHT = np.array([0, 1, 0, 1, 3, 4, 3, 4, 3, 4, 3, 4])
+_OUTER_KEEP = np.array([0, 1, 3])
+
+
 def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
     C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy)."""
-    a = np.asarray(affine, dtype=np.float64)[:, :, :2]
-    outer = a[:, [0, 0, 1], None, :, None] * a[:, [0, 1, 1], None, None, :]  # [n, ij, 0, k, l] = A_ik A_jl
-    outer = outer.reshape(len(a), 3, 4)
+    flat = np.asarray(affine, dtype=np.float64).reshape(-1, 6)
+    outer = (flat.take(_OUTER_LEFT, axis=1) * flat.take(_OUTER_RIGHT, axis=1)).reshape(len(flat), 3, 4)
     outer[:, :, 1] += outer[:, :, 2]
-    shape = (len(a),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
+    shape = (len(flat),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
     cov = np.asarray(cov, dtype=np.float64)
-    mapped = np.matmul(outer[:, None, :, [0, 1, 3]].reshape(shape), cov[..., None])
+    mapped = np.matmul(outer.take(_OUTER_KEEP, axis=2).reshape(shape), cov[..., None])
     return mapped[..., 0]
 
 
@@ -129,13 +136,20 @@ def suppress(boxes: np.ndarray, scores: np.ndarray, max_iou: float = 0.6,
 def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarray, np.ndarray]:
     """Hungarian matching of boxes `a` to boxes `b` on 1 - IoU; pairs with IoU < `min_iou` are rejected.
 
-    Returns the matched index arrays (ia, ib), pair by pair.
+    Returns the matched index arrays (ia, ib), pair by pair in increasing ia.
     """
     overlap = iou(a, b)
     if overlap.size == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
-    ia, ib = linear_sum_assignment(1.0 - overlap)
+    cost = 1.0 - overlap
+    if min(cost.shape) == 1 and math.isfinite(cost.sum()):
+        # One box on a side: the assignment is that box with its cheapest partner (the first of equals, as
+        # linear_sum_assignment picks), which spares the solver's fixed cost on the usual one-person frame.
+        best = int(cost.argmin())
+        ia, ib = np.divmod(np.array([best]), cost.shape[1])
+    else:
+        ia, ib = linear_sum_assignment(cost)
     good = overlap[ia, ib] >= min_iou
     return ia[good].astype(np.int64), ib[good].astype(np.int64)
 

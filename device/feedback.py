@@ -4,6 +4,7 @@ The backend sends each sensor the predicted skeletons reprojected into its view:
 covariances (P, J, 3) in image px, confidences (P, J) with 0 = absent. They are matched to the current crops,
 rendered as Gaussians into each matched crop's heatmap space and fused with the detected heatmaps.
 """
+import functools
 import math
 import numbers
 from dataclasses import dataclass
@@ -74,7 +75,7 @@ def is_fresh(target_ns: int, capture_ns: int, max_age_s: float = 1.0, max_ahead_
 def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_iou: float = 0.4,
                    aspect: float = 0.75, scale: float = 1.25) -> Tuple[np.ndarray, np.ndarray]:
     """Match feedback persons to crops by Hungarian on 1 - IoU; returns index arrays (crop, person), sorted
-    by crop.
+    by crop (as `match_boxes` gives them).
 
     Each feedback person's box is the box of its present joints (conf > 0) padded and enlarged like a crop,
     so that it compares like for like with crops (which are padded to the model aspect and enlarged).
@@ -83,8 +84,7 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     boxes, count = keypoint_boxes(joints, conf, threshold=0.0)
     usable = np.flatnonzero(count >= 2)
     ic, ip = match_boxes(crops, crop_boxes(boxes[usable], aspect=aspect, scale=scale), min_iou)
-    order = np.argsort(ic)
-    return ic[order], usable[ip[order]]
+    return ic, usable[ip]
 
 
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,
@@ -103,7 +103,7 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
     # from below too keeps a malformed (not positive semi-definite) input renderable.
     mean = 0.5 * (mapped[..., 0] + mapped[..., 2])
     radius = np.hypot(0.5 * (mapped[..., 0] - mapped[..., 2]), mapped[..., 1])
-    if np.all(mean + radius <= high) and np.all(mean - radius >= low):
+    if not mapped.size or ((mean + radius).max() <= high and (mean - radius).min() >= low):  # NaN: False
         return mapped
     big = np.minimum(np.maximum(mean + radius, low), high)
     small = np.minimum(np.maximum(mean - radius, low), high)
@@ -113,6 +113,11 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
     out[..., 0] += alpha
     out[..., 2] += alpha
     return out
+
+
+@functools.lru_cache(maxsize=4)
+def _arange(size: int) -> np.ndarray:
+    return np.arange(size, dtype=np.float64)
 
 
 def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tuple[int, int]) -> np.ndarray:
@@ -125,18 +130,18 @@ def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tupl
     """
     h, w = hw
     m = centres.shape[:-1]
-    xx, xy, yy = cov[..., 0], cov[..., 1], cov[..., 2]
-    scale = -0.5 / (xx * yy - xy * xy)
-    dx = (np.arange(w) - centres[..., :1]).astype(np.float32)
-    dy = (np.arange(h) - centres[..., 1:]).astype(np.float32)
+    scale = -0.5 / (cov[..., 0] * cov[..., 2] - cov[..., 1] * cov[..., 1])
+    # Coefficients of dx^2, dx, 1 in the columns: c yy, -2 c xy, c xx (c = scale; the factors are exact).
+    coef = cov[..., ::-1] * np.array([1.0, -2.0, 1.0]) * scale[..., None]
     rows = np.empty(m + (h, 3), dtype=np.float32)
     rows[..., 0] = 1.0
-    rows[..., 1] = dy
-    np.multiply(dy, dy, out=rows[..., 2])
-    columns = np.empty(m + (3, w), dtype=np.float32)
-    np.multiply(dx * dx, (scale * yy)[..., None], out=columns[..., 0, :])
-    np.multiply(dx, (-2.0 * scale * xy)[..., None], out=columns[..., 1, :])
-    columns[..., 2, :] = (scale * xx)[..., None]
+    np.subtract(_arange(h), centres[..., 1:], out=rows[..., 1])
+    np.multiply(rows[..., 1], rows[..., 1], out=rows[..., 2])
+    powers = np.empty(m + (3, w), dtype=np.float32)
+    np.subtract(_arange(w), centres[..., :1], out=powers[..., 1, :])
+    np.multiply(powers[..., 1, :], powers[..., 1, :], out=powers[..., 0, :])
+    powers[..., 2, :] = 1.0
+    columns = np.multiply(powers, coef[..., None], dtype=np.float64).astype(np.float32)
     out = np.matmul(rows, columns)
     flat = out.reshape(-1, w)
     cv2.max(flat, -60.0, dst=flat)
@@ -154,7 +159,8 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
     if conf.shape != (p, num_joints) or joints.shape != (p, num_joints, 2) or cov.shape != (p, num_joints, 3):
         raise ValueError(f"feedback needs joints (P, {num_joints}, 2), cov (P, {num_joints}, 3), "
                          f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
-    if np.isfinite(joints).all() and np.isfinite(cov).all() and np.isfinite(conf).all():
+    # A finite sum says every value is finite (an overflowing one only takes the slower exact path).
+    if math.isfinite(joints.sum() + cov.sum() + conf.sum()):
         return joints, cov, np.minimum(np.maximum(conf, 0.0), 1.0)
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
     return (np.where(present[..., None], joints, 0.0), np.where(present[..., None], cov, 0.0),
