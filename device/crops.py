@@ -109,9 +109,10 @@ def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     high = np.minimum(a[:, None, 2:], b[None, :, 2:])
     side = np.maximum(high - low, 0.0)
     inter = side[..., 0] * side[..., 1]
-    size_a = np.maximum(a[:, 2:] - a[:, :2], 0.0)
-    size_b = np.maximum(b[:, 2:] - b[:, :2], 0.0)
-    union = (size_a[:, 0] * size_a[:, 1])[:, None] + size_b[:, 0] * size_b[:, 1] - inter
+    both = np.concatenate([a, b])
+    size = np.maximum(both[:, 2:] - both[:, :2], 0.0)
+    area = size[:, 0] * size[:, 1]
+    union = area[:len(a), None] + area[len(a):] - inter
     return inter / np.maximum(union, 1e-300)
 
 
@@ -146,10 +147,10 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
     if min(cost.shape) == 1 and math.isfinite(cost.sum()):
         # One box on a side: the assignment is that box with its cheapest partner (the first of equals, as
         # linear_sum_assignment picks), which spares the solver's fixed cost on the usual one-person frame.
-        best = int(cost.argmin())
-        ia, ib = np.divmod(np.array([best]), cost.shape[1])
-    else:
-        ia, ib = linear_sum_assignment(cost)
+        ia, ib = divmod(int(cost.argmin()), cost.shape[1])
+        kept = 1 if overlap[ia, ib] >= min_iou else 0
+        return np.full(kept, ia, dtype=np.int64), np.full(kept, ib, dtype=np.int64)
+    ia, ib = linear_sum_assignment(cost)
     good = overlap[ia, ib] >= min_iou
     return ia[good].astype(np.int64), ib[good].astype(np.int64)
 

@@ -96,8 +96,7 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
                          f"got {sigma_floor} and {sigma_cap}")
     mapped = transform_covariance(heatmap_from_image, cov)
     low, high = sigma_floor ** 2, sigma_cap ** 2
-    mapped[..., 0] += low
-    mapped[..., 2] += low
+    mapped += np.array([low, 0.0, low])
     # Principal variances mean +- radius (closed form for 2x2). Capping them keeps the eigenvectors, so the
     # result is alpha I + beta C for the alpha, beta that send C's eigenvalues to the capped ones. Clipping
     # from below too keeps a malformed (not positive semi-definite) input renderable.
@@ -143,10 +142,10 @@ def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tupl
     powers[..., 2, :] = 1.0
     columns = np.multiply(powers, coef[..., None], dtype=np.float64).astype(np.float32)
     out = np.matmul(rows, columns)
-    flat = out.reshape(-1, w)
+    flat = out.reshape(-1, h * w)  # one row per map: long contiguous rows for OpenCV and the product
     cv2.max(flat, -60.0, dst=flat)
     cv2.exp(flat, dst=flat)
-    out *= np.asarray(amplitude, dtype=np.float32)[..., None, None]
+    flat *= np.asarray(amplitude, dtype=np.float32).reshape(-1, 1)
     return out
 
 
