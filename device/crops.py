@@ -82,22 +82,21 @@ def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("nij,n...j->n...i", affine[:, :, :2], points) + shift
 
 
-# transform_covariance's products: row p = (i, j) of (xx, xy, yy) and column (k, l) take A_ik A_jl, as
-# indices into the flattened 2x3 affine (A_ik at 3 i + k).
-_OUTER_LEFT = np.array([0, 0, 1, 1, 0, 0, 1, 1, 3, 3, 4, 4])
-_OUTER_RIGHT = np.array([0, 1, 0, 1, 3, 4, 3, 4, 3, 4, 3, 4])
-_OUTER_KEEP = np.array([0, 1, 3])
+# transform_covariance's products A_ik A_jl as indices into the flattened 2x3 affine (A_ik at 3 i + k): for the
+# rows (i, j) = xx, xy, yy the columns (k, l) = 00, 01, 11, then each row's 10 (added onto its 01).
+_OUTER_LEFT = np.array([0, 0, 1, 0, 0, 1, 3, 3, 4, 1, 1, 4])
+_OUTER_RIGHT = np.array([0, 1, 1, 3, 4, 4, 3, 4, 4, 0, 3, 3])
 
 
 def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
     C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy)."""
     flat = np.asarray(affine, dtype=np.float64).reshape(-1, 6)
-    outer = (flat.take(_OUTER_LEFT, axis=1) * flat.take(_OUTER_RIGHT, axis=1)).reshape(len(flat), 3, 4)
-    outer[:, :, 1] += outer[:, :, 2]
+    outer = flat.take(_OUTER_LEFT, axis=1) * flat.take(_OUTER_RIGHT, axis=1)
+    outer[:, 1:9:3] += outer[:, 9:]
     shape = (len(flat),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
     cov = np.asarray(cov, dtype=np.float64)
-    mapped = np.matmul(outer.take(_OUTER_KEEP, axis=2).reshape(shape), cov[..., None])
+    mapped = np.matmul(outer[:, :9].reshape(shape), cov[..., None])
     return mapped[..., 0]
 
 
