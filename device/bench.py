@@ -49,8 +49,10 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
     centres = rng.uniform([8, 8], [40, 56], (num_crops, num_joints, 2))
     heatmaps = _gaussian_heatmaps(centres, 2.0, heatmap_hw, rng)
     fb_joints = cropping.apply_affine(image_from_heatmap, centres + rng.normal(0, 1.0, centres.shape))[:1]
-    fb_cov = np.tile([60.0, 10.0, 40.0], (1, num_joints, 1))
-    fb_conf = np.full((1, num_joints), 0.9)
+    # One feedback person per crop, built outside the timed calls.
+    fb_joints = np.repeat(fb_joints, num_crops, axis=0)
+    fb_cov = np.tile([60.0, 10.0, 40.0], (num_crops, num_joints, 1))
+    fb_conf = np.full((num_crops, num_joints), 0.9)
     gains = FeedbackGains()
 
     def preprocess_all() -> None:
@@ -58,8 +60,7 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
             cropping.preprocess(image, box, input_hw, quant=quant)
 
     def feedback_all() -> None:
-        apply_feedback(heatmaps, boxes, heatmap_from_image, np.repeat(fb_joints, num_crops, axis=0),
-                       np.repeat(fb_cov, num_crops, axis=0), np.repeat(fb_conf, num_crops, axis=0), gains)
+        apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains)
 
     figures = {
         "preprocess_ms": _median_ms(preprocess_all, runs) / num_crops,
