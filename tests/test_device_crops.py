@@ -95,6 +95,27 @@ def test_match_boxes_is_globally_optimal_and_rejects_low_iou():
     assert C.match_boxes(a, np.zeros((0, 4)), 0.4)[0].size == 0
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_match_boxes_with_one_box_on_a_side_picks_as_the_solver(seed):
+    """One box against several is answered without the solver; its pick (first of equal IoUs too) and the
+    IoU minimum must agree with linear_sum_assignment's."""
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.RandomState(seed)
+    many = np.round(rng.uniform(0, 20, (6, 2)), 0)
+    many = np.concatenate([many, many + 10.0], axis=1)
+    many[3] = many[1]  # equal IoUs: the first wins
+    one = many[1:2] + rng.uniform(-2, 2)
+    for a, b in ((one, many), (many, one), (one, one + 30.0)):
+        overlap = C.iou(a, b)
+        for min_iou in (0.0, 0.3, 0.9):
+            ia, ib = linear_sum_assignment(1.0 - overlap)
+            good = overlap[ia, ib] >= min_iou
+            got = C.match_boxes(a, b, min_iou)
+            assert [x.tolist() for x in got] == [ia[good].tolist(), ib[good].tolist()]
+            assert all(x.dtype == np.int64 for x in got)
+
+
 def _gradient_image():
     """640x480 BGR image whose channels encode x, y and a constant, so a warp can be checked per pixel."""
     ys, xs = np.mgrid[0:480, 0:640]
