@@ -1,4 +1,4 @@
-"""The sensor app: frame source -> pipeline -> PUSH, with the newest feedback from SUB, until stopped.
+"""The sensor app: frame source -> pipeline -> PUSH, with the feedback aimed at each frame from SUB, until stopped.
 
 `run_sensor` is the loop; it runs in the calling thread, which is the one inference thread: the stages
 (and so their interpreters) are created there and used only there. `sensor_from_config` reads the
@@ -143,6 +143,8 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
             frame = source.get(timeout=0.5)
             if frame is not None:
                 feedback = receiver.poll() if receiver is not None else None
+                if feedback is not None and slot[0].feedback is not None:   # the one aimed at this frame
+                    feedback = receiver.for_capture(frame.capture_ns, int(slot[0].feedback.max_ahead_s * 1e9))
                 message, use = slot[0].process(frame.image, frame.capture_ns, feedback)
                 message = message._replace(send_ns=time.time_ns())
                 if _send(sender, message, stats) and agent is not None:
@@ -237,7 +239,7 @@ def pipeline_factory(config: Dict[str, object]) -> Callable[[object, object, int
 
 def heatmap_settings(config: Dict[str, object]) -> HeatmapSettings:
     heat = config["heatmap"]
-    return HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"], heat["cov_window"])
+    return HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"], heat["cov_window"], heat["cov_scale"])
 
 
 def feedback_settings(config: Dict[str, object]) -> FeedbackSettings:
