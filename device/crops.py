@@ -7,6 +7,7 @@ image -> heatmap (64x48), so a heatmap pixel k sits at the centre of input pixel
 Boxes are float64 arrays of shape (N, 4); affine maps are (N, 2, 3) arrays acting on column vectors (x, y, 1).
 """
 import functools
+import math
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import cv2
@@ -81,16 +82,21 @@ def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("nij,n...j->n...i", affine[:, :, :2], points) + shift
 
 
+# transform_covariance's products A_ik A_jl as indices into the flattened 2x3 affine (A_ik at 3 i + k): for the
+# rows (i, j) = xx, xy, yy the columns (k, l) = 00, 01, 11, then each row's 10 (added onto its 01).
+_OUTER_LEFT = np.array([0, 0, 1, 0, 0, 1, 3, 3, 4, 1, 1, 4])
+_OUTER_RIGHT = np.array([0, 1, 1, 3, 4, 4, 3, 4, 4, 0, 3, 3])
+
+
 def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
     C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy)."""
-    a = np.asarray(affine, dtype=np.float64)[:, :, :2]
-    outer = a[:, [0, 0, 1], None, :, None] * a[:, [0, 1, 1], None, None, :]  # [n, ij, 0, k, l] = A_ik A_jl
-    outer = outer.reshape(len(a), 3, 4)
-    outer[:, :, 1] += outer[:, :, 2]
-    shape = (len(a),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
+    flat = np.asarray(affine, dtype=np.float64).reshape(-1, 6)
+    outer = flat.take(_OUTER_LEFT, axis=1) * flat.take(_OUTER_RIGHT, axis=1)
+    outer[:, 1:9:3] += outer[:, 9:]
+    shape = (len(flat),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
     cov = np.asarray(cov, dtype=np.float64)
-    mapped = np.matmul(outer[:, None, :, [0, 1, 3]].reshape(shape), cov[..., None])
+    mapped = np.matmul(outer[:, :9].reshape(shape), cov[..., None])
     return mapped[..., 0]
 
 
@@ -102,9 +108,10 @@ def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     high = np.minimum(a[:, None, 2:], b[None, :, 2:])
     side = np.maximum(high - low, 0.0)
     inter = side[..., 0] * side[..., 1]
-    size_a = np.maximum(a[:, 2:] - a[:, :2], 0.0)
-    size_b = np.maximum(b[:, 2:] - b[:, :2], 0.0)
-    union = (size_a[:, 0] * size_a[:, 1])[:, None] + size_b[:, 0] * size_b[:, 1] - inter
+    both = np.concatenate([a, b])
+    size = np.maximum(both[:, 2:] - both[:, :2], 0.0)
+    area = size[:, 0] * size[:, 1]
+    union = area[:len(a), None] + area[len(a):] - inter
     return inter / np.maximum(union, 1e-300)
 
 
@@ -129,13 +136,20 @@ def suppress(boxes: np.ndarray, scores: np.ndarray, max_iou: float = 0.6,
 def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarray, np.ndarray]:
     """Hungarian matching of boxes `a` to boxes `b` on 1 - IoU; pairs with IoU < `min_iou` are rejected.
 
-    Returns the matched index arrays (ia, ib), pair by pair.
+    Returns the matched index arrays (ia, ib), pair by pair in increasing ia.
     """
     overlap = iou(a, b)
     if overlap.size == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
-    ia, ib = linear_sum_assignment(1.0 - overlap)
+    cost = 1.0 - overlap
+    if min(cost.shape) == 1 and math.isfinite(cost.sum()):
+        # One box on a side: the assignment is that box with its cheapest partner (the first of equals, as
+        # linear_sum_assignment picks), which spares the solver's fixed cost on the usual one-person frame.
+        ia, ib = divmod(int(cost.argmin()), cost.shape[1])
+        kept = 1 if overlap[ia, ib] >= min_iou else 0
+        return np.full(kept, ia, dtype=np.int64), np.full(kept, ib, dtype=np.int64)
+    ia, ib = linear_sum_assignment(cost)
     good = overlap[ia, ib] >= min_iou
     return ia[good].astype(np.int64), ib[good].astype(np.int64)
 
