@@ -31,8 +31,7 @@ def register(subparsers) -> None:
     replay.add_argument("--no-skeleton-model", action="store_true", help="ablation: raw triangulation")
     replay.set_defaults(func=replay_command)
 
-    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
-    bench_backend = bench_subparsers(bench).add_parser("backend", help="backend step time on synthetic frame sets")
+    bench_backend = bench_subparsers(subparsers).add_parser("backend", help="backend step time on synthetic frame sets")
     bench_backend.add_argument("--cameras", type=int, default=4, help="number of cameras (default 4)")
     bench_backend.add_argument("--persons", type=int, default=1, help="number of persons (default 1)")
     bench_backend.add_argument("--frames", type=int, default=100, help="frame sets timed (default 100)")

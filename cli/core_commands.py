@@ -1,5 +1,4 @@
 """`edgepose config check` and `edgepose bench wire`."""
-import argparse
 import json
 
 
@@ -16,15 +15,14 @@ def register(subparsers) -> None:
     keys.add_argument("--kind", choices=["sensor", "backend"], default="sensor", help="which config (default sensor)")
     keys.set_defaults(func=config_keys)
 
-    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
-    bench_sub = bench_subparsers(bench)
-    wire = bench_sub.add_parser("wire", help="Frame2D sizes, precision and codec speed")
+    wire = bench_subparsers(subparsers).add_parser("wire", help="Frame2D sizes, precision and codec speed")
     wire.add_argument("--json", action="store_true", help="print JSON")
     wire.set_defaults(func=bench_wire)
 
 
-def bench_subparsers(bench: argparse.ArgumentParser):
-    """The `bench` command's subparsers, shared by every module that adds a benchmark."""
+def bench_subparsers(subparsers):
+    """The subparsers of the one `bench` command (made on first use), shared by every module with a benchmark."""
+    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
     if not hasattr(bench, "edgepose_subparsers"):
         bench.edgepose_subparsers = bench.add_subparsers(dest="bench_command", metavar="TARGET")
         bench.edgepose_subparsers.required = True

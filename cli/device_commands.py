@@ -30,8 +30,7 @@ def register(subparsers) -> None:
     run.add_argument("--json", action="store_true", help="print the final counters as one JSON line")
     run.set_defaults(func=run_device)
 
-    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
-    device_bench = bench_subparsers(bench).add_parser(
+    device_bench = bench_subparsers(subparsers).add_parser(
         "device", help="per-crop preprocess, postprocess and feedback ms; CPU-fallback fps with the fetched models",
         description="Per-crop medians of the sensor's CPU stages (17 joints, 64x48 heatmaps, 256x192 input, "
                     "640x480 frame) for 1 and 3 crops per frame; with the models from `edgepose models fetch` "

@@ -22,8 +22,7 @@ def register(subparsers) -> None:
     fetch.add_argument("--json", action="store_true", help="print what is there as JSON")
     fetch.set_defaults(func=fetch_command)
 
-    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
-    models_bench = bench_subparsers(bench).add_parser(
+    models_bench = bench_subparsers(subparsers).add_parser(
         "models", help="detector and pose net speed of the fetched models on a real video (CPU fallback fps)")
     models_bench.add_argument("--dir", help="models folder (default: as `models fetch`)")
     models_bench.add_argument("--video", default=os.path.join(".cache", "media", "vtest.avi"),

@@ -35,8 +35,7 @@ def register(subparsers) -> None:
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.set_defaults(func=evaluate)
 
-    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
-    sim = bench_subparsers(bench).add_parser(
+    sim = bench_subparsers(subparsers).add_parser(
         "sim", help="raw JDR and pixel error of the simulated pose net on ground-truth crops",
         description="Runs the simulated pose net on ground-truth crops of every camera of a rig, decodes the "
                     "heatmaps with the device's post-processing and prints JDR (half head size) and mean "

@@ -5,8 +5,7 @@ from .core_commands import bench_subparsers
 
 
 def register(subparsers) -> None:
-    bench = subparsers.choices.get("bench") or subparsers.add_parser("bench", help="performance figures")
-    skeleton = bench_subparsers(bench).add_parser("skeleton", help="skeleton model time per person")
+    skeleton = bench_subparsers(subparsers).add_parser("skeleton", help="skeleton model time per person")
     skeleton.add_argument("--persons", type=int, default=6, help="persons per frame (default 6)")
     skeleton.add_argument("--frames", type=int, default=60, help="frames timed (default 60)")
     skeleton.add_argument("--iterations", type=int, default=5, help="LM iterations at most (default 5)")
