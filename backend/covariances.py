@@ -2,6 +2,8 @@
 leading axes."""
 import numpy as np
 
+from .jit import kernel
+
 # Upper-triangle order of the conventions: 2D (xx, xy, yy), 3D (xx, xy, xz, yy, yz, zz).
 _TRIU = {2: np.triu_indices(2), 3: np.triu_indices(3)}
 _PACKED = {3: 2, 6: 3}
@@ -35,21 +37,53 @@ def floor_eigenvalues(full: np.ndarray, minimum: float) -> np.ndarray:
 
     Only the matrices that need it are decomposed: for 2x2 and 3x3 ones Sylvester's criterion on
     S - minimum I (leading minors > 0) picks out those whose eigenvalues are all above the floor already,
-    which come back as they are (most triangulated and predicted covariances: spares a batched eigh)."""
-    sym = 0.5 * (full + np.swapaxes(full, -1, -2))
-    s = sym - minimum * np.eye(sym.shape[-1])
-    if sym.shape[-1] == 2:
-        above = (s[..., 0, 0] > 0) & (s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] ** 2 > 0)
-    elif sym.shape[-1] == 3:
-        minor = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] ** 2
-        det = (s[..., 0, 0] * (s[..., 1, 1] * s[..., 2, 2] - s[..., 1, 2] ** 2)
-               - s[..., 0, 1] * (s[..., 0, 1] * s[..., 2, 2] - s[..., 1, 2] * s[..., 0, 2])
-               + s[..., 0, 2] * (s[..., 0, 1] * s[..., 1, 2] - s[..., 1, 1] * s[..., 0, 2]))
-        above = (s[..., 0, 0] > 0) & (minor > 0) & (det > 0)
-    else:
-        above = np.zeros(sym.shape[:-2], dtype=bool)
-    if above.all():
-        return sym
-    values, vectors = np.linalg.eigh(sym[~above])
-    sym[~above] = np.einsum("...ik,...k,...jk->...ij", vectors, np.maximum(values, minimum), vectors)
-    return sym
+    which come back as they are (most triangulated and predicted covariances: spares the eigh)."""
+    full = np.asarray(full, dtype=np.float64)
+    n = full.shape[-1]
+    if full.ndim < 2 or full.shape[-2] != n:
+        raise ValueError(f"covariance matrices have shape {full.shape}: expected (..., n, n)")
+    out = np.empty(full.shape)
+    _floor_all(np.ascontiguousarray(full).reshape(-1, n, n), float(minimum), out.reshape(-1, n, n))
+    return out
+
+
+@kernel
+def _floor_all(full, minimum, out):
+    """floor_matrix over a stack (N, n, n), into out."""
+    for i in range(full.shape[0]):
+        floor_matrix(full[i], minimum, out[i])
+
+
+@kernel
+def floor_matrix(full, minimum, out):
+    """One matrix (n, n), symmetrised, eigenvalues floored at `minimum`, into out: the loop body of
+    ``floor_eigenvalues``, for the other kernels (the skeleton model's and the prediction's set-up)."""
+    n = full.shape[0]
+    for i in range(n):
+        for k in range(n):
+            out[i, k] = 0.5 * (full[i, k] + full[k, i])
+    if n == 2:
+        a, b, d = out[0, 0] - minimum, out[0, 1], out[1, 1] - minimum
+        if a > 0 and a * d - b * b > 0:
+            return
+    elif n == 3:
+        a, b, c = out[0, 0] - minimum, out[0, 1], out[0, 2]
+        d, e, f = out[1, 1] - minimum, out[1, 2], out[2, 2] - minimum
+        det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+        if a > 0 and a * d - b * b > 0 and det > 0:
+            return
+    values, vectors = np.linalg.eigh(out)
+    for i in range(n):
+        for k in range(n):
+            total = 0.0
+            for m in range(n):
+                total += vectors[i, m] * max(values[m], minimum) * vectors[k, m]
+            out[i, k] = total
+
+
+@kernel
+def unpack3(packed, out):
+    """Packed 3D covariance (6,) -> the symmetric matrix (3, 3), into out (``covariances.unpack``)."""
+    out[0, 0], out[0, 1], out[0, 2] = packed[0], packed[1], packed[2]
+    out[1, 0], out[1, 1], out[1, 2] = packed[1], packed[3], packed[4]
+    out[2, 0], out[2, 1], out[2, 2] = packed[2], packed[4], packed[5]

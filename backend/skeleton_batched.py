@@ -1,12 +1,13 @@
-"""Skeleton model solved in numpy for all persons at once: the factor graph of ``SkeletonModel`` (gtsam),
-Gauss-Newton with analytic Jacobians, batched over persons.
+"""Skeleton model solved by compiled Gauss-Newton over all persons: the factor graph of ``SkeletonModel``
+(gtsam), with analytic Jacobians and a sparse Cholesky factorisation per person (numba kernels).
 
 Why hand-written: gtsam builds and solves one graph per person from Python, ~1.2 ms a person; the graph is
-tiny and has the same structure for every person, so one set of batched normal equations serves all persons.
-Measured with `edgepose bench backend` on the 2-core machine (CPU ms of the skeleton stage, gtsam -> numpy,
-same MPJPE): 4 cameras / 1 person 1.76 -> 1.59, 16 / 6 6.94 -> 3.01, 64 / 12 13.8 -> 5.14 (README, backend
-figures). tests/test_backend_skeleton_batched.py checks it against gtsam (means within 1 mm, marginals
-within 3 %).
+tiny and has the same structure for every person, and as a compiled loop over persons its normal equations
+(51 x 51, block-sparse) take a few microseconds. Measured with `edgepose bench backend` on the 2-core machine
+(CPU ms of the skeleton stage, which includes the tracks' predictions it is warm-started from), batched
+numpy -> these kernels, same MPJPE, load 3-4: 4 cameras / 1 person 1.65 -> 0.16, 16 / 6 3.78 -> 0.45,
+64 / 12 5.95 -> 0.78 (gtsam: 1.76, 6.94, 13.8 on a quiet machine). tests/test_backend_skeleton_batched.py
+checks it against gtsam (means within 1 mm, marginals within 3 %).
 
 Graph (as in ``skeleton_model``): unary Gaussian factors on the measured (or predicted) joints and
 bone-length factors (|x_parent - x_child| - length) / sigma. The virtual points NECK and HIP_CENTRE are
@@ -16,19 +17,25 @@ Gauss-Newton system with the curvature of stretched bones added (Newton's term w
 semi-definite: the short, loose face bones make plain Gauss-Newton converge only linearly) and keeps the
 best of a few step lengths, so the cost never rises. The marginals invert the plain J^T J at the optimum,
 as gtsam's linearised Hessian.
+
+The system is factorised with the joints in reverse COCO order (ankles, knees, ... nose): the bone graph is
+a tree but for the torso, whose four joints the NECK-HIP_CENTRE bone couples anyway, so in that order the
+Cholesky factor has no fill-in and the factorisation skips the structural zeros (any order gives the same
+result up to rounding; this one keeps it cheap).
 """
 from typing import Optional, Sequence
 
 import numpy as np
 from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS, Bone
 
+from .jit import kernel
 from .skeleton_model import NUM_POINTS, Skeletons, problem, skeletons
 
-_STEP_SCALES = np.array([0.0, 1.0, 0.5, 0.25])  # 0: staying put, so that the cost never rises
+_STEP_SCALES = np.array([1.0, 0.5, 0.25])  # tried after staying put (0), so that the cost never rises
 
 
 class BatchedSkeletonModel:
-    """The bone-length factor graph of all persons, solved by batched Gauss-Newton in numpy.
+    """The bone-length factor graph of all persons, solved by Gauss-Newton in compiled kernels.
 
     Parameters as ``SkeletonModel``: iterations caps the steps, which stop earlier once no person's cost
     (half the chi-square) drops by more than `tolerance`; min_sigma_m floors the input standard deviations;
@@ -50,67 +57,246 @@ class BatchedSkeletonModel:
         points[np.arange(NUM_JOINTS), np.arange(NUM_JOINTS)] = 1.0
         for v, ends in VIRTUAL_POINTS.items():
             points[v, list(ends)] = 0.5
-        ends = np.array([b.parent for b in bones]), np.array([b.child for b in bones])
-        self._uses = (points[ends[0]] != 0) | (points[ends[1]] != 0)  # (B, J) the joints a bone depends on
-        self._bone = points[ends[0]] - points[ends[1]]  # (B, J): bone vector = _bone @ joints
-        self._bone_outer = (self._bone[:, :, None] * self._bone[:, None, :]).reshape(len(bones), -1)
-        self._length = np.array([b.length_m for b in bones])
-        self._inv_sigma = 1.0 / np.array([b.sigma_m for b in bones])
+        parents, children = [b.parent for b in bones], [b.child for b in bones]
+        uses = (points[parents] != 0) | (points[children] != 0)  # (B, J) the joints a bone depends on
+        coefficients = points[parents] - points[children]  # (B, J): bone vector = coefficients @ joints
+        # Sparse rows: bone b's vector is sum_k _coef[b, k] x[_joints[b, k]] over its _count[b] joints.
+        self._count = uses.sum(axis=1).astype(np.int64)
+        self._joints = np.zeros((len(bones), max(self._count.max(initial=0), 1)), dtype=np.int64)
+        self._coef = np.zeros(self._joints.shape)
+        for b, row in enumerate(uses):
+            used = np.flatnonzero(row)
+            self._joints[b, :len(used)], self._coef[b, :len(used)] = used, coefficients[b, used]
+        self._length = np.array([b.length_m for b in bones], dtype=np.float64)
+        self._inv_sigma = 1.0 / np.array([b.sigma_m for b in bones], dtype=np.float64)
+        self._block = np.arange(NUM_JOINTS)[::-1].copy()  # joint -> its block of the system: reverse order
+        self._rows, self._counts = _factor_pattern(uses, self._block)
 
     def fit(self, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, prior_joints: Optional[np.ndarray] = None,
             prior_cov: Optional[np.ndarray] = None, prior_conf: Optional[np.ndarray] = None) -> Skeletons:
         """Same inputs and output as ``SkeletonModel.fit``."""
         prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
                        unmeasured_conf_scale=self.unmeasured_conf_scale)
-        P, J = prob.present.shape
-        # A bone counts when every joint it depends on is in the graph; its whitening is 0 otherwise.
-        weight = (prob.present.astype(np.float64).dot(self._uses.T) == self._uses.sum(1)) * self._inv_sigma
-        # The unary factors are linear: gradient A x - c with A their information (P, 3J, 3J). Joints off
-        # the graph get an identity block and c = their start, so they stay put.
-        x = np.where(prob.present[..., None], prob.start, 0.0)
-        unary = np.linalg.inv(np.where(prob.present[..., None, None], prob.cov, np.eye(3)))
-        c = np.matmul(unary, np.where(prob.present[..., None], prob.mean, x)[..., None]).reshape(P, 3 * NUM_JOINTS)
-        A = np.zeros((P, J, 3, J, 3))
-        A[:, np.arange(J), :, np.arange(J), :] = unary.transpose(1, 0, 2, 3)
-        A = A.reshape(P, 3 * J, 3 * J)
-        x = x.reshape(P, 3 * NUM_JOINTS)
-        for _ in range(self.iterations):
-            H, g = self._normal_equations(x, A, c, weight, newton=True)
-            step = np.linalg.solve(H, -g[..., None])[..., 0]
-            trials = x + _STEP_SCALES[:, None, None] * step  # (S, P, 3J)
-            cost = self._cost(trials, A, c, weight)
-            best = np.argmin(cost, axis=0)
-            x = trials[best, np.arange(P)]
-            if 0.5 * (cost[0] - cost[best, np.arange(P)]).max(initial=0.0) < self.tolerance:
-                break
-        H, _ = self._normal_equations(x, A, c, weight)
-        return skeletons(prob, x.reshape(P, J, 3), H)
+        solved, marginals = _gauss_newton(prob.mean, prob.cov, prob.start, prob.present, self._joints, self._coef,
+                                          self._count, self._length, self._inv_sigma, self._block, self._rows,
+                                          self._counts, _STEP_SCALES, self.iterations, self.tolerance)
+        return skeletons(prob, solved, marginals)
 
-    def _bones(self, x: np.ndarray):
-        """Bone vectors (..., P, B, 3) and lengths (..., P, B) of joints x (..., P, 3J)."""
-        delta = np.matmul(self._bone, x.reshape(x.shape[:-1] + (NUM_JOINTS, 3)))
-        return delta, np.sqrt(np.einsum("...i,...i->...", delta, delta))
 
-    def _cost(self, x, A, c, weight):
-        """Chi-square (..., P) of joints x (..., P, 3J), up to a constant per person."""
-        quadratic = np.einsum("...pi,...pi->...p", x, np.matmul(A, x[..., None])[..., 0] - 2.0 * c)
-        _, length = self._bones(x)
-        return quadratic + np.square((length - self._length) * weight).sum(axis=-1)
+def _factor_pattern(uses: np.ndarray, block: np.ndarray):
+    """Where the Cholesky factor of the system can be nonzero, whatever the values: for each column k the
+    rows below the diagonal, rows[k, :counts[k]] ascending. Blocks are coupled where a bone uses both joints
+    (uses (B, J)); eliminating a block couples all its later neighbours (the fill-in)."""
+    J = len(block)
+    coupled = np.zeros((J, J), dtype=bool)   # in block order
+    for row in uses:
+        used = block[np.flatnonzero(row)]
+        coupled[np.ix_(used, used)] = True
+    for q in range(J):
+        later = np.flatnonzero(coupled[q, q + 1:]) + q + 1
+        coupled[np.ix_(later, later)] = True
+    n = 3 * J
+    rows, counts = np.zeros((n, n), dtype=np.int64), np.zeros(n, dtype=np.int64)
+    for k in range(n):
+        q = k // 3
+        below = [i for i in range(k + 1, 3 * q + 3)]
+        below += [3 * r + a for r in np.flatnonzero(coupled[q, q + 1:]) + q + 1 for a in range(3)]
+        counts[k] = len(below)
+        rows[k, :len(below)] = below
+    return rows, counts
 
-    def _normal_equations(self, x, A, c, weight, newton: bool = False):
-        """System at joints x (P, 3J): information H (P, 3J, 3J) = J^T J (with `newton`, plus the curvature
-        r w (I - u u^T) / |d| of the stretched bones) and gradient g (P, 3J)."""
-        P = len(x)
-        delta, length = self._bones(x)
-        inv_length = 1.0 / np.maximum(length, 1e-9)
-        jac = delta * (weight * inv_length)[..., None]  # (P, B, 3): d residual / d bone vector
-        residual = (length - self._length) * weight
-        outer = jac[..., :, None] * jac[..., None, :]  # (P, B, 3, 3)
-        if newton:
-            unit = delta * inv_length[..., None]
-            curvature = np.maximum(residual, 0.0) * weight * inv_length
-            outer += curvature[..., None, None] * (np.eye(3) - unit[..., :, None] * unit[..., None, :])
-        bone_h = np.matmul(outer.reshape(P, len(self._length), 9).transpose(0, 2, 1), self._bone_outer)  # (P, 9, J*J)
-        H = A + bone_h.reshape(P, 3, 3, NUM_JOINTS, NUM_JOINTS).transpose(0, 3, 1, 4, 2).reshape(A.shape)
-        g = np.matmul(self._bone.T, jac * residual[..., None]).reshape(P, 3 * NUM_JOINTS)
-        return H, g + np.matmul(A, x[..., None])[..., 0] - c
+
+@kernel
+def _gauss_newton(mean, cov, start, present, bone_joints, bone_coef, bone_count, length, inv_sigma, block,
+                  rows, counts, scales, iterations, tolerance):
+    """Solved joints (P, J, 3) and marginal covariances (P, J, 3, 3) of every person's graph.
+
+    The unary factors are linear: gradient A x - c with A their information, block diagonal. Joints off
+    the graph get an identity block and c = 0 at x = 0, so they stay put. A bone counts when every joint it
+    depends on is in the graph. All persons step together until none gains more than `tolerance`."""
+    P, J = present.shape
+    n, B = 3 * J, len(length)
+    x, c = np.zeros((P, J, 3)), np.zeros((P, J, 3))
+    unary = np.zeros((P, J, 3, 3))
+    weight = np.zeros((P, B))
+    for p in range(P):
+        for j in range(J):
+            if present[p, j]:
+                x[p, j] = start[p, j]
+                _inverse3(cov[p, j], unary[p, j])
+                for a in range(3):
+                    c[p, j, a] = (unary[p, j, a, 0] * mean[p, j, 0] + unary[p, j, a, 1] * mean[p, j, 1]
+                                  + unary[p, j, a, 2] * mean[p, j, 2])
+            else:
+                for a in range(3):
+                    unary[p, j, a, a] = 1.0
+        for b in range(B):
+            used = True
+            for k in range(bone_count[b]):
+                used = used and present[p, bone_joints[b, k]]
+            if used:
+                weight[p, b] = inv_sigma[b]
+    H, g, step = np.empty((n, n)), np.empty(n), np.empty(n)
+    trial = np.empty((J, 3))
+    for _ in range(iterations):
+        gain = 0.0
+        for p in range(P):
+            _normal_equations(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length,
+                              block, True, H, g)
+            _cholesky(H, rows, counts)
+            step[:] = -g
+            _cholesky_solve(H, rows, counts, step)
+            here = _cost(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length)
+            best, best_scale = here, 0.0
+            for scale in scales:
+                for j in range(J):
+                    for a in range(3):
+                        trial[j, a] = x[p, j, a] + scale * step[3 * block[j] + a]
+                cost = _cost(trial, unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length)
+                if cost < best:
+                    best, best_scale = cost, scale
+            for j in range(J):
+                for a in range(3):
+                    x[p, j, a] = x[p, j, a] + best_scale * step[3 * block[j] + a]
+            gain = max(gain, here - best)
+        if 0.5 * gain < tolerance:
+            break
+    marginals, S = np.zeros((P, J, 3, 3)), np.zeros((n, n))
+    for p in range(P):
+        _normal_equations(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length, block,
+                          False, H, g)
+        _cholesky(H, rows, counts)
+        _selected_inverse(H, rows, counts, S)
+        for j in range(J):
+            q = 3 * block[j]
+            for a in range(3):
+                for b in range(a + 1):
+                    marginals[p, j, a, b] = marginals[p, j, b, a] = S[q + a, q + b]
+    return x, marginals
+
+
+@kernel
+def _bone_vector(x, joints, coef, count, delta):
+    """Bone vector of joints x (J, 3) into delta (3,); returns its length."""
+    for a in range(3):
+        total = 0.0
+        for k in range(count):
+            total += coef[k] * x[joints[k], a]
+        delta[a] = total
+    return np.sqrt(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2])
+
+
+@kernel
+def _cost(x, unary, c, weight, bone_joints, bone_coef, bone_count, length):
+    """Chi-square of one person's joints x (J, 3), up to a constant."""
+    total = 0.0
+    for j in range(x.shape[0]):
+        for a in range(3):
+            total += x[j, a] * (unary[j, a, 0] * x[j, 0] + unary[j, a, 1] * x[j, 1] + unary[j, a, 2] * x[j, 2]
+                                - 2.0 * c[j, a])
+    delta = np.empty(3)
+    for b in range(len(length)):
+        if weight[b] != 0.0:
+            residual = (_bone_vector(x, bone_joints[b], bone_coef[b], bone_count[b], delta) - length[b]) * weight[b]
+            total += residual * residual
+    return total
+
+
+@kernel
+def _normal_equations(x, unary, c, weight, bone_joints, bone_coef, bone_count, length, block, newton, H, g):
+    """One person's system at joints x (J, 3) into H (3J, 3J), in block order: the information J^T J (with
+    `newton`, plus the curvature r w (I - u u^T) / |d| of the stretched bones), and the gradient g (3J,)."""
+    H[:] = 0.0
+    for j in range(x.shape[0]):
+        q = 3 * block[j]
+        for a in range(3):
+            g[q + a] = unary[j, a, 0] * x[j, 0] + unary[j, a, 1] * x[j, 1] + unary[j, a, 2] * x[j, 2] - c[j, a]
+            for e in range(3):
+                H[q + a, q + e] = unary[j, a, e]
+    delta, jac, outer = np.empty(3), np.empty(3), np.empty((3, 3))
+    for b in range(len(length)):
+        w = weight[b]
+        if w == 0.0:
+            continue
+        d = _bone_vector(x, bone_joints[b], bone_coef[b], bone_count[b], delta)
+        inv_length = 1.0 / max(d, 1e-9)
+        for a in range(3):
+            jac[a] = delta[a] * (w * inv_length)   # d residual / d bone vector
+        residual = (d - length[b]) * w
+        curvature = max(residual, 0.0) * w * inv_length if newton else 0.0
+        for a in range(3):
+            for e in range(3):
+                unit = delta[a] * inv_length * (delta[e] * inv_length)
+                outer[a, e] = jac[a] * jac[e] + curvature * ((1.0 if a == e else 0.0) - unit)
+        for k in range(bone_count[b]):
+            qk, ck = 3 * block[bone_joints[b, k]], bone_coef[b, k]
+            for a in range(3):
+                g[qk + a] += ck * (jac[a] * residual)
+            for m in range(bone_count[b]):
+                qm, cm = 3 * block[bone_joints[b, m]], ck * bone_coef[b, m]
+                for a in range(3):
+                    for e in range(3):
+                        H[qk + a, qm + e] += cm * outer[a, e]
+
+
+@kernel
+def _cholesky(H, rows, counts):
+    """In place lower Cholesky factor L of the positive definite H (n, n) on the pattern of
+    ``_factor_pattern`` (the rest of H is not read; its upper triangle is left as it was)."""
+    for k in range(H.shape[0]):
+        d = np.sqrt(H[k, k])
+        H[k, k] = d
+        for a in range(counts[k]):
+            H[rows[k, a], k] /= d
+        for a in range(counts[k]):
+            i = rows[k, a]
+            lik = H[i, k]
+            for b in range(a + 1):
+                H[i, rows[k, b]] -= lik * H[rows[k, b], k]
+
+
+@kernel
+def _selected_inverse(L, rows, counts, S):
+    """The entries of (L L^T)^-1 on the pattern of the factor L (its lower triangle and diagonal) into S,
+    by the Takahashi recurrence from the last column back: the marginals' diagonal blocks without the
+    dense inverse (a tenth of the work here)."""
+    for k in range(L.shape[0] - 1, -1, -1):
+        inverse = 1.0 / L[k, k]
+        diagonal = inverse * inverse
+        for a in range(counts[k]):
+            i = rows[k, a]
+            total = 0.0
+            for b in range(counts[k]):
+                m = rows[k, b]
+                total += (S[i, m] if i >= m else S[m, i]) * L[m, k]
+            S[i, k] = -inverse * total
+        for a in range(counts[k]):
+            diagonal -= inverse * L[rows[k, a], k] * S[rows[k, a], k]
+        S[k, k] = diagonal
+
+
+@kernel
+def _cholesky_solve(L, rows, counts, y):
+    """y <- (L L^T)^-1 y for the factor of ``_cholesky``."""
+    n = L.shape[0]
+    for k in range(n):
+        y[k] /= L[k, k]
+        for i in rows[k, :counts[k]]:
+            y[i] -= L[i, k] * y[k]
+    for k in range(n - 1, -1, -1):
+        total = y[k]
+        for i in rows[k, :counts[k]]:
+            total -= L[i, k] * y[i]
+        y[k] = total / L[k, k]
+
+
+@kernel
+def _inverse3(m, out):
+    """Inverse of the symmetric positive definite 3x3 m (floored covariances: well conditioned) by its
+    adjugate, into out; numpy's LAPACK call costs more than the arithmetic at this size."""
+    a, b, c, d, e, f = m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    inv_det = 1.0 / (a * A + b * B + c * C)
+    out[0, 0], out[0, 1], out[0, 2] = A * inv_det, B * inv_det, C * inv_det
+    out[1, 0], out[1, 1], out[1, 2] = B * inv_det, (a * f - c * c) * inv_det, (b * c - a * e) * inv_det
+    out[2, 0], out[2, 1], out[2, 2] = C * inv_det, (b * c - a * e) * inv_det, (a * d - b * b) * inv_det

@@ -17,6 +17,8 @@ import numpy as np
 from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS, Bone
 
 from . import covariances
+from .covariances import floor_matrix, unpack3
+from .jit import kernel
 
 try:
     import gtsam
@@ -45,17 +47,6 @@ def _require_gtsam():
         )
 
 
-def _clean_covariances(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, min_sigma_m: float):
-    """Full covariance matrices with eigenvalues floored at min_sigma_m^2, and the mask of usable joints
-    (confidence > 0, finite mean and covariance)."""
-    joints = np.asarray(joints, dtype=np.float64)
-    cov = np.asarray(cov, dtype=np.float64)
-    conf = np.asarray(conf, dtype=np.float64)
-    valid = (conf > 0) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
-    full = covariances.unpack(np.where(valid[..., None], cov, 0.0))
-    return covariances.floor_eigenvalues(full, min_sigma_m ** 2), valid
-
-
 def _check_shapes(joints, cov, conf, what):
     joints, cov, conf = np.asarray(joints), np.asarray(cov), np.asarray(conf)
     if joints.ndim != 3 or joints.shape[1:] != (NUM_JOINTS, 3):
@@ -69,7 +60,8 @@ def _check_shapes(joints, cov, conf, what):
 
 class Problem(NamedTuple):
     """What every solver of the skeleton model needs, per person (P, J, ...): the unary factors' means and
-    full covariances, the start of the optimisation, the joints in the graph and the output confidences."""
+    full covariances (eigenvalues floored; min_sigma_m^2 I for joints not in the graph), the start of the
+    optimisation, the joints in the graph and the output confidences."""
 
     mean: np.ndarray
     cov: np.ndarray
@@ -81,41 +73,59 @@ class Problem(NamedTuple):
 def problem(joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=None, *, min_sigma_m: float,
             unmeasured_conf_scale: float) -> Problem:
     """The factor graph's inputs from the triangulation and the optional prediction (see ``SkeletonModel``):
-    measured joints get unary factors from the triangulation, unmeasured but predicted ones from the
-    prediction; the start is the prediction where there is one."""
+    measured joints (confidence > 0, finite mean and covariance) get unary factors from the triangulation,
+    unmeasured but predicted ones from the prediction; the start is the prediction where there is one."""
     _check_shapes(joints, cov, conf, "triangulated")
-    full, measured = _clean_covariances(joints, cov, conf, min_sigma_m)
-    joints = np.asarray(joints, dtype=np.float64)
+    joints, cov, conf = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, cov, conf))
     if prior_joints is None:
-        prior_joints, prior_full = np.zeros_like(joints), np.zeros_like(full)
-        predicted = np.zeros(measured.shape, dtype=bool)
+        prior_joints, prior_cov, prior_conf = np.zeros_like(joints), np.zeros_like(cov), np.zeros_like(conf)
     else:
         _check_shapes(prior_joints, prior_cov, prior_conf, "predicted")
         if len(prior_joints) != len(joints):
             raise ValueError(f"{len(prior_joints)} predictions for {len(joints)} persons: give one each")
-        prior_full, predicted = _clean_covariances(prior_joints, prior_cov, prior_conf, min_sigma_m)
-        prior_joints = np.asarray(prior_joints, dtype=np.float64)
-    out_conf = np.where(measured, conf, 0.0)
-    if prior_conf is not None:
-        scaled = np.asarray(prior_conf, dtype=np.float64) * unmeasured_conf_scale
-        out_conf = np.where(~measured & predicted, scaled, out_conf)
-    return Problem(mean=np.where(measured[..., None], joints, prior_joints),
-                   cov=np.where(measured[..., None, None], full, prior_full),
-                   start=np.where(predicted[..., None], prior_joints, joints), present=measured | predicted,
-                   conf=out_conf)
+        prior_joints, prior_cov, prior_conf = (np.ascontiguousarray(a, dtype=np.float64)
+                                               for a in (prior_joints, prior_cov, prior_conf))
+    return Problem(*_problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, float(min_sigma_m) ** 2,
+                             float(unmeasured_conf_scale)))
 
 
-def skeletons(prob: Problem, solved: np.ndarray, information: np.ndarray) -> Skeletons:
-    """The output from the solved joints (P, J, 3) and the information matrices (P, 3 N, 3 N) at the optimum
-    over N >= J points, the joints first (identity where a point is not in the graph): marginals by one
-    batched inverse."""
-    n = information.shape[-1] // 3
-    marginals = np.linalg.inv(information).reshape(len(solved), n, 3, n, 3)
-    points = np.arange(NUM_JOINTS)
-    cov = marginals[:, points, :, points, :].transpose(1, 0, 2, 3)
+@kernel
+def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, conf_scale):
+    """``problem``'s arrays, joint by joint: the tests of usability, the unpacked and floored covariances
+    and the choice between measurement and prediction (a dozen numpy passes over tiny arrays otherwise)."""
+    P, J = conf.shape
+    mean, start = np.zeros((P, J, 3)), np.zeros((P, J, 3))
+    full = np.zeros((P, J, 3, 3))
+    present, out_conf = np.zeros((P, J), dtype=np.bool_), np.zeros((P, J))
+    packed = np.empty((3, 3))
+    for p in range(P):
+        for j in range(J):
+            measured = conf[p, j] > 0 and np.isfinite(joints[p, j]).all() and np.isfinite(cov[p, j]).all()
+            predicted = (prior_conf[p, j] > 0 and np.isfinite(prior_joints[p, j]).all()
+                         and np.isfinite(prior_cov[p, j]).all())
+            source = cov[p, j] if measured else prior_cov[p, j]
+            mean[p, j] = joints[p, j] if measured else prior_joints[p, j]
+            start[p, j] = prior_joints[p, j] if predicted else joints[p, j]
+            present[p, j] = measured or predicted
+            if measured:
+                out_conf[p, j] = conf[p, j]
+            elif predicted:
+                out_conf[p, j] = prior_conf[p, j] * conf_scale
+            if measured or predicted:
+                unpack3(source, packed)
+                floor_matrix(packed, min_var, full[p, j])
+            else:
+                for i in range(3):
+                    full[p, j, i, i] = min_var
+    return mean, full, start, present, out_conf
+
+
+def skeletons(prob: Problem, solved: np.ndarray, marginals: np.ndarray) -> Skeletons:
+    """The output from the solved joints (P, J, 3) and their marginal covariances (P, J, 3, 3): zeros where
+    a joint is not in the graph."""
     present = prob.present
     return Skeletons(np.where(present[..., None], solved, 0.0),
-                     covariances.pack(np.where(present[..., None, None], cov, 0.0)), prob.conf)
+                     covariances.pack(np.where(present[..., None, None], marginals, 0.0)), prob.conf)
 
 
 class SkeletonModel:
@@ -176,7 +186,9 @@ class SkeletonModel:
         information = np.tile(np.eye(3 * NUM_POINTS), (len(solved), 1, 1))
         for p in np.flatnonzero(present.any(axis=1)):
             solved[p] = self._fit_one(prob.mean[p], prob.cov[p], prob.start[p], present[p], information[p])
-        return skeletons(prob, solved, information)
+        marginals = np.linalg.inv(information).reshape(len(solved), NUM_POINTS, 3, NUM_POINTS, 3)
+        points = np.arange(NUM_JOINTS)
+        return skeletons(prob, solved, marginals[:, points, :, points, :].transpose(1, 0, 2, 3))
 
     def _structure(self, present: np.ndarray):
         """For a set of present joints: the graph of its link and bone factors, the keys in the graph and
