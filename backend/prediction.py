@@ -14,10 +14,14 @@ from collections import deque
 from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
-from edgepose.proto.camera import CameraRig, normalised_to_pixels
+from edgepose.proto.camera import CameraRig
 from edgepose.proto.wire import Persons2D
 
-from . import covariances, unscented
+from . import unscented
+from .camera_jit import normalised_to_pixel
+from .covariances import floor_matrix, unpack3
+from .jit import kernel
+from .unscented import moments_into, sigma_points_into
 
 
 class Prediction(NamedTuple):
@@ -35,28 +39,63 @@ def joint_velocities(times_ns: np.ndarray, joints: np.ndarray, conf: np.ndarray,
     intervals in which the joint was seen at both ends; zero where there is none (padding: conf 0)."""
     if frames < 1:
         raise ValueError(f"prediction.velocity_frames is {frames!r}: expected an integer >= 1")
-    times = np.asarray(times_ns, dtype=np.int64)
-    joints = np.asarray(joints, dtype=np.float64)
-    span = min(frames, times.shape[1] - 1)
-    if span < 1:
-        return np.zeros(joints.shape[:1] + joints.shape[2:])
-    dt = np.diff(times[:, -span - 1:], axis=1) * 1e-9                              # (P, K)
-    seen = np.asarray(conf)[:, -span - 1:] > 0
-    both = seen[:, 1:] & seen[:, :-1] & (dt > 0)[..., None]                         # (P, K, J)
-    step = np.diff(joints[:, -span - 1:], axis=1) / np.where(dt > 0, dt, 1.0)[..., None, None]
-    total = np.where(both[..., None], step, 0.0).sum(axis=1)
-    return total / np.maximum(both.sum(axis=1), 1)[..., None]
+    times = np.ascontiguousarray(times_ns, dtype=np.int64)
+    joints = np.ascontiguousarray(joints, dtype=np.float64)
+    conf = np.ascontiguousarray(conf, dtype=np.float64)
+    if times.ndim != 2 or joints.shape[:2] != times.shape or joints.ndim != 4 or conf.shape != joints.shape[:3]:
+        raise ValueError(f"histories: times {times.shape}, joints {joints.shape}, conf {conf.shape}; "
+                         "expected (P, H), (P, H, J, 3), (P, H, J)")
+    return _joint_velocities(times, joints, conf, min(int(frames), times.shape[1] - 1))
+
+
+@kernel
+def _joint_velocities(times, joints, conf, span):
+    """``joint_velocities`` over the last `span` intervals, joint by joint."""
+    P, H, J = conf.shape
+    velocity = np.zeros((P, J, 3))
+    for p in range(P):
+        for j in range(J):
+            count = 0
+            for h in range(H - span, H):
+                dt = (times[p, h] - times[p, h - 1]) * 1e-9
+                if conf[p, h, j] > 0 and conf[p, h - 1, j] > 0 and dt > 0:
+                    for a in range(3):
+                        velocity[p, j, a] += (joints[p, h, j, a] - joints[p, h - 1, j, a]) / dt
+                    count += 1
+            for a in range(3):
+                velocity[p, j, a] /= max(count, 1)
+    return velocity
 
 
 def predict(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, velocity: np.ndarray, horizon_s,
             noise_m: float = 0.12) -> Prediction:
     """Constant-velocity prediction `horizon_s` ahead (scalar or (P,)) of joints (P, J, 3) with packed
     covariances (P, J, 6); the covariance grows by noise_m^2 on each axis. Absent joints stay absent."""
-    horizon = np.broadcast_to(np.asarray(horizon_s, dtype=np.float64), np.shape(joints)[:1])
-    present = np.asarray(conf) > 0
-    mean = np.where(present[..., None], joints + velocity * horizon[:, None, None], 0.0)
-    grown = np.asarray(cov, dtype=np.float64) + (noise_m ** 2) * np.array([1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
-    return Prediction(mean, np.where(present[..., None], grown, 0.0), np.where(present, conf, 0.0))
+    joints = np.ascontiguousarray(joints, dtype=np.float64)
+    horizon = np.ascontiguousarray(np.broadcast_to(np.asarray(horizon_s, dtype=np.float64), joints.shape[:1]))
+    cov, conf, velocity = (np.ascontiguousarray(a, dtype=np.float64) for a in (cov, conf, velocity))
+    if joints.ndim != 3 or cov.shape != joints.shape[:2] + (6,) or conf.shape != joints.shape[:2] \
+            or velocity.shape != joints.shape:
+        raise ValueError(f"prediction inputs: joints {joints.shape}, cov {cov.shape}, conf {conf.shape}, "
+                         f"velocity {velocity.shape}; expected (P, J, 3), (P, J, 6), (P, J), (P, J, 3)")
+    return Prediction(*_predict(joints, cov, conf, velocity, horizon, float(noise_m) ** 2))
+
+
+@kernel
+def _predict(joints, cov, conf, velocity, horizon, variance):
+    """``predict`` joint by joint."""
+    P, J = conf.shape
+    mean, grown, out_conf = np.zeros((P, J, 3)), np.zeros((P, J, 6)), np.zeros((P, J))
+    for p in range(P):
+        for j in range(J):
+            if conf[p, j] > 0:
+                mean[p, j] = joints[p, j] + velocity[p, j] * horizon[p]
+                grown[p, j] = cov[p, j]
+                grown[p, j, 0] += variance
+                grown[p, j, 3] += variance
+                grown[p, j, 5] += variance
+                out_conf[p, j] = conf[p, j]
+    return mean, grown, out_conf
 
 
 # Frame2D carries feedback_age in 10 us units (floored, and 0 for a prediction that landed a hair after the
@@ -136,37 +175,85 @@ def reproject(rig: CameraRig, joints: np.ndarray, cov: np.ndarray, conf: np.ndar
     joints = np.asarray(joints, dtype=np.float64)
     if joints.ndim == 4 and len(joints) != len(rig):
         raise ValueError(f"predictions for {len(joints)} cameras, the rig has {len(rig)}: give one per camera")
+    if joints.ndim not in (3, 4) or joints.shape[-1] != 3:
+        raise ValueError(f"predicted joints have shape {joints.shape}: expected (P, J, 3) or (C, P, J, 3)")
     count = joints.shape[-3]
     if count == 0:
         return [Persons2D.empty(joints.shape[-2]) for _ in rig]
-    full = covariances.floor_eigenvalues(covariances.unpack(cov), min_sigma_m ** 2)
-    points, weights = unscented.sigma_points(joints, full, kappa)                   # (C?, P, J, S, 3)
-    points = np.broadcast_to(points, (len(rig),) + points.shape[-4:])
-    conf = np.broadcast_to(np.asarray(conf, dtype=np.float64), (len(rig),) + joints.shape[-3:-1])
-    # One (points, 3) x (3, 3) product per camera: broadcasting R over persons and joints would run a tiny
-    # product per joint (twice the time at 16 cameras).
-    cam = (points.reshape(len(rig), -1, 3) @ np.swapaxes(rig.R, -1, -2)).reshape(points.shape)
-    cam += rig.t[:, None, None, None]
-    K, dist = rig.K[:, None, None, None], rig.dist[:, None, None, None]
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):            # masked below
-        normalised = cam[..., :2] / cam[..., 2:]
-        mean, cov2 = unscented.moments(normalised_to_pixels(normalised, K, dist), weights)
-    focal, centre = rig.K[:, [0, 1], [0, 1]][:, None, None], rig.K[:, :2, 2][:, None, None]   # (C, 1, 1, 2)
-    pinhole = normalised[..., 0, :] * focal + centre
-    size = rig.sizes[:, None, None]
-    near = np.all((pinhole >= -margin * size) & (pinhole <= (1.0 + margin) * size), axis=-1)
-    inside = np.all((mean >= -0.5) & (mean < size - 0.5), axis=-1)
-    visible = (conf > 0) & (cam[..., 2] > 0).all(-1) & near & inside                # (C, P, J)
-    visible &= np.isfinite(mean).all(-1) & np.isfinite(cov2).all((-1, -2))
-    packed = covariances.pack(np.where(visible[..., None, None], cov2, 0.0))
-    mean = np.where(visible[..., None], mean, 0.0)
-    out_conf = np.where(visible, conf, 0.0)
-    lower = np.where(visible[..., None], mean, np.inf).min(axis=2)
-    upper = np.where(visible[..., None], mean, -np.inf).max(axis=2)
-    boxes = np.concatenate([lower, upper], axis=-1)                                # (C, P, 4)
-    with np.errstate(invalid="ignore", divide="ignore"):                          # persons not in view
-        scores = out_conf.sum(axis=-1) / visible.sum(axis=-1)
+    lead = joints.shape[:-1]
+    shape = (1,) * (4 - joints.ndim) + lead               # (1 or C, P, J)
+    cov = np.ascontiguousarray(np.broadcast_to(np.asarray(cov, dtype=np.float64), lead + (6,))).reshape(shape + (6,))
+    conf = np.ascontiguousarray(np.broadcast_to(np.asarray(conf, dtype=np.float64), lead)).reshape(shape)
+    mean, packed, out_conf, boxes, scores, keep = _reproject(
+        np.ascontiguousarray(joints).reshape(shape + (3,)), cov, conf, rig.R, rig.t, rig.K, rig.dist, rig.sizes,
+        float(kappa), unscented.weights(3, kappa), float(min_sigma_m) ** 2, float(margin))
     ids = np.asarray(ids, dtype=np.int64)
-    keep = visible.any(axis=-1)                                                   # (C, P)
-    return [Persons2D(boxes[c, k], scores[c, k], ids[k], mean[c, k], out_conf[c, k], packed[c, k])
-            for c, k in enumerate(keep)]
+    views = []
+    for c, k in enumerate(keep):
+        k = slice(None) if k.all() else k                # all persons in view: views, not copies
+        views.append(Persons2D(boxes[c, k], scores[c, k], ids[k], mean[c, k], out_conf[c, k], packed[c, k]))
+    return views
+
+
+@kernel
+def _reproject(joints, cov, conf, R, t, K, dist, sizes, kappa, weights, min_var, margin):
+    """``reproject``'s arrays: per camera (C, P, J) the visible joints' pixel means (.., 2), packed
+    covariances (.., 3) and confidences, per person (C, P) the boxes (.., 4), scores and whether it is in
+    view. joints (Q, P, J, 3) with Q = 1 (one horizon) or C; the sigma points are made once per joint."""
+    Q, P, J = conf.shape
+    C, S = len(R), len(weights)
+    points = np.zeros((Q, P, J, S, 3))
+    full, floored = np.empty((3, 3)), np.empty((3, 3))
+    for q in range(Q):
+        for p in range(P):
+            for j in range(J):
+                if conf[q, p, j] > 0:
+                    unpack3(cov[q, p, j], full)
+                    floor_matrix(full, min_var, floored)
+                    sigma_points_into(joints[q, p, j], floored, kappa, points[q, p, j])
+    mean, packed = np.zeros((C, P, J, 2)), np.zeros((C, P, J, 3))
+    out_conf, boxes = np.zeros((C, P, J)), np.zeros((C, P, 4))
+    scores, keep = np.zeros((C, P)), np.zeros((C, P), dtype=np.bool_)
+    pixels, centre, cov2 = np.empty((S, 2)), np.empty(2), np.empty((2, 2))
+    for c in range(C):
+        q = c if Q > 1 else 0
+        width, height = sizes[c, 0], sizes[c, 1]
+        for p in range(P):
+            lower, upper = np.full(2, np.inf), np.full(2, -np.inf)
+            total, seen = 0.0, 0
+            for j in range(J):
+                if not conf[q, p, j] > 0:
+                    continue
+                front = True
+                for s in range(S):
+                    x = points[q, p, j, s]
+                    z = R[c, 2, 0] * x[0] + R[c, 2, 1] * x[1] + R[c, 2, 2] * x[2] + t[c, 2]
+                    if not z > 0:
+                        front = False
+                        break
+                    u = (R[c, 0, 0] * x[0] + R[c, 0, 1] * x[1] + R[c, 0, 2] * x[2] + t[c, 0]) / z
+                    v = (R[c, 1, 0] * x[0] + R[c, 1, 1] * x[1] + R[c, 1, 2] * x[2] + t[c, 1]) / z
+                    if s == 0:   # the undistorted (pinhole) projection of the mean
+                        centre[0], centre[1] = u * K[c, 0, 0] + K[c, 0, 2], v * K[c, 1, 1] + K[c, 1, 2]
+                    pixels[s, 0], pixels[s, 1] = normalised_to_pixel(u, v, K[c], dist[c])
+                if not front:
+                    continue
+                near = (-margin * width <= centre[0] <= (1.0 + margin) * width
+                        and -margin * height <= centre[1] <= (1.0 + margin) * height)
+                m = mean[c, p, j]
+                moments_into(pixels, weights, m, cov2)
+                inside = -0.5 <= m[0] < width - 0.5 and -0.5 <= m[1] < height - 0.5
+                if not (near and inside and np.isfinite(m).all() and np.isfinite(cov2).all()):
+                    m[:] = 0.0
+                    continue
+                packed[c, p, j, 0], packed[c, p, j, 1], packed[c, p, j, 2] = cov2[0, 0], cov2[0, 1], cov2[1, 1]
+                out_conf[c, p, j] = conf[q, p, j]
+                total += conf[q, p, j]
+                seen += 1
+                for a in range(2):
+                    lower[a], upper[a] = min(lower[a], m[a]), max(upper[a], m[a])
+            if seen:
+                keep[c, p] = True
+                scores[c, p] = total / seen
+                boxes[c, p, 0], boxes[c, p, 1], boxes[c, p, 2], boxes[c, p, 3] = lower[0], lower[1], upper[0], upper[1]
+    return mean, packed, out_conf, boxes, scores, keep

@@ -13,12 +13,13 @@ Pipeline use (the skeleton model is warm-started from the matched tracks' predic
     ahead = [np.stack(field) for field in zip(*(p for _, p in predicted))]        # (C, P, ...) per field
     views = prediction.reproject(rig, *ahead, predicted[0][0])                    # one Persons2D per camera
 """
-from typing import List, Optional, Sequence
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.joints import NUM_JOINTS
 from scipy.optimize import linear_sum_assignment
 
+from .jit import kernel
 from .prediction import Prediction, joint_velocities, predict
 
 # Per-joint velocity sigma (m/s, COCO-17 order): how fast each joint plausibly departs from constant
@@ -30,14 +31,31 @@ def mean_joint_distance(a: np.ndarray, a_conf: np.ndarray, b: np.ndarray, b_conf
                         scale: Optional[np.ndarray] = None) -> np.ndarray:
     """(A, D) mean over the joints seen in both of |a - b| (/ scale (A, J) when given) between persons a
     (A, J, 3) and b (D, J, 3); inf where two persons share no joint."""
-    distance = np.linalg.norm(a[:, None] - b[None], axis=-1)                        # (A, D, J)
-    if scale is not None:
-        distance = distance / scale[:, None]
-    common = (a_conf[:, None] > 0) & (b_conf[None] > 0)
-    count = common.sum(axis=-1)
-    total = np.where(common, distance, 0.0).sum(axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(count > 0, total / np.maximum(count, 1), np.inf)
+    a, a_conf, b, b_conf = (np.ascontiguousarray(x, dtype=np.float64) for x in (a, a_conf, b, b_conf))
+    if a.shape[1:] != b.shape[1:] or a_conf.shape != a.shape[:2] or b_conf.shape != b.shape[:2]:
+        raise ValueError(f"persons {a.shape}, {b.shape} with confidences {a_conf.shape}, {b_conf.shape}: "
+                         "expected (A, J, 3), (D, J, 3), (A, J), (D, J)")
+    scale = np.ones(a_conf.shape) if scale is None else np.ascontiguousarray(scale, dtype=np.float64)
+    return _mean_joint_distance(a, a_conf, b, b_conf, scale)
+
+
+@kernel
+def _mean_joint_distance(a, a_conf, b, b_conf, scale):
+    """``mean_joint_distance`` pair by pair."""
+    A, J = a_conf.shape
+    D = len(b)
+    out = np.full((A, D), np.inf)
+    for i in range(A):
+        for k in range(D):
+            total, count = 0.0, 0
+            for j in range(J):
+                if a_conf[i, j] > 0 and b_conf[k, j] > 0:
+                    dx, dy, dz = a[i, j, 0] - b[k, j, 0], a[i, j, 1] - b[k, j, 1], a[i, j, 2] - b[k, j, 2]
+                    total += np.sqrt(dx * dx + dy * dy + dz * dz) / scale[i, j]
+                    count += 1
+            if count:
+                out[i, k] = total / count
+    return out
 
 
 def velocity_scale(dt_s: np.ndarray, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA,
@@ -59,42 +77,29 @@ def match(cost: np.ndarray, allowed: np.ndarray) -> np.ndarray:
 
 
 class Track:
-    """One person over time: id, the last observations (oldest first), hit count and last time seen."""
+    """One person over time: id, the last `history` observations (oldest first; before the first, time 0
+    and confidence 0), hit count and last time seen."""
 
     def __init__(self, track_id: int, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
                  history: int):
         self.id = track_id
-        self.history = history
-        self.times: List[int] = []
-        self.joints: List[np.ndarray] = []
-        self.conf: List[np.ndarray] = []
+        self.times = np.zeros(history, dtype=np.int64)
+        self.joints = np.zeros((history, NUM_JOINTS, 3))
+        self.conf = np.zeros((history, NUM_JOINTS))
         self.hits = 0
         self.published = False
         self.observe(time_ns, joints, cov, conf)
 
     def observe(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray) -> None:
-        self.times = (self.times + [int(time_ns)])[-self.history:]
-        self.joints = (self.joints + [np.asarray(joints, dtype=np.float64)])[-self.history:]
-        self.conf = (self.conf + [np.asarray(conf, dtype=np.float64)])[-self.history:]
+        for past, now in ((self.times, time_ns), (self.joints, joints), (self.conf, conf)):
+            past[:-1] = past[1:]
+            past[-1] = now
         self.cov = np.asarray(cov, dtype=np.float64)
         self.hits += 1
 
     @property
     def last_ns(self) -> int:
-        return self.times[-1]
-
-
-def _stacked_history(tracks: Sequence[Track], history: int):
-    """Histories of tracks as (T, H) times, (T, H, J, 3) joints, (T, H, J) conf, padded at the front."""
-    times = np.zeros((len(tracks), history), dtype=np.int64)
-    joints = np.zeros((len(tracks), history, NUM_JOINTS, 3))
-    conf = np.zeros((len(tracks), history, NUM_JOINTS))
-    for i, track in enumerate(tracks):
-        n = len(track.times)
-        times[i, history - n:] = track.times
-        joints[i, history - n:] = track.joints
-        conf[i, history - n:] = track.conf
-    return times, joints, conf
+        return int(self.times[-1])
 
 
 class Tracker:
@@ -125,6 +130,7 @@ class Tracker:
         self.noise_m = float(noise_m)
         self.tracks: List[Track] = []
         self._next_id = 0
+        self._matched: Optional[Tuple[int, Prediction]] = None   # match()'s prediction, for predict_for()
 
     def predict(self, time_ns: int, published_only: bool = True):
         """(ids (T,), Prediction) of the live tracks (published ones by default) at time_ns."""
@@ -137,7 +143,10 @@ class Tracker:
         out = Prediction(np.zeros((len(has), NUM_JOINTS, 3)), np.zeros((len(has), NUM_JOINTS, 6)),
                          np.zeros((len(has), NUM_JOINTS)))
         if has.any():
-            prediction = self._predict(self.tracks, time_ns)
+            if self._matched is not None and self._matched[0] == time_ns:
+                prediction = self._matched[1]
+            else:
+                prediction = self._predict(self.tracks, time_ns)
             for mine, theirs in zip(out, prediction):
                 mine[has] = theirs[matches[has]]
         return out
@@ -146,9 +155,11 @@ class Tracker:
         """For each person (D, J, 3) the index of its track in self.tracks, or -1 (after dropping tracks
         unobserved for longer than max_age_s)."""
         self.tracks = [t for t in self.tracks if time_ns - t.last_ns <= self.max_age_ns]
+        self._matched = None
         if not self.tracks or len(joints) == 0:
             return np.full(len(joints), -1, dtype=np.int64)
         prediction = self._predict(self.tracks, time_ns)
+        self._matched = time_ns, prediction
         dt = np.array([max(time_ns - t.last_ns, 0) for t in self.tracks]) * 1e-9
         metres = mean_joint_distance(prediction.joints, prediction.conf, joints, conf)
         scale = velocity_scale(dt, self.speed_sigma, self.floor_m)
@@ -166,6 +177,7 @@ class Tracker:
                              f"expected (D, {NUM_JOINTS}, 3), (D, {NUM_JOINTS}, 6), (D, {NUM_JOINTS})")
         if matches is None:
             matches = self.match(time_ns, joints, conf)
+        self._matched = None        # the tracks change below
         if len(matches) != len(joints):
             raise ValueError(f"{len(matches)} matches for {len(joints)} persons: match() the same persons")
         owners: List[Optional[Track]] = []
@@ -192,6 +204,9 @@ class Tracker:
         if len(owners) < 2:
             return gone
         close = mean_joint_distance(joints, conf, joints, conf) < self.merge_m
+        close[np.arange(len(owners)), np.arange(len(owners))] = False
+        if not close.any():
+            return gone
         order = np.argsort([t.id for t in owners])
         for i in order:
             if gone[i]:
@@ -206,11 +221,11 @@ class Tracker:
         return gone
 
     def _predict(self, tracks: Sequence[Track], time_ns: int) -> Prediction:
-        history = self.velocity_frames + 1
-        times, joints, conf = _stacked_history(tracks, history)
         if not tracks:
-            return Prediction(joints[:, 0], np.zeros((0, NUM_JOINTS, 6)), conf[:, 0])
+            return Prediction(np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS, 6)), np.zeros((0, NUM_JOINTS)))
+        times = np.stack([t.times for t in tracks])
+        joints, conf = np.stack([t.joints for t in tracks]), np.stack([t.conf for t in tracks])
         velocity = joint_velocities(times, joints, conf, self.velocity_frames)
-        cov = np.stack([t.cov for t in tracks])
         horizon = (time_ns - times[:, -1]) * 1e-9
-        return predict(joints[:, -1], cov, conf[:, -1], velocity, horizon, self.noise_m)
+        return predict(joints[:, -1], np.stack([t.cov for t in tracks]), conf[:, -1], velocity, horizon,
+                       self.noise_m)

@@ -107,7 +107,7 @@ def test_match_respects_the_gate_and_the_assignment():
     a = np.zeros((1, NUM_JOINTS, 3))
     b = np.ones((1, NUM_JOINTS, 3))
     conf = np.ones((1, NUM_JOINTS))
-    assert mean_joint_distance(a, conf, b, conf)[0, 0] == np.sqrt(3)
+    assert mean_joint_distance(a, conf, b, conf)[0, 0] == pytest.approx(np.sqrt(3), rel=1e-14)
     assert mean_joint_distance(a, conf, b, np.zeros_like(conf))[0, 0] == np.inf
 
 
