@@ -98,6 +98,18 @@ def _predict(joints, cov, conf, velocity, horizon, variance):
     return mean, grown, out_conf
 
 
+@kernel
+def extrapolate(times, joints, conf, cov, time_ns, frames, variance):
+    """``joint_velocities`` then ``predict`` to time_ns of histories (P, H, ...) with the latest packed
+    covariances (P, J, 6), in one compiled call and without the checks: for the tracker, which stacks its
+    tracks' histories itself and predicts them several times per frame set. variance = noise_m^2."""
+    last = times.shape[1] - 1
+    velocity = _joint_velocities(times, joints, conf, min(frames, last))
+    horizon = (time_ns - times[:, last]) * 1e-9
+    return _predict(np.ascontiguousarray(joints[:, last]), cov, np.ascontiguousarray(conf[:, last]), velocity,
+                    horizon, variance)
+
+
 # Frame2D carries feedback_age in 10 us units (floored, and 0 for a prediction that landed a hair after the
 # capture), so capture_ns - age lands within 10 us of the target the feedback was sent for.
 AGE_RESOLUTION_NS = 10_000
@@ -214,46 +226,48 @@ def _reproject(joints, cov, conf, R, t, K, dist, sizes, kappa, weights, min_var,
     mean, packed = np.zeros((C, P, J, 2)), np.zeros((C, P, J, 3))
     out_conf, boxes = np.zeros((C, P, J)), np.zeros((C, P, 4))
     scores, keep = np.zeros((C, P)), np.zeros((C, P), dtype=np.bool_)
-    pixels, centre, cov2 = np.empty((S, 2)), np.empty(2), np.empty((2, 2))
+    pixels, cov2 = np.empty((S, 2)), np.empty((2, 2))
     for c in range(C):
         q = c if Q > 1 else 0
         width, height = sizes[c, 0], sizes[c, 1]
+        Kc, distc, Rc, tc = K[c], dist[c], R[c], t[c]
         for p in range(P):
-            lower, upper = np.full(2, np.inf), np.full(2, -np.inf)
+            lower_u, lower_v, upper_u, upper_v = np.inf, np.inf, -np.inf, -np.inf
             total, seen = 0.0, 0
             for j in range(J):
                 if not conf[q, p, j] > 0:
                     continue
-                front = True
+                sigma = points[q, p, j]
+                front, near = True, True
                 for s in range(S):
-                    x = points[q, p, j, s]
-                    z = R[c, 2, 0] * x[0] + R[c, 2, 1] * x[1] + R[c, 2, 2] * x[2] + t[c, 2]
-                    if not z > 0:
+                    x, y, z = sigma[s, 0], sigma[s, 1], sigma[s, 2]
+                    depth = Rc[2, 0] * x + Rc[2, 1] * y + Rc[2, 2] * z + tc[2]
+                    if not depth > 0:
                         front = False
                         break
-                    u = (R[c, 0, 0] * x[0] + R[c, 0, 1] * x[1] + R[c, 0, 2] * x[2] + t[c, 0]) / z
-                    v = (R[c, 1, 0] * x[0] + R[c, 1, 1] * x[1] + R[c, 1, 2] * x[2] + t[c, 1]) / z
+                    u = (Rc[0, 0] * x + Rc[0, 1] * y + Rc[0, 2] * z + tc[0]) / depth
+                    v = (Rc[1, 0] * x + Rc[1, 1] * y + Rc[1, 2] * z + tc[1]) / depth
                     if s == 0:   # the undistorted (pinhole) projection of the mean
-                        centre[0], centre[1] = u * K[c, 0, 0] + K[c, 0, 2], v * K[c, 1, 1] + K[c, 1, 2]
-                    pixels[s, 0], pixels[s, 1] = normalised_to_pixel(u, v, K[c], dist[c])
-                if not front:
+                        pu, pv = u * Kc[0, 0] + Kc[0, 2], v * Kc[1, 1] + Kc[1, 2]
+                        near = (-margin * width <= pu <= (1.0 + margin) * width
+                                and -margin * height <= pv <= (1.0 + margin) * height)
+                    pixels[s, 0], pixels[s, 1] = normalised_to_pixel(u, v, Kc, distc)
+                if not (front and near):
                     continue
-                near = (-margin * width <= centre[0] <= (1.0 + margin) * width
-                        and -margin * height <= centre[1] <= (1.0 + margin) * height)
                 m = mean[c, p, j]
                 moments_into(pixels, weights, m, cov2)
-                inside = -0.5 <= m[0] < width - 0.5 and -0.5 <= m[1] < height - 0.5
-                if not (near and inside and np.isfinite(m).all() and np.isfinite(cov2).all()):
-                    m[:] = 0.0
+                if not (-0.5 <= m[0] < width - 0.5 and -0.5 <= m[1] < height - 0.5
+                        and np.isfinite(cov2[0, 0]) and np.isfinite(cov2[0, 1]) and np.isfinite(cov2[1, 1])):
+                    m[0] = m[1] = 0.0
                     continue
                 packed[c, p, j, 0], packed[c, p, j, 1], packed[c, p, j, 2] = cov2[0, 0], cov2[0, 1], cov2[1, 1]
                 out_conf[c, p, j] = conf[q, p, j]
                 total += conf[q, p, j]
                 seen += 1
-                for a in range(2):
-                    lower[a], upper[a] = min(lower[a], m[a]), max(upper[a], m[a])
+                lower_u, lower_v = min(lower_u, m[0]), min(lower_v, m[1])
+                upper_u, upper_v = max(upper_u, m[0]), max(upper_v, m[1])
             if seen:
                 keep[c, p] = True
                 scores[c, p] = total / seen
-                boxes[c, p, 0], boxes[c, p, 1], boxes[c, p, 2], boxes[c, p, 3] = lower[0], lower[1], upper[0], upper[1]
+                boxes[c, p, 0], boxes[c, p, 1], boxes[c, p, 2], boxes[c, p, 3] = lower_u, lower_v, upper_u, upper_v
     return mean, packed, out_conf, boxes, scores, keep

@@ -20,7 +20,7 @@ from edgepose.proto.joints import NUM_JOINTS
 from scipy.optimize import linear_sum_assignment
 
 from .jit import kernel
-from .prediction import Prediction, joint_velocities, predict
+from .prediction import Prediction, extrapolate
 
 # Per-joint velocity sigma (m/s, COCO-17 order): how fast each joint plausibly departs from constant
 # velocity within a second; head and torso move slowest, wrists and ankles fastest.
@@ -35,27 +35,31 @@ def mean_joint_distance(a: np.ndarray, a_conf: np.ndarray, b: np.ndarray, b_conf
     if a.shape[1:] != b.shape[1:] or a_conf.shape != a.shape[:2] or b_conf.shape != b.shape[:2]:
         raise ValueError(f"persons {a.shape}, {b.shape} with confidences {a_conf.shape}, {b_conf.shape}: "
                          "expected (A, J, 3), (D, J, 3), (A, J), (D, J)")
-    scale = np.ones(a_conf.shape) if scale is None else np.ascontiguousarray(scale, dtype=np.float64)
-    return _mean_joint_distance(a, a_conf, b, b_conf, scale)
+    if scale is None:
+        return _mean_joint_distances(a, a_conf, b, b_conf, np.ones(a_conf.shape))[0]
+    return _mean_joint_distances(a, a_conf, b, b_conf, np.ascontiguousarray(scale, dtype=np.float64))[1]
 
 
 @kernel
-def _mean_joint_distance(a, a_conf, b, b_conf, scale):
-    """``mean_joint_distance`` pair by pair."""
+def _mean_joint_distances(a, a_conf, b, b_conf, scale):
+    """``mean_joint_distance`` pair by pair, plain and scaled at once (the tracker gates on the one and
+    assigns on the other)."""
     A, J = a_conf.shape
     D = len(b)
-    out = np.full((A, D), np.inf)
+    plain, scaled = np.full((A, D), np.inf), np.full((A, D), np.inf)
     for i in range(A):
         for k in range(D):
-            total, count = 0.0, 0
+            total, total_scaled, count = 0.0, 0.0, 0
             for j in range(J):
                 if a_conf[i, j] > 0 and b_conf[k, j] > 0:
                     dx, dy, dz = a[i, j, 0] - b[k, j, 0], a[i, j, 1] - b[k, j, 1], a[i, j, 2] - b[k, j, 2]
-                    total += np.sqrt(dx * dx + dy * dy + dz * dz) / scale[i, j]
+                    distance = np.sqrt(dx * dx + dy * dy + dz * dz)
+                    total += distance
+                    total_scaled += distance / scale[i, j]
                     count += 1
             if count:
-                out[i, k] = total / count
-    return out
+                plain[i, k], scaled[i, k] = total / count, total_scaled / count
+    return plain, scaled
 
 
 def velocity_scale(dt_s: np.ndarray, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA,
@@ -66,14 +70,32 @@ def velocity_scale(dt_s: np.ndarray, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA
 
 def match(cost: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     """Hungarian assignment on `cost` (A, D) over the allowed pairs: each column's matched row, or -1."""
-    result = np.full(cost.shape[1], -1, dtype=np.int64)
-    if allowed.any():
+    result, unambiguous = _disjoint_pairs(np.ascontiguousarray(allowed, dtype=np.bool_))
+    if not unambiguous:
+        result[:] = -1
         finite = np.where(allowed, cost, 0.0)
         big = 1.0 + 2.0 * np.abs(finite).max() * max(cost.shape)
         rows, cols = linear_sum_assignment(np.where(allowed, finite, big))
         ok = allowed[rows, cols]
         result[cols[ok]] = rows[ok]
     return result
+
+
+@kernel
+def _disjoint_pairs(allowed):
+    """Each column's row when no row or column has more than one allowed pair (the usual case: persons far
+    apart), and True; else False. Disjoint allowed pairs are the assignment: the disallowed pairs cost more
+    than all allowed ones together, so the optimum takes every allowed pair it can."""
+    A, D = allowed.shape
+    result, taken = np.full(D, -1, dtype=np.int64), np.zeros(A, dtype=np.bool_)
+    for k in range(D):
+        for i in range(A):
+            if allowed[i, k]:
+                if result[k] >= 0 or taken[i]:
+                    return result, False
+                result[k] = i
+                taken[i] = True
+    return result, True
 
 
 class Track:
@@ -161,9 +183,10 @@ class Tracker:
         prediction = self._predict(self.tracks, time_ns)
         self._matched = time_ns, prediction
         dt = np.array([max(time_ns - t.last_ns, 0) for t in self.tracks]) * 1e-9
-        metres = mean_joint_distance(prediction.joints, prediction.conf, joints, conf)
-        scale = velocity_scale(dt, self.speed_sigma, self.floor_m)
-        cost = mean_joint_distance(prediction.joints, prediction.conf, joints, conf, scale)
+        metres, cost = _mean_joint_distances(prediction.joints, prediction.conf,
+                                             np.ascontiguousarray(joints, dtype=np.float64),
+                                             np.ascontiguousarray(conf, dtype=np.float64),
+                                             velocity_scale(dt, self.speed_sigma, self.floor_m))
         return match(cost, metres <= self.gate_m)
 
     def update(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
@@ -221,11 +244,10 @@ class Tracker:
         return gone
 
     def _predict(self, tracks: Sequence[Track], time_ns: int) -> Prediction:
-        if not tracks:
-            return Prediction(np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS, 6)), np.zeros((0, NUM_JOINTS)))
-        times = np.stack([t.times for t in tracks])
-        joints, conf = np.stack([t.joints for t in tracks]), np.stack([t.conf for t in tracks])
-        velocity = joint_velocities(times, joints, conf, self.velocity_frames)
-        horizon = (time_ns - times[:, -1]) * 1e-9
-        return predict(joints[:, -1], np.stack([t.cov for t in tracks]), conf[:, -1], velocity, horizon,
-                       self.noise_m)
+        T, H = len(tracks), self.velocity_frames + 1
+        times, conf = np.empty((T, H), dtype=np.int64), np.empty((T, H, NUM_JOINTS))
+        joints, cov = np.empty((T, H, NUM_JOINTS, 3)), np.empty((T, NUM_JOINTS, 6))
+        for i, track in enumerate(tracks):
+            times[i], joints[i], conf[i], cov[i] = track.times, track.joints, track.conf, track.cov
+        return Prediction(*extrapolate(times, joints, conf, cov, int(time_ns), self.velocity_frames,
+                                       self.noise_m ** 2))
