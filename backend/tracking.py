@@ -13,7 +13,7 @@ Pipeline use (the skeleton model is warm-started from the matched tracks' predic
     ahead = [np.stack(field) for field in zip(*(p for _, p in predicted))]        # (C, P, ...) per field
     views = prediction.reproject(rig, *ahead, predicted[0][0])                    # one Persons2D per camera
 """
-from typing import List, Optional, Sequence, Tuple
+from typing import List, NamedTuple, Optional, Tuple
 
 import numpy as np
 from edgepose.proto.joints import NUM_JOINTS
@@ -99,29 +99,54 @@ def _disjoint_pairs(allowed):
 
 
 class Track:
-    """One person over time: id, the last `history` observations (oldest first; before the first, time 0
-    and confidence 0), hit count and last time seen."""
+    """One person's identity over time: id, hit count and whether it is published. Its observations are
+    the row of the Tracker's History at its position in Tracker.tracks."""
 
-    def __init__(self, track_id: int, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
-                 history: int):
+    def __init__(self, track_id: int):
         self.id = track_id
-        self.times = np.zeros(history, dtype=np.int64)
-        self.joints = np.zeros((history, NUM_JOINTS, 3))
-        self.conf = np.zeros((history, NUM_JOINTS))
         self.hits = 0
         self.published = False
-        self.observe(time_ns, joints, cov, conf)
 
-    def observe(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray) -> None:
-        for past, now in ((self.times, time_ns), (self.joints, joints), (self.conf, conf)):
-            past[:-1] = past[1:]
-            past[-1] = now
-        self.cov = np.asarray(cov, dtype=np.float64)
-        self.hits += 1
 
-    @property
-    def last_ns(self) -> int:
-        return int(self.times[-1])
+class History(NamedTuple):
+    """The tracks' last H observations, oldest first (before the first: time 0, confidence 0): times (T, H)
+    ns, joints (T, H, J, 3), conf (T, H, J), and the latest packed covariances (T, J, 6). Stacked over the
+    tracks so that predicting and observing them are single compiled calls."""
+
+    times: np.ndarray
+    joints: np.ndarray
+    conf: np.ndarray
+    cov: np.ndarray
+
+    @classmethod
+    def empty(cls, tracks: int, history: int) -> "History":
+        return cls(np.zeros((tracks, history), dtype=np.int64), np.zeros((tracks, history, NUM_JOINTS, 3)),
+                   np.zeros((tracks, history, NUM_JOINTS)), np.zeros((tracks, NUM_JOINTS, 6)))
+
+    def select(self, rows: np.ndarray) -> "History":
+        return History(*(field[rows] for field in self))
+
+    def extend(self, tracks: int) -> "History":
+        """With `tracks` empty rows appended."""
+        new = History.empty(tracks, self.times.shape[1])
+        return History(*(np.concatenate([old, more]) for old, more in zip(self, new)))
+
+
+@kernel
+def _observe(times, joints, conf, cov, rows, time_ns, new_joints, new_cov, new_conf):
+    """Append observation d (joints, packed cov, conf at time_ns) to the history row rows[d], dropping
+    its oldest."""
+    H = times.shape[1]
+    for d in range(len(rows)):
+        r = rows[d]
+        for h in range(H - 1):
+            times[r, h] = times[r, h + 1]
+            joints[r, h] = joints[r, h + 1]
+            conf[r, h] = conf[r, h + 1]
+        times[r, H - 1] = time_ns
+        joints[r, H - 1] = new_joints[d]
+        conf[r, H - 1] = new_conf[d]
+        cov[r] = new_cov[d]
 
 
 class Tracker:
@@ -151,13 +176,18 @@ class Tracker:
         self.floor_m = float(floor_m)
         self.noise_m = float(noise_m)
         self.tracks: List[Track] = []
+        self._history = History.empty(0, self.velocity_frames + 1)   # row i: self.tracks[i]
         self._next_id = 0
         self._matched: Optional[Tuple[int, Prediction]] = None   # match()'s prediction, for predict_for()
 
     def predict(self, time_ns: int, published_only: bool = True):
         """(ids (T,), Prediction) of the live tracks (published ones by default) at time_ns."""
-        tracks = [t for t in self.tracks if t.published or not published_only]
-        return np.array([t.id for t in tracks], dtype=np.int64), self._predict(tracks, time_ns)
+        history, tracks = self._history, self.tracks
+        if published_only:
+            published = np.array([t.published for t in tracks], dtype=bool)
+            if not published.all():
+                history, tracks = history.select(published), [t for t in tracks if t.published]
+        return np.array([t.id for t in tracks], dtype=np.int64), self._predict(history, time_ns)
 
     def predict_for(self, matches: np.ndarray, time_ns: int) -> Prediction:
         """Predictions aligned with the persons of a match() result; conf 0 where a person has no track."""
@@ -168,7 +198,7 @@ class Tracker:
             if self._matched is not None and self._matched[0] == time_ns:
                 prediction = self._matched[1]
             else:
-                prediction = self._predict(self.tracks, time_ns)
+                prediction = self._predict(self._history, time_ns)
             for mine, theirs in zip(out, prediction):
                 mine[has] = theirs[matches[has]]
         return out
@@ -176,13 +206,13 @@ class Tracker:
     def match(self, time_ns: int, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
         """For each person (D, J, 3) the index of its track in self.tracks, or -1 (after dropping tracks
         unobserved for longer than max_age_s)."""
-        self.tracks = [t for t in self.tracks if time_ns - t.last_ns <= self.max_age_ns]
+        self._keep(time_ns - self._history.times[:, -1] <= self.max_age_ns)
         self._matched = None
         if not self.tracks or len(joints) == 0:
             return np.full(len(joints), -1, dtype=np.int64)
-        prediction = self._predict(self.tracks, time_ns)
+        prediction = self._predict(self._history, time_ns)
         self._matched = time_ns, prediction
-        dt = np.array([max(time_ns - t.last_ns, 0) for t in self.tracks]) * 1e-9
+        dt = np.maximum(time_ns - self._history.times[:, -1], 0) * 1e-9
         metres, cost = _mean_joint_distances(prediction.joints, prediction.conf,
                                              np.ascontiguousarray(joints, dtype=np.float64),
                                              np.ascontiguousarray(conf, dtype=np.float64),
@@ -194,7 +224,7 @@ class Tracker:
         """Take the persons of this frame set (joints (D, J, 3), packed cov (D, J, 6), conf (D, J)); matches
         from match() on the same persons, or None to match here. Returns each person's published id, or -1
         (tentative track, or merged into another track)."""
-        joints, cov, conf = (np.asarray(a, dtype=np.float64) for a in (joints, cov, conf))
+        joints, cov, conf = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, cov, conf))
         if joints.shape[1:] != (NUM_JOINTS, 3) or cov.shape != joints.shape[:2] + (6,) or conf.shape != joints.shape[:2]:
             raise ValueError(f"tracker persons: joints {joints.shape}, cov {cov.shape}, conf {conf.shape}; "
                              f"expected (D, {NUM_JOINTS}, 3), (D, {NUM_JOINTS}, 6), (D, {NUM_JOINTS})")
@@ -203,22 +233,29 @@ class Tracker:
         self._matched = None        # the tracks change below
         if len(matches) != len(joints):
             raise ValueError(f"{len(matches)} matches for {len(joints)} persons: match() the same persons")
-        owners: List[Optional[Track]] = []
-        for d, m in enumerate(matches):
-            if m >= 0:
-                track = self.tracks[m]
-                track.observe(time_ns, joints[d], cov[d], conf[d])
-            else:
-                track = Track(self._next_id, time_ns, joints[d], cov[d], conf[d], self.velocity_frames + 1)
-                self._next_id += 1
-                self.tracks.append(track)
-            owners.append(track)
-        self.tracks = [t for t in self.tracks if t.last_ns == time_ns or t.published]
+        rows = np.array(matches, dtype=np.int64)
+        new = np.flatnonzero(rows < 0)
+        if len(new):                # new tracks, appended in the persons' order
+            rows[new] = len(self.tracks) + np.arange(len(new))
+            self.tracks += [Track(self._next_id + i) for i in range(len(new))]
+            self._next_id += len(new)
+            self._history = self._history.extend(len(new))
+        _observe(*self._history, rows, int(time_ns), joints, cov, conf)
+        owners = [self.tracks[r] for r in rows]
+        for track in owners:
+            track.hits += 1
+        self._keep((self._history.times[:, -1] == time_ns) | np.array([t.published for t in self.tracks], dtype=bool))
         merged = self._merge(owners, joints, conf)
         for track in self.tracks:
             track.published = track.published or track.hits >= self.min_hits
         return np.array([t.id if t.published and not gone else -1 for t, gone in zip(owners, merged)],
                         dtype=np.int64)
+
+    def _keep(self, keep: np.ndarray) -> None:
+        """Drop the tracks (and their history rows) where `keep` (T,) is False."""
+        if not keep.all():
+            self.tracks = [t for t, kept in zip(self.tracks, keep) if kept]
+            self._history = self._history.select(keep)
 
     def _merge(self, owners: List[Track], joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
         """Fold tracks that observed persons closer than merge_m into the oldest of them; returns a mask of
@@ -240,14 +277,8 @@ class Tracker:
                     owners[i].hits = max(owners[i].hits, owners[k].hits)
                     owners[i].published = owners[i].published or owners[k].published
         dead = {owners[k].id for k in np.flatnonzero(gone)}
-        self.tracks = [t for t in self.tracks if t.id not in dead]
+        self._keep(np.array([t.id not in dead for t in self.tracks], dtype=bool))
         return gone
 
-    def _predict(self, tracks: Sequence[Track], time_ns: int) -> Prediction:
-        T, H = len(tracks), self.velocity_frames + 1
-        times, conf = np.empty((T, H), dtype=np.int64), np.empty((T, H, NUM_JOINTS))
-        joints, cov = np.empty((T, H, NUM_JOINTS, 3)), np.empty((T, NUM_JOINTS, 6))
-        for i, track in enumerate(tracks):
-            times[i], joints[i], conf[i], cov[i] = track.times, track.joints, track.conf, track.cov
-        return Prediction(*extrapolate(times, joints, conf, cov, int(time_ns), self.velocity_frames,
-                                       self.noise_m ** 2))
+    def _predict(self, history: History, time_ns: int) -> Prediction:
+        return Prediction(*extrapolate(*history, int(time_ns), self.velocity_frames, self.noise_m ** 2))
