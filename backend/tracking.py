@@ -62,10 +62,21 @@ def _mean_joint_distances(a, a_conf, b, b_conf, scale):
     return plain, scaled
 
 
-def velocity_scale(dt_s: np.ndarray, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA,
-                   floor_m: float = 0.05) -> np.ndarray:
-    """(A, J) per-joint distance scale after dt_s (A,) seconds: sqrt(floor^2 + (speed_sigma dt)^2) metres."""
-    return np.hypot(floor_m, np.asarray(speed_sigma)[None] * np.asarray(dt_s, dtype=np.float64)[:, None])
+@kernel
+def _track_costs(times, history_joints, history_conf, cov, time_ns, frames, variance, joints, conf, speed_sigma,
+                 floor_m):
+    """What Tracker.match weighs, in one compiled call: the tracks' predictions at time_ns (``extrapolate``)
+    and their plain and scaled mean joint distances to the persons (joints (D, J, 3), conf (D, J)). The scale
+    of joint j of a track unobserved for dt seconds is sqrt(floor_m^2 + (speed_sigma[j] dt)^2) metres."""
+    mean, grown, predicted_conf = extrapolate(times, history_joints, history_conf, cov, time_ns, frames, variance)
+    T, J = predicted_conf.shape
+    scale = np.empty((T, J))
+    for i in range(T):
+        dt = max(time_ns - times[i, -1], 0) * 1e-9
+        for j in range(J):
+            scale[i, j] = np.hypot(floor_m, speed_sigma[j] * dt)
+    plain, scaled = _mean_joint_distances(mean, predicted_conf, joints, conf, scale)
+    return mean, grown, predicted_conf, plain, scaled
 
 
 def match(cost: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -156,7 +167,7 @@ class Tracker:
     (tentative tracks die at their first miss); gate_m: largest mean joint distance between a track's
     prediction and a person it may take; merge_m: two tracks observed at once closer than this are one;
     velocity_frames: frames the velocity is averaged over; speed_sigma, floor_m: the distance normalisation
-    (velocity_scale); noise_m: isotropic noise of the predictions.
+    (``_track_costs``); noise_m: isotropic noise of the predictions.
     """
 
     def __init__(self, max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, merge_m: float = 0.1,
@@ -172,7 +183,10 @@ class Tracker:
         self.gate_m = float(gate_m)
         self.merge_m = float(merge_m)
         self.velocity_frames = int(velocity_frames)
-        self.speed_sigma = np.asarray(speed_sigma, dtype=np.float64)
+        self.speed_sigma = np.ascontiguousarray(speed_sigma, dtype=np.float64)
+        if self.speed_sigma.shape != (NUM_JOINTS,):
+            raise ValueError(f"tracking speed_sigma has shape {self.speed_sigma.shape}: expected one sigma (m/s) "
+                             f"per joint, ({NUM_JOINTS},)")
         self.floor_m = float(floor_m)
         self.noise_m = float(noise_m)
         self.tracks: List[Track] = []
@@ -206,17 +220,17 @@ class Tracker:
     def match(self, time_ns: int, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
         """For each person (D, J, 3) the index of its track in self.tracks, or -1 (after dropping tracks
         unobserved for longer than max_age_s)."""
-        self._keep(time_ns - self._history.times[:, -1] <= self.max_age_ns)
+        last = self._history.times[:, -1]
+        if len(last) and time_ns - int(last.min()) > self.max_age_ns:
+            self._keep(time_ns - last <= self.max_age_ns)
         self._matched = None
         if not self.tracks or len(joints) == 0:
             return np.full(len(joints), -1, dtype=np.int64)
-        prediction = self._predict(self._history, time_ns)
-        self._matched = time_ns, prediction
-        dt = np.maximum(time_ns - self._history.times[:, -1], 0) * 1e-9
-        metres, cost = _mean_joint_distances(prediction.joints, prediction.conf,
-                                             np.ascontiguousarray(joints, dtype=np.float64),
-                                             np.ascontiguousarray(conf, dtype=np.float64),
-                                             velocity_scale(dt, self.speed_sigma, self.floor_m))
+        *predicted, metres, cost = _track_costs(
+            *self._history, int(time_ns), self.velocity_frames, self.noise_m ** 2,
+            np.ascontiguousarray(joints, dtype=np.float64), np.ascontiguousarray(conf, dtype=np.float64),
+            self.speed_sigma, self.floor_m)
+        self._matched = time_ns, Prediction(*predicted)
         return match(cost, metres <= self.gate_m)
 
     def update(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
@@ -233,18 +247,20 @@ class Tracker:
         self._matched = None        # the tracks change below
         if len(matches) != len(joints):
             raise ValueError(f"{len(matches)} matches for {len(joints)} persons: match() the same persons")
-        rows = np.array(matches, dtype=np.int64)
-        new = np.flatnonzero(rows < 0)
-        if len(new):                # new tracks, appended in the persons' order
-            rows[new] = len(self.tracks) + np.arange(len(new))
-            self.tracks += [Track(self._next_id + i) for i in range(len(new))]
-            self._next_id += len(new)
-            self._history = self._history.extend(len(new))
-        _observe(*self._history, rows, int(time_ns), joints, cov, conf)
+        rows = np.asarray(matches).tolist()     # each person's history row; new tracks appended in order
+        for d in (d for d, row in enumerate(rows) if row < 0):
+            rows[d] = len(self.tracks)
+            self.tracks.append(Track(self._next_id))
+            self._next_id += 1
+        if len(self.tracks) > len(self._history.times):
+            self._history = self._history.extend(len(self.tracks) - len(self._history.times))
+        _observe(*self._history, np.array(rows, dtype=np.int64), int(time_ns), joints, cov, conf)
         owners = [self.tracks[r] for r in rows]
         for track in owners:
             track.hits += 1
-        self._keep((self._history.times[:, -1] == time_ns) | np.array([t.published for t in self.tracks], dtype=bool))
+        if len(owners) < len(self.tracks):      # tracks not seen now: the tentative ones die
+            published = np.array([t.published for t in self.tracks], dtype=bool)
+            self._keep((self._history.times[:, -1] == time_ns) | published)
         merged = self._merge(owners, joints, conf)
         for track in self.tracks:
             track.published = track.published or track.hits >= self.min_hits
