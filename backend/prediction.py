@@ -194,15 +194,17 @@ def reproject(rig: CameraRig, joints: np.ndarray, cov: np.ndarray, conf: np.ndar
         return [Persons2D.empty(joints.shape[-2]) for _ in rig]
     lead = joints.shape[:-1]
     shape = (1,) * (4 - joints.ndim) + lead               # (1 or C, P, J)
-    cov = np.ascontiguousarray(np.broadcast_to(np.asarray(cov, dtype=np.float64), lead + (6,))).reshape(shape + (6,))
-    conf = np.ascontiguousarray(np.broadcast_to(np.asarray(conf, dtype=np.float64), lead)).reshape(shape)
+    cov, conf = np.asarray(cov, dtype=np.float64), np.asarray(conf, dtype=np.float64)
+    if cov.shape != lead + (6,) or conf.shape != lead:
+        cov, conf = np.broadcast_to(cov, lead + (6,)), np.broadcast_to(conf, lead)
     mean, packed, out_conf, boxes, scores, keep = _reproject(
-        np.ascontiguousarray(joints).reshape(shape + (3,)), cov, conf, rig.R, rig.t, rig.K, rig.dist, rig.sizes,
-        float(kappa), unscented.weights(3, kappa), float(min_sigma_m) ** 2, float(margin))
+        np.ascontiguousarray(joints).reshape(shape + (3,)), np.ascontiguousarray(cov).reshape(shape + (6,)),
+        np.ascontiguousarray(conf).reshape(shape), rig.R, rig.t, rig.K, rig.dist, rig.sizes, float(kappa),
+        unscented.weights(3, kappa), float(min_sigma_m) ** 2, float(margin))
     ids = np.asarray(ids, dtype=np.int64)
     views = []
-    for c, k in enumerate(keep):
-        k = slice(None) if k.all() else k                # all persons in view: views, not copies
+    for c, everyone in enumerate(keep.all(axis=1).tolist()):
+        k = slice(None) if everyone else keep[c]          # all persons in view: views, not copies
         views.append(Persons2D(boxes[c, k], scores[c, k], ids[k], mean[c, k], out_conf[c, k], packed[c, k]))
     return views
 

@@ -37,7 +37,11 @@ def mean_joint_distance(a: np.ndarray, a_conf: np.ndarray, b: np.ndarray, b_conf
                          "expected (A, J, 3), (D, J, 3), (A, J), (D, J)")
     if scale is None:
         return _mean_joint_distances(a, a_conf, b, b_conf, np.ones(a_conf.shape))[0]
-    return _mean_joint_distances(a, a_conf, b, b_conf, np.ascontiguousarray(scale, dtype=np.float64))[1]
+    scale = np.ascontiguousarray(scale, dtype=np.float64)
+    if scale.shape != a_conf.shape or not (scale > 0).all():
+        raise ValueError(f"distance scale has shape {scale.shape}, minimum {scale.min(initial=np.inf)}: expected "
+                         f"{a_conf.shape}, all > 0")
+    return _mean_joint_distances(a, a_conf, b, b_conf, scale)[1]
 
 
 @kernel
@@ -173,20 +177,20 @@ class Tracker:
     def __init__(self, max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, merge_m: float = 0.1,
                  velocity_frames: int = 3, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA, floor_m: float = 0.05,
                  noise_m: float = 0.12):
-        if max_age_s <= 0 or min_hits < 1 or gate_m <= 0 or merge_m < 0 or velocity_frames < 1:
+        if max_age_s <= 0 or min_hits < 1 or gate_m <= 0 or merge_m < 0 or velocity_frames < 1 or floor_m <= 0:
             raise ValueError(
                 f"tracking parameters max_age_s={max_age_s!r}, min_hits={min_hits!r}, gate_m={gate_m!r}, "
-                f"merge_m={merge_m!r}, velocity_frames={velocity_frames!r}: expected positive values "
-                "(min_hits and velocity_frames integers >= 1, merge_m >= 0)")
+                f"merge_m={merge_m!r}, velocity_frames={velocity_frames!r}, floor_m={floor_m!r}: expected "
+                "positive values (min_hits and velocity_frames integers >= 1, merge_m >= 0)")
         self.max_age_ns = int(max_age_s * 1e9)
         self.min_hits = int(min_hits)
         self.gate_m = float(gate_m)
         self.merge_m = float(merge_m)
         self.velocity_frames = int(velocity_frames)
         self.speed_sigma = np.ascontiguousarray(speed_sigma, dtype=np.float64)
-        if self.speed_sigma.shape != (NUM_JOINTS,):
-            raise ValueError(f"tracking speed_sigma has shape {self.speed_sigma.shape}: expected one sigma (m/s) "
-                             f"per joint, ({NUM_JOINTS},)")
+        if self.speed_sigma.shape != (NUM_JOINTS,) or not (self.speed_sigma >= 0).all():
+            raise ValueError(f"tracking speed_sigma is {self.speed_sigma.tolist()}: expected one sigma >= 0 (m/s) "
+                             f"per joint, shape ({NUM_JOINTS},)")
         self.floor_m = float(floor_m)
         self.noise_m = float(noise_m)
         self.tracks: List[Track] = []
@@ -220,6 +224,10 @@ class Tracker:
     def match(self, time_ns: int, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
         """For each person (D, J, 3) the index of its track in self.tracks, or -1 (after dropping tracks
         unobserved for longer than max_age_s)."""
+        joints, conf = np.ascontiguousarray(joints, dtype=np.float64), np.ascontiguousarray(conf, dtype=np.float64)
+        if joints.shape[1:] != (NUM_JOINTS, 3) or conf.shape != joints.shape[:2]:
+            raise ValueError(f"tracker persons: joints {joints.shape}, conf {conf.shape}; expected "
+                             f"(D, {NUM_JOINTS}, 3), (D, {NUM_JOINTS})")
         last = self._history.times[:, -1]
         if len(last) and time_ns - int(last.min()) > self.max_age_ns:
             self._keep(time_ns - last <= self.max_age_ns)
@@ -227,9 +235,8 @@ class Tracker:
         if not self.tracks or len(joints) == 0:
             return np.full(len(joints), -1, dtype=np.int64)
         *predicted, metres, cost = _track_costs(
-            *self._history, int(time_ns), self.velocity_frames, self.noise_m ** 2,
-            np.ascontiguousarray(joints, dtype=np.float64), np.ascontiguousarray(conf, dtype=np.float64),
-            self.speed_sigma, self.floor_m)
+            *self._history, int(time_ns), self.velocity_frames, self.noise_m ** 2, joints, conf, self.speed_sigma,
+            self.floor_m)
         self._matched = time_ns, Prediction(*predicted)
         return match(cost, metres <= self.gate_m)
 
@@ -254,8 +261,8 @@ class Tracker:
             self._next_id += 1
         if len(self.tracks) > len(self._history.times):
             self._history = self._history.extend(len(self.tracks) - len(self._history.times))
+        owners = [self.tracks[r] for r in rows]  # (an IndexError for a match that is no track, before the kernel)
         _observe(*self._history, np.array(rows, dtype=np.int64), int(time_ns), joints, cov, conf)
-        owners = [self.tracks[r] for r in rows]
         for track in owners:
             track.hits += 1
         if len(owners) < len(self.tracks):      # tracks not seen now: the tentative ones die

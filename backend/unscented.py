@@ -37,8 +37,11 @@ def moments(points: np.ndarray, weights: np.ndarray) -> Tuple[np.ndarray, np.nda
     """Weighted mean (..., m) and covariance (..., m, m) of transformed sigma points (..., 2n + 1, m)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     s, m = points.shape[-2:]
+    weights = np.ascontiguousarray(weights, dtype=np.float64)
+    if weights.shape != (s,):
+        raise ValueError(f"{len(weights)} unscented weights for {s} points: give one per point")
     mean, cov = np.empty(points.shape[:-2] + (m,)), np.empty(points.shape[:-2] + (m, m))
-    _moments_all(points.reshape(-1, s, m), np.asarray(weights, dtype=np.float64), mean.reshape(-1, m),
+    _moments_all(points.reshape(-1, s, m), weights, mean.reshape(-1, m),
                  cov.reshape(-1, m, m))
     return mean, cov
 

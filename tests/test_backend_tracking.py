@@ -119,3 +119,12 @@ def test_malformed_inputs_are_rejected_with_the_expected_shapes():
         tracker.update(1, np.zeros((2, 17, 3)), np.zeros((2, 17, 6)), np.ones((2, 17)), matches=np.array([-1]))
     with pytest.raises(ValueError, match="min_hits"):
         Tracker(min_hits=0)
+    with pytest.raises(ValueError, match="floor_m=0"):
+        Tracker(floor_m=0)
+    with pytest.raises(ValueError, match=r"speed_sigma .* shape \(17,\)"):
+        Tracker(speed_sigma=np.ones(16))
+    with pytest.raises(ValueError, match=r"expected \(D, 17, 3\), \(D, 17\)"):
+        tracker.match(1, np.zeros((2, 17, 3)), np.zeros((3, 17)))
+    with pytest.raises(ValueError, match="all > 0"):
+        mean_joint_distance(np.zeros((1, 17, 3)), np.ones((1, 17)), np.zeros((1, 17, 3)), np.ones((1, 17)),
+                            np.zeros((1, 17)))
