@@ -68,10 +68,11 @@ def _mean_joint_distances(a, a_conf, b, b_conf, scale):
 
 @kernel
 def _track_costs(times, history_joints, history_conf, cov, time_ns, frames, variance, joints, conf, speed_sigma,
-                 floor_m):
-    """What Tracker.match weighs, in one compiled call: the tracks' predictions at time_ns (``extrapolate``)
-    and their plain and scaled mean joint distances to the persons (joints (D, J, 3), conf (D, J)). The scale
-    of joint j of a track unobserved for dt seconds is sqrt(floor_m^2 + (speed_sigma[j] dt)^2) metres."""
+                 floor_m, gate_m):
+    """What Tracker.match weighs, in one compiled call: the tracks' predictions at time_ns (``extrapolate``),
+    their scaled mean joint distances to the persons (joints (D, J, 3), conf (D, J)), the pairs within the
+    gate (plain distance <= gate_m) and, where those are disjoint, the assignment (``_disjoint_pairs``).
+    The scale of joint j of a track unobserved for dt seconds is sqrt(floor_m^2 + (speed_sigma[j] dt)^2) m."""
     mean, grown, predicted_conf = extrapolate(times, history_joints, history_conf, cov, time_ns, frames, variance)
     T, J = predicted_conf.shape
     scale = np.empty((T, J))
@@ -80,7 +81,9 @@ def _track_costs(times, history_joints, history_conf, cov, time_ns, frames, vari
         for j in range(J):
             scale[i, j] = np.hypot(floor_m, speed_sigma[j] * dt)
     plain, scaled = _mean_joint_distances(mean, predicted_conf, joints, conf, scale)
-    return mean, grown, predicted_conf, plain, scaled
+    allowed = plain <= gate_m
+    assigned, unambiguous = _disjoint_pairs(allowed)
+    return mean, grown, predicted_conf, scaled, allowed, assigned, unambiguous
 
 
 def match(cost: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -209,16 +212,20 @@ class Tracker:
 
     def predict_for(self, matches: np.ndarray, time_ns: int) -> Prediction:
         """Predictions aligned with the persons of a match() result; conf 0 where a person has no track."""
-        has = np.asarray(matches) >= 0
-        out = Prediction(np.zeros((len(has), NUM_JOINTS, 3)), np.zeros((len(has), NUM_JOINTS, 6)),
-                         np.zeros((len(has), NUM_JOINTS)))
-        if has.any():
-            if self._matched is not None and self._matched[0] == time_ns:
-                prediction = self._matched[1]
-            else:
-                prediction = self._predict(self._history, time_ns)
-            for mine, theirs in zip(out, prediction):
-                mine[has] = theirs[matches[has]]
+        matches = np.asarray(matches)
+        has = matches >= 0
+        if not has.any():
+            return Prediction(np.zeros((len(has), NUM_JOINTS, 3)), np.zeros((len(has), NUM_JOINTS, 6)),
+                              np.zeros((len(has), NUM_JOINTS)))
+        if self._matched is not None and self._matched[0] == time_ns:
+            prediction = self._matched[1]
+        else:
+            prediction = self._predict(self._history, time_ns)
+        if has.all():                   # the usual case: every person has its track
+            return Prediction(*(field[matches] for field in prediction))
+        out = Prediction(*(np.zeros((len(has),) + field.shape[1:]) for field in prediction))
+        for mine, theirs in zip(out, prediction):
+            mine[has] = theirs[matches[has]]
         return out
 
     def match(self, time_ns: int, joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
@@ -234,11 +241,11 @@ class Tracker:
         self._matched = None
         if not self.tracks or len(joints) == 0:
             return np.full(len(joints), -1, dtype=np.int64)
-        *predicted, metres, cost = _track_costs(
+        mean, grown, predicted_conf, cost, allowed, assigned, unambiguous = _track_costs(
             *self._history, int(time_ns), self.velocity_frames, self.noise_m ** 2, joints, conf, self.speed_sigma,
-            self.floor_m)
-        self._matched = time_ns, Prediction(*predicted)
-        return match(cost, metres <= self.gate_m)
+            self.floor_m, self.gate_m)
+        self._matched = time_ns, Prediction(mean, grown, predicted_conf)
+        return assigned if unambiguous else match(cost, allowed)
 
     def update(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
                matches: Optional[np.ndarray] = None) -> np.ndarray:
