@@ -7,53 +7,126 @@ distance over those joints, in normalised image coordinates. Pairs above `gate` 
 method (scipy) picks the assignment, and unmatched detections start new hypotheses. An optional second
 pass re-matches each view against the hypotheses of all other views and merges fragments. Hypotheses seen in
 at least `min_views` views are the output. All pairwise costs are computed once, for all views together.
+
+The loops are compiled (``jit.kernel``): at these sizes numpy's per-call cost made up most of the former
+batched formulation; scipy's Hungarian method stays, called once per view (~2 us a call).
+``edgepose bench backend --json``, association median, lowest of 2-3 runs, load 2-4: 4 cameras / 1 person
+1.14 -> 0.31 ms, 16 / 6 6.4 -> 1.28 ms, 64 / 12 126 -> 33 ms.
 """
+import math
 from typing import Sequence
 
 import numpy as np
-from edgepose.proto.camera import CameraRig, undistort_points
+from edgepose.proto.camera import CameraRig
 from scipy.optimize import linear_sum_assignment
 
+from .camera_kernels import undistort
+from .jit import kernel
 from .rig_constants import rig_constants
 
 
-def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.ndarray, min_common: int = 3,
-                   max_elements: int = 1 << 15) -> np.ndarray:
+@kernel
+def _normalised_detections(joints, conf, cams, K, dist, min_conf: float):
+    """Homogeneous normalised joints x (D, J, 3) of distorted pixels joints (D, J, 2) seen by rig cameras
+    cams (D,), zero vectors where not confident, and the confident-joint mask (D, J): conf > min_conf and
+    finite."""
+    D, J = conf.shape
+    x = np.zeros((D, J, 3))
+    mask = np.zeros((D, J), dtype=np.bool_)
+    for d in range(D):
+        c = cams[d]
+        for j in range(J):
+            u, v = joints[d, j, 0], joints[d, j, 1]
+            if conf[d, j] > min_conf and math.isfinite(u) and math.isfinite(v):
+                mask[d, j] = True
+                x[d, j, 0], x[d, j, 1] = undistort(u, v, K[c], dist[c])
+                x[d, j, 2] = 1.0
+    return x, mask
+
+
+@kernel
+def _half_lines(x, first: int, stop: int, E, transpose: bool, out) -> None:
+    """out[i, :, j] = the epipolar line E x_j (E^T x_j with `transpose`) of joint j of detection first + i,
+    scaled to half over the norm of its first two coefficients (zero for a zero vector)."""
+    J = x.shape[1]
+    for i in range(stop - first):
+        for j in range(J):
+            p = x[first + i, j]
+            l0, l1, l2 = 0.0, 0.0, 0.0
+            for e in range(3):
+                a = E[e, 0] if transpose else E[0, e]
+                b = E[e, 1] if transpose else E[1, e]
+                c = E[e, 2] if transpose else E[2, e]
+                l0 += a * p[e]
+                l1 += b * p[e]
+                l2 += c * p[e]
+            half_inv = 0.5 / max(np.sqrt(l0 * l0 + l1 * l1), 1e-12)
+            out[i, 0, j], out[i, 1, j], out[i, 2, j] = l0 * half_inv, l1 * half_inv, l2 * half_inv
+
+
+@kernel
+def _pair_costs(x, mask, cams, E, min_common: int):
+    """``epipolar_costs`` (D, D); detections of one camera in runs of consecutive indices (any order of
+    runs): per pair of runs, the epipolar lines of each run's detections in the other's camera are formed
+    once, then each pair of detections costs two line-point products per joint."""
+    D, J = mask.shape
+    cost = np.full((D, D), np.nan)
+    starts = [0]
+    for d in range(1, D):
+        if cams[d] != cams[d - 1]:
+            starts.append(d)
+    starts.append(D)
+    longest = 0
+    for r in range(len(starts) - 1):
+        longest = max(longest, starts[r + 1] - starts[r])
+    xt = np.zeros((D, 3, J))  # joints last: the inner loops run over contiguous joints
+    weight = np.zeros((D, J))
+    for d in range(D):
+        for j in range(J):
+            weight[d, j] = 1.0 if mask[d, j] else 0.0
+            for e in range(3):
+                xt[d, e, j] = x[d, j, e]
+    lines_a, lines_b = np.empty((longest, 3, J)), np.empty((longest, 3, J))
+    for ra in range(len(starts) - 1):
+        a0, a1 = starts[ra], starts[ra + 1]
+        for rb in range(ra + 1, len(starts) - 1):
+            b0, b1 = starts[rb], starts[rb + 1]
+            ca, cb = cams[a0], cams[b0]
+            if ca == cb:
+                continue
+            _half_lines(x, a0, a1, E[ca, cb], False, lines_a)  # lines of a in b's camera
+            _half_lines(x, b0, b1, E[ca, cb], True, lines_b)   # and of b in a's
+            for a in range(a0, a1):
+                la = lines_a[a - a0]
+                for b in range(b0, b1):
+                    lb = lines_b[b - b0]
+                    total, count = 0.0, 0.0
+                    for j in range(J):
+                        total += (abs(la[0, j] * xt[b, 0, j] + la[1, j] * xt[b, 1, j] + la[2, j] * xt[b, 2, j])
+                                  + abs(lb[0, j] * xt[a, 0, j] + lb[1, j] * xt[a, 1, j] + lb[2, j] * xt[a, 2, j]))
+                        count += weight[a, j] * weight[b, j]
+                    if count >= min_common:
+                        cost[a, b] = cost[b, a] = total / max(count, 1.0)
+    return cost
+
+
+def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.ndarray,
+                   min_common: int = 3) -> np.ndarray:
     """Symmetric pairwise costs (D, D) between all detections, NaN within a camera or where not comparable.
 
     cams (D,) each detection's rig camera; x (D, J, 3) homogeneous normalised joints, zero vectors where not
     confident; mask (D, J) the confident joints. Cost = mean over joints confident in both of
     (d(x_b, E x_a) + d(x_a, E^T x_b)) / 2, d the point-to-line distance in normalised coordinates and E the
-    essential matrix between the two cameras (``CameraRig.essential_matrices``).
-
-    Formulated for all pairs at once (per-view blocks cost mostly numpy call overhead and tiny batched
-    products): each joint's viewing ray in Plücker coordinates (r, m) = (R^T x, centre x r), a fixed linear
-    map of x per camera, in which the epipolar numerator x_b^T E x_a is the reciprocal product
-    r_a . m_b + m_a . r_b (one batched matrix product over joints for all pairs), and the epipolar line of
-    x_a in camera c is a fixed linear map of (r_a, m_a) (both in ``rig_constants``). Rows are done in blocks
-    of about `max_elements` (row, column, joint) entries (at least 16 rows: fewer calls on large rigs), which
-    bounds the memory and keeps them in the cache. Against the former per-view blocks: 4 cameras / 1 person
-    0.35 -> 0.14 ms, 16 / 6 2.8 -> 1.6 ms, but 64 / 12 60 -> 80 ms (all pairs, where those did half)."""
-    D, J = mask.shape
-    constants = rig_constants(rig)
-    plucker = np.einsum("dja,dba->jdb", x, constants.plucker_maps[cams])  # (J, D, 6)
-    dual = np.ascontiguousarray(np.concatenate([plucker[..., 3:], plucker[..., :3]], axis=-1).transpose(0, 2, 1))
-    lines = plucker.reshape(J * D, 6).dot(constants.line_maps.T).reshape(J, D, len(rig), 2)  # 2-D: BLAS
-    half_inv = 0.5 / np.maximum(np.sqrt(lines[..., 0] ** 2 + lines[..., 1] ** 2), 1e-12)  # (J, D, C)
-    # half[a, b] = sum over joints of |x_b^T E x_a| / (2 |line of a in b's view|); the numerator is symmetric,
-    # so a block of rows against the columns from its first row on also gives the transposed block: only
-    # the upper triangle is computed, in blocks small enough to stay in the cache.
-    half = np.empty((D, D))
-    rows = max(16, max_elements // max(D * J, 1))
-    for r in range(0, D, rows):
-        a, b = slice(r, r + rows), slice(r, D)
-        numerator = np.abs(np.matmul(plucker[:, a], dual[:, :, b]))  # (J, R, D - r)
-        half[b, a] = np.sum(numerator * half_inv[:, b][:, :, cams[a]].transpose(0, 2, 1), axis=0).T
-        half[a, b] = np.sum(numerator * half_inv[:, a][:, :, cams[b]], axis=0)
-    cost = half + half.T  # exactly symmetric
-    count = mask.astype(np.float64).dot(mask.T.astype(np.float64))
-    comparable = (count >= min_common) & (cams[:, None] != cams[None, :])
-    return np.where(comparable, cost / np.maximum(count, 1), np.nan)
+    essential matrix between the two cameras (``CameraRig.essential_matrices``). Fastest with each camera's
+    detections consecutive (as ``associate`` stacks them)."""
+    cams = np.ascontiguousarray(cams, dtype=np.int64)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    mask = np.ascontiguousarray(mask, dtype=bool)
+    D = len(cams)
+    if x.shape[:1] + x.shape[2:] != (D, 3) or mask.shape != x.shape[:2] or not np.all((cams >= 0) & (cams < len(rig))):
+        raise ValueError(f"epipolar_costs: expected cams (D,) in [0, {len(rig)}), x (D, J, 3) and mask (D, J), "
+                         f"got {cams.shape}, {x.shape} and {mask.shape}")
+    return _pair_costs(x, mask, cams, rig_constants(rig).essential, int(min_common))
 
 
 def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
@@ -73,40 +146,31 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
         raise ValueError(f"associate: {len(views)} views but {len(persons)} detection sets")
     if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
         raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
-    x, mask, view_of, det_of = _stack_detections(rig, views, persons, min_conf)
-    if not len(x):
+    joints, conf, view_of, det_of = _stack_detections(persons)
+    if not len(joints):
         return np.zeros((0, len(views)), dtype=np.int64)
     bounds = np.searchsorted(view_of, np.arange(len(views) + 1))  # view v's detections: bounds[v]:bounds[v+1]
     cams = np.asarray(views, dtype=np.int64)[view_of]
-    pair = epipolar_costs(rig, cams, x * mask[..., None], mask, min_common)
-    comparable = np.isfinite(pair).astype(np.float64)
-    pair = np.where(comparable > 0, pair, 0.0)
+    x, mask = _normalised_detections(joints, conf, cams, rig.K, rig.dist, float(min_conf))
+    pair = _pair_costs(x, mask, cams, rig_constants(rig).essential, int(min_common))
     member = np.full(len(x), -1)  # hypothesis id of each detection
+    gate = float(gate)
     for v in list(range(len(views))) * (2 if refine else 1):
-        rows = slice(bounds[v], bounds[v + 1])  # the view's detections are contiguous
-        member[rows] = -1
-        hyp_ids = np.flatnonzero(np.bincount(member[member >= 0]))  # sorted, as np.unique, without a sort
-        if bounds[v + 1] > bounds[v] and len(hyp_ids):
-            onehot = (member[None, :] == hyp_ids[:, None]).astype(np.float64)  # (H, D)
-            cost = _mean_cost(onehot, pair[:, rows], comparable[:, rows])  # (H, B)
-            allowed = cost <= gate
-            h_idx, b_idx = linear_sum_assignment(np.where(allowed, cost, 1e6))
-            keep = allowed[h_idx, b_idx]
-            member[bounds[v] + b_idx[keep]] = hyp_ids[h_idx[keep]]
-        fresh = np.flatnonzero(member[rows] < 0) + bounds[v]
-        member[fresh] = member.max() + 1 + np.arange(len(fresh))
+        lo, hi = int(bounds[v]), int(bounds[v + 1])
+        hyp_ids, cost = _hypothesis_costs(member, pair, lo, hi)
+        if cost.size:
+            h_idx, b_idx = linear_sum_assignment(np.where(cost <= gate, cost, 1e6))
+        else:
+            h_idx = b_idx = np.zeros(0, dtype=np.int64)
+        _assign(member, hyp_ids, h_idx, b_idx, cost, gate, lo, hi)
     if refine:
-        member = _merge_fragments(member, view_of, len(views), pair, comparable, gate)
-    ids, inverse = np.unique(member, return_inverse=True)
-    groups = np.full((len(ids), len(views)), -1, dtype=np.int64)
-    groups[inverse, view_of] = det_of
-    groups = groups[(groups >= 0).sum(axis=1) >= min_views]
-    return groups[np.lexsort(np.where(groups >= 0, groups, np.iinfo(np.int64).max).T[::-1])]
+        _merge_fragments(member, view_of, len(views), pair, gate)
+    return _groups(member, view_of, det_of, len(views), int(min_views))
 
 
-def _stack_detections(rig: CameraRig, views: Sequence[int], persons: Sequence, min_conf: float):
-    """All views' detections stacked: homogeneous normalised joints x (D, J, 3), confident-joint mask (D, J),
-    and each detection's view and index in that view (D,)."""
+def _stack_detections(persons: Sequence):
+    """All views' detections stacked: joints (D, J, 2) and conf (D, J), each detection's view and index in
+    that view (D,)."""
     joints, conf = [], []
     for v, det in enumerate(persons):
         j, k = np.asarray(det.joints, dtype=np.float64), np.asarray(det.conf, dtype=np.float64)
@@ -118,47 +182,135 @@ def _stack_detections(rig: CameraRig, views: Sequence[int], persons: Sequence, m
     if len({j.shape[1] for j in joints}) > 1:
         raise ValueError(f"associate: all views need the same joints, got {[j.shape[1] for j in joints]}")
     counts = [len(j) for j in joints]
-    view_of = np.repeat(np.arange(len(views)), counts).astype(np.int64)
+    view_of = np.repeat(np.arange(len(persons)), counts).astype(np.int64)
     det_of = np.concatenate([np.arange(n) for n in counts] + [np.zeros(0)]).astype(np.int64)
     J = joints[0].shape[1] if joints else 0
-    j = np.concatenate(joints + [np.zeros((0, J, 2))])
-    mask = (np.concatenate(conf + [np.zeros((0, J))]) > min_conf) & np.isfinite(j).all(-1)
-    cam = np.asarray(views, dtype=np.int64)[view_of]
-    xn = undistort_points(np.where(mask[..., None], j, 0.0), rig.K[cam, None], rig.dist[cam, None])
-    return np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1), mask, view_of, det_of
+    return np.concatenate(joints + [np.zeros((0, J, 2))]), np.concatenate(conf + [np.zeros((0, J))]), view_of, det_of
 
 
-def _mean_cost(left: np.ndarray, pair: np.ndarray, comparable: np.ndarray) -> np.ndarray:
-    """Mean of the comparable pair costs between the members of groups, left (H, A) one-hot rows, and each
-    column of pair and comparable (A, B) (float 0/1). Inf where none."""
-    total, count = left.dot(pair), left.dot(comparable)
-    return np.where(count > 0, total / np.maximum(count, 1.0), np.inf)
+@kernel
+def _hypothesis_costs(member, pair, lo: int, hi: int):
+    """Clear the hypotheses of detections lo:hi (one view) in member (D,), then return the ids of the
+    hypotheses left (H,), ascending, and the cost (H, hi - lo) of each against each of those detections:
+    the mean of the comparable (finite) pair costs over the hypothesis' members, inf where none."""
+    D = len(member)
+    member[lo:hi] = -1
+    top = member.max()
+    index = np.full(top + 1, -1)
+    for d in range(D):
+        if member[d] >= 0:
+            index[member[d]] = 0
+    hyp_ids = np.flatnonzero(index >= 0)
+    for h in range(len(hyp_ids)):
+        index[hyp_ids[h]] = h
+    total = np.zeros((len(hyp_ids), hi - lo))
+    count = np.zeros((len(hyp_ids), hi - lo))
+    for d in range(D):
+        if member[d] >= 0:
+            h = index[member[d]]
+            for b in range(hi - lo):
+                value = pair[d, lo + b]
+                if math.isfinite(value):
+                    total[h, b] += value
+                    count[h, b] += 1.0
+    cost = np.full(total.shape, np.inf)
+    for h in range(len(hyp_ids)):
+        for b in range(hi - lo):
+            if count[h, b] > 0:
+                cost[h, b] = total[h, b] / count[h, b]
+    return hyp_ids, cost
 
 
-def _merge_fragments(member: np.ndarray, view_of: np.ndarray, num_views: int, pair: np.ndarray,
-                     comparable: np.ndarray, gate: float) -> np.ndarray:
-    """Merge, cheapest first, hypotheses in disjoint views whose mean pair cost is within the gate: the
-    re-matching pass can leave one person as two self-consistent fragments. The groups' cost sums are
-    formed once and updated per merge (O(H^2), not a pass over all detection pairs)."""
-    member = member.copy()
-    ids, inverse = np.unique(member, return_inverse=True)
-    onehot = (inverse[None, :] == np.arange(len(ids))[:, None]).astype(np.float64)  # (H, D)
-    total, count = onehot.dot(pair).dot(onehot.T), onehot.dot(comparable).dot(onehot.T)  # (H, H)
-    seen_in = onehot.dot(np.eye(num_views)[view_of]) > 0  # (H, V)
-    alive = np.ones(len(ids), dtype=bool)
+@kernel
+def _assign(member, hyp_ids, h_idx, b_idx, cost, gate: float, lo: int, hi: int) -> None:
+    """Apply an assignment of hypotheses to detections lo:hi in member, keeping the pairs within the gate;
+    the detections left unmatched start new hypotheses."""
+    for i in range(len(h_idx)):
+        if cost[h_idx[i], b_idx[i]] <= gate:
+            member[lo + b_idx[i]] = hyp_ids[h_idx[i]]
+    fresh = member.max() + 1
+    for d in range(lo, hi):
+        if member[d] < 0:
+            member[d] = fresh
+            fresh += 1
+
+
+@kernel
+def _merge_fragments(member, view_of, num_views: int, pair, gate: float) -> None:
+    """Merge in member, cheapest first, hypotheses in disjoint views whose mean pair cost is within the gate:
+    the re-matching pass can leave one person as two self-consistent fragments. The groups' cost sums are
+    formed once and updated per merge (O(H^2) per merge, not a pass over all detection pairs)."""
+    D = len(member)
+    ids = np.unique(member)
+    H = len(ids)
+    index = np.searchsorted(ids, member)
+    total, count = np.zeros((H, H)), np.zeros((H, H))
+    for a in range(D):
+        for b in range(D):
+            if math.isfinite(pair[a, b]):
+                total[index[a], index[b]] += pair[a, b]
+                count[index[a], index[b]] += 1.0
+    seen = np.zeros((H, num_views), dtype=np.bool_)
+    for d in range(D):
+        seen[index[d], view_of[d]] = True
+    alive = np.ones(H, dtype=np.bool_)
     while True:
-        cost = np.where(count > 0, total / np.maximum(count, 1.0), np.inf)
-        seen = seen_in.astype(np.float64)
-        cost[(seen.dot(seen.T) > 0) | ~alive[:, None] | ~alive[None, :]] = np.inf  # same view, diagonal, merged
-        a, b = np.unravel_index(np.argmin(cost), cost.shape)
-        if not cost[a, b] <= gate:
-            return member
-        for sums in (total, count):  # the merged group's sums: rows, then columns, of a and b added
-            sums[a] += sums[b]
-            sums[:, a] += sums[:, b]
-        seen_in[a] |= seen_in[b]
+        best, a, b = np.inf, -1, -1
+        for i in range(H):
+            for k in range(H):
+                if not (alive[i] and alive[k] and count[i, k] > 0):
+                    continue
+                shared = False
+                for v in range(num_views):
+                    shared = shared or (seen[i, v] and seen[k, v])
+                cost = total[i, k] / count[i, k]
+                if not shared and cost < best:
+                    best, a, b = cost, i, k
+        if not best <= gate:
+            return
+        for i in range(H):  # the merged group's sums: rows, then columns, of a and b added
+            total[a, i] += total[b, i]
+            count[a, i] += count[b, i]
+        for i in range(H):
+            total[i, a] += total[i, b]
+            count[i, a] += count[i, b]
+        for v in range(num_views):
+            seen[a, v] = seen[a, v] or seen[b, v]
         alive[b] = False
-        member[member == ids[b]] = ids[a]
+        for d in range(D):
+            if member[d] == ids[b]:
+                member[d] = ids[a]
+
+
+@kernel
+def _groups(member, view_of, det_of, num_views: int, min_views: int):
+    """Groups (H, V) of the hypotheses in member seen in at least min_views views: per group the detection
+    index in each view, -1 where not seen; rows in lexicographic order (-1 after every index)."""
+    ids = np.unique(member)
+    index = np.searchsorted(ids, member)
+    groups = np.full((len(ids), num_views), -1)
+    for d in range(len(member)):
+        groups[index[d], view_of[d]] = det_of[d]
+    keep = np.zeros(len(ids), dtype=np.bool_)
+    for h in range(len(ids)):
+        keep[h] = np.sum(groups[h] >= 0) >= min_views
+    groups = groups[keep]
+    order = np.arange(len(groups))
+    for i in range(1, len(order)):  # insertion sort of the few rows
+        k = i
+        while k > 0 and _row_less(groups[order[k]], groups[order[k - 1]]):
+            order[k], order[k - 1] = order[k - 1], order[k]
+            k -= 1
+    return groups[order]
+
+
+@kernel
+def _row_less(a, b) -> bool:
+    """Whether group row a sorts before row b lexicographically, -1 (not seen) after every index."""
+    for i in range(len(a)):
+        if a[i] != b[i]:
+            return b[i] < 0 or 0 <= a[i] < b[i]
+    return False
 
 
 def gather(groups: np.ndarray, views: Sequence[int], persons: Sequence, cameras: int):

@@ -1,26 +1,33 @@
-"""Multi-view triangulation of 2D joints with their uncertainty (paper Sec. III-B), batched over all joints.
+"""Multi-view triangulation of 2D joints with their uncertainty (paper Sec. III-B), per joint in compiled loops.
 
 Input layout: persons x joints x cameras, (P, J, C, ...). Per joint:
 1. lens distortion is removed first, so the DLT runs on normalised coordinates with the [R | t] matrices;
 2. weighted DLT (paper eq. 4): each row of A is scaled by the view's confidence over the row's L2 norm;
-   solved in closed form from the 4x4 normal matrix (see ``solve_normals``);
+   solved in closed form from the 4x4 normal matrix (see ``_solve``);
 3. outlier views: while the worst used view reprojects more than `outlier_px` from its detection and more
    than two views remain, that view is dropped and the joint triangulated again; a joint whose last two
    views still disagree by more than `outlier_px` is rejected;
 4. the 3D mean and covariance come from the plain unscented transform of the stacked 2D detections with
    their block-diagonal covariance (n = 2 x views used, weights kappa / (n + kappa) and 1 / (2 (n + kappa))):
-   the sigma points are one more batch dimension of the same DLT. They are drawn in normalised coordinates,
-   the 2D covariances carried there by the Jacobian of distortion and intrinsics, which spares undistorting
-   every sigma point (it agrees with Monte Carlo as closely as undistorting each sigma point does).
+   each sigma point moves one coordinate direction of one view, so its normal matrix is the mean's with that
+   view's share replaced, O(1) per sigma point. They are drawn in normalised coordinates, the 2D covariances
+   carried there by the Jacobian of distortion and intrinsics, which spares undistorting every sigma point
+   (it agrees with Monte Carlo as closely as undistorting each sigma point does).
+
+Why compiled loops (``jit.kernel``): a few cameras x 17 joints are too few for numpy's per-call cost, which
+made up most of the former batched formulation. ``edgepose bench backend --json``, triangulation median
+(including ``association.gather``), lowest of 2-3 runs, load 2-4: 4 cameras / 1 person 1.50 -> 0.25 ms,
+16 / 6 6.0 -> 1.43 ms, 64 / 12 31 -> 9.5 ms.
 """
-from typing import NamedTuple, Optional
+import math
+from typing import NamedTuple
 
 import numpy as np
-from edgepose.proto.camera import CameraRig, pixel_jacobian
+from edgepose.proto.camera import CameraRig
 
-from .covariances import pack
-from .rig_constants import USED as _USED
-from .rig_constants import NormalBasis, normal_basis, rig_constants
+from .camera_kernels import camera_point, inverse_pixel_jacobian, reprojection_error, undistort
+from .jit import kernel
+from .rig_constants import rig_constants
 
 
 class Triangulated(NamedTuple):
@@ -32,43 +39,66 @@ class Triangulated(NamedTuple):
     valid: np.ndarray       # (P, J) bool
 
 
-def view_normals(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray,
-                 basis: Optional[NormalBasis] = None) -> np.ndarray:
-    """Each view's share (..., C, 9) of the DLT normal matrix A^T A (its `_USED` entries), rows scaled by
-    weight / row norm.
+@kernel
+def _add_view(M, proj, x: float, y: float, weight: float, sign: float) -> None:
+    """Add sign x one view's share of the DLT normal matrix A^T A to M (9,): the rows r = u p3 - pk
+    (u = x, y; pk, p3 rows of proj (3, 4)), each scaled by weight / |r|. M holds the entries the solve reads:
+    a00 a01 a02 a11 a12 a22 of the 3x3 block, then a03 a13 a23 of the last column."""
+    for k in range(2):
+        u = x if k == 0 else y
+        r0 = u * proj[2, 0] - proj[k, 0]
+        r1 = u * proj[2, 1] - proj[k, 1]
+        r2 = u * proj[2, 2] - proj[k, 2]
+        r3 = u * proj[2, 3] - proj[k, 3]
+        norm2 = r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3
+        s = sign * weight * weight / (norm2 if norm2 > 0 else 1.0)
+        M[0] += s * r0 * r0
+        M[1] += s * r0 * r1
+        M[2] += s * r0 * r2
+        M[3] += s * r1 * r1
+        M[4] += s * r1 * r2
+        M[5] += s * r2 * r2
+        M[6] += s * r0 * r3
+        M[7] += s * r1 * r3
+        M[8] += s * r2 * r3
 
-    xn (..., C, 2) normalised points, weights (..., C) >= 0, proj (C, 3, 4) the [R | t] matrices (`basis`
-    their ``normal_basis`` when precomputed). A row is r = u p3 - pk (u = x or y, pk its row of proj), so
-    r r^T = u^2 p3 p3^T - u (p3 pk^T + pk p3^T) + pk pk^T: per view a fixed set of six 4x4 matrices,
-    combined with per-point coefficients by one batched matrix product per camera (much faster than forming
-    the outer products point by point)."""
-    basis = normal_basis(proj) if basis is None else basis
-    norm2 = xn * xn * basis.p3p3 - xn * basis.p3pk2 + basis.pkpk
-    w2 = weights[..., None] ** 2 / np.where(norm2 > 0, norm2, 1.0)  # (..., C, 2)
-    coef = np.stack([w2 * xn * xn, w2 * xn, w2], axis=-1).reshape(xn.shape[:-1] + (6,))  # (..., C, 6)
-    lead = xn.shape[:-2]
-    flat = np.moveaxis(coef.reshape((-1,) + coef.shape[-2:]), 1, 0)  # (C, B, 6)
-    out = np.moveaxis(np.matmul(flat, basis.basis), 0, 1)  # (B, C, 9)
-    return out.reshape(lead + (len(proj), len(_USED)))
 
-
-def solve_normals(M: np.ndarray) -> np.ndarray:
-    """Points (..., 3) minimising |A [x, 1]|^2 for normal matrices M = A^T A given by their `_USED` entries
-    (..., 9); NaN if degenerate.
+@kernel
+def _solve(M, out) -> None:
+    """The point out (3,) minimising |A [x, 1]|^2 for the normal matrix M (9,) (see ``_add_view``); NaN if
+    degenerate.
 
     This is the inhomogeneous DLT (Hartley & Zisserman 12.2): for points at finite distance it matches the
-    SVD solution and it is solved in closed form (adjugate of the 3x3 block), vectorised; a batched
-    eigen-decomposition of the 4x4 matrices costs ~40x more here."""
-    a00, a01, a02, a11, a12, a22 = (M[..., i] for i in range(6))
-    b0, b1, b2 = -M[..., 6], -M[..., 7], -M[..., 8]
+    SVD solution, here in closed form (adjugate of the 3x3 block); an eigen-decomposition of the 4x4 matrix
+    costs far more."""
+    a00, a01, a02, a11, a12, a22 = M[0], M[1], M[2], M[3], M[4], M[5]
+    b0, b1, b2 = -M[6], -M[7], -M[8]
     c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
     c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
-    scale = np.abs(a00 * a11 * a22)
-    ok = np.abs(det) > 1e-12 * np.where(scale > 0, scale, 1.0)
-    inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
-    return np.stack([c00 * b0 + c01 * b1 + c02 * b2, c01 * b0 + c11 * b1 + c12 * b2,
-                     c02 * b0 + c12 * b1 + c22 * b2], axis=-1) * inv_det[..., None]
+    scale = abs(a00 * a11 * a22)
+    if abs(det) > 1e-12 * (scale if scale > 0 else 1.0):
+        inv_det = 1.0 / det
+    else:
+        inv_det = np.nan
+    out[0] = (c00 * b0 + c01 * b1 + c02 * b2) * inv_det
+    out[1] = (c01 * b0 + c11 * b1 + c12 * b2) * inv_det
+    out[2] = (c02 * b0 + c12 * b1 + c22 * b2) * inv_det
+
+
+@kernel
+def _weighted_dlt(proj, xn, weights):
+    """Points (N, 3) of the weighted DLT of normalised points xn (N, C, 2) with weights (N, C)."""
+    N, C = weights.shape
+    out = np.empty((N, 3))
+    M = np.empty(9)
+    for i in range(N):
+        M[:] = 0.0
+        for c in range(C):
+            if weights[i, c] != 0.0:
+                _add_view(M, proj[c], xn[i, c, 0], xn[i, c, 1], weights[i, c], 1.0)
+        _solve(M, out[i])
+    return out
 
 
 def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -76,61 +106,139 @@ def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
 
     `proj` (C, 3, 4) maps world points to homogeneous normalised coordinates. Views of weight 0 are ignored;
     a point with fewer than two weighted views is NaN or meaningless (the caller masks it)."""
-    return solve_normals(np.sum(view_normals(proj, xn, weights), axis=-2))
+    proj, xn, weights = (np.asarray(a, dtype=np.float64) for a in (proj, xn, weights))
+    C = proj.shape[0]
+    if xn.shape[-2:] != (C, 2) or proj.shape != (C, 3, 4) or weights.shape[-1:] != (C,):
+        raise ValueError(f"weighted_dlt: expected proj (C, 3, 4), xn (..., C, 2) and weights (..., C), "
+                         f"got {proj.shape}, {xn.shape} and {weights.shape}")
+    lead = np.broadcast_shapes(xn.shape[:-2], weights.shape[:-1])
+    out = _weighted_dlt(np.require(proj, requirements="CW"),
+                        np.require(np.broadcast_to(xn, lead + (C, 2)).reshape(-1, C, 2), requirements="CW"),
+                        np.require(np.broadcast_to(weights, lead + (C,)).reshape(-1, C), requirements="CW"))
+    return out.reshape(lead + (3,))
 
 
-def _chol2(cov: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factors (..., 2, 2) of symmetric 2x2 matrices given packed (..., 3) xx, xy, yy,
-    PSD-clipped."""
-    l11 = np.sqrt(np.maximum(cov[..., 0], 0.0))
-    l21 = np.where(l11 > 0, cov[..., 1] / np.where(l11 > 0, l11, 1.0), 0.0)
-    l22 = np.sqrt(np.maximum(cov[..., 2] - l21 * l21, 0.0))
-    return np.stack([l11, np.zeros(l11.shape), l21, l22], axis=-1).reshape(cov.shape[:-1] + (2, 2))
+@kernel
+def _add_outer(out, weight: float, point, mean) -> None:
+    """Add weight (point - mean)(point - mean)^T to the packed covariance out (6,) (xx, xy, xz, yy, yz, zz)."""
+    d0, d1, d2 = point[0] - mean[0], point[1] - mean[1], point[2] - mean[2]
+    out[0] += weight * d0 * d0
+    out[1] += weight * d0 * d1
+    out[2] += weight * d0 * d2
+    out[3] += weight * d1 * d1
+    out[4] += weight * d1 * d2
+    out[5] += weight * d2 * d2
 
 
-def normalised_covariances(rig: CameraRig, xn: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Pixel covariances (..., C, 3) of the detections at normalised points xn (..., C, 2) -> covariances
-    (..., C, 3) (xx, xy, yy) in normalised coordinates, through the inverse Jacobian of distortion and
-    intrinsics: A S A^T with A = J^-1, written out entry by entry (batched 2x2 matrix products cost more
-    than the arithmetic)."""
-    J = pixel_jacobian(xn, rig.K, rig.dist)
-    inv_det = 1.0 / (J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0])
-    a, b = J[..., 1, 1] * inv_det, -J[..., 0, 1] * inv_det  # A = [[a, b], [c, d]]
-    c, d = -J[..., 1, 0] * inv_det, J[..., 0, 0] * inv_det
-    sxx, sxy, syy = cov[..., 0], cov[..., 1], cov[..., 2]
-    return np.stack([a * a * sxx + 2.0 * a * b * sxy + b * b * syy,
-                     a * c * sxx + (a * d + b * c) * sxy + b * d * syy,
-                     c * c * sxx + 2.0 * c * d * sxy + d * d * syy], axis=-1)
-
-
-def unscented_triangulation(rig: CameraRig, xn: np.ndarray, cov: np.ndarray, weights: np.ndarray,
-                            used: np.ndarray, kappa: float = 0.5, normals: Optional[np.ndarray] = None):
-    """UT mean (N, 3) and covariance (N, 3, 3) of the weighted DLT of N joints.
-
-    xn (N, C, 2) undistorted normalised detections, cov (N, C, 3) their covariances (xx, xy, yy) in the same units,
-    weights (N, C) DLT weights, used (N, C) the views that count (weights are 0 elsewhere). Each sigma point
-    moves one coordinate direction of one view, so its normal matrix is the mean's with that view's share
-    replaced: the cost is O(C) per sigma point, not O(C^2). (Not ``unscented.sigma_points``: n and so the
-    weights differ per joint, and the block-diagonal covariance needs no n x n Cholesky.) `normals` (N, C, 9)
-    are the mean's ``view_normals`` when the caller has them already."""
-    N, C = used.shape
-    n = 2.0 * used.sum(axis=1)  # (N,) dimension of the stacked 2D measurement
-    lam = n + kappa
-    # sqrt(lam) L as (N, 4, C, 2): for each view the columns +l0, +l1, -l0, -l1; zero for unused views.
-    cols = np.swapaxes(_chol2(cov), -1, -2) * (np.sqrt(lam)[:, None, None, None] * used[:, :, None, None])
-    cols = np.concatenate([cols, -cols], axis=2).transpose(0, 2, 1, 3)
-    constants = rig_constants(rig)
-    proj, basis = constants.projection, constants.normals
-    Q0 = view_normals(proj, xn, weights, basis) if normals is None else normals  # (N, C, 9)
-    Qs = view_normals(proj, xn[:, None] + cols, weights[:, None], basis)  # (N, 4, C, 9)
-    M0 = Q0.sum(axis=1)
-    Ms = (M0[:, None, None] - Q0[:, None] + Qs).reshape(N, 4 * C, len(_USED))
-    points = solve_normals(np.concatenate([M0[:, None], Ms], axis=1))  # (N, 1 + 4C, 3)
-    w_sigma = np.broadcast_to(used[:, None, :], (N, 4, C)).reshape(N, 4 * C) / (2.0 * lam[:, None])
-    w = np.concatenate([(kappa / lam)[:, None], w_sigma], axis=1)  # (N, 1 + 4C), sums to 1
-    mean = np.matmul(w[:, None], points)[:, 0]  # batched products: far faster than einsum here
-    dev = points - mean[:, None]
-    return mean, np.matmul(np.swapaxes(dev * w[..., None], 1, 2), dev)
+@kernel
+def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: float, kappa: float,
+                 min_views: int):
+    """``triangulate`` over (P, J, C) arrays: points, packed covariances, mean confidence, used views, number
+    of views, valid; one joint at a time, every step a loop over its cameras."""
+    P, J, C = conf.shape
+    points = np.full((P, J, 3), np.nan)
+    cov3 = np.full((P, J, 6), np.nan)
+    mean_conf = np.zeros((P, J))
+    used = np.zeros((P, J, C), dtype=np.bool_)
+    num_views = np.zeros((P, J), dtype=np.int64)
+    valid = np.zeros((P, J), dtype=np.bool_)
+    xn = np.empty((C, 2))
+    M = np.empty(9)
+    Ms = np.empty(9)
+    X = np.empty(3)
+    sigma = np.empty((4 * C, 3))    # the sigma points' DLT solutions, (direction k, view c) at k * C + c
+    column = np.empty((4, 2))
+    for p in range(P):
+        for j in range(J):
+            use = used[p, j]
+            n = 0
+            for c in range(C):
+                ok = conf[p, j, c] > min_conf
+                for e in range(2):
+                    ok = ok and math.isfinite(joints[p, j, c, e])
+                for e in range(3):
+                    ok = ok and math.isfinite(cov[p, j, c, e])
+                use[c] = ok
+                if ok:
+                    xn[c, 0], xn[c, 1] = undistort(joints[p, j, c, 0], joints[p, j, c, 1], K[c], dist[c])
+                    n += 1
+            error = -np.inf
+            for _ in range(C):  # each pass drops at most one view; a pass that drops none ends the loop
+                M[:] = 0.0
+                for c in range(C):
+                    if use[c]:
+                        _add_view(M, proj[c], xn[c, 0], xn[c, 1], conf[p, j, c], 1.0)
+                _solve(M, X)
+                worst, error, nan_error = 0, -np.inf, False
+                for c in range(C):
+                    if use[c]:
+                        e = reprojection_error(X[0], X[1], X[2], proj[c], K[c], dist[c], joints[p, j, c, 0],
+                                               joints[p, j, c, 1])
+                        if math.isnan(e):
+                            nan_error = True
+                        elif e > error:
+                            worst, error = c, e
+                if nan_error:
+                    error = np.nan
+                if not (error > outlier_px and n > 2):
+                    break
+                use[worst] = False
+                n -= 1
+            in_front = True
+            for c in range(C):
+                if use[c]:
+                    in_front = in_front and camera_point(X[0], X[1], X[2], proj[c])[2] > 0
+            if not (n >= min_views and error <= outlier_px and in_front):
+                use[:] = False
+                continue
+            valid[p, j] = True
+            num_views[p, j] = n
+            total = 0.0
+            for c in range(C):
+                if use[c]:
+                    total += conf[p, j, c]
+            mean_conf[p, j] = total / n
+            # Unscented transform: sigma points +-sqrt(lam) (columns of each view's 2D Cholesky factor), each
+            # the mean's normal matrix with that view's share replaced.
+            lam = 2.0 * n + kappa
+            root = math.sqrt(lam)
+            for c in range(C):
+                if not use[c]:
+                    continue
+                a, b, cc, d = inverse_pixel_jacobian(xn[c, 0], xn[c, 1], K[c], dist[c])
+                sxx, sxy, syy = cov[p, j, c, 0], cov[p, j, c, 1], cov[p, j, c, 2]
+                nxx = a * a * sxx + 2.0 * a * b * sxy + b * b * syy  # A S A^T, A = J^-1 = [[a, b], [cc, d]]
+                nxy = a * cc * sxx + (a * d + b * cc) * sxy + b * d * syy
+                nyy = cc * cc * sxx + 2.0 * cc * d * sxy + d * d * syy
+                l11 = math.sqrt(max(nxx, 0.0))  # lower Cholesky factor, PSD-clipped
+                l21 = nxy / l11 if l11 > 0 else 0.0
+                l22 = math.sqrt(max(nyy - l21 * l21, 0.0))
+                column[0, 0], column[0, 1] = root * l11, root * l21
+                column[1, 0], column[1, 1] = 0.0, root * l22
+                column[2, 0], column[2, 1] = -column[0, 0], -column[0, 1]
+                column[3, 0], column[3, 1] = -column[1, 0], -column[1, 1]
+                for k in range(4):
+                    Ms[:] = M
+                    _add_view(Ms, proj[c], xn[c, 0], xn[c, 1], conf[p, j, c], -1.0)
+                    _add_view(Ms, proj[c], xn[c, 0] + column[k, 0], xn[c, 1] + column[k, 1], conf[p, j, c], 1.0)
+                    _solve(Ms, sigma[k * C + c])
+            w0, ws = kappa / lam, 1.0 / (2.0 * lam)
+            mean = points[p, j]
+            for e in range(3):
+                mean[e] = w0 * X[e]
+            for k in range(4):
+                for c in range(C):
+                    if use[c]:
+                        for e in range(3):
+                            mean[e] += ws * sigma[k * C + c, e]
+            out = cov3[p, j]
+            out[:] = 0.0
+            _add_outer(out, w0, X, mean)
+            for k in range(4):
+                for c in range(C):
+                    if use[c]:
+                        _add_outer(out, ws, sigma[k * C + c], mean)
+    return points, cov3, mean_conf, used, num_views, valid
 
 
 def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.ndarray, min_conf: float = 0.3,
@@ -141,41 +249,13 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
     A view counts where conf > `min_conf` and its values are finite. `outlier_px` is the reprojection error
     beyond which the worst view is dropped, `ut_kappa` the UT's kappa, `min_views` (>= 2) the fewest views
     a joint needs."""
-    joints, conf, cov = (np.asarray(a, dtype=np.float64) for a in (joints, conf, cov))
+    joints, conf, cov = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, conf, cov))
     P, J, C = conf.shape
     if joints.shape != (P, J, C, 2) or cov.shape != (P, J, C, 3) or C != len(rig):
         raise ValueError(f"triangulate: expected joints (P, J, {len(rig)}, 2), conf (P, J, {len(rig)}) and "
                          f"cov (P, J, {len(rig)}, 3), got {joints.shape}, {conf.shape}, {cov.shape}")
     if min_views < 2:
         raise ValueError(f"triangulate: min_views must be >= 2, got {min_views}")
-    used = (conf > min_conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
-    joints = np.where(used[..., None], joints, 0.0)
-    cov = np.where(used[..., None], cov, 0.0)
-    weights = np.where(used, conf, 0.0)
-    constants = rig_constants(rig)
-    xn = rig.undistort_points(joints)
-    for _ in range(C):  # each pass drops at most one view per joint; a pass that drops none ends the loop
-        normals = view_normals(constants.projection, xn, np.where(used, weights, 0.0), constants.normals)
-        points = solve_normals(np.sum(normals, axis=-2))
-        error = np.where(used, np.linalg.norm(rig.project(points) - joints, axis=-1), -np.inf)
-        worst = np.argmax(error, axis=-1)
-        drop = (np.max(error, axis=-1) > outlier_px) & (used.sum(-1) > 2)
-        if not drop.any():
-            break
-        used = used & ~(drop[..., None] & (np.arange(C) == worst[..., None]))
-    num_views = used.sum(-1)
-    with np.errstate(invalid="ignore"):
-        in_front = np.all(~used | (rig.world_to_camera(points)[..., 2] > 0), axis=-1)
-    valid = (num_views >= min_views) & (np.max(error, axis=-1) <= outlier_px) & in_front
-    used &= valid[..., None]
-    out_points = np.full((P, J, 3), np.nan)
-    out_cov = np.full((P, J, 6), np.nan)
-    weights = np.where(used, weights, 0.0)
-    cov_n = normalised_covariances(rig, xn[valid], cov[valid])
-    # The last pass's view normals are the UT mean's: `used` is unchanged for valid joints.
-    mean, cov3 = unscented_triangulation(rig, xn[valid], cov_n, weights[valid], used[valid], kappa=ut_kappa,
-                                         normals=normals[valid])
-    out_points[valid] = mean
-    out_cov[valid] = pack(cov3)
-    mean_conf = np.where(valid, (weights * used).sum(-1) / np.maximum(num_views, 1), 0.0)
-    return Triangulated(out_points, out_cov, mean_conf, used, np.where(valid, num_views, 0), valid)
+    out = _triangulate(joints, conf, cov, rig_constants(rig).projection, rig.K, rig.dist, float(min_conf),
+                       float(outlier_px), float(ut_kappa), int(min_views))
+    return Triangulated(*out)

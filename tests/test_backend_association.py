@@ -138,6 +138,22 @@ def test_missing_views_and_empty_input():
     assert [a.shape for a in out] == [(0, 17, 4, 2), (0, 17, 4), (0, 17, 4, 3)]
 
 
+def reference_costs(rig, cams, x, mask, min_common=3):
+    """epipolar_costs pair by pair from the essential matrices: the mean over joints confident in both of
+    the two point-to-epipolar-line distances' mean."""
+    E = rig.essential_matrices()
+    out = np.full((len(cams), len(cams)), np.nan)
+    for a in range(len(cams)):
+        for b in range(len(cams)):
+            common = mask[a] & mask[b]
+            if cams[a] != cams[b] and common.sum() >= min_common:
+                in_b, in_a = x[a, common].dot(E[cams[a], cams[b]].T), x[b, common].dot(E[cams[a], cams[b]])
+                d_b = np.abs(np.sum(in_b * x[b, common], -1)) / np.linalg.norm(in_b[:, :2], axis=-1)
+                d_a = np.abs(np.sum(in_a * x[a, common], -1)) / np.linalg.norm(in_a[:, :2], axis=-1)
+                out[a, b] = np.mean((d_a + d_b) / 2)
+    return out
+
+
 def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     rng = np.random.RandomState(12)
     rig = ring_rig(3, rng)
@@ -152,11 +168,13 @@ def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     np.testing.assert_array_equal(cost, cost.T)
     assert cost[0, 3] > 0.01 and cost[1, 2] > 0.01
     assert np.isnan(cost[:2, :2]).all() and np.isnan(cost[2:, 2:]).all()  # within a camera
-    many = random_people(12, rng)  # 36 detections: blocks of 16 rows give the costs of one block
-    xm = rig.undistort_points(rig.project(many))
+    many = random_people(12, rng)  # 36 detections in a random camera order, random confident joints
+    xm = rig.undistort_points(rig.project(many) + rng.normal(0, 3.0, (12, 17, 3, 2)))
     xm = np.concatenate([xm, np.ones(xm.shape[:-1] + (1,))], axis=-1).transpose(2, 0, 1, 3).reshape(36, 17, 3)
-    cm, mm = np.repeat(np.arange(3), 12), np.ones((36, 17), dtype=bool)
-    np.testing.assert_allclose(epipolar_costs(rig, cm, xm, mm, max_elements=1), epipolar_costs(rig, cm, xm, mm),
+    order = rng.permutation(36)
+    cm, mm = np.repeat(np.arange(3), 12)[order], rng.uniform(size=(36, 17)) > 0.3
+    xm = xm[order] * mm[..., None]
+    np.testing.assert_allclose(epipolar_costs(rig, cm, xm, mm), reference_costs(rig, cm, xm, mm),
                                rtol=1e-12, atol=1e-15, equal_nan=True)
     few = mask.copy()
     few[:2, 2:] = False

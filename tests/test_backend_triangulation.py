@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from edgepose.backend.covariances import unpack
 from edgepose.backend.triangulation import triangulate, weighted_dlt
-from edgepose.proto.camera import CameraRig
+from edgepose.backend.unscented import moments, sigma_points
+from edgepose.proto.camera import CameraRig, pixel_jacobian
 from helpers_geom import random_people, ring_rig
 
 
@@ -150,3 +151,42 @@ def test_empty_and_bad_shapes():
     with pytest.raises(ValueError, match="min_views"):
         triangulate(rig, np.zeros((1, 17, 3, 2)), np.zeros((1, 17, 3)), np.zeros((1, 17, 3, 3)), min_views=1)
     assert isinstance(rig, CameraRig)
+
+
+def lstsq_dlt(proj, xn, weights):
+    """The weighted inhomogeneous DLT of one point by least squares: rows u p3 - pk scaled by weight / |row|."""
+    rows = (xn[:, :, None] * proj[:, 2:3] - proj[:, :2]).reshape(-1, 4)  # (2 C, 4): x, y rows per view
+    rows *= (np.repeat(weights, 2) / np.linalg.norm(rows, axis=1))[:, None]
+    return np.linalg.lstsq(rows[:, :3], -rows[:, 3], rcond=None)[0]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_matches_least_squares_and_stacked_unscented_transform(seed):
+    """Random rigs, noise, weights and correlated covariances: the points and covariances are those of the
+    textbook formulation, the UT of the whole stacked measurement (unscented.sigma_points) through a
+    least-squares DLT per sigma point."""
+    rng = np.random.RandomState(40 + seed)
+    C = [2, 3, 7, 16][seed]
+    rig = ring_rig(C, rng)
+    people = random_people(2, rng)
+    joints = rig.project(people) + rng.normal(0, 2.0, (2, 17, C, 2))
+    conf = rng.uniform(0.4, 1.0, (2, 17, C))
+    s = rng.uniform(1.0, 4.0, (2, 17, C, 2))
+    rho = rng.uniform(-0.5, 0.5, (2, 17, C))
+    cov = np.stack([s[..., 0] ** 2, rho * s[..., 0] * s[..., 1], s[..., 1] ** 2], axis=-1)
+    kappa = 0.5 + seed
+    out = triangulate(rig, joints, conf, cov, outlier_px=1e9, ut_kappa=kappa)
+    assert out.valid.all()
+    proj = rig.normalised_projection_matrices
+    for p, j in [(0, 0), (1, 9), (0, 16)]:
+        xn = rig.undistort_points(joints[p, j])
+        inverse = np.linalg.inv(pixel_jacobian(xn, rig.K, rig.dist))
+        blocks = np.einsum("cab,cbd,ced->cae", inverse, unpack(cov[p, j]), inverse)
+        stacked = np.zeros((2 * C, 2 * C))
+        for c in range(C):
+            stacked[2 * c:2 * c + 2, 2 * c:2 * c + 2] = blocks[c]
+        points, weights = sigma_points(xn.ravel(), stacked, kappa)
+        mean, covariance = moments(np.array([lstsq_dlt(proj, z.reshape(C, 2), conf[p, j]) for z in points]), weights)
+        np.testing.assert_allclose(out.points[p, j], mean, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(unpack(out.cov[p, j]), covariance, rtol=0, atol=1e-9 * np.abs(covariance).max())
+        assert np.linalg.norm(lstsq_dlt(proj, xn, conf[p, j]) - people[p, j]) < 0.15  # 2 px noise, 2-16 views
