@@ -320,13 +320,31 @@ def gather(groups: np.ndarray, views: Sequence[int], persons: Sequence, cameras:
     (``joints``, ``conf``, ``cov``). Returns joints (H, J, C, 2), conf (H, J, C), cov (H, J, C, 3) over the
     C rig cameras, conf 0 where a camera has no detection of the person."""
     J = next((np.shape(p.conf)[1] for p in persons), 0)
-    joints = np.zeros((len(groups), J, cameras, 2))
-    conf = np.zeros((len(groups), J, cameras))
-    cov = np.zeros((len(groups), J, cameras, 3))
-    for v, (camera, det) in enumerate(zip(views, persons)):
-        seen = groups[:, v] >= 0
-        index = groups[seen, v]
-        joints[seen, :, camera] = det.joints[index]
-        conf[seen, :, camera] = det.conf[index]
-        cov[seen, :, camera] = det.cov[index]
-    return joints, conf, cov
+    counts = np.array([len(p.conf) for p in persons], dtype=np.int64)
+    # float64 throughout: the empty float64 block sets the concatenation's type
+    joints = np.concatenate([p.joints for p in persons] + [np.zeros((0, J, 2))])
+    conf = np.concatenate([p.conf for p in persons] + [np.zeros((0, J))])
+    cov = np.concatenate([p.cov for p in persons] + [np.zeros((0, J, 3))])
+    return _gather(np.ascontiguousarray(groups, dtype=np.int64), np.asarray(views, dtype=np.int64), counts, joints,
+                   conf, cov, int(cameras))
+
+
+@kernel
+def _gather(groups, views, counts, joints, conf, cov, cameras: int):
+    """``gather`` from all views' detections stacked (D, J, ...), counts[v] of them from view v."""
+    H, V = groups.shape
+    starts = np.zeros(V, dtype=np.int64)
+    for v in range(1, V):
+        starts[v] = starts[v - 1] + counts[v - 1]
+    J = conf.shape[1]
+    out_joints, out_conf, out_cov = np.zeros((H, J, cameras, 2)), np.zeros((H, J, cameras)), np.zeros((H, J, cameras, 3))
+    for h in range(H):
+        for v in range(V):
+            if groups[h, v] < 0:
+                continue
+            d, c = starts[v] + groups[h, v], views[v]
+            for j in range(J):
+                out_joints[h, j, c, 0], out_joints[h, j, c, 1] = joints[d, j, 0], joints[d, j, 1]
+                out_conf[h, j, c] = conf[d, j]
+                out_cov[h, j, c, 0], out_cov[h, j, c, 1], out_cov[h, j, c, 2] = cov[d, j, 0], cov[d, j, 1], cov[d, j, 2]
+    return out_joints, out_conf, out_cov
