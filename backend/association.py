@@ -18,7 +18,6 @@ from typing import Sequence
 
 import numpy as np
 from edgepose.proto.camera import CameraRig
-from scipy.optimize import linear_sum_assignment
 
 from .camera_kernels import undistort
 from .jit import kernel
@@ -45,30 +44,23 @@ def _normalised_detections(joints, conf, cams, K, dist, min_conf: float):
 
 
 @kernel
-def _half_lines(x, first: int, stop: int, E, transpose: bool, out) -> None:
-    """out[i, :, j] = the epipolar line E x_j (E^T x_j with `transpose`) of joint j of detection first + i,
-    scaled to half over the norm of its first two coefficients (zero for a zero vector)."""
-    J = x.shape[1]
-    for i in range(stop - first):
-        for j in range(J):
-            p = x[first + i, j]
-            l0, l1, l2 = 0.0, 0.0, 0.0
-            for e in range(3):
-                a = E[e, 0] if transpose else E[0, e]
-                b = E[e, 1] if transpose else E[1, e]
-                c = E[e, 2] if transpose else E[2, e]
-                l0 += a * p[e]
-                l1 += b * p[e]
-                l2 += c * p[e]
-            half_inv = 0.5 / max(np.sqrt(l0 * l0 + l1 * l1), 1e-12)
-            out[i, 0, j], out[i, 1, j], out[i, 2, j] = l0 * half_inv, l1 * half_inv, l2 * half_inv
+def _half_inverse_norms(E, xt, first: int, stop: int, out) -> None:
+    """out[j, i] = 1 / (2 |first two coefficients of the epipolar line E x|) (at most 5e11) of joint j of
+    detection first + i, xt (3, J, D) the joints' homogeneous coordinates."""
+    for j in range(xt.shape[1]):
+        for i in range(stop - first):
+            x0, x1, x2 = xt[0, j, first + i], xt[1, j, first + i], xt[2, j, first + i]
+            l0, l1 = E[0, 0] * x0 + E[0, 1] * x1 + E[0, 2] * x2, E[1, 0] * x0 + E[1, 1] * x1 + E[1, 2] * x2
+            out[j, i] = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12)
 
 
 @kernel
 def _pair_costs(x, mask, cams, E, min_common: int):
     """``epipolar_costs`` (D, D); detections of one camera in runs of consecutive indices (any order of
-    runs): per pair of runs, the epipolar lines of each run's detections in the other's camera are formed
-    once, then each pair of detections costs two line-point products per joint."""
+    runs). The numerator x_b^T E x_a is the same for both distances of a pair, so each pair costs one
+    line-point product per joint, times the sum of the two lines' inverse norms (those of the second run's
+    detections formed once per pair of runs). Joints outermost, the second run's detections innermost:
+    that loop vectorises when long enough (16 and more, as LLVM unrolls it)."""
     D, J = mask.shape
     cost = np.full((D, D), np.nan)
     starts = [0]
@@ -79,14 +71,15 @@ def _pair_costs(x, mask, cams, E, min_common: int):
     longest = 0
     for r in range(len(starts) - 1):
         longest = max(longest, starts[r + 1] - starts[r])
-    xt = np.zeros((D, 3, J))  # joints last: the inner loops run over contiguous joints
-    weight = np.zeros((D, J))
+    xt = np.zeros((3, J, D))  # coordinate, joint, detection
+    weight = np.zeros((J, D))
     for d in range(D):
         for j in range(J):
-            weight[d, j] = 1.0 if mask[d, j] else 0.0
+            weight[j, d] = 1.0 if mask[d, j] else 0.0
             for e in range(3):
-                xt[d, e, j] = x[d, j, e]
-    lines_a, lines_b = np.empty((longest, 3, J)), np.empty((longest, 3, J))
+                xt[e, j, d] = x[d, j, e]
+    inv_b = np.empty((J, longest))
+    total, count = np.empty(longest), np.empty(longest)
     for ra in range(len(starts) - 1):
         a0, a1 = starts[ra], starts[ra + 1]
         for rb in range(ra + 1, len(starts) - 1):
@@ -94,19 +87,25 @@ def _pair_costs(x, mask, cams, E, min_common: int):
             ca, cb = cams[a0], cams[b0]
             if ca == cb:
                 continue
-            _half_lines(x, a0, a1, E[ca, cb], False, lines_a)  # lines of a in b's camera
-            _half_lines(x, b0, b1, E[ca, cb], True, lines_b)   # and of b in a's
+            Eab = E[ca, cb]
+            _half_inverse_norms(Eab.T, xt, b0, b1, inv_b)  # of the lines of b in a's camera
+            nb = b1 - b0
             for a in range(a0, a1):
-                la = lines_a[a - a0]
-                for b in range(b0, b1):
-                    lb = lines_b[b - b0]
-                    total, count = 0.0, 0.0
-                    for j in range(J):
-                        total += (abs(la[0, j] * xt[b, 0, j] + la[1, j] * xt[b, 1, j] + la[2, j] * xt[b, 2, j])
-                                  + abs(lb[0, j] * xt[a, 0, j] + lb[1, j] * xt[a, 1, j] + lb[2, j] * xt[a, 2, j]))
-                        count += weight[a, j] * weight[b, j]
-                    if count >= min_common:
-                        cost[a, b] = cost[b, a] = total / max(count, 1.0)
+                total[:nb] = 0.0
+                count[:nb] = 0.0
+                for j in range(J):
+                    x0, x1, x2 = xt[0, j, a], xt[1, j, a], xt[2, j, a]
+                    l0 = Eab[0, 0] * x0 + Eab[0, 1] * x1 + Eab[0, 2] * x2  # the line of a in b's camera
+                    l1 = Eab[1, 0] * x0 + Eab[1, 1] * x1 + Eab[1, 2] * x2
+                    l2 = Eab[2, 0] * x0 + Eab[2, 1] * x1 + Eab[2, 2] * x2
+                    inv_a, wa = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12), weight[j, a]
+                    for i in range(nb):
+                        b = b0 + i
+                        total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
+                        count[i] += wa * weight[j, b]
+                for i in range(nb):
+                    if count[i] >= min_common:
+                        cost[a, b0 + i] = cost[b0 + i, a] = total[i] / max(count[i], 1.0)
     return cost
 
 
@@ -146,31 +145,16 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
         raise ValueError(f"associate: {len(views)} views but {len(persons)} detection sets")
     if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
         raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
-    joints, conf, view_of, det_of = _stack_detections(persons)
+    joints, conf, counts = _stack_detections(persons)
     if not len(joints):
         return np.zeros((0, len(views)), dtype=np.int64)
-    bounds = np.searchsorted(view_of, np.arange(len(views) + 1))  # view v's detections: bounds[v]:bounds[v+1]
-    cams = np.asarray(views, dtype=np.int64)[view_of]
-    x, mask = _normalised_detections(joints, conf, cams, rig.K, rig.dist, float(min_conf))
-    pair = _pair_costs(x, mask, cams, rig_constants(rig).essential, int(min_common))
-    member = np.full(len(x), -1)  # hypothesis id of each detection
-    gate = float(gate)
-    for v in list(range(len(views))) * (2 if refine else 1):
-        lo, hi = int(bounds[v]), int(bounds[v + 1])
-        hyp_ids, cost = _hypothesis_costs(member, pair, lo, hi)
-        if cost.size:
-            h_idx, b_idx = linear_sum_assignment(np.where(cost <= gate, cost, 1e6))
-        else:
-            h_idx = b_idx = np.zeros(0, dtype=np.int64)
-        _assign(member, hyp_ids, h_idx, b_idx, cost, gate, lo, hi)
-    if refine:
-        _merge_fragments(member, view_of, len(views), pair, gate)
-    return _groups(member, view_of, det_of, len(views), int(min_views))
+    return _associate(joints, conf, counts, np.asarray(views, dtype=np.int64), rig.K, rig.dist,
+                      rig_constants(rig).essential, float(min_conf), int(min_common), float(gate), bool(refine),
+                      int(min_views))
 
 
 def _stack_detections(persons: Sequence):
-    """All views' detections stacked: joints (D, J, 2) and conf (D, J), each detection's view and index in
-    that view (D,)."""
+    """All views' detections stacked: joints (D, J, 2), conf (D, J), and how many each view has (V,)."""
     joints, conf = [], []
     for v, det in enumerate(persons):
         j, k = np.asarray(det.joints, dtype=np.float64), np.asarray(det.conf, dtype=np.float64)
@@ -181,11 +165,99 @@ def _stack_detections(persons: Sequence):
         conf.append(k)
     if len({j.shape[1] for j in joints}) > 1:
         raise ValueError(f"associate: all views need the same joints, got {[j.shape[1] for j in joints]}")
-    counts = [len(j) for j in joints]
-    view_of = np.repeat(np.arange(len(persons)), counts).astype(np.int64)
-    det_of = np.concatenate([np.arange(n) for n in counts] + [np.zeros(0)]).astype(np.int64)
     J = joints[0].shape[1] if joints else 0
-    return np.concatenate(joints + [np.zeros((0, J, 2))]), np.concatenate(conf + [np.zeros((0, J))]), view_of, det_of
+    return (np.concatenate(joints + [np.zeros((0, J, 2))]), np.concatenate(conf + [np.zeros((0, J))]),
+            np.array([len(j) for j in joints], dtype=np.int64))
+
+
+@kernel
+def _associate(joints, conf, counts, views, K, dist, E, min_conf: float, min_common: int, gate: float,
+               refine: bool, min_views: int):
+    """``associate`` on all views' detections stacked, joints (D, J, 2) and conf (D, J), counts[v] of them
+    from view v (rig camera views[v]): the groups (H, V)."""
+    V = len(views)
+    view_of = np.repeat(np.arange(V), counts)
+    det_of = np.empty(len(view_of), dtype=np.int64)
+    bounds = np.zeros(V + 1, dtype=np.int64)  # view v's detections: bounds[v]:bounds[v + 1]
+    for v in range(V):
+        bounds[v + 1] = bounds[v] + counts[v]
+        det_of[bounds[v]:bounds[v + 1]] = np.arange(counts[v])
+    x, mask = _normalised_detections(joints, conf, views[view_of], K, dist, min_conf)
+    pair = _pair_costs(x, mask, views[view_of], E, min_common)
+    member = np.full(len(view_of), -1)  # hypothesis id of each detection
+    for step in range(V * (2 if refine else 1)):
+        lo, hi = bounds[step % V], bounds[step % V + 1]
+        hyp_ids, cost = _hypothesis_costs(member, pair, lo, hi)
+        if cost.size:
+            vetoed = np.where(cost <= gate, cost, 1e6)
+            if len(hyp_ids) <= hi - lo:
+                rows, cols = np.arange(len(hyp_ids)), _assignment(vetoed)
+            else:
+                rows, cols = _assignment(vetoed.T.copy()), np.arange(hi - lo)
+            for i in range(len(rows)):
+                if cost[rows[i], cols[i]] <= gate:
+                    member[lo + cols[i]] = hyp_ids[rows[i]]
+        fresh = member.max() + 1  # unmatched detections start new hypotheses
+        for d in range(lo, hi):
+            if member[d] < 0:
+                member[d] = fresh
+                fresh += 1
+    if refine:
+        _merge_fragments(member, view_of, V, pair, gate)
+    return _groups(member, view_of, det_of, V, min_views)
+
+
+@kernel
+def _assignment(cost):
+    """The minimum-cost assignment of the rows of cost (R, K), R <= K, to distinct columns: each row's column.
+
+    Shortest augmenting paths with dual potentials (Jonker-Volgenant as in Crouse 2016, the algorithm of
+    scipy's linear_sum_assignment, whose optimum it finds), written here because ``associate`` runs it once
+    per view in each of two passes: scipy's, called from Python between kernels, made that 2 V scipy and
+    kernel calls per frame set, association at 4 cameras / 1 person 0.23 ms against 0.08 ms with the whole
+    loop compiled (``edgepose bench backend``; 16 / 6 1.5 -> 0.8 ms)."""
+    R, K = cost.shape
+    u, v = np.zeros(R), np.zeros(K)
+    col_of_row, row_of_col, path = np.full(R, -1), np.full(K, -1), np.full(K, -1)
+    shortest = np.empty(K)
+    row_seen, col_seen = np.zeros(R, dtype=np.bool_), np.zeros(K, dtype=np.bool_)
+    for start in range(R):
+        shortest[:] = np.inf
+        row_seen[:] = False
+        col_seen[:] = False
+        i, low, sink = start, 0.0, -1
+        while sink < 0:  # Dijkstra over the reduced costs until a free column is reached
+            row_seen[i] = True
+            best, nearest = np.inf, -1
+            for j in range(K):
+                if col_seen[j]:
+                    continue
+                reduced = low + cost[i, j] - u[i] - v[j]
+                if reduced < shortest[j]:
+                    shortest[j], path[j] = reduced, i
+                if shortest[j] < best or (shortest[j] == best and row_of_col[j] < 0):
+                    best, nearest = shortest[j], j
+            low = best
+            col_seen[nearest] = True
+            if row_of_col[nearest] < 0:
+                sink = nearest
+            else:
+                i = row_of_col[nearest]
+        u[start] += low
+        for i in range(R):
+            if row_seen[i] and i != start:
+                u[i] += low - shortest[col_of_row[i]]
+        for j in range(K):
+            if col_seen[j]:
+                v[j] -= low - shortest[j]
+        j = sink
+        while True:  # augment along the path
+            i = path[j]
+            row_of_col[j] = i
+            col_of_row[i], j = j, col_of_row[i]
+            if i == start:
+                break
+    return col_of_row
 
 
 @kernel
@@ -219,20 +291,6 @@ def _hypothesis_costs(member, pair, lo: int, hi: int):
             if count[h, b] > 0:
                 cost[h, b] = total[h, b] / count[h, b]
     return hyp_ids, cost
-
-
-@kernel
-def _assign(member, hyp_ids, h_idx, b_idx, cost, gate: float, lo: int, hi: int) -> None:
-    """Apply an assignment of hypotheses to detections lo:hi in member, keeping the pairs within the gate;
-    the detections left unmatched start new hypotheses."""
-    for i in range(len(h_idx)):
-        if cost[h_idx[i], b_idx[i]] <= gate:
-            member[lo + b_idx[i]] = hyp_ids[h_idx[i]]
-    fresh = member.max() + 1
-    for d in range(lo, hi):
-        if member[d] < 0:
-            member[d] = fresh
-            fresh += 1
 
 
 @kernel

@@ -40,27 +40,32 @@ class Triangulated(NamedTuple):
 
 
 @kernel
+def _add_row(M, proj, k: int, u: float, weight: float, sign: float) -> None:
+    """Add sign x the share of one DLT row to the normal matrix A^T A in M (9,): the row r = u p3 - pk
+    (u = x for k = 0, y for k = 1; pk, p3 rows of proj (3, 4)) scaled by weight / |r|. M holds the entries
+    the solve reads: a00 a01 a02 a11 a12 a22 of the 3x3 block, then a03 a13 a23 of the last column."""
+    r0 = u * proj[2, 0] - proj[k, 0]
+    r1 = u * proj[2, 1] - proj[k, 1]
+    r2 = u * proj[2, 2] - proj[k, 2]
+    r3 = u * proj[2, 3] - proj[k, 3]
+    norm2 = r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3
+    s = sign * weight * weight / (norm2 if norm2 > 0 else 1.0)
+    M[0] += s * r0 * r0
+    M[1] += s * r0 * r1
+    M[2] += s * r0 * r2
+    M[3] += s * r1 * r1
+    M[4] += s * r1 * r2
+    M[5] += s * r2 * r2
+    M[6] += s * r0 * r3
+    M[7] += s * r1 * r3
+    M[8] += s * r2 * r3
+
+
+@kernel
 def _add_view(M, proj, x: float, y: float, weight: float, sign: float) -> None:
-    """Add sign x one view's share of the DLT normal matrix A^T A to M (9,): the rows r = u p3 - pk
-    (u = x, y; pk, p3 rows of proj (3, 4)), each scaled by weight / |r|. M holds the entries the solve reads:
-    a00 a01 a02 a11 a12 a22 of the 3x3 block, then a03 a13 a23 of the last column."""
-    for k in range(2):
-        u = x if k == 0 else y
-        r0 = u * proj[2, 0] - proj[k, 0]
-        r1 = u * proj[2, 1] - proj[k, 1]
-        r2 = u * proj[2, 2] - proj[k, 2]
-        r3 = u * proj[2, 3] - proj[k, 3]
-        norm2 = r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3
-        s = sign * weight * weight / (norm2 if norm2 > 0 else 1.0)
-        M[0] += s * r0 * r0
-        M[1] += s * r0 * r1
-        M[2] += s * r0 * r2
-        M[3] += s * r1 * r1
-        M[4] += s * r1 * r2
-        M[5] += s * r2 * r2
-        M[6] += s * r0 * r3
-        M[7] += s * r1 * r3
-        M[8] += s * r2 * r3
+    """Add sign x one view's share (its x and y rows, ``_add_row``) of the DLT normal matrix to M."""
+    _add_row(M, proj, 0, x, weight, sign)
+    _add_row(M, proj, 1, y, weight, sign)
 
 
 @kernel
@@ -144,10 +149,9 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
     valid = np.zeros((P, J), dtype=np.bool_)
     xn = np.empty((C, 2))
     M = np.empty(9)
-    Ms = np.empty(9)
+    Ms, without, with_x = np.empty(9), np.empty(9), np.empty(9)
     X = np.empty(3)
     sigma = np.empty((4 * C, 3))    # the sigma points' DLT solutions, (direction k, view c) at k * C + c
-    column = np.empty((4, 2))
     for p in range(P):
         for j in range(J):
             use = used[p, j]
@@ -213,14 +217,19 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                 l11 = math.sqrt(max(nxx, 0.0))  # lower Cholesky factor, PSD-clipped
                 l21 = nxy / l11 if l11 > 0 else 0.0
                 l22 = math.sqrt(max(nyy - l21 * l21, 0.0))
-                column[0, 0], column[0, 1] = root * l11, root * l21
-                column[1, 0], column[1, 1] = 0.0, root * l22
-                column[2, 0], column[2, 1] = -column[0, 0], -column[0, 1]
-                column[3, 0], column[3, 1] = -column[1, 0], -column[1, 1]
+                x, y, w = xn[c, 0], xn[c, 1], conf[p, j, c]
+                without[:] = M
+                _add_view(without, proj[c], x, y, w, -1.0)
+                with_x[:] = without  # the columns (0, l22) leave the x row as it is
+                _add_row(with_x, proj[c], 0, x, w, 1.0)
                 for k in range(4):
-                    Ms[:] = M
-                    _add_view(Ms, proj[c], xn[c, 0], xn[c, 1], conf[p, j, c], -1.0)
-                    _add_view(Ms, proj[c], xn[c, 0] + column[k, 0], xn[c, 1] + column[k, 1], conf[p, j, c], 1.0)
+                    sign = 1.0 if k < 2 else -1.0
+                    if k % 2 == 0:  # +-(l11, l21)
+                        Ms[:] = without
+                        _add_view(Ms, proj[c], x + sign * root * l11, y + sign * root * l21, w, 1.0)
+                    else:  # +-(0, l22)
+                        Ms[:] = with_x
+                        _add_row(Ms, proj[c], 1, y + sign * root * l22, w, 1.0)
                     _solve(Ms, sigma[k * C + c])
             w0, ws = kappa / lam, 1.0 / (2.0 * lam)
             mean = points[p, j]

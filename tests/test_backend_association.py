@@ -217,3 +217,25 @@ def test_shelf_rig_ground_truth_people():
             v = int(np.flatnonzero(group >= 0)[0])
             error = np.linalg.norm(points[valid] - people[truth[v][group[v]]][valid], axis=-1)
             assert valid.mean() > 0.9 and error.max() < 0.05
+
+
+def test_assignment_kernel_matches_scipy():
+    """The compiled assignment of associate's matching loop finds scipy's optimum: the same pairs where the
+    optimum is unique (continuous costs, with vetoed 1e6 entries), the same total where costs tie."""
+    from edgepose.backend.association import _assignment
+    from scipy.optimize import linear_sum_assignment
+    rng = np.random.RandomState(3)
+    for trial in range(300):
+        R = rng.randint(1, 8)
+        cost = rng.uniform(0, 0.1, (R, R + rng.randint(0, 4)))
+        if trial % 3 == 1:
+            cost = np.where(rng.uniform(size=cost.shape) < 0.4, 1e6, cost)
+        if trial % 3 == 2:
+            cost = rng.randint(0, 3, cost.shape).astype(np.float64)
+        rows, cols = linear_sum_assignment(cost)
+        ours = _assignment(cost)
+        assert len(set(ours)) == R and ours.min() >= 0 and ours.max() < cost.shape[1]
+        np.testing.assert_allclose(cost[np.arange(R), ours].sum(), cost[rows, cols].sum(), rtol=1e-14)
+        if trial % 3 != 2:  # which vetoed pairs fill up the assignment is a tie: associate drops them
+            kept = cost[rows, cols] < 1e6
+            np.testing.assert_array_equal(np.where(cost[rows, ours] < 1e6, ours, -1), np.where(kept, cols, -1))
