@@ -126,13 +126,11 @@ def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
 @kernel
 def _add_outer(out, weight: float, point, mean) -> None:
     """Add weight (point - mean)(point - mean)^T to the packed covariance out (6,) (xx, xy, xz, yy, yz, zz)."""
-    d0, d1, d2 = point[0] - mean[0], point[1] - mean[1], point[2] - mean[2]
-    out[0] += weight * d0 * d0
-    out[1] += weight * d0 * d1
-    out[2] += weight * d0 * d2
-    out[3] += weight * d1 * d1
-    out[4] += weight * d1 * d2
-    out[5] += weight * d2 * d2
+    i = 0
+    for a in range(3):
+        for b in range(a, 3):
+            out[i] += weight * (point[a] - mean[a]) * (point[b] - mean[b])
+            i += 1
 
 
 @kernel
