@@ -63,14 +63,13 @@ def _pair_costs(x, mask, cams, E, min_common: int):
     that loop vectorises when long enough (16 and more, as LLVM unrolls it)."""
     D, J = mask.shape
     cost = np.full((D, D), np.nan)
-    starts = [0]
-    for d in range(1, D):
-        if cams[d] != cams[d - 1]:
-            starts.append(d)
-    starts.append(D)
-    longest = 0
-    for r in range(len(starts) - 1):
-        longest = max(longest, starts[r + 1] - starts[r])
+    starts = np.zeros(D + 1, dtype=np.int64)  # the runs: starts[r]:starts[r + 1], r < runs
+    runs, longest = 0, 0
+    for d in range(1, D + 1):
+        if d == D or cams[d] != cams[d - 1]:
+            runs += 1
+            starts[runs] = d
+            longest = max(longest, d - starts[runs - 1])
     xt = np.zeros((3, J, D))  # coordinate, joint, detection
     weight = np.zeros((J, D))
     for d in range(D):
@@ -80,9 +79,9 @@ def _pair_costs(x, mask, cams, E, min_common: int):
                 xt[e, j, d] = x[d, j, e]
     inv_b = np.empty((J, longest))
     total, count = np.empty(longest), np.empty(longest)
-    for ra in range(len(starts) - 1):
+    for ra in range(runs):
         a0, a1 = starts[ra], starts[ra + 1]
-        for rb in range(ra + 1, len(starts) - 1):
+        for rb in range(ra + 1, runs):
             b0, b1 = starts[rb], starts[rb + 1]
             ca, cb = cams[a0], cams[b0]
             if ca == cb:
@@ -175,28 +174,35 @@ def _associate(joints, conf, counts, views, K, dist, E, min_conf: float, min_com
                refine: bool, min_views: int):
     """``associate`` on all views' detections stacked, joints (D, J, 2) and conf (D, J), counts[v] of them
     from view v (rig camera views[v]): the groups (H, V)."""
-    V = len(views)
-    view_of = np.repeat(np.arange(V), counts)
-    det_of = np.empty(len(view_of), dtype=np.int64)
+    V, D = len(views), len(joints)
+    view_of, det_of, cams = np.empty(D, dtype=np.int64), np.empty(D, dtype=np.int64), np.empty(D, dtype=np.int64)
     bounds = np.zeros(V + 1, dtype=np.int64)  # view v's detections: bounds[v]:bounds[v + 1]
     for v in range(V):
         bounds[v + 1] = bounds[v] + counts[v]
-        det_of[bounds[v]:bounds[v + 1]] = np.arange(counts[v])
-    x, mask = _normalised_detections(joints, conf, views[view_of], K, dist, min_conf)
-    pair = _pair_costs(x, mask, views[view_of], E, min_common)
-    member = np.full(len(view_of), -1)  # hypothesis id of each detection
+        for i in range(counts[v]):
+            view_of[bounds[v] + i], det_of[bounds[v] + i], cams[bounds[v] + i] = v, i, views[v]
+    x, mask = _normalised_detections(joints, conf, cams, K, dist, min_conf)
+    pair = _pair_costs(x, mask, cams, E, min_common)
+    member = np.full(D, -1)  # hypothesis id of each detection
     for step in range(V * (2 if refine else 1)):
         lo, hi = bounds[step % V], bounds[step % V + 1]
         hyp_ids, cost = _hypothesis_costs(member, pair, lo, hi)
-        if cost.size:
-            vetoed = np.where(cost <= gate, cost, 1e6)
-            if len(hyp_ids) <= hi - lo:
-                rows, cols = np.arange(len(hyp_ids)), _assignment(vetoed)
-            else:
-                rows, cols = _assignment(vetoed.T.copy()), np.arange(hi - lo)
-            for i in range(len(rows)):
-                if cost[rows[i], cols[i]] <= gate:
-                    member[lo + cols[i]] = hyp_ids[rows[i]]
+        H, B = cost.shape
+        if H and B:
+            # vetoed pairs cost 1e6; the rows of the assignment are the shorter side
+            vetoed = np.empty((H, B) if H <= B else (B, H))
+            for h in range(H):
+                for b in range(B):
+                    value = cost[h, b] if cost[h, b] <= gate else 1e6
+                    if H <= B:
+                        vetoed[h, b] = value
+                    else:
+                        vetoed[b, h] = value
+            chosen = _assignment(vetoed)
+            for i in range(len(chosen)):
+                h, b = (i, chosen[i]) if H <= B else (chosen[i], i)
+                if cost[h, b] <= gate:
+                    member[lo + b] = hyp_ids[h]
         fresh = member.max() + 1  # unmatched detections start new hypotheses
         for d in range(lo, hi):
             if member[d] < 0:
@@ -265,32 +271,50 @@ def _hypothesis_costs(member, pair, lo: int, hi: int):
     """Clear the hypotheses of detections lo:hi (one view) in member (D,), then return the ids of the
     hypotheses left (H,), ascending, and the cost (H, hi - lo) of each against each of those detections:
     the mean of the comparable (finite) pair costs over the hypothesis' members, inf where none."""
-    D = len(member)
-    member[lo:hi] = -1
-    top = member.max()
-    index = np.full(top + 1, -1)
-    for d in range(D):
-        if member[d] >= 0:
-            index[member[d]] = 0
-    hyp_ids = np.flatnonzero(index >= 0)
-    for h in range(len(hyp_ids)):
-        index[hyp_ids[h]] = h
+    for d in range(lo, hi):
+        member[d] = -1
+    hyp_ids, index = _dense_ids(member)
     total = np.zeros((len(hyp_ids), hi - lo))
     count = np.zeros((len(hyp_ids), hi - lo))
-    for d in range(D):
+    for d in range(len(member)):
         if member[d] >= 0:
-            h = index[member[d]]
+            h = index[d]
             for b in range(hi - lo):
                 value = pair[d, lo + b]
                 if math.isfinite(value):
                     total[h, b] += value
                     count[h, b] += 1.0
-    cost = np.full(total.shape, np.inf)
+    cost = np.empty(total.shape)
     for h in range(len(hyp_ids)):
         for b in range(hi - lo):
-            if count[h, b] > 0:
-                cost[h, b] = total[h, b] / count[h, b]
+            cost[h, b] = total[h, b] / count[h, b] if count[h, b] > 0 else np.inf
     return hyp_ids, cost
+
+
+@kernel
+def _dense_ids(member):
+    """The distinct hypothesis ids >= 0 in member, ascending (H,), and each detection's position among them
+    (D,) (-1 for -1): hypothesis ids are small, so a table over them replaces a sort."""
+    top = -1
+    for d in range(len(member)):
+        top = max(top, member[d])
+    slot = np.full(top + 1, -1)
+    for d in range(len(member)):
+        if member[d] >= 0:
+            slot[member[d]] = 0
+    H = 0
+    for i in range(top + 1):
+        if slot[i] == 0:
+            slot[i] = H
+            H += 1
+    ids, index = np.empty(H, dtype=np.int64), np.full(len(member), -1)
+    for i in range(top + 1):
+        if slot[i] >= 0:
+            ids[slot[i]] = i
+    for d in range(len(member)):
+        if member[d] >= 0:
+            index[d] = slot[member[d]]
+    return ids, index
 
 
 @kernel
@@ -299,9 +323,8 @@ def _merge_fragments(member, view_of, num_views: int, pair, gate: float) -> None
     the re-matching pass can leave one person as two self-consistent fragments. The groups' cost sums are
     formed once and updated per merge (O(H^2) per merge, not a pass over all detection pairs)."""
     D = len(member)
-    ids = np.unique(member)
+    ids, index = _dense_ids(member)
     H = len(ids)
-    index = np.searchsorted(ids, member)
     total, count = np.zeros((H, H)), np.zeros((H, H))
     for a in range(D):
         for b in range(D):
@@ -344,22 +367,28 @@ def _merge_fragments(member, view_of, num_views: int, pair, gate: float) -> None
 def _groups(member, view_of, det_of, num_views: int, min_views: int):
     """Groups (H, V) of the hypotheses in member seen in at least min_views views: per group the detection
     index in each view, -1 where not seen; rows in lexicographic order (-1 after every index)."""
-    ids = np.unique(member)
-    index = np.searchsorted(ids, member)
+    ids, index = _dense_ids(member)
     groups = np.full((len(ids), num_views), -1)
     for d in range(len(member)):
         groups[index[d], view_of[d]] = det_of[d]
-    keep = np.zeros(len(ids), dtype=np.bool_)
+    order = np.empty(len(ids), dtype=np.int64)  # the groups kept, then sorted by insertion (they are few)
+    kept = 0
     for h in range(len(ids)):
-        keep[h] = np.sum(groups[h] >= 0) >= min_views
-    groups = groups[keep]
-    order = np.arange(len(groups))
-    for i in range(1, len(order)):  # insertion sort of the few rows
-        k = i
-        while k > 0 and _row_less(groups[order[k]], groups[order[k - 1]]):
-            order[k], order[k - 1] = order[k - 1], order[k]
-            k -= 1
-    return groups[order]
+        seen = 0
+        for v in range(num_views):
+            seen += groups[h, v] >= 0
+        if seen >= min_views:
+            k = kept
+            while k > 0 and _row_less(groups[h], groups[order[k - 1]]):
+                order[k] = order[k - 1]
+                k -= 1
+            order[k] = h
+            kept += 1
+    out = np.empty((kept, num_views), dtype=np.int64)
+    for i in range(kept):
+        for v in range(num_views):
+            out[i, v] = groups[order[i], v]
+    return out
 
 
 @kernel

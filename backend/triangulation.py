@@ -98,7 +98,7 @@ def _weighted_dlt(proj, xn, weights):
     out = np.empty((N, 3))
     M = np.empty(9)
     for i in range(N):
-        M[:] = 0.0
+        M.fill(0.0)
         for c in range(C):
             if weights[i, c] != 0.0:
                 _add_view(M, proj[c], xn[i, c, 0], xn[i, c, 1], weights[i, c], 1.0)
@@ -121,6 +121,13 @@ def weighted_dlt(proj: np.ndarray, xn: np.ndarray, weights: np.ndarray) -> np.nd
                         np.require(np.broadcast_to(xn, lead + (C, 2)).reshape(-1, C, 2), requirements="CW"),
                         np.require(np.broadcast_to(weights, lead + (C,)).reshape(-1, C), requirements="CW"))
     return out.reshape(lead + (3,))
+
+
+@kernel
+def _copy(out, values) -> None:
+    """out[:] = values, as a loop (numba compiles an array-to-array slice assignment for seconds)."""
+    for i in range(len(values)):
+        out[i] = values[i]
 
 
 @kernel
@@ -166,7 +173,7 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                     n += 1
             error = -np.inf
             for _ in range(C):  # each pass drops at most one view; a pass that drops none ends the loop
-                M[:] = 0.0
+                M.fill(0.0)
                 for c in range(C):
                     if use[c]:
                         _add_view(M, proj[c], xn[c, 0], xn[c, 1], conf[p, j, c], 1.0)
@@ -191,7 +198,7 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                 if use[c]:
                     in_front = in_front and camera_point(X[0], X[1], X[2], proj[c])[2] > 0
             if not (n >= min_views and error <= outlier_px and in_front):
-                use[:] = False
+                use.fill(False)
                 continue
             valid[p, j] = True
             num_views[p, j] = n
@@ -216,17 +223,17 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                 l21 = nxy / l11 if l11 > 0 else 0.0
                 l22 = math.sqrt(max(nyy - l21 * l21, 0.0))
                 x, y, w = xn[c, 0], xn[c, 1], conf[p, j, c]
-                without[:] = M
+                _copy(without, M)
                 _add_view(without, proj[c], x, y, w, -1.0)
-                with_x[:] = without  # the columns (0, l22) leave the x row as it is
+                _copy(with_x, without)  # the columns (0, l22) leave the x row as it is
                 _add_row(with_x, proj[c], 0, x, w, 1.0)
                 for k in range(4):
                     sign = 1.0 if k < 2 else -1.0
                     if k % 2 == 0:  # +-(l11, l21)
-                        Ms[:] = without
+                        _copy(Ms, without)
                         _add_view(Ms, proj[c], x + sign * root * l11, y + sign * root * l21, w, 1.0)
                     else:  # +-(0, l22)
-                        Ms[:] = with_x
+                        _copy(Ms, with_x)
                         _add_row(Ms, proj[c], 1, y + sign * root * l22, w, 1.0)
                     _solve(Ms, sigma[k * C + c])
             w0, ws = kappa / lam, 1.0 / (2.0 * lam)
