@@ -4,14 +4,16 @@ Hypotheses are seeded with the first view's detections. Each next view is matche
 at once: the cost of (hypothesis, detection) is the mean, over the hypothesis' member detections that share
 at least `min_common` confident joints with the detection, of the mean symmetric point-to-epipolar-line
 distance over those joints, in normalised image coordinates. Pairs above `gate` are vetoed, the Hungarian
-method (scipy) picks the assignment, and unmatched detections start new hypotheses. An optional second
+method picks the assignment, and unmatched detections start new hypotheses. An optional second
 pass re-matches each view against the hypotheses of all other views and merges fragments. Hypotheses seen in
 at least `min_views` views are the output. All pairwise costs are computed once, for all views together.
 
-The loops are compiled (``jit.kernel``): at these sizes numpy's per-call cost made up most of the former
-batched formulation; scipy's Hungarian method stays, called once per view (~2 us a call).
-``edgepose bench backend --json``, association median, lowest of 2-3 runs, load 2-4: 4 cameras / 1 person
-1.14 -> 0.31 ms, 16 / 6 6.4 -> 1.28 ms, 64 / 12 126 -> 33 ms.
+The whole of it runs compiled (``jit.kernel``, one call per frame set): at these sizes numpy's per-call cost
+made up most of the former batched formulation (it was checked against it when replaced: the same groups on
+200 random scenes like those of tests/test_backend_association.py).
+``edgepose bench backend --json``, association median, lowest of 3 runs before / after at load 1.7-3.9:
+4 cameras / 1 person 1.14 -> 0.08 ms, 16 / 6 6.4 -> 0.77 ms, 64 / 12 126 -> 29 ms (there the pair costs,
+D^2 / 2 x 17 line-point products, are 3/4 of it).
 """
 import math
 from typing import Sequence

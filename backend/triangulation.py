@@ -15,9 +15,11 @@ Input layout: persons x joints x cameras, (P, J, C, ...). Per joint:
    (it agrees with Monte Carlo as closely as undistorting each sigma point does).
 
 Why compiled loops (``jit.kernel``): a few cameras x 17 joints are too few for numpy's per-call cost, which
-made up most of the former batched formulation. ``edgepose bench backend --json``, triangulation median
-(including ``association.gather``), lowest of 2-3 runs, load 2-4: 4 cameras / 1 person 1.50 -> 0.25 ms,
-16 / 6 6.0 -> 1.43 ms, 64 / 12 31 -> 9.5 ms.
+made up most of the former batched formulation (checked against it when replaced: points within 1e-11 m,
+covariances within 1e-11 relative, the same views used, on 200 random scenes; the same arithmetic in
+another order). ``edgepose bench backend --json``, triangulation median
+(including ``association.gather``), lowest of 3 runs before / after at load 1.7-3.9: 4 cameras / 1 person
+1.50 -> 0.12 ms, 16 / 6 6.0 -> 0.87 ms, 64 / 12 31 -> 6.3 ms.
 """
 import math
 from typing import NamedTuple
