@@ -11,9 +11,9 @@ at least `min_views` views are the output. All pairwise costs are computed once,
 The whole of it runs compiled (``jit.kernel``, one call per frame set): at these sizes numpy's per-call cost
 made up most of the former batched formulation (it was checked against it when replaced: the same groups on
 200 random scenes like those of tests/test_backend_association.py).
-``edgepose bench backend --json``, association median, lowest of 3 runs before / after at load 1.7-3.9:
-4 cameras / 1 person 1.14 -> 0.08 ms, 16 / 6 6.4 -> 0.77 ms, 64 / 12 126 -> 29 ms (there the pair costs,
-D^2 / 2 x 17 line-point products, are 3/4 of it).
+``edgepose bench backend --json``, association median, lowest of 3 runs (64 / 12: 2), the former and this
+alternating, load 0.9-1.7: 4 cameras / 1 person 1.18 -> 0.09 ms, 16 / 6 5.7 -> 0.76 ms, 64 / 12 111 -> 31 ms
+(there the pair costs, D^2 / 2 x 17 line-point products, are 3/4 of it).
 """
 import math
 from typing import Sequence

@@ -18,8 +18,8 @@ Why compiled loops (``jit.kernel``): a few cameras x 17 joints are too few for n
 made up most of the former batched formulation (checked against it when replaced: points within 1e-11 m,
 covariances within 1e-11 relative, the same views used, on 200 random scenes; the same arithmetic in
 another order). ``edgepose bench backend --json``, triangulation median
-(including ``association.gather``), lowest of 3 runs before / after at load 1.7-3.9: 4 cameras / 1 person
-1.50 -> 0.12 ms, 16 / 6 6.0 -> 0.87 ms, 64 / 12 31 -> 6.3 ms.
+(including ``association.gather``), lowest of 3 runs (64 / 12: 2), the former and this alternating, load
+0.9-1.7: 4 cameras / 1 person 1.60 -> 0.12 ms, 16 / 6 5.6 -> 0.89 ms, 64 / 12 28 -> 6.4 ms.
 """
 import math
 from typing import NamedTuple
