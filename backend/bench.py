@@ -3,7 +3,7 @@
 Stage times are the thread's CPU time (time.thread_time), which other processes on a shared machine inflate
 far less than wall time; the wall-clock total and the load average are reported next to them.
 
-Stages timed: decode of the Frame2D bytes (what the receiver does), sync, then `Pipeline.step`'s own stages
+Stages timed: decode of the Frame2D bytes in one batch (what the receiver does per poll), sync, then `Pipeline.step`'s own stages
 (association, triangulation + UT, skeleton model, tracking, prediction + reprojection, encoding of the
 feedback and skeletons). The scene: persons walking inside a ring of cameras (`synthetic`), 1 px noise.
 """
@@ -14,7 +14,7 @@ import time
 from typing import Any, Dict
 
 import numpy as np
-from edgepose.proto.wire import decode_frame2d, encode_frame2d
+from edgepose.proto.wire import WireError, decode_frame2d_many, encode_frame2d
 
 from .pipeline import STAGES, Pipeline, single_threaded_blas
 from .sync import FrameSync
@@ -43,7 +43,7 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
     persons_out, errors = [], []
     for k, (capture, messages) in enumerate(payloads):
         w0, t0 = time.perf_counter(), time.thread_time()
-        decoded = [decode_frame2d(m) for m in messages]
+        decoded = [f for f in decode_frame2d_many(messages) if not isinstance(f, WireError)]   # as the receiver
         t1 = time.thread_time()
         for f in decoded:
             sync.push(f, capture)

@@ -6,7 +6,7 @@ from typing import Callable, Dict, List, Optional
 import zmq
 from edgepose.proto import security
 from edgepose.proto.topics import MAX_MESSAGE_BYTES
-from edgepose.proto.wire import Frame2D, WireError, decode_frame2d
+from edgepose.proto.wire import Frame2D, WireError, decode_frame2d_many
 
 log = logging.getLogger(__name__)
 
@@ -64,10 +64,11 @@ class Receiver:
             self._unlogged += 1
 
     def receive(self, timeout_ms: int, max_messages: int = 1000) -> List[Frame2D]:
-        """Wait up to `timeout_ms` for a message, then drain what is queued (up to `max_messages`)."""
-        frames: List[Frame2D] = []
+        """Wait up to `timeout_ms` for a message, then drain what is queued (up to `max_messages`) and decode
+        it in one batch (`decode_frame2d_many`: every sensor's frame at about the cost of one)."""
         if not self.socket.poll(timeout_ms, zmq.POLLIN):
-            return frames
+            return []
+        payloads = []
         for _ in range(max_messages):
             try:
                 parts = self.socket.recv_multipart(zmq.NOBLOCK, copy=True)
@@ -77,10 +78,17 @@ class Receiver:
             if len(parts) != 1:
                 self._bad(f"expected a single-part message, got {len(parts)} parts")
                 continue
-            try:
-                frames.append(decode_frame2d(parts[0]))
-            except WireError as exc:
-                self._bad(str(exc))
+            payloads.append(parts[0])
+        return self.decode(payloads)
+
+    def decode(self, payloads: List[bytes]) -> List[Frame2D]:
+        """The frames among `payloads`, in order; a malformed one is counted, logged (see above) and dropped."""
+        frames = []
+        for result in decode_frame2d_many(payloads):
+            if isinstance(result, WireError):
+                self._bad(str(result))
+            else:
+                frames.append(result)
         return frames
 
     def close(self) -> None:

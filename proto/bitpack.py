@@ -33,11 +33,11 @@ def pack(codes: np.ndarray, widths: Sequence[int]) -> bytes:
     return np.packbits(bits.astype(np.uint8).ravel()).tobytes()
 
 
-def unpack(data: bytes, rows: int, widths: Sequence[int]) -> np.ndarray:
-    """Inverse of `pack`: (rows, fields) uint64. `data` must hold exactly `packed_size(rows, widths)` bytes."""
-    field_of_bit, shifts, starts = _bit_layout(tuple(widths))
-    if rows == 0:
-        return np.zeros((0, len(widths)), dtype=np.uint64)
-    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))[: rows * len(field_of_bit)]
-    weighted = bits.reshape(rows, -1).astype(np.uint64) << shifts
-    return np.add.reduceat(weighted, starts, axis=1)
+def read_fields(data: bytes, starts: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """The unsigned fields of `widths` (1..25) bits that begin at bit `starts` (both uint32 arrays of any one
+    shape) of the big-endian bitstream `data`, as uint32: one gather of 32-bit windows for all of them, so rows
+    of different layouts (and several messages' streams laid end to end) unpack in one pass. Every field must
+    lie inside `data`."""
+    # The 4 bytes at every byte offset, read as one big-endian word: an overlapping view, made native once.
+    windows = np.ndarray((len(data) + 1,), ">u4", data + b"\0\0\0\0", strides=(1,)).astype(np.uint32)
+    return (windows[starts >> 3] << (starts & 7)) >> (32 - widths)   # uint32: the left shift drops the bits before

@@ -5,7 +5,7 @@ raises only WireError, whose message names the message and the field, so a recei
 The bit layout of 2D persons is documented in edgepose.proto (message Persons2D).
 """
 import math
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from google.protobuf.message import DecodeError
@@ -123,11 +123,6 @@ def _sigma_codes(variances: np.ndarray) -> np.ndarray:
     return np.where(sigma > 0, codes, 0.0)
 
 
-def _sigmas(codes: np.ndarray) -> np.ndarray:
-    sigma = np.exp(math.log(_SIGMA_MIN) + (codes - 1.0) * _LOG_SIGMA_STEP)
-    return np.where(codes > 0, sigma, 0.0)
-
-
 def _bits_for(codes: np.ndarray) -> int:
     return max(1, int(codes.max(initial=0)).bit_length())
 
@@ -194,39 +189,88 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
         target.packed = bitpack.pack(codes[mine], _person_widths(u_bits, v_bits))
 
 
-def _person_widths(u_bits: int, v_bits: int):
+def _person_widths(u_bits, v_bits) -> list:
+    """Bit widths of a packed person's fields; u_bits, v_bits may be ints or arrays (then so are those widths)."""
     joint = [u_bits, v_bits, _UNIT_BITS, _SIGMA_BITS, _SIGMA_BITS, _RHO_BITS]
     return [_ORIGIN_BITS, _ORIGIN_BITS, u_bits, v_bits, _UNIT_BITS] + joint * NUM_JOINTS
 
 
-def _persons_from_pb(message: str, source: "pb.Persons2D") -> Persons2D:
+def _layout_table() -> np.ndarray:
+    """(18 * 18, 2, fields) uint32: [u_bits * 18 + v_bits] -> each field's bit offset within a packed person,
+    and its width; a decoder looks up every person's layout at once (u_bits or v_bits 0 are unused)."""
+    u_bits, v_bits = np.meshgrid(np.arange(_MAX_COORD_BITS + 1), np.arange(_MAX_COORD_BITS + 1), indexing="ij")
+    widths = np.stack(np.broadcast_arrays(*_person_widths(u_bits.ravel(), v_bits.ravel())), axis=-1)
+    return np.stack([np.cumsum(widths, axis=-1) - widths, widths], axis=-2).astype(np.uint32)
+
+
+_LAYOUTS = _layout_table()
+_ROW_BITS = (_LAYOUTS[:, 0, -1] + _LAYOUTS[:, 1, -1]).tolist()   # [u_bits * 18 + v_bits] -> bits per person
+# Code -> value tables of the decoder: a gather, and each value the same whichever message it comes from.
+_SIGMAS = np.concatenate([[0.0], np.exp(math.log(_SIGMA_MIN) + np.arange(2 ** _SIGMA_BITS - 1) * _LOG_SIGMA_STEP)])
+_RHOS = np.arange(_RHO_MAX_CODE + 1) * (2.0 / _RHO_MAX_CODE) - 1.0
+
+
+class _Layout(NamedTuple):
+    count: int
+    key: int         # u_bits * 18 + v_bits: the row of _LAYOUTS
+    row_bits: int
+
+
+def _persons_layout(message: str, source: "pb.Persons2D") -> _Layout:
+    """Validate a Persons2D message's counts and sizes (not yet its bits): its layout."""
     count = len(source.ids)
     if count == 0:
-        return Persons2D.empty()
+        return _Layout(0, 0, 0)
     if count > MAX_PERSONS:
         raise _fail(message, "persons.ids", "%d persons, at most %d" % (count, MAX_PERSONS))
     u_bits, v_bits = divmod(source.coord_bits, 32)
     if not (1 <= u_bits <= _MAX_COORD_BITS and 1 <= v_bits <= _MAX_COORD_BITS):
         raise _fail(message, "persons.coord_bits", "%d, expected u_bits * 32 + v_bits with each in 1..%d"
                     % (source.coord_bits, _MAX_COORD_BITS))
-    widths = _person_widths(u_bits, v_bits)
-    expected = bitpack.packed_size(count, widths)
+    key = u_bits * (_MAX_COORD_BITS + 1) + v_bits
+    row_bits = _ROW_BITS[key]
+    expected = (count * row_bits + 7) // 8
     if len(source.packed) != expected:
         raise _fail(message, "persons.packed", "%d bytes, expected %d for %d persons" % (len(source.packed), expected, count))
-    codes = bitpack.unpack(source.packed, count, widths).astype(np.float64)
+    return _Layout(count, key, row_bits)
+
+
+def _persons_from_pbs(sources: Sequence["pb.Persons2D"], layouts: Sequence[_Layout]) -> List[Persons2D]:
+    """Decode validated Persons2D messages with one pass of array operations over all their persons: their
+    bitstreams laid end to end, every field read at its own offset (messages may differ in layout)."""
+    row_start, row_key, ids, streams = [], [], [], []
+    offset = 0
+    for source, layout in zip(sources, layouts):
+        if layout.count:   # a message without persons may carry stray bytes: they are not read
+            row_start.extend(range(offset, offset + layout.count * layout.row_bits, layout.row_bits))
+            row_key.extend([layout.key] * layout.count)
+            ids.extend(source.ids)
+            streams.append(source.packed)
+            offset += 8 * len(source.packed)
+    if not ids:
+        return [Persons2D.empty() for _ in sources]
+    count = len(ids)
+    fields = _LAYOUTS[row_key]                                            # (persons, 2, fields)
+    starts = fields[:, 0] + np.array(row_start, dtype=np.uint32)[:, None]
+    codes = bitpack.read_fields(b"".join(streams), starts, fields[:, 1])
     corner = codes[:, :2] / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
     boxes = np.concatenate([corner, corner + codes[:, 2:4] / _STEPS_PER_PX], axis=1)
     joint_codes = codes[:, _PERSON_FIELDS:].reshape(count, NUM_JOINTS, _JOINT_FIELDS)
     present = joint_codes[..., 2] > 0
     joints = np.where(present[..., None], corner[:, None, :] + joint_codes[..., :2] / _STEPS_PER_PX, 0.0)
-    sigmas = _sigmas(joint_codes[..., 3:5]) * present[..., None]
+    sigmas = _SIGMAS[joint_codes[..., 3:5] * present[..., None]]
     sx, sy = sigmas[..., 0], sigmas[..., 1]
     cov = np.empty((count, NUM_JOINTS, 3))
     np.multiply(sx, sx, out=cov[..., 0])
-    np.multiply(sx * sy, joint_codes[..., 5] * (2.0 / _RHO_MAX_CODE) - 1.0, out=cov[..., 1])
+    np.multiply(sx * sy, _RHOS[joint_codes[..., 5]], out=cov[..., 1])
     np.multiply(sy, sy, out=cov[..., 2])
-    return Persons2D(boxes, codes[:, 4] / 255.0, np.array(source.ids, dtype=np.int64), joints,
-                     joint_codes[..., 2] / 255.0, cov)
+    scores, conf, ids = codes[:, 4] / 255.0, joint_codes[..., 2] / 255.0, np.array(ids, dtype=np.int64)
+    persons, start = [], 0
+    for layout in layouts:
+        mine = slice(start, start + layout.count)
+        start += layout.count
+        persons.append(Persons2D(boxes[mine], scores[mine], ids[mine], joints[mine], conf[mine], cov[mine]))
+    return persons
 
 
 def _parse(message_type, data: bytes):
@@ -271,9 +315,7 @@ def encode_frame2d(frame: Frame2D) -> bytes:
     return message.SerializeToString()
 
 
-def decode_frame2d(data: bytes) -> Frame2D:
-    """bytes -> Frame2D, validated. Raises only WireError."""
-    message = _parse(pb.Frame2D, data)
+def _check_frame2d(message: "pb.Frame2D") -> None:
     _check_sensor_id("Frame2D", message.sensor_id)
     _check_time("Frame2D", "capture_ns", message.capture_ns)
     for field in ("width", "height"):
@@ -281,14 +323,54 @@ def decode_frame2d(data: bytes) -> Frame2D:
             raise _fail("Frame2D", field, "%d px, expected 1..%d" % (getattr(message, field), MAX_IMAGE_SIDE))
     if len(message.stage_10us) > len(STAGES):
         raise _fail("Frame2D", "stage_10us", "%d stages, at most %d" % (len(message.stage_10us), len(STAGES)))
-    stage_ms = {name: 0.0 for name in STAGES}
-    stage_ms.update((name, value / 100.0) for name, value in zip(STAGES, message.stage_10us))
+
+
+def _frame2d(message: "pb.Frame2D", persons: Persons2D) -> Frame2D:
+    stages = [value / 100.0 for value in message.stage_10us]
+    stage_ms = dict(zip(STAGES, stages + [0.0] * (len(STAGES) - len(stages))))
     age = message.feedback_age_10us * 10000 if message.HasField("feedback_age_10us") else None
     return Frame2D(
         message.sensor_id, message.seq, message.capture_ns, message.capture_ns + message.send_delay_10us * 10000,
-        message.width, message.height, message.config_version, message.model_set_id, stage_ms, age,
-        _persons_from_pb("Frame2D", message.persons),
+        message.width, message.height, message.config_version, message.model_set_id, stage_ms, age, persons,
     )
+
+
+def _decode_many(message_type, check: Callable, build: Callable, datas: Sequence[bytes]) -> list:
+    """Parse and check each message alone (a bad one becomes its WireError), then decode the persons of all
+    good ones in one pass, and build each result from its message and persons."""
+    results = []     # type: list
+    good = []        # (index in results, message, layout)
+    name = message_type.__name__
+    for data in datas:
+        try:
+            message = _parse(message_type, data)
+            check(message)
+            good.append((len(results), message, _persons_layout(name, message.persons)))
+            results.append(None)
+        except WireError as error:
+            results.append(error)
+    persons = _persons_from_pbs([m.persons for _, m, _ in good], [layout for _, _, layout in good])
+    for (index, message, _), decoded in zip(good, persons):
+        results[index] = build(message, decoded)
+    return results
+
+
+def _one(results: list):
+    if isinstance(results[0], WireError):
+        raise results[0]
+    return results[0]
+
+
+def decode_frame2d(data: bytes) -> Frame2D:
+    """bytes -> Frame2D, validated. Raises only WireError."""
+    return _one(decode_frame2d_many([data]))
+
+
+def decode_frame2d_many(datas: Sequence[bytes]) -> List[Union[Frame2D, WireError]]:
+    """Several messages' bytes -> for each, its Frame2D or the WireError that decode_frame2d would raise (a bad
+    message is dropped alone), with one pass of array operations over all the good ones' persons: what the
+    backend's receiver decodes per poll (every sensor's frame), at about the cost of one decode_frame2d."""
+    return _decode_many(pb.Frame2D, _check_frame2d, _frame2d, datas)
 
 
 def encode_feedback2d(feedback: Feedback2D) -> bytes:
@@ -312,14 +394,19 @@ def encode_feedback2d_many(feedbacks: Sequence[Feedback2D]) -> List[bytes]:
     return [m.SerializeToString() for m in messages]
 
 
-def decode_feedback2d(data: bytes) -> Feedback2D:
-    """bytes -> Feedback2D, validated. Raises only WireError."""
-    message = _parse(pb.Feedback2D, data)
+def _check_feedback2d(message: "pb.Feedback2D") -> None:
     _check_sensor_id("Feedback2D", message.sensor_id)
     _check_time("Feedback2D", "target_ns", message.target_ns)
     _check_time("Feedback2D", "send_ns", message.send_ns)
-    return Feedback2D(message.sensor_id, message.target_ns, message.send_ns, message.delay_us * 1000,
-                      _persons_from_pb("Feedback2D", message.persons))
+
+
+def _feedback2d(message: "pb.Feedback2D", persons: Persons2D) -> Feedback2D:
+    return Feedback2D(message.sensor_id, message.target_ns, message.send_ns, message.delay_us * 1000, persons)
+
+
+def decode_feedback2d(data: bytes) -> Feedback2D:
+    """bytes -> Feedback2D, validated. Raises only WireError."""
+    return _one(_decode_many(pb.Feedback2D, _check_feedback2d, _feedback2d, [data]))
 
 
 def encode_skeletons3d(skeletons: Skeletons3D) -> bytes:
