@@ -1,36 +1,27 @@
-"""Fixed-width unsigned fields packed into a big-endian bitstream, vectorised over rows.
+"""Unsigned fields of any bit widths at any bit offsets of a big-endian bitstream, read and written in one pass
+of array operations over all of them (the fields of many rows, of several layouts and messages).
 
 Hand-written because no well-kept Python library packs arbitrary bit widths from numpy arrays; the stdlib
 `struct` and numpy dtypes stop at whole bytes. Works on numpy 1.16 (no `bitorder=` argument needed).
 """
-import functools
-from typing import Sequence, Tuple
 
 import numpy as np
 
 
-@functools.lru_cache(maxsize=64)
-def _bit_layout(widths: Tuple[int, ...]):
-    """Per bit of a row: which field it belongs to and its shift within that field."""
-    widths = np.asarray(widths, dtype=np.int64)
-    field_of_bit = np.repeat(np.arange(len(widths)), widths)
-    starts = np.concatenate(([0], np.cumsum(widths)[:-1]))
-    position = np.arange(int(widths.sum())) - np.repeat(starts, widths)
-    shifts = np.repeat(widths, widths) - 1 - position
-    return field_of_bit, shifts.astype(np.uint64), starts
-
-
-def packed_size(rows: int, widths: Sequence[int]) -> int:
-    """Bytes that `rows` rows of fields with these bit widths occupy."""
-    return (rows * int(sum(widths)) + 7) // 8   # builtin sum: np.sum converts the list first (~40 us)
-
-
-def pack(codes: np.ndarray, widths: Sequence[int]) -> bytes:
-    """Pack `codes` (rows, fields) of non-negative integers, field f taking widths[f] bits."""
-    codes = np.asarray(codes, dtype=np.uint64)
-    field_of_bit, shifts, _ = _bit_layout(tuple(widths))
-    bits = (codes[:, field_of_bit] >> shifts) & np.uint64(1)
-    return np.packbits(bits.astype(np.uint8).ravel()).tobytes()
+def write_fields(codes: np.ndarray, ends: np.ndarray, words: int) -> bytes:
+    """The big-endian bitstream of `words` 32-bit words holding each of `codes` (non-negative integers, any
+    shape) in the bits just before its bit offset `ends` (int64, same shape), zero elsewhere: every field, of
+    any layout, in one pass. Fields must not overlap, each code must fit its field, and no field may be wider
+    than 32 bits. Each field adds its part to the (at most two) words it touches; the parts' bits are
+    disjoint, so the float64 sums that np.bincount makes are exact."""
+    ends = ends.ravel()
+    last_word = (ends - 1) >> 5                     # the word that holds a field's last bit
+    # The field placed in the 64 bits of (that word - 1, that word): its low half goes to that word, its high
+    # half (zero unless the field straddles) to the one before. Sums are kept one index up, so word -1 is 0.
+    shifted = np.asarray(codes).astype(np.int64).ravel() << ((-ends) & 31)
+    sums = (np.bincount(last_word + 1, shifted & 0xFFFFFFFF, words + 1)
+            + np.bincount(last_word, shifted >> 32, words + 1))
+    return sums[1:].astype(">u4").tobytes()
 
 
 def read_fields(data: bytes, starts: np.ndarray, widths: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ Whole arrays (persons x joints x ...) go in and out; nothing loops over joints i
 raises only WireError, whose message names the message and the field, so a receiver can count and drop.
 The bit layout of 2D persons is documented in edgepose.proto (message Persons2D).
 """
+import itertools
 import math
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
@@ -108,85 +109,119 @@ def _array(message: str, field: str, value, shape: Tuple[int, ...]) -> np.ndarra
     return array
 
 
-# The encoder runs per frame on the board's A53: its arrays are tiny, so every numpy call's fixed cost counts.
-# fmin/fmax clamp (and map NaN to the bound) in one ufunc each, where np.clip and nan_to_num cost several.
-def _unit_codes(values: np.ndarray) -> np.ndarray:
-    """round(x * 255) of x clamped to [0, 1]; NaN counts as 0."""
-    return np.rint(np.fmin(np.fmax(values, 0.0), 1.0) * 255.0)
+# The encoder runs per frame on the board's A53 and per frame set for every sensor in the backend: its arrays
+# are small, so every numpy call's fixed cost counts. The 8- and 11-bit codes come from sorted bounds by one
+# np.searchsorted each (the value at which code k turns into k + 1: the quantiser's rounding), where clamping
+# and rounding took four or five ufuncs; a value exactly on a bound may round the other way.
+_UNIT_BOUNDS = (np.arange(255) + 0.5) / 255.0                                  # round(x * 255), x in [0, 1]
+_RHO_BOUNDS = (np.arange(_RHO_MAX_CODE) + 0.5) * (2.0 / _RHO_MAX_CODE) - 1.0   # round((rho + 1) / 2 * 2047)
 
 
 def _sigma_codes(variances: np.ndarray) -> np.ndarray:
-    """The 14-bit log-sigma codes of stacked variances (0 for zero variance)."""
-    sigma = np.sqrt(np.fmax(variances, 0.0))
+    """The 14-bit log-sigma codes of variances >= 0 (0 for zero variance). Arithmetic, not a search: the
+    16383 bounds would cost a cache miss per level."""
+    sigma = np.sqrt(variances)
     codes = 1.0 + np.rint((np.log(np.fmin(np.fmax(sigma, _SIGMA_MIN), _SIGMA_MAX)) - math.log(_SIGMA_MIN))
                           * (1.0 / _LOG_SIGMA_STEP))
     return np.where(sigma > 0, codes, 0.0)
 
 
-def _bits_for(codes: np.ndarray) -> int:
-    return max(1, int(codes.max(initial=0)).bit_length())
+def _stacked(message: str, field: str, values: list, counts: List[int], shape: Tuple[int, ...]) -> np.ndarray:
+    """One field of several messages' persons as one float64 array (sum(counts),) + shape; a message whose
+    array does not hold its count of rows of that shape is refused with the field named."""
+    try:
+        stacked = np.asarray(np.concatenate(values), dtype=np.float64)
+        rows = [len(value) for value in values]
+    except (TypeError, ValueError):
+        stacked, rows = None, None
+    if rows != counts or stacked.shape[1:] != shape:
+        for value, count in zip(values, counts):
+            _array(message, field, value, (count,) + shape)
+        raise _fail(message, field, "arrays that do not stack")
+    return stacked
+
+
+def _check_finite(message: str, boxes, scores, joints, cov, present) -> None:
+    """What the encoder's one-sum check found not finite (or a negative variance), named; only called then."""
+    for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", cov[present])):
+        if not np.isfinite(values).all():
+            raise _fail(message, "persons." + field, "not finite")
+    if (cov[present][:, ::2] < 0).any():
+        raise _fail(message, "persons.cov", "negative variance")
 
 
 def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence["pb.Persons2D"]) -> None:
     """Encode several Persons2D into their messages with one pass of array operations over all their persons
-    (the backend sends one Feedback2D per sensor per frame set); only the bit packing is per message."""
-    counts = []
-    arrays = []  # per message: boxes, scores, joints, conf, cov
-    for persons in batch:
-        ids = np.asarray(persons.ids)
-        count = len(ids)
+    (the backend sends one Feedback2D per sensor per frame set), and one bit packing per coordinate layout."""
+    counts = [len(persons.ids) for persons in batch]
+    for count in counts:
         if count > MAX_PERSONS:
             raise _fail(message, "persons", "%d persons, at most %d" % (count, MAX_PERSONS))
-        if count and (ids.min() < 0 or ids.max() >= 2 ** 32):
-            raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
-        counts.append(count)
-        arrays.append((
-            _array(message, "persons.boxes", persons.boxes, (count, 4)),
-            _array(message, "persons.scores", persons.scores, (count,)),
-            _array(message, "persons.joints", persons.joints, (count, NUM_JOINTS, 2)),
-            _array(message, "persons.conf", persons.conf, (count, NUM_JOINTS)),
-            _array(message, "persons.cov", persons.cov, (count, NUM_JOINTS, 3)),
-        ))
-    boxes, scores, joints, conf, cov = (np.concatenate(column) for column in zip(*arrays))
-    conf_codes = _unit_codes(conf)
+    total = sum(counts)
+    if total == 0:
+        for target in targets:
+            target.coord_bits, target.packed = 33, b""
+        return
+    ids = np.concatenate([np.asarray(persons.ids) for persons in batch])
+    if ids.min() < 0 or ids.max() >= 2 ** 32:
+        raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
+    boxes, scores, joints, conf, cov = (
+        _stacked(message, "persons." + field, [getattr(persons, field) for persons in batch], counts, shape)
+        for field, shape in (("boxes", (4,)), ("scores", ()), ("joints", (NUM_JOINTS, 2)), ("conf", (NUM_JOINTS,)),
+                             ("cov", (NUM_JOINTS, 3))))
+    conf_codes = np.searchsorted(_UNIT_BOUNDS, np.fmax(conf, 0.0))       # NaN counts as 0 (absent)
     present = conf_codes > 0
-    present_cov = cov[present]
-    for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", present_cov)):
-        if not np.isfinite(values).all():
-            raise _fail(message, "persons." + field, "not finite")
-    if len(present_cov) and min(present_cov[:, 0].min(), present_cov[:, 2].min()) < 0:
-        raise _fail(message, "persons.cov", "negative variance")
-
+    present_3 = present[..., None]
+    masked_cov = np.where(present_3, cov, 0.0)
+    # In code units (1/16 px from -4096 px); absent joints stand at their box's corner, which changes nothing.
+    box_units = (boxes + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX
+    joint_units = np.where(present_3, (joints + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX, box_units[:, None, :2])
+    check = float(box_units.sum()) + float(scores.sum()) + float(joint_units.sum()) + float(masked_cov.sum())
+    if not math.isfinite(check) or masked_cov[..., ::2].min() < 0:
+        _check_finite(message, boxes, scores, joints, cov, present)
     # Grow each box to hold its present joints, so every offset is >= 0; floor the corner for the same reason.
-    low = np.minimum(boxes[:, :2], np.where(present[..., None], joints, np.inf).min(axis=1))
-    high = np.maximum(boxes[:, 2:], np.where(present[..., None], joints, -np.inf).max(axis=1))
-    corner_codes = np.floor((low + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX)
-    if len(corner_codes) and (corner_codes.min() < 0 or corner_codes.max() >= 2 ** _ORIGIN_BITS):
+    # (Reducing u and v apiece: numpy's reduction over the joint axis of (P, J, 2) steps 2 values at a time.)
+    u_units, v_units = joint_units[..., 0], joint_units[..., 1]
+    corner_codes = np.floor(np.minimum(box_units[:, :2], np.stack([u_units.min(axis=1), v_units.min(axis=1)], axis=1)))
+    if corner_codes.min() < 0 or corner_codes.max() >= 2 ** _ORIGIN_BITS:
         raise _fail(message, "persons.boxes", "corner outside [-4096, 12288) px")
-    corner = corner_codes / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
-    extent_codes = np.rint((high - corner) * _STEPS_PER_PX)
-    offsets = np.where(present[..., None], np.rint((joints - corner[:, None, :]) * _STEPS_PER_PX), 0.0)
-    widest = np.maximum(extent_codes, offsets.max(axis=1, initial=0))  # (N, 2) largest u, v code per person
+    high = np.maximum(box_units[:, 2:], np.stack([u_units.max(axis=1), v_units.max(axis=1)], axis=1))
+    extent_codes = np.rint(high - corner_codes)      # >= every offset: the widest field of each person
+    joint_codes = np.empty((total, NUM_JOINTS, _JOINT_FIELDS))
+    offsets = joint_codes[..., :2]
+    np.rint(np.subtract(joint_units, corner_codes[:, None, :], out=offsets), out=offsets)
+    offsets *= present_3
+    joint_codes[..., 2] = conf_codes
+    joint_codes[..., 3:5] = _sigma_codes(masked_cov[..., ::2])
+    sigma_product = np.sqrt(masked_cov[..., 0] * masked_cov[..., 2])
+    rho = np.divide(masked_cov[..., 1], sigma_product, out=np.zeros_like(sigma_product), where=sigma_product > 0)
+    np.multiply(np.searchsorted(_RHO_BOUNDS, rho), present, out=joint_codes[..., 5])
+    codes = np.concatenate([corner_codes, extent_codes, np.searchsorted(_UNIT_BOUNDS, scores)[:, None],
+                            joint_codes.reshape(total, NUM_JOINTS * _JOINT_FIELDS)], axis=1)
 
-    sigma_codes = _sigma_codes(cov[..., ::2])
-    sigma_product = np.sqrt(np.fmax(cov[..., 0], 0.0) * np.fmax(cov[..., 2], 0.0))
-    rho = np.divide(cov[..., 1], sigma_product, out=np.zeros_like(sigma_product), where=sigma_product > 0)
-    joint_codes = np.stack([
-        offsets[..., 0], offsets[..., 1], conf_codes, sigma_codes[..., 0], sigma_codes[..., 1],
-        np.rint((np.fmin(np.fmax(rho, -1.0), 1.0) + 1.0) * (_RHO_MAX_CODE / 2.0)),
-    ], axis=-1) * present[..., None]
-    person_codes = np.concatenate([corner_codes, extent_codes, _unit_codes(scores)[:, None]], axis=1)
-    codes = np.concatenate([person_codes, joint_codes.reshape(len(boxes), NUM_JOINTS * _JOINT_FIELDS)], axis=1)
-    start = 0
-    for persons, target, count in zip(batch, targets, counts):
-        mine = slice(start, start + count)
-        start += count
-        u_bits, v_bits = (_bits_for(widest[mine, k]) for k in (0, 1))
+    # Every message's rows laid end to end, each message from a 32-bit word boundary, packed in one pass.
+    nonempty = [start for start, count in zip(itertools.accumulate([0] + counts[:-1]), counts) if count]
+    widest = iter(np.maximum.reduceat(extent_codes, nonempty, axis=0).tolist())
+    ids = ids.astype(np.int64).tolist()
+    row_ends, row_keys, spans = [], [], []    # per row: its bit offset, its layout; per message: bytes
+    start = word = 0
+    for target, count in zip(targets, counts):
+        u_bits, v_bits = (max(1, int(x).bit_length()) for x in (next(widest) if count else (0, 0)))
         if max(u_bits, v_bits) > _MAX_COORD_BITS:
             raise _fail(message, "persons.boxes", "a person wider or taller than 8192 px")
-        target.ids.extend(int(i) for i in np.asarray(persons.ids))
+        target.ids.extend(ids[start:start + count])
         target.coord_bits = u_bits * 32 + v_bits
-        target.packed = bitpack.pack(codes[mine], _person_widths(u_bits, v_bits))
+        key = u_bits * (_MAX_COORD_BITS + 1) + v_bits
+        bits = count * _ROW_BITS[key]
+        row_ends.extend(range(32 * word, 32 * word + bits, _ROW_BITS[key]))
+        row_keys.extend([key] * count)
+        spans.append((4 * word, 4 * word + (bits + 7) // 8))
+        start += count
+        word += (bits + 31) // 32
+    ends = _LAYOUT_ENDS[row_keys] + np.array(row_ends)[:, None]
+    stream = bitpack.write_fields(codes, ends, word)
+    for target, (begin, end) in zip(targets, spans):
+        target.packed = stream[begin:end]
 
 
 def _person_widths(u_bits, v_bits) -> list:
@@ -204,7 +239,8 @@ def _layout_table() -> np.ndarray:
 
 
 _LAYOUTS = _layout_table()
-_ROW_BITS = (_LAYOUTS[:, 0, -1] + _LAYOUTS[:, 1, -1]).tolist()   # [u_bits * 18 + v_bits] -> bits per person
+_LAYOUT_ENDS = (_LAYOUTS[:, 0] + _LAYOUTS[:, 1]).astype(np.int64)   # where each field ends: for the encoder
+_ROW_BITS = _LAYOUT_ENDS[:, -1].tolist()                            # [u_bits * 18 + v_bits] -> bits per person
 # Code -> value tables of the decoder: a gather, and each value the same whichever message it comes from.
 _SIGMAS = np.concatenate([[0.0], np.exp(math.log(_SIGMA_MIN) + np.arange(2 ** _SIGMA_BITS - 1) * _LOG_SIGMA_STEP)])
 _RHOS = np.arange(_RHO_MAX_CODE + 1) * (2.0 / _RHO_MAX_CODE) - 1.0
