@@ -17,11 +17,11 @@ def write_fields(codes: np.ndarray, ends: np.ndarray, words: int) -> bytes:
     ends = ends.ravel()
     last_word = (ends - 1) >> 5                     # the word that holds a field's last bit
     # The field placed in the 64 bits of (that word - 1, that word): its low half goes to that word, its high
-    # half (zero unless the field straddles) to the one before. Sums are kept one index up, so word -1 is 0.
+    # half (zero unless the field straddles two words) to the one before.
     shifted = np.asarray(codes).astype(np.int64).ravel() << ((-ends) & 31)
-    sums = (np.bincount(last_word + 1, shifted & 0xFFFFFFFF, words + 1)
-            + np.bincount(last_word, shifted >> 32, words + 1))
-    return sums[1:].astype(">u4").tobytes()
+    sums = np.bincount(last_word, shifted & 0xFFFFFFFF, words)
+    sums[:-1] += np.bincount(last_word, shifted >> 32, words)[1:]
+    return sums.astype(">u4").tobytes()
 
 
 def read_fields(data: bytes, starts: np.ndarray, widths: np.ndarray) -> np.ndarray:
@@ -31,4 +31,5 @@ def read_fields(data: bytes, starts: np.ndarray, widths: np.ndarray) -> np.ndarr
     lie inside `data`."""
     # The 4 bytes at every byte offset, read as one big-endian word: an overlapping view, made native once.
     windows = np.ndarray((len(data) + 1,), ">u4", data + b"\0\0\0\0", strides=(1,)).astype(np.uint32)
-    return (windows[starts >> 3] << (starts & 7)) >> (32 - widths)   # uint32: the left shift drops the bits before
+    byte, bit = np.divmod(starts, 8)
+    return (windows[byte] << bit) >> (32 - widths)   # uint32: the left shift drops the bits before the field

@@ -34,6 +34,7 @@ _RHO_BITS = 11
 _RHO_MAX_CODE = 2 ** _RHO_BITS - 1
 _JOINT_FIELDS = 6               # du, dv, confidence, sigma_x, sigma_y, rho
 _PERSON_FIELDS = 5              # x0, y0, width, height, score
+_OFFSET_AND_EXTENT = np.array([_ORIGIN_OFFSET_PX, _ORIGIN_OFFSET_PX, 0.0, 0.0])
 
 
 class WireError(ValueError):
@@ -118,12 +119,12 @@ _RHO_BOUNDS = (np.arange(_RHO_MAX_CODE) + 0.5) * (2.0 / _RHO_MAX_CODE) - 1.0   #
 
 
 def _sigma_codes(variances: np.ndarray) -> np.ndarray:
-    """The 14-bit log-sigma codes of variances >= 0 (0 for zero variance). Arithmetic, not a search: the
-    16383 bounds would cost a cache miss per level."""
-    sigma = np.sqrt(variances)
-    codes = 1.0 + np.rint((np.log(np.fmin(np.fmax(sigma, _SIGMA_MIN), _SIGMA_MAX)) - math.log(_SIGMA_MIN))
-                          * (1.0 / _LOG_SIGMA_STEP))
-    return np.where(sigma > 0, codes, 0.0)
+    """The 14-bit log-sigma codes of variances >= 0 (0 for zero variance), from ln(variance) / 2 with the
+    variance clamped to [2^-12, 2^22] (sigma to [2^-6, 2^11]). Arithmetic, not a search: a search of the 16383
+    bounds costs a cache miss per level."""
+    logs = np.log(np.fmin(np.fmax(variances, _SIGMA_MIN ** 2), _SIGMA_MAX ** 2))
+    codes = np.rint(logs * (0.5 / _LOG_SIGMA_STEP) + (1.0 - math.log(_SIGMA_MIN) / _LOG_SIGMA_STEP))
+    return codes * (variances > 0)
 
 
 def _stacked(message: str, field: str, values: list, counts: List[int], shape: Tuple[int, ...]) -> np.ndarray:
@@ -180,13 +181,12 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
     if not math.isfinite(check) or masked_cov[..., ::2].min() < 0:
         _check_finite(message, boxes, scores, joints, cov, present)
     # Grow each box to hold its present joints, so every offset is >= 0; floor the corner for the same reason.
-    # (Reducing u and v apiece: numpy's reduction over the joint axis of (P, J, 2) steps 2 values at a time.)
-    u_units, v_units = joint_units[..., 0], joint_units[..., 1]
-    corner_codes = np.floor(np.minimum(box_units[:, :2], np.stack([u_units.min(axis=1), v_units.min(axis=1)], axis=1)))
+    # (Reduced as (P, 2, J): numpy's reduction over the middle axis of (P, J, 2) is 5x slower than the copy.)
+    by_axis = np.ascontiguousarray(joint_units.transpose(0, 2, 1))
+    corner_codes = np.floor(np.minimum(box_units[:, :2], by_axis.min(axis=2)))
     if corner_codes.min() < 0 or corner_codes.max() >= 2 ** _ORIGIN_BITS:
         raise _fail(message, "persons.boxes", "corner outside [-4096, 12288) px")
-    high = np.maximum(box_units[:, 2:], np.stack([u_units.max(axis=1), v_units.max(axis=1)], axis=1))
-    extent_codes = np.rint(high - corner_codes)      # >= every offset: the widest field of each person
+    extent_codes = np.rint(np.maximum(box_units[:, 2:], by_axis.max(axis=2)) - corner_codes)   # >= every offset
     joint_codes = np.empty((total, NUM_JOINTS, _JOINT_FIELDS))
     offsets = joint_codes[..., :2]
     np.rint(np.subtract(joint_units, corner_codes[:, None, :], out=offsets), out=offsets)
@@ -206,7 +206,8 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
     row_ends, row_keys, spans = [], [], []    # per row: its bit offset, its layout; per message: bytes
     start = word = 0
     for target, count in zip(targets, counts):
-        u_bits, v_bits = (max(1, int(x).bit_length()) for x in (next(widest) if count else (0, 0)))
+        u_code, v_code = next(widest) if count else (0, 0)
+        u_bits, v_bits = max(1, int(u_code).bit_length()), max(1, int(v_code).bit_length())
         if max(u_bits, v_bits) > _MAX_COORD_BITS:
             raise _fail(message, "persons.boxes", "a person wider or taller than 8192 px")
         target.ids.extend(ids[start:start + count])
@@ -289,8 +290,9 @@ def _persons_from_pbs(sources: Sequence["pb.Persons2D"], layouts: Sequence[_Layo
     fields = _LAYOUTS[row_key]                                            # (persons, 2, fields)
     starts = fields[:, 0] + np.array(row_start, dtype=np.uint32)[:, None]
     codes = bitpack.read_fields(b"".join(streams), starts, fields[:, 1])
-    corner = codes[:, :2] / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
-    boxes = np.concatenate([corner, corner + codes[:, 2:4] / _STEPS_PER_PX], axis=1)
+    boxes = codes[:, :4] / _STEPS_PER_PX - _OFFSET_AND_EXTENT    # x0, y0, width, height
+    corner = boxes[:, :2]
+    boxes[:, 2:] += corner
     joint_codes = codes[:, _PERSON_FIELDS:].reshape(count, NUM_JOINTS, _JOINT_FIELDS)
     present = joint_codes[..., 2] > 0
     joints = np.where(present[..., None], corner[:, None, :] + joint_codes[..., :2] / _STEPS_PER_PX, 0.0)
@@ -452,20 +454,18 @@ def encode_skeletons3d(skeletons: Skeletons3D) -> bytes:
     count = len(ids)
     if count > MAX_PERSONS:
         raise _fail("Skeletons3D", "ids", "%d persons, at most %d" % (count, MAX_PERSONS))
-    arrays = {}
-    for field, width in (("joints", 3), ("cov", 6)):
-        arrays[field] = _array("Skeletons3D", field, getattr(skeletons, field), (count, NUM_JOINTS, width))
-    arrays["conf"] = _array("Skeletons3D", "conf", skeletons.conf, (count, NUM_JOINTS))
-    for field, values in arrays.items():
-        if not np.all(np.isfinite(values)):
-            raise _fail("Skeletons3D", field, "not finite (absent joints have conf 0 and zeros)")
-    for sensor_id in skeletons.capture_ns:
+    arrays = (("joints", _array("Skeletons3D", "joints", skeletons.joints, (count, NUM_JOINTS, 3))),
+              ("cov", _array("Skeletons3D", "cov", skeletons.cov, (count, NUM_JOINTS, 6))),
+              ("conf", _array("Skeletons3D", "conf", skeletons.conf, (count, NUM_JOINTS))))
+    if not math.isfinite(sum(float(values.sum()) for _, values in arrays)):   # the field named only then
+        for field, values in arrays:
+            if not np.isfinite(values).all():
+                raise _fail("Skeletons3D", field, "not finite (absent joints have conf 0 and zeros)")
+    message = pb.Skeletons3D(time_ns=skeletons.time_ns, ids=ids.astype(np.int64).tolist(),
+                             **{field: values.astype("<f4").tobytes() for field, values in arrays})
+    for sensor_id, capture_ns in sorted(skeletons.capture_ns.items()):
         _check_sensor_id("Skeletons3D", sensor_id)
-    message = pb.Skeletons3D(
-        time_ns=skeletons.time_ns, ids=[int(i) for i in ids],
-        capture=[pb.CaptureTime(sensor_id=s, capture_ns=t) for s, t in sorted(skeletons.capture_ns.items())],
-        **{field: values.astype("<f4").tobytes() for field, values in arrays.items()}
-    )
+        message.capture.add(sensor_id=sensor_id, capture_ns=capture_ns)
     return message.SerializeToString()
 
 
