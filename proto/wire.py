@@ -111,17 +111,16 @@ def _array(message: str, field: str, value, shape: Tuple[int, ...]) -> np.ndarra
 
 
 # The encoder runs per frame on the board's A53 and per frame set for every sensor in the backend: its arrays
-# are small, so every numpy call's fixed cost counts. The 8- and 11-bit codes come from sorted bounds by one
-# np.searchsorted each (the value at which code k turns into k + 1: the quantiser's rounding), where clamping
-# and rounding took four or five ufuncs; a value exactly on a bound may round the other way.
+# are small, so every numpy call's fixed cost counts. The 8-bit codes come from sorted bounds by one
+# np.searchsorted (the value at which code k turns into k + 1: the quantiser's rounding), where clamping and
+# rounding took four ufuncs; a value exactly on a bound may round the other way. (Wider codes are arithmetic:
+# a search of thousands of bounds costs a cache miss per level.)
 _UNIT_BOUNDS = (np.arange(255) + 0.5) / 255.0                                  # round(x * 255), x in [0, 1]
-_RHO_BOUNDS = (np.arange(_RHO_MAX_CODE) + 0.5) * (2.0 / _RHO_MAX_CODE) - 1.0   # round((rho + 1) / 2 * 2047)
 
 
 def _sigma_codes(variances: np.ndarray) -> np.ndarray:
     """The 14-bit log-sigma codes of variances >= 0 (0 for zero variance), from ln(variance) / 2 with the
-    variance clamped to [2^-12, 2^22] (sigma to [2^-6, 2^11]). Arithmetic, not a search: a search of the 16383
-    bounds costs a cache miss per level."""
+    variance clamped to [2^-12, 2^22] (sigma to [2^-6, 2^11])."""
     logs = np.log(np.fmin(np.fmax(variances, _SIGMA_MIN ** 2), _SIGMA_MAX ** 2))
     codes = np.rint(logs * (0.5 / _LOG_SIGMA_STEP) + (1.0 - math.log(_SIGMA_MIN) / _LOG_SIGMA_STEP))
     return codes * (variances > 0)
@@ -195,7 +194,8 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
     joint_codes[..., 3:5] = _sigma_codes(masked_cov[..., ::2])
     sigma_product = np.sqrt(masked_cov[..., 0] * masked_cov[..., 2])
     rho = np.divide(masked_cov[..., 1], sigma_product, out=np.zeros_like(sigma_product), where=sigma_product > 0)
-    np.multiply(np.searchsorted(_RHO_BOUNDS, rho), present, out=joint_codes[..., 5])
+    rho_codes = np.rint(np.clip((rho + 1.0) * (_RHO_MAX_CODE / 2.0), 0.0, _RHO_MAX_CODE))
+    np.multiply(rho_codes, present, out=joint_codes[..., 5])
     codes = np.concatenate([corner_codes, extent_codes, np.searchsorted(_UNIT_BOUNDS, scores)[:, None],
                             joint_codes.reshape(total, NUM_JOINTS * _JOINT_FIELDS)], axis=1)
 
