@@ -23,6 +23,7 @@ from .joints import NUM_JOINTS
 
 # Sensor stages timed in Frame2D; their sum plus waiting is the send delay, which is carried on its own.
 STAGES = ("capture", "detect", "pose", "post", "feedback")
+_NO_STAGES = [0.0] * len(STAGES)
 MAX_PERSONS = 64
 MAX_SENSOR_ID_CHARS = 64
 MAX_IMAGE_SIDE = 16384
@@ -283,13 +284,14 @@ def _persons_from_pbs(sources: Sequence["pb.Persons2D"], layouts: Sequence[_Layo
     bitstreams laid end to end, every field read at its own offset (messages may differ in layout)."""
     row_start, row_key, ids, streams = [], [], [], []
     offset = 0
-    for source, layout in zip(sources, layouts):
-        if layout.count:   # a message without persons may carry stray bytes: they are not read
-            row_start.extend(range(offset, offset + layout.count * layout.row_bits, layout.row_bits))
-            row_key.extend([layout.key] * layout.count)
+    for source, (count, key, row_bits) in zip(sources, layouts):
+        if count:   # a message without persons may carry stray bytes: they are not read
+            row_start.extend(range(offset, offset + count * row_bits, row_bits))
+            row_key.extend([key] * count)
             ids.extend(source.ids)
-            streams.append(source.packed)
-            offset += 8 * len(source.packed)
+            packed = source.packed
+            streams.append(packed)
+            offset += 8 * len(packed)
     if not ids:
         return [Persons2D.empty() for _ in sources]
     count = len(ids)
@@ -311,9 +313,10 @@ def _persons_from_pbs(sources: Sequence["pb.Persons2D"], layouts: Sequence[_Layo
     scores, conf, ids = codes[:, 4] / 255.0, joint_codes[..., 2] / 255.0, np.array(ids, dtype=np.int64)
     persons, start = [], 0
     for layout in layouts:
-        mine = slice(start, start + layout.count)
-        start += layout.count
-        persons.append(Persons2D(boxes[mine], scores[mine], ids[mine], joints[mine], conf[mine], cov[mine]))
+        end = start + layout.count
+        persons.append(Persons2D(boxes[start:end], scores[start:end], ids[start:end], joints[start:end],
+                                 conf[start:end], cov[start:end]))
+        start = end
     return persons
 
 
@@ -371,10 +374,11 @@ def _check_frame2d(message: "pb.Frame2D") -> None:
 
 def _frame2d(message: "pb.Frame2D", persons: Persons2D) -> Frame2D:
     stages = [value / 100.0 for value in message.stage_10us]
-    stage_ms = dict(zip(STAGES, stages + [0.0] * (len(STAGES) - len(stages))))
+    stage_ms = dict(zip(STAGES, stages + _NO_STAGES[len(stages):]))
     age = message.feedback_age_10us * 10000 if message.HasField("feedback_age_10us") else None
+    capture_ns = message.capture_ns
     return Frame2D(
-        message.sensor_id, message.seq, message.capture_ns, message.capture_ns + message.send_delay_10us * 10000,
+        message.sensor_id, message.seq, capture_ns, capture_ns + message.send_delay_10us * 10000,
         message.width, message.height, message.config_version, message.model_set_id, stage_ms, age, persons,
     )
 
