@@ -294,6 +294,9 @@ def _persons_from_pbs(sources: Sequence["pb.Persons2D"], layouts: Sequence[_Layo
             offset += 8 * len(packed)
     if not ids:
         return [Persons2D.empty() for _ in sources]
+    if offset >= 2 ** 32:   # bit offsets are uint32: a batch of over 512 MB of persons goes in halves
+        half = len(sources) // 2
+        return _persons_from_pbs(sources[:half], layouts[:half]) + _persons_from_pbs(sources[half:], layouts[half:])
     count = len(ids)
     fields = _LAYOUTS[row_key]                                            # (persons, 2, fields)
     starts = fields[:, 0] + np.array(row_start, dtype=np.uint32)[:, None]
