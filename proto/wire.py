@@ -193,18 +193,21 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
     if corner_codes.min() < 0 or corner_codes.max() >= 2 ** _ORIGIN_BITS:
         raise _fail(message, "persons.boxes", "corner outside [-4096, 12288) px")
     extent_codes = np.rint(np.maximum(box_units[:, 2:], by_axis.max(axis=2)) - corner_codes)   # >= every offset
-    joint_codes = np.empty((total, NUM_JOINTS, _JOINT_FIELDS))
+    # Per joint du, dv, then (confidence, sigma_x) and (sigma_y, rho) as one field each: the same bits, and a
+    # third fewer fields to pack (packing costs per field).
+    joint_codes = np.empty((total, NUM_JOINTS, 4))
     offsets = joint_codes[..., :2]
     np.rint(np.subtract(joint_units, corner_codes[:, None, :], out=offsets), out=offsets)
     offsets *= present_3
-    joint_codes[..., 2] = conf_codes
-    joint_codes[..., 3:5] = _sigma_codes(masked_cov[..., ::2])
+    sigma_codes = _sigma_codes(masked_cov[..., ::2])
+    np.multiply(conf_codes, 2.0 ** _SIGMA_BITS, out=joint_codes[..., 2])
+    joint_codes[..., 2] += sigma_codes[..., 0]
     sigma_product = np.sqrt(masked_cov[..., 0] * masked_cov[..., 2])
     rho = np.divide(masked_cov[..., 1], sigma_product, out=np.zeros_like(sigma_product), where=sigma_product > 0)
     rho_codes = np.rint(np.clip((rho + 1.0) * (_RHO_MAX_CODE / 2.0), 0.0, _RHO_MAX_CODE))
-    np.multiply(rho_codes, present, out=joint_codes[..., 5])
+    np.add(sigma_codes[..., 1] * 2.0 ** _RHO_BITS, rho_codes * present, out=joint_codes[..., 3])
     codes = np.concatenate([corner_codes, extent_codes, np.searchsorted(_UNIT_BOUNDS, scores)[:, None],
-                            joint_codes.reshape(total, NUM_JOINTS * _JOINT_FIELDS)], axis=1)
+                            joint_codes.reshape(total, NUM_JOINTS * 4)], axis=1)
 
     # Every message's rows laid end to end, each message from a 32-bit word boundary, packed in one pass.
     nonempty = [start for start, count in zip(itertools.accumulate([0] + counts[:-1]), counts) if count]
@@ -226,29 +229,33 @@ def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence[
         spans.append((4 * word, 4 * word + (bits + 7) // 8))
         start += count
         word += (bits + 31) // 32
-    ends = _LAYOUT_ENDS[row_keys] + np.array(row_ends)[:, None]
+    ends = _PAIRED_ENDS[row_keys] + np.array(row_ends)[:, None]
     stream = bitpack.write_fields(codes, ends, word)
     for target, (begin, end) in zip(targets, spans):
         target.packed = stream[begin:end]
 
 
-def _person_widths(u_bits, v_bits) -> list:
-    """Bit widths of a packed person's fields; u_bits, v_bits may be ints or arrays (then so are those widths)."""
-    joint = [u_bits, v_bits, _UNIT_BITS, _SIGMA_BITS, _SIGMA_BITS, _RHO_BITS]
+def _person_widths(u_bits, v_bits, paired: bool = False) -> list:
+    """Bit widths of a packed person's fields; u_bits, v_bits may be ints or arrays (then so are those widths).
+    `paired`: each joint's (confidence, sigma_x) and (sigma_y, rho) as one field apiece, as the encoder writes."""
+    if paired:
+        joint = [u_bits, v_bits, _UNIT_BITS + _SIGMA_BITS, _SIGMA_BITS + _RHO_BITS]
+    else:
+        joint = [u_bits, v_bits, _UNIT_BITS, _SIGMA_BITS, _SIGMA_BITS, _RHO_BITS]
     return [_ORIGIN_BITS, _ORIGIN_BITS, u_bits, v_bits, _UNIT_BITS] + joint * NUM_JOINTS
 
 
-def _layout_table() -> np.ndarray:
+def _layout_table(paired: bool = False) -> np.ndarray:
     """(18 * 18, 2, fields) uint32: [u_bits * 18 + v_bits] -> each field's bit offset within a packed person,
     and its width; a decoder looks up every person's layout at once (u_bits or v_bits 0 are unused)."""
     u_bits, v_bits = np.meshgrid(np.arange(_MAX_COORD_BITS + 1), np.arange(_MAX_COORD_BITS + 1), indexing="ij")
-    widths = np.stack(np.broadcast_arrays(*_person_widths(u_bits.ravel(), v_bits.ravel())), axis=-1)
+    widths = np.stack(np.broadcast_arrays(*_person_widths(u_bits.ravel(), v_bits.ravel(), paired)), axis=-1)
     return np.stack([np.cumsum(widths, axis=-1) - widths, widths], axis=-2).astype(np.uint32)
 
 
 _LAYOUTS = _layout_table()
-_LAYOUT_ENDS = (_LAYOUTS[:, 0] + _LAYOUTS[:, 1]).astype(np.int64)   # where each field ends: for the encoder
-_ROW_BITS = _LAYOUT_ENDS[:, -1].tolist()                            # [u_bits * 18 + v_bits] -> bits per person
+_PAIRED_ENDS = _layout_table(paired=True).sum(axis=1, dtype=np.int64)   # where the encoder's fields end
+_ROW_BITS = _PAIRED_ENDS[:, -1].tolist()                              # [u_bits * 18 + v_bits] -> bits per person
 # Code -> value tables of the decoder: a gather, and each value the same whichever message it comes from.
 _SIGMAS = np.concatenate([[0.0], np.exp(math.log(_SIGMA_MIN) + np.arange(2 ** _SIGMA_BITS - 1) * _LOG_SIGMA_STEP)])
 _RHOS = np.arange(_RHO_MAX_CODE + 1) * (2.0 / _RHO_MAX_CODE) - 1.0
