@@ -7,8 +7,8 @@ The bit layout of 2D persons is documented in edgepose.proto (message Persons2D)
 Several messages at once: `decode_frame2d_many` (the backend's receiver, per poll) and
 `encode_feedback2d_many` (one Feedback2D per sensor per frame set) run one pass of array operations over all
 the messages' persons, so the cost grows far slower than the number of sensors. `edgepose bench backend`
-(thread CPU ms, load 3.2 to 4.8): decode of 4 / 16 sensors' frames 0.26 / 0.79 (one by one: 0.76 / 3.1);
-encoding of their feedback and the skeletons 0.50 / 1.21 (before: 0.84 / 2.9).
+(thread CPU ms, load 1.8 to 3.6): decode of 4 / 16 sensors' frames 0.26 / 0.78 (one by one: 0.76 / 3.1);
+encoding of their feedback and the skeletons 0.50 / 1.10 (before: 0.84 / 2.9).
 """
 import itertools
 import math
