@@ -5,6 +5,8 @@ import pytest
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import wire
 from edgepose.proto.wire_bench import reference_frame, reference_persons
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 
 def frames_of_mixed_layouts():
@@ -84,3 +86,26 @@ def test_absent_joints_and_stray_bytes_of_an_empty_message():
     assert_same_frame(a, c)
     assert np.all(a.persons.joints[1, 3:9] == 0) and np.all(a.persons.cov[1, 3:9] == 0)
     np.testing.assert_allclose(a.persons.joints[0], persons.joints[0], atol=1 / 32)
+
+
+GOOD = frames_of_mixed_layouts()
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.integers(0, len(GOOD) - 1), st.lists(st.tuples(st.integers(0, 10 ** 6), st.integers(0, 255)),
+                                                                   max_size=3)), min_size=1, max_size=6))
+def test_mutated_batches_decode_as_one_by_one(picks):
+    """Good and byte-mutated messages mixed: each result is what decode_frame2d makes of that message."""
+    batch = []
+    for index, edits in picks:
+        data = bytearray(GOOD[index])
+        for position, value in edits:
+            data[position % len(data)] = value
+        batch.append(bytes(data))
+    for got, payload in zip(wire.decode_frame2d_many(batch), batch):
+        try:
+            alone = wire.decode_frame2d(payload)
+        except wire.WireError as error:
+            assert isinstance(got, wire.WireError) and str(got) == str(error)
+        else:
+            assert_same_frame(got, alone)
