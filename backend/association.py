@@ -410,12 +410,18 @@ def gather(groups: np.ndarray, views: Sequence[int], persons: Sequence, cameras:
     C rig cameras, conf 0 where a camera has no detection of the person."""
     J = next((np.shape(p.conf)[1] for p in persons), 0)
     counts = np.array([len(p.conf) for p in persons], dtype=np.int64)
+    groups, views = np.ascontiguousarray(groups, dtype=np.int64), np.asarray(views, dtype=np.int64)
+    if groups.ndim != 2 or groups.shape[1] != len(views) or len(persons) != len(views):
+        raise ValueError(f"gather: expected groups (H, {len(views)}) and {len(views)} detection sets, got groups "
+                         f"{groups.shape} and {len(persons)} sets")
+    if len(views) and (views.min() < 0 or views.max() >= cameras or np.any(groups >= counts)):
+        raise ValueError(f"gather: views must be camera indices in [0, {cameras}) and groups index each view's "
+                         f"detections (counts {counts.tolist()}), got views {views.tolist()}")
     # float64 throughout: the empty float64 block sets the concatenation's type
     joints = np.concatenate([p.joints for p in persons] + [np.zeros((0, J, 2))])
     conf = np.concatenate([p.conf for p in persons] + [np.zeros((0, J))])
     cov = np.concatenate([p.cov for p in persons] + [np.zeros((0, J, 3))])
-    return _gather(np.ascontiguousarray(groups, dtype=np.int64), np.asarray(views, dtype=np.int64), counts, joints,
-                   conf, cov, int(cameras))
+    return _gather(groups, views, counts, joints, conf, cov, int(cameras))
 
 
 @kernel

@@ -239,3 +239,14 @@ def test_assignment_kernel_matches_scipy():
         if trial % 3 != 2:  # which vetoed pairs fill up the assignment is a tie: associate drops them
             kept = cost[rows, cols] < 1e6
             np.testing.assert_array_equal(np.where(cost[rows, ours] < 1e6, ours, -1), np.where(kept, cols, -1))
+
+
+def test_gather_bad_input():
+    rig = ring_rig(2, np.random.RandomState(0))
+    one = persons(np.zeros((1, 17, 2)), np.ones((1, 17)))
+    with pytest.raises(ValueError, match="camera indices in"):
+        gather(np.zeros((1, 2), dtype=np.int64), [0, 2], [one, one], len(rig))
+    with pytest.raises(ValueError, match="groups index each view"):
+        gather(np.array([[0, 1]]), [0, 1], [one, one], len(rig))
+    with pytest.raises(ValueError, match="expected groups"):
+        gather(np.zeros((1, 3), dtype=np.int64), [0, 1], [one, one], len(rig))
