@@ -3,9 +3,8 @@ functions, for the association and triangulation kernels that loop over single p
 
 ``proto.camera`` is the reference (numpy only: it also runs on the boards, which have no numba); these follow
 its arithmetic operation by operation and are tested against it (tests/test_backend_camera_kernels.py).
-K (3, 3) and dist (5,) are one camera's. The kernels that call these compile them in, and numba's cache
-does not notice a change in this file (it checks the caller's file only): after editing it, delete the
-backend's ``__pycache__/*.nbi`` files (or set NUMBA_CACHE_DIR to a fresh directory).
+K (3, 3) and dist (5,) are one camera's. The kernels that call these compile them in; ``jit`` keys the
+cache by all kernel modules' sources, so a change here recompiles its callers.
 """
 import math
 

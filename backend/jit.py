@@ -3,14 +3,41 @@
 Why compiled loops: the backend's arrays are tiny (a few cameras x 17 joints), so numpy's fixed cost per call
 (~1-5 us, dozens of calls per stage) and its temporaries dominate every stage; the same arithmetic written as
 plain loops and compiled by numba (a well-kept LLVM compiler for numpy code) runs in a few microseconds per
-call. The machine code is cached next to the sources, or in NUMBA_CACHE_DIR (the systemd unit sets it),
-so only the first run on a machine compiles; where no cache is writable it compiles in memory at each start.
+call. Only the first run compiles; the machine code is cached on disk.
+
+The cache lives in ``$NUMBA_CACHE_DIR`` (the systemd unit sets it) or else ``~/.cache/edgepose/numba``, in a
+folder named by a hash of the sources of every kernel module: numba checks only the calling function's own
+file, so a kernel that inlines one from another module (``camera_kernels``) would otherwise keep stale code
+after that module changed. Where no cache is writable the kernels compile in memory at each start.
 """
+import hashlib
+import os
+from pathlib import Path
 from typing import Callable, TypeVar
 
 import numba
 
 F = TypeVar("F", bound=Callable)
+_MARK = "@kernel"
+
+
+def _sources_digest() -> str:
+    """A short hash of the backend modules that define kernels (those that use the decorator)."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        text = path.read_bytes()
+        if _MARK.encode() in text:
+            digest.update(path.name.encode() + b"\0" + text)
+    return digest.hexdigest()[:16]
+
+
+def _cache_dir() -> str:
+    base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "edgepose", "numba")
+    return os.path.join(base, _sources_digest())
+
+
+numba.config.CACHE_DIR = _cache_dir()
 
 
 def kernel(function: F) -> F:
