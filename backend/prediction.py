@@ -18,7 +18,7 @@ from edgepose.proto.camera import CameraRig
 from edgepose.proto.wire import Persons2D
 
 from . import unscented
-from .camera_jit import normalised_to_pixel
+from .camera_kernels import to_pixels
 from .covariances import floor_matrix, unpack3
 from .jit import kernel
 from .unscented import moments_into, sigma_points_into
@@ -253,7 +253,7 @@ def _reproject(joints, cov, conf, R, t, K, dist, sizes, kappa, weights, min_var,
                         pu, pv = u * Kc[0, 0] + Kc[0, 2], v * Kc[1, 1] + Kc[1, 2]
                         near = (-margin * width <= pu <= (1.0 + margin) * width
                                 and -margin * height <= pv <= (1.0 + margin) * height)
-                    pixels[s, 0], pixels[s, 1] = normalised_to_pixel(u, v, Kc, distc)
+                    pixels[s, 0], pixels[s, 1] = to_pixels(u, v, Kc, distc)
                 if not (front and near):
                     continue
                 m = mean[c, p, j]
