@@ -8,6 +8,12 @@ in the future. The horizon that feedback needed was therefore age + the delay it
 DelayEstimator remembers per target), and these are its samples. Feedback predicted too far ahead is never
 used and reports nothing, so when a sensor's samples run out the estimate falls back to the backend's own
 latency measured by the clock (frame-set capture to now), a lower bound from which the ages pull it up again.
+
+Velocities, the extrapolation and the reprojection (sigma points, distorted projection by
+``camera_kernels.to_pixels``, moments, visibility, boxes) are compiled kernels. Measured with `edgepose bench
+backend` (CPU ms of the prediction stage: tracks' prediction, delays, reprojection into every camera; numpy ->
+kernels, runs alternating, load 3-4.5): 4 cameras / 1 person 0.89 -> 0.13, 16 / 6 2.80 -> 0.50, 64 / 12
+19.5 -> 2.8.
 """
 import statistics
 from collections import deque

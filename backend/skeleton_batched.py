@@ -4,9 +4,9 @@
 Why hand-written: gtsam builds and solves one graph per person from Python, ~1.2 ms a person; the graph is
 tiny and has the same structure for every person, and as a compiled loop over persons its normal equations
 (51 x 51, block-sparse) take a few microseconds. Measured with `edgepose bench backend` on the 2-core machine
-(CPU ms of the skeleton stage, which includes the tracks' predictions it is warm-started from), batched
-numpy -> these kernels, same MPJPE, load 3-4: 4 cameras / 1 person 1.65 -> 0.16, 16 / 6 3.78 -> 0.45,
-64 / 12 5.95 -> 0.78 (gtsam: 1.76, 6.94, 13.8 on a quiet machine). tests/test_backend_skeleton_batched.py
+(CPU ms of the skeleton stage, which includes the tracks' predictions it is warm-started from; batched numpy
+-> these kernels, runs alternating, load 3-4.5, same MPJPE): 4 cameras / 1 person 1.60 -> 0.14, 16 / 6
+2.93 -> 0.52, 64 / 12 4.73 -> 0.99 (gtsam: 1.76, 6.94, 13.8 on a quiet machine). tests/test_backend_skeleton_batched.py
 checks it against gtsam (means within 1 mm, marginals within 3 %).
 
 Graph (as in ``skeleton_model``): unary Gaussian factors on the measured (or predicted) joints and

@@ -1,6 +1,6 @@
 """`edgepose bench skeleton`: time the skeleton model (graph build, LM, marginals) per person on walking
 persons from backend.synthetic with noisy triangulations, warm-started from the previous frame as in the
-service, with the batched numpy solver (the backend's default) or gtsam."""
+service, with the compiled batched solver ("numpy", the backend's default) or gtsam."""
 import time
 from typing import Dict
 

@@ -250,7 +250,7 @@ SOLVERS = ("numpy", "gtsam")
 
 def make_skeleton_model(enabled: bool = True, iterations: int = 5, solver: str = "numpy"):
     """The configured model (config skeleton_model.enabled, .iterations, .solver): PassThrough when
-    disabled; else the batched numpy solver (``skeleton_batched``, the faster, the default) or gtsam's
+    disabled; else the compiled Gauss-Newton ("numpy": ``skeleton_batched``, the faster, the default) or gtsam's
     Levenberg-Marquardt per person (the reference)."""
     if not enabled:
         return PassThrough()

@@ -4,6 +4,11 @@ constant-velocity prediction and each 3D person, normalised per joint by a veloc
 metres; tracks are published after `min_hits` observations, live `max_age_s` unobserved, tracks that land
 on the same person are merged (the older id stays), and ids are never reused.
 
+The numbers are compiled kernels over the tracks' stacked histories (``History``): prediction, distances,
+gate and (for disjoint gated pairs) the assignment in one call per frame set, one more to observe. Measured
+with `edgepose bench backend` (CPU ms of the tracking stage, numpy -> kernels, runs alternating, load 3-4.5):
+4 cameras / 1 person 0.38 -> 0.07, 16 / 6 0.70 -> 0.14, 64 / 12 1.20 -> 0.28.
+
 Pipeline use (the skeleton model is warm-started from the matched tracks' predictions):
     matches = tracker.match(t, joints, conf)
     prior = tracker.predict_for(matches, t)
