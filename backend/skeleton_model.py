@@ -100,9 +100,8 @@ def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, co
     packed = np.empty((3, 3))
     for p in range(P):
         for j in range(J):
-            measured = conf[p, j] > 0 and np.isfinite(joints[p, j]).all() and np.isfinite(cov[p, j]).all()
-            predicted = (prior_conf[p, j] > 0 and np.isfinite(prior_joints[p, j]).all()
-                         and np.isfinite(prior_cov[p, j]).all())
+            measured = conf[p, j] > 0 and _finite(joints[p, j]) and _finite(cov[p, j])
+            predicted = prior_conf[p, j] > 0 and _finite(prior_joints[p, j]) and _finite(prior_cov[p, j])
             source = cov[p, j] if measured else prior_cov[p, j]
             mean[p, j] = joints[p, j] if measured else prior_joints[p, j]
             start[p, j] = prior_joints[p, j] if predicted else joints[p, j]
@@ -118,6 +117,15 @@ def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, co
                 for i in range(3):
                     full[p, j, i, i] = min_var
     return mean, full, start, present, out_conf
+
+
+@kernel
+def _finite(values) -> bool:
+    """Whether every entry of the 1D array is finite."""
+    for value in values:
+        if not np.isfinite(value):
+            return False
+    return True
 
 
 def skeletons(prob: Problem, solved: np.ndarray, marginals: np.ndarray) -> Skeletons:
