@@ -76,10 +76,13 @@ def invert_affine(affine: np.ndarray) -> np.ndarray:
 
 
 def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Map points (N, ..., 2) through the affine (N, 2, 3) of their crop."""
+    """Map points (N, ..., 2) through the affine (N, 2, 3) of their crop (one batched product)."""
     affine = np.asarray(affine, dtype=np.float64)
-    shift = affine[:, :, 2].reshape((len(affine),) + (1,) * (np.ndim(points) - 2) + (2,))
-    return np.einsum("nij,n...j->n...i", affine[:, :, :2], points) + shift
+    points = np.asarray(points, dtype=np.float64)
+    n = len(affine)
+    mapped = np.matmul(points.reshape(n, points.size // max(2 * n, 1), 2), affine[:, :, :2].transpose(0, 2, 1))
+    mapped += affine[:, None, :, 2]
+    return mapped.reshape(points.shape)
 
 
 # transform_covariance's products A_ik A_jl as indices into the flattened 2x3 affine (A_ik at 3 i + k): for the

@@ -43,8 +43,8 @@ class FeedbackGains:
 
 
 def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np.ndarray:
-    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + s H_fb (a + b H_det)
-    into one new array.
+    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + H_fb (s a + s b H_det)
+    into one new float32 array (maps of any shape, the same for both).
 
     The result is not renormalised: where feedback agrees with the detection it exceeds 1 (up to s), which
     keeps the peak where both agree and the covariance's shape (its threshold correction scales with the
@@ -52,12 +52,21 @@ def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np
     confidence and covariance from the detection at the fused peak), and a channel without feedback
     (H_fb = 0) is unchanged.
     """
+    return _fuse_into(np.array(feedback, dtype=np.float32, order="C"), detected, gains)
+
+
+def _fuse_into(feedback: np.ndarray, detected: np.ndarray, gains: FeedbackGains) -> np.ndarray:
+    """`fuse` written over `feedback` (a C-contiguous float32 array, returned): three OpenCV passes on 2-D
+    views (numpy takes four, each slower on these sizes)."""
+    if feedback.size == 0:
+        return feedback
+    det = np.ascontiguousarray(detected, dtype=np.float32).reshape(-1, feedback.shape[-1])
+    out = feedback.reshape(det.shape)
     s = gains.scale
-    out = np.multiply(detected, s * gains.beta)
-    out += s * gains.alpha
-    out *= feedback
-    out += detected
-    return out
+    gain = cv2.addWeighted(det, s * gains.beta, det, 0.0, s * gains.alpha)
+    cv2.multiply(out, gain, dst=out)
+    cv2.add(out, det, dst=out)
+    return feedback
 
 
 def feedback_age_ns(target_ns: int, capture_ns: int) -> int:
@@ -88,6 +97,9 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     return ic, usable[ip]
 
 
+_MEAN_HALF_DIFF = np.array([[0.5, 0.5], [0.0, 0.0], [0.5, -0.5]])  # (xx, xy, yy) -> (mean, (xx - yy) / 2)
+
+
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,
                        sigma_cap: float = 10.0) -> np.ndarray:
     """Image covariances (N, J, 3) mapped to heatmap px^2 by each crop's affine (N, 2, 3) (A C A^T), plus
@@ -97,13 +109,14 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
                          f"got {sigma_floor} and {sigma_cap}")
     mapped = transform_covariance(heatmap_from_image, cov)
     low, high = sigma_floor ** 2, sigma_cap ** 2
-    mapped += np.array([low, 0.0, low])
-    # Principal variances mean +- radius (closed form for 2x2). Capping them keeps the eigenvectors, so the
+    mapped[..., ::2] += low
+    # Principal variances mean +- radius (closed form for 2x2); both lie in [low, high] when
+    # |mean - (low + high) / 2| + radius <= (high - low) / 2. Capping them keeps the eigenvectors, so the
     # result is alpha I + beta C for the alpha, beta that send C's eigenvalues to the capped ones. Clipping
     # from below too keeps a malformed (not positive semi-definite) input renderable.
-    mean = 0.5 * (mapped[..., 0] + mapped[..., 2])
-    radius = np.hypot(0.5 * (mapped[..., 0] - mapped[..., 2]), mapped[..., 1])
-    if not mapped.size or ((mean + radius).max() <= high and (mean - radius).min() >= low):  # NaN: False
+    mean, half_diff = np.moveaxis(np.matmul(mapped, _MEAN_HALF_DIFF), -1, 0)
+    radius = np.hypot(half_diff, mapped[..., 1])
+    if not mapped.size or (np.abs(mean - 0.5 * (low + high)) + radius).max() <= 0.5 * (high - low):  # NaN: False
         return mapped
     big = np.minimum(np.maximum(mean + radius, low), high)
     small = np.minimum(np.maximum(mean - radius, low), high)
@@ -116,37 +129,42 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
 
 
 @functools.lru_cache(maxsize=4)
-def _arange(size: int) -> np.ndarray:
-    return np.arange(size, dtype=np.float64)
+def _render_grid(h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates 0 .. h - 1 (y) then 0 .. w - 1 (x) (h + w,) float64, and per coordinate the index of
+    the centre's coordinate it is measured from (y: 1, x: 0)."""
+    return np.r_[np.arange(h), np.arange(w)].astype(np.float64), np.repeat([1, 0], [h, w])
+
+
+_HALF_INVERSE = np.array([-0.5, 1.0, -0.5])  # -C^-1 / 2 as [yy, -xy, xx] / det times these: dx^2, dx dy, dy^2
 
 
 def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tuple[int, int]) -> np.ndarray:
     """Gaussians amplitude * exp(-d^T C^-1 d / 2) (N, J, h, w) float32 at centres (N, J, 2) in heatmap px with
     covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros.
 
-    The exponent a dx^2 + b dx dy + c dy^2 is a rank-3 product [1, dy, dy^2] [a dx^2, b dx, c]^T, so one
-    matrix product builds it; it is clamped at -60 (cv2.exp is fast only above about -87, and exp(-60) is
-    far below float32 resolution of any peak), then one `cv2.exp` (several times faster than numpy's).
+    The exponent a dx^2 + b dx dy + c dy^2 + ln(amplitude) is a rank-3 product [1, dy, dy^2]
+    [a dx^2 + ln(amplitude), b dx, c]^T, so one matrix product builds it with the amplitude folded in; it is
+    clamped at -60 (cv2.exp is fast only above about -87, and exp(-60) is far below float32 resolution of
+    any peak), then one `cv2.exp` (several times faster than numpy's) on the whole block.
     """
     h, w = hw
     m = centres.shape[:-1]
-    scale = -0.5 / (cov[..., 0] * cov[..., 2] - cov[..., 1] * cov[..., 1])
-    # Coefficients of dx^2, dx, 1 in the columns: c yy, -2 c xy, c xx (c = scale; the factors are exact).
-    coef = cov[..., ::-1] * np.array([1.0, -2.0, 1.0]) * scale[..., None]
-    rows = np.empty(m + (h, 3), dtype=np.float32)
-    rows[..., 0] = 1.0
-    np.subtract(_arange(h), centres[..., 1:], out=rows[..., 1])
-    np.multiply(rows[..., 1], rows[..., 1], out=rows[..., 2])
-    powers = np.empty(m + (3, w), dtype=np.float32)
-    np.subtract(_arange(w), centres[..., :1], out=powers[..., 1, :])
-    np.multiply(powers[..., 1, :], powers[..., 1, :], out=powers[..., 0, :])
-    powers[..., 2, :] = 1.0
-    columns = np.multiply(powers, coef[..., None], dtype=np.float64).astype(np.float32)
-    out = np.matmul(rows, columns)
-    flat = out.reshape(-1, h * w)  # one row per map: long contiguous rows for OpenCV and the product
+    amplitude = np.asarray(amplitude, dtype=np.float64)
+    grid, axis = _render_grid(h, w)
+    # powers[..., k, :] = d^k, d the offset from the centre: along y for the first h, along x for the last w.
+    powers = np.empty(m + (3, h + w), dtype=np.float32)
+    powers[..., 0, :] = 1.0
+    np.subtract(grid, centres[..., axis], out=powers[..., 1, :])
+    np.multiply(powers[..., 1, :], powers[..., 1, :], out=powers[..., 2, :])
+    coef = cov[..., ::-1] * (_HALF_INVERSE / (cov[..., 0] * cov[..., 2] - cov[..., 1] * cov[..., 1])[..., None])
+    columns = np.multiply(powers[..., ::-1, h:], coef[..., None], out=np.empty(m + (3, w), dtype=np.float32))
+    columns[..., 0, :] += np.log(np.maximum(amplitude, 1e-30))[..., None]
+    out = np.matmul(powers[..., :h].swapaxes(-1, -2), columns)
+    flat = out.reshape(-1, h * w)  # one row per map: long contiguous rows for OpenCV
     cv2.max(flat, -60.0, dst=flat)
     cv2.exp(flat, dst=flat)
-    flat *= np.asarray(amplitude, dtype=np.float32).reshape(-1, 1)
+    if not amplitude.all():
+        out[amplitude == 0] = 0.0
     return out
 
 
@@ -189,9 +207,9 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
     used[ic] = ip
     if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
-        return fuse(heatmaps, rendered, gains).astype(np.float32, copy=False), used
+        return _fuse_into(rendered, heatmaps, gains), used
     out = np.array(heatmaps, dtype=np.float32)
-    out[ic] = fuse(out[ic], rendered, gains)
+    out[ic] = _fuse_into(rendered, out[ic], gains)
     return out, used
 
 

@@ -46,15 +46,16 @@ def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.nda
 
 
 def _peaks(flat: np.ndarray, n: int, j: int, h: int, w: int) -> Tuple[np.ndarray, ...]:
-    """`peaks` of maps `flat` (N * J, h * w), and each joint's rows (N * J, 2) into the moment tables."""
+    """`peaks` of maps `flat` (N * J, h * w), each joint's rows (N * J, 2) into the moment tables and its
+    peak's flat index (N * J,)."""
     offsets, grid, inside, rows = _peak_tables(n * j, h, w)
     arg = flat.argmax(axis=1)
     near = flat.reshape(-1).take(offsets + arg[:, None], mode="clip")
-    index = grid[arg]
-    shift = np.sign(near[:, 1::2] - near[:, 2::2]) * inside[arg]  # exact in float32: values -1, 0, 1
+    index = grid.take(arg, axis=0)
+    shift = np.sign(near[:, 1::2] - near[:, 2::2]) * inside.take(arg, axis=0)  # exact: values -1, 0, 1
     refined = index + 0.25 * shift
     return (index.reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].astype(np.float64).reshape(n, j),
-            rows[arg] + shift.astype(np.int64))
+            rows.take(arg, axis=0) + shift.astype(np.int64), arg)
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -68,13 +69,19 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)[:3]
 
 
+def _window_size(size: int, window: int) -> int:
+    return min(2 * window + 1, size)
+
+
 @functools.lru_cache(maxsize=8)
 def _moment_table(size: int, window: int, transpose: bool) -> np.ndarray:
-    """Window moment vectors for one axis of `size` px: table[3 p + k] (size, 3) holds [1, d, d^2] at each
-    pixel, d its offset from a peak at p + (k - 1) / 4, and 0 beyond `window` px of p (or (3, size) with
-    `transpose`). A lookup per joint then replaces building these vectors (few, cheap numpy calls)."""
-    pixel = np.arange(size, dtype=np.float64)
+    """Window moment vectors for one axis of `size` px: table[3 p + k] (k, 3) holds [1, d, d^2] at the k =
+    `_window_size` pixels of the window kept about a peak at pixel p (see `_window_origins`), d their offset
+    from p + (k - 1) / 4, and 0 where they lie beyond `window` px of p (or (3, k) with `transpose`). A lookup
+    per joint then replaces building these vectors (few, cheap numpy calls)."""
+    size_kept = _window_size(size, window)
     peak = np.arange(size, dtype=np.float64)[:, None, None]
+    pixel = np.clip(peak - window, 0, size - size_kept) + np.arange(size_kept)
     d = pixel - peak - (np.arange(3)[None, :, None] - 1) * 0.25
     inside = np.broadcast_to(np.abs(pixel - peak) <= window, d.shape)
     table = np.stack([inside * 1.0, inside * d, inside * d * d], axis=-1).astype(np.float32)
@@ -82,19 +89,38 @@ def _moment_table(size: int, window: int, transpose: bool) -> np.ndarray:
     return np.ascontiguousarray(table.reshape((3 * size,) + table.shape[2:]))
 
 
-def _covariances(heatmaps: np.ndarray, rows: np.ndarray, value: np.ndarray, threshold: float, window: int,
-                 truncation_correction: bool) -> np.ndarray:
+@functools.lru_cache(maxsize=8)
+def _window_origins(m: int, h: int, w: int, window: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Flat offset (h * w,) of the window's first pixel for a peak at each flat pixel index: the window is the
+    rectangle of `_window_size` rows and columns about the peak, moved inside the map at its borders (the
+    moment tables zero what lies beyond `window` px). Also the flat offsets (m,) of the maps' origins."""
+    y, x = np.divmod(np.arange(h * w), w)
+    top = np.clip(y - window, 0, h - _window_size(h, window))
+    left = np.clip(x - window, 0, w - _window_size(w, window))
+    return top * w + left, np.arange(0, m * h * w, h * w)
+
+
+def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value: np.ndarray, threshold: float,
+                 window: int, truncation_correction: bool) -> np.ndarray:
     """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (N * J, 2)
-    (3 index + 1 + quarter step per axis, see `_peak_tables`) and peak values (N * J,)."""
+    (3 index + 1 + quarter step per axis, see `_peak_tables`), its peak's flat index (N * J,) and peak values
+    (N * J,)."""
     n, j, h, w = heatmaps.shape
     m = n * j
-    # The window is separable, so its moments are my^T W mx: W the thresholded maps (M, h, w), mx (M, w, 3)
-    # the columns [1, dx, dx^2] (0 outside the window) and my the same for rows. One threshold pass and two
-    # small matrix products cost less in numpy than gathering per-joint windows (measured).
-    weight = cv2.threshold(np.ascontiguousarray(heatmaps, dtype=np.float32).reshape(m * h, w), threshold, 0,
-                           cv2.THRESH_TOZERO)[1].reshape(m, h, w)
-    columns = _moment_table(w, window, False)[rows[:, 0]]
-    sums = np.matmul(np.matmul(_moment_table(h, window, True)[rows[:, 1]], weight), columns).reshape(m, 9)
+    ky, kx = _window_size(h, window), _window_size(w, window)
+    # The window is separable, so its moments are my^T W mx: W the thresholded window (M, ky, kx) about each
+    # peak, mx (M, kx, 3) the columns [1, dx, dx^2] (0 beyond the window) and my the same for rows. Taking
+    # the windows out of the maps first (one strided view, one take) leaves the products a third of the
+    # pixels; numpy's per-call overhead, not the arithmetic, is most of the rest.
+    source = np.ascontiguousarray(heatmaps, dtype=np.float32)
+    origins, starts = _window_origins(m, h, w, window)
+    views = np.ndarray((source.size - (ky - 1) * w - (kx - 1), ky, kx), dtype=np.float32, buffer=source,
+                       strides=(4, 4 * w, 4))
+    weight = views[starts + origins.take(arg)]
+    cv2.threshold(weight.reshape(m * ky, kx), threshold, 0, cv2.THRESH_TOZERO, dst=weight.reshape(m * ky, kx))
+    columns = _moment_table(w, window, False).take(rows[:, 0], axis=0)
+    sums = np.matmul(np.matmul(_moment_table(h, window, True).take(rows[:, 1], axis=0), weight),
+                     columns).reshape(m, 9)
     # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
     cov = sums[:, 2:7:2].astype(np.float64) / np.maximum(sums[:, :1], 1e-30)
     if truncation_correction:
@@ -118,11 +144,11 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     A joint without contributing pixels gets a zero covariance.
     """
     heatmaps = _as_heatmaps(heatmaps)
-    n, j = heatmaps.shape[:2]
+    n, j, h, w = heatmaps.shape
     index = index.reshape(n * j, 2)
     step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(n * j, 2) - index)).astype(np.int64), -1), 1)
-    cov = _covariances(heatmaps, 3 * index + 1 + step, value.reshape(n * j), threshold, window,
-                       truncation_correction)
+    cov = _covariances(heatmaps, 3 * index + 1 + step, index[:, 1] * w + index[:, 0], value.reshape(n * j),
+                       threshold, window, truncation_correction)
     return cov.reshape(n, j, 3)
 
 
@@ -149,7 +175,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    index, refined, value, rows = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
+    index, refined, value, rows, arg = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
     spread, level, readout = heatmaps, value, value
     if detected is not None:
         spread = _as_heatmaps(detected)
@@ -157,9 +183,9 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
             raise ValueError(f"detected heatmaps {spread.shape} do not match the fused ones {heatmaps.shape}")
         flat = spread.reshape(n, j, h * w)
         level = flat.max(axis=-1).astype(np.float64)
-        at_peak = np.take_along_axis(flat, (index[..., 1] * w + index[..., 0])[..., None], axis=-1)[..., 0]
+        at_peak = np.take_along_axis(flat, arg.reshape(n, j, 1), axis=-1)[..., 0]
         readout = np.where(at_peak > valid_threshold, at_peak, value)
-    cov = _covariances(spread, rows, level.reshape(n * j), cov_threshold, cov_window,
+    cov = _covariances(spread, rows, arg, level.reshape(n * j), cov_threshold, cov_window,
                        truncation_correction).reshape(n, j, 3)
     joints = apply_affine(image_from_heatmap, refined)
     cov = transform_covariance(image_from_heatmap, cov) * cov_scale
