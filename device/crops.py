@@ -34,10 +34,14 @@ def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> 
     """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it."""
     boxes = _as_boxes(boxes, "boxes")
     size = boxes[:, 2:] - boxes[:, :2]
-    size = np.maximum(size, size[:, ::-1] * np.array([aspect, 1.0 / aspect]))
-    half = (0.5 * scale) * size
-    centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
-    return np.concatenate([centre - half, centre + half], axis=1)
+    half = np.maximum(size, size[:, ::-1] * (aspect, 1.0 / aspect))
+    half *= 0.5 * scale
+    centre = boxes[:, :2] + boxes[:, 2:]
+    centre *= 0.5
+    out = np.empty_like(boxes)
+    np.subtract(centre, half, out=out[:, :2])
+    np.add(centre, half, out=out[:, 2:])
+    return out
 
 
 def keypoint_boxes(joints: np.ndarray, conf: np.ndarray,
@@ -48,7 +52,9 @@ def keypoint_boxes(joints: np.ndarray, conf: np.ndarray,
     """
     confident = np.asarray(conf) > threshold
     masked = np.where(confident[..., None], np.asarray(joints, dtype=np.float64), np.nan)
-    boxes = np.concatenate([np.fmin.reduce(masked, axis=1), np.fmax.reduce(masked, axis=1)], axis=1)
+    boxes = np.empty((len(masked), 4))
+    np.fmin.reduce(masked, axis=1, out=boxes[:, :2])
+    np.fmax.reduce(masked, axis=1, out=boxes[:, 2:])
     return boxes, confident.sum(axis=1)
 
 
@@ -109,7 +115,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     b = _as_boxes(b, "b")
     low = np.maximum(a[:, None, :2], b[None, :, :2])
     high = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    side = np.maximum(high - low, 0.0)
+    side = np.maximum(np.subtract(high, low, out=high), 0.0, out=high)
     inter = side[..., 0] * side[..., 1]
     both = np.concatenate([a, b])
     size = np.maximum(both[:, 2:] - both[:, :2], 0.0)
@@ -151,7 +157,7 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
         # linear_sum_assignment picks), which spares the solver's fixed cost on the usual one-person frame.
         ia, ib = divmod(int(cost.argmin()), cost.shape[1])
         kept = 1 if overlap[ia, ib] >= min_iou else 0
-        return np.full(kept, ia, dtype=np.int64), np.full(kept, ib, dtype=np.int64)
+        return np.arange(ia, ia + kept), np.arange(ib, ib + kept)  # the pair, or none
     ia, ib = linear_sum_assignment(cost)
     good = overlap[ia, ib] >= min_iou
     return ia[good].astype(np.int64), ib[good].astype(np.int64)

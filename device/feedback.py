@@ -52,21 +52,28 @@ def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np
     confidence and covariance from the detection at the fused peak), and a channel without feedback
     (H_fb = 0) is unchanged.
     """
-    return _fuse_into(np.array(feedback, dtype=np.float32, order="C"), detected, gains)
+    scaled = np.multiply(feedback, _feedback_scale(gains), dtype=np.float32)
+    return _fuse_scaled(np.ascontiguousarray(scaled), detected, gains)
 
 
-def _fuse_into(feedback: np.ndarray, detected: np.ndarray, gains: FeedbackGains) -> np.ndarray:
-    """`fuse` written over `feedback` (a C-contiguous float32 array, returned): three OpenCV passes on 2-D
-    views (numpy takes four, each slower on these sizes)."""
-    if feedback.size == 0:
-        return feedback
-    det = np.ascontiguousarray(detected, dtype=np.float32).reshape(-1, feedback.shape[-1])
-    out = feedback.reshape(det.shape)
-    s = gains.scale
-    gain = cv2.addWeighted(det, s * gains.beta, det, 0.0, s * gains.alpha)
-    cv2.multiply(out, gain, dst=out)
-    cv2.add(out, det, dst=out)
-    return feedback
+def _feedback_scale(gains: FeedbackGains) -> float:
+    """The factor `_fuse_scaled` wants the feedback maps multiplied by: s b (s a when b = 0)."""
+    return gains.scale * (gains.beta or gains.alpha)
+
+
+def _fuse_scaled(scaled: np.ndarray, detected: np.ndarray, gains: FeedbackGains) -> np.ndarray:
+    """`fuse` of feedback maps given as `scaled` = s b H_fb (C-contiguous float32; s a H_fb when b = 0) as
+    H_det + scaled (a / b + H_det): two OpenCV passes on 2-D views, a new array. The render folds the factor
+    into its exponent for free, which spares a pass over the maps (numpy would take four)."""
+    if scaled.size == 0:
+        return scaled
+    det = np.ascontiguousarray(detected, dtype=np.float32).reshape(-1, scaled.shape[-1])
+    flat = scaled.reshape(det.shape)
+    if gains.beta == 0:
+        return cv2.add(flat, det).reshape(scaled.shape)
+    out = cv2.scaleAdd(flat, gains.alpha / gains.beta, det)
+    cv2.accumulateProduct(flat, det, out)
+    return out.reshape(scaled.shape)
 
 
 def feedback_age_ns(target_ns: int, capture_ns: int) -> int:
@@ -97,9 +104,6 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     return ic, usable[ip]
 
 
-_MEAN_HALF_DIFF = np.array([[0.5, 0.5], [0.0, 0.0], [0.5, -0.5]])  # (xx, xy, yy) -> (mean, (xx - yy) / 2)
-
-
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,
                        sigma_cap: float = 10.0) -> np.ndarray:
     """Image covariances (N, J, 3) mapped to heatmap px^2 by each crop's affine (N, 2, 3) (A C A^T), plus
@@ -114,8 +118,9 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
     # |mean - (low + high) / 2| + radius <= (high - low) / 2. Capping them keeps the eigenvectors, so the
     # result is alpha I + beta C for the alpha, beta that send C's eigenvalues to the capped ones. Clipping
     # from below too keeps a malformed (not positive semi-definite) input renderable.
-    mean, half_diff = np.moveaxis(np.matmul(mapped, _MEAN_HALF_DIFF), -1, 0)
-    radius = np.hypot(half_diff, mapped[..., 1])
+    mean = mapped[..., 0] + mapped[..., 2]
+    mean *= 0.5
+    radius = np.hypot(mapped[..., 0] - mean, mapped[..., 1])
     if not mapped.size or (np.abs(mean - 0.5 * (low + high)) + radius).max() <= 0.5 * (high - low):  # NaN: False
         return mapped
     big = np.minimum(np.maximum(mean + radius, low), high)
@@ -129,10 +134,8 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
 
 
 @functools.lru_cache(maxsize=4)
-def _render_grid(h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates 0 .. h - 1 (y) then 0 .. w - 1 (x) (h + w,) float64, and per coordinate the index of
-    the centre's coordinate it is measured from (y: 1, x: 0)."""
-    return np.r_[np.arange(h), np.arange(w)].astype(np.float64), np.repeat([1, 0], [h, w])
+def _arange(size: int) -> np.ndarray:
+    return np.arange(size, dtype=np.float64)
 
 
 _HALF_INVERSE = np.array([-0.5, 1.0, -0.5])  # -C^-1 / 2 as [yy, -xy, xx] / det times these: dx^2, dx dy, dy^2
@@ -150,11 +153,12 @@ def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tupl
     h, w = hw
     m = centres.shape[:-1]
     amplitude = np.asarray(amplitude, dtype=np.float64)
-    grid, axis = _render_grid(h, w)
+    grid = _arange(h + w)
     # powers[..., k, :] = d^k, d the offset from the centre: along y for the first h, along x for the last w.
     powers = np.empty(m + (3, h + w), dtype=np.float32)
     powers[..., 0, :] = 1.0
-    np.subtract(grid, centres[..., axis], out=powers[..., 1, :])
+    np.subtract(grid[:h], centres[..., 1:], out=powers[..., 1, :h])
+    np.subtract(grid[:w], centres[..., :1], out=powers[..., 1, h:])
     np.multiply(powers[..., 1, :], powers[..., 1, :], out=powers[..., 2, :])
     coef = cov[..., ::-1] * (_HALF_INVERSE / (cov[..., 0] * cov[..., 2] - cov[..., 1] * cov[..., 1])[..., None])
     columns = np.multiply(powers[..., ::-1, h:], coef[..., None], out=np.empty(m + (3, w), dtype=np.float32))
@@ -204,12 +208,12 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
     centres = apply_affine(affine, joints[ip])
     hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
+    scaled = render(centres, hm_cov, conf[ip] * _feedback_scale(gains), heatmaps.shape[2:])
     used[ic] = ip
     if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
-        return _fuse_into(rendered, heatmaps, gains), used
+        return _fuse_scaled(scaled, heatmaps, gains), used
     out = np.array(heatmaps, dtype=np.float32)
-    out[ic] = _fuse_into(rendered, out[ic], gains)
+    out[ic] = _fuse_scaled(scaled, out[ic], gains)
     return out, used
 
 

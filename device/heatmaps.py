@@ -69,6 +69,16 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)[:3]
 
 
+def window_view(maps: np.ndarray, ky: int, kx: int) -> np.ndarray:
+    """Every ky x kx window of the C-contiguous float32 maps (M, h, w) as one strided view (V, ky, kx) onto
+    them: window i starts at flat pixel i, so map m's window at row y, column x is view[m h w + y w + x]
+    (only windows that lie inside their map are meant). Indexing it with an array of such starts takes
+    those windows out (a copy), assigning to it writes them back: no per-window Python loop."""
+    w = maps.shape[-1]
+    return np.ndarray((maps.size - (ky - 1) * w - (kx - 1), ky, kx), dtype=np.float32, buffer=maps,
+                      strides=(4, 4 * w, 4))
+
+
 def _window_size(size: int, window: int) -> int:
     return min(2 * window + 1, size)
 
@@ -112,21 +122,18 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     # peak, mx (M, kx, 3) the columns [1, dx, dx^2] (0 beyond the window) and my the same for rows. Taking
     # the windows out of the maps first (one strided view, one take) leaves the products a third of the
     # pixels; numpy's per-call overhead, not the arithmetic, is most of the rest.
-    source = np.ascontiguousarray(heatmaps, dtype=np.float32)
     origins, starts = _window_origins(m, h, w, window)
-    views = np.ndarray((source.size - (ky - 1) * w - (kx - 1), ky, kx), dtype=np.float32, buffer=source,
-                       strides=(4, 4 * w, 4))
-    weight = views[starts + origins.take(arg)]
+    weight = window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[starts + origins.take(arg)]
     cv2.threshold(weight.reshape(m * ky, kx), threshold, 0, cv2.THRESH_TOZERO, dst=weight.reshape(m * ky, kx))
     columns = _moment_table(w, window, False).take(rows[:, 0], axis=0)
     sums = np.matmul(np.matmul(_moment_table(h, window, True).take(rows[:, 1], axis=0), weight),
                      columns).reshape(m, 9)
     # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
-    cov = sums[:, 2:7:2].astype(np.float64) / np.maximum(sums[:, :1], 1e-30)
+    total = np.maximum(sums[:, 0], 1e-30).astype(np.float64)
     if truncation_correction:
         ratio = np.minimum(np.maximum(threshold / np.maximum(value, 1e-12), 1e-12), 1.0 - 1e-9)
-        cov /= (1.0 + ratio * np.log(ratio) / (1.0 - ratio))[:, None]
-    return cov
+        total *= ratio * np.log(ratio) / (1.0 - ratio) + 1.0
+    return sums[:, 2:7:2] / total[:, None]
 
 
 def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, value: np.ndarray,
