@@ -167,7 +167,7 @@ def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tupl
     flat = out.reshape(-1, h * w)  # one row per map: long contiguous rows for OpenCV
     cv2.max(flat, -60.0, dst=flat)
     cv2.exp(flat, dst=flat)
-    if not amplitude.all():
+    if np.count_nonzero(amplitude) < amplitude.size:
         out[amplitude == 0] = 0.0
     return out
 
@@ -205,10 +205,10 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
     if len(ic) == 0:
         return heatmaps, used
-    affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
-    centres = apply_affine(affine, joints[ip])
-    hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    scaled = render(centres, hm_cov, conf[ip] * _feedback_scale(gains), heatmaps.shape[2:])
+    affine = np.asarray(heatmap_from_image, dtype=np.float64).take(ic, axis=0)
+    centres = apply_affine(affine, joints.take(ip, axis=0))
+    hm_cov = heatmap_covariance(cov.take(ip, axis=0), affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
+    scaled = render(centres, hm_cov, conf.take(ip, axis=0) * _feedback_scale(gains), heatmaps.shape[2:])
     used[ic] = ip
     if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
         return _fuse_scaled(scaled, heatmaps, gains), used

@@ -195,6 +195,8 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     cov = _covariances(spread, rows, arg, level.reshape(n * j), cov_threshold, cov_window,
                        truncation_correction).reshape(n, j, 3)
     joints = apply_affine(image_from_heatmap, refined)
-    cov = transform_covariance(image_from_heatmap, cov) * cov_scale
+    cov = transform_covariance(image_from_heatmap, cov)
+    if cov_scale != 1.0:
+        cov *= cov_scale
     conf = np.where(readout > valid_threshold, np.minimum(readout, 1.0), 0.0)
     return Joints2D(joints, conf, cov)
