@@ -3,9 +3,16 @@
 Whole arrays (persons x joints x ...) go in and out; nothing loops over joints in Python. Every decode_*
 raises only WireError, whose message names the message and the field, so a receiver can count and drop.
 The bit layout of 2D persons is documented in edgepose.proto (message Persons2D).
+
+Several messages at once: `decode_frame2d_many` (the backend's receiver, per poll) and
+`encode_feedback2d_many` (one Feedback2D per sensor per frame set) run one pass of array operations over all
+the messages' persons, so the cost grows far slower than the number of sensors. `edgepose bench backend`
+(thread CPU ms, load 1.8 to 3.6): decode of 4 / 16 sensors' frames 0.26 / 0.78 (one by one: 0.76 / 3.1);
+encoding of their feedback and the skeletons 0.50 / 1.10 (before: 0.84 / 2.9).
 """
+import itertools
 import math
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from google.protobuf.message import DecodeError
@@ -16,6 +23,7 @@ from .joints import NUM_JOINTS
 
 # Sensor stages timed in Frame2D; their sum plus waiting is the send delay, which is carried on its own.
 STAGES = ("capture", "detect", "pose", "post", "feedback")
+_NO_STAGES = [0.0] * len(STAGES)
 MAX_PERSONS = 64
 MAX_SENSOR_ID_CHARS = 64
 MAX_IMAGE_SIDE = 16384
@@ -33,6 +41,7 @@ _RHO_BITS = 11
 _RHO_MAX_CODE = 2 ** _RHO_BITS - 1
 _JOINT_FIELDS = 6               # du, dv, confidence, sigma_x, sigma_y, rho
 _PERSON_FIELDS = 5              # x0, y0, width, height, score
+_OFFSET_AND_EXTENT = np.array([_ORIGIN_OFFSET_PX, _ORIGIN_OFFSET_PX, 0.0, 0.0])
 
 
 class WireError(ValueError):
@@ -108,125 +117,217 @@ def _array(message: str, field: str, value, shape: Tuple[int, ...]) -> np.ndarra
     return array
 
 
-# The encoder runs per frame on the board's A53: its arrays are tiny, so every numpy call's fixed cost counts.
-# fmin/fmax clamp (and map NaN to the bound) in one ufunc each, where np.clip and nan_to_num cost several.
-def _unit_codes(values: np.ndarray) -> np.ndarray:
-    """round(x * 255) of x clamped to [0, 1]; NaN counts as 0."""
-    return np.rint(np.fmin(np.fmax(values, 0.0), 1.0) * 255.0)
+# The encoder runs per frame on the board's A53 and per frame set for every sensor in the backend: its arrays
+# are small, so every numpy call's fixed cost counts. The 8-bit codes come from sorted bounds by one
+# np.searchsorted (the value at which code k turns into k + 1: the quantiser's rounding), where clamping and
+# rounding took four ufuncs; a value exactly on a bound may round the other way. (Wider codes are arithmetic:
+# a search of thousands of bounds costs a cache miss per level.)
+_UNIT_BOUNDS = (np.arange(255) + 0.5) / 255.0                                  # round(x * 255), x in [0, 1]
 
 
 def _sigma_codes(variances: np.ndarray) -> np.ndarray:
-    """The 14-bit log-sigma codes of stacked variances (0 for zero variance)."""
-    sigma = np.sqrt(np.fmax(variances, 0.0))
-    codes = 1.0 + np.rint((np.log(np.fmin(np.fmax(sigma, _SIGMA_MIN), _SIGMA_MAX)) - math.log(_SIGMA_MIN))
-                          * (1.0 / _LOG_SIGMA_STEP))
-    return np.where(sigma > 0, codes, 0.0)
+    """The 14-bit log-sigma codes of variances >= 0 (0 for zero variance), from ln(variance) / 2 with the
+    variance clamped to [2^-12, 2^22] (sigma to [2^-6, 2^11])."""
+    logs = np.log(np.fmin(np.fmax(variances, _SIGMA_MIN ** 2), _SIGMA_MAX ** 2))
+    codes = np.rint(logs * (0.5 / _LOG_SIGMA_STEP) + (1.0 - math.log(_SIGMA_MIN) / _LOG_SIGMA_STEP))
+    return codes * (variances > 0)
 
 
-def _sigmas(codes: np.ndarray) -> np.ndarray:
-    sigma = np.exp(math.log(_SIGMA_MIN) + (codes - 1.0) * _LOG_SIGMA_STEP)
-    return np.where(codes > 0, sigma, 0.0)
+def _stacked(message: str, field: str, values: list, counts: List[int], shape: Tuple[int, ...]) -> np.ndarray:
+    """One field of several messages' persons as one float64 array (sum(counts),) + shape; a message whose
+    array does not hold its count of rows of that shape is refused with the field named."""
+    try:
+        stacked = np.asarray(np.concatenate(values), dtype=np.float64)
+        rows = [len(value) for value in values]
+    except (TypeError, ValueError):
+        stacked, rows = None, None
+    if rows != counts or stacked.shape[1:] != shape:
+        for value, count in zip(values, counts):
+            _array(message, field, value, (count,) + shape)
+        raise _fail(message, field, "arrays that do not stack")
+    return stacked
 
 
-def _bits_for(codes: np.ndarray) -> int:
-    return max(1, int(codes.max(initial=0)).bit_length())
+def _check_finite(message: str, boxes, scores, joints, cov, present) -> None:
+    """What the encoder's one-sum check found not finite (or a negative variance), named; only called then."""
+    for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", cov[present])):
+        if not np.isfinite(values).all():
+            raise _fail(message, "persons." + field, "not finite")
+    if (cov[present][:, ::2] < 0).any():
+        raise _fail(message, "persons.cov", "negative variance")
 
 
 def _persons_to_pbs(message: str, batch: Sequence[Persons2D], targets: Sequence["pb.Persons2D"]) -> None:
     """Encode several Persons2D into their messages with one pass of array operations over all their persons
-    (the backend sends one Feedback2D per sensor per frame set); only the bit packing is per message."""
-    counts = []
-    arrays = []  # per message: boxes, scores, joints, conf, cov
-    for persons in batch:
-        ids = np.asarray(persons.ids)
-        count = len(ids)
+    (the backend sends one Feedback2D per sensor per frame set), and one bit packing per coordinate layout."""
+    counts = [len(persons.ids) for persons in batch]
+    for count in counts:
         if count > MAX_PERSONS:
             raise _fail(message, "persons", "%d persons, at most %d" % (count, MAX_PERSONS))
-        if count and (ids.min() < 0 or ids.max() >= 2 ** 32):
-            raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
-        counts.append(count)
-        arrays.append((
-            _array(message, "persons.boxes", persons.boxes, (count, 4)),
-            _array(message, "persons.scores", persons.scores, (count,)),
-            _array(message, "persons.joints", persons.joints, (count, NUM_JOINTS, 2)),
-            _array(message, "persons.conf", persons.conf, (count, NUM_JOINTS)),
-            _array(message, "persons.cov", persons.cov, (count, NUM_JOINTS, 3)),
-        ))
-    boxes, scores, joints, conf, cov = (np.concatenate(column) for column in zip(*arrays))
-    conf_codes = _unit_codes(conf)
+    total = sum(counts)
+    if total == 0:
+        for target in targets:
+            target.coord_bits, target.packed = 33, b""
+        return
+    ids = np.concatenate([np.asarray(persons.ids) for persons in batch])
+    if ids.min() < 0 or ids.max() >= 2 ** 32:
+        raise _fail(message, "persons.ids", "ids must be 0 <= id < 2^32")
+    boxes, scores, joints, conf, cov = (
+        _stacked(message, "persons." + field, [getattr(persons, field) for persons in batch], counts, shape)
+        for field, shape in (("boxes", (4,)), ("scores", ()), ("joints", (NUM_JOINTS, 2)), ("conf", (NUM_JOINTS,)),
+                             ("cov", (NUM_JOINTS, 3))))
+    conf_codes = np.searchsorted(_UNIT_BOUNDS, np.fmax(conf, 0.0))       # NaN counts as 0 (absent)
     present = conf_codes > 0
-    present_cov = cov[present]
-    for field, values in (("boxes", boxes), ("scores", scores), ("joints", joints[present]), ("cov", present_cov)):
-        if not np.isfinite(values).all():
-            raise _fail(message, "persons." + field, "not finite")
-    if len(present_cov) and min(present_cov[:, 0].min(), present_cov[:, 2].min()) < 0:
-        raise _fail(message, "persons.cov", "negative variance")
-
+    present_3 = present[..., None]
+    masked_cov = np.where(present_3, cov, 0.0)
+    # In code units (1/16 px from -4096 px); absent joints stand at their box's corner, which changes nothing.
+    box_units = (boxes + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX
+    joint_units = np.where(present_3, (joints + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX, box_units[:, None, :2])
+    check = float(box_units.sum()) + float(scores.sum()) + float(joint_units.sum()) + float(masked_cov.sum())
+    if not math.isfinite(check) or masked_cov[..., ::2].min() < 0:
+        _check_finite(message, boxes, scores, joints, cov, present)
     # Grow each box to hold its present joints, so every offset is >= 0; floor the corner for the same reason.
-    low = np.minimum(boxes[:, :2], np.where(present[..., None], joints, np.inf).min(axis=1))
-    high = np.maximum(boxes[:, 2:], np.where(present[..., None], joints, -np.inf).max(axis=1))
-    corner_codes = np.floor((low + _ORIGIN_OFFSET_PX) * _STEPS_PER_PX)
-    if len(corner_codes) and (corner_codes.min() < 0 or corner_codes.max() >= 2 ** _ORIGIN_BITS):
+    # (Reduced as (P, 2, J): numpy's reduction over the middle axis of (P, J, 2) is 5x slower than the copy.)
+    by_axis = np.ascontiguousarray(joint_units.transpose(0, 2, 1))
+    corner_codes = np.floor(np.minimum(box_units[:, :2], by_axis.min(axis=2)))
+    if corner_codes.min() < 0 or corner_codes.max() >= 2 ** _ORIGIN_BITS:
         raise _fail(message, "persons.boxes", "corner outside [-4096, 12288) px")
-    corner = corner_codes / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
-    extent_codes = np.rint((high - corner) * _STEPS_PER_PX)
-    offsets = np.where(present[..., None], np.rint((joints - corner[:, None, :]) * _STEPS_PER_PX), 0.0)
-    widest = np.maximum(extent_codes, offsets.max(axis=1, initial=0))  # (N, 2) largest u, v code per person
+    extent_codes = np.rint(np.maximum(box_units[:, 2:], by_axis.max(axis=2)) - corner_codes)   # >= every offset
+    # Per joint du, dv, then (confidence, sigma_x) and (sigma_y, rho) as one field each: the same bits, and a
+    # third fewer fields to pack (packing costs per field).
+    joint_codes = np.empty((total, NUM_JOINTS, 4))
+    offsets = joint_codes[..., :2]
+    np.rint(np.subtract(joint_units, corner_codes[:, None, :], out=offsets), out=offsets)
+    offsets *= present_3
+    sigma_codes = _sigma_codes(masked_cov[..., ::2])
+    np.multiply(conf_codes, 2.0 ** _SIGMA_BITS, out=joint_codes[..., 2])
+    joint_codes[..., 2] += sigma_codes[..., 0]
+    sigma_product = np.sqrt(masked_cov[..., 0] * masked_cov[..., 2])
+    rho = np.divide(masked_cov[..., 1], sigma_product, out=np.zeros_like(sigma_product), where=sigma_product > 0)
+    rho_codes = np.rint(np.clip((rho + 1.0) * (_RHO_MAX_CODE / 2.0), 0.0, _RHO_MAX_CODE))
+    np.add(sigma_codes[..., 1] * 2.0 ** _RHO_BITS, rho_codes * present, out=joint_codes[..., 3])
+    codes = np.concatenate([corner_codes, extent_codes, np.searchsorted(_UNIT_BOUNDS, scores)[:, None],
+                            joint_codes.reshape(total, NUM_JOINTS * 4)], axis=1)
 
-    sigma_codes = _sigma_codes(cov[..., ::2])
-    sigma_product = np.sqrt(np.fmax(cov[..., 0], 0.0) * np.fmax(cov[..., 2], 0.0))
-    rho = np.divide(cov[..., 1], sigma_product, out=np.zeros_like(sigma_product), where=sigma_product > 0)
-    joint_codes = np.stack([
-        offsets[..., 0], offsets[..., 1], conf_codes, sigma_codes[..., 0], sigma_codes[..., 1],
-        np.rint((np.fmin(np.fmax(rho, -1.0), 1.0) + 1.0) * (_RHO_MAX_CODE / 2.0)),
-    ], axis=-1) * present[..., None]
-    person_codes = np.concatenate([corner_codes, extent_codes, _unit_codes(scores)[:, None]], axis=1)
-    codes = np.concatenate([person_codes, joint_codes.reshape(len(boxes), NUM_JOINTS * _JOINT_FIELDS)], axis=1)
-    start = 0
-    for persons, target, count in zip(batch, targets, counts):
-        mine = slice(start, start + count)
-        start += count
-        u_bits, v_bits = (_bits_for(widest[mine, k]) for k in (0, 1))
+    # Every message's rows laid end to end, each message from a 32-bit word boundary, packed in one pass.
+    nonempty = [start for start, count in zip(itertools.accumulate([0] + counts[:-1]), counts) if count]
+    widest = iter(np.maximum.reduceat(extent_codes, nonempty, axis=0).tolist())
+    ids = ids.astype(np.int64).tolist()
+    row_ends, row_keys, spans = [], [], []    # per row: its bit offset, its layout; per message: bytes
+    start = word = 0
+    for target, count in zip(targets, counts):
+        u_code, v_code = next(widest) if count else (0, 0)
+        u_bits, v_bits = max(1, int(u_code).bit_length()), max(1, int(v_code).bit_length())
         if max(u_bits, v_bits) > _MAX_COORD_BITS:
             raise _fail(message, "persons.boxes", "a person wider or taller than 8192 px")
-        target.ids.extend(int(i) for i in np.asarray(persons.ids))
+        target.ids.extend(ids[start:start + count])
         target.coord_bits = u_bits * 32 + v_bits
-        target.packed = bitpack.pack(codes[mine], _person_widths(u_bits, v_bits))
+        key = u_bits * (_MAX_COORD_BITS + 1) + v_bits
+        bits = count * _ROW_BITS[key]
+        row_ends.extend(range(32 * word, 32 * word + bits, _ROW_BITS[key]))
+        row_keys.extend([key] * count)
+        spans.append((4 * word, 4 * word + (bits + 7) // 8))
+        start += count
+        word += (bits + 31) // 32
+    ends = _PAIRED_ENDS[row_keys] + np.array(row_ends)[:, None]
+    stream = bitpack.write_fields(codes, ends, word)
+    for target, (begin, end) in zip(targets, spans):
+        target.packed = stream[begin:end]
 
 
-def _person_widths(u_bits: int, v_bits: int):
-    joint = [u_bits, v_bits, _UNIT_BITS, _SIGMA_BITS, _SIGMA_BITS, _RHO_BITS]
+def _person_widths(u_bits, v_bits, paired: bool = False) -> list:
+    """Bit widths of a packed person's fields; u_bits, v_bits may be ints or arrays (then so are those widths).
+    `paired`: each joint's (confidence, sigma_x) and (sigma_y, rho) as one field apiece, as the encoder writes."""
+    if paired:
+        joint = [u_bits, v_bits, _UNIT_BITS + _SIGMA_BITS, _SIGMA_BITS + _RHO_BITS]
+    else:
+        joint = [u_bits, v_bits, _UNIT_BITS, _SIGMA_BITS, _SIGMA_BITS, _RHO_BITS]
     return [_ORIGIN_BITS, _ORIGIN_BITS, u_bits, v_bits, _UNIT_BITS] + joint * NUM_JOINTS
 
 
-def _persons_from_pb(message: str, source: "pb.Persons2D") -> Persons2D:
+def _layout_table(paired: bool = False) -> np.ndarray:
+    """(18 * 18, 2, fields) uint32: [u_bits * 18 + v_bits] -> each field's bit offset within a packed person,
+    and its width; a decoder looks up every person's layout at once (u_bits or v_bits 0 are unused)."""
+    u_bits, v_bits = np.meshgrid(np.arange(_MAX_COORD_BITS + 1), np.arange(_MAX_COORD_BITS + 1), indexing="ij")
+    widths = np.stack(np.broadcast_arrays(*_person_widths(u_bits.ravel(), v_bits.ravel(), paired)), axis=-1)
+    return np.stack([np.cumsum(widths, axis=-1) - widths, widths], axis=-2).astype(np.uint32)
+
+
+_LAYOUTS = _layout_table()
+_PAIRED_ENDS = _layout_table(paired=True).sum(axis=1, dtype=np.int64)   # where the encoder's fields end
+_ROW_BITS = _PAIRED_ENDS[:, -1].tolist()                              # [u_bits * 18 + v_bits] -> bits per person
+# Code -> value tables of the decoder: a gather, and each value the same whichever message it comes from.
+_SIGMAS = np.concatenate([[0.0], np.exp(math.log(_SIGMA_MIN) + np.arange(2 ** _SIGMA_BITS - 1) * _LOG_SIGMA_STEP)])
+_RHOS = np.arange(_RHO_MAX_CODE + 1) * (2.0 / _RHO_MAX_CODE) - 1.0
+
+
+class _Layout(NamedTuple):
+    count: int
+    key: int         # u_bits * 18 + v_bits: the row of _LAYOUTS
+    row_bits: int
+
+
+def _persons_layout(message: str, source: "pb.Persons2D") -> _Layout:
+    """Validate a Persons2D message's counts and sizes (not yet its bits): its layout."""
     count = len(source.ids)
     if count == 0:
-        return Persons2D.empty()
+        return _Layout(0, 0, 0)
     if count > MAX_PERSONS:
         raise _fail(message, "persons.ids", "%d persons, at most %d" % (count, MAX_PERSONS))
     u_bits, v_bits = divmod(source.coord_bits, 32)
     if not (1 <= u_bits <= _MAX_COORD_BITS and 1 <= v_bits <= _MAX_COORD_BITS):
         raise _fail(message, "persons.coord_bits", "%d, expected u_bits * 32 + v_bits with each in 1..%d"
                     % (source.coord_bits, _MAX_COORD_BITS))
-    widths = _person_widths(u_bits, v_bits)
-    expected = bitpack.packed_size(count, widths)
+    key = u_bits * (_MAX_COORD_BITS + 1) + v_bits
+    row_bits = _ROW_BITS[key]
+    expected = (count * row_bits + 7) // 8
     if len(source.packed) != expected:
         raise _fail(message, "persons.packed", "%d bytes, expected %d for %d persons" % (len(source.packed), expected, count))
-    codes = bitpack.unpack(source.packed, count, widths).astype(np.float64)
-    corner = codes[:, :2] / _STEPS_PER_PX - _ORIGIN_OFFSET_PX
-    boxes = np.concatenate([corner, corner + codes[:, 2:4] / _STEPS_PER_PX], axis=1)
+    return _Layout(count, key, row_bits)
+
+
+def _persons_from_pbs(sources: Sequence["pb.Persons2D"], layouts: Sequence[_Layout]) -> List[Persons2D]:
+    """Decode validated Persons2D messages with one pass of array operations over all their persons: their
+    bitstreams laid end to end, every field read at its own offset (messages may differ in layout)."""
+    row_start, row_key, ids, streams = [], [], [], []
+    offset = 0
+    for source, (count, key, row_bits) in zip(sources, layouts):
+        if count:   # a message without persons may carry stray bytes: they are not read
+            row_start.extend(range(offset, offset + count * row_bits, row_bits))
+            row_key.extend([key] * count)
+            ids.extend(source.ids)
+            packed = source.packed
+            streams.append(packed)
+            offset += 8 * len(packed)
+    if not ids:
+        return [Persons2D.empty() for _ in sources]
+    if offset >= 2 ** 32:   # bit offsets are uint32: a batch of over 512 MB of persons goes in halves
+        half = len(sources) // 2
+        return _persons_from_pbs(sources[:half], layouts[:half]) + _persons_from_pbs(sources[half:], layouts[half:])
+    count = len(ids)
+    fields = _LAYOUTS[row_key]                                            # (persons, 2, fields)
+    starts = fields[:, 0] + np.array(row_start, dtype=np.uint32)[:, None]
+    codes = bitpack.read_fields(b"".join(streams), starts, fields[:, 1])
+    boxes = codes[:, :4] / _STEPS_PER_PX - _OFFSET_AND_EXTENT    # x0, y0, width, height
+    corner = boxes[:, :2]
+    boxes[:, 2:] += corner
     joint_codes = codes[:, _PERSON_FIELDS:].reshape(count, NUM_JOINTS, _JOINT_FIELDS)
     present = joint_codes[..., 2] > 0
     joints = np.where(present[..., None], corner[:, None, :] + joint_codes[..., :2] / _STEPS_PER_PX, 0.0)
-    sigmas = _sigmas(joint_codes[..., 3:5]) * present[..., None]
+    sigmas = _SIGMAS[joint_codes[..., 3:5] * present[..., None]]
     sx, sy = sigmas[..., 0], sigmas[..., 1]
     cov = np.empty((count, NUM_JOINTS, 3))
     np.multiply(sx, sx, out=cov[..., 0])
-    np.multiply(sx * sy, joint_codes[..., 5] * (2.0 / _RHO_MAX_CODE) - 1.0, out=cov[..., 1])
+    np.multiply(sx * sy, _RHOS[joint_codes[..., 5]], out=cov[..., 1])
     np.multiply(sy, sy, out=cov[..., 2])
-    return Persons2D(boxes, codes[:, 4] / 255.0, np.array(source.ids, dtype=np.int64), joints,
-                     joint_codes[..., 2] / 255.0, cov)
+    scores, conf, ids = codes[:, 4] / 255.0, joint_codes[..., 2] / 255.0, np.array(ids, dtype=np.int64)
+    persons, start = [], 0
+    for layout in layouts:
+        end = start + layout.count
+        persons.append(Persons2D(boxes[start:end], scores[start:end], ids[start:end], joints[start:end],
+                                 conf[start:end], cov[start:end]))
+        start = end
+    return persons
 
 
 def _parse(message_type, data: bytes):
@@ -271,9 +372,7 @@ def encode_frame2d(frame: Frame2D) -> bytes:
     return message.SerializeToString()
 
 
-def decode_frame2d(data: bytes) -> Frame2D:
-    """bytes -> Frame2D, validated. Raises only WireError."""
-    message = _parse(pb.Frame2D, data)
+def _check_frame2d(message: "pb.Frame2D") -> None:
     _check_sensor_id("Frame2D", message.sensor_id)
     _check_time("Frame2D", "capture_ns", message.capture_ns)
     for field in ("width", "height"):
@@ -281,14 +380,55 @@ def decode_frame2d(data: bytes) -> Frame2D:
             raise _fail("Frame2D", field, "%d px, expected 1..%d" % (getattr(message, field), MAX_IMAGE_SIDE))
     if len(message.stage_10us) > len(STAGES):
         raise _fail("Frame2D", "stage_10us", "%d stages, at most %d" % (len(message.stage_10us), len(STAGES)))
-    stage_ms = {name: 0.0 for name in STAGES}
-    stage_ms.update((name, value / 100.0) for name, value in zip(STAGES, message.stage_10us))
+
+
+def _frame2d(message: "pb.Frame2D", persons: Persons2D) -> Frame2D:
+    stages = [value / 100.0 for value in message.stage_10us]
+    stage_ms = dict(zip(STAGES, stages + _NO_STAGES[len(stages):]))
     age = message.feedback_age_10us * 10000 if message.HasField("feedback_age_10us") else None
+    capture_ns = message.capture_ns
     return Frame2D(
-        message.sensor_id, message.seq, message.capture_ns, message.capture_ns + message.send_delay_10us * 10000,
-        message.width, message.height, message.config_version, message.model_set_id, stage_ms, age,
-        _persons_from_pb("Frame2D", message.persons),
+        message.sensor_id, message.seq, capture_ns, capture_ns + message.send_delay_10us * 10000,
+        message.width, message.height, message.config_version, message.model_set_id, stage_ms, age, persons,
     )
+
+
+def _decode_many(message_type, check: Callable, build: Callable, datas: Sequence[bytes]) -> list:
+    """Parse and check each message alone (a bad one becomes its WireError), then decode the persons of all
+    good ones in one pass, and build each result from its message and persons."""
+    results = []     # type: list
+    good = []        # (index in results, message, layout)
+    name = message_type.__name__
+    for data in datas:
+        try:
+            message = _parse(message_type, data)
+            check(message)
+            good.append((len(results), message, _persons_layout(name, message.persons)))
+            results.append(None)
+        except WireError as error:
+            results.append(error)
+    persons = _persons_from_pbs([m.persons for _, m, _ in good], [layout for _, _, layout in good])
+    for (index, message, _), decoded in zip(good, persons):
+        results[index] = build(message, decoded)
+    return results
+
+
+def _one(results: list):
+    if isinstance(results[0], WireError):
+        raise results[0]
+    return results[0]
+
+
+def decode_frame2d(data: bytes) -> Frame2D:
+    """bytes -> Frame2D, validated. Raises only WireError."""
+    return _one(decode_frame2d_many([data]))
+
+
+def decode_frame2d_many(datas: Sequence[bytes]) -> List[Union[Frame2D, WireError]]:
+    """Several messages' bytes -> for each, its Frame2D or the WireError that decode_frame2d would raise (a bad
+    message is dropped alone), with one pass of array operations over all the good ones' persons: what the
+    backend's receiver decodes per poll (every sensor's frame), at about the cost of one decode_frame2d."""
+    return _decode_many(pb.Frame2D, _check_frame2d, _frame2d, datas)
 
 
 def encode_feedback2d(feedback: Feedback2D) -> bytes:
@@ -312,14 +452,19 @@ def encode_feedback2d_many(feedbacks: Sequence[Feedback2D]) -> List[bytes]:
     return [m.SerializeToString() for m in messages]
 
 
-def decode_feedback2d(data: bytes) -> Feedback2D:
-    """bytes -> Feedback2D, validated. Raises only WireError."""
-    message = _parse(pb.Feedback2D, data)
+def _check_feedback2d(message: "pb.Feedback2D") -> None:
     _check_sensor_id("Feedback2D", message.sensor_id)
     _check_time("Feedback2D", "target_ns", message.target_ns)
     _check_time("Feedback2D", "send_ns", message.send_ns)
-    return Feedback2D(message.sensor_id, message.target_ns, message.send_ns, message.delay_us * 1000,
-                      _persons_from_pb("Feedback2D", message.persons))
+
+
+def _feedback2d(message: "pb.Feedback2D", persons: Persons2D) -> Feedback2D:
+    return Feedback2D(message.sensor_id, message.target_ns, message.send_ns, message.delay_us * 1000, persons)
+
+
+def decode_feedback2d(data: bytes) -> Feedback2D:
+    """bytes -> Feedback2D, validated. Raises only WireError."""
+    return _one(_decode_many(pb.Feedback2D, _check_feedback2d, _feedback2d, [data]))
 
 
 def encode_skeletons3d(skeletons: Skeletons3D) -> bytes:
@@ -329,20 +474,18 @@ def encode_skeletons3d(skeletons: Skeletons3D) -> bytes:
     count = len(ids)
     if count > MAX_PERSONS:
         raise _fail("Skeletons3D", "ids", "%d persons, at most %d" % (count, MAX_PERSONS))
-    arrays = {}
-    for field, width in (("joints", 3), ("cov", 6)):
-        arrays[field] = _array("Skeletons3D", field, getattr(skeletons, field), (count, NUM_JOINTS, width))
-    arrays["conf"] = _array("Skeletons3D", "conf", skeletons.conf, (count, NUM_JOINTS))
-    for field, values in arrays.items():
-        if not np.all(np.isfinite(values)):
-            raise _fail("Skeletons3D", field, "not finite (absent joints have conf 0 and zeros)")
-    for sensor_id in skeletons.capture_ns:
+    arrays = (("joints", _array("Skeletons3D", "joints", skeletons.joints, (count, NUM_JOINTS, 3))),
+              ("cov", _array("Skeletons3D", "cov", skeletons.cov, (count, NUM_JOINTS, 6))),
+              ("conf", _array("Skeletons3D", "conf", skeletons.conf, (count, NUM_JOINTS))))
+    if not math.isfinite(sum(float(values.sum()) for _, values in arrays)):   # the field named only then
+        for field, values in arrays:
+            if not np.isfinite(values).all():
+                raise _fail("Skeletons3D", field, "not finite (absent joints have conf 0 and zeros)")
+    message = pb.Skeletons3D(time_ns=skeletons.time_ns, ids=ids.astype(np.int64).tolist(),
+                             **{field: values.astype("<f4").tobytes() for field, values in arrays})
+    for sensor_id, capture_ns in sorted(skeletons.capture_ns.items()):
         _check_sensor_id("Skeletons3D", sensor_id)
-    message = pb.Skeletons3D(
-        time_ns=skeletons.time_ns, ids=[int(i) for i in ids],
-        capture=[pb.CaptureTime(sensor_id=s, capture_ns=t) for s, t in sorted(skeletons.capture_ns.items())],
-        **{field: values.astype("<f4").tobytes() for field, values in arrays.items()}
-    )
+        message.capture.add(sensor_id=sensor_id, capture_ns=capture_ns)
     return message.SerializeToString()
 
 
