@@ -99,6 +99,8 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     Persons with fewer than two present joints have no extent and are not matched.
     """
     boxes, count = keypoint_boxes(joints, conf, threshold=0.0)
+    if len(count) and count.min() >= 2:  # the usual case: every person usable, no subset to take
+        return match_boxes(crops, crop_boxes(boxes, aspect=aspect, scale=scale), min_iou)
     usable = np.flatnonzero(count >= 2)
     ic, ip = match_boxes(crops, crop_boxes(boxes[usable], aspect=aspect, scale=scale), min_iou)
     return ic, usable[ip]
