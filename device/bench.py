@@ -1,6 +1,9 @@
 """Per-crop timings of the sensor's CPU stages: preprocess (warp + quantise), postprocess, feedback.
 
-Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame.
+Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame. On the 2-core
+development machine at load 2.6-4.1 (Python 3.11, numpy 2), lowest of 3 runs: postprocess + feedback 0.58-0.70 ms
+at one crop per frame (0.18-0.22 + 0.40-0.48; goal 0.5), 0.30-0.37 ms per crop at three; the code before, in the
+same minutes, 0.66-0.78 and 0.36-0.46 (quiet: 0.65 and 0.37). README.md has what the time goes to.
 """
 import platform
 import time
