@@ -138,6 +138,22 @@ def test_missing_views_and_empty_input():
     assert [a.shape for a in out] == [(0, 17, 4, 2), (0, 17, 4), (0, 17, 4, 3)]
 
 
+def reference_costs(rig, cams, x, mask, min_common=3):
+    """epipolar_costs pair by pair from the essential matrices: the mean over joints confident in both of
+    the two point-to-epipolar-line distances' mean."""
+    E = rig.essential_matrices()
+    out = np.full((len(cams), len(cams)), np.nan)
+    for a in range(len(cams)):
+        for b in range(len(cams)):
+            common = mask[a] & mask[b]
+            if cams[a] != cams[b] and common.sum() >= min_common:
+                in_b, in_a = x[a, common].dot(E[cams[a], cams[b]].T), x[b, common].dot(E[cams[a], cams[b]])
+                d_b = np.abs(np.sum(in_b * x[b, common], -1)) / np.linalg.norm(in_b[:, :2], axis=-1)
+                d_a = np.abs(np.sum(in_a * x[a, common], -1)) / np.linalg.norm(in_a[:, :2], axis=-1)
+                out[a, b] = np.mean((d_a + d_b) / 2)
+    return out
+
+
 def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     rng = np.random.RandomState(12)
     rig = ring_rig(3, rng)
@@ -152,11 +168,13 @@ def test_epipolar_costs_are_zero_on_truth_and_symmetric():
     np.testing.assert_array_equal(cost, cost.T)
     assert cost[0, 3] > 0.01 and cost[1, 2] > 0.01
     assert np.isnan(cost[:2, :2]).all() and np.isnan(cost[2:, 2:]).all()  # within a camera
-    many = random_people(12, rng)  # 36 detections: blocks of 16 rows give the costs of one block
-    xm = rig.undistort_points(rig.project(many))
+    many = random_people(12, rng)  # 36 detections in a random camera order, random confident joints
+    xm = rig.undistort_points(rig.project(many) + rng.normal(0, 3.0, (12, 17, 3, 2)))
     xm = np.concatenate([xm, np.ones(xm.shape[:-1] + (1,))], axis=-1).transpose(2, 0, 1, 3).reshape(36, 17, 3)
-    cm, mm = np.repeat(np.arange(3), 12), np.ones((36, 17), dtype=bool)
-    np.testing.assert_allclose(epipolar_costs(rig, cm, xm, mm, max_elements=1), epipolar_costs(rig, cm, xm, mm),
+    order = rng.permutation(36)
+    cm, mm = np.repeat(np.arange(3), 12)[order], rng.uniform(size=(36, 17)) > 0.3
+    xm = xm[order] * mm[..., None]
+    np.testing.assert_allclose(epipolar_costs(rig, cm, xm, mm), reference_costs(rig, cm, xm, mm),
                                rtol=1e-12, atol=1e-15, equal_nan=True)
     few = mask.copy()
     few[:2, 2:] = False
@@ -199,3 +217,36 @@ def test_shelf_rig_ground_truth_people():
             v = int(np.flatnonzero(group >= 0)[0])
             error = np.linalg.norm(points[valid] - people[truth[v][group[v]]][valid], axis=-1)
             assert valid.mean() > 0.9 and error.max() < 0.05
+
+
+def test_assignment_kernel_matches_scipy():
+    """The compiled assignment of associate's matching loop finds scipy's optimum: the same pairs where the
+    optimum is unique (continuous costs, with vetoed 1e6 entries), the same total where costs tie."""
+    from edgepose.backend.association import _assignment
+    from scipy.optimize import linear_sum_assignment
+    rng = np.random.RandomState(3)
+    for trial in range(300):
+        R = rng.randint(1, 8)
+        cost = rng.uniform(0, 0.1, (R, R + rng.randint(0, 4)))
+        if trial % 3 == 1:
+            cost = np.where(rng.uniform(size=cost.shape) < 0.4, 1e6, cost)
+        if trial % 3 == 2:
+            cost = rng.randint(0, 3, cost.shape).astype(np.float64)
+        rows, cols = linear_sum_assignment(cost)
+        ours = _assignment(cost)
+        assert len(set(ours)) == R and ours.min() >= 0 and ours.max() < cost.shape[1]
+        np.testing.assert_allclose(cost[np.arange(R), ours].sum(), cost[rows, cols].sum(), rtol=1e-14)
+        if trial % 3 != 2:  # which vetoed pairs fill up the assignment is a tie: associate drops them
+            kept = cost[rows, cols] < 1e6
+            np.testing.assert_array_equal(np.where(cost[rows, ours] < 1e6, ours, -1), np.where(kept, cols, -1))
+
+
+def test_gather_bad_input():
+    rig = ring_rig(2, np.random.RandomState(0))
+    one = persons(np.zeros((1, 17, 2)), np.ones((1, 17)))
+    with pytest.raises(ValueError, match="camera indices in"):
+        gather(np.zeros((1, 2), dtype=np.int64), [0, 2], [one, one], len(rig))
+    with pytest.raises(ValueError, match="groups index each view"):
+        gather(np.array([[0, 1]]), [0, 1], [one, one], len(rig))
+    with pytest.raises(ValueError, match="expected groups"):
+        gather(np.zeros((1, 3), dtype=np.int64), [0, 1], [one, one], len(rig))
