@@ -32,30 +32,30 @@ def _as_heatmaps(heatmaps: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lookups for `m` maps of h x w px: flat offsets (m, 5) of each map's origin plus its peak, right, left,
-    down, up neighbours; per flat pixel index its x, y (h * w, 2), 1 where a step along x, y stays on the
-    map else 0 (h * w, 2) float32, and its moment-table rows 3x + 1, 3y + 1 (h * w, 2). One lookup then
-    replaces several numpy calls per frame (their overhead, not the arithmetic, is the cost here)."""
+    down, up neighbours; per flat pixel index its x, y and its moment-table rows 3x + 1, 3y + 1 (h * w, 4),
+    and 1 where a step along x, y stays on the map else 0 (h * w, 2) float32. One lookup then replaces
+    several numpy calls per frame (their overhead, not the arithmetic, is the cost here)."""
     origin = np.arange(0, m * h * w, h * w)[:, None]
     offsets = origin + np.array([0, 1, -1, w, -w])
     y, x = np.divmod(np.arange(h * w), w)
     grid = np.stack([x, y], axis=1)
     inside = ((grid > 0) & (grid < np.array([w - 1, h - 1]))).astype(np.float32)
-    return offsets, grid, inside, 3 * grid + 1
+    return offsets, np.concatenate([grid, 3 * grid + 1], axis=1), inside
 
 
 def _peaks(flat: np.ndarray, n: int, j: int, h: int, w: int) -> Tuple[np.ndarray, ...]:
     """`peaks` of maps `flat` (N * J, h * w), each joint's rows (N * J, 2) into the moment tables and its
     peak's flat index (N * J,)."""
-    offsets, grid, inside, rows = _peak_tables(n * j, h, w)
+    offsets, pixel, inside = _peak_tables(n * j, h, w)
     arg = flat.argmax(axis=1)
     near = flat.reshape(-1).take(offsets + arg[:, None], mode="clip")
-    index = grid.take(arg, axis=0)
+    at = pixel.take(arg, axis=0)
     shift = np.sign(near[:, 1::2] - near[:, 2::2]) * inside.take(arg, axis=0)  # exact: values -1, 0, 1
-    refined = index + 0.25 * shift
-    return (index.reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].astype(np.float64).reshape(n, j),
-            rows.take(arg, axis=0) + shift.astype(np.int64), arg)
+    refined = at[:, :2] + 0.25 * shift
+    return (at[:, :2].reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].astype(np.float64).reshape(n, j),
+            at[:, 2:] + shift.astype(np.int64), arg)
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -131,7 +131,7 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
     total = np.maximum(sums[:, 0], 1e-30).astype(np.float64)
     if truncation_correction:
-        ratio = np.minimum(np.maximum(threshold / np.maximum(value, 1e-12), 1e-12), 1.0 - 1e-9)
+        ratio = (threshold / np.maximum(value, 1e-12)).clip(1e-12, 1.0 - 1e-9)
         total *= ratio * np.log(ratio) / (1.0 - ratio) + 1.0
     return sums[:, 2:7:2] / total[:, None]
 
