@@ -185,7 +185,7 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
                          f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
     # A finite sum says every value is finite (an overflowing one only takes the slower exact path).
     if math.isfinite(joints.sum() + cov.sum() + conf.sum()):
-        return joints, cov, np.minimum(np.maximum(conf, 0.0), 1.0)
+        return joints, cov, conf.clip(0.0, 1.0)
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
     return (np.where(present[..., None], joints, 0.0), np.where(present[..., None], cov, 0.0),
             np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
