@@ -140,7 +140,7 @@ def _arange(size: int) -> np.ndarray:
     return np.arange(size, dtype=np.float64)
 
 
-_HALF_INVERSE = np.array([-0.5, 1.0, -0.5])  # -C^-1 / 2 as [yy, -xy, xx] / det times these: dx^2, dx dy, dy^2
+_HALF_INVERSE = np.array([-0.5, 1.0, -0.5])  # -d^T C^-1 d / 2 = [yy, xy, xx] / det times these . [dx^2, dx dy, dy^2]
 
 
 def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tuple[int, int]) -> np.ndarray:

@@ -69,11 +69,11 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)[:3]
 
 
-def window_view(maps: np.ndarray, ky: int, kx: int) -> np.ndarray:
+def _window_view(maps: np.ndarray, ky: int, kx: int) -> np.ndarray:
     """Every ky x kx window of the C-contiguous float32 maps (M, h, w) as one strided view (V, ky, kx) onto
     them: window i starts at flat pixel i, so map m's window at row y, column x is view[m h w + y w + x]
-    (only windows that lie inside their map are meant). Indexing it with an array of such starts takes
-    those windows out (a copy), assigning to it writes them back: no per-window Python loop."""
+    (only windows that lie inside their map are meant). Indexing it with an array of such starts takes those
+    windows out (a copy) without a per-window Python loop."""
     w = maps.shape[-1]
     return np.ndarray((maps.size - (ky - 1) * w - (kx - 1), ky, kx), dtype=np.float32, buffer=maps,
                       strides=(4, 4 * w, 4))
@@ -120,10 +120,10 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     ky, kx = _window_size(h, window), _window_size(w, window)
     # The window is separable, so its moments are my^T W mx: W the thresholded window (M, ky, kx) about each
     # peak, mx (M, kx, 3) the columns [1, dx, dx^2] (0 beyond the window) and my the same for rows. Taking
-    # the windows out of the maps first (one strided view, one take) leaves the products a third of the
-    # pixels; numpy's per-call overhead, not the arithmetic, is most of the rest.
+    # the windows out of the maps first (one strided view, one index) leaves the threshold and the products
+    # a third of the pixels; numpy's per-call overhead, not the arithmetic, is most of the rest.
     origins, starts = _window_origins(m, h, w, window)
-    weight = window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[starts + origins.take(arg)]
+    weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[starts + origins.take(arg)]
     cv2.threshold(weight.reshape(m * ky, kx), threshold, 0, cv2.THRESH_TOZERO, dst=weight.reshape(m * ky, kx))
     columns = _moment_table(w, window, False).take(rows[:, 0], axis=0)
     sums = np.matmul(np.matmul(_moment_table(h, window, True).take(rows[:, 1], axis=0), weight),
