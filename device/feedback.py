@@ -43,8 +43,8 @@ class FeedbackGains:
 
 
 def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np.ndarray:
-    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + s H_fb (a + b H_det)
-    into one new array.
+    """Eq. 5: s ((1 - a - b) H_det + a H_fb + b H_fb * H_det), computed as H_det + H_fb (s a + s b H_det)
+    into one new float32 array (maps of any shape, the same for both).
 
     The result is not renormalised: where feedback agrees with the detection it exceeds 1 (up to s), which
     keeps the peak where both agree and the covariance's shape (its threshold correction scales with the
@@ -52,12 +52,28 @@ def fuse(detected: np.ndarray, feedback: np.ndarray, gains: FeedbackGains) -> np
     confidence and covariance from the detection at the fused peak), and a channel without feedback
     (H_fb = 0) is unchanged.
     """
-    s = gains.scale
-    out = np.multiply(detected, s * gains.beta)
-    out += s * gains.alpha
-    out *= feedback
-    out += detected
-    return out
+    scaled = np.multiply(feedback, _feedback_scale(gains), dtype=np.float32)
+    return _fuse_scaled(np.ascontiguousarray(scaled), detected, gains)
+
+
+def _feedback_scale(gains: FeedbackGains) -> float:
+    """The factor `_fuse_scaled` wants the feedback maps multiplied by: s b (s a when b = 0)."""
+    return gains.scale * (gains.beta or gains.alpha)
+
+
+def _fuse_scaled(scaled: np.ndarray, detected: np.ndarray, gains: FeedbackGains) -> np.ndarray:
+    """`fuse` of feedback maps given as `scaled` = s b H_fb (C-contiguous float32; s a H_fb when b = 0) as
+    H_det + scaled (a / b + H_det): two OpenCV passes on 2-D views, a new array. The render folds the factor
+    into its exponent for free, which spares a pass over the maps (numpy would take four)."""
+    if scaled.size == 0:
+        return scaled
+    det = np.ascontiguousarray(detected, dtype=np.float32).reshape(-1, scaled.shape[-1])
+    flat = scaled.reshape(det.shape)
+    if gains.beta == 0:
+        return cv2.add(flat, det).reshape(scaled.shape)
+    out = cv2.scaleAdd(flat, gains.alpha / gains.beta, det)
+    cv2.accumulateProduct(flat, det, out)
+    return out.reshape(scaled.shape)
 
 
 def feedback_age_ns(target_ns: int, capture_ns: int) -> int:
@@ -83,6 +99,8 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     Persons with fewer than two present joints have no extent and are not matched.
     """
     boxes, count = keypoint_boxes(joints, conf, threshold=0.0)
+    if len(count) and count.min() >= 2:  # the usual case: every person usable, no subset to take
+        return match_boxes(crops, crop_boxes(boxes, aspect=aspect, scale=scale), min_iou)
     usable = np.flatnonzero(count >= 2)
     ic, ip = match_boxes(crops, crop_boxes(boxes[usable], aspect=aspect, scale=scale), min_iou)
     return ic, usable[ip]
@@ -97,13 +115,15 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
                          f"got {sigma_floor} and {sigma_cap}")
     mapped = transform_covariance(heatmap_from_image, cov)
     low, high = sigma_floor ** 2, sigma_cap ** 2
-    mapped += np.array([low, 0.0, low])
-    # Principal variances mean +- radius (closed form for 2x2). Capping them keeps the eigenvectors, so the
+    mapped[..., ::2] += low
+    # Principal variances mean +- radius (closed form for 2x2); both lie in [low, high] when
+    # |mean - (low + high) / 2| + radius <= (high - low) / 2. Capping them keeps the eigenvectors, so the
     # result is alpha I + beta C for the alpha, beta that send C's eigenvalues to the capped ones. Clipping
     # from below too keeps a malformed (not positive semi-definite) input renderable.
-    mean = 0.5 * (mapped[..., 0] + mapped[..., 2])
-    radius = np.hypot(0.5 * (mapped[..., 0] - mapped[..., 2]), mapped[..., 1])
-    if not mapped.size or ((mean + radius).max() <= high and (mean - radius).min() >= low):  # NaN: False
+    mean = mapped[..., 0] + mapped[..., 2]
+    mean *= 0.5
+    radius = np.hypot(mapped[..., 0] - mean, mapped[..., 1])
+    if not mapped.size or (np.abs(mean - 0.5 * (low + high)) + radius).max() <= 0.5 * (high - low):  # NaN: False
         return mapped
     big = np.minimum(np.maximum(mean + radius, low), high)
     small = np.minimum(np.maximum(mean - radius, low), high)
@@ -120,33 +140,37 @@ def _arange(size: int) -> np.ndarray:
     return np.arange(size, dtype=np.float64)
 
 
+_HALF_INVERSE = np.array([-0.5, 1.0, -0.5])  # -d^T C^-1 d / 2 = [yy, xy, xx] / det times these . [dx^2, dx dy, dy^2]
+
+
 def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tuple[int, int]) -> np.ndarray:
     """Gaussians amplitude * exp(-d^T C^-1 d / 2) (N, J, h, w) float32 at centres (N, J, 2) in heatmap px with
     covariances (N, J, 3) (positive definite); a joint of amplitude 0 renders as zeros.
 
-    The exponent a dx^2 + b dx dy + c dy^2 is a rank-3 product [1, dy, dy^2] [a dx^2, b dx, c]^T, so one
-    matrix product builds it; it is clamped at -60 (cv2.exp is fast only above about -87, and exp(-60) is
-    far below float32 resolution of any peak), then one `cv2.exp` (several times faster than numpy's).
+    The exponent a dx^2 + b dx dy + c dy^2 + ln(amplitude) is a rank-3 product [1, dy, dy^2]
+    [a dx^2 + ln(amplitude), b dx, c]^T, so one matrix product builds it with the amplitude folded in; it is
+    clamped at -60 (cv2.exp is fast only above about -87, and exp(-60) is far below float32 resolution of
+    any peak), then one `cv2.exp` (several times faster than numpy's) on the whole block.
     """
     h, w = hw
     m = centres.shape[:-1]
-    scale = -0.5 / (cov[..., 0] * cov[..., 2] - cov[..., 1] * cov[..., 1])
-    # Coefficients of dx^2, dx, 1 in the columns: c yy, -2 c xy, c xx (c = scale; the factors are exact).
-    coef = cov[..., ::-1] * np.array([1.0, -2.0, 1.0]) * scale[..., None]
-    rows = np.empty(m + (h, 3), dtype=np.float32)
-    rows[..., 0] = 1.0
-    np.subtract(_arange(h), centres[..., 1:], out=rows[..., 1])
-    np.multiply(rows[..., 1], rows[..., 1], out=rows[..., 2])
-    powers = np.empty(m + (3, w), dtype=np.float32)
-    np.subtract(_arange(w), centres[..., :1], out=powers[..., 1, :])
-    np.multiply(powers[..., 1, :], powers[..., 1, :], out=powers[..., 0, :])
-    powers[..., 2, :] = 1.0
-    columns = np.multiply(powers, coef[..., None], dtype=np.float64).astype(np.float32)
-    out = np.matmul(rows, columns)
-    flat = out.reshape(-1, h * w)  # one row per map: long contiguous rows for OpenCV and the product
+    amplitude = np.asarray(amplitude, dtype=np.float64)
+    grid = _arange(h + w)
+    # powers[..., k, :] = d^k, d the offset from the centre: along y for the first h, along x for the last w.
+    powers = np.empty(m + (3, h + w), dtype=np.float32)
+    powers[..., 0, :] = 1.0
+    np.subtract(grid[:h], centres[..., 1:], out=powers[..., 1, :h])
+    np.subtract(grid[:w], centres[..., :1], out=powers[..., 1, h:])
+    np.multiply(powers[..., 1, :], powers[..., 1, :], out=powers[..., 2, :])
+    coef = cov[..., ::-1] * (_HALF_INVERSE / (cov[..., 0] * cov[..., 2] - cov[..., 1] * cov[..., 1])[..., None])
+    columns = np.multiply(powers[..., ::-1, h:], coef[..., None], out=np.empty(m + (3, w), dtype=np.float32))
+    columns[..., 0, :] += np.log(np.maximum(amplitude, 1e-30))[..., None]
+    out = np.matmul(powers[..., :h].swapaxes(-1, -2), columns)
+    flat = out.reshape(-1, h * w)  # one row per map: long contiguous rows for OpenCV
     cv2.max(flat, -60.0, dst=flat)
     cv2.exp(flat, dst=flat)
-    flat *= np.asarray(amplitude, dtype=np.float32).reshape(-1, 1)
+    if np.count_nonzero(amplitude) < amplitude.size:
+        out[amplitude == 0] = 0.0
     return out
 
 
@@ -161,7 +185,7 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
                          f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
     # A finite sum says every value is finite (an overflowing one only takes the slower exact path).
     if math.isfinite(joints.sum() + cov.sum() + conf.sum()):
-        return joints, cov, np.minimum(np.maximum(conf, 0.0), 1.0)
+        return joints, cov, conf.clip(0.0, 1.0)
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
     return (np.where(present[..., None], joints, 0.0), np.where(present[..., None], cov, 0.0),
             np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
@@ -183,15 +207,15 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
     if len(ic) == 0:
         return heatmaps, used
-    affine = np.asarray(heatmap_from_image, dtype=np.float64)[ic]
-    centres = apply_affine(affine, joints[ip])
-    hm_cov = heatmap_covariance(cov[ip], affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    rendered = render(centres, hm_cov, conf[ip], heatmaps.shape[2:])
+    affine = np.asarray(heatmap_from_image, dtype=np.float64).take(ic, axis=0)
+    centres = apply_affine(affine, joints.take(ip, axis=0))
+    hm_cov = heatmap_covariance(cov.take(ip, axis=0), affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
+    scaled = render(centres, hm_cov, conf.take(ip, axis=0) * _feedback_scale(gains), heatmaps.shape[2:])
     used[ic] = ip
     if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
-        return fuse(heatmaps, rendered, gains).astype(np.float32, copy=False), used
+        return _fuse_scaled(scaled, heatmaps, gains), used
     out = np.array(heatmaps, dtype=np.float32)
-    out[ic] = fuse(out[ic], rendered, gains)
+    out[ic] = _fuse_scaled(scaled, out[ic], gains)
     return out, used
 
 
