@@ -17,6 +17,7 @@ from .jsonl import JsonlWriter
 from .pipeline import Pipeline, pipeline_from_config, single_threaded_blas
 from .receiver import Receiver, bind_socket
 from .sync import FrameSync
+from .warmup import warm_up
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,7 @@ class BackendService:
             raise ValueError("calibration: the backend needs a calibration file; set `calibration: PATH`")
         self.cameras = load_calibration(config["calibration"])
         self.pipeline: Pipeline = pipeline_from_config(self.cameras, config)
+        warm_up(lambda rig: pipeline_from_config(rig, config), len(self.cameras))   # before any socket binds
         sync = config["sync"]
         self.sync = FrameSync([c.name for c in self.cameras], max_skew_ns=int(sync["max_skew_s"] * 1e9),
                               sensor_timeout_ns=int(sync["sensor_timeout_s"] * 1e9),

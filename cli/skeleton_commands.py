@@ -10,7 +10,7 @@ def register(subparsers) -> None:
     skeleton.add_argument("--frames", type=int, default=60, help="frames timed (default 60)")
     skeleton.add_argument("--iterations", type=int, default=5, help="LM iterations at most (default 5)")
     skeleton.add_argument("--solver", choices=("numpy", "gtsam"), default="numpy",
-                          help="batched numpy (the default, as the backend) or gtsam (the reference)")
+                          help="compiled Gauss-Newton (numba; the default, as the backend) or gtsam (the reference)")
     skeleton.add_argument("--json", action="store_true", help="print JSON")
     skeleton.set_defaults(func=bench_skeleton)
 

@@ -29,7 +29,7 @@ BACKEND_SCHEMA = {
     "skeleton_model": {
         "enabled": Field(True, boolean, "fit the bone-length factor graph (else raw triangulation)"),
         "iterations": Field(5, positive_int, "Levenberg-Marquardt iterations at most"),
-        "solver": Field("numpy", choice("numpy", "gtsam"), "batched numpy Gauss-Newton (faster) or gtsam (reference)"),
+        "solver": Field("numpy", choice("numpy", "gtsam"), "compiled Gauss-Newton (numba; faster) or gtsam (reference)"),
     },
     "tracking": {
         "max_age_s": Field(1.0, number(0, 3600, low_open=True), "a track lives this long unobserved"),

@@ -21,6 +21,8 @@ from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 import numpy as np
 import yaml
 import zmq
+from edgepose.backend.pipeline import Pipeline
+from edgepose.backend.warmup import warm_up
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import MAX_MESSAGE_BYTES, SKELETONS_TOPIC
 from zmq.utils.monitor import recv_monitor_message
@@ -230,7 +232,10 @@ def run_closed_loop(spec: SceneSpec, options: LoopOptions, workdir: str,
     """Start the backend and the sensors, announce frame 0's time once all are connected, record the run
     until the scene ends, and stop everything cleanly.
 
-    `progress(fraction)` is called while it runs. Raises DemoError if a process fails or does not start."""
+    `progress(fraction)` is called while it runs. Raises DemoError if a process fails or does not start.
+    The backend's kernels are compiled here first (cached on disk), so that on a fresh install the backend
+    process loads them instead of compiling past the start-up timeout."""
+    warm_up(Pipeline, 2)
     ports = dict(zip(("frames", "feedback", "skeletons", "tap"), free_ports(4)))
     backend_config, sensor_configs = write_configs(workdir, spec, options, ports)
     start_file = os.path.join(workdir, "start_ns")

@@ -1,0 +1,40 @@
+"""Compile the backend's kernels before the service takes traffic.
+
+numba compiles a kernel at its first call; on a machine whose cache is cold (a fresh install, an upgrade)
+that is tens of seconds spread over the first frame sets, which the sensors would see as a backend that
+drops frames and sends no feedback. A few steps of a throwaway pipeline on a synthetic scene run every
+kernel of the usual path first. Kernels compile by argument types, not values, so the scene need not be
+the real rig: a ring of as many cameras with two walking persons exercises association, triangulation,
+the skeleton model, tracking (tracks published after `min_hits`) and the feedback reprojection.
+"""
+import logging
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+from edgepose.proto.camera import Camera
+
+from .pipeline import Pipeline
+from .sync import FrameSet
+from .synthetic import frame_set, ring_rig, walking_persons
+
+log = logging.getLogger(__name__)
+
+
+def warm_up(make_pipeline: Callable[[Sequence[Camera]], Pipeline], cameras: int, *, frames: int = 8,
+            fps: float = 30.0) -> float:
+    """Run `frames` steps of ``make_pipeline(rig)`` (built like the real one, discarded after) on a synthetic
+    ring of `cameras` cameras; returns the seconds it took (compiling, on a cold cache)."""
+    started = time.monotonic()
+    rig = ring_rig(max(2, cameras))
+    pipeline = make_pipeline(rig)
+    truth = walking_persons(2, frames, fps=fps, seed=0)
+    rng = np.random.RandomState(0)
+    period_ns = int(1e9 / fps)
+    for k in range(frames):
+        capture = 10 ** 18 + k * period_ns
+        frames_by_sensor = frame_set(rig, truth[k], capture, k, rng=rng)
+        pipeline.step(FrameSet(capture, frames_by_sensor), now_ns=capture + period_ns)
+    seconds = time.monotonic() - started
+    log.info("backend: kernels ready in %.1f s (compiled on the first run on this machine, then cached)", seconds)
+    return seconds
