@@ -36,5 +36,6 @@ def warm_up(make_pipeline: Callable[[Sequence[Camera]], Pipeline], cameras: int,
         frames_by_sensor = frame_set(rig, truth[k], capture, k, rng=rng)
         pipeline.step(FrameSet(capture, frames_by_sensor), now_ns=capture + period_ns)
     seconds = time.monotonic() - started
-    log.info("backend: kernels ready in %.1f s (compiled on the first run on this machine, then cached)", seconds)
+    log.log(logging.INFO if seconds >= 1.0 else logging.DEBUG,
+            "backend: kernels ready in %.1f s (compiled on the first run on this machine, then cached)", seconds)
     return seconds
