@@ -3,9 +3,10 @@
 Stage times are the thread's CPU time (time.thread_time), which other processes on a shared machine inflate
 far less than wall time; the wall-clock total and the load average are reported next to them.
 
-Stages timed: decode of the Frame2D bytes in one batch (what the receiver does per poll), sync, then `Pipeline.step`'s own stages
-(association, triangulation + UT, skeleton model, tracking, prediction + reprojection, encoding of the
-feedback and skeletons). The scene: persons walking inside a ring of cameras (`synthetic`), 1 px noise.
+Stages timed: decode of the Frame2D bytes in one batch (what the receiver does per poll), sync, then
+`Pipeline.step`'s own stages (association, triangulation + UT, skeleton model, tracking, prediction +
+reprojection, encoding of the feedback and skeletons). The scene: persons walking inside a ring of cameras
+(`synthetic`), 1 px noise.
 """
 import os
 import resource
