@@ -33,29 +33,32 @@ def _as_heatmaps(heatmaps: np.ndarray) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Lookups for `m` maps of h x w px: flat offsets (m, 5) of each map's origin plus its peak, right, left,
-    down, up neighbours; per flat pixel index its x, y and its moment-table rows 3x + 1, 3y + 1 (h * w, 4),
-    and 1 where a step along x, y stays on the map else 0 (h * w, 2) float32. One lookup then replaces
-    several numpy calls per frame (their overhead, not the arithmetic, is the cost here)."""
+    """Lookups for `m` maps of h x w px. Flat offsets (m, 9) of each map's origin plus its peak and the
+    neighbours the peak steps toward (right, down, right, down) and away from (left, up, left, up); per
+    flat pixel index its x, y and its moment-table rows 3x + 1, 3y + 1 (h * w, 4) float64, and the step's
+    scale (h * w, 4) float32: 1/4 on x, y and 1 on the rows where a step along that axis stays on the map,
+    else 0. Then one take, one difference and a sign give every refinement at once (numpy's per-call
+    overhead, not the arithmetic, is the cost here)."""
     origin = np.arange(0, m * h * w, h * w)[:, None]
-    offsets = origin + np.array([0, 1, -1, w, -w])
+    offsets = origin + np.array([0, 1, w, 1, w, -1, -w, -1, -w])
     y, x = np.divmod(np.arange(h * w), w)
     grid = np.stack([x, y], axis=1)
-    inside = ((grid > 0) & (grid < np.array([w - 1, h - 1]))).astype(np.float32)
-    return offsets, np.concatenate([grid, 3 * grid + 1], axis=1), inside
+    inside = (grid > 0) & (grid < np.array([w - 1, h - 1]))
+    scale = (np.concatenate([inside, inside], axis=1) * np.array([0.25, 0.25, 1.0, 1.0])).astype(np.float32)
+    return offsets, np.concatenate([grid, 3 * grid + 1], axis=1).astype(np.float64), scale
 
 
 def _peaks(flat: np.ndarray, n: int, j: int, h: int, w: int) -> Tuple[np.ndarray, ...]:
-    """`peaks` of maps `flat` (N * J, h * w), each joint's rows (N * J, 2) into the moment tables and its
-    peak's flat index (N * J,)."""
-    offsets, pixel, inside = _peak_tables(n * j, h, w)
+    """Peaks of maps `flat` (N * J, h * w): per joint its peak's x, y and moment-table rows (N * J, 4) as
+    `_peak_tables` has them, the same after the quarter-pixel step (x, y refined; rows as int), its peak
+    value (N, J) float64 and its peak's flat index (N * J,)."""
+    offsets, pixel, scale = _peak_tables(n * j, h, w)
     arg = flat.argmax(axis=1)
     near = flat.reshape(-1).take(offsets + arg[:, None], mode="clip")
     at = pixel.take(arg, axis=0)
-    shift = np.sign(near[:, 1::2] - near[:, 2::2]) * inside.take(arg, axis=0)  # exact: values -1, 0, 1
-    refined = at[:, :2] + 0.25 * shift
-    return (at[:, :2].reshape(n, j, 2), refined.reshape(n, j, 2), near[:, 0].astype(np.float64).reshape(n, j),
-            at[:, 2:] + shift.astype(np.int64), arg)
+    # sign(toward - away) is exactly -1, 0 or 1, so the stepped coordinates and rows stay exact.
+    stepped = at + np.sign(near[:, 1:5] - near[:, 5:]) * scale.take(arg, axis=0)
+    return at, stepped, near[:, 0].astype(np.float64).reshape(n, j), arg
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -66,7 +69,8 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    return _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)[:3]
+    at, stepped, value, _ = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
+    return at[:, :2].astype(np.int64).reshape(n, j, 2), stepped[:, :2].reshape(n, j, 2), value
 
 
 def _window_view(maps: np.ndarray, ky: int, kx: int) -> np.ndarray:
@@ -129,11 +133,22 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     sums = np.matmul(np.matmul(_moment_table(h, window, True).take(rows[:, 1], axis=0), weight),
                      columns).reshape(m, 9)
     # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
-    total = np.maximum(sums[:, 0], 1e-30).astype(np.float64)
+    total = np.maximum(sums[:, 0], 1e-30)
     if truncation_correction:
-        ratio = (threshold / np.maximum(value, 1e-12)).clip(1e-12, 1.0 - 1e-9)
-        total *= ratio * np.log(ratio) / (1.0 - ratio) + 1.0
-    return sums[:, 2:7:2] / total[:, None]
+        total = total * _truncation_factor(value, threshold)
+    return np.true_divide(sums[:, 2:7:2], total[:, None], dtype=np.float64)
+
+
+def _truncation_factor(value: np.ndarray, threshold: float) -> np.ndarray:
+    """1 + r ln r / (1 - r) with r = threshold / value clipped into (0, 1) (see `covariances`), float64,
+    in place on one array (each numpy call on these few values costs its overhead, not its arithmetic)."""
+    ratio = threshold / np.maximum(value, 1e-12)
+    np.minimum(np.maximum(ratio, 1e-12, out=ratio), 1.0 - 1e-9, out=ratio)
+    factor = np.log(ratio)
+    factor *= ratio
+    factor /= 1.0 - ratio
+    factor += 1.0
+    return factor
 
 
 def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, value: np.ndarray,
@@ -182,7 +197,8 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    index, refined, value, rows, arg = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
+    _, stepped, value, arg = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
+    rows = stepped[:, 2:].astype(np.intp)
     spread, level, readout = heatmaps, value, value
     if detected is not None:
         spread = _as_heatmaps(detected)
@@ -194,9 +210,10 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         readout = np.where(at_peak > valid_threshold, at_peak, value)
     cov = _covariances(spread, rows, arg, level.reshape(n * j), cov_threshold, cov_window,
                        truncation_correction).reshape(n, j, 3)
-    joints = apply_affine(image_from_heatmap, refined)
+    joints = apply_affine(image_from_heatmap, stepped[:, :2].reshape(n, j, 2))
     cov = transform_covariance(image_from_heatmap, cov)
     if cov_scale != 1.0:
         cov *= cov_scale
-    conf = np.where(readout > valid_threshold, np.minimum(readout, 1.0), 0.0)
+    # To zero at or below the threshold, then clipped: where(readout > threshold, min(readout, 1), 0) in two calls.
+    conf = np.minimum(cv2.threshold(readout, valid_threshold, 0, cv2.THRESH_TOZERO)[1], 1.0)
     return Joints2D(joints, conf, cov)
