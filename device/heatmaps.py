@@ -87,31 +87,52 @@ def _window_size(size: int, window: int) -> int:
     return min(2 * window + 1, size)
 
 
-@functools.lru_cache(maxsize=8)
-def _moment_table(size: int, window: int, transpose: bool) -> np.ndarray:
-    """Window moment vectors for one axis of `size` px: table[3 p + k] (k, 3) holds [1, d, d^2] at the k =
-    `_window_size` pixels of the window kept about a peak at pixel p (see `_window_origins`), d their offset
-    from p + (k - 1) / 4, and 0 where they lie beyond `window` px of p (or (3, k) with `transpose`). A lookup
-    per joint then replaces building these vectors (few, cheap numpy calls)."""
+# Constants as 0-d arrays of the operands' dtype: numpy takes them faster than Python floats, and these
+# calls are on a few values, where the call's overhead is the cost.
+_ONE = np.array(1.0)
+_ABOVE_ONE = np.array(1.0 + 1e-9)
+_TINY = np.array(1e-30, dtype=np.float32)
+
+# Moment rows k = 0..3 of the window sums: sum of w dy^a dx^b for (a, b) = (0, 0) total, (0, 2) xx, (1, 1) xy,
+# (2, 0) yy; the row table holds dy^a, the column table dx^b. Four rows suit BLAS's kernels better than three.
+_ROW_POWERS = (0, 0, 1, 2)
+_COLUMN_POWERS = (0, 2, 1, 0)
+
+
+def _moment_table(size: int, window: int, powers: Tuple[int, ...]) -> np.ndarray:
+    """Window moment vectors for one axis of `size` px, float32 (3 size, len(powers), k): table[3 p + s] row
+    i holds d^powers[i] at the k = `_window_size` pixels of the window kept about a peak at pixel p (see
+    `_window_tables`), d their offset from p + (s - 1) / 4, and 0 where they lie beyond `window` px of p. A
+    lookup per joint then replaces building these vectors (few, cheap numpy calls)."""
     size_kept = _window_size(size, window)
     peak = np.arange(size, dtype=np.float64)[:, None, None]
     pixel = np.clip(peak - window, 0, size - size_kept) + np.arange(size_kept)
     d = pixel - peak - (np.arange(3)[None, :, None] - 1) * 0.25
     inside = np.broadcast_to(np.abs(pixel - peak) <= window, d.shape)
-    table = np.stack([inside * 1.0, inside * d, inside * d * d], axis=-1).astype(np.float32)
-    table = table.transpose(0, 1, 3, 2) if transpose else table
-    return np.ascontiguousarray(table.reshape((3 * size,) + table.shape[2:]))
+    table = np.stack([inside * 1.0, inside * d, inside * d * d], axis=2).astype(np.float32)
+    return np.ascontiguousarray(table[:, :, list(powers)].reshape(3 * size, len(powers), size_kept))
+
+
+class _Windows(NamedTuple):
+    """Everything about the eq. 2 windows of `m` maps of h x w px that depends only on the shape (cached)."""
+
+    ky: int               # window rows and columns kept (`_window_size`)
+    kx: int
+    origins: np.ndarray   # (h * w,) flat offset of the window's first pixel for a peak at each flat pixel
+    starts: np.ndarray    # (m,) flat offsets of the maps' origins
+    rows: np.ndarray      # (3 h, 4, ky) row moments dy^a (`_moment_table`, `_ROW_POWERS`)
+    columns: np.ndarray   # (3 w, 4, kx) column moments dx^b (`_COLUMN_POWERS`)
 
 
 @functools.lru_cache(maxsize=8)
-def _window_origins(m: int, h: int, w: int, window: int) -> Tuple[np.ndarray, np.ndarray]:
-    """Flat offset (h * w,) of the window's first pixel for a peak at each flat pixel index: the window is the
-    rectangle of `_window_size` rows and columns about the peak, moved inside the map at its borders (the
-    moment tables zero what lies beyond `window` px). Also the flat offsets (m,) of the maps' origins."""
+def _window_tables(m: int, h: int, w: int, window: int) -> _Windows:
+    """The window about a peak is the rectangle of `_window_size` rows and columns about it, moved inside the
+    map at its borders (the moment tables zero what lies beyond `window` px)."""
+    ky, kx = _window_size(h, window), _window_size(w, window)
     y, x = np.divmod(np.arange(h * w), w)
-    top = np.clip(y - window, 0, h - _window_size(h, window))
-    left = np.clip(x - window, 0, w - _window_size(w, window))
-    return top * w + left, np.arange(0, m * h * w, h * w)
+    origins = np.clip(y - window, 0, h - ky) * w + np.clip(x - window, 0, w - kx)
+    return _Windows(ky, kx, origins, np.arange(0, m * h * w, h * w), _moment_table(h, window, _ROW_POWERS),
+                    _moment_table(w, window, _COLUMN_POWERS))
 
 
 def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value: np.ndarray, threshold: float,
@@ -121,34 +142,37 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     (N * J,)."""
     n, j, h, w = heatmaps.shape
     m = n * j
-    ky, kx = _window_size(h, window), _window_size(w, window)
-    # The window is separable, so its moments are my^T W mx: W the thresholded window (M, ky, kx) about each
-    # peak, mx (M, kx, 3) the columns [1, dx, dx^2] (0 beyond the window) and my the same for rows. Taking
-    # the windows out of the maps first (one strided view, one index) leaves the threshold and the products
-    # a third of the pixels; numpy's per-call overhead, not the arithmetic, is most of the rest.
-    origins, starts = _window_origins(m, h, w, window)
-    weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[starts + origins.take(arg)]
+    tables = _window_tables(m, h, w, window)
+    ky, kx = tables.ky, tables.kx
+    # The window is separable, so its moments are sums over x of (my W)[k, x] mx[k, x]: W the thresholded
+    # window (M, ky, kx) about each peak, my (M, 4, ky) its rows' dy^a and mx (M, 4, kx) its columns' dx^b
+    # (0 beyond the window). Taking the windows out of the maps first (one strided view, one index) leaves the
+    # threshold and the products a third of the pixels; numpy's per-call overhead, not the arithmetic, is
+    # most of the rest.
+    weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[
+        tables.starts + tables.origins.take(arg)]
     cv2.threshold(weight.reshape(m * ky, kx), threshold, 0, cv2.THRESH_TOZERO, dst=weight.reshape(m * ky, kx))
-    columns = _moment_table(w, window, False).take(rows[:, 0], axis=0)
-    sums = np.matmul(np.matmul(_moment_table(h, window, True).take(rows[:, 1], axis=0), weight),
-                     columns).reshape(m, 9)
-    # sums[:, 3a + b] = sum of w dy^a dx^b: total 0, xx 2, xy 4, yy 6.
-    total = np.maximum(sums[:, 0], 1e-30)
+    products = np.matmul(tables.rows.take(rows[:, 1], axis=0), weight)
+    products *= tables.columns.take(rows[:, 0], axis=0)
+    sums = np.add.reduce(products, axis=2)
+    total = np.maximum(sums[:, 0], _TINY)
     if truncation_correction:
         total = total * _truncation_factor(value, threshold)
-    return np.true_divide(sums[:, 2:7:2], total[:, None], dtype=np.float64)
+    return np.true_divide(sums[:, 1:], total[:, None], dtype=np.float64)
 
 
 def _truncation_factor(value: np.ndarray, threshold: float) -> np.ndarray:
-    """1 + r ln r / (1 - r) with r = threshold / value clipped into (0, 1) (see `covariances`), float64,
-    in place on one array (each numpy call on these few values costs its overhead, not its arithmetic)."""
-    ratio = threshold / np.maximum(value, 1e-12)
-    np.minimum(np.maximum(ratio, 1e-12, out=ratio), 1.0 - 1e-9, out=ratio)
-    factor = np.log(ratio)
-    factor *= ratio
-    factor /= 1.0 - ratio
-    factor += 1.0
-    return factor
+    """1 + r ln r / (1 - r) with r = threshold / value (see `covariances`), float64, written as
+    1 - ln q / (q - 1) with q = value / threshold held above 1 (a peak not above the threshold has no
+    contributing pixels: its covariance is 0 whatever the factor, which only has to stay finite and positive).
+    Few numpy calls, each on these few values costing its overhead, not its arithmetic."""
+    if threshold <= 0.0:
+        return np.ones(value.shape)  # nothing truncated: the factor's limit r -> 0
+    q = value / threshold
+    np.maximum(q, _ABOVE_ONE, out=q)
+    factor = np.log(q)
+    factor /= q - _ONE
+    return _ONE - factor
 
 
 def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, value: np.ndarray,
@@ -215,5 +239,5 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     if cov_scale != 1.0:
         cov *= cov_scale
     # To zero at or below the threshold, then clipped: where(readout > threshold, min(readout, 1), 0) in two calls.
-    conf = np.minimum(cv2.threshold(readout, valid_threshold, 0, cv2.THRESH_TOZERO)[1], 1.0)
+    conf = np.minimum(cv2.threshold(readout, valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)
     return Joints2D(joints, conf, cov)
