@@ -32,33 +32,33 @@ def _as_heatmaps(heatmaps: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Lookups for `m` maps of h x w px. Flat offsets (m, 9) of each map's origin plus its peak and the
-    neighbours the peak steps toward (right, down, right, down) and away from (left, up, left, up); per
-    flat pixel index its x, y and its moment-table rows 3x + 1, 3y + 1 (h * w, 4) float64, and the step's
-    scale (h * w, 4) float32: 1/4 on x, y and 1 on the rows where a step along that axis stays on the map,
-    else 0. Then one take, one difference and a sign give every refinement at once (numpy's per-call
-    overhead, not the arithmetic, is the cost here)."""
-    origin = np.arange(0, m * h * w, h * w)[:, None]
-    offsets = origin + np.array([0, 1, w, 1, w, -1, -w, -1, -w])
+def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Lookups for `m` maps of h x w px, one row per quantity and one column per map or pixel. Flat offsets
+    (9, m) of each map's origin plus its peak and the neighbours the peak steps toward (right, down, right,
+    down) and away from (left, up, left, up). Per flat pixel index (8, h * w): its x, y and moment-table rows
+    3x + 1, 3y + 1, then their step sizes: 1/4 on x, y and 1 on the rows where a step along that axis stays
+    on the map, else 0. One take, one difference and a sign then give every refinement at once (numpy's
+    per-call overhead, not the arithmetic, is the cost here)."""
+    offsets = np.array([0, 1, w, 1, w, -1, -w, -1, -w])[:, None] + np.arange(0, m * h * w, h * w)
     y, x = np.divmod(np.arange(h * w), w)
-    grid = np.stack([x, y], axis=1)
-    inside = (grid > 0) & (grid < np.array([w - 1, h - 1]))
-    scale = (np.concatenate([inside, inside], axis=1) * np.array([0.25, 0.25, 1.0, 1.0])).astype(np.float32)
-    return offsets, np.concatenate([grid, 3 * grid + 1], axis=1).astype(np.float64), scale
+    grid = np.stack([x, y])
+    inside = (grid > 0) & (grid < np.array([[w - 1], [h - 1]]))
+    return offsets, np.concatenate([grid, 3 * grid + 1, 0.25 * inside, inside]).astype(np.float64)
 
 
-def _peaks(flat: np.ndarray, n: int, j: int, h: int, w: int) -> Tuple[np.ndarray, ...]:
-    """Peaks of maps `flat` (N * J, h * w): per joint its peak's x, y and moment-table rows (N * J, 4) as
-    `_peak_tables` has them, the same after the quarter-pixel step (x, y refined; rows as int), its peak
-    value (N, J) float64 and its peak's flat index (N * J,)."""
-    offsets, pixel, scale = _peak_tables(n * j, h, w)
+def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Peaks of maps `flat` (M, h * w): per map its peak's x, y and moment-table rows (4, M) float64 as
+    `_peak_tables` has them, the same after the quarter-pixel step toward the higher neighbour (rows still
+    whole numbers), its peak value (M,) float64 and its peak's flat index (M,)."""
+    offsets, pixel = _peak_tables(len(flat), h, w)
     arg = flat.argmax(axis=1)
-    near = flat.reshape(-1).take(offsets + arg[:, None], mode="clip")
-    at = pixel.take(arg, axis=0)
-    # sign(toward - away) is exactly -1, 0 or 1, so the stepped coordinates and rows stay exact.
-    stepped = at + np.sign(near[:, 1:5] - near[:, 5:]) * scale.take(arg, axis=0)
-    return at, stepped, near[:, 0].astype(np.float64).reshape(n, j), arg
+    near = flat.reshape(-1).take(offsets + arg, mode="clip").astype(np.float64)
+    at = pixel.take(arg, axis=1)
+    # sign(toward - away) is exactly -1, 0 or 1 (so is the float32 difference's), so the steps stay exact.
+    stepped = np.sign(near[1:5] - near[5:])
+    stepped *= at[4:]
+    stepped += at[:4]
+    return at[:4], stepped, near[0], arg
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -69,8 +69,8 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    at, stepped, value, _ = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
-    return at[:, :2].astype(np.int64).reshape(n, j, 2), stepped[:, :2].reshape(n, j, 2), value
+    at, stepped, value, _ = _peaks(heatmaps.reshape(n * j, h * w), h, w)
+    return at[:2].T.astype(np.int64).reshape(n, j, 2), stepped[:2].T.reshape(n, j, 2), value.reshape(n, j)
 
 
 def _window_view(maps: np.ndarray, ky: int, kx: int) -> np.ndarray:
@@ -137,7 +137,7 @@ def _window_tables(m: int, h: int, w: int, window: int) -> _Windows:
 
 def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value: np.ndarray, threshold: float,
                  window: int, truncation_correction: bool) -> np.ndarray:
-    """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (N * J, 2)
+    """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (2, N * J) as x, y
     (3 index + 1 + quarter step per axis, see `_peak_tables`), its peak's flat index (N * J,) and peak values
     (N * J,)."""
     n, j, h, w = heatmaps.shape
@@ -152,8 +152,8 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[
         tables.starts + tables.origins.take(arg)]
     cv2.threshold(weight.reshape(m * ky, kx), threshold, 0, cv2.THRESH_TOZERO, dst=weight.reshape(m * ky, kx))
-    products = np.matmul(tables.rows.take(rows[:, 1], axis=0), weight)
-    products *= tables.columns.take(rows[:, 0], axis=0)
+    products = np.matmul(tables.rows.take(rows[1], axis=0), weight)
+    products *= tables.columns.take(rows[0], axis=0)
     sums = np.add.reduce(products, axis=2)
     total = np.maximum(sums[:, 0], _TINY)
     if truncation_correction:
@@ -193,7 +193,7 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     n, j, h, w = heatmaps.shape
     index = index.reshape(n * j, 2)
     step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(n * j, 2) - index)).astype(np.int64), -1), 1)
-    cov = _covariances(heatmaps, 3 * index + 1 + step, index[:, 1] * w + index[:, 0], value.reshape(n * j),
+    cov = _covariances(heatmaps, (3 * index + 1 + step).T, index[:, 1] * w + index[:, 0], value.reshape(n * j),
                        threshold, window, truncation_correction)
     return cov.reshape(n, j, 3)
 
@@ -221,23 +221,22 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    _, stepped, value, arg = _peaks(heatmaps.reshape(n * j, h * w), n, j, h, w)
-    rows = stepped[:, 2:].astype(np.intp)
+    _, stepped, value, arg = _peaks(heatmaps.reshape(n * j, h * w), h, w)
     spread, level, readout = heatmaps, value, value
     if detected is not None:
         spread = _as_heatmaps(detected)
         if spread.shape != heatmaps.shape:
             raise ValueError(f"detected heatmaps {spread.shape} do not match the fused ones {heatmaps.shape}")
-        flat = spread.reshape(n, j, h * w)
-        level = flat.max(axis=-1).astype(np.float64)
-        at_peak = np.take_along_axis(flat, arg.reshape(n, j, 1), axis=-1)[..., 0]
+        flat = spread.reshape(n * j, h * w)
+        level = flat.max(axis=1).astype(np.float64)
+        at_peak = np.take_along_axis(flat, arg[:, None], axis=1)[:, 0]
         readout = np.where(at_peak > valid_threshold, at_peak, value)
-    cov = _covariances(spread, rows, arg, level.reshape(n * j), cov_threshold, cov_window,
+    cov = _covariances(spread, stepped[2:].astype(np.intp), arg, level, cov_threshold, cov_window,
                        truncation_correction).reshape(n, j, 3)
-    joints = apply_affine(image_from_heatmap, stepped[:, :2].reshape(n, j, 2))
+    joints = apply_affine(image_from_heatmap, stepped[:2].T.reshape(n, j, 2))
     cov = transform_covariance(image_from_heatmap, cov)
     if cov_scale != 1.0:
         cov *= cov_scale
     # To zero at or below the threshold, then clipped: where(readout > threshold, min(readout, 1), 0) in two calls.
-    conf = np.minimum(cv2.threshold(readout, valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)
+    conf = np.minimum(cv2.threshold(readout.reshape(n, j), valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)
     return Joints2D(joints, conf, cov)
