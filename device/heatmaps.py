@@ -122,6 +122,7 @@ class _Windows(NamedTuple):
     starts: np.ndarray    # (m,) flat offsets of the maps' origins
     rows: np.ndarray      # (3 h, 4, ky) row moments dy^a (`_moment_table`, `_ROW_POWERS`)
     columns: np.ndarray   # (3 w, 4, kx) column moments dx^b (`_COLUMN_POWERS`)
+    ones: np.ndarray      # (kx,) float32 ones: the sums over x as one matrix-vector product
 
 
 @functools.lru_cache(maxsize=8)
@@ -132,7 +133,7 @@ def _window_tables(m: int, h: int, w: int, window: int) -> _Windows:
     y, x = np.divmod(np.arange(h * w), w)
     origins = np.clip(y - window, 0, h - ky) * w + np.clip(x - window, 0, w - kx)
     return _Windows(ky, kx, origins, np.arange(0, m * h * w, h * w), _moment_table(h, window, _ROW_POWERS),
-                    _moment_table(w, window, _COLUMN_POWERS))
+                    _moment_table(w, window, _COLUMN_POWERS), np.ones(kx, np.float32))
 
 
 def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value: np.ndarray, threshold: float,
@@ -148,13 +149,14 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     # window (M, ky, kx) about each peak, my (M, 4, ky) its rows' dy^a and mx (M, 4, kx) its columns' dx^b
     # (0 beyond the window). Taking the windows out of the maps first (one strided view, one index) leaves the
     # threshold and the products a third of the pixels; numpy's per-call overhead, not the arithmetic, is
-    # most of the rest.
+    # most of the rest (one BLAS product per joint, the sums over x then one product for all joints).
     weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[
         tables.starts + tables.origins.take(arg)]
-    cv2.threshold(weight.reshape(m * ky, kx), threshold, 0, cv2.THRESH_TOZERO, dst=weight.reshape(m * ky, kx))
+    flat = weight.reshape(1, -1)  # one row: OpenCV then skips its parallel-loop set-up
+    cv2.threshold(flat, threshold, 0, cv2.THRESH_TOZERO, dst=flat)
     products = np.matmul(tables.rows.take(rows[1], axis=0), weight)
     products *= tables.columns.take(rows[0], axis=0)
-    sums = np.add.reduce(products, axis=2)
+    sums = np.dot(products.reshape(-1, kx), tables.ones).reshape(m, 4)
     total = np.maximum(sums[:, 0], _TINY)
     if truncation_correction:
         total = total * _truncation_factor(value, threshold)
