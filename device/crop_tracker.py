@@ -45,8 +45,9 @@ def crops_from_keypoints(ids: np.ndarray, joints: np.ndarray, conf: np.ndarray, 
                          min_joints: int = 4, aspect: float = 0.75, scale: float = 1.25) -> Crops:
     """Crops around each person's joints with conf > `threshold`, scored by their mean confidence; persons
     with fewer than `min_joints` such joints, or whose joints have no extent, are left out."""
-    boxes, count = keypoint_boxes(joints, conf, threshold=threshold)
+    boxes = keypoint_boxes(joints, conf, threshold=threshold)
     confident = np.asarray(conf) > threshold
+    count = confident.sum(axis=1)
     extent = np.nan_to_num(boxes[:, 2:] - boxes[:, :2]).max(axis=1)
     alive = (count >= max(min_joints, 1)) & (extent > 0)
     score = np.where(confident, conf, 0.0).sum(axis=1) / np.maximum(count, 1)

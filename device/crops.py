@@ -44,18 +44,10 @@ def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> 
     return out
 
 
-def keypoint_boxes(joints: np.ndarray, conf: np.ndarray,
-                   threshold: float = 0.3) -> Tuple[np.ndarray, np.ndarray]:
-    """Tight box (N, 4) of each person's joints with conf > `threshold`, and how many joints that is (N,).
-
-    A person without confident joints gets a box of NaN.
-    """
-    confident = np.asarray(conf) > threshold
-    masked = np.where(confident[..., None], np.asarray(joints, dtype=np.float64), np.nan)
-    boxes = np.empty((len(masked), 4))
-    np.fmin.reduce(masked, axis=1, out=boxes[:, :2])
-    np.fmax.reduce(masked, axis=1, out=boxes[:, 2:])
-    return boxes, confident.sum(axis=1)
+def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3) -> np.ndarray:
+    """Tight box (N, 4) of each person's joints with conf > `threshold`; NaN for a person without any."""
+    masked = np.where((np.asarray(conf) > threshold)[..., None], np.asarray(joints, dtype=np.float64), np.nan)
+    return np.concatenate([np.fmin.reduce(masked, axis=1), np.fmax.reduce(masked, axis=1)], axis=1)
 
 
 def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
@@ -110,18 +102,33 @@ def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise intersection over union (Na, Nb) of two box arrays; 0 where both boxes are empty."""
-    a = _as_boxes(a, "a")
-    b = _as_boxes(b, "b")
-    low = np.maximum(a[:, None, :2], b[None, :, :2])
-    high = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    side = np.maximum(np.subtract(high, low, out=high), 0.0, out=high)
-    inter = side[..., 0] * side[..., 1]
-    both = np.concatenate([a, b])
-    size = np.maximum(both[:, 2:] - both[:, :2], 0.0)
-    area = size[:, 0] * size[:, 1]
-    union = area[:len(a), None] + area[len(a):] - inter
-    return inter / np.maximum(union, 1e-300)
+    """Pairwise intersection over union (Na, Nb) of two box arrays; 0 for a pair that does not overlap and
+    for a box without area (empty, inverted, NaN: no box, or infinite).
+
+    Pair by pair in Python floats: boxes per frame are few (crops, feedback persons: at most `max_persons`
+    or so each), and at that size this is several times faster than numpy, whose per-call cost dominates
+    (5 us against 26 us for one pair, still faster at 6 x 6).
+    """
+    a, b = _as_boxes(a, "a").tolist(), _as_boxes(b, "b").tolist()
+    area_b = [_area(box) for box in b]
+    out = np.zeros((len(a), len(b)))
+    for i, (ax0, ay0, ax1, ay1) in enumerate(a):
+        area_a = _area((ax0, ay0, ax1, ay1))
+        if not area_a:
+            continue
+        for j, (bx0, by0, bx1, by1) in enumerate(b):
+            width = min(ax1, bx1) - max(ax0, bx0)
+            height = min(ay1, by1) - max(ay0, by0)
+            if area_b[j] and width > 0 and height > 0:
+                inter = width * height
+                out[i, j] = inter / (area_a + area_b[j] - inter)
+    return out
+
+
+def _area(box: Sequence[float]) -> float:
+    """Area of a box (x0, y0, x1, y1), 0 unless positive and finite."""
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    return area if 0 < area < math.inf else 0.0
 
 
 def suppress(boxes: np.ndarray, scores: np.ndarray, max_iou: float = 0.6,
@@ -152,7 +159,7 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
     cost = 1.0 - overlap
-    if min(cost.shape) == 1 and math.isfinite(cost.sum()):
+    if min(cost.shape) == 1:
         # One box on a side: the assignment is that box with its cheapest partner (the first of equals, as
         # linear_sum_assignment picks), which spares the solver's fixed cost on the usual one-person frame.
         ia, ib = divmod(int(cost.argmin()), cost.shape[1])

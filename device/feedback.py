@@ -7,6 +7,7 @@ rendered as Gaussians into each matched crop's heatmap space and fused with the 
 import functools
 import math
 import numbers
+import sys
 from dataclasses import dataclass
 from typing import NamedTuple, Optional, Tuple
 
@@ -96,14 +97,11 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
 
     Each feedback person's box is the box of its present joints (conf > 0) padded and enlarged like a crop,
     so that it compares like for like with crops (which are padded to the model aspect and enlarged).
-    Persons with fewer than two present joints have no extent and are not matched.
+    Persons with fewer than two present joints have no extent and are not matched: their boxes have no
+    area (NaN without joints), so IoU 0 with every crop, which a positive minimum rejects.
     """
-    boxes, count = keypoint_boxes(joints, conf, threshold=0.0)
-    if len(count) and count.min() >= 2:  # the usual case: every person usable, no subset to take
-        return match_boxes(crops, crop_boxes(boxes, aspect=aspect, scale=scale), min_iou)
-    usable = np.flatnonzero(count >= 2)
-    ic, ip = match_boxes(crops, crop_boxes(boxes[usable], aspect=aspect, scale=scale), min_iou)
-    return ic, usable[ip]
+    boxes = crop_boxes(keypoint_boxes(joints, conf, threshold=0.0), aspect=aspect, scale=scale)
+    return match_boxes(crops, boxes, max(min_iou, sys.float_info.min))
 
 
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,

@@ -54,7 +54,7 @@ def test_between_detections_the_crop_follows_the_keypoints():
     conf[:3] = 0.1  # unconfident joints do not count ...
     joints[:3] = [900.0, 900.0]  # ... even when far away
     crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
-    box, _ = C.keypoint_boxes(joints[None], conf[None], threshold=0.3)
+    box = C.keypoint_boxes(joints[None], conf[None], threshold=0.3)
     np.testing.assert_allclose(crops.boxes, C.crop_boxes(box))
     assert crops.ids.tolist() == [0]
     assert crops.scores[0] == pytest.approx(0.9)

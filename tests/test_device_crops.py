@@ -59,10 +59,9 @@ def test_transform_covariance_is_a_c_at():
 def test_keypoint_boxes_use_confident_joints_only():
     joints = np.array([[[10.0, 20.0], [30.0, 5.0], [500.0, 500.0]], [[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]])
     conf = np.array([[0.9, 0.5, 0.1], [0.0, 0.2, 0.3]])
-    boxes, count = C.keypoint_boxes(joints, conf, threshold=0.3)
+    boxes = C.keypoint_boxes(joints, conf, threshold=0.3)
     np.testing.assert_allclose(boxes[0], [10.0, 5.0, 30.0, 20.0])
     assert np.isnan(boxes[1]).all()
-    assert count.tolist() == [2, 0]
 
 
 def test_iou_known_values_and_pairwise_shape():
