@@ -200,18 +200,18 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     of the feedback person used (-1: none). Each matched person's joints are rendered with amplitude =
     their feedback confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
     """
-    used = np.full(len(heatmaps), -1, dtype=np.int64)
     joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
     ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
     if len(ic) == 0:
-        return heatmaps, used
+        return heatmaps, np.full(len(heatmaps), -1, dtype=np.int64)
     affine = np.asarray(heatmap_from_image, dtype=np.float64).take(ic, axis=0)
     centres = apply_affine(affine, joints.take(ip, axis=0))
     hm_cov = heatmap_covariance(cov.take(ip, axis=0), affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
     scaled = render(centres, hm_cov, conf.take(ip, axis=0) * _feedback_scale(gains), heatmaps.shape[2:])
+    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
+        return _fuse_scaled(scaled, heatmaps, gains), ip
+    used = np.full(len(heatmaps), -1, dtype=np.int64)
     used[ic] = ip
-    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
-        return _fuse_scaled(scaled, heatmaps, gains), used
     out = np.array(heatmaps, dtype=np.float32)
     out[ic] = _fuse_scaled(scaled, out[ic], gains)
     return out, used
