@@ -31,17 +31,17 @@ def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
 
 
 def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> np.ndarray:
-    """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it."""
-    boxes = _as_boxes(boxes, "boxes")
-    size = boxes[:, 2:] - boxes[:, :2]
-    half = np.maximum(size, size[:, ::-1] * (aspect, 1.0 / aspect))
-    half *= 0.5 * scale
-    centre = boxes[:, :2] + boxes[:, 2:]
-    centre *= 0.5
-    out = np.empty_like(boxes)
-    np.subtract(centre, half, out=out[:, :2])
-    np.add(centre, half, out=out[:, 2:])
-    return out
+    """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it.
+
+    Box by box in Python floats, for the reason `iou` gives (5 us against numpy's 16 us for one box)."""
+    factor, inverse = 0.5 * scale, 1.0 / aspect
+    out = []
+    for x0, y0, x1, y1 in _as_boxes(boxes, "boxes").tolist():
+        width, height = x1 - x0, y1 - y0
+        half_width, half_height = factor * max(width, height * aspect), factor * max(height, width * inverse)
+        centre_x, centre_y = (x0 + x1) * 0.5, (y0 + y1) * 0.5
+        out.append((centre_x - half_width, centre_y - half_height, centre_x + half_width, centre_y + half_height))
+    return np.array(out).reshape(-1, 4)
 
 
 def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3) -> np.ndarray:
