@@ -7,6 +7,7 @@ rendered as Gaussians into each matched crop's heatmap space and fused with the 
 import functools
 import math
 import numbers
+import sys
 from dataclasses import dataclass
 from typing import NamedTuple, Optional, Tuple
 
@@ -96,14 +97,11 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
 
     Each feedback person's box is the box of its present joints (conf > 0) padded and enlarged like a crop,
     so that it compares like for like with crops (which are padded to the model aspect and enlarged).
-    Persons with fewer than two present joints have no extent and are not matched.
+    Persons with fewer than two present joints have no extent and are not matched: their boxes have no
+    area (NaN without joints), so IoU 0 with every crop, which a positive minimum rejects.
     """
-    boxes, count = keypoint_boxes(joints, conf, threshold=0.0)
-    if len(count) and count.min() >= 2:  # the usual case: every person usable, no subset to take
-        return match_boxes(crops, crop_boxes(boxes, aspect=aspect, scale=scale), min_iou)
-    usable = np.flatnonzero(count >= 2)
-    ic, ip = match_boxes(crops, crop_boxes(boxes[usable], aspect=aspect, scale=scale), min_iou)
-    return ic, usable[ip]
+    boxes = crop_boxes(keypoint_boxes(joints, conf, threshold=0.0), aspect=aspect, scale=scale)
+    return match_boxes(crops, boxes, max(min_iou, sys.float_info.min))
 
 
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,
@@ -202,18 +200,18 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     of the feedback person used (-1: none). Each matched person's joints are rendered with amplitude =
     their feedback confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
     """
-    used = np.full(len(heatmaps), -1, dtype=np.int64)
     joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
     ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
     if len(ic) == 0:
-        return heatmaps, used
+        return heatmaps, np.full(len(heatmaps), -1, dtype=np.int64)
     affine = np.asarray(heatmap_from_image, dtype=np.float64).take(ic, axis=0)
     centres = apply_affine(affine, joints.take(ip, axis=0))
     hm_cov = heatmap_covariance(cov.take(ip, axis=0), affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
     scaled = render(centres, hm_cov, conf.take(ip, axis=0) * _feedback_scale(gains), heatmaps.shape[2:])
+    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
+        return _fuse_scaled(scaled, heatmaps, gains), ip
+    used = np.full(len(heatmaps), -1, dtype=np.int64)
     used[ic] = ip
-    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1)
-        return _fuse_scaled(scaled, heatmaps, gains), used
     out = np.array(heatmaps, dtype=np.float32)
     out[ic] = _fuse_scaled(scaled, out[ic], gains)
     return out, used
