@@ -36,14 +36,15 @@ def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
     """Lookups for `m` maps of h x w px, one row per quantity and one column per map or pixel. Flat offsets
     (9, m) of each map's origin plus its peak and the neighbours the peak steps toward (right, down, right,
     down) and away from (left, up, left, up). Per flat pixel index (8, h * w): its x, y and moment-table rows
-    3x + 1, 3y + 1, then their step sizes: 1/4 on x, y and 1 on the rows where a step along that axis stays
-    on the map, else 0. One take, one difference and a sign then give every refinement at once (numpy's
+    3x + 1, 3w + 3y + 1 (`_Windows.moments`), then their step sizes: 1/4 on x, y and 1 on the rows where a
+    step along that axis stays on the map, else 0. One take, one difference and a sign then give every refinement at once (numpy's
     per-call overhead, not the arithmetic, is the cost here)."""
     offsets = np.array([0, 1, w, 1, w, -1, -w, -1, -w])[:, None] + np.arange(0, m * h * w, h * w)
     y, x = np.divmod(np.arange(h * w), w)
     grid = np.stack([x, y])
     inside = (grid > 0) & (grid < np.array([[w - 1], [h - 1]]))
-    return offsets, np.concatenate([grid, 3 * grid + 1, 0.25 * inside, inside]).astype(np.float64)
+    rows = 3 * grid + np.array([[1], [3 * w + 1]])
+    return offsets, np.concatenate([grid, rows, 0.25 * inside, inside]).astype(np.float64)
 
 
 def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -52,7 +53,7 @@ def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np
     whole numbers), its peak value (M,) float64 and its peak's flat index (M,)."""
     offsets, pixel = _peak_tables(len(flat), h, w)
     arg = flat.argmax(axis=1)
-    near = flat.reshape(-1).take(offsets + arg, mode="clip").astype(np.float64)
+    near = flat.take(offsets + arg, mode="clip").astype(np.float64)  # flat indices
     at = pixel.take(arg, axis=1)
     # sign(toward - away) is exactly -1, 0 or 1 (so is the float32 difference's), so the steps stay exact.
     stepped = np.sign(near[1:5] - near[5:])
@@ -120,8 +121,8 @@ class _Windows(NamedTuple):
     kx: int
     origins: np.ndarray   # (h * w,) flat offset of the window's first pixel for a peak at each flat pixel
     starts: np.ndarray    # (m,) flat offsets of the maps' origins
-    rows: np.ndarray      # (3 h, 4, ky) row moments dy^a (`_moment_table`, `_ROW_POWERS`)
-    columns: np.ndarray   # (3 w, 4, kx) column moments dx^b (`_COLUMN_POWERS`)
+    moments: np.ndarray   # (3 w + 3 h, 4, max(kx, ky)): column moments dx^b (`_COLUMN_POWERS`), then row
+                          # moments dy^a (`_ROW_POWERS`), each zero-padded to the longer side (one lookup)
     ones: np.ndarray      # (kx,) float32 ones: the sums over x as one matrix-vector product
 
 
@@ -132,15 +133,18 @@ def _window_tables(m: int, h: int, w: int, window: int) -> _Windows:
     ky, kx = _window_size(h, window), _window_size(w, window)
     y, x = np.divmod(np.arange(h * w), w)
     origins = np.clip(y - window, 0, h - ky) * w + np.clip(x - window, 0, w - kx)
-    return _Windows(ky, kx, origins, np.arange(0, m * h * w, h * w), _moment_table(h, window, _ROW_POWERS),
-                    _moment_table(w, window, _COLUMN_POWERS), np.ones(kx, np.float32))
+    size = max(kx, ky)
+    moments = np.zeros((3 * (w + h), 4, size), dtype=np.float32)
+    moments[:3 * w, :, :kx] = _moment_table(w, window, _COLUMN_POWERS)
+    moments[3 * w:, :, :ky] = _moment_table(h, window, _ROW_POWERS)
+    return _Windows(ky, kx, origins, np.arange(0, m * h * w, h * w), moments, np.ones(kx, np.float32))
 
 
 def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value: np.ndarray, threshold: float,
                  window: int, truncation_correction: bool) -> np.ndarray:
-    """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (2, N * J) as x, y
-    (3 index + 1 + quarter step per axis, see `_peak_tables`), its peak's flat index (N * J,) and peak values
-    (N * J,)."""
+    """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (2, N * J) for x, y
+    (3 index + 1 + quarter step, y's after x's 3 w, see `_peak_tables`), its peak's flat index (N * J,) and
+    peak values (N * J,)."""
     n, j, h, w = heatmaps.shape
     m = n * j
     tables = _window_tables(m, h, w, window)
@@ -154,8 +158,9 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
         tables.starts + tables.origins.take(arg)]
     flat = weight.reshape(1, -1)  # one row: OpenCV then skips its parallel-loop set-up
     cv2.threshold(flat, threshold, 0, cv2.THRESH_TOZERO, dst=flat)
-    products = np.matmul(tables.rows.take(rows[1], axis=0), weight)
-    products *= tables.columns.take(rows[0], axis=0)
+    moments = tables.moments.take(rows, axis=0)
+    products = np.matmul(moments[1, :, :, :ky], weight)
+    products *= moments[0, :, :, :kx]
     sums = np.dot(products.reshape(-1, kx), tables.ones).reshape(m, 4)
     total = np.maximum(sums[:, 0], _TINY)
     if truncation_correction:
@@ -195,7 +200,7 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     n, j, h, w = heatmaps.shape
     index = index.reshape(n * j, 2)
     step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(n * j, 2) - index)).astype(np.int64), -1), 1)
-    cov = _covariances(heatmaps, (3 * index + 1 + step).T, index[:, 1] * w + index[:, 0], value.reshape(n * j),
+    cov = _covariances(heatmaps, (3 * index + [1, 3 * w + 1] + step).T, index[:, 1] * w + index[:, 0], value.reshape(n * j),
                        threshold, window, truncation_correction)
     return cov.reshape(n, j, 3)
 
