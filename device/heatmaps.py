@@ -37,8 +37,8 @@ def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
     (9, m) of each map's origin plus its peak and the neighbours the peak steps toward (right, down, right,
     down) and away from (left, up, left, up). Per flat pixel index (8, h * w): its x, y and moment-table rows
     3x + 1, 3w + 3y + 1 (`_Windows.moments`), then their step sizes: 1/4 on x, y and 1 on the rows where a
-    step along that axis stays on the map, else 0. One take, one difference and a sign then give every refinement at once (numpy's
-    per-call overhead, not the arithmetic, is the cost here)."""
+    step along that axis stays on the map, else 0. One take, one difference and a sign then give every
+    refinement at once (numpy's per-call overhead, not the arithmetic, is the cost here)."""
     offsets = np.array([0, 1, w, 1, w, -1, -w, -1, -w])[:, None] + np.arange(0, m * h * w, h * w)
     y, x = np.divmod(np.arange(h * w), w)
     grid = np.stack([x, y])
@@ -200,8 +200,9 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     n, j, h, w = heatmaps.shape
     index = index.reshape(n * j, 2)
     step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(n * j, 2) - index)).astype(np.int64), -1), 1)
-    cov = _covariances(heatmaps, (3 * index + [1, 3 * w + 1] + step).T, index[:, 1] * w + index[:, 0], value.reshape(n * j),
-                       threshold, window, truncation_correction)
+    rows = (3 * index + [1, 3 * w + 1] + step).T
+    cov = _covariances(heatmaps, rows, index[:, 1] * w + index[:, 0], value.reshape(n * j), threshold, window,
+                       truncation_correction)
     return cov.reshape(n, j, 3)
 
 
@@ -244,6 +245,6 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     cov = transform_covariance(image_from_heatmap, cov)
     if cov_scale != 1.0:
         cov *= cov_scale
-    # To zero at or below the threshold, then clipped: where(readout > threshold, min(readout, 1), 0) in two calls.
+    # Zero at or below the threshold, then clipped at 1: where(readout > threshold, min(readout, 1), 0).
     conf = np.minimum(cv2.threshold(readout.reshape(n, j), valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)
     return Joints2D(joints, conf, cov)
