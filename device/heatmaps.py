@@ -47,19 +47,20 @@ def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
     return offsets, np.concatenate([grid, rows, 0.25 * inside, inside]).astype(np.float64)
 
 
-def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, ...]:
     """Peaks of maps `flat` (M, h * w): per map its peak's x, y and moment-table rows (4, M) float64 as
     `_peak_tables` has them, the same after the quarter-pixel step toward the higher neighbour (rows still
-    whole numbers), its peak value (M,) float64 and its peak's flat index (M,)."""
+    whole numbers), its peak value (M,) float64, its peak's flat index in its map (M,) and in `flat` (M,)."""
     offsets, pixel = _peak_tables(len(flat), h, w)
     arg = flat.argmax(axis=1)
-    near = flat.take(offsets + arg, mode="clip").astype(np.float64)  # flat indices
+    index = offsets + arg  # into flat.ravel()
+    near = flat.take(index, mode="clip").astype(np.float64)
     at = pixel.take(arg, axis=1)
     # sign(toward - away) is exactly -1, 0 or 1 (so is the float32 difference's), so the steps stay exact.
     stepped = np.sign(near[1:5] - near[5:])
     stepped *= at[4:]
     stepped += at[:4]
-    return at[:4], stepped, near[0], arg
+    return at[:4], stepped, near[0], arg, index[0]
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -70,7 +71,7 @@ def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    at, stepped, value, _ = _peaks(heatmaps.reshape(n * j, h * w), h, w)
+    at, stepped, value = _peaks(heatmaps.reshape(n * j, h * w), h, w)[:3]
     return at[:2].T.astype(np.int64).reshape(n, j, 2), stepped[:2].T.reshape(n, j, 2), value.reshape(n, j)
 
 
@@ -229,7 +230,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    _, stepped, value, arg = _peaks(heatmaps.reshape(n * j, h * w), h, w)
+    _, stepped, value, arg, peak = _peaks(heatmaps.reshape(n * j, h * w), h, w)
     spread, level, readout = heatmaps, value, value
     if detected is not None:
         spread = _as_heatmaps(detected)
@@ -237,7 +238,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
             raise ValueError(f"detected heatmaps {spread.shape} do not match the fused ones {heatmaps.shape}")
         flat = spread.reshape(n * j, h * w)
         level = flat.max(axis=1).astype(np.float64)
-        at_peak = np.take_along_axis(flat, arg[:, None], axis=1)[:, 0]
+        at_peak = flat.take(peak)
         readout = np.where(at_peak > valid_threshold, at_peak, value)
     cov = _covariances(spread, stepped[2:].astype(np.intp), arg, level, cov_threshold, cov_window,
                        truncation_correction).reshape(n, j, 3)
