@@ -165,8 +165,10 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     sums = np.dot(products.reshape(-1, kx), tables.ones).reshape(m, 4)
     total = np.maximum(sums[:, 0], _TINY)
     if truncation_correction:
-        total = total * _truncation_factor(value, threshold)
-    return np.true_divide(sums[:, 1:], total[:, None], dtype=np.float64)
+        total = total * _truncation_factor(value, threshold)  # float64
+    else:
+        total = total.astype(np.float64)
+    return sums[:, 1:] / total[:, None]
 
 
 def _truncation_factor(value: np.ndarray, threshold: float) -> np.ndarray:
