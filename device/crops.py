@@ -83,22 +83,17 @@ def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     return mapped.reshape(points.shape)
 
 
-# transform_covariance's products A_ik A_jl as indices into the flattened 2x3 affine (A_ik at 3 i + k): for the
-# rows (i, j) = xx, xy, yy the columns (k, l) = 00, 01, 11, then each row's 10 (added onto its 01).
-_OUTER_LEFT = np.array([0, 0, 1, 0, 0, 1, 3, 3, 4, 1, 1, 4])
-_OUTER_RIGHT = np.array([0, 1, 1, 3, 4, 4, 3, 4, 4, 0, 3, 3])
-
-
 def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
-    C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy)."""
-    flat = np.asarray(affine, dtype=np.float64).reshape(-1, 6)
-    outer = flat.take(_OUTER_LEFT, axis=1) * flat.take(_OUTER_RIGHT, axis=1)
-    outer[:, 1:9:3] += outer[:, 9:]
-    shape = (len(flat),) + (1,) * (np.ndim(cov) - 2) + (3, 3)
+    C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy).
+
+    The matrices are built crop by crop in Python floats (crops are few, see `iou`; 9 us against 15 for one
+    crop), the products for all joints in one batched matmul."""
+    maps = [((a * a, a * c, c * c), (2 * a * b, a * d + b * c, 2 * c * d), (b * b, b * d, d * d))
+            for (a, b, _), (c, d, _) in np.asarray(affine, dtype=np.float64).tolist()]
     cov = np.asarray(cov, dtype=np.float64)
-    mapped = np.matmul(outer[:, :9].reshape(shape), cov[..., None])
-    return mapped[..., 0]
+    n = len(maps)
+    return np.matmul(cov.reshape(n, cov.size // max(3 * n, 1), 3), np.array(maps).reshape(n, 3, 3)).reshape(cov.shape)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
