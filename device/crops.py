@@ -87,13 +87,21 @@ def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
     C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy).
 
-    The matrices are built crop by crop in Python floats (crops are few, see `iou`; 9 us against 15 for one
-    crop), the products for all joints in one batched matmul."""
-    maps = [((a * a, a * c, c * c), (2 * a * b, a * d + b * c, 2 * c * d), (b * b, b * d, d * d))
-            for (a, b, _), (c, d, _) in np.asarray(affine, dtype=np.float64).tolist()]
+    The matrices are built crop by crop in Python floats (`covariance_map`; crops are few, see `iou`: 8 us
+    against 15 for one crop), the products for all joints in one batched matmul."""
+    maps = [covariance_map(a, b, c, d) for (a, b, _), (c, d, _) in np.asarray(affine, dtype=np.float64).tolist()]
     cov = np.asarray(cov, dtype=np.float64)
     n = len(maps)
     return np.matmul(cov.reshape(n, cov.size // max(3 * n, 1), 3), np.array(maps).reshape(n, 3, 3)).reshape(cov.shape)
+
+
+def covariance_map(a: float, b: float, c: float, d: float, scale: float = 1.0) -> Tuple[float, ...]:
+    """The 3x3 matrix M, row by row in one flat tuple of Python floats (numpy builds an array from flat
+    tuples faster than from nested ones), that takes a covariance (xx, xy, yy) as a row vector, times M, to
+    scale * A C A^T for the linear part A = [[a, b], [c, d]]: rows for input xx, xy, yy."""
+    a2, c2 = 2.0 * scale * a, 2.0 * scale * c
+    return (scale * a * a, scale * a * c, scale * c * c, a2 * b, scale * (a * d + b * c), c2 * d,
+            scale * b * b, scale * b * d, scale * d * d)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ from typing import NamedTuple, Optional, Tuple
 import cv2
 import numpy as np
 
-from .crops import apply_affine, transform_covariance
+from .crops import covariance_map
 
 
 class Joints2D(NamedTuple):
@@ -34,21 +34,23 @@ def _as_heatmaps(heatmaps: np.ndarray) -> np.ndarray:
 @functools.lru_cache(maxsize=8)
 def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
     """Lookups for `m` maps of h x w px, one row per quantity and one column per map or pixel. Flat offsets
-    (9, m) of each map's origin plus its peak and the neighbours the peak steps toward (right, down, right,
-    down) and away from (left, up, left, up). Per flat pixel index (8, h * w): its x, y and moment-table rows
-    3x + 1, 3w + 3y + 1 (`_Windows.moments`), then their step sizes: 1/4 on x, y and 1 on the rows where a
-    step along that axis stays on the map, else 0. One take, one difference and a sign then give every
+    (11, m) of each map's origin plus its peak and the neighbours the peak steps toward (right, down, itself,
+    right, down) and away from (left, up, itself, left, up). Per flat pixel index (10, h * w): its x, y, a 1
+    (homogeneous coordinates for `postprocess`'s one product to image px) and moment-table rows 3x + 1,
+    3w + 3y + 1 (`_Windows.moments`), then their step sizes: 1/4 on x, y and 1 on the rows where a step along
+    that axis stays on the map, else 0, and 0 for the 1. One take, one difference and a sign then give every
     refinement at once (numpy's per-call overhead, not the arithmetic, is the cost here)."""
-    offsets = np.array([0, 1, w, 1, w, -1, -w, -1, -w])[:, None] + np.arange(0, m * h * w, h * w)
+    offsets = np.array([0, 1, w, 0, 1, w, -1, -w, 0, -1, -w])[:, None] + np.arange(0, m * h * w, h * w)
     y, x = np.divmod(np.arange(h * w), w)
     grid = np.stack([x, y])
     inside = (grid > 0) & (grid < np.array([[w - 1], [h - 1]]))
     rows = 3 * grid + np.array([[1], [3 * w + 1]])
-    return offsets, np.concatenate([grid, rows, 0.25 * inside, inside]).astype(np.float64)
+    one, fixed = np.ones((1, h * w)), np.zeros((1, h * w))
+    return offsets, np.concatenate([grid, one, rows, 0.25 * inside, fixed, inside]).astype(np.float64)
 
 
 def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, ...]:
-    """Peaks of maps `flat` (M, h * w): per map its peak's x, y and moment-table rows (4, M) float64 as
+    """Peaks of maps `flat` (M, h * w): per map its peak's x, y, 1 and moment-table rows (5, M) float64 as
     `_peak_tables` has them, the same after the quarter-pixel step toward the higher neighbour (rows still
     whole numbers), its peak value (M,) float64, its peak's flat index in its map (M,) and in `flat` (M,)."""
     offsets, pixel = _peak_tables(len(flat), h, w)
@@ -57,10 +59,10 @@ def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, ...]:
     near = flat.take(index, mode="clip").astype(np.float64)
     at = pixel.take(arg, axis=1)
     # sign(toward - away) is exactly -1, 0 or 1 (so is the float32 difference's), so the steps stay exact.
-    stepped = np.sign(near[1:5] - near[5:])
-    stepped *= at[4:]
-    stepped += at[:4]
-    return at[:4], stepped, near[0], arg, index[0]
+    stepped = np.sign(near[1:6] - near[6:])
+    stepped *= at[5:]
+    stepped += at[:5]
+    return at[:5], stepped, near[0], arg, index[0]
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -142,10 +144,10 @@ def _window_tables(m: int, h: int, w: int, window: int) -> _Windows:
 
 
 def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value: np.ndarray, threshold: float,
-                 window: int, truncation_correction: bool) -> np.ndarray:
+                 window: int, truncation_correction: bool, out: Optional[np.ndarray] = None) -> np.ndarray:
     """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (2, N * J) for x, y
     (3 index + 1 + quarter step, y's after x's 3 w, see `_peak_tables`), its peak's flat index (N * J,) and
-    peak values (N * J,)."""
+    peak values (N * J,); written into `out` (N * J, 3) float64 when given."""
     n, j, h, w = heatmaps.shape
     m = n * j
     tables = _window_tables(m, h, w, window)
@@ -168,7 +170,7 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
         total = total * _truncation_factor(value, threshold)  # float64
     else:
         total = total.astype(np.float64)
-    return sums[:, 1:] / total[:, None]
+    return np.divide(sums[:, 1:], total[:, None], out=out)
 
 
 def _truncation_factor(value: np.ndarray, threshold: float) -> np.ndarray:
@@ -242,12 +244,30 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         level = flat.max(axis=1).astype(np.float64)
         at_peak = flat.take(peak)
         readout = np.where(at_peak > valid_threshold, at_peak, value)
-    cov = _covariances(spread, stepped[2:].astype(np.intp), arg, level, cov_threshold, cov_window,
-                       truncation_correction).reshape(n, j, 3)
-    joints = apply_affine(image_from_heatmap, stepped[:2].T.reshape(n, j, 2))
-    cov = transform_covariance(image_from_heatmap, cov)
-    if cov_scale != 1.0:
-        cov *= cov_scale
+    maps = _image_maps(image_from_heatmap, cov_scale, n)
+    heatmap_px = np.empty((n * j, 6))  # per joint x, y, 1, xx, xy, yy
+    heatmap_px[:, :3] = stepped[:3].T
+    _covariances(spread, stepped[3:].astype(np.intp), arg, level, cov_threshold, cov_window, truncation_correction,
+                 out=heatmap_px[:, 3:])
+    image_px = np.matmul(heatmap_px.reshape(n, j, 6), maps)
     # Zero at or below the threshold, then clipped at 1: where(readout > threshold, min(readout, 1), 0).
     conf = np.minimum(cv2.threshold(readout.reshape(n, j), valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)
-    return Joints2D(joints, conf, cov)
+    return Joints2D(image_px[..., :2], conf, image_px[..., 2:])
+
+
+def _image_maps(image_from_heatmap: np.ndarray, cov_scale: float, n: int) -> np.ndarray:
+    """Per crop the (6, 5) matrix taking a joint's row (x, y, 1, xx, xy, yy) in heatmap px to (u, v, xx, xy, yy)
+    in image px: the crop's affine (N, 2, 3) on the point, `cov_scale` A C A^T (`crops.covariance_map`) on the
+    covariance. Built crop by crop in Python floats (crops are few, see `crops.iou`) so that one batched
+    product then maps every joint and its covariance."""
+    maps = []
+    for (a, b, tx), (c, d, ty) in np.asarray(image_from_heatmap, dtype=np.float64).tolist():
+        cov = covariance_map(a, b, c, d, cov_scale)
+        # Flat, as numpy builds an array from flat rows faster than from nested ones.
+        maps.append((a, c, 0.0, 0.0, 0.0,
+                     b, d, 0.0, 0.0, 0.0,
+                     tx, ty, 0.0, 0.0, 0.0,
+                     0.0, 0.0) + cov[:3] + (0.0, 0.0) + cov[3:6] + (0.0, 0.0) + cov[6:])
+    if len(maps) != n:
+        raise ValueError(f"image_from_heatmap must hold one (2, 3) affine per crop ({n}), got {len(maps)}")
+    return np.array(maps).reshape(n, 6, 5)
