@@ -3,7 +3,8 @@
 Heatmaps are float arrays (N, J, h, w): N crops, J joint channels (COCO-17 order), h x w heatmap px.
 Joint = argmax moved a quarter pixel toward the higher neighbour on each axis; confidence = peak value;
 covariance by the paper's eq. 2 from a (2r + 1)^2 window about the peak, gathered per joint rather than
-masking whole maps. The results are mapped to image px through each crop's heatmap -> image affine.
+masking whole maps. Joints and covariances are mapped to image px together, by one product per crop
+(`_image_maps`): the crop's heatmap -> image affine on the joint, A C A^T on its covariance.
 """
 import functools
 from typing import NamedTuple, Optional, Tuple
@@ -245,11 +246,11 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         at_peak = flat.take(peak)
         readout = np.where(at_peak > valid_threshold, at_peak, value)
     maps = _image_maps(image_from_heatmap, cov_scale, n)
-    heatmap_px = np.empty((n * j, 6))  # per joint x, y, 1, xx, xy, yy
+    heatmap_px = np.empty((n * j, 6))  # per joint x, y, 1 (from `_peaks`), xx, xy, yy in heatmap px
     heatmap_px[:, :3] = stepped[:3].T
     _covariances(spread, stepped[3:].astype(np.intp), arg, level, cov_threshold, cov_window, truncation_correction,
                  out=heatmap_px[:, 3:])
-    image_px = np.matmul(heatmap_px.reshape(n, j, 6), maps)
+    image_px = np.matmul(heatmap_px.reshape(n, j, 6), maps)  # joints and covariances: views onto it
     # Zero at or below the threshold, then clipped at 1: where(readout > threshold, min(readout, 1), 0).
     conf = np.minimum(cv2.threshold(readout.reshape(n, j), valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)
     return Joints2D(image_px[..., :2], conf, image_px[..., 2:])
@@ -260,14 +261,15 @@ def _image_maps(image_from_heatmap: np.ndarray, cov_scale: float, n: int) -> np.
     in image px: the crop's affine (N, 2, 3) on the point, `cov_scale` A C A^T (`crops.covariance_map`) on the
     covariance. Built crop by crop in Python floats (crops are few, see `crops.iou`) so that one batched
     product then maps every joint and its covariance."""
-    maps = []
-    for (a, b, tx), (c, d, ty) in np.asarray(image_from_heatmap, dtype=np.float64).tolist():
+    affines = np.asarray(image_from_heatmap, dtype=np.float64)
+    if affines.shape != (n, 2, 3):
+        raise ValueError(f"image_from_heatmap must have shape ({n}, 2, 3), one affine per crop, "
+                         f"got {affines.shape}")
+    values = []  # one flat list: np.fromiter takes it faster than np.array takes nested rows
+    for (a, b, tx), (c, d, ty) in affines.tolist():
         cov = covariance_map(a, b, c, d, cov_scale)
-        # Flat, as numpy builds an array from flat rows faster than from nested ones.
-        maps.append((a, c, 0.0, 0.0, 0.0,
-                     b, d, 0.0, 0.0, 0.0,
-                     tx, ty, 0.0, 0.0, 0.0,
-                     0.0, 0.0) + cov[:3] + (0.0, 0.0) + cov[3:6] + (0.0, 0.0) + cov[6:])
-    if len(maps) != n:
-        raise ValueError(f"image_from_heatmap must hold one (2, 3) affine per crop ({n}), got {len(maps)}")
-    return np.array(maps).reshape(n, 6, 5)
+        values += (a, c, 0.0, 0.0, 0.0,
+                   b, d, 0.0, 0.0, 0.0,
+                   tx, ty, 0.0, 0.0, 0.0,
+                   0.0, 0.0) + cov[:3] + (0.0, 0.0) + cov[3:6] + (0.0, 0.0) + cov[6:]
+    return np.fromiter(values, np.float64, 30 * n).reshape(n, 6, 5)
