@@ -82,10 +82,10 @@ def _window_view(maps: np.ndarray, ky: int, kx: int) -> np.ndarray:
     """Every ky x kx window of the C-contiguous float32 maps (M, h, w) as one strided view (V, ky, kx) onto
     them: window i starts at flat pixel i, so map m's window at row y, column x is view[m h w + y w + x]
     (only windows that lie inside their map are meant). Indexing it with an array of such starts takes those
-    windows out (a copy) without a per-window Python loop."""
+    windows out (a copy) without a per-window Python loop. (Arguments by position: shape, dtype, buffer,
+    offset, strides; numpy's keyword parsing here costs more than the rest, 1.9 us against 0.8.)"""
     w = maps.shape[-1]
-    return np.ndarray((maps.size - (ky - 1) * w - (kx - 1), ky, kx), dtype=np.float32, buffer=maps,
-                      strides=(4, 4 * w, 4))
+    return np.ndarray((maps.size - (ky - 1) * w - (kx - 1), ky, kx), np.float32, maps, 0, (4, 4 * w, 4))
 
 
 def _window_size(size: int, window: int) -> int:
@@ -161,7 +161,7 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[
         tables.starts + tables.origins.take(arg)]
     flat = weight.reshape(1, -1)  # one row: OpenCV then skips its parallel-loop set-up
-    cv2.threshold(flat, threshold, 0, cv2.THRESH_TOZERO, dst=flat)
+    cv2.threshold(flat, threshold, 0, cv2.THRESH_TOZERO, flat)  # in place (dst by position: 0.4 us less)
     moments = tables.moments.take(rows, axis=0)
     products = np.matmul(moments[1, :, :, :ky], weight)
     products *= moments[0, :, :, :kx]
