@@ -53,7 +53,7 @@ def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
 def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, ...]:
     """Peaks of maps `flat` (M, h * w): per map its peak's x, y, 1 and moment-table rows (5, M) float64 as
     `_peak_tables` has them, the same after the quarter-pixel step toward the higher neighbour (rows still
-    whole numbers), its peak value (M,) float64, its peak's flat index in its map (M,) and in `flat` (M,)."""
+    whole numbers), its peak value (M,) float64 and its peak's flat index in `flat` (M,)."""
     offsets, pixel = _peak_tables(len(flat), h, w)
     arg = flat.argmax(axis=1)
     index = offsets + arg  # into flat.ravel()
@@ -63,7 +63,7 @@ def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, ...]:
     stepped = np.sign(near[1:6] - near[6:])
     stepped *= at[5:]
     stepped += at[:5]
-    return at[:5], stepped, near[0], arg, index[0]
+    return at[:5], stepped, near[0], index[0]
 
 
 def peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -123,8 +123,8 @@ class _Windows(NamedTuple):
 
     ky: int               # window rows and columns kept (`_window_size`)
     kx: int
-    origins: np.ndarray   # (h * w,) flat offset of the window's first pixel for a peak at each flat pixel
-    starts: np.ndarray    # (m,) flat offsets of the maps' origins
+    origins: np.ndarray   # (m * h * w,) flat offset of the window's first pixel for a peak at each flat pixel
+                          # of the m maps (the peaks' flat indices then take their windows' in one lookup)
     moments: np.ndarray   # (3 w + 3 h, 4, max(kx, ky)): column moments dx^b (`_COLUMN_POWERS`), then row
                           # moments dy^a (`_ROW_POWERS`), each zero-padded to the longer side (one lookup)
     ones: np.ndarray      # (kx,) float32 ones: the sums over x as one matrix-vector product
@@ -137,18 +137,19 @@ def _window_tables(m: int, h: int, w: int, window: int) -> _Windows:
     ky, kx = _window_size(h, window), _window_size(w, window)
     y, x = np.divmod(np.arange(h * w), w)
     origins = np.clip(y - window, 0, h - ky) * w + np.clip(x - window, 0, w - kx)
+    origins = (np.arange(0, m * h * w, h * w)[:, None] + origins).ravel()
     size = max(kx, ky)
     moments = np.zeros((3 * (w + h), 4, size), dtype=np.float32)
     moments[:3 * w, :, :kx] = _moment_table(w, window, _COLUMN_POWERS)
     moments[3 * w:, :, :ky] = _moment_table(h, window, _ROW_POWERS)
-    return _Windows(ky, kx, origins, np.arange(0, m * h * w, h * w), moments, np.ones(kx, np.float32))
+    return _Windows(ky, kx, origins, moments, np.ones(kx, np.float32))
 
 
-def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value: np.ndarray, threshold: float,
+def _covariances(heatmaps: np.ndarray, rows: np.ndarray, peak: np.ndarray, value: np.ndarray, threshold: float,
                  window: int, truncation_correction: bool, out: Optional[np.ndarray] = None) -> np.ndarray:
     """`covariances` (N * J, 3) of heatmaps (N, J, h, w) with each joint's moment-table rows (2, N * J) for x, y
-    (3 index + 1 + quarter step, y's after x's 3 w, see `_peak_tables`), its peak's flat index (N * J,) and
-    peak values (N * J,); written into `out` (N * J, 3) float64 when given."""
+    (3 index + 1 + quarter step, y's after x's 3 w, see `_peak_tables`), its peak's flat index in the
+    heatmaps (N * J,) and peak values (N * J,); written into `out` (N * J, 3) float64 when given."""
     n, j, h, w = heatmaps.shape
     m = n * j
     tables = _window_tables(m, h, w, window)
@@ -158,8 +159,7 @@ def _covariances(heatmaps: np.ndarray, rows: np.ndarray, arg: np.ndarray, value:
     # (0 beyond the window). Taking the windows out of the maps first (one strided view, one index) leaves the
     # threshold and the products a third of the pixels; numpy's per-call overhead, not the arithmetic, is
     # most of the rest (one BLAS product per joint, the sums over x then one product for all joints).
-    weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[
-        tables.starts + tables.origins.take(arg)]
+    weight = _window_view(np.ascontiguousarray(heatmaps, dtype=np.float32), ky, kx)[tables.origins.take(peak)]
     flat = weight.reshape(1, -1)  # one row: OpenCV then skips its parallel-loop set-up
     cv2.threshold(flat, threshold, 0, cv2.THRESH_TOZERO, flat)  # in place (dst by position: 0.4 us less)
     moments = tables.moments.take(rows, axis=0)
@@ -207,8 +207,8 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     index = index.reshape(n * j, 2)
     step = np.minimum(np.maximum(np.rint(4 * (refined.reshape(n * j, 2) - index)).astype(np.int64), -1), 1)
     rows = (3 * index + [1, 3 * w + 1] + step).T
-    cov = _covariances(heatmaps, rows, index[:, 1] * w + index[:, 0], value.reshape(n * j), threshold, window,
-                       truncation_correction)
+    peak = index[:, 1] * w + index[:, 0] + np.arange(0, n * j * h * w, h * w)
+    cov = _covariances(heatmaps, rows, peak, value.reshape(n * j), threshold, window, truncation_correction)
     return cov.reshape(n, j, 3)
 
 
@@ -235,7 +235,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
-    _, stepped, value, arg, peak = _peaks(heatmaps.reshape(n * j, h * w), h, w)
+    _, stepped, value, peak = _peaks(heatmaps.reshape(n * j, h * w), h, w)
     spread, level, readout = heatmaps, value, value
     if detected is not None:
         spread = _as_heatmaps(detected)
@@ -248,7 +248,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     maps = _image_maps(image_from_heatmap, cov_scale, n)
     heatmap_px = np.empty((n * j, 6))  # per joint x, y, 1 (from `_peaks`), xx, xy, yy in heatmap px
     heatmap_px[:, :3] = stepped[:3].T
-    _covariances(spread, stepped[3:].astype(np.intp), arg, level, cov_threshold, cov_window, truncation_correction,
+    _covariances(spread, stepped[3:].astype(np.intp), peak, level, cov_threshold, cov_window, truncation_correction,
                  out=heatmap_px[:, 3:])
     image_px = np.matmul(heatmap_px.reshape(n, j, 6), maps)  # joints and covariances: views onto it
     # Zero at or below the threshold, then clipped at 1: where(readout > threshold, min(readout, 1), 0).
