@@ -17,7 +17,7 @@ from .crops import covariance_map
 
 class Joints2D(NamedTuple):
     """Per-crop joints in image px (N, J, 2), confidence in [0, 1] with 0 = absent (N, J), and
-    covariance xx, xy, yy in px^2 (N, J, 3)."""
+    covariance xx, xy, yy in px^2 (N, J, 3). (From `postprocess`, joints and cov are views onto one array.)"""
 
     joints: np.ndarray
     conf: np.ndarray
@@ -124,7 +124,7 @@ class _Windows(NamedTuple):
     ky: int               # window rows and columns kept (`_window_size`)
     kx: int
     origins: np.ndarray   # (m * h * w,) flat offset of the window's first pixel for a peak at each flat pixel
-                          # of the m maps (the peaks' flat indices then take their windows' in one lookup)
+                          # of the m maps (one lookup at the peaks' flat indices, no per-map offset to add)
     moments: np.ndarray   # (3 w + 3 h, 4, max(kx, ky)): column moments dx^b (`_COLUMN_POWERS`), then row
                           # moments dy^a (`_ROW_POWERS`), each zero-padded to the longer side (one lookup)
     ones: np.ndarray      # (kx,) float32 ones: the sums over x as one matrix-vector product
