@@ -104,6 +104,24 @@ def covariance_map(a: float, b: float, c: float, d: float, scale: float = 1.0) -
             scale * b * b, scale * b * d, scale * d * d)
 
 
+def joint_maps(affine: np.ndarray, cov_scale: float = 1.0, name: str = "affine") -> np.ndarray:
+    """Per crop the (6, 5) matrix taking a joint's row (x, y, 1, xx, xy, yy) to (u, v, xx, xy, yy): its crop's
+    affine (N, 2, 3) on the point, `cov_scale` A C A^T (`covariance_map`) on the covariance, so that one
+    batched product maps every joint and its covariance. Built crop by crop in Python floats (crops are few,
+    see `iou`), from one flat list (np.fromiter takes it faster than np.array takes nested rows)."""
+    affine = np.asarray(affine, dtype=np.float64)
+    if affine.ndim != 3 or affine.shape[1:] != (2, 3):
+        raise ValueError(f"{name} must have shape (N, 2, 3), one affine per crop, got {affine.shape}")
+    values = []
+    for (a, b, tx), (c, d, ty) in affine.tolist():
+        cov = covariance_map(a, b, c, d, cov_scale)
+        values += (a, c, 0.0, 0.0, 0.0,
+                   b, d, 0.0, 0.0, 0.0,
+                   tx, ty, 0.0, 0.0, 0.0,
+                   0.0, 0.0) + cov[:3] + (0.0, 0.0) + cov[3:6] + (0.0, 0.0) + cov[6:]
+    return np.fromiter(values, np.float64, 30 * len(affine)).reshape(len(affine), 6, 5)
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise intersection over union (Na, Nb) of two box arrays; 0 for a pair that does not overlap and
     for a box without area (empty, inverted, NaN: no box, or infinite).

@@ -14,7 +14,7 @@ from typing import NamedTuple, Optional, Tuple
 import cv2
 import numpy as np
 
-from .crops import apply_affine, crop_boxes, keypoint_boxes, match_boxes, transform_covariance
+from .crops import crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
 
 
 @dataclass(frozen=True)
@@ -108,10 +108,15 @@ def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_fl
                        sigma_cap: float = 10.0) -> np.ndarray:
     """Image covariances (N, J, 3) mapped to heatmap px^2 by each crop's affine (N, 2, 3) (A C A^T), plus
     sigma_floor^2 I, with each principal sigma capped at `sigma_cap` (both in heatmap px)."""
+    return _floor_and_cap(transform_covariance(heatmap_from_image, cov), sigma_floor, sigma_cap)
+
+
+def _floor_and_cap(mapped: np.ndarray, sigma_floor: float, sigma_cap: float) -> np.ndarray:
+    """`heatmap_covariance` of covariances already in heatmap px^2 (..., 3), changed in place (the result is
+    `mapped` itself unless a sigma is capped)."""
     if not 0 < sigma_floor <= sigma_cap:
         raise ValueError(f"feedback sigmas need 0 < sigma_floor <= sigma_cap, "
                          f"got {sigma_floor} and {sigma_cap}")
-    mapped = transform_covariance(heatmap_from_image, cov)
     low, high = sigma_floor ** 2, sigma_cap ** 2
     mapped[..., ::2] += low
     # Principal variances mean +- radius (closed form for 2x2); both lie in [low, high] when
@@ -173,20 +178,29 @@ def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tupl
 
 
 def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
-                     num_joints: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Checked float64 copies of feedback arrays (P, J, 2), (P, J, 3), (P, J); a joint with a non-finite value
-    is marked absent (conf 0, zero position and covariance) so that it cannot poison a heatmap."""
-    joints, cov, conf = (np.asarray(x, dtype=np.float64) for x in (joints, cov, conf))
+                     num_joints: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Feedback arrays (P, J, 2), (P, J, 3), (P, J) checked and stacked as joint rows (P, J, 6) float64 of
+    x, y, 1, xx, xy, yy (the rows `crops.joint_maps` maps) and confidences (P, J) in [0, 1]; a joint with a
+    non-finite value is marked absent (conf 0, zero position and covariance) so that it cannot poison a
+    heatmap."""
+    joints, cov, conf = np.asarray(joints), np.asarray(cov), np.asarray(conf, dtype=np.float64)
     p = conf.shape[0] if conf.ndim == 2 else -1
     if conf.shape != (p, num_joints) or joints.shape != (p, num_joints, 2) or cov.shape != (p, num_joints, 3):
         raise ValueError(f"feedback needs joints (P, {num_joints}, 2), cov (P, {num_joints}, 3), "
                          f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
+    rows = np.empty((p, num_joints, 6))
+    rows[..., :2] = joints
+    rows[..., 2] = 1.0
+    rows[..., 3:] = cov
     # A finite sum says every value is finite (an overflowing one only takes the slower exact path).
-    if math.isfinite(joints.sum() + cov.sum() + conf.sum()):
-        return joints, cov, conf.clip(0.0, 1.0)
-    present = (conf > 0) & np.isfinite(conf) & np.isfinite(joints).all(-1) & np.isfinite(cov).all(-1)
-    return (np.where(present[..., None], joints, 0.0), np.where(present[..., None], cov, 0.0),
-            np.where(present, np.clip(conf, 0.0, 1.0), 0.0))
+    if math.isfinite(rows.sum() + conf.sum()):
+        return rows, conf.clip(0.0, 1.0)
+    present = (conf > 0) & np.isfinite(conf) & np.isfinite(rows).all(-1)
+    rows[~present] = _ABSENT_ROW
+    return rows, np.where(present, np.clip(conf, 0.0, 1.0), 0.0)
+
+
+_ABSENT_ROW = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # a joint row at the origin with zero covariance
 
 
 def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
@@ -200,14 +214,14 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     of the feedback person used (-1: none). Each matched person's joints are rendered with amplitude =
     their feedback confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
     """
-    joints, cov, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
-    ic, ip = match_feedback(crops, joints, conf, min_iou=min_iou, aspect=aspect, scale=scale)
+    rows, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
+    ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale)
     if len(ic) == 0:
         return heatmaps, np.full(len(heatmaps), -1, dtype=np.int64)
-    affine = np.asarray(heatmap_from_image, dtype=np.float64).take(ic, axis=0)
-    centres = apply_affine(affine, joints.take(ip, axis=0))
-    hm_cov = heatmap_covariance(cov.take(ip, axis=0), affine, sigma_floor=sigma_floor, sigma_cap=sigma_cap)
-    scaled = render(centres, hm_cov, conf.take(ip, axis=0) * _feedback_scale(gains), heatmaps.shape[2:])
+    maps = joint_maps(heatmap_from_image, name="heatmap_from_image").take(ic, axis=0)
+    mapped = np.matmul(rows.take(ip, axis=0), maps)  # centres and covariances in heatmap px: views onto it
+    hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)
+    scaled = render(mapped[..., :2], hm_cov, conf.take(ip, axis=0) * _feedback_scale(gains), heatmaps.shape[2:])
     if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
         return _fuse_scaled(scaled, heatmaps, gains), ip
     used = np.full(len(heatmaps), -1, dtype=np.int64)

@@ -4,7 +4,7 @@ Heatmaps are float arrays (N, J, h, w): N crops, J joint channels (COCO-17 order
 Joint = argmax moved a quarter pixel toward the higher neighbour on each axis; confidence = peak value;
 covariance by the paper's eq. 2 from a (2r + 1)^2 window about the peak, gathered per joint rather than
 masking whole maps. Joints and covariances are mapped to image px together, by one product per crop
-(`_image_maps`): the crop's heatmap -> image affine on the joint, A C A^T on its covariance.
+(`crops.joint_maps`): the crop's heatmap -> image affine on the joint, A C A^T on its covariance.
 """
 import functools
 from typing import NamedTuple, Optional, Tuple
@@ -12,7 +12,7 @@ from typing import NamedTuple, Optional, Tuple
 import cv2
 import numpy as np
 
-from .crops import covariance_map
+from .crops import joint_maps
 
 
 class Joints2D(NamedTuple):
@@ -245,7 +245,10 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         level = flat.max(axis=1).astype(np.float64)
         at_peak = flat.take(peak)
         readout = np.where(at_peak > valid_threshold, at_peak, value)
-    maps = _image_maps(image_from_heatmap, cov_scale, n)
+    maps = joint_maps(image_from_heatmap, cov_scale, "image_from_heatmap")
+    if len(maps) != n:
+        raise ValueError(f"image_from_heatmap must have shape ({n}, 2, 3), one affine per crop, "
+                         f"got {np.shape(image_from_heatmap)}")
     heatmap_px = np.empty((n * j, 6))  # per joint x, y, 1 (from `_peaks`), xx, xy, yy in heatmap px
     heatmap_px[:, :3] = stepped[:3].T
     _covariances(spread, stepped[3:].astype(np.intp), peak, level, cov_threshold, cov_window, truncation_correction,
@@ -254,22 +257,3 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     # Zero at or below the threshold, then clipped at 1: where(readout > threshold, min(readout, 1), 0).
     conf = np.minimum(cv2.threshold(readout.reshape(n, j), valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)
     return Joints2D(image_px[..., :2], conf, image_px[..., 2:])
-
-
-def _image_maps(image_from_heatmap: np.ndarray, cov_scale: float, n: int) -> np.ndarray:
-    """Per crop the (6, 5) matrix taking a joint's row (x, y, 1, xx, xy, yy) in heatmap px to (u, v, xx, xy, yy)
-    in image px: the crop's affine (N, 2, 3) on the point, `cov_scale` A C A^T (`crops.covariance_map`) on the
-    covariance. Built crop by crop in Python floats (crops are few, see `crops.iou`) so that one batched
-    product then maps every joint and its covariance."""
-    affines = np.asarray(image_from_heatmap, dtype=np.float64)
-    if affines.shape != (n, 2, 3):
-        raise ValueError(f"image_from_heatmap must have shape ({n}, 2, 3), one affine per crop, "
-                         f"got {affines.shape}")
-    values = []  # one flat list: np.fromiter takes it faster than np.array takes nested rows
-    for (a, b, tx), (c, d, ty) in affines.tolist():
-        cov = covariance_map(a, b, c, d, cov_scale)
-        values += (a, c, 0.0, 0.0, 0.0,
-                   b, d, 0.0, 0.0, 0.0,
-                   tx, ty, 0.0, 0.0, 0.0,
-                   0.0, 0.0) + cov[:3] + (0.0, 0.0) + cov[3:6] + (0.0, 0.0) + cov[6:]
-    return np.fromiter(values, np.float64, 30 * n).reshape(n, 6, 5)
