@@ -127,23 +127,25 @@ def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     for a box without area (empty, inverted, NaN: no box, or infinite).
 
     Pair by pair in Python floats: boxes per frame are few (crops, feedback persons: at most `max_persons`
-    or so each), and at that size this is several times faster than numpy, whose per-call cost dominates
-    (5 us against 26 us for one pair, still faster at 6 x 6).
+    or so each), and up to about 7 x 7 this is faster than numpy, whose per-call cost dominates (6 us against
+    26 for one pair, 26 against 32 at 6 x 6; 54 against 36 at 10 x 10).
     """
     a, b = _as_boxes(a, "a").tolist(), _as_boxes(b, "b").tolist()
-    area_b = [_area(box) for box in b]
-    out = np.zeros((len(a), len(b)))
-    for i, (ax0, ay0, ax1, ay1) in enumerate(a):
+    sized_b = [(box, _area(box)) for box in b]
+    rows = []
+    for ax0, ay0, ax1, ay1 in a:
         area_a = _area((ax0, ay0, ax1, ay1))
-        if not area_a:
-            continue
-        for j, (bx0, by0, bx1, by1) in enumerate(b):
-            width = min(ax1, bx1) - max(ax0, bx0)
-            height = min(ay1, by1) - max(ay0, by0)
-            if area_b[j] and width > 0 and height > 0:
+        row = []
+        for (bx0, by0, bx1, by1), area_b in sized_b:
+            width = (ax1 if ax1 < bx1 else bx1) - (ax0 if ax0 > bx0 else bx0)
+            height = (ay1 if ay1 < by1 else by1) - (ay0 if ay0 > by0 else by0)
+            if area_a and area_b and width > 0 and height > 0:
                 inter = width * height
-                out[i, j] = inter / (area_a + area_b[j] - inter)
-    return out
+                row.append(inter / (area_a + area_b - inter))
+            else:
+                row.append(0.0)
+        rows.append(row)
+    return np.array(rows).reshape(len(a), len(b))
 
 
 def _area(box: Sequence[float]) -> float:
