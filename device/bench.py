@@ -1,9 +1,10 @@
 """Per-crop timings of the sensor's CPU stages: preprocess (warp + quantise), postprocess, feedback.
 
 Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame. On the 2-core
-development machine at load 2.6-4.1 (Python 3.11, numpy 2), lowest of 3 runs: postprocess + feedback 0.58-0.70 ms
-at one crop per frame (0.18-0.22 + 0.40-0.48; goal 0.5), 0.30-0.37 ms per crop at three; the code before, in the
-same minutes, 0.66-0.78 and 0.36-0.46 (quiet: 0.65 and 0.37). README.md has what the time goes to.
+development machine, quiet (load 0.5-0.7), lowest of 3 runs, Python 3.11 / numpy 2: postprocess + feedback 0.45 ms
+at one crop per frame (0.14 + 0.31; goal 0.5), 0.25 ms per crop at three, 0.20 at six; the code at the start of
+that pass, in the same minutes: 0.57 (0.19 + 0.38), 0.29, 0.22. With the board's Python 3.7 / numpy 1.16 on the
+same machine: 0.61, 0.41, 0.34 (before: 0.75, 0.44, 0.35). README.md has what the time goes to.
 """
 import platform
 import time
