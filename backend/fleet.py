@@ -18,8 +18,9 @@ from typing import Any, Dict, List, Optional
 import yaml
 import zmq
 from edgepose.proto import edgepose_pb2 as pb
-from edgepose.proto import files, security, topics
+from edgepose.proto import files, security, topics, yaml_text
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
+from edgepose.proto.config_schema import config_version, identifier
 from edgepose.proto.files import text_sha256 as sha256_text
 from google.protobuf.message import DecodeError
 
@@ -39,8 +40,8 @@ class FleetError(ValueError):
 def render_offer(text: str, sensor_id: str, version: int) -> str:
     """The YAML a sensor gets: `text` with its `sensor.id` and `version` set, validated like config check."""
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
+        doc = yaml_text.load(text)
+    except (yaml.YAMLError, yaml_text.YamlLimitError) as exc:
         raise FleetError("not valid YAML: %s" % exc)
     if doc is None:
         doc = {}
@@ -53,7 +54,7 @@ def render_offer(text: str, sensor_id: str, version: int) -> str:
         raise FleetError("sensor.id %r in the file is not the target sensor %r: drop sensor.id from the file"
                          % (sensor.get("id"), sensor_id))
     doc = dict(doc, version=version, sensor=dict(sensor, id=sensor_id))
-    rendered = yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    rendered = yaml_text.dump(doc, default_flow_style=False)
     try:
         parse_sensor_config(rendered, "config for %s v%d" % (sensor_id, version))
     except ConfigError as exc:
@@ -205,16 +206,21 @@ class FleetServer:
         if key_name is not None and sid != key_name:
             self._drop("a client with key %s.key said it is sensor %r: refused" % (key_name, sid))
             return
-        if not sid or len(sid) > 64:
-            self._drop("sensor_id %r is not a sensor id" % sid[:70])
+        if identifier(sid) is not None:
+            self._drop("sensor_id %r is not a sensor id (%s)" % (sid[:70], identifier(sid)))
             return
         sensor = self.sensors.setdefault(sid, {"offered": None, "offered_at": 0.0, "last_ack": None})
         sensor.update(routing=routing, last_seen=time.monotonic())
         if kind == HELLO:
             sensor.update(version=message.config_version, sha256=message.config_sha256,
                           software=message.software_version)
-            self._give_all(sid, message.config_version)
-            self._reconcile(sid, message.config_version, message.config_sha256)
+            try:
+                self._give_all(sid, message.config_version)
+                self._reconcile(sid, message.config_version, message.config_sha256)
+            except FleetError as exc:
+                self._drop("sensor %s runs v%d, no config can be offered above it: %s"
+                           % (sid, message.config_version, exc))
+                return
         elif kind == STATUS:
             sensor.update(version=message.config_version, fps=message.fps, frames_dropped=message.frames_dropped,
                           sends_dropped=message.sends_dropped, uptime_s=message.uptime_s,
@@ -360,12 +366,12 @@ class FleetServer:
 
 def _file_version(text: str) -> Optional[int]:
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
+        doc = yaml_text.load(text)
+    except (yaml.YAMLError, yaml_text.YamlLimitError) as exc:
         raise FleetError("not valid YAML: %s" % exc)
     version = doc.get("version") if isinstance(doc, dict) else None
-    if version is not None and (not isinstance(version, int) or isinstance(version, bool) or version < 1):
-        raise FleetError("version: expected a positive integer, got %r" % (version,))
+    if version is not None and config_version(version) is not None:
+        raise FleetError("version: %s, got %r" % (config_version(version), version))
     return version
 
 

@@ -31,6 +31,7 @@ from typing import Any, Dict, List, Optional
 
 import yaml
 from edgepose.proto import files, keys
+from edgepose.proto import yaml_text as yaml_io
 from edgepose.proto.config import ConfigError, parse_sensor_config
 from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT
 
@@ -75,11 +76,11 @@ def _host(where: str, value: Any) -> str:
 
 def _read_yaml(path: str, what: str) -> Any:
     try:
-        with open(path) as f:
-            return yaml.safe_load(f)
+        with open(path, encoding="utf-8") as f:
+            return yaml_io.load(f.read())
     except OSError as exc:
         raise ProvisionError(f"cannot read {what} {path}: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, yaml_io.YamlLimitError, UnicodeDecodeError) as exc:
         raise ProvisionError(f"{what} {path} is not valid YAML: {exc}") from None
 
 
@@ -231,7 +232,7 @@ def _write(path: str, text: str, mode: int = 0o644) -> None:
 
 
 def yaml_text(doc: Any) -> str:
-    return yaml.safe_dump(doc, default_flow_style=False, sort_keys=False)
+    return yaml_io.dump(doc, default_flow_style=False)
 
 
 def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:

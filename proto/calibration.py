@@ -31,6 +31,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import yaml
 
+from . import yaml_text
 from .camera import Camera, CameraError, matrix_to_rodrigues, rodrigues_to_matrix
 
 # Image sizes of the public datasets whose calibration files do not carry them.
@@ -242,9 +243,9 @@ def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,
         return cameras_from_dict(path, data)
     if ext in (".yaml", ".yml"):
         try:
-            with open(path) as f:
-                data = yaml.safe_load(f)
-        except (yaml.YAMLError, UnicodeDecodeError) as err:
+            with open(path, encoding="utf-8") as f:
+                data = yaml_text.load(f.read())
+        except (yaml.YAMLError, yaml_text.YamlLimitError, UnicodeDecodeError) as err:
             raise CalibrationError(f"{path}: not valid YAML: {err}") from None
         return cameras_from_dict(path, data)
     raise CalibrationError(f"{path}: unknown calibration format {ext!r}: use .toml, .json, .yaml or .yml")
@@ -260,7 +261,7 @@ def save_calibration(path: str, cameras: Sequence[Camera]) -> None:
             if ext == ".json":
                 json.dump(cameras_to_dict(cameras), f, indent=1)
             else:
-                yaml.safe_dump(cameras_to_dict(cameras), f, default_flow_style=None, sort_keys=False)
+                yaml_text.dump(cameras_to_dict(cameras), f, default_flow_style=None)
     else:
         raise CalibrationError(f"{path}: cannot write format {ext!r}: use .toml, .json, .yaml or .yml")
 

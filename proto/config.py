@@ -9,6 +9,7 @@ from typing import Any, Callable, Dict, Optional
 
 import yaml
 
+from . import yaml_text
 from .config_backend import BACKEND_SCHEMA, check_backend
 from .config_schema import ConfigError, Schema, apply
 from .config_sensor import SENSOR_SCHEMA, check_sensor
@@ -23,7 +24,9 @@ def _parse_yaml(text: str, source: str) -> Any:
     if len(text.encode("utf-8")) > MAX_CONFIG_BYTES:
         raise ConfigError("%s: %d bytes, larger than the %d allowed" % (source, len(text.encode("utf-8")), MAX_CONFIG_BYTES))
     try:
-        return yaml.safe_load(text)
+        return yaml_text.load(text)
+    except yaml_text.YamlLimitError as error:
+        raise ConfigError("%s: %s" % (source, error))
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = " at line %d, column %d" % (mark.line + 1, mark.column + 1) if mark is not None else ""
@@ -79,4 +82,4 @@ def detect_kind(path: str) -> str:
 
 
 def dump_config(config: Dict[str, Any]) -> str:
-    return yaml.safe_dump(config, sort_keys=False, default_flow_style=False)
+    return yaml_text.dump(config, default_flow_style=False)

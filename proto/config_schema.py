@@ -6,6 +6,7 @@ and what is allowed), which generic validators do not phrase.
 """
 import copy
 import os
+import reprlib
 from typing import Any, Callable, Dict, List, NamedTuple, Optional
 
 Check = Callable[[Any], Optional[str]]   # None when the value is fine, else "expected ..."
@@ -24,6 +25,9 @@ class Field(NamedTuple):
 
 Schema = Dict[str, Any]     # key -> Field or nested Schema
 
+_PREVIEW = reprlib.Repr()
+_PREVIEW.maxlevel, _PREVIEW.maxlist, _PREVIEW.maxdict, _PREVIEW.maxstring, _PREVIEW.maxother = 2, 4, 4, 40, 40
+
 
 def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
@@ -35,6 +39,13 @@ def _is_number(value: Any) -> bool:
 
 def positive_int(value: Any) -> Optional[str]:
     return None if _is_int(value) and value > 0 else "expected a positive integer"
+
+
+MAX_VERSION = 2 ** 32 - 1   # config versions travel as uint32 (Frame2D.config_version, fleet messages)
+
+
+def config_version(value: Any) -> Optional[str]:
+    return None if _is_int(value) and 0 < value <= MAX_VERSION else "expected an integer from 1 to %d" % MAX_VERSION
 
 
 def non_negative_int(value: Any) -> Optional[str]:
@@ -133,10 +144,11 @@ def describe(schema: Schema, prefix: str = "") -> List[str]:
 
 
 def _show(value: Any) -> str:
+    """A bounded preview: a value from outside may be huge or shared many times over (YAML aliases)."""
     if isinstance(value, str):
         return '"%s"' % value[:80]
     if value is None:
         return "null"
     if isinstance(value, bool):
         return "true" if value else "false"
-    return repr(value)[:80]
+    return _PREVIEW.repr(value)[:80]

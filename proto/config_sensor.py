@@ -5,6 +5,7 @@ from .config_schema import (
     Field,
     boolean,
     choice,
+    config_version,
     endpoint,
     identifier,
     non_negative_int,
@@ -26,7 +27,7 @@ def _model(kind: str) -> Dict[str, Field]:
 
 
 SENSOR_SCHEMA = {
-    "version": Field(1, positive_int, "config version, bumped by every push; older or equal offers are rejected"),
+    "version": Field(1, config_version, "config version, bumped by every push; older or equal offers are rejected"),
     "sensor": {"id": Field("cam1", identifier, "sensor id: names this sensor on the wire and in the calibration")},
     "camera": {
         "source": Field("/dev/video0", text, "V4L2 device, video file or folder of images"),

@@ -19,10 +19,10 @@ from dataclasses import asdict, dataclass
 from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
-import yaml
 import zmq
 from edgepose.backend.pipeline import Pipeline
 from edgepose.backend.warmup import warm_up
+from edgepose.proto import yaml_text
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import MAX_MESSAGE_BYTES, SKELETONS_TOPIC
 from zmq.utils.monitor import recv_monitor_message
@@ -94,7 +94,7 @@ def free_ports(count: int) -> List[int]:
 
 def _write_yaml(path: str, data: dict) -> str:
     with open(path, "w", encoding="utf-8") as handle:
-        yaml.safe_dump(data, handle, sort_keys=False)
+        yaml_text.dump(data, handle)
     return path
 
 

@@ -78,3 +78,27 @@ def test_garbage_is_dropped_and_the_fleet_keeps_serving(tmp_path):
     finally:
         context.destroy(linger=0)
         fleet.stop()
+
+
+def test_versions_past_the_wire_are_refused_and_a_sensor_at_the_top_does_not_crash_the_fleet(tmp_path):
+    site = Site(str(tmp_path))
+    fleet = Fleet(site)
+    (tmp_path / "big.yaml").write_text("version: 4294967296\n")
+    (tmp_path / "all.yaml").write_text("detector: {period_s: 2.0}\n")
+    context = zmq.Context()
+    try:
+        code, _, err = fleet.command("push", "--all", str(tmp_path / "big.yaml"))
+        assert code == 2 and "4294967295" in err
+        code, _, err = fleet.command("push", "--all", str(tmp_path / "all.yaml"))
+        assert code == 0, err
+        dealer = context.socket(zmq.DEALER)
+        dealer.setsockopt(zmq.LINGER, 0)
+        security.secure_client(dealer, site.security("cam1"), keys.load_public_key(site.public("fleet")))
+        dealer.connect(fleet.endpoint)
+        dealer.send_multipart([HELLO, pb.SensorHello(sensor_id="cam1", config_version=2 ** 32 - 1).SerializeToString()])
+        fleet.wait_for(lambda table: "cam1" in table and table["cam1"]["online"])
+        assert fleet.process.poll() is None
+        assert "no config can be offered above it" in "".join(fleet.log)
+    finally:
+        context.destroy(linger=0)
+        fleet.stop()
