@@ -1,17 +1,34 @@
 #!/usr/bin/env bash
-# The test command (README, .ci/run): installs everything the tests need into .venv, fetches the real models
-# and test media (cached in models/ and .cache/), then runs the Python 3.7 check, the linter and pytest.
+# The test command (README, .ci/run): installs the Python side into .venv (the repo's own folder), fetches the
+# real models and test media (cached in models/ and .cache/), then runs the Python 3.7 check, the linter, pytest
+# and the board-runtime job. It changes nothing outside the checkout unless asked:
+#   tools/test.sh [--with-system-packages] [PYTEST ARGS...]
+#   --with-system-packages (or EDGEPOSE_SYSTEM_PACKAGES=1): as root, also install the Debian tools the packaging
+#     tests use (tools/ci-apt-packages.sh: systemd-analyze, dpkg, e2fsprogs, chrony). Without it those tests skip
+#     with the install line. CI uses it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+system_packages="${EDGEPOSE_SYSTEM_PACKAGES:-0}"
+if [ "${1:-}" = "--with-system-packages" ]; then
+  system_packages=1
+  shift
+fi
+if [ "$system_packages" = 1 ] && [ "$(id -u)" != 0 ]; then
+  echo "test.sh: --with-system-packages installs Debian packages and needs root (run it with sudo, or drop the flag:" \
+       "the tests that need those tools then skip and name the package)" >&2
+  exit 2
+fi
 
 python3 -m venv .venv
 .venv/bin/pip install -q --disable-pip-version-check -e '.[device,backend,dev]'
 export PATH="$PWD/.venv/bin:$PATH"
 
-if [ -x tools/ci-apt-packages.sh ]; then tools/ci-apt-packages.sh; fi
-tools/gen_proto.sh "$(mktemp -d)"            # installs the pinned protoc for the generated-code drift test
+if [ "$system_packages" = 1 ]; then tools/ci-apt-packages.sh; fi
+tools/gen_proto.sh "$(mktemp -d)"            # installs the pinned protoc into .cache/ for the generated-code drift test
 edgepose models fetch                         # real models for the real-model tests
-if [ -x tools/fetch-test-media.sh ]; then tools/fetch-test-media.sh; fi
+tools/fetch-test-media.sh
+tools/fetch-pose2sim-demo.sh                  # the public 4-camera recording for the real-recording tests
 
 echo "== Python 3.7 check of the code that runs on the board"
 vermin -t=3.7- --no-tips --violations --eval-annotations --exclude-regex '_pb2\.py$' proto device cli
