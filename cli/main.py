@@ -11,6 +11,8 @@ import os
 import sys
 from typing import List, Optional
 
+from edgepose.proto import __version__
+
 from .errors import CliError
 
 COMMAND_MODULES = [
@@ -24,15 +26,29 @@ COMMAND_MODULES = [
 ]
 
 
+LOG_LEVELS = ["DEBUG", "INFO", "WARNING", "ERROR"]
+
+
+def _add_global_options(parser: argparse.ArgumentParser, top: bool) -> None:
+    """`--log-level` before or after the subcommand: every subparser takes it too, with SUPPRESS as its default
+    so that a subcommand that does not see it keeps the value given before it."""
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="INFO" if top else argparse.SUPPRESS,
+                        help="logging level (default INFO)")
+    for action in parser._actions:   # argparse exposes subparsers only through this attribute
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in set(action.choices.values()):
+                _add_global_options(sub, top=False)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="edgepose", description="Multi-view 3D human pose estimation on smart edge sensors.")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-                        help="logging level (default INFO)")
+    parser.add_argument("--version", action="version", version="edgepose " + __version__)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     subparsers.required = True
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(subparsers)
+    _add_global_options(parser, top=True)
     return parser
 
 

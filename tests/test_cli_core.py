@@ -1,7 +1,11 @@
 """The `edgepose` command itself: help, config check and bench wire, as a real subprocess."""
 import json
+import os
+import re
 import subprocess
 import sys
+
+from edgepose.cli.main import build_parser
 
 
 def edgepose(*args):
@@ -39,3 +43,18 @@ def test_config_keys_lists_every_key_with_its_default():
     assert result.returncode == 0
     assert "sync.max_skew_s (default 0.067): " in result.stdout
     assert "feedback.alpha (default 0.056): " in edgepose("config", "keys").stdout
+
+
+def test_version_is_the_release_in_pyproject():
+    with open(os.path.join(os.path.dirname(__file__), "..", "pyproject.toml")) as handle:
+        release = re.search(r'(?m)^version = "([^"]+)"', handle.read()).group(1)
+    result = edgepose("--version")
+    assert result.returncode == 0 and result.stdout.strip() == "edgepose " + release
+
+
+def test_global_options_work_before_and_after_the_subcommand():
+    parser = build_parser()
+    assert parser.parse_args(["config", "keys"]).log_level == "INFO"
+    assert parser.parse_args(["--log-level", "ERROR", "config", "keys"]).log_level == "ERROR"
+    assert parser.parse_args(["config", "keys", "--log-level", "DEBUG"]).log_level == "DEBUG"
+    assert parser.parse_args(["fleet", "status", "--log-level", "WARNING"]).log_level == "WARNING"
