@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "edgepose.cli.skeleton_commands",
     "edgepose.cli.sim_commands",
     "edgepose.cli.backend_commands",
+    "edgepose.cli.export_commands",
 ]
 
 
