@@ -37,7 +37,8 @@ class Receiver:
     A message that does not decode (wrong bytes, several parts) is counted in `malformed` and dropped; the
     first reason of each `log_interval_s` is logged with how many followed it, so a misbehaving sender cannot
     flood the log. A message over MAX_MESSAGE_BYTES never arrives: zmq closes the connection that sent it.
-    `socket_security`: as `bind_socket`.
+    `socket_security`: as `bind_socket`. `tap(sensor_id, payload, received_ns)`, when set, sees every frame
+    that decoded, as its bytes (the session recorder).
     """
 
     def __init__(self, endpoint: str, *, context: Optional[zmq.Context] = None, rcvhwm: int = 1000,
@@ -52,6 +53,7 @@ class Receiver:
         self._clock = clock
         self._last_log = None
         self._unlogged = 0
+        self.tap: Optional[Callable[[str, bytes, int], None]] = None
 
     def _bad(self, reason: str) -> None:
         self.malformed += 1
@@ -84,11 +86,13 @@ class Receiver:
     def decode(self, payloads: List[bytes]) -> List[Frame2D]:
         """The frames among `payloads`, in order; a malformed one is counted, logged (see above) and dropped."""
         frames = []
-        for result in decode_frame2d_many(payloads):
+        for payload, result in zip(payloads, decode_frame2d_many(payloads)):
             if isinstance(result, WireError):
                 self._bad(str(result))
             else:
                 frames.append(result)
+                if self.tap is not None:
+                    self.tap(result.sensor_id, payload, time.time_ns())
         return frames
 
     def close(self) -> None:

@@ -16,6 +16,7 @@ from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 from .jsonl import JsonlWriter
 from .pipeline import Pipeline, pipeline_from_config, single_threaded_blas
 from .receiver import Receiver, bind_socket
+from .recording import McapRecorder, session_attachments
 from .sync import FrameSync
 from .warmup import warm_up
 
@@ -69,6 +70,11 @@ class BackendService:
         if self.auth is not None:
             self.auth.watch(self.receiver.socket, self.feedback_pub, self.skeletons_pub)
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
+        self.recorder = None
+        if config["output"]["mcap"]:
+            self.recorder = McapRecorder(config["output"]["mcap"], session_attachments(config))
+        if self.recorder is not None:
+            self.receiver.tap = self.recorder.frame
         self.stop_event = threading.Event()
         self._unknown_logged: Dict[str, int] = {}
         self._received: Dict[str, int] = {}
@@ -88,12 +94,19 @@ class BackendService:
                 self._last_failure_log = time.monotonic()
             return None
 
-    def publish(self, result) -> None:
+    def publish(self, result, step_now_ns: int) -> None:
+        """Send the step's feedback and skeletons (and write them to the outputs); `step_now_ns` is the time
+        the step ran with, which a recording keeps so that a replay can step with it again."""
         for sensor_id, payload in result.feedback_payloads.items():
             self.feedback_pub.send_multipart([feedback_topic(sensor_id), payload])
         self.skeletons_pub.send_multipart([SKELETONS_TOPIC, result.skeletons_payload])
         if self.jsonl is not None:
             self.jsonl.write(result.skeletons)
+        if self.recorder is not None:
+            sent = time.time_ns()
+            for sensor_id, payload in result.feedback_payloads.items():
+                self.recorder.feedback(sensor_id, payload, sent)
+            self.recorder.skeletons(result.skeletons_payload, sent, step_now_ns)
 
     def _log_stats(self, stats: Stats, seconds: float) -> None:
         log.info("backend: %s; malformed %d, failed sets %d", stats.line(seconds), self.receiver.malformed,
@@ -127,7 +140,7 @@ class BackendService:
                     break
                 result = self._step(frame_set, now)
                 if result is not None:
-                    self.publish(result)
+                    self.publish(result, now)
                     stats.add(result.timings_ms)
             if time.monotonic() - last_log >= self.log_interval_s:
                 self._log_stats(stats, time.monotonic() - last_log)
@@ -142,6 +155,8 @@ class BackendService:
         self.skeletons_pub.close(linger=0)
         if self.jsonl is not None:
             self.jsonl.close()
+        if self.recorder is not None:
+            self.recorder.close()
 
 
 def run_service(config: Dict[str, Any]) -> int:

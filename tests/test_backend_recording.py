@@ -1,0 +1,111 @@
+"""Sessions as MCAP: `edgepose backend run` with `output.mcap` records every Frame2D it gets and every Feedback2D
+and Skeletons3D it sends (real sockets, real subprocess); the file opens with the `mcap` reader and its embedded
+protobuf schemas; `edgepose replay --mcap` runs the backend again on it and gets the same Skeletons3D."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zmq
+from edgepose.backend.recording import read_recording
+from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
+from edgepose.proto.calibration import save_calibration
+from edgepose.proto.wire import encode_frame2d
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from test_backend_service import free_port
+
+FPS = 15.0
+FRAMES = 30
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "edgepose.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A 2-person, 4-camera session recorded by the real service."""
+    tmp = tmp_path_factory.mktemp("rec")
+    rig = ring_rig(4)
+    save_calibration(str(tmp / "rig.toml"), rig)
+    ports = [free_port() for _ in range(3)]
+    (tmp / "backend.yaml").write_text(
+        f"calibration: {tmp / 'rig.toml'}\n"
+        f"endpoints: {{frames: 'tcp://127.0.0.1:{ports[0]}', feedback: 'tcp://127.0.0.1:{ports[1]}', "
+        f"skeletons: 'tcp://127.0.0.1:{ports[2]}'}}\n"
+        f"security: {{mode: plain}}\noutput: {{mcap: {tmp / 'run.mcap'}, jsonl: {tmp / 'live.jsonl'}}}\n")
+    proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config", str(tmp / "backend.yaml")],
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        for line in proc.stderr:
+            if "frames on" in line:
+                break
+        context = zmq.Context()
+        push = context.socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 1000)
+        push.connect(f"tcp://127.0.0.1:{ports[0]}")
+        truth = walking_persons(2, FRAMES, fps=FPS, speed_mps=0.5)
+        rng = np.random.RandomState(1)
+        t0 = time.time_ns()
+        for k in range(FRAMES):
+            for frame in frame_set(rig, truth[k], t0 + int(k * 1e9 / FPS), k, noise_px=1.0, rng=rng).values():
+                push.send(encode_frame2d(frame))
+            time.sleep(1.0 / FPS)
+        time.sleep(0.5)
+        push.close()
+        context.term()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return tmp, rig
+
+
+def test_recording_has_every_message_with_its_schema(recorded):
+    tmp, rig = recorded
+    topics = {}
+    with open(tmp / "run.mcap", "rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        for schema, channel, _message, decoded in reader.iter_decoded_messages():
+            topics.setdefault(channel.topic, []).append(decoded)
+            assert schema.encoding == "protobuf" and schema.name.startswith("edgepose.v1.")
+    for cam in rig:
+        assert len(topics["/edgepose/frame2d/" + cam.name]) == FRAMES
+        assert topics["/edgepose/frame2d/" + cam.name][3].sensor_id == cam.name
+        assert len(topics["/edgepose/feedback2d/" + cam.name]) == len(topics["/edgepose/skeletons3d"])
+    live = (tmp / "live.jsonl").read_text().splitlines()
+    assert len(topics["/edgepose/skeletons3d"]) == len(live) >= FRAMES - 2
+    recording = read_recording(str(tmp / "run.mcap"))
+    assert sorted(recording.attachments) == ["backend.yaml", "calibration.toml"]
+    assert recording.attachments["calibration.toml"] == (tmp / "rig.toml").read_bytes()
+
+
+def test_replay_of_the_recording_gives_the_same_skeletons(recorded):
+    tmp, _ = recorded
+    result = _cli("replay", "--mcap", str(tmp / "run.mcap"), "--out", str(tmp / "again.jsonl"), "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    live = (tmp / "live.jsonl").read_text().splitlines()
+    assert summary["sets"] == len(live) and summary["identical"] == summary["sets"] and summary["unused_frames"] <= 4
+    again = [json.loads(line) for line in (tmp / "again.jsonl").read_text().splitlines()]
+    assert [p["persons"] for p in again] == [json.loads(line)["persons"] for line in live]
+    assert sum(len(p["persons"]) for p in again) > FRAMES    # the persons were there, not an empty replay
+
+
+def test_replay_with_another_config_differs_and_bad_files_are_named(recorded, tmp_path):
+    tmp, _ = recorded
+    result = _cli("replay", "--mcap", str(tmp / "run.mcap"), "--out", str(tmp_path / "raw.jsonl"),
+                  "--no-skeleton-model", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["identical"] < summary["sets"]
+    (tmp_path / "bad.mcap").write_bytes(b"not an mcap file at all")
+    result = _cli("replay", "--mcap", str(tmp_path / "bad.mcap"), "--out", str(tmp_path / "x.jsonl"))
+    assert result.returncode == 2 and "not a readable edgepose MCAP" in result.stderr
