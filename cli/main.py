@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "edgepose.cli.sim_commands",
     "edgepose.cli.backend_commands",
     "edgepose.cli.export_commands",
+    "edgepose.cli.view_commands",
 ]
 
 
