@@ -55,14 +55,20 @@ def frustum_points(camera: Camera, depth_m: float = FRUSTUM_DEPTH_M) -> np.ndarr
 class LiveView:
     """The Foxglove server and its channels; `show_*` turn edgepose messages into Foxglove ones."""
 
-    def __init__(self, cameras: Sequence[Camera], host: str = "127.0.0.1", port: int = 8765):
+    def __init__(self, cameras: Sequence[Camera], host: str = "127.0.0.1", port: Optional[int] = 8765,
+                 record: Optional[str] = None):
         import foxglove
         from foxglove import messages
         from foxglove.channels import ImageAnnotationsChannel, SceneUpdateChannel
         self._m = messages
         self.cameras = list(cameras)
-        self.server = foxglove.start_server(name="edgepose", host=host, port=port)
-        self.port = self.server.port
+        self.server = None if port is None else foxglove.start_server(name="edgepose", host=host, port=port)
+        self.port = None if self.server is None else self.server.port
+        try:
+            self.mcap = None if record is None else foxglove.open_mcap(record, allow_overwrite=True)
+        except Exception as exc:   # the SDK raises its own error types for a path it cannot write
+            self.close()
+            raise ValueError("recording %s: cannot write it (%s); pick a writable path" % (record, exc)) from None
         self._skeletons = SceneUpdateChannel("/skeletons")
         self._cameras = SceneUpdateChannel("/cameras")
         self._feedback = {c.name: ImageAnnotationsChannel("/feedback/" + c.name) for c in self.cameras}
@@ -136,15 +142,19 @@ class LiveView:
         channel.log(m.ImageAnnotations(points=points), log_time=now_ns)
 
     def close(self) -> None:
-        self.server.stop()
+        if self.server is not None:
+            self.server.stop()
+        if getattr(self, "mcap", None) is not None:
+            self.mcap.close()
 
 
 def run_view(cameras: Sequence[Camera], skeletons_endpoint: str, feedback_endpoint: str, *,
-             socket_security: security.SocketSecurity, server_key: Optional[bytes], host: str, port: int,
-             stop, ready=None) -> Dict[str, int]:
+             socket_security: security.SocketSecurity, server_key: Optional[bytes], host: str, port: Optional[int],
+             stop, ready=None, record: Optional[str] = None) -> Dict[str, int]:
     """Subscribe, show, repeat until `stop()` is true; returns the counts of messages shown and dropped.
-    `ready(port)` is called once the WebSocket listens."""
-    view = LiveView(cameras, host, port)
+    `port` None serves no WebSocket; `record` also writes everything shown to that MCAP file (Foxglove opens
+    it as it showed live). `ready(port)` is called once the subscriptions are made."""
+    view = LiveView(cameras, host, port, record)
     context = zmq.Context()
     sockets: List[zmq.Socket] = []
     counts = {"skeletons": 0, "feedback": 0, "malformed": 0}

@@ -1,6 +1,7 @@
 """`edgepose view` against a running backend, both real subprocesses, read by a real Foxglove WebSocket client
 (the Foxglove WebSocket protocol, foxglove.sdk.v1, over `websockets`): the channels are advertised with their protobuf schemas,
-the camera frusta come from the calibration and the skeletons are the persons the sensors see."""
+the camera frusta come from the calibration and the skeletons are the persons the sensors see; `edgepose record`
+beside it writes the same scene to an MCAP file."""
 import asyncio
 import base64
 import json
@@ -19,6 +20,8 @@ from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.wire import encode_frame2d
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from test_backend_service import free_port
 
 websockets = pytest.importorskip("websockets", reason="the WebSocket client: pip install websockets")
@@ -81,8 +84,10 @@ def test_live_view_shows_the_backend_in_foxglove(tmp_path):
         f"endpoints: {{frames: 'tcp://127.0.0.1:{ports[0]}', feedback: 'tcp://127.0.0.1:{ports[1]}', "
         f"skeletons: 'tcp://127.0.0.1:{ports[2]}'}}\n")
     backend, _ = _start(["backend", "run", "--config", str(tmp_path / "backend.yaml")], "frames on")
-    view = None
+    view = recorder = None
     try:
+        recorder, _ = _start(["record", "--config", str(tmp_path / "backend.yaml"), "--out", str(tmp_path / "s.mcap"),
+                              "--json"], "record: recording to")
         view, line = _start(["view", "--config", str(tmp_path / "backend.yaml"), "--port", "0", "--json"],
                             "view: ws://")
         url = line.strip().split("view: ")[1]
@@ -122,8 +127,16 @@ def test_live_view_shows_the_backend_in_foxglove(tmp_path):
         out, err = view.communicate(timeout=20)
         assert view.returncode == 0, err
         assert json.loads(out.strip().splitlines()[-1])["skeletons"] >= 5
+        recorder.send_signal(signal.SIGTERM)
+        out, err = recorder.communicate(timeout=20)
+        assert recorder.returncode == 0, err
+        with open(tmp_path / "s.mcap", "rb") as handle:       # what Foxglove opens: the same scene
+            reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+            scenes = [(channel.topic, len(decoded.entities)) for _, channel, _, decoded
+                      in reader.iter_decoded_messages(topics=["/skeletons", "/cameras"])]
+        assert ("/cameras", 4) in scenes and scenes.count(("/skeletons", 2)) >= 5
     finally:
-        for proc in (view, backend):
+        for proc in (view, recorder, backend):
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.communicate()
