@@ -10,6 +10,8 @@ def register(subparsers) -> None:
     check.add_argument("file", help="YAML config file")
     check.add_argument("--kind", choices=["sensor", "backend"], help="which config (default: from its keys)")
     check.add_argument("--json", action="store_true", help="print the effective config as JSON")
+    check.add_argument("--no-files", action="store_true",
+                       help="do not check that the files it names exist (a board's config checked elsewhere)")
     check.set_defaults(func=config_check)
     keys = config_sub.add_parser("keys", help="list every config key with its default and what it does")
     keys.add_argument("--kind", choices=["sensor", "backend"], default="sensor", help="which config (default sensor)")
@@ -39,9 +41,28 @@ def config_check(args) -> int:
         effective = loader(args.file)
     except config.ConfigError as error:
         raise CliError(str(error))
+    if not args.no_files:
+        missing = missing_files(kind, effective)
+        if missing:
+            raise CliError("%s: %s (or pass --no-files to check a config for another machine)"
+                           % (args.file, "; ".join("%s: %s does not exist" % pair for pair in missing)))
     print(json.dumps(effective, indent=2) if args.json else "# %s config %s: valid\n%s"
           % (kind, args.file, config.dump_config(effective)), end="" if not args.json else "\n")
     return 0
+
+
+def missing_files(kind: str, effective: dict) -> list:
+    """(key, path) of the input files an effective config names that are not there; key files only where the
+    security mode uses them."""
+    import os
+
+    from edgepose.proto.config_backend import BACKEND_SCHEMA
+    from edgepose.proto.config_schema import input_files
+    from edgepose.proto.config_sensor import SENSOR_SCHEMA
+    named = input_files(SENSOR_SCHEMA if kind == "sensor" else BACKEND_SCHEMA, effective)
+    if effective["security"]["mode"] != "curve":
+        named = [(key, path) for key, path in named if not key.startswith("security.")]
+    return [(key, path) for key, path in named if not os.path.exists(path)]
 
 
 def config_keys(args) -> int:

@@ -42,9 +42,9 @@ BACKEND_SCHEMA = {
         "noise_m": Field(0.12, number(0, 10), "isotropic noise added to the predicted joints, metres"),
     },
     "feedback": {"enabled": Field(True, boolean, "send semantic feedback to the sensors")},
-    "output": {"jsonl": Field(None, optional(text), "also write Skeletons3D as JSON lines to this file", True),
+    "output": {"jsonl": Field(None, optional(text), "also write Skeletons3D as JSON lines to this file", True, True),
                "mcap": Field(None, optional(text), "record the session (every Frame2D received, Feedback2D and "
-                             "Skeletons3D sent) to this MCAP file; `edgepose replay --mcap` runs it again", True)},
+                             "Skeletons3D sent) to this MCAP file; `edgepose replay --mcap` runs it again", True, True)},
     "logging": {
         "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
         "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),

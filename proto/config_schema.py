@@ -7,7 +7,7 @@ and what is allowed), which generic validators do not phrase.
 import copy
 import os
 import reprlib
-from typing import Any, Callable, Dict, List, NamedTuple, Optional
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Tuple
 
 Check = Callable[[Any], Optional[str]]   # None when the value is fine, else "expected ..."
 
@@ -21,6 +21,7 @@ class Field(NamedTuple):
     check: Check
     doc: str
     is_path: bool = False   # relative paths are resolved against the config file's folder
+    is_output: bool = False  # a path the process writes (not expected to exist yet)
 
 
 Schema = Dict[str, Any]     # key -> Field or nested Schema
@@ -130,6 +131,17 @@ def apply(schema: Schema, values: Any, source: str, base_dir: str, prefix: str =
             value = os.path.normpath(os.path.join(base_dir, value))
         result[key] = value
     return result
+
+
+def input_files(schema: Schema, config: Dict[str, Any], prefix: str = "") -> List[Tuple[str, str]]:
+    """(key path, file) of every input file the effective `config` names (outputs and nulls left out)."""
+    found = []
+    for key, entry in schema.items():
+        if isinstance(entry, dict):
+            found += input_files(entry, config.get(key) or {}, prefix + key + ".")
+        elif entry.is_path and not entry.is_output and isinstance(config.get(key), str):
+            found.append((prefix + key, config[key]))
+    return found
 
 
 def describe(schema: Schema, prefix: str = "") -> List[str]:

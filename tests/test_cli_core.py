@@ -20,7 +20,7 @@ def test_help_lists_commands():
 def test_config_check_prints_effective_config_and_fails_in_one_line(tmp_path):
     good = tmp_path / "s.yaml"
     good.write_text("sensor: {id: cam4}\n")
-    result = edgepose("config", "check", str(good), "--json")
+    result = edgepose("config", "check", str(good), "--json", "--no-files")
     assert result.returncode == 0
     assert json.loads(result.stdout)["sensor"]["id"] == "cam4"
     bad = tmp_path / "b.yaml"
@@ -29,6 +29,23 @@ def test_config_check_prints_effective_config_and_fails_in_one_line(tmp_path):
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         'edgepose: error: %s: camera.fps: expected a positive integer, got "thirty"' % bad]
+
+
+def test_config_check_names_every_missing_input_file_but_not_outputs(tmp_path):
+    (tmp_path / "rig.toml").write_text("")
+    config = tmp_path / "backend.yaml"
+    config.write_text("calibration: rig.toml\nsecurity: {mode: plain}\noutput: {jsonl: out/poses.jsonl}\n")
+    assert edgepose("config", "check", str(config)).returncode == 0
+    config.write_text("calibration: nowhere.toml\nsecurity: {mode: curve, secret_key: k/backend.key_secret}\n")
+    result = edgepose("config", "check", str(config))
+    assert result.returncode == 2
+    assert "calibration: %s does not exist" % (tmp_path / "nowhere.toml") in result.stderr
+    assert "security.secret_key: %s does not exist" % (tmp_path / "k" / "backend.key_secret") in result.stderr
+    sensor = tmp_path / "sensor.yaml"
+    sensor.write_text("security: {mode: plain}\nmodels: {pose: {cpu: missing.tflite}}\n")
+    result = edgepose("config", "check", str(sensor))
+    assert result.returncode == 2 and "models.pose.cpu: %s does not exist" % (tmp_path / "missing.tflite") in result.stderr
+    assert "security." not in result.stderr
 
 
 def test_bench_wire_json_reports_sizes():
