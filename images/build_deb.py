@@ -25,8 +25,10 @@ HERE = os.path.join(REPO, "images", "deb")
 PACKAGE = "edgepose"
 PYTHON_PACKAGES = ("proto", "device", "cli")  # the board runs no backend or simulator
 PYTHON_FILES = re.compile(r".*\.(py|proto)$")
-DEPENDS = ("python3 (>= 3.7), python3-numpy, python3-zmq, python3-yaml, python3-protobuf, python3-opencv, "
-           "python3-scipy, python3-pycoral, python3-tflite-runtime")
+# The versions the code is tested with in the board-runtime job (docs/board.md): Debian 10's own.
+DEPENDS = ("python3 (>= 3.7), python3-numpy (>= 1:1.16.2), python3-zmq (>= 17.1.2), python3-yaml (>= 3.13), "
+           "python3-protobuf (>= 3.6.1), python3-opencv (>= 3.2), python3-scipy (>= 1.1.0), python3-pycoral, "
+           "python3-tflite-runtime")
 RECOMMENDS = "chrony"
 UNITS = ("edgepose-sensor.service", "edgepose-firstboot.service")
 MAINTAINER_SCRIPTS = ("postinst", "prerm", "postrm")

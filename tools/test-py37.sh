@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The board's runtime on this machine: Python 3.7 with numpy 1.16, protobuf 4.21, PyYAML 5, pyzmq 22, OpenCV 4.1
-# and scipy 1.3 (Mendel 5 ships these or older), running the tests of what runs on the board: proto/, device/
-# and the CLI. No TFLite runtime wheel on PyPI builds against numpy 1.16, so the interpreter tests skip here
-# and run in the main suite. Needs a Python 3.7 (pyenv's, or PYTHON37=/path/to/python3.7).
+# The board's runtime on this machine: Python 3.7 with the versions Mendel 5 (Debian 10) installs, as listed in
+# docs/board.md: numpy 1.16.2, protobuf 3.6.1, PyYAML 3.13, pyzmq 17.1.2, SciPy 1.1.0; OpenCV 3.4.3 (Debian's
+# python3-opencv 3.2 has no wheel for Python 3.7, 3.4.3 is the oldest there is). It runs the tests of everything
+# that runs on the board: proto/, device/, the CLI, provisioning and first boot, the fleet agent. No TFLite
+# runtime wheel on PyPI builds against numpy 1.16 (Coral's 2.5 is apt-only), so the interpreter tests skip here
+# and run in the main suite. Needs a Python 3.7 (found below, or PYTHON37=/path/to/python3.7).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # The first Python 3.7 found: $PYTHON37, python3.7 on PATH, then pyenv's (PYENV_ROOT or ~/.pyenv).
@@ -24,8 +26,16 @@ if ! python37="$(find_python37)"; then
   exit 0
 fi
 "$python37" -m venv .venv37
-.venv37/bin/pip install -q --disable-pip-version-check "numpy==1.16.6" "protobuf==4.21.12" "pyyaml==5.4.1" \
-  "pyzmq==22.3.0" "opencv-python-headless==4.1.2.30" "scipy==1.3.3" "pytest==7.4.4" "pytest-timeout==2.1.0" "hypothesis==6.79.4"
+.venv37/bin/pip install -q --disable-pip-version-check "numpy==1.16.2" "protobuf==3.6.1" "six" "pyyaml==3.13" \
+  "pyzmq==17.1.2" "opencv-python-headless==3.4.3.18" "scipy==1.1.0" \
+  "pytest==7.4.4" "pytest-timeout==2.1.0" "hypothesis==6.79.4"
 .venv37/bin/pip install -q --disable-pip-version-check --no-deps -e .
-.venv37/bin/python -c 'import numpy; assert numpy.__version__ == "1.16.6", numpy.__version__'
-.venv37/bin/python -m pytest -q -p no:cacheprovider tests/test_proto_*.py tests/test_device_*.py tests/test_cli_core.py "$@"
+.venv37/bin/python - <<'PY'
+import cv2, google.protobuf, numpy, yaml, zmq
+found = {"numpy": numpy.__version__, "protobuf": google.protobuf.__version__, "PyYAML": yaml.__version__,
+         "pyzmq": zmq.__version__, "OpenCV": cv2.__version__}
+wanted = {"numpy": "1.16.2", "protobuf": "3.6.1", "PyYAML": "3.13", "pyzmq": "17.1.2", "OpenCV": "3.4.3"}
+assert found == wanted, found
+PY
+.venv37/bin/python -m pytest -q -p no:cacheprovider tests/test_proto_*.py tests/test_device_*.py tests/test_cli_core.py \
+  tests/test_ops_provision.py tests/test_fleet_agent.py tests/test_fleet_device.py tests/test_fleet_atomic.py "$@"
