@@ -27,6 +27,7 @@ _NO_STAGES = [0.0] * len(STAGES)
 MAX_PERSONS = 64
 MAX_SENSOR_ID_CHARS = 64
 MAX_IMAGE_SIDE = 16384
+MAX_SOURCE_INDEX = 2 ** 63      # Frame2D.source_index fits an int64
 
 _UNIT_BITS = 8                  # confidences and scores: round(x * 255)
 _ORIGIN_BITS = 18               # box corner: round((x + 4096) * 16)
@@ -78,6 +79,7 @@ class Frame2D(NamedTuple):
     stage_ms: Dict[str, float]
     feedback_age_ns: Optional[int]
     persons: Persons2D
+    source_index: Optional[int] = None   # the frame's number in a recorded source (file, folder); None: a camera
 
 
 class Feedback2D(NamedTuple):
@@ -368,6 +370,11 @@ def encode_frame2d(frame: Frame2D) -> bytes:
     )
     if frame.feedback_age_ns is not None:
         message.feedback_age_10us = _ten_micros(frame.feedback_age_ns)
+    if frame.source_index is not None:
+        index = frame.source_index
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < MAX_SOURCE_INDEX:
+            raise _fail("Frame2D", "source_index", "%r is not a frame number 0 <= index < 2^63" % (index,))
+        message.source_index = int(index)
     _persons_to_pbs("Frame2D", [frame.persons], [message.persons])
     return message.SerializeToString()
 
@@ -380,16 +387,20 @@ def _check_frame2d(message: "pb.Frame2D") -> None:
             raise _fail("Frame2D", field, "%d px, expected 1..%d" % (getattr(message, field), MAX_IMAGE_SIDE))
     if len(message.stage_10us) > len(STAGES):
         raise _fail("Frame2D", "stage_10us", "%d stages, at most %d" % (len(message.stage_10us), len(STAGES)))
+    if message.HasField("source_index") and message.source_index >= MAX_SOURCE_INDEX:
+        raise _fail("Frame2D", "source_index", "%d is not a frame number below 2^63" % message.source_index)
 
 
 def _frame2d(message: "pb.Frame2D", persons: Persons2D) -> Frame2D:
     stages = [value / 100.0 for value in message.stage_10us]
     stage_ms = dict(zip(STAGES, stages + _NO_STAGES[len(stages):]))
     age = message.feedback_age_10us * 10000 if message.HasField("feedback_age_10us") else None
+    source_index = message.source_index if message.HasField("source_index") else None
     capture_ns = message.capture_ns
     return Frame2D(
         message.sensor_id, message.seq, capture_ns, capture_ns + message.send_delay_10us * 10000,
         message.width, message.height, message.config_version, message.model_set_id, stage_ms, age, persons,
+        source_index,
     )
 
 
