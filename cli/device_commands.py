@@ -5,6 +5,8 @@ import logging
 import os
 import signal
 import threading
+import time
+from typing import Optional
 
 from .core_commands import bench_subparsers
 from .errors import CliError
@@ -27,6 +29,12 @@ def register(subparsers) -> None:
     run.add_argument("--max-frames", type=int, help="stop after this many frames")
     run.add_argument("--unpaced", action="store_true",
                      help="process every frame of a file as fast as possible (default: its frame rate)")
+    run.add_argument("--clock", choices=("wall", "media"), default="wall",
+                     help="how a file's or folder's frames are stamped: wall (when released, default) or media "
+                          "(--start-ns + the frame's media time; every frame in order, never paced or dropped)")
+    run.add_argument("--start-ns", type=int, metavar="T",
+                     help="with --clock media: the capture time of media time 0, integer ns UTC; give every sensor "
+                          "of one recording the same T (default: the clock at start, logged)")
     run.add_argument("--json", action="store_true", help="print the final counters as one JSON line")
     run.set_defaults(func=run_device)
 
@@ -55,6 +63,7 @@ def run_device(args: argparse.Namespace) -> int:
 
     if args.max_frames is not None and args.max_frames < 1:
         raise CliError(f"--max-frames {args.max_frames}: give a positive number of frames")
+    media_start_ns = media_start(args.clock, args.start_ns)
     try:
         config = load_sensor_config(args.config)
     except (OSError, ConfigError) as exc:
@@ -64,7 +73,7 @@ def run_device(args: argparse.Namespace) -> int:
     try:
         final = sensor_from_config(config, source=args.source, device=args.runtime,
                                    max_frames=args.max_frames, pace=not args.unpaced, stop=stop,
-                                   config_path=args.config)
+                                   config_path=args.config, media_start_ns=media_start_ns)
     except (SourceError, ModelError, SpecError, EndpointError, KeyFileError) as exc:
         if restore_last_good(args.config):  # a config the fleet pushed that fails at start-up
             log.error("%s; restored the last known good config %s.good: exiting for systemd to restart",
@@ -80,6 +89,21 @@ def run_device(args: argparse.Namespace) -> int:
         log.warning("the applied config changes what the process opens once: exiting for systemd to restart")
         return RESTART_EXIT
     return 0
+
+
+def media_start(clock: str, start_ns: Optional[int]) -> Optional[int]:
+    """The media clock's start (ns UTC) of `--clock` and `--start-ns`; None on the wall clock."""
+    if clock == "wall":
+        if start_ns is not None:
+            raise CliError(f"--start-ns {start_ns}: only with --clock media (the wall clock stamps frames itself)")
+        return None
+    if start_ns is None:
+        start_ns = time.time_ns()
+        log.info("media clock starts at %d ns: pass --start-ns %d to the other sensors of this recording",
+                 start_ns, start_ns)
+    if start_ns <= 0:
+        raise CliError(f"--start-ns {start_ns}: give a positive time in ns UTC (e.g. `date +%s%N`)")
+    return start_ns
 
 
 def bench_device_command(args: argparse.Namespace) -> int:

@@ -20,7 +20,7 @@ from .feedback_receiver import FeedbackReceiver
 from .pipeline import CropPoseStage, FeedbackSettings, HeatmapSettings, SensorPipeline
 from .sdnotify import Notifier, WatchdogPinger
 from .sender import FrameSender
-from .sources import LatestFrameSource, open_source
+from .sources import Frame, LatestFrameSource, open_source
 
 log = logging.getLogger(__name__)
 
@@ -142,11 +142,12 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                                 f"{counters['send_dropped']}, source losses {counters['source_losses']}")
             frame = source.get(timeout=0.5)
             if frame is not None:
+                taken_ns = time.monotonic_ns()
                 feedback = receiver.poll() if receiver is not None else None
                 if feedback is not None and slot[0].feedback is not None:   # the one aimed at this frame
                     feedback = receiver.for_capture(frame.capture_ns, int(slot[0].feedback.max_ahead_s * 1e9))
                 message, use = slot[0].process(frame.image, frame.capture_ns, feedback)
-                message = message._replace(send_ns=time.time_ns())
+                message = outgoing(message, frame, source, taken_ns)
                 if _send(sender, message, stats) and agent is not None:
                     agent.frame_sent()
                 stats.add(message, use.outcome)
@@ -167,6 +168,17 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
         final["config_version"] = agent.running["version"]
     log.info("sensor %s stopped: %s", sensor_id, final)
     return final
+
+
+def outgoing(message: wire.Frame2D, frame: Frame, source: LatestFrameSource, taken_ns: int) -> wire.Frame2D:
+    """`message` as it is sent: stamped now, with the frame's index when the source is a recording. On media
+    time the send time is the capture time plus the monotonic ns since the frame was taken at `taken_ns`
+    (the wall clock is no measure against media stamps), and it waited 0 ms since capture."""
+    index = frame.index if source.recorded else None
+    if not source.media_time:
+        return message._replace(send_ns=time.time_ns(), source_index=index)
+    return message._replace(send_ns=frame.capture_ns + time.monotonic_ns() - taken_ns,
+                            stage_ms=dict(message.stage_ms, capture=0.0), source_index=index)
 
 
 def _status_figures(stats: Stats, source: LatestFrameSource, sender: FrameSender) -> Callable[[], Dict]:
@@ -303,12 +315,14 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
                        stages: Optional[StageFactory] = None,
                        stop: Optional[threading.Event] = None,
                        config_path: Optional[str] = None,
-                       frames: Optional[LatestFrameSource] = None) -> Dict[str, object]:
+                       frames: Optional[LatestFrameSource] = None,
+                       media_start_ns: Optional[int] = None) -> Dict[str, object]:
     """Run the sensor of an effective sensor config; `source`, `device` override camera.source and
     runtime.device; `stages` replaces the real models and `frames` (a started source) the camera: the
-    simulator's seams. With `config_path` (the file
-    `config` was read from) and `fleet.endpoint` set, the config agent takes offers from the fleet and
-    rewrites that file. Sockets are secured by the `security` section (`edgepose.proto.security`)."""
+    simulator's seams. `media_start_ns` plays a file or folder on the media clock (`sources.MediaClock`:
+    every frame, stamped that + its media time, so the detector's period is media time too). With
+    `config_path` (the file `config` was read from) and `fleet.endpoint` set, the config agent takes offers
+    from the fleet and rewrites that file. Sockets are secured by the `security` section (`edgepose.proto.security`)."""
     camera, sender, feedback = config["camera"], config["sender"], config["feedback"]
     socket_security = security.sensor_security(config)
     backend_key = security.server_public_key(socket_security, config["security"]["backend_public_key"],
@@ -320,7 +334,7 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
     make_stages = stages or _stages_of(config, device)
     if frames is None:
         frames = open_source(source or camera["source"], width=camera["width"], height=camera["height"],
-                             fps=camera["fps"], pace=pace)
+                             fps=camera["fps"], pace=pace, media_start_ns=media_start_ns)
     return run_sensor(pipeline_factory(config), make_stages, frames, sender["endpoint"], sndhwm=sender["sndhwm"],
                       linger_ms=sender["linger_ms"],
                       feedback_endpoint=feedback["endpoint"] if feedback["enabled"] else None,

@@ -5,12 +5,17 @@ A *reader* (`CameraReader`, `VideoFileReader`, `ImageFolderReader`) blocks until
 `LatestFrameSource` runs one reader in a capture thread and keeps only the newest frame, so a slow consumer
 always gets the freshest image and never a queue; it counts the frames it overwrote and reopens a lost live
 source with back-off.
+
+Two clocks stamp a file's or folder's frames. The wall clock (default) stamps each frame when it is released,
+as a camera would. The media clock (`media_start_ns` = T) stamps frame k with T + its presentation time
+(`MediaClock`), hands over every frame in order and never paces or drops: processes given the same T stamp
+the same instants of synchronised recordings alike, however fast each of them runs.
 """
 import logging
 import os
 import threading
 import time
-from typing import Callable, List, NamedTuple, Optional, Union
+from typing import Callable, List, NamedTuple, Optional, Tuple, Union
 
 import cv2
 import numpy as np
@@ -100,6 +105,43 @@ class CameraReader:
         self._cap.release()
 
 
+class MediaClock:
+    """Media-time stamps: frame k of a recording is stamped `start_ns` + its presentation time in integer ns.
+
+    The presentation time is the container's (`pts_ms`, OpenCV's CAP_PROP_POS_MSEC after the read) while
+    it rises from frame to frame; a source without one (an image folder), or a container whose times stop
+    rising, gets k / fps from the first frame without a usable time on (logged once)."""
+
+    def __init__(self, start_ns: int, fps: float, name: str):
+        if isinstance(start_ns, bool) or not isinstance(start_ns, int) or start_ns <= 0:
+            raise SourceError(f"{name}: media start {start_ns!r} ns must be a positive integer (ns UTC, "
+                              "e.g. `date +%s%N`)")
+        if not fps > 0:
+            raise SourceError(f"{name}: frame rate {fps!r} is unknown: media time needs a positive fps "
+                              "(set camera.fps for an image folder)")
+        self.start_ns = start_ns
+        self.period_ns = 1e9 / fps
+        self.name = name
+        self._last_ns: Optional[int] = None
+        self._counted_from: Optional[Tuple[int, int]] = None   # (first counted frame, its media ns)
+
+    def stamp(self, index: int, pts_ms: Optional[float] = None) -> int:
+        """The capture time of frame `index` whose container time is `pts_ms` (None: none)."""
+        pts_ns = None if pts_ms is None or self._counted_from is not None else int(round(pts_ms * 1e6))
+        if pts_ns is None or pts_ns < 0 or (self._last_ns is not None and pts_ns <= self._last_ns):
+            if self._counted_from is None:
+                if pts_ms is not None:
+                    log.warning("%s: frame %d has presentation time %r ms after %r ns: counting frames at "
+                                "%.3f fps from here", self.name, index, pts_ms, self._last_ns,
+                                1e9 / self.period_ns)
+                base = -self.period_ns if self._last_ns is None else self._last_ns
+                self._counted_from = (index, int(round(base + self.period_ns)))
+            first, base_ns = self._counted_from
+            pts_ns = base_ns + int(round((index - first) * self.period_ns))
+        self._last_ns = pts_ns
+        return self.start_ns + pts_ns
+
+
 class _Pacer:
     """Sleeps so that frame k is released no earlier than start + k / fps (no pacing when fps is None)."""
 
@@ -116,9 +158,10 @@ class _Pacer:
 
 class VideoFileReader:
     """A video file, paced at its own frame rate (`pace=True`, as a camera would deliver it) or as fast as
-    it decodes. File timestamps are not wall-clock times, so the capture time is the clock at grab."""
+    it decodes. File timestamps are not wall-clock times, so the capture time is the clock at grab; with
+    `media_start_ns` it is that plus the frame's presentation time (`MediaClock`), and nothing is paced."""
 
-    def __init__(self, path: str, pace: bool = True):
+    def __init__(self, path: str, pace: bool = True, media_start_ns: Optional[int] = None):
         if not os.path.isfile(path):
             raise SourceError(f"video {path!r}: no such file "
                               f"(give a video file, an image folder or a camera)")
@@ -128,6 +171,10 @@ class VideoFileReader:
             self._cap.release()
             raise SourceError(f"video {path!r}: OpenCV cannot decode it (check the file and its codec)")
         self.fps = self._cap.get(cv2.CAP_PROP_FPS) or 0.0
+        self.media_clock = None  # type: Optional[MediaClock]
+        if media_start_ns is not None:
+            self.media_clock = MediaClock(media_start_ns, self.fps, f"video {path!r}")
+            pace = False
         self._pacer = _Pacer(self.fps if pace and self.fps > 0 else None)
         self._index = 0
 
@@ -135,9 +182,12 @@ class VideoFileReader:
         ok, image = self._cap.read()
         if not ok or image is None:
             return None
-        self._pacer.wait(self._index)
-        frame = Frame(check_image(image, f"video {self.path!r} frame {self._index}"),
-                      time.time_ns(), self._index)
+        if self.media_clock is not None:
+            capture_ns = self.media_clock.stamp(self._index, self._cap.get(cv2.CAP_PROP_POS_MSEC))
+        else:
+            self._pacer.wait(self._index)
+            capture_ns = time.time_ns()
+        frame = Frame(check_image(image, f"video {self.path!r} frame {self._index}"), capture_ns, self._index)
         self._index += 1
         return frame
 
@@ -156,12 +206,18 @@ def list_images(folder: str) -> List[str]:
 
 
 class ImageFolderReader:
-    """The images of a folder in name order, optionally paced at `fps`; capture time is the clock at read.
+    """The images of a folder in name order, optionally paced at `fps`; capture time is the clock at read,
+    or with `media_start_ns` that plus k / `media_fps` for the k-th image (not paced).
     An unreadable file is skipped with a warning and counted in `skipped`."""
 
-    def __init__(self, folder: str, fps: Optional[float] = None):
+    def __init__(self, folder: str, fps: Optional[float] = None, media_start_ns: Optional[int] = None,
+                 media_fps: Optional[float] = None):
         self.paths = list_images(folder)
         self.skipped = 0
+        self.media_clock = None  # type: Optional[MediaClock]
+        if media_start_ns is not None:
+            self.media_clock = MediaClock(media_start_ns, media_fps or 0.0, f"image folder {folder!r}")
+            fps = None
         self._pacer = _Pacer(fps)
         self._next = 0
         self._index = 0
@@ -175,8 +231,12 @@ class ImageFolderReader:
                 self.skipped += 1
                 log.warning("image %r: cannot decode, skipped", path)
                 continue
-            self._pacer.wait(self._index)
-            frame = Frame(check_image(image, f"image {path!r}"), time.time_ns(), self._index)
+            if self.media_clock is not None:
+                capture_ns = self.media_clock.stamp(self._index)
+            else:
+                self._pacer.wait(self._index)
+                capture_ns = time.time_ns()
+            frame = Frame(check_image(image, f"image {path!r}"), capture_ns, self._index)
             self._index += 1
             return frame
         return None
@@ -194,22 +254,29 @@ class LatestFrameSource:
     stream ends the source. With `wait_for_consumer=False` a new frame overwrites one not yet taken (counted
     in `dropped`), so a slow consumer always gets the newest; with True the capture thread waits until the
     slot is free (every frame of a file, as fast as the consumer goes), and each frame is stamped when it is
-    handed over: a file read ahead has no capture moment of its own.
+    handed over (a file read ahead has no capture moment of its own). With `media_time=True` the reader
+    stamps media time (`MediaClock`): every frame is handed over in order and its stamp stands.
+    `recorded=True` (a file or folder; implied by media time) says that `Frame.index` numbers the frames of a
+    recording, which the sensor sends as Frame2D.source_index.
     Counters: `captured`, `dropped`, `invalid` (frames that failed validation), `losses`, `open_failures`.
     `Frame.index` counts frames across reopenings.
     """
 
     def __init__(self, open_reader: Callable[[], object], live: bool, name: str = "source",
-                 wait_for_consumer: bool = False, backoff_s: float = 0.5, max_backoff_s: float = 5.0):
+                 wait_for_consumer: bool = False, backoff_s: float = 0.5, max_backoff_s: float = 5.0,
+                 media_time: bool = False, recorded: bool = False):
         self.name = name
         self.live = live
+        self.media_time = media_time
+        self.recorded = recorded or media_time
         self.captured = 0
         self.dropped = 0
         self.invalid = 0
         self.losses = 0
         self.open_failures = 0
         self._open_reader = open_reader
-        self._wait_for_consumer = wait_for_consumer
+        self._wait_for_consumer = wait_for_consumer or media_time
+        self._stamp_on_get = wait_for_consumer and not media_time
         self._backoff_s = backoff_s
         self._max_backoff_s = max_backoff_s
         self._cond = threading.Condition()
@@ -234,7 +301,7 @@ class LatestFrameSource:
             self._cond.wait_for(lambda: self._latest is not None or self._ended, timeout)
             frame, self._latest = self._latest, None
             self._cond.notify_all()
-        if frame is not None and self._wait_for_consumer:
+        if frame is not None and self._stamp_on_get:
             frame = frame._replace(capture_ns=time.time_ns())
         return frame
 
@@ -314,23 +381,33 @@ class LatestFrameSource:
 
 
 def open_source(source: Union[str, int], width: int = 640, height: int = 480, fps: float = 30.0,
-                pace: bool = True, backoff_s: float = 0.5, max_backoff_s: float = 5.0) -> LatestFrameSource:
+                pace: bool = True, backoff_s: float = 0.5, max_backoff_s: float = 5.0,
+                media_start_ns: Optional[int] = None) -> LatestFrameSource:
     """A started LatestFrameSource for `source`: an image folder, a video file, or a camera (a /dev path or
     an integer index, at `width` x `height` and `fps`). With `pace` a file plays at its own frame rate (a
     folder at `fps`) and a slow consumer gets the newest frame, as from a camera; without, every frame is
-    handed over as fast as the consumer takes it."""
+    handed over as fast as the consumer takes it. With `media_start_ns` (the media clock, files and folders
+    only) every frame is handed over in order, stamped `media_start_ns` + its media time (a folder at `fps`)."""
     text = str(source)
+    media = media_start_ns is not None
     if os.path.isdir(text):
         list_images(text)
-        return LatestFrameSource(lambda: ImageFolderReader(text, fps if pace else None), live=False,
-                                 name="images " + text, wait_for_consumer=not pace).start()
+        if media:
+            MediaClock(media_start_ns, fps, f"image folder {text!r}")  # its checks, before the capture thread
+        return LatestFrameSource(lambda: ImageFolderReader(text, fps if pace else None, media_start_ns, fps),
+                                 live=False, name="images " + text, wait_for_consumer=not pace,
+                                 media_time=media, recorded=True).start()
     if os.path.isfile(text) and not text.startswith("/dev/"):
-        VideoFileReader(text, pace=False).close()
-        return LatestFrameSource(lambda: VideoFileReader(text, pace=pace), live=False,
-                                 name="video " + text, wait_for_consumer=not pace).start()
+        VideoFileReader(text, pace=False, media_start_ns=media_start_ns).close()
+        return LatestFrameSource(lambda: VideoFileReader(text, pace=pace, media_start_ns=media_start_ns),
+                                 live=False, name="video " + text, wait_for_consumer=not pace,
+                                 media_time=media, recorded=True).start()
     if not text.isdigit() and not text.startswith("/dev/"):
         raise SourceError(f"source {text!r}: not an image folder, a video file or a camera "
                           "(/dev/videoN or an index); check the path")
+    if media:
+        raise SourceError(f"source {text!r}: a camera has no media time; the media clock plays a video file "
+                          "or an image folder (use the wall clock for a camera)")
     device = int(text) if text.isdigit() else text
     return LatestFrameSource(lambda: CameraReader(device, width, height, fps), live=True,
                              name="camera " + text, backoff_s=backoff_s, max_backoff_s=max_backoff_s).start()
