@@ -21,15 +21,36 @@ def register(subparsers) -> None:
     source = replay.add_mutually_exclusive_group(required=True)
     source.add_argument("--openpose", metavar="DIR", help="folder with one sub-folder of *_keypoints.json per camera")
     source.add_argument("--voxelpose-pickle", metavar="FILE", help="Shelf/Campus detections pickle (VoxelPose)")
+    source.add_argument("--videos", metavar="DIR", help="one video per camera (cam01.mp4 -> cam_01): the real "
+                        "sensor pipelines with the real models on the CPU, frame by frame in media time")
     replay.add_argument("--layout", choices=LAYOUTS, help="OpenPose joint layout (with --openpose)")
-    replay.add_argument("--fps", type=float, required=True, help="frame rate of the recording")
+    replay.add_argument("--fps", type=float, help="frame rate of the recording (detections; videos have their own)")
     replay.add_argument("--out", required=True, help="output JSON lines file")
     replay.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
     replay.add_argument("--min-hits", type=int, help="frames a person must be seen before it is written "
                         "(default: the config's tracking.min_hits, 3; 1 writes persons from their first frame)")
     replay.add_argument("--no-feedback", action="store_true", help="ablation: do not fuse feedback")
     replay.add_argument("--no-skeleton-model", action="store_true", help="ablation: raw triangulation")
+    add_video_options(replay)
     replay.set_defaults(func=replay_command)
+
+    evaluate = subparsers.add_parser(
+        "eval-video", help="3D reprojection error of replay --videos against a 2D reference, feedback on and off",
+        description="Replays the videos with feedback and without (as `edgepose replay --videos`) and reports the "
+                    "reprojection error in px of the 3D output in every view against an independent 2D reference "
+                    "(OpenPose JSON, one folder per camera), mean and median per joint class, beside the "
+                    "sensors' own 2D error against the same reference.")
+    evaluate.add_argument("--videos", required=True, metavar="DIR", help="one video per camera (cam01.mp4 -> cam_01)")
+    evaluate.add_argument("--calibration", required=True, help="calibration file (TOML, JSON/YAML, Shelf/Campus)")
+    evaluate.add_argument("--reference", required=True, metavar="DIR",
+                          help="OpenPose JSON, one sub-folder per camera (cam01_json/cam01.0000.json, ...)")
+    evaluate.add_argument("--layout", choices=LAYOUTS, default="body25b", help="the reference's layout (body25b)")
+    evaluate.add_argument("--min-conf", type=float, default=0.3,
+                          help="reference joints below this confidence are not scored (default 0.3)")
+    evaluate.add_argument("--out-dir", metavar="DIR", help="keep the two replays' JSON lines here")
+    evaluate.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
+    add_video_options(evaluate)
+    evaluate.set_defaults(func=eval_video_command)
 
     bench_backend = bench_subparsers(subparsers).add_parser("backend", help="backend step time on synthetic frame sets")
     bench_backend.add_argument("--cameras", type=int, default=4, help="number of cameras (default 4)")
@@ -49,6 +70,15 @@ def backend_run(args) -> int:
         raise CliError(str(error)) from None
 
 
+def add_video_options(parser) -> None:
+    """The options of the real sensors on videos, shared by `replay --videos` and `eval-video`."""
+    parser.add_argument("--sensor-config", metavar="FILE", help="sensor YAML for the sensors' settings (default: "
+                        "the built-in defaults; its models, else those of --models; always on the CPU)")
+    parser.add_argument("--models", metavar="DIR", help="the models of `edgepose models fetch` (default: its folder)")
+    parser.add_argument("--frames", type=int, metavar="N", help="only the first N video frames")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
 def _load_recording(args, cameras):
     from edgepose.backend.detections import load_openpose, load_voxelpose_pickle
     names = [c.name for c in cameras]
@@ -59,7 +89,78 @@ def _load_recording(args, cameras):
     return load_voxelpose_pickle(args.voxelpose_pickle, names)
 
 
+def _video_setup(args):
+    """(cameras, videos, sensor config, backend config) of the video options; errors as CliError."""
+    from edgepose.backend.video_replay import VideoReplayError, find_videos, models_section, size_warnings
+    from edgepose.device.models_fetch import default_models_dir
+    from edgepose.proto.calibration import load_calibration
+    from edgepose.proto.config import (
+        ConfigError,
+        load_backend_config,
+        load_sensor_config,
+        parse_backend_config,
+        parse_sensor_config,
+    )
+    if args.frames is not None and args.frames < 1:
+        raise CliError(f"--frames {args.frames}: give a positive number of frames")
+    try:
+        config = load_backend_config(args.config) if args.config else parse_backend_config("{}")
+        cameras = load_calibration(args.calibration)
+        videos = find_videos(args.videos, [c.name for c in cameras])
+        sensor = load_sensor_config(args.sensor_config) if args.sensor_config else parse_sensor_config("{}")
+        if not args.sensor_config or args.models:
+            sensor["models"] = models_section(args.models or default_models_dir())
+    except (ConfigError, ValueError, OSError, VideoReplayError) as error:
+        raise CliError(str(error)) from None
+    for name, video in videos.items():
+        print(f"camera {name} <- {video.path} ({video.frames} frames at {video.fps:g} fps)", file=sys.stderr)
+    for line in size_warnings(videos, {c.name: c.size for c in cameras}):
+        print(f"warning: {line}", file=sys.stderr)
+    return cameras, videos, sensor, config
+
+
+def replay_videos_to(path: str, cameras, videos, sensor_config, config, *, feedback: bool,
+                     skeleton_model: bool = True, min_hits=None, frames=None, on_step=None):
+    """Replay `videos` with the real sensors into the JSON lines file `path`; returns the summary.
+    `on_step(step)` sees every step (the evaluation keeps the sensors' 2D)."""
+    from edgepose.backend.jsonl import JsonlWriter
+    from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
+    from edgepose.backend.video_replay import VideoReplayError, run, sensor_pipelines
+    from edgepose.device.model_spec import SpecError
+    from edgepose.device.runtime import ModelError
+    fps = next(iter(videos.values())).fps
+    overrides = {} if min_hits is None else {"min_hits": min_hits}
+    single_threaded_blas()
+    try:
+        pipeline = pipeline_from_config([c for c in cameras if c.name in videos], config, feedback=feedback,
+                                        skeleton_model=skeleton_model, default_delay_s=1.0 / fps, **overrides)
+        sensors = sensor_pipelines(list(videos), dict(sensor_config, feedback=dict(sensor_config["feedback"],
+                                                                                   enabled=feedback)))
+        writer = JsonlWriter(path)
+    except (ValueError, ModelError, SpecError) as error:
+        raise CliError(str(error)) from None
+
+    def write(step, t):
+        writer.write(step.result.skeletons, frame=step.index, t=t)
+        if on_step is not None:
+            on_step(step)
+    try:
+        return run(videos, sensors, pipeline, write, max_frames=frames)
+    except VideoReplayError as error:
+        raise CliError(str(error)) from None
+    finally:
+        writer.close()
+
+
 def replay_command(args) -> int:
+    if args.videos:
+        return replay_videos_command(args)
+    given = [flag for flag, value in (("--sensor-config", args.sensor_config), ("--models", args.models),
+                                      ("--frames", args.frames), ("--json", args.json)) if value]
+    if given:
+        raise CliError(f"{', '.join(given)}: only with --videos (recorded detections have no sensors to run)")
+    if args.fps is None:
+        raise CliError("--fps is needed with --openpose and --voxelpose-pickle (the recording's frame rate)")
     from edgepose.backend.jsonl import JsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.replay import progress_bar, replay
@@ -88,6 +189,53 @@ def replay_command(args) -> int:
     finally:
         writer.close()
     print(f"replay: {len(recording.frames)} frames, {persons} persons in total -> {args.out}", file=sys.stderr)
+    return 0
+
+
+def replay_videos_command(args) -> int:
+    if args.layout:
+        raise CliError("--layout is for --openpose; videos are decoded by the sensors' own models")
+    cameras, videos, sensor, config = _video_setup(args)
+    summary = replay_videos_to(args.out, cameras, videos, sensor, config, feedback=not args.no_feedback,
+                               skeleton_model=not args.no_skeleton_model, min_hits=args.min_hits, frames=args.frames)
+    if args.json:
+        print(json.dumps(dict(summary.as_dict(), out=args.out), sort_keys=True))
+    print(f"replay: {summary.frames} video frames, {summary.persons} persons in total -> {args.out} "
+          f"({summary.seconds:.1f} s)", file=sys.stderr)
+    return 0
+
+
+def eval_video_command(args) -> int:
+    import os
+    import tempfile
+
+    from edgepose.backend import video_eval
+    from edgepose.backend.evaluate import read_poses_jsonl
+    cameras, videos, sensor, config = _video_setup(args)
+    try:
+        reference = video_eval.load_reference(args.reference, list(videos), args.layout)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    by_name = {c.name: c for c in cameras}
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="edgepose-eval-video-") as scratch:
+        folder = args.out_dir or scratch
+        os.makedirs(folder, exist_ok=True)
+        for label, feedback in (("feedback", True), ("no_feedback", False)):
+            path = os.path.join(folder, f"replay_{label}.jsonl")
+            sensed = video_eval.SensorDetections()
+            summary = replay_videos_to(path, cameras, videos, sensor, config, feedback=feedback, frames=args.frames,
+                                       on_step=sensed.add)
+            report = video_eval.summary(video_eval.reprojection_scores(
+                read_poses_jsonl(path), reference, by_name, args.min_conf, range(summary.frames)))
+            report["sensor_2d"] = video_eval.summary(video_eval.detection_scores(sensed.frames, reference,
+                                                                                 args.min_conf))
+            report["replay"] = summary.as_dict()
+            results[label] = report
+    if args.json:
+        print(json.dumps(video_eval.json_ready(results), sort_keys=True))
+        return 0
+    print(video_eval.format_reports(results))
     return 0
 
 
