@@ -213,7 +213,8 @@ def eval_video_command(args) -> int:
     from edgepose.backend.evaluate import read_poses_jsonl
     cameras, videos, sensor, config = _video_setup(args)
     try:
-        reference = video_eval.load_reference(args.reference, list(videos), args.layout)
+        reference = video_eval.load_reference(args.reference, [c.name for c in cameras], args.layout)
+        reference = {name: frames for name, frames in reference.items() if name in videos}
     except ValueError as error:
         raise CliError(str(error)) from None
     by_name = {c.name: c for c in cameras}
