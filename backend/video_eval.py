@@ -15,7 +15,7 @@ import numpy as np
 from edgepose.proto.camera import Camera
 from edgepose.proto.joints import JOINT_CLASSES, JOINT_SETS, NUM_JOINTS
 
-from .detections import DetectionsError, _openpose_file, match_cameras
+from .detections import DetectionsError, Recording, _openpose_file, match_cameras, persons_from_keypoints
 from .evaluate import _json_ready
 from .metrics import joint_errors, match_persons
 
@@ -94,6 +94,13 @@ def reprojection_scores(poses: Dict[int, np.ndarray], reference: Dict[str, Dict[
     return scored
 
 
+def reference_recording(reference: Dict[str, Dict[int, np.ndarray]], frames: Iterable[int]) -> Recording:
+    """The reference's own 2D as recorded detections (`replay.replay` input) of `frames`: the backend on them
+    gives the floor of the evaluation, what triangulating the reference itself reprojects to."""
+    return Recording([{name: persons_from_keypoints(by_frame.get(k, np.zeros((0, NUM_JOINTS, 3))))
+                       for name, by_frame in reference.items()} for k in frames], {n: n for n in reference})
+
+
 class SensorDetections:
     """The sensors' 2D of a replay, kept step by step (`add` is `video_replay.run`'s per-step hook):
     {camera: {frame: (P, 17, 2) px, NaN absent}}."""
@@ -144,6 +151,8 @@ def format_reports(results: Dict[str, Dict[str, object]]) -> str:
     """A few lines per run ("feedback", "no_feedback"): 3D reprojection and sensor 2D, classes, the verdict."""
     lines = []
     for label, report in results.items():
+        if "sensor_2d" not in report:
+            continue
         sensed = report["sensor_2d"]
         lines.append(f"{label}: 3D reprojection mean {report['mean_px']:.1f} px, median {report['median_px']:.1f} px "
                      f"({report['joints']} joints, coverage {100 * report['coverage']:.1f} %); sensors' 2D mean "
@@ -154,6 +163,10 @@ def format_reports(results: Dict[str, Dict[str, object]]) -> str:
             f"{name} {c['mean_px']:.1f} / {c['median_px']:.1f}" for name, c in report["by_class"].items()))
         lines.append("  by view (3D mean / median px): " + ", ".join(
             f"{name} {c['mean_px']:.1f} / {c['median_px']:.1f}" for name, c in report["by_view"].items()))
+    if "reference_floor" in results:
+        floor = results["reference_floor"]
+        lines.append(f"floor: the backend on the reference's own 2D reprojects mean {floor['mean_px']:.1f} px, "
+                     f"median {floor['median_px']:.1f} px (coverage {100 * floor['coverage']:.1f} %)")
     if {"feedback", "no_feedback"} <= set(results):
         on, off = results["feedback"]["mean_px"], results["no_feedback"]["mean_px"]
         lines.append(f"feedback on {on:.2f} px vs off {off:.2f} px mean: "

@@ -233,11 +233,35 @@ def eval_video_command(args) -> int:
                                                                                  args.min_conf))
             report["replay"] = summary.as_dict()
             results[label] = report
+        results["reference_floor"] = _reference_floor(os.path.join(folder, "replay_reference.jsonl"), cameras,
+                                                      videos, config, reference, by_name, args.min_conf,
+                                                      summary.frames)
     if args.json:
         print(json.dumps(video_eval.json_ready(results), sort_keys=True))
         return 0
     print(video_eval.format_reports(results))
     return 0
+
+
+def _reference_floor(path, cameras, videos, config, reference, by_name, min_conf, frames):
+    """The backend (feedback off) on the reference's own 2D, scored like the replays: the evaluation's floor."""
+    from edgepose.backend import video_eval
+    from edgepose.backend.evaluate import read_poses_jsonl
+    from edgepose.backend.jsonl import JsonlWriter
+    from edgepose.backend.pipeline import pipeline_from_config
+    from edgepose.backend.replay import replay
+    fps = next(iter(videos.values())).fps
+    pipeline = pipeline_from_config([c for c in cameras if c.name in videos], config, feedback=False,
+                                    default_delay_s=1.0 / fps)
+    writer = JsonlWriter(path)
+    try:
+        for k, result in replay(video_eval.reference_recording(reference, range(frames)), pipeline, fps=fps,
+                                feedback=False):
+            writer.write(result.skeletons, frame=k, t=k / fps)
+    finally:
+        writer.close()
+    return video_eval.summary(video_eval.reprojection_scores(read_poses_jsonl(path), reference, by_name, min_conf,
+                                                             range(frames)))
 
 
 def bench_backend_command(args) -> int:

@@ -113,7 +113,9 @@ def test_eval_video_reports_both_runs_against_the_openpose_reference(clips, tmp_
     done = edgepose("eval-video", "--videos", clips, "--calibration", CALIBRATION, "--reference",
                     os.path.join(POSE2SIM, "pose"), "--frames", "4", "--json", "--out-dir", str(tmp_path))
     results = json.loads(done.stdout)
-    assert sorted(results) == ["feedback", "no_feedback"]
+    assert sorted(results) == ["feedback", "no_feedback", "reference_floor"]
+    floor = results.pop("reference_floor")      # the backend on the reference's own 2D
+    assert 0 < floor["median_px"] < 100 and floor["joints"] > 0
     for label, report in results.items():
         assert report["replay"]["frames"] == 4 and (tmp_path / f"replay_{label}.jsonl").is_file()
         assert sorted(report["by_view"]) == ["cam_01", "cam_03"]
