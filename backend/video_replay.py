@@ -9,6 +9,7 @@ wire codec as it would over ZeroMQ into `Pipeline.step`, and the feedback that s
 back through the codec to each sensor, which fuses it into frame k + 1 (it checks the target time itself, as
 on the board). Nothing reads the wall clock, so a recording gives the same output on every run.
 """
+import logging
 import os
 import sys
 import time
@@ -26,6 +27,7 @@ from .pipeline import Pipeline, StepResult
 from .replay import EPOCH_NS, progress_bar
 from .sync import FrameSet
 
+log = logging.getLogger(__name__)
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 
 
@@ -43,7 +45,8 @@ class Video(NamedTuple):
 
 
 def find_videos(folder: str, cameras: Sequence[str]) -> Dict[str, Video]:
-    """Calibration camera name -> its video in `folder` (cam01.mp4 -> cam_01, by `detections.match_cameras`)."""
+    """Calibration camera name -> its video in `folder` (cam01.mp4 -> cam_01, by `detections.match_cameras`);
+    all at one frame rate, since replay pairs them by frame index."""
     if not os.path.isdir(folder):
         raise VideoReplayError(f"--videos {folder!r}: not a directory; give the folder of one video per camera")
     names = sorted(n for n in os.listdir(folder) if n.lower().endswith(VIDEO_EXTENSIONS))
@@ -54,7 +57,12 @@ def find_videos(folder: str, cameras: Sequence[str]) -> Dict[str, Video]:
         mapping = match_cameras(list(stems), list(cameras))
     except DetectionsError as exc:
         raise VideoReplayError(str(exc).replace("detections name", "the videos name")) from None
-    return {camera: _probe(os.path.join(folder, stems[stem])) for stem, camera in sorted(mapping.items())}
+    videos = {camera: _probe(os.path.join(folder, stems[stem])) for stem, camera in sorted(mapping.items())}
+    rates = sorted({video.fps for video in videos.values()})
+    if len(rates) > 1:
+        raise VideoReplayError(f"--videos {folder!r}: the videos run at {rates} fps, so frame k of each is not "
+                               "the same instant; re-encode them to one frame rate")
+    return videos
 
 
 def _probe(path: str) -> Video:
@@ -141,9 +149,13 @@ def replay_videos(videos: Dict[str, Video], sensors: Dict[str, SensorPipeline], 
                 message, use = sensors[name].process(frame.image, frame.capture_ns, feedback[name])
                 message = message._replace(send_ns=frame.capture_ns, stage_ms=dict(message.stage_ms, capture=0.0),
                                            source_index=frame.index)
-                sent[name], outcomes[name] = wire.encode_frame2d(message), use.outcome
+                outcomes[name] = use.outcome
+                try:
+                    sent[name] = wire.encode_frame2d(message)
+                except wire.WireError as exc:   # as on the sensor: not sent, the set goes without it
+                    log.warning("%s frame %d not sent: %s", name, frame.index, exc)
             received = dict(zip(sent, wire.decode_frame2d_many(list(sent.values()))))
-            time_ns = max(f.capture_ns for f in received.values())
+            time_ns = max(f.capture_ns for f in frames.values())
             result = pipeline.step(FrameSet(time_ns=time_ns, frames=received), now_ns=time_ns + period_ns)
             feedback = {name: wire.decode_feedback2d(result.feedback_payloads[name])
                         if name in result.feedback_payloads else None for name in names}

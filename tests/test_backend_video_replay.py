@@ -12,7 +12,7 @@ from edgepose.backend import video_eval, video_replay
 from edgepose.backend.pipeline import pipeline_from_config
 from edgepose.proto.calibration import load_calibration
 from edgepose.proto.config import parse_backend_config, parse_sensor_config
-from helpers_devapp import models_config
+from helpers_devapp import models_config, write_video
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 POSE2SIM = os.path.join(ROOT, ".cache", "pose2sim")
@@ -149,3 +149,17 @@ def test_score_view_matches_persons_and_counts_what_the_estimate_lacks():
     assert report["joints"] == 15 and report["coverage"] == pytest.approx(15 / 33)
     assert report["median_px"] == pytest.approx(3 * 2 ** 0.5)
     assert report["by_class"]["shoulders"]["joints"] == 1
+
+
+def test_videos_of_other_rates_or_names_are_refused_with_the_fix(tmp_path):
+    write_video(str(tmp_path / "cam1.avi"), frames=3, fps=30.0)
+    write_video(str(tmp_path / "cam2.avi"), frames=3, fps=25.0)
+    with pytest.raises(video_replay.VideoReplayError, match="re-encode them to one frame rate"):
+        video_replay.find_videos(str(tmp_path), ["cam_1", "cam_2"])
+    with pytest.raises(video_replay.VideoReplayError, match="the videos name 2 cameras"):
+        video_replay.find_videos(str(tmp_path), ["left", "middle", "right"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(video_replay.VideoReplayError, match="no videos"):
+        video_replay.find_videos(str(tmp_path / "empty"), ["cam_1"])
+    with pytest.raises(video_replay.VideoReplayError, match="not a directory"):
+        video_replay.find_videos(str(tmp_path / "missing"), ["cam_1"])
