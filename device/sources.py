@@ -122,24 +122,23 @@ class MediaClock:
         self.start_ns = start_ns
         self.period_ns = 1e9 / fps
         self.name = name
-        self._last_ns: Optional[int] = None
+        self._last_ns: Optional[int] = None                     # the last container time used
         self._counted_from: Optional[Tuple[int, int]] = None   # (first counted frame, its media ns)
 
     def stamp(self, index: int, pts_ms: Optional[float] = None) -> int:
         """The capture time of frame `index` whose container time is `pts_ms` (None: none)."""
-        pts_ns = None if pts_ms is None or self._counted_from is not None else int(round(pts_ms * 1e6))
-        if pts_ns is None or pts_ns < 0 or (self._last_ns is not None and pts_ns <= self._last_ns):
-            if self._counted_from is None:
-                if pts_ms is not None:
-                    log.warning("%s: frame %d has presentation time %r ms after %r ns: counting frames at "
-                                "%.3f fps from here", self.name, index, pts_ms, self._last_ns,
-                                1e9 / self.period_ns)
-                base = -self.period_ns if self._last_ns is None else self._last_ns
-                self._counted_from = (index, int(round(base + self.period_ns)))
-            first, base_ns = self._counted_from
-            pts_ns = base_ns + int(round((index - first) * self.period_ns))
-        self._last_ns = pts_ns
-        return self.start_ns + pts_ns
+        if self._counted_from is None:
+            pts_ns = None if pts_ms is None else int(round(pts_ms * 1e6))
+            if pts_ns is not None and pts_ns >= 0 and (self._last_ns is None or pts_ns > self._last_ns):
+                self._last_ns = pts_ns
+                return self.start_ns + pts_ns
+            if pts_ms is not None:
+                log.warning("%s: frame %d has presentation time %r ms after %r ns: counting frames at %.3f fps "
+                            "from here", self.name, index, pts_ms, self._last_ns, 1e9 / self.period_ns)
+            after = 0 if self._last_ns is None else int(round(self._last_ns + self.period_ns))
+            self._counted_from = (index, after)
+        first, first_ns = self._counted_from
+        return self.start_ns + first_ns + int(round((index - first) * self.period_ns))
 
 
 class _Pacer:
