@@ -16,8 +16,11 @@ from edgepose.proto.camera import Camera
 from edgepose.proto.joints import JOINT_CLASSES, JOINT_SETS, NUM_JOINTS
 
 from .detections import DetectionsError, Recording, _openpose_file, match_cameras, persons_from_keypoints
-from .evaluate import _json_ready
+from .evaluate import _json_ready, read_poses_jsonl
+from .jsonl import JsonlWriter
 from .metrics import joint_errors, match_persons
+from .pipeline import pipeline_from_config
+from .replay import replay
 
 CLASSES = dict({"head": (0, 1, 2, 3, 4)}, **JOINT_CLASSES)
 MATCH_PX = 200.0
@@ -147,6 +150,17 @@ def summary(scored: Scored) -> Dict[str, object]:
     return report
 
 
+def run_report(path: str, sensed: SensorDetections, reference: Dict[str, Dict[int, np.ndarray]],
+               cameras: Dict[str, Camera], min_conf: float, replayed) -> Dict[str, object]:
+    """The report of one replay (`video_replay.ReplaySummary` `replayed`, its JSON lines at `path`, the
+    sensors' 2D `sensed`): the 3D reprojection summary with "sensor_2d" and "replay" beside it."""
+    report = summary(reprojection_scores(read_poses_jsonl(path), reference, cameras, min_conf,
+                                         range(replayed.frames)))
+    report["sensor_2d"] = summary(detection_scores(sensed.frames, reference, min_conf))
+    report["replay"] = replayed.as_dict()
+    return report
+
+
 def format_reports(results: Dict[str, Dict[str, object]]) -> str:
     """A few lines per run ("feedback", "no_feedback"): 3D reprojection and sensor 2D, classes, the verdict."""
     lines = []
@@ -172,3 +186,19 @@ def format_reports(results: Dict[str, Dict[str, object]]) -> str:
         lines.append(f"feedback on {on:.2f} px vs off {off:.2f} px mean: "
                      f"{'feedback helps' if on < off else 'feedback does not help'}")
     return "\n".join(lines)
+
+
+def reference_floor(path: str, cameras: Sequence[Camera], backend_config: Dict[str, object],
+                    reference: Dict[str, Dict[int, np.ndarray]], min_conf: float, frames: int,
+                    fps: float) -> Dict[str, object]:
+    """The backend (feedback off) on the reference's own 2D of `frames` frames, written to `path` and scored
+    like a replay: the evaluation's floor."""
+    pipeline = pipeline_from_config(cameras, backend_config, feedback=False, default_delay_s=1.0 / fps)
+    writer = JsonlWriter(path)
+    try:
+        for k, result in replay(reference_recording(reference, range(frames)), pipeline, fps=fps, feedback=False):
+            writer.write(result.skeletons, frame=k, t=k / fps)
+    finally:
+        writer.close()
+    return summary(reprojection_scores(read_poses_jsonl(path), reference, {c.name: c for c in cameras}, min_conf,
+                                       range(frames)))

@@ -21,9 +21,11 @@ from edgepose.device.models_fetch import SOURCES as MODEL_SOURCES
 from edgepose.device.pipeline import SensorPipeline
 from edgepose.device.sources import LatestFrameSource, open_source
 from edgepose.proto import wire
+from edgepose.proto.camera import Camera
 
 from .detections import DetectionsError, match_cameras
-from .pipeline import Pipeline, StepResult
+from .jsonl import JsonlWriter
+from .pipeline import Pipeline, StepResult, pipeline_from_config, single_threaded_blas
 from .replay import EPOCH_NS, progress_bar
 from .sync import FrameSet
 
@@ -214,3 +216,28 @@ def size_warnings(videos: Dict[str, Video], calibrated: Dict[str, tuple]) -> Lis
     return [f"camera {name}: video {video.path} is {video.size[0]}x{video.size[1]}, the calibration says "
             f"{calibrated[name][0]}x{calibrated[name][1]}" for name, video in videos.items()
             if tuple(video.size) != tuple(calibrated[name])]
+
+
+def replay_to_jsonl(path: str, cameras: Sequence[Camera], videos: Dict[str, Video], sensor_config: Dict[str, object],
+                    backend_config: Dict[str, object], *, feedback: bool, skeleton_model: bool = True,
+                    min_hits: Optional[int] = None, frames: Optional[int] = None,
+                    on_step: Optional[Callable[[VideoStep], None]] = None) -> ReplaySummary:
+    """`run` of the effective configs into the JSON lines file `path` (lines numbered by video frame), feedback
+    on or off on both sides; `on_step(step)` sees every step (the evaluation keeps the sensors' 2D)."""
+    fps = next(iter(videos.values())).fps
+    overrides = {} if min_hits is None else {"min_hits": min_hits}
+    single_threaded_blas()
+    pipeline = pipeline_from_config([c for c in cameras if c.name in videos], backend_config, feedback=feedback,
+                                    skeleton_model=skeleton_model, default_delay_s=1.0 / fps, **overrides)
+    sensors = sensor_pipelines(list(videos), dict(sensor_config, feedback=dict(sensor_config["feedback"],
+                                                                               enabled=feedback)))
+    writer = JsonlWriter(path)
+
+    def write(step: VideoStep, t: float) -> None:
+        writer.write(step.result.skeletons, frame=step.index, t=t)
+        if on_step is not None:
+            on_step(step)
+    try:
+        return run(videos, sensors, pipeline, write, max_frames=frames)
+    finally:
+        writer.close()

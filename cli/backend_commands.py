@@ -119,37 +119,14 @@ def _video_setup(args):
     return cameras, videos, sensor, config
 
 
-def replay_videos_to(path: str, cameras, videos, sensor_config, config, *, feedback: bool,
-                     skeleton_model: bool = True, min_hits=None, frames=None, on_step=None):
-    """Replay `videos` with the real sensors into the JSON lines file `path`; returns the summary.
-    `on_step(step)` sees every step (the evaluation keeps the sensors' 2D)."""
-    from edgepose.backend.jsonl import JsonlWriter
-    from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
-    from edgepose.backend.video_replay import VideoReplayError, run, sensor_pipelines
-    from edgepose.device.model_spec import SpecError
+def _replay_videos_to(path: str, *args, **kwargs):
+    """`video_replay.replay_to_jsonl` with its errors as CliError."""
+    from edgepose.backend.video_replay import replay_to_jsonl
     from edgepose.device.runtime import ModelError
-    fps = next(iter(videos.values())).fps
-    overrides = {} if min_hits is None else {"min_hits": min_hits}
-    single_threaded_blas()
     try:
-        pipeline = pipeline_from_config([c for c in cameras if c.name in videos], config, feedback=feedback,
-                                        skeleton_model=skeleton_model, default_delay_s=1.0 / fps, **overrides)
-        sensors = sensor_pipelines(list(videos), dict(sensor_config, feedback=dict(sensor_config["feedback"],
-                                                                                   enabled=feedback)))
-        writer = JsonlWriter(path)
-    except (ValueError, ModelError, SpecError) as error:
+        return replay_to_jsonl(path, *args, **kwargs)
+    except (ValueError, ModelError) as error:
         raise CliError(str(error)) from None
-
-    def write(step, t):
-        writer.write(step.result.skeletons, frame=step.index, t=t)
-        if on_step is not None:
-            on_step(step)
-    try:
-        return run(videos, sensors, pipeline, write, max_frames=frames)
-    except VideoReplayError as error:
-        raise CliError(str(error)) from None
-    finally:
-        writer.close()
 
 
 def replay_command(args) -> int:
@@ -196,7 +173,7 @@ def replay_videos_command(args) -> int:
     if args.layout:
         raise CliError("--layout is for --openpose; videos are decoded by the sensors' own models")
     cameras, videos, sensor, config = _video_setup(args)
-    summary = replay_videos_to(args.out, cameras, videos, sensor, config, feedback=not args.no_feedback,
+    summary = _replay_videos_to(args.out, cameras, videos, sensor, config, feedback=not args.no_feedback,
                                skeleton_model=not args.no_skeleton_model, min_hits=args.min_hits, frames=args.frames)
     if args.json:
         print(json.dumps(dict(summary.as_dict(), out=args.out), sort_keys=True))
@@ -210,7 +187,6 @@ def eval_video_command(args) -> int:
     import tempfile
 
     from edgepose.backend import video_eval
-    from edgepose.backend.evaluate import read_poses_jsonl
     cameras, videos, sensor, config = _video_setup(args)
     try:
         reference = video_eval.load_reference(args.reference, [c.name for c in cameras], args.layout)
@@ -225,43 +201,17 @@ def eval_video_command(args) -> int:
         for label, feedback in (("feedback", True), ("no_feedback", False)):
             path = os.path.join(folder, f"replay_{label}.jsonl")
             sensed = video_eval.SensorDetections()
-            summary = replay_videos_to(path, cameras, videos, sensor, config, feedback=feedback, frames=args.frames,
-                                       on_step=sensed.add)
-            report = video_eval.summary(video_eval.reprojection_scores(
-                read_poses_jsonl(path), reference, by_name, args.min_conf, range(summary.frames)))
-            report["sensor_2d"] = video_eval.summary(video_eval.detection_scores(sensed.frames, reference,
-                                                                                 args.min_conf))
-            report["replay"] = summary.as_dict()
-            results[label] = report
-        results["reference_floor"] = _reference_floor(os.path.join(folder, "replay_reference.jsonl"), cameras,
-                                                      videos, config, reference, by_name, args.min_conf,
-                                                      summary.frames)
+            summary = _replay_videos_to(path, cameras, videos, sensor, config, feedback=feedback,
+                                        frames=args.frames, on_step=sensed.add)
+            results[label] = video_eval.run_report(path, sensed, reference, by_name, args.min_conf, summary)
+        results["reference_floor"] = video_eval.reference_floor(
+            os.path.join(folder, "replay_reference.jsonl"), [by_name[name] for name in videos], config, reference,
+            args.min_conf, summary.frames, next(iter(videos.values())).fps)
     if args.json:
         print(json.dumps(video_eval.json_ready(results), sort_keys=True))
         return 0
     print(video_eval.format_reports(results))
     return 0
-
-
-def _reference_floor(path, cameras, videos, config, reference, by_name, min_conf, frames):
-    """The backend (feedback off) on the reference's own 2D, scored like the replays: the evaluation's floor."""
-    from edgepose.backend import video_eval
-    from edgepose.backend.evaluate import read_poses_jsonl
-    from edgepose.backend.jsonl import JsonlWriter
-    from edgepose.backend.pipeline import pipeline_from_config
-    from edgepose.backend.replay import replay
-    fps = next(iter(videos.values())).fps
-    pipeline = pipeline_from_config([c for c in cameras if c.name in videos], config, feedback=False,
-                                    default_delay_s=1.0 / fps)
-    writer = JsonlWriter(path)
-    try:
-        for k, result in replay(video_eval.reference_recording(reference, range(frames)), pipeline, fps=fps,
-                                feedback=False):
-            writer.write(result.skeletons, frame=k, t=k / fps)
-    finally:
-        writer.close()
-    return video_eval.summary(video_eval.reprojection_scores(read_poses_jsonl(path), reference, by_name, min_conf,
-                                                             range(frames)))
 
 
 def bench_backend_command(args) -> int:
