@@ -151,21 +151,31 @@ def summary(scored: Scored) -> Dict[str, object]:
 
 
 def run_report(path: str, sensed: SensorDetections, reference: Dict[str, Dict[int, np.ndarray]],
-               cameras: Dict[str, Camera], min_conf: float, replayed) -> Dict[str, object]:
+               cameras: Dict[str, Camera], min_conf: float, replayed) -> Tuple[Dict[str, object], Scored]:
     """The report of one replay (`video_replay.ReplaySummary` `replayed`, its JSON lines at `path`, the
-    sensors' 2D `sensed`): the 3D reprojection summary with "sensor_2d" and "replay" beside it."""
-    report = summary(reprojection_scores(read_poses_jsonl(path), reference, cameras, min_conf,
-                                         range(replayed.frames)))
+    sensors' 2D `sensed`): the 3D reprojection summary with "sensor_2d" and "replay" beside it, and its scores."""
+    scored = reprojection_scores(read_poses_jsonl(path), reference, cameras, min_conf, range(replayed.frames))
+    report = summary(scored)
     report["sensor_2d"] = summary(detection_scores(sensed.frames, reference, min_conf))
     report["replay"] = replayed.as_dict()
-    return report
+    return report, scored
+
+
+def on_common_joints(runs: Dict[str, Scored]) -> Dict[str, Dict[str, float]]:
+    """Each run's mean and median on only the reference joints every run scored (scores of the same reference
+    frames, as `reprojection_scores` gives them): runs compared like for like, whatever each one missed."""
+    flat = {label: [np.concatenate([e for e, _ in rows]) for rows in scored.values() if rows]
+            for label, scored in runs.items()}
+    errors = {label: np.concatenate(parts) if parts else np.zeros((0, NUM_JOINTS)) for label, parts in flat.items()}
+    common = np.logical_and.reduce([np.isfinite(e) for e in errors.values()])
+    return {label: _stats(e, common) for label, e in errors.items()}
 
 
 def format_reports(results: Dict[str, Dict[str, object]]) -> str:
     """A few lines per run ("feedback", "no_feedback"): 3D reprojection and sensor 2D, classes, the verdict."""
     lines = []
     for label, report in results.items():
-        if "sensor_2d" not in report:
+        if "replay" not in report:
             continue
         sensed = report["sensor_2d"]
         lines.append(f"{label}: 3D reprojection mean {report['mean_px']:.1f} px, median {report['median_px']:.1f} px "
@@ -181,6 +191,10 @@ def format_reports(results: Dict[str, Dict[str, object]]) -> str:
         floor = results["reference_floor"]
         lines.append(f"floor: the backend on the reference's own 2D reprojects mean {floor['mean_px']:.1f} px, "
                      f"median {floor['median_px']:.1f} px (coverage {100 * floor['coverage']:.1f} %)")
+    if "common" in results:
+        lines.append("on the joints both runs have: " + ", ".join(
+            f"{label} mean {c['mean_px']:.1f} / median {c['median_px']:.1f} px" for label, c in results["common"].items())
+            + f" ({next(iter(results['common'].values()))['joints']} joints)")
     if {"feedback", "no_feedback"} <= set(results):
         on, off = results["feedback"]["mean_px"], results["no_feedback"]["mean_px"]
         lines.append(f"feedback on {on:.2f} px vs off {off:.2f} px mean: "

@@ -194,7 +194,7 @@ def eval_video_command(args) -> int:
     except ValueError as error:
         raise CliError(str(error)) from None
     by_name = {c.name: c for c in cameras}
-    results = {}
+    results, scores = {}, {}
     with tempfile.TemporaryDirectory(prefix="edgepose-eval-video-") as scratch:
         folder = args.out_dir or scratch
         os.makedirs(folder, exist_ok=True)
@@ -203,7 +203,9 @@ def eval_video_command(args) -> int:
             sensed = video_eval.SensorDetections()
             summary = _replay_videos_to(path, cameras, videos, sensor, config, feedback=feedback,
                                         frames=args.frames, on_step=sensed.add)
-            results[label] = video_eval.run_report(path, sensed, reference, by_name, args.min_conf, summary)
+            results[label], scores[label] = video_eval.run_report(path, sensed, reference, by_name, args.min_conf,
+                                                                  summary)
+        results["common"] = video_eval.on_common_joints(scores)
         results["reference_floor"] = video_eval.reference_floor(
             os.path.join(folder, "replay_reference.jsonl"), [by_name[name] for name in videos], config, reference,
             args.min_conf, summary.frames, next(iter(videos.values())).fps)

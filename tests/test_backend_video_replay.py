@@ -113,9 +113,12 @@ def test_eval_video_reports_both_runs_against_the_openpose_reference(clips, tmp_
     done = edgepose("eval-video", "--videos", clips, "--calibration", CALIBRATION, "--reference",
                     os.path.join(POSE2SIM, "pose"), "--frames", "4", "--json", "--out-dir", str(tmp_path))
     results = json.loads(done.stdout)
-    assert sorted(results) == ["feedback", "no_feedback", "reference_floor"]
+    assert sorted(results) == ["common", "feedback", "no_feedback", "reference_floor"]
     floor = results.pop("reference_floor")      # the backend on the reference's own 2D
     assert 0 < floor["median_px"] < 100 and floor["joints"] > 0
+    common = results.pop("common")              # the joints both runs have
+    assert common["feedback"]["joints"] == common["no_feedback"]["joints"] > 0
+    assert common["feedback"]["joints"] <= min(results[label]["joints"] for label in results)
     for label, report in results.items():
         assert report["replay"]["frames"] == 4 and (tmp_path / f"replay_{label}.jsonl").is_file()
         assert sorted(report["by_view"]) == ["cam_01", "cam_03"]
@@ -149,6 +152,10 @@ def test_score_view_matches_persons_and_counts_what_the_estimate_lacks():
     assert report["joints"] == 15 and report["coverage"] == pytest.approx(15 / 33)
     assert report["median_px"] == pytest.approx(3 * 2 ** 0.5)
     assert report["by_class"]["shoulders"]["joints"] == 1
+    other = errors.copy()
+    other[1, :4] = np.nan                          # a second run that lacks four more joints
+    common = video_eval.on_common_joints({"a": {"cam": [(errors, present)]}, "b": {"cam": [(other, present)]}})
+    assert common["a"]["joints"] == common["b"]["joints"] == 12   # the 15 of the first, less joints 0 to 2
 
 
 def test_videos_of_other_rates_or_names_are_refused_with_the_fix(tmp_path):
