@@ -7,7 +7,8 @@ and the backend `Pipeline`, in one process and without sockets. Each video is pl
 frame k of every video: each sensor makes its Frame2D (carrying k as source_index), the set goes through the
 wire codec as it would over ZeroMQ into `Pipeline.step`, and the feedback that step aims at frame k + 1 goes
 back through the codec to each sensor, which fuses it into frame k + 1 (it checks the target time itself, as
-on the board). Nothing reads the wall clock, so a recording gives the same output on every run.
+on the board). Only the stage timings read a clock, and nothing depends on them, so a recording gives the
+same output on every run.
 """
 import logging
 import os
