@@ -47,7 +47,8 @@ def register(subparsers) -> None:
     evaluate.add_argument("--layout", choices=LAYOUTS, default="body25b", help="the reference's layout (body25b)")
     evaluate.add_argument("--min-conf", type=float, default=0.3,
                           help="reference joints below this confidence are not scored (default 0.3)")
-    evaluate.add_argument("--out-dir", metavar="DIR", help="keep the two replays' JSON lines here")
+    evaluate.add_argument("--out-dir", metavar="DIR", help="keep the JSON lines here (replay_feedback.jsonl, "
+                          "replay_no_feedback.jsonl, replay_reference.jsonl: the backend on the reference)")
     evaluate.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
     add_video_options(evaluate)
     evaluate.set_defaults(func=eval_video_command)
@@ -187,6 +188,8 @@ def eval_video_command(args) -> int:
     import tempfile
 
     from edgepose.backend import video_eval
+    if not 0 <= args.min_conf <= 1:
+        raise CliError(f"--min-conf {args.min_conf}: give a confidence from 0 to 1 (OpenPose's scale)")
     cameras, videos, sensor, config = _video_setup(args)
     try:
         reference = video_eval.load_reference(args.reference, [c.name for c in cameras], args.layout)
