@@ -25,16 +25,38 @@ def register(subparsers) -> None:
                         "recorded frame sets, stepped again with the recorded config and calibration (or yours)")
     source.add_argument("--openpose", metavar="DIR", help="folder with one sub-folder of *_keypoints.json per camera")
     source.add_argument("--voxelpose-pickle", metavar="FILE", help="Shelf/Campus detections pickle (VoxelPose)")
+    source.add_argument("--videos", metavar="DIR", help="one video per camera (cam01.mp4 -> cam_01): the real "
+                        "sensor pipelines with the real models on the CPU, frame by frame in media time")
     replay.add_argument("--layout", choices=LAYOUTS, help="OpenPose joint layout (with --openpose)")
-    replay.add_argument("--fps", type=float, help="frame rate of the recording (detections; not with --mcap)")
-    replay.add_argument("--json", action="store_true", help="print the summary as JSON")
+    replay.add_argument("--fps", type=float, help="frame rate of the recording (detections; videos and MCAP "
+                        "recordings have their own)")
     replay.add_argument("--out", required=True, help="output JSON lines file")
     replay.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
     replay.add_argument("--min-hits", type=int, help="frames a person must be seen before it is written "
                         "(default: the config's tracking.min_hits, 3; 1 writes persons from their first frame)")
     replay.add_argument("--no-feedback", action="store_true", help="ablation: do not fuse feedback")
     replay.add_argument("--no-skeleton-model", action="store_true", help="ablation: raw triangulation")
+    add_video_options(replay)
     replay.set_defaults(func=replay_command)
+
+    evaluate = subparsers.add_parser(
+        "eval-video", help="3D reprojection error of replay --videos against a 2D reference, feedback on and off",
+        description="Replays the videos with feedback and without (as `edgepose replay --videos`) and reports the "
+                    "reprojection error in px of the 3D output in every view against an independent 2D reference "
+                    "(OpenPose JSON, one folder per camera), mean and median per joint class, beside the "
+                    "sensors' own 2D error against the same reference.")
+    evaluate.add_argument("--videos", required=True, metavar="DIR", help="one video per camera (cam01.mp4 -> cam_01)")
+    evaluate.add_argument("--calibration", required=True, help="calibration file (TOML, JSON/YAML, Shelf/Campus)")
+    evaluate.add_argument("--reference", required=True, metavar="DIR",
+                          help="OpenPose JSON, one sub-folder per camera (cam01_json/cam01.0000.json, ...)")
+    evaluate.add_argument("--layout", choices=LAYOUTS, default="body25b", help="the reference's layout (body25b)")
+    evaluate.add_argument("--min-conf", type=float, default=0.3,
+                          help="reference joints below this confidence are not scored (default 0.3)")
+    evaluate.add_argument("--out-dir", metavar="DIR", help="keep the JSON lines here (replay_feedback.jsonl, "
+                          "replay_no_feedback.jsonl, replay_reference.jsonl: the backend on the reference)")
+    evaluate.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
+    add_video_options(evaluate)
+    evaluate.set_defaults(func=eval_video_command)
 
     bench_backend = bench_subparsers(subparsers).add_parser("backend", help="backend step time on synthetic frame sets")
     bench_backend.add_argument("--cameras", type=int, default=4, help="number of cameras (default 4)")
@@ -52,6 +74,15 @@ def backend_run(args) -> int:
         return run_service(config)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None
+
+
+def add_video_options(parser) -> None:
+    """The options of the real sensors on videos, shared by `replay --videos` and `eval-video`."""
+    parser.add_argument("--sensor-config", metavar="FILE", help="sensor YAML for the sensors' settings (default: "
+                        "the built-in defaults; its models, else those of --models; always on the CPU)")
+    parser.add_argument("--models", metavar="DIR", help="the models of `edgepose models fetch` (default: its folder)")
+    parser.add_argument("--frames", type=int, metavar="N", help="only the first N video frames")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def _load_recording(args, cameras):
@@ -126,9 +157,55 @@ def replay_mcap_command(args) -> int:
     return 0
 
 
+def _video_setup(args):
+    """(cameras, videos, sensor config, backend config) of the video options; errors as CliError."""
+    from edgepose.backend.video_replay import VideoReplayError, find_videos, models_section, size_warnings
+    from edgepose.device.models_fetch import default_models_dir
+    from edgepose.proto.calibration import load_calibration
+    from edgepose.proto.config import (
+        ConfigError,
+        load_backend_config,
+        load_sensor_config,
+        parse_backend_config,
+        parse_sensor_config,
+    )
+    if args.frames is not None and args.frames < 1:
+        raise CliError(f"--frames {args.frames}: give a positive number of frames")
+    try:
+        config = load_backend_config(args.config) if args.config else parse_backend_config("{}")
+        cameras = load_calibration(args.calibration)
+        videos = find_videos(args.videos, [c.name for c in cameras])
+        sensor = load_sensor_config(args.sensor_config) if args.sensor_config else parse_sensor_config("{}")
+        if not args.sensor_config or args.models:
+            sensor["models"] = models_section(args.models or default_models_dir())
+    except (ConfigError, ValueError, OSError, VideoReplayError) as error:
+        raise CliError(str(error)) from None
+    for name, video in videos.items():
+        print(f"camera {name} <- {video.path} ({video.frames} frames at {video.fps:g} fps)", file=sys.stderr)
+    for line in size_warnings(videos, {c.name: c.size for c in cameras}):
+        print(f"warning: {line}", file=sys.stderr)
+    return cameras, videos, sensor, config
+
+
+def _replay_videos_to(path: str, *args, **kwargs):
+    """`video_replay.replay_to_jsonl` with its errors as CliError."""
+    from edgepose.backend.video_replay import replay_to_jsonl
+    from edgepose.device.runtime import ModelError
+    try:
+        return replay_to_jsonl(path, *args, **kwargs)
+    except (ValueError, ModelError) as error:
+        raise CliError(str(error)) from None
+
+
 def replay_command(args) -> int:
     if args.mcap:
         return replay_mcap_command(args)
+    if args.videos:
+        return replay_videos_command(args)
+    given = [flag for flag, value in (("--sensor-config", args.sensor_config), ("--models", args.models),
+                                      ("--frames", args.frames), ("--json", args.json)) if value]
+    if given:
+        raise CliError(f"{', '.join(given)}: only with --videos or --mcap (recorded detections have no sensors to run)")
     if args.fps is None or args.fps <= 0:
         raise CliError("--fps: the recording's frame rate (> 0) is needed with --openpose and --voxelpose-pickle")
     if args.calibration is None:
@@ -161,6 +238,57 @@ def replay_command(args) -> int:
     finally:
         writer.close()
     print(f"replay: {len(recording.frames)} frames, {persons} persons in total -> {args.out}", file=sys.stderr)
+    return 0
+
+
+def replay_videos_command(args) -> int:
+    if args.layout:
+        raise CliError("--layout is for --openpose; videos are decoded by the sensors' own models")
+    if args.calibration is None:
+        raise CliError("--calibration is needed with --videos")
+    cameras, videos, sensor, config = _video_setup(args)
+    summary = _replay_videos_to(args.out, cameras, videos, sensor, config, feedback=not args.no_feedback,
+                               skeleton_model=not args.no_skeleton_model, min_hits=args.min_hits, frames=args.frames)
+    if args.json:
+        print(json.dumps(dict(summary.as_dict(), out=args.out), sort_keys=True))
+    print(f"replay: {summary.frames} video frames, {summary.persons} persons in total -> {args.out} "
+          f"({summary.seconds:.1f} s)", file=sys.stderr)
+    return 0
+
+
+def eval_video_command(args) -> int:
+    import os
+    import tempfile
+
+    from edgepose.backend import video_eval
+    if not 0 <= args.min_conf <= 1:
+        raise CliError(f"--min-conf {args.min_conf}: give a confidence from 0 to 1 (OpenPose's scale)")
+    cameras, videos, sensor, config = _video_setup(args)
+    try:
+        reference = video_eval.load_reference(args.reference, [c.name for c in cameras], args.layout)
+        reference = {name: frames for name, frames in reference.items() if name in videos}
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    by_name = {c.name: c for c in cameras}
+    results, scores = {}, {}
+    with tempfile.TemporaryDirectory(prefix="edgepose-eval-video-") as scratch:
+        folder = args.out_dir or scratch
+        os.makedirs(folder, exist_ok=True)
+        for label, feedback in (("feedback", True), ("no_feedback", False)):
+            path = os.path.join(folder, f"replay_{label}.jsonl")
+            sensed = video_eval.SensorDetections()
+            summary = _replay_videos_to(path, cameras, videos, sensor, config, feedback=feedback,
+                                        frames=args.frames, on_step=sensed.add)
+            results[label], scores[label] = video_eval.run_report(path, sensed, reference, by_name, args.min_conf,
+                                                                  summary)
+        results["common"] = video_eval.on_common_joints(scores)
+        results["reference_floor"] = video_eval.reference_floor(
+            os.path.join(folder, "replay_reference.jsonl"), [by_name[name] for name in videos], config, reference,
+            args.min_conf, summary.frames, next(iter(videos.values())).fps)
+    if args.json:
+        print(json.dumps(video_eval.json_ready(results), sort_keys=True))
+        return 0
+    print(video_eval.format_reports(results))
     return 0
 
 
