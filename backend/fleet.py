@@ -196,9 +196,8 @@ class FleetServer:
         if kind not in types:
             self._drop("unknown message kind %r" % kind[:20])
             return
-        message = types[kind]()
         try:
-            message.ParseFromString(payload)
+            message = pb.parse(types[kind], payload)
         except DecodeError as exc:
             self._drop("%s does not decode (%s)" % (kind.decode(), exc))
             return

@@ -216,9 +216,8 @@ class ConfigAgent:
         if len(parts) != 2 or parts[0] != OFFER:
             self._malformed("expected 2 parts [b'offer', ConfigOffer], got %d parts" % len(parts))
             return
-        offer = pb.ConfigOffer()
         try:
-            offer.ParseFromString(parts[1])
+            offer = pb.parse(pb.ConfigOffer, parts[1])
         except DecodeError as exc:
             self._malformed("ConfigOffer does not decode (%s)" % exc)
             return

@@ -8,7 +8,10 @@ protoc < 3.19 is refused by protobuf 4 and newer). Building the classes from the
 descriptor pool and message factory, which every version has. Module attributes are the messages
 (`Frame2D`, `ConfigAck`, ...), as in a protoc module.
 """
+import warnings
+
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError
 
 from .edgepose_descriptor import SERIALIZED
 
@@ -30,6 +33,19 @@ def _message_class(pool: descriptor_pool.DescriptorPool, descriptor):
     if get_class is not None:
         return get_class(descriptor)
     return message_factory.MessageFactory(pool).GetPrototype(descriptor)
+
+
+def parse(message_class, data: bytes):
+    """`message_class.FromString(data)`, strict on every runtime: Debian 10's protobuf 3.6.1 (C++) stops at a
+    stray end-group tag with only a RuntimeWarning and returns the fields before it, so garbage such as
+    b"\\xff\\xff\\xff" would pass as an empty message; here that raises DecodeError like any other bad bytes."""
+    message = message_class()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        message.ParseFromString(data)
+    if any(issubclass(w.category, RuntimeWarning) for w in caught):
+        raise DecodeError("%s: %s" % (message_class.__name__, caught[0].message))
+    return message
 
 
 _POOL = descriptor_pool.Default()

@@ -335,9 +335,8 @@ def _persons_from_pbs(sources: Sequence["pb.Persons2D"], layouts: Sequence[_Layo
 def _parse(message_type, data: bytes):
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError("%s: expected bytes, got %s" % (message_type.__name__, type(data).__name__))
-    message = message_type()
     try:
-        message.ParseFromString(bytes(data))
+        message = pb.parse(message_type, bytes(data))
     except (DecodeError, RuntimeError, ValueError) as error:
         raise WireError("%s: not a valid %s message (%s)" % (message_type.__name__, message_type.__name__, error))
     return message
