@@ -73,8 +73,25 @@ class RunRecord(NamedTuple):
     sensor_stats: Dict[str, dict]
 
 
+FLOOR_PER_PERSON_M2 = 2.0   # room to walk without the simulated persons walking through each other
+
+
+def check_scene(spec: SceneSpec) -> None:
+    """Refuse a scene the rig's floor cannot hold, before anything starts."""
+    try:
+        x0, y0, x1, y1 = make_rig(spec.rig).area
+    except ValueError as error:
+        raise DemoError(str(error))
+    most = max(1, int((x1 - x0) * (y1 - y0) / FLOOR_PER_PERSON_M2))
+    if spec.persons > most:
+        raise DemoError("--persons %d: the %s rig's floor (%.0f x %.0f m) holds at most %d walking persons "
+                        "(%.0f m^2 each): use fewer, or a larger rig" % (spec.persons, spec.rig, x1 - x0, y1 - y0,
+                                                                        most, FLOOR_PER_PERSON_M2))
+
+
 def ground_truth(spec: SceneSpec) -> Tuple[Scene, List[SimulatedPoseNet]]:
     """The scene and one simulated camera per rig camera, exactly as the sensor processes build them."""
+    check_scene(spec)
     rig = make_rig(spec.rig)
     scene = simulate(rig.area, persons=spec.persons, seconds=spec.seconds, fps=spec.fps, seed=spec.seed)
     return scene, [SimulatedPoseNet(cam, scene, i, spec.seed) for i, cam in enumerate(rig.cameras)]

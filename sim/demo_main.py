@@ -18,11 +18,22 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 from edgepose.backend.detections import Recording, default_cov
 from edgepose.backend.evaluate import _json_ready, evaluate_scene
+from edgepose.backend.jsonl import JsonlWriter
 from edgepose.backend.pipeline import Pipeline
 from edgepose.backend.replay import replay
-from edgepose.proto.wire import decode_frame2d
+from edgepose.proto.wire import decode_frame2d, decode_skeletons3d
 
-from .demo import LoopOptions, RunRecord, SceneSpec, frame_index, ground_truth, run_closed_loop, spec_dict
+from .demo import (
+    DemoError,
+    LoopOptions,
+    RunRecord,
+    SceneSpec,
+    check_scene,
+    frame_index,
+    ground_truth,
+    run_closed_loop,
+    spec_dict,
+)
 from .demo_report import CLASSES, run_figures
 
 WARMUP_S = 1.0
@@ -78,9 +89,64 @@ def replayed(record: RunRecord, scene, nets, *, skeleton_model: bool = True, iso
     return evaluate_scene(poses, scene.joints)["mpjpe_mm"]
 
 
+# When the demo says something went wrong (report, JSON and stderr).
+BEHIND_REAL_TIME = 0.8         # sensors sending fewer than this share of the scene's frames
+RECALL_COLLAPSE = 0.9          # 3D recall below this
+WORSE_MM = 1.0                 # a joint class whose MPJPE rises by more than this with feedback
+
+
+def verdict(report: Dict[str, object]) -> Dict[str, object]:
+    """Feedback minus no feedback per class (MPJPE mm, JDR points), whether feedback helped, and the warnings."""
+    runs, fps = report["runs"], report["settings"]["fps"]
+    fb, nofb = runs["feedback"], runs["no_feedback"]
+    mpjpe = {c: _difference(fb["mpjpe_mm"].get(c), nofb["mpjpe_mm"].get(c)) for c in CLASSES}
+    jdr = {c: _difference(fb["jdr_2d"].get(c), nofb["jdr_2d"].get(c), 100.0) for c in CLASSES}
+    warnings = []
+    for name, run in (("with feedback", fb), ("without feedback", nofb)):
+        if run["sensor_fps"] < BEHIND_REAL_TIME * fps:
+            warnings.append("sensors fell behind real time %s: %.1f fps of %.0f (the machine is too busy or the "
+                            "scene too large for it; the figures are not the method's)" % (name, run["sensor_fps"], fps))
+        if run["recall"] is None or run["recall"] < RECALL_COLLAPSE:
+            warnings.append("3D recall collapsed %s: %s %% of the persons found" % (name, _fmt(run["recall"], 100)))
+    worse = [c for c in CLASSES if mpjpe[c] is not None and mpjpe[c] > WORSE_MM]
+    if worse:
+        warnings.append("feedback made the 3D error worse for %s (%s mm)"
+                        % (", ".join(worse), ", ".join("%+.1f" % mpjpe[c] for c in worse)))
+    helped = mpjpe["average"] is not None and mpjpe["average"] < 0
+    return {"mpjpe_mm_difference": mpjpe, "jdr_points_difference": jdr, "feedback_helped": helped,
+            "text": "feedback %s the 3D error (%s mm on average)" % ("lowered" if helped else "did not lower",
+                                                                  _fmt(mpjpe["average"])),
+            "warnings": warnings}
+
+
+def _difference(with_fb, without_fb, scale: float = 1.0):
+    if with_fb is None or without_fb is None or not np.isfinite(with_fb) or not np.isfinite(without_fb):
+        return None
+    return scale * (with_fb - without_fb)
+
+
+def save_runs(records: Dict[str, RunRecord], scene, out_dir: str) -> List[str]:
+    """Each run's published skeletons as JSON lines (frame = scene frame) and the ground truth, for
+    `edgepose eval POSES --sim-gt ground_truth.npz`."""
+    paths = [os.path.join(out_dir, "ground_truth.npz")]
+    scene.save(paths[0])
+    for name in ("feedback", "no_feedback"):
+        record = records[name]
+        path = os.path.join(out_dir, "poses_%s.jsonl" % name)
+        writer = JsonlWriter(path)
+        for _, payload in record.skeletons:
+            skeletons = decode_skeletons3d(payload)
+            k = int(frame_index(skeletons.time_ns, record.start_ns, record.spec.fps))
+            writer.write(skeletons, frame=k, t=k / record.spec.fps)
+        writer.close()
+        paths.append(path)
+    return paths
+
+
 def run_demo(spec: SceneSpec, options: LoopOptions, workdir: str, ablation: bool = False,
-             progress: Optional[_Progress] = None) -> Dict[str, object]:
-    """Both closed-loop runs (and the ablation's), evaluated against the ground truth; the report dict."""
+             progress: Optional[_Progress] = None, save_to: Optional[str] = None) -> Dict[str, object]:
+    """Both closed-loop runs (and the ablation's), evaluated against the ground truth; the report dict. With
+    `save_to`, the runs' poses and the ground truth are written there (`save_runs`)."""
     progress = progress or _Progress(4 if ablation else 2)
     scene, nets = ground_truth(spec)
     started = time.monotonic()
@@ -95,6 +161,8 @@ def run_demo(spec: SceneSpec, options: LoopOptions, workdir: str, ablation: bool
     runs = {name: run_figures(records[name], scene, nets, WARMUP_S) for name in ("feedback", "no_feedback")}
     report = {"settings": dict(spec_dict(spec, options), warmup_s=WARMUP_S), "runs": runs,
               "wall_s": time.monotonic() - started}
+    if save_to is not None:
+        report["saved"] = save_runs(records, scene, save_to)
     if ablation:
         base = records["no_feedback"]
         rows = [("w/o model, w/o fb", False, False, False, False, "replay", replayed(base, scene, nets, skeleton_model=False)),
@@ -109,7 +177,9 @@ def run_demo(spec: SceneSpec, options: LoopOptions, workdir: str, ablation: bool
         report["ablation"] = [{"name": n, "skeleton_model": m, "heatmap_cov": c, "add_feedback": a,
                                "mult_feedback": b, "source": s, "mpjpe_mm": e} for n, m, c, a, b, s, e in rows]
         report["wall_s"] = time.monotonic() - started
-    return _json_ready(report)
+    report = _json_ready(report)
+    report["verdict"] = verdict(report)
+    return report
 
 
 def _fmt(value, scale: float = 1.0) -> str:
@@ -120,10 +190,14 @@ def table(report: Dict[str, object]) -> str:
     """The main table (2D JDR and 3D MPJPE per class, with and without feedback) and the wire figures."""
     runs = report["runs"]
     lines = ["%-22s" % "" + "".join("%10s" % c for c in CLASSES)]
-    for key, label, scale in (("jdr_2d", "2D JDR (%)", 100.0), ("mpjpe_mm", "3D MPJPE (mm)", 1.0)):
+    difference = report["verdict"]
+    for key, label, scale, change in (("jdr_2d", "2D JDR (%)", 100.0, "jdr_points_difference"),
+                                      ("mpjpe_mm", "3D MPJPE (mm)", 1.0, "mpjpe_mm_difference")):
         for run, name in (("no_feedback", "w/o fb"), ("feedback", "w fb")):
             lines.append("%-22s" % ("%s %s" % (label, name))
                          + "".join("%10s" % _fmt(runs[run][key].get(c), scale) for c in CLASSES))
+        lines.append("%-22s" % ("%s difference" % label.split(" (")[0])
+                     + "".join("%10s" % _signed(difference[change][c]) for c in CLASSES))
     fb, nofb = runs["feedback"], runs["no_feedback"]
     lat = fb["latency_ms"]["capture_to_feedback"]
     lines += ["",
@@ -134,8 +208,14 @@ def table(report: Dict[str, object]) -> str:
               % (_fmt(fb["feedback_used_fraction"], 100), _fmt(fb["sensor_fps"])),
               "wire: Frame2D %s B per person per s (w fb), %s (w/o fb); Feedback2D %s B per person per s"
               % (_fmt(fb["bytes_per_person_per_s"]["frame2d"], 1), _fmt(nofb["bytes_per_person_per_s"]["frame2d"], 1),
-                 _fmt(fb["bytes_per_person_per_s"]["feedback2d"], 1))]
+                 _fmt(fb["bytes_per_person_per_s"]["feedback2d"], 1)),
+              "", "verdict: %s" % difference["text"]]
+    lines += ["WARNING: %s" % warning for warning in difference["warnings"]]
     return "\n".join(lines)
+
+
+def _signed(value) -> str:
+    return "-" if value is None else "%+.1f" % value
 
 
 def ablation_table(report: Dict[str, object]) -> str:
@@ -166,6 +246,16 @@ def markdown(report: Dict[str, object], command: str, plots: List[str]) -> str:
     return "\n".join(parts) + "\n"
 
 
+def check_output_folder(out_dir: str) -> None:
+    """Make `out_dir` and prove it writable, or raise DemoError naming it."""
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out_dir, prefix=".write-test-"):
+            pass
+    except OSError as error:
+        raise DemoError("--out %s: cannot write there (%s): pick a writable folder" % (out_dir, error.strerror or error))
+
+
 def write_report(report: Dict[str, object], out_dir: str, command: str) -> List[str]:
     """report.json, report.md and the plots in `out_dir`; returns the paths written."""
     from .demo_plots import write_plots
@@ -181,8 +271,11 @@ def write_report(report: Dict[str, object], out_dir: str, command: str) -> List[
 
 
 def demo(spec: SceneSpec, options: LoopOptions, out_dir: str, ablation: bool, command: str) -> Dict[str, object]:
-    """Run everything in a temporary folder (configs, calibration, logs) and write the report to `out_dir`."""
+    """Run everything in a temporary folder (configs, calibration, logs) and write the report, the poses and
+    the ground truth to `out_dir` (checked first: a folder that cannot be written fails before any run)."""
+    check_scene(spec)
+    check_output_folder(out_dir)
     with tempfile.TemporaryDirectory(prefix="edgepose-demo-") as workdir:
-        report = run_demo(spec, options, workdir, ablation=ablation)
+        report = run_demo(spec, options, workdir, ablation=ablation, save_to=out_dir)
     report["files"] = write_report(report, out_dir, command)
     return report
