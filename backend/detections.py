@@ -1,17 +1,24 @@
 """Recorded 2D detections from files: OpenPose JSON folders and the VoxelPose Shelf/Campus pickles.
 
 Both loaders return `Recording`: per frame, per calibration camera name, a `Persons2D` in COCO-17 with image
-pixels. Recorded detections carry no covariance; `default_cov` gives one from the confidence.
+pixels. Recorded detections carry no covariance: `noise_model.NoiseModel` gives one from the confidence and
+the person's size in the image (`default_cov`, sigma from the confidence alone, is the simulator demo's).
+
+OpenPose folders: one sub-folder per camera of `*.json` files, each naming its frame number as the last run
+of digits (OpenPose's `NAME_000000000123_keypoints.json`, Pose2Sim's `cam01.0123.json`); files are ordered by
+that number, which must run without gaps, and the names of one folder must differ only in it.
 """
 import json
 import pickle
 import re
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Sequence, Tuple
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.joints import JOINT_SETS, NUM_JOINTS, remap_to_coco17
 from edgepose.proto.wire import Persons2D
+
+from .noise_model import NoiseModel, default_noise_model, person_size_px
 
 
 class DetectionsError(ValueError):
@@ -35,9 +42,10 @@ def default_cov(conf: np.ndarray, *, sigma_px: float = 3.0, sigma_max_px: float 
     return cov
 
 
-def persons_from_keypoints(kp: np.ndarray) -> Persons2D:
+def persons_from_keypoints(kp: np.ndarray, noise: Optional[NoiseModel] = None) -> Persons2D:
     """Persons2D from COCO-17 keypoints (P, 17, 3) = u, v, confidence in px; box from the present joints,
-    score their mean confidence, covariance `default_cov`; persons without a present joint are left out."""
+    score their mean confidence, covariance from `noise` (default: the config's defaults); persons without a
+    present joint are left out."""
     kp = np.asarray(kp, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
     conf = np.clip(np.nan_to_num(kp[..., 2]), 0.0, 1.0)
     uv = np.where(conf[..., None] > 0, np.nan_to_num(kp[..., :2]), 0.0)
@@ -47,8 +55,10 @@ def persons_from_keypoints(kp: np.ndarray) -> Persons2D:
     boxes = np.concatenate([np.where(present[..., None], uv, np.inf).min(axis=1),
                             np.where(present[..., None], uv, -np.inf).max(axis=1)], axis=1)
     scores = conf.sum(axis=1) / np.maximum(present.sum(axis=1), 1)
+    noise = default_noise_model() if noise is None else noise
+    cov = noise.cov(conf, person_size_px(uv, present)[:, None])
     return Persons2D(boxes=boxes, scores=scores, ids=np.arange(len(uv), dtype=np.int64), joints=uv,
-                     conf=conf, cov=default_cov(conf) * present[..., None])
+                     conf=conf, cov=cov * present[..., None])
 
 
 def normalise_name(name: str) -> str:
@@ -86,21 +96,64 @@ def _openpose_file(path: Path, layout: str) -> np.ndarray:
     return remap_to_coco17(kp, layout)
 
 
-def load_openpose(folder: str, layout: str, cameras: Sequence[str]) -> Recording:
-    """OpenPose output: one sub-folder per camera of `*_keypoints.json`, frames in file-name order."""
+def numbered_frames(folder: Path) -> List[Tuple[int, Path]]:
+    """The `*.json` files of one camera folder as (frame number, path), in frame order; the number is the
+    last run of digits in the name. DetectionsError for a name without a number, names that differ in more
+    than it (mixed namings), a number given twice, or a gap."""
+    entries, patterns = [], {}
+    for path in folder.glob("*.json"):
+        digits = list(re.finditer(r"\d+", path.name))
+        if not digits:
+            raise DetectionsError(f"{path}: the file name has no frame number; name the files like OpenPose "
+                                  "(NAME_000000000123_keypoints.json) or Pose2Sim (cam01.0123.json)")
+        last = digits[-1]
+        patterns.setdefault(path.name[:last.start()] + "#" + path.name[last.end():], path.name)
+        entries.append((int(last.group()), path))
+    if len(patterns) > 1:
+        examples = ", ".join(sorted(patterns.values())[:3])
+        raise DetectionsError(f"{folder}: mixed file namings ({examples}): keep one detector run's files per "
+                              "camera folder, named alike but for the frame number")
+    entries.sort()
+    numbers = [n for n, _ in entries]
+    for (a, first), (b, second) in zip(entries, entries[1:]):
+        if b == a:
+            raise DetectionsError(f"{folder}: frame {a} twice ({first.name}, {second.name}): remove one")
+        if b != a + 1:
+            raise DetectionsError(f"{folder}: frames {a + 1}..{b - 1} are missing (between {first.name} and "
+                                  f"{second.name}); frames {numbers[0]}..{numbers[-1]} must all be there (write "
+                                  'an empty {"people": []} file where the detector found nobody)')
+    return entries
+
+
+def _camera_folders(root: Path) -> Dict[str, List[Tuple[int, Path]]]:
+    """Camera sub-folder name -> its numbered frames, of `root` or else of `root`/pose (a recording folder
+    laid out as Pose2Sim's and the simulator's: calibration, pose/<camera>_json/)."""
+    for base in (root, root / "pose"):
+        subs = sorted(p for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
+        files = {p.name: numbered_frames(p) for p in subs if any(p.glob("*.json"))}
+        if files:
+            return files
+    return {}
+
+
+def load_openpose(folder: str, layout: str, cameras: Sequence[str],
+                  noise: Optional[NoiseModel] = None) -> Recording:
+    """OpenPose output: one sub-folder per camera of numbered `*.json` files (see the module docstring).
+    Frame k is frame number (the smallest first number of all cameras) + k; a camera whose files do not
+    cover it has no detections there. Covariances from `noise` (default: the config's)."""
     if layout not in JOINT_SETS:
         raise DetectionsError(f"layout {layout!r} is unknown: use one of {', '.join(sorted(JOINT_SETS))}")
-    root = Path(folder)
-    subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-    files = {p.name: sorted(p.glob("*_keypoints.json")) for p in subs}
-    files = {k: v for k, v in files.items() if v}
+    files = _camera_folders(Path(folder))
     if not files:
-        raise DetectionsError(f"{folder}: no camera sub-folders with *_keypoints.json files; pass the folder "
-                              "that holds one sub-folder per camera")
+        raise DetectionsError(f"{folder}: no camera sub-folders with *.json files; pass the folder that holds "
+                              "one sub-folder per camera (or a recording folder with pose/)")
     mapping = match_cameras(list(files), cameras)
-    n = min(len(v) for v in files.values())
-    frames = [{mapping[src]: persons_from_keypoints(_openpose_file(paths[i], layout))
-               for src, paths in files.items()} for i in range(n)]
+    start = min(entries[0][0] for entries in files.values())
+    end = max(entries[-1][0] for entries in files.values()) + 1
+    by_number = {src: dict(entries) for src, entries in files.items()}
+    frames = [{mapping[src]: (persons_from_keypoints(_openpose_file(paths[n], layout), noise) if n in paths
+                              else Persons2D.empty())
+               for src, paths in by_number.items()} for n in range(start, end)]
     return Recording(frames=frames, mapping=mapping)
 
 
@@ -130,11 +183,12 @@ def _pickle_keys(data: dict, path: str) -> Dict[Tuple[int, int], list]:
     return out
 
 
-def load_voxelpose_pickle(path: str, cameras: Sequence[str]) -> Recording:
+def load_voxelpose_pickle(path: str, cameras: Sequence[str], noise: Optional[NoiseModel] = None) -> Recording:
     """VoxelPose's Shelf/Campus 2D detections: {"CAMERA_FRAME": [{"pred": (17, 3) u, v, conf}, ...]}.
 
     The key is camera index, then frame index, as VoxelPose writes it (`'{}_{}'.format(k, i)`, k the view);
-    camera k is the calibration camera named str(k), else the k-th.
+    camera k is the calibration camera named str(k), else the k-th. Covariances from `noise` (default: the
+    config's).
     """
     try:
         with open(path, "rb") as f:
@@ -165,6 +219,6 @@ def load_voxelpose_pickle(path: str, cameras: Sequence[str]) -> Recording:
             except (KeyError, TypeError, ValueError) as exc:
                 raise DetectionsError(f'{path}: entry {src}_{i} must be a list of {{"pred": 17x3 array}} '
                                       f"({exc})") from None
-            frame[cam] = persons_from_keypoints(kp)
+            frame[cam] = persons_from_keypoints(kp, noise)
         out.append(frame)
     return Recording(frames=out, mapping=mapping)

@@ -19,7 +19,8 @@ def register(subparsers) -> None:
     replay = subparsers.add_parser("replay", help="the backend over recorded 2D detections, to JSON lines")
     replay.add_argument("--calibration", required=True, help="calibration file (TOML, JSON/YAML, Shelf/Campus)")
     source = replay.add_mutually_exclusive_group(required=True)
-    source.add_argument("--openpose", metavar="DIR", help="folder with one sub-folder of *_keypoints.json per camera")
+    source.add_argument("--openpose", metavar="DIR", help="folder with one sub-folder of numbered *.json per camera "
+                        "(NAME_000000000123_keypoints.json or cam01.0123.json), or a recording folder with pose/")
     source.add_argument("--voxelpose-pickle", metavar="FILE", help="Shelf/Campus detections pickle (VoxelPose)")
     replay.add_argument("--layout", choices=LAYOUTS, help="OpenPose joint layout (with --openpose)")
     replay.add_argument("--fps", type=float, required=True, help="frame rate of the recording")
@@ -49,14 +50,17 @@ def backend_run(args) -> int:
         raise CliError(str(error)) from None
 
 
-def _load_recording(args, cameras):
+def load_recording(args, cameras, config):
+    """The detections of --openpose/--layout or --voxelpose-pickle, covariances from the config's noise model."""
     from edgepose.backend.detections import load_openpose, load_voxelpose_pickle
+    from edgepose.backend.noise_model import noise_model_from_config
     names = [c.name for c in cameras]
+    noise = noise_model_from_config(config)
     if args.openpose:
         if not args.layout:
             raise CliError(f"--openpose needs --layout (one of {', '.join(LAYOUTS)})")
-        return load_openpose(args.openpose, args.layout, names)
-    return load_voxelpose_pickle(args.voxelpose_pickle, names)
+        return load_openpose(args.openpose, args.layout, names, noise)
+    return load_voxelpose_pickle(args.voxelpose_pickle, names, noise)
 
 
 def replay_command(args) -> int:
@@ -68,7 +72,7 @@ def replay_command(args) -> int:
     try:
         config = load_backend_config(args.config) if args.config else parse_backend_config("{}")
         cameras = load_calibration(args.calibration)
-        recording = _load_recording(args, cameras)
+        recording = load_recording(args, cameras, config)
         for source, camera in recording.mapping.items():
             print(f"camera {camera} <- {source}", file=sys.stderr)
         overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}

@@ -26,6 +26,13 @@ BACKEND_SCHEMA = {
         "outlier_px": Field(30.0, number(0, 1e6, low_open=True), "a view whose reprojection error exceeds it is dropped"),
         "ut_kappa": Field(0.5, number(0, 100), "unscented transform kappa"),
     },
+    "noise_model": {
+        "size_fraction": Field(0.006, number(0, 1), "2D sigma of detections without covariances (OpenPose, VoxelPose "
+                               "pickles): this fraction of the person's size in the image, px per px"),
+        "conf_slope": Field(0.02, number(0, 1), "plus this fraction of the size times (1 - confidence)"),
+        "floor_px": Field(1.0, number(0, 1000, low_open=True), "and at least this many pixels "
+                          "(`edgepose fit-noise` fits all three)"),
+    },
     "skeleton_model": {
         "enabled": Field(True, boolean, "fit the bone-length factor graph (else raw triangulation)"),
         "iterations": Field(5, positive_int, "Levenberg-Marquardt iterations at most"),
