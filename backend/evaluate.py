@@ -8,42 +8,66 @@ The JSON-lines file has one object per frame: ``{"frame": int, "t": seconds, "pe
 - Campus/Shelf ``actorsGT.mat``: the PCP protocol of ``edgepose.backend.metrics.pcp`` on the chosen frames.
 """
 import json
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.joints import NUM_JOINTS
 
-from .metrics import by_class, coco17_to_shelf14, detected, match_persons, mpjpe, pcp
+from .metrics import by_class, coco17_to_shelf14, detected, identity_switches, match_persons, mpjpe, nees, pcp
+
+# Index of each entry of a full 3x3 covariance in the packed (xx, xy, xz, yy, yz, zz) layout.
+_PACKED_TO_FULL = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 class EvaluationError(ValueError):
     """An input of the evaluation is malformed; the message names the file, the line and the fix."""
 
 
-def _person_joints(person, where: str) -> np.ndarray:
-    if not isinstance(person, dict) or not isinstance(person.get("joints"), list):
-        raise EvaluationError(f"{where}: a person must be an object with a 'joints' list")
-    joints = person["joints"]
-    if len(joints) != NUM_JOINTS:
-        raise EvaluationError(f"{where}: 'joints' has {len(joints)} entries, expected {NUM_JOINTS} (COCO-17)")
-    out = np.full((NUM_JOINTS, 3), np.nan)
-    for j, point in enumerate(joints):
+class FramePoses(NamedTuple):
+    """One frame of a poses file: person ids (M,) (-1 where a person has none), joints (M, 17, 3) metres and
+    covariances (M, 17, 6) m^2 (xx, xy, xz, yy, yz, zz), NaN where null or absent."""
+
+    ids: np.ndarray
+    joints: np.ndarray
+    cov: np.ndarray
+
+
+def _points(person: dict, key: str, size: int, where: str, what: str) -> np.ndarray:
+    """person[key] as (17, size) floats, NaN for null entries; an absent or empty list is all NaN."""
+    values = person.get(key) or []
+    out = np.full((NUM_JOINTS, size), np.nan)
+    if not isinstance(values, list) or values and len(values) != NUM_JOINTS:
+        raise EvaluationError(f"{where}: '{key}' must be a list of {NUM_JOINTS} entries (COCO-17), got "
+                              f"{len(values) if isinstance(values, list) else type(values).__name__}")
+    for j, point in enumerate(values):
         if point is None:
             continue
         try:
             value = np.asarray(point, dtype=np.float64)
         except (TypeError, ValueError):
             value = np.zeros(0)
-        if value.shape != (3,) or not np.all(np.isfinite(value)):
-            raise EvaluationError(f"{where}: joint {j} must be [x, y, z] (finite metres) or null, got {point!r}")
+        if value.shape != (size,) or not np.all(np.isfinite(value)):
+            raise EvaluationError(f"{where}: {key} {j} must be {what} or null, got {point!r}")
         out[j] = value
     return out
 
 
-def read_poses_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, np.ndarray]:
-    """Poses per frame index: {frame: (M, 17, 3) metres, NaN for null joints}. With `fps`, the index is
-    round(t x fps) from each object's time "t" (for outputs that count frame sets, not capture frames)."""
-    frames = {}  # type: Dict[int, np.ndarray]
+def _person(person, where: str) -> Tuple[int, np.ndarray, np.ndarray]:
+    if not isinstance(person, dict) or not isinstance(person.get("joints"), list):
+        raise EvaluationError(f"{where}: a person must be an object with a 'joints' list")
+    if len(person["joints"]) != NUM_JOINTS:
+        raise EvaluationError(f"{where}: 'joints' has {len(person['joints'])} entries, expected {NUM_JOINTS} "
+                              "(COCO-17)")
+    pid = person.get("id")
+    return (pid if isinstance(pid, int) and pid >= 0 else -1,
+            _points(person, "joints", 3, where, "[x, y, z] (finite metres)"),
+            _points(person, "cov", 6, where, "[xx, xy, xz, yy, yz, zz] (finite m^2)"))
+
+
+def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, FramePoses]:
+    """Poses, ids and covariances per frame index. With `fps`, the index is round(t x fps) from each object's
+    time "t" (for outputs that count frame sets, not capture frames)."""
+    frames = {}  # type: Dict[int, FramePoses]
     try:
         lines = open(path, encoding="utf-8").read().splitlines()
     except OSError as exc:
@@ -61,12 +85,19 @@ def read_poses_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, np.nda
             raise EvaluationError(f"{where}: expected an object with an integer 'frame' and a 'persons' list")
         if fps is not None and not isinstance(record.get("t"), (int, float)):
             raise EvaluationError(f"{where}: frames by time need a number 't' (seconds), got {record.get('t')!r}")
-        persons = [_person_joints(p, where) for p in record["persons"]]
+        persons = [_person(p, where) for p in record["persons"]]
         frame = record["frame"] if fps is None else int(round(record["t"] * fps))
-        frames[frame] = np.stack(persons) if persons else np.zeros((0, NUM_JOINTS, 3))
+        frames[frame] = FramePoses(np.array([p[0] for p in persons], dtype=np.int64),
+                                   np.stack([p[1] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 3)),
+                                   np.stack([p[2] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 6)))
     if not frames:
         raise EvaluationError(f"{path}: no frames: is it the output of replay or demo?")
     return frames
+
+
+def read_poses_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, np.ndarray]:
+    """Poses per frame index: {frame: (M, 17, 3) metres, NaN for null joints} (see ``read_frames_jsonl``)."""
+    return {f: poses.joints for f, poses in read_frames_jsonl(path, fps).items()}
 
 
 def _json_ready(value):
@@ -87,27 +118,41 @@ def _summary(pcp_result) -> Dict[str, object]:
 
 
 def evaluate_scene(poses: Dict[int, np.ndarray], gt_joints: np.ndarray, match_m: float = 0.5,
-                   actors: Sequence[int] = (0, 1, 2)) -> Dict[str, object]:
+                   actors: Sequence[int] = (0, 1, 2), ids: Optional[Dict[int, np.ndarray]] = None,
+                   cov: Optional[Dict[int, np.ndarray]] = None) -> Dict[str, object]:
     """Metrics of poses against simulator ground truth joints (T, P, 17, 3) on the frames present in both,
-    as a JSON-ready dict (NaN as None)."""
+    as a JSON-ready dict (NaN as None): MPJPE, recall, false positives per frame (predicted persons matched
+    to no ground-truth person within `match_m`), PCP; with `ids` (frame -> (M,) person ids) the identity
+    switches, with `cov` (frame -> (M, 17, 6) m^2) the NEES of the covariances (``metrics.nees``)."""
     frames = sorted(f for f in poses if 0 <= f < len(gt_joints))
     if not frames:
         raise EvaluationError(f"no frame of the poses lies within the ground truth's {len(gt_joints)} frames: "
                               "is it the ground truth of this run?")
-    matched_pred, matched_gt = [], []
-    present = 0
+    matched_pred, matched_gt, matched_cov, assignments = [], [], [], []
+    present = unmatched = 0
     for f in frames:
         pairs = match_persons(poses[f], gt_joints[f], max_distance=match_m)
         present += len(gt_joints[f])
+        unmatched += len(poses[f]) - len(pairs)
         matched_gt += [gt_joints[f][g] for g, _ in pairs]
         matched_pred += [poses[f][m] for _, m in pairs]
-    errors_mm = {k: 1000.0 * v for k, v in mpjpe(np.array(matched_pred).reshape(-1, NUM_JOINTS, 3),
-                                                 np.array(matched_gt).reshape(-1, NUM_JOINTS, 3)).items()}
+        if cov is not None:
+            matched_cov += [cov[f][m] for _, m in pairs]
+        if ids is not None:
+            assignments.append({g: int(ids[f][m]) for g, m in pairs})
+    pred, gt = (np.array(a).reshape(-1, NUM_JOINTS, 3) for a in (matched_pred, matched_gt))
+    errors_mm = {k: 1000.0 * v for k, v in mpjpe(pred, gt).items()}
     gt14 = np.moveaxis(coco17_to_shelf14(gt_joints[frames], "campus"), 0, 1)  # (P, F, 14, 3)
     result = pcp([coco17_to_shelf14(poses[f], "campus") for f in frames], gt14, actors=actors)
-    return _json_ready({"ground_truth": "scene", "frames": len(frames),
-                        "recall": len(matched_gt) / max(present, 1), "mpjpe_mm": errors_mm,
-                        "pcp": _summary(result)})
+    out = {"ground_truth": "scene", "frames": len(frames), "recall": len(matched_gt) / max(present, 1),
+           "false_positives_per_frame": unmatched / len(frames), "mpjpe_mm": errors_mm, "pcp": _summary(result)}
+    if ids is not None:
+        out["identity_switches"] = identity_switches(assignments)
+    if cov is not None:
+        packed = np.array(matched_cov).reshape(-1, NUM_JOINTS, 6)
+        out["nees"] = nees(pred - gt, packed[..., _PACKED_TO_FULL])
+        out["nees_joints"] = int((np.isfinite(pred - gt).all(-1) & np.isfinite(packed).all(-1)).sum())
+    return _json_ready(out)
 
 
 def evaluate_actors(poses: Dict[int, np.ndarray], actors_gt: np.ndarray, dataset: str = "shelf",

@@ -185,3 +185,30 @@ def pcp(predictions: Sequence[np.ndarray], actors_gt: np.ndarray, alpha: float =
     chosen = [a for a in actors if a < A]
     average = float(np.nanmean(per_actor[chosen])) if chosen else float("nan")
     return PcpResult(per_actor, groups, average, frames)
+
+
+def identity_switches(assignments: Sequence[Dict[int, int]]) -> int:
+    """Identity switches (CLEAR MOT's IDSW) over frames of {ground-truth person: matched predicted id}: the
+    times a person is matched to an id other than the one it was last matched to (frames where it is
+    unmatched neither count nor reset)."""
+    last: Dict[int, int] = {}
+    switches = 0
+    for frame in assignments:
+        for gt, pid in frame.items():
+            switches += int(gt in last and last[gt] != pid)
+            last[gt] = pid
+    return switches
+
+
+def nees(errors: np.ndarray, cov: np.ndarray) -> float:
+    """Normalised estimation error squared per degree of freedom: the mean of e^T S^-1 e / 3 over errors
+    (..., 3) with covariances (..., 3, 3) where both are finite and S is positive definite. 1 for honest
+    covariances, above 1 for overconfident, below for pessimistic ones; NaN without entries."""
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1, 3)
+    cov = np.asarray(cov, dtype=np.float64).reshape(-1, 3, 3)
+    ok = np.isfinite(errors).all(axis=1) & np.isfinite(cov).all(axis=(1, 2))
+    ok[ok] = np.linalg.eigvalsh(cov[ok])[:, 0] > 0
+    if not ok.any():
+        return float("nan")
+    e = errors[ok]
+    return float(np.mean(np.einsum("na,na->n", e, np.linalg.solve(cov[ok], e[..., None])[..., 0])) / 3.0)

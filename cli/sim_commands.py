@@ -32,6 +32,16 @@ def register(subparsers) -> None:
     parser.add_argument("--actors", default="1,2,3", help="actors (1-based) the PCP average is over (default 1,2,3)")
     parser.add_argument("--match-m", type=float, default=0.5,
                         help="gate for matching poses to simulated persons, metres (default 0.5)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="also the plain per-frame baseline (greedy epipolar association + depth-weighted DLT, "
+                             "no tracking) on the same detections, beside the poses' figures, and their ratio "
+                             "(--sim-gt; needs --calibration and --openpose or --voxelpose-pickle)")
+    parser.add_argument("--calibration", help="calibration of the detections (with --baseline)")
+    detections = parser.add_mutually_exclusive_group()
+    detections.add_argument("--openpose", metavar="DIR", help="the detections as OpenPose JSON folders (as replay)")
+    detections.add_argument("--voxelpose-pickle", metavar="FILE", help="the detections as a VoxelPose pickle")
+    parser.add_argument("--layout", choices=["body25", "body25b", "coco17", "coco18"],
+                        help="OpenPose joint layout (with --openpose)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.set_defaults(func=evaluate)
 
@@ -80,6 +90,12 @@ def _table(result) -> str:
     lines = ["frames: %d" % result["frames"]]
     if "mpjpe_mm" in result:
         lines.append("recall: %.1f %%" % (100.0 * result["recall"]))
+        lines.append("false positives per frame: %.3f" % result["false_positives_per_frame"])
+        if "identity_switches" in result:
+            lines.append("identity switches: %d" % result["identity_switches"])
+        if "nees" in result:
+            lines.append("NEES (per degree of freedom, 1 = honest): %s over %d joints"
+                         % ("-" if result["nees"] is None else "%.2f" % result["nees"], result["nees_joints"]))
         lines.append("MPJPE (mm)  " + "  ".join("%s %s" % (k, _number(v)) for k, v in result["mpjpe_mm"].items()))
     pcp = result["pcp"]
     lines.append("PCP (%)     " + "  ".join("actor%d %s" % (i + 1, _number(v, 100.0))
@@ -92,6 +108,39 @@ def _table(result) -> str:
     return "\n".join(lines)
 
 
+def _comparison(ours, baseline) -> str:
+    """Our figures beside the baseline's and their ratio."""
+    def mm(r):
+        return r["mpjpe_mm"]["average"]
+    rows = [("MPJPE average (mm)", mm(ours), mm(baseline), "%.1f"),
+            ("recall (%)", 100.0 * ours["recall"], 100.0 * baseline["recall"], "%.1f"),
+            ("false positives per frame", ours["false_positives_per_frame"],
+             baseline["false_positives_per_frame"], "%.3f")]
+    lines = ["%-28s %10s %10s %8s" % ("", "poses", "baseline", "ratio")]
+    for name, a, b, fmt in rows:
+        ratio = "%.2f" % (a / b) if a is not None and b else "-"
+        lines.append("%-28s %10s %10s %8s" % (name, "-" if a is None else fmt % a, "-" if b is None else fmt % b,
+                                              ratio))
+    return "\n".join(lines)
+
+
+def _baseline(args, scene, actors):
+    """The baseline's metrics on the detections of --openpose/--voxelpose-pickle."""
+    from edgepose.backend import evaluate as ev
+    from edgepose.backend.baseline import baseline_poses
+    from edgepose.proto.calibration import load_calibration
+    from edgepose.proto.config import parse_backend_config
+
+    from .backend_commands import load_recording
+
+    if not args.calibration or not (args.openpose or args.voxelpose_pickle):
+        raise CliError("--baseline needs --calibration and the detections: --openpose DIR --layout L or "
+                       "--voxelpose-pickle FILE")
+    cameras = load_calibration(args.calibration)
+    recording = load_recording(args, cameras, parse_backend_config("{}"))
+    return ev.evaluate_scene(baseline_poses(cameras, recording), scene.joints, match_m=args.match_m, actors=actors)
+
+
 def evaluate(args) -> int:
     from edgepose.backend import evaluate as ev
     from edgepose.backend.actors_gt import ActorsGTError, load_actors_gt
@@ -99,14 +148,23 @@ def evaluate(args) -> int:
 
     actors = _actors(args.actors)
     frame_ranges = _frame_ranges(args.frames)
+    baseline = None
     try:
         if args.sim_gt:
             if args.frames or args.frame_offset:
                 raise CliError("--frames and --frame-offset apply to --actors-gt only")
             scene = Scene.load(args.sim_gt)
-            poses = ev.read_poses_jsonl(args.poses, fps=scene.fps if args.by_time else None)
-            result = ev.evaluate_scene(poses, scene.joints, match_m=args.match_m, actors=actors)
+            frames = ev.read_frames_jsonl(args.poses, fps=scene.fps if args.by_time else None)
+            poses = {f: p.joints for f, p in frames.items()}
+            ids = {f: p.ids for f, p in frames.items()}
+            known_ids = all((p.ids >= 0).all() for p in frames.values())
+            result = ev.evaluate_scene(poses, scene.joints, match_m=args.match_m, actors=actors,
+                                       ids=ids if known_ids else None, cov={f: p.cov for f, p in frames.items()})
+            if args.baseline:
+                baseline = _baseline(args, scene, actors)
         else:
+            if args.baseline:
+                raise CliError("--baseline applies to --sim-gt only")
             if args.by_time:
                 raise CliError("--by-time applies to --sim-gt only (actorsGT.mat has no frame rate)")
             poses = ev.read_poses_jsonl(args.poses)
@@ -115,10 +173,19 @@ def evaluate(args) -> int:
                                         frame_offset=args.frame_offset, actors=actors)
     except (ev.EvaluationError, ActorsGTError, ValueError) as error:
         raise CliError(str(error))
+    if baseline is not None:
+        ours, theirs = result["mpjpe_mm"]["average"], baseline["mpjpe_mm"]["average"]
+        ratio = ours / theirs if ours is not None and theirs else None
+        result = dict(result, baseline=baseline, mpjpe_ratio_to_baseline=ratio)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(_table(result))
+        if baseline is not None:
+            print("\nbaseline (per-frame greedy association + depth-weighted DLT, no tracking):")
+            print(_table(baseline))
+            print()
+            print(_comparison(result, baseline))
     return 0
 
 
