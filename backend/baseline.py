@@ -11,7 +11,7 @@ Per frame, with no tracking and no skeleton model:
    error exceeds `outlier_fraction` of the person's size and more than two views remain, it is dropped.
 """
 from dataclasses import dataclass
-from typing import Dict, List, Sequence
+from typing import Dict, List, NamedTuple, Sequence
 
 import numpy as np
 from edgepose.proto.camera import Camera, CameraRig
@@ -52,10 +52,15 @@ def weighted_dlt(projection: np.ndarray, xn: np.ndarray, weight: np.ndarray) -> 
     return points
 
 
+class Triangulated(NamedTuple):
+    points: np.ndarray   # (N, 3) metres, NaN where fewer than two views stay
+    used: np.ndarray     # (N, C) bool, the views kept
+
+
 def depth_weighted_dlt(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, size_px: np.ndarray, *,
-                       min_conf: float, outlier_fraction: float) -> np.ndarray:
-    """Points (N, 3) of N joints seen as distorted pixels (N, C, 2) with confidences (N, C) by the rig's C
-    cameras, their persons' sizes (N, C) px; NaN where fewer than two views stay (see the module docstring)."""
+                       min_conf: float, outlier_fraction: float) -> Triangulated:
+    """Points of N joints seen as distorted pixels (N, C, 2) with confidences (N, C) by the rig's C cameras,
+    their persons' sizes (N, C) px, and the views kept (see the module docstring)."""
     projection = rig.normalised_projection_matrices
     xn = rig.undistort_points(np.nan_to_num(joints))
     focal = 0.5 * (rig.K[:, 0, 0] + rig.K[:, 1, 1])
@@ -73,7 +78,7 @@ def depth_weighted_dlt(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, siz
         worst = np.argmax(error, axis=1)
         drop = (error[np.arange(n), worst] > outlier_fraction) & (use.sum(axis=1) > 2)
         if not drop.any():
-            return points
+            return Triangulated(points, use & np.isfinite(points).all(axis=1)[:, None])
         use[np.flatnonzero(drop), worst[drop]] = False
 
 
@@ -136,26 +141,42 @@ def associate_greedy(rig: CameraRig, views: Sequence[int], persons: Sequence[Per
     return out
 
 
-def baseline_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: BaselineParams) -> np.ndarray:
-    """3D persons (H, 17, 3) of one frame's detections (camera name -> Persons2D), NaN for missing joints;
-    persons without a triangulated joint are left out."""
+class Groups(NamedTuple):
+    """One frame's associated persons over the rig's C cameras: joints (H, 17, C, 2) distorted px, conf
+    (H, 17, C) (0 where a camera does not see the person) and the person's size in each view (H, C) px."""
+
+    joints: np.ndarray
+    conf: np.ndarray
+    size_px: np.ndarray
+
+
+def group_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: BaselineParams) -> Groups:
+    """The persons of one frame's detections (camera name -> Persons2D) by ``associate_greedy``."""
     names = [name for name in rig.names if name in detections]
     views = [rig.index(name) for name in names]
     persons = [detections[name] for name in names]
     groups = associate_greedy(rig, views, persons, params)
-    if not len(groups):
-        return np.zeros((0, NUM_JOINTS, 3))
     joints, conf, _ = gather(groups, views, [p._replace(cov=np.zeros(p.conf.shape + (3,))) for p in persons],
                              len(rig))
     sizes = np.zeros(groups.shape[:1] + (len(rig),))
     for v, (view, p) in enumerate(zip(views, persons)):
         seen = groups[:, v] >= 0
         sizes[seen, view] = person_size_px(p.joints, p.conf > 0)[groups[seen, v]]
-    H = len(groups)
-    points = depth_weighted_dlt(rig, joints.reshape(H * NUM_JOINTS, len(rig), 2),
-                                np.where(conf > 0, conf, 0.0).reshape(H * NUM_JOINTS, len(rig)),
-                                np.repeat(sizes, NUM_JOINTS, axis=0), min_conf=params.min_conf,
-                                outlier_fraction=params.outlier_fraction).reshape(H, NUM_JOINTS, 3)
+    return Groups(joints.reshape(len(groups), NUM_JOINTS, len(rig), 2), conf.reshape(len(groups), NUM_JOINTS, -1),
+                  sizes)
+
+
+def baseline_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: BaselineParams) -> np.ndarray:
+    """3D persons (H, 17, 3) of one frame's detections (camera name -> Persons2D), NaN for missing joints;
+    persons without a triangulated joint are left out."""
+    groups = group_frame(rig, detections, params)
+    H, C = groups.size_px.shape
+    if not H:
+        return np.zeros((0, NUM_JOINTS, 3))
+    points = depth_weighted_dlt(rig, groups.joints.reshape(H * NUM_JOINTS, C, 2),
+                                groups.conf.reshape(H * NUM_JOINTS, C), np.repeat(groups.size_px, NUM_JOINTS, axis=0),
+                                min_conf=params.min_conf,
+                                outlier_fraction=params.outlier_fraction).points.reshape(H, NUM_JOINTS, 3)
     return points[np.isfinite(points).all(axis=-1).any(axis=-1)]
 
 

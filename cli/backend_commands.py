@@ -32,6 +32,25 @@ def register(subparsers) -> None:
     replay.add_argument("--no-skeleton-model", action="store_true", help="ablation: raw triangulation")
     replay.set_defaults(func=replay_command)
 
+    fit = subparsers.add_parser(
+        "fit-noise", help="fit the 2D noise model (noise_model.*) of a detector from a multi-view recording",
+        description="Triangulates every joint seen in 3+ views (baseline association and depth-weighted DLT), "
+                    "fits sigma_px = max(floor_px, size_px (size_fraction + conf_slope (1 - conf))) to the "
+                    "reprojection residuals by restricted maximum likelihood, leaving out outlier views, and "
+                    "prints the residual figures by confidence and person size and the config snippet.")
+    fit.add_argument("--calibration", required=True, help="calibration file (TOML, JSON/YAML, Shelf/Campus)")
+    fit_source = fit.add_mutually_exclusive_group(required=True)
+    fit_source.add_argument("--openpose", metavar="DIR", help="OpenPose JSON folders, as for replay")
+    fit_source.add_argument("--voxelpose-pickle", metavar="FILE", help="Shelf/Campus detections pickle (VoxelPose)")
+    fit.add_argument("--layout", choices=LAYOUTS, help="OpenPose joint layout (with --openpose)")
+    fit.add_argument("--config", help="backend YAML whose noise_model is the start and gives floor_px when the "
+                     "data cannot tell it (default: the built-in defaults)")
+    fit.add_argument("--camera-bias", action="store_true", help="estimate and remove a constant offset per camera "
+                     "(a calibration or sync error) before fitting, so the constants describe the detector alone")
+    fit.add_argument("--out", help="also write the noise_model YAML snippet to this file")
+    fit.add_argument("--json", action="store_true", help="print the fit and its figures as JSON")
+    fit.set_defaults(func=fit_noise_command)
+
     bench_backend = bench_subparsers(subparsers).add_parser("backend", help="backend step time on synthetic frame sets")
     bench_backend.add_argument("--cameras", type=int, default=4, help="number of cameras (default 4)")
     bench_backend.add_argument("--persons", type=int, default=1, help="number of persons (default 1)")
@@ -92,6 +111,55 @@ def replay_command(args) -> int:
     finally:
         writer.close()
     print(f"replay: {len(recording.frames)} frames, {persons} persons in total -> {args.out}", file=sys.stderr)
+    return 0
+
+
+def _fit_table(result) -> str:
+    model = result["noise_model"]
+    lines = [f"fitted on {result['joints']} joints seen in 3+ views ({result['views']} views, "
+             f"{100 * result['outlier_share']:.2f} % left out as outliers); median person size "
+             f"{result['median_person_size_px']:.0f} px; RMS residual length {result['rms_residual_px']:.2f} px",
+             f"sigma_px = max({model['floor_px']:.3g}{'' if result['floor_fitted'] else ' (kept: no view under it)'}, "
+             f"size_px x ({model['size_fraction']:.4g} + {model['conf_slope']:.4g} x (1 - conf)))",
+             f"{'bin':>18s} {'views':>7s} {'sigma px':>9s} {'model px':>9s}"]
+    for key, rows in (("confidence", result["by_confidence"]), ("size_px", result["by_size"])):
+        for row in rows:
+            lo, hi = row[key]
+            lines.append(f"{key[:4]} {lo:6.4g}-{min(hi, 9999):<6.4g} {row['views']:7d} {row['sigma_px']:9.2f} "
+                         f"{row['model_sigma_px']:9.2f}")
+    removed = result["camera_bias_removed"]
+    for row in result["by_camera"]:
+        x, y = result["camera_bias_px"][row["camera"]] if removed else row["mean_residual_px"]
+        lines.append(f"camera {row['camera']}: {row['views']} views, RMS residual {row['rms_residual_px']:.2f} px, "
+                     f"{'offset removed' if removed else 'mean residual'} ({x:+.1f}, {y:+.1f}) px")
+    return "\n".join(lines)
+
+
+def fit_noise_command(args) -> int:
+    from edgepose.backend.noise_fit import NoiseFitError, fit_noise, yaml_snippet
+    from edgepose.backend.noise_model import noise_model_from_config
+    from edgepose.proto.calibration import load_calibration
+    from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
+    try:
+        config = load_backend_config(args.config) if args.config else parse_backend_config("{}")
+        cameras = load_calibration(args.calibration)
+        recording = load_recording(args, cameras, config)
+        result = fit_noise(cameras, recording, noise_model_from_config(config), camera_bias=args.camera_bias)
+    except (ConfigError, NoiseFitError, ValueError) as error:
+        raise CliError(str(error)) from None
+    snippet = yaml_snippet(result["noise_model"], args.openpose or args.voxelpose_pickle)
+    if args.out:
+        try:
+            with open(args.out, "w") as out:
+                out.write(snippet)
+        except OSError as error:
+            raise CliError(f"--out {args.out}: cannot write it ({error.strerror}); pick a writable path") from None
+    if args.json:
+        print(json.dumps(dict(result, yaml=snippet), indent=2))
+    else:
+        print(_fit_table(result))
+        print()
+        print(snippet, end="")
     return 0
 
 

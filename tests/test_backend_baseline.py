@@ -26,7 +26,7 @@ def test_depth_weighted_dlt_minimises_the_confidence_weighted_pixel_error():
     truth = rng.uniform(-0.5, 0.5, (20, 3)) + [0, 0, 1]
     joints = rig.project(truth) + rng.normal(0, 3.0, (20, 4, 2))
     conf = rng.uniform(0.4, 1.0, (20, 4))
-    points = depth_weighted_dlt(rig, joints, conf, np.full((20, 4), 1e6), min_conf=0.3, outlier_fraction=1.0)
+    points = depth_weighted_dlt(rig, joints, conf, np.full((20, 4), 1e6), min_conf=0.3, outlier_fraction=1.0).points
     for point, seen, weight, start in zip(points, joints, conf, truth):
         best = least_squares(lambda x, seen=seen, weight=weight: ((rig.project(x) - seen) * weight[:, None]).ravel(),
                              start).x
@@ -41,8 +41,9 @@ def test_a_view_far_off_is_dropped():
     conf = np.full((1, 4), 0.9)
     sizes = np.full((1, 4), 200.0)
     kept = depth_weighted_dlt(rig, joints, conf, sizes, min_conf=0.3, outlier_fraction=0.1)
-    np.testing.assert_allclose(kept, truth, atol=1e-9)
-    pulled = depth_weighted_dlt(rig, joints, conf, sizes, min_conf=0.3, outlier_fraction=1.0)
+    np.testing.assert_allclose(kept.points, truth, atol=1e-9)
+    assert kept.used.tolist() == [[True, True, False, True]]
+    pulled = depth_weighted_dlt(rig, joints, conf, sizes, min_conf=0.3, outlier_fraction=1.0).points
     assert np.linalg.norm(pulled - truth) > 0.01
 
 
