@@ -11,7 +11,7 @@ Per frame, with no tracking and no skeleton model:
    error exceeds `outlier_fraction` of the person's size and more than two views remain, it is dropped.
 """
 from dataclasses import dataclass
-from typing import Dict, List, NamedTuple, Sequence
+from typing import Dict, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 from edgepose.proto.camera import Camera, CameraRig
@@ -82,36 +82,41 @@ def depth_weighted_dlt(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, siz
         use[np.flatnonzero(drop), worst[drop]] = False
 
 
-def _epipolar_costs(rig: CameraRig, a: int, b: int, pa: Persons2D, pb: Persons2D, params: BaselineParams
-                    ) -> np.ndarray:
-    """Mean symmetric epipolar distance over the mean size (normalised units) of every detection pair (A, B)
-    of views a and b; inf where fewer than `min_common` joints are confident in both."""
-    xa = np.concatenate([rig[a].undistort_points(pa.joints), np.ones(pa.conf.shape + (1,))], axis=-1)
-    xb = np.concatenate([rig[b].undistort_points(pb.joints), np.ones(pb.conf.shape + (1,))], axis=-1)
-    E = rig.essential_matrices()[a, b]                       # x_b^T E x_a = 0
+def _epipolar_costs(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, ca: np.ndarray, cb: np.ndarray,
+                    size_a: np.ndarray, size_b: np.ndarray, params: BaselineParams) -> np.ndarray:
+    """Mean symmetric epipolar distance over the mean size of every detection pair (A, B) of two views:
+    E (3, 3) with x_b^T E x_a = 0, homogeneous normalised joints xa (A, J, 3), xb (B, J, 3), confidences
+    (A, J), (B, J) and sizes (A,), (B,) in normalised units; inf where fewer than `min_common` joints are
+    confident in both."""
     line_b = np.einsum("ij,pkj->pki", E, xa)                 # (A, J, 3) in view b
     line_a = np.einsum("ji,pkj->pki", E, xb)                 # (B, J, 3) in view a
     algebraic = np.abs(np.einsum("bki,aki->abk", xb, line_b))
     distance = 0.5 * algebraic * (1.0 / np.maximum(np.linalg.norm(line_b[:, None, :, :2], axis=-1), 1e-12)
                                   + 1.0 / np.maximum(np.linalg.norm(line_a[None, :, :, :2], axis=-1), 1e-12))
-    both = (pa.conf[:, None] > params.min_conf) & (pb.conf[None] > params.min_conf)
+    both = (ca[:, None] > params.min_conf) & (cb[None] > params.min_conf)
     mean = np.where(both, distance, 0.0).sum(axis=-1) / np.maximum(both.sum(axis=-1), 1)
-    size_a = person_size_px(pa.joints, pa.conf > 0) / (0.5 * (rig.K[a, 0, 0] + rig.K[a, 1, 1]))
-    size_b = person_size_px(pb.joints, pb.conf > 0) / (0.5 * (rig.K[b, 0, 0] + rig.K[b, 1, 1]))
     cost = mean / np.maximum(0.5 * (size_a[:, None] + size_b[None]), 1e-9)
     return np.where(both.sum(axis=-1) >= params.min_common, cost, np.inf)
 
 
 def associate_greedy(rig: CameraRig, views: Sequence[int], persons: Sequence[Persons2D],
-                     params: BaselineParams) -> np.ndarray:
-    """Groups (H, V) of detections, per group the person index in each view or -1, with two or more views."""
+                     params: BaselineParams, essential: Optional[np.ndarray] = None) -> np.ndarray:
+    """Groups (H, V) of detections, per group the person index in each view or -1, with two or more views.
+    Two groups merge when they share no view and the mean cost of their cross pairs passes the gate.
+    `essential` is ``rig.essential_matrices()`` (computed when not given)."""
     V = len(views)
+    E = rig.essential_matrices() if essential is None else essential
+    xn = [np.concatenate([rig[c].undistort_points(p.joints), np.ones(p.conf.shape + (1,))], axis=-1)
+          for c, p in zip(views, persons)]
+    sizes = [person_size_px(p.joints, p.conf > 0) / (0.5 * (rig.K[c, 0, 0] + rig.K[c, 1, 1]))
+             for c, p in zip(views, persons)]
     costs = {}
     pairs = []
     for i in range(V):
         for j in range(i + 1, V):
             if len(persons[i].ids) and len(persons[j].ids):
-                cost = _epipolar_costs(rig, views[i], views[j], persons[i], persons[j], params)
+                cost = _epipolar_costs(E[views[i], views[j]], xn[i], xn[j], persons[i].conf, persons[j].conf,
+                                       sizes[i], sizes[j], params)
                 costs[i, j] = cost
                 pairs += [(cost[p, q], i, p, j, q) for p, q in zip(*np.nonzero(cost < params.gate))]
     group_of: Dict[tuple, int] = {}
@@ -120,8 +125,9 @@ def associate_greedy(rig: CameraRig, views: Sequence[int], persons: Sequence[Per
     def compatible(g: Dict[int, int], h: Dict[int, int]) -> bool:
         if set(g) & set(h):
             return False
-        return all(costs[min(u, v), max(u, v)][(g[u], h[v]) if u < v else (h[v], g[u])] < params.gate
-                   for u in g for v in h)
+        cross = [costs[min(u, v), max(u, v)][(g[u], h[v]) if u < v else (h[v], g[u])] for u in g for v in h]
+        finite = [c for c in cross if np.isfinite(c)]
+        return bool(finite) and float(np.mean(finite)) < params.gate
 
     for _, i, p, j, q in sorted(pairs):
         gi, gj = group_of.get((i, p)), group_of.get((j, q))
@@ -150,12 +156,13 @@ class Groups(NamedTuple):
     size_px: np.ndarray
 
 
-def group_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: BaselineParams) -> Groups:
+def group_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: BaselineParams,
+                essential: Optional[np.ndarray] = None) -> Groups:
     """The persons of one frame's detections (camera name -> Persons2D) by ``associate_greedy``."""
     names = [name for name in rig.names if name in detections]
     views = [rig.index(name) for name in names]
     persons = [detections[name] for name in names]
-    groups = associate_greedy(rig, views, persons, params)
+    groups = associate_greedy(rig, views, persons, params, essential)
     joints, conf, _ = gather(groups, views, [p._replace(cov=np.zeros(p.conf.shape + (3,))) for p in persons],
                              len(rig))
     sizes = np.zeros(groups.shape[:1] + (len(rig),))
@@ -166,10 +173,11 @@ def group_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: Baseli
                   sizes)
 
 
-def baseline_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: BaselineParams) -> np.ndarray:
+def baseline_frame(rig: CameraRig, detections: Dict[str, Persons2D], params: BaselineParams,
+                   essential: Optional[np.ndarray] = None) -> np.ndarray:
     """3D persons (H, 17, 3) of one frame's detections (camera name -> Persons2D), NaN for missing joints;
     persons without a triangulated joint are left out."""
-    groups = group_frame(rig, detections, params)
+    groups = group_frame(rig, detections, params, essential)
     H, C = groups.size_px.shape
     if not H:
         return np.zeros((0, NUM_JOINTS, 3))
@@ -184,4 +192,5 @@ def baseline_poses(cameras: Sequence[Camera], recording: Recording,
                    params: BaselineParams = BaselineParams()) -> Dict[int, np.ndarray]:
     """The baseline's poses per frame index of the recording, as ``evaluate.read_poses_jsonl`` returns them."""
     rig = CameraRig(cameras)
-    return {k: baseline_frame(rig, frame, params) for k, frame in enumerate(recording.frames)}
+    essential = rig.essential_matrices()
+    return {k: baseline_frame(rig, frame, params, essential) for k, frame in enumerate(recording.frames)}

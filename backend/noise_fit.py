@@ -55,9 +55,10 @@ def collect_residuals(cameras: Sequence[Camera], recording: Recording, params: B
     """Steps 1 and 2 of the module docstring over every frame of `recording`."""
     rig = CameraRig(cameras)
     C = len(rig)
+    essential = rig.essential_matrices()
     parts: List[tuple] = []
     for frame in recording.frames:
-        groups = group_frame(rig, frame, params)
+        groups = group_frame(rig, frame, params, essential)
         H = len(groups.size_px)
         if not H:
             continue
