@@ -27,9 +27,9 @@ BACKEND_SCHEMA = {
         "ut_kappa": Field(0.5, number(0, 100), "unscented transform kappa"),
     },
     "noise_model": {
-        "size_fraction": Field(0.0077, number(0, 1), "2D sigma of detections without covariances (OpenPose, VoxelPose "
+        "size_fraction": Field(0.017, number(0, 1), "2D sigma of detections without covariances (OpenPose, VoxelPose "
                                "pickles): this fraction of the person's size in the image, px per px (default: "
-                               "fit-noise --camera-bias on the Pose2Sim demo's OpenPose BODY_25B)"),
+                               "edgepose fit-noise on the Pose2Sim demo, README)"),
         "conf_slope": Field(0.0135, number(0, 1), "plus this fraction of the size times (1 - confidence)"),
         "floor_px": Field(1.0, number(0, 1000, low_open=True), "and at least this many pixels "
                           "(`edgepose fit-noise` fits all three)"),
