@@ -6,6 +6,7 @@ import json
 import os
 import sys
 
+from .backend_commands import LAYOUTS, load_recording
 from .core_commands import bench_subparsers
 from .errors import CliError
 
@@ -40,8 +41,7 @@ def register(subparsers) -> None:
     detections = parser.add_mutually_exclusive_group()
     detections.add_argument("--openpose", metavar="DIR", help="the detections as OpenPose JSON folders (as replay)")
     detections.add_argument("--voxelpose-pickle", metavar="FILE", help="the detections as a VoxelPose pickle")
-    parser.add_argument("--layout", choices=["body25", "body25b", "coco17", "coco18"],
-                        help="OpenPose joint layout (with --openpose)")
+    parser.add_argument("--layout", choices=LAYOUTS, help="OpenPose joint layout (with --openpose)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.set_defaults(func=evaluate)
 
@@ -130,8 +130,6 @@ def _baseline(args, scene, actors):
     from edgepose.backend.baseline import baseline_poses
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import parse_backend_config
-
-    from .backend_commands import load_recording
 
     if not args.calibration or not (args.openpose or args.voxelpose_pickle):
         raise CliError("--baseline needs --calibration and the detections: --openpose DIR --layout L or "
