@@ -36,7 +36,7 @@ def register(subparsers) -> None:
     parser.add_argument("--baseline", action="store_true",
                         help="also the plain per-frame baseline (greedy epipolar association + depth-weighted DLT, "
                              "no tracking) on the same detections, beside the poses' figures, and their ratio "
-                             "(--sim-gt; needs --calibration and --openpose or --voxelpose-pickle)")
+                             "(needs --calibration and --openpose or --voxelpose-pickle)")
     parser.add_argument("--calibration", help="calibration of the detections (with --baseline)")
     detections = parser.add_mutually_exclusive_group()
     detections.add_argument("--openpose", metavar="DIR", help="the detections as OpenPose JSON folders (as replay)")
@@ -110,12 +110,14 @@ def _table(result) -> str:
 
 def _comparison(ours, baseline) -> str:
     """Our figures beside the baseline's and their ratio."""
-    def mm(r):
-        return r["mpjpe_mm"]["average"]
-    rows = [("MPJPE average (mm)", mm(ours), mm(baseline), "%.1f"),
-            ("recall (%)", 100.0 * ours["recall"], 100.0 * baseline["recall"], "%.1f"),
-            ("false positives per frame", ours["false_positives_per_frame"],
-             baseline["false_positives_per_frame"], "%.3f")]
+    rows = []
+    if "mpjpe_mm" in ours:
+        rows += [("MPJPE average (mm)", ours["mpjpe_mm"]["average"], baseline["mpjpe_mm"]["average"], "%.1f"),
+                 ("recall (%)", 100.0 * ours["recall"], 100.0 * baseline["recall"], "%.1f"),
+                 ("false positives per frame", ours["false_positives_per_frame"],
+                  baseline["false_positives_per_frame"], "%.3f")]
+    average = [None if r["pcp"]["average"] is None else 100.0 * r["pcp"]["average"] for r in (ours, baseline)]
+    rows.append(("PCP average (%)", average[0], average[1], "%.1f"))
     lines = ["%-28s %10s %10s %8s" % ("", "poses", "baseline", "ratio")]
     for name, a, b, fmt in rows:
         ratio = "%.2f" % (a / b) if a is not None and b else "-"
@@ -124,9 +126,8 @@ def _comparison(ours, baseline) -> str:
     return "\n".join(lines)
 
 
-def _baseline(args, scene, actors):
-    """The baseline's metrics on the detections of --openpose/--voxelpose-pickle."""
-    from edgepose.backend import evaluate as ev
+def _baseline_poses(args):
+    """The baseline's poses per frame on the detections of --openpose/--voxelpose-pickle."""
     from edgepose.backend.baseline import baseline_poses
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import parse_backend_config
@@ -135,8 +136,11 @@ def _baseline(args, scene, actors):
         raise CliError("--baseline needs --calibration and the detections: --openpose DIR --layout L or "
                        "--voxelpose-pickle FILE")
     cameras = load_calibration(args.calibration)
-    recording = load_recording(args, cameras, parse_backend_config("{}"))
-    return ev.evaluate_scene(baseline_poses(cameras, recording), scene.joints, match_m=args.match_m, actors=actors)
+    return baseline_poses(cameras, load_recording(args, cameras, parse_backend_config("{}")))
+
+
+def _ratio(ours, theirs):
+    return ours / theirs if ours is not None and theirs else None
 
 
 def evaluate(args) -> int:
@@ -159,22 +163,23 @@ def evaluate(args) -> int:
             result = ev.evaluate_scene(poses, scene.joints, match_m=args.match_m, actors=actors,
                                        ids=ids if known_ids else None, cov={f: p.cov for f, p in frames.items()})
             if args.baseline:
-                baseline = _baseline(args, scene, actors)
+                baseline = ev.evaluate_scene(_baseline_poses(args), scene.joints, match_m=args.match_m,
+                                             actors=actors)
+                result = dict(result, baseline=baseline, mpjpe_ratio_to_baseline=_ratio(
+                    result["mpjpe_mm"]["average"], baseline["mpjpe_mm"]["average"]))
         else:
-            if args.baseline:
-                raise CliError("--baseline applies to --sim-gt only")
             if args.by_time:
                 raise CliError("--by-time applies to --sim-gt only (actorsGT.mat has no frame rate)")
-            poses = ev.read_poses_jsonl(args.poses)
-            result = ev.evaluate_actors(poses, load_actors_gt(args.actors_gt), dataset=args.dataset,
-                                        frame_ranges=frame_ranges,
-                                        frame_offset=args.frame_offset, actors=actors)
+            actors_gt = load_actors_gt(args.actors_gt)
+            options = dict(dataset=args.dataset, frame_ranges=frame_ranges, frame_offset=args.frame_offset,
+                           actors=actors)
+            result = ev.evaluate_actors(ev.read_poses_jsonl(args.poses), actors_gt, **options)
+            if args.baseline:
+                baseline = ev.evaluate_actors(_baseline_poses(args), actors_gt, **options)
+                result = dict(result, baseline=baseline, pcp_ratio_to_baseline=_ratio(
+                    result["pcp"]["average"], baseline["pcp"]["average"]))
     except (ev.EvaluationError, ActorsGTError, ValueError) as error:
         raise CliError(str(error))
-    if baseline is not None:
-        ours, theirs = result["mpjpe_mm"]["average"], baseline["mpjpe_mm"]["average"]
-        ratio = ours / theirs if ours is not None and theirs else None
-        result = dict(result, baseline=baseline, mpjpe_ratio_to_baseline=ratio)
     if args.json:
         print(json.dumps(result, indent=2))
     else:

@@ -1,6 +1,7 @@
 """The plain baseline: depth-weighted DLT against a brute-force minimiser, the worst view dropped, greedy
 association, and `edgepose eval --baseline` on a recording in the simulator's layout."""
 import json
+import os
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ from edgepose.backend.baseline import BaselineParams, associate_greedy, baseline
 from edgepose.backend.noise_model import NoiseModel
 from edgepose.backend.synthetic import look_at, observe, ring_rig, walking_persons
 from edgepose.proto.camera import CameraRig
+from helpers_geom import DATA, needs_data
 from helpers_recording import noisy_keypoints, write_recording
 from scipy.optimize import least_squares
 
@@ -102,3 +104,20 @@ def test_eval_shows_the_poses_beside_the_baseline_on_the_same_detections(recordi
     assert table.returncode == 0 and "baseline" in table.stdout and "ratio" in table.stdout
     refused = edgepose("eval", str(out), "--sim-gt", str(recording / "gt.npz"), "--baseline")
     assert refused.returncode == 2 and "--baseline needs --calibration" in refused.stderr
+
+
+@needs_data
+def test_eval_baseline_beside_poses_against_actors_gt(tmp_path):
+    shelf = os.path.join(DATA, "shelf")
+    calibration, pickle = os.path.join(shelf, "calibration_shelf.json"), os.path.join(shelf, "pred_shelf_maskrcnn_hrnet_coco.pkl")
+    out = tmp_path / "shelf.jsonl"
+    run = edgepose("replay", "--calibration", calibration, "--voxelpose-pickle", pickle, "--fps", "25", "--min-hits",
+                   "1", "--out", str(out))
+    assert run.returncode == 0, run.stderr
+    done = edgepose("eval", str(out), "--actors-gt", os.path.join(shelf, "actorsGT.mat"), "--baseline", "--calibration",
+                    calibration, "--voxelpose-pickle", pickle, "--json")
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    # The fixture's three frames are not actorsGT's (README): both score 0 on the same frames.
+    assert result["baseline"]["frames"] == result["frames"] and result["baseline"]["pcp"]["average"] == 0.0
+    assert "pcp_ratio_to_baseline" in result
