@@ -4,7 +4,8 @@ Per frame, with no tracking and no skeleton model:
 1. greedy epipolar association: every pair of detections in two views gets the mean symmetric epipolar
    distance of their joints confident in both (normalised coordinates) over the persons' mean size (also
    normalised), so the gate is a fraction of the body whether the person is near or far; pairs under the gate
-   are merged cheapest first into groups of at most one detection per view whose pairs all pass the gate;
+   are merged cheapest first into groups of at most one detection per view, two groups when the mean cost of
+   their cross pairs passes the gate;
 2. per joint of a group of two or more views, a confidence-weighted DLT whose rows are divided by each view's
    depth (so each row is a pixel error, not an algebraic one that lets far views pull as hard as near ones),
    solved twice (the depths of the first solution weight the second); while the worst view's reprojection
