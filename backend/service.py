@@ -50,6 +50,7 @@ class BackendService:
         warm_up(lambda rig: pipeline_from_config(rig, config), len(self.cameras))   # before any socket binds
         sync = config["sync"]
         self.sync = FrameSync([c.name for c in self.cameras], max_skew_ns=int(sync["max_skew_s"] * 1e9),
+                              max_wait_ns=int(sync["max_wait_s"] * 1e9),
                               sensor_timeout_ns=int(sync["sensor_timeout_s"] * 1e9),
                               sizes={c.name: c.size for c in self.cameras})
         self.log_interval_s = float(config["logging"]["interval_s"])
@@ -102,9 +103,9 @@ class BackendService:
         for sid, st in self.sync.stats().items():
             rate = (st.received - self._received.get(sid, 0)) / seconds
             self._received[sid] = st.received
-            log.info("sensor %s: %.1f msg/s%s; used %d left_out %d superseded %d late %d duplicate %d "
+            log.info("sensor %s: %.1f msg/s%s; used %d dropped %d (left_out %d superseded %d) late %d duplicate %d "
                      "out_of_order %d future %d wrong_size %d timeouts %d; mean skew %.1f ms, max %.1f ms", sid, rate,
-                     "" if sid in active else " (silent)", st.used, st.left_out, st.superseded, st.late,
+                     "" if sid in active else " (silent)", st.used, st.dropped, st.left_out, st.superseded, st.late,
                      st.duplicate, st.out_of_order, st.future, st.wrong_size, st.timeouts, st.mean_skew_ms, st.skew_max_ns / 1e6)
         new = {sid: n for sid, n in self.sync.unknown.items() if n > self._unknown_logged.get(sid, 0)}
         if new:

@@ -1,16 +1,26 @@
-"""Frame sets by approximate capture time: per-sensor buffers, skew bound, late/duplicate/out-of-order frames.
+"""Frame sets by approximate capture time: per-sensor queues, the closest captures, late/duplicate/out-of-order frames.
 
 Pure logic over an injected clock (`now_ns` arguments), so the live service, replay and tests behave the same
-and deterministically. A frame set is emitted when every active sensor has a frame within `max_skew_ns` of the
-newest pending capture time, or when the oldest pending frame has waited `max_wait_ns`. A sensor that sent
+and deterministically. As ROS message_filters' ApproximateTime: the pivot is the latest of the sensors' oldest
+pending captures (no set can be earlier without leaving that sensor out); every other sensor contributes the
+frame that, with the pivot, minimises the spread of the set's capture times (frames farther than `max_skew_ns`
+from the pivot are left out). The set goes out when no later frame can improve it, or when the pivot frame has
+waited `max_wait_ns`, with the sensors present. No later frame of a sensor can improve the set when it has a
+pending frame at or after the pivot (its later arrivals are later captures, farther from the pivot) or when
+its next capture, at least its shortest recent frame interval after its newest (ROS's inter-message lower
+bound, learnt from the stream), cannot be closer to the pivot than that newest: so a set of sensors at one
+frame rate goes out when its last frame arrives, not a frame period later. A sensor that sent
 nothing for `sensor_timeout_ns` (counted from the first call for one never heard from) is no longer waited
 for; its next message makes it active again.
 """
 import bisect
+from collections import deque
 from dataclasses import dataclass, field
-from typing import Dict, Iterable, List, Optional, Tuple
+from typing import Deque, Dict, Iterable, List, Optional, Tuple
 
 from edgepose.proto.wire import Frame2D
+
+_INTERVALS = 8   # recent capture intervals per sensor whose minimum bounds the next capture
 
 
 @dataclass
@@ -19,21 +29,26 @@ class SensorSyncStats:
 
     received: int = 0
     used: int = 0
-    left_out: int = 0        # older than the set's newest capture by more than max_skew: not in that set
-    superseded: int = 0      # a newer frame of the same sensor went into the set instead
-    late: int = 0            # not newer than the last emitted set: its set is gone (set times only increase)
+    left_out: int = 0        # farther than max_skew from a set's pivot and never to be used: dropped
+    superseded: int = 0      # a frame of the same sensor closer to the pivot went into the set instead: dropped
+    late: int = 0            # not newer than the last emitted set's pivot: its set is gone (pivots only increase)
     duplicate: int = 0       # same capture time as a frame already buffered or used
     out_of_order: int = 0    # older than this sensor's last used frame, or inserted before a buffered one
     future: int = 0          # stamped further ahead of the clock than future_tolerance_ns
     wrong_size: int = 0      # image size differs from the calibrated one (the sensor runs another resolution)
     timeouts: int = 0        # times the sensor went silent for longer than sensor_timeout_ns
     rejoins: int = 0         # times it came back after such a timeout
-    skew_sum_ns: int = 0     # sum over used frames of (set reference time - capture time)
+    skew_sum_ns: int = 0     # sum over used frames of |capture time - set pivot|
     skew_max_ns: int = 0
 
     @property
+    def dropped(self) -> int:
+        """Frames buffered but never used in a set (left out, superseded, or lost at a timeout)."""
+        return self.left_out + self.superseded
+
+    @property
     def mean_skew_ms(self) -> float:
-        """Mean lag of this sensor's used frames behind the newest capture of their sets."""
+        """Mean distance of this sensor's used frames from the pivots of their sets."""
         return self.skew_sum_ns / self.used / 1e6 if self.used else 0.0
 
 
@@ -41,29 +56,41 @@ class SensorSyncStats:
 class FrameSet:
     """One frame per sensor that made it into the set, keyed by sensor id, and the set's reference time."""
 
-    time_ns: int                     # newest capture time in the set
+    time_ns: int                     # the pivot: every frame of the set is within max_skew of it
     frames: Dict[str, Frame2D]
     left_out: Tuple[str, ...] = ()   # active sensors that had no frame within max_skew of time_ns
 
 
 @dataclass
 class _Sensor:
-    pending: List[Tuple[int, Frame2D]] = field(default_factory=list)   # sorted by capture_ns
-    arrivals: List[int] = field(default_factory=list)                  # now_ns of each pending frame
+    captures: List[int] = field(default_factory=list)       # pending capture_ns, ascending
+    frames: List[Frame2D] = field(default_factory=list)     # the pending frames, in that order
+    arrivals: List[int] = field(default_factory=list)       # now_ns of each pending frame
     last_used_ns: Optional[int] = None
+    newest_ns: Optional[int] = None                          # newest capture buffered so far
+    intervals: Deque[int] = field(default_factory=lambda: deque(maxlen=_INTERVALS))   # between in-order captures
     last_seen_ns: Optional[int] = None
     active: bool = True
     stats: SensorSyncStats = field(default_factory=SensorSyncStats)
 
+    def discard(self, count: int) -> None:
+        """Forget the `count` oldest pending frames."""
+        del self.captures[:count], self.frames[:count], self.arrivals[:count]
+
+    def next_capture(self) -> Optional[int]:
+        """The earliest capture time its next frame can have (after its newest, by its shortest recent frame
+        interval), or None while no interval is known."""
+        return self.newest_ns + min(self.intervals) if self.intervals else None
+
 
 class FrameSync:
-    """Group `Frame2D` messages of known sensors into frame sets by capture time.
+    """Group `Frame2D` messages of known sensors into frame sets of the closest capture times.
 
     sensor_ids: the calibrated cameras; messages from any other id are counted in `unknown` and dropped.
-    max_skew_ns: a frame older than the set's newest capture by more than this is left out (DESIGN.md: 67 ms).
+    max_skew_ns: a frame farther than this from the set's pivot is left out (DESIGN.md: 67 ms).
     sensor_timeout_ns: silence after which a sensor is not waited for (config sync.sensor_timeout_s, 2 s).
-    max_wait_ns: longest a pending frame waits for the other sensors before an incomplete set goes out;
-      defaults to max_skew_ns (a frame that waited longer than the skew bound cannot gain a partner in time).
+    max_wait_ns: longest the pivot frame waits for closer partners before the set goes out with the sensors
+      present (config sync.max_wait_s); it must cover the spread of the sensors' latencies.
     future_tolerance_ns: frames stamped this far beyond the clock are dropped (a sensor with a broken clock
       would otherwise push every other sensor out of every set).
     max_pending: per-sensor buffer bound; the oldest pending frame is superseded beyond it.
@@ -72,19 +99,19 @@ class FrameSync:
     """
 
     def __init__(self, sensor_ids: Iterable[str], *, max_skew_ns: int = 67_000_000,
-                 sensor_timeout_ns: int = 2_000_000_000, max_wait_ns: Optional[int] = None,
+                 sensor_timeout_ns: int = 2_000_000_000, max_wait_ns: int = 100_000_000,
                  future_tolerance_ns: int = 1_000_000_000, max_pending: int = 8,
                  sizes: Optional[Dict[str, Tuple[int, int]]] = None):
         ids = list(sensor_ids)
         if not ids or len(set(ids)) != len(ids):
             raise ValueError(f"sensor ids {ids!r}: need at least one, each once "
                              "(check the calibration's camera names)")
-        if max_skew_ns < 0 or sensor_timeout_ns <= 0 or max_pending < 1:
-            raise ValueError(f"sync bounds must be positive: max_skew_ns={max_skew_ns} "
+        if max_skew_ns < 0 or max_wait_ns < 0 or sensor_timeout_ns <= 0 or max_pending < 1:
+            raise ValueError(f"sync bounds must be positive: max_skew_ns={max_skew_ns} max_wait_ns={max_wait_ns} "
                              f"sensor_timeout_ns={sensor_timeout_ns} max_pending={max_pending}")
         self.max_skew_ns = int(max_skew_ns)
         self.sensor_timeout_ns = int(sensor_timeout_ns)
-        self.max_wait_ns = int(max_skew_ns if max_wait_ns is None else max_wait_ns)
+        self.max_wait_ns = int(max_wait_ns)
         self.future_tolerance_ns = int(future_tolerance_ns)
         self.max_pending = int(max_pending)
         self.sizes = {sid: tuple(size) for sid, size in (sizes or {}).items()}
@@ -124,8 +151,9 @@ class FrameSync:
         if capture > now_ns + self.future_tolerance_ns:
             st.future += 1
             return False
-        captures = [c for c, _ in sensor.pending]
-        if capture == sensor.last_used_ns or capture in captures:
+        captures = sensor.captures
+        at = bisect.bisect_left(captures, capture)
+        if capture == sensor.last_used_ns or (at < len(captures) and captures[at] == capture):
             st.duplicate += 1
             return False
         if sensor.last_used_ns is not None and capture < sensor.last_used_ns:
@@ -134,13 +162,16 @@ class FrameSync:
         if self._last_set_ns is not None and capture <= self._last_set_ns:
             st.late += 1
             return False
-        at = bisect.bisect(captures, capture)
         if at < len(captures):
             st.out_of_order += 1
-        sensor.pending.insert(at, (capture, frame))
+        if sensor.newest_ns is not None and capture > sensor.newest_ns:
+            sensor.intervals.append(capture - sensor.newest_ns)
+        sensor.newest_ns = capture if sensor.newest_ns is None else max(sensor.newest_ns, capture)
+        captures.insert(at, capture)
+        sensor.frames.insert(at, frame)
         sensor.arrivals.insert(at, now_ns)
-        if len(sensor.pending) > self.max_pending:
-            del sensor.pending[0], sensor.arrivals[0]
+        if len(captures) > self.max_pending:
+            sensor.discard(1)
             st.superseded += 1
         return True
 
@@ -151,44 +182,105 @@ class FrameSync:
             elif sensor.active and now_ns - sensor.last_seen_ns > self.sensor_timeout_ns:
                 sensor.active = False
                 sensor.stats.timeouts += 1
-                sensor.stats.superseded += len(sensor.pending)
-                sensor.pending.clear()
-                sensor.arrivals.clear()
+                sensor.stats.superseded += len(sensor.captures)
+                sensor.discard(len(sensor.captures))
 
     def pop(self, now_ns: int, *, flush: bool = False) -> Optional[FrameSet]:
         """The next frame set if one is ready at `now_ns` (or any pending one with `flush`), else None."""
         self._expire(now_ns)
-        waiting = [s for s in self._sensors.values() if s.active and s.pending]
+        active = [(sid, s) for sid, s in self._sensors.items() if s.active]
+        waiting = [s for _, s in active if s.captures]
         if not waiting:
             return None
-        ref = max(s.pending[-1][0] for s in waiting)
-        lo = ref - self.max_skew_ns
-        complete = all(s.pending and s.pending[-1][0] >= lo for s in self._sensors.values() if s.active)
-        oldest_arrival = min(s.arrivals[0] for s in waiting)
-        if not (complete or flush or now_ns - oldest_arrival >= self.max_wait_ns):
+        pivot_sensor = max(waiting, key=lambda s: s.captures[0])
+        pivot = pivot_sensor.captures[0]
+        sensors = [s for _, s in active]
+        before, after = self._options(sensors, pivot)
+        if not (flush or now_ns - pivot_sensor.arrivals[0] >= self.max_wait_ns
+                or self._settled(sensors, pivot, before, after)):
             return None
         frames, left_out = {}, []
-        for sid, sensor in self._sensors.items():
-            if not sensor.active:
-                continue
-            captures = [c for c, _ in sensor.pending]
-            inside = bisect.bisect_left(captures, lo)
-            if inside == len(captures):
-                left_out.append(sid)
-                sensor.stats.left_out += len(captures)
-                del sensor.pending[:], sensor.arrivals[:]
-                continue
-            # The frame closest to ref is the newest one: all pending frames are <= ref by definition.
-            capture, frame = sensor.pending[-1]
+        for (sid, sensor), chosen in zip(active, self._choose(before, after)):
             st = sensor.stats
+            if chosen < 0:   # nothing within max_skew of the pivot: older frames can never be used
+                left_out.append(sid)
+                stale = bisect.bisect_left(sensor.captures, pivot - self.max_skew_ns)
+                st.left_out += stale
+                sensor.discard(stale)
+                continue
+            capture = sensor.captures[chosen]
+            frames[sid] = sensor.frames[chosen]
             st.used += 1
-            st.superseded += len(captures) - inside - 1
-            st.left_out += inside
-            st.skew_sum_ns += ref - capture
-            st.skew_max_ns = max(st.skew_max_ns, ref - capture)
+            st.superseded += chosen
+            st.skew_sum_ns += abs(capture - pivot)
+            st.skew_max_ns = max(st.skew_max_ns, abs(capture - pivot))
             sensor.last_used_ns = capture
-            del sensor.pending[:], sensor.arrivals[:]
-            frames[sid] = frame
-        self._last_set_ns = ref
+            sensor.discard(chosen + 1)
+        self._last_set_ns = pivot
         self.sets += 1
-        return FrameSet(time_ns=ref, frames=frames, left_out=tuple(left_out))
+        return FrameSet(time_ns=pivot, frames=frames, left_out=tuple(left_out))
+
+    def _options(self, sensors: List[_Sensor], pivot: int):
+        """Per sensor its pending frame just before (or at) and just after the pivot within max_skew, each as
+        (distance, index) or None."""
+        lo, hi = pivot - self.max_skew_ns, pivot + self.max_skew_ns
+        before, after = [], []
+        for sensor in sensors:
+            captures = sensor.captures
+            i = bisect.bisect_right(captures, pivot)
+            before.append((pivot - captures[i - 1], i - 1) if i and captures[i - 1] >= lo else None)
+            after.append((captures[i] - pivot, i) if i < len(captures) and captures[i] <= hi else None)
+        return before, after
+
+    def _settled(self, sensors: List[_Sensor], pivot: int, before, after) -> bool:
+        """Whether no later frame can give a set with more sensors or a smaller spread around the pivot: each
+        sensor without a pending frame after it gets its earliest possible next capture as a hypothetical
+        frame (a later one would be farther), and the best set with those must be no better."""
+        hypothetical, changed = list(after), False
+        for k, sensor in enumerate(sensors):
+            if sensor.captures and sensor.captures[-1] >= pivot:
+                continue
+            earliest = sensor.next_capture()
+            if earliest is None:
+                return False
+            if earliest - pivot <= self.max_skew_ns:
+                hypothetical[k], changed = (max(earliest - pivot, 0), -1), True
+        if not changed:
+            return True
+        now, later = self._best(before, after), self._best(before, hypothetical)
+        return (now[0], now[1]) <= (later[0], later[1])
+
+    @staticmethod
+    def _best(before, after) -> Tuple[int, int, int, int]:
+        """(sensors missing, spread, bound after, bound before) of the set of least spread around the pivot
+        from the options of ``_options``: sensors with both options take the later frame in order of its
+        distance; after the k nearest, the spread is the largest distance after plus the largest distance
+        before among the rest, and the best k fixes both bounds (the smallest k on a tie)."""
+        missing = sum(a is None and b is None for a, b in zip(after, before))
+        spread_after = max((a[0] for a, b in zip(after, before) if b is None and a is not None), default=0)
+        spread_before = max((b[0] for a, b in zip(after, before) if a is None and b is not None), default=0)
+        both = sorted((a[0], b[0]) for a, b in zip(after, before) if a is not None and b is not None)
+        rest = [0] * (len(both) + 1)     # rest[k]: the largest distance before among both[k:]
+        for k in range(len(both) - 1, -1, -1):
+            rest[k] = max(rest[k + 1], both[k][1])
+        spreads = [max(spread_after, both[k - 1][0] if k else 0) + max(spread_before, rest[k])
+                   for k in range(len(both) + 1)]
+        k = spreads.index(min(spreads))
+        return missing, spreads[k], max(spread_after, both[k - 1][0] if k else 0), max(spread_before, rest[k])
+
+    def _choose(self, before, after) -> List[int]:
+        """Per sensor the index of its pending frame that goes into the set with the pivot, or -1: the set of
+        least spread (``_best``); among choices of equal spread each sensor takes its closer frame, the
+        earlier one on a tie."""
+        _, _, bound_after, bound_before = self._best(before, after)
+        chosen = []
+        for a, b in zip(after, before):
+            fits_after = a is not None and a[0] <= bound_after
+            fits_before = b is not None and b[0] <= bound_before
+            if fits_before and (not fits_after or b[0] <= a[0]):
+                chosen.append(b[1])
+            elif fits_after:
+                chosen.append(a[1])
+            else:
+                chosen.append(-1)
+        return chosen

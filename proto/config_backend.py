@@ -14,7 +14,8 @@ BACKEND_SCHEMA = {
         "skeletons": Field(SKELETONS_ENDPOINT, endpoint, "PUB socket of Skeletons3D for consumers"),
     },
     "sync": {
-        "max_skew_s": Field(0.067, number(0, 10), "a camera older than the newest by more is left out of the set"),
+        "max_skew_s": Field(0.067, number(0, 10), "a camera farther than this from the set's pivot is left out of it"),
+        "max_wait_s": Field(0.1, number(0, 10), "longest a set waits for closer frames; above the sensors' latency spread"),
         "sensor_timeout_s": Field(2.0, number(0, 3600, low_open=True), "a silent sensor is dropped after this"),
     },
     "association": {

@@ -1,4 +1,4 @@
-"""FrameSync: frame sets by capture time, skew bound, late/duplicate/out-of-order frames, timeouts."""
+"""FrameSync: frame sets of the closest captures, skew bound, waiting, late/duplicate/out-of-order frames, timeouts."""
 import numpy as np
 import pytest
 from edgepose.backend.sync import FrameSync
@@ -18,17 +18,37 @@ def captures(fs):
     return {sid: f.capture_ns // MS for sid, f in fs.frames.items()}
 
 
-def test_complete_set_goes_out_as_soon_as_every_sensor_has_a_frame():
+def test_a_set_goes_out_when_no_later_frame_can_be_closer():
     sync = FrameSync(["a", "b", "c"])
     assert sync.push(frame("a", 1000), now_ns=1001 * MS)
     assert sync.push(frame("b", 1010), now_ns=1011 * MS)
     assert sync.pop(now_ns=1012 * MS) is None
     sync.push(frame("c", 1020), now_ns=1021 * MS)
-    fs = sync.pop(now_ns=1021 * MS)
-    assert captures(fs) == {"a": 1000, "b": 1010, "c": 1020}
-    assert fs.time_ns == 1020 * MS and fs.left_out == ()
+    # Pivot 1020 (c): a's and b's next frames could be closer to it, and nothing tells when they come.
     assert sync.pop(now_ns=1021 * MS) is None
-    assert sync.stats()["a"].mean_skew_ms == pytest.approx(20.0)
+    sync.push(frame("a", 1025), now_ns=1026 * MS)
+    assert sync.pop(now_ns=1026 * MS) is None             # b still might be
+    sync.push(frame("b", 1043), now_ns=1044 * MS)
+    fs = sync.pop(now_ns=1044 * MS)
+    assert captures(fs) == {"a": 1025, "b": 1010, "c": 1020}
+    assert fs.time_ns == 1020 * MS and fs.left_out == ()
+    assert sync.pop(now_ns=1044 * MS) is None
+    assert sync.stats()["a"].mean_skew_ms == pytest.approx(5.0) and sync.stats()["a"].superseded == 1
+
+
+def test_sets_of_sensors_at_one_rate_go_out_when_their_last_frame_arrives():
+    sync = FrameSync(["a", "b", "c"], max_wait_ns=100 * MS)
+    emitted = []
+    for k in range(10):
+        for sensor, phase, latency in (("a", 0, 2), ("b", 10, 5), ("c", 20, 1)):
+            capture = 1000 + 33 * k + phase
+            sync.push(frame(sensor, capture, seq=k), now_ns=(capture + latency) * MS)
+            fs = sync.pop(now_ns=(capture + latency) * MS)
+            if fs is not None:
+                emitted.append((k, sensor, {f.seq for f in fs.frames.values()}))
+    # Once each sensor's frame interval is known, set k leaves with c's frame k, the last to arrive: a's
+    # next frame, 13 ms after the pivot, would make the spread 23 ms instead of 20.
+    assert emitted[-9:] == [(k, "c", {k}) for k in range(1, 10)]
 
 
 def test_camera_older_than_newest_by_more_than_max_skew_is_left_out():
@@ -41,7 +61,7 @@ def test_camera_older_than_newest_by_more_than_max_skew_is_left_out():
     # 67 ms exactly is still inside the bound.
     sync.push(frame("a", 1100), now_ns=1100 * MS)
     sync.push(frame("b", 1167), now_ns=1167 * MS)
-    assert captures(sync.pop(now_ns=1167 * MS)) == {"a": 1100, "b": 1167}
+    assert captures(sync.pop(now_ns=1167 * MS, flush=True)) == {"a": 1100, "b": 1167}
 
 
 def test_incomplete_set_waits_at_most_max_wait():
@@ -57,7 +77,7 @@ def test_duplicate_out_of_order_and_late_messages_are_counted_and_dropped():
     sync.push(frame("a", 1000, seq=1), now_ns=1000 * MS)
     assert not sync.push(frame("a", 1000, seq=1), now_ns=1001 * MS)          # duplicate, buffered
     sync.push(frame("b", 1005), now_ns=1006 * MS)
-    assert captures(sync.pop(now_ns=1006 * MS)) == {"a": 1000, "b": 1005}
+    assert captures(sync.pop(now_ns=1006 * MS, flush=True)) == {"a": 1000, "b": 1005}
     assert not sync.push(frame("a", 1000, seq=1), now_ns=1007 * MS)          # duplicate, already used
     assert not sync.push(frame("a", 990), now_ns=1008 * MS)                  # older than the last used
     assert not sync.push(frame("b", 1003), now_ns=1009 * MS)                 # older than b's last used
@@ -65,11 +85,11 @@ def test_duplicate_out_of_order_and_late_messages_are_counted_and_dropped():
     st = sync.stats()
     assert (st["a"].duplicate, st["a"].out_of_order, st["a"].late) == (2, 1, 1)
     assert st["b"].out_of_order == 1
-    # Out of order within the buffer: inserted in place, counted, the newest is used.
+    # Out of order within the buffer: inserted in place, counted, the closest to the pivot is used.
     sync.push(frame("a", 1040), now_ns=1041 * MS)
     assert sync.push(frame("a", 1030), now_ns=1042 * MS)
-    sync.push(frame("b", 1035), now_ns=1043 * MS)
-    assert captures(sync.pop(now_ns=1043 * MS)) == {"a": 1040, "b": 1035}
+    sync.push(frame("b", 1036), now_ns=1043 * MS)
+    assert captures(sync.pop(now_ns=1043 * MS)) == {"a": 1040, "b": 1036}
     assert sync.stats()["a"].out_of_order == 2 and sync.stats()["a"].superseded == 1
 
 
@@ -84,12 +104,12 @@ def test_set_times_only_increase():
         fs = sync.pop(now_ns=(1000 + k * 5) * MS)
         if fs is not None:
             times.append(fs.time_ns)
-            assert all(fs.time_ns - f.capture_ns <= sync.max_skew_ns for f in fs.frames.values())
+            assert all(abs(fs.time_ns - f.capture_ns) <= sync.max_skew_ns for f in fs.frames.values())
     assert len(times) > 50 and np.all(np.diff(times) > 0)
 
 
 def test_silent_sensor_is_dropped_after_timeout_and_rejoins():
-    sync = FrameSync(["a", "b"], sensor_timeout_ns=500 * MS)
+    sync = FrameSync(["a", "b"], sensor_timeout_ns=500 * MS, max_wait_ns=67 * MS)
     for t in (0, 33):
         sync.push(frame("a", 1000 + t), now_ns=(1000 + t) * MS)
         sync.push(frame("b", 1000 + t), now_ns=(1000 + t) * MS)
@@ -141,3 +161,87 @@ def test_bad_parameters_name_the_fix():
         FrameSync(["a", "a"])
     with pytest.raises(ValueError, match="positive"):
         FrameSync(["a"], sensor_timeout_ns=0)
+
+
+def _stream(sync, streams, frames, jitter_ms=0.0, seed=0):
+    """Push `frames` frames of each (sensor, period_ms, phase_ms, latency_ms) in order of arrival, popping
+    after each arrival; returns the emitted sets."""
+    rng = np.random.RandomState(seed)
+    arrivals = []
+    for sensor, period, phase, latency in streams:
+        for k in range(frames):
+            capture = 1000 + phase + k * period
+            arrivals.append((capture + latency + rng.uniform(0, jitter_ms), sensor, capture, k))
+    sets = []
+    for arrival, sensor, capture, k in sorted(arrivals):
+        sync.push(frame(sensor, capture, seq=k), now_ns=int(arrival * MS))
+        sets += _pop_all(sync, int(arrival * MS))
+    return sets + _pop_all(sync, int((arrival + 1000) * MS))   # the last set waits max_wait: nothing follows
+
+
+def _pop_all(sync, now_ns):
+    sets = []
+    fs = sync.pop(now_ns=now_ns)
+    while fs is not None:
+        sets.append(fs)
+        fs = sync.pop(now_ns=now_ns)
+    return sets
+
+
+def test_unequal_latencies_pair_frame_k_with_frame_k_and_drop_nothing():
+    # The review's case: two 30 Hz sensors in phase, 10 ms and 45 ms latency.
+    sync = FrameSync(["a", "b"], max_skew_ns=67 * MS, max_wait_ns=100 * MS)
+    sets = _stream(sync, [("a", 1000 / 30, 0.0, 10.0), ("b", 1000 / 30, 0.0, 45.0)], frames=60)
+    assert len(sets) == 60
+    assert all(fs.frames["a"].seq == fs.frames["b"].seq for fs in sets)
+    assert all(st.used == 60 and st.dropped == 0 and st.late == 0 for st in sync.stats().values())
+    assert max(st.skew_max_ns for st in sync.stats().values()) <= 1
+
+
+def test_jitter_and_phase_offsets_choose_the_closest_captures():
+    # Three sensors at 30 Hz with phase offsets up to 12 ms and latencies 5-60 ms plus up to 20 ms jitter.
+    streams = [("a", 1000 / 30, 0.0, 5.0), ("b", 1000 / 30, 7.0, 60.0), ("c", 1000 / 30, -12.0, 30.0)]
+    sync = FrameSync(["a", "b", "c"], max_skew_ns=67 * MS, max_wait_ns=120 * MS)
+    sets = _stream(sync, streams, frames=90, jitter_ms=20.0, seed=4)
+    assert len(sets) == 90
+    # Each set holds frame k of every sensor: the captures within 19 ms of each other, never a neighbour 33 ms off.
+    assert all(len({f.seq for f in fs.frames.values()}) == 1 and len(fs.frames) == 3 for fs in sets)
+    assert all(st.dropped == 0 and st.used == 90 for st in sync.stats().values())
+
+
+def test_a_later_closer_partner_is_waited_for():
+    sync = FrameSync(["a", "b"], max_skew_ns=67 * MS, max_wait_ns=100 * MS)
+    sync.push(frame("a", 1000), now_ns=1001 * MS)
+    sync.push(frame("b", 970), now_ns=1002 * MS)        # b's older frame: 30 ms before a's
+    assert sync.pop(now_ns=1002 * MS) is None            # b's next frame may be closer to a's
+    sync.push(frame("b", 1003), now_ns=1040 * MS)
+    fs = sync.pop(now_ns=1040 * MS)
+    assert captures(fs) == {"a": 1000, "b": 1003}
+    assert sync.stats()["b"].superseded == 1 and sync.stats()["b"].dropped == 1
+
+
+def test_a_missing_sensor_is_waited_for_max_wait_then_left_out():
+    sync = FrameSync(["a", "b", "c"], max_skew_ns=67 * MS, max_wait_ns=80 * MS)
+    sync.push(frame("a", 1000), now_ns=1010 * MS)
+    sync.push(frame("b", 1002), now_ns=1040 * MS)
+    assert sync.pop(now_ns=1089 * MS) is None            # the pivot (b's frame) arrived at 1040
+    fs = sync.pop(now_ns=1120 * MS)
+    assert captures(fs) == {"a": 1000, "b": 1002} and fs.left_out == ("c",)
+    # c's frame of that set comes too late: counted, and not in any later set.
+    assert not sync.push(frame("c", 1001), now_ns=1121 * MS)
+    assert sync.stats()["c"].late == 1
+    sync.push(frame("a", 1033), now_ns=1130 * MS)
+    sync.push(frame("b", 1035), now_ns=1131 * MS)
+    sync.push(frame("c", 1034), now_ns=1132 * MS)
+    assert captures(sync.pop(now_ns=1132 * MS, flush=True)) == {"a": 1033, "b": 1035, "c": 1034}
+
+
+def test_the_spread_is_minimised_over_frames_before_and_after_the_pivot():
+    sync = FrameSync(["p", "x", "y"], max_skew_ns=67 * MS)
+    sync.push(frame("p", 1000), now_ns=1100 * MS)
+    for sensor, before, after in (("x", 990, 1004), ("y", 996, 1030)):
+        sync.push(frame(sensor, before), now_ns=1100 * MS)
+        sync.push(frame(sensor, after), now_ns=1100 * MS)
+    # x: 990 or 1004, y: 996 or 1030 around the pivot 1000: {1004, 996} spans 8 ms, the least.
+    assert captures(sync.pop(now_ns=1100 * MS)) == {"p": 1000, "x": 1004, "y": 996}
+    assert sync.stats()["x"].superseded == 1 and sync.stats()["y"].superseded == 0
