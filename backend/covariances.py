@@ -87,3 +87,15 @@ def unpack3(packed, out):
     out[0, 0], out[0, 1], out[0, 2] = packed[0], packed[1], packed[2]
     out[1, 0], out[1, 1], out[1, 2] = packed[1], packed[3], packed[4]
     out[2, 0], out[2, 1], out[2, 2] = packed[2], packed[4], packed[5]
+
+
+@kernel
+def inverse3(m, out):
+    """Inverse of the symmetric positive definite 3x3 m (floored covariances: well conditioned) by its
+    adjugate, into out; numpy's LAPACK call costs more than the arithmetic at this size."""
+    a, b, c, d, e, f = m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    inv_det = 1.0 / (a * A + b * B + c * C)
+    out[0, 0], out[0, 1], out[0, 2] = A * inv_det, B * inv_det, C * inv_det
+    out[1, 0], out[1, 1], out[1, 2] = B * inv_det, (a * f - c * c) * inv_det, (b * c - a * e) * inv_det
+    out[2, 0], out[2, 1], out[2, 2] = C * inv_det, (b * c - a * e) * inv_det, (a * d - b * b) * inv_det

@@ -40,14 +40,16 @@ class Pipeline:
 
     Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
     min_views; triangulation outlier_px and ut_kappa; skeleton model on/off, iterations and solver (numpy or
-    gtsam, see ``make_skeleton_model``); tracking
-    max_age_s, min_hits, gate_m; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
+    gtsam, see ``make_skeleton_model``), motion_prior and motion_sigma_scale (the track's prediction as a factor,
+    ``Tracker``); tracking max_age_s, min_hits, gate_m, max_unseen_s; prediction velocity_frames,
+    default_delay_s, noise_m; feedback on/off.
     `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time).
     """
 
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
                  min_views: int = 2, outlier_px: float = 30.0, ut_kappa: float = 0.5,
                  skeleton_model: bool = True, iterations: int = 5, skeleton_solver: str = "numpy",
+                 motion_prior: bool = True, motion_sigma_scale: float = 0.25, max_unseen_s: float = 0.5,
                  max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
                  default_delay_s: float = 0.1,
                  noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter):
@@ -56,9 +58,11 @@ class Pipeline:
         self.sensor_ids = tuple(self.cameras)
         self.gate, self.min_conf, self.min_views = gate, min_conf, min_views
         self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
-        self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver)
+        self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver,
+                                         motion_prior=motion_prior)
         self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
-                               velocity_frames=velocity_frames, noise_m=noise_m)
+                               velocity_frames=velocity_frames, noise_m=noise_m, max_unseen_s=max_unseen_s,
+                               motion_sigma_scale=motion_sigma_scale)
         self.delay = DelayEstimator(default_s=default_delay_s)
         self.feedback_enabled = feedback
         self.clock = clock
@@ -93,7 +97,7 @@ class Pipeline:
         lap("tracking")
         fitted = self.model.fit(joints, cov, tri.conf, *self.tracker.predict_for(matches, time_ns))
         lap("skeleton_model")
-        ids = self.tracker.update(time_ns, *fitted, matches=matches)
+        ids = self.tracker.update(time_ns, *fitted, matches=matches, measured=valid)
         out = ids >= 0
         lap("tracking")
         feedback: Dict[str, Feedback2D] = {}
@@ -137,7 +141,8 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
     tk, pr = config["tracking"], config["prediction"]
     kwargs = dict(gate=a["gate"], min_conf=a["min_conf"], min_views=a["min_views"], outlier_px=tr["outlier_px"],
                   ut_kappa=tr["ut_kappa"], skeleton_model=sm["enabled"], iterations=sm["iterations"],
-                  skeleton_solver=sm["solver"],
+                  skeleton_solver=sm["solver"], motion_prior=sm["motion_prior"],
+                  motion_sigma_scale=sm["motion_sigma_scale"], max_unseen_s=tk["max_unseen_s"],
                   max_age_s=tk["max_age_s"], min_hits=tk["min_hits"], gate_m=tk["gate_m"],
                   velocity_frames=pr["velocity_frames"], default_delay_s=pr["default_delay_s"],
                   noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"])

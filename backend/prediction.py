@@ -1,6 +1,7 @@
-"""Prediction and feedback reprojection (paper Sec. III-D): per-joint linear velocity over the last frames,
-extrapolated by the measured pipeline delay with extra isotropic noise, and the predicted 3D Gaussians
-reprojected into each camera by the unscented transform through the full (distorted) camera model.
+"""Prediction and feedback reprojection (paper Sec. III-D): per-joint linear velocity over the last frames the
+joint was measured in, extrapolated by the measured pipeline delay with extra isotropic noise, and the
+predicted 3D Gaussians reprojected into each camera by the unscented transform through the full (distorted)
+camera model. A joint unmeasured for tracking.max_unseen_s is no longer predicted (``extrapolate``).
 
 The delay: a sensor reports in Frame2D.feedback_age_ns the age of the feedback it used, capture time of its
 frame minus the feedback's target_ns (edgepose.device.feedback), and uses only feedback whose target is not
@@ -40,30 +41,33 @@ class Prediction(NamedTuple):
 
 def joint_velocities(times_ns: np.ndarray, joints: np.ndarray, conf: np.ndarray,
                      frames: int = 3) -> np.ndarray:
-    """Per-joint velocities (P, J, 3) in m/s from histories, oldest first: times (P, H) ns, joints
-    (P, H, J, 3), conf (P, H, J). The mean of the finite-difference velocities over the last `frames`
-    intervals in which the joint was seen at both ends; zero where there is none (padding: conf 0)."""
+    """Per-joint velocities (P, J, 3) in m/s from histories, oldest first: times (P, H) ns, or (P, H, J) when
+    each joint has its own history of the frames it was measured in, joints (P, H, J, 3), conf (P, H, J). The
+    mean of the finite-difference velocities over the last `frames` intervals in which the joint was seen at
+    both ends; zero where there is none (padding: conf 0)."""
     if frames < 1:
         raise ValueError(f"prediction.velocity_frames is {frames!r}: expected an integer >= 1")
-    times = np.ascontiguousarray(times_ns, dtype=np.int64)
+    times = np.asarray(times_ns, dtype=np.int64)
     joints = np.ascontiguousarray(joints, dtype=np.float64)
     conf = np.ascontiguousarray(conf, dtype=np.float64)
-    if times.ndim != 2 or joints.shape[:2] != times.shape or joints.ndim != 4 or conf.shape != joints.shape[:3]:
+    if times.ndim == 2 and joints.ndim == 4:
+        times = np.broadcast_to(times[..., None], joints.shape[:3])
+    if times.shape != joints.shape[:3] or joints.ndim != 4 or conf.shape != joints.shape[:3]:
         raise ValueError(f"histories: times {times.shape}, joints {joints.shape}, conf {conf.shape}; "
-                         "expected (P, H), (P, H, J, 3), (P, H, J)")
-    return _joint_velocities(times, joints, conf, min(int(frames), times.shape[1] - 1))
+                         "expected (P, H) or (P, H, J), (P, H, J, 3), (P, H, J)")
+    return _joint_velocities(np.ascontiguousarray(times), joints, conf, min(int(frames), times.shape[1] - 1))
 
 
 @kernel
 def _joint_velocities(times, joints, conf, span):
-    """``joint_velocities`` over the last `span` intervals, joint by joint."""
+    """``joint_velocities`` over the last `span` intervals of per-joint histories (times (P, H, J))."""
     P, H, J = conf.shape
     velocity = np.zeros((P, J, 3))
     for p in range(P):
         for j in range(J):
             count = 0
             for h in range(H - span, H):
-                dt = (times[p, h] - times[p, h - 1]) * 1e-9
+                dt = (times[p, h, j] - times[p, h - 1, j]) * 1e-9
                 if conf[p, h, j] > 0 and conf[p, h - 1, j] > 0 and dt > 0:
                     for a in range(3):
                         velocity[p, j, a] += (joints[p, h, j, a] - joints[p, h - 1, j, a]) / dt
@@ -105,15 +109,37 @@ def _predict(joints, cov, conf, velocity, horizon, variance):
 
 
 @kernel
-def extrapolate(times, joints, conf, cov, time_ns, frames, variance):
-    """``joint_velocities`` then ``predict`` to time_ns of histories (P, H, ...) with the latest packed
-    covariances (P, J, 6), in one compiled call and without the checks: for the tracker, which stacks its
-    tracks' histories itself and predicts them several times per frame set. variance = noise_m^2."""
-    last = times.shape[1] - 1
+def extrapolate(times, joints, conf, cov, time_ns, reference_ns, frames, variance, growth_sigma, max_unseen_ns):
+    """Constant-velocity prediction to time_ns of per-joint histories of measured frames (times (T, H, J),
+    joints (T, H, J, 3), conf (T, H, J), the latest measured packed covariances (T, J, 6)), in one compiled
+    call and without the checks: for the tracker, which stacks its tracks' histories itself and predicts
+    them several times per frame set. Each joint goes on from its last measurement with the velocity of its
+    measured frames; its covariance grows by `variance` (noise_m^2) plus (growth_sigma[j] x unseen)^2 per
+    axis, unseen = reference_ns (the current frame set) - its last measurement; its confidence fades
+    linearly to 0 at max_unseen_ns unseen (absent from then on). Returns means (T, J, 3) (of every joint
+    ever measured, which the matching uses), covariances (T, J, 6) and confidences (T, J)."""
+    T, H, J = conf.shape
+    last = H - 1
     velocity = _joint_velocities(times, joints, conf, min(frames, last))
-    horizon = (time_ns - times[:, last]) * 1e-9
-    return _predict(np.ascontiguousarray(joints[:, last]), cov, np.ascontiguousarray(conf[:, last]), velocity,
-                    horizon, variance)
+    mean, grown, out_conf = np.zeros((T, J, 3)), np.zeros((T, J, 6)), np.zeros((T, J))
+    for p in range(T):
+        for j in range(J):
+            if not conf[p, last, j] > 0:
+                continue
+            measured_ns = times[p, last, j]
+            horizon = (time_ns - measured_ns) * 1e-9
+            for a in range(3):
+                mean[p, j, a] = joints[p, last, j, a] + velocity[p, j, a] * horizon
+            unseen_ns = max(reference_ns - measured_ns, 0)
+            if unseen_ns >= max_unseen_ns:
+                continue
+            spread = growth_sigma[j] * unseen_ns * 1e-9
+            grown[p, j] = cov[p, j]
+            grown[p, j, 0] += variance + spread * spread
+            grown[p, j, 3] += variance + spread * spread
+            grown[p, j, 5] += variance + spread * spread
+            out_conf[p, j] = conf[p, last, j] * (1.0 - unseen_ns / max_unseen_ns)
+    return mean, grown, out_conf
 
 
 # Frame2D carries feedback_age in 10 us units (floored, and 0 for a prediction that landed a hair after the

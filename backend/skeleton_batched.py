@@ -28,6 +28,7 @@ from typing import Optional, Sequence
 import numpy as np
 from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS, Bone
 
+from .covariances import inverse3
 from .jit import kernel
 from .skeleton_model import NUM_POINTS, Skeletons, problem, skeletons
 
@@ -39,11 +40,12 @@ class BatchedSkeletonModel:
 
     Parameters as ``SkeletonModel``: iterations caps the steps, which stop earlier once no person's cost
     (half the chi-square) drops by more than `tolerance`; min_sigma_m floors the input standard deviations;
-    unmeasured_conf_scale scales the confidence of joints known only from the prediction.
+    unmeasured_conf_scale scales the confidence of joints known only from the prediction; motion_prior
+    makes the prediction a factor on measured joints too.
     """
 
     def __init__(self, bones: Sequence[Bone] = BONES, iterations: int = 5, tolerance: float = 0.01,
-                 min_sigma_m: float = 0.005, unmeasured_conf_scale: float = 0.5):
+                 min_sigma_m: float = 0.005, unmeasured_conf_scale: float = 0.5, motion_prior: bool = True):
         if iterations < 1:
             raise ValueError(f"skeleton_model.iterations is {iterations!r}: expected an integer >= 1")
         if min_sigma_m <= 0:
@@ -52,6 +54,7 @@ class BatchedSkeletonModel:
         self.tolerance = float(tolerance)
         self.min_sigma_m = float(min_sigma_m)
         self.unmeasured_conf_scale = float(unmeasured_conf_scale)
+        self.motion_prior = bool(motion_prior)
         bones = tuple(bones)
         points = np.zeros((NUM_POINTS, NUM_JOINTS))  # every point as a combination of the joints
         points[np.arange(NUM_JOINTS), np.arange(NUM_JOINTS)] = 1.0
@@ -76,7 +79,7 @@ class BatchedSkeletonModel:
             prior_cov: Optional[np.ndarray] = None, prior_conf: Optional[np.ndarray] = None) -> Skeletons:
         """Same inputs and output as ``SkeletonModel.fit``."""
         prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
-                       unmeasured_conf_scale=self.unmeasured_conf_scale)
+                       unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior)
         solved, marginals = _gauss_newton(prob.mean, prob.cov, prob.start, prob.present, self._joints, self._coef,
                                           self._count, self._length, self._inv_sigma, self._block, self._rows,
                                           self._counts, _STEP_SCALES, self.iterations, self.tolerance)
@@ -123,7 +126,7 @@ def _gauss_newton(mean, cov, start, present, bone_joints, bone_coef, bone_count,
         for j in range(J):
             if present[p, j]:
                 x[p, j] = start[p, j]
-                _inverse3(cov[p, j], unary[p, j])
+                inverse3(cov[p, j], unary[p, j])
                 for a in range(3):
                     c[p, j, a] = (unary[p, j, a, 0] * mean[p, j, 0] + unary[p, j, a, 1] * mean[p, j, 1]
                                   + unary[p, j, a, 2] * mean[p, j, 2])
@@ -288,15 +291,3 @@ def _cholesky_solve(L, rows, counts, y):
         for i in rows[k, :counts[k]]:
             total -= L[i, k] * y[i]
         y[k] = total / L[k, k]
-
-
-@kernel
-def _inverse3(m, out):
-    """Inverse of the symmetric positive definite 3x3 m (floored covariances: well conditioned) by its
-    adjugate, into out; numpy's LAPACK call costs more than the arithmetic at this size."""
-    a, b, c, d, e, f = m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2]
-    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
-    inv_det = 1.0 / (a * A + b * B + c * C)
-    out[0, 0], out[0, 1], out[0, 2] = A * inv_det, B * inv_det, C * inv_det
-    out[1, 0], out[1, 1], out[1, 2] = B * inv_det, (a * f - c * c) * inv_det, (b * c - a * e) * inv_det
-    out[2, 0], out[2, 1], out[2, 2] = C * inv_det, (b * c - a * e) * inv_det, (a * d - b * b) * inv_det

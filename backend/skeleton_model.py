@@ -6,10 +6,13 @@ The graph has one Point3 variable per COCO-17 joint and one per virtual point (N
 the mean of its two joints by a stiff linear factor, so that every bone is a plain `RangeFactor3`: gtsam's
 C++ factors throughout (a Python `CustomFactor` for the mean-of-two bones made LM about ten times slower).
 
-Joints without a measurement: where a prediction is given for them they enter with the prediction as a
-(weak) prior and are reported with the prediction's confidence times `unmeasured_conf_scale`; otherwise they
-are left out of the graph and reported absent (confidence 0, zero mean and covariance). A bone is used when
-both its ends are in the graph.
+The tracked motion (the matched track's constant-velocity prediction, its covariance grown with the time
+since each joint was last measured: ``tracking``) is a unary factor too: on a measured joint, with
+`motion_prior`, it is combined with the triangulation's (the product of the two Gaussians, one factor of the
+same cost up to a constant, so both solvers see the same graph); a joint without a measurement enters with the
+prediction alone and is reported with the prediction's confidence (which fades to 0 over
+tracking.max_unseen_s) times `unmeasured_conf_scale`; a joint with neither is left out of the graph and
+reported absent (confidence 0, zero mean and covariance). A bone is used when both its ends are in the graph.
 """
 from typing import NamedTuple, Optional, Sequence
 
@@ -17,7 +20,7 @@ import numpy as np
 from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS, Bone
 
 from . import covariances
-from .covariances import floor_matrix, unpack3
+from .covariances import floor_matrix, inverse3, unpack3
 from .jit import kernel
 
 try:
@@ -71,10 +74,11 @@ class Problem(NamedTuple):
 
 
 def problem(joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=None, *, min_sigma_m: float,
-            unmeasured_conf_scale: float) -> Problem:
+            unmeasured_conf_scale: float, motion_prior: bool = True) -> Problem:
     """The factor graph's inputs from the triangulation and the optional prediction (see ``SkeletonModel``):
     measured joints (confidence > 0, finite mean and covariance) get unary factors from the triangulation,
-    unmeasured but predicted ones from the prediction; the start is the prediction where there is one."""
+    combined with the prediction's where there is one and `motion_prior` is on; unmeasured but predicted ones
+    from the prediction alone; the start is the prediction where there is one."""
     _check_shapes(joints, cov, conf, "triangulated")
     joints, cov, conf = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, cov, conf))
     if prior_joints is None:
@@ -86,18 +90,21 @@ def problem(joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=Non
         prior_joints, prior_cov, prior_conf = (np.ascontiguousarray(a, dtype=np.float64)
                                                for a in (prior_joints, prior_cov, prior_conf))
     return Problem(*_problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, float(min_sigma_m) ** 2,
-                             float(unmeasured_conf_scale)))
+                             float(unmeasured_conf_scale), bool(motion_prior)))
 
 
 @kernel
-def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, conf_scale):
-    """``problem``'s arrays, joint by joint: the tests of usability, the unpacked and floored covariances
-    and the choice between measurement and prediction (a dozen numpy passes over tiny arrays otherwise)."""
+def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, conf_scale, motion_prior):
+    """``problem``'s arrays, joint by joint: the tests of usability, the unpacked and floored covariances,
+    the choice between measurement and prediction and their product (a dozen numpy passes over tiny arrays
+    otherwise)."""
     P, J = conf.shape
     mean, start = np.zeros((P, J, 3)), np.zeros((P, J, 3))
     full = np.zeros((P, J, 3, 3))
     present, out_conf = np.zeros((P, J), dtype=np.bool_), np.zeros((P, J))
-    packed = np.empty((3, 3))
+    packed, floored = np.empty((3, 3)), np.empty((3, 3))
+    info_measured, info_predicted, information = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    weighted = np.empty(3)
     for p in range(P):
         for j in range(J):
             measured = conf[p, j] > 0 and _finite(joints[p, j]) and _finite(cov[p, j])
@@ -110,7 +117,27 @@ def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, co
                 out_conf[p, j] = conf[p, j]
             elif predicted:
                 out_conf[p, j] = prior_conf[p, j] * conf_scale
-            if measured or predicted:
+            if measured and predicted and motion_prior:
+                unpack3(cov[p, j], packed)
+                floor_matrix(packed, min_var, floored)
+                inverse3(floored, info_measured)
+                unpack3(prior_cov[p, j], packed)
+                floor_matrix(packed, min_var, floored)
+                inverse3(floored, info_predicted)
+                for a in range(3):
+                    for b in range(3):
+                        information[a, b] = info_measured[a, b] + info_predicted[a, b]
+                inverse3(information, full[p, j])
+                for a in range(3):
+                    weighted[a] = 0.0
+                    for b in range(3):
+                        weighted[a] += info_measured[a, b] * joints[p, j, b]
+                        weighted[a] += info_predicted[a, b] * prior_joints[p, j, b]
+                for a in range(3):
+                    mean[p, j, a] = 0.0
+                    for b in range(3):
+                        mean[p, j, a] += full[p, j, a, b] * weighted[b]
+            elif measured or predicted:
                 unpack3(source, packed)
                 floor_matrix(packed, min_var, full[p, j])
             else:
@@ -143,7 +170,8 @@ class SkeletonModel:
     start); tolerance: LM stops when the cost (half the chi-square) drops by less than this;
     min_sigma_m: floor on the input standard deviations, keeps degenerate triangulation covariances
     usable; link_sigma_m: stiffness of the virtual-point = mean-of-two-joints factors;
-    unmeasured_conf_scale: confidence factor for joints known only from the prediction.
+    unmeasured_conf_scale: confidence factor for joints known only from the prediction; motion_prior: the
+    prediction is also a factor on measured joints (config skeleton_model.motion_prior).
     """
 
     def __init__(
@@ -154,6 +182,7 @@ class SkeletonModel:
         min_sigma_m: float = 0.005,
         link_sigma_m: float = 1e-3,
         unmeasured_conf_scale: float = 0.5,
+        motion_prior: bool = True,
     ):
         _require_gtsam()
         if iterations < 1:
@@ -164,6 +193,7 @@ class SkeletonModel:
         self.iterations = int(iterations)
         self.min_sigma_m = float(min_sigma_m)
         self.unmeasured_conf_scale = float(unmeasured_conf_scale)
+        self.motion_prior = bool(motion_prior)
         self._bone_noise = [gtsam.noiseModel.Isotropic.Sigma(1, b.sigma_m) for b in self.bones]
         self._link_noise = gtsam.noiseModel.Isotropic.Sigma(3, link_sigma_m)
         # The link factors are linear in the points; linearised at zero their error is 0.5 a + 0.5 b - v.
@@ -186,9 +216,9 @@ class SkeletonModel:
     ) -> Skeletons:
         """Fit P persons. joints (P, J, 3), cov (P, J, 6), conf (P, J) from the triangulation (conf 0 =
         absent); optionally the prediction for the same persons (same shapes; conf 0 = none), used as the
-        LM start and as the prior of joints without a measurement."""
+        LM start, as the prior of joints without a measurement and (motion_prior) of those with one."""
         prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
-                       unmeasured_conf_scale=self.unmeasured_conf_scale)
+                       unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior)
         present = prob.present
         solved = np.zeros(prob.start.shape)
         information = np.tile(np.eye(3 * NUM_POINTS), (len(solved), 1, 1))
@@ -256,15 +286,15 @@ class PassThrough:
 SOLVERS = ("numpy", "gtsam")
 
 
-def make_skeleton_model(enabled: bool = True, iterations: int = 5, solver: str = "numpy"):
-    """The configured model (config skeleton_model.enabled, .iterations, .solver): PassThrough when
-    disabled; else the compiled Gauss-Newton ("numpy": ``skeleton_batched``, the faster, the default) or gtsam's
-    Levenberg-Marquardt per person (the reference)."""
+def make_skeleton_model(enabled: bool = True, iterations: int = 5, solver: str = "numpy", motion_prior: bool = True):
+    """The configured model (config skeleton_model.enabled, .iterations, .solver, .motion_prior): PassThrough
+    when disabled; else the compiled Gauss-Newton ("numpy": ``skeleton_batched``, the faster, the default) or
+    gtsam's Levenberg-Marquardt per person (the reference)."""
     if not enabled:
         return PassThrough()
     if solver == "gtsam":
-        return SkeletonModel(iterations=iterations)
+        return SkeletonModel(iterations=iterations, motion_prior=motion_prior)
     if solver == "numpy":
         from .skeleton_batched import BatchedSkeletonModel
-        return BatchedSkeletonModel(iterations=iterations)
+        return BatchedSkeletonModel(iterations=iterations, motion_prior=motion_prior)
     raise ValueError(f"skeleton_model.solver is {solver!r}: expected one of {', '.join(SOLVERS)}")

@@ -9,11 +9,15 @@ gate and (for disjoint gated pairs) the assignment in one call per frame set, on
 with `edgepose bench backend` (CPU ms of the tracking stage, numpy -> kernels, runs alternating, load 3-4.5):
 4 cameras / 1 person 0.38 -> 0.07, 16 / 6 0.70 -> 0.14, 64 / 12 1.20 -> 0.28.
 
-Pipeline use (the skeleton model is warm-started from the matched tracks' predictions):
+Each joint of a track keeps its own history of the frames it was measured in, so its velocity and prediction
+come from measurements only (never from the skeleton model's fill-in of an occluded joint); a joint unmeasured
+for `max_unseen_s` is no longer predicted, fed back or (through the skeleton model) published.
+
+Pipeline use (the skeleton model is warm-started from the matched tracks' predictions, its motion prior):
     matches = tracker.match(t, joints, conf)
     prior = tracker.predict_for(matches, t)
     fitted = skeleton_model.fit(joints, cov, conf, *prior)
-    ids = tracker.update(t, *fitted, matches=matches)
+    ids = tracker.update(t, *fitted, matches=matches, measured=conf > 0)
     predicted = [tracker.predict(delays.plan(name, t, now)[0]) for name in rig.names]   # DelayEstimator
     ahead = [np.stack(field) for field in zip(*(p for _, p in predicted))]        # (C, P, ...) per field
     views = prediction.reproject(rig, *ahead, predicted[0][0])                    # one Persons2D per camera
@@ -72,20 +76,22 @@ def _mean_joint_distances(a, a_conf, b, b_conf, scale):
 
 
 @kernel
-def _track_costs(times, history_joints, history_conf, cov, time_ns, frames, variance, joints, conf, speed_sigma,
-                 floor_m, gate_m):
-    """What Tracker.match weighs, in one compiled call: the tracks' predictions at time_ns (``extrapolate``),
-    their scaled mean joint distances to the persons (joints (D, J, 3), conf (D, J)), the pairs within the
+def _track_costs(times, history_joints, history_conf, cov, seen, time_ns, frames, growth_sigma, max_unseen_ns,
+                 joints, conf, speed_sigma, floor_m, gate_m):
+    """What Tracker.match weighs, in one compiled call: the tracks' predictions at time_ns (``extrapolate``,
+    with the motion prior's covariance: growth_sigma, no extra noise), their scaled mean joint distances to the
+    persons (joints (D, J, 3), conf (D, J)) over every joint the track has measured, the pairs within the
     gate (plain distance <= gate_m) and, where those are disjoint, the assignment (``_disjoint_pairs``).
     The scale of joint j of a track unobserved for dt seconds is sqrt(floor_m^2 + (speed_sigma[j] dt)^2) m."""
-    mean, grown, predicted_conf = extrapolate(times, history_joints, history_conf, cov, time_ns, frames, variance)
+    mean, grown, predicted_conf = extrapolate(times, history_joints, history_conf, cov, time_ns, time_ns, frames,
+                                              0.0, growth_sigma, max_unseen_ns)
     T, J = predicted_conf.shape
     scale = np.empty((T, J))
     for i in range(T):
-        dt = max(time_ns - times[i, -1], 0) * 1e-9
+        dt = max(time_ns - seen[i], 0) * 1e-9
         for j in range(J):
             scale[i, j] = np.hypot(floor_m, speed_sigma[j] * dt)
-    plain, scaled = _mean_joint_distances(mean, predicted_conf, joints, conf, scale)
+    plain, scaled = _mean_joint_distances(mean, np.ascontiguousarray(history_conf[:, -1]), joints, conf, scale)
     allowed = plain <= gate_m
     assigned, unambiguous = _disjoint_pairs(allowed)
     return mean, grown, predicted_conf, scaled, allowed, assigned, unambiguous
@@ -132,19 +138,22 @@ class Track:
 
 
 class History(NamedTuple):
-    """The tracks' last H observations, oldest first (before the first: time 0, confidence 0): times (T, H)
-    ns, joints (T, H, J, 3), conf (T, H, J), and the latest packed covariances (T, J, 6). Stacked over the
-    tracks so that predicting and observing them are single compiled calls."""
+    """Per track and joint the last H frames the joint was measured in, oldest first (before the first: time
+    0, confidence 0): times (T, H, J) ns, joints (T, H, J, 3), conf (T, H, J), the latest measured packed
+    covariances (T, J, 6), and the time each track was last observed (T,). Stacked over the tracks so that
+    predicting and observing them are single compiled calls."""
 
     times: np.ndarray
     joints: np.ndarray
     conf: np.ndarray
     cov: np.ndarray
+    seen: np.ndarray
 
     @classmethod
     def empty(cls, tracks: int, history: int) -> "History":
-        return cls(np.zeros((tracks, history), dtype=np.int64), np.zeros((tracks, history, NUM_JOINTS, 3)),
-                   np.zeros((tracks, history, NUM_JOINTS)), np.zeros((tracks, NUM_JOINTS, 6)))
+        return cls(np.zeros((tracks, history, NUM_JOINTS), dtype=np.int64),
+                   np.zeros((tracks, history, NUM_JOINTS, 3)), np.zeros((tracks, history, NUM_JOINTS)),
+                   np.zeros((tracks, NUM_JOINTS, 6)), np.zeros(tracks, dtype=np.int64))
 
     def select(self, rows: np.ndarray) -> "History":
         return History(*(field[rows] for field in self))
@@ -156,20 +165,24 @@ class History(NamedTuple):
 
 
 @kernel
-def _observe(times, joints, conf, cov, rows, time_ns, new_joints, new_cov, new_conf):
-    """Append observation d (joints, packed cov, conf at time_ns) to the history row rows[d], dropping
-    its oldest."""
-    H = times.shape[1]
+def _observe(times, joints, conf, cov, seen, rows, time_ns, new_joints, new_cov, new_conf, measured):
+    """Append the measured joints of observation d (joints, packed cov, conf at time_ns; measured (D, J)) to
+    the joint histories of row rows[d], each dropping its oldest; the row was seen at time_ns."""
+    H, J = times.shape[1], times.shape[2]
     for d in range(len(rows)):
         r = rows[d]
-        for h in range(H - 1):
-            times[r, h] = times[r, h + 1]
-            joints[r, h] = joints[r, h + 1]
-            conf[r, h] = conf[r, h + 1]
-        times[r, H - 1] = time_ns
-        joints[r, H - 1] = new_joints[d]
-        conf[r, H - 1] = new_conf[d]
-        cov[r] = new_cov[d]
+        seen[r] = time_ns
+        for j in range(J):
+            if not measured[d, j]:
+                continue
+            for h in range(H - 1):
+                times[r, h, j] = times[r, h + 1, j]
+                joints[r, h, j] = joints[r, h + 1, j]
+                conf[r, h, j] = conf[r, h + 1, j]
+            times[r, H - 1, j] = time_ns
+            joints[r, H - 1, j] = new_joints[d, j]
+            conf[r, H - 1, j] = new_conf[d, j]
+            cov[r, j] = new_cov[d, j]
 
 
 class Tracker:
@@ -179,17 +192,22 @@ class Tracker:
     (tentative tracks die at their first miss); gate_m: largest mean joint distance between a track's
     prediction and a person it may take; merge_m: two tracks observed at once closer than this are one;
     velocity_frames: frames the velocity is averaged over; speed_sigma, floor_m: the distance normalisation
-    (``_track_costs``); noise_m: isotropic noise of the predictions.
+    (``_track_costs``); noise_m: isotropic noise of the feedback predictions; max_unseen_s: a joint unmeasured
+    this long is no longer predicted (its confidence fades to 0 over it); motion_sigma_scale: the predictions'
+    sigma grows by motion_sigma_scale x speed_sigma[j] per second a joint is unmeasured (the skeleton
+    model's motion prior has this covariance).
     """
 
     def __init__(self, max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, merge_m: float = 0.1,
                  velocity_frames: int = 3, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA, floor_m: float = 0.05,
-                 noise_m: float = 0.12):
-        if max_age_s <= 0 or min_hits < 1 or gate_m <= 0 or merge_m < 0 or velocity_frames < 1 or floor_m <= 0:
+                 noise_m: float = 0.12, max_unseen_s: float = 0.5, motion_sigma_scale: float = 0.25):
+        if max_age_s <= 0 or min_hits < 1 or gate_m <= 0 or merge_m < 0 or velocity_frames < 1 or floor_m <= 0 \
+                or not max_unseen_s > 0 or not motion_sigma_scale >= 0:
             raise ValueError(
                 f"tracking parameters max_age_s={max_age_s!r}, min_hits={min_hits!r}, gate_m={gate_m!r}, "
-                f"merge_m={merge_m!r}, velocity_frames={velocity_frames!r}, floor_m={floor_m!r}: expected "
-                "positive values (min_hits and velocity_frames integers >= 1, merge_m >= 0)")
+                f"merge_m={merge_m!r}, velocity_frames={velocity_frames!r}, floor_m={floor_m!r}, "
+                f"max_unseen_s={max_unseen_s!r}, motion_sigma_scale={motion_sigma_scale!r}: expected positive "
+                "values (min_hits and velocity_frames integers >= 1, merge_m and motion_sigma_scale >= 0)")
         self.max_age_ns = int(max_age_s * 1e9)
         self.min_hits = int(min_hits)
         self.gate_m = float(gate_m)
@@ -201,6 +219,9 @@ class Tracker:
                              f"per joint, shape ({NUM_JOINTS},)")
         self.floor_m = float(floor_m)
         self.noise_m = float(noise_m)
+        self.max_unseen_ns = int(max_unseen_s * 1e9)
+        self.growth_sigma = self.speed_sigma * float(motion_sigma_scale)
+        self._now = 0        # the latest frame set's time: a joint's time unmeasured counts up to it
         self.tracks: List[Track] = []
         self._history = History.empty(0, self.velocity_frames + 1)   # row i: self.tracks[i]
         self._next_id = 0
@@ -213,7 +234,8 @@ class Tracker:
             published = np.array([t.published for t in tracks], dtype=bool)
             if not published.all():
                 history, tracks = history.select(published), [t for t in tracks if t.published]
-        return np.array([t.id for t in tracks], dtype=np.int64), self._predict(history, time_ns)
+        ids = np.array([t.id for t in tracks], dtype=np.int64)
+        return ids, self._predict(history, time_ns, self._now, self.noise_m ** 2)
 
     def predict_for(self, matches: np.ndarray, time_ns: int) -> Prediction:
         """Predictions aligned with the persons of a match() result; conf 0 where a person has no track."""
@@ -225,7 +247,7 @@ class Tracker:
         if self._matched is not None and self._matched[0] == time_ns:
             prediction = self._matched[1]
         else:
-            prediction = self._predict(self._history, time_ns)
+            prediction = self._predict(self._history, time_ns, time_ns, 0.0)
         if has.all():                   # the usual case: every person has its track
             return Prediction(*(field[matches] for field in prediction))
         out = Prediction(*(np.zeros((len(has),) + field.shape[1:]) for field in prediction))
@@ -240,30 +262,37 @@ class Tracker:
         if joints.shape[1:] != (NUM_JOINTS, 3) or conf.shape != joints.shape[:2]:
             raise ValueError(f"tracker persons: joints {joints.shape}, conf {conf.shape}; expected "
                              f"(D, {NUM_JOINTS}, 3), (D, {NUM_JOINTS})")
-        last = self._history.times[:, -1]
+        last = self._history.seen
         if len(last) and time_ns - int(last.min()) > self.max_age_ns:
             self._keep(time_ns - last <= self.max_age_ns)
         self._matched = None
+        self._now = int(time_ns)
         if not self.tracks or len(joints) == 0:
             return np.full(len(joints), -1, dtype=np.int64)
         mean, grown, predicted_conf, cost, allowed, assigned, unambiguous = _track_costs(
-            *self._history, int(time_ns), self.velocity_frames, self.noise_m ** 2, joints, conf, self.speed_sigma,
-            self.floor_m, self.gate_m)
+            *self._history, int(time_ns), self.velocity_frames, self.growth_sigma, self.max_unseen_ns, joints, conf,
+            self.speed_sigma, self.floor_m, self.gate_m)
         self._matched = time_ns, Prediction(mean, grown, predicted_conf)
         return assigned if unambiguous else match(cost, allowed)
 
     def update(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
-               matches: Optional[np.ndarray] = None) -> np.ndarray:
+               matches: Optional[np.ndarray] = None, measured: Optional[np.ndarray] = None) -> np.ndarray:
         """Take the persons of this frame set (joints (D, J, 3), packed cov (D, J, 6), conf (D, J)); matches
-        from match() on the same persons, or None to match here. Returns each person's published id, or -1
+        from match() on the same persons, or None to match here; measured (D, J): the joints this frame set
+        measured (default conf > 0; the pipeline passes the triangulation's, so that the skeleton model's
+        fill-in of an occluded joint never enters its history). Returns each person's published id, or -1
         (tentative track, or merged into another track)."""
         joints, cov, conf = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, cov, conf))
         if joints.shape[1:] != (NUM_JOINTS, 3) or cov.shape != joints.shape[:2] + (6,) or conf.shape != joints.shape[:2]:
             raise ValueError(f"tracker persons: joints {joints.shape}, cov {cov.shape}, conf {conf.shape}; "
                              f"expected (D, {NUM_JOINTS}, 3), (D, {NUM_JOINTS}, 6), (D, {NUM_JOINTS})")
+        measured = conf > 0 if measured is None else np.asarray(measured, dtype=np.bool_) & (conf > 0)
+        if measured.shape != conf.shape:
+            raise ValueError(f"tracker measured mask has shape {measured.shape}: expected {conf.shape}")
         if matches is None:
             matches = self.match(time_ns, joints, conf)
         self._matched = None        # the tracks change below
+        self._now = int(time_ns)
         if len(matches) != len(joints):
             raise ValueError(f"{len(matches)} matches for {len(joints)} persons: match() the same persons")
         rows = np.asarray(matches).tolist()     # each person's history row; new tracks appended in order
@@ -274,12 +303,13 @@ class Tracker:
         if len(self.tracks) > len(self._history.times):
             self._history = self._history.extend(len(self.tracks) - len(self._history.times))
         owners = [self.tracks[r] for r in rows]  # (an IndexError for a match that is no track, before the kernel)
-        _observe(*self._history, np.array(rows, dtype=np.int64), int(time_ns), joints, cov, conf)
+        _observe(*self._history, np.array(rows, dtype=np.int64), int(time_ns), joints, cov, conf,
+                 np.ascontiguousarray(measured))
         for track in owners:
             track.hits += 1
         if len(owners) < len(self.tracks):      # tracks not seen now: the tentative ones die
             published = np.array([t.published for t in self.tracks], dtype=bool)
-            self._keep((self._history.times[:, -1] == time_ns) | published)
+            self._keep((self._history.seen == time_ns) | published)
         merged = self._merge(owners, joints, conf)
         for track in self.tracks:
             track.published = track.published or track.hits >= self.min_hits
@@ -315,5 +345,9 @@ class Tracker:
         self._keep(np.array([t.id not in dead for t in self.tracks], dtype=bool))
         return gone
 
-    def _predict(self, history: History, time_ns: int) -> Prediction:
-        return Prediction(*extrapolate(*history, int(time_ns), self.velocity_frames, self.noise_m ** 2))
+    def _predict(self, history: History, time_ns: int, reference_ns: int, variance: float) -> Prediction:
+        """The prediction at time_ns of joints unmeasured up to reference_ns, `variance` (m^2 per axis) on top
+        of the motion prior's covariance (noise_m^2 for the feedback, 0 for the skeleton model's prior)."""
+        return Prediction(*extrapolate(history.times, history.joints, history.conf, history.cov, int(time_ns),
+                                       int(reference_ns), self.velocity_frames, float(variance), self.growth_sigma,
+                                       self.max_unseen_ns))

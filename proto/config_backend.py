@@ -31,11 +31,14 @@ BACKEND_SCHEMA = {
         "enabled": Field(True, boolean, "fit the bone-length factor graph (else raw triangulation)"),
         "iterations": Field(5, positive_int, "Levenberg-Marquardt iterations at most"),
         "solver": Field("numpy", choice("numpy", "gtsam"), "compiled Gauss-Newton (numba; faster) or gtsam (reference)"),
+        "motion_prior": Field(True, boolean, "the track's constant-velocity prediction is a factor on measured joints too"),
+        "motion_sigma_scale": Field(0.25, number(0, 100), "prior sigma grows by this x per-joint speed sigma (0.8-2.5 m/s) x dt"),
     },
     "tracking": {
         "max_age_s": Field(1.0, number(0, 3600, low_open=True), "a track lives this long unobserved"),
         "min_hits": Field(3, positive_int, "observations before a track is published"),
         "gate_m": Field(0.5, number(0, 100, low_open=True), "largest mean joint distance for a match, metres"),
+        "max_unseen_s": Field(0.5, number(0, 3600, low_open=True), "a joint unmeasured this long is not published or fed back"),
     },
     "prediction": {
         "velocity_frames": Field(3, positive_int, "frames the joint velocity is averaged over"),

@@ -87,7 +87,7 @@ def test_missing_joints_are_absent_or_taken_from_the_prediction():
     with_prior = model.fit(joints, cov, conf, predicted, _cov6([0.12] * 3, 1), prior_conf)
     assert with_prior.conf[0, WRIST] == pytest.approx(0.8 * model.unmeasured_conf_scale)
     assert np.linalg.norm(with_prior.joints[0, WRIST] - predicted[0, WRIST]) < 0.05
-    # The measured joints keep their own confidence and ignore the prediction's mean.
+    # The measured joints keep their own confidence; the weak prediction (0.12 m) barely moves them.
     assert np.array_equal(with_prior.conf[0, conf[0] > 0], conf[0, conf[0] > 0])
     assert np.abs(with_prior.joints[0, ~np.isnan(joints[0, :, 0])] - truth[0, conf[0] > 0]).max() < 0.01
 
@@ -97,7 +97,7 @@ def test_warm_start_from_the_prediction_reaches_the_same_optimum():
     truth = skeleton(1.0, 0.3)[None]
     joints = truth + rs.randn(*truth.shape) * 0.03
     cov, conf = _cov6([0.03] * 3, 1), np.ones((1, NUM_JOINTS))
-    model = SkeletonModel(iterations=20, tolerance=1e-9)
+    model = SkeletonModel(iterations=20, tolerance=1e-9, motion_prior=False)   # the start only, not a factor
     cold = model.fit(joints, cov, conf)
     warm = model.fit(joints, cov, conf, truth + 0.02, cov, conf)
     assert np.abs(cold.joints - warm.joints).max() < 1e-4
