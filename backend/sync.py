@@ -195,12 +195,16 @@ class FrameSync:
         pivot_sensor = max(waiting, key=lambda s: s.captures[0])
         pivot = pivot_sensor.captures[0]
         sensors = [s for _, s in active]
-        before, after = self._options(sensors, pivot)
-        if not (flush or now_ns - pivot_sensor.arrivals[0] >= self.max_wait_ns
-                or self._settled(sensors, pivot, before, after)):
-            return None
+        if all(s.captures and s.captures[0] == pivot for s in sensors):
+            choice = [0] * len(sensors)     # simultaneous captures (triggered cameras, replay): the set is exact
+        else:
+            before, after = self._options(sensors, pivot)
+            if not (flush or now_ns - pivot_sensor.arrivals[0] >= self.max_wait_ns
+                    or self._settled(sensors, pivot, before, after)):
+                return None
+            choice = self._choose(before, after)
         frames, left_out = {}, []
-        for (sid, sensor), chosen in zip(active, self._choose(before, after)):
+        for (sid, sensor), chosen in zip(active, choice):
             st = sensor.stats
             if chosen < 0:   # nothing within max_skew of the pivot: older frames can never be used
                 left_out.append(sid)
