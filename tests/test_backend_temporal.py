@@ -111,3 +111,30 @@ def test_prediction_velocities_come_from_measured_frames_only():
         tracker.update(T0 + k * PERIOD_NS, joints, cov, conf, measured=measured)
     _, ahead = tracker.predict(T0 + 26 * PERIOD_NS)
     assert ahead.conf[0, WRIST] == 0 and ahead.conf[0, 0] > 0 and len(tracker.tracks) == 1
+
+
+@pytest.mark.parametrize("solver", ["numpy", "gtsam"])
+def test_the_motion_prior_is_the_product_of_the_two_gaussians(solver):
+    from edgepose.backend import covariances
+    from edgepose.backend.skeleton_model import make_skeleton_model
+
+    rs = np.random.RandomState(6)
+    truth = walkers(np.zeros(1), [(0.5, -0.2)], [(0.0, 0.0)])[0]
+    factors = rs.randn(2, 1, NUM_JOINTS, 3, 3) * 0.02
+    measured_cov, prior_cov = factors @ np.swapaxes(factors, -1, -2) + 1e-4 * np.eye(3)
+    joints = truth + rs.randn(*truth.shape) * 0.02
+    prior = truth + rs.randn(*truth.shape) * 0.02
+    conf = np.full((1, NUM_JOINTS), 0.8)
+    info_m, info_p = np.linalg.inv(measured_cov), np.linalg.inv(prior_cov)
+    product_cov = np.linalg.inv(info_m + info_p)
+    product = np.einsum("...ab,...b->...a", product_cov, np.einsum("...ab,...b->...a", info_m, joints)
+                        + np.einsum("...ab,...b->...a", info_p, prior))
+    kwargs = dict(iterations=30, solver=solver)
+    fused = make_skeleton_model(**kwargs).fit(joints, covariances.pack(measured_cov), conf, prior,
+                                              covariances.pack(prior_cov), conf)
+    off = make_skeleton_model(motion_prior=False, **kwargs)     # the prediction then is only the start
+    by_hand = off.fit(product, covariances.pack(product_cov), conf, prior, covariances.pack(prior_cov), conf)
+    assert np.abs(fused.joints - by_hand.joints).max() < 1e-6
+    assert np.abs(fused.cov - by_hand.cov).max() < 1e-6 * np.abs(by_hand.cov).max()
+    ignored = off.fit(joints, covariances.pack(measured_cov), conf, prior, covariances.pack(prior_cov), conf)
+    assert np.abs(ignored.joints - fused.joints).max() > 1e-3
