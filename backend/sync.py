@@ -8,8 +8,8 @@ from the pivot are left out). The set goes out when no later frame can improve i
 waited `max_wait_ns`, with the sensors present. No later frame of a sensor can improve the set when it has a
 pending frame at or after the pivot (its later arrivals are later captures, farther from the pivot) or when
 its next capture, at least its shortest recent frame interval after its newest (ROS's inter-message lower
-bound, learnt from the stream), cannot be closer to the pivot than that newest: so a set of sensors at one
-frame rate goes out when its last frame arrives, not a frame period later. A sensor that sent
+bound, learnt from the stream), could not give a set of more sensors or less spread: so a set of sensors at
+one frame rate goes out when its last frame arrives, not a frame period later. A sensor that sent
 nothing for `sensor_timeout_ns` (counted from the first call for one never heard from) is no longer waited
 for; its next message makes it active again.
 """
