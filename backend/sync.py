@@ -200,7 +200,7 @@ class FrameSync:
         else:
             before, after = self._options(sensors, pivot)
             if not (flush or now_ns - pivot_sensor.arrivals[0] >= self.max_wait_ns
-                    or self._settled(sensors, pivot, before, after)):
+                    or self._settled(sensors, pivot_sensor, pivot, before, after)):
                 return None
             choice = self._choose(before, after)
         frames, left_out = {}, []
@@ -236,17 +236,22 @@ class FrameSync:
             after.append((captures[i] - pivot, i) if i < len(captures) and captures[i] <= hi else None)
         return before, after
 
-    def _settled(self, sensors: List[_Sensor], pivot: int, before, after) -> bool:
+    def _settled(self, sensors: List[_Sensor], pivot_sensor: _Sensor, pivot: int, before, after) -> bool:
         """Whether no later frame can give a set with more sensors or a smaller spread around the pivot: each
         sensor without a pending frame after it gets its earliest possible next capture as a hypothetical
-        frame (a later one would be farther), and the best set with those must be no better."""
+        frame (a later one would be farther), and the best set with those must be no better. A hypothetical
+        frame at least as close to the pivot sensor's next capture belongs to the next set: a slower sensor
+        does not hold back (and so drop) the sets of the faster ones between its frames."""
         hypothetical, changed = list(after), False
+        following = pivot_sensor.captures[1] if len(pivot_sensor.captures) > 1 else pivot_sensor.next_capture()
         for k, sensor in enumerate(sensors):
             if sensor.captures and sensor.captures[-1] >= pivot:
                 continue
             earliest = sensor.next_capture()
             if earliest is None:
                 return False
+            if following is not None and earliest - pivot >= following - earliest:
+                continue
             if earliest - pivot <= self.max_skew_ns:
                 hypothetical[k], changed = (max(earliest - pivot, 0), -1), True
         if not changed:

@@ -245,3 +245,26 @@ def test_the_spread_is_minimised_over_frames_before_and_after_the_pivot():
     # x: 990 or 1004, y: 996 or 1030 around the pivot 1000: {1004, 996} spans 8 ms, the least.
     assert captures(sync.pop(now_ns=1100 * MS)) == {"p": 1000, "x": 1004, "y": 996}
     assert sync.stats()["x"].superseded == 1 and sync.stats()["y"].superseded == 0
+
+
+def test_a_slower_sensor_does_not_hold_back_the_sets_between_its_frames():
+    # Two sensors at 30 Hz, one at 15 Hz, in phase: every 30 Hz frame goes out in its own set, the 15 Hz
+    # frames with the 30 Hz frames of their capture time, each set when its last frame arrives.
+    streams = [("a", 1000 / 30, 0.0, 5.0), ("b", 1000 / 30, 0.0, 12.0), ("slow", 1000 / 15, 0.0, 20.0)]
+    sync = FrameSync(["a", "b", "slow"], max_skew_ns=67 * MS, max_wait_ns=100 * MS)
+    arrivals = sorted((1000 + k * period + latency, sensor, 1000 + k * period, k)
+                      for sensor, period, _, latency in streams for k in range(60 if period < 40 else 30))
+    sets, waited = [], []
+    for arrival, sensor, capture, k in arrivals:
+        sync.push(frame(sensor, capture, seq=k), now_ns=int(arrival * MS))
+        for fs in _pop_all(sync, int(arrival * MS)):
+            sets.append(fs)
+            waited.append(arrival - fs.time_ns / MS)
+    # Until the slow sensor's frame interval is known (its second frame), frame 1 of the fast ones waits for
+    # it and is superseded by frame 2; from then on nothing is dropped.
+    assert [fs.frames["a"].seq for fs in sets] == [0] + list(range(2, 60))
+    assert all(fs.frames["b"].seq == fs.frames["a"].seq for fs in sets)
+    assert [fs.frames["slow"].seq for fs in sets if "slow" in fs.frames] == list(range(30))
+    assert all(("slow" in fs.frames) == (fs.frames["a"].seq % 2 == 0) for fs in sets)
+    assert max(waited[2:]) <= 20.0 + 1e-6   # never longer than the largest latency
+    assert [sync.stats()[s].dropped for s in ("a", "b", "slow")] == [1, 1, 0]
