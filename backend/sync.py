@@ -68,6 +68,7 @@ class _Sensor:
     arrivals: List[int] = field(default_factory=list)       # now_ns of each pending frame
     last_used_ns: Optional[int] = None
     newest_ns: Optional[int] = None                          # newest capture buffered so far
+    previous_ns: Optional[int] = None                        # the last capture that left the queue (used or not)
     intervals: Deque[int] = field(default_factory=lambda: deque(maxlen=_INTERVALS))   # between in-order captures
     last_seen_ns: Optional[int] = None
     active: bool = True
@@ -75,7 +76,15 @@ class _Sensor:
 
     def discard(self, count: int) -> None:
         """Forget the `count` oldest pending frames."""
+        if count:
+            self.previous_ns = self.captures[count - 1]
         del self.captures[:count], self.frames[:count], self.arrivals[:count]
+
+    def skipped(self) -> bool:
+        """Whether its oldest pending frame comes after a gap in its stream (a capture it skipped): at least 1.5
+        of its shortest recent frame interval after the frame before it."""
+        return (self.previous_ns is not None and bool(self.intervals)
+                and 2 * (self.captures[0] - self.previous_ns) >= 3 * min(self.intervals))
 
     def next_capture(self) -> Optional[int]:
         """The earliest capture time its next frame can have (after its newest, by its shortest recent frame
@@ -192,13 +201,15 @@ class FrameSync:
         waiting = [s for _, s in active if s.captures]
         if not waiting:
             return None
-        pivot_sensor = max(waiting, key=lambda s: s.captures[0])
+        # A sensor that skipped a capture does not set the pivot: its frame belongs to a later set, and the
+        # others' frames of the skipped instant still go out.
+        pivot_sensor = max([s for s in waiting if not s.skipped()] or waiting, key=lambda s: s.captures[0])
         pivot = pivot_sensor.captures[0]
         sensors = [s for _, s in active]
         if all(s.captures and s.captures[0] == pivot for s in sensors):
             choice = [0] * len(sensors)     # simultaneous captures (triggered cameras, replay): the set is exact
         else:
-            before, after = self._options(sensors, pivot)
+            before, after = self._options(sensors, pivot_sensor, pivot)
             if not (flush or now_ns - pivot_sensor.arrivals[0] >= self.max_wait_ns
                     or self._settled(sensors, pivot_sensor, pivot, before, after)):
                 return None
@@ -224,10 +235,14 @@ class FrameSync:
         self.sets += 1
         return FrameSet(time_ns=pivot, frames=frames, left_out=tuple(left_out))
 
-    def _options(self, sensors: List[_Sensor], pivot: int):
+    def _options(self, sensors: List[_Sensor], pivot_sensor: _Sensor, pivot: int):
         """Per sensor its pending frame just before (or at) and just after the pivot within max_skew, each as
-        (distance, index) or None."""
+        (distance, index) or None; a frame after the pivot at least as close to the pivot sensor's next capture
+        belongs to the next set."""
         lo, hi = pivot - self.max_skew_ns, pivot + self.max_skew_ns
+        following = self._following(pivot_sensor)
+        if following is not None:
+            hi = min(hi, (pivot + following - 1) // 2)
         before, after = [], []
         for sensor in sensors:
             captures = sensor.captures
@@ -243,7 +258,7 @@ class FrameSync:
         frame at least as close to the pivot sensor's next capture belongs to the next set: a slower sensor
         does not hold back (and so drop) the sets of the faster ones between its frames."""
         hypothetical, changed = list(after), False
-        following = pivot_sensor.captures[1] if len(pivot_sensor.captures) > 1 else pivot_sensor.next_capture()
+        following = self._following(pivot_sensor)
         for k, sensor in enumerate(sensors):
             if sensor.captures and sensor.captures[-1] >= pivot:
                 continue
@@ -258,6 +273,11 @@ class FrameSync:
             return True
         now, later = self._best(before, after), self._best(before, hypothetical)
         return (now[0], now[1]) <= (later[0], later[1])
+
+    @staticmethod
+    def _following(pivot_sensor: _Sensor) -> Optional[int]:
+        """The pivot sensor's next capture: pending, or the earliest it can be (None while unknown)."""
+        return pivot_sensor.captures[1] if len(pivot_sensor.captures) > 1 else pivot_sensor.next_capture()
 
     @staticmethod
     def _best(before, after) -> Tuple[int, int, int, int]:

@@ -268,3 +268,20 @@ def test_a_slower_sensor_does_not_hold_back_the_sets_between_its_frames():
     assert all(("slow" in fs.frames) == (fs.frames["a"].seq % 2 == 0) for fs in sets)
     assert max(waited[2:]) <= 20.0 + 1e-6   # never longer than the largest latency
     assert [sync.stats()[s].dropped for s in ("a", "b", "slow")] == [1, 1, 0]
+
+
+def test_a_skipped_capture_costs_only_that_sensor_its_frame():
+    # Three sensors at 30 Hz in phase; c (the fastest link) skips captures 10 and 20 (a busy sensor).
+    period = 1000 / 30
+    arrivals = sorted((1000 + k * period + latency, sensor, 1000 + k * period, k)
+                      for sensor, latency in (("a", 5.0), ("b", 10.0), ("c", 2.0)) for k in range(40)
+                      if not (sensor == "c" and k in (10, 20)))
+    sync = FrameSync(["a", "b", "c"], max_skew_ns=67 * MS, max_wait_ns=100 * MS)
+    sets = []
+    for arrival, sensor, capture, k in arrivals:
+        sync.push(frame(sensor, capture, seq=k), now_ns=int(arrival * MS))
+        sets += _pop_all(sync, int(arrival * MS))
+    assert [fs.frames["a"].seq for fs in sets] == list(range(40))
+    assert all(len({f.seq for f in fs.frames.values()}) == 1 for fs in sets)
+    assert [k for k, fs in enumerate(sets) if "c" not in fs.frames] == [10, 20]
+    assert [sync.stats()[s].dropped for s in "abc"] == [0, 0, 0]
