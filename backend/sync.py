@@ -201,14 +201,16 @@ class FrameSync:
         waiting = [s for _, s in active if s.captures]
         if not waiting:
             return None
-        # A sensor that skipped a capture does not set the pivot: its frame belongs to a later set, and the
-        # others' frames of the skipped instant still go out.
-        pivot_sensor = max([s for s in waiting if not s.skipped()] or waiting, key=lambda s: s.captures[0])
-        pivot = pivot_sensor.captures[0]
         sensors = [s for _, s in active]
-        if all(s.captures and s.captures[0] == pivot for s in sensors):
+        first = waiting[0].captures[0]
+        if len(waiting) == len(sensors) and all(s.captures[0] == first for s in sensors):
+            pivot_sensor, pivot = waiting[0], first
             choice = [0] * len(sensors)     # simultaneous captures (triggered cameras, replay): the set is exact
         else:
+            # A sensor that skipped a capture does not set the pivot: its frame belongs to a later set, and the
+            # others' frames of the skipped instant still go out.
+            pivot_sensor = max([s for s in waiting if not s.skipped()] or waiting, key=lambda s: s.captures[0])
+            pivot = pivot_sensor.captures[0]
             before, after = self._options(sensors, pivot_sensor, pivot)
             if not (flush or now_ns - pivot_sensor.arrivals[0] >= self.max_wait_ns
                     or self._settled(sensors, pivot_sensor, pivot, before, after)):
