@@ -30,7 +30,8 @@ SENSOR_SCHEMA = {
     "version": Field(1, config_version, "config version, bumped by every push; older or equal offers are rejected"),
     "sensor": {"id": Field("cam1", identifier, "sensor id: names this sensor on the wire and in the calibration")},
     "camera": {
-        "source": Field("/dev/video0", text, "V4L2 device, video file or folder of images"),
+        "source": Field("/dev/video0", text, "V4L2 device, video file or folder of images (relative: to the config)",
+                        True),
         "width": Field(640, positive_int, "capture width px (Coral camera: 640, 1280, 1920)"),
         "height": Field(480, positive_int, "capture height px (Coral camera: 480, 720, 1080)"),
         "fps": Field(30, positive_int, "capture frames per second"),
