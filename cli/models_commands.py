@@ -1,4 +1,5 @@
 """`edgepose models fetch`: real trained models (mediapipe's BlazePose detector and landmark model) + specs;
+`edgepose models check`: the pose spec's heatmap convention against the model's own output on real frames;
 `edgepose bench models`: their speed on this machine's runtime."""
 import argparse
 import json
@@ -21,6 +22,19 @@ def register(subparsers) -> None:
                                      "root)")
     fetch.add_argument("--json", action="store_true", help="print what is there as JSON")
     fetch.set_defaults(func=fetch_command)
+    check = commands.add_parser(
+        "check", help="measure the pose spec's heatmap -> input px map against the model's regression output",
+        description="Run the fetched detector and pose net on real frames and report the median offset between "
+                    "the heatmap decoding (through the spec's heatmap.stride and offset_px) and the model's own "
+                    "regression output, and the mirror-image test; fails when they disagree by more than "
+                    "--tolerance-cells.")
+    check.add_argument("--dir", help="models folder (default: as `models fetch`)")
+    check.add_argument("--media", nargs="+", default=None,
+                       help="images or videos (default: .cache/media/astronaut.png, vtest.avi and the "
+                            ".cache/pose2sim videos that are there)")
+    check.add_argument("--tolerance-cells", type=float, default=0.25, help="largest median offset accepted")
+    check.add_argument("--json", action="store_true", help="print the figures as JSON")
+    check.set_defaults(func=check_command)
 
     models_bench = bench_subparsers(subparsers).add_parser(
         "models", help="detector and pose net speed of the fetched models on a real video (CPU fallback fps)")
@@ -71,3 +85,53 @@ def bench_models_command(args: argparse.Namespace) -> int:
         for key in sorted(figures):
             print("%s: %s" % (key, figures[key]))
     return 0
+
+
+def _default_media():
+    import glob
+
+    found = [os.path.join(".cache", "media", name) for name in ("astronaut.png", "vtest.avi")]
+    found += sorted(glob.glob(os.path.join(".cache", "pose2sim", "videos", "*.mp4")))
+    return [path for path in found if os.path.isfile(path)]
+
+
+def check_command(args: argparse.Namespace) -> int:
+    import itertools
+
+    from edgepose.device.detector import Detector
+    from edgepose.device.model_check import check_convention, video_frames
+    from edgepose.device.model_spec import SpecError, load_model_spec
+    from edgepose.device.models_fetch import default_models_dir
+    from edgepose.device.posenet import PoseNet
+    from edgepose.device.runtime import ModelError, ModelFiles, open_model
+
+    directory = args.dir or default_models_dir()
+    media = args.media or _default_media()
+    if not media:
+        raise CliError("no media to check on: run tools/fetch-test-media.sh or give --media FILE ...")
+    try:
+        detector = Detector(open_model(ModelFiles(os.path.join(directory, "pose_detection.tflite")), "cpu"),
+                            load_model_spec(os.path.join(directory, "pose_detection.spec.yaml")))
+        posenet = PoseNet(open_model(ModelFiles(os.path.join(directory, "pose_landmark_full.tflite")), "cpu"),
+                          load_model_spec(os.path.join(directory, "pose_landmark_full.spec.yaml")))
+        # vtest.avi's pedestrians come close to the camera from frame 500 on.
+        frames = itertools.chain.from_iterable(
+            video_frames(path, every=10, limit=16, start=500 if path.endswith("vtest.avi") else 0) for path in media)
+        result = check_convention(detector, posenet, frames)
+    except (ModelError, SpecError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    figures = dict(result._asdict(), suggested_offset_px=result.suggested_offset_px, media=media)
+    agree = max(abs(v) for v in result.median_cells) <= args.tolerance_cells
+    if args.json:
+        print(json.dumps(dict(figures, agree=agree), sort_keys=True))
+    else:
+        print("heatmap - regression, median over %d joints of %d frames: x %+.2f y %+.2f input px (%+.3f %+.3f cells;"
+              " median |residual| %.2f cells)" % (result.joints, result.frames, result.median_px[0],
+                                                  result.median_px[1], result.median_cells[0],
+                                                  result.median_cells[1], result.median_abs_cells))
+        print("mirror test: x offset error %s input px" % (
+            "n/a" if result.flip_error_px is None else "%+.2f" % result.flip_error_px))
+        print("spec: stride %s offset_px %s; offset_px that zeroes the median: x %+.2f y %+.2f -> %s"
+              % (result.stride, result.offset_px, result.suggested_offset_px[0], result.suggested_offset_px[1],
+                 "agree" if agree else "DISAGREE (fix heatmap.offset_px in the spec)"))
+    return 0 if agree else 1

@@ -5,11 +5,21 @@ map onto, colour order, how a frame is fitted), which outputs carry what, and th
 use one of two decoders: `postprocess` (SSD with the `TFLite_Detection_PostProcess` op, as Coral's SSD models)
 or `anchors` (raw SSD box regressors and score logits, decoded with anchors generated as mediapipe's
 SsdAnchorsCalculator does, as the BlazePose detector). Pose specs name the heatmap output, its activation and
-a channel map onto COCO-17. `edgepose models fetch` writes the specs of the mediapipe models; an example:
+a channel map onto COCO-17, and where heatmap cells sit on the input. `edgepose models fetch` writes the specs
+of the mediapipe models; an example:
 
     kind: pose
     input: {height: 256, width: 256, range: [0.0, 1.0], colour: rgb}
-    heatmap: {output: Identity_3, activation: sigmoid, layout: blazepose33}
+    heatmap: {output: Identity_3, activation: sigmoid, layout: blazepose33, stride: 4, offset_px: -0.5}
+    regression: {output: Identity, values_per_joint: 5, offset_px: -0.5}
+
+Heatmap cell k (per axis) sits at input px `stride * k + offset_px`, in OpenCV's convention (input pixel i
+covers [i - 0.5, i + 0.5]). The convention belongs to the model: without the keys, stride is the input size
+over the heatmap size and offset_px (stride - 1) / 2 (cell k at the centre of input px stride k .. stride k +
+stride - 1); BlazePose's heatmaps put cell k at the left edge of input px 4k, so 4k - 0.5, which
+`edgepose models check` measures against the model's own regression output. `regression`, where a model has
+one, names its joint coordinates output (values_per_joint values per heatmap channel, x and y first, in input
+px + offset_px); only that check reads it.
 
 `load_model_spec(path)` reads it with yaml.safe_load and validates every key; errors are `SpecError` naming
 the file, the key, the value and the fix. Unknown keys are errors too (they are usually typos).
@@ -87,12 +97,23 @@ class DetectorSpec(NamedTuple):
     person_box: PersonBox
 
 
+class RegressionSpec(NamedTuple):
+    """A pose model's joint coordinate output: per heatmap channel `values_per_joint` values, x and y first."""
+
+    output: Union[str, int]
+    values_per_joint: int
+    offset_px: float  # input px (OpenCV centres) = value + offset_px
+
+
 class PoseSpec(NamedTuple):
     name: str
     input: InputSpec
     heatmap_output: Union[str, int]
     activation: str  # sigmoid (outputs are logits) | none (outputs are already in [0, 1])
     channels: Tuple[int, ...]  # source channel of each COCO-17 joint, -1 where the model has none
+    heatmap_stride: Optional[float] = None  # input px per heatmap cell; None: input size / heatmap size
+    heatmap_offset_px: Optional[float] = None  # input px of cell 0's centre; None: (stride - 1) / 2
+    regression: Optional[RegressionSpec] = None
 
 
 ModelSpec = Union[DetectorSpec, PoseSpec]
@@ -262,8 +283,20 @@ def _pose(r: _Reader, name: str, spec_input: InputSpec) -> PoseSpec:
         channels = h.numbers("channels", length=NUM_JOINTS, integer=True)
         if min(channels) < -1:
             raise h.fail("channels", list(channels), "channel indices >= 0, or -1 for a joint the model lacks")
+    stride = h.number("stride", None, positive=True) if "stride" in h.data else None
+    offset = h.number("offset_px", None) if "offset_px" in h.data else None
     h.done()
-    return PoseSpec(name, spec_input, output, activation, tuple(channels))
+    regression = _regression(r.section("regression")) if "regression" in r.data else None
+    return PoseSpec(name, spec_input, output, activation, tuple(channels), stride, offset, regression)
+
+
+def _regression(r: _Reader) -> RegressionSpec:
+    output = r.raw("output")
+    if isinstance(output, bool) or not isinstance(output, (str, int)):
+        raise r.fail("output", output, "a tensor name or an output position")
+    spec = RegressionSpec(output, r.integer("values_per_joint", 2, minimum=2), r.number("offset_px", 0.0))
+    r.done()
+    return spec
 
 
 def parse_model_spec(data: Any, source: str = "<spec>") -> ModelSpec:

@@ -43,8 +43,14 @@ POSE_SPEC = {
     "kind": "pose",
     "name": "blazepose-landmark-full (mediapipe %s pose_landmark_full.tflite)" % MEDIAPIPE_VERSION,
     "input": {"height": 256, "width": 256, "range": [0.0, 1.0], "colour": "rgb", "resize": "letterbox"},
-    # Identity_3 is (1, 64, 64, 39) heatmap logits: 33 BlazePose landmarks + 6 auxiliary points.
-    "heatmap": {"output": "Identity_3", "activation": "sigmoid", "layout": "blazepose33"},
+    # Identity_3 is (1, 64, 64, 39) heatmap logits: 33 BlazePose landmarks + 6 auxiliary points. Cell k sits at
+    # the left edge of input px 4k (x + x' = 64 cells for a joint and its mirror image, as mediapipe's
+    # RefineLandmarksFromHeatmapCalculator reads it: x = col / 64), in OpenCV px 4k - 0.5; Identity (1, 195) is
+    # 39 x (x, y, z, visibility, presence) in input px from the left edge (x + x' = 256), so also - 0.5.
+    # `edgepose models check` measures both against each other on real frames.
+    "heatmap": {"output": "Identity_3", "activation": "sigmoid", "layout": "blazepose33", "stride": 4,
+                "offset_px": -0.5},
+    "regression": {"output": "Identity", "values_per_joint": 5, "offset_px": -0.5},
 }
 
 

@@ -12,7 +12,13 @@ probabilities: on the astronaut photo they span about -39 .. +3.8 with a median 
 `activation: sigmoid` (mediapipe's RefineLandmarksFromHeatmapCalculator applies the same sigmoid). Its first
 33 channels are the BlazePose landmarks, the last 6 auxiliary points; the spec maps them with layout
 `blazepose33`. COCO models that end in a sigmoid or give [0, 1] maps use `activation: none`.
+
+Where the cells sit: `input_from_heatmap` is the (2, 3) map heatmap px -> input px of the spec (`stride`,
+`offset_px`; see `device/model_spec.py`), which the crop's input -> image map continues to image px.
+`run_with_regression` also gives the model's own joint coordinates where the spec names them (the check of
+that map, `device/model_check.py`).
 """
+from typing import Optional, Tuple
 
 import numpy as np
 from edgepose.device.model_spec import PoseSpec
@@ -38,6 +44,14 @@ class PoseNet:
                              "heatmap.channels or heatmap.layout" % (spec.name, channels.max(), self._output, shape[3]))
         self._channels = np.maximum(channels, 0)
         self._absent = channels < 0
+        self.input_from_heatmap = heatmap_to_input(spec, self.input_hw, self.heatmap_hw)
+        self._regression = None if spec.regression is None else model.output_name(spec.regression.output)
+        if self._regression is not None:
+            size = int(np.prod(next(t.shape for t in model.outputs if t.name == self._regression)))
+            if size != shape[3] * spec.regression.values_per_joint:
+                raise ModelError("model %s output %s has %d values, not %d channels x %d (regression.values_per_joint):"
+                                 " fix regression in the model spec" % (model.path, self._regression, size, shape[3],
+                                                                        spec.regression.values_per_joint))
         self.pixel_range = spec.input.value_range  # real input values of pixels 0 and 255
         self.rgb = spec.input.colour == "rgb"
         info = model.input
@@ -45,14 +59,36 @@ class PoseNet:
 
     def run(self, crops: np.ndarray) -> np.ndarray:
         """Heatmaps (N, Hh, Wh, 17) float32 for input tensors (N, H, W, 3) (see the module docstring)."""
+        return self.run_with_regression(crops)[0]
+
+    def run_with_regression(self, crops: np.ndarray) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        """Heatmaps as `run` gives them and, when the spec names a regression output, the model's own joints
+        (N, 17, 2) in input px (NaN where the model has no such joint), else None."""
         crops = np.asarray(crops)
         if crops.ndim != 4 or crops.shape[1:3] != self.input_hw:
             raise ModelError("pose net %s takes crops (N, %d, %d, 3), got %s: warp the crops to the model input"
                              % (self.model.path, self.input_hw[0], self.input_hw[1], crops.shape))
         heatmaps = np.empty((len(crops),) + self.heatmap_hw + (len(self._channels),), dtype=np.float32)
+        regression = None if self._regression is None else np.empty((len(crops), len(self._channels), 2))
         for i, crop in enumerate(crops):
-            heatmaps[i] = self.model.run(crop)[self._output][0][..., self._channels]
+            out = self.model.run(crop)
+            heatmaps[i] = out[self._output][0][..., self._channels]
+            if regression is not None:
+                values = out[self._regression].reshape(-1, self.spec.regression.values_per_joint)
+                regression[i] = values[self._channels, :2] + self.spec.regression.offset_px
         if self.spec.activation == "sigmoid":
             heatmaps = 1.0 / (1.0 + np.exp(-np.clip(heatmaps, -80.0, 80.0)))  # float32 exp overflows past 88
         heatmaps[..., self._absent] = 0.0
-        return heatmaps
+        if regression is not None:
+            regression[:, self._absent] = np.nan
+        return heatmaps, regression
+
+
+def heatmap_to_input(spec: PoseSpec, input_hw: Tuple[int, int], heatmap_hw: Tuple[int, int]) -> np.ndarray:
+    """The (2, 3) map heatmap px -> input px of a pose spec: input px = stride k + offset per axis, stride
+    (default input size / heatmap size) and offset (default (stride - 1) / 2: the cell's centre) from it."""
+    stride = np.divide(input_hw[::-1], heatmap_hw[::-1], dtype=np.float64)  # x, y
+    if spec.heatmap_stride is not None:
+        stride[:] = spec.heatmap_stride
+    offset = (stride - 1.0) / 2.0 if spec.heatmap_offset_px is None else np.full(2, spec.heatmap_offset_px)
+    return np.array([[stride[0], 0.0, offset[0]], [0.0, stride[1], offset[1]]])
