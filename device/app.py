@@ -230,7 +230,7 @@ def pipeline_factory(config: Dict[str, object]) -> Callable[[object, object, int
                      aspect, crop["aspect"])
         tracker = CropTracker(period_s=det["period_s"], aspect=aspect, scale=crop["scale"],
                               keypoint_threshold=crop["keypoint_threshold"], max_persons=crop["max_persons"],
-                              suppress_iou=crop["suppress_iou"])
+                              suppress_iou=crop["suppress_iou"], rotate=crop["rotate"])
         return SensorPipeline(config["sensor"]["id"], detector, pose, tracker, config_version=config["version"],
                               model_set_id=models_id, heatmap=heatmap_settings(config),
                               feedback=feedback_settings(config) if feedback["enabled"] else None)

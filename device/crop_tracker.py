@@ -5,28 +5,32 @@ holds the state: the current crops, the next free id and the time of the last de
 A detector run is authoritative: its persons become the crops, and a crop that matches an earlier one by
 IoU keeps that one's id. Between runs each crop is the previous frame's box of confident keypoints,
 padded and enlarged like a detection; a person with fewer than `min_joints` confident joints is dropped
-until a detection finds them again.
+until a detection finds them again. With `rotate`, a crop is turned (`crops` module docstring): by the
+detection's angle, then by the tracked skeleton's hips -> shoulders direction (`crops.crop_angle_from_joints`,
+the last angle where that is undefined), its box taken along its own axes.
 """
 from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from .crops import crop_boxes, keypoint_boxes, match_boxes, suppress
+from .crops import crop_angle_from_joints, crop_boxes, keypoint_boxes, match_boxes, suppress
 
 
 class Crops(NamedTuple):
-    """N crops: local track ids (N,) int64, crop boxes (N, 4) x0, y0, x1, y1 in image px, scores (N,)."""
+    """N crops: local track ids (N,) int64, crop boxes (N, 4) x0, y0, x1, y1 in image px, scores (N,), and
+    angles (N,) radians each box is turned by about its centre (`crops` module docstring)."""
 
     ids: np.ndarray
     boxes: np.ndarray
     scores: np.ndarray
+    angles: np.ndarray
 
     @classmethod
     def empty(cls) -> "Crops":
-        return cls(np.zeros(0, dtype=np.int64), np.zeros((0, 4)), np.zeros(0))
+        return cls(np.zeros(0, dtype=np.int64), np.zeros((0, 4)), np.zeros(0), np.zeros(0))
 
     def take(self, index: np.ndarray) -> "Crops":
-        return Crops(self.ids[index], self.boxes[index], self.scores[index])
+        return Crops(self.ids[index], self.boxes[index], self.scores[index], self.angles[index])
 
 
 def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int,
@@ -42,17 +46,20 @@ def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int,
 
 
 def crops_from_keypoints(ids: np.ndarray, joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3,
-                         min_joints: int = 4, aspect: float = 0.75, scale: float = 1.25) -> Crops:
+                         min_joints: int = 4, aspect: float = 0.75, scale: float = 1.25,
+                         angles: Optional[np.ndarray] = None) -> Crops:
     """Crops around each person's joints with conf > `threshold`, scored by their mean confidence; persons
-    with fewer than `min_joints` such joints, or whose joints have no extent, are left out."""
-    boxes = keypoint_boxes(joints, conf, threshold=threshold)
+    with fewer than `min_joints` such joints, or whose joints have no extent, are left out. With `angles`
+    (N,) the crops are turned by them and boxed along their own axes (None: not turned)."""
+    turned = np.zeros(len(conf)) if angles is None else np.asarray(angles, dtype=np.float64)
+    boxes = keypoint_boxes(joints, conf, threshold=threshold, angles=angles)
     confident = np.asarray(conf) > threshold
     count = confident.sum(axis=1)
     extent = np.nan_to_num(boxes[:, 2:] - boxes[:, :2]).max(axis=1)
     alive = (count >= max(min_joints, 1)) & (extent > 0)
     score = np.where(confident, conf, 0.0).sum(axis=1) / np.maximum(count, 1)
     return Crops(np.asarray(ids, dtype=np.int64)[alive], crop_boxes(boxes[alive], aspect=aspect, scale=scale),
-                 score[alive])
+                 score[alive], turned[alive])
 
 
 def select(crops: Crops, max_iou: float = 0.6, max_count: Optional[int] = None) -> Crops:
@@ -69,7 +76,7 @@ class CropTracker:
 
     def __init__(self, period_s: float = 1.0, aspect: float = 0.75, scale: float = 1.25,
                  keypoint_threshold: float = 0.3, min_joints: int = 4, max_persons: int = 6,
-                 suppress_iou: float = 0.6, match_iou: float = 0.3) -> None:
+                 suppress_iou: float = 0.6, match_iou: float = 0.3, rotate: bool = False) -> None:
         if period_s <= 0 or max_persons < 1:
             raise ValueError(f"CropTracker needs period_s > 0 and max_persons >= 1, "
                              f"got {period_s} and {max_persons}")
@@ -81,6 +88,7 @@ class CropTracker:
         self.max_persons = max_persons
         self.suppress_iou = suppress_iou
         self.match_iou = match_iou
+        self.rotate = rotate
         self.crops = Crops.empty()
         self.next_id = 0
         self.last_detection_ns: Optional[int] = None
@@ -90,19 +98,33 @@ class CropTracker:
         last = self.last_detection_ns
         return len(self.crops.ids) == 0 or last is None or not 0 <= now_ns - last < self.period_ns
 
-    def update_detections(self, boxes: np.ndarray, scores: np.ndarray, now_ns: int) -> Crops:
-        """Make the detected persons (boxes (N, 4) in image px, scores (N,)) the crops; returns them."""
+    def update_detections(self, boxes: np.ndarray, scores: np.ndarray, now_ns: int,
+                          angles: Optional[np.ndarray] = None) -> Crops:
+        """Make the detected persons (boxes (N, 4) in image px, scores (N,), crop angles (N,) or None: 0)
+        the crops, turned by their angles when `rotate`; returns them."""
         candidates = crop_boxes(boxes, aspect=self.aspect, scale=self.scale)
         ids, self.next_id = assign_ids(self.crops, candidates, self.next_id, min_iou=self.match_iou)
-        found = Crops(ids, candidates, np.asarray(scores, dtype=np.float64).reshape(len(candidates)))
+        turned = np.zeros(len(candidates))
+        if self.rotate and angles is not None:
+            turned = np.asarray(angles, dtype=np.float64).reshape(len(candidates))
+        found = Crops(ids, candidates, np.asarray(scores, dtype=np.float64).reshape(len(candidates)), turned)
         self.crops = select(found, max_iou=self.suppress_iou, max_count=self.max_persons)
         self.last_detection_ns = int(now_ns)
         return self.crops
 
     def update_poses(self, ids: np.ndarray, joints: np.ndarray, conf: np.ndarray) -> Crops:
         """Follow each person to the box of their confident joints (joints (N, J, 2), conf (N, J) for the
-        crops `ids`); crops without a pose or with too few joints are dropped. Returns the next crops."""
+        crops `ids`); crops without a pose or with too few joints are dropped. Returns the next crops.
+        When `rotate`, each crop turns to the skeleton's hips -> shoulders direction (its last angle where
+        that is undefined)."""
+        angles = None
+        if self.rotate:
+            last = dict(zip(self.crops.ids.tolist(), self.crops.angles.tolist()))
+            angles = crop_angle_from_joints(joints, conf, threshold=self.keypoint_threshold)
+            undefined = np.isnan(angles)
+            angles[undefined] = [last.get(i, 0.0) for i in np.asarray(ids)[undefined].tolist()]
         followed = crops_from_keypoints(ids, joints, conf, threshold=self.keypoint_threshold,
-                                        min_joints=self.min_joints, aspect=self.aspect, scale=self.scale)
+                                        min_joints=self.min_joints, aspect=self.aspect, scale=self.scale,
+                                        angles=angles)
         self.crops = select(followed, max_iou=self.suppress_iou, max_count=self.max_persons)
         return self.crops

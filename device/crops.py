@@ -3,8 +3,15 @@
 Pixels follow OpenCV: pixel centres at integer coordinates, so pixel i covers [i - 0.5, i + 0.5]. A crop box
 (x0, y0, x1, y1) maps onto an output of width W and height H by sending x0 -> -0.5 and x1 -> W - 0.5 (the
 outer edges of the first and last pixel). The same rule gives image -> model input (256x192) and
-image -> heatmap (64x48), so a heatmap pixel k sits at the centre of input pixels 4k .. 4k + 3.
+image -> heatmap (64x48). Where a model's heatmap cells sit on its input is the model's (its spec's
+`heatmap.stride`, `heatmap.offset_px`): `heatmap_affine` composes that map with the crop's.
 Boxes are float64 arrays of shape (N, 4); affine maps are (N, 2, 3) arrays acting on column vectors (x, y, 1).
+
+Rotated crops: a crop is its box turned by an angle (N,) in radians about the box's centre, the box's width
+and height being the crop's sides along its own axes. Angle a puts the crop's up axis along (sin a, -cos a)
+in the image (a > 0 turns it clockwise on screen, as mediapipe's ROI rotation), so a person whose
+hips -> shoulders vector points that way stands upright in the crop (`up_angle`, `crop_angle_from_joints`).
+Angle 0 is the plain box; angles None means all 0.
 """
 import functools
 import math
@@ -12,7 +19,12 @@ from typing import NamedTuple, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
+from edgepose.proto.joints import JOINT_INDEX
 from scipy.optimize import linear_sum_assignment
+
+# (hip, shoulder) of each side, COCO-17: each side's torso vector points from the hip to the shoulder.
+_TORSO_SIDES = ((JOINT_INDEX["left_hip"], JOINT_INDEX["left_shoulder"]),
+                (JOINT_INDEX["right_hip"], JOINT_INDEX["right_shoulder"]))
 
 
 class Quantisation(NamedTuple):
@@ -44,14 +56,59 @@ def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> 
     return np.array(out).reshape(-1, 4)
 
 
-def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3) -> np.ndarray:
-    """Tight box (N, 4) of each person's joints with conf > `threshold`; NaN for a person without any."""
+def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3,
+                   angles: Optional[np.ndarray] = None) -> np.ndarray:
+    """Tight box (N, 4) of each person's joints with conf > `threshold`; NaN for a person without any.
+
+    With `angles` (N,), the tight box along each crop's own axes (see the module docstring): its centre is
+    the rotated rectangle's centre in image px, its width and height the rectangle's sides."""
     masked = np.where((np.asarray(conf) > threshold)[..., None], np.asarray(joints, dtype=np.float64), np.nan)
-    return np.concatenate([np.fmin.reduce(masked, axis=1), np.fmax.reduce(masked, axis=1)], axis=1)
+    if angles is None:
+        return np.concatenate([np.fmin.reduce(masked, axis=1), np.fmax.reduce(masked, axis=1)], axis=1)
+    cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    x, y = masked[..., 0], masked[..., 1]
+    along = np.stack([x * cos + y * sin, y * cos - x * sin], axis=-1)  # coordinates on the crop's x, y axes
+    low, high = np.fmin.reduce(along, axis=1), np.fmax.reduce(along, axis=1)
+    middle, half = (low + high) * 0.5, (high - low) * 0.5
+    centre = np.stack([middle[:, 0] * cos[:, 0] - middle[:, 1] * sin[:, 0],
+                       middle[:, 0] * sin[:, 0] + middle[:, 1] * cos[:, 0]], axis=1)
+    return np.concatenate([centre - half, centre + half], axis=1)
 
 
-def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
-    """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) spanning each crop."""
+def up_angle(vectors: np.ndarray) -> np.ndarray:
+    """Crop angles (...) that turn image vectors (..., 2) to point straight up in the crop: atan2(x, -y)."""
+    vectors = np.asarray(vectors, dtype=np.float64)
+    return np.arctan2(vectors[..., 0], -vectors[..., 1])
+
+
+def crop_angle_from_joints(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3) -> np.ndarray:
+    """Crop angle (N,) of each person (COCO-17 joints (N, 17, 2) in image px, conf (N, 17)) from the direction
+    hips -> shoulders: the mean of each side's hip -> shoulder vector over the sides whose hip and shoulder
+    both have conf > `threshold` (one side alone still gives the torso's direction, where mixing one side's
+    hip with the other's shoulder would tilt it). NaN for a person with no such side (keep the last angle)."""
+    joints, conf = np.asarray(joints, dtype=np.float64), np.asarray(conf)
+    total = np.zeros((len(joints), 2))
+    for hip, shoulder in _TORSO_SIDES:
+        both = (conf[:, hip] > threshold) & (conf[:, shoulder] > threshold)
+        total += np.where(both[:, None], joints[:, shoulder] - joints[:, hip], 0.0)
+    angles = up_angle(total)
+    angles[~total.any(axis=1)] = np.nan
+    return angles
+
+
+def _as_angles(angles: Optional[np.ndarray], count: int) -> np.ndarray:
+    """Crop angles as (count,) float64, zeros for None; an error names a wrong shape or a non-finite angle."""
+    if angles is None:
+        return np.zeros(count)
+    angles = np.asarray(angles, dtype=np.float64)
+    if angles.shape != (count,) or not np.all(np.isfinite(angles)):
+        raise ValueError(f"crop angles must be ({count},) finite radians, one per crop, got {angles.tolist()}")
+    return angles
+
+
+def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int], angles: Optional[np.ndarray] = None) -> np.ndarray:
+    """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) spanning each crop,
+    turned by `angles` (N,) radians about its centre (None: not turned; see the module docstring)."""
     crops = _as_boxes(crops, "crops")
     extent = crops[:, 2:] - crops[:, :2]
     if not (np.all(extent > 0) and np.all(extent < np.inf)):  # NaN fails both
@@ -60,10 +117,33 @@ def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
                          "build them with crop_boxes()")
     gain = np.divide(out_wh, extent)
     affine = np.zeros((len(crops), 2, 3))
-    affine[:, 0, 0] = gain[:, 0]
-    affine[:, 1, 1] = gain[:, 1]
-    affine[:, :, 2] = -crops[:, :2] * gain - 0.5
+    if angles is None:
+        affine[:, 0, 0] = gain[:, 0]
+        affine[:, 1, 1] = gain[:, 1]
+        affine[:, :, 2] = -crops[:, :2] * gain - 0.5
+        return affine
+    angles = _as_angles(angles, len(crops))
+    cos, sin = np.cos(angles), np.sin(angles)
+    # Rows: the crop's x axis (cos, sin) and y axis (-sin, cos) in the image, each scaled to output px.
+    affine[:, 0, 0], affine[:, 0, 1] = gain[:, 0] * cos, gain[:, 0] * sin
+    affine[:, 1, 0], affine[:, 1, 1] = -gain[:, 1] * sin, gain[:, 1] * cos
+    centre = (crops[:, :2] + crops[:, 2:]) * 0.5
+    affine[:, :, 2] = np.multiply(out_wh, 0.5) - 0.5 - np.einsum("nij,nj->ni", affine[:, :, :2], centre)
     return affine
+
+
+def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """outer o inner: affine maps (..., 2, 3) applying `inner` (..., 2, 3) or (2, 3) first."""
+    linear = np.matmul(outer[..., :2], inner[..., :2])
+    shift = np.einsum("...ij,...j->...i", outer[..., :2], inner[..., 2]) + outer[..., 2]
+    return np.concatenate([linear, shift[..., None]], axis=-1)
+
+
+def heatmap_affine(crops: np.ndarray, input_wh: Tuple[int, int], input_from_heatmap: np.ndarray,
+                   angles: Optional[np.ndarray] = None) -> np.ndarray:
+    """Heatmap px -> image px maps (N, 2, 3) of crops (N, 4) turned by `angles` (N,): the model's heatmap ->
+    input map `input_from_heatmap` (2, 3) (`posenet.heatmap_to_input`), then each crop's input -> image map."""
+    return compose_affine(invert_affine(crop_affine(crops, input_wh, angles)), np.asarray(input_from_heatmap))
 
 
 def invert_affine(affine: np.ndarray) -> np.ndarray:
@@ -208,10 +288,11 @@ def _pixel_table(quant: Optional[Quantisation], pixel_range: Tuple[float, float]
 
 def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int],
                quant: Optional[Quantisation] = None, pixel_range: Tuple[float, float] = (0.0, 1.0),
-               rgb: bool = True) -> Tuple[np.ndarray, np.ndarray]:
+               rgb: bool = True, angle: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
     """Warp one crop of a BGR uint8 image into the model input and convert it to the input's type.
 
-    `box` is a crop box (from `crop_boxes`, so already of the model's aspect) in image px. Each uint8
+    `box` is a crop box (from `crop_boxes`, so already of the model's aspect) in image px, turned by `angle`
+    radians about its centre (see the module docstring). Each uint8
     value v becomes lo + (hi - lo) * v / 255 for `pixel_range` = (lo, hi), then is quantised with `quant`
     (None: float32 input). One bilinear `cv2.warpAffine` with a black border, then one `cv2.LUT` (skipped
     when the conversion is the identity), because the conversion of a uint8 pixel has only 256 results.
@@ -219,7 +300,8 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be an HxWx3 uint8 BGR array, got {image.dtype} {image.shape}")
-    affine = crop_affine(np.asarray(box, dtype=np.float64).reshape(1, 4), (input_hw[1], input_hw[0]))[0]
+    angles = None if angle == 0.0 else np.array([angle], dtype=np.float64)
+    affine = crop_affine(np.asarray(box, dtype=np.float64).reshape(1, 4), (input_hw[1], input_hw[0]), angles)[0]
     warped = cv2.warpAffine(image, affine, (int(input_hw[1]), int(input_hw[0])), flags=cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     if rgb:

@@ -15,22 +15,28 @@ the body's radius (its direction is the body's rotation), the mid-shoulder centr
 point. With `person_box.source: keypoints` the person box is what mediapipe's PoseDetectionToRoi builds before
 its 1.25 margin: the square centred on the hip centre with half-side the hip-to-scale-point distance. That
 square holds the circle that holds the body at any rotation, so it is a valid axis-aligned box; the crop stage
-adds the margin.
+adds the margin. The same two keypoints give the person's angle, as mediapipe's AlignmentPointsRectsCalculator
+(target angle 90 degrees) does: the crop angle that turns hip centre -> scale point straight up (`crops.up_angle`),
+so the square, rotated by it about its centre, is the ROI mediapipe crops. Box-only detectors give angle 0.
 """
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
 from edgepose.device.model_spec import AnchorSpec, BoxDecoding, DetectorSpec, SpecError
 from edgepose.device.runtime import Model, ModelError
 
+from .crops import up_angle
+
 
 class Detections(NamedTuple):
-    """N detections sorted by score: boxes (N, 4) x0, y0, x1, y1 px; scores (N,); keypoints (N, K, 2) px."""
+    """N detections sorted by score: boxes (N, 4) x0, y0, x1, y1 px; scores (N,); keypoints (N, K, 2) px;
+    crop angles (N,) radians (`crops` module docstring) from the alignment keypoints, None: all 0."""
 
     boxes: np.ndarray
     scores: np.ndarray
     keypoints: np.ndarray
+    angles: Optional[np.ndarray] = None
 
 
 def generate_anchors(spec: AnchorSpec, input_hw: Tuple[int, int]) -> np.ndarray:
@@ -197,9 +203,12 @@ class Detector:
         boxes, scores, keypoints = boxes[keep], scores[keep], keypoints[keep]
         corners = to_image_px(boxes.reshape(-1, 2, 2), fit, self.input_hw).reshape(-1, 4)
         keypoints = to_image_px(keypoints, fit, self.input_hw)
+        angles = np.zeros(len(corners))
         if self.spec.person_box.source == "keypoints":
             corners = self._box_from_keypoints(keypoints)
-        return Detections(corners, scores.astype(np.float64), keypoints)
+            person = self.spec.person_box
+            angles = up_angle(keypoints[:, person.scale_keypoint] - keypoints[:, person.centre_keypoint])
+        return Detections(corners, scores.astype(np.float64), keypoints, angles)
 
     def _postprocess(self, out):
         count = int(np.asarray(out[self._outputs["count"]]).ravel()[0])

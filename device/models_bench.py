@@ -2,7 +2,8 @@
 
 Runs the sensor's inference loop on a real video: the detector every `detector_every` frames (once a second at
 30 fps, as the sensor does) and the pose net on each detected person (at most `max_persons`) every frame,
-with the crop warp and heatmap post-processing of `device/crops.py` and `device/heatmaps.py`.
+with the crop warp (turned by the detection's angle) and heatmap post-processing of `device/crops.py` and
+`device/heatmaps.py`.
 """
 import os
 import time
@@ -40,7 +41,7 @@ def bench_models(models_dir: str, video: str, frames: int = 90, start_frame: int
     capture.set(cv2.CAP_PROP_POS_FRAMES, start_frame)
     in_h, in_w = posenet.input_hw
     quant = cropping.Quantisation(*posenet.input_quant) if posenet.input_quant else None
-    detect_s, pose_s, boxes, done = [], [], np.zeros((0, 4)), 0
+    detect_s, pose_s, boxes, angles, done = [], [], np.zeros((0, 4)), np.zeros(0), 0
     start = time.perf_counter()
     while done < frames:
         ok, frame = capture.read()
@@ -51,14 +52,15 @@ def bench_models(models_dir: str, video: str, frames: int = 90, start_frame: int
             found = detector.detect(frame)
             detect_s.append(time.perf_counter() - t)
             boxes = cropping.crop_boxes(found.boxes[:max_persons], aspect=in_w / float(in_h))
-        for box in boxes:
+            angles = found.angles[:max_persons]
+        for box, angle in zip(boxes, angles):
             t = time.perf_counter()
             tensor, _ = cropping.preprocess(frame, box, posenet.input_hw, quant=quant,
-                                            pixel_range=posenet.pixel_range, rgb=posenet.rgb)
+                                            pixel_range=posenet.pixel_range, rgb=posenet.rgb, angle=angle)
             maps = posenet.run(tensor)
-            hh, hw = posenet.heatmap_hw
             postprocess(np.ascontiguousarray(maps.transpose(0, 3, 1, 2)),
-                        cropping.invert_affine(cropping.crop_affine(box[None], (hw, hh))))
+                        cropping.heatmap_affine(box[None], (in_w, in_h), posenet.input_from_heatmap,
+                                                np.array([angle])))
             pose_s.append(time.perf_counter() - t)
         done += 1
     elapsed = time.perf_counter() - start

@@ -5,9 +5,10 @@ fusion -> heatmap post-processing -> Frame2D. The detector and the pose net are 
 the method below, so the simulator can put simulated ones in their place while the rest stays real.
 
 - detector stage: `detect(image)` -> an object with `boxes` (N, 4) x0, y0, x1, y1 in image px and
-  `scores` (N,) (as `detector.Detections`);
-- pose stage: `heatmaps(image, boxes (N, 4) crop boxes) -> (heatmaps (N, 17, h, w) in COCO-17 order,
-  image_from_heatmap (N, 2, 3) affine maps)`, and `aspect`: the width / height its crops should have.
+  `scores` (N,), and crop `angles` (N,) radians or None (as `detector.Detections`);
+- pose stage: `heatmaps(image, boxes (N, 4) crop boxes, angles (N,) radians they are turned by) ->
+  (heatmaps (N, 17, h, w) in COCO-17 order, image_from_heatmap (N, 2, 3) affine maps)`, and `aspect`: the
+  width / height its crops should have.
 `CropPoseStage` is the real pose stage around a `posenet.PoseNet`.
 
 A pipeline is not thread-safe: the inference thread that created the stages' interpreters calls it.
@@ -20,7 +21,7 @@ from edgepose.proto import wire
 
 from . import feedback as fb
 from .crop_tracker import CropTracker
-from .crops import Quantisation, crop_affine, invert_affine, preprocess
+from .crops import Quantisation, heatmap_affine, invert_affine, preprocess
 from .heatmaps import postprocess
 
 
@@ -59,8 +60,9 @@ def _ms(start: float, end: float) -> float:
 
 class CropPoseStage:
     """The real pose stage: each crop warped into the pose net's input by one `cv2.warpAffine`
-    (`crops.preprocess`, which also converts to the input's range and dtype), the net run on the batch, and
-    its heatmaps (N, h, w, 17) returned channel-first with their heatmap -> image maps."""
+    (`crops.preprocess`, which also converts to the input's range and dtype, turned by the crop's angle), the
+    net run on the batch, and its heatmaps (N, h, w, 17) returned channel-first with their heatmap -> image
+    maps (the model's heatmap -> input map, `posenet.input_from_heatmap`, then the crop's input -> image)."""
 
     def __init__(self, posenet):
         self.posenet = posenet
@@ -69,13 +71,15 @@ class CropPoseStage:
         quant = posenet.input_quant
         self._quant = Quantisation(*quant) if quant is not None else None
 
-    def heatmaps(self, image: np.ndarray, boxes: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    def heatmaps(self, image: np.ndarray, boxes: np.ndarray,
+                 angles: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
         net = self.posenet
+        turned = np.zeros(len(boxes)) if angles is None else angles
         tensors = [preprocess(image, box, net.input_hw, quant=self._quant, pixel_range=net.pixel_range,
-                              rgb=net.rgb)[0] for box in boxes]
+                              rgb=net.rgb, angle=angle)[0] for box, angle in zip(boxes, turned.tolist())]
         maps = np.moveaxis(net.run(np.concatenate(tensors)), -1, 1)
-        height, width = maps.shape[2:]
-        return maps, invert_affine(crop_affine(boxes, (width, height)))
+        height, width = net.input_hw
+        return maps, heatmap_affine(boxes, (width, height), net.input_from_heatmap, angles)
 
 
 class SensorPipeline:
@@ -109,7 +113,8 @@ class SensorPipeline:
         stage_ms = {"capture": max(time.time_ns() - capture_ns, 0) / 1e6}  # waiting since capture
         if self.tracker.needs_detection(capture_ns):
             found = self.detector.detect(image)
-            self.tracker.update_detections(found.boxes, found.scores, capture_ns)
+            self.tracker.update_detections(found.boxes, found.scores, capture_ns,
+                                           angles=found.angles)
             self.detections += 1
         crops = self.tracker.crops
         detected = time.perf_counter()
@@ -118,7 +123,7 @@ class SensorPipeline:
             stage_ms.update(pose=0.0, feedback=0.0, post=0.0)
             use = FeedbackUse(None, self._unusable(feedback, capture_ns) or "unmatched")
             return self._frame(image, capture_ns, stage_ms, use, wire.Persons2D.empty()), use
-        heatmaps, image_from_heatmap = self.pose.heatmaps(image, crops.boxes)
+        heatmaps, image_from_heatmap = self.pose.heatmaps(image, crops.boxes, crops.angles)
         posed = time.perf_counter()
         fused_maps, use = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
         fused = time.perf_counter()

@@ -50,6 +50,8 @@ SENSOR_SCHEMA = {
         "suppress_iou": Field(0.6, number(0, 1), "overlapping crops above this IoU are merged"),
         "min_joints": Field(4, positive_int, "a person with fewer confident joints is dropped until the next detection"),
         "match_iou": Field(0.3, number(0, 1), "a detection keeps the track id of the crop it overlaps by this IoU"),
+        "rotate": Field(True, boolean, "turn crops upright: by the detector's alignment keypoints, then the hips -> "
+                                       "shoulders direction"),
     },
     "heatmap": {
         "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),

@@ -5,7 +5,7 @@ Frame2D stay the real ones.
 There is no image: the pipeline passes a ``SimImage`` (frame index + the camera's image shape) wherever it
 would pass a camera frame, and only reads its ``shape``.
 """
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 from edgepose.device.crops import crop_affine, invert_affine
@@ -49,7 +49,8 @@ class SimulatedPoseStage:
     def __init__(self, net: SimulatedPoseNet):
         self.net = net
 
-    def heatmaps(self, image: SimImage, boxes: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        affines = crop_affine(boxes, (HEATMAP_SIZE[1], HEATMAP_SIZE[0]))
+    def heatmaps(self, image: SimImage, boxes: np.ndarray,
+                 angles: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+        affines = crop_affine(boxes, (HEATMAP_SIZE[1], HEATMAP_SIZE[0]), angles)
         maps = self.net.heatmaps(affines, image.frame_index)
         return np.moveaxis(maps, -1, 1), invert_affine(affines)

@@ -50,8 +50,8 @@ class GaussianPose:
     def __init__(self, wrong_nose=None):
         self.wrong_nose = wrong_nose
 
-    def heatmaps(self, image, boxes):
-        to_heatmap = crop_affine(boxes, (48, 64))
+    def heatmaps(self, image, boxes, angles=None):
+        to_heatmap = crop_affine(boxes, (48, 64), angles)
         centres = apply_affine(to_heatmap, np.broadcast_to(PERSON, (len(boxes),) + PERSON.shape))
         y, x = np.mgrid[0:64, 0:48]
         d2 = (x - centres[..., 0, None, None]) ** 2 + (y - centres[..., 1, None, None]) ** 2

@@ -42,7 +42,7 @@ def test_ids_persist_across_detections_and_new_persons_get_new_ids():
 
 def test_assign_ids_uses_iou_matching():
     boxes = np.array([[0.0, 0.0, 10.0, 10.0], [20.0, 0.0, 30.0, 10.0]])
-    previous = Crops(np.array([7, 9]), boxes, np.ones(2))
+    previous = Crops(np.array([7, 9]), boxes, np.ones(2), np.zeros(2))
     ids, next_id = assign_ids(previous, np.array([[21.0, 0.0, 31.0, 10.0], [50.0, 0.0, 60.0, 10.0]]), 10)
     assert ids.tolist() == [9, 10] and next_id == 11
 

@@ -81,8 +81,7 @@ def real_joints(posenet, image, box):
     maps = posenet.run(tensor)
     assert maps.shape == (1,) + posenet.heatmap_hw + (NUM_JOINTS,)
     assert 0.0 <= maps.min() and maps.max() <= 1.0
-    hh, hw = posenet.heatmap_hw
-    image_from_heatmap = cropping.invert_affine(cropping.crop_affine(crop, (hw, hh)))
+    image_from_heatmap = cropping.heatmap_affine(crop, (in_w, in_h), posenet.input_from_heatmap)
     found = heatmap_post.postprocess(np.ascontiguousarray(maps.transpose(0, 3, 1, 2)), image_from_heatmap,
                                  valid_threshold=0.0)
     return found.joints[0], found.conf[0]
