@@ -1,6 +1,7 @@
 """Per-crop timings of the sensor's CPU stages: preprocess (warp + quantise), postprocess, feedback.
 
-Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame. On the 2-core
+Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame, crops turned by
+`ANGLE` (rotation included: the warp, the heatmap -> image map and feedback's inverse are the rotated ones). On the 2-core
 development machine, quiet (load 0.5-0.7), lowest of 3 runs, Python 3.11 / numpy 2: postprocess + feedback 0.45 ms
 at one crop per frame (0.14 + 0.31; goal 0.5), 0.25 ms per crop at three, 0.20 at six; the code at the start of
 that pass, in the same minutes: 0.57 (0.19 + 0.38), 0.29, 0.22. With the board's Python 3.7 / numpy 1.16 on the
@@ -16,6 +17,9 @@ import numpy as np
 from . import crops as cropping
 from .feedback import FeedbackGains, apply_feedback
 from .heatmaps import postprocess
+
+ANGLE = 0.3  # radians each crop is turned by: a leaning person
+INPUT_FROM_HEATMAP = np.array([[4.0, 0.0, -0.5], [0.0, 4.0, -0.5]])  # a stride-4 net's cells (BlazePose's)
 
 
 def _median_ms(run: Callable[[], object], runs: int) -> float:
@@ -47,9 +51,10 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
     person = np.array([[250.0, 80.0, 390.0, 420.0]])
     crop = cropping.crop_boxes(person)
     boxes = np.repeat(crop, num_crops, axis=0)
+    angles = np.full(num_crops, ANGLE)
     quant = cropping.Quantisation(scale=1.0 / 255, zero_point=-128, dtype=np.int8)
-    heatmap_from_image = cropping.crop_affine(boxes, (heatmap_hw[1], heatmap_hw[0]))
-    image_from_heatmap = cropping.invert_affine(heatmap_from_image)
+    image_from_heatmap = cropping.heatmap_affine(boxes, input_hw[::-1], INPUT_FROM_HEATMAP, angles)
+    heatmap_from_image = cropping.invert_affine(image_from_heatmap)
     centres = rng.uniform([8, 8], [40, 56], (num_crops, num_joints, 2))
     heatmaps = _gaussian_heatmaps(centres, 2.0, heatmap_hw, rng)
     fb_joints = cropping.apply_affine(image_from_heatmap, centres + rng.normal(0, 1.0, centres.shape))[:1]
@@ -61,7 +66,7 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
 
     def preprocess_all() -> None:
         for box in boxes:
-            cropping.preprocess(image, box, input_hw, quant=quant)
+            cropping.preprocess(image, box, input_hw, quant=quant, angle=ANGLE)
 
     def feedback_all() -> None:
         apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains)
@@ -72,7 +77,7 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
         "feedback_ms": _median_ms(feedback_all, runs) / num_crops,
     }
     figures["post_plus_feedback_ms"] = figures["postprocess_ms"] + figures["feedback_ms"]
-    figures.update(runs=runs, crops=num_crops, joints=num_joints, input_hw=list(input_hw),
+    figures.update(runs=runs, crops=num_crops, joints=num_joints, angle=ANGLE, input_hw=list(input_hw),
                    heatmap_hw=list(heatmap_hw), frame_hw=list(frame_hw), input_dtype="int8",
                    python=platform.python_version(), numpy=np.__version__, opencv=cv2.__version__)
     return figures
