@@ -132,6 +132,19 @@ def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int], angles: Optional[np.
     return affine
 
 
+def turned_bounds(boxes: np.ndarray, angles: Optional[np.ndarray] = None) -> np.ndarray:
+    """Axis-aligned boxes (N, 4) holding each box (N, 4) turned by its angle (N,) about its centre: the image
+    area a turned crop covers (the box itself where the angle is 0 or `angles` None)."""
+    boxes = _as_boxes(boxes, "boxes")
+    if angles is None:
+        return boxes
+    cos, sin = np.abs(np.cos(angles)), np.abs(np.sin(angles))
+    half_w, half_h = (boxes[:, 2] - boxes[:, 0]) * 0.5, (boxes[:, 3] - boxes[:, 1]) * 0.5
+    half = np.stack([half_w * cos + half_h * sin, half_w * sin + half_h * cos], axis=1)
+    centre = (boxes[:, :2] + boxes[:, 2:]) * 0.5
+    return np.concatenate([centre - half, centre + half], axis=1)
+
+
 def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     """outer o inner: affine maps (..., 2, 3) applying `inner` (..., 2, 3) or (2, 3) first."""
     linear = np.matmul(outer[..., :2], inner[..., :2])

@@ -21,7 +21,7 @@ from edgepose.proto import wire
 
 from . import feedback as fb
 from .crop_tracker import CropTracker
-from .crops import Quantisation, heatmap_affine, invert_affine, preprocess
+from .crops import Quantisation, heatmap_affine, invert_affine, preprocess, turned_bounds
 from .heatmaps import postprocess
 
 
@@ -136,7 +136,8 @@ class SensorPipeline:
         stage_ms.update(pose=_ms(detected, posed), feedback=_ms(posed, fused),
                         post=_ms(fused, time.perf_counter()))
         present = joints.conf.max(axis=1) > 0
-        persons = wire.Persons2D(crops.boxes[present], crops.scores[present], crops.ids[present],
+        bounds = turned_bounds(crops.boxes, crops.angles)  # the image area each crop covers
+        persons = wire.Persons2D(bounds[present], crops.scores[present], crops.ids[present],
                                  joints.joints[present], joints.conf[present], joints.cov[present])
         return self._frame(image, capture_ns, stage_ms, use, persons), use
 

@@ -38,6 +38,8 @@ def test_rotated_affine_sends_the_crop_corners_to_the_output_corners_and_its_up_
                                    [[-0.5, -0.5], [47.5, -0.5], [47.5, 63.5], [-0.5, 63.5]], atol=1e-9)
         up = affine[i, :, :2] @ np.array([math.sin(angle), -math.cos(angle)])
         assert up[0] == pytest.approx(0.0, abs=1e-12) and up[1] < 0
+        bounds = C.turned_bounds(boxes[i:i + 1], ANGLES[i:i + 1])[0]
+        np.testing.assert_allclose(bounds, np.concatenate([corners.min(0), corners.max(0)]), atol=1e-9)
     np.testing.assert_allclose(affine[0], C.crop_affine(boxes[:1], (48, 64))[0], atol=1e-12)
     points = np.random.RandomState(0).uniform(0, 300, (len(ANGLES), 17, 2))
     back = C.apply_affine(C.invert_affine(affine), C.apply_affine(affine, points))
