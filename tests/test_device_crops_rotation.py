@@ -177,3 +177,12 @@ def test_tracker_turns_crops_by_the_detection_then_by_the_skeleton():
     assert tracker.update_poses(followed.ids, joints, conf).angles.tolist() == [pytest.approx(1.1)]
     plain = CropTracker(aspect=1.0, rotate=False)
     assert plain.update_detections(crops.boxes, np.array([0.9]), 0, angles=np.array([0.5])).angles.tolist() == [0.0]
+
+
+@pytest.mark.parametrize("rotate", [True, False])
+def test_crop_rotate_reaches_the_tracker(rotate):
+    from edgepose.device.app import pipeline_factory
+    from edgepose.proto.config import parse_sensor_config
+
+    config = parse_sensor_config("crop: {rotate: %s}\n" % ("true" if rotate else "false"))
+    assert pipeline_factory(config)(None, None, 0).tracker.rotate is rotate
