@@ -5,7 +5,10 @@ Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a
 development machine, quiet (load 0.5-0.7), lowest of 3 runs, Python 3.11 / numpy 2: postprocess + feedback 0.45 ms
 at one crop per frame (0.14 + 0.31; goal 0.5), 0.25 ms per crop at three, 0.20 at six; the code at the start of
 that pass, in the same minutes: 0.57 (0.19 + 0.38), 0.29, 0.22. With the board's Python 3.7 / numpy 1.16 on the
-same machine: 0.61, 0.41, 0.34 (before: 0.75, 0.44, 0.35). README.md has what the time goes to.
+same machine: 0.61, 0.41, 0.34 (before: 0.75, 0.44, 0.35). README.md has what the time goes to. Turning the
+crops (load 8-9, lowest of 3, one crop): post + feedback 0.287 ms, preprocess 0.326 (the unturned code of
+before, same minutes: 0.290, 0.311); Python 3.7 / numpy 1.16 / OpenCV 4.1: 0.444 and 0.431 (0.437, 0.363: the
+turned warp costs OpenCV 4.1 about 0.06 ms more).
 """
 import platform
 import time
