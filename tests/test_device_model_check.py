@@ -80,3 +80,16 @@ def test_heatmap_map_defaults_to_cell_centres_and_takes_the_spec_values():
         parse_model_spec(dict(base, heatmap=dict(base["heatmap"], stride=0)))
     with pytest.raises(SpecError, match="regression.values_per_joint must be an integer >= 2"):
         parse_model_spec(dict(spec, regression={"output": 0, "values_per_joint": 1}))
+
+
+def test_models_check_command_reports_agreement_as_json(models, capsys):
+    import json
+
+    from edgepose.cli.main import main
+
+    videos = sorted(glob.glob(os.path.join(POSE2SIM, "*.mp4")))[:1] or [media.media("vtest.avi")]
+    code = main(["models", "check", "--dir", media.models_dir(), "--media", media.media("astronaut.png")] + videos
+                + ["--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0 and report["agree"] is True
+    assert report["offset_px"] == [-0.5, -0.5] and report["joints"] >= 20
