@@ -81,3 +81,24 @@ def reprojection_error(X0: float, X1: float, X2: float, proj, K, dist, u: float,
     pu, pv = to_pixels(c0 / c2, c1 / c2, K, dist)
     du, dv = pu - u, pv - v
     return math.sqrt(du * du + dv * dv)
+
+
+@kernel
+def project_with_jacobian(X0: float, X1: float, X2: float, proj, K, dist) -> tuple:
+    """Distorted pixel (u, v) of the world point (``CameraRig.project``) and the 2 x 3 Jacobian of (u, v) with
+    respect to the point, row by row (du/dX0, du/dX1, du/dX2, dv/dX0, dv/dX1, dv/dX2): pixel Jacobian of the
+    normalised point (``proto.camera.pixel_jacobian``) x that of the division by depth x R. The depth comes
+    last (for the caller's in-front check)."""
+    c0, c1, c2 = camera_point(X0, X1, X2, proj)
+    x, y = c0 / c2, c1 / c2
+    xd, yd, jxx, jxy, jyy = distortion(x, y, dist)
+    fx, s, fy = K[0, 0], K[0, 1], K[1, 1]
+    p00, p01, p10, p11 = fx * jxx + s * jxy, fx * jxy + s * jyy, fy * jxy, fy * jyy
+    inv_depth = 1.0 / c2
+    a0, a1, a2 = ((proj[0, 0] - x * proj[2, 0]) * inv_depth, (proj[0, 1] - x * proj[2, 1]) * inv_depth,
+                  (proj[0, 2] - x * proj[2, 2]) * inv_depth)   # d(x)/dX
+    b0, b1, b2 = ((proj[1, 0] - y * proj[2, 0]) * inv_depth, (proj[1, 1] - y * proj[2, 1]) * inv_depth,
+                  (proj[1, 2] - y * proj[2, 2]) * inv_depth)   # d(y)/dX
+    return (fx * xd + s * yd + K[0, 2], fy * yd + K[1, 2],
+            p00 * a0 + p01 * b0, p00 * a1 + p01 * b1, p00 * a2 + p01 * b2,
+            p10 * a0 + p11 * b0, p10 * a1 + p11 * b1, p10 * a2 + p11 * b2, c2)

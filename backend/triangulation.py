@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 from edgepose.proto.camera import CameraRig
 
-from .camera_kernels import camera_point, inverse_pixel_jacobian, reprojection_error, undistort
+from .camera_kernels import camera_point, inverse_pixel_jacobian, project_with_jacobian, reprojection_error, undistort
 from .jit import kernel
 from .rig_constants import rig_constants
 
@@ -39,6 +39,36 @@ class Triangulated(NamedTuple):
     used: np.ndarray        # (P, J, C) bool, the views that went into each joint
     num_views: np.ndarray   # (P, J) int, number of views used (0 where not valid)
     valid: np.ndarray       # (P, J) bool
+
+
+METHODS = ("paper", "mahalanobis")
+ROBUST_LOSSES = ("none", "huber", "cauchy")
+_PAPER, _MAHALANOBIS = 0, 1
+_HUBER, _CAUCHY = 1, 2
+_STEP_HALVINGS = 5  # a Gauss-Newton step that raises the cost is halved this often before the iteration ends
+
+
+class Refinement(NamedTuple):
+    """How ``triangulate`` estimates each joint: the config's `triangulation` keys (``proto.config_backend``)."""
+
+    method: str = "mahalanobis"     # METHODS: the weighted DLT + UT alone ("paper"), or refined from it
+    robust_loss: str = "huber"      # ROBUST_LOSSES, on each view's Mahalanobis distance
+    robust_scale: float = 2.0       # Mahalanobis distance (sigmas) beyond which the loss discounts a view
+    gate: float = 5.0               # after convergence the worst view beyond this distance is dropped (>= 2 kept)
+    iterations: int = 10            # Gauss-Newton / IRLS steps per joint at most
+    tolerance_m: float = 1e-7       # a shorter step ends the iteration
+    sigma_floor_px: float = 0.5     # its square is added to every view's 2D variances
+
+    def checked(self) -> "Refinement":
+        """Self, or ValueError naming the bad setting."""
+        if self.method not in METHODS or self.robust_loss not in ROBUST_LOSSES:
+            raise ValueError(f"triangulate: method must be one of {METHODS} and robust_loss one of "
+                             f"{ROBUST_LOSSES}, got {self.method!r} and {self.robust_loss!r}")
+        if not (self.robust_scale > 0 and self.gate > 0 and self.iterations >= 1 and self.tolerance_m > 0
+                and self.sigma_floor_px > 0):
+            raise ValueError(f"triangulate: robust_scale, gate, iterations, tolerance_m and sigma_floor_px must "
+                             f"be > 0, got {self}")
+        return self
 
 
 @kernel
@@ -143,8 +173,193 @@ def _add_outer(out, weight: float, point, mean) -> None:
 
 
 @kernel
+def _robust(d2: float, loss: int, scale: float) -> tuple:
+    """The robust loss rho of a squared Mahalanobis distance d2 and its derivative (the IRLS weight): none
+    rho = d2; huber d2 up to scale^2, then 2 scale sqrt(d2) - scale^2; cauchy scale^2 log(1 + d2 / scale^2)."""
+    if loss == _HUBER:
+        if d2 <= scale * scale:
+            return d2, 1.0
+        d = math.sqrt(d2)
+        return 2.0 * scale * d - scale * scale, scale / d
+    if loss == _CAUCHY:
+        s2 = scale * scale
+        return s2 * math.log1p(d2 / s2), 1.0 / (1.0 + d2 / s2)
+    return d2, 1.0
+
+
+@kernel
+def _information(sxx: float, sxy: float, syy: float, floor2: float) -> tuple:
+    """Entries (xx, xy, yy) of the inverse of a 2D covariance plus floor2 on the diagonal; the input clipped to
+    positive semi-definite first, so the inverse always exists (floor2 > 0)."""
+    sxx, syy = max(sxx, 0.0), max(syy, 0.0)
+    bound = math.sqrt(sxx * syy)
+    sxy = min(max(sxy, -bound), bound)
+    sxx, syy = sxx + floor2, syy + floor2
+    inv_det = 1.0 / (sxx * syy - sxy * sxy)
+    return syy * inv_det, -sxy * inv_det, sxx * inv_det
+
+
+@kernel
+def _normal_equations(X, uv, info, use, proj, K, dist, loss: int, scale: float, H, g, d2) -> float:
+    """The robust cost sum_c rho(d2_c) at X over the used views, and its IRLS normal equations at X: H (6,)
+    = sum w_c J_c^T W_c J_c packed (xx, xy, xz, yy, yz, zz), g (3,) = sum w_c J_c^T W_c r_c, with r_c the
+    pixel residual (projected - detected uv (C, 2)), W_c the view's information info (C, 3), w_c = rho'(d2_c);
+    d2 (C,) gets each used view's squared Mahalanobis distance. inf where the point is behind a used camera."""
+    H.fill(0.0)
+    g.fill(0.0)
+    cost = 0.0
+    for c in range(len(use)):
+        if not use[c]:
+            continue
+        pu, pv, j0, j1, j2, k0, k1, k2, depth = project_with_jacobian(X[0], X[1], X[2], proj[c], K[c], dist[c])
+        if not depth > 0:
+            return np.inf
+        ru, rv = pu - uv[c, 0], pv - uv[c, 1]
+        wxx, wxy, wyy = info[c, 0], info[c, 1], info[c, 2]
+        q0, q1 = wxx * ru + wxy * rv, wxy * ru + wyy * rv    # W r
+        d2[c] = ru * q0 + rv * q1
+        rho, w = _robust(d2[c], loss, scale)
+        cost += rho
+        a0, a1, a2 = w * (wxx * j0 + wxy * k0), w * (wxx * j1 + wxy * k1), w * (wxx * j2 + wxy * k2)  # w W J
+        b0, b1, b2 = w * (wxy * j0 + wyy * k0), w * (wxy * j1 + wyy * k1), w * (wxy * j2 + wyy * k2)
+        H[0] += j0 * a0 + k0 * b0
+        H[1] += j0 * a1 + k0 * b1
+        H[2] += j0 * a2 + k0 * b2
+        H[3] += j1 * a1 + k1 * b1
+        H[4] += j1 * a2 + k1 * b2
+        H[5] += j2 * a2 + k2 * b2
+        g[0] += w * (j0 * q0 + k0 * q1)
+        g[1] += w * (j1 * q0 + k1 * q1)
+        g[2] += w * (j2 * q0 + k2 * q1)
+    return cost
+
+
+@kernel
+def _invert_packed(H, out) -> bool:
+    """out (6,) = the inverse of the packed symmetric 3x3 H (6,) (adjugate); False (out untouched) if H is
+    singular to working precision."""
+    a00, a01, a02, a11, a12, a22 = H[0], H[1], H[2], H[3], H[4], H[5]
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    scale = abs(a00 * a11 * a22)
+    if not abs(det) > 1e-12 * (scale if scale > 0 else 1.0):
+        return False
+    inv_det = 1.0 / det
+    out[0], out[1], out[2] = c00 * inv_det, c01 * inv_det, c02 * inv_det
+    out[3], out[4], out[5] = c11 * inv_det, c12 * inv_det, c22 * inv_det
+    return True
+
+
+@kernel
+def _refine(X, uv, info, use, proj, K, dist, loss: int, scale: float, iterations: int, tolerance: float, H, g,
+            d2, trial) -> None:
+    """Gauss-Newton / IRLS from X to the minimum of the robust Mahalanobis cost (``_normal_equations``) over the
+    used views; X, H and d2 end as those of the last accepted point. A step that raises the cost is halved
+    (at most _STEP_HALVINGS times, then the iteration ends); a step shorter than `tolerance` (m) ends it.
+    trial: scratch (3 + 6 + 3 + C + 6 + 3,)."""
+    C = len(use)
+    Xt, Ht, gt, d2t, inverse, step = (trial[0:3], trial[3:9], trial[9:12], trial[12:12 + C],
+                                      trial[12 + C:18 + C], trial[18 + C:21 + C])
+    cost = _normal_equations(X, uv, info, use, proj, K, dist, loss, scale, H, g, d2)
+    if not cost < np.inf:   # behind a camera: left there, to be rejected
+        return
+    for _ in range(iterations):
+        if not _invert_packed(H, inverse):
+            return
+        step[0] = -(inverse[0] * g[0] + inverse[1] * g[1] + inverse[2] * g[2])
+        step[1] = -(inverse[1] * g[0] + inverse[3] * g[1] + inverse[4] * g[2])
+        step[2] = -(inverse[2] * g[0] + inverse[4] * g[1] + inverse[5] * g[2])
+        length = math.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
+        if not math.isfinite(length):
+            return
+        t = 1.0
+        for _ in range(_STEP_HALVINGS + 1):
+            for e in range(3):
+                Xt[e] = X[e] + t * step[e]
+            new_cost = _normal_equations(Xt, uv, info, use, proj, K, dist, loss, scale, Ht, gt, d2t)
+            if new_cost <= cost:
+                break
+            t *= 0.5
+        if not new_cost <= cost:
+            return
+        cost = new_cost
+        _copy(X, Xt)
+        _copy(H, Ht)
+        _copy(g, gt)
+        _copy(d2, d2t)
+        if t * length < tolerance:
+            return
+
+
+@kernel
+def _unscented(X, xn, use, n: int, conf_pj, cov_pj, proj, K, dist, M, kappa: float, mean, out, sigma, Ms,
+               without, with_x) -> None:
+    """The paper method's UT: mean (3,) and packed covariance out (6,) of the weighted DLT whose normal matrix
+    over the used views is M, X its solution (see the module docstring, step 4)."""
+    C = len(use)
+    lam = 2.0 * n + kappa
+    root = math.sqrt(lam)
+    for c in range(C):
+        if not use[c]:
+            continue
+        a, b, cc, d = inverse_pixel_jacobian(xn[c, 0], xn[c, 1], K[c], dist[c])
+        sxx, sxy, syy = cov_pj[c, 0], cov_pj[c, 1], cov_pj[c, 2]
+        nxx = a * a * sxx + 2.0 * a * b * sxy + b * b * syy  # A S A^T, A = J^-1 = [[a, b], [cc, d]]
+        nxy = a * cc * sxx + (a * d + b * cc) * sxy + b * d * syy
+        nyy = cc * cc * sxx + 2.0 * cc * d * sxy + d * d * syy
+        l11 = math.sqrt(max(nxx, 0.0))  # lower Cholesky factor, PSD-clipped
+        l21 = nxy / l11 if l11 > 0 else 0.0
+        l22 = math.sqrt(max(nyy - l21 * l21, 0.0))
+        x, y, w = xn[c, 0], xn[c, 1], conf_pj[c]
+        _copy(without, M)
+        _add_view(without, proj[c], x, y, w, -1.0)
+        _copy(with_x, without)  # the columns (0, l22) leave the x row as it is
+        _add_row(with_x, proj[c], 0, x, w, 1.0)
+        for k in range(4):
+            sign = 1.0 if k < 2 else -1.0
+            if k % 2 == 0:  # +-(l11, l21)
+                _copy(Ms, without)
+                _add_view(Ms, proj[c], x + sign * root * l11, y + sign * root * l21, w, 1.0)
+            else:  # +-(0, l22)
+                _copy(Ms, with_x)
+                _add_row(Ms, proj[c], 1, y + sign * root * l22, w, 1.0)
+            _solve(Ms, sigma[k * C + c])
+    w0, ws = kappa / lam, 1.0 / (2.0 * lam)
+    for e in range(3):
+        mean[e] = w0 * X[e]
+    for k in range(4):
+        for c in range(C):
+            if use[c]:
+                for e in range(3):
+                    mean[e] += ws * sigma[k * C + c, e]
+    out[:] = 0.0
+    _add_outer(out, w0, X, mean)
+    for k in range(4):
+        for c in range(C):
+            if use[c]:
+                _add_outer(out, ws, sigma[k * C + c], mean)
+
+
+@kernel
+def _accepted(X, use, n: int, uv, proj, K, dist, min_views: int, outlier_px: float) -> bool:
+    """Whether a joint at X from its n used views counts: enough views, X finite and in front of every used
+    camera, and no used view reprojecting more than `outlier_px` from its detection."""
+    if n < min_views:
+        return False
+    for c in range(len(use)):
+        if use[c]:
+            if not camera_point(X[0], X[1], X[2], proj[c])[2] > 0:
+                return False
+            if not reprojection_error(X[0], X[1], X[2], proj[c], K[c], dist[c], uv[c, 0], uv[c, 1]) <= outlier_px:
+                return False
+    return True
+
+
+@kernel
 def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: float, kappa: float,
-                 min_views: int):
+                 min_views: int, method: int, loss: int, scale: float, gate: float, iterations: int,
+                 tolerance: float, floor2: float):
     """``triangulate`` over (P, J, C) arrays: points, packed covariances, mean confidence, used views, number
     of views, valid; one joint at a time, every step a loop over its cameras."""
     P, J, C = conf.shape
@@ -155,13 +370,16 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
     num_views = np.zeros((P, J), dtype=np.int64)
     valid = np.zeros((P, J), dtype=np.bool_)
     xn = np.empty((C, 2))
+    seen = np.empty(C, dtype=np.bool_)
     M = np.empty(9)
     Ms, without, with_x = np.empty(9), np.empty(9), np.empty(9)
     X = np.empty(3)
     sigma = np.empty((4 * C, 3))    # the sigma points' DLT solutions, (direction k, view c) at k * C + c
+    info, H, g, d2, trial = np.empty((C, 3)), np.empty(6), np.empty(3), np.empty(C), np.empty(21 + C)
     for p in range(P):
         for j in range(J):
             use = used[p, j]
+            uv = joints[p, j]
             n = 0
             for c in range(C):
                 ok = conf[p, j, c] > min_conf
@@ -169,11 +387,10 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                     ok = ok and math.isfinite(joints[p, j, c, e])
                 for e in range(3):
                     ok = ok and math.isfinite(cov[p, j, c, e])
-                use[c] = ok
+                use[c] = seen[c] = ok
                 if ok:
                     xn[c, 0], xn[c, 1] = undistort(joints[p, j, c, 0], joints[p, j, c, 1], K[c], dist[c])
                     n += 1
-            error = -np.inf
             for _ in range(C):  # each pass drops at most one view; a pass that drops none ends the loop
                 M.fill(0.0)
                 for c in range(C):
@@ -183,25 +400,46 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                 worst, error, nan_error = 0, -np.inf, False
                 for c in range(C):
                     if use[c]:
-                        e = reprojection_error(X[0], X[1], X[2], proj[c], K[c], dist[c], joints[p, j, c, 0],
-                                               joints[p, j, c, 1])
+                        e = reprojection_error(X[0], X[1], X[2], proj[c], K[c], dist[c], uv[c, 0], uv[c, 1])
                         if math.isnan(e):
                             nan_error = True
                         elif e > error:
                             worst, error = c, e
-                if nan_error:
-                    error = np.nan
-                if not (error > outlier_px and n > 2):
+                if nan_error or not (error > outlier_px and n > 2):
                     break
                 use[worst] = False
                 n -= 1
-            in_front = True
-            for c in range(C):
-                if use[c]:
-                    in_front = in_front and camera_point(X[0], X[1], X[2], proj[c])[2] > 0
-            if not (n >= min_views and error <= outlier_px and in_front):
-                use.fill(False)
-                continue
+            if method == _MAHALANOBIS and n >= 2 and math.isfinite(X[0] + X[1] + X[2]):
+                # From the DLT's point, all seen views again: the robust loss discounts the outliers, the gate
+                # drops the worst view while it stays beyond `gate` sigmas and more than two are left.
+                n = 0
+                for c in range(C):
+                    use[c] = seen[c]
+                    if seen[c]:
+                        n += 1
+                        info[c, 0], info[c, 1], info[c, 2] = _information(cov[p, j, c, 0], cov[p, j, c, 1],
+                                                                          cov[p, j, c, 2], floor2)
+                for _ in range(C):
+                    _refine(X, uv, info, use, proj, K, dist, loss, scale, iterations, tolerance, H, g, d2, trial)
+                    worst, largest = 0, -1.0
+                    for c in range(C):
+                        if use[c] and d2[c] > largest:
+                            worst, largest = c, d2[c]
+                    if not (largest > gate * gate and n > 2):
+                        break
+                    use[worst] = False
+                    n -= 1
+                if not (_accepted(X, use, n, uv, proj, K, dist, min_views, outlier_px)
+                        and _invert_packed(H, cov3[p, j])):
+                    use.fill(False)
+                    continue
+                _copy(points[p, j], X)
+            else:
+                if not _accepted(X, use, n, uv, proj, K, dist, min_views, outlier_px):
+                    use.fill(False)
+                    continue
+                _unscented(X, xn, use, n, conf[p, j], cov[p, j], proj, K, dist, M, kappa, points[p, j], cov3[p, j],
+                           sigma, Ms, without, with_x)
             valid[p, j] = True
             num_views[p, j] = n
             total = 0.0
@@ -209,62 +447,19 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                 if use[c]:
                     total += conf[p, j, c]
             mean_conf[p, j] = total / n
-            # Unscented transform: sigma points +-sqrt(lam) (columns of each view's 2D Cholesky factor), each
-            # the mean's normal matrix with that view's share replaced.
-            lam = 2.0 * n + kappa
-            root = math.sqrt(lam)
-            for c in range(C):
-                if not use[c]:
-                    continue
-                a, b, cc, d = inverse_pixel_jacobian(xn[c, 0], xn[c, 1], K[c], dist[c])
-                sxx, sxy, syy = cov[p, j, c, 0], cov[p, j, c, 1], cov[p, j, c, 2]
-                nxx = a * a * sxx + 2.0 * a * b * sxy + b * b * syy  # A S A^T, A = J^-1 = [[a, b], [cc, d]]
-                nxy = a * cc * sxx + (a * d + b * cc) * sxy + b * d * syy
-                nyy = cc * cc * sxx + 2.0 * cc * d * sxy + d * d * syy
-                l11 = math.sqrt(max(nxx, 0.0))  # lower Cholesky factor, PSD-clipped
-                l21 = nxy / l11 if l11 > 0 else 0.0
-                l22 = math.sqrt(max(nyy - l21 * l21, 0.0))
-                x, y, w = xn[c, 0], xn[c, 1], conf[p, j, c]
-                _copy(without, M)
-                _add_view(without, proj[c], x, y, w, -1.0)
-                _copy(with_x, without)  # the columns (0, l22) leave the x row as it is
-                _add_row(with_x, proj[c], 0, x, w, 1.0)
-                for k in range(4):
-                    sign = 1.0 if k < 2 else -1.0
-                    if k % 2 == 0:  # +-(l11, l21)
-                        _copy(Ms, without)
-                        _add_view(Ms, proj[c], x + sign * root * l11, y + sign * root * l21, w, 1.0)
-                    else:  # +-(0, l22)
-                        _copy(Ms, with_x)
-                        _add_row(Ms, proj[c], 1, y + sign * root * l22, w, 1.0)
-                    _solve(Ms, sigma[k * C + c])
-            w0, ws = kappa / lam, 1.0 / (2.0 * lam)
-            mean = points[p, j]
-            for e in range(3):
-                mean[e] = w0 * X[e]
-            for k in range(4):
-                for c in range(C):
-                    if use[c]:
-                        for e in range(3):
-                            mean[e] += ws * sigma[k * C + c, e]
-            out = cov3[p, j]
-            out[:] = 0.0
-            _add_outer(out, w0, X, mean)
-            for k in range(4):
-                for c in range(C):
-                    if use[c]:
-                        _add_outer(out, ws, sigma[k * C + c], mean)
     return points, cov3, mean_conf, used, num_views, valid
 
 
 def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.ndarray, min_conf: float = 0.3,
-                outlier_px: float = 30.0, ut_kappa: float = 0.5, min_views: int = 2) -> Triangulated:
+                outlier_px: float = 30.0, ut_kappa: float = 0.5, min_views: int = 2,
+                refinement: Refinement = Refinement()) -> Triangulated:
     """Triangulate P persons' J joints seen by the rig's C cameras.
 
     joints (P, J, C, 2) distorted pixels, conf (P, J, C) in [0, 1], cov (P, J, C, 3) xx, xy, yy in px^2.
     A view counts where conf > `min_conf` and its values are finite. `outlier_px` is the reprojection error
-    beyond which the worst view is dropped, `ut_kappa` the UT's kappa, `min_views` (>= 2) the fewest views
-    a joint needs."""
+    beyond which the DLT drops the worst view and beyond which a final view rejects its joint, `ut_kappa` the
+    paper method's UT kappa, `min_views` (>= 2) the fewest views a joint needs, `refinement` the method and
+    its settings."""
     joints, conf, cov = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, conf, cov))
     P, J, C = conf.shape
     if joints.shape != (P, J, C, 2) or cov.shape != (P, J, C, 3) or C != len(rig):
@@ -272,6 +467,9 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
                          f"cov (P, J, {len(rig)}, 3), got {joints.shape}, {conf.shape}, {cov.shape}")
     if min_views < 2:
         raise ValueError(f"triangulate: min_views must be >= 2, got {min_views}")
+    r = refinement.checked()
     out = _triangulate(joints, conf, cov, rig_constants(rig).projection, rig.K, rig.dist, float(min_conf),
-                       float(outlier_px), float(ut_kappa), int(min_views))
+                       float(outlier_px), float(ut_kappa), int(min_views), METHODS.index(r.method),
+                       ROBUST_LOSSES.index(r.robust_loss), float(r.robust_scale), float(r.gate),
+                       int(r.iterations), float(r.tolerance_m), float(r.sigma_floor_px) ** 2)
     return Triangulated(*out)

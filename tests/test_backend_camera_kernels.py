@@ -41,3 +41,18 @@ def test_reprojection_error_matches_project():
     np.testing.assert_allclose(ours, expected, rtol=1e-12)
     np.testing.assert_allclose([ck.camera_point(*p, proj) for p in points], cam.world_to_camera(points), rtol=1e-15,
                                atol=1e-15)
+
+
+def test_project_with_jacobian_matches_project_and_finite_differences():
+    rng = np.random.RandomState(8)
+    cam = random_camera(rng)
+    proj = np.concatenate([cam.R, cam.t[:, None]], axis=1)
+    points = cam.center + 3.0 * cam.R[2] + rng.uniform(-1.0, 1.0, (50, 3))  # in front of the camera
+    h = 1e-6
+    for point in points:
+        u, v, *jac, depth = ck.project_with_jacobian(*point, proj, cam.K, cam.dist)
+        np.testing.assert_allclose([u, v], cam.project(point), rtol=1e-12)
+        assert depth == pytest.approx(cam.world_to_camera(point)[2], rel=1e-12)
+        numeric = np.stack([(cam.project(point + h * e) - cam.project(point - h * e)) / (2 * h) for e in np.eye(3)],
+                           axis=1)
+        np.testing.assert_allclose(np.reshape(jac, (2, 3)), numeric, rtol=1e-5, atol=1e-4)

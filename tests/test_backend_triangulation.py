@@ -1,12 +1,15 @@
-"""Weighted DLT + UT triangulation on synthetic rigs: OpenCV agreement, Monte Carlo covariance, outliers."""
+"""Triangulation on synthetic rigs: the paper method (weighted DLT + UT: OpenCV agreement, Monte Carlo covariance)
+and both methods' outlier handling and rejections (the refinement itself: test_backend_triangulation_refined.py)."""
 import cv2
 import numpy as np
 import pytest
 from edgepose.backend.covariances import unpack
-from edgepose.backend.triangulation import triangulate, weighted_dlt
+from edgepose.backend.triangulation import Refinement, triangulate, weighted_dlt
 from edgepose.backend.unscented import moments, sigma_points
 from edgepose.proto.camera import CameraRig, pixel_jacobian
 from helpers_geom import random_people, ring_rig
+
+PAPER = Refinement(method="paper")
 
 
 def observe(rig, people):
@@ -22,13 +25,13 @@ def test_noise_free_recovers_truth(num_cameras):
     rig = ring_rig(num_cameras, rng)
     people = random_people(3, rng)
     joints, conf, cov = observe(rig, people)
-    out = triangulate(rig, joints, conf, np.zeros_like(cov))
+    out = triangulate(rig, joints, conf, np.zeros_like(cov), refinement=PAPER)
     assert out.valid.all() and (out.num_views == num_cameras).all() and out.used.all()
     np.testing.assert_allclose(out.points, people, atol=1e-8)
     np.testing.assert_allclose(out.cov, 0.0, atol=1e-12)
     np.testing.assert_allclose(out.conf, 1.0)
     # With 1 px^2 covariances the UT mean moves off the truth by its second-order bias (largest for 2 views).
-    out = triangulate(rig, joints, conf, cov)
+    out = triangulate(rig, joints, conf, cov, refinement=PAPER)
     assert np.linalg.norm(out.points - people, axis=-1).max() < 0.01
 
 
@@ -41,14 +44,14 @@ def test_agrees_with_opencv_triangulate_points():
     P = rig.normalised_projection_matrices
     homog = cv2.triangulatePoints(P[0], P[1], xn[:, 0].T.copy(), xn[:, 1].T.copy())
     theirs = (homog[:3] / homog[3]).T.reshape(people.shape)
-    ours = triangulate(rig, joints, conf, np.zeros_like(cov))
+    ours = triangulate(rig, joints, conf, np.zeros_like(cov), refinement=PAPER)
     np.testing.assert_allclose(ours.points, theirs, atol=1e-6)
     # Off the epipolar constraint the weights (confidence / row norm) make a difference of the noise's order.
     noisy = joints + rng.normal(0, 2.0, joints.shape)
     xn = rig.undistort_points(noisy).reshape(-1, 2, 2)
     homog = cv2.triangulatePoints(P[0], P[1], xn[:, 0].T.copy(), xn[:, 1].T.copy())
     theirs = (homog[:3] / homog[3]).T.reshape(people.shape)
-    ours = triangulate(rig, noisy, conf, np.zeros_like(cov), outlier_px=1e9)
+    ours = triangulate(rig, noisy, conf, np.zeros_like(cov), outlier_px=1e9, refinement=PAPER)
     difference = np.linalg.norm(ours.points - theirs, axis=-1)
     assert difference.max() < 0.05 and np.median(difference) < 0.01
 
@@ -78,7 +81,7 @@ def test_ut_covariance_matches_monte_carlo(num_cameras, kappa):
     rho = rng.uniform(-0.6, 0.6, num_cameras)
     cov2 = np.stack([sx * sx, rho * sx * sy, sy * sy], axis=-1)
     conf = rng.uniform(0.5, 1.0, num_cameras)
-    ut = triangulate(rig, px[None, None], conf[None, None], cov2[None, None], ut_kappa=kappa)
+    ut = triangulate(rig, px[None, None], conf[None, None], cov2[None, None], ut_kappa=kappa, refinement=PAPER)
     samples = 20000
     L = np.zeros((num_cameras, 2, 2))
     L[:, 0, 0] = sx
@@ -93,24 +96,30 @@ def test_ut_covariance_matches_monte_carlo(num_cameras, kappa):
     assert np.all(np.linalg.eigvalsh(ut_cov) > 0)
 
 
-def test_outlier_view_is_dropped():
+@pytest.mark.parametrize("method", ["paper", "mahalanobis"])
+def test_outlier_view_is_dropped(method):
     rng = np.random.RandomState(5)
     rig = ring_rig(5, rng)
     people = random_people(2, rng)
     joints, conf, cov = observe(rig, people)
     joints[0, 3, 2] += [80.0, -40.0]  # person 0, joint 3: view 2 is far off
     joints[1, 7, [0, 4]] += [[0.0, 60.0], [50.0, 0.0]]  # person 1, joint 7: two bad views
-    out = triangulate(rig, joints, conf, cov, outlier_px=20.0)
+    out = triangulate(rig, joints, conf, cov, outlier_px=20.0, refinement=Refinement(method=method))
     assert out.used[0, 3].tolist() == [True, True, False, True, True]
     assert out.used[1, 7].tolist() == [False, True, True, True, False]
     assert out.num_views[0, 3] == 4 and out.num_views[1, 7] == 3
     assert out.used.sum() == 2 * 17 * 5 - 3
-    np.testing.assert_allclose(out.points, people, atol=1e-3)  # the UT mean's bias at 1 px^2
-    kept = triangulate(rig, joints, conf, cov, outlier_px=1e9)
-    assert kept.used.all() and np.linalg.norm(kept.points[0, 3] - people[0, 3]) > 0.01
+    np.testing.assert_allclose(out.points, people, atol=1e-3)  # the UT mean's bias at 1 px^2 (paper)
+    kept = triangulate(rig, joints, conf, cov, outlier_px=1e9, refinement=Refinement(method=method))
+    if method == "paper":   # only the pixel threshold drops views
+        assert kept.used.all() and np.linalg.norm(kept.points[0, 3] - people[0, 3]) > 0.01
+    else:                   # the Mahalanobis gate drops them on its own
+        assert (kept.used == out.used).all()
+        np.testing.assert_allclose(kept.points, people, atol=1e-9)
 
 
-def test_missing_views_and_rejections():
+@pytest.mark.parametrize("method", ["paper", "mahalanobis"])
+def test_missing_views_and_rejections(method):
     rng = np.random.RandomState(6)
     rig = ring_rig(3, rng)
     people = random_people(1, rng)
@@ -121,24 +130,26 @@ def test_missing_views_and_rejections():
     conf[0, 3, 2] = 0.0
     joints[0, 3, 1] += [0.0, 90.0]  # two views that disagree: rejected
     cov[0, 4, 1] = np.inf
-    out = triangulate(rig, joints, conf, cov, outlier_px=25.0)
+    out = triangulate(rig, joints, conf, cov, outlier_px=25.0, refinement=Refinement(method=method))
     assert out.valid[0].tolist() == [False, True, True, False] + [True] * 13
     assert out.num_views[0, :5].tolist() == [0, 2, 2, 0, 2]
     assert np.isnan(out.points[0, [0, 3]]).all() and np.isnan(out.cov[0, [0, 3]]).all()
     assert (out.conf[0, [0, 3]] == 0).all() and not out.used[0, [0, 3]].any()
     np.testing.assert_allclose(out.points[0, out.valid[0]], people[0, out.valid[0]], atol=1e-4)
     assert np.isfinite(out.cov[0, out.valid[0]]).all()
-    three = triangulate(rig, joints, conf, cov, min_views=3)
+    three = triangulate(rig, joints, conf, cov, min_views=3, refinement=Refinement(method=method))
     assert three.valid[0].sum() == 12
 
 
-def test_point_behind_a_camera_is_rejected():
+@pytest.mark.parametrize("method", ["paper", "mahalanobis"])
+def test_point_behind_a_camera_is_rejected(method):
     rng = np.random.RandomState(8)
     rig = ring_rig(2, rng, distortion=False)
     point = rig[0].center - 1.0 * rig[0].R[2]  # one metre behind camera 0, in front of camera 1
     assert rig[1].in_front(point) and not rig[0].in_front(point)
     joints = rig.project(point)[None, None]  # the projection through the division by a negative depth
-    out = triangulate(rig, joints, np.ones((1, 1, 2)), np.zeros((1, 1, 2, 3)), outlier_px=1e9)
+    out = triangulate(rig, joints, np.ones((1, 1, 2)), np.zeros((1, 1, 2, 3)), outlier_px=1e9,
+                      refinement=Refinement(method=method))
     assert not out.valid.any()
 
 
@@ -148,6 +159,12 @@ def test_empty_and_bad_shapes():
     assert out.points.shape == (0, 17, 3) and out.cov.shape == (0, 17, 6) and out.used.shape == (0, 17, 3)
     with pytest.raises(ValueError, match="expected joints"):
         triangulate(rig, np.zeros((1, 17, 2, 2)), np.zeros((1, 17, 2)), np.zeros((1, 17, 2, 3)))
+    with pytest.raises(ValueError, match="robust_loss one of"):
+        triangulate(rig, np.zeros((1, 17, 3, 2)), np.zeros((1, 17, 3)), np.zeros((1, 17, 3, 3)),
+                    refinement=Refinement(robust_loss="tukey"))
+    with pytest.raises(ValueError, match="gate"):
+        triangulate(rig, np.zeros((1, 17, 3, 2)), np.zeros((1, 17, 3)), np.zeros((1, 17, 3, 3)),
+                    refinement=Refinement(gate=0.0))
     with pytest.raises(ValueError, match="min_views"):
         triangulate(rig, np.zeros((1, 17, 3, 2)), np.zeros((1, 17, 3)), np.zeros((1, 17, 3, 3)), min_views=1)
     assert isinstance(rig, CameraRig)
@@ -175,7 +192,7 @@ def test_matches_least_squares_and_stacked_unscented_transform(seed):
     rho = rng.uniform(-0.5, 0.5, (2, 17, C))
     cov = np.stack([s[..., 0] ** 2, rho * s[..., 0] * s[..., 1], s[..., 1] ** 2], axis=-1)
     kappa = 0.5 + seed
-    out = triangulate(rig, joints, conf, cov, outlier_px=1e9, ut_kappa=kappa)
+    out = triangulate(rig, joints, conf, cov, outlier_px=1e9, ut_kappa=kappa, refinement=PAPER)
     assert out.valid.all()
     proj = rig.normalised_projection_matrices
     for p, j in [(0, 0), (1, 9), (0, 16)]:
