@@ -14,11 +14,12 @@ from edgepose.proto.camera import Camera, CameraRig
 from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d_many, encode_skeletons3d
 
 from .association import associate, gather
+from .left_right import SwapCheck, undo_swaps
 from .prediction import DelayEstimator, reproject
 from .skeleton_model import make_skeleton_model
 from .sync import FrameSet
 from .tracking import Tracker
-from .triangulation import triangulate
+from .triangulation import Refinement, triangulate
 
 STAGES = ("association", "triangulation", "skeleton_model", "tracking", "prediction", "encoding")
 
@@ -39,7 +40,8 @@ class Pipeline:
     """The fusion state (tracks, delay estimate) and the step over frame sets.
 
     Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
-    min_views; triangulation outlier_px and ut_kappa; skeleton model on/off, iterations and solver (numpy or
+    min_views; triangulation outlier_px, ut_kappa, its `refinement` and the left/right `swap_check` before it;
+    skeleton model on/off, iterations and solver (numpy or
     gtsam, see ``make_skeleton_model``); tracking
     max_age_s, min_hits, gate_m; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
     `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time).
@@ -50,12 +52,14 @@ class Pipeline:
                  skeleton_model: bool = True, iterations: int = 5, skeleton_solver: str = "numpy",
                  max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
                  default_delay_s: float = 0.1,
-                 noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter):
+                 noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,
+                 refinement: Refinement = Refinement(), swap_check: SwapCheck = SwapCheck()):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
         self.gate, self.min_conf, self.min_views = gate, min_conf, min_views
         self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
+        self.refinement, self.swap_check = refinement.checked(), swap_check.checked()
         self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver)
         self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
                                velocity_frames=velocity_frames, noise_m=noise_m)
@@ -82,8 +86,11 @@ class Pipeline:
         groups = associate(self.rig, views, persons, gate=self.gate, min_conf=self.min_conf,
                            min_views=self.min_views)
         lap("association")
-        tri = triangulate(self.rig, *gather(groups, views, persons, len(self.rig)), min_conf=self.min_conf,
-                          outlier_px=self.outlier_px, ut_kappa=self.ut_kappa, min_views=self.min_views)
+        detections = gather(groups, views, persons, len(self.rig))
+        if self.swap_check.enabled:
+            detections = undo_swaps(self.rig, *detections, min_conf=self.min_conf, check=self.swap_check)[:3]
+        tri = triangulate(self.rig, *detections, min_conf=self.min_conf, outlier_px=self.outlier_px,
+                          ut_kappa=self.ut_kappa, min_views=self.min_views, refinement=self.refinement)
         valid = tri.valid
         joints = np.where(valid[..., None], tri.points, 0.0)
         cov = np.where(valid[..., None], tri.cov, 0.0)
@@ -140,6 +147,12 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
                   skeleton_solver=sm["solver"],
                   max_age_s=tk["max_age_s"], min_hits=tk["min_hits"], gate_m=tk["gate_m"],
                   velocity_frames=pr["velocity_frames"], default_delay_s=pr["default_delay_s"],
-                  noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"])
+                  noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"],
+                  refinement=Refinement(method=tr["method"], robust_loss=tr["robust_loss"],
+                                        robust_scale=tr["robust_scale"], gate=tr["gate"],
+                                        iterations=tr["iterations"], tolerance_m=tr["tolerance_m"],
+                                        sigma_floor_px=tr["sigma_floor_px"]),
+                  swap_check=SwapCheck(enabled=tr["swap_check"], ratio=tr["swap_ratio"],
+                                       margin_px=tr["swap_margin_px"]))
     kwargs.update(overrides)
     return Pipeline(cameras, **kwargs)

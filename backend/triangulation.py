@@ -44,7 +44,7 @@ class Triangulated(NamedTuple):
 METHODS = ("paper", "mahalanobis")
 ROBUST_LOSSES = ("none", "huber", "cauchy")
 _PAPER, _MAHALANOBIS = 0, 1
-_HUBER, _CAUCHY = 1, 2
+_NO_LOSS, _HUBER, _CAUCHY = 0, 1, 2
 _STEP_HALVINGS = 5  # a Gauss-Newton step that raises the cost is halved this often before the iteration ends
 
 
@@ -429,6 +429,8 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                         break
                     use[worst] = False
                     n -= 1
+                # The covariance: the information of the views kept, unweighted (they are inliers now).
+                _normal_equations(X, uv, info, use, proj, K, dist, _NO_LOSS, scale, H, g, d2)
                 if not (_accepted(X, use, n, uv, proj, K, dist, min_views, outlier_px)
                         and _invert_packed(H, cov3[p, j])):
                     use.fill(False)
