@@ -1,4 +1,5 @@
-"""Multi-view triangulation of 2D joints with their uncertainty (paper Sec. III-B), per joint in compiled loops.
+"""Multi-view triangulation of 2D joints with their uncertainty (paper Sec. III-B, refined), per joint in
+compiled loops.
 
 Input layout: persons x joints x cameras, (P, J, C, ...). Per joint:
 1. lens distortion is removed first, so the DLT runs on normalised coordinates with the [R | t] matrices;
@@ -6,18 +7,33 @@ Input layout: persons x joints x cameras, (P, J, C, ...). Per joint:
    solved in closed form from the 4x4 normal matrix (see ``_solve``);
 3. outlier views: while the worst used view reprojects more than `outlier_px` from its detection and more
    than two views remain, that view is dropped and the joint triangulated again; a joint whose last two
-   views still disagree by more than `outlier_px` is rejected;
-4. the 3D mean and covariance come from the plain unscented transform of the stacked 2D detections with
+   views still disagree by more than `outlier_px` is rejected.
+Method `paper` ends with
+4. the 3D mean and covariance from the plain unscented transform of the stacked 2D detections with
    their block-diagonal covariance (n = 2 x views used, weights kappa / (n + kappa) and 1 / (2 (n + kappa))):
    each sigma point moves one coordinate direction of one view, so its normal matrix is the mean's with that
    view's share replaced, O(1) per sigma point. They are drawn in normalised coordinates, the 2D covariances
    carried there by the Jacobian of distortion and intrinsics, which spares undistorting every sigma point
    (it agrees with Monte Carlo as closely as undistorting each sigma point does).
+Method `mahalanobis` (the default) instead
+4. starts from step 3's point with every seen view again and runs Gauss-Newton / IRLS to the minimum of
+   sum_c rho(r_c^T S_c^-1 r_c): r_c the pixel residual (projection with distortion - detection), S_c the
+   view's 2D covariance plus `sigma_floor_px`^2, rho Huber, Cauchy or none at `robust_scale` sigmas. The
+   DLT's algebraic error weighs every view alike, so a far view, whose pixels are worth decimetres, pulls as
+   hard as a near one, and it ignores the covariances' shape; this is the maximum-likelihood point under
+   Gaussian pixel noise. A step that raises the cost is halved;
+5. after convergence the view with the largest Mahalanobis distance is dropped while that exceeds `gate`
+   and more than two views remain, and the joint refined again; the joint is rejected as in step 3;
+6. the covariance is the inverse Gauss-Newton information (sum over the views kept of J_c^T S_c^-1 J_c at
+   the point), not sigma points pushed through the refinement: that would be 4 n more refinements per
+   joint (64 at 16 views), and for the maximum-likelihood estimator at pixel noise far below the
+   image scale the two agree to second order; the tests check it against Monte Carlo (and its NEES).
+   The robust weights stay out of it: the views kept are inliers by then.
 
 Why compiled loops (``jit.kernel``): a few cameras x 17 joints are too few for numpy's per-call cost, which
 made up most of the former batched formulation (checked against it when replaced: points within 1e-11 m,
 covariances within 1e-11 relative, the same views used, on 200 random scenes; the same arithmetic in
-another order). ``edgepose bench backend --json``, triangulation median
+another order). ``edgepose bench backend --json``, triangulation median (method paper)
 (including ``association.gather``), lowest of 3 runs (64 / 12: 2), the former and this alternating, load
 0.9-1.7: 4 cameras / 1 person 1.60 -> 0.12 ms, 16 / 6 5.6 -> 0.89 ms, 64 / 12 28 -> 6.4 ms.
 """
