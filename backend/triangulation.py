@@ -22,8 +22,9 @@ Method `mahalanobis` (the default) instead
    DLT's algebraic error weighs every view alike, so a far view, whose pixels are worth decimetres, pulls as
    hard as a near one, and it ignores the covariances' shape; this is the maximum-likelihood point under
    Gaussian pixel noise. A step that raises the cost is halved;
-5. after convergence the view with the largest Mahalanobis distance is dropped while that exceeds `gate`
-   and more than two views remain, and the joint refined again; the joint is rejected as in step 3;
+5. after convergence, while more than two views remain, the view with the largest Mahalanobis distance is
+   dropped if that exceeds `gate`, else the one farthest from its detection if beyond `outlier_px`, and the
+   joint refined again; then it is rejected as in step 3;
 6. the covariance is the inverse Gauss-Newton information (sum over the views kept of J_c^T S_c^-1 J_c at
    the point), not sigma points pushed through the refinement: that would be 4 n more refinements per
    joint (64 at 16 views), and for the maximum-likelihood estimator at pixel noise far below the
@@ -437,13 +438,22 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                                                                           cov[p, j, c, 2], floor2)
                 for _ in range(C):
                     _refine(X, uv, info, use, proj, K, dist, loss, scale, iterations, tolerance, H, g, d2, trial)
-                    worst, largest = 0, -1.0
+                    worst, largest, far, farthest = 0, -1.0, 0, -1.0
                     for c in range(C):
-                        if use[c] and d2[c] > largest:
-                            worst, largest = c, d2[c]
-                    if not (largest > gate * gate and n > 2):
+                        if use[c]:
+                            e = reprojection_error(X[0], X[1], X[2], proj[c], K[c], dist[c], uv[c, 0], uv[c, 1])
+                            if d2[c] > largest:
+                                worst, largest = c, d2[c]
+                            if e > farthest:
+                                far, farthest = c, e
+                    if not n > 2:
                         break
-                    use[worst] = False
+                    if largest > gate * gate:
+                        use[worst] = False
+                    elif farthest > outlier_px:
+                        use[far] = False
+                    else:
+                        break
                     n -= 1
                 # The covariance: the information of the views kept, unweighted (they are inliers now).
                 _normal_equations(X, uv, info, use, proj, K, dist, _NO_LOSS, scale, H, g, d2)

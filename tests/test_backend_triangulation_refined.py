@@ -222,3 +222,19 @@ def test_sigma_floor_and_degenerate_covariances():
     np.testing.assert_allclose(small.points, people[..., :], atol=1e-9)
     np.testing.assert_allclose(large.cov[0, [0, 5]], 16.0 * small.cov[0, [0, 5]], rtol=1e-6)
     assert np.all(np.linalg.eigvalsh(unpack(small.cov[0])) > 0)
+
+
+def test_view_beyond_outlier_px_is_dropped_even_within_the_gate():
+    """A view whose covariance is wide (20 px) lies 3 sigmas but 60 px off: the pixel threshold drops it."""
+    rng = np.random.RandomState(15)
+    rig = ring_rig(4, rng)
+    people = random_people(1, rng)
+    joints = rig.project(people)
+    cov = np.tile([4.0, 0.0, 4.0], (1, 17, 4, 1))
+    joints[0, 11, 2] += [0.0, 60.0]
+    cov[0, 11, 2] = [400.0, 0.0, 400.0]
+    out = triangulate(rig, joints, np.ones((1, 17, 4)), cov, outlier_px=30.0)
+    assert out.used[0, 11].tolist() == [True, True, False, True] and out.used.sum() == 17 * 4 - 1
+    np.testing.assert_allclose(out.points, people, atol=1e-6)
+    kept = triangulate(rig, joints, np.ones((1, 17, 4)), cov, outlier_px=1e9)
+    assert kept.used.all() and np.linalg.norm(kept.points[0, 11] - people[0, 11]) > 1e-3
