@@ -24,7 +24,7 @@ Method `mahalanobis` (the default) instead
    Gaussian pixel noise. A step that raises the cost is halved;
 5. after convergence, while more than two views remain, the view with the largest Mahalanobis distance is
    dropped if that exceeds `gate`, else the one farthest from its detection if beyond `outlier_px`, and the
-   joint refined again; then it is rejected as in step 3;
+   joint refined again; a joint whose last two views are still beyond `gate` is rejected, and as in step 3;
 6. the covariance is the inverse Gauss-Newton information (sum over the views kept of J_c^T S_c^-1 J_c at
    the point), not sigma points pushed through the refinement: that would be 4 n more refinements per
    joint (64 at 16 views), and for the maximum-likelihood estimator at pixel noise far below the
@@ -446,6 +446,8 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                                 worst, largest = c, d2[c]
                             if e > farthest:
                                 far, farthest = c, e
+                    if largest > gate * gate and n <= 2:   # the last two views disagree: no joint
+                        n = 0
                     if not n > 2:
                         break
                     if largest > gate * gate:

@@ -168,8 +168,10 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
                     continue
                 px = np.linalg.norm(det.joints - cam.project(person)[None], axis=-1)      # (P, 17)
                 both = det.conf > 0.3
-                mean = np.where(both, px, 0).sum(-1) / np.maximum(both.sum(-1), 1)
-                agree += mean.min() < 15.0
+                # median over the joints: a person rebuilt from two views per joint (frame 1, three views whose
+                # heads and limbs disagree) is still its detection in a view where a few joints are off
+                median = [np.median(px[i][both[i]]) if both[i].any() else np.inf for i in range(len(px))]
+                agree += min(median) < 15.0
             assert agree >= 2
 
 

@@ -170,14 +170,17 @@ def test_inconsistent_view_is_gated_out(loss):
     clean[0, 9, 3], clean[1, 2, [1, 4]] = np.nan, np.nan     # the same joints without those views
     reference = triangulate(rig, clean, np.ones((2, 17, 6)), cov, refinement=Refinement(robust_loss=loss))
     np.testing.assert_allclose(out.points, reference.points, atol=1e-6)   # the refinement's tolerance
-    # Two views that disagree: both kept (the gate keeps two), and the pixel threshold rejects the joint.
+    # Two views that disagree beyond the gate: no view dropped (two are kept), the joint rejected; with the
+    # gate and the pixel threshold out of reach, both views make it.
     two = joints[:, :, :2].copy()
     two[0, 0, 1] += [0.0, 80.0]
     rig2 = CameraRig(list(rig)[:2])
-    out = triangulate(rig2, two, np.ones((2, 17, 2)), cov[:, :, :2], refinement=Refinement(robust_loss=loss))
-    assert not out.valid[0, 0] and out.valid.sum() == 2 * 17 - 1
+    for outlier_px in (30.0, 1e9):
+        out = triangulate(rig2, two, np.ones((2, 17, 2)), cov[:, :, :2], outlier_px=outlier_px,
+                          refinement=Refinement(robust_loss=loss))
+        assert not out.valid[0, 0] and out.valid.sum() == 2 * 17 - 1 and out.used[out.valid].all()
     kept = triangulate(rig2, two, np.ones((2, 17, 2)), cov[:, :, :2], outlier_px=1e9,
-                       refinement=Refinement(robust_loss=loss))
+                       refinement=Refinement(robust_loss=loss, gate=1e6))
     assert kept.valid.all() and kept.used.all()
 
 
