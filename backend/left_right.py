@@ -42,10 +42,12 @@ class SwapCheck(NamedTuple):
 
 
 @kernel
-def _pair_errors(M, proj, K, dist, uv_l, uv_r, xn_l, xn_r, w_l, w_r, c: int, scratch) -> Tuple[float, float]:
+def _pair_errors(M, proj, K, dist, uv_l, uv_r, xn_l, xn_r, w_l, w_r, c: int, margin_px: float,
+                 scratch) -> Tuple[float, float]:
     """(current, swapped) sum of pixel errors of view c's detections uv_l, uv_r (C, 2) against the pair as the
     other views triangulate it; M (2, 9) the normal matrices of the left and right joints over all candidate
-    views, scratch (2, 9 + 3). NaN when the other views leave a point undetermined."""
+    views, scratch (2, 9 + 3); (current, current) where the current sum is within `margin_px` (no swap could
+    lower it by more). NaN when the other views leave a point undetermined."""
     for k in range(2):
         _copy(scratch[k, :9], M[k])
     _add_view(scratch[0, :9], proj[c], xn_l[c, 0], xn_l[c, 1], w_l[c], -1.0)
@@ -55,6 +57,8 @@ def _pair_errors(M, proj, K, dist, uv_l, uv_r, xn_l, xn_r, w_l, w_r, c: int, scr
     L, R = scratch[0, 9:], scratch[1, 9:]
     keep = (reprojection_error(L[0], L[1], L[2], proj[c], K[c], dist[c], uv_l[c, 0], uv_l[c, 1])
             + reprojection_error(R[0], R[1], R[2], proj[c], K[c], dist[c], uv_r[c, 0], uv_r[c, 1]))
+    if not keep > margin_px:    # no swap can lower it by more than the margin: spare the projections
+        return keep, keep
     swap = (reprojection_error(L[0], L[1], L[2], proj[c], K[c], dist[c], uv_r[c, 0], uv_r[c, 1])
             + reprojection_error(R[0], R[1], R[2], proj[c], K[c], dist[c], uv_l[c, 0], uv_l[c, 1]))
     return keep, swap
@@ -103,7 +107,7 @@ def _undo_swaps(joints, conf, cov, proj, K, dist, pairs, min_conf: float, ratio:
                     if not candidate[c]:
                         continue
                     keep, swap = _pair_errors(M, proj, K, dist, joints[p, left], joints[p, right], xn_l, xn_r, w_l, w_r,
-                                              c, scratch)
+                                              c, margin_px, scratch)
                     if swap < best_ratio * keep and keep - swap > margin_px:
                         best, best_ratio = c, swap / keep
                 if best < 0:

@@ -73,7 +73,7 @@ class Refinement(NamedTuple):
     robust_scale: float = 2.0       # Mahalanobis distance (sigmas) beyond which the loss discounts a view
     gate: float = 5.0               # after convergence the worst view beyond this distance is dropped (>= 2 kept)
     iterations: int = 10            # Gauss-Newton / IRLS steps per joint at most
-    tolerance_m: float = 1e-7       # a shorter step ends the iteration
+    tolerance_m: float = 1e-5       # a shorter step ends the iteration
     sigma_floor_px: float = 0.5     # its square is added to every view's 2D variances
 
     def checked(self) -> "Refinement":
@@ -221,7 +221,8 @@ def _normal_equations(X, uv, info, use, proj, K, dist, loss: int, scale: float, 
     """The robust cost sum_c rho(d2_c) at X over the used views, and its IRLS normal equations at X: H (6,)
     = sum w_c J_c^T W_c J_c packed (xx, xy, xz, yy, yz, zz), g (3,) = sum w_c J_c^T W_c r_c, with r_c the
     pixel residual (projected - detected uv (C, 2)), W_c the view's information info (C, 3), w_c = rho'(d2_c);
-    d2 (C,) gets each used view's squared Mahalanobis distance. inf where the point is behind a used camera."""
+    d2 (2, C) gets each used view's squared Mahalanobis (row 0) and pixel (row 1) distance. inf where the
+    point is behind a used camera."""
     H.fill(0.0)
     g.fill(0.0)
     cost = 0.0
@@ -234,8 +235,9 @@ def _normal_equations(X, uv, info, use, proj, K, dist, loss: int, scale: float, 
         ru, rv = pu - uv[c, 0], pv - uv[c, 1]
         wxx, wxy, wyy = info[c, 0], info[c, 1], info[c, 2]
         q0, q1 = wxx * ru + wxy * rv, wxy * ru + wyy * rv    # W r
-        d2[c] = ru * q0 + rv * q1
-        rho, w = _robust(d2[c], loss, scale)
+        d2[0, c] = ru * q0 + rv * q1
+        d2[1, c] = ru * ru + rv * rv
+        rho, w = _robust(d2[0, c], loss, scale)
         cost += rho
         a0, a1, a2 = w * (wxx * j0 + wxy * k0), w * (wxx * j1 + wxy * k1), w * (wxx * j2 + wxy * k2)  # w W J
         b0, b1, b2 = w * (wxy * j0 + wyy * k0), w * (wxy * j1 + wyy * k1), w * (wxy * j2 + wyy * k2)
@@ -270,26 +272,24 @@ def _invert_packed(H, out) -> bool:
 
 @kernel
 def _refine(X, uv, info, use, proj, K, dist, loss: int, scale: float, iterations: int, tolerance: float, H, g,
-            d2, trial) -> None:
+            d2, trial, d2t) -> float:
     """Gauss-Newton / IRLS from X to the minimum of the robust Mahalanobis cost (``_normal_equations``) over the
-    used views; X, H and d2 end as those of the last accepted point. A step that raises the cost is halved
-    (at most _STEP_HALVINGS times, then the iteration ends); a step shorter than `tolerance` (m) ends it.
-    trial: scratch (3 + 6 + 3 + C + 6 + 3,)."""
-    C = len(use)
-    Xt, Ht, gt, d2t, inverse, step = (trial[0:3], trial[3:9], trial[9:12], trial[12:12 + C],
-                                      trial[12 + C:18 + C], trial[18 + C:21 + C])
+    used views; X, H, d2 and the cost returned end as those of the last accepted point. A step that raises the
+    cost is halved (at most _STEP_HALVINGS times, then the iteration ends); a step shorter than `tolerance` (m)
+    ends it. trial (21,), d2t (2, C): scratch."""
+    Xt, Ht, gt, inverse, step = trial[0:3], trial[3:9], trial[9:12], trial[12:18], trial[18:21]
     cost = _normal_equations(X, uv, info, use, proj, K, dist, loss, scale, H, g, d2)
     if not cost < np.inf:   # behind a camera: left there, to be rejected
-        return
+        return cost
     for _ in range(iterations):
         if not _invert_packed(H, inverse):
-            return
+            return cost
         step[0] = -(inverse[0] * g[0] + inverse[1] * g[1] + inverse[2] * g[2])
         step[1] = -(inverse[1] * g[0] + inverse[3] * g[1] + inverse[4] * g[2])
         step[2] = -(inverse[2] * g[0] + inverse[4] * g[1] + inverse[5] * g[2])
         length = math.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
         if not math.isfinite(length):
-            return
+            return cost
         t = 1.0
         for _ in range(_STEP_HALVINGS + 1):
             for e in range(3):
@@ -299,14 +299,16 @@ def _refine(X, uv, info, use, proj, K, dist, loss: int, scale: float, iterations
                 break
             t *= 0.5
         if not new_cost <= cost:
-            return
+            return cost
         cost = new_cost
         _copy(X, Xt)
         _copy(H, Ht)
         _copy(g, gt)
-        _copy(d2, d2t)
+        _copy(d2[0], d2t[0])
+        _copy(d2[1], d2t[1])
         if t * length < tolerance:
-            return
+            return cost
+    return cost
 
 
 @kernel
@@ -359,6 +361,16 @@ def _unscented(X, xn, use, n: int, conf_pj, cov_pj, proj, K, dist, M, kappa: flo
 
 
 @kernel
+def _argmax_used(values, use) -> int:
+    """Index of the largest of values (C,) among the used views (the first used one if none is larger)."""
+    best, largest = -1, -np.inf
+    for c in range(len(use)):
+        if use[c] and (best < 0 or values[c] > largest):
+            best, largest = c, values[c]
+    return best
+
+
+@kernel
 def _accepted(X, use, n: int, uv, proj, K, dist, min_views: int, outlier_px: float) -> bool:
     """Whether a joint at X from its n used views counts: enough views, X finite and in front of every used
     camera, and no used view reprojecting more than `outlier_px` from its detection."""
@@ -392,7 +404,7 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
     Ms, without, with_x = np.empty(9), np.empty(9), np.empty(9)
     X = np.empty(3)
     sigma = np.empty((4 * C, 3))    # the sigma points' DLT solutions, (direction k, view c) at k * C + c
-    info, H, g, d2, trial = np.empty((C, 3)), np.empty(6), np.empty(3), np.empty(C), np.empty(21 + C)
+    info, H, g, d2, d2t, trial = np.empty((C, 3)), np.empty(6), np.empty(3), np.empty((2, C)), np.empty((2, C)), np.empty(21)
     for p in range(P):
         for j in range(J):
             use = used[p, j]
@@ -436,31 +448,26 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                         n += 1
                         info[c, 0], info[c, 1], info[c, 2] = _information(cov[p, j, c, 0], cov[p, j, c, 1],
                                                                           cov[p, j, c, 2], floor2)
+                consistent = False
                 for _ in range(C):
-                    _refine(X, uv, info, use, proj, K, dist, loss, scale, iterations, tolerance, H, g, d2, trial)
-                    worst, largest, far, farthest = 0, -1.0, 0, -1.0
-                    for c in range(C):
-                        if use[c]:
-                            e = reprojection_error(X[0], X[1], X[2], proj[c], K[c], dist[c], uv[c, 0], uv[c, 1])
-                            if d2[c] > largest:
-                                worst, largest = c, d2[c]
-                            if e > farthest:
-                                far, farthest = c, e
-                    if largest > gate * gate and n <= 2:   # the last two views disagree: no joint
-                        n = 0
-                    if not n > 2:
+                    cost = _refine(X, uv, info, use, proj, K, dist, loss, scale, iterations, tolerance, H, g, d2,
+                                   trial, d2t)
+                    if not cost < np.inf:   # behind a camera
                         break
-                    if largest > gate * gate:
-                        use[worst] = False
-                    elif farthest > outlier_px:
-                        use[far] = False
-                    else:
+                    worst, far = _argmax_used(d2[0], use), _argmax_used(d2[1], use)
+                    beyond_gate, beyond_px = d2[0, worst] > gate * gate, d2[1, far] > outlier_px * outlier_px
+                    if not n > 2:   # two views left: they agree or the joint goes
+                        consistent = not (beyond_gate or beyond_px)
                         break
+                    if not (beyond_gate or beyond_px):
+                        consistent = True
+                        break
+                    use[worst if beyond_gate else far] = False
                     n -= 1
                 # The covariance: the information of the views kept, unweighted (they are inliers now).
-                _normal_equations(X, uv, info, use, proj, K, dist, _NO_LOSS, scale, H, g, d2)
-                if not (_accepted(X, use, n, uv, proj, K, dist, min_views, outlier_px)
-                        and _invert_packed(H, cov3[p, j])):
+                if loss != _NO_LOSS:
+                    _normal_equations(X, uv, info, use, proj, K, dist, _NO_LOSS, scale, H, g, d2)
+                if not (consistent and n >= min_views and _invert_packed(H, cov3[p, j])):
                     use.fill(False)
                     continue
                 _copy(points[p, j], X)

@@ -34,7 +34,7 @@ BACKEND_SCHEMA = {
         "gate": Field(5.0, number(0, 1e6, low_open=True),
                       "after refinement the worst view beyond this many sigmas is dropped (>= 2 kept)"),
         "iterations": Field(10, positive_int, "Gauss-Newton steps per joint at most"),
-        "tolerance_m": Field(1e-7, number(0, 1, low_open=True), "a shorter Gauss-Newton step ends the refinement, metres"),
+        "tolerance_m": Field(1e-5, number(0, 1, low_open=True), "a shorter Gauss-Newton step ends the refinement, metres"),
         "sigma_floor_px": Field(0.5, number(0, 100, low_open=True), "added in quadrature to every view's 2D sigmas, pixels"),
         "swap_check": Field(True, boolean, "swap back a view's left/right joints that the other views see mirrored"),
         "swap_ratio": Field(0.5, number(0, 1, low_open=True),

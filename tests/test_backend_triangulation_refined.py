@@ -169,7 +169,7 @@ def test_inconsistent_view_is_gated_out(loss):
     clean = joints.copy()
     clean[0, 9, 3], clean[1, 2, [1, 4]] = np.nan, np.nan     # the same joints without those views
     reference = triangulate(rig, clean, np.ones((2, 17, 6)), cov, refinement=Refinement(robust_loss=loss))
-    np.testing.assert_allclose(out.points, reference.points, atol=1e-6)   # the refinement's tolerance
+    np.testing.assert_allclose(out.points, reference.points, atol=Refinement().tolerance_m)
     # Two views that disagree beyond the gate: no view dropped (two are kept), the joint rejected; with the
     # gate and the pixel threshold out of reach, both views make it.
     two = joints[:, :, :2].copy()
