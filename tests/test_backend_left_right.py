@@ -1,4 +1,5 @@
-"""Left/right consistency per view (backend.left_right): mirrored views swapped back, correct views left alone."""
+"""Left/right consistency per view (backend.left_right): mirrored views swapped back, correct views left alone;
+the triangulation settings from the config to the pipeline."""
 import numpy as np
 import pytest
 from edgepose.backend.left_right import PAIRS, SwapCheck, undo_swaps
@@ -105,3 +106,23 @@ def test_settings():
         undo_swaps(rig, *bad, check=SwapCheck(ratio=0.0))
     with pytest.raises(ValueError, match="expected joints"):
         undo_swaps(rig, bad[0][:, :, :2], bad[1], bad[2])
+
+
+def test_pipeline_takes_the_settings_from_the_config(tmp_path):
+    """The triangulation keys reach the pipeline (real YAML on disk); a bad value is refused by name."""
+    from edgepose.backend.pipeline import pipeline_from_config
+    from edgepose.proto.config import ConfigError, load_backend_config
+    path = tmp_path / "backend.yaml"
+    path.write_text("triangulation:\n  method: paper\n  robust_loss: cauchy\n  robust_scale: 3.0\n  gate: 6.0\n"
+                    "  swap_check: false\n  swap_ratio: 0.4\n  swap_margin_px: 20.0\n")
+    rig = ring_rig(3, np.random.RandomState(0))
+    pipeline = pipeline_from_config(list(rig), load_backend_config(str(path)))
+    assert pipeline.refinement == Refinement(method="paper", robust_loss="cauchy", robust_scale=3.0, gate=6.0)
+    assert pipeline.swap_check == SwapCheck(enabled=False, ratio=0.4, margin_px=20.0)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("{}\n")
+    defaults = pipeline_from_config(list(rig), load_backend_config(str(empty)))
+    assert defaults.refinement == Refinement() and defaults.swap_check == SwapCheck()
+    path.write_text("triangulation:\n  robust_loss: tukey\n")
+    with pytest.raises(ConfigError, match="triangulation.robust_loss"):
+        load_backend_config(str(path))
