@@ -439,8 +439,8 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                 use[worst] = False
                 n -= 1
             if method == _MAHALANOBIS and n >= 2 and math.isfinite(X[0] + X[1] + X[2]):
-                # From the DLT's point, all seen views again: the robust loss discounts the outliers, the gate
-                # drops the worst view while it stays beyond `gate` sigmas and more than two are left.
+                # From the DLT's point, all seen views again: the robust loss discounts the outliers, then the
+                # worst view goes while beyond `gate` sigmas (or `outlier_px`) and more than two are left.
                 n = 0
                 for c in range(C):
                     use[c] = seen[c]
