@@ -25,7 +25,23 @@ BACKEND_SCHEMA = {
     },
     "triangulation": {
         "outlier_px": Field(30.0, number(0, 1e6, low_open=True), "a view whose reprojection error exceeds it is dropped"),
-        "ut_kappa": Field(0.5, number(0, 100), "unscented transform kappa"),
+        "ut_kappa": Field(0.5, number(0, 100), "unscented transform kappa (method paper)"),
+        "method": Field("mahalanobis", choice("mahalanobis", "paper"),
+                        "mahalanobis: the weighted DLT refined to the robust minimum of the views' Mahalanobis "
+                        "reprojection errors; paper: the weighted DLT (eq. 4) + UT alone"),
+        "robust_loss": Field("huber", choice("huber", "cauchy", "none"), "robust loss on each view's Mahalanobis distance"),
+        "robust_scale": Field(2.0, number(0, 100, low_open=True),
+                              "Mahalanobis distance (sigmas) beyond which the loss discounts a view"),
+        "gate": Field(5.0, number(0, 1e6, low_open=True),
+                      "after refinement the worst view beyond this many sigmas is dropped (>= 2 kept)"),
+        "iterations": Field(10, positive_int, "Gauss-Newton steps per joint at most"),
+        "tolerance_m": Field(1e-5, number(0, 1, low_open=True), "a shorter Gauss-Newton step ends the refinement, metres"),
+        "sigma_floor_px": Field(0.5, number(0, 100, low_open=True), "added in quadrature to every view's 2D sigmas, pixels"),
+        "swap_check": Field(True, boolean, "swap back a view's left/right joints that the other views see mirrored"),
+        "swap_ratio": Field(0.5, number(0, 1, low_open=True),
+                            "swap when the pair's reprojection error drops below this fraction"),
+        "swap_margin_px": Field(15.0, number(0, 1e6),
+                                "... and by more than this many pixels (both joints together; closer pairs never swap)"),
     },
     "noise_model": {
         "size_fraction": Field(0.017, number(0, 1), "2D sigma of detections without covariances (OpenPose, VoxelPose "
