@@ -141,26 +141,36 @@ class MediaClock:
         return self.start_ns + first_ns + int(round((index - first) * self.period_ns))
 
 
+class SystemClock:
+    """The clocks a file reader paces and stamps by; tests pass their own object with these three methods."""
+
+    monotonic_ns = staticmethod(time.monotonic_ns)
+    time_ns = staticmethod(time.time_ns)
+    sleep = staticmethod(time.sleep)
+
+
 class _Pacer:
     """Sleeps so that frame k is released no earlier than start + k / fps (no pacing when fps is None)."""
 
-    def __init__(self, fps: Optional[float]):
+    def __init__(self, fps: Optional[float], clock=SystemClock):
         self._period_ns = int(1e9 / fps) if fps else 0
-        self._start_ns = time.monotonic_ns()
+        self._clock = clock
+        self._start_ns = clock.monotonic_ns()
 
     def wait(self, index: int) -> None:
         if self._period_ns:
-            delay_ns = self._start_ns + index * self._period_ns - time.monotonic_ns()
+            delay_ns = self._start_ns + index * self._period_ns - self._clock.monotonic_ns()
             if delay_ns > 0:
-                time.sleep(delay_ns / 1e9)
+                self._clock.sleep(delay_ns / 1e9)
 
 
 class VideoFileReader:
     """A video file, paced at its own frame rate (`pace=True`, as a camera would deliver it) or as fast as
     it decodes. File timestamps are not wall-clock times, so the capture time is the clock at grab; with
-    `media_start_ns` it is that plus the frame's presentation time (`MediaClock`), and nothing is paced."""
+    `media_start_ns` it is that plus the frame's presentation time (`MediaClock`), and nothing is paced.
+    `clock`: where the time comes from (SystemClock)."""
 
-    def __init__(self, path: str, pace: bool = True, media_start_ns: Optional[int] = None):
+    def __init__(self, path: str, pace: bool = True, media_start_ns: Optional[int] = None, clock=SystemClock):
         if not os.path.isfile(path):
             raise SourceError(f"video {path!r}: no such file "
                               f"(give a video file, an image folder or a camera)")
@@ -174,7 +184,8 @@ class VideoFileReader:
         if media_start_ns is not None:
             self.media_clock = MediaClock(media_start_ns, self.fps, f"video {path!r}")
             pace = False
-        self._pacer = _Pacer(self.fps if pace and self.fps > 0 else None)
+        self._clock = clock
+        self._pacer = _Pacer(self.fps if pace and self.fps > 0 else None, clock)
         self._index = 0
 
     def read(self) -> Optional[Frame]:
@@ -185,7 +196,7 @@ class VideoFileReader:
             capture_ns = self.media_clock.stamp(self._index, self._cap.get(cv2.CAP_PROP_POS_MSEC))
         else:
             self._pacer.wait(self._index)
-            capture_ns = time.time_ns()
+            capture_ns = self._clock.time_ns()
         frame = Frame(check_image(image, f"video {self.path!r} frame {self._index}"), capture_ns, self._index)
         self._index += 1
         return frame

@@ -36,32 +36,61 @@ def test_video_file_every_frame_in_order_unpaced(tmp_path):
         assert abs(level(f.image) - f.index * 8) <= 4  # the content is this frame's
     stamps = [f.capture_ns for f in frames]
     assert stamps == sorted(stamps)
-    assert abs(stamps[-1] - time.time_ns()) < 5e9  # UTC nanoseconds, not the file's time
+    assert stamps[0] > 1.6e18  # UTC nanoseconds (after 2020), not the file's own time
 
 
 def test_unpaced_frame_is_stamped_when_handed_over(tmp_path):
     source = sources.open_source(write_video(str(tmp_path / "clip.avi"), frames=3), pace=False)
     try:
-        time.sleep(0.3)  # the reader has read ahead and waits for the slot
+        source.get(timeout=2.0)
+        asked_ns = time.time_ns()        # the reader has read ahead meanwhile and waits for the slot
         frame = source.get(timeout=2.0)
-        assert 0 <= time.time_ns() - frame.capture_ns < 50e6  # not 300 ms old
+        assert frame.capture_ns >= asked_ns  # stamped when handed over, not when it was read ahead
     finally:
         source.stop()
+
+
+class StepClock:
+    """A clock whose time moves only when the code under test sleeps (or a test advances it)."""
+
+    def __init__(self, start_ns=10 ** 18):
+        self.now_ns = start_ns
+        self.slept = []
+
+    def monotonic_ns(self):
+        return self.now_ns
+
+    def time_ns(self):
+        return self.now_ns
+
+    def sleep(self, seconds):
+        self.slept.append(seconds)
+        self.now_ns += int(round(seconds * 1e9))
 
 
 def test_video_paced_at_file_fps(tmp_path):
     path = write_video(str(tmp_path / "clip.avi"), frames=10, fps=20.0)
-    start = time.monotonic()
-    source = sources.open_source(path, pace=True)
+    clock = StepClock()
+    reader = sources.VideoFileReader(path, pace=True, clock=clock)
     try:
-        frames = take_all(source)
+        frames = [reader.read() for _ in range(10)]
+        assert reader.read() is None
     finally:
-        source.stop()
-    elapsed = time.monotonic() - start
-    assert len(frames) == 10
-    assert elapsed >= 9 / 20.0 - 0.02  # 10 frames at 20 fps span 0.45 s
-    spacing = np.diff([f.capture_ns for f in frames]) / 1e9
-    assert np.median(spacing) == pytest.approx(0.05, abs=0.02)
+        reader.close()
+    stamps = np.array([f.capture_ns for f in frames])
+    assert [f.index for f in frames] == list(range(10))
+    assert np.all(np.diff(stamps) == 50_000_000)      # frame k released at start + k / 20 s, stamped then
+    assert sum(clock.slept) == pytest.approx(0.45)
+    clock.now_ns += 2_000_000_000                       # a consumer 2 s late: no sleeping to catch up
+    reader = sources.VideoFileReader(path, pace=True, clock=clock)
+    try:
+        reader.read()
+        clock.now_ns += 1_000_000_000
+        before = len(clock.slept)
+        reader.read()
+        assert len(clock.slept) == before
+    finally:
+        reader.close()
 
 
 def test_image_folder_sorted_and_skips_unreadable(tmp_path):
