@@ -4,6 +4,7 @@ closed loop on simulated sensors with a report; `edgepose tune-feedback`: the fe
 import argparse
 import json
 import os
+import signal
 import sys
 
 from .backend_commands import LAYOUTS, load_recording
@@ -261,6 +262,10 @@ def _gains(alpha, beta):
         raise CliError("--alpha %r --beta %r: need alpha, beta >= 0 and alpha + beta < 1 (paper eq. 5)" % (alpha, beta))
 
 
+def _interrupt(signum, _frame) -> None:
+    raise KeyboardInterrupt("signal %d" % signum)
+
+
 def demo_command(args) -> int:
     from edgepose.sim.demo import DemoError, LoopOptions, SceneSpec
     from edgepose.sim.demo_main import demo, table
@@ -268,10 +273,13 @@ def demo_command(args) -> int:
     _gains(args.alpha, args.beta)
     spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
     command = "edgepose demo " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["demo"] else "edgepose demo"
+    signal.signal(signal.SIGTERM, _interrupt)   # SIGTERM stops every child as SIGINT does
     try:
         report = demo(spec, LoopOptions(alpha=args.alpha, beta=args.beta), args.out, args.ablation, command)
     except DemoError as error:
         raise CliError(str(error))
+    for warning in report["verdict"]["warnings"]:
+        print("edgepose demo: WARNING: %s" % warning, file=sys.stderr)
     if args.json:
         print(json.dumps(report, indent=1))
     else:

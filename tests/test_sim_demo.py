@@ -53,7 +53,30 @@ def test_demo_writes_its_files(demo_report):
     with open(os.path.join(out, "report.json")) as handle:
         assert json.load(handle)["runs"]["feedback"]["mpjpe_mm"] == report["runs"]["feedback"]["mpjpe_mm"]
     with open(os.path.join(out, "report.md")) as handle:
-        assert "3D MPJPE (mm) w fb" in handle.read()
+        text = handle.read()
+    assert "3D MPJPE (mm) w fb" in text and "3D MPJPE difference" in text and "verdict: feedback" in text
+
+
+def test_demo_verdict_matches_its_figures_and_its_poses_evaluate(demo_report):
+    report, out = demo_report
+    verdict, runs = report["verdict"], report["runs"]
+    change = runs["feedback"]["mpjpe_mm"]["average"] - runs["no_feedback"]["mpjpe_mm"]["average"]
+    assert verdict["mpjpe_mm_difference"]["average"] == pytest.approx(change)
+    assert verdict["feedback_helped"] == (change < 0)
+    worse = [c for c in CLASSES if verdict["mpjpe_mm_difference"][c] is not None
+             and verdict["mpjpe_mm_difference"][c] > 1.0]
+    assert bool(worse) == any("worse for" in w for w in verdict["warnings"])
+    result = _edgepose("eval", os.path.join(out, "poses_feedback.jsonl"), "--sim-gt",
+                       os.path.join(out, "ground_truth.npz"), "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["mpjpe_mm"]["average"] > 0
+
+
+def test_demo_refuses_what_it_cannot_do_before_running():
+    result = _edgepose("demo", "--out", "/proc/nope", "--seconds", "1")
+    assert result.returncode == 2 and "--out /proc/nope: cannot write there" in result.stderr
+    result = _edgepose("demo", "--persons", "100", "--seconds", "1")
+    assert result.returncode == 2 and "holds at most" in result.stderr
 
 
 def test_tune_feedback_runs_its_trials():
