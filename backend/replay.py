@@ -6,7 +6,6 @@ replay fuses feedback the way that fusion behaves on Gaussians: matched persons 
 boxes, IoU >= min_iou) get, per joint present in both, the product of the detection's and the feedback's
 Gaussians. Joints the detector missed stay missed.
 """
-import sys
 from typing import Callable, Dict, Iterator, Optional, Tuple
 
 import numpy as np
@@ -76,13 +75,3 @@ def replay(recording: Recording, pipeline: Pipeline, *, fps: float, feedback: bo
             progress(k + 1, len(recording.frames))
         yield k, result
 
-
-def progress_bar(done: int, total: int, *, stream=sys.stderr, width: int = 40) -> None:
-    """A one-line progress bar, only on a terminal."""
-    if not stream.isatty():
-        return
-    filled = width * done // max(total, 1)
-    stream.write(f"\rreplay [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
-    if done == total:
-        stream.write("\n")
-    stream.flush()

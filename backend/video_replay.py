@@ -12,7 +12,6 @@ same output on every run.
 """
 import logging
 import os
-import sys
 import time
 from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence
 
@@ -27,7 +26,8 @@ from edgepose.proto.camera import Camera
 from .detections import DetectionsError, match_cameras
 from .jsonl import JsonlWriter
 from .pipeline import Pipeline, StepResult, pipeline_from_config, single_threaded_blas
-from .replay import EPOCH_NS, progress_bar
+from .progress import Progress
+from .replay import EPOCH_NS
 from .sync import FrameSet
 
 log = logging.getLogger(__name__)
@@ -169,15 +169,6 @@ def replay_videos(videos: Dict[str, Video], sensors: Dict[str, SensorPipeline], 
             source.stop()
 
 
-def progress(done: int, total: int, *, stream=sys.stderr) -> None:
-    """`replay.progress_bar` on a terminal; elsewhere (a log, CI) a line at every tenth of `total` and at the end."""
-    if stream.isatty():
-        progress_bar(done, total, stream=stream)
-    elif done == total or done % max(total // 10, 1) == 0:
-        stream.write(f"replay: {done}/{total} frames\n")
-        stream.flush()
-
-
 class ReplaySummary(NamedTuple):
     """Counts of one replay: frames, persons written, per camera the feedback outcomes, and the wall time."""
 
@@ -193,12 +184,13 @@ class ReplaySummary(NamedTuple):
 
 def run(videos: Dict[str, Video], sensors: Dict[str, SensorPipeline], pipeline: Pipeline,
         write: Callable[[VideoStep, float], None], *, start_ns: int = EPOCH_NS,
-        max_frames: Optional[int] = None, report: Optional[Callable[[int, int], None]] = progress) -> ReplaySummary:
+        max_frames: Optional[int] = None, report: Optional[Callable[[int, int], None]] = None) -> ReplaySummary:
     """Replay and hand each step with its media time in seconds to `write`; returns the counts."""
     total = min(v.frames for v in videos.values())
     total = total if max_frames is None else min(total, max_frames)
     outcomes: Dict[str, Dict[str, int]] = {name: {} for name in videos}
     frames = persons = 0
+    report = report or Progress("replay")
     began = time.perf_counter()
     for step in replay_videos(videos, sensors, pipeline, start_ns=start_ns, max_frames=max_frames):
         write(step, (step.result.skeletons.time_ns - start_ns) / 1e9)

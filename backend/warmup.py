@@ -8,9 +8,11 @@ the real rig: a ring of as many cameras with two walking persons exercises assoc
 the skeleton model, tracking (tracks published after `min_hits`) and the feedback reprojection.
 """
 import logging
+import os
 import time
 from typing import Callable, Sequence
 
+import numba
 import numpy as np
 from edgepose.proto.camera import Camera
 
@@ -26,6 +28,10 @@ def warm_up(make_pipeline: Callable[[Sequence[Camera]], Pipeline], cameras: int,
     """Run `frames` steps of ``make_pipeline(rig)`` (built like the real one, discarded after) on a synthetic
     ring of `cameras` cameras; returns the seconds it took (compiling, on a cold cache)."""
     started = time.monotonic()
+    cache = numba.config.CACHE_DIR
+    if not os.path.isdir(cache) or not os.listdir(cache):
+        log.warning("backend: compiling the fusion kernels (the first run on this machine or after an upgrade: "
+                    "about a minute; cached in %s after that)", cache)
     rig = ring_rig(max(2, cameras))
     pipeline = make_pipeline(rig)
     truth = walking_persons(2, frames, fps=fps, seed=0)

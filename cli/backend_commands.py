@@ -123,6 +123,7 @@ def replay_mcap_command(args) -> int:
 
     from edgepose.backend.jsonl import JsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
+    from edgepose.backend.progress import Progress
     from edgepose.backend.recording import (
         CALIBRATION_ATTACHMENT,
         CONFIG_ATTACHMENT,
@@ -130,7 +131,6 @@ def replay_mcap_command(args) -> int:
         read_recording,
         replay_recording,
     )
-    from edgepose.backend.replay import progress_bar
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
@@ -162,11 +162,12 @@ def replay_mcap_command(args) -> int:
     except (ConfigError, RecordingError, ValueError) as error:
         raise CliError(str(error)) from None
     identical = 0
+    progress = Progress("replay")
     try:
         for k, (recorded, result) in enumerate(replay_recording(recording.sets, pipeline)):
             writer.write(result.skeletons, frame=k)
             identical += result.skeletons_payload == recorded.payload
-            progress_bar(k + 1, len(recording.sets))
+            progress(k + 1, len(recording.sets))
     finally:
         writer.close()
     summary = {"sets": len(recording.sets), "identical": identical, "unused_frames": recording.unused_frames,
@@ -234,7 +235,8 @@ def replay_command(args) -> int:
         raise CliError("--calibration is needed with --openpose and --voxelpose-pickle")
     from edgepose.backend.jsonl import JsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
-    from edgepose.backend.replay import progress_bar, replay
+    from edgepose.backend.progress import Progress
+    from edgepose.backend.replay import replay
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
@@ -254,7 +256,7 @@ def replay_command(args) -> int:
     persons = 0
     try:
         for k, result in replay(recording, pipeline, fps=args.fps, feedback=not args.no_feedback,
-                                progress=progress_bar):
+                                progress=Progress("replay")):
             writer.write(result.skeletons, frame=k, t=k / args.fps)
             persons += len(result.skeletons.ids)
     finally:

@@ -9,7 +9,6 @@ additive only (beta = 0), multiplicative only (alpha = 0), and both (the main ru
 """
 import json
 import os
-import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -20,6 +19,7 @@ from edgepose.backend.detections import Recording, default_cov
 from edgepose.backend.evaluate import _json_ready, evaluate_scene
 from edgepose.backend.jsonl import JsonlWriter
 from edgepose.backend.pipeline import Pipeline
+from edgepose.backend.progress import Progress
 from edgepose.backend.replay import replay
 from edgepose.proto.wire import decode_frame2d, decode_skeletons3d
 
@@ -40,29 +40,22 @@ WARMUP_S = 1.0
 
 
 class _Progress:
-    """One progress bar over all runs of the command, on stderr when it is a terminal."""
+    """One progress report over all runs of the command (`backend.progress.Progress`: a bar on a terminal,
+    periodic lines with the time left elsewhere), in thousandths of the whole."""
 
-    def __init__(self, runs: int, stream=sys.stderr, width: int = 40):
-        self.runs, self.done, self.stream, self.width = runs, 0, stream, width
-        self.label = ""
+    def __init__(self, runs: int):
+        self.runs, self.done = runs, 0
+        self._progress = Progress("demo")
 
     def start(self, label: str) -> Callable[[float], None]:
-        self.label = label
+        self._progress.label = "demo (%s)" % label
         return self.update
 
     def update(self, fraction: float) -> None:
-        if not self.stream.isatty():
-            return
-        total = (self.done + min(max(fraction, 0.0), 1.0)) / self.runs
-        filled = int(self.width * total)
-        self.stream.write("\rdemo [%s%s] %3d%% %-28s" % ("#" * filled, "." * (self.width - filled), 100 * total,
-                                                         self.label))
-        self.stream.flush()
+        self._progress(int(1000 * (self.done + min(max(fraction, 0.0), 1.0)) / self.runs), 1000)
 
     def finish_run(self) -> None:
         self.done += 1
-        if self.done == self.runs and self.stream.isatty():
-            self.stream.write("\n")
 
 
 def replayed(record: RunRecord, scene, nets, *, skeleton_model: bool = True, isotropic: bool = False) -> Dict:

@@ -6,10 +6,12 @@ beta = share * (1 - alpha), so every proposal is a valid pair. One run without f
 gives the baseline the gains are to beat.
 """
 import logging
+import sys
 import tempfile
 from typing import Dict
 
 import numpy as np
+from edgepose.backend.progress import Progress
 from hyperopt import STATUS_OK, Trials, fmin, hp, tpe
 
 from .demo import LoopOptions, SceneSpec, ground_truth, run_closed_loop
@@ -36,9 +38,15 @@ def tune_gains(spec: SceneSpec, trials: int = 12, seed: int = 0) -> Dict[str, ob
         beta = float(params["share"]) * (1.0 - alpha)
         error = mpjpe(LoopOptions(alpha=alpha, beta=beta))
         history.append({"alpha": alpha, "beta": beta, "mpjpe_mm": error if np.isfinite(error) else None})
+        progress(len(history) + 1, trials + 1)
+        sys.stderr.write("tune-feedback: trial %d/%d alpha %.3f beta %.3f: MPJPE %.1f mm\n"
+                         % (len(history), trials, alpha, beta, error))
         return {"loss": error if np.isfinite(error) else NO_POSES_MM, "status": STATUS_OK}
 
+    progress = Progress("tune-feedback")
+    progress(0, trials + 1)
     baseline = mpjpe(LoopOptions(feedback=False))
+    progress(1, trials + 1)
     space = {"alpha": hp.uniform("alpha", 0.0, 0.3), "share": hp.uniform("share", 0.0, 0.95)}
     fmin(objective, space, algo=tpe.suggest, max_evals=int(trials), trials=Trials(),
          rstate=np.random.default_rng(seed), show_progressbar=False)
