@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 from typing import Optional
 
 from .errors import CliError
@@ -245,16 +244,15 @@ def _board_serial() -> Optional[str]:
 
 def _apply(args, provision) -> int:
     candidates = args.apply
-    bundle = provision.find_bundle(candidates)
-    if bundle is None:
+    serial = _board_serial() if args.root == "/" else None
+    # An ApplyError (a ProvisionError) reaches the journal as a CliError naming the step and the fix.
+    manifest = provision.apply_first(candidates, root=args.root, board_serial=serial, remove=args.remove)
+    if manifest is None:
         print(f"no provisioning bundle in {', '.join(candidates)}: nothing to apply")
         return 0
-    serial = _board_serial() if args.root == "/" else None
-    manifest = provision.apply_bundle(bundle, root=args.root, board_serial=serial)
-    if args.remove:
-        shutil.rmtree(bundle)
     if args.json:
-        print(json.dumps({"applied": bundle, "sensor_id": manifest["sensor_id"], "removed": args.remove}))
+        print(json.dumps({"sensor_id": manifest["sensor_id"], "hostname": manifest["hostname"],
+                          "removed": args.remove}))
     else:
-        print(f"applied bundle {bundle}: sensor {manifest['sensor_id']}, hostname {manifest['hostname']}")
+        print(f"applied bundle for sensor {manifest['sensor_id']}, hostname {manifest['hostname']}")
     return 0

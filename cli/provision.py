@@ -24,9 +24,11 @@ The inventory (YAML)::
 """
 
 import copy
+import functools
 import os
 import re
 import shutil
+import signal
 from typing import Any, Dict, List, Optional
 
 import yaml
@@ -316,27 +318,145 @@ def load_bundle(bundle: str) -> Dict[str, Any]:
     return manifest
 
 
-def apply_bundle(bundle: str, root: str = "/", board_serial: Optional[str] = None) -> Dict[str, Any]:
-    """Install a bundle into the system at ``root``: config, intrinsics, keys, time server, hostname.
+STATUS_FILE = STATE_DIR + "/provisioning.yaml"
+# The steps of applying a bundle, in order. Each one rewrites its files whole (atomically), so rerunning
+# it after a kill or a failure gives the same result; the marker comes last, after the bundle is gone.
+APPLY_STEPS = ("check", "keys", "config", "time", "hostname", "remove", "marker")
+# Test hook (not for production): SIGKILL the process right after the named step (or "remove:renamed",
+# between renaming the bundle away and deleting it), so a test can kill an apply at each step.
+KILL_AFTER_ENV = "EDGEPOSE_PROVISION_KILL_AFTER"
+KILL_POINTS = APPLY_STEPS[:5] + ("remove:renamed",) + APPLY_STEPS[5:]
+REMOVING_SUFFIX = ".removing"
+_RETRY = "then reboot, or `systemctl restart edgepose-firstboot`, to retry: every step reruns safely"
+STEP_FIXES = {
+    "check": "put this board's bundle (from `edgepose provision --inventory ... --out ...`) in place, " + _RETRY,
+    "remove": "make the bundle's folder writable (is /boot mounted read-write?), " + _RETRY,
+}
+STEP_FIX_DEFAULT = "make sure the root file system is mounted read-write and has free space, " + _RETRY
 
-    When both the bundle and ``board_serial`` name a serial they must match (the wrong board's bundle
-    would clone another sensor's identity). Ownership is left to the caller (the first-boot unit chowns
-    /var/lib/edgepose to the service user).
+
+class ApplyError(ProvisionError):
+    """A first-boot step failed; carries the step and the fix (also in the status file)."""
+
+    def __init__(self, step: str, error: str) -> None:
+        self.step, self.error = step, error
+        self.fix = STEP_FIXES.get(step, STEP_FIX_DEFAULT)
+        super().__init__(f"provisioning failed at step {step}: {error}; fix: {self.fix}")
+
+
+def read_status(root: str = "/") -> Optional[Dict[str, Any]]:
+    """The first-boot status file (state running/failed/done, step, error, fix), None when absent or
+    unreadable (a status must never stop the sensor)."""
+    try:
+        doc = _read_yaml(os.path.join(root, STATUS_FILE), "provisioning status")
+    except ProvisionError:
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _kill_point(name: str) -> None:
+    if os.environ.get(KILL_AFTER_ENV) == name:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def apply_first(candidates: List[str], root: str = "/", board_serial: Optional[str] = None,
+                remove: bool = False) -> Optional[Dict[str, Any]]:
+    """First boot: apply the first bundle found among ``candidates``; finish an apply a kill interrupted.
+
+    Returns the manifest applied (or finished), None when there is nothing to do.
     """
-    manifest = load_bundle(bundle)
-    sid = manifest["sensor_id"]
-    if manifest.get("serial") and board_serial and str(manifest["serial"]) != board_serial:
-        raise ProvisionError(f"bundle {bundle} is for board serial {manifest['serial']} ({sid}) but this "
-                             f"board is {board_serial}: put this board's bundle in place")
-    state = os.path.join(root, STATE_DIR)
-    key_dir = os.path.join(state, "keys")
+    for folder in candidates:  # a kill during removal left the renamed bundle: finish deleting it
+        leftover = os.path.normpath(folder) + REMOVING_SUFFIX
+        if os.path.isdir(leftover):
+            _Transaction(root, read_status(root) or {"done": []}).run(
+                [("remove", functools.partial(shutil.rmtree, leftover))])
+    bundle = find_bundle(candidates)
+    if bundle is not None:
+        return apply_bundle(bundle, root=root, board_serial=board_serial, remove=remove)
+    status = read_status(root)
+    marker = os.path.join(root, PROVISIONED_MARKER)
+    removed = status is not None and "hostname" in status.get("done", []) and status.get("step") in (
+        "remove", "marker")
+    if removed and not os.path.isfile(marker):
+        manifest = _mapping("provisioning status manifest", status.get("manifest"))
+        _Transaction(root, status).run([("marker", lambda: _write_marker(root, manifest))])
+        return manifest
+    return None
+
+
+def apply_bundle(bundle: str, root: str = "/", board_serial: Optional[str] = None,
+                 remove: bool = False) -> Dict[str, Any]:
+    """Install a bundle into the system at ``root``: keys, config, intrinsics, time server, hostname; with
+    ``remove`` delete the bundle (its secret key) before writing the marker.
+
+    Runs the `APPLY_STEPS`, recording each in the status file (`read_status`); a failing step raises
+    `ApplyError` naming the step and the fix. When both the bundle and ``board_serial`` name a serial they
+    must match (the wrong board's bundle would clone another sensor's identity). Ownership is left to the
+    caller (the first-boot unit chowns /var/lib/edgepose to the service user).
+    """
+    manifest: Dict[str, Any] = {}
+    status: Dict[str, Any] = {"bundle": bundle, "done": []}
+    transaction = _Transaction(root, status)
+
+    def check() -> None:
+        manifest.update(load_bundle(bundle))
+        if manifest.get("serial") and board_serial and str(manifest["serial"]) != board_serial:
+            raise ProvisionError(f"bundle {bundle} is for board serial {manifest['serial']} "
+                                 f"({manifest['sensor_id']}) but this board is {board_serial}: put this "
+                                 "board's bundle in place")
+        status.update(sensor_id=manifest["sensor_id"], manifest=dict(manifest))
+
+    steps = [("check", check), ("keys", lambda: _install_keys(bundle, root)),
+             ("config", lambda: _install_config(bundle, root)), ("time", lambda: _install_time(bundle, root)),
+             ("hostname", lambda: _install_hostname(root, manifest["hostname"]))]
+    if remove:
+        steps.append(("remove", lambda: _remove_bundle(bundle)))
+    steps.append(("marker", lambda: _write_marker(root, manifest)))
+    transaction.run(steps)
+    return manifest
+
+
+class _Transaction:
+    """Runs named steps, writing the status file before and after each (what is done, what failed)."""
+
+    def __init__(self, root: str, status: Dict[str, Any]) -> None:
+        self.path = os.path.join(root, STATUS_FILE)
+        self.status = status
+
+    def _save(self, **fields: Any) -> None:
+        self.status.update(fields)
+        _write(self.path, yaml_text(self.status))
+
+    def run(self, steps: List[Any]) -> None:
+        for name, action in steps:
+            self._save(state="running", step=name, error=None, fix=None)
+            try:
+                action()
+            except (ValueError, OSError) as exc:  # ProvisionError, KeyFileError, ConfigError
+                failure = ApplyError(name, str(exc))
+                self._save(state="failed", error=failure.error, fix=failure.fix)
+                raise failure from None
+            self.status["done"] = [s for s in self.status["done"] if s != name] + [name]
+            self._save(state="done" if name == "marker" else "running")
+            _kill_point(name)
+
+
+def _install_keys(bundle: str, root: str) -> None:
+    key_dir = os.path.join(root, STATE_DIR, "keys")
     os.makedirs(key_dir, mode=0o700, exist_ok=True)
     os.chmod(key_dir, 0o700)
-    for name in os.listdir(os.path.join(bundle, "keys")):
+    for name in sorted(os.listdir(os.path.join(bundle, "keys"))):
         mode = keys.SECRET_MODE if name.endswith(keys.SECRET_SUFFIX) else keys.PUBLIC_MODE
         _write(os.path.join(key_dir, name), _read_text(os.path.join(bundle, "keys", name)), mode)
+
+
+def _install_config(bundle: str, root: str) -> None:
+    state = os.path.join(root, STATE_DIR)
     _write(os.path.join(state, "sensor.yaml"), _read_text(os.path.join(bundle, "sensor.yaml")), 0o640)
     _write(os.path.join(state, "camera.yaml"), _read_text(os.path.join(bundle, "camera.yaml")))
+
+
+def _install_time(bundle: str, root: str) -> None:
     _write(os.path.join(root, "etc/edgepose/chrony-server.conf"),
            _read_text(os.path.join(bundle, "chrony-server.conf")))
     template = os.path.join(root, CHRONY_TEMPLATE)
@@ -344,12 +464,28 @@ def apply_bundle(bundle: str, root: str = "/", board_serial: Optional[str] = Non
     if os.path.isfile(template) and os.path.isdir(chrony_dir):
         original = os.path.join(chrony_dir, "chrony.conf")
         if os.path.isfile(original) and not os.path.exists(original + ".orig"):
-            shutil.copy2(original, original + ".orig")
+            _write(original + ".orig", _read_text(original))
         _write(original, _read_text(template))
-    _write(os.path.join(root, "etc/hostname"), manifest["hostname"] + "\n")
-    _set_hosts_entry(os.path.join(root, "etc/hosts"), manifest["hostname"])
+
+
+def _install_hostname(root: str, hostname: str) -> None:
+    _write(os.path.join(root, "etc/hostname"), hostname + "\n")
+    _set_hosts_entry(os.path.join(root, "etc/hosts"), hostname)
+
+
+def _remove_bundle(bundle: str) -> None:
+    """Rename the bundle away in one step (no half-deleted bundle is ever found again), then delete it;
+    `apply_first` finishes a deletion a kill interrupted."""
+    renamed = os.path.normpath(bundle) + REMOVING_SUFFIX
+    if os.path.isdir(renamed):
+        shutil.rmtree(renamed)
+    os.rename(bundle, renamed)
+    _kill_point("remove:renamed")
+    shutil.rmtree(renamed)
+
+
+def _write_marker(root: str, manifest: Dict[str, Any]) -> None:
     _write(os.path.join(root, PROVISIONED_MARKER), yaml_text(manifest))
-    return manifest
 
 
 def _set_hosts_entry(path: str, hostname: str) -> None:
