@@ -14,6 +14,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import zmq
 from edgepose.proto import security, wire
 
+from .clock import ClockWatch
 from .crop_tracker import CropTracker
 from .feedback import FeedbackGains
 from .feedback_receiver import FeedbackReceiver
@@ -71,7 +72,7 @@ class Stats:
 
 
 def _counters(stats: Stats, source: LatestFrameSource, sender: FrameSender,
-              receiver: Optional[FeedbackReceiver]) -> Dict[str, object]:
+              receiver: Optional[FeedbackReceiver], clock: Optional[ClockWatch] = None) -> Dict[str, object]:
     counters = {
         "frames": stats.frames, "sent": sender.sent, "send_dropped": sender.dropped,
         "encode_errors": stats.encode_errors, "source_dropped": source.dropped,
@@ -82,6 +83,9 @@ def _counters(stats: Stats, source: LatestFrameSource, sender: FrameSender,
     if receiver is not None:
         counters["feedback"].update(received=receiver.received, superseded=receiver.superseded,
                                     malformed=receiver.malformed)
+    if clock is not None:
+        counters.update(unsynced_frames=clock.unsynced_frames, clock_synced=clock.state.synced,
+                        clock_offset_ms=clock.state.offset_ms)
     return counters
 
 
@@ -91,7 +95,8 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                max_frames: Optional[int] = None, stop: Optional[threading.Event] = None,
                notifier: Optional[Notifier] = None, stall_s: float = 10.0,
                socket_security: Optional[security.SocketSecurity] = None, backend_key: Optional[bytes] = None,
-               agent_factory: Optional[AgentFactory] = None, slot: Optional[list] = None) -> Dict[str, object]:
+               agent_factory: Optional[AgentFactory] = None, slot: Optional[list] = None,
+               clock: Optional[ClockWatch] = None) -> Dict[str, object]:
     """Run the sensor until the source ends, `max_frames` frames were processed or `stop` is set.
 
     `make_stages()` builds the detector and pose stages here, in the inference thread; `pipeline_factory`
@@ -104,7 +109,9 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     `socket_security` and `backend_key` make the PUSH and SUB sockets CURVE clients of the backend (None:
     plain). `agent_factory(status)` builds the config agent (polled every loop; `status()` gives its
     figures); `slot` is the one-element list holding the running pipeline, which the agent may replace.
-    The result has "restart": True when an applied config needs a fresh process.
+    The result has "restart": True when an applied config needs a fresh process. `clock` (None: not
+    checked) is waited for before the first stamp, re-read with each statistics line (its state and
+    offset go into the log and STATUS) and counts the frames stamped while unsynchronised.
     """
     stop = stop or threading.Event()
     notifier = notifier or Notifier()
@@ -116,6 +123,8 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     slot = slot if slot is not None else []
     agent = None
     try:
+        if clock is not None:
+            clock.wait_for_sync(notifier.status)
         detector, pose, models_id = make_stages()
         slot[:] = [pipeline_factory(detector, pose, models_id)]
         sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context,
@@ -136,13 +145,16 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                     break
             if heartbeat[0] >= next_log:
                 next_log += agent.running["logging"]["interval_s"] if agent is not None else log_interval_s
-                figures, counters = stats.report(), _counters(stats, source, sender, receiver)
-                log.info("sensor %s: %s %s", sensor_id, figures, counters)
+                figures, counters = stats.report(), _counters(stats, source, sender, receiver, clock)
+                clock_text = "" if clock is None else ", " + clock.refresh().describe()
+                log.info("sensor %s: %s %s%s", sensor_id, figures, counters, clock_text)
                 notifier.status(f"{figures['fps']} fps, sent {counters['sent']}, dropped "
-                                f"{counters['send_dropped']}, source losses {counters['source_losses']}")
+                                f"{counters['send_dropped']}, source losses {counters['source_losses']}{clock_text}")
             frame = source.get(timeout=0.5)
             if frame is not None:
                 taken_ns = time.monotonic_ns()
+                if clock is not None:
+                    clock.frame_stamped()
                 feedback = receiver.poll() if receiver is not None else None
                 if feedback is not None and slot[0].feedback is not None:   # the one aimed at this frame
                     feedback = receiver.for_capture(frame.capture_ns, int(slot[0].feedback.max_ahead_s * 1e9))
@@ -162,7 +174,7 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                 sock.close()
         context.term()
         notifier.close()
-    final = _counters(stats, source, sender, receiver) if sender is not None else {"frames": 0}
+    final = _counters(stats, source, sender, receiver, clock) if sender is not None else {"frames": 0}
     if agent is not None:
         final["restart"] = agent.exit_requested
         final["config_version"] = agent.running["version"]
@@ -340,4 +352,11 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
                       feedback_endpoint=feedback["endpoint"] if feedback["enabled"] else None,
                       sensor_id=config["sensor"]["id"], log_interval_s=config["logging"]["interval_s"],
                       max_frames=max_frames, stop=stop, socket_security=socket_security, backend_key=backend_key,
-                      agent_factory=agent_factory, slot=slot)
+                      agent_factory=agent_factory, slot=slot, clock=clock_watch(config, frames))
+
+
+def clock_watch(config: Dict[str, object], source: LatestFrameSource) -> Optional[ClockWatch]:
+    """The clock check of a live camera (None for a recording: its stamps are not this board's clock's)."""
+    if source.recorded:
+        return None
+    return ClockWatch(config["clock"]["wait_sync_s"], config["clock"]["max_offset_ms"])

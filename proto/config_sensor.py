@@ -76,6 +76,12 @@ SENSOR_SCHEMA = {
         "sndhwm": Field(4, positive_int, "frames queued at most while the backend is away"),
         "linger_ms": Field(200, non_negative_int, "how long a closing socket may still send"),
     },
+    "clock": {
+        "wait_sync_s": Field(60.0, number(0, 80), "seconds a live camera waits at start for chrony to report sync "
+                             "before the first stamp (below the unit's TimeoutStartSec 90 s); 0: no wait"),
+        "max_offset_ms": Field(5.0, number(0, 10000, low_open=True),
+                               "chrony offset beyond which the clock counts as unsynchronised (frames flagged)"),
+    },
     "logging": {
         "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
         "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),
