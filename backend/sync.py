@@ -21,6 +21,7 @@ from typing import Deque, Dict, Iterable, List, Optional, Tuple
 from edgepose.proto.wire import Frame2D
 
 _INTERVALS = 8   # recent capture intervals per sensor whose minimum bounds the next capture
+_OFFSET_WINDOW = 64   # recent arrivals per sensor whose smallest lag is its clock offset estimate
 
 
 @dataclass
@@ -40,6 +41,19 @@ class SensorSyncStats:
     rejoins: int = 0         # times it came back after such a timeout
     skew_sum_ns: int = 0     # sum over used frames of |capture time - set pivot|
     skew_max_ns: int = 0
+    lags_ns: Deque[int] = field(default_factory=lambda: deque(maxlen=_OFFSET_WINDOW), repr=False)
+
+    def arrived(self, frame: Frame2D, now_ns: int) -> None:
+        """Note one message's lag: arrival on the backend's clock minus its send time on the sensor's."""
+        self.lags_ns.append(now_ns - int(frame.send_ns))
+
+    @property
+    def clock_offset_ms(self) -> Optional[float]:
+        """The backend's clock minus the sensor's, estimated as the smallest lag over the last
+        `_OFFSET_WINDOW` messages (so it includes the shortest network transit, well under 1 ms on a LAN):
+        tens of ms or more mean the sensor's clock is off and its frames will miss their sets. None before
+        the first message."""
+        return min(self.lags_ns) / 1e6 if self.lags_ns else None
 
     @property
     def dropped(self) -> int:
@@ -151,6 +165,7 @@ class FrameSync:
             sensor.active = True
             st.rejoins += 1 if st.received else 0
         st.received += 1
+        st.arrived(frame, now_ns)
         sensor.last_seen_ns = now_ns
         size = self.sizes.get(frame.sensor_id)
         if size is not None and (frame.width, frame.height) != size:

@@ -285,3 +285,19 @@ def test_a_skipped_capture_costs_only_that_sensor_its_frame():
     assert all(len({f.seq for f in fs.frames.values()}) == 1 for fs in sets)
     assert [k for k, fs in enumerate(sets) if "c" not in fs.frames] == [10, 20]
     assert [sync.stats()[s].dropped for s in "abc"] == [0, 0, 0]
+
+
+def test_clock_offset_estimate_is_the_smallest_lag_of_the_window():
+    """A sensor whose clock runs 40 ms behind the backend's, with transit of 1 to 9 ms: the estimate is the
+    offset plus the shortest transit, for every frame received, dropped ones too."""
+    sync = FrameSync(["a", "b"])
+    assert sync.stats()["a"].clock_offset_ms is None
+    transits_ms = [5, 1, 9, 3]
+    for k, transit in enumerate(transits_ms):
+        sent_ms = 1000 + 33 * k          # on the sensor's clock
+        sync.push(frame("a", sent_ms), now_ns=(sent_ms + 40 + transit) * MS)
+    assert sync.stats()["a"].clock_offset_ms == pytest.approx(40 + min(transits_ms))
+    sync.push(frame("a", 1000), now_ns=int(1040.5 * MS))   # a duplicate: dropped, its lag still counts
+    assert sync.stats()["a"].duplicate == 1
+    assert sync.stats()["a"].clock_offset_ms == pytest.approx(40.5)
+    assert sync.stats()["b"].clock_offset_ms is None
