@@ -228,8 +228,10 @@ def sensor_config(board: Dict[str, Any], defaults: Dict[str, Any],
 
 
 def _write(path: str, text: str, mode: int = 0o644) -> None:
-    """Write atomically (temp file in the same folder, fsync, rename) with the final mode from the start."""
+    """Write atomically (temp file in the same folder, fsync, rename) with the final mode from the start;
+    the temp file of a write a kill cut short goes first."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
+    files.remove_stale_temps(path)
     files.write_atomic(path, text.encode("utf-8"), mode)
 
 

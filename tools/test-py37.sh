@@ -38,4 +38,4 @@ wanted = {"numpy": "1.16.2", "protobuf": "3.6.1", "PyYAML": "3.13", "pyzmq": "17
 assert found == wanted, found
 PY
 .venv37/bin/python -m pytest -q -p no:cacheprovider tests/test_proto_*.py tests/test_device_*.py tests/test_cli_core.py \
-  tests/test_ops_provision.py tests/test_fleet_agent.py tests/test_fleet_device.py tests/test_fleet_atomic.py "$@"
+  tests/test_ops_provision.py tests/test_ops_firstboot.py tests/test_fleet_agent.py tests/test_fleet_device.py tests/test_fleet_atomic.py "$@"
