@@ -62,10 +62,9 @@ class ClockWatch:
     """
 
     def __init__(self, wait_sync_s: float = 60.0, max_offset_ms: float = 5.0, poll_s: float = 1.0,
-                 chronyc: str = "chronyc", sleep: Callable[[float], None] = time.sleep) -> None:
+                 chronyc: str = "chronyc") -> None:
         self.wait_sync_s, self.max_offset_ms, self.poll_s = wait_sync_s, max_offset_ms, poll_s
         self._command: List[str] = [chronyc, "-c", "tracking"]
-        self._sleep = sleep
         self.state = ClockState(False, None, "", "not asked yet")
         self.unsynced_frames = 0
 
@@ -93,7 +92,7 @@ class ClockWatch:
         state = self.refresh()
         while not state.synced and time.monotonic() < deadline:
             report("waiting up to %gs for the clock: %s" % (self.wait_sync_s, state.describe()))
-            self._sleep(self.poll_s)
+            time.sleep(self.poll_s)
             state = self.refresh()
         if not state.synced:
             log.warning("starting with an unsynchronised clock (clock.wait_sync_s %g): %s; frames stamped "
