@@ -49,9 +49,11 @@ def test_control_fields(deb):
     assert fields["Architecture"] == "all"
     depends = [d.strip() for d in fields["Depends"].split(",")]
     assert depends[0] == "python3 (>= 3.7)"
+    names = [d.split(" (")[0] for d in depends]
     for package in ("python3-numpy", "python3-zmq", "python3-yaml", "python3-protobuf", "python3-opencv",
                     "python3-scipy", "python3-pycoral", "python3-tflite-runtime"):
-        assert package in depends
+        assert package in names
+    assert "python3-protobuf (>= 3.6.1)" in depends and "python3-yaml (>= 3.13)" in depends  # Debian 10's own
     assert int(dpkg_deb("-f", deb, "Installed-Size")) > 0
 
 
