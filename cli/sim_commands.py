@@ -1,6 +1,7 @@
 """`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat);
 `edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR); `edgepose demo`: the
-closed loop on simulated sensors with a report; `edgepose tune-feedback`: the feedback gain search."""
+closed loop on simulated sensors with a report; `edgepose tune-feedback`: the feedback gain search;
+`edgepose sim detections`: a simulated recording (calibration, OpenPose JSON, ground truth) for replay and eval."""
 import argparse
 import json
 import os
@@ -47,6 +48,7 @@ def register(subparsers) -> None:
     sim.add_argument("--json", action="store_true", help="print JSON")
     sim.set_defaults(func=bench_sim)
     register_demo(subparsers)
+    register_sim(subparsers)
 
 
 def _frame_ranges(values):
@@ -227,4 +229,109 @@ def tune_command(args) -> int:
         print("best: alpha %.3f beta %.3f (MPJPE %s mm; without feedback %s mm)"
               % (result["alpha"], result["beta"], _number(result["mpjpe_mm"]),
                  _number(result["without_feedback_mpjpe_mm"])))
+    return 0
+
+
+SIM_RIGS = ["h36m", "shelf", "lab16", "large_room", "site64"]  # edgepose.sim.rigs.RIG_NAMES, without numpy here
+
+
+def register_sim(subparsers) -> None:
+    sim = subparsers.add_parser("sim", help="simulated recordings to run replay and eval on",
+                                description="Simulated recordings with a ground truth, in the formats of real ones.")
+    commands = sim.add_subparsers(dest="sim_command", metavar="COMMAND")
+    commands.required = True
+    det = commands.add_parser(
+        "detections", help="a simulated multi-camera recording of 2D detections with realistic errors",
+        description="Simulates persons walking in a rig's area and writes what an OpenPose/HRNet-like detector "
+                    "would report in every camera: OUT/calibration.toml, OUT/pose/<camera>_json/"
+                    "<camera>_000000000123_keypoints.json (COCO-17: replay --layout coco17), OUT/gt.npz "
+                    "(eval --sim-gt) and OUT/sim.json. The errors (noise growing with depth, occlusion, "
+                    "left/right swaps, missing joints and persons, false positives) are those of "
+                    "edgepose.sim.detection_model.DetectionErrors.")
+    det.add_argument("--rig", choices=SIM_RIGS, default="large_room", help="camera rig (default large_room)")
+    det.add_argument("--persons", type=_positive(int, "--persons"), default=6, help="persons (default 6)")
+    det.add_argument("--seconds", type=_positive(float, "--seconds"), default=10.0, help="length (default 10)")
+    det.add_argument("--fps", type=_positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
+    det.add_argument("--seed", type=int, default=0, help="seed of the scene and the errors (default 0)")
+    det.add_argument("--out", required=True, help="folder to write the recording into (must not hold one)")
+    errors = det.add_mutually_exclusive_group()
+    errors.add_argument("--clean", action="store_true", help="no detection errors (exact projections, conf 1)")
+    errors.add_argument("--errors", metavar="YAML",
+                        help="YAML mapping of DetectionErrors fields to override, e.g. 'swap_rate: 0.02'")
+    det.add_argument("--stats", action="store_true",
+                     help="also measure the written detections' error rates against the truth and print them")
+    det.add_argument("--json", action="store_true", help="print the summary as JSON")
+    det.set_defaults(func=sim_detections_command)
+
+
+def _detection_errors(args):
+    from edgepose.sim.detection_model import DetectionErrors
+
+    if args.clean:
+        return DetectionErrors.clean()
+    if not args.errors:
+        return DetectionErrors()
+    import yaml
+
+    try:
+        with open(args.errors) as f:
+            values = yaml.safe_load(f) or {}
+    except (OSError, yaml.YAMLError) as error:
+        raise CliError("--errors %s: cannot read it as YAML (%s)" % (args.errors, error))
+    if not isinstance(values, dict):
+        raise CliError("--errors %s: must be a mapping of DetectionErrors fields to numbers, got %r"
+                       % (args.errors, values))
+    try:
+        return DetectionErrors.from_dict(values, source=args.errors)
+    except (TypeError, ValueError) as error:
+        raise CliError(str(error))
+
+
+def sim_detections_command(args) -> int:
+    from edgepose.sim.detection_model import simulate_detections
+    from edgepose.sim.recording import LAYOUT, write_recording
+    from edgepose.sim.rigs import make_rig
+    from edgepose.sim.scene import simulate
+
+    if os.path.exists(os.path.join(args.out, "pose")):
+        raise CliError("--out %s already holds a recording (%s): remove it or choose another folder"
+                       % (args.out, os.path.join(args.out, "pose")))
+    errors = _detection_errors(args)
+    rig = make_rig(args.rig)
+    try:
+        scene = simulate(rig.area, persons=args.persons, seconds=args.seconds, fps=args.fps, seed=args.seed)
+    except ValueError as error:
+        raise CliError(str(error))
+    detections = simulate_detections(rig.cameras, scene, errors, seed=args.seed)
+    info = {"rig": args.rig, "persons": args.persons, "seconds": args.seconds, "fps": args.fps, "seed": args.seed,
+            "layout": LAYOUT, "errors": errors.to_dict()}
+    calibration, pose, truth = write_recording(args.out, rig.cameras, scene, detections, info)
+    summary = dict(info, frames=len(scene.joints), cameras=len(rig.cameras), calibration=calibration, pose=pose,
+                   ground_truth=truth)
+    if args.stats:
+        from edgepose.sim.detection_stats import measure
+
+        frames = [{cam.name: d.frame(t) for cam, d in zip(rig.cameras, detections)} for t in range(len(scene.joints))]
+        summary["measured"] = measure(frames, rig.cameras, scene)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return 0
+    print("%d cameras x %d frames of %d persons (rig %s, seed %d, %s errors) -> %s"
+          % (len(rig.cameras), len(scene.joints), args.persons, args.rig, args.seed,
+             "no" if args.clean else "realistic", args.out))
+    print("replay: edgepose replay --calibration %s --openpose %s --layout %s --fps %g --out poses.jsonl"
+          % (calibration, pose, LAYOUT, args.fps))
+    print("eval:   edgepose eval poses.jsonl --sim-gt %s" % truth)
+    if args.stats:
+        m = summary["measured"]
+        print("measured: %.3f false positives per view-frame, person miss %.3f, joint miss body %.3f face %.3f "
+              "hidden %.3f, swaps %.4f, hidden joints %.2f, mean conf %.2f"
+              % (m["false_positives_per_view_frame"], m["person_miss_rate"], m["joint_miss_rate"]["body"],
+                 m["joint_miss_rate"]["face"], m["joint_miss_rate"]["hidden"], m["swap_rate"], m["hidden_share"],
+                 m["conf_mean"]))
+        print("sigma / size by confidence: " + "  ".join(
+            "%.2f-%.2f %.4f (gross %.3f)" % (b["conf"][0], b["conf"][1], b["sigma_rel"], b["gross"])
+            for b in m["by_conf"] if b["n"]))
+        print("median error by depth: " + "  ".join(
+            "%g-%g m %.0f mm" % (b["depth_m"][0], b["depth_m"][1], b["median_error_mm"]) for b in m["by_depth"]))
     return 0

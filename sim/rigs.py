@@ -9,6 +9,9 @@ World frame: metres, z up, floor at z = 0 (the frame of ``edgepose.sim.scene``).
   f ~ 1060-1130 px), all looking at the point nearest to the dataset's optical axes.
 - ``lab16``: 16 ceiling cameras, 3 m high along the walls of a 12x16 m lab, tilted down toward the centre,
   640x480 px with a wide-ish lens (f = 330 px, 88 degrees horizontal field of view).
+- ``large_room``: the same 12x16 m room with 16 full-HD cameras (1920x1080, f = 1100 px) at 3 m along the
+  walls; persons walk 2.5 m or more from the walls (hip centres 3.3 m), so they are 3 to 15 m from the cameras.
+- ``site64``: a 24x32 m hall with 64 such cameras at 3.5 m along the walls, for 12 persons (3 to 30 m).
 """
 from typing import NamedTuple, Sequence, Tuple
 
@@ -72,25 +75,52 @@ def _shelf(rng: np.random.RandomState) -> Rig:
     return Rig("shelf", CameraRig(cams), (-1.4, -1.8, 2.2, 1.6))
 
 
-def _lab16(rng: np.random.RandomState) -> Rig:
-    width, depth, height = 12.0, 16.0, 3.0
-    # 16 points evenly spaced along the walls, starting in a corner.
-    corners = np.array([(-6.0, -8.0), (6.0, -8.0), (6.0, 8.0), (-6.0, 8.0), (-6.0, -8.0)])
+def _wall_positions(width: float, depth: float, count: int) -> np.ndarray:
+    """`count` floor points (count, 2) evenly spaced along the walls of a width x depth room centred on the
+    origin, starting in the corner (-width / 2, -depth / 2) and going counter-clockwise."""
+    x, y = width / 2, depth / 2
+    corners = np.array([(-x, -y), (x, -y), (x, y), (-x, y), (-x, -y)])
     walls = np.diff(corners, axis=0)
-    along = np.arange(16) * 2.0 * (width + depth) / 16
+    along = np.arange(count) * 2.0 * (width + depth) / count
     wall = np.searchsorted(np.cumsum(np.linalg.norm(walls, axis=1)), along, side="right")
     start = np.concatenate([[0.0], np.cumsum(np.linalg.norm(walls, axis=1))])[wall]
     direction = walls[wall] / np.linalg.norm(walls[wall], axis=1, keepdims=True)
-    xy = corners[wall] + direction * (along - start)[:, None]
+    return corners[wall] + direction * (along - start)[:, None]
+
+
+def _lab16(rng: np.random.RandomState) -> Rig:
+    width, depth, height = 12.0, 16.0, 3.0
     cams = []
-    for i, p in enumerate(xy):
+    for i, p in enumerate(_wall_positions(width, depth, 16)):
         eye = np.array([p[0], p[1], height])
         target = np.array([0.55 * p[0], 0.55 * p[1], 0.8])  # 45 % of the way to the centre, hip height
         cams.append(_camera(i, (640, 480), 330.0, (-0.08, 0.01, 0.0, 0.0, 0.0), eye, target, rng))
     return Rig("lab16", CameraRig(cams), (-width / 2, -depth / 2, width / 2, depth / 2))
 
 
-_BUILDERS = {"h36m": _h36m, "shelf": _shelf, "lab16": _lab16}
+def _wall_rig(name: str, room: Tuple[float, float], height: float, count: int, inset_m: float, aim_m: float,
+              rng: np.random.RandomState) -> Rig:
+    """`count` 1920x1080 cameras (f = 1100 px: 82 x 52 degrees) at `height` along the walls of a room, each
+    looking at hip height `aim_m` toward the centre; persons walk `inset_m` or more from the walls."""
+    width, depth = room
+    cams = []
+    for i, p in enumerate(_wall_positions(width, depth, count)):
+        eye = np.array([p[0], p[1], height])
+        target = np.append(p * (1.0 - aim_m / np.linalg.norm(p)), 0.9)
+        cams.append(_camera(i, (1920, 1080), 1100.0, (-0.05, 0.01, 0.0, 0.0, 0.0), eye, target, rng))
+    x, y = width / 2 - inset_m, depth / 2 - inset_m
+    return Rig(name, CameraRig(cams), (-x, -y, x, y))
+
+
+def _large_room(rng: np.random.RandomState) -> Rig:
+    return _wall_rig("large_room", (12.0, 16.0), 3.0, 16, 2.5, 5.0, rng)
+
+
+def _site64(rng: np.random.RandomState) -> Rig:
+    return _wall_rig("site64", (24.0, 32.0), 3.5, 64, 2.5, 7.0, rng)
+
+
+_BUILDERS = {"h36m": _h36m, "shelf": _shelf, "lab16": _lab16, "large_room": _large_room, "site64": _site64}
 RIG_NAMES = tuple(_BUILDERS)
 
 

@@ -81,29 +81,66 @@ def _with_virtual(joints: np.ndarray) -> np.ndarray:
     return np.concatenate([joints, np.stack(extra, axis=-2)], axis=-2)
 
 
-def observe(camera: Camera, joints: np.ndarray, depth_margin_m: float = 0.08) -> View:
-    """Project one frame's joints (P, 17, 3) and find, by depth order, which are occluded and by whom."""
-    points = _with_virtual(joints)
-    cam = camera.world_to_camera(points)
-    depth = cam[..., 2]
-    pixels = camera.project(points)
-    f = camera.K[0, 0]
-    a, b = pixels[:, _CAP_A], pixels[:, _CAP_B]  # (P, S, 2)
-    za, zb = depth[:, _CAP_A], depth[:, _CAP_B]
-    radius = f * _CAPSULES[:, 2] / np.maximum((za + zb) / 2.0, 0.1)
-    q = pixels[:, :NUM_JOINTS, None, None, :]  # joint (P, J) against capsule (P', S)
-    ab = b - a
+def _cover(q: np.ndarray, zq: np.ndarray, a: np.ndarray, b: np.ndarray, za: np.ndarray, zb: np.ndarray,
+           radius: np.ndarray, depth_margin_m: float):
+    """Joints q (n, J, 2) at depth zq (n, J) against capsules a-b (n, S, 2) at depths za, zb (n, S) with image
+    radius (n, S): covered (n, J, S), the capsule's nearest image point (n, J, S, 2) and its depth (n, J, S)."""
+    q, a, ab = q[:, :, None, :], a[:, None], (b - a)[:, None]
     s = np.clip(np.sum((q - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-9), 0.0, 1.0)
     closest = a + s[..., None] * ab
-    near = np.linalg.norm(q - closest, axis=-1) < radius
-    in_front = za + s * (zb - za) < depth[:, :NUM_JOINTS, None, None] - depth_margin_m
-    covered = near & in_front & (za > 0) & (zb > 0)  # (P, J, P', S)
-    P = len(joints)
-    own = np.eye(P, dtype=bool)[:, None, :, None]
-    covered_self = covered & own & ~_OWN_CAPSULE[None, :, None, :]
-    z = depth[:, :NUM_JOINTS]
-    return View(pixels[:, :NUM_JOINTS], z, camera.in_image(pixels[:, :NUM_JOINTS]) & (z > 0.1),
-                covered_self.any(axis=(2, 3)), (covered & ~own).any(axis=(2, 3)))
+    near = np.linalg.norm(q - closest, axis=-1) < radius[:, None]
+    cover_depth = za[:, None] + s * (zb - za)[:, None]
+    covered = near & (cover_depth < zq[..., None] - depth_margin_m) & (za > 0)[:, None] & (zb > 0)[:, None]
+    return covered, closest, cover_depth
+
+
+def occlusions(camera: Camera, joints: np.ndarray, depth_margin_m: float = 0.08):
+    """Depth-ordered occlusion of joints (..., P, 17, 3) in `camera`: pixels (..., P, 17, 2), depth (..., P, 17),
+    occluded by the own body (..., P, 17), by another person (..., P, 17), and the image point of the nearest
+    other person's capsule that covers the joint (..., P, 17, 2; NaN where none does).
+
+    Every body part is a capsule; a joint is occluded where a capsule nearer to the camera by `depth_margin_m`
+    covers it in the image. Only person pairs whose image boxes overlap are tested."""
+    lead, P = joints.shape[:-3], joints.shape[-3]
+    points = _with_virtual(joints.reshape((-1,) + joints.shape[-3:]))
+    depth = camera.world_to_camera(points)[..., 2]
+    pixels = camera.project(points)
+    a, b = pixels[..., _CAP_A, :], pixels[..., _CAP_B, :]  # (T, P, S, 2)
+    za, zb = depth[..., _CAP_A], depth[..., _CAP_B]
+    radius = camera.K[0, 0] * _CAPSULES[:, 2] / np.maximum((za + zb) / 2.0, 0.1)
+    q, zq = pixels[..., :NUM_JOINTS, :], depth[..., :NUM_JOINTS]
+    with np.errstate(invalid="ignore"):
+        lo_q, hi_q = np.fmin.reduce(q, axis=-2), np.fmax.reduce(q, axis=-2)  # (T, P, 2), NaN-free
+        reach = radius[..., None]
+        lo_c = np.fmin.reduce(np.fmin(a, b) - reach, axis=-2)
+        hi_c = np.fmax.reduce(np.fmax(a, b) + reach, axis=-2)
+        overlap = np.all((lo_q[:, :, None] <= hi_c[:, None]) & (lo_c[:, None] <= hi_q[:, :, None]), axis=-1)
+    overlap |= np.eye(P, dtype=bool)
+    t, p, o = np.nonzero(overlap)  # frame, joints' person, capsules' person
+    covered, closest, cover_depth = _cover(q[t, p], zq[t, p], a[t, o], b[t, o], za[t, o], zb[t, o],
+                                           radius[t, o], depth_margin_m)
+    own = p == o
+    shape = (len(points), P, NUM_JOINTS)
+    occluded_self = np.zeros(shape, dtype=bool)
+    occluded_self[t[own], p[own]] = (covered[own] & ~_OWN_CAPSULE).any(axis=-1)
+    nearest = np.where(covered[~own], cover_depth[~own], np.inf)  # (n, J, S)
+    pick = np.argmin(nearest, axis=-1)
+    row_depth = np.take_along_axis(nearest, pick[..., None], axis=-1)[..., 0]
+    row_point = np.take_along_axis(closest[~own], pick[..., None, None], axis=-2)[..., 0, :]
+    t, p = t[~own], p[~own]
+    best = np.full(shape, np.inf)
+    np.minimum.at(best, (t, p), row_depth)
+    point = np.full(shape + (2,), np.nan)
+    r, j = np.nonzero(np.isfinite(row_depth) & (row_depth == best[t, p]))
+    point[t[r], p[r], j] = row_point[r, j]
+    out = pixels[..., :NUM_JOINTS, :], zq, occluded_self, np.isfinite(best), point
+    return tuple(x.reshape(lead + x.shape[1:]) for x in out)
+
+
+def observe(camera: Camera, joints: np.ndarray, depth_margin_m: float = 0.08) -> View:
+    """Project one frame's joints (P, 17, 3) and find, by depth order, which are occluded and by whom."""
+    pixels, z, occluded_self, occluded_other, _ = occlusions(camera, joints, depth_margin_m)
+    return View(pixels, z, camera.in_image(pixels) & (z > 0.1), occluded_self, occluded_other)
 
 
 class _Smooth:

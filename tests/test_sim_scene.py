@@ -106,7 +106,8 @@ def test_look_at_points_the_optical_axis_at_the_target():
 @pytest.mark.parametrize("name", RIG_NAMES)
 def test_rigs_see_the_persons_of_their_area(name):
     rig = make_rig(name)
-    expected = {"h36m": (4, (1000, 1000)), "shelf": (5, (1032, 776)), "lab16": (16, (640, 480))}[name]
+    expected = {"h36m": (4, (1000, 1000)), "shelf": (5, (1032, 776)), "lab16": (16, (640, 480)),
+                "large_room": (16, (1920, 1080)), "site64": (64, (1920, 1080))}[name]
     assert len(rig.cameras) == expected[0]
     assert all(c.size == expected[1] for c in rig.cameras)
     scene = simulate(rig.area, persons=3, seconds=5.0, seed=1)
