@@ -186,7 +186,7 @@ def _false_positives(camera: Camera, scene: Scene, errors: DetectionErrors, rng:
     mean_frames = max(errors.false_positive_s * scene.fps, 1.0)
     K = rng.poisson(errors.false_positive_rate * (T + mean_frames) / mean_frames)
     start = rng.uniform(-mean_frames, T, K)
-    length = rng.exponential(mean_frames, K) + 1.0
+    length = 1.0 + rng.exponential(mean_frames - 1.0, K)  # at least a frame, mean_frames on average
     t = np.arange(T)[:, None]
     alive = (t >= start) & (t < start + length)
     poses = scene.joints[rng.randint(0, T, K), rng.randint(0, scene.joints.shape[1], K)][:, None]  # (K, 1, 17, 3)
