@@ -2,7 +2,8 @@
 
 Per camera and frame, COCO-17 keypoints (u, v, confidence) of every person, with the failure modes of real
 detectors: pixel noise that scales with the person's size in the image and grows as the confidence falls,
-with a pixel floor (so the metric error grows with depth), confidence that drops for small persons, gross
+that stops shrinking below the net's input size (so the metric error grows with depth), confidence that
+drops for small persons, gross
 misplacements, depth-ordered occlusion by the own body and by other persons (occluded joints lose
 confidence, are missed, or are taken from the occluder), left/right swaps of limb pairs and whole-body flips,
 missing joints, missing persons, false-positive persons and image-boundary truncation. Every rate and scale
@@ -31,8 +32,9 @@ views, residual in the left-out view; person height = vertical extent of the det
   mean confidence of 0.9, 150 px 0.37-0.40, 46-49 px 0.14-0.15 (`conf_half_size_px` = 130: confidence
   halves at 130 px); 8.4 % of joints below 0.3.
 - Not measurable on these recordings (one person, or three frames) and set from the detectors' design:
-  `sigma_floor_px` (sub-pixel localisation of a stride-4 heatmap on an upsampled small person, about 1.5
-  image px), the occlusion effects and the missed-person rates.
+  `min_size_px` (a top-down net sees every person at its input height, 256 px for HRNet: a smaller person is
+  upsampled, so its pixel error stops shrinking; OpenPose at its default 368-px net height has heatmap cells
+  of 23 image px on a 1080-p image, alike), the occlusion effects and the missed-person rates.
 """
 from dataclasses import asdict, dataclass, fields
 from typing import List, NamedTuple
@@ -65,7 +67,7 @@ class DetectionErrors:
 
     sigma_rel: float = 0.013          # pixel sigma per axis / size at confidence 1
     sigma_conf_gain: float = 1.0      # sigma x (1 + gain x (1 - confidence))
-    sigma_floor_px: float = 3.0       # added in quadrature: the error a small person cannot go below
+    min_size_px: float = 256.0        # sigma scales with hypot(size, min_size_px): the net's input height
     bias_share: float = 0.95          # share of the noise variance that drifts slowly (per view and joint)
     correlation_s: float = 0.8        # correlation time of the drift and of every event process
     conf_peak: float = 0.75           # confidence of a visible body joint of a large person
@@ -205,7 +207,7 @@ def _false_positives(camera: Camera, scene: Scene, errors: DetectionErrors, rng:
     uv = camera.project(placed)
     size = person_size_px(camera, placed)[:, None, None]
     ok = camera.in_front(placed) & camera.in_image(uv)
-    noise = np.hypot(errors.sigma_rel * size, errors.sigma_floor_px) * rng.standard_normal((T, K, NUM_JOINTS, 2))
+    noise = errors.sigma_rel * np.hypot(size, errors.min_size_px) * rng.standard_normal((T, K, NUM_JOINTS, 2))
     conf = errors.false_positive_conf * rng.uniform(0.5, 1.5, (T, K, NUM_JOINTS))
     conf = np.where(ok & (rng.uniform(size=(T, K, NUM_JOINTS)) > 0.3), np.clip(conf, 0.0, 1.0), 0.0)
     keypoints = np.concatenate([uv + noise, conf[..., None]], axis=-1)
@@ -233,7 +235,7 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
     visible_conf = np.clip(conf * np.where(hidden_self, e.self_occlusion_conf, 1.0), 0.0, 1.0)
     conf = np.clip(visible_conf * np.where(hidden_other, e.other_occlusion_conf, 1.0), 0.0, 1.0)
 
-    sigma = np.hypot(e.sigma_rel * size * (1.0 + e.sigma_conf_gain * (1.0 - conf)), e.sigma_floor_px)
+    sigma = e.sigma_rel * (1.0 + e.sigma_conf_gain * (1.0 - conf)) * np.hypot(size, e.min_size_px)
     drift = np.sqrt(e.bias_share) * slow(NUM_JOINTS, 2)
     white = np.sqrt(1.0 - e.bias_share) * rng.standard_normal((T, P, NUM_JOINTS, 2))
     uv = pixels + sigma[..., None] * (drift + white)

@@ -15,7 +15,7 @@ from edgepose.sim.rigs import make_rig
 from edgepose.sim.scene import Scene, simulate
 
 RATES = dict(swap_rate=0.05, swap_side_rate=0.0, flip_rate=0.0, miss_rate=0.05, person_miss_rate=0.1,
-             false_positive_rate=0.5, false_positive_s=0.2)
+             false_positive_rate=0.5, false_positive_s=0.2, min_size_px=0.0)
 
 
 def _record(tmp_path, *options, seconds="4", fps="15", persons="4"):
