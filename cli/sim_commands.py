@@ -248,7 +248,12 @@ def register_sim(subparsers) -> None:
                     "(eval --sim-gt) and OUT/sim.json. The errors (noise growing with depth, occlusion, "
                     "left/right swaps, missing joints and persons, false positives) are those of "
                     "edgepose.sim.detection_model.DetectionErrors.")
-    det.add_argument("--rig", choices=SIM_RIGS, default="large_room", help="camera rig (default large_room)")
+    where = det.add_mutually_exclusive_group()
+    where.add_argument("--rig", choices=SIM_RIGS, help="camera rig (default large_room)")
+    where.add_argument("--calibration", metavar="FILE",
+                       help="simulate your own cameras instead (TOML, JSON/YAML, Shelf/Campus; z up, floor z = 0)")
+    det.add_argument("--area", metavar="X0,Y0,X1,Y1",
+                     help="floor area the persons walk in, metres (with --calibration; default the rig's)")
     det.add_argument("--persons", type=_positive(int, "--persons"), default=6, help="persons (default 6)")
     det.add_argument("--seconds", type=_positive(float, "--seconds"), default=10.0, help="length (default 10)")
     det.add_argument("--fps", type=_positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
@@ -287,24 +292,49 @@ def _detection_errors(args):
         raise CliError(str(error))
 
 
+def _sim_rig(args):
+    """The rig to simulate: a named one, or the cameras of --calibration with --area."""
+    from edgepose.proto.calibration import CalibrationError, load_calibration
+    from edgepose.proto.camera import CameraRig
+    from edgepose.sim.rigs import Rig, make_rig
+
+    if not args.calibration:
+        if args.area:
+            raise CliError("--area applies to --calibration only (a named rig has its own area)")
+        return make_rig(args.rig or "large_room")
+    if not args.area:
+        raise CliError("--calibration needs --area X0,Y0,X1,Y1: the floor area (metres) the persons walk in")
+    try:
+        area = tuple(float(v) for v in args.area.split(","))
+    except ValueError:
+        area = ()
+    if len(area) != 4 or not (area[0] < area[2] and area[1] < area[3]):
+        raise CliError("--area %r: use X0,Y0,X1,Y1 in metres with X0 < X1 and Y0 < Y1, e.g. -2,-1,0.5,1"
+                       % args.area)
+    try:
+        cameras = CameraRig(load_calibration(args.calibration))
+    except (CalibrationError, ValueError) as error:
+        raise CliError(str(error))
+    return Rig(os.path.basename(args.calibration), cameras, area)
+
+
 def sim_detections_command(args) -> int:
     from edgepose.sim.detection_model import simulate_detections
     from edgepose.sim.recording import LAYOUT, write_recording
-    from edgepose.sim.rigs import make_rig
     from edgepose.sim.scene import simulate
 
     if os.path.exists(os.path.join(args.out, "pose")):
         raise CliError("--out %s already holds a recording (%s): remove it or choose another folder"
                        % (args.out, os.path.join(args.out, "pose")))
     errors = _detection_errors(args)
-    rig = make_rig(args.rig)
+    rig = _sim_rig(args)
     try:
         scene = simulate(rig.area, persons=args.persons, seconds=args.seconds, fps=args.fps, seed=args.seed)
     except ValueError as error:
         raise CliError(str(error))
     detections = simulate_detections(rig.cameras, scene, errors, seed=args.seed)
-    info = {"rig": args.rig, "persons": args.persons, "seconds": args.seconds, "fps": args.fps, "seed": args.seed,
-            "layout": LAYOUT, "errors": errors.to_dict()}
+    info = {"rig": rig.name, "area": list(rig.area), "persons": args.persons, "seconds": args.seconds,
+            "fps": args.fps, "seed": args.seed, "layout": LAYOUT, "errors": errors.to_dict()}
     calibration, pose, truth = write_recording(args.out, rig.cameras, scene, detections, info)
     summary = dict(info, frames=len(scene.joints), cameras=len(rig.cameras), calibration=calibration, pose=pose,
                    ground_truth=truth)
@@ -317,7 +347,7 @@ def sim_detections_command(args) -> int:
         print(json.dumps(summary, indent=1))
         return 0
     print("%d cameras x %d frames of %d persons (rig %s, seed %d, %s errors) -> %s"
-          % (len(rig.cameras), len(scene.joints), args.persons, args.rig, args.seed,
+          % (len(rig.cameras), len(scene.joints), args.persons, rig.name, args.seed,
              "no" if args.clean else "realistic", args.out))
     print("replay: edgepose replay --calibration %s --openpose %s --layout %s --fps %g --out poses.jsonl"
           % (calibration, pose, LAYOUT, args.fps))

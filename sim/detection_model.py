@@ -1,40 +1,40 @@
 """Realistic 2D detections of a bottom-up (OpenPose) or top-down (HRNet) detector, from the simulator's truth.
 
 Per camera and frame, COCO-17 keypoints (u, v, confidence) of every person, with the failure modes of real
-detectors: pixel noise that scales with the person's size in the image and grows as the confidence falls,
-that stops shrinking below the net's input size (so the metric error grows with depth), confidence that
-drops for small persons, gross
-misplacements, depth-ordered occlusion by the own body and by other persons (occluded joints lose
-confidence, are missed, or are taken from the occluder), left/right swaps of limb pairs and whole-body flips,
-missing joints, missing persons, false-positive persons and image-boundary truncation. Every rate and scale
-is a field of `DetectionErrors`.
+detectors: pixel noise that scales with the person's size in the image, grows as the confidence falls and
+stops shrinking below the net's input size (so the metric error grows with depth); confidence that drops
+for small persons; gross misplacements; depth-ordered occlusion by the own body and by other persons
+(occluded joints lose confidence, are missed, or are taken from the occluder); left/right swaps of limb
+pairs and whole-body flips; missing joints and persons; false-positive persons; image-boundary truncation.
+Every rate and scale is a field of `DetectionErrors`.
 
 Real detector errors are slow: on the Pose2Sim recording the frame-to-frame correlation of a joint's error
 is 0.95 at 60 fps. So the noise is mostly a per-view, per-joint bias that drifts (an AR(1) process with
 `correlation_s`), and every event (miss, swap, misplacement, ...) is an AR(1) Gaussian process above the
 quantile of its rate: the long-run share of frames with the event is the configured rate, in runs.
 
-Defaults, measured with ``tools/measure-detection-errors.py`` (leave-one-out robust triangulation of the other
-views, residual in the left-out view; person height = vertical extent of the detected joints):
-- Pose2Sim demo, OpenPose BODY_25B, 4 views x 100 frames, persons 405..820 px: residual sigma per axis
-  0.023 / 0.029 / 0.023 / 0.030 x height at confidence 0.7-0.85 / 0.5-0.7 / 0.3-0.5 / < 0.3 (gross errors
-  left out; a 3-view estimate adds about a fifth, so a view's own sigma is about 0.02 x height at conf 0.6:
-  `sigma_rel` 0.013 x (1 + 1.0 x (1 - conf)) gives 0.018-0.022);
-  gross errors (> 8 % of the height, median 9 %) on 5.6 % / 12 % / 19 % of joints at confidence 0.5-0.7 /
-  0.3-0.5 / < 0.3 (`gross_*`); left/right swaps 9 in 2766 pair observations, 0.33 % (`swap_rate`);
-  face joints missing 19.5 % of the time, body joints 0.1 % (`miss_rate`, `face_miss_rate`, one person
-  walking freely in view: a crowd misses more); confidence 0.63 +- 0.07 on the body, 0.43 on the face
-  (`conf_peak`, `face_conf`); error correlation 0.95 / 0.92 / 0.87 at lags of 1 / 2 / 4 frames at 60 fps,
-  i.e. about 95 % of the variance drifts with a correlation time of about 0.8 s (`bias_share`,
-  `correlation_s`); a second, low-confidence person (mean 0.40) in 0.50 of the view-frames (a bystander or
-  a false positive: `false_positive_rate` takes a fifth of it).
+Where the defaults come from (``tools/measure-detection-errors.py``: each joint of each view against the
+leave-one-out robust triangulation of the other views; height = vertical extent of the detected joints):
+- Pose2Sim demo, OpenPose BODY_25B, 4 views x 100 frames at 60 fps, one person 405..820 px tall: residual
+  sigma per axis 0.023 / 0.029 / 0.023 / 0.030 x height at confidence 0.7-0.85 / 0.5-0.7 / 0.3-0.5 / < 0.3
+  (gross errors left out); gross errors (> 8 % of the height) on 7.6 % / 5.6 % / 12 % / 19 % of joints, 7.5 %
+  of all; left/right swaps 0.33 % of pair observations; face joints missing 19.5 % of the time, body joints
+  0.1 % (self-occluded joints are inferred, not dropped); confidence 0.63 +- 0.07 on the body, 0.43 on the
+  face; error correlation 0.95 / 0.92 / 0.87 at lags of 1 / 2 / 4 frames (about 98 % of the variance drifts,
+  correlation time about 0.8 s); a second, low-confidence person (mean 0.40) in 0.50 of the view-frames
+  (a bystander or a false positive: `false_positive_rate` takes a fifth of it).
 - Shelf, HRNet (mmpose fixture), 15 view-frames, 3.9 persons per view: persons taller than 350 px have a
   mean confidence of 0.9, 150 px 0.37-0.40, 46-49 px 0.14-0.15 (`conf_half_size_px` = 130: confidence
   halves at 130 px); 8.4 % of joints below 0.3.
-- Not measurable on these recordings (one person, or three frames) and set from the detectors' design:
-  `min_size_px` (a top-down net sees every person at its input height, 256 px for HRNet: a smaller person is
-  upsampled, so its pixel error stops shrinking; OpenPose at its default 368-px net height has heatmap cells
-  of 23 image px on a 1080-p image, alike), the occlusion effects and the missed-person rates.
+- Not measurable there (one person, or three frames) and set from the detectors' design: `min_size_px`
+  (a top-down net sees every person at its input height, 256 px for HRNet: a smaller person is upsampled,
+  so its pixel error stops shrinking; OpenPose at its default 368-px net height has heatmap cells of 23 image
+  px on a 1080-p image, alike), the effects of occlusion by other persons and the missed-person rates.
+- Check: the same analysis of these defaults simulated on the Pose2Sim cameras (`edgepose sim detections
+  --calibration .cache/pose2sim/calibration/Calib_qualisys.toml --area=-2.3,-1,0.5,1 --persons 1
+  --seconds 1.67 --fps 60`, seeds 2, 4, 6, 7; persons 706-786 px): sigma 0.028 / 0.025 / 0.021 x height at
+  confidence 0.3-0.5 / 0.5-0.7 / 0.7-0.85 (seed 2), gross 4.8-9.9 % of all joints, swaps 0.11-1.2 % of pairs,
+  face joints missing 6-19 %, error correlation 0.89-0.93 at lag 1.
 """
 from dataclasses import asdict, dataclass, fields
 from typing import List, NamedTuple
@@ -46,7 +46,7 @@ from scipy.signal import lfilter
 from scipy.special import ndtri
 
 from .scene import Scene
-from .sensor_model import occlusions
+from .sensor_model import CLASS_OCCLUSION, occlusions
 
 FACE = np.arange(5)
 # Limb pairs that swap together (left joints; the right ones are their FLIP): face, shoulders, arms, hips, legs.
@@ -65,29 +65,29 @@ class DetectionErrors:
     Sizes are relative to the person's height in the image (`size_px`: the vertical extent of the person's
     joints, as measured on the real detections); rates are long-run shares of (view, frame) samples."""
 
-    sigma_rel: float = 0.013          # pixel sigma per axis / size at confidence 1
+    sigma_rel: float = 0.011          # pixel sigma per axis / size at confidence 1
     sigma_conf_gain: float = 1.0      # sigma x (1 + gain x (1 - confidence))
     min_size_px: float = 256.0        # sigma scales with hypot(size, min_size_px): the net's input height
-    bias_share: float = 0.95          # share of the noise variance that drifts slowly (per view and joint)
+    bias_share: float = 0.98          # share of the noise variance that drifts slowly (per view and joint)
     correlation_s: float = 0.8        # correlation time of the drift and of every event process
     conf_peak: float = 0.75           # confidence of a visible body joint of a large person
     face_conf: float = 0.7            # face joints' confidence relative to the body's
     conf_sd: float = 0.08             # spread of the confidence (slow, as the errors)
     conf_half_size_px: float = 130.0  # person size at which the confidence halves
     conf_min: float = 0.05            # joints below this confidence are not reported (conf 0)
-    gross_rate: float = 0.02          # misplaced joints (a wrong peak) at high confidence ...
-    gross_slope: float = 0.3          # ... plus this per unit of confidence below gross_knee
+    gross_rate: float = 0.01          # misplaced joints (a wrong peak) at high confidence ...
+    gross_slope: float = 0.2          # ... plus this per unit of confidence below gross_knee
     gross_knee: float = 0.8
     gross_scale: float = 0.1          # misplacement sigma per axis / size
-    self_occlusion_conf: float = 0.6  # confidence factor of a joint hidden by its own body
-    other_occlusion_conf: float = 0.4  # confidence factor of a joint hidden by another person
+    self_occlusion_conf: float = 0.6  # confidence factor of a wrist hidden by its own body (less for
+    other_occlusion_conf: float = 0.4  # ... joints a net infers well: sensor_model.CLASS_OCCLUSION); by others
     occluder_pull_rate: float = 0.5   # a joint hidden by another person is taken from the occluder
-    occluded_miss_rate: float = 0.2   # a hidden joint (not pulled) is not reported
+    occluded_miss_rate: float = 0.2   # a wrist hidden by another person (not pulled) is not reported
     miss_rate: float = 0.01           # a body joint is not reported
-    face_miss_rate: float = 0.05      # a face joint is not reported (besides occlusion by the head)
-    swap_rate: float = 0.004          # a limb pair group (SWAP_GROUPS) swaps left and right ...
-    swap_side_rate: float = 0.03      # ... plus this times closeness (pair close in the image: side views)
-    flip_rate: float = 0.003          # the whole person is mirrored (back views)
+    face_miss_rate: float = 0.15      # a face joint is not reported (besides occlusion by the head)
+    swap_rate: float = 0.002          # a limb pair group (SWAP_GROUPS) swaps left and right ...
+    swap_side_rate: float = 0.01      # ... plus this times closeness (pair close in the image: side views)
+    flip_rate: float = 0.001          # the whole person is mirrored (back views)
     person_miss_rate: float = 0.02    # a person is not detected
     occluded_person_miss_rate: float = 0.5  # ... plus this when under 30 % of its joints are unhidden
     min_joints: int = 4               # a person with fewer reported joints is not reported
@@ -232,8 +232,9 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
     is_face = np.isin(np.arange(NUM_JOINTS), FACE)
     size_factor = 1.0 / (1.0 + (e.conf_half_size_px / size) ** 2)
     conf = e.conf_peak * np.where(is_face, e.face_conf, 1.0) * size_factor + e.conf_sd * slow(NUM_JOINTS)
-    visible_conf = np.clip(conf * np.where(hidden_self, e.self_occlusion_conf, 1.0), 0.0, 1.0)
-    conf = np.clip(visible_conf * np.where(hidden_other, e.other_occlusion_conf, 1.0), 0.0, 1.0)
+    hurt = lambda factor: 1.0 - (1.0 - factor) * CLASS_OCCLUSION  # noqa: E731  (wrists most, hips least)
+    visible_conf = np.clip(conf * np.where(hidden_self, hurt(e.self_occlusion_conf), 1.0), 0.0, 1.0)
+    conf = np.clip(visible_conf * np.where(hidden_other, hurt(e.other_occlusion_conf), 1.0), 0.0, 1.0)
 
     sigma = e.sigma_rel * (1.0 + e.sigma_conf_gain * (1.0 - conf)) * np.hypot(size, e.min_size_px)
     drift = np.sqrt(e.bias_share) * slow(NUM_JOINTS, 2)
@@ -247,8 +248,8 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
     pulled = hidden_other & _events(slow(NUM_JOINTS), e.occluder_pull_rate)
     uv = np.where(pulled[..., None], np.nan_to_num(occluder_px) + (uv - pixels), uv)
     conf = np.where(pulled, visible_conf, conf)
-    hidden = (hidden_self | hidden_other) & ~pulled
-    missed = (hidden & _events(slow(NUM_JOINTS), e.occluded_miss_rate)) | _events(
+    # Self-occluded joints are inferred from the body (OpenPose misses 0.1 % of body joints of a lone person).
+    missed = (hidden_other & ~pulled & _events(slow(NUM_JOINTS), e.occluded_miss_rate * CLASS_OCCLUSION)) | _events(
         slow(NUM_JOINTS), np.where(is_face, e.face_miss_rate, e.miss_rate))
     conf = np.where(missed, 0.0, conf)
 

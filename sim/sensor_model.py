@@ -51,7 +51,7 @@ def _per_joint(face: float, **classes: float) -> np.ndarray:
 _CLASS_NOISE = _per_joint(0.7, shoulders=0.9, elbows=1.15, wrists=1.35, hips=1.1, knees=1.0, ankles=1.5)
 _CLASS_MISS = _per_joint(0.02, shoulders=0.005, elbows=0.02, wrists=0.04, hips=0.005, knees=0.015,
                          ankles=0.06)
-_CLASS_OCCLUSION = _per_joint(0.5, shoulders=0.3, elbows=0.6, wrists=1.0, hips=0.2, knees=0.6, ankles=0.9)
+CLASS_OCCLUSION = _per_joint(0.5, shoulders=0.3, elbows=0.6, wrists=1.0, hips=0.2, knees=0.6, ankles=0.9)
 _LEFT = np.array([i for i in range(NUM_JOINTS) if FLIP[i] > i])
 _RIGHT = np.array(FLIP)[_LEFT]
 
@@ -255,7 +255,7 @@ class SimulatedPoseNet:
         white = np.sqrt(1.0 - self.bias_share ** 2) * rng.standard_normal((P, NUM_JOINTS, 2))
         offset = sigma_px[..., None] * (self.bias_share * self._bias(t) + white)
         occluded = view.occluded_self | view.occluded_other
-        hurt = occluded * _CLASS_OCCLUSION  # 0 for visible joints
+        hurt = occluded * CLASS_OCCLUSION  # 0 for visible joints
         misplace_p = hurt * np.where(view.occluded_other, self.misplace_other, self.misplace_self)
         misplaced = _above(self._misplace(t), misplace_p)
         height = self._person_heights_px(view)[:, None, None]

@@ -121,3 +121,20 @@ def test_error_model_refuses_bad_values(tmp_path, capsys):
     path.write_text("swap_rat: 0.1\n")
     assert main(["sim", "detections", "--out", str(tmp_path / "x"), "--errors", str(path)]) == 2
     assert "swap_rat" in capsys.readouterr().err
+
+
+def test_simulates_the_cameras_of_a_calibration_file(tmp_path, capsys):
+    from edgepose.proto.calibration import save_calibration
+
+    rig = make_rig("shelf")
+    path = str(tmp_path / "mine.yaml")
+    save_calibration(path, list(rig.cameras))
+    out = str(tmp_path / "rec")
+    assert main(["sim", "detections", "--calibration", path, "--out", out, "--seconds", "1"]) == 2
+    assert "--area" in capsys.readouterr().err
+    assert main(["sim", "detections", "--calibration", path, "--area=-1.4,-1.8,2.2,1.6", "--persons", "2",
+                 "--seconds", "1", "--out", out]) == 0
+    cameras, recording, frames = _loaded_frames(out)
+    assert [c.name for c in cameras] == rig.cameras.names and len(frames) == 30
+    assert sum(len(k) for f in frames for k in f.values()) > 30 * 5  # two persons seen in most views
+    assert Scene.load(os.path.join(out, "gt.npz")).area == (-1.4, -1.8, 2.2, 1.6)

@@ -10,7 +10,13 @@ joints, extra (false-positive) persons, the confidence distribution and the fram
 errors. Shelf (HRNet, mmpose fixture): confidences, persons per view and their heights (no multi-view
 association: three frames only).
 
+The same analysis runs on a simulated recording of the same cameras (one person, the simulator's defaults),
+so the two tables can be compared line by line:
+
     python tools/measure-detection-errors.py [--pose2sim .cache/pose2sim] [--shelf DIR]
+    edgepose sim detections --calibration .cache/pose2sim/calibration/Calib_qualisys.toml \
+        --area=-2.3,-1,0.5,1 --persons 1 --seconds 1.67 --fps 60 --out /tmp/p2s-sim
+    python tools/measure-detection-errors.py --pose2sim /tmp/p2s-sim --shelf ""
 """
 import argparse
 import glob
@@ -32,7 +38,9 @@ def _views(root):
         frames = []
         for path in sorted(glob.glob(os.path.join(folder, "*.json"))):
             people = json.load(open(path))["people"]
-            frames.append(np.array([p["pose_keypoints_2d"] for p in people]).reshape(-1, 25, 3)[:, :NUM_JOINTS])
+            kp = np.array([p["pose_keypoints_2d"] for p in people], dtype=np.float64)
+            # BODY_25B and COCO-17 both start with the COCO-17 joints.
+            frames.append(kp.reshape(len(people), -1, 3)[:, :NUM_JOINTS] if people else np.zeros((0, NUM_JOINTS, 3)))
         out.append(frames)
     return out
 
@@ -67,7 +75,8 @@ def _robust_point(P, uv, w, gate_px):
 
 
 def pose2sim(root, gate_px):
-    cams = load_calibration(os.path.join(root, "calibration", "Calib_qualisys.toml"))
+    found = glob.glob(os.path.join(root, "calibration", "*.toml")) + glob.glob(os.path.join(root, "calibration.toml"))
+    cams = load_calibration(found[0])
     # Undistortion is negligible here (k1 ~ -7e-4): the residuals use the pinhole projection.
     P = np.stack([c.projection_matrix for c in cams])
     views = _views(root)
@@ -97,7 +106,7 @@ def pose2sim(root, gate_px):
     r = np.linalg.norm(resid, axis=-1)
     rel = r / height[..., None]
     ok = np.isfinite(r)
-    print(f"Pose2Sim: {len(cams)} cameras x {T} frames; person joint height "
+    print(f"{root}: {len(cams)} cameras x {T} frames; person joint height "
           f"{np.nanmin(height):.0f}..{np.nanmax(height):.0f} px (median {np.nanmedian(height):.0f})")
     robust = lambda x: 1.4826 * np.median(np.abs(x - np.median(x)))  # noqa: E731
     comp = resid / height[..., None, None]
@@ -164,7 +173,9 @@ def shelf(folder):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pose2sim", default=".cache/pose2sim")
+    parser.add_argument("--pose2sim", default=".cache/pose2sim",
+                        help="a recording folder with pose/<camera>_json/*.json and calibration/*.toml or "
+                             "calibration.toml (default the Pose2Sim demo)")
     parser.add_argument("--shelf", default="/work/shared/data/mmpose-shelf-campus/shelf")
     parser.add_argument("--gate-px", type=float, default=40.0)
     args = parser.parse_args()
