@@ -170,6 +170,12 @@ def _geometry(camera: Camera, joints: np.ndarray, chunk_elements: int = 2_000_00
     return [np.concatenate(p) for p in zip(*parts)]
 
 
+def _hidden_factor(factor: float) -> np.ndarray:
+    """Confidence factor per joint of a hidden joint: `factor` for wrists, nearer 1 for the joints a net
+    infers well from the body (sensor_model.CLASS_OCCLUSION: hips, shoulders)."""
+    return 1.0 - (1.0 - factor) * CLASS_OCCLUSION
+
+
 def _swap_permutation(swapped: np.ndarray) -> np.ndarray:
     """Joint index (T, P, 17) to read each joint from, given swapped groups (T, P, G)."""
     own = np.broadcast_to(np.arange(NUM_JOINTS), swapped.shape[:2] + (NUM_JOINTS,))
@@ -232,9 +238,8 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
     is_face = np.isin(np.arange(NUM_JOINTS), FACE)
     size_factor = 1.0 / (1.0 + (e.conf_half_size_px / size) ** 2)
     conf = e.conf_peak * np.where(is_face, e.face_conf, 1.0) * size_factor + e.conf_sd * slow(NUM_JOINTS)
-    hurt = lambda factor: 1.0 - (1.0 - factor) * CLASS_OCCLUSION  # noqa: E731  (wrists most, hips least)
-    visible_conf = np.clip(conf * np.where(hidden_self, hurt(e.self_occlusion_conf), 1.0), 0.0, 1.0)
-    conf = np.clip(visible_conf * np.where(hidden_other, hurt(e.other_occlusion_conf), 1.0), 0.0, 1.0)
+    visible_conf = np.clip(conf * np.where(hidden_self, _hidden_factor(e.self_occlusion_conf), 1.0), 0.0, 1.0)
+    conf = np.clip(visible_conf * np.where(hidden_other, _hidden_factor(e.other_occlusion_conf), 1.0), 0.0, 1.0)
 
     sigma = e.sigma_rel * (1.0 + e.sigma_conf_gain * (1.0 - conf)) * np.hypot(size, e.min_size_px)
     drift = np.sqrt(e.bias_share) * slow(NUM_JOINTS, 2)
@@ -249,8 +254,8 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
     uv = np.where(pulled[..., None], np.nan_to_num(occluder_px) + (uv - pixels), uv)
     conf = np.where(pulled, visible_conf, conf)
     # Self-occluded joints are inferred from the body (OpenPose misses 0.1 % of body joints of a lone person).
-    missed = (hidden_other & ~pulled & _events(slow(NUM_JOINTS), e.occluded_miss_rate * CLASS_OCCLUSION)) | _events(
-        slow(NUM_JOINTS), np.where(is_face, e.face_miss_rate, e.miss_rate))
+    missed_hidden = hidden_other & ~pulled & _events(slow(NUM_JOINTS), e.occluded_miss_rate * CLASS_OCCLUSION)
+    missed = missed_hidden | _events(slow(NUM_JOINTS), np.where(is_face, e.face_miss_rate, e.miss_rate))
     conf = np.where(missed, 0.0, conf)
 
     pair_gap = np.linalg.norm(pixels - pixels[..., list(FLIP), :], axis=-1)  # (T, P, 17)
