@@ -16,13 +16,15 @@ alternating, load 0.9-1.7: 4 cameras / 1 person 1.18 -> 0.09 ms, 16 / 6 5.7 -> 0
 (there the pair costs, D^2 / 2 x 17 line-point products, are 3/4 of it).
 """
 import math
-from typing import Sequence
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.camera import CameraRig
+from edgepose.proto.joints import BONES, NUM_JOINTS
 
-from .camera_kernels import undistort
+from .camera_kernels import camera_point, to_pixels, undistort
 from .jit import kernel
+from .overlap import camera_overlap, check_volume
 from .rig_constants import rig_constants
 
 
@@ -57,12 +59,13 @@ def _half_inverse_norms(E, xt, first: int, stop: int, out) -> None:
 
 
 @kernel
-def _pair_costs(x, mask, cams, E, min_common: int):
-    """``epipolar_costs`` (D, D); detections of one camera in runs of consecutive indices (any order of
-    runs). The numerator x_b^T E x_a is the same for both distances of a pair, so each pair costs one
-    line-point product per joint, times the sum of the two lines' inverse norms (those of the second run's
-    detections formed once per pair of runs). Joints outermost, the second run's detections innermost:
-    that loop vectorises when long enough (16 and more, as LLVM unrolls it)."""
+def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
+    """``epipolar_costs`` (D, D) over the camera pairs that overlap (overlap (C, C)) and the pairs with at
+    least one active detection (active (D,)); NaN elsewhere. Detections of one camera in runs of consecutive
+    indices (any order of runs). The numerator x_b^T E x_a is the same for both distances of a pair, so each
+    pair costs one line-point product per joint, times the sum of the two lines' inverse norms (those of the
+    second run's detections formed once per pair of runs). Joints outermost, the second run's detections
+    innermost: that loop vectorises when long enough (16 and more, as LLVM unrolls it)."""
     D, J = mask.shape
     cost = np.full((D, D), np.nan)
     starts = np.zeros(D + 1, dtype=np.int64)  # the runs: starts[r]:starts[r + 1], r < runs
@@ -72,6 +75,10 @@ def _pair_costs(x, mask, cams, E, min_common: int):
             runs += 1
             starts[runs] = d
             longest = max(longest, d - starts[runs - 1])
+    run_active = np.zeros(runs, dtype=np.bool_)
+    for r in range(runs):
+        for d in range(starts[r], starts[r + 1]):
+            run_active[r] = run_active[r] or active[d]
     xt = np.zeros((3, J, D))  # coordinate, joint, detection
     weight = np.zeros((J, D))
     for d in range(D):
@@ -86,7 +93,7 @@ def _pair_costs(x, mask, cams, E, min_common: int):
         for rb in range(ra + 1, runs):
             b0, b1 = starts[rb], starts[rb + 1]
             ca, cb = cams[a0], cams[b0]
-            if ca == cb:
+            if ca == cb or not overlap[ca, cb] or not (run_active[ra] or run_active[rb]):
                 continue
             Eab = E[ca, cb]
             _half_inverse_norms(Eab.T, xt, b0, b1, inv_b)  # of the lines of b in a's camera
@@ -100,14 +107,42 @@ def _pair_costs(x, mask, cams, E, min_common: int):
                     l1 = Eab[1, 0] * x0 + Eab[1, 1] * x1 + Eab[1, 2] * x2
                     l2 = Eab[2, 0] * x0 + Eab[2, 1] * x1 + Eab[2, 2] * x2
                     inv_a, wa = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12), weight[j, a]
-                    for i in range(nb):
-                        b = b0 + i
-                        total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
-                        count[i] += wa * weight[j, b]
+                    if active[a]:
+                        for i in range(nb):
+                            b = b0 + i
+                            total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
+                            count[i] += wa * weight[j, b]
+                    else:   # only the active detections of b: few where the tracks claimed most
+                        for i in range(nb):
+                            b = b0 + i
+                            if active[b]:
+                                total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
+                                count[i] += wa * weight[j, b]
                 for i in range(nb):
-                    if count[i] >= min_common:
+                    if count[i] >= min_common and (active[a] or active[b0 + i]):
                         cost[a, b0 + i] = cost[b0 + i, a] = total[i] / max(count[i], 1.0)
     return cost
+
+
+@kernel
+def _detection_pair_cost(x, mask, a: int, b: int, Eab, min_common: int) -> float:
+    """The ``epipolar_costs`` entry of detections a and b (cameras with essential matrix Eab), NaN where they
+    share fewer than min_common confident joints: the same arithmetic as ``_pair_costs``, pair by pair."""
+    total, count = 0.0, 0
+    for j in range(mask.shape[1]):
+        if not (mask[a, j] and mask[b, j]):
+            continue
+        xa0, xa1, xa2 = x[a, j, 0], x[a, j, 1], x[a, j, 2]
+        xb0, xb1, xb2 = x[b, j, 0], x[b, j, 1], x[b, j, 2]
+        l0 = Eab[0, 0] * xa0 + Eab[0, 1] * xa1 + Eab[0, 2] * xa2
+        l1 = Eab[1, 0] * xa0 + Eab[1, 1] * xa1 + Eab[1, 2] * xa2
+        l2 = Eab[2, 0] * xa0 + Eab[2, 1] * xa1 + Eab[2, 2] * xa2
+        m0 = Eab[0, 0] * xb0 + Eab[1, 0] * xb1 + Eab[2, 0] * xb2   # the line of b in a's camera
+        m1 = Eab[0, 1] * xb0 + Eab[1, 1] * xb1 + Eab[2, 1] * xb2
+        inv = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12) + 0.5 / max(math.sqrt(m0 * m0 + m1 * m1), 1e-12)
+        total += abs(l0 * xb0 + l1 * xb1 + l2 * xb2) * inv
+        count += 1
+    return total / count if count >= min_common else np.nan
 
 
 def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.ndarray,
@@ -126,11 +161,16 @@ def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.nda
     if x.shape[:1] + x.shape[2:] != (D, 3) or mask.shape != x.shape[:2] or not np.all((cams >= 0) & (cams < len(rig))):
         raise ValueError(f"epipolar_costs: expected cams (D,) in [0, {len(rig)}), x (D, J, 3) and mask (D, J), "
                          f"got {cams.shape}, {x.shape} and {mask.shape}")
-    return _pair_costs(x, mask, cams, rig_constants(rig).essential, int(min_common))
+    return _pair_costs(x, mask, cams, rig_constants(rig).essential, int(min_common),
+                       np.ones((len(rig), len(rig)), dtype=bool), np.ones(D, dtype=bool))
 
 
 def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
-              min_views: int = 2, min_common: int = 3, refine: bool = True) -> np.ndarray:
+              min_views: int = 2, min_common: int = 3, refine: bool = True, *,
+              predicted: Optional[Tuple[np.ndarray, np.ndarray]] = None, prune_pairs: bool = True,
+              min_depth_m: float = 0.3, max_depth_m: float = 30.0, volume_m: Optional[Sequence[float]] = None,
+              proposal_gate_m: float = 0.3, two_view_support: bool = True, plausible_fraction: float = 0.8,
+              bone_ratio_min: float = 0.5, bone_ratio_max: float = 1.8) -> np.ndarray:
     """Groups of detections of the same person across the views of one frame set.
 
     views[v] is the rig index of view v and persons[v] its detections (``Persons2D``, or anything with
@@ -138,20 +178,66 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
     (normalised units, ~ pixels / focal length), `min_conf` the confidence a joint needs, `min_views` the
     fewest views a group needs, `min_common` the fewest shared confident joints that make two detections
     comparable. With `refine`, a second pass re-matches each view against the hypotheses built from all the
-    other views, which undoes early mistakes of the greedy pass (two-view ambiguities along epipolar lines),
-    and fragments of one person left in disjoint views are merged when their mean cost is within the gate.
+    other views (those seen in three or more of them choosing first), which undoes early mistakes of the greedy
+    pass (two-view ambiguities along epipolar lines), and fragments of one person left in disjoint views are
+    merged when their mean cost is within the gate.
+
+    The rest is in the module docstring: `predicted` (joints (T, J, 3) m, conf (T, J)) the tracks'
+    predictions for this frame set, which claim the detections near their projections first
+    (`proposal_gate_m`); `prune_pairs` compares only cameras whose frusta cut to [min_depth_m, max_depth_m]
+    (and to `volume_m`, a world box [x_min, y_min, z_min, x_max, y_max, z_max]) overlap; `two_view_support`
+    keeps a two-view group only when a track's prediction or its geometry supports it.
 
     Returns groups (H, V) int64: per group the person index in each view, -1 where not seen; sorted."""
     if len(views) != len(persons):
         raise ValueError(f"associate: {len(views)} views but {len(persons)} detection sets")
     if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
         raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
+    if not (proposal_gate_m > 0 and 0 <= plausible_fraction <= 1 and 0 < bone_ratio_min < bone_ratio_max):
+        raise ValueError(f"associate: proposal_gate_m={proposal_gate_m!r}, plausible_fraction="
+                         f"{plausible_fraction!r}, bone_ratio_min={bone_ratio_min!r}, bone_ratio_max="
+                         f"{bone_ratio_max!r}: expected a gate > 0, a fraction in [0, 1] and 0 < min < max")
     joints, conf, counts = _stack_detections(persons)
     if not len(joints):
         return np.zeros((0, len(views)), dtype=np.int64)
-    return _associate(joints, conf, counts, np.asarray(views, dtype=np.int64), rig.K, rig.dist,
-                      rig_constants(rig).essential, float(min_conf), int(min_common), float(gate), bool(refine),
-                      int(min_views))
+    J = joints.shape[1]
+    track_joints, track_conf = _check_predicted(predicted, J)
+    C = len(rig)
+    overlap = camera_overlap(rig, min_depth_m, max_depth_m, volume_m) if prune_pairs else ~np.eye(C, dtype=bool)
+    box = check_volume(volume_m)
+    volume = np.array(box if box is not None else (-np.inf,) * 3 + (np.inf,) * 3)
+    bones, lengths = _LIMBS if J == NUM_JOINTS else _NO_LIMBS
+    constants = rig_constants(rig)
+    return _associate(joints, conf, counts, np.asarray(views, dtype=np.int64), rig.K, rig.dist, constants.essential,
+                      constants.projection, rig.sizes, overlap, track_joints, track_conf, float(min_conf),
+                      int(min_common), float(gate), bool(refine), int(min_views), float(proposal_gate_m),
+                      bool(two_view_support), float(min_depth_m), float(max_depth_m), volume, bones, lengths,
+                      float(bone_ratio_min), float(bone_ratio_max), float(plausible_fraction))
+
+
+def _limbs():
+    """The limb bones of ``proto.joints.BONES`` between two COCO-17 joints and at least 0.2 m long (upper and
+    lower arms and legs): (B, 2) joint indices and (B,) prior lengths, for the plausibility of a two-view
+    group (head bones are too short and virtual points too indirect to judge a person by)."""
+    limbs = [b for b in BONES if b.parent < NUM_JOINTS and b.child < NUM_JOINTS and b.length_m >= 0.2]
+    return (np.array([[b.parent, b.child] for b in limbs], dtype=np.int64),
+            np.array([b.length_m for b in limbs], dtype=np.float64))
+
+
+_LIMBS = _limbs()
+_NO_LIMBS = (np.zeros((0, 2), dtype=np.int64), np.zeros(0))
+
+
+def _check_predicted(predicted: Optional[Tuple[np.ndarray, np.ndarray]], J: int):
+    """The tracks' predicted joints (T, J, 3) and conf (T, J) as contiguous float64 (T = 0 for None); conf 0
+    where a joint is not finite."""
+    if predicted is None:
+        return np.zeros((0, J, 3)), np.zeros((0, J))
+    track_joints, track_conf = (np.ascontiguousarray(a, dtype=np.float64) for a in predicted)
+    if track_joints.ndim != 3 or track_joints.shape[1:] != (J, 3) or track_conf.shape != track_joints.shape[:2]:
+        raise ValueError(f"associate: predicted persons must be joints (T, {J}, 3) and conf (T, {J}), got "
+                         f"{track_joints.shape} and {track_conf.shape}")
+    return track_joints, np.where(np.isfinite(track_joints).all(-1), track_conf, 0.0)
 
 
 def _stack_detections(persons: Sequence):
@@ -172,8 +258,10 @@ def _stack_detections(persons: Sequence):
 
 
 @kernel
-def _associate(joints, conf, counts, views, K, dist, E, min_conf: float, min_common: int, gate: float,
-               refine: bool, min_views: int):
+def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, track_joints, track_conf,
+               min_conf: float, min_common: int, gate: float, refine: bool, min_views: int, proposal_gate_m: float,
+               two_view_support: bool, min_depth: float, max_depth: float, volume, bones, lengths,
+               bone_ratio_min: float, bone_ratio_max: float, plausible_fraction: float):
     """``associate`` on all views' detections stacked, joints (D, J, 2) and conf (D, J), counts[v] of them
     from view v (rig camera views[v]): the groups (H, V)."""
     V, D = len(views), len(joints)
@@ -184,27 +272,37 @@ def _associate(joints, conf, counts, views, K, dist, E, min_conf: float, min_com
         for i in range(counts[v]):
             view_of[bounds[v] + i], det_of[bounds[v] + i], cams[bounds[v] + i] = v, i, views[v]
     x, mask = _normalised_detections(joints, conf, cams, K, dist, min_conf)
-    pair = _pair_costs(x, mask, cams, E, min_common)
     member = np.full(D, -1)  # hypothesis id of each detection
+    fixed = np.zeros(D, dtype=np.bool_)  # claimed by a track (hypothesis id = the track's index)
+    if len(track_joints):
+        _track_claims(x, mask, bounds, views, proj, K, dist, sizes, track_joints, track_conf, min_depth, max_depth,
+                      proposal_gate_m, min_common, member, fixed)
+        _verify_claims(member, fixed, x, mask, cams, E, overlap, gate, min_common, len(track_joints))
+    pair = _pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
     for step in range(V * (2 if refine else 1)):
         lo, hi = bounds[step % V], bounds[step % V + 1]
-        hyp_ids, cost = _hypothesis_costs(member, pair, lo, hi)
-        H, B = cost.shape
-        if H and B:
-            # vetoed pairs cost 1e6; the rows of the assignment are the shorter side
-            vetoed = np.empty((H, B) if H <= B else (B, H))
-            for h in range(H):
-                for b in range(B):
-                    value = cost[h, b] if cost[h, b] <= gate else 1e6
-                    if H <= B:
-                        vetoed[h, b] = value
-                    else:
-                        vetoed[b, h] = value
-            chosen = _assignment(vetoed)
-            for i in range(len(chosen)):
-                h, b = (i, chosen[i]) if H <= B else (chosen[i], i)
-                if cost[h, b] <= gate:
-                    member[lo + b] = hyp_ids[h]
+        free = 0
+        for d in range(lo, hi):
+            free += not fixed[d]
+        if free == 0:
+            continue
+        hyp_ids, cost, seen_in = _hypothesis_costs(member, fixed, view_of, V, pair, lo, hi)
+        if step >= V:  # re-matching: hypotheses seen in three or more other views choose first
+            first = cost.copy()
+            for h in range(len(hyp_ids)):
+                if seen_in[h] < 3:
+                    first[h, :] = np.inf
+            chosen = _assign_within(first, gate)
+            for h in range(len(hyp_ids)):
+                if chosen[h] >= 0:
+                    member[lo + chosen[h]] = hyp_ids[h]
+                    cost[:, chosen[h]] = np.inf
+                if seen_in[h] >= 3:
+                    cost[h, :] = np.inf
+        chosen = _assign_within(cost, gate)
+        for h in range(len(hyp_ids)):
+            if chosen[h] >= 0:
+                member[lo + chosen[h]] = hyp_ids[h]
         fresh = member.max() + 1  # unmatched detections start new hypotheses
         for d in range(lo, hi):
             if member[d] < 0:
@@ -212,7 +310,273 @@ def _associate(joints, conf, counts, views, K, dist, E, min_conf: float, min_com
                 fresh += 1
     if refine:
         _merge_fragments(member, view_of, V, pair, gate)
+    if two_view_support and min_views <= 2:
+        _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair, proj, K, dist, sizes,
+                          track_joints, track_conf, gate, proposal_gate_m, min_common, min_depth, max_depth, volume,
+                          bones, lengths, bone_ratio_min, bone_ratio_max, plausible_fraction)
     return _groups(member, view_of, det_of, V, min_views)
+
+
+@kernel
+def _assign_within(cost, gate: float):
+    """The minimum-cost assignment of the rows of cost (H, B) to distinct columns with pairs above gate
+    vetoed (cost 1e6 to the assignment): each row's column, -1 where none within the gate."""
+    H, B = cost.shape
+    chosen = np.full(H, -1)
+    if H == 0 or B == 0:
+        return chosen
+    vetoed = np.empty((H, B) if H <= B else (B, H))  # the rows of the assignment are the shorter side
+    for h in range(H):
+        for b in range(B):
+            value = cost[h, b] if cost[h, b] <= gate else 1e6
+            if H <= B:
+                vetoed[h, b] = value
+            else:
+                vetoed[b, h] = value
+    picked = _assignment(vetoed)
+    for i in range(len(picked)):
+        h, b = (i, picked[i]) if H <= B else (picked[i], i)
+        if cost[h, b] <= gate:
+            chosen[h] = b
+    return chosen
+
+
+@kernel
+def _project_persons(points, point_conf, proj_c, K_c, dist_c, size_c, min_depth: float, max_depth: float,
+                     xy, depth) -> int:
+    """Normalised projections xy (T, J, 2) and depths depth (T, J) in one camera of the points (T, J, 3) with
+    point_conf > 0, depth 0 where not seen (outside [min_depth, max_depth] or the image); returns how many
+    points it sees."""
+    seen = 0
+    for t in range(points.shape[0]):
+        for j in range(points.shape[1]):
+            depth[t, j] = 0.0
+            if not point_conf[t, j] > 0:
+                continue
+            c0, c1, c2 = camera_point(points[t, j, 0], points[t, j, 1], points[t, j, 2], proj_c)
+            if not (min_depth <= c2 <= max_depth and c2 > 0):
+                continue
+            u, v = to_pixels(c0 / c2, c1 / c2, K_c, dist_c)
+            if -0.5 <= u < size_c[0] - 0.5 and -0.5 <= v < size_c[1] - 0.5:
+                xy[t, j, 0], xy[t, j, 1], depth[t, j] = c0 / c2, c1 / c2, c2
+                seen += 1
+    return seen
+
+
+@kernel
+def _view_distances(x, mask, lo: int, hi: int, xy, depth, min_common: int):
+    """(T, hi - lo) the mean over joints seen in both of the distance, across the ray and in metres at the
+    projected point's depth, between each projected person (xy, depth of ``_project_persons``) and each
+    detection lo:hi; inf where fewer than min_common joints are shared."""
+    T, J = depth.shape
+    out = np.full((T, hi - lo), np.inf)
+    for t in range(T):
+        for b in range(hi - lo):
+            total, count = 0.0, 0
+            for j in range(J):
+                if mask[lo + b, j] and depth[t, j] > 0:
+                    dx, dy = x[lo + b, j, 0] - xy[t, j, 0], x[lo + b, j, 1] - xy[t, j, 1]
+                    total += math.sqrt(dx * dx + dy * dy) * depth[t, j]
+                    count += 1
+            if count >= min_common:
+                out[t, b] = total / count
+    return out
+
+
+@kernel
+def _track_claims(x, mask, bounds, views, proj, K, dist, sizes, track_joints, track_conf, min_depth: float,
+                  max_depth: float, proposal_gate_m: float, min_common: int, member, fixed) -> None:
+    """Each track claims, in each view that sees its prediction, the detection nearest to the projection
+    (one to one per view, within proposal_gate_m): member = the track's index, fixed set."""
+    T, J = track_conf.shape
+    xy, depth = np.zeros((T, J, 2)), np.zeros((T, J))
+    for v in range(len(views)):
+        lo, hi, c = bounds[v], bounds[v + 1], views[v]
+        if hi == lo or _project_persons(track_joints, track_conf, proj[c], K[c], dist[c], sizes[c], min_depth,
+                                        max_depth, xy, depth) == 0:
+            continue
+        chosen = _assign_within(_view_distances(x, mask, lo, hi, xy, depth, min_common), proposal_gate_m)
+        for t in range(T):
+            if chosen[t] >= 0:
+                member[lo + chosen[t]], fixed[lo + chosen[t]] = t, True
+
+
+@kernel
+def _verify_claims(member, fixed, x, mask, cams, E, overlap, gate: float, min_common: int, tracks: int) -> None:
+    """Release the claimed detections that disagree with the rest of their track's group: while the member
+    with the highest mean pair cost to the others exceeds the gate, it goes; a group left with one member
+    goes entirely. Released detections are associated like unclaimed ones."""
+    for t in range(tracks):
+        idx = np.flatnonzero(member == t)
+        n = len(idx)
+        cost = np.full((n, n), np.nan)
+        for i in range(n):
+            for k in range(i + 1, n):
+                ca, ck = cams[idx[i]], cams[idx[k]]
+                if overlap[ca, ck]:
+                    cost[i, k] = cost[k, i] = _detection_pair_cost(x, mask, idx[i], idx[k], E[ca, ck], min_common)
+        alive = np.ones(n, dtype=np.bool_)
+        left = n
+        while left > 1:
+            worst, drop = -1.0, -1
+            for i in range(n):
+                total, count = 0.0, 0
+                for k in range(n):
+                    if alive[i] and alive[k] and math.isfinite(cost[i, k]):
+                        total += cost[i, k]
+                        count += 1
+                if count and total / count > worst:
+                    worst, drop = total / count, i
+            if worst <= gate:
+                break
+            alive[drop] = False
+            left -= 1
+        for i in range(n):
+            if not alive[i] or left < 2:
+                member[idx[i]], fixed[idx[i]] = -1, False
+
+
+@kernel
+def _two_view_points(x, mask, a: int, b: int, proj_a, proj_b, points, ok) -> int:
+    """Joints confident in detections a and b triangulated as the midpoints of their rays' closest points:
+    points (J, 3) world m, ok (J,) 1 where in front of both cameras, else 0; returns how many."""
+    n = 0
+    for j in range(mask.shape[1]):
+        ok[j] = 0.0
+        if not (mask[a, j] and mask[b, j]):
+            continue
+        ra, rb, ca, cb = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
+        for i in range(3):  # rays: centre -R^T t, direction R^T x
+            ra[i] = proj_a[0, i] * x[a, j, 0] + proj_a[1, i] * x[a, j, 1] + proj_a[2, i]
+            rb[i] = proj_b[0, i] * x[b, j, 0] + proj_b[1, i] * x[b, j, 1] + proj_b[2, i]
+            ca[i] = -(proj_a[0, i] * proj_a[0, 3] + proj_a[1, i] * proj_a[1, 3] + proj_a[2, i] * proj_a[2, 3])
+            cb[i] = -(proj_b[0, i] * proj_b[0, 3] + proj_b[1, i] * proj_b[1, 3] + proj_b[2, i] * proj_b[2, 3])
+        w = ca - cb
+        aa, ab, bb, aw, bw = np.dot(ra, ra), np.dot(ra, rb), np.dot(rb, rb), np.dot(ra, w), np.dot(rb, w)
+        den = aa * bb - ab * ab
+        if den <= 1e-12 * aa * bb:
+            continue  # parallel rays
+        s, u = (ab * bw - bb * aw) / den, (aa * bw - ab * aw) / den  # depths along the rays (z of R^T x is 1)
+        if s <= 0 or u <= 0:
+            continue
+        for i in range(3):
+            points[j, i] = 0.5 * (ca[i] + s * ra[i] + cb[i] + u * rb[i])
+        ok[j] = 1.0
+        n += 1
+    return n
+
+
+@kernel
+def _near_track(points, ok, track_joints, track_conf, gate_m: float, min_common: int) -> bool:
+    """Whether the points (J, 3) (ok (J,)) are within gate_m (mean joint distance) of a track's prediction."""
+    for t in range(len(track_joints)):
+        total, count = 0.0, 0
+        for j in range(len(ok)):
+            if ok[j] > 0 and track_conf[t, j] > 0:
+                total += np.linalg.norm(points[j] - track_joints[t, j])
+                count += 1
+        if count >= min_common and total / count <= gate_m:
+            return True
+    return False
+
+
+@kernel
+def _plausible(points, ok, proj_a, proj_b, min_depth: float, max_depth: float, volume, bones, lengths,
+               ratio_min: float, ratio_max: float, fraction: float) -> bool:
+    """Whether a person triangulated from two views (points (J, 3), ok (J,)) could be one: at least
+    `fraction` of its joints within the depth range of both cameras and inside the volume box, and of its
+    measured limbs (bones (B, 2), prior lengths (B,)) within [ratio_min, ratio_max] x the prior."""
+    inside, n = 0, 0
+    for j in range(len(ok)):
+        if ok[j] > 0:
+            n += 1
+            za = camera_point(points[j, 0], points[j, 1], points[j, 2], proj_a)[2]
+            zb = camera_point(points[j, 0], points[j, 1], points[j, 2], proj_b)[2]
+            good = min_depth <= za <= max_depth and min_depth <= zb <= max_depth
+            for i in range(3):
+                good = good and volume[i] <= points[j, i] <= volume[3 + i]
+            inside += good
+    if inside < fraction * n:
+        return False
+    fit, measured = 0, 0
+    for k in range(len(bones)):
+        p, c = bones[k, 0], bones[k, 1]
+        if ok[p] > 0 and ok[c] > 0:
+            measured += 1
+            ratio = np.linalg.norm(points[p] - points[c]) / lengths[k]
+            fit += ratio_min <= ratio <= ratio_max
+    return fit >= fraction * measured
+
+
+@kernel
+def _contradicted(a: int, b: int, point, ok, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair, single,
+                  gate: float, gate_m: float, min_common: int, min_depth: float, max_depth: float) -> bool:
+    """Whether the two-view group of detections a and b (triangulated to point (1, J, 3), ok (1, J)) is an
+    epipolar ghost: some other view that should see the point (min_common of its joints in its image and
+    depth range) has no detection near the projection but a detection left single (single (D,)) that agrees
+    (pair cost within the gate) with a or b, so that a or b is rather that person's, and no view has a
+    detection near the projection. (Agreement with a detection of another group is the chance of two
+    people on one epipolar line, no sign of a ghost.)"""
+    J = ok.shape[1]
+    xy, depth = np.zeros((1, J, 2)), np.zeros((1, J))
+    support, against = 0, 0
+    for v in range(len(views)):
+        c, lo, hi = views[v], bounds[v], bounds[v + 1]
+        if v == view_of[a] or v == view_of[b] or hi == lo:
+            continue
+        if _project_persons(point, ok, proj[c], K[c], dist[c], sizes[c], min_depth, max_depth, xy, depth) < min_common:
+            continue
+        near = _view_distances(x, mask, lo, hi, xy, depth, min_common)
+        if near.min() <= gate_m:
+            support += 1
+            continue
+        for e in range(lo, hi):
+            if single[e] and (pair[a, e] <= gate or pair[b, e] <= gate):
+                against += 1
+                break
+    return against > 0 and support == 0
+
+
+@kernel
+def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair, proj, K, dist, sizes,
+                      track_joints, track_conf, gate: float, gate_m: float, min_common: int, min_depth: float,
+                      max_depth: float, volume, bones, lengths, ratio_min: float, ratio_max: float,
+                      fraction: float) -> None:
+    """Split the two-view hypotheses without support into single detections (which no group keeps): a
+    two-view group stays when a track claimed it or its triangulation is near a track's prediction (within
+    gate_m), or else when it is plausible (``_plausible``) and not an epipolar ghost (``_contradicted``)."""
+    D, J = mask.shape
+    ids, index = _dense_ids(member)
+    H = len(ids)
+    size, first, second = np.zeros(H, dtype=np.int64), np.full(H, -1), np.full(H, -1)
+    claimed = np.zeros(H, dtype=np.bool_)
+    for d in range(D):
+        h = index[d]
+        if first[h] < 0:
+            first[h] = d
+        elif second[h] < 0:
+            second[h] = d
+        size[h] += 1
+        claimed[h] = claimed[h] or fixed[d]
+    single = np.empty(D, dtype=np.bool_)
+    for d in range(D):
+        single[d] = size[index[d]] == 1
+    fresh = member.max() + 1
+    point, ok = np.zeros((1, J, 3)), np.zeros((1, J))
+    for h in range(H):
+        if size[h] != 2 or claimed[h]:
+            continue
+        a, b = first[h], second[h]
+        keep = False
+        if _two_view_points(x, mask, a, b, proj[cams[a]], proj[cams[b]], point[0], ok[0]) >= min_common:
+            keep = _near_track(point[0], ok[0], track_joints, track_conf, gate_m, min_common) or (
+                _plausible(point[0], ok[0], proj[cams[a]], proj[cams[b]], min_depth, max_depth, volume, bones,
+                           lengths, ratio_min, ratio_max, fraction)
+                and not _contradicted(a, b, point, ok, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair,
+                                      single, gate, gate_m, min_common, min_depth, max_depth))
+        if not keep:
+            member[b] = fresh
+            fresh += 1
 
 
 @kernel
@@ -269,28 +633,37 @@ def _assignment(cost):
 
 
 @kernel
-def _hypothesis_costs(member, pair, lo: int, hi: int):
-    """Clear the hypotheses of detections lo:hi (one view) in member (D,), then return the ids of the
-    hypotheses left (H,), ascending, and the cost (H, hi - lo) of each against each of those detections:
-    the mean of the comparable (finite) pair costs over the hypothesis' members, inf where none."""
+def _hypothesis_costs(member, fixed, view_of, num_views: int, pair, lo: int, hi: int):
+    """Clear the hypotheses of the unclaimed detections lo:hi (one view) in member (D,), then return the ids
+    of the hypotheses left (H,), ascending; the cost (H, hi - lo) of each against each of those detections:
+    the mean of the comparable (finite) pair costs over the hypothesis' members, inf where none, where the
+    detection is claimed or where the hypothesis keeps a claimed detection of this view; and in how many
+    views each hypothesis is seen (H,)."""
     for d in range(lo, hi):
-        member[d] = -1
+        if not fixed[d]:
+            member[d] = -1
     hyp_ids, index = _dense_ids(member)
-    total = np.zeros((len(hyp_ids), hi - lo))
-    count = np.zeros((len(hyp_ids), hi - lo))
+    H, B = len(hyp_ids), hi - lo
+    total, count = np.zeros((H, B)), np.zeros((H, B))
+    seen = np.zeros((H, num_views), dtype=np.bool_)
     for d in range(len(member)):
         if member[d] >= 0:
             h = index[d]
-            for b in range(hi - lo):
+            seen[h, view_of[d]] = True
+            for b in range(B):
                 value = pair[d, lo + b]
                 if math.isfinite(value):
                     total[h, b] += value
                     count[h, b] += 1.0
-    cost = np.empty(total.shape)
-    for h in range(len(hyp_ids)):
-        for b in range(hi - lo):
-            cost[h, b] = total[h, b] / count[h, b] if count[h, b] > 0 else np.inf
-    return hyp_ids, cost
+    view = view_of[lo]
+    cost, seen_in = np.empty((H, B)), np.zeros(H, dtype=np.int64)
+    for h in range(H):
+        for v in range(num_views):
+            seen_in[h] += seen[h, v]
+        for b in range(B):
+            usable = count[h, b] > 0 and not fixed[lo + b] and not seen[h, view]
+            cost[h, b] = total[h, b] / count[h, b] if usable else np.inf
+    return hyp_ids, cost, seen_in
 
 
 @kernel
