@@ -165,12 +165,17 @@ def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.nda
                        np.ones((len(rig), len(rig)), dtype=bool), np.ones(D, dtype=bool))
 
 
+# associate's keywords that the backend config sets (proto/config_backend.py, association.*)
+CONFIG_KEYS = ("prune_pairs", "min_depth_m", "max_depth_m", "volume_m", "proposal_gate_m", "two_view_support",
+               "plausible_fraction", "bone_ratio_min", "bone_ratio_max", "ghost_ratio")
+
+
 def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
               min_views: int = 2, min_common: int = 3, refine: bool = True, *,
               predicted: Optional[Tuple[np.ndarray, np.ndarray]] = None, prune_pairs: bool = True,
               min_depth_m: float = 0.3, max_depth_m: float = 30.0, volume_m: Optional[Sequence[float]] = None,
               proposal_gate_m: float = 0.3, two_view_support: bool = True, plausible_fraction: float = 0.8,
-              bone_ratio_min: float = 0.5, bone_ratio_max: float = 1.8) -> np.ndarray:
+              bone_ratio_min: float = 0.5, bone_ratio_max: float = 1.8, ghost_ratio: float = 4.0) -> np.ndarray:
     """Groups of detections of the same person across the views of one frame set.
 
     views[v] is the rig index of view v and persons[v] its detections (``Persons2D``, or anything with
@@ -193,10 +198,12 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
         raise ValueError(f"associate: {len(views)} views but {len(persons)} detection sets")
     if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
         raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
-    if not (proposal_gate_m > 0 and 0 <= plausible_fraction <= 1 and 0 < bone_ratio_min < bone_ratio_max):
+    if not (proposal_gate_m > 0 and 0 <= plausible_fraction <= 1 and 0 < bone_ratio_min < bone_ratio_max
+            and ghost_ratio > 0):
         raise ValueError(f"associate: proposal_gate_m={proposal_gate_m!r}, plausible_fraction="
                          f"{plausible_fraction!r}, bone_ratio_min={bone_ratio_min!r}, bone_ratio_max="
-                         f"{bone_ratio_max!r}: expected a gate > 0, a fraction in [0, 1] and 0 < min < max")
+                         f"{bone_ratio_max!r}, ghost_ratio={ghost_ratio!r}: expected a gate > 0, a fraction in "
+                         "[0, 1], 0 < min < max and a ratio > 0")
     joints, conf, counts = _stack_detections(persons)
     if not len(joints):
         return np.zeros((0, len(views)), dtype=np.int64)
@@ -212,7 +219,7 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
                       constants.projection, rig.sizes, overlap, track_joints, track_conf, float(min_conf),
                       int(min_common), float(gate), bool(refine), int(min_views), float(proposal_gate_m),
                       bool(two_view_support), float(min_depth_m), float(max_depth_m), volume, bones, lengths,
-                      float(bone_ratio_min), float(bone_ratio_max), float(plausible_fraction))
+                      float(bone_ratio_min), float(bone_ratio_max), float(plausible_fraction), float(ghost_ratio))
 
 
 def _limbs():
@@ -261,7 +268,7 @@ def _stack_detections(persons: Sequence):
 def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, track_joints, track_conf,
                min_conf: float, min_common: int, gate: float, refine: bool, min_views: int, proposal_gate_m: float,
                two_view_support: bool, min_depth: float, max_depth: float, volume, bones, lengths,
-               bone_ratio_min: float, bone_ratio_max: float, plausible_fraction: float):
+               bone_ratio_min: float, bone_ratio_max: float, plausible_fraction: float, ghost_ratio: float):
     """``associate`` on all views' detections stacked, joints (D, J, 2) and conf (D, J), counts[v] of them
     from view v (rig camera views[v]): the groups (H, V)."""
     V, D = len(views), len(joints)
@@ -279,20 +286,40 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
                       proposal_gate_m, min_common, member, fixed)
         _verify_claims(member, fixed, x, mask, cams, E, overlap, gate, min_common, len(track_joints))
     pair = _pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
-    for step in range(V * (2 if refine else 1)):
-        lo, hi = bounds[step % V], bounds[step % V + 1]
+    _match_views(member, fixed, view_of, bounds, V, pair, gate, 0, V * (2 if refine else 1))
+    if refine:
+        _merge_fragments(member, view_of, V, pair, gate)
+    rounds = 0  # rejected two-view pairs are vetoed and their detections re-matched, at most twice
+    while two_view_support and min_views <= 2 and _drop_unsupported(
+            member, fixed, view_of, bounds, views, cams, x, mask, pair, proj, K, dist, sizes, track_joints,
+            track_conf, gate, ghost_ratio, proposal_gate_m, min_common, min_depth, max_depth, volume, bones,
+            lengths, bone_ratio_min, bone_ratio_max, plausible_fraction) and rounds < 2:
+        rounds += 1
+        _match_views(member, fixed, view_of, bounds, V, pair, gate, V, 2 * V)
+        _merge_fragments(member, view_of, V, pair, gate)
+    return _groups(member, view_of, det_of, V, min_views)
+
+
+@kernel
+def _match_views(member, fixed, view_of, bounds, num_views: int, pair, gate: float, first: int, stop: int) -> None:
+    """Steps first:stop of the view-by-view matching of the unclaimed detections (step s matches view
+    s % num_views; steps from num_views on are re-matching, where hypotheses seen in three or more other
+    views choose first): each view's detections are assigned to the hypotheses by the Hungarian method on
+    the mean pair costs, gated; unmatched ones start new hypotheses."""
+    for step in range(first, stop):
+        lo, hi = bounds[step % num_views], bounds[step % num_views + 1]
         free = 0
         for d in range(lo, hi):
             free += not fixed[d]
         if free == 0:
             continue
-        hyp_ids, cost, seen_in = _hypothesis_costs(member, fixed, view_of, V, pair, lo, hi)
-        if step >= V:  # re-matching: hypotheses seen in three or more other views choose first
-            first = cost.copy()
+        hyp_ids, cost, seen_in = _hypothesis_costs(member, fixed, view_of, num_views, pair, lo, hi)
+        if step >= num_views:
+            early = cost.copy()
             for h in range(len(hyp_ids)):
                 if seen_in[h] < 3:
-                    first[h, :] = np.inf
-            chosen = _assign_within(first, gate)
+                    early[h, :] = np.inf
+            chosen = _assign_within(early, gate)
             for h in range(len(hyp_ids)):
                 if chosen[h] >= 0:
                     member[lo + chosen[h]] = hyp_ids[h]
@@ -303,18 +330,11 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
         for h in range(len(hyp_ids)):
             if chosen[h] >= 0:
                 member[lo + chosen[h]] = hyp_ids[h]
-        fresh = member.max() + 1  # unmatched detections start new hypotheses
+        fresh = member.max() + 1
         for d in range(lo, hi):
             if member[d] < 0:
                 member[d] = fresh
                 fresh += 1
-    if refine:
-        _merge_fragments(member, view_of, V, pair, gate)
-    if two_view_support and min_views <= 2:
-        _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair, proj, K, dist, sizes,
-                          track_joints, track_conf, gate, proposal_gate_m, min_common, min_depth, max_depth, volume,
-                          bones, lengths, bone_ratio_min, bone_ratio_max, plausible_fraction)
-    return _groups(member, view_of, det_of, V, min_views)
 
 
 @kernel
@@ -509,42 +529,60 @@ def _plausible(points, ok, proj_a, proj_b, min_depth: float, max_depth: float, v
 
 
 @kernel
-def _contradicted(a: int, b: int, point, ok, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair, single,
-                  gate: float, gate_m: float, min_common: int, min_depth: float, max_depth: float) -> bool:
+def _could_join(d: int, own: int, member, view_of, pair, limit: float) -> bool:
+    """Whether detection d agrees with every comparable member (pair cost within limit) of another
+    hypothesis than `own` that has no detection in d's view, i.e. could take d."""
+    top = member.max() + 1
+    count, blocked = np.zeros(top), np.zeros(top, dtype=np.bool_)
+    for e in range(len(member)):
+        k = member[e]
+        blocked[k] = blocked[k] or view_of[e] == view_of[d] or pair[d, e] > limit
+        count[k] += math.isfinite(pair[d, e])
+    for k in range(top):
+        if k != own and not blocked[k] and count[k] > 0:
+            return True
+    return False
+
+
+@kernel
+def _ghost(a: int, b: int, point, ok, member, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair,
+           gate: float, ghost_ratio: float, gate_m: float, min_common: int, min_depth: float, max_depth: float) -> bool:
     """Whether the two-view group of detections a and b (triangulated to point (1, J, 3), ok (1, J)) is an
-    epipolar ghost: some other view that should see the point (min_common of its joints in its image and
-    depth range) has no detection near the projection but a detection left single (single (D,)) that agrees
-    (pair cost within the gate) with a or b, so that a or b is rather that person's, and no view has a
-    detection near the projection. (Agreement with a detection of another group is the chance of two
-    people on one epipolar line, no sign of a ghost.)"""
+    epipolar ghost, two people whose rays agree in two views: no other view that should see the point
+    (min_common of its joints in its image and depth range) has a detection near its projection (within
+    gate_m) that agrees with a and b, at least one such view exists, and a or b agrees with another
+    hypothesis that could take it; agreeing is every pair cost within the gate and within ghost_ratio x the
+    pair cost of a and b (another person merely near the projection is no sign, and without the last
+    condition a real person missed by the other views would go too; agreement merely within the gate is
+    the chance of two people near one epipolar line, which the loose gate lets through often)."""
     J = ok.shape[1]
     xy, depth = np.zeros((1, J, 2)), np.zeros((1, J))
-    support, against = 0, 0
+    limit = min(gate, ghost_ratio * pair[a, b]) if math.isfinite(pair[a, b]) else gate
+    missing = 0
     for v in range(len(views)):
         c, lo, hi = views[v], bounds[v], bounds[v + 1]
-        if v == view_of[a] or v == view_of[b] or hi == lo:
+        if v == view_of[a] or v == view_of[b]:
             continue
         if _project_persons(point, ok, proj[c], K[c], dist[c], sizes[c], min_depth, max_depth, xy, depth) < min_common:
             continue
         near = _view_distances(x, mask, lo, hi, xy, depth, min_common)
-        if near.min() <= gate_m:
-            support += 1
-            continue
-        for e in range(lo, hi):
-            if single[e] and (pair[a, e] <= gate or pair[b, e] <= gate):
-                against += 1
-                break
-    return against > 0 and support == 0
+        for e in range(hi - lo):
+            if near[0, e] <= gate_m and not (pair[a, lo + e] > limit or pair[b, lo + e] > limit):
+                return False   # seen there: a detection near the projection that agrees with a and b
+        missing += 1
+    return missing > 0 and (_could_join(a, member[a], member, view_of, pair, limit)
+                            or _could_join(b, member[b], member, view_of, pair, limit))
 
 
 @kernel
 def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair, proj, K, dist, sizes,
-                      track_joints, track_conf, gate: float, gate_m: float, min_common: int, min_depth: float,
-                      max_depth: float, volume, bones, lengths, ratio_min: float, ratio_max: float,
-                      fraction: float) -> None:
-    """Split the two-view hypotheses without support into single detections (which no group keeps): a
-    two-view group stays when a track claimed it or its triangulation is near a track's prediction (within
-    gate_m), or else when it is plausible (``_plausible``) and not an epipolar ghost (``_contradicted``)."""
+                      track_joints, track_conf, gate: float, ghost_ratio: float, gate_m: float, min_common: int,
+                      min_depth: float, max_depth: float, volume, bones, lengths, ratio_min: float, ratio_max: float,
+                      fraction: float) -> int:
+    """Split the two-view hypotheses without support into single detections and veto their pair (NaN in
+    pair) so that re-matching does not form it again; returns how many. A two-view group stays when a track
+    claimed it or its triangulation is near a track's prediction (within gate_m), or else when it is
+    plausible (``_plausible``) and not an epipolar ghost (``_ghost``)."""
     D, J = mask.shape
     ids, index = _dense_ids(member)
     H = len(ids)
@@ -558,10 +596,7 @@ def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair
             second[h] = d
         size[h] += 1
         claimed[h] = claimed[h] or fixed[d]
-    single = np.empty(D, dtype=np.bool_)
-    for d in range(D):
-        single[d] = size[index[d]] == 1
-    fresh = member.max() + 1
+    fresh, dropped = member.max() + 1, 0
     point, ok = np.zeros((1, J, 3)), np.zeros((1, J))
     for h in range(H):
         if size[h] != 2 or claimed[h]:
@@ -572,11 +607,14 @@ def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair
             keep = _near_track(point[0], ok[0], track_joints, track_conf, gate_m, min_common) or (
                 _plausible(point[0], ok[0], proj[cams[a]], proj[cams[b]], min_depth, max_depth, volume, bones,
                            lengths, ratio_min, ratio_max, fraction)
-                and not _contradicted(a, b, point, ok, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair,
-                                      single, gate, gate_m, min_common, min_depth, max_depth))
+                and not _ghost(a, b, point, ok, member, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair,
+                               gate, ghost_ratio, gate_m, min_common, min_depth, max_depth))
         if not keep:
             member[b] = fresh
             fresh += 1
+            dropped += 1
+            pair[a, b] = pair[b, a] = np.nan
+    return dropped
 
 
 @kernel

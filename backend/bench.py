@@ -5,8 +5,10 @@ far less than wall time; the wall-clock total and the load average are reported 
 
 Stages timed: decode of the Frame2D bytes in one batch (what the receiver does per poll), sync, then
 `Pipeline.step`'s own stages (association, triangulation + UT, skeleton model, tracking, prediction +
-reprojection, encoding of the feedback and skeletons). The scene: persons walking inside a ring of cameras
-(`synthetic`), 1 px noise.
+reprojection, encoding of the feedback and skeletons). The scene (`synthetic`), 1 px noise: persons walking
+inside a ring of cameras that all see everything (`site` "ring"), or along a long hall with cameras on both
+walls, each seeing a stretch of it (`site` "hall", a large site: the association prunes the camera pairs
+that see nothing in common). "auto" is the ring up to 16 cameras and the hall beyond.
 """
 import os
 import resource
@@ -19,17 +21,26 @@ from edgepose.proto.wire import WireError, decode_frame2d_many, encode_frame2d
 
 from .pipeline import STAGES, Pipeline, single_threaded_blas
 from .sync import FrameSync
-from .synthetic import frame_set, ring_rig, walking_persons
+from .synthetic import frame_set, hall_length_m, hall_persons, hall_rig, ring_rig, walking_persons
+
+SITES = ("auto", "ring", "hall")
 
 
 def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 10, fps: float = 30.0,
-        seed: int = 0) -> Dict[str, Any]:
+        seed: int = 0, site: str = "auto") -> Dict[str, Any]:
     """Benchmark figures as a JSON-ready dict: median and 90th-percentile ms per stage and in total."""
-    if cameras < 2 or persons < 1 or frames < 1:
-        raise ValueError(f"cameras={cameras}, persons={persons}, frames={frames}: need >= 2 cameras, "
-                         ">= 1 person, >= 1 frame")
-    rig = ring_rig(cameras, radius_m=max(5.0, 1.5 * np.sqrt(persons)))
-    truth = walking_persons(persons, warmup + frames, fps=fps, area_m=max(2.0, np.sqrt(persons)), seed=seed)
+    if cameras < 2 or persons < 1 or frames < 1 or site not in SITES:
+        raise ValueError(f"cameras={cameras}, persons={persons}, frames={frames}, site={site!r}: need >= 2 "
+                         f"cameras, >= 1 person, >= 1 frame and a site of {', '.join(SITES)}")
+    site = ("ring" if cameras <= 16 else "hall") if site == "auto" else site
+    if site == "ring":
+        rig = ring_rig(cameras, radius_m=max(5.0, 1.5 * np.sqrt(persons)))
+        truth = walking_persons(persons, warmup + frames, fps=fps, area_m=max(2.0, np.sqrt(persons)), seed=seed)
+        options = {}
+    else:
+        rig, length = hall_rig(cameras), hall_length_m(cameras)
+        truth = hall_persons(persons, warmup + frames, length_m=length, fps=fps, seed=seed)
+        options = {"volume_m": [0.0, 0.0, -0.3, length, 8.0, 2.5]}   # the hall, floor to 2.5 m
     rng = np.random.RandomState(seed)
     period_ns = int(1e9 / fps)
     payloads = []
@@ -38,7 +49,7 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
         sets = frame_set(rig, truth[k], capture, k, noise_px=1.0, rng=rng)
         payloads.append((capture, [encode_frame2d(f) for f in sets.values()]))
     single_threaded_blas()
-    pipeline = Pipeline(rig, clock=time.thread_time)
+    pipeline = Pipeline(rig, clock=time.thread_time, association_options=options)
     sync = FrameSync([c.name for c in rig])
     samples: Dict[str, list] = {s: [] for s in ("decode", "sync") + STAGES + ("total", "wall_total")}
     persons_out, errors = [], []
@@ -69,7 +80,7 @@ def run(cameras: int = 4, persons: int = 1, *, frames: int = 100, warmup: int = 
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss_mb = rss / 2 ** 20 if sys.platform == "darwin" else rss / 1024
     return {
-        "cameras": cameras, "persons": persons, "frames": frames,
+        "cameras": cameras, "persons": persons, "frames": frames, "site": site,
         "median_ms": {k: round(float(np.median(v)), 3) for k, v in samples.items()},
         "p90_ms": {k: round(float(np.percentile(v, 90)), 3) for k, v in samples.items()},
         "persons_published_median": float(np.median(persons_out)),

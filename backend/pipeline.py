@@ -13,6 +13,7 @@ import threadpoolctl
 from edgepose.proto.camera import Camera, CameraRig
 from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d_many, encode_skeletons3d
 
+from .association import CONFIG_KEYS as ASSOCIATION_KEYS
 from .association import associate, gather
 from .prediction import DelayEstimator, reproject
 from .skeleton_model import make_skeleton_model
@@ -42,7 +43,9 @@ class Pipeline:
     min_views; triangulation outlier_px and ut_kappa; skeleton model on/off, iterations and solver (numpy or
     gtsam, see ``make_skeleton_model``); tracking
     max_age_s, min_hits, gate_m; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
-    `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time).
+    `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time). With
+    `track_proposals` the tracks' predictions go to ``associate``; `association_options` are its other
+    keywords (``association.CONFIG_KEYS``).
     """
 
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
@@ -50,11 +53,13 @@ class Pipeline:
                  skeleton_model: bool = True, iterations: int = 5, skeleton_solver: str = "numpy",
                  max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
                  default_delay_s: float = 0.1,
-                 noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter):
+                 noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,
+                 track_proposals: bool = True, association_options: Optional[Dict[str, Any]] = None):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
         self.gate, self.min_conf, self.min_views = gate, min_conf, min_views
+        self.track_proposals, self.association_options = track_proposals, dict(association_options or {})
         self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
         self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver)
         self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
@@ -79,8 +84,12 @@ class Pipeline:
         frames: Dict[str, Frame2D] = frame_set.frames
         views = [self.rig.index(sid) for sid in frames]
         persons = [f.persons for f in frames.values()]
+        predicted = None
+        if self.track_proposals and self.tracker.tracks:   # the tracks look for themselves first
+            ahead = self.tracker.predict(frame_set.time_ns, published_only=False)[1]
+            predicted = (ahead.joints, ahead.conf)
         groups = associate(self.rig, views, persons, gate=self.gate, min_conf=self.min_conf,
-                           min_views=self.min_views)
+                           min_views=self.min_views, predicted=predicted, **self.association_options)
         lap("association")
         tri = triangulate(self.rig, *gather(groups, views, persons, len(self.rig)), min_conf=self.min_conf,
                           outlier_px=self.outlier_px, ut_kappa=self.ut_kappa, min_views=self.min_views)
@@ -140,6 +149,7 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
                   skeleton_solver=sm["solver"],
                   max_age_s=tk["max_age_s"], min_hits=tk["min_hits"], gate_m=tk["gate_m"],
                   velocity_frames=pr["velocity_frames"], default_delay_s=pr["default_delay_s"],
-                  noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"])
+                  noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"],
+                  track_proposals=a["track_proposals"], association_options={k: a[k] for k in ASSOCIATION_KEYS})
     kwargs.update(overrides)
     return Pipeline(cameras, **kwargs)

@@ -1,5 +1,5 @@
-"""Synthetic scenes with known 3D truth for the backend benchmark and tests: a ring of cameras, walking
-persons in a standing pose, and their noisy 2D observations as `Frame2D` messages.
+"""Synthetic scenes with known 3D truth for the backend benchmark and tests: a ring of cameras or a long hall
+(a large site), walking persons in a standing pose, and their noisy 2D observations as `Frame2D` messages.
 
 Deliberately simple (rigid template, straight walks): `edgepose.sim` has the realistic simulator; this one
 only has to give the backend plausible work and exact ground truth.
@@ -43,6 +43,23 @@ def ring_rig(cameras: int, *, radius_m: float = 5.0, height_m: float = 2.5,
                     size=size, focal_px=focal_px) for i, a in enumerate(angles)]
 
 
+def hall_rig(cameras: int, *, spacing_m: float = 2.5, width_m: float = 8.0, height_m: float = 3.0,
+             size: Tuple[int, int] = (640, 480), focal_px: float = 400.0) -> List[Camera]:
+    """A long hall (a large site): `cameras` cameras at `height_m` on its two long walls, every `spacing_m`
+    along each (staggered between the walls), each looking straight across at the hall's centre line at 1 m
+    height. Each sees about 13 m of the hall's length at the far wall, so most camera pairs of a long hall
+    see nothing in common. The hall spans x in [0, hall_length_m(cameras)], y in [0, width_m]."""
+    along = spacing_m * (np.arange(cameras) // 2 + np.where(np.arange(cameras) % 2, 0.75, 0.25))
+    wall = np.where(np.arange(cameras) % 2, width_m, 0.0)
+    return [look_at(f"cam{i + 1}", (x, y, height_m), (x, width_m / 2.0, 1.0), size=size, focal_px=focal_px)
+            for i, (x, y) in enumerate(zip(along, wall))]
+
+
+def hall_length_m(cameras: int, spacing_m: float = 2.5) -> float:
+    """The length of ``hall_rig``'s hall for that many cameras."""
+    return spacing_m * ((cameras + 1) // 2)
+
+
 def walking_persons(persons: int, frames: int, *, fps: float = 30.0, area_m: float = 3.0,
                     speed_mps: float = 1.0, seed: int = 0) -> np.ndarray:
     """Ground truth (frames, persons, 17, 3): persons on a grid, each walking straight at `speed_mps`."""
@@ -50,7 +67,23 @@ def walking_persons(persons: int, frames: int, *, fps: float = 30.0, area_m: flo
     side = int(np.ceil(np.sqrt(persons)))
     grid = (np.arange(side) - (side - 1) / 2.0) * (area_m / max(side, 1))
     start = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)[:persons]
-    yaw = rng.uniform(-np.pi, np.pi, persons)
+    return _walk(start, rng.uniform(-np.pi, np.pi, persons), frames, fps, speed_mps)
+
+
+def hall_persons(persons: int, frames: int, *, length_m: float, width_m: float = 8.0, fps: float = 30.0,
+                 speed_mps: float = 1.0, seed: int = 0) -> np.ndarray:
+    """Ground truth (frames, persons, 17, 3) in ``hall_rig``'s hall: persons spread evenly along its length,
+    at random across it (2 m from the walls), each walking along the hall at `speed_mps`, either way."""
+    rng = np.random.RandomState(seed)
+    along = (np.arange(persons) + 0.5) * length_m / persons + rng.uniform(-0.5, 0.5, persons)
+    start = np.stack([along, rng.uniform(2.0, width_m - 2.0, persons)], axis=-1)
+    yaw = np.where(rng.uniform(size=persons) < 0.5, 0.0, np.pi) + rng.uniform(-0.1, 0.1, persons)
+    return _walk(start, yaw, frames, fps, speed_mps)
+
+
+def _walk(start: np.ndarray, yaw: np.ndarray, frames: int, fps: float, speed_mps: float) -> np.ndarray:
+    """(frames, P, 17, 3): the template turned by yaw (P,), from start (P, 2), walking straight ahead."""
+    persons = len(start)
     c, s = np.cos(yaw), np.sin(yaw)
     rot = np.zeros((persons, 3, 3))
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0

@@ -35,6 +35,9 @@ def register(subparsers) -> None:
     bench_backend.add_argument("--cameras", type=int, default=4, help="number of cameras (default 4)")
     bench_backend.add_argument("--persons", type=int, default=1, help="number of persons (default 1)")
     bench_backend.add_argument("--frames", type=int, default=100, help="frame sets timed (default 100)")
+    bench_backend.add_argument("--site", choices=("auto", "ring", "hall"), default="auto",
+                               help="cameras in a ring that all see everything, or along a long hall (a large "
+                               "site); auto: ring up to 16 cameras, hall beyond")
     bench_backend.add_argument("--json", action="store_true", help="print JSON")
     bench_backend.set_defaults(func=bench_backend_command)
 
@@ -94,14 +97,15 @@ def replay_command(args) -> int:
 def bench_backend_command(args) -> int:
     from edgepose.backend import bench
     try:
-        result = bench.run(args.cameras, args.persons, frames=args.frames)
+        result = bench.run(args.cameras, args.persons, frames=args.frames, site=args.site)
     except ValueError as error:
         raise CliError(str(error)) from None
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
     median, p90 = result["median_ms"], result["p90_ms"]
-    print(f"backend step, {result['cameras']} cameras / {result['persons']} persons, {result['frames']} frame "
+    print(f"backend step, {result['cameras']} cameras ({result['site']}) / {result['persons']} persons, "
+          f"{result['frames']} frame "
           f"sets: median CPU {median['total']:.2f} ms (p90 {p90['total']:.2f}), wall {median['wall_total']:.2f} ms "
           f"at load {result['load_average_1min']}; max RSS {result['max_rss_mb']:.0f} MB")
     for stage, ms in median.items():

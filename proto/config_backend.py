@@ -6,6 +6,14 @@ from .topics import FEEDBACK_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT
 
 STATE = "/var/lib/edgepose-backend/"   # the unit's StateDirectory
 
+def _box(value: Any) -> Optional[str]:
+    """Six finite numbers, each of the first three below the one three places on."""
+    ok = (isinstance(value, list) and len(value) == 6
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < float("inf") for v in value)
+          and all(value[i] < value[i + 3] for i in range(3)))
+    return None if ok else "expected [x_min, y_min, z_min, x_max, y_max, z_max] with each minimum below its maximum"
+
+
 BACKEND_SCHEMA = {
     "calibration": Field(None, optional(text), "camera calibration (TOML, JSON/YAML or Shelf/Campus JSON)", True),
     "endpoints": {
@@ -21,6 +29,25 @@ BACKEND_SCHEMA = {
         "gate": Field(0.05, number(0, 10, low_open=True), "epipolar distance gate, normalised image coordinates"),
         "min_conf": Field(0.3, number(0, 1), "joints must be this confident in both views"),
         "min_views": Field(2, positive_int, "a person must be seen in this many views"),
+        "prune_pairs": Field(True, boolean, "compare detections only across camera pairs whose frusta (cut to the "
+                             "depth range and volume) overlap"),
+        "min_depth_m": Field(0.3, number(0, 1000), "nearest depth a person is looked for at, metres from a camera"),
+        "max_depth_m": Field(30.0, number(0, 1000, low_open=True), "farthest depth a person is looked for at, metres"),
+        "volume_m": Field(None, optional(_box), "world box persons can be in, [x_min, y_min, z_min, x_max, y_max, "
+                          "z_max] metres (prunes camera pairs, judges two-view groups); null: anywhere"),
+        "track_proposals": Field(True, boolean, "the tracks' predictions claim the detections near their "
+                                 "projections before the epipolar matching"),
+        "proposal_gate_m": Field(0.3, number(0, 100, low_open=True), "largest mean joint distance (across the ray, "
+                                 "metres) of a detection from a projected prediction or two-view point"),
+        "two_view_support": Field(True, boolean, "a group seen in two views only needs a track's support, or a "
+                                  "plausible 3D person that the other views do not contradict (epipolar ghost)"),
+        "plausible_fraction": Field(0.8, number(0, 1), "share of a two-view person's joints inside depth range and "
+                                    "volume, and of its limbs within the bone ratios, that makes it plausible"),
+        "bone_ratio_min": Field(0.5, number(0, 100, low_open=True), "shortest plausible limb, x its prior length"),
+        "bone_ratio_max": Field(1.8, number(0, 100, low_open=True), "longest plausible limb, x its prior length"),
+        "ghost_ratio": Field(4.0, number(0, 100, low_open=True), "a two-view group unseen where other views should "
+                             "see it is a ghost when one of its detections agrees with another person's within "
+                             "this many times its own pair cost"),
     },
     "triangulation": {
         "outlier_px": Field(30.0, number(0, 1e6, low_open=True), "a view whose reprojection error exceeds it is dropped"),
@@ -57,4 +84,11 @@ BACKEND_SCHEMA = {
 
 def check_backend(config: Dict[str, Any]) -> Optional[str]:
     """Checks across keys; None when fine, else the problem."""
+    a = config["association"]
+    if a["min_depth_m"] >= a["max_depth_m"]:
+        return ("association.min_depth_m (%g) must be below association.max_depth_m (%g)"
+                % (a["min_depth_m"], a["max_depth_m"]))
+    if a["bone_ratio_min"] >= a["bone_ratio_max"]:
+        return ("association.bone_ratio_min (%g) must be below association.bone_ratio_max (%g)"
+                % (a["bone_ratio_min"], a["bone_ratio_max"]))
     return None

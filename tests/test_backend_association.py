@@ -250,3 +250,124 @@ def test_gather_bad_input():
         gather(np.array([[0, 1]]), [0, 1], [one, one], len(rig))
     with pytest.raises(ValueError, match="expected groups"):
         gather(np.zeros((1, 3), dtype=np.int64), [0, 1], [one, one], len(rig))
+
+
+def along_rays(rig, camera, people, scale):
+    """People moved along the rays of `camera` to `scale` x their distance from it (their projection in that
+    camera stays exactly where it was): the other half of an epipolar ghost."""
+    centre = -rig.R[camera].T.dot(rig.t[camera])
+    return centre + scale * (people - centre)
+
+
+def exact(rig, people, views, rng, noise_px=1.0):
+    """Persons2D per camera: `people` (P, J, 3) seen in views[p] (a set of cameras each), all joints at conf 0.9."""
+    pixels = rig.project(people)
+    out = []
+    for c in range(len(rig)):
+        seen = [p for p in range(len(people)) if c in views[p]]
+        joints = pixels[seen, :, c] + rng.normal(0, noise_px, (len(seen), 17, 2))
+        out.append(persons(joints.reshape(-1, 17, 2), np.full((len(seen), 17), 0.9)))
+    return out
+
+
+def test_epipolar_ghost_rejected():
+    """Two people whose rays agree in two views: A seen in views 0 and 2, B in 1 and 2, A's view-0 and B's
+    view-1 detections both the projections of one point G (A and B along those cameras' rays through G).
+    The matching alone often takes (A0, B1) for a person at G; view 3 should see G and shows nobody while
+    A0 agrees with A2 as well as with B1, so the ghost goes and its detections are re-matched into the true
+    two-view groups."""
+    rig = ring_rig(4, np.random.RandomState(20), distortion=False)
+    ghosts = 0
+    for seed in range(12):
+        rng = np.random.RandomState(seed)
+        ghost = random_people(1, rng, area=0.8)
+        people = np.concatenate([along_rays(rig, 0, ghost, 1.25), along_rays(rig, 1, ghost, 0.8)])
+        detections = exact(rig, people, [{0, 2}, {1, 2}], rng)
+        ghosts += any(g[0] == 0 and g[1] == 0 for g in run(rig, detections, two_view_support=False))
+        np.testing.assert_array_equal(run(rig, detections), [[0, -1, 0, -1], [-1, 0, 1, -1]])
+    assert ghosts >= 3   # the scenes do fool the matching alone
+
+
+def test_false_positive_in_one_view_creates_no_person():
+    """A false detection in view 0 that agrees exactly with a real person's view-1 detection (a bigger
+    person further along camera 1's rays), that person missed in view 0. The matching alone mostly makes a
+    two-view person of the false detection and that view-1 detection (and splits the real person into
+    views 2-3); the false group is an unseen point whose view-1 detection agrees with the views 2-3 group,
+    so it goes, the person gets its three views and the false detection stays alone."""
+    rig = ring_rig(4, np.random.RandomState(21), distortion=False)
+    fooled = 0
+    for seed in range(6):
+        rng = np.random.RandomState(seed)
+        people = random_people(2, rng)
+        fake = along_rays(rig, 1, people[:1], 1.3)
+        detections = exact(rig, np.concatenate([people, fake]), [{1, 2, 3}, {0, 1, 2, 3}, {0}], rng)
+        # view 0 holds person 1 (index 0) and the false one (index 1), the other views persons 0 and 1
+        fooled += len(run(rig, detections, two_view_support=False)) > 2
+        np.testing.assert_array_equal(run(rig, detections), [[0, 1, 1, 1], [-1, 0, 0, 0]])
+    assert fooled >= 3
+    alone = [exact(rig, people[:1], [{0}], rng)[0]] + [Persons2D.empty()] * 3   # one view's detection only
+    assert run(rig, alone).shape == (0, 4)
+
+
+def test_two_view_group_needs_track_or_plausibility():
+    """A person seen in two views only, outside the volume persons can be in (implausible by itself): kept
+    when a track's prediction is near it, rejected when the prediction is 2 m away or there is none."""
+    rig = ring_rig(4, np.random.RandomState(22), distortion=False)
+    rng = np.random.RandomState(3)
+    person = random_people(1, rng, area=0.1) + [0.8, 1.9, 0.0]
+    pixels = rig.project(person)
+    assert rig.in_image(pixels)[0, :, :2].all()   # cameras 0 and 1 see all of it
+    detections = exact(rig, person, [{0, 1}], rng)
+    room = [-1.5, -1.5, -0.5, 1.5, 1.5, 2.5]
+    conf = np.ones((1, 17))
+    near, far = (person + rng.normal(0, 0.05, person.shape), conf), (person + [2.0, 0.0, 0.0], conf)
+    np.testing.assert_array_equal(run(rig, detections, volume_m=room, two_view_support=False), [[0, 0, -1, -1]])
+    assert run(rig, detections, volume_m=room).shape == (0, 4)
+    np.testing.assert_array_equal(run(rig, detections, volume_m=room, predicted=near), [[0, 0, -1, -1]])
+    assert run(rig, detections, volume_m=room, predicted=far).shape == (0, 4)
+    giant = exact(rig, along_rays(rig, 0, person, 1.0) * [1, 1, 2.5], [{0, 1}], rng)   # 4 m tall
+    assert run(rig, giant).shape == (0, 4)
+
+
+def test_track_predictions_claim_the_same_groups():
+    """Predictions of every person (5 cm off) give the same groups as none, on the scenes of the sweep."""
+    for seed in range(20):
+        rng = np.random.RandomState(2000 + seed)
+        rig = ring_rig(rng.randint(3, 17), rng)
+        people = random_people(rng.randint(1, 7), rng)
+        detections, truth = detect(rig, people, rng)
+        predicted = (people + rng.normal(0, 0.05, people.shape), np.ones(people.shape[:2]))
+        np.testing.assert_array_equal(run(rig, detections, predicted=predicted), true_groups(truth))
+
+
+def test_camera_pairs_pruned_where_cameras_look_away():
+    from edgepose.backend.overlap import camera_overlap
+    from edgepose.backend.synthetic import hall_length_m, hall_persons, hall_rig, look_at
+    outward = [look_at(f"out{i}", (0.1 * np.cos(a), 0.1 * np.sin(a), 1.5), (np.cos(a), np.sin(a), 1.5))
+               for i, a in enumerate(np.arange(4) * np.pi / 2)]
+    rig = CameraRig(outward + [look_at("facing", (10.0, 0.0, 1.5), (0.0, 0.0, 1.5))])
+    overlap = camera_overlap(rig, 0.3, 30.0)
+    assert not overlap[:4, :4].any() and overlap[0, 4] and (overlap == overlap.T).all()
+    assert not camera_overlap(rig, 0.3, 4.0)[0, 4]   # 10 m apart, each sees only 4 m
+    # a long hall: each camera overlaps only its neighbours along the hall; the groups are those without pruning
+    cams = 32
+    rig = CameraRig(hall_rig(cams))
+    box = [0.0, 0.0, -0.3, hall_length_m(cams), 8.0, 2.5]
+    overlap = camera_overlap(rig, 0.3, 30.0, box)
+    assert 4 < overlap.sum(1).mean() < cams / 2 and not overlap[0, -1]
+    rng = np.random.RandomState(5)
+    for frame in hall_persons(8, 3, length_m=hall_length_m(cams), seed=5)[::2]:
+        detections, truth = detect(rig, frame, rng, false_per_view=0)
+        groups = run(rig, detections, volume_m=box)
+        np.testing.assert_array_equal(groups, run(rig, detections, volume_m=box, prune_pairs=False))
+        np.testing.assert_array_equal(groups, true_groups(truth))
+
+
+def test_identical_groups_with_and_without_pruning_where_all_overlap():
+    from edgepose.backend.overlap import camera_overlap
+    for seed in range(20):
+        rng = np.random.RandomState(3000 + seed)
+        rig = ring_rig(rng.randint(3, 17), rng)
+        assert (camera_overlap(rig, 0.3, 30.0) == ~np.eye(len(rig), dtype=bool)).all()
+        detections, truth = detect(rig, random_people(rng.randint(1, 7), rng), rng, false_per_view=2)
+        np.testing.assert_array_equal(run(rig, detections), run(rig, detections, prune_pairs=False))
