@@ -5,15 +5,34 @@ at once: the cost of (hypothesis, detection) is the mean, over the hypothesis' m
 at least `min_common` confident joints with the detection, of the mean symmetric point-to-epipolar-line
 distance over those joints, in normalised image coordinates. Pairs above `gate` are vetoed, the Hungarian
 method picks the assignment, and unmatched detections start new hypotheses. An optional second
-pass re-matches each view against the hypotheses of all other views and merges fragments. Hypotheses seen in
-at least `min_views` views are the output. All pairwise costs are computed once, for all views together.
+pass re-matches each view against the hypotheses of all other views (those already seen in three or more
+views choose first, the rest after them) and merges fragments. Hypotheses seen in at least `min_views` views
+are the output. All pairwise costs are computed once, for all views together.
+
+Around that matching, for large sites, far views, occlusion and false detections (issues 12.4 and 16.1):
+- Camera pairs are pruned by the calibration: only pairs whose frusta, cut to the depth range and to the
+  volume persons can be in, overlap are compared (``overlap.camera_overlap``, once per rig).
+- The tracks' predictions (`predicted`) claim detections first: each track is projected into the views
+  that see it and takes, one to one per view, the detection nearest its projection (mean joint distance
+  across the ray in metres, within `proposal_gate_m`); members whose epipolar cost to the rest of their
+  track's group exceeds the gate are released again. Claimed detections are fixed; pair costs are formed
+  only for pairs with an unclaimed detection, so a tracked crowd costs O(tracks x views) instead of
+  O(detections^2).
+- Two-view groups need support (`two_view_support`): a track claimed them or their two-view triangulation
+  is near a track's prediction; or else they are plausible (joints within the depth range and volume,
+  limbs within `bone_ratio_min`..`bone_ratio_max` x their prior, for `plausible_fraction` of them) and not an
+  epipolar ghost (no view that should see the point has a detection there that agrees, and one of the two
+  detections agrees, within `ghost_ratio` x the pair's own cost, with another hypothesis that could take
+  it). Rejected pairs are vetoed and their detections re-matched (twice at most). A single view's
+  detections are never a group unless `min_views` is 1.
 
 The whole of it runs compiled (``jit.kernel``, one call per frame set): at these sizes numpy's per-call cost
 made up most of the former batched formulation (it was checked against it when replaced: the same groups on
 200 random scenes like those of tests/test_backend_association.py).
 ``edgepose bench backend --json``, association median, lowest of 3 runs (64 / 12: 2), the former and this
 alternating, load 0.9-1.7: 4 cameras / 1 person 1.18 -> 0.09 ms, 16 / 6 5.7 -> 0.76 ms, 64 / 12 111 -> 31 ms
-(there the pair costs, D^2 / 2 x 17 line-point products, are 3/4 of it).
+(there the pair costs, D^2 / 2 x 17 line-point products, are 3/4 of it). With pruning and track claims
+(load 5-10): 64 / 12 in a ring where all cameras see everything 31 -> 7.9 ms, along a long hall 0.70 ms.
 """
 import math
 from typing import Optional, Sequence, Tuple
@@ -61,7 +80,8 @@ def _half_inverse_norms(E, xt, first: int, stop: int, out) -> None:
 @kernel
 def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
     """``epipolar_costs`` (D, D) over the camera pairs that overlap (overlap (C, C)) and the pairs with at
-    least one active detection (active (D,)); NaN elsewhere. Detections of one camera in runs of consecutive
+    least one active detection (active (D,)); inf between cameras that do not overlap (no hypothesis may
+    hold both), NaN elsewhere. Detections of one camera in runs of consecutive
     indices (any order of runs). The numerator x_b^T E x_a is the same for both distances of a pair, so each
     pair costs one line-point product per joint, times the sum of the two lines' inverse norms (those of the
     second run's detections formed once per pair of runs). Joints outermost, the second run's detections
@@ -93,7 +113,13 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
         for rb in range(ra + 1, runs):
             b0, b1 = starts[rb], starts[rb + 1]
             ca, cb = cams[a0], cams[b0]
-            if ca == cb or not overlap[ca, cb] or not (run_active[ra] or run_active[rb]):
+            if ca == cb:
+                continue
+            if not overlap[ca, cb]:  # no person is seen by both cameras
+                cost[a0:a1, b0:b1] = np.inf
+                cost[b0:b1, a0:a1] = np.inf
+                continue
+            if not (run_active[ra] or run_active[rb]):
                 continue
             Eab = E[ca, cb]
             _half_inverse_norms(Eab.T, xt, b0, b1, inv_b)  # of the lines of b in a's camera
@@ -433,8 +459,8 @@ def _verify_claims(member, fixed, x, mask, cams, E, overlap, gate: float, min_co
         for i in range(n):
             for k in range(i + 1, n):
                 ca, ck = cams[idx[i]], cams[idx[k]]
-                if overlap[ca, ck]:
-                    cost[i, k] = cost[k, i] = _detection_pair_cost(x, mask, idx[i], idx[k], E[ca, ck], min_common)
+                cost[i, k] = cost[k, i] = (_detection_pair_cost(x, mask, idx[i], idx[k], E[ca, ck], min_common)
+                                           if overlap[ca, ck] else np.inf)
         alive = np.ones(n, dtype=np.bool_)
         left = n
         while left > 1:
@@ -442,7 +468,7 @@ def _verify_claims(member, fixed, x, mask, cams, E, overlap, gate: float, min_co
             for i in range(n):
                 total, count = 0.0, 0
                 for k in range(n):
-                    if alive[i] and alive[k] and math.isfinite(cost[i, k]):
+                    if alive[i] and alive[k] and not math.isnan(cost[i, k]):
                         total += cost[i, k]
                         count += 1
                 if count and total / count > worst:
@@ -674,9 +700,9 @@ def _assignment(cost):
 def _hypothesis_costs(member, fixed, view_of, num_views: int, pair, lo: int, hi: int):
     """Clear the hypotheses of the unclaimed detections lo:hi (one view) in member (D,), then return the ids
     of the hypotheses left (H,), ascending; the cost (H, hi - lo) of each against each of those detections:
-    the mean of the comparable (finite) pair costs over the hypothesis' members, inf where none, where the
-    detection is claimed or where the hypothesis keeps a claimed detection of this view; and in how many
-    views each hypothesis is seen (H,)."""
+    the mean of the comparable (not NaN) pair costs over the hypothesis' members, inf where none, where a
+    member's camera does not overlap the detection's, where the detection is claimed or where the hypothesis
+    keeps a claimed detection of this view; and in how many views each hypothesis is seen (H,)."""
     for d in range(lo, hi):
         if not fixed[d]:
             member[d] = -1
@@ -690,7 +716,7 @@ def _hypothesis_costs(member, fixed, view_of, num_views: int, pair, lo: int, hi:
             seen[h, view_of[d]] = True
             for b in range(B):
                 value = pair[d, lo + b]
-                if math.isfinite(value):
+                if not math.isnan(value):  # inf (cameras that cannot both see a person) vetoes
                     total[h, b] += value
                     count[h, b] += 1.0
     view = view_of[lo]
@@ -741,7 +767,7 @@ def _merge_fragments(member, view_of, num_views: int, pair, gate: float) -> None
     total, count = np.zeros((H, H)), np.zeros((H, H))
     for a in range(D):
         for b in range(D):
-            if math.isfinite(pair[a, b]):
+            if not math.isnan(pair[a, b]):  # inf between cameras that do not overlap: never merged
                 total[index[a], index[b]] += pair[a, b]
                 count[index[a], index[b]] += 1.0
     seen = np.zeros((H, num_views), dtype=np.bool_)

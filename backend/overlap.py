@@ -5,17 +5,20 @@ The association compares detections only across overlapping pairs: in a large si
 same point, and their epipolar costs are the bulk of the work. The test is by sampling: a grid of pixels x
 depths of each camera's cut frustum (``SAMPLES_PX`` x ``SAMPLES_DEPTH`` points) is projected into every other
 camera; a pair overlaps when a sample of either lies in the other's image within its depth range. A sampled
-test can miss a sliver of overlap narrower than the grid spacing (at 13 x 10 x 16 samples: 1/12 of the image
-and 1/15 of the depth range); a person there is still found through the pairs that see more of them.
+test can miss a sliver of overlap narrower than the grid spacing (at 9 x 7 x 12 samples: 1/8 of the image
+and 1/11 of the depth range, geometric), so the other camera's image and depth range are widened by
+``MARGIN``: the association treats non-overlapping cameras as unable to see one person (a hypothesis never
+holds both), so the test must err on the side of overlap.
 """
 import weakref
 from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
-from edgepose.proto.camera import CameraRig
+from edgepose.proto.camera import CameraRig, normalised_to_pixels
 
-SAMPLES_PX = (13, 10)
-SAMPLES_DEPTH = 16
+SAMPLES_PX = (9, 7)
+SAMPLES_DEPTH = 12
+MARGIN = 0.15   # the other camera's image and depth range widened by this fraction: the test errs on overlap
 
 _Key = Tuple[float, float, Optional[Tuple[float, ...]]]
 _CACHE: "weakref.WeakKeyDictionary[CameraRig, Dict[_Key, np.ndarray]]" = weakref.WeakKeyDictionary()
@@ -63,9 +66,13 @@ def _overlap(rig: CameraRig, min_depth: float, max_depth: float, box: Optional[T
             world = world[np.all((world >= box[:3]) & (world <= box[3:]), axis=-1)]
         if not len(world):
             continue
-        z = rig.world_to_camera(world)[..., 2]   # (N, C)
+        in_cameras = rig.world_to_camera(world)   # (N, C, 3)
+        z = in_cameras[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):   # points behind a camera: masked by their depth
-            inside = rig.in_image(rig.project(world)) & (z >= min_depth) & (z <= max_depth)
+            pixels = normalised_to_pixels(in_cameras[..., :2] / z[..., None], rig.K, rig.dist)
+        margin = MARGIN * rig.sizes
+        inside = (np.all((pixels >= -margin) & (pixels < rig.sizes + margin), axis=-1)
+                  & (z >= (1 - MARGIN) * min_depth) & (z <= (1 + MARGIN) * max_depth))
         seen[a] = inside.any(axis=0)
     overlap = seen | seen.T
     np.fill_diagonal(overlap, False)

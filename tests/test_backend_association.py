@@ -349,14 +349,15 @@ def test_camera_pairs_pruned_where_cameras_look_away():
     overlap = camera_overlap(rig, 0.3, 30.0)
     assert not overlap[:4, :4].any() and overlap[0, 4] and (overlap == overlap.T).all()
     assert not camera_overlap(rig, 0.3, 4.0)[0, 4]   # 10 m apart, each sees only 4 m
-    # a long hall: each camera overlaps only its neighbours along the hall; the groups are those without pruning
-    cams = 32
+    # a long hall: each camera overlaps only its neighbours along the hall; the groups are those without
+    # pruning (pairs that cannot see one person veto a group: merely not comparing them chained people up)
+    cams = 64
     rig = CameraRig(hall_rig(cams))
     box = [0.0, 0.0, -0.3, hall_length_m(cams), 8.0, 2.5]
     overlap = camera_overlap(rig, 0.3, 30.0, box)
     assert 4 < overlap.sum(1).mean() < cams / 2 and not overlap[0, -1]
     rng = np.random.RandomState(5)
-    for frame in hall_persons(8, 3, length_m=hall_length_m(cams), seed=5)[::2]:
+    for frame in hall_persons(12, 3, length_m=hall_length_m(cams), seed=5)[::2]:
         detections, truth = detect(rig, frame, rng, false_per_view=0)
         groups = run(rig, detections, volume_m=box)
         np.testing.assert_array_equal(groups, run(rig, detections, volume_m=box, prune_pairs=False))
