@@ -372,3 +372,43 @@ def test_identical_groups_with_and_without_pruning_where_all_overlap():
         assert (camera_overlap(rig, 0.3, 30.0) == ~np.eye(len(rig), dtype=bool)).all()
         detections, truth = detect(rig, random_people(rng.randint(1, 7), rng), rng, false_per_view=2)
         np.testing.assert_array_equal(run(rig, detections), run(rig, detections, prune_pairs=False))
+
+
+def test_association_config_reaches_the_pipeline():
+    from edgepose.backend.association import CONFIG_KEYS
+    from edgepose.backend.pipeline import pipeline_from_config
+    from edgepose.backend.synthetic import ring_rig as synthetic_ring
+    from edgepose.proto.config import ConfigError, parse_backend_config
+    config = parse_backend_config("association: {volume_m: [-3, -3, -0.5, 3, 3, 2.5], max_depth_m: 20, "
+                                  "track_proposals: false}")
+    pipeline = pipeline_from_config(synthetic_ring(4), config)
+    assert pipeline.association_options == {key: config["association"][key] for key in CONFIG_KEYS}
+    assert pipeline.association_options["volume_m"] == [-3, -3, -0.5, 3, 3, 2.5] and not pipeline.track_proposals
+    for text, message in [
+            ("association: {volume_m: [0, 0, 0, 10, 8]}", r"association.volume_m: expected \[x_min"),
+            ("association: {volume_m: [0, 0, 3, 10, 8, 2]}", "each minimum below its maximum"),
+            ("association: {min_depth_m: 5, max_depth_m: 4}", r"association.min_depth_m \(5\) must be below"),
+            ("association: {bone_ratio_min: 2}", r"association.bone_ratio_min \(2\) must be below")]:
+        with pytest.raises(ConfigError, match=message):
+            parse_backend_config(text)
+
+
+def test_pipeline_with_track_proposals_follows_the_people():
+    """The pipeline's tracks claim their detections from the second frame set on: the same persons and ids
+    as with the epipolar matching alone, the joints within 1 mm of each other."""
+    from edgepose.backend.pipeline import Pipeline
+    from edgepose.backend.sync import FrameSet
+    from edgepose.backend.synthetic import frame_set, walking_persons
+    from edgepose.backend.synthetic import ring_rig as synthetic_ring
+    cameras = synthetic_ring(8, radius_m=5.0)
+    truth = walking_persons(4, 12, seed=4)
+    sets = [FrameSet(10 ** 18 + k * 33_333_333, frame_set(cameras, truth[k], 10 ** 18 + k * 33_333_333, k,
+                                                          rng=np.random.RandomState(k))) for k in range(12)]
+    outputs = []
+    for proposals in (True, False):
+        pipeline = Pipeline(cameras, track_proposals=proposals)
+        outputs.append([pipeline.step(s, now_ns=s.time_ns).skeletons for s in sets])
+    for with_tracks, alone in zip(*outputs):
+        np.testing.assert_array_equal(with_tracks.ids, alone.ids)
+        np.testing.assert_allclose(with_tracks.joints, alone.joints, atol=1e-3)
+    assert len(outputs[0][-1].ids) == 4
