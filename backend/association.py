@@ -79,15 +79,23 @@ def _half_inverse_norms(E, xt, first: int, stop: int, out) -> None:
 
 @kernel
 def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
-    """``epipolar_costs`` (D, D) over the camera pairs that overlap (overlap (C, C)) and the pairs with at
-    least one active detection (active (D,)); inf between cameras that do not overlap (no hypothesis may
-    hold both), NaN elsewhere. Detections of one camera in runs of consecutive
+    """``epipolar_costs`` of the active detections (active (D,)) against all: rows (U, D), U active, and
+    each detection's row slot (D,) (-1 where not active), so that the cost of a and b is rows[slot[a], b]
+    for an active a (pairs of two claimed detections are never needed, and a dense D x D matrix alone costs
+    as much as the rest at 128 cameras); over the camera pairs that overlap (overlap (C, C)), inf between
+    cameras that do not (no hypothesis may hold both), NaN elsewhere. Detections of one camera in runs of consecutive
     indices (any order of runs). The numerator x_b^T E x_a is the same for both distances of a pair, so each
     pair costs one line-point product per joint, times the sum of the two lines' inverse norms (those of the
     second run's detections formed once per pair of runs). Joints outermost, the second run's detections
     innermost: that loop vectorises when long enough (16 and more, as LLVM unrolls it)."""
     D, J = mask.shape
-    cost = np.full((D, D), np.nan)
+    slot = np.full(D, -1)
+    U = 0
+    for d in range(D):
+        if active[d]:
+            slot[d] = U
+            U += 1
+    rows = np.full((U, D), np.nan)
     starts = np.zeros(D + 1, dtype=np.int64)  # the runs: starts[r]:starts[r + 1], r < runs
     runs, longest = 0, 0
     for d in range(1, D + 1):
@@ -116,8 +124,12 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
             if ca == cb:
                 continue
             if not overlap[ca, cb]:  # no person is seen by both cameras
-                cost[a0:a1, b0:b1] = np.inf
-                cost[b0:b1, a0:a1] = np.inf
+                for a in range(a0, a1):
+                    if active[a]:
+                        rows[slot[a], b0:b1] = np.inf
+                for b in range(b0, b1):
+                    if active[b]:
+                        rows[slot[b], a0:a1] = np.inf
                 continue
             if not (run_active[ra] or run_active[rb]):
                 continue
@@ -125,6 +137,8 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
             _half_inverse_norms(Eab.T, xt, b0, b1, inv_b)  # of the lines of b in a's camera
             nb = b1 - b0
             for a in range(a0, a1):
+                if not (active[a] or run_active[rb]):
+                    continue
                 total[:nb] = 0.0
                 count[:nb] = 0.0
                 for j in range(J):
@@ -145,9 +159,13 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
                                 total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
                                 count[i] += wa * weight[j, b]
                 for i in range(nb):
-                    if count[i] >= min_common and (active[a] or active[b0 + i]):
-                        cost[a, b0 + i] = cost[b0 + i, a] = total[i] / max(count[i], 1.0)
-    return cost
+                    if count[i] >= min_common:
+                        value = total[i] / max(count[i], 1.0)
+                        if active[a]:
+                            rows[slot[a], b0 + i] = value
+                        if active[b0 + i]:
+                            rows[slot[b0 + i], a] = value
+    return rows, slot
 
 
 @kernel
@@ -188,7 +206,7 @@ def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.nda
         raise ValueError(f"epipolar_costs: expected cams (D,) in [0, {len(rig)}), x (D, J, 3) and mask (D, J), "
                          f"got {cams.shape}, {x.shape} and {mask.shape}")
     return _pair_costs(x, mask, cams, rig_constants(rig).essential, int(min_common),
-                       np.ones((len(rig), len(rig)), dtype=bool), np.ones(D, dtype=bool))
+                       np.ones((len(rig), len(rig)), dtype=bool), np.ones(D, dtype=bool))[0]
 
 
 # associate's keywords that the backend config sets (proto/config_backend.py, association.*)
@@ -311,27 +329,28 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
         _track_claims(x, mask, bounds, views, proj, K, dist, sizes, track_joints, track_conf, min_depth, max_depth,
                       proposal_gate_m, min_common, member, fixed)
         _verify_claims(member, fixed, x, mask, cams, E, overlap, gate, min_common, len(track_joints))
-    pair = _pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
-    _match_views(member, fixed, view_of, bounds, V, pair, gate, 0, V * (2 if refine else 1))
+    rows, slot = _pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
+    _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, 0, V * (2 if refine else 1))
     if refine:
-        _merge_fragments(member, view_of, V, pair, gate)
+        _merge_fragments(member, view_of, V, rows, slot, gate)
     rounds = 0  # rejected two-view pairs are vetoed and their detections re-matched, at most twice
     while two_view_support and min_views <= 2 and _drop_unsupported(
-            member, fixed, view_of, bounds, views, cams, x, mask, pair, proj, K, dist, sizes, track_joints,
+            member, fixed, view_of, bounds, views, cams, x, mask, rows, slot, proj, K, dist, sizes, track_joints,
             track_conf, gate, ghost_ratio, proposal_gate_m, min_common, min_depth, max_depth, volume, bones,
             lengths, bone_ratio_min, bone_ratio_max, plausible_fraction) and rounds < 2:
         rounds += 1
-        _match_views(member, fixed, view_of, bounds, V, pair, gate, V, 2 * V)
-        _merge_fragments(member, view_of, V, pair, gate)
+        _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, V, 2 * V)
+        _merge_fragments(member, view_of, V, rows, slot, gate)
     return _groups(member, view_of, det_of, V, min_views)
 
 
 @kernel
-def _match_views(member, fixed, view_of, bounds, num_views: int, pair, gate: float, first: int, stop: int) -> None:
+def _match_views(member, fixed, view_of, bounds, num_views: int, rows, slot, gate: float, first: int,
+                 stop: int) -> None:
     """Steps first:stop of the view-by-view matching of the unclaimed detections (step s matches view
     s % num_views; steps from num_views on are re-matching, where hypotheses seen in three or more other
     views choose first): each view's detections are assigned to the hypotheses by the Hungarian method on
-    the mean pair costs, gated; unmatched ones start new hypotheses."""
+    the mean pair costs (rows, slot of ``_pair_costs``), gated; unmatched ones start new hypotheses."""
     for step in range(first, stop):
         lo, hi = bounds[step % num_views], bounds[step % num_views + 1]
         free = 0
@@ -339,7 +358,7 @@ def _match_views(member, fixed, view_of, bounds, num_views: int, pair, gate: flo
             free += not fixed[d]
         if free == 0:
             continue
-        hyp_ids, cost, seen_in = _hypothesis_costs(member, fixed, view_of, num_views, pair, lo, hi)
+        hyp_ids, cost, seen_in = _hypothesis_costs(member, fixed, view_of, num_views, rows, slot, lo, hi)
         if step >= num_views:
             early = cost.copy()
             for h in range(len(hyp_ids)):
@@ -555,15 +574,15 @@ def _plausible(points, ok, proj_a, proj_b, min_depth: float, max_depth: float, v
 
 
 @kernel
-def _could_join(d: int, own: int, member, view_of, pair, limit: float) -> bool:
-    """Whether detection d agrees with every comparable member (pair cost within limit) of another
+def _could_join(d: int, own: int, member, view_of, costs, limit: float) -> bool:
+    """Whether detection d (its pair costs costs (D,)) agrees with every comparable member (pair cost within limit) of another
     hypothesis than `own` that has no detection in d's view, i.e. could take d."""
     top = member.max() + 1
     count, blocked = np.zeros(top), np.zeros(top, dtype=np.bool_)
     for e in range(len(member)):
         k = member[e]
-        blocked[k] = blocked[k] or view_of[e] == view_of[d] or pair[d, e] > limit
-        count[k] += math.isfinite(pair[d, e])
+        blocked[k] = blocked[k] or view_of[e] == view_of[d] or costs[e] > limit
+        count[k] += math.isfinite(costs[e])
     for k in range(top):
         if k != own and not blocked[k] and count[k] > 0:
             return True
@@ -571,7 +590,7 @@ def _could_join(d: int, own: int, member, view_of, pair, limit: float) -> bool:
 
 
 @kernel
-def _ghost(a: int, b: int, point, ok, member, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair,
+def _ghost(a: int, b: int, point, ok, member, view_of, bounds, views, proj, K, dist, sizes, x, mask, rows, slot,
            gate: float, ghost_ratio: float, gate_m: float, min_common: int, min_depth: float, max_depth: float) -> bool:
     """Whether the two-view group of detections a and b (triangulated to point (1, J, 3), ok (1, J)) is an
     epipolar ghost, two people whose rays agree in two views: no other view that should see the point
@@ -583,7 +602,8 @@ def _ghost(a: int, b: int, point, ok, member, view_of, bounds, views, proj, K, d
     the chance of two people near one epipolar line, which the loose gate lets through often)."""
     J = ok.shape[1]
     xy, depth = np.zeros((1, J, 2)), np.zeros((1, J))
-    limit = min(gate, ghost_ratio * pair[a, b]) if math.isfinite(pair[a, b]) else gate
+    of_a, of_b = rows[slot[a]], rows[slot[b]]  # both unclaimed
+    limit = min(gate, ghost_ratio * of_a[b]) if math.isfinite(of_a[b]) else gate
     missing = 0
     for v in range(len(views)):
         c, lo, hi = views[v], bounds[v], bounds[v + 1]
@@ -593,20 +613,20 @@ def _ghost(a: int, b: int, point, ok, member, view_of, bounds, views, proj, K, d
             continue
         near = _view_distances(x, mask, lo, hi, xy, depth, min_common)
         for e in range(hi - lo):
-            if near[0, e] <= gate_m and not (pair[a, lo + e] > limit or pair[b, lo + e] > limit):
+            if near[0, e] <= gate_m and not (of_a[lo + e] > limit or of_b[lo + e] > limit):
                 return False   # seen there: a detection near the projection that agrees with a and b
         missing += 1
-    return missing > 0 and (_could_join(a, member[a], member, view_of, pair, limit)
-                            or _could_join(b, member[b], member, view_of, pair, limit))
+    return missing > 0 and (_could_join(a, member[a], member, view_of, of_a, limit)
+                            or _could_join(b, member[b], member, view_of, of_b, limit))
 
 
 @kernel
-def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair, proj, K, dist, sizes,
+def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, rows, slot, proj, K, dist, sizes,
                       track_joints, track_conf, gate: float, ghost_ratio: float, gate_m: float, min_common: int,
                       min_depth: float, max_depth: float, volume, bones, lengths, ratio_min: float, ratio_max: float,
                       fraction: float) -> int:
     """Split the two-view hypotheses without support into single detections and veto their pair (NaN in
-    pair) so that re-matching does not form it again; returns how many. A two-view group stays when a track
+    rows) so that re-matching does not form it again; returns how many. A two-view group stays when a track
     claimed it or its triangulation is near a track's prediction (within gate_m), or else when it is
     plausible (``_plausible``) and not an epipolar ghost (``_ghost``)."""
     D, J = mask.shape
@@ -633,13 +653,13 @@ def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, pair
             keep = _near_track(point[0], ok[0], track_joints, track_conf, gate_m, min_common) or (
                 _plausible(point[0], ok[0], proj[cams[a]], proj[cams[b]], min_depth, max_depth, volume, bones,
                            lengths, ratio_min, ratio_max, fraction)
-                and not _ghost(a, b, point, ok, member, view_of, bounds, views, proj, K, dist, sizes, x, mask, pair,
+                and not _ghost(a, b, point, ok, member, view_of, bounds, views, proj, K, dist, sizes, x, mask, rows, slot,
                                gate, ghost_ratio, gate_m, min_common, min_depth, max_depth))
         if not keep:
             member[b] = fresh
             fresh += 1
             dropped += 1
-            pair[a, b] = pair[b, a] = np.nan
+            rows[slot[a], b] = rows[slot[b], a] = np.nan
     return dropped
 
 
@@ -697,7 +717,7 @@ def _assignment(cost):
 
 
 @kernel
-def _hypothesis_costs(member, fixed, view_of, num_views: int, pair, lo: int, hi: int):
+def _hypothesis_costs(member, fixed, view_of, num_views: int, rows, slot, lo: int, hi: int):
     """Clear the hypotheses of the unclaimed detections lo:hi (one view) in member (D,), then return the ids
     of the hypotheses left (H,), ascending; the cost (H, hi - lo) of each against each of those detections:
     the mean of the comparable (not NaN) pair costs over the hypothesis' members, inf where none, where a
@@ -715,7 +735,9 @@ def _hypothesis_costs(member, fixed, view_of, num_views: int, pair, lo: int, hi:
             h = index[d]
             seen[h, view_of[d]] = True
             for b in range(B):
-                value = pair[d, lo + b]
+                if fixed[lo + b]:
+                    continue
+                value = rows[slot[lo + b], d]
                 if not math.isnan(value):  # inf (cameras that cannot both see a person) vetoes
                     total[h, b] += value
                     count[h, b] += 1.0
@@ -757,7 +779,7 @@ def _dense_ids(member):
 
 
 @kernel
-def _merge_fragments(member, view_of, num_views: int, pair, gate: float) -> None:
+def _merge_fragments(member, view_of, num_views: int, rows, slot, gate: float) -> None:
     """Merge in member, cheapest first, hypotheses in disjoint views whose mean pair cost is within the gate:
     the re-matching pass can leave one person as two self-consistent fragments. The groups' cost sums are
     formed once and updated per merge (O(H^2) per merge, not a pass over all detection pairs)."""
@@ -765,11 +787,17 @@ def _merge_fragments(member, view_of, num_views: int, pair, gate: float) -> None
     ids, index = _dense_ids(member)
     H = len(ids)
     total, count = np.zeros((H, H)), np.zeros((H, H))
-    for a in range(D):
+    for a in range(D):  # each pair with an unclaimed detection in both orders, as a symmetric matrix would
+        if slot[a] < 0:
+            continue
         for b in range(D):
-            if not math.isnan(pair[a, b]):  # inf between cameras that do not overlap: never merged
-                total[index[a], index[b]] += pair[a, b]
+            value = rows[slot[a], b]
+            if not math.isnan(value):  # inf between cameras that do not overlap: never merged
+                total[index[a], index[b]] += value
                 count[index[a], index[b]] += 1.0
+                if slot[b] < 0:
+                    total[index[b], index[a]] += value
+                    count[index[b], index[a]] += 1.0
     seen = np.zeros((H, num_views), dtype=np.bool_)
     for d in range(D):
         seen[index[d], view_of[d]] = True
