@@ -15,9 +15,9 @@ Around that matching, for large sites, far views, occlusion and false detections
 - The tracks' predictions (`predicted`) claim detections first: each track is projected into the views
   that see it and takes, one to one per view, the detection nearest its projection (mean joint distance
   across the ray in metres, within `proposal_gate_m`); members whose epipolar cost to the rest of their
-  track's group exceeds the gate are released again. Claimed detections are fixed; pair costs are formed
-  only for pairs with an unclaimed detection, so a tracked crowd costs O(tracks x views) instead of
-  O(detections^2).
+  track's group (its `claim_anchors` members nearest their projections) exceeds the gate are released
+  again. Claimed detections are fixed; pair costs are formed only for pairs with an unclaimed detection,
+  so a tracked crowd costs O(tracks x views x anchors) instead of O(detections^2).
 - Two-view groups need support (`two_view_support`): a track claimed them or their two-view triangulation
   is near a track's prediction; or else they are plausible (joints within the depth range and volume,
   limbs within `bone_ratio_min`..`bone_ratio_max` x their prior, for `plausible_fraction` of them) and not an
@@ -211,7 +211,7 @@ def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.nda
 
 # associate's keywords that the backend config sets (proto/config_backend.py, association.*)
 CONFIG_KEYS = ("prune_pairs", "min_depth_m", "max_depth_m", "volume_m", "proposal_gate_m", "two_view_support",
-               "plausible_fraction", "bone_ratio_min", "bone_ratio_max", "ghost_ratio")
+               "plausible_fraction", "bone_ratio_min", "bone_ratio_max", "ghost_ratio", "claim_anchors")
 
 
 def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
@@ -219,7 +219,8 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
               predicted: Optional[Tuple[np.ndarray, np.ndarray]] = None, prune_pairs: bool = True,
               min_depth_m: float = 0.3, max_depth_m: float = 30.0, volume_m: Optional[Sequence[float]] = None,
               proposal_gate_m: float = 0.3, two_view_support: bool = True, plausible_fraction: float = 0.8,
-              bone_ratio_min: float = 0.5, bone_ratio_max: float = 1.8, ghost_ratio: float = 4.0) -> np.ndarray:
+              bone_ratio_min: float = 0.5, bone_ratio_max: float = 1.8, ghost_ratio: float = 4.0,
+              claim_anchors: int = 6) -> np.ndarray:
     """Groups of detections of the same person across the views of one frame set.
 
     views[v] is the rig index of view v and persons[v] its detections (``Persons2D``, or anything with
@@ -243,11 +244,11 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
     if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
         raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
     if not (proposal_gate_m > 0 and 0 <= plausible_fraction <= 1 and 0 < bone_ratio_min < bone_ratio_max
-            and ghost_ratio > 0):
+            and ghost_ratio > 0 and claim_anchors >= 2):
         raise ValueError(f"associate: proposal_gate_m={proposal_gate_m!r}, plausible_fraction="
                          f"{plausible_fraction!r}, bone_ratio_min={bone_ratio_min!r}, bone_ratio_max="
-                         f"{bone_ratio_max!r}, ghost_ratio={ghost_ratio!r}: expected a gate > 0, a fraction in "
-                         "[0, 1], 0 < min < max and a ratio > 0")
+                         f"{bone_ratio_max!r}, ghost_ratio={ghost_ratio!r}, claim_anchors={claim_anchors!r}: expected "
+                         "a gate > 0, a fraction in [0, 1], 0 < min < max, a ratio > 0 and anchors >= 2")
     joints, conf, counts = _stack_detections(persons)
     if not len(joints):
         return np.zeros((0, len(views)), dtype=np.int64)
@@ -263,7 +264,8 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
                       constants.projection, rig.sizes, overlap, track_joints, track_conf, float(min_conf),
                       int(min_common), float(gate), bool(refine), int(min_views), float(proposal_gate_m),
                       bool(two_view_support), float(min_depth_m), float(max_depth_m), volume, bones, lengths,
-                      float(bone_ratio_min), float(bone_ratio_max), float(plausible_fraction), float(ghost_ratio))
+                      float(bone_ratio_min), float(bone_ratio_max), float(plausible_fraction), float(ghost_ratio),
+                      int(claim_anchors))
 
 
 def _limbs():
@@ -312,7 +314,8 @@ def _stack_detections(persons: Sequence):
 def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, track_joints, track_conf,
                min_conf: float, min_common: int, gate: float, refine: bool, min_views: int, proposal_gate_m: float,
                two_view_support: bool, min_depth: float, max_depth: float, volume, bones, lengths,
-               bone_ratio_min: float, bone_ratio_max: float, plausible_fraction: float, ghost_ratio: float):
+               bone_ratio_min: float, bone_ratio_max: float, plausible_fraction: float, ghost_ratio: float,
+               claim_anchors: int):
     """``associate`` on all views' detections stacked, joints (D, J, 2) and conf (D, J), counts[v] of them
     from view v (rig camera views[v]): the groups (H, V)."""
     V, D = len(views), len(joints)
@@ -326,9 +329,11 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
     member = np.full(D, -1)  # hypothesis id of each detection
     fixed = np.zeros(D, dtype=np.bool_)  # claimed by a track (hypothesis id = the track's index)
     if len(track_joints):
+        claim_m = np.full(D, np.inf)
         _track_claims(x, mask, bounds, views, proj, K, dist, sizes, track_joints, track_conf, min_depth, max_depth,
-                      proposal_gate_m, min_common, member, fixed)
-        _verify_claims(member, fixed, x, mask, cams, E, overlap, gate, min_common, len(track_joints))
+                      proposal_gate_m, min_common, member, fixed, claim_m)
+        _verify_claims(member, fixed, claim_m, x, mask, cams, E, overlap, gate, min_common, len(track_joints),
+                       claim_anchors)
     rows, slot = _pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
     _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, 0, V * (2 if refine else 1))
     if refine:
@@ -450,9 +455,10 @@ def _view_distances(x, mask, lo: int, hi: int, xy, depth, min_common: int):
 
 @kernel
 def _track_claims(x, mask, bounds, views, proj, K, dist, sizes, track_joints, track_conf, min_depth: float,
-                  max_depth: float, proposal_gate_m: float, min_common: int, member, fixed) -> None:
+                  max_depth: float, proposal_gate_m: float, min_common: int, member, fixed, claim_m) -> None:
     """Each track claims, in each view that sees its prediction, the detection nearest to the projection
-    (one to one per view, within proposal_gate_m): member = the track's index, fixed set."""
+    (one to one per view, within proposal_gate_m): member = the track's index, fixed set, claim_m the
+    distance (metres)."""
     T, J = track_conf.shape
     xy, depth = np.zeros((T, J, 2)), np.zeros((T, J))
     for v in range(len(views)):
@@ -460,33 +466,41 @@ def _track_claims(x, mask, bounds, views, proj, K, dist, sizes, track_joints, tr
         if hi == lo or _project_persons(track_joints, track_conf, proj[c], K[c], dist[c], sizes[c], min_depth,
                                         max_depth, xy, depth) == 0:
             continue
-        chosen = _assign_within(_view_distances(x, mask, lo, hi, xy, depth, min_common), proposal_gate_m)
+        distances = _view_distances(x, mask, lo, hi, xy, depth, min_common)
+        chosen = _assign_within(distances, proposal_gate_m)
         for t in range(T):
             if chosen[t] >= 0:
-                member[lo + chosen[t]], fixed[lo + chosen[t]] = t, True
+                d = lo + chosen[t]
+                member[d], fixed[d], claim_m[d] = t, True, distances[t, chosen[t]]
 
 
 @kernel
-def _verify_claims(member, fixed, x, mask, cams, E, overlap, gate: float, min_common: int, tracks: int) -> None:
-    """Release the claimed detections that disagree with the rest of their track's group: while the member
-    with the highest mean pair cost to the others exceeds the gate, it goes; a group left with one member
-    goes entirely. Released detections are associated like unclaimed ones."""
+def _verify_claims(member, fixed, claim_m, x, mask, cams, E, overlap, gate: float, min_common: int, tracks: int,
+                   anchors: int) -> None:
+    """Release the claimed detections that disagree with the rest of their track's group: each member's
+    mean epipolar cost is taken against the group's `anchors` members nearest their projections (all pairs
+    of a group seen by 128 cameras cost more than the rest of the association); while the worst exceeds the
+    gate, that member goes; a group left with one member goes entirely. Released detections are associated
+    like unclaimed ones."""
     for t in range(tracks):
         idx = np.flatnonzero(member == t)
+        idx = idx[np.argsort(claim_m[idx])]  # the anchors first
         n = len(idx)
-        cost = np.full((n, n), np.nan)
+        A = min(n, anchors)
+        cost = np.full((n, A), np.nan)
         for i in range(n):
-            for k in range(i + 1, n):
+            for k in range(A):
                 ca, ck = cams[idx[i]], cams[idx[k]]
-                cost[i, k] = cost[k, i] = (_detection_pair_cost(x, mask, idx[i], idx[k], E[ca, ck], min_common)
-                                           if overlap[ca, ck] else np.inf)
+                if i != k:
+                    cost[i, k] = (_detection_pair_cost(x, mask, idx[i], idx[k], E[ca, ck], min_common)
+                                  if overlap[ca, ck] else np.inf)
         alive = np.ones(n, dtype=np.bool_)
         left = n
         while left > 1:
             worst, drop = -1.0, -1
             for i in range(n):
                 total, count = 0.0, 0
-                for k in range(n):
+                for k in range(A):
                     if alive[i] and alive[k] and not math.isnan(cost[i, k]):
                         total += cost[i, k]
                         count += 1

@@ -14,6 +14,10 @@ def _box(value: Any) -> Optional[str]:
     return None if ok else "expected [x_min, y_min, z_min, x_max, y_max, z_max] with each minimum below its maximum"
 
 
+def _at_least_two(value: Any) -> Optional[str]:
+    return None if isinstance(value, int) and not isinstance(value, bool) and value >= 2 else "expected an integer >= 2"
+
+
 BACKEND_SCHEMA = {
     "calibration": Field(None, optional(text), "camera calibration (TOML, JSON/YAML or Shelf/Campus JSON)", True),
     "endpoints": {
@@ -45,6 +49,8 @@ BACKEND_SCHEMA = {
                                     "volume, and of its limbs within the bone ratios, that makes it plausible"),
         "bone_ratio_min": Field(0.5, number(0, 100, low_open=True), "shortest plausible limb, x its prior length"),
         "bone_ratio_max": Field(1.8, number(0, 100, low_open=True), "longest plausible limb, x its prior length"),
+        "claim_anchors": Field(6, _at_least_two, "a track's claimed detections are checked (epipolar cost) against "
+                               "this many of them, those nearest its projections, not against all"),
         "ghost_ratio": Field(4.0, number(0, 100, low_open=True), "a two-view group unseen where other views should "
                              "see it is a ghost when one of its detections agrees with another person's within "
                              "this many times its own pair cost"),
