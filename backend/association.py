@@ -31,8 +31,9 @@ made up most of the former batched formulation (it was checked against it when r
 200 random scenes like those of tests/test_backend_association.py).
 ``edgepose bench backend --json``, association median, lowest of 3 runs (64 / 12: 2), the former and this
 alternating, load 0.9-1.7: 4 cameras / 1 person 1.18 -> 0.09 ms, 16 / 6 5.7 -> 0.76 ms, 64 / 12 111 -> 31 ms
-(there the pair costs, D^2 / 2 x 17 line-point products, are 3/4 of it). With pruning and track claims
-(load 5-10): 64 / 12 in a ring where all cameras see everything 31 -> 7.9 ms, along a long hall 0.70 ms.
+(there the pair costs, D^2 / 2 x 17 line-point products, are 3/4 of it). With the track claims (load
+7-14): 64 / 12 in a ring where all cameras see everything 2.8 ms (23.2 without claims, same run), along a
+long hall (`--site hall`) 0.63 ms; 128 / 24: ring 13.5, hall 1.6 ms.
 """
 import math
 from typing import Optional, Sequence, Tuple
