@@ -3,7 +3,9 @@
 Hypotheses are seeded with the first view's detections. Each next view is matched against all hypotheses
 at once: the cost of (hypothesis, detection) is the mean, over the hypothesis' member detections that share
 at least `min_common` confident joints with the detection, of the mean symmetric point-to-epipolar-line
-distance over those joints, in normalised image coordinates. Pairs above `gate` are vetoed, the Hungarian
+distance over those joints, in normalised image coordinates. Pairs above `gate` are vetoed (and those
+where one member's cost exceeds `member_gate`: an exact agreement with one member must not carry a
+detection into a hypothesis the other members deny), the Hungarian
 method picks the assignment, and unmatched detections start new hypotheses. An optional second
 pass re-matches each view against the hypotheses of all other views (those already seen in three or more
 views choose first, the rest after them) and merges fragments. Hypotheses seen in at least `min_views` views
@@ -212,7 +214,8 @@ def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.nda
 
 # associate's keywords that the backend config sets (proto/config_backend.py, association.*)
 CONFIG_KEYS = ("prune_pairs", "min_depth_m", "max_depth_m", "volume_m", "proposal_gate_m", "two_view_support",
-               "plausible_fraction", "bone_ratio_min", "bone_ratio_max", "ghost_ratio", "claim_anchors")
+               "plausible_fraction", "bone_ratio_min", "bone_ratio_max", "ghost_ratio", "claim_anchors",
+               "member_gate")
 
 
 def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: float = 0.05, min_conf: float = 0.3,
@@ -221,7 +224,7 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
               min_depth_m: float = 0.3, max_depth_m: float = 30.0, volume_m: Optional[Sequence[float]] = None,
               proposal_gate_m: float = 0.3, two_view_support: bool = True, plausible_fraction: float = 0.8,
               bone_ratio_min: float = 0.5, bone_ratio_max: float = 1.8, ghost_ratio: float = 4.0,
-              claim_anchors: int = 6) -> np.ndarray:
+              claim_anchors: int = 6, member_gate: float = 0.1) -> np.ndarray:
     """Groups of detections of the same person across the views of one frame set.
 
     views[v] is the rig index of view v and persons[v] its detections (``Persons2D``, or anything with
@@ -245,11 +248,12 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
     if len(set(views)) != len(views) or not all(0 <= int(c) < len(rig) for c in views):
         raise ValueError(f"associate: views must be distinct rig indices in [0, {len(rig)}), got {list(views)}")
     if not (proposal_gate_m > 0 and 0 <= plausible_fraction <= 1 and 0 < bone_ratio_min < bone_ratio_max
-            and ghost_ratio > 0 and claim_anchors >= 2):
+            and ghost_ratio > 0 and claim_anchors >= 2 and member_gate > 0):
         raise ValueError(f"associate: proposal_gate_m={proposal_gate_m!r}, plausible_fraction="
                          f"{plausible_fraction!r}, bone_ratio_min={bone_ratio_min!r}, bone_ratio_max="
-                         f"{bone_ratio_max!r}, ghost_ratio={ghost_ratio!r}, claim_anchors={claim_anchors!r}: expected "
-                         "a gate > 0, a fraction in [0, 1], 0 < min < max, a ratio > 0 and anchors >= 2")
+                         f"{bone_ratio_max!r}, ghost_ratio={ghost_ratio!r}, claim_anchors={claim_anchors!r}, "
+                         f"member_gate={member_gate!r}: expected gates > 0, a fraction in [0, 1], 0 < min < max, a "
+                         "ratio > 0 and anchors >= 2")
     joints, conf, counts = _stack_detections(persons)
     if not len(joints):
         return np.zeros((0, len(views)), dtype=np.int64)
@@ -266,7 +270,7 @@ def associate(rig: CameraRig, views: Sequence[int], persons: Sequence, gate: flo
                       int(min_common), float(gate), bool(refine), int(min_views), float(proposal_gate_m),
                       bool(two_view_support), float(min_depth_m), float(max_depth_m), volume, bones, lengths,
                       float(bone_ratio_min), float(bone_ratio_max), float(plausible_fraction), float(ghost_ratio),
-                      int(claim_anchors))
+                      int(claim_anchors), float(member_gate))
 
 
 def _limbs():
@@ -316,7 +320,7 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
                min_conf: float, min_common: int, gate: float, refine: bool, min_views: int, proposal_gate_m: float,
                two_view_support: bool, min_depth: float, max_depth: float, volume, bones, lengths,
                bone_ratio_min: float, bone_ratio_max: float, plausible_fraction: float, ghost_ratio: float,
-               claim_anchors: int):
+               claim_anchors: int, member_gate: float):
     """``associate`` on all views' detections stacked, joints (D, J, 2) and conf (D, J), counts[v] of them
     from view v (rig camera views[v]): the groups (H, V)."""
     V, D = len(views), len(joints)
@@ -336,7 +340,7 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
         _verify_claims(member, fixed, claim_m, x, mask, cams, E, overlap, gate, min_common, len(track_joints),
                        claim_anchors)
     rows, slot = _pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
-    _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, 0, V * (2 if refine else 1))
+    _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, member_gate, 0, V * (2 if refine else 1))
     if refine:
         _merge_fragments(member, view_of, V, rows, slot, gate)
     rounds = 0  # rejected two-view pairs are vetoed and their detections re-matched, at most twice
@@ -345,14 +349,14 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
             track_conf, gate, ghost_ratio, proposal_gate_m, min_common, min_depth, max_depth, volume, bones,
             lengths, bone_ratio_min, bone_ratio_max, plausible_fraction) and rounds < 2:
         rounds += 1
-        _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, V, 2 * V)
+        _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, member_gate, V, 2 * V)
         _merge_fragments(member, view_of, V, rows, slot, gate)
     return _groups(member, view_of, det_of, V, min_views)
 
 
 @kernel
-def _match_views(member, fixed, view_of, bounds, num_views: int, rows, slot, gate: float, first: int,
-                 stop: int) -> None:
+def _match_views(member, fixed, view_of, bounds, num_views: int, rows, slot, gate: float, member_gate: float,
+                 first: int, stop: int) -> None:
     """Steps first:stop of the view-by-view matching of the unclaimed detections (step s matches view
     s % num_views; steps from num_views on are re-matching, where hypotheses seen in three or more other
     views choose first): each view's detections are assigned to the hypotheses by the Hungarian method on
@@ -364,7 +368,7 @@ def _match_views(member, fixed, view_of, bounds, num_views: int, rows, slot, gat
             free += not fixed[d]
         if free == 0:
             continue
-        hyp_ids, cost, seen_in = _hypothesis_costs(member, fixed, view_of, num_views, rows, slot, lo, hi)
+        hyp_ids, cost, seen_in = _hypothesis_costs(member, fixed, view_of, num_views, rows, slot, lo, hi, member_gate)
         if step >= num_views:
             early = cost.copy()
             for h in range(len(hyp_ids)):
@@ -732,11 +736,12 @@ def _assignment(cost):
 
 
 @kernel
-def _hypothesis_costs(member, fixed, view_of, num_views: int, rows, slot, lo: int, hi: int):
+def _hypothesis_costs(member, fixed, view_of, num_views: int, rows, slot, lo: int, hi: int, member_gate: float):
     """Clear the hypotheses of the unclaimed detections lo:hi (one view) in member (D,), then return the ids
     of the hypotheses left (H,), ascending; the cost (H, hi - lo) of each against each of those detections:
     the mean of the comparable (not NaN) pair costs over the hypothesis' members, inf where none, where a
-    member's camera does not overlap the detection's, where the detection is claimed or where the hypothesis
+    member's camera does not overlap the detection's or a member's cost exceeds member_gate (one exact pair
+    must not carry the detection into a group the others deny), where the detection is claimed or where the hypothesis
     keeps a claimed detection of this view; and in how many views each hypothesis is seen (H,)."""
     for d in range(lo, hi):
         if not fixed[d]:
@@ -754,7 +759,7 @@ def _hypothesis_costs(member, fixed, view_of, num_views: int, rows, slot, lo: in
                     continue
                 value = rows[slot[lo + b], d]
                 if not math.isnan(value):  # inf (cameras that cannot both see a person) vetoes
-                    total[h, b] += value
+                    total[h, b] += value if value <= member_gate else np.inf
                     count[h, b] += 1.0
     view = view_of[lo]
     cost, seen_in = np.empty((H, B)), np.zeros(H, dtype=np.int64)

@@ -33,6 +33,8 @@ BACKEND_SCHEMA = {
         "gate": Field(0.05, number(0, 10, low_open=True), "epipolar distance gate, normalised image coordinates"),
         "min_conf": Field(0.3, number(0, 1), "joints must be this confident in both views"),
         "min_views": Field(2, positive_int, "a person must be seen in this many views"),
+        "member_gate": Field(0.1, number(0, 10, low_open=True), "largest epipolar cost of a detection to any one "
+                             "member of the hypothesis it joins (the mean is gated by gate)"),
         "prune_pairs": Field(True, boolean, "compare detections only across camera pairs whose frusta (cut to the "
                              "depth range and volume) overlap"),
         "min_depth_m": Field(0.3, number(0, 1000), "nearest depth a person is looked for at, metres from a camera"),

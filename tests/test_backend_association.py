@@ -288,6 +288,23 @@ def test_epipolar_ghost_rejected():
     assert ghosts >= 3   # the scenes do fool the matching alone
 
 
+def test_one_exact_pair_does_not_carry_a_detection_into_a_group():
+    """A seen in views 0, 2 and 3; B only in view 1, its detection the projection of A's view-0 rays' point
+    G: B1 agrees exactly with A0 and not with A2 or A3. Gated on the mean alone (and without the two-view
+    checks, whose re-matching sometimes undoes it) it often joins A's group; with each member's cost gated
+    (member_gate) it stays alone and A keeps its three views."""
+    rig = ring_rig(4, np.random.RandomState(20), distortion=False)
+    intruded = 0
+    for seed in range(12):
+        rng = np.random.RandomState(seed)
+        ghost = random_people(1, rng, area=0.8)
+        people = np.concatenate([along_rays(rig, 0, ghost, 1.25), along_rays(rig, 1, ghost, 0.8)])
+        detections = exact(rig, people, [{0, 2, 3}, {1}], rng)
+        intruded += any(g[1] == 0 for g in run(rig, detections, member_gate=1e6, two_view_support=False))
+        np.testing.assert_array_equal(run(rig, detections), [[0, -1, 0, 0]])
+    assert intruded >= 3
+
+
 def test_false_positive_in_one_view_creates_no_person():
     """A false detection in view 0 that agrees exactly with a real person's view-1 detection (a bigger
     person further along camera 1's rays), that person missed in view 0. The matching alone mostly makes a
