@@ -270,19 +270,25 @@ def exact(rig, people, views, rng, noise_px=1.0):
     return out
 
 
+def ghost_scenes(views, scenes=12):
+    """(rig, detections) of scenes on one 4-camera ring: A and B along the rays of cameras 0 and 1 through a
+    point G (A0 and B1 both G's projections), seen in views[0] and views[1]."""
+    rig = ring_rig(4, np.random.RandomState(20), distortion=False)
+    for seed in range(scenes):
+        rng = np.random.RandomState(seed)
+        ghost = random_people(1, rng, area=0.8)
+        people = np.concatenate([along_rays(rig, 0, ghost, 1.25), along_rays(rig, 1, ghost, 0.8)])
+        yield rig, exact(rig, people, views, rng)
+
+
 def test_epipolar_ghost_rejected():
     """Two people whose rays agree in two views: A seen in views 0 and 2, B in 1 and 2, A's view-0 and B's
     view-1 detections both the projections of one point G (A and B along those cameras' rays through G).
     The matching alone often takes (A0, B1) for a person at G; view 3 should see G and shows nobody while
     A0 agrees with A2 as well as with B1, so the ghost goes and its detections are re-matched into the true
     two-view groups."""
-    rig = ring_rig(4, np.random.RandomState(20), distortion=False)
     ghosts = 0
-    for seed in range(12):
-        rng = np.random.RandomState(seed)
-        ghost = random_people(1, rng, area=0.8)
-        people = np.concatenate([along_rays(rig, 0, ghost, 1.25), along_rays(rig, 1, ghost, 0.8)])
-        detections = exact(rig, people, [{0, 2}, {1, 2}], rng)
+    for rig, detections in ghost_scenes([{0, 2}, {1, 2}]):
         ghosts += any(g[0] == 0 and g[1] == 0 for g in run(rig, detections, two_view_support=False))
         np.testing.assert_array_equal(run(rig, detections), [[0, -1, 0, -1], [-1, 0, 1, -1]])
     assert ghosts >= 3   # the scenes do fool the matching alone
@@ -293,13 +299,8 @@ def test_one_exact_pair_does_not_carry_a_detection_into_a_group():
     G: B1 agrees exactly with A0 and not with A2 or A3. Gated on the mean alone (and without the two-view
     checks, whose re-matching sometimes undoes it) it often joins A's group; with each member's cost gated
     (member_gate) it stays alone and A keeps its three views."""
-    rig = ring_rig(4, np.random.RandomState(20), distortion=False)
     intruded = 0
-    for seed in range(12):
-        rng = np.random.RandomState(seed)
-        ghost = random_people(1, rng, area=0.8)
-        people = np.concatenate([along_rays(rig, 0, ghost, 1.25), along_rays(rig, 1, ghost, 0.8)])
-        detections = exact(rig, people, [{0, 2, 3}, {1}], rng)
+    for rig, detections in ghost_scenes([{0, 2, 3}, {1}]):
         intruded += any(g[1] == 0 for g in run(rig, detections, member_gate=1e6, two_view_support=False))
         np.testing.assert_array_equal(run(rig, detections), [[0, -1, 0, 0]])
     assert intruded >= 3
