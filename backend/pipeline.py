@@ -13,6 +13,7 @@ import threadpoolctl
 from edgepose.proto.camera import Camera, CameraRig
 from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d_many, encode_skeletons3d
 
+from .association import CONFIG_KEYS as ASSOCIATION_KEYS
 from .association import associate, gather
 from .left_right import SwapCheck, undo_swaps
 from .prediction import DelayEstimator, reproject
@@ -44,7 +45,9 @@ class Pipeline:
     skeleton model on/off, iterations and solver (numpy or gtsam, see ``make_skeleton_model``), motion_prior and
     motion_sigma_scale (the track's prediction as a factor, ``Tracker``); tracking max_age_s, min_hits, gate_m,
     max_unseen_s; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
-    `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time).
+    `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time). With
+    `track_proposals` the tracks' predictions go to ``associate``; `association_options` are its other
+    keywords (``association.CONFIG_KEYS``).
     """
 
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
@@ -54,11 +57,13 @@ class Pipeline:
                  max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
                  default_delay_s: float = 0.1,
                  noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,
-                 refinement: Refinement = Refinement(), swap_check: SwapCheck = SwapCheck()):
+                 refinement: Refinement = Refinement(), swap_check: SwapCheck = SwapCheck(),
+                 track_proposals: bool = True, association_options: Optional[Dict[str, Any]] = None):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
         self.gate, self.min_conf, self.min_views = gate, min_conf, min_views
+        self.track_proposals, self.association_options = track_proposals, dict(association_options or {})
         self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
         self.refinement, self.swap_check = refinement.checked(), swap_check.checked()
         self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver,
@@ -86,8 +91,12 @@ class Pipeline:
         frames: Dict[str, Frame2D] = frame_set.frames
         views = [self.rig.index(sid) for sid in frames]
         persons = [f.persons for f in frames.values()]
+        predicted = None
+        if self.track_proposals and self.tracker.tracks:   # the tracks look for themselves first
+            ahead = self.tracker.predict(frame_set.time_ns, published_only=False)[1]
+            predicted = (ahead.joints, ahead.conf)
         groups = associate(self.rig, views, persons, gate=self.gate, min_conf=self.min_conf,
-                           min_views=self.min_views)
+                           min_views=self.min_views, predicted=predicted, **self.association_options)
         lap("association")
         detections = gather(groups, views, persons, len(self.rig))
         if self.swap_check.enabled:
@@ -157,6 +166,7 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
                                         iterations=tr["iterations"], tolerance_m=tr["tolerance_m"],
                                         sigma_floor_px=tr["sigma_floor_px"]),
                   swap_check=SwapCheck(enabled=tr["swap_check"], ratio=tr["swap_ratio"],
-                                       margin_px=tr["swap_margin_px"]))
+                                       margin_px=tr["swap_margin_px"]),
+                  track_proposals=a["track_proposals"], association_options={k: a[k] for k in ASSOCIATION_KEYS})
     kwargs.update(overrides)
     return Pipeline(cameras, **kwargs)
