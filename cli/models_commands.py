@@ -1,6 +1,7 @@
 """`edgepose models fetch`: real trained models (mediapipe's BlazePose detector and landmark model) + specs;
 `edgepose models check`: the pose spec's heatmap convention against the model's own output on real frames;
-`edgepose bench models`: their speed on this machine's runtime."""
+`edgepose models quantize`: int8 copies for the Edge TPU and their 2D error; `edgepose models ops`: which ops
+the Edge TPU runs; `edgepose bench models`: their speed on this machine's runtime."""
 import argparse
 import json
 import os
@@ -35,6 +36,30 @@ def register(subparsers) -> None:
     check.add_argument("--tolerance-cells", type=float, default=0.25, help="largest median offset accepted")
     check.add_argument("--json", action="store_true", help="print the figures as JSON")
     check.set_defaults(func=check_command)
+
+    quantize = commands.add_parser(
+        "quantize", help="write full-integer (int8) copies of both models, calibrated on real crops, and their "
+                         "2D error against the float models",
+        description="Quantise pose_detection.tflite and pose_landmark_full.tflite to int8 (weights and "
+                    "activations) with ai-edge-quantizer (pip install -e '.[quantize]'), calibrated on real "
+                    "frames as the sensor feeds each net; writes *_int8.tflite and *_int8.spec.yaml beside them "
+                    "(nothing else is changed), then measures the int8 pose net's 2D error against the float one "
+                    "and against the Pose2Sim demo's OpenPose reference. Next step: tools/compile-edgetpu.sh.")
+    quantize.add_argument("--dir", help="models folder (default: as `models fetch`)")
+    quantize.add_argument("--frames", type=int, default=8,
+                          help="calibration frames per media file (default 8; media as `models check`)")
+    quantize.add_argument("--algorithm", default="min_max", choices=("min_max", "mse", "octav"),
+                          help="how weight ranges are chosen (ai-edge-quantizer; default min_max)")
+    quantize.add_argument("--json", action="store_true", help="print the figures as JSON")
+    quantize.set_defaults(func=quantize_command)
+    ops = commands.add_parser(
+        "ops", help="which ops of a model the Edge TPU runs and which fall back to the CPU",
+        description="List each operator type of a TFLite model with its count, whether the Edge TPU supports it "
+                    "(Coral's documented list, edgepose/device/edgetpu_ops.py) and whether its tensors are 8-bit, "
+                    "and the first op at which edgetpu_compiler stops mapping (all later ops run on the CPU).")
+    ops.add_argument("model", help="a .tflite file")
+    ops.add_argument("--json", action="store_true", help="print the report as JSON")
+    ops.set_defaults(func=ops_command)
 
     models_bench = bench_subparsers(subparsers).add_parser(
         "models", help="detector and pose net speed of the fetched models on a real video (CPU fallback fps)")
@@ -135,3 +160,111 @@ def check_command(args: argparse.Namespace) -> int:
               % (result.stride, result.offset_px, result.suggested_offset_px[0], result.suggested_offset_px[1],
                  "agree" if agree else "DISAGREE (fix heatmap.offset_px in the spec)"))
     return 0 if agree else 1
+
+
+def _calibration_frames(media, per_file: int):
+    """Every 10th frame of each media file, `per_file` at most: vtest.avi from frame 500 (people near the
+    camera), the Pose2Sim videos from frame 5 (the error is measured on frames 0, 10, ...)."""
+    import itertools
+
+    from edgepose.device.model_check import video_frames
+
+    def start(path: str) -> int:
+        return 500 if path.endswith("vtest.avi") else 5 if os.sep + "pose2sim" + os.sep in path else 0
+
+    return itertools.chain.from_iterable(video_frames(path, every=10, limit=per_file, start=start(path))
+                                         for path in media)
+
+
+def quantize_command(args: argparse.Namespace) -> int:
+    import logging
+    import time
+
+    from edgepose.device.model_spec import SpecError
+    from edgepose.device.models_fetch import default_models_dir
+    from edgepose.device.quantize import QuantizeError, quantize_models
+    from edgepose.device.runtime import ModelError
+
+    if args.frames < 1:
+        raise CliError("--frames %d: give a positive number of calibration frames per media file" % args.frames)
+    directory = args.dir or default_models_dir()
+    media = _default_media()
+    if not media:
+        raise CliError("no calibration media: run tools/fetch-test-media.sh (and tools/fetch-pose2sim-demo.sh)")
+    start = time.time()
+    try:
+        made = quantize_models(directory, lambda: _calibration_frames(media, args.frames), args.algorithm,
+                               log=logging.getLogger("edgepose.models").info)
+        error = _int8_error(directory)
+    except (QuantizeError, ModelError, SpecError, ValueError, OSError) as exc:
+        raise CliError(str(exc)) from exc
+    figures = {"models": {m.role: m._asdict() for m in made}, "media": media, "seconds": round(time.time() - start, 1),
+               "int8_error": dict(error._asdict(), reference_increase=error.reference_increase)}
+    if args.json:
+        print(json.dumps(figures, sort_keys=True))
+        return 0
+    for m in made:
+        print("%s: %s (%d calibration inputs, %.1f s)" % (m.role, m.path, m.calibration_inputs, m.seconds))
+    _print_int8_error(error)
+    print("next: tools/compile-edgetpu.sh %s (needs edgetpu_compiler)" % directory)
+    return 0
+
+
+def _int8_error(directory: str):
+    """The int8 models' 2D error against the float ones on the Pose2Sim demo frames with their reference."""
+    from edgepose.device.detector import Detector
+    from edgepose.device.model_spec import load_model_spec
+    from edgepose.device.posenet import PoseNet
+    from edgepose.device.quantize_error import measure_int8_error, pose2sim_frames
+    from edgepose.device.runtime import ModelFiles, open_model
+
+    def load(kind, stem: str):
+        return kind(open_model(ModelFiles(os.path.join(directory, stem + ".tflite")), "cpu"),
+                    load_model_spec(os.path.join(directory, stem + ".spec.yaml")))
+
+    root = os.path.join(".cache", "pose2sim")
+    if not os.path.isdir(os.path.join(root, "videos")):
+        raise ValueError("the int8 error is measured on the Pose2Sim demo: run tools/fetch-pose2sim-demo.sh")
+    return measure_int8_error(load(Detector, "pose_detection"), load(PoseNet, "pose_landmark_full"),
+                              load(PoseNet, "pose_landmark_full_int8"), pose2sim_frames(root),
+                              int8_detector=load(Detector, "pose_detection_int8"))
+
+
+def _print_int8_error(error) -> None:
+    print("pose net int8 vs float, %d joints of %d frames: median %.1f mean %.1f image px"
+          % ((error.joints, error.frames) + tuple(error.int8_vs_float_px)))
+    if error.float_vs_reference_px is not None:
+        increase = error.reference_increase
+        print("against the OpenPose reference (%d joints): float median %.1f mean %.1f px; int8 median %.1f mean "
+              "%.1f px; increase median %+.1f %% mean %+.1f %%"
+              % ((error.reference_joints,) + tuple(error.float_vs_reference_px) + tuple(error.int8_vs_reference_px)
+                 + (100 * increase[0], 100 * increase[1])))
+    if error.detector_iou is not None:
+        print("detector int8 vs float best box IoU: median %.2f min %.2f" % error.detector_iou)
+
+
+def ops_command(args: argparse.Namespace) -> int:
+    from edgepose.device.edgetpu_ops import SOURCE, op_report
+
+    try:
+        report = op_report(args.model)
+    except (ValueError, OSError) as exc:
+        raise CliError(str(exc)) from exc
+    if args.json:
+        print(json.dumps(dict(report._asdict(), ops=[dict(o._asdict(), edgetpu=o.edgetpu) for o in report.ops],
+                              mapped_prefix=report.mapped_prefix, source=SOURCE), sort_keys=True))
+        return 0
+    print("%s: %d ops%s (supported ops from %s)" % (report.path, report.total,
+                                                   ", compiled for the Edge TPU" if report.compiled else "", SOURCE))
+    print("%-26s %5s  %-8s %s" % ("op", "count", "edgetpu", "note"))
+    for o in report.ops:
+        state = "yes" if o.edgetpu else ("float" if o.supported else "no")
+        note = o.limitation if o.quantised == o.count or not o.supported else \
+            "%d of %d not 8-bit: quantise first (edgepose models quantize)" % (o.count - o.quantised, o.count)
+        print("%-26s %5d  %-8s %s" % (o.op, o.count, state, note))
+    if report.first_cpu_op is None:
+        print("edgetpu_compiler can map all %d ops (shape limits are checked only by the compiler)" % report.total)
+    else:
+        print("edgetpu_compiler stops at op %d (%s): ops %d..%d run on the CPU" % (
+            report.first_cpu_op, report.first_cpu_op_name, report.first_cpu_op, report.total - 1))
+    return 0

@@ -9,14 +9,15 @@ which the quantiser cannot quantise (their biases are computed, not constant). S
 runs the float model once with every tensor kept and turns the outputs of those ops into plain float32
 constants; the graph it writes computes the same function.
 
-Calibration inputs are what the sensor feeds each net: for the detector, frames letterboxed by its own input
-path (`detector.fit_to_input`, the spec's colour order and range); for the pose net, crops warped by `crops.preprocess` around the float
-detector's best person, turned by its angle, as `edgepose models check` makes them. The int8 model's input
-and output stay float32 (the quantiser adds QUANTIZE/DEQUANTIZE at the edges); `runtime.Model` handles both.
+Calibration inputs are what the sensor feeds each net: for the detector, frames letterboxed by its own
+input path (`detector.fit_to_input`, the spec's colour order and range); for the pose net, crops warped by
+`crops.preprocess` around the float detector's best person, turned by its angle, as `edgepose models check`
+makes them. The int8 model takes an int8 input and gives int8 outputs (an output the quantiser leaves in
+float is renamed `NAME_dequant`; the int8 spec names what is there); `runtime.Model` handles both.
 """
 import os
 import tempfile
-from typing import Any, Callable, Dict, Iterable, List, NamedTuple, Optional, Sequence
+from typing import Any, Callable, Dict, Iterable, List, NamedTuple, Sequence
 
 import numpy as np
 
@@ -27,6 +28,8 @@ from .posenet import PoseNet
 FOLDED_OPS = ("DEQUANTIZE", "DENSIFY")  # ops on constants that the quantiser cannot see through
 SIGNATURE = "serving_default"
 INT8_SUFFIX = "_int8.tflite"
+# ai-edge-quantizer's AlgorithmName values: min/max ranges, or weight ranges chosen to minimise the error.
+ALGORITHMS = {"min_max": "min_max_uniform_quantize", "mse": "MSE", "octav": "OCTAV"}
 FIX_INSTALL = "pip install -e '.[quantize]' (ai-edge-quantizer, a workstation tool)"
 
 
@@ -76,7 +79,7 @@ def fold_constants(float_path: str, out_path: str) -> int:
         interpreter.set_tensor(detail["index"], np.zeros(detail["shape"], dtype=detail["dtype"]))
     interpreter.invoke()
     names = [flatbuffer_utils.opcode_to_name(model, op.opcodeIndex) for op in graph.operators]
-    constant = {i for i, t in enumerate(graph.tensors) if model.buffers[t.buffer].data is not None and len(model.buffers[t.buffer].data) > 0}
+    constant = {i for i, t in enumerate(graph.tensors) if len(_data(model.buffers[t.buffer])) > 0}
     kept, folded = [], 0
     for op, name in zip(graph.operators, names):
         if name in FOLDED_OPS and all(i in constant for i in op.inputs):
@@ -100,6 +103,10 @@ def fold_constants(float_path: str, out_path: str) -> int:
     model.signatureDefs = [signature]
     flatbuffer_utils.write_model(model, out_path)
     return folded
+
+
+def _data(buffer: Any) -> Any:
+    return () if buffer.data is None else buffer.data
 
 
 def _drop_unused(model: Any, graph: Any) -> None:
@@ -129,9 +136,9 @@ def _tensor_map(schema: Any, graph: Any, index: int) -> Any:
     return entry
 
 
-def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray]) -> None:
-    """Static int8 quantisation (weights and activations, min/max) of `float_path` calibrated on `inputs`
-    (float32 input tensors of the model's shape); writes `out_path`."""
+def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], algorithm: str = "min_max") -> None:
+    """Static int8 quantisation (weights and activations) of `float_path` calibrated on `inputs` (float32
+    input tensors of the model's shape) with one of ALGORITHMS; writes `out_path`."""
     try:
         from ai_edge_quantizer import quantizer, recipe
     except ImportError as exc:
@@ -146,7 +153,9 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray]) 
         name = Interpreter(model_path=folded).get_signature_runner(SIGNATURE).get_input_details()
         input_name = next(iter(name))
         engine = quantizer.Quantizer(folded)
-        engine.load_quantization_recipe(recipe.static_wi8_ai8())
+        if algorithm not in ALGORITHMS:
+            raise QuantizeError("quantisation algorithm %r is unknown: use one of %s" % (algorithm, ", ".join(ALGORITHMS)))
+        engine.load_quantization_recipe(recipe.static_wi8_ai8(ALGORITHMS[algorithm]))
         calibration = engine.calibrate({SIGNATURE: [{input_name: np.asarray(x, dtype=np.float32)} for x in inputs]})
         result = engine.quantize(calibration, enable_progress_bar=False, enable_progress_report=False)
         partial = out_path + ".partial"
@@ -182,7 +191,7 @@ def pose_inputs(detector: Detector, posenet: PoseNet, frames: Iterable[np.ndarra
     return out
 
 
-def quantize_models(directory: str, frames: Callable[[], Iterable[np.ndarray]],
+def quantize_models(directory: str, frames: Callable[[], Iterable[np.ndarray]], algorithm: str = "min_max",
                     log: Callable[[str], None] = lambda message: None) -> List[QuantizedModel]:
     """Write `*_int8.tflite` and `*_int8.spec.yaml` beside both float models in `directory`, calibrated on
     `frames()` (called once per model); existing files other than these are left alone."""
@@ -204,20 +213,43 @@ def quantize_models(directory: str, frames: Callable[[], Iterable[np.ndarray]],
         inputs = made[source.role]()
         log("calibrating %s on %d inputs" % (source.file, len(inputs)))
         target = os.path.join(directory, int8_name(source.file))
-        quantize_int8(paths[source.role], target, inputs)
-        spec = _write_int8_spec(directory, source)
+        quantize_int8(paths[source.role], target, inputs, algorithm)
+        spec = _write_int8_spec(directory, source, _output_names(paths[source.role], target))
         result.append(QuantizedModel(source.role, paths[source.role], target, spec, len(inputs),
                                      round(time.time() - start, 1)))
     return result
 
 
-def _write_int8_spec(directory: str, source: Any) -> str:
-    """The int8 model's spec: the float model's (same tensors and decoding), under its own name."""
+def _output_names(float_path: str, int8_path: str) -> Dict[str, str]:
+    """Float output name -> the int8 model's output at the same position (the quantiser renames an output
+    it leaves in float, e.g. `Identity_3` -> `Identity_3_dequant`)."""
+    from .runtime import ModelFiles, open_model
+
+    names = [[t.name for t in open_model(ModelFiles(path), "cpu").outputs] for path in (float_path, int8_path)]
+    if len(names[0]) != len(names[1]):
+        raise QuantizeError("%s has %d outputs but its float model %s has %d: the quantiser changed the graph; "
+                            "report it" % (int8_path, len(names[1]), float_path, len(names[0])))
+    return dict(zip(names[0], names[1]))
+
+
+def _renamed(value: Any, names: Dict[str, str]) -> Any:
+    """A spec value with every output name replaced through `names`."""
+    if isinstance(value, dict):
+        return {key: _renamed(item, names) for key, item in value.items()}
+    return names.get(value, value) if isinstance(value, str) else value
+
+
+def _write_int8_spec(directory: str, source: Any, outputs: Dict[str, str]) -> str:
+    """The int8 model's spec: the float model's (same tensors and decoding) with the int8 model's output
+    names, under its own name."""
     import yaml
 
     from .model_spec import parse_model_spec
 
     spec: Dict[str, Any] = dict(source.spec, name=source.spec["name"] + " int8 (edgepose models quantize)")
+    for key in ("outputs", "heatmap", "regression"):
+        if key in spec:
+            spec[key] = _renamed(spec[key], outputs)
     parse_model_spec(spec, source.spec_file)
     path = os.path.join(directory, source.spec_file.replace(".spec.yaml", "_int8.spec.yaml"))
     with open(path + ".partial", "w") as f:

@@ -1,0 +1,149 @@
+"""The Edge TPU model path short of the compiler: the op report on real and tiny models, the constant folding
+the quantiser needs (same outputs as the float model), the int8 models on the CPU interpreter with real
+frames against the float ones, the CLI, and the compile script's refusal where edgetpu_compiler is missing."""
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import helpers_device_media as media
+import helpers_device_tflite as tiny
+import numpy as np
+import pytest
+from edgepose.device.detector import Detector
+from edgepose.device.edgetpu_ops import EDGETPU_OPS, op_report
+from edgepose.device.model_check import video_frames
+from edgepose.device.model_spec import load_model_spec
+from edgepose.device.posenet import PoseNet
+from edgepose.device.quantize_error import measure_int8_error, pose2sim_frames
+from edgepose.device.runtime import ModelFiles, open_model
+
+SCRIPT = os.path.join(media.ROOT, "tools", "compile-edgetpu.sh")
+POSE2SIM = os.path.join(media.ROOT, ".cache", "pose2sim")
+BUILD_INT8 = "run `pip install -e '.[quantize]' && edgepose models quantize`"
+
+
+def _needs_tflite():
+    if importlib.util.find_spec("tflite") is None:
+        pytest.skip("the tflite package is not installed: pip install tflite (dev extra)")
+
+
+def int8_dir():
+    """The models folder with the int8 models, or skip with the command that builds them."""
+    directory = media.models_dir()
+    names = ("pose_detection_int8.tflite", "pose_landmark_full_int8.tflite", "pose_detection_int8.spec.yaml",
+             "pose_landmark_full_int8.spec.yaml")
+    missing = [n for n in names if not os.path.isfile(os.path.join(directory, n))]
+    if missing:
+        pytest.skip("int8 models not built (%s missing in %s): %s" % (", ".join(missing), directory, BUILD_INT8))
+    return directory
+
+
+def load(kind, directory, stem):
+    return kind(open_model(ModelFiles(os.path.join(directory, stem + ".tflite")), "cpu"),
+                load_model_spec(os.path.join(directory, stem + ".spec.yaml")))
+
+
+def test_op_report_of_the_float_pose_net_counts_every_op_and_stops_at_the_first():
+    _needs_tflite()
+    report = op_report(os.path.join(media.models_dir(interpreter=False), "pose_landmark_full.tflite"))
+    counts = {o.op: o for o in report.ops}
+    assert sum(o.count for o in report.ops) == report.total
+    assert not counts["DEQUANTIZE"].supported  # the float16 weights' ops are not Edge TPU ops
+    assert counts["CONV_2D"].supported and counts["CONV_2D"].quantised == 0  # listed, but float
+    assert report.first_cpu_op == 0 and report.mapped_prefix == 0 and not report.compiled
+
+
+def test_op_report_of_tiny_int8_and_compiled_models(tmp_path):
+    quantised = tiny.write(tmp_path, "q.tflite", tiny.quantised_heatmap_model((8, 8)))
+    report = op_report(quantised)
+    assert [o.op for o in report.ops] == ["CONV_2D"] and report.ops[0].edgetpu
+    assert report.first_cpu_op is None and report.mapped_prefix == report.total == 1
+    compiled = op_report(tiny.write(tmp_path, "c_edgetpu.tflite", tiny.edgetpu_like_model((8, 8))))
+    assert compiled.compiled and compiled.first_cpu_op is None
+
+
+def test_op_report_rejects_a_file_that_is_not_tflite(tmp_path):
+    _needs_tflite()
+    path = tmp_path / "x.tflite"
+    path.write_bytes(b"not a model at all")
+    with pytest.raises(ValueError, match="not a TFLite flatbuffer"):
+        op_report(str(path))
+
+
+def test_supported_op_table_uses_tflite_builtin_names():
+    _needs_tflite()
+    import tflite
+
+    builtin = {k for k in vars(tflite.BuiltinOperator) if not k.startswith("_")}
+    assert set(EDGETPU_OPS) <= builtin
+
+
+def test_folded_float_model_computes_what_the_fetched_one_does(tmp_path):
+    pytest.importorskip("ai_edge_litert.tools.flatbuffer_utils", reason="pip install ai-edge-litert (device extra)")
+    from ai_edge_litert.interpreter import Interpreter
+    from edgepose.device.quantize import fold_constants
+
+    source = os.path.join(media.models_dir(), "pose_landmark_full.tflite")
+    folded = str(tmp_path / "folded.tflite")
+    assert fold_constants(source, folded) > 0
+    image = video_frames(media.media("astronaut.png")).__next__()
+    crop = np.ascontiguousarray(image[:256, :256, ::-1], dtype=np.float32)[None] / 255.0
+    outputs = []
+    for path in (source, folded):
+        interpreter = Interpreter(model_path=path)
+        interpreter.allocate_tensors()
+        interpreter.set_tensor(interpreter.get_input_details()[0]["index"], crop)
+        interpreter.invoke()
+        outputs.append({d["name"]: interpreter.get_tensor(d["index"]) for d in interpreter.get_output_details()})
+    assert "DEQUANTIZE" not in {o.op for o in op_report(folded).ops} if importlib.util.find_spec("tflite") else True
+    for name, value in outputs[0].items():
+        np.testing.assert_allclose(outputs[1][name], value, rtol=1e-4, atol=1e-3 * (np.abs(value).max() + 1e-6))
+
+
+def test_int8_models_run_on_the_cpu_interpreter_on_real_frames():
+    directory = int8_dir()
+    detector, int8_detector = load(Detector, directory, "pose_detection"), load(Detector, directory, "pose_detection_int8")
+    float_pose, int8_pose = load(PoseNet, directory, "pose_landmark_full"), load(PoseNet, directory,
+                                                                             "pose_landmark_full_int8")
+    assert int8_pose.model.input.dtype in (np.int8, np.uint8) and int8_pose.input_quant is not None
+    assert int8_detector.model.input.dtype in (np.int8, np.uint8)
+    frames = [(frame, None) for frame in video_frames(media.media("astronaut.png"))]
+    frames += [(frame, None) for frame in video_frames(media.media("vtest.avi"), every=20, limit=4, start=500)]
+    error = measure_int8_error(detector, float_pose, int8_pose, frames, int8_detector=int8_detector)
+    assert error.frames >= 1 and error.joints > 0
+    crop_px = 256.0  # the astronaut's crop spans hundreds of image px: int8 joints stay near the float ones
+    assert error.int8_vs_float_px[0] < 0.1 * crop_px * 4
+    assert error.detector_iou is not None and error.detector_iou[0] > 0.5
+
+
+def test_int8_pose_net_error_against_the_openpose_reference_is_reported_beside_the_float_one():
+    directory = int8_dir()
+    if not os.path.isdir(os.path.join(POSE2SIM, "videos")):
+        pytest.skip("the Pose2Sim demo is not fetched: run tools/fetch-pose2sim-demo.sh")
+    error = measure_int8_error(load(Detector, directory, "pose_detection"),
+                               load(PoseNet, directory, "pose_landmark_full"),
+                               load(PoseNet, directory, "pose_landmark_full_int8"),
+                               pose2sim_frames(POSE2SIM, every=30, limit=2))
+    assert error.reference_joints > 0
+    assert error.float_vs_reference_px is not None and error.int8_vs_reference_px is not None
+    assert all(np.isfinite(error.reference_increase))
+
+
+def test_models_ops_cli_prints_json():
+    _needs_tflite()
+    model = os.path.join(media.models_dir(interpreter=False), "pose_detection.tflite")
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", "models", "ops", model, "--json"],
+                          capture_output=True, text=True, check=True)
+    report = json.loads(done.stdout)
+    assert report["total"] == sum(o["count"] for o in report["ops"]) and "coral.ai" in report["source"]
+
+
+def test_compile_script_says_edgetpu_compiler_is_missing(tmp_path):
+    if shutil.which("edgetpu_compiler"):
+        pytest.skip("edgetpu_compiler is installed here: the refusal path cannot be shown")
+    done = subprocess.run(["bash", SCRIPT, str(tmp_path)], capture_output=True, text=True)
+    assert done.returncode == 2
+    assert "edgetpu_compiler is not installed" in done.stderr and "DEPLOY.md" in done.stderr
