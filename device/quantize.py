@@ -143,6 +143,8 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
         from ai_edge_quantizer import quantizer, recipe
     except ImportError as exc:
         raise QuantizeError("ai-edge-quantizer is not installed (%s): %s" % (exc, FIX_INSTALL)) from exc
+    if algorithm not in ALGORITHMS:
+        raise QuantizeError("quantisation algorithm %r is unknown: use one of %s" % (algorithm, ", ".join(ALGORITHMS)))
     if not inputs:
         raise QuantizeError("no calibration inputs for %s: give frames with a person in view" % float_path)
     with tempfile.TemporaryDirectory(prefix="edgepose-quantize-") as tmp:
@@ -153,8 +155,6 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
         name = Interpreter(model_path=folded).get_signature_runner(SIGNATURE).get_input_details()
         input_name = next(iter(name))
         engine = quantizer.Quantizer(folded)
-        if algorithm not in ALGORITHMS:
-            raise QuantizeError("quantisation algorithm %r is unknown: use one of %s" % (algorithm, ", ".join(ALGORITHMS)))
         engine.load_quantization_recipe(recipe.static_wi8_ai8(ALGORITHMS[algorithm]))
         calibration = engine.calibrate({SIGNATURE: [{input_name: np.asarray(x, dtype=np.float32)} for x in inputs]})
         result = engine.quantize(calibration, enable_progress_bar=False, enable_progress_report=False)

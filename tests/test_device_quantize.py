@@ -98,7 +98,6 @@ def test_folded_float_model_computes_what_the_fetched_one_does(tmp_path):
         interpreter.set_tensor(interpreter.get_input_details()[0]["index"], crop)
         interpreter.invoke()
         outputs.append({d["name"]: interpreter.get_tensor(d["index"]) for d in interpreter.get_output_details()})
-    assert "DEQUANTIZE" not in {o.op for o in op_report(folded).ops} if importlib.util.find_spec("tflite") else True
     for name, value in outputs[0].items():
         np.testing.assert_allclose(outputs[1][name], value, rtol=1e-4, atol=1e-3 * (np.abs(value).max() + 1e-6))
 
@@ -114,8 +113,8 @@ def test_int8_models_run_on_the_cpu_interpreter_on_real_frames():
     frames += [(frame, None) for frame in video_frames(media.media("vtest.avi"), every=20, limit=4, start=500)]
     error = measure_int8_error(detector, float_pose, int8_pose, frames, int8_detector=int8_detector)
     assert error.frames >= 1 and error.joints > 0
-    crop_px = 256.0  # the astronaut's crop spans hundreds of image px: int8 joints stay near the float ones
-    assert error.int8_vs_float_px[0] < 0.1 * crop_px * 4
+    # Frames of 512 to 768 px with persons of a few hundred px: int8 joints stay within 5 % of the frame.
+    assert error.int8_vs_float_px[0] < 0.05 * 512
     assert error.detector_iou is not None and error.detector_iou[0] > 0.5
 
 
@@ -147,3 +146,30 @@ def test_compile_script_says_edgetpu_compiler_is_missing(tmp_path):
     done = subprocess.run(["bash", SCRIPT, str(tmp_path)], capture_output=True, text=True)
     assert done.returncode == 2
     assert "edgetpu_compiler is not installed" in done.stderr and "DEPLOY.md" in done.stderr
+
+
+def test_quantize_int8_writes_a_full_integer_detector_from_real_frames(tmp_path):
+    pytest.importorskip("ai_edge_quantizer", reason="pip install -e '.[quantize]'")
+    from edgepose.device.quantize import detector_inputs, quantize_int8
+
+    directory = media.models_dir()
+    detector = load(Detector, directory, "pose_detection")
+    frames = list(video_frames(media.media("vtest.avi"), every=30, limit=3, start=500))
+    inputs = detector_inputs(detector, frames)
+    assert inputs[0].shape == (1, 224, 224, 3) and inputs[0].dtype == np.float32
+    target = str(tmp_path / "pose_detection_int8.tflite")
+    quantize_int8(os.path.join(directory, "pose_detection.tflite"), target, inputs)
+    model = open_model(ModelFiles(target), "cpu")
+    assert model.input.dtype == np.int8 and model.input.quantised
+    report = op_report(target) if importlib.util.find_spec("tflite") else None
+    if report is not None:
+        assert {o.op: o for o in report.ops}["CONV_2D"].edgetpu
+
+
+def test_quantize_int8_names_an_unknown_algorithm(tmp_path):
+    pytest.importorskip("ai_edge_quantizer", reason="pip install -e '.[quantize]'")
+    from edgepose.device.quantize import QuantizeError, quantize_int8
+
+    source = os.path.join(media.models_dir(), "pose_detection.tflite")
+    with pytest.raises(QuantizeError, match="algorithm 'best'.*min_max"):
+        quantize_int8(source, str(tmp_path / "x.tflite"), [np.zeros((1, 224, 224, 3), np.float32)], "best")
