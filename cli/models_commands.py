@@ -89,6 +89,8 @@ def fetch_command(args: argparse.Namespace) -> int:
     for m in fetched:
         state = "downloaded" if m.downloaded else "cached"
         print("%s: {spec: %s, cpu: %s, edgetpu: null}  # %s, sha256 %s" % (m.role, m.spec, m.path, state, m.sha256))
+    print("# edgetpu: null runs both nets on the CPU; for the Edge TPU: `edgepose models quantize`, then "
+          "tools/compile-edgetpu.sh (images/DEPLOY.md section 9)")
     return 0
 
 
