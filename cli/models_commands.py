@@ -213,7 +213,8 @@ def quantize_command(args: argparse.Namespace) -> int:
 
 
 def _int8_error(directory: str):
-    """The int8 models' 2D error against the float ones on the Pose2Sim demo frames with their reference."""
+    """The int8 models' 2D error against the float ones on the even Pose2Sim demo frames (calibration takes
+    odd ones) with their reference."""
     from edgepose.device.detector import Detector
     from edgepose.device.model_spec import load_model_spec
     from edgepose.device.posenet import PoseNet
@@ -228,7 +229,7 @@ def _int8_error(directory: str):
     if not os.path.isdir(os.path.join(root, "videos")):
         raise ValueError("the int8 error is measured on the Pose2Sim demo: run tools/fetch-pose2sim-demo.sh")
     return measure_int8_error(load(Detector, "pose_detection"), load(PoseNet, "pose_landmark_full"),
-                              load(PoseNet, "pose_landmark_full_int8"), pose2sim_frames(root),
+                              load(PoseNet, "pose_landmark_full_int8"), pose2sim_frames(root, every=2, limit=50),
                               int8_detector=load(Detector, "pose_detection_int8"))
 
 
