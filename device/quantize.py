@@ -152,8 +152,7 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
         fold_constants(float_path, folded)
         from ai_edge_litert.interpreter import Interpreter
 
-        name = Interpreter(model_path=folded).get_signature_runner(SIGNATURE).get_input_details()
-        input_name = next(iter(name))
+        input_name = next(iter(Interpreter(model_path=folded).get_signature_runner(SIGNATURE).get_input_details()))
         engine = quantizer.Quantizer(folded)
         engine.load_quantization_recipe(recipe.static_wi8_ai8(ALGORITHMS[algorithm]))
         calibration = engine.calibrate({SIGNATURE: [{input_name: np.asarray(x, dtype=np.float32)} for x in inputs]})
