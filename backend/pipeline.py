@@ -53,7 +53,7 @@ class Pipeline:
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
                  min_views: int = 2, outlier_px: float = 30.0, ut_kappa: float = 0.5,
                  skeleton_model: bool = True, iterations: int = 5, skeleton_solver: str = "numpy",
-                 motion_prior: bool = True, motion_sigma_scale: float = 0.25, max_unseen_s: float = 0.5,
+                 motion_prior: bool = True, motion_sigma_scale: float = 1.0, max_unseen_s: float = 0.5,
                  max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
                  default_delay_s: float = 0.1,
                  noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,

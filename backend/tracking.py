@@ -200,7 +200,7 @@ class Tracker:
 
     def __init__(self, max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, merge_m: float = 0.1,
                  velocity_frames: int = 3, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA, floor_m: float = 0.05,
-                 noise_m: float = 0.12, max_unseen_s: float = 0.5, motion_sigma_scale: float = 0.25):
+                 noise_m: float = 0.12, max_unseen_s: float = 0.5, motion_sigma_scale: float = 1.0):
         if max_age_s <= 0 or min_hits < 1 or gate_m <= 0 or merge_m < 0 or velocity_frames < 1 or floor_m <= 0 \
                 or not max_unseen_s > 0 or not motion_sigma_scale >= 0:
             raise ValueError(

@@ -91,7 +91,9 @@ BACKEND_SCHEMA = {
         "iterations": Field(5, positive_int, "Levenberg-Marquardt iterations at most"),
         "solver": Field("numpy", choice("numpy", "gtsam"), "compiled Gauss-Newton (numba; faster) or gtsam (reference)"),
         "motion_prior": Field(True, boolean, "the track's constant-velocity prediction is a factor on measured joints too"),
-        "motion_sigma_scale": Field(0.25, number(0, 100), "prior sigma grows by this x per-joint speed sigma (0.8-2.5 m/s) x dt"),
+        "motion_sigma_scale": Field(1.0, number(0, 100), "prior sigma grows by this x per-joint speed sigma "
+                                    "(0.8-2.5 m/s) x dt; 1.0 keeps the 3D covariances honest under time-correlated "
+                                    "detection errors (large_room NEES 1.4; 0.25 gave 2.9)"),
     },
     "tracking": {
         "max_age_s": Field(1.0, number(0, 3600, low_open=True), "a track lives this long unobserved"),
