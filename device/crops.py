@@ -1,4 +1,4 @@
-"""Crop geometry for the pose net: crop boxes, their affine maps, IoU, suppression, matching, preprocessing.
+"""Crop geometry for the pose net: crop boxes, their affine maps, matching (IoU from `boxes`), preprocessing.
 
 Pixels follow OpenCV: pixel centres at integer coordinates, so pixel i covers [i - 0.5, i + 0.5]. A crop box
 (x0, y0, x1, y1) maps onto an output of width W and height H by sending x0 -> -0.5 and x1 -> W - 0.5 (the
@@ -7,36 +7,23 @@ image -> heatmap (64x48), so a heatmap pixel k sits at the centre of input pixel
 Boxes are float64 arrays of shape (N, 4); affine maps are (N, 2, 3) arrays acting on column vectors (x, y, 1).
 """
 import functools
-import math
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-
-class Quantisation(NamedTuple):
-    """A tensor's quantisation: real = scale * (q - zero_point), q of `dtype` (the TFLite convention)."""
-
-    scale: float
-    zero_point: int
-    dtype: type
-
-
-def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
-    boxes = np.asarray(boxes, dtype=np.float64)
-    if boxes.ndim != 2 or boxes.shape[1] != 4:
-        raise ValueError(f"{name} must have shape (N, 4) as x0, y0, x1, y1, got {boxes.shape}")
-    return boxes
+from .boxes import as_boxes, iou
+from .pixel_table import Quantisation, pixel_table
 
 
 def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> np.ndarray:
     """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it.
 
-    Box by box in Python floats, for the reason `iou` gives (5 us against numpy's 16 us for one box)."""
+    Box by box in Python floats, for the reason `boxes` gives (5 us against numpy's 16 us for one box)."""
     factor, inverse = 0.5 * scale, 1.0 / aspect
     out = []
-    for x0, y0, x1, y1 in _as_boxes(boxes, "boxes").tolist():
+    for x0, y0, x1, y1 in as_boxes(boxes, "boxes").tolist():
         width, height = x1 - x0, y1 - y0
         half_width, half_height = factor * max(width, height * aspect), factor * max(height, width * inverse)
         centre_x, centre_y = (x0 + x1) * 0.5, (y0 + y1) * 0.5
@@ -52,7 +39,7 @@ def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3)
 
 def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int]) -> np.ndarray:
     """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) spanning each crop."""
-    crops = _as_boxes(crops, "crops")
+    crops = as_boxes(crops, "crops")
     extent = crops[:, 2:] - crops[:, :2]
     if not (np.all(extent > 0) and np.all(extent < np.inf)):  # NaN fails both
         bad = ~np.all((extent > 0) & (extent < np.inf), axis=1)
@@ -87,7 +74,7 @@ def transform_covariance(affine: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Map covariances (N, ..., 3) as xx, xy, yy through the linear part A of their crop's affine (N, 2, 3):
     C -> A C A^T, as one 3x3 matrix per crop acting on (xx, xy, yy).
 
-    The matrices are built crop by crop in Python floats (`covariance_map`; crops are few, see `iou`: 8 us
+    The matrices are built crop by crop in Python floats (`covariance_map`; crops are few, see `boxes`: 8 us
     against 15 for one crop), the products for all joints in one batched matmul."""
     maps = [covariance_map(a, b, c, d) for (a, b, _), (c, d, _) in np.asarray(affine, dtype=np.float64).tolist()]
     cov = np.asarray(cov, dtype=np.float64)
@@ -108,7 +95,7 @@ def joint_maps(affine: np.ndarray, cov_scale: float = 1.0, name: str = "affine")
     """Per crop the (6, 5) matrix taking a joint's row (x, y, 1, xx, xy, yy) to (u, v, xx, xy, yy): its crop's
     affine (N, 2, 3) on the point, `cov_scale` A C A^T (`covariance_map`) on the covariance, so that one
     batched product maps every joint and its covariance. Built crop by crop in Python floats (crops are few,
-    see `iou`), from one flat list (np.fromiter takes it faster than np.array takes nested rows)."""
+    see `boxes`), from one flat list (np.fromiter takes it faster than np.array takes nested rows)."""
     affine = np.asarray(affine, dtype=np.float64)
     if affine.ndim != 3 or affine.shape[1:] != (2, 3):
         raise ValueError(f"{name} must have shape (N, 2, 3), one affine per crop, got {affine.shape}")
@@ -120,56 +107,6 @@ def joint_maps(affine: np.ndarray, cov_scale: float = 1.0, name: str = "affine")
                    tx, ty, 0.0, 0.0, 0.0,
                    0.0, 0.0) + cov[:3] + (0.0, 0.0) + cov[3:6] + (0.0, 0.0) + cov[6:]
     return np.fromiter(values, np.float64, 30 * len(affine)).reshape(len(affine), 6, 5)
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise intersection over union (Na, Nb) of two box arrays; 0 for a pair that does not overlap and
-    for a box without area (empty, inverted, NaN: no box, or infinite).
-
-    Pair by pair in Python floats: boxes per frame are few (crops, feedback persons: at most `max_persons`
-    or so each), and up to about 7 x 7 this is faster than numpy, whose per-call cost dominates (6 us against
-    26 for one pair, 26 against 32 at 6 x 6; 54 against 36 at 10 x 10).
-    """
-    a, b = _as_boxes(a, "a").tolist(), _as_boxes(b, "b").tolist()
-    sized_b = [(box, _area(box)) for box in b]
-    rows = []
-    for ax0, ay0, ax1, ay1 in a:
-        area_a = _area((ax0, ay0, ax1, ay1))
-        row = []
-        for (bx0, by0, bx1, by1), area_b in sized_b:
-            width = (ax1 if ax1 < bx1 else bx1) - (ax0 if ax0 > bx0 else bx0)
-            height = (ay1 if ay1 < by1 else by1) - (ay0 if ay0 > by0 else by0)
-            if area_a and area_b and width > 0 and height > 0:
-                inter = width * height
-                row.append(inter / (area_a + area_b - inter))
-            else:
-                row.append(0.0)
-        rows.append(row)
-    return np.array(rows).reshape(len(a), len(b))
-
-
-def _area(box: Sequence[float]) -> float:
-    """Area of a box (x0, y0, x1, y1), 0 unless positive and finite."""
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    return area if 0 < area < math.inf else 0.0
-
-
-def suppress(boxes: np.ndarray, scores: np.ndarray, max_iou: float = 0.6,
-             max_count: Optional[int] = None) -> np.ndarray:
-    """Indices of the boxes kept by greedy suppression, best score first.
-
-    A box is dropped when it overlaps a better kept box by IoU > `max_iou`; at most `max_count` are kept.
-    Crops are few (a handful per frame), so the greedy loop over boxes is cheaper than OpenCV's NMS call.
-    """
-    overlap = iou(boxes, boxes) > max_iou
-    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
-    kept = []
-    for i in order:
-        if max_count is not None and len(kept) >= max_count:
-            break
-        if not overlap[i, kept].any():
-            kept.append(i)
-    return np.asarray(kept, dtype=np.int64)
 
 
 def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -194,16 +131,10 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
 
 
 @functools.lru_cache(maxsize=16)
-def _pixel_table(quant: Optional[Quantisation], pixel_range: Tuple[float, float]) -> Optional[np.ndarray]:
-    """Table uint8 pixel -> model input value: pixel_range linearly, then quantised when `quant` is set;
-    None when that is the identity on uint8 (a common Edge TPU input), which needs no lookup."""
-    real = pixel_range[0] + (pixel_range[1] - pixel_range[0]) * np.arange(256) / 255.0
-    if quant is None:
-        return real.astype(np.float32)
-    info = np.iinfo(quant.dtype)
-    table = np.clip(np.round(real / quant.scale + quant.zero_point), info.min, info.max).astype(quant.dtype)
-    identity = table.dtype == np.uint8 and np.array_equal(table, np.arange(256))
-    return None if identity else table
+def _lookup(quant: Optional[Quantisation], pixel_range: Tuple[float, float]) -> Optional[np.ndarray]:
+    """`pixel_table` for the input, or None when it is the identity on uint8 (a common Edge TPU input)."""
+    table = pixel_table(pixel_range, quant)
+    return None if table.dtype == np.uint8 and np.array_equal(table, np.arange(256)) else table
 
 
 def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int],
@@ -224,7 +155,7 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     if rgb:
         warped = cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
-    table = _pixel_table(quant, tuple(pixel_range))
+    table = _lookup(quant, tuple(pixel_range))
     if table is not None:
         warped = cv2.LUT(warped, table)
     return warped[None], affine

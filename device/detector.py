@@ -21,6 +21,7 @@ from typing import NamedTuple, Tuple
 
 import cv2
 import numpy as np
+from edgepose.device.boxes import nms
 from edgepose.device.model_spec import AnchorSpec, BoxDecoding, DetectorSpec, SpecError
 from edgepose.device.runtime import Model, ModelError
 
@@ -96,26 +97,6 @@ def decode_boxes(raw: np.ndarray, anchors: np.ndarray, spec: BoxDecoding) -> Tup
     keypoints[..., 0] = kp[..., 0] / spec.x_scale * aw[:, None] + ax[:, None]
     keypoints[..., 1] = kp[..., 1] / spec.y_scale * ah[:, None] + ay[:, None]
     return boxes, keypoints
-
-
-def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Indices of the boxes greedy non-maximum suppression keeps, by descending score.
-
-    Hand-written because cv2.dnn.NMSBoxes is missing from the OpenCV 3.2 of the board's Debian 10; one
-    vectorised IoU row per kept box.
-    """
-    order = np.argsort(-scores, kind="stable")
-    areas = np.maximum(boxes[:, 2] - boxes[:, 0], 0) * np.maximum(boxes[:, 3] - boxes[:, 1], 0)
-    keep = []
-    while order.size:
-        best, rest = order[0], order[1:]
-        keep.append(best)
-        lo = np.maximum(boxes[best, :2], boxes[rest, :2])
-        hi = np.minimum(boxes[best, 2:], boxes[rest, 2:])
-        inter = np.prod(np.maximum(hi - lo, 0), axis=1)
-        iou = inter / np.maximum(areas[best] + areas[rest] - inter, 1e-12)
-        order = rest[iou <= iou_threshold]
-    return np.asarray(keep, dtype=np.int64)
 
 
 class Fit(NamedTuple):

@@ -22,6 +22,7 @@ import re
 from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
+from edgepose.device.pixel_table import Quantisation, pixel_table
 
 TFLITE_IDENTIFIER = b"TFL3"  # flatbuffer file identifier, bytes 4..8 of every TFLite model
 EDGETPU_CUSTOM_OP = b"edgetpu-custom-op"
@@ -246,13 +247,12 @@ class Model:
         )
 
     def pixel_table(self, value_range: Tuple[float, float]) -> np.ndarray:
-        """A 256-entry table: uint8 pixel -> input tensor value, for inputs scaled linearly to `value_range`.
-
-        Indexing with it (`table[pixels]`) normalises and quantises an image in one gather.
-        """
-        low, high = float(value_range[0]), float(value_range[1])
-        real = low + np.arange(256, dtype=np.float32) * np.float32((high - low) / 255.0)
-        return quantise(real, self.input)
+        """The 256-entry table uint8 pixel -> this input tensor's value (`pixel_table.pixel_table`) for inputs
+        scaled linearly to `value_range`: indexing with it (`table[pixels]`) normalises and quantises an image
+        in one gather."""
+        info = self.input
+        quant = Quantisation(info.scale, info.zero_point, info.dtype.type) if info.quantised else None
+        return pixel_table((float(value_range[0]), float(value_range[1])), quant)
 
     def run(self, tensor: np.ndarray) -> Dict[str, np.ndarray]:
         """Invoke on one input; returns every output dequantised to float32, keyed by tensor name.

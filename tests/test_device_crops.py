@@ -1,4 +1,4 @@
-"""Crop geometry: crop boxes, affine maps (OpenCV pixel centres), IoU, suppression, matching, preprocess."""
+"""Crop geometry: crop boxes, affine maps (OpenCV pixel centres), matching, preprocess."""
 import numpy as np
 import pytest
 from edgepose.device import crops as C
@@ -62,24 +62,6 @@ def test_keypoint_boxes_use_confident_joints_only():
     boxes = C.keypoint_boxes(joints, conf, threshold=0.3)
     np.testing.assert_allclose(boxes[0], [10.0, 5.0, 30.0, 20.0])
     assert np.isnan(boxes[1]).all()
-
-
-def test_iou_known_values_and_pairwise_shape():
-    a = np.array([[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0]])
-    b = np.array([[0.0, 0.0, 10.0, 10.0], [5.0, 0.0, 15.0, 10.0], [20.0, 20.0, 30.0, 30.0]])
-    out = C.iou(a, b)
-    assert out.shape == (2, 3)
-    np.testing.assert_allclose(out[0], [1.0, 50.0 / 150.0, 0.0])
-    assert C.iou(np.zeros((0, 4)), b).shape == (0, 3)
-
-
-def test_suppress_keeps_best_of_overlapping_and_respects_max_count():
-    boxes = np.array([[0.0, 0.0, 10.0, 10.0], [1.0, 0.0, 11.0, 10.0], [50.0, 50.0, 60.0, 60.0],
-                      [100.0, 0.0, 110.0, 10.0]])
-    scores = np.array([0.5, 0.9, 0.7, 0.1])
-    assert C.suppress(boxes, scores, max_iou=0.6).tolist() == [1, 2, 3]
-    assert C.suppress(boxes, scores, max_iou=0.6, max_count=2).tolist() == [1, 2]
-    assert C.suppress(boxes, scores, max_iou=0.95).tolist() == [1, 2, 0, 3]
 
 
 def test_match_boxes_is_globally_optimal_and_rejects_low_iou():

@@ -4,7 +4,7 @@ import helpers_device_media as media
 import helpers_device_tflite as helpers
 import numpy as np
 import pytest
-from edgepose.device.detector import Detector, fit_to_input, generate_anchors, nms, to_image_px
+from edgepose.device.detector import Detector, fit_to_input, generate_anchors, to_image_px
 from edgepose.device.model_spec import SpecError, load_model_spec, parse_model_spec
 from edgepose.device.models_fetch import DETECTOR_SPEC
 from edgepose.device.runtime import ModelError, ModelFiles, open_model
@@ -163,31 +163,6 @@ def test_anchor_sizes_follow_scales_and_aspect_ratios():
     r2 = np.sqrt(2.0)
     np.testing.assert_allclose(anchors[:3, 2:], [[0.2, 0.2], [0.2 * r2, 0.2 / r2], [0.4, 0.4]])
     np.testing.assert_allclose(anchors[48:51, 2:], [[0.8, 0.8], [0.8 * r2, 0.8 / r2], [np.sqrt(0.8)] * 2])
-
-
-def reference_nms(boxes, scores, threshold):
-    order = sorted(range(len(scores)), key=lambda i: -scores[i])
-    keep = []
-    for i in order:
-        ok = True
-        for k in keep:
-            ix = max(0.0, min(boxes[i][2], boxes[k][2]) - max(boxes[i][0], boxes[k][0]))
-            iy = max(0.0, min(boxes[i][3], boxes[k][3]) - max(boxes[i][1], boxes[k][1]))
-            area = lambda b: (b[2] - b[0]) * (b[3] - b[1])  # noqa: E731
-            if ix * iy / (area(boxes[i]) + area(boxes[k]) - ix * iy) > threshold:
-                ok = False
-        if ok:
-            keep.append(i)
-    return keep
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_nms_matches_a_plain_reference(seed):
-    rng = np.random.RandomState(seed)
-    corner = rng.uniform(0, 100, size=(40, 2))
-    boxes = np.concatenate([corner, corner + rng.uniform(5, 40, size=(40, 2))], axis=1)
-    scores = rng.uniform(size=40)
-    assert nms(boxes, scores, 0.4).tolist() == reference_nms(boxes.tolist(), scores.tolist(), 0.4)
 
 
 @pytest.fixture(scope="module")

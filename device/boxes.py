@@ -1,0 +1,69 @@
+"""Axis-aligned boxes (x0, y0, x1, y1) in px: pairwise IoU and greedy non-maximum suppression, the one copy
+the detector (its candidates) and the crop tracker (its crops) share.
+
+Both work pair by pair in Python floats: boxes per call are few (crops, feedback persons, the detector's
+candidates above its score threshold), and there numpy's per-call cost dominates (IoU: 6 us against 26 for
+one pair, 26 against 32 at 6 x 6; 54 against 36 at 10 x 10). Suppression compares each candidate only with
+the boxes already kept, so it stays cheap for a few dozen candidates.
+"""
+import math
+from typing import List, Optional, Sequence
+
+import numpy as np
+
+
+def as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
+    """`boxes` as a float64 (N, 4) array, or ValueError naming `name`."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise ValueError(f"{name} must have shape (N, 4) as x0, y0, x1, y1, got {boxes.shape}")
+    return boxes
+
+
+def area(box: Sequence[float]) -> float:
+    """Area of a box (x0, y0, x1, y1), 0 unless positive and finite (empty, inverted, NaN, infinite)."""
+    size = (box[2] - box[0]) * (box[3] - box[1])
+    return size if 0 < size < math.inf else 0.0
+
+
+def _iou_pair(a: Sequence[float], area_a: float, b: Sequence[float], area_b: float) -> float:
+    width = (a[2] if a[2] < b[2] else b[2]) - (a[0] if a[0] > b[0] else b[0])
+    height = (a[3] if a[3] < b[3] else b[3]) - (a[1] if a[1] > b[1] else b[1])
+    if area_a and area_b and width > 0 and height > 0:
+        inter = width * height
+        return inter / (area_a + area_b - inter)
+    return 0.0
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise intersection over union (Na, Nb) of two box arrays; 0 for a pair that does not overlap and
+    for a box without area (see `area`)."""
+    sized_a = [(box, area(box)) for box in as_boxes(a, "a").tolist()]
+    sized_b = [(box, area(box)) for box in as_boxes(b, "b").tolist()]
+    rows = [[_iou_pair(box_a, area_a, box_b, area_b) for box_b, area_b in sized_b] for box_a, area_a in sized_a]
+    return np.array(rows).reshape(len(sized_a), len(sized_b))
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, max_iou: float, max_count: Optional[int] = None) -> np.ndarray:
+    """Indices of the boxes greedy non-maximum suppression keeps, best score first (ties: lower index).
+
+    A box is dropped when it overlaps a better kept box by IoU > `max_iou`; at most `max_count` are kept
+    (None: no limit).
+    """
+    boxes = as_boxes(boxes, "boxes")
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(scores) != len(boxes):
+        raise ValueError(f"nms needs one score per box, got {len(scores)} scores for {len(boxes)} boxes")
+    rows = boxes.tolist()
+    kept: List[int] = []
+    kept_boxes: List[tuple] = []
+    limit = len(rows) if max_count is None else max_count
+    for index in np.argsort(-scores, kind="stable").tolist():
+        if len(kept) >= limit:
+            break
+        box = rows[index]
+        size = area(box)
+        if all(_iou_pair(box, size, other, other_size) <= max_iou for other, other_size in kept_boxes):
+            kept.append(index)
+            kept_boxes.append((box, size))
+    return np.asarray(kept, dtype=np.int64)
