@@ -229,8 +229,11 @@ def pipeline_factory(config: Dict[str, object]) -> Callable[[object, object, int
             log.info("crop aspect %.3f from the pose net's input (config crop.aspect %.3f: another net)",
                      aspect, crop["aspect"])
         tracker = CropTracker(period_s=det["period_s"], aspect=aspect, scale=crop["scale"],
-                              keypoint_threshold=crop["keypoint_threshold"], max_persons=crop["max_persons"],
-                              suppress_iou=crop["suppress_iou"])
+                              keypoint_threshold=crop["keypoint_threshold"], min_joints=crop["min_joints"],
+                              max_persons=crop["max_persons"], suppress_iou=crop["suppress_iou"],
+                              match_iou=crop["match_iou"], prior_weight=crop["prior_weight"],
+                              min_step=crop["min_step"], redetect_conf=crop["redetect_conf"],
+                              min_size_px=crop["min_size_px"])
         return SensorPipeline(config["sensor"]["id"], detector, pose, tracker, config_version=config["version"],
                               model_set_id=models_id, heatmap=heatmap_settings(config),
                               feedback=feedback_settings(config) if feedback["enabled"] else None)
@@ -246,7 +249,8 @@ def feedback_settings(config: Dict[str, object]) -> FeedbackSettings:
     feedback = config["feedback"]
     return FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
                             sigma_floor_px=feedback["sigma_floor_px"], sigma_cap_px=feedback["sigma_cap_px"],
-                            gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]))
+                            gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]),
+                            conf_share=feedback["conf_share"])
 
 
 def apply_live(pipeline: SensorPipeline, config: Dict[str, object]) -> None:

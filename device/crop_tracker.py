@@ -1,17 +1,24 @@
-"""Per-person crops with local track ids, between detector runs followed by the persons' own keypoints.
+"""Per-person crops with local track ids, between detector runs followed by the persons' own skeletons.
 
-Small functions do the work (ids by IoU matching, crops from keypoints, suppression); `CropTracker` only
-holds the state: the current crops, the next free id and the time of the last detection.
+Small functions do the work (ids by IoU matching, the next crop from a skeleton and a prior box,
+suppression); `CropTracker` only holds the state: the current crops, the next free id, the time of the last
+detection and whether a crop asked for one.
 A detector run is authoritative: its persons become the crops, and a crop that matches an earlier one by
-IoU keeps that one's id. Between runs each crop is the previous frame's box of confident keypoints,
-padded and enlarged like a detection; a person with fewer than `min_joints` confident joints is dropped
-until a detection finds them again.
+IoU keeps that one's id. Between runs each crop follows its person: the box of the confident joints, padded
+and enlarged like a detection, blended with a prior box (the backend's reprojected skeleton of that person
+where feedback has it, else the crop's last box), and never shrunk below `min_step` of the last box in one
+frame while joints are missing. So a crop that sees only the legs does not close in on them: it keeps the
+body's extent from the prior while it asks for a detection. A crop degenerates when fewer than `min_joints`
+joints are confident (then it is dropped), their mean confidence over all joints is below `redetect_conf`,
+or it is smaller than `min_size_px`; a degenerate crop asks for a detection on the next frame instead of
+waiting for the period.
 """
 from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from .crops import crop_boxes, keypoint_boxes, match_boxes, suppress
+from .boxes import nms
+from .crops import crop_boxes, keypoint_boxes, match_boxes
 
 
 class Crops(NamedTuple):
@@ -29,6 +36,19 @@ class Crops(NamedTuple):
         return Crops(self.ids[index], self.boxes[index], self.scores[index])
 
 
+class Following(NamedTuple):
+    """How crops follow their persons between detections (the `crop` config section)."""
+
+    aspect: float = 0.75          # crop width / height (the pose net input's)
+    scale: float = 1.25           # enlargement of the padded joint box
+    keypoint_threshold: float = 0.3  # joints above it are confident
+    min_joints: int = 4           # a person with fewer confident joints is dropped
+    prior_weight: float = 0.3     # weight of the prior box in the next crop (0: the joint box alone)
+    min_step: float = 0.9         # a crop shrinks to no less than this share of its last size per frame
+    redetect_conf: float = 0.4    # mean confidence over all joints below it asks for a detection
+    min_size_px: float = 16.0     # a crop smaller than this (height, image px) asks for a detection
+
+
 def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int,
                min_iou: float = 0.3) -> Tuple[np.ndarray, int]:
     """Ids for new crop boxes: a previous crop's id where they match by IoU (Hungarian, >= `min_iou`), else
@@ -41,54 +61,93 @@ def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int,
     return ids, next_id + int(fresh.sum())
 
 
-def crops_from_keypoints(ids: np.ndarray, joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3,
-                         min_joints: int = 4, aspect: float = 0.75, scale: float = 1.25) -> Crops:
-    """Crops around each person's joints with conf > `threshold`, scored by their mean confidence; persons
-    with fewer than `min_joints` such joints, or whose joints have no extent, are left out."""
-    boxes = keypoint_boxes(joints, conf, threshold=threshold)
-    confident = np.asarray(conf) > threshold
+def blend_boxes(boxes: np.ndarray, priors: np.ndarray, last: np.ndarray, weight: float, min_step: float,
+                complete: np.ndarray) -> np.ndarray:
+    """Next crop boxes (N, 4) from the joint crop boxes, a prior box per crop (NaN: none, the joint box
+    alone) and the last crop boxes: centre and size (half-extents) are (1 - `weight`) of the joint box's plus
+    `weight` of the prior's; where a person's joints are not `complete`, the half-extents do not fall below
+    `min_step` times the last box's in this step (all boxes are of the crop aspect, so the ratio holds)."""
+    centre, half = 0.5 * (boxes[:, :2] + boxes[:, 2:]), 0.5 * (boxes[:, 2:] - boxes[:, :2])
+    prior_centre, prior_half = 0.5 * (priors[:, :2] + priors[:, 2:]), 0.5 * (priors[:, 2:] - priors[:, :2])
+    has_prior = np.isfinite(priors).all(axis=1)[:, None]
+    centre = np.where(has_prior, (1.0 - weight) * centre + weight * prior_centre, centre)
+    half = np.where(has_prior, (1.0 - weight) * half + weight * prior_half, half)
+    floor = min_step * 0.5 * (last[:, 2:] - last[:, :2])
+    half = np.where(complete[:, None], half, np.maximum(half, floor))
+    return np.concatenate([centre - half, centre + half], axis=1)
+
+
+def follow(crops: Crops, joints: np.ndarray, conf: np.ndarray, priors: np.ndarray,
+           settings: Following) -> Tuple[Crops, bool]:
+    """The next crops of `crops` from their persons' joints (N, J, 2) and confidences (N, J), with prior
+    boxes (N, 4) (NaN rows: none, the last box is the prior); persons with fewer than `min_joints` confident
+    joints are dropped. Returns the crops (scored by the mean confidence of their confident joints) and
+    whether any crop degenerated (see the module docstring), which asks for a detection."""
+    conf = np.asarray(conf, dtype=np.float64)
+    confident = conf > settings.keypoint_threshold
     count = confident.sum(axis=1)
-    extent = np.nan_to_num(boxes[:, 2:] - boxes[:, :2]).max(axis=1)
-    alive = (count >= max(min_joints, 1)) & (extent > 0)
+    joint_boxes = keypoint_boxes(joints, conf, threshold=settings.keypoint_threshold)
+    extent = np.nan_to_num(joint_boxes[:, 2:] - joint_boxes[:, :2]).max(axis=1)
+    alive = (count >= max(settings.min_joints, 1)) & (extent > 0)
+    priors = np.where(np.isfinite(priors).all(axis=1)[:, None], priors, crops.boxes)
+    boxes = blend_boxes(crop_boxes(np.where(alive[:, None], joint_boxes, crops.boxes), aspect=settings.aspect,
+                                   scale=settings.scale),
+                        priors, crops.boxes, settings.prior_weight, settings.min_step, confident.all(axis=1))
     score = np.where(confident, conf, 0.0).sum(axis=1) / np.maximum(count, 1)
-    return Crops(np.asarray(ids, dtype=np.int64)[alive], crop_boxes(boxes[alive], aspect=aspect, scale=scale),
-                 score[alive])
+    degenerate = (~alive | (conf.mean(axis=1) < settings.redetect_conf)
+                  | (boxes[:, 3] - boxes[:, 1] < settings.min_size_px))
+    return Crops(crops.ids[alive], boxes[alive], score[alive]), bool(degenerate.any())
 
 
 def select(crops: Crops, max_iou: float = 0.6, max_count: Optional[int] = None) -> Crops:
     """The crops kept by suppression of overlapping crops (IoU > `max_iou`, better score wins), best first."""
-    return crops.take(suppress(crops.boxes, crops.scores, max_iou=max_iou, max_count=max_count))
+    return crops.take(nms(crops.boxes, crops.scores, max_iou, max_count=max_count))
 
 
 class CropTracker:
     """Crops for the pose net on each frame, and when the detector must run.
 
     Per frame: if `needs_detection(now_ns)`, run the detector and call `update_detections`; run the pose
-    net on `crops`; pass its joints to `update_poses`, which gives the next frame's crops.
+    net on `crops`; pass its joints (and the backend's boxes of the same persons, when it has them) to
+    `update_poses`, which gives the next frame's crops.
     """
 
     def __init__(self, period_s: float = 1.0, aspect: float = 0.75, scale: float = 1.25,
                  keypoint_threshold: float = 0.3, min_joints: int = 4, max_persons: int = 6,
-                 suppress_iou: float = 0.6, match_iou: float = 0.3) -> None:
+                 suppress_iou: float = 0.6, match_iou: float = 0.3, prior_weight: float = 0.3,
+                 min_step: float = 0.9, redetect_conf: float = 0.4, min_size_px: float = 16.0) -> None:
         if period_s <= 0 or max_persons < 1:
             raise ValueError(f"CropTracker needs period_s > 0 and max_persons >= 1, "
                              f"got {period_s} and {max_persons}")
+        if not (0.0 <= prior_weight < 1.0 and 0.0 < min_step <= 1.0):
+            raise ValueError(f"CropTracker needs 0 <= prior_weight < 1 and 0 < min_step <= 1, got "
+                             f"{prior_weight} and {min_step} (crop.prior_weight, crop.min_step)")
+        following = Following(aspect, scale, keypoint_threshold, min_joints, prior_weight, min_step,
+                              redetect_conf, min_size_px)
         self.period_ns = int(period_s * 1e9)
-        self.aspect = aspect
-        self.scale = scale
-        self.keypoint_threshold = keypoint_threshold
-        self.min_joints = min_joints
+        self.following = following
         self.max_persons = max_persons
         self.suppress_iou = suppress_iou
         self.match_iou = match_iou
         self.crops = Crops.empty()
         self.next_id = 0
         self.last_detection_ns: Optional[int] = None
+        self.redetect = False
+        self.redetections = 0
+
+    @property
+    def aspect(self) -> float:
+        return self.following.aspect
+
+    @property
+    def scale(self) -> float:
+        return self.following.scale
 
     def needs_detection(self, now_ns: int) -> bool:
-        """True when nothing is tracked, the period has elapsed, or the clock went back."""
+        """True when nothing is tracked, a crop degenerated, the period has elapsed, or the clock went back."""
         last = self.last_detection_ns
-        return len(self.crops.ids) == 0 or last is None or not 0 <= now_ns - last < self.period_ns
+        return (len(self.crops.ids) == 0 or self.redetect or last is None
+                or not 0 <= now_ns - last < self.period_ns)
 
     def update_detections(self, boxes: np.ndarray, scores: np.ndarray, now_ns: int) -> Crops:
         """Make the detected persons (boxes (N, 4) in image px, scores (N,)) the crops; returns them."""
@@ -97,12 +156,28 @@ class CropTracker:
         found = Crops(ids, candidates, np.asarray(scores, dtype=np.float64).reshape(len(candidates)))
         self.crops = select(found, max_iou=self.suppress_iou, max_count=self.max_persons)
         self.last_detection_ns = int(now_ns)
+        self.redetect = False
         return self.crops
 
-    def update_poses(self, ids: np.ndarray, joints: np.ndarray, conf: np.ndarray) -> Crops:
-        """Follow each person to the box of their confident joints (joints (N, J, 2), conf (N, J) for the
-        crops `ids`); crops without a pose or with too few joints are dropped. Returns the next crops."""
-        followed = crops_from_keypoints(ids, joints, conf, threshold=self.keypoint_threshold,
-                                        min_joints=self.min_joints, aspect=self.aspect, scale=self.scale)
+    def update_poses(self, ids: np.ndarray, joints: np.ndarray, conf: np.ndarray,
+                     priors: Optional[np.ndarray] = None) -> Crops:
+        """Follow each person (joints (N, J, 2), conf (N, J) for the crops `ids`, any order) to the next
+        crop; `priors` (N, 4) are the backend's crop boxes of the same persons (NaN rows or None: the last
+        box is the prior). Crops with too few joints are dropped; a degenerate crop asks
+        for a detection on the next frame. Returns the next crops."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        where = {track: index for index, track in enumerate(self.crops.ids.tolist())}
+        unknown = [track for track in ids.tolist() if track not in where]
+        if unknown:
+            raise ValueError(f"update_poses: ids {unknown} are not among the current crops "
+                             f"{self.crops.ids.tolist()}; pass the poses of `crops`")
+        previous = self.crops.take(np.array([where[track] for track in ids.tolist()], dtype=np.int64))
+        if priors is None:
+            priors = np.full((len(ids), 4), np.nan)
+        followed, degenerate = follow(previous, joints, conf, np.asarray(priors, dtype=np.float64),
+                                      self.following)
+        if degenerate and not self.redetect:
+            self.redetections += 1
+        self.redetect = self.redetect or degenerate
         self.crops = select(followed, max_iou=self.suppress_iou, max_count=self.max_persons)
         return self.crops

@@ -231,6 +231,37 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     return out, used
 
 
+class FeedbackJoints(NamedTuple):
+    """What the feedback fused into each crop says per joint, for reading joints off the fused heatmaps
+    (`heatmaps.postprocess(..., detected=, feedback=)`): the matched person's confidences (N, J) (0: no
+    feedback for that crop or joint), their covariances (N, J, 3) in heatmap px plus sigma_floor^2 (never 0,
+    and not capped: no more certain than the backend's prediction), eq. 5's factors on the rendered feedback
+    map F in H = H_det + F (s a + s b H_det), and `share`, how much of the feedback's confidence a joint gets."""
+
+    conf: np.ndarray
+    cov: np.ndarray
+    additive: float
+    multiplicative: float
+    share: float
+
+
+def feedback_joints(used: np.ndarray, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
+                    heatmap_from_image: np.ndarray, gains: FeedbackGains, share: float,
+                    sigma_floor: float = 1.5) -> FeedbackJoints:
+    """`FeedbackJoints` of the crops whose feedback person `apply_feedback` gave as `used` (N,) (-1: none),
+    from the feedback arrays it was given (image px) and the crops' image -> heatmap maps (N, 2, 3)."""
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"feedback conf_share must be in [0, 1), got {share} (feedback.conf_share)")
+    used = np.asarray(used, dtype=np.int64)
+    rows, conf = present_feedback(joints, cov, conf, np.shape(conf)[-1])
+    has = used >= 0
+    person = np.where(has, used, 0)
+    out_conf = np.where(has[:, None], conf.take(person, axis=0), 0.0)
+    out_cov = transform_covariance(heatmap_from_image, rows.take(person, axis=0)[..., 3:])
+    out_cov[..., ::2] += sigma_floor ** 2
+    return FeedbackJoints(out_conf, out_cov, gains.scale * gains.alpha, gains.scale * gains.beta, float(share))
+
+
 class Fused(NamedTuple):
     """Heatmaps after feedback (N, J, h, w), the feedback person used per crop (N,) (-1: none) and the
     feedback's age in ns when any crop used it (for `Frame2D.feedback_age_ns`), else None."""

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from .crops import joint_maps
+from .feedback import FeedbackJoints
 
 
 class Joints2D(NamedTuple):
@@ -214,37 +215,47 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
 
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
                 cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
-                cov_scale: float = 1.0, detected: Optional[np.ndarray] = None) -> Joints2D:
+                cov_scale: float = 1.0, detected: Optional[np.ndarray] = None,
+                feedback: Optional[FeedbackJoints] = None) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 
-    Confidence is the peak value clipped to [0, 1] (a feedback-fused heatmap can exceed 1, see
-    `feedback.fuse`); joints whose peak is not above `valid_threshold` get confidence 0 (absent).
-    `cov_scale` multiplies the covariances: eq. 2 measures the heatmap's spread, which a net's training
-    target width sets as much as its error, so a net's spread-to-error ratio is calibrated once (1: as is).
+    Confidence is the peak value clipped to [0, 1]; joints whose peak is not above `valid_threshold` get
+    confidence 0 (absent). `cov_scale` multiplies the covariances: eq. 2 measures the heatmap's spread,
+    which a net's training target width sets as much as its error, so a net's spread-to-error ratio is
+    calibrated once (1: as is).
 
-    `detected`: for feedback-fused `heatmaps`, the detector's own heatmaps (same shape). The joint is then the
-    fused peak, read against the detection: its covariance is eq. 2 on the detected heatmap about that peak,
-    and its confidence the detected heatmap's value there when that is valid. The fused map's own values say
-    little: eq. 5 is not renormalised, so every joint near its feedback peaks far above 1 (all confidences
-    would clip to 1 and the DLT weights lose which views are reliable), and its spread mixes in the
-    feedback's wide prediction blob (how uncertain the prediction was, not how well the fused peak is
-    located); about a peak the feedback moved, the detected spread grows with the move, so disagreement
-    still shows. A joint whose detected value is not valid there was put in by the feedback alone and
-    keeps the fused peak's clipped value (feedback raises confidence, paper Sec. III-D).
+    `detected` and `feedback`: for feedback-fused `heatmaps` (eq. 5), the detector's own heatmaps (same
+    shape) and what the feedback said (`feedback.feedback_joints`). The joint is the fused peak, read
+    against the detection, because the fused map's own values say little: eq. 5 is not renormalised, so
+    every joint near its feedback peaks far above 1, and its spread is the feedback's blob. With D the
+    detected value at the fused peak and F the feedback map's there (recovered from eq. 5), confidence is
+    D + share F (1 - D): feedback raises a real detection (D above the threshold), never to 1 unless D is 1.
+    A joint the net does not see (D not above the threshold) is the feedback's alone: its confidence is
+    that and at most the feedback joint's own, and its covariance the feedback's (never 0). So an echo, the
+    backend's prediction coming back without a detection, loses a factor `share` per round and fades out.
+    A detected joint's covariance is eq. 2 on the detected heatmap about the fused peak: about a peak the
+    feedback moved, the detected spread grows with the move, so disagreement still shows.
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
     _, stepped, value, peak = _peaks(heatmaps.reshape(n * j, h * w), h, w)
     spread, level, readout = heatmaps, value, value
     if detected is not None:
+        if feedback is None:
+            raise ValueError("postprocess with detected= needs feedback= (feedback.feedback_joints) too")
         spread = _as_heatmaps(detected)
-        if spread.shape != heatmaps.shape:
-            raise ValueError(f"detected heatmaps {spread.shape} do not match the fused ones {heatmaps.shape}")
+        if spread.shape != heatmaps.shape or feedback.conf.shape != (n, j) or feedback.cov.shape != (n, j, 3):
+            raise ValueError(f"detected heatmaps {spread.shape}, feedback conf {feedback.conf.shape} and cov "
+                             f"{feedback.cov.shape} do not match the fused heatmaps {heatmaps.shape}")
         flat = spread.reshape(n * j, h * w)
         level = flat.max(axis=1).astype(np.float64)
-        at_peak = flat.take(peak)
-        readout = np.where(at_peak > valid_threshold, at_peak, value)
+        at_peak = flat.take(peak).astype(np.float64)
+        shown = np.clip((value - at_peak) / (feedback.additive + feedback.multiplicative * at_peak), 0.0, 1.0)
+        readout = at_peak + feedback.share * shown * (1.0 - at_peak)
+        unseen = at_peak <= valid_threshold
+        fb_conf = feedback.conf.reshape(n * j)
+        readout = np.where(unseen, np.minimum(readout, fb_conf), readout)
     maps = joint_maps(image_from_heatmap, cov_scale, "image_from_heatmap")
     if len(maps) != n:
         raise ValueError(f"image_from_heatmap must have shape ({n}, 2, 3), one affine per crop, "
@@ -253,6 +264,8 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     heatmap_px[:, :3] = stepped[:3].T
     _covariances(spread, stepped[3:].astype(np.intp), peak, level, cov_threshold, cov_window, truncation_correction,
                  out=heatmap_px[:, 3:])
+    if detected is not None:
+        heatmap_px[unseen, 3:] = feedback.cov.reshape(n * j, 3)[unseen]
     image_px = np.matmul(heatmap_px.reshape(n, j, 6), maps)  # joints and covariances: views onto it
     # Zero at or below the threshold, then clipped at 1: where(readout > threshold, min(readout, 1), 0).
     conf = np.minimum(cv2.threshold(readout.reshape(n, j), valid_threshold, 0, cv2.THRESH_TOZERO)[1], _ONE)

@@ -20,7 +20,7 @@ from edgepose.proto import wire
 
 from . import feedback as fb
 from .crop_tracker import CropTracker
-from .crops import Quantisation, crop_affine, invert_affine, preprocess
+from .crops import Quantisation, crop_affine, crop_boxes, invert_affine, keypoint_boxes, preprocess
 from .heatmaps import postprocess
 
 
@@ -35,7 +35,7 @@ class HeatmapSettings(NamedTuple):
 
 class FeedbackSettings(NamedTuple):
     """Feedback use: freshness bounds (age, and how far after the capture a prediction may land), matching,
-    rendering and the gains of eq. 5."""
+    rendering, the gains of eq. 5 and the share of the feedback's confidence a joint may get from it."""
 
     max_age_s: float = 1.0
     min_iou: float = 0.4
@@ -43,6 +43,7 @@ class FeedbackSettings(NamedTuple):
     sigma_floor_px: float = 1.5
     sigma_cap_px: float = 10.0
     gains: fb.FeedbackGains = fb.FeedbackGains()
+    conf_share: float = 0.5
 
 
 class FeedbackUse(NamedTuple):
@@ -120,14 +121,20 @@ class SensorPipeline:
             return self._frame(image, capture_ns, stage_ms, use, wire.Persons2D.empty()), use
         heatmaps, image_from_heatmap = self.pose.heatmaps(image, crops.boxes)
         posed = time.perf_counter()
-        fused_maps, use = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
+        fused_maps, use, used = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
         fused = time.perf_counter()
         settings = self.heatmap
+        evidence = None
+        if fused_maps is not heatmaps:
+            persons, gains = feedback.persons, self.feedback
+            evidence = fb.feedback_joints(used, persons.joints, persons.cov, persons.conf,
+                                          invert_affine(image_from_heatmap), gains.gains, gains.conf_share,
+                                          sigma_floor=gains.sigma_floor_px)
         joints = postprocess(fused_maps, image_from_heatmap, valid_threshold=settings.valid_threshold,
                              cov_threshold=settings.cov_threshold, cov_window=settings.cov_window,
-                             cov_scale=settings.cov_scale,
-                             detected=None if fused_maps is heatmaps else heatmaps)
-        self.tracker.update_poses(crops.ids, joints.joints, joints.conf)
+                             cov_scale=settings.cov_scale, detected=None if evidence is None else heatmaps,
+                             feedback=evidence)
+        self.tracker.update_poses(crops.ids, joints.joints, joints.conf, self._prior_boxes(feedback, used))
         stage_ms.update(pose=_ms(detected, posed), feedback=_ms(posed, fused),
                         post=_ms(fused, time.perf_counter()))
         present = joints.conf.max(axis=1) > 0
@@ -136,19 +143,35 @@ class SensorPipeline:
         return self._frame(image, capture_ns, stage_ms, use, persons), use
 
     def _fuse(self, heatmaps: np.ndarray, boxes: np.ndarray, image_from_heatmap: np.ndarray,
-              feedback: Optional[wire.Feedback2D], capture_ns: int) -> Tuple[np.ndarray, FeedbackUse]:
-        """Heatmaps with the feedback fused in (eq. 5) where it is fresh and matches a crop."""
+              feedback: Optional[wire.Feedback2D],
+              capture_ns: int) -> Tuple[np.ndarray, FeedbackUse, Optional[np.ndarray]]:
+        """Heatmaps with the feedback fused in (eq. 5) where it is fresh and matches a crop, and per crop
+        the feedback person used (-1: none; None when no feedback was usable)."""
         unusable = self._unusable(feedback, capture_ns)
         if unusable:
-            return heatmaps, FeedbackUse(None, unusable)
+            return heatmaps, FeedbackUse(None, unusable), None
         settings, persons = self.feedback, feedback.persons
         fused, used = fb.apply_feedback(
             heatmaps, boxes, invert_affine(image_from_heatmap), persons.joints, persons.cov, persons.conf,
             settings.gains, min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px,
             sigma_cap=settings.sigma_cap_px, aspect=self.tracker.aspect, scale=self.tracker.scale)
         if not np.any(used >= 0):
-            return heatmaps, FeedbackUse(None, "unmatched")
-        return fused, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used")
+            return heatmaps, FeedbackUse(None, "unmatched"), used
+        return fused, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used"), used
+
+    def _prior_boxes(self, feedback: Optional[wire.Feedback2D], used: Optional[np.ndarray]) -> Optional[np.ndarray]:
+        """Per crop the crop box of the backend's skeleton of the same person (its present joints, boxed as
+        crops are), NaN where the crop had no feedback; None without feedback. The backend sees the whole
+        person from every view, so its box holds the body where this view's joints are missing."""
+        if used is None or not np.any(used >= 0):
+            return None
+        persons = feedback.persons
+        has = used >= 0
+        person = np.where(has, used, 0)
+        boxes = keypoint_boxes(np.asarray(persons.joints).take(person, axis=0),
+                               np.asarray(persons.conf).take(person, axis=0), threshold=0.0)
+        boxes = crop_boxes(boxes, aspect=self.tracker.aspect, scale=self.tracker.scale)  # NaN stays NaN
+        return np.where(has[:, None], boxes, np.nan)
 
     def _unusable(self, feedback: Optional[wire.Feedback2D], capture_ns: int) -> Optional[str]:
         """Why `feedback` cannot be used on a frame captured at `capture_ns` ("none", "stale"), or None."""

@@ -50,6 +50,12 @@ SENSOR_SCHEMA = {
         "suppress_iou": Field(0.6, number(0, 1), "overlapping crops above this IoU are merged"),
         "min_joints": Field(4, positive_int, "a person with fewer confident joints is dropped until the next detection"),
         "match_iou": Field(0.3, number(0, 1), "a detection keeps the track id of the crop it overlaps by this IoU"),
+        "prior_weight": Field(0.3, number(0, 1, high_open=True),
+                              "weight of the prior box (the backend's box of the person, else the last crop) in the next crop"),
+        "min_step": Field(0.9, number(0, 1, low_open=True),
+                          "while joints are missing a crop shrinks to no less than this share of its size per frame"),
+        "redetect_conf": Field(0.4, number(0, 1), "mean joint confidence below it asks for a detection at once"),
+        "min_size_px": Field(16.0, number(0, 100000), "a crop lower than this (image px) asks for a detection at once"),
     },
     "heatmap": {
         "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),
@@ -66,6 +72,8 @@ SENSOR_SCHEMA = {
         "beta": Field(0.876, number(0, 1, high_open=True), "multiplicative gain (paper eq. 5)"),
         "sigma_floor_px": Field(1.5, number(0, 100, low_open=True), "added to the feedback sigma, heatmap px"),
         "sigma_cap_px": Field(10.0, number(0, 100, low_open=True), "feedback sigma is capped here, heatmap px"),
+        "conf_share": Field(0.5, number(0, 1, high_open=True),
+                            "share of the feedback's confidence a joint gets from it (one the net misses: at most this)"),
     },
     "sender": {
         "endpoint": Field("tcp://localhost:5555", endpoint, "backend's Frame2D PULL socket"),

@@ -47,8 +47,9 @@ class GaussianPose:
 
     aspect = 0.75
 
-    def __init__(self, wrong_nose=None):
+    def __init__(self, wrong_nose=None, unseen=()):
         self.wrong_nose = wrong_nose
+        self.unseen = list(unseen)  # joints the net does not see (flat maps)
 
     def heatmaps(self, image, boxes):
         to_heatmap = crop_affine(boxes, (48, 64))
@@ -60,6 +61,7 @@ class GaussianPose:
             wrong = apply_affine(to_heatmap, (PERSON[NOSE] + self.wrong_nose)[None, None])[:, 0]
             d2 = (x - wrong[:, 0, None, None]) ** 2 + (y - wrong[:, 1, None, None]) ** 2
             maps[:, NOSE] = 0.5 * maps[:, NOSE] + 0.6 * np.exp(-d2 / (2 * 1.5 ** 2))
+        maps[:, self.unseen] = 0.02
         return maps.astype(np.float32), invert_affine(to_heatmap)
 
 
@@ -120,6 +122,45 @@ def test_pipeline_ignores_feedback_of_someone_else():
     capture = time.time_ns()
     frame, use = pipeline.process(IMAGE, capture, feedback_at(PERSON + [400.0, 0.0], capture))
     assert use.outcome == "unmatched" and frame.feedback_age_ns is None
+
+
+def _echo(frame, target_ns):
+    """The backend's prediction for the next frame as the pipeline's own output coming back (the echo)."""
+    persons = frame.persons
+    return wire.Feedback2D("cam1", target_ns, target_ns, 0, wire.Persons2D(persons.boxes, persons.scores,
+                                                                           np.array([3]), persons.joints,
+                                                                           persons.conf, persons.cov))
+
+
+@pytest.mark.parametrize("echo", [True, False])
+def test_feedback_cannot_sustain_a_joint_the_net_does_not_see(echo):
+    """No detection of the nose, feedback every frame: its confidence stays below the feedback's, its
+    covariance is the feedback's (never 0), and fed back as the backend would echo it, it fades out; fed
+    the same confident prediction every frame, it stays bounded at the share. Detected joints are raised."""
+    pipeline = make_pipeline(GaussianPose(unseen=[NOSE]))
+    capture = time.time_ns()
+    alone, _ = pipeline.process(IMAGE, capture)
+    assert alone.persons.conf[0, NOSE] == 0.0
+    feedback = feedback_at(PERSON, capture + 30000000)  # conf 1, cov 4 px^2 for every joint
+    history = []
+    for k in range(1, 7):
+        frame, use = pipeline.process(IMAGE, capture + k * 33000000 + 1000, feedback)
+        assert use.outcome == "used"
+        conf, cov = frame.persons.conf[0, NOSE], frame.persons.cov[0, NOSE]
+        assert conf <= feedback.persons.conf[0, NOSE] * 0.5 + 0.05
+        if conf > 0:
+            assert cov[0] >= 4.0 and cov[2] >= 4.0  # the feedback's own, floored
+        assert np.all(frame.persons.conf[0, 1:] > alone.persons.conf[0, 1:])  # eq. 5 raises detections
+        assert np.all(frame.persons.conf[0, 1:] < 1.0)
+        history.append(conf)
+        if echo:
+            feedback = _echo(frame, capture + (k + 1) * 33000000)
+        else:
+            feedback = feedback_at(PERSON, capture + (k + 1) * 33000000)
+    if echo:
+        assert history[0] > 0 and all(b < a or b == 0 for a, b in zip(history, history[1:])) and history[-1] == 0
+    else:
+        assert max(history) - min(history) < 0.05 and 0.3 < history[-1] <= 0.55
 
 
 def test_model_set_id_is_crc32_of_sha256s(tmp_path):

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 from edgepose.device import crops as C
-from edgepose.device.crop_tracker import Crops, CropTracker, assign_ids, crops_from_keypoints, select
+from edgepose.device.crop_tracker import Crops, CropTracker, Following, assign_ids, follow, select
 
 S = 1_000_000_000
 J = 17
@@ -53,9 +53,19 @@ def test_between_detections_the_crop_follows_the_keypoints():
     joints, conf = _skeleton((130.0, 70.0, 190.0, 380.0))
     conf[:3] = 0.1  # unconfident joints do not count ...
     joints[:3] = [900.0, 900.0]  # ... even when far away
+    last = tracker.crops.boxes
     crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
-    box = C.keypoint_boxes(joints[None], conf[None], threshold=0.3)
-    np.testing.assert_allclose(crops.boxes, C.crop_boxes(box))
+    # Every joint is not confident, so the crop blends the joint box with the last one (weight 0.3) and
+    # keeps at least 0.9 of the last size.
+    box = C.crop_boxes(C.keypoint_boxes(joints[None], conf[None], threshold=0.3))
+    centre = 0.7 * (box[:, :2] + box[:, 2:]) / 2 + 0.3 * (last[:, :2] + last[:, 2:]) / 2
+    half = np.maximum(0.7 * (box[:, 2:] - box[:, :2]) / 2 + 0.3 * (last[:, 2:] - last[:, :2]) / 2,
+                      0.9 * (last[:, 2:] - last[:, :2]) / 2)
+    np.testing.assert_allclose(crops.boxes, np.concatenate([centre - half, centre + half], axis=1))
+    tracker = CropTracker(prior_weight=0.0, min_step=0.5)
+    tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
+    crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
+    np.testing.assert_allclose(crops.boxes, box)  # no prior, a shrink within the step: the joint box
     assert crops.ids.tolist() == [0]
     assert crops.scores[0] == pytest.approx(0.9)
 
@@ -70,7 +80,9 @@ def test_a_person_whose_joints_vanish_is_dropped_until_the_next_detection():
     ids = tracker.crops.ids[np.argsort(tracker.crops.boxes[:, 0])]
     crops = tracker.update_poses(ids, joints, conf)
     assert crops.ids.tolist() == [ids[0]]
-    assert not tracker.needs_detection(S // 10)
+    assert tracker.needs_detection(S // 10)  # a lost person asks for a detection before the period is over
+    tracker.update_detections(tracker.crops.boxes, tracker.crops.scores, now_ns=S // 10)
+    assert not tracker.needs_detection(S // 5)
     tracker.update_poses(crops.ids, joints[:1], np.zeros((1, J)))
     assert len(tracker.crops.ids) == 0 and tracker.needs_detection(S // 10)
 
@@ -79,8 +91,10 @@ def test_overlapping_crops_are_suppressed_and_capped():
     joints_a, conf_a = _skeleton((100.0, 50.0, 200.0, 400.0), conf=0.9)
     joints_b, conf_b = _skeleton((104.0, 52.0, 204.0, 402.0), conf=0.6)
     joints_c, conf_c = _skeleton((400.0, 50.0, 500.0, 400.0), conf=0.5)
-    crops = crops_from_keypoints(np.array([3, 4, 5]), np.stack([joints_a, joints_b, joints_c]),
-                                 np.stack([conf_a, conf_b, conf_c]))
+    last = Crops(np.array([3, 4, 5]), C.crop_boxes(np.array([[100.0, 50.0, 200.0, 400.0]] * 2
+                                                           + [[400.0, 50.0, 500.0, 400.0]])), np.ones(3))
+    crops, _ = follow(last, np.stack([joints_a, joints_b, joints_c]), np.stack([conf_a, conf_b, conf_c]),
+                      np.full((3, 4), np.nan), Following())
     assert select(crops, max_iou=0.6).ids.tolist() == [3, 5]
     assert select(crops, max_iou=0.6, max_count=1).ids.tolist() == [3]
     tracker = CropTracker(max_persons=2)
@@ -93,3 +107,49 @@ def test_overlapping_crops_are_suppressed_and_capped():
 def test_tracker_validates_its_parameters():
     with pytest.raises(ValueError, match="period_s"):
         CropTracker(period_s=0)
+
+
+LEGS = [11, 12, 13, 14, 15, 16]  # COCO-17 hips, knees, ankles
+
+
+def test_a_crop_that_sees_only_the_legs_does_not_close_in_on_them_and_asks_for_a_detection():
+    tracker = CropTracker(period_s=10.0, prior_weight=0.3, min_step=0.9)
+    tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
+    joints, conf = _skeleton((110.0, 60.0, 190.0, 390.0))
+    joints[:, 1] = np.linspace(60.0, 390.0, J)
+    joints[LEGS, 1] = np.linspace(250.0, 390.0, len(LEGS))
+    conf[:] = 0.05
+    conf[LEGS] = 0.9  # the upper body vanished (occluded, or the net lost it)
+    height = [tracker.crops.boxes[0, 3] - tracker.crops.boxes[0, 1]]
+    for frame in range(1, 4):
+        crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
+        height.append(crops.boxes[0, 3] - crops.boxes[0, 1])
+        assert height[-1] >= 0.9 * height[-2] - 1e-9  # never more than the step
+        assert tracker.needs_detection(frame)  # 6 of 17 joints: mean confidence below crop.redetect_conf
+    legs_only = C.crop_boxes(C.keypoint_boxes(joints[None], conf[None]))
+    assert height[-1] > 1.5 * (legs_only[0, 3] - legs_only[0, 1])
+    assert tracker.redetections == 1  # one request until the detector answers it
+    tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=4)
+    assert not tracker.needs_detection(5)
+
+
+def test_the_backends_box_of_the_person_is_the_prior_and_a_tiny_crop_asks_for_a_detection():
+    tracker = CropTracker(period_s=10.0, prior_weight=0.5, min_size_px=40.0)
+    tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
+    joints, conf = _skeleton((130.0, 70.0, 190.0, 380.0))
+    box = C.crop_boxes(C.keypoint_boxes(joints[None], conf[None]))
+    prior = box + [40.0, 0.0, 40.0, 0.0]  # the backend sees the person 40 px further right
+    crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None], priors=prior)
+    np.testing.assert_allclose(crops.boxes, box + [20.0, 0.0, 20.0, 0.0])
+    assert not tracker.needs_detection(1)
+    crops = tracker.update_poses(crops.ids, joints[None], conf[None], priors=np.full((1, 4), np.nan))
+    np.testing.assert_allclose(crops.boxes, 0.5 * box + 0.5 * (box + [20.0, 0.0, 20.0, 0.0]))  # last box
+    small, small_conf = _skeleton((150.0, 100.0, 160.0, 125.0))
+    tracker = CropTracker(period_s=10.0, prior_weight=0.0, min_size_px=40.0)
+    tracker.update_detections(np.array([[150.0, 100.0, 160.0, 125.0]]), np.array([0.9]), now_ns=0)
+    tracker.update_poses(tracker.crops.ids, small[None], small_conf[None])
+    assert tracker.needs_detection(1)
+    with pytest.raises(ValueError, match="not among the current crops"):
+        tracker.update_poses(np.array([7]), small[None], small_conf[None])
+    with pytest.raises(ValueError, match="prior_weight"):
+        CropTracker(prior_weight=1.0)

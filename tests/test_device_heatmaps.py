@@ -120,10 +120,19 @@ def _identity_affine():
     return C.invert_affine(C.crop_affine(np.array([[0.0, 0.0, 48.0, 64.0]]), (48, 64)))
 
 
-def test_fused_heatmaps_take_the_fused_peak_and_the_detections_confidence_and_spread():
+def _evidence(conf, cov, gains=None, share=0.5):
+    """What the feedback said per joint of one crop: confidences (J,) and heatmap-px covariances (J, 3)."""
+    from edgepose.device import feedback as F
+    gains = gains or F.FeedbackGains()
+    return F.FeedbackJoints(np.asarray(conf, float)[None], np.asarray(cov, float)[None], gains.scale * gains.alpha,
+                            gains.scale * gains.beta, share)
+
+
+def test_fused_heatmaps_take_the_fused_peak_and_the_detections_spread_and_raise_its_confidence():
     # Detections (sigma 1.5, peaks 0.8 and 0.45) fused with wide feedback blobs (sigma 6, eq. 5): the fused
     # map's own eq. 2 spread is the feedback's, several times the detection's, and both peaks clip to 1;
-    # read with `detected`, spread and confidence are the detection's (the two views stay distinguishable).
+    # read with `detected`, spread is the detection's and confidence the detection's raised by the feedback
+    # (D + share F (1 - D), F = 1 at the blob's centre), so the two views stay distinguishable.
     from edgepose.device import feedback as F
     cov_det = np.eye(2) * 1.5 ** 2
     detected = _stack([gaussian_map(HW, (24.0, 30.0), cov_det, p) for p in (0.8, 0.45)])
@@ -131,33 +140,47 @@ def test_fused_heatmaps_take_the_fused_peak_and_the_detections_confidence_and_sp
     fused = F.fuse(detected, rendered, F.FeedbackGains())
     affine = _identity_affine()
     own = H.postprocess(fused, affine)
-    read = H.postprocess(fused, affine, detected=detected)
+    read = H.postprocess(fused, affine, detected=detected, feedback=_evidence([1.0, 1.0], [[36.0, 0, 36.0]] * 2))
     np.testing.assert_allclose(read.joints, own.joints)
     np.testing.assert_allclose(own.conf[0], [1.0, 1.0])
-    np.testing.assert_allclose(read.conf[0], [0.8, 0.45], rtol=1e-6)
-    assert own.cov[0, 0, 0] > 3 * cov_det[0, 0]
+    np.testing.assert_allclose(read.conf[0], [0.8 + 0.5 * 0.2, 0.45 + 0.5 * 0.55], rtol=1e-5)
     for cov in read.cov[0]:
         assert _relative_error(cov, as_xx_xy_yy(cov_det)) < 0.1
+    # Without the feedback's support at the peak (a crop without feedback) the detection is as it was.
+    plain = H.postprocess(detected, affine, detected=detected, feedback=_evidence([0.0, 0.0], [[1.0, 0, 1.0]] * 2))
+    np.testing.assert_allclose(plain.conf[0], [0.8, 0.45], rtol=1e-6)
+    with pytest.raises(ValueError, match="needs feedback="):
+        H.postprocess(fused, affine, detected=detected)
 
 
-def test_a_joint_only_the_feedback_supports_keeps_the_fused_confidence():
+@pytest.mark.parametrize("fb_conf", [1.0, 0.4])
+def test_a_joint_only_the_feedback_supports_gets_at_most_its_confidence_and_its_covariance(fb_conf):
     from edgepose.device import feedback as F
     detected = _stack([gaussian_map(HW, (24.0, 30.0), np.eye(2) * 2.0, 0.1)])       # a missed joint
-    rendered = _stack([gaussian_map(HW, (26.0, 30.0), np.eye(2) * 9.0, 1.0)])
+    rendered = _stack([gaussian_map(HW, (26.0, 30.0), np.eye(2) * 9.0, fb_conf)])
     fused = F.fuse(detected, rendered, F.FeedbackGains())
     assert H.postprocess(detected, _identity_affine()).conf[0, 0] == 0.0
-    read = H.postprocess(fused, _identity_affine(), detected=detected)
-    assert read.conf[0, 0] == 1.0 and abs(read.joints[0, 0, 0] - H.postprocess(fused, _identity_affine()).joints[0, 0, 0]) < 1e-9
+    fb_cov = [9.0 + 1.5 ** 2, 0.0, 9.0 + 1.5 ** 2]
+    read = H.postprocess(fused, _identity_affine(), detected=detected, feedback=_evidence([fb_conf], [fb_cov]))
+    conf = read.conf[0, 0]
+    if fb_conf == 1.0:   # the share of the feedback, plus the little the net has there
+        assert 0.5 < conf < 0.55
+    else:                # below the threshold: absent
+        assert conf == 0.0
+    assert conf <= fb_conf
+    np.testing.assert_allclose(read.cov[0, 0], fb_cov)  # the feedback's own, never 0
+    assert abs(read.joints[0, 0, 0] - H.postprocess(fused, _identity_affine()).joints[0, 0, 0]) < 1e-9
 
 
 def test_detected_spread_is_taken_about_the_fused_peak_so_a_moved_peak_widens_it():
     detected = _stack([gaussian_map(HW, (24.0, 30.0), np.eye(2) * 4.0, 0.8)])
-    moved = _stack([gaussian_map(HW, (27.0, 30.0), np.eye(2) * 4.0, 1.0)])   # the feedback moved the peak 3 px
-    read = H.postprocess(moved, _identity_affine(), detected=detected)
-    # About a point 3 px off the mean the second moment along x is sigma^2 + 3^2 (up to the threshold's cut).
-    assert read.cov[0, 0, 0] > 4.0 + 0.7 * 9.0 and abs(read.cov[0, 0, 2] - 4.0) < 0.5
+    moved = _stack([gaussian_map(HW, (26.0, 30.0), np.eye(2) * 4.0, 1.0)])   # the feedback moved the peak 2 px
+    evidence = _evidence([1.0], [[4.0, 0.0, 4.0]])
+    read = H.postprocess(moved, _identity_affine(), detected=detected, feedback=evidence)
+    # About a point 2 px off the mean the second moment along x is sigma^2 + 2^2 (up to the threshold's cut).
+    assert read.cov[0, 0, 0] > 4.0 + 0.7 * 4.0 and abs(read.cov[0, 0, 2] - 4.0) < 0.5
     with pytest.raises(ValueError, match="do not match"):
-        H.postprocess(moved, _identity_affine(), detected=detected[:, :, :32])
+        H.postprocess(moved, _identity_affine(), detected=detected[:, :, :32], feedback=evidence)
 
 
 def test_cov_scale_multiplies_the_image_covariances():

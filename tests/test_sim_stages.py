@@ -88,9 +88,12 @@ def test_feedback_keeps_the_detections_confidence_spread_and_covariance_scale():
     # Read from the fused map itself, nearly every joint would have confidence 1 (eq. 5's peak ~ 14x).
     seen = (conf_plain > 0) & (conf_fused > 0)
     assert np.mean(conf_fused[seen] >= 0.999) < 0.2
-    # Mostly the detection's own value (the peak moves a little); apart where the feedback moved a misplaced
-    # peak onto the joint's faint true blob, which then reads as a joint the feedback put in.
-    assert np.median(np.abs(conf_fused[seen] - conf_plain[seen])) < 0.05
+    # The detection's own value raised by the feedback's share (feedback.conf_share, 0.5) of what is left to
+    # 1 at most (the peak moves a little); apart where the feedback moved a misplaced peak onto the joint's
+    # faint true blob, which then reads as a joint the feedback put in.
+    raise_ = conf_fused[seen] - conf_plain[seen]
+    assert np.median(raise_) > 0.0
+    assert abs(np.median(raise_ / (1.0 - conf_plain[seen])) - 0.5) < 0.05
     assert np.corrcoef(conf_plain[seen], conf_fused[seen])[0, 1] > 0.5
     # The covariance is the detection's (about the fused peak), not the 25 px feedback blob's.
     sigma_plain = np.sqrt(np.concatenate([p.cov for p in plain])[..., [0, 2]].mean(-1))[seen]
