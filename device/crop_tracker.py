@@ -13,7 +13,7 @@ joints are confident (then it is dropped), their mean confidence over all joints
 or it is smaller than `min_size_px`; a degenerate crop asks for a detection on the next frame instead of
 waiting for the period.
 """
-from typing import NamedTuple, Optional, Tuple
+from typing import Dict, NamedTuple, Optional, Set, Tuple
 
 import numpy as np
 
@@ -61,42 +61,89 @@ def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int,
     return ids, next_id + int(fresh.sum())
 
 
+# A crop's fit to its skeleton (`fit_crops`) is kept within these: a detection that saw a part of the person
+# must not make every later crop wrong by much.
+FIT_RATIO = (0.5, 2.0)
+FIT_OFFSET = 0.5
+NO_FIT = (1.0, 0.0, 0.0)
+
+
+def _centre_half(boxes: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    return 0.5 * (boxes[:, :2] + boxes[:, 2:]), 0.5 * (boxes[:, 2:] - boxes[:, :2])
+
+
+def skeleton_crops(joint_boxes: np.ndarray, fit: np.ndarray, settings: "Following") -> np.ndarray:
+    """Crop boxes (N, 4) of tight joint boxes (N, 4): padded to the crop aspect and enlarged (`crop_boxes`),
+    then sized and moved by each crop's fit (N, 3) of ratio, x and y offset (`fit_crops`)."""
+    centre, half = _centre_half(crop_boxes(joint_boxes, aspect=settings.aspect, scale=settings.scale))
+    centre = centre + fit[:, 1:] * (2.0 * half[:, 1:])
+    half = half * fit[:, :1]
+    return np.concatenate([centre - half, centre + half], axis=1)
+
+
+def fit_crops(crops: np.ndarray, joint_crops: np.ndarray) -> np.ndarray:
+    """How detection crops (N, 4) sit on the crop boxes of the joints the net found in them (N, 4, by
+    `skeleton_crops` without a fit): (N, 3) size ratio, and centre offset in units of the joint crop's
+    height. A detector's crop is what the pose net was trained on (for BlazePose a square about the hips
+    holding the body at any angle: larger than the joints' box); crops from joints keep that relation."""
+    centre, half = _centre_half(crops)
+    joint_centre, joint_half = _centre_half(joint_crops)
+    ratio = np.clip(half[:, 1:] / joint_half[:, 1:], *FIT_RATIO)
+    offset = np.clip((centre - joint_centre) / (2.0 * joint_half[:, 1:]), -FIT_OFFSET, FIT_OFFSET)
+    return np.concatenate([ratio, offset], axis=1)
+
+
 def blend_boxes(boxes: np.ndarray, priors: np.ndarray, last: np.ndarray, weight: float, min_step: float,
                 complete: np.ndarray) -> np.ndarray:
-    """Next crop boxes (N, 4) from the joint crop boxes, a prior box per crop (NaN: none, the joint box
-    alone) and the last crop boxes: centre and size (half-extents) are (1 - `weight`) of the joint box's plus
-    `weight` of the prior's; where a person's joints are not `complete`, the half-extents do not fall below
-    `min_step` times the last box's in this step (all boxes are of the crop aspect, so the ratio holds)."""
-    centre, half = 0.5 * (boxes[:, :2] + boxes[:, 2:]), 0.5 * (boxes[:, 2:] - boxes[:, :2])
-    prior_centre, prior_half = 0.5 * (priors[:, :2] + priors[:, 2:]), 0.5 * (priors[:, 2:] - priors[:, :2])
-    has_prior = np.isfinite(priors).all(axis=1)[:, None]
-    centre = np.where(has_prior, (1.0 - weight) * centre + weight * prior_centre, centre)
-    half = np.where(has_prior, (1.0 - weight) * half + weight * prior_half, half)
+    """Next crop boxes (N, 4) from the joint crop boxes, a prior box per crop and the last crop boxes:
+    centre and size (half-extents) are (1 - `weight`) of the joint box's plus `weight` of the prior's;
+    where a person's joints are not `complete`, the half-extents do not fall below `min_step` times the
+    last box's in this step (all boxes are of the crop aspect, so the ratio holds)."""
+    centre, half = _centre_half(boxes)
+    prior_centre, prior_half = _centre_half(priors)
+    centre = (1.0 - weight) * centre + weight * prior_centre
+    half = (1.0 - weight) * half + weight * prior_half
     floor = min_step * 0.5 * (last[:, 2:] - last[:, :2])
     half = np.where(complete[:, None], half, np.maximum(half, floor))
     return np.concatenate([centre - half, centre + half], axis=1)
 
 
-def follow(crops: Crops, joints: np.ndarray, conf: np.ndarray, priors: np.ndarray,
-           settings: Following) -> Tuple[Crops, bool]:
-    """The next crops of `crops` from their persons' joints (N, J, 2) and confidences (N, J), with prior
-    boxes (N, 4) (NaN rows: none, the last box is the prior); persons with fewer than `min_joints` confident
-    joints are dropped. Returns the crops (scored by the mean confidence of their confident joints) and
-    whether any crop degenerated (see the module docstring), which asks for a detection."""
+class Followed(NamedTuple):
+    """`follow`'s result: the next crops, whether any degenerated, and each input crop's fit (N, 3)."""
+
+    crops: Crops
+    degenerate: bool
+    fit: np.ndarray
+
+
+def follow(crops: Crops, joints: np.ndarray, conf: np.ndarray, priors: np.ndarray, fit: np.ndarray,
+           fresh: np.ndarray, settings: Following) -> Followed:
+    """The next crops of `crops` from their persons' joints (N, J, 2) and confidences (N, J).
+
+    `priors` (N, 4) are tight joint boxes of the same persons from elsewhere (the backend's skeleton; NaN
+    rows: none, the last crop box is the prior), `fit` (N, 3) each crop's fit (`fit_crops`, `NO_FIT` when
+    unknown); where `fresh` (N,) (the crop is a detection's) and the joints are good, the fit is measured
+    anew. Persons with fewer than `min_joints` confident joints are dropped. Crops are scored by the mean
+    confidence of their confident joints."""
     conf = np.asarray(conf, dtype=np.float64)
     confident = conf > settings.keypoint_threshold
     count = confident.sum(axis=1)
     joint_boxes = keypoint_boxes(joints, conf, threshold=settings.keypoint_threshold)
     extent = np.nan_to_num(joint_boxes[:, 2:] - joint_boxes[:, :2]).max(axis=1)
     alive = (count >= max(settings.min_joints, 1)) & (extent > 0)
-    priors = np.where(np.isfinite(priors).all(axis=1)[:, None], priors, crops.boxes)
-    boxes = blend_boxes(crop_boxes(np.where(alive[:, None], joint_boxes, crops.boxes), aspect=settings.aspect,
-                                   scale=settings.scale),
-                        priors, crops.boxes, settings.prior_weight, settings.min_step, confident.all(axis=1))
+    trusted = alive & (conf.mean(axis=1) >= settings.redetect_conf)
+    safe_boxes = np.where(alive[:, None], joint_boxes, crops.boxes)
+    refit = (np.asarray(fresh, dtype=bool) & trusted)[:, None]
+    fit = np.where(refit, fit_crops(crops.boxes, skeleton_crops(safe_boxes, np.tile(NO_FIT, (len(conf), 1)),
+                                                                    settings)), fit)
+    has_prior = np.isfinite(priors).all(axis=1)[:, None]
+    prior_boxes = np.where(has_prior, skeleton_crops(np.where(has_prior, priors, safe_boxes), fit, settings),
+                           crops.boxes)
+    boxes = blend_boxes(skeleton_crops(safe_boxes, fit, settings), prior_boxes, crops.boxes,
+                        settings.prior_weight, settings.min_step, confident.all(axis=1))
     score = np.where(confident, conf, 0.0).sum(axis=1) / np.maximum(count, 1)
-    degenerate = (~alive | (conf.mean(axis=1) < settings.redetect_conf)
-                  | (boxes[:, 3] - boxes[:, 1] < settings.min_size_px))
-    return Crops(crops.ids[alive], boxes[alive], score[alive]), bool(degenerate.any())
+    degenerate = ~trusted | (boxes[:, 3] - boxes[:, 1] < settings.min_size_px)
+    return Followed(Crops(crops.ids[alive], boxes[alive], score[alive]), bool(degenerate.any()), fit)
 
 
 def select(crops: Crops, max_iou: float = 0.6, max_count: Optional[int] = None) -> Crops:
@@ -134,6 +181,8 @@ class CropTracker:
         self.last_detection_ns: Optional[int] = None
         self.redetect = False
         self.redetections = 0
+        self.fits: Dict[int, Tuple[float, float, float]] = {}  # track id -> its crops' fit to its skeleton
+        self.fresh: Set[int] = set()  # ids whose crop is a detection's, not yet posed
 
     @property
     def aspect(self) -> float:
@@ -157,13 +206,15 @@ class CropTracker:
         self.crops = select(found, max_iou=self.suppress_iou, max_count=self.max_persons)
         self.last_detection_ns = int(now_ns)
         self.redetect = False
+        self.fresh = set(self.crops.ids.tolist())
+        self.fits = {track: fit for track, fit in self.fits.items() if track in self.fresh}
         return self.crops
 
     def update_poses(self, ids: np.ndarray, joints: np.ndarray, conf: np.ndarray,
                      priors: Optional[np.ndarray] = None) -> Crops:
         """Follow each person (joints (N, J, 2), conf (N, J) for the crops `ids`, any order) to the next
-        crop; `priors` (N, 4) are the backend's crop boxes of the same persons (NaN rows or None: the last
-        box is the prior). Crops with too few joints are dropped; a degenerate crop asks
+        crop; `priors` (N, 4) are tight boxes of the backend's skeletons of the same persons (NaN rows or
+        None: the last crop box is the prior). Crops with too few joints are dropped; a degenerate crop asks
         for a detection on the next frame. Returns the next crops."""
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         where = {track: index for index, track in enumerate(self.crops.ids.tolist())}
@@ -174,8 +225,12 @@ class CropTracker:
         previous = self.crops.take(np.array([where[track] for track in ids.tolist()], dtype=np.int64))
         if priors is None:
             priors = np.full((len(ids), 4), np.nan)
-        followed, degenerate = follow(previous, joints, conf, np.asarray(priors, dtype=np.float64),
-                                      self.following)
+        fits = np.array([self.fits.get(track, NO_FIT) for track in ids.tolist()]).reshape(-1, 3)
+        fresh = np.array([track in self.fresh for track in ids.tolist()], dtype=bool)
+        followed, degenerate, fits = follow(previous, joints, conf, np.asarray(priors, dtype=np.float64), fits,
+                                            fresh, self.following)
+        self.fits.update(zip(ids.tolist(), map(tuple, fits.tolist())))
+        self.fresh.clear()
         if degenerate and not self.redetect:
             self.redetections += 1
         self.redetect = self.redetect or degenerate

@@ -20,7 +20,7 @@ from edgepose.proto import wire
 
 from . import feedback as fb
 from .crop_tracker import CropTracker
-from .crops import Quantisation, crop_affine, crop_boxes, invert_affine, keypoint_boxes, preprocess
+from .crops import Quantisation, crop_affine, invert_affine, keypoint_boxes, preprocess
 from .heatmaps import postprocess
 
 
@@ -159,10 +159,11 @@ class SensorPipeline:
             return heatmaps, FeedbackUse(None, "unmatched"), used
         return fused, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used"), used
 
-    def _prior_boxes(self, feedback: Optional[wire.Feedback2D], used: Optional[np.ndarray]) -> Optional[np.ndarray]:
-        """Per crop the crop box of the backend's skeleton of the same person (its present joints, boxed as
-        crops are), NaN where the crop had no feedback; None without feedback. The backend sees the whole
-        person from every view, so its box holds the body where this view's joints are missing."""
+    @staticmethod
+    def _prior_boxes(feedback: Optional[wire.Feedback2D], used: Optional[np.ndarray]) -> Optional[np.ndarray]:
+        """Per crop the tight box of the backend's skeleton of the same person (its present joints), NaN
+        where the crop had no feedback; None without feedback. The backend sees the whole person from every
+        view, so its box holds the body where this view's joints are missing."""
         if used is None or not np.any(used >= 0):
             return None
         persons = feedback.persons
@@ -170,7 +171,6 @@ class SensorPipeline:
         person = np.where(has, used, 0)
         boxes = keypoint_boxes(np.asarray(persons.joints).take(person, axis=0),
                                np.asarray(persons.conf).take(person, axis=0), threshold=0.0)
-        boxes = crop_boxes(boxes, aspect=self.tracker.aspect, scale=self.tracker.scale)  # NaN stays NaN
         return np.where(has[:, None], boxes, np.nan)
 
     def _unusable(self, feedback: Optional[wire.Feedback2D], capture_ns: int) -> Optional[str]:

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 from edgepose.device import crops as C
-from edgepose.device.crop_tracker import Crops, CropTracker, Following, assign_ids, follow, select
+from edgepose.device.crop_tracker import NO_FIT, Crops, CropTracker, Following, assign_ids, follow, select
 
 S = 1_000_000_000
 J = 17
@@ -47,27 +47,27 @@ def test_assign_ids_uses_iou_matching():
     assert ids.tolist() == [9, 10] and next_id == 11
 
 
-def test_between_detections_the_crop_follows_the_keypoints():
-    tracker = CropTracker(min_joints=4)
-    tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
+def test_between_detections_the_crop_follows_the_keypoints_as_the_detection_sat_on_them():
+    tracker = CropTracker(min_joints=4, prior_weight=0.3)
+    detection = tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
     joints, conf = _skeleton((130.0, 70.0, 190.0, 380.0))
     conf[:3] = 0.1  # unconfident joints do not count ...
     joints[:3] = [900.0, 900.0]  # ... even when far away
-    last = tracker.crops.boxes
+    # The first pose in a detection's crop measures how the crop sits on the joints: the same crop again.
     crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
-    # Every joint is not confident, so the crop blends the joint box with the last one (weight 0.3) and
-    # keeps at least 0.9 of the last size.
-    box = C.crop_boxes(C.keypoint_boxes(joints[None], conf[None], threshold=0.3))
-    centre = 0.7 * (box[:, :2] + box[:, 2:]) / 2 + 0.3 * (last[:, :2] + last[:, 2:]) / 2
-    half = np.maximum(0.7 * (box[:, 2:] - box[:, :2]) / 2 + 0.3 * (last[:, 2:] - last[:, :2]) / 2,
-                      0.9 * (last[:, 2:] - last[:, :2]) / 2)
-    np.testing.assert_allclose(crops.boxes, np.concatenate([centre - half, centre + half], axis=1))
-    tracker = CropTracker(prior_weight=0.0, min_step=0.5)
+    np.testing.assert_allclose(crops.boxes, detection.boxes)
+    assert crops.ids.tolist() == [0] and crops.scores[0] == pytest.approx(0.9)
+    # The person walks 30 px right: the crop follows, (1 - prior_weight) of the way per frame, same size.
+    joints[3:] += [30.0, 0.0]
+    for _ in range(12):
+        crops = tracker.update_poses(crops.ids, joints[None], conf[None])
+    np.testing.assert_allclose(crops.boxes, detection.boxes + [30.0, 0.0, 30.0, 0.0], atol=1e-4)
+    # Without a prior the crop is the fitted joint box at once.
+    tracker = CropTracker(prior_weight=0.0)
     tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
+    tracker.update_poses(tracker.crops.ids, joints[None] - [30.0, 0.0], conf[None])
     crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
-    np.testing.assert_allclose(crops.boxes, box)  # no prior, a shrink within the step: the joint box
-    assert crops.ids.tolist() == [0]
-    assert crops.scores[0] == pytest.approx(0.9)
+    np.testing.assert_allclose(crops.boxes, detection.boxes + [30.0, 0.0, 30.0, 0.0])
 
 
 def test_a_person_whose_joints_vanish_is_dropped_until_the_next_detection():
@@ -93,8 +93,8 @@ def test_overlapping_crops_are_suppressed_and_capped():
     joints_c, conf_c = _skeleton((400.0, 50.0, 500.0, 400.0), conf=0.5)
     last = Crops(np.array([3, 4, 5]), C.crop_boxes(np.array([[100.0, 50.0, 200.0, 400.0]] * 2
                                                            + [[400.0, 50.0, 500.0, 400.0]])), np.ones(3))
-    crops, _ = follow(last, np.stack([joints_a, joints_b, joints_c]), np.stack([conf_a, conf_b, conf_c]),
-                      np.full((3, 4), np.nan), Following())
+    crops = follow(last, np.stack([joints_a, joints_b, joints_c]), np.stack([conf_a, conf_b, conf_c]),
+                   np.full((3, 4), np.nan), np.tile(NO_FIT, (3, 1)), np.zeros(3, bool), Following()).crops
     assert select(crops, max_iou=0.6).ids.tolist() == [3, 5]
     assert select(crops, max_iou=0.6, max_count=1).ids.tolist() == [3]
     tracker = CropTracker(max_persons=2)
@@ -135,15 +135,15 @@ def test_a_crop_that_sees_only_the_legs_does_not_close_in_on_them_and_asks_for_a
 
 def test_the_backends_box_of_the_person_is_the_prior_and_a_tiny_crop_asks_for_a_detection():
     tracker = CropTracker(period_s=10.0, prior_weight=0.5, min_size_px=40.0)
-    tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
+    detection = tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
     joints, conf = _skeleton((130.0, 70.0, 190.0, 380.0))
-    box = C.crop_boxes(C.keypoint_boxes(joints[None], conf[None]))
-    prior = box + [40.0, 0.0, 40.0, 0.0]  # the backend sees the person 40 px further right
+    tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
+    prior = C.keypoint_boxes(joints[None], conf[None]) + [40.0, 0.0, 40.0, 0.0]  # the backend: 40 px right
     crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None], priors=prior)
-    np.testing.assert_allclose(crops.boxes, box + [20.0, 0.0, 20.0, 0.0])
+    np.testing.assert_allclose(crops.boxes, detection.boxes + [20.0, 0.0, 20.0, 0.0])
     assert not tracker.needs_detection(1)
     crops = tracker.update_poses(crops.ids, joints[None], conf[None], priors=np.full((1, 4), np.nan))
-    np.testing.assert_allclose(crops.boxes, 0.5 * box + 0.5 * (box + [20.0, 0.0, 20.0, 0.0]))  # last box
+    np.testing.assert_allclose(crops.boxes, detection.boxes + [10.0, 0.0, 10.0, 0.0])  # the last box
     small, small_conf = _skeleton((150.0, 100.0, 160.0, 125.0))
     tracker = CropTracker(period_s=10.0, prior_weight=0.0, min_size_px=40.0)
     tracker.update_detections(np.array([[150.0, 100.0, 160.0, 125.0]]), np.array([0.9]), now_ns=0)
