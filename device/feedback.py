@@ -206,60 +206,58 @@ _ABSENT_ROW = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # a joint row at the ori
 def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
                    joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, gains: FeedbackGains,
                    min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
-                   aspect: float = 0.75, scale: float = 1.25) -> Tuple[np.ndarray, np.ndarray]:
+                   aspect: float = 0.75, scale: float = 1.25) -> "Applied":
     """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of the crops
     (N, 4) they match; the caller has checked freshness (`fuse_feedback` does both).
 
-    Returns the heatmaps (as given when nothing is fused, else a new float32 array) and per crop the index
-    of the feedback person used (-1: none). Each matched person's joints are rendered with amplitude =
-    their feedback confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
+    Returns the heatmaps (as given when nothing is fused, else a new float32 array), per crop the index
+    of the feedback person used (-1: none) and the matched joints' confidences and covariances
+    (`FeedbackJoints`). Each matched person's joints are rendered with amplitude = their feedback
+    confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
     """
-    rows, conf = present_feedback(joints, cov, conf, heatmaps.shape[1])
+    n, j = heatmaps.shape[:2]
+    rows, conf = present_feedback(joints, cov, conf, j)
     ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale)
+    said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), gains.scale * gains.alpha,
+                          gains.scale * gains.beta)
     if len(ic) == 0:
-        return heatmaps, np.full(len(heatmaps), -1, dtype=np.int64)
+        return Applied(heatmaps, np.full(n, -1, dtype=np.int64), said)
     maps = joint_maps(heatmap_from_image, name="heatmap_from_image").take(ic, axis=0)
     mapped = np.matmul(rows.take(ip, axis=0), maps)  # centres and covariances in heatmap px: views onto it
-    hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)
-    scaled = render(mapped[..., :2], hm_cov, conf.take(ip, axis=0) * _feedback_scale(gains), heatmaps.shape[2:])
-    if len(ic) == len(heatmaps):  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
-        return _fuse_scaled(scaled, heatmaps, gains), ip
-    used = np.full(len(heatmaps), -1, dtype=np.int64)
+    hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
+    amplitude = conf.take(ip, axis=0)
+    said.conf[ic] = amplitude
+    said.cov[ic] = mapped[..., 2:]
+    scaled = render(mapped[..., :2], hm_cov, amplitude * _feedback_scale(gains), heatmaps.shape[2:])
+    if len(ic) == n:  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
+        return Applied(_fuse_scaled(scaled, heatmaps, gains), ip, said)
+    used = np.full(n, -1, dtype=np.int64)
     used[ic] = ip
     out = np.array(heatmaps, dtype=np.float32)
     out[ic] = _fuse_scaled(scaled, out[ic], gains)
-    return out, used
+    return Applied(out, used, said)
 
 
 class FeedbackJoints(NamedTuple):
     """What the feedback fused into each crop says per joint, for reading joints off the fused heatmaps
     (`heatmaps.postprocess(..., detected=, feedback=)`): the matched person's confidences (N, J) (0: no
     feedback for that crop or joint), their covariances (N, J, 3) in heatmap px plus sigma_floor^2 (never 0,
-    and not capped: no more certain than the backend's prediction), eq. 5's factors on the rendered feedback
-    map F in H = H_det + F (s a + s b H_det), and `share`, how much of the feedback's confidence a joint gets."""
+    and not capped: no more certain than the backend's prediction), and eq. 5's factors on the rendered
+    feedback map F in H = H_det + F (s a + s b H_det)."""
 
     conf: np.ndarray
     cov: np.ndarray
     additive: float
     multiplicative: float
-    share: float
 
 
-def feedback_joints(used: np.ndarray, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
-                    heatmap_from_image: np.ndarray, gains: FeedbackGains, share: float,
-                    sigma_floor: float = 1.5) -> FeedbackJoints:
-    """`FeedbackJoints` of the crops whose feedback person `apply_feedback` gave as `used` (N,) (-1: none),
-    from the feedback arrays it was given (image px) and the crops' image -> heatmap maps (N, 2, 3)."""
-    if not 0.0 <= share < 1.0:
-        raise ValueError(f"feedback conf_share must be in [0, 1), got {share} (feedback.conf_share)")
-    used = np.asarray(used, dtype=np.int64)
-    rows, conf = present_feedback(joints, cov, conf, np.shape(conf)[-1])
-    has = used >= 0
-    person = np.where(has, used, 0)
-    out_conf = np.where(has[:, None], conf.take(person, axis=0), 0.0)
-    out_cov = transform_covariance(heatmap_from_image, rows.take(person, axis=0)[..., 3:])
-    out_cov[..., ::2] += sigma_floor ** 2
-    return FeedbackJoints(out_conf, out_cov, gains.scale * gains.alpha, gains.scale * gains.beta, float(share))
+class Applied(NamedTuple):
+    """`apply_feedback`'s result: the heatmaps (N, J, h, w), per crop the feedback person used (N,) (-1:
+    none) and what the feedback says per joint (`FeedbackJoints`)."""
+
+    heatmaps: np.ndarray
+    person: np.ndarray
+    joints: FeedbackJoints
 
 
 class Fused(NamedTuple):
@@ -278,5 +276,5 @@ def fuse_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: n
     feedback (see `is_fresh`) changes nothing. `options` are apply_feedback's keyword arguments."""
     if not is_fresh(target_ns, capture_ns, max_age_s=max_age_s):
         return Fused(heatmaps, np.full(len(heatmaps), -1, dtype=np.int64), None)
-    out, used = apply_feedback(heatmaps, crops, heatmap_from_image, joints, cov, conf, gains, **options)
+    out, used, _ = apply_feedback(heatmaps, crops, heatmap_from_image, joints, cov, conf, gains, **options)
     return Fused(out, used, feedback_age_ns(target_ns, capture_ns) if np.any(used >= 0) else None)

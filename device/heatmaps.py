@@ -216,7 +216,7 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
                 cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
                 cov_scale: float = 1.0, detected: Optional[np.ndarray] = None,
-                feedback: Optional[FeedbackJoints] = None) -> Joints2D:
+                feedback: Optional[FeedbackJoints] = None, conf_share: float = 0.5) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 
@@ -226,11 +226,12 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     calibrated once (1: as is).
 
     `detected` and `feedback`: for feedback-fused `heatmaps` (eq. 5), the detector's own heatmaps (same
-    shape) and what the feedback said (`feedback.feedback_joints`). The joint is the fused peak, read
+    shape) and what the feedback said (`feedback.apply_feedback`'s `joints`). The joint is the fused peak, read
     against the detection, because the fused map's own values say little: eq. 5 is not renormalised, so
     every joint near its feedback peaks far above 1, and its spread is the feedback's blob. With D the
     detected value at the fused peak and F the feedback map's there (recovered from eq. 5), confidence is
-    D + share F (1 - D): feedback raises a real detection (D above the threshold), never to 1 unless D is 1.
+    D + share F (1 - D) (share: `conf_share`, in [0, 1)): feedback raises a real detection (D above the
+    threshold), never to 1 unless D is 1.
     A joint the net does not see (D not above the threshold) is the feedback's alone: its confidence is
     that and at most the feedback joint's own, and its covariance the feedback's (never 0). So an echo, the
     backend's prediction coming back without a detection, loses a factor `share` per round and fades out.
@@ -243,7 +244,9 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     spread, level, readout = heatmaps, value, value
     if detected is not None:
         if feedback is None:
-            raise ValueError("postprocess with detected= needs feedback= (feedback.feedback_joints) too")
+            raise ValueError("postprocess with detected= needs feedback= (apply_feedback's joints) too")
+        if not 0.0 <= conf_share < 1.0:
+            raise ValueError(f"conf_share must be in [0, 1), got {conf_share} (feedback.conf_share)")
         spread = _as_heatmaps(detected)
         if spread.shape != heatmaps.shape or feedback.conf.shape != (n, j) or feedback.cov.shape != (n, j, 3):
             raise ValueError(f"detected heatmaps {spread.shape}, feedback conf {feedback.conf.shape} and cov "
@@ -252,7 +255,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         level = flat.max(axis=1).astype(np.float64)
         at_peak = flat.take(peak).astype(np.float64)
         shown = np.clip((value - at_peak) / (feedback.additive + feedback.multiplicative * at_peak), 0.0, 1.0)
-        readout = at_peak + feedback.share * shown * (1.0 - at_peak)
+        readout = at_peak + conf_share * shown * (1.0 - at_peak)
         unseen = at_peak <= valid_threshold
         fb_conf = feedback.conf.reshape(n * j)
         readout = np.where(unseen, np.minimum(readout, fb_conf), readout)

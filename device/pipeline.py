@@ -121,20 +121,17 @@ class SensorPipeline:
             return self._frame(image, capture_ns, stage_ms, use, wire.Persons2D.empty()), use
         heatmaps, image_from_heatmap = self.pose.heatmaps(image, crops.boxes)
         posed = time.perf_counter()
-        fused_maps, use, used = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
+        fused_maps, use, applied = self._fuse(heatmaps, crops.boxes, image_from_heatmap, feedback, capture_ns)
         fused = time.perf_counter()
         settings = self.heatmap
-        evidence = None
-        if fused_maps is not heatmaps:
-            persons, gains = feedback.persons, self.feedback
-            evidence = fb.feedback_joints(used, persons.joints, persons.cov, persons.conf,
-                                          invert_affine(image_from_heatmap), gains.gains, gains.conf_share,
-                                          sigma_floor=gains.sigma_floor_px)
+        # Fused maps are read against the detection and what the feedback said (`postprocess`).
+        against = {} if fused_maps is heatmaps else {"detected": heatmaps, "feedback": applied.joints,
+                                                     "conf_share": self.feedback.conf_share}
         joints = postprocess(fused_maps, image_from_heatmap, valid_threshold=settings.valid_threshold,
                              cov_threshold=settings.cov_threshold, cov_window=settings.cov_window,
-                             cov_scale=settings.cov_scale, detected=None if evidence is None else heatmaps,
-                             feedback=evidence)
-        self.tracker.update_poses(crops.ids, joints.joints, joints.conf, self._prior_boxes(feedback, used))
+                             cov_scale=settings.cov_scale, **against)
+        self.tracker.update_poses(crops.ids, joints.joints, joints.conf,
+                                 self._prior_boxes(feedback, None if applied is None else applied.person))
         stage_ms.update(pose=_ms(detected, posed), feedback=_ms(posed, fused),
                         post=_ms(fused, time.perf_counter()))
         present = joints.conf.max(axis=1) > 0
@@ -144,20 +141,20 @@ class SensorPipeline:
 
     def _fuse(self, heatmaps: np.ndarray, boxes: np.ndarray, image_from_heatmap: np.ndarray,
               feedback: Optional[wire.Feedback2D],
-              capture_ns: int) -> Tuple[np.ndarray, FeedbackUse, Optional[np.ndarray]]:
-        """Heatmaps with the feedback fused in (eq. 5) where it is fresh and matches a crop, and per crop
-        the feedback person used (-1: none; None when no feedback was usable)."""
+              capture_ns: int) -> Tuple[np.ndarray, FeedbackUse, Optional[fb.Applied]]:
+        """Heatmaps with the feedback fused in (eq. 5) where it is fresh and matches a crop, and what
+        `apply_feedback` gave (None when no feedback was usable)."""
         unusable = self._unusable(feedback, capture_ns)
         if unusable:
             return heatmaps, FeedbackUse(None, unusable), None
         settings, persons = self.feedback, feedback.persons
-        fused, used = fb.apply_feedback(
+        applied = fb.apply_feedback(
             heatmaps, boxes, invert_affine(image_from_heatmap), persons.joints, persons.cov, persons.conf,
             settings.gains, min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px,
             sigma_cap=settings.sigma_cap_px, aspect=self.tracker.aspect, scale=self.tracker.scale)
-        if not np.any(used >= 0):
-            return heatmaps, FeedbackUse(None, "unmatched"), used
-        return fused, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used"), used
+        if not np.any(applied.person >= 0):
+            return heatmaps, FeedbackUse(None, "unmatched"), applied
+        return applied.heatmaps, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used"), applied
 
     @staticmethod
     def _prior_boxes(feedback: Optional[wire.Feedback2D], used: Optional[np.ndarray]) -> Optional[np.ndarray]:

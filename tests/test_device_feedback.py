@@ -129,10 +129,29 @@ def test_malformed_feedback_is_contained_or_rejected():
     det = np.full((1, J) + HW, 0.01, dtype=np.float32)
     fb_joints = fb_joints.copy()
     fb_joints[0, 3] = np.nan
-    fused, used = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
-                                   F.FeedbackGains())
+    fused, used, said = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+                                         F.FeedbackGains())
     assert np.isfinite(fused).all() and used.tolist() == [0]
     np.testing.assert_array_equal(fused[0, 3], det[0, 3])
+    assert said.conf[0, 3] == 0.0 and np.all(np.delete(said.conf[0], 3) == 0.9)
     with pytest.raises(ValueError, match="feedback needs joints"):
         F.apply_feedback(det, crop, heatmap_from_image, fb_joints[:, :5], fb_cov, np.full((1, J), 0.9),
                          F.FeedbackGains())
+
+
+def test_the_feedback_joints_carry_the_matched_persons_confidence_and_uncapped_floored_covariance():
+    crop, heatmap_from_image, _, _, fb_joints, _ = _scene()
+    crops = np.concatenate([crop, crop + [900.0, 0.0, 900.0, 0.0]])  # the second crop has no feedback
+    det = np.full((2, J) + HW, 0.01, dtype=np.float32)
+    fb_cov = np.tile([40000.0, 0.0, 40000.0], (1, J, 1))  # sigma 200 px, ~28 heatmap px: beyond the cap
+    affines = np.concatenate([heatmap_from_image, C.crop_affine(crops[1:], (HW[1], HW[0]))])
+    conf = np.linspace(0.2, 1.0, J)[None]
+    _, used, said = F.apply_feedback(det, crops, affines, fb_joints, fb_cov, conf, F.FeedbackGains(),
+                                     sigma_floor=1.5, sigma_cap=10.0)
+    assert used.tolist() == [0, -1]
+    np.testing.assert_allclose(said.conf, np.concatenate([conf, np.zeros((1, J))]))
+    expected = C.transform_covariance(heatmap_from_image, fb_cov) + [1.5 ** 2, 0.0, 1.5 ** 2]
+    np.testing.assert_allclose(said.cov[0], expected[0])
+    assert said.cov[0, 0, 0] > 10.0 ** 2  # not capped: no more certain than the backend's prediction
+    gains = F.FeedbackGains()
+    assert (said.additive, said.multiplicative) == pytest.approx((gains.scale * gains.alpha, gains.scale * gains.beta))

@@ -120,12 +120,12 @@ def _identity_affine():
     return C.invert_affine(C.crop_affine(np.array([[0.0, 0.0, 48.0, 64.0]]), (48, 64)))
 
 
-def _evidence(conf, cov, gains=None, share=0.5):
+def _evidence(conf, cov, gains=None):
     """What the feedback said per joint of one crop: confidences (J,) and heatmap-px covariances (J, 3)."""
     from edgepose.device import feedback as F
     gains = gains or F.FeedbackGains()
     return F.FeedbackJoints(np.asarray(conf, float)[None], np.asarray(cov, float)[None], gains.scale * gains.alpha,
-                            gains.scale * gains.beta, share)
+                            gains.scale * gains.beta)
 
 
 def test_fused_heatmaps_take_the_fused_peak_and_the_detections_spread_and_raise_its_confidence():
