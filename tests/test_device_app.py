@@ -163,6 +163,26 @@ def test_feedback_cannot_sustain_a_joint_the_net_does_not_see(echo):
         assert max(history) - min(history) < 0.05 and 0.3 < history[-1] <= 0.55
 
 
+def test_the_next_crop_leans_toward_the_backends_box_of_the_person():
+    """Feedback matched to a crop is the prior of its next crop (crop.prior_weight of the way to it)."""
+    def pipeline(weight):
+        tracker = CropTracker(period_s=1.0, aspect=0.75, scale=1.25, prior_weight=weight)
+        return SensorPipeline("cam1", FixedDetector(), GaussianPose(), tracker, feedback=FeedbackSettings())
+
+    capture = time.time_ns()
+    shifted = PERSON + [12.0, 0.0]  # the backend sees the person 12 px further right
+    boxes = {}
+    for weight in (0.0, 0.5):
+        sensor = pipeline(weight)
+        sensor.process(IMAGE, capture)  # detection, then the crop's fit to the joints
+        _, use = sensor.process(IMAGE, capture + 33000000, feedback_at(shifted, capture + 30000000))
+        assert use.outcome == "used"
+        boxes[weight] = sensor.tracker.crops.boxes[0]
+    moved = boxes[0.5] - boxes[0.0]  # the same joints (fused alike), only the prior differs
+    assert 0.0 < moved[0] <= 0.5 * 12.0 + 1e-6 and moved[2] == pytest.approx(moved[0], abs=1.0)
+    assert abs(moved[1]) < 1.0 and abs(moved[3]) < 1.0
+
+
 def test_model_set_id_is_crc32_of_sha256s(tmp_path):
     a, b = tmp_path / "a.tflite", tmp_path / "b.tflite"
     a.write_bytes(b"model a")
