@@ -2,16 +2,18 @@
 
 Small functions do the work (ids by IoU matching, the next crop from a skeleton and a prior box,
 suppression); `CropTracker` only holds the state: the current crops, the next free id, the time of the last
-detection and whether a crop asked for one.
+detection, whether a crop asked for one, and per track how its detection's crop sat on its joints.
 A detector run is authoritative: its persons become the crops, and a crop that matches an earlier one by
-IoU keeps that one's id. Between runs each crop follows its person: the box of the confident joints, padded
-and enlarged like a detection, blended with a prior box (the backend's reprojected skeleton of that person
-where feedback has it, else the crop's last box), and never shrunk below `min_step` of the last box in one
-frame while joints are missing. So a crop that sees only the legs does not close in on them: it keeps the
-body's extent from the prior while it asks for a detection. A crop degenerates when fewer than `min_joints`
-joints are confident (then it is dropped), their mean confidence over all joints is below `redetect_conf`,
-or it is smaller than `min_size_px`; a degenerate crop asks for a detection on the next frame instead of
-waiting for the period.
+IoU keeps that one's id. The first pose in a detection's crop measures the crop's fit to the joints (size
+ratio and offset against the joints' padded box: a detector's crop is the ROI the pose net was trained on,
+for BlazePose about 1.3x the joints' box). Between runs each crop follows its person: the box of the
+confident joints, padded, enlarged and fitted so, blended with a prior box (the backend's reprojected
+skeleton of that person where feedback has it, else the crop's last box), and never shrunk below
+`min_step` of the last box in one frame while joints are missing. So a crop that sees only the legs does
+not close in on them: it keeps the body's extent from the prior while it asks for a detection. A crop
+degenerates when fewer than `min_joints` joints are confident (then it is dropped), their mean confidence
+over all joints is below `redetect_conf`, or it is lower than `min_size_px`; a degenerate crop asks for a
+detection on the next frame instead of waiting for the period.
 """
 from typing import Dict, NamedTuple, Optional, Set, Tuple
 
