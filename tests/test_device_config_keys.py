@@ -66,6 +66,14 @@ def test_every_pipeline_key_reaches_the_objects_built_from_the_config():
     assert not missing, f"config keys that do not reach the pipeline: {missing}"
 
 
+def _text(node):
+    """The string a subscript or argument node holds, else None (Python 3.7's ast has Index and Str)."""
+    if type(node).__name__ == "Index":
+        node = node.value
+    value = node.s if type(node).__name__ == "Str" else getattr(node, "value", None)
+    return value if isinstance(value, str) else None
+
+
 @functools.lru_cache(maxsize=1)
 def _read_keys():
     """String subscripts (x["key"]) and .get("key") arguments in the sensor's code (device/, cli/, proto/
@@ -79,12 +87,9 @@ def _read_keys():
                 tree = ast.parse(handle.read())
             for node in ast.walk(tree):
                 if isinstance(node, ast.Subscript):
-                    index = node.slice.value if isinstance(node.slice, ast.Index) else node.slice
-                    if isinstance(index, ast.Constant) and isinstance(index.value, str):
-                        keys.add(index.value)
+                    keys.add(_text(node.slice))
                 elif isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "get" and node.args:
-                    if isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str):
-                        keys.add(node.args[0].value)
+                    keys.add(_text(node.args[0]))
     return keys
 
 
