@@ -1,7 +1,8 @@
 """One sensor frame through the on-board stages, from image to Frame2D.
 
-detector (every `period_s`, or when nothing is tracked) -> crop tracker -> pose net per crop -> feedback
-fusion -> heatmap post-processing -> Frame2D. The detector and the pose net are *stages*: any object with
+detector (every `period_s`, when nothing is tracked, or when a crop degenerated) -> crop tracker -> pose net
+per crop -> feedback fusion -> heatmap post-processing -> Frame2D (the feedback's box of a person is the prior
+of its next crop). The detector and the pose net are *stages*: any object with
 the method below, so the simulator can put simulated ones in their place while the rest stays real.
 
 - detector stage: `detect(image)` -> an object with `boxes` (N, 4) x0, y0, x1, y1 in image px and
