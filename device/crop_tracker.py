@@ -8,7 +8,8 @@ IoU keeps that one's id. The first pose in a detection's crop measures the crop'
 ratio and offset against the joints' padded box: a detector's crop is the ROI the pose net was trained on,
 for BlazePose about 1.3x the joints' box). Between runs each crop follows its person: the box of the
 confident joints, padded, enlarged and fitted so, blended with a prior box (the backend's reprojected
-skeleton of that person where feedback has it, else the crop's last box), and never shrunk below
+skeleton of that person where feedback has it, else the crop's last box; a prior lags or carries the
+backend's error, so it weighs only as much as joints are missing), and never shrunk below
 `min_step` of the last box in one frame while joints are missing. So a crop that sees only the legs does
 not close in on them: it keeps the body's extent from the prior while it asks for a detection. A crop
 degenerates when fewer than `min_joints` joints are confident (then it is dropped), their mean confidence
@@ -45,7 +46,7 @@ class Following(NamedTuple):
     scale: float = 1.25           # enlargement of the padded joint box
     keypoint_threshold: float = 0.3  # joints above it are confident
     min_joints: int = 4           # a person with fewer confident joints is dropped
-    prior_weight: float = 0.3     # weight of the prior box in the next crop (0: the joint box alone)
+    prior_weight: float = 0.1     # weight of the prior box, times the share of joints missing (0: none)
     min_step: float = 0.9         # a crop shrinks to no less than this share of its last size per frame
     redetect_conf: float = 0.4    # mean confidence over all joints below it asks for a detection
     min_size_px: float = 16.0     # a crop smaller than this (height, image px) asks for a detection
@@ -95,12 +96,13 @@ def fit_crops(crops: np.ndarray, joint_crops: np.ndarray) -> np.ndarray:
     return np.concatenate([ratio, offset], axis=1)
 
 
-def blend_boxes(boxes: np.ndarray, priors: np.ndarray, last: np.ndarray, weight: float, min_step: float,
+def blend_boxes(boxes: np.ndarray, priors: np.ndarray, last: np.ndarray, weight: np.ndarray, min_step: float,
                 complete: np.ndarray) -> np.ndarray:
     """Next crop boxes (N, 4) from the joint crop boxes, a prior box per crop and the last crop boxes:
-    centre and size (half-extents) are (1 - `weight`) of the joint box's plus `weight` of the prior's;
+    centre and size (half-extents) are (1 - `weight`) (N,) of the joint box's plus `weight` of the prior's;
     where a person's joints are not `complete`, the half-extents do not fall below `min_step` times the
     last box's in this step (all boxes are of the crop aspect, so the ratio holds)."""
+    weight = np.asarray(weight, dtype=np.float64).reshape(-1, 1)
     centre, half = _centre_half(boxes)
     prior_centre, prior_half = _centre_half(priors)
     centre = (1.0 - weight) * centre + weight * prior_centre
@@ -123,10 +125,10 @@ def follow(crops: Crops, joints: np.ndarray, conf: np.ndarray, priors: np.ndarra
     """The next crops of `crops` from their persons' joints (N, J, 2) and confidences (N, J).
 
     `priors` (N, 4) are tight joint boxes of the same persons from elsewhere (the backend's skeleton; NaN
-    rows: none, the last crop box is the prior), `fit` (N, 3) each crop's fit (`fit_crops`, `NO_FIT` when
-    unknown); where `fresh` (N,) (the crop is a detection's) and the joints are good, the fit is measured
-    anew. Persons with fewer than `min_joints` confident joints are dropped. Crops are scored by the mean
-    confidence of their confident joints."""
+    rows: none, the last crop box is the prior; either weighs by the share of joints not confident), `fit`
+    (N, 3) each crop's fit (`fit_crops`, `NO_FIT` when unknown); where `fresh` (N,) (the crop is a
+    detection's) and the joints are good, the fit is measured anew. Persons with fewer than `min_joints`
+    confident joints are dropped. Crops are scored by the mean confidence of their confident joints."""
     conf = np.asarray(conf, dtype=np.float64)
     confident = conf > settings.keypoint_threshold
     count = confident.sum(axis=1)
@@ -141,8 +143,11 @@ def follow(crops: Crops, joints: np.ndarray, conf: np.ndarray, priors: np.ndarra
     has_prior = np.isfinite(priors).all(axis=1)[:, None]
     prior_boxes = np.where(has_prior, skeleton_crops(np.where(has_prior, priors, safe_boxes), fit, settings),
                            crops.boxes)
-    boxes = blend_boxes(skeleton_crops(safe_boxes, fit, settings), prior_boxes, crops.boxes,
-                        settings.prior_weight, settings.min_step, confident.all(axis=1))
+    # A prior lags a moving person (the last crop) or carries the backend's error (its prediction), so it
+    # weighs only as much as this view's joints are missing (none missing: the joints alone).
+    weight = settings.prior_weight * (1.0 - count / float(conf.shape[1]))
+    boxes = blend_boxes(skeleton_crops(safe_boxes, fit, settings), prior_boxes, crops.boxes, weight,
+                        settings.min_step, confident.all(axis=1))
     score = np.where(confident, conf, 0.0).sum(axis=1) / np.maximum(count, 1)
     degenerate = ~trusted | (boxes[:, 3] - boxes[:, 1] < settings.min_size_px)
     return Followed(Crops(crops.ids[alive], boxes[alive], score[alive]), bool(degenerate.any()), fit)
@@ -163,7 +168,7 @@ class CropTracker:
 
     def __init__(self, period_s: float = 1.0, aspect: float = 0.75, scale: float = 1.25,
                  keypoint_threshold: float = 0.3, min_joints: int = 4, max_persons: int = 6,
-                 suppress_iou: float = 0.6, match_iou: float = 0.3, prior_weight: float = 0.3,
+                 suppress_iou: float = 0.6, match_iou: float = 0.3, prior_weight: float = 0.1,
                  min_step: float = 0.9, redetect_conf: float = 0.4, min_size_px: float = 16.0) -> None:
         if period_s <= 0 or max_persons < 1:
             raise ValueError(f"CropTracker needs period_s > 0 and max_persons >= 1, "

@@ -50,8 +50,9 @@ SENSOR_SCHEMA = {
         "suppress_iou": Field(0.6, number(0, 1), "overlapping crops above this IoU are merged"),
         "min_joints": Field(4, positive_int, "a person with fewer confident joints is dropped until the next detection"),
         "match_iou": Field(0.3, number(0, 1), "a detection keeps the track id of the crop it overlaps by this IoU"),
-        "prior_weight": Field(0.3, number(0, 1, high_open=True),
-                              "weight of the prior box (the backend's box of the person, else the last crop) in the next crop"),
+        "prior_weight": Field(0.1, number(0, 1, high_open=True),
+                              "weight, times the share of joints missing, of the prior box (the backend's box of the person, "
+                              "else the last crop) in the next crop"),
         "min_step": Field(0.9, number(0, 1, low_open=True),
                           "while joints are missing a crop shrinks to no less than this share of its size per frame"),
         "redetect_conf": Field(0.4, number(0, 1), "mean joint confidence below it asks for a detection at once"),

@@ -164,10 +164,12 @@ def test_feedback_cannot_sustain_a_joint_the_net_does_not_see(echo):
 
 
 def test_the_next_crop_leans_toward_the_backends_box_of_the_person():
-    """Feedback matched to a crop is the prior of its next crop (crop.prior_weight of the way to it)."""
+    """Feedback matched to a crop is the prior of its next crop (crop.prior_weight times the share of joints
+    missing of the way to it)."""
     def pipeline(weight):
         tracker = CropTracker(period_s=1.0, aspect=0.75, scale=1.25, prior_weight=weight)
-        return SensorPipeline("cam1", FixedDetector(), GaussianPose(), tracker, feedback=FeedbackSettings())
+        pose = GaussianPose(unseen=range(5))  # the face missing: the prior weighs 5 / 17 of its weight
+        return SensorPipeline("cam1", FixedDetector(), pose, tracker, feedback=FeedbackSettings())
 
     capture = time.time_ns()
     shifted = PERSON + [12.0, 0.0]  # the backend sees the person 12 px further right
@@ -175,12 +177,18 @@ def test_the_next_crop_leans_toward_the_backends_box_of_the_person():
     for weight in (0.0, 0.5):
         sensor = pipeline(weight)
         sensor.process(IMAGE, capture)  # detection, then the crop's fit to the joints
-        _, use = sensor.process(IMAGE, capture + 33000000, feedback_at(shifted, capture + 30000000))
+        feedback = feedback_at(shifted, capture + 30000000)
+        # At confidence 0.5 the feedback alone does not make the face confident (0.5 of 0.5 < 0.3).
+        feedback = feedback._replace(persons=feedback.persons._replace(conf=feedback.persons.conf * 0.5))
+        _, use = sensor.process(IMAGE, capture + 33000000, feedback)
         assert use.outcome == "used"
         boxes[weight] = sensor.tracker.crops.boxes[0]
-    moved = boxes[0.5] - boxes[0.0]  # the same joints (fused alike), only the prior differs
-    assert 0.0 < moved[0] <= 0.5 * 12.0 + 1e-6 and moved[2] == pytest.approx(moved[0], abs=1.0)
-    assert abs(moved[1]) < 1.0 and abs(moved[3]) < 1.0
+    # The same joints (fused alike), only the prior differs: toward the backend's person, and taller, since
+    # its skeleton has the face this view misses.
+    centre = {w: 0.5 * (b[:2] + b[2:]) for w, b in boxes.items()}
+    height = {w: b[3] - b[1] for w, b in boxes.items()}
+    assert 0.0 < centre[0.5][0] - centre[0.0][0] <= 0.5 * 5 / 17 * 12.0 + 1e-6
+    assert height[0.5] > height[0.0] + 1.0 and centre[0.5][1] < centre[0.0][1]
 
 
 def test_model_set_id_is_crc32_of_sha256s(tmp_path):

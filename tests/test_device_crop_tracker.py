@@ -133,17 +133,25 @@ def test_a_crop_that_sees_only_the_legs_does_not_close_in_on_them_and_asks_for_a
     assert not tracker.needs_detection(5)
 
 
-def test_the_backends_box_of_the_person_is_the_prior_and_a_tiny_crop_asks_for_a_detection():
+def test_the_backends_box_of_the_person_is_the_prior_as_much_as_joints_are_missing():
     tracker = CropTracker(period_s=10.0, prior_weight=0.5, min_size_px=40.0)
     detection = tracker.update_detections(np.array([[100.0, 50.0, 200.0, 400.0]]), np.array([0.9]), now_ns=0)
     joints, conf = _skeleton((130.0, 70.0, 190.0, 380.0))
     tracker.update_poses(tracker.crops.ids, joints[None], conf[None])
+    # All joints seen: the joints alone, whatever the backend says.
     prior = C.keypoint_boxes(joints[None], conf[None]) + [40.0, 0.0, 40.0, 0.0]  # the backend: 40 px right
     crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None], priors=prior)
-    np.testing.assert_allclose(crops.boxes, detection.boxes + [20.0, 0.0, 20.0, 0.0])
+    np.testing.assert_allclose(crops.boxes, detection.boxes)
+    # Five of 17 missing (inside the box, so the joints' box stays): the prior weighs 0.5 * 5 / 17.
+    inner = np.argsort(np.abs(joints[:, 0] - 160.0) + np.abs(joints[:, 1] - 225.0))[:5]
+    conf[inner] = 0.1
+    weight = 0.5 * 5 / 17
+    crops = tracker.update_poses(tracker.crops.ids, joints[None], conf[None], priors=prior)
+    np.testing.assert_allclose(crops.boxes, detection.boxes + [40.0 * weight, 0.0, 40.0 * weight, 0.0])
     assert not tracker.needs_detection(1)
     crops = tracker.update_poses(crops.ids, joints[None], conf[None], priors=np.full((1, 4), np.nan))
-    np.testing.assert_allclose(crops.boxes, detection.boxes + [10.0, 0.0, 10.0, 0.0])  # the last box
+    shift = 40.0 * weight * weight  # without feedback the last box is the prior
+    np.testing.assert_allclose(crops.boxes, detection.boxes + [shift, 0.0, shift, 0.0])
     small, small_conf = _skeleton((150.0, 100.0, 160.0, 125.0))
     tracker = CropTracker(period_s=10.0, prior_weight=0.0, min_size_px=40.0)
     tracker.update_detections(np.array([[150.0, 100.0, 160.0, 125.0]]), np.array([0.9]), now_ns=0)
