@@ -171,8 +171,10 @@ def test_tracker_turns_crops_by_the_detection_then_by_the_skeleton():
     conf = np.ones((1, NUM_JOINTS))
     followed = tracker.update_poses(crops.ids, joints, conf)
     assert followed.angles[0] == pytest.approx(1.1)
-    side = 1.25 * (90 + 75)  # the skeleton's height along the turned crop's own axis, enlarged
-    np.testing.assert_allclose(followed.boxes[0, 2:] - followed.boxes[0, :2], [side, side])
+    # Along the turned crop's own axes the crop keeps the detection crop's fit to the skeleton: the
+    # detection's 250 px square over a skeleton box of 1.25 x (90 + 75) px stays 250 px.
+    np.testing.assert_allclose(followed.boxes[0, 2:] - followed.boxes[0, :2], [250.0, 250.0])
+    assert tracker.fits[followed.ids[0]][0] == pytest.approx(250.0 / (1.25 * (90 + 75)))
     conf[:, [J["left_hip"], J["right_hip"]]] = 0.0  # no torso: the crop keeps its last angle
     assert tracker.update_poses(followed.ids, joints, conf).angles.tolist() == [pytest.approx(1.1)]
     plain = CropTracker(aspect=1.0, rotate=False)
