@@ -100,7 +100,8 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     `log_interval_s`). The started `source` is stopped on the way out; sockets close with a bounded linger.
     Under systemd (`notifier`, default from the environment) it reports READY once running, STATUS with
     each statistics line, and pings the watchdog while the loop has gone round within `stall_s` (a lost
-    camera is the source's to reopen, not a reason to restart; a hung interpreter is).
+    camera is the source's to reopen, not a reason to restart; a hung interpreter is) and frames reach the
+    backend (`FrameSender.flowing`: a backend that refuses the sensor for `stall_s` restarts it too).
     `socket_security` and `backend_key` make the PUSH and SUB sockets CURVE clients of the backend (None:
     plain). `agent_factory(status)` builds the config agent (polled every loop; `status()` gives its
     figures); `slot` is the one-element list holding the running pipeline, which the agent may replace.
@@ -112,7 +113,9 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     sender = receiver = None
     stats = Stats()
     heartbeat = [time.monotonic()]
-    pinger = WatchdogPinger(notifier, lambda: time.monotonic() - heartbeat[0] < stall_s)
+    # Healthy: the loop goes round, and frames reach the backend unless nothing listens there (down on purpose).
+    pinger = WatchdogPinger(notifier, lambda: time.monotonic() - heartbeat[0] < stall_s
+                            and (sender is None or sender.flowing(stall_s)))
     slot = slot if slot is not None else []
     agent = None
     try:

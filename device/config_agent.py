@@ -2,7 +2,8 @@
 
 The agent connects a DEALER socket out to the fleet's ROUTER (so it works behind NAT), as a CURVE client
 that accepts only the fleet's public key, and says hello (id, running version, sha256 of the running
-YAML). Each offer is checked like `edgepose config check` (`parse_sensor_config`), must be newer than the
+YAML); the socket rebuilds itself after a failed handshake (a rogue or replayed fleet), see `reconnect`.
+Each offer is checked like `edgepose config check` (`parse_sensor_config`), must be newer than the
 running version (a replayed or stale offer is rejected) and no larger than `MAX_CONFIG_BYTES`; then the
 file is replaced atomically (`write_atomic`) and the app applies it: live for keys in `LIVE_KEYS`, by
 restarting the pipeline otherwise. A restart must send a frame within `health_timeout_s`, else the agent
@@ -23,6 +24,8 @@ from edgepose.proto import files, security, topics
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
 from edgepose.proto.files import text_sha256 as sha256_text
 from google.protobuf.message import DecodeError
+
+from .reconnect import HANDSHAKE_IVL_MS, HealingSocket
 
 log = logging.getLogger(__name__)
 
@@ -149,18 +152,32 @@ class ConfigAgent:
         files.remove_stale_temps(config_path)
         files.remove_stale_temps(self.good_path)
         write_atomic(self.good_path, running_text)
-        self._socket = (context or zmq.Context.instance()).socket(zmq.DEALER)
-        self._socket.setsockopt(zmq.LINGER, 0)
-        self._socket.setsockopt(zmq.SNDHWM, 16)
-        self._socket.setsockopt(zmq.IMMEDIATE, 1)  # no backlog of stale hellos while the fleet is away
-        self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
-        security.secure_client(self._socket, socket_security, fleet_key)
+        self._link = HealingSocket(lambda watch: self._connect(context, endpoint, socket_security, fleet_key, watch),
+                                   "config agent to %s" % endpoint)
+
+    @staticmethod
+    def _connect(context: Optional[zmq.Context], endpoint: str, socket_security: security.SocketSecurity,
+                 fleet_key: Optional[bytes], watch: Callable[[zmq.Socket], None]) -> zmq.Socket:
+        sock = (context or zmq.Context.instance()).socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.SNDHWM, 16)
+        sock.setsockopt(zmq.IMMEDIATE, 1)  # no backlog of stale hellos while the fleet is away
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
+        sock.setsockopt(zmq.HANDSHAKE_IVL, HANDSHAKE_IVL_MS)
+        security.secure_client(sock, socket_security, fleet_key)
+        watch(sock)
         try:
-            self._socket.connect(endpoint)
+            sock.connect(endpoint)
         except zmq.ZMQError as exc:
-            self._socket.close(0)
+            sock.close(0)
             raise ValueError("fleet.endpoint: cannot connect to %r (%s); use a ZeroMQ endpoint such as "
                              "tcp://fleet-host:5560" % (endpoint, exc))
+        return sock
+
+    @property
+    def link(self) -> HealingSocket:
+        """The self-healing DEALER (its `peer`, `refusals`, `rebuilds`)."""
+        return self._link
 
     def frame_sent(self) -> None:
         self._frames += 1
@@ -168,6 +185,8 @@ class ConfigAgent:
     def poll(self) -> None:
         """Send hello/status when due, handle offers that arrived, finish a restart's probation."""
         now = self._clock()
+        if self._link.check():  # a new socket: the fleet knows it only once it says hello
+            self._next_hello = now
         if now >= self._next_hello:
             self._next_hello = now + self.status_interval_s
             self._send_hello_and_status(now)
@@ -175,19 +194,19 @@ class ConfigAgent:
             self._check_probation(now)
         while True:
             try:
-                parts = self._socket.recv_multipart(zmq.NOBLOCK)
+                parts = self._link.socket.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 break
             self._handle(parts)
 
     def close(self) -> None:
-        self._socket.close(0)
+        self._link.close(0)
 
     # --- messages ---------------------------------------------------------------------------------------
 
     def _send(self, kind: bytes, message: Any) -> None:
         try:
-            self._socket.send_multipart([kind, message.SerializeToString()], zmq.NOBLOCK)
+            self._link.socket.send_multipart([kind, message.SerializeToString()], zmq.NOBLOCK)
         except zmq.Again:
             log.debug("fleet not reachable: %s not sent", kind.decode())
 

@@ -16,6 +16,7 @@ from typing import Deque, Optional
 import zmq
 from edgepose.proto import security, topics, wire
 
+from .reconnect import HANDSHAKE_IVL_MS, HealingSocket
 from .sender import EndpointError, connect_socket
 
 log = logging.getLogger(__name__)
@@ -46,9 +47,11 @@ class FeedbackReceiver:
         self.superseded = 0
         self.malformed = 0
         options = {zmq.RCVHWM: rcvhwm, zmq.MAXMSGSIZE: max_message_bytes, zmq.LINGER: 0,
-                   zmq.SUBSCRIBE: self.topic}
-        self._socket = connect_socket(context, zmq.SUB, endpoint, options, "feedback.endpoint",
-                                      "tcp://backend:5556", socket_security, server_key)
+                   zmq.SUBSCRIBE: self.topic, zmq.HANDSHAKE_IVL: HANDSHAKE_IVL_MS}
+        self.link = HealingSocket(lambda watch: connect_socket(context, zmq.SUB, endpoint, options,
+                                                               "feedback.endpoint", "tcp://backend:5556",
+                                                               socket_security, server_key, watch),
+                                  "feedback from %s" % endpoint)
 
     @property
     def latest(self) -> Optional[wire.Feedback2D]:
@@ -56,10 +59,11 @@ class FeedbackReceiver:
 
     def poll(self) -> Optional[wire.Feedback2D]:
         """Drain pending messages without blocking; return the newest valid feedback received so far."""
+        self.link.check()
         pending = []
         while True:
             try:
-                pending.append(self._socket.recv_multipart(zmq.NOBLOCK))
+                pending.append(self.link.socket.recv_multipart(zmq.NOBLOCK))
             except zmq.Again:
                 break
         fresh = []  # newest first; only as many decoded as can be kept
@@ -101,4 +105,4 @@ class FeedbackReceiver:
         return None
 
     def close(self) -> None:
-        self._socket.close(0)
+        self.link.close(0)

@@ -14,6 +14,10 @@ FLEET_HELLO, FLEET_STATUS, FLEET_ACK, FLEET_OFFER = b"hello", b"status", b"ack",
 
 # Receiving sockets refuse larger messages (zmq.MAXMSGSIZE), so a hostile length cannot make them allocate.
 MAX_MESSAGE_BYTES = 1 << 20
+# CURVE wraps each message in a MESSAGE command (name, nonce, MAC: about 20 bytes more on the wire) and the
+# receiver's MAXMSGSIZE counts the wrapped size, so a sender keeps its payloads this much below the limit.
+CURVE_OVERHEAD_BYTES = 64
+MAX_PAYLOAD_BYTES = MAX_MESSAGE_BYTES - CURVE_OVERHEAD_BYTES
 
 
 def feedback_topic(sensor_id: str) -> bytes:
