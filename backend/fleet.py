@@ -8,9 +8,11 @@ allow-list, loopback by default): push, status, rollback. The state folder holds
 `sensors/ID.json` (history of offered configs with their acks) and `all.json` (the config for all,
 given to sensors that show up later).
 """
+import itertools
 import json
 import logging
 import os
+import re
 import threading
 import time
 from typing import Any, Dict, List, Optional
@@ -29,12 +31,48 @@ log = logging.getLogger(__name__)
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
+# Admin requests are flat JSON objects; deeper nesting is refused before parsing (json recurses per level).
+MAX_REQUEST_DEPTH = 8
+# Plain mode cannot tell a sensor from a scanner: at most this many ids without state are tracked in memory.
+MAX_UNPROVISIONED = 256
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_JSON_BRACKET = re.compile(r"[\[\]{}]")
 RESULTS = {pb.ConfigAck.APPLIED: "APPLIED", pb.ConfigAck.REJECTED: "REJECTED",
            pb.ConfigAck.ROLLED_BACK: "ROLLED_BACK"}
 
 
 class FleetError(ValueError):
     """A push or rollback that cannot be done; the message says why and what to do."""
+
+
+def json_depth(text: str) -> int:
+    """How deeply arrays and objects nest in JSON `text` (brackets inside strings do not count)."""
+    brackets = _JSON_BRACKET.findall(_JSON_STRING.sub("", text))
+    return max(itertools.accumulate(1 if b in "[{" else -1 for b in brackets), default=0)
+
+
+def parse_request(data: bytes) -> Dict[str, Any]:
+    """An operator request: a JSON object nested at most MAX_REQUEST_DEPTH deep; FleetError names the fault."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FleetError("a request is UTF-8 JSON: %s" % exc)
+    depth = json_depth(text)
+    if depth > MAX_REQUEST_DEPTH:
+        raise FleetError("a request nests %d deep, more than the %d allowed: send a flat JSON object such as "
+                         '{"cmd": "status"}' % (depth, MAX_REQUEST_DEPTH))
+    try:
+        request = json.loads(text)
+    except ValueError as exc:
+        raise FleetError("a request is JSON: %s" % exc)
+    if not isinstance(request, dict):
+        raise FleetError("a request is a JSON object, got %s" % type(request).__name__)
+    return request
+
+
+def _require(value: Any, kind: type, what: str) -> None:
+    if not isinstance(value, kind):
+        raise FleetError("%s: expected %s, got %s %.40r" % (what, kind.__name__, type(value).__name__, value))
 
 
 def render_offer(text: str, sensor_id: str, version: int) -> str:
@@ -203,11 +241,19 @@ class FleetServer:
             self._drop("%s does not decode (%s)" % (kind.decode(), exc))
             return
         sid = message.sensor_id
+        if self._key_names is not None and key_name is None:
+            self._drop("a client whose key is not among the allowed key files said it is sensor %r: refused"
+                       % sid[:70])
+            return
         if key_name is not None and sid != key_name:
             self._drop("a client with key %s.key said it is sensor %r: refused" % (key_name, sid))
             return
         if identifier(sid) is not None:
             self._drop("sensor_id %r is not a sensor id (%s)" % (sid[:70], identifier(sid)))
+            return
+        if sid not in self.sensors and not self._provisioned(sid) and self._unprovisioned() >= MAX_UNPROVISIONED:
+            self._drop("sensor %r is not provisioned and %d such ids are tracked already: push a config to it "
+                       "to provision it" % (sid, MAX_UNPROVISIONED))
             return
         sensor = self.sensors.setdefault(sid, {"offered": None, "offered_at": 0.0, "last_ack": None})
         sensor.update(routing=routing, last_seen=time.monotonic())
@@ -249,9 +295,18 @@ class FleetServer:
                                   % (version, running))
             self.state.add(sid, render_offer(entry["yaml"], sid, version), version, entry["origin"])
 
+    def _provisioned(self, sid: str) -> bool:
+        """Whether `sid` may have state on disk: in curve mode every admitted sensor (its key file names it);
+        in plain mode only ids the state already holds (an operator pushed to them)."""
+        return self._key_names is not None or sid in self.state.history
+
+    def _unprovisioned(self) -> int:
+        return sum(1 for sid in self.sensors if not self._provisioned(sid))
+
     def _give_all(self, sid: str, running: int) -> None:
-        """A sensor with no history of its own gets the config for all, as a version above its own."""
-        if sid not in self.state.history and self.state.all is not None:
+        """A provisioned sensor with no history of its own gets the config for all, as a version above its
+        own (in plain mode an id that only said hello gets no state file: push to it by name)."""
+        if sid not in self.state.history and self.state.all is not None and self._provisioned(sid):
             version = max(self.state.all["version"], running + 1)
             self.state.add(sid, render_offer(self.state.all["yaml"], sid, version), version, "all")
 
@@ -284,21 +339,25 @@ class FleetServer:
 
     def _answer_admin(self) -> None:
         try:
-            request = json.loads(self.admin.recv(zmq.NOBLOCK).decode("utf-8"))
-            if not isinstance(request, dict):
-                raise FleetError("a request is a JSON object")
+            request = parse_request(self.admin.recv(zmq.NOBLOCK))
             command = {"push": self.push, "status": self.status, "rollback": self.rollback}.get(request.get("cmd"))
             if command is None:
                 raise FleetError("unknown command %r: push, status or rollback" % request.get("cmd"))
             reply = dict(command(**{k: v for k, v in request.items() if k != "cmd"}), ok=True)
         except zmq.Again:
             return
-        except (FleetError, ValueError, TypeError, UnicodeDecodeError) as exc:
+        except (FleetError, ValueError, TypeError) as exc:
             reply = {"ok": False, "error": str(exc)}
+        except Exception as exc:  # a request must never take the fleet down; the reply says what broke
+            log.exception("admin request failed")
+            reply = {"ok": False, "error": "internal error: %s: %s" % (type(exc).__name__, exc)}
         self.admin.send(json.dumps(reply).encode("utf-8"))
 
     def _known(self) -> List[str]:
         return sorted(set(self.state.history) | set(self.sensors))
+
+    def _provisioned_known(self) -> List[str]:
+        return [sid for sid in self._known() if self._provisioned(sid)]
 
     def _base_version(self, sid: str) -> int:
         entry = self.state.desired(sid)
@@ -306,12 +365,18 @@ class FleetServer:
 
     def push(self, yaml_text: str, sensor: Optional[str] = None, to_all: bool = False) -> Dict[str, Any]:
         """Make `yaml_text` the desired config of one sensor or of all; returns the versions given."""
+        _require(yaml_text, str, "push: yaml_text (the config file's text)")
+        _require(to_all, bool, "push: to_all")
+        if sensor is not None:
+            _require(sensor, str, "push: sensor")
+            if identifier(sensor) is not None:
+                raise FleetError("push: sensor %r is not a sensor id (%s)" % (sensor[:70], identifier(sensor)))
         if (sensor is None) == (not to_all):
             raise FleetError("push needs exactly one of --sensor ID or --all")
         if len(yaml_text.encode("utf-8")) > MAX_CONFIG_BYTES:
             raise FleetError("the config is %d bytes, larger than the %d allowed"
                              % (len(yaml_text.encode("utf-8")), MAX_CONFIG_BYTES))
-        targets = [sensor] if sensor is not None else self._known()
+        targets = [sensor] if sensor is not None else self._provisioned_known()
         asked = _file_version(yaml_text)
         base = max([self._base_version(sid) for sid in targets] + [self.state.all["version"] if to_all and
                                                                    self.state.all else 0])
@@ -330,6 +395,7 @@ class FleetServer:
 
     def rollback(self, sensor: str) -> Dict[str, Any]:
         """Offer again, as a new version, the config applied before the one the sensor runs now."""
+        _require(sensor, str, "rollback: sensor")
         history = self.state.history.get(sensor)
         if not history:
             raise FleetError("sensor %r has no config history here: push one first" % sensor)

@@ -9,6 +9,7 @@ from edgepose.proto.topics import MAX_MESSAGE_BYTES
 from edgepose.proto.wire import Frame2D, WireError, decode_frame2d_many
 
 log = logging.getLogger(__name__)
+MAX_WINDOW_IDS = 256   # sensor ids counted one by one in `Receiver.out_of_window`; the rest under "*"
 
 
 def bind_socket(context: zmq.Context, kind: int, endpoint: str, what: str,
@@ -39,11 +40,20 @@ class Receiver:
     flood the log. A message over MAX_MESSAGE_BYTES never arrives: zmq closes the connection that sent it.
     `socket_security`: as `bind_socket`. `tap(sensor_id, payload, received_ns)`, when set, sees every frame
     that decoded, as its bytes (the session recorder).
+
+    A frame whose capture stamp lies more than `max_future_s` ahead of or `max_past_s` behind the backend's
+    clock (`clock_ns`) is dropped and counted per sensor in `out_of_window[sensor_id]["future" | "past"]`
+    (ids beyond the first MAX_WINDOW_IDS counted under "*"): a client with a skewed or hostile clock must not
+    hold frame sets open or age the tracks. None: no bound on that side (offline tools, tests).
     """
 
     def __init__(self, endpoint: str, *, context: Optional[zmq.Context] = None, rcvhwm: int = 1000,
                  log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic,
-                 socket_security: Optional[security.SocketSecurity] = None):
+                 socket_security: Optional[security.SocketSecurity] = None, max_future_s: Optional[float] = None,
+                 max_past_s: Optional[float] = None, clock_ns: Callable[[], int] = time.time_ns):
+        for key, value in (("max_future_s", max_future_s), ("max_past_s", max_past_s)):
+            if value is not None and not value >= 0:
+                raise ValueError(f"sync.{key}: {value!r} must be >= 0 seconds (such as 0.5 ahead, 30 behind)")
         self.socket = bind_socket(context or zmq.Context.instance(), zmq.PULL, endpoint, "frames",
                                   {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES, zmq.RCVHWM: rcvhwm}, socket_security)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -54,13 +64,18 @@ class Receiver:
         self._last_log = None
         self._unlogged = 0
         self.tap: Optional[Callable[[str, bytes, int], None]] = None
+        self.max_future_ns = None if max_future_s is None else int(max_future_s * 1e9)
+        self.max_past_ns = None if max_past_s is None else int(max_past_s * 1e9)
+        self._clock_ns = clock_ns
+        self.out_of_window: Dict[str, Dict[str, int]] = {}
 
-    def _bad(self, reason: str) -> None:
-        self.malformed += 1
+    def _bad(self, reason: str, kind: str = "malformed") -> None:
+        """Log a dropped frame at most once per interval; a malformed one is counted in `malformed`."""
+        self.malformed += kind == "malformed"
         now = self._clock()
         if self._last_log is None or now - self._last_log >= self._log_interval_s:
             extra = f" (+{self._unlogged} more since the last report)" if self._unlogged else ""
-            log.warning("dropped a malformed Frame2D on %s: %s%s", self.endpoint, reason, extra)
+            log.warning("dropped a %s Frame2D on %s: %s%s", kind, self.endpoint, reason, extra)
             self._last_log, self._unlogged = now, 0
         else:
             self._unlogged += 1
@@ -86,14 +101,34 @@ class Receiver:
     def decode(self, payloads: List[bytes]) -> List[Frame2D]:
         """The frames among `payloads`, in order; a malformed one is counted, logged (see above) and dropped."""
         frames = []
+        now_ns = self._clock_ns()
         for payload, result in zip(payloads, decode_frame2d_many(payloads)):
             if isinstance(result, WireError):
                 self._bad(str(result))
+            elif not self._in_window(result, now_ns):
+                continue
             else:
                 frames.append(result)
                 if self.tap is not None:
                     self.tap(result.sensor_id, payload, time.time_ns())
         return frames
+
+    def _in_window(self, frame: Frame2D, now_ns: int) -> bool:
+        """Whether the frame's capture stamp is within the window around `now_ns`; else counted and logged."""
+        ahead = frame.capture_ns - now_ns
+        if self.max_future_ns is not None and ahead > self.max_future_ns:
+            side, limit = "future", f"+{self.max_future_ns / 1e9:g} s (sync.max_future_s)"
+        elif self.max_past_ns is not None and -ahead > self.max_past_ns:
+            side, limit = "past", f"-{self.max_past_ns / 1e9:g} s (sync.max_past_s)"
+        else:
+            return True
+        key = frame.sensor_id if frame.sensor_id in self.out_of_window or \
+            len(self.out_of_window) < MAX_WINDOW_IDS else "*"
+        counts = self.out_of_window.setdefault(key, {"future": 0, "past": 0})
+        counts[side] += 1
+        self._bad(f"sensor {frame.sensor_id[:64]!r} frame {frame.seq}: capture stamp {ahead / 1e9:+.3f} s from "
+                  f"the backend's clock, beyond {limit}: is the sensor's clock synchronised (chrony)?", "mistimed")
+        return False
 
     def close(self) -> None:
         self.socket.close(linger=0)

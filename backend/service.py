@@ -62,7 +62,10 @@ class BackendService:
                                                  config["security"]["allowed_keys_dir"], "backend",
                                                  self.log_interval_s)
         self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s,
-                                 socket_security=socket_security)
+                                 socket_security=socket_security, max_future_s=sync["max_future_s"],
+                                 max_past_s=sync["max_past_s"])
+        self.max_publish_age_ns = int(sync["max_publish_age_s"] * 1e9)
+        self.stale_sets = 0
         self.feedback_pub = bind_socket(self.context, zmq.PUB, ep["feedback"], "feedback",
                                         socket_security=socket_security)
         self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons",
@@ -109,8 +112,9 @@ class BackendService:
             self.recorder.skeletons(result.skeletons_payload, sent, step_now_ns)
 
     def _log_stats(self, stats: Stats, seconds: float) -> None:
-        log.info("backend: %s; malformed %d, failed sets %d", stats.line(seconds), self.receiver.malformed,
-                 self.failed_sets)
+        log.info("backend: %s; malformed %d, failed sets %d, stale sets %d, capture stamps out of window %s",
+                 stats.line(seconds), self.receiver.malformed, self.failed_sets, self.stale_sets,
+                 self.receiver.out_of_window or "none")
         active = self.sync.active()
         for sid, st in self.sync.stats().items():
             rate = (st.received - self._received.get(sid, 0)) / seconds
@@ -138,6 +142,9 @@ class BackendService:
                 frame_set = self.sync.pop(now)
                 if frame_set is None:
                     break
+                if now - frame_set.time_ns > self.max_publish_age_ns:  # after a stall: news nobody wants
+                    self.stale_sets += 1
+                    continue
                 result = self._step(frame_set, now)
                 if result is not None:
                     self.publish(result, now)

@@ -16,6 +16,10 @@ BACKEND_SCHEMA = {
     "sync": {
         "max_skew_s": Field(0.067, number(0, 10), "a camera older than the newest by more is left out of the set"),
         "sensor_timeout_s": Field(2.0, number(0, 3600, low_open=True), "a silent sensor is dropped after this"),
+        "max_future_s": Field(0.5, number(0, 3600), "a frame captured further ahead of the backend's clock is dropped (counted)"),
+        "max_past_s": Field(30.0, number(0, 86400), "a frame captured longer ago than this is dropped (counted)"),
+        "max_publish_age_s": Field(1.0, number(0, 3600, low_open=True), "a frame set older than this (after a stall) is "
+                                   "dropped, not fused and published"),
     },
     "association": {
         "gate": Field(0.05, number(0, 10, low_open=True), "epipolar distance gate, normalised image coordinates"),

@@ -68,7 +68,8 @@ def test_backend_config_and_kind_detection(tmp_path):
     assert config.detect_kind(path) == "backend"
     effective = config.load_backend_config(path)
     assert effective["calibration"] == str(tmp_path / "cal.toml")
-    assert effective["sync"] == {"max_skew_s": 0.05, "sensor_timeout_s": 2.0}
+    assert effective["sync"] == {"max_skew_s": 0.05, "sensor_timeout_s": 2.0, "max_future_s": 0.5,
+                                  "max_past_s": 30.0, "max_publish_age_s": 1.0}
     assert config.detect_kind(write(tmp_path, "camera: {fps: 5}")) == "sensor"
     with pytest.raises(config.ConfigError, match="--kind"):
         config.detect_kind(write(tmp_path, "version: 3"))
