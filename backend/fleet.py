@@ -4,9 +4,10 @@ Sensors connect out to a ROUTER (CURVE server; only keys in the sensors' allow-l
 may speak only for the id its key file is named after). Each hello or status that reports a version
 older than the desired one gets the desired config offered (again after `resend_s` while unacked); acks
 are recorded in the history. Operators talk to a REP socket (JSON requests, CURVE with an admins'
-allow-list, loopback by default): push, status, rollback. The state folder holds, atomically written,
-`sensors/ID.json` (history of offered configs with their acks) and `all.json` (the config for all,
-given to sensors that show up later).
+allow-list, loopback by default; in plain mode an owner-only ipc:// socket in the state folder, never
+TCP): push, status, rollback. In plain mode the sensors' ROUTER binds loopback unless given an address.
+The state folder holds, atomically written, `sensors/ID.json` (history of offered configs with their
+acks) and `all.json` (the config for all, given to sensors that show up later).
 """
 import itertools
 import json
@@ -31,6 +32,7 @@ log = logging.getLogger(__name__)
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
+PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
 # Admin requests are flat JSON objects; deeper nesting is refused before parsing (json recurses per level).
 MAX_REQUEST_DEPTH = 8
 # Plain mode cannot tell a sensor from a scanner: at most this many ids without state are tracked in memory.
@@ -43,6 +45,18 @@ RESULTS = {pb.ConfigAck.APPLIED: "APPLIED", pb.ConfigAck.REJECTED: "REJECTED",
 
 class FleetError(ValueError):
     """A push or rollback that cannot be done; the message says why and what to do."""
+
+
+def operator_endpoint(endpoint: str, state_dir: str, plain: bool) -> str:
+    """The operators' endpoint: as given in curve mode (CURVE with the admins' allow-list authenticates);
+    in plain mode, where nothing authenticates a TCP client, the default becomes the owner-only
+    `ipc://STATE/admin.sock` and any other TCP endpoint is refused."""
+    if not plain or endpoint.startswith("ipc://"):
+        return endpoint
+    if endpoint == ADMIN_ENDPOINT:
+        return "ipc://" + os.path.join(os.path.abspath(state_dir), PLAIN_ADMIN_SOCKET)
+    raise FleetError("admin endpoint %r: in plain mode nothing authenticates operators over TCP; use "
+                     "ipc://PATH (a socket file only its owner may open) or leave the default" % endpoint)
 
 
 def json_depth(text: str) -> int:
@@ -158,6 +172,8 @@ class FleetServer:
         self.dropped = 0
         self.stop = threading.Event()
         socket_security = socket_security or security.SocketSecurity(security.PLAIN)
+        plain = not socket_security.curve
+        admin_endpoint = operator_endpoint(admin_endpoint, state_dir, plain)
         self.context = zmq.Context()
         self.auth = None
         self._key_names: Optional[Dict[str, str]] = None
@@ -165,9 +181,15 @@ class FleetServer:
             self.auth = security.Authenticator(self.context, {SENSORS_DOMAIN: allowed_dir, ADMIN_DOMAIN: admins_dir},
                                                "fleet", log_interval_s)
             self._key_names = self.auth.key_names(SENSORS_DOMAIN)
-        self.router = self._bind(zmq.ROUTER, endpoint, socket_security, SENSORS_DOMAIN)
+        self.router = self._bind(zmq.ROUTER, topics.bind_endpoint(endpoint, plain), socket_security, SENSORS_DOMAIN)
         self.router.setsockopt(zmq.MAXMSGSIZE, 64 * 1024)
-        self.admin = self._bind(zmq.REP, admin_endpoint, socket_security, ADMIN_DOMAIN)
+        old_umask = os.umask(0o177)  # an ipc:// socket file is created 0600: only the fleet's user connects
+        try:
+            self.admin = self._bind(zmq.REP, admin_endpoint, socket_security, ADMIN_DOMAIN)
+        finally:
+            os.umask(old_umask)
+        if admin_endpoint.startswith("ipc://"):
+            os.chmod(admin_endpoint[len("ipc://"):], 0o600)
         self.admin.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
         if self.auth is not None:
             self.auth.watch(self.router, self.admin)

@@ -11,7 +11,7 @@ import numpy as np
 import zmq
 from edgepose.proto import security
 from edgepose.proto.calibration import load_calibration
-from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
+from edgepose.proto.topics import SKELETONS_TOPIC, bind_endpoint, feedback_topic
 
 from .jsonl import JsonlWriter
 from .pipeline import Pipeline, pipeline_from_config, single_threaded_blas
@@ -55,7 +55,8 @@ class BackendService:
                               sizes={c.name: c.size for c in self.cameras})
         self.log_interval_s = float(config["logging"]["interval_s"])
         self.context = context or zmq.Context()
-        ep = config["endpoints"]
+        plain = config["security"]["mode"] == security.PLAIN   # plain: wildcard defaults bind loopback only
+        ep = {name: bind_endpoint(value, plain) for name, value in config["endpoints"].items()}
         # CURVE on all three sockets; one ZAP handler admits the allow-listed sensors and consumers.
         socket_security = security.backend_security(config)
         self.auth = security.start_authenticator(self.context, socket_security,

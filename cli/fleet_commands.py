@@ -49,7 +49,8 @@ def _register_fleet(subparsers) -> None:
     sub = fleet.add_subparsers(dest="fleet_command", metavar="FLEET_COMMAND")
     sub.required = True
     serve = sub.add_parser("serve", help="the fleet endpoint the sensors' config agents connect to")
-    serve.add_argument("--endpoint", default="tcp://*:5560", help="ROUTER for the sensors (default tcp://*:5560)")
+    serve.add_argument("--endpoint", default="tcp://*:5560",
+                       help="ROUTER for the sensors (default tcp://*:5560; with --plain loopback unless an address is named)")
     serve.add_argument("--key", help="the fleet's secret key (default STATE/keys/fleet.key_secret)")
     serve.add_argument("--allowed-keys", help="folder of the sensors' public keys (default STATE/allowed)")
     serve.add_argument("--admin-keys", help="folder of the operators' public keys (default STATE/admins)")
@@ -69,7 +70,8 @@ def _register_fleet(subparsers) -> None:
     for parser in (serve, push, status, rollback):
         parser.add_argument("--state", default=FLEET_STATE, help="the fleet's state folder (default %s)" % FLEET_STATE)
         parser.add_argument("--admin-endpoint", default="tcp://127.0.0.1:5561",
-                            help="the operators' REP socket (default tcp://127.0.0.1:5561)")
+                            help="the operators' REP socket (default tcp://127.0.0.1:5561; with --plain "
+                                 "ipc://STATE/admin.sock, owner-only: plain mode never takes operators over TCP)")
         parser.add_argument("--plain", action="store_true", help="no CURVE (lab bench only; logs a warning)")
     for parser in (push, status, rollback):
         parser.add_argument("--key", help="the operator's secret key (default STATE/keys/admin.key_secret)")
@@ -121,7 +123,10 @@ def _fleet_request(args, message):
         fleet_key = security.server_public_key(
             socket_security, args.fleet_key or os.path.join(args.state, "keys", "fleet" + keys.PUBLIC_SUFFIX),
             "--fleet-key")
-        return fleet.request(args.admin_endpoint, message, socket_security, fleet_key, args.timeout)
+        endpoint = args.admin_endpoint
+        if not socket_security.curve and endpoint == fleet.ADMIN_ENDPOINT:  # where a plain fleet serves operators
+            endpoint = fleet.operator_endpoint(endpoint, args.state, plain=True)
+        return fleet.request(endpoint, message, socket_security, fleet_key, args.timeout)
     except (keys.KeyFileError, fleet.FleetError) as exc:
         raise CliError(str(exc)) from None
 

@@ -6,6 +6,10 @@ FEEDBACK_ENDPOINT = "tcp://*:5556"     # PUB: Feedback2D, one topic per sensor
 SKELETONS_ENDPOINT = "tcp://*:5557"    # PUB: Skeletons3D for consumers
 FLEET_ENDPOINT = "tcp://*:5560"        # ROUTER: remote configuration
 
+# In plain mode (no CURVE: anyone who reaches a port may talk to it) a default endpoint above binds loopback
+# only; to serve other hosts in plain mode, name the address (tcp://0.0.0.0:5555 listens on every interface).
+LOOPBACK = "127.0.0.1"
+
 SKELETONS_TOPIC = b"skeletons3d"
 
 # Fleet messages are two frames [kind, serialised protobuf]: sensor -> fleet HELLO (SensorHello), STATUS
@@ -18,6 +22,14 @@ MAX_MESSAGE_BYTES = 1 << 20
 # receiver's MAXMSGSIZE counts the wrapped size, so a sender keeps its payloads this much below the limit.
 CURVE_OVERHEAD_BYTES = 64
 MAX_PAYLOAD_BYTES = MAX_MESSAGE_BYTES - CURVE_OVERHEAD_BYTES
+
+
+def bind_endpoint(endpoint: str, plain: bool) -> str:
+    """The endpoint to bind: in plain mode a wildcard default `tcp://*:PORT` becomes `tcp://127.0.0.1:PORT`;
+    anything else (an explicit address, CURVE mode) as given."""
+    if plain and endpoint.startswith("tcp://*:"):
+        return "tcp://" + LOOPBACK + endpoint[len("tcp://*"):]
+    return endpoint
 
 
 def feedback_topic(sensor_id: str) -> bytes:

@@ -3,12 +3,13 @@ types) with an error instead of dying; plain-mode hellos from thousands of new i
 the backend's receiver drops and counts capture stamps outside the window around its clock."""
 import json
 import os
+import stat
 import threading
 import time
 
 import pytest
 import zmq
-from edgepose.backend.fleet import MAX_UNPROVISIONED, FleetServer
+from edgepose.backend.fleet import MAX_UNPROVISIONED, FleetError, FleetServer
 from edgepose.backend.receiver import Receiver
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import topics, wire
@@ -18,7 +19,7 @@ WAIT_S = 15.0  # a bound on waiting, not a measurement
 
 @pytest.fixture
 def fleet(tmp_path):
-    server = FleetServer(str(tmp_path / "state"), "tcp://127.0.0.1:*", "tcp://127.0.0.1:*")
+    server = FleetServer(str(tmp_path / "state"), "tcp://127.0.0.1:*")  # plain: the admin socket is ipc://
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     context = zmq.Context()
@@ -121,3 +122,21 @@ def test_receiver_drops_and_counts_capture_stamps_outside_the_window():
 def test_receiver_window_must_not_be_negative():
     with pytest.raises(ValueError, match="sync.max_future_s"):
         Receiver("tcp://127.0.0.1:*", max_future_s=-1.0)
+
+
+def test_plain_mode_binds_loopback_and_the_admin_socket_is_owner_only(fleet, tmp_path):
+    server, _, ask = fleet
+    assert server.endpoint.startswith("tcp://127.0.0.1:")  # asked for tcp://127.0.0.1:*; the wildcard below
+    wildcard = FleetServer(str(tmp_path / "state2"), "tcp://*:*")
+    try:
+        assert wildcard.endpoint.startswith("tcp://127.0.0.1:")
+        path = wildcard.admin_endpoint[len("ipc://"):]
+        assert wildcard.admin_endpoint.startswith("ipc://") and path.startswith(str(tmp_path / "state2"))
+        assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    finally:
+        wildcard.close()
+    with pytest.raises(FleetError, match="ipc://PATH"):
+        FleetServer(str(tmp_path / "state3"), "tcp://127.0.0.1:*", "tcp://127.0.0.1:*")
+    assert topics.bind_endpoint("tcp://*:5555", plain=True) == "tcp://127.0.0.1:5555"
+    assert topics.bind_endpoint("tcp://0.0.0.0:5555", plain=True) == "tcp://0.0.0.0:5555"  # named: as given
+    assert topics.bind_endpoint("tcp://*:5555", plain=False) == "tcp://*:5555"
