@@ -147,12 +147,14 @@ class FleetState:
         self._save(sensor_id)
         return entry
 
-    def record_ack(self, sensor_id: str, version: int, result: str, error: str) -> None:
+    def record_ack(self, sensor_id: str, version: int, result: str, error: str) -> bool:
+        """Record the ack of an offered version; False when no such version was offered."""
         for entry in reversed(self.history.get(sensor_id, [])):
             if entry["version"] == version:
                 entry["result"], entry["error"] = result, error
                 self._save(sensor_id)
-                return
+                return True
+        return False
 
     def set_all(self, text: str, version: int) -> None:
         self.all = {"version": version, "yaml": text}
@@ -169,7 +171,8 @@ class FleetServer:
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
         self.sensors: Dict[str, Dict[str, Any]] = {}
-        self.dropped = 0
+        self.dropped = 0   # sensor messages refused (counted and logged by `_drop`)
+        self.handled = 0   # sensor messages taken; every message on the ROUTER is one or the other
         self.stop = threading.Event()
         socket_security = socket_security or security.SocketSecurity(security.PLAIN)
         plain = not socket_security.curve
@@ -297,9 +300,11 @@ class FleetServer:
             result = RESULTS.get(message.result, "UNSPECIFIED")
             sensor.update(version=message.running_version,
                           last_ack={"version": message.version, "result": result, "error": message.error})
-            self.state.record_ack(sid, message.version, result, message.error)
-            log.info("sensor %s: config v%d %s%s", sid, message.version, result,
-                     ": " + message.error if message.error else "")
+            offered = self.state.record_ack(sid, message.version, result, message.error)
+            # An ack of a version never offered here is noise (a replay, a flood): not worth the journal.
+            (log.info if offered else log.debug)("sensor %s: config v%d %s%s", sid, message.version, result,
+                                                 ": " + message.error[:200] if message.error else "")
+        self.handled += 1
         self._offer_if_behind(sid)
 
     def _reconcile(self, sid: str, running: int, sha256: str) -> None:

@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "edgepose.cli.core_commands",
     "edgepose.cli.device_commands",
     "edgepose.cli.fleet_commands",
+    "edgepose.cli.chaos_commands",
     "edgepose.cli.models_commands",
     "edgepose.cli.skeleton_commands",
     "edgepose.cli.sim_commands",
