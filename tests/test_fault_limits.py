@@ -140,3 +140,51 @@ def test_plain_mode_binds_loopback_and_the_admin_socket_is_owner_only(fleet, tmp
     assert topics.bind_endpoint("tcp://*:5555", plain=True) == "tcp://127.0.0.1:5555"
     assert topics.bind_endpoint("tcp://0.0.0.0:5555", plain=True) == "tcp://0.0.0.0:5555"  # named: as given
     assert topics.bind_endpoint("tcp://*:5555", plain=False) == "tcp://*:5555"
+
+
+def test_backend_never_publishes_a_stale_frame_set(tmp_path):
+    """Frame sets captured 5 s ago (what a stalled backend finds queued) are counted, not fused and published;
+    fresh ones after them are."""
+    import numpy as np
+    from edgepose.backend.service import BackendService
+    from edgepose.sim.chaos import _backend_config, _valid_frame_sets
+
+    service = BackendService(_backend_config(str(tmp_path)))
+    thread = threading.Thread(target=service.run, kwargs={"poll_ms": 2}, daemon=True)
+    thread.start()
+    context = zmq.Context()
+    push = context.socket(zmq.PUSH)
+    sub = context.socket(zmq.SUB)
+    for sock in (push, sub):
+        sock.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, topics.SKELETONS_TOPIC)
+    sub.connect(service.skeletons_pub.getsockopt_string(zmq.LAST_ENDPOINT))
+    push.connect(service.receiver.endpoint)
+    rng = np.random.RandomState(0)
+    try:
+        time.sleep(0.3)  # the subscription reaches the PUB
+        stale = _valid_frame_sets(service.cameras, 0, 20, rng)
+        for k, frames in enumerate(stale):
+            for f in frames.values():
+                push.send(wire.encode_frame2d(f._replace(capture_ns=time.time_ns() - int(5e9) + k)))
+        deadline = time.monotonic() + WAIT_S
+        while service.stale_sets < 10 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert service.stale_sets >= 10 and not sub.poll(0)  # counted, nothing published
+        published, seq = 0, 100
+        deadline = time.monotonic() + WAIT_S
+        while not published and time.monotonic() < deadline:
+            for frames in _valid_frame_sets(service.cameras, seq, 10, rng):
+                for f in frames.values():
+                    push.send(wire.encode_frame2d(f._replace(capture_ns=time.time_ns())))
+                time.sleep(1 / 30)
+            published = sub.poll(100)
+            seq += 10
+        assert published and thread.is_alive()
+    finally:
+        service.stop_event.set()
+        thread.join()
+        push.close(0)
+        sub.close(0)
+        context.term()
+        service.close()
