@@ -45,7 +45,7 @@ def register(subparsers) -> None:
 
 def run_device(args: argparse.Namespace) -> int:
     from edgepose.device.app import sensor_from_config
-    from edgepose.device.config_agent import restore_last_good
+    from edgepose.device.config_agent import begin_boot, restore_last_good
     from edgepose.device.model_spec import SpecError
     from edgepose.device.runtime import ModelError
     from edgepose.device.sender import EndpointError
@@ -55,6 +55,8 @@ def run_device(args: argparse.Namespace) -> int:
 
     if args.max_frames is not None and args.max_frames < 1:
         raise CliError(f"--max-frames {args.max_frames}: give a positive number of frames")
+    if begin_boot(args.config):  # a restart-class config on trial that did not prove itself in its starts
+        log.error("%s: the config on trial did not run healthy; restored %s.good", args.config, args.config)
     try:
         config = load_sensor_config(args.config)
     except (OSError, ConfigError) as exc:

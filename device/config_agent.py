@@ -13,6 +13,7 @@ puts back the last known good file (`<config>.good`), applies it and reports bot
 `poll()` never blocks and runs the app's `apply` in the caller's thread: call it from the inference loop,
 so a pipeline restart happens in the thread that owns the interpreters.
 """
+import json
 import logging
 import os
 import time
@@ -112,6 +113,50 @@ def restore_last_good(config_path: str) -> bool:
     return True
 
 
+# A restart-class config is on trial until a process has run it healthy: `<config>.trial` holds its version,
+# sha256 and how many starts it has had; after MAX_TRIAL_BOOTS starts that did not prove it, `.good` returns.
+TRIAL_SUFFIX = ".trial"
+MAX_TRIAL_BOOTS = 2
+
+
+def read_trial(config_path: str) -> Optional[Dict[str, Any]]:
+    """The trial record of `config_path`, or None (none, or damaged: then nothing is on trial)."""
+    try:
+        with open(config_path + TRIAL_SUFFIX, "rb") as handle:
+            trial = json.loads(handle.read().decode("utf-8"))
+    except (OSError, ValueError):
+        return None
+    return trial if isinstance(trial, dict) and isinstance(trial.get("boots"), int) else None
+
+
+def write_trial(config_path: str, trial: Dict[str, Any]) -> None:
+    files.write_atomic(config_path + TRIAL_SUFFIX, json.dumps(trial, sort_keys=True).encode("utf-8"))
+
+
+def end_trial(config_path: str) -> None:
+    try:
+        os.remove(config_path + TRIAL_SUFFIX)
+    except FileNotFoundError:
+        pass
+
+
+def begin_boot(config_path: str) -> bool:
+    """Count this start of a config on trial; call before loading the config. A trial whose config was
+    already put back (it failed to start) or that used up MAX_TRIAL_BOOTS starts ends ROLLED_BACK with
+    `.good` back in place (reported by the next agent). True when `.good` was put back now."""
+    trial = read_trial(config_path)
+    if trial is None or trial.get("result"):
+        return False
+    restored = False
+    trial["boots"] += 1
+    if trial["boots"] > MAX_TRIAL_BOOTS:
+        restored = restore_last_good(config_path)
+        trial.update(result="ROLLED_BACK", error="version %d did not run healthy in %d starts; rolled back to the "
+                     "last known good" % (trial["version"], MAX_TRIAL_BOOTS))
+    write_trial(config_path, trial)
+    return restored
+
+
 class _Probation:
     """A config that restarted the pipeline and has not yet sent a frame."""
 
@@ -151,7 +196,15 @@ class ConfigAgent:
         self._frames = 0
         files.remove_stale_temps(config_path)
         files.remove_stale_temps(self.good_path)
-        write_atomic(self.good_path, running_text)
+        self._trial = read_trial(config_path)
+        self._trial_deadline = None  # type: Optional[float]
+        if self._trial is not None and not self._trial.get("result") and self._trial["version"] != running["version"]:
+            self._trial.update(result="ROLLED_BACK", error="version %d failed to start; the last known good "
+                               "version %d runs" % (self._trial["version"], running["version"]))
+        if self._trial is None or not os.path.exists(self.good_path):
+            write_atomic(self.good_path, running_text)
+        elif not self._trial.get("result"):  # this start runs the config on trial: it must prove itself
+            self._trial_deadline = self._started + health_timeout_s
         self._link = HealingSocket(lambda watch: self._connect(context, endpoint, socket_security, fleet_key, watch),
                                    "config agent to %s" % endpoint)
 
@@ -192,6 +245,8 @@ class ConfigAgent:
             self._send_hello_and_status(now)
         if self._probation is not None:
             self._check_probation(now)
+        if self._trial is not None:
+            self._check_trial(now)
         while True:
             try:
                 parts = self._link.socket.recv_multipart(zmq.NOBLOCK)
@@ -204,11 +259,13 @@ class ConfigAgent:
 
     # --- messages ---------------------------------------------------------------------------------------
 
-    def _send(self, kind: bytes, message: Any) -> None:
+    def _send(self, kind: bytes, message: Any) -> bool:
         try:
             self._link.socket.send_multipart([kind, message.SerializeToString()], zmq.NOBLOCK)
         except zmq.Again:
             log.debug("fleet not reachable: %s not sent", kind.decode())
+            return False
+        return True
 
     def _send_hello_and_status(self, now: float) -> None:
         self._send(HELLO, pb.SensorHello(sensor_id=self.sensor_id, config_version=self.running["version"],
@@ -221,15 +278,15 @@ class ConfigAgent:
         status.temperatures_c.update(read_temperatures() if temps is None else temps)
         self._send(STATUS, status)
 
-    def _ack(self, offer: Any, result: int, error: str = "") -> None:
+    def _ack(self, offer: Any, result: int, error: str = "") -> bool:
         counter = {pb.ConfigAck.APPLIED: "applied", pb.ConfigAck.REJECTED: "rejected",
                    pb.ConfigAck.ROLLED_BACK: "rolled_back"}[result]
         setattr(self, counter, getattr(self, counter) + 1)
         (log.info if result == pb.ConfigAck.APPLIED else log.warning)(
             "config version %d: %s%s", offer.version, pb.ConfigAck.Result.Name(result),
             ": " + error if error else "")
-        self._send(ACK, pb.ConfigAck(sensor_id=self.sensor_id, version=offer.version, sha256=offer.sha256,
-                                     result=result, error=error, running_version=self.running["version"]))
+        return self._send(ACK, pb.ConfigAck(sensor_id=self.sensor_id, version=offer.version, sha256=offer.sha256,
+                                            result=result, error=error, running_version=self.running["version"]))
 
     def _handle(self, parts: List[bytes]) -> None:
         if len(parts) != 2 or parts[0] != OFFER:
@@ -311,13 +368,49 @@ class ConfigAgent:
             self._probation = _Probation(offer, changed, self._clock() + self.health_timeout_s)
 
     def _good(self, offer: Any, changed: List[str]) -> None:
-        """The running config proved itself: it becomes the last known good; ack APPLIED."""
-        write_atomic(self.good_path, self.running_text)
+        """The running config proved itself: it becomes the last known good; ack APPLIED. A change of what the
+        process opens once is proved only by the next process: it is acked APPLIED (written; restarting) and
+        goes on trial (`begin_boot`, `_check_trial`), whose end is acked again (APPLIED or ROLLED_BACK)."""
         self.status_interval_s = self.running["fleet"]["status_interval_s"]
         self.health_timeout_s = self.running["fleet"]["health_timeout_s"]
-        self.exit_requested = self.exit_requested or any(needs_process_restart(key) for key in changed)
+        if any(needs_process_restart(key) for key in changed):
+            write_trial(self.config_path, {"version": offer.version, "sha256": offer.sha256, "boots": 0})
+            log.info("config version %d: on trial: the next start proves it, or the last known good comes "
+                     "back", offer.version)
+            self.exit_requested = True
+        else:
+            write_atomic(self.good_path, self.running_text)
         self._ack(offer, pb.ConfigAck.APPLIED)
         self._next_hello = self._clock()
+
+    def _check_trial(self, now: float) -> None:
+        """Finish the trial of a restart-class config: report how the last one ended, or, health_timeout_s after
+        this start, prove this one (frames were sent) or end it (back to `.good`, and exit to restart)."""
+        trial = self._trial
+        offer = pb.ConfigOffer(version=trial["version"], sha256=trial["sha256"])
+        if trial.get("result"):  # decided before this start: tell the fleet (again until it can be sent)
+            ack = pb.ConfigAck(sensor_id=self.sensor_id, version=trial["version"], sha256=trial["sha256"],
+                               result=pb.ConfigAck.ROLLED_BACK, error=trial["error"],
+                               running_version=self.running["version"])
+            if self._send(ACK, ack):
+                self.rolled_back += 1
+                log.warning("config version %d: ROLLED_BACK: %s", trial["version"], trial["error"])
+                self._trial = None
+                end_trial(self.config_path)
+            return
+        if now < self._trial_deadline:
+            return
+        self._trial = None
+        if self._frames > 0:  # ran health_timeout_s and sent frames: proved
+            write_atomic(self.good_path, self.running_text)
+            end_trial(self.config_path)
+            self._ack(offer, pb.ConfigAck.APPLIED)
+        else:
+            trial.update(result="ROLLED_BACK", error="version %d sent no frame within %g s of its start; rolled "
+                         "back to the last known good" % (trial["version"], self.health_timeout_s))
+            write_trial(self.config_path, trial)
+            restore_last_good(self.config_path)
+            self.exit_requested = True
 
     def _check_probation(self, now: float) -> None:
         probation = self._probation
