@@ -273,3 +273,33 @@ def test_healing_socket_rebuilds_only_after_a_handshake_failure(tmp_path):
         link.close(0)
         plain.close(0)
         context.term()
+
+
+def test_watchdog_is_fed_while_the_backend_is_down_but_not_while_something_refuses_the_frames(sensor, tmp_path):
+    from edgepose.device.sdnotify import Notifier, WatchdogPinger
+
+    site, port, pub_port, sender, feedback = sensor
+    path = str(tmp_path / "notify")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listener.bind(path)
+    pinger = WatchdogPinger(Notifier({"NOTIFY_SOCKET": path}), lambda: sender.flowing(0.2), interval_s=1.0)
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while sender.link.peer != ABSENT and time.monotonic() < deadline:
+            sender.send(frame(1))
+            time.sleep(0.02)
+        time.sleep(0.3)  # frames offered and refused for longer than the 0.2 s bound
+        assert sender.link.peer == ABSENT and pinger.tick()  # nothing listens: down on purpose, fed
+        assert listener.recv(64) == b"WATCHDOG=1"
+        foreign = ForeignService(port)
+        try:
+            while sender.link.refusals == 0 and time.monotonic() < deadline:
+                sender.send(frame(2))
+                time.sleep(0.02)
+            time.sleep(0.3)
+            sender.send(frame(3))
+            assert sender.link.peer != ABSENT and not pinger.tick()  # something answers and takes nothing
+        finally:
+            foreign.close()
+    finally:
+        listener.close()
