@@ -13,12 +13,14 @@ import threadpoolctl
 from edgepose.proto.camera import Camera, CameraRig
 from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedback2d_many, encode_skeletons3d
 
+from .association import CONFIG_KEYS as ASSOCIATION_KEYS
 from .association import associate, gather
+from .left_right import SwapCheck, undo_swaps
 from .prediction import DelayEstimator, reproject
 from .skeleton_model import make_skeleton_model
 from .sync import FrameSet
 from .tracking import Tracker
-from .triangulation import triangulate
+from .triangulation import Refinement, triangulate
 
 STAGES = ("association", "triangulation", "skeleton_model", "tracking", "prediction", "encoding")
 
@@ -39,26 +41,36 @@ class Pipeline:
     """The fusion state (tracks, delay estimate) and the step over frame sets.
 
     Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
-    min_views; triangulation outlier_px and ut_kappa; skeleton model on/off, iterations and solver (numpy or
-    gtsam, see ``make_skeleton_model``); tracking
-    max_age_s, min_hits, gate_m; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
-    `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time).
+    min_views; triangulation outlier_px, ut_kappa, its `refinement` and the left/right `swap_check` before it;
+    skeleton model on/off, iterations and solver (numpy or gtsam, see ``make_skeleton_model``), motion_prior and
+    motion_sigma_scale (the track's prediction as a factor, ``Tracker``); tracking max_age_s, min_hits, gate_m,
+    max_unseen_s; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
+    `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time). With
+    `track_proposals` the tracks' predictions go to ``associate``; `association_options` are its other
+    keywords (``association.CONFIG_KEYS``).
     """
 
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
                  min_views: int = 2, outlier_px: float = 30.0, ut_kappa: float = 0.5,
                  skeleton_model: bool = True, iterations: int = 5, skeleton_solver: str = "numpy",
+                 motion_prior: bool = True, motion_sigma_scale: float = 0.25, max_unseen_s: float = 0.5,
                  max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
                  default_delay_s: float = 0.1,
-                 noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter):
+                 noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,
+                 refinement: Refinement = Refinement(), swap_check: SwapCheck = SwapCheck(),
+                 track_proposals: bool = True, association_options: Optional[Dict[str, Any]] = None):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
         self.gate, self.min_conf, self.min_views = gate, min_conf, min_views
+        self.track_proposals, self.association_options = track_proposals, dict(association_options or {})
         self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
-        self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver)
+        self.refinement, self.swap_check = refinement.checked(), swap_check.checked()
+        self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver,
+                                         motion_prior=motion_prior)
         self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
-                               velocity_frames=velocity_frames, noise_m=noise_m)
+                               velocity_frames=velocity_frames, noise_m=noise_m, max_unseen_s=max_unseen_s,
+                               motion_sigma_scale=motion_sigma_scale)
         self.delay = DelayEstimator(default_s=default_delay_s)
         self.feedback_enabled = feedback
         self.clock = clock
@@ -79,11 +91,18 @@ class Pipeline:
         frames: Dict[str, Frame2D] = frame_set.frames
         views = [self.rig.index(sid) for sid in frames]
         persons = [f.persons for f in frames.values()]
+        predicted = None
+        if self.track_proposals and self.tracker.tracks:   # the tracks look for themselves first
+            ahead = self.tracker.predict(frame_set.time_ns, published_only=False)[1]
+            predicted = (ahead.joints, ahead.conf)
         groups = associate(self.rig, views, persons, gate=self.gate, min_conf=self.min_conf,
-                           min_views=self.min_views)
+                           min_views=self.min_views, predicted=predicted, **self.association_options)
         lap("association")
-        tri = triangulate(self.rig, *gather(groups, views, persons, len(self.rig)), min_conf=self.min_conf,
-                          outlier_px=self.outlier_px, ut_kappa=self.ut_kappa, min_views=self.min_views)
+        detections = gather(groups, views, persons, len(self.rig))
+        if self.swap_check.enabled:
+            detections = undo_swaps(self.rig, *detections, min_conf=self.min_conf, check=self.swap_check)[:3]
+        tri = triangulate(self.rig, *detections, min_conf=self.min_conf, outlier_px=self.outlier_px,
+                          ut_kappa=self.ut_kappa, min_views=self.min_views, refinement=self.refinement)
         valid = tri.valid
         joints = np.where(valid[..., None], tri.points, 0.0)
         cov = np.where(valid[..., None], tri.cov, 0.0)
@@ -93,7 +112,7 @@ class Pipeline:
         lap("tracking")
         fitted = self.model.fit(joints, cov, tri.conf, *self.tracker.predict_for(matches, time_ns))
         lap("skeleton_model")
-        ids = self.tracker.update(time_ns, *fitted, matches=matches)
+        ids = self.tracker.update(time_ns, *fitted, matches=matches, measured=valid)
         out = ids >= 0
         lap("tracking")
         feedback: Dict[str, Feedback2D] = {}
@@ -137,9 +156,17 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
     tk, pr = config["tracking"], config["prediction"]
     kwargs = dict(gate=a["gate"], min_conf=a["min_conf"], min_views=a["min_views"], outlier_px=tr["outlier_px"],
                   ut_kappa=tr["ut_kappa"], skeleton_model=sm["enabled"], iterations=sm["iterations"],
-                  skeleton_solver=sm["solver"],
+                  skeleton_solver=sm["solver"], motion_prior=sm["motion_prior"],
+                  motion_sigma_scale=sm["motion_sigma_scale"], max_unseen_s=tk["max_unseen_s"],
                   max_age_s=tk["max_age_s"], min_hits=tk["min_hits"], gate_m=tk["gate_m"],
                   velocity_frames=pr["velocity_frames"], default_delay_s=pr["default_delay_s"],
-                  noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"])
+                  noise_m=pr["noise_m"], feedback=config["feedback"]["enabled"],
+                  refinement=Refinement(method=tr["method"], robust_loss=tr["robust_loss"],
+                                        robust_scale=tr["robust_scale"], gate=tr["gate"],
+                                        iterations=tr["iterations"], tolerance_m=tr["tolerance_m"],
+                                        sigma_floor_px=tr["sigma_floor_px"]),
+                  swap_check=SwapCheck(enabled=tr["swap_check"], ratio=tr["swap_ratio"],
+                                       margin_px=tr["swap_margin_px"]),
+                  track_proposals=a["track_proposals"], association_options={k: a[k] for k in ASSOCIATION_KEYS})
     kwargs.update(overrides)
     return Pipeline(cameras, **kwargs)

@@ -1,11 +1,14 @@
 """`edgepose eval`: metrics of replay or demo outputs against a ground truth (the simulator's or actorsGT.mat);
 `edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR); `edgepose demo`: the
-closed loop on simulated sensors with a report; `edgepose tune-feedback`: the feedback gain search."""
+closed loop on simulated sensors with a report; `edgepose tune-feedback`: the feedback gain search;
+`edgepose sim detections`: a simulated recording (calibration, OpenPose JSON, ground truth) for replay and eval."""
 import argparse
 import json
 import os
+import signal
 import sys
 
+from .backend_commands import LAYOUTS, load_recording
 from .core_commands import bench_subparsers
 from .errors import CliError
 
@@ -32,6 +35,15 @@ def register(subparsers) -> None:
     parser.add_argument("--actors", default="1,2,3", help="actors (1-based) the PCP average is over (default 1,2,3)")
     parser.add_argument("--match-m", type=float, default=0.5,
                         help="gate for matching poses to simulated persons, metres (default 0.5)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="also the plain per-frame baseline (greedy epipolar association + depth-weighted DLT, "
+                             "no tracking) on the same detections, beside the poses' figures, and their ratio "
+                             "(needs --calibration and --openpose or --voxelpose-pickle)")
+    parser.add_argument("--calibration", help="calibration of the detections (with --baseline)")
+    detections = parser.add_mutually_exclusive_group()
+    detections.add_argument("--openpose", metavar="DIR", help="the detections as OpenPose JSON folders (as replay)")
+    detections.add_argument("--voxelpose-pickle", metavar="FILE", help="the detections as a VoxelPose pickle")
+    parser.add_argument("--layout", choices=LAYOUTS, help="OpenPose joint layout (with --openpose)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.set_defaults(func=evaluate)
 
@@ -47,6 +59,7 @@ def register(subparsers) -> None:
     sim.add_argument("--json", action="store_true", help="print JSON")
     sim.set_defaults(func=bench_sim)
     register_demo(subparsers)
+    register_sim(subparsers)
 
 
 def _frame_ranges(values):
@@ -80,6 +93,12 @@ def _table(result) -> str:
     lines = ["frames: %d" % result["frames"]]
     if "mpjpe_mm" in result:
         lines.append("recall: %.1f %%" % (100.0 * result["recall"]))
+        lines.append("false positives per frame: %.3f" % result["false_positives_per_frame"])
+        if "identity_switches" in result:
+            lines.append("identity switches: %d" % result["identity_switches"])
+        if "nees" in result:
+            lines.append("NEES (per degree of freedom, 1 = honest): %s over %d joints"
+                         % ("-" if result["nees"] is None else "%.2f" % result["nees"], result["nees_joints"]))
         lines.append("MPJPE (mm)  " + "  ".join("%s %s" % (k, _number(v)) for k, v in result["mpjpe_mm"].items()))
     pcp = result["pcp"]
     lines.append("PCP (%)     " + "  ".join("actor%d %s" % (i + 1, _number(v, 100.0))
@@ -92,6 +111,41 @@ def _table(result) -> str:
     return "\n".join(lines)
 
 
+def _comparison(ours, baseline) -> str:
+    """Our figures beside the baseline's and their ratio."""
+    rows = []
+    if "mpjpe_mm" in ours:
+        rows += [("MPJPE average (mm)", ours["mpjpe_mm"]["average"], baseline["mpjpe_mm"]["average"], "%.1f"),
+                 ("recall (%)", 100.0 * ours["recall"], 100.0 * baseline["recall"], "%.1f"),
+                 ("false positives per frame", ours["false_positives_per_frame"],
+                  baseline["false_positives_per_frame"], "%.3f")]
+    average = [None if r["pcp"]["average"] is None else 100.0 * r["pcp"]["average"] for r in (ours, baseline)]
+    rows.append(("PCP average (%)", average[0], average[1], "%.1f"))
+    lines = ["%-28s %10s %10s %8s" % ("", "poses", "baseline", "ratio")]
+    for name, a, b, fmt in rows:
+        ratio = "%.2f" % (a / b) if a is not None and b else "-"
+        lines.append("%-28s %10s %10s %8s" % (name, "-" if a is None else fmt % a, "-" if b is None else fmt % b,
+                                              ratio))
+    return "\n".join(lines)
+
+
+def _baseline_poses(args):
+    """The baseline's poses per frame on the detections of --openpose/--voxelpose-pickle."""
+    from edgepose.backend.baseline import baseline_poses
+    from edgepose.proto.calibration import load_calibration
+    from edgepose.proto.config import parse_backend_config
+
+    if not args.calibration or not (args.openpose or args.voxelpose_pickle):
+        raise CliError("--baseline needs --calibration and the detections: --openpose DIR --layout L or "
+                       "--voxelpose-pickle FILE")
+    cameras = load_calibration(args.calibration)
+    return baseline_poses(cameras, load_recording(args, cameras, parse_backend_config("{}")))
+
+
+def _ratio(ours, theirs):
+    return ours / theirs if ours is not None and theirs else None
+
+
 def evaluate(args) -> int:
     from edgepose.backend import evaluate as ev
     from edgepose.backend.actors_gt import ActorsGTError, load_actors_gt
@@ -99,26 +153,45 @@ def evaluate(args) -> int:
 
     actors = _actors(args.actors)
     frame_ranges = _frame_ranges(args.frames)
+    baseline = None
     try:
         if args.sim_gt:
             if args.frames or args.frame_offset:
                 raise CliError("--frames and --frame-offset apply to --actors-gt only")
             scene = Scene.load(args.sim_gt)
-            poses = ev.read_poses_jsonl(args.poses, fps=scene.fps if args.by_time else None)
-            result = ev.evaluate_scene(poses, scene.joints, match_m=args.match_m, actors=actors)
+            frames = ev.read_frames_jsonl(args.poses, fps=scene.fps if args.by_time else None)
+            poses = {f: p.joints for f, p in frames.items()}
+            ids = {f: p.ids for f, p in frames.items()}
+            known_ids = all((p.ids >= 0).all() for p in frames.values())
+            result = ev.evaluate_scene(poses, scene.joints, match_m=args.match_m, actors=actors,
+                                       ids=ids if known_ids else None, cov={f: p.cov for f, p in frames.items()})
+            if args.baseline:
+                baseline = ev.evaluate_scene(_baseline_poses(args), scene.joints, match_m=args.match_m,
+                                             actors=actors)
+                result = dict(result, baseline=baseline, mpjpe_ratio_to_baseline=_ratio(
+                    result["mpjpe_mm"]["average"], baseline["mpjpe_mm"]["average"]))
         else:
             if args.by_time:
                 raise CliError("--by-time applies to --sim-gt only (actorsGT.mat has no frame rate)")
-            poses = ev.read_poses_jsonl(args.poses)
-            result = ev.evaluate_actors(poses, load_actors_gt(args.actors_gt), dataset=args.dataset,
-                                        frame_ranges=frame_ranges,
-                                        frame_offset=args.frame_offset, actors=actors)
+            actors_gt = load_actors_gt(args.actors_gt)
+            options = dict(dataset=args.dataset, frame_ranges=frame_ranges, frame_offset=args.frame_offset,
+                           actors=actors)
+            result = ev.evaluate_actors(ev.read_poses_jsonl(args.poses), actors_gt, **options)
+            if args.baseline:
+                baseline = ev.evaluate_actors(_baseline_poses(args), actors_gt, **options)
+                result = dict(result, baseline=baseline, pcp_ratio_to_baseline=_ratio(
+                    result["pcp"]["average"], baseline["pcp"]["average"]))
     except (ev.EvaluationError, ActorsGTError, ValueError) as error:
         raise CliError(str(error))
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(_table(result))
+        if baseline is not None:
+            print("\nbaseline (per-frame greedy association + depth-weighted DLT, no tracking):")
+            print(_table(baseline))
+            print()
+            print(_comparison(result, baseline))
     return 0
 
 
@@ -191,6 +264,10 @@ def _gains(alpha, beta):
         raise CliError("--alpha %r --beta %r: need alpha, beta >= 0 and alpha + beta < 1 (paper eq. 5)" % (alpha, beta))
 
 
+def _interrupt(signum, _frame) -> None:
+    raise KeyboardInterrupt("signal %d" % signum)
+
+
 def demo_command(args) -> int:
     from edgepose.sim.demo import DemoError, LoopOptions, SceneSpec
     from edgepose.sim.demo_main import demo, table
@@ -198,10 +275,13 @@ def demo_command(args) -> int:
     _gains(args.alpha, args.beta)
     spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
     command = "edgepose demo " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["demo"] else "edgepose demo"
+    signal.signal(signal.SIGTERM, _interrupt)   # SIGTERM stops every child as SIGINT does
     try:
         report = demo(spec, LoopOptions(alpha=args.alpha, beta=args.beta), args.out, args.ablation, command)
     except DemoError as error:
         raise CliError(str(error))
+    for warning in report["verdict"]["warnings"]:
+        print("edgepose demo: WARNING: %s" % warning, file=sys.stderr)
     if args.json:
         print(json.dumps(report, indent=1))
     else:
@@ -227,4 +307,139 @@ def tune_command(args) -> int:
         print("best: alpha %.3f beta %.3f (MPJPE %s mm; without feedback %s mm)"
               % (result["alpha"], result["beta"], _number(result["mpjpe_mm"]),
                  _number(result["without_feedback_mpjpe_mm"])))
+    return 0
+
+
+SIM_RIGS = ["h36m", "shelf", "lab16", "large_room", "site64"]  # edgepose.sim.rigs.RIG_NAMES, without numpy here
+
+
+def register_sim(subparsers) -> None:
+    sim = subparsers.add_parser("sim", help="simulated recordings to run replay and eval on",
+                                description="Simulated recordings with a ground truth, in the formats of real ones.")
+    commands = sim.add_subparsers(dest="sim_command", metavar="COMMAND")
+    commands.required = True
+    det = commands.add_parser(
+        "detections", help="a simulated multi-camera recording of 2D detections with realistic errors",
+        description="Simulates persons walking in a rig's area and writes what an OpenPose/HRNet-like detector "
+                    "would report in every camera: OUT/calibration.toml, OUT/pose/<camera>_json/"
+                    "<camera>_000000000123_keypoints.json (COCO-17: replay --layout coco17), OUT/gt.npz "
+                    "(eval --sim-gt) and OUT/sim.json. The errors (noise growing with depth, occlusion, "
+                    "left/right swaps, missing joints and persons, false positives) are those of "
+                    "edgepose.sim.detection_model.DetectionErrors.")
+    where = det.add_mutually_exclusive_group()
+    where.add_argument("--rig", choices=SIM_RIGS, help="camera rig (default large_room)")
+    where.add_argument("--calibration", metavar="FILE",
+                       help="simulate your own cameras instead (TOML, JSON/YAML, Shelf/Campus; z up, floor z = 0)")
+    det.add_argument("--area", metavar="X0,Y0,X1,Y1",
+                     help="floor area the persons walk in, metres (with --calibration; default the rig's)")
+    det.add_argument("--persons", type=_positive(int, "--persons"), default=6, help="persons (default 6)")
+    det.add_argument("--seconds", type=_positive(float, "--seconds"), default=10.0, help="length (default 10)")
+    det.add_argument("--fps", type=_positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
+    det.add_argument("--seed", type=int, default=0, help="seed of the scene and the errors (default 0)")
+    det.add_argument("--out", required=True, help="folder to write the recording into (must not hold one)")
+    errors = det.add_mutually_exclusive_group()
+    errors.add_argument("--clean", action="store_true", help="no detection errors (exact projections, conf 1)")
+    errors.add_argument("--errors", metavar="YAML",
+                        help="YAML mapping of DetectionErrors fields to override, e.g. 'swap_rate: 0.02'")
+    det.add_argument("--stats", action="store_true",
+                     help="also measure the written detections' error rates against the truth and print them")
+    det.add_argument("--json", action="store_true", help="print the summary as JSON")
+    det.set_defaults(func=sim_detections_command)
+
+
+def _detection_errors(args):
+    from edgepose.sim.detection_model import DetectionErrors
+
+    if args.clean:
+        return DetectionErrors.clean()
+    if not args.errors:
+        return DetectionErrors()
+    import yaml
+
+    try:
+        with open(args.errors) as f:
+            values = yaml.safe_load(f) or {}
+    except (OSError, yaml.YAMLError) as error:
+        raise CliError("--errors %s: cannot read it as YAML (%s)" % (args.errors, error))
+    if not isinstance(values, dict):
+        raise CliError("--errors %s: must be a mapping of DetectionErrors fields to numbers, got %r"
+                       % (args.errors, values))
+    try:
+        return DetectionErrors.from_dict(values, source=args.errors)
+    except (TypeError, ValueError) as error:
+        raise CliError(str(error))
+
+
+def _sim_rig(args):
+    """The rig to simulate: a named one, or the cameras of --calibration with --area."""
+    from edgepose.proto.calibration import CalibrationError, load_calibration
+    from edgepose.proto.camera import CameraRig
+    from edgepose.sim.rigs import Rig, make_rig
+
+    if not args.calibration:
+        if args.area:
+            raise CliError("--area applies to --calibration only (a named rig has its own area)")
+        return make_rig(args.rig or "large_room")
+    if not args.area:
+        raise CliError("--calibration needs --area X0,Y0,X1,Y1: the floor area (metres) the persons walk in")
+    try:
+        area = tuple(float(v) for v in args.area.split(","))
+    except ValueError:
+        area = ()
+    if len(area) != 4 or not (area[0] < area[2] and area[1] < area[3]):
+        raise CliError("--area %r: use X0,Y0,X1,Y1 in metres with X0 < X1 and Y0 < Y1, e.g. -2,-1,0.5,1"
+                       % args.area)
+    try:
+        cameras = CameraRig(load_calibration(args.calibration))
+    except (CalibrationError, ValueError) as error:
+        raise CliError(str(error))
+    return Rig(os.path.basename(args.calibration), cameras, area)
+
+
+def sim_detections_command(args) -> int:
+    from edgepose.sim.detection_model import simulate_detections
+    from edgepose.sim.recording import LAYOUT, write_recording
+    from edgepose.sim.scene import simulate
+
+    if os.path.exists(os.path.join(args.out, "pose")):
+        raise CliError("--out %s already holds a recording (%s): remove it or choose another folder"
+                       % (args.out, os.path.join(args.out, "pose")))
+    errors = _detection_errors(args)
+    rig = _sim_rig(args)
+    try:
+        scene = simulate(rig.area, persons=args.persons, seconds=args.seconds, fps=args.fps, seed=args.seed)
+    except ValueError as error:
+        raise CliError(str(error))
+    detections = simulate_detections(rig.cameras, scene, errors, seed=args.seed)
+    info = {"rig": rig.name, "area": list(rig.area), "persons": args.persons, "seconds": args.seconds,
+            "fps": args.fps, "seed": args.seed, "layout": LAYOUT, "errors": errors.to_dict()}
+    calibration, pose, truth = write_recording(args.out, rig.cameras, scene, detections, info)
+    summary = dict(info, frames=len(scene.joints), cameras=len(rig.cameras), calibration=calibration, pose=pose,
+                   ground_truth=truth)
+    if args.stats:
+        from edgepose.sim.detection_stats import measure
+
+        frames = [{cam.name: d.frame(t) for cam, d in zip(rig.cameras, detections)} for t in range(len(scene.joints))]
+        summary["measured"] = measure(frames, rig.cameras, scene)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return 0
+    print("%d cameras x %d frames of %d persons (rig %s, seed %d, %s errors) -> %s"
+          % (len(rig.cameras), len(scene.joints), args.persons, rig.name, args.seed,
+             "no" if args.clean else "realistic", args.out))
+    print("replay: edgepose replay --calibration %s --openpose %s --layout %s --fps %g --out poses.jsonl"
+          % (calibration, pose, LAYOUT, args.fps))
+    print("eval:   edgepose eval poses.jsonl --sim-gt %s" % truth)
+    if args.stats:
+        m = summary["measured"]
+        print("measured: %.3f false positives per view-frame, person miss %.3f, joint miss body %.3f face %.3f "
+              "hidden %.3f, swaps %.4f, hidden joints %.2f, mean conf %.2f"
+              % (m["false_positives_per_view_frame"], m["person_miss_rate"], m["joint_miss_rate"]["body"],
+                 m["joint_miss_rate"]["face"], m["joint_miss_rate"]["hidden"], m["swap_rate"], m["hidden_share"],
+                 m["conf_mean"]))
+        print("sigma / size by confidence: " + "  ".join(
+            "%.2f-%.2f %.4f (gross %.3f)" % (b["conf"][0], b["conf"][1], b["sigma_rel"], b["gross"])
+            for b in m["by_conf"] if b["n"]))
+        print("median error by depth: " + "  ".join(
+            "%g-%g m %.0f mm" % (b["depth_m"][0], b["depth_m"][1], b["median_error_mm"]) for b in m["by_depth"]))
     return 0

@@ -6,6 +6,18 @@ from .topics import FEEDBACK_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT
 
 STATE = "/var/lib/edgepose-backend/"   # the unit's StateDirectory
 
+def _box(value: Any) -> Optional[str]:
+    """Six finite numbers, each of the first three below the one three places on."""
+    ok = (isinstance(value, list) and len(value) == 6
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < float("inf") for v in value)
+          and all(value[i] < value[i + 3] for i in range(3)))
+    return None if ok else "expected [x_min, y_min, z_min, x_max, y_max, z_max] with each minimum below its maximum"
+
+
+def _at_least_two(value: Any) -> Optional[str]:
+    return None if isinstance(value, int) and not isinstance(value, bool) and value >= 2 else "expected an integer >= 2"
+
+
 BACKEND_SCHEMA = {
     "calibration": Field(None, optional(text), "camera calibration (TOML, JSON/YAML or Shelf/Campus JSON)", True),
     "endpoints": {
@@ -14,7 +26,8 @@ BACKEND_SCHEMA = {
         "skeletons": Field(SKELETONS_ENDPOINT, endpoint, "PUB socket of Skeletons3D for consumers"),
     },
     "sync": {
-        "max_skew_s": Field(0.067, number(0, 10), "a camera older than the newest by more is left out of the set"),
+        "max_skew_s": Field(0.067, number(0, 10), "a camera farther than this from the set's pivot is left out of it"),
+        "max_wait_s": Field(0.1, number(0, 10), "longest a set waits for closer frames; above the sensors' latency spread"),
         "sensor_timeout_s": Field(2.0, number(0, 3600, low_open=True), "a silent sensor is dropped after this"),
         "max_future_s": Field(0.5, number(0, 3600), "a frame captured further ahead of the backend's clock is dropped (counted)"),
         "max_past_s": Field(30.0, number(0, 86400), "a frame captured longer ago than this is dropped (counted)"),
@@ -25,20 +38,70 @@ BACKEND_SCHEMA = {
         "gate": Field(0.05, number(0, 10, low_open=True), "epipolar distance gate, normalised image coordinates"),
         "min_conf": Field(0.3, number(0, 1), "joints must be this confident in both views"),
         "min_views": Field(2, positive_int, "a person must be seen in this many views"),
+        "member_gate": Field(0.1, number(0, 10, low_open=True), "largest epipolar cost of a detection to any one "
+                             "member of the hypothesis it joins (the mean is gated by gate)"),
+        "prune_pairs": Field(True, boolean, "compare detections only across camera pairs whose frusta (cut to the "
+                             "depth range and volume) overlap"),
+        "min_depth_m": Field(0.3, number(0, 1000), "nearest depth a person is looked for at, metres from a camera"),
+        "max_depth_m": Field(30.0, number(0, 1000, low_open=True), "farthest depth a person is looked for at, metres"),
+        "volume_m": Field(None, optional(_box), "world box persons can be in, [x_min, y_min, z_min, x_max, y_max, "
+                          "z_max] metres (prunes camera pairs, judges two-view groups); null: anywhere"),
+        "track_proposals": Field(True, boolean, "the tracks' predictions claim the detections near their "
+                                 "projections before the epipolar matching"),
+        "proposal_gate_m": Field(0.3, number(0, 100, low_open=True), "largest mean joint distance (across the ray, "
+                                 "metres) of a detection from a projected prediction or two-view point"),
+        "two_view_support": Field(True, boolean, "a group seen in two views only needs a track's support, or a "
+                                  "plausible 3D person that the other views do not contradict (epipolar ghost)"),
+        "plausible_fraction": Field(0.8, number(0, 1), "share of a two-view person's joints inside depth range and "
+                                    "volume, and of its limbs within the bone ratios, that makes it plausible"),
+        "bone_ratio_min": Field(0.5, number(0, 100, low_open=True), "shortest plausible limb, x its prior length"),
+        "bone_ratio_max": Field(1.8, number(0, 100, low_open=True), "longest plausible limb, x its prior length"),
+        "claim_anchors": Field(6, _at_least_two, "a track's claimed detections are checked (epipolar cost) against "
+                               "this many of them, those nearest its projections, not against all"),
+        "ghost_ratio": Field(4.0, number(0, 100, low_open=True), "a two-view group unseen where other views should "
+                             "see it is a ghost when one of its detections agrees with another person's within "
+                             "this many times its own pair cost"),
     },
     "triangulation": {
         "outlier_px": Field(30.0, number(0, 1e6, low_open=True), "a view whose reprojection error exceeds it is dropped"),
-        "ut_kappa": Field(0.5, number(0, 100), "unscented transform kappa"),
+        "ut_kappa": Field(0.5, number(0, 100), "unscented transform kappa (method paper)"),
+        "method": Field("mahalanobis", choice("mahalanobis", "paper"),
+                        "mahalanobis: the weighted DLT refined to the robust minimum of the views' Mahalanobis "
+                        "reprojection errors; paper: the weighted DLT (eq. 4) + UT alone"),
+        "robust_loss": Field("huber", choice("huber", "cauchy", "none"), "robust loss on each view's Mahalanobis distance"),
+        "robust_scale": Field(2.0, number(0, 100, low_open=True),
+                              "Mahalanobis distance (sigmas) beyond which the loss discounts a view"),
+        "gate": Field(5.0, number(0, 1e6, low_open=True),
+                      "after refinement the worst view beyond this many sigmas is dropped (>= 2 kept)"),
+        "iterations": Field(10, positive_int, "Gauss-Newton steps per joint at most"),
+        "tolerance_m": Field(1e-5, number(0, 1, low_open=True), "a shorter Gauss-Newton step ends the refinement, metres"),
+        "sigma_floor_px": Field(0.5, number(0, 100, low_open=True), "added in quadrature to every view's 2D sigmas, pixels"),
+        "swap_check": Field(True, boolean, "swap back a view's left/right joints that the other views see mirrored"),
+        "swap_ratio": Field(0.5, number(0, 1, low_open=True),
+                            "swap when the pair's reprojection error drops below this fraction"),
+        "swap_margin_px": Field(15.0, number(0, 1e6),
+                                "... and by more than this many pixels (both joints together; closer pairs never swap)"),
+    },
+    "noise_model": {
+        "size_fraction": Field(0.017, number(0, 1), "2D sigma of detections without covariances (OpenPose, VoxelPose "
+                               "pickles): this fraction of the person's size in the image, px per px (default: "
+                               "edgepose fit-noise on the Pose2Sim demo, README)"),
+        "conf_slope": Field(0.0135, number(0, 1), "plus this fraction of the size times (1 - confidence)"),
+        "floor_px": Field(1.0, number(0, 1000, low_open=True), "and at least this many pixels "
+                          "(`edgepose fit-noise` fits all three)"),
     },
     "skeleton_model": {
         "enabled": Field(True, boolean, "fit the bone-length factor graph (else raw triangulation)"),
         "iterations": Field(5, positive_int, "Levenberg-Marquardt iterations at most"),
         "solver": Field("numpy", choice("numpy", "gtsam"), "compiled Gauss-Newton (numba; faster) or gtsam (reference)"),
+        "motion_prior": Field(True, boolean, "the track's constant-velocity prediction is a factor on measured joints too"),
+        "motion_sigma_scale": Field(0.25, number(0, 100), "prior sigma grows by this x per-joint speed sigma (0.8-2.5 m/s) x dt"),
     },
     "tracking": {
         "max_age_s": Field(1.0, number(0, 3600, low_open=True), "a track lives this long unobserved"),
         "min_hits": Field(3, positive_int, "observations before a track is published"),
         "gate_m": Field(0.5, number(0, 100, low_open=True), "largest mean joint distance for a match, metres"),
+        "max_unseen_s": Field(0.5, number(0, 3600, low_open=True), "a joint unmeasured this long is not published or fed back"),
     },
     "prediction": {
         "velocity_frames": Field(3, positive_int, "frames the joint velocity is averaged over"),
@@ -63,4 +126,11 @@ BACKEND_SCHEMA = {
 
 def check_backend(config: Dict[str, Any]) -> Optional[str]:
     """Checks across keys; None when fine, else the problem."""
+    a = config["association"]
+    if a["min_depth_m"] >= a["max_depth_m"]:
+        return ("association.min_depth_m (%g) must be below association.max_depth_m (%g)"
+                % (a["min_depth_m"], a["max_depth_m"]))
+    if a["bone_ratio_min"] >= a["bone_ratio_max"]:
+        return ("association.bone_ratio_min (%g) must be below association.bone_ratio_max (%g)"
+                % (a["bone_ratio_min"], a["bone_ratio_max"]))
     return None

@@ -30,7 +30,8 @@ SENSOR_SCHEMA = {
     "version": Field(1, config_version, "config version, bumped by every push; older or equal offers are rejected"),
     "sensor": {"id": Field("cam1", identifier, "sensor id: names this sensor on the wire and in the calibration")},
     "camera": {
-        "source": Field("/dev/video0", text, "V4L2 device, video file or folder of images"),
+        "source": Field("/dev/video0", text, "V4L2 device, video file or folder of images (relative: to the config)",
+                        True),
         "width": Field(640, positive_int, "capture width px (Coral camera: 640, 1280, 1920)"),
         "height": Field(480, positive_int, "capture height px (Coral camera: 480, 720, 1080)"),
         "fps": Field(30, positive_int, "capture frames per second"),
@@ -51,6 +52,8 @@ SENSOR_SCHEMA = {
         "suppress_iou": Field(0.6, number(0, 1), "overlapping crops above this IoU are merged"),
         "min_joints": Field(4, positive_int, "a person with fewer confident joints is dropped until the next detection"),
         "match_iou": Field(0.3, number(0, 1), "a detection keeps the track id of the crop it overlaps by this IoU"),
+        "rotate": Field(True, boolean, "turn crops upright: by the detector's alignment keypoints, then the hips -> "
+                                       "shoulders direction"),
     },
     "heatmap": {
         "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),
@@ -72,6 +75,12 @@ SENSOR_SCHEMA = {
         "endpoint": Field("tcp://localhost:5555", endpoint, "backend's Frame2D PULL socket"),
         "sndhwm": Field(4, positive_int, "frames queued at most while the backend is away"),
         "linger_ms": Field(200, non_negative_int, "how long a closing socket may still send"),
+    },
+    "clock": {
+        "wait_sync_s": Field(60.0, number(0, 80), "seconds a live camera waits at start for chrony to report sync "
+                             "before the first stamp (below the unit's TimeoutStartSec 90 s); 0: no wait"),
+        "max_offset_ms": Field(5.0, number(0, 10000, low_open=True),
+                               "chrony offset beyond which the clock counts as unsynchronised (frames flagged)"),
     },
     "logging": {
         "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
