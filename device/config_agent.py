@@ -2,7 +2,8 @@
 
 The agent connects a DEALER socket out to the fleet's ROUTER (so it works behind NAT), as a CURVE client
 that accepts only the fleet's public key, and says hello (id, running version, sha256 of the running
-YAML). Each offer is checked like `edgepose config check` (`parse_sensor_config`), must be newer than the
+YAML); the socket rebuilds itself after a failed handshake (a rogue or replayed fleet), see `reconnect`.
+Each offer is checked like `edgepose config check` (`parse_sensor_config`), must be newer than the
 running version (a replayed or stale offer is rejected) and no larger than `MAX_CONFIG_BYTES`; then the
 file is replaced atomically (`write_atomic`) and the app applies it: live for keys in `LIVE_KEYS`, by
 restarting the pipeline otherwise. A restart must send a frame within `health_timeout_s`, else the agent
@@ -12,6 +13,7 @@ puts back the last known good file (`<config>.good`), applies it and reports bot
 `poll()` never blocks and runs the app's `apply` in the caller's thread: call it from the inference loop,
 so a pipeline restart happens in the thread that owns the interpreters.
 """
+import json
 import logging
 import os
 import time
@@ -23,6 +25,8 @@ from edgepose.proto import files, security, topics
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
 from edgepose.proto.files import text_sha256 as sha256_text
 from google.protobuf.message import DecodeError
+
+from .reconnect import HANDSHAKE_IVL_MS, HealingSocket
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +113,50 @@ def restore_last_good(config_path: str) -> bool:
     return True
 
 
+# A restart-class config is on trial until a process has run it healthy: `<config>.trial` holds its version,
+# sha256 and how many starts it has had; after MAX_TRIAL_BOOTS starts that did not prove it, `.good` returns.
+TRIAL_SUFFIX = ".trial"
+MAX_TRIAL_BOOTS = 2
+
+
+def read_trial(config_path: str) -> Optional[Dict[str, Any]]:
+    """The trial record of `config_path`, or None (none, or damaged: then nothing is on trial)."""
+    try:
+        with open(config_path + TRIAL_SUFFIX, "rb") as handle:
+            trial = json.loads(handle.read().decode("utf-8"))
+    except (OSError, ValueError):
+        return None
+    return trial if isinstance(trial, dict) and isinstance(trial.get("boots"), int) else None
+
+
+def write_trial(config_path: str, trial: Dict[str, Any]) -> None:
+    files.write_atomic(config_path + TRIAL_SUFFIX, json.dumps(trial, sort_keys=True).encode("utf-8"))
+
+
+def end_trial(config_path: str) -> None:
+    try:
+        os.remove(config_path + TRIAL_SUFFIX)
+    except FileNotFoundError:
+        pass
+
+
+def begin_boot(config_path: str) -> bool:
+    """Count this start of a config on trial; call before loading the config. A trial whose config was
+    already put back (it failed to start) or that used up MAX_TRIAL_BOOTS starts ends ROLLED_BACK with
+    `.good` back in place (reported by the next agent). True when `.good` was put back now."""
+    trial = read_trial(config_path)
+    if trial is None or trial.get("result"):
+        return False
+    restored = False
+    trial["boots"] += 1
+    if trial["boots"] > MAX_TRIAL_BOOTS:
+        restored = restore_last_good(config_path)
+        trial.update(result="ROLLED_BACK", error="version %d did not run healthy in %d starts; rolled back to the "
+                     "last known good" % (trial["version"], MAX_TRIAL_BOOTS))
+    write_trial(config_path, trial)
+    return restored
+
+
 class _Probation:
     """A config that restarted the pipeline and has not yet sent a frame."""
 
@@ -148,19 +196,41 @@ class ConfigAgent:
         self._frames = 0
         files.remove_stale_temps(config_path)
         files.remove_stale_temps(self.good_path)
-        write_atomic(self.good_path, running_text)
-        self._socket = (context or zmq.Context.instance()).socket(zmq.DEALER)
-        self._socket.setsockopt(zmq.LINGER, 0)
-        self._socket.setsockopt(zmq.SNDHWM, 16)
-        self._socket.setsockopt(zmq.IMMEDIATE, 1)  # no backlog of stale hellos while the fleet is away
-        self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
-        security.secure_client(self._socket, socket_security, fleet_key)
+        self._trial = read_trial(config_path)
+        self._trial_deadline = None  # type: Optional[float]
+        if self._trial is not None and not self._trial.get("result") and self._trial["version"] != running["version"]:
+            self._trial.update(result="ROLLED_BACK", error="version %d failed to start; the last known good "
+                               "version %d runs" % (self._trial["version"], running["version"]))
+        if self._trial is None or not os.path.exists(self.good_path):
+            write_atomic(self.good_path, running_text)
+        elif not self._trial.get("result"):  # this start runs the config on trial: it must prove itself
+            self._trial_deadline = self._started + health_timeout_s
+        self._link = HealingSocket(lambda watch: self._connect(context, endpoint, socket_security, fleet_key, watch),
+                                   "config agent to %s" % endpoint)
+
+    @staticmethod
+    def _connect(context: Optional[zmq.Context], endpoint: str, socket_security: security.SocketSecurity,
+                 fleet_key: Optional[bytes], watch: Callable[[zmq.Socket], None]) -> zmq.Socket:
+        sock = (context or zmq.Context.instance()).socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.SNDHWM, 16)
+        sock.setsockopt(zmq.IMMEDIATE, 1)  # no backlog of stale hellos while the fleet is away
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_CONFIG_BYTES + 64 * 1024)
+        sock.setsockopt(zmq.HANDSHAKE_IVL, HANDSHAKE_IVL_MS)
+        security.secure_client(sock, socket_security, fleet_key)
+        watch(sock)
         try:
-            self._socket.connect(endpoint)
+            sock.connect(endpoint)
         except zmq.ZMQError as exc:
-            self._socket.close(0)
+            sock.close(0)
             raise ValueError("fleet.endpoint: cannot connect to %r (%s); use a ZeroMQ endpoint such as "
                              "tcp://fleet-host:5560" % (endpoint, exc))
+        return sock
+
+    @property
+    def link(self) -> HealingSocket:
+        """The self-healing DEALER (its `peer`, `refusals`, `rebuilds`)."""
+        return self._link
 
     def frame_sent(self) -> None:
         self._frames += 1
@@ -168,28 +238,34 @@ class ConfigAgent:
     def poll(self) -> None:
         """Send hello/status when due, handle offers that arrived, finish a restart's probation."""
         now = self._clock()
+        if self._link.check():  # a new socket: the fleet knows it only once it says hello
+            self._next_hello = now
         if now >= self._next_hello:
             self._next_hello = now + self.status_interval_s
             self._send_hello_and_status(now)
         if self._probation is not None:
             self._check_probation(now)
+        if self._trial is not None:
+            self._check_trial(now)
         while True:
             try:
-                parts = self._socket.recv_multipart(zmq.NOBLOCK)
+                parts = self._link.socket.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 break
             self._handle(parts)
 
     def close(self) -> None:
-        self._socket.close(0)
+        self._link.close(0)
 
     # --- messages ---------------------------------------------------------------------------------------
 
-    def _send(self, kind: bytes, message: Any) -> None:
+    def _send(self, kind: bytes, message: Any) -> bool:
         try:
-            self._socket.send_multipart([kind, message.SerializeToString()], zmq.NOBLOCK)
+            self._link.socket.send_multipart([kind, message.SerializeToString()], zmq.NOBLOCK)
         except zmq.Again:
             log.debug("fleet not reachable: %s not sent", kind.decode())
+            return False
+        return True
 
     def _send_hello_and_status(self, now: float) -> None:
         self._send(HELLO, pb.SensorHello(sensor_id=self.sensor_id, config_version=self.running["version"],
@@ -202,15 +278,15 @@ class ConfigAgent:
         status.temperatures_c.update(read_temperatures() if temps is None else temps)
         self._send(STATUS, status)
 
-    def _ack(self, offer: Any, result: int, error: str = "") -> None:
+    def _ack(self, offer: Any, result: int, error: str = "") -> bool:
         counter = {pb.ConfigAck.APPLIED: "applied", pb.ConfigAck.REJECTED: "rejected",
                    pb.ConfigAck.ROLLED_BACK: "rolled_back"}[result]
         setattr(self, counter, getattr(self, counter) + 1)
         (log.info if result == pb.ConfigAck.APPLIED else log.warning)(
             "config version %d: %s%s", offer.version, pb.ConfigAck.Result.Name(result),
             ": " + error if error else "")
-        self._send(ACK, pb.ConfigAck(sensor_id=self.sensor_id, version=offer.version, sha256=offer.sha256,
-                                     result=result, error=error, running_version=self.running["version"]))
+        return self._send(ACK, pb.ConfigAck(sensor_id=self.sensor_id, version=offer.version, sha256=offer.sha256,
+                                            result=result, error=error, running_version=self.running["version"]))
 
     def _handle(self, parts: List[bytes]) -> None:
         if len(parts) != 2 or parts[0] != OFFER:
@@ -291,13 +367,49 @@ class ConfigAgent:
             self._probation = _Probation(offer, changed, self._clock() + self.health_timeout_s)
 
     def _good(self, offer: Any, changed: List[str]) -> None:
-        """The running config proved itself: it becomes the last known good; ack APPLIED."""
-        write_atomic(self.good_path, self.running_text)
+        """The running config proved itself: it becomes the last known good; ack APPLIED. A change of what the
+        process opens once is proved only by the next process: it is acked APPLIED (written; restarting) and
+        goes on trial (`begin_boot`, `_check_trial`), whose end is acked again (APPLIED or ROLLED_BACK)."""
         self.status_interval_s = self.running["fleet"]["status_interval_s"]
         self.health_timeout_s = self.running["fleet"]["health_timeout_s"]
-        self.exit_requested = self.exit_requested or any(needs_process_restart(key) for key in changed)
+        if any(needs_process_restart(key) for key in changed):
+            write_trial(self.config_path, {"version": offer.version, "sha256": offer.sha256, "boots": 0})
+            log.info("config version %d: on trial: the next start proves it, or the last known good comes "
+                     "back", offer.version)
+            self.exit_requested = True
+        else:
+            write_atomic(self.good_path, self.running_text)
         self._ack(offer, pb.ConfigAck.APPLIED)
         self._next_hello = self._clock()
+
+    def _check_trial(self, now: float) -> None:
+        """Finish the trial of a restart-class config: report how the last one ended, or, health_timeout_s after
+        this start, prove this one (frames were sent) or end it (back to `.good`, and exit to restart)."""
+        trial = self._trial
+        offer = pb.ConfigOffer(version=trial["version"], sha256=trial["sha256"])
+        if trial.get("result"):  # decided before this start: tell the fleet (again until it can be sent)
+            ack = pb.ConfigAck(sensor_id=self.sensor_id, version=trial["version"], sha256=trial["sha256"],
+                               result=pb.ConfigAck.ROLLED_BACK, error=trial["error"],
+                               running_version=self.running["version"])
+            if self._send(ACK, ack):
+                self.rolled_back += 1
+                log.warning("config version %d: ROLLED_BACK: %s", trial["version"], trial["error"])
+                self._trial = None
+                end_trial(self.config_path)
+            return
+        if now < self._trial_deadline:
+            return
+        self._trial = None
+        if self._frames > 0:  # ran health_timeout_s and sent frames: proved
+            write_atomic(self.good_path, self.running_text)
+            end_trial(self.config_path)
+            self._ack(offer, pb.ConfigAck.APPLIED)
+        else:
+            trial.update(result="ROLLED_BACK", error="version %d sent no frame within %g s of its start; rolled "
+                         "back to the last known good" % (trial["version"], self.health_timeout_s))
+            write_trial(self.config_path, trial)
+            restore_last_good(self.config_path)
+            self.exit_requested = True
 
     def _check_probation(self, now: float) -> None:
         probation = self._probation
