@@ -126,10 +126,10 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     slot = slot if slot is not None else []
     agent = None
     try:
+        detector, pose, models_id = make_stages()   # a config that cannot start fails here, before any wait
+        slot[:] = [pipeline_factory(detector, pose, models_id)]
         if clock is not None:
             clock.wait_for_sync(notifier.status)
-        detector, pose, models_id = make_stages()
-        slot[:] = [pipeline_factory(detector, pose, models_id)]
         sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context,
                              socket_security=socket_security, server_key=backend_key)
         if feedback_endpoint:

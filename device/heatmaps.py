@@ -95,6 +95,7 @@ def _window_size(size: int, window: int) -> int:
 
 # Constants as 0-d arrays of the operands' dtype: numpy takes them faster than Python floats, and these
 # calls are on a few values, where the call's overhead is the cost.
+_TINY_WEIGHT = 1e-12
 _ONE = np.array(1.0)
 _ABOVE_ONE = np.array(1.0 + 1e-9)
 _TINY = np.array(1e-30, dtype=np.float32)
@@ -254,7 +255,9 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         flat = spread.reshape(n * j, h * w)
         level = flat.max(axis=1).astype(np.float64)
         at_peak = flat.take(peak).astype(np.float64)
-        shown = np.clip((value - at_peak) / (feedback.additive + feedback.multiplicative * at_peak), 0.0, 1.0)
+        # Zero gains (alpha = beta = 0: feedback weighs nothing) leave the map as detected: F reads 0, not 0 / 0.
+        weight = np.maximum(feedback.additive + feedback.multiplicative * at_peak, _TINY_WEIGHT)
+        shown = np.clip((value - at_peak) / weight, 0.0, 1.0)
         readout = at_peak + conf_share * shown * (1.0 - at_peak)
         unseen = at_peak <= valid_threshold
         fb_conf = feedback.conf.reshape(n * j)

@@ -47,7 +47,7 @@ def push(fleet, tmp_path, text, *target):
 def test_push_applies_live_gains_on_the_next_frames_and_status_shows_it(deployment, tmp_path):
     site, fleet, backend, config, sensor = deployment
     # Default gains: the feedback (the true nose) beats the detector's stronger wrong peak.
-    backend.wait_frames(lambda f: f.config_version == 1 and abs(nose_u(f) - NOSE_U) < 3)
+    backend.wait_frames(lambda f: f.config_version == 1 and nose_u(f) is not None and abs(nose_u(f) - NOSE_U) < 3)
     fleet.wait_for(lambda t: t.get("cam1", {}).get("online") and t["cam1"]["version"] == 1)
     code, out, err = push(fleet, tmp_path, variant(config, feedback={"alpha": 0.0, "beta": 0.0}))
     assert code == 0, err
@@ -56,7 +56,7 @@ def test_push_applies_live_gains_on_the_next_frames_and_status_shows_it(deployme
     assert table["cam1"]["last_ack"] == {"version": 2, "result": "APPLIED", "error": ""}
     assert table["cam1"]["version"] == 2 and table["cam1"]["online"]
     # No feedback weight: the wrong peak wins on the following frames, which carry the new version.
-    backend.wait_frames(lambda f: f.config_version == 2 and abs(nose_u(f) - NOSE_U - WRONG_NOSE_PX) < 3)
+    backend.wait_frames(lambda f: f.config_version == 2 and nose_u(f) is not None and abs(nose_u(f) - NOSE_U - WRONG_NOSE_PX) < 3)
     seqs = [f.seq for f in backend.frames]
     switch = [f.config_version for f in backend.frames].index(2)
     assert seqs[switch - 5:switch + 5] == list(range(seqs[switch - 5], seqs[switch - 5] + 10))  # no frame lost
@@ -78,13 +78,13 @@ def test_rollback_offers_the_previous_config_again(deployment, tmp_path):
     fleet.wait_for(lambda t: (t["cam1"]["last_ack"] or {}).get("version") == 2)
     assert push(fleet, tmp_path, variant(config, feedback={"alpha": 0.0, "beta": 0.0}))[0] == 0
     fleet.wait_for(lambda t: (t["cam1"]["last_ack"] or {}).get("version") == 3)
-    backend.wait_frames(lambda f: f.config_version == 3 and abs(nose_u(f) - NOSE_U - WRONG_NOSE_PX) < 3)
+    backend.wait_frames(lambda f: f.config_version == 3 and nose_u(f) is not None and abs(nose_u(f) - NOSE_U - WRONG_NOSE_PX) < 3)
     code, out, err = fleet.command("rollback", "--sensor", "cam1")
     assert code == 0, err
     assert "version 4" in out and "version 2" in out
     fleet.wait_for(lambda t: (t["cam1"]["last_ack"] or {}).get("version") == 4
                    and t["cam1"]["last_ack"]["result"] == "APPLIED")
-    backend.wait_frames(lambda f: f.config_version == 4 and abs(nose_u(f) - NOSE_U) < 3)
+    backend.wait_frames(lambda f: f.config_version == 4 and nose_u(f) is not None and abs(nose_u(f) - NOSE_U) < 3)
     assert load_sensor_config(str(config))["feedback"]["beta"] == 0.9
 
 
