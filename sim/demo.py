@@ -148,6 +148,7 @@ def write_configs(workdir: str, spec: SceneSpec, options: LoopOptions, ports: Di
             "sender": {"endpoint": url % ports["tap"]},
             "logging": {"level": "WARNING", "interval_s": 60.0},
             "security": {"mode": "plain"},
+            "clock": {"wait_sync_s": 0},   # every simulated sensor stamps by this one machine's clock
         })
     return backend, sensors
 

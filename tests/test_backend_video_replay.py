@@ -93,7 +93,7 @@ def test_replay_videos_is_deterministic_numbered_by_video_frame_and_finds_the_pe
         outputs.append(out.read_text())
         summary = json.loads(done.stdout)
         assert summary["frames"] == FRAMES and summary["persons"] >= FRAMES - 1
-        assert f"replay: {FRAMES}/{FRAMES} frames" in done.stderr   # progress lines on a non-terminal
+        assert f"replay: {FRAMES}/{FRAMES} (100 %) done in" in done.stderr   # progress lines on a non-terminal
     assert outputs[0] == outputs[1]
     records = [json.loads(line) for line in outputs[0].splitlines()]
     assert [r["frame"] for r in records] == list(range(FRAMES))
