@@ -170,8 +170,8 @@ class BackendService:
             self.recorder.close()
 
 
-def run_service(config: Dict[str, Any]) -> int:
-    """Run until SIGINT or SIGTERM, then close the sockets and the output file; exit code 0."""
+def run_service(config: Dict[str, Any]) -> Dict[str, int]:
+    """Run until SIGINT or SIGTERM, then close the sockets and the output file; returns the final counts."""
     logging.getLogger("edgepose").setLevel(config["logging"]["level"])
     single_threaded_blas()
     service = BackendService(config)
@@ -188,4 +188,5 @@ def run_service(config: Dict[str, Any]) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
     log.info("backend: stopped after %d frame sets", service.sync.sets)
-    return 0
+    return {"frame_sets": service.sync.sets, "received": service.receiver.received,
+            "malformed": service.receiver.malformed, "failed_sets": service.failed_sets}

@@ -15,6 +15,7 @@ def register(subparsers) -> None:
     backend_sub.required = True
     run = backend_sub.add_parser("run", help="receive Frame2D, fuse, publish Feedback2D and Skeletons3D")
     run.add_argument("--config", required=True, help="backend YAML config (see `edgepose config check`)")
+    run.add_argument("--json", action="store_true", help="print the final counts as JSON when stopped")
     run.set_defaults(func=backend_run)
 
     replay = subparsers.add_parser("replay", help="the backend over recorded 2D detections, to JSON lines")
@@ -93,9 +94,12 @@ def backend_run(args) -> int:
     from edgepose.proto.config import ConfigError, load_backend_config
     try:
         config = load_backend_config(args.config)
-        return run_service(config)
+        counts = run_service(config)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None
+    if args.json:
+        print(json.dumps(counts), flush=True)
+    return 0
 
 
 def add_video_options(parser) -> None:

@@ -4,6 +4,7 @@ import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from typing import Optional
@@ -14,6 +15,7 @@ from .errors import CliError
 log = logging.getLogger(__name__)
 # Exit code after a config change that needs a fresh process (systemd's Restart=on-failure starts it again).
 RESTART_EXIT = 3
+NOTHING_DELIVERED_EXIT = 4   # with --json: the run processed frames but the backend got none
 
 
 def register(subparsers) -> None:
@@ -90,6 +92,12 @@ def run_device(args: argparse.Namespace) -> int:
     if final.get("restart"):
         log.warning("the applied config changes what the process opens once: exiting for systemd to restart")
         return RESTART_EXIT
+    if final.get("frames", 0) > 0 and final.get("sent", 0) == 0:
+        print("edgepose device run: WARNING: none of the %d frames was delivered: nothing took them at %s "
+              "(is the backend running there? `sender.endpoint`)" % (final["frames"], config["sender"]["endpoint"]),
+              file=sys.stderr)
+        if args.json:
+            return NOTHING_DELIVERED_EXIT
     return 0
 
 

@@ -26,6 +26,7 @@ def register(subparsers) -> None:
 
     check = keys_sub.add_parser("check", help="load a key file; refuse a secret key others can read")
     check.add_argument("path", help="NAME.key_secret or NAME.key")
+    check.add_argument("--json", action="store_true", help="print the result as JSON")
     check.set_defaults(func=_keys_check)
 
     prov = subparsers.add_parser(
@@ -209,7 +210,11 @@ def _keys_check(args) -> int:
             public = keys.load_public_key(args.path)
     except keys.KeyFileError as exc:
         raise CliError(str(exc)) from None
-    print(f"{args.path}: ok, public key {public.decode('ascii')}")
+    if args.json:
+        print(json.dumps({"path": args.path, "ok": True, "public_key": public.decode("ascii"),
+                          "secret": args.path.endswith(keys.SECRET_SUFFIX)}))
+    else:
+        print(f"{args.path}: ok, public key {public.decode('ascii')}")
     return 0
 
 

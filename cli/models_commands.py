@@ -19,8 +19,8 @@ def register(subparsers) -> None:
         description="Fetch pose_detection.tflite and pose_landmark_full.tflite from the mediapipe wheel on the "
                     "package index (pip download --no-deps), check their sha256 and write a model spec for "
                     "each. Files already there with the right hash are kept.")
-    fetch.add_argument("--dir", help="where to put them (default: $EDGEPOSE_MODELS, else models/ at the repository "
-                                     "root)")
+    fetch.add_argument("--models", "--dir", dest="dir", metavar="DIR",
+                       help="where to put them (default: $EDGEPOSE_MODELS, else models/ at the repository root)")
     fetch.add_argument("--json", action="store_true", help="print what is there as JSON")
     fetch.set_defaults(func=fetch_command)
     check = commands.add_parser(
@@ -29,7 +29,7 @@ def register(subparsers) -> None:
                     "the heatmap decoding (through the spec's heatmap.stride and offset_px) and the model's own "
                     "regression output, and the mirror-image test; fails when they disagree by more than "
                     "--tolerance-cells.")
-    check.add_argument("--dir", help="models folder (default: as `models fetch`)")
+    check.add_argument("--models", "--dir", dest="dir", metavar="DIR", help="models folder (default: as `models fetch`)")
     check.add_argument("--media", nargs="+", default=None,
                        help="images or videos (default: .cache/media/astronaut.png, vtest.avi and the "
                             ".cache/pose2sim videos that are there)")
@@ -45,7 +45,7 @@ def register(subparsers) -> None:
                     "frames as the sensor feeds each net; writes *_int8.tflite and *_int8.spec.yaml beside them "
                     "(nothing else is changed), then measures the int8 pose net's 2D error against the float one "
                     "and against the Pose2Sim demo's OpenPose reference. Next step: tools/compile-edgetpu.sh.")
-    quantize.add_argument("--dir", help="models folder (default: as `models fetch`)")
+    quantize.add_argument("--models", "--dir", dest="dir", metavar="DIR", help="models folder (default: as `models fetch`)")
     quantize.add_argument("--frames", type=int, default=8,
                           help="calibration frames per media file (default 8; media as `models check`)")
     quantize.add_argument("--algorithm", default="min_max", choices=("min_max", "mse", "octav"),
@@ -63,7 +63,7 @@ def register(subparsers) -> None:
 
     models_bench = bench_subparsers(subparsers).add_parser(
         "models", help="detector and pose net speed of the fetched models on a real video (CPU fallback fps)")
-    models_bench.add_argument("--dir", help="models folder (default: as `models fetch`)")
+    models_bench.add_argument("--models", "--dir", dest="dir", metavar="DIR", help="models folder (default: as `models fetch`)")
     models_bench.add_argument("--video", default=os.path.join(".cache", "media", "vtest.avi"),
                               help="video to run on (default .cache/media/vtest.avi, from tools/fetch-test-media.sh)")
     models_bench.add_argument("--frames", type=int, default=90, help="frames to process (default 90)")

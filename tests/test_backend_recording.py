@@ -39,8 +39,9 @@ def recorded(tmp_path_factory):
         f"endpoints: {{frames: 'tcp://127.0.0.1:{ports[0]}', feedback: 'tcp://127.0.0.1:{ports[1]}', "
         f"skeletons: 'tcp://127.0.0.1:{ports[2]}'}}\n"
         f"security: {{mode: plain}}\noutput: {{mcap: {tmp / 'run.mcap'}, jsonl: {tmp / 'live.jsonl'}}}\n")
-    proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config", str(tmp / "backend.yaml")],
-                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config", str(tmp / "backend.yaml"),
+                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
     try:
         for line in proc.stderr:
             if "frames on" in line:
@@ -60,8 +61,10 @@ def recorded(tmp_path_factory):
         push.close()
         context.term()
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
+        out, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, err
+        counts = json.loads(out.strip().splitlines()[-1])
+        assert counts["received"] == 4 * FRAMES and counts["malformed"] == 0 and counts["frame_sets"] >= FRAMES - 2
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -237,9 +237,9 @@ def start_sensor(config, *extra):
                             + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def finish(process, timeout=20):
+def finish(process, timeout=20, code=0):
     out, err = process.communicate(timeout=timeout)
-    assert process.returncode == 0, err[-3000:]
+    assert process.returncode == code, err[-3000:]
     return json.loads(out.strip().splitlines()[-1]), err
 
 
@@ -394,8 +394,9 @@ def test_device_run_under_systemd_without_backend_never_blocks_and_stops_on_sigt
         while not messages[-1].startswith("STOPPING=1"):
             messages.append(notify.recv(4096).decode())
     finally:
-        counters, log = finish(sensor, timeout=10)
+        counters, log = finish(sensor, timeout=10, code=4)   # nothing took a frame: --json says so by its code
         notify.close()
+    assert "none of the" in log and "frames was delivered" in log
     assert time.monotonic() - stopped < 5.0  # bounded joins and LINGER
     assert messages.count("WATCHDOG=1") >= 5
     assert any(m.startswith("STATUS=") and " fps, sent 0, dropped " in m for m in messages)

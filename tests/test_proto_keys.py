@@ -1,6 +1,7 @@
 """CURVE key files: modes, the zmq certificate format, refusal of readable secrets, a real CURVE link."""
 
 import argparse
+import json
 import os
 
 import pytest
@@ -74,6 +75,10 @@ def test_cli_generate_and_check(tmp_path, capsys):
     out = capsys.readouterr().out
     assert '"public_key"' in out and (tmp_path / "fleet.key_secret").exists()
     assert run_cli(["keys", "check", str(tmp_path / "fleet.key_secret")]) == 0
+    capsys.readouterr()
+    assert run_cli(["keys", "check", str(tmp_path / "fleet.key"), "--json"]) == 0
+    checked = json.loads(capsys.readouterr().out)
+    assert checked["ok"] and not checked["secret"] and checked["public_key"] in out
     with pytest.raises(CliError, match="already exists"):
         run_cli(["keys", "generate", "fleet", "--dir", str(tmp_path)])
 
