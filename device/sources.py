@@ -108,9 +108,9 @@ class CameraReader:
 class MediaClock:
     """Media-time stamps: frame k of a recording is stamped `start_ns` + its presentation time in integer ns.
 
-    The presentation time is the container's (`pts_ms`, OpenCV's CAP_PROP_POS_MSEC after the read) while
-    it rises from frame to frame; a source without one (an image folder), or a container whose times stop
-    rising, gets k / fps from the first frame without a usable time on (logged once)."""
+    The presentation time is the container's (`pts_ms`, OpenCV's CAP_PROP_POS_MSEC after the read, counted
+    from the first frame's) while it rises from frame to frame; a source without one (an image folder), or a
+    container whose times stop rising, gets k / fps from the first frame without a usable time on (logged once)."""
 
     def __init__(self, start_ns: int, fps: float, name: str):
         if isinstance(start_ns, bool) or not isinstance(start_ns, int) or start_ns <= 0:
@@ -123,12 +123,17 @@ class MediaClock:
         self.period_ns = 1e9 / fps
         self.name = name
         self._last_ns: Optional[int] = None                     # the last container time used
+        self._origin_ns: Optional[int] = None                   # the first frame's container time
         self._counted_from: Optional[Tuple[int, int]] = None   # (first counted frame, its media ns)
 
     def stamp(self, index: int, pts_ms: Optional[float] = None) -> int:
         """The capture time of frame `index` whose container time is `pts_ms` (None: none)."""
         if self._counted_from is None:
             pts_ns = None if pts_ms is None else int(round(pts_ms * 1e6))
+            if pts_ns is not None and self._origin_ns is None:
+                self._origin_ns = pts_ns   # OpenCV 4 reports 0 after the first read, OpenCV 3 the next frame's time
+            if pts_ns is not None:
+                pts_ns -= self._origin_ns
             if pts_ns is not None and pts_ns >= 0 and (self._last_ns is None or pts_ns > self._last_ns):
                 self._last_ns = pts_ns
                 return self.start_ns + pts_ns
