@@ -30,6 +30,7 @@ class FramePoses(NamedTuple):
     ids: np.ndarray
     joints: np.ndarray
     cov: np.ndarray
+    t: Optional[float] = None   # the object's time "t" in seconds, when it has one
 
 
 def _points(person: dict, key: str, size: int, where: str, what: str) -> np.ndarray:
@@ -87,9 +88,11 @@ def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, Frame
             raise EvaluationError(f"{where}: frames by time need a number 't' (seconds), got {record.get('t')!r}")
         persons = [_person(p, where) for p in record["persons"]]
         frame = record["frame"] if fps is None else int(round(record["t"] * fps))
+        t = record.get("t")
         frames[frame] = FramePoses(np.array([p[0] for p in persons], dtype=np.int64),
                                    np.stack([p[1] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 3)),
-                                   np.stack([p[2] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 6)))
+                                   np.stack([p[2] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 6)),
+                                   float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) else None)
     if not frames:
         raise EvaluationError(f"{path}: no frames: is it the output of replay or demo?")
     return frames

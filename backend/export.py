@@ -17,7 +17,7 @@ from typing import Dict, List, NamedTuple
 import numpy as np
 from edgepose.proto.joints import NUM_JOINTS
 
-from .jsonl import JsonlError, read_frames
+from .evaluate import EvaluationError, read_frames_jsonl
 
 MARKERS = ("Nose", "LEye", "REye", "LEar", "REar", "LShoulder", "RShoulder", "LElbow", "RElbow", "LWrist",
            "RWrist", "LHip", "RHip", "LKnee", "RKnee", "LAnkle", "RAnkle")
@@ -39,26 +39,25 @@ def tracks_from_jsonl(path: str, fps: float = 0.0) -> Tracks:
     """Per person id, its joints over every frame from the first to the last; `fps` 0 takes the rate from the
     objects' times ("t") per frame number."""
     try:
-        records = read_frames(path)
-    except JsonlError as exc:
+        records = read_frames_jsonl(path)
+    except EvaluationError as exc:
         raise ExportError(str(exc)) from None
-    if not records:
-        raise ExportError(f"{path}: no frames: is it the output of replay or the service?")
-    numbers = np.array([r.frame for r in records])
-    if np.any(np.diff(numbers) <= 0):
-        raise ExportError(f"{path}: frame numbers are not increasing (at frame {numbers[1:][np.diff(numbers) <= 0][0]})")
+    numbers = np.array(sorted(records))
     if fps <= 0:
-        times = np.array([r.t for r in records])
-        steps = np.diff(times) / np.diff(numbers) if len(records) > 1 else np.zeros(0)
+        times = np.array([np.nan if records[k].t is None else records[k].t for k in numbers])
+        steps = np.diff(times) / np.diff(numbers) if len(numbers) > 1 else np.zeros(0)
         if len(steps) == 0 or not np.all(np.isfinite(steps)) or np.median(steps) <= 0:
             raise ExportError(f"{path}: cannot tell the frame rate from the times: pass --fps")
         fps = float(1.0 / np.median(steps))
     frames = np.arange(numbers[0], numbers[-1] + 1)
     persons: Dict[int, np.ndarray] = {}
-    for record in records:
-        for pid, joints in zip(record.ids, record.joints):
+    for number in numbers:
+        record = records[number]
+        if np.any(record.ids < 0):
+            raise ExportError(f"{path}: frame {number} has a person without an 'id': export needs the track ids")
+        for pid, joints in zip(record.ids.tolist(), record.joints):
             track = persons.setdefault(pid, np.full((len(frames), NUM_JOINTS, 3), np.nan))
-            track[record.frame - frames[0]] = joints
+            track[number - frames[0]] = joints
     return Tracks(frames, fps, persons)
 
 

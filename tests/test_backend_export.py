@@ -94,7 +94,7 @@ def test_bad_inputs_name_the_problem(tmp_path):
     with pytest.raises(ExportError, match="does not exist"):
         export(str(tmp_path / "poses.jsonl"), str(tmp_path / "nope" / "x.trc"), "trc")
     (tmp_path / "bad.jsonl").write_text('{"frame": 1, "t": 0, "persons": [{"id": 1, "joints": [1]}]}\n')
-    with pytest.raises(ExportError, match="bad.jsonl:1: a person must be"):
+    with pytest.raises(ExportError, match="bad.jsonl:1: .joints. has 1 entries, expected 17"):
         export(str(tmp_path / "bad.jsonl"), str(tmp_path / "x.csv"), "csv")
     result = subprocess.run([sys.executable, "-m", "edgepose.cli", "export", str(tmp_path / "missing.jsonl"),
                              "--format", "trc", "--out", str(tmp_path / "x.trc")], capture_output=True, text=True)
