@@ -123,17 +123,15 @@ class MediaClock:
         self.period_ns = 1e9 / fps
         self.name = name
         self._last_ns: Optional[int] = None                     # the last container time used
-        self._origin_ns: Optional[int] = None                   # the first frame's container time
+        self._origin_ms: Optional[float] = None                 # the first frame's container time
         self._counted_from: Optional[Tuple[int, int]] = None   # (first counted frame, its media ns)
 
     def stamp(self, index: int, pts_ms: Optional[float] = None) -> int:
         """The capture time of frame `index` whose container time is `pts_ms` (None: none)."""
         if self._counted_from is None:
-            pts_ns = None if pts_ms is None else int(round(pts_ms * 1e6))
-            if pts_ns is not None and self._origin_ns is None:
-                self._origin_ns = pts_ns   # OpenCV 4 reports 0 after the first read, OpenCV 3 the next frame's time
-            if pts_ns is not None:
-                pts_ns -= self._origin_ns
+            if pts_ms is not None and self._origin_ms is None:
+                self._origin_ms = pts_ms   # OpenCV 4 reports 0 after the first read, OpenCV 3 the next frame's time
+            pts_ns = None if pts_ms is None else int(round((pts_ms - self._origin_ms) * 1e6))
             if pts_ns is not None and pts_ns >= 0 and (self._last_ns is None or pts_ns > self._last_ns):
                 self._last_ns = pts_ns
                 return self.start_ns + pts_ns
