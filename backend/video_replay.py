@@ -212,16 +212,19 @@ def size_warnings(videos: Dict[str, Video], calibrated: Dict[str, tuple]) -> Lis
 
 
 def replay_to_jsonl(path: str, cameras: Sequence[Camera], videos: Dict[str, Video], sensor_config: Dict[str, object],
-                    backend_config: Dict[str, object], *, feedback: bool, skeleton_model: bool = True,
+                    backend_config: Dict[str, object], *, feedback: bool, skeleton_model: Optional[bool] = None,
                     min_hits: Optional[int] = None, frames: Optional[int] = None,
                     on_step: Optional[Callable[[VideoStep], None]] = None) -> ReplaySummary:
     """`run` of the effective configs into the JSON lines file `path` (lines numbered by video frame), feedback
-    on or off on both sides; `on_step(step)` sees every step (the evaluation keeps the sensors' 2D)."""
+    on or off on both sides; `skeleton_model` None keeps the backend config's; `on_step(step)` sees every step
+    (the evaluation keeps the sensors' 2D)."""
     fps = next(iter(videos.values())).fps
     overrides = {} if min_hits is None else {"min_hits": min_hits}
+    if skeleton_model is not None:
+        overrides["skeleton_model"] = skeleton_model
     single_threaded_blas()
     pipeline = pipeline_from_config([c for c in cameras if c.name in videos], backend_config, feedback=feedback,
-                                    skeleton_model=skeleton_model, default_delay_s=1.0 / fps, **overrides)
+                                    default_delay_s=1.0 / fps, **overrides)
     sensors = sensor_pipelines(list(videos), dict(sensor_config, feedback=dict(sensor_config["feedback"],
                                                                                enabled=feedback)))
     writer = JsonlWriter(path)

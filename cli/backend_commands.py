@@ -253,10 +253,11 @@ def replay_command(args) -> int:
         for source, camera in recording.mapping.items():
             print(f"camera {camera} <- {source}", file=sys.stderr)
         overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}
+        if args.no_skeleton_model:   # the ablation switch; otherwise the config's skeleton_model.enabled
+            overrides["skeleton_model"] = False
         single_threaded_blas()
         pipeline = pipeline_from_config(cameras, config, feedback=not args.no_feedback,
-                                        skeleton_model=not args.no_skeleton_model, default_delay_s=1.0 / args.fps,
-                                        **overrides)
+                                        default_delay_s=1.0 / args.fps, **overrides)
         writer = JsonlWriter(args.out)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None
@@ -279,7 +280,8 @@ def replay_videos_command(args) -> int:
         raise CliError("--calibration is needed with --videos")
     cameras, videos, sensor, config = _video_setup(args)
     summary = _replay_videos_to(args.out, cameras, videos, sensor, config, feedback=not args.no_feedback,
-                               skeleton_model=not args.no_skeleton_model, min_hits=args.min_hits, frames=args.frames)
+                               skeleton_model=False if args.no_skeleton_model else None, min_hits=args.min_hits,
+                               frames=args.frames)
     if args.json:
         print(json.dumps(dict(summary.as_dict(), out=args.out), sort_keys=True))
     print(f"replay: {summary.frames} video frames, {summary.persons} persons in total -> {args.out} "

@@ -139,6 +139,24 @@ def test_replay_openpose_folder_end_to_end(tmp_path):
     assert all(len(p["cov"]) == 17 and len(p["cov"][0]) == 6 for p in late["persons"])
 
 
+def test_replay_takes_the_skeleton_switch_from_the_config_and_the_flag_alike(tmp_path):
+    cameras = ring_rig(4)
+    for i, cam in enumerate(cameras):
+        cam.name = f"cam_{i + 1:02d}"
+    save_calibration(str(tmp_path / "rig.yaml"), cameras)
+    write_openpose(tmp_path / "openpose", cameras, walking_persons(2, 8, fps=10.0))
+    (tmp_path / "raw.yaml").write_text("skeleton_model: {enabled: false}\n")
+    outputs = {}
+    for name, extra in (("default", []), ("flag", ["--no-skeleton-model"]),
+                        ("config", ["--config", str(tmp_path / "raw.yaml")])):
+        out = tmp_path / (name + ".jsonl")
+        run = edgepose("replay", "--calibration", str(tmp_path / "rig.yaml"), "--openpose", str(tmp_path / "openpose"),
+                       "--layout", "body25", "--fps", "10", "--out", str(out), *extra)
+        assert run.returncode == 0, run.stderr
+        outputs[name] = out.read_text()
+    assert outputs["config"] == outputs["flag"] != outputs["default"]
+
+
 @pytest.fixture(scope="module")
 def shelf_replay(tmp_path_factory):
     if not SHELF.is_dir():
