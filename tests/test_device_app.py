@@ -1,5 +1,6 @@
 """The sensor app: the pipeline's wiring in-process with analytic heatmaps, and end to end `edgepose device
 run` as a real subprocess with the real models on real video frames, talking to real loopback sockets."""
+import ast
 import json
 import os
 import signal
@@ -216,7 +217,7 @@ RECEIVER = textwrap.dedent("""
 """)
 
 
-def write_config(tmp_path, source, frames_port, feedback_port, enabled=True):
+def write_config(tmp_path, source, frames_port, feedback_port, enabled=True, log_interval_s=1.0):
     path = tmp_path / "sensor.yaml"
     path.write_text(textwrap.dedent(f"""
         version: 3
@@ -226,7 +227,7 @@ def write_config(tmp_path, source, frames_port, feedback_port, enabled=True):
         models: {json.dumps(models_config())}
         sender: {{endpoint: "tcp://127.0.0.1:{frames_port}", sndhwm: 4, linger_ms: 100}}
         feedback: {{enabled: {str(enabled).lower()}, endpoint: "tcp://127.0.0.1:{feedback_port}"}}
-        logging: {{interval_s: 1.0}}
+        logging: {{interval_s: {log_interval_s}}}
         security: {{mode: plain}}
     """))
     return str(path)
@@ -237,8 +238,15 @@ def start_sensor(config, *extra):
                             + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def finish(process, timeout=20, code=0):
-    out, err = process.communicate(timeout=timeout)
+def finish(process, timeout=20, code=0, stderr=None):
+    """The --json counters and the log of a sensor that stops within `timeout` (a hang guard); `stderr` is the
+    SensorLog already reading the process's stderr, if any."""
+    if stderr is None:
+        out, err = process.communicate(timeout=timeout)
+    else:
+        process.wait(timeout)
+        out = process.stdout.read()
+        err = stderr.text()
     assert process.returncode == code, err[-3000:]
     return json.loads(out.strip().splitlines()[-1]), err
 
@@ -314,52 +322,97 @@ def test_device_run_reports_feedback_age(tmp_path, pull):
 
 
 def test_receiver_killed_and_restarted_loses_at_most_hwm_and_never_blocks(tmp_path):
+    """Waits on what the processes report (seqs received, the sensor's logged counters), never on the clock:
+    the deadlines only bound a hang."""
     port = free_port()
     clip = vtest_clip(str(tmp_path / "clip.avi"), frames=150)  # 15 s: outlasts the test on a busy machine
-    sensor = start_sensor(write_config(tmp_path, clip, port, free_port(), enabled=False))  # paced, 10 fps
+    config = write_config(tmp_path, clip, port, free_port(), enabled=False, log_interval_s=0.2)
+    sensor = start_sensor(config)  # paced, 10 fps
+    log = SensorLog(sensor)
 
-    class Receiver:
-        """The receiving side as its own process, its printed seqs collected by a thread."""
-
-        def __init__(self):
-            self.process = subprocess.Popen([sys.executable, "-c", RECEIVER, f"tcp://127.0.0.1:{port}"],
-                                            stdout=subprocess.PIPE, text=True)
-            assert self.process.stdout.readline().strip() == "ready"
-            self.seqs = []
-            self.thread = threading.Thread(target=lambda: self.seqs.extend(int(x) for x in self.process.stdout))
-            self.thread.start()
-
-        def wait_for_frames(self, count, timeout=30.0):
-            deadline = time.monotonic() + timeout
-            while len(self.seqs) < count and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert len(self.seqs) >= count, "the sensor sent nothing"
-
-        def kill(self):
-            self.process.kill()
-            self.process.wait()
-            self.thread.join(5)
-            return self.seqs
-
-    first = Receiver()
-    first.wait_for_frames(5)  # the sensor is up and sending
+    first = Receiver(port)
+    first.wait_for(lambda seqs: len(seqs) >= 5, "the sensor sent nothing")
     seen_first = first.kill()
-    time.sleep(2.0)  # nobody receives: the sensor must go on, dropping and counting
-    second = Receiver()
-    second.wait_for_frames(5)
+    dropped_at_kill = log.wait_for_counter("send_dropped", lambda n: True)
+    log.wait_for_counter("send_dropped", lambda n: n >= dropped_at_kill + 3)  # it runs on while nobody listens
+    second = Receiver(port)
+    second.wait_for(lambda seqs: len(seqs) >= 5, "the sensor sent nothing after the receiver came back")
     sensor.send_signal(signal.SIGINT)
-    start = time.monotonic()
-    counters, log = finish(sensor, timeout=10)
-    assert time.monotonic() - start < 5.0  # stops promptly: bounded joins and LINGER
-    time.sleep(0.5)  # the receiver prints what the sensor's LINGER flushed
+    counters, _ = finish(sensor, timeout=10, stderr=log)  # stops promptly: bounded joins and LINGER
+    hwm = 4 + 4  # what ZeroMQ had taken: at most the sender's plus the receiver's HWM
+    second.wait_for(lambda seqs: len(seen_first) + len(seqs) >= counters["sent"] - hwm,
+                    "more frames lost than the two HWMs hold")  # what the sensor's LINGER flushed
     seen_second = second.kill()
-    assert seen_first and seen_second, log[-2000:]
     unheard = seen_second[0] - seen_first[-1] - 1
-    assert unheard >= 2  # it kept processing while nobody listened (~10 fps x 2 s, fewer on a busy machine)
+    assert unheard >= 3  # it kept processing while nobody listened
     lost = counters["sent"] - len(seen_first) - len(seen_second)
-    assert 0 <= lost <= 4 + 4  # what ZeroMQ had taken: at most the sender's plus the receiver's HWM
-    assert counters["send_dropped"] >= unheard - 8  # refused and counted instead of queued
+    assert 0 <= lost <= hwm
+    assert counters["send_dropped"] >= unheard - hwm  # refused and counted instead of queued
     assert counters["frames"] == counters["sent"] + counters["send_dropped"]
+
+
+class Receiver:
+    """The receiving side as its own process, its printed seqs collected by a thread."""
+
+    def __init__(self, port):
+        self.process = subprocess.Popen([sys.executable, "-c", RECEIVER, f"tcp://127.0.0.1:{port}"],
+                                        stdout=subprocess.PIPE, text=True)
+        assert self.process.stdout.readline().strip() == "ready"
+        self.seqs = []
+        self.arrived = threading.Condition()
+        self.thread = threading.Thread(target=self._collect)
+        self.thread.start()
+
+    def _collect(self):
+        for line in self.process.stdout:
+            with self.arrived:
+                self.seqs.append(int(line))
+                self.arrived.notify_all()
+
+    def wait_for(self, condition, failure, hang_guard_s=30.0):
+        with self.arrived:
+            assert self.arrived.wait_for(lambda: condition(self.seqs), hang_guard_s), failure
+
+    def kill(self):
+        self.process.kill()
+        self.process.wait()
+        self.thread.join(5)
+        return self.seqs
+
+
+class SensorLog:
+    """The sensor's stderr read by a thread: the counters of its periodic statistics line, and the whole text."""
+
+    COUNTERS = "{'frames'"
+
+    def __init__(self, process):
+        self.lines = []
+        self.counters = None
+        self.arrived = threading.Condition()
+        self.thread = threading.Thread(target=self._collect, args=(process.stderr,))
+        self.thread.start()
+
+    def _collect(self, stream):
+        for line in stream:
+            with self.arrived:
+                self.lines.append(line)
+                start = line.find(self.COUNTERS)
+                if start >= 0:
+                    self.counters = ast.literal_eval(line[start:line.rindex("}") + 1])
+                self.arrived.notify_all()
+
+    def wait_for_counter(self, name, condition, hang_guard_s=30.0):
+        """The counter's value once a statistics line satisfies the condition."""
+        def met():
+            return self.counters is not None and condition(self.counters[name])
+        with self.arrived:
+            assert self.arrived.wait_for(met, hang_guard_s), "no statistics line with %s; log: %s" % (
+                name, "".join(self.lines)[-2000:])
+            return self.counters[name]
+
+    def text(self):
+        self.thread.join(10)
+        return "".join(self.lines)
 
 
 def test_device_run_bad_input_is_one_line_with_exit_2(tmp_path):
@@ -386,19 +439,15 @@ def test_device_run_under_systemd_without_backend_never_blocks_and_stops_on_sigt
     messages = [notify.recv(4096).decode()]
     try:
         assert messages[0].startswith("READY=1\nSTATUS=sensor cam7: running")
-        deadline = time.monotonic() + 2.5
-        while time.monotonic() < deadline:
-            messages.append(notify.recv(4096).decode())
+        while messages.count("WATCHDOG=1") < 5 or not any(" fps, sent 0, dropped " in m for m in messages):
+            messages.append(notify.recv(4096).decode())  # the socket's timeout bounds a hang
         sensor.send_signal(signal.SIGTERM)
-        stopped = time.monotonic()
         while not messages[-1].startswith("STOPPING=1"):
             messages.append(notify.recv(4096).decode())
     finally:
-        counters, log = finish(sensor, timeout=10, code=4)   # nothing took a frame: --json says so by its code
-        notify.close()
+        counters, log = finish(sensor, timeout=10, code=4)  # stops promptly (bounded joins and LINGER); nothing
+        notify.close()                                      # took a frame: --json says so by its code
     assert "none of the" in log and "frames was delivered" in log
-    assert time.monotonic() - stopped < 5.0  # bounded joins and LINGER
-    assert messages.count("WATCHDOG=1") >= 5
     assert any(m.startswith("STATUS=") and " fps, sent 0, dropped " in m for m in messages)
     assert "sensor cam7: {'fps'" in log  # the statistics line, every logging.interval_s
     assert counters["frames"] >= 5 and counters["sent"] == 0  # it ran on, dropping every frame
