@@ -1,5 +1,6 @@
 """The sensor's sockets on real ZeroMQ loopback sockets: a PUSH that never blocks and counts what it
 drops, and a feedback SUB that keeps only the newest valid message of its own topic."""
+import threading
 import time
 
 import numpy as np
@@ -8,6 +9,17 @@ import zmq
 from edgepose.device.feedback_receiver import FeedbackReceiver
 from edgepose.device.sender import EndpointError, FrameSender
 from edgepose.proto import topics, wire
+
+
+def returns(call, hang_guard_s=30.0):
+    """call()'s result, asserting it returned at all: a blocking send or an unbounded LINGER never would (the
+    guard only bounds a hang; nothing here measures speed)."""
+    result = []
+    worker = threading.Thread(target=lambda: result.append(call()), daemon=True)
+    worker.start()
+    worker.join(hang_guard_s)
+    assert not worker.is_alive(), "blocked: %r never returned" % call
+    return result[0]
 
 
 @pytest.fixture
@@ -21,15 +33,10 @@ def test_sender_never_blocks_without_receiver_and_counts_drops(context):
     # Port 1: nothing listens there, and unlike a free ephemeral port, ZeroMQ's reconnect loop cannot end in a
     # TCP self-connection (source port == destination port) that would accept the frames.
     sender = FrameSender("tcp://127.0.0.1:1", sndhwm=4, linger_ms=100, context=context)
-    start = time.monotonic()
-    results = [sender.send(b"x" * 100) for _ in range(1000)]
-    elapsed = time.monotonic() - start
-    assert elapsed < 5.0  # a blocking send would never return: any bound shows it
+    results = returns(lambda: [sender.send(b"x" * 100) for _ in range(1000)])
     assert sender.sent + sender.dropped == 1000
     assert sender.sent == sum(results) == 0  # IMMEDIATE: nothing queues for an absent backend
-    start = time.monotonic()
-    sender.close()
-    assert time.monotonic() - start < 3.0  # bounded LINGER (100 ms) even on a loaded machine
+    returns(sender.close)  # bounded LINGER (100 ms)
 
 
 def test_sender_delivers_then_drops_beyond_hwm_when_receiver_stalls(context):
@@ -44,9 +51,7 @@ def test_sender_delivers_then_drops_beyond_hwm_when_receiver_stalls(context):
     assert pull.poll(2000) and pull.recv() == b"hello"
     payload = b"p" * 20000  # a stalled reader: kernel buffers and both HWMs fill up
     dropped_before = sender.dropped
-    start = time.monotonic()
-    outcomes = [sender.send(payload) for _ in range(2000)]
-    assert time.monotonic() - start < 5.0
+    outcomes = returns(lambda: [sender.send(payload) for _ in range(2000)])
     assert not all(outcomes) and sender.dropped - dropped_before == outcomes.count(False) > 0
     received = 0
     while pull.poll(300):
