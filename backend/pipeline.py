@@ -88,8 +88,11 @@ class Pipeline:
             t = t1
 
         now = time.time_ns() if now_ns is None else now_ns
-        frames: Dict[str, Frame2D] = frame_set.frames
-        views = [self.rig.index(sid) for sid in frames]
+        # In calibration order whatever order the sync found them in: the fusion's tie-breaks and sums then
+        # do not depend on which sensor happened to connect first, and a replay steps exactly like the live run.
+        order = sorted((self.rig.index(sid), sid) for sid in frame_set.frames)
+        frames: Dict[str, Frame2D] = {sid: frame_set.frames[sid] for _, sid in order}
+        views = [view for view, _ in order]
         persons = [f.persons for f in frames.values()]
         predicted = None
         if self.track_proposals and self.tracker.tracks:   # the tracks look for themselves first

@@ -189,4 +189,5 @@ def run_service(config: Dict[str, Any]) -> Dict[str, int]:
             signal.signal(s, handler)
     log.info("backend: stopped after %d frame sets", service.sync.sets)
     return {"frame_sets": service.sync.sets, "received": service.receiver.received,
-            "malformed": service.receiver.malformed, "failed_sets": service.failed_sets}
+            "malformed": service.receiver.malformed, "failed_sets": service.failed_sets,
+            "stale_sets": service.stale_sets}

@@ -6,12 +6,12 @@ import pytest
 from edgepose.proto.camera import Camera, CameraRig
 
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_CANDIDATES = [os.environ.get("EDGEPOSE_SHELF_CAMPUS", ""),
-               os.path.join(_REPO, "..", "shared", "data", "mmpose-shelf-campus"),
-               "/work/shared/data/mmpose-shelf-campus"]
-DATA = next((os.path.abspath(p) for p in _CANDIDATES if p and os.path.isdir(p)), "")
-needs_data = pytest.mark.skipif(not DATA, reason="Shelf/Campus fixtures not found: set EDGEPOSE_SHELF_CAMPUS "
-                                "to the folder shared/data/mmpose-shelf-campus")
+_FETCHED = os.path.join(_REPO, ".cache", "shelf-campus")
+DATA = os.path.abspath(os.environ.get("EDGEPOSE_SHELF_CAMPUS", _FETCHED))
+if not os.path.isdir(os.path.join(DATA, "shelf")):
+    DATA = ""
+FETCH_HINT = "Shelf/Campus fixtures not found: run tools/fetch-shelf-campus.sh (or set EDGEPOSE_SHELF_CAMPUS)"
+needs_data = pytest.mark.skipif(not DATA, reason=FETCH_HINT)
 
 
 def look_at(centre, target=(0.0, 0.0, 1.0)):

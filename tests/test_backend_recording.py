@@ -15,6 +15,8 @@ from edgepose.backend.recording import read_recording
 from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.wire import encode_frame2d
+from edgepose.sim.rigs import make_rig
+from edgepose.sim.scene import simulate
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from test_backend_service import free_port
@@ -32,7 +34,18 @@ def recorded(tmp_path_factory):
     """A 2-person, 4-camera session recorded by the real service."""
     tmp = tmp_path_factory.mktemp("rec")
     rig = ring_rig(4)
-    save_calibration(str(tmp / "rig.toml"), rig)
+    truth = walking_persons(2, FRAMES, fps=FPS, speed_mps=0.5)
+    counts = record_session(tmp, rig, truth, FPS)
+    assert counts["received"] == 4 * FRAMES and counts["malformed"] == 0 and counts["frame_sets"] >= FRAMES - 2
+    return tmp, rig
+
+
+def record_session(tmp, cameras, truth: np.ndarray, fps: float) -> dict:
+    """Run `backend run` recording to tmp/run.mcap (and tmp/live.jsonl) while the test plays every camera of
+    `truth` (T, P, 17, 3) as Frame2D with 1 px noise, live: frame k stamped and sent at start + k / fps (the
+    backend rejects capture stamps far from its clock, so a session cannot run faster than real time).
+    Returns the service's --json counts."""
+    save_calibration(str(tmp / "rig.toml"), cameras)
     ports = [free_port() for _ in range(3)]
     (tmp / "backend.yaml").write_text(
         f"calibration: {tmp / 'rig.toml'}\n"
@@ -42,33 +55,30 @@ def recorded(tmp_path_factory):
     proc = subprocess.Popen([sys.executable, "-m", "edgepose.cli", "backend", "run", "--config", str(tmp / "backend.yaml"),
                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    context = zmq.Context()
     try:
         for line in proc.stderr:
             if "frames on" in line:
                 break
-        context = zmq.Context()
         push = context.socket(zmq.PUSH)
         push.setsockopt(zmq.LINGER, 1000)
         push.connect(f"tcp://127.0.0.1:{ports[0]}")
-        truth = walking_persons(2, FRAMES, fps=FPS, speed_mps=0.5)
         rng = np.random.RandomState(1)
         t0 = time.time_ns()
-        for k in range(FRAMES):
-            for frame in frame_set(rig, truth[k], t0 + int(k * 1e9 / FPS), k, noise_px=1.0, rng=rng).values():
+        for k in range(len(truth)):
+            capture_ns = t0 + int(k * 1e9 / fps)
+            time.sleep(max(0.0, (capture_ns - time.time_ns()) * 1e-9))
+            for frame in frame_set(cameras, truth[k], capture_ns, k, noise_px=1.0, rng=rng).values():
                 push.send(encode_frame2d(frame))
-            time.sleep(1.0 / FPS)
         time.sleep(0.5)
-        push.close()
-        context.term()
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
+        out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0, err
-        counts = json.loads(out.strip().splitlines()[-1])
-        assert counts["received"] == 4 * FRAMES and counts["malformed"] == 0 and counts["frame_sets"] >= FRAMES - 2
+        return json.loads(out.strip().splitlines()[-1])
     finally:
+        context.destroy(linger=1000)
         if proc.poll() is None:
             proc.kill()
-    return tmp, rig
 
 
 def test_recording_has_every_message_with_its_schema(recorded):
@@ -112,3 +122,26 @@ def test_replay_with_another_config_differs_and_bad_files_are_named(recorded, tm
     (tmp_path / "bad.mcap").write_bytes(b"not an mcap file at all")
     result = _cli("replay", "--mcap", str(tmp_path / "bad.mcap"), "--out", str(tmp_path / "x.jsonl"))
     assert result.returncode == 2 and "not a readable edgepose MCAP" in result.stderr
+
+
+@pytest.mark.timeout(900)
+def test_a_minute_of_sixteen_cameras_replays_to_the_skeletons_it_recorded(tmp_path):
+    """The issue's goal at full size: 60 s of the demo's 16-camera room (lab16) with 6 simulated persons at 15 Hz,
+    recorded live, then `replay --mcap` gives every set's persons again."""
+    rig = make_rig("lab16")
+    seconds, fps = 60.0, 15.0
+    truth = simulate(rig.area, persons=6, seconds=seconds, fps=fps, seed=0).joints
+    counts = record_session(tmp_path, rig.cameras, truth, fps)
+    frames = len(truth)
+    assert counts["received"] == len(rig.cameras) * frames and counts["malformed"] == 0
+    result = _cli("replay", "--mcap", str(tmp_path / "run.mcap"), "--out", str(tmp_path / "again.jsonl"), "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    live = (tmp_path / "live.jsonl").read_text().splitlines()
+    assert summary["sets"] == len(live) == summary["identical"], summary
+    again = [json.loads(line)["persons"] for line in (tmp_path / "again.jsonl").read_text().splitlines()]
+    assert again == [json.loads(line)["persons"] for line in live]
+    # Every set is accounted for: published (and replayed) or, when the machine is too busy for the live run to
+    # keep up, counted stale; on an idle 2-core machine all are published.
+    assert counts["frame_sets"] == len(live) + counts["stale_sets"] and counts["failed_sets"] == 0, counts
+    assert sum(len(persons) == 6 for persons in again) >= min(len(again) // 2, 20)  # the six persons were there

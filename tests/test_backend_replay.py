@@ -14,8 +14,9 @@ from edgepose.backend.evaluate import read_poses_jsonl
 from edgepose.backend.synthetic import ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.joints import JOINT_SETS, TO_COCO17
+from helpers_geom import DATA, FETCH_HINT, needs_data
 
-SHELF = Path(os.environ.get("EDGEPOSE_SHELF", "/work/shared/data/mmpose-shelf-campus/shelf"))
+SHELF = Path(DATA or "missing", "shelf")
 
 
 def edgepose(*args, timeout=120):
@@ -46,7 +47,7 @@ def test_restricted_unpickler_refuses_code(tmp_path):
         load_voxelpose_pickle(str(path), ["0"])
 
 
-@pytest.mark.skipif(not SHELF.is_dir(), reason="Shelf fixture missing: set EDGEPOSE_SHELF to .../shelf")
+@needs_data
 def test_shelf_pickle_is_camera_then_frame():
     rec = load_voxelpose_pickle(str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), ["0", "1", "2", "3", "4"])
     assert len(rec.frames) == 3 and rec.mapping == {str(k): str(k) for k in range(5)}
@@ -159,8 +160,8 @@ def test_replay_takes_the_skeleton_switch_from_the_config_and_the_flag_alike(tmp
 
 @pytest.fixture(scope="module")
 def shelf_replay(tmp_path_factory):
-    if not SHELF.is_dir():
-        pytest.skip("Shelf fixture missing: set EDGEPOSE_SHELF to the mmpose-shelf-campus/shelf folder")
+    if not DATA:
+        pytest.skip(FETCH_HINT)
     out = tmp_path_factory.mktemp("shelf") / "shelf.jsonl"
     run = edgepose("replay", "--calibration", str(SHELF / "calibration_shelf.json"), "--voxelpose-pickle",
                    str(SHELF / "pred_shelf_maskrcnn_hrnet_coco.pkl"), "--fps", "25", "--min-hits", "1",

@@ -176,7 +176,7 @@ def main():
     parser.add_argument("--pose2sim", default=".cache/pose2sim",
                         help="a recording folder with pose/<camera>_json/*.json and calibration/*.toml or "
                              "calibration.toml (default the Pose2Sim demo)")
-    parser.add_argument("--shelf", default="/work/shared/data/mmpose-shelf-campus/shelf")
+    parser.add_argument("--shelf", default=".cache/shelf-campus/shelf")
     parser.add_argument("--gate-px", type=float, default=40.0)
     args = parser.parse_args()
     pose2sim(args.pose2sim, args.gate_px)

@@ -29,6 +29,8 @@ tools/gen_proto.sh "$(mktemp -d)"            # installs the pinned protoc into .
 edgepose models fetch                         # real models for the real-model tests
 tools/fetch-test-media.sh
 tools/fetch-pose2sim-demo.sh                  # the public 4-camera recording for the real-recording tests
+tools/fetch-shelf-campus.sh ${EDGEPOSE_SHELF_CAMPUS:+--from "$EDGEPOSE_SHELF_CAMPUS"} \
+  || echo "test.sh: the Shelf/Campus fixtures could not be fetched (GitHub unreachable?): their tests skip" >&2
 
 echo "== Python 3.7 check of the code that runs on the board"
 vermin -t=3.7- --no-tips --violations --eval-annotations --exclude-regex '_pb2\.py$' proto device cli
