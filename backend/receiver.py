@@ -17,7 +17,7 @@ def bind_socket(context: zmq.Context, kind: int, endpoint: str, what: str,
                 socket_security: Optional[security.SocketSecurity] = None) -> zmq.Socket:
     """A socket of `kind` with `options` (and LINGER 0) bound to `endpoint`; a failure names the config key
     `endpoints.<what>`. With `socket_security` (curve) it is a CURVE server: only clients the context's
-    `security.Authenticator` admits get in."""
+    `edgepose.auth` Authenticator admits get in."""
     sock = context.socket(kind)
     sock.setsockopt(zmq.LINGER, 0)
     for option, value in (options or {}).items():

@@ -9,6 +9,7 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 import zmq
+from edgepose.auth.authenticator import start_authenticator
 from edgepose.proto import security
 from edgepose.proto.calibration import load_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, bind_endpoint, feedback_topic
@@ -60,9 +61,9 @@ class BackendService:
         ep = {name: bind_endpoint(value, plain) for name, value in config["endpoints"].items()}
         # CURVE on all three sockets; one ZAP handler admits the allow-listed sensors and consumers.
         socket_security = security.backend_security(config)
-        self.auth = security.start_authenticator(self.context, socket_security,
-                                                 config["security"]["allowed_keys_dir"], "backend",
-                                                 self.log_interval_s)
+        self.auth = start_authenticator(self.context, socket_security,
+                                        config["security"]["allowed_keys_dir"], "backend",
+                                        self.log_interval_s)
         self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s,
                                  socket_security=socket_security, max_future_s=sync["max_future_s"],
                                  max_past_s=sync["max_past_s"])

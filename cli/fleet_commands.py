@@ -94,7 +94,7 @@ def _security(args, name: str):
 def _fleet_serve(args) -> int:
     import signal
 
-    from edgepose.backend import fleet
+    from edgepose.fleet import server as fleet
     from edgepose.proto import keys
 
     socket_security = _security(args, "fleet")
@@ -115,7 +115,7 @@ def _fleet_serve(args) -> int:
 
 
 def _fleet_request(args, message):
-    from edgepose.backend import fleet
+    from edgepose.fleet import server as fleet
     from edgepose.proto import keys, security
 
     socket_security = _security(args, "admin")

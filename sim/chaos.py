@@ -194,7 +194,7 @@ def fuzz_fleet(count: int, seed: int = 0) -> Dict[str, int]:
     """`count` mutated sensor messages (hello, status, ack, unknown kinds, wrong part counts) into the ROUTER of
     a real plain-mode FleetServer and `count` mutated operator requests into its REP (each must get an
     answer); then a valid status request. Counters: sent, handled, dropped, admin_sent, admin_answered."""
-    from edgepose.backend.fleet import FleetServer
+    from edgepose.fleet.server import FleetServer
 
     with tempfile.TemporaryDirectory() as folder:
         server = FleetServer(os.path.join(folder, "state"), "tcp://127.0.0.1:*")

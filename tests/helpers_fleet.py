@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import zmq
+from edgepose.auth.authenticator import start_authenticator
 from edgepose.proto import keys, security, topics, wire
 from test_device_app import PERSON
 
@@ -112,7 +113,7 @@ class Fleet:
 
     def status(self):
         """The status table by sensor, asked in-process as `edgepose fleet status --json` asks it."""
-        from edgepose.backend.fleet import request
+        from edgepose.fleet.server import request
 
         operator = security.load_security(security.CURVE, os.path.join(self.site.state, "keys", "admin.key_secret"),
                                           "operator")
@@ -147,7 +148,7 @@ class Backend:
     def __init__(self, site: Site):
         self.context = zmq.Context()
         sec = site.security("backend")
-        self.auth = security.start_authenticator(self.context, sec, os.path.join(site.root, "backend", "allowed"),
+        self.auth = start_authenticator(self.context, sec, os.path.join(site.root, "backend", "allowed"),
                                                  "test backend", log_interval_s=1.0)
         self.pull = self.context.socket(zmq.PULL)
         self.pub = self.context.socket(zmq.PUB)

@@ -8,12 +8,13 @@ import time
 
 import pytest
 import zmq
-from edgepose.backend.fleet import FleetServer
+from edgepose.auth.authenticator import start_authenticator
 from edgepose.backend.receiver import Receiver
 from edgepose.device.config_agent import ConfigAgent
 from edgepose.device.feedback_receiver import FeedbackReceiver
 from edgepose.device.reconnect import ABSENT, Backoff, HealingSocket
 from edgepose.device.sender import FrameSender
+from edgepose.fleet.server import FleetServer
 from edgepose.proto import keys, security, topics, wire
 from edgepose.proto.config import parse_sensor_config
 from helpers_fleet import Site, free_port
@@ -43,7 +44,7 @@ class Backend:
     def __init__(self, site, allowed, port, pub_port):
         self.context = zmq.Context()
         sec = site.security("backend")
-        self.auth = security.start_authenticator(self.context, sec, allowed, "backend")
+        self.auth = start_authenticator(self.context, sec, allowed, "backend")
         self.receiver = retry(lambda: Receiver("tcp://127.0.0.1:%d" % port, context=self.context, socket_security=sec))
         self.pub = self.context.socket(zmq.PUB)
         self.pub.setsockopt(zmq.LINGER, 0)

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import zmq
+from edgepose.auth.authenticator import start_authenticator
 from edgepose.backend.receiver import Receiver
 from edgepose.proto import keys, security, topics, wire
 from edgepose.proto.config import parse_backend_config, parse_sensor_config
@@ -31,7 +32,7 @@ class TestBackendSockets:
         site = Site(str(tmp_path))
         context = zmq.Context()
         sec = site.security("backend")
-        auth = security.start_authenticator(context, sec, os.path.join(site.root, "backend", "allowed"),
+        auth = start_authenticator(context, sec, os.path.join(site.root, "backend", "allowed"),
                                             "backend", log_interval_s=0.6)
         receiver = Receiver("tcp://127.0.0.1:*", context=context, socket_security=sec)
         pub = context.socket(zmq.PUB)
@@ -58,7 +59,7 @@ class TestBackendSockets:
         site, receiver, pub, pub_port, auth = backend
         context = zmq.Context()
         try:
-            caplog.set_level(logging.WARNING, logger="edgepose.proto.security")
+            caplog.set_level(logging.WARNING, logger="edgepose.auth.authenticator")
             cam1 = (self.client(site, context, zmq.PUSH, "cam1", receiver.endpoint),
                     self.client(site, context, zmq.SUB, "cam1", "tcp://127.0.0.1:%d" % pub_port))
             got = {"cam1": [], "intruder": []}
@@ -142,7 +143,7 @@ def test_plain_mode_is_explicit_and_warns_at_start(tmp_path, caplog):
     plain = security.sensor_security(parse_sensor_config("security: {mode: plain}\n"))
     assert not plain.curve and "NOT encrypted" in caplog.text
     backend = parse_backend_config("security: {mode: plain}\n")
-    assert security.start_authenticator(zmq.Context.instance(), security.backend_security(backend), None, "b") is None
+    assert start_authenticator(zmq.Context.instance(), security.backend_security(backend), None, "b") is None
     with pytest.raises(Exception, match="security.mode"):
         parse_sensor_config("security: {mode: none}\n")
 

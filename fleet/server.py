@@ -20,6 +20,7 @@ from typing import Any, Dict, List, Optional
 
 import yaml
 import zmq
+from edgepose.auth.authenticator import Authenticator
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import files, security, topics, yaml_text
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
@@ -181,7 +182,7 @@ class FleetServer:
         self.auth = None
         self._key_names: Optional[Dict[str, str]] = None
         if socket_security.curve:
-            self.auth = security.Authenticator(self.context, {SENSORS_DOMAIN: allowed_dir, ADMIN_DOMAIN: admins_dir},
+            self.auth = Authenticator(self.context, {SENSORS_DOMAIN: allowed_dir, ADMIN_DOMAIN: admins_dir},
                                                "fleet", log_interval_s)
             self._key_names = self.auth.key_names(SENSORS_DOMAIN)
         self.router = self._bind(zmq.ROUTER, topics.bind_endpoint(endpoint, plain), socket_security, SENSORS_DOMAIN)

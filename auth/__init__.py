@@ -1,0 +1,1 @@
+"""Server-side authentication: who may connect to the backend and fleet sockets, and as what."""
