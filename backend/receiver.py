@@ -1,12 +1,15 @@
 """The backend's PULL socket for `Frame2D` messages: receive, decode and validate, count and drop bad ones."""
 import logging
 import time
-from typing import Callable, Dict, List, Optional
+from typing import TYPE_CHECKING, Callable, Dict, List, Optional
 
 import zmq
 from edgepose.proto import security
 from edgepose.proto.topics import MAX_MESSAGE_BYTES
 from edgepose.proto.wire import Frame2D, WireError, decode_frame2d_many
+
+if TYPE_CHECKING:
+    from edgepose.auth.authenticator import Authenticator
 
 log = logging.getLogger(__name__)
 MAX_WINDOW_IDS = 256   # sensor ids counted one by one in `Receiver.out_of_window`; the rest under "*"
@@ -16,14 +19,14 @@ def bind_socket(context: zmq.Context, kind: int, endpoint: str, what: str,
                 options: Optional[Dict[int, int]] = None,
                 socket_security: Optional[security.SocketSecurity] = None) -> zmq.Socket:
     """A socket of `kind` with `options` (and LINGER 0) bound to `endpoint`; a failure names the config key
-    `endpoints.<what>`. With `socket_security` (curve) it is a CURVE server: only clients the context's
-    `edgepose.auth` Authenticator admits get in."""
+    `endpoints.<what>`. With `socket_security` (curve) it is a CURVE server of ZAP domain `what`: only clients
+    whose key the context's `edgepose.auth` Authenticator files under a role of that domain get in."""
     sock = context.socket(kind)
     sock.setsockopt(zmq.LINGER, 0)
     for option, value in (options or {}).items():
         sock.setsockopt(option, value)
     if socket_security is not None:
-        security.secure_server(sock, socket_security)
+        security.secure_server(sock, socket_security, what)
     try:
         sock.bind(endpoint)
     except zmq.ZMQError as exc:
@@ -45,12 +48,17 @@ class Receiver:
     clock (`clock_ns`) is dropped and counted per sensor in `out_of_window[sensor_id]["future" | "past"]`
     (ids beyond the first MAX_WINDOW_IDS counted under "*"): a client with a skewed or hostile clock must not
     hold frame sets open or age the tracks. None: no bound on that side (offline tools, tests).
+
+    With `auth` (curve) a frame is taken only from the sensor its key is filed as: a frame whose sensor_id is
+    not its key's identity is dropped and counted in `spoofed[key identity]["claimed id"]`, one from a key
+    removed from the allow-list since it connected in `revoked`.
     """
 
     def __init__(self, endpoint: str, *, context: Optional[zmq.Context] = None, rcvhwm: int = 1000,
                  log_interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic,
                  socket_security: Optional[security.SocketSecurity] = None, max_future_s: Optional[float] = None,
-                 max_past_s: Optional[float] = None, clock_ns: Callable[[], int] = time.time_ns):
+                 max_past_s: Optional[float] = None, clock_ns: Callable[[], int] = time.time_ns,
+                 auth: Optional["Authenticator"] = None):
         for key, value in (("max_future_s", max_future_s), ("max_past_s", max_past_s)):
             if value is not None and not value >= 0:
                 raise ValueError(f"sync.{key}: {value!r} must be >= 0 seconds (such as 0.5 ahead, 30 behind)")
@@ -68,6 +76,9 @@ class Receiver:
         self.max_past_ns = None if max_past_s is None else int(max_past_s * 1e9)
         self._clock_ns = clock_ns
         self.out_of_window: Dict[str, Dict[str, int]] = {}
+        self.auth = auth
+        self.spoofed: Dict[str, Dict[str, int]] = {}
+        self.revoked = 0
 
     def _bad(self, reason: str, kind: str = "malformed") -> None:
         """Log a dropped frame at most once per interval; a malformed one is counted in `malformed`."""
@@ -85,26 +96,36 @@ class Receiver:
         it in one batch (`decode_frame2d_many`: every sensor's frame at about the cost of one)."""
         if not self.socket.poll(timeout_ms, zmq.POLLIN):
             return []
-        payloads = []
+        payloads, senders = [], []
         for _ in range(max_messages):
             try:
-                parts = self.socket.recv_multipart(zmq.NOBLOCK, copy=True)
+                parts = self.socket.recv_multipart(zmq.NOBLOCK, copy=False)
             except zmq.Again:
                 break
             self.received += 1
             if len(parts) != 1:
                 self._bad(f"expected a single-part message, got {len(parts)} parts")
                 continue
-            payloads.append(parts[0])
-        return self.decode(payloads)
+            if self.auth is not None:
+                who = self.auth.identify(parts[0])
+                if who is None:
+                    self.revoked += 1
+                    self._bad("its key was removed from the allow-list after it connected", "revoked")
+                    continue
+                senders.append(who[1])
+            payloads.append(parts[0].bytes)
+        return self.decode(payloads, senders if self.auth is not None else None)
 
-    def decode(self, payloads: List[bytes]) -> List[Frame2D]:
-        """The frames among `payloads`, in order; a malformed one is counted, logged (see above) and dropped."""
+    def decode(self, payloads: List[bytes], senders: Optional[List[str]] = None) -> List[Frame2D]:
+        """The frames among `payloads`, in order; a malformed one is counted, logged (see above) and dropped.
+        `senders`: the sensor id each payload's key is filed as (None: not checked)."""
         frames = []
         now_ns = self._clock_ns()
-        for payload, result in zip(payloads, decode_frame2d_many(payloads)):
+        for index, (payload, result) in enumerate(zip(payloads, decode_frame2d_many(payloads))):
             if isinstance(result, WireError):
                 self._bad(str(result))
+            elif senders is not None and result.sensor_id != senders[index]:
+                self._spoofed(senders[index], result)
             elif not self._in_window(result, now_ns):
                 continue
             else:
@@ -112,6 +133,14 @@ class Receiver:
                 if self.tap is not None:
                     self.tap(result.sensor_id, payload, time.time_ns())
         return frames
+
+    def _spoofed(self, key_id: str, frame: Frame2D) -> None:
+        """Count and log a frame sent under another sensor's id (per key, the claimed ids bounded)."""
+        claims = self.spoofed.setdefault(key_id, {})
+        claimed = frame.sensor_id[:64] if frame.sensor_id in claims or len(claims) < MAX_WINDOW_IDS else "*"
+        claims[claimed] = claims.get(claimed, 0) + 1
+        self._bad(f"the key of sensor {key_id!r} sent a frame as sensor {frame.sensor_id[:64]!r}: a key speaks "
+                  "only for the id its file is named after (allowed_keys_dir/sensors/ID.key)", "spoofed")
 
     def _in_window(self, frame: Frame2D, now_ns: int) -> bool:
         """Whether the frame's capture stamp is within the window around `now_ns`; else counted and logged."""

@@ -10,6 +10,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 import zmq
 from edgepose.auth.authenticator import start_authenticator
+from edgepose.auth.subscriptions import GuardedPublisher, consumers_only, feedback_policy
 from edgepose.proto import security
 from edgepose.proto.calibration import load_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, bind_endpoint, feedback_topic
@@ -59,22 +60,25 @@ class BackendService:
         self.context = context or zmq.Context()
         plain = config["security"]["mode"] == security.PLAIN   # plain: wildcard defaults bind loopback only
         ep = {name: bind_endpoint(value, plain) for name, value in config["endpoints"].items()}
-        # CURVE on all three sockets; one ZAP handler admits the allow-listed sensors and consumers.
+        # CURVE on all three sockets; one ZAP handler admits each socket's roles (edgepose.auth): frames from
+        # sensors, each as its own id; feedback to its sensor and to consumers; skeletons to consumers.
         socket_security = security.backend_security(config)
         self.auth = start_authenticator(self.context, socket_security,
                                         config["security"]["allowed_keys_dir"], "backend",
-                                        self.log_interval_s)
+                                        self.log_interval_s, config["security"]["allowed_keys_reload_s"])
         self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s,
                                  socket_security=socket_security, max_future_s=sync["max_future_s"],
-                                 max_past_s=sync["max_past_s"])
+                                 max_past_s=sync["max_past_s"], auth=self.auth)
         self.max_publish_age_ns = int(sync["max_publish_age_s"] * 1e9)
         self.stale_sets = 0
-        self.feedback_pub = bind_socket(self.context, zmq.PUB, ep["feedback"], "feedback",
-                                        socket_security=socket_security)
-        self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons",
-                                         socket_security=socket_security)
+        self.feedback_pub = GuardedPublisher(bind_socket(self.context, zmq.XPUB, ep["feedback"], "feedback",
+                                                         {zmq.XPUB_MANUAL: 1}, socket_security),
+                                             self.auth, feedback_policy, "feedback")
+        self.skeletons_pub = GuardedPublisher(bind_socket(self.context, zmq.XPUB, ep["skeletons"], "skeletons",
+                                                          {zmq.XPUB_MANUAL: 1}, socket_security),
+                                              self.auth, consumers_only, "skeletons")
         if self.auth is not None:
-            self.auth.watch(self.receiver.socket, self.feedback_pub, self.skeletons_pub)
+            self.auth.watch(self.receiver.socket, self.feedback_pub.socket, self.skeletons_pub.socket)
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.recorder = None
         if config["output"]["mcap"]:
@@ -118,6 +122,11 @@ class BackendService:
         log.info("backend: %s; malformed %d, failed sets %d, stale sets %d, capture stamps out of window %s",
                  stats.line(seconds), self.receiver.malformed, self.failed_sets, self.stale_sets,
                  self.receiver.out_of_window or "none")
+        if self.auth is not None:
+            log.info("backend: refused: handshakes %d, frames under another sensor's id %s, frames of revoked keys "
+                     "%d, subscriptions %d; revoked connections closed %d", self.auth.denied,
+                     self.receiver.spoofed or "none", self.receiver.revoked,
+                     self.feedback_pub.refused + self.skeletons_pub.refused, self.auth.revoked)
         active = self.sync.active()
         for sid, st in self.sync.stats().items():
             rate = (st.received - self._received.get(sid, 0)) / seconds
@@ -140,6 +149,8 @@ class BackendService:
         log.info("backend: %d cameras %s; frames on %s", len(self.cameras), [c.name for c in self.cameras],
                  self.receiver.endpoint)
         while not self.stop_event.is_set():
+            self.feedback_pub.drain()
+            self.skeletons_pub.drain()
             for frame in self.receiver.receive(poll_ms):
                 self.sync.push(frame, time.time_ns())
             while True:

@@ -2,6 +2,7 @@
 
 import json
 import os
+import time
 from typing import Optional
 
 from .errors import CliError
@@ -28,6 +29,27 @@ def register(subparsers) -> None:
     check.add_argument("path", help="NAME.key_secret or NAME.key")
     check.add_argument("--json", action="store_true", help="print the result as JSON")
     check.set_defaults(func=_keys_check)
+
+    allow = keys_sub.add_parser("allow", help="file a public key under a role and identity in an allow-list",
+                                description="Writes DIR/ROLE/NAME.key: the key then speaks as NAME in ROLE only "
+                                            "(sensors: frames and feedback of sensor NAME; consumers: skeletons and "
+                                            "all feedback; admins: fleet operators). Running servers pick it up.")
+    allow.add_argument("role", help="sensors, consumers or admins")
+    allow.add_argument("name", help="the identity: the sensor id for a sensor")
+    allow.add_argument("public_key", help="the client's NAME.key file")
+    allow.add_argument("--dir", required=True, help="the allow-list folder (the backend's security.allowed_keys_dir)")
+    allow.set_defaults(func=_keys_allow)
+    revoke = keys_sub.add_parser("revoke", help="remove a key from an allow-list (running servers cut it off)")
+    revoke.add_argument("role", help="sensors, consumers or admins")
+    revoke.add_argument("name", help="the identity it was filed as")
+    revoke.add_argument("--dir", required=True, help="the allow-list folder")
+    revoke.set_defaults(func=_keys_revoke)
+    migrate = keys_sub.add_parser("migrate", help="move a single allow-list folder of before roles into sensors/ "
+                                                  "and consumers/")
+    migrate.add_argument("dir", help="the allow-list folder that holds NAME.key files directly")
+    migrate.add_argument("--consumer", action="append", default=[], metavar="NAME",
+                         help="a key that is a consumer's (view, record), not a sensor's; repeat for each")
+    migrate.set_defaults(func=_keys_migrate)
 
     prov = subparsers.add_parser(
         "provision", help="per-board bundles from an inventory, or apply one at first boot",
@@ -163,7 +185,8 @@ def _fleet_status(args) -> int:
     if args.json:
         print(json.dumps(reply["sensors"]))
         return 0
-    header = ("sensor", "online", "version", "desired", "last ack", "fps", "drops", "temp C", "uptime s")
+    header = ("sensor", "online", "version", "desired", "last ack", "fps", "drops", "temp C", "uptime s",
+              "first boot")
     rows = [header]
     for row in reply["sensors"]:
         ack = row["last_ack"]
@@ -172,11 +195,24 @@ def _fleet_status(args) -> int:
         temps = " ".join("%s=%.0f" % item for item in sorted(row["temperatures_c"].items())) or "-"
         rows.append((row["sensor"], "yes" if row["online"] else "no", _show(row["version"]),
                      _show(row["desired_version"]), ack_text, _show(row["fps"]), _show(row["drops"]), temps,
-                     _show(None if row["uptime_s"] is None else round(row["uptime_s"]))))
+                     _show(None if row["uptime_s"] is None else round(row["uptime_s"])),
+                     _first_boot(row.get("provisioning"))))
     widths = [max(len(r[i]) for r in rows) for i in range(len(header) - 1)]
     for r in rows:
         print("  ".join(cell.ljust(width) for cell, width in zip(r, widths)) + "  " + r[-1])
     return 0
+
+
+def _first_boot(status) -> str:
+    """The first-boot column: "-" (not reported), the state, or the failed step with when, why and the fix."""
+    if not status:
+        return "-"
+    when = ""
+    if status.get("updated_ns"):
+        when = " " + time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime(status["updated_ns"] / 1e9))
+    if status.get("state") == "failed":
+        return "failed at %s%s: %s (fix: %s)" % (status.get("step"), when, status.get("error"), status.get("fix"))
+    return "%s%s" % (status.get("state") or "?", " at " + status["step"] if status.get("state") == "running" else "")
 
 
 def _show(value) -> str:
@@ -218,6 +254,42 @@ def _keys_check(args) -> int:
     return 0
 
 
+def _keys_allow(args) -> int:
+    from edgepose.proto.keys import KeyFileError
+
+    from . import provision
+
+    try:
+        path = provision.allow_key(args.dir, args.role, args.name, args.public_key)
+    except (provision.ProvisionError, KeyFileError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {path}: the key speaks as {args.name} in role {args.role}")
+    return 0
+
+
+def _keys_revoke(args) -> int:
+    from . import provision
+
+    try:
+        path = provision.revoke_key(args.dir, args.role, args.name)
+    except (provision.ProvisionError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"removed {path}: running servers refuse it from their next re-read (security.allowed_keys_reload_s)")
+    return 0
+
+
+def _keys_migrate(args) -> int:
+    from . import provision
+
+    try:
+        moved = provision.migrate_allow_list(args.dir, args.consumer)
+    except (provision.ProvisionError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    for role, names in moved.items():
+        print(f"{role}: {', '.join(names) or '-'}")
+    return 0
+
+
 def _provision(args) -> int:
     from edgepose.proto.keys import KeyFileError
 
@@ -235,12 +307,12 @@ def _provision(args) -> int:
     except (provision.ProvisionError, KeyFileError) as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        print(json.dumps({"bundles": bundles, "allowlist": os.path.join(args.out, "allowlist")}))
+        print(json.dumps({"bundles": bundles, "allowlist": os.path.join(args.out, "allowlist", "sensors")}))
     else:
         for path in bundles:
             print(f"wrote bundle {path}")
-        print(f"copy {os.path.join(args.out, 'allowlist')}/*.key into the backend's and fleet's allow-list "
-              "folders")
+        print(f"copy {os.path.join(args.out, 'allowlist', 'sensors')}/*.key into the backend's "
+              "allowed_keys_dir/sensors/ and the fleet's STATE/allowed/ (each key speaks for its file's sensor id)")
     return 0
 
 

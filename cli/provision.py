@@ -9,6 +9,9 @@ A bundle is a folder the first-boot unit (``edgepose-firstboot.service``) applie
     keys/ID.key, keys/ID.key_secret    the board's CURVE keypair (0644 / 0600)
     keys/backend.key, keys/fleet.key   the servers' public keys the board trusts
 
+and ``allowlist/sensors/ID.key`` beside the bundles: each board's public key filed under its sensor id, for
+the backend's ``allowed_keys_dir/sensors/`` and the fleet's ``STATE/allowed/``.
+
 The inventory (YAML)::
 
     backend: {host: 10.0.0.2, public_key: keys/backend.key}     # paths relative to the inventory
@@ -29,6 +32,7 @@ import os
 import re
 import shutil
 import signal
+import time
 from typing import Any, Dict, List, Optional
 
 import yaml
@@ -240,7 +244,8 @@ def yaml_text(doc: Any) -> str:
 
 
 def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
-    """One bundle folder per board under ``out_dir``, plus ``allowlist/`` with every board's public key.
+    """One bundle folder per board under ``out_dir``, plus ``allowlist/sensors/ID.key`` with every board's
+    public key filed under its sensor id (the binding the backend and fleet check: that key speaks for ID only).
 
     A board's existing keypair is kept (re-running after an inventory change does not rotate keys).
     Returns the bundle folders.
@@ -250,7 +255,7 @@ def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
         text = yaml_text(sensor_config(board, inventory["defaults"], inventory["fleet_endpoint"]))
         _check_sensor_config(text, f"inventory board {board['sensor_id']}: sensor.yaml (defaults + board)")
         configs[board["sensor_id"]] = text
-    allow = os.path.join(out_dir, "allowlist")
+    allow = os.path.join(out_dir, "allowlist", "sensors")
     os.makedirs(allow, exist_ok=True)
     written = []
     for board in inventory["boards"]:
@@ -347,8 +352,8 @@ class ApplyError(ProvisionError):
 
 
 def read_status(root: str = "/") -> Optional[Dict[str, Any]]:
-    """The first-boot status file (state running/failed/done, step, error, fix), None when absent or
-    unreadable (a status must never stop the sensor)."""
+    """The first-boot status file (state running/failed/done, step, error, fix, updated_ns), None when absent
+    or unreadable (a status must never stop the sensor). The sensor's config agent reports it in its hello."""
     try:
         doc = _read_yaml(os.path.join(root, STATUS_FILE), "provisioning status")
     except ProvisionError:
@@ -426,7 +431,7 @@ class _Transaction:
         self.status = status
 
     def _save(self, **fields: Any) -> None:
-        self.status.update(fields)
+        self.status.update(fields, updated_ns=time.time_ns())
         _write(self.path, yaml_text(self.status))
 
     def run(self, steps: List[Any]) -> None:
@@ -504,3 +509,75 @@ def find_bundle(candidates: List[str]) -> Optional[str]:
         if os.path.isfile(os.path.join(folder, "bundle.yaml")):
             return folder
     return None
+
+
+# --- allow-lists: the key-to-role/id binding (a NAME.key file under ALLOWED/ROLE/) ------------------------
+
+def _role(role: str) -> str:
+    if role not in keys.ROLE_FOLDERS:
+        raise ProvisionError(f"role {role!r}: expected {', '.join(keys.ROLE_FOLDERS[:-1])} or "
+                             f"{keys.ROLE_FOLDERS[-1]}")
+    return role
+
+
+def _filed(folder: str, public: bytes) -> Optional[str]:
+    """The name under which `public` is filed in `folder`, or None."""
+    for entry in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if entry.endswith(keys.PUBLIC_SUFFIX):
+            try:
+                if keys.load_public_key(os.path.join(folder, entry)) == public:
+                    return entry[:-len(keys.PUBLIC_SUFFIX)]
+            except keys.KeyFileError:
+                continue
+    return None
+
+
+def allow_key(allowed_dir: str, role: str, name: str, public_path: str) -> str:
+    """File the public key of `public_path` as ALLOWED/ROLE/NAME.key (the key then speaks as NAME in that role;
+    servers pick it up while running). Refuses a name taken or a key filed under another name in that role."""
+    folder = os.path.join(allowed_dir, _role(role))
+    target = keys.key_paths(folder, name)[0]
+    public = keys.load_public_key(public_path)
+    other = _filed(folder, public)
+    if other is not None:
+        raise ProvisionError(f"that key is already filed as {role}/{other}: one key speaks for one {role[:-1]}; "
+                             f"revoke it first (`edgepose keys revoke {role} {other} --dir {allowed_dir}`)")
+    if os.path.lexists(target):
+        raise ProvisionError(f"{target} exists: {role[:-1]} {name} has a key; revoke it first to replace it")
+    for each in keys.BACKEND_ROLE_FOLDERS + (role,):
+        os.makedirs(os.path.join(allowed_dir, each), exist_ok=True)
+    _write(target, _read_text(public_path), keys.PUBLIC_MODE)
+    return target
+
+
+def revoke_key(allowed_dir: str, role: str, name: str) -> str:
+    """Remove ALLOWED/ROLE/NAME.key; running servers refuse the key from their next re-read on and close its
+    connections."""
+    target = keys.key_paths(os.path.join(allowed_dir, _role(role)), name)[0]
+    try:
+        os.remove(target)
+    except FileNotFoundError:
+        raise ProvisionError(f"no key {target} to revoke") from None
+    return target
+
+
+def migrate_allow_list(allowed_dir: str, consumers: List[str]) -> Dict[str, List[str]]:
+    """Move the key files of a single allow-list folder (the layout before roles) into its role folders:
+    `consumers` (names) into consumers/, every other one into sensors/. Returns {role: names moved}."""
+    flat = sorted(n[:-len(keys.PUBLIC_SUFFIX)] for n in os.listdir(allowed_dir) if n.endswith(keys.PUBLIC_SUFFIX))
+    unknown = sorted(set(consumers) - set(flat))
+    if unknown:
+        raise ProvisionError(f"--consumer {', '.join(unknown)}: no such key file in {allowed_dir} "
+                             f"(it holds {', '.join(flat) or 'none'})")
+    moved: Dict[str, List[str]] = {role: [] for role in keys.BACKEND_ROLE_FOLDERS}
+    for role in keys.BACKEND_ROLE_FOLDERS:
+        os.makedirs(os.path.join(allowed_dir, role), exist_ok=True)
+    for name in flat:
+        role = "consumers" if name in consumers else "sensors"
+        source = os.path.join(allowed_dir, name + keys.PUBLIC_SUFFIX)
+        target = os.path.join(allowed_dir, role, name + keys.PUBLIC_SUFFIX)
+        if os.path.lexists(target):
+            raise ProvisionError(f"cannot move {source}: {target} exists already; remove one of them")
+        os.rename(source, target)
+        moved[role].append(name)
+    return moved

@@ -304,6 +304,8 @@ def _agent_factory(config: Dict[str, object], config_path: str, slot: list, sock
     """The config agent of the sensor: live keys go into the running pipeline; models, runtime and crop
     rebuild it in-process (a failure to build raises, so the agent rolls back); keys of what the process
     opens once take effect when systemd restarts it (the agent asks the loop to exit after the ack)."""
+    from edgepose.cli.provision import read_status  # the first-boot status, reported to the fleet
+
     from .config_agent import LIVE_KEYS, ConfigAgent, needs_process_restart
 
     def apply(new: Dict[str, object], changed: List[str]) -> None:
@@ -325,7 +327,7 @@ def _agent_factory(config: Dict[str, object], config_path: str, slot: list, sock
     def make(status: Callable[[], Dict]) -> "ConfigAgent":
         return ConfigAgent(config["fleet"]["endpoint"], config_path, config, text, apply, socket_security, fleet_key,
                            status=status, status_interval_s=config["fleet"]["status_interval_s"],
-                           health_timeout_s=config["fleet"]["health_timeout_s"])
+                           health_timeout_s=config["fleet"]["health_timeout_s"], provisioning=read_status)
     return make
 
 

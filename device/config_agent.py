@@ -88,6 +88,19 @@ def read_temperatures(root: str = "/sys/class/thermal") -> Dict[str, float]:
     return temps
 
 
+def provisioning_message(status: Dict[str, Any]) -> Any:
+    """The first-boot status file's fields (`edgepose.cli.provision.read_status`) as a ProvisioningStatus,
+    each text cut to what a hello should carry; fields of the wrong type are left out."""
+    def text(key: str, limit: int) -> str:
+        value = status.get(key)
+        return value[:limit] if isinstance(value, str) else ""
+
+    updated = status.get("updated_ns")
+    valid_time = isinstance(updated, int) and not isinstance(updated, bool) and 0 <= updated < 1 << 64
+    return pb.ProvisioningStatus(state=text("state", 16), step=text("step", 32), error=text("error", 500),
+                                 fix=text("fix", 300), updated_ns=updated if valid_time else 0)
+
+
 class OfferRejected(ValueError):
     """An offer that is not applied; the message is the ack's error text."""
 
@@ -173,13 +186,15 @@ class ConfigAgent:
     health signal of a restarted pipeline) and `poll()` often. Counters: `applied`, `rejected`,
     `rolled_back`, `malformed`. `exit_requested` is set when an applied config changed a key of
     `PROCESS_PREFIXES`: the app should then exit non-zero so systemd starts it with the new file.
+    `provisioning()` gives the board's first-boot status (or None), reported in each hello.
     """
 
     def __init__(self, endpoint: str, config_path: str, running: Dict[str, Any], running_text: str,
                  apply: Apply, socket_security: security.SocketSecurity, fleet_key: Optional[bytes],
                  status: Optional[Callable[[], Dict[str, Any]]] = None, status_interval_s: float = 5.0,
                  health_timeout_s: float = 20.0, software_version: str = "",
-                 context: Optional[zmq.Context] = None, clock: Callable[[], float] = time.monotonic):
+                 context: Optional[zmq.Context] = None, clock: Callable[[], float] = time.monotonic,
+                 provisioning: Optional[Callable[[], Optional[Dict[str, Any]]]] = None):
         self.config_path = config_path
         self.good_path = config_path + ".good"
         self.running, self.running_text = running, running_text
@@ -190,6 +205,7 @@ class ConfigAgent:
         self.applied = self.rejected = self.rolled_back = self.malformed = 0
         self.exit_requested = False
         self._apply, self._status, self._clock = apply, status or dict, clock
+        self._provisioning = provisioning or (lambda: None)
         self._started = clock()
         self._next_hello = self._started
         self._probation = None  # type: Optional[_Probation]
@@ -268,9 +284,12 @@ class ConfigAgent:
         return True
 
     def _send_hello_and_status(self, now: float) -> None:
-        self._send(HELLO, pb.SensorHello(sensor_id=self.sensor_id, config_version=self.running["version"],
-                                         config_sha256=sha256_text(self.running_text),
-                                         software_version=self.software_version))
+        hello = pb.SensorHello(sensor_id=self.sensor_id, config_version=self.running["version"],
+                               config_sha256=sha256_text(self.running_text), software_version=self.software_version)
+        provisioning = self._provisioning()
+        if provisioning is not None:
+            hello.provisioning.CopyFrom(provisioning_message(provisioning))
+        self._send(HELLO, hello)
         figures = dict(self._status())
         temps = figures.pop("temperatures_c", None)
         status = pb.SensorStatus(sensor_id=self.sensor_id, time_ns=time.time_ns(), uptime_s=now - self._started,

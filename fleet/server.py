@@ -20,6 +20,7 @@ from typing import Any, Dict, List, Optional
 
 import yaml
 import zmq
+from edgepose.auth import allowlist
 from edgepose.auth.authenticator import Authenticator
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import files, security, topics, yaml_text
@@ -168,7 +169,7 @@ class FleetServer:
     def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
                  admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
-                 log_interval_s: float = 5.0):
+                 log_interval_s: float = 5.0, reload_s: float = 1.0):
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
         self.sensors: Dict[str, Dict[str, Any]] = {}
@@ -179,12 +180,11 @@ class FleetServer:
         plain = not socket_security.curve
         admin_endpoint = operator_endpoint(admin_endpoint, state_dir, plain)
         self.context = zmq.Context()
-        self.auth = None
-        self._key_names: Optional[Dict[str, str]] = None
-        if socket_security.curve:
-            self.auth = Authenticator(self.context, {SENSORS_DOMAIN: allowed_dir, ADMIN_DOMAIN: admins_dir},
-                                               "fleet", log_interval_s)
-            self._key_names = self.auth.key_names(SENSORS_DOMAIN)
+        self.auth: Optional[Authenticator] = None
+        if socket_security.curve:  # sensors/ID.key speak for sensor ID on the ROUTER; admins on the REP
+            self.auth = Authenticator(self.context, {allowlist.SENSORS: allowed_dir, allowlist.ADMINS: admins_dir},
+                                      {SENSORS_DOMAIN: (allowlist.SENSORS,), ADMIN_DOMAIN: (allowlist.ADMINS,)},
+                                      "fleet", log_interval_s, reload_s)
         self.router = self._bind(zmq.ROUTER, topics.bind_endpoint(endpoint, plain), socket_security, SENSORS_DOMAIN)
         self.router.setsockopt(zmq.MAXMSGSIZE, 64 * 1024)
         old_umask = os.umask(0o177)  # an ipc:// socket file is created 0600: only the fleet's user connects
@@ -251,8 +251,12 @@ class FleetServer:
                 continue
             routing, kind, payload = parts[0].bytes, parts[1].bytes, parts[2].bytes
             key_name = None
-            if self._key_names is not None:
-                key_name = self._key_names.get(parts[1].get("User-Id"))
+            if self.auth is not None:
+                who = self.auth.identify(parts[1])
+                if who is None:
+                    self._drop("a message from a key removed from the allow-list since it connected: refused")
+                    continue
+                key_name = who[1]
             self._handle(routing, kind, payload, key_name)
 
     def _handle(self, routing: bytes, kind: bytes, payload: bytes, key_name: Optional[str]) -> None:
@@ -266,10 +270,6 @@ class FleetServer:
             self._drop("%s does not decode (%s)" % (kind.decode(), exc))
             return
         sid = message.sensor_id
-        if self._key_names is not None and key_name is None:
-            self._drop("a client whose key is not among the allowed key files said it is sensor %r: refused"
-                       % sid[:70])
-            return
         if key_name is not None and sid != key_name:
             self._drop("a client with key %s.key said it is sensor %r: refused" % (key_name, sid))
             return
@@ -284,7 +284,7 @@ class FleetServer:
         sensor.update(routing=routing, last_seen=time.monotonic())
         if kind == HELLO:
             sensor.update(version=message.config_version, sha256=message.config_sha256,
-                          software=message.software_version)
+                          software=message.software_version, provisioning=_provisioning(message))
             try:
                 self._give_all(sid, message.config_version)
                 self._reconcile(sid, message.config_version, message.config_sha256)
@@ -325,7 +325,7 @@ class FleetServer:
     def _provisioned(self, sid: str) -> bool:
         """Whether `sid` may have state on disk: in curve mode every admitted sensor (its key file names it);
         in plain mode only ids the state already holds (an operator pushed to them)."""
-        return self._key_names is not None or sid in self.state.history
+        return self.auth is not None or sid in self.state.history
 
     def _unprovisioned(self) -> int:
         return sum(1 for sid in self.sensors if not self._provisioned(sid))
@@ -366,7 +366,10 @@ class FleetServer:
 
     def _answer_admin(self) -> None:
         try:
-            request = parse_request(self.admin.recv(zmq.NOBLOCK))
+            frame = self.admin.recv(zmq.NOBLOCK, copy=False)
+            if self.auth is not None and self.auth.identify(frame) is None:
+                raise FleetError("this operator key was removed from the admins' allow-list")
+            request = parse_request(frame.bytes)
             command = {"push": self.push, "status": self.status, "rollback": self.rollback}.get(request.get("cmd"))
             if command is None:
                 raise FleetError("unknown command %r: push, status or rollback" % request.get("cmd"))
@@ -453,8 +456,18 @@ class FleetServer:
                 "last_ack": last, "fps": sensor.get("fps"),
                 "drops": (sensor["frames_dropped"] + sensor["sends_dropped"]) if "fps" in sensor else None,
                 "temperatures_c": sensor.get("temperatures_c", {}), "uptime_s": sensor.get("uptime_s"),
+                "provisioning": sensor.get("provisioning"),
             })
         return {"sensors": rows}
+
+
+def _provisioning(hello: Any) -> Optional[Dict[str, Any]]:
+    """The first-boot status a hello carries (state, step, error, fix, updated_ns), None when it has none."""
+    if not hello.HasField("provisioning"):
+        return None
+    status = hello.provisioning
+    return {"state": status.state, "step": status.step, "error": status.error, "fix": status.fix,
+            "updated_ns": status.updated_ns or None}
 
 
 def _file_version(text: str) -> Optional[int]:

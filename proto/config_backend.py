@@ -121,7 +121,10 @@ BACKEND_SCHEMA = {
     "security": {
         "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, keys checked; plain: lab bench only (warns)"),
         "secret_key": Field(STATE + "keys/backend.key_secret", text, "the backend's backend.key_secret (0600)", True),
-        "allowed_keys_dir": Field(STATE + "allowed", text, "folder of the clients' (sensors, consumers) public keys", True),
+        "allowed_keys_dir": Field(STATE + "allowed", text, "allow-list: sensors/ID.key (frames as ID, feedback of ID) "
+                                  "and consumers/NAME.key (skeletons, all feedback)", True),
+        "allowed_keys_reload_s": Field(1.0, number(0, 3600, low_open=True),
+                                       "seconds between re-reads of the allow-list (a removed key is cut off)"),
     },
 }
 

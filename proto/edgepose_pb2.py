@@ -56,6 +56,7 @@ Feedback2D = _message_class(_POOL, DESCRIPTOR.message_types_by_name["Feedback2D"
 CaptureTime = _message_class(_POOL, DESCRIPTOR.message_types_by_name["CaptureTime"])
 Skeletons3D = _message_class(_POOL, DESCRIPTOR.message_types_by_name["Skeletons3D"])
 SensorHello = _message_class(_POOL, DESCRIPTOR.message_types_by_name["SensorHello"])
+ProvisioningStatus = _message_class(_POOL, DESCRIPTOR.message_types_by_name["ProvisioningStatus"])
 ConfigOffer = _message_class(_POOL, DESCRIPTOR.message_types_by_name["ConfigOffer"])
 ConfigAck = _message_class(_POOL, DESCRIPTOR.message_types_by_name["ConfigAck"])
 SensorStatus = _message_class(_POOL, DESCRIPTOR.message_types_by_name["SensorStatus"])

@@ -17,6 +17,10 @@ PUBLIC_SUFFIX = ".key"
 SECRET_SUFFIX = ".key_secret"
 PUBLIC_MODE = 0o644
 SECRET_MODE = 0o600
+# An allow-list folder holds one folder per role; a public key filed there as NAME.key is bound to that role
+# and identity (`edgepose.auth.allowlist`; the backend's allowed_keys_dir has sensors/ and consumers/).
+ROLE_FOLDERS = ("sensors", "consumers", "admins")
+BACKEND_ROLE_FOLDERS = ROLE_FOLDERS[:2]
 
 _BANNER = (
     "#   ****  Generated on {} by edgepose (zmq.curve_keypair)  ****\n"

@@ -108,7 +108,7 @@ def fuzz_backend(count: int, seed: int = 0) -> Dict[str, int]:
         thread.start()
         context = zmq.Context()
         push = _socket(context, zmq.PUSH, service.receiver.endpoint)
-        sub = _socket(context, zmq.SUB, service.skeletons_pub.getsockopt_string(zmq.LAST_ENDPOINT),
+        sub = _socket(context, zmq.SUB, service.skeletons_pub.socket.getsockopt_string(zmq.LAST_ENDPOINT),
                       SUBSCRIBE=topics.SKELETONS_TOPIC)
         try:
             rng = np.random.RandomState(seed)

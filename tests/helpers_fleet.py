@@ -36,21 +36,28 @@ def free_port() -> int:
 
 class Site:
     """Keys and folders of a test deployment under `root`: the fleet's state folder (its keypair, the
-    operator 'admin', allow-lists), the backend's keypair and allow-list, the sensor cam1 and an intruder."""
+    operator 'admin', allow-lists), the backend's keypair and allow-list (role layout: sensors/ cam1,
+    consumers/ viewer), the sensors cam1 and cam2, a viewer and an intruder."""
 
     def __init__(self, root: str):
         self.root = root
         self.state = os.path.join(root, "fleet")
         self.keys = os.path.join(root, "keys")
-        for folder in ("fleet/keys", "fleet/allowed", "fleet/admins", "backend/allowed", "keys"):
+        for folder in ("fleet/keys", "fleet/allowed", "fleet/admins", "backend/allowed/sensors",
+                       "backend/allowed/consumers", "keys"):
             os.makedirs(os.path.join(root, folder), exist_ok=True)
         keys.generate_keypair("fleet", os.path.join(self.state, "keys"))
         keys.generate_keypair("admin", os.path.join(self.state, "keys"))
-        for name in ("backend", "cam1", "intruder"):
+        for name in ("backend", "cam1", "cam2", "viewer", "intruder"):
             keys.generate_keypair(name, self.keys)
         self.copy_public(os.path.join(self.state, "keys", "admin.key"), os.path.join(self.state, "admins"))
         self.copy_public(self.public("cam1"), os.path.join(self.state, "allowed"))
-        self.copy_public(self.public("cam1"), os.path.join(root, "backend", "allowed"))
+        self.copy_public(self.public("cam1"), self.backend_allowed("sensors"))
+        self.copy_public(self.public("viewer"), self.backend_allowed("consumers"))
+
+    def backend_allowed(self, role: str = "") -> str:
+        """The backend's allow-list folder, or its folder of `role`."""
+        return os.path.join(self.root, "backend", "allowed", role)
 
     @staticmethod
     def copy_public(path: str, folder: str) -> None:
@@ -148,13 +155,13 @@ class Backend:
     def __init__(self, site: Site):
         self.context = zmq.Context()
         sec = site.security("backend")
-        self.auth = start_authenticator(self.context, sec, os.path.join(site.root, "backend", "allowed"),
+        self.auth = start_authenticator(self.context, sec, site.backend_allowed(),
                                                  "test backend", log_interval_s=1.0)
         self.pull = self.context.socket(zmq.PULL)
         self.pub = self.context.socket(zmq.PUB)
-        for sock in (self.pull, self.pub):
+        for sock, domain in ((self.pull, "frames"), (self.pub, "feedback")):
             sock.setsockopt(zmq.LINGER, 0)
-            security.secure_server(sock, sec)
+            security.secure_server(sock, sec, domain)
         self.pull.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
         self.frames_port = self.pull.bind_to_random_port("tcp://127.0.0.1")
         self.feedback_port = self.pub.bind_to_random_port("tcp://127.0.0.1")

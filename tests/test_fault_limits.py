@@ -158,7 +158,7 @@ def test_backend_never_publishes_a_stale_frame_set(tmp_path):
     for sock in (push, sub):
         sock.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, topics.SKELETONS_TOPIC)
-    sub.connect(service.skeletons_pub.getsockopt_string(zmq.LAST_ENDPOINT))
+    sub.connect(service.skeletons_pub.socket.getsockopt_string(zmq.LAST_ENDPOINT))
     push.connect(service.receiver.endpoint)
     rng = np.random.RandomState(0)
     try:

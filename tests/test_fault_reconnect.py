@@ -48,7 +48,7 @@ class Backend:
         self.receiver = retry(lambda: Receiver("tcp://127.0.0.1:%d" % port, context=self.context, socket_security=sec))
         self.pub = self.context.socket(zmq.PUB)
         self.pub.setsockopt(zmq.LINGER, 0)
-        security.secure_server(self.pub, sec)
+        security.secure_server(self.pub, sec, "feedback")
         retry(lambda: self.pub.bind("tcp://127.0.0.1:%d" % pub_port))
 
     def close(self):
@@ -94,7 +94,8 @@ def sensor(tmp_path):
 def test_sensor_comes_back_when_the_backend_allows_its_key(sensor, tmp_path):
     site, port, pub_port, sender, feedback = sensor
     empty = str(tmp_path / "empty-allow-list")
-    os.makedirs(empty)
+    os.makedirs(os.path.join(empty, "sensors"))
+    os.makedirs(os.path.join(empty, "consumers"))
     backend = Backend(site, empty, port, pub_port)
     try:
         frames, seen = pump(sender, feedback, backend, lambda f, s: sender.link.rebuilds >= 2
@@ -103,7 +104,7 @@ def test_sensor_comes_back_when_the_backend_allows_its_key(sensor, tmp_path):
         assert sender.link.refusals >= 2 and sender.link.rebuilds >= 1 and feedback.link.rebuilds >= 1
     finally:
         backend.close()
-    backend = Backend(site, os.path.join(site.root, "backend", "allowed"), port, pub_port)
+    backend = Backend(site, site.backend_allowed(), port, pub_port)
     try:
         frames, seen = pump(sender, feedback, backend, lambda f, s: f and s, WAIT_S)
         assert {f.sensor_id for f in frames} == {"cam1"} and seen > 0
@@ -154,7 +155,7 @@ def test_sensor_comes_back_after_a_foreign_service_held_the_backend_port(sensor)
     finally:
         for service in foreign:
             service.close()
-    backend = Backend(site, os.path.join(site.root, "backend", "allowed"), port, pub_port)
+    backend = Backend(site, site.backend_allowed(), port, pub_port)
     try:
         frames, seen = pump(sender, feedback, backend, lambda f, s: f and s, WAIT_S)
         assert {f.sensor_id for f in frames} == {"cam1"} and seen > 0
@@ -180,7 +181,7 @@ def test_a_stopped_backend_reads_as_down_not_as_refusing(tmp_path):
 
 def test_oversized_frames_are_counted_and_the_largest_allowed_arrives_under_curve(sensor, tmp_path):
     site, port, pub_port, sender, feedback = sensor
-    backend = Backend(site, os.path.join(site.root, "backend", "allowed"), port, pub_port)
+    backend = Backend(site, site.backend_allowed(), port, pub_port)
     try:
         pump(sender, feedback, backend, lambda f, s: f, WAIT_S)
         assert not sender.send(b"\0" * (topics.MAX_PAYLOAD_BYTES + 1)) and sender.oversized == 1

@@ -32,12 +32,11 @@ class TestBackendSockets:
         site = Site(str(tmp_path))
         context = zmq.Context()
         sec = site.security("backend")
-        auth = start_authenticator(context, sec, os.path.join(site.root, "backend", "allowed"),
-                                            "backend", log_interval_s=0.6)
-        receiver = Receiver("tcp://127.0.0.1:*", context=context, socket_security=sec)
+        auth = start_authenticator(context, sec, site.backend_allowed(), "backend", log_interval_s=0.6)
+        receiver = Receiver("tcp://127.0.0.1:*", context=context, socket_security=sec, auth=auth)
         pub = context.socket(zmq.PUB)
         pub.setsockopt(zmq.LINGER, 0)
-        security.secure_server(pub, sec)
+        security.secure_server(pub, sec, "feedback")
         pub_port = pub.bind_to_random_port("tcp://127.0.0.1")
         yield site, receiver, pub, pub_port, auth
         receiver.close()
@@ -168,7 +167,7 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         "calibration: %s\nendpoints: {frames: 'tcp://127.0.0.1:%d', feedback: 'tcp://127.0.0.1:%d', "
         "skeletons: 'tcp://127.0.0.1:%d'}\nlogging: {interval_s: 1.0}\nsecurity: {secret_key: %s, "
         "allowed_keys_dir: %s}\n" % ((tmp_path / "rig.yaml",) + tuple(ports) + (
-            os.path.join(site.keys, "backend.key_secret"), os.path.join(site.root, "backend", "allowed"))))
+            os.path.join(site.keys, "backend.key_secret"), site.backend_allowed())))
     proc, started = start_logged(["backend", "run", "--config", tmp_path / "backend.yaml"], "frames on")
     context = zmq.Context()
     try:
@@ -192,7 +191,7 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         proc.terminate()
         _, err = proc.communicate(timeout=20)
     err = "".join(started) + err
-    assert REFUSED in err and "backend: 1 allowed client key(s)" in err
+    assert REFUSED in err and "backend: 1 allowed sensors key(s)" in err
     rates = re.findall(r"sensor cam1: ([0-9.]+) msg/s", err)
     assert rates and all(float(rate) == 0 for rate in rates), err  # nothing of the intruder's got through
     assert "malformed 0" in err and "stopped after 0 frame sets" in err

@@ -65,7 +65,7 @@ def test_bundles_per_board(site, tmp_path, capsys):
         assert os.stat(bundle).st_mode & 0o777 == 0o700
         assert os.stat(bundle / "keys" / f"{sid}.key_secret").st_mode & 0o777 == 0o600
         assert (bundle / "keys" / "backend.key").read_text() == (tmp_path / "keys/backend.key").read_text()
-        assert (out / "allowlist" / f"{sid}.key").read_text() == (bundle / "keys" / f"{sid}.key").read_text()
+        assert (out / "allowlist" / "sensors" / f"{sid}.key").read_text() == (bundle / "keys" / f"{sid}.key").read_text()
     cam1 = yaml.safe_load((out / "cam1/sensor.yaml").read_text())
     assert cam1["sensor"] == {"id": "cam1"} and cam1["version"] == 1
     assert cam1["camera"] == {"source": "/dev/video0", "width": 640, "height": 480, "fps": 30}
