@@ -32,7 +32,6 @@ import os
 import re
 import shutil
 import signal
-import time
 from typing import Any, Dict, List, Optional
 
 import yaml
@@ -352,8 +351,19 @@ class ApplyError(ProvisionError):
 
 
 def read_status(root: str = "/") -> Optional[Dict[str, Any]]:
-    """The first-boot status file (state running/failed/done, step, error, fix, updated_ns), None when absent
-    or unreadable (a status must never stop the sensor). The sensor's config agent reports it in its hello."""
+    """The first-boot status file (state running/failed/done, step, error, fix) and when it was last written
+    (updated_ns), None when absent or unreadable (a status must never stop the sensor). The sensor's config
+    agent reports it in its hello."""
+    doc = _status_file(root)
+    try:
+        written_ns = os.stat(os.path.join(root, STATUS_FILE)).st_mtime_ns  # when its last step wrote it
+    except OSError:
+        return None
+    return None if doc is None else dict(doc, updated_ns=written_ns)
+
+
+def _status_file(root: str) -> Optional[Dict[str, Any]]:
+    """The status file's mapping as written, None when absent or unreadable."""
     try:
         doc = _read_yaml(os.path.join(root, STATUS_FILE), "provisioning status")
     except ProvisionError:
@@ -375,12 +385,12 @@ def apply_first(candidates: List[str], root: str = "/", board_serial: Optional[s
     for folder in candidates:  # a kill during removal left the renamed bundle: finish deleting it
         leftover = os.path.normpath(folder) + REMOVING_SUFFIX
         if os.path.isdir(leftover):
-            _Transaction(root, read_status(root) or {"done": []}).run(
+            _Transaction(root, _status_file(root) or {"done": []}).run(
                 [("remove", functools.partial(shutil.rmtree, leftover))])
     bundle = find_bundle(candidates)
     if bundle is not None:
         return apply_bundle(bundle, root=root, board_serial=board_serial, remove=remove)
-    status = read_status(root)
+    status = _status_file(root)
     marker = os.path.join(root, PROVISIONED_MARKER)
     removed = status is not None and "hostname" in status.get("done", []) and status.get("step") in (
         "remove", "marker")
@@ -431,7 +441,7 @@ class _Transaction:
         self.status = status
 
     def _save(self, **fields: Any) -> None:
-        self.status.update(fields, updated_ns=time.time_ns())
+        self.status.update(fields)
         _write(self.path, yaml_text(self.status))
 
     def run(self, steps: List[Any]) -> None:
