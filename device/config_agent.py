@@ -379,7 +379,9 @@ class ConfigAgent:
             self._roll_back(offer, previous, "version %d failed to start: %s" % (offer.version, exc))
             return
         self.running, self.running_text = config, offer.yaml
-        if all(key in LIVE_KEYS for key in changed):
+        # A change that needs a new process is proved by that process (its trial), never here: this process
+        # still sends to the old endpoint, so a repair of a dead one could never prove itself in it.
+        if all(key in LIVE_KEYS for key in changed) or any(needs_process_restart(key) for key in changed):
             self._good(offer, changed)
         else:
             self._frames = 0
@@ -391,11 +393,20 @@ class ConfigAgent:
         goes on trial (`begin_boot`, `_check_trial`), whose end is acked again (APPLIED or ROLLED_BACK)."""
         self.status_interval_s = self.running["fleet"]["status_interval_s"]
         self.health_timeout_s = self.running["fleet"]["health_timeout_s"]
+        on_trial = self._trial is not None and not self._trial.get("result")
         if any(needs_process_restart(key) for key in changed):
+            # A new restart-class config replaces one still on trial (the repair of a dead endpoint): the old
+            # trial must not end after this, or its rollback would put `.good` back over the repair.
+            self._trial = None
             write_trial(self.config_path, {"version": offer.version, "sha256": offer.sha256, "boots": 0})
             log.info("config version %d: on trial: the next start proves it, or the last known good comes "
                      "back", offer.version)
             self.exit_requested = True
+        elif on_trial:  # a live change on top of a config on trial: the trial goes on, for this version
+            self._trial.update(version=offer.version, sha256=offer.sha256)
+            write_trial(self.config_path, self._trial)
+            log.info("config version %d: stays on trial (the restart-class change it carries is not proven yet)",
+                     offer.version)
         else:
             write_atomic(self.good_path, self.running_text)
         self._ack(offer, pb.ConfigAck.APPLIED)
