@@ -13,10 +13,11 @@ from edgepose.auth.authenticator import start_authenticator
 from edgepose.auth.subscriptions import GuardedPublisher, consumers_only, feedback_policy
 from edgepose.proto import security
 from edgepose.proto.calibration import load_calibration
-from edgepose.proto.topics import SKELETONS_TOPIC, bind_endpoint, feedback_topic
+from edgepose.proto.topics import RECEIPTS_TOPIC, SKELETONS_TOPIC, bind_endpoint, feedback_topic
 
 from .jsonl import JsonlWriter
 from .pipeline import Pipeline, pipeline_from_config, single_threaded_blas
+from .receipts import RECEIPT_INTERVAL_S, ReceiptBook
 from .receiver import Receiver, bind_socket
 from .recording import McapRecorder, session_attachments
 from .sync import FrameSync
@@ -86,6 +87,7 @@ class BackendService:
         if self.recorder is not None:
             self.receiver.tap = self.recorder.frame
         self.stop_event = threading.Event()
+        self.receipts = ReceiptBook()   # published each second for the fleet (its sender-health evidence)
         self._unknown_logged: Dict[str, int] = {}
         self._received: Dict[str, int] = {}
         self.failed_sets = 0
@@ -146,13 +148,19 @@ class BackendService:
     def run(self, poll_ms: int = 5) -> None:
         """Receive, sync, fuse and publish until `stop_event` is set."""
         stats, last_log = Stats(), time.monotonic()
+        next_receipt = last_log
         log.info("backend: %d cameras %s; frames on %s", len(self.cameras), [c.name for c in self.cameras],
                  self.receiver.endpoint)
         while not self.stop_event.is_set():
             self.feedback_pub.drain()
             self.skeletons_pub.drain()
-            for frame in self.receiver.receive(poll_ms):
+            frames = self.receiver.receive(poll_ms)
+            self.receipts.count(frames, time.time_ns())
+            for frame in frames:
                 self.sync.push(frame, time.time_ns())
+            if time.monotonic() >= next_receipt:
+                next_receipt = time.monotonic() + RECEIPT_INTERVAL_S
+                self.skeletons_pub.send_multipart([RECEIPTS_TOPIC, self.receipts.payload()])
             while True:
                 now = time.time_ns()
                 frame_set = self.sync.pop(now)
@@ -168,6 +176,7 @@ class BackendService:
             if time.monotonic() - last_log >= self.log_interval_s:
                 self._log_stats(stats, time.monotonic() - last_log)
                 stats, last_log = Stats(), time.monotonic()
+        next_receipt = last_log
         self._log_stats(stats, max(time.monotonic() - last_log, 1e-3))
 
     def close(self) -> None:

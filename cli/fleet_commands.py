@@ -77,6 +77,11 @@ def _register_fleet(subparsers) -> None:
     serve.add_argument("--allowed-keys", help="folder of the sensors' public keys (default STATE/allowed)")
     serve.add_argument("--admin-keys", help="folder of the operators' public keys (default STATE/admins)")
     serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
+    serve.add_argument("--backend", metavar="ENDPOINT",
+                       help="the backend's skeletons endpoint (tcp://HOST:5557): its receipts judge each new config's "
+                            "sender health and give `status` its rx fps (the fleet's key must be in the backend's "
+                            "allowed_keys_dir/consumers/)")
+    serve.add_argument("--backend-key", help="the backend's public key (default STATE/keys/backend.key)")
     serve.set_defaults(func=_fleet_serve)
     push = sub.add_parser("push", help="validate a sensor config and make it the desired one")
     target = push.add_mutually_exclusive_group(required=True)
@@ -117,14 +122,19 @@ def _fleet_serve(args) -> int:
     import signal
 
     from edgepose.fleet import server as fleet
-    from edgepose.proto import keys
+    from edgepose.proto import keys, security
 
     socket_security = _security(args, "fleet")
     try:
+        backend_key = None
+        if args.backend:
+            backend_key = security.server_public_key(
+                socket_security, args.backend_key or os.path.join(args.state, "keys", "backend" + keys.PUBLIC_SUFFIX),
+                "--backend-key")
         server = fleet.FleetServer(args.state, args.endpoint, args.admin_endpoint, socket_security,
                                    allowed_dir=args.allowed_keys or os.path.join(args.state, "allowed"),
                                    admins_dir=args.admin_keys or os.path.join(args.state, "admins"),
-                                   resend_s=args.resend_s)
+                                   resend_s=args.resend_s, backend_endpoint=args.backend, backend_key=backend_key)
     except (keys.KeyFileError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -185,7 +195,7 @@ def _fleet_status(args) -> int:
     if args.json:
         print(json.dumps(reply["sensors"]))
         return 0
-    header = ("sensor", "online", "version", "desired", "last ack", "fps", "drops", "temp C", "uptime s",
+    header = ("sensor", "online", "version", "desired", "last ack", "fps", "rx fps", "drops", "temp C", "uptime s",
               "first boot")
     rows = [header]
     for row in reply["sensors"]:
@@ -194,7 +204,8 @@ def _fleet_status(args) -> int:
                                                           ": " + ack["error"] if ack["error"] else "")
         temps = " ".join("%s=%.0f" % item for item in sorted(row["temperatures_c"].items())) or "-"
         rows.append((row["sensor"], "yes" if row["online"] else "no", _show(row["version"]),
-                     _show(row["desired_version"]), ack_text, _show(row["fps"]), _show(row["drops"]), temps,
+                     _show(row["desired_version"]), ack_text, _show(row["fps"]), _show(row.get("received_fps")),
+                     _show(row["drops"]), temps,
                      _show(None if row["uptime_s"] is None else round(row["uptime_s"])),
                      _first_boot(row.get("provisioning"))))
     widths = [max(len(r[i]) for r in rows) for i in range(len(header) - 1)]

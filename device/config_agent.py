@@ -31,6 +31,7 @@ from .reconnect import HANDSHAKE_IVL_MS, HealingSocket
 log = logging.getLogger(__name__)
 
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
+RECEIPT = topics.FLEET_RECEIPT
 # Keys that change without restarting the pipeline (gains, thresholds, periods, log level).
 LIVE_KEYS = frozenset([
     "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
@@ -210,6 +211,8 @@ class ConfigAgent:
         self._next_hello = self._started
         self._probation = None  # type: Optional[_Probation]
         self._frames = 0
+        self._receipts = False  # the fleet forwards the backend's receipts: they, not `_frames`, prove a config
+        self._received_version = None  # type: Optional[int]  # newest config version the backend took frames of
         files.remove_stale_temps(config_path)
         files.remove_stale_temps(self.good_path)
         self._trial = read_trial(config_path)
@@ -308,6 +311,9 @@ class ConfigAgent:
                                             result=result, error=error, running_version=self.running["version"]))
 
     def _handle(self, parts: List[bytes]) -> None:
+        if len(parts) == 2 and parts[0] == RECEIPT:
+            self._receipt(parts[1])
+            return
         if len(parts) != 2 or parts[0] != OFFER:
             self._malformed("expected 2 parts [b'offer', ConfigOffer], got %d parts" % len(parts))
             return
@@ -317,6 +323,28 @@ class ConfigAgent:
             self._malformed("ConfigOffer does not decode (%s)" % exc)
             return
         self._accept(offer)
+
+    def _receipt(self, payload: bytes) -> None:
+        """The backend's receipt of this sensor's frames, forwarded by the fleet."""
+        try:
+            receipt = pb.parse(pb.SensorReceipt, payload)
+        except DecodeError as exc:
+            self._malformed("SensorReceipt does not decode (%s)" % exc)
+            return
+        if receipt.sensor_id != self.sensor_id:
+            self._malformed("a receipt for sensor %r reached sensor %r" % (receipt.sensor_id[:64], self.sensor_id))
+            return
+        self._receipts = True
+        if receipt.frames > 0:
+            self._received_version = receipt.config_version
+
+    def delivered(self) -> bool:
+        """Whether frames of the running config reach the backend: by the backend's receipt once the fleet
+        forwards receipts (the sensor's own socket cannot tell a backend that takes its frames from one that
+        does not), else by frames its socket took."""
+        if self._receipts:
+            return self._received_version == self.running["version"]
+        return self._frames > 0
 
     def _malformed(self, reason: str) -> None:
         self.malformed += 1
@@ -430,27 +458,28 @@ class ConfigAgent:
         if now < self._trial_deadline:
             return
         self._trial = None
-        if self._frames > 0:  # ran health_timeout_s and sent frames: proved
+        if self.delivered():  # ran health_timeout_s and its frames reached the backend: proved
             write_atomic(self.good_path, self.running_text)
             end_trial(self.config_path)
             self._ack(offer, pb.ConfigAck.APPLIED)
         else:
-            trial.update(result="ROLLED_BACK", error="version %d sent no frame within %g s of its start; rolled "
-                         "back to the last known good" % (trial["version"], self.health_timeout_s))
+            trial.update(result="ROLLED_BACK", error="version %d sent no frame %swithin %g s of its start; "
+                         "rolled back to the last known good" % (
+                             trial["version"], "the backend took " if self._receipts else "", self.health_timeout_s))
             write_trial(self.config_path, trial)
             restore_last_good(self.config_path)
             self.exit_requested = True
 
     def _check_probation(self, now: float) -> None:
         probation = self._probation
-        if self._frames > 0:
+        if self.delivered():
             self._probation = None
             self._good(probation.offer, probation.changed)
         elif now >= probation.deadline:
             self._probation = None
             previous = self._good_config(), self._read(self.good_path)
-            self._roll_back(probation.offer, previous, "version %d sent no frame within %g s" % (
-                probation.offer.version, self.health_timeout_s))
+            self._roll_back(probation.offer, previous, "version %d sent no frame %swithin %g s" % (
+                probation.offer.version, "the backend took " if self._receipts else "", self.health_timeout_s))
 
     def _good_config(self) -> Dict[str, Any]:
         return parse_sensor_config(self._read(self.good_path), self.good_path,

@@ -22,6 +22,8 @@ import yaml
 import zmq
 from edgepose.auth import allowlist
 from edgepose.auth.authenticator import Authenticator
+from edgepose.device.reconnect import HealingSocket
+from edgepose.device.sender import connect_socket
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import files, security, topics, yaml_text
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
@@ -32,6 +34,7 @@ from google.protobuf.message import DecodeError
 log = logging.getLogger(__name__)
 
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
+RECEIPT = topics.FLEET_RECEIPT
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
 PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
@@ -169,7 +172,8 @@ class FleetServer:
     def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
                  admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
-                 log_interval_s: float = 5.0, reload_s: float = 1.0):
+                 log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoint: Optional[str] = None,
+                 backend_key: Optional[bytes] = None):
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
         self.sensors: Dict[str, Dict[str, Any]] = {}
@@ -199,6 +203,17 @@ class FleetServer:
             self.auth.watch(self.router, self.admin)
         self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
         self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.backend = None  # the backend's receipts (a consumer of its skeletons socket), when given
+        if backend_endpoint:
+            self.backend = HealingSocket(lambda watch: self._subscribe_receipts(backend_endpoint, socket_security,
+                                                                               backend_key, watch),
+                                         "fleet receipts from %s" % backend_endpoint)
+
+    def _subscribe_receipts(self, endpoint: str, socket_security: security.SocketSecurity,
+                            backend_key: Optional[bytes], watch: Any) -> zmq.Socket:
+        options = {zmq.LINGER: 0, zmq.MAXMSGSIZE: topics.MAX_MESSAGE_BYTES, zmq.SUBSCRIBE: topics.RECEIPTS_TOPIC}
+        return connect_socket(self.context, zmq.SUB, endpoint, options, "fleet serve --backend",
+                              "tcp://backend-host:5557", socket_security, backend_key, watch)
 
     def _bind(self, kind: int, endpoint: str, socket_security: security.SocketSecurity, domain: str) -> zmq.Socket:
         sock = self.context.socket(kind)
@@ -218,6 +233,8 @@ class FleetServer:
             sock = getattr(self, name, None)
             if sock is not None:
                 sock.close(0)
+        if getattr(self, "backend", None) is not None:
+            self.backend.close(0)
         self.context.term()
 
     def run(self) -> None:
@@ -231,7 +248,42 @@ class FleetServer:
                 self._drain_router()
             if self.admin in ready:
                 self._answer_admin()
+            if self.backend is not None:
+                self._take_receipts()
             self._resend_due()
+
+    # --- the backend's receipts -----------------------------------------------------------------------------
+
+    def _take_receipts(self) -> None:
+        """Record each sensor's receipt (config version, frames taken, rate) and forward it to the sensor,
+        one for every sensor heard from (frames=0 when the backend took none): its config agent proves a
+        new config by it, not by its own socket."""
+        self.backend.check()
+        while True:
+            try:
+                parts = self.backend.socket.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            try:
+                if len(parts) != 2 or parts[0] != topics.RECEIPTS_TOPIC:
+                    raise DecodeError("expected [%r, BackendReceipts], got %d parts" % (topics.RECEIPTS_TOPIC, len(parts)))
+                message = pb.parse(pb.BackendReceipts, parts[1])
+            except DecodeError as exc:
+                self._drop("backend receipts: %s" % exc)
+                continue
+            taken = {r.sensor_id: r for r in message.sensors}
+            now = time.monotonic()
+            for sid, sensor in self.sensors.items():
+                receipt = taken.get(sid) or pb.SensorReceipt(sensor_id=sid)
+                before = sensor.get("receipt")
+                fps = None
+                if before is not None and before["version"] == receipt.config_version and receipt.frames >= before["frames"]:
+                    fps = (receipt.frames - before["frames"]) / max(now - before["at"], 1e-3)
+                sensor["receipt"] = {"version": receipt.config_version, "frames": receipt.frames, "at": now, "fps": fps}
+                try:
+                    self.router.send_multipart([sensor["routing"], RECEIPT, receipt.SerializeToString()], zmq.NOBLOCK)
+                except zmq.ZMQError as exc:
+                    log.debug("receipt to %s not sent: %s", sid, exc)
 
     # --- sensors ------------------------------------------------------------------------------------------
 
@@ -359,6 +411,13 @@ class FleetServer:
             if self._online(self.sensors[sid]):
                 self._offer_if_behind(sid)
 
+    def _received_fps(self, sensor: Dict[str, Any]) -> Optional[float]:
+        """Frames per second the backend took from this sensor (None without a backend link or a recent receipt)."""
+        receipt = sensor.get("receipt")
+        if receipt is None or time.monotonic() - receipt["at"] > self.offline_after_s:
+            return None
+        return receipt["fps"] if receipt["fps"] is not None else (0.0 if not receipt["frames"] else None)
+
     def _online(self, sensor: Dict[str, Any]) -> bool:
         return time.monotonic() - sensor["last_seen"] < self.offline_after_s
 
@@ -457,6 +516,7 @@ class FleetServer:
                 "drops": (sensor["frames_dropped"] + sensor["sends_dropped"]) if "fps" in sensor else None,
                 "temperatures_c": sensor.get("temperatures_c", {}), "uptime_s": sensor.get("uptime_s"),
                 "provisioning": sensor.get("provisioning"),
+                "received_fps": self._received_fps(sensor),
             })
         return {"sensors": rows}
 

@@ -11,10 +11,12 @@ FLEET_ENDPOINT = "tcp://*:5560"        # ROUTER: remote configuration
 LOOPBACK = "127.0.0.1"
 
 SKELETONS_TOPIC = b"skeletons3d"
+RECEIPTS_TOPIC = b"receipts"           # on the skeletons socket: BackendReceipts, for the fleet (a consumer)
 
 # Fleet messages are two frames [kind, serialised protobuf]: sensor -> fleet HELLO (SensorHello), STATUS
 # (SensorStatus), ACK (ConfigAck); fleet -> sensor OFFER (ConfigOffer).
 FLEET_HELLO, FLEET_STATUS, FLEET_ACK, FLEET_OFFER = b"hello", b"status", b"ack", b"offer"
+FLEET_RECEIPT = b"receipt"             # fleet -> sensor: SensorReceipt, the backend's receipt of its frames
 
 # Receiving sockets refuse larger messages (zmq.MAXMSGSIZE), so a hostile length cannot make them allocate.
 MAX_MESSAGE_BYTES = 1 << 20

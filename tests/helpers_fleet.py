@@ -17,6 +17,9 @@ import time
 import numpy as np
 import zmq
 from edgepose.auth.authenticator import start_authenticator
+from edgepose.auth.subscriptions import GuardedPublisher, consumers_only
+from edgepose.backend.receipts import ReceiptBook
+from edgepose.backend.receiver import bind_socket
 from edgepose.proto import keys, security, topics, wire
 from test_device_app import PERSON
 
@@ -54,6 +57,7 @@ class Site:
         self.copy_public(self.public("cam1"), os.path.join(self.state, "allowed"))
         self.copy_public(self.public("cam1"), self.backend_allowed("sensors"))
         self.copy_public(self.public("viewer"), self.backend_allowed("consumers"))
+        self.copy_public(self.public("fleet"), self.backend_allowed("consumers"))  # it reads the receipts
 
     def backend_allowed(self, role: str = "") -> str:
         """The backend's allow-list folder, or its folder of `role`."""
@@ -99,14 +103,16 @@ def start_logged(args, ready: str):
 class Fleet:
     """`edgepose fleet serve` on loopback ports; `command(...)` runs push/status/rollback against it."""
 
-    def __init__(self, site: Site, resend_s: float = 1.0, ports=None):
+    def __init__(self, site: Site, resend_s: float = 1.0, ports=None, backend=None):
         self.site = site
         self.port, self.admin_port = ports or (free_port(), free_port())
         self.endpoint = "tcp://127.0.0.1:%d" % self.port
         self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
         self.process, self.log = start_logged(
             ["fleet", "serve", "--state", site.state, "--endpoint", self.endpoint, "--admin-endpoint",
-             self.admin_endpoint, "--resend-s", resend_s], "fleet serving")
+             self.admin_endpoint, "--resend-s", resend_s] + ([] if backend is None else [
+                 "--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]),
+            "fleet serving")
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -149,8 +155,9 @@ class Fleet:
 
 
 class Backend:
-    """A test backend: CURVE PULL for Frame2D and PUB publishing feedback (the person's true joints) for
-    cam1, with the backend's allow-list, in its own thread; `frames` collects what arrives."""
+    """A test backend: CURVE PULL for Frame2D, PUB publishing feedback (the person's true joints) for cam1
+    and the skeletons socket publishing the receipts of what arrived (`ReceiptBook`, for a fleet started with
+    this backend), with the backend's allow-list, in its own thread; `frames` collects what arrives."""
 
     def __init__(self, site: Site):
         self.context = zmq.Context()
@@ -165,15 +172,25 @@ class Backend:
         self.pull.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
         self.frames_port = self.pull.bind_to_random_port("tcp://127.0.0.1")
         self.feedback_port = self.pub.bind_to_random_port("tcp://127.0.0.1")
+        self.skeletons = GuardedPublisher(bind_socket(self.context, zmq.XPUB, "tcp://127.0.0.1:*", "skeletons",
+                                                      {zmq.XPUB_MANUAL: 1}, sec), self.auth, consumers_only, "skeletons")
+        self.skeletons_port = int(self.skeletons.socket.getsockopt_string(zmq.LAST_ENDPOINT).rsplit(":", 1)[1])
+        self.receipts = ReceiptBook()
         self.frames = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self):
+        next_receipt = time.monotonic()
         while not self._stop.is_set():
+            self.skeletons.drain()
             if self.pull.poll(50):
                 self.frames.append(wire.decode_frame2d(self.pull.recv()))
+                self.receipts.count(self.frames[-1:], time.time_ns())
+            if time.monotonic() >= next_receipt:
+                next_receipt = time.monotonic() + 0.3
+                self.skeletons.send_multipart([topics.RECEIPTS_TOPIC, self.receipts.payload()])
             now = time.time_ns()
             persons = wire.Persons2D(np.concatenate([PERSON.min(0), PERSON.max(0)])[None], np.ones(1),
                                      np.array([3]), PERSON[None], np.ones((1, 17)),
@@ -196,6 +213,7 @@ class Backend:
         self._stop.set()
         self._thread.join(5)
         self.auth.stop()
+        self.skeletons.close()
         self.context.destroy(linger=0)
 
 

@@ -38,14 +38,7 @@ def test_a_dead_sender_endpoint_is_repaired_by_a_push(tmp_path):
     systemd = Systemd(config)
     try:
         def until(predicate, timeout=60.0):
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline:
-                systemd.tend()
-                table = fleet.status()
-                if predicate(table.get("cam1") or {}):
-                    return table["cam1"]
-                time.sleep(0.2)
-            raise AssertionError("never: %s\n%s" % (fleet.status(), "".join(fleet.log[-20:])))
+            return until_row(fleet, systemd, predicate, timeout)
 
         until(lambda row: row.get("online") and row.get("version") == 1)
         dead = "tcp://127.0.0.1:%d" % free_port()
@@ -63,6 +56,18 @@ def test_a_dead_sender_endpoint_is_repaired_by_a_push(tmp_path):
         print(stop_process(systemd.process)[1][-4000:])
         fleet.stop()
         backend.close()
+
+
+def until_row(fleet, systemd, predicate, timeout=60.0):
+    """The fleet's status row of cam1 once `predicate(row)` holds (restarting the sensor meanwhile), else fail."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        systemd.tend()
+        table = fleet.status()
+        if predicate(table.get("cam1") or {}):
+            return table["cam1"]
+        time.sleep(0.2)
+    raise AssertionError("never: %s\n%s" % (fleet.status(), "".join(fleet.log[-20:])))
 
 
 def _proved(config):
