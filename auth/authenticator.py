@@ -137,8 +137,9 @@ class Authenticator:
 
     def _answer(self, request: list) -> None:
         """One ZAP request: [version, request id, domain, address, routing id, mechanism, credentials...]."""
-        if len(request) < 6:
-            return  # not a ZAP request: a REP must still answer something, and libzmq never sends these
+        if len(request) < 6:  # not a ZAP request (libzmq never sends one): refused, and the REP answers
+            self._zap.send_multipart([b"1.0", request[1] if len(request) > 1 else b"", b"500", b"bad request", b"", b""])
+            return
         version, request_id, domain, address, mechanism = (request[0], request[1], request[2], request[3],
                                                            request[5])
         roles = self.domains.get(domain.decode("utf-8", "replace"), ())
@@ -182,7 +183,8 @@ class Authenticator:
             if peer is None or _peer(fd) != peer:
                 continue  # that connection ended already (its descriptor may be another's by now)
             try:
-                socket.socket(fileno=os.dup(fd)).shutdown(socket.SHUT_RDWR)
+                with socket.socket(fileno=os.dup(fd)) as conn:
+                    conn.shutdown(socket.SHUT_RDWR)
             except OSError:
                 continue
             self.revoked += 1
