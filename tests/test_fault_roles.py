@@ -211,3 +211,31 @@ def test_keys_allow_and_revoke_write_the_role_binding(site, tmp_path):
     assert os.listdir(str(allowed / "sensors")) == []
     code, _, err = cli("keys", "revoke", "sensors", "cam7", "--dir", allowed)
     assert code == 2 and "no key" in err
+
+
+def test_an_operator_key_removed_from_the_fleet_is_refused_without_restart(site):
+    import threading
+
+    from edgepose.fleet.server import FleetError, FleetServer, request
+    from helpers_fleet import free_port
+
+    fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
+    server = FleetServer(site.state, "tcp://127.0.0.1:%d" % free_port(), "tcp://127.0.0.1:%d" % free_port(), fleet_sec,
+                         os.path.join(site.state, "allowed"), os.path.join(site.state, "admins"), reload_s=0.2)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    operator = security.load_security(security.CURVE, os.path.join(site.state, "keys", "admin.key_secret"), "operator")
+    fleet_key = keys.load_public_key(site.public("fleet"))
+    try:
+        assert request(server.admin_endpoint, {"cmd": "status"}, operator, fleet_key)["ok"]
+        os.remove(os.path.join(site.state, "admins", "admin.key"))
+        deadline = time.monotonic() + WAIT_S
+        while server.auth.allowed("admins") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with pytest.raises(FleetError, match="no answer from the fleet"):
+            request(server.admin_endpoint, {"cmd": "status"}, operator, fleet_key, timeout_s=1.0)
+        assert server.auth.denied >= 1
+    finally:
+        server.stop.set()
+        thread.join()
+        server.close()
