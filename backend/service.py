@@ -9,12 +9,15 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 import zmq
+from edgepose.auth.authenticator import start_authenticator
+from edgepose.auth.subscriptions import GuardedPublisher, consumers_only, feedback_policy
 from edgepose.proto import security
 from edgepose.proto.calibration import load_calibration
-from edgepose.proto.topics import SKELETONS_TOPIC, bind_endpoint, feedback_topic
+from edgepose.proto.topics import RECEIPTS_TOPIC, SKELETONS_TOPIC, bind_endpoint, feedback_topic
 
 from .jsonl import JsonlWriter
 from .pipeline import Pipeline, pipeline_from_config, single_threaded_blas
+from .receipts import RECEIPT_INTERVAL_S, ReceiptBook
 from .receiver import Receiver, bind_socket
 from .recording import McapRecorder, session_attachments
 from .sync import FrameSync
@@ -58,22 +61,25 @@ class BackendService:
         self.context = context or zmq.Context()
         plain = config["security"]["mode"] == security.PLAIN   # plain: wildcard defaults bind loopback only
         ep = {name: bind_endpoint(value, plain) for name, value in config["endpoints"].items()}
-        # CURVE on all three sockets; one ZAP handler admits the allow-listed sensors and consumers.
+        # CURVE on all three sockets; one ZAP handler admits each socket's roles (edgepose.auth): frames from
+        # sensors, each as its own id; feedback to its sensor and to consumers; skeletons to consumers.
         socket_security = security.backend_security(config)
-        self.auth = security.start_authenticator(self.context, socket_security,
-                                                 config["security"]["allowed_keys_dir"], "backend",
-                                                 self.log_interval_s)
+        self.auth = start_authenticator(self.context, socket_security,
+                                        config["security"]["allowed_keys_dir"], "backend",
+                                        self.log_interval_s, config["security"]["allowed_keys_reload_s"])
         self.receiver = Receiver(ep["frames"], context=self.context, log_interval_s=self.log_interval_s,
                                  socket_security=socket_security, max_future_s=sync["max_future_s"],
-                                 max_past_s=sync["max_past_s"])
+                                 max_past_s=sync["max_past_s"], auth=self.auth)
         self.max_publish_age_ns = int(sync["max_publish_age_s"] * 1e9)
         self.stale_sets = 0
-        self.feedback_pub = bind_socket(self.context, zmq.PUB, ep["feedback"], "feedback",
-                                        socket_security=socket_security)
-        self.skeletons_pub = bind_socket(self.context, zmq.PUB, ep["skeletons"], "skeletons",
-                                         socket_security=socket_security)
+        self.feedback_pub = GuardedPublisher(bind_socket(self.context, zmq.XPUB, ep["feedback"], "feedback",
+                                                         {zmq.XPUB_MANUAL: 1}, socket_security),
+                                             self.auth, feedback_policy, "feedback")
+        self.skeletons_pub = GuardedPublisher(bind_socket(self.context, zmq.XPUB, ep["skeletons"], "skeletons",
+                                                          {zmq.XPUB_MANUAL: 1}, socket_security),
+                                              self.auth, consumers_only, "skeletons")
         if self.auth is not None:
-            self.auth.watch(self.receiver.socket, self.feedback_pub, self.skeletons_pub)
+            self.auth.watch(self.receiver.socket, self.feedback_pub.socket, self.skeletons_pub.socket)
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.recorder = None
         if config["output"]["mcap"]:
@@ -81,6 +87,7 @@ class BackendService:
         if self.recorder is not None:
             self.receiver.tap = self.recorder.frame
         self.stop_event = threading.Event()
+        self.receipts = ReceiptBook()   # published each second for the fleet (its sender-health evidence)
         self._unknown_logged: Dict[str, int] = {}
         self._received: Dict[str, int] = {}
         self.failed_sets = 0
@@ -117,6 +124,11 @@ class BackendService:
         log.info("backend: %s; malformed %d, failed sets %d, stale sets %d, capture stamps out of window %s",
                  stats.line(seconds), self.receiver.malformed, self.failed_sets, self.stale_sets,
                  self.receiver.out_of_window or "none")
+        if self.auth is not None:
+            log.info("backend: refused: handshakes %d, frames under another sensor's id %s, frames of revoked keys "
+                     "%d, subscriptions %d; revoked connections closed %d", self.auth.denied,
+                     self.receiver.spoofed or "none", self.receiver.revoked,
+                     self.feedback_pub.refused + self.skeletons_pub.refused, self.auth.revoked)
         active = self.sync.active()
         for sid, st in self.sync.stats().items():
             rate = (st.received - self._received.get(sid, 0)) / seconds
@@ -136,11 +148,19 @@ class BackendService:
     def run(self, poll_ms: int = 5) -> None:
         """Receive, sync, fuse and publish until `stop_event` is set."""
         stats, last_log = Stats(), time.monotonic()
+        next_receipt = last_log
         log.info("backend: %d cameras %s; frames on %s", len(self.cameras), [c.name for c in self.cameras],
                  self.receiver.endpoint)
         while not self.stop_event.is_set():
-            for frame in self.receiver.receive(poll_ms):
+            self.feedback_pub.drain()
+            self.skeletons_pub.drain()
+            frames = self.receiver.receive(poll_ms)
+            self.receipts.count(frames, time.time_ns())
+            for frame in frames:
                 self.sync.push(frame, time.time_ns())
+            if time.monotonic() >= next_receipt:
+                next_receipt = time.monotonic() + RECEIPT_INTERVAL_S
+                self.skeletons_pub.send_multipart([RECEIPTS_TOPIC, self.receipts.payload()])
             while True:
                 now = time.time_ns()
                 frame_set = self.sync.pop(now)
@@ -156,6 +176,7 @@ class BackendService:
             if time.monotonic() - last_log >= self.log_interval_s:
                 self._log_stats(stats, time.monotonic() - last_log)
                 stats, last_log = Stats(), time.monotonic()
+        next_receipt = last_log
         self._log_stats(stats, max(time.monotonic() - last_log, 1e-3))
 
     def close(self) -> None:

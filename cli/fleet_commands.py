@@ -2,6 +2,7 @@
 
 import json
 import os
+import time
 from typing import Optional
 
 from .errors import CliError
@@ -29,6 +30,27 @@ def register(subparsers) -> None:
     check.add_argument("--json", action="store_true", help="print the result as JSON")
     check.set_defaults(func=_keys_check)
 
+    allow = keys_sub.add_parser("allow", help="file a public key under a role and identity in an allow-list",
+                                description="Writes DIR/ROLE/NAME.key: the key then speaks as NAME in ROLE only "
+                                            "(sensors: frames and feedback of sensor NAME; consumers: skeletons and "
+                                            "all feedback; admins: fleet operators). Running servers pick it up.")
+    allow.add_argument("role", help="sensors, consumers or admins")
+    allow.add_argument("name", help="the identity: the sensor id for a sensor")
+    allow.add_argument("public_key", help="the client's NAME.key file")
+    allow.add_argument("--dir", required=True, help="the allow-list folder (the backend's security.allowed_keys_dir)")
+    allow.set_defaults(func=_keys_allow)
+    revoke = keys_sub.add_parser("revoke", help="remove a key from an allow-list (running servers cut it off)")
+    revoke.add_argument("role", help="sensors, consumers or admins")
+    revoke.add_argument("name", help="the identity it was filed as")
+    revoke.add_argument("--dir", required=True, help="the allow-list folder")
+    revoke.set_defaults(func=_keys_revoke)
+    migrate = keys_sub.add_parser("migrate", help="move a single allow-list folder of before roles into sensors/ "
+                                                  "and consumers/")
+    migrate.add_argument("dir", help="the allow-list folder that holds NAME.key files directly")
+    migrate.add_argument("--consumer", action="append", default=[], metavar="NAME",
+                         help="a key that is a consumer's (view, record), not a sensor's; repeat for each")
+    migrate.set_defaults(func=_keys_migrate)
+
     prov = subparsers.add_parser(
         "provision", help="per-board bundles from an inventory, or apply one at first boot",
         description="With --inventory/--out: write one bundle per board (config, CURVE keys, camera "
@@ -55,6 +77,11 @@ def _register_fleet(subparsers) -> None:
     serve.add_argument("--allowed-keys", help="folder of the sensors' public keys (default STATE/allowed)")
     serve.add_argument("--admin-keys", help="folder of the operators' public keys (default STATE/admins)")
     serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
+    serve.add_argument("--backend", metavar="ENDPOINT",
+                       help="the backend's skeletons endpoint (tcp://HOST:5557): its receipts judge each new config's "
+                            "sender health and give `status` its rx fps (the fleet's key must be in the backend's "
+                            "allowed_keys_dir/consumers/)")
+    serve.add_argument("--backend-key", help="the backend's public key (default STATE/keys/backend.key)")
     serve.set_defaults(func=_fleet_serve)
     push = sub.add_parser("push", help="validate a sensor config and make it the desired one")
     target = push.add_mutually_exclusive_group(required=True)
@@ -94,15 +121,20 @@ def _security(args, name: str):
 def _fleet_serve(args) -> int:
     import signal
 
-    from edgepose.backend import fleet
-    from edgepose.proto import keys
+    from edgepose.fleet import server as fleet
+    from edgepose.proto import keys, security
 
     socket_security = _security(args, "fleet")
     try:
+        backend_key = None
+        if args.backend:
+            backend_key = security.server_public_key(
+                socket_security, args.backend_key or os.path.join(args.state, "keys", "backend" + keys.PUBLIC_SUFFIX),
+                "--backend-key")
         server = fleet.FleetServer(args.state, args.endpoint, args.admin_endpoint, socket_security,
                                    allowed_dir=args.allowed_keys or os.path.join(args.state, "allowed"),
                                    admins_dir=args.admin_keys or os.path.join(args.state, "admins"),
-                                   resend_s=args.resend_s)
+                                   resend_s=args.resend_s, backend_endpoint=args.backend, backend_key=backend_key)
     except (keys.KeyFileError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -115,7 +147,7 @@ def _fleet_serve(args) -> int:
 
 
 def _fleet_request(args, message):
-    from edgepose.backend import fleet
+    from edgepose.fleet import server as fleet
     from edgepose.proto import keys, security
 
     socket_security = _security(args, "admin")
@@ -163,7 +195,8 @@ def _fleet_status(args) -> int:
     if args.json:
         print(json.dumps(reply["sensors"]))
         return 0
-    header = ("sensor", "online", "version", "desired", "last ack", "fps", "drops", "temp C", "uptime s")
+    header = ("sensor", "online", "version", "desired", "last ack", "fps", "rx fps", "drops", "temp C", "uptime s",
+              "first boot")
     rows = [header]
     for row in reply["sensors"]:
         ack = row["last_ack"]
@@ -171,12 +204,26 @@ def _fleet_status(args) -> int:
                                                           ": " + ack["error"] if ack["error"] else "")
         temps = " ".join("%s=%.0f" % item for item in sorted(row["temperatures_c"].items())) or "-"
         rows.append((row["sensor"], "yes" if row["online"] else "no", _show(row["version"]),
-                     _show(row["desired_version"]), ack_text, _show(row["fps"]), _show(row["drops"]), temps,
-                     _show(None if row["uptime_s"] is None else round(row["uptime_s"]))))
+                     _show(row["desired_version"]), ack_text, _show(row["fps"]), _show(row.get("received_fps")),
+                     _show(row["drops"]), temps,
+                     _show(None if row["uptime_s"] is None else round(row["uptime_s"])),
+                     _first_boot(row.get("provisioning"))))
     widths = [max(len(r[i]) for r in rows) for i in range(len(header) - 1)]
     for r in rows:
         print("  ".join(cell.ljust(width) for cell, width in zip(r, widths)) + "  " + r[-1])
     return 0
+
+
+def _first_boot(status) -> str:
+    """The first-boot column: "-" (not reported), the state, or the failed step with when, why and the fix."""
+    if not status:
+        return "-"
+    when = ""
+    if status.get("updated_ns"):
+        when = " " + time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime(status["updated_ns"] / 1e9))
+    if status.get("state") == "failed":
+        return "failed at %s%s: %s (fix: %s)" % (status.get("step"), when, status.get("error"), status.get("fix"))
+    return "%s%s" % (status.get("state") or "?", " at " + status["step"] if status.get("state") == "running" else "")
 
 
 def _show(value) -> str:
@@ -218,6 +265,42 @@ def _keys_check(args) -> int:
     return 0
 
 
+def _keys_allow(args) -> int:
+    from edgepose.proto.keys import KeyFileError
+
+    from . import provision
+
+    try:
+        path = provision.allow_key(args.dir, args.role, args.name, args.public_key)
+    except (provision.ProvisionError, KeyFileError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {path}: the key speaks as {args.name} in role {args.role}")
+    return 0
+
+
+def _keys_revoke(args) -> int:
+    from . import provision
+
+    try:
+        path = provision.revoke_key(args.dir, args.role, args.name)
+    except (provision.ProvisionError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"removed {path}: running servers refuse it from their next re-read (security.allowed_keys_reload_s)")
+    return 0
+
+
+def _keys_migrate(args) -> int:
+    from . import provision
+
+    try:
+        moved = provision.migrate_allow_list(args.dir, args.consumer)
+    except (provision.ProvisionError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    for role, names in moved.items():
+        print(f"{role}: {', '.join(names) or '-'}")
+    return 0
+
+
 def _provision(args) -> int:
     from edgepose.proto.keys import KeyFileError
 
@@ -235,12 +318,12 @@ def _provision(args) -> int:
     except (provision.ProvisionError, KeyFileError) as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        print(json.dumps({"bundles": bundles, "allowlist": os.path.join(args.out, "allowlist")}))
+        print(json.dumps({"bundles": bundles, "allowlist": os.path.join(args.out, "allowlist", "sensors")}))
     else:
         for path in bundles:
             print(f"wrote bundle {path}")
-        print(f"copy {os.path.join(args.out, 'allowlist')}/*.key into the backend's and fleet's allow-list "
-              "folders")
+        print(f"copy {os.path.join(args.out, 'allowlist', 'sensors')}/*.key into the backend's "
+              "allowed_keys_dir/sensors/ and the fleet's STATE/allowed/ (each key speaks for its file's sensor id)")
     return 0
 
 

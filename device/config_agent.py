@@ -31,6 +31,7 @@ from .reconnect import HANDSHAKE_IVL_MS, HealingSocket
 log = logging.getLogger(__name__)
 
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
+RECEIPT = topics.FLEET_RECEIPT
 # Keys that change without restarting the pipeline (gains, thresholds, periods, log level).
 LIVE_KEYS = frozenset([
     "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
@@ -86,6 +87,19 @@ def read_temperatures(root: str = "/sys/class/thermal") -> Dict[str, float]:
         except (OSError, ValueError):
             continue
     return temps
+
+
+def provisioning_message(status: Dict[str, Any]) -> Any:
+    """The first-boot status file's fields (`edgepose.cli.provision.read_status`) as a ProvisioningStatus,
+    each text cut to what a hello should carry; fields of the wrong type are left out."""
+    def text(key: str, limit: int) -> str:
+        value = status.get(key)
+        return value[:limit] if isinstance(value, str) else ""
+
+    updated = status.get("updated_ns")
+    valid_time = isinstance(updated, int) and not isinstance(updated, bool) and 0 <= updated < 1 << 64
+    return pb.ProvisioningStatus(state=text("state", 16), step=text("step", 32), error=text("error", 500),
+                                 fix=text("fix", 300), updated_ns=updated if valid_time else 0)
 
 
 class OfferRejected(ValueError):
@@ -173,13 +187,15 @@ class ConfigAgent:
     health signal of a restarted pipeline) and `poll()` often. Counters: `applied`, `rejected`,
     `rolled_back`, `malformed`. `exit_requested` is set when an applied config changed a key of
     `PROCESS_PREFIXES`: the app should then exit non-zero so systemd starts it with the new file.
+    `provisioning()` gives the board's first-boot status (or None), reported in each hello.
     """
 
     def __init__(self, endpoint: str, config_path: str, running: Dict[str, Any], running_text: str,
                  apply: Apply, socket_security: security.SocketSecurity, fleet_key: Optional[bytes],
                  status: Optional[Callable[[], Dict[str, Any]]] = None, status_interval_s: float = 5.0,
                  health_timeout_s: float = 20.0, software_version: str = "",
-                 context: Optional[zmq.Context] = None, clock: Callable[[], float] = time.monotonic):
+                 context: Optional[zmq.Context] = None, clock: Callable[[], float] = time.monotonic,
+                 provisioning: Optional[Callable[[], Optional[Dict[str, Any]]]] = None):
         self.config_path = config_path
         self.good_path = config_path + ".good"
         self.running, self.running_text = running, running_text
@@ -190,10 +206,13 @@ class ConfigAgent:
         self.applied = self.rejected = self.rolled_back = self.malformed = 0
         self.exit_requested = False
         self._apply, self._status, self._clock = apply, status or dict, clock
+        self._provisioning = provisioning or (lambda: None)
         self._started = clock()
         self._next_hello = self._started
         self._probation = None  # type: Optional[_Probation]
         self._frames = 0
+        self._receipts = False  # the fleet forwards the backend's receipts: they, not `_frames`, prove a config
+        self._received_version = None  # type: Optional[int]  # newest config version the backend took frames of
         files.remove_stale_temps(config_path)
         files.remove_stale_temps(self.good_path)
         self._trial = read_trial(config_path)
@@ -268,9 +287,12 @@ class ConfigAgent:
         return True
 
     def _send_hello_and_status(self, now: float) -> None:
-        self._send(HELLO, pb.SensorHello(sensor_id=self.sensor_id, config_version=self.running["version"],
-                                         config_sha256=sha256_text(self.running_text),
-                                         software_version=self.software_version))
+        hello = pb.SensorHello(sensor_id=self.sensor_id, config_version=self.running["version"],
+                               config_sha256=sha256_text(self.running_text), software_version=self.software_version)
+        provisioning = self._provisioning()
+        if provisioning is not None:
+            hello.provisioning.CopyFrom(provisioning_message(provisioning))
+        self._send(HELLO, hello)
         figures = dict(self._status())
         temps = figures.pop("temperatures_c", None)
         status = pb.SensorStatus(sensor_id=self.sensor_id, time_ns=time.time_ns(), uptime_s=now - self._started,
@@ -289,6 +311,9 @@ class ConfigAgent:
                                             result=result, error=error, running_version=self.running["version"]))
 
     def _handle(self, parts: List[bytes]) -> None:
+        if len(parts) == 2 and parts[0] == RECEIPT:
+            self._receipt(parts[1])
+            return
         if len(parts) != 2 or parts[0] != OFFER:
             self._malformed("expected 2 parts [b'offer', ConfigOffer], got %d parts" % len(parts))
             return
@@ -298,6 +323,28 @@ class ConfigAgent:
             self._malformed("ConfigOffer does not decode (%s)" % exc)
             return
         self._accept(offer)
+
+    def _receipt(self, payload: bytes) -> None:
+        """The backend's receipt of this sensor's frames, forwarded by the fleet."""
+        try:
+            receipt = pb.parse(pb.SensorReceipt, payload)
+        except DecodeError as exc:
+            self._malformed("SensorReceipt does not decode (%s)" % exc)
+            return
+        if receipt.sensor_id != self.sensor_id:
+            self._malformed("a receipt for sensor %r reached sensor %r" % (receipt.sensor_id[:64], self.sensor_id))
+            return
+        self._receipts = True
+        if receipt.frames > 0:
+            self._received_version = receipt.config_version
+
+    def delivered(self) -> bool:
+        """Whether frames of the running config reach the backend: by the backend's receipt once the fleet
+        forwards receipts (the sensor's own socket cannot tell a backend that takes its frames from one that
+        does not), else by frames its socket took."""
+        if self._receipts:
+            return self._received_version == self.running["version"]
+        return self._frames > 0
 
     def _malformed(self, reason: str) -> None:
         self.malformed += 1
@@ -360,7 +407,9 @@ class ConfigAgent:
             self._roll_back(offer, previous, "version %d failed to start: %s" % (offer.version, exc))
             return
         self.running, self.running_text = config, offer.yaml
-        if all(key in LIVE_KEYS for key in changed):
+        # A change that needs a new process is proved by that process (its trial), never here: this process
+        # still sends to the old endpoint, so a repair of a dead one could never prove itself in it.
+        if all(key in LIVE_KEYS for key in changed) or any(needs_process_restart(key) for key in changed):
             self._good(offer, changed)
         else:
             self._frames = 0
@@ -372,11 +421,20 @@ class ConfigAgent:
         goes on trial (`begin_boot`, `_check_trial`), whose end is acked again (APPLIED or ROLLED_BACK)."""
         self.status_interval_s = self.running["fleet"]["status_interval_s"]
         self.health_timeout_s = self.running["fleet"]["health_timeout_s"]
+        on_trial = self._trial is not None and not self._trial.get("result")
         if any(needs_process_restart(key) for key in changed):
+            # A new restart-class config replaces one still on trial (the repair of a dead endpoint): the old
+            # trial must not end after this, or its rollback would put `.good` back over the repair.
+            self._trial = None
             write_trial(self.config_path, {"version": offer.version, "sha256": offer.sha256, "boots": 0})
             log.info("config version %d: on trial: the next start proves it, or the last known good comes "
                      "back", offer.version)
             self.exit_requested = True
+        elif on_trial:  # a live change on top of a config on trial: the trial goes on, for this version
+            self._trial.update(version=offer.version, sha256=offer.sha256)
+            write_trial(self.config_path, self._trial)
+            log.info("config version %d: stays on trial (the restart-class change it carries is not proven yet)",
+                     offer.version)
         else:
             write_atomic(self.good_path, self.running_text)
         self._ack(offer, pb.ConfigAck.APPLIED)
@@ -400,27 +458,28 @@ class ConfigAgent:
         if now < self._trial_deadline:
             return
         self._trial = None
-        if self._frames > 0:  # ran health_timeout_s and sent frames: proved
+        if self.delivered():  # ran health_timeout_s and its frames reached the backend: proved
             write_atomic(self.good_path, self.running_text)
             end_trial(self.config_path)
             self._ack(offer, pb.ConfigAck.APPLIED)
         else:
-            trial.update(result="ROLLED_BACK", error="version %d sent no frame within %g s of its start; rolled "
-                         "back to the last known good" % (trial["version"], self.health_timeout_s))
+            trial.update(result="ROLLED_BACK", error="version %d sent no frame %swithin %g s of its start; "
+                         "rolled back to the last known good" % (
+                             trial["version"], "the backend took " if self._receipts else "", self.health_timeout_s))
             write_trial(self.config_path, trial)
             restore_last_good(self.config_path)
             self.exit_requested = True
 
     def _check_probation(self, now: float) -> None:
         probation = self._probation
-        if self._frames > 0:
+        if self.delivered():
             self._probation = None
             self._good(probation.offer, probation.changed)
         elif now >= probation.deadline:
             self._probation = None
             previous = self._good_config(), self._read(self.good_path)
-            self._roll_back(probation.offer, previous, "version %d sent no frame within %g s" % (
-                probation.offer.version, self.health_timeout_s))
+            self._roll_back(probation.offer, previous, "version %d sent no frame %swithin %g s" % (
+                probation.offer.version, "the backend took " if self._receipts else "", self.health_timeout_s))
 
     def _good_config(self) -> Dict[str, Any]:
         return parse_sensor_config(self._read(self.good_path), self.good_path,

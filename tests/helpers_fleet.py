@@ -16,6 +16,10 @@ import time
 
 import numpy as np
 import zmq
+from edgepose.auth.authenticator import start_authenticator
+from edgepose.auth.subscriptions import GuardedPublisher, consumers_only
+from edgepose.backend.receipts import ReceiptBook
+from edgepose.backend.receiver import bind_socket
 from edgepose.proto import keys, security, topics, wire
 from test_device_app import PERSON
 
@@ -35,21 +39,29 @@ def free_port() -> int:
 
 class Site:
     """Keys and folders of a test deployment under `root`: the fleet's state folder (its keypair, the
-    operator 'admin', allow-lists), the backend's keypair and allow-list, the sensor cam1 and an intruder."""
+    operator 'admin', allow-lists), the backend's keypair and allow-list (role layout: sensors/ cam1,
+    consumers/ viewer), the sensors cam1 and cam2, a viewer and an intruder."""
 
     def __init__(self, root: str):
         self.root = root
         self.state = os.path.join(root, "fleet")
         self.keys = os.path.join(root, "keys")
-        for folder in ("fleet/keys", "fleet/allowed", "fleet/admins", "backend/allowed", "keys"):
+        for folder in ("fleet/keys", "fleet/allowed", "fleet/admins", "backend/allowed/sensors",
+                       "backend/allowed/consumers", "keys"):
             os.makedirs(os.path.join(root, folder), exist_ok=True)
         keys.generate_keypair("fleet", os.path.join(self.state, "keys"))
         keys.generate_keypair("admin", os.path.join(self.state, "keys"))
-        for name in ("backend", "cam1", "intruder"):
+        for name in ("backend", "cam1", "cam2", "viewer", "intruder"):
             keys.generate_keypair(name, self.keys)
         self.copy_public(os.path.join(self.state, "keys", "admin.key"), os.path.join(self.state, "admins"))
         self.copy_public(self.public("cam1"), os.path.join(self.state, "allowed"))
-        self.copy_public(self.public("cam1"), os.path.join(root, "backend", "allowed"))
+        self.copy_public(self.public("cam1"), self.backend_allowed("sensors"))
+        self.copy_public(self.public("viewer"), self.backend_allowed("consumers"))
+        self.copy_public(self.public("fleet"), self.backend_allowed("consumers"))  # it reads the receipts
+
+    def backend_allowed(self, role: str = "") -> str:
+        """The backend's allow-list folder, or its folder of `role`."""
+        return os.path.join(self.root, "backend", "allowed", role)
 
     @staticmethod
     def copy_public(path: str, folder: str) -> None:
@@ -91,14 +103,16 @@ def start_logged(args, ready: str):
 class Fleet:
     """`edgepose fleet serve` on loopback ports; `command(...)` runs push/status/rollback against it."""
 
-    def __init__(self, site: Site, resend_s: float = 1.0, ports=None):
+    def __init__(self, site: Site, resend_s: float = 1.0, ports=None, backend=None):
         self.site = site
         self.port, self.admin_port = ports or (free_port(), free_port())
         self.endpoint = "tcp://127.0.0.1:%d" % self.port
         self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
         self.process, self.log = start_logged(
             ["fleet", "serve", "--state", site.state, "--endpoint", self.endpoint, "--admin-endpoint",
-             self.admin_endpoint, "--resend-s", resend_s], "fleet serving")
+             self.admin_endpoint, "--resend-s", resend_s] + ([] if backend is None else [
+                 "--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]),
+            "fleet serving")
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -112,7 +126,7 @@ class Fleet:
 
     def status(self):
         """The status table by sensor, asked in-process as `edgepose fleet status --json` asks it."""
-        from edgepose.backend.fleet import request
+        from edgepose.fleet.server import request
 
         operator = security.load_security(security.CURVE, os.path.join(self.site.state, "keys", "admin.key_secret"),
                                           "operator")
@@ -141,31 +155,42 @@ class Fleet:
 
 
 class Backend:
-    """A test backend: CURVE PULL for Frame2D and PUB publishing feedback (the person's true joints) for
-    cam1, with the backend's allow-list, in its own thread; `frames` collects what arrives."""
+    """A test backend: CURVE PULL for Frame2D, PUB publishing feedback (the person's true joints) for cam1
+    and the skeletons socket publishing the receipts of what arrived (`ReceiptBook`, for a fleet started with
+    this backend), with the backend's allow-list, in its own thread; `frames` collects what arrives."""
 
     def __init__(self, site: Site):
         self.context = zmq.Context()
         sec = site.security("backend")
-        self.auth = security.start_authenticator(self.context, sec, os.path.join(site.root, "backend", "allowed"),
+        self.auth = start_authenticator(self.context, sec, site.backend_allowed(),
                                                  "test backend", log_interval_s=1.0)
         self.pull = self.context.socket(zmq.PULL)
         self.pub = self.context.socket(zmq.PUB)
-        for sock in (self.pull, self.pub):
+        for sock, domain in ((self.pull, "frames"), (self.pub, "feedback")):
             sock.setsockopt(zmq.LINGER, 0)
-            security.secure_server(sock, sec)
+            security.secure_server(sock, sec, domain)
         self.pull.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
         self.frames_port = self.pull.bind_to_random_port("tcp://127.0.0.1")
         self.feedback_port = self.pub.bind_to_random_port("tcp://127.0.0.1")
+        self.skeletons = GuardedPublisher(bind_socket(self.context, zmq.XPUB, "tcp://127.0.0.1:*", "skeletons",
+                                                      {zmq.XPUB_MANUAL: 1}, sec), self.auth, consumers_only, "skeletons")
+        self.skeletons_port = int(self.skeletons.socket.getsockopt_string(zmq.LAST_ENDPOINT).rsplit(":", 1)[1])
+        self.receipts = ReceiptBook()
         self.frames = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self):
+        next_receipt = time.monotonic()
         while not self._stop.is_set():
+            self.skeletons.drain()
             if self.pull.poll(50):
                 self.frames.append(wire.decode_frame2d(self.pull.recv()))
+                self.receipts.count(self.frames[-1:], time.time_ns())
+            if time.monotonic() >= next_receipt:
+                next_receipt = time.monotonic() + 0.3
+                self.skeletons.send_multipart([topics.RECEIPTS_TOPIC, self.receipts.payload()])
             now = time.time_ns()
             persons = wire.Persons2D(np.concatenate([PERSON.min(0), PERSON.max(0)])[None], np.ones(1),
                                      np.array([3]), PERSON[None], np.ones((1, 17)),
@@ -188,6 +213,7 @@ class Backend:
         self._stop.set()
         self._thread.join(5)
         self.auth.stop()
+        self.skeletons.close()
         self.context.destroy(linger=0)
 
 

@@ -9,8 +9,8 @@ import time
 
 import pytest
 import zmq
-from edgepose.backend.fleet import MAX_UNPROVISIONED, FleetError, FleetServer
 from edgepose.backend.receiver import Receiver
+from edgepose.fleet.server import MAX_UNPROVISIONED, FleetError, FleetServer
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import topics, wire
 
@@ -158,7 +158,7 @@ def test_backend_never_publishes_a_stale_frame_set(tmp_path):
     for sock in (push, sub):
         sock.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, topics.SKELETONS_TOPIC)
-    sub.connect(service.skeletons_pub.getsockopt_string(zmq.LAST_ENDPOINT))
+    sub.connect(service.skeletons_pub.socket.getsockopt_string(zmq.LAST_ENDPOINT))
     push.connect(service.receiver.endpoint)
     rng = np.random.RandomState(0)
     try:

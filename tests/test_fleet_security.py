@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import zmq
+from edgepose.auth.authenticator import start_authenticator
 from edgepose.backend.receiver import Receiver
 from edgepose.proto import keys, security, topics, wire
 from edgepose.proto.config import parse_backend_config, parse_sensor_config
@@ -31,12 +32,11 @@ class TestBackendSockets:
         site = Site(str(tmp_path))
         context = zmq.Context()
         sec = site.security("backend")
-        auth = security.start_authenticator(context, sec, os.path.join(site.root, "backend", "allowed"),
-                                            "backend", log_interval_s=0.6)
-        receiver = Receiver("tcp://127.0.0.1:*", context=context, socket_security=sec)
+        auth = start_authenticator(context, sec, site.backend_allowed(), "backend", log_interval_s=0.6)
+        receiver = Receiver("tcp://127.0.0.1:*", context=context, socket_security=sec, auth=auth)
         pub = context.socket(zmq.PUB)
         pub.setsockopt(zmq.LINGER, 0)
-        security.secure_server(pub, sec)
+        security.secure_server(pub, sec, "feedback")
         pub_port = pub.bind_to_random_port("tcp://127.0.0.1")
         yield site, receiver, pub, pub_port, auth
         receiver.close()
@@ -58,7 +58,7 @@ class TestBackendSockets:
         site, receiver, pub, pub_port, auth = backend
         context = zmq.Context()
         try:
-            caplog.set_level(logging.WARNING, logger="edgepose.proto.security")
+            caplog.set_level(logging.WARNING, logger="edgepose.auth.authenticator")
             cam1 = (self.client(site, context, zmq.PUSH, "cam1", receiver.endpoint),
                     self.client(site, context, zmq.SUB, "cam1", "tcp://127.0.0.1:%d" % pub_port))
             got = {"cam1": [], "intruder": []}
@@ -142,7 +142,7 @@ def test_plain_mode_is_explicit_and_warns_at_start(tmp_path, caplog):
     plain = security.sensor_security(parse_sensor_config("security: {mode: plain}\n"))
     assert not plain.curve and "NOT encrypted" in caplog.text
     backend = parse_backend_config("security: {mode: plain}\n")
-    assert security.start_authenticator(zmq.Context.instance(), security.backend_security(backend), None, "b") is None
+    assert start_authenticator(zmq.Context.instance(), security.backend_security(backend), None, "b") is None
     with pytest.raises(Exception, match="security.mode"):
         parse_sensor_config("security: {mode: none}\n")
 
@@ -167,7 +167,7 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         "calibration: %s\nendpoints: {frames: 'tcp://127.0.0.1:%d', feedback: 'tcp://127.0.0.1:%d', "
         "skeletons: 'tcp://127.0.0.1:%d'}\nlogging: {interval_s: 1.0}\nsecurity: {secret_key: %s, "
         "allowed_keys_dir: %s}\n" % ((tmp_path / "rig.yaml",) + tuple(ports) + (
-            os.path.join(site.keys, "backend.key_secret"), os.path.join(site.root, "backend", "allowed"))))
+            os.path.join(site.keys, "backend.key_secret"), site.backend_allowed())))
     proc, started = start_logged(["backend", "run", "--config", tmp_path / "backend.yaml"], "frames on")
     context = zmq.Context()
     try:
@@ -191,7 +191,7 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         proc.terminate()
         _, err = proc.communicate(timeout=20)
     err = "".join(started) + err
-    assert REFUSED in err and "backend: 1 allowed client key(s)" in err
+    assert REFUSED in err and "backend: 1 allowed sensors key(s)" in err
     rates = re.findall(r"sensor cam1: ([0-9.]+) msg/s", err)
     assert rates and all(float(rate) == 0 for rate in rates), err  # nothing of the intruder's got through
     assert "malformed 0" in err and "stopped after 0 frame sets" in err

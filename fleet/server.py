@@ -20,6 +20,10 @@ from typing import Any, Dict, List, Optional
 
 import yaml
 import zmq
+from edgepose.auth import allowlist
+from edgepose.auth.authenticator import Authenticator
+from edgepose.device.reconnect import HealingSocket
+from edgepose.device.sender import connect_socket
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import files, security, topics, yaml_text
 from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
@@ -30,6 +34,7 @@ from google.protobuf.message import DecodeError
 log = logging.getLogger(__name__)
 
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
+RECEIPT = topics.FLEET_RECEIPT
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
 PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
@@ -167,7 +172,8 @@ class FleetServer:
     def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
                  admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
-                 log_interval_s: float = 5.0):
+                 log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoint: Optional[str] = None,
+                 backend_key: Optional[bytes] = None):
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
         self.sensors: Dict[str, Dict[str, Any]] = {}
@@ -178,12 +184,11 @@ class FleetServer:
         plain = not socket_security.curve
         admin_endpoint = operator_endpoint(admin_endpoint, state_dir, plain)
         self.context = zmq.Context()
-        self.auth = None
-        self._key_names: Optional[Dict[str, str]] = None
-        if socket_security.curve:
-            self.auth = security.Authenticator(self.context, {SENSORS_DOMAIN: allowed_dir, ADMIN_DOMAIN: admins_dir},
-                                               "fleet", log_interval_s)
-            self._key_names = self.auth.key_names(SENSORS_DOMAIN)
+        self.auth: Optional[Authenticator] = None
+        if socket_security.curve:  # sensors/ID.key speak for sensor ID on the ROUTER; admins on the REP
+            self.auth = Authenticator(self.context, {allowlist.SENSORS: allowed_dir, allowlist.ADMINS: admins_dir},
+                                      {SENSORS_DOMAIN: (allowlist.SENSORS,), ADMIN_DOMAIN: (allowlist.ADMINS,)},
+                                      "fleet", log_interval_s, reload_s)
         self.router = self._bind(zmq.ROUTER, topics.bind_endpoint(endpoint, plain), socket_security, SENSORS_DOMAIN)
         self.router.setsockopt(zmq.MAXMSGSIZE, 64 * 1024)
         old_umask = os.umask(0o177)  # an ipc:// socket file is created 0600: only the fleet's user connects
@@ -198,6 +203,17 @@ class FleetServer:
             self.auth.watch(self.router, self.admin)
         self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
         self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.backend = None  # the backend's receipts (a consumer of its skeletons socket), when given
+        if backend_endpoint:
+            self.backend = HealingSocket(lambda watch: self._subscribe_receipts(backend_endpoint, socket_security,
+                                                                               backend_key, watch),
+                                         "fleet receipts from %s" % backend_endpoint)
+
+    def _subscribe_receipts(self, endpoint: str, socket_security: security.SocketSecurity,
+                            backend_key: Optional[bytes], watch: Any) -> zmq.Socket:
+        options = {zmq.LINGER: 0, zmq.MAXMSGSIZE: topics.MAX_MESSAGE_BYTES, zmq.SUBSCRIBE: topics.RECEIPTS_TOPIC}
+        return connect_socket(self.context, zmq.SUB, endpoint, options, "fleet serve --backend",
+                              "tcp://backend-host:5557", socket_security, backend_key, watch)
 
     def _bind(self, kind: int, endpoint: str, socket_security: security.SocketSecurity, domain: str) -> zmq.Socket:
         sock = self.context.socket(kind)
@@ -217,6 +233,8 @@ class FleetServer:
             sock = getattr(self, name, None)
             if sock is not None:
                 sock.close(0)
+        if getattr(self, "backend", None) is not None:
+            self.backend.close(0)
         self.context.term()
 
     def run(self) -> None:
@@ -230,7 +248,42 @@ class FleetServer:
                 self._drain_router()
             if self.admin in ready:
                 self._answer_admin()
+            if self.backend is not None:
+                self._take_receipts()
             self._resend_due()
+
+    # --- the backend's receipts -----------------------------------------------------------------------------
+
+    def _take_receipts(self) -> None:
+        """Record each sensor's receipt (config version, frames taken, rate) and forward it to the sensor,
+        one for every sensor heard from (frames=0 when the backend took none): its config agent proves a
+        new config by it, not by its own socket."""
+        self.backend.check()
+        while True:
+            try:
+                parts = self.backend.socket.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            try:
+                if len(parts) != 2 or parts[0] != topics.RECEIPTS_TOPIC:
+                    raise DecodeError("expected [%r, BackendReceipts], got %d parts" % (topics.RECEIPTS_TOPIC, len(parts)))
+                message = pb.parse(pb.BackendReceipts, parts[1])
+            except DecodeError as exc:
+                self._drop("backend receipts: %s" % exc)
+                continue
+            taken = {r.sensor_id: r for r in message.sensors}
+            now = time.monotonic()
+            for sid, sensor in self.sensors.items():
+                receipt = taken.get(sid) or pb.SensorReceipt(sensor_id=sid)
+                before = sensor.get("receipt")
+                fps = None
+                if before is not None and before["version"] == receipt.config_version and receipt.frames >= before["frames"]:
+                    fps = (receipt.frames - before["frames"]) / max(now - before["at"], 1e-3)
+                sensor["receipt"] = {"version": receipt.config_version, "frames": receipt.frames, "at": now, "fps": fps}
+                try:
+                    self.router.send_multipart([sensor["routing"], RECEIPT, receipt.SerializeToString()], zmq.NOBLOCK)
+                except zmq.ZMQError as exc:
+                    log.debug("receipt to %s not sent: %s", sid, exc)
 
     # --- sensors ------------------------------------------------------------------------------------------
 
@@ -250,8 +303,12 @@ class FleetServer:
                 continue
             routing, kind, payload = parts[0].bytes, parts[1].bytes, parts[2].bytes
             key_name = None
-            if self._key_names is not None:
-                key_name = self._key_names.get(parts[1].get("User-Id"))
+            if self.auth is not None:
+                who = self.auth.identify(parts[1])
+                if who is None:
+                    self._drop("a message from a key removed from the allow-list since it connected: refused")
+                    continue
+                key_name = who[1]
             self._handle(routing, kind, payload, key_name)
 
     def _handle(self, routing: bytes, kind: bytes, payload: bytes, key_name: Optional[str]) -> None:
@@ -265,10 +322,6 @@ class FleetServer:
             self._drop("%s does not decode (%s)" % (kind.decode(), exc))
             return
         sid = message.sensor_id
-        if self._key_names is not None and key_name is None:
-            self._drop("a client whose key is not among the allowed key files said it is sensor %r: refused"
-                       % sid[:70])
-            return
         if key_name is not None and sid != key_name:
             self._drop("a client with key %s.key said it is sensor %r: refused" % (key_name, sid))
             return
@@ -283,7 +336,7 @@ class FleetServer:
         sensor.update(routing=routing, last_seen=time.monotonic())
         if kind == HELLO:
             sensor.update(version=message.config_version, sha256=message.config_sha256,
-                          software=message.software_version)
+                          software=message.software_version, provisioning=_provisioning(message))
             try:
                 self._give_all(sid, message.config_version)
                 self._reconcile(sid, message.config_version, message.config_sha256)
@@ -324,7 +377,7 @@ class FleetServer:
     def _provisioned(self, sid: str) -> bool:
         """Whether `sid` may have state on disk: in curve mode every admitted sensor (its key file names it);
         in plain mode only ids the state already holds (an operator pushed to them)."""
-        return self._key_names is not None or sid in self.state.history
+        return self.auth is not None or sid in self.state.history
 
     def _unprovisioned(self) -> int:
         return sum(1 for sid in self.sensors if not self._provisioned(sid))
@@ -358,6 +411,13 @@ class FleetServer:
             if self._online(self.sensors[sid]):
                 self._offer_if_behind(sid)
 
+    def _received_fps(self, sensor: Dict[str, Any]) -> Optional[float]:
+        """Frames per second the backend took from this sensor (None without a backend link or a recent receipt)."""
+        receipt = sensor.get("receipt")
+        if receipt is None or time.monotonic() - receipt["at"] > self.offline_after_s:
+            return None
+        return receipt["fps"] if receipt["fps"] is not None else (0.0 if not receipt["frames"] else None)
+
     def _online(self, sensor: Dict[str, Any]) -> bool:
         return time.monotonic() - sensor["last_seen"] < self.offline_after_s
 
@@ -365,7 +425,10 @@ class FleetServer:
 
     def _answer_admin(self) -> None:
         try:
-            request = parse_request(self.admin.recv(zmq.NOBLOCK))
+            frame = self.admin.recv(zmq.NOBLOCK, copy=False)
+            if self.auth is not None and self.auth.identify(frame) is None:
+                raise FleetError("this operator key was removed from the admins' allow-list")
+            request = parse_request(frame.bytes)
             command = {"push": self.push, "status": self.status, "rollback": self.rollback}.get(request.get("cmd"))
             if command is None:
                 raise FleetError("unknown command %r: push, status or rollback" % request.get("cmd"))
@@ -452,8 +515,19 @@ class FleetServer:
                 "last_ack": last, "fps": sensor.get("fps"),
                 "drops": (sensor["frames_dropped"] + sensor["sends_dropped"]) if "fps" in sensor else None,
                 "temperatures_c": sensor.get("temperatures_c", {}), "uptime_s": sensor.get("uptime_s"),
+                "provisioning": sensor.get("provisioning"),
+                "received_fps": self._received_fps(sensor),
             })
         return {"sensors": rows}
+
+
+def _provisioning(hello: Any) -> Optional[Dict[str, Any]]:
+    """The first-boot status a hello carries (state, step, error, fix, updated_ns), None when it has none."""
+    if not hello.HasField("provisioning"):
+        return None
+    status = hello.provisioning
+    return {"state": status.state, "step": status.step, "error": status.error, "fix": status.fix,
+            "updated_ns": status.updated_ns or None}
 
 
 def _file_version(text: str) -> Optional[int]:
