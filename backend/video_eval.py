@@ -38,7 +38,8 @@ def json_ready(value):
 def load_reference(folder: str, cameras: Sequence[str], layout: str = "body25b") -> Dict[str, Dict[int, np.ndarray]]:
     """Camera name -> {video frame index: (P, 17, 3) u, v, confidence in COCO-17} from one sub-folder of
     OpenPose JSON per camera (cam01_json/cam01.0000.json or OpenPose's NAME_000000000000_keypoints.json: the
-    number at the end of the file name is the frame index)."""
+    number at the end of the file name is the frame index); joints at a coordinate 0 are absent
+    (`without_missing_markers`)."""
     if layout not in JOINT_SETS:
         raise DetectionsError(f"layout {layout!r} is unknown: use one of {', '.join(sorted(JOINT_SETS))}")
     root = Path(folder)
@@ -55,9 +56,18 @@ def load_reference(folder: str, cameras: Sequence[str], layout: str = "body25b")
             number = _FRAME_NUMBER.search(path.stem)
             if number is None:
                 raise DetectionsError(f"{path}: no frame number at the end of the file name (cam01.0000.json)")
-            frames[int(number.group(1))] = _openpose_file(path, layout)
+            frames[int(number.group(1))] = without_missing_markers(_openpose_file(path, layout))
         reference[camera] = frames
     return reference
+
+
+def without_missing_markers(keypoints: np.ndarray) -> np.ndarray:
+    """OpenPose keypoints (P, 17, 3) with confidence 0 where a coordinate is exactly 0: OpenPose's marker of a
+    missing joint, which its JSON sometimes carries with a confidence (the Pose2Sim demo's cam01 nose in 6
+    frames at x = 0, confidence 0.65: each would count as a 500 px error of whatever is scored against it)."""
+    keypoints = np.array(keypoints, dtype=np.float64)
+    keypoints[..., 2] = np.where((keypoints[..., :2] == 0.0).any(axis=-1), 0.0, keypoints[..., 2])
+    return keypoints
 
 
 def _present(keypoints: np.ndarray, min_conf: float) -> Tuple[np.ndarray, np.ndarray]:

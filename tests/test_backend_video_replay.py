@@ -27,14 +27,12 @@ def pose2sim():
     return POSE2SIM
 
 
-@pytest.fixture(scope="module")
-def clips(tmp_path_factory):
-    """The first FRAMES frames of cam01 and cam03 as MJPG AVIs named cam01.avi, cam03.avi (60 fps)."""
-    folder = tmp_path_factory.mktemp("videos")
-    for name in ("cam01", "cam03"):
+def cut_clips(folder, names, frames=FRAMES):
+    """The first `frames` frames of the Pose2Sim videos `names` (cam01, ...) as MJPG AVIs in `folder` (60 fps)."""
+    for name in names:
         capture = cv2.VideoCapture(os.path.join(pose2sim(), "videos", name + ".mp4"))
         writer = None
-        for _ in range(FRAMES):
+        for _ in range(frames):
             ok, image = capture.read()
             assert ok
             if writer is None:
@@ -44,6 +42,12 @@ def clips(tmp_path_factory):
         writer.release()
         capture.release()
     return str(folder)
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory):
+    """The first FRAMES frames of cam01 and cam03 as cam01.avi, cam03.avi."""
+    return cut_clips(tmp_path_factory.mktemp("videos"), ("cam01", "cam03"))
 
 
 def edgepose(*args):
@@ -134,6 +138,16 @@ def test_reference_loads_openpose_body25b_into_coco17_by_frame_number():
     raw = json.load(open(os.path.join(POSE2SIM, "pose", "cam02_json", "cam02.0007.json")))
     body25b = np.array(raw["people"][0]["pose_keypoints_2d"]).reshape(-1, 3)
     assert np.array_equal(reference["cam_02"][7][0], body25b[:17])   # BODY_25B begins with COCO-17
+
+
+def test_reference_joints_at_openposes_missing_marker_are_absent_whatever_their_confidence():
+    reference = video_eval.load_reference(os.path.join(pose2sim(), "pose"), ["cam_01", "cam_02", "cam_03", "cam_04"])
+    raw = json.load(open(os.path.join(POSE2SIM, "pose", "cam01_json", "cam01.0004.json")))
+    nose = raw["people"][0]["pose_keypoints_2d"][:3]
+    assert nose[0] == 0.0 and nose[2] > 0.6      # the recording's own defect: x = 0 with confidence 0.68
+    assert reference["cam_01"][4][0, 0, 2] == 0.0 and reference["cam_01"][4][0, 1, 2] > 0.3
+    marked = np.array([[[0.0, 5.0, 0.9], [3.0, 0.0, 0.8], [3.0, 4.0, 0.7]] + [[0.0, 0.0, 0.0]] * 14])
+    assert video_eval.without_missing_markers(marked)[0, :3, 2].tolist() == [0.0, 0.0, 0.7]
 
 
 def test_score_view_matches_persons_and_counts_what_the_estimate_lacks():
