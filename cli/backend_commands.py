@@ -47,8 +47,7 @@ def register(subparsers) -> None:
                     "reprojection error in px of the 3D output in every view against an independent 2D reference "
                     "(OpenPose JSON, one folder per camera), mean and median per joint class, beside the "
                     "sensors' own 2D error against the same reference.")
-    evaluate.add_argument("--videos", required=True, metavar="DIR", help="one video per camera (cam01.mp4 -> cam_01)")
-    evaluate.add_argument("--calibration", required=True, help="calibration file (TOML, JSON/YAML, Shelf/Campus)")
+    add_recording_arguments(evaluate)
     evaluate.add_argument("--reference", required=True, metavar="DIR",
                           help="OpenPose JSON, one sub-folder per camera (cam01_json/cam01.0000.json, ...)")
     evaluate.add_argument("--layout", choices=LAYOUTS, default="body25b", help="the reference's layout (body25b)")
@@ -56,7 +55,6 @@ def register(subparsers) -> None:
                           help="reference joints below this confidence are not scored (default 0.3)")
     evaluate.add_argument("--out-dir", metavar="DIR", help="keep the JSON lines here (replay_feedback.jsonl, "
                           "replay_no_feedback.jsonl, replay_reference.jsonl: the backend on the reference)")
-    evaluate.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
     add_video_options(evaluate)
     evaluate.set_defaults(func=eval_video_command)
     fit = subparsers.add_parser(
@@ -77,6 +75,20 @@ def register(subparsers) -> None:
     fit.add_argument("--out", help="also write the noise_model YAML snippet to this file")
     fit.add_argument("--json", action="store_true", help="print the fit and its figures as JSON")
     fit.set_defaults(func=fit_noise_command)
+
+    fit_cov = subparsers.add_parser(
+        "fit-cov", help="measure heatmap.cov_scale of the sensors' pose net from a multi-camera video recording",
+        description="Replays the videos through the real sensors without feedback (as `edgepose replay --videos`), "
+                    "and per joint seen in 3+ views compares each view's 2D with the reprojection of the other "
+                    "views' triangulation, normalised by the published covariances: the factor they are off by "
+                    "gives heatmap.cov_scale, overall and per joint (backend/cov_fit.py).")
+    add_recording_arguments(fit_cov)
+    fit_cov.add_argument("--camera-bias", action="store_true", help="estimate and remove a constant offset per camera "
+                         "(a calibration error) first, so the scale describes the net alone")
+    fit_cov.add_argument("--calibration-out", metavar="FILE", help="with --camera-bias: write the calibration with "
+                         "each camera's principal point moved by its offset (.toml, .json, .yaml)")
+    add_video_options(fit_cov)
+    fit_cov.set_defaults(func=fit_cov_command)
 
     bench_backend = bench_subparsers(subparsers).add_parser("backend", help="backend step time on synthetic frame sets")
     bench_backend.add_argument("--cameras", type=int, default=4, help="number of cameras (default 4)")
@@ -100,6 +112,13 @@ def backend_run(args) -> int:
     if args.json:
         print(json.dumps(counts), flush=True)
     return 0
+
+
+def add_recording_arguments(parser) -> None:
+    """--videos, --calibration and --config of the commands that run a recorded rig (`eval-video`, `fit-cov`)."""
+    parser.add_argument("--videos", required=True, metavar="DIR", help="one video per camera (cam01.mp4 -> cam_01)")
+    parser.add_argument("--calibration", required=True, help="calibration file (TOML, JSON/YAML, Shelf/Campus)")
+    parser.add_argument("--config", help="backend YAML for the thresholds (default: the built-in defaults)")
 
 
 def add_video_options(parser) -> None:
@@ -371,6 +390,30 @@ def fit_noise_command(args) -> int:
         print(_fit_table(result))
         print()
         print(snippet, end="")
+    return 0
+
+
+def fit_cov_command(args) -> int:
+    from edgepose.backend.cov_fit import CovFitError, fit_cov_scale, format_fit, shifted_cameras
+    from edgepose.backend.detections import Recording
+    from edgepose.proto.calibration import CalibrationError, save_calibration
+    if args.calibration_out and not args.camera_bias:
+        raise CliError("--calibration-out writes the camera offsets --camera-bias estimates: pass --camera-bias too")
+    cameras, videos, sensor, config = _video_setup(args)
+    frames = []
+    _replay_videos_to(os.devnull, cameras, videos, sensor, config, feedback=False, frames=args.frames,
+                      on_step=lambda step: frames.append({name: f.persons for name, f in step.frames.items()}))
+    try:
+        result = fit_cov_scale([c for c in cameras if c.name in videos], Recording(frames, {n: n for n in videos}),
+                               sensor["heatmap"]["cov_scale"], camera_bias=args.camera_bias)
+    except CovFitError as error:
+        raise CliError(str(error)) from None
+    if args.calibration_out:
+        try:
+            save_calibration(args.calibration_out, shifted_cameras(cameras, result["camera_bias_px"]))
+        except (CalibrationError, OSError) as error:
+            raise CliError(f"--calibration-out {args.calibration_out}: {error}") from None
+    print(json.dumps(result, indent=2) if args.json else format_fit(result))
     return 0
 
 
