@@ -277,7 +277,8 @@ def feedback_settings(config: Dict[str, object]) -> FeedbackSettings:
     return FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
                             sigma_floor_px=feedback["sigma_floor_px"], sigma_cap_px=feedback["sigma_cap_px"],
                             gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]),
-                            conf_share=feedback["conf_share"])
+                            conf_share=feedback["conf_share"], snap_px=feedback["snap_px"],
+                            unflip_threshold=feedback["unflip_threshold"])
 
 
 def apply_live(pipeline: SensorPipeline, config: Dict[str, object]) -> None:

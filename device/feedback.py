@@ -13,6 +13,7 @@ from typing import NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
+from edgepose.proto.joints import FLIP
 
 from .crops import crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
 
@@ -206,7 +207,7 @@ _ABSENT_ROW = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # a joint row at the ori
 def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
                    joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, gains: FeedbackGains,
                    min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
-                   aspect: float = 0.75, scale: float = 1.25) -> "Applied":
+                   aspect: float = 0.75, scale: float = 1.25, unflip_threshold: float = 0.0) -> "Applied":
     """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of the crops
     (N, 4) they match; the caller has checked freshness (`fuse_feedback` does both).
 
@@ -214,6 +215,9 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     of the feedback person used (-1: none) and the matched joints' confidences and covariances
     (`FeedbackJoints`). Each matched person's joints are rendered with amplitude = their feedback
     confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
+    With `unflip_threshold` > 0, a crop whose net saw its person mirrored (`mirrored_crops`, joints above that
+    peak value) has its left and right channels swapped before the fusion; `Applied.detected` are the
+    detected heatmaps so corrected (read the fused joints against them).
     """
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
@@ -226,16 +230,45 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     mapped = np.matmul(rows.take(ip, axis=0), maps)  # centres and covariances in heatmap px: views onto it
     hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
     amplitude = conf.take(ip, axis=0)
+    if unflip_threshold > 0:
+        mirrored = mirrored_crops(heatmaps.take(ic, axis=0), mapped[..., :2], amplitude > 0, unflip_threshold)
+        if mirrored.any():
+            heatmaps = np.array(heatmaps, dtype=np.float32)
+            heatmaps[ic[mirrored]] = heatmaps[ic[mirrored]][:, list(FLIP)]
     said.conf[ic] = amplitude
     said.cov[ic] = mapped[..., 2:]
     scaled = render(mapped[..., :2], hm_cov, amplitude * _feedback_scale(gains), heatmaps.shape[2:])
     if len(ic) == n:  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
-        return Applied(_fuse_scaled(scaled, heatmaps, gains), ip, said)
+        return Applied(_fuse_scaled(scaled, heatmaps, gains), ip, said, heatmaps)
     used = np.full(n, -1, dtype=np.int64)
     used[ic] = ip
     out = np.array(heatmaps, dtype=np.float32)
     out[ic] = _fuse_scaled(scaled, out[ic], gains)
-    return Applied(out, used, said)
+    return Applied(out, used, said, heatmaps)
+
+
+_LATERAL = np.array([j for j, mirror in enumerate(FLIP) if mirror != j])
+
+
+def mirrored_crops(detected: np.ndarray, centres: np.ndarray, present: np.ndarray, threshold: float,
+                   ratio: float = 0.5) -> np.ndarray:
+    """Per crop (N,) whether its net saw the person mirrored: over the left and right joints whose detected
+    peak (heatmaps (N, J, h, w)) is above `threshold` and whose feedback is `present` (N, J), with the
+    feedback's centres (N, J, 2) in heatmap px, the sum of distances of each peak to the feedback of its
+    mirror joint is below `ratio` times that to its own. A net seeing a person from behind can swap the
+    sides of the whole body; the other views, through the feedback, know which is which. One decision per
+    person keeps the sides consistent (fusing a mirrored detection joint by joint can put both ankles on one)."""
+    n, j, h, w = detected.shape
+    flat = detected.reshape(n, j, h * w)
+    arg = flat.argmax(axis=2)
+    peak = np.stack([arg % w, arg // w], axis=-1).astype(np.float64)
+    seen = np.take_along_axis(flat, arg[..., None], axis=2)[..., 0] > threshold
+    lateral, mirror = _LATERAL, np.array(FLIP)[_LATERAL]
+    both = seen[:, lateral] & seen[:, mirror] & present[:, lateral] & present[:, mirror]
+    own = np.linalg.norm(peak[:, lateral] - centres[:, lateral], axis=-1)
+    swapped = np.linalg.norm(peak[:, lateral] - centres[:, mirror], axis=-1)
+    own, swapped = np.where(both, own, 0.0).sum(axis=1), np.where(both, swapped, 0.0).sum(axis=1)
+    return (both.sum(axis=1) >= 4) & (swapped < ratio * own)
 
 
 class FeedbackJoints(NamedTuple):
@@ -253,11 +286,13 @@ class FeedbackJoints(NamedTuple):
 
 class Applied(NamedTuple):
     """`apply_feedback`'s result: the heatmaps (N, J, h, w), per crop the feedback person used (N,) (-1:
-    none) and what the feedback says per joint (`FeedbackJoints`)."""
+    none), what the feedback says per joint (`FeedbackJoints`) and the detected heatmaps the fusion took
+    (mirrored crops' sides swapped; None: as given)."""
 
     heatmaps: np.ndarray
     person: np.ndarray
     joints: FeedbackJoints
+    detected: Optional[np.ndarray] = None
 
 
 class Fused(NamedTuple):
@@ -276,5 +311,6 @@ def fuse_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: n
     feedback (see `is_fresh`) changes nothing. `options` are apply_feedback's keyword arguments."""
     if not is_fresh(target_ns, capture_ns, max_age_s=max_age_s):
         return Fused(heatmaps, np.full(len(heatmaps), -1, dtype=np.int64), None)
-    out, used, _ = apply_feedback(heatmaps, crops, heatmap_from_image, joints, cov, conf, gains, **options)
+    applied = apply_feedback(heatmaps, crops, heatmap_from_image, joints, cov, conf, gains, **options)
+    out, used = applied.heatmaps, applied.person
     return Fused(out, used, feedback_age_ns(target_ns, capture_ns) if np.any(used >= 0) else None)

@@ -51,12 +51,13 @@ def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
     return offsets, np.concatenate([grid, one, rows, 0.25 * inside, fixed, inside]).astype(np.float64)
 
 
-def _peaks(flat: np.ndarray, h: int, w: int) -> Tuple[np.ndarray, ...]:
+def _peaks(flat: np.ndarray, h: int, w: int, arg: Optional[np.ndarray] = None) -> Tuple[np.ndarray, ...]:
     """Peaks of maps `flat` (M, h * w): per map its peak's x, y, 1 and moment-table rows (5, M) float64 as
     `_peak_tables` has them, the same after the quarter-pixel step toward the higher neighbour (rows still
-    whole numbers), its peak value (M,) float64 and its peak's flat index in `flat` (M,)."""
+    whole numbers), its peak value (M,) float64 and its peak's flat index in `flat` (M,). `arg` (M,): the
+    pixel of each map to take instead of its argmax."""
     offsets, pixel = _peak_tables(len(flat), h, w)
-    arg = flat.argmax(axis=1)
+    arg = flat.argmax(axis=1) if arg is None else arg
     index = offsets + arg  # into flat.ravel()
     near = flat.take(index, mode="clip").astype(np.float64)
     at = pixel.take(arg, axis=1)
@@ -87,6 +88,18 @@ def _window_view(maps: np.ndarray, ky: int, kx: int) -> np.ndarray:
     offset, strides; numpy's keyword parsing here costs more than the rest, 1.9 us against 0.8.)"""
     w = maps.shape[-1]
     return np.ndarray((maps.size - (ky - 1) * w - (kx - 1), ky, kx), np.float32, maps, 0, (4, 4 * w, 4))
+
+
+def _snapped(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) -> np.ndarray:
+    """Per map of `flat` (M, h * w) the pixel (index in its map) of its highest value within `radius` px of
+    each map's `peak` (flat index into `flat`, as `_peaks` gives it; the window moved inside the map at its
+    borders): the detection's own mode next to where the fused map peaks."""
+    m = len(flat)
+    tables = _window_tables(m, h, w, radius)
+    start = tables.origins.take(peak)
+    maps = np.ascontiguousarray(flat, dtype=np.float32).reshape(m, h, w)
+    local = _window_view(maps, tables.ky, tables.kx)[start].reshape(m, -1).argmax(axis=1)
+    return start - np.arange(0, m * h * w, h * w) + (local // tables.kx) * w + local % tables.kx
 
 
 def _window_size(size: int, window: int) -> int:
@@ -217,7 +230,7 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
                 cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
                 cov_scale: float = 1.0, detected: Optional[np.ndarray] = None,
-                feedback: Optional[FeedbackJoints] = None, conf_share: float = 0.5) -> Joints2D:
+                feedback: Optional[FeedbackJoints] = None, conf_share: float = 0.5, snap_px: int = 0) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 
@@ -238,6 +251,12 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     backend's prediction coming back without a detection, loses a factor `share` per round and fades out.
     A detected joint's covariance is eq. 2 on the detected heatmap about the fused peak: about a peak the
     feedback moved, the detected spread grows with the move, so disagreement still shows.
+    With `snap_px` > 0 the feedback chooses and the detection places: a joint the net sees is taken at the
+    detected map's highest pixel within `snap_px` heatmap px of the fused peak (its quarter-pixel step,
+    confidence and covariance read there). The fused peak sits between the detection and the prediction, so
+    without it the published joint carries part of the backend's own prediction back as a measurement (an
+    echo the backend counts twice); the mode the feedback picked (the right one of two, the limb it expects)
+    stays. Joints the net does not see keep the fused peak.
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
@@ -254,6 +273,11 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
                              f"{feedback.cov.shape} do not match the fused heatmaps {heatmaps.shape}")
         flat = spread.reshape(n * j, h * w)
         level = flat.max(axis=1).astype(np.float64)
+        if snap_px > 0:
+            _, snapped, at_mode, mode = _peaks(flat, h, w, _snapped(flat, peak, h, w, snap_px))
+            seen = at_mode > valid_threshold
+            stepped, peak = np.where(seen, snapped, stepped), np.where(seen, mode, peak)
+            value = heatmaps.reshape(-1).take(peak).astype(np.float64)
         at_peak = flat.take(peak).astype(np.float64)
         # Zero gains (alpha = beta = 0: feedback weighs nothing) leave the map as detected: F reads 0, not 0 / 0.
         weight = np.maximum(feedback.additive + feedback.multiplicative * at_peak, _TINY_WEIGHT)

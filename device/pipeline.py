@@ -46,6 +46,8 @@ class FeedbackSettings(NamedTuple):
     sigma_cap_px: float = 10.0
     gains: fb.FeedbackGains = fb.FeedbackGains()
     conf_share: float = 0.5
+    snap_px: int = 0
+    unflip_threshold: float = 0.0
 
 
 class FeedbackUse(NamedTuple):
@@ -131,8 +133,9 @@ class SensorPipeline:
         fused = time.perf_counter()
         settings = self.heatmap
         # Fused maps are read against the detection and what the feedback said (`postprocess`).
-        against = {} if fused_maps is heatmaps else {"detected": heatmaps, "feedback": applied.joints,
-                                                     "conf_share": self.feedback.conf_share}
+        against = {} if fused_maps is heatmaps else {"detected": applied.detected, "feedback": applied.joints,
+                                                     "conf_share": self.feedback.conf_share,
+                                                     "snap_px": self.feedback.snap_px}
         joints = postprocess(fused_maps, image_from_heatmap, valid_threshold=settings.valid_threshold,
                              cov_threshold=settings.cov_threshold, cov_window=settings.cov_window,
                              cov_scale=settings.cov_scale, **against)
@@ -159,7 +162,8 @@ class SensorPipeline:
         applied = fb.apply_feedback(
             heatmaps, boxes, invert_affine(image_from_heatmap), persons.joints, persons.cov, persons.conf,
             settings.gains, min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px,
-            sigma_cap=settings.sigma_cap_px, aspect=self.tracker.aspect, scale=self.tracker.scale)
+            sigma_cap=settings.sigma_cap_px, aspect=self.tracker.aspect, scale=self.tracker.scale,
+            unflip_threshold=settings.unflip_threshold)
         if not np.any(applied.person >= 0):
             return heatmaps, FeedbackUse(None, "unmatched"), applied
         return applied.heatmaps, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used"), applied

@@ -79,6 +79,10 @@ SENSOR_SCHEMA = {
         "sigma_cap_px": Field(10.0, number(0, 100, low_open=True), "feedback sigma is capped here, heatmap px"),
         "conf_share": Field(0.5, number(0, 1, high_open=True),
                             "share of the feedback's confidence a joint gets from it (one the net misses: at most this)"),
+        "snap_px": Field(0, non_negative_int, "a joint the net sees is placed at its detected map's mode within this "
+                         "many heatmap px of the fused peak (the feedback chooses, the detection places); 0: the fused peak"),
+        "unflip_threshold": Field(0.0, number(0, 1), "a crop whose joints above this peak value sit on the feedback's "
+                                  "mirror joints has its left and right swapped before the fusion; 0: never"),
     },
     "sender": {
         "endpoint": Field("tcp://localhost:5555", endpoint, "backend's Frame2D PULL socket"),

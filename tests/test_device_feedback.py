@@ -4,6 +4,7 @@ import pytest
 from edgepose.device import crops as C
 from edgepose.device import feedback as F
 from edgepose.device import heatmaps as H
+from edgepose.proto.joints import FLIP
 from helpers_device import as_xx_xy_yy, gaussian_map, rotated_cov
 
 HW = (64, 48)
@@ -98,6 +99,45 @@ def test_feedback_with_the_correct_peak_moves_a_wrong_detected_peak_onto_it():
     assert np.all(after.conf >= before.conf) and np.all(after.conf <= 1.0)
 
 
+def test_with_snap_the_feedback_chooses_the_detected_mode_and_the_detection_places_the_joint():
+    crop, heatmap_from_image, image_from_heatmap, grid, _, fb_cov = _scene()
+    # Detection: a wrong, stronger mode 8 px right of each joint and a weaker one at the truth; the backend's
+    # prediction 1.5 px left of the truth (its own error, which must not come back as a measurement).
+    det = np.stack([[0.8 * gaussian_map(HW, w, np.eye(2) * 4) + 0.6 * gaussian_map(HW, g, np.eye(2) * 4)
+                     for w, g in zip(grid[0] + [8.0, 0.0], grid[0])]]).astype(np.float32)
+    predicted = C.apply_affine(image_from_heatmap, grid - [1.5, 0.0])
+    applied = F.apply_feedback(det, crop, heatmap_from_image, predicted, fb_cov, np.full((1, J), 0.9),
+                               F.FeedbackGains())
+    read = {snap: H.postprocess(applied.heatmaps, image_from_heatmap, detected=det, feedback=applied.joints,
+                                snap_px=snap) for snap in (0, 3)}
+    at = {snap: C.apply_affine(heatmap_from_image, joints.joints) for snap, joints in read.items()}
+    assert np.all(np.abs(at[3] - grid) <= 0.25 + 1e-9)             # on the detected mode the feedback chose
+    assert np.mean(np.abs(at[0] - grid)[..., 0]) > 0.5               # the fused peak: pulled toward the prediction
+    assert np.all(read[3].conf >= 0.6 - 1e-6) and np.all(read[3].conf <= 1.0)   # eq. 5 still raises it
+    unseen = np.zeros_like(det)  # a joint the net does not see keeps the fused peak (the feedback's) either way
+    alone = F.apply_feedback(unseen, crop, heatmap_from_image, predicted, fb_cov, np.full((1, J), 0.9),
+                             F.FeedbackGains())
+    kept = [H.postprocess(alone.heatmaps, image_from_heatmap, detected=unseen, feedback=alone.joints, snap_px=snap)
+            for snap in (0, 3)]
+    np.testing.assert_array_equal(kept[0].joints, kept[1].joints)
+    np.testing.assert_array_equal(kept[0].cov, kept[1].cov)
+
+
+@pytest.mark.parametrize("mirrored", [True, False])
+def test_a_crop_the_net_saw_mirrored_has_its_sides_swapped_to_the_feedbacks_before_the_fusion(mirrored):
+    crop, heatmap_from_image, image_from_heatmap, grid, fb_joints, fb_cov = _scene()
+    seen = grid[0][list(FLIP)] if mirrored else grid[0]   # channel j peaks where joint FLIP[j] is
+    det = np.stack([[0.8 * gaussian_map(HW, g, np.eye(2) * 4) for g in seen]]).astype(np.float32)
+    applied = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+                               F.FeedbackGains(), unflip_threshold=0.3)
+    expected = det[:, list(FLIP)] if mirrored else det
+    np.testing.assert_array_equal(applied.detected, expected)
+    joints = H.postprocess(applied.heatmaps, image_from_heatmap, detected=applied.detected, feedback=applied.joints)
+    assert np.all(np.abs(C.apply_affine(heatmap_from_image, joints.joints) - grid) <= 0.25 + 1e-9)
+    kept = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9), F.FeedbackGains())
+    np.testing.assert_array_equal(kept.detected, det)   # unflip_threshold 0: never
+
+
 @pytest.mark.parametrize("target_ns, capture_ns", [(0, 1_000_000_001), (2_000, 1_000)])
 def test_stale_feedback_changes_nothing(target_ns, capture_ns):
     crop, heatmap_from_image, image_from_heatmap, grid, fb_joints, fb_cov = _scene()
@@ -129,7 +169,7 @@ def test_malformed_feedback_is_contained_or_rejected():
     det = np.full((1, J) + HW, 0.01, dtype=np.float32)
     fb_joints = fb_joints.copy()
     fb_joints[0, 3] = np.nan
-    fused, used, said = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
+    fused, used, said, _ = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
                                          F.FeedbackGains())
     assert np.isfinite(fused).all() and used.tolist() == [0]
     np.testing.assert_array_equal(fused[0, 3], det[0, 3])
@@ -146,7 +186,7 @@ def test_the_feedback_joints_carry_the_matched_persons_confidence_and_uncapped_f
     fb_cov = np.tile([40000.0, 0.0, 40000.0], (1, J, 1))  # sigma 200 px, ~28 heatmap px: beyond the cap
     affines = np.concatenate([heatmap_from_image, C.crop_affine(crops[1:], (HW[1], HW[0]))])
     conf = np.linspace(0.2, 1.0, J)[None]
-    _, used, said = F.apply_feedback(det, crops, affines, fb_joints, fb_cov, conf, F.FeedbackGains(),
+    _, used, said, _ = F.apply_feedback(det, crops, affines, fb_joints, fb_cov, conf, F.FeedbackGains(),
                                      sigma_floor=1.5, sigma_cap=10.0)
     assert used.tolist() == [0, -1]
     np.testing.assert_allclose(said.conf, np.concatenate([conf, np.zeros((1, J))]))
