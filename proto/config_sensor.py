@@ -66,7 +66,8 @@ SENSOR_SCHEMA = {
         "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),
         "cov_threshold": Field(0.05, number(0, 1), "heatmap values above it enter the covariance (paper eq. 2)"),
         "cov_window": Field(15, positive_int, "half-size of the covariance window in heatmap px"),
-        "cov_scale": Field(1.0, number(0, 100, low_open=True), "covariance calibration: error^2 / spread^2 of the net"),
+        "cov_scale": Field(0.39, number(0, 100, low_open=True), "covariance calibration: error^2 / spread^2 of the net "
+                           "(0.39: the fetched BlazePose model, measured by `edgepose fit-cov`)"),
     },
     "feedback": {
         "enabled": Field(True, boolean, "fuse the backend's feedback into the heatmaps"),
@@ -79,9 +80,9 @@ SENSOR_SCHEMA = {
         "sigma_cap_px": Field(10.0, number(0, 100, low_open=True), "feedback sigma is capped here, heatmap px"),
         "conf_share": Field(0.5, number(0, 1, high_open=True),
                             "share of the feedback's confidence a joint gets from it (one the net misses: at most this)"),
-        "snap_px": Field(0, non_negative_int, "a joint the net sees is placed at its detected map's mode within this "
+        "snap_px": Field(2, non_negative_int, "a joint the net sees is placed at its detected map's mode within this "
                          "many heatmap px of the fused peak (the feedback chooses, the detection places); 0: the fused peak"),
-        "unflip_threshold": Field(0.0, number(0, 1), "a crop whose joints above this peak value sit on the feedback's "
+        "unflip_threshold": Field(0.3, number(0, 1), "a crop whose joints above this peak value sit on the feedback's "
                                   "mirror joints has its left and right swapped before the fusion; 0: never"),
     },
     "sender": {
