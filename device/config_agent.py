@@ -36,8 +36,8 @@ LIVE_KEYS = frozenset([
     "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
     "heatmap.valid_threshold", "heatmap.cov_threshold", "heatmap.cov_window", "heatmap.cov_scale",
     "feedback.max_age_s", "feedback.min_iou", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px",
-    "feedback.sigma_cap_px", "feedback.conf_share", "logging.level", "logging.interval_s", "fleet.status_interval_s",
-    "fleet.health_timeout_s",
+    "feedback.sigma_cap_px", "feedback.conf_share", "feedback.snap_px", "feedback.unflip_threshold", "logging.level",
+    "logging.interval_s", "fleet.status_interval_s", "fleet.health_timeout_s",
 ])
 # Keys of what the process opens once (camera, sockets, keys): a change is applied by exiting non-zero
 # after the ack, so that systemd starts the sensor again with the new file.
