@@ -166,6 +166,9 @@ def test_score_view_matches_persons_and_counts_what_the_estimate_lacks():
     assert report["joints"] == 15 and report["coverage"] == pytest.approx(15 / 33)
     assert report["median_px"] == pytest.approx(3 * 2 ** 0.5)
     assert report["by_class"]["shoulders"]["joints"] == 1
+    # Limbs only (shoulders to ankles, hips and head left out): joints 5, 7 to 10, 13 to 16 of person 1.
+    assert report["defined_alike"]["joints"] == 9
+    assert report["defined_alike"]["mean_px"] == pytest.approx(np.nanmean(errors[1, [5, 7, 8, 9, 10, 13, 14, 15, 16]]))
     other = errors.copy()
     other[1, :4] = np.nan                          # a second run that lacks four more joints
     common = video_eval.on_common_joints({"a": {"cam": [(errors, present)]}, "b": {"cam": [(other, present)]}})
