@@ -23,6 +23,10 @@ from .pipeline import pipeline_from_config
 from .replay import replay
 
 CLASSES = dict({"head": (0, 1, 2, 3, 4)}, **JOINT_CLASSES)
+# Joints two nets define alike: the limbs' joints. Hips and the head are placed by each training set's own
+# convention (BlazePose's hips sit 27 to 35 mm below OpenPose's in the body frame on the Pose2Sim demo), so a
+# fixed offset there is a definition, not an error; reported beside the whole set.
+DEFINED_ALIKE = (5, 6, 7, 8, 9, 10, 13, 14, 15, 16)
 MATCH_PX = 200.0
 _FRAME_NUMBER = re.compile(r"(\d+)(?:_keypoints)?$")
 
@@ -38,7 +42,8 @@ def json_ready(value):
 def load_reference(folder: str, cameras: Sequence[str], layout: str = "body25b") -> Dict[str, Dict[int, np.ndarray]]:
     """Camera name -> {video frame index: (P, 17, 3) u, v, confidence in COCO-17} from one sub-folder of
     OpenPose JSON per camera (cam01_json/cam01.0000.json or OpenPose's NAME_000000000000_keypoints.json: the
-    number at the end of the file name is the frame index)."""
+    number at the end of the file name is the frame index); joints at a coordinate 0 are absent
+    (`without_missing_markers`)."""
     if layout not in JOINT_SETS:
         raise DetectionsError(f"layout {layout!r} is unknown: use one of {', '.join(sorted(JOINT_SETS))}")
     root = Path(folder)
@@ -55,9 +60,18 @@ def load_reference(folder: str, cameras: Sequence[str], layout: str = "body25b")
             number = _FRAME_NUMBER.search(path.stem)
             if number is None:
                 raise DetectionsError(f"{path}: no frame number at the end of the file name (cam01.0000.json)")
-            frames[int(number.group(1))] = _openpose_file(path, layout)
+            frames[int(number.group(1))] = without_missing_markers(_openpose_file(path, layout))
         reference[camera] = frames
     return reference
+
+
+def without_missing_markers(keypoints: np.ndarray) -> np.ndarray:
+    """OpenPose keypoints (P, 17, 3) with confidence 0 where a coordinate is exactly 0: OpenPose's marker of a
+    missing joint, which its JSON sometimes carries with a confidence (the Pose2Sim demo's cam01 nose in 6
+    frames at x = 0, confidence 0.65: each would count as a 500 px error of whatever is scored against it)."""
+    keypoints = np.array(keypoints, dtype=np.float64)
+    keypoints[..., 2] = np.where((keypoints[..., :2] == 0.0).any(axis=-1), 0.0, keypoints[..., 2])
+    return keypoints
 
 
 def _present(keypoints: np.ndarray, min_conf: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -144,6 +158,7 @@ def summary(scored: Scored) -> Dict[str, object]:
     report = _stats(errors, present)
     report["by_class"] = {name: _stats(errors[:, list(joints)], present[:, list(joints)])
                           for name, joints in CLASSES.items()}
+    report["defined_alike"] = _stats(errors[:, list(DEFINED_ALIKE)], present[:, list(DEFINED_ALIKE)])
     report["by_view"] = {name: _stats(np.concatenate([e for e, _ in view]) if view else empty,
                                       np.concatenate([p for _, p in view]) if view else empty.astype(bool))
                          for name, view in scored.items()}
@@ -183,6 +198,9 @@ def format_reports(results: Dict[str, Dict[str, object]]) -> str:
                      f"{sensed['mean_px']:.1f}, median {sensed['median_px']:.1f} px "
                      f"(coverage {100 * sensed['coverage']:.1f} %); {report['replay']['frames']} frames in "
                      f"{report['replay']['seconds']:.0f} s")
+        alike = report["defined_alike"]
+        lines.append(f"  limbs only (shoulders to ankles without hips, defined alike by both nets): 3D mean "
+                     f"{alike['mean_px']:.1f}, median {alike['median_px']:.1f} px")
         lines.append("  by class (3D mean / median px): " + ", ".join(
             f"{name} {c['mean_px']:.1f} / {c['median_px']:.1f}" for name, c in report["by_class"].items()))
         lines.append("  by view (3D mean / median px): " + ", ".join(
