@@ -7,14 +7,18 @@ the person's size in the image (`default_cov`, sigma from the confidence alone, 
 OpenPose folders: one sub-folder per camera of `*.json` files, each naming its frame number as the last run
 of digits (OpenPose's `NAME_000000000123_keypoints.json`, Pose2Sim's `cam01.0123.json`); files are ordered by
 that number, which must run without gaps, and the names of one folder must differ only in it.
+
+`OpenPoseFrames` and `VoxelPoseFrames` read one frame at a time (`read(k)`), all its cameras' keypoints turned
+into detections in one vectorised pass, so that replay can read ahead in another process (`read_ahead`);
+`load_openpose` and `load_voxelpose_pickle` read them all.
 """
-import json
 import pickle
 import re
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Collection, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
+import orjson
 from edgepose.proto.joints import JOINT_SETS, NUM_JOINTS, remap_to_coco17
 from edgepose.proto.wire import Persons2D
 
@@ -26,7 +30,7 @@ class DetectionsError(ValueError):
 
 
 class Recording(NamedTuple):
-    frames: List[Dict[str, Persons2D]]   # one dict per frame: camera name -> detections
+    frames: Collection[Dict[str, Persons2D]]   # one dict per frame: camera name -> detections
     mapping: Dict[str, str]              # source name (folder, pickle camera index) -> camera name
 
 
@@ -47,6 +51,15 @@ def persons_from_keypoints(kp: np.ndarray, noise: Optional[NoiseModel] = None) -
     score their mean confidence, covariance from `noise` (default: the config's defaults); persons without a
     present joint are left out."""
     kp = np.asarray(kp, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
+    return persons_of_views([kp], noise)[0]
+
+
+def persons_of_views(keypoints: Sequence[np.ndarray], noise: Optional[NoiseModel] = None) -> List[Persons2D]:
+    """`persons_from_keypoints` of several views' keypoints, each (P_v, 17, 3), in one pass over them all
+    stacked (a frame of 64 cameras costs one set of numpy calls, not 64); the same numbers per view."""
+    counts = [len(kp) for kp in keypoints]
+    kp = np.concatenate([np.asarray(k, dtype=np.float64).reshape(-1, NUM_JOINTS, 3) for k in keypoints]
+                        + [np.zeros((0, NUM_JOINTS, 3))])
     conf = np.clip(np.nan_to_num(kp[..., 2]), 0.0, 1.0)
     uv = np.where(conf[..., None] > 0, np.nan_to_num(kp[..., :2]), 0.0)
     present = conf > 0
@@ -56,9 +69,11 @@ def persons_from_keypoints(kp: np.ndarray, noise: Optional[NoiseModel] = None) -
                             np.where(present[..., None], uv, -np.inf).max(axis=1)], axis=1)
     scores = conf.sum(axis=1) / np.maximum(present.sum(axis=1), 1)
     noise = default_noise_model() if noise is None else noise
-    cov = noise.cov(conf, person_size_px(uv, present)[:, None])
-    return Persons2D(boxes=boxes, scores=scores, ids=np.arange(len(uv), dtype=np.int64), joints=uv,
-                     conf=conf, cov=cov * present[..., None])
+    cov = noise.cov(conf, person_size_px(uv, present)[:, None]) * present[..., None]
+    kept_before = np.concatenate([[0], np.cumsum(keep)])[np.cumsum([0] + counts)]   # kept persons before view v
+    return [Persons2D(boxes=boxes[lo:hi], scores=scores[lo:hi], ids=np.arange(hi - lo, dtype=np.int64),
+                      joints=uv[lo:hi], conf=conf[lo:hi], cov=cov[lo:hi])
+            for lo, hi in zip(kept_before[:-1].tolist(), kept_before[1:].tolist())]
 
 
 def normalise_name(name: str) -> str:
@@ -86,7 +101,7 @@ def match_cameras(sources: Sequence[str], cameras: Sequence[str]) -> Dict[str, s
 
 def _openpose_file(path: Path, layout: str) -> np.ndarray:
     try:
-        people = json.loads(path.read_text())["people"]
+        people = orjson.loads(path.read_bytes())["people"]
         size = len(JOINT_SETS[layout])
         kp = np.array([p["pose_keypoints_2d"] for p in people], dtype=np.float64).reshape(-1, size, 3)
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -136,25 +151,44 @@ def _camera_folders(root: Path) -> Dict[str, List[Tuple[int, Path]]]:
     return {}
 
 
+class OpenPoseFrames:
+    """An OpenPose recording (see the module docstring), read a frame at a time. Frame k is frame number (the
+    smallest first number of all cameras) + k; a camera whose files do not cover it has no detections there.
+    Covariances from `noise` (default: the config's)."""
+
+    def __init__(self, folder: str, layout: str, cameras: Sequence[str], noise: Optional[NoiseModel] = None):
+        if layout not in JOINT_SETS:
+            raise DetectionsError(f"layout {layout!r} is unknown: use one of {', '.join(sorted(JOINT_SETS))}")
+        files = _camera_folders(Path(folder))
+        if not files:
+            raise DetectionsError(f"{folder}: no camera sub-folders with *.json files; pass the folder that holds "
+                                  "one sub-folder per camera (or a recording folder with pose/)")
+        self.mapping = match_cameras(list(files), cameras)
+        self.layout, self.noise = layout, noise
+        self.start = min(entries[0][0] for entries in files.values())
+        self.end = max(entries[-1][0] for entries in files.values()) + 1
+        self._files = {self.mapping[src]: dict(entries) for src, entries in files.items()}
+
+    def __len__(self) -> int:
+        return self.end - self.start
+
+    def __iter__(self) -> Iterator[Dict[str, Persons2D]]:
+        return (self.read(k) for k in range(len(self)))
+
+    def read(self, k: int) -> Dict[str, Persons2D]:
+        """Frame k: camera name -> its detections (empty where the camera has no file for it)."""
+        number = self.start + k
+        empty = np.zeros((0, NUM_JOINTS, 3))
+        keypoints = [_openpose_file(paths[number], self.layout) if number in paths else empty
+                     for paths in self._files.values()]
+        return dict(zip(self._files, persons_of_views(keypoints, self.noise)))
+
+
 def load_openpose(folder: str, layout: str, cameras: Sequence[str],
                   noise: Optional[NoiseModel] = None) -> Recording:
-    """OpenPose output: one sub-folder per camera of numbered `*.json` files (see the module docstring).
-    Frame k is frame number (the smallest first number of all cameras) + k; a camera whose files do not
-    cover it has no detections there. Covariances from `noise` (default: the config's)."""
-    if layout not in JOINT_SETS:
-        raise DetectionsError(f"layout {layout!r} is unknown: use one of {', '.join(sorted(JOINT_SETS))}")
-    files = _camera_folders(Path(folder))
-    if not files:
-        raise DetectionsError(f"{folder}: no camera sub-folders with *.json files; pass the folder that holds "
-                              "one sub-folder per camera (or a recording folder with pose/)")
-    mapping = match_cameras(list(files), cameras)
-    start = min(entries[0][0] for entries in files.values())
-    end = max(entries[-1][0] for entries in files.values()) + 1
-    by_number = {src: dict(entries) for src, entries in files.items()}
-    frames = [{mapping[src]: (persons_from_keypoints(_openpose_file(paths[n], layout), noise) if n in paths
-                              else Persons2D.empty())
-               for src, paths in by_number.items()} for n in range(start, end)]
-    return Recording(frames=frames, mapping=mapping)
+    """All frames of an OpenPose recording (`OpenPoseFrames`)."""
+    source = OpenPoseFrames(folder, layout, cameras, noise)
+    return Recording(frames=list(source), mapping=source.mapping)
 
 
 class _NumpyOnlyUnpickler(pickle.Unpickler):
@@ -183,42 +217,56 @@ def _pickle_keys(data: dict, path: str) -> Dict[Tuple[int, int], list]:
     return out
 
 
-def load_voxelpose_pickle(path: str, cameras: Sequence[str], noise: Optional[NoiseModel] = None) -> Recording:
-    """VoxelPose's Shelf/Campus 2D detections: {"CAMERA_FRAME": [{"pred": (17, 3) u, v, conf}, ...]}.
+class VoxelPoseFrames:
+    """VoxelPose's Shelf/Campus 2D detections, {"CAMERA_FRAME": [{"pred": (17, 3) u, v, conf}, ...]}, read a
+    frame at a time (the pickle itself at once: it is one object).
 
     The key is camera index, then frame index, as VoxelPose writes it (`'{}_{}'.format(k, i)`, k the view);
     camera k is the calibration camera named str(k), else the k-th. Covariances from `noise` (default: the
     config's).
     """
-    try:
-        with open(path, "rb") as f:
-            data = _NumpyOnlyUnpickler(f).load()
-    except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError) as exc:
-        raise DetectionsError(f"{path}: cannot read the detections pickle ({exc})") from None
-    if not isinstance(data, dict):
-        raise DetectionsError(f'{path}: expected a dict keyed "CAMERA_FRAME", got {type(data).__name__}')
-    entries = _pickle_keys(data, path)
-    if not entries:
-        raise DetectionsError(f"{path}: the pickle holds no detections (the Campus fixture's is empty)")
-    views = sorted({k for k, _ in entries})
-    names = {str(k): k for k in views}
-    mapping = {str(k): (str(k) if str(k) in cameras else None) for k in views}
-    if not all(mapping.values()):
-        if views[-1] >= len(cameras):
-            raise DetectionsError(f"{path}: camera index {views[-1]} but the calibration has {len(cameras)} "
-                                  f"cameras {list(cameras)}")
-        mapping = {str(k): cameras[k] for k in views}
-    frames = sorted({i for _, i in entries})
-    out = []
-    for i in range(frames[-1] + 1 if frames else 0):
-        frame = {}
-        for src, cam in mapping.items():
-            dets = entries.get((names[src], i), [])
+
+    def __init__(self, path: str, cameras: Sequence[str], noise: Optional[NoiseModel] = None):
+        try:
+            with open(path, "rb") as f:
+                data = _NumpyOnlyUnpickler(f).load()
+        except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError) as exc:
+            raise DetectionsError(f"{path}: cannot read the detections pickle ({exc})") from None
+        if not isinstance(data, dict):
+            raise DetectionsError(f'{path}: expected a dict keyed "CAMERA_FRAME", got {type(data).__name__}')
+        entries = _pickle_keys(data, path)
+        if not entries:
+            raise DetectionsError(f"{path}: the pickle holds no detections (the Campus fixture's is empty)")
+        views = sorted({k for k, _ in entries})
+        mapping = {str(k): (str(k) if str(k) in cameras else None) for k in views}
+        if not all(mapping.values()):
+            if views[-1] >= len(cameras):
+                raise DetectionsError(f"{path}: camera index {views[-1]} but the calibration has {len(cameras)} "
+                                      f"cameras {list(cameras)}")
+            mapping = {str(k): cameras[k] for k in views}
+        self.mapping, self.path, self.noise, self._entries = mapping, path, noise, entries
+        self._frames = max(i for _, i in entries) + 1
+
+    def __len__(self) -> int:
+        return self._frames
+
+    def __iter__(self) -> Iterator[Dict[str, Persons2D]]:
+        return (self.read(i) for i in range(len(self)))
+
+    def read(self, i: int) -> Dict[str, Persons2D]:
+        """Frame i: camera name -> its detections."""
+        keypoints = []
+        for src in self.mapping:
+            dets = self._entries.get((int(src), i), [])
             try:
-                kp = np.array([d["pred"] for d in dets], dtype=np.float64).reshape(len(dets), NUM_JOINTS, 3)
+                keypoints.append(np.array([d["pred"] for d in dets], dtype=np.float64).reshape(len(dets), NUM_JOINTS, 3))
             except (KeyError, TypeError, ValueError) as exc:
-                raise DetectionsError(f'{path}: entry {src}_{i} must be a list of {{"pred": 17x3 array}} '
+                raise DetectionsError(f'{self.path}: entry {src}_{i} must be a list of {{"pred": 17x3 array}} '
                                       f"({exc})") from None
-            frame[cam] = persons_from_keypoints(kp, noise)
-        out.append(frame)
-    return Recording(frames=out, mapping=mapping)
+        return dict(zip(self.mapping.values(), persons_of_views(keypoints, self.noise)))
+
+
+def load_voxelpose_pickle(path: str, cameras: Sequence[str], noise: Optional[NoiseModel] = None) -> Recording:
+    """All frames of a VoxelPose detections pickle (`VoxelPoseFrames`)."""
+    source = VoxelPoseFrames(path, cameras, noise)
+    return Recording(frames=list(source), mapping=source.mapping)

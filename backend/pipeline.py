@@ -47,7 +47,8 @@ class Pipeline:
     max_unseen_s; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
     `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time). With
     `track_proposals` the tracks' predictions go to ``associate``; `association_options` are its other
-    keywords (``association.CONFIG_KEYS``).
+    keywords (``association.CONFIG_KEYS``). Without `encode` the step leaves the messages unencoded (empty
+    payloads): replay of recorded detections writes the skeletons as JSON and sends nothing.
     """
 
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
@@ -58,7 +59,8 @@ class Pipeline:
                  default_delay_s: float = 0.1,
                  noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,
                  refinement: Refinement = Refinement(), swap_check: SwapCheck = SwapCheck(),
-                 track_proposals: bool = True, association_options: Optional[Dict[str, Any]] = None):
+                 track_proposals: bool = True, association_options: Optional[Dict[str, Any]] = None,
+                 encode: bool = True):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
@@ -72,7 +74,7 @@ class Pipeline:
                                velocity_frames=velocity_frames, noise_m=noise_m, max_unseen_s=max_unseen_s,
                                motion_sigma_scale=motion_sigma_scale)
         self.delay = DelayEstimator(default_s=default_delay_s)
-        self.feedback_enabled = feedback
+        self.feedback_enabled, self.encode = feedback, encode
         self.clock = clock
 
     def step(self, frame_set: FrameSet, *, now_ns: Optional[int] = None) -> StepResult:
@@ -135,8 +137,8 @@ class Pipeline:
         skeletons = Skeletons3D(time_ns=time_ns, capture_ns={s: f.capture_ns for s, f in frames.items()},
                                 ids=ids[out], joints=fitted.joints[out], cov=fitted.cov[out],
                                 conf=fitted.conf[out])
-        payloads = dict(zip(feedback, encode_feedback2d_many(list(feedback.values()))))
-        skeletons_payload = encode_skeletons3d(skeletons)
+        payloads = dict(zip(feedback, encode_feedback2d_many(list(feedback.values())))) if self.encode else {}
+        skeletons_payload = encode_skeletons3d(skeletons) if self.encode else b""
         lap("encoding")
         times["total"] = (t - t0) * 1e3
         return StepResult(skeletons, skeletons_payload, feedback, payloads, times)

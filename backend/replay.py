@@ -6,7 +6,8 @@ replay fuses feedback the way that fusion behaves on Gaussians: matched persons 
 boxes, IoU >= min_iou) get, per joint present in both, the product of the detection's and the feedback's
 Gaussians. Joints the detector missed stay missed.
 """
-from typing import Callable, Dict, Iterator, Optional, Tuple
+import time
+from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.wire import Frame2D, Persons2D
@@ -21,57 +22,157 @@ EPOCH_NS = 1_000_000_000   # frame 0's capture time on the simulated clock (the 
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU (A, B) of boxes (A, 4) and (B, 4), x0, y0, x1, y1."""
-    lo = np.maximum(a[:, None, :2], b[None, :, :2])
-    hi = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    """IoU (..., A, B) of boxes (..., A, 4) and (..., B, 4), x0, y0, x1, y1."""
+    lo = np.maximum(a[..., :, None, :2], b[..., None, :, :2])
+    hi = np.minimum(a[..., :, None, 2:], b[..., None, :, 2:])
     inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
-    area_a, area_b = (np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=-1) for x in (a, b))
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+    area_a, area_b = (np.prod(np.clip(x[..., 2:] - x[..., :2], 0, None), axis=-1) for x in (a, b))
+    return inter / np.maximum(area_a[..., :, None] + area_b[..., None, :] - inter, 1e-9)
+
+
+def inverse_2x2(m: np.ndarray) -> np.ndarray:
+    """Inverses (..., 2, 2) of 2x2 matrices with the arithmetic of LAPACK's dgesv on the identity, as
+    `np.linalg.inv` calls it (partial pivoting, then multiplications by the pivots' reciprocals), so the same
+    bits (a test holds it to np.linalg.inv), at a fraction of the cost of a LAPACK call per matrix.
+    LinAlgError for a singular matrix, as np.linalg.inv."""
+    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+    swap = np.abs(c) > np.abs(a)
+    pivot, right = np.where(swap, c, a), np.where(swap, d, b)
+    below, corner = np.where(swap, a, c), np.where(swap, b, d)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_pivot = 1.0 / pivot
+        factor = below * inv_pivot
+        inv_corner = 1.0 / (corner - factor * right)
+        first = np.stack([~swap, swap], axis=-1).astype(np.float64)   # the permuted identity's rows
+        second = np.stack([swap, ~swap], axis=-1).astype(np.float64) - factor[..., None] * first
+        second = second * inv_corner[..., None]
+        first = (first - right[..., None] * second) * inv_pivot[..., None]
+    out = np.stack([first, second], axis=-2)
+    if not np.isfinite(out).all():
+        raise np.linalg.LinAlgError("Singular matrix")
+    return out
+
+
+def _times(m: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Products (..., 2) of 2x2 matrices (..., 2, 2) and vectors (..., 2), summed as np.einsum sums them."""
+    return (0.0 + m[..., 0] * x[..., :1]) + m[..., 1] * x[..., 1:]   # 0 + first: einsum's sign of a zero
 
 
 def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4) -> Persons2D:
     """Detections with matched feedback fused in: per joint, the product of the two Gaussians."""
-    if not len(det.ids) or not len(fb.ids):
-        return det
-    iou = box_iou(det.boxes, fb.boxes)
-    rows, cols = linear_sum_assignment(1.0 - iou)
-    ok = iou[rows, cols] >= min_iou
-    rows, cols = rows[ok], cols[ok]
-    both = (det.conf[rows] > 0) & (fb.conf[cols] > 0)
-    info_d = np.linalg.inv(covariances.unpack(det.cov[rows]) + 1e-9 * np.eye(2))
-    info_f = np.linalg.inv(covariances.unpack(fb.cov[cols]) + 1e-9 * np.eye(2))
-    cov = np.linalg.inv(info_d + info_f)
-    mean = np.einsum("...ab,...b->...a", cov, np.einsum("...ab,...b->...a", info_d, det.joints[rows])
-                     + np.einsum("...ab,...b->...a", info_f, fb.joints[cols]))
-    joints, packed = det.joints.copy(), det.cov.copy()
-    joints[rows] = np.where(both[..., None], mean, det.joints[rows])
-    packed[rows] = np.where(both[..., None], covariances.pack(cov), det.cov[rows])
-    return det._replace(joints=joints, cov=packed)
+    return fuse_feedback_views([det], [fb], min_iou=min_iou)[0]
+
+
+def _padded(parts: Sequence[np.ndarray], fill: float) -> np.ndarray:
+    """Arrays (n_v, ...) stacked into (V, max n_v, ...), `fill` beyond each one's rows."""
+    counts = np.array([len(a) for a in parts])
+    stacked = np.concatenate(parts)
+    out = np.full((len(parts), max(counts.max(initial=0), 1)) + stacked.shape[1:], fill)
+    view = np.repeat(np.arange(len(parts)), counts)
+    out[view, np.arange(len(stacked)) - np.repeat(np.cumsum(counts) - counts, counts)] = stacked
+    return out
+
+
+def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Persons2D]], *,
+                        min_iou: float = 0.4) -> List[Persons2D]:
+    """`fuse_feedback` of each view's detections with its feedback (None: none), all views at once: one box
+    IoU over the views padded to the most persons, one Hungarian assignment per view, one Gaussian product
+    over every matched pair of every view (a 64-camera frame costs a few numpy calls, not 64 times them)."""
+    both = [v for v, (det, fb) in enumerate(zip(dets, fbs)) if fb is not None and len(det.ids) and len(fb.ids)]
+    if not both:
+        return list(dets)
+    det_parts, fb_parts = [dets[v] for v in both], [fbs[v] for v in both]
+    iou = box_iou(_padded([d.boxes for d in det_parts], 0.0), _padded([f.boxes for f in fb_parts], 0.0))
+    det_start = np.cumsum([0] + [len(d.ids) for d in det_parts])
+    fb_start = np.cumsum([0] + [len(f.ids) for f in fb_parts])
+    rows, cols = [], []
+    for i, (d, f) in enumerate(zip(det_parts, fb_parts)):
+        view_iou = iou[i, :len(d.ids), :len(f.ids)]
+        r, c = linear_sum_assignment(1.0 - view_iou)
+        ok = view_iou[r, c] >= min_iou
+        rows.append(r[ok] + det_start[i])
+        cols.append(c[ok] + fb_start[i])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    det_joints, det_conf, det_cov = (np.concatenate([getattr(d, k) for d in det_parts]) for k in ("joints", "conf", "cov"))
+    fb_joints, fb_conf, fb_cov = (np.concatenate([getattr(f, k) for f in fb_parts]) for k in ("joints", "conf", "cov"))
+    present = (det_conf[rows] > 0) & (fb_conf[cols] > 0)
+    info_d = inverse_2x2(covariances.unpack(det_cov[rows]) + 1e-9 * np.eye(2))
+    info_f = inverse_2x2(covariances.unpack(fb_cov[cols]) + 1e-9 * np.eye(2))
+    cov = inverse_2x2(info_d + info_f)
+    mean = _times(cov, _times(info_d, det_joints[rows]) + _times(info_f, fb_joints[cols]))
+    joints, packed = det_joints.copy(), det_cov.copy()
+    joints[rows] = np.where(present[..., None], mean, det_joints[rows])
+    packed[rows] = np.where(present[..., None], covariances.pack(cov), det_cov[rows])
+    out = list(dets)
+    for i, v in enumerate(both):
+        lo, hi = det_start[i], det_start[i + 1]
+        out[v] = dets[v]._replace(joints=joints[lo:hi], cov=packed[lo:hi])
+    return out
+
+
+class ReplayCosts:
+    """Seconds per stage of a replay, summed over its frames: "read" (the next frame: waiting for the reader,
+    or reading it in line), "feedback" (fusing last step's feedback into the detections), "sync" (Frame2D
+    messages through `FrameSync`), "fusion" (`Pipeline.step`), and what the caller adds (e.g. "write")."""
+
+    def __init__(self):
+        self.seconds: Dict[str, float] = {}
+        self.frames = 0
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
+
+    def per_frame_ms(self) -> Dict[str, float]:
+        """Mean milliseconds per frame of each stage, and their sum as "total"."""
+        frames = max(self.frames, 1)
+        out = {stage: round(1e3 * s / frames, 2) for stage, s in self.seconds.items()}
+        out["total"] = round(1e3 * sum(self.seconds.values()) / frames, 2)
+        return out
 
 
 def replay(recording: Recording, pipeline: Pipeline, *, fps: float, feedback: bool = True,
-           progress: Optional[Callable[[int, int], None]] = None) -> Iterator[Tuple[int, StepResult]]:
-    """Yield (frame index, step result) for each recorded frame; the clock advances 1/fps per frame."""
+           progress: Optional[Callable[[int, int], None]] = None,
+           costs: Optional[ReplayCosts] = None) -> Iterator[Tuple[int, StepResult]]:
+    """Yield (frame index, step result) for each recorded frame; the clock advances 1/fps per frame. The
+    frames are iterated once, in order (a `read_ahead.ReadAhead` reads them meanwhile); `costs` collects
+    the seconds of each stage."""
     if not fps > 0:
         raise ValueError(f"fps {fps!r}: must be a positive number of frames per second")
     period_ns = int(round(1e9 / fps))
     cameras = list(pipeline.sensor_ids)
+    sizes = [pipeline.cameras[name].size for name in cameras]
     sync = FrameSync(cameras, max_skew_ns=period_ns // 2, sensor_timeout_ns=1 << 62)
+    costs = ReplayCosts() if costs is None else costs
+    total = len(recording.frames)
     last: Dict[str, Persons2D] = {}
+    nobody = Persons2D.empty()
+    clock = time.perf_counter
+    t = clock()
     for k, detections in enumerate(recording.frames):
+        t = _lap(costs, "read", t, clock)
         now = EPOCH_NS + k * period_ns
-        for name in cameras:
-            persons = detections.get(name, Persons2D.empty())
-            if feedback and name in last:
-                persons = fuse_feedback(persons, last[name])
-            width, height = pipeline.cameras[name].size
+        persons = [detections.get(name, nobody) for name in cameras]
+        fed = [feedback and name in last for name in cameras]
+        if feedback:
+            persons = fuse_feedback_views(persons, [last.get(name) for name in cameras])
+        t = _lap(costs, "feedback", t, clock)
+        for name, (width, height), view, fed_back in zip(cameras, sizes, persons, fed):
             sync.push(Frame2D(sensor_id=name, seq=k, capture_ns=now, send_ns=now, width=width, height=height,
                               config_version=0, model_set_id=0, stage_ms={},
-                              feedback_age_ns=0 if feedback and name in last else None, persons=persons), now)
+                              feedback_age_ns=0 if fed_back else None, persons=view), now)
         frame_set = sync.pop(now, flush=True)
+        t = _lap(costs, "sync", t, clock)
         result = pipeline.step(frame_set, now_ns=now)
         last = {sid: fb.persons for sid, fb in result.feedback.items()}
+        t = _lap(costs, "fusion", t, clock)
+        costs.frames += 1
         if progress is not None:
-            progress(k + 1, len(recording.frames))
+            progress(k + 1, total)
         yield k, result
+        t = clock()
 
+
+def _lap(costs: ReplayCosts, stage: str, since: float, clock: Callable[[], float]) -> float:
+    now = clock()
+    costs.add(stage, now - since)
+    return now

@@ -7,6 +7,7 @@ from .core_commands import bench_subparsers
 from .errors import CliError
 
 LAYOUTS = ("body25", "body25b", "coco17", "coco18")
+READERS = ("process", "thread", "inline")   # edgepose.backend.read_ahead.KINDS, without numpy here
 
 
 def register(subparsers) -> None:
@@ -38,6 +39,9 @@ def register(subparsers) -> None:
                         "(default: the config's tracking.min_hits, 3; 1 writes persons from their first frame)")
     replay.add_argument("--no-feedback", action="store_true", help="ablation: do not fuse feedback")
     replay.add_argument("--no-skeleton-model", action="store_true", help="ablation: raw triangulation")
+    replay.add_argument("--reader", choices=READERS, default="process", help="who reads the recording (--openpose, "
+                        "--voxelpose-pickle, --mcap): a process ahead of the fusion step (default), a thread, or "
+                        "inline (between steps)")
     add_video_options(replay)
     replay.set_defaults(func=replay_command)
 
@@ -111,17 +115,41 @@ def add_video_options(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-def load_recording(args, cameras, config):
-    """The detections of --openpose/--layout or --voxelpose-pickle, covariances from the config's noise model."""
-    from edgepose.backend.detections import load_openpose, load_voxelpose_pickle
+def detection_frames(args, cameras, config):
+    """The frame reader of --openpose/--layout or --voxelpose-pickle, covariances from the config's noise model."""
+    from edgepose.backend.detections import OpenPoseFrames, VoxelPoseFrames
     from edgepose.backend.noise_model import noise_model_from_config
     names = [c.name for c in cameras]
     noise = noise_model_from_config(config)
     if args.openpose:
         if not args.layout:
             raise CliError(f"--openpose needs --layout (one of {', '.join(LAYOUTS)})")
-        return load_openpose(args.openpose, args.layout, names, noise)
-    return load_voxelpose_pickle(args.voxelpose_pickle, names, noise)
+        return OpenPoseFrames(args.openpose, args.layout, names, noise)
+    return VoxelPoseFrames(args.voxelpose_pickle, names, noise)
+
+
+def load_recording(args, cameras, config):
+    """All detections of --openpose/--layout or --voxelpose-pickle (`detection_frames`)."""
+    from edgepose.backend.detections import Recording
+    source = detection_frames(args, cameras, config)
+    return Recording(frames=list(source), mapping=source.mapping)
+
+
+def replay_costs_line(costs, reader, wall_s: float) -> str:
+    """What a replayed frame cost: the wall time, the fusion step's share, the replay's own stages, and the
+    reader's time (hidden when it runs ahead in a process)."""
+    ms = costs.per_frame_ms()
+    own = ", ".join(f"{stage} {value:.1f}" for stage, value in ms.items() if stage not in ("fusion", "total"))
+    return (f"per frame {1e3 * wall_s / max(costs.frames, 1):.1f} ms wall: fusion step {ms.get('fusion', 0.0):.1f} ms, "
+            f"the replay's own {ms['total'] - ms.get('fusion', 0.0):.1f} ms ({own}); reading "
+            f"{1e3 * reader.reading_s / max(costs.frames, 1):.1f} ms per frame ({reader.kind})")
+
+
+def replay_costs_json(costs, reader, wall_s: float) -> dict:
+    """`replay_costs_line` as JSON: milliseconds per frame."""
+    frames = max(costs.frames, 1)
+    return {"wall_ms_per_frame": round(1e3 * wall_s / frames, 2), "stage_ms_per_frame": costs.per_frame_ms(),
+            "reading_ms_per_frame": round(1e3 * reader.reading_s / frames, 2), "reader": reader.kind}
 
 
 def replay_mcap_command(args) -> int:
@@ -233,43 +261,59 @@ def replay_command(args) -> int:
     if args.videos:
         return replay_videos_command(args)
     given = [flag for flag, value in (("--sensor-config", args.sensor_config), ("--models", args.models),
-                                      ("--frames", args.frames), ("--json", args.json)) if value]
+                                      ("--frames", args.frames)) if value]
     if given:
         raise CliError(f"{', '.join(given)}: only with --videos or --mcap (recorded detections have no sensors to run)")
     if args.fps is None or args.fps <= 0:
         raise CliError("--fps: the recording's frame rate (> 0) is needed with --openpose and --voxelpose-pickle")
     if args.calibration is None:
         raise CliError("--calibration is needed with --openpose and --voxelpose-pickle")
+    import time
+
+    from edgepose.backend.detections import Recording
     from edgepose.backend.jsonl import JsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.progress import Progress
-    from edgepose.backend.replay import replay
+    from edgepose.backend.read_ahead import ReadAhead
+    from edgepose.backend.replay import ReplayCosts, replay
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
         config = load_backend_config(args.config) if args.config else parse_backend_config("{}")
         cameras = load_calibration(args.calibration)
-        recording = load_recording(args, cameras, config)
-        for source, camera in recording.mapping.items():
-            print(f"camera {camera} <- {source}", file=sys.stderr)
+        source = detection_frames(args, cameras, config)
+        for source_name, camera in source.mapping.items():
+            print(f"camera {camera} <- {source_name}", file=sys.stderr)
         overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}
         if args.no_skeleton_model:   # the ablation switch; otherwise the config's skeleton_model.enabled
             overrides["skeleton_model"] = False
+        reader = ReadAhead(source, len(source), kind=args.reader)   # reads while the pipeline is made
         single_threaded_blas()
         pipeline = pipeline_from_config(cameras, config, feedback=not args.no_feedback,
-                                        default_delay_s=1.0 / args.fps, **overrides)
+                                        default_delay_s=1.0 / args.fps, encode=False, **overrides)
         writer = JsonlWriter(args.out)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None
-    persons = 0
+    persons, costs = 0, ReplayCosts()
+    start = time.perf_counter()
     try:
-        for k, result in replay(recording, pipeline, fps=args.fps, feedback=not args.no_feedback,
-                                progress=Progress("replay")):
-            writer.write(result.skeletons, frame=k, t=k / args.fps)
-            persons += len(result.skeletons.ids)
+        with reader:
+            for k, result in replay(Recording(reader, source.mapping), pipeline, fps=args.fps,
+                                    feedback=not args.no_feedback, progress=Progress("replay"), costs=costs):
+                written = time.perf_counter()
+                writer.write(result.skeletons, frame=k, t=k / args.fps)
+                persons += len(result.skeletons.ids)
+                costs.add("write", time.perf_counter() - written)
+    except ValueError as error:   # a malformed file met on the way (the reader names it)
+        raise CliError(str(error)) from None
     finally:
         writer.close()
-    print(f"replay: {len(recording.frames)} frames, {persons} persons in total -> {args.out}", file=sys.stderr)
+    wall = time.perf_counter() - start
+    if args.json:
+        print(json.dumps(dict(replay_costs_json(costs, reader, wall), frames=costs.frames, persons=persons,
+                              out=args.out), sort_keys=True))
+    print(f"replay: {costs.frames} frames, {persons} persons in total -> {args.out}; "
+          f"{replay_costs_line(costs, reader, wall)}", file=sys.stderr)
     return 0
 
 
