@@ -90,8 +90,13 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
     indices (any order of runs). The numerator x_b^T E x_a is the same for both distances of a pair, so each
     pair costs one line-point product per joint, times the sum of the two lines' inverse norms (those of the
     second run's detections formed once per pair of runs). Joints outermost, the second run's detections
-    innermost: that loop vectorises when long enough (16 and more, as LLVM unrolls it)."""
+    innermost: that loop vectorises when long enough (16 and more, as LLVM unrolls it). An active detection
+    with fewer than min_common confident joints can have no cost (its row stays NaN) and is not computed:
+    with realistic detections (partly hidden, far people) those are most of the ones the tracks leave."""
     D, J = mask.shape
+    useful = np.zeros(D, dtype=np.bool_)   # active and with enough confident joints to have a cost at all
+    for d in range(D):
+        useful[d] = active[d] and mask[d].sum() >= min_common
     slot = np.full(D, -1)
     U = 0
     for d in range(D):
@@ -106,10 +111,10 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
             runs += 1
             starts[runs] = d
             longest = max(longest, d - starts[runs - 1])
-    run_active = np.zeros(runs, dtype=np.bool_)
+    run_useful = np.zeros(runs, dtype=np.bool_)
     for r in range(runs):
         for d in range(starts[r], starts[r + 1]):
-            run_active[r] = run_active[r] or active[d]
+            run_useful[r] = run_useful[r] or useful[d]
     xt = np.zeros((3, J, D))  # coordinate, joint, detection
     weight = np.zeros((J, D))
     for d in range(D):
@@ -134,13 +139,13 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
                     if active[b]:
                         rows[slot[b], a0:a1] = np.inf
                 continue
-            if not (run_active[ra] or run_active[rb]):
+            if not (run_useful[ra] or run_useful[rb]):
                 continue
             Eab = E[ca, cb]
             _half_inverse_norms(Eab.T, xt, b0, b1, inv_b)  # of the lines of b in a's camera
             nb = b1 - b0
             for a in range(a0, a1):
-                if not (active[a] or run_active[rb]):
+                if not (useful[a] or run_useful[rb]):
                     continue
                 total[:nb] = 0.0
                 count[:nb] = 0.0
@@ -150,7 +155,7 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
                     l1 = Eab[1, 0] * x0 + Eab[1, 1] * x1 + Eab[1, 2] * x2
                     l2 = Eab[2, 0] * x0 + Eab[2, 1] * x1 + Eab[2, 2] * x2
                     inv_a, wa = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12), weight[j, a]
-                    if active[a]:
+                    if useful[a]:
                         for i in range(nb):
                             b = b0 + i
                             total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
@@ -158,15 +163,15 @@ def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
                     else:   # only the active detections of b: few where the tracks claimed most
                         for i in range(nb):
                             b = b0 + i
-                            if active[b]:
+                            if useful[b]:
                                 total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
                                 count[i] += wa * weight[j, b]
                 for i in range(nb):
                     if count[i] >= min_common:
                         value = total[i] / max(count[i], 1.0)
-                        if active[a]:
+                        if useful[a]:
                             rows[slot[a], b0 + i] = value
-                        if active[b0 + i]:
+                        if useful[b0 + i]:
                             rows[slot[b0 + i], a] = value
     return rows, slot
 

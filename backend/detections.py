@@ -51,15 +51,13 @@ def persons_from_keypoints(kp: np.ndarray, noise: Optional[NoiseModel] = None) -
     score their mean confidence, covariance from `noise` (default: the config's defaults); persons without a
     present joint are left out."""
     kp = np.asarray(kp, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
-    return persons_of_views([kp], noise)[0]
+    return _stacked_persons(kp, [len(kp)], noise)[0]
 
 
-def persons_of_views(keypoints: Sequence[np.ndarray], noise: Optional[NoiseModel] = None) -> List[Persons2D]:
-    """`persons_from_keypoints` of several views' keypoints, each (P_v, 17, 3), in one pass over them all
-    stacked (a frame of 64 cameras costs one set of numpy calls, not 64); the same numbers per view."""
-    counts = [len(kp) for kp in keypoints]
-    kp = np.concatenate([np.asarray(k, dtype=np.float64).reshape(-1, NUM_JOINTS, 3) for k in keypoints]
-                        + [np.zeros((0, NUM_JOINTS, 3))])
+def _stacked_persons(kp: np.ndarray, counts: Sequence[int], noise: Optional[NoiseModel]) -> Tuple[Persons2D, np.ndarray]:
+    """`persons_from_keypoints` of several views' COCO-17 keypoints stacked (P, 17, 3), counts[v] of them
+    from view v, in one pass (a frame of 64 cameras costs one set of numpy calls, not 64), and the bounds
+    (V + 1,) of each view's persons in the result; ids count from 0 in each view."""
     conf = np.clip(np.nan_to_num(kp[..., 2]), 0.0, 1.0)
     uv = np.where(conf[..., None] > 0, np.nan_to_num(kp[..., :2]), 0.0)
     present = conf > 0
@@ -70,10 +68,30 @@ def persons_of_views(keypoints: Sequence[np.ndarray], noise: Optional[NoiseModel
     scores = conf.sum(axis=1) / np.maximum(present.sum(axis=1), 1)
     noise = default_noise_model() if noise is None else noise
     cov = noise.cov(conf, person_size_px(uv, present)[:, None]) * present[..., None]
-    kept_before = np.concatenate([[0], np.cumsum(keep)])[np.cumsum([0] + counts)]   # kept persons before view v
-    return [Persons2D(boxes=boxes[lo:hi], scores=scores[lo:hi], ids=np.arange(hi - lo, dtype=np.int64),
-                      joints=uv[lo:hi], conf=conf[lo:hi], cov=cov[lo:hi])
-            for lo, hi in zip(kept_before[:-1].tolist(), kept_before[1:].tolist())]
+    bounds = np.concatenate([[0], np.cumsum(keep)])[np.cumsum([0] + counts)]   # kept persons before view v
+    ids = np.arange(len(uv), dtype=np.int64) - np.repeat(bounds[:-1], np.diff(bounds))
+    return Persons2D(boxes=boxes, scores=scores, ids=ids, joints=uv, conf=conf, cov=cov), bounds
+
+
+class ViewDetections(dict):
+    """One frame's detections, camera name -> Persons2D (read-only), every view a slice of one stacked
+    Persons2D: the frame pickles as those six arrays (the read-ahead process sends it so), not six per view."""
+
+    def __init__(self, names: Sequence[str], stacked: Persons2D, bounds: np.ndarray):
+        super().__init__((name, Persons2D(*(a[lo:hi] for a in stacked)))
+                         for name, lo, hi in zip(names, bounds[:-1].tolist(), bounds[1:].tolist()))
+        self._packed = (list(names), stacked, bounds)
+
+    @classmethod
+    def from_keypoints(cls, names: Sequence[str], keypoints: Sequence[np.ndarray],
+                       noise: Optional[NoiseModel] = None) -> "ViewDetections":
+        """The detections of each view's COCO-17 keypoints (`persons_from_keypoints`), in one pass."""
+        stacked = np.concatenate([np.asarray(k, dtype=np.float64).reshape(-1, NUM_JOINTS, 3) for k in keypoints]
+                                 + [np.zeros((0, NUM_JOINTS, 3))])
+        return cls(names, *_stacked_persons(stacked, [len(k) for k in keypoints], noise))
+
+    def __reduce__(self):
+        return ViewDetections, self._packed
 
 
 def normalise_name(name: str) -> str:
@@ -100,6 +118,12 @@ def match_cameras(sources: Sequence[str], cameras: Sequence[str]) -> Dict[str, s
 
 
 def _openpose_file(path: Path, layout: str) -> np.ndarray:
+    """The persons of one OpenPose file as COCO-17 keypoints (P, 17, 3)."""
+    return remap_to_coco17(_openpose_people(path, layout), layout)
+
+
+def _openpose_people(path: Path, layout: str) -> np.ndarray:
+    """The persons of one OpenPose file in its layout (P, joints, 3); DetectionsError naming the file."""
     try:
         people = orjson.loads(path.read_bytes())["people"]
         size = len(JOINT_SETS[layout])
@@ -108,7 +132,7 @@ def _openpose_file(path: Path, layout: str) -> np.ndarray:
         raise DetectionsError(f"{path}: not an OpenPose {layout} keypoints file ({type(exc).__name__}: "
                               f'{exc}); expected {{"people": [{{"pose_keypoints_2d": [x, y, c] * '
                               f"{len(JOINT_SETS[layout])}}}]}}") from None
-    return remap_to_coco17(kp, layout)
+    return kp
 
 
 def numbered_frames(folder: Path) -> List[Tuple[int, Path]]:
@@ -178,10 +202,11 @@ class OpenPoseFrames:
     def read(self, k: int) -> Dict[str, Persons2D]:
         """Frame k: camera name -> its detections (empty where the camera has no file for it)."""
         number = self.start + k
-        empty = np.zeros((0, NUM_JOINTS, 3))
-        keypoints = [_openpose_file(paths[number], self.layout) if number in paths else empty
-                     for paths in self._files.values()]
-        return dict(zip(self._files, persons_of_views(keypoints, self.noise)))
+        empty = np.zeros((0, len(JOINT_SETS[self.layout]), 3))
+        people = [_openpose_people(paths[number], self.layout) if number in paths else empty
+                  for paths in self._files.values()]
+        keypoints = remap_to_coco17(np.concatenate(people), self.layout)   # all views at once
+        return ViewDetections(list(self._files), *_stacked_persons(keypoints, [len(p) for p in people], self.noise))
 
 
 def load_openpose(folder: str, layout: str, cameras: Sequence[str],
@@ -263,7 +288,7 @@ class VoxelPoseFrames:
             except (KeyError, TypeError, ValueError) as exc:
                 raise DetectionsError(f'{self.path}: entry {src}_{i} must be a list of {{"pred": 17x3 array}} '
                                       f"({exc})") from None
-        return dict(zip(self.mapping.values(), persons_of_views(keypoints, self.noise)))
+        return ViewDetections.from_keypoints(list(self.mapping.values()), keypoints, self.noise)
 
 
 def load_voxelpose_pickle(path: str, cameras: Sequence[str], noise: Optional[NoiseModel] = None) -> Recording:
