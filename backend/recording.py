@@ -10,13 +10,14 @@ A Skeletons3D names the capture time of every frame that went into it, so a repl
 exactly from the recorded frames and steps a fresh pipeline with the recorded `now_ns`: the same input in the
 same order, hence the same output when the config is the same (`replay_recording`).
 """
+import contextlib
 import os
 import time
-from typing import Dict, Iterator, List, NamedTuple, Optional, Tuple
+from typing import Collection, Dict, Iterable, Iterator, List, NamedTuple, Optional, Tuple
 
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import yaml_text
-from edgepose.proto.wire import Frame2D, Skeletons3D, WireError, decode_frame2d, decode_skeletons3d
+from edgepose.proto.wire import Frame2D, Skeletons3D, WireError, decode_frame2d_many, decode_skeletons3d
 
 from .pipeline import Pipeline, StepResult
 from .sync import FrameSet
@@ -102,46 +103,95 @@ class RecordedSet(NamedTuple):
 
 
 class Recording(NamedTuple):
-    sets: List[RecordedSet]           # in publishing order
-    unused_frames: int                # recorded frames that no published set used
+    sets: Collection[RecordedSet]     # in publishing order
+    unused_frames: int                # recorded Frame2D messages that no published set used
     attachments: Dict[str, bytes]     # the files the recorder was given (calibration, config)
 
 
-def read_recording(path: str) -> Recording:
-    """The recorded frame sets, rebuilt, and the attached files."""
+@contextlib.contextmanager
+def _reading(path: str) -> Iterator[None]:
+    """`RecordingError` for what goes wrong while reading `path` (the message names the file)."""
     from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    frames: Dict[Tuple[str, int], Frame2D] = {}
-    published: List[Tuple[Skeletons3D, bytes, int]] = []
-    attachments: Dict[str, bytes] = {}
     try:
-        with open(path, "rb") as handle:
-            reader = make_reader(handle)
-            for _schema, channel, message in reader.iter_messages(log_time_order=True):
-                if channel.topic.startswith(FRAMES_PREFIX):
-                    frame = decode_frame2d(message.data)
-                    frames[(frame.sensor_id, frame.capture_ns)] = frame
-                elif channel.topic == SKELETONS:
-                    published.append((decode_skeletons3d(message.data), bytes(message.data), message.publish_time))
-            attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
+        yield
+    except RecordingError:
+        raise
     except OSError as exc:
         raise RecordingError(f"recording {path}: cannot read it ({exc.strerror})") from None
     except (McapError, WireError, ValueError) as exc:
         raise RecordingError(f"recording {path}: not a readable edgepose MCAP ({exc})") from None
-    sets, used = [], set()
-    for skeletons, payload, now_ns in published:
+
+
+class RecordedSets:
+    """The frame sets of a recording, rebuilt one at a time as its messages stream by in log-time order (a
+    set's Skeletons3D comes after the frames it names), so that a reader can run ahead of the replay; frames
+    are decoded in one batch per set. `len` and `frame_messages` come from the file's summary."""
+
+    def __init__(self, path: str):
+        from mcap.reader import make_reader
+        self.path = path
+        with _reading(path), open(path, "rb") as handle:
+            reader = make_reader(handle)
+            counts: Dict[str, int] = {}
+            summary = reader.get_summary()
+            if summary is not None and summary.statistics is not None:
+                for channel_id, count in summary.statistics.channel_message_counts.items():
+                    topic = summary.channels[channel_id].topic
+                    counts[topic] = counts.get(topic, 0) + count
+            else:   # an unfinished file: count by reading it
+                for _schema, channel, _message in reader.iter_messages():
+                    counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        self.sets = counts.get(SKELETONS, 0)
+        self.frame_messages = sum(n for topic, n in counts.items() if topic.startswith(FRAMES_PREFIX))
+
+    def __len__(self) -> int:
+        return self.sets
+
+    def __iter__(self) -> Iterator[RecordedSet]:
+        from mcap.reader import make_reader
+        frames: Dict[Tuple[str, int], Frame2D] = {}
+        pending: List[bytes] = []
+        with _reading(self.path), open(self.path, "rb") as handle:
+            for _schema, channel, message in make_reader(handle).iter_messages(log_time_order=True):
+                if channel.topic.startswith(FRAMES_PREFIX):
+                    pending.append(bytes(message.data))
+                elif channel.topic == SKELETONS:
+                    for frame in decode_frame2d_many(pending):
+                        if isinstance(frame, WireError):
+                            raise frame
+                        frames[(frame.sensor_id, frame.capture_ns)] = frame
+                    pending = []
+                    yield self._rebuilt(decode_skeletons3d(message.data), bytes(message.data), message.publish_time,
+                                        frames)
+
+    def _rebuilt(self, skeletons: Skeletons3D, payload: bytes, now_ns: int,
+                 frames: Dict[Tuple[str, int], Frame2D]) -> RecordedSet:
+        """The set `skeletons` names, its frames taken out of `frames` (sync uses a frame once)."""
         keys = list(skeletons.capture_ns.items())
         missing = [key for key in keys if key not in frames]
         if missing:
-            raise RecordingError(f"recording {path}: the set at {skeletons.time_ns} names frames that are not in it "
-                                 f"({missing[0][0]} at {missing[0][1]}): was it cut?")
-        used.update(keys)
-        frame_set = FrameSet(skeletons.time_ns, {sid: frames[(sid, t)] for sid, t in keys})
-        sets.append(RecordedSet(skeletons, payload, now_ns, frame_set))
-    return Recording(sets, len(frames) - len(used), attachments)
+            raise RecordingError(f"recording {self.path}: the set at {skeletons.time_ns} names frames that are not in "
+                                 f"it ({missing[0][0]} at {missing[0][1]}): was it cut?")
+        frame_set = FrameSet(skeletons.time_ns, {sid: frames.pop((sid, t)) for sid, t in keys})
+        return RecordedSet(skeletons, payload, now_ns, frame_set)
 
 
-def replay_recording(sets: List[RecordedSet], pipeline: Pipeline) -> Iterator[Tuple[RecordedSet, StepResult]]:
+def read_attachments(path: str) -> Dict[str, bytes]:
+    """The files attached to a recording (calibration, config), by name."""
+    from mcap.reader import make_reader
+    with _reading(path), open(path, "rb") as handle:
+        return {a.name: bytes(a.data) for a in make_reader(handle).iter_attachments()}
+
+
+def read_recording(path: str) -> Recording:
+    """All recorded frame sets, rebuilt, and the attached files."""
+    sets = RecordedSets(path)
+    rebuilt = list(sets)
+    used = sum(len(recorded.frame_set.frames) for recorded in rebuilt)
+    return Recording(rebuilt, sets.frame_messages - used, read_attachments(path))
+
+
+def replay_recording(sets: Iterable[RecordedSet], pipeline: Pipeline) -> Iterator[Tuple[RecordedSet, StepResult]]:
     """Step `pipeline` over the recorded sets with their recorded times; yields each with the new result."""
     for recorded in sets:
         yield recorded, pipeline.step(recorded.frame_set, now_ns=recorded.now_ns)

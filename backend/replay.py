@@ -122,6 +122,12 @@ class ReplayCosts:
     def add(self, stage: str, seconds: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
 
+    def lap(self, stage: str, since: float) -> float:
+        """Count the time from `since` (a `time.perf_counter` reading) to now to `stage`; returns now."""
+        now = time.perf_counter()
+        self.add(stage, now - since)
+        return now
+
     def per_frame_ms(self) -> Dict[str, float]:
         """Mean milliseconds per frame of each stage, and their sum as "total"."""
         frames = max(self.frames, 1)
@@ -146,33 +152,26 @@ def replay(recording: Recording, pipeline: Pipeline, *, fps: float, feedback: bo
     total = len(recording.frames)
     last: Dict[str, Persons2D] = {}
     nobody = Persons2D.empty()
-    clock = time.perf_counter
-    t = clock()
+    t = time.perf_counter()
     for k, detections in enumerate(recording.frames):
-        t = _lap(costs, "read", t, clock)
+        t = costs.lap("read", t)
         now = EPOCH_NS + k * period_ns
         persons = [detections.get(name, nobody) for name in cameras]
         fed = [feedback and name in last for name in cameras]
         if feedback:
             persons = fuse_feedback_views(persons, [last.get(name) for name in cameras])
-        t = _lap(costs, "feedback", t, clock)
+        t = costs.lap("feedback", t)
         for name, (width, height), view, fed_back in zip(cameras, sizes, persons, fed):
             sync.push(Frame2D(sensor_id=name, seq=k, capture_ns=now, send_ns=now, width=width, height=height,
                               config_version=0, model_set_id=0, stage_ms={},
                               feedback_age_ns=0 if fed_back else None, persons=view), now)
         frame_set = sync.pop(now, flush=True)
-        t = _lap(costs, "sync", t, clock)
+        t = costs.lap("sync", t)
         result = pipeline.step(frame_set, now_ns=now)
         last = {sid: fb.persons for sid, fb in result.feedback.items()}
-        t = _lap(costs, "fusion", t, clock)
+        t = costs.lap("fusion", t)
         costs.frames += 1
         if progress is not None:
             progress(k + 1, total)
         yield k, result
-        t = clock()
-
-
-def _lap(costs: ReplayCosts, stage: str, since: float, clock: Callable[[], float]) -> float:
-    now = clock()
-    costs.add(stage, now - since)
-    return now
+        t = time.perf_counter()

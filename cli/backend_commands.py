@@ -135,48 +135,54 @@ def load_recording(args, cameras, config):
     return Recording(frames=list(source), mapping=source.mapping)
 
 
-def replay_costs_line(costs, reader, wall_s: float) -> str:
-    """What a replayed frame cost: the wall time, the fusion step's share, the replay's own stages, and the
-    reader's time (hidden when it runs ahead in a process)."""
-    ms = costs.per_frame_ms()
-    own = ", ".join(f"{stage} {value:.1f}" for stage, value in ms.items() if stage not in ("fusion", "total"))
-    return (f"per frame {1e3 * wall_s / max(costs.frames, 1):.1f} ms wall: fusion step {ms.get('fusion', 0.0):.1f} ms, "
-            f"the replay's own {ms['total'] - ms.get('fusion', 0.0):.1f} ms ({own}); reading "
-            f"{1e3 * reader.reading_s / max(costs.frames, 1):.1f} ms per frame ({reader.kind})")
-
-
-def replay_costs_json(costs, reader, wall_s: float) -> dict:
-    """`replay_costs_line` as JSON: milliseconds per frame."""
+def replay_costs_json(costs, reader, wall_s: float, cpu_s: float) -> dict:
+    """What a replayed frame cost, in ms: the wall time and the main thread's CPU time of the loop, each
+    stage's wall time (the fusion step and the replay's own), and the reader's time (hidden when it runs
+    ahead in a process)."""
     frames = max(costs.frames, 1)
-    return {"wall_ms_per_frame": round(1e3 * wall_s / frames, 2), "stage_ms_per_frame": costs.per_frame_ms(),
-            "reading_ms_per_frame": round(1e3 * reader.reading_s / frames, 2), "reader": reader.kind}
+    return {"wall_ms_per_frame": round(1e3 * wall_s / frames, 2), "cpu_ms_per_frame": round(1e3 * cpu_s / frames, 2),
+            "stage_ms_per_frame": costs.per_frame_ms(), "reading_ms_per_frame": round(1e3 * reader.reading_s / frames, 2),
+            "reader": reader.kind}
+
+
+def replay_costs_line(figures: dict) -> str:
+    """`replay_costs_json` in words."""
+    ms = figures["stage_ms_per_frame"]
+    own = ", ".join(f"{stage} {value:.1f}" for stage, value in ms.items() if stage not in ("fusion", "total"))
+    return (f"per frame {figures['wall_ms_per_frame']:.1f} ms wall ({figures['cpu_ms_per_frame']:.1f} ms CPU): fusion "
+            f"step {ms.get('fusion', 0.0):.1f} ms, the replay's own {ms['total'] - ms.get('fusion', 0.0):.1f} ms "
+            f"({own}); reading {figures['reading_ms_per_frame']:.1f} ms per frame ({figures['reader']})")
 
 
 def replay_mcap_command(args) -> int:
     """The backend again over a recorded session; says how many sets came out byte-identical to the recording."""
     import tempfile
+    import time
 
     from edgepose.backend.jsonl import JsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.progress import Progress
+    from edgepose.backend.read_ahead import ReadAhead
     from edgepose.backend.recording import (
         CALIBRATION_ATTACHMENT,
         CONFIG_ATTACHMENT,
+        RecordedSets,
         RecordingError,
-        read_recording,
-        replay_recording,
+        read_attachments,
     )
+    from edgepose.backend.replay import ReplayCosts
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
-        recording = read_recording(args.mcap)
+        attachments = read_attachments(args.mcap)
+        sets = RecordedSets(args.mcap)
         if args.config:
             config = load_backend_config(args.config)
-        elif CONFIG_ATTACHMENT in recording.attachments:
-            config = parse_backend_config(recording.attachments[CONFIG_ATTACHMENT].decode("utf-8"), args.mcap)
+        elif CONFIG_ATTACHMENT in attachments:
+            config = parse_backend_config(attachments[CONFIG_ATTACHMENT].decode("utf-8"), args.mcap)
         else:
             raise CliError(f"{args.mcap} has no recorded config: pass --config")
-        calibration = [name for name in recording.attachments if name.startswith(CALIBRATION_ATTACHMENT)]
+        calibration = [name for name in attachments if name.startswith(CALIBRATION_ATTACHMENT)]
         with tempfile.TemporaryDirectory() as folder:
             path = args.calibration
             if path is None:
@@ -184,8 +190,9 @@ def replay_mcap_command(args) -> int:
                     raise CliError(f"{args.mcap} has no recorded calibration: pass --calibration")
                 path = os.path.join(folder, calibration[0])
                 with open(path, "wb") as handle:
-                    handle.write(recording.attachments[calibration[0]])
+                    handle.write(attachments[calibration[0]])
             cameras = load_calibration(path)
+        reader = ReadAhead(sets, len(sets), kind=args.reader)   # reads while the pipeline is made
         single_threaded_blas()
         overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}
         if args.no_feedback:
@@ -196,22 +203,34 @@ def replay_mcap_command(args) -> int:
         writer = JsonlWriter(args.out)
     except (ConfigError, RecordingError, ValueError) as error:
         raise CliError(str(error)) from None
-    identical = 0
-    progress = Progress("replay")
+    identical, used = 0, 0
+    progress, costs = Progress("replay"), ReplayCosts()
+    start, start_cpu = time.perf_counter(), time.thread_time()
     try:
-        for k, (recorded, result) in enumerate(replay_recording(recording.sets, pipeline)):
-            writer.write(result.skeletons, frame=k)
-            identical += result.skeletons_payload == recorded.payload
-            progress(k + 1, len(recording.sets))
+        with reader:
+            t = time.perf_counter()
+            for k, recorded in enumerate(reader):
+                t = costs.lap("read", t)
+                result = pipeline.step(recorded.frame_set, now_ns=recorded.now_ns)
+                t = costs.lap("fusion", t)
+                writer.write(result.skeletons, frame=k)
+                identical += result.skeletons_payload == recorded.payload
+                used += len(recorded.frame_set.frames)
+                costs.frames += 1
+                progress(k + 1, len(sets))
+                t = costs.lap("write", t)
+    except RecordingError as error:
+        raise CliError(str(error)) from None
     finally:
         writer.close()
-    summary = {"sets": len(recording.sets), "identical": identical, "unused_frames": recording.unused_frames,
-               "out": args.out}
+    figures = replay_costs_json(costs, reader, time.perf_counter() - start, time.thread_time() - start_cpu)
+    summary = dict(figures, sets=len(sets), identical=identical, unused_frames=sets.frame_messages - used, out=args.out)
     if args.json:
         print(json.dumps(summary))
     else:
         print("replay: %(sets)d recorded frame sets, %(identical)d identical to the recording "
-              "(%(unused_frames)d recorded frames in no set) -> %(out)s" % summary, file=sys.stderr)
+              "(%(unused_frames)d recorded frames in no set) -> %(out)s" % summary + "; " + replay_costs_line(figures),
+              file=sys.stderr)
     return 0
 
 
@@ -295,7 +314,7 @@ def replay_command(args) -> int:
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None
     persons, costs = 0, ReplayCosts()
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.thread_time()
     try:
         with reader:
             for k, result in replay(Recording(reader, source.mapping), pipeline, fps=args.fps,
@@ -308,12 +327,11 @@ def replay_command(args) -> int:
         raise CliError(str(error)) from None
     finally:
         writer.close()
-    wall = time.perf_counter() - start
+    figures = replay_costs_json(costs, reader, time.perf_counter() - start, time.thread_time() - start_cpu)
     if args.json:
-        print(json.dumps(dict(replay_costs_json(costs, reader, wall), frames=costs.frames, persons=persons,
-                              out=args.out), sort_keys=True))
-    print(f"replay: {costs.frames} frames, {persons} persons in total -> {args.out}; "
-          f"{replay_costs_line(costs, reader, wall)}", file=sys.stderr)
+        print(json.dumps(dict(figures, frames=costs.frames, persons=persons, out=args.out), sort_keys=True))
+    print(f"replay: {costs.frames} frames, {persons} persons in total -> {args.out}; {replay_costs_line(figures)}",
+          file=sys.stderr)
     return 0
 
 
