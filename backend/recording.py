@@ -8,18 +8,17 @@ Topics (one channel each, `mcap-protobuf-support` embeds the `edgepose.v1` file 
 
 A Skeletons3D names the capture time of every frame that went into it, so a replay rebuilds each frame set
 exactly from the recorded frames and steps a fresh pipeline with the recorded `now_ns`: the same input in the
-same order, hence the same output when the config is the same (`replay_recording`).
+same order (`in_live_order`), hence the same output when the config is the same.
 """
 import contextlib
 import os
 import time
-from typing import Collection, Dict, Iterable, Iterator, List, NamedTuple, Optional, Tuple
+from typing import Collection, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import yaml_text
 from edgepose.proto.wire import Frame2D, Skeletons3D, WireError, decode_frame2d_many, decode_skeletons3d
 
-from .pipeline import Pipeline, StepResult
 from .sync import FrameSet
 
 FRAMES_PREFIX = "/edgepose/frame2d/"
@@ -191,7 +190,10 @@ def read_recording(path: str) -> Recording:
     return Recording(rebuilt, sets.frame_messages - used, read_attachments(path))
 
 
-def replay_recording(sets: Iterable[RecordedSet], pipeline: Pipeline) -> Iterator[Tuple[RecordedSet, StepResult]]:
-    """Step `pipeline` over the recorded sets with their recorded times; yields each with the new result."""
-    for recorded in sets:
-        yield recorded, pipeline.step(recorded.frame_set, now_ns=recorded.now_ns)
+def in_live_order(frame_set: FrameSet, sensor_ids: Sequence[str]) -> FrameSet:
+    """The set with its frames in the order the live `FrameSync` gave them (the calibration's, `sensor_ids`;
+    any other sensor after them), not the Skeletons3D's (sorted by name: cam1, cam10, cam11, ...): the
+    association's result depends on the order."""
+    frames, known = frame_set.frames, set(sensor_ids)
+    order = [sid for sid in sensor_ids if sid in frames] + [sid for sid in frames if sid not in known]
+    return FrameSet(frame_set.time_ns, {sid: frames[sid] for sid in order}, frame_set.left_out)

@@ -168,6 +168,7 @@ def replay_mcap_command(args) -> int:
         CONFIG_ATTACHMENT,
         RecordedSets,
         RecordingError,
+        in_live_order,
         read_attachments,
     )
     from edgepose.backend.replay import ReplayCosts
@@ -211,7 +212,7 @@ def replay_mcap_command(args) -> int:
             t = time.perf_counter()
             for k, recorded in enumerate(reader):
                 t = costs.lap("read", t)
-                result = pipeline.step(recorded.frame_set, now_ns=recorded.now_ns)
+                result = pipeline.step(in_live_order(recorded.frame_set, pipeline.sensor_ids), now_ns=recorded.now_ns)
                 t = costs.lap("fusion", t)
                 writer.write(result.skeletons, frame=k)
                 identical += result.skeletons_payload == recorded.payload

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 import zmq
-from edgepose.backend.recording import read_recording
+from edgepose.backend.recording import RecordedSets, in_live_order, read_recording
 from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.wire import encode_frame2d
@@ -112,3 +112,43 @@ def test_replay_with_another_config_differs_and_bad_files_are_named(recorded, tm
     (tmp_path / "bad.mcap").write_bytes(b"not an mcap file at all")
     result = _cli("replay", "--mcap", str(tmp_path / "bad.mcap"), "--out", str(tmp_path / "x.jsonl"))
     assert result.returncode == 2 and "not a readable edgepose MCAP" in result.stderr
+
+
+def test_replay_keeps_the_live_order_of_cameras_whose_names_sort_otherwise(tmp_path):
+    """cam1..cam12: the Skeletons3D lists them sorted (cam1, cam10, cam11, cam12, cam2, ...), the live sync in the
+    calibration's order, and the association depends on the order: the replay must step the live order."""
+    from edgepose.backend.pipeline import pipeline_from_config
+    from edgepose.backend.recording import McapRecorder, session_attachments
+    from edgepose.backend.sync import FrameSync
+    from edgepose.proto.config import parse_backend_config
+    from edgepose.proto.wire import decode_frame2d
+    rig = ring_rig(12)
+    assert [c.name for c in rig] != sorted(c.name for c in rig)
+    save_calibration(str(tmp_path / "rig.toml"), rig)
+    config = parse_backend_config("{}")
+    config["calibration"] = str(tmp_path / "rig.toml")
+    recorder = McapRecorder(str(tmp_path / "run.mcap"), session_attachments(config))
+    pipeline, sync = pipeline_from_config(rig, config), FrameSync([c.name for c in rig])
+    truth, rng = walking_persons(3, 20, fps=FPS), np.random.RandomState(2)
+    for k in range(20):
+        capture = 10 ** 18 + int(k * 1e9 / FPS)
+        for frame in frame_set(rig, truth[k], capture, k, noise_px=2.0, rng=rng).values():
+            payload = encode_frame2d(frame)
+            recorder.frame(frame.sensor_id, payload, capture + 1000)
+            sync.push(decode_frame2d(payload), capture + 1000)
+        result = pipeline.step(sync.pop(capture + 2000, flush=True), now_ns=capture + 3000)
+        recorder.skeletons(result.skeletons_payload, capture + 4000, capture + 3000)
+    recorder.close()
+    for reader in ("process", "inline"):
+        run = _cli("replay", "--mcap", str(tmp_path / "run.mcap"), "--out", str(tmp_path / f"{reader}.jsonl"), "--json",
+                   "--reader", reader)
+        assert run.returncode == 0, run.stderr
+        summary = json.loads(run.stdout)
+        assert summary["sets"] == summary["identical"] == 20 and summary["unused_frames"] == 0
+        assert summary["reader"] == reader and summary["stage_ms_per_frame"]["fusion"] > 0
+    assert (tmp_path / "process.jsonl").read_bytes() == (tmp_path / "inline.jsonl").read_bytes()
+    recorded = next(iter(RecordedSets(str(tmp_path / "run.mcap"))))
+    assert list(recorded.frame_set.frames) == sorted(c.name for c in rig)   # as the Skeletons3D names them
+    live = in_live_order(recorded.frame_set, [c.name for c in rig][::-1] + ["elsewhere"])
+    assert list(live.frames) == [c.name for c in rig][::-1] and live.time_ns == recorded.frame_set.time_ns
+    assert in_live_order(recorded.frame_set, ["cam3", "cam1"]).frames.keys() == recorded.frame_set.frames.keys()

@@ -201,3 +201,36 @@ def test_shelf_pcp_against_actors_gt(shelf_replay):
     print("Shelf fixture PCP:", result["pcp"])
     assert result["frames"] == 3 and result["frames_without_poses"] == 0
     assert 0.0 <= result["pcp"]["average"] <= 1.0
+
+
+def test_every_reader_gives_the_same_bytes_and_the_costs_per_frame(tmp_path):
+    cameras = ring_rig(4)
+    save_calibration(str(tmp_path / "rig.toml"), cameras)
+    write_openpose(tmp_path / "openpose", cameras, walking_persons(2, 10, fps=10.0), layout="coco17")
+    outputs = {}
+    for name, reader in (("process", "process"), ("again", "process"), ("thread", "thread"), ("inline", "inline")):
+        out = tmp_path / (name + ".jsonl")
+        run = edgepose("replay", "--calibration", str(tmp_path / "rig.toml"), "--openpose", str(tmp_path / "openpose"),
+                       "--layout", "coco17", "--fps", "10", "--out", str(out), "--reader", reader, "--json")
+        assert run.returncode == 0, run.stderr
+        outputs[name] = out.read_bytes()
+        summary = json.loads(run.stdout)
+        stages = summary["stage_ms_per_frame"]
+        assert summary["frames"] == 10 and summary["reader"] == reader and summary["persons"] > 0
+        assert set(stages) == {"read", "feedback", "sync", "fusion", "write", "total"}
+        assert stages["total"] == pytest.approx(sum(v for k, v in stages.items() if k != "total"), abs=0.05)
+        assert "fusion step" in run.stderr and f"({reader})" in run.stderr
+    assert outputs["process"] == outputs["again"] == outputs["thread"] == outputs["inline"]
+    assert len(outputs["process"].splitlines()) == 10
+
+
+def test_a_bad_file_met_by_the_reader_process_is_named(tmp_path):
+    cameras = ring_rig(3)
+    save_calibration(str(tmp_path / "rig.toml"), cameras)
+    write_openpose(tmp_path / "openpose", cameras, walking_persons(1, 30, fps=10.0))
+    bad = tmp_path / "openpose" / "cam2_json" / "video_000000000021_keypoints.json"
+    bad.write_text('{"people": [{"pose_keypoints_2d": [1, 2]}]}')
+    run = edgepose("replay", "--calibration", str(tmp_path / "rig.toml"), "--openpose", str(tmp_path / "openpose"),
+                   "--layout", "body25", "--fps", "10", "--out", str(tmp_path / "out.jsonl"))
+    assert run.returncode == 2 and str(bad) in run.stderr and "not an OpenPose body25 keypoints file" in run.stderr
+    assert len((tmp_path / "out.jsonl").read_text().splitlines()) == 21   # the frames before it are written

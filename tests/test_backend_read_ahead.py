@@ -1,0 +1,128 @@
+"""Replay's fast path: the read-ahead worker (order, errors, early stop, in a real forked process and a thread),
+and the vectorised pieces held to the per-view, per-matrix arithmetic they replace, bit for bit (the replay's
+output must not change): the 2x2 inverses against np.linalg.inv, the products against np.einsum, one frame's
+detections against persons_from_keypoints per view, and the feedback fusion of all views against one view at
+a time; a frame of detections survives the process queue's pickling unchanged."""
+import pickle
+
+import numpy as np
+import pytest
+from edgepose.backend.detections import DetectionsError, ViewDetections, persons_from_keypoints
+from edgepose.backend.read_ahead import ReadAhead
+from edgepose.backend.replay import _times, fuse_feedback, fuse_feedback_views, inverse_2x2
+from edgepose.proto.wire import Persons2D
+
+
+def _frames(count, fail_at=None):
+    for k in range(count):
+        if k == fail_at:
+            raise DetectionsError(f"/recording/cam3_json/cam3_{k:012d}_keypoints.json: not an OpenPose file")
+        yield {"k": k, "data": np.full(1000, float(k))}
+
+
+@pytest.mark.parametrize("kind", ["process", "thread", "inline"])
+def test_frames_come_in_order(kind):
+    with ReadAhead(_frames(40), 40, kind=kind, depth=3) as reader:
+        got = [frame["k"] for frame in reader]
+    assert got == list(range(40))
+    assert reader.reading_s >= 0 and reader.waiting_s >= 0
+
+
+@pytest.mark.parametrize("kind", ["process", "thread", "inline"])
+def test_an_error_in_the_reader_is_raised_at_its_frame_with_the_file_name(kind):
+    got = []
+    with pytest.raises(DetectionsError, match="cam3_000000000007_keypoints.json"):
+        with ReadAhead(_frames(20, fail_at=7), 20, kind=kind, depth=2) as reader:
+            for frame in reader:
+                got.append(frame["k"])
+    assert got == list(range(7))
+
+
+@pytest.mark.parametrize("kind", ["process", "thread"])
+def test_stopping_early_ends_the_worker(kind):
+    reader = ReadAhead(_frames(10_000), 10_000, kind=kind, depth=2)
+    for frame in reader:
+        if frame["k"] == 3:
+            break
+    reader.close()
+    assert reader._worker is None
+
+
+def test_a_recording_shorter_than_said_is_an_error():
+    with pytest.raises(RuntimeError, match="ended after 5 of the 8 frames"):
+        list(ReadAhead(_frames(5), 8, kind="process"))
+
+
+def test_reader_settings_are_checked():
+    with pytest.raises(ValueError, match="reader kind"):
+        ReadAhead([], 0, kind="fibre")
+    with pytest.raises(ValueError, match="depth"):
+        ReadAhead([], 0, depth=0)
+
+
+def _covariances(rng, n):
+    a = rng.randn(n, 2, 2)
+    return a @ a.transpose(0, 2, 1) * np.exp(3 * rng.randn(n, 1, 1)) + 1e-9 * np.eye(2)
+
+
+def test_inverse_2x2_has_the_bits_of_numpy():
+    rng = np.random.RandomState(3)
+    for m in (_covariances(rng, 50_000), rng.randn(50_000, 2, 2), np.diag([4.0, 9.0])[None] + 1e-9 * np.eye(2)):
+        inverse, reference = inverse_2x2(m), np.linalg.inv(m)
+        assert np.array_equal(inverse, reference) and np.array_equal(np.signbit(inverse), np.signbit(reference))
+    with pytest.raises(np.linalg.LinAlgError):
+        inverse_2x2(np.zeros((1, 2, 2)))
+
+
+def test_matrix_vector_products_have_the_bits_of_einsum():
+    rng = np.random.RandomState(4)
+    m, x = rng.randn(5000, 17, 2, 2), rng.randn(5000, 17, 2)
+    x[::3], m[::5, :, :, 1] = 0.0, -0.0   # zero products: the sign einsum gives them
+    ours, reference = _times(m, x), np.einsum("...ab,...b->...a", m, x)
+    assert np.array_equal(ours, reference) and np.array_equal(np.signbit(ours), np.signbit(reference))
+
+
+def _keypoints(rng, persons):
+    kp = np.concatenate([rng.uniform(0, 1900, (persons, 17, 2)), rng.uniform(-0.2, 1.0, (persons, 17, 1))], axis=-1)
+    kp[..., 2] = np.clip(kp[..., 2], 0, None)
+    if persons:
+        kp[0, :, 2] = 0.0   # a person without a present joint is left out
+    return kp
+
+
+def test_a_frame_of_views_is_each_view_alone():
+    rng = np.random.RandomState(5)
+    views = [_keypoints(rng, n) for n in (3, 0, 5, 1, 0, 4)]
+    names = [f"cam{v}" for v in range(len(views))]
+    frame = ViewDetections.from_keypoints(names, views)
+    assert list(frame) == names
+    for name, kp in zip(names, views):
+        alone = persons_from_keypoints(kp)
+        for got, want in zip(frame[name], alone):
+            assert got.dtype == want.dtype and np.array_equal(got, want)
+    again = pickle.loads(pickle.dumps(frame))
+    assert type(again) is ViewDetections and list(again) == names
+    for name in names:
+        assert all(np.array_equal(a, b) for a, b in zip(again[name], frame[name]))
+
+
+def _feedback(rng, persons: Persons2D) -> Persons2D:
+    """Feedback near the detections (some persons moved away, so that not all match), full covariances."""
+    shift = np.where(rng.rand(len(persons.ids), 1) < 0.7, rng.normal(0, 3, (len(persons.ids), 1)), 400.0)
+    cov = np.stack([rng.uniform(1, 30, persons.conf.shape), rng.uniform(-0.5, 0.5, persons.conf.shape),
+                    rng.uniform(1, 30, persons.conf.shape)], axis=-1)
+    return Persons2D(persons.boxes + shift[:, [0, 0, 0, 0]], persons.scores, persons.ids + 100,
+                     persons.joints + shift[:, None], rng.uniform(0, 1, persons.conf.shape), cov)
+
+
+def test_feedback_fused_for_all_views_is_each_view_alone():
+    rng = np.random.RandomState(6)
+    views = [_keypoints(rng, n) for n in (4, 0, 6, 2, 5)]
+    frame = ViewDetections.from_keypoints([f"cam{v}" for v in range(len(views))], views)
+    dets = list(frame.values())
+    feedback = [_feedback(rng, d) if v != 3 else None for v, d in enumerate(dets)]
+    together = fuse_feedback_views(dets, feedback)
+    for det, fb, fused in zip(dets, feedback, together):
+        alone = det if fb is None else fuse_feedback(det, fb)
+        assert all(np.array_equal(a, b) for a, b in zip(fused, alone))
+    assert not np.array_equal(together[0].joints, dets[0].joints)   # feedback did move some joints
