@@ -13,6 +13,7 @@ there); its frames are pickled through the queue, which costs far less than pars
 import multiprocessing
 import pickle
 import queue
+import signal
 import threading
 import time
 from typing import Generic, Iterable, Iterator, Optional, Tuple, TypeVar
@@ -54,6 +55,12 @@ def _work(frames: Iterable[T], count: int, out, stop) -> None:
         out.put((k, frame, None, time.perf_counter() - start))
 
 
+def _work_in_process(frames: Iterable[T], count: int, out, stop) -> None:
+    """`_work` in the forked process, deaf to Ctrl-C (the caller gets it, and stops the worker)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _work(frames, count, out, stop)
+
+
 class ReadAhead(Generic[T]):
     """The first `count` items of `frames` in order, iterated by a worker of `kind` ("process", "thread", or
     "inline": in the caller, for comparison) up to `depth` frames ahead. Iterate once; `close` (or the `with`
@@ -70,7 +77,7 @@ class ReadAhead(Generic[T]):
         if kind == "process":
             context = multiprocessing.get_context("fork")
             self._queue, self._stop = context.Queue(depth), context.Event()
-            self._worker = context.Process(target=_work, args=(frames, count, self._queue, self._stop),
+            self._worker = context.Process(target=_work_in_process, args=(frames, count, self._queue, self._stop),
                                            name="edgepose-reader", daemon=True)
         elif kind == "thread":
             self._queue, self._stop = queue.Queue(depth), threading.Event()
