@@ -159,7 +159,7 @@ def replay_mcap_command(args) -> int:
     import tempfile
     import time
 
-    from edgepose.backend.jsonl import JsonlWriter
+    from edgepose.backend.jsonl import BackgroundJsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.progress import Progress
     from edgepose.backend.read_ahead import ReadAhead
@@ -201,29 +201,31 @@ def replay_mcap_command(args) -> int:
         if args.no_skeleton_model:
             overrides["skeleton_model"] = False
         pipeline = pipeline_from_config(cameras, config, **overrides)
-        writer = JsonlWriter(args.out)
+        writer = BackgroundJsonlWriter(args.out)
     except (ConfigError, RecordingError, ValueError) as error:
         raise CliError(str(error)) from None
     identical, used = 0, 0
     progress, costs = Progress("replay"), ReplayCosts()
     start, start_cpu = time.perf_counter(), time.thread_time()
     try:
-        with reader:
-            t = time.perf_counter()
-            for k, recorded in enumerate(reader):
-                t = costs.lap("read", t)
-                result = pipeline.step(in_live_order(recorded.frame_set, pipeline.sensor_ids), now_ns=recorded.now_ns)
-                t = costs.lap("fusion", t)
-                writer.write(result.skeletons, frame=k)
-                identical += result.skeletons_payload == recorded.payload
-                used += len(recorded.frame_set.frames)
-                costs.frames += 1
-                progress(k + 1, len(sets))
-                t = costs.lap("write", t)
-    except RecordingError as error:
+        try:
+            with reader:
+                t = time.perf_counter()
+                for k, recorded in enumerate(reader):
+                    t = costs.lap("read", t)
+                    result = pipeline.step(in_live_order(recorded.frame_set, pipeline.sensor_ids),
+                                           now_ns=recorded.now_ns)
+                    t = costs.lap("fusion", t)
+                    writer.write(result.skeletons, frame=k)
+                    identical += result.skeletons_payload == recorded.payload
+                    used += len(recorded.frame_set.frames)
+                    costs.frames += 1
+                    progress(k + 1, len(sets))
+                    t = costs.lap("write", t)
+        finally:
+            writer.close()
+    except ValueError as error:   # RecordingError naming the file, or a full disk
         raise CliError(str(error)) from None
-    finally:
-        writer.close()
     figures = replay_costs_json(costs, reader, time.perf_counter() - start, time.thread_time() - start_cpu)
     summary = dict(figures, sets=len(sets), identical=identical, unused_frames=sets.frame_messages - used, out=args.out)
     if args.json:
@@ -291,7 +293,7 @@ def replay_command(args) -> int:
     import time
 
     from edgepose.backend.detections import Recording
-    from edgepose.backend.jsonl import JsonlWriter
+    from edgepose.backend.jsonl import BackgroundJsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.progress import Progress
     from edgepose.backend.read_ahead import ReadAhead
@@ -311,23 +313,24 @@ def replay_command(args) -> int:
         single_threaded_blas()
         pipeline = pipeline_from_config(cameras, config, feedback=not args.no_feedback,
                                         default_delay_s=1.0 / args.fps, encode=False, **overrides)
-        writer = JsonlWriter(args.out)
+        writer = BackgroundJsonlWriter(args.out)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None
     persons, costs = 0, ReplayCosts()
     start, start_cpu = time.perf_counter(), time.thread_time()
     try:
-        with reader:
-            for k, result in replay(Recording(reader, source.mapping), pipeline, fps=args.fps,
-                                    feedback=not args.no_feedback, progress=Progress("replay"), costs=costs):
-                written = time.perf_counter()
-                writer.write(result.skeletons, frame=k, t=k / args.fps)
-                persons += len(result.skeletons.ids)
-                costs.add("write", time.perf_counter() - written)
-    except ValueError as error:   # a malformed file met on the way (the reader names it)
+        try:
+            with reader:
+                for k, result in replay(Recording(reader, source.mapping), pipeline, fps=args.fps,
+                                        feedback=not args.no_feedback, progress=Progress("replay"), costs=costs):
+                    written = time.perf_counter()
+                    writer.write(result.skeletons, frame=k, t=k / args.fps)
+                    persons += len(result.skeletons.ids)
+                    costs.lap("write", written)
+        finally:
+            writer.close()   # every line before an error is written
+    except ValueError as error:   # a malformed file met on the way (the reader names it), or a full disk
         raise CliError(str(error)) from None
-    finally:
-        writer.close()
     figures = replay_costs_json(costs, reader, time.perf_counter() - start, time.thread_time() - start_cpu)
     if args.json:
         print(json.dumps(dict(figures, frames=costs.frames, persons=persons, out=args.out), sort_keys=True))

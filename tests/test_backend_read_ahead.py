@@ -2,7 +2,8 @@
 and the vectorised pieces held to the per-view, per-matrix arithmetic they replace, bit for bit (the replay's
 output must not change): the 2x2 inverses against np.linalg.inv, the products against np.einsum, one frame's
 detections against persons_from_keypoints per view, and the feedback fusion of all views against one view at
-a time; a frame of detections survives the process queue's pickling unchanged."""
+a time; a frame of detections survives the process queue's pickling unchanged; the background JSON lines writer
+writes the bytes of the plain one and reports what goes wrong."""
 import pickle
 
 import numpy as np
@@ -126,3 +127,34 @@ def test_feedback_fused_for_all_views_is_each_view_alone():
         alone = det if fb is None else fuse_feedback(det, fb)
         assert all(np.array_equal(a, b) for a, b in zip(fused, alone))
     assert not np.array_equal(together[0].joints, dets[0].joints)   # feedback did move some joints
+
+
+def _skeletons(rng, k):
+    from edgepose.proto.wire import Skeletons3D
+    persons = k % 4
+    conf = rng.uniform(0, 1, (persons, 17)) * (rng.rand(persons, 17) > 0.2)
+    return Skeletons3D(time_ns=10 ** 18 + k * 33_333_333, capture_ns={"cam1": 10 ** 18 + k}, ids=np.arange(persons),
+                       joints=rng.normal(0, 2, (persons, 17, 3)), cov=rng.uniform(0, 1e-4, (persons, 17, 6)), conf=conf)
+
+
+def test_the_background_writer_writes_the_same_bytes(tmp_path):
+    from edgepose.backend.jsonl import BackgroundJsonlWriter, JsonlWriter
+    rng = np.random.RandomState(7)
+    sets = [_skeletons(rng, k) for k in range(200)]
+    for name, kind in (("plain", JsonlWriter), ("background", BackgroundJsonlWriter)):
+        writer = kind(str(tmp_path / f"{name}.jsonl"))
+        for k, skeletons in enumerate(sets):
+            writer.write(skeletons, frame=k, t=k / 30) if k % 2 else writer.write(skeletons)
+        writer.close()
+        assert writer.frames == 200
+    assert (tmp_path / "plain.jsonl").read_bytes() == (tmp_path / "background.jsonl").read_bytes()
+
+
+def test_the_background_writer_reports_a_full_disk_and_an_unwritable_path(tmp_path):
+    from edgepose.backend.jsonl import BackgroundJsonlWriter
+    with pytest.raises(ValueError, match="cannot write it"):
+        BackgroundJsonlWriter(str(tmp_path / "no" / "such" / "folder.jsonl"))
+    writer = BackgroundJsonlWriter("/dev/full")
+    writer.write(_skeletons(np.random.RandomState(8), 1))
+    with pytest.raises(ValueError, match="/dev/full.*No space left"):
+        writer.close()
