@@ -95,14 +95,14 @@ def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Person
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     det_joints, det_conf, det_cov = (np.concatenate([getattr(d, k) for d in det_parts]) for k in ("joints", "conf", "cov"))
     fb_joints, fb_conf, fb_cov = (np.concatenate([getattr(f, k) for f in fb_parts]) for k in ("joints", "conf", "cov"))
-    present = (det_conf[rows] > 0) & (fb_conf[cols] > 0)
-    info_d = inverse_2x2(covariances.unpack(det_cov[rows]) + 1e-9 * np.eye(2))
-    info_f = inverse_2x2(covariances.unpack(fb_cov[cols]) + 1e-9 * np.eye(2))
+    pair, joint = np.nonzero((det_conf[rows] > 0) & (fb_conf[cols] > 0))   # the joints present in both
+    det_at, fb_at = (rows[pair], joint), (cols[pair], joint)
+    info_d = inverse_2x2(covariances.unpack(det_cov[det_at]) + 1e-9 * np.eye(2))
+    info_f = inverse_2x2(covariances.unpack(fb_cov[fb_at]) + 1e-9 * np.eye(2))
     cov = inverse_2x2(info_d + info_f)
-    mean = _times(cov, _times(info_d, det_joints[rows]) + _times(info_f, fb_joints[cols]))
     joints, packed = det_joints.copy(), det_cov.copy()
-    joints[rows] = np.where(present[..., None], mean, det_joints[rows])
-    packed[rows] = np.where(present[..., None], covariances.pack(cov), det_cov[rows])
+    joints[det_at] = _times(cov, _times(info_d, det_joints[det_at]) + _times(info_f, fb_joints[fb_at]))
+    packed[det_at] = covariances.pack(cov)
     out = list(dets)
     for i, v in enumerate(both):
         lo, hi = det_start[i], det_start[i + 1]
