@@ -7,6 +7,7 @@ from .core_commands import bench_subparsers
 from .errors import CliError
 
 LAYOUTS = ("body25", "body25b", "coco17", "coco18")
+READERS = ("process", "thread", "inline")   # edgepose.backend.read_ahead.KINDS, without numpy here
 
 
 def register(subparsers) -> None:
@@ -38,6 +39,9 @@ def register(subparsers) -> None:
                         "(default: the config's tracking.min_hits, 3; 1 writes persons from their first frame)")
     replay.add_argument("--no-feedback", action="store_true", help="ablation: do not fuse feedback")
     replay.add_argument("--no-skeleton-model", action="store_true", help="ablation: raw triangulation")
+    replay.add_argument("--reader", choices=READERS, default="process", help="who reads the recording (--openpose, "
+                        "--voxelpose-pickle, --mcap): a process ahead of the fusion step (default), a thread, or "
+                        "inline (between steps)")
     add_video_options(replay)
     replay.set_defaults(func=replay_command)
 
@@ -130,44 +134,74 @@ def add_video_options(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-def load_recording(args, cameras, config):
-    """The detections of --openpose/--layout or --voxelpose-pickle, covariances from the config's noise model."""
-    from edgepose.backend.detections import load_openpose, load_voxelpose_pickle
+def detection_frames(args, cameras, config):
+    """The frame reader of --openpose/--layout or --voxelpose-pickle, covariances from the config's noise model."""
+    from edgepose.backend.detections import OpenPoseFrames, VoxelPoseFrames
     from edgepose.backend.noise_model import noise_model_from_config
     names = [c.name for c in cameras]
     noise = noise_model_from_config(config)
     if args.openpose:
         if not args.layout:
             raise CliError(f"--openpose needs --layout (one of {', '.join(LAYOUTS)})")
-        return load_openpose(args.openpose, args.layout, names, noise)
-    return load_voxelpose_pickle(args.voxelpose_pickle, names, noise)
+        return OpenPoseFrames(args.openpose, args.layout, names, noise)
+    return VoxelPoseFrames(args.voxelpose_pickle, names, noise)
+
+
+def load_recording(args, cameras, config):
+    """All detections of --openpose/--layout or --voxelpose-pickle (`detection_frames`)."""
+    from edgepose.backend.detections import Recording
+    source = detection_frames(args, cameras, config)
+    return Recording(frames=list(source), mapping=source.mapping)
+
+
+def replay_costs_json(costs, reader, wall_s: float, cpu_s: float) -> dict:
+    """What a replayed frame cost, in ms: the wall time and the main thread's CPU time of the loop, each
+    stage's wall time (the fusion step and the replay's own), and the reader's time (hidden when it runs
+    ahead in a process)."""
+    frames = max(costs.frames, 1)
+    return {"wall_ms_per_frame": round(1e3 * wall_s / frames, 2), "cpu_ms_per_frame": round(1e3 * cpu_s / frames, 2),
+            "stage_ms_per_frame": costs.per_frame_ms(), "reading_ms_per_frame": round(1e3 * reader.reading_s / frames, 2),
+            "reader": reader.kind}
+
+
+def replay_costs_line(figures: dict) -> str:
+    """`replay_costs_json` in words."""
+    ms = figures["stage_ms_per_frame"]
+    own = ", ".join(f"{stage} {value:.1f}" for stage, value in ms.items() if stage not in ("fusion", "total"))
+    return (f"per frame {figures['wall_ms_per_frame']:.1f} ms wall ({figures['cpu_ms_per_frame']:.1f} ms CPU): fusion "
+            f"step {ms.get('fusion', 0.0):.1f} ms, the replay's own {ms['total'] - ms.get('fusion', 0.0):.1f} ms "
+            f"({own}); reading {figures['reading_ms_per_frame']:.1f} ms per frame ({figures['reader']})")
 
 
 def replay_mcap_command(args) -> int:
     """The backend again over a recorded session; says how many sets came out byte-identical to the recording."""
     import tempfile
+    import time
 
-    from edgepose.backend.jsonl import JsonlWriter
+    from edgepose.backend.jsonl import BackgroundJsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.progress import Progress
+    from edgepose.backend.read_ahead import ReadAhead
     from edgepose.backend.recording import (
         CALIBRATION_ATTACHMENT,
         CONFIG_ATTACHMENT,
+        RecordedSets,
         RecordingError,
-        read_recording,
-        replay_recording,
+        read_attachments,
     )
+    from edgepose.backend.replay import ReplayCosts
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
-        recording = read_recording(args.mcap)
+        attachments = read_attachments(args.mcap)
+        sets = RecordedSets(args.mcap)
         if args.config:
             config = load_backend_config(args.config)
-        elif CONFIG_ATTACHMENT in recording.attachments:
-            config = parse_backend_config(recording.attachments[CONFIG_ATTACHMENT].decode("utf-8"), args.mcap)
+        elif CONFIG_ATTACHMENT in attachments:
+            config = parse_backend_config(attachments[CONFIG_ATTACHMENT].decode("utf-8"), args.mcap)
         else:
             raise CliError(f"{args.mcap} has no recorded config: pass --config")
-        calibration = [name for name in recording.attachments if name.startswith(CALIBRATION_ATTACHMENT)]
+        calibration = [name for name in attachments if name.startswith(CALIBRATION_ATTACHMENT)]
         with tempfile.TemporaryDirectory() as folder:
             path = args.calibration
             if path is None:
@@ -175,8 +209,9 @@ def replay_mcap_command(args) -> int:
                     raise CliError(f"{args.mcap} has no recorded calibration: pass --calibration")
                 path = os.path.join(folder, calibration[0])
                 with open(path, "wb") as handle:
-                    handle.write(recording.attachments[calibration[0]])
+                    handle.write(attachments[calibration[0]])
             cameras = load_calibration(path)
+        reader = ReadAhead(sets, len(sets), kind=args.reader)   # reads while the pipeline is made
         single_threaded_blas()
         overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}
         if args.no_feedback:
@@ -184,25 +219,38 @@ def replay_mcap_command(args) -> int:
         if args.no_skeleton_model:
             overrides["skeleton_model"] = False
         pipeline = pipeline_from_config(cameras, config, **overrides)
-        writer = JsonlWriter(args.out)
+        writer = BackgroundJsonlWriter(args.out)
     except (ConfigError, RecordingError, ValueError) as error:
         raise CliError(str(error)) from None
-    identical = 0
-    progress = Progress("replay")
+    identical, used = 0, 0
+    progress, costs = Progress("replay"), ReplayCosts()
+    start, start_cpu = time.perf_counter(), time.thread_time()
     try:
-        for k, (recorded, result) in enumerate(replay_recording(recording.sets, pipeline)):
-            writer.write(result.skeletons, frame=k)
-            identical += result.skeletons_payload == recorded.payload
-            progress(k + 1, len(recording.sets))
-    finally:
-        writer.close()
-    summary = {"sets": len(recording.sets), "identical": identical, "unused_frames": recording.unused_frames,
-               "out": args.out}
+        try:
+            with reader:
+                t = time.perf_counter()
+                for k, recorded in enumerate(reader):
+                    t = costs.lap("read", t)
+                    result = pipeline.step(recorded.frame_set, now_ns=recorded.now_ns)
+                    t = costs.lap("fusion", t)
+                    writer.write(result.skeletons, frame=k)
+                    identical += result.skeletons_payload == recorded.payload
+                    used += len(recorded.frame_set.frames)
+                    costs.frames += 1
+                    progress(k + 1, len(sets))
+                    t = costs.lap("write", t)
+        finally:
+            writer.close()
+    except ValueError as error:   # RecordingError naming the file, or a full disk
+        raise CliError(str(error)) from None
+    figures = replay_costs_json(costs, reader, time.perf_counter() - start, time.thread_time() - start_cpu)
+    summary = dict(figures, sets=len(sets), identical=identical, unused_frames=sets.frame_messages - used, out=args.out)
     if args.json:
         print(json.dumps(summary))
     else:
         print("replay: %(sets)d recorded frame sets, %(identical)d identical to the recording "
-              "(%(unused_frames)d recorded frames in no set) -> %(out)s" % summary, file=sys.stderr)
+              "(%(unused_frames)d recorded frames in no set) -> %(out)s" % summary + "; " + replay_costs_line(figures),
+              file=sys.stderr)
     return 0
 
 
@@ -252,43 +300,59 @@ def replay_command(args) -> int:
     if args.videos:
         return replay_videos_command(args)
     given = [flag for flag, value in (("--sensor-config", args.sensor_config), ("--models", args.models),
-                                      ("--frames", args.frames), ("--json", args.json)) if value]
+                                      ("--frames", args.frames)) if value]
     if given:
         raise CliError(f"{', '.join(given)}: only with --videos or --mcap (recorded detections have no sensors to run)")
     if args.fps is None or args.fps <= 0:
         raise CliError("--fps: the recording's frame rate (> 0) is needed with --openpose and --voxelpose-pickle")
     if args.calibration is None:
         raise CliError("--calibration is needed with --openpose and --voxelpose-pickle")
-    from edgepose.backend.jsonl import JsonlWriter
+    import time
+
+    from edgepose.backend.detections import Recording
+    from edgepose.backend.jsonl import BackgroundJsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.progress import Progress
-    from edgepose.backend.replay import replay
+    from edgepose.backend.read_ahead import ReadAhead
+    from edgepose.backend.replay import ReplayCosts, replay
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
         config = load_backend_config(args.config) if args.config else parse_backend_config("{}")
         cameras = load_calibration(args.calibration)
-        recording = load_recording(args, cameras, config)
-        for source, camera in recording.mapping.items():
-            print(f"camera {camera} <- {source}", file=sys.stderr)
+        source = detection_frames(args, cameras, config)
+        for source_name, camera in source.mapping.items():
+            print(f"camera {camera} <- {source_name}", file=sys.stderr)
         overrides = {} if args.min_hits is None else {"min_hits": args.min_hits}
         if args.no_skeleton_model:   # the ablation switch; otherwise the config's skeleton_model.enabled
             overrides["skeleton_model"] = False
+        reader = ReadAhead(source, len(source), kind=args.reader)   # reads while the pipeline is made
         single_threaded_blas()
         pipeline = pipeline_from_config(cameras, config, feedback=not args.no_feedback,
-                                        default_delay_s=1.0 / args.fps, **overrides)
-        writer = JsonlWriter(args.out)
+                                        default_delay_s=1.0 / args.fps, encode=False, **overrides)
+        writer = BackgroundJsonlWriter(args.out)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None
-    persons = 0
+    persons, costs = 0, ReplayCosts()
+    start, start_cpu = time.perf_counter(), time.thread_time()
     try:
-        for k, result in replay(recording, pipeline, fps=args.fps, feedback=not args.no_feedback,
-                                progress=Progress("replay")):
-            writer.write(result.skeletons, frame=k, t=k / args.fps)
-            persons += len(result.skeletons.ids)
-    finally:
-        writer.close()
-    print(f"replay: {len(recording.frames)} frames, {persons} persons in total -> {args.out}", file=sys.stderr)
+        try:
+            with reader:
+                for k, result in replay(Recording(reader, source.mapping), pipeline, fps=args.fps,
+                                        feedback=not args.no_feedback, progress=Progress("replay"), costs=costs):
+                    written = time.perf_counter()
+                    writer.write(result.skeletons, frame=k, t=k / args.fps)
+                    persons += len(result.skeletons.ids)
+                    costs.lap("write", written)
+        finally:
+            writer.close()   # every line before an error is written
+    except ValueError as error:   # a malformed file met on the way (the reader names it), or a full disk
+        raise CliError(str(error)) from None
+    figures = replay_costs_json(costs, reader, time.perf_counter() - start, time.thread_time() - start_cpu)
+    if args.json:
+        print(json.dumps(dict(figures, frames=costs.frames, persons=persons, out=args.out), sort_keys=True))
+    print(f"replay: {costs.frames} frames, {persons} persons in total -> {args.out}; {replay_costs_line(figures)}",
+          file=sys.stderr)
     return 0
 
 
