@@ -1,14 +1,12 @@
-"""Per-crop timings of the sensor's CPU stages: preprocess (warp + quantise), postprocess, feedback.
+"""Per-crop timings of the sensor's CPU stages as the pipeline runs them: preprocess (warp + quantise), the crop's
+maps (heatmap -> image and back), feedback (eq. 5) and postprocess.
 
 Figures for `edgepose bench device`: 17 joints, 64x48 heatmaps, 256x192 input, a 640x480 frame, crops turned by
-`ANGLE` (rotation included: the warp, the heatmap -> image map and feedback's inverse are the rotated ones). On the 2-core
-development machine, quiet (load 0.5-0.7), lowest of 3 runs, Python 3.11 / numpy 2: postprocess + feedback 0.45 ms
-at one crop per frame (0.14 + 0.31; goal 0.5), 0.25 ms per crop at three, 0.20 at six; the code at the start of
-that pass, in the same minutes: 0.57 (0.19 + 0.38), 0.29, 0.22. With the board's Python 3.7 / numpy 1.16 on the
-same machine: 0.61, 0.41, 0.34 (before: 0.75, 0.44, 0.35). README.md has what the time goes to. Turning the
-crops (load 8-9, lowest of 3, one crop): post + feedback 0.287 ms, preprocess 0.326 (the unturned code of
-before, same minutes: 0.290, 0.311); Python 3.7 / numpy 1.16 / OpenCV 4.1: 0.444 and 0.431 (0.437, 0.363: the
-turned warp costs OpenCV 4.1 about 0.06 ms more).
+`ANGLE` (rotation included: the warp, the heatmap -> image map and feedback's inverse are the rotated ones).
+Postprocess starts from the net's output layout (N, h, w, J) (`pipeline.channels_first` included) and reads the
+fused maps against the detection, as `SensorPipeline` does when feedback is used (`postprocess_plain_ms`: no
+feedback). `post_plus_feedback_ms` is maps + feedback + postprocess: all the sensor's per-crop CPU work after
+the net. The figures measured are in the README's table.
 """
 import platform
 import time
@@ -20,6 +18,7 @@ import numpy as np
 from . import crops as cropping
 from .feedback import FeedbackGains, apply_feedback
 from .heatmaps import postprocess
+from .pipeline import channels_first
 
 ANGLE = 0.3  # radians each crop is turned by: a leaning person
 INPUT_FROM_HEATMAP = np.array([[4.0, 0.0, -0.5], [0.0, 4.0, -0.5]])  # a stride-4 net's cells (BlazePose's)
@@ -74,12 +73,24 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
     def feedback_all() -> None:
         apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains)
 
+    raw = np.ascontiguousarray(np.moveaxis(heatmaps, 1, -1))  # as the net gives them (N, h, w, J)
+    applied = apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains)
+
+    def maps_all() -> None:
+        cropping.invert_affine(cropping.heatmap_affine(boxes, input_hw[::-1], INPUT_FROM_HEATMAP, angles))
+
+    def postprocess_fused() -> None:
+        postprocess(applied.heatmaps, image_from_heatmap, detected=channels_first(raw), feedback=applied.joints)
+
     figures = {
         "preprocess_ms": _median_ms(preprocess_all, runs) / num_crops,
-        "postprocess_ms": _median_ms(lambda: postprocess(heatmaps, image_from_heatmap), runs) / num_crops,
+        "maps_ms": _median_ms(maps_all, runs) / num_crops,
+        "postprocess_ms": _median_ms(postprocess_fused, runs) / num_crops,
+        "postprocess_plain_ms": _median_ms(lambda: postprocess(channels_first(raw), image_from_heatmap),
+                                           runs) / num_crops,
         "feedback_ms": _median_ms(feedback_all, runs) / num_crops,
     }
-    figures["post_plus_feedback_ms"] = figures["postprocess_ms"] + figures["feedback_ms"]
+    figures["post_plus_feedback_ms"] = figures["maps_ms"] + figures["postprocess_ms"] + figures["feedback_ms"]
     figures.update(runs=runs, crops=num_crops, joints=num_joints, angle=ANGLE, input_hw=list(input_hw),
                    heatmap_hw=list(heatmap_hw), frame_hw=list(frame_hw), input_dtype="int8",
                    python=platform.python_version(), numpy=np.__version__, opencv=cv2.__version__)

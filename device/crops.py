@@ -14,7 +14,8 @@ hips -> shoulders vector points that way stands upright in the crop (`up_angle`,
 Angle 0 is the plain box; angles None means all 0.
 """
 import functools
-from typing import Optional, Sequence, Tuple
+import math
+from typing import List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -93,30 +94,46 @@ def _as_angles(angles: Optional[np.ndarray], count: int) -> np.ndarray:
     return angles
 
 
+def _affine_rows(crops: np.ndarray, out_wh: Tuple[int, int],
+                 angles: Optional[np.ndarray] = None) -> List[Tuple[float, ...]]:
+    """Per crop its image -> output affine (`crop_affine`) as the row-major tuple (a, b, tx, c, d, ty) of
+    Python floats: crops are few, and there numpy's per-call cost is the whole cost (see `boxes`; 4 us against
+    40 for one turned crop under numpy 1.16)."""
+    boxes = as_boxes(crops, "crops").tolist()
+    if not all(0 < x1 - x0 < math.inf and 0 < y1 - y0 < math.inf for x0, y0, x1, y1 in boxes):  # NaN fails
+        bad = [box for box in boxes if not (0 < box[2] - box[0] < math.inf and 0 < box[3] - box[1] < math.inf)]
+        raise ValueError(f"crops need a finite positive width and height, got {bad}; build them with crop_boxes()")
+    out_w, out_h = float(out_wh[0]), float(out_wh[1])
+    if angles is None:
+        return [(out_w / (x1 - x0), 0.0, -x0 * (out_w / (x1 - x0)) - 0.5,
+                 0.0, out_h / (y1 - y0), -y0 * (out_h / (y1 - y0)) - 0.5) for x0, y0, x1, y1 in boxes]
+    rows = []
+    for (x0, y0, x1, y1), angle in zip(boxes, _as_angles(angles, len(boxes)).tolist()):
+        cos, sin = math.cos(angle), math.sin(angle)
+        gain_x, gain_y = out_w / (x1 - x0), out_h / (y1 - y0)
+        # Rows: the crop's x axis (cos, sin) and y axis (-sin, cos) in the image, each scaled to output px.
+        a, b, c, d = gain_x * cos, gain_x * sin, -gain_y * sin, gain_y * cos
+        centre_x, centre_y = (x0 + x1) * 0.5, (y0 + y1) * 0.5
+        rows.append((a, b, out_w * 0.5 - 0.5 - (a * centre_x + b * centre_y),
+                     c, d, out_h * 0.5 - 0.5 - (c * centre_x + d * centre_y)))
+    return rows
+
+
+def _inverse_row(a: float, b: float, tx: float, c: float, d: float, ty: float) -> Tuple[float, ...]:
+    """The inverse of the affine (a, b, tx, c, d, ty) (row-major 2x3), in the same form."""
+    det = a * d - b * c
+    ia, ib, ic, id_ = d / det, -b / det, -c / det, a / det
+    return ia, ib, -(ia * tx + ib * ty), ic, id_, -(ic * tx + id_ * ty)
+
+
+def _as_affines(rows: List[Tuple[float, ...]]) -> np.ndarray:
+    return np.array(rows, dtype=np.float64).reshape(len(rows), 2, 3)
+
+
 def crop_affine(crops: np.ndarray, out_wh: Tuple[int, int], angles: Optional[np.ndarray] = None) -> np.ndarray:
     """Affine maps (N, 2, 3) from image px onto an output of `out_wh` = (width, height) spanning each crop,
     turned by `angles` (N,) radians about its centre (None: not turned; see the module docstring)."""
-    crops = as_boxes(crops, "crops")
-    extent = crops[:, 2:] - crops[:, :2]
-    if not (np.all(extent > 0) and np.all(extent < np.inf)):  # NaN fails both
-        bad = ~np.all((extent > 0) & (extent < np.inf), axis=1)
-        raise ValueError(f"crops need a finite positive width and height, got {crops[bad].tolist()}; "
-                         "build them with crop_boxes()")
-    gain = np.divide(out_wh, extent)
-    affine = np.zeros((len(crops), 2, 3))
-    if angles is None:
-        affine[:, 0, 0] = gain[:, 0]
-        affine[:, 1, 1] = gain[:, 1]
-        affine[:, :, 2] = -crops[:, :2] * gain - 0.5
-        return affine
-    angles = _as_angles(angles, len(crops))
-    cos, sin = np.cos(angles), np.sin(angles)
-    # Rows: the crop's x axis (cos, sin) and y axis (-sin, cos) in the image, each scaled to output px.
-    affine[:, 0, 0], affine[:, 0, 1] = gain[:, 0] * cos, gain[:, 0] * sin
-    affine[:, 1, 0], affine[:, 1, 1] = -gain[:, 1] * sin, gain[:, 1] * cos
-    centre = (crops[:, :2] + crops[:, 2:]) * 0.5
-    affine[:, :, 2] = np.multiply(out_wh, 0.5) - 0.5 - np.einsum("nij,nj->ni", affine[:, :, :2], centre)
-    return affine
+    return _as_affines(_affine_rows(crops, out_wh, angles))
 
 
 def turned_bounds(boxes: np.ndarray, angles: Optional[np.ndarray] = None) -> np.ndarray:
@@ -132,25 +149,26 @@ def turned_bounds(boxes: np.ndarray, angles: Optional[np.ndarray] = None) -> np.
     return np.concatenate([centre - half, centre + half], axis=1)
 
 
-def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """outer o inner: affine maps (..., 2, 3) applying `inner` (..., 2, 3) or (2, 3) first."""
-    linear = np.matmul(outer[..., :2], inner[..., :2])
-    shift = np.einsum("...ij,...j->...i", outer[..., :2], inner[..., 2]) + outer[..., 2]
-    return np.concatenate([linear, shift[..., None]], axis=-1)
-
-
 def heatmap_affine(crops: np.ndarray, input_wh: Tuple[int, int], input_from_heatmap: np.ndarray,
                    angles: Optional[np.ndarray] = None) -> np.ndarray:
     """Heatmap px -> image px maps (N, 2, 3) of crops (N, 4) turned by `angles` (N,): the model's heatmap ->
-    input map `input_from_heatmap` (2, 3) (`posenet.heatmap_to_input`), then each crop's input -> image map."""
-    return compose_affine(invert_affine(crop_affine(crops, input_wh, angles)), np.asarray(input_from_heatmap))
+    input map `input_from_heatmap` (2, 3) (`posenet.heatmap_to_input`), then each crop's input -> image map
+    (the inverse of `crop_affine`). Composed crop by crop in Python floats (see `_affine_rows`)."""
+    (p, q, r), (s, t, u) = np.asarray(input_from_heatmap, dtype=np.float64).reshape(2, 3).tolist()
+    rows = []
+    for row in _affine_rows(crops, input_wh, angles):
+        a, b, tx, c, d, ty = _inverse_row(*row)
+        rows.append((a * p + b * s, a * q + b * t, a * r + b * u + tx, c * p + d * s, c * q + d * t, c * r + d * u + ty))
+    return _as_affines(rows)
 
 
 def invert_affine(affine: np.ndarray) -> np.ndarray:
-    """Inverse of each 2x3 affine map in an (..., 2, 3) array."""
-    linear = np.linalg.inv(affine[..., :2])
-    shift = -np.einsum("...ij,...j->...i", linear, affine[..., 2])
-    return np.concatenate([linear, shift[..., None]], axis=-1)
+    """Inverse of each 2x3 affine map in an (..., 2, 3) array (map by map in Python floats: maps are few)."""
+    affine = np.asarray(affine, dtype=np.float64)
+    if affine.shape[-2:] != (2, 3):
+        raise ValueError(f"affine maps must have shape (..., 2, 3), got {affine.shape}")
+    rows = [_inverse_row(*row) for row in affine.reshape(-1, 6).tolist()]
+    return np.array(rows, dtype=np.float64).reshape(affine.shape)
 
 
 def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -244,7 +262,7 @@ def preprocess(image: np.ndarray, box: Sequence[float], input_hw: Tuple[int, int
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be an HxWx3 uint8 BGR array, got {image.dtype} {image.shape}")
-    angles = None if angle == 0.0 else np.array([angle], dtype=np.float64)
+    angles = None if angle == 0.0 else (angle,)
     affine = crop_affine(np.asarray(box, dtype=np.float64).reshape(1, 4), (input_hw[1], input_hw[0]), angles)[0]
     warped = cv2.warpAffine(image, affine, (int(input_hw[1]), int(input_hw[0])), flags=cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))

@@ -17,6 +17,7 @@ A pipeline is not thread-safe: the inference thread that created the stages' int
 import time
 from typing import Dict, NamedTuple, Optional, Tuple
 
+import cv2
 import numpy as np
 from edgepose.proto import wire
 
@@ -60,6 +61,18 @@ def _ms(start: float, end: float) -> float:
     return (end - start) * 1e3
 
 
+def channels_first(maps: np.ndarray) -> np.ndarray:
+    """Heatmaps (N, h, w, J) as a new C-contiguous float32 array (N, J, h, w): one OpenCV transpose per crop
+    (a third of numpy 1.16's copy), so the post-processing and the fusion read contiguous maps (on a strided
+    view each of them would copy or walk it again)."""
+    maps = np.asarray(maps, dtype=np.float32)
+    n, h, w, j = maps.shape
+    out = np.empty((n, j, h, w), dtype=np.float32)
+    for crop, into in zip(maps, out):
+        cv2.transpose(crop.reshape(h * w, j), into.reshape(j, h * w))
+    return out
+
+
 class CropPoseStage:
     """The real pose stage: each crop warped into the pose net's input by one `cv2.warpAffine`
     (`crops.preprocess`, which also converts to the input's range and dtype, turned by the crop's angle), the
@@ -79,7 +92,7 @@ class CropPoseStage:
         turned = np.zeros(len(boxes)) if angles is None else angles
         tensors = [preprocess(image, box, net.input_hw, quant=self._quant, pixel_range=net.pixel_range,
                               rgb=net.rgb, angle=angle)[0] for box, angle in zip(boxes, turned.tolist())]
-        maps = np.moveaxis(net.run(np.concatenate(tensors)), -1, 1)
+        maps = channels_first(net.run(np.concatenate(tensors)))
         height, width = net.input_hw
         return maps, heatmap_affine(boxes, (width, height), net.input_from_heatmap, angles)
 
