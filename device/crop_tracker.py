@@ -14,7 +14,8 @@ backend's error, so it weighs only as much as joints are missing), and never shr
 not close in on them: it keeps the body's extent from the prior while it asks for a detection. A crop
 degenerates when fewer than `min_joints` joints are confident (then it is dropped), their mean confidence
 over all joints is below `redetect_conf`, or it is lower than `min_size_px`; a degenerate crop asks for a
-detection on the next frame instead of waiting for the period. With `rotate`, a crop is turned (`crops`
+detection on the next frame instead of waiting for the period (no sooner than `redetect_min_interval_s` after
+the last one). With `rotate`, a crop is turned (`crops`
 module docstring): by the detection's angle, then by the tracked skeleton's hips -> shoulders direction
 (`crops.crop_angle_from_joints`, the last angle where that is undefined), its boxes taken along its own axes.
 """
@@ -177,16 +178,20 @@ class CropTracker:
                  keypoint_threshold: float = 0.3, min_joints: int = 4, max_persons: int = 6,
                  suppress_iou: float = 0.6, match_iou: float = 0.3, prior_weight: float = 0.1,
                  min_step: float = 0.9, redetect_conf: float = 0.4, min_size_px: float = 16.0,
-                 rotate: bool = False) -> None:
+                 rotate: bool = False, redetect_min_interval_s: float = 0.0) -> None:
         if period_s <= 0 or max_persons < 1:
             raise ValueError(f"CropTracker needs period_s > 0 and max_persons >= 1, "
                              f"got {period_s} and {max_persons}")
+        if not redetect_min_interval_s >= 0.0:  # NaN fails
+            raise ValueError(f"CropTracker needs redetect_min_interval_s >= 0, got {redetect_min_interval_s} "
+                             "(crop.redetect_min_interval_s)")
         if not (0.0 <= prior_weight < 1.0 and 0.0 < min_step <= 1.0):
             raise ValueError(f"CropTracker needs 0 <= prior_weight < 1 and 0 < min_step <= 1, got "
                              f"{prior_weight} and {min_step} (crop.prior_weight, crop.min_step)")
         following = Following(aspect, scale, keypoint_threshold, min_joints, prior_weight, min_step,
                               redetect_conf, min_size_px)
         self.period_ns = int(period_s * 1e9)
+        self.redetect_min_interval_ns = int(redetect_min_interval_s * 1e9)
         self.following = following
         self.max_persons = max_persons
         self.suppress_iou = suppress_iou
@@ -219,10 +224,16 @@ class CropTracker:
         return self.following.scale
 
     def needs_detection(self, now_ns: int) -> bool:
-        """True when nothing is tracked, a crop degenerated, the period has elapsed, or the clock went back."""
+        """True when the period has elapsed (or there was no detection yet, or the clock went back); when a
+        crop degenerated (or was dropped for it), once `redetect_min_interval_s` has passed since the last
+        detection (a scene that keeps degenerating must not run the detector, ~50x the pose net, on every
+        frame); when the last detection found nobody, on every frame (then no pose net runs)."""
         last = self.last_detection_ns
-        return (len(self.crops.ids) == 0 or self.redetect or last is None
-                or not 0 <= now_ns - last < self.period_ns)
+        if last is None or not 0 <= now_ns - last < self.period_ns:
+            return True
+        if self.redetect:  # a crop degenerated (or was dropped for it)
+            return now_ns - last >= self.redetect_min_interval_ns
+        return len(self.crops.ids) == 0
 
     def update_detections(self, boxes: np.ndarray, scores: np.ndarray, now_ns: int,
                           angles: Optional[np.ndarray] = None) -> Crops:

@@ -61,6 +61,9 @@ SENSOR_SCHEMA = {
                           "while joints are missing a crop shrinks to no less than this share of its size per frame"),
         "redetect_conf": Field(0.4, number(0, 1), "mean joint confidence below it asks for a detection at once"),
         "min_size_px": Field(16.0, number(0, 100000), "a crop lower than this (image px) asks for a detection at once"),
+        "redetect_min_interval_s": Field(0.25, number(0, 3600),
+                                         "seconds at least between the detections degenerate crops ask for before "
+                                         "detector.period_s (0: on the next frame)"),
     },
     "heatmap": {
         "valid_threshold": Field(0.3, number(0, 1), "joints with a lower peak are absent"),
