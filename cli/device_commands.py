@@ -52,6 +52,40 @@ def register(subparsers) -> None:
     device_bench.add_argument("--json", action="store_true", help="print the figures as JSON")
     device_bench.set_defaults(func=bench_device_command)
 
+    rebuild_bench = bench_subparsers(subparsers).add_parser(
+        "rebuild", help="resident memory and threads across in-process pipeline rebuilds (live config apply)",
+        description="Builds the default sensor pipeline with the fetched models on the CPU, then rebuilds it "
+                    "COUNT times as a live config apply does, each pipeline running one real frame; prints "
+                    "the resident memory, threads and live stage objects after 1, 10 and 50 rebuilds.")
+    rebuild_bench.add_argument("--count", type=int, default=50, help="rebuilds (default 50)")
+    rebuild_bench.add_argument("--models", help="models folder (default: as `models fetch`)")
+    rebuild_bench.add_argument("--video", default=os.path.join(".cache", "media", "vtest.avi"),
+                               help="video a frame is taken from (default .cache/media/vtest.avi)")
+    rebuild_bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    rebuild_bench.set_defaults(func=bench_rebuild_command)
+
+
+def bench_rebuild_command(args: argparse.Namespace) -> int:
+    from edgepose.device.model_spec import SpecError
+    from edgepose.device.models_fetch import default_models_dir
+    from edgepose.device.rebuild_bench import bench_rebuild
+    from edgepose.device.runtime import ModelError
+
+    if args.count < 1:
+        raise CliError("--count %d: give a positive number of rebuilds" % args.count)
+    try:
+        figures = bench_rebuild(args.models or default_models_dir(), args.video, count=args.count)
+    except (ModelError, SpecError, OSError) as exc:
+        raise CliError("%s (run `edgepose models fetch` and tools/fetch-test-media.sh)" % exc) from exc
+    if args.json:
+        print(json.dumps(figures, sort_keys=True))
+        return 0
+    for rebuilds, stage in sorted(figures["after"].items(), key=lambda item: int(item[0])):
+        print("after %s rebuild(s): %.0f MB resident, %d threads, %d models alive"
+              % (rebuilds, stage["rss_mb"], stage["threads"], stage["Model"]))
+    print("resident growth from 1 to %d rebuilds: %+.1f %%" % (figures["count"], 100 * figures["rss_growth_from_1"]))
+    return 0
+
 
 def run_device(args: argparse.Namespace) -> int:
     from edgepose.device.app import sensor_from_config

@@ -18,6 +18,7 @@ from .clock import ClockWatch
 from .crop_tracker import CropTracker
 from .feedback import FeedbackGains
 from .feedback_receiver import FeedbackReceiver
+from .memory import release_freed_memory
 from .pipeline import CropPoseStage, FeedbackSettings, HeatmapSettings, SensorPipeline
 from .sdnotify import Notifier, WatchdogPinger
 from .sender import FrameSender
@@ -294,6 +295,20 @@ def apply_live(pipeline: SensorPipeline, config: Dict[str, object]) -> None:
     logging.getLogger().setLevel(config["logging"]["level"])
 
 
+def rebuild_pipeline(slot: list, config: Dict[str, object], make_stages: StageFactory) -> None:
+    """Replace the running pipeline `slot[0]` by one of `config` with new stages (in the inference thread,
+    between frames), keeping its message count. The old one runs until the new one is built (a build that
+    raises leaves it in place, for the agent's roll-back); then it is dropped and the memory of its
+    interpreters handed back to the system (`memory.release_freed_memory`), so that rebuilds do not grow
+    the process."""
+    detector, pose, models_id = make_stages()
+    rebuilt = pipeline_factory(config)(detector, pose, models_id)
+    rebuilt.seq = slot[0].seq
+    slot[0] = rebuilt
+    del detector, pose, rebuilt
+    release_freed_memory()
+
+
 def _stages_of(config: Dict[str, object], device: Optional[str]) -> StageFactory:
     det = config["detector"]
     return model_stages(config["models"], device or config["runtime"]["device"],
@@ -311,11 +326,7 @@ def _agent_factory(config: Dict[str, object], config_path: str, slot: list, sock
         if all(key in LIVE_KEYS or needs_process_restart(key) for key in changed):
             apply_live(slot[0], new)  # the rest takes effect when systemd restarts the process
             return
-        old = slot[0]
-        detector, pose, models_id = (stages or _stages_of(new, device))()
-        rebuilt = pipeline_factory(new)(detector, pose, models_id)
-        rebuilt.seq = old.seq
-        slot[0] = rebuilt
+        rebuild_pipeline(slot, new, stages or _stages_of(new, device))
         logging.getLogger().setLevel(new["logging"]["level"])
 
     fleet_key = security.server_public_key(socket_security, config["security"]["fleet_public_key"],
