@@ -46,10 +46,7 @@ def register(subparsers) -> None:
                     "640x480 frame) for 1 and 3 crops per frame; with the models from `edgepose models fetch` "
                     "and the video from tools/fetch-test-media.sh also the CPU-fallback frames per second.")
     device_bench.add_argument("--runs", type=int, default=300, help="repetitions per stage (default 300)")
-    device_bench.add_argument("--models", help="models folder (default: as `models fetch`)")
-    device_bench.add_argument("--video", default=os.path.join(".cache", "media", "vtest.avi"),
-                              help="video for the fps figure (default .cache/media/vtest.avi)")
-    device_bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    _models_and_video(device_bench, "video for the fps figure")
     device_bench.set_defaults(func=bench_device_command)
 
     rebuild_bench = bench_subparsers(subparsers).add_parser(
@@ -58,11 +55,16 @@ def register(subparsers) -> None:
                     "COUNT times as a live config apply does, each pipeline running one real frame; prints "
                     "the resident memory, threads and live stage objects after 1, 10 and 50 rebuilds.")
     rebuild_bench.add_argument("--count", type=int, default=50, help="rebuilds (default 50)")
-    rebuild_bench.add_argument("--models", help="models folder (default: as `models fetch`)")
-    rebuild_bench.add_argument("--video", default=os.path.join(".cache", "media", "vtest.avi"),
-                               help="video a frame is taken from (default .cache/media/vtest.avi)")
-    rebuild_bench.add_argument("--json", action="store_true", help="print the figures as JSON")
+    _models_and_video(rebuild_bench, "video a frame is taken from")
     rebuild_bench.set_defaults(func=bench_rebuild_command)
+
+
+def _models_and_video(parser: argparse.ArgumentParser, video_use: str) -> None:
+    """The options of the benchmarks that run the fetched models on the test video: --models, --video, --json."""
+    parser.add_argument("--models", help="models folder (default: as `models fetch`)")
+    parser.add_argument("--video", default=os.path.join(".cache", "media", "vtest.avi"),
+                        help="%s (default .cache/media/vtest.avi)" % video_use)
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
 def bench_rebuild_command(args: argparse.Namespace) -> int:
