@@ -127,8 +127,8 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     slot = slot if slot is not None else []
     agent = None
     try:
-        detector, pose, models_id = make_stages()   # a config that cannot start fails here, before any wait
-        slot[:] = [pipeline_factory(detector, pose, models_id)]
+        # A config that cannot start fails here, before any wait. No local keeps the stages: a rebuild frees them.
+        slot[:] = [pipeline_factory(*make_stages())]
         if clock is not None:
             clock.wait_for_sync(notifier.status)
         sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context,

@@ -6,16 +6,19 @@ import gc
 import json
 import os
 import platform
+import socket
 import subprocess
 import sys
 import weakref
 
+import cv2
 import helpers_devapp as devapp
 import helpers_device_media as media
 import pytest
 from edgepose.device import app, rebuild_bench
 from edgepose.device.memory import process_figures, release_freed_memory
 from edgepose.device.runtime import ModelError
+from edgepose.device.sources import open_source
 from edgepose.proto.config_schema import defaults
 from edgepose.proto.config_sensor import SENSOR_SCHEMA
 
@@ -26,6 +29,15 @@ def setup():
     config["models"] = devapp.models_config()
     image = media.video_frame(media.media("vtest.avi"), 530)
     return config, app.model_stages(config["models"], "cpu"), image
+
+
+def devapp_free_port():
+    """A loopback port nothing listens on (the frames go nowhere; the sender never blocks)."""
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    return port
 
 
 def interpreters():
@@ -49,6 +61,48 @@ def test_rebuilds_free_the_old_interpreters_and_grow_no_objects_or_threads(setup
         counts.append((interpreters(), rebuild_bench._alive(), process_figures()["threads"]))
     assert counts[0][0] == 2 and counts[0][1]["Model"] == 2
     assert all(count == counts[0] for count in counts)
+
+
+class RebuildingAgent:
+    """In the place of the config agent (which the fleet tests cover): on every poll of the real sensor loop
+    it applies a config that rebuilds the pipeline, as its apply does, and counts what is alive after."""
+
+    exit_requested = False
+    running = {"logging": {"interval_s": 5.0}, "version": 1}
+
+    def __init__(self, slot, config, make_stages):
+        self.slot, self.config, self.make_stages, self.counts = slot, config, make_stages, []
+
+    def poll(self):
+        app.rebuild_pipeline(self.slot, self.config, self.make_stages)
+        self.counts.append((interpreters(), process_figures()["threads"]))
+
+    def frame_sent(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_the_sensor_loop_keeps_no_old_stages_across_rebuilds(setup, tmp_path):
+    config, make_stages, image = setup
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for index in range(8):
+        cv2.imwrite(str(folder / ("img_%02d.png" % index)), image)
+    slot, agents = [], []
+
+    def agent_factory(status):
+        agents.append(RebuildingAgent(slot, config, make_stages))
+        return agents[0]
+    final = app.run_sensor(app.pipeline_factory(config), make_stages, open_source(str(folder), pace=False),
+                           "tcp://127.0.0.1:%d" % devapp_free_port(), linger_ms=0, agent_factory=agent_factory,
+                           slot=slot, max_frames=6)
+    counts = agents[0].counts
+    assert final["frames"] == 6 and len(counts) >= 6
+    assert all(count[0] == 2 for count in counts), counts  # the running pipeline's two interpreters only
+    # Threads from the first frame on (an interpreter starts its pool when it first runs): no growth.
+    assert all(count[1] == counts[1][1] for count in counts[1:]), counts
 
 
 def test_a_failed_build_leaves_the_running_pipeline(setup):
