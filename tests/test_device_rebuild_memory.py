@@ -2,23 +2,19 @@
 real models on the CPU and a real frame through every pipeline, the old interpreters are gone as soon as the
 rebuild returns, and neither the stage objects nor the process's threads (native ones included) grow over
 rebuilds. A build that fails leaves the running pipeline in place. `edgepose bench rebuild` prints it."""
-import gc
 import json
 import os
 import platform
-import socket
 import subprocess
 import sys
 import weakref
 
-import cv2
 import helpers_devapp as devapp
 import helpers_device_media as media
 import pytest
 from edgepose.device import app, rebuild_bench
 from edgepose.device.memory import process_figures, release_freed_memory
 from edgepose.device.runtime import ModelError
-from edgepose.device.sources import open_source
 from edgepose.proto.config_schema import defaults
 from edgepose.proto.config_sensor import SENSOR_SCHEMA
 
@@ -31,20 +27,6 @@ def setup():
     return config, app.model_stages(config["models"], "cpu"), image
 
 
-def devapp_free_port():
-    """A loopback port nothing listens on (the frames go nowhere; the sender never blocks)."""
-    probe = socket.socket()
-    probe.bind(("127.0.0.1", 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    return port
-
-
-def interpreters():
-    """Live TFLite interpreter objects (whatever module provides them)."""
-    return sum(type(obj).__name__ == "Interpreter" for obj in gc.get_objects())
-
-
 def test_rebuilds_free_the_old_interpreters_and_grow_no_objects_or_threads(setup):
     config, make_stages, image = setup
     slot = [app.pipeline_factory(config)(*make_stages())]
@@ -55,54 +37,23 @@ def test_rebuilds_free_the_old_interpreters_and_grow_no_objects_or_threads(setup
         gone = [weakref.ref(obj) for obj in (old, old.detector.model, old.pose.posenet.model, old.tracker)]
         del old
         app.rebuild_pipeline(slot, config, make_stages)
-        assert [ref() for ref in gone] == [None] * 4  # freed when the rebuild returns, no collection needed
+        assert [ref() for ref in gone] == [None] * 4  # freed when the rebuild returns
         message, _ = slot[0].process(image, rebuild * 10 ** 8)
         assert message.seq == rebuild and len(message.persons.ids) > 0  # the new pipeline works, counts on
-        counts.append((interpreters(), rebuild_bench._alive(), process_figures()["threads"]))
-    assert counts[0][0] == 2 and counts[0][1]["Model"] == 2
+        counts.append((rebuild_bench.alive(), process_figures()["threads"]))
+    assert counts[0][0]["Interpreter"] == 2 and counts[0][0]["Model"] == 2
     assert all(count == counts[0] for count in counts)
 
 
-class RebuildingAgent:
-    """In the place of the config agent (which the fleet tests cover): on every poll of the real sensor loop
-    it applies a config that rebuilds the pipeline, as its apply does, and counts what is alive after."""
-
-    exit_requested = False
-    running = {"logging": {"interval_s": 5.0}, "version": 1}
-
-    def __init__(self, slot, config, make_stages):
-        self.slot, self.config, self.make_stages, self.counts = slot, config, make_stages, []
-
-    def poll(self):
-        app.rebuild_pipeline(self.slot, self.config, self.make_stages)
-        self.counts.append((interpreters(), process_figures()["threads"]))
-
-    def frame_sent(self):
-        pass
-
-    def close(self):
-        pass
-
-
-def test_the_sensor_loop_keeps_no_old_stages_across_rebuilds(setup, tmp_path):
-    config, make_stages, image = setup
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for index in range(8):
-        cv2.imwrite(str(folder / ("img_%02d.png" % index)), image)
-    slot, agents = [], []
-
-    def agent_factory(status):
-        agents.append(RebuildingAgent(slot, config, make_stages))
-        return agents[0]
-    final = app.run_sensor(app.pipeline_factory(config), make_stages, open_source(str(folder), pace=False),
-                           "tcp://127.0.0.1:%d" % devapp_free_port(), linger_ms=0, agent_factory=agent_factory,
-                           slot=slot, max_frames=6)
-    counts = agents[0].counts
-    assert final["frames"] == 6 and len(counts) >= 6
-    assert all(count[0] == 2 for count in counts), counts  # the running pipeline's two interpreters only
-    # Threads from the first frame on (an interpreter starts its pool when it first runs): no growth.
-    assert all(count[1] == counts[1][1] for count in counts[1:]), counts
+def test_the_sensor_loop_keeps_no_old_stages_across_rebuilds():
+    """The real loop (`app.run_sensor`) rebuilding on every poll (`rebuild_bench`, with the real models)."""
+    figures = rebuild_bench.bench_rebuild(os.path.dirname(devapp.models_config()["pose"]["cpu"]),
+                                          media.media("vtest.avi"), count=5, checkpoints=range(6))
+    after = [figures["after"][str(rebuilds)] for rebuilds in range(6)]
+    assert figures["frames"] == 7 and len(after) == 6
+    assert all(stage["Interpreter"] == 2 and stage["Model"] == 2 and stage["SensorPipeline"] == 1
+               for stage in after), after  # the running pipeline's only
+    assert all(stage["threads"] == after[0]["threads"] for stage in after), after  # no thread growth
 
 
 def test_a_failed_build_leaves_the_running_pipeline(setup):
