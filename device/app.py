@@ -11,7 +11,6 @@ import time
 import zlib
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
-import zmq
 from edgepose.proto import security, wire
 
 from .clock import ClockWatch
@@ -22,6 +21,7 @@ from .pipeline import CropPoseStage, FeedbackSettings, HeatmapSettings, SensorPi
 from .sdnotify import Notifier, WatchdogPinger
 from .sender import FrameSender
 from .sources import Frame, LatestFrameSource, open_source
+from .zmq_context import ClosingContext
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     """
     stop = stop or threading.Event()
     notifier = notifier or Notifier()
-    context = zmq.Context()
+    context = ClosingContext()
     sender = receiver = None
     stats = Stats()
     heartbeat = [time.monotonic()]
@@ -175,7 +175,7 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
         for sock in (sender, receiver, agent):
             if sock is not None:
                 sock.close()
-        context.term()
+        context.close()
         notifier.close()
     final = _counters(stats, source, sender, receiver, clock) if sender is not None else {"frames": 0}
     if agent is not None:

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import zmq
+from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import keys, security, topics, wire
 from test_device_app import PERSON
 
@@ -145,7 +146,7 @@ class Backend:
     cam1, with the backend's allow-list, in its own thread; `frames` collects what arrives."""
 
     def __init__(self, site: Site):
-        self.context = zmq.Context()
+        self.context = ClosingContext()
         sec = site.security("backend")
         self.auth = security.start_authenticator(self.context, sec, os.path.join(site.root, "backend", "allowed"),
                                                  "test backend", log_interval_s=1.0)
@@ -188,7 +189,7 @@ class Backend:
         self._stop.set()
         self._thread.join(5)
         self.auth.stop()
-        self.context.destroy(linger=0)
+        self.context.close()
 
 
 def _nose_u(frame):

@@ -19,6 +19,7 @@ from edgepose.device.crop_tracker import CropTracker
 from edgepose.device.crops import apply_affine, crop_affine, invert_affine
 from edgepose.device.detector import Detections
 from edgepose.device.pipeline import FeedbackSettings, SensorPipeline
+from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import topics, wire
 from helpers_devapp import free_port, models_config, vtest_clip
 
@@ -245,12 +246,12 @@ def finish(process, timeout=20, code=0):
 
 @pytest.fixture
 def pull():
-    context = zmq.Context()
+    context = ClosingContext()
     socket = context.socket(zmq.PULL)
     socket.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
     port = socket.bind_to_random_port("tcp://127.0.0.1")
     yield socket, port, context
-    context.destroy(linger=0)
+    context.close()
 
 
 def test_device_run_pushes_valid_frame2d(tmp_path, pull):

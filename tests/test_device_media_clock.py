@@ -13,6 +13,7 @@ import pytest
 import zmq
 from edgepose.device import sources
 from edgepose.device.app import model_stages, pipeline_factory
+from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import topics, wire
 from edgepose.proto.config import parse_sensor_config
 from helpers_devapp import MEDIA_DIR, VTEST_FIRST_FRAME, level, models_config, write_images, write_video
@@ -125,7 +126,7 @@ def test_two_sensors_playing_two_files_on_the_media_clock_send_the_same_frames_e
              "cam_02": recorded_clip(str(tmp_path / "cam02.avi"), 6, 30.0, mirror=True)}
     runs = []
     for _ in range(2):
-        context = zmq.Context()
+        context = ClosingContext()
         pull = context.socket(zmq.PULL)
         pull.setsockopt(zmq.MAXMSGSIZE, topics.MAX_MESSAGE_BYTES)
         port = pull.bind_to_random_port("tcp://127.0.0.1")
@@ -143,7 +144,7 @@ def test_two_sensors_playing_two_files_on_the_media_clock_send_the_same_frames_e
             out, err = sensor.communicate(timeout=30)
             assert sensor.returncode == 0, err[-3000:]
             counters.append(json.loads(out.strip().splitlines()[-1]))
-        context.destroy(linger=0)
+        context.close()
         assert [c["frames"] for c in counters] == [6, 6] and all(c["send_dropped"] == 0 for c in counters)
         runs.append(sorted((f.sensor_id, f.source_index, f.capture_ns, f.width) for f in received))
     expected = sorted((name, k, START_NS + round(k * 1e9 / 30), 768) for name in clips for k in range(6))

@@ -7,14 +7,15 @@ import pytest
 import zmq
 from edgepose.device.feedback_receiver import FeedbackReceiver
 from edgepose.device.sender import EndpointError, FrameSender
+from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import topics, wire
 
 
 @pytest.fixture
 def context():
-    ctx = zmq.Context()
+    ctx = ClosingContext()
     yield ctx
-    ctx.destroy(linger=0)
+    ctx.close()
 
 
 def test_sender_never_blocks_without_receiver_and_counts_drops(context):

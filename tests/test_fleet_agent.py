@@ -8,6 +8,7 @@ import pytest
 import yaml
 import zmq
 from edgepose.device.config_agent import ACK, HELLO, OFFER, ConfigAgent, sha256_text
+from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import keys, security
 from edgepose.proto.config import MAX_CONFIG_BYTES, parse_sensor_config
@@ -26,7 +27,7 @@ class Harness:
         for name in ("fleet", "cam1", "impostor"):
             if not os.path.exists(os.path.join(folder, name + ".key")):
                 keys.generate_keypair(name, folder)
-        self.context = zmq.Context()
+        self.context = ClosingContext()
         self.router = self.context.socket(zmq.ROUTER)
         self.router.setsockopt(zmq.LINGER, 0)
         security.secure_server(self.router, security.load_security(
@@ -78,7 +79,7 @@ class Harness:
 
     def close(self):
         self.agent.close()
-        self.context.destroy(linger=0)
+        self.context.close()
 
 
 @pytest.fixture

@@ -9,6 +9,7 @@ import zmq
 import zmq.auth
 from edgepose.cli import fleet_commands
 from edgepose.cli.errors import CliError
+from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import keys
 
 
@@ -86,7 +87,7 @@ def test_cli_generate_and_check(tmp_path, capsys):
 def test_generated_keys_carry_a_real_curve_connection(tmp_path):
     server_pub, server_sec = keys.load_secret_key(keys.generate_keypair("backend", str(tmp_path))[1])
     client_pub, client_sec = keys.load_secret_key(keys.generate_keypair("cam1", str(tmp_path))[1])
-    ctx = zmq.Context()
+    ctx = ClosingContext()
     try:
         rep = ctx.socket(zmq.REP)
         rep.curve_server = True
@@ -103,4 +104,4 @@ def test_generated_keys_carry_a_real_curve_connection(tmp_path):
         rep.send(b"ok")
         assert req.poll(5000) and req.recv() == b"ok"
     finally:
-        ctx.destroy(linger=0)
+        ctx.close()

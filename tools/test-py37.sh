@@ -2,9 +2,10 @@
 # The board's runtime on this machine: Python 3.7 with the versions Mendel 5 (Debian 10) installs, as listed in
 # docs/board.md: numpy 1.16.2, protobuf 3.6.1, PyYAML 3.13, pyzmq 17.1.2, SciPy 1.1.0; OpenCV 3.4.3 (Debian's
 # python3-opencv 3.2 has no wheel for Python 3.7, 3.4.3 is the oldest there is). It runs the tests of everything
-# that runs on the board: proto/, device/, the CLI, provisioning and first boot. The config agent's tests
-# (tests/test_fleet_agent.py) are left out here: with pyzmq 17.1.2 its rebuilt DEALER sockets break the test
-# harness's ROUTER (ENOTSUP), an open problem of the board build (they pass with pyzmq 22 and in the main job). No TFLite
+# that runs on the board: proto/, device/, the CLI, provisioning, first boot and the config agent (with its
+# trial of restart-class configs). Every test ZeroMQ context is a `ClosingContext` (device/zmq_context.py):
+# pyzmq 17's destroy() leaves stale socket handles that close other tests' live sockets when collected
+# (ENOTSUP), and a context collected with an open socket blocks in term(). No TFLite
 # runtime wheel on PyPI builds against numpy 1.16 (Coral's 2.5 is apt-only), so the interpreter tests skip here
 # and run in the main suite. Needs a Python 3.7 (found below, or PYTHON37=/path/to/python3.7).
 set -euo pipefail
@@ -40,4 +41,5 @@ wanted = {"numpy": "1.16.2", "protobuf": "3.6.1", "PyYAML": "3.13", "pyzmq": "17
 assert found == wanted, found
 PY
 .venv37/bin/python -m pytest -q -p no:cacheprovider tests/test_proto_*.py tests/test_device_*.py tests/test_cli_core.py \
-  tests/test_ops_provision.py tests/test_ops_firstboot.py tests/test_fleet_device.py tests/test_fleet_atomic.py "$@"
+  tests/test_ops_provision.py tests/test_ops_firstboot.py tests/test_fleet_device.py tests/test_fleet_atomic.py \
+  tests/test_fleet_agent.py tests/test_fault_trial.py "$@"
