@@ -50,6 +50,8 @@ def register(subparsers) -> None:
                           help="calibration frames per media file (default 8; media as `models check`)")
     quantize.add_argument("--algorithm", default="min_max", choices=("min_max", "mse", "octav"),
                           help="how weight ranges are chosen (ai-edge-quantizer; default min_max)")
+    quantize.add_argument("--no-equalize", dest="equalize", action="store_false",
+                          help="skip the activation equalisation before calibrating (the unequalised baseline)")
     quantize.add_argument("--json", action="store_true", help="print the figures as JSON")
     quantize.set_defaults(func=quantize_command)
     ops = commands.add_parser(
@@ -196,7 +198,7 @@ def quantize_command(args: argparse.Namespace) -> int:
     start = time.time()
     try:
         made = quantize_models(directory, lambda: _calibration_frames(media, args.frames), args.algorithm,
-                               log=logging.getLogger("edgepose.models").info)
+                               log=logging.getLogger("edgepose.models").info, equalize=args.equalize)
         error = _int8_error(directory)
     except (QuantizeError, ModelError, SpecError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from exc
@@ -206,7 +208,8 @@ def quantize_command(args: argparse.Namespace) -> int:
         print(json.dumps(figures, sort_keys=True))
         return 0
     for m in made:
-        print("%s: %s (%d calibration inputs, %.1f s)" % (m.role, m.path, m.calibration_inputs, m.seconds))
+        print("%s: %s (%d calibration inputs, %d conv pairs equalised, %.1f s)"
+              % (m.role, m.path, m.calibration_inputs, m.equalized_pairs, m.seconds))
     _print_int8_error(error)
     print("next: tools/compile-edgetpu.sh %s (needs edgetpu_compiler)" % directory)
     return 0

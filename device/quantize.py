@@ -9,15 +9,31 @@ which the quantiser cannot quantise (their biases are computed, not constant). S
 runs the float model once with every tensor kept and turns the outputs of those ops into plain float32
 constants; the graph it writes computes the same function.
 
+Before calibrating, `equalize_activations` rescales channels so that int8 activations lose less: in these
+nets a conv's ReLU6 output may hold channels 500 times smaller than its largest one, and one per-tensor int8
+scale then rounds them to nothing while the next layer multiplies them by weights 500 times larger (the
+pose net's first depthwise conv). Each such channel of a CONV_2D / DEPTHWISE_CONV_2D with a fused ReLU or
+ReLU6 whose only consumer (through a zero PAD at most) is a depthwise conv is scaled up, and that consumer's
+weights of the channel scaled down by as much: the float function is unchanged on the calibration inputs
+(ReLU(s z) = s ReLU(z) for s > 0, and a channel is scaled only up to EQUALIZE_FRACTION of the largest
+channel's calibration maximum, clear of ReLU6's bound; an input that drives a scaled channel past
+1 / EQUALIZE_FRACTION times its calibration maximum meets that bound sooner than the float model would: the
+headroom), the depthwise conv's per-channel weight scales absorb the change exactly, and the
+graph's ops and their order stay as they are (so does what the Edge TPU maps). This is the activation half
+of cross-layer equalisation (Nagel et al., "Data-Free Quantization", ICCV 2019), with calibration maxima.
+Calibration inputs are shuffled (fixed seed): the quantiser's ranges are moving averages, which would
+otherwise follow the last media file.
+
 Calibration inputs are what the sensor feeds each net: for the detector, frames letterboxed by its own
 input path (`detector.fit_to_input`, the spec's colour order and range); for the pose net, crops warped by
 `crops.preprocess` around the float detector's best person, turned by its angle, as `edgepose models check`
 makes them. The int8 model takes an int8 input and gives int8 outputs (an output the quantiser leaves in
 float is renamed `NAME_dequant`; the int8 spec names what is there); `runtime.Model` handles both.
 """
+import collections
 import os
 import tempfile
-from typing import Any, Callable, Dict, Iterable, List, NamedTuple, Sequence
+from typing import Any, Callable, Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -31,6 +47,13 @@ INT8_SUFFIX = "_int8.tflite"
 # ai-edge-quantizer's AlgorithmName values: min/max ranges, or weight ranges chosen to minimise the error.
 ALGORITHMS = {"min_max": "min_max_uniform_quantize", "mse": "MSE", "octav": "OCTAV"}
 FIX_INSTALL = "pip install -e '.[quantize]' (ai-edge-quantizer, a workstation tool)"
+# Activation equalisation: a channel is scaled up to this fraction of its tensor's largest channel maximum
+# (headroom below ReLU6's bound for inputs brighter than the calibration's), by at most EQUALIZE_MAX_SCALE.
+EQUALIZE_FRACTION = 0.5
+EQUALIZE_MAX_SCALE = 256.0
+EQUALIZED_PRODUCERS = ("CONV_2D", "DEPTHWISE_CONV_2D")
+EQUALIZED_CONSUMER = "DEPTHWISE_CONV_2D"
+CALIBRATION_SEED = 0
 
 
 class QuantizeError(RuntimeError):
@@ -44,6 +67,7 @@ class QuantizedModel(NamedTuple):
     spec: str
     calibration_inputs: int
     seconds: float
+    equalized_pairs: int
 
 
 def int8_name(float_file: str) -> str:
@@ -136,9 +160,107 @@ def _tensor_map(schema: Any, graph: Any, index: int) -> Any:
     return entry
 
 
-def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], algorithm: str = "min_max") -> None:
+def _equalizable_pairs(model: Any, schema: Any, names: List[str]) -> List[Tuple[int, int]]:
+    """(producer, consumer) op indices that `equalize_activations` may rescale (see the module docstring)."""
+    graph = model.subgraphs[0]
+    consumers = {}  # type: Dict[int, List[int]]
+    for index, op in enumerate(graph.operators):
+        for tensor in op.inputs:
+            consumers.setdefault(int(tensor), []).append(index)
+    outputs = {int(t) for t in graph.outputs}
+    positive = (schema.ActivationFunctionType.RELU, schema.ActivationFunctionType.RELU6)
+
+    def only_consumer(tensor: int) -> Optional[int]:
+        users = consumers.get(tensor, [])
+        return users[0] if len(users) == 1 and tensor not in outputs else None
+
+    pairs = []
+    for index, op in enumerate(graph.operators):
+        if names[index] not in EQUALIZED_PRODUCERS or op.builtinOptions.fusedActivationFunction not in positive:
+            continue
+        after = only_consumer(int(op.outputs[0]))
+        if after is not None and names[after] == "PAD":
+            after = only_consumer(int(graph.operators[after].outputs[0]))
+        if after is not None and names[after] == EQUALIZED_CONSUMER \
+                and graph.operators[after].builtinOptions.depthMultiplier == 1:
+            pairs.append((index, after))
+    return pairs
+
+
+def _channel_maxima(path: str, tensors: Sequence[int], inputs: Sequence[np.ndarray]) -> Dict[int, np.ndarray]:
+    """Per-channel maximum (last axis) of each of `tensors` over the float model's runs on `inputs`."""
+    from ai_edge_litert.interpreter import Interpreter, OpResolverType
+
+    interpreter = Interpreter(model_path=path, experimental_preserve_all_tensors=True,
+                              experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
+    interpreter.allocate_tensors()
+    index = interpreter.get_input_details()[0]["index"]
+    maxima = {}  # type: Dict[int, np.ndarray]
+    for x in inputs:
+        interpreter.set_tensor(index, np.asarray(x, dtype=np.float32))
+        interpreter.invoke()
+        for tensor in tensors:
+            value = interpreter.get_tensor(tensor)
+            peak = value.reshape(-1, value.shape[-1]).max(axis=0)
+            maxima[tensor] = np.maximum(maxima[tensor], peak) if tensor in maxima else peak
+    return maxima
+
+
+def equalization_scales(maxima: np.ndarray, fraction: float = EQUALIZE_FRACTION,
+                        max_scale: float = EQUALIZE_MAX_SCALE) -> np.ndarray:
+    """Per-channel factors >= 1 that lift each channel's calibration maximum toward `fraction` of the largest
+    (at most `max_scale`); channels that never fired keep 1."""
+    maxima = np.asarray(maxima, dtype=np.float64)
+    top = maxima.max() if maxima.size else 0.0
+    safe = np.where(maxima > 0, maxima, 1.0)
+    return np.where(maxima > 0, np.clip(fraction * top / safe, 1.0, max_scale), 1.0).astype(np.float32)
+
+
+def equalize_activations(float_path: str, out_path: str, inputs: Sequence[np.ndarray]) -> int:
+    """Write `float_path` (folded: constant float32 weights) with the activation ranges of its equalizable
+    conv -> depthwise pairs evened out on `inputs` (module docstring); returns how many pairs changed."""
+    schema, flatbuffer_utils = _schema()
+    model = flatbuffer_utils.read_model(float_path)
+    graph = model.subgraphs[0]
+    names = [flatbuffer_utils.opcode_to_name(model, op.opcodeIndex) for op in graph.operators]
+    pairs = _equalizable_pairs(model, schema, names)
+    maxima = _channel_maxima(float_path, [int(graph.operators[a].outputs[0]) for a, _ in pairs], inputs)
+    sharing = collections.Counter(t.buffer for t in graph.tensors)
+    changed = 0
+    for producer, consumer in pairs:
+        weights, bias = int(graph.operators[producer].inputs[1]), int(graph.operators[producer].inputs[2])
+        taps = int(graph.operators[consumer].inputs[1])
+        if bias < 0 or any(sharing[graph.tensors[t].buffer] != 1 for t in (weights, bias, taps)):
+            continue  # a constant another op reads too cannot be rescaled for this pair alone
+        scale = equalization_scales(maxima[int(graph.operators[producer].outputs[0])])
+        if np.all(scale == 1.0):
+            continue
+        # CONV_2D weights are [out, h, w, in], DEPTHWISE_CONV_2D's [1, h, w, channels]: the output channel
+        # axis is 0 for the one, 3 for the other; a depthwise consumer's channel axis is 3.
+        axis = 0 if names[producer] == "CONV_2D" else 3
+        _scale_constant(model, graph, weights, scale, axis)
+        _scale_constant(model, graph, bias, scale, 0)
+        _scale_constant(model, graph, taps, 1.0 / scale, 3)
+        changed += 1
+    flatbuffer_utils.write_model(model, out_path)
+    return changed
+
+
+def _scale_constant(model: Any, graph: Any, tensor: int, factors: np.ndarray, axis: int) -> None:
+    """Multiply the float32 constant `tensor` by `factors` along `axis`, in its buffer."""
+    buffer = model.buffers[graph.tensors[tensor].buffer]
+    value = np.frombuffer(bytes(bytearray(_data(buffer))), dtype=np.float32).reshape(graph.tensors[tensor].shape)
+    shape = [1] * value.ndim
+    shape[axis] = -1
+    scaled = np.ascontiguousarray(value * np.asarray(factors, dtype=np.float32).reshape(shape), dtype=np.float32)
+    buffer.data = np.frombuffer(scaled.tobytes(), dtype=np.uint8)
+
+
+def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], algorithm: str = "min_max",
+                  equalize: bool = True) -> int:
     """Static int8 quantisation (weights and activations) of `float_path` calibrated on `inputs` (float32
-    input tensors of the model's shape) with one of ALGORITHMS; writes `out_path`."""
+    input tensors of the model's shape, in shuffled order) with one of ALGORITHMS, after
+    `equalize_activations` unless `equalize` is False; writes `out_path`, returns the pairs equalised."""
     try:
         from ai_edge_quantizer import quantizer, recipe
     except ImportError as exc:
@@ -150,6 +272,8 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
     with tempfile.TemporaryDirectory(prefix="edgepose-quantize-") as tmp:
         folded = os.path.join(tmp, "folded.tflite")
         fold_constants(float_path, folded)
+        inputs = [inputs[i] for i in np.random.RandomState(CALIBRATION_SEED).permutation(len(inputs))]
+        equalized = equalize_activations(folded, folded, inputs) if equalize else 0
         from ai_edge_litert.interpreter import Interpreter
 
         input_name = next(iter(Interpreter(model_path=folded).get_signature_runner(SIGNATURE).get_input_details()))
@@ -161,6 +285,7 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
         with open(partial, "wb") as f:
             f.write(bytes(result.quantized_model))
         os.replace(partial, out_path)
+    return equalized
 
 
 def detector_inputs(detector: Detector, frames: Iterable[np.ndarray]) -> List[np.ndarray]:
@@ -191,9 +316,10 @@ def pose_inputs(detector: Detector, posenet: PoseNet, frames: Iterable[np.ndarra
 
 
 def quantize_models(directory: str, frames: Callable[[], Iterable[np.ndarray]], algorithm: str = "min_max",
-                    log: Callable[[str], None] = lambda message: None) -> List[QuantizedModel]:
+                    log: Callable[[str], None] = lambda message: None, equalize: bool = True) -> List[QuantizedModel]:
     """Write `*_int8.tflite` and `*_int8.spec.yaml` beside both float models in `directory`, calibrated on
-    `frames()` (called once per model); existing files other than these are left alone."""
+    `frames()` (called once per model), activations equalised unless `equalize` is False; existing files
+    other than these are left alone."""
     import time
 
     from .model_spec import load_model_spec
@@ -212,10 +338,10 @@ def quantize_models(directory: str, frames: Callable[[], Iterable[np.ndarray]], 
         inputs = made[source.role]()
         log("calibrating %s on %d inputs" % (source.file, len(inputs)))
         target = os.path.join(directory, int8_name(source.file))
-        quantize_int8(paths[source.role], target, inputs, algorithm)
+        pairs = quantize_int8(paths[source.role], target, inputs, algorithm, equalize)
         spec = _write_int8_spec(directory, source, _output_names(paths[source.role], target))
         result.append(QuantizedModel(source.role, paths[source.role], target, spec, len(inputs),
-                                     round(time.time() - start, 1)))
+                                     round(time.time() - start, 1), pairs))
     return result
 
 

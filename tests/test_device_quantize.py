@@ -173,3 +173,62 @@ def test_quantize_int8_names_an_unknown_algorithm(tmp_path):
     source = os.path.join(media.models_dir(), "pose_detection.tflite")
     with pytest.raises(QuantizeError, match="algorithm 'best'.*min_max"):
         quantize_int8(source, str(tmp_path / "x.tflite"), [np.zeros((1, 224, 224, 3), np.float32)], "best")
+
+
+def _pose_crops(count):
+    """Float pose-net input crops of real frames (vtest.avi's pedestrians), as calibration makes them."""
+    from edgepose.device.quantize import pose_inputs
+
+    directory = media.models_dir()
+    frames = list(video_frames(media.media("vtest.avi"), every=15, limit=count, start=500))
+    return pose_inputs(load(Detector, directory, "pose_detection"), load(PoseNet, directory, "pose_landmark_full"),
+                       frames)
+
+
+def _heatmaps(path, crop):
+    from ai_edge_litert.interpreter import Interpreter
+
+    interpreter = Interpreter(model_path=path)
+    interpreter.allocate_tensors()
+    detail = interpreter.get_input_details()[0]
+    if detail["dtype"] == np.float32:
+        interpreter.set_tensor(detail["index"], crop)
+    else:
+        scale, zero = detail["quantization"]
+        interpreter.set_tensor(detail["index"], np.clip(np.round(crop / scale + zero), -128, 127).astype(np.int8))
+    interpreter.invoke()
+    out = next(d for d in interpreter.get_output_details() if d["name"].startswith("Identity_3"))
+    value = interpreter.get_tensor(out["index"]).astype(np.float64)
+    scale, zero = out["quantization"]
+    return (value - zero) * scale if scale else value
+
+
+def test_equalization_scales_lift_small_channels_only_and_leave_dead_ones():
+    from edgepose.device.quantize import equalization_scales
+
+    scale = equalization_scales(np.array([6.0, 3.0, 0.01, 0.0, 1e-6]), fraction=0.5, max_scale=100.0)
+    np.testing.assert_allclose(scale, [1.0, 1.0, 100.0, 1.0, 100.0])
+    np.testing.assert_allclose(equalization_scales(np.array([4.0, 1.0]), fraction=0.5), [1.0, 2.0])
+
+
+def test_equalized_pose_net_computes_the_same_and_loses_less_in_int8(tmp_path):
+    pytest.importorskip("ai_edge_quantizer", reason="pip install -e '.[quantize]'")
+    from edgepose.device.quantize import equalize_activations, fold_constants, quantize_int8
+
+    crops = _pose_crops(6)
+    assert len(crops) >= 4, "vtest.avi frames 500- should show pedestrians"
+    calibration, held_out = crops[:-2], crops[-2:]
+    source = os.path.join(media.models_dir(), "pose_landmark_full.tflite")
+    folded, equalized = str(tmp_path / "folded.tflite"), str(tmp_path / "equalized.tflite")
+    fold_constants(source, folded)
+    assert equalize_activations(folded, equalized, calibration) > 0
+    for crop in calibration[:2]:  # the same function in float (exactly, on the inputs the maxima came from)
+        reference = _heatmaps(folded, crop)
+        np.testing.assert_allclose(_heatmaps(equalized, crop), reference, atol=1e-3 * np.abs(reference).max())
+    errors = {}
+    for equalize in (False, True):
+        target = str(tmp_path / ("int8_%s.tflite" % equalize))
+        quantize_int8(source, target, calibration, equalize=equalize)
+        errors[equalize] = np.mean([np.linalg.norm(_heatmaps(target, c) - _heatmaps(folded, c))
+                                    / np.linalg.norm(_heatmaps(folded, c)) for c in held_out])
+    assert errors[True] < errors[False], errors
