@@ -46,8 +46,9 @@ def register(subparsers) -> None:
                     "(nothing else is changed), then measures the int8 pose net's 2D error against the float one "
                     "and against the Pose2Sim demo's OpenPose reference. Next step: tools/compile-edgetpu.sh.")
     quantize.add_argument("--models", "--dir", dest="dir", metavar="DIR", help="models folder (default: as `models fetch`)")
-    quantize.add_argument("--frames", type=int, default=8,
-                          help="calibration frames per media file (default 8; media as `models check`)")
+    quantize.add_argument("--frames", type=int, default=24,
+                          help="calibration frames per media file, every 10th (default 24: vtest.avi frames 500-730 and all 10 "
+                               "Pose2Sim frames 5, 15, ..., 95 per camera; media as `models check`)")
     quantize.add_argument("--algorithm", default="min_max", choices=("min_max", "mse", "octav"),
                           help="how weight ranges are chosen (ai-edge-quantizer; default min_max)")
     quantize.add_argument("--no-equalize", dest="equalize", action="store_false",

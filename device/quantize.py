@@ -21,8 +21,9 @@ channel's calibration maximum, clear of ReLU6's bound; an input that drives a sc
 headroom), the depthwise conv's per-channel weight scales absorb the change exactly, and the
 graph's ops and their order stay as they are (so does what the Edge TPU maps). This is the activation half
 of cross-layer equalisation (Nagel et al., "Data-Free Quantization", ICCV 2019), with calibration maxima.
-Calibration inputs are shuffled (fixed seed): the quantiser's ranges are moving averages, which would
-otherwise follow the last media file.
+Activation ranges are the calibration inputs' true minimum and maximum per tensor: the quantiser's default,
+a moving average of each input's range, follows the last inputs (the last media file) and cuts the peaks of
+the others (the pose net's heatmap logits: 2.4 against a true maximum of 3.2).
 
 Calibration inputs are what the sensor feeds each net: for the detector, frames letterboxed by its own
 input path (`detector.fit_to_input`, the spec's colour order and range); for the pose net, crops warped by
@@ -53,7 +54,6 @@ EQUALIZE_FRACTION = 0.5
 EQUALIZE_MAX_SCALE = 256.0
 EQUALIZED_PRODUCERS = ("CONV_2D", "DEPTHWISE_CONV_2D")
 EQUALIZED_CONSUMER = "DEPTHWISE_CONV_2D"
-CALIBRATION_SEED = 0
 
 
 class QuantizeError(RuntimeError):
@@ -176,13 +176,14 @@ def _equalizable_pairs(model: Any, schema: Any, names: List[str]) -> List[Tuple[
 
     pairs = []
     for index, op in enumerate(graph.operators):
-        if names[index] not in EQUALIZED_PRODUCERS or op.builtinOptions.fusedActivationFunction not in positive:
+        if names[index] not in EQUALIZED_PRODUCERS \
+                or getattr(op.builtinOptions, "fusedActivationFunction", None) not in positive:
             continue
         after = only_consumer(int(op.outputs[0]))
         if after is not None and names[after] == "PAD":
             after = only_consumer(int(graph.operators[after].outputs[0]))
         if after is not None and names[after] == EQUALIZED_CONSUMER \
-                and graph.operators[after].builtinOptions.depthMultiplier == 1:
+                and getattr(graph.operators[after].builtinOptions, "depthMultiplier", None) == 1:
             pairs.append((index, after))
     return pairs
 
@@ -259,10 +260,11 @@ def _scale_constant(model: Any, graph: Any, tensor: int, factors: np.ndarray, ax
 def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], algorithm: str = "min_max",
                   equalize: bool = True) -> int:
     """Static int8 quantisation (weights and activations) of `float_path` calibrated on `inputs` (float32
-    input tensors of the model's shape, in shuffled order) with one of ALGORITHMS, after
+    input tensors of the model's shape; min/max ranges) with one of ALGORITHMS for the weights, after
     `equalize_activations` unless `equalize` is False; writes `out_path`, returns the pairs equalised."""
     try:
-        from ai_edge_quantizer import quantizer, recipe
+        from ai_edge_quantizer import calibrator, quantizer, recipe, recipe_manager
+        from ai_edge_quantizer.utils import qsv_utils
     except ImportError as exc:
         raise QuantizeError("ai-edge-quantizer is not installed (%s): %s" % (exc, FIX_INSTALL)) from exc
     if algorithm not in ALGORITHMS:
@@ -272,15 +274,20 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
     with tempfile.TemporaryDirectory(prefix="edgepose-quantize-") as tmp:
         folded = os.path.join(tmp, "folded.tflite")
         fold_constants(float_path, folded)
-        inputs = [inputs[i] for i in np.random.RandomState(CALIBRATION_SEED).permutation(len(inputs))]
         equalized = equalize_activations(folded, folded, inputs) if equalize else 0
         from ai_edge_litert.interpreter import Interpreter
 
         input_name = next(iter(Interpreter(model_path=folded).get_signature_runner(SIGNATURE).get_input_details()))
+        static = recipe.static_wi8_ai8(ALGORITHMS[algorithm])
         engine = quantizer.Quantizer(folded)
-        engine.load_quantization_recipe(recipe.static_wi8_ai8(ALGORITHMS[algorithm]))
-        calibration = engine.calibrate({SIGNATURE: [{input_name: np.asarray(x, dtype=np.float32)} for x in inputs]})
-        result = engine.quantize(calibration, enable_progress_bar=False, enable_progress_report=False)
+        engine.load_quantization_recipe(static)
+        ranges = recipe_manager.RecipeManager()
+        ranges.load_quantization_recipe(static)
+        # The inputs' true minimum and maximum per tensor, not the quantiser's default moving average.
+        calibration = calibrator.Calibrator(folded, qsv_update_func=qsv_utils.min_max_update)
+        calibration.calibrate({SIGNATURE: [{input_name: np.asarray(x, dtype=np.float32)} for x in inputs]}, ranges)
+        result = engine.quantize(calibration.get_model_qsvs(), enable_progress_bar=False,
+                                 enable_progress_report=False)
         partial = out_path + ".partial"
         with open(partial, "wb") as f:
             f.write(bytes(result.quantized_model))
