@@ -20,6 +20,7 @@ from edgepose.auth.authenticator import start_authenticator
 from edgepose.auth.subscriptions import GuardedPublisher, consumers_only
 from edgepose.backend.receipts import ReceiptBook
 from edgepose.backend.receiver import bind_socket
+from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import keys, security, topics, wire
 from test_device_app import PERSON
 
@@ -160,7 +161,7 @@ class Backend:
     this backend), with the backend's allow-list, in its own thread; `frames` collects what arrives."""
 
     def __init__(self, site: Site):
-        self.context = zmq.Context()
+        self.context = ClosingContext()
         sec = site.security("backend")
         self.auth = start_authenticator(self.context, sec, site.backend_allowed(),
                                                  "test backend", log_interval_s=1.0)
@@ -214,7 +215,7 @@ class Backend:
         self._thread.join(5)
         self.auth.stop()
         self.skeletons.close()
-        self.context.destroy(linger=0)
+        self.context.close()
 
 
 def _nose_u(frame):
