@@ -15,6 +15,7 @@ from edgepose.proto.wire import Feedback2D, Frame2D, Skeletons3D, encode_feedbac
 
 from .association import CONFIG_KEYS as ASSOCIATION_KEYS
 from .association import associate, gather
+from .bone_lengths import BoneLearning
 from .left_right import SwapCheck, undo_swaps
 from .prediction import DelayEstimator, reproject
 from .skeleton_model import make_skeleton_model
@@ -43,7 +44,8 @@ class Pipeline:
     Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
     min_views; triangulation outlier_px, ut_kappa, its `refinement` and the left/right `swap_check` before it;
     skeleton model on/off, iterations and solver (numpy or gtsam, see ``make_skeleton_model``), motion_prior and
-    motion_sigma_scale (the track's prediction as a factor, ``Tracker``); tracking max_age_s, min_hits, gate_m,
+    motion_sigma_scale (the track's prediction as a factor, ``Tracker``), `bone_learning` (each track's own
+    bone lengths as the graph's priors, ``bone_lengths``); tracking max_age_s, min_hits, gate_m,
     max_unseen_s; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
     `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time). With
     `track_proposals` the tracks' predictions go to ``associate``; `association_options` are its other
@@ -58,7 +60,8 @@ class Pipeline:
                  default_delay_s: float = 0.1,
                  noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,
                  refinement: Refinement = Refinement(), swap_check: SwapCheck = SwapCheck(),
-                 track_proposals: bool = True, association_options: Optional[Dict[str, Any]] = None):
+                 track_proposals: bool = True, association_options: Optional[Dict[str, Any]] = None,
+                 bone_learning: BoneLearning = BoneLearning()):
         self.rig = CameraRig(cameras)
         self.cameras: Dict[str, Camera] = {c.name: c for c in cameras}
         self.sensor_ids = tuple(self.cameras)
@@ -70,7 +73,7 @@ class Pipeline:
                                          motion_prior=motion_prior)
         self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
                                velocity_frames=velocity_frames, noise_m=noise_m, max_unseen_s=max_unseen_s,
-                               motion_sigma_scale=motion_sigma_scale)
+                               motion_sigma_scale=motion_sigma_scale, bone_learning=bone_learning)
         self.delay = DelayEstimator(default_s=default_delay_s)
         self.feedback_enabled = feedback
         self.clock = clock
@@ -110,9 +113,10 @@ class Pipeline:
         time_ns = frame_set.time_ns
         matches = self.tracker.match(time_ns, joints, tri.conf)
         lap("tracking")
-        fitted = self.model.fit(joints, cov, tri.conf, *self.tracker.predict_for(matches, time_ns))
+        fitted = self.model.fit(joints, cov, tri.conf, *self.tracker.predict_for(matches, time_ns),
+                                bones=self.tracker.bones_for(matches))
         lap("skeleton_model")
-        ids = self.tracker.update(time_ns, *fitted, matches=matches, measured=valid)
+        ids = self.tracker.update(time_ns, *fitted, matches=matches, measured=valid, triangulated=(joints, cov))
         out = ids >= 0
         lap("tracking")
         feedback: Dict[str, Feedback2D] = {}
@@ -164,9 +168,14 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
                   refinement=Refinement(method=tr["method"], robust_loss=tr["robust_loss"],
                                         robust_scale=tr["robust_scale"], gate=tr["gate"],
                                         iterations=tr["iterations"], tolerance_m=tr["tolerance_m"],
-                                        sigma_floor_px=tr["sigma_floor_px"]),
+                                        sigma_floor_px=tr["sigma_floor_px"],
+                                        residual_scale=tr["residual_scale"],
+                                        residual_prior_dof=tr["residual_prior_dof"]),
                   swap_check=SwapCheck(enabled=tr["swap_check"], ratio=tr["swap_ratio"],
                                        margin_px=tr["swap_margin_px"]),
-                  track_proposals=a["track_proposals"], association_options={k: a[k] for k in ASSOCIATION_KEYS})
+                  track_proposals=a["track_proposals"], association_options={k: a[k] for k in ASSOCIATION_KEYS},
+                  bone_learning=BoneLearning(enabled=sm["learn_bones"], natural_sigma_m=sm["bone_sigma_m"],
+                                             sample_s=sm["bone_sample_s"], ratio_min=a["bone_ratio_min"],
+                                             ratio_max=a["bone_ratio_max"]))
     kwargs.update(overrides)
     return Pipeline(cameras, **kwargs)

@@ -10,7 +10,8 @@ tiny and has the same structure for every person, and as a compiled loop over pe
 checks it against gtsam (means within 1 mm, marginals within 3 %).
 
 Graph (as in ``skeleton_model``): unary Gaussian factors on the measured (or predicted) joints and
-bone-length factors (|x_parent - x_child| - length) / sigma. The virtual points NECK and HIP_CENTRE are
+bone-length factors (|x_parent - x_child| - length) / sigma, length and sigma per person (the tracks' learned
+bones, ``bone_lengths``, or the population's). The virtual points NECK and HIP_CENTRE are
 the exact means of their two joints (gtsam ties them by a stiff factor of `link_sigma_m`; its limit), so
 the unknowns are the 17 joints and a bone's end is a fixed linear combination of them. Each step solves the
 Gauss-Newton system with the curvature of stretched bones added (Newton's term where it is positive
@@ -30,7 +31,7 @@ from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS, Bone
 
 from .covariances import inverse3
 from .jit import kernel
-from .skeleton_model import NUM_POINTS, Skeletons, problem, skeletons
+from .skeleton_model import NUM_POINTS, BoneLengths, Skeletons, person_bones, problem, skeletons
 
 _STEP_SCALES = np.array([1.0, 0.5, 0.25])  # tried after staying put (0), so that the cost never rises
 
@@ -71,17 +72,19 @@ class BatchedSkeletonModel:
             used = np.flatnonzero(row)
             self._joints[b, :len(used)], self._coef[b, :len(used)] = used, coefficients[b, used]
         self._length = np.array([b.length_m for b in bones], dtype=np.float64)
-        self._inv_sigma = 1.0 / np.array([b.sigma_m for b in bones], dtype=np.float64)
+        self._sigma = np.array([b.sigma_m for b in bones], dtype=np.float64)
         self._block = np.arange(NUM_JOINTS)[::-1].copy()  # joint -> its block of the system: reverse order
         self._rows, self._counts = _factor_pattern(uses, self._block)
 
     def fit(self, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, prior_joints: Optional[np.ndarray] = None,
-            prior_cov: Optional[np.ndarray] = None, prior_conf: Optional[np.ndarray] = None) -> Skeletons:
+            prior_cov: Optional[np.ndarray] = None, prior_conf: Optional[np.ndarray] = None,
+            bones: Optional[BoneLengths] = None) -> Skeletons:
         """Same inputs and output as ``SkeletonModel.fit``."""
         prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
                        unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior)
+        length, sigma = person_bones(bones, self._length, self._sigma, len(prob.present))
         solved, marginals = _gauss_newton(prob.mean, prob.cov, prob.start, prob.present, self._joints, self._coef,
-                                          self._count, self._length, self._inv_sigma, self._block, self._rows,
+                                          self._count, length, 1.0 / sigma, self._block, self._rows,
                                           self._counts, _STEP_SCALES, self.iterations, self.tolerance)
         return skeletons(prob, solved, marginals)
 
@@ -112,13 +115,14 @@ def _factor_pattern(uses: np.ndarray, block: np.ndarray):
 @kernel
 def _gauss_newton(mean, cov, start, present, bone_joints, bone_coef, bone_count, length, inv_sigma, block,
                   rows, counts, scales, iterations, tolerance):
-    """Solved joints (P, J, 3) and marginal covariances (P, J, 3, 3) of every person's graph.
+    """Solved joints (P, J, 3) and marginal covariances (P, J, 3, 3) of every person's graph, with the bone
+    lengths and inverse sigmas (P, B) of each person.
 
     The unary factors are linear: gradient A x - c with A their information, block diagonal. Joints off
     the graph get an identity block and c = 0 at x = 0, so they stay put. A bone counts when every joint it
     depends on is in the graph. All persons step together until none gains more than `tolerance`."""
     P, J = present.shape
-    n, B = 3 * J, len(length)
+    n, B = 3 * J, length.shape[1]
     x, c = np.zeros((P, J, 3)), np.zeros((P, J, 3))
     unary = np.zeros((P, J, 3, 3))
     weight = np.zeros((P, B))
@@ -138,24 +142,24 @@ def _gauss_newton(mean, cov, start, present, bone_joints, bone_coef, bone_count,
             for k in range(bone_count[b]):
                 used = used and present[p, bone_joints[b, k]]
             if used:
-                weight[p, b] = inv_sigma[b]
+                weight[p, b] = inv_sigma[p, b]
     H, g, step = np.empty((n, n)), np.empty(n), np.empty(n)
     trial = np.empty((J, 3))
     for _ in range(iterations):
         gain = 0.0
         for p in range(P):
-            _normal_equations(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length,
+            _normal_equations(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length[p],
                               block, True, H, g)
             _cholesky(H, rows, counts)
             step[:] = -g
             _cholesky_solve(H, rows, counts, step)
-            here = _cost(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length)
+            here = _cost(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length[p])
             best, best_scale = here, 0.0
             for scale in scales:
                 for j in range(J):
                     for a in range(3):
                         trial[j, a] = x[p, j, a] + scale * step[3 * block[j] + a]
-                cost = _cost(trial, unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length)
+                cost = _cost(trial, unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length[p])
                 if cost < best:
                     best, best_scale = cost, scale
             for j in range(J):
@@ -166,7 +170,7 @@ def _gauss_newton(mean, cov, start, present, bone_joints, bone_coef, bone_count,
             break
     marginals, S = np.zeros((P, J, 3, 3)), np.zeros((n, n))
     for p in range(P):
-        _normal_equations(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length, block,
+        _normal_equations(x[p], unary[p], c[p], weight[p], bone_joints, bone_coef, bone_count, length[p], block,
                           False, H, g)
         _cholesky(H, rows, counts)
         _selected_inverse(H, rows, counts, S)

@@ -13,6 +13,9 @@ same cost up to a constant, so both solvers see the same graph); a joint without
 prediction alone and is reported with the prediction's confidence (which fades to 0 over
 tracking.max_unseen_s) times `unmeasured_conf_scale`; a joint with neither is left out of the graph and
 reported absent (confidence 0, zero mean and covariance). A bone is used when both its ends are in the graph.
+
+Bone lengths and sigmas are per person: the tracker learns each person's own (``bone_lengths``), and the
+population priors of ``proto.joints.BONES`` are the default where there are none.
 """
 from typing import NamedTuple, Optional, Sequence
 
@@ -59,6 +62,28 @@ def _check_shapes(joints, cov, conf, what):
             f"{what} cov {cov.shape} / conf {conf.shape} do not match joints {joints.shape}: "
             "expected (P, J, 6) and (P, J)"
         )
+
+
+class BoneLengths(NamedTuple):
+    """Per-person bone-length priors for the graph, in the order of the model's bones: means and standard
+    deviations (P, B) metres (the tracker learns them per person: ``tracking.BoneEstimate``)."""
+
+    length_m: np.ndarray
+    sigma_m: np.ndarray
+
+
+def person_bones(bones: Optional[BoneLengths], length_m: np.ndarray, sigma_m: np.ndarray, persons: int):
+    """Contiguous (P, B) lengths and sigmas: `bones` checked, or the population priors (B,) for everyone."""
+    if bones is None:
+        return (np.ascontiguousarray(np.broadcast_to(length_m, (persons, len(length_m)))),
+                np.ascontiguousarray(np.broadcast_to(sigma_m, (persons, len(sigma_m)))))
+    length, sigma = (np.ascontiguousarray(a, dtype=np.float64) for a in bones)
+    if length.shape != (persons, len(length_m)) or sigma.shape != length.shape:
+        raise ValueError(f"bone lengths {length.shape} and sigmas {sigma.shape}: expected ({persons}, "
+                         f"{len(length_m)}), one row per person and one column per bone")
+    if not (np.isfinite(length).all() and (sigma > 0).all() and np.isfinite(sigma).all()):
+        raise ValueError("bone lengths must be finite and their sigmas finite and > 0")
+    return length, sigma
 
 
 class Problem(NamedTuple):
@@ -194,7 +219,8 @@ class SkeletonModel:
         self.min_sigma_m = float(min_sigma_m)
         self.unmeasured_conf_scale = float(unmeasured_conf_scale)
         self.motion_prior = bool(motion_prior)
-        self._bone_noise = [gtsam.noiseModel.Isotropic.Sigma(1, b.sigma_m) for b in self.bones]
+        self._length = np.array([b.length_m for b in self.bones], dtype=np.float64)
+        self._sigma = np.array([b.sigma_m for b in self.bones], dtype=np.float64)
         self._link_noise = gtsam.noiseModel.Isotropic.Sigma(3, link_sigma_m)
         # The link factors are linear in the points; linearised at zero their error is 0.5 a + 0.5 b - v.
         self._zero = gtsam.Values()
@@ -213,24 +239,29 @@ class SkeletonModel:
         prior_joints: Optional[np.ndarray] = None,
         prior_cov: Optional[np.ndarray] = None,
         prior_conf: Optional[np.ndarray] = None,
+        bones: Optional[BoneLengths] = None,
     ) -> Skeletons:
         """Fit P persons. joints (P, J, 3), cov (P, J, 6), conf (P, J) from the triangulation (conf 0 =
         absent); optionally the prediction for the same persons (same shapes; conf 0 = none), used as the
-        LM start, as the prior of joints without a measurement and (motion_prior) of those with one."""
+        LM start, as the prior of joints without a measurement and (motion_prior) of those with one; and
+        per-person bone priors (default: the population's, those of `bones` given to the constructor)."""
         prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
                        unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior)
+        length, sigma = person_bones(bones, self._length, self._sigma, len(prob.present))
         present = prob.present
         solved = np.zeros(prob.start.shape)
         information = np.tile(np.eye(3 * NUM_POINTS), (len(solved), 1, 1))
         for p in np.flatnonzero(present.any(axis=1)):
-            solved[p] = self._fit_one(prob.mean[p], prob.cov[p], prob.start[p], present[p], information[p])
+            solved[p] = self._fit_one(prob.mean[p], prob.cov[p], prob.start[p], present[p], length[p], sigma[p],
+                                      information[p])
         marginals = np.linalg.inv(information).reshape(len(solved), NUM_POINTS, 3, NUM_POINTS, 3)
         points = np.arange(NUM_JOINTS)
         return skeletons(prob, solved, marginals[:, points, :, points, :].transpose(1, 0, 2, 3))
 
     def _structure(self, present: np.ndarray):
-        """For a set of present joints: the graph of its link and bone factors, the keys in the graph and
-        their gtsam Ordering. Cached per set (a person's set rarely changes between frames)."""
+        """For a set of present joints: the graph of its link factors, which points are in the graph (bool
+        over the points), the keys in the graph and their gtsam Ordering. Cached per set (a person's set
+        rarely changes between frames)."""
         cached = self._structures.get(present.tobytes())
         if cached is not None:
             return cached
@@ -241,23 +272,25 @@ class SkeletonModel:
                 in_graph[v] = True
                 link = gtsam.JacobianFactor(a, _HALF, b, _HALF, v, _MINUS, np.zeros(3), self._link_noise)
                 graph.add(gtsam.LinearContainerFactor(link, self._zero))
-        for bone, noise in zip(self.bones, self._bone_noise):
-            if in_graph[bone.parent] and in_graph[bone.child]:
-                graph.add(gtsam.RangeFactor3(bone.parent, bone.child, bone.length_m, noise))
         keys = np.flatnonzero(in_graph)
         ordering = gtsam.Ordering()
         for key in keys:
             ordering.push_back(int(key))
         if len(self._structures) >= _MAX_CACHED_STRUCTURES:
             self._structures.clear()
-        self._structures[present.tobytes()] = graph, keys, ordering
-        return graph, keys, ordering
+        self._structures[present.tobytes()] = graph, in_graph, keys, ordering
+        return graph, in_graph, keys, ordering
 
-    def _fit_one(self, mean, cov, start, present, information) -> np.ndarray:
-        """One person: the cached structure plus the unary factors, LM, the information matrix at the
-        optimum written into `information` (what gtsam.Marginals inverts); returns the solved joints."""
-        structure, keys, ordering = self._structure(present)
+    def _fit_one(self, mean, cov, start, present, length, sigma, information) -> np.ndarray:
+        """One person: the cached structure plus the bone factors of its lengths (B,) and sigmas (B,) and the
+        unary factors, LM, the information matrix at the optimum written into `information` (what
+        gtsam.Marginals inverts); returns the solved joints."""
+        structure, in_graph, keys, ordering = self._structure(present)
         graph = gtsam.NonlinearFactorGraph(structure)
+        for bone, bone_length, bone_sigma in zip(self.bones, length, sigma):
+            if in_graph[bone.parent] and in_graph[bone.child]:
+                graph.add(gtsam.RangeFactor3(bone.parent, bone.child, float(bone_length),
+                                             gtsam.noiseModel.Isotropic.Sigma(1, float(bone_sigma))))
         for j in np.flatnonzero(present):
             graph.addPriorPoint3(int(j), mean[j], gtsam.noiseModel.Gaussian.Covariance(cov[j]))
         points = np.concatenate([start, [0.5 * (start[a] + start[b]) for a, b in VIRTUAL_POINTS.values()]])
@@ -276,8 +309,8 @@ class SkeletonModel:
 class PassThrough:
     """No skeleton model (the --no-skeleton-model ablation): the triangulation goes out unchanged."""
 
-    def fit(self, joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=None) -> Skeletons:
-        """Same signature as SkeletonModel.fit; the prediction is ignored."""
+    def fit(self, joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=None, bones=None) -> Skeletons:
+        """Same signature as SkeletonModel.fit; the prediction and the bones are ignored."""
         _check_shapes(joints, cov, conf, "triangulated")
         return Skeletons(np.asarray(joints, dtype=np.float64), np.asarray(cov, dtype=np.float64),
                          np.asarray(conf, dtype=np.float64))

@@ -28,8 +28,11 @@ import numpy as np
 from edgepose.proto.joints import NUM_JOINTS
 from scipy.optimize import linear_sum_assignment
 
+from . import bone_lengths
+from .bone_lengths import BoneLearning, BoneStats
 from .jit import kernel
 from .prediction import Prediction, extrapolate
+from .skeleton_model import BoneLengths
 
 # Per-joint velocity sigma (m/s, COCO-17 order): how fast each joint plausibly departs from constant
 # velocity within a second; head and torso move slowest, wrists and ankles fastest.
@@ -195,12 +198,14 @@ class Tracker:
     (``_track_costs``); noise_m: isotropic noise of the feedback predictions; max_unseen_s: a joint unmeasured
     this long is no longer predicted (its confidence fades to 0 over it); motion_sigma_scale: the predictions'
     sigma grows by motion_sigma_scale x speed_sigma[j] per second a joint is unmeasured (the skeleton
-    model's motion prior has this covariance).
+    model's motion prior has this covariance); bone_learning: how each track learns its person's bone
+    lengths from the triangulated joints (``bone_lengths``), the skeleton model's priors (``bones_for``).
     """
 
     def __init__(self, max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, merge_m: float = 0.1,
                  velocity_frames: int = 3, speed_sigma: np.ndarray = JOINT_SPEED_SIGMA, floor_m: float = 0.05,
-                 noise_m: float = 0.12, max_unseen_s: float = 0.5, motion_sigma_scale: float = 1.0):
+                 noise_m: float = 0.12, max_unseen_s: float = 0.5, motion_sigma_scale: float = 1.0,
+                 bone_learning: BoneLearning = BoneLearning()):
         if max_age_s <= 0 or min_hits < 1 or gate_m <= 0 or merge_m < 0 or velocity_frames < 1 or floor_m <= 0 \
                 or not max_unseen_s > 0 or not motion_sigma_scale >= 0:
             raise ValueError(
@@ -224,6 +229,8 @@ class Tracker:
         self._now = 0        # the latest frame set's time: a joint's time unmeasured counts up to it
         self.tracks: List[Track] = []
         self._history = History.empty(0, self.velocity_frames + 1)   # row i: self.tracks[i]
+        self.bone_learning = bone_learning.checked()
+        self._bones = BoneStats.empty(0)                              # row i: self.tracks[i]
         self._next_id = 0
         self._matched: Optional[Tuple[int, Prediction]] = None   # match()'s prediction, for predict_for()
 
@@ -275,13 +282,27 @@ class Tracker:
         self._matched = time_ns, Prediction(mean, grown, predicted_conf)
         return assigned if unambiguous else match(cost, allowed)
 
+    def bones_for(self, matches: np.ndarray) -> Optional[BoneLengths]:
+        """The learned bone priors of the persons of a match() result (the population's where a person has
+        no track), or None when bone learning is off."""
+        if not self.bone_learning.enabled:
+            return None
+        matches = np.asarray(matches, dtype=np.int64)
+        rows = self._bones.select(np.where(matches >= 0, matches, 0)) if len(self.tracks) else \
+            BoneStats.empty(len(matches))
+        new = matches < 0
+        rows.weight[new] = rows.weighted[new] = 0.0
+        return bone_lengths.estimate(rows, self.bone_learning)
+
     def update(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
-               matches: Optional[np.ndarray] = None, measured: Optional[np.ndarray] = None) -> np.ndarray:
+               matches: Optional[np.ndarray] = None, measured: Optional[np.ndarray] = None,
+               triangulated: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> np.ndarray:
         """Take the persons of this frame set (joints (D, J, 3), packed cov (D, J, 6), conf (D, J)); matches
         from match() on the same persons, or None to match here; measured (D, J): the joints this frame set
         measured (default conf > 0; the pipeline passes the triangulation's, so that the skeleton model's
-        fill-in of an occluded joint never enters its history). Returns each person's published id, or -1
-        (tentative track, or merged into another track)."""
+        fill-in of an occluded joint never enters its history); triangulated: the triangulation's joints
+        (D, J, 3) and packed covariances (D, J, 6), whose measured joints teach the tracks their bone lengths.
+        Returns each person's published id, or -1 (tentative track, or merged into another track)."""
         joints, cov, conf = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, cov, conf))
         if joints.shape[1:] != (NUM_JOINTS, 3) or cov.shape != joints.shape[:2] + (6,) or conf.shape != joints.shape[:2]:
             raise ValueError(f"tracker persons: joints {joints.shape}, cov {cov.shape}, conf {conf.shape}; "
@@ -301,8 +322,13 @@ class Tracker:
             self.tracks.append(Track(self._next_id))
             self._next_id += 1
         if len(self.tracks) > len(self._history.times):
+            self._bones = self._bones.extend(len(self.tracks) - len(self._history.times))
             self._history = self._history.extend(len(self.tracks) - len(self._history.times))
         owners = [self.tracks[r] for r in rows]  # (an IndexError for a match that is no track, before the kernel)
+        if triangulated is not None and self.bone_learning.enabled:
+            since_s = (int(time_ns) - self._history.seen[rows]) * 1e-9     # a new track: since time 0, share 1
+            bone_lengths.observe(self._bones, np.array(rows, dtype=np.int64), triangulated[0], triangulated[1],
+                                 measured, np.minimum(since_s / self.bone_learning.sample_s, 1.0))
         _observe(*self._history, np.array(rows, dtype=np.int64), int(time_ns), joints, cov, conf,
                  np.ascontiguousarray(measured))
         for track in owners:
@@ -321,6 +347,7 @@ class Tracker:
         if not keep.all():
             self.tracks = [t for t, kept in zip(self.tracks, keep) if kept]
             self._history = self._history.select(keep)
+            self._bones = self._bones.select(keep)
 
     def _merge(self, owners: List[Track], joints: np.ndarray, conf: np.ndarray) -> np.ndarray:
         """Fold tracks that observed persons closer than merge_m into the oldest of them; returns a mask of

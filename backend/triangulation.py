@@ -30,6 +30,13 @@ Method `mahalanobis` (the default) instead
    joint (64 at 16 views), and for the maximum-likelihood estimator at pixel noise far below the
    image scale the two agree to second order; the tests check it against Monte Carlo (and its NEES).
    The robust weights stay out of it: the views kept are inliers by then.
+7. with `residual_scale`, each person's joint covariances are multiplied by the a-posteriori variance factor
+   of its views (photogrammetry's sigma_0^2): (nu + sum chi2) / (nu + sum dof) over the person's joints, chi2
+   a joint's summed squared Mahalanobis distances at the point and dof = 2 x views - 3, nu =
+   `residual_prior_dof` (a prior of factor 1). A detector's constants (``noise_model``) are a population's:
+   exact detections at confidence 1 still get its sigma of 1.7 % of the person's size (centimetres), which
+   let the bone and motion priors pull exact points by millimetres; a person the detector sees badly gets
+   larger covariances. Pooled over the person (17 joints x 2-16 views), the factor is stable frame to frame.
 
 Why compiled loops (``jit.kernel``): a few cameras x 17 joints are too few for numpy's per-call cost, which
 made up most of the former batched formulation (checked against it when replaced: points within 1e-11 m,
@@ -75,6 +82,8 @@ class Refinement(NamedTuple):
     iterations: int = 10            # Gauss-Newton / IRLS steps per joint at most
     tolerance_m: float = 1e-5       # a shorter step ends the iteration
     sigma_floor_px: float = 0.5     # its square is added to every view's 2D variances
+    residual_scale: bool = True     # each person's covariances x its a-posteriori variance factor (step 7)
+    residual_prior_dof: float = 2.0  # the factor's prior weight, in degrees of freedom at factor 1
 
     def checked(self) -> "Refinement":
         """Self, or ValueError naming the bad setting."""
@@ -82,9 +91,9 @@ class Refinement(NamedTuple):
             raise ValueError(f"triangulate: method must be one of {METHODS} and robust_loss one of "
                              f"{ROBUST_LOSSES}, got {self.method!r} and {self.robust_loss!r}")
         if not (self.robust_scale > 0 and self.gate > 0 and self.iterations >= 1 and self.tolerance_m > 0
-                and self.sigma_floor_px > 0):
-            raise ValueError(f"triangulate: robust_scale, gate, iterations, tolerance_m and sigma_floor_px must "
-                             f"be > 0, got {self}")
+                and self.sigma_floor_px > 0 and self.residual_prior_dof > 0):
+            raise ValueError(f"triangulate: robust_scale, gate, iterations, tolerance_m, sigma_floor_px and "
+                             f"residual_prior_dof must be > 0, got {self}")
         return self
 
 
@@ -388,7 +397,7 @@ def _accepted(X, use, n: int, uv, proj, K, dist, min_views: int, outlier_px: flo
 @kernel
 def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: float, kappa: float,
                  min_views: int, method: int, loss: int, scale: float, gate: float, iterations: int,
-                 tolerance: float, floor2: float):
+                 tolerance: float, floor2: float, residual_scale: bool, prior_dof: float):
     """``triangulate`` over (P, J, C) arrays: points, packed covariances, mean confidence, used views, number
     of views, valid; one joint at a time, every step a loop over its cameras."""
     P, J, C = conf.shape
@@ -406,6 +415,7 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
     sigma = np.empty((4 * C, 3))    # the sigma points' DLT solutions, (direction k, view c) at k * C + c
     info, H, g, d2, d2t, trial = np.empty((C, 3)), np.empty(6), np.empty(3), np.empty((2, C)), np.empty((2, C)), np.empty(21)
     for p in range(P):
+        chi2, dof = 0.0, 0.0
         for j in range(J):
             use = used[p, j]
             uv = joints[p, j]
@@ -471,6 +481,10 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                     use.fill(False)
                     continue
                 _copy(points[p, j], X)
+                for c in range(C):
+                    if use[c]:
+                        chi2 += d2[0, c]
+                dof += 2.0 * n - 3.0
             else:
                 if not _accepted(X, use, n, uv, proj, K, dist, min_views, outlier_px):
                     use.fill(False)
@@ -484,6 +498,12 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
                 if use[c]:
                     total += conf[p, j, c]
             mean_conf[p, j] = total / n
+        if residual_scale and method == _MAHALANOBIS:
+            factor = (prior_dof + chi2) / (prior_dof + dof)
+            for j in range(J):
+                if valid[p, j]:
+                    for e in range(6):
+                        cov3[p, j, e] *= factor
     return points, cov3, mean_conf, used, num_views, valid
 
 
@@ -508,5 +528,6 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
     out = _triangulate(joints, conf, cov, rig_constants(rig).projection, rig.K, rig.dist, float(min_conf),
                        float(outlier_px), float(ut_kappa), int(min_views), METHODS.index(r.method),
                        ROBUST_LOSSES.index(r.robust_loss), float(r.robust_scale), float(r.gate),
-                       int(r.iterations), float(r.tolerance_m), float(r.sigma_floor_px) ** 2)
+                       int(r.iterations), float(r.tolerance_m), float(r.sigma_floor_px) ** 2,
+                       bool(r.residual_scale), float(r.residual_prior_dof))
     return Triangulated(*out)

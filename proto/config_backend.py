@@ -76,6 +76,10 @@ BACKEND_SCHEMA = {
         "iterations": Field(10, positive_int, "Gauss-Newton steps per joint at most"),
         "tolerance_m": Field(1e-5, number(0, 1, low_open=True), "a shorter Gauss-Newton step ends the refinement, metres"),
         "sigma_floor_px": Field(0.5, number(0, 100, low_open=True), "added in quadrature to every view's 2D sigmas, pixels"),
+        "residual_scale": Field(True, boolean, "scale each person's 3D covariances by the a-posteriori variance "
+                                "factor of its reprojection residuals (method mahalanobis)"),
+        "residual_prior_dof": Field(2.0, number(0, 1e6, low_open=True), "the factor's prior weight (factor 1), "
+                                    "in degrees of freedom"),
         "swap_check": Field(True, boolean, "swap back a view's left/right joints that the other views see mirrored"),
         "swap_ratio": Field(0.5, number(0, 1, low_open=True),
                             "swap when the pair's reprojection error drops below this fraction"),
@@ -95,6 +99,12 @@ BACKEND_SCHEMA = {
         "iterations": Field(5, positive_int, "Levenberg-Marquardt iterations at most"),
         "solver": Field("numpy", choice("numpy", "gtsam"), "compiled Gauss-Newton (numba; faster) or gtsam (reference)"),
         "motion_prior": Field(True, boolean, "the track's constant-velocity prediction is a factor on measured joints too"),
+        "learn_bones": Field(True, boolean, "each track learns its person's bone lengths from the triangulated "
+                             "joints; they replace the population priors in the graph"),
+        "bone_sigma_m": Field(0.01, number(0, 1, low_open=True), "natural spread of a learned keypoint-to-keypoint "
+                              "length over poses, metres (Pose2Sim's own triangulation: 11-36 mm, noise included)"),
+        "bone_sample_s": Field(1.6, number(0, 3600, low_open=True), "seconds between independent bone-length "
+                               "samples: twice the detection errors' correlation time (0.8 s on Pose2Sim's OpenPose)"),
         "motion_sigma_scale": Field(1.0, number(0, 100), "prior sigma grows by this x per-joint speed sigma "
                                     "(0.8-2.5 m/s) x dt; 1.0 keeps the 3D covariances honest under time-correlated "
                                     "detection errors (large_room NEES 1.4; 0.25 gave 2.9)"),

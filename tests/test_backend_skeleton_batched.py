@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from edgepose.backend import covariances
 from edgepose.backend.skeleton_batched import BatchedSkeletonModel
-from edgepose.backend.skeleton_model import SkeletonModel, make_skeleton_model
+from edgepose.backend.skeleton_model import BoneLengths, SkeletonModel, make_skeleton_model
 from edgepose.proto.config import parse_backend_config
-from edgepose.proto.joints import NUM_JOINTS
+from edgepose.proto.joints import BONES, JOINT_INDEX, NUM_JOINTS
 from helpers_backend_skel import skeleton
 
 gtsam = pytest.importorskip("gtsam", reason="the reference solver needs gtsam: pip install 'edgepose[backend]'")
@@ -39,6 +39,26 @@ def test_means_and_marginals_agree_with_gtsam(seed, with_prior):
     ref, got = covariances.unpack(reference.cov[present]), covariances.unpack(batched.cov[present])
     relative = np.linalg.norm(got - ref, axis=(1, 2)) / np.linalg.norm(ref, axis=(1, 2))
     assert relative.max() < 0.03
+
+
+def test_per_person_bone_lengths_agree_with_gtsam_and_are_fitted():
+    """Each person's own bone lengths and sigmas (the tracker's learned ones): both solvers give the same
+    optimum, and tight lengths pull the fitted bones to them."""
+    rs = np.random.RandomState(11)
+    joints, cov, conf, *prior = _random_persons(rs, persons=5)
+    length = np.array([b.length_m for b in BONES]) * rs.uniform(0.85, 1.15, (5, len(BONES)))
+    bones = BoneLengths(length, np.full(length.shape, 0.002))
+    reference = SkeletonModel(iterations=100, tolerance=1e-10).fit(joints, cov, conf, *prior, bones=bones)
+    batched = BatchedSkeletonModel(iterations=30, tolerance=1e-10).fit(joints, cov, conf, *prior, bones=bones)
+    present = reference.conf > 0
+    assert np.abs(batched.joints - reference.joints)[present].max() < 1e-3
+    knee, ankle = JOINT_INDEX["left_knee"], JOINT_INDEX["left_ankle"]
+    shin = next(i for i, b in enumerate(BONES) if (b.parent, b.child) == (knee, ankle))
+    both = present[:, knee] & present[:, ankle]
+    fitted = np.linalg.norm(batched.joints[:, knee] - batched.joints[:, ankle], axis=-1)
+    assert np.abs(fitted - length[:, shin])[both].max() < 0.01
+    with pytest.raises(ValueError, match="one row per person"):
+        BatchedSkeletonModel().fit(joints, cov, conf, bones=BoneLengths(length[:2], bones.sigma_m[:2]))
 
 
 def test_default_iterations_are_no_worse_than_gtsams_defaults():

@@ -187,15 +187,16 @@ def test_inconsistent_view_is_gated_out(loss):
 @pytest.mark.parametrize("num_cameras, sigma_px, loss", [(2, 3.0, "none"), (3, 4.0, "huber"), (6, 6.0, "huber"),
                                                         (4, 3.0, "cauchy")])
 def test_covariance_matches_monte_carlo(num_cameras, sigma_px, loss):
-    """The inverse Gauss-Newton information matrix against the spread of the refined points over noise draws,
-    and the normalised estimation error squared (chi-square, 3 degrees of freedom: mean 3)."""
+    """The inverse Gauss-Newton information matrix (without the residual scaling, tested below) against the
+    spread of the refined points over noise draws, and the normalised estimation error squared (chi-square,
+    3 degrees of freedom: mean 3)."""
     rng = np.random.RandomState(30 + num_cameras)
     rig = ring_rig(num_cameras, rng)
     point = random_people(1, rng)[0, 9]
     cov = anisotropic_cov(rng, (num_cameras,), sigma_px / 2, sigma_px)
     samples = 4000
     detections = rig.project(point) + sample(rng, cov, samples)          # (N, C, 2)
-    settings = Refinement(robust_loss=loss, gate=1e6)
+    settings = Refinement(robust_loss=loss, gate=1e6, residual_scale=False)
     out = triangulate(rig, detections[:, None], np.ones((samples, 1, num_cameras)),
                       np.broadcast_to(cov, (samples, 1, num_cameras, 3)), outlier_px=1e9, refinement=settings)
     assert out.valid.all()
@@ -209,6 +210,39 @@ def test_covariance_matches_monte_carlo(num_cameras, sigma_px, loss):
     nees = np.einsum("na,nab,nb->n", error, np.linalg.inv(unpack(out.cov[:, 0])), error)
     assert 2.7 < nees.mean() < 3.4, nees.mean()
     assert np.linalg.norm(points.mean(0) - point) < 0.1 * np.sqrt(np.trace(empirical))
+
+
+def _person_draws(rng, rig, draws, sigma_px, true_sigma_px):
+    """One person's 17 joints seen by every camera of the rig, `draws` noise draws of true_sigma_px per axis,
+    triangulated with covariances claiming sigma_px: the truth (17, 3) and the results."""
+    person = random_people(1, rng)[0]
+    C = len(rig)
+    uv = rig.project(person) + true_sigma_px * rng.normal(size=(draws, 17, C, 2))
+    cov = np.zeros((draws, 17, C, 3))
+    cov[..., 0] = cov[..., 2] = sigma_px ** 2
+    return person, triangulate(rig, uv, np.ones((draws, 17, C)), cov, outlier_px=1e9,
+                               refinement=Refinement(robust_loss="none", gate=1e6, sigma_floor_px=1e-3))
+
+
+def test_residual_scale_makes_the_covariances_follow_the_actual_noise():
+    """Each person's covariances x the a-posteriori variance factor: with the claimed sigma right the NEES stays
+    about 3; claimed 3x too large (or too small) the information matrix alone is off by 9x (NEES 0.33 or 27),
+    the scaled one near 3 (the prior of factor 1 keeps a little of the claim); exact detections shrink it to
+    nu / (nu + dof)."""
+    rng = np.random.RandomState(5)
+    rig = ring_rig(4, rng)
+    for claimed, actual in ((3.0, 3.0), (9.0, 3.0), (1.0, 3.0)):
+        person, out = _person_draws(rng, rig, 300, claimed, actual)
+        error = out.points - person
+        nees = np.einsum("nja,njab,njb->nj", error, np.linalg.inv(unpack(out.cov)), error)
+        assert 2.3 < nees.mean() < 3.4, (claimed, actual, nees.mean())
+    person, exact = _person_draws(rng, rig, 1, 3.0, 0.0)
+    plain = triangulate(rig, rig.project(person)[None], np.ones((1, 17, 4)), np.full((1, 17, 4, 3), [9.0, 0, 9.0]),
+                        refinement=Refinement(residual_scale=False, sigma_floor_px=1e-3))
+    dof = 17 * (2 * 4 - 3)
+    np.testing.assert_allclose(exact.cov, plain.cov * 2.0 / (2.0 + dof), rtol=1e-3)
+    with pytest.raises(ValueError, match="residual_prior_dof"):
+        Refinement(residual_prior_dof=0.0).checked()
 
 
 def test_sigma_floor_and_degenerate_covariances():

@@ -1,0 +1,142 @@
+"""Each tracked person's own bone lengths, learned from its triangulated joints, as the skeleton model's priors.
+
+The population priors of ``proto.joints.BONES`` (sigmas of 2.5-7 cm) pull a person whose limbs differ from
+the mean: with exact detections that pull alone was the backend's whole error (2.35 mm on the large room).
+A person's bones do not change, so the tracker learns them:
+
+- per frame, every bone whose two ends were triangulated gives a sample of its squared length,
+  |d|^2 - tr(S_d) (d the bone vector, S_d its covariance from the two ends' triangulation covariances; the
+  trace removes the bias of the squared norm: E|d|^2 = L^2 + tr S_d), weighted by the inverse variance of
+  the length along the bone, u^T S_d u;
+- the two sides of a bone pair are pooled (people are close to symmetric: the difference is within the
+  natural spread below);
+- detection errors are correlated over time (0.95 from frame to frame on the Pose2Sim recording), so
+  consecutive samples are not independent: a frame adds dt / `sample_s` of its weight (at most one), with
+  `sample_s` the time between independent samples;
+- the estimate (the square root of the weighted mean, clipped to `ratio_min`..`ratio_max` of the prior)
+  is combined with the population prior as two Gaussians, and the graph's sigma adds the natural
+  spread `natural_sigma_m` of a keypoint-to-keypoint distance over poses (keypoints are not joint centres).
+"""
+from typing import NamedTuple
+
+import numpy as np
+from edgepose.proto.joints import BONES, FLIP, NUM_JOINTS, VIRTUAL_POINTS
+
+from .jit import kernel
+from .skeleton_model import BoneLengths
+
+
+class BoneLearning(NamedTuple):
+    """Settings (config ``skeleton_model.learn_bones``, ``bone_sigma_m``, ``bone_sample_s``)."""
+
+    enabled: bool = True
+    natural_sigma_m: float = 0.01
+    sample_s: float = 1.6
+    ratio_min: float = 0.5
+    ratio_max: float = 1.8
+
+    def checked(self) -> "BoneLearning":
+        if not (self.natural_sigma_m > 0 and self.sample_s > 0 and 0 < self.ratio_min < self.ratio_max):
+            raise ValueError(f"bone learning: natural_sigma_m and sample_s must be > 0 and 0 < ratio_min < "
+                             f"ratio_max, got {self}")
+        return self
+
+
+def _pairs() -> np.ndarray:
+    """Each bone's pooled index: the lower of its own and its mirror image's index in BONES."""
+    mirror = {v: v for v in VIRTUAL_POINTS}
+    mirror.update(enumerate(FLIP))
+    index = {(b.parent, b.child): i for i, b in enumerate(BONES)}
+    return np.array([min(i, index.get((mirror[b.parent], mirror[b.child]), i)) for i, b in enumerate(BONES)])
+
+
+_ENDS = np.zeros((len(VIRTUAL_POINTS) + NUM_JOINTS, 2), dtype=np.int64)   # point -> its two joints (a joint: twice)
+_ENDS[:NUM_JOINTS] = np.arange(NUM_JOINTS)[:, None]
+for _v, _ab in VIRTUAL_POINTS.items():
+    _ENDS[_v] = _ab
+PRIOR_LENGTH = np.array([b.length_m for b in BONES])
+PRIOR_SIGMA = np.array([b.sigma_m for b in BONES])
+PARENTS = np.array([b.parent for b in BONES], dtype=np.int64)
+CHILDREN = np.array([b.child for b in BONES], dtype=np.int64)
+POOLED = _pairs()
+
+
+class BoneStats(NamedTuple):
+    """Per track (row) and bone: the summed sample weights (T, B) and weighted squared-length samples (T, B)
+    (only the pooled columns, ``POOLED``, are filled)."""
+
+    weight: np.ndarray
+    weighted: np.ndarray
+
+    @classmethod
+    def empty(cls, tracks: int) -> "BoneStats":
+        return cls(np.zeros((tracks, len(BONES))), np.zeros((tracks, len(BONES))))
+
+    def select(self, rows: np.ndarray) -> "BoneStats":
+        return BoneStats(self.weight[rows], self.weighted[rows])
+
+    def extend(self, tracks: int) -> "BoneStats":
+        return BoneStats(*(np.concatenate([old, np.zeros((tracks, len(BONES)))]) for old in self))
+
+
+@kernel
+def _point(joints, cov, measured, ends, p, mean, packed) -> bool:
+    """Point p (a joint or a virtual mean of two) of one person: its mean (3,) and packed covariance (6,)
+    from the joints' (J, 3) and (J, 6); False unless its joints are measured."""
+    a, b = ends[p, 0], ends[p, 1]
+    if not (measured[a] and measured[b]):
+        return False
+    share = 1.0 if a == b else 0.25    # the covariance of the mean of two independent joints
+    for e in range(3):
+        mean[e] = 0.5 * (joints[a, e] + joints[b, e])
+    for e in range(6):
+        packed[e] = share * (cov[a, e] + cov[b, e]) if a != b else cov[a, e]
+    return True
+
+
+@kernel
+def _observe(weight, weighted, rows, joints, cov, measured, parents, children, pooled, ends, share) -> None:
+    """Add each observed person's bone samples (module docstring) times `share` to its track's row."""
+    pm, pc, cm, cc, s = np.empty(3), np.empty(6), np.empty(3), np.empty(6), np.empty(6)
+    for d in range(len(rows)):
+        r = rows[d]
+        for b in range(len(parents)):
+            if not (_point(joints[d], cov[d], measured[d], ends, parents[b], pm, pc)
+                    and _point(joints[d], cov[d], measured[d], ends, children[b], cm, cc)):
+                continue
+            d0, d1, d2 = cm[0] - pm[0], cm[1] - pm[1], cm[2] - pm[2]
+            for e in range(6):
+                s[e] = pc[e] + cc[e]
+            squared = d0 * d0 + d1 * d1 + d2 * d2
+            if not (squared > 0 and np.isfinite(squared)):
+                continue
+            along = (s[0] * d0 * d0 + s[3] * d1 * d1 + s[5] * d2 * d2
+                     + 2.0 * (s[1] * d0 * d1 + s[2] * d0 * d2 + s[4] * d1 * d2)) / squared
+            if not along > 0:
+                continue
+            w = share[d] / along
+            weight[r, pooled[b]] += w
+            weighted[r, pooled[b]] += w * (squared - (s[0] + s[3] + s[5]))
+
+
+def observe(stats: BoneStats, rows: np.ndarray, joints: np.ndarray, cov: np.ndarray, measured: np.ndarray,
+            share: np.ndarray) -> None:
+    """Add the bone samples of persons (D, J, 3) with packed covariances (D, J, 6), measured (D, J), to rows
+    (D,) of `stats`, person d's weighted by share[d] (dt / sample_s, at most 1)."""
+    _observe(stats.weight, stats.weighted, np.ascontiguousarray(rows, dtype=np.int64),
+             np.ascontiguousarray(joints, dtype=np.float64), np.ascontiguousarray(cov, dtype=np.float64),
+             np.ascontiguousarray(measured, dtype=np.bool_), PARENTS, CHILDREN, POOLED, _ENDS,
+             np.ascontiguousarray(share, dtype=np.float64))
+
+
+def estimate(stats: BoneStats, settings: BoneLearning) -> BoneLengths:
+    """Per row the bone priors for the skeleton model: the learned length combined with the population prior,
+    sigma including the natural spread (module docstring)."""
+    weight, weighted = stats.weight[:, POOLED], stats.weighted[:, POOLED]
+    squared = np.where(weight > 0, weighted / np.where(weight > 0, weight, 1.0), PRIOR_LENGTH ** 2)
+    learned = np.sqrt(np.clip(squared, (settings.ratio_min * PRIOR_LENGTH) ** 2,
+                              (settings.ratio_max * PRIOR_LENGTH) ** 2))
+    prior_info = 1.0 / PRIOR_SIGMA ** 2
+    info = prior_info + weight
+    length = (PRIOR_LENGTH * prior_info + learned * weight) / info
+    return BoneLengths(length, np.sqrt(1.0 / info + settings.natural_sigma_m ** 2))
