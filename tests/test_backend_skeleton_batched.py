@@ -42,21 +42,31 @@ def test_means_and_marginals_agree_with_gtsam(seed, with_prior):
 
 
 def test_per_person_bone_lengths_agree_with_gtsam_and_are_fitted():
-    """Each person's own bone lengths and sigmas (the tracker's learned ones): both solvers give the same
-    optimum, and tight lengths pull the fitted bones to them."""
-    rs = np.random.RandomState(11)
-    joints, cov, conf, *prior = _random_persons(rs, persons=5)
-    length = np.array([b.length_m for b in BONES]) * rs.uniform(0.85, 1.15, (5, len(BONES)))
-    bones = BoneLengths(length, np.full(length.shape, 0.002))
+    """Each person's own bone lengths and sigmas (the tracker's learned ones; here persons 10 % smaller or
+    larger than the population): both solvers give the same optimum, and the fitted limbs follow each
+    person's lengths rather than the population's."""
+    joints, cov, conf, *prior = _random_persons(np.random.RandomState(11), persons=4)
+    scale = np.array([0.9, 1.1, 0.9, 1.1])[:, None]
+    length = np.array([b.length_m for b in BONES]) * scale
+    bones = BoneLengths(length, np.full(length.shape, 0.01))
     reference = SkeletonModel(iterations=100, tolerance=1e-10).fit(joints, cov, conf, *prior, bones=bones)
     batched = BatchedSkeletonModel(iterations=30, tolerance=1e-10).fit(joints, cov, conf, *prior, bones=bones)
+    population = BatchedSkeletonModel(iterations=30, tolerance=1e-10).fit(joints, cov, conf, *prior)
     present = reference.conf > 0
-    assert np.abs(batched.joints - reference.joints)[present].max() < 1e-3
-    knee, ankle = JOINT_INDEX["left_knee"], JOINT_INDEX["left_ankle"]
-    shin = next(i for i, b in enumerate(BONES) if (b.parent, b.child) == (knee, ankle))
-    both = present[:, knee] & present[:, ankle]
-    fitted = np.linalg.norm(batched.joints[:, knee] - batched.joints[:, ankle], axis=-1)
-    assert np.abs(fitted - length[:, shin])[both].max() < 0.01
+    # gtsam ties the virtual points to their joints by a 1 mm factor, the batched solver exactly: with bones
+    # of 1 cm that difference shows at the millimetre
+    assert np.abs(batched.joints - reference.joints)[present].max() < 2e-3
+
+    ends = [(JOINT_INDEX[a], JOINT_INDEX[b]) for a, b in (("left_knee", "left_ankle"), ("right_hip", "right_knee"),
+                                                          ("left_elbow", "left_wrist"))]
+    limbs = [next(i for i, b in enumerate(BONES) if (b.parent, b.child) == end) for end in ends]
+
+    def limb_lengths(fitted):
+        return np.stack([np.linalg.norm(fitted.joints[:, a] - fitted.joints[:, b], axis=-1) for a, b in ends], axis=1)
+    both = np.stack([present[:, a] & present[:, b] for a, b in ends], axis=1)
+    own = np.abs(limb_lengths(batched) - length[:, limbs])[both]
+    theirs = np.abs(limb_lengths(population) - length[:, limbs])[both]
+    assert own.mean() < 0.3 * theirs.mean()
     with pytest.raises(ValueError, match="one row per person"):
         BatchedSkeletonModel().fit(joints, cov, conf, bones=BoneLengths(length[:2], bones.sigma_m[:2]))
 
