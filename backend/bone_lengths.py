@@ -17,6 +17,7 @@ A person's bones do not change, so the tracker learns them:
   is combined with the population prior as two Gaussians, and the graph's sigma adds the natural
   spread `natural_sigma_m` of a keypoint-to-keypoint distance over poses (keypoints are not joint centres).
 """
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -129,14 +130,31 @@ def observe(stats: BoneStats, rows: np.ndarray, joints: np.ndarray, cov: np.ndar
              np.ascontiguousarray(share, dtype=np.float64))
 
 
-def estimate(stats: BoneStats, settings: BoneLearning) -> BoneLengths:
-    """Per row the bone priors for the skeleton model: the learned length combined with the population prior,
-    sigma including the natural spread (module docstring)."""
-    weight, weighted = stats.weight[:, POOLED], stats.weighted[:, POOLED]
-    squared = np.where(weight > 0, weighted / np.where(weight > 0, weight, 1.0), PRIOR_LENGTH ** 2)
-    learned = np.sqrt(np.clip(squared, (settings.ratio_min * PRIOR_LENGTH) ** 2,
-                              (settings.ratio_max * PRIOR_LENGTH) ** 2))
-    prior_info = 1.0 / PRIOR_SIGMA ** 2
-    info = prior_info + weight
-    length = (PRIOR_LENGTH * prior_info + learned * weight) / info
-    return BoneLengths(length, np.sqrt(1.0 / info + settings.natural_sigma_m ** 2))
+def estimate(stats: BoneStats, rows: np.ndarray, settings: BoneLearning) -> BoneLengths:
+    """The bone priors for the skeleton model of the tracks at rows (P,) of `stats` (-1: no track, the
+    population prior): the learned length combined with the population prior, sigma including the natural
+    spread (module docstring)."""
+    length, sigma = _estimate(stats.weight, stats.weighted, np.ascontiguousarray(rows, dtype=np.int64), POOLED,
+                              PRIOR_LENGTH, PRIOR_SIGMA, float(settings.natural_sigma_m) ** 2,
+                              float(settings.ratio_min), float(settings.ratio_max))
+    return BoneLengths(length, sigma)
+
+
+@kernel
+def _estimate(weight, weighted, rows, pooled, prior_length, prior_sigma, natural2, ratio_min, ratio_max):
+    """``estimate`` row by row (a dozen numpy passes over tiny arrays otherwise, per frame set)."""
+    B = len(prior_length)
+    length, sigma = np.empty((len(rows), B)), np.empty((len(rows), B))
+    for p in range(len(rows)):
+        for b in range(B):
+            prior_info = 1.0 / (prior_sigma[b] * prior_sigma[b])
+            w, learned = 0.0, prior_length[b]
+            if rows[p] >= 0 and weight[rows[p], pooled[b]] > 0:
+                w = weight[rows[p], pooled[b]]
+                squared = weighted[rows[p], pooled[b]] / w
+                lo, hi = ratio_min * prior_length[b], ratio_max * prior_length[b]
+                learned = math.sqrt(min(max(squared, lo * lo), hi * hi))
+            info = prior_info + w
+            length[p, b] = (prior_length[b] * prior_info + learned * w) / info
+            sigma[p, b] = math.sqrt(1.0 / info + natural2)
+    return length, sigma

@@ -287,12 +287,7 @@ class Tracker:
         no track), or None when bone learning is off."""
         if not self.bone_learning.enabled:
             return None
-        matches = np.asarray(matches, dtype=np.int64)
-        rows = self._bones.select(np.where(matches >= 0, matches, 0)) if len(self.tracks) else \
-            BoneStats.empty(len(matches))
-        new = matches < 0
-        rows.weight[new] = rows.weighted[new] = 0.0
-        return bone_lengths.estimate(rows, self.bone_learning)
+        return bone_lengths.estimate(self._bones, matches, self.bone_learning)
 
     def update(self, time_ns: int, joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
                matches: Optional[np.ndarray] = None, measured: Optional[np.ndarray] = None,

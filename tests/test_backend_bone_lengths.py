@@ -64,7 +64,7 @@ def test_left_and_right_bones_share_one_estimate_and_unmatched_persons_get_the_p
     cov = np.tile(1e-4 * np.array([1.0, 0, 0, 1, 0, 1]), (1, NUM_JOINTS, 1))
     bone_lengths.observe(stats, np.array([0]), scene.joints[0], cov, np.ones((1, NUM_JOINTS), dtype=bool),
                          np.ones(1))
-    learned = bone_lengths.estimate(stats, BoneLearning())
+    learned = bone_lengths.estimate(stats, np.array([0]), BoneLearning())
     mirrored = bone_lengths.POOLED
     assert len(set(mirrored.tolist())) == 10       # 8 left/right pairs and two middle bones
     assert np.array_equal(learned.length_m[0], learned.length_m[0, mirrored])
