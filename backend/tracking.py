@@ -16,8 +16,8 @@ for `max_unseen_s` is no longer predicted, fed back or (through the skeleton mod
 Pipeline use (the skeleton model is warm-started from the matched tracks' predictions, its motion prior):
     matches = tracker.match(t, joints, conf)
     prior = tracker.predict_for(matches, t)
-    fitted = skeleton_model.fit(joints, cov, conf, *prior)
-    ids = tracker.update(t, *fitted, matches=matches, measured=conf > 0)
+    fitted = skeleton_model.fit(joints, cov, conf, *prior, bones=tracker.bones_for(matches))
+    ids = tracker.update(t, *fitted, matches=matches, measured=conf > 0, triangulated=(joints, cov))
     predicted = [tracker.predict(delays.plan(name, t, now)[0]) for name in rig.names]   # DelayEstimator
     ahead = [np.stack(field) for field in zip(*(p for _, p in predicted))]        # (C, P, ...) per field
     views = prediction.reproject(rig, *ahead, predicted[0][0])                    # one Persons2D per camera
