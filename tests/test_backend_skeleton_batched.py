@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from edgepose.backend import covariances
 from edgepose.backend.skeleton_batched import BatchedSkeletonModel
-from edgepose.backend.skeleton_model import SkeletonModel, make_skeleton_model
+from edgepose.backend.skeleton_model import BoneLengths, SkeletonModel, make_skeleton_model
 from edgepose.proto.config import parse_backend_config
-from edgepose.proto.joints import NUM_JOINTS
+from edgepose.proto.joints import BONES, JOINT_INDEX, NUM_JOINTS
 from helpers_backend_skel import skeleton
 
 gtsam = pytest.importorskip("gtsam", reason="the reference solver needs gtsam: pip install 'edgepose[backend]'")
@@ -39,6 +39,36 @@ def test_means_and_marginals_agree_with_gtsam(seed, with_prior):
     ref, got = covariances.unpack(reference.cov[present]), covariances.unpack(batched.cov[present])
     relative = np.linalg.norm(got - ref, axis=(1, 2)) / np.linalg.norm(ref, axis=(1, 2))
     assert relative.max() < 0.03
+
+
+def test_per_person_bone_lengths_agree_with_gtsam_and_are_fitted():
+    """Each person's own bone lengths and sigmas (the tracker's learned ones; here persons 10 % smaller or
+    larger than the population): both solvers give the same optimum, and the fitted limbs follow each
+    person's lengths rather than the population's."""
+    joints, cov, conf, *prior = _random_persons(np.random.RandomState(11), persons=4)
+    scale = np.array([0.9, 1.1, 0.9, 1.1])[:, None]
+    length = np.array([b.length_m for b in BONES]) * scale
+    bones = BoneLengths(length, np.full(length.shape, 0.01))
+    reference = SkeletonModel(iterations=100, tolerance=1e-10).fit(joints, cov, conf, *prior, bones=bones)
+    batched = BatchedSkeletonModel(iterations=30, tolerance=1e-10).fit(joints, cov, conf, *prior, bones=bones)
+    population = BatchedSkeletonModel(iterations=30, tolerance=1e-10).fit(joints, cov, conf, *prior)
+    present = reference.conf > 0
+    # gtsam ties the virtual points to their joints by a 1 mm factor, the batched solver exactly: with bones
+    # of 1 cm that difference shows at the millimetre
+    assert np.abs(batched.joints - reference.joints)[present].max() < 2e-3
+
+    ends = [(JOINT_INDEX[a], JOINT_INDEX[b]) for a, b in (("left_knee", "left_ankle"), ("right_hip", "right_knee"),
+                                                          ("left_elbow", "left_wrist"))]
+    limbs = [next(i for i, b in enumerate(BONES) if (b.parent, b.child) == end) for end in ends]
+
+    def limb_lengths(fitted):
+        return np.stack([np.linalg.norm(fitted.joints[:, a] - fitted.joints[:, b], axis=-1) for a, b in ends], axis=1)
+    both = np.stack([present[:, a] & present[:, b] for a, b in ends], axis=1)
+    own = np.abs(limb_lengths(batched) - length[:, limbs])[both]
+    theirs = np.abs(limb_lengths(population) - length[:, limbs])[both]
+    assert own.mean() < 0.3 * theirs.mean()
+    with pytest.raises(ValueError, match="one row per person"):
+        BatchedSkeletonModel().fit(joints, cov, conf, bones=BoneLengths(length[:2], bones.sigma_m[:2]))
 
 
 def test_default_iterations_are_no_worse_than_gtsams_defaults():
