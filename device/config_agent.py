@@ -35,7 +35,8 @@ HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEE
 LIVE_KEYS = frozenset([
     "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
     "heatmap.valid_threshold", "heatmap.cov_threshold", "heatmap.cov_window", "heatmap.cov_scale",
-    "feedback.max_age_s", "feedback.min_iou", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px",
+    "feedback.max_age_s", "feedback.min_iou", "feedback.match_sigma_px",
+    "feedback.min_agreement", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px",
     "feedback.sigma_cap_px", "feedback.conf_share", "logging.level", "logging.interval_s", "fleet.status_interval_s",
     "fleet.health_timeout_s",
 ])

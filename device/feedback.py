@@ -13,7 +13,9 @@ from typing import NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
+from .boxes import iou
 from .crops import crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
 
 
@@ -91,17 +93,58 @@ def is_fresh(target_ns: int, capture_ns: int, max_age_s: float = 1.0, max_ahead_
 
 
 def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_iou: float = 0.4,
-                   aspect: float = 0.75, scale: float = 1.25) -> Tuple[np.ndarray, np.ndarray]:
-    """Match feedback persons to crops by Hungarian on 1 - IoU; returns index arrays (crop, person), sorted
-    by crop (as `match_boxes` gives them).
+                   aspect: float = 0.75, scale: float = 1.25,
+                   agreement: Optional[np.ndarray] = None, min_agreement: float = 0.4,
+                   ) -> Tuple[np.ndarray, np.ndarray]:
+    """Match feedback persons to crops by Hungarian; returns index arrays (crop, person), sorted by crop (as
+    `match_boxes` gives them).
 
     Each feedback person's box is the box of its present joints (conf > 0) padded and enlarged like a crop,
-    so that it compares like for like with crops (which are padded to the model aspect and enlarged).
-    Persons with fewer than two present joints have no extent and are not matched: their boxes have no
-    area (NaN without joints), so IoU 0 with every crop, which a positive minimum rejects.
+    so that it compares like for like with crops (which are padded to the model aspect and enlarged); pairs
+    below `min_iou` are never matched. Persons with fewer than two present joints have no extent and are not
+    matched: their boxes have no area (NaN without joints), so IoU 0 with every crop, which a positive minimum
+    rejects. With `agreement` (crops, persons) from `joint_agreement` (NaN: no evidence), the cost of a pair
+    is 1 - its agreement, and a pair below `min_agreement` is rejected: in a crowd every crop holds several
+    persons and box overlap alone pairs a crop with whichever is nearer its centre, not with the one the net
+    sees in it. Pairs without evidence fall back to 1 - IoU.
     """
     boxes = crop_boxes(keypoint_boxes(joints, conf, threshold=0.0), aspect=aspect, scale=scale)
-    return match_boxes(crops, boxes, max(min_iou, sys.float_info.min))
+    if agreement is None:
+        return match_boxes(crops, boxes, max(min_iou, sys.float_info.min))
+    overlap = iou(crops, boxes)
+    if overlap.size == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    known = np.isfinite(agreement)
+    allowed = (overlap >= max(min_iou, sys.float_info.min)) & (~known | (agreement >= min_agreement))
+    cost = np.where(allowed, 1.0 - np.where(known, agreement, overlap), 2.0)
+    ic, ip = linear_sum_assignment(cost)
+    good = allowed[ic, ip]
+    return ic[good].astype(np.int64), ip[good].astype(np.int64)
+
+
+def joint_agreement(heatmaps: np.ndarray, maps: np.ndarray, rows: np.ndarray, conf: np.ndarray,
+                    sigma_px: float = 3.0, min_evidence: float = 1.0) -> np.ndarray:
+    """How well each crop's own detection agrees with each feedback person (crops, persons) in [0, 1], NaN
+    where there is too little evidence to say.
+
+    The detection's joints are the peaks of the crop's heatmaps (N, J, h, w) (the net's, before any fusion);
+    the persons' joints (rows (P, J, 6) of `present_feedback`, confidences (P, J)) are mapped into each
+    crop's heatmap px by its `joint_maps` (N, 6, 5). Per pair: the mean of exp(-d^2 / 2 sigma_px^2) over the
+    joints, d their distance in heatmap px, weighted by detected peak value x feedback confidence; NaN when
+    those weights sum below `min_evidence` (about that many joints seen confidently by both)."""
+    n, j, h, w = heatmaps.shape
+    flat = heatmaps.reshape(n, j, h * w)
+    at = flat.argmax(axis=-1)
+    value = np.take_along_axis(flat, at[..., None], axis=-1)[..., 0].astype(np.float64)
+    row, column = np.divmod(at, w)
+    detected = np.stack([column, row], axis=-1).reshape(n, 1, j, 2)
+    predicted = np.einsum("pjk,nkl->npjl", rows[..., :3], maps[:, :3, :2])   # (N, P, J, 2)
+    weight = np.clip(value, 0.0, 1.0)[:, None] * conf[None]
+    close = np.exp(np.sum((predicted - detected) ** 2, axis=-1) * (-0.5 / sigma_px ** 2))
+    evidence = weight.sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(evidence >= min_evidence, (weight * close).sum(axis=-1) / evidence, np.nan)
 
 
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,
@@ -206,23 +249,31 @@ _ABSENT_ROW = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # a joint row at the ori
 def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: np.ndarray,
                    joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, gains: FeedbackGains,
                    min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
-                   aspect: float = 0.75, scale: float = 1.25) -> "Applied":
+                   aspect: float = 0.75, scale: float = 1.25, match_sigma: Optional[float] = 3.0,
+                   min_agreement: float = 0.4) -> "Applied":
     """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of the crops
     (N, 4) they match; the caller has checked freshness (`fuse_feedback` does both).
 
     Returns the heatmaps (as given when nothing is fused, else a new float32 array), per crop the index
     of the feedback person used (-1: none) and the matched joints' confidences and covariances
     (`FeedbackJoints`). Each matched person's joints are rendered with amplitude = their feedback
-    confidence in [0, 1]. Raises ValueError for feedback arrays of the wrong shape.
+    confidence in [0, 1]. With `match_sigma` (heatmap px) persons are matched to crops by how well they
+    agree with each crop's own detection (`joint_agreement`, at least `min_agreement`), else (None) by box
+    overlap alone. Raises ValueError for feedback arrays of the wrong shape.
     """
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
-    ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale)
+    all_maps = joint_maps(heatmap_from_image, name="heatmap_from_image")
+    agreement = None
+    if match_sigma is not None and len(rows):
+        agreement = joint_agreement(heatmaps, all_maps, rows, conf, sigma_px=match_sigma)
+    ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale,
+                            agreement=agreement, min_agreement=min_agreement)
     said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), gains.scale * gains.alpha,
                           gains.scale * gains.beta)
     if len(ic) == 0:
         return Applied(heatmaps, np.full(n, -1, dtype=np.int64), said)
-    maps = joint_maps(heatmap_from_image, name="heatmap_from_image").take(ic, axis=0)
+    maps = all_maps.take(ic, axis=0)
     mapped = np.matmul(rows.take(ip, axis=0), maps)  # centres and covariances in heatmap px: views onto it
     hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
     amplitude = conf.take(ip, axis=0)

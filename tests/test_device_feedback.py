@@ -82,8 +82,10 @@ def _scene():
 
 def test_feedback_with_the_correct_peak_moves_a_wrong_detected_peak_onto_it():
     crop, heatmap_from_image, image_from_heatmap, grid, fb_joints, fb_cov = _scene()
-    # Detection: a wrong, stronger peak 8 px to the right of each joint and a weaker one at the truth.
+    # Detection: for a third of the joints a wrong, stronger peak 8 px to the right and a weaker one at the
+    # truth; the others right (a detection wrong on every joint would be another person's, see below).
     wrong = grid + [8.0, 0.0]
+    wrong[0, 6:] = grid[0, 6:]
     det = np.stack([[0.8 * gaussian_map(HW, w, np.eye(2) * 4) + 0.5 * gaussian_map(HW, g, np.eye(2) * 4)
                      for w, g in zip(wrong[0], grid[0])]]).astype(np.float32)
     before = H.postprocess(det, image_from_heatmap)
@@ -155,3 +157,32 @@ def test_the_feedback_joints_carry_the_matched_persons_confidence_and_uncapped_f
     assert said.cov[0, 0, 0] > 10.0 ** 2  # not capped: no more certain than the backend's prediction
     gains = F.FeedbackGains()
     assert (said.additive, said.multiplicative) == pytest.approx((gains.scale * gains.alpha, gains.scale * gains.beta))
+
+
+def test_a_crowded_crop_gets_the_feedback_of_the_person_its_net_sees_not_of_the_nearest_box():
+    # Person A stands in the middle of the crop, person B beside it, overlapping; the net sees B in this crop
+    # (its peaks are at B's joints). Box overlap pairs the crop with A; agreement with the detection with B.
+    _, _, _, _, a_joints, fb_cov = _scene()
+    crop = C.crop_boxes(C.keypoint_boxes(a_joints, np.ones((1, J)), threshold=0.0))
+    b_joints = a_joints + [45.0, 0.0]
+    heatmap_from_image = C.crop_affine(crop, (HW[1], HW[0]))
+    b_grid = C.apply_affine(heatmap_from_image, b_joints)[0]
+    det = np.stack([[0.9 * gaussian_map(HW, g, np.eye(2) * 2) for g in b_grid]]).astype(np.float32)
+    joints, cov, conf = np.concatenate([a_joints, b_joints]), np.concatenate([fb_cov, fb_cov]), np.full((2, J), 0.9)
+    boxes = C.crop_boxes(C.keypoint_boxes(joints, conf, threshold=0.0))
+    assert C.iou(crop, boxes)[0, 0] > C.iou(crop, boxes)[0, 1] >= 0.4   # the premise: A's box is the nearer
+    by_box = F.apply_feedback(det, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains(), match_sigma=None)
+    assert by_box.person.tolist() == [0]
+    by_joints = F.apply_feedback(det, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains())
+    assert by_joints.person.tolist() == [1]
+    maps = C.joint_maps(heatmap_from_image)
+    rows = F.present_feedback(joints, cov, conf, J)[0]
+    agreement = F.joint_agreement(det, maps, rows, conf, sigma_px=3.0)
+    assert agreement[0, 1] > 0.9 and agreement[0, 0] < 0.1
+    # Only A's feedback: it disagrees with what the net sees, so it is not fused at all.
+    alone = F.apply_feedback(det, crop, heatmap_from_image, a_joints, fb_cov, conf[:1], F.FeedbackGains())
+    assert alone.person.tolist() == [-1] and alone.heatmaps is det
+    # A detection too faint to say anything (no joint above the noise) leaves the box overlap to decide.
+    faint = np.full_like(det, 0.01)
+    assert np.isnan(F.joint_agreement(faint, maps, rows, conf, sigma_px=3.0)).all()
+    assert F.apply_feedback(faint, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains()).person.tolist() == [0]
