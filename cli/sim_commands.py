@@ -231,6 +231,10 @@ def _add_scene_options(parser, seconds: float) -> None:
                         help="scene length of each run (default %g)" % seconds)
     parser.add_argument("--fps", type=_positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    parser.add_argument("--sim-time", action="store_true",
+                        help="run the closed loop in simulated time in one process (the same sensor pipelines, "
+                             "backend and messages, delays modelled): deterministic, and it never falls behind "
+                             "real time however busy the machine")
 
 
 def register_demo(subparsers) -> None:
@@ -277,7 +281,8 @@ def demo_command(args) -> int:
     command = "edgepose demo " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["demo"] else "edgepose demo"
     signal.signal(signal.SIGTERM, _interrupt)   # SIGTERM stops every child as SIGINT does
     try:
-        report = demo(spec, LoopOptions(alpha=args.alpha, beta=args.beta), args.out, args.ablation, command)
+        report = demo(spec, LoopOptions(alpha=args.alpha, beta=args.beta), args.out, args.ablation, command,
+                      sim_time=args.sim_time)
     except DemoError as error:
         raise CliError(str(error))
     for warning in report["verdict"]["warnings"]:
@@ -296,7 +301,7 @@ def tune_command(args) -> int:
 
     spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
     try:
-        result = tune_gains(spec, trials=args.trials)
+        result = tune_gains(spec, trials=args.trials, sim_time=args.sim_time)
     except DemoError as error:
         raise CliError(str(error))
     if args.json:

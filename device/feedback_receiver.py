@@ -11,7 +11,7 @@ support multipart messages, so the draining is done here.)
 """
 import logging
 from collections import deque
-from typing import Deque, Optional
+from typing import Deque, Optional, Sequence
 
 import zmq
 from edgepose.proto import security, topics, wire
@@ -20,6 +20,15 @@ from .reconnect import HANDSHAKE_IVL_MS, HealingSocket
 from .sender import EndpointError, connect_socket
 
 log = logging.getLogger(__name__)
+
+
+def feedback_for_capture(recent: Sequence[wire.Feedback2D], capture_ns: int,
+                         max_ahead_ns: int = 0) -> wire.Feedback2D:
+    """Of the feedback `recent` (oldest first, at least one), the one predicted for the latest target not
+    after `capture_ns` + `max_ahead_ns` (the prediction for this frame), else the newest (which the pipeline
+    then finds stale)."""
+    usable = [f for f in recent if f.target_ns <= capture_ns + max_ahead_ns]
+    return max(usable, key=lambda f: f.target_ns) if usable else recent[-1]
 
 
 class FeedbackReceiver:
@@ -82,8 +91,7 @@ class FeedbackReceiver:
         """Of the kept feedback, the one predicted for the latest target not after `capture_ns` +
         `max_ahead_ns` (the prediction for this frame), else the newest (the pipeline then finds it
         stale); None before any feedback."""
-        usable = [f for f in self.recent if f.target_ns <= capture_ns + max_ahead_ns]
-        return max(usable, key=lambda f: f.target_ns) if usable else self.latest
+        return feedback_for_capture(self.recent, capture_ns, max_ahead_ns) if self.recent else None
 
     def _decode(self, parts) -> Optional[wire.Feedback2D]:
         """The Feedback2D in a `[topic, payload]` message, or None (counted, logged) when malformed."""

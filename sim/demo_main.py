@@ -4,8 +4,12 @@ and the report (table, report.json, report.md, plots).
 Ablation rows without feedback replay the recorded Frame2D of the live run without feedback through the
 backend's `Pipeline` (offline, `backend.replay`), so they differ only in the component switched off: raw
 triangulation (no skeleton model), and heatmap covariances replaced by isotropic ones from the confidence
-alone (`backend.detections.default_cov`, as if the sensors sent those). Rows with feedback are live runs:
-additive only (beta = 0), multiplicative only (alpha = 0), and both (the main run).
+alone (`backend.detections.default_cov`, as if the sensors sent those). Rows with feedback are closed-loop
+runs: additive only (beta = 0), multiplicative only (alpha = 0), and both (the main run).
+
+Runs are live processes in real time (`demo.run_closed_loop`), or with `--sim-time` the same pipelines in one
+process in simulated time (`lockstep.run_lockstep`): deterministic, and fair on a machine that cannot keep
+every sensor at the frame rate (the live report warns when the sensors fell behind).
 """
 import json
 import os
@@ -35,8 +39,11 @@ from .demo import (
     spec_dict,
 )
 from .demo_report import CLASSES, run_figures
+from .lockstep import run_lockstep
 
 WARMUP_S = 1.0
+CLOCKS = {"wall": "live processes on loopback in real time",
+          "sim": "one process in simulated time (--sim-time: deterministic, delays modelled)"}
 
 
 class _Progress:
@@ -98,7 +105,8 @@ def verdict(report: Dict[str, object]) -> Dict[str, object]:
     for name, run in (("with feedback", fb), ("without feedback", nofb)):
         if run["sensor_fps"] < BEHIND_REAL_TIME * fps:
             warnings.append("sensors fell behind real time %s: %.1f fps of %.0f (the machine is too busy or the "
-                            "scene too large for it; the figures are not the method's)" % (name, run["sensor_fps"], fps))
+                            "scene too large for it; the figures are not the method's: rerun with --sim-time, "
+                            "or fewer --fps)" % (name, run["sensor_fps"], fps))
         if run["recall"] is None or run["recall"] < RECALL_COLLAPSE:
             warnings.append("3D recall collapsed %s: %s %% of the persons found" % (name, _fmt(run["recall"], 100)))
     worse = [c for c in CLASSES if mpjpe[c] is not None and mpjpe[c] > WORSE_MM]
@@ -137,9 +145,12 @@ def save_runs(records: Dict[str, RunRecord], scene, out_dir: str) -> List[str]:
 
 
 def run_demo(spec: SceneSpec, options: LoopOptions, workdir: str, ablation: bool = False,
-             progress: Optional[_Progress] = None, save_to: Optional[str] = None) -> Dict[str, object]:
-    """Both closed-loop runs (and the ablation's), evaluated against the ground truth; the report dict. With
+             progress: Optional[_Progress] = None, save_to: Optional[str] = None,
+             sim_time: bool = False) -> Dict[str, object]:
+    """Both closed-loop runs (and the ablation's), evaluated against the ground truth; the report dict. The
+    runs are live processes, or with `sim_time` one process in simulated time (`lockstep.run_lockstep`). With
     `save_to`, the runs' poses and the ground truth are written there (`save_runs`)."""
+    run = run_lockstep if sim_time else run_closed_loop
     progress = progress or _Progress(4 if ablation else 2)
     scene, nets = ground_truth(spec)
     started = time.monotonic()
@@ -148,11 +159,12 @@ def run_demo(spec: SceneSpec, options: LoopOptions, workdir: str, ablation: bool
     if ablation:
         plans += [("feedback_add", replace(options, beta=0.0)), ("feedback_mult", replace(options, alpha=0.0))]
     for name, run_options in plans:
-        records[name] = run_closed_loop(spec, run_options, os.path.join(workdir, name),
-                                        progress=progress.start(name.replace("_", " ")))
+        records[name] = run(spec, run_options, os.path.join(workdir, name),
+                            progress=progress.start(name.replace("_", " ")))
         progress.finish_run()
     runs = {name: run_figures(records[name], scene, nets, WARMUP_S) for name in ("feedback", "no_feedback")}
-    report = {"settings": dict(spec_dict(spec, options), warmup_s=WARMUP_S), "runs": runs,
+    report = {"settings": dict(spec_dict(spec, options), warmup_s=WARMUP_S, clock="sim" if sim_time else "wall"),
+              "runs": runs,
               "wall_s": time.monotonic() - started}
     if save_to is not None:
         report["saved"] = save_runs(records, scene, save_to)
@@ -229,9 +241,9 @@ def markdown(report: Dict[str, object], command: str, plots: List[str]) -> str:
     parts = ["# edgepose demo report", "",
              "Command: `%s`" % command, "",
              "Rig %s, %d persons, %.0f s at %.0f fps per run, seed %d, gains alpha %.3f beta %.3f; the first %.1f s "
-             "of each run are not scored. Wall time %.0f s." % (s["rig"], s["persons"], s["seconds"], s["fps"],
-                                                                s["seed"], s["alpha"], s["beta"], s["warmup_s"],
-                                                                report["wall_s"]),
+             "of each run are not scored; %s. Wall time %.0f s." % (
+                 s["rig"], s["persons"], s["seconds"], s["fps"], s["seed"], s["alpha"], s["beta"], s["warmup_s"],
+                 CLOCKS[s["clock"]], report["wall_s"]),
              "", "```", table(report), "```", ""]
     if "ablation" in report:
         parts += ["## Ablation (paper Table V)", "", ablation_table(report), ""]
@@ -263,12 +275,13 @@ def write_report(report: Dict[str, object], out_dir: str, command: str) -> List[
     return paths + plots
 
 
-def demo(spec: SceneSpec, options: LoopOptions, out_dir: str, ablation: bool, command: str) -> Dict[str, object]:
+def demo(spec: SceneSpec, options: LoopOptions, out_dir: str, ablation: bool, command: str,
+         sim_time: bool = False) -> Dict[str, object]:
     """Run everything in a temporary folder (configs, calibration, logs) and write the report, the poses and
     the ground truth to `out_dir` (checked first: a folder that cannot be written fails before any run)."""
     check_scene(spec)
     check_output_folder(out_dir)
     with tempfile.TemporaryDirectory(prefix="edgepose-demo-") as workdir:
-        report = run_demo(spec, options, workdir, ablation=ablation, save_to=out_dir)
+        report = run_demo(spec, options, workdir, ablation=ablation, save_to=out_dir, sim_time=sim_time)
     report["files"] = write_report(report, out_dir, command)
     return report

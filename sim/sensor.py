@@ -35,11 +35,14 @@ class SimulatedCamera:
     """A reader (`device.sources` interface) releasing frame k of `net` at wall time start + k / fps.
 
     `start` is frame 0's capture time in UTC ns, or a function that returns it once known (None before):
-    the demo announces the start only when every process is connected."""
+    the demo announces the start only when every process is connected. `clock` (UTC ns) and `sleep` (s)
+    are the wall clock's unless given (a test's own clock)."""
 
     def __init__(self, net: SimulatedPoseNet, start: Union[int, Callable[[], Optional[int]]], fps: float,
-                 poll_s: float = 0.01):
+                 poll_s: float = 0.01, clock: Callable[[], int] = time.time_ns,
+                 sleep: Callable[[float], None] = time.sleep):
         self.net, self.period_ns, self.poll_s = net, 1e9 / fps, poll_s
+        self.clock, self.sleep = clock, sleep
         self._start = (lambda: int(start)) if isinstance(start, int) else start
         self.start_ns = None  # type: Optional[int]
         self._next = 0
@@ -49,15 +52,15 @@ class SimulatedCamera:
         while self.start_ns is None:
             self.start_ns = self._start()
             if self.start_ns is None:
-                time.sleep(self.poll_s)
-        behind = int((time.time_ns() - self.start_ns) // self.period_ns)
+                self.sleep(self.poll_s)
+        behind = int((self.clock() - self.start_ns) // self.period_ns)
         index = max(self._next, behind)
         if index >= self.net.frames:
             return None
         capture_ns = self.start_ns + int(round(index * self.period_ns))
-        wait_s = (capture_ns - time.time_ns()) / 1e9
+        wait_s = (capture_ns - self.clock()) / 1e9
         if wait_s > 0:
-            time.sleep(wait_s)
+            self.sleep(wait_s)
         self._next = index + 1
         return Frame(sim_image(self.net, index), capture_ns, index)
 

@@ -337,10 +337,11 @@ class SimulatedPoseNet:
         visible = view.in_image & ~view.occluded_other
         lo = np.where(view.in_image[..., None], view.pixels, np.inf).min(axis=1)
         hi = np.where(view.in_image[..., None], view.pixels, -np.inf).max(axis=1)
-        size = hi - lo
-        # Joints span ankles to eyes: the person's box reaches a bit beyond (head top, feet, arms).
-        boxes = np.concatenate([lo - [0.08, 0.15] * size, hi + [0.08, 0.05] * size], axis=1)
-        boxes = boxes + rng.normal(0.0, 0.04, (P, 4)) * np.tile(size, 2)
+        with np.errstate(invalid="ignore"):   # persons out of view have no box (NaN) and are not kept below
+            size = hi - lo
+            # Joints span ankles to eyes: the person's box reaches a bit beyond (head top, feet, arms).
+            boxes = np.concatenate([lo - [0.08, 0.15] * size, hi + [0.08, 0.05] * size], axis=1)
+            boxes = boxes + rng.normal(0.0, 0.04, (P, 4)) * np.tile(size, 2)
         seen = visible.mean(axis=1)
         miss = self.detector_miss + 0.5 * (seen < 0.4)
         keep = (view.in_image.mean(axis=1) > 0.35) & (rng.uniform(size=P) > miss)

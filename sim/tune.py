@@ -1,5 +1,6 @@
 """`edgepose tune-feedback`: the feedback gains (paper eq. 5) with the lowest 3D MPJPE on the simulator, found
-by hyperopt's TPE as the paper did. Each trial is a short live closed loop (`demo.run_closed_loop`).
+by hyperopt's TPE as the paper did. Each trial is a short closed loop, live (`demo.run_closed_loop`) or in
+simulated time (`lockstep`).
 
 The search space keeps alpha + beta < 1: alpha in [0, 0.3] and beta a share in [0, 0.95] of what is left,
 beta = share * (1 - alpha), so every proposal is a valid pair. One run without feedback on the same scene
@@ -17,20 +18,23 @@ from hyperopt import STATUS_OK, Trials, fmin, hp, tpe
 from .demo import LoopOptions, SceneSpec, ground_truth, run_closed_loop
 from .demo_main import WARMUP_S
 from .demo_report import run_figures
+from .lockstep import run_lockstep
 
 # MPJPE (mm) charged to a trial whose run published no matched pose: worse than any real run.
 NO_POSES_MM = 1000.0
 
 
-def tune_gains(spec: SceneSpec, trials: int = 12, seed: int = 0) -> Dict[str, object]:
-    """The best (alpha, beta) after `trials` closed-loop runs on `spec`, and every trial's figures."""
+def tune_gains(spec: SceneSpec, trials: int = 12, seed: int = 0, sim_time: bool = False) -> Dict[str, object]:
+    """The best (alpha, beta) after `trials` closed-loop runs on `spec` (live, or with `sim_time` in simulated
+    time: `lockstep.run_lockstep`), and every trial's figures."""
+    run = run_lockstep if sim_time else run_closed_loop
     scene, nets = ground_truth(spec)
     history = []
     logging.getLogger("hyperopt").setLevel(logging.WARNING)
 
     def mpjpe(options: LoopOptions) -> float:
         with tempfile.TemporaryDirectory(prefix="edgepose-tune-") as workdir:
-            record = run_closed_loop(spec, options, workdir)
+            record = run(spec, options, workdir)
         return float(run_figures(record, scene, nets, WARMUP_S)["mpjpe_mm"]["average"])
 
     def objective(params):

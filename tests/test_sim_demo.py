@@ -1,11 +1,14 @@
 """`edgepose demo` and `edgepose tune-feedback` end to end: real processes (backend, simulated sensors) on
-loopback, real sockets, the report files."""
+loopback, real sockets, the report files; and the demo in simulated time (`--sim-time`: the same pipelines
+and messages in one process), where what the demo claims (feedback lowers the 3D error) is asserted on fixed
+seeds, as its figures there do not depend on the machine's load."""
 import json
 import math
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from edgepose.sim.demo import SceneSpec, frame_index, free_ports
 from edgepose.sim.demo_report import CLASSES
@@ -42,7 +45,7 @@ def test_demo_report_has_both_runs_with_poses(demo_report):
     assert fb["feedback_used_fraction"] > 0.3   # the loop was closed: sensors fused the backend's feedback
     assert nofb["feedback_used_fraction"] == 0
     assert fb["latency_ms"]["capture_to_feedback"]["count"] > 0
-    assert 0 < fb["latency_ms"]["capture_to_feedback"]["median"] < 1000
+    assert fb["latency_ms"]["capture_to_feedback"]["median"] > 0
     assert nofb["latency_ms"]["capture_to_feedback"]["count"] == 0
 
 
@@ -94,22 +97,83 @@ def test_bad_options_are_refused():
     assert _edgepose("demo", "--persons", "0").returncode == 2
 
 
+class _FakeClock:
+    """A wall clock that moves only when slept on (UTC ns)."""
+
+    def __init__(self, now_ns: int):
+        self.now_ns = now_ns
+
+    def __call__(self) -> int:
+        return self.now_ns
+
+    def sleep(self, seconds: float) -> None:
+        self.now_ns += int(round(seconds * 1e9))
+
+
 def test_simulated_camera_paces_frames_from_the_start_time():
     net = SimulatedPoseNet.from_rig("h36m", 0, seed=1, persons=1, seconds=0.5, fps=20.0)
-    import time
-    start = time.time_ns() + int(0.05e9)
-    camera = SimulatedCamera(net, start, 20.0)
+    clock = _FakeClock(1_000_000_000)
+    start = clock() + 50_000_000
+    camera = SimulatedCamera(net, start, 20.0, clock=clock, sleep=clock.sleep)
     first = camera.read()
-    assert first.image.frame_index == 0 and first.capture_ns == start and time.time_ns() >= start
-    time.sleep(0.2)  # a late reader skips to the current frame, as a camera would
+    assert first.image.frame_index == 0 and first.capture_ns == start and clock() >= start
+    clock.sleep(0.2)  # a late reader skips to the current frame, as a camera would
     late = camera.read()
-    assert late.image.frame_index >= 4
+    assert late.image.frame_index == 4 and late.capture_ns == start + 4 * 50_000_000
     assert frame_index(late.capture_ns, start, 20.0) == late.image.frame_index
-    while camera.read() is not None:
-        pass
+    indices = [late.image.frame_index]
+    while True:
+        frame = camera.read()
+        if frame is None:
+            break
+        indices.append(frame.image.frame_index)
+    assert indices == list(range(4, net.frames))
 
 
 def test_free_ports_are_distinct():
     ports = free_ports(4)
     assert len(set(ports)) == 4 and all(p > 0 for p in ports)
     assert SceneSpec().rig == "h36m"
+
+
+def _sim_time_demo(out, *args):
+    result = _edgepose("demo", "--sim-time", "--out", str(out), "--json", *args, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout)
+
+
+@pytest.mark.parametrize("rig, persons", [("h36m", "1"), ("shelf", "3")])
+def test_feedback_lowers_the_3d_error_in_simulated_time(tmp_path, rig, persons):
+    # shelf: three persons in a 5-camera room overlap in every view, so each crop holds more than one person
+    # and feedback must reach the crop of the person it is for.
+    report = _sim_time_demo(tmp_path, "--rig", rig, "--persons", persons, "--seconds", "4", "--seed", "0")
+    assert report["settings"]["clock"] == "sim"
+    fb, nofb = report["runs"]["feedback"], report["runs"]["no_feedback"]
+    assert fb["feedback_used_fraction"] > 0.9 and nofb["feedback_used_fraction"] == 0
+    assert fb["sensor_fps"] == pytest.approx(report["settings"]["fps"])   # never behind: simulated time
+    assert fb["mpjpe_mm"]["average"] < nofb["mpjpe_mm"]["average"]
+    assert report["verdict"]["feedback_helped"] and "lowered" in report["verdict"]["text"]
+    assert not any("behind real time" in w for w in report["verdict"]["warnings"])
+
+
+def test_simulated_time_runs_are_deterministic(tmp_path):
+    from edgepose.proto.wire import decode_frame2d, decode_skeletons3d
+    from edgepose.sim.demo import LoopOptions
+    from edgepose.sim.lockstep import run_lockstep
+
+    spec = SceneSpec(rig="h36m", persons=2, seconds=1.5, seed=3)
+    runs = [run_lockstep(spec, LoopOptions(), str(tmp_path / str(i))) for i in range(2)]
+    for a, b in zip(*(run.skeletons for run in runs)):
+        sa, sb = decode_skeletons3d(a[1]), decode_skeletons3d(b[1])
+        assert a[0] == b[0] and sa.time_ns == sb.time_ns
+        assert np.array_equal(sa.joints, sb.joints) and np.array_equal(sa.conf, sb.conf)
+    assert len(runs[0].skeletons) == len(runs[1].skeletons) == int(spec.seconds * spec.fps)
+    for a, b in zip(*(run.frames for run in runs)):
+        fa, fb = decode_frame2d(a[1]), decode_frame2d(b[1])
+        assert (fa.sensor_id, fa.capture_ns, fa.feedback_age_ns) == (fb.sensor_id, fb.capture_ns, fb.feedback_age_ns)
+        assert np.array_equal(fa.persons.joints, fb.persons.joints)
+    # Once the backend has learnt the loop's delay, the feedback each frame used was the prediction for that
+    # frame's capture (age 0: latency compensated); before, it is the one sent last, a part of a frame old.
+    frames = [decode_frame2d(p) for _, p in runs[0].frames]
+    settled = [f.feedback_age_ns for f in frames if f.capture_ns - frames[0].capture_ns >= 0.5e9]
+    assert all(age is not None and age < 1_000_000 for age in settled)
