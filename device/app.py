@@ -276,6 +276,7 @@ def feedback_settings(config: Dict[str, object]) -> FeedbackSettings:
     feedback = config["feedback"]
     return FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
                             match_sigma_px=feedback["match_sigma_px"], min_agreement=feedback["min_agreement"],
+                            protect_conf=feedback["protect_conf"],
                             sigma_floor_px=feedback["sigma_floor_px"], sigma_cap_px=feedback["sigma_cap_px"],
                             gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]),
                             conf_share=feedback["conf_share"])

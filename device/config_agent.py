@@ -36,7 +36,7 @@ LIVE_KEYS = frozenset([
     "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
     "heatmap.valid_threshold", "heatmap.cov_threshold", "heatmap.cov_window", "heatmap.cov_scale",
     "feedback.max_age_s", "feedback.min_iou", "feedback.match_sigma_px",
-    "feedback.min_agreement", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px",
+    "feedback.min_agreement", "feedback.protect_conf", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px",
     "feedback.sigma_cap_px", "feedback.conf_share", "logging.level", "logging.interval_s", "fleet.status_interval_s",
     "fleet.health_timeout_s",
 ])

@@ -123,6 +123,16 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     return ic[good].astype(np.int64), ip[good].astype(np.int64)
 
 
+def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Each map's peak (N, J, 2) x, y in heatmap px (whole px) and value (N, J) float64."""
+    n, j, h, w = heatmaps.shape
+    flat = heatmaps.reshape(n, j, h * w)
+    at = flat.argmax(axis=-1)
+    value = np.take_along_axis(flat, at[..., None], axis=-1)[..., 0].astype(np.float64)
+    row, column = np.divmod(at, w)
+    return np.stack([column, row], axis=-1).astype(np.float64), value
+
+
 def joint_agreement(heatmaps: np.ndarray, maps: np.ndarray, rows: np.ndarray, conf: np.ndarray,
                     sigma_px: float = 3.0, min_evidence: float = 1.0) -> np.ndarray:
     """How well each crop's own detection agrees with each feedback person (crops, persons) in [0, 1], NaN
@@ -133,12 +143,9 @@ def joint_agreement(heatmaps: np.ndarray, maps: np.ndarray, rows: np.ndarray, co
     crop's heatmap px by its `joint_maps` (N, 6, 5). Per pair: the mean of exp(-d^2 / 2 sigma_px^2) over the
     joints, d their distance in heatmap px, weighted by detected peak value x feedback confidence; NaN when
     those weights sum below `min_evidence` (about that many joints seen confidently by both)."""
-    n, j, h, w = heatmaps.shape
-    flat = heatmaps.reshape(n, j, h * w)
-    at = flat.argmax(axis=-1)
-    value = np.take_along_axis(flat, at[..., None], axis=-1)[..., 0].astype(np.float64)
-    row, column = np.divmod(at, w)
-    detected = np.stack([column, row], axis=-1).reshape(n, 1, j, 2)
+    n, j = heatmaps.shape[:2]
+    detected, value = detected_peaks(heatmaps)
+    detected = detected.reshape(n, 1, j, 2)
     predicted = np.einsum("pjk,nkl->npjl", rows[..., :3], maps[:, :3, :2])   # (N, P, J, 2)
     weight = np.clip(value, 0.0, 1.0)[:, None] * conf[None]
     close = np.exp(np.sum((predicted - detected) ** 2, axis=-1) * (-0.5 / sigma_px ** 2))
@@ -250,7 +257,8 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
                    joints: np.ndarray, cov: np.ndarray, conf: np.ndarray, gains: FeedbackGains,
                    min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
                    aspect: float = 0.75, scale: float = 1.25, match_sigma: Optional[float] = 3.0,
-                   min_agreement: float = 0.4) -> "Applied":
+                   min_agreement: float = 0.4, protect_conf: Optional[float] = None,
+                   protect_sigmas: float = 3.0) -> "Applied":
     """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of the crops
     (N, 4) they match; the caller has checked freshness (`fuse_feedback` does both).
 
@@ -259,7 +267,13 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     (`FeedbackJoints`). Each matched person's joints are rendered with amplitude = their feedback
     confidence in [0, 1]. With `match_sigma` (heatmap px) persons are matched to crops by how well they
     agree with each crop's own detection (`joint_agreement`, at least `min_agreement`), else (None) by box
-    overlap alone. Raises ValueError for feedback arrays of the wrong shape.
+    overlap alone. With `protect_conf`, a matched joint whose detected peak is above it and farther than
+    `protect_sigmas` x `match_sigma` from the feedback's joint gets no feedback (amplitude 0): where the
+    feedback is confident, eq. 5 lifts even a faint peak there (another person's joint, s b F H_det, plus
+    s a F) above a clear detection, so a wrong prediction (the backend's pose after a mix-up in a crowd)
+    would move joints the net sees clearly onto it and keep itself alive; a joint the net is unsure of (an
+    occluded, misplaced peak is weaker) is still corrected. Raises ValueError for feedback arrays of the
+    wrong shape.
     """
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
@@ -277,6 +291,11 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     mapped = np.matmul(rows.take(ip, axis=0), maps)  # centres and covariances in heatmap px: views onto it
     hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
     amplitude = conf.take(ip, axis=0)
+    if protect_conf is not None and match_sigma is not None:
+        # A joint the net sees clearly (peak above protect_conf) keeps it where the feedback is far from it.
+        peak, value = detected_peaks(heatmaps.take(ic, axis=0))
+        far = np.sum((mapped[..., :2] - peak) ** 2, axis=-1) > (protect_sigmas * match_sigma) ** 2
+        amplitude = np.where(far & (value > protect_conf), 0.0, amplitude)
     said.conf[ic] = amplitude
     said.cov[ic] = mapped[..., 2:]
     scaled = render(mapped[..., :2], hm_cov, amplitude * _feedback_scale(gains), heatmaps.shape[2:])

@@ -37,13 +37,15 @@ class HeatmapSettings(NamedTuple):
 
 class FeedbackSettings(NamedTuple):
     """Feedback use: freshness bounds (age, and how far after the capture a prediction may land), matching
-    (box overlap, then agreement with the crop's own detection: `feedback.joint_agreement`), rendering, the
+    (box overlap, then agreement with the crop's own detection: `feedback.joint_agreement`), which joints
+    the net sees too clearly to be moved by a distant prediction (`protect_conf`, None: none), rendering, the
     gains of eq. 5 and the share of the feedback's confidence a joint may get from it."""
 
     max_age_s: float = 1.0
     min_iou: float = 0.4
     match_sigma_px: float = 3.0
     min_agreement: float = 0.4
+    protect_conf: Optional[float] = 0.7
     max_ahead_s: float = 0.005
     sigma_floor_px: float = 1.5
     sigma_cap_px: float = 10.0
@@ -163,7 +165,8 @@ class SensorPipeline:
             heatmaps, boxes, invert_affine(image_from_heatmap), persons.joints, persons.cov, persons.conf,
             settings.gains, min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px,
             sigma_cap=settings.sigma_cap_px, aspect=self.tracker.aspect, scale=self.tracker.scale,
-            match_sigma=settings.match_sigma_px, min_agreement=settings.min_agreement)
+            match_sigma=settings.match_sigma_px, min_agreement=settings.min_agreement,
+            protect_conf=settings.protect_conf)
         if not np.any(applied.person >= 0):
             return heatmaps, FeedbackUse(None, "unmatched"), applied
         return applied.heatmaps, FeedbackUse(fb.feedback_age_ns(feedback.target_ns, capture_ns), "used"), applied

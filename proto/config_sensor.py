@@ -77,6 +77,8 @@ SENSOR_SCHEMA = {
                                 "feedback joints this far (heatmap px) from a crop's detected ones agree by exp(-1/2)"),
         "min_agreement": Field(0.4, number(0, 1),
                                "feedback persons agreeing less with a crop's own detection are not fused into it"),
+        "protect_conf": Field(0.7, number(0, 1),
+                              "a joint the net sees with a higher peak keeps it where the feedback is 3 match sigmas away"),
         "alpha": Field(0.056, number(0, 1, high_open=True), "additive gain (paper eq. 5)"),
         "beta": Field(0.876, number(0, 1, high_open=True), "multiplicative gain (paper eq. 5)"),
         "sigma_floor_px": Field(1.5, number(0, 100, low_open=True), "added to the feedback sigma, heatmap px"),

@@ -96,14 +96,16 @@ WORSE_MM = 1.0                 # a joint class whose MPJPE rises by more than th
 
 
 def verdict(report: Dict[str, object]) -> Dict[str, object]:
-    """Feedback minus no feedback per class (MPJPE mm, JDR points), whether feedback helped, and the warnings."""
+    """Feedback minus no feedback per class (MPJPE mm, JDR points), whether feedback helped, whether the
+    comparison was fair (no run's sensors fell behind real time), and the warnings."""
     runs, fps = report["runs"], report["settings"]["fps"]
     fb, nofb = runs["feedback"], runs["no_feedback"]
     mpjpe = {c: _difference(fb["mpjpe_mm"].get(c), nofb["mpjpe_mm"].get(c)) for c in CLASSES}
     jdr = {c: _difference(fb["jdr_2d"].get(c), nofb["jdr_2d"].get(c), 100.0) for c in CLASSES}
     warnings = []
-    for name, run in (("with feedback", fb), ("without feedback", nofb)):
-        if run["sensor_fps"] < BEHIND_REAL_TIME * fps:
+    behind = [run["sensor_fps"] < BEHIND_REAL_TIME * fps for run in (fb, nofb)]
+    for name, run, late in (("with feedback", fb, behind[0]), ("without feedback", nofb, behind[1])):
+        if late:
             warnings.append("sensors fell behind real time %s: %.1f fps of %.0f (the machine is too busy or the "
                             "scene too large for it; the figures are not the method's: rerun with --sim-time, "
                             "or fewer --fps)" % (name, run["sensor_fps"], fps))
@@ -114,10 +116,12 @@ def verdict(report: Dict[str, object]) -> Dict[str, object]:
         warnings.append("feedback made the 3D error worse for %s (%s mm)"
                         % (", ".join(worse), ", ".join("%+.1f" % mpjpe[c] for c in worse)))
     helped = mpjpe["average"] is not None and mpjpe["average"] < 0
+    text = "feedback %s the 3D error (%s mm on average)" % ("lowered" if helped else "did not lower",
+                                                           _fmt(mpjpe["average"]))
+    if any(behind):
+        text += "; not a fair comparison: the sensors fell behind real time (rerun with --sim-time)"
     return {"mpjpe_mm_difference": mpjpe, "jdr_points_difference": jdr, "feedback_helped": helped,
-            "text": "feedback %s the 3D error (%s mm on average)" % ("lowered" if helped else "did not lower",
-                                                                  _fmt(mpjpe["average"])),
-            "warnings": warnings}
+            "fair": not any(behind), "text": text, "warnings": warnings}
 
 
 def _difference(with_fb, without_fb, scale: float = 1.0):

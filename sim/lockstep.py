@@ -8,7 +8,9 @@ is deterministic (the same seed gives the same figures to the bit) and no sensor
 delays are modelled, not measured: a Frame2D reaches the backend `sensor_latency_s` after its capture, the
 backend steps its frame set `backend_latency_s` later and the feedback reaches the sensors at once; a sensor
 uses the feedback that arrived before its frame's capture, as a live one does (`FeedbackReceiver`'s choice
-among the few newest). The defaults are the median latencies of live h36m runs on a quiet machine.
+among the few newest). The defaults add up to the median capture -> feedback latency of live h36m runs
+(28 ms, docs/evaluation.md); any total below a frame period less the sensor's `feedback.max_ahead_s` gives the
+same run once the backend has learnt the delay (the feedback of frame k's set is there for frame k + 1).
 """
 from collections import deque
 from typing import Callable, Deque, Dict, List, Optional, Tuple
@@ -34,8 +36,8 @@ from .stages import SimulatedDetectorStage, SimulatedPoseStage, sim_image
 # Frame 0's capture time in simulated runs (any fixed UTC ns: the figures depend only on differences).
 START_NS = 1_700_000_000_000_000_000
 # Modelled delays of the loop (s): capture -> Frame2D at the backend, and -> the backend's step of its set.
-SENSOR_LATENCY_S = 0.030
-BACKEND_LATENCY_S = 0.015
+SENSOR_LATENCY_S = 0.020
+BACKEND_LATENCY_S = 0.008
 FEEDBACK_KEEP = 4   # the sensor's FeedbackReceiver keeps this many newest messages
 
 

@@ -186,3 +186,27 @@ def test_a_crowded_crop_gets_the_feedback_of_the_person_its_net_sees_not_of_the_
     faint = np.full_like(det, 0.01)
     assert np.isnan(F.joint_agreement(faint, maps, rows, conf, sigma_px=3.0)).all()
     assert F.apply_feedback(faint, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains()).person.tolist() == [0]
+
+
+def test_a_joint_the_net_sees_clearly_is_not_moved_onto_a_distant_prediction():
+    crop, heatmap_from_image, image_from_heatmap, grid, fb_joints, fb_cov = _scene()
+    # The net sees every joint clearly where the feedback is, except joint 3, which it sees clearly 10 px
+    # away (the prediction is wrong there, on another person's faint joint) and joint 4, seen weakly 10 px
+    # away (an occluded, misplaced peak).
+    seen = grid.copy()
+    seen[0, 3:5] += [10.0, 0.0]
+    amplitude = np.full(J, 0.9)
+    amplitude[4] = 0.45
+    det = np.stack([[a * gaussian_map(HW, g, np.eye(2) * 3) for a, g in zip(amplitude, seen[0])]]).astype(np.float32)
+    det[0, 3] += 0.25 * gaussian_map(HW, grid[0, 3], np.eye(2) * 3).astype(np.float32)
+    conf = np.full((1, J), 0.9)
+    kwargs = dict(gains=F.FeedbackGains(), protect_conf=0.7)
+    applied = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, conf, **kwargs)
+    assert applied.person.tolist() == [0]
+    assert applied.joints.conf[0, 3] == 0 and np.all(np.delete(applied.joints.conf[0], 3) == 0.9)
+    after = C.apply_affine(heatmap_from_image, H.postprocess(applied.heatmaps, image_from_heatmap).joints)[0]
+    assert np.all(np.abs(after[3] - seen[0, 3]) <= 0.25 + 1e-9)   # kept where the net saw it
+    assert np.all(np.abs(after[4] - grid[0, 4]) <= 0.25 + 1e-9)   # the weak peak is corrected
+    unprotected = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, conf, gains=F.FeedbackGains())
+    moved = C.apply_affine(heatmap_from_image, H.postprocess(unprotected.heatmaps, image_from_heatmap).joints)[0]
+    assert np.all(np.abs(moved[3] - grid[0, 3]) <= 0.25 + 1e-9)   # without: onto the wrong prediction

@@ -66,6 +66,8 @@ def test_demo_verdict_matches_its_figures_and_its_poses_evaluate(demo_report):
     change = runs["feedback"]["mpjpe_mm"]["average"] - runs["no_feedback"]["mpjpe_mm"]["average"]
     assert verdict["mpjpe_mm_difference"]["average"] == pytest.approx(change)
     assert verdict["feedback_helped"] == (change < 0)
+    behind = any("behind real time" in w for w in verdict["warnings"])
+    assert verdict["fair"] == (not behind) and ("not a fair comparison" in verdict["text"]) == behind
     worse = [c for c in CLASSES if verdict["mpjpe_mm_difference"][c] is not None
              and verdict["mpjpe_mm_difference"][c] > 1.0]
     assert bool(worse) == any("worse for" in w for w in verdict["warnings"])
@@ -153,7 +155,7 @@ def test_feedback_lowers_the_3d_error_in_simulated_time(tmp_path, rig, persons):
     assert fb["sensor_fps"] == pytest.approx(report["settings"]["fps"])   # never behind: simulated time
     assert fb["mpjpe_mm"]["average"] < nofb["mpjpe_mm"]["average"]
     assert report["verdict"]["feedback_helped"] and "lowered" in report["verdict"]["text"]
-    assert not any("behind real time" in w for w in report["verdict"]["warnings"])
+    assert report["verdict"]["fair"] and not any("behind real time" in w for w in report["verdict"]["warnings"])
 
 
 def test_simulated_time_runs_are_deterministic(tmp_path):
