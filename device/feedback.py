@@ -133,19 +133,18 @@ def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     return np.stack([column, row], axis=-1).astype(np.float64), value
 
 
-def joint_agreement(heatmaps: np.ndarray, maps: np.ndarray, rows: np.ndarray, conf: np.ndarray,
+def joint_agreement(peaks: Tuple[np.ndarray, np.ndarray], maps: np.ndarray, rows: np.ndarray, conf: np.ndarray,
                     sigma_px: float = 3.0, min_evidence: float = 1.0) -> np.ndarray:
     """How well each crop's own detection agrees with each feedback person (crops, persons) in [0, 1], NaN
     where there is too little evidence to say.
 
-    The detection's joints are the peaks of the crop's heatmaps (N, J, h, w) (the net's, before any fusion);
-    the persons' joints (rows (P, J, 6) of `present_feedback`, confidences (P, J)) are mapped into each
-    crop's heatmap px by its `joint_maps` (N, 6, 5). Per pair: the mean of exp(-d^2 / 2 sigma_px^2) over the
+    The detection's joints are the `detected_peaks` (positions, values) of the crops' heatmaps (the net's,
+    before any fusion); the persons' joints (rows (P, J, 6) of `present_feedback`, confidences (P, J)) are
+    mapped into each crop's heatmap px by its `joint_maps` (N, 6, 5). Per pair: the mean of exp(-d^2 / 2 sigma_px^2) over the
     joints, d their distance in heatmap px, weighted by detected peak value x feedback confidence; NaN when
     those weights sum below `min_evidence` (about that many joints seen confidently by both)."""
-    n, j = heatmaps.shape[:2]
-    detected, value = detected_peaks(heatmaps)
-    detected = detected.reshape(n, 1, j, 2)
+    detected, value = peaks
+    detected = detected[:, None]
     predicted = np.einsum("pjk,nkl->npjl", rows[..., :3], maps[:, :3, :2])   # (N, P, J, 2)
     weight = np.clip(value, 0.0, 1.0)[:, None] * conf[None]
     close = np.exp(np.sum((predicted - detected) ** 2, axis=-1) * (-0.5 / sigma_px ** 2))
@@ -278,9 +277,10 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
     all_maps = joint_maps(heatmap_from_image, name="heatmap_from_image")
-    agreement = None
+    agreement, peaks = None, None
     if match_sigma is not None and len(rows):
-        agreement = joint_agreement(heatmaps, all_maps, rows, conf, sigma_px=match_sigma)
+        peaks = detected_peaks(heatmaps)
+        agreement = joint_agreement(peaks, all_maps, rows, conf, sigma_px=match_sigma)
     ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale,
                             agreement=agreement, min_agreement=min_agreement)
     said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), gains.scale * gains.alpha,
@@ -291,9 +291,9 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     mapped = np.matmul(rows.take(ip, axis=0), maps)  # centres and covariances in heatmap px: views onto it
     hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
     amplitude = conf.take(ip, axis=0)
-    if protect_conf is not None and match_sigma is not None:
+    if protect_conf is not None and peaks is not None:
         # A joint the net sees clearly (peak above protect_conf) keeps it where the feedback is far from it.
-        peak, value = detected_peaks(heatmaps.take(ic, axis=0))
+        peak, value = peaks[0].take(ic, axis=0), peaks[1].take(ic, axis=0)
         far = np.sum((mapped[..., :2] - peak) ** 2, axis=-1) > (protect_sigmas * match_sigma) ** 2
         amplitude = np.where(far & (value > protect_conf), 0.0, amplitude)
     said.conf[ic] = amplitude

@@ -177,14 +177,14 @@ def test_a_crowded_crop_gets_the_feedback_of_the_person_its_net_sees_not_of_the_
     assert by_joints.person.tolist() == [1]
     maps = C.joint_maps(heatmap_from_image)
     rows = F.present_feedback(joints, cov, conf, J)[0]
-    agreement = F.joint_agreement(det, maps, rows, conf, sigma_px=3.0)
+    agreement = F.joint_agreement(F.detected_peaks(det), maps, rows, conf, sigma_px=3.0)
     assert agreement[0, 1] > 0.9 and agreement[0, 0] < 0.1
     # Only A's feedback: it disagrees with what the net sees, so it is not fused at all.
     alone = F.apply_feedback(det, crop, heatmap_from_image, a_joints, fb_cov, conf[:1], F.FeedbackGains())
     assert alone.person.tolist() == [-1] and alone.heatmaps is det
     # A detection too faint to say anything (no joint above the noise) leaves the box overlap to decide.
     faint = np.full_like(det, 0.01)
-    assert np.isnan(F.joint_agreement(faint, maps, rows, conf, sigma_px=3.0)).all()
+    assert np.isnan(F.joint_agreement(F.detected_peaks(faint), maps, rows, conf, sigma_px=3.0)).all()
     assert F.apply_feedback(faint, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains()).person.tolist() == [0]
 
 
