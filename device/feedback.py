@@ -285,6 +285,10 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     if match_sigma is not None and len(rows):
         peaks = detected_peaks(heatmaps)
         agreement = joint_agreement(peaks, all_maps, rows, conf, sigma_px=match_sigma)
+        if unflip_threshold > 0:  # a net that saw the person mirrored still saw that person
+            flip = list(FLIP)
+            mirrored = joint_agreement((peaks[0][:, flip], peaks[1][:, flip]), all_maps, rows, conf, sigma_px=match_sigma)
+            agreement = np.fmax(agreement, mirrored)
     ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale,
                             agreement=agreement, min_agreement=min_agreement)
     said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), gains.scale * gains.alpha,

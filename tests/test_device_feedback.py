@@ -103,10 +103,13 @@ def test_feedback_with_the_correct_peak_moves_a_wrong_detected_peak_onto_it():
 
 def test_with_snap_the_feedback_chooses_the_detected_mode_and_the_detection_places_the_joint():
     crop, heatmap_from_image, image_from_heatmap, grid, _, fb_cov = _scene()
-    # Detection: a wrong, stronger mode 8 px right of each joint and a weaker one at the truth; the backend's
+    # Detection: for a third of the joints a wrong, stronger mode 6 px right of the truth (near enough to the
+    # feedback not to be protected from it) and a weaker one at the truth, the others right; the backend's
     # prediction 1.5 px left of the truth (its own error, which must not come back as a measurement).
+    wrong = grid + [6.0, 0.0]
+    wrong[0, 6:] = grid[0, 6:]
     det = np.stack([[0.8 * gaussian_map(HW, w, np.eye(2) * 4) + 0.6 * gaussian_map(HW, g, np.eye(2) * 4)
-                     for w, g in zip(grid[0] + [8.0, 0.0], grid[0])]]).astype(np.float32)
+                     for w, g in zip(wrong[0], grid[0])]]).astype(np.float32)
     predicted = C.apply_affine(image_from_heatmap, grid - [1.5, 0.0])
     applied = F.apply_feedback(det, crop, heatmap_from_image, predicted, fb_cov, np.full((1, J), 0.9),
                                F.FeedbackGains())
@@ -137,7 +140,10 @@ def test_a_crop_the_net_saw_mirrored_has_its_sides_swapped_to_the_feedbacks_befo
     joints = H.postprocess(applied.heatmaps, image_from_heatmap, detected=applied.detected, feedback=applied.joints)
     assert np.all(np.abs(C.apply_affine(heatmap_from_image, joints.joints) - grid) <= 0.25 + 1e-9)
     kept = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9), F.FeedbackGains())
-    np.testing.assert_array_equal(kept.detected, det)   # unflip_threshold 0: never
+    if mirrored:   # unflip_threshold 0: never swapped, so the mirrored detection looks like another person
+        assert kept.person.tolist() == [-1] and kept.detected is None
+    else:
+        np.testing.assert_array_equal(kept.detected, det)
 
 
 @pytest.mark.parametrize("target_ns, capture_ns", [(0, 1_000_000_001), (2_000, 1_000)])
