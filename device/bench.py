@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from . import crops as cropping
-from .feedback import FeedbackGains, apply_feedback
+from .feedback import apply_feedback
 from .heatmaps import postprocess
 from .pipeline import channels_first
 
@@ -43,6 +43,14 @@ def _gaussian_heatmaps(centres: np.ndarray, sigma: float, hw: tuple,
     return maps.astype(np.float32)
 
 
+def _default_feedback():
+    """The feedback settings a sensor runs with by default (the config schema's), so the bench times that."""
+    from edgepose.proto.config import parse_sensor_config
+
+    from .app import feedback_settings
+    return feedback_settings(parse_sensor_config("{}"))
+
+
 def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
                  seed: int = 0) -> Dict[str, object]:
     """Median wall-clock milliseconds per crop of each stage over `runs` runs on `num_crops` crops at a time
@@ -64,23 +72,28 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
     fb_joints = np.repeat(fb_joints, num_crops, axis=0)
     fb_cov = np.tile([60.0, 10.0, 40.0], (num_crops, num_joints, 1))
     fb_conf = np.full((num_crops, num_joints), 0.9)
-    gains = FeedbackGains()
+    settings = _default_feedback()
+    options = dict(min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px, sigma_cap=settings.sigma_cap_px,
+                   match_sigma=settings.match_sigma_px, min_agreement=settings.min_agreement,
+                   protect_conf=settings.protect_conf, unflip_threshold=settings.unflip_threshold)
+    gains = settings.gains
 
     def preprocess_all() -> None:
         for box in boxes:
             cropping.preprocess(image, box, input_hw, quant=quant, angle=ANGLE)
 
     def feedback_all() -> None:
-        apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains)
+        apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains, **options)
 
     raw = np.ascontiguousarray(np.moveaxis(heatmaps, 1, -1))  # as the net gives them (N, h, w, J)
-    applied = apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains)
+    applied = apply_feedback(heatmaps, boxes, heatmap_from_image, fb_joints, fb_cov, fb_conf, gains, **options)
 
     def maps_all() -> None:
         cropping.invert_affine(cropping.heatmap_affine(boxes, input_hw[::-1], INPUT_FROM_HEATMAP, angles))
 
     def postprocess_fused() -> None:
-        postprocess(applied.heatmaps, image_from_heatmap, detected=channels_first(raw), feedback=applied.joints)
+        postprocess(applied.heatmaps, image_from_heatmap, detected=channels_first(raw), feedback=applied.joints,
+                    conf_share=settings.conf_share, snap_px=settings.snap_px)
 
     figures = {
         "preprocess_ms": _median_ms(preprocess_all, runs) / num_crops,

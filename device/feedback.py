@@ -16,6 +16,7 @@ import numpy as np
 from edgepose.proto.joints import FLIP
 from scipy.optimize import linear_sum_assignment
 
+from .argmax import first_argmax
 from .boxes import iou
 from .crops import crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
 
@@ -127,10 +128,10 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
 def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Each map's peak (N, J, 2) x, y in heatmap px (whole px) and value (N, J) float64."""
     n, j, h, w = heatmaps.shape
-    flat = heatmaps.reshape(n, j, h * w)
-    at = flat.argmax(axis=-1)
-    value = np.take_along_axis(flat, at[..., None], axis=-1)[..., 0].astype(np.float64)
-    row, column = np.divmod(at, w)
+    flat = heatmaps.reshape(n * j, h * w)
+    at = first_argmax(flat, h, w)
+    value = flat[np.arange(n * j), at].astype(np.float64).reshape(n, j)
+    row, column = np.divmod(at.reshape(n, j), w)
     return np.stack([column, row], axis=-1).astype(np.float64), value
 
 
@@ -281,9 +282,9 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
     all_maps = joint_maps(heatmap_from_image, name="heatmap_from_image")
-    agreement, peaks = None, None
+    agreement = None
+    peaks = detected_peaks(heatmaps) if len(rows) and (match_sigma is not None or unflip_threshold > 0) else None
     if match_sigma is not None and len(rows):
-        peaks = detected_peaks(heatmaps)
         agreement = joint_agreement(peaks, all_maps, rows, conf, sigma_px=match_sigma)
         if unflip_threshold > 0:  # a net that saw the person mirrored still saw that person
             flip = list(FLIP)
@@ -300,7 +301,8 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
     amplitude = conf.take(ip, axis=0)
     if unflip_threshold > 0:
-        mirrored = mirrored_crops(heatmaps.take(ic, axis=0), mapped[..., :2], amplitude > 0, unflip_threshold)
+        mirrored = mirrored_crops((peaks[0].take(ic, axis=0), peaks[1].take(ic, axis=0)), mapped[..., :2],
+                                  amplitude > 0, unflip_threshold)
         if mirrored.any():
             heatmaps = np.array(heatmaps, dtype=np.float32)
             heatmaps[ic[mirrored]] = heatmaps[ic[mirrored]][:, list(FLIP)]
@@ -326,19 +328,17 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
 _LATERAL = np.array([j for j, mirror in enumerate(FLIP) if mirror != j])
 
 
-def mirrored_crops(detected: np.ndarray, centres: np.ndarray, present: np.ndarray, threshold: float,
+def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, present: np.ndarray, threshold: float,
                    ratio: float = 0.5) -> np.ndarray:
     """Per crop (N,) whether its net saw the person mirrored: over the left and right joints whose detected
-    peak (heatmaps (N, J, h, w)) is above `threshold` and whose feedback is `present` (N, J), with the
-    feedback's centres (N, J, 2) in heatmap px, the sum of distances of each peak to the feedback of its
-    mirror joint is below `ratio` times that to its own. A net seeing a person from behind can swap the
-    sides of the whole body; the other views, through the feedback, know which is which. One decision per
-    person keeps the sides consistent (fusing a mirrored detection joint by joint can put both ankles on one)."""
-    n, j, h, w = detected.shape
-    flat = detected.reshape(n, j, h * w)
-    arg = flat.argmax(axis=2)
-    peak = np.stack([arg % w, arg // w], axis=-1).astype(np.float64)
-    seen = np.take_along_axis(flat, arg[..., None], axis=2)[..., 0] > threshold
+    peak (`detected_peaks` of the crops: positions (N, J, 2), values (N, J)) is above `threshold` and whose
+    feedback is `present` (N, J), with the feedback's centres (N, J, 2) in heatmap px, the sum of distances of
+    each peak to the feedback of its mirror joint is below `ratio` times that to its own. A net seeing a
+    person from behind can swap the sides of the whole body; the other views, through the feedback, know
+    which is which. One decision per person keeps the sides consistent (fusing a mirrored detection joint by
+    joint can put both ankles on one)."""
+    peak, value = peaks
+    seen = value > threshold
     lateral, mirror = _LATERAL, np.array(FLIP)[_LATERAL]
     both = seen[:, lateral] & seen[:, mirror] & present[:, lateral] & present[:, mirror]
     own = np.linalg.norm(peak[:, lateral] - centres[:, lateral], axis=-1)

@@ -12,6 +12,7 @@ from typing import NamedTuple, Optional, Tuple
 import cv2
 import numpy as np
 
+from .argmax import first_argmax
 from .crops import joint_maps
 from .feedback import FeedbackJoints
 
@@ -51,38 +52,13 @@ def _peak_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
     return offsets, np.concatenate([grid, one, rows, 0.25 * inside, fixed, inside]).astype(np.float64)
 
 
-@functools.lru_cache(maxsize=8)
-def _row_origins(m: int, h: int) -> np.ndarray:
-    return np.arange(0, m * h, h)
-
-
-def _argmax(flat: np.ndarray, h: int, w: int) -> np.ndarray:
-    """`flat.argmax(axis=1)` of maps `flat` (M, h * w): each map's first maximum. numpy before 1.22 (the
-    board's 1.16) has no vectorised argmax: there it is found as the first row holding the map's maximum
-    (OpenCV's row maxima, then a short argmax), then the first column holding it in that row, in half the
-    time (19 us against 37 for 17 maps of 64 x 48; with numpy 2 argmax takes 5 us, OpenCV 4's row maxima 76).
-    Only float maps go OpenCV's way; NaN is no heatmap value (OpenCV's maximum skips it)."""
-    if _VECTORISED_ARGMAX or flat.dtype not in _OPENCV_FLOATS:
-        return flat.argmax(axis=1)
-    rows = flat.reshape(-1, w)
-    row = cv2.reduce(rows, 1, cv2.REDUCE_MAX).reshape(len(flat), h).argmax(axis=1)
-    column = rows.take(row + _row_origins(len(flat), h), axis=0).argmax(axis=1)
-    row *= w
-    row += column
-    return row
-
-
-_VECTORISED_ARGMAX = tuple(int(part) for part in np.__version__.split(".")[:2]) >= (1, 22)
-_OPENCV_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
-
-
 def _peaks(flat: np.ndarray, h: int, w: int, arg: Optional[np.ndarray] = None) -> Tuple[np.ndarray, ...]:
     """Peaks of maps `flat` (M, h * w): per map its peak's x, y, 1 and moment-table rows (5, M) float64 as
     `_peak_tables` has them, the same after the quarter-pixel step toward the higher neighbour (rows still
     whole numbers), its peak value (M,) float64 and its peak's flat index in `flat` (M,). `arg` (M,): the
     pixel of each map to take instead of its argmax."""
     offsets, pixel = _peak_tables(len(flat), h, w)
-    arg = _argmax(flat, h, w) if arg is None else arg
+    arg = first_argmax(flat, h, w) if arg is None else arg
     index = offsets + arg  # into flat.ravel()
     near = flat.take(index, mode="clip").astype(np.float64)
     at = pixel.take(arg, axis=1)

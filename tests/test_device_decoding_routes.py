@@ -5,6 +5,7 @@ with feedback fused in, and on maps with ties."""
 import helpers_device_media as media
 import numpy as np
 import pytest
+from edgepose.device import argmax as A
 from edgepose.device import crops as C
 from edgepose.device import heatmaps as H
 from edgepose.device.detector import Detector
@@ -60,11 +61,11 @@ def test_argmax_routes_agree_on_ties_and_plateaus(monkeypatch):
     maps[3, :, 63, 47] = 2.0                        # the last pixel
     for dtype in (np.float32, np.float64, np.int32):
         flat = maps.astype(dtype).reshape(-1, 64 * 48)
-        monkeypatch.setattr(H, "_VECTORISED_ARGMAX", False)
-        board = H._argmax(flat, 64, 48)
-        monkeypatch.setattr(H, "_VECTORISED_ARGMAX", True)
+        monkeypatch.setattr(A, "_VECTORISED_ARGMAX", False)
+        board = A.first_argmax(flat, 64, 48)
+        monkeypatch.setattr(A, "_VECTORISED_ARGMAX", True)
         np.testing.assert_array_equal(board, flat.argmax(axis=1))
-        np.testing.assert_array_equal(H._argmax(flat, 64, 48), flat.argmax(axis=1))
+        np.testing.assert_array_equal(A.first_argmax(flat, 64, 48), flat.argmax(axis=1))
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +108,7 @@ def test_real_heatmaps_decode_the_same_on_both_argmax_routes(real_heatmaps, monk
                              FeedbackGains())
     assert (applied.person >= 0).sum() >= 2  # feedback fused into most crops
     fused = H.postprocess(applied.heatmaps, image_from_heatmap, detected=maps, feedback=applied.joints)
-    monkeypatch.setattr(H, "_VECTORISED_ARGMAX", not H._VECTORISED_ARGMAX)
+    monkeypatch.setattr(A, "_VECTORISED_ARGMAX", not A._VECTORISED_ARGMAX)
     for again, before in ((H.postprocess(maps, image_from_heatmap), plain),
                           (H.postprocess(applied.heatmaps, image_from_heatmap, detected=maps,
                                          feedback=applied.joints), fused)):
