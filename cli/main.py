@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "edgepose.cli.backend_commands",
     "edgepose.cli.export_commands",
     "edgepose.cli.view_commands",
+    "edgepose.cli.zones_commands",
 ]
 
 

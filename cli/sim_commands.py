@@ -310,7 +310,7 @@ def tune_command(args) -> int:
     return 0
 
 
-SIM_RIGS = ["h36m", "shelf", "lab16", "large_room", "site64"]  # edgepose.sim.rigs.RIG_NAMES, without numpy here
+SIM_RIGS = ["h36m", "shelf", "lab16", "large_room", "site64", "corridor"]  # edgepose.sim.rigs.RIG_NAMES, without numpy here
 
 
 def register_sim(subparsers) -> None:

@@ -12,6 +12,9 @@ World frame: metres, z up, floor at z = 0 (the frame of ``edgepose.sim.scene``).
 - ``large_room``: the same 12x16 m room with 16 full-HD cameras (1920x1080, f = 1100 px) at 3 m along the
   walls; persons walk 2.5 m or more from the walls (hip centres 3.3 m), so they are 3 to 15 m from the cameras.
 - ``site64``: a 24x32 m hall with 64 such cameras at 3.5 m along the walls, for 12 persons (3 to 30 m).
+- ``corridor``: a long 8x48 m site with 24 such cameras at 3 m, 12 along each long wall (every 4 m, the two
+  walls offset by 2 m), each looking across and ahead along the corridor; persons walk 1.5 m or more from the
+  long walls (1.5 to 12 m from the cameras): the site `edgepose zones split` cuts into zones.
 """
 from typing import NamedTuple, Sequence, Tuple
 
@@ -120,7 +123,20 @@ def _site64(rng: np.random.RandomState) -> Rig:
     return _wall_rig("site64", (24.0, 32.0), 3.5, 64, 2.5, 7.0, rng)
 
 
-_BUILDERS = {"h36m": _h36m, "shelf": _shelf, "lab16": _lab16, "large_room": _large_room, "site64": _site64}
+def _corridor(rng: np.random.RandomState) -> Rig:
+    length, width, height, spacing = 48.0, 8.0, 3.0, 4.0
+    cams = []
+    for side, offset in ((-1.0, 0.0), (1.0, spacing / 2)):   # the two long walls, staggered
+        for x in np.arange(-length / 2 + spacing / 2 + offset - spacing / 4, length / 2, spacing)[:12]:
+            eye = np.array([x, side * width / 2, height])
+            target = np.array([x + side * 2.0, -side * 1.0, 0.9])   # across, 1 m past the centre line
+            cams.append(_camera(len(cams), (1920, 1080), 1100.0, (-0.05, 0.01, 0.0, 0.0, 0.0), eye, target, rng))
+    inset = 1.5
+    return Rig("corridor", CameraRig(cams), (-length / 2 + 0.5, -width / 2 + inset, length / 2 - 0.5, width / 2 - inset))
+
+
+_BUILDERS = {"h36m": _h36m, "shelf": _shelf, "lab16": _lab16, "large_room": _large_room, "site64": _site64,
+             "corridor": _corridor}
 RIG_NAMES = tuple(_BUILDERS)
 
 
