@@ -20,7 +20,10 @@ Three steps per instant, each a small function of its own:
   sum, because the zones' estimates share border views and are not independent.
 
 Links (zone, zone track id) -> global id expire `max_age_s` after the zone last published the track; a global
-id lives while any of its links does.
+id lives while any of its links does. A person none of whose zone tracks is linked yet (a zone track born
+again at a border, or the set lacks the message of the zone that tracks it) takes the id of a person lost at
+most `reacquire_s` ago whose centre, moved on by its velocity, is within `max_distance_m`: a zone's hiccup
+does not become a new identity.
 """
 from collections import deque
 from dataclasses import dataclass
@@ -133,6 +136,14 @@ def match_zones(a: Tracks, b: Tracks, params: MatchParams) -> List[Tuple[int, in
     return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < UNMATCHED]
 
 
+class Seen(NamedTuple):
+    """Where a global person was last published: time, centre (mean of its joints) and centre velocity."""
+
+    time_ns: int
+    centre: np.ndarray
+    velocity: np.ndarray
+
+
 class Link(NamedTuple):
     gid: int
     since_ns: int     # when this zone track took this global id
@@ -142,15 +153,19 @@ class Link(NamedTuple):
 class Merger:
     """The global ids and the merge of one set of zone messages into one Skeletons3D."""
 
-    def __init__(self, params: MatchParams = MatchParams(), *, max_age_s: float = 1.0):
+    def __init__(self, params: MatchParams = MatchParams(), *, max_age_s: float = 1.0, reacquire_s: float = 1.0):
         if not max_age_s > 0:
             raise ValueError(f"ids.max_age_s {max_age_s!r}: give a positive number of seconds, such as 1.0")
-        self.params, self.max_age_ns = params, int(max_age_s * 1e9)
+        if not 0 <= reacquire_s <= max_age_s:
+            raise ValueError(f"ids.reacquire_s {reacquire_s!r}: give 0 to ids.max_age_s ({max_age_s}) seconds")
+        self.params, self.max_age_ns, self.reacquire_ns = params, int(max_age_s * 1e9), int(reacquire_s * 1e9)
         self.links: Dict[Tuple[int, int], Link] = {}
+        self.seen: Dict[int, Seen] = {}
         self._previous: Dict[Tuple[int, int], Tuple[int, np.ndarray, np.ndarray]] = {}   # time, joints, conf
         self.next_gid = 1
         self.pairs = 0        # zone tracks paired with another zone's (persons seen in an overlap)
         self.relinked = 0     # zone tracks whose global id changed (a merge of two ids, or a release)
+        self.reacquired = 0   # persons without a link that took the id of a person lost nearby
 
     def _tracks(self, message: ZoneMessage, time_ns: int) -> Tracks:
         s = message.skeletons
@@ -193,9 +208,22 @@ class Merger:
             groups.setdefault(root(node), []).append(node)
         return list(groups.values())
 
-    def _assign_ids(self, keys: List[List[Tuple[int, int]]], time_ns: int) -> List[int]:
-        """A global id per person: its members' oldest link first; a person whose links are all taken by
-        persons with older ones (a released pair) or that has none gets a new id."""
+    def _reacquire(self, centres: np.ndarray, time_ns: int, taken: set) -> Dict[int, int]:
+        """Person index -> the global id of a person lost at most `reacquire_s` ago whose centre, moved on by
+        its velocity, lies within `max_distance_m` of the person's (one-to-one, nearest first)."""
+        lost = [(gid, seen) for gid, seen in self.seen.items()
+                if gid not in taken and 0 < time_ns - seen.time_ns <= self.reacquire_ns]
+        if not lost or not len(centres):
+            return {}
+        expected = np.array([seen.centre + seen.velocity * (time_ns - seen.time_ns) / 1e9 for _, seen in lost])
+        cost = np.linalg.norm(centres[:, None] - expected[None], axis=-1)
+        rows, cols = linear_sum_assignment(cost)
+        return {int(r): lost[c][0] for r, c in zip(rows, cols) if cost[r, c] <= self.params.max_distance_m}
+
+    def _assign_ids(self, keys: List[List[Tuple[int, int]]], centres: np.ndarray, time_ns: int) -> List[int]:
+        """A global id per person: its members' oldest link first; a person without one (new zone tracks only,
+        or links all taken by persons with older ones: a released pair) takes the id of a person lost nearby
+        (a zone's message missing from the set, a zone track born again at a border), else a new id."""
         claims = sorted((self.links[k].since_ns, self.links[k].gid, g) for g, members in enumerate(keys)
                         for k in members if k in self.links)
         gids: List[int] = [-1] * len(keys)
@@ -204,6 +232,10 @@ class Merger:
             if gids[g] < 0 and gid not in taken:
                 gids[g] = gid
                 taken.add(gid)
+        unassigned = [g for g in range(len(keys)) if gids[g] < 0]
+        for index, gid in self._reacquire(centres[unassigned], time_ns, taken).items():
+            gids[unassigned[index]] = gid
+            self.reacquired += 1
         for g, members in enumerate(keys):
             if gids[g] < 0:
                 gids[g], self.next_gid = self.next_gid, self.next_gid + 1
@@ -214,12 +246,21 @@ class Merger:
                 self.links[k] = Link(gids[g], old.since_ns if kept else time_ns, time_ns)
         return gids
 
+    def _remember(self, gids: Sequence[int], centres: np.ndarray, time_ns: int) -> None:
+        """Each published person's centre and its velocity (the mean of the last step's and the one before)."""
+        for gid, centre in zip(gids, centres):
+            before = self.seen.get(gid)
+            velocity = np.zeros(3)
+            if before is not None and time_ns > before.time_ns:
+                step = (centre - before.centre) / ((time_ns - before.time_ns) / 1e9)
+                velocity = 0.5 * (before.velocity + step)
+            self.seen[gid] = Seen(time_ns, centre, velocity)
+
     def merge(self, messages: Sequence[ZoneMessage]) -> Skeletons3D:
         """One set of zone messages (``ZoneSync.pop``) -> the site's persons with global ids."""
         time_ns = min(m.skeletons.time_ns for m in messages)
         tracks = [self._tracks(m, time_ns) for m in messages]
         groups = self._groups(tracks)
-        gids = self._assign_ids([[tracks[z].keys[p] for z, p in group] for group in groups], time_ns)
         J = messages[0].skeletons.joints.shape[1]
         joints, cov, conf = np.zeros((len(groups), J, 3)), np.zeros((len(groups), J, 6)), np.zeros((len(groups), J))
         for g, group in enumerate(groups):
@@ -230,6 +271,10 @@ class Merger:
             for m, (s, t, p) in enumerate(members):
                 use = best == m
                 joints[g, use], cov[g, use], conf[g, use] = t.joints[p, use], s.cov[p, use], s.conf[p, use]
+        present = conf > 0
+        centres = np.where(present[..., None], joints, 0.0).sum(axis=1) / np.maximum(present.sum(axis=1), 1)[:, None]
+        gids = self._assign_ids([[tracks[z].keys[p] for z, p in group] for group in groups], centres, time_ns)
+        self._remember(gids, centres, time_ns)
         self._expire(time_ns)
         capture: Dict[str, int] = {}
         for m in messages:
@@ -240,3 +285,4 @@ class Merger:
         oldest = time_ns - self.max_age_ns
         self.links = {k: v for k, v in self.links.items() if v.seen_ns >= oldest}
         self._previous = {k: v for k, v in self._previous.items() if v[0] >= oldest}
+        self.seen = {k: v for k, v in self.seen.items() if v.time_ns >= oldest}

@@ -58,6 +58,8 @@ MERGER_SCHEMA = {
     "ids": {
         "max_age_s": Field(1.0, number(0, 3600, low_open=True), "a zone track unpublished this long loses its "
                            "global id; a global id lives while any zone track holds it"),
+        "reacquire_s": Field(1.0, number(0, 3600), "a person with no linked zone track takes the id of a person "
+                             "lost at most this long ago near where it would be now (association.max_distance_m)"),
     },
     "output": {"jsonl": Field(None, optional(text), "also write the merged Skeletons3D as JSON lines here", True, True)},
     "logging": {

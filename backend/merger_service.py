@@ -5,21 +5,22 @@ Security as the backend's: in curve mode the merger is a CURVE client of every z
 their allow-lists, theirs in its config) and a CURVE server to its consumers (an allow-list folder).
 """
 import logging
-import signal
 import threading
 import time
 from collections import deque
-from typing import Any, Deque, Dict, List, Optional
+from typing import Any, Deque, Dict, Iterator, List, Optional, Sequence
 
 import numpy as np
 import zmq
 from edgepose.proto import keys, security
 from edgepose.proto.topics import MAX_MESSAGE_BYTES, SKELETONS_TOPIC, bind_endpoint
-from edgepose.proto.wire import WireError, decode_skeletons3d, encode_skeletons3d
+from edgepose.proto.wire import Skeletons3D, WireError, decode_skeletons3d, encode_skeletons3d
 
+from .evaluate import read_frames_jsonl
 from .jsonl import JsonlWriter
 from .merger import MatchParams, Merger, ZoneMessage, ZoneSync
 from .receiver import bind_socket
+from .service import run_until_signalled
 
 log = logging.getLogger(__name__)
 KEPT_TIMES = 100_000   # latency samples kept for the final summary (about an hour of sets at 30 Hz)
@@ -53,7 +54,7 @@ class MergerService:
         self.sync = ZoneSync(len(self.zones), max_skew_ns=int(sync["max_skew_s"] * 1e9),
                              max_wait_ns=int(sync["max_wait_s"] * 1e9),
                              zone_timeout_ns=int(sync["zone_timeout_s"] * 1e9))
-        self.merger = Merger(MatchParams(**config["association"]), max_age_s=config["ids"]["max_age_s"])
+        self.merger = Merger(MatchParams(**config["association"]), **config["ids"])
         self.jsonl = JsonlWriter(config["output"]["jsonl"]) if config["output"]["jsonl"] else None
         self.received = [0] * len(self.zones)
         self.malformed = [0] * len(self.zones)
@@ -118,7 +119,8 @@ class MergerService:
         return {"zones": self.zones, "received": list(self.received), "malformed": list(self.malformed),
                 "published": self.published, "unsendable": self.unsendable, "late": self.sync.late,
                 "overflow": self.sync.overflow, "incomplete_sets": self.sync.incomplete,
-                "pairs": self.merger.pairs, "relinked": self.merger.relinked, "global_ids": self.merger.next_gid - 1,
+                "pairs": self.merger.pairs, "relinked": self.merger.relinked, "reacquired": self.merger.reacquired,
+                "global_ids": self.merger.next_gid - 1,
                 "added_latency_ms": _percentiles(self.added_ms), "merge_ms": _percentiles(self.merge_ms)}
 
     def _log_stats(self) -> None:
@@ -158,20 +160,50 @@ class MergerService:
             self.jsonl.close()
 
 
+def skeletons_from_jsonl(path: str) -> List[Skeletons3D]:
+    """A zone backend's JSON lines output (`output.jsonl`, `edgepose replay --out`) as its Skeletons3D, in
+    time order (present joints get confidence 1: the format keeps the joints, not their confidences)."""
+    frames = sorted(read_frames_jsonl(path).values(), key=lambda f: f.t if f.t is not None else -1.0)
+    if any(f.t is None for f in frames):
+        raise ValueError(f"{path}: frames without a time 't': merge needs the times of the zones' outputs")
+    out = []
+    for f in frames:
+        present = np.all(np.isfinite(f.joints), axis=-1)
+        out.append(Skeletons3D(int(round(f.t * 1e9)), {}, f.ids, np.where(present[..., None], f.joints, 0.0),
+                               np.where(present[..., None], np.nan_to_num(f.cov), 0.0), present.astype(np.float64)))
+    return out
+
+
+def merge_recorded(config: Dict[str, Any], outputs: Sequence[Sequence[Skeletons3D]]) -> Iterator[Skeletons3D]:
+    """The merger over the zones' recorded outputs (one sequence per zone of the config, in its order), each
+    message received at its own time: the hand-over without the timing of live sockets."""
+    if len(outputs) != len(config["zones"]):
+        raise ValueError(f"{len(outputs)} recorded outputs for the {len(config['zones'])} zones of the merger "
+                         "config: give one per zone, in the config's order")
+    sync_section = config["sync"]
+    sync = ZoneSync(len(outputs), max_skew_ns=int(sync_section["max_skew_s"] * 1e9),
+                    max_wait_ns=int(sync_section["max_wait_s"] * 1e9),
+                    zone_timeout_ns=int(sync_section["zone_timeout_s"] * 1e9))
+    merger = Merger(MatchParams(**config["association"]), **config["ids"])
+    by_time: Dict[int, List[ZoneMessage]] = {}
+    for zone, output in enumerate(outputs):
+        for skeletons in output:
+            by_time.setdefault(skeletons.time_ns, []).append(ZoneMessage(zone, skeletons, skeletons.time_ns))
+    times = sorted(by_time)
+    for k, time_ns in enumerate(times):
+        for message in by_time[time_ns]:
+            sync.push(message)
+        now = times[k + 1] if k + 1 < len(times) else 1 << 62   # the clock reaches the next message's time
+        while True:
+            ready = sync.pop(now)
+            if ready is None:
+                break
+            yield merger.merge(ready)
+
+
 def run_merger(config: Dict[str, Any]) -> Dict[str, Any]:
     """Run until SIGINT or SIGTERM; returns the summary (counts, added latency)."""
     logging.getLogger("edgepose").setLevel(config["logging"]["level"])
     service = MergerService(config)
-
-    def stop(signum, _frame):
-        log.info("merger: %s, stopping", signal.Signals(signum).name)
-        service.stop_event.set()
-
-    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        service.run()
-    finally:
-        service.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    run_until_signalled(service, "merger")
     return service.summary()

@@ -170,14 +170,11 @@ class BackendService:
             self.recorder.close()
 
 
-def run_service(config: Dict[str, Any]) -> Dict[str, int]:
-    """Run until SIGINT or SIGTERM, then close the sockets and the output file; returns the final counts."""
-    logging.getLogger("edgepose").setLevel(config["logging"]["level"])
-    single_threaded_blas()
-    service = BackendService(config)
-
+def run_until_signalled(service, what: str) -> None:
+    """`service.run()` until SIGINT or SIGTERM sets its `stop_event`, then `service.close()`; the previous
+    signal handlers are restored after. `what` names the process in the log ("backend", "merger")."""
     def stop(signum, _frame):
-        log.info("backend: %s, stopping", signal.Signals(signum).name)
+        log.info("%s: %s, stopping", what, signal.Signals(signum).name)
         service.stop_event.set()
 
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -187,6 +184,14 @@ def run_service(config: Dict[str, Any]) -> Dict[str, int]:
         service.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+def run_service(config: Dict[str, Any]) -> Dict[str, int]:
+    """Run until SIGINT or SIGTERM, then close the sockets and the output file; returns the final counts."""
+    logging.getLogger("edgepose").setLevel(config["logging"]["level"])
+    single_threaded_blas()
+    service = BackendService(config)
+    run_until_signalled(service, "backend")
     log.info("backend: stopped after %d frame sets", service.sync.sets)
     return {"frame_sets": service.sync.sets, "received": service.receiver.received,
             "malformed": service.receiver.malformed, "failed_sets": service.failed_sets}

@@ -4,11 +4,10 @@ import json
 import os
 import sys
 
+from .backend_commands import LAYOUTS
 from .core_commands import bench_subparsers
 from .errors import CliError
 from .view_commands import connect_endpoint
-
-LAYOUTS = ("body25", "body25b", "coco17", "coco18")
 
 
 def register(subparsers) -> None:
@@ -47,6 +46,9 @@ def register(subparsers) -> None:
                     "overlap, hands persons over at the borders with one global id and publishes the site's "
                     "Skeletons3D (each person once) until SIGINT/SIGTERM.")
     merge.add_argument("--config", required=True, help="merger YAML (OUT/merger.yaml of `edgepose zones split`)")
+    merge.add_argument("--recorded", nargs="+", metavar="JSONL", help="merge the zones' recorded outputs instead "
+                       "(`edgepose replay --out` or output.jsonl of each zone, in the config's zone order); with --out")
+    merge.add_argument("--out", help="with --recorded: the merged JSON lines file")
     merge.add_argument("--json", action="store_true", help="print the final counts and latencies as JSON")
     merge.set_defaults(func=merge_command)
 
@@ -75,6 +77,8 @@ def register(subparsers) -> None:
     bench.add_argument("--fps", type=float, default=15.0, help="frame rate (default 15)")
     bench.add_argument("--seed", type=int, default=0, help="scene and detection seed (default 0)")
     bench.add_argument("--out", help="keep the recording, split, logs and outputs here (default: a temporary folder)")
+    bench.add_argument("--no-live", action="store_true", help="only the replayed run (`edgepose replay` per zone, "
+                       "`edgepose zones merge --recorded`), not the live processes")
     bench.add_argument("--json", action="store_true", help="print JSON")
     bench.set_defaults(func=bench_zones_command)
 
@@ -126,13 +130,37 @@ def merge_command(args) -> int:
     from edgepose.backend.merger_service import run_merger
     from edgepose.proto.config import ConfigError
     from edgepose.proto.keys import KeyFileError
+    if bool(args.recorded) != bool(args.out):
+        raise CliError("--recorded and --out go together: the zones' recorded outputs and the merged file")
     try:
-        summary = run_merger(load_merger_config(args.config))
+        config = load_merger_config(args.config)
+        summary = merge_recorded_command(config, args.recorded, args.out) if args.recorded else run_merger(config)
     except (ConfigError, KeyFileError, ValueError) as error:
         raise CliError(str(error)) from None
     if args.json:
         print(json.dumps(summary), flush=True)
+    elif args.recorded:
+        print("merge: %(sets)d sets, %(persons)d persons in total, %(global_ids)d global ids -> %(out)s" % summary,
+              file=sys.stderr)
     return 0
+
+
+def merge_recorded_command(config, paths, out):
+    """The merger over recorded zone outputs, written to `out`; returns its counts."""
+    from edgepose.backend.jsonl import JsonlWriter
+    from edgepose.backend.merger_service import merge_recorded, skeletons_from_jsonl
+    outputs = [skeletons_from_jsonl(path) for path in paths]
+    writer = JsonlWriter(out)
+    sets = persons = 0
+    ids = set()
+    try:
+        for merged in merge_recorded(config, outputs):
+            writer.write(merged)
+            sets, persons = sets + 1, persons + len(merged.ids)
+            ids.update(merged.ids.tolist())
+    finally:
+        writer.close()
+    return {"sets": sets, "persons": persons, "global_ids": len(ids), "out": out}
 
 
 def play_command(args) -> int:
@@ -182,7 +210,7 @@ def bench_zones_command(args) -> int:
         raise CliError("--seconds and --fps must be positive, got %g and %g" % (args.seconds, args.fps))
     try:
         result = zones_bench.run(zones=args.zones, persons=args.persons, seconds=args.seconds, fps=args.fps,
-                                 seed=args.seed, out=args.out)
+                                 seed=args.seed, out=args.out, live=not args.no_live)
     except (ValueError, RuntimeError) as error:
         raise CliError(str(error)) from None
     if args.json:

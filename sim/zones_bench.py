@@ -125,11 +125,73 @@ def _rewrite(path: str, **sections: Dict[str, Any]) -> None:
         yaml_text.dump(config, handle, default_flow_style=False)
 
 
-def run(*, zones: int, persons: int, seconds: float, fps: float, seed: int, out: str = None) -> Dict[str, Any]:
+def _replay_zones(out: str, split_dir: str, manifest: Dict[str, Any], recording_dir: str, fps: float) -> List[str]:
+    """Each zone by `edgepose replay` over its cameras' detections (a folder of links to them), all at once;
+    returns the outputs."""
+    runs, outputs = [], []
+    for zone in manifest["zones"]:
+        folder = os.path.join(split_dir, zone["name"])
+        pose = os.path.join(folder, "pose")
+        os.makedirs(pose, exist_ok=True)
+        for camera in zone["cameras"]:
+            os.symlink(os.path.join(recording_dir, "pose", camera + "_json"), os.path.join(pose, camera + "_json"))
+        outputs.append(os.path.join(folder, "replay.jsonl"))
+        runs.append(_start(["replay", "--calibration", os.path.join(folder, "calibration.toml"), "--openpose", pose,
+                            "--layout", LAYOUT, "--fps", f"{fps:g}", "--config", os.path.join(folder, "backend.yaml"),
+                            "--out", outputs[-1]], os.path.join(out, zone["name"] + "-replay.log")))
+    for process, zone in zip(runs, manifest["zones"]):
+        process.communicate()
+        if process.returncode:
+            raise RuntimeError(f"edgepose replay of {zone['name']} failed (see {out}/{zone['name']}-replay.log)")
+    return outputs
+
+
+def _merge_recorded(out: str, split_dir: str, outputs: List[str]) -> str:
+    merged = os.path.join(split_dir, "merged-replay.jsonl")
+    process = _start(["zones", "merge", "--config", os.path.join(split_dir, "merger.yaml"), "--recorded"] + outputs
+                     + ["--out", merged], os.path.join(out, "merge-recorded.log"))
+    process.communicate()
+    if process.returncode:
+        raise RuntimeError(f"edgepose zones merge --recorded failed (see {out}/merge-recorded.log)")
+    return merged
+
+
+def _live(out: str, split_dir: str, manifest: Dict[str, Any], split, rig, recording_dir: str, effective,
+          fps: float) -> Dict[str, Any]:
+    """One `edgepose backend run` per zone and `edgepose zones merge`, the detections played to them in real
+    time; returns the player's clock, the merger's summary and the backends' counts."""
+    for zone in manifest["zones"]:
+        _rewrite(os.path.join(split_dir, zone["config"]), output={"jsonl": zone["name"] + ".jsonl"})
+    _rewrite(os.path.join(split_dir, "merger.yaml"), output={"jsonl": "merged.jsonl"})
+    backends = [_start(["backend", "run", "--config", os.path.join(split_dir, z["config"]), "--json"],
+                       os.path.join(out, z["name"] + ".log")) for z in manifest["zones"]]
+    merger = _start(["zones", "merge", "--config", os.path.join(split_dir, "merger.yaml"), "--json"],
+                    os.path.join(out, "merger.log"))
+    try:
+        for process, zone in zip(backends, manifest["zones"]):
+            _wait_ready(process, os.path.join(out, zone["name"] + ".log"), "frames on")
+        _wait_ready(merger, os.path.join(out, "merger.log"), "merged skeletons on")
+        recording = load_openpose(os.path.join(recording_dir, "pose"), LAYOUT, [c.name for c in rig.cameras],
+                                  noise_model_from_config(effective))
+        targets = {rig.cameras[c].name: [z for z, zone in enumerate(split) if c in zone.cameras]
+                   for c in range(len(rig.cameras))}
+        endpoints = [z["endpoints"]["frames"].replace("*", "127.0.0.1") for z in manifest["zones"]]
+        clock = play(recording, {c.name: c.size for c in rig.cameras}, targets, endpoints, fps=fps,
+                     socket_security=SocketSecurity(PLAIN), progress=Progress("bench zones"))
+        time.sleep(DRAIN_S)
+    finally:
+        backend_out = [_stop(p) for p in backends]
+        merger_out = _stop(merger)
+    return {"player": clock, "merger": json.loads(merger_out.strip().splitlines()[-1]) if merger_out.strip() else {},
+            "backends": [json.loads(o.strip().splitlines()[-1]) if o.strip() else None for o in backend_out]}
+
+
+def run(*, zones: int, persons: int, seconds: float, fps: float, seed: int, out: str = None,
+        live: bool = True) -> Dict[str, Any]:
     """The run's figures (see `format_result`); keeps its files in `out` when given."""
     if out is None:
         with tempfile.TemporaryDirectory(prefix="edgepose-bench-zones-") as folder:
-            return run(zones=zones, persons=persons, seconds=seconds, fps=fps, seed=seed, out=folder)
+            return run(zones=zones, persons=persons, seconds=seconds, fps=fps, seed=seed, out=folder, live=live)
     rig = make_rig("corridor")
     scene = simulate(rig.area, persons=persons, seconds=seconds, fps=fps, seed=seed)
     recording_dir = os.path.join(out, "recording")
@@ -153,50 +215,46 @@ def run(*, zones: int, persons: int, seconds: float, fps: float, seed: int, out:
     manifest = write_split(split_dir, list(rig.cameras), split, base, effective, base_port=base_port,
                            merger_port=base_port + PORTS_PER_ZONE * zones, hosts=["127.0.0.1"],
                            severed_pairs=severed_overlap(split, overlap))
-    for zone in manifest["zones"]:
-        _rewrite(os.path.join(split_dir, zone["config"]), output={"jsonl": zone["name"] + ".jsonl"})
-    _rewrite(os.path.join(split_dir, "merger.yaml"), output={"jsonl": "merged.jsonl"})
-
-    backends = [_start(["backend", "run", "--config", os.path.join(split_dir, z["config"]), "--json"],
-                       os.path.join(out, z["name"] + ".log")) for z in manifest["zones"]]
-    merger = _start(["zones", "merge", "--config", os.path.join(split_dir, "merger.yaml"), "--json"],
-                    os.path.join(out, "merger.log"))
-    try:
-        for process, zone in zip(backends, manifest["zones"]):
-            _wait_ready(process, os.path.join(out, zone["name"] + ".log"), "frames on")
-        _wait_ready(merger, os.path.join(out, "merger.log"), "merged skeletons on")
-        names = [c.name for c in rig.cameras]
-        recording = load_openpose(os.path.join(recording_dir, "pose"), LAYOUT, names,
-                                  noise_model_from_config(effective))
-        targets = {rig.cameras[c].name: [z for z, zone in enumerate(split) if c in zone.cameras]
-                   for c in range(len(rig.cameras))}
-        endpoints = [z["endpoints"]["frames"].replace("*", "127.0.0.1") for z in manifest["zones"]]
-        clock = play(recording, {c.name: c.size for c in rig.cameras}, targets, endpoints, fps=fps,
-                     socket_security=SocketSecurity(PLAIN), progress=Progress("bench zones"))
-        time.sleep(DRAIN_S)
-    finally:
-        backend_out = [_stop(p) for p in backends]
-        merger_out = _stop(merger)
-    summary = json.loads(merger_out.strip().splitlines()[-1]) if merger_out.strip() else {}
-    start_ns, period_ns = clock["start_ns"], clock["period_ns"]
-    merged = _by_frame(os.path.join(split_dir, "merged.jsonl"), start_ns, period_ns)
-    own = _union([_by_frame(os.path.join(split_dir, z["name"] + ".jsonl"), start_ns, period_ns, (i + 1) * 1_000_000)
-                  for i, z in enumerate(manifest["zones"])])
     labels = zone_of_points(CameraRig(rig.cameras), split, hip_centres(scene.joints))
     crossings = border_crossings(labels, max(1, int(round(DWELL_S * fps))))
-    return {"rig": rig.name, "zones": zones, "persons": persons, "seconds": seconds, "fps": fps, "seed": seed,
-            "cameras_per_zone": [len(z["cameras"]) for z in manifest["zones"]],
-            "shared_per_zone": [len(z["shared"]) for z in manifest["zones"]],
-            "severed_overlap_pairs": manifest["severed_overlap_pairs"],
-            "merged": handover_report(merged, scene.joints, crossings, fps=fps),
-            "without_merger": handover_report(own, scene.joints, crossings, fps=fps),
-            "merger": summary, "player": clock, "backends": [o.strip().splitlines()[-1] if o.strip() else None
-                                                             for o in backend_out],
-            "load_average_1min": round(os.getloadavg()[0], 2), "out": out}
+    period_ns = int(round(1e9 / fps))
+
+    def report(merged_path: str, zone_paths: List[str], start_ns: int) -> Dict[str, Any]:
+        own = _union([_by_frame(path, start_ns, period_ns, (i + 1) * 1_000_000) for i, path in enumerate(zone_paths)])
+        return {"merged": handover_report(_by_frame(merged_path, start_ns, period_ns), scene.joints, crossings,
+                                          fps=fps),
+                "without_merger": handover_report(own, scene.joints, crossings, fps=fps)}
+
+    started = time.perf_counter()
+    replays = _replay_zones(out, split_dir, manifest, recording_dir, fps)
+    result = {"rig": rig.name, "zones": zones, "persons": persons, "seconds": seconds, "fps": fps, "seed": seed,
+              "cameras_per_zone": [len(z["cameras"]) for z in manifest["zones"]],
+              "shared_per_zone": [len(z["shared"]) for z in manifest["zones"]],
+              "severed_overlap_pairs": manifest["severed_overlap_pairs"],
+              "replayed": report(_merge_recorded(out, split_dir, replays), replays, 0),
+              "replay_wall_s": round(time.perf_counter() - started, 1), "out": out}
+    if live:
+        run_live = _live(out, split_dir, manifest, split, rig, recording_dir, effective, fps)
+        zone_paths = [os.path.join(split_dir, z["name"], z["name"] + ".jsonl") for z in manifest["zones"]]
+        result["live"] = dict(report(os.path.join(split_dir, "merged.jsonl"), zone_paths,
+                                     run_live["player"]["start_ns"]), **run_live)
+    result["load_average_1min"] = round(os.getloadavg()[0], 2)
+    return result
 
 
 def _number(value, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _report_lines(label: str, reports: Dict[str, Any]) -> List[str]:
+    lines = []
+    for key, who in (("merged", "merger"), ("without_merger", "zones alone")):
+        r = reports[key]
+        lines.append(f"{label} {who:>12s}: {r['crossings']} border crossings, identity changes {r['identity_changes']} "
+                     f"({r['identity_changes_at_crossings']} at crossings: {_number(r['changes_per_100_crossings'])} "
+                     f"per 100), duplicates {r['duplicates']} person-frames in {r['frames_with_duplicates']} of "
+                     f"{r['frames']} frames, recall {_number(r['recall'], 3)}")
+    return lines
 
 
 def format_result(result: Dict[str, Any]) -> str:
@@ -205,18 +263,17 @@ def format_result(result: Dict[str, Any]) -> str:
              f"{result['shared_per_zone']}; overlapping pairs in no zone {result['severed_overlap_pairs']}), "
              f"{result['persons']} persons, {result['seconds']:g} s at {result['fps']:g} fps, seed {result['seed']}; "
              f"load {result['load_average_1min']}"]
-    for key, label in (("merged", "merger"), ("without_merger", "zones alone")):
-        r = result[key]
-        lines.append(f"{label:>12s}: {r['crossings']} border crossings, identity changes {r['identity_changes']} "
-                     f"({r['identity_changes_at_crossings']} at crossings: {_number(r['changes_per_100_crossings'])} "
-                     f"per 100), duplicates {r['duplicates']} person-frames in {r['frames_with_duplicates']} of "
-                     f"{r['frames']} frames, recall {_number(r['recall'], 3)}")
-    m = result["merger"]
-    if m:
-        lines.append(f"merger added latency (zone message in -> merged set out): median "
-                     f"{_number(m['added_latency_ms']['median'])} ms, p90 {_number(m['added_latency_ms']['p90'])} ms; "
-                     f"merge step median {_number(m['merge_ms']['median'], 3)} ms; {m['published']} sets, "
-                     f"{m['incomplete_sets']} incomplete, {m['late']} late")
-    p = result["player"]
-    lines.append(f"player: {p['frames']} frames, behind on {p['frames_behind']}, {p['dropped']} dropped")
+    lines += _report_lines("replayed", result["replayed"])
+    live = result.get("live")
+    if live:
+        lines += _report_lines("live    ", live)
+        m = live["merger"]
+        if m:
+            lines.append(f"merger added latency (zone message in -> merged set out): median "
+                         f"{_number(m['added_latency_ms']['median'])} ms, p90 {_number(m['added_latency_ms']['p90'])} "
+                         f"ms; merge step median {_number(m['merge_ms']['median'], 3)} ms, p90 "
+                         f"{_number(m['merge_ms']['p90'], 3)} ms; {m['published']} sets, {m['incomplete_sets']} "
+                         f"incomplete, {m['late']} late zone messages")
+        p = live["player"]
+        lines.append(f"player: {p['frames']} frames, behind on {p['frames_behind']}, {p['dropped']} dropped")
     return "\n".join(lines)
