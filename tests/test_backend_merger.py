@@ -13,6 +13,8 @@ import time
 import numpy as np
 import pytest
 import zmq
+from edgepose.backend.evaluate import read_frames_jsonl
+from edgepose.backend.jsonl import JsonlWriter
 from edgepose.backend.merger import MatchParams, Merger, ZoneMessage, ZoneSync
 from edgepose.proto import keys, security
 from edgepose.proto.joints import NUM_JOINTS
@@ -194,3 +196,40 @@ def test_a_set_waits_for_a_zone_heard_lately_and_goes_out_without_it_after_max_w
     assert [m.zone for m in sync.pop(t + 150_000_000)] == [0]  # ... but not past max_wait
     sync.push(ZoneMessage(1, skeletons(t, []), t + 160_000_000))
     assert sync.pop(t + 160_000_000) is None and sync.late == 1   # its message came after the set went out
+
+
+def test_a_person_missing_from_its_zone_keeps_its_id_when_another_zone_track_takes_over_nearby():
+    merger = Merger(MatchParams(max_distance_m=0.5), max_age_s=1.0, reacquire_s=1.0)
+    t = 10 ** 9
+    first = merger.merge([ZoneMessage(0, skeletons(t, [(1, 0.0, 0.0)], noise_m=0.0), t)])
+    t += PERIOD_NS   # zone 1's message did not come; zone 2 starts its own track there, and sees a stranger
+    later = merger.merge([ZoneMessage(1, skeletons(t, [(7, 0.05, 0.0), (8, 5.0, 0.0)], noise_m=0.0), t)])
+    assert later.ids[0] == first.ids[0] and later.ids[1] != first.ids[0]
+    assert merger.reacquired == 1
+
+
+def test_merge_recorded_zone_outputs(tmp_path):
+    """`edgepose zones merge --recorded`: the zones' JSON lines (as `edgepose replay` writes them) merged
+    offline: three persons every frame, the walker under one id."""
+    writers = [JsonlWriter(str(tmp_path / f"zone{z}.jsonl")) for z in (1, 2)]
+    for step in range(121):
+        _, zone1, zone2 = walk_scene(step)
+        for writer, persons in zip(writers, (zone1, zone2)):
+            writer.write(skeletons(10 ** 9 + step * PERIOD_NS, persons), frame=step)
+    for writer in writers:
+        writer.close()
+    (tmp_path / "merger.yaml").write_text("zones:\n- {name: zone1, skeletons: 'tcp://127.0.0.1:1'}\n"
+                                          "- {name: zone2, skeletons: 'tcp://127.0.0.1:2'}\nsecurity: {mode: plain}\n")
+    run = subprocess.run([sys.executable, "-m", "edgepose.cli", "zones", "merge", "--config",
+                          str(tmp_path / "merger.yaml"), "--recorded", str(tmp_path / "zone1.jsonl"),
+                          str(tmp_path / "zone2.jsonl"), "--out", str(tmp_path / "merged.jsonl"), "--json"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    frames = sorted(read_frames_jsonl(str(tmp_path / "merged.jsonl")).values(), key=lambda f: f.t)
+    assert len(frames) == 121 and all(len(f.ids) == 3 for f in frames)
+    walker = set()
+    for step, frame in enumerate(frames):
+        x = walk_scene(step)[0]
+        centres = np.nanmean(frame.joints, axis=1)[:, 0] - BODY[:, 0].mean()
+        walker.add(int(frame.ids[np.argmin(np.abs(centres - x))]))
+    assert len(walker) == 1 and json.loads(run.stdout)["global_ids"] == 3
