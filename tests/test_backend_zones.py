@@ -2,17 +2,20 @@
 camera in exactly one zone, each zone connected, border cameras shared both ways between neighbours, the same
 split on every run; and `edgepose zones split` writing configs the backend and the merger load as they are."""
 import json
+import socket
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+import zmq
 from edgepose.backend.merger_config import load_merger_config
 from edgepose.backend.overlap import camera_overlap
 from edgepose.backend.zones import split_zones
 from edgepose.proto.calibration import load_calibration, save_calibration
 from edgepose.proto.camera import CameraRig
 from edgepose.proto.config import load_backend_config
+from edgepose.proto.wire import decode_frame2d
 from edgepose.sim.rigs import make_rig
 from scipy.sparse.csgraph import connected_components
 
@@ -103,3 +106,45 @@ def test_split_refuses_more_zones_than_cameras(site, tmp_path):
     run = subprocess.run([sys.executable, "-m", "edgepose.cli", "zones", "split", "--calibration", path,
                           "--zones", str(len(rig) + 1), "--out", str(tmp_path / "x")], capture_output=True, text=True)
     assert run.returncode == 2 and f"give 1 to {len(rig)}" in run.stderr
+
+
+def test_play_sends_each_camera_to_every_zone_that_holds_it(site, tmp_path):
+    """`edgepose zones play` against PULL sockets bound where the zone backends would be: each zone gets the
+    frames of its own and its shared cameras, no others."""
+    path, _, volume = site
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        base = 20000 + s.getsockname()[1] % 20000
+    (tmp_path / "base.yaml").write_text(f"association: {{volume_m: {volume}}}\nsecurity: {{mode: plain}}\n")
+    split = subprocess.run([sys.executable, "-m", "edgepose.cli", "zones", "split", "--calibration", path, "--zones",
+                            "3", "--config", str(tmp_path / "base.yaml"), "--out", str(tmp_path / "split"),
+                            "--base-port", str(base), "--json"], capture_output=True, text=True)
+    assert split.returncode == 0, split.stderr
+    manifest = json.loads(split.stdout)
+    sim = subprocess.run([sys.executable, "-m", "edgepose.cli", "sim", "detections", "--calibration", path,
+                          "--area=-20,-2,20,2", "--persons", "2", "--seconds", "0.5", "--fps", "10",
+                          "--out", str(tmp_path / "rec")], capture_output=True, text=True)
+    assert sim.returncode == 0, sim.stderr
+    context = zmq.Context()
+    pulls = []
+    for zone in manifest["zones"]:
+        pull = context.socket(zmq.PULL)
+        pull.setsockopt(zmq.LINGER, 0)
+        pull.bind(zone["endpoints"]["frames"].replace("*", "127.0.0.1"))
+        pulls.append(pull)
+    play = subprocess.run([sys.executable, "-m", "edgepose.cli", "zones", "play", "--split", str(tmp_path / "split"),
+                           "--openpose", str(tmp_path / "rec" / "pose"), "--layout", "coco17", "--fps", "10", "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert play.returncode == 0, play.stderr
+    try:
+        for pull, zone in zip(pulls, manifest["zones"]):
+            seen = {}
+            while pull.poll(1000):
+                frame = decode_frame2d(pull.recv())
+                seen.setdefault(frame.sensor_id, set()).add(frame.seq)
+            assert sorted(seen) == sorted(zone["cameras"]), zone["name"]
+            assert all(seqs == set(range(5)) for seqs in seen.values())
+    finally:
+        for pull in pulls:
+            pull.close()
+        context.term()
