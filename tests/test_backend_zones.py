@@ -1,6 +1,7 @@
 """The zone split on a simulated site's calibration (the corridor rig, written to TOML and read back): every
 camera in exactly one zone, each zone connected, border cameras shared both ways between neighbours, the same
-split on every run; and `edgepose zones split` writing configs the backend and the merger load as they are."""
+split on every run; `edgepose zones split` writing configs the backend and the merger load as they are; and
+`edgepose zones play` sending each camera to the zones that hold it, over real sockets."""
 import json
 import socket
 import subprocess
