@@ -40,7 +40,8 @@ MERGER_SCHEMA = {
     },
     "sync": {
         "max_skew_s": Field(0.02, number(0, 10), "zone messages this close to a set's time belong to it"),
-        "max_wait_s": Field(0.1, number(0, 10), "longest a set waits for the other zones' messages"),
+        "max_wait_s": Field(0.25, number(0, 10), "longest a set waits for the other zones' messages after its first "
+                            "(paid only when a zone is late: above the spread of the zone backends' latencies)"),
         "zone_timeout_s": Field(2.0, number(0, 3600, low_open=True), "a zone silent this long is not waited for"),
     },
     "association": {
