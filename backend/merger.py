@@ -95,8 +95,8 @@ class MatchParams:
     gate_sigmas: float = 3.0
     max_distance_m: float = 0.5
     release_m: float = 1.0
-    sigma_floor_m: float = 0.05
-    min_joints: int = 4
+    sigma_floor_m: float = 0.1
+    min_joints: int = 2
     max_extrapolation_s: float = 0.1
 
 

@@ -50,9 +50,11 @@ MERGER_SCHEMA = {
         "max_distance_m": Field(0.5, number(0, 100, low_open=True), "... and largest mean joint distance, metres"),
         "release_m": Field(1.0, number(0, 100, low_open=True), "two zone tracks with one global id stay one person "
                            "until their mean joint distance exceeds this (hysteresis at the borders)"),
-        "sigma_floor_m": Field(0.05, number(0, 10, low_open=True), "added in quadrature to each zone's joint sigmas, metres (the "
-                               "zones share border cameras: their errors are correlated)"),
-        "min_joints": Field(4, positive_int, "joints two zone tracks must both have to be compared"),
+        "sigma_floor_m": Field(0.1, number(0, 10, low_open=True), "added in quadrature to each zone's joint sigmas, metres (the "
+                               "zones share border cameras, so their errors are correlated; a zone's estimate at the "
+                               "edge of its cameras' views is often further off than its covariance says)"),
+        "min_joints": Field(2, positive_int, "joints two zone tracks must both have to be compared (a zone may see "
+                            "only a few joints of a person at the edge of its views)"),
         "max_extrapolation_s": Field(0.1, number(0, 10), "a zone track is brought to the set's time by its velocity "
                                      "over at most this gap"),
     },
