@@ -67,10 +67,12 @@ def register(subparsers) -> None:
 
     bench = bench_subparsers(subparsers).add_parser(
         "zones", help="hand-over across zones end to end: sim -> split -> one backend per zone -> merger",
-        description="Simulates persons in the 8 x 48 m corridor rig, splits it into zones, runs one `edgepose "
-                    "backend run` per zone and `edgepose zones merge` as processes on loopback, plays the "
-                    "detections to them in real time and reports duplicate persons, identity changes per border "
-                    "crossing and the merger's added latency, beside the zones' own outputs without a merger.")
+        description="Simulates persons in the 8 x 48 m corridor rig and splits it into zones; then (replayed) "
+                    "one `edgepose replay` per zone and `edgepose zones merge --recorded`, and (live) one "
+                    "`edgepose backend run` per zone and `edgepose zones merge` as processes on loopback with the "
+                    "detections played to them in real time. Reports duplicate persons, identity changes per "
+                    "border crossing and (live) the merger's added latency, beside the zones' own outputs "
+                    "taken together without a merger.")
     bench.add_argument("--zones", type=int, default=3, help="zones (default 3)")
     bench.add_argument("--persons", type=int, default=10, help="persons (default 10)")
     bench.add_argument("--seconds", type=float, default=60.0, help="length, played in real time (default 60)")
