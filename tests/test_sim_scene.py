@@ -107,12 +107,19 @@ def test_look_at_points_the_optical_axis_at_the_target():
 def test_rigs_see_the_persons_of_their_area(name):
     rig = make_rig(name)
     expected = {"h36m": (4, (1000, 1000)), "shelf": (5, (1032, 776)), "lab16": (16, (640, 480)),
-                "large_room": (16, (1920, 1080)), "site64": (64, (1920, 1080))}[name]
+                "large_room": (16, (1920, 1080)), "site64": (64, (1920, 1080)),
+                "corridor": (24, (1920, 1080))}[name]
     assert len(rig.cameras) == expected[0]
     assert all(c.size == expected[1] for c in rig.cameras)
     scene = simulate(rig.area, persons=3, seconds=5.0, seed=1)
     seen = np.stack([c.in_front(scene.joints) & c.in_image(c.project(scene.joints)) for c in rig.cameras])
-    assert np.all(seen.mean(axis=(1, 2, 3)) > 0.3)  # every camera watches the area
+    if name == "corridor":   # a long site: each camera watches its stretch, a few persons are not everywhere
+        x0, y0, x1, y1 = rig.area
+        grid = np.stack(np.meshgrid(np.linspace(x0, x1, 97), np.linspace(y0, y1, 9), [1.0]), -1).reshape(-1, 3)
+        stretch = np.stack([c.in_front(grid) & c.in_image(c.project(grid)) for c in rig.cameras])
+        assert np.all(stretch.mean(axis=1) > 0.02)   # the two end cameras look at the end walls: 5 %
+    else:
+        assert np.all(seen.mean(axis=(1, 2, 3)) > 0.3)  # every camera watches the area
     assert np.mean(seen.sum(axis=0) >= 2) > 0.97  # and nearly every joint is in two views or more
     assert make_rig(name).cameras[0].K.tolist() == rig.cameras[0].K.tolist()
 
