@@ -6,7 +6,7 @@ Three steps per instant, each a small function of its own:
 - ``ZoneSync`` groups the zones' messages by time (as ``sync.FrameSync`` groups the sensors' frames): a set is
   complete when every zone heard from lately has delivered a message within `max_skew` of the set's time,
   or when `max_wait` has passed since the set's first message arrived.
-- ``match_zones`` pairs the persons two zones see in their overlap: the zone backends' tracks, brought to the
+- ``pair_costs`` and ``Merger._groups`` pair the persons two zones see in their overlap: the zone backends' tracks, brought to the
   set's time by their own velocity, compared by the mean over common joints of the Mahalanobis distance with
   the sum of the two zones' covariances (plus `sigma_floor_m` each, in quadrature: the two zones share border
   cameras, so their errors are correlated and their covariances alone overstate the certainty), gated by
@@ -97,6 +97,7 @@ class MatchParams:
     release_m: float = 1.0
     sigma_floor_m: float = 0.1
     min_joints: int = 2
+    absorb_m: float = 0.25
     max_extrapolation_s: float = 0.1
 
 
@@ -125,15 +126,6 @@ def pair_costs(a: Tracks, b: Tracks, params: MatchParams) -> np.ndarray:
     fresh = (mean_sigmas <= params.gate_sigmas) & (mean_m <= params.max_distance_m)
     allowed = (count >= params.min_joints) & (fresh | (linked & (mean_m <= params.release_m)))
     return np.where(allowed, mean_m, UNMATCHED)
-
-
-def match_zones(a: Tracks, b: Tracks, params: MatchParams) -> List[Tuple[int, int]]:
-    """One-to-one pairs (index in a, index in b) of the persons two zones both see."""
-    if not len(a.keys) or not len(b.keys):
-        return []
-    cost = pair_costs(a, b, params)
-    rows, cols = linear_sum_assignment(cost)
-    return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < UNMATCHED]
 
 
 class Seen(NamedTuple):
@@ -166,6 +158,7 @@ class Merger:
         self.pairs = 0        # zone tracks paired with another zone's (persons seen in an overlap)
         self.relinked = 0     # zone tracks whose global id changed (a merge of two ids, or a release)
         self.reacquired = 0   # persons without a link that took the id of a person lost nearby
+        self.absorbed = 0     # lone zone tracks that joined a person (a zone's second track of one body)
 
     def _tracks(self, message: ZoneMessage, time_ns: int) -> Tracks:
         s = message.skeletons
@@ -185,28 +178,59 @@ class Merger:
         gids = np.array([self.links[k].gid if k in self.links else -1 for k in keys], dtype=np.int64)
         return Tracks(keys, joints, unpack(s.cov), conf, gids)
 
+    def _same_body(self, tracks: Sequence[Tracks], a: List[Tuple[int, int]], b: List[Tuple[int, int]]) -> bool:
+        """Whether persons a and b (lists of (zone, index)) may be one: their tracks of a common zone (one zone
+        backend publishing one person twice) lie within `absorb_m` of each other (two bodies cannot)."""
+        for za, pa in a:
+            for zb, pb in b:
+                if za == zb:
+                    t = tracks[za]
+                    both = (t.conf[pa] > 0) & (t.conf[pb] > 0)
+                    gap = np.linalg.norm(t.joints[pa] - t.joints[pb], axis=-1)[both]
+                    if len(gap) < self.params.min_joints or gap.mean() > self.params.absorb_m:
+                        return False
+        return True
+
     def _groups(self, tracks: Sequence[Tracks]) -> List[List[Tuple[int, int]]]:
-        """Persons as lists of (zone position in `tracks`, person index), at most one per zone."""
-        group_of = {(z, p): (z, p) for z, t in enumerate(tracks) for p in range(len(t.keys))}
+        """Persons as lists of (zone position in `tracks`, person index): zone tracks paired one-to-one across
+        zones by Hungarian on ``pair_costs``; a pair whose persons already hold tracks of one zone joins them
+        only when those tracks are one body (``_same_body``), and so does a track left alone with the person
+        of its nearest track of another zone: a zone backend that publishes a person twice (two tracks at the
+        edge of its views) must not make the merger publish it twice."""
+        members = {(z, p): [(z, p)] for z, t in enumerate(tracks) for p in range(len(t.keys))}
+        root = {node: node for node in members}
 
-        def root(node):
-            while group_of[node] != node:
-                node = group_of[node]
-            return node
+        def join(a, b) -> None:
+            ra, rb = root[a], root[b]
+            if ra == rb:
+                return
+            for node in members[rb]:
+                root[node] = ra
+            members[ra] += members.pop(rb)
 
-        zones_in = {node: {node[0]} for node in group_of}
+        costs: Dict[Tuple[int, int], np.ndarray] = {}
         for za in range(len(tracks)):
             for zb in range(za + 1, len(tracks)):
-                for pa, pb in match_zones(tracks[za], tracks[zb], self.params):
-                    ra, rb = root((za, pa)), root((zb, pb))
-                    if ra != rb and not zones_in[ra] & zones_in[rb]:
-                        group_of[rb] = ra
-                        zones_in[ra] |= zones_in.pop(rb)
-                        self.pairs += 1
-        groups: Dict[Tuple[int, int], List[Tuple[int, int]]] = {}
-        for node in sorted(group_of):
-            groups.setdefault(root(node), []).append(node)
-        return list(groups.values())
+                if not len(tracks[za].keys) or not len(tracks[zb].keys):
+                    continue
+                costs[za, zb] = cost = pair_costs(tracks[za], tracks[zb], self.params)
+                for pa, pb in zip(*linear_sum_assignment(cost)):
+                    a, b = (za, int(pa)), (zb, int(pb))
+                    if cost[pa, pb] < UNMATCHED and self._same_body(tracks, members[root[a]], members[root[b]]):
+                        self.pairs += root[a] != root[b]
+                        join(a, b)
+        for node in [n for n, group in members.items() if len(group) == 1]:
+            z, p = node
+            nearest = [(cost[p, q], (zb, q)) for (za, zb), cost in costs.items() if za == z
+                       for q in range(cost.shape[1])]
+            nearest += [(cost[q, p], (za, q)) for (za, zb), cost in costs.items() if zb == z
+                        for q in range(cost.shape[0])]
+            best_cost, best = min(nearest, default=(UNMATCHED, None))
+            if best_cost < UNMATCHED and root[best] != node and \
+                    self._same_body(tracks, [node], members[root[best]]):
+                join(best, node)
+                self.absorbed += 1
+        return [sorted(group) for _, group in sorted(members.items())]
 
     def _reacquire(self, centres: np.ndarray, time_ns: int, taken: set) -> Dict[int, int]:
         """Person index -> the global id of a person lost at most `reacquire_s` ago whose centre, moved on by

@@ -55,6 +55,8 @@ MERGER_SCHEMA = {
                                "edge of its cameras' views is often further off than its covariance says)"),
         "min_joints": Field(2, positive_int, "joints two zone tracks must both have to be compared (a zone may see "
                             "only a few joints of a person at the edge of its views)"),
+        "absorb_m": Field(0.25, number(0, 10, low_open=True), "two tracks of one zone within this mean joint "
+                          "distance are one body published twice by the zone (two bodies cannot be this close)"),
         "max_extrapolation_s": Field(0.1, number(0, 10), "a zone track is brought to the set's time by its velocity "
                                      "over at most this gap"),
     },

@@ -120,6 +120,7 @@ class MergerService:
                 "published": self.published, "unsendable": self.unsendable, "late": self.sync.late,
                 "overflow": self.sync.overflow, "incomplete_sets": self.sync.incomplete,
                 "pairs": self.merger.pairs, "relinked": self.merger.relinked, "reacquired": self.merger.reacquired,
+                "absorbed": self.merger.absorbed,
                 "global_ids": self.merger.next_gid - 1,
                 "added_latency_ms": _percentiles(self.added_ms), "merge_ms": _percentiles(self.merge_ms)}
 
