@@ -233,3 +233,13 @@ def test_merge_recorded_zone_outputs(tmp_path):
         centres = np.nanmean(frame.joints, axis=1)[:, 0] - BODY[:, 0].mean()
         walker.add(int(frame.ids[np.argmin(np.abs(centres - x))]))
     assert len(walker) == 1 and json.loads(run.stdout)["global_ids"] == 3
+
+
+def test_a_zone_publishing_one_body_twice_gives_one_person_but_two_close_bodies_stay_two():
+    t = 10 ** 9
+    twice = [ZoneMessage(0, skeletons(t, [(1, 0.0, 0.0), (2, 0.05, 0.0)], noise_m=0.0), t),
+             ZoneMessage(1, skeletons(t, [(7, 0.02, 0.0)], noise_m=0.0), t)]
+    assert len(Merger().merge(twice).ids) == 1
+    close = [ZoneMessage(0, skeletons(t, [(1, 0.0, 0.0), (2, 0.45, 0.0)], noise_m=0.0), t),
+             ZoneMessage(1, skeletons(t, [(7, 0.02, 0.0)], noise_m=0.0), t)]
+    assert len(Merger().merge(close).ids) == 2
