@@ -12,6 +12,7 @@ from typing import Any, Deque, Dict, Iterator, List, Optional, Sequence
 
 import numpy as np
 import zmq
+from edgepose.auth.authenticator import start_authenticator
 from edgepose.proto import keys, security
 from edgepose.proto.topics import MAX_MESSAGE_BYTES, SKELETONS_TOPIC, bind_endpoint
 from edgepose.proto.wire import Skeletons3D, WireError, decode_skeletons3d, encode_skeletons3d
@@ -42,8 +43,8 @@ class MergerService:
         self.log_interval_s = float(config["logging"]["interval_s"])
         section = config["security"]
         self.security = security.load_security(section["mode"], section["secret_key"], "merger")
-        self.auth = security.start_authenticator(self.context, self.security, section["allowed_keys_dir"],
-                                                 "merger", self.log_interval_s)
+        self.auth = start_authenticator(self.context, self.security, section["allowed_keys_dir"],
+                                        "merger", self.log_interval_s)
         self.subs: List[zmq.Socket] = [self._subscribe(zone) for zone in config["zones"]]
         self.pub = bind_socket(self.context, zmq.PUB, bind_endpoint(config["endpoints"]["skeletons"],
                                                                     not self.security.curve),

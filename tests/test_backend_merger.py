@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 import zmq
+from edgepose.auth.authenticator import start_authenticator
 from edgepose.backend.evaluate import read_frames_jsonl
 from edgepose.backend.jsonl import JsonlWriter
 from edgepose.backend.merger import MatchParams, Merger, ZoneMessage, ZoneSync
@@ -63,12 +64,13 @@ def merger(request, tmp_path):
     if mode == "curve":
         for name, folder in (("zone", "keys"), ("merger", "keys"), ("consumer", "keys")):
             keys.generate_keypair(name, str(tmp_path / folder))
-        for name, folder in (("merger", "zone_allowed"), ("consumer", "merger_allowed")):
-            os.makedirs(tmp_path / folder, exist_ok=True)
-            (tmp_path / folder / f"{name}.key").write_text((tmp_path / "keys" / f"{name}.key").read_text())
+        for name, folder in (("merger", "zone_allowed"), ("consumer", "merger_allowed")):   # both as consumers
+            for role in ("sensors", "consumers"):
+                os.makedirs(tmp_path / folder / role, exist_ok=True)
+            (tmp_path / folder / "consumers" / f"{name}.key").write_text((tmp_path / "keys" / f"{name}.key").read_text())
         zone_security = security.load_security("curve", str(tmp_path / "keys" / "zone.key_secret"), "test zones")
         consumer_security = security.load_security("curve", str(tmp_path / "keys" / "consumer.key_secret"), "test")
-        auth = security.start_authenticator(context, zone_security, str(tmp_path / "zone_allowed"), "test zones")
+        auth = start_authenticator(context, zone_security, str(tmp_path / "zone_allowed"), "test zones")
         server_key = keys.load_public_key(str(tmp_path / "keys" / "merger.key"))
         lines = [f"  secret_key: {tmp_path / 'keys' / 'merger.key_secret'}",
                  f"  allowed_keys_dir: {tmp_path / 'merger_allowed'}"]
@@ -76,7 +78,7 @@ def merger(request, tmp_path):
     for port in ports[:2]:
         pub = context.socket(zmq.PUB)
         pub.setsockopt(zmq.LINGER, 0)
-        security.secure_server(pub, zone_security)
+        security.secure_server(pub, zone_security, domain="skeletons")   # as a zone backend's skeletons
         pub.bind(f"tcp://127.0.0.1:{port}")
         zones.append(pub)
     zone_key = f", server_key: {tmp_path / 'keys' / 'zone.key'}" if mode == "curve" else ""
