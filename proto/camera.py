@@ -233,6 +233,7 @@ class CameraRig:
             raise CameraError(f"camera names must be unique, got {names!r}")
         self.cameras: List[Camera] = cameras
         self.names = names
+        self._positions = {name: i for i, name in enumerate(names)}   # index() once per frame of every set
         self.K = np.stack([c.K for c in cameras])
         self.dist = np.stack([c.dist for c in cameras])
         self.R = np.stack([c.R for c in cameras])
@@ -251,8 +252,8 @@ class CameraRig:
     def index(self, name: str) -> int:
         """Position of the camera called `name`."""
         try:
-            return self.names.index(name)
-        except ValueError:
+            return self._positions[name]
+        except KeyError:
             raise CameraError(f"no camera named {name!r} in the rig; cameras are {self.names!r}") from None
 
     @property
