@@ -15,12 +15,12 @@ from edgepose.proto import security, wire
 
 from .clock import ClockWatch
 from .crop_tracker import CropTracker
-from .feedback import FeedbackGains
 from .feedback_receiver import FeedbackReceiver
 from .memory import release_freed_memory
-from .pipeline import CropPoseStage, FeedbackSettings, HeatmapSettings, SensorPipeline
+from .pipeline import CropPoseStage, SensorPipeline
 from .sdnotify import Notifier, WatchdogPinger
 from .sender import FrameSender
+from .settings import feedback_settings, heatmap_settings
 from .sources import Frame, LatestFrameSource, open_source
 from .zmq_context import ClosingContext
 
@@ -267,22 +267,6 @@ def pipeline_factory(config: Dict[str, object]) -> Callable[[object, object, int
                               model_set_id=models_id, heatmap=heatmap_settings(config),
                               feedback=feedback_settings(config) if feedback["enabled"] else None)
     return pipeline
-
-
-def heatmap_settings(config: Dict[str, object]) -> HeatmapSettings:
-    heat = config["heatmap"]
-    return HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"], heat["cov_window"], heat["cov_scale"])
-
-
-def feedback_settings(config: Dict[str, object]) -> FeedbackSettings:
-    feedback = config["feedback"]
-    return FeedbackSettings(max_age_s=feedback["max_age_s"], min_iou=feedback["min_iou"],
-                            match_sigma_px=feedback["match_sigma_px"], min_agreement=feedback["min_agreement"],
-                            protect_conf=feedback["protect_conf"],
-                            sigma_floor_px=feedback["sigma_floor_px"], sigma_cap_px=feedback["sigma_cap_px"],
-                            gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]),
-                            conf_share=feedback["conf_share"], snap_px=feedback["snap_px"],
-                            unflip_threshold=feedback["unflip_threshold"])
 
 
 def apply_live(pipeline: SensorPipeline, config: Dict[str, object]) -> None:

@@ -19,6 +19,7 @@ from . import crops as cropping
 from .feedback import apply_feedback
 from .heatmaps import postprocess
 from .pipeline import channels_first
+from .settings import default_feedback_settings
 
 ANGLE = 0.3  # radians each crop is turned by: a leaning person
 INPUT_FROM_HEATMAP = np.array([[4.0, 0.0, -0.5], [0.0, 4.0, -0.5]])  # a stride-4 net's cells (BlazePose's)
@@ -43,14 +44,6 @@ def _gaussian_heatmaps(centres: np.ndarray, sigma: float, hw: tuple,
     return maps.astype(np.float32)
 
 
-def _default_feedback():
-    """The feedback settings a sensor runs with by default (the config schema's), so the bench times that."""
-    from edgepose.proto.config import parse_sensor_config
-
-    from .app import feedback_settings
-    return feedback_settings(parse_sensor_config("{}"))
-
-
 def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
                  seed: int = 0) -> Dict[str, object]:
     """Median wall-clock milliseconds per crop of each stage over `runs` runs on `num_crops` crops at a time
@@ -72,7 +65,7 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
     fb_joints = np.repeat(fb_joints, num_crops, axis=0)
     fb_cov = np.tile([60.0, 10.0, 40.0], (num_crops, num_joints, 1))
     fb_conf = np.full((num_crops, num_joints), 0.9)
-    settings = _default_feedback()
+    settings = default_feedback_settings()
     options = dict(min_iou=settings.min_iou, sigma_floor=settings.sigma_floor_px, sigma_cap=settings.sigma_cap_px,
                    match_sigma=settings.match_sigma_px, min_agreement=settings.min_agreement,
                    protect_conf=settings.protect_conf, unflip_threshold=settings.unflip_threshold)

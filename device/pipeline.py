@@ -25,35 +25,7 @@ from . import feedback as fb
 from .crop_tracker import CropTracker
 from .crops import Quantisation, heatmap_affine, invert_affine, keypoint_boxes, preprocess, turned_bounds
 from .heatmaps import postprocess
-
-
-class HeatmapSettings(NamedTuple):
-    """Heatmap post-processing parameters (DESIGN.md section 5)."""
-
-    valid_threshold: float = 0.3
-    cov_threshold: float = 0.05
-    cov_window: int = 15
-    cov_scale: float = 1.0
-
-
-class FeedbackSettings(NamedTuple):
-    """Feedback use: freshness bounds (age, and how far after the capture a prediction may land), matching
-    (box overlap, then agreement with the crop's own detection: `feedback.joint_agreement`), which joints
-    the net sees too clearly to be moved by a distant prediction (`protect_conf`, None: none), rendering, the
-    gains of eq. 5 and the share of the feedback's confidence a joint may get from it."""
-
-    max_age_s: float = 1.0
-    min_iou: float = 0.4
-    match_sigma_px: float = 3.0
-    min_agreement: float = 0.4
-    protect_conf: Optional[float] = 0.7
-    max_ahead_s: float = 0.005
-    sigma_floor_px: float = 1.5
-    sigma_cap_px: float = 10.0
-    gains: fb.FeedbackGains = fb.FeedbackGains()
-    conf_share: float = 0.5
-    snap_px: int = 0
-    unflip_threshold: float = 0.0
+from .settings import FeedbackSettings, HeatmapSettings, default_heatmap_settings
 
 
 class FeedbackUse(NamedTuple):
@@ -109,19 +81,20 @@ class SensorPipeline:
 
     `tracker` decides when the detector runs and carries crops between runs; `aspect`, `scale` must be the
     tracker's (feedback skeletons are boxed the same way as crops to match them). `config_version` and
-    `model_set_id` are stamped on every message.
+    `model_set_id` are stamped on every message. `heatmap` defaults to the config schema's; `feedback` None
+    turns feedback off.
     """
 
     def __init__(self, sensor_id: str, detector, pose, tracker: CropTracker, config_version: int = 0,
-                 model_set_id: int = 0, heatmap: HeatmapSettings = HeatmapSettings(),
-                 feedback: Optional[FeedbackSettings] = FeedbackSettings()):
+                 model_set_id: int = 0, heatmap: Optional[HeatmapSettings] = None, *,
+                 feedback: Optional[FeedbackSettings]):
         self.sensor_id = sensor_id
         self.detector = detector
         self.pose = pose
         self.tracker = tracker
         self.config_version = int(config_version)
         self.model_set_id = int(model_set_id)
-        self.heatmap = heatmap
+        self.heatmap = heatmap if heatmap is not None else default_heatmap_settings()
         self.feedback = feedback
         self.seq = 0
         self.detections = 0

@@ -19,7 +19,8 @@ from edgepose.device.app import model_set_id
 from edgepose.device.crop_tracker import CropTracker
 from edgepose.device.crops import apply_affine, crop_affine, invert_affine
 from edgepose.device.detector import Detections
-from edgepose.device.pipeline import FeedbackSettings, SensorPipeline
+from edgepose.device.pipeline import SensorPipeline
+from edgepose.device.settings import default_feedback_settings
 from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import topics, wire
 from helpers_devapp import free_port, models_config, vtest_clip
@@ -70,7 +71,7 @@ class GaussianPose:
 def make_pipeline(pose, detector=None):
     tracker = CropTracker(period_s=1.0, aspect=0.75, scale=1.25)
     return SensorPipeline("cam1", detector or FixedDetector(), pose, tracker, config_version=7, model_set_id=99,
-                          feedback=FeedbackSettings(max_age_s=1.0))
+                          feedback=default_feedback_settings())
 
 
 def feedback_at(joints, target_ns):
@@ -171,7 +172,7 @@ def test_the_next_crop_leans_toward_the_backends_box_of_the_person():
     def pipeline(weight):
         tracker = CropTracker(period_s=1.0, aspect=0.75, scale=1.25, prior_weight=weight)
         pose = GaussianPose(unseen=range(5))  # the face missing: the prior weighs 5 / 17 of its weight
-        return SensorPipeline("cam1", FixedDetector(), pose, tracker, feedback=FeedbackSettings())
+        return SensorPipeline("cam1", FixedDetector(), pose, tracker, feedback=default_feedback_settings())
 
     capture = time.time_ns()
     shifted = PERSON + [12.0, 0.0]  # the backend sees the person 12 px further right

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 import pytest
-from edgepose.device import app
+from edgepose.device import app, settings
 from edgepose.proto.config_schema import Field, defaults
 from edgepose.proto.config_sensor import SENSOR_SCHEMA
 
@@ -58,7 +58,7 @@ def test_every_pipeline_key_reaches_the_objects_built_from_the_config():
         assert SENSOR_SCHEMA[section][key].check(value) is None, (section, key, value)
         config[section][key] = value
         changed[section + "." + key] = value
-    assert app.feedback_settings(config).gains  # alpha + beta still below 1
+    assert settings.feedback_settings(config).gains  # alpha + beta still below 1
     pipeline = app.pipeline_factory(config)(_NoStage(), _NoStage(), 0)
     found = set(_values(pipeline))
     found |= {v * 1e-9 for v in found}  # period_s is kept in ns

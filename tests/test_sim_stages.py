@@ -4,7 +4,8 @@ import pytest
 from edgepose.backend.evaluate import jdr_of_detections
 from edgepose.backend.metrics import head_size_px
 from edgepose.device.crop_tracker import CropTracker
-from edgepose.device.pipeline import HeatmapSettings, SensorPipeline
+from edgepose.device.pipeline import SensorPipeline
+from edgepose.device.settings import default_feedback_settings, default_heatmap_settings
 from edgepose.proto import wire
 from edgepose.sim.sensor_model import HEATMAP_COV_SCALE, SimulatedPoseNet
 from edgepose.sim.stages import SimulatedDetectorStage, SimulatedPoseStage, sim_image
@@ -25,7 +26,7 @@ def _ground_truth_feedback(net, frame, capture_ns, sigma_px=4.0):
 
 def _run(net, feedback: bool):
     pipeline = SensorPipeline(net.camera.name, SimulatedDetectorStage(net), SimulatedPoseStage(net),
-                              CropTracker(period_s=1.0))
+                              CropTracker(period_s=1.0), feedback=default_feedback_settings())
     samples, sizes = [], []
     for frame in range(net.frames):
         capture_ns = int(frame * 1e9 / FPS)
@@ -65,7 +66,8 @@ def test_good_feedback_raises_the_jdr_most_for_wrists_and_ankles():
 def _readout_frames(net, feedback):
     """One person's Persons2D over 60 frames, with prediction-sized (25 px) feedback or without."""
     pipeline = SensorPipeline(net.camera.name, SimulatedDetectorStage(net), SimulatedPoseStage(net),
-                              CropTracker(period_s=1.0), heatmap=HeatmapSettings(cov_scale=HEATMAP_COV_SCALE))
+                              CropTracker(period_s=1.0), heatmap=default_heatmap_settings()._replace(cov_scale=HEATMAP_COV_SCALE),
+                              feedback=default_feedback_settings())
     out = []
     for frame in range(60):
         capture_ns = int(frame * 1e9 / 15.0)
