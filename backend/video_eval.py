@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Dict, Iterable, List, Sequence, Tuple
 
 import numpy as np
+from edgepose.proto.calibration import fitted_pixels
 from edgepose.proto.camera import Camera
 from edgepose.proto.joints import JOINT_CLASSES, JOINT_SETS, NUM_JOINTS
 
@@ -63,6 +64,15 @@ def load_reference(folder: str, cameras: Sequence[str], layout: str = "body25b")
             frames[int(number.group(1))] = without_missing_markers(_openpose_file(path, layout))
         reference[camera] = frames
     return reference
+
+
+def in_video_pixels(reference: Dict[str, Dict[int, np.ndarray]], size: Tuple[int, int],
+                    video_sizes: Dict[str, Tuple[int, int]]) -> Dict[str, Dict[int, np.ndarray]]:
+    """The reference's keypoints, made on images of `size` (width, height), moved into each camera's video
+    pixels where its video is a re-encode to another size (`calibration.frame_fit`); confidences kept."""
+    return {name: {k: np.concatenate([fitted_pixels(keypoints[..., :2], size, video_sizes[name]),
+                                      keypoints[..., 2:]], axis=-1) for k, keypoints in by_frame.items()}
+            for name, by_frame in reference.items()}
 
 
 def without_missing_markers(keypoints: np.ndarray) -> np.ndarray:

@@ -55,6 +55,9 @@ def register(subparsers) -> None:
     evaluate.add_argument("--reference", required=True, metavar="DIR",
                           help="OpenPose JSON, one sub-folder per camera (cam01_json/cam01.0000.json, ...)")
     evaluate.add_argument("--layout", choices=LAYOUTS, default="body25b", help="the reference's layout (body25b)")
+    evaluate.add_argument("--reference-size", metavar="WxH", help="the size of the images the reference was made "
+                          "on, when some videos are re-encodes of them to another size (scaled to fit, centred): "
+                          "the reference is moved into those videos' pixels (the Pose2Sim demo's: 1088x1920)")
     evaluate.add_argument("--min-conf", type=float, default=0.3,
                           help="reference joints below this confidence are not scored (default 0.3)")
     evaluate.add_argument("--out-dir", metavar="DIR", help="keep the JSON lines here (replay_feedback.jsonl, "
@@ -372,6 +375,14 @@ def replay_videos_command(args) -> int:
     return 0
 
 
+def _size_argument(flag: str, text: str):
+    """"1088x1920" -> (1088, 1920), or a CliError naming the flag."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise CliError(f"{flag} {text!r}: give the width and height in pixels as WxH, e.g. 1088x1920")
+    return int(parts[0]), int(parts[1])
+
+
 def eval_video_command(args) -> int:
     import os
     import tempfile
@@ -383,6 +394,9 @@ def eval_video_command(args) -> int:
     try:
         reference = video_eval.load_reference(args.reference, [c.name for c in cameras], args.layout)
         reference = {name: frames for name, frames in reference.items() if name in videos}
+        if args.reference_size:
+            reference = video_eval.in_video_pixels(reference, _size_argument("--reference-size", args.reference_size),
+                                                   {name: video.size for name, video in videos.items()})
     except ValueError as error:
         raise CliError(str(error)) from None
     by_name = {c.name: c for c in cameras}

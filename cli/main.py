@@ -27,6 +27,7 @@ COMMAND_MODULES = [
     "edgepose.cli.export_commands",
     "edgepose.cli.view_commands",
     "edgepose.cli.zones_commands",
+    "edgepose.cli.calibration_commands",
 ]
 
 

@@ -1,6 +1,6 @@
 """Calibration files -> ``Camera`` lists, and back.
 
-Three formats, chosen by ``load_calibration`` from the extension and, for JSON, the content:
+Four formats, chosen by ``load_calibration`` from the extension and, for JSON, the content:
 
 - **aniposelib / Pose2Sim TOML** (``.toml``): one table per camera (``[cam_0]``, ``[cam_01]``, ...) with
   ``name``, ``size = [w, h]``, ``matrix`` (3x3 K), ``distortions`` (k1, k2, p1, p2[, k3]), ``rotation``
@@ -21,6 +21,10 @@ Three formats, chosen by ``load_calibration`` from the extension and, for JSON, 
   in world millimetres (VoxelPose projects with ``R (x - T)``), so ``t = -R T / 1000``. The file has no
   image size: it comes from ``size`` or, when the file name says shelf or campus, ``DATASET_IMAGE_SIZES``.
   R is rounded in the files: the loader takes the nearest rotation (SVD). Camera names are the keys.
+
+- **Qualisys** (``.qca.txt``, read only): QTM's XML export, converted by ``edgepose.proto.qualisys``.
+
+``fitted_to_frame`` gives a camera as seen in a video re-encoded to another size (scaled to fit, centred).
 
 Every error is a ``CalibrationError`` naming the file, the camera and the key.
 """
@@ -241,6 +245,9 @@ def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,
         if _is_shelf_campus(data):
             return load_shelf_campus(path, size=size, data=data)
         return cameras_from_dict(path, data)
+    if path.lower().endswith(".qca.txt"):
+        from .qualisys import load_qca
+        return load_qca(path)
     if ext in (".yaml", ".yml"):
         try:
             with open(path, encoding="utf-8") as f:
@@ -248,7 +255,34 @@ def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,
         except (yaml.YAMLError, yaml_text.YamlLimitError, UnicodeDecodeError) as err:
             raise CalibrationError(f"{path}: not valid YAML: {err}") from None
         return cameras_from_dict(path, data)
-    raise CalibrationError(f"{path}: unknown calibration format {ext!r}: use .toml, .json, .yaml or .yml")
+    raise CalibrationError(f"{path}: unknown calibration format {ext!r}: use .toml, .json, .yaml, .yml or .qca.txt")
+
+
+def frame_fit(size: Tuple[int, int], video_size: Tuple[int, int]) -> Tuple[float, np.ndarray]:
+    """(scale, pad (2,)) of images of `size` (width, height) re-encoded to `video_size`: scaled uniformly to fit
+    and centred, padding the other side. Pixel centres are at integers, so u becomes scale (u + 0.5) - 0.5 + pad
+    (`fitted_pixels`)."""
+    width, height = (int(v) for v in video_size)
+    if width <= 0 or height <= 0 or min(size) <= 0:
+        raise CalibrationError(f"video size {video_size!r} and image size {size!r} must be positive (width, height)")
+    scale = min(width / size[0], height / size[1])
+    return scale, (np.array([width, height]) - scale * np.asarray(size, dtype=np.float64)) / 2.0
+
+
+def fitted_pixels(px, size: Tuple[int, int], video_size: Tuple[int, int]) -> np.ndarray:
+    """Pixels (..., 2) of images of `size` -> the same places in their re-encode to `video_size` (`frame_fit`)."""
+    scale, pad = frame_fit(size, video_size)
+    return scale * (np.asarray(px, dtype=np.float64) + 0.5) - 0.5 + pad
+
+
+def fitted_to_frame(camera: Camera, video_size: Tuple[int, int]) -> Camera:
+    """`camera` as seen in a video of `video_size` made from its images by `frame_fit` (what a re-encode to
+    another size does); R, t and the distortion are unchanged."""
+    scale, _ = frame_fit(camera.size, video_size)
+    K = camera.K.copy()
+    K[:2, :2] *= scale
+    K[:2, 2] = fitted_pixels(K[:2, 2], camera.size, video_size)
+    return Camera(camera.name, video_size, K, camera.dist, camera.R, camera.t)
 
 
 def save_calibration(path: str, cameras: Sequence[Camera]) -> None:

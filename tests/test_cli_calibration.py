@@ -1,0 +1,67 @@
+"""`edgepose calibration convert` on the Pose2Sim demo's own Qualisys file and videos, and `eval-video
+--reference-size`'s move of the reference into re-encoded videos' pixels."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from edgepose.backend import video_eval
+from edgepose.proto.calibration import fitted_pixels, load_calibration
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+POSE2SIM = os.path.join(ROOT, ".cache", "pose2sim")
+QCA = os.path.join(POSE2SIM, "calibration", "Calib.qca.txt")
+
+
+def demo() -> str:
+    if not (os.path.isfile(QCA) and os.path.isfile(os.path.join(POSE2SIM, "videos", "cam04.mp4"))):
+        pytest.skip(f"the Pose2Sim demo (with Calib.qca.txt) is not in {POSE2SIM}: run `tools/fetch-pose2sim-demo.sh`")
+    return POSE2SIM
+
+
+def edgepose(*args):
+    return subprocess.run([sys.executable, "-m", "edgepose.cli", "--log-level", "WARNING"] + list(args),
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_convert_fits_each_camera_to_its_video(tmp_path):
+    out = tmp_path / "videos.toml"
+    done = edgepose("calibration", "convert", QCA, str(out), "--videos", os.path.join(demo(), "videos"))
+    assert done.returncode == 0, done.stderr
+    given = {c.name: c for c in load_calibration(QCA)}
+    fitted = {c.name: c for c in load_calibration(str(out))}
+    assert sorted(fitted) == sorted(given)
+    for name in ("cam_01", "cam_02"):   # the videos re-encoded to 1080 wide
+        assert fitted[name].size == (1080, 1920) and given[name].size == (1088, 1920)
+        np.testing.assert_allclose(fitted[name].K[:2, :2], given[name].K[:2, :2] * 1080 / 1088, rtol=1e-12)
+        point = np.array([0.3, 0.2, 1.0])   # a world point: lands where the re-encode moved its pixel
+        np.testing.assert_allclose(fitted[name].project(point),
+                                   fitted_pixels(given[name].project(point), (1088, 1920), (1080, 1920)), atol=1e-6)
+    for name in ("cam_03", "cam_04"):   # as recorded
+        assert fitted[name].size == given[name].size
+        np.testing.assert_allclose(fitted[name].K, given[name].K, rtol=1e-12)
+        np.testing.assert_allclose(fitted[name].R, given[name].R, atol=1e-12)
+
+
+def test_convert_names_a_bad_input(tmp_path):
+    done = edgepose("calibration", "convert", str(tmp_path / "missing.qca.txt"), str(tmp_path / "out.toml"))
+    assert done.returncode != 0 and "no such calibration file" in done.stderr
+
+
+def test_reference_moves_into_the_reencoded_videos_only():
+    reference = video_eval.load_reference(os.path.join(demo(), "pose"), ["cam_01", "cam_02", "cam_03", "cam_04"])
+    sizes = {"cam_01": (1080, 1920), "cam_02": (1080, 1920), "cam_03": (1088, 1920), "cam_04": (1088, 1920)}
+    moved = video_eval.in_video_pixels(reference, (1088, 1920), sizes)
+    for name, by_frame in reference.items():
+        for k in (0, 57):
+            before, after = by_frame[k], moved[name][k]
+            assert np.array_equal(after[..., 2], before[..., 2])
+            shift = np.abs(after[..., :2] - before[..., :2]).max()
+            assert (shift > 3.0) if sizes[name][0] == 1080 else (shift < 1e-9)
+
+
+def test_eval_video_names_a_bad_reference_size(tmp_path):
+    done = edgepose("eval-video", "--videos", os.path.join(demo(), "videos"), "--calibration", QCA,
+                    "--reference", os.path.join(demo(), "pose"), "--reference-size", "1088by1920")
+    assert done.returncode != 0 and "--reference-size '1088by1920'" in done.stderr
