@@ -205,10 +205,12 @@ def run(videos: Dict[str, Video], sensors: Dict[str, SensorPipeline], pipeline: 
 
 def size_warnings(videos: Dict[str, Video], calibrated: Dict[str, tuple]) -> List[str]:
     """One line per video whose size is not its camera's calibrated size (the live backend would drop its
-    frames as `wrong_size`; replay goes on, taking the pixels as the calibration's)."""
+    frames as `wrong_size`; replay goes on, taking the pixels as the calibration's), with the command that
+    fits the calibration to a re-encoded video."""
     return [f"camera {name}: video {video.path} is {video.size[0]}x{video.size[1]}, the calibration says "
-            f"{calibrated[name][0]}x{calibrated[name][1]}" for name, video in videos.items()
-            if tuple(video.size) != tuple(calibrated[name])]
+            f"{calibrated[name][0]}x{calibrated[name][1]}; if the video is a re-encode of the calibrated images, "
+            "`edgepose calibration convert CAL OUT --videos DIR` fits the calibration to it"
+            for name, video in videos.items() if tuple(video.size) != tuple(calibrated[name])]
 
 
 def replay_to_jsonl(path: str, cameras: Sequence[Camera], videos: Dict[str, Video], sensor_config: Dict[str, object],

@@ -65,3 +65,15 @@ def test_eval_video_names_a_bad_reference_size(tmp_path):
     done = edgepose("eval-video", "--videos", os.path.join(demo(), "videos"), "--calibration", QCA,
                     "--reference", os.path.join(demo(), "pose"), "--reference-size", "1088by1920")
     assert done.returncode != 0 and "--reference-size '1088by1920'" in done.stderr
+
+
+def test_size_warnings_name_the_fix_and_stop_once_fitted():
+    from edgepose.backend.video_replay import find_videos, size_warnings
+    from edgepose.proto.calibration import fitted_to_frame
+    cameras = load_calibration(QCA)
+    videos = find_videos(os.path.join(demo(), "videos"), [c.name for c in cameras])
+    warnings = size_warnings(videos, {c.name: c.size for c in cameras})
+    assert [w.split(":")[0] for w in warnings] == ["camera cam_01", "camera cam_02"]
+    assert all("edgepose calibration convert" in w for w in warnings)
+    fitted = [fitted_to_frame(c, videos[c.name].size) for c in cameras]
+    assert size_warnings(videos, {c.name: c.size for c in fitted}) == []
