@@ -77,3 +77,32 @@ def test_size_warnings_name_the_fix_and_stop_once_fitted():
     assert all("edgepose calibration convert" in w for w in warnings)
     fitted = [fitted_to_frame(c, videos[c.name].size) for c in cameras]
     assert size_warnings(videos, {c.name: c.size for c in fitted}) == []
+
+
+@pytest.mark.parametrize("camera", ["cam_01", "cam_03"])
+def test_the_videos_are_the_calibrated_images_as_fitted(camera):
+    """Frame 0 of a video registered (SIFT, RANSAC affine on the static scene) against the session's extrinsics
+    image of the same camera (1088 x 1920, the calibration's images) is the map `fitted_pixels` says: cam01's
+    video (1080 wide) the image scaled and padded, not cropped; cam03's (1088) the identity."""
+    cv2 = pytest.importorskip("cv2")
+    index = camera[-2:]
+    still = os.path.join(demo(), "calibration", "extrinsics", f"cam{index}_ext.png")
+    if not os.path.isfile(still):
+        pytest.skip(f"{still} is missing: run `tools/fetch-pose2sim-demo.sh`")
+    image = cv2.imread(still, cv2.IMREAD_GRAYSCALE)
+    capture = cv2.VideoCapture(os.path.join(demo(), "videos", f"cam{index}.mp4"))
+    ok, frame = capture.read()
+    capture.release()
+    assert ok and image.shape == (1920, 1088)
+    frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    sift = cv2.SIFT_create(4000)
+    (k1, d1), (k2, d2) = sift.detectAndCompute(image, None), sift.detectAndCompute(frame, None)
+    pairs = [m for m, n in cv2.BFMatcher().knnMatch(d1, d2, k=2) if m.distance < 0.7 * n.distance]
+    source = np.float32([k1[m.queryIdx].pt for m in pairs])
+    target = np.float32([k2[m.trainIdx].pt for m in pairs])
+    affine, inliers = cv2.estimateAffine2D(source, target, ransacReprojThreshold=1.5, maxIters=20000)
+    assert inliers.sum() > 100
+    corners = np.array([[100.0, 200.0], [990.0, 200.0], [100.0, 1700.0], [990.0, 1700.0]])
+    registered = corners @ affine[:, :2].T + affine[:, 2]
+    expected = fitted_pixels(corners, (1088, 1920), (frame.shape[1], frame.shape[0]))
+    np.testing.assert_allclose(registered, expected, atol=1.0)

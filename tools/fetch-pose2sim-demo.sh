@@ -8,6 +8,7 @@
 #   calibration/Calib_videos.toml     Calib.qca.txt fitted to the videos (`edgepose calibration convert --videos`):
 #                                     cam01 and cam02 are 1080 x 1920, the 1088 x 1920 images scaled and padded
 #                                     7 px top and bottom (cam03, cam04 as recorded); written when edgepose is found
+#   calibration/extrinsics/cam01_ext.png .. cam04_ext.png   the session's 1088 x 1920 extrinsics images (0.8.4)
 #   videos/cam01.mp4 .. cam04.mp4      the recording (Pose2Sim 0.8.4, S00_P00_T01_BalancingTrial)
 #   pose/cam01_json .. cam04_json      OpenPose JSON of the same frames (cam01.0000.json, ...), made on the
 #                                     1088 x 1920 images (eval-video --reference-calibration Calib.qca.txt)
@@ -28,6 +29,7 @@ fit_videos() {
     fi
 }
 if [ -s "$dest/calibration/Calib.qca.txt" ] && [ -s "$dest/calibration/Calib_qualisys.toml" ] \
+        && [ -s "$dest/calibration/extrinsics/cam04_ext.png" ] \
         && [ -s "$dest/videos/cam04.mp4" ] && [ -d "$dest/pose/cam04_json" ]; then
     [ -s "$dest/calibration/Calib_videos.toml" ] || fit_videos
     echo "fetch-pose2sim-demo: $dest already complete"
@@ -45,14 +47,15 @@ wanted = {  # wheel -> (prefix in the wheel, folder under dest)
     "old": [("Pose2Sim/Demo/calibration/Calib_qualisys.toml", "calibration/"),
             ("Pose2Sim/Demo/opensim/Balancing_for_IK.trc", "opensim/")],
     "new": [(trial + "videos/", "videos/"), (trial + "pose/", "pose/"),
-            ("Pose2Sim/S00_Demo_BatchSession/S00_Calibration/Calib.qca.txt", "calibration/")],
+            ("Pose2Sim/S00_Demo_BatchSession/S00_Calibration/Calib.qca.txt", "calibration/"),
+            ("Pose2Sim/S00_Demo_BatchSession/S00_Calibration/extrinsics/ext_cam", "calibration/extrinsics/")],
 }
 for wheel_dir, entries in wanted.items():
     wheel = glob.glob(os.path.join(work, wheel_dir, "pose2sim-*.whl"))[0]
     with zipfile.ZipFile(wheel) as z:
         for name in z.namelist():
             for prefix, folder in entries:
-                if not name.startswith(prefix) or name.endswith("/") or name.endswith(".old"):
+                if not name.startswith(prefix) or name.endswith(("/", ".old", ".gitkeep")):
                     continue
                 rel = name[len(prefix):] if prefix.endswith("/") else os.path.basename(name)
                 out = os.path.join(dest, folder, rel)
