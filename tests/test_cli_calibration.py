@@ -70,8 +70,9 @@ def test_eval_video_names_a_bad_reference_size(tmp_path):
 def test_size_warnings_name_the_fix_and_stop_once_fitted():
     from edgepose.backend.video_replay import find_videos, size_warnings
     from edgepose.proto.calibration import fitted_to_frame
+    videos_dir = os.path.join(demo(), "videos")  # skips first when the recording is not fetched
     cameras = load_calibration(QCA)
-    videos = find_videos(os.path.join(demo(), "videos"), [c.name for c in cameras])
+    videos = find_videos(videos_dir, [c.name for c in cameras])
     warnings = size_warnings(videos, {c.name: c.size for c in cameras})
     assert [w.split(":")[0] for w in warnings] == ["camera cam_01", "camera cam_02"]
     assert all("edgepose calibration convert" in w for w in warnings)
