@@ -229,16 +229,21 @@ def match_boxes(a: np.ndarray, b: np.ndarray, min_iou: float) -> Tuple[np.ndarra
     if overlap.size == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
-    cost = 1.0 - overlap
-    if min(cost.shape) == 1:
-        # One box on a side: the assignment is that box with its cheapest partner (the first of equals, as
-        # linear_sum_assignment picks), which spares the solver's fixed cost on the usual one-person frame.
-        ia, ib = divmod(int(cost.argmin()), cost.shape[1])
-        kept = 1 if overlap[ia, ib] >= min_iou else 0
-        return np.arange(ia, ia + kept), np.arange(ib, ib + kept)  # the pair, or none
-    ia, ib = linear_sum_assignment(cost)
+    ia, ib = assign(1.0 - overlap)
     good = overlap[ia, ib] >= min_iou
-    return ia[good].astype(np.int64), ib[good].astype(np.int64)
+    return ia[good], ib[good]
+
+
+def assign(cost: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """The minimum-cost assignment of a (non-empty) cost matrix's rows to its columns as int64 index arrays
+    (rows, columns), in increasing row: `linear_sum_assignment`'s. With one row or one column it is that one
+    with its cheapest partner (the first of equals, as the solver picks), which spares the solver's fixed cost
+    on the usual one-person frame (about 5 us; 110 us with the board's SciPy 1.1, whose solver is Python)."""
+    if min(cost.shape) == 1:
+        ia, ib = divmod(int(cost.argmin()), cost.shape[1])
+        return np.array([ia], dtype=np.int64), np.array([ib], dtype=np.int64)
+    ia, ib = linear_sum_assignment(cost)
+    return ia.astype(np.int64), ib.astype(np.int64)
 
 
 @functools.lru_cache(maxsize=16)

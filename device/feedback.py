@@ -14,11 +14,10 @@ from typing import NamedTuple, Optional, Tuple
 import cv2
 import numpy as np
 from edgepose.proto.joints import FLIP
-from scipy.optimize import linear_sum_assignment
 
 from .argmax import first_argmax
 from .boxes import iou
-from .crops import crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
+from .crops import assign, crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
 
 
 @dataclass(frozen=True)
@@ -120,9 +119,9 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     known = np.isfinite(agreement)
     allowed = (overlap >= max(min_iou, sys.float_info.min)) & (~known | (agreement >= min_agreement))
     cost = np.where(allowed, 1.0 - np.where(known, agreement, overlap), 2.0)
-    ic, ip = linear_sum_assignment(cost)
+    ic, ip = assign(cost)
     good = allowed[ic, ip]
-    return ic[good].astype(np.int64), ip[good].astype(np.int64)
+    return ic[good], ip[good]
 
 
 def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -130,9 +129,16 @@ def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     n, j, h, w = heatmaps.shape
     flat = heatmaps.reshape(n * j, h * w)
     at = first_argmax(flat, h, w)
-    value = flat[np.arange(n * j), at].astype(np.float64).reshape(n, j)
-    row, column = np.divmod(at.reshape(n, j), w)
-    return np.stack([column, row], axis=-1).astype(np.float64), value
+    origins, pixels = _pixel_tables(n * j, h, w)
+    value = flat.take(at + origins).astype(np.float64).reshape(n, j)
+    return pixels.take(at, axis=0).reshape(n, j, 2), value
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_tables(m: int, h: int, w: int) -> Tuple[np.ndarray, np.ndarray]:
+    """For `m` maps of h x w px: each map's flat origin (m,) and each flat pixel's x, y (h * w, 2) float64."""
+    y, x = np.divmod(np.arange(h * w), w)
+    return np.arange(0, m * h * w, h * w), np.stack([x, y], axis=-1).astype(np.float64)
 
 
 def joint_agreement(peaks: Tuple[np.ndarray, np.ndarray], maps: np.ndarray, rows: np.ndarray, conf: np.ndarray,
@@ -144,15 +150,20 @@ def joint_agreement(peaks: Tuple[np.ndarray, np.ndarray], maps: np.ndarray, rows
     before any fusion); the persons' joints (rows (P, J, 6) of `present_feedback`, confidences (P, J)) are
     mapped into each crop's heatmap px by its `joint_maps` (N, 6, 5). Per pair: the mean of exp(-d^2 / 2 sigma_px^2) over the
     joints, d their distance in heatmap px, weighted by detected peak value x feedback confidence; NaN when
-    those weights sum below `min_evidence` (about that many joints seen confidently by both)."""
+    those weights sum below `min_evidence` (about that many joints seen confidently by both). Peaks with
+    leading axes (..., N, J, 2), (..., N, J) (several readings of each crop's detection, e.g. as seen and
+    mirrored) give (..., N, P), each reading's as if alone."""
     detected, value = peaks
-    detected = detected[:, None]
     predicted = np.einsum("pjk,nkl->npjl", rows[..., :3], maps[:, :3, :2])   # (N, P, J, 2)
-    weight = np.clip(value, 0.0, 1.0)[:, None] * conf[None]
-    close = np.exp(np.sum((predicted - detected) ** 2, axis=-1) * (-0.5 / sigma_px ** 2))
-    evidence = weight.sum(axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(evidence >= min_evidence, (weight * close).sum(axis=-1) / evidence, np.nan)
+    # Ufuncs called directly (not np.clip, np.sum, np.errstate): on these few values their wrappers cost more.
+    weight = np.minimum(np.maximum(value, 0.0), 1.0)[..., None, :] * conf
+    offset = predicted - detected[..., None, :, :]
+    offset *= offset
+    close = np.exp(np.add.reduce(offset, axis=-1) * (-0.5 / sigma_px ** 2))
+    close *= weight
+    evidence = np.add.reduce(weight, axis=-1)
+    return np.divide(np.add.reduce(close, axis=-1), evidence, out=np.full(evidence.shape, np.nan),
+                     where=evidence >= min_evidence)
 
 
 def heatmap_covariance(cov: np.ndarray, heatmap_from_image: np.ndarray, sigma_floor: float = 1.5,
@@ -285,23 +296,22 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     agreement = None
     peaks = detected_peaks(heatmaps) if len(rows) and (match_sigma is not None or unflip_threshold > 0) else None
     if match_sigma is not None and len(rows):
-        agreement = joint_agreement(peaks, all_maps, rows, conf, sigma_px=match_sigma)
         if unflip_threshold > 0:  # a net that saw the person mirrored still saw that person
-            flip = list(FLIP)
-            mirrored = joint_agreement((peaks[0][:, flip], peaks[1][:, flip]), all_maps, rows, conf, sigma_px=match_sigma)
-            agreement = np.fmax(agreement, mirrored)
+            readings = (peaks[0].take(_SIDES, axis=1).swapaxes(0, 1), peaks[1].take(_SIDES, axis=1).swapaxes(0, 1))
+            agreement = np.fmax.reduce(joint_agreement(readings, all_maps, rows, conf, sigma_px=match_sigma))
+        else:
+            agreement = joint_agreement(peaks, all_maps, rows, conf, sigma_px=match_sigma)
     ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale,
                             agreement=agreement, min_agreement=min_agreement)
-    said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), gains.scale * gains.alpha,
-                          gains.scale * gains.beta)
+    additive, multiplicative = gains.scale * gains.alpha, gains.scale * gains.beta
     if len(ic) == 0:
+        said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), additive, multiplicative)
         return Applied(heatmaps, np.full(n, -1, dtype=np.int64), said)
-    maps = all_maps.take(ic, axis=0)
-    mapped = np.matmul(rows.take(ip, axis=0), maps)  # centres and covariances in heatmap px: views onto it
+    mapped = np.matmul(rows.take(ip, axis=0), _matched(all_maps, ic, n))  # centres, covariances in heatmap px
     hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
     amplitude = conf.take(ip, axis=0)
     if unflip_threshold > 0:
-        mirrored = mirrored_crops((peaks[0].take(ic, axis=0), peaks[1].take(ic, axis=0)), mapped[..., :2],
+        mirrored = mirrored_crops((_matched(peaks[0], ic, n), _matched(peaks[1], ic, n)), mapped[..., :2],
                                   amplitude > 0, unflip_threshold)
         if mirrored.any():
             heatmaps = np.array(heatmaps, dtype=np.float32)
@@ -310,14 +320,16 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
                 peaks = detected_peaks(heatmaps)
     if protect_conf is not None and peaks is not None:
         # A joint the net sees clearly (peak above protect_conf) keeps it where the feedback is far from it.
-        peak, value = peaks[0].take(ic, axis=0), peaks[1].take(ic, axis=0)
+        peak, value = _matched(peaks[0], ic, n), _matched(peaks[1], ic, n)
         far = np.sum((mapped[..., :2] - peak) ** 2, axis=-1) > (protect_sigmas * match_sigma) ** 2
         amplitude = np.where(far & (value > protect_conf), 0.0, amplitude)
-    said.conf[ic] = amplitude
-    said.cov[ic] = mapped[..., 2:]
     scaled = render(mapped[..., :2], hm_cov, amplitude * _feedback_scale(gains), heatmaps.shape[2:])
     if len(ic) == n:  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
+        said = FeedbackJoints(amplitude, mapped[..., 2:], additive, multiplicative)
         return Applied(_fuse_scaled(scaled, heatmaps, gains), ip, said, heatmaps)
+    said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), additive, multiplicative)
+    said.conf[ic] = amplitude
+    said.cov[ic] = mapped[..., 2:]
     used = np.full(n, -1, dtype=np.int64)
     used[ic] = ip
     out = np.array(heatmaps, dtype=np.float32)
@@ -325,7 +337,15 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     return Applied(out, used, said, heatmaps)
 
 
+def _matched(array: np.ndarray, ic: np.ndarray, n: int) -> np.ndarray:
+    """The rows of per-crop `array` (n, ...) of the matched crops `ic` (increasing): `array` itself when every
+    crop is matched."""
+    return array if len(ic) == n else array.take(ic, axis=0)
+
+
 _LATERAL = np.array([j for j, mirror in enumerate(FLIP) if mirror != j])
+_SIDES = np.array([list(range(len(FLIP))), list(FLIP)])  # (2, J): each joint's channel as seen and mirrored
+_OWN_AND_MIRROR = _SIDES[:, _LATERAL]  # (2, L): each left or right joint and its mirror joint
 
 
 def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, present: np.ndarray, threshold: float,
@@ -338,12 +358,12 @@ def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, pr
     which is which. One decision per person keeps the sides consistent (fusing a mirrored detection joint by
     joint can put both ankles on one)."""
     peak, value = peaks
-    seen = value > threshold
-    lateral, mirror = _LATERAL, np.array(FLIP)[_LATERAL]
-    both = seen[:, lateral] & seen[:, mirror] & present[:, lateral] & present[:, mirror]
-    own = np.linalg.norm(peak[:, lateral] - centres[:, lateral], axis=-1)
-    swapped = np.linalg.norm(peak[:, lateral] - centres[:, mirror], axis=-1)
-    own, swapped = np.where(both, own, 0.0).sum(axis=1), np.where(both, swapped, 0.0).sum(axis=1)
+    usable = (value > threshold) & present
+    both = usable.take(_OWN_AND_MIRROR[0], axis=1) & usable.take(_OWN_AND_MIRROR[1], axis=1)  # (N, L)
+    # Each peak's offset to the feedback of its own joint and of its mirror joint (N, 2, L, 2), then distances.
+    offsets = peak.take(_LATERAL, axis=1)[:, None] - centres.take(_OWN_AND_MIRROR, axis=1)
+    distances = np.sqrt(np.sum(offsets * offsets, axis=-1))
+    own, swapped = np.where(both[:, None], distances, 0.0).sum(axis=-1).T
     return (both.sum(axis=1) >= 4) & (swapped < ratio * own)
 
 
