@@ -188,7 +188,8 @@ def _floor_and_cap(mapped: np.ndarray, sigma_floor: float, sigma_cap: float) -> 
     mean = mapped[..., 0] + mapped[..., 2]
     mean *= 0.5
     radius = np.hypot(mapped[..., 0] - mean, mapped[..., 1])
-    if not mapped.size or (np.abs(mean - 0.5 * (low + high)) + radius).max() <= 0.5 * (high - low):  # NaN: False
+    worst = np.maximum.reduce(np.abs(mean - 0.5 * (low + high)) + radius, axis=None) if mapped.size else 0.0
+    if worst <= 0.5 * (high - low):  # NaN: False
         return mapped
     big = np.minimum(np.maximum(mean + radius, low), high)
     small = np.minimum(np.maximum(mean - radius, low), high)
@@ -254,9 +255,10 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
     rows[..., :2] = joints
     rows[..., 2] = 1.0
     rows[..., 3:] = cov
-    # A finite sum says every value is finite (an overflowing one only takes the slower exact path).
-    if math.isfinite(rows.sum() + conf.sum()):
-        return rows, conf.clip(0.0, 1.0)
+    # A finite sum says every value is finite (an overflowing one only takes the slower exact path). Ufuncs
+    # called directly here and below (not .sum, np.clip, np.sum): on these few values their wrappers cost more.
+    if math.isfinite(np.add.reduce(rows, axis=None) + np.add.reduce(conf, axis=None)):
+        return rows, np.minimum(np.maximum(conf, 0.0), 1.0)
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(rows).all(-1)
     rows[~present] = _ABSENT_ROW
     return rows, np.where(present, np.clip(conf, 0.0, 1.0), 0.0)
@@ -313,7 +315,7 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     if unflip_threshold > 0:
         mirrored = mirrored_crops((_matched(peaks[0], ic, n), _matched(peaks[1], ic, n)), mapped[..., :2],
                                   amplitude > 0, unflip_threshold)
-        if mirrored.any():
+        if np.logical_or.reduce(mirrored):
             heatmaps = np.array(heatmaps, dtype=np.float32)
             heatmaps[ic[mirrored]] = heatmaps[ic[mirrored]][:, list(FLIP)]
             if peaks is not None:
@@ -321,7 +323,7 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     if protect_conf is not None and peaks is not None:
         # A joint the net sees clearly (peak above protect_conf) keeps it where the feedback is far from it.
         peak, value = _matched(peaks[0], ic, n), _matched(peaks[1], ic, n)
-        far = np.sum((mapped[..., :2] - peak) ** 2, axis=-1) > (protect_sigmas * match_sigma) ** 2
+        far = np.add.reduce((mapped[..., :2] - peak) ** 2, axis=-1) > (protect_sigmas * match_sigma) ** 2
         amplitude = np.where(far & (value > protect_conf), 0.0, amplitude)
     scaled = render(mapped[..., :2], hm_cov, amplitude * _feedback_scale(gains), heatmaps.shape[2:])
     if len(ic) == n:  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
@@ -362,9 +364,9 @@ def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, pr
     both = usable.take(_OWN_AND_MIRROR[0], axis=1) & usable.take(_OWN_AND_MIRROR[1], axis=1)  # (N, L)
     # Each peak's offset to the feedback of its own joint and of its mirror joint (N, 2, L, 2), then distances.
     offsets = peak.take(_LATERAL, axis=1)[:, None] - centres.take(_OWN_AND_MIRROR, axis=1)
-    distances = np.sqrt(np.sum(offsets * offsets, axis=-1))
-    own, swapped = np.where(both[:, None], distances, 0.0).sum(axis=-1).T
-    return (both.sum(axis=1) >= 4) & (swapped < ratio * own)
+    distances = np.sqrt(np.add.reduce(offsets * offsets, axis=-1))
+    own, swapped = np.add.reduce(np.where(both[:, None], distances, 0.0), axis=-1).T
+    return (np.add.reduce(both, axis=1) >= 4) & (swapped < ratio * own)
 
 
 class FeedbackJoints(NamedTuple):

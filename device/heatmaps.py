@@ -273,7 +273,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
             raise ValueError(f"detected heatmaps {spread.shape}, feedback conf {feedback.conf.shape} and cov "
                              f"{feedback.cov.shape} do not match the fused heatmaps {heatmaps.shape}")
         flat = spread.reshape(n * j, h * w)
-        level = flat.max(axis=1).astype(np.float64)
+        level = np.maximum.reduce(flat, axis=1).astype(np.float64)
         if snap_px > 0:
             _, snapped, at_mode, mode = _peaks(flat, h, w, _snapped(flat, peak, h, w, snap_px))
             seen = at_mode > valid_threshold
@@ -282,7 +282,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         at_peak = flat.take(peak).astype(np.float64)
         # Zero gains (alpha = beta = 0: feedback weighs nothing) leave the map as detected: F reads 0, not 0 / 0.
         weight = np.maximum(feedback.additive + feedback.multiplicative * at_peak, _TINY_WEIGHT)
-        shown = np.clip((value - at_peak) / weight, 0.0, 1.0)
+        shown = np.minimum(np.maximum((value - at_peak) / weight, 0.0), _ONE)
         readout = at_peak + conf_share * shown * (1.0 - at_peak)
         unseen = at_peak <= valid_threshold
         fb_conf = feedback.conf.reshape(n * j)
