@@ -116,12 +116,20 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     if overlap.size == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
-    known = np.isfinite(agreement)
-    allowed = (overlap >= max(min_iou, sys.float_info.min)) & (~known | (agreement >= min_agreement))
-    cost = np.where(allowed, 1.0 - np.where(known, agreement, overlap), 2.0)
-    ic, ip = assign(cost)
-    good = allowed[ic, ip]
-    return ic[good], ip[good]
+    agreement = np.asarray(agreement, dtype=np.float64)
+    if agreement.shape != overlap.shape:
+        raise ValueError(f"agreement must have shape (crops, persons) = {overlap.shape}, got {agreement.shape}")
+    # Pair by pair in Python floats: crops and persons are few (see `boxes`).
+    lowest, allowed, cost = max(min_iou, sys.float_info.min), [], []
+    for overlaps, agreements in zip(overlap.tolist(), agreement.tolist()):
+        for box_iou, agree in zip(overlaps, agreements):
+            known = math.isfinite(agree)
+            allowed.append(box_iou >= lowest and (not known or agree >= min_agreement))
+            cost.append(1.0 - (agree if known else box_iou) if allowed[-1] else 2.0)
+    ic, ip = assign(np.array(cost).reshape(overlap.shape))
+    width = overlap.shape[1]
+    kept = [k for k, (c, q) in enumerate(zip(ic.tolist(), ip.tolist())) if allowed[c * width + q]]
+    return ic[kept], ip[kept]
 
 
 def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
