@@ -129,7 +129,7 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     ic, ip = assign(np.array(cost).reshape(overlap.shape))
     width = overlap.shape[1]
     kept = [k for k, (c, q) in enumerate(zip(ic.tolist(), ip.tolist())) if allowed[c * width + q]]
-    return ic[kept], ip[kept]
+    return (ic, ip) if len(kept) == len(ic) else (ic[kept], ip[kept])
 
 
 def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

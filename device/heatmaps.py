@@ -97,10 +97,9 @@ def _snapped(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) ->
     borders): the detection's own mode next to where the fused map peaks."""
     m = len(flat)
     tables = _window_tables(m, h, w, radius)
-    start = tables.origins.take(peak)
     maps = np.ascontiguousarray(flat, dtype=np.float32).reshape(m, h, w)
-    local = _window_view(maps, tables.ky, tables.kx)[start].reshape(m, -1).argmax(axis=1)
-    return start - np.arange(0, m * h * w, h * w) + (local // tables.kx) * w + local % tables.kx
+    local = _window_view(maps, tables.ky, tables.kx)[tables.origins.take(peak)].reshape(m, -1).argmax(axis=1)
+    return tables.in_map.take(peak) + tables.pixels.take(local)
 
 
 def _window_size(size: int, window: int) -> int:
@@ -144,6 +143,8 @@ class _Windows(NamedTuple):
     moments: np.ndarray   # (3 w + 3 h, 4, max(kx, ky)): column moments dx^b (`_COLUMN_POWERS`), then row
                           # moments dy^a (`_ROW_POWERS`), each zero-padded to the longer side (one lookup)
     ones: np.ndarray      # (kx,) float32 ones: the sums over x as one matrix-vector product
+    in_map: np.ndarray    # (m * h * w,) `origins` less their map's offset: the window's first pixel in its map
+    pixels: np.ndarray    # (ky * kx,) each window pixel's offset from the window's first pixel in a map
 
 
 @functools.lru_cache(maxsize=8)
@@ -152,13 +153,14 @@ def _window_tables(m: int, h: int, w: int, window: int) -> _Windows:
     map at its borders (the moment tables zero what lies beyond `window` px)."""
     ky, kx = _window_size(h, window), _window_size(w, window)
     y, x = np.divmod(np.arange(h * w), w)
-    origins = np.clip(y - window, 0, h - ky) * w + np.clip(x - window, 0, w - kx)
-    origins = (np.arange(0, m * h * w, h * w)[:, None] + origins).ravel()
+    in_map = np.tile(np.clip(y - window, 0, h - ky) * w + np.clip(x - window, 0, w - kx), m)
+    origins = np.repeat(np.arange(0, m * h * w, h * w), h * w) + in_map
+    row, column = np.divmod(np.arange(ky * kx), kx)
     size = max(kx, ky)
     moments = np.zeros((3 * (w + h), 4, size), dtype=np.float32)
     moments[:3 * w, :, :kx] = _moment_table(w, window, _COLUMN_POWERS)
     moments[3 * w:, :, :ky] = _moment_table(h, window, _ROW_POWERS)
-    return _Windows(ky, kx, origins, moments, np.ones(kx, np.float32))
+    return _Windows(ky, kx, origins, moments, np.ones(kx, np.float32), in_map, row * w + column)
 
 
 def _covariances(heatmaps: np.ndarray, rows: np.ndarray, peak: np.ndarray, value: np.ndarray, threshold: float,
