@@ -77,11 +77,13 @@ def _register_fleet(subparsers) -> None:
     serve.add_argument("--allowed-keys", help="folder of the sensors' public keys (default STATE/allowed)")
     serve.add_argument("--admin-keys", help="folder of the operators' public keys (default STATE/admins)")
     serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
+    serve.add_argument("--config", help="the fleet's config (backend: endpoint, public_key; see docs/fleet.md); "
+                                        "default: the backend on this host, tcp://127.0.0.1:5557")
     serve.add_argument("--backend", metavar="ENDPOINT",
-                       help="the backend's skeletons endpoint (tcp://HOST:5557): its receipts judge each new config's "
-                            "sender health and give `status` its rx fps (the fleet's key must be in the backend's "
-                            "allowed_keys_dir/consumers/)")
-    serve.add_argument("--backend-key", help="the backend's public key (default STATE/keys/backend.key)")
+                       help="override backend.endpoint: the backend's skeletons endpoint (tcp://HOST:5557), whose "
+                            "receipts judge each new config's sender health and give `status` its rx fps (the "
+                            "fleet's key must be in the backend's allowed_keys_dir/consumers/); 'none': no receipts")
+    serve.add_argument("--backend-key", help="override backend.public_key (default STATE/keys/backend.key)")
     serve.set_defaults(func=_fleet_serve)
     push = sub.add_parser("push", help="validate a sensor config and make it the desired one")
     target = push.add_mutually_exclusive_group(required=True)
@@ -122,19 +124,20 @@ def _fleet_serve(args) -> int:
     import signal
 
     from edgepose.fleet import server as fleet
-    from edgepose.proto import keys, security
+    from edgepose.fleet.config import load_fleet_config
+    from edgepose.proto import keys
 
     socket_security = _security(args, "fleet")
     try:
-        backend_key = None
+        backend = load_fleet_config(args.config, args.state)["backend"]
         if args.backend:
-            backend_key = security.server_public_key(
-                socket_security, args.backend_key or os.path.join(args.state, "keys", "backend" + keys.PUBLIC_SUFFIX),
-                "--backend-key")
+            backend["endpoint"] = None if args.backend == "none" else args.backend
+        backend_key = _backend_key(socket_security, backend, args.backend_key)
         server = fleet.FleetServer(args.state, args.endpoint, args.admin_endpoint, socket_security,
                                    allowed_dir=args.allowed_keys or os.path.join(args.state, "allowed"),
                                    admins_dir=args.admin_keys or os.path.join(args.state, "admins"),
-                                   resend_s=args.resend_s, backend_endpoint=args.backend, backend_key=backend_key)
+                                   resend_s=args.resend_s, backend_endpoint=backend["endpoint"],
+                                   backend_key=backend_key, receipts_timeout_s=backend["receipts_timeout_s"])
     except (keys.KeyFileError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -144,6 +147,22 @@ def _fleet_serve(args) -> int:
     finally:
         server.close()
     return 0
+
+
+def _backend_key(socket_security, backend, override):
+    """The backend's public key for its receipts (None without a backend, or in plain mode)."""
+    from edgepose.proto import keys, security
+
+    if backend["endpoint"] is None:
+        return None
+    path = override or backend["public_key"]
+    try:
+        return security.server_public_key(socket_security, path, "backend.public_key")
+    except keys.KeyFileError as exc:
+        raise CliError("%s. The fleet judges each new config's sender health by the receipts of the backend at %s: "
+                       "put that backend's backend.key at %s (or set backend.public_key in the fleet's config), or "
+                       "run without receipts (backend.endpoint: null, or --backend none)"
+                       % (exc, backend["endpoint"], path)) from None
 
 
 def _fleet_request(args, message):
@@ -197,6 +216,12 @@ def _fleet_status(args) -> int:
         return 0
     header = ("sensor", "online", "version", "desired", "last ack", "fps", "rx fps", "drops", "temp C", "uptime s",
               "first boot")
+    backend = reply.get("backend")
+    if backend:
+        print("sender health: %s" % {"receipts": "by the receipts of the backend at %s" % backend["endpoint"],
+                                     "silent": "backend at %s SILENT" % backend["endpoint"],
+                                     "off": "by the sensors' own sockets"}.get(backend["state"], backend["state"])
+              + " (%s)" % backend["detail"])
     rows = [header]
     for row in reply["sensors"]:
         ack = row["last_ack"]
@@ -318,12 +343,15 @@ def _provision(args) -> int:
     except (provision.ProvisionError, KeyFileError) as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        print(json.dumps({"bundles": bundles, "allowlist": os.path.join(args.out, "allowlist", "sensors")}))
+        print(json.dumps({"bundles": bundles, "allowlist": os.path.join(args.out, "allowlist", "sensors"),
+                          "fleet": os.path.join(args.out, "fleet")}))
     else:
         for path in bundles:
             print(f"wrote bundle {path}")
         print(f"copy {os.path.join(args.out, 'allowlist', 'sensors')}/*.key into the backend's "
               "allowed_keys_dir/sensors/ and the fleet's STATE/allowed/ (each key speaks for its file's sensor id)")
+        print(f"on the fleet host: {os.path.join(args.out, 'fleet', 'fleet.yaml')} is /etc/edgepose/fleet.yaml and "
+              f"{os.path.join(args.out, 'fleet', 'backend.key')} goes into STATE/keys/ (the backend's receipts)")
     return 0
 
 

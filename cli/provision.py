@@ -10,7 +10,8 @@ A bundle is a folder the first-boot unit (``edgepose-firstboot.service``) applie
     keys/backend.key, keys/fleet.key   the servers' public keys the board trusts
 
 and ``allowlist/sensors/ID.key`` beside the bundles: each board's public key filed under its sensor id, for
-the backend's ``allowed_keys_dir/sensors/`` and the fleet's ``STATE/allowed/``.
+the backend's ``allowed_keys_dir/sensors/`` and the fleet's ``STATE/allowed/``; and ``fleet/fleet.yaml`` (with
+``fleet/backend.key``) for the fleet host: the backend whose receipts judge each new config's sender health.
 
 The inventory (YAML)::
 
@@ -38,7 +39,7 @@ import yaml
 from edgepose.proto import files, keys
 from edgepose.proto import yaml_text as yaml_io
 from edgepose.proto.config import ConfigError, parse_sensor_config
-from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT
+from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT
 
 BUNDLE_FORMAT = 1
 MODELS_DIR = "/etc/edgepose/models"  # where the Debian package puts the models (images/build_deb.py --models)
@@ -279,7 +280,22 @@ def write_bundles(inventory: Dict[str, Any], out_dir: str) -> List[str]:
                     "fleet_endpoint": inventory["fleet_endpoint"]}
         _write(os.path.join(bundle, "bundle.yaml"), yaml_text(manifest))
         written.append(bundle)
+    _write_fleet_config(inventory, os.path.join(out_dir, "fleet"))
     return written
+
+
+FLEET_STATE_KEYS = "/var/lib/edgepose-fleet/keys"  # edgepose-fleet.service's StateDirectory, keys/
+
+
+def _write_fleet_config(inventory: Dict[str, Any], folder: str) -> None:
+    """The fleet host's fleet.yaml (/etc/edgepose/fleet.yaml): receipts from the site's backend, its public key
+    beside it (for STATE/keys/backend.key)."""
+    from edgepose.fleet.config import fleet_config_text  # the fleet host's package, not the board's
+
+    endpoint = _connect(SKELETONS_ENDPOINT, inventory["backend_host"])
+    _write(os.path.join(folder, "fleet.yaml"),
+           fleet_config_text(endpoint, FLEET_STATE_KEYS + "/backend" + keys.PUBLIC_SUFFIX))
+    _write(os.path.join(folder, "backend" + keys.PUBLIC_SUFFIX), _read_text(inventory["server_keys"]["backend"]))
 
 
 def chrony_server_line(host: str) -> str:

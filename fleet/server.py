@@ -22,7 +22,7 @@ import yaml
 import zmq
 from edgepose.auth import allowlist
 from edgepose.auth.authenticator import Authenticator
-from edgepose.device.reconnect import HealingSocket
+from edgepose.device.reconnect import ABSENT, HealingSocket
 from edgepose.device.sender import connect_socket
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import files, security, topics, yaml_text
@@ -173,7 +173,7 @@ class FleetServer:
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
                  admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
                  log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoint: Optional[str] = None,
-                 backend_key: Optional[bytes] = None):
+                 backend_key: Optional[bytes] = None, receipts_timeout_s: float = 5.0):
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
         self.sensors: Dict[str, Dict[str, Any]] = {}
@@ -204,6 +204,11 @@ class FleetServer:
         self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
         self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
         self.backend = None  # the backend's receipts (a consumer of its skeletons socket), when given
+        self.backend_endpoint, self.receipts_timeout_s = backend_endpoint, receipts_timeout_s
+        self._started = time.monotonic()
+        self._last_receipts: Optional[float] = None   # when the backend's receipts last arrived
+        self._backend_said: Optional[str] = None      # the last backend state logged
+        self._refusals_then = 0                        # the receipts link's failed handshakes by the last receipts
         if backend_endpoint:
             self.backend = HealingSocket(lambda watch: self._subscribe_receipts(backend_endpoint, socket_security,
                                                                                backend_key, watch),
@@ -250,6 +255,7 @@ class FleetServer:
                 self._answer_admin()
             if self.backend is not None:
                 self._take_receipts()
+                self._log_backend_state()
             self._resend_due()
 
     # --- the backend's receipts -----------------------------------------------------------------------------
@@ -273,6 +279,7 @@ class FleetServer:
                 continue
             taken = {r.sensor_id: r for r in message.sensors}
             now = time.monotonic()
+            self._last_receipts, self._refusals_then = now, self.backend.refusals
             for sid, sensor in self.sensors.items():
                 receipt = taken.get(sid) or pb.SensorReceipt(sensor_id=sid)
                 before = sensor.get("receipt")
@@ -284,6 +291,43 @@ class FleetServer:
                     self.router.send_multipart([sensor["routing"], RECEIPT, receipt.SerializeToString()], zmq.NOBLOCK)
                 except zmq.ZMQError as exc:
                     log.debug("receipt to %s not sent: %s", sid, exc)
+
+    def backend_state(self) -> Dict[str, Any]:
+        """Where sender health comes from: {"endpoint", "state", "detail"}; state "receipts" (the backend's
+        receipts arrive), "silent" (configured, none within receipts_timeout_s: the sensors then judge by
+        their own sockets, and the detail says why) or "off" (no backend configured)."""
+        if self.backend is None:
+            return {"endpoint": None, "state": "off", "detail": "no backend configured (backend.endpoint null or "
+                    "--backend none): each sensor judges a new config by its own socket, which cannot tell a "
+                    "dead or foreign endpoint from the backend"}
+        now = time.monotonic()
+        since = self._last_receipts if self._last_receipts is not None else self._started
+        if self._last_receipts is not None and now - self._last_receipts < self.receipts_timeout_s:
+            return {"endpoint": self.backend_endpoint, "state": "receipts",
+                    "detail": "last receipts %.1f s ago" % (now - self._last_receipts)}
+        link = self.backend
+        if link.peer == ABSENT:
+            why = "nothing listens there (is `edgepose backend run` up, at this address?)"
+        elif link.refusals > self._refusals_then:
+            why = ("the handshake failed %d time(s): file the fleet's fleet.key in the backend's "
+                   "allowed_keys_dir/consumers/ (`edgepose keys allow consumers fleet ...`) and check that "
+                   "backend.public_key is that backend's key" % (link.refusals - self._refusals_then))
+        else:
+            why = "connected, but no receipts arrive (is it an edgepose backend's skeletons socket?)"
+        return {"endpoint": self.backend_endpoint, "state": "silent",
+                "detail": "no receipts for %.0f s: %s; until they come the sensors judge new configs by their "
+                          "own sockets" % (now - since, why)}
+
+    def _log_backend_state(self) -> None:
+        """Log when the receipts start, or stop for receipts_timeout_s (once per change)."""
+        state = self.backend_state()
+        if state["state"] == self._backend_said:
+            return
+        if state["state"] == "silent" and time.monotonic() - self._started < self.receipts_timeout_s:
+            return
+        self._backend_said = state["state"]
+        (log.info if state["state"] == "receipts" else log.warning)("fleet: backend %s: %s: %s", self.backend_endpoint,
+                                                                    state["state"], state["detail"])
 
     # --- sensors ------------------------------------------------------------------------------------------
 
@@ -516,9 +560,19 @@ class FleetServer:
                 "drops": (sensor["frames_dropped"] + sensor["sends_dropped"]) if "fps" in sensor else None,
                 "temperatures_c": sensor.get("temperatures_c", {}), "uptime_s": sensor.get("uptime_s"),
                 "provisioning": sensor.get("provisioning"),
-                "received_fps": self._received_fps(sensor),
+                "received_fps": self._received_fps(sensor), "health_by": self._health_by(sensor),
+                "received_version": (sensor.get("receipt") or {}).get("version"),
             })
-        return {"sensors": rows}
+        return {"sensors": rows, "backend": self.backend_state()}
+
+    def _health_by(self, sensor: Dict[str, Any]) -> Optional[str]:
+        """"receipt" when this sensor got the backend's receipt within receipts_timeout_s (its new configs are
+        proved by what the backend took), "socket" when not (by what its own socket took), None when unseen."""
+        if not sensor:
+            return None
+        receipt = sensor.get("receipt")
+        fresh = receipt is not None and time.monotonic() - receipt["at"] < self.receipts_timeout_s
+        return "receipt" if fresh else "socket"
 
 
 def _provisioning(hello: Any) -> Optional[Dict[str, Any]]:

@@ -104,15 +104,14 @@ def start_logged(args, ready: str):
 class Fleet:
     """`edgepose fleet serve` on loopback ports; `command(...)` runs push/status/rollback against it."""
 
-    def __init__(self, site: Site, resend_s: float = 1.0, ports=None, backend=None):
+    def __init__(self, site: Site, resend_s: float = 1.0, ports=None, backend=None, config=None):
         self.site = site
         self.port, self.admin_port = ports or (free_port(), free_port())
         self.endpoint = "tcp://127.0.0.1:%d" % self.port
         self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
         self.process, self.log = start_logged(
             ["fleet", "serve", "--state", site.state, "--endpoint", self.endpoint, "--admin-endpoint",
-             self.admin_endpoint, "--resend-s", resend_s] + ([] if backend is None else [
-                 "--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]),
+             self.admin_endpoint, "--resend-s", resend_s] + _backend_args(site, backend, config),
             "fleet serving")
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -125,14 +124,17 @@ class Fleet:
         return cli("fleet", *args, "--state", self.site.state, "--admin-endpoint", self.admin_endpoint,
                    timeout=timeout)
 
-    def status(self):
-        """The status table by sensor, asked in-process as `edgepose fleet status --json` asks it."""
+    def reply(self):
+        """The status reply (sensors, backend), asked in-process as `edgepose fleet status` asks it."""
         from edgepose.fleet.server import request
 
         operator = security.load_security(security.CURVE, os.path.join(self.site.state, "keys", "admin.key_secret"),
                                           "operator")
-        reply = request(self.admin_endpoint, {"cmd": "status"}, operator, keys.load_public_key(self.site.public("fleet")))
-        return {row["sensor"]: row for row in reply["sensors"]}
+        return request(self.admin_endpoint, {"cmd": "status"}, operator, keys.load_public_key(self.site.public("fleet")))
+
+    def status(self):
+        """The status table by sensor."""
+        return {row["sensor"]: row for row in self.reply()["sensors"]}
 
     def wait_for(self, predicate, timeout=20.0):
         """The status table once `predicate(table)` holds, else fail with the last table and the log."""
@@ -153,6 +155,15 @@ class Fleet:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
+
+
+def _backend_args(site: Site, backend, config) -> list:
+    """`fleet serve`'s receipts: from `backend`, as `config` (a fleet.yaml) says, or none (the sensors' sockets)."""
+    if config is not None:
+        return ["--config", config]
+    if backend is None:
+        return ["--backend", "none"]
+    return ["--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]
 
 
 class Backend:

@@ -56,7 +56,8 @@ def test_malformed_admin_requests_get_an_error_reply(fleet, data, expected):
     server, _, ask = fleet
     reply = ask(data)
     assert reply["ok"] is False and expected in reply["error"]
-    assert ask(b'{"cmd": "status"}') == {"ok": True, "sensors": []}  # still serving
+    status = ask(b'{"cmd": "status"}')  # still serving
+    assert status["ok"] is True and status["sensors"] == []
 
 
 def hello(sensor_id: str, version: int = 1) -> list:

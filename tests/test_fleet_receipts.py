@@ -2,8 +2,8 @@
 version) and forwards each sensor its receipt, so a config whose frames go to another endpoint that takes them
 (a second backend) is rolled back, though the sensor's own socket delivered every frame; `fleet status` shows
 the rate the backend takes. Real processes: fleet serve, the sensor app (restarted as systemd would)."""
-from helpers_fleet import Backend, Fleet, Site, sensor_yaml, stop_process, write_images
-from test_fleet_repair import Systemd, until_row
+from helpers_fleet import Backend, Fleet, Site, stop_process
+from test_fleet_repair import sensor_under_systemd, until_row
 from test_fleet_sensor import push, variant
 
 
@@ -11,10 +11,7 @@ def test_a_config_whose_frames_miss_the_backend_is_rolled_back_by_its_receipt(tm
     site = Site(str(tmp_path))
     backend, elsewhere = Backend(site), Backend(site)  # the fleet's backend, and another that takes frames too
     fleet = Fleet(site, backend=backend)
-    config = tmp_path / "sensor" / "sensor.yaml"
-    config.parent.mkdir()
-    config.write_text(sensor_yaml(site, fleet, backend, write_images(str(tmp_path / "frames"), 20000)))
-    systemd = Systemd(config)
+    config, systemd = sensor_under_systemd(site, fleet, backend, tmp_path)
     try:
         row = until_row(fleet, systemd, lambda row: row.get("version") == 1 and (row.get("received_fps") or 0) > 0)
         code, out, _ = fleet.command("status")
