@@ -5,8 +5,12 @@ The backend's `security.allowed_keys_dir` is laid out by role::
     ALLOWED/sensors/ID.key       a sensor: sends frames as sensor ID only, reads feedback topic ID only
     ALLOWED/consumers/NAME.key   a consumer (view, record): reads the skeletons and every feedback topic
 
-The fleet has one folder per role: `STATE/allowed` (sensors, as above: it speaks for ID only) and
-`STATE/admins` (operators). A file's name (without `.key`) is the identity the ZAP handler gives the
+The fleet's `STATE/allowed` has the same layout with its own roles::
+
+    STATE/allowed/sensors/ID.key      a sensor: speaks to the fleet for sensor ID only
+    STATE/allowed/admins/NAME.key     an operator: push, status, rollback
+
+A file's name (without `.key`) is the identity the ZAP handler gives the
 connection as its User-Id, so `cam1.key` in `sensors/` is sensor `cam1` and nothing else. `edgepose keys
 allow` and `edgepose provision` write these files; removing one revokes the key while the server runs.
 """
@@ -21,6 +25,7 @@ log = logging.getLogger(__name__)
 SENSORS, CONSUMERS, ADMINS = keys.ROLE_FOLDERS
 ROLES = keys.ROLE_FOLDERS
 BACKEND_ROLES = keys.BACKEND_ROLE_FOLDERS
+FLEET_ROLES = (SENSORS, ADMINS)
 # ZAP domain of each backend socket -> the roles it admits, first match wins.
 BACKEND_DOMAINS = {"frames": (SENSORS,), "feedback": (SENSORS, CONSUMERS), "skeletons": (CONSUMERS,)}
 
@@ -30,9 +35,19 @@ Keys = Dict[str, Dict[str, str]]
 Signature = Tuple[Tuple[str, int, int], ...]
 
 
-def role_folders(allowed_dir: str, roles: Tuple[str, ...] = BACKEND_ROLES) -> Dict[str, str]:
-    """{role: ALLOWED/role} of a role-laid-out allow-list; KeyFileError with the fix for the single folder of
-    before (key files directly in `allowed_dir`) or a missing folder."""
+def role_folders(allowed_dir: str, roles: Tuple[str, ...] = BACKEND_ROLES,
+                 old_admins_dir: Optional[str] = None) -> Dict[str, str]:
+    """{role: ALLOWED/role} of a role-laid-out allow-list; KeyFileError with the fix for the layout of before
+    (key files directly in `allowed_dir`; for the fleet also operators' keys in `old_admins_dir`, its separate
+    folder of before) or a missing folder."""
+    migrate = "edgepose keys migrate %s" % allowed_dir + (" --admins %s" % old_admins_dir if old_admins_dir else "")
+    old_admins = signature(old_admins_dir) if old_admins_dir else ()
+    if old_admins:
+        raise keys.KeyFileError(
+            "%s holds %d operator key file(s) (%s): that is the fleet's layout before roles; operators' keys now live "
+            "in %s. Run `%s` (the keys directly in %s become sensors')"
+            % (old_admins_dir, len(old_admins), ", ".join(n for n, _, _ in old_admins[:3]),
+               os.path.join(allowed_dir, ADMINS), migrate, allowed_dir))
     if not os.path.isdir(allowed_dir):
         raise keys.KeyFileError("allow-list folder %s does not exist: create %s with the clients' NAME.key "
                                 "files (`edgepose keys allow ROLE NAME KEY --dir %s`)"
@@ -41,10 +56,10 @@ def role_folders(allowed_dir: str, roles: Tuple[str, ...] = BACKEND_ROLES) -> Di
     if flat:
         raise keys.KeyFileError(
             "allow-list folder %s holds %d key file(s) directly (%s): that is the layout before roles; keys now "
-            "live in one folder per role (%s). Run `edgepose keys migrate %s` (every key becomes a sensor's; "
-            "add --consumer NAME for each viewer or recorder key)"
+            "live in one folder per role (%s). Run `%s` (every key becomes a sensor's%s)"
             % (allowed_dir, len(flat), ", ".join(flat[:3]) + (", ..." if len(flat) > 3 else ""),
-               ", ".join(r + "/" for r in roles), allowed_dir))
+               ", ".join(r + "/" for r in roles), migrate,
+               "; add --consumer NAME for each viewer or recorder key" if CONSUMERS in roles else ""))
     return {role: os.path.join(allowed_dir, role) for role in roles}
 
 

@@ -44,11 +44,13 @@ def register(subparsers) -> None:
     revoke.add_argument("name", help="the identity it was filed as")
     revoke.add_argument("--dir", required=True, help="the allow-list folder")
     revoke.set_defaults(func=_keys_revoke)
-    migrate = keys_sub.add_parser("migrate", help="move a single allow-list folder of before roles into sensors/ "
-                                                  "and consumers/")
+    migrate = keys_sub.add_parser("migrate", help="move an allow-list of before roles into role folders: sensors/ "
+                                                  "and consumers/ (the backend), sensors/ and admins/ (the fleet)")
     migrate.add_argument("dir", help="the allow-list folder that holds NAME.key files directly")
     migrate.add_argument("--consumer", action="append", default=[], metavar="NAME",
                          help="a key that is a consumer's (view, record), not a sensor's; repeat for each")
+    migrate.add_argument("--admins", metavar="OLD_DIR",
+                         help="the fleet's operators' folder of before (STATE/admins): its keys move to DIR/admins/")
     migrate.set_defaults(func=_keys_migrate)
 
     prov = subparsers.add_parser(
@@ -74,8 +76,7 @@ def _register_fleet(subparsers) -> None:
     serve.add_argument("--endpoint", default="tcp://*:5560",
                        help="ROUTER for the sensors (default tcp://*:5560; with --plain loopback unless an address is named)")
     serve.add_argument("--key", help="the fleet's secret key (default STATE/keys/fleet.key_secret)")
-    serve.add_argument("--allowed-keys", help="folder of the sensors' public keys (default STATE/allowed)")
-    serve.add_argument("--admin-keys", help="folder of the operators' public keys (default STATE/admins)")
+    serve.add_argument("--allowed-keys", help="the allow-list: sensors/ID.key and admins/NAME.key (default STATE/allowed)")
     serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
     serve.add_argument("--config", help="the fleet's config (backend: endpoint, public_key; see docs/fleet.md); "
                                         "default: the backend on this host, tcp://127.0.0.1:5557")
@@ -134,8 +135,7 @@ def _fleet_serve(args) -> int:
             backend["endpoint"] = None if args.backend == "none" else args.backend
         backend_key = _backend_key(socket_security, backend, args.backend_key)
         server = fleet.FleetServer(args.state, args.endpoint, args.admin_endpoint, socket_security,
-                                   allowed_dir=args.allowed_keys or os.path.join(args.state, "allowed"),
-                                   admins_dir=args.admin_keys or os.path.join(args.state, "admins"),
+                                   allowed_dir=args.allowed_keys,
                                    resend_s=args.resend_s, backend_endpoint=backend["endpoint"],
                                    backend_key=backend_key, receipts_timeout_s=backend["receipts_timeout_s"])
     except (keys.KeyFileError, ValueError, OSError) as exc:
@@ -318,7 +318,7 @@ def _keys_migrate(args) -> int:
     from . import provision
 
     try:
-        moved = provision.migrate_allow_list(args.dir, args.consumer)
+        moved = provision.migrate_allow_list(args.dir, args.consumer, args.admins)
     except (provision.ProvisionError, OSError) as exc:
         raise CliError(str(exc)) from None
     for role, names in moved.items():
@@ -349,7 +349,7 @@ def _provision(args) -> int:
         for path in bundles:
             print(f"wrote bundle {path}")
         print(f"copy {os.path.join(args.out, 'allowlist', 'sensors')}/*.key into the backend's "
-              "allowed_keys_dir/sensors/ and the fleet's STATE/allowed/ (each key speaks for its file's sensor id)")
+              "allowed_keys_dir/sensors/ and the fleet's STATE/allowed/sensors/ (each key speaks for its file's sensor id)")
         print(f"on the fleet host: {os.path.join(args.out, 'fleet', 'fleet.yaml')} is /etc/edgepose/fleet.yaml and "
               f"{os.path.join(args.out, 'fleet', 'backend.key')} goes into STATE/keys/ (the backend's receipts)")
     return 0

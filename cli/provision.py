@@ -10,7 +10,7 @@ A bundle is a folder the first-boot unit (``edgepose-firstboot.service``) applie
     keys/backend.key, keys/fleet.key   the servers' public keys the board trusts
 
 and ``allowlist/sensors/ID.key`` beside the bundles: each board's public key filed under its sensor id, for
-the backend's ``allowed_keys_dir/sensors/`` and the fleet's ``STATE/allowed/``; and ``fleet/fleet.yaml`` (with
+the backend's ``allowed_keys_dir/sensors/`` and the fleet's ``STATE/allowed/sensors/``; and ``fleet/fleet.yaml`` (with
 ``fleet/backend.key``) for the fleet host: the backend whose receipts judge each new config's sender health.
 
 The inventory (YAML)::
@@ -570,7 +570,8 @@ def allow_key(allowed_dir: str, role: str, name: str, public_path: str) -> str:
                              f"revoke it first (`edgepose keys revoke {role} {other} --dir {allowed_dir}`)")
     if os.path.lexists(target):
         raise ProvisionError(f"{target} exists: {role[:-1]} {name} has a key; revoke it first to replace it")
-    for each in keys.BACKEND_ROLE_FOLDERS + (role,):
+    # The folders its server needs: the backend's two, or the fleet's (sensors and admins) for an operator.
+    for each in (("sensors",) if role == "admins" else keys.BACKEND_ROLE_FOLDERS) + (role,):
         os.makedirs(os.path.join(allowed_dir, each), exist_ok=True)
     _write(target, _read_text(public_path), keys.PUBLIC_MODE)
     return target
@@ -587,23 +588,40 @@ def revoke_key(allowed_dir: str, role: str, name: str) -> str:
     return target
 
 
-def migrate_allow_list(allowed_dir: str, consumers: List[str]) -> Dict[str, List[str]]:
-    """Move the key files of a single allow-list folder (the layout before roles) into its role folders:
-    `consumers` (names) into consumers/, every other one into sensors/. Returns {role: names moved}."""
-    flat = sorted(n[:-len(keys.PUBLIC_SUFFIX)] for n in os.listdir(allowed_dir) if n.endswith(keys.PUBLIC_SUFFIX))
+def migrate_allow_list(allowed_dir: str, consumers: List[str], old_admins: Optional[str] = None
+                       ) -> Dict[str, List[str]]:
+    """Move the key files of an allow-list of before roles into its role folders: those directly in
+    `allowed_dir` into sensors/ (`consumers`, by name, into consumers/); with `old_admins` (the fleet's operators'
+    folder of before) its keys into admins/, and the emptied folder goes. Returns {role: names moved}."""
+    sources = {"sensors": allowed_dir, "consumers": allowed_dir, "admins": old_admins}
+    flat = _key_names(allowed_dir)
     unknown = sorted(set(consumers) - set(flat))
     if unknown:
         raise ProvisionError(f"--consumer {', '.join(unknown)}: no such key file in {allowed_dir} "
                              f"(it holds {', '.join(flat) or 'none'})")
-    moved: Dict[str, List[str]] = {role: [] for role in keys.BACKEND_ROLE_FOLDERS}
-    for role in keys.BACKEND_ROLE_FOLDERS:
-        os.makedirs(os.path.join(allowed_dir, role), exist_ok=True)
-    for name in flat:
-        role = "consumers" if name in consumers else "sensors"
-        source = os.path.join(allowed_dir, name + keys.PUBLIC_SUFFIX)
+    plan = [("consumers" if name in consumers else "sensors", name) for name in flat]
+    plan += [("admins", name) for name in (_key_names(old_admins) if old_admins else [])]
+    # The backend's role folders (sensors, consumers), or the fleet's (sensors, admins) when its operators move.
+    roles = ["sensors"] + (["consumers"] if consumers or not old_admins else []) + (["admins"] if old_admins else [])
+    for role, name in plan:
         target = os.path.join(allowed_dir, role, name + keys.PUBLIC_SUFFIX)
         if os.path.lexists(target):
-            raise ProvisionError(f"cannot move {source}: {target} exists already; remove one of them")
-        os.rename(source, target)
+            raise ProvisionError(f"cannot move {os.path.join(sources[role], name + keys.PUBLIC_SUFFIX)}: {target} "
+                                 "exists already; remove one of them")
+    moved: Dict[str, List[str]] = {role: [] for role in roles}
+    for role in roles:
+        os.makedirs(os.path.join(allowed_dir, role), exist_ok=True)
+    for role, name in plan:
+        os.rename(os.path.join(sources[role], name + keys.PUBLIC_SUFFIX),
+                  os.path.join(allowed_dir, role, name + keys.PUBLIC_SUFFIX))
         moved[role].append(name)
+    if old_admins and not os.listdir(old_admins):
+        os.rmdir(old_admins)
     return moved
+
+
+def _key_names(folder: str) -> List[str]:
+    """The NAME of each NAME.key directly in `folder`; ProvisionError when it is no folder."""
+    if not os.path.isdir(folder):
+        raise ProvisionError(f"{folder} is not a folder: give the allow-list folder of before")
+    return sorted(n[:-len(keys.PUBLIC_SUFFIX)] for n in os.listdir(folder) if n.endswith(keys.PUBLIC_SUFFIX))

@@ -1,10 +1,10 @@
 """The fleet endpoint: desired config per sensor, offers to the sensors' config agents, acks and status.
 
-Sensors connect out to a ROUTER (CURVE server; only keys in the sensors' allow-list get in, and a sensor
+Sensors connect out to a ROUTER (CURVE server; only keys in `STATE/allowed/sensors/` get in, and a sensor
 may speak only for the id its key file is named after). Each hello or status that reports a version
 older than the desired one gets the desired config offered (again after `resend_s` while unacked); acks
-are recorded in the history. Operators talk to a REP socket (JSON requests, CURVE with an admins'
-allow-list, loopback by default; in plain mode an owner-only ipc:// socket in the state folder, never
+are recorded in the history. Operators talk to a REP socket (JSON requests, CURVE with the keys of
+`STATE/allowed/admins/`, loopback by default; in plain mode an owner-only ipc:// socket in the state folder, never
 TCP): push, status, rollback. In plain mode the sensors' ROUTER binds loopback unless given an address.
 The state folder holds, atomically written, `sensors/ID.json` (history of offered configs with their
 acks) and `all.json` (the config for all, given to sensors that show up later).
@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 RECEIPT = topics.FLEET_RECEIPT
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
+ALLOWED = "allowed"    # STATE/allowed/{sensors,admins}/NAME.key: who may talk to the fleet, per role
+OLD_ADMINS = "admins"  # STATE/admins/: the operators' folder of before the role layout (`edgepose keys migrate`)
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
 PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
 # Admin requests are flat JSON objects; deeper nesting is refused before parsing (json recurses per level).
@@ -171,7 +173,7 @@ class FleetServer:
 
     def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
-                 admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
+                 resend_s: float = 10.0, offline_after_s: float = 15.0,
                  log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoint: Optional[str] = None,
                  backend_key: Optional[bytes] = None, receipts_timeout_s: float = 5.0):
         self.state = FleetState(state_dir)
@@ -185,8 +187,10 @@ class FleetServer:
         admin_endpoint = operator_endpoint(admin_endpoint, state_dir, plain)
         self.context = zmq.Context()
         self.auth: Optional[Authenticator] = None
-        if socket_security.curve:  # sensors/ID.key speak for sensor ID on the ROUTER; admins on the REP
-            self.auth = Authenticator(self.context, {allowlist.SENSORS: allowed_dir, allowlist.ADMINS: admins_dir},
+        if socket_security.curve:  # sensors/ID.key speak for sensor ID on the ROUTER; admins/ on the REP
+            folders = allowlist.role_folders(allowed_dir or os.path.join(state_dir, ALLOWED), allowlist.FLEET_ROLES,
+                                             os.path.join(state_dir, OLD_ADMINS))
+            self.auth = Authenticator(self.context, folders,
                                       {SENSORS_DOMAIN: (allowlist.SENSORS,), ADMIN_DOMAIN: (allowlist.ADMINS,)},
                                       "fleet", log_interval_s, reload_s)
         self.router = self._bind(zmq.ROUTER, topics.bind_endpoint(endpoint, plain), socket_security, SENSORS_DOMAIN)

@@ -40,25 +40,29 @@ def free_port() -> int:
 
 class Site:
     """Keys and folders of a test deployment under `root`: the fleet's state folder (its keypair, the
-    operator 'admin', allow-lists), the backend's keypair and allow-list (role layout: sensors/ cam1,
-    consumers/ viewer), the sensors cam1 and cam2, a viewer and an intruder."""
+    operator 'admin', its allow-list: sensors/ cam1, admins/ admin), the backend's keypair and allow-list
+    (sensors/ cam1, consumers/ viewer and fleet), the sensors cam1 and cam2, a viewer and an intruder."""
 
     def __init__(self, root: str):
         self.root = root
         self.state = os.path.join(root, "fleet")
         self.keys = os.path.join(root, "keys")
-        for folder in ("fleet/keys", "fleet/allowed", "fleet/admins", "backend/allowed/sensors",
+        for folder in ("fleet/keys", "fleet/allowed/sensors", "fleet/allowed/admins", "backend/allowed/sensors",
                        "backend/allowed/consumers", "keys"):
             os.makedirs(os.path.join(root, folder), exist_ok=True)
         keys.generate_keypair("fleet", os.path.join(self.state, "keys"))
         keys.generate_keypair("admin", os.path.join(self.state, "keys"))
         for name in ("backend", "cam1", "cam2", "viewer", "intruder"):
             keys.generate_keypair(name, self.keys)
-        self.copy_public(os.path.join(self.state, "keys", "admin.key"), os.path.join(self.state, "admins"))
-        self.copy_public(self.public("cam1"), os.path.join(self.state, "allowed"))
+        self.copy_public(os.path.join(self.state, "keys", "admin.key"), self.fleet_allowed("admins"))
+        self.copy_public(self.public("cam1"), self.fleet_allowed("sensors"))
         self.copy_public(self.public("cam1"), self.backend_allowed("sensors"))
         self.copy_public(self.public("viewer"), self.backend_allowed("consumers"))
         self.copy_public(self.public("fleet"), self.backend_allowed("consumers"))  # it reads the receipts
+
+    def fleet_allowed(self, role: str = "") -> str:
+        """The fleet's allow-list folder (STATE/allowed), or its folder of `role`."""
+        return os.path.join(self.state, "allowed", *([role] if role else []))
 
     def backend_allowed(self, role: str = "") -> str:
         """The backend's allow-list folder, or its folder of `role`."""

@@ -221,14 +221,14 @@ def test_an_operator_key_removed_from_the_fleet_is_refused_without_restart(site)
 
     fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
     server = FleetServer(site.state, "tcp://127.0.0.1:%d" % free_port(), "tcp://127.0.0.1:%d" % free_port(), fleet_sec,
-                         os.path.join(site.state, "allowed"), os.path.join(site.state, "admins"), reload_s=0.2)
+                         site.fleet_allowed(), reload_s=0.2)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     operator = security.load_security(security.CURVE, os.path.join(site.state, "keys", "admin.key_secret"), "operator")
     fleet_key = keys.load_public_key(site.public("fleet"))
     try:
         assert request(server.admin_endpoint, {"cmd": "status"}, operator, fleet_key)["ok"]
-        os.remove(os.path.join(site.state, "admins", "admin.key"))
+        os.remove(os.path.join(site.fleet_allowed("admins"), "admin.key"))
         deadline = time.monotonic() + WAIT_S
         while server.auth.allowed("admins") and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -239,3 +239,27 @@ def test_an_operator_key_removed_from_the_fleet_is_refused_without_restart(site)
         server.stop.set()
         thread.join()
         server.close()
+
+
+def test_the_fleets_key_folders_of_before_are_refused_and_migrated_to_the_role_layout(site):
+    from helpers_fleet import Fleet, free_port
+
+    old_admins = os.path.join(site.state, "admins")
+    os.mkdir(old_admins)  # the layout of before: STATE/allowed/ID.key (sensors), STATE/admins/NAME.key
+    os.rename(os.path.join(site.fleet_allowed("admins"), "admin.key"), os.path.join(old_admins, "admin.key"))
+    os.rename(os.path.join(site.fleet_allowed("sensors"), "cam1.key"), os.path.join(site.fleet_allowed(), "cam1.key"))
+    for role in ("admins", "sensors"):
+        os.rmdir(site.fleet_allowed(role))
+    code, _, err = cli("fleet", "serve", "--state", site.state, "--backend", "none", "--endpoint",
+                       "tcp://127.0.0.1:%d" % free_port(), "--admin-endpoint", "tcp://127.0.0.1:%d" % free_port())
+    assert code == 2 and "edgepose keys migrate %s --admins %s" % (site.fleet_allowed(), old_admins) in err, err
+    code, out, err = cli("keys", "migrate", site.fleet_allowed(), "--admins", old_admins)
+    assert code == 0, err
+    assert "sensors: cam1" in out and "admins: admin" in out
+    assert sorted(os.listdir(site.fleet_allowed())) == ["admins", "sensors"] and not os.path.exists(old_admins)
+    fleet = Fleet(site)
+    try:
+        assert fleet.status() == {}  # the operator's key, now in allowed/admins/, is let in
+        assert any("fleet: 1 allowed sensors key(s) in %s" % site.fleet_allowed("sensors") in line for line in fleet.log)
+    finally:
+        fleet.stop()

@@ -67,7 +67,8 @@ def test_a_backend_that_refuses_the_fleet_shows_silent_until_its_key_is_filed(tm
         assert "allowed_keys_dir/consumers/" in state["detail"]
         code, out, _ = fleet.command("status")
         assert code == 0 and "sender health: backend at tcp://127.0.0.1:%d SILENT" % backend.skeletons_port in out
-        assert any("backend tcp://127.0.0.1:%d: silent" % backend.skeletons_port in line for line in fleet.log)
+        wait_backend(fleet, lambda b: any("backend tcp://127.0.0.1:%d: silent" % backend.skeletons_port in line
+                                          for line in fleet.log))  # and its log says so
         code, _, err = cli("keys", "allow", "consumers", "fleet", site.public("fleet"), "--dir", site.backend_allowed())
         assert code == 0, err
         wait_backend(fleet, lambda b: b["state"] == "receipts")  # the fleet's socket healed; no restart
@@ -82,8 +83,7 @@ def test_a_backend_endpoint_where_nothing_listens_shows_silent_and_off_says_so(t
     site = Site(str(tmp_path))
     fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
     dead = "tcp://127.0.0.1:%d" % free_port()
-    server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec, os.path.join(site.state, "allowed"),
-                         os.path.join(site.state, "admins"), backend_endpoint=dead,
+    server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec, backend_endpoint=dead,
                          backend_key=keys.load_public_key(site.public("backend")), receipts_timeout_s=0.5)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -97,8 +97,7 @@ def test_a_backend_endpoint_where_nothing_listens_shows_silent_and_off_says_so(t
         server.stop.set()
         thread.join()
         server.close()
-    server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec, os.path.join(site.state, "allowed"),
-                         os.path.join(site.state, "admins"))
+    server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec)
     try:
         state = server.status()["backend"]
         assert state["state"] == "off" and "its own socket" in state["detail"]
