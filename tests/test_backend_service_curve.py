@@ -123,6 +123,7 @@ def topics_of(received):
     return {topic for topic, _ in received}
 
 
+@pytest.mark.timeout(600)  # the backend's first start on a machine compiles its kernels (minutes under load)
 def test_the_real_backend_binds_each_key_to_its_role_and_id_and_cuts_a_revoked_one(deployment):
     site, backend, clients = deployment
     quiet = {"senders": ()}  # rounds that only receive: the receipts (each second) catch up with what was sent

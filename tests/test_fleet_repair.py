@@ -6,6 +6,7 @@ back; a repair push is proved by the frames the backend takes. Real processes: `
 still on trial (the test backend of helpers_fleet)."""
 import time
 
+import pytest
 from edgepose.device.config_agent import begin_boot
 from helpers_backend_process import BackendProcess
 from helpers_fleet import Backend, Fleet, Site, free_port, sensor_yaml, start_sensor, stop_process, write_images
@@ -30,6 +31,8 @@ class Systemd:
             self.start()
 
 
+# The backend's first start on a machine compiles its kernels (about 40 s; minutes on a loaded machine).
+@pytest.mark.timeout(600)
 def test_a_dead_endpoint_fails_its_trial_by_receipt_and_the_repair_is_proved_by_receipt(tmp_path):
     site = Site(str(tmp_path))
     backend = BackendProcess(site)
