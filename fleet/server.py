@@ -1,10 +1,10 @@
 """The fleet endpoint: desired config per sensor, offers to the sensors' config agents, acks and status.
 
-Sensors connect out to a ROUTER (CURVE server; only keys in the sensors' allow-list get in, and a sensor
+Sensors connect out to a ROUTER (CURVE server; only keys in `STATE/allowed/sensors/` get in, and a sensor
 may speak only for the id its key file is named after). Each hello or status that reports a version
 older than the desired one gets the desired config offered (again after `resend_s` while unacked); acks
-are recorded in the history. Operators talk to a REP socket (JSON requests, CURVE with an admins'
-allow-list, loopback by default; in plain mode an owner-only ipc:// socket in the state folder, never
+are recorded in the history. Operators talk to a REP socket (JSON requests, CURVE with the keys of
+`STATE/allowed/admins/`, loopback by default; in plain mode an owner-only ipc:// socket in the state folder, never
 TCP): push, status, rollback. In plain mode the sensors' ROUTER binds loopback unless given an address.
 The state folder holds, atomically written, `sensors/ID.json` (history of offered configs with their
 acks) and `all.json` (the config for all, given to sensors that show up later).
@@ -22,7 +22,7 @@ import yaml
 import zmq
 from edgepose.auth import allowlist
 from edgepose.auth.authenticator import Authenticator
-from edgepose.device.reconnect import HealingSocket
+from edgepose.device.reconnect import ABSENT, HealingSocket
 from edgepose.device.sender import connect_socket
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import files, security, topics, yaml_text
@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 RECEIPT = topics.FLEET_RECEIPT
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
+ALLOWED = "allowed"    # STATE/allowed/{sensors,admins}/NAME.key: who may talk to the fleet, per role
+OLD_ADMINS = "admins"  # STATE/admins/: the operators' folder of before the role layout (`edgepose keys migrate`)
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
 PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
 # Admin requests are flat JSON objects; deeper nesting is refused before parsing (json recurses per level).
@@ -171,9 +173,9 @@ class FleetServer:
 
     def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
-                 admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
+                 resend_s: float = 10.0, offline_after_s: float = 15.0,
                  log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoint: Optional[str] = None,
-                 backend_key: Optional[bytes] = None):
+                 backend_key: Optional[bytes] = None, receipts_timeout_s: float = 5.0):
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
         self.sensors: Dict[str, Dict[str, Any]] = {}
@@ -185,8 +187,10 @@ class FleetServer:
         admin_endpoint = operator_endpoint(admin_endpoint, state_dir, plain)
         self.context = zmq.Context()
         self.auth: Optional[Authenticator] = None
-        if socket_security.curve:  # sensors/ID.key speak for sensor ID on the ROUTER; admins on the REP
-            self.auth = Authenticator(self.context, {allowlist.SENSORS: allowed_dir, allowlist.ADMINS: admins_dir},
+        if socket_security.curve:  # sensors/ID.key speak for sensor ID on the ROUTER; admins/ on the REP
+            folders = allowlist.role_folders(allowed_dir or os.path.join(state_dir, ALLOWED), allowlist.FLEET_ROLES,
+                                             os.path.join(state_dir, OLD_ADMINS))
+            self.auth = Authenticator(self.context, folders,
                                       {SENSORS_DOMAIN: (allowlist.SENSORS,), ADMIN_DOMAIN: (allowlist.ADMINS,)},
                                       "fleet", log_interval_s, reload_s)
         self.router = self._bind(zmq.ROUTER, topics.bind_endpoint(endpoint, plain), socket_security, SENSORS_DOMAIN)
@@ -204,6 +208,11 @@ class FleetServer:
         self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
         self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
         self.backend = None  # the backend's receipts (a consumer of its skeletons socket), when given
+        self.backend_endpoint, self.receipts_timeout_s = backend_endpoint, receipts_timeout_s
+        self._started = time.monotonic()
+        self._last_receipts: Optional[float] = None   # when the backend's receipts last arrived
+        self._backend_said: Optional[str] = None      # the last backend state logged
+        self._refusals_then = 0                        # the receipts link's failed handshakes by the last receipts
         if backend_endpoint:
             self.backend = HealingSocket(lambda watch: self._subscribe_receipts(backend_endpoint, socket_security,
                                                                                backend_key, watch),
@@ -250,6 +259,7 @@ class FleetServer:
                 self._answer_admin()
             if self.backend is not None:
                 self._take_receipts()
+                self._log_backend_state()
             self._resend_due()
 
     # --- the backend's receipts -----------------------------------------------------------------------------
@@ -273,6 +283,7 @@ class FleetServer:
                 continue
             taken = {r.sensor_id: r for r in message.sensors}
             now = time.monotonic()
+            self._last_receipts, self._refusals_then = now, self.backend.refusals
             for sid, sensor in self.sensors.items():
                 receipt = taken.get(sid) or pb.SensorReceipt(sensor_id=sid)
                 before = sensor.get("receipt")
@@ -284,6 +295,43 @@ class FleetServer:
                     self.router.send_multipart([sensor["routing"], RECEIPT, receipt.SerializeToString()], zmq.NOBLOCK)
                 except zmq.ZMQError as exc:
                     log.debug("receipt to %s not sent: %s", sid, exc)
+
+    def backend_state(self) -> Dict[str, Any]:
+        """Where sender health comes from: {"endpoint", "state", "detail"}; state "receipts" (the backend's
+        receipts arrive), "silent" (configured, none within receipts_timeout_s: the sensors then judge by
+        their own sockets, and the detail says why) or "off" (no backend configured)."""
+        if self.backend is None:
+            return {"endpoint": None, "state": "off", "detail": "no backend configured (backend.endpoint null or "
+                    "--backend none): each sensor judges a new config by its own socket, which cannot tell a "
+                    "dead or foreign endpoint from the backend"}
+        now = time.monotonic()
+        since = self._last_receipts if self._last_receipts is not None else self._started
+        if self._last_receipts is not None and now - self._last_receipts < self.receipts_timeout_s:
+            return {"endpoint": self.backend_endpoint, "state": "receipts",
+                    "detail": "last receipts %.1f s ago" % (now - self._last_receipts)}
+        link = self.backend
+        if link.peer == ABSENT:
+            why = "nothing listens there (is `edgepose backend run` up, at this address?)"
+        elif link.refusals > self._refusals_then:
+            why = ("the handshake failed %d time(s): file the fleet's fleet.key in the backend's "
+                   "allowed_keys_dir/consumers/ (`edgepose keys allow consumers fleet ...`) and check that "
+                   "backend.public_key is that backend's key" % (link.refusals - self._refusals_then))
+        else:
+            why = "connected, but no receipts arrive (is it an edgepose backend's skeletons socket?)"
+        return {"endpoint": self.backend_endpoint, "state": "silent",
+                "detail": "no receipts for %.0f s: %s; until they come the sensors judge new configs by their "
+                          "own sockets" % (now - since, why)}
+
+    def _log_backend_state(self) -> None:
+        """Log when the receipts start, or stop for receipts_timeout_s (once per change)."""
+        state = self.backend_state()
+        if state["state"] == self._backend_said:
+            return
+        if state["state"] == "silent" and time.monotonic() - self._started < self.receipts_timeout_s:
+            return
+        self._backend_said = state["state"]
+        (log.info if state["state"] == "receipts" else log.warning)("fleet: backend %s: %s: %s", self.backend_endpoint,
+                                                                    state["state"], state["detail"])
 
     # --- sensors ------------------------------------------------------------------------------------------
 
@@ -516,9 +564,19 @@ class FleetServer:
                 "drops": (sensor["frames_dropped"] + sensor["sends_dropped"]) if "fps" in sensor else None,
                 "temperatures_c": sensor.get("temperatures_c", {}), "uptime_s": sensor.get("uptime_s"),
                 "provisioning": sensor.get("provisioning"),
-                "received_fps": self._received_fps(sensor),
+                "received_fps": self._received_fps(sensor), "health_by": self._health_by(sensor),
+                "received_version": (sensor.get("receipt") or {}).get("version"),
             })
-        return {"sensors": rows}
+        return {"sensors": rows, "backend": self.backend_state()}
+
+    def _health_by(self, sensor: Dict[str, Any]) -> Optional[str]:
+        """"receipt" when this sensor got the backend's receipt within receipts_timeout_s (its new configs are
+        proved by what the backend took), "socket" when not (by what its own socket took), None when unseen."""
+        if not sensor:
+            return None
+        receipt = sensor.get("receipt")
+        fresh = receipt is not None and time.monotonic() - receipt["at"] < self.receipts_timeout_s
+        return "receipt" if fresh else "socket"
 
 
 def _provisioning(hello: Any) -> Optional[Dict[str, Any]]:

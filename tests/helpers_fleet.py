@@ -40,25 +40,29 @@ def free_port() -> int:
 
 class Site:
     """Keys and folders of a test deployment under `root`: the fleet's state folder (its keypair, the
-    operator 'admin', allow-lists), the backend's keypair and allow-list (role layout: sensors/ cam1,
-    consumers/ viewer), the sensors cam1 and cam2, a viewer and an intruder."""
+    operator 'admin', its allow-list: sensors/ cam1, admins/ admin), the backend's keypair and allow-list
+    (sensors/ cam1, consumers/ viewer and fleet), the sensors cam1 and cam2, a viewer and an intruder."""
 
     def __init__(self, root: str):
         self.root = root
         self.state = os.path.join(root, "fleet")
         self.keys = os.path.join(root, "keys")
-        for folder in ("fleet/keys", "fleet/allowed", "fleet/admins", "backend/allowed/sensors",
+        for folder in ("fleet/keys", "fleet/allowed/sensors", "fleet/allowed/admins", "backend/allowed/sensors",
                        "backend/allowed/consumers", "keys"):
             os.makedirs(os.path.join(root, folder), exist_ok=True)
         keys.generate_keypair("fleet", os.path.join(self.state, "keys"))
         keys.generate_keypair("admin", os.path.join(self.state, "keys"))
         for name in ("backend", "cam1", "cam2", "viewer", "intruder"):
             keys.generate_keypair(name, self.keys)
-        self.copy_public(os.path.join(self.state, "keys", "admin.key"), os.path.join(self.state, "admins"))
-        self.copy_public(self.public("cam1"), os.path.join(self.state, "allowed"))
+        self.copy_public(os.path.join(self.state, "keys", "admin.key"), self.fleet_allowed("admins"))
+        self.copy_public(self.public("cam1"), self.fleet_allowed("sensors"))
         self.copy_public(self.public("cam1"), self.backend_allowed("sensors"))
         self.copy_public(self.public("viewer"), self.backend_allowed("consumers"))
         self.copy_public(self.public("fleet"), self.backend_allowed("consumers"))  # it reads the receipts
+
+    def fleet_allowed(self, role: str = "") -> str:
+        """The fleet's allow-list folder (STATE/allowed), or its folder of `role`."""
+        return os.path.join(self.state, "allowed", *([role] if role else []))
 
     def backend_allowed(self, role: str = "") -> str:
         """The backend's allow-list folder, or its folder of `role`."""
@@ -104,15 +108,14 @@ def start_logged(args, ready: str):
 class Fleet:
     """`edgepose fleet serve` on loopback ports; `command(...)` runs push/status/rollback against it."""
 
-    def __init__(self, site: Site, resend_s: float = 1.0, ports=None, backend=None):
+    def __init__(self, site: Site, resend_s: float = 1.0, ports=None, backend=None, config=None):
         self.site = site
         self.port, self.admin_port = ports or (free_port(), free_port())
         self.endpoint = "tcp://127.0.0.1:%d" % self.port
         self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
         self.process, self.log = start_logged(
             ["fleet", "serve", "--state", site.state, "--endpoint", self.endpoint, "--admin-endpoint",
-             self.admin_endpoint, "--resend-s", resend_s] + ([] if backend is None else [
-                 "--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]),
+             self.admin_endpoint, "--resend-s", resend_s] + _backend_args(site, backend, config),
             "fleet serving")
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -125,14 +128,17 @@ class Fleet:
         return cli("fleet", *args, "--state", self.site.state, "--admin-endpoint", self.admin_endpoint,
                    timeout=timeout)
 
-    def status(self):
-        """The status table by sensor, asked in-process as `edgepose fleet status --json` asks it."""
+    def reply(self):
+        """The status reply (sensors, backend), asked in-process as `edgepose fleet status` asks it."""
         from edgepose.fleet.server import request
 
         operator = security.load_security(security.CURVE, os.path.join(self.site.state, "keys", "admin.key_secret"),
                                           "operator")
-        reply = request(self.admin_endpoint, {"cmd": "status"}, operator, keys.load_public_key(self.site.public("fleet")))
-        return {row["sensor"]: row for row in reply["sensors"]}
+        return request(self.admin_endpoint, {"cmd": "status"}, operator, keys.load_public_key(self.site.public("fleet")))
+
+    def status(self):
+        """The status table by sensor."""
+        return {row["sensor"]: row for row in self.reply()["sensors"]}
 
     def wait_for(self, predicate, timeout=20.0):
         """The status table once `predicate(table)` holds, else fail with the last table and the log."""
@@ -153,6 +159,15 @@ class Fleet:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
+
+
+def _backend_args(site: Site, backend, config) -> list:
+    """`fleet serve`'s receipts: from `backend`, as `config` (a fleet.yaml) says, or none (the sensors' sockets)."""
+    if config is not None:
+        return ["--config", config]
+    if backend is None:
+        return ["--backend", "none"]
+    return ["--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]
 
 
 class Backend:
