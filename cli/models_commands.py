@@ -167,27 +167,13 @@ def check_command(args: argparse.Namespace) -> int:
     return 0 if agree else 1
 
 
-def _calibration_frames(media, per_file: int):
-    """Every 10th frame of each media file, `per_file` at most: vtest.avi from frame 500 (people near the
-    camera), the Pose2Sim videos from frame 5 (the error is measured on frames 0, 10, ...)."""
-    import itertools
-
-    from edgepose.device.model_check import video_frames
-
-    def start(path: str) -> int:
-        return 500 if path.endswith("vtest.avi") else 5 if os.sep + "pose2sim" + os.sep in path else 0
-
-    return itertools.chain.from_iterable(video_frames(path, every=10, limit=per_file, start=start(path))
-                                         for path in media)
-
-
 def quantize_command(args: argparse.Namespace) -> int:
     import logging
     import time
 
     from edgepose.device.model_spec import SpecError
     from edgepose.device.models_fetch import default_models_dir
-    from edgepose.device.quantize import QuantizeError, quantize_models
+    from edgepose.device.quantize import QuantizeError, calibration_frames, quantize_models
     from edgepose.device.runtime import ModelError
 
     if args.frames < 1:
@@ -198,31 +184,36 @@ def quantize_command(args: argparse.Namespace) -> int:
         raise CliError("no calibration media: run tools/fetch-test-media.sh (and tools/fetch-pose2sim-demo.sh)")
     start = time.time()
     try:
-        made = quantize_models(directory, lambda: _calibration_frames(media, args.frames), args.algorithm,
+        made = quantize_models(directory, lambda: calibration_frames(media, args.frames), args.algorithm,
                                log=logging.getLogger("edgepose.models").info, equalize=args.equalize)
-        error = _int8_error(directory)
+        error, boxes = _int8_error(directory)
     except (QuantizeError, ModelError, SpecError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from exc
     figures = {"models": {m.role: m._asdict() for m in made}, "media": media, "seconds": round(time.time() - start, 1),
-               "int8_error": dict(error._asdict(), reference_increase=error.reference_increase)}
+               "int8_error": dict(error._asdict(), reference_increase=error.reference_increase),
+               "detector_agreement": dict(boxes._asdict(), recall=boxes.recall, precision=boxes.precision)}
     if args.json:
         print(json.dumps(figures, sort_keys=True))
         return 0
     for m in made:
         print("%s: %s (%d calibration inputs, %d conv pairs equalised, %.1f s)"
               % (m.role, m.path, m.calibration_inputs, m.equalized_pairs, m.seconds))
-    _print_int8_error(error)
+    _print_int8_error(error, boxes)
     print("next: tools/compile-edgetpu.sh %s (needs edgetpu_compiler)" % directory)
     return 0
 
 
 def _int8_error(directory: str):
     """The int8 models' 2D error against the float ones on the even Pose2Sim demo frames (calibration takes
-    odd ones) with their reference."""
+    odd ones) with their reference, and the int8 detector's boxes against the float one's on those frames and
+    vtest.avi's frames between the calibration ones (505, 515, ...)."""
+    import itertools
+
     from edgepose.device.detector import Detector
+    from edgepose.device.model_check import video_frames
     from edgepose.device.model_spec import load_model_spec
     from edgepose.device.posenet import PoseNet
-    from edgepose.device.quantize_error import measure_int8_error, pose2sim_frames
+    from edgepose.device.quantize_error import measure_detector_agreement, measure_int8_error, pose2sim_frames
     from edgepose.device.runtime import ModelFiles, open_model
 
     def load(kind, stem: str):
@@ -232,12 +223,16 @@ def _int8_error(directory: str):
     root = os.path.join(".cache", "pose2sim")
     if not os.path.isdir(os.path.join(root, "videos")):
         raise ValueError("the int8 error is measured on the Pose2Sim demo: run tools/fetch-pose2sim-demo.sh")
-    return measure_int8_error(load(Detector, "pose_detection"), load(PoseNet, "pose_landmark_full"),
-                              load(PoseNet, "pose_landmark_full_int8"), pose2sim_frames(root, every=2, limit=50),
-                              int8_detector=load(Detector, "pose_detection_int8"))
+    detector = load(Detector, "pose_detection")
+    pose = measure_int8_error(detector, load(PoseNet, "pose_landmark_full"), load(PoseNet, "pose_landmark_full_int8"),
+                              pose2sim_frames(root, every=2, limit=50))
+    vtest = os.path.join(".cache", "media", "vtest.avi")
+    frames = itertools.chain((frame for frame, _ in pose2sim_frames(root, every=2, limit=50)),
+                             video_frames(vtest, every=10, limit=30, start=505) if os.path.isfile(vtest) else ())
+    return pose, measure_detector_agreement(detector, load(Detector, "pose_detection_int8"), frames)
 
 
-def _print_int8_error(error) -> None:
+def _print_int8_error(error, boxes) -> None:
     print("pose net int8 vs float, %d joints of %d frames: median %.1f mean %.1f image px"
           % ((error.joints, error.frames) + tuple(error.int8_vs_float_px)))
     if error.float_vs_reference_px is not None:
@@ -246,8 +241,14 @@ def _print_int8_error(error) -> None:
               "%.1f px; increase median %+.1f %% mean %+.1f %%"
               % ((error.reference_joints,) + tuple(error.float_vs_reference_px) + tuple(error.int8_vs_reference_px)
                  + (100 * increase[0], 100 * increase[1])))
-    if error.detector_iou is not None:
-        print("detector int8 vs float best box IoU: median %.2f min %.2f" % error.detector_iou)
+    print("detector int8 vs float on %d frames: %d float boxes, %d int8 boxes, %d matched (IoU >= %.2f): recall %s, "
+          "precision %s, IoU of the matched %s"
+          % (boxes.frames, boxes.float_boxes, boxes.int8_boxes, boxes.matched, boxes.min_iou, _share(boxes.recall),
+             _share(boxes.precision), "median %.3f min %.3f" % boxes.iou if boxes.iou else "n/a"))
+
+
+def _share(value) -> str:
+    return "n/a" if value is None else "%.1f %%" % (100 * value)
 
 
 def ops_command(args: argparse.Namespace) -> int:

@@ -7,7 +7,9 @@ activations, min/max calibration; the `quantize` extra installs it, a workstatio
 The mediapipe models keep their weights as float16 (DEQUANTIZE ops) and some as sparse tensors (DENSIFY),
 which the quantiser cannot quantise (their biases are computed, not constant). So first `fold_constants`
 runs the float model once with every tensor kept and turns the outputs of those ops into plain float32
-constants; the graph it writes computes the same function.
+constants; the graph it writes computes the same function. Then the detector's DEPTH_TO_SPACE ops, which
+neither the quantiser nor the Edge TPU takes, are rewritten into the same data movement with ops both take
+(`edgetpu_rewrite`), so that the whole detector is int8 and the Edge TPU can map all of it.
 
 Before calibrating, `equalize_activations` rescales channels so that int8 activations lose less: in these
 nets a conv's ReLU6 output may hold channels 500 times smaller than its largest one, and one per-tensor int8
@@ -40,6 +42,7 @@ import numpy as np
 
 from . import crops as cropping
 from .detector import Detector, fit_to_input
+from .edgetpu_rewrite import rewrite_depth_to_space, tensor_name
 from .posenet import PoseNet
 
 FOLDED_OPS = ("DEQUANTIZE", "DENSIFY")  # ops on constants that the quantiser cannot see through
@@ -54,6 +57,14 @@ EQUALIZE_FRACTION = 0.5
 EQUALIZE_MAX_SCALE = 256.0
 EQUALIZED_PRODUCERS = ("CONV_2D", "DEPTHWISE_CONV_2D")
 EQUALIZED_CONSUMER = "DEPTHWISE_CONV_2D"
+# Detector outputs (anchor decoder): the int8 steps go to values that can become a detection. Score logits
+# below -SCORE_LOGIT_FLOOR (a score of 5e-5) all mean nobody; the box and keypoint regressors keep
+# REGRESSOR_MARGIN times the largest magnitude they take at anchors scoring CANDIDATE_SCORE or more on the
+# calibration inputs (a `detector.score_threshold` below it would see such anchors' boxes saturated).
+SCORE_LOGIT_FLOOR = 10.0
+CANDIDATE_SCORE = 0.1
+REGRESSOR_MARGIN = 1.5
+RANGE_KEEPING_OPS = ("RESHAPE", "CONCATENATION")  # a bound on their output holds for their inputs too
 
 
 class QuantizeError(RuntimeError):
@@ -155,8 +166,7 @@ def _drop_unused(model: Any, graph: Any) -> None:
 
 def _tensor_map(schema: Any, graph: Any, index: int) -> Any:
     entry = schema.TensorMapT()
-    name = graph.tensors[index].name
-    entry.name, entry.tensorIndex = name.decode() if isinstance(name, bytes) else name, int(index)
+    entry.name, entry.tensorIndex = tensor_name(graph, index), int(index)
     return entry
 
 
@@ -257,11 +267,60 @@ def _scale_constant(model: Any, graph: Any, tensor: int, factors: np.ndarray, ax
     buffer.data = np.frombuffer(scaled.tobytes(), dtype=np.uint8)
 
 
+def detector_output_bounds(detector: Detector, inputs: Sequence[np.ndarray]) -> Dict[str, Tuple[float, float]]:
+    """Output tensor name -> (lowest, highest) value the int8 detector has to represent, from the float
+    detector's outputs on `inputs` (see SCORE_LOGIT_FLOOR); empty unless it decodes anchors with sigmoid
+    scores. Without these the calibrated range of the score logits reaches down to about -580 (background
+    anchors), one int8 step is 2.3 logits and every person's score is cut to 0.5."""
+    spec = detector.spec
+    if spec.decoder != "anchors" or not spec.decoding.sigmoid_score:
+        return {}
+    scores, boxes = (detector.model.output_name(spec.outputs[key]) for key in ("scores", "boxes"))
+    candidate = float(np.log(CANDIDATE_SCORE / (1.0 - CANDIDATE_SCORE)))
+    peak = 0.0
+    for x in inputs:
+        out = detector.model.run(np.asarray(x, dtype=np.float32))
+        kept = out[scores].reshape(-1) >= candidate
+        if kept.any():
+            peak = max(peak, float(np.abs(out[boxes].reshape(len(kept), -1)[kept]).max()))
+    bounds = {scores: (-SCORE_LOGIT_FLOOR, float("inf"))}
+    if peak > 0:
+        bounds[boxes] = (-REGRESSOR_MARGIN * peak, REGRESSOR_MARGIN * peak)
+    return bounds
+
+
+def _bound_ranges(path: str, qsvs: Dict[str, Any], bounds: Dict[str, Tuple[float, float]]) -> None:
+    """Narrow the calibrated ranges `qsvs` of the tensors named in `bounds`, and of the tensors that reach
+    them through RANGE_KEEPING_OPS only and feed nothing else, to those bounds (values outside saturate)."""
+    _, flatbuffer_utils = _schema()
+    model = flatbuffer_utils.read_model(path)
+    graph = model.subgraphs[0]
+    producer = {int(t): op for op in graph.operators for t in op.outputs}
+    readers = collections.Counter(int(t) for op in graph.operators for t in op.inputs)
+    readers.update(int(t) for t in graph.outputs)
+    index = {tensor_name(graph, i): i for i in range(len(graph.tensors))}
+    for name, (low, high) in bounds.items():
+        pending, seen = [index[name]], set()
+        while pending:
+            tensor = pending.pop()
+            seen.add(tensor)
+            op = producer.get(tensor)
+            kind = None if op is None else flatbuffer_utils.opcode_to_name(model, op.opcodeIndex)
+            if kind in RANGE_KEEPING_OPS:  # RESHAPE's second input is its shape
+                sources = op.inputs[:1] if kind == "RESHAPE" else op.inputs
+                pending.extend(int(t) for t in sources if readers[int(t)] == 1 and int(t) not in seen)
+        for tensor in seen:
+            qsv = qsvs[tensor_name(graph, tensor)]
+            qsv["min"] = np.minimum(np.maximum(qsv["min"], low), 0.0)
+            qsv["max"] = np.maximum(np.minimum(qsv["max"], high), 0.0)
+
+
 def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], algorithm: str = "min_max",
-                  equalize: bool = True) -> int:
+                  equalize: bool = True, bounds: Optional[Dict[str, Tuple[float, float]]] = None) -> int:
     """Static int8 quantisation (weights and activations) of `float_path` calibrated on `inputs` (float32
-    input tensors of the model's shape; min/max ranges) with one of ALGORITHMS for the weights, after
-    `equalize_activations` unless `equalize` is False; writes `out_path`, returns the pairs equalised."""
+    input tensors of the model's shape; min/max ranges, narrowed to `bounds`: tensor name -> lowest, highest
+    value) with one of ALGORITHMS for the weights, after `equalize_activations` unless `equalize` is False;
+    writes `out_path`, returns the pairs equalised."""
     try:
         from ai_edge_quantizer import calibrator, quantizer, recipe, recipe_manager
         from ai_edge_quantizer.utils import qsv_utils
@@ -274,6 +333,7 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
     with tempfile.TemporaryDirectory(prefix="edgepose-quantize-") as tmp:
         folded = os.path.join(tmp, "folded.tflite")
         fold_constants(float_path, folded)
+        rewrite_depth_to_space(folded, folded)
         equalized = equalize_activations(folded, folded, inputs) if equalize else 0
         from ai_edge_litert.interpreter import Interpreter
 
@@ -286,13 +346,29 @@ def quantize_int8(float_path: str, out_path: str, inputs: Sequence[np.ndarray], 
         # The inputs' true minimum and maximum per tensor, not the quantiser's default moving average.
         calibration = calibrator.Calibrator(folded, qsv_update_func=qsv_utils.min_max_update)
         calibration.calibrate({SIGNATURE: [{input_name: np.asarray(x, dtype=np.float32)} for x in inputs]}, ranges)
-        result = engine.quantize(calibration.get_model_qsvs(), enable_progress_bar=False,
+        qsvs = calibration.get_model_qsvs()
+        _bound_ranges(folded, qsvs, bounds or {})
+        result = engine.quantize(qsvs, enable_progress_bar=False,
                                  enable_progress_report=False)
         partial = out_path + ".partial"
         with open(partial, "wb") as f:
             f.write(bytes(result.quantized_model))
         os.replace(partial, out_path)
     return equalized
+
+
+def calibration_frames(media: Sequence[str], per_file: int) -> Iterable[np.ndarray]:
+    """Every 10th frame of each media file, `per_file` at most: vtest.avi from frame 500 (people near the
+    camera), the Pose2Sim videos from frame 5 (the int8 error is measured on their even frames)."""
+    import itertools
+
+    from .model_check import video_frames
+
+    def start(path: str) -> int:
+        return 500 if path.endswith("vtest.avi") else 5 if os.sep + "pose2sim" + os.sep in path else 0
+
+    return itertools.chain.from_iterable(video_frames(path, every=10, limit=per_file, start=start(path))
+                                         for path in media)
 
 
 def detector_inputs(detector: Detector, frames: Iterable[np.ndarray]) -> List[np.ndarray]:
@@ -345,7 +421,8 @@ def quantize_models(directory: str, frames: Callable[[], Iterable[np.ndarray]], 
         inputs = made[source.role]()
         log("calibrating %s on %d inputs" % (source.file, len(inputs)))
         target = os.path.join(directory, int8_name(source.file))
-        pairs = quantize_int8(paths[source.role], target, inputs, algorithm, equalize)
+        bounds = detector_output_bounds(detector, inputs) if source.role == "detector" else None
+        pairs = quantize_int8(paths[source.role], target, inputs, algorithm, equalize, bounds)
         spec = _write_int8_spec(directory, source, _output_names(paths[source.role], target))
         result.append(QuantizedModel(source.role, paths[source.role], target, spec, len(inputs),
                                      round(time.time() - start, 1), pairs))

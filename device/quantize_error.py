@@ -6,7 +6,10 @@ dtype), and their heatmap peaks are decoded to image px through the same heatmap
 pixel distance int8 - float of joints whose peak is above `min_peak` in both, and, on frames with an OpenPose
 reference (the Pose2Sim demo's BODY_25B JSON, whose first 17 joints are COCO-17, as tools/sensor_2d_error.py
 reads it), each net's distance to the reference on joints confident in both, so the int8 loss is stated
-beside the float model's own error. Detector: the IoU of the int8 detector's best box with the float one's.
+beside the float model's own error. Detector (`measure_detector_agreement`): the int8 detector's boxes
+against the float one's on the same frames at the same score threshold, matched one to one (Hungarian on
+IoU, a pair counts at IoU >= `min_iou`): the recall of the float boxes, the precision of the int8 ones, and
+the IoU of the matched pairs.
 """
 import json
 import os
@@ -29,7 +32,6 @@ class Int8Error(NamedTuple):
     reference_joints: int                # joints confident in both nets and the reference
     float_vs_reference_px: Optional[Tuple[float, float]]   # median, mean image px (None: no reference)
     int8_vs_reference_px: Optional[Tuple[float, float]]
-    detector_iou: Optional[Tuple[float, float]]    # median, minimum IoU of the best boxes (None: none found)
 
     @property
     def reference_increase(self) -> Optional[Tuple[float, float]]:
@@ -58,20 +60,16 @@ def _median_mean(values: List[np.ndarray]) -> Optional[Tuple[float, float]]:
 
 
 def measure_int8_error(detector: Detector, float_pose: PoseNet, int8_pose: PoseNet, frames: Iterable[LabelledFrame],
-                       int8_detector: Optional[Detector] = None, min_peak: float = 0.3,
-                       scale: float = 1.25) -> Int8Error:
+                       min_peak: float = 0.3, scale: float = 1.25) -> Int8Error:
     """The figures of the module docstring over `frames`; ValueError when no frame had a person."""
     in_h, in_w = float_pose.input_hw
-    between, to_ref_float, to_ref_int8, ious = [], [], [], []
+    between, to_ref_float, to_ref_int8 = [], [], []
     used = 0
     for frame, reference in frames:
         found = detector.detect(frame)
         if not len(found.boxes):
             continue
         used += 1
-        if int8_detector is not None:
-            other = int8_detector.detect(frame)
-            ious.append(float(cropping.iou(found.boxes[:1], other.boxes[:1])[0, 0]) if len(other.boxes) else 0.0)
         box = cropping.crop_boxes(found.boxes[:1], aspect=in_w / float(in_h), scale=scale)[0]
         angle = 0.0 if found.angles is None else float(found.angles[0])
         float_joints, float_value = _joints(float_pose, frame, box, angle)
@@ -85,8 +83,45 @@ def measure_int8_error(detector: Detector, float_pose: PoseNet, int8_pose: PoseN
     if not used:
         raise ValueError("no person detected in any frame: give frames with a person in full view")
     return Int8Error(used, int(sum(len(b) for b in between)), _median_mean(between) or (float("nan"),) * 2,
-                     int(sum(len(r) for r in to_ref_float)), _median_mean(to_ref_float), _median_mean(to_ref_int8),
-                     (float(np.median(ious)), float(np.min(ious))) if ious else None)
+                     int(sum(len(r) for r in to_ref_float)), _median_mean(to_ref_float), _median_mean(to_ref_int8))
+
+
+class DetectorAgreement(NamedTuple):
+    frames: int
+    float_boxes: int                     # boxes the float detector kept (score threshold, NMS)
+    int8_boxes: int
+    matched: int                         # one-to-one pairs with IoU >= min_iou
+    min_iou: float
+    iou: Optional[Tuple[float, float]]   # median, minimum IoU of the matched pairs (None: no pair)
+
+    @property
+    def recall(self) -> Optional[float]:
+        """Share of the float detector's boxes the int8 one found too (None: the float one found none)."""
+        return self.matched / float(self.float_boxes) if self.float_boxes else None
+
+    @property
+    def precision(self) -> Optional[float]:
+        """Share of the int8 detector's boxes that are float boxes (None: it found none)."""
+        return self.matched / float(self.int8_boxes) if self.int8_boxes else None
+
+
+def measure_detector_agreement(float_detector: Detector, int8_detector: Detector, frames: Iterable[np.ndarray],
+                               min_iou: float = 0.5) -> DetectorAgreement:
+    """The int8 detector's boxes against the float one's on `frames` (BGR), both with their own score
+    threshold and NMS (module docstring); ValueError when `frames` is empty."""
+    count = float_total = int8_total = 0
+    overlaps = []
+    for frame in frames:
+        expected, found = float_detector.detect(frame).boxes, int8_detector.detect(frame).boxes
+        count += 1
+        float_total, int8_total = float_total + len(expected), int8_total + len(found)
+        ia, ib = cropping.match_boxes(expected, found, min_iou)
+        overlaps.append(cropping.iou(expected, found)[ia, ib] if len(ia) else np.zeros(0))
+    if not count:
+        raise ValueError("no frames to compare the detectors on: give frames of the test media or Pose2Sim videos")
+    paired = np.concatenate(overlaps)
+    return DetectorAgreement(count, float_total, int8_total, len(paired), float(min_iou),
+                             (float(np.median(paired)), float(np.min(paired))) if len(paired) else None)
 
 
 def openpose_reference(path: str) -> np.ndarray:

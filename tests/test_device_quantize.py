@@ -17,12 +17,12 @@ from edgepose.device.edgetpu_ops import EDGETPU_OPS, op_report
 from edgepose.device.model_check import video_frames
 from edgepose.device.model_spec import load_model_spec
 from edgepose.device.posenet import PoseNet
-from edgepose.device.quantize_error import measure_int8_error, pose2sim_frames
+from edgepose.device.quantize_error import measure_detector_agreement, measure_int8_error, pose2sim_frames
 from edgepose.device.runtime import ModelFiles, open_model
+from helpers_int8_models import built_int8_models
 
 SCRIPT = os.path.join(media.ROOT, "tools", "compile-edgetpu.sh")
 POSE2SIM = os.path.join(media.ROOT, ".cache", "pose2sim")
-BUILD_INT8 = "run `pip install -e '.[quantize]' && edgepose models quantize`"
 
 
 def _needs_tflite():
@@ -30,15 +30,11 @@ def _needs_tflite():
         pytest.skip("the tflite package is not installed: pip install tflite (dev extra)")
 
 
+@pytest.fixture(scope="module")
 def int8_dir():
-    """The models folder with the int8 models, or skip with the command that builds them."""
-    directory = media.models_dir()
-    names = ("pose_detection_int8.tflite", "pose_landmark_full_int8.tflite", "pose_detection_int8.spec.yaml",
-             "pose_landmark_full_int8.spec.yaml")
-    missing = [n for n in names if not os.path.isfile(os.path.join(directory, n))]
-    if missing:
-        pytest.skip("int8 models not built (%s missing in %s): %s" % (", ".join(missing), directory, BUILD_INT8))
-    return directory
+    """The folder with the float and int8 models, built once (helpers_int8_models), or skip with the command
+    that is missing."""
+    return built_int8_models()
 
 
 def load(kind, directory, stem):
@@ -102,8 +98,8 @@ def test_folded_float_model_computes_what_the_fetched_one_does(tmp_path):
         np.testing.assert_allclose(outputs[1][name], value, rtol=1e-4, atol=1e-3 * (np.abs(value).max() + 1e-6))
 
 
-def test_int8_models_run_on_the_cpu_interpreter_on_real_frames():
-    directory = int8_dir()
+def test_int8_models_run_on_the_cpu_interpreter_on_real_frames(int8_dir):
+    directory = int8_dir
     detector, int8_detector = load(Detector, directory, "pose_detection"), load(Detector, directory, "pose_detection_int8")
     float_pose, int8_pose = load(PoseNet, directory, "pose_landmark_full"), load(PoseNet, directory,
                                                                              "pose_landmark_full_int8")
@@ -111,15 +107,32 @@ def test_int8_models_run_on_the_cpu_interpreter_on_real_frames():
     assert int8_detector.model.input.dtype in (np.int8, np.uint8)
     frames = [(frame, None) for frame in video_frames(media.media("astronaut.png"))]
     frames += [(frame, None) for frame in video_frames(media.media("vtest.avi"), every=20, limit=4, start=500)]
-    error = measure_int8_error(detector, float_pose, int8_pose, frames, int8_detector=int8_detector)
+    error = measure_int8_error(detector, float_pose, int8_pose, frames)
     assert error.frames >= 1 and error.joints > 0
     # Frames of 512 to 768 px with persons of a few hundred px: int8 joints stay within 5 % of the frame.
     assert error.int8_vs_float_px[0] < 0.05 * 512
-    assert error.detector_iou is not None and error.detector_iou[0] > 0.5
+    boxes = measure_detector_agreement(detector, int8_detector, [frame for frame, _ in frames])
+    assert boxes.float_boxes > 0 and boxes.recall >= 0.5 and boxes.precision >= 0.5 and boxes.iou[0] > 0.6, boxes
+    assert max(int8_detector.detect(frame).scores.max(initial=0.0) for frame, _ in frames) > 0.6  # not cut at 0.5
 
 
-def test_int8_pose_net_error_against_the_openpose_reference_is_reported_beside_the_float_one():
-    directory = int8_dir()
+def test_detector_agreement_of_a_detector_with_itself_and_with_a_stricter_one():
+    directory = media.models_dir()
+    detector = load(Detector, directory, "pose_detection")
+    frames = list(video_frames(media.media("vtest.avi"), every=20, limit=4, start=505))
+    same = measure_detector_agreement(detector, load(Detector, directory, "pose_detection"), frames)
+    assert same.frames == 4 and same.float_boxes == same.int8_boxes == same.matched >= 2
+    assert same.recall == same.precision == 1.0 and same.iou == (1.0, 1.0)
+    best = max(detector.detect(frame).scores.max(initial=0.0) for frame in frames)
+    strict = Detector(open_model(ModelFiles(os.path.join(directory, "pose_detection.tflite")), "cpu"),
+                      load_model_spec(os.path.join(directory, "pose_detection.spec.yaml")), score_threshold=best)
+    fewer = measure_detector_agreement(detector, strict, frames)  # only the best box is left
+    assert fewer.int8_boxes == fewer.matched == 1 and fewer.precision == 1.0
+    assert fewer.recall == 1.0 / same.float_boxes
+
+
+def test_int8_pose_net_error_against_the_openpose_reference_is_reported_beside_the_float_one(int8_dir):
+    directory = int8_dir
     if not os.path.isdir(os.path.join(POSE2SIM, "videos")):
         pytest.skip("the Pose2Sim demo is not fetched: run tools/fetch-pose2sim-demo.sh")
     error = measure_int8_error(load(Detector, directory, "pose_detection"),
@@ -148,22 +161,38 @@ def test_compile_script_says_edgetpu_compiler_is_missing(tmp_path):
     assert "edgetpu_compiler is not installed" in done.stderr and "DEPLOY.md" in done.stderr
 
 
-def test_quantize_int8_writes_a_full_integer_detector_from_real_frames(tmp_path):
-    pytest.importorskip("ai_edge_quantizer", reason="pip install -e '.[quantize]'")
-    from edgepose.device.quantize import detector_inputs, quantize_int8
+def test_rewritten_detector_computes_exactly_what_the_float_one_does_without_depth_to_space(tmp_path):
+    pytest.importorskip("ai_edge_litert.tools.flatbuffer_utils", reason="pip install ai-edge-litert (device extra)")
+    _needs_tflite()
+    from edgepose.device.edgetpu_rewrite import rewrite_depth_to_space
 
     directory = media.models_dir()
-    detector = load(Detector, directory, "pose_detection")
-    frames = list(video_frames(media.media("vtest.avi"), every=30, limit=3, start=500))
-    inputs = detector_inputs(detector, frames)
-    assert inputs[0].shape == (1, 224, 224, 3) and inputs[0].dtype == np.float32
-    target = str(tmp_path / "pose_detection_int8.tflite")
-    quantize_int8(os.path.join(directory, "pose_detection.tflite"), target, inputs)
-    model = open_model(ModelFiles(target), "cpu")
+    rewritten = str(tmp_path / "pose_detection.tflite")
+    assert rewrite_depth_to_space(os.path.join(directory, "pose_detection.tflite"), rewritten) == 3
+    shutil.copy(os.path.join(directory, "pose_detection.spec.yaml"), str(tmp_path))
+    ops = {o.op: o.count for o in op_report(rewritten).ops}
+    assert "DEPTH_TO_SPACE" not in ops and ops["SPLIT"] == 3
+    detectors = [load(Detector, directory, "pose_detection"), load(Detector, str(tmp_path), "pose_detection")]
+    frames = list(video_frames(media.media("vtest.avi"), every=20, limit=3, start=505))
+    frames.append(next(video_frames(media.media("astronaut.png"))))
+    found = 0
+    for frame in frames:
+        original, moved = (d.detect(frame) for d in detectors)
+        assert np.array_equal(original.boxes, moved.boxes) and np.array_equal(original.scores, moved.scores)
+        found += len(original.boxes)
+    assert found >= len(frames) - 1
+
+
+def test_int8_detector_is_full_integer_and_the_edgetpu_can_map_all_its_ops(int8_dir):
+    _needs_tflite()
+    model = open_model(ModelFiles(os.path.join(int8_dir, "pose_detection_int8.tflite")), "cpu")
     assert model.input.dtype == np.int8 and model.input.quantised
-    report = op_report(target) if importlib.util.find_spec("tflite") else None
-    if report is not None:
-        assert {o.op: o for o in report.ops}["CONV_2D"].edgetpu
+    report = op_report(os.path.join(int8_dir, "pose_detection_int8.tflite"))
+    ops = {o.op: o for o in report.ops}
+    assert "DEQUANTIZE" not in ops and "DEPTH_TO_SPACE" not in ops
+    assert report.first_cpu_op is None and report.mapped_prefix == report.total, report
+    assert all(o.edgetpu for o in report.ops)
+    assert op_report(os.path.join(int8_dir, "pose_landmark_full_int8.tflite")).first_cpu_op is None
 
 
 def test_quantize_int8_names_an_unknown_algorithm(tmp_path):
