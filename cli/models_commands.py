@@ -186,11 +186,12 @@ def quantize_command(args: argparse.Namespace) -> int:
     try:
         made = quantize_models(directory, lambda: calibration_frames(media, args.frames), args.algorithm,
                                log=logging.getLogger("edgepose.models").info, equalize=args.equalize)
-        error, boxes = _int8_error(directory)
+        error, pipeline, boxes = _int8_error(directory)
     except (QuantizeError, ModelError, SpecError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from exc
     figures = {"models": {m.role: m._asdict() for m in made}, "media": media, "seconds": round(time.time() - start, 1),
                "int8_error": dict(error._asdict(), reference_increase=error.reference_increase),
+               "int8_pipeline_error": pipeline._asdict(),
                "detector_agreement": dict(boxes._asdict(), recall=boxes.recall, precision=boxes.precision)}
     if args.json:
         print(json.dumps(figures, sort_keys=True))
@@ -198,15 +199,16 @@ def quantize_command(args: argparse.Namespace) -> int:
     for m in made:
         print("%s: %s (%d calibration inputs, %d conv pairs equalised, %.1f s)"
               % (m.role, m.path, m.calibration_inputs, m.equalized_pairs, m.seconds))
-    _print_int8_error(error, boxes)
+    _print_int8_error(error, pipeline, boxes)
     print("next: tools/compile-edgetpu.sh %s (needs edgetpu_compiler)" % directory)
     return 0
 
 
 def _int8_error(directory: str):
     """The int8 models' 2D error against the float ones on the even Pose2Sim demo frames (calibration takes
-    odd ones) with their reference, and the int8 detector's boxes against the float one's on those frames and
-    vtest.avi's frames between the calibration ones (505, 515, ...)."""
+    odd ones) with their reference, the same with the crops from the int8 detector, and the int8 detector's
+    boxes against the float one's on those frames and vtest.avi's frames between the calibration ones (505,
+    515, ...)."""
     import itertools
 
     from edgepose.device.detector import Detector
@@ -223,16 +225,18 @@ def _int8_error(directory: str):
     root = os.path.join(".cache", "pose2sim")
     if not os.path.isdir(os.path.join(root, "videos")):
         raise ValueError("the int8 error is measured on the Pose2Sim demo: run tools/fetch-pose2sim-demo.sh")
-    detector = load(Detector, "pose_detection")
-    pose = measure_int8_error(detector, load(PoseNet, "pose_landmark_full"), load(PoseNet, "pose_landmark_full_int8"),
-                              pose2sim_frames(root, every=2, limit=50))
+    detector, int8_detector = load(Detector, "pose_detection"), load(Detector, "pose_detection_int8")
+    float_pose, int8_pose = load(PoseNet, "pose_landmark_full"), load(PoseNet, "pose_landmark_full_int8")
+    pose = measure_int8_error(detector, float_pose, int8_pose, pose2sim_frames(root, every=2, limit=50))
+    # The Edge TPU pipeline: both nets int8, the crops from the int8 detector's boxes.
+    pipeline = measure_int8_error(int8_detector, float_pose, int8_pose, pose2sim_frames(root, every=2, limit=50))
     vtest = os.path.join(".cache", "media", "vtest.avi")
     frames = itertools.chain((frame for frame, _ in pose2sim_frames(root, every=2, limit=50)),
                              video_frames(vtest, every=10, limit=30, start=505) if os.path.isfile(vtest) else ())
-    return pose, measure_detector_agreement(detector, load(Detector, "pose_detection_int8"), frames)
+    return pose, pipeline, measure_detector_agreement(detector, int8_detector, frames)
 
 
-def _print_int8_error(error, boxes) -> None:
+def _print_int8_error(error, pipeline, boxes) -> None:
     print("pose net int8 vs float, %d joints of %d frames: median %.1f mean %.1f image px"
           % ((error.joints, error.frames) + tuple(error.int8_vs_float_px)))
     if error.float_vs_reference_px is not None:
@@ -241,6 +245,11 @@ def _print_int8_error(error, boxes) -> None:
               "%.1f px; increase median %+.1f %% mean %+.1f %%"
               % ((error.reference_joints,) + tuple(error.float_vs_reference_px) + tuple(error.int8_vs_reference_px)
                  + (100 * increase[0], 100 * increase[1])))
+    if pipeline.int8_vs_reference_px is not None and error.float_vs_reference_px is not None:
+        print("both nets int8, crops from the int8 detector (%d joints): int8 pose net median %.1f mean %.1f px against "
+              "the OpenPose reference (float pose net on those crops %.1f / %.1f); against both float: %+.1f %% / %+.1f %%"
+              % ((pipeline.reference_joints,) + tuple(pipeline.int8_vs_reference_px) + tuple(pipeline.float_vs_reference_px)
+                 + tuple(100 * (p / f - 1) for p, f in zip(pipeline.int8_vs_reference_px, error.float_vs_reference_px))))
     print("detector int8 vs float on %d frames: %d float boxes, %d int8 boxes, %d matched (IoU >= %.2f): recall %s, "
           "precision %s, IoU of the matched %s"
           % (boxes.frames, boxes.float_boxes, boxes.int8_boxes, boxes.matched, boxes.min_iou, _share(boxes.recall),

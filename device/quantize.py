@@ -309,8 +309,8 @@ def _bound_ranges(path: str, qsvs: Dict[str, Any], bounds: Dict[str, Tuple[float
             if kind in RANGE_KEEPING_OPS:  # RESHAPE's second input is its shape
                 sources = op.inputs[:1] if kind == "RESHAPE" else op.inputs
                 pending.extend(int(t) for t in sources if readers[int(t)] == 1 and int(t) not in seen)
-        for tensor in seen:
-            qsv = qsvs[tensor_name(graph, tensor)]
+        names = [tensor_name(graph, t) for t in seen]
+        for qsv in (qsvs[n] for n in names if n in qsvs):  # tensors without one take their input's range
             qsv["min"] = np.minimum(np.maximum(qsv["min"], low), 0.0)
             qsv["max"] = np.maximum(np.minimum(qsv["max"], high), 0.0)
 

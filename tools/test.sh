@@ -21,7 +21,8 @@ if [ "$system_packages" = 1 ] && [ "$(id -u)" != 0 ]; then
 fi
 
 python3 -m venv .venv
-.venv/bin/pip install -q --disable-pip-version-check -e '.[device,backend,dev]'
+# quantize: ai-edge-quantizer (no tensorflow), for the int8 tests (tests/helpers_int8_models.py builds the models)
+.venv/bin/pip install -q --disable-pip-version-check -e '.[device,backend,dev,quantize]'
 export PATH="$PWD/.venv/bin:$PATH"
 
 if [ "$system_packages" = 1 ]; then tools/ci-apt-packages.sh; fi
