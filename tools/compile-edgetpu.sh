@@ -9,6 +9,10 @@
 # first one given gets it, so the pose net, which runs once per person and frame, keeps its weights on the
 # chip while the detector (once a second) streams its own (DESIGN.md section 3).
 #
+# What to expect: `edgepose models ops` finds every op of both int8 models on Coral's list and 8-bit (the pose
+# net's 140, the detector's 127 after its DEPTH_TO_SPACE rewrite: docs/board.md), so each should compile to one
+# edgetpu-custom-op; --show_operations prints what the compiler really mapped, op by op.
+#
 # edgetpu_compiler comes from Coral's apt repository (package edgetpu-compiler, x86-64 Debian/Ubuntu only),
 # which this project's build machines cannot reach; run this where it is installed.
 set -euo pipefail
