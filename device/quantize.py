@@ -27,6 +27,10 @@ Activation ranges are the calibration inputs' true minimum and maximum per tenso
 a moving average of each input's range, follows the last inputs (the last media file) and cuts the peaks of
 the others (the pose net's heatmap logits: 2.4 against a true maximum of 3.2).
 
+The detector's outputs are concatenated over all 2254 anchors, so their calibrated ranges are those of the
+background anchors (score logits down to about -580): `detector_output_bounds` narrows them to what can
+become a detection (SCORE_LOGIT_FLOOR), back through the RESHAPE / CONCATENATION ops to the head convs.
+
 Calibration inputs are what the sensor feeds each net: for the detector, frames letterboxed by its own
 input path (`detector.fit_to_input`, the spec's colour order and range); for the pose net, crops warped by
 `crops.preprocess` around the float detector's best person, turned by its angle, as `edgepose models check`

@@ -9,6 +9,7 @@ full-integer graph (the same ops, quantised the same way) with looser activation
 import glob
 import hashlib
 import os
+import re
 import shutil
 import tempfile
 
@@ -58,6 +59,9 @@ def built_int8_models():
             shutil.copy2(os.path.join(models, name), building)
         quantize_models(building, lambda: calibration_frames(paths, CALIBRATION_FRAMES))
         os.replace(building, target)  # whole or not at all; a concurrent build that won leaves its copy
+        for stale in os.listdir(CACHE):  # the models of earlier code or media
+            if re.fullmatch("[0-9a-f]{16}", stale) and stale != os.path.basename(target):
+                shutil.rmtree(os.path.join(CACHE, stale), ignore_errors=True)
     except OSError:
         if not os.path.isdir(target):
             raise

@@ -193,6 +193,12 @@ def test_int8_detector_is_full_integer_and_the_edgetpu_can_map_all_its_ops(int8_
     assert report.first_cpu_op is None and report.mapped_prefix == report.total, report
     assert all(o.edgetpu for o in report.ops)
     assert op_report(os.path.join(int8_dir, "pose_landmark_full_int8.tflite")).first_cpu_op is None
+    from edgepose.device.quantize import SCORE_LOGIT_FLOOR
+
+    spec = load_model_spec(os.path.join(int8_dir, "pose_detection_int8.spec.yaml"))
+    scores = next(t for t in model.outputs if t.name == model.output_name(spec.outputs["scores"]))
+    lowest, highest = (np.array([-128, 127]) - scores.zero_point) * scores.scale
+    assert -SCORE_LOGIT_FLOOR - scores.scale <= lowest < 0.0 < highest  # not the background anchors' range
 
 
 def test_quantize_int8_names_an_unknown_algorithm(tmp_path):
