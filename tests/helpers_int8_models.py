@@ -2,9 +2,9 @@
 content into .cache/int8-test/KEY (the key hashes the float models, the quantisation code and the
 calibration set, so a change to any of them builds anew and a clean checkout builds once).
 
-`edgepose models quantize` calibrates on 24 frames per media file (about 2 min); the tests take
-CALIBRATION_FRAMES per file of vtest.avi and the Pose2Sim videos, which gives models that are as much a real
-full-integer graph (the same ops, quantised the same way) with looser activation ranges.
+`edgepose models quantize` calibrates on 24 frames per media file (about 70 s of quantising at load 9); the
+tests take CALIBRATION_FRAMES per file of vtest.avi and the Pose2Sim videos (about 25 s): the same ops,
+quantised the same way, with ranges from fewer frames.
 """
 import glob
 import hashlib
