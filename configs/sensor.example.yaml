@@ -20,3 +20,5 @@ feedback:
   endpoint: tcp://backend.local:5556
 sender:
   endpoint: tcp://backend.local:5555
+  # A border camera of a zone split sends to each of its zones' backends (OUT/sensors.yaml of `edgepose zones
+  # split`; feedback.endpoints likewise): endpoints: [tcp://zone1.local:5600, tcp://zone2.local:5610]

@@ -15,12 +15,12 @@ from edgepose.proto import security, wire
 
 from .clock import ClockWatch
 from .crop_tracker import CropTracker
+from .fanout import FanOutSender
 from .feedback import FeedbackGains
-from .feedback_receiver import FeedbackReceiver
+from .feedback_merge import FeedbackSources
 from .memory import release_freed_memory
 from .pipeline import CropPoseStage, FeedbackSettings, HeatmapSettings, SensorPipeline
 from .sdnotify import Notifier, WatchdogPinger
-from .sender import FrameSender
 from .sources import Frame, LatestFrameSource, open_source
 from .zmq_context import ClosingContext
 
@@ -72,18 +72,19 @@ class Stats:
         return figures
 
 
-def _counters(stats: Stats, source: LatestFrameSource, sender: FrameSender,
-              receiver: Optional[FeedbackReceiver], clock: Optional[ClockWatch] = None) -> Dict[str, object]:
+def _counters(stats: Stats, source: LatestFrameSource, sender: FanOutSender,
+              receiver: Optional[FeedbackSources], clock: Optional[ClockWatch] = None) -> Dict[str, object]:
     counters = {
         "frames": stats.frames, "sent": sender.sent, "send_dropped": sender.dropped,
         "encode_errors": stats.encode_errors, "source_dropped": source.dropped,
         "source_invalid": source.invalid,
         "source_losses": source.losses, "source_open_failures": source.open_failures,
-        "feedback": dict(stats.feedback),
+        "feedback": dict(stats.feedback), "endpoints": sender.per_endpoint(),
     }
     if receiver is not None:
         counters["feedback"].update(received=receiver.received, superseded=receiver.superseded,
-                                    malformed=receiver.malformed)
+                                    malformed=receiver.malformed, duplicates=receiver.duplicates,
+                                    endpoints=receiver.per_endpoint())
     if clock is not None:
         counters.update(unsynced_frames=clock.unsynced_frames, clock_synced=clock.state.synced,
                         clock_offset_ms=clock.state.offset_ms)
@@ -91,8 +92,8 @@ def _counters(stats: Stats, source: LatestFrameSource, sender: FrameSender,
 
 
 def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline], make_stages: StageFactory,
-               source: LatestFrameSource, sender_endpoint: str, sndhwm: int = 4, linger_ms: int = 200,
-               feedback_endpoint: Optional[str] = None, sensor_id: str = "cam1", log_interval_s: float = 5.0,
+               source: LatestFrameSource, sender_endpoints: Sequence[str], sndhwm: int = 4, linger_ms: int = 200,
+               feedback_endpoints: Sequence[str] = (), sensor_id: str = "cam1", log_interval_s: float = 5.0,
                max_frames: Optional[int] = None, stop: Optional[threading.Event] = None,
                notifier: Optional[Notifier] = None, stall_s: float = 10.0,
                socket_security: Optional[security.SocketSecurity] = None, backend_key: Optional[bytes] = None,
@@ -101,13 +102,15 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     """Run the sensor until the source ends, `max_frames` frames were processed or `stop` is set.
 
     `make_stages()` builds the detector and pose stages here, in the inference thread; `pipeline_factory`
-    wraps them. Feedback is read from `feedback_endpoint` (None: feedback off). Each frame's `send_ns` is
-    stamped right before it is offered to the PUSH socket. Returns the final counters (also logged every
-    `log_interval_s`). The started `source` is stopped on the way out; sockets close with a bounded linger.
+    wraps them. Every frame goes to each of `sender_endpoints` (`FanOutSender`: a PUSH socket and queue each);
+    feedback is read from each of `feedback_endpoints` (none: feedback off) and merged per frame
+    (`FeedbackSources`). Each frame's `send_ns` is stamped right before it is offered to the PUSH sockets.
+    Returns the final counters (also logged every `log_interval_s`). The started `source` is stopped on the
+    way out; sockets close with a bounded linger.
     Under systemd (`notifier`, default from the environment) it reports READY once running, STATUS with
     each statistics line, and pings the watchdog while the loop has gone round within `stall_s` (a lost
     camera is the source's to reopen, not a reason to restart; a hung interpreter is) and frames reach the
-    backend (`FrameSender.flowing`: a backend that refuses the sensor for `stall_s` restarts it too).
+    backends (`FanOutSender.flowing`: a backend that refuses the sensor for `stall_s` restarts it too).
     `socket_security` and `backend_key` make the PUSH and SUB sockets CURVE clients of the backend (None:
     plain). `agent_factory(status)` builds the config agent (polled every loop; `status()` gives its
     figures); `slot` is the one-element list holding the running pipeline, which the agent may replace.
@@ -131,11 +134,11 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
         slot[:] = [pipeline_factory(*make_stages())]
         if clock is not None:
             clock.wait_for_sync(notifier.status)
-        sender = FrameSender(sender_endpoint, sndhwm=sndhwm, linger_ms=linger_ms, context=context,
-                             socket_security=socket_security, server_key=backend_key)
-        if feedback_endpoint:
-            receiver = FeedbackReceiver(feedback_endpoint, sensor_id, context=context,
-                                        socket_security=socket_security, server_key=backend_key)
+        sender = FanOutSender(sender_endpoints, sndhwm=sndhwm, linger_ms=linger_ms, context=context,
+                              socket_security=socket_security, server_key=backend_key)
+        if feedback_endpoints:
+            receiver = FeedbackSources(feedback_endpoints, sensor_id, context=context,
+                                       socket_security=socket_security, server_key=backend_key)
         if agent_factory is not None:
             agent = agent_factory(_status_figures(stats, source, sender))
         pinger.start()
@@ -160,8 +163,10 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                 if clock is not None:
                     clock.frame_stamped()
                 feedback = receiver.poll() if receiver is not None else None
-                if feedback is not None and slot[0].feedback is not None:   # the one aimed at this frame
-                    feedback = receiver.for_capture(frame.capture_ns, int(slot[0].feedback.max_ahead_s * 1e9))
+                settings = slot[0].feedback
+                if feedback is not None and settings is not None:   # the one aimed at this frame
+                    feedback = receiver.for_capture(frame.capture_ns, settings.max_age_s, settings.max_ahead_s,
+                                                    settings.duplicate_share)
                 message, use = slot[0].process(frame.image, frame.capture_ns, feedback)
                 message = outgoing(message, frame, source, taken_ns)
                 if _send(sender, message, stats) and agent is not None:
@@ -197,7 +202,7 @@ def outgoing(message: wire.Frame2D, frame: Frame, source: LatestFrameSource, tak
                             stage_ms=dict(message.stage_ms, capture=0.0), source_index=index)
 
 
-def _status_figures(stats: Stats, source: LatestFrameSource, sender: FrameSender) -> Callable[[], Dict]:
+def _status_figures(stats: Stats, source: LatestFrameSource, sender: FanOutSender) -> Callable[[], Dict]:
     """The SensorStatus figures for the config agent: fps since the last call, drop counters."""
     last = [time.monotonic(), 0]
 
@@ -209,7 +214,7 @@ def _status_figures(stats: Stats, source: LatestFrameSource, sender: FrameSender
     return figures
 
 
-def _send(sender: FrameSender, message: wire.Frame2D, stats: Stats) -> bool:
+def _send(sender: FanOutSender, message: wire.Frame2D, stats: Stats) -> bool:
     """Encode and offer one frame (True when ZeroMQ took it); a frame the wire cannot carry is counted and
     logged, not sent."""
     try:
@@ -282,7 +287,8 @@ def feedback_settings(config: Dict[str, object]) -> FeedbackSettings:
                             sigma_floor_px=feedback["sigma_floor_px"], sigma_cap_px=feedback["sigma_cap_px"],
                             gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]),
                             conf_share=feedback["conf_share"], snap_px=feedback["snap_px"],
-                            unflip_threshold=feedback["unflip_threshold"])
+                            unflip_threshold=feedback["unflip_threshold"],
+                            duplicate_share=feedback["duplicate_share"])
 
 
 def apply_live(pipeline: SensorPipeline, config: Dict[str, object]) -> None:
@@ -371,12 +377,19 @@ def sensor_from_config(config: Dict[str, object], source: Optional[str] = None, 
     if frames is None:
         frames = open_source(source or camera["source"], width=camera["width"], height=camera["height"],
                              fps=camera["fps"], pace=pace, media_start_ns=media_start_ns)
-    return run_sensor(pipeline_factory(config), make_stages, frames, sender["endpoint"], sndhwm=sender["sndhwm"],
-                      linger_ms=sender["linger_ms"],
-                      feedback_endpoint=feedback["endpoint"] if feedback["enabled"] else None,
+    return run_sensor(pipeline_factory(config), make_stages, frames, endpoints_of(config, "sender"),
+                      sndhwm=sender["sndhwm"], linger_ms=sender["linger_ms"],
+                      feedback_endpoints=endpoints_of(config, "feedback") if feedback["enabled"] else (),
                       sensor_id=config["sensor"]["id"], log_interval_s=config["logging"]["interval_s"],
                       max_frames=max_frames, stop=stop, socket_security=socket_security, backend_key=backend_key,
                       agent_factory=agent_factory, slot=slot, clock=clock_watch(config, frames))
+
+
+def endpoints_of(config: Dict[str, object], section: str) -> List[str]:
+    """The endpoints the sensor connects to for `section` ("sender" or "feedback"): its `endpoints` list (a
+    border camera of a zone split: each zone backend's), else its one `endpoint`."""
+    listed = config[section]["endpoints"]
+    return list(listed) if listed is not None else [config[section]["endpoint"]]
 
 
 def clock_watch(config: Dict[str, object], source: LatestFrameSource) -> Optional[ClockWatch]:

@@ -54,6 +54,7 @@ class FeedbackSettings(NamedTuple):
     conf_share: float = 0.5
     snap_px: int = 0
     unflip_threshold: float = 0.0
+    duplicate_share: float = 0.1   # several backends' copies of one person (`feedback_merge.same_persons`)
 
 
 class FeedbackUse(NamedTuple):

@@ -105,7 +105,7 @@ def bench_rebuild(models_dir: str, video: str, count: int = 50,
             drivers.append(_RebuildDriver(slot, config, make_stages, count, checkpoints))
             return drivers[-1]
         final = app.run_sensor(app.pipeline_factory(config), make_stages, open_source(folder, pace=False),
-                               "tcp://127.0.0.1:%d" % _free_port(), linger_ms=0, log_interval_s=3600.0,
+                               ["tcp://127.0.0.1:%d" % _free_port()], linger_ms=0, log_interval_s=3600.0,
                                agent_factory=driver, slot=slot, max_frames=count + 2)
     finally:
         shutil.rmtree(folder, ignore_errors=True)

@@ -86,6 +86,22 @@ def endpoint(value: Any) -> Optional[str]:
     return None if ok else "expected a ZeroMQ endpoint such as tcp://host:5555 or ipc:///path"
 
 
+def endpoint_list(most: int) -> Check:
+    """A list of 1 to `most` distinct ZeroMQ endpoints (`endpoint`), each named by its position when wrong."""
+    allowed = "expected a list of 1 to %d distinct ZeroMQ endpoints such as [tcp://zoneA:5555, tcp://zoneB:5555]" % most
+
+    def check(value: Any) -> Optional[str]:
+        if not isinstance(value, list) or not 0 < len(value) <= most:
+            return allowed
+        for position, item in enumerate(value):
+            if endpoint(item) is not None:
+                return "item %d (%s) is not a ZeroMQ endpoint: %s" % (position + 1, _show(item), allowed)
+        if len(set(value)) < len(value):
+            return "an endpoint is listed twice (it would get every frame twice): " + allowed
+        return None
+    return check
+
+
 def choice(*allowed: Any) -> Check:
     def check(value: Any) -> Optional[str]:
         return None if value in allowed else "expected one of %s" % ", ".join(str(a) for a in allowed)

@@ -7,6 +7,7 @@ from .config_schema import (
     choice,
     config_version,
     endpoint,
+    endpoint_list,
     identifier,
     non_negative_int,
     number,
@@ -16,6 +17,7 @@ from .config_schema import (
 )
 
 KEYS = "/var/lib/edgepose/keys/"   # where provisioning puts a board's keys
+MAX_ENDPOINTS = 8   # backends one sensor sends to at most (a border camera of a zone split: its zones')
 
 
 def _model(kind: str) -> Dict[str, Field]:
@@ -75,6 +77,12 @@ SENSOR_SCHEMA = {
     "feedback": {
         "enabled": Field(True, boolean, "fuse the backend's feedback into the heatmaps"),
         "endpoint": Field("tcp://localhost:5556", endpoint, "backend's feedback PUB socket"),
+        "endpoints": Field(None, optional(endpoint_list(MAX_ENDPOINTS)),
+                           "feedback PUB sockets of several backends (a border camera of a zone split: each zone's, "
+                           "`edgepose zones split` writes them); null: feedback.endpoint alone"),
+        "duplicate_share": Field(0.1, number(0, 1), "persons of two backends' feedback whose joints lie this share of "
+                                 "the person's height apart or closer are one person (zones share border cameras): "
+                                 "the newer prediction is fused, the other dropped"),
         "max_age_s": Field(1.0, number(0, 60, low_open=True), "older feedback is ignored"),
         "min_iou": Field(0.4, number(0, 1), "feedback persons matching a crop below this IoU are ignored"),
         "match_sigma_px": Field(3.0, number(0, 100, low_open=True),
@@ -96,6 +104,10 @@ SENSOR_SCHEMA = {
     },
     "sender": {
         "endpoint": Field("tcp://localhost:5555", endpoint, "backend's Frame2D PULL socket"),
+        "endpoints": Field(None, optional(endpoint_list(MAX_ENDPOINTS)),
+                           "Frame2D PULL sockets of several backends, every frame to each (own PUSH socket and "
+                           "queue: a dead one does not hold up the others; a border camera of a zone split: each "
+                           "zone's, `edgepose zones split` writes them); null: sender.endpoint alone"),
         "sndhwm": Field(4, positive_int, "frames queued at most while the backend is away"),
         "linger_ms": Field(200, non_negative_int, "how long a closing socket may still send"),
     },
@@ -130,4 +142,9 @@ def check_sensor(config: Dict[str, Any]) -> Optional[str]:
     gains = config["feedback"]
     if gains["alpha"] + gains["beta"] >= 1:
         return "feedback.alpha + feedback.beta: expected a sum below 1, got %g" % (gains["alpha"] + gains["beta"])
+    for section in ("sender", "feedback"):
+        one, listed = config[section]["endpoint"], config[section]["endpoints"]
+        if listed is not None and one != SENSOR_SCHEMA[section]["endpoint"].default and one not in listed:
+            return ("%s.endpoint %s is not in %s.endpoints %s: give the list alone (%s.endpoints) or the one "
+                    "endpoint alone (%s.endpoint)" % (section, one, section, listed, section, section))
     return None

@@ -16,7 +16,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # crop.rotate, a switch, has its own test (test_device_crops_rotation.test_crop_rotate_reaches_the_tracker).
 PIPELINE_KEYS = {"detector": ["period_s"], "crop": [k for k in SENSOR_SCHEMA["crop"] if k != "rotate"],
                  "heatmap": list(SENSOR_SCHEMA["heatmap"]),
-                 "feedback": [k for k in SENSOR_SCHEMA["feedback"] if k not in ("enabled", "endpoint")]}
+                 "feedback": [k for k in SENSOR_SCHEMA["feedback"] if k not in ("enabled", "endpoint", "endpoints")]}
 
 
 def _leaves(schema, prefix=()):
