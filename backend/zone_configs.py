@@ -6,6 +6,8 @@ OUT/merger.yaml` run them as they are.
     OUT/zone<k>/calibration.toml   the zone's cameras (own and shared border cameras)
     OUT/zone<k>/backend.yaml  the base config with the zone's calibration and ports
     OUT/merger.yaml           the merger: every zone's skeletons endpoint, its own endpoint and security
+    OUT/sensors.yaml          per camera, the sensor config's `sender.endpoints` and `feedback.endpoints`: its
+                              zones' backends (two or more for a border camera, which feeds each zone)
 
 Ports: zone k (from 1) binds frames / feedback / skeletons on base_port + 10 (k - 1) + 0 / 1 / 2; the merger
 publishes on `merger_port` (by default the backend's usual 5557, so consumers need not know about zones).
@@ -38,6 +40,19 @@ def _public_key(secret_key: Optional[str]) -> Optional[str]:
     if not secret_key or not secret_key.endswith(keys.SECRET_SUFFIX):
         return None
     return secret_key[:-len(keys.SECRET_SUFFIX)] + keys.PUBLIC_SUFFIX
+
+
+def sensor_endpoints(cameras: Sequence[Camera], zones: Sequence[Zone],
+                     written: Sequence[Dict[str, Any]]) -> Dict[str, Dict[str, Any]]:
+    """By camera name: the sensor config keys `sender.endpoints` and `feedback.endpoints` that reach every
+    zone backend holding the camera (`written`: the manifest's zones, with their host and bind endpoints)."""
+    out: Dict[str, Dict[str, Any]] = {}
+    for index, camera in enumerate(cameras):
+        holders = [entry for zone, entry in zip(zones, written) if index in zone.cameras]
+        out[camera.name] = {role: {"endpoints": [entry["endpoints"][kind].replace("*", entry["host"])
+                                                  for entry in holders]}
+                            for role, kind in (("sender", "frames"), ("feedback", "feedback"))}
+    return out
 
 
 def write_split(out: str, cameras: Sequence[Camera], zones: Sequence[Zone], base: Dict[str, Any],
@@ -89,6 +104,11 @@ def write_split(out: str, cameras: Sequence[Camera], zones: Sequence[Zone], base
         handle.write("# The zones' merger: `edgepose zones merge --config merger.yaml`\n")
         yaml_text.dump(merger, handle, default_flow_style=False)
     manifest["merger"] = "merger.yaml"
+    manifest["sensors"] = "sensors.yaml"
+    with open(os.path.join(out, "sensors.yaml"), "w") as handle:
+        handle.write("# Each camera's sensor-side endpoints: put a camera's `sender` and `feedback` keys into its "
+                     "sensor config\n# (a border camera sends every frame to each zone's backend).\n")
+        yaml_text.dump(sensor_endpoints(cameras, zones, manifest["zones"]), handle, default_flow_style=None)
     with open(os.path.join(out, "zones.yaml"), "w") as handle:
         yaml_text.dump(manifest, handle, default_flow_style=False)
     return manifest

@@ -18,8 +18,8 @@ def register(subparsers) -> None:
         "split", help="split a calibration into zones by camera overlap; write one backend config per zone",
         description="Groups the cameras into connected zones of overlapping views (recursive spectral bisection "
                     "of the overlap graph, backend/zones.py), shares the border cameras between neighbouring "
-                    "zones, and writes OUT/zone<k>/{calibration.toml,backend.yaml}, OUT/merger.yaml and the "
-                    "manifest OUT/zones.yaml.")
+                    "zones, and writes OUT/zone<k>/{calibration.toml,backend.yaml}, OUT/merger.yaml, the "
+                    "sensors' endpoints OUT/sensors.yaml and the manifest OUT/zones.yaml.")
     split.add_argument("--calibration", required=True, help="the site's calibration (TOML, JSON/YAML, Shelf/Campus)")
     split.add_argument("--zones", type=int, required=True, help="number of zones (backends)")
     split.add_argument("--out", required=True, help="folder to write the split into (must not hold one)")
@@ -124,6 +124,9 @@ def split_command(args) -> int:
             os.path.join(args.out, zone["config"]), zone["endpoints"]["frames"]))
     print("overlapping camera pairs in no zone: %d; merger: edgepose zones merge --config %s"
           % (manifest["severed_overlap_pairs"], os.path.join(args.out, "merger.yaml")))
+    border = sorted({name for zone in manifest["zones"] for name in zone["shared"]})
+    print("sensor configs: sender.endpoints and feedback.endpoints of every camera in %s (border cameras, to "
+          "each of their zones: %s)" % (os.path.join(args.out, manifest["sensors"]), ", ".join(border) or "none"))
     return 0
 
 
