@@ -77,11 +77,12 @@ def _register_fleet(subparsers) -> None:
     serve.add_argument("--allowed-keys", help="folder of the sensors' public keys (default STATE/allowed)")
     serve.add_argument("--admin-keys", help="folder of the operators' public keys (default STATE/admins)")
     serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
-    serve.add_argument("--backend", metavar="ENDPOINT",
+    serve.add_argument("--backend", metavar="ENDPOINT", action="append",
                        help="the backend's skeletons endpoint (tcp://HOST:5557): its receipts judge each new config's "
                             "sender health and give `status` its rx fps (the fleet's key must be in the backend's "
-                            "allowed_keys_dir/consumers/)")
-    serve.add_argument("--backend-key", help="the backend's public key (default STATE/keys/backend.key)")
+                            "allowed_keys_dir/consumers/); once per backend with zones (each zone backend: a border "
+                            "sensor's config is healthy when the backend of each of its sender endpoints confirms)")
+    serve.add_argument("--backend-key", help="the backends' public key (default STATE/keys/backend.key)")
     serve.set_defaults(func=_fleet_serve)
     push = sub.add_parser("push", help="validate a sensor config and make it the desired one")
     target = push.add_mutually_exclusive_group(required=True)
@@ -134,7 +135,7 @@ def _fleet_serve(args) -> int:
         server = fleet.FleetServer(args.state, args.endpoint, args.admin_endpoint, socket_security,
                                    allowed_dir=args.allowed_keys or os.path.join(args.state, "allowed"),
                                    admins_dir=args.admin_keys or os.path.join(args.state, "admins"),
-                                   resend_s=args.resend_s, backend_endpoint=args.backend, backend_key=backend_key)
+                                   resend_s=args.resend_s, backend_endpoints=args.backend or (), backend_key=backend_key)
     except (keys.KeyFileError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):

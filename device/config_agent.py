@@ -38,11 +38,13 @@ LIVE_KEYS = frozenset([
     "heatmap.valid_threshold", "heatmap.cov_threshold", "heatmap.cov_window", "heatmap.cov_scale",
     "feedback.max_age_s", "feedback.min_iou", "feedback.match_sigma_px", "feedback.min_agreement",
     "feedback.protect_conf", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px", "feedback.sigma_cap_px",
-    "feedback.conf_share", "feedback.snap_px", "feedback.unflip_threshold", "logging.level", "logging.interval_s",
+    "feedback.conf_share", "feedback.snap_px", "feedback.unflip_threshold", "feedback.duplicate_share",
+    "logging.level", "logging.interval_s",
     "fleet.status_interval_s", "fleet.health_timeout_s",
 ])
 # Keys of what the process opens once (camera, sockets, keys): a change is applied by exiting non-zero
 # after the ack, so that systemd starts the sensor again with the new file.
+# "feedback.endpoint" covers feedback.endpoints too (a border camera's list, like sender.endpoints).
 PROCESS_PREFIXES = ("sensor.", "camera.", "sender.", "feedback.endpoint", "feedback.enabled", "fleet.endpoint",
                     "security.")
 
@@ -213,7 +215,9 @@ class ConfigAgent:
         self._probation = None  # type: Optional[_Probation]
         self._frames = 0
         self._receipts = False  # the fleet forwards the backend's receipts: they, not `_frames`, prove a config
-        self._received_version = None  # type: Optional[int]  # newest config version the backend took frames of
+        # By backend (the fleet's name for it; "" when it reads one): the newest config version it took frames of,
+        # None when it took none (a backend the sensor does not send to: another zone's).
+        self._received = {}  # type: Dict[str, Optional[int]]
         files.remove_stale_temps(config_path)
         files.remove_stale_temps(self.good_path)
         self._trial = read_trial(config_path)
@@ -312,8 +316,8 @@ class ConfigAgent:
                                             result=result, error=error, running_version=self.running["version"]))
 
     def _handle(self, parts: List[bytes]) -> None:
-        if len(parts) == 2 and parts[0] == RECEIPT:
-            self._receipt(parts[1])
+        if len(parts) in (2, 3) and parts[0] == RECEIPT:   # a third part: the backend's name (a fleet of several)
+            self._receipt(parts[1], parts[2].decode("utf-8", "replace")[:200] if len(parts) == 3 else "")
             return
         if len(parts) != 2 or parts[0] != OFFER:
             self._malformed("expected 2 parts [b'offer', ConfigOffer], got %d parts" % len(parts))
@@ -325,8 +329,8 @@ class ConfigAgent:
             return
         self._accept(offer)
 
-    def _receipt(self, payload: bytes) -> None:
-        """The backend's receipt of this sensor's frames, forwarded by the fleet."""
+    def _receipt(self, payload: bytes, backend: str = "") -> None:
+        """A backend's receipt of this sensor's frames, forwarded by the fleet (`backend`: its name there)."""
         try:
             receipt = pb.parse(pb.SensorReceipt, payload)
         except DecodeError as exc:
@@ -336,16 +340,38 @@ class ConfigAgent:
             self._malformed("a receipt for sensor %r reached sensor %r" % (receipt.sensor_id[:64], self.sensor_id))
             return
         self._receipts = True
-        if receipt.frames > 0:
-            self._received_version = receipt.config_version
+        if receipt.frames > 0 or backend not in self._received:
+            self._received[backend] = receipt.config_version if receipt.frames > 0 else None
+
+    def _confirming(self) -> List[str]:
+        """The backends whose receipts say they took frames of the running config."""
+        return sorted(name for name, version in self._received.items() if version == self.running["version"])
+
+    def _backends_needed(self) -> int:
+        """How many backends must confirm: one per sender endpoint, at most as many as the fleet reads."""
+        return min(len(self.running["sender"]["endpoints"] or [None]), max(len(self._received), 1))
 
     def delivered(self) -> bool:
-        """Whether frames of the running config reach the backend: by the backend's receipt once the fleet
-        forwards receipts (the sensor's own socket cannot tell a backend that takes its frames from one that
-        does not), else by frames its socket took."""
+        """Whether frames of the running config reach the backends: by their receipts once the fleet forwards
+        receipts (the sensor's own socket cannot tell a backend that takes its frames from one that does not),
+        one confirming backend for each sender endpoint (a border camera: each zone's), else by frames its
+        sockets took."""
         if self._receipts:
-            return self._received_version == self.running["version"]
+            return len(self._confirming()) >= self._backends_needed()
         return self._frames > 0
+
+    def _undelivered(self) -> str:
+        """What a rollback's error says did not take the frames: "" (no receipts: the sensor's own socket),
+        "the backend took " (one), or which backends the fleet reads did not confirm (several)."""
+        if not self._receipts:
+            return ""
+        if set(self._received) == {""}:
+            return "the backend took "
+        confirming = self._confirming()
+        missing = sorted(name for name in self._received if name not in confirming)
+        return "the backends took from each of its %d sender endpoints (taken by %s; not by %s) " % (
+            len(self.running["sender"]["endpoints"] or [None]), ", ".join(confirming) or "none",
+            ", ".join(missing))
 
     def _malformed(self, reason: str) -> None:
         self.malformed += 1
@@ -466,7 +492,7 @@ class ConfigAgent:
         else:
             trial.update(result="ROLLED_BACK", error="version %d sent no frame %swithin %g s of its start; "
                          "rolled back to the last known good" % (
-                             trial["version"], "the backend took " if self._receipts else "", self.health_timeout_s))
+                             trial["version"], self._undelivered(), self.health_timeout_s))
             write_trial(self.config_path, trial)
             restore_last_good(self.config_path)
             self.exit_requested = True
@@ -480,7 +506,7 @@ class ConfigAgent:
             self._probation = None
             previous = self._good_config(), self._read(self.good_path)
             self._roll_back(probation.offer, previous, "version %d sent no frame %swithin %g s" % (
-                probation.offer.version, "the backend took " if self._receipts else "", self.health_timeout_s))
+                probation.offer.version, self._undelivered(), self.health_timeout_s))
 
     def _good_config(self) -> Dict[str, Any]:
         return parse_sensor_config(self._read(self.good_path), self.good_path,

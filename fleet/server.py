@@ -16,12 +16,13 @@ import os
 import re
 import threading
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence
 
 import yaml
 import zmq
 from edgepose.auth import allowlist
 from edgepose.auth.authenticator import Authenticator
+from edgepose.backend.receipts import RECEIPT_INTERVAL_S
 from edgepose.device.reconnect import HealingSocket
 from edgepose.device.sender import connect_socket
 from edgepose.proto import edgepose_pb2 as pb
@@ -35,6 +36,7 @@ log = logging.getLogger(__name__)
 
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 RECEIPT = topics.FLEET_RECEIPT
+SILENT_AFTER_S = 3 * RECEIPT_INTERVAL_S   # a backend whose receipts stopped this long took nothing
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
 PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
@@ -172,7 +174,7 @@ class FleetServer:
     def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
                  admins_dir: Optional[str] = None, resend_s: float = 10.0, offline_after_s: float = 15.0,
-                 log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoint: Optional[str] = None,
+                 log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoints: Sequence[str] = (),
                  backend_key: Optional[bytes] = None):
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
@@ -203,11 +205,17 @@ class FleetServer:
             self.auth.watch(self.router, self.admin)
         self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
         self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
-        self.backend = None  # the backend's receipts (a consumer of its skeletons socket), when given
-        if backend_endpoint:
-            self.backend = HealingSocket(lambda watch: self._subscribe_receipts(backend_endpoint, socket_security,
-                                                                               backend_key, watch),
-                                         "fleet receipts from %s" % backend_endpoint)
+        # The backends' receipts (a consumer of each one's skeletons socket), by endpoint; with several (the zones
+        # of a split) each receipt forwarded names its backend, and a backend silent for SILENT_AFTER_S is
+        # forwarded as one that took nothing, so that a border sensor's agent knows what to wait for.
+        self.backends: Dict[str, HealingSocket] = {}
+        self._heard: Dict[str, float] = {}   # endpoint -> when its receipts last came (or the link was made)
+        self._silence_sent = 0.0
+        for backend in dict.fromkeys(backend_endpoints):
+            self.backends[backend] = HealingSocket(
+                lambda watch, backend=backend: self._subscribe_receipts(backend, socket_security, backend_key, watch),
+                "fleet receipts from %s" % backend)
+            self._heard[backend] = time.monotonic()
 
     def _subscribe_receipts(self, endpoint: str, socket_security: security.SocketSecurity,
                             backend_key: Optional[bytes], watch: Any) -> zmq.Socket:
@@ -233,8 +241,8 @@ class FleetServer:
             sock = getattr(self, name, None)
             if sock is not None:
                 sock.close(0)
-        if getattr(self, "backend", None) is not None:
-            self.backend.close(0)
+        for link in getattr(self, "backends", {}).values():
+            link.close(0)
         self.context.term()
 
     def run(self) -> None:
@@ -248,20 +256,22 @@ class FleetServer:
                 self._drain_router()
             if self.admin in ready:
                 self._answer_admin()
-            if self.backend is not None:
-                self._take_receipts()
+            for name, link in self.backends.items():
+                self._take_receipts(name, link)
+            if len(self.backends) > 1:
+                self._report_silent_backends()
             self._resend_due()
 
     # --- the backend's receipts -----------------------------------------------------------------------------
 
-    def _take_receipts(self) -> None:
-        """Record each sensor's receipt (config version, frames taken, rate) and forward it to the sensor,
-        one for every sensor heard from (frames=0 when the backend took none): its config agent proves a
-        new config by it, not by its own socket."""
-        self.backend.check()
+    def _take_receipts(self, name: str, link: HealingSocket) -> None:
+        """Record each sensor's receipt from backend `name` (config version, frames taken, rate) and forward it
+        to the sensor, one for every sensor heard from (frames=0 when the backend took none): its config agent
+        proves a new config by it, not by its own socket."""
+        link.check()
         while True:
             try:
-                parts = self.backend.socket.recv_multipart(zmq.NOBLOCK)
+                parts = link.socket.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 return
             try:
@@ -272,18 +282,39 @@ class FleetServer:
                 self._drop("backend receipts: %s" % exc)
                 continue
             taken = {r.sensor_id: r for r in message.sensors}
-            now = time.monotonic()
+            now = self._heard[name] = time.monotonic()
             for sid, sensor in self.sensors.items():
                 receipt = taken.get(sid) or pb.SensorReceipt(sensor_id=sid)
-                before = sensor.get("receipt")
+                receipts = sensor.setdefault("receipts", {})
+                before = receipts.get(name)
                 fps = None
                 if before is not None and before["version"] == receipt.config_version and receipt.frames >= before["frames"]:
                     fps = (receipt.frames - before["frames"]) / max(now - before["at"], 1e-3)
-                sensor["receipt"] = {"version": receipt.config_version, "frames": receipt.frames, "at": now, "fps": fps}
-                try:
-                    self.router.send_multipart([sensor["routing"], RECEIPT, receipt.SerializeToString()], zmq.NOBLOCK)
-                except zmq.ZMQError as exc:
-                    log.debug("receipt to %s not sent: %s", sid, exc)
+                receipts[name] = {"version": receipt.config_version, "frames": receipt.frames, "at": now, "fps": fps}
+                self._forward_receipt(sensor, receipt, name)
+
+    def _forward_receipt(self, sensor: Dict[str, Any], receipt: Any, name: str) -> None:
+        """`[RECEIPT, SensorReceipt]` to the sensor, with the backend's name as a third part when there are
+        several backends."""
+        parts = [sensor["routing"], RECEIPT, receipt.SerializeToString()]
+        if len(self.backends) > 1:
+            parts.append(name.encode("utf-8"))
+        try:
+            self.router.send_multipart(parts, zmq.NOBLOCK)
+        except zmq.ZMQError as exc:
+            log.debug("receipt to %s not sent: %s", receipt.sensor_id, exc)
+
+    def _report_silent_backends(self) -> None:
+        """Every RECEIPT_INTERVAL_S, for each backend whose receipts stopped for SILENT_AFTER_S (down, or not
+        reachable): a receipt of no frames to every sensor, named after it."""
+        now = time.monotonic()
+        if now - self._silence_sent < RECEIPT_INTERVAL_S:
+            return
+        self._silence_sent = now
+        for name, heard in self._heard.items():
+            if now - heard >= SILENT_AFTER_S:
+                for sid, sensor in self.sensors.items():
+                    self._forward_receipt(sensor, pb.SensorReceipt(sensor_id=sid), name)
 
     # --- sensors ------------------------------------------------------------------------------------------
 
@@ -412,11 +443,15 @@ class FleetServer:
                 self._offer_if_behind(sid)
 
     def _received_fps(self, sensor: Dict[str, Any]) -> Optional[float]:
-        """Frames per second the backend took from this sensor (None without a backend link or a recent receipt)."""
-        receipt = sensor.get("receipt")
-        if receipt is None or time.monotonic() - receipt["at"] > self.offline_after_s:
-            return None
-        return receipt["fps"] if receipt["fps"] is not None else (0.0 if not receipt["frames"] else None)
+        """Frames per second the backend took from this sensor (None without a backend link or a recent receipt);
+        with several backends, the lowest rate of those that take its frames (a border camera's zones)."""
+        rates = []
+        for receipt in sensor.get("receipts", {}).values():
+            if time.monotonic() - receipt["at"] <= self.offline_after_s:
+                rates.append(receipt["fps"] if receipt["fps"] is not None else (0.0 if not receipt["frames"] else None))
+        known = [rate for rate in rates if rate is not None]
+        taking = [rate for rate in known if rate > 0]
+        return min(taking) if taking else (max(known) if known else None)
 
     def _online(self, sensor: Dict[str, Any]) -> bool:
         return time.monotonic() - sensor["last_seen"] < self.offline_after_s

@@ -109,10 +109,12 @@ class Fleet:
         self.port, self.admin_port = ports or (free_port(), free_port())
         self.endpoint = "tcp://127.0.0.1:%d" % self.port
         self.admin_endpoint = "tcp://127.0.0.1:%d" % self.admin_port
+        backends = [] if backend is None else backend if isinstance(backend, list) else [backend]  # several: zones
+        reading = [arg for b in backends for arg in ("--backend", "tcp://127.0.0.1:%d" % b.skeletons_port)]
         self.process, self.log = start_logged(
             ["fleet", "serve", "--state", site.state, "--endpoint", self.endpoint, "--admin-endpoint",
-             self.admin_endpoint, "--resend-s", resend_s] + ([] if backend is None else [
-                 "--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]),
+             self.admin_endpoint, "--resend-s", resend_s] + reading + (
+                 ["--backend-key", site.public("backend")] if backends else []),
             "fleet serving")
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
