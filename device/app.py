@@ -156,7 +156,8 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                 clock_text = "" if clock is None else ", " + clock.refresh().describe()
                 log.info("sensor %s: %s %s%s", sensor_id, figures, counters, clock_text)
                 notifier.status(f"{figures['fps']} fps, sent {counters['sent']}, dropped "
-                                f"{counters['send_dropped']}, source losses {counters['source_losses']}{clock_text}")
+                                f"{counters['send_dropped']}{_by_endpoint(counters)}, source losses "
+                                f"{counters['source_losses']}{clock_text}")
             frame = source.get(timeout=0.5)
             if frame is not None:
                 taken_ns = time.monotonic_ns()
@@ -189,6 +190,14 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
         final["config_version"] = agent.running["version"]
     log.info("sensor %s stopped: %s", sensor_id, final)
     return final
+
+
+def _by_endpoint(counters: Dict[str, object]) -> str:
+    """The drops of each backend for the STATUS line when there are several (a border camera), else ""."""
+    endpoints = counters["endpoints"]
+    if len(endpoints) < 2:
+        return ""
+    return " (%s)" % ", ".join("%s %d" % (endpoint, figures["dropped"]) for endpoint, figures in endpoints.items())
 
 
 def outgoing(message: wire.Frame2D, frame: Frame, source: LatestFrameSource, taken_ns: int) -> wire.Frame2D:
