@@ -65,9 +65,9 @@ def merge_feedback(picks: Sequence[wire.Feedback2D], capture_ns: int, max_age_s:
     for feedback in fresh[1:]:
         copies = same_persons(persons, feedback.persons, duplicate_share)
         dropped += len(copies)
-        keep = np.setdiff1d(np.arange(len(feedback.persons.conf)), copies)
-        persons = _concatenate([persons, wire.Persons2D(*(np.asarray(field).take(keep, axis=0)
-                                                          for field in feedback.persons))])
+        keep = np.ones(len(feedback.persons.conf), dtype=bool)
+        keep[copies] = False
+        persons = _concatenate([persons, wire.Persons2D(*(np.asarray(field)[keep] for field in feedback.persons))])
     return fresh[-1]._replace(persons=persons), dropped
 
 
