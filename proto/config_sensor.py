@@ -81,8 +81,8 @@ SENSOR_SCHEMA = {
                            "feedback PUB sockets of several backends (a border camera of a zone split: each zone's, "
                            "`edgepose zones split` writes them); null: feedback.endpoint alone"),
         "duplicate_share": Field(0.1, number(0, 1), "persons of two backends' feedback whose joints lie this share of "
-                                 "the person's height apart or closer are one person (zones share border cameras): "
-                                 "the newer prediction is fused, the other dropped"),
+                                 "the person's size (its joints' box) apart or closer are one person (zones share "
+                                 "border cameras): the newer prediction is fused, the other dropped"),
         "max_age_s": Field(1.0, number(0, 60, low_open=True), "older feedback is ignored"),
         "min_iou": Field(0.4, number(0, 1), "feedback persons matching a crop below this IoU are ignored"),
         "match_sigma_px": Field(3.0, number(0, 100, low_open=True),
