@@ -107,8 +107,9 @@ def write_split(out: str, cameras: Sequence[Camera], zones: Sequence[Zone], base
     manifest["sensors"] = "sensors.yaml"
     with open(os.path.join(out, "sensors.yaml"), "w") as handle:
         handle.write("# Each camera's sensor-side endpoints: put a camera's `sender` and `feedback` keys into its "
-                     "sensor config\n# (a border camera sends every frame to each zone's backend).\n")
-        yaml_text.dump(sensor_endpoints(cameras, zones, manifest["zones"]), handle, default_flow_style=None)
+                     "sensor config\n# (a border camera sends every frame to each zone's backend; block style: the "
+                     "board's PyYAML 3.13 reads no tcp://host:port unquoted inside [...]).\n")
+        yaml_text.dump(sensor_endpoints(cameras, zones, manifest["zones"]), handle, default_flow_style=False)
     with open(os.path.join(out, "zones.yaml"), "w") as handle:
         yaml_text.dump(manifest, handle, default_flow_style=False)
     return manifest

@@ -21,4 +21,5 @@ feedback:
 sender:
   endpoint: tcp://backend.local:5555
   # A border camera of a zone split sends to each of its zones' backends (OUT/sensors.yaml of `edgepose zones
-  # split`; feedback.endpoints likewise): endpoints: [tcp://zone1.local:5600, tcp://zone2.local:5610]
+  # split`; feedback.endpoints likewise): endpoints: ["tcp://zone1.local:5600", "tcp://zone2.local:5610"]
+  # (quoted inside [...]: the board's PyYAML 3.13 reads no unquoted host:port there)

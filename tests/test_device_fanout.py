@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import zmq
 from edgepose.device.app import endpoints_of
+from edgepose.device.config_agent import LIVE_KEYS, needs_process_restart
 from edgepose.device.fanout import FanOutSender
 from edgepose.device.feedback_merge import FeedbackSources, merge_feedback, same_persons
 from edgepose.device.zmq_context import ClosingContext
@@ -27,23 +28,23 @@ def context():
 # ---- config -------------------------------------------------------------------------------------------------
 
 def test_endpoint_lists_parse_and_the_single_endpoint_is_a_list_of_one():
-    config = parse_sensor_config("sender: {endpoints: [tcp://zoneA:5555, tcp://zoneB:5555]}\n"
-                                 "feedback: {endpoints: [tcp://zoneA:5556, tcp://zoneB:5556]}\n")
+    config = parse_sensor_config('sender: {endpoints: ["tcp://zoneA:5555", "tcp://zoneB:5555"]}\n'
+                                 "feedback:\n  endpoints:\n  - tcp://zoneA:5556\n  - tcp://zoneB:5556\n")
     assert endpoints_of(config, "sender") == ["tcp://zoneA:5555", "tcp://zoneB:5555"]
     assert endpoints_of(config, "feedback") == ["tcp://zoneA:5556", "tcp://zoneB:5556"]
-    single = parse_sensor_config("sender: {endpoint: tcp://backend:5555}\n")
+    single = parse_sensor_config("sender: {endpoint: 'tcp://backend:5555'}\n")
     assert endpoints_of(single, "sender") == ["tcp://backend:5555"]
     assert endpoints_of(single, "feedback") == ["tcp://localhost:5556"]
-    both = parse_sensor_config("sender: {endpoint: tcp://a:5555, endpoints: [tcp://a:5555, tcp://b:5555]}\n")
+    both = parse_sensor_config("sender: {endpoint: 'tcp://a:5555', endpoints: ['tcp://a:5555', 'tcp://b:5555']}\n")
     assert endpoints_of(both, "sender") == ["tcp://a:5555", "tcp://b:5555"]
 
 
 @pytest.mark.parametrize("value, message", [
     ("[]", r"sender.endpoints: expected a list of 1 to 8 distinct ZeroMQ endpoints .*, got \[\]"),
-    ("tcp://a:5555", "sender.endpoints: expected a list of 1 to 8"),
-    ("[tcp://a:5555, 'a:5556']", r'sender.endpoints: item 2 \("a:5556"\) is not a ZeroMQ endpoint'),
-    ("[tcp://a:5555, tcp://a:5555]", "sender.endpoints: an endpoint is listed twice"),
-    ("[%s]" % ", ".join("tcp://h%d:5555" % k for k in range(9)), "sender.endpoints: expected a list of 1 to 8"),
+    ("'tcp://a:5555'", "sender.endpoints: expected a list of 1 to 8"),
+    ("['tcp://a:5555', 'a:5556']", r'sender.endpoints: item 2 \("a:5556"\) is not a ZeroMQ endpoint'),
+    ("['tcp://a:5555', 'tcp://a:5555']", "sender.endpoints: an endpoint is listed twice"),
+    ("[%s]" % ", ".join("'tcp://h%d:5555'" % k for k in range(9)), "sender.endpoints: expected a list of 1 to 8"),
 ])
 def test_a_bad_endpoint_list_is_named_with_the_fix(value, message):
     with pytest.raises(ConfigError, match=message):
@@ -53,7 +54,13 @@ def test_a_bad_endpoint_list_is_named_with_the_fix(value, message):
 def test_an_endpoint_outside_the_list_is_refused():
     with pytest.raises(ConfigError, match=r"feedback.endpoint tcp://c:5556 is not in feedback.endpoints .*give the "
                                           r"list alone \(feedback.endpoints\)"):
-        parse_sensor_config("feedback: {endpoint: tcp://c:5556, endpoints: [tcp://a:5556, tcp://b:5556]}\n")
+        parse_sensor_config("feedback: {endpoint: 'tcp://c:5556', endpoints: ['tcp://a:5556', 'tcp://b:5556']}\n")
+
+
+def test_the_lists_need_a_new_process_and_the_duplicate_share_is_live():
+    """Sockets open once: a changed list is applied by a restart (and proved by the new process's trial)."""
+    assert needs_process_restart("sender.endpoints") and needs_process_restart("feedback.endpoints")
+    assert "feedback.duplicate_share" in LIVE_KEYS and not needs_process_restart("feedback.duplicate_share")
 
 
 # ---- frames to several backends -----------------------------------------------------------------------------

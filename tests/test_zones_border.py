@@ -41,7 +41,10 @@ def test_split_writes_the_endpoint_lists_of_every_camera(tmp_path):
                           "--base-port", "6200", "--hosts", "h1,h2,h3"], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     manifest = yaml.safe_load((out / "zones.yaml").read_text())
-    sensors = yaml.safe_load((out / manifest["sensors"]).read_text())
+    text = (out / manifest["sensors"]).read_text()
+    body = [line for line in text.splitlines() if not line.startswith("#")]
+    assert not any("[" in line for line in body)   # block lists: PyYAML 3.13 (the board) reads no tcp://h:p in [..]
+    sensors = yaml.safe_load(text)
     border = {name for zone in manifest["zones"] for name in zone["shared"]}
     assert border and "border cameras, to each of their zones: " + ", ".join(sorted(border)) in run.stdout
     for name, keys in sensors.items():
