@@ -130,8 +130,8 @@ def run_device(args: argparse.Namespace) -> int:
         return RESTART_EXIT
     if final.get("frames", 0) > 0 and final.get("sent", 0) == 0:
         print("edgepose device run: WARNING: none of the %d frames was delivered: nothing took them at %s "
-              "(is the backend running there? `sender.endpoint`)" % (final["frames"], config["sender"]["endpoint"]),
-              file=sys.stderr)
+              "(is the backend running there? `sender.endpoint`, `sender.endpoints`)"
+              % (final["frames"], ", ".join(final.get("endpoints") or [config["sender"]["endpoint"]])), file=sys.stderr)
         if args.json:
             return NOTHING_DELIVERED_EXIT
     return 0
