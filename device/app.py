@@ -110,7 +110,7 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
     Under systemd (`notifier`, default from the environment) it reports READY once running, STATUS with
     each statistics line, and pings the watchdog while the loop has gone round within `stall_s` (a lost
     camera is the source's to reopen, not a reason to restart; a hung interpreter is) and frames reach the
-    backends (`FanOutSender.flowing`: a backend that refuses the sensor for `stall_s` restarts it too).
+    backends (`FanOutSender.flowing`: backends that all refuse the sensor for `stall_s` restart it too).
     `socket_security` and `backend_key` make the PUSH and SUB sockets CURVE clients of the backend (None:
     plain). `agent_factory(status)` builds the config agent (polled every loop; `status()` gives its
     figures); `slot` is the one-element list holding the running pipeline, which the agent may replace.

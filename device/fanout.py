@@ -50,9 +50,10 @@ class FanOutSender:
         return False
 
     def flowing(self, within_s: float) -> bool:
-        """`FrameSender.flowing` of every endpoint: False when any backend that answers refused its frames
-        for `within_s`."""
-        return all(sender.flowing(within_s) for sender in self.senders)
+        """`FrameSender.flowing` of any endpoint: False (the watchdog's cue to restart the sensor) only when
+        every backend refused the frames for `within_s`; a restart while one takes them would cost that one its
+        frames for the sake of another whose socket rebuilds itself anyway (`reconnect.HealingSocket`)."""
+        return any(sender.flowing(within_s) for sender in self.senders)
 
     def per_endpoint(self) -> Dict[str, Dict[str, object]]:
         """By endpoint: frames its socket took and refused, its link's state (up, absent, ...) and rebuilds."""

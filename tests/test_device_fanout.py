@@ -11,6 +11,7 @@ from edgepose.device.app import endpoints_of
 from edgepose.device.config_agent import LIVE_KEYS, needs_process_restart
 from edgepose.device.fanout import FanOutSender
 from edgepose.device.feedback_merge import FeedbackSources, merge_feedback, same_persons
+from edgepose.device.reconnect import HAS_HANDSHAKE_EVENTS
 from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import topics, wire
 from edgepose.proto.config import ConfigError, parse_sensor_config
@@ -124,6 +125,34 @@ def test_an_absent_backend_neither_blocks_nor_costs_the_other_a_frame(context):
     assert sender.dropped == after[dead]["dropped"] + after[live]["dropped"]
     assert sender.flowing(0.0)   # nothing listens at the dead one: down, not refusing
     returns(sender.close)
+
+
+def test_a_refusing_backend_costs_the_other_nothing_and_restarts_the_sensor_only_when_alone(context):
+    """Something else on one zone's port (a ZeroMQ PUSH: it answers, the handshake fails, it takes nothing): its
+    socket rebuilds itself while the other zone takes the frames, and the watchdog is fed; alone, it is the
+    watchdog's cue."""
+    pull, port = _pull(context)
+    live = "tcp://127.0.0.1:%d" % port
+    foreign = context.socket(zmq.PUSH)   # a PUSH meets a PUSH: socket types that cannot talk
+    refused = "tcp://127.0.0.1:%d" % foreign.bind_to_random_port("tcp://127.0.0.1")
+    sender, alone = (FanOutSender(endpoints, sndhwm=4, linger_ms=0, context=context)
+                     for endpoints in ([refused, live], [refused]))
+    try:
+        deadline = time.monotonic() + 30
+        received = 0
+        while sender.senders[0].link.rebuilds < 2 or alone.senders[0].link.rebuilds < 2:
+            assert time.monotonic() < deadline, (sender.per_endpoint(), alone.per_endpoint())
+            time.sleep(0.02)   # paced like a camera
+            sender.send(b"frame")
+            alone.send(b"frame")
+            while pull.poll(0):
+                received += pull.recv() == b"frame"
+        assert received > 0 and sender.flowing(0.0)
+        if HAS_HANDSHAKE_EVENTS:   # libzmq below 4.3 cannot tell a refusal from a dropped connection
+            assert sender.senders[0].link.refusals >= 2 and not alone.flowing(0.0)
+    finally:
+        sender.close()
+        alone.close()
 
 
 # ---- feedback of several backends ---------------------------------------------------------------------------
