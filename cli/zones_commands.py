@@ -124,7 +124,8 @@ def split_command(args) -> int:
             os.path.join(args.out, zone["config"]), zone["endpoints"]["frames"]))
     print("overlapping camera pairs in no zone: %d; merger: edgepose zones merge --config %s"
           % (manifest["severed_overlap_pairs"], os.path.join(args.out, "merger.yaml")))
-    border = sorted({name for zone in manifest["zones"] for name in zone["shared"]})
+    shared = {name for zone in manifest["zones"] for name in zone["shared"]}
+    border = [camera.name for camera in cameras if camera.name in shared]
     print("sensor configs: sender.endpoints and feedback.endpoints of every camera in %s (border cameras, to "
           "each of their zones: %s)" % (os.path.join(args.out, manifest["sensors"]), ", ".join(border) or "none"))
     return 0

@@ -46,7 +46,8 @@ def test_split_writes_the_endpoint_lists_of_every_camera(tmp_path):
     assert not any("[" in line for line in body)   # block lists: PyYAML 3.13 (the board) reads no tcp://h:p in [..]
     sensors = yaml.safe_load(text)
     border = {name for zone in manifest["zones"] for name in zone["shared"]}
-    assert border and "border cameras, to each of their zones: " + ", ".join(sorted(border)) in run.stdout
+    in_rig_order = [camera.name for camera in rig.cameras if camera.name in border]
+    assert border and "border cameras, to each of their zones: " + ", ".join(in_rig_order) in run.stdout
     for name, keys in sensors.items():
         config = parse_sensor_config(yaml.safe_dump(keys), "sensors.yaml: " + name)  # a valid sensor config
         holders = [zone for zone in manifest["zones"] if name in zone["cameras"]]
