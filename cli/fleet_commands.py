@@ -80,10 +80,12 @@ def _register_fleet(subparsers) -> None:
     serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
     serve.add_argument("--config", help="the fleet's config (backend: endpoint, public_key; see docs/fleet.md); "
                                         "default: the backend on this host, tcp://127.0.0.1:5557")
-    serve.add_argument("--backend", metavar="ENDPOINT",
+    serve.add_argument("--backend", metavar="ENDPOINT", action="append",
                        help="override backend.endpoint: the backend's skeletons endpoint (tcp://HOST:5557), whose "
                             "receipts judge each new config's sender health and give `status` its rx fps (the "
-                            "fleet's key must be in the backend's allowed_keys_dir/consumers/); 'none': no receipts")
+                            "fleet's key must be in the backend's allowed_keys_dir/consumers/); once per backend "
+                            "with zones (a border sensor's config is healthy when the backend of each of its sender "
+                            "endpoints confirms); 'none': no receipts")
     serve.add_argument("--backend-key", help="override backend.public_key (default STATE/keys/backend.key)")
     serve.set_defaults(func=_fleet_serve)
     push = sub.add_parser("push", help="validate a sensor config and make it the desired one")
@@ -125,19 +127,19 @@ def _fleet_serve(args) -> int:
     import signal
 
     from edgepose.fleet import server as fleet
-    from edgepose.fleet.config import load_fleet_config
+    from edgepose.fleet.config import backend_endpoints, load_fleet_config, override_endpoints
     from edgepose.proto import keys
 
     socket_security = _security(args, "fleet")
     try:
         backend = load_fleet_config(args.config, args.state)["backend"]
         if args.backend:
-            backend["endpoint"] = None if args.backend == "none" else args.backend
+            backend["endpoint"] = override_endpoints(args.backend)
         backend_key = _backend_key(socket_security, backend, args.backend_key)
         server = fleet.FleetServer(args.state, args.endpoint, args.admin_endpoint, socket_security,
-                                   allowed_dir=args.allowed_keys,
-                                   resend_s=args.resend_s, backend_endpoint=backend["endpoint"],
-                                   backend_key=backend_key, receipts_timeout_s=backend["receipts_timeout_s"])
+                                   allowed_dir=args.allowed_keys, resend_s=args.resend_s,
+                                   backend_endpoints=backend_endpoints(backend), backend_key=backend_key,
+                                   receipts_timeout_s=backend["receipts_timeout_s"])
     except (keys.KeyFileError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):

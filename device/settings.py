@@ -39,6 +39,7 @@ class FeedbackSettings(NamedTuple):
     conf_share: float
     snap_px: int
     unflip_threshold: float
+    duplicate_share: float  # several backends' copies of one person (`feedback_merge.same_persons`)
     max_ahead_s: float = 0.005  # a clock-jitter allowance, not a tuning knob: not in the config
 
 
@@ -55,7 +56,8 @@ def feedback_settings(config: Dict[str, Any]) -> FeedbackSettings:
                             sigma_floor_px=feedback["sigma_floor_px"], sigma_cap_px=feedback["sigma_cap_px"],
                             gains=FeedbackGains(alpha=feedback["alpha"], beta=feedback["beta"]),
                             conf_share=feedback["conf_share"], snap_px=feedback["snap_px"],
-                            unflip_threshold=feedback["unflip_threshold"])
+                            unflip_threshold=feedback["unflip_threshold"],
+                            duplicate_share=feedback["duplicate_share"])
 
 
 def default_heatmap_settings() -> HeatmapSettings:

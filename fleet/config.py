@@ -5,13 +5,14 @@ the backend on its own host. `endpoint: null` turns them off on purpose; `fleet 
 sensors judge themselves. `edgepose provision` writes this file with the inventory's backend host.
 
     backend:
-      endpoint: tcp://10.0.0.2:5557        # the backend's skeletons socket (it publishes the receipts there)
+      endpoint: tcp://10.0.0.2:5557        # the backend's skeletons socket (it publishes the receipts there);
+                                           # a list with zones: [tcp://zone-a:5557, tcp://zone-b:5557]
       public_key: /var/lib/edgepose-fleet/keys/backend.key   # default STATE/keys/backend.key
       receipts_timeout_s: 5.0              # no receipt for this long: `fleet status` says the backend is silent
 """
 import os
 import re
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional, Sequence
 
 import yaml
 from edgepose.proto import yaml_text
@@ -46,10 +47,7 @@ def load_fleet_config(path: Optional[str], state_dir: str) -> Dict[str, Any]:
     _mapping(where, "the file", doc, DEFAULTS)
     backend = dict(DEFAULTS["backend"], **_mapping(where, "backend", doc.get("backend", {}), DEFAULTS["backend"]))
     endpoint = backend["endpoint"]
-    if endpoint is not None and not (isinstance(endpoint, str) and _ENDPOINT.match(endpoint)):
-        raise FleetConfigError("%s: backend.endpoint %r is not a ZeroMQ endpoint: give the backend's skeletons "
-                               "socket (tcp://BACKEND-HOST:5557), or null to judge sender health by the sensors' "
-                               "own sockets" % (where, endpoint))
+    _check_endpoints(where, "backend.endpoint", endpoint)
     key = backend["public_key"]
     if key is None:
         key = os.path.join(state_dir, "keys", "backend.key")
@@ -62,6 +60,36 @@ def load_fleet_config(path: Optional[str], state_dir: str) -> Dict[str, Any]:
         raise FleetConfigError("%s: backend.receipts_timeout_s %r must be seconds in (0, 3600], such as 5 (the "
                                "backend publishes its receipts each second)" % (where, timeout))
     return {"backend": {"endpoint": endpoint, "public_key": key, "receipts_timeout_s": float(timeout)}}
+
+
+def backend_endpoints(backend: Dict[str, Any]) -> List[str]:
+    """The backends whose receipts the fleet reads: `backend.endpoint` as a list (empty: none)."""
+    endpoint = backend["endpoint"]
+    return [] if endpoint is None else list(endpoint) if isinstance(endpoint, list) else [endpoint]
+
+
+def override_endpoints(given: Sequence[str]) -> Any:
+    """`fleet serve --backend` (repeatable) as a `backend.endpoint` value: None for `none`, one endpoint or a list."""
+    if "none" in given:
+        if len(given) > 1:
+            raise FleetConfigError("--backend none cannot be combined with other --backend endpoints (%s): give "
+                                   "either the backends to read or none" % ", ".join(given))
+        return None
+    endpoint = given[0] if len(given) == 1 else list(given)
+    _check_endpoints("fleet serve", "--backend", endpoint)
+    return endpoint
+
+
+def _check_endpoints(where: str, key: str, endpoint: Any) -> None:
+    """`endpoint`: None, one ZeroMQ endpoint, or a list of distinct ones."""
+    for item in [] if endpoint is None else endpoint if isinstance(endpoint, list) and endpoint else [endpoint]:
+        if not (isinstance(item, str) and _ENDPOINT.match(item)):
+            raise FleetConfigError("%s: %s %r is not a ZeroMQ endpoint: give the backend's skeletons socket "
+                                   "(tcp://BACKEND-HOST:5557), a list of them (the zone backends of a split), or "
+                                   "null to judge sender health by the sensors' own sockets" % (where, key, item))
+    if isinstance(endpoint, list) and len(set(endpoint)) != len(endpoint):
+        raise FleetConfigError("%s: %s lists an endpoint twice (%s): name each backend once"
+                               % (where, key, ", ".join(endpoint)))
 
 
 def _mapping(where: str, key: str, value: Any, known: Dict[str, Any]) -> Dict[str, Any]:

@@ -16,12 +16,13 @@ import os
 import re
 import threading
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence
 
 import yaml
 import zmq
 from edgepose.auth import allowlist
 from edgepose.auth.authenticator import Authenticator
+from edgepose.backend.receipts import RECEIPT_INTERVAL_S
 from edgepose.device.reconnect import ABSENT, HealingSocket
 from edgepose.device.sender import connect_socket
 from edgepose.proto import edgepose_pb2 as pb
@@ -35,6 +36,7 @@ log = logging.getLogger(__name__)
 
 HELLO, STATUS, ACK, OFFER = topics.FLEET_HELLO, topics.FLEET_STATUS, topics.FLEET_ACK, topics.FLEET_OFFER
 RECEIPT = topics.FLEET_RECEIPT
+SILENT_AFTER_S = 3 * RECEIPT_INTERVAL_S   # a backend whose receipts stopped this long took nothing
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ALLOWED = "allowed"    # STATE/allowed/{sensors,admins}/NAME.key: who may talk to the fleet, per role
 OLD_ADMINS = "admins"  # STATE/admins/: the operators' folder of before the role layout (`edgepose keys migrate`)
@@ -174,7 +176,7 @@ class FleetServer:
     def __init__(self, state_dir: str, endpoint: str, admin_endpoint: str = ADMIN_ENDPOINT,
                  socket_security: Optional[security.SocketSecurity] = None, allowed_dir: Optional[str] = None,
                  resend_s: float = 10.0, offline_after_s: float = 15.0,
-                 log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoint: Optional[str] = None,
+                 log_interval_s: float = 5.0, reload_s: float = 1.0, backend_endpoints: Sequence[str] = (),
                  backend_key: Optional[bytes] = None, receipts_timeout_s: float = 5.0):
         self.state = FleetState(state_dir)
         self.resend_s, self.offline_after_s = resend_s, offline_after_s
@@ -207,16 +209,23 @@ class FleetServer:
             self.auth.watch(self.router, self.admin)
         self.endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
         self.admin_endpoint = self.admin.getsockopt_string(zmq.LAST_ENDPOINT)
-        self.backend = None  # the backend's receipts (a consumer of its skeletons socket), when given
-        self.backend_endpoint, self.receipts_timeout_s = backend_endpoint, receipts_timeout_s
+        # The backends' receipts (a consumer of each one's skeletons socket), by endpoint; with several (the zones
+        # of a split) each receipt forwarded names its backend, and a backend silent for SILENT_AFTER_S is
+        # forwarded as one that took nothing, so that a border sensor's agent knows what to wait for.
+        self.backends: Dict[str, HealingSocket] = {}
+        self.receipts_timeout_s = receipts_timeout_s
         self._started = time.monotonic()
-        self._last_receipts: Optional[float] = None   # when the backend's receipts last arrived
-        self._backend_said: Optional[str] = None      # the last backend state logged
-        self._refusals_then = 0                        # the receipts link's failed handshakes by the last receipts
-        if backend_endpoint:
-            self.backend = HealingSocket(lambda watch: self._subscribe_receipts(backend_endpoint, socket_security,
-                                                                               backend_key, watch),
-                                         "fleet receipts from %s" % backend_endpoint)
+        self._heard: Dict[str, float] = {}   # endpoint -> when its receipts last came (or the link was made)
+        self._received: Dict[str, float] = {}         # endpoint -> when its receipts last came (absent: never)
+        self._refusals_then: Dict[str, int] = {}      # endpoint -> its link's failed handshakes by its last receipts
+        self._backend_said: Dict[str, str] = {}       # endpoint -> the last state logged
+        self._silence_sent = 0.0
+        for backend in dict.fromkeys(backend_endpoints):
+            self.backends[backend] = HealingSocket(
+                lambda watch, backend=backend: self._subscribe_receipts(backend, socket_security, backend_key, watch),
+                "fleet receipts from %s" % backend)
+            self._heard[backend] = time.monotonic()
+            self._refusals_then[backend] = 0
 
     def _subscribe_receipts(self, endpoint: str, socket_security: security.SocketSecurity,
                             backend_key: Optional[bytes], watch: Any) -> zmq.Socket:
@@ -242,8 +251,8 @@ class FleetServer:
             sock = getattr(self, name, None)
             if sock is not None:
                 sock.close(0)
-        if getattr(self, "backend", None) is not None:
-            self.backend.close(0)
+        for link in getattr(self, "backends", {}).values():
+            link.close(0)
         self.context.term()
 
     def run(self) -> None:
@@ -257,21 +266,23 @@ class FleetServer:
                 self._drain_router()
             if self.admin in ready:
                 self._answer_admin()
-            if self.backend is not None:
-                self._take_receipts()
-                self._log_backend_state()
+            for name, link in self.backends.items():
+                self._take_receipts(name, link)
+                self._log_backend_state(name)
+            if len(self.backends) > 1:
+                self._report_silent_backends()
             self._resend_due()
 
     # --- the backend's receipts -----------------------------------------------------------------------------
 
-    def _take_receipts(self) -> None:
-        """Record each sensor's receipt (config version, frames taken, rate) and forward it to the sensor,
-        one for every sensor heard from (frames=0 when the backend took none): its config agent proves a
-        new config by it, not by its own socket."""
-        self.backend.check()
+    def _take_receipts(self, name: str, link: HealingSocket) -> None:
+        """Record each sensor's receipt from backend `name` (config version, frames taken, rate) and forward it
+        to the sensor, one for every sensor heard from (frames=0 when the backend took none): its config agent
+        proves a new config by it, not by its own socket."""
+        link.check()
         while True:
             try:
-                parts = self.backend.socket.recv_multipart(zmq.NOBLOCK)
+                parts = link.socket.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 return
             try:
@@ -282,55 +293,84 @@ class FleetServer:
                 self._drop("backend receipts: %s" % exc)
                 continue
             taken = {r.sensor_id: r for r in message.sensors}
-            now = time.monotonic()
-            self._last_receipts, self._refusals_then = now, self.backend.refusals
+            now = self._heard[name] = self._received[name] = time.monotonic()
+            self._refusals_then[name] = link.refusals
             for sid, sensor in self.sensors.items():
                 receipt = taken.get(sid) or pb.SensorReceipt(sensor_id=sid)
-                before = sensor.get("receipt")
+                receipts = sensor.setdefault("receipts", {})
+                before = receipts.get(name)
                 fps = None
                 if before is not None and before["version"] == receipt.config_version and receipt.frames >= before["frames"]:
                     fps = (receipt.frames - before["frames"]) / max(now - before["at"], 1e-3)
-                sensor["receipt"] = {"version": receipt.config_version, "frames": receipt.frames, "at": now, "fps": fps}
-                try:
-                    self.router.send_multipart([sensor["routing"], RECEIPT, receipt.SerializeToString()], zmq.NOBLOCK)
-                except zmq.ZMQError as exc:
-                    log.debug("receipt to %s not sent: %s", sid, exc)
+                receipts[name] = {"version": receipt.config_version, "frames": receipt.frames, "at": now, "fps": fps}
+                self._forward_receipt(sensor, receipt, name)
+
+    def _forward_receipt(self, sensor: Dict[str, Any], receipt: Any, name: str) -> None:
+        """`[RECEIPT, SensorReceipt]` to the sensor, with the backend's name as a third part when there are
+        several backends."""
+        parts = [sensor["routing"], RECEIPT, receipt.SerializeToString()]
+        if len(self.backends) > 1:
+            parts.append(name.encode("utf-8"))
+        try:
+            self.router.send_multipart(parts, zmq.NOBLOCK)
+        except zmq.ZMQError as exc:
+            log.debug("receipt to %s not sent: %s", receipt.sensor_id, exc)
+
+    def _report_silent_backends(self) -> None:
+        """Every RECEIPT_INTERVAL_S, for each backend whose receipts stopped for SILENT_AFTER_S (down, or not
+        reachable): a receipt of no frames to every sensor, named after it."""
+        now = time.monotonic()
+        if now - self._silence_sent < RECEIPT_INTERVAL_S:
+            return
+        self._silence_sent = now
+        for name, heard in self._heard.items():
+            if now - heard >= SILENT_AFTER_S:
+                for sid, sensor in self.sensors.items():
+                    self._forward_receipt(sensor, pb.SensorReceipt(sensor_id=sid), name)
 
     def backend_state(self) -> Dict[str, Any]:
-        """Where sender health comes from: {"endpoint", "state", "detail"}; state "receipts" (the backend's
-        receipts arrive), "silent" (configured, none within receipts_timeout_s: the sensors then judge by
-        their own sockets, and the detail says why) or "off" (no backend configured)."""
-        if self.backend is None:
+        """Where sender health comes from: {"endpoint", "state", "detail", "backends"}; state "receipts" (every
+        backend's receipts arrive), "silent" (a backend configured sent none within receipts_timeout_s: the
+        sensors it serves then judge by their own sockets, and the detail says why) or "off" (no backend
+        configured); "backends": the same per backend."""
+        if not self.backends:
             return {"endpoint": None, "state": "off", "detail": "no backend configured (backend.endpoint null or "
                     "--backend none): each sensor judges a new config by its own socket, which cannot tell a "
-                    "dead or foreign endpoint from the backend"}
+                    "dead or foreign endpoint from the backend", "backends": []}
+        each = [self._one_backend_state(name) for name in self.backends]
+        silent = [b for b in each if b["state"] == "silent"]
+        return {"endpoint": ", ".join(self.backends), "state": "silent" if silent else "receipts",
+                "detail": "; ".join(("%s: %s" % (b["endpoint"], b["detail"]) if len(each) > 1 else b["detail"])
+                                    for b in (silent or each)),
+                "backends": each}
+
+    def _one_backend_state(self, name: str) -> Dict[str, Any]:
         now = time.monotonic()
-        since = self._last_receipts if self._last_receipts is not None else self._started
-        if self._last_receipts is not None and now - self._last_receipts < self.receipts_timeout_s:
-            return {"endpoint": self.backend_endpoint, "state": "receipts",
-                    "detail": "last receipts %.1f s ago" % (now - self._last_receipts)}
-        link = self.backend
+        last = self._received.get(name)
+        if last is not None and now - last < self.receipts_timeout_s:
+            return {"endpoint": name, "state": "receipts", "detail": "last receipts %.1f s ago" % (now - last)}
+        link = self.backends[name]
         if link.peer == ABSENT:
             why = "nothing listens there (is `edgepose backend run` up, at this address?)"
-        elif link.refusals > self._refusals_then:
+        elif link.refusals > self._refusals_then[name]:
             why = ("the handshake failed %d time(s): file the fleet's fleet.key in the backend's "
                    "allowed_keys_dir/consumers/ (`edgepose keys allow consumers fleet ...`) and check that "
-                   "backend.public_key is that backend's key" % (link.refusals - self._refusals_then))
+                   "backend.public_key is that backend's key" % (link.refusals - self._refusals_then[name]))
         else:
             why = "connected, but no receipts arrive (is it an edgepose backend's skeletons socket?)"
-        return {"endpoint": self.backend_endpoint, "state": "silent",
+        return {"endpoint": name, "state": "silent",
                 "detail": "no receipts for %.0f s: %s; until they come the sensors judge new configs by their "
-                          "own sockets" % (now - since, why)}
+                          "own sockets" % (now - (last if last is not None else self._started), why)}
 
-    def _log_backend_state(self) -> None:
-        """Log when the receipts start, or stop for receipts_timeout_s (once per change)."""
-        state = self.backend_state()
-        if state["state"] == self._backend_said:
+    def _log_backend_state(self, name: str) -> None:
+        """Log when a backend's receipts start, or stop for receipts_timeout_s (once per change)."""
+        state = self._one_backend_state(name)
+        if state["state"] == self._backend_said.get(name):
             return
         if state["state"] == "silent" and time.monotonic() - self._started < self.receipts_timeout_s:
             return
-        self._backend_said = state["state"]
-        (log.info if state["state"] == "receipts" else log.warning)("fleet: backend %s: %s: %s", self.backend_endpoint,
+        self._backend_said[name] = state["state"]
+        (log.info if state["state"] == "receipts" else log.warning)("fleet: backend %s: %s: %s", name,
                                                                     state["state"], state["detail"])
 
     # --- sensors ------------------------------------------------------------------------------------------
@@ -460,11 +500,15 @@ class FleetServer:
                 self._offer_if_behind(sid)
 
     def _received_fps(self, sensor: Dict[str, Any]) -> Optional[float]:
-        """Frames per second the backend took from this sensor (None without a backend link or a recent receipt)."""
-        receipt = sensor.get("receipt")
-        if receipt is None or time.monotonic() - receipt["at"] > self.offline_after_s:
-            return None
-        return receipt["fps"] if receipt["fps"] is not None else (0.0 if not receipt["frames"] else None)
+        """Frames per second the backend took from this sensor (None without a backend link or a recent receipt);
+        with several backends, the lowest rate of those that take its frames (a border camera's zones)."""
+        rates = []
+        for receipt in sensor.get("receipts", {}).values():
+            if time.monotonic() - receipt["at"] <= self.offline_after_s:
+                rates.append(receipt["fps"] if receipt["fps"] is not None else (0.0 if not receipt["frames"] else None))
+        known = [rate for rate in rates if rate is not None]
+        taking = [rate for rate in known if rate > 0]
+        return min(taking) if taking else (max(known) if known else None)
 
     def _online(self, sensor: Dict[str, Any]) -> bool:
         return time.monotonic() - sensor["last_seen"] < self.offline_after_s
@@ -565,18 +609,25 @@ class FleetServer:
                 "temperatures_c": sensor.get("temperatures_c", {}), "uptime_s": sensor.get("uptime_s"),
                 "provisioning": sensor.get("provisioning"),
                 "received_fps": self._received_fps(sensor), "health_by": self._health_by(sensor),
-                "received_version": (sensor.get("receipt") or {}).get("version"),
+                "received_version": self._received_version(sensor),
             })
         return {"sensors": rows, "backend": self.backend_state()}
 
     def _health_by(self, sensor: Dict[str, Any]) -> Optional[str]:
-        """"receipt" when this sensor got the backend's receipt within receipts_timeout_s (its new configs are
-        proved by what the backend took), "socket" when not (by what its own socket took), None when unseen."""
+        """"receipt" when this sensor got a backend's receipt within receipts_timeout_s (its new configs are
+        proved by what the backends took), "socket" when not (by what its own socket took), None when unseen."""
         if not sensor:
             return None
-        receipt = sensor.get("receipt")
-        fresh = receipt is not None and time.monotonic() - receipt["at"] < self.receipts_timeout_s
+        now = time.monotonic()
+        fresh = any(now - r["at"] < self.receipts_timeout_s for r in sensor.get("receipts", {}).values())
         return "receipt" if fresh else "socket"
+
+    @staticmethod
+    def _received_version(sensor: Dict[str, Any]) -> Optional[int]:
+        """The config version of the frames the backends last took from this sensor (with several backends
+        taking its frames, the oldest of them)."""
+        versions = [r["version"] for r in sensor.get("receipts", {}).values() if r["frames"]]
+        return min(versions) if versions else None
 
 
 def _provisioning(hello: Any) -> Optional[Dict[str, Any]]:

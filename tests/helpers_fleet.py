@@ -162,12 +162,15 @@ class Fleet:
 
 
 def _backend_args(site: Site, backend, config) -> list:
-    """`fleet serve`'s receipts: from `backend`, as `config` (a fleet.yaml) says, or none (the sensors' sockets)."""
+    """`fleet serve`'s receipts: from `backend` (a list: several, the zones of a split), as `config` (a
+    fleet.yaml) says, or none (the sensors' sockets)."""
     if config is not None:
         return ["--config", config]
     if backend is None:
         return ["--backend", "none"]
-    return ["--backend", "tcp://127.0.0.1:%d" % backend.skeletons_port, "--backend-key", site.public("backend")]
+    backends = backend if isinstance(backend, list) else [backend]
+    return [arg for b in backends for arg in ("--backend", "tcp://127.0.0.1:%d" % b.skeletons_port)] + [
+        "--backend-key", site.public("backend")]
 
 
 class Backend:

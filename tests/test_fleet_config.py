@@ -83,7 +83,7 @@ def test_a_backend_endpoint_where_nothing_listens_shows_silent_and_off_says_so(t
     site = Site(str(tmp_path))
     fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
     dead = "tcp://127.0.0.1:%d" % free_port()
-    server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec, backend_endpoint=dead,
+    server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec, backend_endpoints=[dead],
                          backend_key=keys.load_public_key(site.public("backend")), receipts_timeout_s=0.5)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
