@@ -14,7 +14,11 @@ import weakref
 from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
-from edgepose.proto.camera import CameraRig, normalised_to_pixels
+from edgepose.proto.camera import CameraRig
+
+from .camera_kernels import camera_point, to_pixels
+from .jit import kernel
+from .rig_constants import rig_constants
 
 SAMPLES_PX = (9, 7)
 SAMPLES_DEPTH = 12
@@ -52,8 +56,9 @@ def camera_overlap(rig: CameraRig, min_depth_m: float, max_depth_m: float,
 
 def _overlap(rig: CameraRig, min_depth: float, max_depth: float, box: Optional[Tuple[float, ...]]) -> np.ndarray:
     C = len(rig)
-    seen = np.zeros((C, C), dtype=bool)   # seen[a, b]: a sample of camera a's frustum lies in camera b's
     depths = np.geomspace(max(min_depth, 1e-3), max_depth, SAMPLES_DEPTH)
+    samples = np.zeros((C, SAMPLES_PX[0] * SAMPLES_PX[1] * SAMPLES_DEPTH, 3))   # each camera's cut frustum
+    valid = np.zeros(samples.shape[:2], dtype=bool)
     for a in range(C):
         width, height = rig.sizes[a]
         u, v = np.meshgrid(np.linspace(-0.5, width - 0.5, SAMPLES_PX[0]), np.linspace(-0.5, height - 0.5, SAMPLES_PX[1]))
@@ -62,18 +67,35 @@ def _overlap(rig: CameraRig, min_depth: float, max_depth: float, box: Optional[T
         rays = np.concatenate([xn, np.ones((len(xn), 1))], axis=-1)
         in_camera = (rays[None] * depths[:, None, None]).reshape(-1, 3)
         world = (in_camera - rig.t[a]).dot(rig.R[a])   # R^T (X_cam - t)
-        if box is not None:
-            world = world[np.all((world >= box[:3]) & (world <= box[3:]), axis=-1)]
-        if not len(world):
-            continue
-        in_cameras = rig.world_to_camera(world)   # (N, C, 3)
-        z = in_cameras[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):   # points behind a camera: masked by their depth
-            pixels = normalised_to_pixels(in_cameras[..., :2] / z[..., None], rig.K, rig.dist)
-        margin = MARGIN * rig.sizes
-        inside = (np.all((pixels >= -margin) & (pixels < rig.sizes + margin), axis=-1)
-                  & (z >= (1 - MARGIN) * min_depth) & (z <= (1 + MARGIN) * max_depth))
-        seen[a] = inside.any(axis=0)
+        inside = np.ones(len(world), dtype=bool) if box is None else np.all((world >= box[:3]) & (world <= box[3:]), axis=-1)
+        samples[a, :inside.sum()], valid[a, :inside.sum()] = world[inside], True
+    seen = _seen(samples, valid, rig_constants(rig).projection, rig.K, rig.dist, rig.sizes, MARGIN,
+                 (1 - MARGIN) * min_depth, (1 + MARGIN) * max_depth)
     overlap = seen | seen.T
     np.fill_diagonal(overlap, False)
     return overlap
+
+
+@kernel
+def _seen(samples, valid, proj, K, dist, sizes, margin: float, z_lo: float, z_hi: float):
+    """(C, C) seen[a, b]: whether a valid sample of camera a's frustum (samples (C, N, 3) world points, valid
+    (C, N)) lies in camera b's image widened by `margin` x its size, at a depth in [z_lo, z_hi] (points at or
+    behind the camera never do). Stops at the first such sample of a pair: in a site where every camera sees
+    the others, that is a few samples per pair instead of all of them."""
+    C, N = valid.shape
+    seen = np.zeros((C, C), dtype=np.bool_)
+    for a in range(C):
+        for b in range(C):
+            width, height = sizes[b, 0], sizes[b, 1]
+            mu, mv = margin * width, margin * height
+            for n in range(N):
+                if not valid[a, n]:
+                    continue
+                c0, c1, c2 = camera_point(samples[a, n, 0], samples[a, n, 1], samples[a, n, 2], proj[b])
+                if not (c2 > 0.0 and z_lo <= c2 <= z_hi):
+                    continue
+                u, v = to_pixels(c0 / c2, c1 / c2, K[b], dist[b])
+                if -mu <= u < width + mu and -mv <= v < height + mv:
+                    seen[a, b] = True
+                    break
+    return seen

@@ -173,10 +173,10 @@ class DelayEstimator:
         if age_ns is None or not 0 <= age_ns <= self.max_ns:
             return
         target = capture_ns - age_ns
-        used = [delay for sent_target, delay in self._sent.get(sensor_id, ())
-                if abs(target - sent_target) < AGE_RESOLUTION_NS]
-        if used:
-            sample = min(age_ns + used[-1], self.max_ns)
+        used = next((delay for sent_target, delay in reversed(self._sent.get(sensor_id, ()))
+                     if abs(target - sent_target) < AGE_RESOLUTION_NS), None)   # the latest: found first
+        if used is not None:
+            sample = min(age_ns + used, self.max_ns)
             self._ages.setdefault(sensor_id, deque(maxlen=self.window)).append((now_ns, sample))
 
     def observe_latency(self, capture_ns: int, now_ns: int) -> None:

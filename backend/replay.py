@@ -6,6 +6,7 @@ replay fuses feedback the way that fusion behaves on Gaussians: matched persons 
 boxes, IoU >= min_iou) get, per joint present in both, the product of the detection's and the feedback's
 Gaussians. Joints the detector missed stay missed.
 """
+import math
 import time
 from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
@@ -13,49 +14,91 @@ import numpy as np
 from edgepose.proto.wire import Frame2D, Persons2D
 from scipy.optimize import linear_sum_assignment
 
-from . import covariances
 from .detections import Recording
+from .jit import kernel
 from .pipeline import Pipeline, StepResult
 from .sync import FrameSync
 
 EPOCH_NS = 1_000_000_000   # frame 0's capture time on the simulated clock (the wire needs positive times)
 
 
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU (..., A, B) of boxes (..., A, 4) and (..., B, 4), x0, y0, x1, y1."""
-    lo = np.maximum(a[..., :, None, :2], b[..., None, :, :2])
-    hi = np.minimum(a[..., :, None, 2:], b[..., None, :, 2:])
-    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
-    area_a, area_b = (np.prod(np.clip(x[..., 2:] - x[..., :2], 0, None), axis=-1) for x in (a, b))
-    return inter / np.maximum(area_a[..., :, None] + area_b[..., None, :] - inter, 1e-9)
+@kernel
+def _box_iou(det_boxes, det_start, fb_boxes, fb_start):
+    """IoU (V, max detections, max feedback persons) of each view's detection boxes (det_boxes[det_start[v]:
+    det_start[v + 1]]) with its feedback boxes, boxes x0, y0, x1, y1; 0 beyond each view's own."""
+    V = len(det_start) - 1
+    most_det, most_fb = 1, 1
+    for v in range(V):
+        most_det = max(most_det, det_start[v + 1] - det_start[v])
+        most_fb = max(most_fb, fb_start[v + 1] - fb_start[v])
+    iou = np.zeros((V, most_det, most_fb))
+    for v in range(V):
+        for i in range(det_start[v + 1] - det_start[v]):
+            a = det_boxes[det_start[v] + i]
+            area_a = _clipped(a[2] - a[0]) * _clipped(a[3] - a[1])
+            for k in range(fb_start[v + 1] - fb_start[v]):
+                b = fb_boxes[fb_start[v] + k]
+                inter = (_clipped(min(a[2], b[2]) - max(a[0], b[0]))
+                         * _clipped(min(a[3], b[3]) - max(a[1], b[1])))
+                area_b = _clipped(b[2] - b[0]) * _clipped(b[3] - b[1])
+                iou[v, i, k] = inter / max(area_a + area_b - inter, 1e-9)
+    return iou
 
 
-def inverse_2x2(m: np.ndarray) -> np.ndarray:
-    """Inverses (..., 2, 2) of 2x2 matrices with the arithmetic of LAPACK's dgesv on the identity, as
-    `np.linalg.inv` calls it (partial pivoting, then multiplications by the pivots' reciprocals), so the same
-    bits (a test holds it to np.linalg.inv), at a fraction of the cost of a LAPACK call per matrix.
-    LinAlgError for a singular matrix, as np.linalg.inv."""
-    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
-    swap = np.abs(c) > np.abs(a)
-    pivot, right = np.where(swap, c, a), np.where(swap, d, b)
-    below, corner = np.where(swap, a, c), np.where(swap, b, d)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_pivot = 1.0 / pivot
-        factor = below * inv_pivot
-        inv_corner = 1.0 / (corner - factor * right)
-        first = np.stack([~swap, swap], axis=-1).astype(np.float64)   # the permuted identity's rows
-        second = np.stack([swap, ~swap], axis=-1).astype(np.float64) - factor[..., None] * first
-        second = second * inv_corner[..., None]
-        first = (first - right[..., None] * second) * inv_pivot[..., None]
-    out = np.stack([first, second], axis=-2)
-    if not np.isfinite(out).all():
-        raise np.linalg.LinAlgError("Singular matrix")
-    return out
+@kernel
+def _clipped(x: float) -> float:
+    """x clipped below at 0 (NaN stays NaN, as np.clip)."""
+    return 0.0 if x < 0.0 else x
 
 
-def _times(m: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Products (..., 2) of 2x2 matrices (..., 2, 2) and vectors (..., 2), summed as np.einsum sums them."""
-    return (0.0 + m[..., 0] * x[..., :1]) + m[..., 1] * x[..., 1:]   # 0 + first: einsum's sign of a zero
+@kernel
+def _inverse(a: float, b: float, c: float, d: float) -> tuple:
+    """(ok, inverse entries) of [[a, b], [c, d]] with the arithmetic of LAPACK's dgesv on the identity, as
+    `np.linalg.inv` calls it (partial pivoting, then multiplications by the pivots' reciprocals): the same
+    bits; ok False for a singular matrix (a zero pivot, or an entry not finite)."""
+    swap = abs(c) > abs(a)
+    pivot, right, below, corner = (c, d, a, b) if swap else (a, b, c, d)
+    s, n = (1.0, 0.0) if swap else (0.0, 1.0)   # the permuted identity's rows: (n, s) and (s, n)
+    if pivot == 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0
+    inv_pivot = 1.0 / pivot
+    factor = below * inv_pivot
+    rest = corner - factor * right
+    if rest == 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0
+    inv_corner = 1.0 / rest
+    second0, second1 = (s - factor * n) * inv_corner, (n - factor * s) * inv_corner
+    first0, first1 = (n - right * second0) * inv_pivot, (s - right * second1) * inv_pivot
+    ok = math.isfinite(first0) and math.isfinite(first1) and math.isfinite(second0) and math.isfinite(second1)
+    return ok, first0, first1, second0, second1
+
+
+@kernel
+def _fuse_pairs(rows, cols, det_joints, det_conf, det_cov, fb_joints, fb_conf, fb_cov, joints, cov) -> bool:
+    """In place in joints and cov (copies of det_joints (D, J, 2) and det_cov (D, J, 3)): for each matched
+    pair (rows[p], cols[p]) and each joint present in both, the product of the detection's and the
+    feedback's Gaussians (packed covariances xx, xy, yy, each widened by 1e-9 on the diagonal); products
+    summed as np.einsum sums them (0 + first), so the bits of the numpy formulation. False (and stopped)
+    at a singular matrix."""
+    for p in range(len(rows)):
+        r, f = rows[p], cols[p]
+        for j in range(det_conf.shape[1]):
+            if not (det_conf[r, j] > 0 and fb_conf[f, j] > 0):
+                continue
+            xy = det_cov[r, j, 1] + 0.0
+            ok, d00, d01, d10, d11 = _inverse(det_cov[r, j, 0] + 1e-9, xy, xy, det_cov[r, j, 2] + 1e-9)
+            xy = fb_cov[f, j, 1] + 0.0
+            ok_f, f00, f01, f10, f11 = _inverse(fb_cov[f, j, 0] + 1e-9, xy, xy, fb_cov[f, j, 2] + 1e-9)
+            ok_c, c00, c01, c10, c11 = _inverse(d00 + f00, d01 + f01, d10 + f10, d11 + f11)
+            if not (ok and ok_f and ok_c):
+                return False
+            u, v = det_joints[r, j, 0], det_joints[r, j, 1]
+            fu, fv = fb_joints[f, j, 0], fb_joints[f, j, 1]
+            y0 = ((0.0 + d00 * u) + d01 * v) + ((0.0 + f00 * fu) + f01 * fv)
+            y1 = ((0.0 + d10 * u) + d11 * v) + ((0.0 + f10 * fu) + f11 * fv)
+            joints[r, j, 0], joints[r, j, 1] = (0.0 + c00 * y0) + c01 * y1, (0.0 + c10 * y0) + c11 * y1
+            cov[r, j, 0], cov[r, j, 1], cov[r, j, 2] = 0.5 * (c00 + c00), 0.5 * (c01 + c10), 0.5 * (c11 + c11)
+    return True
 
 
 def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4) -> Persons2D:
@@ -63,28 +106,22 @@ def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4) -> Per
     return fuse_feedback_views([det], [fb], min_iou=min_iou)[0]
 
 
-def _padded(parts: Sequence[np.ndarray], fill: float) -> np.ndarray:
-    """Arrays (n_v, ...) stacked into (V, max n_v, ...), `fill` beyond each one's rows."""
-    counts = np.array([len(a) for a in parts])
-    stacked = np.concatenate(parts)
-    out = np.full((len(parts), max(counts.max(initial=0), 1)) + stacked.shape[1:], fill)
-    view = np.repeat(np.arange(len(parts)), counts)
-    out[view, np.arange(len(stacked)) - np.repeat(np.cumsum(counts) - counts, counts)] = stacked
-    return out
-
-
 def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Persons2D]], *,
                         min_iou: float = 0.4) -> List[Persons2D]:
     """`fuse_feedback` of each view's detections with its feedback (None: none), all views at once: one box
-    IoU over the views padded to the most persons, one Hungarian assignment per view, one Gaussian product
-    over every matched pair of every view (a 64-camera frame costs a few numpy calls, not 64 times them)."""
+    IoU kernel over all views, one Hungarian assignment per view, one kernel for the Gaussian products of
+    every matched pair of every view (a 64-camera frame costs a few calls, not 64 times them)."""
     both = [v for v, (det, fb) in enumerate(zip(dets, fbs)) if fb is not None and len(det.ids) and len(fb.ids)]
     if not both:
         return list(dets)
     det_parts, fb_parts = [dets[v] for v in both], [fbs[v] for v in both]
-    iou = box_iou(_padded([d.boxes for d in det_parts], 0.0), _padded([f.boxes for f in fb_parts], 0.0))
     det_start = np.cumsum([0] + [len(d.ids) for d in det_parts])
     fb_start = np.cumsum([0] + [len(f.ids) for f in fb_parts])
+    det_boxes, det_joints, det_conf, det_cov = (np.concatenate([getattr(d, k) for d in det_parts])
+                                                for k in ("boxes", "joints", "conf", "cov"))
+    fb_boxes, fb_joints, fb_conf, fb_cov = (np.concatenate([getattr(f, k) for f in fb_parts])
+                                            for k in ("boxes", "joints", "conf", "cov"))
+    iou = _box_iou(det_boxes, det_start, fb_boxes, fb_start)
     rows, cols = [], []
     for i, (d, f) in enumerate(zip(det_parts, fb_parts)):
         view_iou = iou[i, :len(d.ids), :len(f.ids)]
@@ -92,17 +129,10 @@ def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Person
         ok = view_iou[r, c] >= min_iou
         rows.append(r[ok] + det_start[i])
         cols.append(c[ok] + fb_start[i])
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    det_joints, det_conf, det_cov = (np.concatenate([getattr(d, k) for d in det_parts]) for k in ("joints", "conf", "cov"))
-    fb_joints, fb_conf, fb_cov = (np.concatenate([getattr(f, k) for f in fb_parts]) for k in ("joints", "conf", "cov"))
-    pair, joint = np.nonzero((det_conf[rows] > 0) & (fb_conf[cols] > 0))   # the joints present in both
-    det_at, fb_at = (rows[pair], joint), (cols[pair], joint)
-    info_d = inverse_2x2(covariances.unpack(det_cov[det_at]) + 1e-9 * np.eye(2))
-    info_f = inverse_2x2(covariances.unpack(fb_cov[fb_at]) + 1e-9 * np.eye(2))
-    cov = inverse_2x2(info_d + info_f)
     joints, packed = det_joints.copy(), det_cov.copy()
-    joints[det_at] = _times(cov, _times(info_d, det_joints[det_at]) + _times(info_f, fb_joints[fb_at]))
-    packed[det_at] = covariances.pack(cov)
+    if not _fuse_pairs(np.concatenate(rows), np.concatenate(cols), det_joints, det_conf, det_cov,
+                       fb_joints, fb_conf, fb_cov, joints, packed):
+        raise np.linalg.LinAlgError("Singular matrix")
     out = list(dets)
     for i, v in enumerate(both):
         lo, hi = det_start[i], det_start[i + 1]

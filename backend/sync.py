@@ -140,6 +140,7 @@ class FrameSync:
         self.sizes = {sid: tuple(size) for sid, size in (sizes or {}).items()}
         self._sensors = {sid: _Sensor() for sid in ids}
         self._last_set_ns: Optional[int] = None
+        self._expired_at: Optional[int] = None   # the clock reading of the last `_expire`
         self.unknown: Dict[str, int] = {}
         self.sets = 0
 
@@ -200,6 +201,12 @@ class FrameSync:
         return True
 
     def _expire(self, now_ns: int) -> None:
+        """Sensors silent for longer than sensor_timeout_ns become inactive. Once per clock reading: at the same
+        `now_ns` again none can have expired since (pushes only refresh sensors), so the pushes of a frame
+        set's sensors cost O(1) each, not O(sensors)."""
+        if now_ns == self._expired_at:
+            return
+        self._expired_at = now_ns
         for sensor in self._sensors.values():
             if sensor.last_seen_ns is None:
                 sensor.last_seen_ns = now_ns

@@ -1,6 +1,6 @@
 """Replay's fast path: the read-ahead worker (order, errors, early stop, in a real forked process and a thread),
 and the vectorised pieces held to the per-view, per-matrix arithmetic they replace, bit for bit (the replay's
-output must not change): the 2x2 inverses against np.linalg.inv, the products against np.einsum, one frame's
+output must not change): the feedback fusion's kernels against numpy's np.linalg.inv and np.einsum, one frame's
 detections against persons_from_keypoints per view, and the feedback fusion of all views against one view at
 a time; a frame of detections survives the process queue's pickling unchanged; the background JSON lines writer
 writes the bytes of the plain one and reports what goes wrong."""
@@ -8,9 +8,10 @@ import pickle
 
 import numpy as np
 import pytest
+from edgepose.backend import covariances
 from edgepose.backend.detections import DetectionsError, ViewDetections, persons_from_keypoints
 from edgepose.backend.read_ahead import ReadAhead
-from edgepose.backend.replay import _times, fuse_feedback, fuse_feedback_views, inverse_2x2
+from edgepose.backend.replay import fuse_feedback, fuse_feedback_views
 from edgepose.proto.wire import Persons2D
 
 
@@ -61,26 +62,44 @@ def test_reader_settings_are_checked():
         ReadAhead([], 0, depth=0)
 
 
-def _covariances(rng, n):
-    a = rng.randn(n, 2, 2)
-    return a @ a.transpose(0, 2, 1) * np.exp(3 * rng.randn(n, 1, 1)) + 1e-9 * np.eye(2)
+def _fused_by_numpy(det: Persons2D, fb: Persons2D, min_iou: float = 0.4) -> Persons2D:
+    """The feedback fusion of one view in plain numpy (the formulation the kernels replace): box IoU, the
+    Hungarian assignment, np.linalg.inv of the 1e-9-widened covariances and their sum, np.einsum products."""
+    from scipy.optimize import linear_sum_assignment
+    lo = np.maximum(det.boxes[:, None, :2], fb.boxes[None, :, :2])
+    hi = np.minimum(det.boxes[:, None, 2:], fb.boxes[None, :, 2:])
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
+    area_d, area_f = (np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=-1) for b in (det.boxes, fb.boxes))
+    iou = inter / np.maximum(area_d[:, None] + area_f[None, :] - inter, 1e-9)
+    rows, cols = linear_sum_assignment(1.0 - iou)
+    rows, cols = rows[iou[rows, cols] >= min_iou], cols[iou[rows, cols] >= min_iou]
+    pair, joint = np.nonzero((det.conf[rows] > 0) & (fb.conf[cols] > 0))
+    d_at, f_at = (rows[pair], joint), (cols[pair], joint)
+    info_d, info_f = (np.linalg.inv(covariances.unpack(c[at]) + 1e-9 * np.eye(2))
+                      for c, at in ((det.cov, d_at), (fb.cov, f_at)))
+    cov = np.linalg.inv(info_d + info_f)
+    joints, packed = det.joints.copy(), det.cov.copy()
+    joints[d_at] = np.einsum("...ab,...b->...a", cov, np.einsum("...ab,...b->...a", info_d, det.joints[d_at])
+                             + np.einsum("...ab,...b->...a", info_f, fb.joints[f_at]))
+    packed[d_at] = covariances.pack(cov)
+    return det._replace(joints=joints, cov=packed)
 
 
-def test_inverse_2x2_has_the_bits_of_numpy():
+def test_the_fusion_kernels_have_the_bits_of_numpy():
     rng = np.random.RandomState(3)
-    for m in (_covariances(rng, 50_000), rng.randn(50_000, 2, 2), np.diag([4.0, 9.0])[None] + 1e-9 * np.eye(2)):
-        inverse, reference = inverse_2x2(m), np.linalg.inv(m)
-        assert np.array_equal(inverse, reference) and np.array_equal(np.signbit(inverse), np.signbit(reference))
-    with pytest.raises(np.linalg.LinAlgError):
-        inverse_2x2(np.zeros((1, 2, 2)))
-
-
-def test_matrix_vector_products_have_the_bits_of_einsum():
-    rng = np.random.RandomState(4)
-    m, x = rng.randn(5000, 17, 2, 2), rng.randn(5000, 17, 2)
-    x[::3], m[::5, :, :, 1] = 0.0, -0.0   # zero products: the sign einsum gives them
-    ours, reference = _times(m, x), np.einsum("...ab,...b->...a", m, x)
-    assert np.array_equal(ours, reference) and np.array_equal(np.signbit(ours), np.signbit(reference))
+    det = persons_from_keypoints(_keypoints(rng, 40))
+    fb = _feedback(rng, det)
+    a = rng.randn(len(fb.ids), 17, 2, 2)
+    full = a @ a.transpose(0, 1, 3, 2) * np.exp(3 * rng.randn(len(fb.ids), 17, 1, 1))   # sigmas over 1e-3..1e3
+    fb = fb._replace(cov=covariances.pack(full))
+    fb.joints[::3, ::2] = 0.0
+    fb.cov[::4, :, 1] = -0.0   # zero products and sums: the signs numpy gives them
+    ours, reference = fuse_feedback(det, fb), _fused_by_numpy(det, fb)
+    assert not np.array_equal(ours.joints, det.joints)
+    for got, want in zip(ours, reference):
+        assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+    with pytest.raises(np.linalg.LinAlgError):   # zero once widened by 1e-9: no inverse
+        fuse_feedback(det._replace(cov=np.tile([-1e-9, 0.0, -1e-9], det.conf.shape + (1,))), fb)
 
 
 def _keypoints(rng, persons):
