@@ -164,6 +164,7 @@ class DelayEstimator:
         self._ages: Dict[str, Deque[Tuple[int, int]]] = {}
         self._latency: Deque[Tuple[int, int]] = deque(maxlen=self.window)
         self._sent: Dict[str, Deque[Tuple[int, int]]] = {}         # per sensor: (target_ns, delay_ns) sent
+        self._newest_sent: Dict[str, int] = {}                     # per sensor: the latest target_ns ever sent
         self._latency_median: Tuple[Optional[int], Optional[int]] = (None, None)   # (now_ns, its median)
 
     def observe_feedback_age(self, sensor_id: str, capture_ns: int, age_ns: Optional[int], now_ns: int) -> None:
@@ -173,6 +174,8 @@ class DelayEstimator:
         if age_ns is None or not 0 <= age_ns <= self.max_ns:
             return
         target = capture_ns - age_ns
+        if target - self._newest_sent.get(sensor_id, target) >= AGE_RESOLUTION_NS:
+            return   # after every target sent (a replay's frames claim feedback for their own capture): none used
         used = next((delay for sent_target, delay in reversed(self._sent.get(sensor_id, ()))
                      if abs(target - sent_target) < AGE_RESOLUTION_NS), None)   # the latest: found first
         if used is not None:
@@ -201,6 +204,7 @@ class DelayEstimator:
         if delay is None:
             delay = self.default_ns
         self._sent.setdefault(sensor_id, deque(maxlen=4 * self.window)).append((capture_ns + delay, delay))
+        self._newest_sent[sensor_id] = max(self._newest_sent.get(sensor_id, capture_ns + delay), capture_ns + delay)
         return capture_ns + delay, delay
 
 
