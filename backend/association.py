@@ -755,22 +755,25 @@ def _hypothesis_costs(member, fixed, view_of, num_views: int, rows, slot, lo: in
     H, B = len(hyp_ids), hi - lo
     total, count = np.zeros((H, B)), np.zeros((H, B))
     seen = np.zeros((H, num_views), dtype=np.bool_)
+    seen_in = np.zeros(H, dtype=np.int64)
     for d in range(len(member)):
-        if member[d] >= 0:
-            h = index[d]
-            seen[h, view_of[d]] = True
-            for b in range(B):
-                if fixed[lo + b]:
-                    continue
-                value = rows[slot[lo + b], d]
+        if member[d] >= 0 and not seen[index[d], view_of[d]]:
+            seen[index[d], view_of[d]] = True
+            seen_in[index[d]] += 1
+    for b in range(B):  # per detection its row of pair costs, members in order (the sums' order)
+        if fixed[lo + b]:
+            continue
+        costs = rows[slot[lo + b]]
+        for d in range(len(member)):
+            if member[d] >= 0:
+                value = costs[d]
                 if not math.isnan(value):  # inf (cameras that cannot both see a person) vetoes
+                    h = index[d]
                     total[h, b] += value if value <= member_gate else np.inf
                     count[h, b] += 1.0
     view = view_of[lo]
-    cost, seen_in = np.empty((H, B)), np.zeros(H, dtype=np.int64)
+    cost = np.empty((H, B))
     for h in range(H):
-        for v in range(num_views):
-            seen_in[h] += seen[h, v]
         for b in range(B):
             usable = count[h, b] > 0 and not fixed[lo + b] and not seen[h, view]
             cost[h, b] = total[h, b] / count[h, b] if usable else np.inf
@@ -833,11 +836,15 @@ def _merge_fragments(member, view_of, num_views: int, rows, slot, gate: float) -
             for k in range(H):
                 if not (alive[i] and alive[k] and count[i, k] > 0):
                     continue
+                cost = total[i, k] / count[i, k]
+                if not cost < best:
+                    continue
                 shared = False
                 for v in range(num_views):
-                    shared = shared or (seen[i, v] and seen[k, v])
-                cost = total[i, k] / count[i, k]
-                if not shared and cost < best:
+                    if seen[i, v] and seen[k, v]:
+                        shared = True
+                        break
+                if not shared:
                     best, a, b = cost, i, k
         if not best <= gate:
             return
