@@ -8,7 +8,8 @@ camera; a pair overlaps when a sample of either lies in the other's image within
 test can miss a sliver of overlap narrower than the grid spacing (at 9 x 7 x 12 samples: 1/8 of the image
 and 1/11 of the depth range, geometric), so the other camera's image and depth range are widened by
 ``MARGIN``: the association treats non-overlapping cameras as unable to see one person (a hypothesis never
-holds both), so the test must err on the side of overlap.
+holds both), so the test must err on the side of overlap. The projections run in a kernel that stops at a
+pair's first sample inside (64 cameras that all see each other: 0.58 s -> 0.04 s at the first frame set).
 """
 import weakref
 from typing import Dict, Optional, Sequence, Tuple
@@ -67,8 +68,9 @@ def _overlap(rig: CameraRig, min_depth: float, max_depth: float, box: Optional[T
         rays = np.concatenate([xn, np.ones((len(xn), 1))], axis=-1)
         in_camera = (rays[None] * depths[:, None, None]).reshape(-1, 3)
         world = (in_camera - rig.t[a]).dot(rig.R[a])   # R^T (X_cam - t)
-        inside = np.ones(len(world), dtype=bool) if box is None else np.all((world >= box[:3]) & (world <= box[3:]), axis=-1)
-        samples[a, :inside.sum()], valid[a, :inside.sum()] = world[inside], True
+        if box is not None:
+            world = world[np.all((world >= box[:3]) & (world <= box[3:]), axis=-1)]
+        samples[a, :len(world)], valid[a, :len(world)] = world, True
     seen = _seen(samples, valid, rig_constants(rig).projection, rig.K, rig.dist, rig.sizes, MARGIN,
                  (1 - MARGIN) * min_depth, (1 + MARGIN) * max_depth)
     overlap = seen | seen.T
