@@ -2,10 +2,13 @@
 on a simulated clock, with the feedback loop closed one frame later, as on the sensors.
 
 Recorded detections are points, not heatmaps, so the sensors' heatmap fusion (paper eq. 5) cannot be rerun;
-replay fuses feedback the way that fusion behaves on Gaussians: matched persons (Hungarian on 1 - IoU of the
-boxes, IoU >= min_iou) get, per joint present in both, the product of the detection's and the feedback's
-Gaussians. Joints the detector missed stay missed.
+replay fuses feedback by the sensor's rules on Gaussians (`feedback_rules`): matched persons (Hungarian on
+1 - IoU of the boxes, IoU >= min_iou) get, per joint present in both, the product of the detection's and the
+feedback's Gaussians as the fused peak, clearly seen joints protected from distant feedback and seen joints
+placed at the detection near that peak (the sensor's snap), so a detection that agrees with the prediction
+is left as it is. Joints the detector missed stay missed.
 """
+import functools
 import time
 from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
@@ -13,12 +16,18 @@ import numpy as np
 from edgepose.proto.wire import Frame2D, Persons2D
 from scipy.optimize import linear_sum_assignment
 
-from . import covariances
 from .detections import Recording
+from .feedback_rules import SensorFeedbackRules, fuse_joints, heatmap_px, sensor_feedback_rules
 from .pipeline import Pipeline, StepResult
 from .sync import FrameSync
 
 EPOCH_NS = 1_000_000_000   # frame 0's capture time on the simulated clock (the wire needs positive times)
+
+
+@functools.lru_cache(maxsize=1)
+def default_rules() -> SensorFeedbackRules:
+    """The sensor's rules with the sensor config's defaults (parsed once)."""
+    return sensor_feedback_rules()
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -30,37 +39,10 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a[..., :, None] + area_b[..., None, :] - inter, 1e-9)
 
 
-def inverse_2x2(m: np.ndarray) -> np.ndarray:
-    """Inverses (..., 2, 2) of 2x2 matrices with the arithmetic of LAPACK's dgesv on the identity, as
-    `np.linalg.inv` calls it (partial pivoting, then multiplications by the pivots' reciprocals), so the same
-    bits (a test holds it to np.linalg.inv), at a fraction of the cost of a LAPACK call per matrix.
-    LinAlgError for a singular matrix, as np.linalg.inv."""
-    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
-    swap = np.abs(c) > np.abs(a)
-    pivot, right = np.where(swap, c, a), np.where(swap, d, b)
-    below, corner = np.where(swap, a, c), np.where(swap, b, d)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_pivot = 1.0 / pivot
-        factor = below * inv_pivot
-        inv_corner = 1.0 / (corner - factor * right)
-        first = np.stack([~swap, swap], axis=-1).astype(np.float64)   # the permuted identity's rows
-        second = np.stack([swap, ~swap], axis=-1).astype(np.float64) - factor[..., None] * first
-        second = second * inv_corner[..., None]
-        first = (first - right[..., None] * second) * inv_pivot[..., None]
-    out = np.stack([first, second], axis=-2)
-    if not np.isfinite(out).all():
-        raise np.linalg.LinAlgError("Singular matrix")
-    return out
-
-
-def _times(m: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Products (..., 2) of 2x2 matrices (..., 2, 2) and vectors (..., 2), summed as np.einsum sums them."""
-    return (0.0 + m[..., 0] * x[..., :1]) + m[..., 1] * x[..., 1:]   # 0 + first: einsum's sign of a zero
-
-
-def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4) -> Persons2D:
-    """Detections with matched feedback fused in: per joint, the product of the two Gaussians."""
-    return fuse_feedback_views([det], [fb], min_iou=min_iou)[0]
+def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4,
+                  rules: Optional[SensorFeedbackRules] = None) -> Persons2D:
+    """Detections with matched feedback fused in by the sensor's rules (`feedback_rules`; None: the defaults)."""
+    return fuse_feedback_views([det], [fb], min_iou=min_iou, rules=rules)[0]
 
 
 def _padded(parts: Sequence[np.ndarray], fill: float) -> np.ndarray:
@@ -74,10 +56,10 @@ def _padded(parts: Sequence[np.ndarray], fill: float) -> np.ndarray:
 
 
 def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Persons2D]], *,
-                        min_iou: float = 0.4) -> List[Persons2D]:
+                        min_iou: float = 0.4, rules: Optional[SensorFeedbackRules] = None) -> List[Persons2D]:
     """`fuse_feedback` of each view's detections with its feedback (None: none), all views at once: one box
-    IoU over the views padded to the most persons, one Hungarian assignment per view, one Gaussian product
-    over every matched pair of every view (a 64-camera frame costs a few numpy calls, not 64 times them)."""
+    IoU over the views padded to the most persons, one Hungarian assignment per view, the sensor's rules on
+    every matched joint of every view (a 64-camera frame costs a few numpy calls, not 64 times them)."""
     both = [v for v, (det, fb) in enumerate(zip(dets, fbs)) if fb is not None and len(det.ids) and len(fb.ids)]
     if not both:
         return list(dets)
@@ -97,16 +79,16 @@ def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Person
     fb_joints, fb_conf, fb_cov = (np.concatenate([getattr(f, k) for f in fb_parts]) for k in ("joints", "conf", "cov"))
     pair, joint = np.nonzero((det_conf[rows] > 0) & (fb_conf[cols] > 0))   # the joints present in both
     det_at, fb_at = (rows[pair], joint), (cols[pair], joint)
-    info_d = inverse_2x2(covariances.unpack(det_cov[det_at]) + 1e-9 * np.eye(2))
-    info_f = inverse_2x2(covariances.unpack(fb_cov[fb_at]) + 1e-9 * np.eye(2))
-    cov = inverse_2x2(info_d + info_f)
-    joints, packed = det_joints.copy(), det_cov.copy()
-    joints[det_at] = _times(cov, _times(info_d, det_joints[det_at]) + _times(info_f, fb_joints[fb_at]))
-    packed[det_at] = covariances.pack(cov)
+    rules = default_rules() if rules is None else rules
+    cell = heatmap_px(np.concatenate([d.boxes for d in det_parts])[rows[pair]], rules)
+    fused = fuse_joints(det_joints[det_at], det_cov[det_at], det_conf[det_at], fb_joints[fb_at], fb_cov[fb_at],
+                        fb_conf[fb_at], cell, rules)
+    joints, packed, conf = det_joints.copy(), det_cov.copy(), det_conf.copy()
+    joints[det_at], packed[det_at], conf[det_at] = fused
     out = list(dets)
     for i, v in enumerate(both):
         lo, hi = det_start[i], det_start[i + 1]
-        out[v] = dets[v]._replace(joints=joints[lo:hi], cov=packed[lo:hi])
+        out[v] = dets[v]._replace(joints=joints[lo:hi], conf=conf[lo:hi], cov=packed[lo:hi])
     return out
 
 

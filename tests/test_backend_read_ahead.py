@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from edgepose.backend.detections import DetectionsError, ViewDetections, persons_from_keypoints
 from edgepose.backend.read_ahead import ReadAhead
-from edgepose.backend.replay import _times, fuse_feedback, fuse_feedback_views, inverse_2x2
+from edgepose.backend.replay import fuse_feedback, fuse_feedback_views
 from edgepose.proto.wire import Persons2D
 
 
@@ -59,28 +59,6 @@ def test_reader_settings_are_checked():
         ReadAhead([], 0, kind="fibre")
     with pytest.raises(ValueError, match="depth"):
         ReadAhead([], 0, depth=0)
-
-
-def _covariances(rng, n):
-    a = rng.randn(n, 2, 2)
-    return a @ a.transpose(0, 2, 1) * np.exp(3 * rng.randn(n, 1, 1)) + 1e-9 * np.eye(2)
-
-
-def test_inverse_2x2_has_the_bits_of_numpy():
-    rng = np.random.RandomState(3)
-    for m in (_covariances(rng, 50_000), rng.randn(50_000, 2, 2), np.diag([4.0, 9.0])[None] + 1e-9 * np.eye(2)):
-        inverse, reference = inverse_2x2(m), np.linalg.inv(m)
-        assert np.array_equal(inverse, reference) and np.array_equal(np.signbit(inverse), np.signbit(reference))
-    with pytest.raises(np.linalg.LinAlgError):
-        inverse_2x2(np.zeros((1, 2, 2)))
-
-
-def test_matrix_vector_products_have_the_bits_of_einsum():
-    rng = np.random.RandomState(4)
-    m, x = rng.randn(5000, 17, 2, 2), rng.randn(5000, 17, 2)
-    x[::3], m[::5, :, :, 1] = 0.0, -0.0   # zero products: the sign einsum gives them
-    ours, reference = _times(m, x), np.einsum("...ab,...b->...a", m, x)
-    assert np.array_equal(ours, reference) and np.array_equal(np.signbit(ours), np.signbit(reference))
 
 
 def _keypoints(rng, persons):

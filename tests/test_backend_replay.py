@@ -59,23 +59,21 @@ def test_shelf_pickle_is_camera_then_frame():
         assert np.all(persons.cov[..., 0] > 0) and np.all(persons.cov[..., 1] == 0)
 
 
-def test_feedback_fusion_is_the_product_of_gaussians():
+def test_feedback_fusion_leaves_absent_and_unmatched_joints():
     from edgepose.backend.replay import fuse_feedback
     from edgepose.proto.wire import Persons2D
-    conf = np.full((2, 17), 0.9)
+    conf = np.full((2, 17), 0.5)   # not clearly seen: not protected
     conf[0, 3] = 0.0
     det = Persons2D(np.array([[0, 0, 10, 10.0], [100, 100, 110, 110]]), np.ones(2), np.arange(2),
                     np.zeros((2, 17, 2)), conf, np.tile([4.0, 0, 4.0], (2, 17, 1)))
     fb = Persons2D(np.array([[1, 1, 11, 11.0]]), np.ones(1), np.array([7]), np.full((1, 17, 2), 2.0),
                    np.full((1, 17), 0.8), np.tile([4.0, 1.0, 4.0], (1, 17, 1)))
     out = fuse_feedback(det, fb)
-    info = np.linalg.inv(np.diag([4.0, 4.0])) + np.linalg.inv([[4.0, 1.0], [1.0, 4.0]])
-    cov = np.linalg.inv(info)
-    np.testing.assert_allclose(out.joints[0, 0], cov @ np.linalg.inv([[4.0, 1.0], [1.0, 4.0]]) @ [2.0, 2.0])
-    np.testing.assert_allclose(out.cov[0, 0], [cov[0, 0], cov[0, 1], cov[1, 1]])
+    assert out.conf[0, 0] > det.conf[0, 0]                           # matched: the feedback was fused
     np.testing.assert_array_equal(out.joints[0, 3], [0, 0])          # absent stays absent
+    assert out.conf[0, 3] == 0.0
     np.testing.assert_array_equal(out.joints[1], det.joints[1])      # no overlapping feedback: unchanged
-    np.testing.assert_array_equal(out.conf, det.conf)
+    np.testing.assert_array_equal(out.conf[1], det.conf[1])
 
 
 def write_openpose(folder: Path, cameras, truth, layout="body25", noise_px=0.5, seed=0):
