@@ -43,8 +43,8 @@ class Pipeline:
 
     Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
     min_views; triangulation outlier_px, ut_kappa, its `refinement` and the left/right `swap_check` before it;
-    skeleton model on/off, iterations and solver (numpy or gtsam, see ``make_skeleton_model``), motion_prior and
-    motion_sigma_scale (the track's prediction as a factor, ``Tracker``), `bone_learning` (each track's own
+    skeleton model on/off, iterations and solver (numpy or gtsam, see ``make_skeleton_model``), motion_prior,
+    motion_fusion and motion_sigma_scale (the track's prediction as a factor, ``Tracker``), `bone_learning` (each track's own
     bone lengths as the graph's priors, ``bone_lengths``); tracking max_age_s, min_hits, gate_m,
     max_unseen_s; prediction velocity_frames, default_delay_s, noise_m; feedback on/off.
     `clock` times the stages (seconds; the benchmark passes time.thread_time for CPU time). With
@@ -56,7 +56,8 @@ class Pipeline:
     def __init__(self, cameras: Sequence[Camera], *, gate: float = 0.05, min_conf: float = 0.3,
                  min_views: int = 2, outlier_px: float = 30.0, ut_kappa: float = 0.5,
                  skeleton_model: bool = True, iterations: int = 5, skeleton_solver: str = "numpy",
-                 motion_prior: bool = True, motion_sigma_scale: float = 1.0, max_unseen_s: float = 0.5,
+                 motion_prior: bool = True, motion_fusion: str = "intersection", motion_sigma_scale: float = 1.0,
+                 max_unseen_s: float = 0.5,
                  max_age_s: float = 1.0, min_hits: int = 3, gate_m: float = 0.5, velocity_frames: int = 3,
                  default_delay_s: float = 0.1,
                  noise_m: float = 0.12, feedback: bool = True, clock: Callable[[], float] = time.perf_counter,
@@ -71,7 +72,7 @@ class Pipeline:
         self.outlier_px, self.ut_kappa = outlier_px, ut_kappa
         self.refinement, self.swap_check = refinement.checked(), swap_check.checked()
         self.model = make_skeleton_model(enabled=skeleton_model, iterations=iterations, solver=skeleton_solver,
-                                         motion_prior=motion_prior)
+                                         motion_prior=motion_prior, motion_fusion=motion_fusion)
         self.tracker = Tracker(max_age_s=max_age_s, min_hits=min_hits, gate_m=gate_m,
                                velocity_frames=velocity_frames, noise_m=noise_m, max_unseen_s=max_unseen_s,
                                motion_sigma_scale=motion_sigma_scale, bone_learning=bone_learning)
@@ -164,7 +165,7 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
     tk, pr = config["tracking"], config["prediction"]
     kwargs = dict(gate=a["gate"], min_conf=a["min_conf"], min_views=a["min_views"], outlier_px=tr["outlier_px"],
                   ut_kappa=tr["ut_kappa"], skeleton_model=sm["enabled"], iterations=sm["iterations"],
-                  skeleton_solver=sm["solver"], motion_prior=sm["motion_prior"],
+                  skeleton_solver=sm["solver"], motion_prior=sm["motion_prior"], motion_fusion=sm["motion_fusion"],
                   motion_sigma_scale=sm["motion_sigma_scale"], max_unseen_s=tk["max_unseen_s"],
                   max_age_s=tk["max_age_s"], min_hits=tk["min_hits"], gate_m=tk["gate_m"],
                   velocity_frames=pr["velocity_frames"], default_delay_s=pr["default_delay_s"],

@@ -42,11 +42,12 @@ class BatchedSkeletonModel:
     Parameters as ``SkeletonModel``: iterations caps the steps, which stop earlier once no person's cost
     (half the chi-square) drops by more than `tolerance`; min_sigma_m floors the input standard deviations;
     unmeasured_conf_scale scales the confidence of joints known only from the prediction; motion_prior
-    makes the prediction a factor on measured joints too.
+    makes the prediction a factor on measured joints too, combined by motion_fusion.
     """
 
     def __init__(self, bones: Sequence[Bone] = BONES, iterations: int = 5, tolerance: float = 0.01,
-                 min_sigma_m: float = 0.005, unmeasured_conf_scale: float = 0.5, motion_prior: bool = True):
+                 min_sigma_m: float = 0.005, unmeasured_conf_scale: float = 0.5, motion_prior: bool = True,
+                 motion_fusion: str = "intersection"):
         if iterations < 1:
             raise ValueError(f"skeleton_model.iterations is {iterations!r}: expected an integer >= 1")
         if min_sigma_m <= 0:
@@ -56,6 +57,7 @@ class BatchedSkeletonModel:
         self.min_sigma_m = float(min_sigma_m)
         self.unmeasured_conf_scale = float(unmeasured_conf_scale)
         self.motion_prior = bool(motion_prior)
+        self.motion_fusion = motion_fusion
         bones = tuple(bones)
         points = np.zeros((NUM_POINTS, NUM_JOINTS))  # every point as a combination of the joints
         points[np.arange(NUM_JOINTS), np.arange(NUM_JOINTS)] = 1.0
@@ -81,7 +83,8 @@ class BatchedSkeletonModel:
             bones: Optional[BoneLengths] = None) -> Skeletons:
         """Same inputs and output as ``SkeletonModel.fit``."""
         prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
-                       unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior)
+                       unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior,
+                       motion_fusion=self.motion_fusion)
         length, sigma = person_bones(bones, self._length, self._sigma, len(prob.present))
         solved, marginals = _gauss_newton(prob.mean, prob.cov, prob.start, prob.present, self._joints, self._coef,
                                           self._count, length, 1.0 / sigma, self._block, self._rows,

@@ -8,8 +8,14 @@ C++ factors throughout (a Python `CustomFactor` for the mean-of-two bones made L
 
 The tracked motion (the matched track's constant-velocity prediction, its covariance grown with the time
 since each joint was last measured: ``tracking``) is a unary factor too: on a measured joint, with
-`motion_prior`, it is combined with the triangulation's (the product of the two Gaussians, one factor of the
-same cost up to a constant, so both solvers see the same graph); a joint without a measurement enters with the
+`motion_prior`, it is combined with the triangulation's into one Gaussian factor (so both solvers see the
+same graph): by default (`motion_fusion` "intersection") by fast covariance intersection (Niehsen 2002: the
+informations weighted w and 1 - w, w the prediction's covariance trace over the sum of both), which stays
+consistent whatever the correlation between the two. The track's prediction is made of past measurements
+whose errors are those of this frame's for the most part (detection errors drift slowly: 0.8 s correlation
+on Pose2Sim's OpenPose, ~95 % of the simulator's), so their product (`motion_fusion` "product", for
+independent errors) counts the same error twice and publishes covariances too small by up to 2x (h36m rig
+NEES 2.0; 1.2 by intersection, MPJPE within 0.15 mm on every rig). A joint without a measurement enters with the
 prediction alone and is reported with the prediction's confidence (which fades to 0 over
 tracking.max_unseen_s) times `unmeasured_conf_scale`; a joint with neither is left out of the graph and
 reported absent (confidence 0, zero mean and covariance). A bone is used when both its ends are in the graph.
@@ -86,6 +92,9 @@ def person_bones(bones: Optional[BoneLengths], length_m: np.ndarray, sigma_m: np
     return length, sigma
 
 
+MOTION_FUSIONS = ("intersection", "product")   # how the motion prior joins a measured joint (``problem``)
+
+
 class Problem(NamedTuple):
     """What every solver of the skeleton model needs, per person (P, J, ...): the unary factors' means and
     full covariances (eigenvalues floored; min_sigma_m^2 I for joints not in the graph), the start of the
@@ -99,11 +108,15 @@ class Problem(NamedTuple):
 
 
 def problem(joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=None, *, min_sigma_m: float,
-            unmeasured_conf_scale: float, motion_prior: bool = True) -> Problem:
+            unmeasured_conf_scale: float, motion_prior: bool = True,
+            motion_fusion: str = "intersection") -> Problem:
     """The factor graph's inputs from the triangulation and the optional prediction (see ``SkeletonModel``):
     measured joints (confidence > 0, finite mean and covariance) get unary factors from the triangulation,
-    combined with the prediction's where there is one and `motion_prior` is on; unmeasured but predicted ones
-    from the prediction alone; the start is the prediction where there is one."""
+    combined with the prediction's where there is one and `motion_prior` is on (by `motion_fusion`, one of
+    MOTION_FUSIONS); unmeasured but predicted ones from the prediction alone; the start is the prediction
+    where there is one."""
+    if motion_fusion not in MOTION_FUSIONS:
+        raise ValueError(f"skeleton_model.motion_fusion is {motion_fusion!r}: expected one of {MOTION_FUSIONS}")
     _check_shapes(joints, cov, conf, "triangulated")
     joints, cov, conf = (np.ascontiguousarray(a, dtype=np.float64) for a in (joints, cov, conf))
     if prior_joints is None:
@@ -115,11 +128,11 @@ def problem(joints, cov, conf, prior_joints=None, prior_cov=None, prior_conf=Non
         prior_joints, prior_cov, prior_conf = (np.ascontiguousarray(a, dtype=np.float64)
                                                for a in (prior_joints, prior_cov, prior_conf))
     return Problem(*_problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, float(min_sigma_m) ** 2,
-                             float(unmeasured_conf_scale), bool(motion_prior)))
+                             float(unmeasured_conf_scale), bool(motion_prior), motion_fusion == "intersection"))
 
 
 @kernel
-def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, conf_scale, motion_prior):
+def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, conf_scale, motion_prior, intersection):
     """``problem``'s arrays, joint by joint: the tests of usability, the unpacked and floored covariances,
     the choice between measurement and prediction and their product (a dozen numpy passes over tiny arrays
     otherwise)."""
@@ -146,11 +159,19 @@ def _problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_var, co
                 unpack3(cov[p, j], packed)
                 floor_matrix(packed, min_var, floored)
                 inverse3(floored, info_measured)
+                trace_measured = floored[0, 0] + floored[1, 1] + floored[2, 2]
                 unpack3(prior_cov[p, j], packed)
                 floor_matrix(packed, min_var, floored)
                 inverse3(floored, info_predicted)
+                trace_predicted = floored[0, 0] + floored[1, 1] + floored[2, 2]
+                measured_share, predicted_share = 1.0, 1.0
+                if intersection:   # fast covariance intersection: each weighted by the other's trace
+                    measured_share = trace_predicted / (trace_measured + trace_predicted)
+                    predicted_share = 1.0 - measured_share
                 for a in range(3):
                     for b in range(3):
+                        info_measured[a, b] *= measured_share
+                        info_predicted[a, b] *= predicted_share
                         information[a, b] = info_measured[a, b] + info_predicted[a, b]
                 inverse3(information, full[p, j])
                 for a in range(3):
@@ -196,7 +217,8 @@ class SkeletonModel:
     min_sigma_m: floor on the input standard deviations, keeps degenerate triangulation covariances
     usable; link_sigma_m: stiffness of the virtual-point = mean-of-two-joints factors;
     unmeasured_conf_scale: confidence factor for joints known only from the prediction; motion_prior: the
-    prediction is also a factor on measured joints (config skeleton_model.motion_prior).
+    prediction is also a factor on measured joints (config skeleton_model.motion_prior), combined by
+    `motion_fusion` (one of MOTION_FUSIONS, config skeleton_model.motion_fusion).
     """
 
     def __init__(
@@ -208,6 +230,7 @@ class SkeletonModel:
         link_sigma_m: float = 1e-3,
         unmeasured_conf_scale: float = 0.5,
         motion_prior: bool = True,
+        motion_fusion: str = "intersection",
     ):
         _require_gtsam()
         if iterations < 1:
@@ -219,6 +242,7 @@ class SkeletonModel:
         self.min_sigma_m = float(min_sigma_m)
         self.unmeasured_conf_scale = float(unmeasured_conf_scale)
         self.motion_prior = bool(motion_prior)
+        self.motion_fusion = motion_fusion
         self._length = np.array([b.length_m for b in self.bones], dtype=np.float64)
         self._sigma = np.array([b.sigma_m for b in self.bones], dtype=np.float64)
         self._link_noise = gtsam.noiseModel.Isotropic.Sigma(3, link_sigma_m)
@@ -246,7 +270,8 @@ class SkeletonModel:
         LM start, as the prior of joints without a measurement and (motion_prior) of those with one; and
         per-person bone priors (default: the population's, those of `bones` given to the constructor)."""
         prob = problem(joints, cov, conf, prior_joints, prior_cov, prior_conf, min_sigma_m=self.min_sigma_m,
-                       unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior)
+                       unmeasured_conf_scale=self.unmeasured_conf_scale, motion_prior=self.motion_prior,
+                       motion_fusion=self.motion_fusion)
         length, sigma = person_bones(bones, self._length, self._sigma, len(prob.present))
         present = prob.present
         solved = np.zeros(prob.start.shape)
@@ -319,15 +344,16 @@ class PassThrough:
 SOLVERS = ("numpy", "gtsam")
 
 
-def make_skeleton_model(enabled: bool = True, iterations: int = 5, solver: str = "numpy", motion_prior: bool = True):
-    """The configured model (config skeleton_model.enabled, .iterations, .solver, .motion_prior): PassThrough
-    when disabled; else the compiled Gauss-Newton ("numpy": ``skeleton_batched``, the faster, the default) or
-    gtsam's Levenberg-Marquardt per person (the reference)."""
+def make_skeleton_model(enabled: bool = True, iterations: int = 5, solver: str = "numpy", motion_prior: bool = True,
+                        motion_fusion: str = "intersection"):
+    """The configured model (config skeleton_model.enabled, .iterations, .solver, .motion_prior,
+    .motion_fusion): PassThrough when disabled; else the compiled Gauss-Newton ("numpy": ``skeleton_batched``,
+    the faster, the default) or gtsam's Levenberg-Marquardt per person (the reference)."""
     if not enabled:
         return PassThrough()
     if solver == "gtsam":
-        return SkeletonModel(iterations=iterations, motion_prior=motion_prior)
+        return SkeletonModel(iterations=iterations, motion_prior=motion_prior, motion_fusion=motion_fusion)
     if solver == "numpy":
         from .skeleton_batched import BatchedSkeletonModel
-        return BatchedSkeletonModel(iterations=iterations, motion_prior=motion_prior)
+        return BatchedSkeletonModel(iterations=iterations, motion_prior=motion_prior, motion_fusion=motion_fusion)
     raise ValueError(f"skeleton_model.solver is {solver!r}: expected one of {', '.join(SOLVERS)}")

@@ -99,6 +99,10 @@ BACKEND_SCHEMA = {
         "iterations": Field(5, positive_int, "Levenberg-Marquardt iterations at most"),
         "solver": Field("numpy", choice("numpy", "gtsam"), "compiled Gauss-Newton (numba; faster) or gtsam (reference)"),
         "motion_prior": Field(True, boolean, "the track's constant-velocity prediction is a factor on measured joints too"),
+        "motion_fusion": Field("intersection", choice("intersection", "product"), "how the prediction joins a measured "
+                               "joint: covariance intersection (consistent when the track's past detection errors "
+                               "persist into this frame's, as real ones drift slowly) or the product of Gaussians "
+                               "(independent errors; overconfident covariances on few views: h36m rig NEES 2.0)"),
         "learn_bones": Field(True, boolean, "each track learns its person's bone lengths from the triangulated "
                              "joints; they replace the population priors in the graph"),
         "bone_sigma_m": Field(0.01, number(0, 1, low_open=True), "natural spread of a learned keypoint-to-keypoint "

@@ -1,4 +1,5 @@
-"""The temporal model: the tracked constant-velocity prior in the skeleton fit, joints unmeasured for
+"""The temporal model: the tracked constant-velocity prior in the skeleton fit (its product with a measured joint
+and its covariance intersection, honest under slowly drifting detection errors), joints unmeasured for
 tracking.max_unseen_s going absent, and prediction velocities from measured frames only."""
 import numpy as np
 import pytest
@@ -53,8 +54,11 @@ def test_the_motion_prior_lowers_mpjpe_on_noisy_walking(sequence):
     truth = (walking_persons(2, 120, seed=1) if sequence == "translating" else
              walkers(times, [(-1.0, 0.0), (1.0, 0.5)], [(0.8, 0.0), (-0.5, -0.5)]))
     plain = _mpjpe(truth, _run(truth, 3.0, seed=2, motion_prior=False, feedback=False))
-    prior = _mpjpe(truth, _run(truth, 3.0, seed=2, feedback=False))
-    assert prior < 0.85 * plain, (prior, plain)
+    # Independent (white) detection errors: the product of the Gaussians is the optimal fusion; the default
+    # intersection, which allows for errors that persist over frames, keeps part of the gain.
+    product = _mpjpe(truth, _run(truth, 3.0, seed=2, feedback=False, motion_fusion="product"))
+    intersection = _mpjpe(truth, _run(truth, 3.0, seed=2, feedback=False))
+    assert product < 0.85 * plain and product < intersection < 0.95 * plain, (product, intersection, plain)
 
 
 def test_a_long_occlusion_goes_absent_after_max_unseen_without_drift():
@@ -113,8 +117,9 @@ def test_prediction_velocities_come_from_measured_frames_only():
     assert ahead.conf[0, WRIST] == 0 and ahead.conf[0, 0] > 0 and len(tracker.tracks) == 1
 
 
+@pytest.mark.parametrize("fusion", ["product", "intersection"])
 @pytest.mark.parametrize("solver", ["numpy", "gtsam"])
-def test_the_motion_prior_is_the_product_of_the_two_gaussians(solver):
+def test_the_motion_prior_joins_a_measurement_as_one_gaussian(solver, fusion):
     from edgepose.backend import covariances
     from edgepose.backend.skeleton_model import make_skeleton_model
 
@@ -126,15 +131,54 @@ def test_the_motion_prior_is_the_product_of_the_two_gaussians(solver):
     prior = truth + rs.randn(*truth.shape) * 0.02
     conf = np.full((1, NUM_JOINTS), 0.8)
     info_m, info_p = np.linalg.inv(measured_cov), np.linalg.inv(prior_cov)
-    product_cov = np.linalg.inv(info_m + info_p)
-    product = np.einsum("...ab,...b->...a", product_cov, np.einsum("...ab,...b->...a", info_m, joints)
-                        + np.einsum("...ab,...b->...a", info_p, prior))
+    if fusion == "intersection":   # fast covariance intersection: each information weighted by the other's trace
+        trace_m, trace_p = np.trace(measured_cov, axis1=-2, axis2=-1), np.trace(prior_cov, axis1=-2, axis2=-1)
+        share = (trace_p / (trace_m + trace_p))[..., None, None]
+        info_m, info_p = share * info_m, (1.0 - share) * info_p
+    fused_cov = np.linalg.inv(info_m + info_p)
+    fused_mean = np.einsum("...ab,...b->...a", fused_cov, np.einsum("...ab,...b->...a", info_m, joints)
+                           + np.einsum("...ab,...b->...a", info_p, prior))
     kwargs = dict(iterations=30, solver=solver)
-    fused = make_skeleton_model(**kwargs).fit(joints, covariances.pack(measured_cov), conf, prior,
-                                              covariances.pack(prior_cov), conf)
+    fused = make_skeleton_model(motion_fusion=fusion, **kwargs).fit(
+        joints, covariances.pack(measured_cov), conf, prior, covariances.pack(prior_cov), conf)
     off = make_skeleton_model(motion_prior=False, **kwargs)     # the prediction then is only the start
-    by_hand = off.fit(product, covariances.pack(product_cov), conf, prior, covariances.pack(prior_cov), conf)
+    by_hand = off.fit(fused_mean, covariances.pack(fused_cov), conf, prior, covariances.pack(prior_cov), conf)
     assert np.abs(fused.joints - by_hand.joints).max() < 1e-6
     assert np.abs(fused.cov - by_hand.cov).max() < 1e-6 * np.abs(by_hand.cov).max()
     ignored = off.fit(joints, covariances.pack(measured_cov), conf, prior, covariances.pack(prior_cov), conf)
     assert np.abs(ignored.joints - fused.joints).max() > 1e-3
+
+
+def _drifting_nees(fusion: str) -> float:
+    """NEES of the published covariances on a 4-camera ring whose detection errors drift slowly (per view and
+    joint an AR(1) offset of 3 px, correlated over 0.8 s, as real detectors' are), each detection carrying
+    its honest one-frame covariance."""
+    from edgepose.backend.metrics import nees
+
+    truth = walking_persons(1, 150, seed=5)
+    rig, rng = ring_rig(4), np.random.RandomState(7)
+    pipeline = Pipeline(rig, motion_fusion=fusion, feedback=False)
+    keep = np.exp(-1.0 / 30.0 / 0.8)
+    sigma_px = 3.0
+    offset = rng.normal(0.0, sigma_px, (len(rig), 1, NUM_JOINTS, 2))
+    errors, covs = [], []
+    for k, frame in enumerate(truth):
+        t = T0 + k * PERIOD_NS
+        offset = keep * offset + np.sqrt(1 - keep ** 2) * rng.normal(0.0, sigma_px, offset.shape)
+        frames = frame_set(rig, frame, t, k, noise_px=0.0, rng=rng)
+        for c, (sid, f) in enumerate(frames.items()):
+            persons = f.persons._replace(joints=f.persons.joints + offset[c, :len(f.persons.ids)],
+                                         cov=np.where(f.persons.conf[..., None] > 0, [sigma_px ** 2, 0, sigma_px ** 2], 0))
+            frames[sid] = f._replace(persons=persons)
+        out = pipeline.step(FrameSet(t, frames), now_ns=t).skeletons
+        if k >= 30 and len(out.ids):
+            nearest = np.linalg.norm(frame[:, None] - out.joints[None], axis=-1).mean(axis=-1).argmin(axis=1)
+            errors.append(out.joints[nearest] - frame)
+            covs.append(out.cov[nearest])
+    full = np.concatenate(covs)[..., [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, NUM_JOINTS, 3, 3)
+    return nees(np.concatenate(errors), full)
+
+
+def test_covariance_intersection_keeps_the_covariances_honest_under_drifting_errors():
+    product, intersection = _drifting_nees("product"), _drifting_nees("intersection")
+    assert 0.5 <= intersection <= 2.0 and intersection < 0.8 * product, (intersection, product)
