@@ -37,6 +37,7 @@ class SensorFeedbackRules(NamedTuple):
     crop_aspect: float
     crop_scale: float
     heatmap_rows: int
+    max_age_s: float
 
 
 PROTECT_SIGMAS = 3.0    # device.feedback.apply_feedback's protect_sigmas, which the sensor runs with
@@ -51,7 +52,8 @@ def sensor_feedback_rules(config: Optional[Dict[str, Any]] = None) -> SensorFeed
                                protect_sigmas=PROTECT_SIGMAS, match_sigma_px=fb["match_sigma_px"],
                                snap_px=fb["snap_px"], conf_share=fb["conf_share"],
                                sigma_floor_px=fb["sigma_floor_px"], sigma_cap_px=fb["sigma_cap_px"],
-                               crop_aspect=crop["aspect"], crop_scale=crop["scale"], heatmap_rows=HEATMAP_ROWS)
+                               crop_aspect=crop["aspect"], crop_scale=crop["scale"], heatmap_rows=HEATMAP_ROWS,
+                               max_age_s=fb["max_age_s"])
 
 
 def heatmap_px(boxes: np.ndarray, rules: SensorFeedbackRules) -> np.ndarray:

@@ -114,9 +114,10 @@ def extrapolate(times, joints, conf, cov, time_ns, reference_ns, frames, varianc
     joints (T, H, J, 3), conf (T, H, J), the latest measured packed covariances (T, J, 6)), in one compiled
     call and without the checks: for the tracker, which stacks its tracks' histories itself and predicts
     them several times per frame set. Each joint goes on from its last measurement with the velocity of its
-    measured frames; its covariance grows by `variance` (noise_m^2) plus (growth_sigma[j] x unseen)^2 per
-    axis, unseen = reference_ns (the current frame set) - its last measurement; its confidence fades
-    linearly to 0 at max_unseen_ns unseen (absent from then on). Returns means (T, J, 3) (of every joint
+    measured frames; its covariance grows by `variance` (noise_m^2) plus (growth_sigma[j] x ahead)^2 per
+    axis, ahead = time_ns - its last measurement (at least unseen: feedback for a target after the frame set
+    is that much less certain), unseen = reference_ns (the current frame set) - its last measurement; its
+    confidence fades linearly to 0 at max_unseen_ns unseen (absent from then on). Returns means (T, J, 3) (of every joint
     ever measured, which the matching uses), covariances (T, J, 6) and confidences (T, J)."""
     T, H, J = conf.shape
     last = H - 1
@@ -133,7 +134,7 @@ def extrapolate(times, joints, conf, cov, time_ns, reference_ns, frames, varianc
             unseen_ns = max(reference_ns - measured_ns, 0)
             if unseen_ns >= max_unseen_ns:
                 continue
-            spread = growth_sigma[j] * unseen_ns * 1e-9
+            spread = growth_sigma[j] * max(time_ns - measured_ns, unseen_ns) * 1e-9
             grown[p, j] = cov[p, j]
             grown[p, j, 0] += variance + spread * spread
             grown[p, j, 3] += variance + spread * spread

@@ -1,5 +1,7 @@
 """Offline replay: recorded 2D detections through the live service's code path (sync, then `Pipeline.step`),
-on a simulated clock, with the feedback loop closed one frame later, as on the sensors.
+on a simulated clock, with the feedback loop closed one frame later, as on the sensors: a frame uses the
+feedback of the step before it when fresh for its capture time (device.feedback.is_fresh) and reports its age,
+from which the backend learns to predict one frame ahead.
 
 Recorded detections are points, not heatmaps, so the sensors' heatmap fusion (paper eq. 5) cannot be rerun;
 replay fuses feedback by the sensor's rules on Gaussians (`feedback_rules`): matched persons (Hungarian on
@@ -13,7 +15,8 @@ import time
 from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
-from edgepose.proto.wire import Frame2D, Persons2D
+from edgepose.device.feedback import feedback_age_ns, is_fresh
+from edgepose.proto.wire import Feedback2D, Frame2D, Persons2D
 from scipy.optimize import linear_sum_assignment
 
 from .detections import Recording
@@ -132,25 +135,26 @@ def replay(recording: Recording, pipeline: Pipeline, *, fps: float, feedback: bo
     sync = FrameSync(cameras, max_skew_ns=period_ns // 2, sensor_timeout_ns=1 << 62)
     costs = ReplayCosts() if costs is None else costs
     total = len(recording.frames)
-    last: Dict[str, Persons2D] = {}
+    last: Dict[str, Feedback2D] = {}
     nobody = Persons2D.empty()
+    max_age_s = default_rules().max_age_s
     t = time.perf_counter()
     for k, detections in enumerate(recording.frames):
         t = costs.lap("read", t)
         now = EPOCH_NS + k * period_ns
         persons = [detections.get(name, nobody) for name in cameras]
-        fed = [feedback and name in last for name in cameras]
-        if feedback:
-            persons = fuse_feedback_views(persons, [last.get(name) for name in cameras])
+        fresh = {name: fb for name, fb in last.items() if is_fresh(fb.target_ns, now, max_age_s=max_age_s)}
+        if fresh:
+            persons = fuse_feedback_views(persons, [fresh[name].persons if name in fresh else None for name in cameras])
         t = costs.lap("feedback", t)
-        for name, (width, height), view, fed_back in zip(cameras, sizes, persons, fed):
+        for name, (width, height), view in zip(cameras, sizes, persons):
+            age = feedback_age_ns(fresh[name].target_ns, now) if name in fresh else None
             sync.push(Frame2D(sensor_id=name, seq=k, capture_ns=now, send_ns=now, width=width, height=height,
-                              config_version=0, model_set_id=0, stage_ms={},
-                              feedback_age_ns=0 if fed_back else None, persons=view), now)
+                              config_version=0, model_set_id=0, stage_ms={}, feedback_age_ns=age, persons=view), now)
         frame_set = sync.pop(now, flush=True)
         t = costs.lap("sync", t)
         result = pipeline.step(frame_set, now_ns=now)
-        last = {sid: fb.persons for sid, fb in result.feedback.items()}
+        last = dict(result.feedback) if feedback else {}
         t = costs.lap("fusion", t)
         costs.frames += 1
         if progress is not None:

@@ -5,7 +5,7 @@ import numpy as np
 from edgepose.backend.detections import Recording, persons_from_keypoints
 from edgepose.backend.feedback_rules import fuse_joints, heatmap_px, sensor_feedback_rules
 from edgepose.backend.pipeline import pipeline_from_config
-from edgepose.backend.replay import fuse_feedback, replay
+from edgepose.backend.replay import EPOCH_NS, fuse_feedback, replay
 from edgepose.backend.synthetic import ring_rig, walking_persons
 from edgepose.proto.config import parse_backend_config, parse_sensor_config
 from edgepose.proto.wire import Persons2D
@@ -107,3 +107,14 @@ def test_exact_detections_through_the_replay_stay_on_the_truth_with_feedback():
     with_feedback = _replay_error_mm(cameras, truth, True)
     assert with_feedback < 1.0
     assert with_feedback <= _replay_error_mm(cameras, truth, False) + 0.05
+
+
+def test_the_replay_reports_the_feedback_age_so_the_backend_predicts_one_frame_ahead():
+    cameras = ring_rig(4)
+    truth = walking_persons(1, 6, fps=30.0)
+    pipeline = pipeline_from_config(cameras, parse_backend_config("{}"))
+    period_ns = int(round(1e9 / 30.0))
+    ahead = [{fb.target_ns - (EPOCH_NS + k * period_ns) for fb in result.feedback.values()}
+             for k, result in replay(_exact_recording(cameras, truth), pipeline, fps=30.0)]
+    assert ahead[0] == {0}                      # no age reported yet: the backend's own latency, 0 here
+    assert all(a == {period_ns} for a in ahead[1:]), ahead   # then the capture of the frame that uses it

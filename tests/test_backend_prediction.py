@@ -69,6 +69,24 @@ def test_tracker_predicts_a_walker_ahead_by_the_delay():
     assert np.linalg.norm(ahead.joints[0] - truth[0, 0], axis=-1).mean() < 0.03
 
 
+def test_the_prediction_covariance_grows_to_the_target_time():
+    """Feedback predicted for a target after the frame set is that much less certain: its covariance grows by
+    (growth sigma x time since the joint's last measurement, up to the target)^2, not only to the frame set."""
+    velocity = np.array([0.9, 0.3, 0.0])
+    times = np.arange(6) / 30.0
+    _, joints = _constant_velocity_history(velocity, times)
+    tracker = Tracker(min_hits=2)
+    cov = np.tile([1e-4, 0, 0, 1e-4, 0, 1e-4], (1, NUM_JOINTS, 1))
+    for t, frame in zip(times, joints[0]):
+        tracker.update(int(t * 1e9), frame[None], cov, np.ones((1, NUM_JOINTS)))
+    now = int(times[-1] * 1e9)
+    _, at_now = tracker.predict(now)
+    for horizon_s in (0.05, 0.3):
+        _, ahead = tracker.predict(now + int(horizon_s * 1e9))
+        grown = ahead.cov[0, :, [0, 3, 5]] - at_now.cov[0, :, [0, 3, 5]]
+        np.testing.assert_allclose(grown, np.tile((tracker.growth_sigma * horizon_s) ** 2, (3, 1)), rtol=1e-6)
+
+
 def test_unscented_reprojection_agrees_with_monte_carlo():
     camera = _camera()
     rs = np.random.RandomState(1)
