@@ -95,7 +95,8 @@ def _clean_mpjpe(config_yaml):
     return float(np.nanmean(errors))
 
 
-def test_exact_detections_give_sub_millimetre_3d_and_the_population_priors_do_not():
+def test_exact_detections_give_sub_millimetre_3d_and_the_population_priors_pull_them_off():
     pytest.importorskip("numba", reason="the backend kernels: pip install 'edgepose[backend]'")
-    assert _clean_mpjpe("{}") < 0.001
-    assert _clean_mpjpe("skeleton_model: {learn_bones: false}") > 0.001
+    learned = _clean_mpjpe("{}")
+    population = _clean_mpjpe("skeleton_model: {learn_bones: false}")
+    assert learned < 0.001 and population > 10 * learned, (learned, population)
