@@ -74,9 +74,13 @@ def _floored_and_capped(cov: np.ndarray, cell: np.ndarray, rules: SensorFeedback
 
 
 def _inverse(cov: np.ndarray) -> np.ndarray:
-    """Inverses of packed 2x2 covariances (N, 3), packed."""
-    det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
-    return np.stack([cov[:, 2], -cov[:, 1], cov[:, 0]], axis=-1) / det[:, None]
+    """Inverses of packed 2x2 covariances (N, 3), packed: the adjugate (yy, -xy, xx) over the determinant."""
+    inv_det = 1.0 / (cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2)
+    out = np.empty_like(cov)
+    np.multiply(cov[:, 2], inv_det, out=out[:, 0])
+    np.multiply(cov[:, 1], -inv_det, out=out[:, 1])
+    np.multiply(cov[:, 0], inv_det, out=out[:, 2])
+    return out
 
 
 def _times(packed: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -87,8 +91,8 @@ def _times(packed: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def _mahalanobis(x: np.ndarray, mean: np.ndarray, info: np.ndarray) -> np.ndarray:
     """Squared Mahalanobis distances (N,) of points (N, 2) from means (N, 2) under packed inverses (N, 3)."""
-    e = x - mean
-    return np.sum(e * _times(info, e), axis=-1)
+    ex, ey = x[:, 0] - mean[:, 0], x[:, 1] - mean[:, 1]
+    return info[:, 0] * ex * ex + 2.0 * info[:, 1] * ex * ey + info[:, 2] * ey * ey
 
 
 def fuse_joints(det_joints: np.ndarray, det_cov: np.ndarray, det_conf: np.ndarray, fb_joints: np.ndarray,
@@ -100,18 +104,19 @@ def fuse_joints(det_joints: np.ndarray, det_cov: np.ndarray, det_conf: np.ndarra
     info_d, info_f = _inverse(det_cov + [1e-9, 0.0, 1e-9]), _inverse(c_f)
     peak = _times(_inverse(info_d + info_f), _times(info_d, det_joints) + _times(info_f, fb_joints))
     seen = det_conf > rules.valid_threshold
-    radius = (rules.snap_px * cell)[:, None]
-    placed = np.where(seen[:, None], peak + np.clip(det_joints - peak, -radius, radius), peak)
+    apart = fb_joints - det_joints
+    far = apart[:, 0] ** 2 + apart[:, 1] ** 2 > (rules.protect_sigmas * rules.match_sigma_px * cell) ** 2
+    kept = far & (det_conf > rules.protect_conf)
+    # The detection's closest point within the snap's square window about the peak (the peak itself for a
+    # joint the net would not see); a protected joint gets no feedback: an unbounded window, F 0 there.
+    radius = np.where(kept, np.inf, np.where(seen, rules.snap_px * cell, 0.0))[:, None]
+    placed = np.clip(det_joints, peak - radius, peak + radius)
     move = placed - det_joints
-    spread = det_cov + np.stack([move[:, 0] ** 2, move[:, 0] * move[:, 1], move[:, 1] ** 2], axis=-1)
-    cov = np.where(seen[:, None], spread, c_f)
-    shown = fb_conf * np.exp(-0.5 * _mahalanobis(placed, fb_joints, info_f))
+    cov = np.where((seen | kept)[:, None], det_cov + move[:, [0, 0, 1]] * move[:, [0, 1, 1]], c_f)
+    shown = np.where(kept, 0.0, fb_conf) * np.exp(-0.5 * _mahalanobis(placed, fb_joints, info_f))
     level = det_conf * np.exp(-0.5 * _mahalanobis(placed, det_joints, info_d))
     conf = np.where(seen, np.clip(level + rules.conf_share * shown * (1.0 - level), 0.0, 1.0), det_conf)
-    far = np.sum((fb_joints - det_joints) ** 2, axis=-1) > (rules.protect_sigmas * rules.match_sigma_px * cell) ** 2
-    kept = far & (det_conf > rules.protect_conf)
-    return FusedJoints(np.where(kept[:, None], det_joints, placed), np.where(kept[:, None], det_cov, cov),
-                       np.where(kept, det_conf, conf))
+    return FusedJoints(placed, cov, conf)
 
 
 class FusedJoints(NamedTuple):
