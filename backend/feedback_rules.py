@@ -36,6 +36,7 @@ class SensorFeedbackRules(NamedTuple):
     sigma_cap_px: float
     crop_aspect: float
     crop_scale: float
+    crop_min_px: float
     heatmap_rows: int
     max_age_s: float
 
@@ -52,15 +53,18 @@ def sensor_feedback_rules(config: Optional[Dict[str, Any]] = None) -> SensorFeed
                                protect_sigmas=PROTECT_SIGMAS, match_sigma_px=fb["match_sigma_px"],
                                snap_px=fb["snap_px"], conf_share=fb["conf_share"],
                                sigma_floor_px=fb["sigma_floor_px"], sigma_cap_px=fb["sigma_cap_px"],
-                               crop_aspect=crop["aspect"], crop_scale=crop["scale"], heatmap_rows=HEATMAP_ROWS,
+                               crop_aspect=crop["aspect"], crop_scale=crop["scale"], crop_min_px=crop["min_size_px"],
+                               heatmap_rows=HEATMAP_ROWS,
                                max_age_s=fb["max_age_s"])
 
 
 def heatmap_px(boxes: np.ndarray, rules: SensorFeedbackRules) -> np.ndarray:
     """Image px per heatmap px (N,) of the sensor's crop about each box (N, 4): the box padded to the crop
-    aspect and enlarged (device.crops.crop_boxes), over the heatmap's rows."""
+    aspect and enlarged (device.crops.crop_boxes), at least the sensor's smallest crop (a person of one joint
+    has no extent), over the heatmap's rows."""
     width, height = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
-    return rules.crop_scale * np.maximum(height, width / rules.crop_aspect) / rules.heatmap_rows
+    side = np.maximum(rules.crop_scale * np.maximum(height, width / rules.crop_aspect), rules.crop_min_px)
+    return side / rules.heatmap_rows
 
 
 _IDENTITY = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])   # one crop's affine: covariances as they are

@@ -32,6 +32,15 @@ def test_rules_are_the_sensor_configs():
     assert RULES.protect_conf == parse_sensor_config("{}")["feedback"]["protect_conf"]
     box = np.array([[0.0, 0.0, 60.0, 200.0], [0.0, 0.0, 300.0, 200.0]])   # tall: by height; wide: by width / aspect
     np.testing.assert_allclose(heatmap_px(box, RULES), [1.25 * 200 / 64, 1.25 * 400 / 64])
+    point = np.array([[5.0, 5.0, 5.0, 5.0]])                            # a person of one joint: the smallest crop
+    np.testing.assert_allclose(heatmap_px(point, RULES), [RULES.crop_min_px / 64])
+
+
+def test_a_person_of_one_joint_is_fused_finitely():
+    cell = heatmap_px(np.array([[5.0, 5.0, 5.0, 5.0]]), RULES)        # no extent: the smallest crop's
+    out = fuse_joints(np.zeros((1, 2)), np.array([[9.0, 0.0, 9.0]]), np.array([0.5]), np.ones((1, 2)),
+                      np.array([[25.0, 0.0, 25.0]]), np.array([0.9]), cell, RULES)
+    assert all(np.isfinite(a).all() for a in out) and out.conf[0] > 0.5
 
 
 def test_an_exact_detection_is_left_alone_by_a_nearby_prediction():
