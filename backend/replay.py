@@ -1,25 +1,37 @@
 """Offline replay: recorded 2D detections through the live service's code path (sync, then `Pipeline.step`),
-on a simulated clock, with the feedback loop closed one frame later, as on the sensors.
+on a simulated clock, with the feedback loop closed one frame later, as on the sensors: a frame uses the
+feedback of the step before it when fresh for its capture time (device.feedback.is_fresh) and reports its age,
+from which the backend learns to predict one frame ahead.
 
 Recorded detections are points, not heatmaps, so the sensors' heatmap fusion (paper eq. 5) cannot be rerun;
-replay fuses feedback the way that fusion behaves on Gaussians: matched persons (Hungarian on 1 - IoU of the
-boxes, IoU >= min_iou) get, per joint present in both, the product of the detection's and the feedback's
-Gaussians. Joints the detector missed stay missed.
+replay fuses feedback by the sensor's rules on Gaussians (`feedback_rules`): matched persons (Hungarian on
+1 - IoU of the boxes, IoU >= min_iou) get, per joint present in both, the product of the detection's and the
+feedback's Gaussians as the fused peak, clearly seen joints protected from distant feedback and seen joints
+placed at the detection near that peak (the sensor's snap), so a detection that agrees with the prediction
+is left as it is. Joints the detector missed stay missed.
 """
-import math
+import functools
 import time
 from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
-from edgepose.proto.wire import Frame2D, Persons2D
+from edgepose.device.feedback import feedback_age_ns, is_fresh
+from edgepose.proto.wire import Feedback2D, Frame2D, Persons2D
 from scipy.optimize import linear_sum_assignment
 
 from .detections import Recording
+from .feedback_rules import SensorFeedbackRules, fuse_joints, heatmap_px, sensor_feedback_rules
 from .jit import kernel
 from .pipeline import Pipeline, StepResult
 from .sync import FrameSync
 
 EPOCH_NS = 1_000_000_000   # frame 0's capture time on the simulated clock (the wire needs positive times)
+
+
+@functools.lru_cache(maxsize=1)
+def default_rules() -> SensorFeedbackRules:
+    """The sensor's rules with the sensor config's defaults (parsed once)."""
+    return sensor_feedback_rules()
 
 
 @kernel
@@ -51,66 +63,17 @@ def _clipped(x: float) -> float:
     return 0.0 if x < 0.0 else x
 
 
-@kernel
-def _inverse(a: float, b: float, c: float, d: float) -> tuple:
-    """(ok, inverse entries) of [[a, b], [c, d]] with the arithmetic of LAPACK's dgesv on the identity, as
-    `np.linalg.inv` calls it (partial pivoting, then multiplications by the pivots' reciprocals): the same
-    bits; ok False for a singular matrix (a zero pivot, or an entry not finite)."""
-    swap = abs(c) > abs(a)
-    pivot, right, below, corner = (c, d, a, b) if swap else (a, b, c, d)
-    s, n = (1.0, 0.0) if swap else (0.0, 1.0)   # the permuted identity's rows: (n, s) and (s, n)
-    if pivot == 0.0:
-        return False, 0.0, 0.0, 0.0, 0.0
-    inv_pivot = 1.0 / pivot
-    factor = below * inv_pivot
-    rest = corner - factor * right
-    if rest == 0.0:
-        return False, 0.0, 0.0, 0.0, 0.0
-    inv_corner = 1.0 / rest
-    second0, second1 = (s - factor * n) * inv_corner, (n - factor * s) * inv_corner
-    first0, first1 = (n - right * second0) * inv_pivot, (s - right * second1) * inv_pivot
-    ok = math.isfinite(first0) and math.isfinite(first1) and math.isfinite(second0) and math.isfinite(second1)
-    return ok, first0, first1, second0, second1
-
-
-@kernel
-def _fuse_pairs(rows, cols, det_joints, det_conf, det_cov, fb_joints, fb_conf, fb_cov, joints, cov) -> bool:
-    """In place in joints and cov (copies of det_joints (D, J, 2) and det_cov (D, J, 3)): for each matched
-    pair (rows[p], cols[p]) and each joint present in both, the product of the detection's and the
-    feedback's Gaussians (packed covariances xx, xy, yy, each widened by 1e-9 on the diagonal); products
-    summed as np.einsum sums them (0 + first), so the bits of the numpy formulation. False (and stopped)
-    at a singular matrix."""
-    for p in range(len(rows)):
-        r, f = rows[p], cols[p]
-        for j in range(det_conf.shape[1]):
-            if not (det_conf[r, j] > 0 and fb_conf[f, j] > 0):
-                continue
-            xy = det_cov[r, j, 1] + 0.0
-            ok, d00, d01, d10, d11 = _inverse(det_cov[r, j, 0] + 1e-9, xy, xy, det_cov[r, j, 2] + 1e-9)
-            xy = fb_cov[f, j, 1] + 0.0
-            ok_f, f00, f01, f10, f11 = _inverse(fb_cov[f, j, 0] + 1e-9, xy, xy, fb_cov[f, j, 2] + 1e-9)
-            ok_c, c00, c01, c10, c11 = _inverse(d00 + f00, d01 + f01, d10 + f10, d11 + f11)
-            if not (ok and ok_f and ok_c):
-                return False
-            u, v = det_joints[r, j, 0], det_joints[r, j, 1]
-            fu, fv = fb_joints[f, j, 0], fb_joints[f, j, 1]
-            y0 = ((0.0 + d00 * u) + d01 * v) + ((0.0 + f00 * fu) + f01 * fv)
-            y1 = ((0.0 + d10 * u) + d11 * v) + ((0.0 + f10 * fu) + f11 * fv)
-            joints[r, j, 0], joints[r, j, 1] = (0.0 + c00 * y0) + c01 * y1, (0.0 + c10 * y0) + c11 * y1
-            cov[r, j, 0], cov[r, j, 1], cov[r, j, 2] = 0.5 * (c00 + c00), 0.5 * (c01 + c10), 0.5 * (c11 + c11)
-    return True
-
-
-def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4) -> Persons2D:
-    """Detections with matched feedback fused in: per joint, the product of the two Gaussians."""
-    return fuse_feedback_views([det], [fb], min_iou=min_iou)[0]
+def fuse_feedback(det: Persons2D, fb: Persons2D, *, min_iou: float = 0.4,
+                  rules: Optional[SensorFeedbackRules] = None) -> Persons2D:
+    """Detections with matched feedback fused in by the sensor's rules (`feedback_rules`; None: the defaults)."""
+    return fuse_feedback_views([det], [fb], min_iou=min_iou, rules=rules)[0]
 
 
 def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Persons2D]], *,
-                        min_iou: float = 0.4) -> List[Persons2D]:
+                        min_iou: float = 0.4, rules: Optional[SensorFeedbackRules] = None) -> List[Persons2D]:
     """`fuse_feedback` of each view's detections with its feedback (None: none), all views at once: one box
-    IoU kernel over all views, one Hungarian assignment per view, one kernel for the Gaussian products of
-    every matched pair of every view (a 64-camera frame costs a few calls, not 64 times them)."""
+    IoU kernel over all views, one Hungarian assignment per view, the sensor's rules on every matched joint of
+    every view (a 64-camera frame costs a few calls, not 64 times them)."""
     both = [v for v, (det, fb) in enumerate(zip(dets, fbs)) if fb is not None and len(det.ids) and len(fb.ids)]
     if not both:
         return list(dets)
@@ -129,14 +92,19 @@ def fuse_feedback_views(dets: Sequence[Persons2D], fbs: Sequence[Optional[Person
         ok = view_iou[r, c] >= min_iou
         rows.append(r[ok] + det_start[i])
         cols.append(c[ok] + fb_start[i])
-    joints, packed = det_joints.copy(), det_cov.copy()
-    if not _fuse_pairs(np.concatenate(rows), np.concatenate(cols), det_joints, det_conf, det_cov,
-                       fb_joints, fb_conf, fb_cov, joints, packed):
-        raise np.linalg.LinAlgError("Singular matrix")
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    pair, joint = np.nonzero((det_conf[rows] > 0) & (fb_conf[cols] > 0))   # the joints present in both
+    det_at, fb_at = (rows[pair], joint), (cols[pair], joint)
+    rules = default_rules() if rules is None else rules
+    cell = heatmap_px(det_boxes[rows[pair]], rules)
+    fused = fuse_joints(det_joints[det_at], det_cov[det_at], det_conf[det_at], fb_joints[fb_at], fb_cov[fb_at],
+                        fb_conf[fb_at], cell, rules)
+    joints, packed, conf = det_joints.copy(), det_cov.copy(), det_conf.copy()
+    joints[det_at], packed[det_at], conf[det_at] = fused
     out = list(dets)
     for i, v in enumerate(both):
         lo, hi = det_start[i], det_start[i + 1]
-        out[v] = dets[v]._replace(joints=joints[lo:hi], cov=packed[lo:hi])
+        out[v] = dets[v]._replace(joints=joints[lo:hi], conf=conf[lo:hi], cov=packed[lo:hi])
     return out
 
 
@@ -180,25 +148,26 @@ def replay(recording: Recording, pipeline: Pipeline, *, fps: float, feedback: bo
     sync = FrameSync(cameras, max_skew_ns=period_ns // 2, sensor_timeout_ns=1 << 62)
     costs = ReplayCosts() if costs is None else costs
     total = len(recording.frames)
-    last: Dict[str, Persons2D] = {}
+    last: Dict[str, Feedback2D] = {}
     nobody = Persons2D.empty()
+    max_age_s = default_rules().max_age_s
     t = time.perf_counter()
     for k, detections in enumerate(recording.frames):
         t = costs.lap("read", t)
         now = EPOCH_NS + k * period_ns
         persons = [detections.get(name, nobody) for name in cameras]
-        fed = [feedback and name in last for name in cameras]
-        if feedback:
-            persons = fuse_feedback_views(persons, [last.get(name) for name in cameras])
+        fresh = {name: fb for name, fb in last.items() if is_fresh(fb.target_ns, now, max_age_s=max_age_s)}
+        if fresh:
+            persons = fuse_feedback_views(persons, [fresh[name].persons if name in fresh else None for name in cameras])
         t = costs.lap("feedback", t)
-        for name, (width, height), view, fed_back in zip(cameras, sizes, persons, fed):
+        for name, (width, height), view in zip(cameras, sizes, persons):
+            age = feedback_age_ns(fresh[name].target_ns, now) if name in fresh else None
             sync.push(Frame2D(sensor_id=name, seq=k, capture_ns=now, send_ns=now, width=width, height=height,
-                              config_version=0, model_set_id=0, stage_ms={},
-                              feedback_age_ns=0 if fed_back else None, persons=view), now)
+                              config_version=0, model_set_id=0, stage_ms={}, feedback_age_ns=age, persons=view), now)
         frame_set = sync.pop(now, flush=True)
         t = costs.lap("sync", t)
         result = pipeline.step(frame_set, now_ns=now)
-        last = {sid: fb.persons for sid, fb in result.feedback.items()}
+        last = dict(result.feedback) if feedback else {}
         t = costs.lap("fusion", t)
         costs.frames += 1
         if progress is not None:

@@ -8,7 +8,6 @@ import pickle
 
 import numpy as np
 import pytest
-from edgepose.backend import covariances
 from edgepose.backend.detections import DetectionsError, ViewDetections, persons_from_keypoints
 from edgepose.backend.read_ahead import ReadAhead
 from edgepose.backend.replay import fuse_feedback, fuse_feedback_views
@@ -62,44 +61,25 @@ def test_reader_settings_are_checked():
         ReadAhead([], 0, depth=0)
 
 
-def _fused_by_numpy(det: Persons2D, fb: Persons2D, min_iou: float = 0.4) -> Persons2D:
-    """The feedback fusion of one view in plain numpy (the formulation the kernels replace): box IoU, the
-    Hungarian assignment, np.linalg.inv of the 1e-9-widened covariances and their sum, np.einsum products."""
-    from scipy.optimize import linear_sum_assignment
-    lo = np.maximum(det.boxes[:, None, :2], fb.boxes[None, :, :2])
-    hi = np.minimum(det.boxes[:, None, 2:], fb.boxes[None, :, 2:])
-    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
-    area_d, area_f = (np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=-1) for b in (det.boxes, fb.boxes))
-    iou = inter / np.maximum(area_d[:, None] + area_f[None, :] - inter, 1e-9)
-    rows, cols = linear_sum_assignment(1.0 - iou)
-    rows, cols = rows[iou[rows, cols] >= min_iou], cols[iou[rows, cols] >= min_iou]
-    pair, joint = np.nonzero((det.conf[rows] > 0) & (fb.conf[cols] > 0))
-    d_at, f_at = (rows[pair], joint), (cols[pair], joint)
-    info_d, info_f = (np.linalg.inv(covariances.unpack(c[at]) + 1e-9 * np.eye(2))
-                      for c, at in ((det.cov, d_at), (fb.cov, f_at)))
-    cov = np.linalg.inv(info_d + info_f)
-    joints, packed = det.joints.copy(), det.cov.copy()
-    joints[d_at] = np.einsum("...ab,...b->...a", cov, np.einsum("...ab,...b->...a", info_d, det.joints[d_at])
-                             + np.einsum("...ab,...b->...a", info_f, fb.joints[f_at]))
-    packed[d_at] = covariances.pack(cov)
-    return det._replace(joints=joints, cov=packed)
-
-
-def test_the_fusion_kernels_have_the_bits_of_numpy():
+def test_the_box_iou_kernel_has_the_bits_of_numpy():
+    """The replay's feedback matching: each view's detection boxes against its feedback boxes, in one kernel
+    over all views, with the bits of the plain numpy formulation (and 0 beyond each view's own boxes)."""
+    from edgepose.backend.replay import _box_iou
     rng = np.random.RandomState(3)
-    det = persons_from_keypoints(_keypoints(rng, 40))
-    fb = _feedback(rng, det)
-    a = rng.randn(len(fb.ids), 17, 2, 2)
-    full = a @ a.transpose(0, 1, 3, 2) * np.exp(3 * rng.randn(len(fb.ids), 17, 1, 1))   # sigmas over 1e-3..1e3
-    fb = fb._replace(cov=covariances.pack(full))
-    fb.joints[::3, ::2] = 0.0
-    fb.cov[::4, :, 1] = -0.0   # zero products and sums: the signs numpy gives them
-    ours, reference = fuse_feedback(det, fb), _fused_by_numpy(det, fb)
-    assert not np.array_equal(ours.joints, det.joints)
-    for got, want in zip(ours, reference):
-        assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
-    with pytest.raises(np.linalg.LinAlgError):   # zero once widened by 1e-9: no inverse
-        fuse_feedback(det._replace(cov=np.tile([-1e-9, 0.0, -1e-9], det.conf.shape + (1,))), fb)
+    counts = [(3, 2), (1, 4), (5, 5)]
+    det = [np.sort(rng.uniform(0, 100, (n, 2, 2)), axis=1).reshape(n, 4)[:, [0, 2, 1, 3]] for n, _ in counts]
+    fb = [np.sort(rng.uniform(0, 100, (k, 2, 2)), axis=1).reshape(k, 4)[:, [0, 2, 1, 3]] for _, k in counts]
+    det[2][0] = [10.0, 10.0, 5.0, 20.0]   # an empty box: clipped to zero area
+    iou = _box_iou(np.concatenate(det), np.cumsum([0] + [n for n, _ in counts]),
+                   np.concatenate(fb), np.cumsum([0] + [k for _, k in counts]))
+    for v, (a, b) in enumerate(zip(det, fb)):
+        lo, hi = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
+        inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
+        area_a, area_b = (np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=-1) for x in (a, b))
+        want = inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+        assert np.array_equal(iou[v, :len(a), :len(b)], want)
+        assert not iou[v, len(a):].any() and not iou[v, :, len(b):].any()
+    assert (iou > 0).any()
 
 
 def _keypoints(rng, persons):
