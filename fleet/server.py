@@ -240,6 +240,7 @@ class FleetServer:
         try:
             sock.bind(endpoint)
         except zmq.ZMQError as exc:
+            sock.close(0)  # first: close() terms the context, which waits for every socket made on it
             self.close()
             raise ValueError("fleet endpoint %r: cannot bind (%s); pick a free address" % (endpoint, exc))
         return sock

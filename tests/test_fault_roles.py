@@ -217,11 +217,10 @@ def test_an_operator_key_removed_from_the_fleet_is_refused_without_restart(site)
     import threading
 
     from edgepose.fleet.server import FleetError, FleetServer, request
-    from helpers_fleet import free_port
 
     fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
-    server = FleetServer(site.state, "tcp://127.0.0.1:%d" % free_port(), "tcp://127.0.0.1:%d" % free_port(), fleet_sec,
-                         site.fleet_allowed(), reload_s=0.2)
+    server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec, site.fleet_allowed(),
+                         reload_s=0.2)  # ports chosen at bind: a port probed free before may be taken by then
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     operator = security.load_security(security.CURVE, os.path.join(site.state, "keys", "admin.key_secret"), "operator")
@@ -239,6 +238,38 @@ def test_an_operator_key_removed_from_the_fleet_is_refused_without_restart(site)
         server.stop.set()
         thread.join()
         server.close()
+
+
+@pytest.mark.parametrize("taken", ["sensors", "operators"])
+def test_a_fleet_whose_endpoint_is_taken_says_so_and_closes(site, taken):
+    """A failed bind raises the error, and does not hang in the context's term() on the socket that failed
+    (the fleet's ZAP handler is already running then). Run in a thread so that a hang fails the test."""
+    import threading
+
+    from edgepose.fleet.server import FleetServer
+
+    holder = zmq.Context()
+    busy = holder.socket(zmq.PULL)
+    busy.setsockopt(zmq.LINGER, 0)
+    busy.bind("tcp://127.0.0.1:*")
+    endpoints = {"sensors": "tcp://127.0.0.1:*", "operators": "tcp://127.0.0.1:*"}
+    endpoints[taken] = busy.getsockopt_string(zmq.LAST_ENDPOINT)
+    fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
+    raised = []
+
+    def start():
+        try:
+            FleetServer(site.state, endpoints["sensors"], endpoints["operators"], fleet_sec, site.fleet_allowed())
+        except ValueError as exc:
+            raised.append(str(exc))
+
+    thread = threading.Thread(target=start, daemon=True)
+    thread.start()
+    thread.join(WAIT_S * 3)
+    busy.close(0)
+    holder.term()
+    assert not thread.is_alive(), "FleetServer hung closing after a failed bind"
+    assert raised and "%r: cannot bind" % endpoints[taken] in raised[0] and "pick a free address" in raised[0]
 
 
 def test_the_fleets_key_folders_of_before_are_refused_and_migrated_to_the_role_layout(site):
