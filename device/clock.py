@@ -86,10 +86,12 @@ class ClockWatch:
         return state
 
     def wait_for_sync(self, report: Callable[[str], object] = log.info) -> ClockState:
-        """Poll chrony until synced or `wait_sync_s` passed (0: one look, no wait); `report` gets each
-        waiting line (the systemd STATUS). Returns the last state, synced or not."""
-        deadline = time.monotonic() + self.wait_sync_s
+        """Poll chrony until synced or `wait_sync_s` passed since its first answer (0: one look, no wait);
+        `report` gets each waiting line (the systemd STATUS). Returns the last state, synced or not.
+        The wait counts from the first answer so that a chronyc slow to start (a loaded board) cannot use it
+        up: a wait > 0 that starts unsynced always reports and looks again."""
         state = self.refresh()
+        deadline = time.monotonic() + self.wait_sync_s
         while not state.synced and time.monotonic() < deadline:
             report("waiting up to %gs for the clock: %s" % (self.wait_sync_s, state.describe()))
             time.sleep(self.poll_s)

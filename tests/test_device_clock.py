@@ -21,24 +21,27 @@ DOWN = "506 Cannot talk to daemon"
 
 @pytest.fixture
 def chronyc(tmp_path, monkeypatch):
-    """`answers(*lines)` installs a fake chronyc answering the n-th call with the n-th line (the last one
-    repeats; DOWN exits 1 on stderr); returns the file counting the calls."""
+    """`answers(*lines, first_delay_s=0)` installs a fake chronyc answering the n-th call with the n-th line
+    (the last one repeats; DOWN exits 1 on stderr), the first one after `first_delay_s`; returns the file
+    counting the calls."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     monkeypatch.setenv("PATH", str(bin_dir) + os.pathsep + os.environ["PATH"])
     calls = tmp_path / "calls"
 
-    def answers(*lines):
+    def answers(*lines, first_delay_s=0):
         script = bin_dir / "chronyc"
         script.write_text(textwrap.dedent(f"""\
             #!{sys.executable}
             import sys
+            import time
             assert sys.argv[1:] == ["-c", "tracking"], sys.argv
             try:
                 n = int(open({str(calls)!r}).read())
             except OSError:
                 n = 0
             open({str(calls)!r}, "w").write(str(n + 1))
+            time.sleep({first_delay_s!r} if n == 0 else 0)
             line = {list(lines)!r}[min(n, {len(lines) - 1})]
             if line.startswith("506 "):
                 sys.stderr.write(line + "\\n")
@@ -69,6 +72,16 @@ def test_waits_until_chrony_reports_sync(chronyc):
     state = ClockWatch(wait_sync_s=60, poll_s=0.01).wait_for_sync(reports.append)
     assert state.synced and count(calls) == 3
     assert len(reports) == 2 and all("waiting up to 60s" in r and "NOT synced" in r for r in reports)
+
+
+def test_a_slow_first_answer_does_not_use_up_the_wait(chronyc):
+    """The wait counts from chrony's first answer: a chronyc that takes longer than the whole wait to answer
+    (a loaded board) still gets the wait reported and a second look."""
+    calls = chronyc(UNSYNCED, SYNCED, first_delay_s=0.5)
+    reports = []
+    state = ClockWatch(wait_sync_s=0.2, poll_s=0.01).wait_for_sync(reports.append)
+    assert state.synced and count(calls) == 2
+    assert len(reports) == 1 and "waiting up to 0.2s" in reports[0]
 
 
 def test_the_wait_is_bounded_and_unsynced_frames_are_counted(chronyc):
