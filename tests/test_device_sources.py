@@ -181,24 +181,37 @@ def place(src, dst):
     os.replace(dst + ".part", dst)
 
 
+def wait_until(condition, timeout=10.0):
+    """Poll `condition` until it holds or `timeout` s passed (a bound for a loaded machine, not a timing
+    claim); the caller asserts it afterwards."""
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 def test_vanished_source_is_reopened_with_backoff(tmp_path):
     spare = write_video(str(tmp_path / "spare.avi"), frames=5)
     path = str(tmp_path / "cam.avi")
     source = sources.LatestFrameSource(lambda: FlakyCamera(path), live=True, name="flaky",
                                        wait_for_consumer=True, backoff_s=0.05, max_backoff_s=0.2).start()
     try:
-        time.sleep(0.5)  # missing at start: retried, not crashed
+        wait_until(lambda: source.open_failures >= 3)  # missing at start: retried, not crashed
         assert source.open_failures >= 3 and source.captured == 0
         assert not source.ended
         place(spare, path)
-        first = [source.get(timeout=2.0) for _ in range(5)]
+        first = [source.get(timeout=10.0) for _ in range(3)]
+        # Gone before its end is read, whichever thread runs first: with frame 2 taken the capture thread holds
+        # at most frame 3 in the slot and frame 4 read, waiting for the slot, so it reads the end only after
+        # frame 3 is taken below (the open reader reads the unlinked file); the reopening then fails.
+        os.remove(path)
+        first += [source.get(timeout=10.0) for _ in range(2)]
         assert [f.index for f in first] == [0, 1, 2, 3, 4]
-        os.remove(path)  # the file ends, then is gone: lost, and reopening fails until it is back
-        time.sleep(0.5)
+        failures = source.open_failures
+        wait_until(lambda: source.losses >= 1 and source.open_failures >= failures + 2)
         assert source.losses == 1
-        assert source.open_failures >= 5
+        assert source.open_failures >= failures + 2
         threading.Timer(0.1, place, (spare, path)).start()
-        again = [source.get(timeout=2.0) for _ in range(5)]
+        again = [source.get(timeout=10.0) for _ in range(5)]
         assert [f.index for f in again] == [5, 6, 7, 8, 9]  # numbering goes on across reopenings
         assert [round(level(f.image) / 8) for f in again] == [0, 1, 2, 3, 4]
     finally:
