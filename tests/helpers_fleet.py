@@ -22,20 +22,13 @@ from edgepose.backend.receipts import ReceiptBook
 from edgepose.backend.receiver import bind_socket
 from edgepose.device.zmq_context import ClosingContext
 from edgepose.proto import keys, security, topics, wire
+from helpers_devapp import free_port
 from test_device_app import PERSON
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 NOSE = 0
 WRONG_NOSE_PX = 30.0
 IMAGE_HW = (400, 300)   # the image test_device_app's person stands in
-
-
-def free_port() -> int:
-    context = zmq.Context.instance()
-    probe = context.socket(zmq.PULL)
-    port = probe.bind_to_random_port("tcp://127.0.0.1")
-    probe.close(0)
-    return port
 
 
 class Site:
