@@ -100,7 +100,7 @@ def test_a_sensor_key_sends_frames_under_its_own_id_only(site, backend):
         deadline = time.monotonic() + WAIT_S
         seq = 0
         while time.monotonic() < deadline and not (backend.receiver.spoofed.get("cam1", {}).get("cam2", 0) >= 5
-                                                   and len(backend.frames) >= 5):
+                                                   and len(backend.frames) >= 5 and backend.auth.denied >= 1):
             seq += 1
             for sock, claimed in ((cam1, "cam1"), (cam1, "cam2"), (viewer, "cam2")):
                 try:
