@@ -221,8 +221,7 @@ def test_config_agent_reconnects_after_a_rogue_plain_fleet(tmp_path):
         rogue.close(0)
         rogue_context.term()
     fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
-    server = FleetServer(site.state, endpoint, "tcp://127.0.0.1:%d" % free_port(), fleet_sec,
-                         site.fleet_allowed())
+    server = FleetServer(site.state, endpoint, "tcp://127.0.0.1:*", fleet_sec, site.fleet_allowed())
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     try:
@@ -234,6 +233,7 @@ def test_config_agent_reconnects_after_a_rogue_plain_fleet(tmp_path):
     finally:
         server.stop.set()
         thread.join()
+        server.close()
         agent.close()
 
 
