@@ -13,7 +13,9 @@ import pytest
 import zmq
 from edgepose.backend.recording import RecordedSets, read_recording
 from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
+from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto.calibration import save_calibration
+from edgepose.proto.topics import RECEIPTS_TOPIC
 from edgepose.proto.wire import encode_frame2d
 from edgepose.sim.rigs import make_rig
 from edgepose.sim.scene import simulate
@@ -63,6 +65,9 @@ def record_session(tmp, cameras, truth: np.ndarray, fps: float) -> dict:
         push = context.socket(zmq.PUSH)
         push.setsockopt(zmq.LINGER, 1000)
         push.connect(f"tcp://127.0.0.1:{ports[0]}")
+        receipts = context.socket(zmq.SUB)
+        receipts.setsockopt(zmq.SUBSCRIBE, RECEIPTS_TOPIC)
+        receipts.connect(f"tcp://127.0.0.1:{ports[2]}")
         rng = np.random.RandomState(1)
         t0 = time.time_ns()
         for k in range(len(truth)):
@@ -70,7 +75,7 @@ def record_session(tmp, cameras, truth: np.ndarray, fps: float) -> dict:
             time.sleep(max(0.0, (capture_ns - time.time_ns()) * 1e-9))
             for frame in frame_set(cameras, truth[k], capture_ns, k, noise_px=1.0, rng=rng).values():
                 push.send(encode_frame2d(frame))
-        time.sleep(0.5)
+        wait_until_taken(receipts, [cam.name for cam in cameras], len(truth))
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0, err
@@ -79,6 +84,18 @@ def record_session(tmp, cameras, truth: np.ndarray, fps: float) -> dict:
         context.destroy(linger=1000)
         if proc.poll() is None:
             proc.kill()
+
+
+def wait_until_taken(receipts, names, frames: int, timeout_s: float = 60.0) -> None:
+    """Until the backend's receipts (published every second) count `frames` frames taken of every camera in
+    `names`, or `timeout_s` passed (the caller's counts then show what is missing). The service stops at
+    SIGTERM without draining its socket: a fixed wait lost the last frames on a loaded machine."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if receipts.poll(200):
+            taken = {r.sensor_id: r.frames for r in pb.BackendReceipts.FromString(receipts.recv_multipart()[1]).sensors}
+            if all(taken.get(name, 0) >= frames for name in names):
+                return
 
 
 def test_recording_has_every_message_with_its_schema(recorded):
