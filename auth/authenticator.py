@@ -73,10 +73,21 @@ def _metadata(properties: Dict[bytes, bytes]) -> bytes:
                     for name, value in properties.items())
 
 
+def _socket_copy(fd: int) -> socket.socket:
+    """A socket object on a duplicate of file descriptor `fd` (closing it leaves `fd` open); the duplicate is
+    closed again when `fd` is not a socket (OSError)."""
+    copy = os.dup(fd)
+    try:
+        return socket.socket(fileno=copy)
+    except OSError:
+        os.close(copy)
+        raise
+
+
 def _peer(fd: int) -> Optional[Any]:
     """The remote address of the TCP connection on file descriptor `fd` (a duplicate is asked), or None."""
     try:
-        with socket.socket(fileno=os.dup(fd)) as conn:
+        with _socket_copy(fd) as conn:
             return conn.getpeername()
     except OSError:
         return None
@@ -183,7 +194,7 @@ class Authenticator:
             if peer is None or _peer(fd) != peer:
                 continue  # that connection ended already (its descriptor may be another's by now)
             try:
-                with socket.socket(fileno=os.dup(fd)) as conn:
+                with _socket_copy(fd) as conn:
                     conn.shutdown(socket.SHUT_RDWR)
             except OSError:
                 continue

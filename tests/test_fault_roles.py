@@ -294,3 +294,14 @@ def test_the_fleets_key_folders_of_before_are_refused_and_migrated_to_the_role_l
         assert any("fleet: 1 allowed sensors key(s) in %s" % site.fleet_allowed("sensors") in line for line in fleet.log)
     finally:
         fleet.stop()
+
+
+def test_asking_the_peer_of_a_descriptor_that_is_no_longer_a_socket_leaks_nothing(tmp_path):
+    """Revocation looks up a connection by the descriptor its messages came from; by then that number may
+    belong to a file: the answer is None, and the duplicate asked is closed again."""
+    from edgepose.auth.authenticator import _peer
+
+    with open(tmp_path / "not-a-socket", "wb") as handle:
+        before = len(os.listdir("/proc/self/fd"))
+        assert all(_peer(handle.fileno()) is None for _ in range(20))
+        assert len(os.listdir("/proc/self/fd")) == before
