@@ -113,7 +113,8 @@ SENSOR_SCHEMA = {
     },
     "clock": {
         "wait_sync_s": Field(60.0, number(0, 80), "seconds a live camera waits at start for chrony to report sync "
-                             "before the first stamp (the unit's TimeoutStartSec of 150 s covers it and the model loading); 0: no wait"),
+                             "before the first stamp (the unit's TimeoutStartSec of 150 s covers it and the models' "
+                             "loading); 0: no wait"),
         "max_offset_ms": Field(5.0, number(0, 10000, low_open=True),
                                "chrony offset beyond which the clock counts as unsynchronised (frames flagged)"),
     },
