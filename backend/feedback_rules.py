@@ -22,6 +22,8 @@ import numpy as np
 from edgepose.device.feedback import heatmap_covariance
 from edgepose.proto.config import parse_sensor_config
 
+from .jit import kernel
+
 
 class SensorFeedbackRules(NamedTuple):
     """The sensor's constants the rules use (`sensor_feedback_rules` reads them from a sensor config)."""
@@ -77,50 +79,68 @@ def _floored_and_capped(cov: np.ndarray, cell: np.ndarray, rules: SensorFeedback
     return heatmap_covariance(in_cells, _IDENTITY, rules.sigma_floor_px, rules.sigma_cap_px)[0] * (cell ** 2)[:, None]
 
 
-def _inverse(cov: np.ndarray) -> np.ndarray:
-    """Inverses of packed 2x2 covariances (N, 3), packed: the adjugate (yy, -xy, xx) over the determinant."""
-    inv_det = 1.0 / (cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2)
-    out = np.empty_like(cov)
-    np.multiply(cov[:, 2], inv_det, out=out[:, 0])
-    np.multiply(cov[:, 1], -inv_det, out=out[:, 1])
-    np.multiply(cov[:, 0], inv_det, out=out[:, 2])
-    return out
-
-
-def _times(packed: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Products (N, 2) of packed symmetric 2x2 matrices (N, 3) and vectors (N, 2)."""
-    return np.stack([packed[:, 0] * x[:, 0] + packed[:, 1] * x[:, 1],
-                     packed[:, 1] * x[:, 0] + packed[:, 2] * x[:, 1]], axis=-1)
-
-
-def _mahalanobis(x: np.ndarray, mean: np.ndarray, info: np.ndarray) -> np.ndarray:
-    """Squared Mahalanobis distances (N,) of points (N, 2) from means (N, 2) under packed inverses (N, 3)."""
-    ex, ey = x[:, 0] - mean[:, 0], x[:, 1] - mean[:, 1]
-    return info[:, 0] * ex * ex + 2.0 * info[:, 1] * ex * ey + info[:, 2] * ey * ey
-
-
 def fuse_joints(det_joints: np.ndarray, det_cov: np.ndarray, det_conf: np.ndarray, fb_joints: np.ndarray,
                 fb_cov: np.ndarray, fb_conf: np.ndarray, cell: np.ndarray,
                 rules: SensorFeedbackRules) -> "FusedJoints":
     """The rules (module docstring) on N joints present in both: positions (N, 2), packed covariances
     (N, 3), confidences (N,) of the detection and of the feedback, `cell` image px per heatmap px (N,)."""
     c_f = _floored_and_capped(fb_cov, cell, rules)
-    info_d, info_f = _inverse(det_cov + [1e-9, 0.0, 1e-9]), _inverse(c_f)
-    peak = _times(_inverse(info_d + info_f), _times(info_d, det_joints) + _times(info_f, fb_joints))
-    seen = det_conf > rules.valid_threshold
-    apart = fb_joints - det_joints
-    far = apart[:, 0] ** 2 + apart[:, 1] ** 2 > (rules.protect_sigmas * rules.match_sigma_px * cell) ** 2
-    kept = far & (det_conf > rules.protect_conf)
-    # The detection's closest point within the snap's square window about the peak (the peak itself for a
-    # joint the net would not see); a protected joint gets no feedback: an unbounded window, F 0 there.
-    radius = np.where(kept, np.inf, np.where(seen, rules.snap_px * cell, 0.0))[:, None]
-    placed = np.clip(det_joints, peak - radius, peak + radius)
-    move = placed - det_joints
-    cov = np.where((seen | kept)[:, None], det_cov + move[:, [0, 0, 1]] * move[:, [0, 1, 1]], c_f)
-    shown = np.where(kept, 0.0, fb_conf) * np.exp(-0.5 * _mahalanobis(placed, fb_joints, info_f))
-    level = det_conf * np.exp(-0.5 * _mahalanobis(placed, det_joints, info_d))
-    conf = np.where(seen, np.clip(level + rules.conf_share * shown * (1.0 - level), 0.0, 1.0), det_conf)
-    return FusedJoints(placed, cov, conf)
+    joints, cov, conf = np.empty_like(det_joints, dtype=np.float64), np.empty((len(cell), 3)), np.empty(len(cell))
+    _fuse(np.ascontiguousarray(det_joints, dtype=np.float64), np.ascontiguousarray(det_cov, dtype=np.float64),
+          np.ascontiguousarray(det_conf, dtype=np.float64), np.ascontiguousarray(fb_joints, dtype=np.float64),
+          c_f, np.ascontiguousarray(fb_conf, dtype=np.float64), np.ascontiguousarray(cell, dtype=np.float64),
+          rules.valid_threshold, rules.protect_conf, rules.protect_sigmas * rules.match_sigma_px,
+          float(rules.snap_px), rules.conf_share, joints, cov, conf)
+    return FusedJoints(joints, cov, conf)
+
+
+@kernel
+def _inverse(a: float, b: float, c: float) -> tuple:
+    """The inverse of the packed symmetric 2x2 matrix (xx a, xy b, yy c), packed: the adjugate over the
+    determinant."""
+    inv_det = 1.0 / (a * c - b * b)
+    return c * inv_det, b * -inv_det, a * inv_det
+
+
+@kernel
+def _fuse(det_joints, det_cov, det_conf, fb_joints, c_f, fb_conf, cell, valid, protect_conf, protect_px, snap_px,
+          share, joints, cov, conf) -> None:
+    """`fuse_joints` joint by joint into joints, cov, conf (the feedback's covariances `c_f` already floored
+    and capped). A loop rather than numpy: a 64-camera frame set fuses about 10,000 joints, and the rules' thirty
+    array operations with their temporaries cost several ms there."""
+    for i in range(len(cell)):
+        dx, dy, fx, fy = det_joints[i, 0], det_joints[i, 1], fb_joints[i, 0], fb_joints[i, 1]
+        d0, d1, d2 = _inverse(det_cov[i, 0] + 1e-9, det_cov[i, 1], det_cov[i, 2] + 1e-9)
+        f0, f1, f2 = _inverse(c_f[i, 0], c_f[i, 1], c_f[i, 2])
+        p0, p1, p2 = _inverse(d0 + f0, d1 + f1, d2 + f2)
+        y0 = (d0 * dx + d1 * dy) + (f0 * fx + f1 * fy)
+        y1 = (d1 * dx + d2 * dy) + (f1 * fx + f2 * fy)
+        peak_x, peak_y = p0 * y0 + p1 * y1, p1 * y0 + p2 * y1
+        seen = det_conf[i] > valid
+        ax, ay = fx - dx, fy - dy
+        reach = protect_px * cell[i]
+        kept = (ax * ax + ay * ay > reach * reach) and det_conf[i] > protect_conf
+        # The detection's closest point within the snap's square window about the peak (the peak itself for a
+        # joint the net would not see); a protected joint gets no feedback: it stays, F 0 there.
+        if kept:
+            px, py = dx, dy
+        else:
+            radius = snap_px * cell[i] if seen else 0.0
+            px = min(max(dx, peak_x - radius), peak_x + radius)
+            py = min(max(dy, peak_y - radius), peak_y + radius)
+        joints[i, 0], joints[i, 1] = px, py
+        mx, my = px - dx, py - dy
+        if seen or kept:
+            cov[i, 0], cov[i, 1], cov[i, 2] = det_cov[i, 0] + mx * mx, det_cov[i, 1] + mx * my, det_cov[i, 2] + my * my
+        else:
+            cov[i, 0], cov[i, 1], cov[i, 2] = c_f[i, 0], c_f[i, 1], c_f[i, 2]
+        if not seen:
+            conf[i] = det_conf[i]
+            continue
+        ex, ey = px - fx, py - fy
+        shown = 0.0 if kept else fb_conf[i] * np.exp(-0.5 * (f0 * ex * ex + 2.0 * f1 * ex * ey + f2 * ey * ey))
+        level = det_conf[i] * np.exp(-0.5 * (d0 * mx * mx + 2.0 * d1 * mx * my + d2 * my * my))
+        conf[i] = min(max(level + share * shown * (1.0 - level), 0.0), 1.0)
 
 
 class FusedJoints(NamedTuple):
