@@ -158,12 +158,26 @@ def test_backend_never_publishes_a_stale_frame_set(tmp_path):
     sub = context.socket(zmq.SUB)
     for sock in (push, sub):
         sock.setsockopt(zmq.LINGER, 0)
-    sub.setsockopt(zmq.SUBSCRIBE, topics.SKELETONS_TOPIC)
+    for topic in (topics.SKELETONS_TOPIC, topics.RECEIPTS_TOPIC):
+        sub.setsockopt(zmq.SUBSCRIBE, topic)
     sub.connect(service.skeletons_pub.socket.getsockopt_string(zmq.LAST_ENDPOINT))
     push.connect(service.receiver.endpoint)
     rng = np.random.RandomState(0)
+
+    def skeletons_arrived(wait_ms: int = 0) -> bool:
+        """Whether a Skeletons3D arrived (within `wait_ms`); what arrived is read (receipts too)."""
+        found = False
+        while sub.poll(wait_ms):
+            topic = sub.recv_multipart()[0]
+            found = found or topic == topics.SKELETONS_TOPIC
+            wait_ms = 0
+        return found
+
     try:
-        time.sleep(0.3)  # the subscription reaches the PUB
+        # The backend's receipts (each second, on the same socket) show the subscription is live, so that
+        # "nothing published" below is a finding, not a subscription still on its way.
+        assert sub.poll(int(WAIT_S * 1000)), "no receipts from the backend within %s s" % WAIT_S
+        assert not skeletons_arrived()
         stale = _valid_frame_sets(service.cameras, 0, 20, rng)
         for k, frames in enumerate(stale):
             for f in frames.values():
@@ -171,7 +185,7 @@ def test_backend_never_publishes_a_stale_frame_set(tmp_path):
         deadline = time.monotonic() + WAIT_S
         while service.stale_sets < 10 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert service.stale_sets >= 10 and not sub.poll(0)  # counted, nothing published
+        assert service.stale_sets >= 10 and not skeletons_arrived()  # counted, nothing published
         published, seq = 0, 100
         deadline = time.monotonic() + WAIT_S
         while not published and time.monotonic() < deadline:
@@ -179,7 +193,7 @@ def test_backend_never_publishes_a_stale_frame_set(tmp_path):
                 for f in frames.values():
                     push.send(wire.encode_frame2d(f._replace(capture_ns=time.time_ns())))
                 time.sleep(1 / 30)
-            published = sub.poll(100)
+            published = skeletons_arrived(100)
             seq += 10
         assert published and thread.is_alive()
     finally:
