@@ -38,6 +38,6 @@ vermin -t=3.7- --no-tips --violations --eval-annotations --exclude-regex '_pb2\.
 echo "== ruff"
 ruff check --output-format concise .
 echo "== pytest"
-python -m pytest -q "$@"
+python -m pytest -q --durations=15 "$@"   # the slowest tests named in the log: CI should stay under 15 min
 echo "== the board's Python 3.7 / numpy 1.16"
 tools/test-py37.sh
