@@ -215,7 +215,6 @@ class FleetServer:
         self.backends: Dict[str, HealingSocket] = {}
         self.receipts_timeout_s = receipts_timeout_s
         self._started = time.monotonic()
-        self._heard: Dict[str, float] = {}   # endpoint -> when its receipts last came (or the link was made)
         self._received: Dict[str, float] = {}         # endpoint -> when its receipts last came (absent: never)
         self._refusals_then: Dict[str, int] = {}      # endpoint -> its link's failed handshakes by its last receipts
         self._backend_said: Dict[str, str] = {}       # endpoint -> the last state logged
@@ -224,7 +223,6 @@ class FleetServer:
             self.backends[backend] = HealingSocket(
                 lambda watch, backend=backend: self._subscribe_receipts(backend, socket_security, backend_key, watch),
                 "fleet receipts from %s" % backend)
-            self._heard[backend] = time.monotonic()
             self._refusals_then[backend] = 0
 
     def _subscribe_receipts(self, endpoint: str, socket_security: security.SocketSecurity,
@@ -294,7 +292,7 @@ class FleetServer:
                 self._drop("backend receipts: %s" % exc)
                 continue
             taken = {r.sensor_id: r for r in message.sensors}
-            now = self._heard[name] = self._received[name] = time.monotonic()
+            now = self._received[name] = time.monotonic()
             self._refusals_then[name] = link.refusals
             for sid, sensor in self.sensors.items():
                 receipt = taken.get(sid) or pb.SensorReceipt(sensor_id=sid)
@@ -324,7 +322,8 @@ class FleetServer:
         if now - self._silence_sent < RECEIPT_INTERVAL_S:
             return
         self._silence_sent = now
-        for name, heard in self._heard.items():
+        for name in self.backends:
+            heard = self._received.get(name, self._started)
             if now - heard >= SILENT_AFTER_S:
                 for sid, sensor in self.sensors.items():
                     self._forward_receipt(sensor, pb.SensorReceipt(sensor_id=sid), name)
