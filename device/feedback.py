@@ -162,12 +162,18 @@ def joint_agreement(peaks: Tuple[np.ndarray, np.ndarray], maps: np.ndarray, rows
     leading axes (..., N, J, 2), (..., N, J) (several readings of each crop's detection, e.g. as seen and
     mirrored) give (..., N, P), each reading's as if alone."""
     detected, value = peaks
-    predicted = np.einsum("pjk,nkl->npjl", rows[..., :3], maps[:, :3, :2])   # (N, P, J, 2)
-    # Ufuncs called directly (not np.clip, np.sum, np.errstate): on these few values their wrappers cost more.
-    weight = np.minimum(np.maximum(value, 0.0), 1.0)[..., None, :] * conf
+    predicted = np.matmul(rows, maps[:, None])[..., :2]  # (N, P, J, 2), as `apply_feedback` maps them
     offset = predicted - detected[..., None, :, :]
     offset *= offset
-    close = np.exp(np.add.reduce(offset, axis=-1) * (-0.5 / sigma_px ** 2))
+    weight = np.minimum(np.maximum(value, 0.0), 1.0)[..., None, :] * conf
+    return _agreement(np.add.reduce(offset, axis=-1), weight, sigma_px, min_evidence)
+
+
+def _agreement(distance2: np.ndarray, weight: np.ndarray, sigma_px: float, min_evidence: float) -> np.ndarray:
+    """`joint_agreement` (...) from the squared distances (..., J) in heatmap px of each detected joint to its
+    feedback joint and their weights (..., J) (detected peak value x feedback confidence)."""
+    # Ufuncs called directly (not np.clip, np.sum, np.errstate): on these few values their wrappers cost more.
+    close = np.exp(distance2 * (-0.5 / sigma_px ** 2))
     close *= weight
     evidence = np.add.reduce(weight, axis=-1)
     return np.divide(np.add.reduce(close, axis=-1), evidence, out=np.full(evidence.shape, np.nan),
@@ -302,42 +308,40 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     """
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
-    all_maps = joint_maps(heatmap_from_image, name="heatmap_from_image")
-    agreement = None
-    peaks = detected_peaks(heatmaps) if len(rows) and (match_sigma is not None or unflip_threshold > 0) else None
-    if match_sigma is not None and len(rows):
-        if unflip_threshold > 0:  # a net that saw the person mirrored still saw that person
-            readings = (peaks[0].take(_SIDES, axis=1).swapaxes(0, 1), peaks[1].take(_SIDES, axis=1).swapaxes(0, 1))
-            agreement = np.fmax.reduce(joint_agreement(readings, all_maps, rows, conf, sigma_px=match_sigma))
-        else:
-            agreement = joint_agreement(peaks, all_maps, rows, conf, sigma_px=match_sigma)
+    # Every person's joints and covariances in every crop's heatmap px (N, P, J, 5), in one product.
+    in_crops = np.matmul(rows, joint_maps(heatmap_from_image, name="heatmap_from_image")[:, None])
+    seen = None
+    if len(rows) and (match_sigma is not None or unflip_threshold > 0):
+        seen = _detection_against(heatmaps, in_crops[..., :2], both_sides=unflip_threshold > 0)
+    agreement = None if match_sigma is None or seen is None else seen.agreement(conf, match_sigma)
     ic, ip = match_feedback(crops, rows[..., :2], conf, min_iou=min_iou, aspect=aspect, scale=scale,
                             agreement=agreement, min_agreement=min_agreement)
     additive, multiplicative = gains.scale * gains.alpha, gains.scale * gains.beta
     if len(ic) == 0:
         said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), additive, multiplicative)
         return Applied(heatmaps, np.full(n, -1, dtype=np.int64), said)
-    mapped = np.matmul(rows.take(ip, axis=0), _matched(all_maps, ic, n))  # centres, covariances in heatmap px
+    mapped = in_crops[ic, ip]  # the matched persons' centres and covariances in their crops (a copy)
     hm_cov = _floor_and_cap(mapped[..., 2:], sigma_floor, sigma_cap)  # floors mapped's in place
     amplitude = conf.take(ip, axis=0)
+    mirrored = None
     if unflip_threshold > 0:
-        mirrored = mirrored_crops((_matched(peaks[0], ic, n), _matched(peaks[1], ic, n)), mapped[..., :2],
-                                  amplitude > 0, unflip_threshold)
+        mirrored = _mirrored(seen.value[ic], seen.distance2[ic, ip], amplitude > 0, unflip_threshold)
         if np.logical_or.reduce(mirrored):
             heatmaps = np.array(heatmaps, dtype=np.float32)
             heatmaps[ic[mirrored]] = heatmaps[ic[mirrored]][:, list(FLIP)]
-            if peaks is not None:
-                peaks = detected_peaks(heatmaps)
-    if protect_conf is not None and peaks is not None:
+        else:
+            mirrored = None
+    if protect_conf is not None and seen is not None:
         # A joint the net sees clearly (peak above protect_conf) keeps it where the feedback is far from it.
-        peak, value = _matched(peaks[0], ic, n), _matched(peaks[1], ic, n)
-        far = np.add.reduce((mapped[..., :2] - peak) ** 2, axis=-1) > (protect_sigmas * match_sigma) ** 2
+        distance2, value = seen.fused(ic, ip, mirrored)
+        far = distance2 > (protect_sigmas * match_sigma) ** 2
         amplitude = np.where(far & (value > protect_conf), 0.0, amplitude)
     scaled = render(mapped[..., :2], hm_cov, amplitude * _feedback_scale(gains), heatmaps.shape[2:])
+    peak = None if seen is None else seen.peak(ic, mirrored)
     if len(ic) == n:  # the usual case: every crop has feedback (ic is 0 .. N-1, ip is per crop)
-        said = FeedbackJoints(amplitude, mapped[..., 2:], additive, multiplicative)
+        said = FeedbackJoints(amplitude, mapped[..., 2:], additive, multiplicative, peak)
         return Applied(_fuse_scaled(scaled, heatmaps, gains), ip, said, heatmaps)
-    said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), additive, multiplicative)
+    said = FeedbackJoints(np.zeros((n, j)), np.zeros((n, j, 3)), additive, multiplicative, peak)
     said.conf[ic] = amplitude
     said.cov[ic] = mapped[..., 2:]
     used = np.full(n, -1, dtype=np.int64)
@@ -347,15 +351,64 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     return Applied(out, used, said, heatmaps)
 
 
-def _matched(array: np.ndarray, ic: np.ndarray, n: int) -> np.ndarray:
-    """The rows of per-crop `array` (n, ...) of the matched crops `ic` (increasing): `array` itself when every
-    crop is matched."""
-    return array if len(ic) == n else array.take(ic, axis=0)
+class _Detection(NamedTuple):
+    """Each crop's detection as its net saw it, read against every feedback person: the detected peaks' values
+    (N, S, J) and squared distances (N, P, S, J) in heatmap px to each person's joints, for S readings of the
+    detection: as seen and (S = 2) mirrored (joint j read at channel FLIP[j])."""
+
+    value: np.ndarray
+    distance2: np.ndarray
+
+    def agreement(self, conf: np.ndarray, sigma_px: float, min_evidence: float = 1.0) -> np.ndarray:
+        """`joint_agreement` (N, P) of the better reading for persons of confidences (P, J): a net that saw
+        the person mirrored still saw that person."""
+        weight = np.minimum(np.maximum(self.value, 0.0), 1.0)[:, None] * conf[:, None]
+        both = _agreement(self.distance2, weight, sigma_px, min_evidence)  # (N, P, S)
+        return np.fmax.reduce(both, axis=-1) if both.shape[-1] > 1 else both[..., 0]
+
+    def fused(self, ic: np.ndarray, ip: np.ndarray, mirrored: Optional[np.ndarray]) -> Tuple[np.ndarray, ...]:
+        """Squared distances and peak values (K, J) of the detection the fusion takes in the matched crops `ic`
+        (their channels swapped where `mirrored` (K,), None: none) to their persons `ip`."""
+        distance2, value = self.distance2[ic, ip], self.value.take(ic, axis=0)
+        if mirrored is None:
+            return distance2[:, 0], value[:, 0]
+        side = mirrored.astype(np.intp)
+        rows = np.arange(len(ic))
+        return distance2[rows, side], value[rows, side]
+
+    def peak(self, ic: np.ndarray, mirrored: Optional[np.ndarray]) -> np.ndarray:
+        """Each detected map's peak value (N, J) after the mirrored crops' swap (what postprocess reads)."""
+        if mirrored is None:
+            return self.value[:, 0]
+        side = np.zeros(len(self.value), dtype=np.intp)
+        side[ic[mirrored]] = 1
+        return self.value[np.arange(len(side)), side]
+
+
+def _detection_against(heatmaps: np.ndarray, predicted: np.ndarray, both_sides: bool) -> _Detection:
+    """`_Detection` of the crops' heatmaps (N, J, h, w) against the persons' joints in their heatmap px
+    (N, P, J, 2), read as seen and, with `both_sides`, mirrored."""
+    positions, value = detected_peaks(heatmaps)
+    if both_sides:
+        positions, value = positions.take(_SIDES, axis=1), value.take(_SIDES, axis=1)  # (N, 2, J, 2), (N, 2, J)
+    else:
+        positions, value = positions[:, None], value[:, None]
+    return _Detection(value, _distance2(positions, predicted))
+
+
+def _distance2(positions: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Squared distances (N, P, S, J) of detected joints (N, S, J, 2) to predicted ones (N, P, J, 2)."""
+    offset = predicted[:, :, None] - positions[:, None]
+    offset *= offset
+    return np.add.reduce(offset, axis=-1)
 
 
 _LATERAL = np.array([j for j, mirror in enumerate(FLIP) if mirror != j])
 _SIDES = np.array([list(range(len(FLIP))), list(FLIP)])  # (2, J): each joint's channel as seen and mirrored
 _OWN_AND_MIRROR = _SIDES[:, _LATERAL]  # (2, L): each left or right joint and its mirror joint
+# Where, in a crop's squared distances as seen and mirrored (2 J,) flat, each lateral joint's peak is compared
+# with the feedback of its own joint (its own, as seen) and of its mirror joint (the mirror's, mirrored).
+_OWN_AND_MIRROR_FLAT = np.stack([_LATERAL, len(FLIP) + _OWN_AND_MIRROR[1]])
 
 
 def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, present: np.ndarray, threshold: float,
@@ -367,12 +420,20 @@ def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, pr
     person from behind can swap the sides of the whole body; the other views, through the feedback, know
     which is which. One decision per person keeps the sides consistent (fusing a mirrored detection joint by
     joint can put both ankles on one)."""
-    peak, value = peaks
-    usable = (value > threshold) & present
+    positions, value = peaks
+    distance2 = _distance2(positions.take(_SIDES, axis=1), centres[:, None])[:, 0]  # (N, 2, J)
+    return _mirrored(value[:, None], distance2, present, threshold, ratio)
+
+
+def _mirrored(value: np.ndarray, distance2: np.ndarray, present: np.ndarray, threshold: float,
+              ratio: float = 0.5) -> np.ndarray:
+    """`mirrored_crops` from the detection's peak values (N, S, J) and squared distances (N, 2, J) of each joint
+    to its feedback as seen (joint j's peak) and mirrored (channel FLIP[j]'s peak), as `_Detection` has them:
+    a lateral joint's distance to the feedback of its mirror joint is the mirrored reading's at that joint."""
+    usable = (value[:, 0] > threshold) & present
     both = usable.take(_OWN_AND_MIRROR[0], axis=1) & usable.take(_OWN_AND_MIRROR[1], axis=1)  # (N, L)
-    # Each peak's offset to the feedback of its own joint and of its mirror joint (N, 2, L, 2), then distances.
-    offsets = peak.take(_LATERAL, axis=1)[:, None] - centres.take(_OWN_AND_MIRROR, axis=1)
-    distances = np.sqrt(np.add.reduce(offsets * offsets, axis=-1))
+    # Each lateral peak's distance to the feedback of its own joint and of its mirror joint (N, 2, L).
+    distances = np.sqrt(distance2.reshape(len(value), -1).take(_OWN_AND_MIRROR_FLAT, axis=1))
     own, swapped = np.add.reduce(np.where(both[:, None], distances, 0.0), axis=-1).T
     return (np.add.reduce(both, axis=1) >= 4) & (swapped < ratio * own)
 
@@ -388,6 +449,7 @@ class FeedbackJoints(NamedTuple):
     cov: np.ndarray
     additive: float
     multiplicative: float
+    detected_peak: Optional[np.ndarray] = None  # each detected map's peak value (N, J) float64; None: not known
 
 
 class Applied(NamedTuple):

@@ -230,6 +230,16 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
     return cov.reshape(n, j, 3)
 
 
+def _detected_peak(flat: np.ndarray, known: Optional[np.ndarray]) -> np.ndarray:
+    """Each detected map's peak value (M,) float64 of maps `flat` (M, h * w): `known` (feedback found them
+    already, `FeedbackJoints.detected_peak`) when given."""
+    if known is None:
+        return np.maximum.reduce(flat, axis=1).astype(np.float64)
+    if known.size != len(flat):
+        raise ValueError(f"feedback's detected peaks {known.shape} do not match the {len(flat)} detected maps")
+    return known.reshape(len(flat))
+
+
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
                 cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
                 cov_scale: float = 1.0, detected: Optional[np.ndarray] = None,
@@ -275,7 +285,7 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
             raise ValueError(f"detected heatmaps {spread.shape}, feedback conf {feedback.conf.shape} and cov "
                              f"{feedback.cov.shape} do not match the fused heatmaps {heatmaps.shape}")
         flat = spread.reshape(n * j, h * w)
-        level = np.maximum.reduce(flat, axis=1).astype(np.float64)
+        level = _detected_peak(flat, feedback.detected_peak)
         if snap_px > 0:
             _, snapped, at_mode, mode = _peaks(flat, h, w, _snapped(flat, peak, h, w, snap_px))
             seen = at_mode > valid_threshold
