@@ -38,10 +38,15 @@ def _iou_pair(a: Sequence[float], area_a: float, b: Sequence[float], area_b: flo
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise intersection over union (Na, Nb) of two box arrays; 0 for a pair that does not overlap and
     for a box without area (see `area`)."""
-    sized_a = [(box, area(box)) for box in as_boxes(a, "a").tolist()]
-    sized_b = [(box, area(box)) for box in as_boxes(b, "b").tolist()]
-    rows = [[_iou_pair(box_a, area_a, box_b, area_b) for box_b, area_b in sized_b] for box_a, area_a in sized_a]
-    return np.array(rows).reshape(len(sized_a), len(sized_b))
+    rows_a, rows_b = as_boxes(a, "a").tolist(), as_boxes(b, "b").tolist()
+    return np.array(iou_rows(rows_a, rows_b)).reshape(len(rows_a), len(rows_b))
+
+
+def iou_rows(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]]) -> List[List[float]]:
+    """`iou` of boxes given as rows of Python floats, as rows of Python floats (for callers that stay in them)."""
+    sized_b = [(box, area(box)) for box in b]
+    return [[_iou_pair(box_a, area_a, box_b, area_b) for box_b, area_b in sized_b]
+            for box_a, area_a in ((box, area(box)) for box in a)]
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, max_iou: float, max_count: Optional[int] = None) -> np.ndarray:

@@ -34,14 +34,21 @@ def crop_boxes(boxes: np.ndarray, aspect: float = 0.75, scale: float = 1.25) -> 
     """Pad each box about its centre to width / height = `aspect` (the model input's), then scale it.
 
     Box by box in Python floats, for the reason `boxes` gives (5 us against numpy's 16 us for one box)."""
+    return np.array(crop_box_rows(as_boxes(boxes, "boxes").tolist(), aspect, scale)).reshape(-1, 4)
+
+
+def crop_box_rows(boxes: Sequence[Sequence[float]], aspect: float = 0.75,
+                  scale: float = 1.25) -> List[Tuple[float, float, float, float]]:
+    """`crop_boxes` of boxes given as rows of Python floats (x0, y0, x1, y1), as such rows: for callers that
+    stay in Python floats (few boxes)."""
     factor, inverse = 0.5 * scale, 1.0 / aspect
     out = []
-    for x0, y0, x1, y1 in as_boxes(boxes, "boxes").tolist():
+    for x0, y0, x1, y1 in boxes:
         width, height = x1 - x0, y1 - y0
         half_width, half_height = factor * max(width, height * aspect), factor * max(height, width * inverse)
         centre_x, centre_y = (x0 + x1) * 0.5, (y0 + y1) * 0.5
         out.append((centre_x - half_width, centre_y - half_height, centre_x + half_width, centre_y + half_height))
-    return np.array(out).reshape(-1, 4)
+    return out
 
 
 def keypoint_boxes(joints: np.ndarray, conf: np.ndarray, threshold: float = 0.3,
@@ -239,11 +246,20 @@ def assign(cost: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     (rows, columns), in increasing row: `linear_sum_assignment`'s. With one row or one column it is that one
     with its cheapest partner (the first of equals, as the solver picks), which spares the solver's fixed cost
     on the usual one-person frame (about 5 us; 110 us with the board's SciPy 1.1, whose solver is Python)."""
-    if min(cost.shape) == 1:
-        ia, ib = divmod(int(cost.argmin()), cost.shape[1])
-        return np.array([ia], dtype=np.int64), np.array([ib], dtype=np.int64)
-    ia, ib = linear_sum_assignment(cost)
-    return ia.astype(np.int64), ib.astype(np.int64)
+    rows, columns = assign_rows(np.asarray(cost, dtype=np.float64).tolist())
+    return np.array(rows, dtype=np.int64), np.array(columns, dtype=np.int64)
+
+
+def assign_rows(cost: List[List[float]]) -> Tuple[List[int], List[int]]:
+    """`assign` of a (non-empty, finite) cost matrix given as rows of Python floats, as lists of indices: for
+    callers that stay in Python floats."""
+    width = len(cost[0])
+    if len(cost) == 1 or width == 1:
+        flat = [value for row in cost for value in row]
+        ia, ib = divmod(min(range(len(flat)), key=flat.__getitem__), width)  # the first of equals, as argmin
+        return [ia], [ib]
+    ia, ib = linear_sum_assignment(np.array(cost))
+    return ia.tolist(), ib.tolist()
 
 
 @functools.lru_cache(maxsize=16)

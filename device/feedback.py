@@ -16,8 +16,8 @@ import numpy as np
 from edgepose.proto.joints import FLIP
 
 from .argmax import first_argmax
-from .boxes import iou
-from .crops import assign, crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
+from .boxes import as_boxes, iou_rows
+from .crops import assign_rows, crop_box_rows, crop_boxes, joint_maps, keypoint_boxes, match_boxes, transform_covariance
 
 
 @dataclass(frozen=True)
@@ -109,27 +109,26 @@ def match_feedback(crops: np.ndarray, joints: np.ndarray, conf: np.ndarray, min_
     persons and box overlap alone pairs a crop with whichever is nearer its centre, not with the one the net
     sees in it. Pairs without evidence fall back to 1 - IoU.
     """
-    boxes = crop_boxes(keypoint_boxes(joints, conf, threshold=0.0), aspect=aspect, scale=scale)
+    persons = keypoint_boxes(joints, conf, threshold=0.0)
     if agreement is None:
-        return match_boxes(crops, boxes, max(min_iou, sys.float_info.min))
-    overlap = iou(crops, boxes)
-    if overlap.size == 0:
+        return match_boxes(crops, crop_boxes(persons, aspect=aspect, scale=scale), max(min_iou, sys.float_info.min))
+    # Pair by pair in Python floats: crops and persons are few (see `boxes`).
+    overlap = iou_rows(as_boxes(crops, "crops").tolist(), crop_box_rows(persons.tolist(), aspect, scale))
+    shape = (len(overlap), len(persons))
+    if 0 in shape:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty
     agreement = np.asarray(agreement, dtype=np.float64)
-    if agreement.shape != overlap.shape:
-        raise ValueError(f"agreement must have shape (crops, persons) = {overlap.shape}, got {agreement.shape}")
-    # Pair by pair in Python floats: crops and persons are few (see `boxes`).
+    if agreement.shape != shape:
+        raise ValueError(f"agreement must have shape (crops, persons) = {shape}, got {agreement.shape}")
     lowest, allowed, cost = max(min_iou, sys.float_info.min), [], []
-    for overlaps, agreements in zip(overlap.tolist(), agreement.tolist()):
-        for box_iou, agree in zip(overlaps, agreements):
-            known = math.isfinite(agree)
-            allowed.append(box_iou >= lowest and (not known or agree >= min_agreement))
-            cost.append(1.0 - (agree if known else box_iou) if allowed[-1] else 2.0)
-    ic, ip = assign(np.array(cost).reshape(overlap.shape))
-    width = overlap.shape[1]
-    kept = [k for k, (c, q) in enumerate(zip(ic.tolist(), ip.tolist())) if allowed[c * width + q]]
-    return (ic, ip) if len(kept) == len(ic) else (ic[kept], ip[kept])
+    for overlaps, agreements in zip(overlap, agreement.tolist()):
+        allowed.append([box_iou >= lowest and (not math.isfinite(agree) or agree >= min_agreement)
+                        for box_iou, agree in zip(overlaps, agreements)])
+        cost.append([(1.0 - (agree if math.isfinite(agree) else box_iou)) if ok else 2.0
+                     for box_iou, agree, ok in zip(overlaps, agreements, allowed[-1])])
+    pairs = [(c, q) for c, q in zip(*assign_rows(cost)) if allowed[c][q]]
+    return np.array([c for c, _ in pairs], dtype=np.int64), np.array([q for _, q in pairs], dtype=np.int64)
 
 
 def detected_peaks(heatmaps: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
