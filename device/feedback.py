@@ -240,7 +240,9 @@ def render(centres: np.ndarray, cov: np.ndarray, amplitude: np.ndarray, hw: Tupl
     powers[..., 0, :] = 1.0
     np.subtract(grid[:h], centres[..., 1:], out=powers[..., 1, :h])
     np.subtract(grid[:w], centres[..., :1], out=powers[..., 1, h:])
-    np.multiply(powers[..., 1, :], powers[..., 1, :], out=powers[..., 2, :])
+    # The squares into a new array, then copied: an output in the inputs' own array is copied from first.
+    offsets = powers[..., 1, :]
+    powers[..., 2, :] = offsets * offsets
     coef = cov[..., ::-1] * (_HALF_INVERSE / (cov[..., 0] * cov[..., 2] - cov[..., 1] * cov[..., 1])[..., None])
     columns = np.multiply(powers[..., ::-1, h:], coef[..., None], out=np.empty(m + (3, w), dtype=np.float32))
     columns[..., 0, :] += np.log(np.maximum(amplitude, 1e-30))[..., None]
@@ -264,10 +266,7 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
     if conf.shape != (p, num_joints) or joints.shape != (p, num_joints, 2) or cov.shape != (p, num_joints, 3):
         raise ValueError(f"feedback needs joints (P, {num_joints}, 2), cov (P, {num_joints}, 3), "
                          f"conf (P, {num_joints}), got {joints.shape}, {cov.shape}, {conf.shape}")
-    rows = np.empty((p, num_joints, 6))
-    rows[..., :2] = joints
-    rows[..., 2] = 1.0
-    rows[..., 3:] = cov
+    rows = np.concatenate((joints, _ones(p, num_joints), cov), axis=-1)  # float64, as the ones are
     # A finite sum says every value is finite (an overflowing one only takes the slower exact path). Ufuncs
     # called directly here and below (not .sum, np.clip, np.sum): on these few values their wrappers cost more.
     if math.isfinite(np.add.reduce(rows, axis=None) + np.add.reduce(conf, axis=None)):
@@ -275,6 +274,12 @@ def present_feedback(joints: np.ndarray, cov: np.ndarray, conf: np.ndarray,
     present = (conf > 0) & np.isfinite(conf) & np.isfinite(rows).all(-1)
     rows[~present] = _ABSENT_ROW
     return rows, np.where(present, np.clip(conf, 0.0, 1.0), 0.0)
+
+
+@functools.lru_cache(maxsize=8)
+def _ones(p: int, j: int) -> np.ndarray:
+    """Ones (p, j, 1) float64, the homogeneous column of `present_feedback`'s rows (read only)."""
+    return np.ones((p, j, 1))
 
 
 _ABSENT_ROW = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # a joint row at the origin with zero covariance
@@ -399,7 +404,7 @@ def _distance2(positions: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     """Squared distances (N, P, S, J) of detected joints (N, S, J, 2) to predicted ones (N, P, J, 2)."""
     offset = predicted[:, :, None] - positions[:, None]
     offset *= offset
-    return np.add.reduce(offset, axis=-1)
+    return offset[..., 0] + offset[..., 1]
 
 
 _LATERAL = np.array([j for j, mirror in enumerate(FLIP) if mirror != j])
