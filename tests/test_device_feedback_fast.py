@@ -158,3 +158,45 @@ def _check_apply_feedback(rng):
     for c in range(n):
         np.testing.assert_array_equal(detected[c], heatmaps[c][list(FLIP)] if mirrored[c] else heatmaps[c])
     return mirrored
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_detected_peaks_handed_to_postprocess_and_the_protection_are_those_of_the_maps_fused(seed):
+    """The peaks `apply_feedback` hands on are the maxima of the detected maps it fused (mirrored crops' swapped
+    ones included), so postprocess reads the same joints with them as without; and a protected joint is one
+    whose peak in those maps is clear and far from its feedback, the rest keep the feedback's confidence."""
+    rng = np.random.RandomState(200 + seed)
+    n = rng.randint(1, 4)
+    boxes = C.crop_boxes(np.column_stack([rng.uniform(100, 140, (n, 2)), rng.uniform(300, 340, (n, 2))]))
+    image_from_heatmap = C.heatmap_affine(boxes, (192, 256), np.array([[4.0, 0, -0.5], [0, 4.0, -0.5]]),
+                                          rng.uniform(-0.4, 0.4, n))
+    heatmap_from_image = C.invert_affine(image_from_heatmap)
+    centres = rng.uniform(6, 42, (n, J, 2))
+    ys, xs = np.mgrid[0:HW[0], 0:HW[1]]
+    d2 = (xs - centres[..., :1, None]) ** 2 + (ys - centres[..., 1:, None]) ** 2
+    heatmaps = (rng.uniform(0.2, 1.0, (n, J, 1, 1)) * np.exp(-d2 / 8.0)
+                + rng.uniform(0, 0.02, d2.shape)).astype(np.float32)
+    seen = centres[:, list(FLIP)] if seed % 2 else centres  # half the scenes seen mirrored
+    offsets = rng.normal(0, 0.7, centres.shape) + np.where(rng.rand(n, J, 1) < 0.2, 15.0, 0.0)  # some far off
+    joints = C.apply_affine(image_from_heatmap, seen + offsets)
+    cov, conf = np.tile([40.0, 5.0, 30.0], (n, J, 1)), rng.uniform(0.5, 1.0, (n, J))
+    applied = F.apply_feedback(heatmaps, boxes, heatmap_from_image, joints, cov, conf, F.FeedbackGains(),
+                               match_sigma=3.0, unflip_threshold=0.3, protect_conf=0.5, protect_sigmas=3.0,
+                               min_iou=0.0)
+    used = applied.person >= 0
+    assert used.any()
+    detected = heatmaps if applied.detected is None else applied.detected
+    np.testing.assert_array_equal(applied.joints.detected_peak, detected.reshape(n, J, -1).max(axis=-1))
+    from edgepose.device.heatmaps import postprocess
+    read = [postprocess(applied.heatmaps, image_from_heatmap, detected=detected, feedback=said, snap_px=2)
+            for said in (applied.joints, applied.joints._replace(detected_peak=None))]
+    for field in range(3):
+        np.testing.assert_array_equal(read[0][field], read[1][field])
+    rows, present = F.present_feedback(joints, cov, conf, J)
+    maps = C.joint_maps(heatmap_from_image)
+    for c in np.flatnonzero(used):
+        mapped = np.matmul(rows[applied.person[c]], maps[c])[:, :2]
+        for j in range(J):
+            peak = np.unravel_index(int(np.argmax(detected[c, j])), HW)[::-1]
+            protected = detected[c, j].max() > 0.5 and math.hypot(*(mapped[j] - peak)) > 9.0
+            assert applied.joints.conf[c, j] == (0.0 if protected else present[applied.person[c], j])
