@@ -125,8 +125,9 @@ def test_apply_feedback_matches_and_unflips_as_the_references_say():
     assert decisions.any() and not decisions.all()  # both kinds of crop were met
 
 
-def _check_apply_feedback(rng):
-    """One random scene's `apply_feedback` against the references; returns which crops were unflipped."""
+def _scene(rng):
+    """A random scene of 1 to 3 turned crops: boxes (n, 4), heatmap -> image maps and back (n, 2, 3), each
+    joint's centre (n, J, 2) in heatmap px and each pixel's squared distance to it (n, J, h, w)."""
     n = rng.randint(1, 4)
     boxes = C.crop_boxes(np.column_stack([rng.uniform(100, 140, (n, 2)), rng.uniform(300, 340, (n, 2))]))
     image_from_heatmap = C.heatmap_affine(boxes, (192, 256), np.array([[4.0, 0, -0.5], [0, 4.0, -0.5]]),
@@ -135,6 +136,13 @@ def _check_apply_feedback(rng):
     centres = rng.uniform(6, 42, (n, J, 2))
     ys, xs = np.mgrid[0:HW[0], 0:HW[1]]
     d2 = (xs - centres[..., :1, None]) ** 2 + (ys - centres[..., 1:, None]) ** 2
+    return boxes, image_from_heatmap, heatmap_from_image, centres, d2
+
+
+def _check_apply_feedback(rng):
+    """One random scene's `apply_feedback` against the references; returns which crops were unflipped."""
+    boxes, image_from_heatmap, heatmap_from_image, centres, d2 = _scene(rng)
+    n = len(boxes)
     heatmaps = (0.9 * np.exp(-d2 / 8.0) + rng.uniform(0, 0.02, d2.shape)).astype(np.float32)
     seen = centres[:, list(FLIP)] if rng.rand() < 0.5 else centres  # the net may see the person mirrored
     joints = C.apply_affine(image_from_heatmap, seen + rng.normal(0, 0.7, centres.shape))
@@ -166,14 +174,8 @@ def test_detected_peaks_handed_to_postprocess_and_the_protection_are_those_of_th
     ones included), so postprocess reads the same joints with them as without; and a protected joint is one
     whose peak in those maps is clear and far from its feedback, the rest keep the feedback's confidence."""
     rng = np.random.RandomState(200 + seed)
-    n = rng.randint(1, 4)
-    boxes = C.crop_boxes(np.column_stack([rng.uniform(100, 140, (n, 2)), rng.uniform(300, 340, (n, 2))]))
-    image_from_heatmap = C.heatmap_affine(boxes, (192, 256), np.array([[4.0, 0, -0.5], [0, 4.0, -0.5]]),
-                                          rng.uniform(-0.4, 0.4, n))
-    heatmap_from_image = C.invert_affine(image_from_heatmap)
-    centres = rng.uniform(6, 42, (n, J, 2))
-    ys, xs = np.mgrid[0:HW[0], 0:HW[1]]
-    d2 = (xs - centres[..., :1, None]) ** 2 + (ys - centres[..., 1:, None]) ** 2
+    boxes, image_from_heatmap, heatmap_from_image, centres, d2 = _scene(rng)
+    n = len(boxes)
     heatmaps = (rng.uniform(0.2, 1.0, (n, J, 1, 1)) * np.exp(-d2 / 8.0)
                 + rng.uniform(0, 0.02, d2.shape)).astype(np.float32)
     seen = centres[:, list(FLIP)] if seed % 2 else centres  # half the scenes seen mirrored
