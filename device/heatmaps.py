@@ -253,7 +253,8 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     calibrated once (1: as is).
 
     `detected` and `feedback`: for feedback-fused `heatmaps` (eq. 5), the detector's own heatmaps (same
-    shape) and what the feedback said (`feedback.apply_feedback`'s `joints`). The joint is the fused peak, read
+    shape) and what the feedback said (`feedback.apply_feedback`'s `joints`, whose `detected_peak`, the
+    detected maps' peak values, spares finding them again). The joint is the fused peak, read
     against the detection, because the fused map's own values say little: eq. 5 is not renormalised, so
     every joint near its feedback peaks far above 1, and its spread is the feedback's blob. With D the
     detected value at the fused peak and F the feedback map's there (recovered from eq. 5), confidence is
