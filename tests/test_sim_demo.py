@@ -85,7 +85,8 @@ def test_demo_refuses_what_it_cannot_do_before_running():
 
 
 def test_tune_feedback_runs_its_trials():
-    result = _edgepose("tune-feedback", "--persons", "1", "--seconds", "2", "--trials", "2", "--json")
+    """In simulated time: the live closed loop it would otherwise run is the demo's, tested above."""
+    result = _edgepose("tune-feedback", "--persons", "1", "--seconds", "2", "--trials", "2", "--json", "--sim-time")
     assert result.returncode == 0, result.stderr[-3000:]
     tuned = json.loads(result.stdout)
     assert len(tuned["trials"]) == 2
