@@ -295,15 +295,20 @@ def test_device_run_pushes_valid_frame2d(tmp_path, pull):
 
 def test_device_run_reports_feedback_age(tmp_path, pull):
     """The test is the backend: it echoes each frame's persons as feedback predicted for that frame's
-    capture time; first stale (5 s old), then fresh."""
+    capture time; first stale (5 s old), then fresh. The sensor runs unpaced on a long clip and is stopped
+    once frames report using the fresh echoes: a sensor that runs ahead of its echoes cannot end first."""
     socket, port, context = pull
     pub = context.socket(zmq.PUB)
     feedback_port = pub.bind_to_random_port("tcp://127.0.0.1")
-    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=40)
-    sensor = start_sensor(write_config(tmp_path, clip, port, feedback_port), "--unpaced", "--max-frames", "30")
+    clip = vtest_clip(str(tmp_path / "clip.avi"), frames=150)
+    sensor = start_sensor(write_config(tmp_path, clip, port, feedback_port), "--unpaced")
     topic = topics.feedback_topic("cam7")
     received = []
-    while socket.poll(15000):
+
+    def used():
+        return [f for f in received if f.feedback_age_ns is not None]
+
+    while len(used()) < 5 and socket.poll(15000):
         frame = wire.decode_frame2d(socket.recv())
         received.append(frame)
         if len(frame.persons.ids):
@@ -312,14 +317,17 @@ def test_device_run_reports_feedback_age(tmp_path, pull):
             echo = wire.Feedback2D("cam7", target, time.time_ns(), 0, frame.persons._replace(
                 ids=np.arange(len(frame.persons.ids))))
             pub.send_multipart([topic, wire.encode_feedback2d(echo)])
-        if frame.seq == 29:
-            break
+    sensor.send_signal(signal.SIGINT)
+    while socket.poll(2000):   # what it sent until it stopped
+        received.append(wire.decode_frame2d(socket.recv()))
     counters, _ = finish(sensor)
-    ages = [(f.seq, f.feedback_age_ns) for f in received if f.feedback_age_ns is not None]
-    assert ages, "no frame reports a feedback age; counters: %s" % counters
+    ages = [(f.seq, f.feedback_age_ns) for f in used()]
+    assert len(ages) >= 5, "too few frames report a feedback age; counters: %s" % counters
     assert all(seq > 10 for seq, _ in ages)  # the stale phase used none
     assert all(0 <= age <= 1e9 for _, age in ages)  # one frame back or so: never older than max_age
-    assert counters["feedback"]["used"] == len(ages) and counters["feedback"]["stale"] > 0
+    unheard = counters["sent"] - len(received)   # sent, but lost in the sensor's LINGER at its stop
+    assert len(ages) <= counters["feedback"]["used"] <= len(ages) + unheard
+    assert counters["feedback"]["stale"] > 0
     assert counters["feedback"]["malformed"] == 0
 
 
