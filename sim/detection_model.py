@@ -141,6 +141,25 @@ class CameraDetections(NamedTuple):
         return self.keypoints[t][self.reported[t]]
 
 
+class ErrorTruth(NamedTuple):
+    """What the simulator knows about one camera's detections of the scene's persons, per (T, P, 17) in scene
+    person order (not the detector's shuffled slots), for each reported joint (after any swap): the pixel
+    sigma per axis of its noise (drift + white; the share `bias_share` of its variance drifts), whether it
+    was grossly misplaced, taken from an occluder, or swapped left/right (read from its FLIP partner), and
+    the true pixel position of the joint it claims to be. For oracle estimators and error analysis."""
+
+    sigma_px: np.ndarray
+    gross: np.ndarray
+    pulled: np.ndarray
+    swapped: np.ndarray
+    pixels: np.ndarray   # (T, P, 17, 2)
+
+    @property
+    def outlier(self) -> np.ndarray:
+        """Joints whose error is not the Gaussian model's: misplaced, pulled or swapped."""
+        return self.gross | self.pulled | self.swapped
+
+
 def _ar1(rng: np.random.RandomState, frames: int, shape: tuple, fps: float, correlation_s: float) -> np.ndarray:
     """Stationary standard-normal AR(1) processes (frames, *shape) with correlation exp(-dt / correlation_s)."""
     a = np.exp(-1.0 / (fps * correlation_s))
@@ -223,6 +242,12 @@ def _false_positives(camera: Camera, scene: Scene, errors: DetectionErrors, rng:
 def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed: int,
                     camera_index: int) -> CameraDetections:
     """The detections of one camera over the whole scene, vectorised over frames, persons and joints."""
+    return simulate_camera_with_truth(camera, scene, errors, seed, camera_index)[0]
+
+
+def simulate_camera_with_truth(camera: Camera, scene: Scene, errors: DetectionErrors, seed: int,
+                               camera_index: int):
+    """``simulate_camera``'s detections and their ``ErrorTruth`` (the same detections, bit for bit)."""
     rng = np.random.RandomState([int(seed), int(camera_index), 0xDE7])
     joints = scene.joints
     T, P = joints.shape[:2]
@@ -264,6 +289,8 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
     swapped = _events(slow(len(SWAP_GROUPS)), e.swap_rate + e.swap_side_rate * closeness)
     swapped ^= _events(slow(1), e.flip_rate)
     order = _swap_permutation(swapped)
+    truth_of = ErrorTruth(*(np.take_along_axis(a, order, axis=2) for a in (sigma, gross, pulled)),
+                          order != np.arange(NUM_JOINTS), pixels)
     uv = np.take_along_axis(uv, order[..., None], axis=2)
     conf = np.take_along_axis(conf, order, axis=2)
     shown = np.take_along_axis(in_view, order, axis=2) & camera.in_image(uv)
@@ -280,8 +307,9 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
     reported = np.concatenate([reported, fp_reported], axis=1)
     truth = np.broadcast_to(np.concatenate([np.arange(P), np.full(fp.shape[1], -1)]), reported.shape)
     shuffle = np.argsort(rng.uniform(size=reported.shape), axis=1)
-    return CameraDetections(np.take_along_axis(keypoints, shuffle[..., None, None], axis=1),
-                            np.take_along_axis(reported, shuffle, axis=1), np.take_along_axis(truth, shuffle, axis=1))
+    return (CameraDetections(np.take_along_axis(keypoints, shuffle[..., None, None], axis=1),
+                             np.take_along_axis(reported, shuffle, axis=1),
+                             np.take_along_axis(truth, shuffle, axis=1)), truth_of)
 
 
 def simulate_detections(cameras, scene: Scene, errors: DetectionErrors = DetectionErrors(),
