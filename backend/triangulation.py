@@ -16,12 +16,18 @@ Method `paper` ends with
    carried there by the Jacobian of distortion and intrinsics, which spares undistorting every sigma point
    (it agrees with Monte Carlo as closely as undistorting each sigma point does).
 Method `mahalanobis` (the default) instead
-4. starts from step 3's point with every seen view again and runs Gauss-Newton / IRLS to the minimum of
-   sum_c rho(r_c^T S_c^-1 r_c): r_c the pixel residual (projection with distortion - detection), S_c the
-   view's 2D covariance plus `sigma_floor_px`^2, rho Huber, Cauchy or none at `robust_scale` sigmas. The
-   DLT's algebraic error weighs every view alike, so a far view, whose pixels are worth decimetres, pulls as
-   hard as a near one, and it ignores the covariances' shape; this is the maximum-likelihood point under
-   Gaussian pixel noise. A step that raises the cost is halved;
+4. starts from step 3's point with every seen view again, and the views of confidence above
+   `weak_min_conf` that were too weak to triangulate from (a view counts from `min_conf` on), and runs
+   Gauss-Newton / IRLS to the minimum of sum_c rho(r_c^T S_c^-1 r_c): r_c the pixel residual (projection
+   with distortion - detection), S_c the view's 2D covariance plus `sigma_floor_px`^2, rho Huber, Cauchy or
+   none at `robust_scale` sigmas. The DLT's algebraic error weighs every view alike, so a far view, whose
+   pixels are worth decimetres, pulls as hard as a near one, and it ignores the covariances' shape; this is
+   the maximum-likelihood point under Gaussian pixel noise. A step that raises the cost is halved. The weak
+   views carry information (their covariances are larger): in a big room a far person is seen at low
+   confidence by most cameras, and on the large-room simulation with ground-truth association they take
+   the per-frame error from 24.8 to 23.5 mm (seed 1; seed 0 24.5 to 23.8, ``tools/oracle-floor.py``);
+   whether a joint exists is still for the confident views to say (two or more above `min_conf`), so a
+   weakly seen false person gains no joints;
 5. after convergence, while more than two views remain, the view with the largest Mahalanobis distance is
    dropped if that exceeds `gate`, else the one farthest from its detection if beyond `outlier_px`, and the
    joint refined again; a joint whose last two views are still beyond `gate` is rejected, and as in step 3;
@@ -84,6 +90,7 @@ class Refinement(NamedTuple):
     sigma_floor_px: float = 0.5     # its square is added to every view's 2D variances
     residual_scale: bool = True     # each person's covariances x its a-posteriori variance factor (step 7)
     residual_prior_dof: float = 2.0  # the factor's prior weight, in degrees of freedom at factor 1
+    weak_min_conf: float = 0.05     # views above it (and below min_conf) join the refinement of a joint (step 4)
 
     def checked(self) -> "Refinement":
         """Self, or ValueError naming the bad setting."""
@@ -91,9 +98,9 @@ class Refinement(NamedTuple):
             raise ValueError(f"triangulate: method must be one of {METHODS} and robust_loss one of "
                              f"{ROBUST_LOSSES}, got {self.method!r} and {self.robust_loss!r}")
         if not (self.robust_scale > 0 and self.gate > 0 and self.iterations >= 1 and self.tolerance_m > 0
-                and self.sigma_floor_px > 0 and self.residual_prior_dof > 0):
+                and self.sigma_floor_px > 0 and self.residual_prior_dof > 0 and 0 <= self.weak_min_conf <= 1):
             raise ValueError(f"triangulate: robust_scale, gate, iterations, tolerance_m, sigma_floor_px and "
-                             f"residual_prior_dof must be > 0, got {self}")
+                             f"residual_prior_dof must be > 0 and weak_min_conf in [0, 1], got {self}")
         return self
 
 
@@ -397,7 +404,7 @@ def _accepted(X, use, n: int, uv, proj, K, dist, min_views: int, outlier_px: flo
 @kernel
 def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: float, kappa: float,
                  min_views: int, method: int, loss: int, scale: float, gate: float, iterations: int,
-                 tolerance: float, floor2: float, residual_scale: bool, prior_dof: float):
+                 tolerance: float, floor2: float, residual_scale: bool, prior_dof: float, weak_conf: float):
     """``triangulate`` over (P, J, C) arrays: points, packed covariances, mean confidence, used views, number
     of views, valid; one joint at a time, every step a loop over its cameras."""
     P, J, C = conf.shape
@@ -421,12 +428,13 @@ def _triangulate(joints, conf, cov, proj, K, dist, min_conf: float, outlier_px: 
             uv = joints[p, j]
             n = 0
             for c in range(C):
-                ok = conf[p, j, c] > min_conf
+                ok = conf[p, j, c] > min(min_conf, weak_conf) if method == _MAHALANOBIS else conf[p, j, c] > min_conf
                 for e in range(2):
                     ok = ok and math.isfinite(joints[p, j, c, e])
                 for e in range(3):
                     ok = ok and math.isfinite(cov[p, j, c, e])
-                use[c] = seen[c] = ok
+                seen[c] = ok
+                use[c] = ok = ok and conf[p, j, c] > min_conf
                 if ok:
                     xn[c, 0], xn[c, 1] = undistort(joints[p, j, c, 0], joints[p, j, c, 1], K[c], dist[c])
                     n += 1
@@ -529,5 +537,5 @@ def triangulate(rig: CameraRig, joints: np.ndarray, conf: np.ndarray, cov: np.nd
                        float(outlier_px), float(ut_kappa), int(min_views), METHODS.index(r.method),
                        ROBUST_LOSSES.index(r.robust_loss), float(r.robust_scale), float(r.gate),
                        int(r.iterations), float(r.tolerance_m), float(r.sigma_floor_px) ** 2,
-                       bool(r.residual_scale), float(r.residual_prior_dof))
+                       bool(r.residual_scale), float(r.residual_prior_dof), float(r.weak_min_conf))
     return Triangulated(*out)

@@ -63,6 +63,9 @@ BACKEND_SCHEMA = {
                              "this many times its own pair cost"),
     },
     "triangulation": {
+        "weak_min_conf": Field(0.05, number(0, 1), "views above this confidence, too weak to triangulate from "
+                               "(association.min_conf), join the refinement of a joint the confident views "
+                               "triangulate (method mahalanobis; their larger sigmas weigh them)"),
         "outlier_px": Field(30.0, number(0, 1e6, low_open=True), "a view whose reprojection error exceeds it is dropped"),
         "ut_kappa": Field(0.5, number(0, 100), "unscented transform kappa (method paper)"),
         "method": Field("mahalanobis", choice("mahalanobis", "paper"),

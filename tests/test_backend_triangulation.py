@@ -125,20 +125,21 @@ def test_missing_views_and_rejections(method):
     people = random_people(1, rng)
     joints, conf, cov = observe(rig, people)
     conf[0, 0, 1:] = 0.0  # nose seen once: not triangulable
-    conf[0, 1, 0] = 0.2  # below min_conf: two views left
+    conf[0, 1, 0] = 0.2  # below min_conf: two views to triangulate from (the refinement adds the third)
     joints[0, 2, 0] = np.nan  # a non-finite detection is not a view
     conf[0, 3, 2] = 0.0
     joints[0, 3, 1] += [0.0, 90.0]  # two views that disagree: rejected
     cov[0, 4, 1] = np.inf
+    conf[0, 5, :2] = 0.2  # one confident view and two weak ones: not triangulated
     out = triangulate(rig, joints, conf, cov, outlier_px=25.0, refinement=Refinement(method=method))
-    assert out.valid[0].tolist() == [False, True, True, False] + [True] * 13
-    assert out.num_views[0, :5].tolist() == [0, 2, 2, 0, 2]
+    assert out.valid[0].tolist() == [False, True, True, False, True, False] + [True] * 11
+    assert out.num_views[0, :5].tolist() == [0, 3 if method == "mahalanobis" else 2, 2, 0, 2]
     assert np.isnan(out.points[0, [0, 3]]).all() and np.isnan(out.cov[0, [0, 3]]).all()
     assert (out.conf[0, [0, 3]] == 0).all() and not out.used[0, [0, 3]].any()
     np.testing.assert_allclose(out.points[0, out.valid[0]], people[0, out.valid[0]], atol=1e-4)
     assert np.isfinite(out.cov[0, out.valid[0]]).all()
     three = triangulate(rig, joints, conf, cov, min_views=3, refinement=Refinement(method=method))
-    assert three.valid[0].sum() == 12
+    assert three.valid[0].sum() == (12 if method == "mahalanobis" else 11)
 
 
 @pytest.mark.parametrize("method", ["paper", "mahalanobis"])

@@ -275,3 +275,36 @@ def test_view_beyond_outlier_px_is_dropped_even_within_the_gate():
     np.testing.assert_allclose(out.points, people, atol=1e-6)
     kept = triangulate(rig, joints, np.ones((1, 17, 4)), cov, outlier_px=1e9)
     assert kept.used.all() and np.linalg.norm(kept.points[0, 11] - people[0, 11]) > 1e-3
+
+
+def test_weak_views_refine_the_joints_the_confident_views_triangulate():
+    """On the realistic simulator (a big room: far persons are seen at low confidence by most cameras), with
+    ground-truth association and the backend's noise model: the views below association.min_conf joining
+    the refinement lower the error against the truth, and they make no joint of their own."""
+    from edgepose.backend.noise_model import default_noise_model, person_size_px
+    from edgepose.sim.oracle import truth_views
+    from edgepose.sim.rigs import make_rig
+    from edgepose.sim.scene import simulate
+
+    rig = make_rig("large_room")
+    scene = simulate(rig.area, persons=4, seconds=4.0, fps=10.0, seed=2)
+    views = truth_views(rig.cameras, scene, seed=2)
+    T, P, J, C = views.conf.shape
+    uv, conf = views.uv.reshape(T * P, J, C, 2), views.conf.reshape(T * P, J, C)
+    size = person_size_px(np.moveaxis(uv, 2, 1).reshape(-1, J, 2), np.moveaxis(conf > 0, 2, 1).reshape(-1, J))
+    sigma = default_noise_model().sigma_px(conf, size.reshape(T * P, 1, C))
+    cov = np.stack([sigma ** 2, np.zeros_like(sigma), sigma ** 2], axis=-1)
+    weak = (conf > 0.05) & (conf <= 0.3)
+    assert weak.mean() > 0.05
+    truth = scene.joints.reshape(T * P, J, 3)
+    out = {w: triangulate(rig.cameras, uv, conf, cov, min_conf=0.3, refinement=Refinement(weak_min_conf=w))
+           for w in (0.05, 1.0)}
+    with_weak, without = out[0.05], out[1.0]
+    both = with_weak.valid & without.valid
+    error = {w: np.linalg.norm(o.points - truth, axis=-1)[both].mean() for w, o in out.items()}
+    assert error[0.05] < 0.97 * error[1.0]
+    assert (with_weak.used & weak).any() and not (without.used & weak).any()
+    # Which joints exist is the confident views' call: a joint with fewer than two of them stays out.
+    confident = ((conf > 0.3).sum(axis=-1) >= 2)
+    assert not (with_weak.valid & ~confident).any()
+    assert abs(with_weak.valid.sum() - without.valid.sum()) <= 0.01 * without.valid.sum()
