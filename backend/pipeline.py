@@ -109,6 +109,7 @@ class Pipeline:
         detections = gather(groups, views, persons, len(self.rig))
         if self.swap_check.enabled:
             detections = undo_swaps(self.rig, *detections, min_conf=self.min_conf, check=self.swap_check)[:3]
+        detections = self._without_echoes(detections, views, frames.values())
         tri = triangulate(self.rig, *detections, min_conf=self.min_conf, outlier_px=self.outlier_px,
                           ut_kappa=self.ut_kappa, min_views=self.min_views, refinement=self.refinement)
         valid = tri.valid
@@ -149,6 +150,19 @@ class Pipeline:
         lap("encoding")
         times["total"] = (t - t0) * 1e3
         return StepResult(skeletons, skeletons_payload, feedback, payloads, times)
+
+
+    def _without_echoes(self, detections, views: Sequence[int], frames) -> tuple:
+        """The gathered detections with the weak joints (confidence at most min_conf) of the views that fused
+        feedback set to confidence 0. A sensor reports a joint its net does not see (below
+        heatmap.valid_threshold) where the feedback puts it: that is our own prediction echoed, not evidence,
+        and the refinement's weak views (``Refinement.weak_min_conf``) must not count it again."""
+        fed = np.zeros(len(self.rig), dtype=bool)
+        fed[views] = [f.feedback_age_ns is not None for f in frames]
+        if not fed.any() or not self.refinement.weak_min_conf < self.min_conf:
+            return detections
+        joints, conf, cov = detections
+        return joints, np.where(fed & (conf <= self.min_conf), 0.0, conf), cov
 
 
 def single_threaded_blas() -> None:

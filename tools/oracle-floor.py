@@ -72,7 +72,11 @@ def main() -> None:
         rows[name] = per_class(points, truth)
         if cov is None:
             continue
-        bones = with_true_bones(np.nan_to_num(points), np.where(np.isfinite(cov), cov, [1, 0, 0, 1, 0, 1]), truth)
+        # A joint the estimate lacks starts at the truth without weight (the bones place it) and stays out of
+        # the figures, as `edgepose eval` leaves out the joints a pose file does not have.
+        valid = np.isfinite(points).all(axis=-1, keepdims=True)
+        bones = with_true_bones(np.where(valid, points, truth), np.where(valid, cov, [1e4, 0, 0, 1e4, 0, 1e4]), truth)
+        bones = np.where(valid, bones, np.nan)
         rows[name + " + true bones"] = per_class(bones, truth)
         rows[name + " + true bones + best causal filter"] = per_class(best_causal_filter(bones, truth), truth)
     reference = rows["baseline DLT"]["average"]
@@ -81,9 +85,10 @@ def main() -> None:
                           "mpjpe_mm": rows}, indent=1))
         return
     print(f"{args.rig}, {P} persons, seed {args.seed}, {T} frames; MPJPE mm, ground-truth association")
-    print(f"{'estimator':62s} " + " ".join(f"{k[:6]:>6s}" for k in CLASSES) + "    avg  ratio")
+    width = max(len(name) for name in rows)
+    print(f"{'estimator':{width}s} " + " ".join(f"{k[:6]:>6s}" for k in CLASSES) + "    avg  ratio")
     for name, row in rows.items():
-        print(f"{name:62s} " + " ".join(f"{row[k]:6.1f}" for k in CLASSES) +
+        print(f"{name:{width}s} " + " ".join(f"{row[k]:6.1f}" for k in CLASSES) +
               f" {row['average']:6.1f} {row['average'] / reference:6.3f}")
 
 
