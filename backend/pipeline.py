@@ -109,6 +109,7 @@ class Pipeline:
         detections = gather(groups, views, persons, len(self.rig))
         if self.swap_check.enabled:
             detections = undo_swaps(self.rig, *detections, min_conf=self.min_conf, check=self.swap_check)[:3]
+        detections = self._without_echoes(detections, views, frames.values())
         tri = triangulate(self.rig, *detections, min_conf=self.min_conf, outlier_px=self.outlier_px,
                           ut_kappa=self.ut_kappa, min_views=self.min_views, refinement=self.refinement)
         valid = tri.valid
@@ -151,6 +152,19 @@ class Pipeline:
         return StepResult(skeletons, skeletons_payload, feedback, payloads, times)
 
 
+    def _without_echoes(self, detections, views: Sequence[int], frames) -> tuple:
+        """The gathered detections with the weak joints (confidence at most min_conf) of the views that fused
+        feedback set to confidence 0. A sensor reports a joint its net does not see (below
+        heatmap.valid_threshold) where the feedback puts it: that is our own prediction echoed, not evidence,
+        and the refinement's weak views (``Refinement.weak_min_conf``) must not count it again."""
+        fed = np.zeros(len(self.rig), dtype=bool)
+        fed[views] = [f.feedback_age_ns is not None for f in frames]
+        if not fed.any() or not self.refinement.weak_min_conf < self.min_conf:
+            return detections
+        joints, conf, cov = detections
+        return joints, np.where(fed & (conf <= self.min_conf), 0.0, conf), cov
+
+
 def single_threaded_blas() -> None:
     """Limit the process's BLAS/LAPACK to one thread. The backend's matrices are small: on the 2-core machine
     (load 3-5) BLAS threads only spin and contend; one thread made `edgepose bench backend` at 16 cameras /
@@ -175,7 +189,8 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
                                         iterations=tr["iterations"], tolerance_m=tr["tolerance_m"],
                                         sigma_floor_px=tr["sigma_floor_px"],
                                         residual_scale=tr["residual_scale"],
-                                        residual_prior_dof=tr["residual_prior_dof"]),
+                                        residual_prior_dof=tr["residual_prior_dof"],
+                                        weak_min_conf=tr["weak_min_conf"]),
                   swap_check=SwapCheck(enabled=tr["swap_check"], ratio=tr["swap_ratio"],
                                        margin_px=tr["swap_margin_px"]),
                   track_proposals=a["track_proposals"], association_options={k: a[k] for k in ASSOCIATION_KEYS},
