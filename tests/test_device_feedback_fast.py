@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from edgepose.device import crops as C
 from edgepose.device import feedback as F
-from edgepose.proto.joints import FLIP
+from edgepose.proto.joints import FLIP, JOINT_INDEX
 from scipy.optimize import linear_sum_assignment
 
 HW = (64, 48)
@@ -155,6 +155,9 @@ def _check_apply_feedback(rng):
     centres_seen = np.matmul(rows[expected], maps)[..., :2]
     mirrored = _reference_mirrored(peaks, centres_seen, np.ones((n, J), bool), 0.3) & (expected >= 0)
     detected = heatmaps if applied.detected is None else applied.detected
+    face = [JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye")]
     for c in range(n):
-        np.testing.assert_array_equal(detected[c], heatmaps[c][list(FLIP)] if mirrored[c] else heatmaps[c])
+        swapped = heatmaps[c][list(FLIP)]
+        swapped[face] = 0.0   # a mirrored crop's face is dropped
+        np.testing.assert_array_equal(detected[c], swapped if mirrored[c] else heatmaps[c])
     return mirrored
