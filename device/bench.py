@@ -19,7 +19,7 @@ from . import crops as cropping
 from .feedback import apply_feedback
 from .heatmaps import postprocess
 from .pipeline import channels_first
-from .settings import default_feedback_settings
+from .settings import default_feedback_settings, default_heatmap_settings
 
 ANGLE = 0.3  # radians each crop is turned by: a leaning person
 INPUT_FROM_HEATMAP = np.array([[4.0, 0.0, -0.5], [0.0, 4.0, -0.5]])  # a stride-4 net's cells (BlazePose's)
@@ -70,6 +70,7 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
                    match_sigma=settings.match_sigma_px, min_agreement=settings.min_agreement,
                    protect_conf=settings.protect_conf, unflip_threshold=settings.unflip_threshold)
     gains = settings.gains
+    centroid_px = default_heatmap_settings().centroid_px
 
     def preprocess_all() -> None:
         for box in boxes:
@@ -86,14 +87,14 @@ def bench_device(runs: int = 300, num_crops: int = 1, num_joints: int = 17,
 
     def postprocess_fused() -> None:
         postprocess(applied.heatmaps, image_from_heatmap, detected=channels_first(raw), feedback=applied.joints,
-                    conf_share=settings.conf_share, snap_px=settings.snap_px)
+                    conf_share=settings.conf_share, snap_px=settings.snap_px, centroid_px=centroid_px)
 
     figures = {
         "preprocess_ms": _median_ms(preprocess_all, runs) / num_crops,
         "maps_ms": _median_ms(maps_all, runs) / num_crops,
         "postprocess_ms": _median_ms(postprocess_fused, runs) / num_crops,
-        "postprocess_plain_ms": _median_ms(lambda: postprocess(channels_first(raw), image_from_heatmap),
-                                           runs) / num_crops,
+        "postprocess_plain_ms": _median_ms(lambda: postprocess(channels_first(raw), image_from_heatmap,
+                                                               centroid_px=centroid_px), runs) / num_crops,
         "feedback_ms": _median_ms(feedback_all, runs) / num_crops,
     }
     figures["post_plus_feedback_ms"] = figures["maps_ms"] + figures["postprocess_ms"] + figures["feedback_ms"]

@@ -36,6 +36,7 @@ RECEIPT = topics.FLEET_RECEIPT
 LIVE_KEYS = frozenset([
     "version", "detector.period_s", "detector.score_threshold", "detector.nms_iou",
     "heatmap.valid_threshold", "heatmap.cov_threshold", "heatmap.cov_window", "heatmap.cov_scale",
+    "heatmap.centroid_px",
     "feedback.max_age_s", "feedback.min_iou", "feedback.match_sigma_px", "feedback.min_agreement",
     "feedback.protect_conf", "feedback.alpha", "feedback.beta", "feedback.sigma_floor_px", "feedback.sigma_cap_px",
     "feedback.conf_share", "feedback.snap_px", "feedback.unflip_threshold", "feedback.duplicate_share",

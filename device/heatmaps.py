@@ -102,6 +102,29 @@ def _snapped(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) ->
     return tables.in_map.take(peak) + tables.pixels.take(local)
 
 
+def _centroids(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Per map of `flat` (M, h * w) the weighted mean x, y (2, M) in heatmap px of its (2 radius + 1)^2 window
+    about `peak` (flat index into `flat`; the window moved inside the map at its borders), each pixel weighted by
+    its value less the window's lowest, and whether the window had any weight (M,) (a flat window has none)."""
+    m = len(flat)
+    tables = _window_tables(m, h, w, radius)
+    maps = np.ascontiguousarray(flat, dtype=np.float32).reshape(m, h, w)
+    weight = _window_view(maps, tables.ky, tables.kx)[tables.origins.take(peak)].reshape(m, -1)
+    weight -= np.minimum.reduce(weight, axis=1)[:, None]
+    sums = np.dot(weight, _centroid_table(tables.ky, tables.kx)).astype(np.float64)  # (M, 3): total, x, y moments
+    first_row, first_column = np.divmod(tables.in_map.take(peak), w)
+    inside = sums[:, 0] > _TINY_WEIGHT
+    total = np.where(inside, sums[:, 0], 1.0)
+    return np.stack([first_column + sums[:, 1] / total, first_row + sums[:, 2] / total]), inside
+
+
+@functools.lru_cache(maxsize=8)
+def _centroid_table(ky: int, kx: int) -> np.ndarray:
+    """(ky * kx, 3) float32: per window pixel 1, its column and its row in the window (`_centroids`' moments)."""
+    row, column = np.divmod(np.arange(ky * kx), kx)
+    return np.stack([np.ones(ky * kx), column, row], axis=1).astype(np.float32)
+
+
 def _window_size(size: int, window: int) -> int:
     return min(2 * window + 1, size)
 
@@ -233,7 +256,8 @@ def covariances(heatmaps: np.ndarray, index: np.ndarray, refined: np.ndarray, va
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
                 cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
                 cov_scale: float = 1.0, detected: Optional[np.ndarray] = None,
-                feedback: Optional[FeedbackJoints] = None, conf_share: float = 0.5, snap_px: int = 0) -> Joints2D:
+                feedback: Optional[FeedbackJoints] = None, conf_share: float = 0.5, snap_px: int = 0,
+                centroid_px: int = 0) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 
@@ -260,6 +284,10 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     without it the published joint carries part of the backend's own prediction back as a measurement (an
     echo the backend counts twice); the mode the feedback picked (the right one of two, the limb it expects)
     stays. Joints the net does not see keep the fused peak.
+    With `centroid_px` > 0 a joint the net sees is placed at the weighted mean of the (2 centroid_px + 1)^2
+    heatmap px about its peak (`_centroids`, on the detected map when fused) instead of the quarter-pixel step:
+    at stride 4 a cell spans about 16 image px of a person 1000 px tall, and the step rounds every joint to a
+    quarter of it, where the blob's own centre of mass resolves it. The covariance stays about the stepped peak.
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
@@ -289,6 +317,10 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         unseen = at_peak <= valid_threshold
         fb_conf = feedback.conf.reshape(n * j)
         readout = np.where(unseen, np.minimum(readout, fb_conf), readout)
+    if centroid_px > 0:
+        centre, weighed = _centroids(spread.reshape(n * j, h * w), peak, h, w, centroid_px)
+        placed = weighed if detected is None else weighed & ~unseen
+        stepped[:2] = np.where(placed, centre, stepped[:2])
     maps = joint_maps(image_from_heatmap, cov_scale, "image_from_heatmap")
     if len(maps) != n:
         raise ValueError(f"image_from_heatmap must have shape ({n}, 2, 3), one affine per crop, "

@@ -129,7 +129,7 @@ class SensorPipeline:
                                                      "snap_px": self.feedback.snap_px}
         joints = postprocess(fused_maps, image_from_heatmap, valid_threshold=settings.valid_threshold,
                              cov_threshold=settings.cov_threshold, cov_window=settings.cov_window,
-                             cov_scale=settings.cov_scale, **against)
+                             cov_scale=settings.cov_scale, centroid_px=settings.centroid_px, **against)
         self.tracker.update_poses(crops.ids, joints.joints, joints.conf,
                                  self._prior_boxes(feedback, None if applied is None else applied.person,
                                                    crops.angles))

@@ -19,6 +19,7 @@ class HeatmapSettings(NamedTuple):
     cov_threshold: float
     cov_window: int
     cov_scale: float
+    centroid_px: int
 
 
 class FeedbackSettings(NamedTuple):
@@ -45,7 +46,8 @@ class FeedbackSettings(NamedTuple):
 
 def heatmap_settings(config: Dict[str, Any]) -> HeatmapSettings:
     heat = config["heatmap"]
-    return HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"], heat["cov_window"], heat["cov_scale"])
+    return HeatmapSettings(heat["valid_threshold"], heat["cov_threshold"], heat["cov_window"], heat["cov_scale"],
+                           heat["centroid_px"])
 
 
 def feedback_settings(config: Dict[str, Any]) -> FeedbackSettings:

@@ -73,6 +73,8 @@ SENSOR_SCHEMA = {
         "cov_window": Field(15, positive_int, "half-size of the covariance window in heatmap px"),
         "cov_scale": Field(0.39, number(0, 100, low_open=True), "covariance calibration: error^2 / spread^2 of the net "
                            "(0.39: the fetched BlazePose model, measured by `edgepose fit-cov`)"),
+        "centroid_px": Field(2, non_negative_int, "a seen joint sits at the weighted mean of the heatmap px this near "
+                             "its peak (sub-cell position); 0: the peak moved a quarter px toward the higher neighbour"),
     },
     "feedback": {
         "enabled": Field(True, boolean, "fuse the backend's feedback into the heatmaps"),

@@ -49,14 +49,15 @@ class Run:
 
 
 def run_pipeline(frames: List[np.ndarray], fps: float, period_s: float, stages=None,
-                 crop: Optional[Dict[str, float]] = None) -> Run:
-    """The default sensor pipeline with detector.period_s = `period_s` (and `crop` keys overridden) over
+                 crop: Optional[Dict[str, float]] = None, heatmap: Optional[Dict[str, float]] = None) -> Run:
+    """The default sensor pipeline with detector.period_s = `period_s` (and `crop`, `heatmap` keys overridden) over
     `frames`, stamped in media time (frame k at k / fps s). `stages`: the real (detector, pose, id)."""
     config = defaults(SENSOR_SCHEMA)
     config["models"] = models_config()
     config["detector"]["period_s"] = period_s
     config["feedback"]["enabled"] = False
     config["crop"].update(crop or {})
+    config["heatmap"].update(heatmap or {})
     stages = stages or app.model_stages(config["models"], "cpu")()
     pipeline = app.pipeline_factory(config)(*stages)
     run = Run()
