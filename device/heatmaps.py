@@ -103,19 +103,18 @@ def _snapped(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) ->
 
 
 def _centroids(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) -> Tuple[np.ndarray, np.ndarray]:
-    """Per map of `flat` (M, h * w) the weighted mean x, y (2, M) in heatmap px of its (2 radius + 1)^2 window
-    about `peak` (flat index into `flat`; the window moved inside the map at its borders), each pixel weighted by
-    its value less the window's lowest, and whether the window had any weight (M,) (a flat window has none)."""
+    """Per map of `flat` (M, h * w) float32 the weighted mean x, y (M, 2) in heatmap px of its (2 radius + 1)^2
+    window about `peak` (flat index into `flat`; the window moved inside the map at its borders), each pixel
+    weighted by its value less the window's lowest, and whether the window had any weight (M,) (a flat window has
+    none). (Few numpy calls: on these few values their overhead is the cost.)"""
     m = len(flat)
     tables = _window_tables(m, h, w, radius)
-    maps = np.ascontiguousarray(flat, dtype=np.float32).reshape(m, h, w)
-    weight = _window_view(maps, tables.ky, tables.kx)[tables.origins.take(peak)].reshape(m, -1)
-    weight -= np.minimum.reduce(weight, axis=1)[:, None]
-    sums = np.dot(weight, _centroid_table(tables.ky, tables.kx)).astype(np.float64)  # (M, 3): total, x, y moments
-    first_row, first_column = np.divmod(tables.in_map.take(peak), w)
+    weight = _window_view(flat.reshape(m, h, w), tables.ky, tables.kx)[tables.origins.take(peak)].reshape(m, -1)
+    weight -= cv2.reduce(weight, 1, cv2.REDUCE_MIN)  # each window's lowest (M, 1): OpenCV's is the fast one
+    sums = np.dot(weight, _centroid_table(tables.ky, tables.kx))  # (M, 3): the weights' total, x and y moments
     inside = sums[:, 0] > _TINY_WEIGHT
-    total = np.where(inside, sums[:, 0], 1.0)
-    return np.stack([first_column + sums[:, 1] / total, first_row + sums[:, 2] / total]), inside
+    sums[:, 0] += _TINY
+    return _window_corners(m, h, w, radius).take(peak, axis=0) + sums[:, 1:] / sums[:, :1], inside
 
 
 @functools.lru_cache(maxsize=8)
@@ -123,6 +122,14 @@ def _centroid_table(ky: int, kx: int) -> np.ndarray:
     """(ky * kx, 3) float32: per window pixel 1, its column and its row in the window (`_centroids`' moments)."""
     row, column = np.divmod(np.arange(ky * kx), kx)
     return np.stack([np.ones(ky * kx), column, row], axis=1).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _window_corners(m: int, h: int, w: int, radius: int) -> np.ndarray:
+    """(m * h * w, 2) float64: for a peak at each flat pixel of m maps, the column and row of its window's first
+    pixel (`_window_tables`)."""
+    row, column = np.divmod(_window_tables(m, h, w, radius).in_map, w)
+    return np.stack([column, row], axis=1).astype(np.float64)
 
 
 def _window_size(size: int, window: int) -> int:
@@ -318,9 +325,10 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         fb_conf = feedback.conf.reshape(n * j)
         readout = np.where(unseen, np.minimum(readout, fb_conf), readout)
     if centroid_px > 0:
-        centre, weighed = _centroids(spread.reshape(n * j, h * w), peak, h, w, centroid_px)
+        centre, weighed = _centroids(np.ascontiguousarray(spread, dtype=np.float32).reshape(n * j, h * w), peak,
+                                     h, w, centroid_px)
         placed = weighed if detected is None else weighed & ~unseen
-        stepped[:2] = np.where(placed, centre, stepped[:2])
+        stepped[:2] = np.where(placed, centre.T, stepped[:2])
     maps = joint_maps(image_from_heatmap, cov_scale, "image_from_heatmap")
     if len(maps) != n:
         raise ValueError(f"image_from_heatmap must have shape ({n}, 2, 3), one affine per crop, "
