@@ -297,8 +297,9 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     occluded, misplaced peak is weaker) is still corrected. Raises ValueError for feedback arrays of the
     wrong shape.
     With `unflip_threshold` > 0, a crop whose net saw its person mirrored (`mirrored_crops`, joints above that
-    peak value) has its left and right channels swapped before the fusion and its head's joints (nose, eyes,
-    ears) dropped; `Applied.detected` are the detected heatmaps so corrected (read the fused joints against them).
+    peak value) has its left and right channels swapped before the fusion and the joints it placed from the
+    facing it got wrong (head and hips) dropped; `Applied.detected` are the detected heatmaps so corrected (read
+    the fused joints against them).
     """
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
@@ -327,8 +328,8 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
             heatmaps = np.array(heatmaps, dtype=np.float32)
             turned = ic[mirrored]
             heatmaps[turned] = heatmaps[turned][:, list(FLIP)]
-            heatmaps[turned[:, None], _HEAD] = 0.0  # nor fused: absent (see `mirrored_crops`)
-            amplitude = np.where(mirrored[:, None] & _IS_HEAD, 0.0, amplitude)
+            heatmaps[turned[:, None], _BY_FACING] = 0.0  # nor fused: absent (see `mirrored_crops`)
+            amplitude = np.where(mirrored[:, None] & _IS_BY_FACING, 0.0, amplitude)
             if peaks is not None:
                 peaks = detected_peaks(heatmaps)
     if protect_conf is not None and peaks is not None:
@@ -359,9 +360,11 @@ def _matched(array: np.ndarray, ic: np.ndarray, n: int) -> np.ndarray:
 _LATERAL = np.array([j for j, mirror in enumerate(FLIP) if mirror != j])
 _SIDES = np.array([list(range(len(FLIP))), list(FLIP)])  # (2, J): each joint's channel as seen and mirrored
 _OWN_AND_MIRROR = _SIDES[:, _LATERAL]  # (2, L): each left or right joint and its mirror joint
-# The head's joints: a net places them from the head's orientation, so from which way it believes the person faces.
-_HEAD = np.array([JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")])
-_IS_HEAD = np.isin(np.arange(len(FLIP)), _HEAD)
+# The joints a net places from which way it believes the person faces: the head's (from the head's orientation) and
+# the hips (joint centres inside the pelvis, placed from its front or its back; see `mirrored_crops`).
+_BY_FACING = np.array([JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear",
+                                                      "left_hip", "right_hip")])
+_IS_BY_FACING = np.isin(np.arange(len(FLIP)), _BY_FACING)
 
 
 def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, present: np.ndarray, threshold: float,
@@ -373,10 +376,12 @@ def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, pr
     person from behind can swap the sides of the whole body; the other views, through the feedback, know
     which is which. One decision per person keeps the sides consistent (fusing a mirrored detection joint by
     joint can put both ankles on one). Such a net got the facing wrong (a front taken for a back, or the
-    reverse): its limbs' joints are where they are with the sides' names swapped, but it placed the head's
-    (nose, eyes, ears) from a head turned the wrong way round, so `apply_feedback` drops them rather than
-    swapping them (on the Pose2Sim demo's cam02 the face sat on the back of the head, 35 px off, and the ears
-    swapped back were 27 px off against 21 px in the crops seen right; the limbs 11 against 14)."""
+    reverse): its limbs' joints are where they are with the sides' names swapped, but the head's (nose, eyes,
+    ears) it placed from a head turned the wrong way round, and the hips from the pelvis seen from the wrong
+    side, so `apply_feedback` drops those rather than swapping them. On the Pose2Sim demo's cam02 (31 frames
+    its net saw mirrored) the face sat on the back of the head, 35 px off; swapped back, the ears were 27 px
+    off against 21 in the crops seen right, the hips 23 against 14 (20 px low, as BlazePose puts hips seen
+    from behind), the limbs 11 against 14."""
     peak, value = peaks
     usable = (value > threshold) & present
     both = usable.take(_OWN_AND_MIRROR[0], axis=1) & usable.take(_OWN_AND_MIRROR[1], axis=1)  # (N, L)

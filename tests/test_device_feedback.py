@@ -135,17 +135,18 @@ def test_a_crop_the_net_saw_mirrored_has_its_sides_swapped_to_the_feedbacks_befo
     det = np.stack([[0.8 * gaussian_map(HW, g, np.eye(2) * 4) for g in seen]]).astype(np.float32)
     applied = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9),
                                F.FeedbackGains(), unflip_threshold=0.3)
-    head = [JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]
+    dropped = [JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear",
+                                              "left_hip", "right_hip")]
     expected = det[:, list(FLIP)] if mirrored else det
-    if mirrored:   # the head a net that got the facing wrong placed turned the wrong way round: dropped
+    if mirrored:   # the head and hips a net that got the facing wrong placed from the wrong side: dropped
         expected = expected.copy()
-        expected[:, head] = 0.0
+        expected[:, dropped] = 0.0
     np.testing.assert_array_equal(applied.detected, expected)
     joints = H.postprocess(applied.heatmaps, image_from_heatmap, detected=applied.detected, feedback=applied.joints)
-    kept_joints = np.setdiff1d(np.arange(J), head) if mirrored else np.arange(J)
+    kept_joints = np.setdiff1d(np.arange(J), dropped) if mirrored else np.arange(J)
     offsets = C.apply_affine(heatmap_from_image, joints.joints) - grid
     assert np.all(np.abs(offsets[:, kept_joints]) <= 0.25 + 1e-9)
-    assert np.all(joints.conf[:, kept_joints] > 0) and np.all(joints.conf[:, head] == 0) == mirrored
+    assert np.all(joints.conf[:, kept_joints] > 0) and np.all(joints.conf[:, dropped] == 0) == mirrored
     kept = F.apply_feedback(det, crop, heatmap_from_image, fb_joints, fb_cov, np.full((1, J), 0.9), F.FeedbackGains())
     if mirrored:   # unflip_threshold 0: never swapped, so the mirrored detection looks like another person
         assert kept.person.tolist() == [-1] and kept.detected is None

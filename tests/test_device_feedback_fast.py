@@ -155,9 +155,10 @@ def _check_apply_feedback(rng):
     centres_seen = np.matmul(rows[expected], maps)[..., :2]
     mirrored = _reference_mirrored(peaks, centres_seen, np.ones((n, J), bool), 0.3) & (expected >= 0)
     detected = heatmaps if applied.detected is None else applied.detected
-    head = [JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]
+    dropped = [JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear",
+                                              "left_hip", "right_hip")]
     for c in range(n):
         swapped = heatmaps[c][list(FLIP)]
-        swapped[head] = 0.0   # a mirrored crop's head is dropped
+        swapped[dropped] = 0.0   # a mirrored crop's head and hips are dropped
         np.testing.assert_array_equal(detected[c], swapped if mirrored[c] else heatmaps[c])
     return mirrored

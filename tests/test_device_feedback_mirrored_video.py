@@ -1,8 +1,8 @@
 """The mirrored-crop swap on a real frame with the real models: on the Pose2Sim demo's cam02 (frame 50) the net
 takes the person, who faces the camera with a bowed head under a blue cap, for one seen from behind. With the
 person as the other views know it (the OpenPose reference of the frame, in the role of the backend's feedback)
-the sensor swaps the sides back, and drops the head the net placed turned the wrong way round (the face on the back
-of the head) rather than swapping it."""
+the sensor swaps the sides back, and drops the head and hips the net placed from the wrong side (the face on the back
+of the head) rather than swapping them."""
 import numpy as np
 import pytest
 from edgepose.device import app
@@ -16,9 +16,9 @@ from helpers_track2d import openpose_reference, pose2sim_camera, read_frames
 
 FRAME = 50
 FACE = [JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye")]
-HEAD = FACE + [JOINT_INDEX["left_ear"], JOINT_INDEX["right_ear"]]
+BY_FACING = FACE + [JOINT_INDEX[name] for name in ("left_ear", "right_ear", "left_hip", "right_hip")]
 LATERAL = [j for j in range(len(FLIP)) if FLIP[j] != j]
-LIMBS = [j for j in LATERAL if j not in HEAD]
+LIMBS = [j for j in LATERAL if j not in BY_FACING]
 REFERENCE_SIZE = (1088, 1920)  # the images OpenPose ran on; cam02's video is a 1080-wide re-encode
 
 
@@ -50,7 +50,7 @@ def _main_person(frame: wire.Frame2D, reference: np.ndarray):
     return persons.joints[best], persons.conf[best]
 
 
-def test_a_crop_the_net_saw_mirrored_gets_its_sides_swapped_and_its_head_dropped(scene):
+def test_a_crop_the_net_saw_mirrored_gets_its_sides_swapped_and_its_head_and_hips_dropped(scene):
     image, reference = scene
     seen = reference[:, 2] > 0.3
     alone, alone_conf = _main_person(_sensor(False).process(image, 0)[0], reference)
@@ -69,7 +69,7 @@ def test_a_crop_the_net_saw_mirrored_gets_its_sides_swapped_and_its_head_dropped
     joints, conf = _main_person(frame, reference)
     swapped_error = np.linalg.norm(joints - reference[:, :2], axis=-1)
     assert np.median(swapped_error[limbs]) < 0.5 * np.median(error[limbs])      # the sides as the views know them
-    assert np.all(conf[HEAD] == 0)                                               # the head dropped ...
+    assert np.all(conf[BY_FACING] == 0)                                          # head and hips dropped ...
     face = [j for j in FACE if seen[j] and alone_conf[j] > 0]
     assert face and np.mean(error[face]) > 2 * np.median(swapped_error[limbs])  # ... where the net had the face
     assert np.all(conf[LIMBS] > 0)
