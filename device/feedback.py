@@ -13,7 +13,7 @@ from typing import NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
-from edgepose.proto.joints import FLIP
+from edgepose.proto.joints import FLIP, JOINT_INDEX
 
 from .argmax import first_argmax
 from .boxes import as_boxes, iou_rows
@@ -307,8 +307,9 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     occluded, misplaced peak is weaker) is still corrected. Raises ValueError for feedback arrays of the
     wrong shape.
     With `unflip_threshold` > 0, a crop whose net saw its person mirrored (`mirrored_crops`, joints above that
-    peak value) has its left and right channels swapped before the fusion; `Applied.detected` are the
-    detected heatmaps so corrected (read the fused joints against them).
+    peak value) has its left and right channels swapped before the fusion and the joints it placed from the
+    facing it got wrong (head and hips) dropped; `Applied.detected` are the detected heatmaps so corrected (read
+    the fused joints against them).
     """
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
@@ -332,7 +333,10 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
         mirrored = _mirrored(seen.value[ic], seen.distance2[ic, ip], amplitude > 0, unflip_threshold)
         if np.logical_or.reduce(mirrored):
             heatmaps = np.array(heatmaps, dtype=np.float32)
-            heatmaps[ic[mirrored]] = heatmaps[ic[mirrored]][:, list(FLIP)]
+            turned = ic[mirrored]
+            heatmaps[turned] = heatmaps[turned][:, list(FLIP)]
+            heatmaps[turned[:, None], _BY_FACING] = 0.0  # nor fused: absent (see `mirrored_crops`)
+            amplitude = np.where(mirrored[:, None] & _IS_BY_FACING, 0.0, amplitude)
         else:
             mirrored = None
     if protect_conf is not None and seen is not None:
@@ -381,12 +385,16 @@ class _Detection(NamedTuple):
         return distance2[rows, side], value[rows, side]
 
     def peak(self, ic: np.ndarray, mirrored: Optional[np.ndarray]) -> np.ndarray:
-        """Each detected map's peak value (N, J) after the mirrored crops' swap (what postprocess reads)."""
+        """Each detected map's peak value (N, J) after the mirrored crops' swap (what postprocess reads): their
+        joints placed by facing are dropped, zero maps (see `mirrored_crops`)."""
         if mirrored is None:
             return self.value[:, 0]
+        turned = ic[mirrored]
         side = np.zeros(len(self.value), dtype=np.intp)
-        side[ic[mirrored]] = 1
-        return self.value[np.arange(len(side)), side]
+        side[turned] = 1
+        peak = self.value[np.arange(len(side)), side]
+        peak[turned[:, None], _BY_FACING] = 0.0
+        return peak
 
 
 def _detection_against(heatmaps: np.ndarray, predicted: np.ndarray, both_sides: bool) -> _Detection:
@@ -413,6 +421,11 @@ _OWN_AND_MIRROR = _SIDES[:, _LATERAL]  # (2, L): each left or right joint and it
 # Where, in a crop's squared distances as seen and mirrored (2 J,) flat, each lateral joint's peak is compared
 # with the feedback of its own joint (its own, as seen) and of its mirror joint (the mirror's, mirrored).
 _OWN_AND_MIRROR_FLAT = np.stack([_LATERAL, len(FLIP) + _OWN_AND_MIRROR[1]])
+# The joints a net places from which way it believes the person faces: the head's (from the head's orientation) and
+# the hips (joint centres inside the pelvis, placed from its front or its back; see `mirrored_crops`).
+_BY_FACING = np.array([JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear",
+                                                      "left_hip", "right_hip")])
+_IS_BY_FACING = np.isin(np.arange(len(FLIP)), _BY_FACING)
 
 
 def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, present: np.ndarray, threshold: float,
@@ -423,7 +436,13 @@ def mirrored_crops(peaks: Tuple[np.ndarray, np.ndarray], centres: np.ndarray, pr
     each peak to the feedback of its mirror joint is below `ratio` times that to its own. A net seeing a
     person from behind can swap the sides of the whole body; the other views, through the feedback, know
     which is which. One decision per person keeps the sides consistent (fusing a mirrored detection joint by
-    joint can put both ankles on one)."""
+    joint can put both ankles on one). Such a net got the facing wrong (a front taken for a back, or the
+    reverse): its limbs' joints are where they are with the sides' names swapped, but the head's (nose, eyes,
+    ears) it placed from a head turned the wrong way round, and the hips from the pelvis seen from the wrong
+    side, so `apply_feedback` drops those rather than swapping them. On the Pose2Sim demo's cam02 (31 frames
+    its net saw mirrored) the face sat on the back of the head, 35 px off; swapped back, the ears were 27 px
+    off against 21 in the crops seen right, the hips 23 against 14 (20 px low, as BlazePose puts hips seen
+    from behind), the limbs 11 against 14."""
     positions, value = peaks
     distance2 = _distance2(positions.take(_SIDES, axis=1), centres[:, None])[:, 0]  # (N, 2, J)
     return _mirrored(value[:, None], distance2, present, threshold, ratio)

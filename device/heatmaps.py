@@ -102,6 +102,36 @@ def _snapped(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) ->
     return tables.in_map.take(peak) + tables.pixels.take(local)
 
 
+def _centroids(flat: np.ndarray, peak: np.ndarray, h: int, w: int, radius: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Per map of `flat` (M, h * w) float32 the weighted mean x, y (M, 2) in heatmap px of its (2 radius + 1)^2
+    window about `peak` (flat index into `flat`; the window moved inside the map at its borders), each pixel
+    weighted by its value less the window's lowest, and whether the window had any weight (M,) (a flat window has
+    none). (Few numpy calls: on these few values their overhead is the cost.)"""
+    m = len(flat)
+    tables = _window_tables(m, h, w, radius)
+    weight = _window_view(flat.reshape(m, h, w), tables.ky, tables.kx)[tables.origins.take(peak)].reshape(m, -1)
+    weight -= cv2.reduce(weight, 1, cv2.REDUCE_MIN)  # each window's lowest (M, 1): OpenCV's is the fast one
+    sums = np.dot(weight, _centroid_table(tables.ky, tables.kx))  # (M, 3): the weights' total, x and y moments
+    inside = sums[:, 0] > _TINY_WEIGHT
+    sums[:, 0] += _TINY
+    return _window_corners(m, h, w, radius).take(peak, axis=0) + sums[:, 1:] / sums[:, :1], inside
+
+
+@functools.lru_cache(maxsize=8)
+def _centroid_table(ky: int, kx: int) -> np.ndarray:
+    """(ky * kx, 3) float32: per window pixel 1, its column and its row in the window (`_centroids`' moments)."""
+    row, column = np.divmod(np.arange(ky * kx), kx)
+    return np.stack([np.ones(ky * kx), column, row], axis=1).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _window_corners(m: int, h: int, w: int, radius: int) -> np.ndarray:
+    """(m * h * w, 2) float64: for a peak at each flat pixel of m maps, the column and row of its window's first
+    pixel (`_window_tables`)."""
+    row, column = np.divmod(_window_tables(m, h, w, radius).in_map, w)
+    return np.stack([column, row], axis=1).astype(np.float64)
+
+
 def _window_size(size: int, window: int) -> int:
     return min(2 * window + 1, size)
 
@@ -243,7 +273,8 @@ def _detected_peak(flat: np.ndarray, known: Optional[np.ndarray]) -> np.ndarray:
 def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_threshold: float = 0.3,
                 cov_threshold: float = 0.05, cov_window: int = 15, truncation_correction: bool = True,
                 cov_scale: float = 1.0, detected: Optional[np.ndarray] = None,
-                feedback: Optional[FeedbackJoints] = None, conf_share: float = 0.5, snap_px: int = 0) -> Joints2D:
+                feedback: Optional[FeedbackJoints] = None, conf_share: float = 0.5, snap_px: int = 0,
+                centroid_px: int = 0) -> Joints2D:
     """Joints, confidences and covariances in image px from heatmaps (N, J, h, w) and their crops' heatmap ->
     image affine maps (N, 2, 3).
 
@@ -271,6 +302,10 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
     without it the published joint carries part of the backend's own prediction back as a measurement (an
     echo the backend counts twice); the mode the feedback picked (the right one of two, the limb it expects)
     stays. Joints the net does not see keep the fused peak.
+    With `centroid_px` > 0 a joint the net sees is placed at the weighted mean of the (2 centroid_px + 1)^2
+    heatmap px about its peak (`_centroids`, on the detected map when fused) instead of the quarter-pixel step:
+    at stride 4 a cell spans about 16 image px of a person 1000 px tall, and the step rounds every joint to a
+    quarter of it, where the blob's own centre of mass resolves it. The covariance stays about the stepped peak.
     """
     heatmaps = _as_heatmaps(heatmaps)
     n, j, h, w = heatmaps.shape
@@ -300,6 +335,11 @@ def postprocess(heatmaps: np.ndarray, image_from_heatmap: np.ndarray, valid_thre
         unseen = at_peak <= valid_threshold
         fb_conf = feedback.conf.reshape(n * j)
         readout = np.where(unseen, np.minimum(readout, fb_conf), readout)
+    if centroid_px > 0:
+        centre, weighed = _centroids(np.ascontiguousarray(spread, dtype=np.float32).reshape(n * j, h * w), peak,
+                                     h, w, centroid_px)
+        placed = weighed if detected is None else weighed & ~unseen
+        stepped[:2] = np.where(placed, centre.T, stepped[:2])
     maps = joint_maps(image_from_heatmap, cov_scale, "image_from_heatmap")
     if len(maps) != n:
         raise ValueError(f"image_from_heatmap must have shape ({n}, 2, 3), one affine per crop, "

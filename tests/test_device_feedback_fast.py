@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 from edgepose.device import crops as C
 from edgepose.device import feedback as F
-from edgepose.proto.joints import FLIP
+from edgepose.proto.joints import FLIP, JOINT_INDEX
 from scipy.optimize import linear_sum_assignment
 
 HW = (64, 48)
 J = 17
+DROPPED_BY_MIRROR = [JOINT_INDEX[name] for name in ("nose", "left_eye", "right_eye", "left_ear", "right_ear",
+                                                    "left_hip", "right_hip")]  # a mirrored crop's head and hips
 
 
 def _reference_agreement(peaks, maps, rows, conf, sigma_px, min_evidence=1.0):
@@ -164,7 +166,9 @@ def _check_apply_feedback(rng):
     mirrored = _reference_mirrored(peaks, centres_seen, np.ones((n, J), bool), 0.3) & (expected >= 0)
     detected = heatmaps if applied.detected is None else applied.detected
     for c in range(n):
-        np.testing.assert_array_equal(detected[c], heatmaps[c][list(FLIP)] if mirrored[c] else heatmaps[c])
+        swapped = heatmaps[c][list(FLIP)]
+        swapped[DROPPED_BY_MIRROR] = 0.0   # a mirrored crop's head and hips are dropped
+        np.testing.assert_array_equal(detected[c], swapped if mirrored[c] else heatmaps[c])
     return mirrored
 
 
@@ -198,7 +202,9 @@ def test_detected_peaks_handed_to_postprocess_and_the_protection_are_those_of_th
     maps = C.joint_maps(heatmap_from_image)
     for c in np.flatnonzero(used):
         mapped = np.matmul(rows[applied.person[c]], maps[c])[:, :2]
+        mirrored = not np.array_equal(detected[c], heatmaps[c])
         for j in range(J):
             peak = np.unravel_index(int(np.argmax(detected[c, j])), HW)[::-1]
             protected = detected[c, j].max() > 0.5 and math.hypot(*(mapped[j] - peak)) > 9.0
-            assert applied.joints.conf[c, j] == (0.0 if protected else present[applied.person[c], j])
+            absent = protected or (mirrored and j in DROPPED_BY_MIRROR)
+            assert applied.joints.conf[c, j] == (0.0 if absent else present[applied.person[c], j])
