@@ -19,7 +19,7 @@ heatmap px of the sensor's crop around the person as the unit of the sensor's di
 from typing import Any, Dict, NamedTuple, Optional
 
 import numpy as np
-from edgepose.device.feedback import heatmap_covariance
+from edgepose.device.feedback import PROTECT_SIGMAS, heatmap_covariance
 from edgepose.proto.config import parse_sensor_config
 
 from .jit import kernel
@@ -43,7 +43,6 @@ class SensorFeedbackRules(NamedTuple):
     max_age_s: float
 
 
-PROTECT_SIGMAS = 3.0    # device.feedback.apply_feedback's protect_sigmas, which the sensor runs with
 HEATMAP_ROWS = 64       # heatmap rows of the fetched pose net (BlazePose full: 64 x 64 over its crop)
 
 

@@ -282,6 +282,9 @@ def _ones(p: int, j: int) -> np.ndarray:
     return np.ones((p, j, 1))
 
 
+# How far (in `match_sigma`s) a clearly seen joint may be from its feedback before the feedback is withheld.
+PROTECT_SIGMAS = 3.0
+
 _ABSENT_ROW = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # a joint row at the origin with zero covariance
 
 
@@ -290,7 +293,7 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
                    min_iou: float = 0.4, sigma_floor: float = 1.5, sigma_cap: float = 10.0,
                    aspect: float = 0.75, scale: float = 1.25, match_sigma: Optional[float] = 3.0,
                    min_agreement: float = 0.4, protect_conf: Optional[float] = None,
-                   protect_sigmas: float = 3.0, unflip_threshold: float = 0.0) -> "Applied":
+                   protect_sigmas: float = PROTECT_SIGMAS, unflip_threshold: float = 0.0) -> "Applied":
     """Fuse feedback persons (joints, cov, conf in image px) into the heatmaps (N, J, h, w) of the crops
     (N, 4) they match; the caller has checked freshness (`fuse_feedback` does both).
 
