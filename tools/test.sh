@@ -25,6 +25,10 @@ python3 -m venv .venv
 .venv/bin/pip install -q --disable-pip-version-check -e '.[device,backend,dev,quantize]'
 export PATH="$PWD/.venv/bin:$PATH"
 
+# The backend's kernels compile on a cold cache (about a minute, backend/warmup.py) beside the downloads below;
+# pytest starts once they are cached.
+python -c "from edgepose.backend.pipeline import Pipeline; from edgepose.backend.warmup import warm_up; warm_up(Pipeline, 4)" &
+warm_up=$!
 if [ "$system_packages" = 1 ]; then tools/ci-apt-packages.sh; fi
 tools/gen_proto.sh "$(mktemp -d)"            # installs the pinned protoc into .cache/ for the generated-code drift test
 edgepose models fetch                         # real models for the real-model tests
@@ -33,6 +37,7 @@ tools/fetch-pose2sim-demo.sh                  # the public 4-camera recording fo
 tools/fetch-shelf-campus.sh ${EDGEPOSE_SHELF_CAMPUS:+--from "$EDGEPOSE_SHELF_CAMPUS"} \
   || echo "test.sh: the Shelf/Campus fixtures could not be fetched (GitHub unreachable?): their tests skip" >&2
 
+wait "$warm_up"
 echo "== Python 3.7 check of the code that runs on the board"
 vermin -t=3.7- --no-tips --violations --eval-annotations --exclude-regex '_pb2\.py$' proto device cli
 echo "== ruff"
