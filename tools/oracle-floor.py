@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 from edgepose.backend.baseline import BaselineParams, depth_weighted_dlt
+from edgepose.backend.metrics import by_class, joint_errors
 from edgepose.backend.noise_model import default_noise_model, person_size_px
 from edgepose.backend.pipeline import pipeline_from_config
 from edgepose.proto.camera import CameraRig
@@ -22,14 +23,14 @@ from edgepose.sim.oracle import best_causal_filter, truth_views, with_true_bones
 from edgepose.sim.rigs import make_rig
 from edgepose.sim.scene import simulate
 
-CLASSES = dict(JOINT_CLASSES, face=tuple(range(5)))
+FACE = list(range(5))  # nose, eyes, ears: in no class of `edgepose eval`, only in its average
+CLASSES = list(JOINT_CLASSES) + ["face"]
 
 
 def per_class(points: np.ndarray, truth: np.ndarray) -> dict:
-    error = 1e3 * np.linalg.norm(points - truth, axis=-1)
-    out = {name: float(np.nanmean(error[..., list(joints)])) for name, joints in CLASSES.items()}
-    out["average"] = float(np.nanmean(error))
-    return out
+    """MPJPE (mm) per joint class as `edgepose eval` gives it (`backend.metrics.by_class`), and of the face."""
+    errors = 1e3 * joint_errors(points, truth)
+    return dict(by_class(errors), face=float(np.nanmean(errors[..., FACE])))
 
 
 def main() -> None:
