@@ -20,6 +20,9 @@ if [ "$system_packages" = 1 ] && [ "$(id -u)" != 0 ]; then
   exit 2
 fi
 
+# Caches too stay in the checkout: pip's downloads, the backend's compiled kernels (backend/jit.py) and
+# matplotlib's font cache would otherwise land in the user's home.
+export PIP_CACHE_DIR="$PWD/.cache/pip" NUMBA_CACHE_DIR="$PWD/.cache/numba" MPLCONFIGDIR="$PWD/.cache/matplotlib"
 python3 -m venv .venv
 # quantize: ai-edge-quantizer (no tensorflow), for the int8 tests (tests/helpers_int8_models.py builds the models)
 .venv/bin/pip install -q --disable-pip-version-check -e '.[device,backend,dev,quantize]'
