@@ -5,9 +5,9 @@ the mean: with exact detections that pull alone was the backend's whole error (2
 A person's bones do not change, so the tracker learns them:
 
 - per frame, every bone whose two ends were triangulated gives a sample of its squared length,
-  |d|^2 - tr(S_d) (d the bone vector, S_d its covariance from the two ends' triangulation covariances; the
-  trace removes the bias of the squared norm: E|d|^2 = L^2 + tr S_d), weighted by the inverse variance of
-  the length along the bone, u^T S_d u;
+  |d|^2 - tr(S_d) (d the bone vector, S_d its covariance from the joints' triangulation covariances, a joint
+  shared by both ends counted once with its net weight; the trace removes the bias of the squared norm:
+  E|d|^2 = L^2 + tr S_d), weighted by the inverse variance of the length along the bone, u^T S_d u;
 - the two sides of a bone pair are pooled (people are close to symmetric: the difference is within the
   natural spread below);
 - detection errors are correlated over time (0.95 from frame to frame on the Pose2Sim recording), so
@@ -81,33 +81,42 @@ class BoneStats(NamedTuple):
 
 
 @kernel
-def _point(joints, cov, measured, ends, p, mean, packed) -> bool:
-    """Point p (a joint or a virtual mean of two) of one person: its mean (3,) and packed covariance (6,)
-    from the joints' (J, 3) and (J, 6); False unless its joints are measured."""
-    a, b = ends[p, 0], ends[p, 1]
-    if not (measured[a] and measured[b]):
-        return False
-    share = 1.0 if a == b else 0.25    # the covariance of the mean of two independent joints
+def _bone(joints, cov, measured, ends, parent, child, vector, packed) -> bool:
+    """One person's bone from point `parent` to point `child` (a joint or a virtual mean of two): its vector
+    (3,) and packed covariance (6,) from the joints' (J, 3) and (J, 6), each joint's weight in the difference
+    summed first (NECK to a shoulder is half the shoulders' difference: the shared shoulder's errors cancel
+    in part); False unless its joints are measured."""
     for e in range(3):
-        mean[e] = 0.5 * (joints[a, e] + joints[b, e])
+        vector[e] = 0.0
     for e in range(6):
-        packed[e] = share * (cov[a, e] + cov[b, e]) if a != b else cov[a, e]
+        packed[e] = 0.0
+    for i in range(4):
+        joint = ends[child, i] if i < 2 else ends[parent, i - 2]
+        if not measured[joint]:
+            return False
+        for e in range(3):
+            vector[e] += (0.5 if i < 2 else -0.5) * joints[joint, e]
+        first, weight = True, 0.0   # the joint's summed weight, counted at its first entry only
+        for k in range(4):
+            if (ends[child, k] if k < 2 else ends[parent, k - 2]) == joint:
+                first = first and k >= i
+                weight += 0.5 if k < 2 else -0.5
+        if first:
+            for e in range(6):
+                packed[e] += weight * weight * cov[joint, e]
     return True
 
 
 @kernel
 def _observe(weight, weighted, rows, joints, cov, measured, parents, children, pooled, ends, share) -> None:
     """Add each observed person's bone samples (module docstring) times `share` to its track's row."""
-    pm, pc, cm, cc, s = np.empty(3), np.empty(6), np.empty(3), np.empty(6), np.empty(6)
+    v, s = np.empty(3), np.empty(6)
     for d in range(len(rows)):
         r = rows[d]
         for b in range(len(parents)):
-            if not (_point(joints[d], cov[d], measured[d], ends, parents[b], pm, pc)
-                    and _point(joints[d], cov[d], measured[d], ends, children[b], cm, cc)):
+            if not _bone(joints[d], cov[d], measured[d], ends, parents[b], children[b], v, s):
                 continue
-            d0, d1, d2 = cm[0] - pm[0], cm[1] - pm[1], cm[2] - pm[2]
-            for e in range(6):
-                s[e] = pc[e] + cc[e]
+            d0, d1, d2 = v[0], v[1], v[2]
             squared = d0 * d0 + d1 * d1 + d2 * d2
             if not (squared > 0 and np.isfinite(squared)):
                 continue

@@ -10,7 +10,7 @@ from edgepose.backend.pipeline import pipeline_from_config
 from edgepose.backend.replay import replay
 from edgepose.backend.tracking import Tracker
 from edgepose.proto.config import parse_backend_config
-from edgepose.proto.joints import BONES, NUM_JOINTS
+from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS
 from edgepose.sim.detection_model import DetectionErrors, simulate_detections
 from edgepose.sim.rigs import make_rig
 from edgepose.sim.scene import simulate
@@ -50,12 +50,15 @@ def test_learned_lengths_approach_each_persons_true_lengths():
 
 def test_noisy_samples_are_not_biased_long():
     """|d|^2 over-estimates a squared length by the trace of its covariance: without the correction 3 cm of
-    noise per axis would make a 5 cm face bone about 8 cm long."""
+    noise per axis would make a 5 cm face bone about 8 cm long. From the neck to a shoulder (the hip centre to
+    a hip) the shoulder's errors cancel in part: the two ends' covariances summed made those 1 cm short."""
     scene = simulate((-3, -3, 3, 3), persons=2, seconds=10, fps=30, seed=5)
     last = _learn(scene, sigma_m=0.03, seed=2, learning=BoneLearning(sample_s=0.05))[-1]
     error = last.length_m - scene.bone_lengths
     assert abs(error.mean()) < 0.004
     assert np.abs(error).max() < 0.02
+    own_joint = [i for i, b in enumerate(BONES) if b.child in VIRTUAL_POINTS.get(b.parent, ())]
+    assert len(own_joint) == 4 and abs(error[:, own_joint].mean()) < 0.002
 
 
 def test_left_and_right_bones_share_one_estimate_and_unmatched_persons_get_the_population_prior():
