@@ -14,32 +14,46 @@ A person's bones do not change, so the tracker learns them:
   consecutive samples are not independent: a frame adds dt / `sample_s` of its weight (at most one), with
   `sample_s` the time between independent samples;
 - the estimate (the square root of the weighted mean, clipped to `ratio_min`..`ratio_max` of the prior)
-  is combined with the population prior as two Gaussians, and the graph's sigma adds the natural
-  spread `natural_sigma_m` of a keypoint-to-keypoint distance over poses (keypoints are not joint centres).
+  is combined with a hierarchical prior, and the graph's sigma adds the natural spread `natural_sigma_m` of
+  a keypoint-to-keypoint distance over poses (keypoints are not joint centres).
+
+The hierarchical prior: a person's bones are not independent (tall persons have long limbs), so each length
+is L_b = mean_b + sigma_b (rho s + sqrt(1 - rho^2) e_b), with one body-size factor s ~ N(0, 1) per person,
+e_b ~ N(0, 1) per bone and rho = `size_loading` (each bone's correlation with the size; two bones correlate
+at rho^2) for the limbs and the torso, 0 for the face's keypoint distances (nose, eyes, ears: head size
+follows stature weakly, and their short lengths are the noisiest samples, which would tilt s). Every learned
+bone is evidence on s; each bone's prior is then mean_b + sigma_b rho E[s], with the residual
+sigma_b sqrt(1 - rho^2) plus what is still unknown about s, so a bone seen little (a wrist behind the body)
+or for a short time learns from all others. The posterior is exact for these Gaussians: s given every
+bone's estimate (the bones' own residuals marginalised), then each bone given s and its estimate. rho = 0
+is each bone alone with its population prior.
 """
 import math
 from typing import NamedTuple
 
 import numpy as np
-from edgepose.proto.joints import BONES, FLIP, NUM_JOINTS, VIRTUAL_POINTS
+from edgepose.proto.joints import BONES, FLIP, JOINT_INDEX, NUM_JOINTS, VIRTUAL_POINTS
 
 from .jit import kernel
 from .skeleton_model import BoneLengths
 
 
 class BoneLearning(NamedTuple):
-    """Settings (config ``skeleton_model.learn_bones``, ``bone_sigma_m``, ``bone_sample_s``)."""
+    """Settings (config ``skeleton_model.learn_bones``, ``bone_sigma_m``, ``bone_sample_s``,
+    ``bone_size_loading``)."""
 
     enabled: bool = True
     natural_sigma_m: float = 0.01
     sample_s: float = 1.6
     ratio_min: float = 0.5
     ratio_max: float = 1.8
+    size_loading: float = 0.7
 
     def checked(self) -> "BoneLearning":
-        if not (self.natural_sigma_m > 0 and self.sample_s > 0 and 0 < self.ratio_min < self.ratio_max):
-            raise ValueError(f"bone learning: natural_sigma_m and sample_s must be > 0 and 0 < ratio_min < "
-                             f"ratio_max, got {self}")
+        if not (self.natural_sigma_m > 0 and self.sample_s > 0 and 0 < self.ratio_min < self.ratio_max
+                and 0 <= self.size_loading < 1):
+            raise ValueError(f"bone learning: natural_sigma_m and sample_s must be > 0, 0 < ratio_min < "
+                             f"ratio_max and 0 <= size_loading < 1, got {self}")
         return self
 
 
@@ -60,6 +74,9 @@ PRIOR_SIGMA = np.array([b.sigma_m for b in BONES])
 PARENTS = np.array([b.parent for b in BONES], dtype=np.int64)
 CHILDREN = np.array([b.child for b in BONES], dtype=np.int64)
 POOLED = _pairs()
+_FACE = [JOINT_INDEX[n] for n in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]
+# 1: the bone follows the body-size factor, 0: a face bone (module docstring)
+SIZE_LOADED = np.array([0.0 if b.parent in _FACE and b.child in _FACE else 1.0 for b in BONES])
 
 
 class BoneStats(NamedTuple):
@@ -141,29 +158,41 @@ def observe(stats: BoneStats, rows: np.ndarray, joints: np.ndarray, cov: np.ndar
 
 def estimate(stats: BoneStats, rows: np.ndarray, settings: BoneLearning) -> BoneLengths:
     """The bone priors for the skeleton model of the tracks at rows (P,) of `stats` (-1: no track, the
-    population prior): the learned length combined with the population prior, sigma including the natural
+    population prior): the learned lengths combined with the hierarchical prior, sigma including the natural
     spread (module docstring)."""
     length, sigma = _estimate(stats.weight, stats.weighted, np.ascontiguousarray(rows, dtype=np.int64), POOLED,
                               PRIOR_LENGTH, PRIOR_SIGMA, float(settings.natural_sigma_m) ** 2,
-                              float(settings.ratio_min), float(settings.ratio_max))
+                              float(settings.ratio_min), float(settings.ratio_max),
+                              settings.size_loading * SIZE_LOADED)
     return BoneLengths(length, sigma)
 
 
 @kernel
-def _estimate(weight, weighted, rows, pooled, prior_length, prior_sigma, natural2, ratio_min, ratio_max):
-    """``estimate`` row by row (a dozen numpy passes over tiny arrays otherwise, per frame set)."""
+def _estimate(weight, weighted, rows, pooled, prior_length, prior_sigma, natural2, ratio_min, ratio_max, loading):
+    """``estimate`` row by row (a dozen numpy passes over tiny arrays otherwise, per frame set): the size
+    factor's posterior from the pooled bones, then each bone's."""
     B = len(prior_length)
     length, sigma = np.empty((len(rows), B)), np.empty((len(rows), B))
+    learned, w = np.empty(B), np.zeros(B)
     for p in range(len(rows)):
+        size_info, size_sum = 1.0, 0.0
         for b in range(B):
-            prior_info = 1.0 / (prior_sigma[b] * prior_sigma[b])
-            w, learned = 0.0, prior_length[b]
-            if rows[p] >= 0 and weight[rows[p], pooled[b]] > 0:
-                w = weight[rows[p], pooled[b]]
-                squared = weighted[rows[p], pooled[b]] / w
+            w[b], learned[b] = 0.0, prior_length[b]
+            k = pooled[b]
+            if rows[p] >= 0 and weight[rows[p], k] > 0:
+                w[b] = weight[rows[p], k]
                 lo, hi = ratio_min * prior_length[b], ratio_max * prior_length[b]
-                learned = math.sqrt(min(max(squared, lo * lo), hi * hi))
-            info = prior_info + w
-            length[p, b] = (prior_length[b] * prior_info + learned * w) / info
-            sigma[p, b] = math.sqrt(1.0 / info + natural2)
+                learned[b] = math.sqrt(min(max(weighted[rows[p], k] / w[b], lo * lo), hi * hi))
+            if k == b and w[b] > 0:   # each pooled bone once: its estimate's evidence on the size factor
+                a, r2 = loading[b] * prior_sigma[b], (1.0 - loading[b] * loading[b]) * prior_sigma[b] ** 2
+                gain = w[b] / (r2 * w[b] + 1.0)     # 1 / (r2 + 1 / w)
+                size_info += a * a * gain
+                size_sum += a * gain * (learned[b] - prior_length[b])
+        size_mean, size_var = size_sum / size_info, 1.0 / size_info
+        for b in range(B):
+            a, r2 = loading[b] * prior_sigma[b], (1.0 - loading[b] * loading[b]) * prior_sigma[b] ** 2
+            info = 1.0 / r2 + w[b]
+            length[p, b] = ((prior_length[b] + a * size_mean) / r2 + learned[b] * w[b]) / info
+            spread = a / (r2 * info)            # d length / d size
+            sigma[p, b] = math.sqrt(1.0 / info + spread * spread * size_var + natural2)
     return length, sigma

@@ -196,6 +196,6 @@ def pipeline_from_config(cameras: Sequence[Camera], config: Dict[str, Any], **ov
                   track_proposals=a["track_proposals"], association_options={k: a[k] for k in ASSOCIATION_KEYS},
                   bone_learning=BoneLearning(enabled=sm["learn_bones"], natural_sigma_m=sm["bone_sigma_m"],
                                              sample_s=sm["bone_sample_s"], ratio_min=a["bone_ratio_min"],
-                                             ratio_max=a["bone_ratio_max"]))
+                                             ratio_max=a["bone_ratio_max"], size_loading=sm["bone_size_loading"]))
     kwargs.update(overrides)
     return Pipeline(cameras, **kwargs)

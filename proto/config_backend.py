@@ -112,6 +112,10 @@ BACKEND_SCHEMA = {
                               "length over poses, metres (Pose2Sim's own triangulation: 11-36 mm, noise included)"),
         "bone_sample_s": Field(1.6, number(0, 3600, low_open=True), "seconds between independent bone-length "
                                "samples: twice the detection errors' correlation time (0.8 s on Pose2Sim's OpenPose)"),
+        "bone_size_loading": Field(0.7, number(0, 1, high_open=True), "each limb and torso length's correlation "
+                                   "with one body-size factor per person, so every bone learns from all others "
+                                   "(long bones with stature: r 0.7-0.9 in Trotter & Gleser 1952's regressions; "
+                                   "the low end for keypoint distances; face bones 0); 0: each bone alone"),
         "motion_sigma_scale": Field(1.0, number(0, 100), "prior sigma grows by this x per-joint speed sigma "
                                     "(0.8-2.5 m/s) x dt; 1.0 keeps the 3D covariances honest under time-correlated "
                                     "detection errors (large_room NEES 1.4; 0.25 gave 2.9)"),

@@ -10,7 +10,7 @@ from edgepose.backend.pipeline import pipeline_from_config
 from edgepose.backend.replay import replay
 from edgepose.backend.tracking import Tracker
 from edgepose.proto.config import parse_backend_config
-from edgepose.proto.joints import BONES, NUM_JOINTS, VIRTUAL_POINTS
+from edgepose.proto.joints import BONES, JOINT_INDEX, NUM_JOINTS, VIRTUAL_POINTS
 from edgepose.sim.detection_model import DetectionErrors, simulate_detections
 from edgepose.sim.rigs import make_rig
 from edgepose.sim.scene import simulate
@@ -19,9 +19,10 @@ PRIOR = np.array([b.length_m for b in BONES])
 PERIOD_NS = 33_333_333
 
 
-def _learn(scene, sigma_m, seed, learning=BoneLearning()):
+def _learn(scene, sigma_m, seed, learning=BoneLearning(), seen=None):
     """A tracker fed the scene's joints with white Gaussian noise of sigma_m per axis (and that covariance) as
-    triangulations; returns its bone priors for the scene's persons after every frame."""
+    triangulations, only the joints `seen` (J,) bool (default all); returns its bone priors for the scene's
+    persons after every frame."""
     rng = np.random.RandomState(seed)
     tracker = Tracker(bone_learning=learning)
     cov = np.zeros(scene.joints.shape[1:3] + (6,))
@@ -30,7 +31,7 @@ def _learn(scene, sigma_m, seed, learning=BoneLearning()):
     for k, truth in enumerate(scene.joints):
         t = 10 ** 18 + k * PERIOD_NS
         joints = truth + sigma_m * rng.standard_normal(truth.shape)
-        conf = np.ones(truth.shape[:2])
+        conf = np.ones(truth.shape[:2]) if seen is None else np.tile(seen, (len(truth), 1)).astype(float)
         matches = tracker.match(t, joints, conf)
         learned.append(tracker.bones_for(matches))
         tracker.update(t, joints, cov, conf, matches=matches, triangulated=(joints, cov))
@@ -59,6 +60,41 @@ def test_noisy_samples_are_not_biased_long():
     assert np.abs(error).max() < 0.02
     own_joint = [i for i, b in enumerate(BONES) if b.child in VIRTUAL_POINTS.get(b.parent, ())]
     assert len(own_joint) == 4 and abs(error[:, own_joint].mean()) < 0.002
+
+
+def _body_error_m(learned, scene):
+    """Mean absolute error of the learned limb and torso lengths (the bones the size factor links)."""
+    body = bone_lengths.SIZE_LOADED > 0
+    return np.abs(learned.length_m - scene.bone_lengths)[:, body].mean()
+
+
+def test_a_shared_body_size_makes_short_tracks_learn_faster_than_each_bone_alone():
+    """The simulator draws each person's bones with one size factor (sim.scene.draw_bone_lengths): in the
+    first second of a track, every bone learning from all others is closer to the truth than each alone."""
+    scene = simulate((-6, -6, 6, 6), persons=12, seconds=1, fps=30, seed=7)
+    shared = _learn(scene, sigma_m=0.03, seed=1)
+    alone = _learn(scene, sigma_m=0.03, seed=1, learning=BoneLearning(size_loading=0.0))
+    for k in (1, 15, 29):
+        assert _body_error_m(shared[k], scene) < 0.95 * _body_error_m(alone[k], scene), k
+
+
+def test_bones_never_seen_follow_the_persons_size_from_the_others():
+    """Only the legs and hips measured: the arms, shoulders and torso get each person's size from the legs
+    (closer to the truth than the population's lengths, their sigma narrower), and stay at the population's
+    prior with each bone alone."""
+    scene = simulate((-6, -6, 6, 6), persons=40, seconds=1, fps=30, seed=8)
+    seen = np.zeros(NUM_JOINTS, dtype=bool)
+    seen[[JOINT_INDEX[n] for n in ("left_hip", "right_hip", "left_knee", "right_knee", "left_ankle",
+                                   "right_ankle")]] = True
+    def measured(point):
+        return seen[list(VIRTUAL_POINTS.get(point, (point,)))].all()
+    arms = np.array([not (measured(b.parent) and measured(b.child)) for b in BONES]) & (bone_lengths.SIZE_LOADED > 0)
+    shared = _learn(scene, sigma_m=0.01, seed=2, seen=seen)[-1]
+    alone = _learn(scene, sigma_m=0.01, seed=2, seen=seen, learning=BoneLearning(size_loading=0.0))[-1]
+    truth = scene.bone_lengths[:, arms]
+    assert np.abs(shared.length_m[:, arms] - truth).mean() < 0.9 * np.abs(PRIOR[arms] - truth).mean()
+    np.testing.assert_allclose(alone.length_m[:, arms], np.broadcast_to(PRIOR[arms], truth.shape))
+    assert (shared.sigma_m[:, arms] < alone.sigma_m[:, arms]).all()
 
 
 def test_left_and_right_bones_share_one_estimate_and_unmatched_persons_get_the_population_prior():
