@@ -308,12 +308,15 @@ def apply_feedback(heatmaps: np.ndarray, crops: np.ndarray, heatmap_from_image: 
     s a F) above a clear detection, so a wrong prediction (the backend's pose after a mix-up in a crowd)
     would move joints the net sees clearly onto it and keep itself alive; a joint the net is unsure of (an
     occluded, misplaced peak is weaker) is still corrected. Raises ValueError for feedback arrays of the
-    wrong shape.
+    wrong shape, and for `protect_conf` without `match_sigma` (its distance's unit).
     With `unflip_threshold` > 0, a crop whose net saw its person mirrored (`mirrored_crops`, joints above that
     peak value) has its left and right channels swapped before the fusion and the joints it placed from the
     facing it got wrong (head and hips) dropped; `Applied.detected` are the detected heatmaps so corrected (read
     the fused joints against them).
     """
+    if protect_conf is not None and match_sigma is None:
+        raise ValueError(f"feedback protection (protect_conf {protect_conf}) measures its distance in match sigmas: "
+                         "give match_sigma too, or protect_conf=None")
     n, j = heatmaps.shape[:2]
     rows, conf = present_feedback(joints, cov, conf, j)
     # Every person's joints and covariances in every crop's heatmap px (N, P, J, 5), in one product.

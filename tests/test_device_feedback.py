@@ -227,6 +227,11 @@ def test_a_crowded_crop_gets_the_feedback_of_the_person_its_net_sees_not_of_the_
     assert C.iou(crop, boxes)[0, 0] > C.iou(crop, boxes)[0, 1] >= 0.4   # the premise: A's box is the nearer
     by_box = F.apply_feedback(det, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains(), match_sigma=None)
     assert by_box.person.tolist() == [0]
+    # The protection's distance is in match sigmas: without them it is refused, with or without the mirror test.
+    for unflip in (0.0, 0.3):
+        with pytest.raises(ValueError, match="protect_conf 0.7.*match_sigma"):
+            F.apply_feedback(det, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains(), match_sigma=None,
+                             protect_conf=0.7, unflip_threshold=unflip)
     by_joints = F.apply_feedback(det, crop, heatmap_from_image, joints, cov, conf, F.FeedbackGains())
     assert by_joints.person.tolist() == [1]
     maps = C.joint_maps(heatmap_from_image)
