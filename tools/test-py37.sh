@@ -8,8 +8,14 @@
 # (ENOTSUP), and a context collected with an open socket blocks in term(). No TFLite
 # runtime wheel on PyPI builds against numpy 1.16 (Coral's 2.5 is apt-only), so the interpreter tests skip here
 # and run in the main suite. Needs a Python 3.7 (found below, or PYTHON37=/path/to/python3.7).
+#   tools/test-py37.sh [--build-only] [PYTEST ARGS...]   (--build-only: build .venv37 and stop; a later run reuses it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+build_only=0
+if [ "${1:-}" = "--build-only" ]; then
+  build_only=1
+  shift
+fi
 # The first Python 3.7 found: $PYTHON37, python3.7 on PATH, then pyenv's (PYENV_ROOT or ~/.pyenv).
 find_python37() {
   local candidate
@@ -40,6 +46,7 @@ found = {"numpy": numpy.__version__, "protobuf": google.protobuf.__version__, "P
 wanted = {"numpy": "1.16.2", "protobuf": "3.6.1", "PyYAML": "3.13", "pyzmq": "17.1.2", "OpenCV": "3.4.3"}
 assert found == wanted, found
 PY
+if [ "$build_only" = 1 ]; then exit 0; fi
 .venv37/bin/python -m pytest -q -p no:cacheprovider tests/test_proto_*.py tests/test_device_*.py tests/test_cli_core.py \
   tests/test_ops_provision.py tests/test_ops_firstboot.py tests/test_fleet_device.py tests/test_fleet_atomic.py \
   tests/test_fleet_agent.py tests/test_fault_trial.py "$@"

@@ -32,6 +32,9 @@ export PATH="$PWD/.venv/bin:$PATH"
 # pytest starts once they are cached.
 python -c "from edgepose.backend.pipeline import Pipeline; from edgepose.backend.warmup import warm_up; warm_up(Pipeline, 4)" &
 warm_up=$!
+mkdir -p .cache
+tools/test-py37.sh --build-only > .cache/venv37-build.log 2>&1 &   # the board job's venv, beside them too
+build37=$!
 if [ "$system_packages" = 1 ]; then tools/ci-apt-packages.sh; fi
 tools/gen_proto.sh "$(mktemp -d)"            # installs the pinned protoc into .cache/ for the generated-code drift test
 edgepose models fetch                         # real models for the real-model tests
@@ -48,4 +51,5 @@ ruff check --output-format concise .
 echo "== pytest"
 python -m pytest -q --durations=15 "$@"   # the slowest tests named in the log: CI should stay under 15 min
 echo "== the board's Python 3.7 / numpy 1.16"
+wait "$build37" || { cat .cache/venv37-build.log >&2; echo "test.sh: building .venv37 failed (log above)" >&2; exit 1; }
 tools/test-py37.sh
