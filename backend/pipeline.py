@@ -151,12 +151,13 @@ class Pipeline:
         times["total"] = (t - t0) * 1e3
         return StepResult(skeletons, skeletons_payload, feedback, payloads, times)
 
-
     def _without_echoes(self, detections, views: Sequence[int], frames) -> tuple:
         """The gathered detections with the weak joints (confidence at most min_conf) of the views that fused
-        feedback set to confidence 0. A sensor reports a joint its net does not see (below
+        feedback set to confidence 0. The sensor's rules put a joint its net does not see (below
         heatmap.valid_threshold) where the feedback puts it: that is our own prediction echoed, not evidence,
-        and the refinement's weak views (``Refinement.weak_min_conf``) must not count it again."""
+        and the refinement's weak views (``Refinement.weak_min_conf``) must not count it again. The replay's
+        emulation of those rules keeps such a joint's recorded confidence, so this is where it acts; a live
+        sensor publishes one only above valid_threshold, which at the defaults is also min_conf."""
         fed = np.zeros(len(self.rig), dtype=bool)
         fed[views] = [f.feedback_age_ns is not None for f in frames]
         if not fed.any() or not self.refinement.weak_min_conf < self.min_conf:

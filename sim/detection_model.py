@@ -37,7 +37,7 @@ leave-one-out robust triangulation of the other views; height = vertical extent 
   face joints missing 6-19 %, error correlation 0.89-0.93 at lag 1.
 """
 from dataclasses import asdict, dataclass, fields
-from typing import List, NamedTuple
+from typing import List, NamedTuple, Tuple
 
 import numpy as np
 from edgepose.proto.camera import Camera
@@ -246,7 +246,7 @@ def simulate_camera(camera: Camera, scene: Scene, errors: DetectionErrors, seed:
 
 
 def simulate_camera_with_truth(camera: Camera, scene: Scene, errors: DetectionErrors, seed: int,
-                               camera_index: int):
+                               camera_index: int) -> Tuple[CameraDetections, ErrorTruth]:
     """``simulate_camera``'s detections and their ``ErrorTruth`` (the same detections, bit for bit)."""
     rng = np.random.RandomState([int(seed), int(camera_index), 0xDE7])
     joints = scene.joints
