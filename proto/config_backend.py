@@ -92,7 +92,7 @@ BACKEND_SCHEMA = {
     "noise_model": {
         "size_fraction": Field(0.017, number(0, 1), "2D sigma of detections without covariances (OpenPose, VoxelPose "
                                "pickles): this fraction of the person's size in the image, px per px (default: "
-                               "edgepose fit-noise on the Pose2Sim demo, README)"),
+                               "edgepose fit-noise on the Pose2Sim demo, docs/design.md)"),
         "conf_slope": Field(0.0135, number(0, 1), "plus this fraction of the size times (1 - confidence)"),
         "floor_px": Field(1.0, number(0, 1000, low_open=True), "and at least this many pixels "
                           "(`edgepose fit-noise` fits all three)"),
