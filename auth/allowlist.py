@@ -23,7 +23,6 @@ from edgepose.proto import keys
 log = logging.getLogger(__name__)
 
 SENSORS, CONSUMERS, ADMINS = keys.ROLE_FOLDERS
-ROLES = keys.ROLE_FOLDERS
 BACKEND_ROLES = keys.BACKEND_ROLE_FOLDERS
 FLEET_ROLES = (SENSORS, ADMINS)
 # ZAP domain of each backend socket -> the roles it admits, first match wins.

@@ -5,11 +5,11 @@ from typing import Any, Dict, Optional
 import yaml
 from edgepose.proto import yaml_text
 from edgepose.proto.config_backend import STATE
+from edgepose.proto.config_common import SECURITY_MODE, logging_section
 from edgepose.proto.config_schema import (
     ConfigError,
     Field,
     apply,
-    choice,
     endpoint,
     identifier,
     number,
@@ -67,12 +67,9 @@ MERGER_SCHEMA = {
                              "lost at most this long ago near where it would be now (association.max_distance_m)"),
     },
     "output": {"jsonl": Field(None, optional(text), "also write the merged Skeletons3D as JSON lines here", True, True)},
-    "logging": {
-        "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
-        "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),
-    },
+    "logging": logging_section(),
     "security": {
-        "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, keys checked; plain: lab bench only (warns)"),
+        "mode": SECURITY_MODE,
         "secret_key": Field(STATE + "keys/merger.key_secret", text, "the merger's merger.key_secret (0600); its "
                             "merger.key goes into every zone backend's allow-list", True),
         "allowed_keys_dir": Field(STATE + "allowed", text, "folder of the consumers' public keys", True),

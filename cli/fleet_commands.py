@@ -7,8 +7,6 @@ from typing import Optional
 
 from .errors import CliError
 
-# Where the first-boot unit looks for a bundle, in order (boot partition first).
-DEFAULT_BUNDLE_PATHS = ["/boot/edgepose-bundle", "/var/lib/edgepose-bundle"]
 # The i.MX 8M's unique id as Mendel's device tree exposes it.
 SERIAL_PATH = "/sys/firmware/devicetree/base/serial-number"
 FLEET_STATE = "/var/lib/edgepose-fleet"  # edgepose-fleet.service's StateDirectory

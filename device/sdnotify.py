@@ -10,8 +10,7 @@ import logging
 import os
 import socket
 import threading
-import time
-from typing import Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Callable, Mapping, Optional
 
 log = logging.getLogger(__name__)
 
@@ -107,42 +106,6 @@ def watchdog_interval_s(environ: Optional[Mapping[str, str]] = None) -> Optional
     if value <= 0:
         return None
     return value / 2e6
-
-
-class Heartbeats:
-    """When each pipeline stage last made progress; ``healthy()`` is the watchdog's health check.
-
-    The stages call ``beat(stage)`` after each unit of work (a frame captured, an inference done, a
-    message sent). Healthy means every stage beat within ``max_age_s``; before its first beat a stage
-    counts as stalled, so a pipeline that never starts is never reported alive. Thread-safe.
-    """
-
-    def __init__(self, stages: Sequence[str] = ("capture", "inference", "send"), max_age_s: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        if not stages:
-            raise ValueError("Heartbeats needs at least one stage name")
-        if not max_age_s > 0:
-            raise ValueError(f"max_age_s must be > 0 seconds, got {max_age_s!r}")
-        self.max_age_s = max_age_s
-        self._clock = clock
-        self._last: Dict[str, Optional[float]] = {stage: None for stage in stages}
-        self._lock = threading.Lock()
-
-    def beat(self, stage: str) -> None:
-        if stage not in self._last:
-            raise KeyError(f"unknown pipeline stage {stage!r}; known: {sorted(self._last)}")
-        now = self._clock()
-        with self._lock:
-            self._last[stage] = now
-
-    def stalled(self) -> List[str]:
-        """The stages without progress within ``max_age_s`` (never-started ones included)."""
-        now = self._clock()
-        with self._lock:
-            return [s for s, t in self._last.items() if t is None or now - t > self.max_age_s]
-
-    def healthy(self) -> bool:
-        return not self.stalled()
 
 
 class WatchdogPinger:

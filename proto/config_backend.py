@@ -1,6 +1,7 @@
 """The backend's config: every key, its default (DESIGN.md section 5) and its check."""
 from typing import Any, Dict, Optional
 
+from .config_common import SECURITY_MODE, logging_section
 from .config_schema import Field, boolean, choice, endpoint, number, optional, positive_int, text
 from .topics import FEEDBACK_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT
 
@@ -135,12 +136,9 @@ BACKEND_SCHEMA = {
     "output": {"jsonl": Field(None, optional(text), "also write Skeletons3D as JSON lines to this file", True, True),
                "mcap": Field(None, optional(text), "record the session (every Frame2D received, Feedback2D and "
                              "Skeletons3D sent) to this MCAP file; `edgepose replay --mcap` runs it again", True, True)},
-    "logging": {
-        "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
-        "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),
-    },
+    "logging": logging_section(),
     "security": {
-        "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, keys checked; plain: lab bench only (warns)"),
+        "mode": SECURITY_MODE,
         "secret_key": Field(STATE + "keys/backend.key_secret", text, "the backend's backend.key_secret (0600)", True),
         "allowed_keys_dir": Field(STATE + "allowed", text, "allow-list: sensors/ID.key (frames as ID, feedback of ID) "
                                   "and consumers/NAME.key (skeletons, all feedback)", True),

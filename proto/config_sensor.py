@@ -1,6 +1,7 @@
 """The sensor's config: every key, its default (the reference values of DESIGN.md section 5) and its check."""
 from typing import Any, Dict, Optional
 
+from .config_common import SECURITY_MODE, logging_section
 from .config_schema import (
     Field,
     boolean,
@@ -120,12 +121,9 @@ SENSOR_SCHEMA = {
         "max_offset_ms": Field(5.0, number(0, 10000, low_open=True),
                                "chrony offset beyond which the clock counts as unsynchronised (frames flagged)"),
     },
-    "logging": {
-        "level": Field("INFO", choice("DEBUG", "INFO", "WARNING", "ERROR"), "log level"),
-        "interval_s": Field(5.0, number(0, 3600, low_open=True), "seconds between statistics lines"),
-    },
+    "logging": logging_section(),
     "security": {
-        "mode": Field("curve", choice("curve", "plain"), "curve: encrypted, keys checked; plain: lab bench only (warns)"),
+        "mode": SECURITY_MODE,
         "secret_key": Field(None, optional(text),
                             "this sensor's ID.key_secret (0600); null: /var/lib/edgepose/keys/<sensor.id>.key_secret", True),
         "backend_public_key": Field(KEYS + "backend.key", text, "the backend's public key (frames, feedback)", True),

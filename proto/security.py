@@ -19,7 +19,6 @@ log = logging.getLogger(__name__)
 
 CURVE = "curve"
 PLAIN = "plain"
-MODES = (CURVE, PLAIN)
 KEYS_DIR = "/var/lib/edgepose/keys"   # where provisioning puts a board's keys (cli/provision.py)
 
 

@@ -6,7 +6,7 @@ import tempfile
 import threading
 
 import pytest
-from edgepose.device.sdnotify import Heartbeats, Notifier, WatchdogPinger, watchdog_interval_s
+from edgepose.device.sdnotify import Notifier, WatchdogPinger, watchdog_interval_s
 
 
 @pytest.fixture
@@ -114,35 +114,3 @@ def test_raising_health_check_counts_as_stalled(listener):
     assert drain(sock) == []
     with pytest.raises(ValueError, match="interval_s"):
         WatchdogPinger(Notifier({}), broken, interval_s=0)
-
-
-def test_heartbeats_need_every_stage_recently():
-    now = [100.0]
-    beats = Heartbeats(("capture", "inference", "send"), max_age_s=2.0, clock=lambda: now[0])
-    assert not beats.healthy() and beats.stalled() == ["capture", "inference", "send"]
-    for stage in ("capture", "inference", "send"):
-        beats.beat(stage)
-    assert beats.healthy()
-    now[0] += 1.5
-    beats.beat("capture")
-    beats.beat("send")
-    now[0] += 1.0  # inference last beat 2.5 s ago: the TPU hangs, capture and sending go on
-    assert beats.stalled() == ["inference"] and not beats.healthy()
-    with pytest.raises(KeyError, match="unknown pipeline stage 'detect'"):
-        beats.beat("detect")
-    with pytest.raises(ValueError, match="max_age_s"):
-        Heartbeats(max_age_s=0)
-
-
-def test_pinger_on_heartbeats_stops_when_inference_stalls(listener):
-    """The wiring the app uses: the pinger asks Heartbeats; a stalled stage stops the pings."""
-    sock, path = listener
-    beats = Heartbeats(("capture", "inference", "send"), max_age_s=0.2)
-    pinger = WatchdogPinger(Notifier({"NOTIFY_SOCKET": path}), beats.healthy, interval_s=0.01)
-    for stage in ("capture", "inference", "send"):
-        beats.beat(stage)
-    assert pinger.tick() and drain(sock) == ["WATCHDOG=1"]
-    threading.Event().wait(0.3)
-    beats.beat("capture")
-    beats.beat("send")
-    assert not pinger.tick() and drain(sock) == []
