@@ -134,10 +134,10 @@ class BackendService:
             rate = (st.received - self._received.get(sid, 0)) / seconds
             self._received[sid] = st.received
             log.info("sensor %s: %.1f msg/s%s; used %d dropped %d (left_out %d superseded %d) late %d duplicate %d "
-                     "out_of_order %d future %d wrong_size %d timeouts %d; mean skew %.1f ms, max %.1f ms; clock "
+                     "out_of_order %d future %d wrong_size %d timeouts %d rejoins %d; mean skew %.1f ms, max %.1f ms; clock "
                      "offset %s", sid, rate, "" if sid in active else " (silent)", st.used, st.dropped, st.left_out,
                      st.superseded, st.late, st.duplicate, st.out_of_order, st.future, st.wrong_size, st.timeouts,
-                     st.mean_skew_ms, st.skew_max_ns / 1e6,
+                     st.rejoins, st.mean_skew_ms, st.skew_max_ns / 1e6,
                      "?" if st.clock_offset_ms is None else "%+.1f ms" % st.clock_offset_ms)
         new = {sid: n for sid, n in self.sync.unknown.items() if n > self._unknown_logged.get(sid, 0)}
         if new:

@@ -72,10 +72,13 @@ class Stats:
         return figures
 
 
-def _counters(stats: Stats, source: LatestFrameSource, sender: FanOutSender,
-              receiver: Optional[FeedbackSources], clock: Optional[ClockWatch] = None) -> Dict[str, object]:
+def _counters(stats: Stats, source: LatestFrameSource, sender: FanOutSender, receiver: Optional[FeedbackSources],
+              clock: Optional[ClockWatch], tracker: CropTracker) -> Dict[str, object]:
+    """The sensor's running totals for its statistics line (`redetections`: crops that degenerated and asked
+    for the detector before its period, since the pipeline was last built)."""
     counters = {
         "frames": stats.frames, "sent": sender.sent, "send_dropped": sender.dropped,
+        "redetections": tracker.redetections,
         "encode_errors": stats.encode_errors, "source_dropped": source.dropped,
         "source_invalid": source.invalid,
         "source_losses": source.losses, "source_open_failures": source.open_failures,
@@ -152,7 +155,7 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                     break
             if heartbeat[0] >= next_log:
                 next_log += agent.running["logging"]["interval_s"] if agent is not None else log_interval_s
-                figures, counters = stats.report(), _counters(stats, source, sender, receiver, clock)
+                figures, counters = stats.report(), _counters(stats, source, sender, receiver, clock, slot[0].tracker)
                 clock_text = "" if clock is None else ", " + clock.refresh().describe()
                 log.info("sensor %s: %s %s%s", sensor_id, figures, counters, clock_text)
                 notifier.status(f"{figures['fps']} fps, sent {counters['sent']}, dropped "
@@ -184,7 +187,7 @@ def run_sensor(pipeline_factory: Callable[[object, object, int], SensorPipeline]
                 sock.close()
         context.close()
         notifier.close()
-    final = _counters(stats, source, sender, receiver, clock) if sender is not None else {"frames": 0}
+    final = _counters(stats, source, sender, receiver, clock, slot[0].tracker) if sender is not None else {"frames": 0}
     if agent is not None:
         final["restart"] = agent.exit_requested
         final["config_version"] = agent.running["version"]

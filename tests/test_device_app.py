@@ -275,6 +275,7 @@ def test_device_run_pushes_valid_frame2d(tmp_path, pull):
     counters, _ = finish(sensor)
     assert counters["frames"] == 12 and counters["sent"] == len(received) and len(received) >= 10
     assert counters["send_dropped"] == 12 - counters["sent"]
+    assert isinstance(counters["redetections"], int)  # the tracker's count reaches the statistics line
     models = models_config()
     expected_id = model_set_id([models["detector"]["cpu"], models["pose"]["cpu"]])
     seqs = [f.seq for f in received]
