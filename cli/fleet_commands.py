@@ -166,7 +166,7 @@ def _backend_key(socket_security, backend, override):
 
 
 def _fleet_request(args, message):
-    from edgepose.fleet import server as fleet
+    from edgepose.fleet import requests as fleet
     from edgepose.proto import keys, security
 
     socket_security = _security(args, "admin")

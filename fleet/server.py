@@ -9,16 +9,13 @@ TCP): push, status, rollback. In plain mode the sensors' ROUTER binds loopback u
 The state folder holds, atomically written, `sensors/ID.json` (history of offered configs with their
 acks) and `all.json` (the config for all, given to sensors that show up later).
 """
-import itertools
 import json
 import logging
 import os
-import re
 import threading
 import time
 from typing import Any, Dict, List, Optional, Sequence
 
-import yaml
 import zmq
 from edgepose.auth import allowlist
 from edgepose.auth.authenticator import Authenticator
@@ -26,11 +23,13 @@ from edgepose.backend.receipts import RECEIPT_INTERVAL_S
 from edgepose.device.reconnect import ABSENT, HealingSocket
 from edgepose.device.sender import connect_socket
 from edgepose.proto import edgepose_pb2 as pb
-from edgepose.proto import files, security, topics, yaml_text
-from edgepose.proto.config import MAX_CONFIG_BYTES, ConfigError, parse_sensor_config
-from edgepose.proto.config_schema import config_version, identifier
-from edgepose.proto.files import text_sha256 as sha256_text
+from edgepose.proto import security, topics
+from edgepose.proto.config import MAX_CONFIG_BYTES
+from edgepose.proto.config_schema import identifier
 from google.protobuf.message import DecodeError
+
+from .desired import FleetState, file_version, render_offer
+from .requests import ADMIN_ENDPOINT, FleetError, operator_endpoint, parse_request, require
 
 log = logging.getLogger(__name__)
 
@@ -40,134 +39,10 @@ SILENT_AFTER_S = 3 * RECEIPT_INTERVAL_S   # a backend whose receipts stopped thi
 SENSORS_DOMAIN, ADMIN_DOMAIN = "sensors", "admin"
 ALLOWED = "allowed"    # STATE/allowed/{sensors,admins}/NAME.key: who may talk to the fleet, per role
 OLD_ADMINS = "admins"  # STATE/admins/: the operators' folder of before the role layout (`edgepose keys migrate`)
-ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
-PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
-# Admin requests are flat JSON objects; deeper nesting is refused before parsing (json recurses per level).
-MAX_REQUEST_DEPTH = 8
 # Plain mode cannot tell a sensor from a scanner: at most this many ids without state are tracked in memory.
 MAX_UNPROVISIONED = 256
-_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
-_JSON_BRACKET = re.compile(r"[\[\]{}]")
 RESULTS = {pb.ConfigAck.APPLIED: "APPLIED", pb.ConfigAck.REJECTED: "REJECTED",
            pb.ConfigAck.ROLLED_BACK: "ROLLED_BACK"}
-
-
-class FleetError(ValueError):
-    """A push or rollback that cannot be done; the message says why and what to do."""
-
-
-def operator_endpoint(endpoint: str, state_dir: str, plain: bool) -> str:
-    """The operators' endpoint: as given in curve mode (CURVE with the admins' allow-list authenticates);
-    in plain mode, where nothing authenticates a TCP client, the default becomes the owner-only
-    `ipc://STATE/admin.sock` and any other TCP endpoint is refused."""
-    if not plain or endpoint.startswith("ipc://"):
-        return endpoint
-    if endpoint == ADMIN_ENDPOINT:
-        return "ipc://" + os.path.join(os.path.abspath(state_dir), PLAIN_ADMIN_SOCKET)
-    raise FleetError("admin endpoint %r: in plain mode nothing authenticates operators over TCP; use "
-                     "ipc://PATH (a socket file only its owner may open) or leave the default" % endpoint)
-
-
-def json_depth(text: str) -> int:
-    """How deeply arrays and objects nest in JSON `text` (brackets inside strings do not count)."""
-    brackets = _JSON_BRACKET.findall(_JSON_STRING.sub("", text))
-    return max(itertools.accumulate(1 if b in "[{" else -1 for b in brackets), default=0)
-
-
-def parse_request(data: bytes) -> Dict[str, Any]:
-    """An operator request: a JSON object nested at most MAX_REQUEST_DEPTH deep; FleetError names the fault."""
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise FleetError("a request is UTF-8 JSON: %s" % exc)
-    depth = json_depth(text)
-    if depth > MAX_REQUEST_DEPTH:
-        raise FleetError("a request nests %d deep, more than the %d allowed: send a flat JSON object such as "
-                         '{"cmd": "status"}' % (depth, MAX_REQUEST_DEPTH))
-    try:
-        request = json.loads(text)
-    except ValueError as exc:
-        raise FleetError("a request is JSON: %s" % exc)
-    if not isinstance(request, dict):
-        raise FleetError("a request is a JSON object, got %s" % type(request).__name__)
-    return request
-
-
-def _require(value: Any, kind: type, what: str) -> None:
-    if not isinstance(value, kind):
-        raise FleetError("%s: expected %s, got %s %.40r" % (what, kind.__name__, type(value).__name__, value))
-
-
-def render_offer(text: str, sensor_id: str, version: int) -> str:
-    """The YAML a sensor gets: `text` with its `sensor.id` and `version` set, validated like config check."""
-    try:
-        doc = yaml_text.load(text)
-    except (yaml.YAMLError, yaml_text.YamlLimitError) as exc:
-        raise FleetError("not valid YAML: %s" % exc)
-    if doc is None:
-        doc = {}
-    if not isinstance(doc, dict):
-        raise FleetError("the config must be a mapping of keys, got %s" % type(doc).__name__)
-    sensor = doc.get("sensor") or {}
-    if not isinstance(sensor, dict):
-        raise FleetError("sensor: expected a mapping such as {id: cam1}")
-    if sensor.get("id", sensor_id) != sensor_id:
-        raise FleetError("sensor.id %r in the file is not the target sensor %r: drop sensor.id from the file"
-                         % (sensor.get("id"), sensor_id))
-    doc = dict(doc, version=version, sensor=dict(sensor, id=sensor_id))
-    rendered = yaml_text.dump(doc, default_flow_style=False)
-    try:
-        parse_sensor_config(rendered, "config for %s v%d" % (sensor_id, version))
-    except ConfigError as exc:
-        raise FleetError(str(exc))
-    return rendered
-
-
-class FleetState:
-    """The desired configs and their history, persisted in `folder` (each change written atomically)."""
-
-    def __init__(self, folder: str):
-        self.folder = folder
-        os.makedirs(os.path.join(folder, "sensors"), exist_ok=True)
-        self.history: Dict[str, List[Dict[str, Any]]] = {}
-        for name in sorted(os.listdir(os.path.join(folder, "sensors"))):
-            if name.endswith(".json"):
-                self.history[name[:-5]] = self._load(os.path.join(folder, "sensors", name))["history"]
-        all_path = os.path.join(folder, "all.json")
-        self.all: Optional[Dict[str, Any]] = self._load(all_path) if os.path.exists(all_path) else None
-
-    @staticmethod
-    def _load(path: str) -> Dict[str, Any]:
-        with open(path) as handle:
-            return json.load(handle)
-
-    def _save(self, sensor_id: str) -> None:
-        files.write_atomic(os.path.join(self.folder, "sensors", sensor_id + ".json"),
-                           json.dumps({"history": self.history[sensor_id]}, indent=1).encode("utf-8"))
-
-    def desired(self, sensor_id: str) -> Optional[Dict[str, Any]]:
-        entries = self.history.get(sensor_id)
-        return entries[-1] if entries else None
-
-    def add(self, sensor_id: str, text: str, version: int, origin: str) -> Dict[str, Any]:
-        entry = {"version": version, "yaml": text, "sha256": sha256_text(text), "origin": origin,
-                 "pushed_ns": time.time_ns(), "result": None, "error": ""}
-        self.history.setdefault(sensor_id, []).append(entry)
-        self._save(sensor_id)
-        return entry
-
-    def record_ack(self, sensor_id: str, version: int, result: str, error: str) -> bool:
-        """Record the ack of an offered version; False when no such version was offered."""
-        for entry in reversed(self.history.get(sensor_id, [])):
-            if entry["version"] == version:
-                entry["result"], entry["error"] = result, error
-                self._save(sensor_id)
-                return True
-        return False
-
-    def set_all(self, text: str, version: int) -> None:
-        self.all = {"version": version, "yaml": text}
-        files.write_atomic(os.path.join(self.folder, "all.json"), json.dumps(self.all).encode("utf-8"))
 
 
 class FleetServer:
@@ -546,10 +421,10 @@ class FleetServer:
 
     def push(self, yaml_text: str, sensor: Optional[str] = None, to_all: bool = False) -> Dict[str, Any]:
         """Make `yaml_text` the desired config of one sensor or of all; returns the versions given."""
-        _require(yaml_text, str, "push: yaml_text (the config file's text)")
-        _require(to_all, bool, "push: to_all")
+        require(yaml_text, str, "push: yaml_text (the config file's text)")
+        require(to_all, bool, "push: to_all")
         if sensor is not None:
-            _require(sensor, str, "push: sensor")
+            require(sensor, str, "push: sensor")
             if identifier(sensor) is not None:
                 raise FleetError("push: sensor %r is not a sensor id (%s)" % (sensor[:70], identifier(sensor)))
         if (sensor is None) == (not to_all):
@@ -558,7 +433,7 @@ class FleetServer:
             raise FleetError("the config is %d bytes, larger than the %d allowed"
                              % (len(yaml_text.encode("utf-8")), MAX_CONFIG_BYTES))
         targets = [sensor] if sensor is not None else self._provisioned_known()
-        asked = _file_version(yaml_text)
+        asked = file_version(yaml_text)
         base = max([self._base_version(sid) for sid in targets] + [self.state.all["version"] if to_all and
                                                                    self.state.all else 0])
         if asked is not None and asked <= base:
@@ -576,7 +451,7 @@ class FleetServer:
 
     def rollback(self, sensor: str) -> Dict[str, Any]:
         """Offer again, as a new version, the config applied before the one the sensor runs now."""
-        _require(sensor, str, "rollback: sensor")
+        require(sensor, str, "rollback: sensor")
         history = self.state.history.get(sensor)
         if not history:
             raise FleetError("sensor %r has no config history here: push one first" % sensor)
@@ -637,37 +512,3 @@ def _provisioning(hello: Any) -> Optional[Dict[str, Any]]:
     status = hello.provisioning
     return {"state": status.state, "step": status.step, "error": status.error, "fix": status.fix,
             "updated_ns": status.updated_ns or None}
-
-
-def _file_version(text: str) -> Optional[int]:
-    try:
-        doc = yaml_text.load(text)
-    except (yaml.YAMLError, yaml_text.YamlLimitError) as exc:
-        raise FleetError("not valid YAML: %s" % exc)
-    version = doc.get("version") if isinstance(doc, dict) else None
-    if version is not None and config_version(version) is not None:
-        raise FleetError("version: %s, got %r" % (config_version(version), version))
-    return version
-
-
-def request(endpoint: str, message: Dict[str, Any], socket_security: security.SocketSecurity,
-            fleet_key: Optional[bytes], timeout_s: float = 5.0) -> Dict[str, Any]:
-    """One operator request to a serving fleet (REQ over CURVE); the reply, or FleetError with the reason."""
-    context = zmq.Context()
-    sock = context.socket(zmq.REQ)
-    try:
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.MAXMSGSIZE, 16 * 1024 * 1024)
-        security.secure_client(sock, socket_security, fleet_key)
-        sock.connect(endpoint)
-        sock.send(json.dumps(message).encode("utf-8"))
-        if not sock.poll(int(timeout_s * 1000)):
-            raise FleetError("no answer from the fleet at %s within %g s: is `edgepose fleet serve` running, and "
-                             "is this key in its admins folder?" % (endpoint, timeout_s))
-        reply = json.loads(sock.recv().decode("utf-8"))
-    finally:
-        sock.close(0)
-        context.term()
-    if not reply.get("ok"):
-        raise FleetError(reply.get("error", "the fleet refused the request"))
-    return reply

@@ -123,7 +123,7 @@ class Fleet:
 
     def reply(self):
         """The status reply (sensors, backend), asked in-process as `edgepose fleet status` asks it."""
-        from edgepose.fleet.server import request
+        from edgepose.fleet.requests import request
 
         operator = security.load_security(security.CURVE, os.path.join(self.site.state, "keys", "admin.key_secret"),
                                           "operator")

@@ -10,7 +10,8 @@ import time
 import pytest
 import zmq
 from edgepose.backend.receiver import Receiver
-from edgepose.fleet.server import MAX_UNPROVISIONED, FleetError, FleetServer
+from edgepose.fleet.requests import FleetError
+from edgepose.fleet.server import MAX_UNPROVISIONED, FleetServer
 from edgepose.proto import edgepose_pb2 as pb
 from edgepose.proto import topics, wire
 

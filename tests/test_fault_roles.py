@@ -216,7 +216,8 @@ def test_keys_allow_and_revoke_write_the_role_binding(site, tmp_path):
 def test_an_operator_key_removed_from_the_fleet_is_refused_without_restart(site):
     import threading
 
-    from edgepose.fleet.server import FleetError, FleetServer, request
+    from edgepose.fleet.requests import FleetError, request
+    from edgepose.fleet.server import FleetServer
 
     fleet_sec = security.load_security(security.CURVE, os.path.join(site.state, "keys", "fleet.key_secret"), "fleet")
     server = FleetServer(site.state, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", fleet_sec, site.fleet_allowed(),
