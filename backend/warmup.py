@@ -7,6 +7,7 @@ kernel of the usual path first. Kernels compile by argument types, not values, s
 the real rig: a ring of as many cameras with two walking persons exercises association, triangulation,
 the skeleton model, tracking (tracks published after `min_hits`) and the feedback reprojection.
 """
+import glob
 import logging
 import os
 import time
@@ -22,16 +23,25 @@ from .synthetic import frame_set, ring_rig, walking_persons
 
 log = logging.getLogger(__name__)
 
+# The cache index of one kernel that only the fusion step compiles: without it the cache is cold for the pipeline,
+# whatever else (a replay's reader process) has compiled into it already.
+_ASSOCIATE_INDEX = "association._associate-*.nbi"
+
+
+def kernels_cached() -> bool:
+    """Whether the fusion step's kernels are in the on-disk cache (`backend.jit`): False on a cold cache, where
+    the first frame set would compile them for about a minute."""
+    return bool(glob.glob(os.path.join(glob.escape(numba.config.CACHE_DIR), "**", _ASSOCIATE_INDEX), recursive=True))
+
 
 def warm_up(make_pipeline: Callable[[Sequence[Camera]], Pipeline], cameras: int, *, frames: int = 8,
             fps: float = 30.0) -> float:
     """Run `frames` steps of ``make_pipeline(rig)`` (built like the real one, discarded after) on a synthetic
     ring of `cameras` cameras; returns the seconds it took (compiling, on a cold cache)."""
     started = time.monotonic()
-    cache = numba.config.CACHE_DIR
-    if not os.path.isdir(cache) or not os.listdir(cache):
+    if not kernels_cached():
         log.warning("backend: compiling the fusion kernels (the first run on this machine or after an upgrade: "
-                    "about a minute; cached in %s after that)", cache)
+                    "about a minute; cached in %s after that)", numba.config.CACHE_DIR)
     rig = ring_rig(max(2, cameras))
     pipeline = make_pipeline(rig)
     truth = walking_persons(2, frames, fps=fps, seed=0)

@@ -37,3 +37,18 @@ def test_a_step_after_the_warm_up_compiles_nothing_new():
     done = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=170)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split("\n")[0] == "True 3 []", done.stdout
+
+
+def test_the_cache_counts_as_warm_only_with_the_fusion_kernels_in_it(tmp_path, monkeypatch):
+    """A cache that holds other kernels only (what a replay's reader process compiled first) is cold for the
+    pipeline: the warm-up still says it compiles."""
+    import numba
+    from edgepose.backend.warmup import kernels_cached
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path))
+    folder = tmp_path / "backend_0123"
+    folder.mkdir()
+    (folder / "camera_kernels.undistort-40.py311.nbi").write_bytes(b"")
+    assert not kernels_cached()
+    (folder / "association._associate-324.py311.nbi").write_bytes(b"")
+    assert kernels_cached()
