@@ -29,6 +29,7 @@ from .pipeline import Pipeline, StepResult, pipeline_from_config, single_threade
 from .progress import Progress
 from .replay import EPOCH_NS
 from .sync import FrameSet
+from .warmup import warmed
 
 log = logging.getLogger(__name__)
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
@@ -225,8 +226,8 @@ def replay_to_jsonl(path: str, cameras: Sequence[Camera], videos: Dict[str, Vide
     if skeleton_model is not None:
         overrides["skeleton_model"] = skeleton_model
     single_threaded_blas()
-    pipeline = pipeline_from_config([c for c in cameras if c.name in videos], backend_config, feedback=feedback,
-                                    default_delay_s=1.0 / fps, **overrides)
+    pipeline = warmed(lambda rig: pipeline_from_config(rig, backend_config, feedback=feedback, default_delay_s=1.0 / fps,
+                                                       **overrides), [c for c in cameras if c.name in videos])
     sensors = sensor_pipelines(list(videos), dict(sensor_config, feedback=dict(sensor_config["feedback"],
                                                                                enabled=feedback)))
     writer = JsonlWriter(path)

@@ -55,3 +55,11 @@ def warm_up(make_pipeline: Callable[[Sequence[Camera]], Pipeline], cameras: int,
     log.log(logging.INFO if seconds >= 1.0 else logging.DEBUG,
             "backend: kernels ready in %.1f s (compiled on the first run on this machine, then cached)", seconds)
     return seconds
+
+
+def warmed(make_pipeline: Callable[[Sequence[Camera]], Pipeline], cameras: Sequence[Camera]) -> Pipeline:
+    """`make_pipeline(cameras)`, the kernels compiled first by `warm_up` where the cache is cold (it says so:
+    about a minute), so that a replay's progress and its cost per frame do not carry the compilation."""
+    if not kernels_cached():
+        warm_up(make_pipeline, len(cameras))
+    return make_pipeline(cameras)

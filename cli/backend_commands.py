@@ -157,16 +157,6 @@ def load_recording(args, cameras, config):
     return Recording(frames=list(source), mapping=source.mapping)
 
 
-def warmed_pipeline(make_pipeline, cameras):
-    """`make_pipeline(cameras)`, the backend's kernels compiled first where the cache is cold (`backend.warmup`
-    says so: about a minute), so that a replay's progress and its cost per frame do not carry the compilation."""
-    from edgepose.backend.warmup import kernels_cached, warm_up
-
-    if not kernels_cached():
-        warm_up(make_pipeline, len(cameras))
-    return make_pipeline(cameras)
-
-
 def replay_costs_json(costs, reader, wall_s: float, cpu_s: float) -> dict:
     """What a replayed frame cost, in ms: the wall time and the main thread's CPU time of the loop, each
     stage's wall time (the fusion step and the replay's own), and the reader's time (hidden when it runs
@@ -203,6 +193,7 @@ def replay_mcap_command(args) -> int:
         read_attachments,
     )
     from edgepose.backend.replay import ReplayCosts
+    from edgepose.backend.warmup import warmed
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
@@ -231,7 +222,7 @@ def replay_mcap_command(args) -> int:
             overrides["feedback"] = False
         if args.no_skeleton_model:
             overrides["skeleton_model"] = False
-        pipeline = warmed_pipeline(lambda rig: pipeline_from_config(rig, config, **overrides), cameras)
+        pipeline = warmed(lambda rig: pipeline_from_config(rig, config, **overrides), cameras)
         writer = BackgroundJsonlWriter(args.out)
     except (ConfigError, RecordingError, ValueError) as error:
         raise CliError(str(error)) from None
@@ -328,6 +319,7 @@ def replay_command(args) -> int:
     from edgepose.backend.progress import Progress
     from edgepose.backend.read_ahead import ReadAhead
     from edgepose.backend.replay import ReplayCosts, replay
+    from edgepose.backend.warmup import warmed
     from edgepose.proto.calibration import load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config, parse_backend_config
     try:
@@ -341,7 +333,7 @@ def replay_command(args) -> int:
             overrides["skeleton_model"] = False
         reader = ReadAhead(source, len(source), kind=args.reader)   # reads while the pipeline is made
         single_threaded_blas()
-        pipeline = warmed_pipeline(lambda rig: pipeline_from_config(rig, config, feedback=not args.no_feedback,
+        pipeline = warmed(lambda rig: pipeline_from_config(rig, config, feedback=not args.no_feedback,
                                                                     default_delay_s=1.0 / args.fps, encode=False,
                                                                     **overrides), cameras)
         writer = BackgroundJsonlWriter(args.out)
