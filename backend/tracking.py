@@ -1,7 +1,8 @@
 """Person tracking over frame sets (norfair style: distances, matching and track bookkeeping as small
 functions). Persistent ids: Hungarian assignment on the mean joint distance between each track's
 constant-velocity prediction and each 3D person, normalised per joint by a velocity sigma x dt, gated in
-metres; tracks are published after `min_hits` observations, live `max_age_s` unobserved, tracks that land
+metres (the persons and tracks that leaves unmatched then within a gate that widens with the time a track
+is unseen, ``reacquire``); tracks are published after `min_hits` observations, live `max_age_s` unobserved, tracks that land
 on the same person are merged (the older id stays), and ids are never reused.
 
 The numbers are compiled kernels over the tracks' stacked histories (``History``): prediction, distances,
@@ -84,20 +85,59 @@ def _track_costs(times, history_joints, history_conf, cov, seen, time_ns, frames
     """What Tracker.match weighs, in one compiled call: the tracks' predictions at time_ns (``extrapolate``,
     with the motion prior's covariance: growth_sigma, no extra noise), their scaled mean joint distances to the
     persons (joints (D, J, 3), conf (D, J)) over every joint the track has measured, the pairs within the
-    gate (plain distance <= gate_m) and, where those are disjoint, the assignment (``_disjoint_pairs``).
-    The scale of joint j of a track unobserved for dt seconds is sqrt(floor_m^2 + (speed_sigma[j] dt)^2) m."""
+    gate (plain distance <= gate_m), where those are disjoint the assignment (``_disjoint_pairs``), and the
+    pairs within the re-acquisition gate (plain distance <= the mean over the shared joints of
+    sqrt(gate_m^2 + (speed_sigma[j] dt)^2)). The scale of joint j of a track unobserved for dt seconds is
+    sqrt(floor_m^2 + (speed_sigma[j] dt)^2) m."""
     mean, grown, predicted_conf = extrapolate(times, history_joints, history_conf, cov, time_ns, time_ns, frames,
                                               0.0, growth_sigma, max_unseen_ns)
     T, J = predicted_conf.shape
-    scale = np.empty((T, J))
+    scale, widened = np.empty((T, J)), np.empty((T, J))
     for i in range(T):
         dt = max(time_ns - seen[i], 0) * 1e-9
         for j in range(J):
             scale[i, j] = np.hypot(floor_m, speed_sigma[j] * dt)
-    plain, scaled = _mean_joint_distances(mean, np.ascontiguousarray(history_conf[:, -1]), joints, conf, scale)
+            widened[i, j] = np.hypot(gate_m, speed_sigma[j] * dt)
+    measured = np.ascontiguousarray(history_conf[:, -1])
+    plain, scaled = _mean_joint_distances(mean, measured, joints, conf, scale)
     allowed = plain <= gate_m
+    reachable = np.isfinite(plain) & (plain <= _shared_means(measured, conf, widened))   # inf: no joint shared
     assigned, unambiguous = _disjoint_pairs(allowed)
-    return mean, grown, predicted_conf, scaled, allowed, assigned, unambiguous
+    return mean, grown, predicted_conf, scaled, allowed, assigned, unambiguous, reachable
+
+
+@kernel
+def _shared_means(a_conf, b_conf, values):
+    """(A, D) the mean of values (A, J) over the joints seen in both a (A, J) and b (D, J); inf where none."""
+    A, J = a_conf.shape
+    out = np.full((A, len(b_conf)), np.inf)
+    for i in range(A):
+        for k in range(len(b_conf)):
+            total, count = 0.0, 0
+            for j in range(J):
+                if a_conf[i, j] > 0 and b_conf[k, j] > 0:
+                    total += values[i, j]
+                    count += 1
+            if count:
+                out[i, k] = total / count
+    return out
+
+
+def reacquire(matches: np.ndarray, cost: np.ndarray, reachable: np.ndarray) -> np.ndarray:
+    """`matches` (D,) with the persons left without a track (-1) assigned, by ``match`` on `cost` (T, D) over
+    the `reachable` pairs, to the tracks left without a person: the second stage of a matching cascade (as
+    DeepSORT's). A person who turned or stopped while unseen departs from the constant-velocity prediction by
+    about speed_sigma x dt (in the shelf demo 0.63 m after 0.73 s unseen), beyond the fixed gate, and would
+    get a new, unpublished id while the own track still lives; but the scaled cost favours the uncertain
+    tracks, so the widened gate may only take what the gated first stage left."""
+    persons = np.flatnonzero(matches < 0)
+    tracks = np.setdiff1d(np.arange(len(cost)), matches[matches >= 0])
+    if not len(persons) or not len(tracks) or not reachable[np.ix_(tracks, persons)].any():
+        return matches
+    taken = match(cost[np.ix_(tracks, persons)], reachable[np.ix_(tracks, persons)])
+    out = matches.copy()
+    out[persons[taken >= 0]] = tracks[taken[taken >= 0]]
+    return out
 
 
 def match(cost: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -193,7 +233,8 @@ class Tracker:
 
     max_age_s: a track unobserved longer is deleted; min_hits: observations before a track is published
     (tentative tracks die at their first miss); gate_m: largest mean joint distance between a track's
-    prediction and a person it may take; merge_m: two tracks observed at once closer than this are one;
+    prediction and a person it may take (widened for the persons and tracks left over, by the time a track
+    is unseen: ``reacquire``); merge_m: two tracks observed at once closer than this are one;
     velocity_frames: frames the velocity is averaged over; speed_sigma, floor_m: the distance normalisation
     (``_track_costs``); noise_m: isotropic noise of the feedback predictions; max_unseen_s: a joint unmeasured
     this long is no longer predicted (its confidence fades to 0 over it); motion_sigma_scale: the predictions'
@@ -276,11 +317,11 @@ class Tracker:
         self._now = int(time_ns)
         if not self.tracks or len(joints) == 0:
             return np.full(len(joints), -1, dtype=np.int64)
-        mean, grown, predicted_conf, cost, allowed, assigned, unambiguous = _track_costs(
+        mean, grown, predicted_conf, cost, allowed, assigned, unambiguous, reachable = _track_costs(
             *self._history, int(time_ns), self.velocity_frames, self.growth_sigma, self.max_unseen_ns, joints, conf,
             self.speed_sigma, self.floor_m, self.gate_m)
         self._matched = time_ns, Prediction(mean, grown, predicted_conf)
-        return assigned if unambiguous else match(cost, allowed)
+        return reacquire(assigned if unambiguous else match(cost, allowed), cost, reachable)
 
     def bones_for(self, matches: np.ndarray) -> Optional[BoneLengths]:
         """The learned bone priors of the persons of a match() result (the population's where a person has

@@ -128,3 +128,44 @@ def test_malformed_inputs_are_rejected_with_the_expected_shapes():
     with pytest.raises(ValueError, match="all > 0"):
         mean_joint_distance(np.zeros((1, 17, 3)), np.ones((1, 17)), np.zeros((1, 17, 3)), np.ones((1, 17)),
                             np.zeros((1, 17)))
+
+
+def _published_ids(persons_shown, truth, steps):
+    """Per frame and true person (T, P) the published id of the step's person nearest the truth (-1: none
+    within 0.3 m mean joint distance)."""
+    ids = np.full(persons_shown.shape, -1, dtype=np.int64)
+    for k, result in enumerate(steps):
+        skeletons = result.skeletons
+        for i, joints, conf in zip(skeletons.ids, skeletons.joints, skeletons.conf):
+            seen = conf > 0
+            error = np.linalg.norm(joints[None, seen] - truth[k][:, seen], axis=-1).mean(axis=-1)
+            if error.min() < 0.3:
+                ids[k, int(np.argmin(error))] = i
+    return ids
+
+
+def test_a_person_who_turned_while_unseen_keeps_the_track_and_is_published_at_once():
+    # The shelf demo's scene (seed 0): person 0 left every view for frames 19-28 (0.73 s at 15 fps; its
+    # crops were lost) and, having turned meanwhile, came back 0.63 m from its constant-velocity prediction,
+    # beyond the 0.5 m gate: a new tentative track, unpublished for min_hits frames, and a new id.
+    from edgepose.backend.pipeline import Pipeline
+    from edgepose.backend.sync import FrameSet
+    from edgepose.backend.synthetic import frame_set
+    from edgepose.sim.rigs import make_rig
+    from edgepose.sim.scene import simulate
+
+    rig = make_rig("shelf")
+    scene = simulate(rig.area, persons=3, seconds=10, fps=15, seed=0)
+    truth = scene.joints[:34]
+    shown = np.ones(truth.shape[:2], dtype=bool)
+    shown[19:29, 0] = False
+    pipeline, rs, steps = Pipeline(list(rig.cameras)), np.random.RandomState(0), []
+    for k, frame in enumerate(truth):
+        t = 10 ** 18 + int(round(k * 1e9 / scene.fps))
+        frames = frame_set(list(rig.cameras), frame[shown[k]], t, k, noise_px=1.0, rng=rs)
+        steps.append(pipeline.step(FrameSet(t, frames), now_ns=t))
+    ids = _published_ids(shown, truth, steps)
+    assert (ids[3:][shown[3:]] >= 0).all(), ids          # every person shown is published after min_hits
+    assert (ids[19:29, 0] == -1).all()
+    assert ids[29, 0] == ids[18, 0] and set(ids[29:, 0]) == {ids[18, 0]}
+    assert [set(ids[3:, p]) for p in (1, 2)] == [{ids[3, 1]}, {ids[3, 2]}]
