@@ -1,9 +1,9 @@
 """Person tracking over frame sets (norfair style: distances, matching and track bookkeeping as small
 functions). Persistent ids: Hungarian assignment on the mean joint distance between each track's
 constant-velocity prediction and each 3D person, normalised per joint by a velocity sigma x dt, gated in
-metres (the persons and tracks that leaves unmatched then within a gate that widens with the time a track
-is unseen, ``reacquire``); tracks are published after `min_hits` observations, live `max_age_s` unobserved, tracks that land
-on the same person are merged (the older id stays), and ids are never reused.
+metres, then the persons and tracks it leaves unmatched within a gate that widens with the time a track is
+unseen (``reacquire``); tracks are published after `min_hits` observations, live `max_age_s` unobserved,
+tracks that land on the same person are merged (the older id stays), and ids are never reused.
 
 The numbers are compiled kernels over the tracks' stacked histories (``History``): prediction, distances,
 gate and (for disjoint gated pairs) the assignment in one call per frame set, one more to observe. Measured
