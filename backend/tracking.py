@@ -131,8 +131,10 @@ def reacquire(matches: np.ndarray, cost: np.ndarray, reachable: np.ndarray) -> n
     get a new, unpublished id while the own track still lives; but the scaled cost favours the uncertain
     tracks, so the widened gate may only take what the gated first stage left."""
     persons = np.flatnonzero(matches < 0)
+    if not len(persons) or len(persons) == len(matches) and not reachable.any():   # the usual cases
+        return matches
     tracks = np.setdiff1d(np.arange(len(cost)), matches[matches >= 0])
-    if not len(persons) or not len(tracks) or not reachable[np.ix_(tracks, persons)].any():
+    if not len(tracks) or not reachable[np.ix_(tracks, persons)].any():
         return matches
     taken = match(cost[np.ix_(tracks, persons)], reachable[np.ix_(tracks, persons)])
     out = matches.copy()
