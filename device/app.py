@@ -279,7 +279,8 @@ def pipeline_factory(config: Dict[str, object]) -> Callable[[object, object, int
                               match_iou=crop["match_iou"], prior_weight=crop["prior_weight"],
                               min_step=crop["min_step"], redetect_conf=crop["redetect_conf"],
                               min_size_px=crop["min_size_px"], rotate=crop["rotate"],
-                              redetect_min_interval_s=crop["redetect_min_interval_s"])
+                              redetect_min_interval_s=crop["redetect_min_interval_s"],
+                              suppress_oks=crop["suppress_oks"], oks_sigma=crop["oks_sigma"])
         return SensorPipeline(config["sensor"]["id"], detector, pose, tracker, config_version=config["version"],
                               model_set_id=models_id, heatmap=heatmap_settings(config),
                               feedback=feedback_settings(config) if feedback["enabled"] else None)

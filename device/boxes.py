@@ -1,5 +1,5 @@
 """Axis-aligned boxes (x0, y0, x1, y1) in px: pairwise IoU and greedy non-maximum suppression, the one copy
-the detector (its candidates) and the crop tracker (its crops) share.
+the detector (its candidates) and the crop tracker (its detections by box, its posed crops by skeleton) share.
 
 Both work pair by pair in Python floats: boxes per call are few (crops, feedback persons, the detector's
 candidates above its score threshold), and there numpy's per-call cost dominates (IoU: 6 us against 26 for
@@ -7,7 +7,7 @@ one pair, 26 against 32 at 6 x 6; 54 against 36 at 10 x 10). Suppression compare
 the boxes already kept, so it stays cheap for a few dozen candidates.
 """
 import math
-from typing import List, Optional, Sequence
+from typing import Callable, List, Optional, Sequence
 
 import numpy as np
 
@@ -49,26 +49,28 @@ def iou_rows(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]]) -> List
             for box_a, area_a in ((box, area(box)) for box in a)]
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, max_iou: float, max_count: Optional[int] = None) -> np.ndarray:
-    """Indices of the boxes greedy non-maximum suppression keeps, best score first (ties: lower index).
+def suppress(scores: np.ndarray, overlap: Callable[[int, int], float], max_overlap: float,
+             max_count: Optional[int] = None) -> np.ndarray:
+    """Indices greedy non-maximum suppression keeps, best score first (ties: lower index): a candidate is
+    dropped when `overlap(candidate, kept)` > `max_overlap` for a better kept one; at most `max_count` are
+    kept (None: no limit). `overlap` is asked only of pairs with a kept index, so it may compute lazily."""
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    kept: List[int] = []
+    limit = len(scores) if max_count is None else max_count
+    for index in np.argsort(-scores, kind="stable").tolist():
+        if len(kept) >= limit:
+            break
+        if all(overlap(index, other) <= max_overlap for other in kept):
+            kept.append(index)
+    return np.asarray(kept, dtype=np.int64)
 
-    A box is dropped when it overlaps a better kept box by IoU > `max_iou`; at most `max_count` are kept
-    (None: no limit).
-    """
+
+def nms(boxes: np.ndarray, scores: np.ndarray, max_iou: float, max_count: Optional[int] = None) -> np.ndarray:
+    """`suppress` by IoU: a box is dropped when it overlaps a better kept box by IoU > `max_iou`."""
     boxes = as_boxes(boxes, "boxes")
     scores = np.asarray(scores, dtype=np.float64).reshape(-1)
     if len(scores) != len(boxes):
         raise ValueError(f"nms needs one score per box, got {len(scores)} scores for {len(boxes)} boxes")
     rows = boxes.tolist()
-    kept: List[int] = []
-    kept_boxes: List[tuple] = []
-    limit = len(rows) if max_count is None else max_count
-    for index in np.argsort(-scores, kind="stable").tolist():
-        if len(kept) >= limit:
-            break
-        box = rows[index]
-        size = area(box)
-        if all(_iou_pair(box, size, other, other_size) <= max_iou for other, other_size in kept_boxes):
-            kept.append(index)
-            kept_boxes.append((box, size))
-    return np.asarray(kept, dtype=np.int64)
+    sizes = [area(box) for box in rows]
+    return suppress(scores, lambda a, b: _iou_pair(rows[a], sizes[a], rows[b], sizes[b]), max_iou, max_count)

@@ -15,7 +15,11 @@ not close in on them: it keeps the body's extent from the prior while it asks fo
 degenerates when fewer than `min_joints` joints are confident (then it is dropped), their mean confidence
 over all joints is below `redetect_conf`, or it is lower than `min_size_px`; a degenerate crop asks for a
 detection on the next frame instead of waiting for the period (no sooner than `redetect_min_interval_s` after
-the last one). With `rotate`, a crop is turned (`crops`
+the last one). Two crops on one person are one crop too many, and two persons close together must keep two:
+so suppression asks "same person?" of what each crop holds, not of the crops, which are the persons' boxes
+widened to the net's aspect and enlarged (persons whose boxes overlap by IoU 0.3 have crops overlapping by
+0.6). Fresh detections compare their tight boxes (IoU above `suppress_iou`); posed crops their skeletons
+(`pose_similarity`, above `suppress_oks`: the pose NMS of AlphaPose / OpenPifPaf). With `rotate`, a crop is turned (`crops`
 module docstring): by the detection's angle, then by the tracked skeleton's hips -> shoulders direction
 (`crops.crop_angle_from_joints`, the last angle where that is undefined), its boxes taken along its own axes.
 """
@@ -23,7 +27,7 @@ from typing import Dict, NamedTuple, Optional, Set, Tuple
 
 import numpy as np
 
-from .boxes import nms
+from .boxes import nms, suppress
 from .crops import crop_angle_from_joints, crop_boxes, keypoint_boxes, match_boxes
 
 
@@ -55,6 +59,7 @@ class Following(NamedTuple):
     min_step: float = 0.9         # a crop shrinks to no less than this share of its last size per frame
     redetect_conf: float = 0.4    # mean confidence over all joints below it asks for a detection
     min_size_px: float = 16.0     # a crop smaller than this (height, image px) asks for a detection
+    oks_sigma: float = 0.05       # joints this share of the person's size apart agree by exp(-1/2)
 
 
 def assign_ids(previous: Crops, boxes: np.ndarray, next_id: int,
@@ -118,11 +123,13 @@ def blend_boxes(boxes: np.ndarray, priors: np.ndarray, last: np.ndarray, weight:
 
 
 class Followed(NamedTuple):
-    """`follow`'s result: the next crops, whether any degenerated, and each input crop's fit (N, 3)."""
+    """`follow`'s result: the next crops, whether any degenerated, each input crop's fit (N, 3), and the
+    indices of the input crops kept (those with enough joints)."""
 
     crops: Crops
     degenerate: bool
     fit: np.ndarray
+    alive: np.ndarray
 
 
 def follow(crops: Crops, joints: np.ndarray, conf: np.ndarray, priors: np.ndarray, fit: np.ndarray,
@@ -158,12 +165,38 @@ def follow(crops: Crops, joints: np.ndarray, conf: np.ndarray, priors: np.ndarra
                         settings.min_step, confident.all(axis=1))
     score = np.where(confident, conf, 0.0).sum(axis=1) / np.maximum(count, 1)
     degenerate = ~trusted | (boxes[:, 3] - boxes[:, 1] < settings.min_size_px)
-    return Followed(Crops(crops.ids[alive], boxes[alive], score[alive], angles[alive]), bool(degenerate.any()), fit)
+    return Followed(Crops(crops.ids[alive], boxes[alive], score[alive], angles[alive]), bool(degenerate.any()), fit,
+                    np.flatnonzero(alive))
 
 
-def select(crops: Crops, max_iou: float = 0.6, max_count: Optional[int] = None) -> Crops:
-    """The crops kept by suppression of overlapping crops (IoU > `max_iou`, better score wins), best first."""
-    return crops.take(nms(crops.boxes, crops.scores, max_iou, max_count=max_count))
+def pose_similarity(joints: np.ndarray, conf: np.ndarray, threshold: float, sigma: float,
+                    min_common: int) -> np.ndarray:
+    """Pairwise skeleton similarity (N, N) of N persons' joints (N, J, 2) with confidences (N, J): the mean,
+    over the joints both hold above `threshold`, of exp(-d^2 / (2 (sigma s)^2)), d the joints' distance and s
+    the larger person's size (the longer side of its confident joints' box), like COCO's OKS. A pair sharing
+    fewer than `min_common` such joints is 0 (not enough to call them one person); the diagonal is 1."""
+    joints = np.asarray(joints, dtype=np.float64)
+    confident = np.asarray(conf, dtype=np.float64) > threshold
+    low = np.where(confident[..., None], joints, np.inf).min(axis=1)
+    high = np.where(confident[..., None], joints, -np.inf).max(axis=1)
+    size = np.max(high - low, axis=-1)   # -inf for a person without confident joints
+    size = np.where(np.isfinite(size), size, 0.0)
+    scale2 = (sigma * np.maximum(size[:, None], size[None, :])) ** 2                     # (N, N)
+    common = confident[:, None] & confident[None, :]                                      # (N, N, J)
+    distance2 = np.square(joints[:, None] - joints[None, :]).sum(axis=-1)                 # (N, N, J)
+    agree = np.exp(-0.5 * distance2 / np.maximum(scale2, 1e-12)[..., None])
+    count = common.sum(axis=-1)
+    similarity = np.where(common, agree, 0.0).sum(axis=-1) / np.maximum(count, 1)
+    similarity = np.where(count >= max(min_common, 1), similarity, 0.0)
+    np.fill_diagonal(similarity, 1.0)
+    return similarity
+
+
+def select(crops: Crops, similarity: np.ndarray, max_similarity: float, max_count: Optional[int] = None) -> Crops:
+    """The crops kept by greedy suppression (`boxes.suppress`) of pairs more similar than `max_similarity`
+    by `similarity` (N, N) (better score wins), at most `max_count`, best first."""
+    rows = np.asarray(similarity, dtype=np.float64).tolist()
+    return crops.take(suppress(crops.scores, lambda a, b: rows[a][b], max_similarity, max_count))
 
 
 class CropTracker:
@@ -178,7 +211,8 @@ class CropTracker:
                  keypoint_threshold: float = 0.3, min_joints: int = 4, max_persons: int = 6,
                  suppress_iou: float = 0.6, match_iou: float = 0.3, prior_weight: float = 0.1,
                  min_step: float = 0.9, redetect_conf: float = 0.4, min_size_px: float = 16.0,
-                 rotate: bool = False, redetect_min_interval_s: float = 0.0) -> None:
+                 rotate: bool = False, redetect_min_interval_s: float = 0.0, suppress_oks: float = 0.5,
+                 oks_sigma: float = 0.05) -> None:
         if period_s <= 0 or max_persons < 1:
             raise ValueError(f"CropTracker needs period_s > 0 and max_persons >= 1, "
                              f"got {period_s} and {max_persons}")
@@ -188,13 +222,17 @@ class CropTracker:
         if not (0.0 <= prior_weight < 1.0 and 0.0 < min_step <= 1.0):
             raise ValueError(f"CropTracker needs 0 <= prior_weight < 1 and 0 < min_step <= 1, got "
                              f"{prior_weight} and {min_step} (crop.prior_weight, crop.min_step)")
+        if not (0.0 <= suppress_oks <= 1.0 and oks_sigma > 0.0):
+            raise ValueError(f"CropTracker needs 0 <= suppress_oks <= 1 and oks_sigma > 0, got {suppress_oks} and "
+                             f"{oks_sigma} (crop.suppress_oks, crop.oks_sigma)")
         following = Following(aspect, scale, keypoint_threshold, min_joints, prior_weight, min_step,
-                              redetect_conf, min_size_px)
+                              redetect_conf, min_size_px, oks_sigma)
         self.period_ns = int(period_s * 1e9)
         self.redetect_min_interval_ns = int(redetect_min_interval_s * 1e9)
         self.following = following
         self.max_persons = max_persons
         self.suppress_iou = suppress_iou
+        self.suppress_oks = suppress_oks
         self.match_iou = match_iou
         self.rotate = rotate
         self.crops = Crops.empty()
@@ -238,14 +276,16 @@ class CropTracker:
     def update_detections(self, boxes: np.ndarray, scores: np.ndarray, now_ns: int,
                           angles: Optional[np.ndarray] = None) -> Crops:
         """Make the detected persons (boxes (N, 4) in image px, scores (N,), crop angles (N,) or None: 0)
-        the crops, turned by their angles when `rotate`; returns them."""
-        candidates = crop_boxes(boxes, aspect=self.aspect, scale=self.scale)
+        the crops, turned by their angles when `rotate`; returns them. Persons whose own boxes overlap by
+        IoU > `suppress_iou` are one (the better score's), the crops are not compared (see the module)."""
+        scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+        kept = nms(boxes, scores, self.suppress_iou, max_count=self.max_persons)
+        candidates = crop_boxes(np.asarray(boxes, dtype=np.float64)[kept], aspect=self.aspect, scale=self.scale)
         ids, self.next_id = assign_ids(self.crops, candidates, self.next_id, min_iou=self.match_iou)
         turned = np.zeros(len(candidates))
         if self.rotate and angles is not None:
-            turned = np.asarray(angles, dtype=np.float64).reshape(len(candidates))
-        found = Crops(ids, candidates, np.asarray(scores, dtype=np.float64).reshape(len(candidates)), turned)
-        self.crops = select(found, max_iou=self.suppress_iou, max_count=self.max_persons)
+            turned = np.asarray(angles, dtype=np.float64).reshape(len(scores))[kept]
+        self.crops = Crops(ids, candidates, scores[kept], turned)
         self.last_detection_ns = int(now_ns)
         self.redetect = False
         self.fresh = set(self.crops.ids.tolist())
@@ -257,7 +297,8 @@ class CropTracker:
         """Follow each person (joints (N, J, 2), conf (N, J) for the crops `ids`, any order) to the next
         crop; `priors` (N, 4) are tight boxes of the backend's skeletons of the same persons (NaN rows or
         None: the last crop box is the prior), boxed along the crops' axes (`crop_angles`). Crops with too
-        few joints are dropped; a degenerate crop asks for a detection on the next frame. Returns the next
+        few joints are dropped; a degenerate crop asks for a detection on the next frame; of crops whose
+        skeletons agree (`pose_similarity` > `suppress_oks`) the better scored is kept. Returns the next
         crops."""
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         where = {track: index for index, track in enumerate(self.crops.ids.tolist())}
@@ -270,12 +311,16 @@ class CropTracker:
             priors = np.full((len(ids), 4), np.nan)
         fits = np.array([self.fits.get(track, NO_FIT) for track in ids.tolist()]).reshape(-1, 3)
         fresh = np.array([track in self.fresh for track in ids.tolist()], dtype=bool)
-        followed, degenerate, fits = follow(previous, joints, conf, np.asarray(priors, dtype=np.float64), fits,
-                                            fresh, self.following, self.crop_angles(previous, joints, conf))
+        followed, degenerate, fits, alive = follow(previous, joints, conf, np.asarray(priors, dtype=np.float64),
+                                                   fits, fresh, self.following,
+                                                   self.crop_angles(previous, joints, conf))
         self.fits.update(zip(ids.tolist(), map(tuple, fits.tolist())))
         self.fresh.clear()
         if degenerate and not self.redetect:
             self.redetections += 1
         self.redetect = self.redetect or degenerate
-        self.crops = select(followed, max_iou=self.suppress_iou, max_count=self.max_persons)
+        settings = self.following
+        similarity = pose_similarity(np.asarray(joints)[alive], np.asarray(conf)[alive], settings.keypoint_threshold,
+                                     settings.oks_sigma, settings.min_joints)
+        self.crops = select(followed, similarity, self.suppress_oks, max_count=self.max_persons)
         return self.crops

@@ -52,7 +52,12 @@ SENSOR_SCHEMA = {
         "scale": Field(1.25, number(1, 4), "enlargement of the padded box"),
         "keypoint_threshold": Field(0.3, number(0, 1), "joints above it define the next frame's crop"),
         "max_persons": Field(6, positive_int, "crops per frame at most"),
-        "suppress_iou": Field(0.6, number(0, 1), "overlapping crops above this IoU are merged"),
+        "suppress_iou": Field(0.6, number(0, 1), "detected persons whose own boxes (not their crops, which are "
+                              "widened and enlarged) overlap above this IoU are one, the better scored"),
+        "suppress_oks": Field(0.5, number(0, 1), "tracked crops whose skeletons agree above this (OKS-like: mean "
+                              "over the joints both see, see crop.oks_sigma) hold one person: the better scored stays"),
+        "oks_sigma": Field(0.05, number(0, 1, low_open=True), "joints of two crops this share of the person's size "
+                           "(its confident joints' box) apart agree by exp(-1/2) (crop.suppress_oks)"),
         "min_joints": Field(4, positive_int, "a person with fewer confident joints is dropped until the next detection"),
         "match_iou": Field(0.3, number(0, 1), "a detection keeps the track id of the crop it overlaps by this IoU"),
         "rotate": Field(True, boolean, "turn crops upright: by the detector's alignment keypoints, then the hips -> "

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 from edgepose.device import crops as C
-from edgepose.device.crop_tracker import NO_FIT, Crops, CropTracker, Following, assign_ids, follow, select
+from edgepose.device.crop_tracker import NO_FIT, Crops, CropTracker, Following, assign_ids, follow, pose_similarity, select
 
 S = 1_000_000_000
 J = 17
@@ -87,21 +87,74 @@ def test_a_person_whose_joints_vanish_is_dropped_until_the_next_detection():
     assert len(tracker.crops.ids) == 0 and tracker.needs_detection(S // 10)
 
 
-def test_overlapping_crops_are_suppressed_and_capped():
+def test_crops_whose_skeletons_agree_are_suppressed_and_capped():
     joints_a, conf_a = _skeleton((100.0, 50.0, 200.0, 400.0), conf=0.9)
-    joints_b, conf_b = _skeleton((104.0, 52.0, 204.0, 402.0), conf=0.6)
     joints_c, conf_c = _skeleton((400.0, 50.0, 500.0, 400.0), conf=0.5)
     last = Crops(np.array([3, 4, 5]), C.crop_boxes(np.array([[100.0, 50.0, 200.0, 400.0]] * 2
                                                            + [[400.0, 50.0, 500.0, 400.0]])), np.ones(3), np.zeros(3))
-    crops = follow(last, np.stack([joints_a, joints_b, joints_c]), np.stack([conf_a, conf_b, conf_c]),
-                   np.full((3, 4), np.nan), np.tile(NO_FIT, (3, 1)), np.zeros(3, bool), Following()).crops
-    assert select(crops, max_iou=0.6).ids.tolist() == [3, 5]
-    assert select(crops, max_iou=0.6, max_count=1).ids.tolist() == [3]
+    joints = np.stack([joints_a, joints_a + 4.0, joints_c])
+    conf = np.stack([conf_a, np.full(J, 0.6), conf_c])
+    crops = follow(last, joints, conf, np.full((3, 4), np.nan), np.tile(NO_FIT, (3, 1)), np.zeros(3, bool),
+                   Following()).crops
+    similarity = pose_similarity(joints, conf, 0.3, 0.05, 4)
+    assert select(crops, similarity, 0.5).ids.tolist() == [3, 5]
+    assert select(crops, similarity, 0.5, max_count=1).ids.tolist() == [3]
     tracker = CropTracker(max_persons=2)
     found = tracker.update_detections(np.array([[0.0, 0.0, 100.0, 300.0], [2.0, 0.0, 102.0, 300.0],
                                                 [300.0, 0.0, 400.0, 300.0], [600.0, 0.0, 700.0, 300.0]]),
                                       np.array([0.6, 0.9, 0.8, 0.7]), now_ns=0)
     np.testing.assert_allclose(found.scores, [0.9, 0.8])
+
+
+# A standing person's 17 COCO joints in its box (x, y in 0..1): nose, eyes, ears, shoulders, elbows, wrists,
+# hips, knees, ankles, left then right.
+BODY = np.array([[0.5, 0.06], [0.45, 0.04], [0.55, 0.04], [0.4, 0.06], [0.6, 0.06], [0.2, 0.2], [0.8, 0.2],
+                 [0.1, 0.37], [0.9, 0.37], [0.05, 0.52], [0.95, 0.52], [0.3, 0.53], [0.7, 0.53], [0.3, 0.76],
+                 [0.7, 0.76], [0.3, 0.98], [0.7, 0.98]])
+
+
+def _person(box):
+    x0, y0, x1, y1 = box
+    return np.array([x0, y0]) + BODY * [x1 - x0, y1 - y0]
+
+
+def test_pose_similarity_is_high_for_one_person_low_for_a_neighbour_and_zero_without_common_joints():
+    one = _person((100.0, 50.0, 200.0, 400.0))
+    conf = np.full((4, J), 0.9)
+    conf[3, 4:] = 0.1   # the fourth sees four joints, only one of them (the nose) above the threshold ...
+    conf[3, :3] = 0.1
+    joints = np.stack([one, one + np.random.RandomState(1).normal(0.0, 3.0, one.shape), one + [60.0, 0.0], one])
+    similarity = pose_similarity(joints, conf, 0.3, 0.05, 4)
+    assert similarity[0, 1] > 0.8             # 3 px jitter on a 350 px person
+    assert similarity[0, 2] < 0.01            # a person 60 px beside it
+    assert similarity[0, 3] == 0.0            # ... too few common joints to call it the same
+    np.testing.assert_allclose(similarity, similarity.T)
+    np.testing.assert_allclose(np.diag(similarity), 1.0)
+
+
+def test_two_persons_close_together_keep_their_crops_and_two_crops_on_one_person_become_one():
+    """Regression: suppression compared the crops (person boxes widened to the aspect and enlarged), so two
+    persons whose boxes overlap by IoU 0.3 lost one crop, and two crops on one person below IoU 0.6 both stayed."""
+    left, right = np.array([100.0, 50.0, 200.0, 400.0]), np.array([154.0, 50.0, 254.0, 400.0])
+    assert C.iou(left[None], right[None])[0, 0] == pytest.approx(0.3, abs=0.01)
+    crops = C.crop_boxes(np.stack([left, right]))
+    assert C.iou(crops[:1], crops[1:])[0, 0] > 0.7   # their crops overlap far above suppress_iou
+    tracker = CropTracker(period_s=10.0)
+    found = tracker.update_detections(np.stack([left, right]), np.array([0.9, 0.8]), now_ns=0)
+    assert len(found.ids) == 2
+    joints = np.stack([_person(left), _person(right)])
+    followed = tracker.update_poses(found.ids, joints, np.full((2, J), 0.9))
+    assert sorted(followed.ids.tolist()) == sorted(found.ids.tolist())
+    # One person, detected twice: whole and upper body (box IoU 0.5, crops 0.5): the pose net finds the same
+    # skeleton in both crops, a few px apart; the better scored crop stays.
+    upper = np.array([100.0, 50.0, 200.0, 225.0])
+    tracker = CropTracker(period_s=10.0)
+    found = tracker.update_detections(np.stack([left, upper]), np.array([0.7, 0.8]), now_ns=0)
+    assert len(found.ids) == 2 and C.iou(found.boxes[:1], found.boxes[1:])[0, 0] < 0.6
+    person = _person(left)
+    conf = np.stack([np.full(J, 0.8), np.full(J, 0.9)])
+    crops = tracker.update_poses(found.ids[::-1], np.stack([person + 2.0, person]), conf[::-1])
+    assert crops.ids.tolist() == [found.ids[1]] and crops.scores[0] == pytest.approx(0.9)
 
 
 def test_tracker_validates_its_parameters():
