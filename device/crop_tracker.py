@@ -19,9 +19,10 @@ the last one). Two crops on one person are one crop too many, and two persons cl
 so suppression asks "same person?" of what each crop holds, not of the crops, which are the persons' boxes
 widened to the net's aspect and enlarged (persons whose boxes overlap by IoU 0.3 have crops overlapping by
 0.6). Fresh detections compare their tight boxes (IoU above `suppress_iou`); posed crops their skeletons
-(`pose_similarity`, above `suppress_oks`: the pose NMS of AlphaPose / OpenPifPaf). With `rotate`, a crop is turned (`crops`
-module docstring): by the detection's angle, then by the tracked skeleton's hips -> shoulders direction
-(`crops.crop_angle_from_joints`, the last angle where that is undefined), its boxes taken along its own axes.
+(`pose_similarity`, above `suppress_oks`: the pose NMS of AlphaPose / OpenPifPaf). With `rotate`, a crop is
+turned (`crops` module docstring): by the detection's angle, then by the tracked skeleton's hips -> shoulders
+direction (`crops.crop_angle_from_joints`, the last angle where that is undefined), its boxes taken along its
+own axes.
 """
 from typing import Dict, NamedTuple, Optional, Set, Tuple
 
@@ -176,6 +177,8 @@ def pose_similarity(joints: np.ndarray, conf: np.ndarray, threshold: float, sigm
     the larger person's size (the longer side of its confident joints' box), like COCO's OKS. A pair sharing
     fewer than `min_common` such joints is 0 (not enough to call them one person); the diagonal is 1."""
     joints = np.asarray(joints, dtype=np.float64)
+    if len(joints) < 2:   # one person (or none) is like itself: spare the pairwise arrays
+        return np.eye(len(joints))
     confident = np.asarray(conf, dtype=np.float64) > threshold
     low = np.where(confident[..., None], joints, np.inf).min(axis=1)
     high = np.where(confident[..., None], joints, -np.inf).max(axis=1)

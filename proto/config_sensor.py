@@ -55,7 +55,9 @@ SENSOR_SCHEMA = {
         "suppress_iou": Field(0.6, number(0, 1), "detected persons whose own boxes (not their crops, which are "
                               "widened and enlarged) overlap above this IoU are one, the better scored"),
         "suppress_oks": Field(0.5, number(0, 1), "tracked crops whose skeletons agree above this (OKS-like: mean "
-                              "over the joints both see, see crop.oks_sigma) hold one person: the better scored stays"),
+                              "over the confident joints both see, at least crop.min_joints, see crop.oks_sigma) hold "
+                              "one person: the better scored stays (different persons' true skeletons in the shelf "
+                              "and lab16 demos: 99 % below 0.38; one person's two crops: 0.58 and up)"),
         "oks_sigma": Field(0.05, number(0, 1, low_open=True), "joints of two crops this share of the person's size "
                            "(its confident joints' box) apart agree by exp(-1/2) (crop.suppress_oks)"),
         "min_joints": Field(4, positive_int, "a person with fewer confident joints is dropped until the next detection"),

@@ -130,6 +130,8 @@ def test_pose_similarity_is_high_for_one_person_low_for_a_neighbour_and_zero_wit
     assert similarity[0, 3] == 0.0            # ... too few common joints to call it the same
     np.testing.assert_allclose(similarity, similarity.T)
     np.testing.assert_allclose(np.diag(similarity), 1.0)
+    assert pose_similarity(joints[:1], conf[:1], 0.3, 0.05, 4).tolist() == [[1.0]]
+    assert pose_similarity(joints[:0], conf[:0], 0.3, 0.05, 4).shape == (0, 0)
 
 
 def test_two_persons_close_together_keep_their_crops_and_two_crops_on_one_person_become_one():
@@ -160,6 +162,10 @@ def test_two_persons_close_together_keep_their_crops_and_two_crops_on_one_person
 def test_tracker_validates_its_parameters():
     with pytest.raises(ValueError, match="period_s"):
         CropTracker(period_s=0)
+    with pytest.raises(ValueError, match="crop.suppress_oks"):
+        CropTracker(suppress_oks=1.5)
+    with pytest.raises(ValueError, match="crop.oks_sigma"):
+        CropTracker(oks_sigma=0.0)
 
 
 LEGS = [11, 12, 13, 14, 15, 16]  # COCO-17 hips, knees, ankles
