@@ -48,3 +48,17 @@ def test_nms_matches_the_full_matrix_reference_and_is_the_detectors(seed):
     scores = np.round(rng.uniform(size=40), 1)  # ties: the lower index first
     assert B.nms(boxes, scores, 0.4).tolist() == _reference(boxes, scores, 0.4)
     assert detector.nms is B.nms
+
+
+def test_suppress_asks_only_pairs_with_a_kept_candidate_and_keeps_the_best_first():
+    similarity = np.array([[1.0, 0.9, 0.1], [0.9, 1.0, 0.2], [0.1, 0.2, 1.0]])
+    asked = []
+
+    def overlap(a, b):
+        asked.append((a, b))
+        return similarity[a, b]
+
+    assert B.suppress(np.array([0.5, 0.8, 0.7]), overlap, 0.5).tolist() == [1, 2]
+    assert all(b in (1, 2) for _, b in asked)   # index 0 was dropped: never compared against
+    assert B.suppress(np.array([0.5, 0.8, 0.7]), overlap, 0.95).tolist() == [1, 2, 0]
+    assert B.suppress(np.array([0.5, 0.8, 0.7]), overlap, 0.5, max_count=1).tolist() == [1]
