@@ -81,7 +81,14 @@ def vtest_clip(path: str, frames: int) -> str:
 
 def free_port() -> int:
     """A loopback TCP port nobody listens on. A plain socket, closed at once: a ZeroMQ probe closes in its
-    I/O thread later, and a peer connecting meanwhile would find it still listening."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+    I/O thread later, and a peer connecting meanwhile would find it still listening. Under pytest-xdist
+    (tools/test.sh) each worker takes only its own share of the ports, so that two workers never hand out the
+    same port between the probe and the bind (the kernel gives bind() odd ports only: shared by port // 2)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:])
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        if port // 2 % workers == worker:
+            return port

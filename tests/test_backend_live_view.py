@@ -20,9 +20,9 @@ from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.wire import encode_frame2d
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from helpers_devapp import free_port
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
-from test_backend_service import free_port
 
 websockets = pytest.importorskip("websockets", reason="the WebSocket client: pip install websockets")
 

@@ -5,7 +5,6 @@ published twice; plus the hysteresis and the set sync of the merger's own classe
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,16 +20,12 @@ from edgepose.proto import keys, security
 from edgepose.proto.joints import NUM_JOINTS
 from edgepose.proto.topics import SKELETONS_TOPIC
 from edgepose.proto.wire import Skeletons3D, decode_skeletons3d, encode_skeletons3d
+from helpers_devapp import free_port
 
 PERIOD_NS = 33_333_333
 RNG = np.random.RandomState(3)
 BODY = RNG.normal(0.0, 0.25, (NUM_JOINTS, 3)) + [0.0, 0.0, 1.0]   # one rigid body shape, metres
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def skeletons(time_ns, persons, noise_m=0.02):

@@ -19,9 +19,11 @@ from edgepose.proto.topics import RECEIPTS_TOPIC
 from edgepose.proto.wire import encode_frame2d
 from edgepose.sim.rigs import make_rig
 from edgepose.sim.scene import simulate
+from helpers_devapp import free_port
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
-from test_backend_service import free_port
+
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
 
 FPS = 15.0
 FRAMES = 30

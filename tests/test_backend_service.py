@@ -5,7 +5,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,15 +17,11 @@ from edgepose.backend.synthetic import frame_set, ring_rig, walking_persons
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.topics import SKELETONS_TOPIC, feedback_topic
 from edgepose.proto.wire import Frame2D, Persons2D, decode_feedback2d, decode_skeletons3d, encode_frame2d
+from helpers_devapp import free_port
 
 FPS = 15.0
 FRAMES = 40
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def truth_at(truth: np.ndarray, t0_ns: int, time_ns: int) -> np.ndarray:

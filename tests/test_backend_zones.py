@@ -3,7 +3,6 @@ camera in exactly one zone, each zone connected, border cameras shared both ways
 split on every run; `edgepose zones split` writing configs the backend and the merger load as they are; and
 `edgepose zones play` sending each camera to the zones that hold it, over real sockets."""
 import json
-import socket
 import subprocess
 import sys
 
@@ -18,6 +17,7 @@ from edgepose.proto.camera import CameraRig
 from edgepose.proto.config import load_backend_config
 from edgepose.proto.wire import decode_frame2d
 from edgepose.sim.rigs import make_rig
+from helpers_devapp import free_port
 from scipy.sparse.csgraph import connected_components
 
 DEPTH = (0.3, 30.0)
@@ -113,9 +113,7 @@ def test_play_sends_each_camera_to_every_zone_that_holds_it(site, tmp_path):
     """`edgepose zones play` against PULL sockets bound where the zone backends would be: each zone gets the
     frames of its own and its shared cameras, no others."""
     path, _, volume = site
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        base = 20000 + s.getsockname()[1] % 20000
+    base = 20000 + free_port() % 12000   # base..base+22, below the kernel's ephemeral ports (32768 on)
     (tmp_path / "base.yaml").write_text(f"association: {{volume_m: {volume}}}\nsecurity: {{mode: plain}}\n")
     split = subprocess.run([sys.executable, "-m", "edgepose.cli", "zones", "split", "--calibration", path, "--zones",
                             "3", "--config", str(tmp_path / "base.yaml"), "--out", str(tmp_path / "split"),
