@@ -15,6 +15,8 @@ from helpers_geom import DATA, needs_data
 from helpers_recording import noisy_keypoints, write_recording
 from scipy.optimize import least_squares
 
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
+
 
 def _near_and_far_rig():
     """Two cameras 2 m from the origin and two 12 m away."""

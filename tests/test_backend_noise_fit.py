@@ -13,6 +13,8 @@ from edgepose.backend.synthetic import ring_rig, walking_persons
 from edgepose.proto.config import load_backend_config
 from helpers_recording import noisy_keypoints, write_recording
 
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
+
 TRUE = NoiseModel(size_fraction=0.004, conf_slope=0.02, floor_px=0.8)
 START = NoiseModel(size_fraction=0.01, conf_slope=0.001, floor_px=2.0)
 

@@ -16,6 +16,8 @@ from edgepose.proto.calibration import save_calibration
 from edgepose.proto.joints import JOINT_SETS, TO_COCO17
 from helpers_geom import DATA, FETCH_HINT, needs_data
 
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
+
 SHELF = Path(DATA or "missing", "shelf")
 
 

@@ -12,6 +12,8 @@ from helpers_backend_process import BackendProcess
 from helpers_fleet import Backend, Fleet, Site, free_port, sensor_yaml, start_sensor, stop_process, write_images
 from test_fleet_sensor import push, variant
 
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
+
 
 class Systemd:
     """Starts the sensor again (after `begin_boot`) whenever it exits asking for a restart."""

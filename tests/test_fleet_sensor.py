@@ -9,6 +9,8 @@ from edgepose.proto.config import MAX_CONFIG_BYTES, load_sensor_config
 from helpers_fleet import PERSON, WRONG_NOSE_PX, Backend, Fleet, Site, nose_u, sensor_yaml, start_sensor, stop_process
 from helpers_fleet import write_images as write_frames
 
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
+
 NOSE_U = PERSON[0, 0]
 
 

@@ -4,10 +4,13 @@ when the backend of each endpoint took its frames, and rolled back, naming the b
 endpoint goes to a backend outside the fleet's (though that one took every frame) or to a zone backend that is
 down. Real processes: fleet
 serve, the sensor app (restarted as systemd would), test backends with their receipts."""
+import pytest
 from edgepose.device.config_agent import read_trial
 from helpers_fleet import Backend, Fleet, Site, sensor_yaml, stop_process, write_images
 from test_fleet_repair import Systemd, until_row
 from test_fleet_sensor import push, variant
+
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
 
 
 def test_a_border_sensor_is_healthy_when_each_zone_backend_confirms_and_rolled_back_naming_the_one_that_did_not(

@@ -15,6 +15,8 @@ from edgepose.sim.demo_report import CLASSES
 from edgepose.sim.sensor import SimulatedCamera
 from edgepose.sim.sensor_model import SimulatedPoseNet
 
+pytestmark = pytest.mark.long_file   # tests/conftest.py: its file starts first in the parallel run
+
 pytest.importorskip("matplotlib", reason="the demo's plots need matplotlib: pip install -e '.[backend]'")
 
 
