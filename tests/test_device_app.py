@@ -3,6 +3,7 @@ run` as a real subprocess with the real models on real video frames, talking to 
 import ast
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -434,6 +435,11 @@ def test_device_run_bad_input_is_one_line_with_exit_2(tmp_path):
     assert done.stderr.strip().splitlines()[-1].startswith("edgepose: error: source '/does/not/exist.avi'")
 
 
+def frames_dropped(messages):
+    """The frames dropped by each sd_notify STATUS in `messages` of a sensor that sent none."""
+    return re.findall(r"^STATUS=.* fps, sent 0, dropped (\d+)", "\n".join(messages), re.MULTILINE)
+
+
 def test_device_run_under_systemd_without_backend_never_blocks_and_stops_on_sigterm(tmp_path):
     """The unit is Type=notify with WatchdogSec: the test plays systemd's notify socket. Nobody binds the
     sensor's endpoints; it runs on regardless, then SIGTERM stops it promptly."""
@@ -449,7 +455,9 @@ def test_device_run_under_systemd_without_backend_never_blocks_and_stops_on_sigt
     messages = [notify.recv(4096).decode()]
     try:
         assert messages[0].startswith("READY=1\nSTATUS=sensor cam7: running")
-        while messages.count("WATCHDOG=1") < 5 or not any(" fps, sent 0, dropped " in m for m in messages):
+        # 5 pings and a status of 5 frames dropped (all of them: IMMEDIATE and nobody listening), however slowly
+        # a loaded machine runs the sensor.
+        while messages.count("WATCHDOG=1") < 5 or not any(int(n) >= 5 for n in frames_dropped(messages)):
             messages.append(notify.recv(4096).decode())  # the socket's timeout bounds a hang
         sensor.send_signal(signal.SIGTERM)
         while not messages[-1].startswith("STOPPING=1"):
