@@ -50,8 +50,8 @@ echo "== ruff"
 ruff check --output-format concise .
 echo "== pytest"
 # The test files run in parallel (pytest-xdist, whole files per worker: their module fixtures are built once):
-# most tests wait on sockets, subprocesses and timers, so 3 workers fit 2 cores (4 were no faster under load). The slowest are named in the log:
-# CI should stay under 15 min. Extra arguments pass through (`-n 0` runs serially).
+# most tests wait on sockets, subprocesses and timers, so 3 workers fit 2 cores (4 were no faster under load).
+# The slowest are named in the log: CI should stay under 15 min. Extra arguments pass through (`-n 0`: serial).
 python -m pytest -q --durations=15 -n 3 --dist loadfile "$@"
 echo "== the board's Python 3.7 / numpy 1.16"
 wait "$build37" || { cat .cache/venv37-build.log >&2; echo "test.sh: building .venv37 failed (log above)" >&2; exit 1; }
