@@ -9,7 +9,8 @@ detection into a hypothesis the other members deny), the Hungarian
 method picks the assignment, and unmatched detections start new hypotheses. An optional second
 pass re-matches each view against the hypotheses of all other views (those already seen in three or more
 views choose first, the rest after them) and merges fragments. Hypotheses seen in at least `min_views` views
-are the output. All pairwise costs are computed once, for all views together.
+are the output. All pairwise costs are computed once, for all views together (``epipolar``); each view's
+matching is a compiled minimum-cost assignment (``assignment``).
 
 Around that matching, for large sites, far views, occlusion and false detections (issues 12.4 and 16.1):
 - Camera pairs are pruned by the calibration: only pairs whose frusta, cut to the depth range and to the
@@ -44,178 +45,12 @@ import numpy as np
 from edgepose.proto.camera import CameraRig
 from edgepose.proto.joints import BONES, NUM_JOINTS
 
-from .camera_kernels import camera_point, to_pixels, undistort
+from .assignment import assign_within
+from .camera_kernels import camera_point, to_pixels
+from .epipolar import detection_pair_cost, normalised_detections, pair_costs
 from .jit import kernel
 from .overlap import camera_overlap, check_volume
 from .rig_constants import rig_constants
-
-
-@kernel
-def _normalised_detections(joints, conf, cams, K, dist, min_conf: float):
-    """Homogeneous normalised joints x (D, J, 3) of distorted pixels joints (D, J, 2) seen by rig cameras
-    cams (D,), zero vectors where not confident, and the confident-joint mask (D, J): conf > min_conf and
-    finite."""
-    D, J = conf.shape
-    x = np.zeros((D, J, 3))
-    mask = np.zeros((D, J), dtype=np.bool_)
-    for d in range(D):
-        c = cams[d]
-        for j in range(J):
-            u, v = joints[d, j, 0], joints[d, j, 1]
-            if conf[d, j] > min_conf and math.isfinite(u) and math.isfinite(v):
-                mask[d, j] = True
-                x[d, j, 0], x[d, j, 1] = undistort(u, v, K[c], dist[c])
-                x[d, j, 2] = 1.0
-    return x, mask
-
-
-@kernel
-def _half_inverse_norms(E, xt, first: int, stop: int, out) -> None:
-    """out[j, i] = 1 / (2 |first two coefficients of the epipolar line E x|) (at most 5e11) of joint j of
-    detection first + i, xt (3, J, D) the joints' homogeneous coordinates."""
-    for j in range(xt.shape[1]):
-        for i in range(stop - first):
-            x0, x1, x2 = xt[0, j, first + i], xt[1, j, first + i], xt[2, j, first + i]
-            l0, l1 = E[0, 0] * x0 + E[0, 1] * x1 + E[0, 2] * x2, E[1, 0] * x0 + E[1, 1] * x1 + E[1, 2] * x2
-            out[j, i] = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12)
-
-
-@kernel
-def _pair_costs(x, mask, cams, E, min_common: int, overlap, active):
-    """``epipolar_costs`` of the active detections (active (D,)) against all: rows (U, D), U active, and
-    each detection's row slot (D,) (-1 where not active), so that the cost of a and b is rows[slot[a], b]
-    for an active a (pairs of two claimed detections are never needed, and a dense D x D matrix alone costs
-    as much as the rest at 128 cameras); over the camera pairs that overlap (overlap (C, C)), inf between
-    cameras that do not (no hypothesis may hold both), NaN elsewhere. Detections of one camera in runs of consecutive
-    indices (any order of runs). The numerator x_b^T E x_a is the same for both distances of a pair, so each
-    pair costs one line-point product per joint, times the sum of the two lines' inverse norms (those of the
-    second run's detections formed once per pair of runs). Joints outermost, the second run's detections
-    innermost: that loop vectorises when long enough (16 and more, as LLVM unrolls it). An active detection
-    with fewer than min_common confident joints can have no cost (its row stays NaN) and is not computed:
-    with realistic detections (partly hidden, far people) those are most of the ones the tracks leave."""
-    D, J = mask.shape
-    useful = np.zeros(D, dtype=np.bool_)   # active and with enough confident joints to have a cost at all
-    for d in range(D):
-        useful[d] = active[d] and mask[d].sum() >= min_common
-    slot = np.full(D, -1)
-    U = 0
-    for d in range(D):
-        if active[d]:
-            slot[d] = U
-            U += 1
-    rows = np.full((U, D), np.nan)
-    starts = np.zeros(D + 1, dtype=np.int64)  # the runs: starts[r]:starts[r + 1], r < runs
-    runs, longest = 0, 0
-    for d in range(1, D + 1):
-        if d == D or cams[d] != cams[d - 1]:
-            runs += 1
-            starts[runs] = d
-            longest = max(longest, d - starts[runs - 1])
-    run_useful = np.zeros(runs, dtype=np.bool_)
-    for r in range(runs):
-        for d in range(starts[r], starts[r + 1]):
-            run_useful[r] = run_useful[r] or useful[d]
-    xt = np.zeros((3, J, D))  # coordinate, joint, detection
-    weight = np.zeros((J, D))
-    for d in range(D):
-        for j in range(J):
-            weight[j, d] = 1.0 if mask[d, j] else 0.0
-            for e in range(3):
-                xt[e, j, d] = x[d, j, e]
-    inv_b = np.empty((J, longest))
-    total, count = np.empty(longest), np.empty(longest)
-    for ra in range(runs):
-        a0, a1 = starts[ra], starts[ra + 1]
-        for rb in range(ra + 1, runs):
-            b0, b1 = starts[rb], starts[rb + 1]
-            ca, cb = cams[a0], cams[b0]
-            if ca == cb:
-                continue
-            if not overlap[ca, cb]:  # no person is seen by both cameras
-                for a in range(a0, a1):
-                    if active[a]:
-                        rows[slot[a], b0:b1] = np.inf
-                for b in range(b0, b1):
-                    if active[b]:
-                        rows[slot[b], a0:a1] = np.inf
-                continue
-            if not (run_useful[ra] or run_useful[rb]):
-                continue
-            Eab = E[ca, cb]
-            _half_inverse_norms(Eab.T, xt, b0, b1, inv_b)  # of the lines of b in a's camera
-            nb = b1 - b0
-            for a in range(a0, a1):
-                if not (useful[a] or run_useful[rb]):
-                    continue
-                total[:nb] = 0.0
-                count[:nb] = 0.0
-                for j in range(J):
-                    x0, x1, x2 = xt[0, j, a], xt[1, j, a], xt[2, j, a]
-                    l0 = Eab[0, 0] * x0 + Eab[0, 1] * x1 + Eab[0, 2] * x2  # the line of a in b's camera
-                    l1 = Eab[1, 0] * x0 + Eab[1, 1] * x1 + Eab[1, 2] * x2
-                    l2 = Eab[2, 0] * x0 + Eab[2, 1] * x1 + Eab[2, 2] * x2
-                    inv_a, wa = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12), weight[j, a]
-                    if useful[a]:
-                        for i in range(nb):
-                            b = b0 + i
-                            total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
-                            count[i] += wa * weight[j, b]
-                    else:   # only the active detections of b: few where the tracks claimed most
-                        for i in range(nb):
-                            b = b0 + i
-                            if useful[b]:
-                                total[i] += abs(l0 * xt[0, j, b] + l1 * xt[1, j, b] + l2 * xt[2, j, b]) * (inv_a + inv_b[j, i])
-                                count[i] += wa * weight[j, b]
-                for i in range(nb):
-                    if count[i] >= min_common:
-                        value = total[i] / max(count[i], 1.0)
-                        if useful[a]:
-                            rows[slot[a], b0 + i] = value
-                        if useful[b0 + i]:
-                            rows[slot[b0 + i], a] = value
-    return rows, slot
-
-
-@kernel
-def _detection_pair_cost(x, mask, a: int, b: int, Eab, min_common: int) -> float:
-    """The ``epipolar_costs`` entry of detections a and b (cameras with essential matrix Eab), NaN where they
-    share fewer than min_common confident joints: the same arithmetic as ``_pair_costs``, pair by pair."""
-    total, count = 0.0, 0
-    for j in range(mask.shape[1]):
-        if not (mask[a, j] and mask[b, j]):
-            continue
-        xa0, xa1, xa2 = x[a, j, 0], x[a, j, 1], x[a, j, 2]
-        xb0, xb1, xb2 = x[b, j, 0], x[b, j, 1], x[b, j, 2]
-        l0 = Eab[0, 0] * xa0 + Eab[0, 1] * xa1 + Eab[0, 2] * xa2
-        l1 = Eab[1, 0] * xa0 + Eab[1, 1] * xa1 + Eab[1, 2] * xa2
-        l2 = Eab[2, 0] * xa0 + Eab[2, 1] * xa1 + Eab[2, 2] * xa2
-        m0 = Eab[0, 0] * xb0 + Eab[1, 0] * xb1 + Eab[2, 0] * xb2   # the line of b in a's camera
-        m1 = Eab[0, 1] * xb0 + Eab[1, 1] * xb1 + Eab[2, 1] * xb2
-        inv = 0.5 / max(math.sqrt(l0 * l0 + l1 * l1), 1e-12) + 0.5 / max(math.sqrt(m0 * m0 + m1 * m1), 1e-12)
-        total += abs(l0 * xb0 + l1 * xb1 + l2 * xb2) * inv
-        count += 1
-    return total / count if count >= min_common else np.nan
-
-
-def epipolar_costs(rig: CameraRig, cams: np.ndarray, x: np.ndarray, mask: np.ndarray,
-                   min_common: int = 3) -> np.ndarray:
-    """Symmetric pairwise costs (D, D) between all detections, NaN within a camera or where not comparable.
-
-    cams (D,) each detection's rig camera; x (D, J, 3) homogeneous normalised joints, zero vectors where not
-    confident; mask (D, J) the confident joints. Cost = mean over joints confident in both of
-    (d(x_b, E x_a) + d(x_a, E^T x_b)) / 2, d the point-to-line distance in normalised coordinates and E the
-    essential matrix between the two cameras (``CameraRig.essential_matrices``). Fastest with each camera's
-    detections consecutive (as ``associate`` stacks them)."""
-    cams = np.ascontiguousarray(cams, dtype=np.int64)
-    x = np.ascontiguousarray(x, dtype=np.float64)
-    mask = np.ascontiguousarray(mask, dtype=bool)
-    D = len(cams)
-    if x.shape[:1] + x.shape[2:] != (D, 3) or mask.shape != x.shape[:2] or not np.all((cams >= 0) & (cams < len(rig))):
-        raise ValueError(f"epipolar_costs: expected cams (D,) in [0, {len(rig)}), x (D, J, 3) and mask (D, J), "
-                         f"got {cams.shape}, {x.shape} and {mask.shape}")
-    return _pair_costs(x, mask, cams, rig_constants(rig).essential, int(min_common),
-                       np.ones((len(rig), len(rig)), dtype=bool), np.ones(D, dtype=bool))[0]
-
 
 # associate's keywords that the backend config sets (proto/config_backend.py, association.*)
 CONFIG_KEYS = ("prune_pairs", "min_depth_m", "max_depth_m", "volume_m", "proposal_gate_m", "two_view_support",
@@ -335,7 +170,7 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
         bounds[v + 1] = bounds[v] + counts[v]
         for i in range(counts[v]):
             view_of[bounds[v] + i], det_of[bounds[v] + i], cams[bounds[v] + i] = v, i, views[v]
-    x, mask = _normalised_detections(joints, conf, cams, K, dist, min_conf)
+    x, mask = normalised_detections(joints, conf, cams, K, dist, min_conf)
     member = np.full(D, -1)  # hypothesis id of each detection
     fixed = np.zeros(D, dtype=np.bool_)  # claimed by a track (hypothesis id = the track's index)
     if len(track_joints):
@@ -344,7 +179,7 @@ def _associate(joints, conf, counts, views, K, dist, E, proj, sizes, overlap, tr
                       proposal_gate_m, min_common, member, fixed, claim_m)
         _verify_claims(member, fixed, claim_m, x, mask, cams, E, overlap, gate, min_common, len(track_joints),
                        claim_anchors)
-    rows, slot = _pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
+    rows, slot = pair_costs(x, mask, cams, E, min_common, overlap, ~fixed)
     _match_views(member, fixed, view_of, bounds, V, rows, slot, gate, member_gate, 0, V * (2 if refine else 1))
     if refine:
         _merge_fragments(member, view_of, V, rows, slot, gate)
@@ -365,7 +200,7 @@ def _match_views(member, fixed, view_of, bounds, num_views: int, rows, slot, gat
     """Steps first:stop of the view-by-view matching of the unclaimed detections (step s matches view
     s % num_views; steps from num_views on are re-matching, where hypotheses seen in three or more other
     views choose first): each view's detections are assigned to the hypotheses by the Hungarian method on
-    the mean pair costs (rows, slot of ``_pair_costs``), gated; unmatched ones start new hypotheses."""
+    the mean pair costs (rows, slot of ``pair_costs``), gated; unmatched ones start new hypotheses."""
     for step in range(first, stop):
         lo, hi = bounds[step % num_views], bounds[step % num_views + 1]
         free = 0
@@ -379,14 +214,14 @@ def _match_views(member, fixed, view_of, bounds, num_views: int, rows, slot, gat
             for h in range(len(hyp_ids)):
                 if seen_in[h] < 3:
                     early[h, :] = np.inf
-            chosen = _assign_within(early, gate)
+            chosen = assign_within(early, gate)
             for h in range(len(hyp_ids)):
                 if chosen[h] >= 0:
                     member[lo + chosen[h]] = hyp_ids[h]
                     cost[:, chosen[h]] = np.inf
                 if seen_in[h] >= 3:
                     cost[h, :] = np.inf
-        chosen = _assign_within(cost, gate)
+        chosen = assign_within(cost, gate)
         for h in range(len(hyp_ids)):
             if chosen[h] >= 0:
                 member[lo + chosen[h]] = hyp_ids[h]
@@ -395,30 +230,6 @@ def _match_views(member, fixed, view_of, bounds, num_views: int, rows, slot, gat
             if member[d] < 0:
                 member[d] = fresh
                 fresh += 1
-
-
-@kernel
-def _assign_within(cost, gate: float):
-    """The minimum-cost assignment of the rows of cost (H, B) to distinct columns with pairs above gate
-    vetoed (cost 1e6 to the assignment): each row's column, -1 where none within the gate."""
-    H, B = cost.shape
-    chosen = np.full(H, -1)
-    if H == 0 or B == 0:
-        return chosen
-    vetoed = np.empty((H, B) if H <= B else (B, H))  # the rows of the assignment are the shorter side
-    for h in range(H):
-        for b in range(B):
-            value = cost[h, b] if cost[h, b] <= gate else 1e6
-            if H <= B:
-                vetoed[h, b] = value
-            else:
-                vetoed[b, h] = value
-    picked = _assignment(vetoed)
-    for i in range(len(picked)):
-        h, b = (i, picked[i]) if H <= B else (picked[i], i)
-        if cost[h, b] <= gate:
-            chosen[h] = b
-    return chosen
 
 
 @kernel
@@ -477,7 +288,7 @@ def _track_claims(x, mask, bounds, views, proj, K, dist, sizes, track_joints, tr
                                         max_depth, xy, depth) == 0:
             continue
         distances = _view_distances(x, mask, lo, hi, xy, depth, min_common)
-        chosen = _assign_within(distances, proposal_gate_m)
+        chosen = assign_within(distances, proposal_gate_m)
         for t in range(T):
             if chosen[t] >= 0:
                 d = lo + chosen[t]
@@ -502,7 +313,7 @@ def _verify_claims(member, fixed, claim_m, x, mask, cams, E, overlap, gate: floa
             for k in range(A):
                 ca, ck = cams[idx[i]], cams[idx[k]]
                 if i != k:
-                    cost[i, k] = (_detection_pair_cost(x, mask, idx[i], idx[k], E[ca, ck], min_common)
+                    cost[i, k] = (detection_pair_cost(x, mask, idx[i], idx[k], E[ca, ck], min_common)
                                   if overlap[ca, ck] else np.inf)
         alive = np.ones(n, dtype=np.bool_)
         left = n
@@ -685,59 +496,6 @@ def _drop_unsupported(member, fixed, view_of, bounds, views, cams, x, mask, rows
             dropped += 1
             rows[slot[a], b] = rows[slot[b], a] = np.nan
     return dropped
-
-
-@kernel
-def _assignment(cost):
-    """The minimum-cost assignment of the rows of cost (R, K), R <= K, to distinct columns: each row's column.
-
-    Shortest augmenting paths with dual potentials (Jonker-Volgenant as in Crouse 2016, the algorithm of
-    scipy's linear_sum_assignment, whose optimum it finds), written here because ``associate`` runs it once
-    per view in each of two passes: scipy's, called from Python between kernels, made that 2 V scipy and
-    kernel calls per frame set, association at 4 cameras / 1 person 0.23 ms against 0.08 ms with the whole
-    loop compiled (``edgepose bench backend``; 16 / 6 1.5 -> 0.8 ms)."""
-    R, K = cost.shape
-    u, v = np.zeros(R), np.zeros(K)
-    col_of_row, row_of_col, path = np.full(R, -1), np.full(K, -1), np.full(K, -1)
-    shortest = np.empty(K)
-    row_seen, col_seen = np.zeros(R, dtype=np.bool_), np.zeros(K, dtype=np.bool_)
-    for start in range(R):
-        shortest[:] = np.inf
-        row_seen[:] = False
-        col_seen[:] = False
-        i, low, sink = start, 0.0, -1
-        while sink < 0:  # Dijkstra over the reduced costs until a free column is reached
-            row_seen[i] = True
-            best, nearest = np.inf, -1
-            for j in range(K):
-                if col_seen[j]:
-                    continue
-                reduced = low + cost[i, j] - u[i] - v[j]
-                if reduced < shortest[j]:
-                    shortest[j], path[j] = reduced, i
-                if shortest[j] < best or (shortest[j] == best and row_of_col[j] < 0):
-                    best, nearest = shortest[j], j
-            low = best
-            col_seen[nearest] = True
-            if row_of_col[nearest] < 0:
-                sink = nearest
-            else:
-                i = row_of_col[nearest]
-        u[start] += low
-        for i in range(R):
-            if row_seen[i] and i != start:
-                u[i] += low - shortest[col_of_row[i]]
-        for j in range(K):
-            if col_seen[j]:
-                v[j] -= low - shortest[j]
-        j = sink
-        while True:  # augment along the path
-            i = path[j]
-            row_of_col[j] = i
-            col_of_row[i], j = j, col_of_row[i]
-            if i == start:
-                break
-    return col_of_row
 
 
 @kernel

@@ -3,7 +3,8 @@ import os
 
 import numpy as np
 import pytest
-from edgepose.backend.association import associate, epipolar_costs, gather
+from edgepose.backend.association import associate, gather
+from edgepose.backend.epipolar import epipolar_costs
 from edgepose.backend.triangulation import triangulate
 from edgepose.proto.calibration import load_calibration
 from edgepose.proto.camera import CameraRig
@@ -222,7 +223,7 @@ def test_shelf_rig_ground_truth_people():
 def test_assignment_kernel_matches_scipy():
     """The compiled assignment of associate's matching loop finds scipy's optimum: the same pairs where the
     optimum is unique (continuous costs, with vetoed 1e6 entries), the same total where costs tie."""
-    from edgepose.backend.association import _assignment
+    from edgepose.backend.assignment import assignment
     from scipy.optimize import linear_sum_assignment
     rng = np.random.RandomState(3)
     for trial in range(300):
@@ -233,7 +234,7 @@ def test_assignment_kernel_matches_scipy():
         if trial % 3 == 2:
             cost = rng.randint(0, 3, cost.shape).astype(np.float64)
         rows, cols = linear_sum_assignment(cost)
-        ours = _assignment(cost)
+        ours = assignment(cost)
         assert len(set(ours)) == R and ours.min() >= 0 and ours.max() < cost.shape[1]
         np.testing.assert_allclose(cost[np.arange(R), ours].sum(), cost[rows, cols].sum(), rtol=1e-14)
         if trial % 3 != 2:  # which vetoed pairs fill up the assignment is a tie: associate drops them
