@@ -334,8 +334,8 @@ def replay_command(args) -> int:
         reader = ReadAhead(source, len(source), kind=args.reader)   # reads while the pipeline is made
         single_threaded_blas()
         pipeline = warmed(lambda rig: pipeline_from_config(rig, config, feedback=not args.no_feedback,
-                                                                    default_delay_s=1.0 / args.fps, encode=False,
-                                                                    **overrides), cameras)
+                                                           default_delay_s=1.0 / args.fps, encode=False,
+                                                           **overrides), cameras)
         writer = BackgroundJsonlWriter(args.out)
     except (ConfigError, ValueError) as error:
         raise CliError(str(error)) from None

@@ -27,7 +27,6 @@ RNG = np.random.RandomState(3)
 BODY = RNG.normal(0.0, 0.25, (NUM_JOINTS, 3)) + [0.0, 0.0, 1.0]   # one rigid body shape, metres
 
 
-
 def skeletons(time_ns, persons, noise_m=0.02):
     """Skeletons3D of persons [(zone track id, x position, offset (3,))] with noisy joints and honest cov."""
     ids = np.array([p[0] for p in persons], dtype=np.int64)

@@ -23,7 +23,6 @@ FPS = 15.0
 FRAMES = 40
 
 
-
 def truth_at(truth: np.ndarray, t0_ns: int, time_ns: int) -> np.ndarray:
     """The persons walk at constant velocity: the truth at any time by linear extrapolation."""
     velocity = (truth[1] - truth[0]) * FPS
