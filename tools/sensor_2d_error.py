@@ -3,9 +3,10 @@
 The real fetched models on the four portrait cameras of `.cache/pose2sim` (tools/fetch-pose2sim-demo.sh), 100
 frames each, through `SensorPipeline` without feedback; per frame the person with the largest confidence sum
 against the reference person with the most confident joints (OpenPose BODY_25B, whose first 17 joints are
-COCO-17). Joints confident in both (> 0.3). Variants: the heatmap convention of the fetched spec or the old
-cell-centre default (`heatmap.offset_px` left out), crops turned or not (`crop.rotate`), the detector once a
-second or every frame.
+COCO-17), moved into the pixels of cam01 and cam02, whose videos are re-encodes of the 1088 x 1920 images
+the reference was made on (`calibration.fitted_pixels`). Joints confident in both (> 0.3). Variants: the
+heatmap convention of the fetched spec or the old cell-centre default (`heatmap.offset_px` left out), crops
+turned or not (`crop.rotate`), the detector once a second or every frame.
 
     python tools/sensor_2d_error.py [--root .cache/pose2sim] [--models models]
 """
@@ -22,8 +23,10 @@ from edgepose.device.model_spec import load_model_spec, parse_model_spec
 from edgepose.device.pipeline import CropPoseStage, SensorPipeline
 from edgepose.device.posenet import PoseNet
 from edgepose.device.runtime import ModelFiles, open_model
+from edgepose.proto.calibration import fitted_pixels
 
 FRAMES, FPS, CAMERAS = 100, 60, ("cam01", "cam02", "cam03", "cam04")
+REFERENCE_SIZE = (1088, 1920)  # width, height of the images the reference was made on
 GROUPS = {"face": [0, 1, 2, 3, 4], "shoulders": [5, 6], "arms": [7, 8, 9, 10], "hips": [11, 12],
           "legs": [13, 14, 15, 16]}
 
@@ -43,17 +46,19 @@ def errors(root: str, detector: Detector, stage: CropPoseStage, rotate: bool, pe
         tracker = CropTracker(period_s=period_s, aspect=stage.aspect, rotate=rotate)
         pipeline = SensorPipeline(camera, detector, stage, tracker, feedback=None)
         capture = cv2.VideoCapture(os.path.join(root, "videos", camera + ".mp4"))
+        size = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         for index in range(FRAMES):
             ok, frame = capture.read()
             if not ok:
                 break
             truth = reference(root, camera, index)
+            truth_px = fitted_pixels(truth[:, :2], REFERENCE_SIZE, size)
             persons = pipeline.process(frame, int(index * 1e9 / FPS))[0].persons
             row = np.full(17, np.nan)
             if len(persons.conf):
                 best = int(np.argmax(persons.conf.sum(axis=1)))
                 seen = (persons.conf[best] > 0.3) & (truth[:, 2] > 0.3)
-                row[seen] = np.linalg.norm(persons.joints[best] - truth[:, :2], axis=1)[seen]
+                row[seen] = np.linalg.norm(persons.joints[best] - truth_px, axis=1)[seen]
             rows.append(row)
         capture.release()
     return np.array(rows)
