@@ -5,7 +5,10 @@ same detections (those of `edgepose sim detections --rig RIG --persons N --secon
 all with ground-truth association. Columns: mm per class, the average over all 17 joints, and that over
 the baseline's (the ratio `edgepose eval --baseline` reports, here without association errors).
 
-usage: tools/oracle-floor.py --rig large_room --persons 6 --seed 0 [--seconds 10 --fps 30 --json]
+"True bones" hold each person's true bone lengths to --bone-sigma-m (default 1 mm: the simulator's keypoints
+are rigid; the backend allows real keypoints 1 cm, `skeleton_model.bone_sigma_m`).
+
+usage: tools/oracle-floor.py --rig large_room --persons 6 --seed 0 [--seconds 10 --fps 30 --bone-sigma-m 0.001 --json]
 """
 import argparse
 import json
@@ -40,8 +43,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--fps", type=float, default=30.0)
+    parser.add_argument("--bone-sigma-m", type=float, default=1e-3,
+                        help="how closely the true bone lengths are held, m (default 0.001)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    if not args.bone_sigma_m > 0:
+        parser.error(f"--bone-sigma-m {args.bone_sigma_m}: give a positive length in metres, e.g. 0.01")
     rig = make_rig(args.rig)
     scene = simulate(rig.area, persons=args.persons, seconds=args.seconds, fps=args.fps, seed=args.seed)
     views = truth_views(rig.cameras, scene, DetectionErrors(), args.seed)
@@ -76,7 +83,8 @@ def main() -> None:
         # A joint the estimate lacks starts at the truth without weight (the bones place it) and stays out of
         # the figures, as `edgepose eval` leaves out the joints a pose file does not have.
         valid = np.isfinite(points).all(axis=-1, keepdims=True)
-        bones = with_true_bones(np.where(valid, points, truth), np.where(valid, cov, [1e4, 0, 0, 1e4, 0, 1e4]), truth)
+        bones = with_true_bones(np.where(valid, points, truth), np.where(valid, cov, [1e4, 0, 0, 1e4, 0, 1e4]), truth,
+                                sigma_m=args.bone_sigma_m)
         bones = np.where(valid, bones, np.nan)
         rows[name + " + true bones"] = per_class(bones, truth)
         rows[name + " + true bones + best causal filter"] = per_class(best_causal_filter(bones, truth), truth)
