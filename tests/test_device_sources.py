@@ -126,11 +126,28 @@ def test_check_image_rejects_wrong_shapes_and_types():
             sources.check_image(bad, "thing")
 
 
-def test_monotonic_timestamp_converted_to_utc():
-    grab_ns = time.time_ns()
-    stamp_ms = (time.monotonic_ns() - 20000000) / 1e6  # a buffer stamped 20 ms before the grab
-    utc = sources.monotonic_ms_to_utc_ns(stamp_ms, grab_ns)
-    assert grab_ns - utc == pytest.approx(20e6, abs=3e6)
+class TwoClocks:
+    """UTC and CLOCK_MONOTONIC standing still at different readings, as they differ on a real machine."""
+
+    utc_ns = 1_700_000_000_000_000_000
+    monotonic = 5_000_123_456_789   # sub-millisecond: V4L2 stamps to the microsecond
+
+    def time_ns(self):
+        return self.utc_ns
+
+    def monotonic_ns(self):
+        return self.monotonic
+
+
+def test_monotonic_timestamp_converted_to_utc(monkeypatch):
+    clocks = TwoClocks()
+    monkeypatch.setattr(sources, "time", clocks)   # the clocks read still: the arithmetic is exact
+    grab_ns = clocks.utc_ns
+    for age_ns in (20_000_000, 900_000_000):   # a buffer stamped 20 ms (0.9 s) before the grab
+        stamp_ms = (clocks.monotonic - age_ns) / 1e6
+        assert sources.monotonic_ms_to_utc_ns(stamp_ms, grab_ns) == grab_ns - age_ns
+    too_old_ms = (clocks.monotonic - 1_500_000_000) / 1e6   # beyond MAX_TIMESTAMP_SKEW_NS (1 s): implausible
+    assert sources.monotonic_ms_to_utc_ns(too_old_ms, grab_ns) == grab_ns
     assert sources.monotonic_ms_to_utc_ns(0.0, grab_ns) == grab_ns  # no stamp: clock at grab
     assert sources.monotonic_ms_to_utc_ns(1234.0, grab_ns) == grab_ns  # a file position, not a clock
 
