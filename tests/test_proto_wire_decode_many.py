@@ -102,7 +102,9 @@ def test_mutated_batches_decode_as_one_by_one(picks):
         for position, value in edits:
             data[position % len(data)] = value
         batch.append(bytes(data))
-    for got, payload in zip(wire.decode_frame2d_many(batch), batch):
+    decoded = wire.decode_frame2d_many(batch)
+    assert len(decoded) == len(batch)   # one result per message, the bad ones included
+    for got, payload in zip(decoded, batch):
         try:
             alone = wire.decode_frame2d(payload)
         except wire.WireError as error:
