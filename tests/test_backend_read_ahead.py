@@ -26,7 +26,8 @@ def test_frames_come_in_order(kind):
     with ReadAhead(_frames(40), 40, kind=kind, depth=3) as reader:
         got = [frame["k"] for frame in reader]
     assert got == list(range(40))
-    assert reader.reading_s >= 0 and reader.waiting_s >= 0
+    assert reader.reading_s > 0                            # the reading time was summed
+    assert (reader.waiting_s > 0) == (kind != "inline")   # only a worker's queue is waited on
 
 
 @pytest.mark.parametrize("kind", ["process", "thread", "inline"])
