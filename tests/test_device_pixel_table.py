@@ -62,5 +62,4 @@ def test_the_crop_warp_and_the_interpreter_wrapper_use_the_one_table(tmp_path, d
         image = np.repeat(np.repeat(row[None, :, None], 4, axis=0), 3, axis=2)
         tensor, _ = crops.preprocess(image, np.array([-0.5, -0.5, 255.5, 3.5]), (4, 256), quant=quant,
                                      pixel_range=pixel_range)
-        if not np.array_equal(expected, np.arange(256)):  # the identity is skipped, the pixels kept
-            np.testing.assert_array_equal(tensor[0, 1, :, 0], expected)
+        np.testing.assert_array_equal(tensor[0, 1, :, 0], expected)   # the identity too: the pixels kept
