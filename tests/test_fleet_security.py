@@ -63,7 +63,8 @@ class TestBackendSockets:
                     self.client(site, context, zmq.SUB, "cam1", "tcp://127.0.0.1:%d" % pub_port))
             got = {"cam1": [], "intruder": []}
             received = []
-            deadline = time.monotonic() + 3.0
+            started = time.monotonic()
+            deadline = started + 3.0
             seq = 0
             while time.monotonic() < deadline:
                 seq += 1
@@ -86,9 +87,10 @@ class TestBackendSockets:
             assert senders == {"cam1"} and receiver.malformed == 0  # the intruder's frames never arrived
             assert got["cam1"] and not got["intruder"]  # nor did feedback reach it
             refusals = [r.getMessage() for r in caplog.records if REFUSED in r.getMessage()]
+            span_s = time.monotonic() - started   # the refusals came within it, however slow the machine
             # Many refused handshakes; the log gets one line per 0.6 s interval.
             assert auth.denied > len(refusals) >= 2
-            assert len(refusals) <= 3.0 / 0.6 + 2
+            assert len(refusals) <= span_s / 0.6 + 1
             assert any("more refused since the last report" in text for text in refusals[1:])
         finally:
             context.destroy(linger=0)
@@ -97,6 +99,7 @@ class TestBackendSockets:
 def test_fleet_refuses_operators_and_sensors_without_allowed_keys(tmp_path):
     site = Site(str(tmp_path))
     fleet = Fleet(site)
+    started = time.monotonic()
     try:
         config = tmp_path / "push.yaml"
         config.write_text("detector: {period_s: 2.0}\n")
@@ -131,8 +134,9 @@ def test_fleet_refuses_operators_and_sensors_without_allowed_keys(tmp_path):
         while "said it is sensor 'cam2': refused" not in "".join(fleet.log) and time.monotonic() < deadline:
             time.sleep(0.05)
         log = "".join(fleet.log)
+        span_s = time.monotonic() - started   # the attempts came within it, however slow the machine
         assert log.count(REFUSED) >= 1 and "said it is sensor 'cam2': refused" in log
-        assert log.count(REFUSED) <= 3  # many attempts, at most one line per 5 s interval (plus the sensors')
+        assert log.count(REFUSED) <= span_s / 5.0 + 1  # many attempts, at most one line per 5 s interval
     finally:
         fleet.stop()
 
@@ -170,10 +174,11 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         "skeletons: 'tcp://127.0.0.1:%d'}\nlogging: {interval_s: 1.0}\nsecurity: {secret_key: %s, "
         "allowed_keys_dir: %s}\n" % ((tmp_path / "rig.yaml",) + tuple(ports) + (
             os.path.join(site.keys, "backend.key_secret"), site.backend_allowed())))
-    proc, started = start_logged(["backend", "run", "--config", tmp_path / "backend.yaml"], "frames on")
+    proc, started_log = start_logged(["backend", "run", "--config", tmp_path / "backend.yaml"], "frames on")
     context = zmq.Context()
+    started = time.monotonic()
     try:
-        deadline = time.monotonic() + 2.5
+        deadline = started + 2.5
         seq = 0
         while time.monotonic() < deadline:  # fresh sockets: a refused client need not retry by itself
             push = TestBackendSockets.client(site, context, zmq.PUSH, "intruder", "tcp://127.0.0.1:%d" % ports[0])
@@ -192,11 +197,12 @@ def test_backend_run_refuses_and_logs_an_intruder(tmp_path):
         context.destroy(linger=0)
         proc.terminate()
         _, err = proc.communicate(timeout=20)
-    err = "".join(started) + err
+    span_s = time.monotonic() - started   # the refusals came within it, however slow the machine
+    err = "".join(started_log) + err
     assert REFUSED in err and "backend: 1 allowed sensors key(s)" in err
     rates = re.findall(r"sensor cam1: ([0-9.]+) msg/s", err)
     assert rates and all(float(rate) == 0 for rate in rates), err  # nothing of the intruder's got through
     assert "malformed 0" in err and "stopped after 0 frame sets" in err
     # Dozens of refusals of each kind, one log line per second and kind.
-    assert 2 <= err.count(REFUSED) <= 2.5 / 1.0 + 2 and "client_key=" in err
-    assert 2 <= err.count("refused a client that failed the CURVE handshake") <= 2.5 / 1.0 + 2
+    assert 2 <= err.count(REFUSED) <= span_s / 1.0 + 1 and "client_key=" in err
+    assert 2 <= err.count("refused a client that failed the CURVE handshake") <= span_s / 1.0 + 1
