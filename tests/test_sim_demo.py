@@ -173,6 +173,7 @@ def test_simulated_time_runs_are_deterministic(tmp_path):
         assert a[0] == b[0] and sa.time_ns == sb.time_ns
         assert np.array_equal(sa.joints, sb.joints) and np.array_equal(sa.conf, sb.conf)
     assert len(runs[0].skeletons) == len(runs[1].skeletons) == int(spec.seconds * spec.fps)
+    assert len(runs[0].frames) == len(runs[1].frames) == 4 * len(runs[0].skeletons)  # h36m: 4 cameras, each set
     for a, b in zip(*(run.frames for run in runs)):
         fa, fb = decode_frame2d(a[1]), decode_frame2d(b[1])
         assert (fa.sensor_id, fa.capture_ns, fa.feedback_age_ns) == (fb.sensor_id, fb.capture_ns, fb.feedback_age_ns)
@@ -181,4 +182,5 @@ def test_simulated_time_runs_are_deterministic(tmp_path):
     # frame's capture (age 0: latency compensated); before, it is the one sent last, a part of a frame old.
     frames = [decode_frame2d(p) for _, p in runs[0].frames]
     settled = [f.feedback_age_ns for f in frames if f.capture_ns - frames[0].capture_ns >= 0.5e9]
+    assert len(settled) >= len(frames) // 2   # the last second of the 1.5 s
     assert all(age is not None and age < 1_000_000 for age in settled)
