@@ -197,11 +197,15 @@ def test_shelf_replay_reprojects_onto_the_detections(shelf_replay):
 def test_shelf_pcp_against_actors_gt(shelf_replay):
     from edgepose.backend.actors_gt import load_actors_gt
     from edgepose.backend.evaluate import evaluate_actors
-    result = evaluate_actors(read_poses_jsonl(str(shelf_replay)), load_actors_gt(str(SHELF / "actorsGT.mat")),
-                             "shelf")
+    gt = load_actors_gt(str(SHELF / "actorsGT.mat"))
+    result = evaluate_actors(read_poses_jsonl(str(shelf_replay)), gt, "shelf")
     print("Shelf fixture PCP:", result["pcp"])
     assert result["frames"] == 3 and result["frames_without_poses"] == 0
-    assert 0.0 <= result["pcp"]["average"] <= 1.0
+    # The fixture's ground truth is not of its detections' frames (its README): the PCP measures no accuracy
+    # here, but each actor must be scored on the frames it is present in, and an absent one not at all.
+    present = np.isfinite(gt).all(axis=(2, 3))
+    assert result["pcp"]["frames_per_actor"] == present.sum(axis=1).tolist()
+    assert [score is None for score in result["pcp"]["per_actor"]] == (~present.any(axis=1)).tolist()
 
 
 def test_every_reader_gives_the_same_bytes_and_the_costs_per_frame(tmp_path):
