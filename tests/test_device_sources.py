@@ -153,24 +153,19 @@ def test_monotonic_timestamp_converted_to_utc(monkeypatch):
 
 
 def test_slow_consumer_gets_newest_frame_never_a_queue(tmp_path):
-    folder = write_images(str(tmp_path / "imgs"), frames=60)
-    source = sources.open_source(folder, fps=100.0, pace=True)  # produces at 100 fps
-    seen = []
+    """A paced folder hands frames over as a camera does: a consumer that comes after five were captured gets
+    the newest, the four it missed were overwritten (counted), not queued, and the last one is not lost."""
+    folder = write_images(str(tmp_path / "imgs"), frames=5)
+    source = sources.open_source(folder, fps=100.0, pace=True)
     try:
-        while not source.ended:
-            frame = source.get(timeout=1.0)
-            if frame is None:
-                continue
-            seen.append((frame.index, source.captured - 1 - frame.index))
-            time.sleep(0.05)  # consumes at 20 fps
+        wait_until(lambda: source.captured == 5)   # a queue (a capture waiting for its consumer) stops at 1
+        frame = source.get(timeout=1.0)
+        assert frame.index == 4 and round(level(frame.image) / 8) == 4   # the newest, with its own image
+        assert source.dropped == 4
+        wait_until(lambda: source.ended)
+        assert source.ended and source.get(timeout=0.1) is None
     finally:
         source.stop()
-    indices = [i for i, _ in seen]
-    assert indices == sorted(indices)
-    assert max(lag for _, lag in seen) <= 1  # it got the newest frame (or the one right before it)
-    assert len(seen) < 30  # most frames were overwritten, not queued
-    assert source.dropped + len(seen) == 60
-    assert indices[-1] == 59  # the end is not lost
 
 
 class FlakyCamera:
@@ -240,6 +235,7 @@ def test_missing_camera_is_retried_not_fatal():
     source = sources.open_source("/dev/video-edgepose-test-missing", backoff_s=0.05, max_backoff_s=0.1)
     try:
         assert source.get(timeout=0.4) is None
+        wait_until(lambda: source.open_failures >= 2)   # retried (however slowly a loaded machine runs it)
         assert source.open_failures >= 2
         assert not source.ended
     finally:
