@@ -71,7 +71,9 @@ def test_garbage_is_dropped_and_the_fleet_keeps_serving(tmp_path):
             assert req.poll(5000)
             reply = json.loads(req.recv())
             assert reply["ok"] is False and reply["error"]
-        time.sleep(0.3)
+        deadline = time.monotonic() + 20.0   # the fleet's stderr is read by a thread: wait for the line
+        while "hello does not decode" not in "".join(fleet.log) and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert fleet.process.poll() is None and fleet.status() == {}
         log = "".join(fleet.log)
         assert "fleet message dropped (1 so far): hello does not decode" in log
