@@ -144,6 +144,15 @@ class Fleet:
             time.sleep(0.2)
         raise AssertionError("fleet status never matched: %s\n%s" % (table, "".join(self.log[-30:])))
 
+    def wait_log(self, text, timeout=20.0):
+        """The log once it holds `text` (its stderr is read by a thread, lines come late), else fail."""
+        deadline = time.monotonic() + timeout
+        while text not in "".join(self.log) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        log = "".join(self.log)
+        assert text in log, "no %r in the fleet's log:\n%s" % (text, "".join(self.log[-30:]))
+        return log
+
     def stop(self):
         if self.process.poll() is None:
             self.process.send_signal(signal.SIGTERM)

@@ -130,12 +130,9 @@ def test_fleet_refuses_operators_and_sensors_without_allowed_keys(tmp_path):
         for agent in agents:
             agent.close()
         context.destroy(linger=0)
-        deadline = time.monotonic() + 20.0  # the fleet's stderr is read by a thread: wait for the lines
-        while "said it is sensor 'cam2': refused" not in "".join(fleet.log) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        log = "".join(fleet.log)
+        log = fleet.wait_log("said it is sensor 'cam2': refused")
         span_s = time.monotonic() - started   # the attempts came within it, however slow the machine
-        assert log.count(REFUSED) >= 1 and "said it is sensor 'cam2': refused" in log
+        assert log.count(REFUSED) >= 1
         assert log.count(REFUSED) <= span_s / 5.0 + 1  # many attempts, at most one line per 5 s interval
     finally:
         fleet.stop()

@@ -1,7 +1,6 @@
 """`edgepose fleet serve` on its own: desired configs survive a restart (state folder), and garbage from an
 allowed sensor or operator is dropped with a reason while the service keeps answering."""
 import json
-import time
 
 import zmq
 from edgepose.device.config_agent import HELLO
@@ -71,12 +70,8 @@ def test_garbage_is_dropped_and_the_fleet_keeps_serving(tmp_path):
             assert req.poll(5000)
             reply = json.loads(req.recv())
             assert reply["ok"] is False and reply["error"]
-        deadline = time.monotonic() + 20.0   # the fleet's stderr is read by a thread: wait for the line
-        while "hello does not decode" not in "".join(fleet.log) and time.monotonic() < deadline:
-            time.sleep(0.05)
+        fleet.wait_log("fleet message dropped (1 so far): hello does not decode")
         assert fleet.process.poll() is None and fleet.status() == {}
-        log = "".join(fleet.log)
-        assert "fleet message dropped (1 so far): hello does not decode" in log
     finally:
         context.destroy(linger=0)
         fleet.stop()
@@ -99,8 +94,8 @@ def test_versions_past_the_wire_are_refused_and_a_sensor_at_the_top_does_not_cra
         dealer.connect(fleet.endpoint)
         dealer.send_multipart([HELLO, pb.SensorHello(sensor_id="cam1", config_version=2 ** 32 - 1).SerializeToString()])
         fleet.wait_for(lambda table: "cam1" in table and table["cam1"]["online"])
+        fleet.wait_log("no config can be offered above it")
         assert fleet.process.poll() is None
-        assert "no config can be offered above it" in "".join(fleet.log)
     finally:
         context.destroy(linger=0)
         fleet.stop()
