@@ -198,7 +198,7 @@ def test_bad_input():
 @needs_data
 def test_shelf_rig_ground_truth_people():
     """The real Shelf rig and poses: GT actors projected (2 px noise), associated and triangulated back."""
-    scipy_io = pytest.importorskip("scipy.io")
+    scipy_io = pytest.importorskip("scipy.io", reason="the MATLAB fixture reader: pip install scipy (device extra)")
     rig = CameraRig(load_calibration(os.path.join(DATA, "shelf", "calibration_shelf.json")))
     actors = scipy_io.loadmat(os.path.join(DATA, "shelf", "actorsGT.mat"))["actor3D"][0]
     rng = np.random.RandomState(0)

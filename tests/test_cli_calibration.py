@@ -85,7 +85,7 @@ def test_the_videos_are_the_calibrated_images_as_fitted(camera):
     """Frame 0 of a video registered (SIFT, RANSAC affine on the static scene) against the session's extrinsics
     image of the same camera (1088 x 1920, the calibration's images) is the map `fitted_pixels` says: cam01's
     video (1080 wide) the image scaled and padded, not cropped; cam03's (1088) the identity."""
-    cv2 = pytest.importorskip("cv2")
+    cv2 = pytest.importorskip("cv2", reason="the registration needs OpenCV: pip install -e '.[backend]'")
     index = camera[-2:]
     still = os.path.join(demo(), "calibration", "extrinsics", f"cam{index}_ext.png")
     if not os.path.isfile(still):

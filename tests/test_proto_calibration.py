@@ -13,7 +13,7 @@ from helpers_geom import DATA, needs_data
 
 def ground_truth_pairs(mat_path):
     """(3D joints (14, 3) in metres, camera index, 2D joints (14, 2) in px) for every annotated view."""
-    scipy_io = pytest.importorskip("scipy.io")
+    scipy_io = pytest.importorskip("scipy.io", reason="the MATLAB fixture reader: pip install scipy (device extra)")
     mat = scipy_io.loadmat(mat_path)
     pairs = []
     for actor3d, actor2d in zip(mat["actor3D"][0], mat["actor2D"][0]):
