@@ -12,7 +12,7 @@ import zmq
 from edgepose.auth.authenticator import start_authenticator
 from edgepose.backend.receiver import Receiver
 from edgepose.proto import keys, security, topics, wire
-from edgepose.proto.config import parse_backend_config, parse_sensor_config
+from edgepose.proto.config import ConfigError, parse_backend_config, parse_sensor_config
 from helpers_fleet import Fleet, Site, cli, free_port, start_logged
 
 REFUSED = "refused a client whose key is not in the allow-list"
@@ -146,7 +146,7 @@ def test_plain_mode_is_explicit_and_warns_at_start(tmp_path, caplog):
     assert not plain.curve and "NOT encrypted" in caplog.text
     backend = parse_backend_config("security: {mode: plain}\n")
     assert start_authenticator(zmq.Context.instance(), security.backend_security(backend), None, "b") is None
-    with pytest.raises(Exception, match="security.mode"):
+    with pytest.raises(ConfigError, match=r"security\.mode: expected one of curve, plain, got \"none\""):
         parse_sensor_config("security: {mode: none}\n")
 
 
