@@ -53,6 +53,7 @@ def test_reference_moves_into_the_reencoded_videos_only():
     reference = video_eval.load_reference(os.path.join(demo(), "pose"), ["cam_01", "cam_02", "cam_03", "cam_04"])
     sizes = {"cam_01": (1080, 1920), "cam_02": (1080, 1920), "cam_03": (1088, 1920), "cam_04": (1088, 1920)}
     moved = video_eval.in_video_pixels(reference, (1088, 1920), sizes)
+    assert sorted(moved) == sorted(reference) == sorted(sizes)   # every camera checked below, none left out
     for name, by_frame in reference.items():
         for k in (0, 57):
             before, after = by_frame[k], moved[name][k]

@@ -48,6 +48,7 @@ def test_shelf_camera_centres_in_metres():
     cameras = load_calibration(os.path.join(DATA, "shelf", "calibration_shelf.json"))
     with open(os.path.join(DATA, "shelf", "calibration_shelf.json")) as f:
         raw = json.load(f)
+    assert [cam.name for cam in cameras] == sorted(raw) == [str(i) for i in range(5)]
     for cam in cameras:
         np.testing.assert_allclose(cam.center, np.array(raw[cam.name]["T"]).ravel() / 1000.0, atol=1e-9)
 
