@@ -31,6 +31,7 @@ def test_depth_weighted_dlt_minimises_the_confidence_weighted_pixel_error():
     joints = rig.project(truth) + rng.normal(0, 3.0, (20, 4, 2))
     conf = rng.uniform(0.4, 1.0, (20, 4))
     points = depth_weighted_dlt(rig, joints, conf, np.full((20, 4), 1e6), min_conf=0.3, outlier_fraction=1.0).points
+    assert points.shape == truth.shape   # a point for each (the zip below would stop at the shorter)
     for point, seen, weight, start in zip(points, joints, conf, truth):
         best = least_squares(lambda x, seen=seen, weight=weight: ((rig.project(x) - seen) * weight[:, None]).ravel(),
                              start).x
