@@ -123,6 +123,7 @@ def test_feedback_fused_for_all_views_is_each_view_alone():
     dets = list(frame.values())
     feedback = [_feedback(rng, d) if v != 3 else None for v, d in enumerate(dets)]
     together = fuse_feedback_views(dets, feedback)
+    assert len(together) == len(dets)   # each view's, the one without feedback included
     for det, fb, fused in zip(dets, feedback, together):
         alone = det if fb is None else fuse_feedback(det, fb)
         assert all(np.array_equal(a, b) for a, b in zip(fused, alone))
