@@ -10,19 +10,20 @@ from hypothesis import strategies as st
 
 
 def frames_of_mixed_layouts():
-    """Frames whose persons need different coordinate bit widths (small, 720p and 4096 px boxes), one empty."""
+    """Frames whose persons need different coordinate bit widths (small, 720p and 4096 px boxes), one empty;
+    each with its own seq and source index (one from a camera: none)."""
     boxes = [(60.0, 90.0), (200.0, 450.0), (3000.0, 4000.0), (200.0, 450.0)]
     counts = [1, 6, 2, 0]
     out = []
     for k, (box, count) in enumerate(zip(boxes, counts)):
         size = (4096, 4096) if box[0] > 1000 else (1280, 720)
         frame = reference_frame(reference_persons(count, seed=k, box=box, size=size), size=size)
-        out.append(wire.encode_frame2d(frame._replace(sensor_id="cam%d" % k, seq=k)))
+        out.append(wire.encode_frame2d(frame._replace(sensor_id="cam%d" % k, seq=k, source_index=k or None)))
     return out
 
 
 def assert_same_frame(a, b):
-    assert a[:10] == b[:10]
+    assert a._replace(persons=None) == b._replace(persons=None)   # every field but the arrays
     for field in wire.Persons2D._fields:
         x, y = getattr(a.persons, field), getattr(b.persons, field)
         assert x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y)
