@@ -26,7 +26,8 @@ def test_frames_come_in_order(kind):
     with ReadAhead(_frames(40), 40, kind=kind, depth=3) as reader:
         got = [frame["k"] for frame in reader]
     assert got == list(range(40))
-    assert reader.reading_s >= 0 and reader.waiting_s >= 0
+    assert reader.reading_s > 0                            # the reading time was summed
+    assert (reader.waiting_s > 0) == (kind != "inline")   # only a worker's queue is waited on
 
 
 @pytest.mark.parametrize("kind", ["process", "thread", "inline"])
@@ -122,6 +123,7 @@ def test_feedback_fused_for_all_views_is_each_view_alone():
     dets = list(frame.values())
     feedback = [_feedback(rng, d) if v != 3 else None for v, d in enumerate(dets)]
     together = fuse_feedback_views(dets, feedback)
+    assert len(together) == len(dets)   # each view's, the one without feedback included
     for det, fb, fused in zip(dets, feedback, together):
         alone = det if fb is None else fuse_feedback(det, fb)
         assert all(np.array_equal(a, b) for a, b in zip(fused, alone))

@@ -53,6 +53,7 @@ def test_reference_moves_into_the_reencoded_videos_only():
     reference = video_eval.load_reference(os.path.join(demo(), "pose"), ["cam_01", "cam_02", "cam_03", "cam_04"])
     sizes = {"cam_01": (1080, 1920), "cam_02": (1080, 1920), "cam_03": (1088, 1920), "cam_04": (1088, 1920)}
     moved = video_eval.in_video_pixels(reference, (1088, 1920), sizes)
+    assert sorted(moved) == sorted(reference) == sorted(sizes)   # every camera checked below, none left out
     for name, by_frame in reference.items():
         for k in (0, 57):
             before, after = by_frame[k], moved[name][k]
@@ -85,7 +86,7 @@ def test_the_videos_are_the_calibrated_images_as_fitted(camera):
     """Frame 0 of a video registered (SIFT, RANSAC affine on the static scene) against the session's extrinsics
     image of the same camera (1088 x 1920, the calibration's images) is the map `fitted_pixels` says: cam01's
     video (1080 wide) the image scaled and padded, not cropped; cam03's (1088) the identity."""
-    cv2 = pytest.importorskip("cv2")
+    cv2 = pytest.importorskip("cv2", reason="the registration needs OpenCV: pip install -e '.[backend]'")
     index = camera[-2:]
     still = os.path.join(demo(), "calibration", "extrinsics", f"cam{index}_ext.png")
     if not os.path.isfile(still):

@@ -126,34 +126,46 @@ def test_check_image_rejects_wrong_shapes_and_types():
             sources.check_image(bad, "thing")
 
 
-def test_monotonic_timestamp_converted_to_utc():
-    grab_ns = time.time_ns()
-    stamp_ms = (time.monotonic_ns() - 20000000) / 1e6  # a buffer stamped 20 ms before the grab
-    utc = sources.monotonic_ms_to_utc_ns(stamp_ms, grab_ns)
-    assert grab_ns - utc == pytest.approx(20e6, abs=3e6)
+class TwoClocks:
+    """UTC and CLOCK_MONOTONIC standing still at different readings, as they differ on a real machine."""
+
+    utc_ns = 1_700_000_000_000_000_000
+    monotonic = 5_000_123_456_789   # sub-millisecond: V4L2 stamps to the microsecond
+
+    def time_ns(self):
+        return self.utc_ns
+
+    def monotonic_ns(self):
+        return self.monotonic
+
+
+def test_monotonic_timestamp_converted_to_utc(monkeypatch):
+    clocks = TwoClocks()
+    monkeypatch.setattr(sources, "time", clocks)   # the clocks read still: the arithmetic is exact
+    grab_ns = clocks.utc_ns
+    for age_ns in (20_000_000, 900_000_000):   # a buffer stamped 20 ms (0.9 s) before the grab
+        stamp_ms = (clocks.monotonic - age_ns) / 1e6
+        assert sources.monotonic_ms_to_utc_ns(stamp_ms, grab_ns) == grab_ns - age_ns
+    too_old_ms = (clocks.monotonic - 1_500_000_000) / 1e6   # beyond MAX_TIMESTAMP_SKEW_NS (1 s): implausible
+    assert sources.monotonic_ms_to_utc_ns(too_old_ms, grab_ns) == grab_ns
     assert sources.monotonic_ms_to_utc_ns(0.0, grab_ns) == grab_ns  # no stamp: clock at grab
     assert sources.monotonic_ms_to_utc_ns(1234.0, grab_ns) == grab_ns  # a file position, not a clock
 
 
 def test_slow_consumer_gets_newest_frame_never_a_queue(tmp_path):
-    folder = write_images(str(tmp_path / "imgs"), frames=60)
-    source = sources.open_source(folder, fps=100.0, pace=True)  # produces at 100 fps
-    seen = []
+    """A paced folder hands frames over as a camera does: a consumer that comes after five were captured gets
+    the newest, the four it missed were overwritten (counted), not queued, and the last one is not lost."""
+    folder = write_images(str(tmp_path / "imgs"), frames=5)
+    source = sources.open_source(folder, fps=100.0, pace=True)
     try:
-        while not source.ended:
-            frame = source.get(timeout=1.0)
-            if frame is None:
-                continue
-            seen.append((frame.index, source.captured - 1 - frame.index))
-            time.sleep(0.05)  # consumes at 20 fps
+        wait_until(lambda: source.captured == 5)   # a queue (a capture waiting for its consumer) stops at 1
+        frame = source.get(timeout=1.0)
+        assert frame.index == 4 and round(level(frame.image) / 8) == 4   # the newest, with its own image
+        assert source.dropped == 4
+        wait_until(lambda: source.ended)
+        assert source.ended and source.get(timeout=0.1) is None
     finally:
         source.stop()
-    indices = [i for i, _ in seen]
-    assert indices == sorted(indices)
-    assert max(lag for _, lag in seen) <= 1  # it got the newest frame (or the one right before it)
-    assert len(seen) < 30  # most frames were overwritten, not queued
-    assert source.dropped + len(seen) == 60
-    assert indices[-1] == 59  # the end is not lost
 
 
 class FlakyCamera:
@@ -223,6 +235,7 @@ def test_missing_camera_is_retried_not_fatal():
     source = sources.open_source("/dev/video-edgepose-test-missing", backoff_s=0.05, max_backoff_s=0.1)
     try:
         assert source.get(timeout=0.4) is None
+        wait_until(lambda: source.open_failures >= 2)   # retried (however slowly a loaded machine runs it)
         assert source.open_failures >= 2
         assert not source.ended
     finally:

@@ -13,7 +13,7 @@ from helpers_geom import DATA, needs_data
 
 def ground_truth_pairs(mat_path):
     """(3D joints (14, 3) in metres, camera index, 2D joints (14, 2) in px) for every annotated view."""
-    scipy_io = pytest.importorskip("scipy.io")
+    scipy_io = pytest.importorskip("scipy.io", reason="the MATLAB fixture reader: pip install scipy (device extra)")
     mat = scipy_io.loadmat(mat_path)
     pairs = []
     for actor3d, actor2d in zip(mat["actor3D"][0], mat["actor2D"][0]):
@@ -48,6 +48,7 @@ def test_shelf_camera_centres_in_metres():
     cameras = load_calibration(os.path.join(DATA, "shelf", "calibration_shelf.json"))
     with open(os.path.join(DATA, "shelf", "calibration_shelf.json")) as f:
         raw = json.load(f)
+    assert [cam.name for cam in cameras] == sorted(raw) == [str(i) for i in range(5)]
     for cam in cameras:
         np.testing.assert_allclose(cam.center, np.array(raw[cam.name]["T"]).ravel() / 1000.0, atol=1e-9)
 
