@@ -5,6 +5,8 @@ import os
 import time
 from typing import Optional
 
+from edgepose.proto.topics import ADMIN_ENDPOINT, FLEET_ENDPOINT
+
 from .errors import CliError
 
 # The i.MX 8M's unique id as Mendel's device tree exposes it.
@@ -71,8 +73,9 @@ def _register_fleet(subparsers) -> None:
     sub = fleet.add_subparsers(dest="fleet_command", metavar="FLEET_COMMAND")
     sub.required = True
     serve = sub.add_parser("serve", help="the fleet endpoint the sensors' config agents connect to")
-    serve.add_argument("--endpoint", default="tcp://*:5560",
-                       help="ROUTER for the sensors (default tcp://*:5560; with --plain loopback unless an address is named)")
+    serve.add_argument("--endpoint", default=FLEET_ENDPOINT,
+                       help="ROUTER for the sensors (default %s; with --plain loopback unless an address is named)"
+                       % FLEET_ENDPOINT)
     serve.add_argument("--key", help="the fleet's secret key (default STATE/keys/fleet.key_secret)")
     serve.add_argument("--allowed-keys", help="the allow-list: sensors/ID.key and admins/NAME.key (default STATE/allowed)")
     serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
@@ -99,8 +102,8 @@ def _register_fleet(subparsers) -> None:
     rollback.set_defaults(func=_fleet_rollback)
     for parser in (serve, push, status, rollback):
         parser.add_argument("--state", default=FLEET_STATE, help="the fleet's state folder (default %s)" % FLEET_STATE)
-        parser.add_argument("--admin-endpoint", default="tcp://127.0.0.1:5561",
-                            help="the operators' REP socket (default tcp://127.0.0.1:5561; with --plain "
+        parser.add_argument("--admin-endpoint", default=ADMIN_ENDPOINT,
+                            help="the operators' REP socket (default " + ADMIN_ENDPOINT + "; with --plain "
                                  "ipc://STATE/admin.sock, owner-only: plain mode never takes operators over TCP)")
         parser.add_argument("--plain", action="store_true", help="no CURVE (lab bench only; logs a warning)")
     for parser in (push, status, rollback):
@@ -175,7 +178,7 @@ def _fleet_request(args, message):
             socket_security, args.fleet_key or os.path.join(args.state, "keys", "fleet" + keys.PUBLIC_SUFFIX),
             "--fleet-key")
         endpoint = args.admin_endpoint
-        if not socket_security.curve and endpoint == fleet.ADMIN_ENDPOINT:  # where a plain fleet serves operators
+        if not socket_security.curve and endpoint == ADMIN_ENDPOINT:  # where a plain fleet serves operators
             endpoint = fleet.operator_endpoint(endpoint, args.state, plain=True)
         return fleet.request(endpoint, message, socket_security, fleet_key, args.timeout)
     except (keys.KeyFileError, fleet.FleetError) as exc:

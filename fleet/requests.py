@@ -8,8 +8,8 @@ from typing import Any, Dict, Optional
 
 import zmq
 from edgepose.proto import security
+from edgepose.proto.topics import ADMIN_ENDPOINT
 
-ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"
 PLAIN_ADMIN_SOCKET = "admin.sock"   # in the state folder: plain mode's admin socket, reachable by its owner only
 # Admin requests are flat JSON objects; deeper nesting is refused before parsing (json recurses per level).
 MAX_REQUEST_DEPTH = 8

@@ -5,6 +5,7 @@ FRAMES_ENDPOINT = "tcp://*:5555"       # PULL: Frame2D from all sensors
 FEEDBACK_ENDPOINT = "tcp://*:5556"     # PUB: Feedback2D, one topic per sensor
 SKELETONS_ENDPOINT = "tcp://*:5557"    # PUB: Skeletons3D for consumers
 FLEET_ENDPOINT = "tcp://*:5560"        # ROUTER: remote configuration
+ADMIN_ENDPOINT = "tcp://127.0.0.1:5561"  # REP: the fleet's operators (push, status, rollback), loopback
 
 # In plain mode (no CURVE: anyone who reaches a port may talk to it) a default endpoint above binds loopback
 # only; to serve other hosts in plain mode, name the address (tcp://0.0.0.0:5555 listens on every interface).
