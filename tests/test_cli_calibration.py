@@ -108,3 +108,24 @@ def test_the_videos_are_the_calibrated_images_as_fitted(camera):
     registered = corners @ affine[:, :2].T + affine[:, 2]
     expected = fitted_pixels(corners, (1088, 1920), (frame.shape[1], frame.shape[0]))
     np.testing.assert_allclose(registered, expected, atol=1.0)
+
+
+def test_the_quickstart_backend_is_calibrated_for_the_videos_its_sensors_play():
+    """configs/quickstart: each sensor's video has its camera's size in the backend's calibration (the live
+    backend drops every frame of a camera of another size as `wrong_size`: the Calib_qualisys.toml of the
+    1088 images lost cam_01 and cam_02, whose videos are 1080 wide)."""
+    from edgepose.backend.video_replay import find_videos, size_warnings
+    from edgepose.proto import config
+    folder = os.path.join(ROOT, "configs", "quickstart")
+    calibration = config.load_backend_config(os.path.join(folder, "backend.yaml"))["calibration"]
+    if not os.path.isfile(os.path.join(demo(), "videos", "cam04.mp4")) or not os.path.isfile(calibration):
+        pytest.skip(f"{calibration} is missing: run `tools/fetch-pose2sim-demo.sh`")
+    cameras = load_calibration(calibration)
+    sources = {}
+    for index in range(1, 5):
+        sensor = config.load_sensor_config(os.path.join(folder, f"cam0{index}.yaml"))
+        sources[sensor["sensor"]["id"]] = sensor["camera"]["source"]
+    videos = find_videos(os.path.join(demo(), "videos"), [c.name for c in cameras])
+    assert sorted(sources) == sorted(videos) == sorted(c.name for c in cameras)
+    assert all(os.path.samefile(sources[name], video.path) for name, video in videos.items())
+    assert size_warnings(videos, {c.name: c.size for c in cameras}) == []
