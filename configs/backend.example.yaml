@@ -1,5 +1,5 @@
 # The fusion service for the Shelf rig of the test fixtures.
-calibration: ../../shared/data/mmpose-shelf-campus/shelf/calibration_shelf.json
+calibration: ../.cache/shelf-campus/shelf/calibration_shelf.json   # tools/fetch-shelf-campus.sh
 sync:
   max_skew_s: 0.067
 association:

@@ -87,3 +87,12 @@ def test_example_configs_are_valid(name):
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", name)
     assert config.detect_kind(path) in ("sensor", "backend")
     (config.load_sensor_config if name.startswith("sensor") else config.load_backend_config)(path)
+
+
+def test_the_backend_example_is_calibrated_by_the_fetched_shelf_fixture():
+    """configs/backend.example.yaml is the Shelf rig: its calibration is where tools/fetch-shelf-campus.sh puts
+    the fixture (a path of another machine's layout leaves `config check` failing on every checkout)."""
+    import os
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    effective = config.load_backend_config(os.path.join(root, "configs", "backend.example.yaml"))
+    assert effective["calibration"] == os.path.join(root, ".cache", "shelf-campus", "shelf", "calibration_shelf.json")
