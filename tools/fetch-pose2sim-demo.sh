@@ -11,7 +11,7 @@
 #   calibration/extrinsics/cam01_ext.png .. cam04_ext.png   the session's 1088 x 1920 extrinsics images (0.8.4)
 #   videos/cam01.mp4 .. cam04.mp4      the recording (Pose2Sim 0.8.4, S00_P00_T01_BalancingTrial)
 #   pose/cam01_json .. cam04_json      OpenPose JSON of the same frames (cam01.0000.json, ...), made on the
-#                                     1088 x 1920 images (eval-video --reference-calibration Calib.qca.txt)
+#                                     1088 x 1920 images (eval-video --reference-size 1088x1920)
 #   opensim/Balancing_for_IK.trc       Pose2Sim's own triangulation of the trial (TRC, millimetres)
 # Usage: tools/fetch-pose2sim-demo.sh [DIR]   (default: .cache/pose2sim under the repository root)
 set -euo pipefail
