@@ -345,7 +345,7 @@ def register_sim(subparsers) -> None:
     errors = det.add_mutually_exclusive_group()
     errors.add_argument("--clean", action="store_true", help="no detection errors (exact projections, conf 1)")
     errors.add_argument("--errors", metavar="YAML",
-                        help="YAML mapping of DetectionErrors fields to override, e.g. 'swap_rate: 0.02'")
+                        help="a YAML file mapping DetectionErrors fields to override, e.g. a line 'swap_rate: 0.02'")
     det.add_argument("--stats", action="store_true",
                      help="also measure the written detections' error rates against the truth and print them")
     det.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -364,7 +364,10 @@ def _detection_errors(args):
     try:
         with open(args.errors) as f:
             values = yaml.safe_load(f) or {}
-    except (OSError, yaml.YAMLError) as error:
+    except OSError as error:
+        raise CliError("--errors %s: cannot read the file (%s); give a YAML file of DetectionErrors fields, "
+                       "such as one with the line 'swap_rate: 0.02'" % (args.errors, error.strerror))
+    except yaml.YAMLError as error:
         raise CliError("--errors %s: cannot read it as YAML (%s)" % (args.errors, error))
     if not isinstance(values, dict):
         raise CliError("--errors %s: must be a mapping of DetectionErrors fields to numbers, got %r"

@@ -138,3 +138,12 @@ def test_simulates_the_cameras_of_a_calibration_file(tmp_path, capsys):
     assert [c.name for c in cameras] == rig.cameras.names and len(frames) == 30
     assert sum(len(k) for f in frames for k in f.values()) > 30 * 5  # two persons seen in most views
     assert Scene.load(os.path.join(out, "gt.npz")).area == (-1.4, -1.8, 2.2, 1.6)
+
+
+def test_errors_names_a_missing_file_as_one(tmp_path, capsys):
+    """--errors takes a YAML file: text given in its place is named as a file that is not there, with the form
+    the file takes (the help's example is a line of it)."""
+    assert main(["sim", "detections", "--out", str(tmp_path / "x"), "--errors", "swap_rate: 0.02"]) == 2
+    err = capsys.readouterr().err
+    assert "--errors swap_rate: 0.02: cannot read the file (No such file or directory)" in err
+    assert "give a YAML file of DetectionErrors fields" in err and not (tmp_path / "x").exists()
