@@ -66,7 +66,7 @@ def view_command(args) -> int:
         config = load_backend_config(args.config)
         cameras = load_calibration(config["calibration"])
         mode = config["security"]["mode"]
-        socket_security = security.load_security(mode, args.secret_key, "view")
+        socket_security = security.load_security(mode, args.secret_key, args.command, "--secret-key")
         server_key = security.server_public_key(socket_security, args.server_key, "--server-key")
     except (ConfigError, CalibrationError, keys.KeyFileError, ValueError) as error:
         raise CliError(str(error))

@@ -191,7 +191,7 @@ def play_command(args) -> int:
                      for config, zone in zip(configs, manifest["zones"])]
         recording = load_openpose(args.openpose, args.layout, list(cameras), noise_model_from_config(configs[0]))
         mode = configs[0]["security"]["mode"]
-        socket_security = security.load_security(mode, args.secret_key, "zones play")
+        socket_security = security.load_security(mode, args.secret_key, "zones play", "--secret-key")
         server_key = security.server_public_key(socket_security, args.server_key, "--server-key")
         summary = play(recording, {name: c.size for name, c in cameras.items()}, targets, endpoints, fps=args.fps,
                        socket_security=socket_security, server_key=server_key, progress=Progress("play"))

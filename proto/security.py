@@ -34,11 +34,13 @@ class SocketSecurity(NamedTuple):
         return self.mode == CURVE
 
 
-def load_security(mode: str, secret_key_path: Optional[str], what: str) -> SocketSecurity:
+def load_security(mode: str, secret_key_path: Optional[str], what: str,
+                  setting: str = "security.secret_key") -> SocketSecurity:
     """The keypair of `secret_key_path` (a 0600 NAME.key_secret file) in curve mode; nothing in plain mode.
 
-    `what` names the process in messages ("sensor cam1", "backend", "fleet"). Raises KeyFileError (with the
-    fix) for a missing, damaged or readable secret key and ValueError for an unknown mode.
+    `what` names the process in messages ("sensor cam1", "backend", "fleet"), `setting` where the path comes
+    from (a config key, or the option of a consumer that has no config of its own). Raises KeyFileError (with
+    the fix) for a missing, damaged or readable secret key and ValueError for an unknown mode.
     """
     if mode == PLAIN:
         log.warning("%s: security.mode is plain: sockets are NOT encrypted or authenticated; anyone on the "
@@ -47,8 +49,8 @@ def load_security(mode: str, secret_key_path: Optional[str], what: str) -> Socke
     if mode != CURVE:
         raise ValueError("%s: security.mode %r: expected curve or plain" % (what, mode))
     if not secret_key_path:
-        raise keys.KeyFileError("%s: security.secret_key is not set: point it at this machine's "
-                                "NAME.key_secret (create one with `edgepose keys generate NAME`)" % what)
+        raise keys.KeyFileError("%s: %s is not set: point it at this machine's NAME.key_secret (create one "
+                                "with `edgepose keys generate NAME`)" % (what, setting))
     public, secret = keys.load_secret_key(secret_key_path)
     return SocketSecurity(CURVE, public, secret)
 

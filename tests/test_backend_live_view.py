@@ -140,3 +140,17 @@ def test_live_view_shows_the_backend_in_foxglove(tmp_path):
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.communicate()
+
+
+@pytest.mark.parametrize("command", [["view", "--port", "0"], ["record", "--out", "s.mcap", "--seconds", "1"]])
+def test_a_curve_consumer_without_its_key_is_told_the_option(tmp_path, command):
+    """A curve-mode backend (the default) needs the consumer's own key: the error names `--secret-key`, the
+    option it comes from, and the command (not the config's security.secret_key, which is the backend's key)."""
+    save_calibration(str(tmp_path / "rig.toml"), ring_rig(4))
+    (tmp_path / "backend.yaml").write_text(f"calibration: {tmp_path / 'rig.toml'}\n")
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", command[0], "--config", str(tmp_path / "backend.yaml"),
+                           *command[1:]], capture_output=True, text=True, timeout=60, cwd=str(tmp_path))
+    assert done.returncode == 2 and not (tmp_path / "s.mcap").exists()
+    assert done.stderr.strip().splitlines() == [
+        f"edgepose: error: {command[0]}: --secret-key is not set: point it at this machine's NAME.key_secret "
+        "(create one with `edgepose keys generate NAME`)"]
