@@ -19,6 +19,7 @@ from typing import Any, Dict, List, Optional, Sequence
 from edgepose.proto import keys, yaml_text
 from edgepose.proto.calibration import save_calibration
 from edgepose.proto.camera import Camera
+from edgepose.proto.topics import is_host
 
 from .zones import Zone
 
@@ -67,6 +68,9 @@ def write_split(out: str, cameras: Sequence[Camera], zones: Sequence[Zone], base
         raise ValueError(f"--out {out}: already holds a split (zones.yaml): remove it or choose another folder")
     if len(hosts) not in (1, len(zones)):
         raise ValueError(f"--hosts: {len(hosts)} hosts for {len(zones)} zones; give one for all or one per zone")
+    bad = [host for host in hosts if not is_host(host)]
+    if bad:
+        raise ValueError(f"--hosts {bad[0]!r}: give host names or IP addresses (e.g. 10.0.0.2), comma-separated")
     ports = [base_port + PORTS_PER_ZONE * i + j for i in range(len(zones)) for j in range(3)]
     if base_port < 1024 or ports[-1] > 65535 or merger_port in ports or not 1024 <= merger_port <= 65535:
         raise ValueError(f"ports {ports[0]}-{ports[-1]} (--base-port {base_port}) and --merger-port {merger_port}: "

@@ -39,7 +39,7 @@ import yaml
 from edgepose.proto import files, keys
 from edgepose.proto import yaml_text as yaml_io
 from edgepose.proto.config import ConfigError, parse_sensor_config
-from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT
+from edgepose.proto.topics import FEEDBACK_ENDPOINT, FLEET_ENDPOINT, FRAMES_ENDPOINT, SKELETONS_ENDPOINT, is_host
 
 BUNDLE_FORMAT = 1
 MODELS_DIR = "/etc/edgepose/models"  # where the Debian package puts the models (images/build_deb.py --models)
@@ -58,7 +58,6 @@ STATE_DIR = "var/lib/edgepose"
 PROVISIONED_MARKER = STATE_DIR + "/provisioned.yaml"
 CHRONY_TEMPLATE = "usr/share/edgepose/chrony-edgepose.conf"
 
-_HOST = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?$|^\[?[0-9A-Fa-f:.]+\]?$")
 _HOSTNAME = re.compile(r"^[a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?$")
 _ENDPOINT = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):\d+$")
 _SENSOR_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,62}$")
@@ -75,7 +74,7 @@ def _mapping(where: str, value: Any) -> Dict[str, Any]:
 
 
 def _host(where: str, value: Any) -> str:
-    if not isinstance(value, str) or not _HOST.match(value):
+    if not is_host(value):
         raise ProvisionError(f"{where} must be a host name or IP address (e.g. 10.0.0.2), got {value!r}")
     return value.strip("[]")
 

@@ -58,10 +58,13 @@ def view_command(args) -> int:
     from edgepose.proto import keys, security
     from edgepose.proto.calibration import CalibrationError, load_calibration
     from edgepose.proto.config import ConfigError, load_backend_config
+    from edgepose.proto.topics import is_host
 
     from .errors import CliError
     if args.port is not None and not 0 <= args.port <= 65535:
         raise CliError("--port must be 0 to 65535, got %d" % args.port)
+    if not is_host(args.connect):
+        raise CliError("--connect %r: give the backend's host name or IP address (e.g. 10.0.0.2)" % args.connect)
     try:
         config = load_backend_config(args.config)
         cameras = load_calibration(config["calibration"])

@@ -1,4 +1,5 @@
 """Socket topics and default endpoints that sensors, backend, fleet and consumers agree on."""
+import re
 
 # Backend binds these; sensors and consumers connect to the backend host on the same ports.
 FRAMES_ENDPOINT = "tcp://*:5555"       # PULL: Frame2D from all sensors
@@ -9,6 +10,8 @@ FLEET_ENDPOINT = "tcp://*:5560"        # ROUTER: remote configuration
 # In plain mode (no CURVE: anyone who reaches a port may talk to it) a default endpoint above binds loopback
 # only; to serve other hosts in plain mode, name the address (tcp://0.0.0.0:5555 listens on every interface).
 LOOPBACK = "127.0.0.1"
+# A host an endpoint tcp://HOST:PORT can name: a DNS name or an IPv4 / IPv6 address.
+_HOST = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?$|^\[?[0-9A-Fa-f:.]+\]?$")
 
 SKELETONS_TOPIC = b"skeletons3d"
 RECEIPTS_TOPIC = b"receipts"           # on the skeletons socket: BackendReceipts, for the fleet (a consumer)
@@ -24,6 +27,11 @@ MAX_MESSAGE_BYTES = 1 << 20
 # receiver's MAXMSGSIZE counts the wrapped size, so a sender keeps its payloads this much below the limit.
 CURVE_OVERHEAD_BYTES = 64
 MAX_PAYLOAD_BYTES = MAX_MESSAGE_BYTES - CURVE_OVERHEAD_BYTES
+
+
+def is_host(value: object) -> bool:
+    """Whether `value` is a host name or IP address (e.g. 10.0.0.2, backend.lan), as a connect endpoint needs."""
+    return isinstance(value, str) and bool(_HOST.match(value))
 
 
 def bind_endpoint(endpoint: str, plain: bool) -> str:

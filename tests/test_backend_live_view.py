@@ -154,3 +154,17 @@ def test_a_curve_consumer_without_its_key_is_told_the_option(tmp_path, command):
     assert done.stderr.strip().splitlines() == [
         f"edgepose: error: {command[0]}: --secret-key is not set: point it at this machine's NAME.key_secret "
         "(create one with `edgepose keys generate NAME`)"]
+
+
+@pytest.mark.parametrize("command", [["view", "--port", "0"], ["record", "--out", "s.mcap", "--seconds", "1"]])
+def test_a_consumer_refuses_a_connect_host_no_endpoint_can_name(tmp_path, command):
+    """--connect replaces the * of the backend's endpoints: a value no tcp:// endpoint can hold is refused in one
+    line before anything starts (it was a ZMQError traceback from the first connect)."""
+    save_calibration(str(tmp_path / "rig.toml"), ring_rig(4))
+    (tmp_path / "backend.yaml").write_text(f"calibration: {tmp_path / 'rig.toml'}\nsecurity: {{mode: plain}}\n")
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", command[0], "--config", str(tmp_path / "backend.yaml"),
+                           "--connect", "tcp://backend", *command[1:]], capture_output=True, text=True, timeout=60,
+                          cwd=str(tmp_path))
+    assert done.returncode == 2 and not (tmp_path / "s.mcap").exists()
+    assert done.stderr.strip().splitlines()[-1] == (
+        "edgepose: error: --connect 'tcp://backend': give the backend's host name or IP address (e.g. 10.0.0.2)")

@@ -109,6 +109,17 @@ def test_split_refuses_more_zones_than_cameras(site, tmp_path):
     assert run.returncode == 2 and f"give 1 to {len(rig)}" in run.stderr
 
 
+def test_split_refuses_a_host_no_endpoint_can_name(site, tmp_path):
+    """--hosts goes into every endpoint the merger and the sensors connect to: 'bad host' would be written into
+    merger.yaml and sensors.yaml and only fail when the merger starts."""
+    path, _, _ = site
+    run = subprocess.run([sys.executable, "-m", "edgepose.cli", "zones", "split", "--calibration", path,
+                          "--zones", "3", "--hosts", "10.0.0.2,bad host,zone3.lan", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and not (tmp_path / "x").exists()
+    assert run.stderr.strip().splitlines() == [
+        "edgepose: error: --hosts 'bad host': give host names or IP addresses (e.g. 10.0.0.2), comma-separated"]
+
 def test_play_sends_each_camera_to_every_zone_that_holds_it(site, tmp_path):
     """`edgepose zones play` against PULL sockets bound where the zone backends would be: each zone gets the
     frames of its own and its shared cameras, no others."""
