@@ -1,4 +1,4 @@
-"""Cross-view association of 2D person detections (Tanke et al., iterative greedy matching; DESIGN.md 5).
+"""Cross-view association of 2D person detections (Tanke et al., iterative greedy matching).
 
 Hypotheses are seeded with the first view's detections. Each next view is matched against all hypotheses
 at once: the cost of (hypothesis, detection) is the mean, over the hypothesis' member detections that share

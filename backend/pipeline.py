@@ -41,7 +41,7 @@ class StepResult:
 class Pipeline:
     """The fusion state (tracks, delay estimate) and the step over frame sets.
 
-    Parameters are the config's (DESIGN.md section 5): association gate (normalised image units), min_conf,
+    Parameters are the config's (``proto.config_backend``): association gate (normalised image units), min_conf,
     min_views; triangulation outlier_px, ut_kappa, its `refinement` and the left/right `swap_check` before it;
     skeleton model on/off, iterations and solver (numpy or gtsam, see ``make_skeleton_model``), motion_prior,
     motion_fusion and motion_sigma_scale (the track's prediction as a factor, ``Tracker``), `bone_learning` (each track's own

@@ -110,7 +110,7 @@ class FrameSync:
     """Group `Frame2D` messages of known sensors into frame sets of the closest capture times.
 
     sensor_ids: the calibrated cameras; messages from any other id are counted in `unknown` and dropped.
-    max_skew_ns: a frame farther than this from the set's pivot is left out (DESIGN.md: 67 ms).
+    max_skew_ns: a frame farther than this from the set's pivot is left out (config sync.max_skew_s, 67 ms: two frames at 30 Hz).
     sensor_timeout_ns: silence after which a sensor is not waited for (config sync.sensor_timeout_s, 2 s).
     max_wait_ns: longest the pivot frame waits for closer partners before the set goes out with the sensors
       present (config sync.max_wait_s); it must cover the spread of the sensors' latencies.

@@ -13,7 +13,7 @@ from .feedback import FeedbackGains
 
 
 class HeatmapSettings(NamedTuple):
-    """Heatmap post-processing parameters (DESIGN.md section 5; the `heatmap` config section)."""
+    """Heatmap post-processing parameters (the `heatmap` config section, ``proto.config_sensor``)."""
 
     valid_threshold: float
     cov_threshold: float

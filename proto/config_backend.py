@@ -1,4 +1,4 @@
-"""The backend's config: every key, its default (DESIGN.md section 5) and its check."""
+"""The backend's config: every key, its default (the paper's reference values where it gives them) and its check."""
 from typing import Any, Dict, Optional
 
 from .config_common import SECURITY_MODE, logging_section

@@ -1,4 +1,4 @@
-"""The sensor's config: every key, its default (the reference values of DESIGN.md section 5) and its check."""
+"""The sensor's config: every key, its default (the paper's reference values where it gives them) and its check."""
 from typing import Any, Dict, Optional
 
 from .config_common import SECURITY_MODE, logging_section

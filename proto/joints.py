@@ -90,7 +90,7 @@ VIRTUAL_POINTS = {NECK: (5, 6), HIP_CENTRE: (11, 12)}
 
 
 def _bones() -> Tuple[Bone, ...]:
-    """Bones of DESIGN.md section 5, with the priors of the authors' backend (metres)."""
+    """The skeleton model's bones, with the priors of the paper's authors' backend (metres)."""
     j = JOINT_INDEX
     pairs = []
     for side in ("left", "right"):

@@ -7,7 +7,7 @@
 #
 # Both models in one call, pose net first: co-compiled models share the Edge TPU's parameter cache, and the
 # first one given gets it, so the pose net, which runs once per person and frame, keeps its weights on the
-# chip while the detector (once a second) streams its own (DESIGN.md section 3).
+# chip while the detector (once a second) streams its own.
 #
 # What to expect: `edgepose models ops` finds every op of both int8 models on Coral's list and 8-bit (the pose
 # net's 140, the detector's 127 after its DEPTH_TO_SPACE rewrite: docs/board.md), so each should compile to one
