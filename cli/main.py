@@ -9,7 +9,7 @@ import importlib
 import logging
 import os
 import sys
-from typing import List, Optional
+from typing import List, NoReturn, Optional
 
 from edgepose.proto import __version__
 
@@ -45,8 +45,17 @@ def _add_global_options(parser: argparse.ArgumentParser, top: bool) -> None:
                 _add_global_options(sub, top=False)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's parser with its errors as one line (what was wrong, and where the options are listed), not
+    the usage block before them; subcommands' parsers are of this class too (argparse makes them with the
+    parent's class)."""
+
+    def error(self, message: str) -> "NoReturn":
+        self.exit(2, "%s: error: %s (`%s --help` lists the options)\n" % (self.prog, message, self.prog))
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="edgepose", description="Multi-view 3D human pose estimation on smart edge sensors.")
     parser.add_argument("--version", action="version", version="edgepose " + __version__)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -17,6 +17,18 @@ def test_help_lists_commands():
     assert result.returncode == 0 and "config" in result.stdout and "bench" in result.stdout
 
 
+def test_a_bad_argument_is_one_line_naming_it_and_the_help_at_every_level():
+    cases = ((["demo", "--seconds", "abc"], "edgepose demo", "--seconds"), (["demo", "--rig", "x"], "edgepose demo", "--rig"),
+             (["replay"], "edgepose replay", "--out"), (["bogus"], "edgepose", "bogus"),
+             (["bench", "device", "--runs"], "edgepose bench device", "--runs"))
+    for args, prog, named in cases:
+        result = edgepose(*args)
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and len(lines) == 1, (args, result.stderr)
+        assert lines[0].startswith(prog + ": error: ") and named in lines[0], (args, lines)
+        assert lines[0].endswith("(`%s --help` lists the options)" % prog), (args, lines)
+
+
 def test_config_check_prints_effective_config_and_fails_in_one_line(tmp_path):
     good = tmp_path / "s.yaml"
     good.write_text("sensor: {id: cam4}\n")
