@@ -14,11 +14,15 @@ nothing for `sensor_timeout_ns` (counted from the first call for one never heard
 for; its next message makes it active again.
 """
 import bisect
+import logging
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Deque, Dict, Iterable, List, Optional, Tuple
+from typing import Deque, Dict, Iterable, List, Optional, Set, Tuple
 
 from edgepose.proto.wire import Frame2D
+
+LOG = logging.getLogger(__name__)
+_SIZES_WARNED = 3   # wrong image sizes warned of per sensor
 
 _INTERVALS = 8   # recent capture intervals per sensor whose minimum bounds the next capture
 _OFFSET_WINDOW = 64   # recent arrivals per sensor whose smallest lag is its clock offset estimate
@@ -142,6 +146,7 @@ class FrameSync:
         self._last_set_ns: Optional[int] = None
         self._expired_at: Optional[int] = None   # the clock reading of the last `_expire`
         self.unknown: Dict[str, int] = {}
+        self._sizes_warned: Dict[str, Set[Tuple[int, int]]] = {}
         self.sets = 0
 
     @property
@@ -171,6 +176,7 @@ class FrameSync:
         size = self.sizes.get(frame.sensor_id)
         if size is not None and (frame.width, frame.height) != size:
             st.wrong_size += 1
+            self._warn_size(frame, size)
             return False
         capture = int(frame.capture_ns)
         if capture > now_ns + self.future_tolerance_ns:
@@ -215,6 +221,19 @@ class FrameSync:
                 sensor.stats.timeouts += 1
                 sensor.stats.superseded += len(sensor.captures)
                 sensor.discard(len(sensor.captures))
+
+    def _warn_size(self, frame: Frame2D, calibrated: Tuple[int, int]) -> None:
+        """A warning the first time a sensor sends frames of a size (the counter alone hides a sensor that
+        never gets into a set), for its first `_SIZES_WARNED` sizes (a sensor changing sizes cannot flood the log)."""
+        got = (frame.width, frame.height)
+        warned = self._sizes_warned.setdefault(frame.sensor_id, set())
+        if got in warned or len(warned) >= _SIZES_WARNED:
+            return
+        warned.add(got)
+        LOG.warning("sensor %s sends %dx%d frames but its calibration is %dx%d: they are dropped (wrong_size); run "
+                    "it at the calibrated size (its camera.width / camera.height), or fit the calibration to the "
+                    "images it sends (`edgepose calibration convert CAL OUT --videos DIR` for recorded videos)",
+                    frame.sensor_id, got[0], got[1], calibrated[0], calibrated[1])
 
     def pop(self, now_ns: int, *, flush: bool = False) -> Optional[FrameSet]:
         """The next frame set if one is ready at `now_ns` (or any pending one with `flush`), else None."""

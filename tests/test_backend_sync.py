@@ -138,11 +138,20 @@ def test_unknown_sensor_and_future_stamps_are_counted_and_dropped():
     assert sync.pop(now_ns=1000 * MS, flush=True) is None
 
 
-def test_frames_of_another_image_size_are_counted_and_dropped():
+def test_frames_of_another_image_size_are_counted_dropped_and_warned_of_once_per_size(caplog):
     sync = FrameSync(["a"], sizes={"a": (640, 480)})
-    assert not sync.push(frame("a", 1000)._replace(width=1280, height=720), now_ns=1000 * MS)
+    with caplog.at_level("WARNING", logger="edgepose.backend.sync"):
+        assert not sync.push(frame("a", 1000)._replace(width=1280, height=720), now_ns=1000 * MS)
+        assert not sync.push(frame("a", 1000.5)._replace(width=1280, height=720), now_ns=1000 * MS)
+        assert not sync.push(frame("a", 1000.7)._replace(width=320, height=240), now_ns=1000 * MS)
+        for width in range(10, 20):   # a sensor changing sizes: three are warned of
+            assert not sync.push(frame("a", 1000.8)._replace(width=width), now_ns=1000 * MS)
     assert sync.push(frame("a", 1001), now_ns=1001 * MS)
-    assert sync.stats()["a"].wrong_size == 1
+    assert sync.stats()["a"].wrong_size == 13
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 3, warned
+    assert "sensor a sends 1280x720 frames but its calibration is 640x480" in warned[0]
+    assert "320x240" in warned[1] and "calibration convert" in warned[1]
 
 
 def test_sensor_never_heard_from_is_waited_for_until_the_timeout():
