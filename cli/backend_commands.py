@@ -494,6 +494,8 @@ def fit_cov_command(args) -> int:
             save_calibration(args.calibration_out, shifted_cameras(cameras, result["camera_bias_px"]))
         except (CalibrationError, OSError) as error:
             raise CliError(f"--calibration-out {args.calibration_out}: {error}") from None
+        print(f"wrote {args.calibration_out}: the calibration with each camera's principal point moved by its "
+              "offset", file=sys.stderr)
     print(json.dumps(result, indent=2) if args.json else format_fit(result))
     return 0
 

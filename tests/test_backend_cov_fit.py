@@ -115,6 +115,7 @@ def test_fit_cov_on_real_video_writes_the_shifted_calibration(tmp_path, clips3):
                     "--calibration-out", str(out), "--json")
     result = json.loads(done.stdout)
     assert result["views"] > 3 * FRAMES and 0 < result["scale"] < 100 and np.isfinite(result["robust_scale"])
+    assert "wrote %s" % out in done.stderr   # said on stderr: stdout stays the JSON
     offsets = result["camera_bias_px"]
     assert sorted(offsets) == ["cam_01", "cam_02", "cam_03"]   # each camera with a clip, by its calibration name
     refined = {c.name: c for c in load_calibration(str(out))}
