@@ -4,6 +4,7 @@ closed loop on simulated sensors with a report; `edgepose tune-feedback`: the fe
 `edgepose sim detections`: a simulated recording (calibration, OpenPose JSON, ground truth) for replay and eval."""
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -198,9 +199,12 @@ def evaluate(args) -> int:
 def bench_sim(args) -> int:
     from edgepose.sim.sensor_bench import raw_accuracy
 
-    if args.persons < 1 or args.seconds <= 0:
-        raise CliError("--persons must be >= 1 and --seconds > 0")
-    result = raw_accuracy(args.rig, persons=args.persons, seconds=args.seconds, seed=args.seed)
+    if args.persons < 1:
+        raise CliError("--persons must be >= 1")
+    try:
+        result = raw_accuracy(args.rig, persons=args.persons, seconds=args.seconds, seed=args.seed)
+    except ValueError as error:   # a --seconds that makes no frame, or is not finite
+        raise CliError("--seconds: %s" % error)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -217,8 +221,8 @@ def _positive(kind, what):
             value = kind(text)
         except ValueError:
             value = None
-        if value is None or value <= 0:
-            raise argparse.ArgumentTypeError("%s must be a positive number, got %r" % (what, text))
+        if value is None or not 0 < value < math.inf:
+            raise argparse.ArgumentTypeError("%s must be a finite positive number, got %r" % (what, text))
         return value
     return parse
 
@@ -268,16 +272,28 @@ def _gains(alpha, beta):
         raise CliError("--alpha %r --beta %r: need alpha, beta >= 0 and alpha + beta < 1 (paper eq. 5)" % (alpha, beta))
 
 
+def _scene_spec(args):
+    """The SceneSpec of the scene options, or a CliError when --seconds at --fps makes no frame."""
+    from edgepose.sim.demo import SceneSpec
+    from edgepose.sim.scene import frame_count
+
+    try:
+        frame_count(args.seconds, args.fps)
+    except ValueError as error:
+        raise CliError("--seconds, --fps: %s" % error)
+    return SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+
+
 def _interrupt(signum, _frame) -> None:
     raise KeyboardInterrupt("signal %d" % signum)
 
 
 def demo_command(args) -> int:
-    from edgepose.sim.demo import DemoError, LoopOptions, SceneSpec
+    from edgepose.sim.demo import DemoError, LoopOptions
     from edgepose.sim.demo_main import demo, table
 
     _gains(args.alpha, args.beta)
-    spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+    spec = _scene_spec(args)
     command = "edgepose demo " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["demo"] else "edgepose demo"
     signal.signal(signal.SIGTERM, _interrupt)   # SIGTERM stops every child as SIGINT does
     try:
@@ -296,10 +312,10 @@ def demo_command(args) -> int:
 
 
 def tune_command(args) -> int:
-    from edgepose.sim.demo import DemoError, SceneSpec
+    from edgepose.sim.demo import DemoError
     from edgepose.sim.tune import tune_gains
 
-    spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+    spec = _scene_spec(args)
     try:
         result = tune_gains(spec, trials=args.trials, sim_time=args.sim_time)
     except DemoError as error:

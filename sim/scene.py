@@ -268,21 +268,30 @@ class Scene:
         return scene
 
 
+def frame_count(seconds: float, fps: float) -> int:
+    """The frames of a scene of `seconds` at `fps`; a ValueError unless both are finite and positive and make
+    at least one frame (a scene without frames has nothing to stack)."""
+    if not (0 < seconds < np.inf and 0 < fps < np.inf and seconds * fps > 0.5):
+        raise ValueError(f"a scene of {seconds!r} s at {fps!r} fps: give a finite length and frame rate that make "
+                         f"at least one frame (seconds >= 1 / fps)")
+    return int(round(seconds * fps))
+
+
 def simulate(area: Area, persons: int = 3, seconds: float = 10.0, fps: float = 30.0, seed: int = 0,
              margin_m: float = 0.8) -> Scene:
     """Simulate `persons` persons for `seconds` at `fps` inside `area` (x0, y0, x1, y1 metres).
 
     Hip centres keep `margin_m` from the area's edges, enough that reaching arms stay inside."""
     x0, y0, x1, y1 = (float(a) for a in area)
-    if persons < 1 or seconds <= 0 or fps <= 0:
-        raise ValueError(f"simulate needs persons >= 1, seconds > 0 and fps > 0, "
-                         f"got {persons!r}, {seconds!r}, {fps!r}")
+    if persons < 1:
+        raise ValueError(f"simulate needs persons >= 1, got {persons!r}")
+    frames = frame_count(seconds, fps)
     if x1 - x0 <= 2 * margin_m or y1 - y0 <= 2 * margin_m:
         raise ValueError(f"area {area!r} is too small for a margin of {margin_m:.2f} m: make it larger")
     rng = np.random.RandomState(seed)
     lengths = draw_bone_lengths(persons, rng)
     leg = lengths[:, _LIMBS["thigh"][0]] + lengths[:, _LIMBS["shin"][0]]
     inner = (x0 + margin_m, y0 + margin_m, x1 - margin_m, y1 - margin_m)
-    motion = steer(int(round(seconds * fps)), fps, inner, leg, rng)
+    motion = steer(frames, fps, inner, leg, rng)
     joints = forward_kinematics(lengths, motion.root_xy, motion.yaw, body_angles(motion))
     return Scene(joints, lengths, float(fps), (x0, y0, x1, y1), int(seed))
