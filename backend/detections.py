@@ -29,6 +29,18 @@ class DetectionsError(ValueError):
     """A detections file or folder is malformed; the message names it and the fix."""
 
 
+FPS_RANGE = (1e-3, 1e6)   # recording frame rates replay takes: a frame every 1000 s to every microsecond
+
+
+def frame_period_ns(fps: float) -> int:
+    """The clock step of a recording at `fps` frames per second, in ns; a ValueError naming the rate outside
+    FPS_RANGE (NaN, inf and extreme rates gave a zero step, every frame at one time, or an overflow)."""
+    if not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+        raise ValueError(f"--fps {fps!r}: give the recording's frame rate, from {FPS_RANGE[0]:g} to "
+                         f"{FPS_RANGE[1]:g} frames per second")
+    return int(round(1e9 / fps))
+
+
 class Recording(NamedTuple):
     frames: Collection[Dict[str, Persons2D]]   # one dict per frame: camera name -> detections
     mapping: Dict[str, str]              # source name (folder, pickle camera index) -> camera name

@@ -19,7 +19,7 @@ from edgepose.device.feedback import feedback_age_ns, is_fresh
 from edgepose.proto.wire import Feedback2D, Frame2D, Persons2D
 from scipy.optimize import linear_sum_assignment
 
-from .detections import Recording
+from .detections import Recording, frame_period_ns
 from .feedback_rules import SensorFeedbackRules, fuse_joints, heatmap_px, sensor_feedback_rules
 from .jit import kernel
 from .pipeline import Pipeline, StepResult
@@ -140,9 +140,7 @@ def replay(recording: Recording, pipeline: Pipeline, *, fps: float, feedback: bo
     """Yield (frame index, step result) for each recorded frame; the clock advances 1/fps per frame. The
     frames are iterated once, in order (a `read_ahead.ReadAhead` reads them meanwhile); `costs` collects
     the seconds of each stage."""
-    if not fps > 0:
-        raise ValueError(f"fps {fps!r}: must be a positive number of frames per second")
-    period_ns = int(round(1e9 / fps))
+    period_ns = frame_period_ns(fps)
     cameras = list(pipeline.sensor_ids)
     sizes = [pipeline.cameras[name].size for name in cameras]
     sync = FrameSync(cameras, max_skew_ns=period_ns // 2, sensor_timeout_ns=1 << 62)

@@ -13,7 +13,7 @@ from edgepose.proto import security
 from edgepose.proto.topics import MAX_PAYLOAD_BYTES
 from edgepose.proto.wire import Frame2D, encode_frame2d
 
-from .detections import Recording
+from .detections import Recording, frame_period_ns
 
 LEAD_S = 1.0   # the first frame's capture time lies this far ahead of the start: the connections form first
 
@@ -25,8 +25,7 @@ def play(recording: Recording, sizes: Dict[str, Tuple[int, int]], targets: Dict[
     """Push every frame of `recording` to the zone backends (`targets`: camera -> indices into `endpoints`,
     the backends' frames endpoints to connect to); returns the clock of the run (start_ns, period_ns), frames
     sent and the frames the player fell behind on."""
-    if not fps > 0:
-        raise ValueError(f"--fps {fps!r}: the recording's frame rate must be > 0")
+    period_ns = frame_period_ns(fps)
     unknown = sorted(set(name for frame in recording.frames for name in frame) - set(targets))
     if unknown:
         raise ValueError(f"cameras {unknown} of the recording are in no zone: split the same calibration")
@@ -39,7 +38,6 @@ def play(recording: Recording, sizes: Dict[str, Tuple[int, int]], targets: Dict[
         security.secure_client(push, socket_security, server_key)
         push.connect(endpoint)
         pushes.append(push)
-    period_ns = int(round(1e9 / fps))
     start_ns = time.time_ns() + int(LEAD_S * 1e9)
     sent = behind = dropped = 0
     try:

@@ -307,13 +307,17 @@ def replay_command(args) -> int:
                                       ("--frames", args.frames)) if value]
     if given:
         raise CliError(f"{', '.join(given)}: only with --videos or --mcap (recorded detections have no sensors to run)")
-    if args.fps is None or args.fps <= 0:
-        raise CliError("--fps: the recording's frame rate (> 0) is needed with --openpose and --voxelpose-pickle")
+    if args.fps is None:
+        raise CliError("--fps: the recording's frame rate is needed with --openpose and --voxelpose-pickle")
     if args.calibration is None:
         raise CliError("--calibration is needed with --openpose and --voxelpose-pickle")
     import time
 
-    from edgepose.backend.detections import Recording
+    from edgepose.backend.detections import Recording, frame_period_ns
+    try:
+        frame_period_ns(args.fps)
+    except ValueError as error:
+        raise CliError(str(error)) from None
     from edgepose.backend.jsonl import BackgroundJsonlWriter
     from edgepose.backend.pipeline import pipeline_from_config, single_threaded_blas
     from edgepose.backend.progress import Progress

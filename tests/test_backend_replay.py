@@ -239,3 +239,17 @@ def test_a_bad_file_met_by_the_reader_process_is_named(tmp_path):
                    "--layout", "body25", "--fps", "10", "--out", str(tmp_path / "out.jsonl"))
     assert run.returncode == 2 and str(bad) in run.stderr and "not an OpenPose body25 keypoints file" in run.stderr
     assert len((tmp_path / "out.jsonl").read_text().splitlines()) == 21   # the frames before it are written
+
+
+@pytest.mark.parametrize("fps", ["nan", "inf", "1e300", "1e-300", "0", "-5"])
+def test_a_frame_rate_outside_what_the_clock_holds_is_refused_in_one_line(tmp_path, fps):
+    """--fps nan gave a message about delays, inf and 1e300 a traceback (every frame at one time: no frame
+    set), 1e-300 an overflow traceback."""
+    cameras = ring_rig(3)
+    save_calibration(str(tmp_path / "rig.toml"), cameras)
+    write_openpose(tmp_path / "openpose", cameras, walking_persons(1, 3, fps=10.0))
+    run = edgepose("replay", "--calibration", str(tmp_path / "rig.toml"), "--openpose", str(tmp_path / "openpose"),
+                   "--layout", "body25", "--fps", fps, "--out", str(tmp_path / "out.jsonl"))
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert run.stderr.strip().splitlines()[-1] == (f"edgepose: error: --fps {float(fps)!r}: give the recording's "
+                                                   "frame rate, from 0.001 to 1e+06 frames per second")
