@@ -69,10 +69,14 @@ def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, Frame
     """Poses, ids and covariances per frame index. With `fps`, the index is round(t x fps) from each object's
     time "t" (for outputs that count frame sets, not capture frames)."""
     frames = {}  # type: Dict[int, FramePoses]
+    lines_of = {}  # type: Dict[int, int]
     try:
         lines = open(path, encoding="utf-8").read().splitlines()
     except OSError as exc:
         raise EvaluationError(f"cannot read poses {path}: {exc.strerror}: pass a replay or demo JSONL") from None
+    except UnicodeDecodeError as exc:
+        raise EvaluationError(f"cannot read poses {path}: not UTF-8 text (byte {exc.start}): pass a replay or "
+                              "demo JSONL") from None
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -88,6 +92,10 @@ def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, Frame
             raise EvaluationError(f"{where}: frames by time need a number 't' (seconds), got {record.get('t')!r}")
         persons = [_person(p, where) for p in record["persons"]]
         frame = record["frame"] if fps is None else int(round(record["t"] * fps))
+        if frame in lines_of and fps is None:   # by time, a late frame set may round onto its predecessor's frame
+            raise EvaluationError(f"{where}: frame {frame} again (first on line {lines_of[frame]}): keep one object "
+                                  "per frame")
+        lines_of[frame] = number
         t = record.get("t")
         frames[frame] = FramePoses(np.array([p[0] for p in persons], dtype=np.int64),
                                    np.stack([p[1] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 3)),

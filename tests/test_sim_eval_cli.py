@@ -113,3 +113,24 @@ def test_eval_errors_name_the_problem(tmp_path, scene_files):
     with pytest.raises(EvaluationError, match="not JSON"):
         bad.write_text("{nope\n")
         read_poses_jsonl(str(bad))
+
+
+@pytest.mark.parametrize("command", ["eval", "export"])
+def test_a_poses_file_not_utf8_or_with_a_frame_twice_is_named_in_one_line(tmp_path, scene_files, command):
+    """Random bytes gave a traceback in export and an error naming no file in eval; a frame written twice
+    lost its first object without a word."""
+    options = (["--sim-gt", str(scene_files / "gt.npz")] if command == "eval"
+               else ["--format", "csv", "--out", str(tmp_path / "x.csv")])
+    binary = tmp_path / "binary.jsonl"
+    binary.write_bytes(b'{"frame": 0, "persons": []}\n\xf4\x90\x80\x80\n')
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", command, str(binary), *options],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: cannot read poses {binary}: not UTF-8 text (byte 28): pass a replay or demo JSONL"]
+    lines = (scene_files / "poses.jsonl").read_text().splitlines()
+    twice = tmp_path / "twice.jsonl"
+    twice.write_text("\n".join(lines[:3] + [json.dumps(dict(json.loads(lines[3]), frame=1))] + lines[4:]) + "\n")
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", command, str(twice), *options],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: {twice}:4: frame 1 again (first on line 2): keep one object per frame"]
