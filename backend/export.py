@@ -49,15 +49,19 @@ def tracks_from_jsonl(path: str, fps: float = 0.0) -> Tracks:
         if len(steps) == 0 or not np.all(np.isfinite(steps)) or np.median(steps) <= 0:
             raise ExportError(f"{path}: cannot tell the frame rate from the times: pass --fps")
         fps = float(1.0 / np.median(steps))
-    frames = np.arange(numbers[0], numbers[-1] + 1)
     persons: Dict[int, np.ndarray] = {}
-    for number in numbers:
-        record = records[number]
-        if np.any(record.ids < 0):
-            raise ExportError(f"{path}: frame {number} has a person without an 'id': export needs the track ids")
-        for pid, joints in zip(record.ids.tolist(), record.joints):
-            track = persons.setdefault(pid, np.full((len(frames), NUM_JOINTS, 3), np.nan))
-            track[number - frames[0]] = joints
+    try:
+        frames = np.arange(numbers[0], numbers[-1] + 1)
+        for number in numbers:
+            record = records[number]
+            if np.any(record.ids < 0):
+                raise ExportError(f"{path}: frame {number} has a person without an 'id': export needs the track ids")
+            for pid, joints in zip(record.ids.tolist(), record.joints):
+                track = persons.setdefault(pid, np.full((len(frames), NUM_JOINTS, 3), np.nan))
+                track[number - frames[0]] = joints
+    except MemoryError:   # a frame number far from the others
+        raise ExportError(f"{path}: frames {numbers[0]}..{numbers[-1]} for {len(numbers)} objects do not fit in "
+                          "memory as one uniformly sampled track: fix the frame numbers") from None
     return Tracks(frames, fps, persons)
 
 
@@ -129,6 +133,8 @@ def export(poses: str, out: str, fmt: str, *, fps: float = 0.0, person: int = -1
         raise ExportError(f"format {fmt!r}: use one of {', '.join(FORMATS)}")
     if up not in ("y", "z"):
         raise ExportError(f"up axis {up!r}: use y (OpenSim) or z (the world frame)")
+    if os.path.isdir(out):
+        raise ExportError(f"output {out}: is a folder: give a file name, such as {os.path.join(out, 'poses.' + fmt)}")
     folder = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
         raise ExportError(f"output {out}: folder {folder} does not exist or is not writable")

@@ -1,5 +1,6 @@
 """`edgepose export`: 3D skeletons (JSON lines) as TRC, C3D or CSV for OpenSim, Pose2Sim and analysis tools."""
 import json
+import math
 
 
 def register(subparsers) -> None:
@@ -23,8 +24,10 @@ def run_export(args) -> int:
     from edgepose.backend.export import ExportError, export
 
     from .errors import CliError
-    if args.fps < 0:
-        raise CliError("--fps must be > 0 (or 0: from the frames' times), got %g" % args.fps)
+    if not (args.fps == 0 or 0 < args.fps < math.inf):
+        raise CliError("--fps must be a finite frame rate > 0 (or 0: from the frames' times), got %g" % args.fps)
+    if args.person < -1:
+        raise CliError("--person %d: give a person id >= 0 (or -1, the default: every person)" % args.person)
     try:
         written = export(args.poses, args.out, args.format, fps=args.fps, person=args.person, up=args.up)
     except ExportError as error:

@@ -99,3 +99,28 @@ def test_bad_inputs_name_the_problem(tmp_path):
     result = subprocess.run([sys.executable, "-m", "edgepose.cli", "export", str(tmp_path / "missing.jsonl"),
                              "--format", "trc", "--out", str(tmp_path / "x.trc")], capture_output=True, text=True)
     assert result.returncode == 2 and "cannot read poses" in result.stderr
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--fps", "nan"], "--fps must be a finite frame rate > 0 (or 0: from the frames' times), got nan"),
+    (["--fps", "inf"], "--fps must be a finite frame rate > 0 (or 0: from the frames' times), got inf"),
+    (["--person", "-5"], "--person -5: give a person id >= 0 (or -1, the default: every person)"),
+    (["--out", "{tmp}"], "output {tmp}: is a folder: give a file name, such as {tmp}/poses.c3d"),
+    (["--huge-frame"], "{tmp}/poses.jsonl: frames 100..1000000000000 for 12 objects do not fit in memory as one "
+                       "uniformly sampled track: fix the frame numbers")])
+def test_bad_options_and_frame_numbers_are_refused_in_one_line(tmp_path, options, message):
+    """NaN and inf frame rates were written into the files, --person -5 exported every person, a folder as
+    --out and a frame number far from the others gave tracebacks (IsADirectoryError, MemoryError)."""
+    _write_poses(tmp_path / "poses.jsonl")
+    if options == ["--huge-frame"]:
+        lines = (tmp_path / "poses.jsonl").read_text().splitlines()
+        last = dict(json.loads(lines[-1]), frame=10 ** 12)
+        (tmp_path / "poses.jsonl").write_text("\n".join(lines[:-1] + [json.dumps(last)]) + "\n")
+        options = []
+    options = [o.format(tmp=tmp_path) for o in options]
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "export", str(tmp_path / "poses.jsonl"),
+                             "--format", "c3d", "--out", str(tmp_path / "x.c3d"), *options],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == ["edgepose: error: " + message.format(tmp=tmp_path)]
+    assert not (tmp_path / "x.c3d").exists()
