@@ -7,6 +7,7 @@ the kinematics are vectorised over time and persons. Only the steering (where ea
 stepped frame by frame, vectorised over persons, because it reacts to arrivals and to the other persons.
 Everything is drawn from one ``np.random.RandomState(seed)``: the same arguments give the same scene.
 """
+import zipfile
 from dataclasses import dataclass
 from typing import NamedTuple, Tuple
 
@@ -261,10 +262,13 @@ class Scene:
                 joints = np.asarray(data["joints"], dtype=np.float64)
                 scene = cls(joints, np.asarray(data["bone_lengths"]), float(data["fps"]),
                             tuple(float(a) for a in data["area"]), int(data["seed"]))
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as exc:
+            # an empty file is an EOFError, a cut one a BadZipFile, a plain .npy or an array fps a TypeError
             raise ValueError(f"{path} is not a simulator ground truth (Scene.save .npz): {exc}") from None
         if joints.ndim != 4 or joints.shape[2:] != (NUM_JOINTS, 3):
             raise ValueError(f"{path}: joints must have shape (T, P, {NUM_JOINTS}, 3), got {joints.shape}")
+        if not 0 < scene.fps < np.inf:
+            raise ValueError(f"{path}: fps must be a finite frame rate > 0, got {scene.fps!r}")
         return scene
 
 

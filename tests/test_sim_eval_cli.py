@@ -134,3 +134,24 @@ def test_a_poses_file_not_utf8_or_with_a_frame_twice_is_named_in_one_line(tmp_pa
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [
         f"edgepose: error: {twice}:4: frame 1 again (first on line 2): keep one object per frame"]
+
+
+def test_a_ground_truth_that_is_empty_cut_or_has_no_frame_rate_is_named_in_one_line(tmp_path, scene_files):
+    """An empty .npz, a cut one and a plain .npy gave tracebacks (EOFError, BadZipFile, TypeError); a NaN or
+    negative fps was taken, and --by-time then failed on NaN or matched the wrong frames."""
+    poses = str(scene_files / "poses.jsonl")
+    data = dict(np.load(str(scene_files / "gt.npz")))
+    cases = {"empty.npz": b"", "cut.npz": (scene_files / "gt.npz").read_bytes()[:300]}
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+    np.save(str(tmp_path / "plain.npy"), data["joints"])
+    os.rename(str(tmp_path / "plain.npy"), str(tmp_path / "plain.npz"))
+    for name in list(cases) + ["plain.npz"]:
+        done = _run(poses, "--sim-gt", str(tmp_path / name), "--by-time")
+        assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-2000:]
+        assert done.stderr.startswith(f"edgepose: error: {tmp_path / name} is not a simulator ground truth")
+    for fps in (np.nan, -30.0):
+        np.savez(str(tmp_path / "fps.npz"), **dict(data, fps=np.array(fps)))
+        done = _run(poses, "--sim-gt", str(tmp_path / "fps.npz"), "--by-time")
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+            f"edgepose: error: {tmp_path / 'fps.npz'}: fps must be a finite frame rate > 0, got {fps!r}"]
