@@ -174,11 +174,11 @@ def evaluate_actors(poses: Dict[int, np.ndarray], actors_gt: np.ndarray, dataset
     A chosen frame without a poses entry has no predictions (every present actor's parts are wrong)."""
     F = actors_gt.shape[1]
     if frame_ranges:
-        chosen = sorted({f for a, b in frame_ranges for f in range(a, b + 1)})
-        outside = [f for f in chosen if not 0 <= f < F]
+        outside = [(a, b) for a, b in frame_ranges if a < 0 or b >= F]   # before listing a range's frames
         if outside:
-            raise EvaluationError(f"frames {outside[0]}..{outside[-1]} are outside the ground truth's {F} "
-                                  "frames: fix --frames")
+            raise EvaluationError(f"frames {outside[0][0]}..{outside[0][1]} are not all within the ground truth's "
+                                  f"{F} frames (0..{F - 1}): fix --frames")
+        chosen = sorted({f for a, b in frame_ranges for f in range(a, b + 1)})
     else:
         chosen = [f for f in range(F) if np.isfinite(actors_gt[:, f]).all(axis=(1, 2)).any()]
     empty = np.zeros((0, NUM_JOINTS, 3))

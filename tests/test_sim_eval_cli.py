@@ -155,3 +155,13 @@ def test_a_ground_truth_that_is_empty_cut_or_has_no_frame_rate_is_named_in_one_l
         done = _run(poses, "--sim-gt", str(tmp_path / "fps.npz"), "--by-time")
         assert done.returncode == 2 and done.stderr.strip().splitlines() == [
             f"edgepose: error: {tmp_path / 'fps.npz'}: fps must be a finite frame rate > 0, got {fps!r}"]
+
+
+@needs_data
+def test_a_frame_range_past_the_ground_truth_is_refused_at_once(scene_files):
+    """The range's frames were listed before it was checked: 0:99999999999 ran out of time and memory."""
+    done = _run(str(scene_files / "poses.jsonl"), "--actors-gt", os.path.join(DATA, "shelf", "actorsGT.mat"),
+                "--frames", "0:99999999999")
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        "edgepose: error: frames 0..99999999999 are not all within the ground truth's 3 frames (0..2): fix --frames"]
+
