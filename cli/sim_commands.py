@@ -154,6 +154,8 @@ def evaluate(args) -> int:
 
     actors = _actors(args.actors)
     frame_ranges = _frame_ranges(args.frames)
+    if not 0 < args.match_m < math.inf:
+        raise CliError("--match-m %r: give the matching gate in metres, > 0 (default 0.5)" % args.match_m)
     baseline = None
     try:
         if args.sim_gt:

@@ -165,3 +165,10 @@ def test_a_frame_range_past_the_ground_truth_is_refused_at_once(scene_files):
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [
         "edgepose: error: frames 0..99999999999 are not all within the ground truth's 3 frames (0..2): fix --frames"]
 
+
+@pytest.mark.parametrize("gate", ["nan", "inf", "0", "-1"])
+def test_a_matching_gate_that_is_not_a_positive_distance_is_refused(scene_files, gate):
+    """--match-m -1 or nan matched nobody (recall 0, every pose a false positive) without a word."""
+    done = _run(str(scene_files / "poses.jsonl"), "--sim-gt", str(scene_files / "gt.npz"), "--match-m", gate)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        "edgepose: error: --match-m %r: give the matching gate in metres, > 0 (default 0.5)" % float(gate)]
