@@ -139,7 +139,9 @@ def _openpose_people(path: Path, layout: str) -> np.ndarray:
     try:
         people = orjson.loads(path.read_bytes())["people"]
         size = len(JOINT_SETS[layout])
-        kp = np.array([p["pose_keypoints_2d"] for p in people], dtype=np.float64).reshape(-1, size, 3)
+        # per person first: two persons' values in one list are not two persons
+        kp = np.array([p["pose_keypoints_2d"] for p in people], dtype=np.float64).reshape(len(people), 3 * size)
+        kp = kp.reshape(-1, size, 3)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise DetectionsError(f"{path}: not an OpenPose {layout} keypoints file ({type(exc).__name__}: "
                               f'{exc}); expected {{"people": [{{"pose_keypoints_2d": [x, y, c] * '

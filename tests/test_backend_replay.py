@@ -253,3 +253,21 @@ def test_a_frame_rate_outside_what_the_clock_holds_is_refused_in_one_line(tmp_pa
     assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
     assert run.stderr.strip().splitlines()[-1] == (f"edgepose: error: --fps {float(fps)!r}: give the recording's "
                                                    "frame rate, from 0.001 to 1e+06 frames per second")
+
+
+def test_a_person_with_the_values_of_two_is_refused_not_split(tmp_path):
+    """The keypoints were reshaped file-wide: one person listing 2 x 17 x 3 values became two persons, and 25
+    COCO-17 persons read as body25 became 17 body25 persons, without a word."""
+    cameras = ring_rig(3)
+    save_calibration(str(tmp_path / "rig.toml"), cameras)
+    write_openpose(tmp_path / "openpose", cameras, walking_persons(1, 3, fps=10.0), layout="coco17")
+    bad = tmp_path / "openpose" / "cam2_json" / "video_000000000001_keypoints.json"
+    person = json.loads(bad.read_text())["people"][0]["pose_keypoints_2d"]
+    bad.write_text(json.dumps({"people": [{"pose_keypoints_2d": person * 2}]}))
+    run = edgepose("replay", "--calibration", str(tmp_path / "rig.toml"), "--openpose", str(tmp_path / "openpose"),
+                   "--layout", "coco17", "--fps", "10", "--out", str(tmp_path / "out.jsonl"))
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert run.stderr.strip().splitlines()[-1] == (
+        f"edgepose: error: {bad}: not an OpenPose coco17 keypoints file (ValueError: cannot reshape array of size "
+        '102 into shape (1,51)); expected {"people": [{"pose_keypoints_2d": [x, y, c] * 17}]}')
+    assert len((tmp_path / "out.jsonl").read_text().splitlines()) == 1   # the frame before it is written
