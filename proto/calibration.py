@@ -40,6 +40,7 @@ from .camera import Camera, CameraError, matrix_to_rodrigues, rodrigues_to_matri
 
 # Image sizes of the public datasets whose calibration files do not carry them.
 DATASET_IMAGE_SIZES = {"shelf": (1032, 776), "campus": (360, 288)}
+SHELF_ROUNDING = 1e-4   # how far from orthonormal a Shelf/Campus R may be (the files' are off by ~1e-6)
 
 
 class CalibrationError(ValueError):
@@ -207,8 +208,13 @@ def load_shelf_campus(path: str, size: Optional[Tuple[int, int]] = None, data=No
         fx, fy, cx, cy = (float(_field(path, key, entry, k, [()])) for k in ("fx", "fy", "cx", "cy"))
         k = _field(path, key, entry, "k", [(3,), (3, 1)]).reshape(3)
         p = _field(path, key, entry, "p", [(2,), (2, 1)]).reshape(2)
-        # The files round R to 6 digits: take the nearest rotation, so that R and -R^T t stay exact.
-        u, _, vt = np.linalg.svd(_field(path, key, entry, "R", [(3, 3)]))
+        # The files round R to 6 digits: take the nearest rotation, so that R and -R^T t stay exact; but only of
+        # a rounded rotation (off by ~1e-6), not of any matrix (zeros, a scaled one), which SVD makes one too.
+        rounded = _field(path, key, entry, "R", [(3, 3)])
+        if not np.allclose(rounded.dot(rounded.T), np.eye(3), atol=SHELF_ROUNDING) or np.linalg.det(rounded) <= 0:
+            raise CalibrationError(f"{path}: camera {key!r}: 'R' must be a rotation (orthonormal, det +1) to "
+                                   f"{SHELF_ROUNDING:g}, got {entry['R']!r}")
+        u, _, vt = np.linalg.svd(rounded)
         R = u.dot(vt)
         centre_m = _field(path, key, entry, "T", [(3,), (3, 1)]).reshape(3) / 1000.0
         K = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]

@@ -200,6 +200,20 @@ def test_bad_shelf_entry_names_camera_and_key(tmp_path):
         load_calibration(path, size=(1032, 776))
 
 
+@needs_data
+@pytest.mark.parametrize("R", [[[0, 0, 0]] * 3, [[2, 0, 0], [0, 2, 0], [0, 0, 2]], [[0, 1, 0], [1, 0, 0], [0, 0, 1]]])
+def test_a_shelf_r_that_is_no_rounded_rotation_is_refused(tmp_path, R):
+    """The nearest rotation (SVD) of zeros or of 2 I is I, of a reflection a rotation: such files loaded."""
+    with open(os.path.join(DATA, "shelf", "calibration_shelf.json")) as f:
+        raw = json.load(f)
+    raw["2"]["R"] = R
+    path = write(tmp_path, "calibration_shelf.json", json.dumps(raw))
+    with pytest.raises(CalibrationError) as err:
+        load_calibration(path)
+    assert str(err.value) == (f"{path}: camera '2': 'R' must be a rotation (orthonormal, det +1) to 0.0001, "
+                              f"got {R!r}")
+
+
 def test_missing_file_and_unwritable_format(tmp_path):
     with pytest.raises(CalibrationError, match="no such calibration file"):
         load_calibration(str(tmp_path / "nope.toml"))
