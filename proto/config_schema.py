@@ -83,7 +83,14 @@ def identifier(value: Any) -> Optional[str]:
 
 def endpoint(value: Any) -> Optional[str]:
     ok = isinstance(value, str) and value.split("://", 1)[0] in ("tcp", "ipc", "inproc") and "://" in value
+    if ok and value.startswith("tcp://") and not _tcp_port(value.rsplit(":", 1)[1]):
+        return "expected a tcp port from 1 to 65535 (or * for any free one) after the host, such as tcp://host:5555"
     return None if ok else "expected a ZeroMQ endpoint such as tcp://host:5555 or ipc:///path"
+
+
+def _tcp_port(text: str) -> bool:
+    """A port ZeroMQ binds as written: it takes 99999 as 34463 (mod 65536), -1 as 65535 and 0 as any port."""
+    return text == "*" or (text.isdigit() and 0 < int(text) <= 65535)
 
 
 def endpoint_list(most: int) -> Check:

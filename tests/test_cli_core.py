@@ -75,3 +75,18 @@ def test_global_options_work_before_and_after_the_subcommand():
     assert parser.parse_args(["--log-level", "ERROR", "config", "keys"]).log_level == "ERROR"
     assert parser.parse_args(["config", "keys", "--log-level", "DEBUG"]).log_level == "DEBUG"
     assert parser.parse_args(["fleet", "status", "--log-level", "WARNING"]).log_level == "WARNING"
+
+
+def test_config_check_refuses_a_tcp_port_zeromq_would_bind_elsewhere(tmp_path):
+    """ZeroMQ binds tcp://*:99999 on port 34463 (mod 65536), :-1 on 65535 and :0 on any free port: such
+    configs passed the check, and the backend ran on a port nobody had written down."""
+    config = tmp_path / "backend.yaml"
+    for port in ("99999", "-1", "0", "", "x"):
+        config.write_text("security: {mode: plain}\nendpoints: {frames: 'tcp://*:%s'}\n" % port)
+        result = edgepose("config", "check", str(config), "--no-files")
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+            'edgepose: error: %s: endpoints.frames: expected a tcp port from 1 to 65535 (or * for any free one) '
+            'after the host, such as tcp://host:5555, got "tcp://*:%s"' % (config, port)]
+    for good in ("tcp://*:65535", "tcp://127.0.0.1:*", "tcp://[::1]:5555", "ipc:///tmp/frames"):
+        config.write_text("security: {mode: plain}\nendpoints: {frames: '%s'}\n" % good)
+        assert edgepose("config", "check", str(config), "--no-files").returncode == 0, good
