@@ -62,7 +62,11 @@ class LiveView:
         from foxglove.channels import ImageAnnotationsChannel, SceneUpdateChannel
         self._m = messages
         self.cameras = list(cameras)
-        self.server = None if port is None else foxglove.start_server(name="edgepose", host=host, port=port)
+        try:
+            self.server = None if port is None else foxglove.start_server(name="edgepose", host=host, port=port)
+        except RuntimeError as exc:   # the SDK's error for an address it cannot resolve or bind
+            raise ValueError("WebSocket %s:%s: cannot serve there (%s); pick a free address with --host and --port"
+                             % (host, port, exc)) from None
         self.port = None if self.server is None else self.server.port
         try:
             self.mcap = None if record is None else foxglove.open_mcap(record, allow_overwrite=True)
@@ -161,14 +165,18 @@ def run_view(cameras: Sequence[Camera], skeletons_endpoint: str, feedback_endpoi
     try:
         for endpoint, topics in ((skeletons_endpoint, [SKELETONS_TOPIC]), (feedback_endpoint, [b"fb/"])):
             sub = context.socket(zmq.SUB)
+            sockets.append(sub)   # closed below even if its connect fails: context.term() waits for every socket
             sub.setsockopt(zmq.LINGER, 0)
             sub.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
             sub.setsockopt(zmq.RCVHWM, 100)
             for topic in topics:
                 sub.setsockopt(zmq.SUBSCRIBE, topic)
             security.secure_client(sub, socket_security, server_key)
-            sub.connect(endpoint)
-            sockets.append(sub)
+            try:
+                sub.connect(endpoint)
+            except zmq.ZMQError as exc:
+                raise ValueError("backend endpoint %s: cannot connect (%s); check --connect and the config's "
+                                 "endpoints" % (endpoint, exc)) from None
         poller = zmq.Poller()
         for sub in sockets:
             poller.register(sub, zmq.POLLIN)

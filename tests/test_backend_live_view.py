@@ -7,6 +7,7 @@ import base64
 import json
 import os
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -140,3 +141,28 @@ def test_live_view_shows_the_backend_in_foxglove(tmp_path):
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.communicate()
+
+
+def test_an_address_view_cannot_use_is_named_in_one_line_and_it_exits(tmp_path):
+    """A --connect host ZeroMQ refuses raised ZMQError and then hung (the socket that failed to connect was never
+    closed, and the context waited for it); a WebSocket address that cannot be bound raised RuntimeError."""
+    save_calibration(str(tmp_path / "rig.toml"), ring_rig(2))
+    (tmp_path / "backend.yaml").write_text(f"calibration: {tmp_path / 'rig.toml'}\nsecurity: {{mode: plain}}\n")
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+    try:
+        for args, message in (
+                (["record", "--out", str(tmp_path / "s.mcap"), "--connect", "no such host"],
+                 "edgepose: error: backend endpoint tcp://no such host:5557: cannot connect (Invalid argument "
+                 "(addr='tcp://no such host:5557')); check --connect and the config's endpoints"),
+                (["view", "--port", str(port)], "edgepose: error: WebSocket 127.0.0.1:%d: cannot serve there" % port)):
+            run = subprocess.run([sys.executable, "-m", "edgepose.cli", "--log-level", "ERROR", args[0], "--config",
+                                  str(tmp_path / "backend.yaml"), *args[1:]], capture_output=True, text=True,
+                                 timeout=60)
+            assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
+            lines = run.stderr.strip().splitlines()
+            assert len(lines) == 1 and lines[0].startswith(message), lines
+    finally:
+        taken.close()
