@@ -1,5 +1,7 @@
 """`edgepose config check` and `edgepose bench wire`."""
+import argparse
 import json
+import math
 
 
 def register(subparsers) -> None:
@@ -29,6 +31,19 @@ def bench_subparsers(subparsers):
         bench.edgepose_subparsers = bench.add_subparsers(dest="bench_command", metavar="TARGET")
         bench.edgepose_subparsers.required = True
     return bench.edgepose_subparsers
+
+
+def positive(kind, what: str):
+    """An argparse type: `kind` (int or float) of the text, refused unless finite and > 0."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not 0 < value < math.inf:
+            raise argparse.ArgumentTypeError("%s must be a finite positive number, got %r" % (what, text))
+        return value
+    return parse
 
 
 def config_check(args) -> int:

@@ -5,6 +5,7 @@ import os
 import time
 from typing import Optional
 
+from .core_commands import positive
 from .errors import CliError
 
 # The i.MX 8M's unique id as Mendel's device tree exposes it.
@@ -75,7 +76,8 @@ def _register_fleet(subparsers) -> None:
                        help="ROUTER for the sensors (default tcp://*:5560; with --plain loopback unless an address is named)")
     serve.add_argument("--key", help="the fleet's secret key (default STATE/keys/fleet.key_secret)")
     serve.add_argument("--allowed-keys", help="the allow-list: sensors/ID.key and admins/NAME.key (default STATE/allowed)")
-    serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
+    serve.add_argument("--resend-s", type=positive(float, "--resend-s"), default=10.0,
+                       help="re-offer an unacked config after this")
     serve.add_argument("--config", help="the fleet's config (backend: endpoint, public_key; see docs/fleet.md); "
                                         "default: the backend on this host, tcp://127.0.0.1:5557")
     serve.add_argument("--backend", metavar="ENDPOINT", action="append",
@@ -106,7 +108,8 @@ def _register_fleet(subparsers) -> None:
     for parser in (push, status, rollback):
         parser.add_argument("--key", help="the operator's secret key (default STATE/keys/admin.key_secret)")
         parser.add_argument("--fleet-key", help="the fleet's public key (default STATE/keys/fleet.key)")
-        parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the fleet")
+        parser.add_argument("--timeout", type=positive(float, "--timeout"), default=5.0,
+                            help="seconds to wait for the fleet")
         parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 

@@ -2,7 +2,6 @@
 `edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR); `edgepose demo`: the
 closed loop on simulated sensors with a report; `edgepose tune-feedback`: the feedback gain search;
 `edgepose sim detections`: a simulated recording (calibration, OpenPose JSON, ground truth) for replay and eval."""
-import argparse
 import json
 import math
 import os
@@ -10,7 +9,7 @@ import signal
 import sys
 
 from .backend_commands import LAYOUTS, load_recording
-from .core_commands import bench_subparsers
+from .core_commands import bench_subparsers, positive
 from .errors import CliError
 
 
@@ -217,25 +216,13 @@ def bench_sim(args) -> int:
     return 0
 
 
-def _positive(kind, what):
-    def parse(text):
-        try:
-            value = kind(text)
-        except ValueError:
-            value = None
-        if value is None or not 0 < value < math.inf:
-            raise argparse.ArgumentTypeError("%s must be a finite positive number, got %r" % (what, text))
-        return value
-    return parse
-
-
 def _add_scene_options(parser, seconds: float) -> None:
     parser.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
-    parser.add_argument("--persons", type=_positive(int, "--persons"), default=1,
+    parser.add_argument("--persons", type=positive(int, "--persons"), default=1,
                         help="persons in the scene (default 1, as in H3.6M)")
-    parser.add_argument("--seconds", type=_positive(float, "--seconds"), default=seconds,
+    parser.add_argument("--seconds", type=positive(float, "--seconds"), default=seconds,
                         help="scene length of each run (default %g)" % seconds)
-    parser.add_argument("--fps", type=_positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
+    parser.add_argument("--fps", type=positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--sim-time", action="store_true",
                         help="run the closed loop in simulated time in one process (the same sensor pipelines, "
@@ -264,7 +251,7 @@ def register_demo(subparsers) -> None:
         description="Runs short closed loops on the simulator with gains proposed by hyperopt's TPE and "
                     "prints the pair with the lowest average 3D MPJPE, and the MPJPE without feedback.")
     _add_scene_options(tune, 8.0)
-    tune.add_argument("--trials", type=_positive(int, "--trials"), default=12, help="closed-loop runs (default 12)")
+    tune.add_argument("--trials", type=positive(int, "--trials"), default=12, help="closed-loop runs (default 12)")
     tune.add_argument("--json", action="store_true", help="print the trials and the best pair as JSON")
     tune.set_defaults(func=tune_command)
 
@@ -355,9 +342,9 @@ def register_sim(subparsers) -> None:
                        help="simulate your own cameras instead (TOML, JSON/YAML, Shelf/Campus; z up, floor z = 0)")
     det.add_argument("--area", metavar="X0,Y0,X1,Y1",
                      help="floor area the persons walk in, metres (with --calibration; default the rig's)")
-    det.add_argument("--persons", type=_positive(int, "--persons"), default=6, help="persons (default 6)")
-    det.add_argument("--seconds", type=_positive(float, "--seconds"), default=10.0, help="length (default 10)")
-    det.add_argument("--fps", type=_positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
+    det.add_argument("--persons", type=positive(int, "--persons"), default=6, help="persons (default 6)")
+    det.add_argument("--seconds", type=positive(float, "--seconds"), default=10.0, help="length (default 10)")
+    det.add_argument("--fps", type=positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
     det.add_argument("--seed", type=int, default=0, help="seed of the scene and the errors (default 0)")
     det.add_argument("--out", required=True, help="folder to write the recording into (must not hold one)")
     errors = det.add_mutually_exclusive_group()

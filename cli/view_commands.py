@@ -48,7 +48,7 @@ def connect_endpoint(bound: str, host: str) -> str:
 
 def record_command(args) -> int:
     from .errors import CliError
-    if args.seconds < 0:
+    if not args.seconds >= 0:   # NaN too: it never ran out
         raise CliError("--seconds must be >= 0, got %g" % args.seconds)
     args.host, args.port, args.record = None, None, args.out
     return view_command(args)

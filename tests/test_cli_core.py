@@ -5,6 +5,7 @@ import re
 import subprocess
 import sys
 
+import pytest
 from edgepose.cli.main import build_parser
 
 
@@ -90,3 +91,21 @@ def test_config_check_refuses_a_tcp_port_zeromq_would_bind_elsewhere(tmp_path):
     for good in ("tcp://*:65535", "tcp://127.0.0.1:*", "tcp://[::1]:5555", "ipc:///tmp/frames"):
         config.write_text("security: {mode: plain}\nendpoints: {frames: '%s'}\n" % good)
         assert edgepose("config", "check", str(config), "--no-files").returncode == 0, good
+
+
+@pytest.mark.parametrize("args, message", [
+    (["fleet", "status", "--plain", "--timeout", "nan"], "argument --timeout: --timeout must be a finite positive "
+                                                        "number, got 'nan'"),
+    (["fleet", "push", "--plain", "--sensor", "s", "x.yaml", "--timeout", "-1"],
+     "argument --timeout: --timeout must be a finite positive number, got '-1'"),
+    (["fleet", "rollback", "--plain", "--sensor", "s", "--timeout", "inf"],
+     "argument --timeout: --timeout must be a finite positive number, got 'inf'"),
+    (["fleet", "serve", "--plain", "--resend-s", "nan"], "argument --resend-s: --resend-s must be a finite positive "
+                                                        "number, got 'nan'"),
+    (["record", "--config", "b.yaml", "--out", "x.mcap", "--seconds", "nan"], "--seconds must be >= 0, got nan")])
+def test_waits_that_are_not_finite_and_positive_are_refused(tmp_path, args, message):
+    """fleet --timeout nan or inf raised a traceback (cannot convert to integer) and -1 waited forever;
+    fleet serve --resend-s nan never re-offered a config; record --seconds nan never stopped."""
+    result = edgepose(*args, "--state", str(tmp_path)) if args[0] == "fleet" else edgepose(*args)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1].endswith(message)
