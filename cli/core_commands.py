@@ -46,6 +46,18 @@ def positive(kind, what: str):
     return parse
 
 
+def endpoint_argument(what: str):
+    """An argparse type: a ZeroMQ endpoint as configs take them (`config_schema.endpoint`: a tcp port 1-65535)."""
+    from edgepose.proto.config_schema import endpoint
+
+    def parse(text):
+        problem = endpoint(text)
+        if problem:
+            raise argparse.ArgumentTypeError("%s %r: %s" % (what, text, problem))
+        return text
+    return parse
+
+
 def config_check(args) -> int:
     from edgepose.proto import config
 

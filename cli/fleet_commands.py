@@ -5,7 +5,7 @@ import os
 import time
 from typing import Optional
 
-from .core_commands import positive
+from .core_commands import endpoint_argument, positive
 from .errors import CliError
 
 # The i.MX 8M's unique id as Mendel's device tree exposes it.
@@ -72,7 +72,7 @@ def _register_fleet(subparsers) -> None:
     sub = fleet.add_subparsers(dest="fleet_command", metavar="FLEET_COMMAND")
     sub.required = True
     serve = sub.add_parser("serve", help="the fleet endpoint the sensors' config agents connect to")
-    serve.add_argument("--endpoint", default="tcp://*:5560",
+    serve.add_argument("--endpoint", default="tcp://*:5560", type=endpoint_argument("--endpoint"),
                        help="ROUTER for the sensors (default tcp://*:5560; with --plain loopback unless an address is named)")
     serve.add_argument("--key", help="the fleet's secret key (default STATE/keys/fleet.key_secret)")
     serve.add_argument("--allowed-keys", help="the allow-list: sensors/ID.key and admins/NAME.key (default STATE/allowed)")
@@ -101,7 +101,7 @@ def _register_fleet(subparsers) -> None:
     rollback.set_defaults(func=_fleet_rollback)
     for parser in (serve, push, status, rollback):
         parser.add_argument("--state", default=FLEET_STATE, help="the fleet's state folder (default %s)" % FLEET_STATE)
-        parser.add_argument("--admin-endpoint", default="tcp://127.0.0.1:5561",
+        parser.add_argument("--admin-endpoint", default="tcp://127.0.0.1:5561", type=endpoint_argument("--admin-endpoint"),
                             help="the operators' REP socket (default tcp://127.0.0.1:5561; with --plain "
                                  "ipc://STATE/admin.sock, owner-only: plain mode never takes operators over TCP)")
         parser.add_argument("--plain", action="store_true", help="no CURVE (lab bench only; logs a warning)")

@@ -16,6 +16,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import yaml
 from edgepose.proto import yaml_text
+from edgepose.proto.config_schema import endpoint as endpoint_problem
 from edgepose.proto.topics import LOOPBACK, SKELETONS_ENDPOINT
 
 # The backend usually runs on the fleet's host: its skeletons port on loopback.
@@ -83,7 +84,7 @@ def override_endpoints(given: Sequence[str]) -> Any:
 def _check_endpoints(where: str, key: str, endpoint: Any) -> None:
     """`endpoint`: None, one ZeroMQ endpoint, or a list of distinct ones."""
     for item in [] if endpoint is None else endpoint if isinstance(endpoint, list) and endpoint else [endpoint]:
-        if not (isinstance(item, str) and _ENDPOINT.match(item)):
+        if not (isinstance(item, str) and _ENDPOINT.match(item) and endpoint_problem(item) is None):
             raise FleetConfigError("%s: %s %r is not a ZeroMQ endpoint: give the backend's skeletons socket "
                                    "(tcp://BACKEND-HOST:5557), a list of them (the zone backends of a split), or "
                                    "null to judge sender health by the sensors' own sockets" % (where, key, item))

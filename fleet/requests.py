@@ -73,7 +73,10 @@ def request(endpoint: str, message: Dict[str, Any], socket_security: security.So
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.MAXMSGSIZE, 16 * 1024 * 1024)
         security.secure_client(sock, socket_security, fleet_key)
-        sock.connect(endpoint)
+        try:
+            sock.connect(endpoint)
+        except zmq.ZMQError as exc:   # a host ZeroMQ cannot take (tcp://no such host:5561)
+            raise FleetError("admin endpoint %s: cannot connect (%s); check --admin-endpoint" % (endpoint, exc)) from None
         sock.send(json.dumps(message).encode("utf-8"))
         if not sock.poll(int(timeout_s * 1000)):
             raise FleetError("no answer from the fleet at %s within %g s: is `edgepose fleet serve` running, and "

@@ -109,3 +109,22 @@ def test_waits_that_are_not_finite_and_positive_are_refused(tmp_path, args, mess
     result = edgepose(*args, "--state", str(tmp_path)) if args[0] == "fleet" else edgepose(*args)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].endswith(message)
+
+
+def test_fleet_endpoints_are_checked_before_use(tmp_path):
+    """fleet --admin-endpoint bogus raised ZMQError as a traceback, and ports past 65535 were taken modulo
+    65536 (fleet serve --endpoint tcp://127.0.0.1:99999 served on 34463, --backend read from it)."""
+    for name in ("admin", "fleet"):
+        assert edgepose("keys", "generate", name, "--dir", str(tmp_path / "keys")).returncode == 0
+    for args, message in (
+            (["status", "--admin-endpoint", "bogus"], "argument --admin-endpoint: --admin-endpoint 'bogus': "
+                                                      "expected a ZeroMQ endpoint such as tcp://host:5555"),
+            (["status", "--admin-endpoint", "tcp://no host:5561"], "edgepose: error: admin endpoint tcp://no host:"
+                                                                   "5561: cannot connect (Invalid argument"),
+            (["serve", "--plain", "--endpoint", "tcp://127.0.0.1:99999"],
+             "argument --endpoint: --endpoint 'tcp://127.0.0.1:99999': expected a tcp port from 1 to 65535"),
+            (["serve", "--plain", "--backend", "tcp://127.0.0.1:99999"],
+             "edgepose: error: fleet serve: --backend 'tcp://127.0.0.1:99999' is not a ZeroMQ endpoint")):
+        result = edgepose("--log-level", "ERROR", "fleet", *args, "--state", str(tmp_path))
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+        assert message in result.stderr.strip().splitlines()[-1]
