@@ -82,7 +82,7 @@ def parse_merger_config(text_: str, source: str = "<text>", base_dir: str = ".")
     try:
         values = yaml_text.load(text_)
     except (yaml_text.YamlLimitError, yaml.YAMLError) as error:
-        raise ConfigError(f"{source}: not valid YAML: {error}") from None
+        raise ConfigError(f"{source}: not valid YAML{yaml_text.error_text(error)}") from None
     config = apply(MERGER_SCHEMA, values, source, base_dir)
     config["zones"] = [apply(ZONE_SCHEMA, zone, source, base_dir, f"zones[{i}].")
                        for i, zone in enumerate(config["zones"])]

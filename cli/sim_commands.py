@@ -365,12 +365,15 @@ def _detection_errors(args):
     if not args.errors:
         return DetectionErrors()
     import yaml
+    from edgepose.proto import yaml_text
 
     try:
         with open(args.errors) as f:
             values = yaml.safe_load(f) or {}
-    except (OSError, yaml.YAMLError) as error:
-        raise CliError("--errors %s: cannot read it as YAML (%s)" % (args.errors, error))
+    except OSError as error:
+        raise CliError("--errors %s: cannot read it (%s)" % (args.errors, error.strerror or error))
+    except yaml.YAMLError as error:
+        raise CliError("--errors %s: not valid YAML%s" % (args.errors, yaml_text.error_text(error)))
     if not isinstance(values, dict):
         raise CliError("--errors %s: must be a mapping of DetectionErrors fields to numbers, got %r"
                        % (args.errors, values))

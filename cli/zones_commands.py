@@ -170,6 +170,7 @@ def merge_recorded_command(config, paths, out):
 
 
 def play_command(args) -> int:
+    import yaml
     from edgepose.backend.detections import DetectionsError, load_openpose
     from edgepose.backend.noise_model import noise_model_from_config
     from edgepose.backend.progress import Progress
@@ -197,6 +198,8 @@ def play_command(args) -> int:
                        socket_security=socket_security, server_key=server_key, progress=Progress("play"))
     except (OSError, KeyError, TypeError) as error:
         raise CliError("--split %s: not a zone split of `edgepose zones split` (%s)" % (args.split, error)) from None
+    except (yaml.YAMLError, yaml_text.YamlLimitError) as error:
+        raise CliError("--split %s: zones.yaml is not valid YAML%s" % (args.split, yaml_text.error_text(error))) from None
     except (CalibrationError, ConfigError, DetectionsError, keys.KeyFileError, ValueError) as error:
         raise CliError(str(error)) from None
     if args.json:

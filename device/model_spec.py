@@ -27,6 +27,7 @@ the file, the key, the value and the fix. Unknown keys are errors too (they are 
 from typing import Any, Dict, NamedTuple, Optional, Tuple, Union
 
 import yaml
+from edgepose.proto import yaml_text
 from edgepose.proto.joints import NUM_JOINTS, TO_COCO17
 
 _REQUIRED = object()
@@ -319,6 +320,6 @@ def load_model_spec(path: str) -> ModelSpec:
         raise SpecError("model spec %s cannot be read (%s): run `edgepose models fetch` or fix models.*.spec"
                         % (path, exc)) from exc
     except yaml.YAMLError as exc:
-        raise SpecError("model spec %s is not valid YAML (%s): fix or re-write it with `edgepose models fetch`"
-                        % (path, exc)) from exc
+        raise SpecError("model spec %s is not valid YAML%s; fix or re-write it with `edgepose models fetch`"
+                        % (path, yaml_text.error_text(exc))) from exc
     return parse_model_spec(data, path)

@@ -43,7 +43,7 @@ def load_fleet_config(path: Optional[str], state_dir: str) -> Dict[str, Any]:
                                    "or the fleet.yaml `edgepose provision` writes) or leave --config out"
                                    % (path, exc.strerror or exc))
         except (yaml.YAMLError, yaml_text.YamlLimitError, UnicodeDecodeError) as exc:
-            raise FleetConfigError("fleet config %s: not valid YAML: %s" % (path, exc))
+            raise FleetConfigError("fleet config %s: not valid YAML%s" % (path, yaml_text.error_text(exc)))
     doc = {} if doc is None else doc
     _mapping(where, "the file", doc, DEFAULTS)
     backend = dict(DEFAULTS["backend"], **_mapping(where, "backend", doc.get("backend", {}), DEFAULTS["backend"]))

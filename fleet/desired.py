@@ -19,7 +19,7 @@ def render_offer(text: str, sensor_id: str, version: int) -> str:
     try:
         doc = yaml_text.load(text)
     except (yaml.YAMLError, yaml_text.YamlLimitError) as exc:
-        raise FleetError("not valid YAML: %s" % exc)
+        raise FleetError("not valid YAML%s" % yaml_text.error_text(exc))
     if doc is None:
         doc = {}
     if not isinstance(doc, dict):
@@ -91,7 +91,7 @@ def file_version(text: str) -> Optional[int]:
     try:
         doc = yaml_text.load(text)
     except (yaml.YAMLError, yaml_text.YamlLimitError) as exc:
-        raise FleetError("not valid YAML: %s" % exc)
+        raise FleetError("not valid YAML%s" % yaml_text.error_text(exc))
     version = doc.get("version") if isinstance(doc, dict) else None
     if version is not None and config_version(version) is not None:
         raise FleetError("version: %s, got %r" % (config_version(version), version))

@@ -259,7 +259,7 @@ def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,
             with open(path, encoding="utf-8") as f:
                 data = yaml_text.load(f.read())
         except (yaml.YAMLError, yaml_text.YamlLimitError, UnicodeDecodeError) as err:
-            raise CalibrationError(f"{path}: not valid YAML: {err}") from None
+            raise CalibrationError(f"{path}: not valid YAML{yaml_text.error_text(err)}") from None
         return cameras_from_dict(path, data)
     raise CalibrationError(f"{path}: unknown calibration format {ext!r}: use .toml, .json, .yaml, .yml or .qca.txt")
 

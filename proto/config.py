@@ -28,9 +28,7 @@ def _parse_yaml(text: str, source: str) -> Any:
     except yaml_text.YamlLimitError as error:
         raise ConfigError("%s: %s" % (source, error))
     except yaml.YAMLError as error:
-        mark = getattr(error, "problem_mark", None)
-        where = " at line %d, column %d" % (mark.line + 1, mark.column + 1) if mark is not None else ""
-        raise ConfigError("%s: not valid YAML%s: %s" % (source, where, getattr(error, "problem", None) or error))
+        raise ConfigError("%s: not valid YAML%s" % (source, yaml_text.error_text(error)))
 
 
 def _read(path: str) -> str:

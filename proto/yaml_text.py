@@ -89,3 +89,11 @@ def load(text: str, max_nodes: int = MAX_EXPANDED_NODES, max_depth: int = MAX_DE
         return loader.construct_document(node)
     finally:
         loader.dispose()
+
+
+def error_text(error: Exception) -> str:
+    """What follows "not valid YAML" for `error`, in one line: " at line L, column C: problem" where the parser
+    marked a place (its own message spans lines and draws the line beneath), else ": " and the message folded."""
+    mark = getattr(error, "problem_mark", None)
+    where = " at line %d, column %d: " % (mark.line + 1, mark.column + 1) if mark is not None else ": "
+    return where + " ".join(str(getattr(error, "problem", None) or error).split())

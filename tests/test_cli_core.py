@@ -128,3 +128,23 @@ def test_fleet_endpoints_are_checked_before_use(tmp_path):
         result = edgepose("--log-level", "ERROR", "fleet", *args, "--state", str(tmp_path))
         assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
         assert message in result.stderr.strip().splitlines()[-1]
+
+
+def test_yaml_errors_are_one_line_wherever_yaml_is_read(tmp_path):
+    """PyYAML's message spans lines (the place, then the offending line drawn with a caret): calibration,
+    --errors, merger, fleet and model spec errors printed it as is; zones play raised it as a traceback."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("cameras: [\n")
+    (tmp_path / "split").mkdir()
+    (tmp_path / "split" / "zones.yaml").write_text("zones: [\n")
+    problem = "not valid YAML at line 2, column 1: expected the node content, but found '<stream end>'"
+    for args, message in (
+            (["calibration", "convert", str(bad), str(tmp_path / "x.toml")], "%s: %s" % (bad, problem)),
+            (["sim", "detections", "--errors", str(bad), "--out", str(tmp_path / "sim")], "--errors %s: %s" % (bad, problem)),
+            (["zones", "merge", "--config", str(bad)], "%s: %s" % (bad, problem)),
+            (["fleet", "serve", "--plain", "--state", str(tmp_path), "--config", str(bad)],
+             "fleet config %s: %s" % (bad, problem)),
+            (["zones", "play", "--split", str(tmp_path / "split"), "--openpose", str(tmp_path), "--layout", "coco17",
+              "--fps", "10"], "--split %s: zones.yaml is %s" % (tmp_path / "split", problem))):
+        result = edgepose("--log-level", "ERROR", *args)
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == ["edgepose: error: " + message]

@@ -70,8 +70,10 @@ def test_load_model_spec_file_errors(tmp_path):
         load_model_spec(str(tmp_path / "none.yaml"))
     bad = tmp_path / "bad.yaml"
     bad.write_text("kind: [pose\n")
-    with pytest.raises(SpecError, match="not valid YAML"):
+    with pytest.raises(SpecError) as error:
         load_model_spec(str(bad))
+    assert str(error.value) == ("model spec %s is not valid YAML at line 2, column 1: expected ',' or ']', but got "
+                                "'<stream end>'; fix or re-write it with `edgepose models fetch`" % bad)
     bad.write_text("- 1\n- 2\n")
     with pytest.raises(SpecError, match="the file must be a mapping"):
         load_model_spec(str(bad))
