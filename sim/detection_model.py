@@ -36,6 +36,7 @@ leave-one-out robust triangulation of the other views; height = vertical extent 
   confidence 0.3-0.5 / 0.5-0.7 / 0.7-0.85 (seed 2), gross 4.8-9.9 % of all joints, swaps 0.11-1.2 % of pairs,
   face joints missing 6-19 %, error correlation 0.89-0.93 at lag 1.
 """
+import numbers
 from dataclasses import asdict, dataclass, fields
 from typing import List, NamedTuple, Tuple
 
@@ -98,7 +99,7 @@ class DetectionErrors:
     def __post_init__(self):
         for f in fields(self):
             value = getattr(self, f.name)
-            if not np.isfinite(value) or value < 0:
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) or value < 0:
                 raise ValueError(f"detection error {f.name} = {value!r}: must be a finite number >= 0")
             if (f.name.endswith("_rate") or f.name in ("bias_share", "conf_min")) and value > 1:
                 raise ValueError(f"detection error {f.name} = {value!r}: a rate or share must be <= 1")
@@ -121,7 +122,10 @@ class DetectionErrors:
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"{source}: unknown detection error field(s) {unknown}: use {sorted(known)}")
-        return cls(**values)
+        try:
+            return cls(**values)
+        except ValueError as error:
+            raise ValueError(f"{source}: {error}") from None
 
     def to_dict(self) -> dict:
         return asdict(self)

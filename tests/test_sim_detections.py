@@ -1,6 +1,8 @@
 """The realistic detection simulator: a written recording reads back with the real loaders, the measured
 error rates are the configured ones, and the metric error grows with depth."""
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -138,3 +140,15 @@ def test_simulates_the_cameras_of_a_calibration_file(tmp_path, capsys):
     assert [c.name for c in cameras] == rig.cameras.names and len(frames) == 30
     assert sum(len(k) for f in frames for k in f.values()) > 30 * 5  # two persons seen in most views
     assert Scene.load(os.path.join(out, "gt.npz")).area == (-1.4, -1.8, 2.2, 1.6)
+
+
+@pytest.mark.parametrize("value, shown", [("abc", "'abc'"), ("true", "True"), ("[1]", "[1]")])
+def test_an_error_field_that_is_no_number_is_named_with_its_file(tmp_path, value, shown):
+    """'swap_rate: abc' failed in numpy ('ufunc isfinite not supported for the input types'), naming neither
+    the file nor the field; 'true' was taken as 1."""
+    path = tmp_path / "errors.yaml"
+    path.write_text("swap_rate: %s\n" % value)
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "sim", "detections", "--out", str(tmp_path / "x"),
+                             "--errors", str(path)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: %s: detection error swap_rate = %s: must be a finite number >= 0" % (path, shown)]
