@@ -71,7 +71,10 @@ def write_split(out: str, cameras: Sequence[Camera], zones: Sequence[Zone], base
     if base_port < 1024 or ports[-1] > 65535 or merger_port in ports or not 1024 <= merger_port <= 65535:
         raise ValueError(f"ports {ports[0]}-{ports[-1]} (--base-port {base_port}) and --merger-port {merger_port}: "
                          "must be 1024-65535 and the merger's apart from the zones'")
-    os.makedirs(out, exist_ok=True)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:   # a file there, or a file on the way to it
+        raise ValueError(f"--out {out}: cannot make the folder ({exc.strerror}); pick another folder") from None
     curve = effective["security"]["mode"] == "curve"
     manifest: Dict[str, Any] = {"cameras": len(cameras), "severed_overlap_pairs": severed_pairs, "zones": []}
     merger_zones: List[Dict[str, Any]] = []

@@ -39,8 +39,13 @@ def convert_command(args) -> int:
                     camera = fitted_to_frame(camera, video.size)
                 fitted.append(camera)
             cameras = fitted
-        save_calibration(args.output, cameras)
     except (ValueError, OSError) as error:
+        raise CliError(str(error)) from None
+    try:
+        save_calibration(args.output, cameras)
+    except OSError as error:
+        raise CliError(f"OUT {args.output}: cannot write it ({error.strerror}); pick a writable path") from None
+    except ValueError as error:
         raise CliError(str(error)) from None
     print(f"{args.input} -> {args.output} ({len(cameras)} cameras)", file=sys.stderr)
     return 0

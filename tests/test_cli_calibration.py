@@ -108,3 +108,20 @@ def test_the_videos_are_the_calibrated_images_as_fitted(camera):
     registered = corners @ affine[:, :2].T + affine[:, 2]
     expected = fitted_pixels(corners, (1088, 1920), (frame.shape[1], frame.shape[0]))
     np.testing.assert_allclose(registered, expected, atol=1.0)
+
+
+def test_an_out_path_that_cannot_be_written_is_named_with_its_flag(tmp_path):
+    """OSError came out as '[Errno 20] Not a directory: ...', naming neither OUT / --out nor the fix."""
+    (tmp_path / "file").write_text("")
+    (tmp_path / "folder.toml").mkdir()
+    assert edgepose("sim", "detections", "--rig", "h36m", "--persons", "1", "--seconds", "0.2", "--out",
+                    str(tmp_path / "sim")).returncode == 0
+    calibration = str(tmp_path / "sim" / "calibration.toml")
+    for out, reason in ((tmp_path / "file" / "x.toml", "Not a directory"), (tmp_path / "folder.toml", "Is a directory")):
+        done = edgepose("calibration", "convert", calibration, str(out))
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+            f"edgepose: error: OUT {out}: cannot write it ({reason}); pick a writable path"]
+    for out, reason in ((tmp_path / "file", "File exists"), (tmp_path / "file" / "x", "Not a directory")):
+        done = edgepose("zones", "split", "--calibration", calibration, "--zones", "2", "--out", str(out))
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+            f"edgepose: error: --out {out}: cannot make the folder ({reason}); pick another folder"]
