@@ -197,8 +197,9 @@ def load_shelf_campus(path: str, size: Optional[Tuple[int, int]] = None, data=No
         base = os.path.basename(path).lower()
         matches = [s for key, s in DATASET_IMAGE_SIZES.items() if key in base]
         if len(matches) != 1:
-            raise CalibrationError(f"{path}: the Shelf/Campus format has no image size: "
-                                   "pass size=(width, height)")
+            sizes = ", ".join(f"{key}: {w}x{h}" for key, (w, h) in DATASET_IMAGE_SIZES.items())
+            raise CalibrationError(f"{path}: the Shelf/Campus format has no image size: name the file after its "
+                                   f"dataset ({sizes}), or pass size=(width, height) to load_calibration")
         size = matches[0]
     cameras = []
     for key in sorted(data, key=lambda k: (len(k), k)):

@@ -173,7 +173,8 @@ def test_missing_key_lists_present_keys(tmp_path):
     ("c.toml", ANIPOSE_TOML.replace("rotation = [ 0.3, -1.2, 0.4,]", "rotation = 1"), "'cam_0': 'rotation'"),
     ("c.toml", ANIPOSE_TOML.replace("[cam_0]\n", "cam_0 = 3\n[cam_9]\n"), "top-level key 'cam_0'"),
     ("c.xml", "<x/>", "unknown calibration format '.xml'"),
-    ("calibration_lab.json", json.dumps({"0": {"fx": 1}}), "pass size=(width, height)"),
+    ("calibration_lab.json", json.dumps({"0": {"fx": 1}}), "no image size: name the file after its dataset "
+                                                           "(shelf: 1032x776, campus: 360x288), or pass size=("),
     ("calibration_shelf.json", json.dumps({"0": {"fx": 1}}), "camera '0': missing key 'fy'"),
     ("calibration_shelf.json", json.dumps({"0": [1, 2]}), "camera '0' must be a mapping"),
     ("c.json", json.dumps({"cameras": [dict(GOOD, size=[640.5, 480])]}), "size must be positive integers"),
