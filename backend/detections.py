@@ -6,7 +6,8 @@ the person's size in the image (`default_cov`, sigma from the confidence alone, 
 
 OpenPose folders: one sub-folder per camera of `*.json` files, each naming its frame number as the last run
 of digits (OpenPose's `NAME_000000000123_keypoints.json`, Pose2Sim's `cam01.0123.json`); files are ordered by
-that number, which must run without gaps, and the names of one folder must differ only in it.
+that number, which must run without gaps, and the names of one folder must differ only in it; each camera's
+numbers must share some with another camera's (one recording, numbered alike).
 
 `OpenPoseFrames` and `VoxelPoseFrames` read one frame at a time (`read(k)`), all its cameras' keypoints turned
 into detections in one vectorised pass, so that replay can read ahead in another process (`read_ahead`);
@@ -189,6 +190,18 @@ def _camera_folders(root: Path) -> Dict[str, List[Tuple[int, Path]]]:
     return {}
 
 
+def _check_overlap(folder: str, spans: Dict[str, Tuple[int, int]]) -> None:
+    """DetectionsError if a camera's frames (first, last) share no number with any other camera's: the replay
+    runs from the first to the last number of all, so a camera numbered from 9000000 and the others from 0
+    meant millions of frames, each seen by one camera."""
+    for name, (first, last) in spans.items():
+        others = {other: span for other, span in spans.items() if other != name}
+        if others and not any(a <= last and first <= b for a, b in others.values()):
+            shown = ", ".join(f"{other} {a}..{b}" for other, (a, b) in sorted(others.items()))
+            raise DetectionsError(f"{folder}: camera folder {name} holds frames {first}..{last}, which no other "
+                                  f"camera's cover ({shown}): number every camera's files of one recording alike")
+
+
 class OpenPoseFrames:
     """An OpenPose recording (see the module docstring), read a frame at a time. Frame k is frame number (the
     smallest first number of all cameras) + k; a camera whose files do not cover it has no detections there.
@@ -202,6 +215,7 @@ class OpenPoseFrames:
             raise DetectionsError(f"{folder}: no camera sub-folders with *.json files; pass the folder that holds "
                                   "one sub-folder per camera (or a recording folder with pose/)")
         self.mapping = match_cameras(list(files), cameras)
+        _check_overlap(folder, {src: (entries[0][0], entries[-1][0]) for src, entries in files.items()})
         self.layout, self.noise = layout, noise
         self.start = min(entries[0][0] for entries in files.values())
         self.end = max(entries[-1][0] for entries in files.values()) + 1

@@ -271,3 +271,19 @@ def test_a_person_with_the_values_of_two_is_refused_not_split(tmp_path):
         f"edgepose: error: {bad}: not an OpenPose coco17 keypoints file (ValueError: cannot reshape array of size "
         '102 into shape (1,51)); expected {"people": [{"pose_keypoints_2d": [x, y, c] * 17}]}')
     assert len((tmp_path / "out.jsonl").read_text().splitlines()) == 1   # the frame before it is written
+
+
+def test_a_camera_numbered_apart_from_the_others_is_refused_not_replayed_for_ever(tmp_path):
+    """Frames run from the first number of all cameras to the last: one camera numbered from 9000000 and the
+    others from 0 made a replay of 9 million frames, each seen by one camera (an hour of empty frames)."""
+    cameras = ring_rig(3)
+    save_calibration(str(tmp_path / "rig.toml"), cameras)
+    write_openpose(tmp_path / "openpose", cameras, walking_persons(1, 3, fps=10.0))
+    for path in sorted((tmp_path / "openpose" / "cam3_json").iterdir()):
+        number = int(path.name.split("_")[1])
+        path.rename(path.with_name(f"video_{9000000 + number:012d}_keypoints.json"))
+    run = edgepose("replay", "--calibration", str(tmp_path / "rig.toml"), "--openpose", str(tmp_path / "openpose"),
+                   "--layout", "body25", "--fps", "10", "--out", str(tmp_path / "out.jsonl"), timeout=60)
+    assert run.returncode == 2 and run.stderr.strip().splitlines()[-1] == (
+        f"edgepose: error: {tmp_path / 'openpose'}: camera folder cam3_json holds frames 9000000..9000002, which no "
+        "other camera's cover (cam1_json 0..2, cam2_json 0..2): number every camera's files of one recording alike")
