@@ -1,7 +1,7 @@
 """`edgepose bench chaos`: the fuzz suite of tests/test_fault_fuzz.py at scale, with the counts it kept."""
 import json
 
-from .core_commands import bench_subparsers
+from .core_commands import bench_subparsers, seed
 from .errors import CliError
 
 
@@ -13,7 +13,7 @@ def register(subparsers) -> None:
                     "crashed, hung or left a message uncounted.")
     chaos.add_argument("--minutes", type=float, default=1.0, help="how long to run (default 1)")
     chaos.add_argument("--per-round", type=int, default=2000, help="messages per socket and round (default 2000)")
-    chaos.add_argument("--seed", type=int, default=0, help="seed of the first round (default 0)")
+    chaos.add_argument("--seed", type=seed, default=0, help="seed of the first round (default 0)")
     chaos.set_defaults(func=bench_chaos)
 
 

@@ -46,6 +46,17 @@ def positive(kind, what: str):
     return parse
 
 
+def seed(text: str) -> int:
+    """An argparse type: a random seed as numpy takes one, an integer from 0 to 2**32 - 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2 ** 32:
+        raise argparse.ArgumentTypeError("--seed must be an integer from 0 to %d, got %r" % (2 ** 32 - 1, text))
+    return value
+
+
 def endpoint_argument(what: str):
     """An argparse type: a ZeroMQ endpoint as configs take them (`config_schema.endpoint`: a tcp port 1-65535)."""
     from edgepose.proto.config_schema import endpoint

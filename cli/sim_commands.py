@@ -9,7 +9,7 @@ import signal
 import sys
 
 from .backend_commands import LAYOUTS, load_recording
-from .core_commands import bench_subparsers, positive
+from .core_commands import bench_subparsers, positive, seed
 from .errors import CliError
 
 
@@ -55,7 +55,7 @@ def register(subparsers) -> None:
     sim.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
     sim.add_argument("--persons", type=int, default=1, help="persons in the scene (default 1)")
     sim.add_argument("--seconds", type=float, default=20.0, help="scene length (default 20)")
-    sim.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    sim.add_argument("--seed", type=seed, default=0, help="scene seed (default 0)")
     sim.add_argument("--json", action="store_true", help="print JSON")
     sim.set_defaults(func=bench_sim)
     register_demo(subparsers)
@@ -223,7 +223,7 @@ def _add_scene_options(parser, seconds: float) -> None:
     parser.add_argument("--seconds", type=positive(float, "--seconds"), default=seconds,
                         help="scene length of each run (default %g)" % seconds)
     parser.add_argument("--fps", type=positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    parser.add_argument("--seed", type=seed, default=0, help="scene seed (default 0)")
     parser.add_argument("--sim-time", action="store_true",
                         help="run the closed loop in simulated time in one process (the same sensor pipelines, "
                              "backend and messages, delays modelled): deterministic, and it never falls behind "
@@ -345,7 +345,7 @@ def register_sim(subparsers) -> None:
     det.add_argument("--persons", type=positive(int, "--persons"), default=6, help="persons (default 6)")
     det.add_argument("--seconds", type=positive(float, "--seconds"), default=10.0, help="length (default 10)")
     det.add_argument("--fps", type=positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
-    det.add_argument("--seed", type=int, default=0, help="seed of the scene and the errors (default 0)")
+    det.add_argument("--seed", type=seed, default=0, help="seed of the scene and the errors (default 0)")
     det.add_argument("--out", required=True, help="folder to write the recording into (must not hold one)")
     errors = det.add_mutually_exclusive_group()
     errors.add_argument("--clean", action="store_true", help="no detection errors (exact projections, conf 1)")

@@ -5,7 +5,7 @@ import os
 import sys
 
 from .backend_commands import LAYOUTS
-from .core_commands import bench_subparsers
+from .core_commands import bench_subparsers, seed
 from .errors import CliError
 from .view_commands import connect_endpoint
 
@@ -77,7 +77,7 @@ def register(subparsers) -> None:
     bench.add_argument("--persons", type=int, default=10, help="persons (default 10)")
     bench.add_argument("--seconds", type=float, default=60.0, help="length, played in real time (default 60)")
     bench.add_argument("--fps", type=float, default=15.0, help="frame rate (default 15)")
-    bench.add_argument("--seed", type=int, default=0, help="scene and detection seed (default 0)")
+    bench.add_argument("--seed", type=seed, default=0, help="scene and detection seed (default 0)")
     bench.add_argument("--out", help="keep the recording, split, logs and outputs here (default: a temporary folder)")
     bench.add_argument("--no-live", action="store_true", help="only the replayed run (`edgepose replay` per zone, "
                        "`edgepose zones merge --recorded`), not the live processes")

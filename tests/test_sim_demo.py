@@ -197,3 +197,16 @@ def test_simulated_time_runs_are_deterministic(tmp_path):
     settled = [f.feedback_age_ns for f in frames if f.capture_ns - frames[0].capture_ns >= 0.5e9]
     assert len(settled) >= len(frames) // 2   # the last second of the 1.5 s
     assert all(age is not None and age < 1_000_000 for age in settled)
+
+
+@pytest.mark.parametrize("command", [["demo", "--sim-time"], ["tune-feedback", "--sim-time"], ["bench", "sim"],
+                                     ["bench", "zones", "--no-live"], ["bench", "chaos"], ["sim", "detections"]])
+@pytest.mark.parametrize("value", ["-1", str(2 ** 32)])
+def test_a_seed_numpy_cannot_take_is_refused_naming_the_flag(tmp_path, command, value):
+    """numpy's 'Seed must be between 0 and 2**32 - 1' came as a traceback (demo, tune-feedback, bench chaos)
+    or as a one-liner naming no flag (bench zones, sim detections; bench sim blamed --seconds)."""
+    result = _edgepose(*command, "--seed", value, *(["--out", str(tmp_path / "out")] if command[0] == "sim" else []),
+                       timeout=60)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1].endswith(
+        "argument --seed: --seed must be an integer from 0 to 4294967295, got '%s'" % value)
