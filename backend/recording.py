@@ -118,7 +118,8 @@ def _reading(path: str) -> Iterator[None]:
     except OSError as exc:
         raise RecordingError(f"recording {path}: cannot read it ({exc.strerror})") from None
     except (McapError, WireError, ValueError) as exc:
-        raise RecordingError(f"recording {path}: not a readable edgepose MCAP ({exc})") from None
+        raise RecordingError(f"recording {path}: not a readable edgepose MCAP "
+                             f"({str(exc) or 'it ends before its records do'})") from None   # EndOfFile says nothing
 
 
 class RecordedSets:

@@ -143,6 +143,15 @@ def test_replay_with_another_config_differs_and_bad_files_are_named(recorded, tm
     assert result.returncode == 2 and "not a readable edgepose MCAP" in result.stderr
 
 
+def test_an_empty_recording_says_what_is_wrong_with_it(tmp_path):
+    """The MCAP reader's EndOfFile has no message: the error ended in an empty '()'."""
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    result = _cli("replay", "--mcap", str(tmp_path / "empty.mcap"), "--out", str(tmp_path / "x.jsonl"))
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        f"edgepose: error: recording {tmp_path / 'empty.mcap'}: not a readable edgepose MCAP (it ends before its "
+        "records do)"]
+
+
 @pytest.mark.timeout(900)
 def test_a_minute_of_sixteen_cameras_replays_to_the_skeletons_it_recorded(tmp_path):
     """The issue's goal at full size: 60 s of the demo's 16-camera room (lab16) with 6 simulated persons at 15 Hz,
