@@ -87,7 +87,7 @@ def _read_yaml(path: str, what: str) -> Any:
     except OSError as exc:
         raise ProvisionError(f"cannot read {what} {path}: {exc.strerror}") from None
     except (yaml.YAMLError, yaml_io.YamlLimitError, UnicodeDecodeError) as exc:
-        raise ProvisionError(f"{what} {path} is not valid YAML: {exc}") from None
+        raise ProvisionError(f"{what} {path} is not valid YAML{yaml_io.error_text(exc)}") from None
 
 
 def _intrinsics(where: str, value: Any) -> Dict[str, Any]:

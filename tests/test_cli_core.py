@@ -148,3 +148,12 @@ def test_yaml_errors_are_one_line_wherever_yaml_is_read(tmp_path):
               "--fps", "10"], "--split %s: zones.yaml is %s" % (tmp_path / "split", problem))):
         result = edgepose("--log-level", "ERROR", *args)
         assert result.returncode == 2 and result.stderr.strip().splitlines() == ["edgepose: error: " + message]
+
+
+def test_provision_names_a_bad_inventory_in_one_line(tmp_path):
+    """The inventory's YAML error was PyYAML's own message, over four lines."""
+    (tmp_path / "inventory.yaml").write_text("boards: [\n")
+    result = edgepose("provision", "--inventory", str(tmp_path / "inventory.yaml"), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: inventory %s is not valid YAML at line 2, column 1: expected the node content, but found "
+        "'<stream end>'" % (tmp_path / "inventory.yaml")]
