@@ -266,8 +266,10 @@ def _keys_generate(args) -> int:
     try:
         public, secret = keys.generate_keypair(args.name, args.dir)
         key = keys.load_public_key(public).decode("ascii")
-    except (keys.KeyFileError, OSError) as exc:
+    except keys.KeyFileError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"--dir {args.dir}: cannot write the keys there ({exc.strerror}); pick a writable folder") from None
     if args.json:
         print(json.dumps({"public": public, "secret": secret, "public_key": key}))
     else:

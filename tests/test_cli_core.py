@@ -157,3 +157,12 @@ def test_provision_names_a_bad_inventory_in_one_line(tmp_path):
     assert result.returncode == 2 and result.stderr.strip().splitlines() == [
         "edgepose: error: inventory %s is not valid YAML at line 2, column 1: expected the node content, but found "
         "'<stream end>'" % (tmp_path / "inventory.yaml")]
+
+
+def test_keys_generate_names_a_dir_it_cannot_write(tmp_path):
+    """An OSError came out as '[Errno 17] File exists: ...', naming neither --dir nor the fix."""
+    (tmp_path / "file").write_text("")
+    for folder, reason in ((tmp_path / "file", "File exists"), (tmp_path / "file" / "keys", "Not a directory")):
+        result = edgepose("keys", "generate", "cam1", "--dir", str(folder))
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+            "edgepose: error: --dir %s: cannot write the keys there (%s); pick a writable folder" % (folder, reason)]
