@@ -6,7 +6,7 @@ import argparse
 import json
 import os
 
-from .core_commands import bench_subparsers
+from .core_commands import bench_subparsers, positive
 from .errors import CliError
 
 
@@ -33,7 +33,8 @@ def register(subparsers) -> None:
     check.add_argument("--media", nargs="+", default=None,
                        help="images or videos (default: .cache/media/astronaut.png, vtest.avi and the "
                             ".cache/pose2sim videos that are there)")
-    check.add_argument("--tolerance-cells", type=float, default=0.25, help="largest median offset accepted")
+    check.add_argument("--tolerance-cells", type=positive(float, "--tolerance-cells"), default=0.25,
+                       help="largest median offset accepted")
     check.add_argument("--json", action="store_true", help="print the figures as JSON")
     check.set_defaults(func=check_command)
 

@@ -102,10 +102,13 @@ def test_config_check_refuses_a_tcp_port_zeromq_would_bind_elsewhere(tmp_path):
      "argument --timeout: --timeout must be a finite positive number, got 'inf'"),
     (["fleet", "serve", "--plain", "--resend-s", "nan"], "argument --resend-s: --resend-s must be a finite positive "
                                                         "number, got 'nan'"),
-    (["record", "--config", "b.yaml", "--out", "x.mcap", "--seconds", "nan"], "--seconds must be >= 0, got nan")])
+    (["record", "--config", "b.yaml", "--out", "x.mcap", "--seconds", "nan"], "--seconds must be >= 0, got nan"),
+    (["models", "check", "--tolerance-cells", "nan"], "argument --tolerance-cells: --tolerance-cells must be a "
+                                                      "finite positive number, got 'nan'")])
 def test_waits_that_are_not_finite_and_positive_are_refused(tmp_path, args, message):
     """fleet --timeout nan or inf raised a traceback (cannot convert to integer) and -1 waited forever;
-    fleet serve --resend-s nan never re-offered a config; record --seconds nan never stopped."""
+    fleet serve --resend-s nan never re-offered a config; record --seconds nan never stopped; models check
+    --tolerance-cells nan or -1 failed every spec as DISAGREE."""
     result = edgepose(*args, "--state", str(tmp_path)) if args[0] == "fleet" else edgepose(*args)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].endswith(message)
