@@ -29,6 +29,7 @@ Four formats, chosen by ``load_calibration`` from the extension and, for JSON, t
 Every error is a ``CalibrationError`` naming the file, the camera and the key.
 """
 import json
+import numbers
 import os
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -53,7 +54,7 @@ def _field(path: str, camera: str, entry: dict, key: str, shapes: Sequence[Tuple
         raise CalibrationError(f"{path}: camera {camera!r}: missing key {key!r} "
                                f"(keys present: {sorted(entry)})")
     try:
-        value = np.array(entry[key], dtype=np.float64)
+        value = np.array(entry[key], dtype=np.float64) if _numbers_only(entry[key]) else None
     except (TypeError, ValueError):
         value = None
     if value is None or value.shape not in shapes or not np.all(np.isfinite(value)):
@@ -61,6 +62,13 @@ def _field(path: str, camera: str, entry: dict, key: str, shapes: Sequence[Tuple
         raise CalibrationError(f"{path}: camera {camera!r}: {key!r} must be finite numbers of shape {want}, "
                                f"got {entry[key]!r}")
     return value
+
+
+def _numbers_only(value) -> bool:
+    """Numbers or nested lists of them: numpy would also take "1.5" and true (as 1) without a word."""
+    if isinstance(value, (list, tuple)):
+        return all(_numbers_only(item) for item in value)
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 def _camera(path: str, name: str, size, K, dist, R, t) -> Camera:

@@ -179,6 +179,11 @@ def test_missing_key_lists_present_keys(tmp_path):
     ("calibration_shelf.json", json.dumps({"0": [1, 2]}), "camera '0' must be a mapping"),
     ("c.json", json.dumps({"cameras": [dict(GOOD, size=[640.5, 480])]}), "size must be positive integers"),
     ("c.toml", ANIPOSE_TOML.replace("size = [ 1920, 1080,]", "size = [ 1920, -1,]", 1), "camera 'A': size"),
+    # numpy took true as 1 and "1920" as 1920 without a word
+    ("c.toml", ANIPOSE_TOML.replace("0.0, 0.0, 0.0, 0.0,]", "true, false, true, false,]", 1),
+     "camera 'cam_1': 'distortions' must be finite numbers of shape (4,) or (5,), got [True, False, True, False]"),
+    ("c.json", json.dumps({"cameras": [dict(GOOD, size=["640", "480"])]}),
+     "'size' must be finite numbers of shape (2,), got ['640', '480']"),
 ])
 def test_bad_files(tmp_path, name, text, words):
     path = write(tmp_path, name, text)
