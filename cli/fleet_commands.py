@@ -141,8 +141,11 @@ def _fleet_serve(args) -> int:
                                    allowed_dir=args.allowed_keys, resend_s=args.resend_s,
                                    backend_endpoints=backend_endpoints(backend), backend_key=backend_key,
                                    receipts_timeout_s=backend["receipts_timeout_s"])
-    except (keys.KeyFileError, ValueError, OSError) as exc:
+    except (keys.KeyFileError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:   # the state folder, made and written by the server
+        raise CliError("--state %s: cannot keep the fleet's state there (%s: %s); pick a writable folder"
+                       % (args.state, exc.strerror, exc.filename)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: server.stop.set())
     try:

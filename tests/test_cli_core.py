@@ -169,3 +169,12 @@ def test_keys_generate_names_a_dir_it_cannot_write(tmp_path):
         result = edgepose("keys", "generate", "cam1", "--dir", str(folder))
         assert result.returncode == 2 and result.stderr.strip().splitlines() == [
             "edgepose: error: --dir %s: cannot write the keys there (%s); pick a writable folder" % (folder, reason)]
+
+
+def test_fleet_serve_names_a_state_folder_it_cannot_use(tmp_path):
+    """A file as --state gave '[Errno 20] Not a directory: 'STATE/sensors'', naming neither --state nor the fix."""
+    (tmp_path / "file").write_text("")
+    result = edgepose("--log-level", "ERROR", "fleet", "serve", "--plain", "--state", str(tmp_path / "file"))
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: --state %s: cannot keep the fleet's state there (Not a directory: %s); pick a writable "
+        "folder" % (tmp_path / "file", tmp_path / "file" / "sensors")]
