@@ -4,6 +4,8 @@ The file holds ``actor3D``: a (1, A) cell array, one cell per actor, each a (F, 
 14x3 array of joints in metres (layout ``edgepose.backend.metrics.SHELF14``) or an empty array where the actor
 is absent. The loader returns one dense array (A, F, 14, 3) with NaN for absent actors.
 """
+import os
+
 import numpy as np
 import scipy.io
 from scipy.io.matlab import MatReadError
@@ -17,6 +19,8 @@ class ActorsGTError(ValueError):
 
 def load_actors_gt(path: str) -> np.ndarray:
     """Ground-truth 3D joints (A, F, 14, 3) in metres from an actorsGT.mat, NaN where an actor is absent."""
+    if not os.path.isfile(path):   # loadmat would look for PATH.mat and report that one missing
+        raise ActorsGTError(f"{path}: cannot read it: no such file, or a folder: pass the dataset's actorsGT.mat")
     try:
         mat = scipy.io.loadmat(path)
     except (OSError, ValueError, TypeError, IndexError, NotImplementedError, MatReadError) as exc:

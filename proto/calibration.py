@@ -250,6 +250,8 @@ def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,
     """Cameras of a calibration file in any supported format (see the module docstring).
 
     `size` is only used by the Shelf/Campus format (which lacks it); `translation_scale` only by TOML."""
+    if os.path.isdir(path):
+        raise CalibrationError(f"{path}: a folder: give the calibration file itself (.toml, .json, .yaml, .yml, .qca.txt)")
     if not os.path.isfile(path):
         raise CalibrationError(f"{path}: no such calibration file")
     ext = os.path.splitext(path)[1].lower()

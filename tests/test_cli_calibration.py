@@ -125,3 +125,15 @@ def test_an_out_path_that_cannot_be_written_is_named_with_its_flag(tmp_path):
         done = edgepose("zones", "split", "--calibration", calibration, "--zones", "2", "--out", str(out))
         assert done.returncode == 2 and done.stderr.strip().splitlines() == [
             f"edgepose: error: --out {out}: cannot make the folder ({reason}); pick another folder"]
+
+
+def test_a_folder_given_for_a_file_is_called_a_folder(tmp_path):
+    """A folder as the calibration was 'no such calibration file'; as --actors-gt, scipy looked for FOLDER.mat
+    and reported that missing."""
+    done = edgepose("calibration", "convert", str(tmp_path), str(tmp_path / "x.toml"))
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: {tmp_path}: a folder: give the calibration file itself (.toml, .json, .yaml, .yml, .qca.txt)"]
+    (tmp_path / "poses.jsonl").write_text('{"frame": 0, "persons": []}\n')
+    done = edgepose("eval", str(tmp_path / "poses.jsonl"), "--actors-gt", str(tmp_path))
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: {tmp_path}: cannot read it: no such file, or a folder: pass the dataset's actorsGT.mat"]
