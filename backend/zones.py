@@ -144,14 +144,14 @@ def split_zones(rig: CameraRig, zones: int, *, min_depth_m: float, max_depth_m: 
     """Split `rig` into `zones` connected zones of overlapping cameras with shared border cameras; zones are
     numbered in the order of their first camera in the rig, so the same rig always gives the same split."""
     if not isinstance(zones, int) or not 1 <= zones <= len(rig):
-        raise ValueError(f"zones {zones!r}: give 1 to {len(rig)} (the number of cameras) zones")
+        raise ValueError(f"--zones {zones!r}: give 1 to {len(rig)} (the number of cameras) zones")
     if not 0 < share_ratio <= 1:
-        raise ValueError(f"share_ratio {share_ratio!r}: a fraction in (0, 1], such as 0.5")
+        raise ValueError(f"--share-ratio {share_ratio!r}: a fraction in (0, 1], such as 0.5")
     if min_shared < 0:
-        raise ValueError(f"min_shared {min_shared!r}: a number of cameras >= 0, such as 2")
+        raise ValueError(f"--min-shared {min_shared!r}: a number of cameras >= 0, such as 2")
     weights = overlap_weights(camera_overlap(rig, min_depth_m, max_depth_m, volume_m))
     if not 0 <= balance_slack < 0.5:
-        raise ValueError(f"balance_slack {balance_slack!r}: a fraction of the cameras in [0, 0.5), such as 0.1")
+        raise ValueError(f"--balance-slack {balance_slack!r}: a fraction of the cameras in [0, 0.5), such as 0.1")
     labels = np.zeros(len(rig), dtype=int)
     for zone, members in enumerate(bisect(np.arange(len(rig)), weights, zones, balance_slack)):
         labels[members] = zone

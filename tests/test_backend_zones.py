@@ -147,3 +147,18 @@ def test_play_sends_each_camera_to_every_zone_that_holds_it(site, tmp_path):
         for pull in pulls:
             pull.close()
         context.term()
+
+
+def test_zone_split_options_are_named_as_flags(tmp_path):
+    """The split's checks named its Python parameters (share_ratio 2.0: ...), not the flags to fix."""
+    calibration = str(tmp_path / "rig.toml")
+    save_calibration(calibration, make_rig("h36m").cameras)
+    for flag, value, rest in (("--zones", "9", "9: give 1 to 4 (the number of cameras) zones"),
+                              ("--share-ratio", "2", "2.0: a fraction in (0, 1], such as 0.5"),
+                              ("--min-shared", "-1", "-1: a number of cameras >= 0, such as 2"),
+                              ("--balance-slack", "nan", "nan: a fraction of the cameras in [0, 0.5), such as 0.1")):
+        options = {"--zones": "2", flag: value}
+        done = subprocess.run([sys.executable, "-m", "edgepose.cli", "zones", "split", "--calibration", calibration,
+                               "--out", str(tmp_path / "split"), *[item for pair in options.items() for item in pair]],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [f"edgepose: error: {flag} {rest}"]
