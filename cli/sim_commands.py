@@ -357,6 +357,17 @@ def register_sim(subparsers) -> None:
     det.set_defaults(func=sim_detections_command)
 
 
+def output_folder(out: str) -> None:
+    """Make --out and prove it writable before simulating, or a CliError naming it (not a traceback after)."""
+    from edgepose.sim.demo import DemoError
+    from edgepose.sim.demo_main import check_output_folder
+
+    try:
+        check_output_folder(out)
+    except DemoError as error:
+        raise CliError(str(error))
+
+
 def _detection_errors(args):
     from edgepose.sim.detection_model import DetectionErrors
 
@@ -419,6 +430,7 @@ def sim_detections_command(args) -> int:
                        % (args.out, os.path.join(args.out, "pose")))
     errors = _detection_errors(args)
     rig = _sim_rig(args)
+    output_folder(args.out)
     try:
         scene = simulate(rig.area, persons=args.persons, seconds=args.seconds, fps=args.fps, seed=args.seed)
     except ValueError as error:

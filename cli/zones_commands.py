@@ -7,6 +7,7 @@ import sys
 from .backend_commands import LAYOUTS
 from .core_commands import bench_subparsers, seed
 from .errors import CliError
+from .sim_commands import output_folder
 from .view_commands import connect_endpoint
 
 
@@ -217,6 +218,8 @@ def bench_zones_command(args) -> int:
             raise CliError("%s %d: give a positive number" % (name, value))
     if not args.seconds > 0 or not args.fps > 0:
         raise CliError("--seconds and --fps must be positive, got %g and %g" % (args.seconds, args.fps))
+    if args.out:
+        output_folder(args.out)
     try:
         result = zones_bench.run(zones=args.zones, persons=args.persons, seconds=args.seconds, fps=args.fps,
                                  seed=args.seed, out=args.out, live=not args.no_live)

@@ -152,3 +152,15 @@ def test_an_error_field_that_is_no_number_is_named_with_its_file(tmp_path, value
                              "--errors", str(path)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and result.stderr.strip().splitlines() == [
         "edgepose: error: %s: detection error swap_rate = %s: must be a finite number >= 0" % (path, shown)]
+
+
+@pytest.mark.parametrize("command", [["sim", "detections", "--rig", "h36m", "--persons", "1", "--seconds", "0.2"],
+                                     ["bench", "zones", "--no-live", "--seconds", "0.2"]])
+def test_an_out_folder_that_cannot_be_made_is_refused_before_simulating(tmp_path, command):
+    """A file as --out (or on the way to it) raised NotADirectoryError as a traceback, after the simulation."""
+    (tmp_path / "file").write_text("")
+    for out, reason in ((tmp_path / "file", "File exists"), (tmp_path / "file" / "rec", "Not a directory")):
+        result = subprocess.run([sys.executable, "-m", "edgepose.cli", *command, "--out", str(out)],
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+            f"edgepose: error: --out {out}: cannot write there ({reason}): pick a writable folder"]
