@@ -410,7 +410,7 @@ def _sim_rig(args):
         area = tuple(float(v) for v in args.area.split(","))
     except ValueError:
         area = ()
-    if len(area) != 4 or not (area[0] < area[2] and area[1] < area[3]):
+    if len(area) != 4 or not all(map(math.isfinite, area)) or not (area[0] < area[2] and area[1] < area[3]):
         raise CliError("--area %r: use X0,Y0,X1,Y1 in metres with X0 < X1 and Y0 < Y1, e.g. -2,-1,0.5,1"
                        % args.area)
     try:

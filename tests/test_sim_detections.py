@@ -164,3 +164,17 @@ def test_an_out_folder_that_cannot_be_made_is_refused_before_simulating(tmp_path
                                 capture_output=True, text=True, timeout=120)
         assert result.returncode == 2 and result.stderr.strip().splitlines() == [
             f"edgepose: error: --out {out}: cannot write there ({reason}): pick a writable folder"]
+
+
+@pytest.mark.parametrize("area", ["0,0,1,inf", "-inf,-2,2,2", "nan,-2,2,2"])
+def test_an_area_that_is_not_finite_is_refused_as_an_area(tmp_path, area):
+    """An infinite corner passed 'X0 < X1' and failed in the simulator as 'too small for a margin'."""
+    from edgepose.proto.calibration import save_calibration
+
+    path = str(tmp_path / "mine.yaml")
+    save_calibration(path, list(make_rig("shelf").cameras))
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "sim", "detections", "--calibration", path,
+                             "--area=" + area, "--out", str(tmp_path / "rec")], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        f"edgepose: error: --area {area!r}: use X0,Y0,X1,Y1 in metres with X0 < X1 and Y0 < Y1, e.g. -2,-1,0.5,1"]
