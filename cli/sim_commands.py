@@ -357,6 +357,17 @@ def register_sim(subparsers) -> None:
     det.set_defaults(func=sim_detections_command)
 
 
+def check_floor(persons: int, floor: str, area) -> None:
+    """demo.check_floor as a CliError: more persons than the floor holds make a NaN ground truth."""
+    from edgepose.sim.demo import DemoError
+    from edgepose.sim.demo import check_floor as check
+
+    try:
+        check(persons, floor, area)
+    except DemoError as error:
+        raise CliError(str(error))
+
+
 def output_folder(out: str) -> None:
     """Make --out and prove it writable before simulating, or a CliError naming it (not a traceback after)."""
     from edgepose.sim.demo import DemoError
@@ -430,6 +441,7 @@ def sim_detections_command(args) -> int:
                        % (args.out, os.path.join(args.out, "pose")))
     errors = _detection_errors(args)
     rig = _sim_rig(args)
+    check_floor(args.persons, "--area" if args.calibration else "the %s rig's floor" % rig.name, rig.area)
     output_folder(args.out)
     try:
         scene = simulate(rig.area, persons=args.persons, seconds=args.seconds, fps=args.fps, seed=args.seed)

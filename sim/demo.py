@@ -79,14 +79,20 @@ FLOOR_PER_PERSON_M2 = 2.0   # room to walk without the simulated persons walking
 def check_scene(spec: SceneSpec) -> None:
     """Refuse a scene the rig's floor cannot hold, before anything starts."""
     try:
-        x0, y0, x1, y1 = make_rig(spec.rig).area
+        area = make_rig(spec.rig).area
     except ValueError as error:
         raise DemoError(str(error))
+    check_floor(spec.persons, "the %s rig's floor" % spec.rig, area)
+
+
+def check_floor(persons: int, floor: str, area) -> None:
+    """DemoError unless `area` (x0, y0, x1, y1) gives each of `persons` FLOOR_PER_PERSON_M2: the simulator packs
+    more against the walls, where persons clipped to one place make its ground truth NaN."""
+    x0, y0, x1, y1 = area
     most = max(1, int((x1 - x0) * (y1 - y0) / FLOOR_PER_PERSON_M2))
-    if spec.persons > most:
-        raise DemoError("--persons %d: the %s rig's floor (%.0f x %.0f m) holds at most %d walking persons "
-                        "(%.0f m^2 each): use fewer, or a larger rig" % (spec.persons, spec.rig, x1 - x0, y1 - y0,
-                                                                        most, FLOOR_PER_PERSON_M2))
+    if persons > most:
+        raise DemoError("--persons %d: %s (%.0f x %.0f m) holds at most %d walking persons (%.0f m^2 each): "
+                        "use fewer, or a larger area" % (persons, floor, x1 - x0, y1 - y0, most, FLOOR_PER_PERSON_M2))
 
 
 def ground_truth(spec: SceneSpec) -> Tuple[Scene, List[SimulatedPoseNet]]:

@@ -178,3 +178,15 @@ def test_an_area_that_is_not_finite_is_refused_as_an_area(tmp_path, area):
                             timeout=60)
     assert result.returncode == 2 and result.stderr.strip().splitlines() == [
         f"edgepose: error: --area {area!r}: use X0,Y0,X1,Y1 in metres with X0 < X1 and Y0 < Y1, e.g. -2,-1,0.5,1"]
+
+
+def test_more_persons_than_the_floor_holds_are_refused_as_the_demo_does(tmp_path):
+    """sim detections took any --persons: 1000 on the h36m rig's 4 x 4 m wrote a ground truth with 193868 NaN
+    coordinates (persons pushed into one place against the walls) and exited 0."""
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "sim", "detections", "--rig", "h36m", "--persons",
+                             "9", "--seconds", "0.2", "--out", str(tmp_path / "rec")], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: --persons 9: the h36m rig's floor (4 x 4 m) holds at most 8 walking persons (2 m^2 each): "
+        "use fewer, or a larger area"]
+    assert not (tmp_path / "rec").exists()
