@@ -69,10 +69,14 @@ def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, Frame
     """Poses, ids and covariances per frame index. With `fps`, the index is round(t x fps) from each object's
     time "t" (for outputs that count frame sets, not capture frames)."""
     frames = {}  # type: Dict[int, FramePoses]
+    lines_of = {}  # type: Dict[int, int]
     try:
         lines = open(path, encoding="utf-8").read().splitlines()
     except OSError as exc:
         raise EvaluationError(f"cannot read poses {path}: {exc.strerror}: pass a replay or demo JSONL") from None
+    except UnicodeDecodeError as exc:
+        raise EvaluationError(f"cannot read poses {path}: not UTF-8 text (byte {exc.start}): pass a replay or "
+                              "demo JSONL") from None
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -88,6 +92,10 @@ def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, Frame
             raise EvaluationError(f"{where}: frames by time need a number 't' (seconds), got {record.get('t')!r}")
         persons = [_person(p, where) for p in record["persons"]]
         frame = record["frame"] if fps is None else int(round(record["t"] * fps))
+        if frame in lines_of and fps is None:   # by time, a late frame set may round onto its predecessor's frame
+            raise EvaluationError(f"{where}: frame {frame} again (first on line {lines_of[frame]}): keep one object "
+                                  "per frame")
+        lines_of[frame] = number
         t = record.get("t")
         frames[frame] = FramePoses(np.array([p[0] for p in persons], dtype=np.int64),
                                    np.stack([p[1] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 3)),
@@ -166,11 +174,11 @@ def evaluate_actors(poses: Dict[int, np.ndarray], actors_gt: np.ndarray, dataset
     A chosen frame without a poses entry has no predictions (every present actor's parts are wrong)."""
     F = actors_gt.shape[1]
     if frame_ranges:
-        chosen = sorted({f for a, b in frame_ranges for f in range(a, b + 1)})
-        outside = [f for f in chosen if not 0 <= f < F]
+        outside = [(a, b) for a, b in frame_ranges if a < 0 or b >= F]   # before listing a range's frames
         if outside:
-            raise EvaluationError(f"frames {outside[0]}..{outside[-1]} are outside the ground truth's {F} "
-                                  "frames: fix --frames")
+            raise EvaluationError(f"frames {outside[0][0]}..{outside[0][1]} are not all within the ground truth's "
+                                  f"{F} frames (0..{F - 1}): fix --frames")
+        chosen = sorted({f for a, b in frame_ranges for f in range(a, b + 1)})
     else:
         chosen = [f for f in range(F) if np.isfinite(actors_gt[:, f]).all(axis=(1, 2)).any()]
     empty = np.zeros((0, NUM_JOINTS, 3))

@@ -1,5 +1,7 @@
 """`edgepose config check` and `edgepose bench wire`."""
+import argparse
 import json
+import math
 
 
 def register(subparsers) -> None:
@@ -29,6 +31,42 @@ def bench_subparsers(subparsers):
         bench.edgepose_subparsers = bench.add_subparsers(dest="bench_command", metavar="TARGET")
         bench.edgepose_subparsers.required = True
     return bench.edgepose_subparsers
+
+
+def positive(kind, what: str):
+    """An argparse type: `kind` (int or float) of the text, refused unless finite and > 0."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not 0 < value < math.inf:
+            raise argparse.ArgumentTypeError("%s must be a finite positive number, got %r" % (what, text))
+        return value
+    return parse
+
+
+def seed(text: str) -> int:
+    """An argparse type: a random seed as numpy takes one, an integer from 0 to 2**32 - 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2 ** 32:
+        raise argparse.ArgumentTypeError("--seed must be an integer from 0 to %d, got %r" % (2 ** 32 - 1, text))
+    return value
+
+
+def endpoint_argument(what: str):
+    """An argparse type: a ZeroMQ endpoint as configs take them (`config_schema.endpoint`: a tcp port 1-65535)."""
+    from edgepose.proto.config_schema import endpoint
+
+    def parse(text):
+        problem = endpoint(text)
+        if problem:
+            raise argparse.ArgumentTypeError("%s %r: %s" % (what, text, problem))
+        return text
+    return parse
 
 
 def config_check(args) -> int:

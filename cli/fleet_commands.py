@@ -7,6 +7,7 @@ from typing import Optional
 
 from edgepose.proto.topics import ADMIN_ENDPOINT, FLEET_ENDPOINT
 
+from .core_commands import endpoint_argument, positive
 from .errors import CliError
 
 # The i.MX 8M's unique id as Mendel's device tree exposes it.
@@ -73,12 +74,13 @@ def _register_fleet(subparsers) -> None:
     sub = fleet.add_subparsers(dest="fleet_command", metavar="FLEET_COMMAND")
     sub.required = True
     serve = sub.add_parser("serve", help="the fleet endpoint the sensors' config agents connect to")
-    serve.add_argument("--endpoint", default=FLEET_ENDPOINT,
+    serve.add_argument("--endpoint", default=FLEET_ENDPOINT, type=endpoint_argument("--endpoint"),
                        help="ROUTER for the sensors (default %s; with --plain loopback unless an address is named)"
                        % FLEET_ENDPOINT)
     serve.add_argument("--key", help="the fleet's secret key (default STATE/keys/fleet.key_secret)")
     serve.add_argument("--allowed-keys", help="the allow-list: sensors/ID.key and admins/NAME.key (default STATE/allowed)")
-    serve.add_argument("--resend-s", type=float, default=10.0, help="re-offer an unacked config after this")
+    serve.add_argument("--resend-s", type=positive(float, "--resend-s"), default=10.0,
+                       help="re-offer an unacked config after this")
     serve.add_argument("--config", help="the fleet's config (backend: endpoint, public_key; see docs/fleet.md); "
                                         "default: the backend on this host, tcp://127.0.0.1:5557")
     serve.add_argument("--backend", metavar="ENDPOINT", action="append",
@@ -102,14 +104,15 @@ def _register_fleet(subparsers) -> None:
     rollback.set_defaults(func=_fleet_rollback)
     for parser in (serve, push, status, rollback):
         parser.add_argument("--state", default=FLEET_STATE, help="the fleet's state folder (default %s)" % FLEET_STATE)
-        parser.add_argument("--admin-endpoint", default=ADMIN_ENDPOINT,
+        parser.add_argument("--admin-endpoint", default=ADMIN_ENDPOINT, type=endpoint_argument("--admin-endpoint"),
                             help="the operators' REP socket (default " + ADMIN_ENDPOINT + "; with --plain "
                                  "ipc://STATE/admin.sock, owner-only: plain mode never takes operators over TCP)")
         parser.add_argument("--plain", action="store_true", help="no CURVE (lab bench only; logs a warning)")
     for parser in (push, status, rollback):
         parser.add_argument("--key", help="the operator's secret key (default STATE/keys/admin.key_secret)")
         parser.add_argument("--fleet-key", help="the fleet's public key (default STATE/keys/fleet.key)")
-        parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the fleet")
+        parser.add_argument("--timeout", type=positive(float, "--timeout"), default=5.0,
+                            help="seconds to wait for the fleet")
         parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
@@ -141,8 +144,11 @@ def _fleet_serve(args) -> int:
                                    allowed_dir=args.allowed_keys, resend_s=args.resend_s,
                                    backend_endpoints=backend_endpoints(backend), backend_key=backend_key,
                                    receipts_timeout_s=backend["receipts_timeout_s"])
-    except (keys.KeyFileError, ValueError, OSError) as exc:
+    except (keys.KeyFileError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:   # the state folder, made and written by the server
+        raise CliError("--state %s: cannot keep the fleet's state there (%s: %s); pick a writable folder"
+                       % (args.state, exc.strerror, exc.filename)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: server.stop.set())
     try:
@@ -266,8 +272,10 @@ def _keys_generate(args) -> int:
     try:
         public, secret = keys.generate_keypair(args.name, args.dir)
         key = keys.load_public_key(public).decode("ascii")
-    except (keys.KeyFileError, OSError) as exc:
+    except keys.KeyFileError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"--dir {args.dir}: cannot write the keys there ({exc.strerror}); pick a writable folder") from None
     if args.json:
         print(json.dumps({"public": public, "secret": secret, "public_key": key}))
     else:

@@ -2,14 +2,14 @@
 `edgepose bench sim`: the simulated pose net's raw 2D accuracy (paper Table II's JDR); `edgepose demo`: the
 closed loop on simulated sensors with a report; `edgepose tune-feedback`: the feedback gain search;
 `edgepose sim detections`: a simulated recording (calibration, OpenPose JSON, ground truth) for replay and eval."""
-import argparse
 import json
+import math
 import os
 import signal
 import sys
 
 from .backend_commands import LAYOUTS, load_recording
-from .core_commands import bench_subparsers
+from .core_commands import bench_subparsers, positive, seed
 from .errors import CliError
 
 
@@ -55,7 +55,7 @@ def register(subparsers) -> None:
     sim.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
     sim.add_argument("--persons", type=int, default=1, help="persons in the scene (default 1)")
     sim.add_argument("--seconds", type=float, default=20.0, help="scene length (default 20)")
-    sim.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    sim.add_argument("--seed", type=seed, default=0, help="scene seed (default 0)")
     sim.add_argument("--json", action="store_true", help="print JSON")
     sim.set_defaults(func=bench_sim)
     register_demo(subparsers)
@@ -153,6 +153,8 @@ def evaluate(args) -> int:
 
     actors = _actors(args.actors)
     frame_ranges = _frame_ranges(args.frames)
+    if not 0 < args.match_m < math.inf:
+        raise CliError("--match-m %r: give the matching gate in metres, > 0 (default 0.5)" % args.match_m)
     baseline = None
     try:
         if args.sim_gt:
@@ -198,9 +200,12 @@ def evaluate(args) -> int:
 def bench_sim(args) -> int:
     from edgepose.sim.sensor_bench import raw_accuracy
 
-    if args.persons < 1 or args.seconds <= 0:
-        raise CliError("--persons must be >= 1 and --seconds > 0")
-    result = raw_accuracy(args.rig, persons=args.persons, seconds=args.seconds, seed=args.seed)
+    if args.persons < 1:
+        raise CliError("--persons must be >= 1")
+    try:
+        result = raw_accuracy(args.rig, persons=args.persons, seconds=args.seconds, seed=args.seed)
+    except ValueError as error:   # a --seconds that makes no frame, or is not finite
+        raise CliError("--seconds: %s" % error)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -211,26 +216,14 @@ def bench_sim(args) -> int:
     return 0
 
 
-def _positive(kind, what):
-    def parse(text):
-        try:
-            value = kind(text)
-        except ValueError:
-            value = None
-        if value is None or value <= 0:
-            raise argparse.ArgumentTypeError("%s must be a positive number, got %r" % (what, text))
-        return value
-    return parse
-
-
 def _add_scene_options(parser, seconds: float) -> None:
     parser.add_argument("--rig", choices=["h36m", "shelf", "lab16"], default="h36m", help="camera rig (default h36m)")
-    parser.add_argument("--persons", type=_positive(int, "--persons"), default=1,
+    parser.add_argument("--persons", type=positive(int, "--persons"), default=1,
                         help="persons in the scene (default 1, as in H3.6M)")
-    parser.add_argument("--seconds", type=_positive(float, "--seconds"), default=seconds,
+    parser.add_argument("--seconds", type=positive(float, "--seconds"), default=seconds,
                         help="scene length of each run (default %g)" % seconds)
-    parser.add_argument("--fps", type=_positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    parser.add_argument("--fps", type=positive(float, "--fps"), default=15.0, help="camera frame rate (default 15)")
+    parser.add_argument("--seed", type=seed, default=0, help="scene seed (default 0)")
     parser.add_argument("--sim-time", action="store_true",
                         help="run the closed loop in simulated time in one process (the same sensor pipelines, "
                              "backend and messages, delays modelled): deterministic, and it never falls behind "
@@ -258,7 +251,7 @@ def register_demo(subparsers) -> None:
         description="Runs short closed loops on the simulator with gains proposed by hyperopt's TPE and "
                     "prints the pair with the lowest average 3D MPJPE, and the MPJPE without feedback.")
     _add_scene_options(tune, 8.0)
-    tune.add_argument("--trials", type=_positive(int, "--trials"), default=12, help="closed-loop runs (default 12)")
+    tune.add_argument("--trials", type=positive(int, "--trials"), default=12, help="closed-loop runs (default 12)")
     tune.add_argument("--json", action="store_true", help="print the trials and the best pair as JSON")
     tune.set_defaults(func=tune_command)
 
@@ -268,16 +261,28 @@ def _gains(alpha, beta):
         raise CliError("--alpha %r --beta %r: need alpha, beta >= 0 and alpha + beta < 1 (paper eq. 5)" % (alpha, beta))
 
 
+def _scene_spec(args):
+    """The SceneSpec of the scene options, or a CliError when --seconds at --fps makes no frame."""
+    from edgepose.sim.demo import SceneSpec
+    from edgepose.sim.scene import frame_count
+
+    try:
+        frame_count(args.seconds, args.fps)
+    except ValueError as error:
+        raise CliError("--seconds, --fps: %s" % error)
+    return SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+
+
 def _interrupt(signum, _frame) -> None:
     raise KeyboardInterrupt("signal %d" % signum)
 
 
 def demo_command(args) -> int:
-    from edgepose.sim.demo import DemoError, LoopOptions, SceneSpec
+    from edgepose.sim.demo import DemoError, LoopOptions
     from edgepose.sim.demo_main import demo, table
 
     _gains(args.alpha, args.beta)
-    spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+    spec = _scene_spec(args)
     command = "edgepose demo " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["demo"] else "edgepose demo"
     signal.signal(signal.SIGTERM, _interrupt)   # SIGTERM stops every child as SIGINT does
     try:
@@ -296,10 +301,10 @@ def demo_command(args) -> int:
 
 
 def tune_command(args) -> int:
-    from edgepose.sim.demo import DemoError, SceneSpec
+    from edgepose.sim.demo import DemoError
     from edgepose.sim.tune import tune_gains
 
-    spec = SceneSpec(args.rig, args.persons, args.seconds, args.fps, args.seed)
+    spec = _scene_spec(args)
     try:
         result = tune_gains(spec, trials=args.trials, sim_time=args.sim_time)
     except DemoError as error:
@@ -337,10 +342,10 @@ def register_sim(subparsers) -> None:
                        help="simulate your own cameras instead (TOML, JSON/YAML, Shelf/Campus; z up, floor z = 0)")
     det.add_argument("--area", metavar="X0,Y0,X1,Y1",
                      help="floor area the persons walk in, metres (with --calibration; default the rig's)")
-    det.add_argument("--persons", type=_positive(int, "--persons"), default=6, help="persons (default 6)")
-    det.add_argument("--seconds", type=_positive(float, "--seconds"), default=10.0, help="length (default 10)")
-    det.add_argument("--fps", type=_positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
-    det.add_argument("--seed", type=int, default=0, help="seed of the scene and the errors (default 0)")
+    det.add_argument("--persons", type=positive(int, "--persons"), default=6, help="persons (default 6)")
+    det.add_argument("--seconds", type=positive(float, "--seconds"), default=10.0, help="length (default 10)")
+    det.add_argument("--fps", type=positive(float, "--fps"), default=30.0, help="frame rate (default 30)")
+    det.add_argument("--seed", type=seed, default=0, help="seed of the scene and the errors (default 0)")
     det.add_argument("--out", required=True, help="folder to write the recording into (must not hold one)")
     errors = det.add_mutually_exclusive_group()
     errors.add_argument("--clean", action="store_true", help="no detection errors (exact projections, conf 1)")
@@ -352,6 +357,28 @@ def register_sim(subparsers) -> None:
     det.set_defaults(func=sim_detections_command)
 
 
+def check_floor(persons: int, floor: str, area) -> None:
+    """demo.check_floor as a CliError: more persons than the floor holds make a NaN ground truth."""
+    from edgepose.sim.demo import DemoError
+    from edgepose.sim.demo import check_floor as check
+
+    try:
+        check(persons, floor, area)
+    except DemoError as error:
+        raise CliError(str(error))
+
+
+def output_folder(out: str) -> None:
+    """Make --out and prove it writable before simulating, or a CliError naming it (not a traceback after)."""
+    from edgepose.sim.demo import DemoError
+    from edgepose.sim.demo_main import check_output_folder
+
+    try:
+        check_output_folder(out)
+    except DemoError as error:
+        raise CliError(str(error))
+
+
 def _detection_errors(args):
     from edgepose.sim.detection_model import DetectionErrors
 
@@ -360,15 +387,16 @@ def _detection_errors(args):
     if not args.errors:
         return DetectionErrors()
     import yaml
+    from edgepose.proto import yaml_text
 
     try:
         with open(args.errors) as f:
             values = yaml.safe_load(f) or {}
     except OSError as error:
         raise CliError("--errors %s: cannot read the file (%s); give a YAML file of DetectionErrors fields, "
-                       "such as one with the line 'swap_rate: 0.02'" % (args.errors, error.strerror))
+                       "such as one with the line 'swap_rate: 0.02'" % (args.errors, error.strerror or error))
     except yaml.YAMLError as error:
-        raise CliError("--errors %s: cannot read it as YAML (%s)" % (args.errors, error))
+        raise CliError("--errors %s: not valid YAML%s" % (args.errors, yaml_text.error_text(error)))
     if not isinstance(values, dict):
         raise CliError("--errors %s: must be a mapping of DetectionErrors fields to numbers, got %r"
                        % (args.errors, values))
@@ -394,7 +422,7 @@ def _sim_rig(args):
         area = tuple(float(v) for v in args.area.split(","))
     except ValueError:
         area = ()
-    if len(area) != 4 or not (area[0] < area[2] and area[1] < area[3]):
+    if len(area) != 4 or not all(map(math.isfinite, area)) or not (area[0] < area[2] and area[1] < area[3]):
         raise CliError("--area %r: use X0,Y0,X1,Y1 in metres with X0 < X1 and Y0 < Y1, e.g. -2,-1,0.5,1"
                        % args.area)
     try:
@@ -414,6 +442,8 @@ def sim_detections_command(args) -> int:
                        % (args.out, os.path.join(args.out, "pose")))
     errors = _detection_errors(args)
     rig = _sim_rig(args)
+    check_floor(args.persons, "--area" if args.calibration else "the %s rig's floor" % rig.name, rig.area)
+    output_folder(args.out)
     try:
         scene = simulate(rig.area, persons=args.persons, seconds=args.seconds, fps=args.fps, seed=args.seed)
     except ValueError as error:

@@ -5,8 +5,9 @@ import os
 import sys
 
 from .backend_commands import LAYOUTS
-from .core_commands import bench_subparsers
+from .core_commands import bench_subparsers, seed
 from .errors import CliError
+from .sim_commands import output_folder
 from .view_commands import connect_endpoint
 
 
@@ -77,7 +78,7 @@ def register(subparsers) -> None:
     bench.add_argument("--persons", type=int, default=10, help="persons (default 10)")
     bench.add_argument("--seconds", type=float, default=60.0, help="length, played in real time (default 60)")
     bench.add_argument("--fps", type=float, default=15.0, help="frame rate (default 15)")
-    bench.add_argument("--seed", type=int, default=0, help="scene and detection seed (default 0)")
+    bench.add_argument("--seed", type=seed, default=0, help="scene and detection seed (default 0)")
     bench.add_argument("--out", help="keep the recording, split, logs and outputs here (default: a temporary folder)")
     bench.add_argument("--no-live", action="store_true", help="only the replayed run (`edgepose replay` per zone, "
                        "`edgepose zones merge --recorded`), not the live processes")
@@ -170,6 +171,7 @@ def merge_recorded_command(config, paths, out):
 
 
 def play_command(args) -> int:
+    import yaml
     from edgepose.backend.detections import DetectionsError, load_openpose
     from edgepose.backend.noise_model import noise_model_from_config
     from edgepose.backend.progress import Progress
@@ -197,6 +199,8 @@ def play_command(args) -> int:
                        socket_security=socket_security, server_key=server_key, progress=Progress("play"))
     except (OSError, KeyError, TypeError) as error:
         raise CliError("--split %s: not a zone split of `edgepose zones split` (%s)" % (args.split, error)) from None
+    except (yaml.YAMLError, yaml_text.YamlLimitError) as error:
+        raise CliError("--split %s: zones.yaml is not valid YAML%s" % (args.split, yaml_text.error_text(error))) from None
     except (CalibrationError, ConfigError, DetectionsError, keys.KeyFileError, ValueError) as error:
         raise CliError(str(error)) from None
     if args.json:
@@ -214,6 +218,8 @@ def bench_zones_command(args) -> int:
             raise CliError("%s %d: give a positive number" % (name, value))
     if not args.seconds > 0 or not args.fps > 0:
         raise CliError("--seconds and --fps must be positive, got %g and %g" % (args.seconds, args.fps))
+    if args.out:
+        output_folder(args.out)
     try:
         result = zones_bench.run(zones=args.zones, persons=args.persons, seconds=args.seconds, fps=args.fps,
                                  seed=args.seed, out=args.out, live=not args.no_live)

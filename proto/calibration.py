@@ -29,6 +29,7 @@ Four formats, chosen by ``load_calibration`` from the extension and, for JSON, t
 Every error is a ``CalibrationError`` naming the file, the camera and the key.
 """
 import json
+import numbers
 import os
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -40,6 +41,7 @@ from .camera import Camera, CameraError, matrix_to_rodrigues, rodrigues_to_matri
 
 # Image sizes of the public datasets whose calibration files do not carry them.
 DATASET_IMAGE_SIZES = {"shelf": (1032, 776), "campus": (360, 288)}
+SHELF_ROUNDING = 1e-4   # how far from orthonormal a Shelf/Campus R may be (the files' are off by ~1e-6)
 
 
 class CalibrationError(ValueError):
@@ -52,7 +54,7 @@ def _field(path: str, camera: str, entry: dict, key: str, shapes: Sequence[Tuple
         raise CalibrationError(f"{path}: camera {camera!r}: missing key {key!r} "
                                f"(keys present: {sorted(entry)})")
     try:
-        value = np.array(entry[key], dtype=np.float64)
+        value = np.array(entry[key], dtype=np.float64) if _numbers_only(entry[key]) else None
     except (TypeError, ValueError):
         value = None
     if value is None or value.shape not in shapes or not np.all(np.isfinite(value)):
@@ -60,6 +62,13 @@ def _field(path: str, camera: str, entry: dict, key: str, shapes: Sequence[Tuple
         raise CalibrationError(f"{path}: camera {camera!r}: {key!r} must be finite numbers of shape {want}, "
                                f"got {entry[key]!r}")
     return value
+
+
+def _numbers_only(value) -> bool:
+    """Numbers or nested lists of them: numpy would also take "1.5" and true (as 1) without a word."""
+    if isinstance(value, (list, tuple)):
+        return all(_numbers_only(item) for item in value)
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 def _camera(path: str, name: str, size, K, dist, R, t) -> Camera:
@@ -196,8 +205,9 @@ def load_shelf_campus(path: str, size: Optional[Tuple[int, int]] = None, data=No
         base = os.path.basename(path).lower()
         matches = [s for key, s in DATASET_IMAGE_SIZES.items() if key in base]
         if len(matches) != 1:
-            raise CalibrationError(f"{path}: the Shelf/Campus format has no image size: "
-                                   "pass size=(width, height)")
+            sizes = ", ".join(f"{key}: {w}x{h}" for key, (w, h) in DATASET_IMAGE_SIZES.items())
+            raise CalibrationError(f"{path}: the Shelf/Campus format has no image size: name the file after its "
+                                   f"dataset ({sizes}), or pass size=(width, height) to load_calibration")
         size = matches[0]
     cameras = []
     for key in sorted(data, key=lambda k: (len(k), k)):
@@ -207,8 +217,13 @@ def load_shelf_campus(path: str, size: Optional[Tuple[int, int]] = None, data=No
         fx, fy, cx, cy = (float(_field(path, key, entry, k, [()])) for k in ("fx", "fy", "cx", "cy"))
         k = _field(path, key, entry, "k", [(3,), (3, 1)]).reshape(3)
         p = _field(path, key, entry, "p", [(2,), (2, 1)]).reshape(2)
-        # The files round R to 6 digits: take the nearest rotation, so that R and -R^T t stay exact.
-        u, _, vt = np.linalg.svd(_field(path, key, entry, "R", [(3, 3)]))
+        # The files round R to 6 digits: take the nearest rotation, so that R and -R^T t stay exact; but only of
+        # a rounded rotation (off by ~1e-6), not of any matrix (zeros, a scaled one), which SVD makes one too.
+        rounded = _field(path, key, entry, "R", [(3, 3)])
+        if not np.allclose(rounded.dot(rounded.T), np.eye(3), atol=SHELF_ROUNDING) or np.linalg.det(rounded) <= 0:
+            raise CalibrationError(f"{path}: camera {key!r}: 'R' must be a rotation (orthonormal, det +1) to "
+                                   f"{SHELF_ROUNDING:g}, got {entry['R']!r}")
+        u, _, vt = np.linalg.svd(rounded)
         R = u.dot(vt)
         centre_m = _field(path, key, entry, "T", [(3,), (3, 1)]).reshape(3) / 1000.0
         K = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
@@ -235,6 +250,8 @@ def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,
     """Cameras of a calibration file in any supported format (see the module docstring).
 
     `size` is only used by the Shelf/Campus format (which lacks it); `translation_scale` only by TOML."""
+    if os.path.isdir(path):
+        raise CalibrationError(f"{path}: a folder: give the calibration file itself (.toml, .json, .yaml, .yml, .qca.txt)")
     if not os.path.isfile(path):
         raise CalibrationError(f"{path}: no such calibration file")
     ext = os.path.splitext(path)[1].lower()
@@ -253,7 +270,7 @@ def load_calibration(path: str, size: Optional[Tuple[int, int]] = None,
             with open(path, encoding="utf-8") as f:
                 data = yaml_text.load(f.read())
         except (yaml.YAMLError, yaml_text.YamlLimitError, UnicodeDecodeError) as err:
-            raise CalibrationError(f"{path}: not valid YAML: {err}") from None
+            raise CalibrationError(f"{path}: not valid YAML{yaml_text.error_text(err)}") from None
         return cameras_from_dict(path, data)
     raise CalibrationError(f"{path}: unknown calibration format {ext!r}: use .toml, .json, .yaml, .yml or .qca.txt")
 

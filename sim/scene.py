@@ -7,6 +7,7 @@ the kinematics are vectorised over time and persons. Only the steering (where ea
 stepped frame by frame, vectorised over persons, because it reacts to arrivals and to the other persons.
 Everything is drawn from one ``np.random.RandomState(seed)``: the same arguments give the same scene.
 """
+import zipfile
 from dataclasses import dataclass
 from typing import NamedTuple, Tuple
 
@@ -261,11 +262,23 @@ class Scene:
                 joints = np.asarray(data["joints"], dtype=np.float64)
                 scene = cls(joints, np.asarray(data["bone_lengths"]), float(data["fps"]),
                             tuple(float(a) for a in data["area"]), int(data["seed"]))
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as exc:
+            # an empty file is an EOFError, a cut one a BadZipFile, a plain .npy or an array fps a TypeError
             raise ValueError(f"{path} is not a simulator ground truth (Scene.save .npz): {exc}") from None
         if joints.ndim != 4 or joints.shape[2:] != (NUM_JOINTS, 3):
             raise ValueError(f"{path}: joints must have shape (T, P, {NUM_JOINTS}, 3), got {joints.shape}")
+        if not 0 < scene.fps < np.inf:
+            raise ValueError(f"{path}: fps must be a finite frame rate > 0, got {scene.fps!r}")
         return scene
+
+
+def frame_count(seconds: float, fps: float) -> int:
+    """The frames of a scene of `seconds` at `fps`; a ValueError unless both are finite and positive and make
+    at least one frame (a scene without frames has nothing to stack)."""
+    if not (0 < seconds < np.inf and 0 < fps < np.inf and seconds * fps > 0.5):
+        raise ValueError(f"a scene of {seconds!r} s at {fps!r} fps: give a finite length and frame rate that make "
+                         f"at least one frame (seconds >= 1 / fps)")
+    return int(round(seconds * fps))
 
 
 def simulate(area: Area, persons: int = 3, seconds: float = 10.0, fps: float = 30.0, seed: int = 0,
@@ -274,15 +287,15 @@ def simulate(area: Area, persons: int = 3, seconds: float = 10.0, fps: float = 3
 
     Hip centres keep `margin_m` from the area's edges, enough that reaching arms stay inside."""
     x0, y0, x1, y1 = (float(a) for a in area)
-    if persons < 1 or seconds <= 0 or fps <= 0:
-        raise ValueError(f"simulate needs persons >= 1, seconds > 0 and fps > 0, "
-                         f"got {persons!r}, {seconds!r}, {fps!r}")
+    if persons < 1:
+        raise ValueError(f"simulate needs persons >= 1, got {persons!r}")
+    frames = frame_count(seconds, fps)
     if x1 - x0 <= 2 * margin_m or y1 - y0 <= 2 * margin_m:
         raise ValueError(f"area {area!r} is too small for a margin of {margin_m:.2f} m: make it larger")
     rng = np.random.RandomState(seed)
     lengths = draw_bone_lengths(persons, rng)
     leg = lengths[:, _LIMBS["thigh"][0]] + lengths[:, _LIMBS["shin"][0]]
     inner = (x0 + margin_m, y0 + margin_m, x1 - margin_m, y1 - margin_m)
-    motion = steer(int(round(seconds * fps)), fps, inner, leg, rng)
+    motion = steer(frames, fps, inner, leg, rng)
     joints = forward_kinematics(lengths, motion.root_xy, motion.yaw, body_angles(motion))
     return Scene(joints, lengths, float(fps), (x0, y0, x1, y1), int(seed))

@@ -129,3 +129,32 @@ def test_the_quickstart_backend_is_calibrated_for_the_videos_its_sensors_play():
     assert sorted(sources) == sorted(videos) == sorted(c.name for c in cameras)
     assert all(os.path.samefile(sources[name], video.path) for name, video in videos.items())
     assert size_warnings(videos, {c.name: c.size for c in cameras}) == []
+
+
+def test_an_out_path_that_cannot_be_written_is_named_with_its_flag(tmp_path):
+    """OSError came out as '[Errno 20] Not a directory: ...', naming neither OUT / --out nor the fix."""
+    (tmp_path / "file").write_text("")
+    (tmp_path / "folder.toml").mkdir()
+    assert edgepose("sim", "detections", "--rig", "h36m", "--persons", "1", "--seconds", "0.2", "--out",
+                    str(tmp_path / "sim")).returncode == 0
+    calibration = str(tmp_path / "sim" / "calibration.toml")
+    for out, reason in ((tmp_path / "file" / "x.toml", "Not a directory"), (tmp_path / "folder.toml", "Is a directory")):
+        done = edgepose("calibration", "convert", calibration, str(out))
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+            f"edgepose: error: OUT {out}: cannot write it ({reason}); pick a writable path"]
+    for out, reason in ((tmp_path / "file", "File exists"), (tmp_path / "file" / "x", "Not a directory")):
+        done = edgepose("zones", "split", "--calibration", calibration, "--zones", "2", "--out", str(out))
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+            f"edgepose: error: --out {out}: cannot make the folder ({reason}); pick another folder"]
+
+
+def test_a_folder_given_for_a_file_is_called_a_folder(tmp_path):
+    """A folder as the calibration was 'no such calibration file'; as --actors-gt, scipy looked for FOLDER.mat
+    and reported that missing."""
+    done = edgepose("calibration", "convert", str(tmp_path), str(tmp_path / "x.toml"))
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: {tmp_path}: a folder: give the calibration file itself (.toml, .json, .yaml, .yml, .qca.txt)"]
+    (tmp_path / "poses.jsonl").write_text('{"frame": 0, "persons": []}\n')
+    done = edgepose("eval", str(tmp_path / "poses.jsonl"), "--actors-gt", str(tmp_path))
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: {tmp_path}: cannot read it: no such file, or a folder: pass the dataset's actorsGT.mat"]

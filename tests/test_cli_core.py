@@ -5,6 +5,7 @@ import re
 import subprocess
 import sys
 
+import pytest
 from edgepose.cli.main import build_parser
 
 
@@ -87,3 +88,105 @@ def test_global_options_work_before_and_after_the_subcommand():
     assert parser.parse_args(["--log-level", "ERROR", "config", "keys"]).log_level == "ERROR"
     assert parser.parse_args(["config", "keys", "--log-level", "DEBUG"]).log_level == "DEBUG"
     assert parser.parse_args(["fleet", "status", "--log-level", "WARNING"]).log_level == "WARNING"
+
+
+def test_config_check_refuses_a_tcp_port_zeromq_would_bind_elsewhere(tmp_path):
+    """ZeroMQ binds tcp://*:99999 on port 34463 (mod 65536), :-1 on 65535 and :0 on any free port: such
+    configs passed the check, and the backend ran on a port nobody had written down."""
+    config = tmp_path / "backend.yaml"
+    for port in ("99999", "-1", "0", "", "x"):
+        config.write_text("security: {mode: plain}\nendpoints: {frames: 'tcp://*:%s'}\n" % port)
+        result = edgepose("config", "check", str(config), "--no-files")
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+            'edgepose: error: %s: endpoints.frames: expected a tcp port from 1 to 65535 (or * for any free one) '
+            'after the host, such as tcp://host:5555, got "tcp://*:%s"' % (config, port)]
+    for good in ("tcp://*:65535", "tcp://127.0.0.1:*", "tcp://[::1]:5555", "ipc:///tmp/frames"):
+        config.write_text("security: {mode: plain}\nendpoints: {frames: '%s'}\n" % good)
+        assert edgepose("config", "check", str(config), "--no-files").returncode == 0, good
+
+
+@pytest.mark.parametrize("args, message", [
+    (["fleet", "status", "--plain", "--timeout", "nan"], "argument --timeout: --timeout must be a finite positive "
+                                                        "number, got 'nan'"),
+    (["fleet", "push", "--plain", "--sensor", "s", "x.yaml", "--timeout", "-1"],
+     "argument --timeout: --timeout must be a finite positive number, got '-1'"),
+    (["fleet", "rollback", "--plain", "--sensor", "s", "--timeout", "inf"],
+     "argument --timeout: --timeout must be a finite positive number, got 'inf'"),
+    (["fleet", "serve", "--plain", "--resend-s", "nan"], "argument --resend-s: --resend-s must be a finite positive "
+                                                        "number, got 'nan'"),
+    (["record", "--config", "b.yaml", "--out", "x.mcap", "--seconds", "nan"], "--seconds must be >= 0, got nan"),
+    (["models", "check", "--tolerance-cells", "nan"], "argument --tolerance-cells: --tolerance-cells must be a "
+                                                      "finite positive number, got 'nan'")])
+def test_waits_that_are_not_finite_and_positive_are_refused(tmp_path, args, message):
+    """fleet --timeout nan or inf raised a traceback (cannot convert to integer) and -1 waited forever;
+    fleet serve --resend-s nan never re-offered a config; record --seconds nan never stopped; models check
+    --tolerance-cells nan or -1 failed every spec as DISAGREE."""
+    result = edgepose(*args, "--state", str(tmp_path)) if args[0] == "fleet" else edgepose(*args)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and message in lines[0], result.stderr
+
+
+def test_fleet_endpoints_are_checked_before_use(tmp_path):
+    """fleet --admin-endpoint bogus raised ZMQError as a traceback, and ports past 65535 were taken modulo
+    65536 (fleet serve --endpoint tcp://127.0.0.1:99999 served on 34463, --backend read from it)."""
+    for name in ("admin", "fleet"):
+        assert edgepose("keys", "generate", name, "--dir", str(tmp_path / "keys")).returncode == 0
+    for args, message in (
+            (["status", "--admin-endpoint", "bogus"], "argument --admin-endpoint: --admin-endpoint 'bogus': "
+                                                      "expected a ZeroMQ endpoint such as tcp://host:5555"),
+            (["status", "--admin-endpoint", "tcp://no host:5561"], "edgepose: error: admin endpoint tcp://no host:"
+                                                                   "5561: cannot connect (Invalid argument"),
+            (["serve", "--plain", "--endpoint", "tcp://127.0.0.1:99999"],
+             "argument --endpoint: --endpoint 'tcp://127.0.0.1:99999': expected a tcp port from 1 to 65535"),
+            (["serve", "--plain", "--backend", "tcp://127.0.0.1:99999"],
+             "edgepose: error: fleet serve: --backend 'tcp://127.0.0.1:99999' is not a ZeroMQ endpoint")):
+        result = edgepose("--log-level", "ERROR", "fleet", *args, "--state", str(tmp_path))
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+        assert message in result.stderr.strip().splitlines()[-1]
+
+
+def test_yaml_errors_are_one_line_wherever_yaml_is_read(tmp_path):
+    """PyYAML's message spans lines (the place, then the offending line drawn with a caret): calibration,
+    --errors, merger, fleet and model spec errors printed it as is; zones play raised it as a traceback."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("cameras: [\n")
+    (tmp_path / "split").mkdir()
+    (tmp_path / "split" / "zones.yaml").write_text("zones: [\n")
+    problem = "not valid YAML at line 2, column 1: expected the node content, but found '<stream end>'"
+    for args, message in (
+            (["calibration", "convert", str(bad), str(tmp_path / "x.toml")], "%s: %s" % (bad, problem)),
+            (["sim", "detections", "--errors", str(bad), "--out", str(tmp_path / "sim")], "--errors %s: %s" % (bad, problem)),
+            (["zones", "merge", "--config", str(bad)], "%s: %s" % (bad, problem)),
+            (["fleet", "serve", "--plain", "--state", str(tmp_path), "--config", str(bad)],
+             "fleet config %s: %s" % (bad, problem)),
+            (["zones", "play", "--split", str(tmp_path / "split"), "--openpose", str(tmp_path), "--layout", "coco17",
+              "--fps", "10"], "--split %s: zones.yaml is %s" % (tmp_path / "split", problem))):
+        result = edgepose("--log-level", "ERROR", *args)
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == ["edgepose: error: " + message]
+
+
+def test_provision_names_a_bad_inventory_in_one_line(tmp_path):
+    """The inventory's YAML error was PyYAML's own message, over four lines."""
+    (tmp_path / "inventory.yaml").write_text("boards: [\n")
+    result = edgepose("provision", "--inventory", str(tmp_path / "inventory.yaml"), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: inventory %s is not valid YAML at line 2, column 1: expected the node content, but found "
+        "'<stream end>'" % (tmp_path / "inventory.yaml")]
+
+
+def test_keys_generate_names_a_dir_it_cannot_write(tmp_path):
+    """An OSError came out as '[Errno 17] File exists: ...', naming neither --dir nor the fix."""
+    (tmp_path / "file").write_text("")
+    for folder, reason in ((tmp_path / "file", "File exists"), (tmp_path / "file" / "keys", "Not a directory")):
+        result = edgepose("keys", "generate", "cam1", "--dir", str(folder))
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+            "edgepose: error: --dir %s: cannot write the keys there (%s); pick a writable folder" % (folder, reason)]
+
+
+def test_fleet_serve_names_a_state_folder_it_cannot_use(tmp_path):
+    """A file as --state gave '[Errno 20] Not a directory: 'STATE/sensors'', naming neither --state nor the fix."""
+    (tmp_path / "file").write_text("")
+    result = edgepose("--log-level", "ERROR", "fleet", "serve", "--plain", "--state", str(tmp_path / "file"))
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: --state %s: cannot keep the fleet's state there (Not a directory: %s); pick a writable "
+        "folder" % (tmp_path / "file", tmp_path / "file" / "sensors")]

@@ -173,11 +173,17 @@ def test_missing_key_lists_present_keys(tmp_path):
     ("c.toml", ANIPOSE_TOML.replace("rotation = [ 0.3, -1.2, 0.4,]", "rotation = 1"), "'cam_0': 'rotation'"),
     ("c.toml", ANIPOSE_TOML.replace("[cam_0]\n", "cam_0 = 3\n[cam_9]\n"), "top-level key 'cam_0'"),
     ("c.xml", "<x/>", "unknown calibration format '.xml'"),
-    ("calibration_lab.json", json.dumps({"0": {"fx": 1}}), "pass size=(width, height)"),
+    ("calibration_lab.json", json.dumps({"0": {"fx": 1}}), "no image size: name the file after its dataset "
+                                                           "(shelf: 1032x776, campus: 360x288), or pass size=("),
     ("calibration_shelf.json", json.dumps({"0": {"fx": 1}}), "camera '0': missing key 'fy'"),
     ("calibration_shelf.json", json.dumps({"0": [1, 2]}), "camera '0' must be a mapping"),
     ("c.json", json.dumps({"cameras": [dict(GOOD, size=[640.5, 480])]}), "size must be positive integers"),
     ("c.toml", ANIPOSE_TOML.replace("size = [ 1920, 1080,]", "size = [ 1920, -1,]", 1), "camera 'A': size"),
+    # numpy took true as 1 and "1920" as 1920 without a word
+    ("c.toml", ANIPOSE_TOML.replace("0.0, 0.0, 0.0, 0.0,]", "true, false, true, false,]", 1),
+     "camera 'cam_1': 'distortions' must be finite numbers of shape (4,) or (5,), got [True, False, True, False]"),
+    ("c.json", json.dumps({"cameras": [dict(GOOD, size=["640", "480"])]}),
+     "'size' must be finite numbers of shape (2,), got ['640', '480']"),
 ])
 def test_bad_files(tmp_path, name, text, words):
     path = write(tmp_path, name, text)
@@ -198,6 +204,20 @@ def test_bad_shelf_entry_names_camera_and_key(tmp_path):
     path = write(tmp_path, "my_rig.json", json.dumps(raw))
     with pytest.raises(CalibrationError, match="camera '3': missing key 'R'"):
         load_calibration(path, size=(1032, 776))
+
+
+@needs_data
+@pytest.mark.parametrize("R", [[[0, 0, 0]] * 3, [[2, 0, 0], [0, 2, 0], [0, 0, 2]], [[0, 1, 0], [1, 0, 0], [0, 0, 1]]])
+def test_a_shelf_r_that_is_no_rounded_rotation_is_refused(tmp_path, R):
+    """The nearest rotation (SVD) of zeros or of 2 I is I, of a reflection a rotation: such files loaded."""
+    with open(os.path.join(DATA, "shelf", "calibration_shelf.json")) as f:
+        raw = json.load(f)
+    raw["2"]["R"] = R
+    path = write(tmp_path, "calibration_shelf.json", json.dumps(raw))
+    with pytest.raises(CalibrationError) as err:
+        load_calibration(path)
+    assert str(err.value) == (f"{path}: camera '2': 'R' must be a rotation (orthonormal, det +1) to 0.0001, "
+                              f"got {R!r}")
 
 
 def test_missing_file_and_unwritable_format(tmp_path):

@@ -1,6 +1,8 @@
 """The realistic detection simulator: a written recording reads back with the real loaders, the measured
 error rates are the configured ones, and the metric error grows with depth."""
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -147,3 +149,53 @@ def test_errors_names_a_missing_file_as_one(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--errors swap_rate: 0.02: cannot read the file (No such file or directory)" in err
     assert "give a YAML file of DetectionErrors fields" in err and not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("value, shown", [("abc", "'abc'"), ("true", "True"), ("[1]", "[1]")])
+def test_an_error_field_that_is_no_number_is_named_with_its_file(tmp_path, value, shown):
+    """'swap_rate: abc' failed in numpy ('ufunc isfinite not supported for the input types'), naming neither
+    the file nor the field; 'true' was taken as 1."""
+    path = tmp_path / "errors.yaml"
+    path.write_text("swap_rate: %s\n" % value)
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "sim", "detections", "--out", str(tmp_path / "x"),
+                             "--errors", str(path)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: %s: detection error swap_rate = %s: must be a finite number >= 0" % (path, shown)]
+
+
+@pytest.mark.parametrize("command", [["sim", "detections", "--rig", "h36m", "--persons", "1", "--seconds", "0.2"],
+                                     ["bench", "zones", "--no-live", "--seconds", "0.2"]])
+def test_an_out_folder_that_cannot_be_made_is_refused_before_simulating(tmp_path, command):
+    """A file as --out (or on the way to it) raised NotADirectoryError as a traceback, after the simulation."""
+    (tmp_path / "file").write_text("")
+    for out, reason in ((tmp_path / "file", "File exists"), (tmp_path / "file" / "rec", "Not a directory")):
+        result = subprocess.run([sys.executable, "-m", "edgepose.cli", *command, "--out", str(out)],
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+            f"edgepose: error: --out {out}: cannot write there ({reason}): pick a writable folder"]
+
+
+@pytest.mark.parametrize("area", ["0,0,1,inf", "-inf,-2,2,2", "nan,-2,2,2"])
+def test_an_area_that_is_not_finite_is_refused_as_an_area(tmp_path, area):
+    """An infinite corner passed 'X0 < X1' and failed in the simulator as 'too small for a margin'."""
+    from edgepose.proto.calibration import save_calibration
+
+    path = str(tmp_path / "mine.yaml")
+    save_calibration(path, list(make_rig("shelf").cameras))
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "sim", "detections", "--calibration", path,
+                             "--area=" + area, "--out", str(tmp_path / "rec")], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        f"edgepose: error: --area {area!r}: use X0,Y0,X1,Y1 in metres with X0 < X1 and Y0 < Y1, e.g. -2,-1,0.5,1"]
+
+
+def test_more_persons_than_the_floor_holds_are_refused_as_the_demo_does(tmp_path):
+    """sim detections took any --persons: 1000 on the h36m rig's 4 x 4 m wrote a ground truth with 193868 NaN
+    coordinates (persons pushed into one place against the walls) and exited 0."""
+    result = subprocess.run([sys.executable, "-m", "edgepose.cli", "sim", "detections", "--rig", "h36m", "--persons",
+                             "9", "--seconds", "0.2", "--out", str(tmp_path / "rec")], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        "edgepose: error: --persons 9: the h36m rig's floor (4 x 4 m) holds at most 8 walking persons (2 m^2 each): "
+        "use fewer, or a larger area"]
+    assert not (tmp_path / "rec").exists()

@@ -113,3 +113,62 @@ def test_eval_errors_name_the_problem(tmp_path, scene_files):
     with pytest.raises(EvaluationError, match="not JSON"):
         bad.write_text("{nope\n")
         read_poses_jsonl(str(bad))
+
+
+@pytest.mark.parametrize("command", ["eval", "export"])
+def test_a_poses_file_not_utf8_or_with_a_frame_twice_is_named_in_one_line(tmp_path, scene_files, command):
+    """Random bytes gave a traceback in export and an error naming no file in eval; a frame written twice
+    lost its first object without a word."""
+    options = (["--sim-gt", str(scene_files / "gt.npz")] if command == "eval"
+               else ["--format", "csv", "--out", str(tmp_path / "x.csv")])
+    binary = tmp_path / "binary.jsonl"
+    binary.write_bytes(b'{"frame": 0, "persons": []}\n\xf4\x90\x80\x80\n')
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", command, str(binary), *options],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: cannot read poses {binary}: not UTF-8 text (byte 28): pass a replay or demo JSONL"]
+    lines = (scene_files / "poses.jsonl").read_text().splitlines()
+    twice = tmp_path / "twice.jsonl"
+    twice.write_text("\n".join(lines[:3] + [json.dumps(dict(json.loads(lines[3]), frame=1))] + lines[4:]) + "\n")
+    done = subprocess.run([sys.executable, "-m", "edgepose.cli", command, str(twice), *options],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"edgepose: error: {twice}:4: frame 1 again (first on line 2): keep one object per frame"]
+
+
+def test_a_ground_truth_that_is_empty_cut_or_has_no_frame_rate_is_named_in_one_line(tmp_path, scene_files):
+    """An empty .npz, a cut one and a plain .npy gave tracebacks (EOFError, BadZipFile, TypeError); a NaN or
+    negative fps was taken, and --by-time then failed on NaN or matched the wrong frames."""
+    poses = str(scene_files / "poses.jsonl")
+    data = dict(np.load(str(scene_files / "gt.npz")))
+    cases = {"empty.npz": b"", "cut.npz": (scene_files / "gt.npz").read_bytes()[:300]}
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+    np.save(str(tmp_path / "plain.npy"), data["joints"])
+    os.rename(str(tmp_path / "plain.npy"), str(tmp_path / "plain.npz"))
+    for name in list(cases) + ["plain.npz"]:
+        done = _run(poses, "--sim-gt", str(tmp_path / name), "--by-time")
+        assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-2000:]
+        assert done.stderr.startswith(f"edgepose: error: {tmp_path / name} is not a simulator ground truth")
+    for fps in (np.nan, -30.0):
+        np.savez(str(tmp_path / "fps.npz"), **dict(data, fps=np.array(fps)))
+        done = _run(poses, "--sim-gt", str(tmp_path / "fps.npz"), "--by-time")
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+            f"edgepose: error: {tmp_path / 'fps.npz'}: fps must be a finite frame rate > 0, got {fps!r}"]
+
+
+@needs_data
+def test_a_frame_range_past_the_ground_truth_is_refused_at_once(scene_files):
+    """The range's frames were listed before it was checked: 0:99999999999 ran out of time and memory."""
+    done = _run(str(scene_files / "poses.jsonl"), "--actors-gt", os.path.join(DATA, "shelf", "actorsGT.mat"),
+                "--frames", "0:99999999999")
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        "edgepose: error: frames 0..99999999999 are not all within the ground truth's 3 frames (0..2): fix --frames"]
+
+
+@pytest.mark.parametrize("gate", ["nan", "inf", "0", "-1"])
+def test_a_matching_gate_that_is_not_a_positive_distance_is_refused(scene_files, gate):
+    """--match-m -1 or nan matched nobody (recall 0, every pose a false positive) without a word."""
+    done = _run(str(scene_files / "poses.jsonl"), "--sim-gt", str(scene_files / "gt.npz"), "--match-m", gate)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        "edgepose: error: --match-m %r: give the matching gate in metres, > 0 (default 0.5)" % float(gate)]
