@@ -48,9 +48,10 @@ def role_folders(allowed_dir: str, roles: Tuple[str, ...] = BACKEND_ROLES,
             % (old_admins_dir, len(old_admins), ", ".join(n for n, _, _ in old_admins[:3]),
                os.path.join(allowed_dir, ADMINS), migrate, allowed_dir))
     if not os.path.isdir(allowed_dir):
-        raise keys.KeyFileError("allow-list folder %s does not exist: create %s with the clients' NAME.key "
+        raise keys.KeyFileError("allow-list folder %s %s: create %s with the clients' NAME.key "
                                 "files (`edgepose keys allow ROLE NAME KEY --dir %s`)"
-                                % (allowed_dir, " and ".join(os.path.join(allowed_dir, r) for r in roles), allowed_dir))
+                                % (allowed_dir, not_a_folder(allowed_dir),
+                                   " and ".join(os.path.join(allowed_dir, r) for r in roles), allowed_dir))
     flat = sorted(n for n in os.listdir(allowed_dir) if n.endswith(keys.PUBLIC_SUFFIX))
     if flat:
         raise keys.KeyFileError(
@@ -108,3 +109,8 @@ def identity(loaded: Keys, roles: Tuple[str, ...], public: str) -> Optional[Tupl
         if name is not None:
             return role, name
     return None
+
+
+def not_a_folder(path: str) -> str:
+    """Why `path` is no folder: it is a file, or it is not there."""
+    return "is a file, not a folder" if os.path.exists(path) else "does not exist"

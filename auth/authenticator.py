@@ -106,8 +106,8 @@ class Authenticator:
                  log_interval_s: float = 5.0, reload_s: float = 1.0):
         for role, folder in folders.items():
             if not os.path.isdir(folder):
-                raise keys.KeyFileError("%s: allow-list folder %s (role %s) does not exist: create it and put the "
-                                        "clients' NAME.key files in it" % (what, folder, role))
+                raise keys.KeyFileError("%s: allow-list folder %s (role %s) %s: create it and put the clients' "
+                                        "NAME.key files in it" % (what, folder, role, allowlist.not_a_folder(folder)))
         if not reload_s > 0:
             raise ValueError("%s: allow-list reload interval %r must be > 0 seconds (such as 1)" % (what, reload_s))
         self.folders, self.domains, self.what = dict(folders), dict(domains), what

@@ -55,6 +55,19 @@ def test_serve_without_the_backends_key_does_not_start_and_says_how_to_fix_it(tm
     assert "--backend none" in err
 
 
+def test_serve_names_an_allow_list_that_is_a_file_as_a_file(tmp_path):
+    """--allowed-keys pointing at a file was reported as a folder that 'does not exist'."""
+    site = Site(str(tmp_path))
+    (tmp_path / "keys.txt").write_text("")
+    for given, why in ((tmp_path / "keys.txt", "is a file, not a folder"), (tmp_path / "nowhere", "does not exist")):
+        code, _, err = cli("fleet", "serve", "--state", site.state, "--allowed-keys", given, "--backend", "none",
+                           "--endpoint", "tcp://127.0.0.1:%d" % free_port(),
+                           "--admin-endpoint", "tcp://127.0.0.1:%d" % free_port())
+        assert code == 2 and err.strip().splitlines() == [
+            "edgepose: error: allow-list folder %s %s: create %s and %s with the clients' NAME.key files "
+            "(`edgepose keys allow ROLE NAME KEY --dir %s`)" % (given, why, given / "sensors", given / "admins", given)]
+
+
 def test_a_backend_that_refuses_the_fleet_shows_silent_until_its_key_is_filed(tmp_path):
     site = Site(str(tmp_path))
     os.remove(os.path.join(site.backend_allowed("consumers"), "fleet.key"))  # the backend does not know the fleet
