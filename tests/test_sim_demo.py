@@ -207,6 +207,6 @@ def test_a_seed_numpy_cannot_take_is_refused_naming_the_flag(tmp_path, command, 
     or as a one-liner naming no flag (bench zones, sim detections; bench sim blamed --seconds)."""
     result = _edgepose(*command, "--seed", value, *(["--out", str(tmp_path / "out")] if command[0] == "sim" else []),
                        timeout=60)
-    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
-    assert result.stderr.strip().splitlines()[-1].endswith(
-        "argument --seed: --seed must be an integer from 0 to 4294967295, got '%s'" % value)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, result.stderr[-2000:]
+    assert "argument --seed: --seed must be an integer from 0 to 4294967295, got '%s'" % value in lines[0]
