@@ -145,24 +145,41 @@ def test_fleet_endpoints_are_checked_before_use(tmp_path):
         assert message in result.stderr.strip().splitlines()[-1]
 
 
-def test_yaml_errors_are_one_line_wherever_yaml_is_read(tmp_path):
-    """PyYAML's message spans lines (the place, then the offending line drawn with a caret): calibration,
-    --errors, merger, fleet and model spec errors printed it as is; zones play raised it as a traceback."""
+PROBLEM = "not valid YAML at line 2, column 1: expected the node content, but found '<stream end>'"
+
+
+def _bad_yaml(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("cameras: [\n")
+    return bad
+
+
+def _assert_one_line(args, message):
+    result = edgepose("--log-level", "ERROR", *args)
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == ["edgepose: error: " + message], result.stderr
+
+
+def test_yaml_errors_are_one_line_wherever_yaml_is_read(tmp_path):
+    """PyYAML's message spans lines (the place, then the offending line drawn with a caret): calibration,
+    --errors, fleet and model spec errors printed it as is."""
+    bad = _bad_yaml(tmp_path)
+    for args, message in (
+            (["calibration", "convert", str(bad), str(tmp_path / "x.toml")], "%s: %s" % (bad, PROBLEM)),
+            (["sim", "detections", "--errors", str(bad), "--out", str(tmp_path / "sim")], "--errors %s: %s" % (bad, PROBLEM)),
+            (["fleet", "serve", "--plain", "--state", str(tmp_path), "--config", str(bad)],
+             "fleet config %s: %s" % (bad, PROBLEM))):
+        _assert_one_line(args, message)
+
+
+def test_yaml_errors_of_the_zones_are_one_line(tmp_path):
+    """The merger's config printed PyYAML's message as is; zones play raised it as a traceback."""
+    pytest.importorskip("numba", reason="the zones run the backend: pip install 'edgepose[backend]'")
+    bad = _bad_yaml(tmp_path)
     (tmp_path / "split").mkdir()
     (tmp_path / "split" / "zones.yaml").write_text("zones: [\n")
-    problem = "not valid YAML at line 2, column 1: expected the node content, but found '<stream end>'"
-    for args, message in (
-            (["calibration", "convert", str(bad), str(tmp_path / "x.toml")], "%s: %s" % (bad, problem)),
-            (["sim", "detections", "--errors", str(bad), "--out", str(tmp_path / "sim")], "--errors %s: %s" % (bad, problem)),
-            (["zones", "merge", "--config", str(bad)], "%s: %s" % (bad, problem)),
-            (["fleet", "serve", "--plain", "--state", str(tmp_path), "--config", str(bad)],
-             "fleet config %s: %s" % (bad, problem)),
-            (["zones", "play", "--split", str(tmp_path / "split"), "--openpose", str(tmp_path), "--layout", "coco17",
-              "--fps", "10"], "--split %s: zones.yaml is %s" % (tmp_path / "split", problem))):
-        result = edgepose("--log-level", "ERROR", *args)
-        assert result.returncode == 2 and result.stderr.strip().splitlines() == ["edgepose: error: " + message]
+    _assert_one_line(["zones", "merge", "--config", str(bad)], "%s: %s" % (bad, PROBLEM))
+    _assert_one_line(["zones", "play", "--split", str(tmp_path / "split"), "--openpose", str(tmp_path), "--layout",
+                      "coco17", "--fps", "10"], "--split %s: zones.yaml is %s" % (tmp_path / "split", PROBLEM))
 
 
 def test_provision_names_a_bad_inventory_in_one_line(tmp_path):
