@@ -127,7 +127,10 @@ class Fleet:
 
         operator = security.load_security(security.CURVE, os.path.join(self.site.state, "keys", "admin.key_secret"),
                                           "operator")
-        return request(self.admin_endpoint, {"cmd": "status"}, operator, keys.load_public_key(self.site.public("fleet")))
+        # 20 s as the other waits here: the default 5 s is a CLI user's patience, and a loaded machine (the CURVE
+        # handshake and ZAP of a just-started fleet) can take longer.
+        return request(self.admin_endpoint, {"cmd": "status"}, operator, keys.load_public_key(self.site.public("fleet")),
+                       20.0)
 
     def status(self):
         """The status table by sensor."""
