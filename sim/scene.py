@@ -272,12 +272,20 @@ class Scene:
         return scene
 
 
+# The longest scene: 9.3 hours at 30 fps. The truth alone is 408 bytes per person and frame, and a recording
+# writes a file per camera and frame: longer runs exhaust memory or disk before they end.
+MAX_FRAMES = 1_000_000
+
+
 def frame_count(seconds: float, fps: float) -> int:
     """The frames of a scene of `seconds` at `fps`; a ValueError unless both are finite and positive and make
-    at least one frame (a scene without frames has nothing to stack)."""
+    at least one frame (a scene without frames has nothing to stack) and at most MAX_FRAMES."""
     if not (0 < seconds < np.inf and 0 < fps < np.inf and seconds * fps > 0.5):
         raise ValueError(f"a scene of {seconds!r} s at {fps!r} fps: give a finite length and frame rate that make "
                          f"at least one frame (seconds >= 1 / fps)")
+    if seconds * fps > MAX_FRAMES:
+        raise ValueError(f"a scene of {seconds!r} s at {fps!r} fps is {seconds * fps:.3g} frames, more than the "
+                         f"{MAX_FRAMES} a simulation holds: give a shorter length or a lower frame rate")
     return int(round(seconds * fps))
 
 

@@ -104,10 +104,12 @@ def test_bad_options_are_refused():
 
 @pytest.mark.parametrize("command", [["demo", "--sim-time"], ["tune-feedback", "--sim-time"], ["bench", "sim"],
                                      ["bench", "zones", "--no-live"], ["sim", "detections"]])
-@pytest.mark.parametrize("length", [["--seconds", "inf"], ["--seconds", "nan"], ["--seconds", "0.01"]])
+@pytest.mark.parametrize("length", [["--seconds", "inf"], ["--seconds", "nan"], ["--seconds", "0.01"],
+                                    ["--seconds", "1e9"]])
 def test_a_scene_length_that_is_not_finite_or_makes_no_frame_is_refused_in_one_line(tmp_path, command, length):
     """NaN and inf passed the positive checks, and 0.01 s (no frame at 15 or 30 fps) reached the simulator:
-    tracebacks (cannot convert NaN, infinity to integer; need at least one array to stack)."""
+    tracebacks (cannot convert NaN, infinity to integer; need at least one array to stack); 1e9 s ran out of
+    memory."""
     out = ["--out", str(tmp_path / "out")] if command[0] in ("demo", "sim") else []
     result = _edgepose(*command, *length, *out, timeout=60)
     assert result.returncode == 2, result.stderr[-2000:]
