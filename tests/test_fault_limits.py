@@ -179,14 +179,17 @@ def test_backend_never_publishes_a_stale_frame_set(tmp_path):
         # "nothing published" below is a finding, not a subscription still on its way.
         assert sub.poll(int(WAIT_S * 1000)), "no receipts from the backend within %s s" % WAIT_S
         assert not skeletons_arrived()
+        # One set at a time, each once the one before was counted: pushed all at once, how many sets the sync
+        # forms of them (a sensor's pending frames beyond its buffer are superseded) depends on when its thread
+        # runs, not on the rule under test.
         stale = _valid_frame_sets(service.cameras, 0, 20, rng)
         for k, frames in enumerate(stale):
             for f in frames.values():
                 push.send(wire.encode_frame2d(f._replace(capture_ns=time.time_ns() - int(5e9) + k)))
-        deadline = time.monotonic() + WAIT_S
-        while service.stale_sets < 10 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert service.stale_sets >= 10 and not skeletons_arrived()  # counted, nothing published
+            deadline = time.monotonic() + WAIT_S
+            while service.stale_sets < k + 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+        assert service.stale_sets == len(stale) and not skeletons_arrived()  # counted, nothing published
         published, seq = 0, 100
         deadline = time.monotonic() + WAIT_S
         while not published and time.monotonic() < deadline:
