@@ -8,12 +8,15 @@ The JSON-lines file has one object per frame: ``{"frame": int, "t": seconds, "pe
 - Campus/Shelf ``actorsGT.mat``: the PCP protocol of ``edgepose.backend.metrics.pcp`` on the chosen frames.
 """
 import json
+import logging
 from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 from edgepose.proto.joints import NUM_JOINTS
 
 from .metrics import by_class, coco17_to_shelf14, detected, identity_switches, match_persons, mpjpe, nees, pcp
+
+LOG = logging.getLogger(__name__)
 
 # Index of each entry of a full 3x3 covariance in the packed (xx, xy, xz, yy, yz, zz) layout.
 _PACKED_TO_FULL = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
@@ -77,6 +80,7 @@ def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, Frame
     except UnicodeDecodeError as exc:
         raise EvaluationError(f"cannot read poses {path}: not UTF-8 text (byte {exc.start}): pass a replay or "
                               "demo JSONL") from None
+    collided = 0
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -88,22 +92,34 @@ def read_frames_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, Frame
         if not isinstance(record, dict) or not isinstance(record.get("frame"), int) \
                 or not isinstance(record.get("persons"), list):
             raise EvaluationError(f"{where}: expected an object with an integer 'frame' and a 'persons' list")
-        if fps is not None and not isinstance(record.get("t"), (int, float)):
-            raise EvaluationError(f"{where}: frames by time need a number 't' (seconds), got {record.get('t')!r}")
+        if fps is not None and not _is_time(record.get("t")):
+            raise EvaluationError(f"{where}: frames by time need a finite number 't' (seconds), got {record.get('t')!r}")
         persons = [_person(p, where) for p in record["persons"]]
         frame = record["frame"] if fps is None else int(round(record["t"] * fps))
-        if frame in lines_of and fps is None:   # by time, a late frame set may round onto its predecessor's frame
-            raise EvaluationError(f"{where}: frame {frame} again (first on line {lines_of[frame]}): keep one object "
-                                  "per frame")
-        lines_of[frame] = number
         t = record.get("t")
+        if frame in lines_of:
+            if fps is None:
+                raise EvaluationError(f"{where}: frame {frame} again (first on line {lines_of[frame]}): keep one "
+                                      "object per frame")
+            # By time a late frame set may round onto its predecessor's frame: the one nearer the frame's time stays.
+            collided += 1
+            if abs(frames[frame].t - frame / fps) <= abs(t - frame / fps):
+                continue
+        lines_of[frame] = number
         frames[frame] = FramePoses(np.array([p[0] for p in persons], dtype=np.int64),
                                    np.stack([p[1] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 3)),
                                    np.stack([p[2] for p in persons]) if persons else np.zeros((0, NUM_JOINTS, 6)),
                                    float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) else None)
     if not frames:
         raise EvaluationError(f"{path}: no frames: is it the output of replay or demo?")
+    if collided:
+        LOG.warning("%s: %d frame set(s) rounded onto a frame another set had (by time at %g fps): each such frame "
+                    "keeps the set nearest its time", path, collided, fps)
     return frames
+
+
+def _is_time(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) < float("inf")
 
 
 def read_poses_jsonl(path: str, fps: Optional[float] = None) -> Dict[int, np.ndarray]:

@@ -74,6 +74,30 @@ def test_published_covariances_round_trip_and_give_the_nees(tmp_path):
     assert result["nees"] == pytest.approx((0.02 ** 2 / sigma2) / 3) and result["nees_joints"] == 2 * (34 - 1)
 
 
+def test_by_time_a_frame_two_sets_round_onto_keeps_the_nearer_and_says_so(tmp_path, caplog):
+    """By time (`--by-time`) a late frame set can round onto its predecessor's frame: the later one replaced the
+    earlier silently, whichever was nearer the frame's time."""
+    person = {"id": 0, "joints": [[0, 0, 0]] * 17}
+    path = tmp_path / "poses.jsonl"
+    times = (0.0, 0.012, 0.034, 0.05, 0.06)   # frames 0, 0 (farther than the first), 1, 2, 2 (nearer than the one before)
+    lines = [{"frame": k, "t": t, "persons": [dict(person, id=k)]} for k, t in enumerate(times)]
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    with caplog.at_level("WARNING", logger="edgepose.backend.evaluate"):
+        frames = read_frames_jsonl(str(path), fps=30.0)
+    assert {f: int(p.ids[0]) for f, p in frames.items()} == {0: 0, 1: 2, 2: 4}
+    assert [r.getMessage() for r in caplog.records] == [
+        f"{path}: 2 frame set(s) rounded onto a frame another set had (by time at 30 fps): each such frame keeps "
+        "the set nearest its time"]
+
+
+@pytest.mark.parametrize("t", ["true", "NaN", "Infinity", '"0.1"'])
+def test_by_time_a_time_that_is_no_finite_number_names_the_line(tmp_path, t):
+    path = tmp_path / "poses.jsonl"
+    path.write_text('{"frame": 0, "t": %s, "persons": []}\n' % t)
+    with pytest.raises(EvaluationError, match=r"poses.jsonl:1: frames by time need a finite number 't'"):
+        read_frames_jsonl(str(path), fps=30.0)
+
+
 def test_a_malformed_covariance_names_the_line(tmp_path):
     path = tmp_path / "bad.jsonl"
     person = {"id": 0, "joints": [[0, 0, 0]] * 17, "cov": [[1, 0, 0]] * 17}
