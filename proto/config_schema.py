@@ -45,8 +45,14 @@ def positive_int(value: Any) -> Optional[str]:
 MAX_VERSION = 2 ** 32 - 1   # config versions travel as uint32 (Frame2D.config_version, fleet messages)
 
 
-def config_version(value: Any) -> Optional[str]:
-    return None if _is_int(value) and 0 < value <= MAX_VERSION else "expected an integer from 1 to %d" % MAX_VERSION
+def int_range(low: int, high: int) -> Check:
+    """An integer in [low, high]."""
+    def check(value: Any) -> Optional[str]:
+        return None if _is_int(value) and low <= value <= high else "expected an integer from %d to %d" % (low, high)
+    return check
+
+
+config_version = int_range(1, MAX_VERSION)
 
 
 def non_negative_int(value: Any) -> Optional[str]:

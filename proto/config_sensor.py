@@ -10,6 +10,7 @@ from .config_schema import (
     endpoint,
     endpoint_list,
     identifier,
+    int_range,
     non_negative_int,
     number,
     optional,
@@ -19,6 +20,10 @@ from .config_schema import (
 
 KEYS = "/var/lib/edgepose/keys/"   # where provisioning puts a board's keys
 MAX_ENDPOINTS = 8   # backends one sensor sends to at most (a border camera of a zone split: its zones')
+# Bounds of the capture settings: past any camera a sensor runs (a 16K image side, 1000 fps), so that a typo's
+# exponent is refused in the config, not met as a camera that cannot open or a frame buffer that cannot be made.
+MAX_IMAGE_PX = 16384
+MAX_CAMERA_FPS = 1000
 
 
 def _model(kind: str) -> Dict[str, Field]:
@@ -35,9 +40,9 @@ SENSOR_SCHEMA = {
     "camera": {
         "source": Field("/dev/video0", text, "V4L2 device, video file or folder of images (relative: to the config)",
                         True),
-        "width": Field(640, positive_int, "capture width px (Coral camera: 640, 1280, 1920)"),
-        "height": Field(480, positive_int, "capture height px (Coral camera: 480, 720, 1080)"),
-        "fps": Field(30, positive_int, "capture frames per second"),
+        "width": Field(640, int_range(1, MAX_IMAGE_PX), "capture width px (Coral camera: 640, 1280, 1920)"),
+        "height": Field(480, int_range(1, MAX_IMAGE_PX), "capture height px (Coral camera: 480, 720, 1080)"),
+        "fps": Field(30, int_range(1, MAX_CAMERA_FPS), "capture frames per second"),
     },
     "runtime": {"device": Field("auto", choice("auto", "cpu", "pci:0", "usb", ":0"),
                                 "Edge TPU to use; auto falls back to the CPU interpreter")},

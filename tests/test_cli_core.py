@@ -41,7 +41,7 @@ def test_config_check_prints_effective_config_and_fails_in_one_line(tmp_path):
     result = edgepose("config", "check", str(bad))
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
-        'edgepose: error: %s: camera.fps: expected a positive integer, got "thirty"' % bad]
+        'edgepose: error: %s: camera.fps: expected an integer from 1 to 1000, got "thirty"' % bad]
 
 
 def test_config_check_names_every_missing_input_file_but_not_outputs(tmp_path):

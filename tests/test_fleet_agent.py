@@ -106,7 +106,7 @@ def test_a_valid_offer_is_written_applied_and_acked(harness):
 
 @pytest.mark.parametrize("text, version, message", [
     ("version: 4\ncamera: {fps: [}\n", 4, "not valid YAML"),
-    ("version: 4\ncamera: {fps: thirty}\n", 4, 'camera.fps: expected a positive integer, got "thirty"'),
+    ("version: 4\ncamera: {fps: thirty}\n", 4, 'camera.fps: expected an integer from 1 to 1000, got "thirty"'),
     ("version: 4\ncamera: {colour: red}\n", 4, "camera.colour: unknown key"),
     ("version: 4\nfeedback: {alpha: 0.5, beta: 0.6}\n", 4, "feedback.alpha + feedback.beta"),
     ("version: 2\n", 2, "version 2 is not newer than the running version 3"),

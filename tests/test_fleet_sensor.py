@@ -92,7 +92,7 @@ def test_rollback_offers_the_previous_config_again(deployment, tmp_path):
 
 REFUSED = [
     ("camera: {fps: [}\n", "not valid YAML"),
-    ("camera: {fps: thirty}\n", "camera.fps: expected a positive integer"),
+    ("camera: {fps: thirty}\n", "camera.fps: expected an integer from 1 to 1000"),
     ("feedback: {alpha: 0.5, beta: 0.6}\n", "feedback.alpha + feedback.beta"),
     ("version: 1\n", "version 1 is not above the current version"),
     ("# " + "x" * MAX_CONFIG_BYTES + "\n", "larger than the"),

@@ -27,8 +27,11 @@ def test_values_merge_over_defaults_and_paths_resolve_next_to_the_file(tmp_path)
 
 
 @pytest.mark.parametrize("text, message", [
-    ("camera: {fps: thirty}", 'camera.fps: expected a positive integer, got "thirty"'),
-    ("camera: {fps: true}", "camera.fps: expected a positive integer, got true"),
+    ("camera: {fps: thirty}", 'camera.fps: expected an integer from 1 to 1000, got "thirty"'),
+    ("camera: {fps: true}", "camera.fps: expected an integer from 1 to 1000, got true"),
+    ("camera: {fps: 100000000000000000000000}", "camera.fps: expected an integer from 1 to 1000, got 1"),
+    ("camera: {width: 100000000000000000000000}", "camera.width: expected an integer from 1 to 16384, got 1"),
+    ("camera: {height: 0}", "camera.height: expected an integer from 1 to 16384, got 0"),
     ("camera: {fsp: 30}", "camera.fsp: unknown key; known keys at camera: fps, height, source, width"),
     ("colour: red", "colour: unknown key"),
     ("camera: 5", "camera: expected a mapping of keys, got 5"),
