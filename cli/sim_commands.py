@@ -33,7 +33,7 @@ def register(subparsers) -> None:
     parser.add_argument("--frame-offset", type=int, default=0,
                         help="pose frame f is ground-truth frame f + OFFSET (default 0)")
     parser.add_argument("--actors", default="1,2,3", help="actors (1-based) the PCP average is over (default 1,2,3)")
-    parser.add_argument("--match-m", type=float, default=0.5,
+    parser.add_argument("--match-m", type=positive(float, "--match-m"), default=0.5,
                         help="gate for matching poses to simulated persons, metres (default 0.5)")
     parser.add_argument("--baseline", action="store_true",
                         help="also the plain per-frame baseline (greedy epipolar association + depth-weighted DLT, "
@@ -153,8 +153,6 @@ def evaluate(args) -> int:
 
     actors = _actors(args.actors)
     frame_ranges = _frame_ranges(args.frames)
-    if not 0 < args.match_m < math.inf:
-        raise CliError("--match-m %r: give the matching gate in metres, > 0 (default 0.5)" % args.match_m)
     baseline = None
     try:
         if args.sim_gt:

@@ -170,5 +170,6 @@ def test_a_frame_range_past_the_ground_truth_is_refused_at_once(scene_files):
 def test_a_matching_gate_that_is_not_a_positive_distance_is_refused(scene_files, gate):
     """--match-m -1 or nan matched nobody (recall 0, every pose a false positive) without a word."""
     done = _run(str(scene_files / "poses.jsonl"), "--sim-gt", str(scene_files / "gt.npz"), "--match-m", gate)
-    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
-        "edgepose: error: --match-m %r: give the matching gate in metres, > 0 (default 0.5)" % float(gate)]
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    assert "argument --match-m: --match-m must be a finite positive number, got %r" % gate in lines[0]
