@@ -179,13 +179,15 @@ def test_backend_never_publishes_a_stale_frame_set(tmp_path):
         # "nothing published" below is a finding, not a subscription still on its way.
         assert sub.poll(int(WAIT_S * 1000)), "no receipts from the backend within %s s" % WAIT_S
         assert not skeletons_arrived()
-        # One set at a time, each once the one before was counted: pushed all at once, how many sets the sync
-        # forms of them (a sensor's pending frames beyond its buffer are superseded) depends on when its thread
-        # runs, not on the rule under test.
+        # One set at a time, each once the one before was counted, its frames at one capture time: pushed all at
+        # once, how many sets the sync forms (a sensor's frames beyond its buffer are superseded, a frame that
+        # comes after its set went out starts one of its own) depends on when its thread runs, not on the rule
+        # under test; at one capture time such a frame is late.
         stale = _valid_frame_sets(service.cameras, 0, 20, rng)
         for k, frames in enumerate(stale):
+            capture_ns = time.time_ns() - int(5e9)
             for f in frames.values():
-                push.send(wire.encode_frame2d(f._replace(capture_ns=time.time_ns() - int(5e9) + k)))
+                push.send(wire.encode_frame2d(f._replace(capture_ns=capture_ns)))
             deadline = time.monotonic() + WAIT_S
             while service.stale_sets < k + 1 and time.monotonic() < deadline:
                 time.sleep(0.01)
